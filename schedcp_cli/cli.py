@@ -1,0 +1,62 @@
+"""The ``schedcp`` command line: one thin command per stage, each wrapping a plain ``run_<stage>(config)`` function.
+
+Commands live in ``schedcp_cli/commands/<name>.py``, each exposing ``register(app)``; this module only assembles them
+and turns :class:`~schedcp_cli.errors.SchedcpError` into a one-line message and a non-zero exit (a traceback only with
+``--debug``).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+import typer
+
+from . import __version__
+from .commands import COMMAND_MODULES
+from .commands._common import STATE, console_err
+from .errors import SchedcpError
+
+app = typer.Typer(
+    name="schedcp",
+    help="SchedCP: deep-RL V2X user scheduling for collaborative perception, every stage cached.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    rich_markup_mode="rich",
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"schedcp {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    debug: bool = typer.Option(False, "--debug", help="Show full tracebacks on errors."),
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
+) -> None:
+    STATE.debug = debug
+
+
+for _name in COMMAND_MODULES:
+    importlib.import_module(f"{__package__}.commands.{_name}").register(app)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console-script entry point."""
+    args = sys.argv[1:] if argv is None else argv
+    debug = "--debug" in args
+    try:
+        app(args=args, prog_name="schedcp", standalone_mode=True)
+    except SchedcpError as exc:
+        if debug:
+            raise
+        console_err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        sys.exit(exc.exit_code)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,54 @@
+"""Shared CLI plumbing: consoles, the ``--cache`` option, and error rendering inside commands."""
+
+from __future__ import annotations
+
+import functools
+import sys
+from dataclasses import dataclass
+from typing import Any, Callable, TypeVar
+
+import typer
+from rich.console import Console
+
+from ..config import CACHE_ENV
+from ..errors import SchedcpError
+
+console = Console()
+console_err = Console(stderr=True)
+
+
+@dataclass
+class _State:
+    debug: bool = False
+
+
+STATE = _State()
+
+CacheOption = typer.Option(
+    None, "--cache", envvar=CACHE_ENV, help="Artifact root (default ./cache).", show_default=False
+)
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def handle_errors(fn: F) -> F:
+    """Turn a SchedcpError raised inside a command into one red line and exit code 2 (traceback with --debug)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except SchedcpError as exc:
+            if STATE.debug:
+                raise
+            console_err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+            raise typer.Exit(code=exc.exit_code) from None
+        except KeyboardInterrupt:
+            console_err.print("[yellow]interrupted[/]: nothing half-written was kept")
+            raise typer.Exit(code=130) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def is_tty() -> bool:
+    return sys.stderr.isatty()

@@ -1,0 +1,86 @@
+"""``schedcp info``: what a cache holds."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.table import Table
+
+from ..config import resolve_cache_root
+from ..errors import SchedcpError
+from ._common import CacheOption, console, handle_errors
+
+
+def describe_cache(root: Path) -> list[dict]:
+    """One record per dataset folder under ``root``: its artifacts and what they hold."""
+    from ..data.frames import FramesCache, SPLITS
+    from ..errors import CacheError
+
+    out = []
+    if not root.is_dir():
+        return out
+    for ddir in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        rec: dict = {"dataset": ddir.name, "path": str(ddir), "artifacts": []}
+        frames = ddir / "frames.h5"
+        if frames.is_file():
+            try:
+                fc = FramesCache(frames)
+                rec["frames"] = {s: int(len(fc.split_indices(s))) for s in SPLITS}
+                rec["agents"] = [f"{n} ({k})" for n, k in zip(fc.agent_names, fc.agent_kinds)]
+                rec["schema_version"] = fc.attrs.get("schema_version")
+                rec["package_version"] = fc.attrs.get("package_version")
+                rec["input_hash"] = str(fc.attrs.get("input_hash", ""))[:12]
+            except CacheError as exc:
+                rec["frames_error"] = str(exc)
+        for p in sorted(ddir.rglob("*")):
+            if p.is_file() and "raw" not in p.relative_to(ddir).parts[:1] and not p.name.startswith("."):
+                rec["artifacts"].append({"path": str(p.relative_to(ddir)), "bytes": p.stat().st_size})
+        raw = ddir / "raw" / "world_manifest.json"
+        if raw.is_file():
+            rec["synthetic_world"] = json.loads(raw.read_text()).get("world_hash", "")[:12]
+        out.append(rec)
+    return out
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return str(n)
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("info")
+    @handle_errors
+    def info(
+        cache: Optional[Path] = CacheOption,
+        as_json: bool = typer.Option(False, "--json", help="Print the description as JSON."),
+    ) -> None:
+        """Show what the cache holds: datasets, frames per split, agents and every artifact."""
+        root = resolve_cache_root(cache)
+        recs = describe_cache(root)
+        if as_json:
+            console.print_json(json.dumps(recs))
+            return
+        if not recs:
+            raise SchedcpError(f"{root}: no datasets cached yet", hint="run `schedcp preprocess` first")
+        for rec in recs:
+            t = Table(title=f"{rec['dataset']}  ({rec['path']})", show_header=True, title_justify="left")
+            t.add_column("artifact")
+            t.add_column("details")
+            if "frames" in rec:
+                fr = ", ".join(f"{k} {v}" for k, v in rec["frames"].items())
+                t.add_row("frames.h5", f"{fr}; agents: {', '.join(rec['agents'])}; schema v{rec['schema_version']}, "
+                                       f"input {rec['input_hash']}")
+            if "frames_error" in rec:
+                t.add_row("[red]frames.h5[/]", rec["frames_error"])
+            if "synthetic_world" in rec:
+                t.add_row("raw/", f"synthetic world in the V2X-Sim 2.0 layout (world {rec['synthetic_world']})")
+            for a in rec["artifacts"]:
+                if a["path"] != "frames.h5":
+                    t.add_row(a["path"], _size(a["bytes"]))
+            console.print(t)

@@ -1,0 +1,75 @@
+"""``schedcp preprocess``: the synthetic world (default) or a V2X-Sim copy into ``cache/<dataset>/frames.h5``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.table import Table
+
+from ..config import PRESETS, from_dict, load_toml, preprocess_preset, resolve_cache_root, PreprocessConfig
+from ..errors import SchedcpError
+from ._common import CacheOption, console, handle_errors
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("preprocess")
+    @handle_errors
+    def preprocess(
+        dataroot: Optional[Path] = typer.Option(None, "--dataroot", help="A V2X-Sim 2.0 copy; omit for the synthetic world."),
+        version: str = typer.Option("v2.0-mini", "--version", help="Metadata folder name of the V2X-Sim copy."),
+        preset: str = typer.Option("quick", "--preset", help=f"Synthetic world preset: {', '.join(PRESETS)}."),
+        dataset: Optional[str] = typer.Option(None, "--dataset", help="Cache folder name (default synthetic-<preset> or v2xsim)."),
+        seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the synthetic world."),
+        config: Optional[Path] = typer.Option(None, "--config", help="TOML file with a [preprocess] table."),
+        force: bool = typer.Option(False, "--force", help="Rebuild even if the cache is up to date."),
+        cache: Optional[Path] = CacheOption,
+    ) -> None:
+        """Build the frames cache: points per agent in the ego frame, poses, velocities, GT boxes, split."""
+        from ..data.preprocess import run_preprocess
+        from ..progress import RichProgress
+
+        cfg = preprocess_preset(preset) if preset in PRESETS else preprocess_preset(preset)
+        if config is not None:
+            table = load_toml(config).get("preprocess", {})
+            base = from_dict(PreprocessConfig, table, where=f"{config} [preprocess]")
+            if "world" not in table:
+                base.world = cfg.world
+            if "dataset" not in table:
+                base.dataset = cfg.dataset
+            cfg = base
+        if dataroot is not None:
+            cfg.dataroot = str(dataroot)
+            cfg.version = version
+            cfg.dataset = dataset or "v2xsim"
+        elif dataset:
+            cfg.dataset = dataset
+        if seed is not None:
+            cfg.world.seed = seed
+        if cfg.max_collaborators < 1:
+            raise SchedcpError("max_collaborators must be at least 1")
+        root = resolve_cache_root(cache)
+        with RichProgress(console) as progress:
+            result = run_preprocess(cfg, root, force=force, progress=progress)
+        render_summary(result.summary, reused=result.reused)
+        console.print(f"frames cache: [bold]{result.frames_path}[/]"
+                      + ("  (up to date, reused)" if result.reused else ""))
+
+
+def render_summary(s: dict, reused: bool = False) -> None:
+    t = Table(title=f"preprocess summary: {s.get('dataset')}", show_header=True)
+    t.add_column("figure")
+    t.add_column("value", justify="right")
+    for split, n in s["frames"].items():
+        t.add_row(f"frames ({split})", str(n))
+    t.add_row("GT boxes per frame", f"{s['boxes_per_frame']:.2f}")
+    for a in s["agents"]:
+        t.add_row(f"points per frame, slot {a['slot']} ({a['name']}, {a['kind']})", f"{a['mean_points']:.0f}")
+    t.add_row("ego_occluded_fraction", f"{s['ego_occluded_fraction']:.3f}")
+    t.add_row("collaborator_recovered_fraction", f"{s['collaborator_recovered_fraction']:.3f}")
+    warn = s.get("warnings", {})
+    for k, v in warn.items():
+        if v:
+            t.add_row(f"[yellow]warning: {k}[/]", str(v))
+    console.print(t)

@@ -1,0 +1,314 @@
+"""``schedcp preprocess``: a V2X-Sim 2.0 layout (real, or the synthetic world) into ``cache/<dataset>/frames.h5``."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import __version__
+from ..config import PreprocessConfig, to_dict
+from ..errors import CacheError, DataError
+from ..io import atomic_dir, atomic_path, provenance, sha256_bytes, sha256_json, write_json
+from ..progress import NullProgress
+from .frames import FRAMES_SCHEMA_VERSION, SPLITS, FramesCache, FramesWriter
+from .transforms import apply_transform, invert_transform, points_in_boxes, wrap_angle
+from .v2xsim import RSU_AGENT, Keyframe, ReadWarnings, V2XSimDataset, boxes_to_frame, sweep_points_in_frame
+
+OWN_BOX_RADIUS_M = 2.0  # a box centred this close to an agent's body origin is that agent's own vehicle
+BOX_XY_MARGIN_M = 0.1  # points-in-box test: boxes inflated by this much in x, y
+BOX_GROUND_CLEARANCE_M = 0.15  # and points this close to the box floor (the road) are not counted
+
+
+@dataclass
+class PreprocessResult:
+    dataset: str
+    frames_path: Path
+    summary: dict[str, Any]
+    reused: bool = False
+    generated_world: bool = False
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+
+def dataset_dir(cache_root: Path, dataset: str) -> Path:
+    return Path(cache_root) / dataset
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# The synthetic world on disk
+# --------------------------------------------------------------------------------------------------------------------
+def ensure_synthetic_world(cfg: PreprocessConfig, raw_dir: Path, progress=None, force: bool = False) -> bool:
+    """Generate the synthetic world into ``raw_dir`` unless an identical one (same world config) is there.
+
+    Returns True when it (re)generated. The folder is swapped in atomically: a killed run leaves the old world or none.
+    """
+    from ..world import count_scenes, generate_world
+    from ..world.v2xsim_writer import V2XSimWriter
+
+    progress = progress or NullProgress()
+    world_cfg = to_dict(cfg.world)
+    world_hash = sha256_json({"world": world_cfg, "package": __version__})
+    manifest = raw_dir / "world_manifest.json"
+    if not force and manifest.is_file():
+        try:
+            if json.loads(manifest.read_text()).get("world_hash") == world_hash:
+                return False
+        except json.JSONDecodeError:
+            pass
+    with atomic_dir(raw_dir) as tmp:
+        writer = V2XSimWriter(tmp, cfg.world.version)
+        task = progress.add("generating synthetic world", count_scenes(cfg.world))
+        for scene in generate_world(cfg.world):
+            writer.add_scene(scene)
+            progress.advance(task, 1, scene=scene.name)
+        writer.close()
+        (tmp / "world_manifest.json").write_text(json.dumps(
+            {"world_hash": world_hash, "world": world_cfg, "package_version": __version__}, indent=2))
+    return True
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Provenance
+# --------------------------------------------------------------------------------------------------------------------
+def dataset_input_hash(ds: V2XSimDataset) -> str:
+    """SHA-256 of every table's bytes plus the name and size of every LiDAR file the tables reference."""
+    parts = []
+    for p in sorted(ds.meta.glob("*.json")):
+        parts.append(p.name + ":" + sha256_bytes(p.read_bytes()))
+    for sds in sorted(ds.lidar_by_sample.items()):
+        for sd in sds[1]:
+            path = ds.root / sd["filename"]
+            size = path.stat().st_size if path.is_file() else -1
+            parts.append(f"{sd['filename']}:{size}")
+    return sha256_bytes("\n".join(parts).encode())
+
+
+def reader_config(cfg: PreprocessConfig) -> dict[str, Any]:
+    """The part of the config that shapes frames.h5 (the world is covered by the input hash)."""
+    d = to_dict(cfg)
+    d.pop("world", None)
+    d.pop("dataroot", None)
+    return d
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# One keyframe into the ego frame
+# --------------------------------------------------------------------------------------------------------------------
+def _crop(points: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:
+    r = cfg.bev_range_m
+    zlo, zhi = cfg.z_range_m
+    keep = ((np.abs(points[:, 0]) < r) & (np.abs(points[:, 1]) < r) & (points[:, 2] >= zlo) & (points[:, 2] < zhi))
+    return points[keep]
+
+
+def keyframe_to_ego(kf: Keyframe, slots: list[str], cfg: PreprocessConfig, warnings: ReadWarnings
+                    ) -> dict[str, Any] | None:
+    """Everything of one keyframe in the ego's body frame; None (counted) when the ego has no sweep."""
+    ego = slots[0]
+    if ego not in kf.sweeps:
+        warnings.frames_without_ego += 1
+        return None
+    a = len(slots)
+    global_to_ego = invert_transform(kf.sweeps[ego].body_to_global)
+    present = np.zeros(a, bool)
+    pose = np.zeros((a, 4))
+    gpose = np.zeros((a, 4))
+    sensor_h = np.zeros(a)
+    points: list[np.ndarray] = []
+    for i, agent in enumerate(slots):
+        sw = kf.sweeps.get(agent)
+        if sw is None:
+            warnings.missing_agent_sweeps += 1
+            points.append(np.zeros((0, 4)))
+            continue
+        present[i] = True
+        b2g = sw.body_to_global
+        gpose[i] = [*b2g[:3, 3], np.arctan2(b2g[1, 0], b2g[0, 0])]
+        b2e = global_to_ego @ b2g
+        pose[i] = [*b2e[:3, 3], np.arctan2(b2e[1, 0], b2e[0, 0])]
+        sensor_h[i] = sw.sensor_to_body[2, 3]
+        points.append(_crop(sweep_points_in_frame(sw, global_to_ego), cfg))
+    boxes = boxes_to_frame(kf.boxes_global, global_to_ego)
+    instances = list(kf.box_instances)
+    # the agent whose own vehicle each box is (by proximity of the box centre to the agent's body origin)
+    box_agent = np.full(len(boxes), -1, np.int64)
+    for i in range(a):
+        if not present[i] or slots[i] == RSU_AGENT or len(boxes) == 0:
+            continue
+        d = np.hypot(boxes[:, 0] - pose[i, 0], boxes[:, 1] - pose[i, 1])
+        j = int(np.argmin(d))
+        if d[j] < OWN_BOX_RADIUS_M:
+            box_agent[j] = i
+    r = cfg.bev_range_m
+    keep = (np.abs(boxes[:, 0]) < r) & (np.abs(boxes[:, 1]) < r) & (box_agent != 0)
+    boxes, box_agent = boxes[keep], box_agent[keep]
+    instances = [inst for inst, k in zip(instances, keep) if k]
+    num_points = np.zeros((len(boxes), a), np.int32)
+    if len(boxes):
+        counted = boxes.copy()
+        counted[:, 2] += BOX_GROUND_CLEARANCE_M / 2  # lift the floor above the road surface
+        counted[:, 5] -= BOX_GROUND_CLEARANCE_M
+        for i in range(a):
+            if len(points[i]):
+                num_points[:, i] = points_in_boxes(points[i][:, :3], counted, margin=BOX_XY_MARGIN_M)
+    if len(boxes) == 0:
+        warnings.frames_without_boxes += 1
+    return dict(present=present, pose=pose, global_pose=gpose, sensor_height=sensor_h, points=points,
+                boxes=boxes, box_num_points=num_points, box_agent=box_agent, box_instance=instances)
+
+
+def scene_velocities(timestamps_us: np.ndarray, positions: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """Per-keyframe agent velocities (m/s, global frame) by finite differences of ego_pose within the scene."""
+    t = np.asarray(timestamps_us, np.float64) * 1e-6
+    n, a = present.shape
+    vel = np.zeros((n, a, 3))
+    for j in range(a):
+        idx = np.flatnonzero(present[:, j])
+        if len(idx) < 2:
+            continue
+        for k, i in enumerate(idx):
+            lo = idx[max(k - 1, 0)]
+            hi = idx[min(k + 1, len(idx) - 1)]
+            dt = t[hi] - t[lo]
+            if dt > 0:
+                vel[i, j] = (positions[hi, j, :3] - positions[lo, j, :3]) / dt
+    return vel
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# The stage
+# --------------------------------------------------------------------------------------------------------------------
+def run_preprocess(cfg: PreprocessConfig, cache_root: str | Path = "cache", *, force: bool = False,
+                   progress=None) -> PreprocessResult:
+    """Build (or reuse) ``<cache_root>/<dataset>/frames.h5`` and ``results/preprocess.json``."""
+    progress = progress or NullProgress()
+    timings: dict[str, float] = {}
+    ddir = dataset_dir(Path(cache_root), cfg.dataset)
+    generated = False
+    t0 = time.perf_counter()
+    if cfg.dataroot is None:
+        dataroot = ddir / "raw"
+        generated = ensure_synthetic_world(cfg, dataroot, progress, force=force)
+        version = cfg.world.version
+    else:
+        dataroot = Path(cfg.dataroot)
+        version = cfg.version
+    timings["world_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    ds = V2XSimDataset(dataroot, version)
+    slots = ds.collaborator_order(cfg.ego_agent, cfg.max_collaborators)
+    input_hash = dataset_input_hash(ds)
+    rcfg = reader_config(cfg)
+    frames_path = ddir / "frames.h5"
+    summary_path = ddir / "results" / "preprocess.json"
+    if not force and frames_path.is_file() and summary_path.is_file():
+        try:
+            existing = FramesCache(frames_path)
+            same = (existing.attrs.get("input_hash") == input_hash
+                    and json.loads(existing.attrs["config"]) == json.loads(json.dumps(rcfg)))
+        except CacheError:
+            same = False
+        if same:
+            summary = json.loads(summary_path.read_text())
+            return PreprocessResult(cfg.dataset, frames_path, summary, reused=True, generated_world=generated,
+                                    timings_s=timings)
+
+    kinds = ["rsu" if s == RSU_AGENT else "vehicle" for s in slots]
+    attrs = provenance(FRAMES_SCHEMA_VERSION, rcfg, input_hash, dataset=cfg.dataset,
+                       dataroot=str(dataroot), version=version, bev_range_m=float(cfg.bev_range_m),
+                       z_range_m=json.dumps(list(cfg.z_range_m)), created_unix=time.time())
+    warnings = ReadWarnings()
+    stats = _Stats(len(slots), cfg.min_points_visible)
+    task = progress.add("preprocessing keyframes", ds.num_keyframes())
+    with atomic_path(frames_path) as tmp:
+        writer = FramesWriter(tmp, slots, kinds, attrs)
+        try:
+            scene_buf: list[tuple[Keyframe, dict[str, Any]]] = []
+            current = None
+            for kf in ds.keyframes(warnings):
+                if current is not None and kf.scene_name != current:
+                    _flush_scene(writer, scene_buf, stats)
+                    scene_buf = []
+                current = kf.scene_name
+                rec = keyframe_to_ego(kf, slots, cfg, warnings)
+                if rec is not None:
+                    scene_buf.append((kf, rec))
+                progress.advance(task, 1)
+            _flush_scene(writer, scene_buf, stats)
+            if writer.frames == 0:
+                raise DataError(f"{ds.meta}: no keyframe with an ego ({slots[0]}) sweep was found")
+            writer.close()
+        except BaseException:
+            writer.abort()
+            raise
+    timings["preprocess_s"] = time.perf_counter() - t0
+    summary = stats.summary(slots, kinds)
+    summary.update(dataset=cfg.dataset, dataroot=str(dataroot), version=version, warnings=warnings.as_dict(),
+                   frames_path=str(frames_path), input_hash=input_hash, timings_s=timings)
+    write_json(summary_path, summary)
+    return PreprocessResult(cfg.dataset, frames_path, summary, generated_world=generated, timings_s=timings)
+
+
+def _flush_scene(writer: FramesWriter, buf: list[tuple[Keyframe, dict[str, Any]]], stats: "_Stats") -> None:
+    if not buf:
+        return
+    ts = np.array([kf.timestamp_us for kf, _ in buf])
+    pos = np.stack([rec["global_pose"] for _, rec in buf])
+    pres = np.stack([rec["present"] for _, rec in buf])
+    vel = scene_velocities(ts, pos, pres)
+    for (kf, rec), v in zip(buf, vel):
+        writer.add_frame(scene=kf.scene_number, keyframe=kf.index, split=kf.split, timestamp_us=kf.timestamp_us,
+                         token=kf.token, velocity=v, **rec)
+        stats.add(kf.split, rec)
+
+
+class _Stats:
+    """Summary figures, including the occlusion figures that show collaboration matters."""
+
+    def __init__(self, num_agents: int, min_points: int):
+        self.min_points = min_points
+        self.frames = {s: 0 for s in SPLITS}
+        self.points = [[] for _ in range(num_agents)]
+        self.boxes_per_frame: list[int] = []
+        self.hidden = 0
+        self.recovered = 0
+        self.in_range = 0
+        self.by_split = {s: [0, 0, 0] for s in SPLITS}  # in range, hidden, recovered
+
+    def add(self, split: str, rec: dict[str, Any]) -> None:
+        self.frames[split] += 1
+        for i, p in enumerate(rec["points"]):
+            if rec["present"][i]:
+                self.points[i].append(len(p))
+        n = rec["box_num_points"]
+        self.boxes_per_frame.append(len(n))
+        if len(n):
+            hidden = n[:, 0] < self.min_points
+            recovered = hidden & (n[:, 1:] >= self.min_points).any(axis=1)
+            for k, v in ((0, len(n)), (1, int(hidden.sum())), (2, int(recovered.sum()))):
+                self.by_split[split][k] += v
+
+    def summary(self, slots: list[str], kinds: list[str]) -> dict[str, Any]:
+        tot = np.sum([v for v in self.by_split.values()], axis=0)
+        frac = lambda a, b: float(a / b) if b else 0.0  # noqa: E731
+        return {
+            "frames": dict(self.frames),
+            "frames_total": int(sum(self.frames.values())),
+            "agents": [{"slot": i, "name": s, "kind": k,
+                        "mean_points": float(np.mean(self.points[i])) if self.points[i] else 0.0,
+                        "frames_present": len(self.points[i])}
+                       for i, (s, k) in enumerate(zip(slots, kinds))],
+            "boxes_per_frame": float(np.mean(self.boxes_per_frame)) if self.boxes_per_frame else 0.0,
+            "gt_boxes_in_range": int(tot[0]),
+            "ego_occluded_fraction": frac(tot[1], tot[0]),
+            "collaborator_recovered_fraction": frac(tot[2], tot[1]),
+            "occlusion_by_split": {s: {"boxes": int(v[0]), "ego_occluded_fraction": frac(v[1], v[0]),
+                                       "collaborator_recovered_fraction": frac(v[2], v[1])}
+                                   for s, v in self.by_split.items()},
+            "min_points_visible": self.min_points,
+        }

@@ -1,0 +1,307 @@
+"""Reader for the V2X-Sim 2.0 layout (nuScenes tables); the real dataset and the synthetic world share this path.
+
+What it does, per keyframe (``sample``):
+- finds every agent's ``LIDAR_TOP_id_<k>`` sweep through ``sample_data`` -> ``calibrated_sensor`` -> ``sensor``;
+- resolves the file through ``sample_data.filename`` and reads float32 x 5 points (x, y, z, intensity, ring);
+- brings the points sensor -> agent body (``calibrated_sensor``) -> global (``ego_pose``) -> ego body frame;
+- takes ``vehicle.*`` annotations (global frame) into the ego frame as (x, y, z, w, l, h, yaw) boxes.
+
+Agents: ``id_0`` is the RSU, ``id_1``.. the vehicles. The ego is a parameter (default ``id_1``, the first vehicle);
+collaborators are the other vehicles in id order, then the RSU, up to ``max_collaborators``.
+Split: ``<version>/split.json`` when present (the synthetic world writes one), else the official V2X-Sim split.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from ..errors import DataError
+from .transforms import (apply_transform, invert_transform, make_transform, quaternion_to_matrix, quaternion_yaw,
+                         wrap_angle)
+
+REQUIRED_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor",
+                   "sample_annotation", "instance", "category")
+OPTIONAL_TABLES = ("attribute", "log", "map", "visibility")
+OFFICIAL_SPLIT = {
+    "val": {1, 3, 4, 63, 65, 68, 76, 78, 79, 84},
+    "test": {5, 8, 19, 27, 28, 29, 91, 92, 96, 97},
+}
+POINT_DIM = 5
+RSU_AGENT = "id_0"
+_CHANNEL_RE = re.compile(r"^LIDAR_TOP_(id_\d+)$")
+
+
+def official_split(scene_number: int) -> str:
+    """The official V2X-Sim 2.0 split of a scene number."""
+    for name, scenes in OFFICIAL_SPLIT.items():
+        if scene_number in scenes:
+            return name
+    return "train"
+
+
+def scene_number(name: str) -> int:
+    m = re.search(r"(\d+)\s*$", name)
+    if not m:
+        raise DataError(f"scene name '{name}' carries no scene number")
+    return int(m.group(1))
+
+
+def agent_sort_key(agent: str) -> int:
+    return int(agent.split("_")[1])
+
+
+def read_pcd_bin(path: Path) -> np.ndarray:
+    """Read a V2X-Sim ``.pcd.bin`` (float32 x 5 per point). Raises DataError on a missing or truncated file."""
+    if not path.is_file():
+        raise DataError(f"{path}: point cloud file not found")
+    size = path.stat().st_size
+    if size % (4 * POINT_DIM) != 0:
+        raise DataError(f"{path}: size {size} bytes is not a multiple of {4 * POINT_DIM} (float32 x {POINT_DIM})")
+    return np.fromfile(path, dtype=np.float32).reshape(-1, POINT_DIM)
+
+
+@dataclass
+class AgentSweep:
+    agent: str
+    points_sensor: np.ndarray  # (P, 5) float32 as stored
+    sensor_to_body: np.ndarray  # 4x4
+    body_to_global: np.ndarray  # 4x4
+    filename: str
+
+
+@dataclass
+class Keyframe:
+    token: str
+    scene_name: str
+    scene_number: int
+    index: int  # keyframe index within the scene
+    timestamp_us: int
+    split: str
+    sweeps: dict[str, AgentSweep]
+    boxes_global: np.ndarray  # (B, 7): x, y, z, w, l, h, yaw in the global frame
+    box_instances: list[str] = field(default_factory=list)
+
+
+@dataclass
+class ReadWarnings:
+    """Counted problems a real dataset may have; each skipped or repaired, never silently."""
+
+    missing_agent_sweeps: int = 0
+    frames_without_ego: int = 0
+    empty_point_clouds: int = 0
+    nonfinite_points: int = 0
+    frames_without_boxes: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+    def total(self) -> int:
+        return sum(self.__dict__.values())
+
+
+class V2XSimDataset:
+    """The tables of one V2X-Sim 2.0 copy, indexed; iterate keyframes with :meth:`keyframes`."""
+
+    def __init__(self, dataroot: str | Path, version: str = "v2.0-mini"):
+        self.root = Path(dataroot)
+        self.version = version
+        if not self.root.is_dir():
+            raise DataError(f"--dataroot {self.root}: directory not found")
+        self.meta = self.root / version
+        if not self.meta.is_dir():
+            found = sorted(p.name for p in self.root.iterdir() if p.is_dir() and (p / "scene.json").is_file())
+            hint = f"versions found: {', '.join(found)}" if found else "no version folder with scene.json found"
+            raise DataError(f"--version {version}: no folder {self.meta}", hint=hint)
+        self.tables: dict[str, list[dict[str, Any]]] = {}
+        for name in REQUIRED_TABLES:
+            self.tables[name] = self._load_table(name, required=True)
+        for name in OPTIONAL_TABLES:
+            self.tables[name] = self._load_table(name, required=False)
+        self._index()
+        self.split_map = self._load_split()
+
+    # ----------------------------------------------------------------------------------------------------------------
+    def table_path(self, name: str) -> Path:
+        return self.meta / f"{name}.json"
+
+    def _load_table(self, name: str, required: bool) -> list[dict[str, Any]]:
+        path = self.table_path(name)
+        if not path.is_file():
+            if required:
+                raise DataError(f"{path}: required table '{name}' is missing")
+            return []
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise DataError(f"{path}: malformed JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+        except UnicodeDecodeError:
+            raise DataError(f"{path}: not UTF-8 text") from None
+        if not isinstance(data, list) or not all(isinstance(r, dict) for r in data):
+            raise DataError(f"{path}: expected a JSON list of records")
+        return data
+
+    def _by_token(self, name: str) -> dict[str, dict[str, Any]]:
+        path = self.table_path(name)
+        out: dict[str, dict[str, Any]] = {}
+        for i, rec in enumerate(self.tables[name]):
+            if "token" not in rec:
+                raise DataError(f"{path}: record {i} has no 'token'")
+            out[rec["token"]] = rec
+        return out
+
+    def _field(self, table: str, rec: dict[str, Any], key: str) -> Any:
+        if key not in rec:
+            raise DataError(f"{self.table_path(table)}: record {rec.get('token', '?')} has no '{key}'")
+        return rec[key]
+
+    def _index(self) -> None:
+        self.scene_by_token = self._by_token("scene")
+        self.sample_by_token = self._by_token("sample")
+        self.ego_pose_by_token = self._by_token("ego_pose")
+        self.calib_by_token = self._by_token("calibrated_sensor")
+        self.sensor_by_token = self._by_token("sensor")
+        self.instance_by_token = self._by_token("instance")
+        self.category_by_token = self._by_token("category")
+        # which agent each calibrated sensor belongs to (LIDAR_TOP_id_k channels only)
+        self.calib_agent: dict[str, str] = {}
+        for tok, cs in self.calib_by_token.items():
+            sensor = self.sensor_by_token.get(self._field("calibrated_sensor", cs, "sensor_token"))
+            if sensor is None:
+                raise DataError(f"{self.table_path('calibrated_sensor')}: record {tok} names an unknown sensor")
+            m = _CHANNEL_RE.match(str(sensor.get("channel", "")))
+            if m:
+                self.calib_agent[tok] = m.group(1)
+        self.lidar_by_sample: dict[str, list[dict[str, Any]]] = defaultdict(list)
+        for sd in self.tables["sample_data"]:
+            if not sd.get("is_key_frame", True):
+                continue
+            ctok = self._field("sample_data", sd, "calibrated_sensor_token")
+            if ctok in self.calib_agent:
+                self.lidar_by_sample[self._field("sample_data", sd, "sample_token")].append(sd)
+        self.anns_by_sample: dict[str, list[dict[str, Any]]] = defaultdict(list)
+        for ann in self.tables["sample_annotation"]:
+            self.anns_by_sample[self._field("sample_annotation", ann, "sample_token")].append(ann)
+        self.agents = sorted(set(self.calib_agent.values()), key=agent_sort_key)
+        if not self.agents:
+            raise DataError(f"{self.table_path('sensor')}: no LIDAR_TOP_id_<k> channel found")
+
+    def _load_split(self) -> dict[str, str]:
+        path = self.meta / "split.json"
+        names = [s["name"] for s in self.tables["scene"]]
+        if not path.is_file():
+            return {n: official_split(scene_number(n)) for n in names}
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise DataError(f"{path}: malformed JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+        out: dict[str, str] = {}
+        for split, scenes in data.items():
+            if split not in ("train", "val", "test") or not isinstance(scenes, list):
+                raise DataError(f"{path}: expected {{'train'|'val'|'test': [scene names]}}, got key '{split}'")
+            for s in scenes:
+                out[str(s)] = split
+        return {n: out.get(n, official_split(scene_number(n))) for n in names}
+
+    # ----------------------------------------------------------------------------------------------------------------
+    def collaborator_order(self, ego: str, max_collaborators: int) -> list[str]:
+        """Agent slots: the ego, then the other vehicles in id order, then the RSU; at most N collaborators."""
+        if ego not in self.agents:
+            raise DataError(f"ego agent '{ego}' has no LiDAR channel", hint=f"agents: {', '.join(self.agents)}")
+        vehicles = [a for a in self.agents if a != ego and a != RSU_AGENT]
+        rsu = [RSU_AGENT] if RSU_AGENT in self.agents and ego != RSU_AGENT else []
+        return [ego] + (vehicles + rsu)[:max_collaborators]
+
+    def scenes_in_order(self) -> list[dict[str, Any]]:
+        return sorted(self.tables["scene"], key=lambda s: scene_number(self._field("scene", s, "name")))
+
+    def num_keyframes(self) -> int:
+        return sum(len(self._scene_samples(s)) for s in self.tables["scene"])
+
+    def _scene_samples(self, scene: dict[str, Any]) -> list[dict[str, Any]]:
+        samples, tok, seen = [], scene.get("first_sample_token", ""), set()
+        while tok:
+            if tok in seen:
+                raise DataError(f"{self.table_path('sample')}: 'next' links loop at sample {tok}")
+            seen.add(tok)
+            rec = self.sample_by_token.get(tok)
+            if rec is None:
+                raise DataError(f"{self.table_path('scene')}: scene {scene.get('name')} links to unknown sample {tok}")
+            samples.append(rec)
+            tok = rec.get("next", "")
+        return samples
+
+    def _pose(self, table: str, rec: dict[str, Any]) -> np.ndarray:
+        rot = self._field(table, rec, "rotation")
+        trans = self._field(table, rec, "translation")
+        if len(rot) != 4 or len(trans) != 3:
+            raise DataError(f"{self.table_path(table)}: record {rec.get('token')} has a malformed pose")
+        return make_transform(quaternion_to_matrix(rot), trans)
+
+    def keyframes(self, warnings: ReadWarnings | None = None) -> Iterator[Keyframe]:
+        """Every keyframe of every scene, scenes by number, keyframes in time order."""
+        warnings = warnings if warnings is not None else ReadWarnings()
+        for scene in self.scenes_in_order():
+            name = scene["name"]
+            for i, sample in enumerate(self._scene_samples(scene)):
+                sweeps: dict[str, AgentSweep] = {}
+                for sd in self.lidar_by_sample.get(sample["token"], []):
+                    agent = self.calib_agent[sd["calibrated_sensor_token"]]
+                    path = self.root / self._field("sample_data", sd, "filename")
+                    pts = read_pcd_bin(path)
+                    finite = np.isfinite(pts).all(axis=1)
+                    if not finite.all():
+                        warnings.nonfinite_points += int((~finite).sum())
+                        pts = pts[finite]
+                    if len(pts) == 0:
+                        warnings.empty_point_clouds += 1
+                    ep = self.ego_pose_by_token.get(sd["ego_pose_token"])
+                    if ep is None:
+                        raise DataError(f"{self.table_path('sample_data')}: {sd['token']} names an unknown ego_pose")
+                    cs = self.calib_by_token[sd["calibrated_sensor_token"]]
+                    sweeps[agent] = AgentSweep(agent, pts, self._pose("calibrated_sensor", cs),
+                                               self._pose("ego_pose", ep), sd["filename"])
+                boxes, instances = [], []
+                for ann in self.anns_by_sample.get(sample["token"], []):
+                    inst = self.instance_by_token.get(ann.get("instance_token", ""))
+                    cat = self.category_by_token.get(inst["category_token"]) if inst else None
+                    if cat is None or not str(cat.get("name", "")).startswith("vehicle."):
+                        continue
+                    t = self._field("sample_annotation", ann, "translation")
+                    s = self._field("sample_annotation", ann, "size")
+                    yaw = quaternion_yaw(self._field("sample_annotation", ann, "rotation"))
+                    boxes.append([t[0], t[1], t[2], s[0], s[1], s[2], yaw])
+                    instances.append(ann["instance_token"])
+                yield Keyframe(
+                    token=sample["token"], scene_name=name, scene_number=scene_number(name), index=i,
+                    timestamp_us=int(sample.get("timestamp", 0)), split=self.split_map[name], sweeps=sweeps,
+                    boxes_global=np.asarray(boxes, dtype=np.float64).reshape(-1, 7), box_instances=instances,
+                )
+
+
+def boxes_to_frame(boxes_global: np.ndarray, global_to_frame: np.ndarray) -> np.ndarray:
+    """Transform (B, 7) global boxes into another frame given its 4x4 global->frame transform (yaw about z only)."""
+    if len(boxes_global) == 0:
+        return np.zeros((0, 7))
+    out = boxes_global.copy()
+    out[:, :3] = apply_transform(global_to_frame, boxes_global[:, :3])
+    dyaw = np.arctan2(global_to_frame[1, 0], global_to_frame[0, 0])
+    out[:, 6] = wrap_angle(boxes_global[:, 6] + dyaw)
+    return out
+
+
+def sweep_points_in_frame(sweep: AgentSweep, global_to_frame: np.ndarray) -> np.ndarray:
+    """An agent's points (x, y, z, intensity) in the frame given by ``global_to_frame`` (chi_{j->e})."""
+    t = global_to_frame @ sweep.body_to_global @ sweep.sensor_to_body
+    xyz = apply_transform(t, sweep.points_sensor[:, :3])
+    return np.concatenate([xyz, sweep.points_sensor[:, 3:4].astype(np.float64)], axis=1)
+
+
+__all__ = ["V2XSimDataset", "Keyframe", "AgentSweep", "ReadWarnings", "official_split", "read_pcd_bin",
+           "boxes_to_frame", "sweep_points_in_frame", "invert_transform"]

@@ -1,0 +1,122 @@
+"""Bad input to `schedcp preprocess`: one-line errors naming the file, non-zero exit, no traceback, nothing lost."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from schedcp_cli.cli import app
+from schedcp_cli.world.v2xsim_writer import write_v2xsim
+
+from handmade import handmade_scene
+
+runner = CliRunner()
+
+
+@pytest.fixture()
+def dataroot(tmp_path):
+    root = tmp_path / "v2xsim"
+    write_v2xsim(root, "v2.0-mini", [handmade_scene(1, "train"), handmade_scene(2, "test", seed=1)])
+    return root
+
+
+def run(args, cache):
+    return runner.invoke(app, ["preprocess", *args, "--cache", str(cache)])
+
+
+def assert_one_line_error(result, *needles):
+    assert result.exit_code != 0, result.output
+    assert "Traceback" not in result.output
+    lines = [ln for ln in result.output.strip().splitlines() if ln.strip()]
+    err = [ln for ln in lines if "error:" in ln]
+    assert len(err) == 1, result.output
+    text = " ".join(result.output.split())
+    for n in needles:
+        assert n in text, (n, result.output)
+
+
+def test_missing_dataroot(tmp_path):
+    r = run(["--dataroot", str(tmp_path / "nope")], tmp_path / "c")
+    assert_one_line_error(r, "nope", "not found")
+
+
+def test_unknown_version(dataroot, tmp_path):
+    r = run(["--dataroot", str(dataroot), "--version", "v2.0-full"], tmp_path / "c")
+    assert_one_line_error(r, "v2.0-full", "versions found: v2.0-mini")
+
+
+def test_missing_table(dataroot, tmp_path):
+    (dataroot / "v2.0-mini" / "sample_data.json").unlink()
+    r = run(["--dataroot", str(dataroot)], tmp_path / "c")
+    assert_one_line_error(r, "sample_data.json", "missing")
+
+
+def test_malformed_json(dataroot, tmp_path):
+    p = dataroot / "v2.0-mini" / "ego_pose.json"
+    p.write_text(p.read_text()[:-20])
+    r = run(["--dataroot", str(dataroot)], tmp_path / "c")
+    assert_one_line_error(r, "ego_pose.json", "malformed JSON")
+
+
+def test_truncated_point_cloud(dataroot, tmp_path):
+    f = dataroot / "sweeps/LIDAR_TOP_id_2/scene_2_000001.pcd.bin"
+    f.write_bytes(f.read_bytes()[:-6])
+    r = run(["--dataroot", str(dataroot)], tmp_path / "c")
+    assert_one_line_error(r, "scene_2_000001.pcd.bin", "not a multiple of 20")
+
+
+def test_gaps_are_counted_and_skipped(dataroot, tmp_path):
+    meta = dataroot / "v2.0-mini"
+    # NaN / inf points
+    f = dataroot / "sweeps/LIDAR_TOP_id_1/scene_1_000000.pcd.bin"
+    pts = np.fromfile(f, np.float32).reshape(-1, 5)
+    pts[:3, 0] = [np.nan, np.inf, -np.inf]
+    pts.tofile(f)
+    # an empty point cloud
+    (dataroot / "sweeps/LIDAR_TOP_id_0/scene_1_000001.pcd.bin").write_bytes(b"")
+    # an agent missing in one frame, and a frame without annotations
+    sd = json.loads((meta / "sample_data.json").read_text())
+    sd = [r for r in sd if r["filename"] != "sweeps/LIDAR_TOP_id_2/scene_2_000000.pcd.bin"]
+    (meta / "sample_data.json").write_text(json.dumps(sd))
+    samples = json.loads((meta / "sample.json").read_text())
+    last = samples[-1]["token"]
+    anns = [a for a in json.loads((meta / "sample_annotation.json").read_text()) if a["sample_token"] != last]
+    (meta / "sample_annotation.json").write_text(json.dumps(anns))
+
+    r = run(["--dataroot", str(dataroot)], tmp_path / "c")
+    assert r.exit_code == 0, r.output
+    summary = json.loads((tmp_path / "c" / "v2xsim" / "results" / "preprocess.json").read_text())
+    assert summary["warnings"] == {"missing_agent_sweeps": 1, "frames_without_ego": 0, "empty_point_clouds": 1,
+                                   "nonfinite_points": 3, "frames_without_boxes": 1}
+    assert summary["frames_total"] == 4
+    from schedcp_cli.data.frames import FramesCache
+
+    fc = FramesCache(tmp_path / "c" / "v2xsim" / "frames.h5")
+    assert fc.present[2].tolist() == [True, False, True]
+    assert np.isfinite(fc.points(0, 0)).all()
+
+
+def test_failed_rebuild_keeps_the_old_cache(dataroot, tmp_path):
+    assert run(["--dataroot", str(dataroot)], tmp_path / "c").exit_code == 0
+    frames = tmp_path / "c" / "v2xsim" / "frames.h5"
+    before = frames.read_bytes()
+    f = dataroot / "sweeps/LIDAR_TOP_id_1/scene_2_000001.pcd.bin"
+    f.write_bytes(f.read_bytes()[:-4])
+    r = run(["--dataroot", str(dataroot), "--force"], tmp_path / "c")
+    assert r.exit_code != 0
+    assert frames.read_bytes() == before
+    assert not [p for p in frames.parent.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_debug_shows_traceback(tmp_path):
+    r = runner.invoke(app, ["--debug", "preprocess", "--dataroot", str(tmp_path / "nope"), "--cache", str(tmp_path)])
+    assert r.exit_code != 0
+    assert r.exception is not None and "not found" in str(r.exception)
+
+
+def test_bad_preset(tmp_path):
+    r = run(["--preset", "huge"], tmp_path / "c")
+    assert_one_line_error(r, "unknown preset 'huge'")
