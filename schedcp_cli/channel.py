@@ -1,0 +1,163 @@
+"""The V2X channel: path loss, shadowing, fast fading, rates and grids per slot (paper Section II-A, Table II).
+
+- Path loss: WINNER+ B1 Manhattan LOS, as 3GPP TR 36.885 uses it for V2V, with the breakpoint form on effective
+  antenna heights h' = h - 1 m.
+- Shadowing: log-normal, sigma 3 dB, decorrelation distance 10 m (AR(1) in the distance moved).
+- Large-scale fading alpha_j (path loss + shadowing) is constant over one sensor interval.
+- Small-scale fading, eq. (fast_fading): h <- mu_j h + e per sub-slot, mu_j = J0(2 pi v_j fc dt / c), e ~ CN(0, 1-mu^2).
+- Rate per sub-slot C = W log2(1 + P g / (N0 W)); grids per slot B_j^t = sum_ts C dt / D (eq. for B_j^t).
+
+All draws come from generators keyed by (seed, frame): every method sees the same channel realisation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import j0
+
+SPEED_OF_LIGHT = 299_792_458.0
+
+
+@dataclass
+class ChannelConfig:
+    """Table II of the paper, with units in the names."""
+
+    carrier_ghz: float = 5.9
+    tx_power_dbm: float = 23.0
+    antenna_gain_dbi: float = 3.0  # at each end
+    noise_figure_db: float = 9.0
+    noise_psd_dbm_hz: float = -174.0
+    bandwidth_khz: float = 300.0  # training bandwidth; eval sweeps 200-600 kHz
+    shadowing_std_db: float = 3.0
+    shadowing_decorrelation_m: float = 10.0
+    vehicle_antenna_m: float = 1.5  # TR 36.885 vehicle antenna height
+    rsu_antenna_m: float = 5.0  # roadside unit antenna height
+    slot_ms: float = 5.0
+    subslots_per_slot: int = 5  # 1 ms sub-slots
+    bits_per_cell: float = 2048.0  # D: feature bits per BEV cell (channels x bits per value; see docs)
+    min_distance_m: float = 3.0  # the path-loss model's lower limit
+    min_bandwidth_khz: float = 10.0  # outside this range the model is not meant to be used
+    max_bandwidth_khz: float = 20_000.0
+
+    @property
+    def subslot_s(self) -> float:
+        return self.slot_ms * 1e-3 / self.subslots_per_slot
+
+
+def validate_bandwidth(cfg: ChannelConfig, bandwidth_khz: float) -> None:
+    from .errors import SchedcpError
+
+    if not (cfg.min_bandwidth_khz <= bandwidth_khz <= cfg.max_bandwidth_khz):
+        raise SchedcpError(
+            f"--bandwidth {bandwidth_khz:g} kHz is outside the channel model's range "
+            f"{cfg.min_bandwidth_khz:g}-{cfg.max_bandwidth_khz:g} kHz")
+
+
+def breakpoint_distance_m(h_bs_m: np.ndarray | float, h_ut_m: np.ndarray | float, carrier_ghz: float) -> np.ndarray:
+    """d'_BP = 4 h'_BS h'_UT fc / c with effective heights h' = h - 1 m and fc in Hz."""
+    return 4.0 * (np.asarray(h_bs_m) - 1.0) * (np.asarray(h_ut_m) - 1.0) * carrier_ghz * 1e9 / SPEED_OF_LIGHT
+
+
+def winner_b1_los_path_loss_db(d_m: np.ndarray, h_bs_m: np.ndarray | float, h_ut_m: np.ndarray | float,
+                               carrier_ghz: float = 5.9, min_distance_m: float = 3.0) -> np.ndarray:
+    """WINNER+ B1 LOS path loss (dB), the TR 36.885 V2V form: 22.7 log d + 41 + 20 log(fc/5) before the breakpoint,
+    40 log d + 9.45 - 17.3 log h'_BS - 17.3 log h'_UT + 2.7 log(fc/5) after it (effective heights, fc in GHz)."""
+    d = np.maximum(np.asarray(d_m, dtype=np.float64), min_distance_m)
+    h_bs = np.broadcast_to(np.asarray(h_bs_m, dtype=np.float64), d.shape)
+    h_ut = np.broadcast_to(np.asarray(h_ut_m, dtype=np.float64), d.shape)
+    d_bp = breakpoint_distance_m(h_bs, h_ut, carrier_ghz)
+    near = 22.7 * np.log10(d) + 41.0 + 20.0 * np.log10(carrier_ghz / 5.0)
+    far = (40.0 * np.log10(d) + 9.45 - 17.3 * np.log10(h_bs - 1.0) - 17.3 * np.log10(h_ut - 1.0)
+           + 2.7 * np.log10(carrier_ghz / 5.0))
+    return np.where(d < d_bp, near, far)
+
+
+def update_shadowing_db(previous_db: np.ndarray, moved_m: np.ndarray, std_db: float, decorrelation_m: float,
+                        rng: np.random.Generator) -> np.ndarray:
+    """S' = exp(-dd/d_c) S + sqrt(1 - exp(-2 dd/d_c)) N(0, sigma^2), dd the distance moved."""
+    rho = np.exp(-np.asarray(moved_m) / decorrelation_m)
+    return rho * previous_db + np.sqrt(1.0 - rho ** 2) * rng.normal(0.0, std_db, size=np.shape(previous_db))
+
+
+def fading_correlation(relative_speed_mps: np.ndarray, carrier_ghz: float, dt_s: float) -> np.ndarray:
+    """mu_j = J0(2 pi v_j fc dt / c): the correlation of small-scale fading between adjacent sub-slots."""
+    return j0(2.0 * np.pi * np.asarray(relative_speed_mps) * carrier_ghz * 1e9 * dt_s / SPEED_OF_LIGHT)
+
+
+def ar1_fading(mu: np.ndarray, steps: int, rng: np.random.Generator, h0: np.ndarray | None = None) -> np.ndarray:
+    """Complex small-scale fading of eq. (fast_fading) for ``steps`` sub-slots: shape mu.shape + (steps,)."""
+    mu = np.asarray(mu, dtype=np.float64)
+    shape = mu.shape + (steps,)
+    innov = (rng.standard_normal(shape) + 1j * rng.standard_normal(shape)) / np.sqrt(2.0)
+    scale = np.sqrt(np.maximum(1.0 - mu ** 2, 0.0))[..., None]
+    h = np.empty(shape, dtype=np.complex128)
+    prev = h0 if h0 is not None else (rng.standard_normal(mu.shape) + 1j * rng.standard_normal(mu.shape)) / np.sqrt(2)
+    for k in range(steps):
+        prev = mu * prev + scale[..., 0] * innov[..., k]
+        h[..., k] = prev
+    return h
+
+
+def noise_power_dbm(cfg: ChannelConfig, bandwidth_khz: float) -> float:
+    return cfg.noise_psd_dbm_hz + 10.0 * np.log10(bandwidth_khz * 1e3) + cfg.noise_figure_db
+
+
+def mean_snr_db(cfg: ChannelConfig, large_scale_loss_db: np.ndarray, bandwidth_khz: float) -> np.ndarray:
+    """P alpha / (N0 W) in dB, alpha including both antenna gains."""
+    rx = cfg.tx_power_dbm + 2.0 * cfg.antenna_gain_dbi - np.asarray(large_scale_loss_db)
+    return rx - noise_power_dbm(cfg, bandwidth_khz)
+
+
+def shannon_rate_bps(snr_linear: np.ndarray, bandwidth_khz: float) -> np.ndarray:
+    """C = W log2(1 + SNR)."""
+    return bandwidth_khz * 1e3 * np.log2(1.0 + snr_linear)
+
+
+@dataclass
+class ChannelRealisation:
+    """One sensor interval of every link: arrays over (E episodes, N links, ...)."""
+
+    large_scale_loss_db: np.ndarray  # (E, N) path loss + shadowing, constant over the interval (alpha_j in dB)
+    fading: np.ndarray  # (E, N, T * Ts) complex h
+    rate_bps: np.ndarray  # (E, N, T, Ts) instantaneous rate per sub-slot
+    grids_per_slot: np.ndarray  # (E, N, T) B_j^t = sum_ts C dt / D (fractional)
+    mu: np.ndarray  # (E, N)
+
+    @property
+    def alpha_db(self) -> np.ndarray:
+        """Large-scale gain alpha_j in dB (negative loss, antenna gains excluded)."""
+        return -self.large_scale_loss_db
+
+    def fading_power_db(self, slot: int) -> np.ndarray:
+        """|h_j^{t,0}|^2 in dB at the start of ``slot``: (E, N)."""
+        ts = self.rate_bps.shape[-1]
+        return 10.0 * np.log10(np.abs(self.fading[:, :, slot * ts]) ** 2 + 1e-12)
+
+
+def channel_rng(seed: int, frame: int, stream: int = 0) -> np.random.Generator:
+    """The generator of one frame's channel: the same for every method (paired comparisons)."""
+    return np.random.default_rng([int(seed), int(frame), int(stream), 0x5C])
+
+
+def simulate_interval(cfg: ChannelConfig, distances_m: np.ndarray, relative_speed_mps: np.ndarray,
+                      rx_height_m: float | np.ndarray, tx_height_m: np.ndarray, shadowing_db: np.ndarray,
+                      bandwidth_khz: float, slots: int, rngs: list[np.random.Generator]) -> ChannelRealisation:
+    """Channel of E episodes x N links over ``slots`` scheduling slots of ``cfg.subslots_per_slot`` sub-slots.
+
+    ``distances_m``, ``relative_speed_mps``, ``tx_height_m``, ``shadowing_db``: (E, N). One generator per episode.
+    """
+    distances_m = np.asarray(distances_m, dtype=np.float64)
+    e, n = distances_m.shape
+    ts = cfg.subslots_per_slot
+    h_bs = np.maximum(np.asarray(tx_height_m, dtype=np.float64), np.asarray(rx_height_m, dtype=np.float64))
+    h_ut = np.minimum(np.asarray(tx_height_m, dtype=np.float64), np.asarray(rx_height_m, dtype=np.float64))
+    pl = winner_b1_los_path_loss_db(distances_m, h_bs, h_ut, cfg.carrier_ghz, cfg.min_distance_m)
+    loss = pl + shadowing_db
+    mu = fading_correlation(relative_speed_mps, cfg.carrier_ghz, cfg.subslot_s)
+    fading = np.stack([ar1_fading(mu[i], slots * ts, rngs[i]) for i in range(e)])
+    snr = 10.0 ** (mean_snr_db(cfg, loss, bandwidth_khz) / 10.0)
+    rate = shannon_rate_bps(snr[..., None] * np.abs(fading) ** 2, bandwidth_khz).reshape(e, n, slots, ts)
+    grids = rate.sum(-1) * cfg.subslot_s / cfg.bits_per_cell
+    return ChannelRealisation(loss, fading, rate, grids, mu)
