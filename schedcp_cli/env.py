@@ -1,0 +1,240 @@
+"""The batched scheduling environment (paper Section III-B, C), driven by the exact per-cell subset tables.
+
+One episode is one sensor interval (200 ms = 40 slots of 5 ms, each of 5 sub-slots of 1 ms). At every slot the ego
+picks one collaborator; that link delivers B_j^t grids (eq. for B_j^t, fractional bits carried over) in the
+collaborator's fixed priority order TOPK(tau_j^t^2 (1 - tau_e^0)) (eq. Mask), so a collaborator's transmission state
+is just ``sent[j]``, the number of its cells delivered so far. Which collaborators' cells have arrived at each cell is a
+bitmask over collaborators: the ego's confidence tau_e^t and the per-cell losses are a gather from the tables
+(``tables[frame, subset, cell]``), exactly what running fusion + heads on the received features would give.
+
+State, eq. (state): per collaborator sum(R_j^t^2), max(R_j^t^2), alpha_j, |h_j^{t,0}|^2 with
+R_j^t = tau_j^t^2 (1 - tau_e^t) (normalisation in :func:`observation`). Rewards: eq. (reward2) label-free and
+eq. (reward) label-dependent.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .channel import ChannelConfig, ChannelRealisation, channel_rng, simulate_interval
+
+
+@dataclass
+class RewardConfig:
+    """Weights of eqs. (reward) and (reward2); the paper's values (Section IV-A). Rates enter in Mbps."""
+
+    lambda_rate_label: float = 0.02  # lambda_{r,l}
+    lambda_det: float = 8.0  # lambda_det, on Delta L_det^t
+    lambda_rate_free: float = 0.04  # lambda_{r,nl}
+    lambda_u: float = 0.3  # lambda_u, on the label-free utility
+    xi: float = 0.05  # G^t = ReLU(|tau_e^t - tau_e^{t-1}|^2 - xi)
+    zeta: float | None = None  # T^t threshold; None: the detector's score threshold
+
+
+@dataclass
+class EnvConfig:
+    """The scheduling problem: interval, slots, bandwidth, channel and rewards."""
+
+    interval_ms: float = 200.0
+    bandwidth_khz: float = 300.0
+    reward: str = "label-free"  # "label-free" | "label"
+    seed: int = 0  # channel seed; channel draws are keyed by (seed, frame)
+    time_feature: bool = False  # append t / T to the state (not in the paper's eq. (state))
+    channel: ChannelConfig = field(default_factory=ChannelConfig)
+    rewards: RewardConfig = field(default_factory=RewardConfig)
+
+    @property
+    def slots(self) -> int:
+        return max(1, int(round(self.interval_ms / self.channel.slot_ms)))
+
+
+@dataclass
+class SchedulingData:
+    """Everything the environment needs for a set of frames, in memory (C = H*W cells, S = 2^N subsets).
+
+    Built by :func:`schedcp_cli.perception.features.load_scheduling_data` from the features cache, or by hand.
+    """
+
+    frame_ids: np.ndarray  # (F,) frame indices in frames.h5
+    tau0: np.ndarray  # (F, N+1, C) float32: tau_j^0 for the ego (0) and each collaborator
+    order: np.ndarray  # (F, N, C) int: collaborator j's cells in transmission (priority) order
+    tau_e: np.ndarray  # (F, S, C) float32: ego confidence after fusing the collaborators of subset s at each cell
+    l_det: np.ndarray  # (F, S, C) float32: per-cell detection loss (weighted sum of cls, loc, dir)
+    l_cls: np.ndarray  # (F, S, C) float32
+    distance_m: np.ndarray  # (F, N) collaborator-ego distance
+    relative_speed_mps: np.ndarray  # (F, N) |v_j - v_e|
+    tx_height_m: np.ndarray  # (F, N) antenna height of each collaborator
+    present: np.ndarray  # (F, N) bool: the collaborator exists in this frame
+    shadowing_db: np.ndarray  # (F, N) large-scale shadowing of each link (correlated along a scene)
+    score_threshold: float = 0.2
+    grid_shape: tuple[int, int] = (40, 40)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.tau0.shape[0])
+
+    @property
+    def num_collaborators(self) -> int:
+        return int(self.order.shape[1])
+
+    @property
+    def num_cells(self) -> int:
+        return int(self.tau0.shape[2])
+
+    def rank(self) -> np.ndarray:
+        """(F, N, C): position of each cell in collaborator j's transmission order."""
+        f, n, c = self.order.shape
+        rank = np.empty_like(self.order)
+        idx = np.arange(c)
+        for i in range(f):
+            for j in range(n):
+                rank[i, j, self.order[i, j]] = idx
+        return rank
+
+
+def state_dim(num_collaborators: int, time_feature: bool = False) -> int:
+    return 4 * num_collaborators + (1 if time_feature else 0)
+
+
+class SchedulingEnv:
+    """E episodes at once on frames of a :class:`SchedulingData`; numpy, no Python loop over episodes per step."""
+
+    def __init__(self, data: SchedulingData, cfg: EnvConfig | None = None):
+        self.data = data
+        self.cfg = cfg or EnvConfig()
+        self.n = data.num_collaborators
+        self.c = data.num_cells
+        self.slots = self.cfg.slots
+        self._rank = data.rank()
+        self._bits = (1 << np.arange(self.n)).astype(np.int64)
+        zeta = self.cfg.rewards.zeta
+        self.zeta = data.score_threshold if zeta is None else zeta
+        self.obs_dim = state_dim(self.n, self.cfg.time_feature)
+
+    # ----------------------------------------------------------------------------------------------------------------
+    def channel_for(self, frames: np.ndarray, bandwidth_khz: float | None = None) -> ChannelRealisation:
+        """The channel of each episode's frame, keyed by (seed, frame id): the same for every method."""
+        d = self.data
+        bw = self.cfg.bandwidth_khz if bandwidth_khz is None else bandwidth_khz
+        rngs = [channel_rng(self.cfg.seed, int(d.frame_ids[f])) for f in frames]
+        ch = simulate_interval(self.cfg.channel, d.distance_m[frames], d.relative_speed_mps[frames],
+                               self.cfg.channel.vehicle_antenna_m, d.tx_height_m[frames], d.shadowing_db[frames],
+                               bw, self.slots, rngs)
+        absent = ~d.present[frames]
+        ch.rate_bps[absent] = 0.0
+        ch.grids_per_slot[absent] = 0.0
+        return ch
+
+    def reset(self, frames: np.ndarray | list[int]) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start one episode per entry of ``frames`` (indices into the data). Returns (obs (E, obs_dim), info)."""
+        self.frames = np.asarray(frames, dtype=np.int64)
+        e = len(self.frames)
+        self.e = e
+        self.t = 0
+        self.channel = self.channel_for(self.frames)
+        self.sent = np.zeros((e, self.n), np.int64)
+        self.carry = np.zeros((e, self.n))
+        self.mask = np.zeros((e, self.c), np.int64)
+        self.rank = self._rank[self.frames]  # (E, N, C)
+        self.tau0 = self.data.tau0[self.frames]  # (E, N+1, C)
+        self.tau_e = self._gather(self.data.tau_e)
+        self.tau_e0 = self.tau_e.copy()
+        self.l_det = self._gather(self.data.l_det).sum(-1)
+        self.l_det0 = self.l_det.copy()
+        self.served_bits = np.zeros((e, self.n))
+        self.actions = np.zeros((e, self.slots), np.int64)
+        self.rates_mbps = np.zeros((e, self.slots))
+        self.utility = np.zeros(e)
+        return self.observation(), self.info()
+
+    def _gather(self, table: np.ndarray) -> np.ndarray:
+        """table[frame_e, mask_e[c], c] for every episode e and cell c: (E, C)."""
+        return table[self.frames[:, None], self.mask, np.arange(self.c)[None, :]]
+
+    def remaining_priority(self) -> np.ndarray:
+        """R_j^t = tau_j^t^2 (1 - tau_e^t), tau_j^t = tau_j^0 on the cells j has not sent yet: (E, N, C)."""
+        unsent = self.rank >= self.sent[:, :, None]
+        tau_j = self.tau0[:, 1:, :] * unsent
+        return tau_j ** 2 * (1.0 - self.tau_e[:, None, :])
+
+    def observation(self) -> np.ndarray:
+        """Eq. (state), normalised: log1p(sum R^2), max R^2, (alpha_dB + 80) / 20, |h^{t,0}|^2 in dB / 10."""
+        r2 = self.remaining_priority() ** 2
+        t = min(self.t, self.slots - 1)
+        alpha = (self.channel.alpha_db + 80.0) / 20.0
+        h = self.channel.fading_power_db(t) / 10.0
+        present = self.data.present[self.frames]
+        alpha = np.where(present, alpha, -3.0)
+        h = np.where(present, h, -3.0)
+        parts = [np.log1p(r2.sum(-1)), r2.max(-1), alpha, h]
+        obs = np.concatenate(parts, axis=1)
+        if self.cfg.time_feature:
+            obs = np.concatenate([obs, np.full((self.e, 1), self.t / self.slots)], axis=1)
+        return obs.astype(np.float32)
+
+    def info(self) -> dict[str, Any]:
+        """What a baseline may use (all known at the ego at the slot's start)."""
+        t = min(self.t, self.slots - 1)
+        return {
+            "t": self.t,
+            "distance_m": self.data.distance_m[self.frames],
+            "rate_now_bps": self.channel.rate_bps[:, :, t, 0],  # from h^{t,0}: CSI at the slot's start
+            "grids_now": self.channel.rate_bps[:, :, t, 0] * self.cfg.channel.slot_ms * 1e-3
+            / self.cfg.channel.bits_per_cell,
+            "served_bits": self.served_bits,
+            "present": self.data.present[self.frames],
+            "remaining_priority": self.remaining_priority,  # callable: (E, N, C), computed on demand
+            "sent": self.sent,
+            "rank": self.rank,
+            "tau0": self.tau0,
+            "tau_e": self.tau_e,
+        }
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, dict[str, Any]]:
+        """Schedule link ``actions[e]`` in every episode for one slot. Returns (obs, reward (E,), done, info)."""
+        a = np.asarray(actions, dtype=np.int64)
+        e = np.arange(self.e)
+        t = self.t
+        grids = self.channel.grids_per_slot[e, a, t] + self.carry[e, a]
+        n_new = np.floor(grids).astype(np.int64)
+        self.carry[e, a] = grids - n_new
+        before = self.sent[e, a].copy()
+        self.sent[e, a] = np.minimum(before + n_new, self.c)
+        # cells of collaborator a with rank in [before, sent) arrive now
+        rank_a = self.rank[e, a]  # (E, C)
+        arrived = (rank_a >= before[:, None]) & (rank_a < self.sent[e, a][:, None])
+        self.mask = self.mask | (arrived * self._bits[a][:, None])
+        tau_prev = self.tau_e
+        self.tau_e = self._gather(self.data.tau_e)
+        l_prev = self.l_det
+        self.l_det = self._gather(self.data.l_det).sum(-1)
+        rate_mbps = self.channel.rate_bps[e, a, t].mean(-1) / 1e6
+        self.served_bits[e, a] += self.channel.rate_bps[e, a, t].sum(-1) * self.cfg.channel.subslot_s
+        util = label_free_utility(self.tau_e, tau_prev, self.zeta, self.cfg.rewards.xi, arrived)
+        self.utility += util
+        rw = self.cfg.rewards
+        if self.cfg.reward == "label":
+            reward = rw.lambda_rate_label * rate_mbps + rw.lambda_det * (l_prev - self.l_det)
+        else:
+            reward = rw.lambda_rate_free * rate_mbps + rw.lambda_u * util
+        self.actions[:, t] = a
+        self.rates_mbps[:, t] = rate_mbps
+        self.t += 1
+        done = self.t >= self.slots
+        return self.observation(), reward.astype(np.float32), done, self.info()
+
+    # ----------------------------------------------------------------------------------------------------------------
+    def final_l_cls(self) -> np.ndarray:
+        return self._gather(self.data.l_cls).sum(-1)
+
+
+def label_free_utility(tau_now: np.ndarray, tau_prev: np.ndarray, zeta: float, xi: float,
+                       sent_cells: np.ndarray) -> np.ndarray:
+    """Sum over the cells sent this slot of max[T^t, G^t], eq. (reward2): T^t = 1[(tau^t - zeta)(tau^{t-1} - zeta) < 0],
+    G^t = ReLU(|tau^t - tau^{t-1}|^2 - xi)."""
+    flip = ((tau_now - zeta) * (tau_prev - zeta) < 0).astype(np.float64)
+    gap = np.maximum((tau_now - tau_prev) ** 2 - xi, 0.0)
+    return (np.maximum(flip, gap) * sent_cells).sum(-1)

@@ -1,0 +1,145 @@
+"""The batched scheduling environment and the baselines on structured random tables."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from schedcp_cli.channel import ChannelConfig
+from schedcp_cli.env import EnvConfig, SchedulingEnv, label_free_utility
+from schedcp_cli.policies import BUILTIN, load_policy
+from schedcp_cli.errors import SchedcpError
+
+from envdata import random_scheduling_data
+
+
+def make_env(reward="label-free", bits=2048.0, **kw):
+    data = random_scheduling_data(**kw)
+    cfg = EnvConfig(reward=reward, channel=ChannelConfig(bits_per_cell=bits), interval_ms=50.0)
+    return data, SchedulingEnv(data, cfg)
+
+
+def test_mask_matches_sent_counts_and_carry():
+    data, env = make_env()
+    frames = np.array([0, 1, 2, 3, 3])
+    env.reset(frames)
+    rng = np.random.default_rng(0)
+    total = np.zeros((len(frames), env.n))
+    done = False
+    while not done:
+        a = rng.integers(0, env.n, len(frames))
+        total[np.arange(len(frames)), a] += env.channel.grids_per_slot[np.arange(len(frames)), a, env.t]
+        _, _, done, _ = env.step(a)
+    # sent = floor(cumulative grids), fractional bits carried over
+    assert np.array_equal(env.sent, np.minimum(np.floor(total + 1e-9).astype(int), env.c))
+    # the per-cell subset mask is exactly "rank < sent" per collaborator
+    for e, f in enumerate(frames):
+        expect = np.zeros(env.c, int)
+        for j in range(env.n):
+            got = np.zeros(env.c, bool)
+            got[data.order[f, j, : env.sent[e, j]]] = True
+            expect |= got.astype(int) << j
+        assert np.array_equal(env.mask[e], expect)
+        assert np.allclose(env.tau_e[e], data.tau_e[f, expect, np.arange(env.c)])
+
+
+def test_label_free_reward_is_eq_reward2():
+    data, env = make_env(bits=512.0)
+    env.reset(np.array([0, 1]))
+    tau_prev = env.tau_e.copy()
+    a = np.array([0, 2])
+    rate = env.channel.rate_bps[np.arange(2), a, 0].mean(-1) / 1e6
+    _, r, _, _ = env.step(a)
+    changed = env.mask != 0
+    zeta, xi = data.score_threshold, 0.05
+    flip = ((env.tau_e - zeta) * (tau_prev - zeta) < 0)
+    gap = np.maximum((env.tau_e - tau_prev) ** 2 - xi, 0)
+    util = (np.maximum(flip, gap) * changed).sum(1)
+    assert r == pytest.approx(0.04 * rate + 0.3 * util, rel=1e-5)
+    assert util.sum() > 0  # the test exercises both terms
+
+
+def test_label_reward_is_eq_reward():
+    data, env = make_env(reward="label", bits=512.0)
+    env.reset(np.array([4]))
+    l0 = data.l_det[4, 0].sum()
+    rate = env.channel.rate_bps[0, 1, 0].mean() / 1e6
+    _, r, _, _ = env.step(np.array([1]))
+    l1 = data.l_det[4, env.mask[0], np.arange(env.c)].sum()
+    assert r[0] == pytest.approx(0.02 * rate + 8 * (l0 - l1), rel=1e-5)
+    assert l1 < l0
+
+
+def test_observation_is_eq_state():
+    data, env = make_env()
+    obs, _ = env.reset(np.array([2]))
+    assert obs.shape == (1, 4 * env.n)
+    r = data.tau0[2, 1:] ** 2 * (1 - data.tau_e[2, 0])[None]
+    assert obs[0, : env.n] == pytest.approx(np.log1p((r ** 2).sum(-1)), rel=1e-5)
+    assert obs[0, env.n: 2 * env.n] == pytest.approx((r ** 2).max(-1), rel=1e-5)
+
+
+def test_channel_is_paired_across_methods():
+    _, env = make_env()
+    env.reset(np.array([0, 1]))
+    a = env.channel.rate_bps.copy()
+    env.reset(np.array([0, 1]))
+    assert np.array_equal(a, env.channel.rate_bps)
+
+
+@pytest.mark.parametrize("name", sorted(BUILTIN))
+def test_every_baseline_runs_and_picks_valid_links(name):
+    data, env = make_env()
+    data.present[1, 2] = False
+    pol = load_policy(name)
+    obs, info = env.reset(np.array([0, 1, 2]))
+    pol.reset(env)
+    done = False
+    while not done:
+        a = pol.act(obs, info)
+        assert a.shape == (3,) and ((0 <= a) & (a < env.n)).all()
+        assert a[1] != 2
+        obs, _, done, info = env.step(a)
+
+
+def test_baseline_semantics():
+    data, env = make_env()
+    obs, info = env.reset(np.array([0, 1, 2, 3]))
+    assert np.array_equal(load_policy("nearest").act(obs, info), np.argmin(data.distance_m[:4], 1))
+    assert np.array_equal(load_policy("max_rate").act(obs, info), np.argmax(info["rate_now_bps"], 1))
+    rr = load_policy("round_robin")
+    rr.reset(env)
+    seq = []
+    for _ in range(env.n + 1):
+        a = rr.act(obs, info)
+        seq.append(int(a[0]))
+        obs, _, _, info = env.step(a)
+    assert seq == [0, 1, 2, 3, 0]
+
+
+def test_greedy_beats_random_on_utility():
+    _, env = make_env(frames=8, bits=1024.0)
+    frames = np.arange(8)
+    totals = {}
+    for name in ("greedy", "random"):
+        pol = load_policy(name)
+        obs, info = env.reset(frames)
+        pol.reset(env)
+        done = False
+        while not done:
+            obs, _, done, info = env.step(pol.act(obs, info))
+        totals[name] = env.l_det.sum()
+    assert totals["greedy"] < totals["random"]
+
+
+def test_unknown_method():
+    with pytest.raises(SchedcpError, match="unknown method"):
+        load_policy("fastest")
+    with pytest.raises(SchedcpError, match="cannot import"):
+        load_policy("no_such_module_xyz:Policy")
+
+
+def test_utility_helper():
+    u = label_free_utility(np.array([[0.3, 0.1, 0.5]]), np.array([[0.1, 0.1, 0.1]]), 0.2, 0.05,
+                           np.array([[True, True, False]]))
+    assert u[0] == pytest.approx(1.0)  # the first cell flips; the second does not change; the third was not sent
