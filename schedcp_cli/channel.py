@@ -86,18 +86,31 @@ def fading_correlation(relative_speed_mps: np.ndarray, carrier_ghz: float, dt_s:
     return j0(2.0 * np.pi * np.asarray(relative_speed_mps) * carrier_ghz * 1e9 * dt_s / SPEED_OF_LIGHT)
 
 
+def draw_fading_noise(rng: np.random.Generator, shape: tuple[int, ...], steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Unit CN(0, 1) innovations (shape + (steps,)) and initial states (shape) from one generator, in that order."""
+    full = shape + (steps,)
+    innov = (rng.standard_normal(full) + 1j * rng.standard_normal(full)) / np.sqrt(2.0)
+    h0 = (rng.standard_normal(shape) + 1j * rng.standard_normal(shape)) / np.sqrt(2.0)
+    return innov, h0
+
+
+def ar1_recursion(mu: np.ndarray, innov: np.ndarray, h0: np.ndarray) -> np.ndarray:
+    """h_k = mu h_{k-1} + sqrt(1 - mu^2) w_k, eq. (fast_fading), over the last axis of ``innov``."""
+    mu = np.asarray(mu, dtype=np.float64)
+    scale = np.sqrt(np.maximum(1.0 - mu ** 2, 0.0))
+    h = np.empty(innov.shape, dtype=np.complex128)
+    prev = h0
+    for k in range(innov.shape[-1]):
+        prev = mu * prev + scale * innov[..., k]
+        h[..., k] = prev
+    return h
+
+
 def ar1_fading(mu: np.ndarray, steps: int, rng: np.random.Generator, h0: np.ndarray | None = None) -> np.ndarray:
     """Complex small-scale fading of eq. (fast_fading) for ``steps`` sub-slots: shape mu.shape + (steps,)."""
     mu = np.asarray(mu, dtype=np.float64)
-    shape = mu.shape + (steps,)
-    innov = (rng.standard_normal(shape) + 1j * rng.standard_normal(shape)) / np.sqrt(2.0)
-    scale = np.sqrt(np.maximum(1.0 - mu ** 2, 0.0))[..., None]
-    h = np.empty(shape, dtype=np.complex128)
-    prev = h0 if h0 is not None else (rng.standard_normal(mu.shape) + 1j * rng.standard_normal(mu.shape)) / np.sqrt(2)
-    for k in range(steps):
-        prev = mu * prev + scale[..., 0] * innov[..., k]
-        h[..., k] = prev
-    return h
+    innov, h_init = draw_fading_noise(rng, mu.shape, steps)
+    return ar1_recursion(mu, innov, h_init if h0 is None else h0)
 
 
 def noise_power_dbm(cfg: ChannelConfig, bandwidth_khz: float) -> float:
@@ -156,7 +169,8 @@ def simulate_interval(cfg: ChannelConfig, distances_m: np.ndarray, relative_spee
     pl = winner_b1_los_path_loss_db(distances_m, h_bs, h_ut, cfg.carrier_ghz, cfg.min_distance_m)
     loss = pl + shadowing_db
     mu = fading_correlation(relative_speed_mps, cfg.carrier_ghz, cfg.subslot_s)
-    fading = np.stack([ar1_fading(mu[i], slots * ts, rngs[i]) for i in range(e)])
+    noise = [draw_fading_noise(rngs[i], (n,), slots * ts) for i in range(e)]
+    fading = ar1_recursion(mu, np.stack([w for w, _ in noise]), np.stack([h for _, h in noise]))
     snr = 10.0 ** (mean_snr_db(cfg, loss, bandwidth_khz) / 10.0)
     rate = shannon_rate_bps(snr[..., None] * np.abs(fading) ** 2, bandwidth_khz).reshape(e, n, slots, ts)
     grids = rate.sum(-1) * cfg.subslot_s / cfg.bits_per_cell

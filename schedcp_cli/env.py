@@ -140,6 +140,9 @@ class SchedulingEnv:
         self.mask = np.zeros((e, self.c), np.int64)
         self.rank = self._rank[self.frames]  # (E, N, C)
         self.tau0 = self.data.tau0[self.frames]  # (E, N+1, C)
+        self._tau_j4 = self.tau0[:, 1:, :].astype(np.float32) ** 4  # for R_j^t^2 = tau_j^4 (1 - tau_e)^2
+        self._flat_base = (self.frames[:, None] * (self.data.tau_e.shape[1] * self.c)
+                           + np.arange(self.c)[None, :])
         self.tau_e = self._gather(self.data.tau_e)
         self.tau_e0 = self.tau_e.copy()
         self.l_det = self._gather(self.data.l_det).sum(-1)
@@ -152,7 +155,7 @@ class SchedulingEnv:
 
     def _gather(self, table: np.ndarray) -> np.ndarray:
         """table[frame_e, mask_e[c], c] for every episode e and cell c: (E, C)."""
-        return table[self.frames[:, None], self.mask, np.arange(self.c)[None, :]]
+        return np.take(table.reshape(-1), self._flat_base + self.mask * self.c)
 
     def remaining_priority(self) -> np.ndarray:
         """R_j^t = tau_j^t^2 (1 - tau_e^t), tau_j^t = tau_j^0 on the cells j has not sent yet: (E, N, C)."""
@@ -160,9 +163,14 @@ class SchedulingEnv:
         tau_j = self.tau0[:, 1:, :] * unsent
         return tau_j ** 2 * (1.0 - self.tau_e[:, None, :])
 
+    def remaining_priority_squared(self) -> np.ndarray:
+        """R_j^t^2 (E, N, C) in float32, from tau_j^0^4 precomputed per episode."""
+        unsent = self.rank >= self.sent[:, :, None]
+        return np.where(unsent, self._tau_j4 * ((1.0 - self.tau_e) ** 2)[:, None, :], np.float32(0.0))
+
     def observation(self) -> np.ndarray:
         """Eq. (state), normalised: log1p(sum R^2), max R^2, (alpha_dB + 80) / 20, |h^{t,0}|^2 in dB / 10."""
-        r2 = self.remaining_priority() ** 2
+        r2 = self.remaining_priority_squared()
         t = min(self.t, self.slots - 1)
         alpha = (self.channel.alpha_db + 80.0) / 20.0
         h = self.channel.fading_power_db(t) / 10.0

@@ -1,0 +1,263 @@
+"""SchedCP's agent: a double deep Q-network (paper Section III-D, Algorithm 1, Table III).
+
+- Q-network: three fully connected hidden layers 500 / 250 / 125 with ReLU over the state of eq. (state), one output
+  per collaborator.
+- Double-Q target, eq. (update): y = r + gamma (1 - done) Q_target(s', argmax_a Q_online(s', a)).
+- Replay memory of compact state vectors (preallocated ring buffer).
+- The paper's schedule: one mini-batch update at the end of every episode, the target network copied every 10
+  episodes, epsilon linear from 1 to 0.02 over the first 16,000 episodes. Episodes are rolled out E at a time on the
+  batched environment; the per-episode semantics are kept: each finished episode triggers its own update, its own
+  epsilon (by episode index), and a target copy whenever the episode count passes a multiple of 10.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from .errors import SchedcpError
+
+
+@dataclass
+class DDQNConfig:
+    """Hyperparameters. The paper gives the network, the schedule and the episode counts; the rest is ours."""
+
+    hidden: tuple[int, int, int] = (500, 250, 125)
+    lr: float = 5e-4  # Adam (not in the paper)
+    batch_size: int = 128  # (not in the paper)
+    gamma: float = 0.95  # discount over the 40 slots of an interval (not in the paper)
+    memory_size: int = 200_000  # transitions (not in the paper)
+    loss: str = "huber"  # "huber" | "mse": Huber keeps a rare large Delta L_det from dominating the update
+    grad_clip: float = 10.0
+    target_every: int = 10  # episodes
+    eps_start: float = 1.0
+    eps_end: float = 0.02
+    eps_decay_episodes: int = 16_000
+    updates_per_episode: int = 1
+    warmup_transitions: int = 1_000  # no update before the memory holds this many transitions
+
+
+@dataclass
+class TrainConfig:
+    episodes: int = 30_000
+    parallel_episodes: int = 50  # E episodes rolled out at once
+    seed: int = 0
+    val_every: int = 100  # episodes
+    val_frames: int = 15  # fixed validation frames (Fig. 6)
+    checkpoint_every: int = 5_000
+    ddqn: DDQNConfig = field(default_factory=DDQNConfig)
+
+
+class QNetwork(nn.Module):
+    """Q(s, .) : R^{4N} -> R^N, hidden layers 500 / 250 / 125 with ReLU (Table III)."""
+
+    def __init__(self, state_dim: int, num_actions: int, hidden: tuple[int, ...] = (500, 250, 125)):
+        super().__init__()
+        layers: list[nn.Module] = []
+        d = state_dim
+        for h in hidden:
+            layers += [nn.Linear(d, h), nn.ReLU()]
+            d = h
+        layers.append(nn.Linear(d, num_actions))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+class ReplayMemory:
+    """Preallocated ring buffer of (s, a, r, s', done) with compact float32 state vectors."""
+
+    def __init__(self, capacity: int, state_dim: int):
+        self.capacity = int(capacity)
+        self.s = np.zeros((self.capacity, state_dim), np.float32)
+        self.s2 = np.zeros((self.capacity, state_dim), np.float32)
+        self.a = np.zeros(self.capacity, np.int64)
+        self.r = np.zeros(self.capacity, np.float32)
+        self.d = np.zeros(self.capacity, np.float32)
+        self.pos = 0
+        self.size = 0
+
+    def add(self, s: np.ndarray, a: np.ndarray, r: np.ndarray, s2: np.ndarray, d: np.ndarray) -> None:
+        n = len(a)
+        idx = (self.pos + np.arange(n)) % self.capacity
+        self.s[idx], self.a[idx], self.r[idx], self.s2[idx], self.d[idx] = s, a, r, s2, d
+        self.pos = int((self.pos + n) % self.capacity)
+        self.size = int(min(self.size + n, self.capacity))
+
+    def sample(self, rng: np.random.Generator, batch: int) -> tuple[np.ndarray, ...]:
+        idx = rng.integers(0, self.size, size=batch)
+        return self.s[idx], self.a[idx], self.r[idx], self.s2[idx], self.d[idx]
+
+
+def epsilon_at(episode: int, cfg: DDQNConfig) -> float:
+    """Linear from eps_start to eps_end over the first eps_decay_episodes, then constant (Section IV-A)."""
+    frac = min(max(episode, 0) / max(cfg.eps_decay_episodes, 1), 1.0)
+    return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
+
+
+class DDQNAgent:
+    """Online and target Q-networks, the optimiser, and the double-Q update."""
+
+    def __init__(self, state_dim: int, num_actions: int, cfg: DDQNConfig, seed: int = 0):
+        self.cfg = cfg
+        self.state_dim = state_dim
+        self.num_actions = num_actions
+        torch.manual_seed(seed)
+        self.online = QNetwork(state_dim, num_actions, cfg.hidden)
+        self.target = QNetwork(state_dim, num_actions, cfg.hidden)
+        self.target.load_state_dict(self.online.state_dict())
+        self.opt = torch.optim.Adam(self.online.parameters(), lr=cfg.lr)
+        self.updates = 0
+
+    @torch.no_grad()
+    def q_values(self, obs: np.ndarray) -> np.ndarray:
+        return self.online(torch.from_numpy(np.asarray(obs, np.float32))).numpy()
+
+    def act(self, obs: np.ndarray, epsilon: np.ndarray | float, rng: np.random.Generator,
+            present: np.ndarray | None = None) -> np.ndarray:
+        """epsilon-greedy over the present collaborators; ``epsilon`` per episode."""
+        q = self.q_values(obs)
+        if present is not None:
+            q = np.where(present, q, -np.inf)
+        greedy = np.argmax(q, axis=1)
+        e = len(greedy)
+        explore = rng.random(e) < np.broadcast_to(np.asarray(epsilon), (e,))
+        u = rng.random((e, self.num_actions))
+        if present is not None:
+            u = np.where(present, u, -1.0)
+        return np.where(explore, np.argmax(u, axis=1), greedy)
+
+    def double_q_target(self, r: torch.Tensor, s2: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+        """y = r + gamma (1 - done) Q_target(s', argmax_a Q_online(s', a)), eq. (update)."""
+        with torch.no_grad():
+            a2 = self.online(s2).argmax(dim=1, keepdim=True)
+            q2 = self.target(s2).gather(1, a2).squeeze(1)
+            return r + self.cfg.gamma * (1.0 - d) * q2
+
+    def update(self, batch: tuple[np.ndarray, ...]) -> float:
+        s, a, r, s2, d = (torch.from_numpy(x) for x in batch)
+        y = self.double_q_target(r, s2, d)
+        q = self.online(s).gather(1, a.unsqueeze(1)).squeeze(1)
+        if self.cfg.loss == "huber":
+            loss = nn.functional.smooth_l1_loss(q, y)
+        else:
+            loss = nn.functional.mse_loss(q, y)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.online.parameters(), self.cfg.grad_clip)
+        self.opt.step()
+        self.updates += 1
+        return float(loss.item())
+
+    def sync_target(self) -> None:
+        self.target.load_state_dict(self.online.state_dict())
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"online": self.online.state_dict(), "target": self.target.state_dict(),
+                "opt": self.opt.state_dict(), "updates": self.updates}
+
+    def load_state_dict(self, sd: dict[str, Any]) -> None:
+        self.online.load_state_dict(sd["online"])
+        self.target.load_state_dict(sd["target"])
+        self.opt.load_state_dict(sd["opt"])
+        self.updates = int(sd["updates"])
+
+
+class NaNLossError(SchedcpError):
+    """The TD loss became NaN or infinite."""
+
+
+@dataclass
+class TrainState:
+    episode: int = 0
+    curve_episodes: list[int] = field(default_factory=list)
+    curve_returns: list[float] = field(default_factory=list)
+    losses: list[float] = field(default_factory=list)
+    rng_state: dict | None = None
+
+
+def greedy_return(agent: DDQNAgent, env: Any, frames: np.ndarray) -> float:
+    """Mean undiscounted return of the greedy policy on ``frames`` (the validation curve of Fig. 6)."""
+    obs, info = env.reset(frames)
+    total = np.zeros(len(frames))
+    done = False
+    while not done:
+        a = agent.act(obs, 0.0, np.random.default_rng(0), info["present"])
+        obs, r, done, info = env.step(a)
+        total += r
+    return float(total.mean())
+
+
+def train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig, *,
+               agent: DDQNAgent | None = None, state: TrainState | None = None,
+               on_progress: Callable[[TrainState, dict[str, float]], None] | None = None,
+               on_checkpoint: Callable[[DDQNAgent, TrainState], None] | None = None) -> tuple[DDQNAgent, TrainState]:
+    """Algorithm 1: roll out episodes E at a time on random training frames, store transitions, one update per
+    finished episode, target copied every ``target_every`` episodes, validation every ``val_every`` episodes."""
+    dq = cfg.ddqn
+    n_frames = env.data.num_frames
+    if n_frames == 0:
+        raise SchedcpError("the training split has no frames", hint="run `schedcp preprocess` with more scenes")
+    agent = agent or DDQNAgent(env.obs_dim, env.n, dq, seed=cfg.seed)
+    state = state or TrainState()
+    rng = np.random.default_rng([cfg.seed, 0xD0])
+    if state.rng_state is not None:
+        rng.bit_generator.state = state.rng_state
+    memory = ReplayMemory(dq.memory_size, env.obs_dim)
+    if state.episode > 0 and getattr(state, "_memory", None) is not None:  # pragma: no cover - in-process resume
+        memory = state._memory  # type: ignore[attr-defined]
+    t_start = time.perf_counter()
+    ep0 = state.episode
+    next_val = (state.episode // cfg.val_every + 1) * cfg.val_every
+    next_ckpt = (state.episode // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+    if state.episode == 0:
+        state.curve_episodes.append(0)
+        state.curve_returns.append(greedy_return(agent, val_env, val_frames))
+    while state.episode < cfg.episodes:
+        e = min(cfg.parallel_episodes, cfg.episodes - state.episode)
+        frames = rng.integers(0, n_frames, size=e)
+        eps = np.array([epsilon_at(state.episode + i, dq) for i in range(e)])
+        obs, info = env.reset(frames)
+        done = False
+        while not done:
+            a = agent.act(obs, eps, rng, info["present"])
+            obs2, r, done, info = env.step(a)
+            memory.add(obs, a, r, obs2, np.full(e, float(done), np.float32))
+            obs = obs2
+        # per-episode semantics: every finished episode gets its update(s) and may trigger a target copy
+        for _ in range(e):
+            state.episode += 1
+            if memory.size >= max(dq.warmup_transitions, dq.batch_size):
+                for _ in range(dq.updates_per_episode):
+                    loss = agent.update(memory.sample(rng, dq.batch_size))
+                    if not math.isfinite(loss):
+                        raise NaNLossError(
+                            f"the TD loss became {loss} at episode {state.episode}",
+                            hint="the last good checkpoint was kept; lower --lr or check the reward scale")
+                    state.losses.append(loss)
+            if state.episode % dq.target_every == 0:
+                agent.sync_target()
+        if state.episode >= next_val or state.episode >= cfg.episodes:
+            state.curve_episodes.append(state.episode)
+            state.curve_returns.append(greedy_return(agent, val_env, val_frames))
+            next_val = (state.episode // cfg.val_every + 1) * cfg.val_every
+        state.rng_state = rng.bit_generator.state
+        if on_checkpoint is not None and (state.episode >= next_ckpt or state.episode >= cfg.episodes):
+            on_checkpoint(agent, state)
+            next_ckpt = (state.episode // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+        if on_progress is not None:
+            elapsed = time.perf_counter() - t_start
+            on_progress(state, {
+                "eps_per_s": (state.episode - ep0) / max(elapsed, 1e-9),
+                "epsilon": float(epsilon_at(state.episode, dq)),
+                "loss": float(np.mean(state.losses[-50:])) if state.losses else float("nan"),
+                "val_return": state.curve_returns[-1],
+            })
+    return agent, state

@@ -1,0 +1,99 @@
+"""The DDQN agent: schedule, replay memory, double-Q target, determinism, and that it learns."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from schedcp_cli.channel import ChannelConfig
+from schedcp_cli.ddqn import DDQNAgent, DDQNConfig, ReplayMemory, TrainConfig, epsilon_at, train_ddqn
+from schedcp_cli.env import EnvConfig, SchedulingEnv
+
+from envdata import random_scheduling_data
+
+
+def test_epsilon_schedule_is_the_papers():
+    cfg = DDQNConfig()
+    assert epsilon_at(0, cfg) == 1.0
+    assert epsilon_at(8000, cfg) == pytest.approx(0.51)
+    assert epsilon_at(16000, cfg) == pytest.approx(0.02)
+    assert epsilon_at(25000, cfg) == pytest.approx(0.02)
+
+
+def test_replay_memory_wraps_around():
+    m = ReplayMemory(5, 2)
+    for k in range(3):
+        m.add(np.full((3, 2), k), np.full(3, k), np.full(3, k), np.full((3, 2), k), np.zeros(3))
+    assert m.size == 5 and m.pos == 4
+    assert sorted(m.a.tolist()) == [1, 1, 2, 2, 2]
+
+
+def test_double_q_target_uses_online_argmax_and_target_value():
+    agent = DDQNAgent(2, 3, DDQNConfig(hidden=(4,), gamma=0.5), seed=0)
+    with torch.no_grad():
+        for net, bias in ((agent.online, [0.0, 5.0, 1.0]), (agent.target, [7.0, 2.0, 9.0])):
+            for p in net.parameters():
+                p.zero_()
+            net.net[-1].bias.copy_(torch.tensor(bias))
+    y = agent.double_q_target(torch.tensor([1.0, 1.0]), torch.zeros(2, 2), torch.tensor([0.0, 1.0]))
+    # online argmax is action 1; the target network values it at 2.0; the second transition is terminal
+    assert y.tolist() == pytest.approx([1.0 + 0.5 * 2.0, 1.0])
+
+
+def small_setup(seed=0):
+    data = random_scheduling_data(frames=12, n=3, hw=(10, 10), seed=3)
+    cfg = EnvConfig(channel=ChannelConfig(bits_per_cell=2048.0), interval_ms=50.0)
+    return data, SchedulingEnv(data, cfg), SchedulingEnv(data, cfg)
+
+
+def tiny_train_cfg(seed=0, episodes=300):
+    return TrainConfig(episodes=episodes, parallel_episodes=20, seed=seed, val_every=100,
+                       ddqn=DDQNConfig(hidden=(32, 32, 16), eps_decay_episodes=200, warmup_transitions=100,
+                                       batch_size=32))
+
+
+def test_same_seed_same_weights_bit_identical():
+    _, env, venv = small_setup()
+    a1, s1 = train_ddqn(env, venv, np.arange(4), tiny_train_cfg(seed=5))
+    _, env, venv = small_setup()
+    a2, s2 = train_ddqn(env, venv, np.arange(4), tiny_train_cfg(seed=5))
+    for p, q in zip(a1.online.state_dict().values(), a2.online.state_dict().values()):
+        assert torch.equal(p, q)
+    assert s1.curve_returns == s2.curve_returns
+    _, env, venv = small_setup()
+    a3, _ = train_ddqn(env, venv, np.arange(4), tiny_train_cfg(seed=6))
+    assert not all(torch.equal(p, q) for p, q in zip(a1.online.state_dict().values(),
+                                                     a3.online.state_dict().values()))
+
+
+def test_curve_every_val_every_episodes_and_target_sync_count():
+    _, env, venv = small_setup()
+    agent, st = train_ddqn(env, venv, np.arange(4), tiny_train_cfg(episodes=300))
+    assert st.curve_episodes == [0, 100, 200, 300]
+    assert st.episode == 300
+    assert agent.updates == len(st.losses) > 0
+
+
+class _Bandit:
+    """A two-link problem where link 1 always pays 1 and link 0 pays 0; the state is noise."""
+
+    def __init__(self):
+        self.n, self.obs_dim, self.slots = 2, 3, 5
+        self.data = type("D", (), {"num_frames": 4})()
+
+    def reset(self, frames):
+        self.e, self.t = len(frames), 0
+        self.rng = np.random.default_rng(len(frames))
+        return self.rng.normal(size=(self.e, 3)).astype(np.float32), {"present": np.ones((self.e, 2), bool)}
+
+    def step(self, a):
+        self.t += 1
+        obs = self.rng.normal(size=(self.e, 3)).astype(np.float32)
+        return obs, (np.asarray(a) == 1).astype(np.float32), self.t >= self.slots, {"present": np.ones((self.e, 2), bool)}
+
+
+def test_agent_learns_the_better_link():
+    env = _Bandit()
+    agent, st = train_ddqn(env, _Bandit(), np.arange(4), tiny_train_cfg(episodes=400))
+    assert st.curve_returns[-1] == pytest.approx(5.0)
