@@ -143,15 +143,19 @@ class SchedulingEnv:
         self._tau_j4 = self.tau0[:, 1:, :].astype(np.float32) ** 4  # for R_j^t^2 = tau_j^4 (1 - tau_e)^2
         self._flat_base = (self.frames[:, None] * (self.data.tau_e.shape[1] * self.c)
                            + np.arange(self.c)[None, :])
-        self.tau_e = self._gather(self.data.tau_e)
+        self.tau_e, l_map = self.fused_outputs()
         self.tau_e0 = self.tau_e.copy()
-        self.l_det = self._gather(self.data.l_det).sum(-1)
+        self.l_det = l_map.sum(-1)
         self.l_det0 = self.l_det.copy()
         self.served_bits = np.zeros((e, self.n))
         self.actions = np.zeros((e, self.slots), np.int64)
         self.rates_mbps = np.zeros((e, self.slots))
         self.utility = np.zeros(e)
         return self.observation(), self.info()
+
+    def fused_outputs(self) -> tuple[np.ndarray, np.ndarray]:
+        """tau_e^t and the per-cell L_det of every episode at the current received sets: (E, C) each (a gather)."""
+        return self._gather(self.data.tau_e), self._gather(self.data.l_det)
 
     def _gather(self, table: np.ndarray) -> np.ndarray:
         """table[frame_e, mask_e[c], c] for every episode e and cell c: (E, C)."""
@@ -216,9 +220,9 @@ class SchedulingEnv:
         arrived = (rank_a >= before[:, None]) & (rank_a < self.sent[e, a][:, None])
         self.mask = self.mask | (arrived * self._bits[a][:, None])
         tau_prev = self.tau_e
-        self.tau_e = self._gather(self.data.tau_e)
         l_prev = self.l_det
-        self.l_det = self._gather(self.data.l_det).sum(-1)
+        self.tau_e, l_map = self.fused_outputs()
+        self.l_det = l_map.sum(-1)
         rate_mbps = self.channel.rate_bps[e, a, t].mean(-1) / 1e6
         self.served_bits[e, a] += self.channel.rate_bps[e, a, t].sum(-1) * self.cfg.channel.subslot_s
         util = label_free_utility(self.tau_e, tau_prev, self.zeta, self.cfg.rewards.xi, arrived)

@@ -1,0 +1,219 @@
+"""``schedcp train``: SchedCP (label-free reward) and SchedCP-wl (label reward) on the table-driven environment.
+
+Artifacts in ``cache/<dataset>/agents/<name>/seed_<k>/``: ``checkpoint.pt`` (atomic, every N episodes and at the
+end), ``curve.json`` (the validation return every 100 episodes, Fig. 6), ``config.json``; the return curve as PNG in
+``cache/<dataset>/agents/<name>/figures/``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from . import __version__
+from .channel import ChannelConfig, validate_bandwidth
+from .config import to_dict
+from .ddqn import DDQNAgent, DDQNConfig, TrainConfig, TrainState, train_ddqn
+from .env import EnvConfig, RewardConfig, SchedulingEnv
+from .errors import CacheError, SchedcpError
+from .io import atomic_path, sha256_json, write_json
+from .progress import NullProgress
+
+REWARDS = ("label-free", "label")
+DEFAULT_NAMES = {"label-free": "schedcp", "label": "schedcp_wl"}
+DEFAULT_EPISODES = {"label-free": 30_000, "label": 20_000}
+AGENT_SCHEMA_VERSION = 1
+
+
+@dataclass
+class TrainStageConfig:
+    dataset: str = "synthetic-quick"
+    reward: str = "label-free"
+    name: str | None = None  # default: schedcp / schedcp_wl
+    bandwidth_khz: float = 300.0
+    interval_ms: float = 200.0
+    seed: int = 0
+    time_feature: bool = False
+    train: TrainConfig = field(default_factory=TrainConfig)
+    channel: ChannelConfig = field(default_factory=ChannelConfig)
+    rewards: RewardConfig = field(default_factory=RewardConfig)
+
+    @property
+    def agent_name(self) -> str:
+        return self.name or DEFAULT_NAMES[self.reward]
+
+
+@dataclass
+class TrainResult:
+    name: str
+    seed: int
+    agent_dir: Path
+    curve: dict[str, Any]
+    episodes_per_s: float
+    updates_per_s: float
+    elapsed_s: float
+
+
+def agent_dir(cache_root: Path, dataset: str, name: str, seed: int) -> Path:
+    return Path(cache_root) / dataset / "agents" / name / f"seed_{seed}"
+
+
+def config_signature(cfg: TrainStageConfig) -> dict[str, Any]:
+    """What must match for ``--resume``: everything but the episode budget."""
+    d = to_dict(cfg)
+    d["train"].pop("episodes", None)
+    d["train"].pop("checkpoint_every", None)
+    return d
+
+
+def run_train(cfg: TrainStageConfig, cache_root: str | Path = "cache", *, resume: bool = False, progress=None
+              ) -> TrainResult:
+    """Train one DDQN agent; returns where it landed and its curve."""
+    from .data.frames import FramesCache
+    from .perception.features import FeaturesCache
+    from .scheduling_data import features_path_for, load_scheduling_data
+
+    progress = progress or NullProgress()
+    if cfg.reward not in REWARDS:
+        raise SchedcpError(f"--reward '{cfg.reward}': expected one of {', '.join(REWARDS)}")
+    validate_bandwidth(cfg.channel, cfg.bandwidth_khz)
+    if cfg.train.episodes < 1:
+        raise SchedcpError("--episodes must be at least 1")
+    root = Path(cache_root)
+    ddir = root / cfg.dataset
+    if not (ddir / "frames.h5").is_file():
+        raise CacheError(f"{ddir / 'frames.h5'}: frames cache not found", hint="run `schedcp preprocess` first")
+    frames = FramesCache(ddir / "frames.h5")
+    fpath = features_path_for(root, cfg.dataset)
+    features = FeaturesCache(fpath)
+    cfg.train.seed = cfg.seed
+    train_data = load_scheduling_data(features, frames, "train", cfg.channel, seed=cfg.seed)
+    val_split = "val" if len(features.rows(1)) else "train"
+    val_data = load_scheduling_data(features, frames, val_split, cfg.channel, seed=10_000 + cfg.seed,
+                                    max_frames=cfg.train.val_frames)
+    features.close()
+    if train_data.num_frames == 0:
+        raise SchedcpError(f"the training split of {cfg.dataset} has no frames",
+                           hint="run `schedcp preprocess` with a world that has training scenes")
+    env_cfg = EnvConfig(interval_ms=cfg.interval_ms, bandwidth_khz=cfg.bandwidth_khz, reward=cfg.reward,
+                        seed=cfg.seed, time_feature=cfg.time_feature, channel=cfg.channel, rewards=cfg.rewards)
+    env = SchedulingEnv(train_data, env_cfg)
+    val_env = SchedulingEnv(val_data, dataclasses.replace(env_cfg, seed=10_000 + cfg.seed))
+    val_frames = np.arange(val_data.num_frames)
+
+    out = agent_dir(root, cfg.dataset, cfg.agent_name, cfg.seed)
+    ckpt = out / "checkpoint.pt"
+    signature = config_signature(cfg)
+    sig_hash = sha256_json(signature)
+    agent = state = None
+    if resume:
+        if not ckpt.is_file():
+            raise CacheError(f"{ckpt}: no checkpoint to resume", hint="run without --resume")
+        payload = _load_checkpoint(ckpt)
+        if payload.get("signature_hash") != sig_hash:
+            raise SchedcpError(f"--resume: {ckpt} was trained with another config",
+                               hint="use the same options, or train afresh without --resume")
+        agent = DDQNAgent(env.obs_dim, env.n, cfg.train.ddqn, seed=cfg.seed)
+        agent.load_state_dict(payload["agent"])
+        state = TrainState(**payload["state"])
+
+    def save(agent: DDQNAgent, st: TrainState) -> None:
+        payload = {"schema_version": AGENT_SCHEMA_VERSION, "package_version": __version__,
+                   "signature_hash": sig_hash, "config": to_dict(cfg), "obs_dim": env.obs_dim,
+                   "num_actions": env.n, "agent": agent.state_dict(), "state": dataclasses.asdict(st),
+                   "features_path": str(fpath)}
+        with atomic_path(ckpt) as tmp:
+            torch.save(payload, tmp)
+
+    task = progress.add(f"training {cfg.agent_name} (seed {cfg.seed})", cfg.train.episodes)
+    if state is not None:
+        progress.advance(task, state.episode)
+    last = [state.episode if state else 0]
+
+    def on_progress(st: TrainState, m: dict[str, float]) -> None:
+        progress.advance(task, st.episode - last[0], eps_s=m["eps_per_s"], eps=m["epsilon"], loss=m["loss"],
+                         val=m["val_return"])
+        last[0] = st.episode
+
+    t0 = time.perf_counter()
+    updates0 = agent.updates if agent else 0
+    start_episode = state.episode if state else 0
+    agent, state = train_ddqn(env, val_env, val_frames, cfg.train, agent=agent, state=state,
+                              on_progress=on_progress, on_checkpoint=save)
+    elapsed = time.perf_counter() - t0
+    done_eps = state.episode - start_episode
+    curve = {"episodes": state.curve_episodes, "val_return": state.curve_returns, "reward": cfg.reward,
+             "name": cfg.agent_name, "seed": cfg.seed, "val_frames": int(len(val_frames)), "val_split": val_split,
+             "bandwidth_khz": cfg.bandwidth_khz}
+    write_json(out / "curve.json", curve)
+    write_json(out / "config.json", {"config": to_dict(cfg), "signature_hash": sig_hash, "features_path": str(fpath),
+                                     "package_version": __version__})
+    try:
+        from .plots import plot_training_curves
+
+        plot_training_curves(out.parent)
+    except ImportError:  # pragma: no cover - matplotlib is a dependency
+        pass
+    return TrainResult(cfg.agent_name, cfg.seed, out, curve,
+                       episodes_per_s=done_eps / max(elapsed, 1e-9),
+                       updates_per_s=(agent.updates - updates0) / max(elapsed, 1e-9), elapsed_s=elapsed)
+
+
+def _load_checkpoint(path: Path) -> dict[str, Any]:
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # corrupt or truncated file
+        raise CacheError(f"{path}: unreadable agent checkpoint ({type(exc).__name__})",
+                         hint="delete it and rerun `schedcp train`") from None
+    if not isinstance(payload, dict) or payload.get("schema_version") != AGENT_SCHEMA_VERSION:
+        raise CacheError(f"{path}: not a schedcp agent checkpoint of schema {AGENT_SCHEMA_VERSION}",
+                         hint="rerun `schedcp train`")
+    return payload
+
+
+class DDQNPolicy:
+    """A trained agent as a scheduler: argmax_a Q(s, a) over the present collaborators."""
+
+    def __init__(self, agent: DDQNAgent, name: str, time_feature: bool):
+        self.agent = agent
+        self.name = name
+        self.time_feature = time_feature
+
+    def reset(self, env: Any) -> None:
+        if env.cfg.time_feature != self.time_feature:
+            env.cfg.time_feature = self.time_feature
+            env.obs_dim = env.obs_dim + (1 if self.time_feature else -1)
+        self.env = env
+
+    def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+        if obs.shape[1] != self.agent.state_dim:
+            obs = self.env.observation()
+        q = self.agent.q_values(obs)
+        q = np.where(info["present"], q, -np.inf)
+        return np.argmax(q, axis=1)
+
+
+def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | None = None) -> DDQNPolicy:
+    """The agent of ``seed`` under ``agents/<name>/`` (seed 0's if that seed was not trained)."""
+    d = name_dir / f"seed_{seed}"
+    if not (d / "checkpoint.pt").is_file():
+        seeds = sorted(name_dir.glob("seed_*/checkpoint.pt"))
+        if not seeds:
+            raise CacheError(f"{name_dir}: no trained checkpoint", hint="run `schedcp train` first")
+        d = seeds[0].parent
+    payload = _load_checkpoint(d / "checkpoint.pt")
+    cfg = payload["config"]
+    if num_collaborators is not None and payload["num_actions"] != num_collaborators:
+        raise CacheError(f"{d}: agent trained for {payload['num_actions']} collaborators, data has "
+                         f"{num_collaborators}", hint="retrain with `schedcp train`")
+    dq = DDQNConfig(**{**cfg["train"]["ddqn"], "hidden": tuple(cfg["train"]["ddqn"]["hidden"])})
+    agent = DDQNAgent(payload["obs_dim"], payload["num_actions"], dq)
+    agent.load_state_dict(payload["agent"])
+    return DDQNPolicy(agent, name_dir.name, bool(cfg.get("time_feature", False)))

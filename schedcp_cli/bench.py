@@ -1,0 +1,104 @@
+"""Benchmarks measured side by side in one run: ``schedcp bench env`` and ``schedcp bench train``."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .channel import ChannelConfig
+from .env import EnvConfig, SchedulingEnv
+from .errors import SchedcpError
+
+
+def _load(cache_root: Path, dataset: str, split: str, frames_cap: int | None, seed: int = 0):
+    from .data.frames import FramesCache
+    from .perception.features import FeaturesCache
+    from .scheduling_data import features_path_for, load_scheduling_data
+
+    root = Path(cache_root)
+    frames = FramesCache(root / dataset / "frames.h5")
+    features = FeaturesCache(features_path_for(root, dataset))
+    data = load_scheduling_data(features, frames, split, ChannelConfig(), seed=seed, max_frames=frames_cap)
+    return frames, features, data
+
+
+def _time_steps(env: SchedulingEnv, frames: np.ndarray, steps: int) -> float:
+    """Seconds for ``steps`` slots of round-robin scheduling on ``frames`` (one episode each), reset excluded."""
+    env.reset(frames)
+    t0 = time.perf_counter()
+    for k in range(steps):
+        env.step(np.full(len(frames), k % env.n))
+    return time.perf_counter() - t0
+
+
+def bench_env(cache_root: Path, dataset: str = "synthetic-quick", frames: int = 8, steps: int = 10,
+              repeats: int = 5, batch: int = 256) -> dict[str, Any]:
+    """Table-driven vs direct environment on the same frames, side by side; env-steps/s, median of ``repeats``.
+
+    Each repeat times the direct mode on ``frames`` episodes and the table mode on ``batch`` episodes (its natural
+    batched use), both for ``steps`` slots. It also checks that the two give the same tau_e^t (max |difference|)."""
+    from .env_direct import DirectSchedulingEnv
+    from .perception.checkpoint import load_detector
+
+    fc, features, data = _load(cache_root, dataset, "test", None)
+    if data.num_frames == 0:
+        raise SchedcpError(f"{dataset}: the test split has no frames")
+    rows_by_frame = {int(fid): int(r) for r, fid in enumerate(features.index)}
+    bundle = load_detector(Path(cache_root) / dataset / "detector" / "detector.pt")
+    cfg = EnvConfig()
+    table = SchedulingEnv(data, cfg)
+    direct = DirectSchedulingEnv(data, cfg, bundle.model, features, rows_by_frame)
+    f_direct = np.arange(min(frames, data.num_frames))
+    f_table = np.arange(batch) % data.num_frames
+    steps = min(steps, cfg.slots)
+    # correctness on the same episodes, after warming the direct mode's per-frame inputs
+    table.reset(f_direct)
+    direct.reset(f_direct)
+    max_diff = 0.0
+    for k in range(steps):
+        a = np.full(len(f_direct), k % table.n)
+        table.step(a)
+        direct.step(a)
+        max_diff = max(max_diff, float(np.abs(table.tau_e - direct.tau_e).max()),
+                       float(np.abs(table.l_det - direct.l_det).max() / max(np.abs(table.l_det).max(), 1e-9)))
+    t_tab, t_dir = [], []
+    for _ in range(repeats):
+        t_dir.append(len(f_direct) * steps / _time_steps(direct, f_direct, steps))
+        t_tab.append(len(f_table) * steps / _time_steps(table, f_table, steps))
+    features.close()
+    tab, dirr = float(np.median(t_tab)), float(np.median(t_dir))
+    return {"table_steps_per_s": tab, "direct_steps_per_s": dirr, "ratio": tab / dirr,
+            "table_batch": int(len(f_table)), "direct_episodes": int(len(f_direct)), "steps": steps,
+            "repeats": repeats, "max_abs_difference": max_diff, "frames": int(data.num_frames)}
+
+
+def bench_train(cache_root: Path, dataset: str = "synthetic-quick", episodes: int = 3000, reward: str = "label-free",
+                parallel: int | None = None) -> dict[str, Any]:
+    """Training throughput at the paper's settings (one update per episode, batch 128, 40 slots) on ``dataset``."""
+    from .ddqn import TrainConfig, train_ddqn
+    from .perception.features import FeaturesCache
+    from .data.frames import FramesCache
+    from .scheduling_data import features_path_for, load_scheduling_data
+
+    root = Path(cache_root)
+    frames = FramesCache(root / dataset / "frames.h5")
+    features = FeaturesCache(features_path_for(root, dataset))
+    train = load_scheduling_data(features, frames, "train", ChannelConfig())
+    val = load_scheduling_data(features, frames, "val" if len(features.rows(1)) else "train", ChannelConfig(),
+                               max_frames=15)
+    features.close()
+    cfg = EnvConfig(reward=reward)
+    tc = TrainConfig(episodes=episodes)
+    if parallel:
+        tc.parallel_episodes = parallel
+    env, venv = SchedulingEnv(train, cfg), SchedulingEnv(val, cfg)
+    t0 = time.perf_counter()
+    agent, state = train_ddqn(env, venv, np.arange(val.num_frames), tc)
+    el = time.perf_counter() - t0
+    return {"episodes": episodes, "elapsed_s": el, "episodes_per_s": episodes / el, "updates_per_s": agent.updates / el,
+            "env_steps_per_s": episodes * cfg.slots / el, "parallel_episodes": tc.parallel_episodes,
+            "projected_30000_s": 30000 / (episodes / el), "projected_20000_s": 20000 / (episodes / el),
+            "reward": reward}

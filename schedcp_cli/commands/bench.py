@@ -1,0 +1,58 @@
+"""``schedcp bench env|train``: throughput measured side by side in one run (medians and ratios)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.table import Table
+
+from ..config import resolve_cache_root
+from ..errors import SchedcpError
+from ._common import CacheOption, console, handle_errors
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("bench")
+    @handle_errors
+    def bench(
+        what: str = typer.Argument(..., help="env (table vs direct environment) or train (DDQN throughput)."),
+        dataset: str = typer.Option("synthetic-quick", "--dataset"),
+        frames: int = typer.Option(8, "--frames", help="env: episodes of the direct mode."),
+        steps: int = typer.Option(10, "--steps", help="env: slots per timed run."),
+        repeats: int = typer.Option(5, "--repeats", help="env: timed repeats (the median is reported)."),
+        episodes: int = typer.Option(3000, "--episodes", help="train: episodes to time."),
+        reward: str = typer.Option("label-free", "--reward", help="train: label-free or label."),
+        as_json: bool = typer.Option(False, "--json", help="Print one JSON object on the last line."),
+        cache: Optional[Path] = CacheOption,
+    ) -> None:
+        """Benchmarks: `env` (table-driven vs direct mode, env-steps/s and ratio) or `train` (episodes/s)."""
+        from ..bench import bench_env, bench_train
+        from ..io import write_json
+
+        root = resolve_cache_root(cache)
+        if what == "env":
+            res = bench_env(root, dataset, frames=frames, steps=steps, repeats=repeats)
+            t = Table(title="schedcp bench env (median of repeats)")
+            t.add_column("mode")
+            t.add_column("env-steps/s", justify="right")
+            t.add_row(f"table ({res['table_batch']} episodes batched)", f"{res['table_steps_per_s']:,.0f}")
+            t.add_row(f"direct ({res['direct_episodes']} episodes)", f"{res['direct_steps_per_s']:,.1f}")
+            t.add_row("[bold]ratio[/]", f"[bold]{res['ratio']:,.0f}x[/]")
+            t.add_row("max |table - direct|", f"{res['max_abs_difference']:.2e}")
+        elif what == "train":
+            res = bench_train(root, dataset, episodes=episodes, reward=reward)
+            t = Table(title=f"schedcp bench train ({reward}, paper settings)")
+            t.add_column("figure")
+            t.add_column("value", justify="right")
+            for k in ("episodes", "elapsed_s", "episodes_per_s", "updates_per_s", "env_steps_per_s",
+                      "projected_30000_s", "projected_20000_s"):
+                t.add_row(k, f"{res[k]:,.1f}")
+        else:
+            raise SchedcpError(f"bench '{what}': expected env or train")
+        write_json(root / dataset / "results" / f"bench_{what}.json", res)
+        console.print(t)
+        if as_json:
+            print(json.dumps(res))

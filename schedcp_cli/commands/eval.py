@@ -1,0 +1,95 @@
+"""``schedcp eval --bandwidth 200-600kHz``: AP@0.5/0.7, rate, losses and utility of every method vs bandwidth."""
+
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.table import Table
+
+from ..config import parse_bandwidths_khz, parse_duration_ms, resolve_cache_root
+from ._common import CacheOption, console, handle_errors
+
+
+def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
+    """results/eval[_<interval>].json + .csv and the figures; returns the paths written."""
+    from ..io import atomic_path, write_json
+    from ..plots import plot_eval
+
+    suffix = "" if summary["interval_ms"] == 200 else f"_{summary['interval_ms']:g}ms"
+    res = ddir / "results"
+    paths = [write_json(res / f"eval{suffix}.json", summary)]
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["method", "bandwidth_khz", "metric", "mean", "ci95", "seeds", "frames", "interval_ms"])
+    for name, m in summary["methods"].items():
+        for metric in ("ap50", "ap70", "rate_mbps", "loss_det", "loss_cls", "utility"):
+            for bw, v, c in zip(summary["bandwidths_khz"], m[metric], m[f"{metric}_ci95"]):
+                w.writerow([name, bw, metric, "" if v is None else v, "" if c is None else c, summary["seeds"],
+                            summary["frames"], summary["interval_ms"]])
+    with atomic_path(res / f"eval{suffix}.csv") as tmp:
+        tmp.write_text(buf.getvalue())
+    paths.append(res / f"eval{suffix}.csv")
+    paths += plot_eval(summary, ddir / "figures")
+    return paths
+
+
+def render_eval(summary: dict) -> None:
+    bws = summary["bandwidths_khz"]
+    t = Table(title=f"AP@0.5 / AP@0.7 on {summary['frames']} {summary.get('split', 'test')} frames, "
+                    f"{summary['seeds']} seed(s), {summary['interval_ms']:g} ms interval", show_lines=False)
+    t.add_column("method")
+    for bw in bws:
+        t.add_column(f"{bw:g} kHz", justify="right")
+    t.add_column("rate Mbps\n(lo..hi bw)", justify="right")
+    best50 = [max((m["ap50"][b] or 0) for n, m in summary["methods"].items() if n not in ("full_collab",))
+              for b in range(len(bws))]
+    for name, m in summary["methods"].items():
+        cells = []
+        for b in range(len(bws)):
+            a5, a7 = m["ap50"][b], m["ap70"][b]
+            c5 = m["ap50_ci95"][b]
+            ci = f"±{c5:.3f}" if summary["seeds"] > 1 and c5 is not None else ""
+            txt = f"{a5:.3f}{ci} / {a7:.3f}"
+            if name != "full_collab" and a5 is not None and abs(a5 - best50[b]) < 1e-12:
+                txt = f"[bold green]{txt}[/]"
+            cells.append(txt)
+        r = m["rate_mbps"]
+        rate = "-" if r[0] is None else f"{r[0]:.2f}..{r[-1]:.2f}"
+        t.add_row(name, *cells, rate)
+    console.print(t)
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("eval")
+    @handle_errors
+    def eval_cmd(
+        bandwidth: str = typer.Option("200-600kHz", "--bandwidth", help="e.g. 200-600kHz, 300kHz, 0.2-0.6MHz, 200,300,600kHz."),
+        step: float = typer.Option(100.0, "--step", help="Step of a bandwidth range, kHz."),
+        methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated: built-in names, trained agent names, or module:Class."),
+        interval: str = typer.Option("200ms", "--interval", help="Sensor interval (a multiple of the 5 ms slot)."),
+        frames: Optional[int] = typer.Option(None, "--frames", help="Evaluate on at most this many test frames."),
+        seeds: int = typer.Option(1, "--seeds", help="Channel (and agent) seeds; K > 1 gives 95% confidence intervals."),
+        dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
+        bits_per_cell: Optional[float] = typer.Option(None, "--bits-per-cell", help="D: feature bits per BEV cell."),
+        cache: Optional[Path] = CacheOption,
+    ) -> None:
+        """Evaluate every scheduler at every bandwidth on the test frames (paired channel draws)."""
+        from ..evaluate import EvalConfig, run_eval
+        from ..progress import RichProgress
+
+        cfg = EvalConfig(dataset=dataset, bandwidths_khz=parse_bandwidths_khz(bandwidth, step),
+                         methods=[m.strip() for m in methods.split(",") if m.strip()] if methods else None,
+                         interval_ms=parse_duration_ms(interval), frames=frames, seeds=seeds)
+        if bits_per_cell is not None:
+            cfg.channel.bits_per_cell = bits_per_cell
+        root = resolve_cache_root(cache)
+        with RichProgress(console) as progress:
+            result = run_eval(cfg, root, progress)
+        render_eval(result.summary)
+        paths = write_eval_outputs(result.summary, root / dataset)
+        console.print(f"results: [bold]{paths[0]}[/], figures under {root / dataset / 'figures'}  "
+                      f"({result.summary['elapsed_s']:.1f} s)")

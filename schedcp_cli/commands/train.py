@@ -1,0 +1,70 @@
+"""``schedcp train --reward label-free|label``: SchedCP / SchedCP-wl."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.table import Table
+
+from ..config import load_toml, parse_bandwidths_khz, resolve_cache_root
+from ..errors import SchedcpError
+from ._common import CacheOption, console, handle_errors
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("train")
+    @handle_errors
+    def train(
+        reward: str = typer.Option("label-free", "--reward", help="label-free (SchedCP) or label (SchedCP-wl)."),
+        episodes: Optional[int] = typer.Option(None, "--episodes", help="Default 30,000 (label-free) / 20,000 (label)."),
+        bandwidth: str = typer.Option("300kHz", "--bandwidth", help="Training bandwidth."),
+        seed: int = typer.Option(0, "--seed", help="Seed of the first run."),
+        seeds: int = typer.Option(1, "--seeds", help="Train this many seeds: seed, seed+1, ..."),
+        name: Optional[str] = typer.Option(None, "--name", help="Agent name (default schedcp / schedcp_wl)."),
+        resume: bool = typer.Option(False, "--resume", help="Continue from the last checkpoint."),
+        time_feature: bool = typer.Option(False, "--time-feature", help="Append t/T to the state (not in the paper)."),
+        config: Optional[Path] = typer.Option(None, "--config", help="TOML with [train] / [ddqn] tables."),
+        dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
+        cache: Optional[Path] = CacheOption,
+    ) -> None:
+        """Train the DDQN scheduler on the table-driven environment; validation return every 100 episodes."""
+        from ..agents import DEFAULT_EPISODES, REWARDS, TrainStageConfig, run_train
+        from ..config import from_dict
+        from ..ddqn import DDQNConfig
+        from ..progress import RichProgress
+
+        if reward not in REWARDS:
+            raise SchedcpError(f"--reward '{reward}': expected one of {', '.join(REWARDS)}")
+        bws = parse_bandwidths_khz(bandwidth)
+        if len(bws) != 1:
+            raise SchedcpError(f"--bandwidth {bandwidth}: training takes one bandwidth")
+        root = resolve_cache_root(cache)
+        rows = []
+        for k in range(seeds):
+            cfg = TrainStageConfig(dataset=dataset, reward=reward, name=name, bandwidth_khz=bws[0], seed=seed + k,
+                                   time_feature=time_feature)
+            if config is not None:
+                doc = load_toml(config)
+                if "ddqn" in doc:
+                    cfg.train.ddqn = from_dict(DDQNConfig, doc["ddqn"], where=f"{config} [ddqn]")
+                for key, value in doc.get("train", {}).items():
+                    if not hasattr(cfg.train, key):
+                        raise SchedcpError(f"{config} [train]: unknown key '{key}'")
+                    setattr(cfg.train, key, value)
+            cfg.train.episodes = episodes if episodes is not None else (
+                cfg.train.episodes if config is not None and "episodes" in load_toml(config).get("train", {})
+                else DEFAULT_EPISODES[reward])
+            with RichProgress(console) as progress:
+                res = run_train(cfg, root, resume=resume, progress=progress)
+            rows.append(res)
+        t = Table(title=f"trained {rows[0].name} ({reward} reward, {bws[0]:g} kHz)")
+        for col in ("seed", "episodes", "final val return", "best val return", "episodes/s", "updates/s", "time"):
+            t.add_column(col, justify="right")
+        for r in rows:
+            v = r.curve["val_return"]
+            t.add_row(str(r.seed), str(r.curve["episodes"][-1]), f"{v[-1]:.3f}", f"{max(v):.3f}",
+                      f"{r.episodes_per_s:.0f}", f"{r.updates_per_s:.0f}", f"{r.elapsed_s:.1f} s")
+        console.print(t)
+        console.print(f"agents: [bold]{rows[0].agent_dir.parent}[/] (curve: figures/return_curve.png)")

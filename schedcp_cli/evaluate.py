@@ -1,0 +1,230 @@
+"""``schedcp eval``: every method on every test frame at every bandwidth, paired channel draws, AP@0.5/0.7.
+
+Per method, bandwidth and seed it measures AP@0.5 and AP@0.7 (pooled over the test frames), the average rate of the
+scheduled links (Table IV), the final L_det and L_cls (Fig. 8) and the label-free utility summed over the interval
+(Fig. 9); over K seeds it reports the mean and a 95% Student-t confidence interval.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .channel import ChannelConfig, validate_bandwidth
+from .env import EnvConfig, SchedulingEnv
+from .errors import SchedcpError
+from .policies import BOUNDS, BUILTIN, load_policy
+from .progress import NullProgress
+
+DEFAULT_METHODS = ("nearest", "round_robin", "max_rate", "random", "proportional_fair", "greedy",
+                   "no_collab", "full_collab")
+LEARNED = ("schedcp", "schedcp_wl")
+METRICS = ("ap50", "ap70", "rate_mbps", "loss_det", "loss_cls", "utility")
+
+
+@dataclass
+class EvalConfig:
+    dataset: str = "synthetic-quick"
+    bandwidths_khz: list[float] = field(default_factory=lambda: [200.0, 300.0, 400.0, 500.0, 600.0])
+    methods: list[str] | None = None  # None: the baselines, the bounds, and every trained agent found
+    interval_ms: float = 200.0
+    frames: int | None = None  # cap on test frames
+    seeds: int = 1
+    split: str = "test"
+    channel: ChannelConfig = field(default_factory=ChannelConfig)
+
+
+@dataclass
+class RolloutResult:
+    actions: np.ndarray  # (E, T)
+    rates_mbps: np.ndarray  # (E, T)
+    utility: np.ndarray  # (E,)
+    masks: np.ndarray  # (E, C) final per-cell received sets
+    loss_det: np.ndarray  # (E,)
+    loss_cls: np.ndarray  # (E,)
+    remaining: np.ndarray | None = None  # (E, T+1, N) sum R_j^t^2 per slot, when recorded
+    rates_all: np.ndarray | None = None  # (E, T, N) every link's mean rate per slot (Mbps), when recorded
+
+
+def rollout(env: SchedulingEnv, policy: Any, frames: np.ndarray, record: bool = False) -> RolloutResult:
+    """Run ``policy`` on one episode per frame (all at once) and collect what eval and the case study need."""
+    obs, info = env.reset(frames)
+    policy.reset(env)
+    remaining = [env.remaining_priority_squared().sum(-1)] if record else None
+    done = False
+    while not done:
+        a = np.asarray(policy.act(obs, info), dtype=np.int64)
+        if a.shape != (len(frames),) or (a < 0).any() or (a >= env.n).any():
+            raise SchedcpError(f"method '{getattr(policy, 'name', policy)}' returned invalid actions {a[:8]}...",
+                               hint=f"act() must return ints in [0, {env.n}) of shape (E,)")
+        obs, _, done, info = env.step(a)
+        if record:
+            remaining.append(env.remaining_priority_squared().sum(-1))
+    rates_all = env.channel.rate_bps.mean(-1).transpose(0, 2, 1) / 1e6 if record else None
+    return RolloutResult(env.actions.copy(), env.rates_mbps.copy(), env.utility.copy(), env.mask.copy(),
+                         env.l_det.copy(), env.final_l_cls(), np.stack(remaining, 1) if record else None, rates_all)
+
+
+def bound_result(env: SchedulingEnv, frames: np.ndarray, which: str) -> RolloutResult:
+    """no_collab: nothing received; full_collab: every present collaborator's every cell (no channel limit)."""
+    env.reset(frames)
+    present = env.data.present[frames]
+    if which == "full_collab":
+        bits = (present * (1 << np.arange(env.n))[None]).sum(1)
+        env.mask = np.broadcast_to(bits[:, None], env.mask.shape).astype(np.int64).copy()
+    tau0 = env.tau_e.copy()
+    env.tau_e = env._gather(env.data.tau_e)
+    from .env import label_free_utility
+
+    util = label_free_utility(env.tau_e, tau0, env.zeta, env.cfg.rewards.xi, env.mask != 0)
+    e = len(frames)
+    return RolloutResult(np.full((e, env.slots), -1), np.full((e, env.slots), np.nan), util, env.mask.copy(),
+                         env._gather(env.data.l_det).sum(-1), env.final_l_cls())
+
+
+def mean_ci95(values: np.ndarray) -> tuple[float, float]:
+    """Mean and the half-width of a 95% Student-t confidence interval (0 for one value)."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if len(v) == 0:
+        return float("nan"), float("nan")
+    if len(v) == 1:
+        return float(v[0]), 0.0
+    from scipy.stats import t
+
+    return float(v.mean()), float(t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v)))
+
+
+def resolve_methods(requested: list[str] | None, agents_dir: Path) -> list[str]:
+    """The methods to run; learned agents need their checkpoint (one-line error naming the command otherwise)."""
+    trained = [m for m in LEARNED if (agents_dir / m).is_dir()]
+    if requested is None:
+        return [*DEFAULT_METHODS, *trained]
+    out = []
+    for m in requested:
+        if m in LEARNED and m not in trained:
+            reward = "label-free" if m == "schedcp" else "label"
+            raise SchedcpError(f"--methods {m}: no trained agent in {agents_dir / m}",
+                               hint=f"run `schedcp train --reward {reward}` first")
+        if m not in BUILTIN and m not in BOUNDS and m not in LEARNED and ":" not in m:
+            if (agents_dir / m).is_dir():
+                out.append(m)
+                continue
+            load_policy(m)  # raises the one-line unknown-method error
+        out.append(m)
+    return out
+
+
+@dataclass
+class EvalResult:
+    summary: dict[str, Any]
+    per_seed: dict[str, dict[str, np.ndarray]]
+    timings_s: dict[str, float]
+
+
+def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -> EvalResult:
+    """Evaluate every method at every bandwidth over ``cfg.seeds`` channel seeds on the test frames."""
+    from .data.frames import FramesCache
+    from .perception.features import FeaturesCache
+    from .scheduling_data import decode_final, features_path_for, load_scheduling_data
+    from .perception.ap import evaluate_ap
+
+    progress = progress or NullProgress()
+    slot = cfg.channel.slot_ms
+    if cfg.interval_ms <= 0 or abs(cfg.interval_ms / slot - round(cfg.interval_ms / slot)) > 1e-9:
+        raise SchedcpError(f"--interval {cfg.interval_ms:g}ms is not a positive multiple of the {slot:g} ms slot")
+    for bw in cfg.bandwidths_khz:
+        validate_bandwidth(cfg.channel, bw)
+    if cfg.seeds < 1:
+        raise SchedcpError("--seeds must be at least 1")
+    root = Path(cache_root)
+    ddir = root / cfg.dataset
+    frames = FramesCache(ddir / "frames.h5")
+    fpath = features_path_for(root, cfg.dataset)
+    features = FeaturesCache(fpath)
+    _check_features_match(features, frames)
+    agents_dir = ddir / "agents"
+    methods = resolve_methods(cfg.methods, agents_dir)
+    t0 = time.perf_counter()
+    rows_by_frame = {int(fid): int(r) for r, fid in enumerate(features.index)}
+    per_seed: dict[str, dict[str, np.ndarray]] = {
+        m: {k: np.full((cfg.seeds, len(cfg.bandwidths_khz)), np.nan) for k in METRICS} for m in methods}
+    total = cfg.seeds * len(cfg.bandwidths_khz) * len(methods)
+    task = progress.add("evaluating", total)
+    decode_cache: dict[tuple[int, bytes], Any] = {}
+    n_frames = 0
+    for seed in range(cfg.seeds):
+        data = load_scheduling_data(features, frames, cfg.split, cfg.channel, seed=seed, max_frames=cfg.frames)
+        if data.num_frames == 0:
+            raise SchedcpError(f"the {cfg.split} split of {cfg.dataset} has no frames")
+        n_frames = data.num_frames
+        ep_frames = np.arange(data.num_frames)
+        policies = {m: _make_policy(m, agents_dir, seed, data.num_collaborators) for m in methods
+                    if m not in BOUNDS}
+        for b, bw in enumerate(cfg.bandwidths_khz):
+            env = SchedulingEnv(data, EnvConfig(interval_ms=cfg.interval_ms, bandwidth_khz=bw, seed=seed,
+                                                channel=cfg.channel))
+            for m in methods:
+                res = bound_result(env, ep_frames, m) if m in BOUNDS else rollout(env, policies[m], ep_frames)
+                dets, gts, igns = [], [], []
+                for fid, mask in zip(data.frame_ids, res.masks):
+                    key = (int(fid), mask.astype(np.uint8).tobytes())
+                    if key not in decode_cache:
+                        out = decode_final(features, rows_by_frame, np.array([fid]), mask[None])
+                        decode_cache[key] = (out.detections[0], out.gts[0], out.ignores[0])
+                    d, g, i = decode_cache[key]
+                    dets.append(d)
+                    gts.append(g)
+                    igns.append(i)
+                ap = evaluate_ap(dets, gts, igns, (0.5, 0.7))
+                ps = per_seed[m]
+                ps["ap50"][seed, b] = ap[0.5]
+                ps["ap70"][seed, b] = ap[0.7]
+                ps["rate_mbps"][seed, b] = float(np.nanmean(res.rates_mbps)) if m not in BOUNDS else np.nan
+                ps["loss_det"][seed, b] = float(res.loss_det.mean())
+                ps["loss_cls"][seed, b] = float(res.loss_cls.mean())
+                ps["utility"][seed, b] = float(res.utility.mean())
+                progress.advance(task, 1, seed=seed, bw=f"{bw:g}kHz", method=m)
+    elapsed = time.perf_counter() - t0
+    summary: dict[str, Any] = {
+        "dataset": cfg.dataset, "bandwidths_khz": list(cfg.bandwidths_khz), "interval_ms": cfg.interval_ms,
+        "frames": n_frames, "seeds": cfg.seeds, "split": cfg.split, "features_path": str(fpath),
+        "bits_per_cell": cfg.channel.bits_per_cell, "methods": {},
+    }
+    for m in methods:
+        entry: dict[str, Any] = {}
+        for k in METRICS:
+            stats = [mean_ci95(per_seed[m][k][:, b]) for b in range(len(cfg.bandwidths_khz))]
+            entry[k] = [_num(s[0]) for s in stats]
+            entry[f"{k}_ci95"] = [_num(s[1]) for s in stats]
+        summary["methods"][m] = entry
+    summary["elapsed_s"] = elapsed
+    features.close()
+    return EvalResult(summary, per_seed, {"eval_s": elapsed})
+
+
+def _num(x: float) -> float | None:
+    return None if not np.isfinite(x) else round(float(x), 6)
+
+
+def _make_policy(name: str, agents_dir: Path, seed: int, num_collaborators: int):
+    if (agents_dir / name).is_dir():
+        from .agents import load_agent_policy
+
+        return load_agent_policy(agents_dir / name, seed=seed, num_collaborators=num_collaborators)
+    if name == "random":
+        return load_policy("random", seed=seed)
+    return load_policy(name)
+
+
+def _check_features_match(features, frames) -> None:
+    from .errors import CacheError
+
+    fh = features.attrs.get("frames_input_hash")
+    if fh is not None and fh != frames.attrs.get("input_hash"):
+        raise CacheError(f"{features.path}: features were built from another frames cache",
+                         hint="rerun `schedcp pretrain`")

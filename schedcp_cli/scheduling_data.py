@@ -1,0 +1,151 @@
+"""From the caches to the scheduling environment: tables, geometry and channel inputs of a split, and detections
+decoded from the final per-cell received sets of episodes (for AP)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .channel import ChannelConfig, update_shadowing_db
+from .data.frames import SPLIT_CODES, FramesCache
+from .env import SchedulingData
+from .errors import CacheError
+
+
+def link_geometry(frames: FramesCache, indices: np.ndarray, channel: ChannelConfig
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per frame and collaborator: distance to the ego (m), relative speed |v_j - v_e| (m/s), antenna height, present."""
+    with frames:
+        f = frames._file()
+        pose = f["agents/pose"][...][indices]
+        vel = f["agents/velocity"][...][indices]
+    present = frames.present[indices][:, 1:]
+    dist = np.hypot(pose[:, 1:, 0], pose[:, 1:, 1])
+    rel = np.linalg.norm(vel[:, 1:, :2] - vel[:, :1, :2], axis=-1)
+    kinds = np.array([k == "rsu" for k in frames.agent_kinds[1:]])
+    height = np.where(kinds, channel.rsu_antenna_m, channel.vehicle_antenna_m)[None].repeat(len(indices), 0)
+    return dist, rel, height, present
+
+
+def scene_shadowing(frames: FramesCache, indices: np.ndarray, channel: ChannelConfig, seed: int) -> np.ndarray:
+    """Log-normal shadowing of every link, correlated along each scene by the distance moved (10 m decorrelation).
+
+    The chain of a scene starts at its first keyframe from a generator keyed by (seed, scene), so a frame's
+    shadowing does not depend on which other frames are loaded."""
+    with frames:
+        gpose = frames._file()["agents/global_pose"][...]
+    n = frames.num_collaborators
+    out = np.zeros((len(indices), n))
+    scenes = frames.scene
+    cache: dict[int, dict[int, np.ndarray]] = {}
+    for row, idx in enumerate(indices):
+        s = int(scenes[idx])
+        if s not in cache:
+            members = np.flatnonzero(scenes == s)
+            members = members[np.argsort(frames.keyframe[members], kind="stable")]
+            rng = np.random.default_rng([int(seed), s, 0x5D])
+            sh = rng.normal(0.0, channel.shadowing_std_db, n)
+            chain = {}
+            prev = None
+            for m in members:
+                if prev is not None:
+                    # a link's shadowing decorrelates with the distance its two ends moved relative to each other
+                    rel_prev = gpose[prev, 1:, :2] - gpose[prev, :1, :2]
+                    rel_now = gpose[m, 1:, :2] - gpose[m, :1, :2]
+                    moved = np.linalg.norm(rel_now - rel_prev, axis=-1)
+                    sh = update_shadowing_db(sh, moved, channel.shadowing_std_db, channel.shadowing_decorrelation_m,
+                                             rng)
+                chain[int(m)] = sh.copy()
+                prev = m
+            cache[s] = chain
+        out[row] = cache[s][int(idx)]
+    return out
+
+
+def load_scheduling_data(features, frames: FramesCache, split: str, channel: ChannelConfig, seed: int = 0,
+                         max_frames: int | None = None) -> SchedulingData:
+    """Everything the environment needs for the frames of ``split``: the subset tables from the features cache
+    (tau_e, L_det = w_cls L_cls + w_loc L_loc + w_dir L_dir, L_cls), tau_j^0, the selection orders, and link
+    geometry from frames.h5."""
+    if not features.has_tables:
+        raise CacheError(f"{features.path}: features cache has no subset tables",
+                         hint="rerun `schedcp pretrain` with N <= 6 collaborators")
+    rows = features.rows(SPLIT_CODES[split])
+    if max_frames is not None:
+        rows = rows[:max_frames]
+    det = features.detector_config
+    w_cls, w_loc, w_dir = float(det["w_cls"]), float(det["w_loc"]), float(det["w_dir"])
+    n = features.num_collaborators
+    h = int(features.h5["features/tau0"].shape[-1])
+    c = h * h
+    s = 1 << n
+    tau0 = np.zeros((len(rows), n + 1, c), np.float32)
+    order = np.zeros((len(rows), n, c), np.int32)
+    tau_e = np.zeros((len(rows), s, c), np.float32)
+    l_det = np.zeros((len(rows), s, c), np.float32)
+    l_cls = np.zeros((len(rows), s, c), np.float32)
+    for i, r in enumerate(rows):
+        tau0[i] = features.h5["features/tau0"][r].reshape(n + 1, c)
+        order[i] = features.order(r)
+        t = features.tables(r, ("tau_e", "l_cls", "l_loc", "l_dir"))
+        tau_e[i] = t["tau_e"].reshape(s, c)
+        l_cls[i] = t["l_cls"].reshape(s, c)
+        l_det[i] = (w_cls * t["l_cls"] + w_loc * t["l_loc"] + w_dir * t["l_dir"]).reshape(s, c)
+    idx = features.index[rows]
+    dist, rel, height, present = link_geometry(frames, idx, channel)
+    shadow = scene_shadowing(frames, idx, channel, seed)
+    return SchedulingData(frame_ids=idx, tau0=tau0, order=order, tau_e=tau_e, l_det=l_det, l_cls=l_cls,
+                          distance_m=dist, relative_speed_mps=rel, tx_height_m=height, present=present,
+                          shadowing_db=shadow, score_threshold=float(det["score_threshold"]), grid_shape=(h, h))
+
+
+@dataclass
+class EpisodeOutcome:
+    """Detections of each episode's final fused map, with the GT needed for AP."""
+
+    detections: list
+    gts: list[np.ndarray]
+    ignores: list[np.ndarray]
+
+
+def decode_final(features, rows_by_frame: dict[int, int], frame_ids: np.ndarray, masks: np.ndarray
+                 ) -> EpisodeOutcome:
+    """Decode each episode's detections from the head-output tables at its final per-cell received sets."""
+    from .perception.config import detector_config_from_dict
+    from .perception.decode import decode_detections
+    from .perception.features import gather_subset_tables
+
+    cfg = detector_config_from_dict(features.detector_config)
+    anchors = features.anchors
+    h = anchors.shape[0]
+    dets, gts, igns = [], [], []
+    for fid, mask in zip(frame_ids, masks):
+        row = rows_by_frame[int(fid)]
+        tables = features.tables(row, ("cls", "reg", "dir"))
+        out = gather_subset_tables(tables, np.asarray(mask).reshape(h, h))
+        dets.append(decode_detections(out["cls"], out["reg"], out["dir"], anchors, cfg))
+        g, ign = features.gt(row)
+        gts.append(g)
+        igns.append(ign)
+    return EpisodeOutcome(dets, gts, igns)
+
+
+def features_path_for(cache_root: Path, dataset: str) -> Path:
+    """The features cache that `schedcp pretrain` wrote last for ``dataset`` (recorded in results/pretrain.json)."""
+    import json
+
+    ddir = Path(cache_root) / dataset
+    rec = ddir / "results" / "pretrain.json"
+    if rec.is_file():
+        try:
+            p = json.loads(rec.read_text()).get("features_path")
+            if p and Path(p).is_file():
+                return Path(p)
+        except json.JSONDecodeError:
+            pass
+    found = sorted(ddir.glob("features-*.h5"), key=lambda p: p.stat().st_mtime)
+    if not found:
+        raise CacheError(f"{ddir}: no features cache", hint="run `schedcp pretrain` first")
+    return found[-1]
