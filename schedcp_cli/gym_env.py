@@ -1,0 +1,120 @@
+"""Gymnasium adapters of the scheduling environment, so any RL library can train a scheduler on it.
+
+- ``SchedulingGymEnv``: one episode (one sensor interval of one frame) as a ``gymnasium.Env``, registered as
+  ``schedcp/Scheduling-v0``; observation = eq. (state) (normalised, see :mod:`schedcp_cli.env`), action = which
+  collaborator transmits (``Discrete(N)``), reward = eq. (reward2) or eq. (reward).
+- ``SchedulingVectorEnv``: a ``gymnasium.vector.VectorEnv`` view of the natively batched environment (all
+  episodes start and end together; same-step autoreset).
+
+Build either from a :class:`~schedcp_cli.env.SchedulingData` or from a cache
+(``gymnasium.make("schedcp/Scheduling-v0", cache="cache", dataset="synthetic-quick", split="train")``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+
+from .env import EnvConfig, SchedulingData, SchedulingEnv
+
+ENV_ID = "schedcp/Scheduling-v0"
+OBS_BOUND = 1e3
+
+
+def _data_from_cache(cache: str, dataset: str, split: str, seed: int, max_frames: int | None) -> SchedulingData:
+    from pathlib import Path
+
+    from .channel import ChannelConfig
+    from .data.frames import FramesCache
+    from .perception.features import FeaturesCache
+    from .scheduling_data import features_path_for, load_scheduling_data
+
+    root = Path(cache)
+    frames = FramesCache(root / dataset / "frames.h5")
+    with FeaturesCache(features_path_for(root, dataset)) as features:
+        return load_scheduling_data(features, frames, split, ChannelConfig(), seed=seed, max_frames=max_frames)
+
+
+class SchedulingGymEnv(gym.Env):
+    """One scheduling episode on a frame drawn from the data (or ``options={"frame": i}``)."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, data: SchedulingData | None = None, config: EnvConfig | None = None, *,
+                 cache: str | None = None, dataset: str = "synthetic-quick", split: str = "train",
+                 max_frames: int | None = None):
+        if data is None:
+            if cache is None:
+                raise ValueError("pass data=SchedulingData or cache=<cache dir>")
+            data = _data_from_cache(cache, dataset, split, (config or EnvConfig()).seed, max_frames)
+        self.core = SchedulingEnv(data, config)
+        n = self.core.n
+        self.action_space = spaces.Discrete(n)
+        self.observation_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (self.core.obs_dim,), np.float32)
+        self._info: dict[str, Any] = {}
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        if options and "frame" in options:
+            frame = int(options["frame"])
+        else:
+            frame = int(self.np_random.integers(0, self.core.data.num_frames))
+        obs, info = self.core.reset(np.array([frame]))
+        return np.clip(obs[0], -OBS_BOUND, OBS_BOUND), self._public(info, frame)
+
+    def step(self, action):
+        obs, reward, done, info = self.core.step(np.array([int(action)]))
+        return (np.clip(obs[0], -OBS_BOUND, OBS_BOUND), float(reward[0]), bool(done), False,
+                self._public(info, int(self.core.frames[0])))
+
+    def _public(self, info: dict[str, Any], frame: int) -> dict[str, Any]:
+        return {"frame": frame, "t": int(info["t"]), "rate_now_bps": info["rate_now_bps"][0].copy(),
+                "distance_m": info["distance_m"][0].copy(), "present": info["present"][0].copy()}
+
+
+class SchedulingVectorEnv(VectorEnv):
+    """``num_envs`` episodes stepped together by the batched environment; all end after T slots and reset at once."""
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(self, data: SchedulingData, num_envs: int, config: EnvConfig | None = None, seed: int = 0):
+        self.core = SchedulingEnv(data, config)
+        self.num_envs = int(num_envs)
+        self.single_action_space = spaces.Discrete(self.core.n)
+        self.single_observation_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (self.core.obs_dim,), np.float32)
+        self.action_space = spaces.MultiDiscrete(np.full(self.num_envs, self.core.n))
+        self.observation_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (self.num_envs, self.core.obs_dim), np.float32)
+        self._rng = np.random.default_rng(seed)
+
+    def _draw(self) -> np.ndarray:
+        return self._rng.integers(0, self.core.data.num_frames, size=self.num_envs)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        frames = np.asarray(options["frames"]) if options and "frames" in options else self._draw()
+        obs, _ = self.core.reset(frames)
+        return obs, {"frame": frames.copy()}
+
+    def step(self, actions):
+        obs, reward, done, _ = self.core.step(np.asarray(actions, dtype=np.int64))
+        term = np.full(self.num_envs, done)
+        trunc = np.zeros(self.num_envs, bool)
+        infos: dict[str, Any] = {"frame": self.core.frames.copy()}
+        if done:
+            infos["final_obs"] = obs
+            obs, _ = self.core.reset(self._draw())
+        return obs, reward.astype(np.float64), term, trunc, infos
+
+
+def register() -> None:
+    """Register ``schedcp/Scheduling-v0`` with Gymnasium (idempotent)."""
+    if ENV_ID not in gym.registry:
+        gym.register(id=ENV_ID, entry_point="schedcp_cli.gym_env:SchedulingGymEnv")
+
+
+register()

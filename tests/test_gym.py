@@ -1,0 +1,60 @@
+"""The Gymnasium adapters pass Gymnasium's own checker and match the batched environment."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+gym = pytest.importorskip("gymnasium")
+
+from gymnasium.utils.env_checker import check_env  # noqa: E402
+
+from schedcp_cli.env import EnvConfig, SchedulingEnv  # noqa: E402
+from schedcp_cli.gym_env import ENV_ID, SchedulingGymEnv, SchedulingVectorEnv  # noqa: E402
+
+from envdata import random_scheduling_data  # noqa: E402
+
+
+def test_check_env_passes():
+    env = SchedulingGymEnv(random_scheduling_data(frames=4, n=3), EnvConfig(interval_ms=25.0))
+    check_env(env, skip_render_check=True)
+
+
+def test_registered_and_makeable():
+    data = random_scheduling_data(frames=3, n=2)
+    env = gym.make(ENV_ID, data=data, config=EnvConfig(interval_ms=20.0))
+    obs, info = env.reset(seed=1)
+    assert obs.shape == (8,) and info["t"] == 0
+    steps = 0
+    term = False
+    while not term:
+        obs, r, term, trunc, info = env.step(env.action_space.sample())
+        steps += 1
+    assert steps == 4
+
+
+def test_single_episode_equals_batched_episode():
+    data = random_scheduling_data(frames=5, n=3)
+    cfg = EnvConfig(interval_ms=30.0)
+    single = SchedulingGymEnv(data, cfg)
+    batched = SchedulingEnv(data, cfg)
+    acts = [0, 2, 1, 1, 0, 2]
+    o1, _ = single.reset(options={"frame": 3})
+    o2, _ = batched.reset(np.array([1, 3]))
+    assert np.allclose(o1, o2[1])
+    for a in acts:
+        o1, r1, *_ = single.step(a)
+        o2, r2, _, _ = batched.step(np.array([0, a]))
+        assert np.allclose(o1, o2[1]) and r1 == pytest.approx(float(r2[1]))
+
+
+def test_vector_env_autoresets():
+    data = random_scheduling_data(frames=5, n=3)
+    venv = SchedulingVectorEnv(data, num_envs=4, config=EnvConfig(interval_ms=10.0), seed=0)
+    obs, info = venv.reset(seed=0)
+    assert obs.shape == (4, 12)
+    _, _, term, _, _ = venv.step(np.zeros(4, int))
+    assert not term.any()
+    obs, rew, term, trunc, info = venv.step(np.ones(4, int))
+    assert term.all() and "final_obs" in info and rew.shape == (4,)
+    assert venv.core.t == 0  # already reset for the next episodes
