@@ -46,17 +46,19 @@ class WorldConfig:
 
     seed: int = 0
     version: str = "v2.0-mini"  # metadata folder name, as in V2X-Sim 2.0
-    train_scenes: int = 12
-    val_scenes: int = 1
-    test_scenes: int = 4
-    frames_per_scene: int = 20  # keyframes at 5 Hz
+    train_scenes: int = 24
+    val_scenes: int = 2
+    test_scenes: int = 8
+    frames_per_scene: int = 10  # keyframes at 5 Hz (quick: many short scenes, 340 frames, for layout diversity)
     max_train_frames: int | None = None  # cap (the paper preset uses 2,574 training frames)
     max_test_frames: int | None = None
     num_cavs: int = 3  # collaborating vehicles besides the ego (V2X-Sim has up to 5 vehicles)
     rsu: bool = True  # one roadside unit, agent id_0
-    moving_vehicles: tuple[int, int] = (8, 14)  # min, max other moving vehicles per scene
-    parked_vehicles: tuple[int, int] = (6, 12)
+    moving_vehicles: tuple[int, int] = (20, 30)  # min, max other moving vehicles per scene (a busy town centre)
+    parked_vehicles: tuple[int, int] = (14, 24)  # min, max parked vehicles (only on roads with parking strips)
     speed_kmh: tuple[float, float] = (0.0, 25.0)  # the paper's Table II
+    lanes_per_direction: tuple[int, int] = (1, 2)  # min, max lanes each way, drawn per road and scene
+    parking_lane_prob: float = 0.5  # chance that a road has parking strips along its curbs
     keyframe_hz: float = 5.0
     lidar: LidarConfig = field(default_factory=LidarConfig)
 

@@ -38,6 +38,19 @@ def dataset_dir(cache_root: Path, dataset: str) -> Path:
     return Path(cache_root) / dataset
 
 
+def remove_stale_temporaries(ddir: Path) -> None:
+    """Temporaries a killed run left behind (``.<name>.*.tmp`` / ``.old``) are never valid artifacts: remove them."""
+    import shutil
+
+    if not ddir.is_dir():
+        return
+    for p in list(ddir.glob(".*.tmp")) + list(ddir.glob(".*.old")):
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+
+
 # --------------------------------------------------------------------------------------------------------------------
 # The synthetic world on disk
 # --------------------------------------------------------------------------------------------------------------------
@@ -188,6 +201,7 @@ def run_preprocess(cfg: PreprocessConfig, cache_root: str | Path = "cache", *, f
     progress = progress or NullProgress()
     timings: dict[str, float] = {}
     ddir = dataset_dir(Path(cache_root), cfg.dataset)
+    remove_stale_temporaries(ddir)
     generated = False
     t0 = time.perf_counter()
     if cfg.dataroot is None:

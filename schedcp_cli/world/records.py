@@ -61,6 +61,8 @@ class WorldMap:
     buildings: list[tuple[float, float, float, float, float]]  # (xmin, ymin, xmax, ymax, height) global frame
     lanes: list[list[tuple[float, float]]]  # polylines of lane centres
     road_half_width: float
+    # optional: (half width of the road along y, measured in x; of the road along x, measured in y) when they differ
+    road_half_widths: tuple[float, float] | None = None
 
 
 @dataclass

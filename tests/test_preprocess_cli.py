@@ -1,0 +1,110 @@
+"""`schedcp preprocess` / `schedcp info` end to end on the tiny synthetic world, through Typer's CliRunner."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from schedcp_cli.cli import app
+from schedcp_cli.data.frames import FramesCache
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def tiny_cache(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cache")
+    r = runner.invoke(app, ["preprocess", "--preset", "tiny", "--cache", str(root)])
+    assert r.exit_code == 0, r.output
+    return root
+
+
+def test_preprocess_writes_frames_and_summary(tiny_cache):
+    ddir = tiny_cache / "synthetic-tiny"
+    summary = json.loads((ddir / "results" / "preprocess.json").read_text())
+    assert set(summary["frames"]) == {"train", "val", "test"}
+    assert summary["frames"]["train"] > 0 and summary["frames"]["test"] > 0
+    for key in ("ego_occluded_fraction", "collaborator_recovered_fraction"):
+        assert 0.0 <= summary[key] <= 1.0
+    fc = FramesCache(ddir / "frames.h5")
+    assert fc.agent_names == ["id_1", "id_2", "id_3", "id_4", "id_0"]
+    assert fc.attrs["schema_version"] == 1 and len(fc.attrs["input_hash"]) == 64
+    fr = fc.frame(0)
+    for pts in fr.points:
+        assert (np.abs(pts[:, :2]) <= 32.0).all()
+    # the reader read the synthetic world from its V2X-Sim layout on disk
+    assert (ddir / "raw" / "v2.0-mini" / "sample_data.json").is_file()
+    assert list((ddir / "raw" / "sweeps").iterdir())
+
+
+def test_rerun_reuses(tiny_cache):
+    before = (tiny_cache / "synthetic-tiny" / "frames.h5").stat().st_mtime_ns
+    r = runner.invoke(app, ["preprocess", "--preset", "tiny", "--cache", str(tiny_cache)])
+    assert r.exit_code == 0 and "reused" in r.output
+    assert (tiny_cache / "synthetic-tiny" / "frames.h5").stat().st_mtime_ns == before
+
+
+def test_same_seed_same_bytes_other_seed_differs(tmp_path, tiny_cache):
+    r = runner.invoke(app, ["preprocess", "--preset", "tiny", "--cache", str(tmp_path)])
+    assert r.exit_code == 0
+    name = "sweeps/LIDAR_TOP_id_1/scene_1_000000.pcd.bin"
+    a = (tiny_cache / "synthetic-tiny" / "raw" / name).read_bytes()
+    b = (tmp_path / "synthetic-tiny" / "raw" / name).read_bytes()
+    assert a == b
+    r = runner.invoke(app, ["preprocess", "--preset", "tiny", "--seed", "7", "--dataset", "other",
+                            "--cache", str(tmp_path)])
+    assert r.exit_code == 0
+    c = (tmp_path / "other" / "raw" / name).read_bytes()
+    assert c != a
+
+
+def test_info_shows_the_cache(tiny_cache):
+    r = runner.invoke(app, ["info", "--cache", str(tiny_cache)])
+    assert r.exit_code == 0, r.output
+    assert "synthetic-tiny" in r.output and "frames.h5" in r.output
+    r = runner.invoke(app, ["info", "--json", "--cache", str(tiny_cache)])
+    recs = json.loads(r.output)
+    assert recs[0]["frames"]["train"] > 0
+
+
+def test_info_on_empty_cache(tmp_path):
+    r = runner.invoke(app, ["info", "--cache", str(tmp_path)])
+    assert r.exit_code != 0 and "schedcp preprocess" in " ".join(r.output.split())
+
+
+def test_cache_env_variable(tmp_path, monkeypatch, tiny_cache):
+    monkeypatch.setenv("SCHEDCP_CACHE", str(tiny_cache))
+    r = runner.invoke(app, ["info"])
+    assert r.exit_code == 0 and "synthetic-tiny" in r.output
+
+
+def test_killed_run_leaves_old_cache_or_none(tmp_path):
+    """SIGKILL at several moments: afterwards frames.h5 is absent or complete, and a rerun succeeds."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cmd = [sys.executable, "-c", "from schedcp_cli.cli import main; main()", "preprocess", "--preset", "tiny",
+           "--cache", str(tmp_path)]
+    env = dict(os.environ, PYTHONHASHSEED="0")
+    for delay in (0.8, 1.6, 2.4):
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        frames = tmp_path / "synthetic-tiny" / "frames.h5"
+        if frames.exists():
+            fc = FramesCache(frames)  # opens: complete, not half-written
+            assert len(fc) > 0 and fc.point_offsets[-1] == fc._file()["points/data"].shape[0]
+            fc.close()
+        raw = tmp_path / "synthetic-tiny" / "raw"
+        if raw.exists():
+            assert (raw / "world_manifest.json").is_file()
+    r = runner.invoke(app, ["preprocess", "--preset", "tiny", "--cache", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    assert not list((tmp_path / "synthetic-tiny").glob(".*.tmp"))
