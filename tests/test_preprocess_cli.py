@@ -108,3 +108,24 @@ def test_killed_run_leaves_old_cache_or_none(tmp_path):
     r = runner.invoke(app, ["preprocess", "--preset", "tiny", "--cache", str(tmp_path)])
     assert r.exit_code == 0, r.output
     assert not list((tmp_path / "synthetic-tiny").glob(".*.tmp"))
+
+
+@pytest.mark.parametrize("name", ["quick", "paper"])
+def test_example_toml_equals_the_preset(name):
+    from pathlib import Path
+
+    from schedcp_cli.config import PreprocessConfig, from_dict, load_toml, preprocess_preset
+
+    path = Path(__file__).resolve().parents[1] / "examples" / f"{name}.toml"
+    cfg = from_dict(PreprocessConfig, load_toml(path)["preprocess"])
+    assert cfg == preprocess_preset(name)
+
+
+def test_config_errors_are_one_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[preprocess]\nbev_range = 30\n")
+    r = runner.invoke(app, ["preprocess", "--config", str(bad), "--cache", str(tmp_path)])
+    assert r.exit_code != 0 and "unknown key(s) bev_range" in " ".join(r.output.split())
+    bad.write_text("[preprocess\n")
+    r = runner.invoke(app, ["preprocess", "--config", str(bad), "--cache", str(tmp_path)])
+    assert r.exit_code != 0 and "invalid TOML" in r.output and "Traceback" not in r.output
