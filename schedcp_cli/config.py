@@ -168,12 +168,16 @@ def parse_bandwidths_khz(text: str, step_khz: float = 100.0) -> list[float]:
         raise SchedcpError(f"--bandwidth '{text}': expected e.g. 200-600kHz, 300kHz, 0.2-0.6MHz or 200,300,600kHz")
     body, unit = m.group(1), m.group(2) or "khz"
     scale = _FREQ_UNITS[unit]
+    if body.startswith("-"):
+        raise SchedcpError(f"--bandwidth '{text}': bandwidths must be positive")
     try:
         if "-" in body:
             lo_s, hi_s = body.split("-", 1)
             lo, hi = float(lo_s) * scale, float(hi_s) * scale
-            if hi < lo or step_khz <= 0:
-                raise ValueError
+            if hi < lo:
+                raise SchedcpError(f"--bandwidth '{text}': the range is reversed (write low-high, e.g. 200-600kHz)")
+            if step_khz <= 0:
+                raise SchedcpError(f"--step {step_khz:g}: must be positive")
             n = int(round((hi - lo) / step_khz))
             vals = [lo + i * step_khz for i in range(n + 1)]
             if abs(vals[-1] - hi) > 1e-6:

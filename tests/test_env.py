@@ -143,3 +143,62 @@ def test_utility_helper():
     u = label_free_utility(np.array([[0.3, 0.1, 0.5]]), np.array([[0.1, 0.1, 0.1]]), 0.2, 0.05,
                            np.array([[True, True, False]]))
     assert u[0] == pytest.approx(1.0)  # the first cell flips; the second does not change; the third was not sent
+
+
+def test_hand_worked_two_collaborator_frame():
+    """Two collaborators, four cells, a fixed channel: the schedule, the masks and both rewards by hand."""
+    from schedcp_cli.env import SchedulingData
+
+    n, c = 2, 4
+    tau0 = np.array([[[0.1, 0.1, 0.1, 0.1], [0.9, 0.8, 0.3, 0.0], [0.0, 0.2, 0.6, 0.9]]], np.float32)
+    order = np.array([[[0, 1, 2, 3], [3, 2, 1, 0]]])
+    # tau_e per subset (0: none, 1: collaborator 0, 2: collaborator 1, 3: both), per cell
+    tau_e = np.array([[[0.1, 0.1, 0.1, 0.1],
+                       [0.7, 0.6, 0.25, 0.1],
+                       [0.1, 0.15, 0.5, 0.8],
+                       [0.7, 0.6, 0.55, 0.8]]], np.float32)
+    l_det = (1.0 - tau_e) * 0.1
+    data = SchedulingData(frame_ids=np.array([0]), tau0=tau0, order=order, tau_e=tau_e, l_det=l_det,
+                          l_cls=l_det, distance_m=np.array([[10.0, 20.0]]), relative_speed_mps=np.zeros((1, 2)),
+                          tx_height_m=np.full((1, 2), 1.5), present=np.ones((1, 2), bool),
+                          shadowing_db=np.zeros((1, 2)), score_threshold=0.5, grid_shape=(2, 2))
+    for reward in ("label-free", "label"):
+        env = SchedulingEnv(data, EnvConfig(interval_ms=15.0, reward=reward))
+        env.reset(np.array([0]))
+        env.channel.grids_per_slot[:] = np.array([1.5, 2.0])[None, :, None]
+        env.channel.rate_bps[:] = np.array([4e6, 2e6])[None, :, None, None]
+        rewards = [float(env.step(np.array([a]))[1][0]) for a in (0, 0, 1)]
+        # slot 0: link 0 sends 1 cell (cell 0), 0.5 carried; slot 1: 1.5 + 0.5 = 2 cells (1, 2); slot 2: link 1
+        # sends its first two cells (3, 2)
+        assert env.sent.tolist() == [[3, 2]]
+        assert env.mask.tolist() == [[1, 1, 3, 2]]
+        assert env.tau_e[0].tolist() == pytest.approx([0.7, 0.6, 0.55, 0.8])
+        if reward == "label-free":
+            # cell 0: 0.1 -> 0.7 flips (T = 1); cell 1: 0.1 -> 0.6 flips; cell 2: 0.1 -> 0.25, gap 0.0225 < xi,
+            # no flip; then cell 2: 0.25 -> 0.55 flips; cell 3: 0.1 -> 0.8 flips
+            expect = [0.04 * 4 + 0.3 * 1, 0.04 * 4 + 0.3 * 1, 0.04 * 2 + 0.3 * 2]
+        else:
+            # L_det drops by 0.1 * (tau gains): slot 0: 0.06; slot 1: 0.05 + 0.015; slot 2: 0.03 + 0.07
+            expect = [0.02 * 4 + 8 * 0.06, 0.02 * 4 + 8 * 0.065, 0.02 * 2 + 8 * 0.10]
+        assert rewards == pytest.approx(expect, abs=1e-5)
+
+
+def test_batched_equals_one_at_a_time():
+    data, env = make_env(frames=5)
+    frames = np.array([4, 0, 2])
+    rng = np.random.default_rng(3)
+    acts = rng.integers(0, env.n, size=(env.slots, 3))
+    obs_b, _ = env.reset(frames)
+    traj_b = [obs_b]
+    rew_b = []
+    for a in acts:
+        o, r, _, _ = env.step(a)
+        traj_b.append(o)
+        rew_b.append(r)
+    for i, f in enumerate(frames):
+        single = SchedulingEnv(data, env.cfg)
+        o, _ = single.reset(np.array([f]))
+        assert np.allclose(o[0], traj_b[0][i])
+        for k, a in enumerate(acts):
+            o, r, _, _ = single.step(a[i:i + 1])
+            assert np.allclose(o[0], traj_b[k + 1][i]) and r[0] == pytest.approx(rew_b[k][i])
