@@ -46,11 +46,12 @@ class DDQNConfig:
 @dataclass
 class TrainConfig:
     episodes: int = 30_000
-    parallel_episodes: int = 50  # E episodes rolled out at once
+    parallel_episodes: int = 100  # E episodes rolled out at once
     seed: int = 0
     val_every: int = 100  # episodes
     val_frames: int = 15  # fixed validation frames (Fig. 6)
     checkpoint_every: int = 5_000
+    torch_threads: int = 1  # the Q-network is small: one thread is fastest and avoids oversubscription
     ddqn: DDQNConfig = field(default_factory=DDQNConfig)
 
 
@@ -113,7 +114,7 @@ class DDQNAgent:
         self.online = QNetwork(state_dim, num_actions, cfg.hidden)
         self.target = QNetwork(state_dim, num_actions, cfg.hidden)
         self.target.load_state_dict(self.online.state_dict())
-        self.opt = torch.optim.Adam(self.online.parameters(), lr=cfg.lr)
+        self.opt = torch.optim.Adam(self.online.parameters(), lr=cfg.lr, foreach=True)
         self.updates = 0
 
     @torch.no_grad()
@@ -134,17 +135,22 @@ class DDQNAgent:
             u = np.where(present, u, -1.0)
         return np.where(explore, np.argmax(u, axis=1), greedy)
 
-    def double_q_target(self, r: torch.Tensor, s2: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    def double_q_target(self, r: torch.Tensor, s2: torch.Tensor, d: torch.Tensor,
+                        q_online_next: torch.Tensor | None = None) -> torch.Tensor:
         """y = r + gamma (1 - done) Q_target(s', argmax_a Q_online(s', a)), eq. (update)."""
         with torch.no_grad():
-            a2 = self.online(s2).argmax(dim=1, keepdim=True)
+            q_on = self.online(s2) if q_online_next is None else q_online_next.detach()
+            a2 = q_on.argmax(dim=1, keepdim=True)
             q2 = self.target(s2).gather(1, a2).squeeze(1)
             return r + self.cfg.gamma * (1.0 - d) * q2
 
     def update(self, batch: tuple[np.ndarray, ...]) -> float:
         s, a, r, s2, d = (torch.from_numpy(x) for x in batch)
-        y = self.double_q_target(r, s2, d)
-        q = self.online(s).gather(1, a.unsqueeze(1)).squeeze(1)
+        b = s.shape[0]
+        # one online pass over [s; s'] gives Q(s, .) for the loss and argmax_a Q(s', a) for the double-Q target
+        q_both = self.online(torch.cat([s, s2]))
+        q = q_both[:b].gather(1, a.unsqueeze(1)).squeeze(1)
+        y = self.double_q_target(r, s2, d, q_online_next=q_both[b:])
         if self.cfg.loss == "huber":
             loss = nn.functional.smooth_l1_loss(q, y)
         else:
@@ -202,6 +208,8 @@ def train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig,
     """Algorithm 1: roll out episodes E at a time on random training frames, store transitions, one update per
     finished episode, target copied every ``target_every`` episodes, validation every ``val_every`` episodes."""
     dq = cfg.ddqn
+    if cfg.torch_threads > 0:
+        torch.set_num_threads(cfg.torch_threads)
     n_frames = env.data.num_frames
     if n_frames == 0:
         raise SchedcpError("the training split has no frames", hint="run `schedcp preprocess` with more scenes")

@@ -200,6 +200,7 @@ class SchedulingEnv:
             "present": self.data.present[self.frames],
             "remaining_priority": self.remaining_priority,  # callable: (E, N, C), computed on demand
             "sent": self.sent,
+            "carry": self.carry,
             "rank": self.rank,
             "tau0": self.tau0,
             "tau_e": self.tau_e,

@@ -121,7 +121,9 @@ class Greedy(BasePolicy):
     def act(self, obs, info):
         r = info["remaining_priority"]()  # (E, N, C)
         sent = info["sent"]
-        b_hat = np.floor(info["grids_now"]).astype(np.int64)
+        # cells the next slot would deliver at the slot-start rate, fractional bits carried over; at least one, so that
+        # a link too slow to finish a cell this slot is still judged by the cell it is working on
+        b_hat = np.maximum(np.floor(info["grids_now"] + info["carry"]), 1).astype(np.int64)
         rank = info["rank"]
         nxt = (rank >= sent[:, :, None]) & (rank < (sent + b_hat)[:, :, None])
         gain = (r * nxt).sum(-1)
