@@ -70,6 +70,7 @@ def config_signature(cfg: TrainStageConfig) -> dict[str, Any]:
     d = to_dict(cfg)
     d["train"].pop("episodes", None)
     d["train"].pop("checkpoint_every", None)
+    d["train"].pop("torch_threads", None)
     return d
 
 

@@ -36,7 +36,7 @@ class ChannelConfig:
     rsu_antenna_m: float = 5.0  # roadside unit antenna height
     slot_ms: float = 5.0
     subslots_per_slot: int = 5  # 1 ms sub-slots
-    bits_per_cell: float = 2048.0  # D: feature bits per BEV cell (channels x bits per value; see docs)
+    bits_per_cell: float = 8192.0  # D: bits per BEV cell, the paper's DiscoNet feature (256 ch x float32); docs/scheduling.md
     min_distance_m: float = 3.0  # the path-loss model's lower limit
     min_bandwidth_khz: float = 10.0  # outside this range the model is not meant to be used
     max_bandwidth_khz: float = 20_000.0

@@ -30,7 +30,7 @@ class DDQNConfig:
 
     hidden: tuple[int, int, int] = (500, 250, 125)
     lr: float = 5e-4  # Adam (not in the paper)
-    batch_size: int = 128  # (not in the paper)
+    batch_size: int = 64  # (not in the paper)
     gamma: float = 0.95  # discount over the 40 slots of an interval (not in the paper)
     memory_size: int = 200_000  # transitions (not in the paper)
     loss: str = "huber"  # "huber" | "mse": Huber keeps a rare large Delta L_det from dominating the update
@@ -51,7 +51,7 @@ class TrainConfig:
     val_every: int = 100  # episodes
     val_frames: int = 15  # fixed validation frames (Fig. 6)
     checkpoint_every: int = 5_000
-    torch_threads: int = 1  # the Q-network is small: one thread is fastest and avoids oversubscription
+    torch_threads: int = 0  # 0: torch's default (all cores); 1 when other jobs share the CPU (oversubscription is slow)
     ddqn: DDQNConfig = field(default_factory=DDQNConfig)
 
 

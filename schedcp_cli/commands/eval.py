@@ -38,29 +38,36 @@ def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
 
 
 def render_eval(summary: dict) -> None:
+    """One compact table per figure of merit: a row per method, a column per bandwidth, the best scheduler in bold."""
     bws = summary["bandwidths_khz"]
-    t = Table(title=f"AP@0.5 / AP@0.7 on {summary['frames']} {summary.get('split', 'test')} frames, "
-                    f"{summary['seeds']} seed(s), {summary['interval_ms']:g} ms interval", show_lines=False)
-    t.add_column("method")
-    for bw in bws:
-        t.add_column(f"{bw:g} kHz", justify="right")
-    t.add_column("rate Mbps\n(lo..hi bw)", justify="right")
-    best50 = [max((m["ap50"][b] or 0) for n, m in summary["methods"].items() if n not in ("full_collab",))
-              for b in range(len(bws))]
-    for name, m in summary["methods"].items():
-        cells = []
+    k = summary["seeds"]
+    for metric, title, fmt in (("ap50", "AP@0.5", "{:.3f}"), ("ap70", "AP@0.7", "{:.3f}"),
+                               ("rate_mbps", "average rate (Mbps)", "{:.2f}")):
+        t = Table(title=f"{title}: {summary['frames']} {summary.get('split', 'test')} frames, {k} seed(s)"
+                        + (" (mean ± 95% CI)" if k > 1 else "") + f", {summary['interval_ms']:g} ms interval",
+                  title_justify="left")
+        t.add_column("method")
+        for bw in bws:
+            t.add_column(f"{bw:g} kHz", justify="right")
+        best = []
         for b in range(len(bws)):
-            a5, a7 = m["ap50"][b], m["ap70"][b]
-            c5 = m["ap50_ci95"][b]
-            ci = f"±{c5:.3f}" if summary["seeds"] > 1 and c5 is not None else ""
-            txt = f"{a5:.3f}{ci} / {a7:.3f}"
-            if name != "full_collab" and a5 is not None and abs(a5 - best50[b]) < 1e-12:
-                txt = f"[bold green]{txt}[/]"
-            cells.append(txt)
-        r = m["rate_mbps"]
-        rate = "-" if r[0] is None else f"{r[0]:.2f}..{r[-1]:.2f}"
-        t.add_row(name, *cells, rate)
-    console.print(t)
+            vals = [m[metric][b] for n, m in summary["methods"].items()
+                    if n not in ("full_collab", "no_collab") and m[metric][b] is not None]
+            best.append(max(vals) if vals else None)
+        for name, m in summary["methods"].items():
+            cells = []
+            for b in range(len(bws)):
+                v, c = m[metric][b], m[f"{metric}_ci95"][b]
+                if v is None:
+                    cells.append("-")
+                    continue
+                txt = fmt.format(v) + (f"±{fmt.format(c)}" if k > 1 and c is not None else "")
+                if metric != "rate_mbps" and best[b] is not None and name not in ("full_collab", "no_collab") \
+                        and abs(v - best[b]) < 1e-12:
+                    txt = f"[bold green]{txt}[/]"
+                cells.append(txt)
+            t.add_row(name, *cells)
+        console.print(t)
 
 
 def register(app: typer.Typer) -> None:

@@ -25,6 +25,7 @@ def register(app: typer.Typer) -> None:
         name: Optional[str] = typer.Option(None, "--name", help="Agent name (default schedcp / schedcp_wl)."),
         resume: bool = typer.Option(False, "--resume", help="Continue from the last checkpoint."),
         time_feature: bool = typer.Option(False, "--time-feature", help="Append t/T to the state (not in the paper)."),
+        threads: int = typer.Option(0, "--threads", help="Torch CPU threads (0: torch's default; 1 if the CPU is shared)."),
         config: Optional[Path] = typer.Option(None, "--config", help="TOML with [train] / [ddqn] tables."),
         dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
         cache: Optional[Path] = CacheOption,
@@ -53,6 +54,7 @@ def register(app: typer.Typer) -> None:
                     if not hasattr(cfg.train, key):
                         raise SchedcpError(f"{config} [train]: unknown key '{key}'")
                     setattr(cfg.train, key, value)
+            cfg.train.torch_threads = threads
             cfg.train.episodes = episodes if episodes is not None else (
                 cfg.train.episodes if config is not None and "episodes" in load_toml(config).get("train", {})
                 else DEFAULT_EPISODES[reward])
