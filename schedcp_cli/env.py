@@ -139,14 +139,20 @@ class SchedulingEnv:
         self.carry = np.zeros((e, self.n))
         self.mask = np.zeros((e, self.c), np.int64)
         self.rank = self._rank[self.frames]  # (E, N, C)
+        self.order = self.data.order[self.frames]  # (E, N, C)
         self.tau0 = self.data.tau0[self.frames]  # (E, N+1, C)
         self._tau_j4 = self.tau0[:, 1:, :].astype(np.float32) ** 4  # for R_j^t^2 = tau_j^4 (1 - tau_e)^2
-        self._flat_base = (self.frames[:, None] * (self.data.tau_e.shape[1] * self.c)
-                           + np.arange(self.c)[None, :])
-        self.tau_e, l_map = self.fused_outputs()
+        self._frame_base = self.frames * (self.data.tau_e.shape[1] * self.c)
+        self._flat_base = self._frame_base[:, None] + np.arange(self.c)[None, :]
+        self.tau_e, self.l_map = self.fused_outputs()
         self.tau_e0 = self.tau_e.copy()
-        self.l_det = l_map.sum(-1)
+        self.l_det = self.l_map.sum(-1, dtype=np.float64)
         self.l_det0 = self.l_det.copy()
+        # eq. (state) statistics, kept up to date incrementally (only the cells that arrive change them)
+        r2 = self.remaining_priority_squared()
+        self._r2_sum = r2.sum(-1, dtype=np.float64)
+        self._r2_argmax = r2.argmax(-1)
+        self._r2_max = np.take_along_axis(r2, self._r2_argmax[..., None], -1)[..., 0]
         self.served_bits = np.zeros((e, self.n))
         self.actions = np.zeros((e, self.slots), np.int64)
         self.rates_mbps = np.zeros((e, self.slots))
@@ -156,6 +162,11 @@ class SchedulingEnv:
     def fused_outputs(self) -> tuple[np.ndarray, np.ndarray]:
         """tau_e^t and the per-cell L_det of every episode at the current received sets: (E, C) each (a gather)."""
         return self._gather(self.data.tau_e), self._gather(self.data.l_det)
+
+    def cell_outputs(self, ep: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """tau_e^t and per-cell L_det at the given (episode, cell) pairs only, at the current received sets."""
+        flat = self._frame_base[ep] + self.mask[ep, cells] * self.c + cells
+        return np.take(self.data.tau_e.reshape(-1), flat), np.take(self.data.l_det.reshape(-1), flat)
 
     def _gather(self, table: np.ndarray) -> np.ndarray:
         """table[frame_e, mask_e[c], c] for every episode e and cell c: (E, C)."""
@@ -174,14 +185,13 @@ class SchedulingEnv:
 
     def observation(self) -> np.ndarray:
         """Eq. (state), normalised: log1p(sum R^2), max R^2, (alpha_dB + 80) / 20, |h^{t,0}|^2 in dB / 10."""
-        r2 = self.remaining_priority_squared()
         t = min(self.t, self.slots - 1)
         alpha = (self.channel.alpha_db + 80.0) / 20.0
         h = self.channel.fading_power_db(t) / 10.0
         present = self.data.present[self.frames]
         alpha = np.where(present, alpha, -3.0)
         h = np.where(present, h, -3.0)
-        parts = [np.log1p(r2.sum(-1)), r2.max(-1), alpha, h]
+        parts = [np.log1p(self._r2_sum), self._r2_max, alpha, h]
         obs = np.concatenate(parts, axis=1)
         if self.cfg.time_feature:
             obs = np.concatenate([obs, np.full((self.e, 1), self.t / self.slots)], axis=1)
@@ -214,19 +224,14 @@ class SchedulingEnv:
         grids = self.channel.grids_per_slot[e, a, t] + self.carry[e, a]
         n_new = np.floor(grids).astype(np.int64)
         self.carry[e, a] = grids - n_new
-        before = self.sent[e, a].copy()
+        sent_before = self.sent.copy()
+        before = sent_before[e, a]
         self.sent[e, a] = np.minimum(before + n_new, self.c)
-        # cells of collaborator a with rank in [before, sent) arrive now
-        rank_a = self.rank[e, a]  # (E, C)
-        arrived = (rank_a >= before[:, None]) & (rank_a < self.sent[e, a][:, None])
-        self.mask = self.mask | (arrived * self._bits[a][:, None])
-        tau_prev = self.tau_e
+        util, dl = self._deliver(a, before, self.sent[e, a], sent_before)
         l_prev = self.l_det
-        self.tau_e, l_map = self.fused_outputs()
-        self.l_det = l_map.sum(-1)
+        self.l_det = self.l_det + dl
         rate_mbps = self.channel.rate_bps[e, a, t].mean(-1) / 1e6
         self.served_bits[e, a] += self.channel.rate_bps[e, a, t].sum(-1) * self.cfg.channel.subslot_s
-        util = label_free_utility(self.tau_e, tau_prev, self.zeta, self.cfg.rewards.xi, arrived)
         self.utility += util
         rw = self.cfg.rewards
         if self.cfg.reward == "label":
@@ -238,6 +243,57 @@ class SchedulingEnv:
         self.t += 1
         done = self.t >= self.slots
         return self.observation(), reward.astype(np.float32), done, self.info()
+
+    def _deliver(self, a: np.ndarray, lo: np.ndarray, hi: np.ndarray, sent_before: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Cells ranked [lo, hi) of collaborator a[e] arrive in episode e: update the received sets, tau_e^t, the
+        per-cell losses and the eq. (state) statistics at those cells only. Returns (utility (E,), Delta L_det (E,))."""
+        e_all = np.arange(self.e)
+        k = int((hi - lo).max()) if self.e else 0
+        util = np.zeros(self.e)
+        if k == 0:
+            return util, np.zeros(self.e)
+        pos = lo[:, None] + np.arange(k)[None, :]  # (E, K) ranks
+        valid = pos < hi[:, None]
+        cells = self.order[e_all[:, None], a[:, None], np.minimum(pos, self.c - 1)]  # (E, K)
+        ep = np.broadcast_to(e_all[:, None], cells.shape)
+        tau_old = self.tau_e[ep, cells]
+        l_old = self.l_map[ep, cells]
+        ev, cv = ep[valid], cells[valid]
+        self.mask[ev, cv] |= self._bits[a][ev]
+        tau_new, l_new = self.cell_outputs(ep, cells)
+        tau_new = np.where(valid, tau_new, tau_old)
+        l_new = np.where(valid, l_new, l_old)
+        self.tau_e[ev, cv] = tau_new[valid]
+        self.l_map[ev, cv] = l_new[valid]
+        rw = self.cfg.rewards
+        util = label_free_utility(tau_new, tau_old, self.zeta, rw.xi, valid)
+        dl = (l_new.astype(np.float64) - l_old).sum(-1)
+        # R_j^t^2 = tau_j^4 (1 - tau_e)^2 on j's unsent cells, at the arrived cells, before and after
+        c3 = np.broadcast_to(cells[:, None, :], (self.e, self.n, k))
+        t4 = np.take_along_axis(self._tau_j4, c3, axis=2)
+        rk = np.take_along_axis(self.rank, c3, axis=2)
+        v3 = valid[:, None, :]
+        v_old = np.where(v3 & (rk >= sent_before[:, :, None]), t4 * ((1.0 - tau_old) ** 2)[:, None, :], 0.0)
+        v_new = np.where(v3 & (rk >= self.sent[:, :, None]), t4 * ((1.0 - tau_new) ** 2)[:, None, :], 0.0)
+        self._r2_sum += (v_new.astype(np.float64) - v_old).sum(-1)
+        np.maximum(self._r2_sum, 0.0, out=self._r2_sum)
+        # the max: exact; recomputed in full only where the current argmax cell changed
+        hit = ((c3 == self._r2_argmax[:, :, None]) & v3).any(-1)
+        grow = v_new.max(-1)
+        better = ~hit & (grow > self._r2_max)
+        if better.any():
+            self._r2_max = np.where(better, grow, self._r2_max)
+            self._r2_argmax = np.where(better, np.take_along_axis(c3, v_new.argmax(-1)[..., None], 2)[..., 0],
+                                       self._r2_argmax)
+        if hit.any():
+            he, hj = np.nonzero(hit)
+            unsent = self.rank[he, hj] >= self.sent[he, hj][:, None]
+            row = np.where(unsent, self._tau_j4[he, hj] * (1.0 - self.tau_e[he]) ** 2, np.float32(0.0))
+            am = row.argmax(-1)
+            self._r2_argmax[he, hj] = am
+            self._r2_max[he, hj] = row[np.arange(len(he)), am]
+        return util, dl
 
     # ----------------------------------------------------------------------------------------------------------------
     def final_l_cls(self) -> np.ndarray:

@@ -52,6 +52,11 @@ class DirectSchedulingEnv(SchedulingEnv):
             loss[i] = (self.w[0] * out["l_cls"] + self.w[1] * out["l_loc"] + self.w[2] * out["l_dir"]).reshape(-1)
         return tau, loss
 
+    def cell_outputs(self, ep: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Runs the network on every episode's received features, then reads the requested cells."""
+        tau, loss = self.fused_outputs()
+        return tau[ep, cells], loss[ep, cells]
+
     def final_l_cls(self) -> np.ndarray:
         from .perception.features import fuse_and_predict_direct
 

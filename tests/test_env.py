@@ -202,3 +202,18 @@ def test_batched_equals_one_at_a_time():
         for k, a in enumerate(acts):
             o, r, _, _ = single.step(a[i:i + 1])
             assert np.allclose(o[0], traj_b[k + 1][i]) and r[0] == pytest.approx(rew_b[k][i])
+
+
+def test_incremental_state_equals_full_recompute():
+    data, env = make_env(frames=6, bits=512.0)
+    env.reset(np.arange(6))
+    rng = np.random.default_rng(11)
+    done = False
+    while not done:
+        _, _, done, _ = env.step(rng.integers(0, env.n, 6))
+        r2 = env.remaining_priority_squared()
+        assert np.allclose(env._r2_sum, r2.sum(-1), rtol=1e-5, atol=1e-9)
+        assert np.array_equal(env._r2_max, r2.max(-1))
+        full_tau, full_l = env.fused_outputs()
+        assert np.array_equal(env.tau_e, full_tau)
+        assert np.allclose(env.l_det, full_l.sum(-1), rtol=1e-5)
