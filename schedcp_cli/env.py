@@ -55,7 +55,7 @@ class EnvConfig:
 class SchedulingData:
     """Everything the environment needs for a set of frames, in memory (C = H*W cells, S = 2^N subsets).
 
-    Built by :func:`schedcp_cli.perception.features.load_scheduling_data` from the features cache, or by hand.
+    Built by :func:`schedcp_cli.scheduling_data.load_scheduling_data` from the features cache, or by hand.
     """
 
     frame_ids: np.ndarray  # (F,) frame indices in frames.h5

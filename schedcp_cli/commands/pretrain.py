@@ -1,0 +1,64 @@
+"""``schedcp pretrain``: train the collaborative detector, write the features cache, report AP (thin wrapper)."""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import typer
+from rich.table import Table
+
+from ..config import resolve_cache_root
+from ..perception.config import PRETRAIN_PRESETS, pretrain_preset
+from ..perception.pretrain import PretrainResult, run_pretrain
+from ._common import CacheOption, console, console_err, handle_errors, is_tty
+
+MODE_LABELS = {"no_collab": "no collaboration", "full_collab": "full collaboration",
+               "partial_30": "partial (top 30% cells)"}
+
+
+def render(result: PretrainResult) -> None:
+    table = Table(title=f"Detector AP on the test split ({result.test_frames} frames)")
+    table.add_column("collaboration")
+    table.add_column("AP@0.5", justify="right")
+    table.add_column("AP@0.7", justify="right")
+    for mode, label in MODE_LABELS.items():
+        a50 = result.ap["ap50"].get(mode)
+        a70 = result.ap["ap70"].get(mode)
+        table.add_row(label, "-" if a50 is None else f"{a50:.3f}", "-" if a70 is None else f"{a70:.3f}")
+    console.print(table)
+    t = result.timings
+    tr = f"{result.train_fps:.1f} frames/s" if result.train_fps else "skipped"
+    fe = f"{result.features_fps:.1f} frames/s" if result.features_fps else "reused"
+    console.print(f"training: {result.epochs_run} epoch(s) on {result.train_frames} frames, {tr}, "
+                  f"{t.get('train_s', 0):.0f} s on {result.device}; features: {fe}, {t.get('features_s', 0):.0f} s; "
+                  f"total {t.get('total_s', 0):.0f} s", highlight=False)
+    console.print(f"detector  {result.detector_path}")
+    if result.features_path:
+        console.print(f"features  {result.features_path}")
+    console.print(f"results   {result.results_path}")
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("pretrain")
+    @handle_errors
+    def pretrain(
+        preset: str = typer.Option("quick", "--preset", help=f"One of: {', '.join(PRETRAIN_PRESETS)}."),
+        dataset: Optional[str] = typer.Option(None, "--dataset", help="Dataset folder (default synthetic-<preset>)."),
+        cache: Optional[str] = CacheOption,
+        epochs: Optional[int] = typer.Option(None, "--epochs", min=1, help="Training epochs (preset default)."),
+        batch_size: Optional[int] = typer.Option(None, "--batch-size", min=1, help="Frames per step."),
+        lr: Optional[float] = typer.Option(None, "--lr", help="Peak Adam learning rate."),
+        seed: Optional[int] = typer.Option(None, "--seed", help="Random seed."),
+        device: str = typer.Option("auto", "--device", help="auto | cpu | cuda (CUDA used when present)."),
+        resume: bool = typer.Option(False, "--resume", help="Continue from detector/checkpoint.pt."),
+        threads: int = typer.Option(0, "--threads", min=0,
+                                    help="Torch CPU threads (0: auto, the faster of 1 and all cores, re-measured)."),
+        max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1,
+                                                help="Cap on steps per epoch (smoke tests)."),
+    ) -> None:
+        """Train PointPillars + per-cell fusion with random partial reception; write the features cache and AP."""
+        cfg = pretrain_preset(preset, dataset=dataset, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
+                              device=device, resume=resume, num_threads=threads, max_steps_per_epoch=max_steps)
+        cfg.cache_root = str(resolve_cache_root(cache))
+        result = run_pretrain(cfg, console=console_err, progress=is_tty())
+        render(result)

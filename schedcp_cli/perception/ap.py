@@ -1,0 +1,99 @@
+"""Average precision of BEV detections (the paper's AP@0.5 / AP@0.7, eq. obj1).
+
+- IoU: rotated BEV boxes as shapely polygons (:func:`rotated_iou_bev`).
+- Matching, per frame, in descending score order (PASCAL VOC): a detection is compared with the GT box it overlaps
+  most; it is a true positive if that IoU >= the threshold and the box is not yet taken, otherwise a false positive
+  (so duplicates of a found object are false positives). A detection whose best match (IoU >= threshold) is an
+  *ignored* GT box (one no agent has any LiDAR point on) counts neither way; ignored boxes are not in the recall
+  denominator.
+- Pooling: the matches of all frames are sorted by score together; frames without GT still contribute their false
+  positives.
+- AP: all-point interpolation (VOC 2010+ "area" mode): the area under the precision envelope over recall.
+- Degenerate cases: no GT in the whole set gives 0.0; no detections gives 0.0.
+
+Detections come from :func:`~schedcp_cli.perception.decode.decode_detections` (score threshold and NMS rule there).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from .geometry import rotated_iou_bev
+
+__all__ = ["rotated_iou_bev", "match_frame", "average_precision_from_matches", "average_precision", "evaluate_ap"]
+
+
+def match_frame(boxes: np.ndarray, scores: np.ndarray, gt: np.ndarray, iou_threshold: float,
+                gt_ignore: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+    """Match one frame's detections to its GT. Returns (scores, is_tp) of the counted detections and the number of
+    counted (non-ignored) GT boxes."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    gt = np.asarray(gt, dtype=np.float64).reshape(-1, 7)
+    ignore = np.zeros(len(gt), dtype=bool) if gt_ignore is None else np.asarray(gt_ignore, dtype=bool)
+    num_gt = int((~ignore).sum())
+    if len(boxes) == 0:
+        return np.zeros(0), np.zeros(0, dtype=bool), num_gt
+    order = np.argsort(-scores, kind="stable")
+    boxes, scores = boxes[order], scores[order]
+    if len(gt) == 0:
+        return scores, np.zeros(len(scores), dtype=bool), 0
+    iou = rotated_iou_bev(boxes, gt)
+    taken = np.zeros(len(gt), dtype=bool)
+    counted = np.ones(len(boxes), dtype=bool)
+    tp = np.zeros(len(boxes), dtype=bool)
+    for i in range(len(boxes)):
+        j = int(np.argmax(iou[i]))
+        if iou[i, j] >= iou_threshold:
+            if ignore[j]:
+                counted[i] = False
+            elif not taken[j]:
+                taken[j] = True
+                tp[i] = True
+    return scores[counted], tp[counted], num_gt
+
+
+def average_precision_from_matches(scores: np.ndarray, tp: np.ndarray, num_gt: int) -> float:
+    """All-point interpolated AP of pooled matches (scores, is_tp) against ``num_gt`` GT boxes."""
+    if num_gt <= 0 or len(scores) == 0:
+        return 0.0
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    tp = np.asarray(tp, dtype=bool)[order]
+    ctp = np.cumsum(tp)
+    cfp = np.cumsum(~tp)
+    recall = ctp / num_gt
+    precision = ctp / np.maximum(ctp + cfp, 1)
+    mrec = np.concatenate([[0.0], recall, [1.0]])
+    mpre = np.concatenate([[0.0], precision, [0.0]])
+    for i in range(len(mpre) - 2, -1, -1):
+        mpre[i] = max(mpre[i], mpre[i + 1])
+    idx = np.flatnonzero(mrec[1:] != mrec[:-1])
+    return float(np.sum((mrec[idx + 1] - mrec[idx]) * mpre[idx + 1]))
+
+
+def average_precision(detections: Sequence[tuple[np.ndarray, np.ndarray]], gts: Sequence[np.ndarray],
+                      iou_threshold: float, gt_ignore: Sequence[np.ndarray] | None = None) -> float:
+    """AP at one IoU threshold, pooled over frames (eq. obj1's metric).
+
+    ``detections[f]`` = (boxes (K, 7), scores (K,)); ``gts[f]`` (G, 7); ``gt_ignore[f]`` (G,) bool."""
+    if len(detections) != len(gts):
+        raise ValueError("one detection set per GT frame expected")
+    all_s, all_tp, n = [], [], 0
+    for f, (boxes, scores) in enumerate(detections):
+        ign = None if gt_ignore is None else gt_ignore[f]
+        s, tp, g = match_frame(boxes, scores, gts[f], iou_threshold, ign)
+        all_s.append(s)
+        all_tp.append(tp)
+        n += g
+    if not all_s:
+        return 0.0
+    return average_precision_from_matches(np.concatenate(all_s), np.concatenate(all_tp), n)
+
+
+def evaluate_ap(detections: Sequence, gts: Sequence[np.ndarray], gt_ignore: Sequence[np.ndarray] | None = None,
+                thresholds: Sequence[float] = (0.5, 0.7)) -> dict[float, float]:
+    """AP at every threshold; ``detections[f]`` may be a (boxes, scores) pair or a ``Detections``."""
+    pairs = [(d.boxes, d.scores) if hasattr(d, "boxes") else d for d in detections]
+    return {float(t): average_precision(pairs, gts, t, gt_ignore) for t in thresholds}

@@ -1,0 +1,114 @@
+"""Detector checkpoints: atomic writes, validated loads (one-line errors naming the fixing command)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .. import __version__
+from ..errors import CacheError
+from ..io import atomic_path, sha256_file
+from .anchors import BevGrid, make_anchors
+from .config import DetectorConfig, detector_config_from_dict
+from .model import CollaborativeDetector
+
+CHECKPOINT_FORMAT = "schedcp-detector"
+CHECKPOINT_VERSION = 1
+
+
+@dataclass
+class DetectorBundle:
+    """A loaded detector with everything needed to run it on frames.h5 data."""
+
+    model: CollaborativeDetector
+    cfg: DetectorConfig  # anchor size and z filled in
+    grid: BevGrid
+    anchors: np.ndarray  # (H, W, A, 7)
+    z_range: tuple[float, float]
+    meta: dict[str, Any]
+    path: Path | None = None
+    sha256: str | None = None
+
+
+def build_detector(cfg: DetectorConfig, range_m: float, z_range: tuple[float, float]) -> DetectorBundle:
+    grid = BevGrid.from_config(cfg, range_m)
+    model = CollaborativeDetector(cfg, grid, z_range)
+    anchors = make_anchors(grid, tuple(cfg.anchor_size), float(cfg.anchor_z), tuple(cfg.anchor_yaws))
+    return DetectorBundle(model, cfg, grid, anchors, (float(z_range[0]), float(z_range[1])), {})
+
+
+def detector_payload(bundle: DetectorBundle, **extra: Any) -> dict[str, Any]:
+    """The plain-typed dict saved with ``torch.save`` (loadable with ``weights_only=True``)."""
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "package_version": __version__,
+        "detector_config": _plain(dataclasses.asdict(bundle.cfg)),
+        "range_m": bundle.grid.range_m,
+        "z_range": list(bundle.z_range),
+        "state_dict": bundle.model.state_dict(),
+        **extra,
+    }
+
+
+def save_payload(path: Path, payload: dict[str, Any]) -> Path:
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files; artifacts are meant to be shared
+    return path
+
+
+def load_payload(path: Path, *, fix: str) -> dict[str, Any]:
+    """Load a checkpoint dict; any failure is a one-line CacheError whose hint is ``fix``."""
+    if not path.is_file():
+        raise CacheError(f"{path}: detector checkpoint not found", hint=fix)
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated zip, pickle garbage, wrong file type...
+        raise CacheError(f"{path}: corrupt detector checkpoint ({type(exc).__name__})", hint=fix) from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise CacheError(f"{path}: not a schedcp detector checkpoint", hint=fix)
+    if payload.get("version") != CHECKPOINT_VERSION:
+        raise CacheError(f"{path}: detector checkpoint version {payload.get('version')}, this schedcp reads "
+                         f"{CHECKPOINT_VERSION}", hint=fix)
+    return payload
+
+
+def bundle_from_payload(payload: dict[str, Any], path: Path | None = None, *, fix: str,
+                        device: torch.device | str = "cpu") -> DetectorBundle:
+    try:
+        cfg = detector_config_from_dict(payload["detector_config"])
+        bundle = build_detector(cfg, float(payload["range_m"]), tuple(payload["z_range"]))
+        bundle.model.load_state_dict(payload["state_dict"])
+    except Exception as exc:
+        raise CacheError(f"{path}: detector checkpoint does not match this schedcp's detector "
+                         f"({type(exc).__name__})", hint=fix) from None
+    bundle.model.to(device).eval()
+    bundle.meta = {k: v for k, v in payload.items() if k not in ("state_dict", "optimizer", "scheduler")}
+    bundle.path = path
+    if path is not None:
+        bundle.sha256 = sha256_file(path)
+    return bundle
+
+
+def load_detector(path: str | Path, device: torch.device | str = "cpu") -> DetectorBundle:
+    """Load ``detector.pt`` written by ``schedcp pretrain``."""
+    path = Path(path)
+    fix = "rebuild it with `schedcp pretrain`"
+    return bundle_from_payload(load_payload(path, fix=fix), path, fix=fix, device=device)
+
+
+def _plain(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj

@@ -1,0 +1,339 @@
+"""Per-frame features, confidence maps, selection orders and the exact per-cell subset tables (DESIGN.md section 3).
+
+Because fusion and heads are strictly per cell, the ego's outputs at a cell depend only on which collaborators' cells
+have arrived *there*: one of 2^N subsets (bit j-1 of the subset index for collaborator slot j). For every frame we
+precompute, for every subset and cell, tau_e, the per-cell losses and the head outputs; an environment step is then
+a gather (:func:`gather_subset_tables`), equal to running the network (:func:`fuse_and_predict_direct`).
+
+All downstream computations use F rounded to float16 (what is stored and transmitted), so the direct mode on the
+stored features reproduces the tables to float32 round-off.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import torch
+
+from ..errors import CacheError
+from .anchors import AnchorTargets
+from .config import DetectorConfig
+from .losses import TargetTensors, loss_maps
+from .model import CollaborativeDetector, PixelWeightedFusion, confidence_map
+
+FEATURES_SCHEMA_VERSION = 1
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Subsets, priorities, masks
+# --------------------------------------------------------------------------------------------------------------------
+def subset_membership(num_collaborators: int) -> np.ndarray:
+    """(2^N, N) bool: subset s contains collaborator slot j (1-based) iff bit j-1 of s is set."""
+    s = np.arange(2 ** num_collaborators)[:, None]
+    return ((s >> np.arange(num_collaborators)[None, :]) & 1).astype(bool)
+
+
+def received_subset_index(received: np.ndarray) -> np.ndarray:
+    """(N, H, W) bool received-cell masks of the collaborators -> (H, W) subset index sum_j received_j << (j-1)."""
+    received = np.asarray(received, dtype=bool)
+    weights = (1 << np.arange(received.shape[0], dtype=np.int64))[:, None, None]
+    return (received.astype(np.int64) * weights).sum(axis=0)
+
+
+def selection_priority(tau_collab: np.ndarray, tau_ego: np.ndarray) -> np.ndarray:
+    """Eq. (Mask) priority tau_j^0(x,y)^2 (1 - tau_e^0(x,y)); (N, H, W), (H, W) -> (N, H, W) float32."""
+    return (np.asarray(tau_collab, np.float32) ** 2 * (1.0 - np.asarray(tau_ego, np.float32))[None]).astype(np.float32)
+
+
+def selection_order(priority: np.ndarray) -> np.ndarray:
+    """TOPK order of eq. (Mask): per collaborator the flat cell indices (iy * W + ix) by descending priority (ties by
+    cell index); (N, H, W) -> (N, H*W) int32. The first k entries are the cells sent after k cells."""
+    n = priority.shape[0]
+    flat = priority.reshape(n, int(np.prod(priority.shape[1:])))
+    return np.argsort(-flat, axis=1, kind="stable").astype(np.int32)
+
+
+def cells_sent_mask(order: np.ndarray, sent: np.ndarray | list[int], shape: tuple[int, int]) -> np.ndarray:
+    """(N, H*W) orders and cells sent per collaborator (N,) -> (N, H, W) received masks."""
+    n, hw = order.shape
+    mask = np.zeros((n, hw), dtype=bool)
+    for j in range(n):
+        k = int(min(max(sent[j], 0), hw))
+        mask[j, order[j, :k]] = True
+    return mask.reshape(n, *shape)
+
+
+def top_fraction_mask(order: np.ndarray, fraction: float, shape: tuple[int, int], present: np.ndarray) -> np.ndarray:
+    """Every present collaborator's top ``fraction`` of cells by its own selection priority (partial_30 uses 0.3)."""
+    k = int(round(fraction * order.shape[1]))
+    sent = [k if present[j] else 0 for j in range(order.shape[0])]
+    return cells_sent_mask(order, sent, shape)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Targets as tensors
+# --------------------------------------------------------------------------------------------------------------------
+def targets_to_tensors(targets: list[AnchorTargets], device: torch.device | str = "cpu") -> TargetTensors:
+    return TargetTensors(
+        labels=torch.from_numpy(np.stack([t.labels for t in targets]).astype(np.int64)).to(device),
+        reg=torch.from_numpy(np.stack([t.reg for t in targets])).to(device),
+        dir=torch.from_numpy(np.stack([t.dir for t in targets]).astype(np.int64)).to(device),
+        num_pos=torch.tensor([float(t.num_pos) for t in targets], device=device),
+    )
+
+
+def _repeat_targets(t: TargetTensors, n: int) -> TargetTensors:
+    return TargetTensors(t.labels.expand(n, *t.labels.shape[1:]), t.reg.expand(n, *t.reg.shape[1:]),
+                         t.dir.expand(n, *t.dir.shape[1:]), t.num_pos.expand(n))
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Direct mode and tables
+# --------------------------------------------------------------------------------------------------------------------
+def round_features(feats: torch.Tensor) -> torch.Tensor:
+    """F as stored and transmitted: float16 values, computed on in float32."""
+    return feats.to(torch.float16).to(torch.float32)
+
+
+@torch.no_grad()
+def encode_agents(model: CollaborativeDetector, points: list[np.ndarray], present: np.ndarray,
+                  device: torch.device | str = "cpu") -> torch.Tensor:
+    """Phi_enc for every agent slot of one frame -> (A, D, H, W) float32 holding float16 values (absent: zeros)."""
+    a = len(points)
+    slots = [i for i in range(a) if present[i]]
+    g = model.grid
+    d = model.cfg.feature_channels
+    out = torch.zeros(a, d, g.cells, g.cells, device=device)
+    if slots:
+        out[slots] = model.encode(model.voxelize([points[i] for i in slots])).float()
+    return round_features(out)
+
+
+def _received_slots(received_collab: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
+    """(S, N, H, W) collaborator masks -> (S, A, H, W) with the ego always received and absent agents never."""
+    s, n, h, w = received_collab.shape
+    ego = torch.ones(s, 1, h, w, dtype=torch.bool, device=received_collab.device)
+    rec = torch.cat([ego, received_collab], dim=1)
+    return rec & present.view(1, -1, 1, 1)
+
+
+def _outputs(model: CollaborativeDetector, feats: torch.Tensor, logits: torch.Tensor, rec: torch.Tensor,
+             targets: TargetTensors | None) -> dict[str, torch.Tensor]:
+    s = rec.shape[0]
+    fx = feats.unsqueeze(0).expand(s, *feats.shape)
+    lx = logits.expand(s, *logits.shape[1:])
+    fused = PixelWeightedFusion.combine(fx, lx, rec)
+    cls, reg, dr = model.heads(fused)
+    out = {"cls": cls, "reg": reg, "dir": dr, "tau_e": confidence_map(cls)}
+    if targets is not None:
+        l_cls, l_loc, l_dir = loss_maps(cls, reg, dr, _repeat_targets(targets, s), model.cfg)
+        out.update(l_cls=l_cls, l_loc=l_loc, l_dir=l_dir)
+    return out
+
+
+@torch.no_grad()
+def fuse_and_predict_direct(model: CollaborativeDetector, feats: torch.Tensor, received: np.ndarray | torch.Tensor,
+                            present: np.ndarray, targets: TargetTensors | None = None) -> dict[str, np.ndarray]:
+    """Direct mode: Phi_fus + heads on arbitrary per-collaborator received-cell masks (fusion eq. of Sec. III-A).
+
+    ``feats`` (A, D, H, W) (slot 0 the ego), ``received`` (N, H, W) bool, ``present`` (A,) bool, ``targets`` a batch of
+    one frame. Returns per-cell cls (H, W, A), reg (H, W, A, 7), dir (H, W, A, 2), tau_e (H, W) and, with targets,
+    l_cls / l_loc / l_dir (H, W), all float32 numpy."""
+    dev = feats.device
+    rec_c = torch.as_tensor(np.asarray(received, dtype=bool), device=dev).unsqueeze(0)
+    pres = torch.as_tensor(np.asarray(present, dtype=bool), device=dev)
+    rec = _received_slots(rec_c, pres)
+    safe = torch.where(rec[0][:, None], feats, torch.zeros((), device=dev))
+    logits = model.fusion.pair_logits(safe.unsqueeze(0))
+    out = _outputs(model, safe, logits, rec, targets)
+    return {k: v[0].float().cpu().numpy() for k, v in out.items()}
+
+
+@torch.no_grad()
+def subset_tables(model: CollaborativeDetector, feats: torch.Tensor, present: np.ndarray,
+                  targets: TargetTensors | None = None) -> dict[str, np.ndarray]:
+    """Exact per-cell subset tables of one frame: for all 2^N received sets at once, the direct mode's outputs,
+    shapes (S, H, W[, A[, k]]), float32. Entry [s, y, x] equals the direct mode at cell (y, x) for any masks whose
+    received set at (y, x) is s."""
+    dev = feats.device
+    n = feats.shape[0] - 1
+    member = torch.as_tensor(subset_membership(n), device=dev)  # (S, N)
+    h, w = feats.shape[-2:]
+    rec_c = member[:, :, None, None].expand(-1, -1, h, w)
+    pres = torch.as_tensor(np.asarray(present, dtype=bool), device=dev)
+    rec = _received_slots(rec_c, pres)
+    safe = torch.where(pres.view(-1, 1, 1, 1), feats, torch.zeros((), device=dev))
+    logits = model.fusion.pair_logits(safe.unsqueeze(0))
+    out = _outputs(model, safe, logits, rec, targets)
+    return {k: v.float().cpu().numpy() for k, v in out.items()}
+
+
+def gather_subset_tables(tables: dict[str, np.ndarray], subset_index: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-cell lookup: ``tables[k]`` (S, H, W, ...) and ``subset_index`` (H, W) -> (H, W, ...) per key."""
+    h, w = subset_index.shape
+    iy, ix = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    return {k: np.asarray(v)[subset_index, iy, ix] for k, v in tables.items()}
+
+
+def detection_loss_of_pattern(tables: dict[str, np.ndarray], subset_index: np.ndarray,
+                              cfg: DetectorConfig) -> float:
+    """L_det = w_cls L_cls + w_loc L_loc + w_dir L_dir of a frame for a per-cell received-set pattern."""
+    g = gather_subset_tables({k: tables[k] for k in ("l_cls", "l_loc", "l_dir")}, subset_index)
+    return float(cfg.w_cls * g["l_cls"].sum() + cfg.w_loc * g["l_loc"].sum() + cfg.w_dir * g["l_dir"].sum())
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# The features cache file
+# --------------------------------------------------------------------------------------------------------------------
+TABLE_DTYPES = {"tau_e": "float32", "l_cls": "float32", "l_loc": "float32", "l_dir": "float32",
+                "cls": "float32", "reg": "float16", "dir": "float16"}
+
+
+@dataclass
+class FrameRecord:
+    """Everything the features cache stores for one frame."""
+
+    index: int
+    split: int
+    present: np.ndarray  # (A,)
+    feats: np.ndarray  # (A, D, H, W) float16
+    tau0: np.ndarray  # (A, H, W) float32
+    priority: np.ndarray  # (N, H, W)
+    order: np.ndarray  # (N, H*W)
+    targets: AnchorTargets
+    boxes: np.ndarray  # (G, 7)
+    ignore: np.ndarray  # (G,)
+    tables: dict[str, np.ndarray] | None
+
+
+class FeaturesWriter:
+    """Writes a features cache frame by frame into an open HDF5 file (the caller makes the write atomic)."""
+
+    def __init__(self, h5: h5py.File, num_frames: int, num_agents: int, feature_channels: int, cells: int,
+                 num_anchors: int, with_tables: bool, attrs: dict[str, Any]):
+        self.h5 = h5
+        fr, a, d, h, n = num_frames, num_agents, feature_channels, cells, num_agents - 1
+        s = 2 ** n
+        self.with_tables = with_tables
+        self.gt_boxes: list[np.ndarray] = []
+        self.gt_ignore: list[np.ndarray] = []
+        for k, v in attrs.items():
+            h5.attrs[k] = v
+
+        def ds(name: str, shape: tuple[int, ...], dtype: str, chunks: tuple[int, ...] | None = None,
+               compression: str | None = None) -> None:
+            ok = all(x > 0 for x in shape)  # HDF5 cannot chunk an empty dimension (N = 0 collaborators)
+            h5.create_dataset(name, shape, dtype, chunks=chunks if ok else None, compression=compression if ok else None)
+        ds("frames/index", (fr,), "int64")
+        ds("frames/split", (fr,), "uint8")
+        ds("frames/present", (fr, a), "bool")
+        ds("features/F", (fr, a, d, h, h), "float16", chunks=(1, a, d, h, h), compression="lzf")
+        ds("features/tau0", (fr, a, h, h), "float32", chunks=(1, a, h, h))
+        ds("selection/priority", (fr, n, h, h), "float32", chunks=(1, n, h, h))
+        ds("selection/order", (fr, n, h * h), "int32", chunks=(1, n, h * h))
+        ds("targets/labels", (fr, h, h, num_anchors), "int8", chunks=(1, h, h, num_anchors), compression="lzf")
+        ds("targets/reg", (fr, h, h, num_anchors, 7), "float32", chunks=(1, h, h, num_anchors, 7),
+           compression="lzf")
+        ds("targets/dir", (fr, h, h, num_anchors), "int8", chunks=(1, h, h, num_anchors), compression="lzf")
+        ds("targets/num_pos", (fr,), "int32")
+        if with_tables:
+            for key in ("tau_e", "l_cls", "l_loc", "l_dir"):
+                ds(f"tables/{key}", (fr, s, h, h), TABLE_DTYPES[key], chunks=(1, s, h, h),
+                   compression="lzf" if key in ("l_loc", "l_dir") else None)
+            ds("tables/cls", (fr, s, h, h, num_anchors), TABLE_DTYPES["cls"], chunks=(1, s, h, h, num_anchors))
+            ds("tables/reg", (fr, s, h, h, num_anchors, 7), TABLE_DTYPES["reg"], chunks=(1, s, h, h, num_anchors, 7))
+            ds("tables/dir", (fr, s, h, h, num_anchors, 2), TABLE_DTYPES["dir"], chunks=(1, s, h, h, num_anchors, 2))
+
+    def write(self, i: int, rec: FrameRecord) -> None:
+        h5 = self.h5
+        h5["frames/index"][i] = rec.index
+        h5["frames/split"][i] = rec.split
+        h5["frames/present"][i] = rec.present
+        h5["features/F"][i] = rec.feats
+        h5["features/tau0"][i] = rec.tau0
+        h5["selection/priority"][i] = rec.priority
+        h5["selection/order"][i] = rec.order
+        h5["targets/labels"][i] = rec.targets.labels
+        h5["targets/reg"][i] = rec.targets.reg
+        h5["targets/dir"][i] = rec.targets.dir.astype(np.int8)
+        h5["targets/num_pos"][i] = rec.targets.num_pos
+        if self.with_tables and rec.tables is not None:
+            for key, dt in TABLE_DTYPES.items():
+                h5[f"tables/{key}"][i] = rec.tables[key].astype(dt)
+        self.gt_boxes.append(np.asarray(rec.boxes, np.float32).reshape(-1, 7))
+        self.gt_ignore.append(np.asarray(rec.ignore, bool))
+
+    def finish(self, anchors: np.ndarray) -> None:
+        boxes = np.concatenate(self.gt_boxes) if self.gt_boxes else np.zeros((0, 7), np.float32)
+        ign = np.concatenate(self.gt_ignore) if self.gt_ignore else np.zeros(0, bool)
+        offs = np.concatenate([[0], np.cumsum([len(b) for b in self.gt_boxes])]).astype(np.int64)
+        self.h5.create_dataset("gt/boxes", data=boxes.astype(np.float32))
+        self.h5.create_dataset("gt/ignore", data=ign)
+        self.h5.create_dataset("gt/offsets", data=offs)
+        self.h5.create_dataset("anchors", data=anchors.astype(np.float32))
+
+
+class FeaturesCache:
+    """Read-only view of a ``features-<hash>.h5`` file (layout in docs/perception.md)."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise CacheError(f"{self.path}: features cache not found", hint="run `schedcp pretrain` first")
+        try:
+            self.h5 = h5py.File(self.path, "r")
+        except OSError as exc:
+            raise CacheError(f"{self.path}: unreadable features cache ({exc})",
+                             hint="delete it and run `schedcp pretrain --resume`") from None
+        self.attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in self.h5.attrs.items()}
+        version = int(self.attrs.get("schema_version", -1))
+        if version != FEATURES_SCHEMA_VERSION:
+            self.h5.close()
+            raise CacheError(f"{self.path}: features cache schema version {version}, this schedcp reads "
+                             f"{FEATURES_SCHEMA_VERSION}", hint="rebuild it with `schedcp pretrain`")
+        self.index = self.h5["frames/index"][...]
+        self.split = self.h5["frames/split"][...]
+        self.present = self.h5["frames/present"][...]
+        self.gt_offsets = self.h5["gt/offsets"][...]
+        self.anchors = self.h5["anchors"][...]
+        self.num_collaborators = int(self.attrs["num_collaborators"])
+        self.has_tables = "tables" in self.h5
+        self.detector_config = json.loads(self.attrs["detector_config"])
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def close(self) -> None:
+        self.h5.close()
+
+    def __enter__(self) -> "FeaturesCache":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def rows(self, split_code: int) -> np.ndarray:
+        """Rows (not frames.h5 indices) of the frames of a split (0 train, 1 val, 2 test)."""
+        return np.flatnonzero(self.split == split_code)
+
+    def features(self, row: int) -> np.ndarray:
+        return self.h5["features/F"][row]
+
+    def tables(self, row: int, keys: tuple[str, ...] = tuple(TABLE_DTYPES)) -> dict[str, np.ndarray]:
+        return {k: self.h5[f"tables/{k}"][row].astype(np.float32) for k in keys}
+
+    def gt(self, row: int) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = self.gt_offsets[row], self.gt_offsets[row + 1]
+        return self.h5["gt/boxes"][lo:hi], self.h5["gt/ignore"][lo:hi]
+
+    def targets(self, row: int) -> AnchorTargets:
+        return AnchorTargets(self.h5["targets/labels"][row], self.h5["targets/reg"][row],
+                             self.h5["targets/dir"][row].astype(np.int64), int(self.h5["targets/num_pos"][row]))
+
+    def order(self, row: int) -> np.ndarray:
+        return self.h5["selection/order"][row]

@@ -1,0 +1,159 @@
+"""`schedcp train`, `schedcp eval` and `schedcp bench` on the tiny pipeline, and table == direct on real features."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from schedcp_cli.cli import app
+
+runner = CliRunner()
+
+
+def one_line_error(r, *needles):
+    assert r.exit_code != 0, r.output
+    assert "Traceback" not in r.output
+    text = " ".join(r.output.split())
+    assert text.count("error:") == 1, r.output
+    for n in needles:
+        assert n in text, (n, r.output)
+
+
+def test_eval_writes_json_csv_and_figures(tiny_pipeline):
+    r = runner.invoke(app, ["eval", "--bandwidth", "200,600kHz", "--seeds", "2", "--cache", str(tiny_pipeline),
+                            "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    ddir = tiny_pipeline / "synthetic-tiny"
+    s = json.loads((ddir / "results" / "eval.json").read_text())
+    assert s["bandwidths_khz"] == [200.0, 600.0] and s["interval_ms"] == 200 and s["seeds"] == 2
+    assert s["frames"] == 3
+    for m in ("nearest", "round_robin", "max_rate", "random", "proportional_fair", "greedy", "no_collab",
+              "full_collab"):
+        entry = s["methods"][m]
+        for k in ("ap50", "ap70", "rate_mbps", "loss_det", "loss_cls", "utility"):
+            assert len(entry[k]) == 2
+    # the bounds do not depend on the bandwidth; every scheduler sees a real rate
+    assert s["methods"]["no_collab"]["ap50"][0] == s["methods"]["no_collab"]["ap50"][1]
+    assert all(v > 0 for v in s["methods"]["max_rate"]["rate_mbps"])
+    # Max Rate picks the best link at every slot's start: its average rate is the highest of the schedulers
+    assert s["methods"]["max_rate"]["rate_mbps"][0] >= s["methods"]["round_robin"]["rate_mbps"][0]
+    assert (ddir / "results" / "eval.csv").read_text().startswith("method,bandwidth_khz,metric")
+    for fig in ("ap_vs_bandwidth.png", "rate_vs_bandwidth.png", "losses_vs_bandwidth.png",
+                "utility_vs_bandwidth.png"):
+        assert (ddir / "figures" / fig).stat().st_size > 1000
+
+
+def test_eval_interval_option(tiny_pipeline):
+    r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--interval", "50ms", "--methods", "max_rate",
+                            "--cache", str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    s = json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "eval_50ms.json").read_text())
+    assert s["interval_ms"] == 50
+
+
+@pytest.mark.parametrize("args,needles", [
+    (["--bandwidth", "600-200kHz"], ["reversed"]),
+    (["--bandwidth", "abcHz"], ["--bandwidth"]),
+    (["--bandwidth", "0kHz"], ["positive"]),
+    (["--methods", "fastest"], ["unknown method 'fastest'"]),
+    (["--methods", "schedcp_wl"], ["schedcp train --reward label"]),
+    (["--interval", "12ms"], ["not a positive multiple of the 5 ms slot"]),
+])
+def test_eval_bad_input(tiny_pipeline, args, needles):
+    r = runner.invoke(app, ["eval", *args, "--cache", str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+    one_line_error(r, *needles)
+
+
+def test_eval_without_features(tmp_path):
+    r = runner.invoke(app, ["eval", "--cache", str(tmp_path)])
+    one_line_error(r, "schedcp preprocess")
+
+
+def test_custom_policy_by_import_path(tiny_pipeline, monkeypatch):
+    import sys
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "examples"))
+    sys.modules.pop("custom_scheduler", None)
+    r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--methods", "custom_scheduler:BestSnrOfUnseen",
+                            "--cache", str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    s = json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "eval.json").read_text())
+    assert "custom_scheduler:BestSnrOfUnseen" in s["methods"]
+
+
+def test_train_then_eval(tiny_pipeline):
+    r = runner.invoke(app, ["train", "--reward", "label", "--episodes", "300", "--cache", str(tiny_pipeline),
+                            "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    adir = tiny_pipeline / "synthetic-tiny" / "agents" / "schedcp_wl"
+    curve = json.loads((adir / "seed_0" / "curve.json").read_text())
+    assert curve["episodes"] == [0, 100, 200, 300] and len(curve["val_return"]) == 4
+    assert (adir / "seed_0" / "checkpoint.pt").is_file() and (adir / "figures" / "return_curve.png").is_file()
+    r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--methods", "schedcp_wl,max_rate",
+                            "--cache", str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    s = json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "eval.json").read_text())
+    assert s["methods"]["schedcp_wl"]["ap50"][0] is not None
+    # --resume with another config is refused and keeps the checkpoint
+    before = (adir / "seed_0" / "checkpoint.pt").read_bytes()
+    r = runner.invoke(app, ["train", "--reward", "label", "--episodes", "400", "--bandwidth", "400kHz", "--resume",
+                            "--cache", str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+    one_line_error(r, "another config")
+    assert (adir / "seed_0" / "checkpoint.pt").read_bytes() == before
+    # --resume with the same config continues to the new budget
+    r = runner.invoke(app, ["train", "--reward", "label", "--episodes", "400", "--resume",
+                            "--cache", str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    curve = json.loads((adir / "seed_0" / "curve.json").read_text())
+    assert curve["episodes"][-1] == 400
+
+
+@pytest.mark.parametrize("args,needles", [
+    (["--reward", "oracle"], ["--reward 'oracle'"]),
+    (["--bandwidth", "0.001kHz"], ["outside the channel model"]),
+])
+def test_train_bad_input(tiny_pipeline, args, needles):
+    r = runner.invoke(app, ["train", *args, "--episodes", "10", "--cache", str(tiny_pipeline),
+                            "--dataset", "synthetic-tiny"])
+    one_line_error(r, *needles)
+
+
+def test_train_before_pretrain(tmp_path):
+    r = runner.invoke(app, ["train", "--cache", str(tmp_path)])
+    one_line_error(r, "schedcp preprocess")
+
+
+def test_table_env_equals_direct_mode(tiny_pipeline):
+    from schedcp_cli.channel import ChannelConfig
+    from schedcp_cli.data.frames import FramesCache
+    from schedcp_cli.env import EnvConfig, SchedulingEnv
+    from schedcp_cli.env_direct import DirectSchedulingEnv
+    from schedcp_cli.perception.checkpoint import load_detector
+    from schedcp_cli.perception.features import FeaturesCache
+    from schedcp_cli.scheduling_data import features_path_for, load_scheduling_data
+
+    ddir = tiny_pipeline / "synthetic-tiny"
+    frames = FramesCache(ddir / "frames.h5")
+    with FeaturesCache(features_path_for(tiny_pipeline, "synthetic-tiny")) as fc:
+        data = load_scheduling_data(fc, frames, "train", ChannelConfig(bits_per_cell=256.0))
+        rows = {int(f): r for r, f in enumerate(fc.index)}
+        model = load_detector(ddir / "detector" / "detector.pt").model
+        cfg = EnvConfig(interval_ms=40.0, channel=ChannelConfig(bits_per_cell=256.0))
+        table, direct = SchedulingEnv(data, cfg), DirectSchedulingEnv(data, cfg, model, fc, rows)
+        frames_ = np.arange(data.num_frames)
+        o1, _ = table.reset(frames_)
+        o2, _ = direct.reset(frames_)
+        rng = np.random.default_rng(0)
+        worst = 0.0
+        for _ in range(table.slots):
+            a = rng.integers(0, table.n, len(frames_))
+            o1, r1, _, _ = table.step(a)
+            o2, r2, _, _ = direct.step(a)
+            worst = max(worst, float(np.abs(table.tau_e - direct.tau_e).max()), float(np.abs(o1 - o2).max()),
+                        float(np.abs(table.l_det - direct.l_det).max()), float(np.abs(r1 - r2).max()))
+        assert (table.mask != 0).mean() > 0.05  # a real share of cells was received
+        assert worst <= 1e-5
