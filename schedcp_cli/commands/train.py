@@ -25,6 +25,8 @@ def register(app: typer.Typer) -> None:
         name: Optional[str] = typer.Option(None, "--name", help="Agent name (default schedcp / schedcp_wl)."),
         resume: bool = typer.Option(False, "--resume", help="Continue from the last checkpoint."),
         time_feature: bool = typer.Option(False, "--time-feature", help="Append t/T to the state (not in the paper)."),
+        lambda_u: Optional[float] = typer.Option(None, "--lambda-u", help="Weight of the label-free utility (paper: 0.3)."),
+        lambda_rate: Optional[float] = typer.Option(None, "--lambda-rate", help="Weight of the rate term (paper: 0.04 label-free, 0.02 label)."),
         threads: int = typer.Option(0, "--threads", help="Torch CPU threads (0: torch's default; 1 if the CPU is shared)."),
         config: Optional[Path] = typer.Option(None, "--config", help="TOML with [train] / [ddqn] tables."),
         dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
@@ -55,6 +57,13 @@ def register(app: typer.Typer) -> None:
                         raise SchedcpError(f"{config} [train]: unknown key '{key}'")
                     setattr(cfg.train, key, value)
             cfg.train.torch_threads = threads
+            if lambda_u is not None:
+                cfg.rewards.lambda_u = lambda_u
+            if lambda_rate is not None:
+                if reward == "label":
+                    cfg.rewards.lambda_rate_label = lambda_rate
+                else:
+                    cfg.rewards.lambda_rate_free = lambda_rate
             cfg.train.episodes = episodes if episodes is not None else (
                 cfg.train.episodes if config is not None and "episodes" in load_toml(config).get("train", {})
                 else DEFAULT_EPISODES[reward])
