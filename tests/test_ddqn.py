@@ -97,3 +97,44 @@ def test_agent_learns_the_better_link():
     env = _Bandit()
     agent, st = train_ddqn(env, _Bandit(), np.arange(4), tiny_train_cfg(episodes=400))
     assert st.curve_returns[-1] == pytest.approx(5.0)
+
+
+def crafted_one_informative_collaborator(frames=8, n=3, c=64, informative=2, seed=0):
+    """Only collaborator ``informative`` sees the hidden objects: only its cells raise tau_e and lower L_det."""
+    from schedcp_cli.env import SchedulingData
+
+    rng = np.random.default_rng(seed)
+    s = 1 << n
+    tau0 = np.full((frames, n + 1, c), 0.02, np.float32)
+    hidden = rng.random((frames, c)) < 0.4
+    tau0[:, 1 + informative][hidden] = 0.9
+    order = np.argsort(-(tau0[:, 1:] ** 2 * (1 - tau0[:, :1])), axis=2, kind="stable")
+    has = ((np.arange(s) >> informative) & 1).astype(bool)  # subsets that include the informative collaborator
+    tau_e = np.where(has[None, :, None] & hidden[:, None, :], 0.85, 0.05).astype(np.float32)
+    l_det = np.where(hidden[:, None, :], 1.0 - tau_e, 0.01).astype(np.float32) / c
+    return SchedulingData(frame_ids=np.arange(frames), tau0=tau0, order=order, tau_e=tau_e, l_det=l_det,
+                          l_cls=l_det, distance_m=np.full((frames, n), 20.0), relative_speed_mps=np.ones((frames, n)),
+                          tx_height_m=np.full((frames, n), 1.5), present=np.ones((frames, n), bool),
+                          shadowing_db=np.zeros((frames, n)), score_threshold=0.2, grid_shape=(8, 8))
+
+
+@pytest.mark.parametrize("reward", ["label-free", "label"])
+def test_agent_learns_to_schedule_the_collaborator_that_sees_the_hidden_objects(reward):
+    data = crafted_one_informative_collaborator()
+    cfg = EnvConfig(reward=reward, interval_ms=50.0, channel=ChannelConfig(bits_per_cell=8192.0))
+    env, venv = SchedulingEnv(data, cfg), SchedulingEnv(data, cfg)
+    # a short discount: the 10-slot toy gives no sense of time in the state, and a long horizon is aliased
+    tc = TrainConfig(episodes=600, parallel_episodes=20, seed=0, val_every=100,
+                     ddqn=DDQNConfig(hidden=(64, 64, 32), gamma=0.5, eps_decay_episodes=300, warmup_transitions=100,
+                                     batch_size=32))
+    agent, _ = train_ddqn(env, venv, np.arange(4), tc)
+    obs, info = venv.reset(np.arange(8))
+    picks = []
+    done = False
+    while not done:
+        a = agent.act(obs, 0.0, np.random.default_rng(0), info["present"])
+        picks.append(a)
+        obs, _, done, info = venv.step(a)
+    picks = np.stack(picks, 1)
+    # until its cells run out, the informative collaborator is the one worth the slot
+    assert (picks[:, :4] == 2).mean() >= 0.9
