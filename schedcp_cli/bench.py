@@ -35,7 +35,7 @@ def _time_steps(env: SchedulingEnv, frames: np.ndarray, steps: int) -> float:
 
 
 def bench_env(cache_root: Path, dataset: str = "synthetic-quick", frames: int = 8, steps: int = 10,
-              repeats: int = 5, batch: int = 256) -> dict[str, Any]:
+              repeats: int = 5, batch: int = 512) -> dict[str, Any]:
     """Table-driven vs direct environment on the same frames, side by side; env-steps/s, median of ``repeats``.
 
     Each repeat times the direct mode on ``frames`` episodes and the table mode on ``batch`` episodes (its natural

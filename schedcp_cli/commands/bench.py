@@ -23,6 +23,7 @@ def register(app: typer.Typer) -> None:
         frames: int = typer.Option(8, "--frames", help="env: episodes of the direct mode."),
         steps: int = typer.Option(10, "--steps", help="env: slots per timed run."),
         repeats: int = typer.Option(5, "--repeats", help="env: timed repeats (the median is reported)."),
+        batch: int = typer.Option(512, "--batch", help="env: episodes the table-driven environment steps at once."),
         episodes: int = typer.Option(3000, "--episodes", help="train: episodes to time."),
         reward: str = typer.Option("label-free", "--reward", help="train: label-free or label."),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object on the last line."),
@@ -34,7 +35,7 @@ def register(app: typer.Typer) -> None:
 
         root = resolve_cache_root(cache)
         if what == "env":
-            res = bench_env(root, dataset, frames=frames, steps=steps, repeats=repeats)
+            res = bench_env(root, dataset, frames=frames, steps=steps, repeats=repeats, batch=batch)
             t = Table(title="schedcp bench env (median of repeats)")
             t.add_column("mode")
             t.add_column("env-steps/s", justify="right")
