@@ -64,22 +64,22 @@ def plot_eval(summary: dict[str, Any], fig_dir: Path) -> list[Path]:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     for ax, metric in zip(axes, ("ap50", "ap70")):
         _metric_axes(ax, summary, metric)
-    axes[1].legend(fontsize=8, loc="best")
+    axes[1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig.suptitle(f"AP vs bandwidth ({summary['frames']} test frames, {summary['seeds']} seed(s), "
                  f"{summary['interval_ms']:g} ms interval)")
     out.append(_save(fig, fig_dir / f"ap_vs_bandwidth{suffix}.png"))
     fig, ax = plt.subplots(figsize=(6, 4.2))
     _metric_axes(ax, summary, "rate_mbps")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     out.append(_save(fig, fig_dir / f"rate_vs_bandwidth{suffix}.png"))
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     for ax, metric in zip(axes, ("loss_det", "loss_cls")):
         _metric_axes(ax, summary, metric)
-    axes[1].legend(fontsize=8)
+    axes[1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     out.append(_save(fig, fig_dir / f"losses_vs_bandwidth{suffix}.png"))
     fig, ax = plt.subplots(figsize=(6, 4.2))
     _metric_axes(ax, summary, "utility")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     out.append(_save(fig, fig_dir / f"utility_vs_bandwidth{suffix}.png"))
     return out
 
