@@ -34,7 +34,7 @@ def _time_steps(env: SchedulingEnv, frames: np.ndarray, steps: int) -> float:
     return time.perf_counter() - t0
 
 
-def bench_env(cache_root: Path, dataset: str = "synthetic-quick", frames: int = 8, steps: int = 10,
+def bench_env(cache_root: Path, dataset: str = "synthetic-quick", frames: int = 8, steps: int = 40,
               repeats: int = 5, batch: int = 512) -> dict[str, Any]:
     """Table-driven vs direct environment on the same frames, side by side; env-steps/s, median of ``repeats``.
 
@@ -64,10 +64,10 @@ def bench_env(cache_root: Path, dataset: str = "synthetic-quick", frames: int = 
         direct.step(a)
         max_diff = max(max_diff, float(np.abs(table.tau_e - direct.tau_e).max()),
                        float(np.abs(table.l_det - direct.l_det).max() / max(np.abs(table.l_det).max(), 1e-9)))
-    t_tab, t_dir = [], []
-    for _ in range(repeats):
-        t_dir.append(len(f_direct) * steps / _time_steps(direct, f_direct, steps))
-        t_tab.append(len(f_table) * steps / _time_steps(table, f_table, steps))
+    # all table repeats, then all direct repeats: torch's worker threads keep spinning for a while after the
+    # network ran, which would slow a numpy run placed right after it
+    t_tab = [len(f_table) * steps / _time_steps(table, f_table, steps) for _ in range(repeats)]
+    t_dir = [len(f_direct) * steps / _time_steps(direct, f_direct, steps) for _ in range(repeats)]
     features.close()
     tab, dirr = float(np.median(t_tab)), float(np.median(t_dir))
     return {"table_steps_per_s": tab, "direct_steps_per_s": dirr, "ratio": tab / dirr,

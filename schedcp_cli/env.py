@@ -149,6 +149,10 @@ class SchedulingEnv:
         self.l_det = self.l_map.sum(-1, dtype=np.float64)
         self.l_det0 = self.l_det.copy()
         # eq. (state) statistics, kept up to date incrementally (only the cells that arrive change them)
+        # tau_j^4 along each collaborator's transmission order, and its suffix maxima: since (1 - tau_e)^2 <= 1, the
+        # suffix maximum past a position bounds every R_j^t^2 there (lets the exact max stop scanning early)
+        t4o = np.take_along_axis(self._tau_j4, self.order, axis=2)
+        self._t4_suffix_max = np.maximum.accumulate(t4o[:, :, ::-1], axis=2)[:, :, ::-1]
         r2 = self.remaining_priority_squared()
         self._r2_sum = r2.sum(-1, dtype=np.float64)
         self._r2_argmax = r2.argmax(-1)
@@ -287,13 +291,38 @@ class SchedulingEnv:
             self._r2_argmax = np.where(better, np.take_along_axis(c3, v_new.argmax(-1)[..., None], 2)[..., 0],
                                        self._r2_argmax)
         if hit.any():
-            he, hj = np.nonzero(hit)
-            unsent = self.rank[he, hj] >= self.sent[he, hj][:, None]
-            row = np.where(unsent, self._tau_j4[he, hj] * (1.0 - self.tau_e[he]) ** 2, np.float32(0.0))
-            am = row.argmax(-1)
-            self._r2_argmax[he, hj] = am
-            self._r2_max[he, hj] = row[np.arange(len(he)), am]
+            self._rescan_max(*np.nonzero(hit))
         return util, dl
+
+    def _rescan_max(self, he: np.ndarray, hj: np.ndarray, block: int = 64) -> None:
+        """Exact max of R_j^t^2 over j's unsent cells for the (episode, collaborator) pairs given: scan the unsent
+        suffix of j's order a block at a time, stopping once the suffix bound tau^4 cannot beat the best found."""
+        start = self.sent[he, hj]
+        best = np.full(len(he), -1.0, np.float32)
+        arg = np.zeros(len(he), np.int64)
+        todo = np.arange(len(he))
+        pos = start.copy()
+        while len(todo):
+            e_, j_ = he[todo], hj[todo]
+            k = pos[todo][:, None] + np.arange(block)[None, :]
+            ok = k < self.c
+            kc = np.minimum(k, self.c - 1)
+            cells = self.order[e_[:, None], j_[:, None], kc]
+            val = np.where(ok, self._tau_j4[e_[:, None], j_[:, None], cells]
+                           * (1.0 - self.tau_e[e_[:, None], cells]) ** 2, np.float32(-1.0))
+            i = val.argmax(-1)
+            v = val[np.arange(len(todo)), i]
+            better = v > best[todo]
+            best[todo] = np.where(better, v, best[todo])
+            arg[todo] = np.where(better, cells[np.arange(len(todo)), i], arg[todo])
+            pos[todo] += block
+            nxt = pos[todo]
+            more = nxt < self.c
+            bound = np.where(more, self._t4_suffix_max[e_, j_, np.minimum(nxt, self.c - 1)], -1.0)
+            todo = todo[more & (bound > best[todo])]
+        empty = start >= self.c  # nothing left to send: the max over no cells is 0
+        self._r2_max[he, hj] = np.where(empty, 0.0, np.maximum(best, 0.0))
+        self._r2_argmax[he, hj] = np.where(empty, 0, arg)
 
     # ----------------------------------------------------------------------------------------------------------------
     def final_l_cls(self) -> np.ndarray:

@@ -204,8 +204,9 @@ def test_batched_equals_one_at_a_time():
             assert np.allclose(o[0], traj_b[k + 1][i]) and r[0] == pytest.approx(rew_b[k][i])
 
 
-def test_incremental_state_equals_full_recompute():
-    data, env = make_env(frames=6, bits=512.0)
+@pytest.mark.parametrize("hw,bits", [((8, 8), 512.0), ((40, 40), 1024.0)])
+def test_incremental_state_equals_full_recompute(hw, bits):
+    data, env = make_env(frames=6, bits=bits, hw=hw)
     env.reset(np.arange(6))
     rng = np.random.default_rng(11)
     done = False

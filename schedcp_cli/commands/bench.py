@@ -21,7 +21,7 @@ def register(app: typer.Typer) -> None:
         what: str = typer.Argument(..., help="env (table vs direct environment) or train (DDQN throughput)."),
         dataset: str = typer.Option("synthetic-quick", "--dataset"),
         frames: int = typer.Option(8, "--frames", help="env: episodes of the direct mode."),
-        steps: int = typer.Option(10, "--steps", help="env: slots per timed run."),
+        steps: int = typer.Option(40, "--steps", help="env: slots per timed run (40 = a whole 200 ms interval)."),
         repeats: int = typer.Option(5, "--repeats", help="env: timed repeats (the median is reported)."),
         batch: int = typer.Option(512, "--batch", help="env: episodes the table-driven environment steps at once."),
         episodes: int = typer.Option(3000, "--episodes", help="train: episodes to time."),
