@@ -157,3 +157,20 @@ def test_table_env_equals_direct_mode(tiny_pipeline):
                         float(np.abs(table.l_det - direct.l_det).max()), float(np.abs(r1 - r2).max()))
         assert (table.mask != 0).mean() > 0.05  # a real share of cells was received
         assert worst <= 1e-5
+
+
+def test_bench_env_and_train_print_json(tiny_pipeline):
+    r = runner.invoke(app, ["bench", "env", "--frames", "2", "--steps", "3", "--repeats", "1", "--batch", "8",
+                            "--json", "--cache", str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.output.strip().splitlines()[-1])
+    assert res["table_steps_per_s"] > 0 and res["direct_steps_per_s"] > 0
+    assert res["ratio"] == pytest.approx(res["table_steps_per_s"] / res["direct_steps_per_s"])
+    assert res["max_abs_difference"] <= 1e-5
+    r = runner.invoke(app, ["bench", "train", "--episodes", "200", "--json", "--cache", str(tiny_pipeline),
+                            "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.output.strip().splitlines()[-1])
+    assert res["episodes"] == 200 and res["episodes_per_s"] > 0
+    r = runner.invoke(app, ["bench", "disk", "--cache", str(tiny_pipeline)])
+    one_line_error(r, "expected env or train")
