@@ -222,9 +222,16 @@ def _make_policy(name: str, agents_dir: Path, seed: int, num_collaborators: int)
 
 
 def _check_features_match(features, frames) -> None:
+    """The features must come from this frames cache and from the detector now in ``detector/detector.pt``."""
     from .errors import CacheError
+    from .io import sha256_file
 
     fh = features.attrs.get("frames_input_hash")
     if fh is not None and fh != frames.attrs.get("input_hash"):
         raise CacheError(f"{features.path}: features were built from another frames cache",
                          hint="rerun `schedcp pretrain`")
+    det = frames.path.parent / "detector" / "detector.pt"
+    want = features.attrs.get("detector_sha256")
+    if want is not None and det.is_file() and sha256_file(det) != want:
+        raise CacheError(f"{features.path}: features were built by another detector than {det}",
+                         hint="rerun `schedcp pretrain` to rebuild the features")

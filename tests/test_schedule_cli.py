@@ -174,3 +174,16 @@ def test_bench_env_and_train_print_json(tiny_pipeline):
     assert res["episodes"] == 200 and res["episodes_per_s"] > 0
     r = runner.invoke(app, ["bench", "disk", "--cache", str(tiny_pipeline)])
     one_line_error(r, "expected env or train")
+
+
+def test_eval_refuses_features_of_another_detector(tiny_pipeline, tmp_path):
+    import shutil
+
+    src = tiny_pipeline / "synthetic-tiny"
+    dst = tmp_path / "synthetic-tiny"
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("raw", "agents", "figures"))
+    det = dst / "detector" / "detector.pt"
+    det.write_bytes(det.read_bytes() + b"\0")  # another detector file than the one the features came from
+    r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--methods", "max_rate", "--cache", str(tmp_path),
+                            "--dataset", "synthetic-tiny"])
+    one_line_error(r, "another detector", "schedcp pretrain")
