@@ -30,7 +30,7 @@ def register(app: typer.Typer) -> None:
         from ..data.preprocess import run_preprocess
         from ..progress import RichProgress
 
-        cfg = preprocess_preset(preset) if preset in PRESETS else preprocess_preset(preset)
+        cfg = preprocess_preset(preset)  # an unknown preset is a one-line error
         if config is not None:
             table = load_toml(config).get("preprocess", {})
             base = from_dict(PreprocessConfig, table, where=f"{config} [preprocess]")

@@ -44,18 +44,17 @@ def register(app: typer.Typer) -> None:
         if len(bws) != 1:
             raise SchedcpError(f"--bandwidth {bandwidth}: training takes one bandwidth")
         root = resolve_cache_root(cache)
+        doc = load_toml(config) if config is not None else {}
         rows = []
         for k in range(seeds):
             cfg = TrainStageConfig(dataset=dataset, reward=reward, name=name, bandwidth_khz=bws[0], seed=seed + k,
                                    time_feature=time_feature)
-            if config is not None:
-                doc = load_toml(config)
-                if "ddqn" in doc:
-                    cfg.train.ddqn = from_dict(DDQNConfig, doc["ddqn"], where=f"{config} [ddqn]")
-                for key, value in doc.get("train", {}).items():
-                    if not hasattr(cfg.train, key):
-                        raise SchedcpError(f"{config} [train]: unknown key '{key}'")
-                    setattr(cfg.train, key, value)
+            if "ddqn" in doc:
+                cfg.train.ddqn = from_dict(DDQNConfig, doc["ddqn"], where=f"{config} [ddqn]")
+            for key, value in doc.get("train", {}).items():
+                if not hasattr(cfg.train, key) or key == "ddqn":
+                    raise SchedcpError(f"{config} [train]: unknown key '{key}'")
+                setattr(cfg.train, key, value)
             cfg.train.torch_threads = threads
             if lambda_u is not None:
                 cfg.rewards.lambda_u = lambda_u
@@ -64,9 +63,10 @@ def register(app: typer.Typer) -> None:
                     cfg.rewards.lambda_rate_label = lambda_rate
                 else:
                     cfg.rewards.lambda_rate_free = lambda_rate
-            cfg.train.episodes = episodes if episodes is not None else (
-                cfg.train.episodes if config is not None and "episodes" in load_toml(config).get("train", {})
-                else DEFAULT_EPISODES[reward])
+            if episodes is not None:
+                cfg.train.episodes = episodes
+            elif "episodes" not in doc.get("train", {}):
+                cfg.train.episodes = DEFAULT_EPISODES[reward]
             with RichProgress(console) as progress:
                 res = run_train(cfg, root, resume=resume, progress=progress)
             rows.append(res)
