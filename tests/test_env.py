@@ -218,3 +218,27 @@ def test_incremental_state_equals_full_recompute(hw, bits):
         full_tau, full_l = env.fused_outputs()
         assert np.array_equal(env.tau_e, full_tau)
         assert np.allclose(env.l_det, full_l.sum(-1), rtol=1e-5)
+
+
+def test_greedy_and_proportional_fair_on_crafted_states():
+    from schedcp_cli.policies import Greedy, ProportionalFair
+
+    e, n, c = 1, 2, 4
+    rank = np.array([[[0, 1, 2, 3], [0, 1, 2, 3]]])
+    remaining = np.zeros((e, n, c))
+    remaining[0, 1, :2] = 0.5  # collaborator 1's next cells carry the priority mass
+    remaining[0, 0, :2] = 0.1
+    info = {"remaining_priority": lambda: remaining, "sent": np.zeros((e, n), int), "rank": rank,
+            "grids_now": np.array([[3.0, 1.2]]), "carry": np.zeros((e, n)), "rate_now_bps": np.array([[6e6, 2e6]]),
+            "present": np.ones((e, n), bool), "t": 0}
+    # greedy: link 0 would deliver 3 cells worth 0.2; link 1 only 1 cell but worth 0.5
+    assert Greedy().act(None, info)[0] == 1
+    # proportional fair: at equal rates, after serving link 0 for a few slots it turns to link 1
+    pf = ProportionalFair()
+    pf.reset(None)
+    info["rate_now_bps"] = np.array([[4e6, 4e6]])
+    picks = []
+    for t in range(4):
+        info["t"] = t
+        picks.append(int(pf.act(None, info)[0]))
+    assert picks[0] == 0 and picks[1] == 1 and set(picks) == {0, 1}
