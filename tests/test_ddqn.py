@@ -138,3 +138,18 @@ def test_agent_learns_to_schedule_the_collaborator_that_sees_the_hidden_objects(
     picks = np.stack(picks, 1)
     # until its cells run out, the informative collaborator is the one worth the slot
     assert (picks[:, :4] == 2).mean() >= 0.9
+
+
+def test_nan_loss_stops_with_a_clear_error():
+    from schedcp_cli.ddqn import NaNLossError
+
+    class NaNBandit(_Bandit):
+        def step(self, a):
+            obs, r, done, info = super().step(a)
+            return obs, np.full_like(r, np.nan), done, info
+
+    saved = []
+    with pytest.raises(NaNLossError, match="last good checkpoint was kept"):
+        train_ddqn(NaNBandit(), _Bandit(), np.arange(4), tiny_train_cfg(episodes=300),
+                   on_checkpoint=lambda agent, st: saved.append(st.episode))
+    assert saved == []  # nothing NaN was written as a checkpoint
