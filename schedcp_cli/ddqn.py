@@ -218,9 +218,8 @@ def train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig,
     rng = np.random.default_rng([cfg.seed, 0xD0])
     if state.rng_state is not None:
         rng.bit_generator.state = state.rng_state
+    # the replay memory is not checkpointed: a resumed run refills it (warm-up) from the current policy
     memory = ReplayMemory(dq.memory_size, env.obs_dim)
-    if state.episode > 0 and getattr(state, "_memory", None) is not None:  # pragma: no cover - in-process resume
-        memory = state._memory  # type: ignore[attr-defined]
     t_start = time.perf_counter()
     ep0 = state.episode
     next_val = (state.episode // cfg.val_every + 1) * cfg.val_every
