@@ -65,14 +65,14 @@ def scene_shadowing(frames: FramesCache, indices: np.ndarray, channel: ChannelCo
 
 
 def load_scheduling_data(features, frames: FramesCache, split: str, channel: ChannelConfig, seed: int = 0,
-                         max_frames: int | None = None) -> SchedulingData:
+                         max_frames: int | None = None, rows: np.ndarray | None = None) -> SchedulingData:
     """Everything the environment needs for the frames of ``split``: the subset tables from the features cache
     (tau_e, L_det = w_cls L_cls + w_loc L_loc + w_dir L_dir, L_cls), tau_j^0, the selection orders, and link
-    geometry from frames.h5."""
+    geometry from frames.h5. ``rows`` (features-cache rows) overrides ``split``."""
     if not features.has_tables:
         raise CacheError(f"{features.path}: features cache has no subset tables",
                          hint="rerun `schedcp pretrain` with N <= 6 collaborators")
-    rows = features.rows(SPLIT_CODES[split])
+    rows = features.rows(SPLIT_CODES[split]) if rows is None else np.asarray(rows, dtype=np.int64)
     if max_frames is not None:
         rows = rows[:max_frames]
     det = features.detector_config

@@ -1,0 +1,380 @@
+"""``schedcp case-study``: the paper's Section IV-D (Table V, Figs. 11-13) replayed slot by slot.
+
+Every method schedules the same frame on the same channel draw (4 collaborators, 200 kHz, 5 ms slots, 40 slots by
+default). By default the frame is the synthetic world's hand-built occlusion scene (``world/case_study.py``): it is
+written in the V2X-Sim layout under ``cache/<dataset>/case_study/raw``, read back by the same reader as every dataset
+(``case_study/frames.h5``) and encoded by the dataset's pretrained detector (``case_study/features-<hash>.h5``), so
+the replay uses exactly the tables, channel and agents of ``schedcp eval``. ``frame`` replays any cached frame of the
+dataset instead (a real V2X-Sim copy too).
+
+Per slot it records every link's rate (Fig. 12a), every collaborator's remaining confidence score
+sum_(x,y) R_j^t(x,y)^2 (Fig. 12b) and the decision (Fig. 12c); per method the final detections against GT (Fig. 13)
+and which of the vehicles the ego cannot see (hidden) they recover.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .channel import ChannelConfig, validate_bandwidth
+from .errors import CacheError, SchedcpError
+from .progress import NullProgress
+
+CASE_METHODS = ("schedcp", "schedcp_wl", "nearest", "round_robin", "max_rate", "proportional_fair", "greedy")
+REFERENCE = ("no_collab", "full_collab")
+CASE_SCHEMA = 1
+
+
+@dataclass
+class CaseStudyConfig:
+    """Table V by default: SchedCP and the baselines, 4 collaborators, 200 kHz, 5 ms slots, 40 slots (200 ms)."""
+
+    dataset: str = "synthetic-quick"  # whose detector and agents are replayed
+    frame: int | None = None  # None: the synthetic occlusion scene; else a frame index of the dataset's frames.h5
+    keyframe: int = 0  # which keyframe of the occlusion scene (it has three, 5 Hz)
+    bandwidth_khz: float = 200.0
+    interval_ms: float = 200.0
+    seed: int = 0  # channel seed (draws keyed by (seed, frame), as in eval)
+    agent_seed: int = 0  # which trained seed of each learned agent
+    methods: list[str] | None = None  # None: SchedCP / SchedCP-wl when trained, and the baselines
+    score_threshold: float = 0.5  # detections drawn and counted as "found" at or above this score
+    iou_threshold: float = 0.5  # a hidden vehicle is recovered by a detection with BEV IoU >= this
+    channel: ChannelConfig = field(default_factory=ChannelConfig)
+
+
+@dataclass
+class CaseSource:
+    """The frame being replayed and the caches it lives in."""
+
+    frames: Any  # FramesCache
+    features: Any  # FeaturesCache
+    frame: int  # index in frames.h5
+    row: int  # row in the features cache
+    labels: list[str]  # display name per agent slot (0 = ego)
+    world_map: dict | None  # buildings / lanes in the global frame (synthetic data only)
+    origin: str
+    names: dict[str, str] = field(default_factory=dict)  # instance token -> display name (occlusion scene)
+
+
+@dataclass
+class CaseStudyResult:
+    summary: dict[str, Any]
+    scene: dict[str, Any]  # what the BEV figures need (points per agent, boxes, map), not written to JSON
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Sources
+# --------------------------------------------------------------------------------------------------------------------
+def _require(path: Path, what: str, fix: str) -> None:
+    if not path.is_file():
+        raise CacheError(f"{path}: no {what}", hint=fix)
+
+
+def _world_lidar(ddir: Path):
+    """The LiDAR of the dataset's synthetic world (so the scene is scanned like the training data)."""
+    from .config import LidarConfig, from_dict
+
+    manifest = ddir / "raw" / "world_manifest.json"
+    if manifest.is_file():
+        try:
+            world = json.loads(manifest.read_text()).get("world", {})
+            if "lidar" in world:
+                return from_dict(LidarConfig, world["lidar"])
+        except (json.JSONDecodeError, SchedcpError, TypeError):
+            pass
+    return LidarConfig()
+
+
+def _load_world_map(frames, frame: int) -> dict | None:
+    """The scene's buildings and lanes from ``world_map.json`` beside the dataset's tables, when there is one."""
+    try:
+        dataroot = Path(frames.attrs.get("dataroot", ""))
+        version = str(frames.attrs.get("version", ""))
+        path = dataroot / version / "world_map.json"
+        if not path.is_file():
+            return None
+        maps = json.loads(path.read_text())
+        return maps.get(f"scene_{int(frames.scene[frame])}")
+    except (OSError, json.JSONDecodeError, ValueError):
+        return None
+
+
+def _slot_labels(frames) -> list[str]:
+    labels, cav = ["ego"], 0
+    for kind in frames.agent_kinds[1:]:
+        if kind == "rsu":
+            labels.append("RSU")
+        else:
+            cav += 1
+            labels.append(f"CAV{cav}")
+    return labels
+
+
+def occlusion_scene_source(cfg: CaseStudyConfig, root: Path, progress=None) -> CaseSource:
+    """Write the occlusion scene as a one-scene V2X-Sim dataset, preprocess it and encode it (each step cached)."""
+    from .config import PreprocessConfig, from_dict
+    from .data.frames import FramesCache
+    from .data.preprocess import run_preprocess
+    from .io import atomic_dir, sha256_file, write_json
+    from .perception.checkpoint import load_detector
+    from .perception.config import PretrainConfig
+    from .perception.features import FeaturesCache
+    from .perception.pretrain import build_features_cache, features_hash
+    from .world import CASE_STUDY_TARGETS, build_case_study_scene
+    from .world.case_study import CASE_AGENT_NAMES
+    from .world.traffic import instance_token
+    from .world.v2xsim_writer import write_v2xsim
+
+    progress = progress or NullProgress()
+    ddir = root / cfg.dataset
+    frames_src = ddir / "frames.h5"
+    det_path = ddir / "detector" / "detector.pt"
+    _require(frames_src, "frames cache", f"run `schedcp preprocess --dataset {cfg.dataset}` first")
+    _require(det_path, "pretrained detector", "run `schedcp pretrain` first")
+    with FramesCache(frames_src) as src:
+        src_cfg = json.loads(src.attrs["config"])
+        n_src = src.num_collaborators
+    if n_src != 4:
+        raise SchedcpError(f"--dataset {cfg.dataset} has {n_src} collaborators; the occlusion scene has 4 "
+                           "(3 CAVs and the RSU)", hint="replay one of its own frames with --frame ID")
+    if not 0 <= cfg.keyframe < 3:
+        raise SchedcpError(f"--keyframe {cfg.keyframe}: the occlusion scene has keyframes 0, 1, 2")
+
+    cdir = ddir / "case_study"
+    raw = cdir / "raw"
+    lidar = _world_lidar(ddir)
+    version = "v2.0-mini"
+    want = {"schema": CASE_SCHEMA, "seed": 0, "frames": 3, "lidar": asdict(lidar), "version": version}
+    manifest = raw / "case_manifest.json"
+    current = json.loads(manifest.read_text()) if manifest.is_file() else None
+    if current != want:
+        task = progress.add("scanning the occlusion scene", 1)
+        with atomic_dir(raw) as tmp:
+            write_v2xsim(tmp, version, [build_case_study_scene(seed=0, lidar=lidar, frames=3)])
+            write_json(tmp / "case_manifest.json", want)
+        progress.advance(task, 1)
+
+    pcfg = from_dict(PreprocessConfig, {k: v for k, v in src_cfg.items() if k in PreprocessConfig.__dataclass_fields__})
+    pcfg.dataset = "case_study"
+    pcfg.dataroot = str(raw)
+    pcfg.version = version
+    pre = run_preprocess(pcfg, cdir.parent, progress=progress)
+    frames = FramesCache(pre.frames_path)
+
+    det_sha = sha256_file(det_path)
+    fpath = cdir / f"features-{features_hash(det_sha, str(frames.attrs.get('input_hash', '')), True)}.h5"
+    if not fpath.is_file():
+        bundle = load_detector(det_path)
+        for old in cdir.glob("features-*.h5"):
+            old.unlink(missing_ok=True)
+        task = progress.add("encoding the occlusion scene", 1)
+        build_features_cache(bundle, frames, fpath, PretrainConfig(dataset=cfg.dataset, cache_root=str(root)),
+                             with_tables=True)
+        progress.advance(task, 1)
+    features = FeaturesCache(fpath)
+    frame = int(np.flatnonzero(frames.keyframe == cfg.keyframe)[0])
+    row = int(np.flatnonzero(features.index == frame)[0])
+    labels = [CASE_AGENT_NAMES.get(a, a) for a in frames.agent_names]
+    names = {instance_token("case-study", t): t.replace("target_", "hidden ") for t in CASE_STUDY_TARGETS}
+    return CaseSource(frames, features, frame, row, labels, _load_world_map(frames, frame),
+                      "the synthetic occlusion scene (paper Fig. 11)", names)
+
+
+def dataset_frame_source(cfg: CaseStudyConfig, root: Path) -> CaseSource:
+    """A frame of the dataset's own caches (any split)."""
+    from .data.frames import FramesCache
+    from .perception.features import FeaturesCache
+    from .scheduling_data import features_path_for
+
+    ddir = root / cfg.dataset
+    _require(ddir / "frames.h5", "frames cache", f"run `schedcp preprocess --dataset {cfg.dataset}` first")
+    frames = FramesCache(ddir / "frames.h5")
+    if not 0 <= int(cfg.frame) < len(frames):
+        raise SchedcpError(f"--frame {cfg.frame}: {ddir / 'frames.h5'} has frames 0..{len(frames) - 1}")
+    features = FeaturesCache(features_path_for(root, cfg.dataset))
+    rows = np.flatnonzero(features.index == int(cfg.frame))
+    if len(rows) == 0:
+        raise CacheError(f"{features.path}: frame {cfg.frame} is not in the features cache",
+                         hint="rerun `schedcp pretrain`")
+    return CaseSource(frames, features, int(cfg.frame), int(rows[0]), _slot_labels(frames),
+                      _load_world_map(frames, int(cfg.frame)),
+                      f"frame {cfg.frame} of {cfg.dataset} (scene {int(frames.scene[cfg.frame])}, "
+                      f"keyframe {int(frames.keyframe[cfg.frame])})")
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# The replay
+# --------------------------------------------------------------------------------------------------------------------
+def hidden_vehicles(num_points: np.ndarray, ignore: np.ndarray, owner: np.ndarray, min_points: int) -> np.ndarray:
+    """Indices of the GT vehicles the ego cannot see (< ``min_points`` of its points) but a collaborator can; the
+    collaborators' own vehicles are not counted (they announce themselves)."""
+    ego = num_points[:, 0] < min_points
+    other = num_points[:, 1:].max(axis=1) >= min_points if num_points.shape[1] > 1 else np.zeros(len(ego), bool)
+    return np.flatnonzero(ego & other & ~np.asarray(ignore, bool) & (np.asarray(owner) < 0))
+
+
+def recovered_by(det_boxes: np.ndarray, det_scores: np.ndarray, gt: np.ndarray, which: np.ndarray,
+                 score_threshold: float, iou_threshold: float) -> np.ndarray:
+    """Which GT boxes of ``which`` a detection (score >= threshold) overlaps with BEV IoU >= ``iou_threshold``."""
+    from .perception.ap import rotated_iou_bev
+
+    keep = det_scores >= score_threshold
+    if len(which) == 0 or not keep.any():
+        return np.zeros(len(which), dtype=bool)
+    iou = rotated_iou_bev(np.asarray(det_boxes[keep], np.float64), np.asarray(gt[which], np.float64))
+    return iou.max(axis=0) >= iou_threshold
+
+
+def schedule_reading(actions: np.ndarray, rates: np.ndarray, remaining: np.ndarray, present: np.ndarray,
+                     low_fraction: float = 0.1) -> dict[str, Any]:
+    """How a schedule relates to channel and semantics: agreement with the best link (rate) and with the richest
+    collaborator (remaining confidence), in the slots where the remaining score is high (>= ``low_fraction`` of its
+    initial total) and where it is low."""
+    t = len(actions)
+    rates = np.where(present[None], rates, -np.inf)
+    rem = np.where(present[None], remaining[:t], -np.inf)
+    best_rate = rates.argmax(1)
+    richest = rem.argmax(1)
+    total = remaining[:t].sum(1)
+    high = total >= low_fraction * max(float(remaining[0].sum()), 1e-12)
+
+    def frac(mask: np.ndarray, ref: np.ndarray) -> float | None:
+        return None if not mask.any() else round(float((actions[mask] == ref[mask]).mean()), 4)
+
+    return {"agrees_with_max_rate": frac(np.ones(t, bool), best_rate),
+            "agrees_with_richest": frac(np.ones(t, bool), richest),
+            "high_semantics_slots": int(high.sum()),
+            "agrees_with_richest_while_high": frac(high, richest),
+            "agrees_with_max_rate_while_low": frac(~high, best_rate),
+            "low_fraction": low_fraction}
+
+
+def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progress=None) -> CaseStudyResult:
+    """Replay one frame for every method on one channel draw; returns the per-slot series and the detections."""
+    from .env import EnvConfig, SchedulingEnv
+    from .evaluate import _make_policy, bound_result, resolve_methods, rollout
+    from .perception.ap import evaluate_ap
+    from .scheduling_data import decode_final, load_scheduling_data
+
+    progress = progress or NullProgress()
+    root = Path(cache_root)
+    validate_bandwidth(cfg.channel, cfg.bandwidth_khz)
+    slot = cfg.channel.slot_ms
+    if cfg.interval_ms <= 0 or abs(cfg.interval_ms / slot - round(cfg.interval_ms / slot)) > 1e-9:
+        raise SchedcpError(f"--interval {cfg.interval_ms:g}ms is not a positive multiple of the {slot:g} ms slot")
+    if not (0.0 < cfg.score_threshold < 1.0):
+        raise SchedcpError(f"--score-threshold {cfg.score_threshold:g}: must be in (0, 1)")
+    src = occlusion_scene_source(cfg, root, progress) if cfg.frame is None else dataset_frame_source(cfg, root)
+    frames, features = src.frames, src.features
+    agents_dir = root / cfg.dataset / "agents"
+    requested = cfg.methods
+    if requested is None:
+        requested = [m for m in CASE_METHODS if m not in ("schedcp", "schedcp_wl") or (agents_dir / m).is_dir()]
+    methods = resolve_methods([m for m in requested if m not in REFERENCE], agents_dir)
+
+    data = load_scheduling_data(features, frames, "test", cfg.channel, seed=cfg.seed, rows=np.array([src.row]))
+    env = SchedulingEnv(data, EnvConfig(interval_ms=cfg.interval_ms, bandwidth_khz=cfg.bandwidth_khz, seed=cfg.seed,
+                                        channel=cfg.channel))
+    n = data.num_collaborators
+    fd = frames.frame(src.frame)
+    gt, ignore = features.gt(src.row)
+    inside = (np.abs(fd.boxes[:, 0]) < frames.bev_range_m) & (np.abs(fd.boxes[:, 1]) < frames.bev_range_m)
+    num_points = fd.box_num_points[inside]
+    if len(num_points) != len(gt):
+        raise CacheError(f"{features.path}: GT of frame {src.frame} does not match {frames.path}",
+                         hint="rerun `schedcp pretrain`")
+    min_points = int(json.loads(frames.attrs["config"]).get("min_points_visible", 5))
+    hidden = hidden_vehicles(num_points, ignore, fd.box_agent[inside], min_points)
+    with frames:
+        instances = frames._file()["boxes/instance"][frames.box_offsets[src.frame]:frames.box_offsets[src.frame + 1]]
+    instances = [i.decode() if isinstance(i, bytes) else str(i) for i in np.asarray(instances)[inside]]
+    hidden_names = [src.names.get(instances[i], f"vehicle {int(i)}") for i in hidden]
+    present = data.present[0]
+
+    rows_by_frame = {int(data.frame_ids[0]): src.row}
+    task = progress.add("replaying", len(methods) + len(REFERENCE))
+    out_methods: dict[str, Any] = {}
+    rates_all = None
+    for m in [*methods, *REFERENCE]:
+        if m in REFERENCE:
+            res = bound_result(env, np.array([0]), m)
+        else:
+            policy = _make_policy(m, agents_dir, cfg.agent_seed, n)
+            res = rollout(env, policy, np.array([0]), record=True)
+            if rates_all is None:
+                rates_all = res.rates_all[0]
+            elif not np.allclose(rates_all, res.rates_all[0]):  # paired draws: a broken pairing must not pass
+                raise SchedcpError(f"method '{m}' saw another channel draw than the first method")
+        dec = decode_final(features, rows_by_frame, data.frame_ids, res.masks)
+        det = dec.detections[0]
+        ap = evaluate_ap([det], [gt], [ignore], (0.5, 0.7))
+        found = recovered_by(det.boxes, det.scores, gt, hidden, cfg.score_threshold, cfg.iou_threshold)
+        mask = res.masks[0].astype(np.int64)
+        cells = {src.labels[j + 1]: int(((mask >> j) & 1).sum()) for j in range(n)}
+        entry: dict[str, Any] = {
+            "ap50": _num(ap[0.5]), "ap70": _num(ap[0.7]), "loss_det": _num(float(res.loss_det[0])),
+            "utility": _num(float(res.utility[0])), "cells_received": cells,
+            "hidden_recovered": [hidden_names[k] for k in np.flatnonzero(found)],
+            "hidden_recovered_count": int(found.sum()), "hidden_total": int(len(hidden)),
+            "detections": [[round(float(v), 3) for v in b] + [round(float(s), 4)]
+                           for b, s in zip(det.boxes, det.scores) if s >= cfg.score_threshold],
+        }
+        if m not in REFERENCE:
+            acts = res.actions[0].astype(int)
+            rem = res.remaining[0]
+            entry.update(
+                actions=acts.tolist(), scheduled=[src.labels[a + 1] for a in acts],
+                rate_mbps=_num(float(np.nanmean(res.rates_mbps[0]))),
+                slot_rate_mbps=[_num(float(v)) for v in res.rates_mbps[0]],
+                remaining_confidence=np.round(rem, 4).tolist(),
+                slots_per_collaborator={src.labels[j + 1]: int((acts == j).sum()) for j in range(n)},
+                first_scheduled=src.labels[acts[0] + 1],
+                reading=schedule_reading(acts, rates_all, rem, present),
+            )
+        out_methods[m] = entry
+        progress.advance(task, 1, method=m)
+
+    seen_by = {hidden_names[k]: [src.labels[a] for a in range(1, n + 1) if num_points[i, a] >= min_points]
+               for k, i in enumerate(hidden)}
+    summary: dict[str, Any] = {
+        "schema_version": CASE_SCHEMA,
+        "source": src.origin, "dataset": cfg.dataset, "frame": src.frame,
+        "frames_path": str(frames.path), "features_path": str(features.path),
+        "config": {"bandwidth_khz": cfg.bandwidth_khz, "interval_ms": cfg.interval_ms, "slot_ms": slot,
+                   "slots": env.slots, "collaborators": n, "seed": cfg.seed, "agent_seed": cfg.agent_seed,
+                   "score_threshold": cfg.score_threshold, "iou_threshold": cfg.iou_threshold,
+                   "bits_per_cell": cfg.channel.bits_per_cell},
+        "agents": src.labels, "present": [bool(p) for p in present],
+        "distance_m": [_num(float(v)) for v in data.distance_m[0]],
+        "rates_mbps": np.round(rates_all, 4).tolist() if rates_all is not None else None,
+        "hidden": [{"name": hidden_names[k], "box": [round(float(v), 3) for v in gt[i]], "seen_by": seen_by[hidden_names[k]],
+                    "points_by_agent": {src.labels[a]: int(num_points[i, a]) for a in range(n + 1)}}
+                   for k, i in enumerate(hidden)],
+        "methods": out_methods,
+    }
+    scene = {"points": fd.points, "pose": fd.pose, "present": fd.present, "gt": gt, "ignore": ignore,
+             "hidden": hidden, "hidden_names": hidden_names, "labels": src.labels, "world_map": src.world_map,
+             "ego_global_pose": _ego_global_pose(frames, src.frame), "range_m": float(frames.bev_range_m)}
+    features.close()
+    frames.close()
+    return CaseStudyResult(summary, scene)
+
+
+def _ego_global_pose(frames, frame: int) -> np.ndarray:
+    with frames:
+        return np.asarray(frames._file()["agents/global_pose"][frame, 0], np.float64)
+
+
+def _num(x: float) -> float | None:
+    return None if not np.isfinite(x) else round(float(x), 6)
+
+
+def remove_case_study_cache(cache_root: str | Path, dataset: str) -> None:
+    """Drop the occlusion scene's cached dataset (it is rebuilt on the next run)."""
+    shutil.rmtree(Path(cache_root) / dataset / "case_study", ignore_errors=True)

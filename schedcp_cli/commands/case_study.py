@@ -1,0 +1,111 @@
+"""``schedcp case-study``: the paper's occlusion case study (Figs. 11-13, Table V) on one channel draw."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.table import Table
+
+from ..config import parse_bandwidths_khz, parse_duration_ms, resolve_cache_root
+from ._common import CacheOption, console, handle_errors
+
+RICH_COLOURS = ["white", "red", "blue", "green", "magenta", "yellow", "cyan"]
+SHADES = " ▁▂▃▄▅▆▇"
+
+
+def slot_grid(summary: dict, method: str) -> Table:
+    """A row per collaborator, a column per slot: the scheduled one marked █, else its link's rate as a shade."""
+    e = summary["methods"][method]
+    rates = summary["rates_mbps"]
+    top = max(max(r) for r in rates) or 1.0
+    labels = summary["agents"][1:]
+    t = Table(title=f"{method}: decisions per {summary['config']['slot_ms']:g} ms slot "
+                    f"(█ scheduled; otherwise the link's rate, ▁ low to ▇ high)", title_justify="left")
+    t.add_column("collaborator")
+    t.add_column("slots 1.." + str(len(e["actions"])), no_wrap=True)
+    t.add_column("slots", justify="right")
+    t.add_column("remaining conf. (start → end)", justify="right")
+    for j, name in enumerate(labels):
+        colour = RICH_COLOURS[(j + 1) % len(RICH_COLOURS)]
+        cells = []
+        for s, a in enumerate(e["actions"]):
+            if a == j:
+                cells.append(f"[bold {colour}]█[/]")
+            else:
+                level = int(round(rates[s][j] / top * (len(SHADES) - 2))) + 1 if rates[s][j] > 0 else 0
+                cells.append(f"[dim]{SHADES[min(level, len(SHADES) - 1)]}[/]")
+        rem = e["remaining_confidence"]
+        t.add_row(f"[{colour}]{name}[/]", "".join(cells), str(e["slots_per_collaborator"][name]),
+                  f"{rem[0][j]:.1f} → {rem[-1][j]:.1f}")
+    return t
+
+
+def methods_table(summary: dict) -> Table:
+    hidden = summary["hidden"]
+    t = Table(title=f"{summary['source']}: {len(hidden)} vehicles hidden from the ego "
+                    f"({', '.join(h['name'] + ' seen by ' + '/'.join(h['seen_by']) for h in hidden) or 'none'})",
+              title_justify="left")
+    for col in ("method", "hidden found", "AP@0.5", "AP@0.7", "rate (Mbps)", "first", "slots per collaborator"):
+        t.add_column(col, justify="left" if col in ("method", "first", "slots per collaborator") else "right",
+                     no_wrap=True)
+    for m, e in summary["methods"].items():
+        fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+        per = e.get("slots_per_collaborator")
+        t.add_row(m, f"{e['hidden_recovered_count']}/{e['hidden_total']}", fmt(e["ap50"]), fmt(e["ap70"]),
+                  "-" if e.get("rate_mbps") is None else f"{e['rate_mbps']:.2f}", e.get("first_scheduled", "-"),
+                  " ".join(f"{k}:{v}" for k, v in per.items()) if per else "-")
+    return t
+
+
+def write_case_outputs(result, ddir: Path) -> list[Path]:
+    from ..io import write_json
+    from ..plots_case import plot_case_detections, plot_case_scene, plot_case_slots
+
+    fig = ddir / "figures"
+    paths = [write_json(ddir / "results" / "case_study.json", result.summary)]
+    paths.append(plot_case_scene(result.scene, fig / "case_study_scene.png"))
+    if any("actions" in e for e in result.summary["methods"].values()):
+        paths.append(plot_case_slots(result.summary, fig / "case_study_slots.png"))
+    paths.append(plot_case_detections(result.summary, result.scene, fig / "case_study_detections.png"))
+    return paths
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("case-study")
+    @handle_errors
+    def case_study_cmd(
+        frame: Optional[int] = typer.Option(None, "--frame", help="Replay this frame of the dataset's frames.h5 instead of the occlusion scene."),
+        keyframe: int = typer.Option(0, "--keyframe", help="Keyframe of the occlusion scene (0, 1, 2)."),
+        bandwidth: str = typer.Option("200kHz", "--bandwidth", help="Channel bandwidth (Table V: 200 kHz)."),
+        interval: str = typer.Option("200ms", "--interval", help="Sensor interval (40 slots of 5 ms)."),
+        methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated methods (default: trained agents and the baselines)."),
+        seed: int = typer.Option(0, "--seed", help="Channel seed."),
+        agent_seed: int = typer.Option(0, "--agent-seed", help="Which trained seed of each learned agent."),
+        score_threshold: float = typer.Option(0.5, "--score-threshold", help="Detections drawn and counted at or above this score."),
+        dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset whose detector and agents are replayed."),
+        cache: Optional[Path] = CacheOption,
+    ) -> None:
+        """Replay the occlusion case study slot by slot for every method (Figs. 11-13)."""
+        from ..case_study import CaseStudyConfig, run_case_study
+        from ..errors import SchedcpError
+        from ..progress import RichProgress
+
+        bws = parse_bandwidths_khz(bandwidth, 100.0)
+        if len(bws) != 1:
+            raise SchedcpError(f"--bandwidth {bandwidth}: the case study takes one bandwidth")
+        cfg = CaseStudyConfig(dataset=dataset, frame=frame, keyframe=keyframe, bandwidth_khz=bws[0],
+                              interval_ms=parse_duration_ms(interval), seed=seed, agent_seed=agent_seed,
+                              methods=[m.strip() for m in methods.split(",") if m.strip()] if methods else None,
+                              score_threshold=score_threshold)
+        root = resolve_cache_root(cache)
+        with RichProgress(console) as progress:
+            result = run_case_study(cfg, root, progress)
+        s = result.summary
+        learned = [m for m in ("schedcp", "schedcp_wl") if m in s["methods"]]
+        for m in learned or [next(m for m, e in s["methods"].items() if "actions" in e)]:
+            console.print(slot_grid(s, m))
+        console.print(methods_table(s))
+        paths = write_case_outputs(result, root / dataset)
+        console.print(f"results: [bold]{paths[0]}[/], figures: {', '.join(str(p) for p in paths[1:])}")

@@ -1,0 +1,70 @@
+"""``schedcp observations``: the paper's Table I (Observations 2 and 3) from the subset tables."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.table import Table
+
+from ..config import resolve_cache_root
+from ._common import CacheOption, console, handle_errors
+
+
+def render_observations(s: dict) -> None:
+    t2f, vio, paper = s["true_to_false"], s["violation"], s["paper"]
+    fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    t = Table(title=f"Table I on {s['frames']} {s['split']} frames of {s['frames_from']} "
+                    f"(zeta = {s['zeta']:g}, {s['mode']})", title_justify="left")
+    t.add_column("collaborators")
+    for n in t2f["collaborators"]:
+        t.add_column(str(n), justify="right")
+    t.add_row("True-to-False (%)", *[fmt(v) for v in t2f["probability_pct"]])
+    t.add_row("  object cells (%)", *[fmt(v) for v in t2f["object_cells_pct"]])
+    t.add_row("  per step (%)", *[fmt(v) for v in t2f["per_step_pct"]])
+    t.add_row("[dim]paper (%)[/]", *[fmt(paper["true_to_false_pct"].get(str(n))) for n in t2f["collaborators"]])
+    console.print(t)
+    v = Table(title="Observation 3 violation: |change| >= sqrt(xi) among changes away from the label",
+              title_justify="left")
+    v.add_column("threshold xi")
+    for xi in vio["xi"]:
+        v.add_column(f"{xi:g}", justify="right")
+    v.add_row("violation (%)", *[fmt(x) for x in vio["probability_pct"]])
+    v.add_row("  of all changes (%)", *[fmt(x) for x in vio["unconditional_pct"]])
+    v.add_row("[dim]paper (%)[/]", *[fmt(paper["violation_pct"].get(str(xi))) for xi in vio["xi"]])
+    console.print(v)
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("observations")
+    @handle_errors
+    def observations_cmd(
+        dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset whose detector is used."),
+        frames_from: Optional[str] = typer.Option(None, "--frames-from", help="Score the frames of this dataset (e.g. a 5-collaborator world) with --dataset's detector."),
+        split: str = typer.Option("test", "--split", help="train, val or test."),
+        frames: Optional[int] = typer.Option(None, "--frames", help="At most this many frames."),
+        xi: str = typer.Option("0.001,0.005,0.01,0.05", "--xi", help="Comma-separated Observation 3 thresholds."),
+        cache: Optional[Path] = CacheOption,
+    ) -> None:
+        """Table I: True-to-False probability by collaborator count and the Observation 3 violation probability."""
+        from ..errors import SchedcpError
+        from ..io import write_json
+        from ..observations import ObservationConfig, run_observations
+        from ..plots import plot_observations
+        from ..progress import RichProgress
+
+        try:
+            xis = [float(x) for x in xi.split(",") if x.strip()]
+        except ValueError:
+            raise SchedcpError(f"--xi {xi}: expected comma-separated numbers, e.g. 0.001,0.01") from None
+        cfg = ObservationConfig(dataset=dataset, frames_from=frames_from, split=split, max_frames=frames, xis=xis)
+        root = resolve_cache_root(cache)
+        with RichProgress(console) as progress:
+            summary = run_observations(cfg, root, progress)
+        render_observations(summary)
+        ddir = root / dataset
+        name = "observations" if not frames_from or frames_from == dataset else f"observations_{frames_from}"
+        path = write_json(ddir / "results" / f"{name}.json", summary)
+        fig = plot_observations(summary, ddir / "figures" / f"{name}.png")
+        console.print(f"results: [bold]{path}[/], figure: {fig}")

@@ -1,0 +1,101 @@
+"""`schedcp case-study` on the tiny pipeline: the occlusion scene through the real reader, paired channel draws,
+per-slot series that are consistent with the decisions, and one-line errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from schedcp_cli.case_study import CaseStudyConfig, hidden_vehicles, run_case_study, schedule_reading
+from schedcp_cli.cli import app
+
+
+@pytest.fixture(scope="module")
+def case_result(tiny_pipeline):
+    r = CliRunner().invoke(app, ["case-study", "--dataset", "synthetic-tiny", "--cache", str(tiny_pipeline)])
+    assert r.exit_code == 0, r.output
+    path = tiny_pipeline / "synthetic-tiny" / "results" / "case_study.json"
+    return json.loads(path.read_text()), r.output
+
+
+def test_case_study_outputs(case_result, tiny_pipeline):
+    s, output = case_result
+    assert s["config"]["slots"] == 40 and s["config"]["bandwidth_khz"] == 200.0  # Table V
+    assert s["agents"] == ["ego", "CAV1", "CAV2", "CAV3", "RSU"]
+    assert np.asarray(s["rates_mbps"]).shape == (40, 4)
+    # the six vehicles of the hand-built scene are the ones hidden from the ego (none of the agents' own boxes)
+    assert sorted(h["name"] for h in s["hidden"]) == [f"hidden {k}" for k in range(1, 7)]
+    assert all(h["points_by_agent"]["ego"] < 5 for h in s["hidden"])
+    for m in ("nearest", "round_robin", "max_rate", "greedy", "no_collab", "full_collab"):
+        assert m in s["methods"]
+    figs = tiny_pipeline / "synthetic-tiny" / "figures"
+    for name in ("case_study_scene.png", "case_study_slots.png", "case_study_detections.png"):
+        assert (figs / name).stat().st_size > 10_000
+    assert "█" in output  # the terminal grid marks the scheduled collaborator
+
+
+def test_decisions_match_the_recorded_channel(case_result):
+    s, _ = case_result
+    rates = np.asarray(s["rates_mbps"])
+    mr = s["methods"]["max_rate"]
+    assert mr["actions"] == rates.argmax(1).tolist()  # Max Rate picks the best recorded link every slot
+    rr = s["methods"]["round_robin"]["actions"]
+    assert rr[:8] == [0, 1, 2, 3, 0, 1, 2, 3]
+    # remaining confidence only falls, and only for the collaborator that transmits
+    for m, e in s["methods"].items():
+        if "actions" not in e:
+            continue
+        rem = np.asarray(e["remaining_confidence"])
+        assert rem.shape == (41, 4)
+        d = np.diff(rem, axis=0)
+        assert (d <= 1e-6).all(), m
+        for t, a in enumerate(e["actions"]):
+            others = [j for j in range(4) if j != a]
+            assert np.allclose(d[t, others], 0.0, atol=1e-6), (m, t)
+    assert s["methods"]["full_collab"]["cells_received"]["CAV1"] >= s["methods"]["nearest"]["cells_received"]["CAV1"]
+
+
+def test_rerun_reuses_the_scanned_scene(case_result, tiny_pipeline):
+    cdir = tiny_pipeline / "synthetic-tiny" / "case_study"
+    feats = sorted(cdir.glob("features-*.h5"))
+    assert len(feats) == 1
+    before = (feats[0].stat().st_mtime_ns, (cdir / "frames.h5").stat().st_mtime_ns)
+    res = run_case_study(CaseStudyConfig(dataset="synthetic-tiny", methods=["round_robin"]), tiny_pipeline)
+    assert list(res.summary["methods"]) == ["round_robin", "no_collab", "full_collab"]
+    assert (feats[0].stat().st_mtime_ns, (cdir / "frames.h5").stat().st_mtime_ns) == before
+
+
+def test_replay_of_a_dataset_frame(tiny_pipeline):
+    res = run_case_study(CaseStudyConfig(dataset="synthetic-tiny", frame=0, methods=["nearest", "max_rate"]),
+                         tiny_pipeline)
+    assert res.summary["frame"] == 0 and "frame 0 of synthetic-tiny" in res.summary["source"]
+    assert len(res.summary["methods"]["nearest"]["actions"]) == 40
+
+
+def test_hidden_vehicles_and_reading():
+    nump = np.array([[0, 30, 0], [50, 10, 0], [2, 0, 8], [0, 0, 3], [0, 40, 0]])
+    owner = np.array([-1, -1, -1, -1, 2])  # the last box is a collaborator's own vehicle
+    assert hidden_vehicles(nump, np.zeros(5, bool), owner, 5).tolist() == [0, 2]
+    rates = np.array([[1.0, 5.0], [1.0, 5.0], [1.0, 5.0]])
+    remaining = np.array([[10.0, 1.0], [0.5, 1.0], [0.5, 0.0], [0.5, 0.0]])
+    r = schedule_reading(np.array([0, 1, 1]), rates, remaining, np.array([True, True]))
+    assert r["agrees_with_max_rate"] == pytest.approx(2 / 3, abs=1e-4)
+    assert r["high_semantics_slots"] == 2  # totals 11, 1.5 >= 1.1; then 0.5 < 1.1
+    assert r["agrees_with_richest_while_high"] == 1.0  # slot 0: CAV with 10; slot 1: 1.0 > 0.5
+    assert r["agrees_with_max_rate_while_low"] == 1.0
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--frame", "9999"], "--frame 9999"),
+    (["--bandwidth", "5kHz"], "bandwidth"),
+    (["--keyframe", "7"], "--keyframe 7"),
+    (["--bandwidth", "200,300kHz"], "one bandwidth"),
+    (["--methods", "schedcp_wl"], "schedcp_wl"),
+])
+def test_bad_input(tiny_pipeline, args, needle):
+    r = CliRunner().invoke(app, ["case-study", "--dataset", "synthetic-tiny", "--cache", str(tiny_pipeline), *args])
+    assert r.exit_code == 2, r.output
+    assert needle in r.output and "Traceback" not in r.output
