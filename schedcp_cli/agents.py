@@ -218,3 +218,24 @@ def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | No
     agent = DDQNAgent(payload["obs_dim"], payload["num_actions"], dq)
     agent.load_state_dict(payload["agent"])
     return DDQNPolicy(agent, name_dir.name, bool(cfg.get("time_feature", False)))
+
+
+def agent_status(cfg: TrainStageConfig, cache_root: str | Path = "cache") -> str:
+    """``current``: a checkpoint of this config trained for ``cfg.train.episodes`` on the current features cache;
+    ``partial``: the same, fewer episodes (resume it); ``missing``: anything else (train afresh)."""
+    from .scheduling_data import features_path_for
+
+    root = Path(cache_root)
+    ckpt = agent_dir(root, cfg.dataset, cfg.agent_name, cfg.seed) / "checkpoint.pt"
+    if not ckpt.is_file():
+        return "missing"
+    try:
+        payload = _load_checkpoint(ckpt)
+        fpath = str(features_path_for(root, cfg.dataset))
+    except CacheError:
+        return "missing"
+    cfg.train.seed = cfg.seed
+    if payload.get("signature_hash") != sha256_json(config_signature(cfg)) or payload.get("features_path") != fpath:
+        return "missing"
+    done = int(payload.get("state", {}).get("episode", 0))
+    return "current" if done >= cfg.train.episodes else "partial"

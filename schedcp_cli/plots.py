@@ -140,3 +140,24 @@ def plot_observations(summary: dict[str, Any], path: Path) -> Path:
     fig.suptitle(f"Table I on {summary['frames']} {summary['split']} frames of {summary['frames_from']}")
     fig.tight_layout()
     return _save(fig, path)
+
+
+def plot_ap_vs_interval(table: dict[str, Any], path: Path) -> Path:
+    """Fig. 10: AP@0.5 / AP@0.7 of every method vs the sensor interval, at one bandwidth."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    x = table["intervals_ms"]
+    for ax, metric in zip(axes, ("ap50", "ap70")):
+        for name, m in table["methods"].items():
+            y = [float("nan") if v is None else v for v in m[metric]]
+            e = [0 if c is None else c for c in m[f"{metric}_ci95"]]
+            ax.errorbar(x, y, yerr=e if any(e) else None, label=LABELS.get(name, name), capsize=3,
+                        **STYLE.get(name, dict(marker="o")))
+        ax.set_xscale("log")
+        ax.set_xticks(x, [f"{v:g}" for v in x])
+        ax.set_xlabel("Sensor interval (ms)")
+        ax.set_ylabel(YLABELS[metric])
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"AP vs sensor interval at {table['bandwidth_khz']:g} kHz")
+    fig.tight_layout()
+    return _save(fig, path)

@@ -597,3 +597,24 @@ def run_pretrain(cfg: PretrainConfig, console: Console | None = None, progress: 
         epochs_run=cfg.epochs - start_epoch, train_frames=n_train, test_frames=int(len(test_idx)),
         train_fps=train_fps, features_fps=features_fps, timings=timings, history=history,
         resumed_from_epoch=start_epoch if cfg.resume else None, summary=summary)
+
+
+def pretrained_is_current(cfg: PretrainConfig) -> bool:
+    """True when ``detector.pt``, its features cache and ``results/pretrain.json`` are there for this very config
+    and frames cache (what `schedcp demo` skips)."""
+    dataset_dir = Path(cfg.cache_root) / cfg.dataset
+    detector_path = dataset_dir / "detector" / "detector.pt"
+    results = dataset_dir / "results" / "pretrain.json"
+    frames_path = dataset_dir / "frames.h5"
+    if not (detector_path.is_file() and results.is_file() and frames_path.is_file()):
+        return False
+    try:
+        with FramesCache(frames_path) as frames:
+            frames_hash = str(frames.attrs.get("input_hash", ""))
+        summary = json.loads(results.read_text())
+    except (CacheError, OSError, json.JSONDecodeError):
+        return False
+    if not _detector_matches(detector_path, sha256_json(training_signature(cfg)), frames_hash, cfg.epochs):
+        return False
+    fpath = summary.get("features_path")
+    return bool(fpath) and _valid_features(Path(fpath), sha256_file(detector_path))

@@ -1,0 +1,48 @@
+"""``schedcp demo``: every stage on the quick preset, end to end, skipping what is cached."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.table import Table
+
+from ..config import resolve_cache_root
+from ._common import CacheOption, console, handle_errors
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("demo")
+    @handle_errors
+    def demo_cmd(
+        preset: str = typer.Option("quick", "--preset", help="World preset: quick (about 25 min on 2 cores) or paper."),
+        seeds: int = typer.Option(3, "--seeds", help="Training seeds per agent (confidence intervals need >= 2)."),
+        five: bool = typer.Option(True, "--five-collaborators/--no-five-collaborators", help="Also build a small 5-collaborator test world for Table I."),
+        threads: int = typer.Option(0, "--threads", help="Torch CPU threads for training (0: default)."),
+        cache: Optional[Path] = CacheOption,
+    ) -> None:
+        """Run the whole study (preprocess, pretrain, train, eval, case study, Table I, report)."""
+        from ..demo import DemoConfig, run_demo
+        from ..progress import RichProgress
+
+        cfg = DemoConfig(preset=preset, seeds=seeds, five_collaborators=five, threads=threads)
+        root = resolve_cache_root(cache)
+
+        def said(rec) -> None:
+            colour = "green" if rec.status == "ran" else "dim"
+            console.print(f"[{colour}]{rec.status:>6}[/] {rec.stage:<28} {rec.seconds:8.1f} s  {rec.detail}",
+                          highlight=False)
+
+        with RichProgress(console) as progress:
+            records = run_demo(cfg, root, progress, on_stage=said, console=console)
+        t = Table(title=f"schedcp demo ({preset}): time per stage", title_justify="left")
+        t.add_column("stage")
+        t.add_column("status")
+        t.add_column("seconds", justify="right")
+        for r in records:
+            t.add_row(r.stage, r.status, f"{r.seconds:.1f}")
+        t.add_row("[bold]total[/]", "", f"[bold]{sum(r.seconds for r in records):.1f}[/]")
+        console.print(t)
+        ddir = root / cfg.dataset
+        console.print(f"report: [bold]{ddir / 'report.md'}[/]  (self-contained page: {ddir / 'report.html'})")

@@ -1,0 +1,209 @@
+"""``schedcp demo``: the whole study on one preset, end to end, skipping every stage whose artifacts are current.
+
+Stages: preprocess -> pretrain -> train SchedCP and SchedCP-wl (K seeds each) -> eval over 200-600 kHz (K seeds)
+-> eval at short sensor intervals (Fig. 10) -> case study -> Table I (plus a small 5-collaborator test world, scored
+with the same detector, for Table I's fifth column) -> report. Each stage is the same plain function the CLI
+command calls; the breakdown of seconds per stage goes to ``results/demo.json`` and into the report.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from .errors import SchedcpError
+from .progress import NullProgress
+
+
+@dataclass
+class DemoConfig:
+    preset: str = "quick"
+    seeds: int = 3  # training seeds per agent; eval pairs seed k's channel with seed k's agents
+    bandwidths_khz: list[float] = field(default_factory=lambda: [200.0, 300.0, 400.0, 500.0, 600.0])
+    train_bandwidth_khz: float = 300.0
+    intervals_ms: list[float] = field(default_factory=lambda: [20.0, 50.0, 100.0])
+    five_collaborators: bool = True  # the extra world for Table I's 5-collaborator column
+    episodes: dict[str, int] | None = None  # per reward; None: the paper's 30,000 / 20,000
+    threads: int = 0  # torch threads for training (0: torch's default)
+
+    @property
+    def dataset(self) -> str:
+        return f"synthetic-{self.preset}"
+
+    @property
+    def five_dataset(self) -> str:
+        return f"synthetic-{self.preset}-n5"
+
+
+@dataclass
+class StageRecord:
+    stage: str
+    seconds: float
+    status: str  # "ran" | "cached"
+    detail: str = ""
+    computed_s: float | None = None  # when cached: what the run that computed it took (from the last demo.json)
+
+    def __post_init__(self) -> None:
+        if self.status == "ran":
+            self.computed_s = self.seconds
+
+
+def _newer(output: Path, inputs: list[Path]) -> bool:
+    """``output`` exists and is newer than every existing input."""
+    if not output.is_file():
+        return False
+    t = output.stat().st_mtime
+    return all(not p.exists() or p.stat().st_mtime < t for p in inputs)
+
+
+def five_collaborator_config(preset: str):
+    """A test-only world with 4 CAVs + the RSU: frames for Table I's 5-collaborator column (no training)."""
+    from .config import preprocess_preset
+
+    cfg = preprocess_preset(preset)
+    cfg.dataset = f"synthetic-{preset}-n5"
+    cfg.max_collaborators = 5
+    cfg.world.num_cavs = 4
+    cfg.world.seed = cfg.world.seed + 1000
+    cfg.world.train_scenes = 0
+    cfg.world.val_scenes = 0
+    cfg.world.test_scenes = min(cfg.world.test_scenes, 4)
+    return cfg
+
+
+def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
+             on_stage: Callable[[StageRecord], None] | None = None, console=None) -> list[StageRecord]:
+    """Run (or skip) every stage; returns the per-stage records (also written to ``results/demo.json``)."""
+    from .agents import DEFAULT_EPISODES, TrainStageConfig, agent_status, run_train
+    from .case_study import CaseStudyConfig, run_case_study
+    from .commands.case_study import write_case_outputs
+    from .commands.eval import write_eval_outputs
+    from .config import preprocess_preset
+    from .data.preprocess import run_preprocess
+    from .evaluate import EvalConfig, run_eval
+    from .io import write_json
+    from .observations import ObservationConfig, run_observations
+    from .perception.config import pretrain_preset
+    from .perception.pretrain import pretrained_is_current, run_pretrain
+    from .plots import plot_observations
+    from .report import write_report
+    from .scheduling_data import features_path_for
+
+    if cfg.seeds < 1:
+        raise SchedcpError("--seeds must be at least 1")
+    progress = progress or NullProgress()
+    root = Path(cache_root)
+    ddir = root / cfg.dataset
+    records: list[StageRecord] = []
+    previous = {}
+    try:
+        previous = {s["stage"]: s for s in json.loads((ddir / "results" / "demo.json").read_text())["stages"]}
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+
+    def record(stage: str, t0: float, status: str, detail: str = "") -> None:
+        computed = None
+        if status == "cached" and stage in previous:
+            computed = previous[stage].get("computed_s")
+        rec = StageRecord(stage, time.perf_counter() - t0, status, detail, computed)
+        records.append(rec)
+        if on_stage is not None:
+            on_stage(rec)
+
+    # 1. preprocess
+    t0 = time.perf_counter()
+    pre = run_preprocess(preprocess_preset(cfg.preset), root, progress=progress)
+    record("preprocess", t0, "cached" if pre.reused else "ran", f"{pre.summary['frames_total']} frames")
+
+    # 2. pretrain
+    t0 = time.perf_counter()
+    pcfg = pretrain_preset(cfg.preset)
+    pcfg.cache_root = str(root)
+    if pretrained_is_current(pcfg):
+        record("pretrain", t0, "cached")
+    else:
+        res = run_pretrain(pcfg, console=console, progress=console is not None)
+        record("pretrain", t0, "ran", f"AP@0.7 full {res.ap['ap70'].get('full_collab', float('nan')):.3f}")
+    features = features_path_for(root, cfg.dataset)
+
+    # 3. train both agents, K seeds each
+    checkpoints = []
+    for reward in ("label-free", "label"):
+        for seed in range(cfg.seeds):
+            t0 = time.perf_counter()
+            tcfg = TrainStageConfig(dataset=cfg.dataset, reward=reward, bandwidth_khz=cfg.train_bandwidth_khz,
+                                    seed=seed)
+            tcfg.train.episodes = (cfg.episodes or DEFAULT_EPISODES)[reward]
+            tcfg.train.torch_threads = cfg.threads
+            status = agent_status(tcfg, root)
+            if status != "current":
+                run_train(tcfg, root, resume=status == "partial", progress=progress)
+            checkpoints.append(root / cfg.dataset / "agents" / tcfg.agent_name / f"seed_{seed}" / "checkpoint.pt")
+            record(f"train {tcfg.agent_name} seed {seed}", t0, "cached" if status == "current" else "ran",
+                   f"{tcfg.train.episodes} episodes")
+    inputs = [features, *checkpoints]
+
+    # 4. eval vs bandwidth, 5. short intervals
+    for interval in [200.0, *cfg.intervals_ms]:
+        t0 = time.perf_counter()
+        suffix = "" if interval == 200 else f"_{interval:g}ms"
+        out = ddir / "results" / f"eval{suffix}.json"
+        cached = False
+        if _newer(out, inputs):
+            s = json.loads(out.read_text())
+            cached = (s.get("seeds") == cfg.seeds and s.get("bandwidths_khz") == cfg.bandwidths_khz
+                      and {"schedcp", "schedcp_wl"} <= set(s.get("methods", {})))
+        if not cached:
+            ecfg = EvalConfig(dataset=cfg.dataset, bandwidths_khz=list(cfg.bandwidths_khz), interval_ms=interval,
+                              seeds=cfg.seeds)
+            write_eval_outputs(run_eval(ecfg, root, progress).summary, ddir)
+        record(f"eval {interval:g} ms", t0, "cached" if cached else "ran")
+
+    # 6. case study
+    t0 = time.perf_counter()
+    out = ddir / "results" / "case_study.json"
+    cached = _newer(out, inputs)
+    if not cached:
+        write_case_outputs(run_case_study(CaseStudyConfig(dataset=cfg.dataset), root, progress), ddir)
+    record("case study", t0, "cached" if cached else "ran")
+
+    # 7. Table I (and its 5-collaborator column)
+    t0 = time.perf_counter()
+    out = ddir / "results" / "observations.json"
+    cached = _newer(out, [features])
+    if not cached:
+        s = run_observations(ObservationConfig(dataset=cfg.dataset), root, progress)
+        write_json(out, s)
+        plot_observations(s, ddir / "figures" / "observations.png")
+    record("Table I", t0, "cached" if cached else "ran")
+    if cfg.five_collaborators:
+        t0 = time.perf_counter()
+        fcfg = five_collaborator_config(cfg.preset)
+        five = run_preprocess(fcfg, root, progress=progress)
+        out = ddir / "results" / f"observations_{fcfg.dataset}.json"
+        cached = _newer(out, [features, five.frames_path])
+        if not cached:
+            s = run_observations(ObservationConfig(dataset=cfg.dataset, frames_from=fcfg.dataset), root, progress)
+            write_json(out, s)
+            plot_observations(s, ddir / "figures" / f"observations_{fcfg.dataset}.png")
+        record("Table I, 5 collaborators", t0, "cached" if cached else "ran")
+
+    # 8. report (always: it only reads)
+    write_json(ddir / "results" / "demo.json", _demo_summary(cfg, records))
+    t0 = time.perf_counter()
+    md, page = write_report(ddir)
+    record("report", t0, "ran", str(md))
+    write_json(ddir / "results" / "demo.json", _demo_summary(cfg, records))
+    write_report(ddir)  # once more, so the report's stage table has the report's own line
+    return records
+
+
+def _demo_summary(cfg: DemoConfig, records: list[StageRecord]) -> dict[str, Any]:
+    return {"preset": cfg.preset, "dataset": cfg.dataset, "seeds": cfg.seeds,
+            "total_s": round(sum(r.seconds for r in records), 2),
+            "computed_total_s": round(sum(r.computed_s or 0.0 for r in records), 2),
+            "stages": [{"stage": r.stage, "seconds": round(r.seconds, 2), "status": r.status, "detail": r.detail,
+                        "computed_s": None if r.computed_s is None else round(r.computed_s, 2)} for r in records]}

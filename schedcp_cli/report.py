@@ -1,0 +1,391 @@
+"""``schedcp report``: every result of the study in ``cache/<dataset>/report.md`` and a self-contained HTML page.
+
+It only reads what the other stages wrote (``results/*.json``, ``figures/*.png``, ``agents/*/curve.json``), puts
+each figure and table beside the paper's own numbers where the paper states them, and derives every sentence of the
+reading from the numbers (nothing here is a fixed conclusion). A stage that has not run is listed with the command
+that produces it.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .errors import CacheError
+
+# The paper's stated numbers (V2X-Sim, DiscoNet backbone), for side-by-side reading only.
+PAPER_RATES_MBPS = {  # Table IV
+    "nearest": [3.82, 5.56, 7.25, 8.92, 10.54], "round_robin": [3.31, 4.80, 6.24, 7.65, 9.03],
+    "max_rate": [4.05, 5.90, 7.72, 9.50, 11.23], "schedcp": [3.75, 5.45, 7.13, 8.77, 10.38],
+    "schedcp_wl": [3.62, 5.28, 6.89, 8.48, 10.03]}
+PAPER_RATE_BANDWIDTHS = [200.0, 300.0, 400.0, 500.0, 600.0]
+PAPER_CLAIMS = [  # Section IV-B, at 300 kHz: (method, baseline, AP@0.5 gain %, AP@0.7 gain %)
+    ("schedcp", "nearest", 12.9, 16.3), ("schedcp_wl", "max_rate", 2.9, 4.0)]
+PAPER_ORDER = ["schedcp_wl", "schedcp", "max_rate", "round_robin", "nearest"]
+NAMES = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "max_rate": "Max Rate", "round_robin": "RR",
+         "nearest": "Nearest", "random": "Random", "proportional_fair": "Prop. fair", "greedy": "Greedy",
+         "no_collab": "No collab.", "full_collab": "Full collab."}
+
+
+@dataclass
+class Report:
+    blocks: list[tuple]
+
+    def h(self, level: int, text: str) -> None:
+        self.blocks.append(("h", level, text))
+
+    def p(self, text: str) -> None:
+        self.blocks.append(("p", text))
+
+    def table(self, header: list[str], rows: list[list[str]]) -> None:
+        self.blocks.append(("table", header, rows))
+
+    def img(self, path: Path, caption: str) -> None:
+        if path.is_file():
+            self.blocks.append(("img", path, caption))
+        else:
+            self.blocks.append(("p", f"*(figure missing: {path.name})*"))
+
+    def markdown(self, base: Path) -> str:
+        out = []
+        for b in self.blocks:
+            if b[0] == "h":
+                out.append("#" * b[1] + " " + b[2])
+            elif b[0] == "p":
+                out.append(b[1])
+            elif b[0] == "table":
+                out.append("| " + " | ".join(b[1]) + " |")
+                out.append("|" + "---|" * len(b[1]))
+                out += ["| " + " | ".join(r) + " |" for r in b[2]]
+            elif b[0] == "img":
+                out.append(f"![{b[2]}]({_rel(b[1], base)})\n\n*{b[2]}*")
+            out.append("")
+        return "\n".join(out)
+
+    def html(self, title: str) -> str:
+        body = []
+        for b in self.blocks:
+            if b[0] == "h":
+                body.append(f"<h{b[1]}>{html.escape(b[2])}</h{b[1]}>")
+            elif b[0] == "p":
+                body.append(f"<p>{_inline(b[1])}</p>")
+            elif b[0] == "table":
+                head = "".join(f"<th>{_inline(c)}</th>" for c in b[1])
+                rows = "".join("<tr>" + "".join(f"<td>{_inline(c)}</td>" for c in r) + "</tr>" for r in b[2])
+                body.append(f"<table><thead><tr>{head}</tr></thead><tbody>{rows}</tbody></table>")
+            elif b[0] == "img":
+                data = base64.b64encode(b[1].read_bytes()).decode()
+                body.append(f"<figure><img src=\"data:image/png;base64,{data}\" alt=\"{html.escape(b[2])}\">"
+                            f"<figcaption>{_inline(b[2])}</figcaption></figure>")
+        css = ("body{font-family:system-ui,sans-serif;max-width:1000px;margin:2em auto;padding:0 1em;color:#222}"
+               "table{border-collapse:collapse;margin:1em 0;font-size:0.9em}td,th{border:1px solid #ccc;"
+               "padding:3px 8px;text-align:right}th{background:#f3f3f3}td:first-child{text-align:left}"
+               "img{max-width:100%}figcaption{font-size:0.85em;color:#555}code{background:#f3f3f3;padding:0 3px}")
+        return (f"<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>{html.escape(title)}</title>"
+                f"<style>{css}</style></head><body>{''.join(body)}</body></html>")
+
+
+def _inline(text: str) -> str:
+    """Escape, then the two markdown inlines the report uses: `code` and **bold**."""
+    import re
+
+    t = html.escape(text)
+    t = re.sub(r"`([^`]+)`", r"<code>\1</code>", t)
+    t = re.sub(r"\*\*([^*]+)\*\*", r"<b>\1</b>", t)
+    return re.sub(r"\*([^*]+)\*", r"<i>\1</i>", t)
+
+
+def _rel(path: Path, base: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(base.resolve()))
+    except ValueError:
+        return str(path)
+
+
+def _load(path: Path) -> dict[str, Any] | None:
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError:
+        raise CacheError(f"{path}: not valid JSON", hint="rerun the stage that writes it") from None
+
+
+def _f(v: Any, nd: int = 3) -> str:
+    return "-" if v is None else f"{v:.{nd}f}"
+
+
+def _mci(m: dict, key: str, b: int, nd: int = 3) -> str:
+    v, c = m[key][b], (m.get(f"{key}_ci95") or [None] * len(m[key]))[b]
+    if v is None:
+        return "-"
+    return f"{v:.{nd}f}" + (f" ± {c:.{nd}f}" if c else "")
+
+
+def _bw_index(summary: dict, bw: float) -> int | None:
+    for i, b in enumerate(summary["bandwidths_khz"]):
+        if abs(b - bw) < 1e-9:
+            return i
+    return None
+
+
+def _gain(a: float | None, b: float | None) -> tuple[str, str]:
+    if a is None or b is None or b == 0:
+        return "-", "-"
+    return f"{100 * (a - b) / b:+.1f}%", f"{a - b:+.3f}"
+
+
+# --------------------------------------------------------------------------------------------------------------------
+def build_report(ddir: Path) -> Report:
+    """Assemble the report's blocks from the artifacts under ``ddir`` (cache/<dataset>)."""
+    r = Report([])
+    res, fig = ddir / "results", ddir / "figures"
+    pre, pt, ev = _load(res / "preprocess.json"), _load(res / "pretrain.json"), _load(res / "eval.json")
+    demo = _load(res / "demo.json")
+    r.h(1, f"SchedCP study on `{ddir.name}`")
+    r.p("Every number below was measured by this toolkit on this dataset; the paper's numbers (V2X-Sim, DiscoNet) "
+        "are given beside ours where the paper states them. Reproduction is *in kind*: our world, detector and "
+        "channel differ from the paper's, so trends are comparable, absolute values are not.")
+    if demo:
+        r.p(f"`schedcp demo` ({demo.get('seeds')} training seeds): seconds per stage in the last run, and what "
+            "computing each stage took when it last ran.")
+        r.table(["stage", "status", "seconds (last run)", "seconds to compute"],
+                [[s["stage"], s["status"], _f(s["seconds"], 1), _f(s.get("computed_s"), 1)]
+                 for s in demo.get("stages", [])]
+                + [["total", "", _f(demo.get("total_s"), 1), _f(demo.get("computed_total_s"), 1)]])
+
+    # ---- setup
+    r.h(2, "Data and detector")
+    if pre:
+        fr = pre.get("frames", {})
+        r.p(f"Frames: train {fr.get('train', '-')}, val {fr.get('val', '-')}, test {fr.get('test', '-')}; "
+            f"collaborators {max(len(pre.get('agents') or []) - 1, 0) or '-'}; "
+            f"GT vehicles hidden from the ego: {_f(pre.get('ego_occluded_fraction'))} of those visible to someone, "
+            f"of which a collaborator sees {_f(pre.get('collaborator_recovered_fraction'))}.")
+    else:
+        r.p("Not run yet: `schedcp preprocess`.")
+    if pt:
+        rows = [[k, _f(pt["ap50"].get(k)), _f(pt["ap70"].get(k))] for k in pt.get("ap50", {})]
+        r.table(["reception", "AP@0.5", "AP@0.7"], rows)
+    else:
+        r.p("Not run yet: `schedcp pretrain`.")
+
+    # ---- Fig. 6
+    r.h(2, "Convergence (Fig. 6)")
+    agents = sorted(p for p in (ddir / "agents").glob("*") if p.is_dir()) if (ddir / "agents").is_dir() else []
+    if agents:
+        rows = []
+        for a in agents:
+            curves = [_load(c) for c in sorted(a.glob("seed_*/curve.json"))]
+            curves = [c for c in curves if c and c.get("val_return")]
+            if not curves:
+                continue
+            finals = [c["val_return"][-1] for c in curves]
+            rows.append([a.name, curves[0].get("reward", "-"), str(len(curves)), str(curves[0]["episodes"][-1]),
+                         f"{sum(finals) / len(finals):.3f}"])
+            r.img(a / "figures" / "return_curve.png", f"Fig. 6: validation return of {a.name} every 100 episodes")
+        r.table(["agent", "reward", "seeds", "episodes", "final validation return (mean)"], rows)
+    else:
+        r.p("Not run yet: `schedcp train --reward label-free` and `--reward label`.")
+
+    # ---- Fig. 7-9, Table IV
+    r.h(2, "AP vs bandwidth (Fig. 7), losses (Fig. 8), utility (Fig. 9), rates (Table IV)")
+    if ev:
+        _eval_section(r, ev, fig)
+    else:
+        r.p("Not run yet: `schedcp eval --bandwidth 200-600kHz`.")
+
+    # ---- Fig. 10
+    r.h(2, "Short sensor intervals (Fig. 10)")
+    _interval_section(r, ddir, ev)
+
+    # ---- Table I
+    r.h(2, "Observations 2 and 3 (Table I)")
+    obs = sorted(res.glob("observations*.json"))
+    if obs:
+        for path in obs:
+            _observation_section(r, _load(path), fig / f"{path.stem}.png")
+    else:
+        r.p("Not run yet: `schedcp observations`.")
+
+    # ---- case study
+    r.h(2, "Case study (Figs. 11-13, Table V)")
+    cs = _load(res / "case_study.json")
+    if cs:
+        _case_section(r, cs, fig)
+    else:
+        r.p("Not run yet: `schedcp case-study`.")
+    return r
+
+
+def _eval_section(r: Report, ev: dict, fig: Path) -> None:
+    bws = ev["bandwidths_khz"]
+    ms = ev["methods"]
+    r.p(f"{ev['frames']} test frames, {ev['seeds']} seed(s) (each seed: its own channel draw and, for learned "
+        f"agents, its own training seed); mean ± 95% Student-t interval; interval {ev['interval_ms']:g} ms.")
+    for metric, label in (("ap50", "AP@0.5"), ("ap70", "AP@0.7")):
+        r.table([label] + [f"{b:g} kHz" for b in bws],
+                [[NAMES.get(m, m)] + [_mci(e, metric, b) for b in range(len(bws))] for m, e in ms.items()])
+    r.img(fig / "ap_vs_bandwidth.png", "Fig. 7: AP@0.5 and AP@0.7 vs bandwidth")
+    # the paper's claims at 300 kHz
+    b300 = _bw_index(ev, 300.0)
+    rows = []
+    for m, base, p50, p70 in PAPER_CLAIMS:
+        if b300 is None or m not in ms or base not in ms:
+            rows.append([f"{NAMES[m]} vs {NAMES[base]}", f"+{p50}% / +{p70}%", "not measured", "-"])
+            continue
+        g50, d50 = _gain(ms[m]["ap50"][b300], ms[base]["ap50"][b300])
+        g70, d70 = _gain(ms[m]["ap70"][b300], ms[base]["ap70"][b300])
+        rows.append([f"{NAMES[m]} vs {NAMES[base]}", f"+{p50}% / +{p70}%", f"{g50} / {g70}", f"{d50} / {d70}"])
+    r.table(["at 300 kHz", "paper (AP@0.5 / AP@0.7)", "ours, relative", "ours, AP points"], rows)
+    # the paper's ordering, checked per bandwidth
+    order_rows = []
+    for b, bw in enumerate(bws):
+        present = [m for m in PAPER_ORDER if m in ms and ms[m]["ap70"][b] is not None]
+        ranked = sorted(present, key=lambda m: -ms[m]["ap70"][b])
+        sched = [m for m, e in ms.items() if m not in ("no_collab", "full_collab") and e["ap70"][b] is not None]
+        best = max(sched, key=lambda m: ms[m]["ap70"][b]) if sched else None
+        text = NAMES.get(ranked[0], ranked[0]) if ranked else "-"
+        for prev, m in zip(ranked, ranked[1:]):
+            text += (" = " if abs(ms[prev]["ap70"][b] - ms[m]["ap70"][b]) < 5e-4 else " > ") + NAMES.get(m, m)
+        order_rows.append([f"{bw:g} kHz", text,
+                           "yes" if ranked == present else "no", NAMES.get(best, best or "-")])
+    r.table(["bandwidth", "our order by AP@0.7 (paper's methods)", "same as paper's", "best scheduler overall"],
+            order_rows)
+    r.p("Paper's order: " + " ≥ ".join(NAMES[m] for m in PAPER_ORDER) + " (Fig. 7, roughly).")
+    r.img(fig / "losses_vs_bandwidth.png", "Fig. 8: detection and classification loss vs bandwidth")
+    r.img(fig / "utility_vs_bandwidth.png", "Fig. 9: label-free utility vs bandwidth")
+    rows = []
+    for m in ms:
+        if all(v is None for v in ms[m]["rate_mbps"]):
+            continue
+        ours = [_mci(ms[m], "rate_mbps", b, 2) for b in range(len(bws))]
+        paper = []
+        for bw in bws:
+            pv = PAPER_RATES_MBPS.get(m)
+            idx = next((i for i, x in enumerate(PAPER_RATE_BANDWIDTHS) if abs(x - bw) < 1e-9), None)
+            paper.append(f"{pv[idx]:.2f}" if pv and idx is not None else "-")
+        rows.append([NAMES.get(m, m)] + [f"{o} ({p})" for o, p in zip(ours, paper)])
+    r.table(["Mbps: ours (paper)"] + [f"{b:g} kHz" for b in bws], rows)
+    if ev["bandwidths_khz"]:
+        rank = sorted([m for m in ms if m in PAPER_RATES_MBPS and ms[m]["rate_mbps"][0] is not None],
+                      key=lambda m: -ms[m]["rate_mbps"][0])
+        r.p(f"Rate order at {bws[0]:g} kHz, ours: " + " > ".join(NAMES[m] for m in rank) + "; paper's (Table IV): "
+            "Max Rate > Nearest > SchedCP > SchedCP-wl > RR.")
+    r.img(fig / "rate_vs_bandwidth.png", "Table IV as a plot: average rate of the scheduled links")
+
+
+def _interval_section(r: Report, ddir: Path, ev: dict | None) -> None:
+    files = sorted((ddir / "results").glob("eval_*ms.json"), key=lambda p: float(p.stem[5:-2]))
+    runs = [(float(p.stem[5:-2]), _load(p)) for p in files]
+    if ev:
+        runs.append((float(ev["interval_ms"]), ev))
+    runs = sorted([x for x in runs if x[1]], key=lambda x: x[0])
+    if len(runs) < 2:
+        r.p("Not run yet: `schedcp eval --interval 20ms` (and 50ms, 100ms).")
+        return
+    bw = 300.0
+    methods = [m for m in runs[0][1]["methods"] if all(m in s["methods"] for _, s in runs)]
+    for metric, label in (("ap50", "AP@0.5"), ("ap70", "AP@0.7")):
+        rows = []
+        for m in methods:
+            cells = []
+            for _, s in runs:
+                b = _bw_index(s, bw)
+                cells.append("-" if b is None else _mci(s["methods"][m], metric, b))
+            rows.append([NAMES.get(m, m)] + cells)
+        r.table([f"{label} at {bw:g} kHz"] + [f"{iv:g} ms" for iv, _ in runs], rows)
+    from .io import write_json
+    from .plots import plot_ap_vs_interval
+
+    table = {"bandwidth_khz": bw, "intervals_ms": [iv for iv, _ in runs], "methods": {}}
+    for m in methods:
+        entry = table["methods"].setdefault(m, {})
+        for metric in ("ap50", "ap70"):
+            vals, cis = [], []
+            for _, s in runs:
+                b = _bw_index(s, bw)
+                vals.append(None if b is None else s["methods"][m][metric][b])
+                cis.append(None if b is None else (s["methods"][m].get(f"{metric}_ci95") or [None] * 9)[b])
+            entry[metric], entry[f"{metric}_ci95"] = vals, cis
+    write_json(ddir / "results" / "intervals.json", table)
+    plot_ap_vs_interval(table, ddir / "figures" / "ap_vs_interval.png")
+    r.img(ddir / "figures" / "ap_vs_interval.png", f"Fig. 10: AP vs sensor interval at {bw:g} kHz")
+
+
+def _observation_section(r: Report, s: dict, figure: Path) -> None:
+    t2f, vio, paper = s["true_to_false"], s["violation"], s["paper"]
+    r.p(f"{s['frames']} {s['split']} frames of `{s['frames_from']}` scored with `{s['dataset']}`'s detector "
+        f"({s['mode']}), zeta = {s['zeta']:g}. Estimator: every arrival order of n collaborators, per BEV cell "
+        "(docs/paper-map.md).")
+    r.table(["collaborators"] + [str(n) for n in t2f["collaborators"]],
+            [["True-to-False, ours (%)"] + [_f(v, 2) for v in t2f["probability_pct"]],
+             ["  object cells only (%)"] + [_f(v, 2) for v in t2f["object_cells_pct"]],
+             ["paper (%)"] + [_f(paper["true_to_false_pct"].get(str(n)), 2) for n in t2f["collaborators"]]])
+    r.table(["threshold xi"] + [f"{x:g}" for x in vio["xi"]],
+            [["violation, ours (%)"] + [_f(v, 2) for v in vio["probability_pct"]],
+             ["  of all changes (%)"] + [_f(v, 2) for v in vio["unconditional_pct"]],
+             ["paper (%)"] + [_f(paper["violation_pct"].get(str(x)), 2) for x in vio["xi"]]])
+    probs = [v for v in t2f["probability_pct"] if v is not None]
+    if len(probs) >= 2:
+        trend = "falls" if probs[-1] < probs[0] else "does not fall"
+        r.p(f"Ours: True-to-False {probs[0]:.2f}% with {t2f['collaborators'][0]} collaborators, {probs[-1]:.2f}% "
+            f"with {t2f['collaborators'][-1]}: it {trend} with more collaborators (the paper: 0.80% to 0.71%, falling).")
+    r.img(figure, "Table I: ours beside the paper's")
+
+
+def _case_section(r: Report, cs: dict, fig: Path) -> None:
+    c = cs["config"]
+    r.p(f"{cs['source']}: {c['collaborators']} collaborators, {c['bandwidth_khz']:g} kHz, {c['slot_ms']:g} ms "
+        f"slots, {c['slots']} slots (Table V), channel seed {c['seed']}. Hidden from the ego: "
+        + (", ".join(f"{h['name']} (seen by {'/'.join(h['seen_by'])})" for h in cs["hidden"]) or "none") + ".")
+    r.img(fig / "case_study_scene.png", "Fig. 11: the scene in bird's-eye view; red: vehicles the ego cannot see")
+    r.img(fig / "case_study_slots.png", "Fig. 12: per-slot rates, remaining confidence and decisions")
+    rows = []
+    for m, e in cs["methods"].items():
+        rd = e.get("reading") or {}
+        rows.append([NAMES.get(m, m), f"{e['hidden_recovered_count']}/{e['hidden_total']}", _f(e["ap50"]),
+                     _f(e["ap70"]), e.get("first_scheduled", "-"),
+                     " ".join(f"{k}:{v}" for k, v in (e.get("slots_per_collaborator") or {}).items()) or "-",
+                     _f(rd.get("agrees_with_richest_while_high"), 2), _f(rd.get("agrees_with_max_rate_while_low"), 2)])
+    r.table(["method", "hidden found", "AP@0.5", "AP@0.7", "first", "slots", "richest while semantics high",
+             "best link once low"], rows)
+    r.img(fig / "case_study_detections.png", "Fig. 13: final detections of each method against GT")
+    main = next((m for m in ("schedcp", "schedcp_wl") if m in cs["methods"]), None)
+    if main:
+        e = cs["methods"][main]
+        rd = e["reading"]
+        holders = {}
+        for h in cs["hidden"]:
+            for a in h["seen_by"]:
+                holders[a] = holders.get(a, 0) + 1
+        top = max(holders, key=holders.get) if holders else "-"
+        base = [m for m in ("nearest", "round_robin", "max_rate") if m in cs["methods"]]
+        best_base = max((cs["methods"][m]["hidden_recovered_count"] for m in base), default=None)
+        r.p(f"Reading ({NAMES[main]}): first scheduled {e['first_scheduled']}; the collaborator that sees most "
+            f"hidden vehicles is {top} ({holders.get(top, 0)} of {len(cs['hidden'])}). While the remaining "
+            f"confidence is high ({rd['high_semantics_slots']} slots) it picks the richest collaborator in "
+            f"{_f(rd['agrees_with_richest_while_high'], 2)} of the slots; once it is low it picks the best link in "
+            f"{_f(rd['agrees_with_max_rate_while_low'], 2)}. It finds {e['hidden_recovered_count']} of "
+            f"{e['hidden_total']} hidden vehicles; the best of Nearest / RR / Max Rate finds {best_base}. The paper: "
+            "CAV3 first (the car behind it), then mostly CAV1 (sees all six), rate-driven once confidence is low; "
+            "SchedCP finds all targets, the baselines part of them.")
+
+
+def write_report(ddir: Path) -> tuple[Path, Path]:
+    """Write report.md and report.html under ``ddir`` atomically; returns both paths."""
+    from .io import atomic_path
+
+    if not ddir.is_dir():
+        raise CacheError(f"{ddir}: no such dataset in the cache", hint="run `schedcp demo` or the stages first")
+    rep = build_report(ddir)
+    md, page = ddir / "report.md", ddir / "report.html"
+    with atomic_path(md) as tmp:
+        tmp.write_text(rep.markdown(ddir))
+    with atomic_path(page) as tmp:
+        tmp.write_text(rep.html(f"SchedCP study: {ddir.name}"))
+    return md, page

@@ -1,0 +1,81 @@
+"""`schedcp demo` end to end on the tiny preset (every stage real, small budgets), its skipping of cached stages,
+and `schedcp report`."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from schedcp_cli.cli import app
+from schedcp_cli.demo import DemoConfig, run_demo
+
+
+def _cfg() -> DemoConfig:
+    return DemoConfig(preset="tiny", seeds=2, bandwidths_khz=[200.0, 300.0], intervals_ms=[50.0],
+                      episodes={"label-free": 200, "label": 200}, threads=1)
+
+
+@pytest.fixture(scope="module")
+def demo_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demo")
+    first = run_demo(_cfg(), root)
+    return root, first
+
+
+def test_every_stage_runs_and_the_report_has_everything(demo_root):
+    root, first = demo_root
+    assert all(r.status == "ran" for r in first)
+    stages = [r.stage for r in first]
+    assert stages[:2] == ["preprocess", "pretrain"]
+    assert "train schedcp_wl seed 1" in stages and "eval 50 ms" in stages and "case study" in stages
+    assert "Table I, 5 collaborators" in stages and stages[-1] == "report"
+    ddir = root / "synthetic-tiny"
+    md = (ddir / "report.md").read_text()
+    for needle in ("Fig. 6", "Fig. 7", "Fig. 8", "Fig. 9", "Table IV", "Fig. 10", "Table I", "Fig. 11", "Fig. 12",
+                   "Fig. 13", "+12.9% / +16.3%", "+2.9% / +4.0%", "SchedCP-wl"):
+        assert needle in md, needle
+    assert "Not run yet" not in md
+    page = (ddir / "report.html").read_text()
+    assert page.count("data:image/png;base64,") >= 8  # self-contained: figures embedded
+    five = json.loads((ddir / "results" / "observations_synthetic-tiny-n5.json").read_text())
+    assert five["true_to_false"]["collaborators"] == [2, 3, 4, 5]
+    demo = json.loads((ddir / "results" / "demo.json").read_text())
+    assert [s["stage"] for s in demo["stages"]] == stages
+    intervals = json.loads((ddir / "results" / "intervals.json").read_text())
+    assert intervals["intervals_ms"] == [50.0, 200.0]
+
+
+def test_rerun_skips_what_is_cached(demo_root):
+    root, first = demo_root
+    ddir = root / "synthetic-tiny"
+    (ddir / "results" / "case_study.json").unlink()
+    again = run_demo(_cfg(), root)
+    status = {r.stage: r.status for r in again}
+    assert status["case study"] == "ran" and status["report"] == "ran"
+    assert all(s == "cached" for k, s in status.items() if k not in ("case study", "report")), status
+    cached = {r.stage: r for r in again}
+    assert cached["pretrain"].computed_s == pytest.approx(next(r.seconds for r in first if r.stage == "pretrain"), abs=0.01)
+
+
+def test_more_episodes_resume_the_agents(demo_root):
+    root, _ = demo_root
+    cfg = _cfg()
+    cfg.episodes = {"label-free": 300, "label": 200}
+    status = {r.stage: r.status for r in run_demo(cfg, root)}
+    assert status["train schedcp seed 0"] == "ran" and status["train schedcp_wl seed 0"] == "cached"
+    assert status["eval 200 ms"] == "ran"  # an agent changed: its evaluation is redone
+    curve = json.loads((root / "synthetic-tiny" / "agents" / "schedcp" / "seed_0" / "curve.json").read_text())
+    assert curve["episodes"][-1] == 300
+
+
+def test_report_cli(demo_root, tmp_path):
+    root, _ = demo_root
+    r = CliRunner().invoke(app, ["report", "--dataset", "synthetic-tiny", "--cache", str(root)])
+    assert r.exit_code == 0, r.output
+    assert "report.md" in r.output
+    r = CliRunner().invoke(app, ["report", "--dataset", "nope", "--cache", str(tmp_path)])
+    assert r.exit_code == 2 and "no such dataset" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(app, ["demo", "--seeds", "0", "--cache", str(tmp_path)])
+    assert r.exit_code == 2 and "--seeds" in r.output
