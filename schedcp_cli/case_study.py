@@ -29,6 +29,7 @@ from .progress import NullProgress
 CASE_METHODS = ("schedcp", "schedcp_wl", "nearest", "round_robin", "max_rate", "proportional_fair", "greedy")
 REFERENCE = ("no_collab", "full_collab")
 CASE_SCHEMA = 1
+FOUND_THRESHOLDS = (0.2, 0.3, 0.5)  # the counts of hidden vehicles found are also given at these scores
 
 
 @dataclass
@@ -315,6 +316,8 @@ def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progr
         det = dec.detections[0]
         ap = evaluate_ap([det], [gt], [ignore], (0.5, 0.7))
         found = recovered_by(det.boxes, det.scores, gt, hidden, cfg.score_threshold, cfg.iou_threshold)
+        found_at = {f"{th:g}": int(recovered_by(det.boxes, det.scores, gt, hidden, th, cfg.iou_threshold).sum())
+                    for th in FOUND_THRESHOLDS}
         mask = res.masks[0].astype(np.int64)
         cells = {src.labels[j + 1]: int(((mask >> j) & 1).sum()) for j in range(n)}
         entry: dict[str, Any] = {
@@ -322,6 +325,7 @@ def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progr
             "utility": _num(float(res.utility[0])), "cells_received": cells,
             "hidden_recovered": [hidden_names[k] for k in np.flatnonzero(found)],
             "hidden_recovered_count": int(found.sum()), "hidden_total": int(len(hidden)),
+            "hidden_recovered_at_score": found_at,
             "detections": [[round(float(v), 3) for v in b] + [round(float(s), 4)]
                            for b, s in zip(det.boxes, det.scores) if s >= cfg.score_threshold],
         }

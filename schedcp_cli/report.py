@@ -348,11 +348,15 @@ def _case_section(r: Report, cs: dict, fig: Path) -> None:
     rows = []
     for m, e in cs["methods"].items():
         rd = e.get("reading") or {}
-        rows.append([NAMES.get(m, m), f"{e['hidden_recovered_count']}/{e['hidden_total']}", _f(e["ap50"]),
+        at = e.get("hidden_recovered_at_score") or {}
+        rows.append([NAMES.get(m, m), f"{e['hidden_recovered_count']}/{e['hidden_total']}",
+                     " / ".join(str(v) for v in at.values()) or "-", _f(e["ap50"]),
                      _f(e["ap70"]), e.get("first_scheduled", "-"),
                      " ".join(f"{k}:{v}" for k, v in (e.get("slots_per_collaborator") or {}).items()) or "-",
                      _f(rd.get("agrees_with_richest_while_high"), 2), _f(rd.get("agrees_with_max_rate_while_low"), 2)])
-    r.table(["method", "hidden found", "AP@0.5", "AP@0.7", "first", "slots", "richest while semantics high",
+    r.table(["method", f"hidden found (score >= {c['score_threshold']:g})",
+             "found at score >= " + " / ".join((next(iter(cs["methods"].values())).get("hidden_recovered_at_score") or {}).keys()),
+             "AP@0.5", "AP@0.7", "first", "slots", "richest while semantics high",
              "best link once low"], rows)
     r.img(fig / "case_study_detections.png", "Fig. 13: final detections of each method against GT")
     main = next((m for m in ("schedcp", "schedcp_wl") if m in cs["methods"]), None)
