@@ -76,7 +76,7 @@ def bench_env(cache_root: Path, dataset: str = "synthetic-quick", frames: int = 
 
 
 def bench_train(cache_root: Path, dataset: str = "synthetic-quick", episodes: int = 3000, reward: str = "label-free",
-                parallel: int | None = None) -> dict[str, Any]:
+                parallel: int | None = None, threads: int = 1) -> dict[str, Any]:
     """Training throughput at the paper's settings (one update per episode, batch 128, 40 slots) on ``dataset``."""
     from .ddqn import TrainConfig, train_ddqn
     from .perception.features import FeaturesCache
@@ -91,7 +91,7 @@ def bench_train(cache_root: Path, dataset: str = "synthetic-quick", episodes: in
                                max_frames=15)
     features.close()
     cfg = EnvConfig(reward=reward)
-    tc = TrainConfig(episodes=episodes)
+    tc = TrainConfig(episodes=episodes, torch_threads=threads)
     if parallel:
         tc.parallel_episodes = parallel
     env, venv = SchedulingEnv(train, cfg), SchedulingEnv(val, cfg)
@@ -101,4 +101,4 @@ def bench_train(cache_root: Path, dataset: str = "synthetic-quick", episodes: in
     return {"episodes": episodes, "elapsed_s": el, "episodes_per_s": episodes / el, "updates_per_s": agent.updates / el,
             "env_steps_per_s": episodes * cfg.slots / el, "parallel_episodes": tc.parallel_episodes,
             "projected_30000_s": 30000 / (episodes / el), "projected_20000_s": 20000 / (episodes / el),
-            "reward": reward}
+            "reward": reward, "torch_threads": threads}

@@ -51,7 +51,7 @@ class TrainConfig:
     val_every: int = 100  # episodes
     val_frames: int = 15  # fixed validation frames (Fig. 6)
     checkpoint_every: int = 5_000
-    torch_threads: int = 0  # 0: torch's default (all cores); 1 when other jobs share the CPU (oversubscription is slow)
+    torch_threads: int = 1  # a 500/250/125 MLP on batches of 64 is 2-3x faster on one thread than on two (`schedcp bench train`); 0: torch's default
     ddqn: DDQNConfig = field(default_factory=DDQNConfig)
 
 
@@ -103,6 +103,15 @@ def epsilon_at(episode: int, cfg: DDQNConfig) -> float:
     return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
 
 
+def _adam(params, lr: float) -> torch.optim.Optimizer:
+    """Adam with the fused kernel where this torch build has it (about 20% faster updates on CPU), else foreach."""
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError, ValueError):  # pragma: no cover - older torch builds
+        return torch.optim.Adam(params, lr=lr, foreach=True)
+
+
 class DDQNAgent:
     """Online and target Q-networks, the optimiser, and the double-Q update."""
 
@@ -114,7 +123,7 @@ class DDQNAgent:
         self.online = QNetwork(state_dim, num_actions, cfg.hidden)
         self.target = QNetwork(state_dim, num_actions, cfg.hidden)
         self.target.load_state_dict(self.online.state_dict())
-        self.opt = torch.optim.Adam(self.online.parameters(), lr=cfg.lr, foreach=True)
+        self.opt = _adam(self.online.parameters(), cfg.lr)
         self.updates = 0
 
     @torch.no_grad()
@@ -207,9 +216,18 @@ def train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig,
                on_checkpoint: Callable[[DDQNAgent, TrainState], None] | None = None) -> tuple[DDQNAgent, TrainState]:
     """Algorithm 1: roll out episodes E at a time on random training frames, store transitions, one update per
     finished episode, target copied every ``target_every`` episodes, validation every ``val_every`` episodes."""
-    dq = cfg.ddqn
+    threads_before = torch.get_num_threads()
     if cfg.torch_threads > 0:
         torch.set_num_threads(cfg.torch_threads)
+    try:
+        return _train_ddqn(env, val_env, val_frames, cfg, agent, state, on_progress, on_checkpoint)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig, agent: DDQNAgent | None,
+                state: TrainState | None, on_progress, on_checkpoint) -> tuple[DDQNAgent, TrainState]:
+    dq = cfg.ddqn
     n_frames = env.data.num_frames
     if n_frames == 0:
         raise SchedcpError("the training split has no frames", hint="run `schedcp preprocess` with more scenes")

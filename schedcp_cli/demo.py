@@ -27,7 +27,7 @@ class DemoConfig:
     intervals_ms: list[float] = field(default_factory=lambda: [20.0, 50.0, 100.0])
     five_collaborators: bool = True  # the extra world for Table I's 5-collaborator column
     episodes: dict[str, int] | None = None  # per reward; None: the paper's 30,000 / 20,000
-    threads: int = 0  # torch threads for training (0: torch's default)
+    threads: int = 1  # torch threads for training (0: torch's default)
 
     @property
     def dataset(self) -> str:

@@ -26,6 +26,7 @@ def register(app: typer.Typer) -> None:
         batch: int = typer.Option(512, "--batch", help="env: episodes the table-driven environment steps at once."),
         episodes: int = typer.Option(3000, "--episodes", help="train: episodes to time."),
         reward: str = typer.Option("label-free", "--reward", help="train: label-free or label."),
+        threads: str = typer.Option("1,0", "--threads", help="train: torch thread counts timed side by side (0: torch's default)."),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object on the last line."),
         cache: Optional[Path] = CacheOption,
     ) -> None:
@@ -44,13 +45,24 @@ def register(app: typer.Typer) -> None:
             t.add_row("[bold]ratio[/]", f"[bold]{res['ratio']:,.0f}x[/]")
             t.add_row("max |table - direct|", f"{res['max_abs_difference']:.2e}")
         elif what == "train":
-            res = bench_train(root, dataset, episodes=episodes, reward=reward)
-            t = Table(title=f"schedcp bench train ({reward}, paper settings)")
+            try:
+                counts = [int(x) for x in threads.split(",") if x.strip()]
+            except ValueError:
+                raise SchedcpError(f"--threads {threads}: expected comma-separated integers, e.g. 1,0") from None
+            if not counts or any(c < 0 for c in counts):
+                raise SchedcpError(f"--threads {threads}: expected integers >= 0")
+            runs = [bench_train(root, dataset, episodes=episodes, reward=reward, threads=c) for c in counts]
+            res = dict(runs[0])
+            res["runs"] = runs
+            res["ratios_to_first"] = [r["episodes_per_s"] / runs[0]["episodes_per_s"] for r in runs]
+            t = Table(title=f"schedcp bench train ({reward}, paper settings; one run per thread count)")
             t.add_column("figure")
-            t.add_column("value", justify="right")
+            for c in counts:
+                t.add_column(f"{c} thread(s)" if c else "torch default", justify="right")
             for k in ("episodes", "elapsed_s", "episodes_per_s", "updates_per_s", "env_steps_per_s",
                       "projected_30000_s", "projected_20000_s"):
-                t.add_row(k, f"{res[k]:,.1f}")
+                t.add_row(k, *[f"{r[k]:,.1f}" for r in runs])
+            t.add_row("[bold]episodes/s ratio[/]", *[f"[bold]{x:.2f}x[/]" for x in res["ratios_to_first"]])
         else:
             raise SchedcpError(f"bench '{what}': expected env or train")
         write_json(root / dataset / "results" / f"bench_{what}.json", res)

@@ -19,7 +19,7 @@ def register(app: typer.Typer) -> None:
         preset: str = typer.Option("quick", "--preset", help="World preset: quick (about 25 min on 2 cores) or paper."),
         seeds: int = typer.Option(3, "--seeds", help="Training seeds per agent (confidence intervals need >= 2)."),
         five: bool = typer.Option(True, "--five-collaborators/--no-five-collaborators", help="Also build a small 5-collaborator test world for Table I."),
-        threads: int = typer.Option(0, "--threads", help="Torch CPU threads for training (0: default)."),
+        threads: int = typer.Option(1, "--threads", help="Torch CPU threads for training (1 is fastest for the DDQN; 0: torch's default)."),
         cache: Optional[Path] = CacheOption,
     ) -> None:
         """Run the whole study (preprocess, pretrain, train, eval, case study, Table I, report)."""

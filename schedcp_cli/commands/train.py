@@ -27,7 +27,7 @@ def register(app: typer.Typer) -> None:
         time_feature: bool = typer.Option(False, "--time-feature", help="Append t/T to the state (not in the paper)."),
         lambda_u: Optional[float] = typer.Option(None, "--lambda-u", help="Weight of the label-free utility (paper: 0.3)."),
         lambda_rate: Optional[float] = typer.Option(None, "--lambda-rate", help="Weight of the rate term (paper: 0.04 label-free, 0.02 label)."),
-        threads: int = typer.Option(0, "--threads", help="Torch CPU threads (0: torch's default; 1 if the CPU is shared)."),
+        threads: int = typer.Option(1, "--threads", help="Torch CPU threads (1 is fastest for this small network; 0: torch's default)."),
         config: Optional[Path] = typer.Option(None, "--config", help="TOML with [train] / [ddqn] tables."),
         dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
         cache: Optional[Path] = CacheOption,
