@@ -131,7 +131,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
     from .data.frames import FramesCache
     from .perception.features import FeaturesCache
     from .scheduling_data import decode_final, features_path_for, load_scheduling_data
-    from .perception.ap import evaluate_ap
+    from .perception.ap import ap_from_frame_matches, match_frame_thresholds
 
     progress = progress or NullProgress()
     slot = cfg.channel.slot_ms
@@ -156,6 +156,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
     total = cfg.seeds * len(cfg.bandwidths_khz) * len(methods)
     task = progress.add("evaluating", total)
     decode_cache: dict[tuple[int, bytes], Any] = {}
+    tables_cache: dict[int, dict[str, np.ndarray]] = {}  # per test frame: about 2 MB (cls, reg, dir of 2^N subsets)
     n_frames = 0
     for seed in range(cfg.seeds):
         data = load_scheduling_data(features, frames, cfg.split, cfg.channel, seed=seed, max_frames=cfg.frames)
@@ -170,17 +171,16 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
                                                 channel=cfg.channel))
             for m in methods:
                 res = bound_result(env, ep_frames, m) if m in BOUNDS else rollout(env, policies[m], ep_frames)
-                dets, gts, igns = [], [], []
+                matches = []
                 for fid, mask in zip(data.frame_ids, res.masks):
                     key = (int(fid), mask.astype(np.uint8).tobytes())
-                    if key not in decode_cache:
-                        out = decode_final(features, rows_by_frame, np.array([fid]), mask[None])
-                        decode_cache[key] = (out.detections[0], out.gts[0], out.ignores[0])
-                    d, g, i = decode_cache[key]
-                    dets.append(d)
-                    gts.append(g)
-                    igns.append(i)
-                ap = evaluate_ap(dets, gts, igns, (0.5, 0.7))
+                    if key not in decode_cache:  # the same final received sets decode (and match) only once
+                        out = decode_final(features, rows_by_frame, np.array([fid]), mask[None], tables_cache)
+                        d = out.detections[0]
+                        decode_cache[key] = match_frame_thresholds(d.boxes, d.scores, out.gts[0], (0.5, 0.7),
+                                                                   out.ignores[0])
+                    matches.append(decode_cache[key])
+                ap = ap_from_frame_matches(matches, (0.5, 0.7))
                 ps = per_seed[m]
                 ps["ap50"][seed, b] = ap[0.5]
                 ps["ap70"][seed, b] = ap[0.7]

@@ -110,9 +110,10 @@ class EpisodeOutcome:
     ignores: list[np.ndarray]
 
 
-def decode_final(features, rows_by_frame: dict[int, int], frame_ids: np.ndarray, masks: np.ndarray
-                 ) -> EpisodeOutcome:
-    """Decode each episode's detections from the head-output tables at its final per-cell received sets."""
+def decode_final(features, rows_by_frame: dict[int, int], frame_ids: np.ndarray, masks: np.ndarray,
+                 tables_cache: dict[int, dict[str, np.ndarray]] | None = None) -> EpisodeOutcome:
+    """Decode each episode's detections from the head-output tables at its final per-cell received sets
+    (``tables_cache``: a dict the caller keeps, so each frame's tables are read from disk once)."""
     from .perception.config import detector_config_from_dict
     from .perception.decode import decode_detections
     from .perception.features import gather_subset_tables
@@ -123,7 +124,12 @@ def decode_final(features, rows_by_frame: dict[int, int], frame_ids: np.ndarray,
     dets, gts, igns = [], [], []
     for fid, mask in zip(frame_ids, masks):
         row = rows_by_frame[int(fid)]
-        tables = features.tables(row, ("cls", "reg", "dir"))
+        if tables_cache is None:
+            tables = features.tables(row, ("cls", "reg", "dir"))
+        else:
+            if row not in tables_cache:
+                tables_cache[row] = features.tables(row, ("cls", "reg", "dir"))
+            tables = tables_cache[row]
         out = gather_subset_tables(tables, np.asarray(mask).reshape(h, h))
         dets.append(decode_detections(out["cls"], out["reg"], out["dir"], anchors, cfg))
         g, ign = features.gt(row)

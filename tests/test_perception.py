@@ -344,3 +344,38 @@ def test_grid_symmetries_move_pillars_and_boxes_together():
         u = d[:, 0] * np.cos(tb[6]) + d[:, 1] * np.sin(tb[6])
         v = -d[:, 0] * np.sin(tb[6]) + d[:, 1] * np.cos(tb[6])
         assert (np.abs(u) <= tb[4] / 2 + 0.05).all() and (np.abs(v) <= tb[3] / 2 + 0.05).all()
+
+
+def test_quad_intersection_matches_shapely_including_degenerate_pairs():
+    import shapely
+
+    from schedcp_cli.perception.geometry import box_corners_bev, box_polygons, quad_intersection_area
+
+    rng = np.random.default_rng(3)
+    n = 4000
+    def boxes():
+        return np.c_[rng.uniform(-3, 3, (n, 2)), np.zeros(n), rng.uniform(0.3, 4, (n, 2)), np.ones(n),
+                     rng.uniform(-np.pi, np.pi, n)]
+    a, b = boxes(), boxes()
+    b[:300] = a[:300]  # identical
+    b[300:600, 6] = a[300:600, 6]  # parallel edges
+    a[600:900, 6], b[600:900, 6] = 0.0, np.pi / 2  # axis-aligned, crossed
+    b[900:1000] = a[900:1000]
+    b[900:1000, 0] += a[900:1000, 4]  # touching along an edge
+    ours = quad_intersection_area(box_corners_bev(a), box_corners_bev(b))
+    ref = shapely.area(shapely.intersection(box_polygons(a), box_polygons(b)))
+    assert np.abs(ours - ref).max() < 1e-9
+
+
+def test_iou_pruning_keeps_every_value_above_the_threshold():
+    from schedcp_cli.perception.geometry import rotated_iou_bev
+
+    rng = np.random.default_rng(4)
+    a = np.c_[rng.uniform(-4, 4, (60, 2)), np.zeros(60), rng.uniform(1, 2, 60), rng.uniform(3, 5, 60), np.ones(60),
+              rng.uniform(-np.pi, np.pi, 60)]
+    full = rotated_iou_bev(a, a)
+    pruned = rotated_iou_bev(a, a, min_iou=0.3)
+    assert np.array_equal(pruned[full >= 0.3], full[full >= 0.3])
+    low_p, low_f = pruned[full < 0.3], full[full < 0.3]
+    assert ((low_p == 0) | (low_p == low_f)).all()  # below the threshold: pruned to 0, or exact
+    assert (low_p == 0).sum() > (low_f == 0).sum()  # and the bound did prune pairs the circle test kept

@@ -1,6 +1,6 @@
 """Average precision of BEV detections (the paper's AP@0.5 / AP@0.7, eq. obj1).
 
-- IoU: rotated BEV boxes as shapely polygons (:func:`rotated_iou_bev`).
+- IoU: rotated BEV boxes, exact convex-quadrilateral intersection (:func:`rotated_iou_bev`; checked against shapely).
 - Matching, per frame, in descending score order (PASCAL VOC): a detection is compared with the GT box it overlaps
   most; it is a true positive if that IoU >= the threshold and the box is not yet taken, otherwise a false positive
   (so duplicates of a found object are false positives). A detection whose best match (IoU >= threshold) is an
@@ -22,11 +22,26 @@ import numpy as np
 
 from .geometry import rotated_iou_bev
 
-__all__ = ["rotated_iou_bev", "match_frame", "average_precision_from_matches", "average_precision", "evaluate_ap"]
+__all__ = ["rotated_iou_bev", "match_frame", "match_frame_thresholds", "average_precision_from_matches",
+           "average_precision", "evaluate_ap", "ap_from_frame_matches"]
+
+
+def match_frame_thresholds(boxes: np.ndarray, scores: np.ndarray, gt: np.ndarray, thresholds: Sequence[float],
+                           gt_ignore: np.ndarray | None = None) -> dict[float, tuple[np.ndarray, np.ndarray, int]]:
+    """:func:`match_frame` at several IoU thresholds from one IoU computation."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    gt = np.asarray(gt, dtype=np.float64).reshape(-1, 7)
+    iou = None
+    if len(boxes) and len(gt):
+        order = np.argsort(-scores, kind="stable")
+        iou = rotated_iou_bev(boxes[order], gt, min_iou=min(float(t) for t in thresholds))
+    return {float(t): match_frame(boxes, scores, gt, t, gt_ignore, _iou_sorted=iou) for t in thresholds}
 
 
 def match_frame(boxes: np.ndarray, scores: np.ndarray, gt: np.ndarray, iou_threshold: float,
-                gt_ignore: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+                gt_ignore: np.ndarray | None = None, _iou_sorted: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray, int]:
     """Match one frame's detections to its GT. Returns (scores, is_tp) of the counted detections and the number of
     counted (non-ignored) GT boxes."""
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
@@ -40,7 +55,7 @@ def match_frame(boxes: np.ndarray, scores: np.ndarray, gt: np.ndarray, iou_thres
     boxes, scores = boxes[order], scores[order]
     if len(gt) == 0:
         return scores, np.zeros(len(scores), dtype=bool), 0
-    iou = rotated_iou_bev(boxes, gt)
+    iou = rotated_iou_bev(boxes, gt) if _iou_sorted is None else _iou_sorted
     taken = np.zeros(len(gt), dtype=bool)
     counted = np.ones(len(boxes), dtype=bool)
     tp = np.zeros(len(boxes), dtype=bool)
@@ -96,4 +111,23 @@ def evaluate_ap(detections: Sequence, gts: Sequence[np.ndarray], gt_ignore: Sequ
                 thresholds: Sequence[float] = (0.5, 0.7)) -> dict[float, float]:
     """AP at every threshold; ``detections[f]`` may be a (boxes, scores) pair or a ``Detections``."""
     pairs = [(d.boxes, d.scores) if hasattr(d, "boxes") else d for d in detections]
-    return {float(t): average_precision(pairs, gts, t, gt_ignore) for t in thresholds}
+    if len(pairs) != len(gts):
+        raise ValueError("one detection set per GT frame expected")
+    matches = [match_frame_thresholds(b, s, gts[f], thresholds, None if gt_ignore is None else gt_ignore[f])
+               for f, (b, s) in enumerate(pairs)]
+    return ap_from_frame_matches(matches, thresholds)
+
+
+def ap_from_frame_matches(matches: Sequence[dict[float, tuple[np.ndarray, np.ndarray, int]]],
+                          thresholds: Sequence[float] = (0.5, 0.7)) -> dict[float, float]:
+    """Pooled AP per threshold from per-frame matches (:func:`match_frame_thresholds`)."""
+    out = {}
+    for t in thresholds:
+        t = float(t)
+        if not matches:
+            out[t] = 0.0
+            continue
+        s = np.concatenate([m[t][0] for m in matches])
+        tp = np.concatenate([m[t][1] for m in matches])
+        out[t] = average_precision_from_matches(s, tp, int(sum(m[t][2] for m in matches)))
+    return out

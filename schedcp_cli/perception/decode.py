@@ -30,7 +30,7 @@ def rotated_nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> 
     if len(boxes) == 0:
         return np.zeros(0, dtype=np.int64)
     order = np.argsort(-scores, kind="stable")
-    iou = rotated_iou_bev(boxes[order], boxes[order])
+    iou = rotated_iou_bev(boxes[order], boxes[order], min_iou=iou_threshold)
     keep: list[int] = []
     suppressed = np.zeros(len(order), dtype=bool)
     for i in range(len(order)):

@@ -36,10 +36,56 @@ def box_polygons(boxes: np.ndarray) -> np.ndarray:
     return shapely.polygons(corners)
 
 
-def rotated_iou_bev(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def _cross(o: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return (a[..., 0] - o[..., 0]) * (b[..., 1] - o[..., 1]) - (a[..., 1] - o[..., 1]) * (b[..., 0] - o[..., 0])
+
+
+def quad_intersection_area(ca: np.ndarray, cb: np.ndarray, eps: float = 1e-9) -> np.ndarray:
+    """Area of the intersection of convex quadrilaterals, vectorised over pairs: (K, 4, 2) x (K, 4, 2) -> (K,).
+
+    Corners counter-clockwise. The intersection polygon's vertices are the corners of each quad inside the other and
+    the crossings of their edges; sorted by angle around their mean, the shoelace formula gives the area (unused
+    slots repeat a valid vertex and add nothing)."""
+    ca = np.asarray(ca, np.float64)
+    cb = np.asarray(cb, np.float64)
+    k = len(ca)
+    if k == 0:
+        return np.zeros(0)
+    ea, eb = np.roll(ca, -1, axis=1), np.roll(cb, -1, axis=1)  # edge ends
+    # corners of a inside b (left of or on every edge of b), and of b inside a
+    in_b = (_cross(cb[:, None, :, :], eb[:, None, :, :], ca[:, :, None, :]) >= -eps).all(-1)  # (K, 4)
+    in_a = (_cross(ca[:, None, :, :], ea[:, None, :, :], cb[:, :, None, :]) >= -eps).all(-1)
+    # edge i of a against edge j of b: p + t r = q + u s
+    p, r = ca[:, :, None, :], (ea - ca)[:, :, None, :]
+    q, sv = cb[:, None, :, :], (eb - cb)[:, None, :, :]
+    denom = r[..., 0] * sv[..., 1] - r[..., 1] * sv[..., 0]  # (K, 4, 4)
+    qp = q - p
+    safe = np.where(np.abs(denom) > eps, denom, 1.0)
+    t = (qp[..., 0] * sv[..., 1] - qp[..., 1] * sv[..., 0]) / safe
+    u = (qp[..., 0] * r[..., 1] - qp[..., 1] * r[..., 0]) / safe
+    hit = (np.abs(denom) > eps) & (t >= -eps) & (t <= 1 + eps) & (u >= -eps) & (u <= 1 + eps)
+    cross_pts = (p + t[..., None] * r).reshape(k, 16, 2)
+    pts = np.concatenate([ca, cb, cross_pts], axis=1)  # (K, 24, 2)
+    valid = np.concatenate([in_b, in_a, hit.reshape(k, 16)], axis=1)
+    n = valid.sum(1)
+    centre = (pts * valid[..., None]).sum(1) / np.maximum(n, 1)[:, None]
+    ang = np.arctan2(pts[..., 1] - centre[:, None, 1], pts[..., 0] - centre[:, None, 0])
+    ang = np.where(valid, ang, np.inf)
+    order = np.argsort(ang, axis=1, kind="stable")
+    sp = np.take_along_axis(pts, order[..., None], axis=1)
+    sv_ok = np.take_along_axis(valid, order, axis=1)
+    sp = np.where(sv_ok[..., None], sp, sp[:, :1, :])  # unused slots repeat the first vertex
+    nxt = np.roll(sp, -1, axis=1)
+    area = 0.5 * np.abs((sp[..., 0] * nxt[..., 1] - sp[..., 1] * nxt[..., 0]).sum(1))
+    return np.where(n >= 3, area, 0.0)
+
+
+def rotated_iou_bev(a: np.ndarray, b: np.ndarray, min_iou: float = 0.0) -> np.ndarray:
     """BEV IoU of rotated boxes, (Na, 7) x (Nb, 7) -> (Na, Nb), from shapely polygon intersections.
 
-    Only pairs whose circumscribed circles overlap are intersected; all others are 0.
+    Only pairs whose circumscribed circles overlap are intersected; all others are 0. With ``min_iou`` > 0, pairs
+    whose IoU bound from their axis-aligned bounding boxes is below ``min_iou`` are also 0 (so every entry
+    >= ``min_iou`` is exact and no pruned pair could reach it): what NMS and matching at a threshold need.
     """
     a = np.asarray(a, dtype=np.float64).reshape(-1, 7)
     b = np.asarray(b, dtype=np.float64).reshape(-1, 7)
@@ -52,10 +98,19 @@ def rotated_iou_bev(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ii, jj = np.nonzero(dist < ra[:, None] + rb[None, :])
     if len(ii) == 0:
         return iou
-    pa, pb = box_polygons(a), box_polygons(b)
-    inter = shapely.area(shapely.intersection(pa[ii], pb[jj]))
     area_a = a[:, 3] * a[:, 4]
     area_b = b[:, 3] * b[:, 4]
+    if min_iou > 0:
+        ca, cb = box_corners_bev(a), box_corners_bev(b)
+        lo_a, hi_a, lo_b, hi_b = ca.min(1), ca.max(1), cb.min(1), cb.max(1)
+        ext = np.clip(np.minimum(hi_a[ii], hi_b[jj]) - np.maximum(lo_a[ii], lo_b[jj]), 0.0, None)
+        bound = ext[:, 0] * ext[:, 1]  # the intersection lies inside the intersection of the bounding boxes
+        ub = bound / np.maximum(area_a[ii] + area_b[jj] - bound, 1e-12)
+        ok = ub >= min_iou
+        ii, jj = ii[ok], jj[ok]
+        if len(ii) == 0:
+            return iou
+    inter = quad_intersection_area(box_corners_bev(a)[ii], box_corners_bev(b)[jj])
     union = area_a[ii] + area_b[jj] - inter
     iou[ii, jj] = np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
     return iou

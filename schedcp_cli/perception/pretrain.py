@@ -570,7 +570,7 @@ def run_pretrain(cfg: PretrainConfig, console: Console | None = None, progress: 
         "ap50": ev["ap50"],
         "ap70": ev["ap70"],
         "test": {k: v for k, v in ev.items() if k not in ("ap50", "ap70")},
-        "ap_rule": {"iou": "rotated BEV (shapely)", "interpolation": "all-point", "score_threshold":
+        "ap_rule": {"iou": "rotated BEV (exact convex-quad intersection)", "interpolation": "all-point", "score_threshold":
                     bundle.cfg.score_threshold, "nms_iou": bundle.cfg.nms_iou,
                     "max_detections": bundle.cfg.max_detections, "partial_fraction": cfg.partial_fraction,
                     "min_points_gt": bundle.cfg.min_points_gt},
