@@ -28,6 +28,7 @@ class DemoConfig:
     five_collaborators: bool = True  # the extra world for Table I's 5-collaborator column
     episodes: dict[str, int] | None = None  # per reward; None: the paper's 30,000 / 20,000
     threads: int = 1  # torch threads for training (0: torch's default)
+    jobs: int = 0  # trainings / evaluations run at once in worker processes; 0: one per CPU core (at most 4)
 
     @property
     def dataset(self) -> str:
@@ -74,16 +75,67 @@ def five_collaborator_config(preset: str):
     return cfg
 
 
+def _jobs(cfg: DemoConfig) -> int:
+    import os
+
+    return cfg.jobs if cfg.jobs > 0 else max(1, min(4, os.cpu_count() or 1))
+
+
+def _train_job(tcfg, root: Path, resume: bool) -> float:
+    from .agents import run_train
+
+    t0 = time.perf_counter()
+    run_train(tcfg, root, resume=resume)
+    return time.perf_counter() - t0
+
+
+def _eval_job(ecfg, root: Path) -> tuple[dict, float]:
+    from .evaluate import run_eval
+
+    t0 = time.perf_counter()
+    summary = run_eval(ecfg, root).summary
+    return summary, time.perf_counter() - t0
+
+
+def _run_jobs(jobs: list[tuple[str, Callable, tuple]], workers: int, progress, label: str
+              ) -> dict[str, Any]:
+    """Run ``(name, fn, args)`` jobs in ``workers`` spawned processes (in this one when workers == 1); each worker
+    opens the caches itself. Returns name -> fn's result, as they finish."""
+    out: dict[str, Any] = {}
+    if not jobs:
+        return out
+    task = progress.add(label, len(jobs))
+    if workers <= 1 or len(jobs) == 1:
+        for name, fn, args in jobs:
+            out[name] = fn(*args)
+            progress.advance(task, 1, job=name)
+        return out
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    with cf.ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
+        futures = {pool.submit(fn, *args): name for name, fn, args in jobs}
+        try:
+            for fut in cf.as_completed(futures):
+                out[futures[fut]] = fut.result()
+                progress.advance(task, 1, job=futures[fut])
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
+    return out
+
+
 def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
              on_stage: Callable[[StageRecord], None] | None = None, console=None) -> list[StageRecord]:
     """Run (or skip) every stage; returns the per-stage records (also written to ``results/demo.json``)."""
-    from .agents import DEFAULT_EPISODES, TrainStageConfig, agent_status, run_train
+    from .agents import DEFAULT_EPISODES, TrainStageConfig, agent_status
     from .case_study import CaseStudyConfig, run_case_study
     from .commands.case_study import write_case_outputs
     from .commands.eval import write_eval_outputs
     from .config import preprocess_preset
     from .data.preprocess import run_preprocess
-    from .evaluate import EvalConfig, run_eval
+    from .evaluate import EvalConfig
     from .io import write_json
     from .observations import ObservationConfig, run_observations
     from .perception.config import pretrain_preset
@@ -98,6 +150,7 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
     root = Path(cache_root)
     ddir = root / cfg.dataset
     records: list[StageRecord] = []
+    t_start = time.perf_counter()
     previous = {}
     try:
         previous = {s["stage"]: s for s in json.loads((ddir / "results" / "demo.json").read_text())["stages"]}
@@ -129,26 +182,35 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
         record("pretrain", t0, "ran", f"AP@0.7 full {res.ap['ap70'].get('full_collab', float('nan')):.3f}")
     features = features_path_for(root, cfg.dataset)
 
-    # 3. train both agents, K seeds each
-    checkpoints = []
+    # 3. train both agents, K seeds each (the longest first, ``jobs`` at a time)
+    workers = _jobs(cfg)
+    checkpoints, pending, states = [], [], {}
     for reward in ("label-free", "label"):
         for seed in range(cfg.seeds):
-            t0 = time.perf_counter()
             tcfg = TrainStageConfig(dataset=cfg.dataset, reward=reward, bandwidth_khz=cfg.train_bandwidth_khz,
                                     seed=seed)
             tcfg.train.episodes = (cfg.episodes or DEFAULT_EPISODES)[reward]
             tcfg.train.torch_threads = cfg.threads
-            status = agent_status(tcfg, root)
-            if status != "current":
-                run_train(tcfg, root, resume=status == "partial", progress=progress)
+            name = f"train {tcfg.agent_name} seed {seed}"
+            states[name] = (agent_status(tcfg, root), tcfg)
+            if states[name][0] != "current":
+                pending.append((name, _train_job, (tcfg, root, states[name][0] == "partial")))
             checkpoints.append(root / cfg.dataset / "agents" / tcfg.agent_name / f"seed_{seed}" / "checkpoint.pt")
-            record(f"train {tcfg.agent_name} seed {seed}", t0, "cached" if status == "current" else "ran",
-                   f"{tcfg.train.episodes} episodes")
+    pending.sort(key=lambda j: -j[2][0].train.episodes)
+    done = _run_jobs(pending, workers, progress, f"training {len(pending)} agent(s), {workers} at a time")
+    for name, (status, tcfg) in states.items():
+        rec = StageRecord(name, done.get(name, 0.0), "ran" if name in done else "cached",
+                          f"{tcfg.train.episodes} episodes")
+        if name not in done and name in previous:
+            rec.computed_s = previous[name].get("computed_s")
+        records.append(rec)
+        if on_stage is not None:
+            on_stage(rec)
     inputs = [features, *checkpoints]
 
-    # 4. eval vs bandwidth, 5. short intervals
+    # 4. eval vs bandwidth, 5. short intervals (``jobs`` at a time)
+    pending = []
     for interval in [200.0, *cfg.intervals_ms]:
-        t0 = time.perf_counter()
         suffix = "" if interval == 200 else f"_{interval:g}ms"
         out = ddir / "results" / f"eval{suffix}.json"
         cached = False
@@ -159,8 +221,16 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
         if not cached:
             ecfg = EvalConfig(dataset=cfg.dataset, bandwidths_khz=list(cfg.bandwidths_khz), interval_ms=interval,
                               seeds=cfg.seeds)
-            write_eval_outputs(run_eval(ecfg, root, progress).summary, ddir)
-        record(f"eval {interval:g} ms", t0, "cached" if cached else "ran")
+            pending.append((f"eval {interval:g} ms", _eval_job, (ecfg, root)))
+        else:
+            record(f"eval {interval:g} ms", time.perf_counter(), "cached")
+    done = _run_jobs(pending, workers, progress, f"evaluating {len(pending)} setting(s), {workers} at a time")
+    for name, (summary, seconds) in done.items():
+        write_eval_outputs(summary, ddir)
+        rec = StageRecord(name, seconds, "ran")
+        records.append(rec)
+        if on_stage is not None:
+            on_stage(rec)
 
     # 6. case study
     t0 = time.perf_counter()
@@ -192,18 +262,18 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
         record("Table I, 5 collaborators", t0, "cached" if cached else "ran")
 
     # 8. report (always: it only reads)
-    write_json(ddir / "results" / "demo.json", _demo_summary(cfg, records))
+    write_json(ddir / "results" / "demo.json", _demo_summary(cfg, records, time.perf_counter() - t_start, workers))
     t0 = time.perf_counter()
     md, page = write_report(ddir)
     record("report", t0, "ran", str(md))
-    write_json(ddir / "results" / "demo.json", _demo_summary(cfg, records))
+    write_json(ddir / "results" / "demo.json", _demo_summary(cfg, records, time.perf_counter() - t_start, workers))
     write_report(ddir)  # once more, so the report's stage table has the report's own line
     return records
 
 
-def _demo_summary(cfg: DemoConfig, records: list[StageRecord]) -> dict[str, Any]:
-    return {"preset": cfg.preset, "dataset": cfg.dataset, "seeds": cfg.seeds,
-            "total_s": round(sum(r.seconds for r in records), 2),
+def _demo_summary(cfg: DemoConfig, records: list[StageRecord], wall_s: float, workers: int) -> dict[str, Any]:
+    return {"preset": cfg.preset, "dataset": cfg.dataset, "seeds": cfg.seeds, "jobs": workers,
+            "total_s": round(wall_s, 2),  # wall clock: trainings and evaluations overlap when jobs > 1
             "computed_total_s": round(sum(r.computed_s or 0.0 for r in records), 2),
             "stages": [{"stage": r.stage, "seconds": round(r.seconds, 2), "status": r.status, "detail": r.detail,
                         "computed_s": None if r.computed_s is None else round(r.computed_s, 2)} for r in records]}

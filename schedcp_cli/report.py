@@ -151,12 +151,13 @@ def build_report(ddir: Path) -> Report:
         "are given beside ours where the paper states them. Reproduction is *in kind*: our world, detector and "
         "channel differ from the paper's, so trends are comparable, absolute values are not.")
     if demo:
-        r.p(f"`schedcp demo` ({demo.get('seeds')} training seeds): seconds per stage in the last run, and what "
-            "computing each stage took when it last ran.")
+        r.p(f"`schedcp demo` ({demo.get('seeds')} training seeds, {demo.get('jobs', 1)} job(s) at a time): seconds "
+            "per stage in the last run, and what computing each stage took when it last ran.")
         r.table(["stage", "status", "seconds (last run)", "seconds to compute"],
                 [[s["stage"], s["status"], _f(s["seconds"], 1), _f(s.get("computed_s"), 1)]
                  for s in demo.get("stages", [])]
-                + [["total", "", _f(demo.get("total_s"), 1), _f(demo.get("computed_total_s"), 1)]])
+                + [["total (wall clock of the last run; sum over stages)", "", _f(demo.get("total_s"), 1),
+                    _f(demo.get("computed_total_s"), 1)]])
 
     # ---- setup
     r.h(2, "Data and detector")

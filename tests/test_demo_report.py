@@ -14,7 +14,7 @@ from schedcp_cli.demo import DemoConfig, run_demo
 
 def _cfg() -> DemoConfig:
     return DemoConfig(preset="tiny", seeds=2, bandwidths_khz=[200.0, 300.0], intervals_ms=[50.0],
-                      episodes={"label-free": 200, "label": 200}, threads=1)
+                      episodes={"label-free": 200, "label": 200}, threads=1, jobs=1)
 
 
 @pytest.fixture(scope="module")
@@ -68,6 +68,28 @@ def test_more_episodes_resume_the_agents(demo_root):
     assert status["eval 200 ms"] == "ran"  # an agent changed: its evaluation is redone
     curve = json.loads((root / "synthetic-tiny" / "agents" / "schedcp" / "seed_0" / "curve.json").read_text())
     assert curve["episodes"][-1] == 300
+
+
+def test_parallel_jobs_give_the_same_agents_as_one_at_a_time(demo_root, tmp_path):
+    """Two worker processes (spawned, each opening the caches itself) train bit-identical agents."""
+    import shutil
+
+    import torch
+
+    root, _ = demo_root
+    other = tmp_path / "cache"
+    shutil.copytree(root, other, ignore=shutil.ignore_patterns("agents", "eval*.json", "case_study.json"))
+    cfg = _cfg()
+    cfg.jobs = 2
+    recs = {r.stage: r.status for r in run_demo(cfg, other)}
+    assert recs["train schedcp seed 1"] == "ran" and recs["eval 50 ms"] == "ran"
+    for name in ("schedcp_wl",):  # (both schedcp seeds were resumed to 300 episodes by the test above)
+        for seed in (0, 1):
+            a = torch.load(root / "synthetic-tiny" / "agents" / name / f"seed_{seed}" / "checkpoint.pt",
+                           weights_only=False)["agent"]["online"]
+            b = torch.load(other / "synthetic-tiny" / "agents" / name / f"seed_{seed}" / "checkpoint.pt",
+                           weights_only=False)["agent"]["online"]
+            assert all(torch.equal(a[k], b[k]) for k in a), (name, seed)
 
 
 def test_report_cli(demo_root, tmp_path):

@@ -20,13 +20,14 @@ def register(app: typer.Typer) -> None:
         seeds: int = typer.Option(3, "--seeds", help="Training seeds per agent (confidence intervals need >= 2)."),
         five: bool = typer.Option(True, "--five-collaborators/--no-five-collaborators", help="Also build a small 5-collaborator test world for Table I."),
         threads: int = typer.Option(1, "--threads", help="Torch CPU threads for training (1 is fastest for the DDQN; 0: torch's default)."),
+        jobs: int = typer.Option(0, "--jobs", help="Trainings / evaluations at once in worker processes (0: one per core, at most 4)."),
         cache: Optional[Path] = CacheOption,
     ) -> None:
         """Run the whole study (preprocess, pretrain, train, eval, case study, Table I, report)."""
         from ..demo import DemoConfig, run_demo
         from ..progress import RichProgress
 
-        cfg = DemoConfig(preset=preset, seeds=seeds, five_collaborators=five, threads=threads)
+        cfg = DemoConfig(preset=preset, seeds=seeds, five_collaborators=five, threads=threads, jobs=jobs)
         root = resolve_cache_root(cache)
 
         def said(rec) -> None:
@@ -34,15 +35,19 @@ def register(app: typer.Typer) -> None:
             console.print(f"[{colour}]{rec.status:>6}[/] {rec.stage:<28} {rec.seconds:8.1f} s  {rec.detail}",
                           highlight=False)
 
+        import time
+
+        t0 = time.perf_counter()
         with RichProgress(console) as progress:
             records = run_demo(cfg, root, progress, on_stage=said, console=console)
+        wall = time.perf_counter() - t0
         t = Table(title=f"schedcp demo ({preset}): time per stage", title_justify="left")
         t.add_column("stage")
         t.add_column("status")
         t.add_column("seconds", justify="right")
         for r in records:
             t.add_row(r.stage, r.status, f"{r.seconds:.1f}")
-        t.add_row("[bold]total[/]", "", f"[bold]{sum(r.seconds for r in records):.1f}[/]")
+        t.add_row("[bold]total (wall clock; trainings and evaluations overlap)[/]", "", f"[bold]{wall:.1f}[/]")
         console.print(t)
         ddir = root / cfg.dataset
         console.print(f"report: [bold]{ddir / 'report.md'}[/]  (self-contained page: {ddir / 'report.html'})")
