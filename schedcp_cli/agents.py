@@ -74,9 +74,10 @@ def config_signature(cfg: TrainStageConfig) -> dict[str, Any]:
     return d
 
 
-def run_train(cfg: TrainStageConfig, cache_root: str | Path = "cache", *, resume: bool = False, progress=None
-              ) -> TrainResult:
-    """Train one DDQN agent; returns where it landed and its curve."""
+def run_train(cfg: TrainStageConfig, cache_root: str | Path = "cache", *, resume: bool = False, progress=None,
+              on_progress=None) -> TrainResult:
+    """Train one DDQN agent; returns where it landed and its curve. ``on_progress(state, metrics)`` is called after
+    every block of parallel episodes (metrics: episodes/s, epsilon, loss, the latest validation return)."""
     from .data.frames import FramesCache
     from .perception.features import FeaturesCache
     from .scheduling_data import features_path_for, load_scheduling_data
@@ -138,16 +139,18 @@ def run_train(cfg: TrainStageConfig, cache_root: str | Path = "cache", *, resume
         progress.advance(task, state.episode)
     last = [state.episode if state else 0]
 
-    def on_progress(st: TrainState, m: dict[str, float]) -> None:
+    def on_block(st: TrainState, m: dict[str, float]) -> None:
         progress.advance(task, st.episode - last[0], eps_s=m["eps_per_s"], eps=m["epsilon"], loss=m["loss"],
                          val=m["val_return"])
         last[0] = st.episode
+        if on_progress is not None:
+            on_progress(st, m)
 
     t0 = time.perf_counter()
     updates0 = agent.updates if agent else 0
     start_episode = state.episode if state else 0
     agent, state = train_ddqn(env, val_env, val_frames, cfg.train, agent=agent, state=state,
-                              on_progress=on_progress, on_checkpoint=save)
+                              on_progress=on_block, on_checkpoint=save)
     elapsed = time.perf_counter() - t0
     done_eps = state.episode - start_episode
     curve = {"episodes": state.curve_episodes, "val_return": state.curve_returns, "reward": cfg.reward,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -102,3 +103,39 @@ def bench_train(cache_root: Path, dataset: str = "synthetic-quick", episodes: in
             "env_steps_per_s": episodes * cfg.slots / el, "parallel_episodes": tc.parallel_episodes,
             "projected_30000_s": 30000 / (episodes / el), "projected_20000_s": 20000 / (episodes / el),
             "reward": reward, "torch_threads": threads}
+
+
+def bench_sweep(cache_root: Path, dataset: str = "synthetic-quick", trials: int = 4, episodes: int = 3000,
+                reward: str = "label-free") -> dict[str, Any]:
+    """The same ``trials`` trainings (seeds 0..trials-1) as a Ray sweep and one after another in this process, in
+    one run: wall times, their ratio, and whether every trial's weights and AP are identical."""
+    import shutil
+
+    from .sweep import SweepConfig, require_ray, run_sweep
+
+    require_ray()
+    root = Path(cache_root).resolve()
+    out: dict[str, Any] = {"trials": trials, "episodes": episodes, "reward": reward}
+    results = {}
+    for backend in ("ray", "sequential"):
+        name = f"bench-{backend}"
+        shutil.rmtree(root / dataset / "sweeps" / name, ignore_errors=True)
+        for d in (root / dataset / "agents").glob(f"sweep-{name}-*"):
+            shutil.rmtree(d, ignore_errors=True)
+        cfg = SweepConfig(name=name, dataset=dataset, grid={"train.seed": list(range(trials))},
+                          base={"train": {"reward": reward, "episodes": episodes},
+                                "eval": {"bandwidths_khz": [300.0], "seeds": 1}})
+        t0 = time.perf_counter()
+        s = run_sweep(cfg, root, backend=backend)
+        out[f"{backend}_s"] = time.perf_counter() - t0
+        results[backend] = {}
+        for t in s["ran"]:
+            r = json.loads((root / dataset / "sweeps" / name / "trials" / f"{t}.json").read_text())
+            seed = r["train_point"]["train.seed"]
+            results[backend][seed] = (r["weights_sha256"], r["evals"][0]["metrics"]["ap50"],
+                                      r["evals"][0]["metrics"]["ap70"])
+    out["speedup"] = out["sequential_s"] / out["ray_s"]
+    out["identical"] = results["ray"] == results["sequential"] and len(results["ray"]) == trials
+    out["per_trial"] = {str(k): {"ray": results["ray"].get(k), "sequential": results["sequential"].get(k)}
+                        for k in range(trials)}
+    return out

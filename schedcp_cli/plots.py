@@ -161,3 +161,29 @@ def plot_ap_vs_interval(table: dict[str, Any], path: Path) -> Path:
     fig.suptitle(f"AP vs sensor interval at {table['bandwidth_khz']:g} kHz")
     fig.tight_layout()
     return _save(fig, path)
+
+
+def plot_sweep(summary: dict[str, Any], path: Path) -> Path:
+    """AP@0.5 / AP@0.7 of every sweep group vs bandwidth, mean and 95 % interval over seeds."""
+    import json as _json
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    groups: dict[str, list[dict]] = {}
+    for g in summary["groups"]:
+        label = ", ".join(f"{k.split('.', 1)[1]}={_json.dumps(g[k])}" for k in summary["group_by"]) or "all"
+        label += f" ({g['interval_ms']:g} ms)" if len({x['interval_ms'] for x in summary['groups']}) > 1 else ""
+        groups.setdefault(label, []).append(g)
+    for ax, metric in zip(axes, ("ap50", "ap70")):
+        for label, gs in groups.items():
+            gs = sorted(gs, key=lambda g: g["bandwidth_khz"])
+            x = [g["bandwidth_khz"] for g in gs]
+            y = [float("nan") if g[metric] is None else g[metric] for g in gs]
+            e = [0 if g[f"{metric}_ci95"] is None else g[f"{metric}_ci95"] for g in gs]
+            ax.errorbar(x, y, yerr=e if any(e) else None, marker="o", capsize=3, label=label)
+        ax.set_xlabel("Bandwidth (kHz)")
+        ax.set_ylabel(YLABELS[metric])
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"sweep {summary['sweep']}: {summary['finished']} trial(s), mean ± 95% CI over seeds")
+    fig.tight_layout()
+    return _save(fig, path)

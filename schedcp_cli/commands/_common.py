@@ -9,6 +9,7 @@ from typing import Any, Callable, TypeVar
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from ..config import CACHE_ENV
 from ..errors import SchedcpError
@@ -41,7 +42,7 @@ def handle_errors(fn: F) -> F:
         except SchedcpError as exc:
             if STATE.debug:
                 raise
-            console_err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+            console_err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
             raise typer.Exit(code=exc.exit_code) from None
         except KeyboardInterrupt:
             console_err.print("[yellow]interrupted[/]: nothing half-written was kept")

@@ -18,19 +18,20 @@ def register(app: typer.Typer) -> None:
     @app.command("bench")
     @handle_errors
     def bench(
-        what: str = typer.Argument(..., help="env (table vs direct environment) or train (DDQN throughput)."),
+        what: str = typer.Argument(..., help="env (table vs direct environment), train (DDQN throughput) or sweep (Ray vs one after another)."),
         dataset: str = typer.Option("synthetic-quick", "--dataset"),
         frames: int = typer.Option(8, "--frames", help="env: episodes of the direct mode."),
         steps: int = typer.Option(40, "--steps", help="env: slots per timed run (40 = a whole 200 ms interval)."),
         repeats: int = typer.Option(5, "--repeats", help="env: timed repeats (the median is reported)."),
         batch: int = typer.Option(512, "--batch", help="env: episodes the table-driven environment steps at once."),
         episodes: int = typer.Option(3000, "--episodes", help="train: episodes to time."),
-        reward: str = typer.Option("label-free", "--reward", help="train: label-free or label."),
+        reward: str = typer.Option("label-free", "--reward", help="train / sweep: label-free or label."),
+        trials: int = typer.Option(4, "--trials", help="sweep: trainings (seeds 0..trials-1)."),
         threads: str = typer.Option("1,0", "--threads", help="train: torch thread counts timed side by side (0: torch's default)."),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object on the last line."),
         cache: Optional[Path] = CacheOption,
     ) -> None:
-        """Benchmarks: `env` (table-driven vs direct mode, env-steps/s and ratio) or `train` (episodes/s)."""
+        """Benchmarks: `env` (table vs direct mode), `train` (episodes/s by thread count), `sweep` (Ray vs sequential)."""
         from ..bench import bench_env, bench_train
         from ..io import write_json
 
@@ -63,8 +64,21 @@ def register(app: typer.Typer) -> None:
                       "projected_30000_s", "projected_20000_s"):
                 t.add_row(k, *[f"{r[k]:,.1f}" for r in runs])
             t.add_row("[bold]episodes/s ratio[/]", *[f"[bold]{x:.2f}x[/]" for x in res["ratios_to_first"]])
+        elif what == "sweep":
+            from ..bench import bench_sweep
+
+            if trials < 1:
+                raise SchedcpError("--trials must be at least 1")
+            res = bench_sweep(root, dataset, trials=trials, episodes=episodes, reward=reward)
+            t = Table(title=f"schedcp bench sweep: {trials} trainings of {episodes} episodes")
+            t.add_column("figure")
+            t.add_column("value", justify="right")
+            t.add_row("Ray sweep (s)", f"{res['ray_s']:.1f}")
+            t.add_row("one after another (s)", f"{res['sequential_s']:.1f}")
+            t.add_row("[bold]speed-up[/]", f"[bold]{res['speedup']:.2f}x[/]")
+            t.add_row("identical weights and AP per trial", "yes" if res["identical"] else "[red]NO[/]")
         else:
-            raise SchedcpError(f"bench '{what}': expected env or train")
+            raise SchedcpError(f"bench '{what}': expected env, train or sweep")
         write_json(root / dataset / "results" / f"bench_{what}.json", res)
         console.print(t)
         if as_json:

@@ -1,0 +1,436 @@
+"""``schedcp sweep``: a grid over any train / DDQN / reward / channel / eval field, run as Ray Tune trials.
+
+A *trial* is one training configuration: Ray runs it on a worker (one CPU by default), the worker opens the HDF5
+caches itself, trains with the same :func:`run_train` as ``schedcp train`` (resuming a partial checkpoint), then
+evaluates the agent with the same :func:`run_eval` as ``schedcp eval`` for every eval variant of the grid. Its
+artifacts land in the cache under a name derived from its configuration: the agent in
+``agents/sweep-<sweep>-<trial>/``, the result in ``sweeps/<sweep>/trials/<trial>.json`` (written last,
+atomically). A rerun submits only the trials without a result, so a killed sweep finishes what is missing.
+
+Grid keys are ``section.field``: ``train.<TrainStageConfig or TrainConfig field>`` (``train.seed``,
+``train.reward``, ``train.episodes``, ...), ``ddqn.<DDQNConfig field>``, ``reward.<RewardConfig field>``,
+``channel.<ChannelConfig field>``, ``eval.<EvalConfig field>`` (``eval.interval_ms``, ``eval.bandwidths_khz``).
+Results are merged into ``results/sweep_<sweep>.json`` + ``.csv`` with the mean and 95 % interval over
+``train.seed`` per group (every other grid key), and ``figures/sweep_<sweep>.png``.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import itertools
+import json
+import os
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .errors import SchedcpError
+
+SECTIONS = ("train", "ddqn", "reward", "channel", "eval")
+RAY_HINT = 'pip install -e ".[ray]"  (Ray Tune is an optional extra)'
+RESULT_SCHEMA = 1
+
+
+def require_ray():
+    """Import Ray Tune, or a one-line error saying how to install it."""
+    try:
+        import ray  # noqa: F401
+        from ray import tune  # noqa: F401
+    except ImportError:
+        raise SchedcpError("this command needs Ray Tune, which is not installed", hint=RAY_HINT) from None
+    import ray
+
+    return ray
+
+
+@dataclass
+class SweepConfig:
+    name: str = "sweep"
+    dataset: str = "synthetic-quick"
+    base: dict[str, dict[str, Any]] = field(default_factory=dict)  # section -> {field: value}
+    grid: dict[str, list[Any]] = field(default_factory=dict)  # "section.field" -> values
+    cpus_per_trial: float = 1.0
+    gpus_per_trial: float = 0.0
+    address: str | None = None  # None: a local Ray on this machine; "auto" or "ray://host:10001": a cluster
+    max_concurrent: int | None = None
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Config assembly
+# --------------------------------------------------------------------------------------------------------------------
+def _fields(cls) -> set[str]:
+    return {f.name for f in dataclasses.fields(cls)}
+
+
+def _check_key(key: str, where: str) -> tuple[str, str]:
+    from .agents import TrainStageConfig
+    from .channel import ChannelConfig
+    from .ddqn import DDQNConfig, TrainConfig
+    from .env import RewardConfig
+    from .evaluate import EvalConfig
+
+    if "." not in key:
+        raise SchedcpError(f"{where}: '{key}' is not of the form section.field",
+                           hint=f"sections: {', '.join(SECTIONS)}")
+    section, name = key.split(".", 1)
+    known = {"train": (_fields(TrainStageConfig) | _fields(TrainConfig)) - {"train", "channel", "rewards", "ddqn",
+                                                                             "dataset", "name"},
+             "ddqn": _fields(DDQNConfig), "reward": _fields(RewardConfig), "channel": _fields(ChannelConfig),
+             "eval": _fields(EvalConfig) - {"dataset", "channel", "split"}}
+    if section not in known:
+        raise SchedcpError(f"{where}: unknown section '{section}' in '{key}'", hint=f"sections: {', '.join(SECTIONS)}")
+    if name not in known[section]:
+        raise SchedcpError(f"{where}: unknown field '{name}' in '{key}'",
+                           hint=f"{section} fields: {', '.join(sorted(known[section]))}")
+    return section, name
+
+
+def load_sweep_toml(path: Path) -> SweepConfig:
+    """``[sweep]`` (name, dataset, cpus_per_trial, gpus_per_trial, max_concurrent), ``[sweep.grid]`` and the base
+    sections ``[train]``, ``[ddqn]``, ``[reward]``, ``[channel]``, ``[eval]``."""
+    from .config import load_toml
+
+    doc = load_toml(path)
+    if "sweep" not in doc:
+        raise SchedcpError(f"{path}: no [sweep] table")
+    sw = dict(doc["sweep"])
+    grid = sw.pop("grid", {})
+    cfg = SweepConfig()
+    for k, v in sw.items():
+        if k not in ("name", "dataset", "cpus_per_trial", "gpus_per_trial", "max_concurrent", "address"):
+            raise SchedcpError(f"{path} [sweep]: unknown key '{k}'")
+        setattr(cfg, k, v)
+    if not isinstance(grid, dict) or not grid:
+        raise SchedcpError(f"{path}: [sweep.grid] is empty", hint='e.g. "train.seed" = [0, 1, 2]')
+    for k, v in grid.items():
+        _check_key(k, f"{path} [sweep.grid]")
+        if not isinstance(v, list) or not v:
+            raise SchedcpError(f"{path} [sweep.grid]: '{k}' must be a non-empty list")
+    cfg.grid = grid
+    for section in SECTIONS:
+        table = doc.get(section, {})
+        for k in table:
+            _check_key(f"{section}.{k}", f"{path} [{section}]")
+        cfg.base[section] = dict(table)
+    for k in doc:
+        if k not in SECTIONS and k != "sweep":
+            raise SchedcpError(f"{path}: unknown table [{k}]", hint=f"tables: sweep, {', '.join(SECTIONS)}")
+    if not re.fullmatch(r"[A-Za-z0-9_.-]+", str(cfg.name)):
+        raise SchedcpError(f"{path} [sweep]: name '{cfg.name}' may hold letters, digits, '_', '-', '.' only")
+    return cfg
+
+
+def grid_points(cfg: SweepConfig) -> list[dict[str, Any]]:
+    """Every combination of the grid, as {"section.field": value}."""
+    keys = list(cfg.grid)
+    return [dict(zip(keys, combo)) for combo in itertools.product(*(cfg.grid[k] for k in keys))]
+
+
+def _sections(cfg: SweepConfig, point: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    out = {s: dict(cfg.base.get(s, {})) for s in SECTIONS}
+    for k, v in point.items():
+        s, f = k.split(".", 1)
+        out[s][f] = v
+    return out
+
+
+def build_train_config(dataset: str, sections: dict[str, dict[str, Any]], agent_name: str):
+    """A :class:`TrainStageConfig` from the train / ddqn / reward / channel sections."""
+    from .agents import DEFAULT_EPISODES, TrainStageConfig
+    from .channel import ChannelConfig
+    from .config import from_dict
+    from .ddqn import DDQNConfig, TrainConfig
+    from .env import RewardConfig
+
+    tr = dict(sections["train"])
+    stage_keys = _fields(TrainStageConfig)
+    cfg = TrainStageConfig(dataset=dataset, name=agent_name,
+                           **{k: v for k, v in tr.items() if k in stage_keys})
+    tc = {k: v for k, v in tr.items() if k not in stage_keys}
+    cfg.train = from_dict(TrainConfig, tc, where="train") if tc else TrainConfig()
+    if "episodes" not in tc:
+        cfg.train.episodes = DEFAULT_EPISODES[cfg.reward]
+    dq = dict(sections["ddqn"])
+    if "hidden" in dq:
+        dq["hidden"] = tuple(dq["hidden"])
+    cfg.train.ddqn = from_dict(DDQNConfig, dq, where="ddqn")
+    cfg.rewards = from_dict(RewardConfig, sections["reward"], where="reward")
+    cfg.channel = from_dict(ChannelConfig, sections["channel"], where="channel")
+    return cfg
+
+
+def _slug(point: dict[str, Any]) -> str:
+    parts = []
+    for k, v in point.items():
+        v = ",".join(f"{x:g}" if isinstance(x, float) else str(x) for x in v) if isinstance(v, list) else v
+        v = f"{v:g}" if isinstance(v, float) else str(v)
+        parts.append(f"{k.split('.', 1)[1]}-{v}")
+    return re.sub(r"[^A-Za-z0-9_.,=-]+", "_", "_".join(parts))[:80]
+
+
+@dataclass
+class Trial:
+    """One training configuration and the eval variants that share its agent."""
+
+    name: str
+    agent: str
+    sweep: str
+    train_point: dict[str, Any]  # the grid values that shape the training
+    sections: dict[str, dict[str, Any]]  # train / ddqn / reward / channel of this trial
+    evals: list[dict[str, Any]]  # [{"point": {eval grid values}, "eval": {EvalConfig fields}}]
+    signature: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def plan_trials(cfg: SweepConfig) -> list[Trial]:
+    """Group the grid by its training part: each group is one trial (one agent) with its eval variants."""
+    from .io import sha256_json
+
+    groups: dict[str, Trial] = {}
+    for point in grid_points(cfg):
+        train_point = {k: v for k, v in point.items() if not k.startswith("eval.")}
+        eval_point = {k: v for k, v in point.items() if k.startswith("eval.")}
+        sections = _sections(cfg, point)
+        train_sections = {s: sections[s] for s in SECTIONS if s != "eval"}
+        sig = sha256_json({"dataset": cfg.dataset, "train": train_sections})[:8]
+        slug = _slug(train_point) or "base"
+        name = f"{slug}-{sig}"
+        if name not in groups:
+            groups[name] = Trial(name, f"sweep-{cfg.name}-{name}", cfg.name, train_point, train_sections, [], sig)
+        groups[name].evals.append({"point": eval_point, "eval": sections["eval"]})
+    return list(groups.values())
+
+
+def trial_result_path(root: Path, cfg: SweepConfig, trial: Trial) -> Path:
+    return Path(root) / cfg.dataset / "sweeps" / cfg.name / "trials" / f"{trial.name}.json"
+
+
+def _finished(path: Path, trial: Trial) -> bool:
+    if not path.is_file():
+        return False
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return d.get("schema_version") == RESULT_SCHEMA and d.get("signature") == trial.signature and \
+        [e["point"] for e in d.get("evals", [])] == [e["point"] for e in trial.evals]
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# One trial (the same on a Ray worker and in this process)
+# --------------------------------------------------------------------------------------------------------------------
+def run_trial(trial: dict[str, Any], dataset: str, root: str, report: Callable[[dict], None] | None = None
+              ) -> dict[str, Any]:
+    """Train (or resume) the trial's agent, evaluate every eval variant, write the trial's result atomically."""
+    from .agents import agent_status, run_train
+    from .config import from_dict
+    from .evaluate import EvalConfig, run_eval
+    from .io import write_json
+
+    t0 = time.perf_counter()
+    tr = Trial(**trial)
+    root_p = Path(root)
+    tcfg = build_train_config(dataset, tr.sections, tr.agent)
+    status = agent_status(tcfg, root_p)
+    if status != "current":
+        run_train(tcfg, root_p, resume=status == "partial")
+    train_s = time.perf_counter() - t0
+    evals = []
+    for ev in tr.evals:
+        e = dict(ev["eval"])
+        e.setdefault("seeds", 1)
+        ecfg = from_dict(EvalConfig, e, where="eval")
+        ecfg.dataset = dataset
+        ecfg.methods = [tr.agent]
+        ecfg.channel = tcfg.channel
+        s = run_eval(ecfg, root_p).summary
+        evals.append({"point": ev["point"], "bandwidths_khz": s["bandwidths_khz"], "interval_ms": s["interval_ms"],
+                      "seeds": s["seeds"], "frames": s["frames"], "metrics": s["methods"][tr.agent]})
+    ckpt = root_p / dataset / "agents" / tr.agent / f"seed_{tcfg.seed}" / "checkpoint.pt"
+
+    result = {"schema_version": RESULT_SCHEMA, "trial": tr.name, "agent": tr.agent, "signature": tr.signature,
+              "train_point": tr.train_point, "evals": evals, "train_s": round(train_s, 2),
+              "elapsed_s": round(time.perf_counter() - t0, 2), "trained": status != "current",
+              "weights_sha256": weights_sha256(ckpt), "pid": os.getpid()}
+    write_json(root_p / dataset / "sweeps" / tr.sweep / "trials" / f"{tr.name}.json", result)
+    if report is not None:
+        first = evals[0]["metrics"] if evals else {}
+        report({"ap50": (first.get("ap50") or [None])[0], "ap70": (first.get("ap70") or [None])[0],
+                "elapsed_s": result["elapsed_s"]})
+    return result
+
+
+def weights_sha256(checkpoint: Path) -> str:
+    """SHA-256 of the online Q-network's weights in a checkpoint (names and bytes, in order)."""
+    import hashlib
+
+    import torch
+
+    sd = torch.load(checkpoint, map_location="cpu", weights_only=False)["agent"]["online"]
+    h = hashlib.sha256()
+    for k in sorted(sd):
+        h.update(k.encode())
+        h.update(sd[k].detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def _ray_trainable(config: dict[str, Any]) -> None:
+    """The Ray Tune function trainable: one sweep trial."""
+    from ray import tune
+
+    import torch
+
+    torch.set_num_threads(1)
+    run_trial(config["trial"], config["dataset"], config["root"], report=tune.report)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+def run_sweep(cfg: SweepConfig, cache_root: str | Path = "cache", *, backend: str = "ray",
+              console=None) -> dict[str, Any]:
+    """Run the missing trials (Ray Tune, or ``backend="sequential"`` in this process), then merge every trial's
+    result into ``results/sweep_<name>.json`` / ``.csv`` and the figure. Returns the merged summary."""
+    root = Path(cache_root).resolve()
+    ddir = root / cfg.dataset
+    if not (ddir / "frames.h5").is_file():
+        raise SchedcpError(f"{ddir / 'frames.h5'}: no frames cache", hint="run `schedcp preprocess` first")
+    from .scheduling_data import features_path_for
+
+    features_path_for(root, cfg.dataset)  # one-line error when pretrain has not run
+    trials = plan_trials(cfg)
+    for t in trials:  # validate every config before anything runs
+        build_train_config(cfg.dataset, t.sections, t.agent)
+    pending = [t for t in trials if not _finished(trial_result_path(root, cfg, t), t)]
+    t0 = time.perf_counter()
+    if pending and backend == "ray":
+        _run_with_ray(cfg, root, pending, console)
+    elif pending and backend == "sequential":
+        for t in pending:
+            run_trial(t.to_dict(), cfg.dataset, str(root))
+    elif pending:
+        raise SchedcpError(f"unknown backend '{backend}'", hint="ray or sequential")
+    elapsed = time.perf_counter() - t0
+    summary = merge_results(cfg, root, trials)
+    summary.update(ran=[t.name for t in pending], skipped=[t.name for t in trials if t not in pending],
+                   elapsed_s=round(elapsed, 2), backend=backend)
+    write_sweep_outputs(summary, ddir)
+    return summary
+
+
+def _run_with_ray(cfg: SweepConfig, root: Path, pending: list[Trial], console=None) -> None:
+    ray = require_ray()
+    from ray import tune
+
+    started = False
+    if not ray.is_initialized():
+        kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
+        if cfg.address:
+            kw["address"] = cfg.address
+        try:
+            ray.init(**kw)
+        except Exception as exc:  # noqa: BLE001 - Ray raises many types for an unreachable cluster
+            raise SchedcpError(f"--address {cfg.address or '(local)'}: Ray could not start or connect "
+                               f"({type(exc).__name__}: {str(exc).splitlines()[0][:160]})") from None
+        started = True
+    try:
+        resources = {"cpu": cfg.cpus_per_trial, "gpu": cfg.gpus_per_trial}
+        trainable = tune.with_resources(_ray_trainable, resources)
+        storage = root / cfg.dataset / "sweeps" / cfg.name / "ray"
+        tuner = tune.Tuner(
+            trainable,
+            param_space={"trial": tune.grid_search([t.to_dict() for t in pending]), "dataset": cfg.dataset,
+                         "root": str(root)},
+            tune_config=tune.TuneConfig(max_concurrent_trials=cfg.max_concurrent or 0),
+            run_config=tune.RunConfig(name=f"run-{int(time.time())}", storage_path=str(storage), verbose=0),
+        )
+        results = tuner.fit()
+        errors = [r.error for r in results if r.error is not None]
+        if errors:
+            first = str(errors[0]).strip().splitlines()
+            raise SchedcpError(f"{len(errors)} of {len(pending)} sweep trial(s) failed; first: "
+                               f"{first[-1][:200] if first else errors[0]!r}",
+                               hint="rerun to retry only the failed trials; --debug shows Ray's log")
+    finally:
+        if started:
+            ray.shutdown()
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Merging
+# --------------------------------------------------------------------------------------------------------------------
+METRICS = ("ap50", "ap70", "rate_mbps", "loss_det", "utility")
+
+
+def merge_results(cfg: SweepConfig, root: Path, trials: list[Trial]) -> dict[str, Any]:
+    """Rows per (trial, eval variant, bandwidth) and groups (every grid key but ``train.seed``) with mean and 95 %
+    interval over the seeds."""
+    from .evaluate import mean_ci95
+
+    rows = []
+    for t in trials:
+        p = trial_result_path(root, cfg, t)
+        if not _finished(p, t):
+            continue
+        res = json.loads(p.read_text())
+        for ev in res["evals"]:
+            point = {**res["train_point"], **ev["point"]}
+            for b, bw in enumerate(ev["bandwidths_khz"]):
+                row = {"trial": res["trial"], **point, "bandwidth_khz": bw, "interval_ms": ev["interval_ms"]}
+                for m in METRICS:
+                    row[m] = (ev["metrics"].get(m) or [None] * (b + 1))[b]
+                rows.append(row)
+    group_keys = [k for k in cfg.grid if k != "train.seed"]
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        key = tuple(json.dumps(r.get(k)) for k in group_keys) + (r["bandwidth_khz"], r["interval_ms"])
+        groups.setdefault(key, []).append(r)
+    out_groups = []
+    for key, members in groups.items():
+        g = {k: members[0].get(k) for k in group_keys}
+        g.update(bandwidth_khz=members[0]["bandwidth_khz"], interval_ms=members[0]["interval_ms"],
+                 n=len(members), trials=sorted({m["trial"] for m in members}))
+        for m in METRICS:
+            vals = np.array([x[m] for x in members if x[m] is not None], dtype=np.float64)
+            mean, ci = mean_ci95(vals) if len(vals) else (float("nan"), float("nan"))
+            g[m] = None if not np.isfinite(mean) else round(mean, 6)
+            g[f"{m}_ci95"] = None if not np.isfinite(ci) else round(ci, 6)
+        out_groups.append(g)
+    return {"sweep": cfg.name, "dataset": cfg.dataset, "grid": cfg.grid, "group_by": group_keys,
+            "trials": len(trials), "finished": len({r["trial"] for r in rows}), "rows": rows, "groups": out_groups}
+
+
+def write_sweep_outputs(summary: dict[str, Any], ddir: Path) -> list[Path]:
+    import csv
+    import io
+
+    from .io import atomic_path, write_json
+    from .plots import plot_sweep
+
+    name = summary["sweep"]
+    paths = [write_json(ddir / "results" / f"sweep_{name}.json", summary)]
+    buf = io.StringIO()
+    keys = summary["group_by"] + ["bandwidth_khz", "interval_ms", "n"] + \
+        [x for m in METRICS for x in (m, f"{m}_ci95")]
+    w = csv.writer(buf)
+    w.writerow(keys)
+    for g in summary["groups"]:
+        w.writerow([json.dumps(g[k]) if isinstance(g[k], (list, dict)) else g[k] for k in keys])
+    with atomic_path(ddir / "results" / f"sweep_{name}.csv") as tmp:
+        tmp.write_text(buf.getvalue())
+    paths.append(ddir / "results" / f"sweep_{name}.csv")
+    if summary["groups"]:
+        paths.append(plot_sweep(summary, ddir / "figures" / f"sweep_{name}.png"))
+    return paths
+
+
+def copy_config(cfg: SweepConfig, **changes: Any) -> SweepConfig:
+    out = copy.deepcopy(cfg)
+    for k, v in changes.items():
+        setattr(out, k, v)
+    return out

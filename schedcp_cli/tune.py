@@ -1,0 +1,246 @@
+"""``schedcp tune``: Ray Tune search over the DDQN hyperparameters on the validation frames' return.
+
+Each trial trains with :func:`run_train` (the same as ``schedcp train``) and reports the greedy policy's return on
+the 15 validation frames every 100 episodes (the curve of Fig. 6), so ASHA can stop poor trials early; ``random``
+runs every sampled trial to the end. The best trial's configuration is written as TOML that
+``schedcp train --config`` takes (``[train]`` and ``[ddqn]`` tables), with the search itself in
+``results/tune_<name>.json``.
+
+Search space (``[tune.space]`` in the TOML, keys ``ddqn.<field>`` or ``train.<TrainConfig field>``), each value one
+of ``{loguniform = [lo, hi]}``, ``{uniform = [lo, hi]}``, ``{randint = [lo, hi]}``, ``{choice = [...]}``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .errors import SchedcpError
+from .sweep import require_ray
+
+DEFAULT_SPACE = {
+    "ddqn.lr": {"loguniform": [1e-4, 2e-3]},
+    "ddqn.batch_size": {"choice": [32, 64, 128]},
+    "ddqn.gamma": {"uniform": [0.8, 0.99]},
+    "ddqn.eps_decay_episodes": {"choice": [4000, 8000, 16000]},
+    "ddqn.memory_size": {"choice": [50_000, 200_000]},
+}
+KINDS = ("loguniform", "uniform", "randint", "choice")
+
+
+@dataclass
+class TuneConfig:
+    name: str = "ddqn"
+    dataset: str = "synthetic-quick"
+    reward: str = "label-free"
+    bandwidth_khz: float = 300.0
+    episodes: int = 10_000  # per trial (the budget ASHA allocates)
+    num_samples: int = 8
+    scheduler: str = "asha"  # "asha" | "random"
+    grace_episodes: int = 2_000  # ASHA: no stop before this many episodes
+    reduction_factor: int = 2
+    seed: int = 0
+    space: dict[str, dict[str, list]] = field(default_factory=lambda: dict(DEFAULT_SPACE))
+    cpus_per_trial: float = 1.0
+    gpus_per_trial: float = 0.0
+    address: str | None = None
+    max_concurrent: int | None = None
+
+
+def load_tune_toml(path: Path) -> TuneConfig:
+    from .config import load_toml
+
+    doc = load_toml(path)
+    t = dict(doc.get("tune", {}))
+    space = t.pop("space", None)
+    cfg = TuneConfig()
+    known = {f.name for f in dataclasses.fields(TuneConfig)} - {"space"}
+    for k, v in t.items():
+        if k not in known:
+            raise SchedcpError(f"{path} [tune]: unknown key '{k}'", hint=f"known: {', '.join(sorted(known))}")
+        setattr(cfg, k, v)
+    if space is not None:
+        cfg.space = space
+    validate(cfg, str(path))
+    return cfg
+
+
+def validate(cfg: TuneConfig, where: str = "tune") -> None:
+    from .ddqn import DDQNConfig, TrainConfig
+
+    if cfg.scheduler not in ("asha", "random"):
+        raise SchedcpError(f"{where}: scheduler '{cfg.scheduler}'", hint="asha or random")
+    if cfg.reward not in ("label-free", "label"):
+        raise SchedcpError(f"{where}: reward '{cfg.reward}'", hint="label-free or label")
+    if cfg.num_samples < 1 or cfg.episodes < 100:
+        raise SchedcpError(f"{where}: num_samples must be >= 1 and episodes >= 100")
+    if not re.fullmatch(r"[A-Za-z0-9_.-]+", str(cfg.name)):
+        raise SchedcpError(f"{where}: name '{cfg.name}' may hold letters, digits, '_', '-', '.' only")
+    ddqn_fields = {f.name for f in dataclasses.fields(DDQNConfig)}
+    train_fields = {f.name for f in dataclasses.fields(TrainConfig)} - {"ddqn", "episodes", "seed"}
+    for key, spec in cfg.space.items():
+        section, _, name = key.partition(".")
+        ok = (section == "ddqn" and name in ddqn_fields) or (section == "train" and name in train_fields)
+        if not ok:
+            raise SchedcpError(f"{where} [tune.space]: unknown key '{key}'",
+                               hint="ddqn.<DDQNConfig field> or train.<TrainConfig field>")
+        if not isinstance(spec, dict) or len(spec) != 1 or next(iter(spec)) not in KINDS:
+            raise SchedcpError(f"{where} [tune.space]: '{key}' must be one of {{{' | '.join(KINDS)} = [...]}}")
+        kind, vals = next(iter(spec.items()))
+        if kind != "choice" and (not isinstance(vals, list) or len(vals) != 2 or not vals[0] < vals[1]):
+            raise SchedcpError(f"{where} [tune.space]: '{key}' {kind} needs [low, high] with low < high")
+        if kind == "choice" and (not isinstance(vals, list) or not vals):
+            raise SchedcpError(f"{where} [tune.space]: '{key}' choice needs a non-empty list")
+
+
+def _ray_space(space: dict[str, dict[str, list]]) -> dict[str, Any]:
+    from ray import tune
+
+    out = {}
+    for key, spec in space.items():
+        kind, vals = next(iter(spec.items()))
+        out[key] = {"loguniform": lambda v: tune.loguniform(*v), "uniform": lambda v: tune.uniform(*v),
+                    "randint": lambda v: tune.randint(int(v[0]), int(v[1])),
+                    "choice": lambda v: tune.choice(list(v))}[kind](vals)
+    return out
+
+
+def train_config_for(cfg: TuneConfig, params: dict[str, Any], agent_name: str):
+    from .agents import TrainStageConfig
+
+    tcfg = TrainStageConfig(dataset=cfg.dataset, reward=cfg.reward, name=agent_name,
+                            bandwidth_khz=cfg.bandwidth_khz, seed=cfg.seed)
+    tcfg.train.episodes = cfg.episodes
+    for key, value in params.items():
+        section, _, name = key.partition(".")
+        target = tcfg.train.ddqn if section == "ddqn" else tcfg.train
+        cur = getattr(target, name)
+        setattr(target, name, type(cur)(value) if isinstance(cur, (int, float)) and not isinstance(cur, bool)
+                else value)
+    return tcfg
+
+
+def _tune_trainable(config: dict[str, Any]) -> None:
+    """One search trial: train and report the validation return every 100 episodes."""
+    import torch
+    from ray import tune
+
+    from .agents import run_train
+
+    torch.set_num_threads(1)
+    cfg = TuneConfig(**config["cfg"])
+    trial_id = tune.get_context().get_trial_id()
+    params = {k: config[k] for k in cfg.space}
+    tcfg = train_config_for(cfg, params, f"tune-{cfg.name}-{trial_id}")
+    reported = [-1]
+
+    def on_progress(state, metrics) -> None:
+        ep = state.curve_episodes[-1] if state.curve_episodes else 0
+        if ep > reported[0] and ep > 0:
+            reported[0] = ep
+            tune.report({"val_return": float(state.curve_returns[-1]), "episode": int(ep)})
+
+    run_train(tcfg, Path(config["root"]), on_progress=on_progress)
+
+
+def run_tune(cfg: TuneConfig, cache_root: str | Path = "cache") -> dict[str, Any]:
+    """Run the search; write the best config as TOML and the search as JSON. Returns the summary."""
+    from .io import atomic_path, write_json
+    from .scheduling_data import features_path_for
+
+    validate(cfg)
+    root = Path(cache_root).resolve()
+    ddir = root / cfg.dataset
+    if not (ddir / "frames.h5").is_file():
+        raise SchedcpError(f"{ddir / 'frames.h5'}: no frames cache", hint="run `schedcp preprocess` first")
+    features_path_for(root, cfg.dataset)
+    ray = require_ray()
+    from ray import tune
+    from ray.tune.schedulers import ASHAScheduler, FIFOScheduler
+    from ray.tune.search.basic_variant import BasicVariantGenerator
+
+    started = False
+    if not ray.is_initialized():
+        kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
+        if cfg.address:
+            kw["address"] = cfg.address
+        try:
+            ray.init(**kw)
+        except Exception as exc:  # noqa: BLE001
+            raise SchedcpError(f"--address {cfg.address or '(local)'}: Ray could not start or connect "
+                               f"({type(exc).__name__})") from None
+        started = True
+    t0 = time.perf_counter()
+    try:
+        if cfg.scheduler == "asha":
+            sched = ASHAScheduler(time_attr="episode", max_t=cfg.episodes, grace_period=cfg.grace_episodes,
+                                  reduction_factor=cfg.reduction_factor)
+        else:
+            sched = FIFOScheduler()
+        space = _ray_space(cfg.space)
+        space.update(cfg=dataclasses.asdict(cfg), root=str(root))
+        tuner = tune.Tuner(
+            tune.with_resources(_tune_trainable, {"cpu": cfg.cpus_per_trial, "gpu": cfg.gpus_per_trial}),
+            param_space=space,
+            tune_config=tune.TuneConfig(metric="val_return", mode="max", num_samples=cfg.num_samples,
+                                        scheduler=sched, max_concurrent_trials=cfg.max_concurrent or 0,
+                                        search_alg=BasicVariantGenerator(random_state=cfg.seed)),
+            run_config=tune.RunConfig(name=f"tune-{cfg.name}-{int(time.time())}",
+                                      storage_path=str(ddir / "tune" / cfg.name / "ray"), verbose=0),
+        )
+        grid = tuner.fit()
+    finally:
+        if started:
+            ray.shutdown()
+    trials = []
+    for r in grid:
+        if r.error is not None:
+            trials.append({"params": {k: r.config.get(k) for k in cfg.space}, "error": str(r.error)[:200]})
+            continue
+        hist = r.metrics_dataframe
+        trials.append({"params": {k: r.config[k] for k in cfg.space},
+                       "episodes": int(r.metrics.get("episode", 0)),
+                       "val_return": float(r.metrics.get("val_return", float("nan"))),
+                       "best_val_return": float(hist["val_return"].max()) if hist is not None and len(hist) else None,
+                       "stopped_early": int(r.metrics.get("episode", 0)) < cfg.episodes})
+    ok = [t for t in trials if "error" not in t and t["val_return"] is not None and math.isfinite(t["val_return"])]
+    if not ok:
+        raise SchedcpError(f"every tune trial failed ({len(trials)}); first: {trials[0].get('error') if trials else '-'}")
+    full = [t for t in ok if not t["stopped_early"]] or ok
+    best = max(full, key=lambda t: t["val_return"])
+    summary = {"name": cfg.name, "dataset": cfg.dataset, "reward": cfg.reward, "scheduler": cfg.scheduler,
+               "episodes": cfg.episodes, "num_samples": cfg.num_samples, "space": cfg.space, "trials": trials,
+               "best": best, "elapsed_s": round(time.perf_counter() - t0, 2)}
+    write_json(ddir / "results" / f"tune_{cfg.name}.json", summary)
+    toml_path = ddir / "results" / f"tune_{cfg.name}.toml"
+    with atomic_path(toml_path) as tmp:
+        tmp.write_text(best_config_toml(cfg, best["params"], best["val_return"]))
+    summary["toml"] = str(toml_path)
+    return summary
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return json.dumps(str(v))
+
+
+def best_config_toml(cfg: TuneConfig, params: dict[str, Any], val_return: float) -> str:
+    """``[train]`` / ``[ddqn]`` tables for ``schedcp train --config``."""
+    lines = [f"# schedcp tune '{cfg.name}' on {cfg.dataset}: best validation return {val_return:.4f}",
+             f"# ({cfg.scheduler}, {cfg.num_samples} samples, {cfg.episodes} episodes per trial, reward {cfg.reward})",
+             f"# Use: schedcp train --reward {cfg.reward} --config <this file>", "", "[train]"]
+    lines += [f"{k.split('.', 1)[1]} = {_toml_value(v)}" for k, v in params.items() if k.startswith("train.")]
+    lines += ["", "[ddqn]"]
+    lines += [f"{k.split('.', 1)[1]} = {_toml_value(v)}" for k, v in params.items() if k.startswith("ddqn.")]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,144 @@
+"""`schedcp sweep` / `schedcp tune` on Ray (a tiny local cluster), trial skipping on rerun, Ray-free fallbacks."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from schedcp_cli.cli import app
+from schedcp_cli.sweep import SweepConfig, load_sweep_toml, plan_trials, run_sweep
+
+SWEEP = """
+[sweep]
+name = "{name}"
+dataset = "synthetic-tiny"
+
+[sweep.grid]
+"train.seed" = [0, 1]
+"eval.interval_ms" = [50, 200]
+
+[train]
+reward = "label-free"
+episodes = 200
+
+[eval]
+bandwidths_khz = [200, 300]
+"""
+
+
+def _toml(tmp_path: Path, name: str, text: str = SWEEP) -> Path:
+    p = tmp_path / f"{name}.toml"
+    p.write_text(text.format(name=name))
+    return p
+
+
+def test_plan_groups_eval_variants_under_one_training(tmp_path):
+    cfg = load_sweep_toml(_toml(tmp_path, "plan"))
+    trials = plan_trials(cfg)
+    assert len(trials) == 2 and all(len(t.evals) == 2 for t in trials)
+    assert len({t.agent for t in trials}) == 2 and all(t.agent.startswith("sweep-plan-seed-") for t in trials)
+    again = plan_trials(load_sweep_toml(_toml(tmp_path, "plan")))
+    assert [t.name for t in again] == [t.name for t in trials]  # names derive from the config, stably
+
+
+@pytest.mark.parametrize("text,needle", [
+    ('[sweep]\nname = "x"\n[sweep.grid]\n"train.nope" = [1]\n', "unknown field 'nope'"),
+    ('[sweep]\nname = "x"\n[sweep.grid]\n"foo.seed" = [1]\n', "unknown section 'foo'"),
+    ('[sweep]\nname = "x"\n[sweep.grid]\n"train.seed" = 3\n', "non-empty list"),
+    ('[sweep]\nname = "x"\n', "[sweep.grid] is empty"),
+    ('[sweep]\nname = "a b"\n[sweep.grid]\n"train.seed" = [1]\n', "may hold letters"),
+])
+def test_bad_sweep_configs_are_one_line(tmp_path, text, needle):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    r = CliRunner().invoke(app, ["sweep", "--config", str(p), "--sequential", "--cache", str(tmp_path)])
+    assert r.exit_code == 2 and needle in r.output and "Traceback" not in r.output, r.output
+
+
+def test_without_ray_the_commands_say_how_to_install(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now raises ImportError
+    p = _toml(tmp_path, "noray")
+    for args in (["sweep", "--config", str(p)], ["tune"]):
+        r = CliRunner().invoke(app, [*args, "--cache", str(tmp_path)])
+        assert r.exit_code == 2 and 'pip install -e ".[ray]"' in r.output, r.output
+
+
+def test_the_rest_of_the_cli_does_not_import_ray():
+    code = ("import sys; from typer.testing import CliRunner; from schedcp_cli.cli import app; "
+            "CliRunner().invoke(app, ['info', '--cache', '/nonexistent']); print('ray' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "False"
+
+
+def test_sequential_sweep_merges_seeds_and_skips_finished_trials(tiny_pipeline, tmp_path):
+    cfg = load_sweep_toml(_toml(tmp_path, "seq"))
+    s = run_sweep(cfg, tiny_pipeline, backend="sequential")
+    assert len(s["ran"]) == 2 and s["skipped"] == []
+    assert s["group_by"] == ["eval.interval_ms"]
+    assert len(s["groups"]) == 4 and all(g["n"] == 2 for g in s["groups"])  # 2 intervals x 2 bandwidths
+    ddir = tiny_pipeline / "synthetic-tiny"
+    assert (ddir / "results" / "sweep_seq.csv").read_text().count("\n") == 5
+    assert (ddir / "figures" / "sweep_seq.png").stat().st_size > 0
+    # a trial whose result is gone (killed before it finished) is the only one that runs again
+    victim = plan_trials(cfg)[1]
+    (ddir / "sweeps" / "seq" / "trials" / f"{victim.name}.json").unlink()
+    s = run_sweep(cfg, tiny_pipeline, backend="sequential")
+    assert s["ran"] == [victim.name] and len(s["skipped"]) == 1
+
+
+def test_ray_sweep_matches_sequential_and_resumes(tiny_pipeline, tmp_path):
+    pytest.importorskip("ray")
+    seq = run_sweep(load_sweep_toml(_toml(tmp_path, "cmp-seq")), tiny_pipeline, backend="sequential")
+    r = CliRunner().invoke(app, ["sweep", "--config", str(_toml(tmp_path, "cmp-ray")), "--cache", str(tiny_pipeline)])
+    assert r.exit_code == 0, r.output
+    ddir = tiny_pipeline / "synthetic-tiny"
+    ray_sum = json.loads((ddir / "results" / "sweep_cmp-ray.json").read_text())
+    assert len(ray_sum["ran"]) == 2
+
+    def per_seed(name):
+        out = {}
+        for f in (ddir / "sweeps" / name / "trials").glob("*.json"):
+            d = json.loads(f.read_text())
+            out[d["train_point"]["train.seed"]] = (d["weights_sha256"], [e["metrics"] for e in d["evals"]])
+        return out
+
+    assert per_seed("cmp-ray") == per_seed("cmp-seq")  # Ray workers train and evaluate exactly as in-process
+    pids = {json.loads(f.read_text())["pid"] for f in (ddir / "sweeps" / "cmp-ray" / "trials").glob("*.json")}
+    import os
+
+    assert os.getpid() not in pids  # the trials really ran on Ray workers
+    r = CliRunner().invoke(app, ["sweep", "--config", str(_toml(tmp_path, "cmp-ray")), "--cache", str(tiny_pipeline)])
+    assert r.exit_code == 0 and json.loads((ddir / "results" / "sweep_cmp-ray.json").read_text())["ran"] == []
+    assert [g["ap50"] for g in seq["groups"]] == [g["ap50"] for g in ray_sum["groups"]]
+
+
+def test_tune_writes_a_config_train_accepts(tiny_pipeline, tmp_path):
+    pytest.importorskip("ray")
+    p = tmp_path / "tune.toml"
+    p.write_text('[tune]\nname = "t"\ndataset = "synthetic-tiny"\nepisodes = 400\nnum_samples = 2\n'
+                 'grace_episodes = 200\n[tune.space]\n"ddqn.lr" = {loguniform = [1e-4, 1e-3]}\n'
+                 '"ddqn.batch_size" = {choice = [32, 64]}\n')
+    r = CliRunner().invoke(app, ["tune", "--config", str(p), "--cache", str(tiny_pipeline)])
+    assert r.exit_code == 0, r.output
+    ddir = tiny_pipeline / "synthetic-tiny"
+    s = json.loads((ddir / "results" / "tune_t.json").read_text())
+    assert len(s["trials"]) == 2 and all("error" not in t for t in s["trials"])
+    assert max(t["episodes"] for t in s["trials"]) == 400
+    toml = ddir / "results" / "tune_t.toml"
+    assert f"lr = {s['best']['params']['ddqn.lr']!r}" in toml.read_text()
+    r = CliRunner().invoke(app, ["train", "--config", str(toml), "--episodes", "200", "--name", "tuned",
+                                 "--dataset", "synthetic-tiny", "--cache", str(tiny_pipeline)])
+    assert r.exit_code == 0, r.output
+    cfg = json.loads((ddir / "agents" / "tuned" / "seed_0" / "config.json").read_text())["config"]
+    assert cfg["train"]["ddqn"]["lr"] == pytest.approx(s["best"]["params"]["ddqn.lr"])
+    assert cfg["train"]["ddqn"]["batch_size"] == s["best"]["params"]["ddqn.batch_size"]
+
+
+def test_sweep_config_object_roundtrip():
+    cfg = SweepConfig(name="x", grid={"train.seed": [0]}, base={"train": {"episodes": 100}})
+    assert plan_trials(cfg)[0].sections["train"] == {"episodes": 100, "seed": 0}
