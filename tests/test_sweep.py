@@ -120,15 +120,15 @@ def test_ray_sweep_matches_sequential_and_resumes(tiny_pipeline, tmp_path):
 def test_tune_writes_a_config_train_accepts(tiny_pipeline, tmp_path):
     pytest.importorskip("ray")
     p = tmp_path / "tune.toml"
-    p.write_text('[tune]\nname = "t"\ndataset = "synthetic-tiny"\nepisodes = 400\nnum_samples = 2\n'
-                 'grace_episodes = 200\n[tune.space]\n"ddqn.lr" = {loguniform = [1e-4, 1e-3]}\n'
+    p.write_text('[tune]\nname = "t"\ndataset = "synthetic-tiny"\nepisodes = 300\nnum_samples = 2\n'
+                 'grace_episodes = 100\n[tune.space]\n"ddqn.lr" = {loguniform = [1e-4, 1e-3]}\n'
                  '"ddqn.batch_size" = {choice = [32, 64]}\n')
     r = CliRunner().invoke(app, ["tune", "--config", str(p), "--cache", str(tiny_pipeline)])
     assert r.exit_code == 0, r.output
     ddir = tiny_pipeline / "synthetic-tiny"
     s = json.loads((ddir / "results" / "tune_t.json").read_text())
     assert len(s["trials"]) == 2 and all("error" not in t for t in s["trials"])
-    assert max(t["episodes"] for t in s["trials"]) == 400
+    assert max(t["episodes"] for t in s["trials"]) == 300
     toml = ddir / "results" / "tune_t.toml"
     assert f"lr = {s['best']['params']['ddqn.lr']!r}" in toml.read_text()
     r = CliRunner().invoke(app, ["train", "--config", str(toml), "--episodes", "200", "--name", "tuned",
@@ -142,3 +142,12 @@ def test_tune_writes_a_config_train_accepts(tiny_pipeline, tmp_path):
 def test_sweep_config_object_roundtrip():
     cfg = SweepConfig(name="x", grid={"train.seed": [0]}, base={"train": {"episodes": 100}})
     assert plan_trials(cfg)[0].sections["train"] == {"episodes": 100, "seed": 0}
+
+
+def test_shipped_examples_parse():
+    root = Path(__file__).resolve().parents[1] / "examples"
+    sizes = {p.name: len(plan_trials(load_sweep_toml(p))) for p in sorted(root.glob("sweep_*.toml"))}
+    assert sizes == {"sweep_interval.toml": 3, "sweep_lambda.toml": 18, "sweep_seeds.toml": 10}
+    from schedcp_cli.tune import load_tune_toml
+
+    assert load_tune_toml(root / "tune_ddqn.toml").num_samples == 16
