@@ -256,6 +256,24 @@ def schedule_reading(actions: np.ndarray, rates: np.ndarray, remaining: np.ndarr
             "low_fraction": low_fraction}
 
 
+def decision_phases(actions: np.ndarray, rates: np.ndarray, remaining: np.ndarray, present: np.ndarray,
+                    labels: list[str]) -> list[dict[str, Any]]:
+    """Runs of the same decision, each with the chosen link's rank by rate and by remaining confidence at the run's
+    first slot (1 = best): how channel and semantics shaped the schedule."""
+    rates = np.where(present[None], rates, -np.inf)
+    rem = np.where(present[None], remaining[:len(actions)], -np.inf)
+    out: list[dict[str, Any]] = []
+    start = 0
+    for t in range(1, len(actions) + 1):
+        if t == len(actions) or actions[t] != actions[start]:
+            a = int(actions[start])
+            out.append({"from_slot": start + 1, "to_slot": t, "collaborator": labels[a],
+                        "rate_rank": int((rates[start] > rates[start, a]).sum()) + 1,
+                        "remaining_rank": int((rem[start] > rem[start, a]).sum()) + 1})
+            start = t
+    return out
+
+
 def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progress=None) -> CaseStudyResult:
     """Replay one frame for every method on one channel draw; returns the per-slot series and the detections."""
     from .env import EnvConfig, SchedulingEnv
@@ -340,6 +358,7 @@ def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progr
                 slots_per_collaborator={src.labels[j + 1]: int((acts == j).sum()) for j in range(n)},
                 first_scheduled=src.labels[acts[0] + 1],
                 reading=schedule_reading(acts, rates_all, rem, present),
+                phases=decision_phases(acts, rates_all, rem, present, src.labels[1:]),
             )
         out_methods[m] = entry
         progress.advance(task, 1, method=m)

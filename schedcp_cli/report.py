@@ -324,18 +324,29 @@ def _observation_section(r: Report, s: dict, figure: Path) -> None:
         f"({s['mode']}), zeta = {s['zeta']:g}. Estimator: every arrival order of n collaborators, per BEV cell "
         "(docs/paper-map.md).")
     r.table(["collaborators"] + [str(n) for n in t2f["collaborators"]],
-            [["True-to-False, ours (%)"] + [_f(v, 2) for v in t2f["probability_pct"]],
+            [["True-to-False, ours: false at any later step (%)"] + [_f(v, 2) for v in t2f["probability_pct"]],
+             ["  per step, P(false at step k+1 given true at k) (%)"] + [_f(v, 2) for v in t2f["per_step_pct"]],
              ["  object cells only (%)"] + [_f(v, 2) for v in t2f["object_cells_pct"]],
              ["paper (%)"] + [_f(paper["true_to_false_pct"].get(str(n)), 2) for n in t2f["collaborators"]]])
     r.table(["threshold xi"] + [f"{x:g}" for x in vio["xi"]],
             [["violation, ours (%)"] + [_f(v, 2) for v in vio["probability_pct"]],
              ["  of all changes (%)"] + [_f(v, 2) for v in vio["unconditional_pct"]],
              ["paper (%)"] + [_f(paper["violation_pct"].get(str(x)), 2) for x in vio["xi"]]])
-    probs = [v for v in t2f["probability_pct"] if v is not None]
-    if len(probs) >= 2:
-        trend = "falls" if probs[-1] < probs[0] else "does not fall"
-        r.p(f"Ours: True-to-False {probs[0]:.2f}% with {t2f['collaborators'][0]} collaborators, {probs[-1]:.2f}% "
-            f"with {t2f['collaborators'][-1]}: it {trend} with more collaborators (the paper: 0.80% to 0.71%, falling).")
+    def trend(values: list) -> str:
+        v = [x for x in values if x is not None]
+        if len(v) < 2:
+            return "-"
+        return "falls" if all(b < a for a, b in zip(v, v[1:])) else ("rises" if all(b > a for a, b in zip(v, v[1:]))
+                                                                       else "is not monotonic")
+
+    ns = t2f["collaborators"]
+    if len(ns) >= 2:
+        r.p(f"From {ns[0]} to {ns[-1]} collaborators our any-later-step rate {trend(t2f['probability_pct'])} "
+            f"({_f(t2f['probability_pct'][0], 2)}% to {_f(t2f['probability_pct'][-1], 2)}%: a longer chain has more "
+            f"chances to break) and the per-step rate {trend(t2f['per_step_pct'])} "
+            f"({_f(t2f['per_step_pct'][0], 2)}% to {_f(t2f['per_step_pct'][-1], 2)}%); the paper's falls, "
+            "0.80% to 0.71%, and does not say which of the two it counts. Both stay around 1% or below, as "
+            "Observation 2 needs.")
     r.img(figure, "Table I: ours beside the paper's")
 
 
@@ -371,14 +382,20 @@ def _case_section(r: Report, cs: dict, fig: Path) -> None:
         top = max(holders, key=holders.get) if holders else "-"
         base = [m for m in ("nearest", "round_robin", "max_rate") if m in cs["methods"]]
         best_base = max((cs["methods"][m]["hidden_recovered_count"] for m in base), default=None)
-        r.p(f"Reading ({NAMES[main]}): first scheduled {e['first_scheduled']}; the collaborator that sees most "
+        phases = e.get("phases") or []
+        runs = "; ".join(f"slots {p['from_slot']}-{p['to_slot']}: {p['collaborator']} (link #{p['rate_rank']}, "
+                         f"remaining confidence #{p['remaining_rank']})" for p in phases[:8])
+        low = rd.get("agrees_with_max_rate_while_low")
+        low_txt = (f"once it is low it picks the best link in {_f(low, 2)} of the slots" if low is not None else
+                   "the remaining confidence never falls below 10% of its start within the interval, so there is "
+                   "no rate-only phase")
+        r.p(f"Reading ({NAMES[main]}): {runs}{' ...' if len(phases) > 8 else ''}. The collaborator that sees most "
             f"hidden vehicles is {top} ({holders.get(top, 0)} of {len(cs['hidden'])}). While the remaining "
-            f"confidence is high ({rd['high_semantics_slots']} slots) it picks the richest collaborator in "
-            f"{_f(rd['agrees_with_richest_while_high'], 2)} of the slots; once it is low it picks the best link in "
-            f"{_f(rd['agrees_with_max_rate_while_low'], 2)}. It finds {e['hidden_recovered_count']} of "
-            f"{e['hidden_total']} hidden vehicles; the best of Nearest / RR / Max Rate finds {best_base}. The paper: "
-            "CAV3 first (the car behind it), then mostly CAV1 (sees all six), rate-driven once confidence is low; "
-            "SchedCP finds all targets, the baselines part of them.")
+            f"confidence is high it picks the richest collaborator in {_f(rd['agrees_with_richest_while_high'], 2)} "
+            f"of the slots; {low_txt}. It finds {e['hidden_recovered_count']} of {e['hidden_total']} hidden "
+            f"vehicles at score >= {c['score_threshold']:g}; the best of Nearest / RR / Max Rate finds {best_base}. "
+            "The paper: CAV3 first (the car behind it), then mostly CAV1 (it sees all six), rate-driven once the "
+            "confidence is low; SchedCP finds all targets, the baselines part of them.")
 
 
 def write_report(ddir: Path) -> tuple[Path, Path]:

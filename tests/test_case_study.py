@@ -98,3 +98,16 @@ def test_bad_input(tiny_pipeline, args, needle):
     r = CliRunner().invoke(app, ["case-study", "--dataset", "synthetic-tiny", "--cache", str(tiny_pipeline), *args])
     assert r.exit_code == 2, r.output
     assert needle in r.output and "Traceback" not in r.output
+
+
+def test_decision_phases_rank_links_and_semantics():
+    from schedcp_cli.case_study import decision_phases
+
+    rates = np.array([[5.0, 1.0, 3.0]] * 4)
+    remaining = np.array([[1.0, 9.0, 4.0], [1.0, 9.0, 4.0], [0.5, 8.0, 4.0], [0.5, 2.0, 4.0], [0.5, 2.0, 4.0]])
+    ph = decision_phases(np.array([0, 0, 1, 2]), rates, remaining, np.ones(3, bool), ["A", "B", "C"])
+    assert ph == [
+        {"from_slot": 1, "to_slot": 2, "collaborator": "A", "rate_rank": 1, "remaining_rank": 3},
+        {"from_slot": 3, "to_slot": 3, "collaborator": "B", "rate_rank": 3, "remaining_rank": 1},
+        {"from_slot": 4, "to_slot": 4, "collaborator": "C", "rate_rank": 2, "remaining_rank": 1},
+    ]
