@@ -113,28 +113,23 @@ def plot_observations(summary: dict[str, Any], path: Path) -> Path:
 
     t2f, vio, paper = summary["true_to_false"], summary["violation"], summary.get("paper", {})
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    panels = [
+        (axes[0], [str(n) for n in t2f["collaborators"]], t2f["probability_pct"],
+         [paper.get("true_to_false_pct", {}).get(str(n), np.nan) for n in t2f["collaborators"]],
+         "Collaborators", "True-to-False probability (%)", "Observation 2"),
+        (axes[1], [f"{xi:g}" for xi in vio["xi"]], vio["probability_pct"],
+         [paper.get("violation_pct", {}).get(str(xi), np.nan) for xi in vio["xi"]],
+         r"Threshold $\xi$", "Violation probability (%)", "Observation 3"),
+    ]
     w = 0.38
-    ns = t2f["collaborators"]
-    x = np.arange(len(ns))
-    ours = [np.nan if v is None else v for v in t2f["probability_pct"]]
-    ref = [paper.get("true_to_false_pct", {}).get(str(n), np.nan) for n in ns]
-    axes[0].bar(x - w / 2, ours, w, label="this run", color="tab:red")
-    axes[0].bar(x + w / 2, ref, w, label="paper (V2X-Sim)", color="#999999")
-    axes[0].set_xticks(x, [str(n) for n in ns])
-    axes[0].set_xlabel("Collaborators")
-    axes[0].set_ylabel("True-to-False probability (%)")
-    axes[0].set_title("Observation 2")
-    xis = vio["xi"]
-    x = np.arange(len(xis))
-    ours = [np.nan if v is None else v for v in vio["probability_pct"]]
-    ref = [paper.get("violation_pct", {}).get(str(xi), np.nan) for xi in xis]
-    axes[1].bar(x - w / 2, ours, w, label="this run", color="tab:red")
-    axes[1].bar(x + w / 2, ref, w, label="paper (V2X-Sim)", color="#999999")
-    axes[1].set_xticks(x, [f"{xi:g}" for xi in xis])
-    axes[1].set_xlabel(r"Threshold $\xi$")
-    axes[1].set_ylabel("Violation probability (%)")
-    axes[1].set_title("Observation 3")
-    for ax in axes:
+    for ax, ticks, ours, ref, xlabel, ylabel, title in panels:
+        x = np.arange(len(ticks))
+        ax.bar(x - w / 2, [np.nan if v is None else v for v in ours], w, label="this run", color="tab:red")
+        ax.bar(x + w / 2, ref, w, label="paper (V2X-Sim)", color="#999999")
+        ax.set_xticks(x, ticks)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.set_title(title)
         ax.grid(alpha=0.3, axis="y")
         ax.legend(fontsize=8)
     fig.suptitle(f"Table I on {summary['frames']} {summary['split']} frames of {summary['frames_from']}")

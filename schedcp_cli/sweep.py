@@ -16,6 +16,7 @@ Results are merged into ``results/sweep_<sweep>.json`` + ``.csv`` with the mean 
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import itertools
@@ -323,22 +324,32 @@ def run_sweep(cfg: SweepConfig, cache_root: str | Path = "cache", *, backend: st
     return summary
 
 
-def _run_with_ray(cfg: SweepConfig, root: Path, pending: list[Trial], console=None) -> None:
+@contextlib.contextmanager
+def ray_session(address: str | None):
+    """A local Ray on this machine (``address`` None) or a connection to a cluster, shut down afterwards unless it
+    was already running; an unreachable cluster is a one-line error."""
     ray = require_ray()
+    if ray.is_initialized():
+        yield ray
+        return
+    kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
+    if address:
+        kw["address"] = address
+    try:
+        ray.init(**kw)
+    except Exception as exc:  # noqa: BLE001 - Ray raises many types for an unreachable cluster
+        raise SchedcpError(f"--address {address or '(local)'}: Ray could not start or connect "
+                           f"({type(exc).__name__}: {str(exc).splitlines()[0][:160] if str(exc) else ''})") from None
+    try:
+        yield ray
+    finally:
+        ray.shutdown()
+
+
+def _run_with_ray(cfg: SweepConfig, root: Path, pending: list[Trial], console=None) -> None:
     from ray import tune
 
-    started = False
-    if not ray.is_initialized():
-        kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
-        if cfg.address:
-            kw["address"] = cfg.address
-        try:
-            ray.init(**kw)
-        except Exception as exc:  # noqa: BLE001 - Ray raises many types for an unreachable cluster
-            raise SchedcpError(f"--address {cfg.address or '(local)'}: Ray could not start or connect "
-                               f"({type(exc).__name__}: {str(exc).splitlines()[0][:160]})") from None
-        started = True
-    try:
+    with ray_session(cfg.address):
         resources = {"cpu": cfg.cpus_per_trial, "gpu": cfg.gpus_per_trial}
         trainable = tune.with_resources(_ray_trainable, resources)
         storage = root / cfg.dataset / "sweeps" / cfg.name / "ray"
@@ -356,9 +367,6 @@ def _run_with_ray(cfg: SweepConfig, root: Path, pending: list[Trial], console=No
             raise SchedcpError(f"{len(errors)} of {len(pending)} sweep trial(s) failed; first: "
                                f"{first[-1][:200] if first else errors[0]!r}",
                                hint="rerun to retry only the failed trials; --debug shows Ray's log")
-    finally:
-        if started:
-            ray.shutdown()
 
 
 # --------------------------------------------------------------------------------------------------------------------

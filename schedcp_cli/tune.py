@@ -160,24 +160,15 @@ def run_tune(cfg: TuneConfig, cache_root: str | Path = "cache") -> dict[str, Any
     if not (ddir / "frames.h5").is_file():
         raise SchedcpError(f"{ddir / 'frames.h5'}: no frames cache", hint="run `schedcp preprocess` first")
     features_path_for(root, cfg.dataset)
-    ray = require_ray()
+    require_ray()
     from ray import tune
     from ray.tune.schedulers import ASHAScheduler, FIFOScheduler
     from ray.tune.search.basic_variant import BasicVariantGenerator
 
-    started = False
-    if not ray.is_initialized():
-        kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
-        if cfg.address:
-            kw["address"] = cfg.address
-        try:
-            ray.init(**kw)
-        except Exception as exc:  # noqa: BLE001
-            raise SchedcpError(f"--address {cfg.address or '(local)'}: Ray could not start or connect "
-                               f"({type(exc).__name__})") from None
-        started = True
+    from .sweep import ray_session
+
     t0 = time.perf_counter()
-    try:
+    with ray_session(cfg.address):
         if cfg.scheduler == "asha":
             sched = ASHAScheduler(time_attr="episode", max_t=cfg.episodes, grace_period=cfg.grace_episodes,
                                   reduction_factor=cfg.reduction_factor)
@@ -195,9 +186,6 @@ def run_tune(cfg: TuneConfig, cache_root: str | Path = "cache") -> dict[str, Any
                                       storage_path=str(ddir / "tune" / cfg.name / "ray"), verbose=0),
         )
         grid = tuner.fit()
-    finally:
-        if started:
-            ray.shutdown()
     trials = []
     for r in grid:
         if r.error is not None:

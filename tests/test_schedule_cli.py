@@ -172,8 +172,10 @@ def test_bench_env_and_train_print_json(tiny_pipeline):
     assert r.exit_code == 0, r.output
     res = json.loads(r.output.strip().splitlines()[-1])
     assert res["episodes"] == 200 and res["episodes_per_s"] > 0
+    assert [x["torch_threads"] for x in res["runs"]] == [1, 0]  # timed side by side in one run
+    assert res["ratios_to_first"][0] == 1.0 and res["ratios_to_first"][1] > 0
     r = runner.invoke(app, ["bench", "disk", "--cache", str(tiny_pipeline)])
-    one_line_error(r, "expected env or train")
+    one_line_error(r, "expected env, train or sweep")
 
 
 def test_eval_refuses_features_of_another_detector(tiny_pipeline, tmp_path):
