@@ -36,7 +36,9 @@ def describe_cache(root: Path) -> list[dict]:
             except CacheError as exc:
                 rec["frames_error"] = str(exc)
         for p in sorted(ddir.rglob("*")):
-            if p.is_file() and "raw" not in p.relative_to(ddir).parts[:1] and not p.name.startswith("."):
+            parts = p.relative_to(ddir).parts
+            # raw sweeps (the synthetic world's, the case-study scene's) and Ray's own run folders are not listed
+            if p.is_file() and "raw" not in parts[:-1] and "ray" not in parts[:-1] and not p.name.startswith("."):
                 rec["artifacts"].append({"path": str(p.relative_to(ddir)), "bytes": p.stat().st_size})
         raw = ddir / "raw" / "world_manifest.json"
         if raw.is_file():
