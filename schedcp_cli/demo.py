@@ -135,7 +135,7 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
     from .commands.eval import write_eval_outputs
     from .config import preprocess_preset
     from .data.preprocess import run_preprocess
-    from .evaluate import EvalConfig
+    from .evaluate import DEFAULT_METHODS, EvalConfig
     from .io import write_json
     from .observations import ObservationConfig, run_observations
     from .perception.config import pretrain_preset
@@ -217,7 +217,7 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
         if _newer(out, inputs):
             s = json.loads(out.read_text())
             cached = (s.get("seeds") == cfg.seeds and s.get("bandwidths_khz") == cfg.bandwidths_khz
-                      and {"schedcp", "schedcp_wl"} <= set(s.get("methods", {})))
+                      and {*DEFAULT_METHODS, "schedcp", "schedcp_wl"} <= set(s.get("methods", {})))
         if not cached:
             ecfg = EvalConfig(dataset=cfg.dataset, bandwidths_khz=list(cfg.bandwidths_khz), interval_ms=interval,
                               seeds=cfg.seeds)
