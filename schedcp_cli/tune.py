@@ -117,12 +117,9 @@ def train_config_for(cfg: TuneConfig, params: dict[str, Any], agent_name: str):
     tcfg = TrainStageConfig(dataset=cfg.dataset, reward=cfg.reward, name=agent_name,
                             bandwidth_khz=cfg.bandwidth_khz, seed=cfg.seed)
     tcfg.train.episodes = cfg.episodes
-    for key, value in params.items():
+    for key, value in _typed(params).items():
         section, _, name = key.partition(".")
-        target = tcfg.train.ddqn if section == "ddqn" else tcfg.train
-        cur = getattr(target, name)
-        setattr(target, name, type(cur)(value) if isinstance(cur, (int, float)) and not isinstance(cur, bool)
-                else value)
+        setattr(tcfg.train.ddqn if section == "ddqn" else tcfg.train, name, value)
     return tcfg
 
 
@@ -223,8 +220,21 @@ def _toml_value(v: Any) -> str:
     return json.dumps(str(v))
 
 
+def _typed(params: dict[str, Any]) -> dict[str, Any]:
+    """Values cast to the type of the config field they set (a sampled 128.0 batch is the int 128)."""
+    from .ddqn import DDQNConfig, TrainConfig
+
+    out = {}
+    for key, value in params.items():
+        section, _, name = key.partition(".")
+        cur = getattr(DDQNConfig() if section == "ddqn" else TrainConfig(), name)
+        out[key] = type(cur)(value) if isinstance(cur, (int, float)) and not isinstance(cur, bool) else value
+    return out
+
+
 def best_config_toml(cfg: TuneConfig, params: dict[str, Any], val_return: float) -> str:
     """``[train]`` / ``[ddqn]`` tables for ``schedcp train --config``."""
+    params = _typed(params)
     lines = [f"# schedcp tune '{cfg.name}' on {cfg.dataset}: best validation return {val_return:.4f}",
              f"# ({cfg.scheduler}, {cfg.num_samples} samples, {cfg.episodes} episodes per trial, reward {cfg.reward})",
              f"# Use: schedcp train --reward {cfg.reward} --config <this file>", "", "[train]"]

@@ -151,3 +151,25 @@ def test_shipped_examples_parse():
     from schedcp_cli.tune import load_tune_toml
 
     assert load_tune_toml(root / "tune_ddqn.toml").num_samples == 16
+
+
+def test_tune_config_checks_and_best_config_roundtrip(tmp_path):
+    import tomllib
+
+    from schedcp_cli.errors import SchedcpError
+    from schedcp_cli.tune import TuneConfig, best_config_toml, train_config_for, validate
+
+    cfg = TuneConfig(space={"ddqn.nope": {"uniform": [0, 1]}})
+    with pytest.raises(SchedcpError, match="unknown key 'ddqn.nope'"):
+        validate(cfg)
+    with pytest.raises(SchedcpError, match="low < high"):
+        validate(TuneConfig(space={"ddqn.lr": {"uniform": [1e-3, 1e-4]}}))
+    with pytest.raises(SchedcpError, match="scheduler"):
+        validate(TuneConfig(scheduler="bohb"))
+    params = {"ddqn.lr": 3.2e-4, "ddqn.batch_size": 128.0, "train.val_every": 200}
+    doc = tomllib.loads(best_config_toml(TuneConfig(), params, 21.5))
+    assert doc == {"train": {"val_every": 200}, "ddqn": {"lr": 3.2e-4, "batch_size": 128}}
+    assert isinstance(doc["ddqn"]["batch_size"], int)
+    tcfg = train_config_for(TuneConfig(episodes=500), params, "x")
+    assert tcfg.train.ddqn.batch_size == 128 and isinstance(tcfg.train.ddqn.batch_size, int)
+    assert tcfg.train.val_every == 200 and tcfg.train.episodes == 500
