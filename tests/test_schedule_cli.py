@@ -189,3 +189,16 @@ def test_eval_refuses_features_of_another_detector(tiny_pipeline, tmp_path):
     r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--methods", "max_rate", "--cache", str(tmp_path),
                             "--dataset", "synthetic-tiny"])
     one_line_error(r, "another detector", "schedcp pretrain")
+
+
+def test_train_reward_weight_options_land_in_the_config(tiny_pipeline):
+    r = runner.invoke(app, ["train", "--reward", "label", "--episodes", "100", "--lambda-det", "200",
+                            "--lambda-rate", "0.01", "--name", "wl_heavy", "--dataset", "synthetic-tiny",
+                            "--cache", str(tiny_pipeline)])
+    assert r.exit_code == 0, r.output
+    cfg = json.loads((tiny_pipeline / "synthetic-tiny" / "agents" / "wl_heavy" / "seed_0" / "config.json")
+                     .read_text())["config"]
+    assert cfg["rewards"]["lambda_det"] == 200.0 and cfg["rewards"]["lambda_rate_label"] == 0.01
+    r = runner.invoke(app, ["train", "--reward", "label-free", "--lambda-det", "200", "--dataset", "synthetic-tiny",
+                            "--cache", str(tiny_pipeline)])
+    one_line_error(r, "--lambda-det")

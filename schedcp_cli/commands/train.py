@@ -26,6 +26,7 @@ def register(app: typer.Typer) -> None:
         resume: bool = typer.Option(False, "--resume", help="Continue from the last checkpoint."),
         time_feature: bool = typer.Option(False, "--time-feature", help="Append t/T to the state (not in the paper)."),
         lambda_u: Optional[float] = typer.Option(None, "--lambda-u", help="Weight of the label-free utility (paper: 0.3)."),
+        lambda_det: Optional[float] = typer.Option(None, "--lambda-det", help="Weight of Delta L_det in the label reward (paper: 8)."),
         lambda_rate: Optional[float] = typer.Option(None, "--lambda-rate", help="Weight of the rate term (paper: 0.04 label-free, 0.02 label)."),
         threads: int = typer.Option(1, "--threads", help="Torch CPU threads (1 is fastest for this small network; 0: torch's default)."),
         config: Optional[Path] = typer.Option(None, "--config", help="TOML with [train] / [ddqn] tables."),
@@ -58,6 +59,10 @@ def register(app: typer.Typer) -> None:
             cfg.train.torch_threads = threads
             if lambda_u is not None:
                 cfg.rewards.lambda_u = lambda_u
+            if lambda_det is not None:
+                if reward != "label":
+                    raise SchedcpError("--lambda-det weighs the label reward", hint="use it with --reward label")
+                cfg.rewards.lambda_det = lambda_det
             if lambda_rate is not None:
                 if reward == "label":
                     cfg.rewards.lambda_rate_label = lambda_rate
