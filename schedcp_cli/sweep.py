@@ -328,6 +328,7 @@ def run_sweep(cfg: SweepConfig, cache_root: str | Path = "cache", *, backend: st
 def ray_session(address: str | None):
     """A local Ray on this machine (``address`` None) or a connection to a cluster, shut down afterwards unless it
     was already running; an unreachable cluster is a one-line error."""
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # Tune's classic reporter honours verbose=0: our table speaks
     ray = require_ray()
     if ray.is_initialized():
         yield ray
