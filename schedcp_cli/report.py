@@ -213,6 +213,13 @@ def build_report(ddir: Path) -> Report:
     else:
         r.p("Not run yet: `schedcp observations`.")
 
+    # ---- sweeps (schedcp sweep), when any ran
+    sweeps = sorted(res.glob("sweep_*.json"))
+    if sweeps:
+        r.h(2, "Sweeps (`schedcp sweep`)")
+        for path in sweeps:
+            _sweep_section(r, _load(path), fig / f"{path.stem}.png")
+
     # ---- case study
     r.h(2, "Case study (Figs. 11-13, Table V)")
     cs = _load(res / "case_study.json")
@@ -348,6 +355,23 @@ def _observation_section(r: Report, s: dict, figure: Path) -> None:
             "0.80% to 0.71%, and does not say which of the two it counts. Both stay around 1% or below, as "
             "Observation 2 needs.")
     r.img(figure, "Table I: ours beside the paper's")
+
+
+def _sweep_section(r: Report, s: dict, figure: Path) -> None:
+    r.h(3, f"sweep `{s['sweep']}`")
+    r.p(f"{s['finished']} of {s['trials']} trial(s) finished; grid: "
+        + ", ".join(f"`{k}` = {v}" for k, v in s["grid"].items())
+        + "; mean ± 95% interval over `train.seed` per group.")
+    keys = s["group_by"]
+    rows = [[", ".join(f"{k.split('.', 1)[1]}={g[k]}" for k in keys) or "all", f"{g['bandwidth_khz']:g}",
+             f"{g['interval_ms']:g}", str(g["n"]), _gmci(g, "ap50"), _gmci(g, "ap70")] for g in s["groups"]]
+    r.table(["group", "kHz", "ms", "seeds", "AP@0.5", "AP@0.7"], rows)
+    r.img(figure, f"sweep {s['sweep']}: AP vs bandwidth per group")
+
+
+def _gmci(g: dict, key: str) -> str:
+    v, c = g.get(key), g.get(f"{key}_ci95")
+    return "-" if v is None else f"{v:.3f}" + (f" ± {c:.3f}" if c else "")
 
 
 def _case_section(r: Report, cs: dict, fig: Path) -> None:

@@ -94,9 +94,16 @@ def test_parallel_jobs_give_the_same_agents_as_one_at_a_time(demo_root, tmp_path
 
 def test_report_cli(demo_root, tmp_path):
     root, _ = demo_root
+    from schedcp_cli.sweep import SweepConfig, run_sweep
+
+    run_sweep(SweepConfig(name="rep", dataset="synthetic-tiny", grid={"train.seed": [0, 1]},
+                          base={"train": {"episodes": 100}, "eval": {"bandwidths_khz": [300.0]}}),
+              root, backend="sequential")
     r = CliRunner().invoke(app, ["report", "--dataset", "synthetic-tiny", "--cache", str(root)])
     assert r.exit_code == 0, r.output
     assert "report.md" in r.output
+    md = (root / "synthetic-tiny" / "report.md").read_text()
+    assert "sweep `rep`" in md and "2 of 2 trial(s) finished" in md
     r = CliRunner().invoke(app, ["report", "--dataset", "nope", "--cache", str(tmp_path)])
     assert r.exit_code == 2 and "no such dataset" in r.output and "Traceback" not in r.output
     r = CliRunner().invoke(app, ["demo", "--seeds", "0", "--cache", str(tmp_path)])
