@@ -15,7 +15,6 @@ and which of the vehicles the ego cannot see (hidden) they recover.
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -277,16 +276,15 @@ def decision_phases(actions: np.ndarray, rates: np.ndarray, remaining: np.ndarra
 def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progress=None) -> CaseStudyResult:
     """Replay one frame for every method on one channel draw; returns the per-slot series and the detections."""
     from .env import EnvConfig, SchedulingEnv
-    from .evaluate import _make_policy, bound_result, resolve_methods, rollout
+    from .evaluate import _make_policy, bound_result, resolve_methods, rollout, validate_interval
     from .perception.ap import evaluate_ap
     from .scheduling_data import decode_final, load_scheduling_data
 
     progress = progress or NullProgress()
     root = Path(cache_root)
     validate_bandwidth(cfg.channel, cfg.bandwidth_khz)
+    validate_interval(cfg.channel, cfg.interval_ms)
     slot = cfg.channel.slot_ms
-    if cfg.interval_ms <= 0 or abs(cfg.interval_ms / slot - round(cfg.interval_ms / slot)) > 1e-9:
-        raise SchedcpError(f"--interval {cfg.interval_ms:g}ms is not a positive multiple of the {slot:g} ms slot")
     if not (0.0 < cfg.score_threshold < 1.0):
         raise SchedcpError(f"--score-threshold {cfg.score_threshold:g}: must be in (0, 1)")
     src = occlusion_scene_source(cfg, root, progress) if cfg.frame is None else dataset_frame_source(cfg, root)
@@ -396,8 +394,3 @@ def _ego_global_pose(frames, frame: int) -> np.ndarray:
 
 def _num(x: float) -> float | None:
     return None if not np.isfinite(x) else round(float(x), 6)
-
-
-def remove_case_study_cache(cache_root: str | Path, dataset: str) -> None:
-    """Drop the occlusion scene's cached dataset (it is rebuilt on the next run)."""
-    shutil.rmtree(Path(cache_root) / dataset / "case_study", ignore_errors=True)

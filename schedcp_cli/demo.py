@@ -157,14 +157,15 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
     except (OSError, ValueError, KeyError, TypeError):
         pass
 
-    def record(stage: str, t0: float, status: str, detail: str = "") -> None:
-        computed = None
-        if status == "cached" and stage in previous:
-            computed = previous[stage].get("computed_s")
-        rec = StageRecord(stage, time.perf_counter() - t0, status, detail, computed)
+    def emit(stage: str, seconds: float, status: str, detail: str = "") -> None:
+        computed = previous[stage].get("computed_s") if status == "cached" and stage in previous else None
+        rec = StageRecord(stage, seconds, status, detail, computed)
         records.append(rec)
         if on_stage is not None:
             on_stage(rec)
+
+    def record(stage: str, t0: float, status: str, detail: str = "") -> None:
+        emit(stage, time.perf_counter() - t0, status, detail)
 
     # 1. preprocess
     t0 = time.perf_counter()
@@ -199,13 +200,7 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
     pending.sort(key=lambda j: -j[2][0].train.episodes)
     done = _run_jobs(pending, workers, progress, f"training {len(pending)} agent(s), {workers} at a time")
     for name, (status, tcfg) in states.items():
-        rec = StageRecord(name, done.get(name, 0.0), "ran" if name in done else "cached",
-                          f"{tcfg.train.episodes} episodes")
-        if name not in done and name in previous:
-            rec.computed_s = previous[name].get("computed_s")
-        records.append(rec)
-        if on_stage is not None:
-            on_stage(rec)
+        emit(name, done.get(name, 0.0), "ran" if name in done else "cached", f"{tcfg.train.episodes} episodes")
     inputs = [features, *checkpoints]
 
     # 4. eval vs bandwidth, 5. short intervals (``jobs`` at a time)
@@ -227,10 +222,7 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
     done = _run_jobs(pending, workers, progress, f"evaluating {len(pending)} setting(s), {workers} at a time")
     for name, (summary, seconds) in done.items():
         write_eval_outputs(summary, ddir)
-        rec = StageRecord(name, seconds, "ran")
-        records.append(rec)
-        if on_stage is not None:
-            on_stage(rec)
+        emit(name, seconds, "ran")
 
     # 6. case study
     t0 = time.perf_counter()

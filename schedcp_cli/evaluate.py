@@ -126,6 +126,13 @@ class EvalResult:
     timings_s: dict[str, float]
 
 
+def validate_interval(channel: ChannelConfig, interval_ms: float) -> None:
+    """The sensor interval must be a positive whole number of scheduling slots."""
+    slot = channel.slot_ms
+    if interval_ms <= 0 or abs(interval_ms / slot - round(interval_ms / slot)) > 1e-9:
+        raise SchedcpError(f"--interval {interval_ms:g}ms is not a positive multiple of the {slot:g} ms slot")
+
+
 def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -> EvalResult:
     """Evaluate every method at every bandwidth over ``cfg.seeds`` channel seeds on the test frames."""
     from .data.frames import FramesCache
@@ -134,9 +141,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
     from .perception.ap import ap_from_frame_matches, match_frame_thresholds
 
     progress = progress or NullProgress()
-    slot = cfg.channel.slot_ms
-    if cfg.interval_ms <= 0 or abs(cfg.interval_ms / slot - round(cfg.interval_ms / slot)) > 1e-9:
-        raise SchedcpError(f"--interval {cfg.interval_ms:g}ms is not a positive multiple of the {slot:g} ms slot")
+    validate_interval(cfg.channel, cfg.interval_ms)
     for bw in cfg.bandwidths_khz:
         validate_bandwidth(cfg.channel, bw)
     if cfg.seeds < 1:

@@ -40,17 +40,20 @@ def _save(fig: plt.Figure, path: Path) -> Path:
     return path
 
 
+def _errorbars(ax: plt.Axes, x, values, cis, label: str, style: dict[str, Any]) -> None:
+    """One series with its 95 % intervals (None values drawn as gaps, None intervals as 0)."""
+    y = [float("nan") if v is None else v for v in values]
+    e = [0 if c is None else c for c in (cis or [None] * len(y))]
+    ax.errorbar(x, y, yerr=e if any(e) else None, label=label, capsize=3, **style)
+
+
 def _metric_axes(ax: plt.Axes, summary: dict[str, Any], metric: str) -> None:
     bws = summary["bandwidths_khz"]
     for name, m in summary["methods"].items():
         ys = m.get(metric)
         if ys is None or all(v is None for v in ys):
             continue
-        ci = m.get(f"{metric}_ci95") or [0] * len(ys)
-        y = [float("nan") if v is None else v for v in ys]
-        e = [0 if c is None else c for c in ci]
-        st = STYLE.get(name, dict(marker="o"))
-        ax.errorbar(bws, y, yerr=e if any(e) else None, label=LABELS.get(name, name), capsize=3, **st)
+        _errorbars(ax, bws, ys, m.get(f"{metric}_ci95"), LABELS.get(name, name), STYLE.get(name, dict(marker="o")))
     ax.set_xlabel("Bandwidth (kHz)")
     ax.set_ylabel(YLABELS.get(metric, metric))
     ax.grid(alpha=0.3)
@@ -143,10 +146,8 @@ def plot_ap_vs_interval(table: dict[str, Any], path: Path) -> Path:
     x = table["intervals_ms"]
     for ax, metric in zip(axes, ("ap50", "ap70")):
         for name, m in table["methods"].items():
-            y = [float("nan") if v is None else v for v in m[metric]]
-            e = [0 if c is None else c for c in m[f"{metric}_ci95"]]
-            ax.errorbar(x, y, yerr=e if any(e) else None, label=LABELS.get(name, name), capsize=3,
-                        **STYLE.get(name, dict(marker="o")))
+            _errorbars(ax, x, m[metric], m[f"{metric}_ci95"], LABELS.get(name, name),
+                       STYLE.get(name, dict(marker="o")))
         ax.set_xscale("log")
         ax.set_xticks(x, [f"{v:g}" for v in x])
         ax.set_xlabel("Sensor interval (ms)")
@@ -171,10 +172,8 @@ def plot_sweep(summary: dict[str, Any], path: Path) -> Path:
     for ax, metric in zip(axes, ("ap50", "ap70")):
         for label, gs in groups.items():
             gs = sorted(gs, key=lambda g: g["bandwidth_khz"])
-            x = [g["bandwidth_khz"] for g in gs]
-            y = [float("nan") if g[metric] is None else g[metric] for g in gs]
-            e = [0 if g[f"{metric}_ci95"] is None else g[f"{metric}_ci95"] for g in gs]
-            ax.errorbar(x, y, yerr=e if any(e) else None, marker="o", capsize=3, label=label)
+            _errorbars(ax, [g["bandwidth_khz"] for g in gs], [g[metric] for g in gs],
+                       [g[f"{metric}_ci95"] for g in gs], label, dict(marker="o"))
         ax.set_xlabel("Bandwidth (kHz)")
         ax.set_ylabel(YLABELS[metric])
         ax.grid(alpha=0.3)

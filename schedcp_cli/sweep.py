@@ -17,7 +17,6 @@ Results are merged into ``results/sweep_<sweep>.json`` + ``.csv`` with the mean 
 from __future__ import annotations
 
 import contextlib
-import copy
 import dataclasses
 import itertools
 import json
@@ -40,12 +39,10 @@ RESULT_SCHEMA = 1
 def require_ray():
     """Import Ray Tune, or a one-line error saying how to install it."""
     try:
-        import ray  # noqa: F401
-        from ray import tune  # noqa: F401
+        import ray
+        import ray.tune  # noqa: F401  (the extra must bring Tune, not only Ray core)
     except ImportError:
         raise SchedcpError("this command needs Ray Tune, which is not installed", hint=RAY_HINT) from None
-    import ray
-
     return ray
 
 
@@ -293,8 +290,7 @@ def _ray_trainable(config: dict[str, Any]) -> None:
 
 
 # --------------------------------------------------------------------------------------------------------------------
-def run_sweep(cfg: SweepConfig, cache_root: str | Path = "cache", *, backend: str = "ray",
-              console=None) -> dict[str, Any]:
+def run_sweep(cfg: SweepConfig, cache_root: str | Path = "cache", *, backend: str = "ray") -> dict[str, Any]:
     """Run the missing trials (Ray Tune, or ``backend="sequential"`` in this process), then merge every trial's
     result into ``results/sweep_<name>.json`` / ``.csv`` and the figure. Returns the merged summary."""
     root = Path(cache_root).resolve()
@@ -310,7 +306,7 @@ def run_sweep(cfg: SweepConfig, cache_root: str | Path = "cache", *, backend: st
     pending = [t for t in trials if not _finished(trial_result_path(root, cfg, t), t)]
     t0 = time.perf_counter()
     if pending and backend == "ray":
-        _run_with_ray(cfg, root, pending, console)
+        _run_with_ray(cfg, root, pending)
     elif pending and backend == "sequential":
         for t in pending:
             run_trial(t.to_dict(), cfg.dataset, str(root))
@@ -347,7 +343,7 @@ def ray_session(address: str | None):
         ray.shutdown()
 
 
-def _run_with_ray(cfg: SweepConfig, root: Path, pending: list[Trial], console=None) -> None:
+def _run_with_ray(cfg: SweepConfig, root: Path, pending: list[Trial]) -> None:
     from ray import tune
 
     with ray_session(cfg.address):
@@ -436,10 +432,3 @@ def write_sweep_outputs(summary: dict[str, Any], ddir: Path) -> list[Path]:
     if summary["groups"]:
         paths.append(plot_sweep(summary, ddir / "figures" / f"sweep_{name}.png"))
     return paths
-
-
-def copy_config(cfg: SweepConfig, **changes: Any) -> SweepConfig:
-    out = copy.deepcopy(cfg)
-    for k, v in changes.items():
-        setattr(out, k, v)
-    return out
