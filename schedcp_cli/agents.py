@@ -66,11 +66,13 @@ def agent_dir(cache_root: Path, dataset: str, name: str, seed: int) -> Path:
 
 
 def config_signature(cfg: TrainStageConfig) -> dict[str, Any]:
-    """What must match for ``--resume``: everything but the episode budget."""
+    """What must match for ``--resume``: everything but the episode budget and how the arithmetic is run (threads,
+    fused or autograd update: the same step up to float rounding)."""
     d = to_dict(cfg)
     d["train"].pop("episodes", None)
     d["train"].pop("checkpoint_every", None)
     d["train"].pop("torch_threads", None)
+    d["train"].pop("fused_update", None)
     return d
 
 

@@ -77,7 +77,7 @@ def bench_env(cache_root: Path, dataset: str = "synthetic-quick", frames: int = 
 
 
 def bench_train(cache_root: Path, dataset: str = "synthetic-quick", episodes: int = 3000, reward: str = "label-free",
-                parallel: int | None = None, threads: int = 1) -> dict[str, Any]:
+                parallel: int | None = None, threads: int = 1, fused_update: bool = True) -> dict[str, Any]:
     """Training throughput at the paper's settings (one update per episode, batch 128, 40 slots) on ``dataset``."""
     from .ddqn import TrainConfig, train_ddqn
     from .perception.features import FeaturesCache
@@ -92,7 +92,7 @@ def bench_train(cache_root: Path, dataset: str = "synthetic-quick", episodes: in
                                max_frames=15)
     features.close()
     cfg = EnvConfig(reward=reward)
-    tc = TrainConfig(episodes=episodes, torch_threads=threads)
+    tc = TrainConfig(episodes=episodes, torch_threads=threads, fused_update=fused_update)
     if parallel:
         tc.parallel_episodes = parallel
     env, venv = SchedulingEnv(train, cfg), SchedulingEnv(val, cfg)
@@ -102,7 +102,34 @@ def bench_train(cache_root: Path, dataset: str = "synthetic-quick", episodes: in
     return {"episodes": episodes, "elapsed_s": el, "episodes_per_s": episodes / el, "updates_per_s": agent.updates / el,
             "env_steps_per_s": episodes * cfg.slots / el, "parallel_episodes": tc.parallel_episodes,
             "projected_30000_s": 30000 / (episodes / el), "projected_20000_s": 20000 / (episodes / el),
-            "reward": reward, "torch_threads": threads}
+            "reward": reward, "torch_threads": threads, "update": "fused" if fused_update else "autograd"}
+
+
+def bench_train_variants(cache_root: Path, dataset: str = "synthetic-quick", episodes: int = 3000,
+                         reward: str = "label-free", threads: list[int] = (1,), updates: list[str] = ("fused",),
+                         repeats: int = 1) -> dict[str, Any]:
+    """:func:`bench_train` for every (update, threads) variant, the variants interleaved ``repeats`` times in this
+    process; each figure is the median over the repeats, ratios are to the first variant."""
+    variants = [(u, c) for u in updates for c in threads]
+    runs: dict[tuple[str, int], list[dict[str, Any]]] = {v: [] for v in variants}
+    for _ in range(repeats):
+        for u, c in variants:
+            runs[(u, c)].append(bench_train(cache_root, dataset, episodes=episodes, reward=reward, threads=c,
+                                            fused_update=(u == "fused")))
+    med = []
+    for v in variants:
+        rs = runs[v]
+        m = dict(rs[0])
+        for k in ("elapsed_s", "episodes_per_s", "updates_per_s", "env_steps_per_s", "projected_30000_s",
+                  "projected_20000_s"):
+            m[k] = float(np.median([r[k] for r in rs]))
+        m["repeats_elapsed_s"] = [r["elapsed_s"] for r in rs]
+        med.append(m)
+    res = dict(med[0])
+    res["runs"] = med
+    res["repeats"] = repeats
+    res["ratios_to_first"] = [r["episodes_per_s"] / med[0]["episodes_per_s"] for r in med]
+    return res
 
 
 def bench_sweep(cache_root: Path, dataset: str = "synthetic-quick", trials: int = 4, episodes: int = 3000,

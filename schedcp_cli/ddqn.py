@@ -51,7 +51,8 @@ class TrainConfig:
     val_every: int = 100  # episodes
     val_frames: int = 15  # fixed validation frames (Fig. 6)
     checkpoint_every: int = 5_000
-    torch_threads: int = 1  # a 500/250/125 MLP on batches of 64 is 2-3x faster on one thread than on two (`schedcp bench train`); 0: torch's default
+    torch_threads: int = 1  # one per training, so that trainings run side by side (demo, sweep); 0: torch's default (all cores: about 1.1x for a lone run, `schedcp bench train`)
+    fused_update: bool = True  # the hand-fused update; False: the autograd reference (same arithmetic up to float rounding)
     ddqn: DDQNConfig = field(default_factory=DDQNConfig)
 
 
@@ -112,8 +113,40 @@ def _adam(params, lr: float) -> torch.optim.Optimizer:
         return torch.optim.Adam(params, lr=lr, foreach=True)
 
 
+def flatten_parameters(net: nn.Module) -> nn.Parameter:
+    """Move every parameter of ``net`` into one flat buffer (in ``net.parameters()`` order) and rebind the module's
+    parameters as views of it: the optimiser then steps one tensor and the gradient norm is one reduction."""
+    params = list(net.parameters())
+    flat = nn.Parameter(torch.cat([p.detach().reshape(-1) for p in params]))
+    flat.grad = torch.zeros_like(flat)
+    offset = 0
+    for module in net.modules():
+        for name, p in list(module.named_parameters(recurse=False)):
+            k = p.numel()
+            setattr(module, name, nn.Parameter(flat.data[offset:offset + k].view_as(p), requires_grad=False))
+            module._flat_grad_views = getattr(module, "_flat_grad_views", {})
+            module._flat_grad_views[name] = flat.grad[offset:offset + k].view_as(p)
+            offset += k
+    return flat
+
+
+def _linear_layers(net: "QNetwork") -> list[nn.Linear]:
+    layers = [m for m in net.net if isinstance(m, nn.Linear)]
+    acts = [m for m in net.net if not isinstance(m, nn.Linear)]
+    if len(acts) != len(layers) - 1 or not all(isinstance(m, nn.ReLU) for m in acts):  # pragma: no cover
+        raise TypeError("the fused update expects Linear (ReLU Linear)* networks")
+    return layers
+
+
 class DDQNAgent:
-    """Online and target Q-networks, the optimiser, and the double-Q update."""
+    """Online and target Q-networks, the optimiser, and the double-Q update.
+
+    :meth:`update` is a hand-fused forward / backward pass of the MLP (the same arithmetic as autograd on
+    :meth:`reference_update`, which the tests compare it with): one online pass over [s; s'] of which only the s half
+    is differentiated, the target pass over s', the Huber / MSE gradient written straight into one flat gradient
+    buffer, the norm clip as one reduction, and one fused Adam step over one flat parameter tensor. At the paper's
+    500 / 250 / 125 network and batch 64 it takes about half the time of the autograd version (`schedcp bench train`).
+    """
 
     def __init__(self, state_dim: int, num_actions: int, cfg: DDQNConfig, seed: int = 0):
         self.cfg = cfg
@@ -123,7 +156,12 @@ class DDQNAgent:
         self.online = QNetwork(state_dim, num_actions, cfg.hidden)
         self.target = QNetwork(state_dim, num_actions, cfg.hidden)
         self.target.load_state_dict(self.online.state_dict())
-        self.opt = _adam(self.online.parameters(), cfg.lr)
+        self.flat = flatten_parameters(self.online)
+        self.target_flat = flatten_parameters(self.target)
+        self.opt = _adam([self.flat], cfg.lr)
+        self._layers = _linear_layers(self.online)
+        self._target_layers = _linear_layers(self.target)
+        self._grads = [(m._flat_grad_views["weight"], m._flat_grad_views["bias"]) for m in self._layers]
         self.updates = 0
 
     @torch.no_grad()
@@ -153,26 +191,86 @@ class DDQNAgent:
             q2 = self.target(s2).gather(1, a2).squeeze(1)
             return r + self.cfg.gamma * (1.0 - d) * q2
 
+    def td_loss(self, q: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """Huber (smooth L1, beta 1) or MSE between Q(s, a) and the double-Q target, mean over the batch."""
+        if self.cfg.loss == "huber":
+            return nn.functional.smooth_l1_loss(q, y)
+        return nn.functional.mse_loss(q, y)
+
+    @torch.no_grad()
     def update(self, batch: tuple[np.ndarray, ...]) -> float:
+        """One mini-batch step on eq. (update)'s target; returns the TD loss before the step."""
         s, a, r, s2, d = (torch.from_numpy(x) for x in batch)
         b = s.shape[0]
-        # one online pass over [s; s'] gives Q(s, .) for the loss and argmax_a Q(s', a) for the double-Q target
-        q_both = self.online(torch.cat([s, s2]))
-        q = q_both[:b].gather(1, a.unsqueeze(1)).squeeze(1)
-        y = self.double_q_target(r, s2, d, q_online_next=q_both[b:])
+        rows = torch.arange(b)
+        # online forward over [s; s'], keeping the post-ReLU activations of the s half for the backward pass
+        h = torch.cat([s, s2])
+        inputs = []
+        last = len(self._layers) - 1
+        for i, layer in enumerate(self._layers):
+            inputs.append(h[:b])
+            h = torch.addmm(layer.bias, h, layer.weight.t())
+            if i < last:
+                h.clamp_min_(0.0)
+        q = h[:b][rows, a]
+        a2 = h[b:].argmax(dim=1)
+        g = s2
+        for i, layer in enumerate(self._target_layers):
+            g = torch.addmm(layer.bias, g, layer.weight.t())
+            if i < last:
+                g.clamp_min_(0.0)
+        y = r + self.cfg.gamma * (1.0 - d) * g[rows, a2]
+        diff = q - y
         if self.cfg.loss == "huber":
-            loss = nn.functional.smooth_l1_loss(q, y)
+            ad = diff.abs()
+            loss = torch.where(ad < 1.0, 0.5 * diff * diff, ad - 0.5).mean()
+            dq = diff.clamp(-1.0, 1.0) / b
         else:
-            loss = nn.functional.mse_loss(q, y)
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        nn.utils.clip_grad_norm_(self.online.parameters(), self.cfg.grad_clip)
+            loss = (diff * diff).mean()
+            dq = diff * (2.0 / b)
+        # backward over the s half only: dL/dQ is non-zero at the taken action
+        dz = torch.zeros(b, self.num_actions)
+        dz[rows, a] = dq
+        for i in range(last, -1, -1):
+            gw, gb = self._grads[i]
+            torch.mm(dz.t(), inputs[i], out=gw)
+            torch.sum(dz, 0, out=gb)
+            if i > 0:
+                dz = torch.mm(dz, self._layers[i].weight)
+                dz = torch.ops.aten.threshold_backward(dz, inputs[i], 0.0)
+        # clip_grad_norm_: scale by min(1, max_norm / (norm + 1e-6))
+        norm = torch.linalg.vector_norm(self.flat.grad)
+        self.flat.grad.mul_(torch.clamp(self.cfg.grad_clip / (norm + 1e-6), max=1.0))
+        with torch.enable_grad():
+            self.opt.step()
+        self.updates += 1
+        return float(loss)
+
+    def reference_update(self, batch: tuple[np.ndarray, ...]) -> float:
+        """The same step as :meth:`update` written with autograd (readable; used to check the fused version)."""
+        s, a, r, s2, d = (torch.from_numpy(x) for x in batch)
+        params = list(self.online.parameters())
+        for p in params:
+            p.requires_grad_(True)
+            p.grad = None
+        try:
+            q = self.online(s).gather(1, a.unsqueeze(1)).squeeze(1)
+            y = self.double_q_target(r, s2, d)
+            loss = self.td_loss(q, y)
+            loss.backward()
+            nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
+            self.flat.grad.copy_(torch.cat([p.grad.reshape(-1) for p in params]))
+        finally:
+            for p in params:
+                p.requires_grad_(False)
+                p.grad = None
         self.opt.step()
         self.updates += 1
-        return float(loss.item())
+        return float(loss.detach())
 
     def sync_target(self) -> None:
-        self.target.load_state_dict(self.online.state_dict())
+        with torch.no_grad():
+            self.target_flat.copy_(self.flat)
 
     def state_dict(self) -> dict[str, Any]:
         return {"online": self.online.state_dict(), "target": self.target.state_dict(),
@@ -181,8 +279,24 @@ class DDQNAgent:
     def load_state_dict(self, sd: dict[str, Any]) -> None:
         self.online.load_state_dict(sd["online"])
         self.target.load_state_dict(sd["target"])
-        self.opt.load_state_dict(sd["opt"])
+        self.opt.load_state_dict(_flat_adam_state(sd["opt"]))
         self.updates = int(sd["updates"])
+
+
+def _flat_adam_state(opt_sd: dict[str, Any]) -> dict[str, Any]:
+    """An Adam state dict over one flat parameter; one saved per layer tensor (older checkpoints) is concatenated in
+    parameter order, which is the flat buffer's order, so such a run resumes with the same moments."""
+    group = opt_sd["param_groups"][0]
+    ids = list(group["params"])
+    if len(ids) == 1:
+        return opt_sd
+    state = opt_sd["state"]
+    if not all(i in state for i in ids):  # no step taken yet
+        return {"state": {}, "param_groups": [{**group, "params": [0]}]}
+    flat = {"step": state[ids[0]]["step"]}
+    for key in ("exp_avg", "exp_avg_sq"):
+        flat[key] = torch.cat([state[i][key].reshape(-1) for i in ids])
+    return {"state": {0: flat}, "param_groups": [{**group, "params": [0]}]}
 
 
 class NaNLossError(SchedcpError):
@@ -219,10 +333,15 @@ def train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig,
     threads_before = torch.get_num_threads()
     if cfg.torch_threads > 0:
         torch.set_num_threads(cfg.torch_threads)
+    # Adam's second moments of tiny gradients reach subnormal floats, which are slow on x86; flush them to zero
+    # (torch cannot report the previous setting: it is switched back off afterwards, torch's default)
+    flushing = torch.set_flush_denormal(True)
     try:
         return _train_ddqn(env, val_env, val_frames, cfg, agent, state, on_progress, on_checkpoint)
     finally:
         torch.set_num_threads(threads_before)
+        if flushing:
+            torch.set_flush_denormal(False)
 
 
 def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig, agent: DDQNAgent | None,
@@ -232,6 +351,7 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
     if n_frames == 0:
         raise SchedcpError("the training split has no frames", hint="run `schedcp preprocess` with more scenes")
     agent = agent or DDQNAgent(env.obs_dim, env.n, dq, seed=cfg.seed)
+    update = agent.update if cfg.fused_update else agent.reference_update
     state = state or TrainState()
     rng = np.random.default_rng([cfg.seed, 0xD0])
     if state.rng_state is not None:
@@ -261,7 +381,7 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
             state.episode += 1
             if memory.size >= max(dq.warmup_transitions, dq.batch_size):
                 for _ in range(dq.updates_per_episode):
-                    loss = agent.update(memory.sample(rng, dq.batch_size))
+                    loss = update(memory.sample(rng, dq.batch_size))
                     if not math.isfinite(loss):
                         raise NaNLossError(
                             f"the TD loss became {loss} at episode {state.episode}",

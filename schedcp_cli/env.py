@@ -95,6 +95,10 @@ class SchedulingData:
         return rank
 
 
+CHANNEL_CACHE_ELEMENTS = 4_000_000  # sub-slot samples of all frames (complex fading + rates: about 100 MB)
+CHANNEL_FIELDS = ("large_scale_loss_db", "fading", "rate_bps", "grids_per_slot", "mu")
+
+
 def state_dim(num_collaborators: int, time_feature: bool = False) -> int:
     return 4 * num_collaborators + (1 if time_feature else 0)
 
@@ -113,12 +117,39 @@ class SchedulingEnv:
         zeta = self.cfg.rewards.zeta
         self.zeta = data.score_threshold if zeta is None else zeta
         self.obs_dim = state_dim(self.n, self.cfg.time_feature)
+        self._channel_tables: dict[tuple, dict[str, np.ndarray]] = {}
+        self._initial: dict[str, np.ndarray] | None = None
 
     # ----------------------------------------------------------------------------------------------------------------
     def channel_for(self, frames: np.ndarray, bandwidth_khz: float | None = None) -> ChannelRealisation:
-        """The channel of each episode's frame, keyed by (seed, frame id): the same for every method."""
+        """The channel of each episode's frame, keyed by (seed, frame id): the same for every method.
+
+        A frame's draw never changes, so the draws are memoised per (seed, bandwidth, slots) while the table stays
+        under ``CHANNEL_CACHE_ELEMENTS`` sub-slot samples: a training run resets on the same frames thousands of
+        times."""
         d = self.data
         bw = self.cfg.bandwidth_khz if bandwidth_khz is None else bandwidth_khz
+        frames = np.asarray(frames, dtype=np.int64)
+        sub = self.cfg.channel.subslots_per_slot
+        if d.num_frames * self.n * self.slots * sub > CHANNEL_CACHE_ELEMENTS:
+            return self._simulate_channel(frames, bw)
+        key = (int(self.cfg.seed), float(bw), int(self.slots), repr(self.cfg.channel))
+        table = self._channel_tables.get(key)
+        if table is None:
+            table = self._channel_tables[key] = {"done": np.zeros(d.num_frames, bool)}
+        todo = np.unique(frames[~table["done"][frames]])
+        if len(todo):
+            ch = self._simulate_channel(todo, bw)
+            for name in CHANNEL_FIELDS:
+                values = getattr(ch, name)
+                if name not in table:
+                    table[name] = np.zeros((d.num_frames,) + values.shape[1:], values.dtype)
+                table[name][todo] = values
+            table["done"][todo] = True
+        return ChannelRealisation(**{name: table[name][frames] for name in CHANNEL_FIELDS})
+
+    def _simulate_channel(self, frames: np.ndarray, bw: float) -> ChannelRealisation:
+        d = self.data
         rngs = [channel_rng(self.cfg.seed, int(d.frame_ids[f])) for f in frames]
         ch = simulate_interval(self.cfg.channel, d.distance_m[frames], d.relative_speed_mps[frames],
                                self.cfg.channel.vehicle_antenna_m, d.tx_height_m[frames], d.shadowing_db[frames],
@@ -141,27 +172,41 @@ class SchedulingEnv:
         self.rank = self._rank[self.frames]  # (E, N, C)
         self.order = self.data.order[self.frames]  # (E, N, C)
         self.tau0 = self.data.tau0[self.frames]  # (E, N+1, C)
-        self._tau_j4 = self.tau0[:, 1:, :].astype(np.float32) ** 4  # for R_j^t^2 = tau_j^4 (1 - tau_e)^2
         self._frame_base = self.frames * (self.data.tau_e.shape[1] * self.c)
         self._flat_base = self._frame_base[:, None] + np.arange(self.c)[None, :]
         self.tau_e, self.l_map = self.fused_outputs()
         self.tau_e0 = self.tau_e.copy()
         self.l_det = self.l_map.sum(-1, dtype=np.float64)
         self.l_det0 = self.l_det.copy()
-        # eq. (state) statistics, kept up to date incrementally (only the cells that arrive change them)
-        # tau_j^4 along each collaborator's transmission order, and its suffix maxima: since (1 - tau_e)^2 <= 1, the
-        # suffix maximum past a position bounds every R_j^t^2 there (lets the exact max stop scanning early)
-        t4o = np.take_along_axis(self._tau_j4, self.order, axis=2)
-        self._t4_suffix_max = np.maximum.accumulate(t4o[:, :, ::-1], axis=2)[:, :, ::-1]
-        r2 = self.remaining_priority_squared()
-        self._r2_sum = r2.sum(-1, dtype=np.float64)
-        self._r2_argmax = r2.argmax(-1)
-        self._r2_max = np.take_along_axis(r2, self._r2_argmax[..., None], -1)[..., 0]
+        # eq. (state) statistics at the interval's start, per frame (computed once), then kept up to date
+        # incrementally: only the cells that arrive change them
+        init = self._initial_statistics()
+        self._tau_j4 = init["tau_j4"][self.frames]  # for R_j^t^2 = tau_j^4 (1 - tau_e)^2
+        self._t4_suffix_max = init["t4_suffix_max"][self.frames]
+        self._r2_sum = init["r2_sum"][self.frames]
+        self._r2_argmax = init["r2_argmax"][self.frames]
+        self._r2_max = init["r2_max"][self.frames]
         self.served_bits = np.zeros((e, self.n))
         self.actions = np.zeros((e, self.slots), np.int64)
         self.rates_mbps = np.zeros((e, self.slots))
         self.utility = np.zeros(e)
         return self.observation(), self.info()
+
+    def _initial_statistics(self) -> dict[str, np.ndarray]:
+        """Per frame, before any transmission: tau_j^4, its suffix maxima along each collaborator's transmission
+        order (since (1 - tau_e)^2 <= 1, the suffix maximum past a position bounds every R_j^t^2 there, which lets
+        the exact max stop scanning early), and sum / max / argmax of R_j^0^2. Computed once per environment."""
+        if self._initial is None:
+            d = self.data
+            tau_j4 = d.tau0[:, 1:, :].astype(np.float32) ** 4
+            t4o = np.take_along_axis(tau_j4, d.order, axis=2)
+            suffix = np.maximum.accumulate(t4o[:, :, ::-1], axis=2)[:, :, ::-1]
+            r2 = tau_j4 * ((1.0 - d.tau_e[:, 0, :]) ** 2)[:, None, :]  # nothing sent: every cell is unsent
+            arg = r2.argmax(-1)
+            self._initial = {"tau_j4": tau_j4, "t4_suffix_max": np.ascontiguousarray(suffix),
+                             "r2_sum": r2.sum(-1, dtype=np.float64), "r2_argmax": arg,
+                             "r2_max": np.take_along_axis(r2, arg[..., None], -1)[..., 0]}
+        return self._initial
 
     def fused_outputs(self) -> tuple[np.ndarray, np.ndarray]:
         """tau_e^t and the per-cell L_det of every episode at the current received sets: (E, C) each (a gather)."""
@@ -294,9 +339,12 @@ class SchedulingEnv:
             self._rescan_max(*np.nonzero(hit))
         return util, dl
 
-    def _rescan_max(self, he: np.ndarray, hj: np.ndarray, block: int = 64) -> None:
+    RESCAN_BLOCK = 64  # cells of a collaborator's order scanned per pass by :meth:`_rescan_max`
+
+    def _rescan_max(self, he: np.ndarray, hj: np.ndarray, block: int | None = None) -> None:
         """Exact max of R_j^t^2 over j's unsent cells for the (episode, collaborator) pairs given: scan the unsent
         suffix of j's order a block at a time, stopping once the suffix bound tau^4 cannot beat the best found."""
+        block = block or self.RESCAN_BLOCK
         start = self.sent[he, hj]
         best = np.full(len(he), -1.0, np.float32)
         arg = np.zeros(len(he), np.int64)

@@ -41,6 +41,46 @@ def test_double_q_target_uses_online_argmax_and_target_value():
     assert y.tolist() == pytest.approx([1.0 + 0.5 * 2.0, 1.0])
 
 
+@pytest.mark.parametrize("loss,clip", [("huber", 10.0), ("huber", 1e-3), ("mse", 10.0)])
+def test_fused_update_is_the_autograd_step(loss, clip):
+    """The hand-fused forward / backward / clip / Adam equals the autograd reference step by step (clip 1e-3:
+    the norm clip is active on every step; a fifth of the transitions are terminal)."""
+    cfg = DDQNConfig(hidden=(20, 12, 8), loss=loss, grad_clip=clip, gamma=0.9)
+    fused, reference = DDQNAgent(5, 3, cfg, seed=1), DDQNAgent(5, 3, cfg, seed=1)
+    rng = np.random.default_rng(0)
+    for k in range(25):
+        batch = (rng.normal(size=(16, 5)).astype(np.float32), rng.integers(0, 3, 16),
+                 rng.normal(scale=3.0, size=16).astype(np.float32), rng.normal(size=(16, 5)).astype(np.float32),
+                 (rng.random(16) < 0.2).astype(np.float32))
+        assert fused.update(batch) == pytest.approx(reference.reference_update(batch), rel=1e-5, abs=1e-7)
+        if k % 5 == 4:
+            fused.sync_target()
+            reference.sync_target()
+    assert fused.updates == reference.updates == 25
+    for a, b in zip(fused.online.parameters(), reference.online.parameters()):
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-6)
+    assert not torch.equal(fused.online.net[0].weight, DDQNAgent(5, 3, cfg, seed=1).online.net[0].weight)
+
+
+def test_optimiser_state_of_per_layer_checkpoints_is_converted():
+    """Checkpoints whose Adam state is per layer tensor resume with the same moments on the flat parameter."""
+    cfg = DDQNConfig(hidden=(6, 4), lr=1e-2)
+    agent = DDQNAgent(3, 2, cfg, seed=0)
+    params = [p.detach().clone().requires_grad_(True) for p in agent.online.parameters()]
+    old = torch.optim.Adam(params, lr=cfg.lr)
+    for p in params:
+        p.grad = torch.randn_like(p)
+    old.step()
+    sd = agent.state_dict()
+    sd["opt"] = old.state_dict()
+    resumed = DDQNAgent(3, 2, cfg, seed=0)
+    resumed.load_state_dict(sd)
+    st = resumed.opt.state_dict()["state"][0]
+    assert torch.equal(st["exp_avg"], torch.cat([old.state[p]["exp_avg"].reshape(-1) for p in params]))
+    assert torch.equal(st["exp_avg_sq"], torch.cat([old.state[p]["exp_avg_sq"].reshape(-1) for p in params]))
+    assert float(st["step"]) == 1.0
+
+
 def small_setup(seed=0):
     data = random_scheduling_data(frames=12, n=3, hw=(10, 10), seed=3)
     cfg = EnvConfig(channel=ChannelConfig(bits_per_cell=2048.0), interval_ms=50.0)

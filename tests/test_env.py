@@ -204,8 +204,9 @@ def test_batched_equals_one_at_a_time():
             assert np.allclose(o[0], traj_b[k + 1][i]) and r[0] == pytest.approx(rew_b[k][i])
 
 
-@pytest.mark.parametrize("hw,bits", [((8, 8), 512.0), ((40, 40), 1024.0)])
-def test_incremental_state_equals_full_recompute(hw, bits):
+@pytest.mark.parametrize("hw,bits,block", [((8, 8), 512.0, 64), ((40, 40), 1024.0, 64), ((40, 40), 1024.0, 3)])
+def test_incremental_state_equals_full_recompute(hw, bits, block, monkeypatch):
+    monkeypatch.setattr(SchedulingEnv, "RESCAN_BLOCK", block)  # 3: the max rescans take many passes
     data, env = make_env(frames=6, bits=bits, hw=hw)
     env.reset(np.arange(6))
     rng = np.random.default_rng(11)
@@ -242,3 +243,17 @@ def test_greedy_and_proportional_fair_on_crafted_states():
         info["t"] = t
         picks.append(int(pf.act(None, info)[0]))
     assert picks[0] == 0 and picks[1] == 1 and set(picks) == {0, 1}
+
+
+def test_memoised_channel_equals_a_fresh_draw_in_any_order():
+    data, env = make_env(frames=5)
+    first = env.channel_for(np.array([3, 1, 3]))
+    again = env.channel_for(np.array([1, 4, 3, 0]))  # partly memoised, partly new
+    fresh = SchedulingEnv(data, env.cfg)._simulate_channel(np.array([1, 4, 3, 0]), env.cfg.bandwidth_khz)
+    for name in ("large_scale_loss_db", "fading", "rate_bps", "grids_per_slot", "mu"):
+        assert np.array_equal(getattr(again, name), getattr(fresh, name))
+        assert np.array_equal(getattr(first, name)[0], getattr(first, name)[2])
+    other_bw = env.channel_for(np.array([1]), bandwidth_khz=2 * env.cfg.bandwidth_khz)
+    assert not np.array_equal(other_bw.rate_bps[0], again.rate_bps[0])
+    again.rate_bps[:] = -1.0  # what a caller does to its copy does not reach the memo
+    assert np.array_equal(env.channel_for(np.array([1])).rate_bps[0], fresh.rate_bps[0])

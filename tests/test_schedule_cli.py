@@ -172,8 +172,13 @@ def test_bench_env_and_train_print_json(tiny_pipeline):
     assert r.exit_code == 0, r.output
     res = json.loads(r.output.strip().splitlines()[-1])
     assert res["episodes"] == 200 and res["episodes_per_s"] > 0
-    assert [x["torch_threads"] for x in res["runs"]] == [1, 0]  # timed side by side in one run
-    assert res["ratios_to_first"][0] == 1.0 and res["ratios_to_first"][1] > 0
+    # every (update, threads) variant timed side by side in one run
+    assert [(x["update"], x["torch_threads"]) for x in res["runs"]] == [
+        ("fused", 1), ("fused", 0), ("autograd", 1), ("autograd", 0)]
+    assert res["ratios_to_first"][0] == 1.0 and all(x > 0 for x in res["ratios_to_first"])
+    r = runner.invoke(app, ["bench", "train", "--episodes", "50", "--update", "fused,sgd", "--cache",
+                            str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+    one_line_error(r, "--update fused,sgd")
     r = runner.invoke(app, ["bench", "disk", "--cache", str(tiny_pipeline)])
     one_line_error(r, "expected env, train or sweep")
 

@@ -22,22 +22,23 @@ def register(app: typer.Typer) -> None:
         dataset: str = typer.Option("synthetic-quick", "--dataset"),
         frames: int = typer.Option(8, "--frames", help="env: episodes of the direct mode."),
         steps: int = typer.Option(40, "--steps", help="env: slots per timed run (40 = a whole 200 ms interval)."),
-        repeats: int = typer.Option(5, "--repeats", help="env: timed repeats (the median is reported)."),
+        repeats: Optional[int] = typer.Option(None, "--repeats", help="env / train: timed repeats, the median is reported (default 5 / 1)."),
         batch: int = typer.Option(512, "--batch", help="env: episodes the table-driven environment steps at once."),
         episodes: int = typer.Option(3000, "--episodes", help="train: episodes to time."),
         reward: str = typer.Option("label-free", "--reward", help="train / sweep: label-free or label."),
         trials: int = typer.Option(4, "--trials", help="sweep: trainings (seeds 0..trials-1)."),
         threads: str = typer.Option("1,0", "--threads", help="train: torch thread counts timed side by side (0: torch's default)."),
+        update: str = typer.Option("fused,autograd", "--update", help="train: DDQN update implementations timed side by side (fused, autograd)."),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object on the last line."),
         cache: Optional[Path] = CacheOption,
     ) -> None:
         """Benchmarks: `env` (table vs direct mode), `train` (episodes/s by thread count), `sweep` (Ray vs sequential)."""
-        from ..bench import bench_env, bench_train
+        from ..bench import bench_env, bench_train_variants
         from ..io import write_json
 
         root = resolve_cache_root(cache)
         if what == "env":
-            res = bench_env(root, dataset, frames=frames, steps=steps, repeats=repeats, batch=batch)
+            res = bench_env(root, dataset, frames=frames, steps=steps, repeats=repeats or 5, batch=batch)
             t = Table(title="schedcp bench env (median of repeats)")
             t.add_column("mode")
             t.add_column("env-steps/s", justify="right")
@@ -52,14 +53,20 @@ def register(app: typer.Typer) -> None:
                 raise SchedcpError(f"--threads {threads}: expected comma-separated integers, e.g. 1,0") from None
             if not counts or any(c < 0 for c in counts):
                 raise SchedcpError(f"--threads {threads}: expected integers >= 0")
-            runs = [bench_train(root, dataset, episodes=episodes, reward=reward, threads=c) for c in counts]
-            res = dict(runs[0])
-            res["runs"] = runs
-            res["ratios_to_first"] = [r["episodes_per_s"] / runs[0]["episodes_per_s"] for r in runs]
-            t = Table(title=f"schedcp bench train ({reward}, paper settings; one run per thread count)")
+            updates = [u.strip() for u in update.split(",") if u.strip()]
+            if not updates or any(u not in ("fused", "autograd") for u in updates):
+                raise SchedcpError(f"--update {update}: expected a comma-separated list of fused, autograd")
+            if (repeats or 1) < 1:
+                raise SchedcpError("--repeats must be at least 1")
+            res = bench_train_variants(root, dataset, episodes=episodes, reward=reward, threads=counts,
+                                       updates=updates, repeats=repeats or 1)
+            runs = res["runs"]
+            t = Table(title=f"schedcp bench train ({reward}, paper settings; median of {res['repeats']} run(s) "
+                            "per variant, variants interleaved)")
             t.add_column("figure")
-            for c in counts:
-                t.add_column(f"{c} thread(s)" if c else "torch default", justify="right")
+            for r in runs:
+                th = f"{r['torch_threads']} thread(s)" if r["torch_threads"] else "torch default threads"
+                t.add_column(f"{r['update']}, {th}", justify="right")
             for k in ("episodes", "elapsed_s", "episodes_per_s", "updates_per_s", "env_steps_per_s",
                       "projected_30000_s", "projected_20000_s"):
                 t.add_row(k, *[f"{r[k]:,.1f}" for r in runs])
