@@ -41,6 +41,7 @@ class TrainStageConfig:
     interval_ms: float = 200.0
     seed: int = 0
     time_feature: bool = False
+    lookahead_feature: bool = False  # Greedy's next-slot gain per link in the state (not in the paper)
     train: TrainConfig = field(default_factory=TrainConfig)
     channel: ChannelConfig = field(default_factory=ChannelConfig)
     rewards: RewardConfig = field(default_factory=RewardConfig)
@@ -73,6 +74,8 @@ def config_signature(cfg: TrainStageConfig) -> dict[str, Any]:
     d["train"].pop("checkpoint_every", None)
     d["train"].pop("torch_threads", None)
     d["train"].pop("fused_update", None)
+    if not d.get("lookahead_feature"):  # added later: absent from the signatures of agents trained without it
+        d.pop("lookahead_feature", None)
     return d
 
 
@@ -107,7 +110,8 @@ def run_train(cfg: TrainStageConfig, cache_root: str | Path = "cache", *, resume
         raise SchedcpError(f"the training split of {cfg.dataset} has no frames",
                            hint="run `schedcp preprocess` with a world that has training scenes")
     env_cfg = EnvConfig(interval_ms=cfg.interval_ms, bandwidth_khz=cfg.bandwidth_khz, reward=cfg.reward,
-                        seed=cfg.seed, time_feature=cfg.time_feature, channel=cfg.channel, rewards=cfg.rewards)
+                        seed=cfg.seed, time_feature=cfg.time_feature, lookahead_feature=cfg.lookahead_feature,
+                        channel=cfg.channel, rewards=cfg.rewards)
     env = SchedulingEnv(train_data, env_cfg)
     val_env = SchedulingEnv(val_data, dataclasses.replace(env_cfg, seed=10_000 + cfg.seed))
     val_frames = np.arange(val_data.num_frames)
@@ -187,20 +191,25 @@ def _load_checkpoint(path: Path) -> dict[str, Any]:
 class DDQNPolicy:
     """A trained agent as a scheduler: argmax_a Q(s, a) over the present collaborators."""
 
-    def __init__(self, agent: DDQNAgent, name: str, time_feature: bool):
+    def __init__(self, agent: DDQNAgent, name: str, time_feature: bool, lookahead_feature: bool = False):
         self.agent = agent
         self.name = name
         self.time_feature = time_feature
+        self.lookahead_feature = lookahead_feature
 
     def reset(self, env: Any) -> None:
-        if env.cfg.time_feature != self.time_feature:
-            env.cfg.time_feature = self.time_feature
-            env.obs_dim = env.obs_dim + (1 if self.time_feature else -1)
         self.env = env
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
-        if obs.shape[1] != self.agent.state_dim:
-            obs = self.env.observation()
+        cfg = self.env.cfg
+        if (cfg.time_feature, cfg.lookahead_feature) != (self.time_feature, self.lookahead_feature):
+            # the environment serves several methods: build this agent's state from it
+            saved = cfg.time_feature, cfg.lookahead_feature
+            cfg.time_feature, cfg.lookahead_feature = self.time_feature, self.lookahead_feature
+            try:
+                obs = self.env.observation()
+            finally:
+                cfg.time_feature, cfg.lookahead_feature = saved
         q = self.agent.q_values(obs)
         q = np.where(info["present"], q, -np.inf)
         return np.argmax(q, axis=1)
@@ -222,7 +231,8 @@ def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | No
     dq = DDQNConfig(**{**cfg["train"]["ddqn"], "hidden": tuple(cfg["train"]["ddqn"]["hidden"])})
     agent = DDQNAgent(payload["obs_dim"], payload["num_actions"], dq)
     agent.load_state_dict(payload["agent"])
-    return DDQNPolicy(agent, name_dir.name, bool(cfg.get("time_feature", False)))
+    return DDQNPolicy(agent, name_dir.name, bool(cfg.get("time_feature", False)),
+                      bool(cfg.get("lookahead_feature", False)))
 
 
 def agent_status(cfg: TrainStageConfig, cache_root: str | Path = "cache") -> str:

@@ -43,6 +43,7 @@ class EnvConfig:
     reward: str = "label-free"  # "label-free" | "label"
     seed: int = 0  # channel seed; channel draws are keyed by (seed, frame)
     time_feature: bool = False  # append t / T to the state (not in the paper's eq. (state))
+    lookahead_feature: bool = False  # append log1p of each link's next-slot gain (Greedy's; not in the paper)
     channel: ChannelConfig = field(default_factory=ChannelConfig)
     rewards: RewardConfig = field(default_factory=RewardConfig)
 
@@ -99,8 +100,9 @@ CHANNEL_CACHE_ELEMENTS = 4_000_000  # sub-slot samples of all frames (complex fa
 CHANNEL_FIELDS = ("large_scale_loss_db", "fading", "rate_bps", "grids_per_slot", "mu")
 
 
-def state_dim(num_collaborators: int, time_feature: bool = False) -> int:
-    return 4 * num_collaborators + (1 if time_feature else 0)
+def state_dim(num_collaborators: int, time_feature: bool = False, lookahead_feature: bool = False) -> int:
+    """4N (eq. (state)), then N lookahead gains if asked, then t / T if asked."""
+    return 4 * num_collaborators + (num_collaborators if lookahead_feature else 0) + (1 if time_feature else 0)
 
 
 class SchedulingEnv:
@@ -116,7 +118,7 @@ class SchedulingEnv:
         self._bits = (1 << np.arange(self.n)).astype(np.int64)
         zeta = self.cfg.rewards.zeta
         self.zeta = data.score_threshold if zeta is None else zeta
-        self.obs_dim = state_dim(self.n, self.cfg.time_feature)
+        self.obs_dim = state_dim(self.n, self.cfg.time_feature, self.cfg.lookahead_feature)
         self._channel_tables: dict[tuple, dict[str, np.ndarray]] = {}
         self._initial: dict[str, np.ndarray] | None = None
 
@@ -241,10 +243,28 @@ class SchedulingEnv:
         alpha = np.where(present, alpha, -3.0)
         h = np.where(present, h, -3.0)
         parts = [np.log1p(self._r2_sum), self._r2_max, alpha, h]
-        obs = np.concatenate(parts, axis=1)
+        if self.cfg.lookahead_feature:
+            parts.append(np.where(present, np.log1p(self.next_slot_gain()), -3.0))
         if self.cfg.time_feature:
-            obs = np.concatenate([obs, np.full((self.e, 1), self.t / self.slots)], axis=1)
-        return obs.astype(np.float32)
+            parts.append(np.full((self.e, 1), self.t / self.slots))
+        return np.concatenate(parts, axis=1).astype(np.float32)
+
+    def next_slot_gain(self) -> np.ndarray:
+        """Greedy's one-step lookahead per link: sum of R_j^t = tau_j^2 (1 - tau_e^t) over the next B^_j unsent cells
+        of j's order, B^_j = max(floor(B_j^t at h^{t,0} + carried bits), 1) (what the ego knows at the slot's start): (E, N)."""
+        t = min(self.t, self.slots - 1)
+        ch = self.cfg.channel
+        grids_now = self.channel.rate_bps[:, :, t, 0] * ch.slot_ms * 1e-3 / ch.bits_per_cell
+        b_hat = np.minimum(np.maximum(np.floor(grids_now + self.carry), 1).astype(np.int64), self.c - self.sent)
+        k = int(b_hat.max()) if b_hat.size else 0
+        if k <= 0:
+            return np.zeros((self.e, self.n))
+        pos = self.sent[:, :, None] + np.arange(k)[None, None, :]  # (E, N, K) ranks
+        valid = pos < (self.sent + b_hat)[:, :, None]
+        cells = np.take_along_axis(self.order, np.minimum(pos, self.c - 1), axis=2)
+        tau_j = np.take_along_axis(self.tau0[:, 1:, :], cells, axis=2)
+        tau_e = np.take_along_axis(self.tau_e, cells.reshape(self.e, -1), axis=1).reshape(cells.shape)
+        return (np.where(valid, tau_j ** 2 * (1.0 - tau_e), 0.0)).sum(-1, dtype=np.float64)
 
     def info(self) -> dict[str, Any]:
         """What a baseline may use (all known at the ego at the slot's start)."""

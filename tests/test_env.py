@@ -257,3 +257,28 @@ def test_memoised_channel_equals_a_fresh_draw_in_any_order():
     assert not np.array_equal(other_bw.rate_bps[0], again.rate_bps[0])
     again.rate_bps[:] = -1.0  # what a caller does to its copy does not reach the memo
     assert np.array_equal(env.channel_for(np.array([1])).rate_bps[0], fresh.rate_bps[0])
+
+
+def test_lookahead_feature_is_greedys_gain_and_its_argmax_is_greedys_choice():
+    from schedcp_cli.policies import Greedy
+
+    data, _ = make_env(frames=6, bits=1024.0, hw=(20, 20))
+    env = SchedulingEnv(data, EnvConfig(channel=ChannelConfig(bits_per_cell=1024.0), interval_ms=50.0,
+                                        lookahead_feature=True, time_feature=True))
+    assert env.obs_dim == 4 * env.n + env.n + 1
+    obs, info = env.reset(np.arange(6))
+    rng = np.random.default_rng(5)
+    greedy, agree, done = Greedy(), 0, False
+    while not done:
+        # Greedy's gain, from the whole (E, N, C) remaining priority
+        r = info["remaining_priority"]()
+        b_hat = np.maximum(np.floor(info["grids_now"] + info["carry"]), 1)
+        nxt = (info["rank"] >= info["sent"][:, :, None]) & (info["rank"] < (info["sent"] + b_hat)[:, :, None])
+        gain = (r * nxt).sum(-1)
+        assert np.allclose(env.next_slot_gain(), gain, rtol=1e-5, atol=1e-7)
+        assert np.allclose(obs[:, 4 * env.n:5 * env.n], np.where(info["present"], np.log1p(gain), -3.0), atol=1e-6)
+        assert np.allclose(obs[:, -1], env.t / env.slots)
+        choice = np.argmax(np.where(info["present"], obs[:, 4 * env.n:5 * env.n], -np.inf), axis=1)
+        agree += int((choice == greedy.act(obs, info)).sum())
+        obs, _, done, info = env.step(rng.integers(0, env.n, 6))
+    assert agree >= 0.9 * 6 * env.slots  # ties (nothing left) are broken by rate in Greedy only

@@ -207,3 +207,17 @@ def test_train_reward_weight_options_land_in_the_config(tiny_pipeline):
     r = runner.invoke(app, ["train", "--reward", "label-free", "--lambda-det", "200", "--dataset", "synthetic-tiny",
                             "--cache", str(tiny_pipeline)])
     one_line_error(r, "--lambda-det")
+
+
+def test_train_with_extra_state_features_then_eval(tiny_pipeline):
+    r = runner.invoke(app, ["train", "--episodes", "200", "--lookahead-feature", "--time-feature", "--name", "la",
+                            "--dataset", "synthetic-tiny", "--cache", str(tiny_pipeline)])
+    assert r.exit_code == 0, r.output
+    d = tiny_pipeline / "synthetic-tiny"
+    cfg = json.loads((d / "agents" / "la" / "seed_0" / "config.json").read_text())["config"]
+    assert cfg["lookahead_feature"] is True and cfg["time_feature"] is True
+    r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--methods", "la,round_robin", "--dataset",
+                            "synthetic-tiny", "--cache", str(tiny_pipeline)])
+    assert r.exit_code == 0, r.output
+    res = json.loads((d / "results" / "eval.json").read_text())["methods"]
+    assert 0.0 <= res["la"]["ap50"][0] <= 1.0 and res["la"]["rate_mbps"][0] > 0

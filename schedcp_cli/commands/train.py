@@ -25,6 +25,7 @@ def register(app: typer.Typer) -> None:
         name: Optional[str] = typer.Option(None, "--name", help="Agent name (default schedcp / schedcp_wl)."),
         resume: bool = typer.Option(False, "--resume", help="Continue from the last checkpoint."),
         time_feature: bool = typer.Option(False, "--time-feature", help="Append t/T to the state (not in the paper)."),
+        lookahead_feature: bool = typer.Option(False, "--lookahead-feature", help="Append each link's next-slot gain, Greedy's lookahead, to the state (not in the paper)."),
         lambda_u: Optional[float] = typer.Option(None, "--lambda-u", help="Weight of the label-free utility (paper: 0.3)."),
         lambda_det: Optional[float] = typer.Option(None, "--lambda-det", help="Weight of Delta L_det in the label reward (paper: 8)."),
         lambda_rate: Optional[float] = typer.Option(None, "--lambda-rate", help="Weight of the rate term (paper: 0.04 label-free, 0.02 label)."),
@@ -49,7 +50,7 @@ def register(app: typer.Typer) -> None:
         rows = []
         for k in range(seeds):
             cfg = TrainStageConfig(dataset=dataset, reward=reward, name=name, bandwidth_khz=bws[0], seed=seed + k,
-                                   time_feature=time_feature)
+                                   time_feature=time_feature, lookahead_feature=lookahead_feature)
             if "ddqn" in doc:
                 cfg.train.ddqn = from_dict(DDQNConfig, doc["ddqn"], where=f"{config} [ddqn]")
             for key, value in doc.get("train", {}).items():
