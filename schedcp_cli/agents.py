@@ -30,6 +30,7 @@ REWARDS = ("label-free", "label")
 DEFAULT_NAMES = {"label-free": "schedcp", "label": "schedcp_wl"}
 DEFAULT_EPISODES = {"label-free": 30_000, "label": 20_000}
 AGENT_SCHEMA_VERSION = 1
+ADDED_LATER = ((None, "lookahead_feature", False), ("rewards", "label_term", "det"), ("rewards", "lambda_obj", 4.0))
 
 
 @dataclass
@@ -74,8 +75,11 @@ def config_signature(cfg: TrainStageConfig) -> dict[str, Any]:
     d["train"].pop("checkpoint_every", None)
     d["train"].pop("torch_threads", None)
     d["train"].pop("fused_update", None)
-    if not d.get("lookahead_feature"):  # added later: absent from the signatures of agents trained without it
-        d.pop("lookahead_feature", None)
+    # options added later are left out at their defaults, so that agents trained before them stay current
+    for section, key, default in ADDED_LATER:
+        where = d if section is None else d[section]
+        if where.get(key) == default:
+            where.pop(key, None)
     return d
 
 

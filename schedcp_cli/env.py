@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from .errors import SchedcpError
 from .channel import ChannelConfig, ChannelRealisation, channel_rng, simulate_interval
 
 
@@ -28,6 +29,8 @@ class RewardConfig:
 
     lambda_rate_label: float = 0.02  # lambda_{r,l}
     lambda_det: float = 8.0  # lambda_det, on Delta L_det^t
+    label_term: str = "det"  # "det": eq. (reward), lambda_det Delta L_det^t; "objects": lambda_obj x object-cell flips
+    lambda_obj: float = 4.0  # weight of the signed detection flips of object cells (label_term "objects"; not the paper's)
     lambda_rate_free: float = 0.04  # lambda_{r,nl}
     lambda_u: float = 0.3  # lambda_u, on the label-free utility
     xi: float = 0.05  # G^t = ReLU(|tau_e^t - tau_e^{t-1}|^2 - xi)
@@ -72,6 +75,7 @@ class SchedulingData:
     shadowing_db: np.ndarray  # (F, N) large-scale shadowing of each link (correlated along a scene)
     score_threshold: float = 0.2
     grid_shape: tuple[int, int] = (40, 40)
+    objects: np.ndarray | None = None  # (F, C) bool: cells holding a positive anchor of a labelled object
 
     @property
     def num_frames(self) -> int:
@@ -121,6 +125,12 @@ class SchedulingEnv:
         self.obs_dim = state_dim(self.n, self.cfg.time_feature, self.cfg.lookahead_feature)
         self._channel_tables: dict[tuple, dict[str, np.ndarray]] = {}
         self._initial: dict[str, np.ndarray] | None = None
+        rw = self.cfg.rewards
+        if rw.label_term not in ("det", "objects"):
+            raise SchedcpError(f"label term '{rw.label_term}': expected det or objects")
+        if self.cfg.reward == "label" and rw.label_term == "objects" and data.objects is None:
+            raise SchedcpError("the label term 'objects' needs the object cells of each frame",
+                               hint="load the data with load_scheduling_data (features caches hold them)")
 
     # ----------------------------------------------------------------------------------------------------------------
     def channel_for(self, frames: np.ndarray, bandwidth_khz: float | None = None) -> ChannelRealisation:
@@ -174,6 +184,7 @@ class SchedulingEnv:
         self.rank = self._rank[self.frames]  # (E, N, C)
         self.order = self.data.order[self.frames]  # (E, N, C)
         self.tau0 = self.data.tau0[self.frames]  # (E, N+1, C)
+        self._objects = None if self.data.objects is None else self.data.objects[self.frames]
         self._frame_base = self.frames * (self.data.tau_e.shape[1] * self.c)
         self._flat_base = self._frame_base[:, None] + np.arange(self.c)[None, :]
         self.tau_e, self.l_map = self.fused_outputs()
@@ -290,6 +301,7 @@ class SchedulingEnv:
         a = np.asarray(actions, dtype=np.int64)
         e = np.arange(self.e)
         t = self.t
+        self._object_flips = np.zeros(self.e)
         grids = self.channel.grids_per_slot[e, a, t] + self.carry[e, a]
         n_new = np.floor(grids).astype(np.int64)
         self.carry[e, a] = grids - n_new
@@ -303,7 +315,9 @@ class SchedulingEnv:
         self.served_bits[e, a] += self.channel.rate_bps[e, a, t].sum(-1) * self.cfg.channel.subslot_s
         self.utility += util
         rw = self.cfg.rewards
-        if self.cfg.reward == "label":
+        if self.cfg.reward == "label" and rw.label_term == "objects":
+            reward = rw.lambda_rate_label * rate_mbps + rw.lambda_obj * self._object_flips
+        elif self.cfg.reward == "label":
             reward = rw.lambda_rate_label * rate_mbps + rw.lambda_det * (l_prev - self.l_det)
         else:
             reward = rw.lambda_rate_free * rate_mbps + rw.lambda_u * util
@@ -338,6 +352,8 @@ class SchedulingEnv:
         rw = self.cfg.rewards
         util = label_free_utility(tau_new, tau_old, self.zeta, rw.xi, valid)
         dl = (l_new.astype(np.float64) - l_old).sum(-1)
+        if self._objects is not None:
+            self._object_flips = object_flips(tau_new, tau_old, self.zeta, valid & self._objects[ep, cells])
         # R_j^t^2 = tau_j^4 (1 - tau_e)^2 on j's unsent cells, at the arrived cells, before and after
         c3 = np.broadcast_to(cells[:, None, :], (self.e, self.n, k))
         t4 = np.take_along_axis(self._tau_j4, c3, axis=2)
@@ -395,6 +411,13 @@ class SchedulingEnv:
     # ----------------------------------------------------------------------------------------------------------------
     def final_l_cls(self) -> np.ndarray:
         return self._gather(self.data.l_cls).sum(-1)
+
+
+def object_flips(tau_now: np.ndarray, tau_prev: np.ndarray, zeta: float, object_cells: np.ndarray) -> np.ndarray:
+    """Signed detection flips of labelled object cells this slot (the "objects" label term, not in the paper):
+    sum over the object cells that arrived of 1[tau^t >= zeta] - 1[tau^{t-1} >= zeta]."""
+    gained = (tau_now >= zeta).astype(np.float64) - (tau_prev >= zeta)
+    return (gained * object_cells).sum(-1)
 
 
 def label_free_utility(tau_now: np.ndarray, tau_prev: np.ndarray, zeta: float, xi: float,

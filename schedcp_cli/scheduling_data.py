@@ -86,6 +86,7 @@ def load_scheduling_data(features, frames: FramesCache, split: str, channel: Cha
     tau_e = np.zeros((len(rows), s, c), np.float32)
     l_det = np.zeros((len(rows), s, c), np.float32)
     l_cls = np.zeros((len(rows), s, c), np.float32)
+    objects = np.zeros((len(rows), c), bool)
     for i, r in enumerate(rows):
         tau0[i] = features.h5["features/tau0"][r].reshape(n + 1, c)
         order[i] = features.order(r)
@@ -93,12 +94,15 @@ def load_scheduling_data(features, frames: FramesCache, split: str, channel: Cha
         tau_e[i] = t["tau_e"].reshape(s, c)
         l_cls[i] = t["l_cls"].reshape(s, c)
         l_det[i] = (w_cls * t["l_cls"] + w_loc * t["l_loc"] + w_dir * t["l_dir"]).reshape(s, c)
+        # the localisation loss is non-zero only at positive anchors, which the labels alone define
+        objects[i] = (t["l_loc"].reshape(s, c) > 0).any(0)
     idx = features.index[rows]
     dist, rel, height, present = link_geometry(frames, idx, channel)
     shadow = scene_shadowing(frames, idx, channel, seed)
     return SchedulingData(frame_ids=idx, tau0=tau0, order=order, tau_e=tau_e, l_det=l_det, l_cls=l_cls,
                           distance_m=dist, relative_speed_mps=rel, tx_height_m=height, present=present,
-                          shadowing_db=shadow, score_threshold=float(det["score_threshold"]), grid_shape=(h, h))
+                          shadowing_db=shadow, score_threshold=float(det["score_threshold"]), grid_shape=(h, h),
+                          objects=objects)
 
 
 @dataclass

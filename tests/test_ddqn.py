@@ -158,10 +158,16 @@ def crafted_one_informative_collaborator(frames=8, n=3, c=64, informative=2, see
                           shadowing_db=np.zeros((frames, n)), score_threshold=0.2, grid_shape=(8, 8))
 
 
-@pytest.mark.parametrize("reward", ["label-free", "label"])
-def test_agent_learns_to_schedule_the_collaborator_that_sees_the_hidden_objects(reward):
+@pytest.mark.parametrize("reward,term", [("label-free", "det"), ("label", "det"), ("label", "objects")])
+def test_agent_learns_to_schedule_the_collaborator_that_sees_the_hidden_objects(reward, term):
+    import dataclasses
+
+    from schedcp_cli.env import RewardConfig
+
     data = crafted_one_informative_collaborator()
-    cfg = EnvConfig(reward=reward, interval_ms=50.0, channel=ChannelConfig(bits_per_cell=8192.0))
+    data = dataclasses.replace(data, objects=data.tau0[:, 3] > 0.5)  # the hidden objects' cells
+    cfg = EnvConfig(reward=reward, interval_ms=50.0, channel=ChannelConfig(bits_per_cell=8192.0),
+                    rewards=RewardConfig(label_term=term))
     env, venv = SchedulingEnv(data, cfg), SchedulingEnv(data, cfg)
     # a short discount: the 10-slot toy gives no sense of time in the state, and a long horizon is aliased
     tc = TrainConfig(episodes=600, parallel_episodes=20, seed=0, val_every=100,

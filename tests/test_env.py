@@ -282,3 +282,37 @@ def test_lookahead_feature_is_greedys_gain_and_its_argmax_is_greedys_choice():
         agree += int((choice == greedy.act(obs, info)).sum())
         obs, _, done, info = env.step(rng.integers(0, env.n, 6))
     assert agree >= 0.9 * 6 * env.slots  # ties (nothing left) are broken by rate in Greedy only
+
+
+def test_objects_label_term_sums_to_the_change_in_detected_object_cells():
+    import dataclasses
+
+    from schedcp_cli.env import RewardConfig
+
+    data, _ = make_env(frames=5, hw=(12, 12))
+    rng = np.random.default_rng(2)
+    data = dataclasses.replace(data, objects=rng.random((5, data.num_cells)) < 0.3)
+    rw = RewardConfig(label_term="objects", lambda_obj=2.5, lambda_rate_label=0.0)
+    env = SchedulingEnv(data, EnvConfig(reward="label", rewards=rw, interval_ms=50.0,
+                                        channel=ChannelConfig(bits_per_cell=1024.0)))
+    env.reset(np.arange(5))
+    z = env.zeta
+    before = ((env.tau_e >= z) & data.objects).sum(1)
+    total, done = np.zeros(5), False
+    while not done:
+        _, r, done, _ = env.step(rng.integers(0, env.n, 5))
+        total += r
+    after = ((env.tau_e >= z) & data.objects).sum(1)
+    assert np.allclose(total, 2.5 * (after - before))
+    assert (after != before).any()  # the check is not vacuous
+
+
+def test_objects_label_term_needs_object_cells_and_a_known_term():
+    from schedcp_cli.env import RewardConfig
+    from schedcp_cli.errors import SchedcpError
+
+    data, _ = make_env(frames=2)
+    with pytest.raises(SchedcpError, match="object cells"):
+        SchedulingEnv(data, EnvConfig(reward="label", rewards=RewardConfig(label_term="objects")))
+    with pytest.raises(SchedcpError, match="label term 'boxes'"):
+        SchedulingEnv(data, EnvConfig(reward="label", rewards=RewardConfig(label_term="boxes")))

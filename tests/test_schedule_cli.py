@@ -221,3 +221,18 @@ def test_train_with_extra_state_features_then_eval(tiny_pipeline):
     assert r.exit_code == 0, r.output
     res = json.loads((d / "results" / "eval.json").read_text())["methods"]
     assert 0.0 <= res["la"]["ap50"][0] <= 1.0 and res["la"]["rate_mbps"][0] > 0
+
+
+def test_train_objects_label_term_lands_in_the_config(tiny_pipeline):
+    r = runner.invoke(app, ["train", "--reward", "label", "--episodes", "100", "--label-term", "objects",
+                            "--lambda-obj", "3", "--name", "wl_obj", "--dataset", "synthetic-tiny",
+                            "--cache", str(tiny_pipeline)])
+    assert r.exit_code == 0, r.output
+    cfg = json.loads((tiny_pipeline / "synthetic-tiny" / "agents" / "wl_obj" / "seed_0" / "config.json")
+                     .read_text())["config"]
+    assert cfg["rewards"]["label_term"] == "objects" and cfg["rewards"]["lambda_obj"] == 3.0
+    for args, needle in ((["--reward", "label", "--label-term", "boxes"], "--label-term 'boxes'"),
+                         (["--label-term", "objects"], "--label-term")):
+        r = runner.invoke(app, ["train", *args, "--episodes", "10", "--dataset", "synthetic-tiny",
+                                "--cache", str(tiny_pipeline)])
+        one_line_error(r, needle)

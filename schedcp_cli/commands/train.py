@@ -28,6 +28,8 @@ def register(app: typer.Typer) -> None:
         lookahead_feature: bool = typer.Option(False, "--lookahead-feature", help="Append each link's next-slot gain, Greedy's lookahead, to the state (not in the paper)."),
         lambda_u: Optional[float] = typer.Option(None, "--lambda-u", help="Weight of the label-free utility (paper: 0.3)."),
         lambda_det: Optional[float] = typer.Option(None, "--lambda-det", help="Weight of Delta L_det in the label reward (paper: 8)."),
+        label_term: Optional[str] = typer.Option(None, "--label-term", help="Label reward's detection term: det (the paper's Delta L_det) or objects (signed detection flips of labelled object cells)."),
+        lambda_obj: Optional[float] = typer.Option(None, "--lambda-obj", help="Weight of the objects label term (default 4)."),
         lambda_rate: Optional[float] = typer.Option(None, "--lambda-rate", help="Weight of the rate term (paper: 0.04 label-free, 0.02 label)."),
         threads: int = typer.Option(1, "--threads", help="Torch CPU threads (1 is fastest for this small network; 0: torch's default)."),
         config: Optional[Path] = typer.Option(None, "--config", help="TOML with [train] / [ddqn] tables."),
@@ -64,6 +66,15 @@ def register(app: typer.Typer) -> None:
                 if reward != "label":
                     raise SchedcpError("--lambda-det weighs the label reward", hint="use it with --reward label")
                 cfg.rewards.lambda_det = lambda_det
+            if label_term is not None or lambda_obj is not None:
+                if reward != "label":
+                    raise SchedcpError("--label-term / --lambda-obj shape the label reward", hint="use them with --reward label")
+                if label_term is not None and label_term not in ("det", "objects"):
+                    raise SchedcpError(f"--label-term '{label_term}': expected det or objects")
+                if label_term is not None:
+                    cfg.rewards.label_term = label_term
+                if lambda_obj is not None:
+                    cfg.rewards.lambda_obj = lambda_obj
             if lambda_rate is not None:
                 if reward == "label":
                     cfg.rewards.lambda_rate_label = lambda_rate
