@@ -409,6 +409,13 @@ class SchedulingEnv:
         self._r2_argmax[he, hj] = np.where(empty, 0, arg)
 
     # ----------------------------------------------------------------------------------------------------------------
+    def objects_detected(self) -> np.ndarray:
+        """Labelled object cells whose ego confidence tau_e^t is at or above the detection threshold, per episode
+        (NaN without object cells): the count the "objects" label term rewards changes of."""
+        if self._objects is None:
+            return np.full(self.e, np.nan)
+        return ((self.tau_e >= self.zeta) & self._objects).sum(-1).astype(np.float64)
+
     def final_l_cls(self) -> np.ndarray:
         return self._gather(self.data.l_cls).sum(-1)
 

@@ -23,7 +23,7 @@ from .progress import NullProgress
 DEFAULT_METHODS = ("nearest", "round_robin", "max_rate", "random", "proportional_fair", "greedy",
                    "no_collab", "full_collab")
 LEARNED = ("schedcp", "schedcp_wl")
-METRICS = ("ap50", "ap70", "rate_mbps", "loss_det", "loss_cls", "utility")
+METRICS = ("ap50", "ap70", "rate_mbps", "loss_det", "loss_cls", "utility", "objects_detected")
 
 
 @dataclass
@@ -193,6 +193,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
                 ps["loss_det"][seed, b] = float(res.loss_det.mean())
                 ps["loss_cls"][seed, b] = float(res.loss_cls.mean())
                 ps["utility"][seed, b] = float(res.utility.mean())
+                ps["objects_detected"][seed, b] = float(env.objects_detected().mean())
                 progress.advance(task, 1, seed=seed, bw=f"{bw:g}kHz", method=m)
     elapsed = time.perf_counter() - t0
     summary: dict[str, Any] = {

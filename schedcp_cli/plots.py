@@ -29,7 +29,8 @@ LABELS = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "max_rate": "Max Rat
           "nearest": "Nearest", "random": "Random", "proportional_fair": "Prop. fair", "greedy": "Greedy",
           "no_collab": "No collab.", "full_collab": "Full collab."}
 YLABELS = {"ap50": "AP@0.50", "ap70": "AP@0.70", "rate_mbps": "Average rate (Mbps)", "loss_det": "Detection loss",
-           "loss_cls": "Classification loss", "utility": "Label-free utility"}
+           "loss_cls": "Classification loss", "utility": "Label-free utility",
+           "objects_detected": "Object cells detected"}
 
 
 def _save(fig: plt.Figure, path: Path) -> Path:

@@ -303,6 +303,7 @@ def test_objects_label_term_sums_to_the_change_in_detected_object_cells():
         _, r, done, _ = env.step(rng.integers(0, env.n, 5))
         total += r
     after = ((env.tau_e >= z) & data.objects).sum(1)
+    assert np.array_equal(env.objects_detected(), after)
     assert np.allclose(total, 2.5 * (after - before))
     assert (after != before).any()  # the check is not vacuous
 

@@ -33,8 +33,10 @@ def test_eval_writes_json_csv_and_figures(tiny_pipeline):
     for m in ("nearest", "round_robin", "max_rate", "random", "proportional_fair", "greedy", "no_collab",
               "full_collab"):
         entry = s["methods"][m]
-        for k in ("ap50", "ap70", "rate_mbps", "loss_det", "loss_cls", "utility"):
+        for k in ("ap50", "ap70", "rate_mbps", "loss_det", "loss_cls", "utility", "objects_detected"):
             assert len(entry[k]) == 2
+    # object cells above the threshold: a count per frame (the tiny detector may find none)
+    assert all(v is not None and v >= 0 for e in s["methods"].values() for v in e["objects_detected"])
     # the bounds do not depend on the bandwidth; every scheduler sees a real rate
     assert s["methods"]["no_collab"]["ap50"][0] == s["methods"]["no_collab"]["ap50"][1]
     assert all(v > 0 for v in s["methods"]["max_rate"]["rate_mbps"])

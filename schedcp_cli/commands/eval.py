@@ -17,6 +17,7 @@ from ._common import CacheOption, console, handle_errors
 def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
     """results/eval[_<interval>].json + .csv and the figures; returns the paths written."""
     from ..io import atomic_path, write_json
+    from ..evaluate import METRICS
     from ..plots import plot_eval
 
     suffix = "" if summary["interval_ms"] == 200 else f"_{summary['interval_ms']:g}ms"
@@ -26,7 +27,7 @@ def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
     w = csv.writer(buf)
     w.writerow(["method", "bandwidth_khz", "metric", "mean", "ci95", "seeds", "frames", "interval_ms"])
     for name, m in summary["methods"].items():
-        for metric in ("ap50", "ap70", "rate_mbps", "loss_det", "loss_cls", "utility"):
+        for metric in METRICS:
             for bw, v, c in zip(summary["bandwidths_khz"], m[metric], m[f"{metric}_ci95"]):
                 w.writerow([name, bw, metric, "" if v is None else v, "" if c is None else c, summary["seeds"],
                             summary["frames"], summary["interval_ms"]])
