@@ -198,13 +198,17 @@ def test_eval_refuses_features_of_another_detector(tiny_pipeline, tmp_path):
     one_line_error(r, "another detector", "schedcp pretrain")
 
 
-def test_train_reward_weight_options_land_in_the_config(tiny_pipeline):
-    r = runner.invoke(app, ["train", "--reward", "label", "--episodes", "100", "--lambda-det", "200",
-                            "--lambda-rate", "0.01", "--name", "wl_heavy", "--dataset", "synthetic-tiny",
-                            "--cache", str(tiny_pipeline)])
+def train_and_read_config(root, name, *args):
+    """Train agent ``name`` on the tiny world with ``args`` (100 label episodes); its saved config."""
+    r = runner.invoke(app, ["train", "--reward", "label", "--episodes", "100", *args, "--name", name,
+                            "--dataset", "synthetic-tiny", "--cache", str(root)])
     assert r.exit_code == 0, r.output
-    cfg = json.loads((tiny_pipeline / "synthetic-tiny" / "agents" / "wl_heavy" / "seed_0" / "config.json")
-                     .read_text())["config"]
+    path = root / "synthetic-tiny" / "agents" / name / "seed_0" / "config.json"
+    return json.loads(path.read_text())["config"]
+
+
+def test_train_reward_weight_options_land_in_the_config(tiny_pipeline):
+    cfg = train_and_read_config(tiny_pipeline, "wl_heavy", "--lambda-det", "200", "--lambda-rate", "0.01")
     assert cfg["rewards"]["lambda_det"] == 200.0 and cfg["rewards"]["lambda_rate_label"] == 0.01
     r = runner.invoke(app, ["train", "--reward", "label-free", "--lambda-det", "200", "--dataset", "synthetic-tiny",
                             "--cache", str(tiny_pipeline)])
@@ -226,12 +230,7 @@ def test_train_with_extra_state_features_then_eval(tiny_pipeline):
 
 
 def test_train_objects_label_term_lands_in_the_config(tiny_pipeline):
-    r = runner.invoke(app, ["train", "--reward", "label", "--episodes", "100", "--label-term", "objects",
-                            "--lambda-obj", "3", "--name", "wl_obj", "--dataset", "synthetic-tiny",
-                            "--cache", str(tiny_pipeline)])
-    assert r.exit_code == 0, r.output
-    cfg = json.loads((tiny_pipeline / "synthetic-tiny" / "agents" / "wl_obj" / "seed_0" / "config.json")
-                     .read_text())["config"]
+    cfg = train_and_read_config(tiny_pipeline, "wl_obj", "--label-term", "objects", "--lambda-obj", "3")
     assert cfg["rewards"]["label_term"] == "objects" and cfg["rewards"]["lambda_obj"] == 3.0
     for args, needle in ((["--reward", "label", "--label-term", "boxes"], "--label-term 'boxes'"),
                          (["--label-term", "objects"], "--label-term")):
