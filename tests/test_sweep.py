@@ -147,7 +147,14 @@ def test_sweep_config_object_roundtrip():
 def test_shipped_examples_parse():
     root = Path(__file__).resolve().parents[1] / "examples"
     sizes = {p.name: len(plan_trials(load_sweep_toml(p))) for p in sorted(root.glob("sweep_*.toml"))}
-    assert sizes == {"sweep_interval.toml": 3, "sweep_lambda.toml": 18, "sweep_seeds.toml": 10}
+    assert sizes == {"sweep_interval.toml": 3, "sweep_lambda.toml": 18, "sweep_seeds.toml": 10,
+                     "sweep_variants.toml": 10}
+    from schedcp_cli.sweep import build_train_config
+
+    variants = {t.sections["train"]["reward"]: build_train_config("synthetic-quick", t.sections, "x")
+                for t in plan_trials(load_sweep_toml(root / "sweep_variants.toml"))}
+    assert variants["label"].rewards.label_term == "objects" and variants["label"].train.episodes == 20_000
+    assert variants["label-free"].rewards.lambda_u == 1.0 and variants["label-free"].time_feature
     from schedcp_cli.tune import load_tune_toml
 
     assert load_tune_toml(root / "tune_ddqn.toml").num_samples == 16
