@@ -207,13 +207,8 @@ class DDQNPolicy:
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
         cfg = self.env.cfg
         if (cfg.time_feature, cfg.lookahead_feature) != (self.time_feature, self.lookahead_feature):
-            # the environment serves several methods: build this agent's state from it
-            saved = cfg.time_feature, cfg.lookahead_feature
-            cfg.time_feature, cfg.lookahead_feature = self.time_feature, self.lookahead_feature
-            try:
-                obs = self.env.observation()
-            finally:
-                cfg.time_feature, cfg.lookahead_feature = saved
+            # the environment serves several methods: build this agent's own state from it
+            obs = self.env.observation(self.time_feature, self.lookahead_feature)
         q = self.agent.q_values(obs)
         q = np.where(info["present"], q, -np.inf)
         return np.argmax(q, axis=1)

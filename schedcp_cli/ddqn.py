@@ -113,21 +113,22 @@ def _adam(params, lr: float) -> torch.optim.Optimizer:
         return torch.optim.Adam(params, lr=lr, foreach=True)
 
 
-def flatten_parameters(net: nn.Module) -> nn.Parameter:
+def flatten_parameters(net: nn.Module) -> tuple[nn.Parameter, list[torch.Tensor]]:
     """Move every parameter of ``net`` into one flat buffer (in ``net.parameters()`` order) and rebind the module's
-    parameters as views of it: the optimiser then steps one tensor and the gradient norm is one reduction."""
+    parameters as views of it: the optimiser then steps one tensor and the gradient norm is one reduction. Returns
+    the flat parameter and views of its gradient buffer shaped as each parameter, in the same order."""
     params = list(net.parameters())
     flat = nn.Parameter(torch.cat([p.detach().reshape(-1) for p in params]))
     flat.grad = torch.zeros_like(flat)
+    grads = []
     offset = 0
     for module in net.modules():
         for name, p in list(module.named_parameters(recurse=False)):
             k = p.numel()
             setattr(module, name, nn.Parameter(flat.data[offset:offset + k].view_as(p), requires_grad=False))
-            module._flat_grad_views = getattr(module, "_flat_grad_views", {})
-            module._flat_grad_views[name] = flat.grad[offset:offset + k].view_as(p)
+            grads.append(flat.grad[offset:offset + k].view_as(p))
             offset += k
-    return flat
+    return flat, grads
 
 
 def _linear_layers(net: "QNetwork") -> list[nn.Linear]:
@@ -145,7 +146,7 @@ class DDQNAgent:
     :meth:`reference_update`, which the tests compare it with): one online pass over [s; s'] of which only the s half
     is differentiated, the target pass over s', the Huber / MSE gradient written straight into one flat gradient
     buffer, the norm clip as one reduction, and one fused Adam step over one flat parameter tensor. At the paper's
-    500 / 250 / 125 network and batch 64 it takes about half the time of the autograd version (`schedcp bench train`).
+    500 / 250 / 125 network and batch 64, training runs 1.15-1.24x faster with it (`schedcp bench train`).
     """
 
     def __init__(self, state_dim: int, num_actions: int, cfg: DDQNConfig, seed: int = 0):
@@ -156,12 +157,12 @@ class DDQNAgent:
         self.online = QNetwork(state_dim, num_actions, cfg.hidden)
         self.target = QNetwork(state_dim, num_actions, cfg.hidden)
         self.target.load_state_dict(self.online.state_dict())
-        self.flat = flatten_parameters(self.online)
-        self.target_flat = flatten_parameters(self.target)
+        self.flat, grads = flatten_parameters(self.online)
+        self.target_flat, _ = flatten_parameters(self.target)
         self.opt = _adam([self.flat], cfg.lr)
         self._layers = _linear_layers(self.online)
         self._target_layers = _linear_layers(self.target)
-        self._grads = [(m._flat_grad_views["weight"], m._flat_grad_views["bias"]) for m in self._layers]
+        self._grads = list(zip(grads[0::2], grads[1::2]))  # (weight, bias) gradient views per Linear layer
         self.updates = 0
 
     @torch.no_grad()

@@ -100,6 +100,7 @@ class SchedulingData:
         return rank
 
 
+LABEL_TERMS = ("det", "objects")  # RewardConfig.label_term
 CHANNEL_CACHE_ELEMENTS = 4_000_000  # sub-slot samples of all frames (complex fading + rates: about 100 MB)
 CHANNEL_FIELDS = ("large_scale_loss_db", "fading", "rate_bps", "grids_per_slot", "mu")
 
@@ -126,8 +127,8 @@ class SchedulingEnv:
         self._channel_tables: dict[tuple, dict[str, np.ndarray]] = {}
         self._initial: dict[str, np.ndarray] | None = None
         rw = self.cfg.rewards
-        if rw.label_term not in ("det", "objects"):
-            raise SchedcpError(f"label term '{rw.label_term}': expected det or objects")
+        if rw.label_term not in LABEL_TERMS:
+            raise SchedcpError(f"label term '{rw.label_term}': expected {' or '.join(LABEL_TERMS)}")
         if self.cfg.reward == "label" and rw.label_term == "objects" and data.objects is None:
             raise SchedcpError("the label term 'objects' needs the object cells of each frame",
                                hint="load the data with load_scheduling_data (features caches hold them)")
@@ -245,8 +246,11 @@ class SchedulingEnv:
         unsent = self.rank >= self.sent[:, :, None]
         return np.where(unsent, self._tau_j4 * ((1.0 - self.tau_e) ** 2)[:, None, :], np.float32(0.0))
 
-    def observation(self) -> np.ndarray:
-        """Eq. (state), normalised: log1p(sum R^2), max R^2, (alpha_dB + 80) / 20, |h^{t,0}|^2 in dB / 10."""
+    def observation(self, time_feature: bool | None = None, lookahead_feature: bool | None = None) -> np.ndarray:
+        """Eq. (state), normalised: log1p(sum R^2), max R^2, (alpha_dB + 80) / 20, |h^{t,0}|^2 in dB / 10; then the
+        optional features (``None``: as configured; an agent trained with other options asks for its own)."""
+        time_feature = self.cfg.time_feature if time_feature is None else time_feature
+        lookahead_feature = self.cfg.lookahead_feature if lookahead_feature is None else lookahead_feature
         t = min(self.t, self.slots - 1)
         alpha = (self.channel.alpha_db + 80.0) / 20.0
         h = self.channel.fading_power_db(t) / 10.0
@@ -254,19 +258,16 @@ class SchedulingEnv:
         alpha = np.where(present, alpha, -3.0)
         h = np.where(present, h, -3.0)
         parts = [np.log1p(self._r2_sum), self._r2_max, alpha, h]
-        if self.cfg.lookahead_feature:
+        if lookahead_feature:
             parts.append(np.where(present, np.log1p(self.next_slot_gain()), -3.0))
-        if self.cfg.time_feature:
+        if time_feature:
             parts.append(np.full((self.e, 1), self.t / self.slots))
         return np.concatenate(parts, axis=1).astype(np.float32)
 
     def next_slot_gain(self) -> np.ndarray:
         """Greedy's one-step lookahead per link: sum of R_j^t = tau_j^2 (1 - tau_e^t) over the next B^_j unsent cells
         of j's order, B^_j = max(floor(B_j^t at h^{t,0} + carried bits), 1) (what the ego knows at the slot's start): (E, N)."""
-        t = min(self.t, self.slots - 1)
-        ch = self.cfg.channel
-        grids_now = self.channel.rate_bps[:, :, t, 0] * ch.slot_ms * 1e-3 / ch.bits_per_cell
-        b_hat = np.minimum(np.maximum(np.floor(grids_now + self.carry), 1).astype(np.int64), self.c - self.sent)
+        b_hat = np.minimum(np.maximum(np.floor(self.grids_now() + self.carry), 1).astype(np.int64), self.c - self.sent)
         k = int(b_hat.max()) if b_hat.size else 0
         if k <= 0:
             return np.zeros((self.e, self.n))
@@ -277,6 +278,12 @@ class SchedulingEnv:
         tau_e = np.take_along_axis(self.tau_e, cells.reshape(self.e, -1), axis=1).reshape(cells.shape)
         return (np.where(valid, tau_j ** 2 * (1.0 - tau_e), 0.0)).sum(-1, dtype=np.float64)
 
+    def grids_now(self) -> np.ndarray:
+        """Cells each link would deliver this slot at its slot-start rate (from h^{t,0}), fractional: (E, N)."""
+        t = min(self.t, self.slots - 1)
+        ch = self.cfg.channel
+        return self.channel.rate_bps[:, :, t, 0] * ch.slot_ms * 1e-3 / ch.bits_per_cell
+
     def info(self) -> dict[str, Any]:
         """What a baseline may use (all known at the ego at the slot's start)."""
         t = min(self.t, self.slots - 1)
@@ -284,8 +291,7 @@ class SchedulingEnv:
             "t": self.t,
             "distance_m": self.data.distance_m[self.frames],
             "rate_now_bps": self.channel.rate_bps[:, :, t, 0],  # from h^{t,0}: CSI at the slot's start
-            "grids_now": self.channel.rate_bps[:, :, t, 0] * self.cfg.channel.slot_ms * 1e-3
-            / self.cfg.channel.bits_per_cell,
+            "grids_now": self.grids_now(),
             "served_bits": self.served_bits,
             "present": self.data.present[self.frames],
             "remaining_priority": self.remaining_priority,  # callable: (E, N, C), computed on demand

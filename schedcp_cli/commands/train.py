@@ -40,6 +40,7 @@ def register(app: typer.Typer) -> None:
         from ..agents import DEFAULT_EPISODES, REWARDS, TrainStageConfig, run_train
         from ..config import from_dict
         from ..ddqn import DDQNConfig
+        from ..env import LABEL_TERMS
         from ..progress import RichProgress
 
         if reward not in REWARDS:
@@ -69,8 +70,8 @@ def register(app: typer.Typer) -> None:
             if label_term is not None or lambda_obj is not None:
                 if reward != "label":
                     raise SchedcpError("--label-term / --lambda-obj shape the label reward", hint="use them with --reward label")
-                if label_term is not None and label_term not in ("det", "objects"):
-                    raise SchedcpError(f"--label-term '{label_term}': expected det or objects")
+                if label_term is not None and label_term not in LABEL_TERMS:
+                    raise SchedcpError(f"--label-term '{label_term}': expected {' or '.join(LABEL_TERMS)}")
                 if label_term is not None:
                     cfg.rewards.label_term = label_term
                 if lambda_obj is not None:
