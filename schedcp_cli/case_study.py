@@ -317,7 +317,7 @@ def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progr
     rows_by_frame = {int(data.frame_ids[0]): src.row}
     task = progress.add("replaying", len(methods) + len(REFERENCE))
     out_methods: dict[str, Any] = {}
-    rates_all = None
+    rates_all = csi_all = None
     for m in [*methods, *REFERENCE]:
         if m in REFERENCE:
             res = bound_result(env, np.array([0]), m)
@@ -325,7 +325,7 @@ def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progr
             policy = _make_policy(m, agents_dir, cfg.agent_seed, n)
             res = rollout(env, policy, np.array([0]), record=True)
             if rates_all is None:
-                rates_all = res.rates_all[0]
+                rates_all, csi_all = res.rates_all[0], res.csi_rates_all[0]
             elif not np.allclose(rates_all, res.rates_all[0]):  # paired draws: a broken pairing must not pass
                 raise SchedcpError(f"method '{m}' saw another channel draw than the first method")
         dec = decode_final(features, rows_by_frame, data.frame_ids, res.masks)
@@ -374,6 +374,7 @@ def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progr
         "agents": src.labels, "present": [bool(p) for p in present],
         "distance_m": [_num(float(v)) for v in data.distance_m[0]],
         "rates_mbps": np.round(rates_all, 4).tolist() if rates_all is not None else None,
+        "csi_rates_mbps": np.round(csi_all, 4).tolist() if csi_all is not None else None,
         "hidden": [{"name": hidden_names[k], "box": [round(float(v), 3) for v in gt[i]], "seen_by": seen_by[hidden_names[k]],
                     "points_by_agent": {src.labels[a]: int(num_points[i, a]) for a in range(n + 1)}}
                    for k, i in enumerate(hidden)],

@@ -5,9 +5,13 @@
 - Shadowing: log-normal, sigma 3 dB, decorrelation distance 10 m (AR(1) in the distance moved).
 - Large-scale fading alpha_j (path loss + shadowing) is constant over one sensor interval.
 - Small-scale fading, eq. (fast_fading): h <- mu_j h + e per sub-slot, mu_j = J0(2 pi v_j fc dt / c), e ~ CN(0, 1-mu^2).
-- Rate per sub-slot C = W log2(1 + P g / (N0 W)); grids per slot B_j^t = sum_ts C dt / D (eq. for B_j^t).
+- Rate per sub-slot C = W log2(1 + P g / (N0 W)); grids per slot B_j^t = sum_{ts=1..Ts} C dt / D (eq. for B_j^t).
+- Sub-slot convention (docs/scheduling.md): each slot t holds the CSI sample h^{t,0}, known at the ego when it decides,
+  then the Ts data sub-slots h^{t,1..Ts} that carry the transmission; h^{t+1,0} = mu h^{t,Ts} + e, as in the paper's
+  state transition. The chain therefore has T (Ts + 1) samples per interval.
 
-All draws come from generators keyed by (seed, frame): every method sees the same channel realisation.
+Evaluation and validation draws come from generators keyed by (seed, frame): every method sees the same channel
+realisation. Training draws a fresh realisation per episode, keyed by (seed, episode index).
 """
 
 from __future__ import annotations
@@ -133,9 +137,10 @@ class ChannelRealisation:
     """One sensor interval of every link: arrays over (E episodes, N links, ...)."""
 
     large_scale_loss_db: np.ndarray  # (E, N) path loss + shadowing, constant over the interval (alpha_j in dB)
-    fading: np.ndarray  # (E, N, T * Ts) complex h
-    rate_bps: np.ndarray  # (E, N, T, Ts) instantaneous rate per sub-slot
-    grids_per_slot: np.ndarray  # (E, N, T) B_j^t = sum_ts C dt / D (fractional)
+    fading: np.ndarray  # (E, N, T, Ts + 1) complex h^{t,ts}: ts = 0 the CSI sample, 1..Ts the data sub-slots
+    rate_bps: np.ndarray  # (E, N, T, Ts) instantaneous rate of each data sub-slot (from h^{t,1..Ts})
+    csi_rate_bps: np.ndarray  # (E, N, T) the rate at h^{t,0}: what the ego knows when it decides slot t
+    grids_per_slot: np.ndarray  # (E, N, T) B_j^t = sum_{ts=1..Ts} C dt / D (fractional)
     mu: np.ndarray  # (E, N)
 
     @property
@@ -143,15 +148,26 @@ class ChannelRealisation:
         """Large-scale gain alpha_j in dB (negative loss, antenna gains excluded)."""
         return -self.large_scale_loss_db
 
-    def fading_power_db(self, slot: int) -> np.ndarray:
-        """|h_j^{t,0}|^2 in dB at the start of ``slot``: (E, N)."""
-        ts = self.rate_bps.shape[-1]
-        return 10.0 * np.log10(np.abs(self.fading[:, :, slot * ts]) ** 2 + 1e-12)
+    def csi_power_db(self, slot: int) -> np.ndarray:
+        """|h_j^{t,0}|^2 in dB, the CSI sample before slot ``t``'s transmission (eq. (state)): (E, N)."""
+        return 10.0 * np.log10(np.abs(self.fading[:, :, slot, 0]) ** 2 + 1e-12)
 
 
 def channel_rng(seed: int, frame: int, stream: int = 0) -> np.random.Generator:
-    """The generator of one frame's channel: the same for every method (paired comparisons)."""
+    """The generator of one frame's channel in evaluation and validation: the same for every method (paired
+    comparisons)."""
     return np.random.default_rng([int(seed), int(frame), int(stream), 0x5C])
+
+
+def episode_channel_rng(seed: int, episode: int) -> np.random.Generator:
+    """The generator of one training episode's channel (shadowing, then fading): a fresh realisation per episode,
+    as Algorithm 1 draws it, reproducible from (seed, episode index) and never equal to an evaluation draw."""
+    return np.random.default_rng([int(seed), int(episode), 0x5C, 0xE9])
+
+
+def draw_shadowing_db(cfg: ChannelConfig, rngs: list[np.random.Generator], links: int) -> np.ndarray:
+    """Independent log-normal shadowing of ``links`` links per generator, N(0, sigma^2) in dB: (E, N)."""
+    return np.stack([rng.normal(0.0, cfg.shadowing_std_db, links) for rng in rngs]) if rngs else np.zeros((0, links))
 
 
 def simulate_interval(cfg: ChannelConfig, distances_m: np.ndarray, relative_speed_mps: np.ndarray,
@@ -169,9 +185,16 @@ def simulate_interval(cfg: ChannelConfig, distances_m: np.ndarray, relative_spee
     pl = winner_b1_los_path_loss_db(distances_m, h_bs, h_ut, cfg.carrier_ghz, cfg.min_distance_m)
     loss = pl + shadowing_db
     mu = fading_correlation(relative_speed_mps, cfg.carrier_ghz, cfg.subslot_s)
-    noise = [draw_fading_noise(rngs[i], (n,), slots * ts) for i in range(e)]
-    fading = ar1_recursion(mu, np.stack([w for w, _ in noise]), np.stack([h for _, h in noise]))
+    steps = slots * (ts + 1)  # per slot: the CSI sample h^{t,0}, then Ts data sub-slots
+    noise = [draw_fading_noise(rngs[i], (n,), steps) for i in range(e)]
+    if e:
+        fading = ar1_recursion(mu, np.stack([w for w, _ in noise]), np.stack([h for _, h in noise]))
+    else:
+        fading = np.zeros((0, n, steps), np.complex128)
+    fading = fading.reshape(e, n, slots, ts + 1)
     snr = 10.0 ** (mean_snr_db(cfg, loss, bandwidth_khz) / 10.0)
-    rate = shannon_rate_bps(snr[..., None] * np.abs(fading) ** 2, bandwidth_khz).reshape(e, n, slots, ts)
+    rate_all = shannon_rate_bps(snr[..., None, None] * np.abs(fading) ** 2, bandwidth_khz)
+    rate = np.ascontiguousarray(rate_all[..., 1:])
+    csi_rate = np.ascontiguousarray(rate_all[..., 0])
     grids = rate.sum(-1) * cfg.subslot_s / cfg.bits_per_cell
-    return ChannelRealisation(loss, fading, rate, grids, mu)
+    return ChannelRealisation(loss, fading, rate, csi_rate, grids, mu)

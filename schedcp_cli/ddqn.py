@@ -370,7 +370,8 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
         e = min(cfg.parallel_episodes, cfg.episodes - state.episode)
         frames = rng.integers(0, n_frames, size=e)
         eps = np.array([epsilon_at(state.episode + i, dq) for i in range(e)])
-        obs, info = env.reset(frames)
+        # Algorithm 1: every episode draws its own channel (keyed by the seed and the episode's index)
+        obs, info = env.reset(frames, episodes=state.episode + np.arange(e))
         done = False
         while not done:
             a = agent.act(obs, eps, rng, info["present"])

@@ -20,7 +20,8 @@ from typing import Any
 import numpy as np
 
 from .errors import SchedcpError
-from .channel import ChannelConfig, ChannelRealisation, channel_rng, simulate_interval
+from .channel import (ChannelConfig, ChannelRealisation, channel_rng, draw_shadowing_db, episode_channel_rng,
+                      simulate_interval)
 
 
 @dataclass
@@ -76,6 +77,7 @@ class SchedulingData:
     score_threshold: float = 0.2
     grid_shape: tuple[int, int] = (40, 40)
     objects: np.ndarray | None = None  # (F, C) bool: cells holding a positive anchor of a labelled object
+    is_rsu: np.ndarray | None = None  # (N,) bool: collaborator j is a roadside unit (None: none is)
 
     @property
     def num_frames(self) -> int:
@@ -88,6 +90,11 @@ class SchedulingData:
     @property
     def num_cells(self) -> int:
         return int(self.tau0.shape[2])
+
+    @property
+    def rsu_mask(self) -> np.ndarray:
+        """(N,) bool: which collaborators are roadside units."""
+        return np.zeros(self.num_collaborators, bool) if self.is_rsu is None else np.asarray(self.is_rsu, bool)
 
     def rank(self) -> np.ndarray:
         """(F, N, C): position of each cell in collaborator j's transmission order."""
@@ -102,7 +109,7 @@ class SchedulingData:
 
 LABEL_TERMS = ("det", "objects")  # RewardConfig.label_term
 CHANNEL_CACHE_ELEMENTS = 4_000_000  # sub-slot samples of all frames (complex fading + rates: about 100 MB)
-CHANNEL_FIELDS = ("large_scale_loss_db", "fading", "rate_bps", "grids_per_slot", "mu")
+CHANNEL_FIELDS = ("large_scale_loss_db", "fading", "rate_bps", "csi_rate_bps", "grids_per_slot", "mu")
 
 
 def state_dim(num_collaborators: int, time_feature: bool = False, lookahead_feature: bool = False) -> int:
@@ -135,15 +142,15 @@ class SchedulingEnv:
 
     # ----------------------------------------------------------------------------------------------------------------
     def channel_for(self, frames: np.ndarray, bandwidth_khz: float | None = None) -> ChannelRealisation:
-        """The channel of each episode's frame, keyed by (seed, frame id): the same for every method.
+        """The paired channel of each episode's frame, keyed by (seed, frame id): the same for every method
+        (evaluation, validation, the case study).
 
         A frame's draw never changes, so the draws are memoised per (seed, bandwidth, slots) while the table stays
-        under ``CHANNEL_CACHE_ELEMENTS`` sub-slot samples: a training run resets on the same frames thousands of
-        times."""
+        under ``CHANNEL_CACHE_ELEMENTS`` samples: an evaluation resets on the same frames once per method."""
         d = self.data
         bw = self.cfg.bandwidth_khz if bandwidth_khz is None else bandwidth_khz
         frames = np.asarray(frames, dtype=np.int64)
-        sub = self.cfg.channel.subslots_per_slot
+        sub = self.cfg.channel.subslots_per_slot + 1
         if d.num_frames * self.n * self.slots * sub > CHANNEL_CACHE_ELEMENTS:
             return self._simulate_channel(frames, bw)
         key = (int(self.cfg.seed), float(bw), int(self.slots), repr(self.cfg.channel))
@@ -164,21 +171,46 @@ class SchedulingEnv:
     def _simulate_channel(self, frames: np.ndarray, bw: float) -> ChannelRealisation:
         d = self.data
         rngs = [channel_rng(self.cfg.seed, int(d.frame_ids[f])) for f in frames]
+        return self._simulate(frames, bw, rngs, d.shadowing_db[frames])
+
+    def fresh_channel(self, frames: np.ndarray, episodes: np.ndarray) -> ChannelRealisation:
+        """A fresh channel per training episode (Algorithm 1): new shadowing and small-scale fading for episode
+        ``episodes[e]`` on frame ``frames[e]``, keyed by (seed, episode index), so a run is reproducible and two
+        seeds see different channels on the same frame. Never memoised."""
+        d = self.data
+        rngs = [episode_channel_rng(self.cfg.seed, int(k)) for k in episodes]
+        shadowing = draw_shadowing_db(self.cfg.channel, rngs, self.n)
+        return self._simulate(frames, self.cfg.bandwidth_khz, rngs, shadowing)
+
+    def _simulate(self, frames: np.ndarray, bw: float, rngs: list[np.random.Generator], shadowing_db: np.ndarray
+                  ) -> ChannelRealisation:
+        d = self.data
         ch = simulate_interval(self.cfg.channel, d.distance_m[frames], d.relative_speed_mps[frames],
-                               self.cfg.channel.vehicle_antenna_m, d.tx_height_m[frames], d.shadowing_db[frames],
+                               self.cfg.channel.vehicle_antenna_m, d.tx_height_m[frames], shadowing_db,
                                bw, self.slots, rngs)
         absent = ~d.present[frames]
         ch.rate_bps[absent] = 0.0
+        ch.csi_rate_bps[absent] = 0.0
         ch.grids_per_slot[absent] = 0.0
         return ch
 
-    def reset(self, frames: np.ndarray | list[int]) -> tuple[np.ndarray, dict[str, Any]]:
-        """Start one episode per entry of ``frames`` (indices into the data). Returns (obs (E, obs_dim), info)."""
+    def reset(self, frames: np.ndarray | list[int], episodes: np.ndarray | list[int] | None = None
+              ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start one episode per entry of ``frames`` (indices into the data). Returns (obs (E, obs_dim), info).
+
+        ``episodes`` (training): the global index of each episode; its channel is then a fresh draw keyed by (seed,
+        episode). Without it (evaluation, validation) each frame gets its paired draw keyed by (seed, frame)."""
         self.frames = np.asarray(frames, dtype=np.int64)
         e = len(self.frames)
         self.e = e
         self.t = 0
-        self.channel = self.channel_for(self.frames)
+        if episodes is None:
+            self.channel = self.channel_for(self.frames)
+        else:
+            episodes = np.asarray(episodes, dtype=np.int64)
+            if episodes.shape != self.frames.shape:
+                raise SchedcpError(f"reset: {len(episodes)} episode indices for {e} frames")
+            self.channel = self.fresh_channel(self.frames, episodes)
         self.sent = np.zeros((e, self.n), np.int64)
         self.carry = np.zeros((e, self.n))
         self.mask = np.zeros((e, self.c), np.int64)
@@ -253,7 +285,7 @@ class SchedulingEnv:
         lookahead_feature = self.cfg.lookahead_feature if lookahead_feature is None else lookahead_feature
         t = min(self.t, self.slots - 1)
         alpha = (self.channel.alpha_db + 80.0) / 20.0
-        h = self.channel.fading_power_db(t) / 10.0
+        h = self.channel.csi_power_db(t) / 10.0
         present = self.data.present[self.frames]
         alpha = np.where(present, alpha, -3.0)
         h = np.where(present, h, -3.0)
@@ -279,10 +311,10 @@ class SchedulingEnv:
         return (np.where(valid, tau_j ** 2 * (1.0 - tau_e), 0.0)).sum(-1, dtype=np.float64)
 
     def grids_now(self) -> np.ndarray:
-        """Cells each link would deliver this slot at its slot-start rate (from h^{t,0}), fractional: (E, N)."""
+        """Cells each link would deliver this slot at its CSI rate (from h^{t,0}), fractional: (E, N)."""
         t = min(self.t, self.slots - 1)
         ch = self.cfg.channel
-        return self.channel.rate_bps[:, :, t, 0] * ch.slot_ms * 1e-3 / ch.bits_per_cell
+        return self.channel.csi_rate_bps[:, :, t] * ch.slot_ms * 1e-3 / ch.bits_per_cell
 
     def info(self) -> dict[str, Any]:
         """What a baseline may use (all known at the ego at the slot's start)."""
@@ -290,7 +322,8 @@ class SchedulingEnv:
         return {
             "t": self.t,
             "distance_m": self.data.distance_m[self.frames],
-            "rate_now_bps": self.channel.rate_bps[:, :, t, 0],  # from h^{t,0}: CSI at the slot's start
+            "rate_now_bps": self.channel.csi_rate_bps[:, :, t],  # from h^{t,0}: the CSI sample before the slot
+            "is_rsu": np.broadcast_to(self.data.rsu_mask, (self.e, self.n)),
             "grids_now": self.grids_now(),
             "served_bits": self.served_bits,
             "present": self.data.present[self.frames],

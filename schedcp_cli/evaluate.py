@@ -48,6 +48,7 @@ class RolloutResult:
     loss_cls: np.ndarray  # (E,)
     remaining: np.ndarray | None = None  # (E, T+1, N) sum R_j^t^2 per slot, when recorded
     rates_all: np.ndarray | None = None  # (E, T, N) every link's mean rate per slot (Mbps), when recorded
+    csi_rates_all: np.ndarray | None = None  # (E, T, N) every link's rate at its CSI sample h^{t,0} (Mbps), when recorded
 
 
 def rollout(env: SchedulingEnv, policy: Any, frames: np.ndarray, record: bool = False) -> RolloutResult:
@@ -65,8 +66,10 @@ def rollout(env: SchedulingEnv, policy: Any, frames: np.ndarray, record: bool = 
         if record:
             remaining.append(env.remaining_priority_squared().sum(-1))
     rates_all = env.channel.rate_bps.mean(-1).transpose(0, 2, 1) / 1e6 if record else None
+    csi_all = env.channel.csi_rate_bps.transpose(0, 2, 1) / 1e6 if record else None
     return RolloutResult(env.actions.copy(), env.rates_mbps.copy(), env.utility.copy(), env.mask.copy(),
-                         env.l_det.copy(), env.final_l_cls(), np.stack(remaining, 1) if record else None, rates_all)
+                         env.l_det.copy(), env.final_l_cls(), np.stack(remaining, 1) if record else None, rates_all,
+                         csi_all)
 
 
 def bound_result(env: SchedulingEnv, frames: np.ndarray, which: str) -> RolloutResult:

@@ -6,6 +6,10 @@
 - ``SchedulingVectorEnv``: a ``gymnasium.vector.VectorEnv`` view of the natively batched environment (all
   episodes start and end together; same-step autoreset).
 
+Episodes drawn by the adapters (training) get a fresh channel each, keyed by (channel seed, episode count), as
+``schedcp train`` does; an episode on a frame named in ``options`` gets that frame's paired draw, the one
+``schedcp eval`` uses.
+
 Build either from a :class:`~schedcp_cli.env.SchedulingData` or from a cache
 (``gymnasium.make("schedcp/Scheduling-v0", cache="cache", dataset="synthetic-quick", split="train")``).
 """
@@ -56,14 +60,19 @@ class SchedulingGymEnv(gym.Env):
         self.action_space = spaces.Discrete(n)
         self.observation_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (self.core.obs_dim,), np.float32)
         self._info: dict[str, Any] = {}
+        self._episodes = 0
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
+        if seed is not None:
+            self._episodes = 0
         if options and "frame" in options:
             frame = int(options["frame"])
+            obs, info = self.core.reset(np.array([frame]))  # the paired evaluation draw of this frame
         else:
             frame = int(self.np_random.integers(0, self.core.data.num_frames))
-        obs, info = self.core.reset(np.array([frame]))
+            obs, info = self.core.reset(np.array([frame]), episodes=np.array([self._episodes]))
+            self._episodes += 1
         return np.clip(obs[0], -OBS_BOUND, OBS_BOUND), self._public(info, frame)
 
     def step(self, action):
@@ -89,15 +98,27 @@ class SchedulingVectorEnv(VectorEnv):
         self.action_space = spaces.MultiDiscrete(np.full(self.num_envs, self.core.n))
         self.observation_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (self.num_envs, self.core.obs_dim), np.float32)
         self._rng = np.random.default_rng(seed)
+        self._episodes = 0
 
     def _draw(self) -> np.ndarray:
         return self._rng.integers(0, self.core.data.num_frames, size=self.num_envs)
 
+    def _reset_drawn(self) -> tuple[np.ndarray, np.ndarray]:
+        frames = self._draw()
+        episodes = self._episodes + np.arange(self.num_envs)
+        self._episodes += self.num_envs
+        obs, _ = self.core.reset(frames, episodes=episodes)
+        return obs, frames
+
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        frames = np.asarray(options["frames"]) if options and "frames" in options else self._draw()
-        obs, _ = self.core.reset(frames)
+            self._episodes = 0
+        if options and "frames" in options:
+            frames = np.asarray(options["frames"])
+            obs, _ = self.core.reset(frames)  # the paired evaluation draws of these frames
+        else:
+            obs, frames = self._reset_drawn()
         return obs, {"frame": frames.copy()}
 
     def step(self, actions):
@@ -107,7 +128,7 @@ class SchedulingVectorEnv(VectorEnv):
         infos: dict[str, Any] = {"frame": self.core.frames.copy()}
         if done:
             infos["final_obs"] = obs
-            obs, _ = self.core.reset(self._draw())
+            obs, _ = self._reset_drawn()
         return obs, reward.astype(np.float64), term, trunc, infos
 
 

@@ -1,7 +1,7 @@
 """Schedulers behind one small interface: ``reset(env)`` then ``act(obs, info) -> actions (E,)``, batched.
 
-The paper's baselines (Section IV-B): ``nearest`` (closest collaborator), ``round_robin``, ``max_rate`` (largest
-rate at the slot's start). Ours in addition: ``random``, ``proportional_fair`` (the classic cellular scheduler),
+The paper's baselines (Section IV-B): ``nearest`` (the link to the nearest CAV), ``round_robin``, ``max_rate`` (largest
+rate at the slot's start). Ours in addition: ``nearest_any`` (the nearest collaborator, the RSU included), ``random``, ``proportional_fair`` (the classic cellular scheduler),
 ``greedy`` (one-step lookahead on the priority mass the next slot would deliver, from what the ego knows), and the
 bounds ``no_collab`` / ``full_collab`` (evaluated directly on the tables, no channel). A user's own policy plugs in by
 import path: ``--methods mypkg.mod:MyPolicy`` (see examples/custom_scheduler.py).
@@ -41,9 +41,22 @@ class BasePolicy:
 
 
 class Nearest(BasePolicy):
-    """Always the closest collaborator (the paper's Nearest)."""
+    """The link to the nearest CAV (the paper's Nearest): roadside units are passed over while a CAV is present;
+    with no CAV present, the nearest present collaborator."""
 
     name = "nearest"
+
+    def act(self, obs, info):
+        present = info["present"]
+        cav = present & ~info["is_rsu"]
+        eligible = np.where(cav.any(1, keepdims=True), cav, present)
+        return np.argmax(_mask_absent(-info["distance_m"], eligible), axis=1)
+
+
+class NearestAny(BasePolicy):
+    """Always the closest collaborator, a roadside unit included (not the paper's rule: its Nearest is a CAV)."""
+
+    name = "nearest_any"
 
     def act(self, obs, info):
         return np.argmax(_mask_absent(-info["distance_m"], info["present"]), axis=1)
@@ -132,7 +145,7 @@ class Greedy(BasePolicy):
 
 
 BUILTIN: dict[str, type] = {
-    p.name: p for p in (Nearest, RoundRobin, MaxRate, RandomPolicy, ProportionalFair, Greedy)
+    p.name: p for p in (Nearest, NearestAny, RoundRobin, MaxRate, RandomPolicy, ProportionalFair, Greedy)
 }
 BOUNDS = ("no_collab", "full_collab")
 PAPER_BASELINES = ("nearest", "round_robin", "max_rate")

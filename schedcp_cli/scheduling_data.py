@@ -102,7 +102,7 @@ def load_scheduling_data(features, frames: FramesCache, split: str, channel: Cha
     return SchedulingData(frame_ids=idx, tau0=tau0, order=order, tau_e=tau_e, l_det=l_det, l_cls=l_cls,
                           distance_m=dist, relative_speed_mps=rel, tx_height_m=height, present=present,
                           shadowing_db=shadow, score_threshold=float(det["score_threshold"]), grid_shape=(h, h),
-                          objects=objects)
+                          objects=objects, is_rsu=np.array([k == "rsu" for k in frames.agent_kinds[1:]]))
 
 
 @dataclass

@@ -39,9 +39,9 @@ def test_case_study_outputs(case_result, tiny_pipeline):
 
 def test_decisions_match_the_recorded_channel(case_result):
     s, _ = case_result
-    rates = np.asarray(s["rates_mbps"])
+    csi = np.asarray(s["csi_rates_mbps"])
     mr = s["methods"]["max_rate"]
-    assert mr["actions"] == rates.argmax(1).tolist()  # Max Rate picks the best recorded link every slot
+    assert mr["actions"] == csi.argmax(1).tolist()  # Max Rate picks the best link at each slot's CSI sample
     rr = s["methods"]["round_robin"]["actions"]
     assert rr[:8] == [0, 1, 2, 3, 0, 1, 2, 3]
     # every method starts from the same remaining confidence; cells arrive only from scheduled collaborators
