@@ -215,13 +215,19 @@ class DDQNPolicy:
 
 
 def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | None = None) -> DDQNPolicy:
-    """The agent of ``seed`` under ``agents/<name>/`` (seed 0's if that seed was not trained)."""
+    """The agent of training seed ``seed`` under ``agents/<name>/``; evaluation pairs agent seed k with channel seed
+    k, so a seed that was not trained is an error (never silently another seed's agent)."""
     d = name_dir / f"seed_{seed}"
     if not (d / "checkpoint.pt").is_file():
-        seeds = sorted(name_dir.glob("seed_*/checkpoint.pt"))
-        if not seeds:
+        trained = sorted(int(p.parent.name.split("_", 1)[1]) for p in name_dir.glob("seed_*/checkpoint.pt")
+                         if p.parent.name.split("_", 1)[1].isdigit())
+        if not trained:
             raise CacheError(f"{name_dir}: no trained checkpoint", hint="run `schedcp train` first")
-        d = seeds[0].parent
+        have = ", ".join(str(k) for k in trained)
+        raise CacheError(f"agent '{name_dir.name}' has no seed {seed} (trained seeds: {have}); evaluation pairs agent "
+                         f"seed k with channel seed k",
+                         hint=f"train it with `schedcp train --name {name_dir.name} --seeds {seed + 1}` (with the same "
+                              f"options), or evaluate with fewer --seeds")
     payload = _load_checkpoint(d / "checkpoint.pt")
     cfg = payload["config"]
     if num_collaborators is not None and payload["num_actions"] != num_collaborators:

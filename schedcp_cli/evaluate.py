@@ -17,13 +17,15 @@ import numpy as np
 from .channel import ChannelConfig, validate_bandwidth
 from .env import EnvConfig, SchedulingEnv
 from .errors import SchedcpError
-from .policies import BOUNDS, BUILTIN, load_policy
+from .policies import BOUNDS, BUILTIN, PAPER_BASELINES, load_policy
 from .progress import NullProgress
 
 DEFAULT_METHODS = ("nearest", "round_robin", "max_rate", "random", "proportional_fair", "greedy",
                    "no_collab", "full_collab")
 LEARNED = ("schedcp", "schedcp_wl")
 METRICS = ("ap50", "ap70", "rate_mbps", "loss_det", "loss_cls", "utility", "objects_detected")
+AP_METRICS = {"ap50": 0.5, "ap70": 0.7}
+HEURISTICS = tuple(BUILTIN)  # every built-in scheduler (the paper's baselines and ours)
 
 
 @dataclass
@@ -165,12 +167,15 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
     task = progress.add("evaluating", total)
     decode_cache: dict[tuple[int, bytes], Any] = {}
     tables_cache: dict[int, dict[str, np.ndarray]] = {}  # per test frame: about 2 MB (cls, reg, dir of 2^N subsets)
+    frame_matches: dict[tuple[str, int, int], list] = {}  # (method, seed, bandwidth) -> per-frame matches
     n_frames = 0
+    frame_ids = None
     for seed in range(cfg.seeds):
         data = load_scheduling_data(features, frames, cfg.split, cfg.channel, seed=seed, max_frames=cfg.frames)
         if data.num_frames == 0:
             raise SchedcpError(f"the {cfg.split} split of {cfg.dataset} has no frames")
         n_frames = data.num_frames
+        frame_ids = data.frame_ids
         ep_frames = np.arange(data.num_frames)
         policies = {m: _make_policy(m, agents_dir, seed, data.num_collaborators) for m in methods
                     if m not in BOUNDS}
@@ -188,6 +193,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
                         decode_cache[key] = match_frame_thresholds(d.boxes, d.scores, out.gts[0], (0.5, 0.7),
                                                                    out.ignores[0])
                     matches.append(decode_cache[key])
+                frame_matches[(m, seed, b)] = matches
                 ap = ap_from_frame_matches(matches, (0.5, 0.7))
                 ps = per_seed[m]
                 ps["ap50"][seed, b] = ap[0.5]
@@ -198,11 +204,14 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
                 ps["utility"][seed, b] = float(res.utility.mean())
                 ps["objects_detected"][seed, b] = float(env.objects_detected().mean())
                 progress.advance(task, 1, seed=seed, bw=f"{bw:g}kHz", method=m)
+    scene_of_frame = frames.scene[frame_ids]
+    paired, scene_intervals = paired_comparisons(per_seed, frame_matches, scene_of_frame, methods,
+                                                 list(cfg.bandwidths_khz), cfg.seeds)
     elapsed = time.perf_counter() - t0
     summary: dict[str, Any] = {
         "dataset": cfg.dataset, "bandwidths_khz": list(cfg.bandwidths_khz), "interval_ms": cfg.interval_ms,
-        "frames": n_frames, "seeds": cfg.seeds, "split": cfg.split, "features_path": str(fpath),
-        "bits_per_cell": cfg.channel.bits_per_cell, "methods": {},
+        "frames": n_frames, "scenes": int(len(np.unique(scene_of_frame))), "seeds": cfg.seeds, "split": cfg.split,
+        "features_path": str(fpath), "bits_per_cell": cfg.channel.bits_per_cell, "methods": {},
     }
     for m in methods:
         entry: dict[str, Any] = {}
@@ -210,10 +219,75 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
             stats = [mean_ci95(per_seed[m][k][:, b]) for b in range(len(cfg.bandwidths_khz))]
             entry[k] = [_num(s[0]) for s in stats]
             entry[f"{k}_ci95"] = [_num(s[1]) for s in stats]
+        for k in AP_METRICS:
+            entry[f"{k}_ci95_scenes"] = [[_num(lo), _num(hi)] for lo, hi in scene_intervals[m][k]]
         summary["methods"][m] = entry
+    summary["paired"] = paired
     summary["elapsed_s"] = elapsed
     features.close()
     return EvalResult(summary, per_seed, {"eval_s": elapsed})
+
+
+def best_reference(per_seed: dict[str, dict[str, np.ndarray]], candidates: tuple[str, ...], metric: str,
+                   b: int) -> str | None:
+    """The candidate with the highest mean over seeds of ``metric`` at bandwidth index ``b`` (None if none ran);
+    ties go to the first in ``candidates`` order."""
+    best, best_v = None, -np.inf
+    for m in candidates:
+        if m in per_seed:
+            v = float(np.nanmean(per_seed[m][metric][:, b]))
+            if v > best_v:
+                best, best_v = m, v
+    return best
+
+
+def paired_comparisons(per_seed: dict[str, dict[str, np.ndarray]], frame_matches: dict[tuple[str, int, int], list],
+                       scene_of_frame: np.ndarray, methods: list[str], bandwidths: list[float], seeds: int
+                       ) -> tuple[dict[str, Any], dict[str, dict[str, list[tuple[float, float]]]]]:
+    """The ``paired`` block of eval.json and each method's AP interval over scenes and seeds.
+
+    For every method, bandwidth and AP metric: the difference to (a) the best of the paper's baselines (Nearest, RR,
+    Max Rate) and (b) the best of every built-in heuristic, each with its paired 95 % bootstrap interval that
+    resamples test scenes and seeds (:mod:`schedcp_cli.significance`)."""
+    from .significance import (BOOTSTRAP_REPLICATES, LEVEL, PooledMatches, draw_resamples, paired_difference,
+                               percentile_interval, replicate_aps, seed_mean)
+
+    resamples = draw_resamples(scene_of_frame, seeds)
+    reps: dict[tuple[str, str, int], np.ndarray] = {}
+    for m in methods:
+        for k, thr in AP_METRICS.items():
+            for b in range(len(bandwidths)):
+                pools = [PooledMatches.from_frame_matches([fm[thr] for fm in frame_matches[(m, s, b)]])
+                         for s in range(seeds)]
+                reps[(m, k, b)] = replicate_aps(pools, resamples)
+    intervals = {m: {k: [percentile_interval(seed_mean(reps[(m, k, b)], resamples)) for b in range(len(bandwidths))]
+                     for k in AP_METRICS} for m in methods}
+    references = {"paper": PAPER_BASELINES, "heuristic": HEURISTICS}
+    out: dict[str, Any] = {
+        "references": {name: [m for m in cands if m in per_seed] for name, cands in references.items()},
+        "bootstrap": {"replicates": BOOTSTRAP_REPLICATES, "level": LEVEL, "resamples": ["scenes", "seeds"],
+                      "scenes": int(len(np.unique(scene_of_frame))), "seeds": seeds},
+        "methods": {},
+    }
+    for m in methods:
+        entry: dict[str, Any] = {}
+        for k in AP_METRICS:
+            entry[k] = {}
+            for ref_name, cands in references.items():
+                rows = []
+                for b, bw in enumerate(bandwidths):
+                    ref = best_reference(per_seed, cands, k, b)
+                    if ref is None or ref == m:
+                        rows.append({"bandwidth_khz": bw, "vs": ref, "delta": None, "lo": None, "hi": None,
+                                     "verdict": "reference" if ref == m else None})
+                        continue
+                    d = paired_difference(reps[(m, k, b)], reps[(ref, k, b)], per_seed[m][k][:, b],
+                                          per_seed[ref][k][:, b], resamples)
+                    rows.append({"bandwidth_khz": bw, "vs": ref, "delta": _num(d["delta"]), "lo": _num(d["lo"]),
+                                 "hi": _num(d["hi"]), "verdict": d["verdict"]})
+                entry[k][ref_name] = rows
+        out["methods"][m] = entry
+    return out, intervals
 
 
 def _num(x: float) -> float | None:

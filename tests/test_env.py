@@ -79,12 +79,83 @@ def test_observation_is_eq_state():
     assert obs[0, env.n: 2 * env.n] == pytest.approx((r ** 2).max(-1), rel=1e-5)
 
 
-def test_channel_is_paired_across_methods():
+def test_evaluation_draws_are_identical_across_methods_and_environments():
+    """Two methods on two separately built environments (no shared memo) see the same channel, which is the draw
+    keyed by (seed, frame id); whatever a method schedules does not change the channel."""
+    from schedcp_cli.channel import channel_rng, simulate_interval
+
+    data, env_a = make_env()
+    env_b = SchedulingEnv(data, env_a.cfg)
+    frames = np.array([0, 1, 2])
+    seen = {}
+    for name, env in (("round_robin", env_a), ("max_rate", env_b)):
+        pol = load_policy(name)
+        obs, info = env.reset(frames)
+        pol.reset(env)
+        csi = [info["rate_now_bps"].copy()]
+        done = False
+        while not done:
+            obs, _, done, info = env.step(pol.act(obs, info))
+            csi.append(info["rate_now_bps"].copy())
+        seen[name] = (np.stack(csi), env.channel.rate_bps.copy())
+    assert not np.array_equal(env_a.actions, env_b.actions)  # the two methods did schedule differently
+    assert np.array_equal(seen["round_robin"][0], seen["max_rate"][0])
+    assert np.array_equal(seen["round_robin"][1], seen["max_rate"][1])
+    cfg = env_a.cfg
+    direct = simulate_interval(cfg.channel, data.distance_m[frames], data.relative_speed_mps[frames],
+                               cfg.channel.vehicle_antenna_m, data.tx_height_m[frames], data.shadowing_db[frames],
+                               cfg.bandwidth_khz, env_a.slots, [channel_rng(cfg.seed, int(data.frame_ids[f]))
+                                                                for f in frames])
+    assert np.array_equal(direct.rate_bps, seen["max_rate"][1])
+
+
+def test_training_channel_is_fresh_per_episode_and_reproducible():
+    data, env = make_env()
+    env.reset(np.array([3, 3]), episodes=np.array([0, 1]))
+    a = env.channel
+    assert not np.allclose(a.rate_bps[0], a.rate_bps[1])  # one frame, two episodes: two channels
+    assert not np.allclose(a.large_scale_loss_db[0], a.large_scale_loss_db[1])  # shadowing drawn afresh too
+    again = SchedulingEnv(data, env.cfg)
+    again.reset(np.array([3]), episodes=np.array([1]))
+    assert np.array_equal(again.channel.rate_bps[0], a.rate_bps[1])  # keyed by (seed, episode)
+    other = SchedulingEnv(data, EnvConfig(**{**env.cfg.__dict__, "seed": 1}))
+    other.reset(np.array([3]), episodes=np.array([1]))
+    assert not np.allclose(other.channel.rate_bps[0], a.rate_bps[1])  # another seed, another channel
+    env.reset(np.array([3]))
+    paired = env.channel.rate_bps[0].copy()
+    assert not np.allclose(paired, a.rate_bps[0]) and not np.allclose(paired, a.rate_bps[1])
+
+
+def test_csi_is_the_sample_before_the_slot():
+    """The state and Max Rate see h^{t,0}: the Markov step before slot t's data sub-slots, h^{t,0} = mu h^{t-1,Ts} + e
+    (eq. (fast_fading)); the data sub-slots of the slot come after it."""
     _, env = make_env()
-    env.reset(np.array([0, 1]))
-    a = env.channel.rate_bps.copy()
-    env.reset(np.array([0, 1]))
-    assert np.array_equal(a, env.channel.rate_bps)
+    obs, info = env.reset(np.array([0]))
+    ch = env.channel
+    ts = env.cfg.channel.subslots_per_slot
+    assert ch.fading.shape == (1, env.n, env.slots, ts + 1) and ch.rate_bps.shape == (1, env.n, env.slots, ts)
+    snr = info["rate_now_bps"]
+    h0 = ch.fading[:, :, 0, 0]
+    # the CSI rate is the Shannon rate at h^{0,0}, not at the first data sub-slot h^{0,1}
+    first_data = ch.rate_bps[:, :, 0, 0]
+    ratio = (2 ** (snr / (env.cfg.bandwidth_khz * 1e3)) - 1) / np.abs(h0) ** 2
+    ratio_data = (2 ** (first_data / (env.cfg.bandwidth_khz * 1e3)) - 1) / np.abs(ch.fading[:, :, 0, 1]) ** 2
+    assert np.allclose(ratio, ratio_data)  # both are the same mean SNR times their own |h|^2
+    assert not np.allclose(snr, first_data)
+    assert np.allclose(obs[0, 3 * env.n:4 * env.n], 10 * np.log10(np.abs(h0[0]) ** 2) / 10, atol=1e-5)
+
+
+def test_nearest_is_the_nearest_cav_never_the_rsu():
+    data, env = make_env(frames=4)
+    data.is_rsu = np.array([False, False, False, True])
+    data.distance_m[:] = [20.0, 30.0, 25.0, 5.0]  # the RSU is the closest collaborator
+    data.present[2] = [False, False, False, True]  # frame 2: only the RSU is there
+    data.present[3] = [False, True, True, True]
+    obs, info = env.reset(np.arange(4))
+    for name, expect in (("nearest", [0, 0, 3, 2]), ("nearest_any", [3, 3, 3, 3])):
+        pol = load_policy(name)
+        pol.reset(env)
+        assert pol.act(obs, info).tolist() == expect
 
 
 @pytest.mark.parametrize("name", sorted(BUILTIN))

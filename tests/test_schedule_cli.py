@@ -46,6 +46,22 @@ def test_eval_writes_json_csv_and_figures(tiny_pipeline):
     for fig in ("ap_vs_bandwidth.png", "rate_vs_bandwidth.png", "losses_vs_bandwidth.png",
                 "utility_vs_bandwidth.png"):
         assert (ddir / "figures" / fig).stat().st_size > 1000
+    # paired comparisons: every method at every bandwidth against the best paper baseline and the best heuristic
+    p = s["paired"]
+    assert p["references"]["paper"] == ["nearest", "round_robin", "max_rate"]
+    assert p["bootstrap"]["resamples"] == ["scenes", "seeds"] and p["bootstrap"]["seeds"] == 2
+    for m in ("greedy", "full_collab", "no_collab"):
+        for metric in ("ap50", "ap70"):
+            for ref in ("paper", "heuristic"):
+                rows = p["methods"][m][metric][ref]
+                assert [r["bandwidth_khz"] for r in rows] == [200.0, 600.0]
+                for r in rows:
+                    best = max(p["references"][ref], key=lambda x: np.mean(s["methods"][x][metric][rows.index(r)]))
+                    assert r["vs"] == best or r["verdict"] == "reference"
+                    if r["verdict"] != "reference":
+                        assert r["lo"] <= r["hi"] and r["verdict"] in ("better", "tie", "worse")
+                        assert (r["verdict"] == "tie") == (r["lo"] <= 0 <= r["hi"])
+        assert len(s["methods"][m]["ap50_ci95_scenes"]) == 2
 
 
 def test_eval_interval_option(tiny_pipeline):
@@ -100,6 +116,10 @@ def test_train_then_eval(tiny_pipeline):
     assert r.exit_code == 0, r.output
     s = json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "eval.json").read_text())
     assert s["methods"]["schedcp_wl"]["ap50"][0] is not None
+    # channel seed 1 would need agent seed 1, which was not trained: a one-line error, no substitution
+    r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--methods", "schedcp_wl,max_rate", "--seeds", "2",
+                            "--cache", str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+    one_line_error(r, "agent 'schedcp_wl' has no seed 1", "trained seeds: 0")
     # --resume with another config is refused and keeps the checkpoint
     before = (adir / "seed_0" / "checkpoint.pt").read_bytes()
     r = runner.invoke(app, ["train", "--reward", "label", "--episodes", "400", "--bandwidth", "400kHz", "--resume",
