@@ -26,6 +26,7 @@ LEARNED = ("schedcp", "schedcp_wl")
 METRICS = ("ap50", "ap70", "rate_mbps", "loss_det", "loss_cls", "utility", "objects_detected")
 AP_METRICS = {"ap50": 0.5, "ap70": 0.7}
 HEURISTICS = tuple(BUILTIN)  # every built-in scheduler (the paper's baselines and ours)
+PAIRWISE = (*PAPER_BASELINES, "greedy")  # references compared one by one as well as through the best of a group
 
 
 @dataclass
@@ -36,6 +37,7 @@ class EvalConfig:
     interval_ms: float = 200.0
     frames: int | None = None  # cap on test frames
     seeds: int = 1
+    first_seed: int = 0  # seeds first_seed .. first_seed + seeds - 1: channel seed k is paired with agent seed k
     split: str = "test"
     channel: ChannelConfig = field(default_factory=ChannelConfig)
 
@@ -151,6 +153,8 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
         validate_bandwidth(cfg.channel, bw)
     if cfg.seeds < 1:
         raise SchedcpError("--seeds must be at least 1")
+    if cfg.first_seed < 0:
+        raise SchedcpError("--first-seed must be 0 or more")
     root = Path(cache_root)
     ddir = root / cfg.dataset
     frames = FramesCache(ddir / "frames.h5")
@@ -170,7 +174,8 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
     frame_matches: dict[tuple[str, int, int], list] = {}  # (method, seed, bandwidth) -> per-frame matches
     n_frames = 0
     frame_ids = None
-    for seed in range(cfg.seeds):
+    for si in range(cfg.seeds):
+        seed = cfg.first_seed + si
         data = load_scheduling_data(features, frames, cfg.split, cfg.channel, seed=seed, max_frames=cfg.frames)
         if data.num_frames == 0:
             raise SchedcpError(f"the {cfg.split} split of {cfg.dataset} has no frames")
@@ -193,16 +198,16 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
                         decode_cache[key] = match_frame_thresholds(d.boxes, d.scores, out.gts[0], (0.5, 0.7),
                                                                    out.ignores[0])
                     matches.append(decode_cache[key])
-                frame_matches[(m, seed, b)] = matches
+                frame_matches[(m, si, b)] = matches
                 ap = ap_from_frame_matches(matches, (0.5, 0.7))
                 ps = per_seed[m]
-                ps["ap50"][seed, b] = ap[0.5]
-                ps["ap70"][seed, b] = ap[0.7]
-                ps["rate_mbps"][seed, b] = float(np.nanmean(res.rates_mbps)) if m not in BOUNDS else np.nan
-                ps["loss_det"][seed, b] = float(res.loss_det.mean())
-                ps["loss_cls"][seed, b] = float(res.loss_cls.mean())
-                ps["utility"][seed, b] = float(res.utility.mean())
-                ps["objects_detected"][seed, b] = float(env.objects_detected().mean())
+                ps["ap50"][si, b] = ap[0.5]
+                ps["ap70"][si, b] = ap[0.7]
+                ps["rate_mbps"][si, b] = float(np.nanmean(res.rates_mbps)) if m not in BOUNDS else np.nan
+                ps["loss_det"][si, b] = float(res.loss_det.mean())
+                ps["loss_cls"][si, b] = float(res.loss_cls.mean())
+                ps["utility"][si, b] = float(res.utility.mean())
+                ps["objects_detected"][si, b] = float(env.objects_detected().mean())
                 progress.advance(task, 1, seed=seed, bw=f"{bw:g}kHz", method=m)
     scene_of_frame = frames.scene[frame_ids]
     paired, scene_intervals = paired_comparisons(per_seed, frame_matches, scene_of_frame, methods,
@@ -210,7 +215,8 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
     elapsed = time.perf_counter() - t0
     summary: dict[str, Any] = {
         "dataset": cfg.dataset, "bandwidths_khz": list(cfg.bandwidths_khz), "interval_ms": cfg.interval_ms,
-        "frames": n_frames, "scenes": int(len(np.unique(scene_of_frame))), "seeds": cfg.seeds, "split": cfg.split,
+        "frames": n_frames, "scenes": int(len(np.unique(scene_of_frame))), "seeds": cfg.seeds,
+        "first_seed": cfg.first_seed, "split": cfg.split,
         "features_path": str(fpath), "bits_per_cell": cfg.channel.bits_per_cell, "methods": {},
     }
     for m in methods:
@@ -247,8 +253,9 @@ def paired_comparisons(per_seed: dict[str, dict[str, np.ndarray]], frame_matches
     """The ``paired`` block of eval.json and each method's AP interval over scenes and seeds.
 
     For every method, bandwidth and AP metric: the difference to (a) the best of the paper's baselines (Nearest, RR,
-    Max Rate) and (b) the best of every built-in heuristic, each with its paired 95 % bootstrap interval that
-    resamples test scenes and seeds (:mod:`schedcp_cli.significance`)."""
+    Max Rate; "best" by the mean at that bandwidth), (b) the best of every built-in heuristic, and (c) each of the
+    paper's baselines and Greedy, each with its paired 95 % bootstrap interval that resamples test scenes and seeds
+    (:mod:`schedcp_cli.significance`)."""
     from .significance import (BOOTSTRAP_REPLICATES, LEVEL, PooledMatches, draw_resamples, paired_difference,
                                percentile_interval, replicate_aps, seed_mean)
 
@@ -262,9 +269,10 @@ def paired_comparisons(per_seed: dict[str, dict[str, np.ndarray]], frame_matches
                 reps[(m, k, b)] = replicate_aps(pools, resamples)
     intervals = {m: {k: [percentile_interval(seed_mean(reps[(m, k, b)], resamples)) for b in range(len(bandwidths))]
                      for k in AP_METRICS} for m in methods}
-    references = {"paper": PAPER_BASELINES, "heuristic": HEURISTICS}
+    groups = {"best_paper_baseline": PAPER_BASELINES, "best_heuristic": HEURISTICS}
+    references: dict[str, tuple[str, ...]] = {**groups, **{m: (m,) for m in PAIRWISE if m in per_seed}}
     out: dict[str, Any] = {
-        "references": {name: [m for m in cands if m in per_seed] for name, cands in references.items()},
+        "references": {name: [m for m in cands if m in per_seed] for name, cands in groups.items()},
         "bootstrap": {"replicates": BOOTSTRAP_REPLICATES, "level": LEVEL, "resamples": ["scenes", "seeds"],
                       "scenes": int(len(np.unique(scene_of_frame))), "seeds": seeds},
         "methods": {},

@@ -27,7 +27,7 @@ PAPER_CLAIMS = [  # Section IV-B, at 300 kHz: (method, baseline, AP@0.5 gain %, 
     ("schedcp", "nearest", 12.9, 16.3), ("schedcp_wl", "max_rate", 2.9, 4.0)]
 PAPER_ORDER = ["schedcp_wl", "schedcp", "max_rate", "round_robin", "nearest"]
 NAMES = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "max_rate": "Max Rate", "round_robin": "RR",
-         "nearest": "Nearest", "random": "Random", "proportional_fair": "Prop. fair", "greedy": "Greedy",
+         "nearest": "Nearest", "nearest_any": "Nearest (RSU incl.)", "random": "Random", "proportional_fair": "Prop. fair", "greedy": "Greedy",
          "no_collab": "No collab.", "full_collab": "Full collab."}
 
 
@@ -248,8 +248,12 @@ def _eval_section(r: Report, ev: dict, fig: Path) -> None:
             continue
         g50, d50 = _gain(ms[m]["ap50"][b300], ms[base]["ap50"][b300])
         g70, d70 = _gain(ms[m]["ap70"][b300], ms[base]["ap70"][b300])
-        rows.append([f"{NAMES[m]} vs {NAMES[base]}", f"+{p50}% / +{p70}%", f"{g50} / {g70}", f"{d50} / {d70}"])
-    r.table(["at 300 kHz", "paper (AP@0.5 / AP@0.7)", "ours, relative", "ours, AP points"], rows)
+        paired = [_paired_cell(_paired_row(ev, m, metric, base, b300), with_vs=False) for metric in ("ap50", "ap70")]
+        rows.append([f"{NAMES[m]} vs {NAMES[base]}", f"+{p50}% / +{p70}%", f"{g50} / {g70}", f"{d50} / {d70}",
+                     " / ".join(paired)])
+    r.table(["at 300 kHz", "paper (AP@0.5 / AP@0.7)", "ours, relative", "ours, AP points",
+             "paired 95% interval (AP@0.5 / AP@0.7)"], rows)
+    _paired_section(r, ev)
     # the paper's ordering, checked per bandwidth
     order_rows = []
     for b, bw in enumerate(bws):
@@ -285,6 +289,45 @@ def _eval_section(r: Report, ev: dict, fig: Path) -> None:
         r.p(f"Rate order at {bws[0]:g} kHz, ours: " + " > ".join(NAMES[m] for m in rank) + "; paper's (Table IV): "
             "Max Rate > Nearest > SchedCP > SchedCP-wl > RR.")
     r.img(fig / "rate_vs_bandwidth.png", "Table IV as a plot: average rate of the scheduled links")
+
+
+def _paired_row(ev: dict, method: str, metric: str, reference: str, b: int | None) -> dict | None:
+    """The paired comparison of ``method`` with ``reference`` (a method or a best-of group) at bandwidth index b."""
+    if b is None:
+        return None
+    rows = (((ev.get("paired") or {}).get("methods") or {}).get(method) or {}).get(metric, {}).get(reference)
+    return rows[b] if rows else None
+
+
+def _paired_cell(row: dict | None, with_vs: bool = True) -> str:
+    if not row or row.get("verdict") is None:
+        return "-"
+    if row["verdict"] == "reference":
+        return "(is the reference)"
+    vs = f" vs {NAMES.get(row['vs'], row['vs'])}" if with_vs else ""
+    return f"{row['delta']:+.3f} [{row['lo']:+.3f}, {row['hi']:+.3f}] **{row['verdict']}**{vs}"
+
+
+def _paired_section(r: Report, ev: dict) -> None:
+    """Every scheduler against the best paper baseline and the best heuristic, with paired intervals."""
+    p = ev.get("paired")
+    if not p:
+        r.p("No paired comparisons in this eval.json (it predates them): rerun `schedcp eval`.")
+        return
+    bts = p["bootstrap"]
+    bws = ev["bandwidths_khz"]
+    r.p(f"Paired differences in AP: the mean over seeds of AP(method) - AP(reference), on the same test frames and "
+        f"the same channel draws, with a 95% percentile interval from {bts['replicates']} bootstrap replicates that "
+        f"resample the {bts['scenes']} test scenes and the {bts['seeds']} seed(s) together. A method is called "
+        "**better** only where the whole interval lies above zero, **worse** where it lies below, and a **tie** "
+        "otherwise. \"Best\" is the reference with the highest mean AP at that bandwidth.")
+    sched = [m for m in ev["methods"] if m not in ("no_collab", "full_collab")]
+    for ref, label in (("best_paper_baseline", "best of Nearest / RR / Max Rate"),
+                       ("best_heuristic", "best heuristic (every built-in scheduler)")):
+        for metric, mlabel in (("ap50", "AP@0.5"), ("ap70", "AP@0.7")):
+            rows = [[NAMES.get(m, m)] + [_paired_cell(_paired_row(ev, m, metric, ref, b)) for b in range(len(bws))]
+                    for m in sched]
+            r.table([f"{mlabel} vs {label}"] + [f"{b:g} kHz" for b in bws], rows)
 
 
 def _interval_section(r: Report, ddir: Path, ev: dict | None) -> None:

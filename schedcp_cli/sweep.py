@@ -79,7 +79,7 @@ def _check_key(key: str, where: str) -> tuple[str, str]:
     known = {"train": (_fields(TrainStageConfig) | _fields(TrainConfig)) - {"train", "channel", "rewards", "ddqn",
                                                                              "dataset", "name"},
              "ddqn": _fields(DDQNConfig), "reward": _fields(RewardConfig), "channel": _fields(ChannelConfig),
-             "eval": _fields(EvalConfig) - {"dataset", "channel", "split"}}
+             "eval": _fields(EvalConfig) - {"dataset", "channel", "split", "first_seed"}}
     if section not in known:
         raise SchedcpError(f"{where}: unknown section '{section}' in '{key}'", hint=f"sections: {', '.join(SECTIONS)}")
     if name not in known[section]:
@@ -118,6 +118,10 @@ def load_sweep_toml(path: Path) -> SweepConfig:
     for k in doc:
         if k not in SECTIONS and k != "sweep":
             raise SchedcpError(f"{path}: unknown table [{k}]", hint=f"tables: sweep, {', '.join(SECTIONS)}")
+    seeds = [cfg.base.get("eval", {}).get("seeds", 1), *grid.get("eval.seeds", [])]
+    if any(v != 1 for v in seeds):
+        raise SchedcpError(f"{path}: eval.seeds must be 1 in a sweep (a trial holds one training seed k and is "
+                           "evaluated on channel seed k)", hint='vary "train.seed" for more seeds')
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", str(cfg.name)):
         raise SchedcpError(f"{path} [sweep]: name '{cfg.name}' may hold letters, digits, '_', '-', '.' only")
     return cfg
@@ -248,6 +252,7 @@ def run_trial(trial: dict[str, Any], dataset: str, root: str, report: Callable[[
         ecfg.dataset = dataset
         ecfg.methods = [tr.agent]
         ecfg.channel = tcfg.channel
+        ecfg.first_seed = tcfg.seed  # the trial's agent (training seed k) meets channel seed k
         s = run_eval(ecfg, root_p).summary
         evals.append({"point": ev["point"], "bandwidths_khz": s["bandwidths_khz"], "interval_ms": s["interval_ms"],
                       "seeds": s["seeds"], "frames": s["frames"], "metrics": s["methods"][tr.agent]})

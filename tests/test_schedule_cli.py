@@ -48,15 +48,16 @@ def test_eval_writes_json_csv_and_figures(tiny_pipeline):
         assert (ddir / "figures" / fig).stat().st_size > 1000
     # paired comparisons: every method at every bandwidth against the best paper baseline and the best heuristic
     p = s["paired"]
-    assert p["references"]["paper"] == ["nearest", "round_robin", "max_rate"]
+    assert p["references"]["best_paper_baseline"] == ["nearest", "round_robin", "max_rate"]
     assert p["bootstrap"]["resamples"] == ["scenes", "seeds"] and p["bootstrap"]["seeds"] == 2
     for m in ("greedy", "full_collab", "no_collab"):
         for metric in ("ap50", "ap70"):
-            for ref in ("paper", "heuristic"):
+            for ref in ("best_paper_baseline", "best_heuristic", "nearest", "greedy"):
                 rows = p["methods"][m][metric][ref]
                 assert [r["bandwidth_khz"] for r in rows] == [200.0, 600.0]
                 for r in rows:
-                    best = max(p["references"][ref], key=lambda x: np.mean(s["methods"][x][metric][rows.index(r)]))
+                    cands = p["references"].get(ref, [ref])
+                    best = max(cands, key=lambda x: np.mean(s["methods"][x][metric][rows.index(r)]))
                     assert r["vs"] == best or r["verdict"] == "reference"
                     if r["verdict"] != "reference":
                         assert r["lo"] <= r["hi"] and r["verdict"] in ("better", "tie", "worse")

@@ -69,6 +69,42 @@ def render_eval(summary: dict) -> None:
                 cells.append(txt)
             t.add_row(name, *cells)
         console.print(t)
+    render_paired(summary)
+
+
+VERDICT_STYLE = {"better": "bold green", "worse": "red", "tie": "dim"}
+
+
+def render_paired(summary: dict) -> None:
+    """Per AP metric: each scheduler's paired difference to the best paper baseline and to the best heuristic, with
+    the verdict of its 95 % interval over scenes and seeds (eval.json's ``paired`` block has the intervals)."""
+    p = summary.get("paired")
+    if not p:
+        return
+    bws = summary["bandwidths_khz"]
+    bt = p["bootstrap"]
+
+    def cell(row: dict) -> str:
+        if row["verdict"] == "reference":
+            return "ref."
+        if row["verdict"] is None:
+            return "-"
+        return f"{row['delta']:+.3f} [{VERDICT_STYLE[row['verdict']]}]{row['verdict']}[/]"
+
+    for metric, title in (("ap50", "AP@0.5"), ("ap70", "AP@0.7")):
+        t = Table(title=f"{title} paired difference vs the best paper baseline / vs the best heuristic (95% interval "
+                        f"over {bt['scenes']} scenes x {bt['seeds']} seed(s): better only if it excludes 0)",
+                  title_justify="left")
+        t.add_column("method")
+        for bw in bws:
+            t.add_column(f"{bw:g} kHz", justify="right")
+        for name, entry in p["methods"].items():
+            if name in ("full_collab", "no_collab"):
+                continue
+            rows = entry[metric]
+            t.add_row(name, *[f"{cell(a)} / {cell(h)}" for a, h in zip(rows["best_paper_baseline"],
+                                                                          rows["best_heuristic"])])
+        console.print(t)
 
 
 def register(app: typer.Typer) -> None:
@@ -81,6 +117,7 @@ def register(app: typer.Typer) -> None:
         interval: str = typer.Option("200ms", "--interval", help="Sensor interval (a multiple of the 5 ms slot)."),
         frames: Optional[int] = typer.Option(None, "--frames", help="Evaluate on at most this many test frames."),
         seeds: int = typer.Option(1, "--seeds", help="Channel (and agent) seeds; K > 1 gives 95% confidence intervals."),
+        first_seed: int = typer.Option(0, "--first-seed", help="Seeds first..first+K-1: channel seed k meets agent seed k."),
         dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
         bits_per_cell: Optional[float] = typer.Option(None, "--bits-per-cell", help="D: feature bits per BEV cell."),
         cache: Optional[Path] = CacheOption,
@@ -91,7 +128,7 @@ def register(app: typer.Typer) -> None:
 
         cfg = EvalConfig(dataset=dataset, bandwidths_khz=parse_bandwidths_khz(bandwidth, step),
                          methods=[m.strip() for m in methods.split(",") if m.strip()] if methods else None,
-                         interval_ms=parse_duration_ms(interval), frames=frames, seeds=seeds)
+                         interval_ms=parse_duration_ms(interval), frames=frames, seeds=seeds, first_seed=first_seed)
         if bits_per_cell is not None:
             cfg.channel.bits_per_cell = bits_per_cell
         root = resolve_cache_root(cache)
