@@ -12,11 +12,11 @@ is called better only where the interval lies above zero, worse where it lies be
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
-BOOTSTRAP_REPLICATES = 2000
+BOOTSTRAP_REPLICATES = 1000
 BOOTSTRAP_SEED = 0xB007
 LEVEL = 0.95
 
@@ -45,12 +45,17 @@ class PooledMatches:
         keep = int(last[-1]) + 1 if len(last) else 0
         return cls(tp[:keep], frame[:keep], np.array([int(m[2]) for m in matches], np.int64))
 
+    @property
+    def num_frames(self) -> int:
+        return int(len(self.num_gt))
 
-def weighted_average_precision(pool: PooledMatches, frame_weights: np.ndarray) -> np.ndarray:
+
+def weighted_average_precision_reference(pool: PooledMatches, frame_weights: np.ndarray) -> np.ndarray:
     """All-point interpolated AP of the pool with each frame counted ``frame_weights[..., f]`` times: (...,).
 
     With all weights 1 this is :func:`~schedcp_cli.perception.ap.average_precision_from_matches` of the pool; with
-    integer weights it equals the AP of the pool in which frame f appears w_f times."""
+    integer weights it equals the AP of the pool in which frame f appears w_f times. The plain form, over every
+    detection; :func:`weighted_average_precision` is the same number from the true positives only."""
     w = np.asarray(frame_weights, dtype=np.float64)
     total_gt = w @ pool.num_gt.astype(np.float64)  # (...,)
     if len(pool.tp) == 0:
@@ -66,45 +71,114 @@ def weighted_average_precision(pool: PooledMatches, frame_weights: np.ndarray) -
     return np.where(total_gt > 0, ap, 0.0)
 
 
-def scene_resamples(scene_of_frame: np.ndarray, replicates: int, rng: np.random.Generator) -> np.ndarray:
-    """(B, F) frame weights: each replicate draws the distinct scenes with replacement; a frame's weight is the
-    number of times its scene was drawn."""
+@dataclass
+class ScenePrefixCounts:
+    """A pool reduced to what a scene-weighted AP needs: AP steps only at true positives, where it needs the
+    (weighted) counts of true positives and of all detections so far; with weights constant per scene, both are a
+    product of per-scene prefix counts with the scene weights."""
+
+    counts: np.ndarray  # (2T, S) float32: per scene, true positives up to each true positive (rows 0..T-1), then
+    #                     detections up to each true positive (rows T..2T-1); true positives in ascending score order
+    tp_scene: np.ndarray  # (S, T) float32 one-hot: the scene of each true positive (same order)
+    gt: np.ndarray  # (S,) float32: counted GT boxes per scene
+
+    @classmethod
+    def from_pool(cls, pool: PooledMatches, frame_scene: np.ndarray, scenes: int) -> "ScenePrefixCounts":
+        ds = np.asarray(frame_scene)[pool.frame]  # scene of each detection
+        tp_idx = np.flatnonzero(pool.tp)
+        t = len(tp_idx)
+        det = np.zeros((scenes, len(ds)), np.float32)
+        det[ds, np.arange(len(ds))] = 1.0
+        all_upto = np.cumsum(det, axis=1)[:, tp_idx]  # (S, T)
+        tp_upto = np.cumsum(det[:, tp_idx], axis=1)  # (S, T)
+        rev = slice(None, None, -1)  # lowest-scoring true positive first: the envelope is then a running max
+        counts = np.ascontiguousarray(np.concatenate([tp_upto[:, rev], all_upto[:, rev]], axis=1).T)
+        tp_scene = np.ascontiguousarray(det[:, tp_idx][:, rev])
+        gt = np.bincount(np.asarray(frame_scene), weights=pool.num_gt, minlength=scenes).astype(np.float32)
+        return cls(counts, tp_scene, gt)
+
+    @property
+    def true_positives(self) -> int:
+        return int(self.tp_scene.shape[1])
+
+
+def scene_weighted_average_precision(pool: ScenePrefixCounts, scene_weights: np.ndarray) -> np.ndarray:
+    """:func:`weighted_average_precision_reference` for frame weights constant per scene, ``scene_weights`` (B, S):
+    (B,). Two matrix products give the weighted counts at every true positive for all replicates; float32 (the
+    counts are small integers, exact; AP to about 1e-6). Tested equal to the plain form."""
+    c = np.ascontiguousarray(np.asarray(scene_weights, np.float32).T)  # (S, B)
+    b = c.shape[1]
+    total_gt = pool.gt @ c
+    t = pool.true_positives
+    if t == 0:
+        return np.zeros(b)
+    x = pool.counts @ c  # (2T, B): weighted true positives, then detections, up to each true positive
+    prec, cnt = x[:t], x[t:]
+    np.maximum(cnt, 1.0, out=cnt)  # counts are whole numbers; none yet means no true positive yet either
+    np.divide(prec, cnt, out=prec)
+    # the precision envelope (max over every point of higher recall: the rows below, which score lower) is final
+    # when its row is reached, so it is summed per scene in the same pass
+    scene_of = pool.tp_scene.argmax(0)
+    per_scene = np.zeros((pool.gt.shape[0], b), np.float32)
+    np.add(per_scene[scene_of[0]], prec[0], out=per_scene[scene_of[0]])
+    for i in range(1, t):
+        np.maximum(prec[i - 1], prec[i], out=prec[i])
+        row = per_scene[scene_of[i]]
+        np.add(row, prec[i], out=row)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ap = (c * per_scene).sum(0) / total_gt
+    return np.where(total_gt > 0, ap, 0.0).astype(np.float64)
+
+
+def scene_resamples(scene_of_frame: np.ndarray, replicates: int, rng: np.random.Generator
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Each replicate draws the distinct scenes with replacement: (scene counts (B, S), scene index of each frame
+    (F,)). A frame's weight in a replicate is its scene's count."""
     _, idx = np.unique(np.asarray(scene_of_frame), return_inverse=True)
     s = int(idx.max()) + 1 if len(idx) else 0
     draws = rng.integers(0, s, size=(replicates, s))
     counts = np.zeros((replicates, s), np.float64)
     np.add.at(counts, (np.arange(replicates)[:, None], draws), 1.0)
-    return counts[:, idx]
+    return counts, idx
 
 
 @dataclass
 class Resamples:
     """The replicates every comparison of one evaluation shares."""
 
-    frame_weights: np.ndarray  # (B, F)
+    scene_counts: np.ndarray  # (B, S) how often each scene was drawn
+    frame_scene: np.ndarray  # (F,) the scene index of each test frame
     seed_draws: np.ndarray  # (B, K) seed indices drawn with replacement
 
     @property
     def replicates(self) -> int:
-        return int(self.frame_weights.shape[0])
+        return int(self.scene_counts.shape[0])
+
+    @property
+    def scenes(self) -> int:
+        return int(self.scene_counts.shape[1])
+
+    @property
+    def frame_weights(self) -> np.ndarray:
+        """(B, F): each frame counted as often as its scene was drawn."""
+        return self.scene_counts[:, self.frame_scene]
 
 
 def draw_resamples(scene_of_frame: np.ndarray, seeds: int, replicates: int = BOOTSTRAP_REPLICATES,
                    seed: int = BOOTSTRAP_SEED) -> Resamples:
     """Scene and seed resamples from one fixed generator: the same evaluation gives the same intervals."""
     rng = np.random.default_rng([int(seed), len(scene_of_frame), int(seeds)])
-    weights = scene_resamples(scene_of_frame, replicates, rng)
+    counts, frame_scene = scene_resamples(scene_of_frame, replicates, rng)
     seed_draws = rng.integers(0, seeds, size=(replicates, seeds))
-    return Resamples(weights, seed_draws)
+    return Resamples(counts, frame_scene, seed_draws)
 
 
-def replicate_aps(pools: Sequence[PooledMatches], resamples: Resamples, chunk: int = 250) -> np.ndarray:
+def replicate_aps(pools: Sequence[PooledMatches], resamples: Resamples) -> np.ndarray:
     """(B, K) AP of seed k's pool under each replicate's scene weights (``pools[k]``)."""
-    b = resamples.replicates
-    out = np.zeros((b, len(pools)))
+    out = np.zeros((resamples.replicates, len(pools)))
     for k, pool in enumerate(pools):
-        for lo in range(0, b, chunk):
-            out[lo:lo + chunk, k] = weighted_average_precision(pool, resamples.frame_weights[lo:lo + chunk])
+        prefix = ScenePrefixCounts.from_pool(pool, resamples.frame_scene, resamples.scenes)
+        out[:, k] = scene_weighted_average_precision(prefix, resamples.scene_counts)
     return out
 
 

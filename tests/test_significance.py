@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from schedcp_cli.perception.ap import average_precision_from_matches
-from schedcp_cli.significance import (PooledMatches, draw_resamples, paired_difference, replicate_aps,
-                                      weighted_average_precision)
+from schedcp_cli.significance import (PooledMatches, ScenePrefixCounts, draw_resamples, paired_difference,
+                                      replicate_aps, scene_weighted_average_precision,
+                                      weighted_average_precision_reference)
 
 
 def random_frame_matches(frames: int, rng: np.random.Generator, p_detect: float, fp_rate: float = 2.0):
@@ -32,12 +33,26 @@ def test_weighted_ap_equals_the_pooled_ap_of_duplicated_frames():
     pool = PooledMatches.from_frame_matches(matches)
     plain = average_precision_from_matches(np.concatenate([m[0] for m in matches]),
                                            np.concatenate([m[1] for m in matches]), sum(m[2] for m in matches))
-    assert weighted_average_precision(pool, np.ones(12)) == pytest.approx(plain, abs=1e-12)
+    assert weighted_average_precision_reference(pool, np.ones(12)) == pytest.approx(plain, abs=1e-12)
     w = rng.integers(0, 4, 12)
     dup = [m for m, k in zip(matches, w) for _ in range(k)]
     expect = average_precision_from_matches(np.concatenate([m[0] for m in dup]), np.concatenate([m[1] for m in dup]),
                                             sum(m[2] for m in dup))
-    assert weighted_average_precision(pool, w.astype(float)) == pytest.approx(expect, abs=1e-12)
+    assert weighted_average_precision_reference(pool, w.astype(float)) == pytest.approx(expect, abs=1e-12)
+
+
+def test_scene_weighted_form_equals_the_plain_form():
+    rng = np.random.default_rng(4)
+    matches = random_frame_matches(30, rng, 0.6, fp_rate=5.0)
+    pool = PooledMatches.from_frame_matches(matches)
+    frame_scene = np.repeat(np.arange(10), 3)
+    scene_w = rng.integers(0, 3, (50, 10)).astype(float)
+    scene_w[0] = 0.0  # a replicate that draws nothing: AP 0
+    fast = scene_weighted_average_precision(ScenePrefixCounts.from_pool(pool, frame_scene, 10), scene_w)
+    plain = weighted_average_precision_reference(pool, scene_w[:, frame_scene])
+    assert np.allclose(fast, plain, atol=2e-6) and fast[0] == 0.0
+    ones = scene_weighted_average_precision(ScenePrefixCounts.from_pool(pool, frame_scene, 10), np.ones((1, 10)))
+    assert ones[0] == pytest.approx(weighted_average_precision_reference(pool, np.ones(30)), abs=2e-6)
 
 
 def _two_methods(p_a: float, p_b: float, scenes: int = 40, per_scene: int = 5, seeds: int = 3, bootstrap: bool = True):
