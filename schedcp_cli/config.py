@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+import numpy as np
+
 from .errors import SchedcpError
 
 DEFAULT_CACHE = Path("cache")
@@ -160,33 +162,48 @@ _FREQ_UNITS = {"hz": 1e-3, "khz": 1.0, "mhz": 1e3, "ghz": 1e6}
 _TIME_UNITS = {"us": 1e-3, "ms": 1.0, "s": 1e3}
 
 
+MAX_BANDWIDTHS = 1000  # values one --bandwidth may expand to
+DEFAULT_BANDWIDTHS = "25,50,100,200-600kHz"  # the regime map: log-spaced where bandwidth binds, then the paper's range
+
+
 def parse_bandwidths_khz(text: str, step_khz: float = 100.0) -> list[float]:
-    """Parse ``200-600kHz`` (with ``step_khz``), ``300kHz``, ``0.2-0.6MHz`` or ``200,300,600kHz`` into kHz values."""
+    """Parse ``200-600kHz`` (with ``step_khz``), ``300kHz``, ``0.2-0.6MHz``, ``200,300,600kHz`` or a mix such as
+    ``25,50,100,200-600kHz`` (one unit, at the end) into kHz values, in the order given."""
     s = text.strip().lower().replace(" ", "")
     m = re.fullmatch(r"([0-9.,\-]+)(hz|khz|mhz|ghz)?", s)
     if not m:
         raise SchedcpError(f"--bandwidth '{text}': expected e.g. 200-600kHz, 300kHz, 0.2-0.6MHz or 200,300,600kHz")
     body, unit = m.group(1), m.group(2) or "khz"
     scale = _FREQ_UNITS[unit]
-    if body.startswith("-"):
-        raise SchedcpError(f"--bandwidth '{text}': bandwidths must be positive")
-    try:
-        if "-" in body:
-            lo_s, hi_s = body.split("-", 1)
-            lo, hi = float(lo_s) * scale, float(hi_s) * scale
-            if hi < lo:
-                raise SchedcpError(f"--bandwidth '{text}': the range is reversed (write low-high, e.g. 200-600kHz)")
-            if step_khz <= 0:
-                raise SchedcpError(f"--step {step_khz:g}: must be positive")
-            n = int(round((hi - lo) / step_khz))
-            vals = [lo + i * step_khz for i in range(n + 1)]
-            if abs(vals[-1] - hi) > 1e-6:
-                vals.append(hi)
-        else:
-            vals = [float(v) * scale for v in body.split(",") if v != ""]
-    except ValueError:
-        raise SchedcpError(f"--bandwidth '{text}': could not parse the numbers") from None
-    if not vals or any(v <= 0 for v in vals):
+    vals: list[float] = []
+    for item in body.split(","):
+        if item == "":
+            continue
+        if item.startswith("-"):
+            raise SchedcpError(f"--bandwidth '{text}': bandwidths must be positive")
+        try:
+            if "-" in item:
+                lo_s, hi_s = item.split("-", 1)
+                lo, hi = float(lo_s) * scale, float(hi_s) * scale
+                if hi < lo:
+                    raise SchedcpError(f"--bandwidth '{text}': the range is reversed (write low-high, e.g. 200-600kHz)")
+                if step_khz <= 0 or not np.isfinite(step_khz):
+                    raise SchedcpError(f"--step {step_khz:g}: must be a positive number")
+                n = int(round((hi - lo) / step_khz)) if np.isfinite(hi - lo) else MAX_BANDWIDTHS
+                if len(vals) + n + 1 > MAX_BANDWIDTHS:
+                    raise SchedcpError(f"--bandwidth '{text}': more than {MAX_BANDWIDTHS} bandwidths",
+                                       hint="use a larger --step or a shorter range")
+                part = [lo + i * step_khz for i in range(n + 1)]
+                if abs(part[-1] - hi) > 1e-6:
+                    part.append(hi)
+                vals += part
+            else:
+                vals.append(float(item) * scale)
+        except ValueError:
+            raise SchedcpError(f"--bandwidth '{text}': could not parse the numbers") from None
+        if len(vals) > MAX_BANDWIDTHS:
+            raise SchedcpError(f"--bandwidth '{text}': more than {MAX_BANDWIDTHS} bandwidths")
+    if not vals or any(not np.isfinite(v) or v <= 0 for v in vals):
         raise SchedcpError(f"--bandwidth '{text}': bandwidths must be positive")
     return [round(v, 6) for v in vals]
 

@@ -78,6 +78,7 @@ class SchedulingData:
     grid_shape: tuple[int, int] = (40, 40)
     objects: np.ndarray | None = None  # (F, C) bool: cells holding a positive anchor of a labelled object
     is_rsu: np.ndarray | None = None  # (N,) bool: collaborator j is a roadside unit (None: none is)
+    box_iou: np.ndarray | None = None  # (F, S, C): IoU of each cell's best positive box (the oracle's proxy only)
 
     @property
     def num_frames(self) -> int:

@@ -15,15 +15,19 @@ from typing import Any
 import numpy as np
 
 from .channel import ChannelConfig, validate_bandwidth
+from .config import DEFAULT_BANDWIDTHS, parse_bandwidths_khz
 from .env import EnvConfig, SchedulingEnv
 from .errors import SchedcpError
+from .oracle import OracleConfig, oracle_rollout, validate_oracle
 from .policies import BOUNDS, BUILTIN, PAPER_BASELINES, load_policy
 from .progress import NullProgress
 
 DEFAULT_METHODS = ("nearest", "round_robin", "max_rate", "random", "proportional_fair", "greedy",
-                   "no_collab", "full_collab")
+                   "no_collab", "full_collab", "oracle")
+ORACLE = "oracle"  # label-aware reference schedule (schedcp_cli/oracle.py): not a deployable scheduler
+REFERENCES = (*BOUNDS, ORACLE)  # evaluated beside the schedulers, never one of them
 LEARNED = ("schedcp", "schedcp_wl")
-METRICS = ("ap50", "ap70", "rate_mbps", "loss_det", "loss_cls", "utility", "objects_detected")
+METRICS = ("ap50", "ap70", "rate_mbps", "loss_det", "loss_cls", "utility", "objects_detected", "cells_delivered")
 AP_METRICS = {"ap50": 0.5, "ap70": 0.7}
 HEURISTICS = tuple(BUILTIN)  # every built-in scheduler (the paper's baselines and ours)
 PAIRWISE = (*PAPER_BASELINES, "greedy")  # references compared one by one as well as through the best of a group
@@ -32,7 +36,7 @@ PAIRWISE = (*PAPER_BASELINES, "greedy")  # references compared one by one as wel
 @dataclass
 class EvalConfig:
     dataset: str = "synthetic-quick"
-    bandwidths_khz: list[float] = field(default_factory=lambda: [200.0, 300.0, 400.0, 500.0, 600.0])
+    bandwidths_khz: list[float] = field(default_factory=lambda: parse_bandwidths_khz(DEFAULT_BANDWIDTHS))
     methods: list[str] | None = None  # None: the baselines, the bounds, and every trained agent found
     interval_ms: float = 200.0
     frames: int | None = None  # cap on test frames
@@ -40,6 +44,7 @@ class EvalConfig:
     first_seed: int = 0  # seeds first_seed .. first_seed + seeds - 1: channel seed k is paired with agent seed k
     split: str = "test"
     channel: ChannelConfig = field(default_factory=ChannelConfig)
+    oracle: OracleConfig = field(default_factory=OracleConfig)
 
 
 @dataclass
@@ -93,6 +98,18 @@ def bound_result(env: SchedulingEnv, frames: np.ndarray, which: str) -> RolloutR
                          env._gather(env.data.l_det).sum(-1), env.final_l_cls())
 
 
+def cells_delivered(masks: np.ndarray, n: int) -> np.ndarray:
+    """Cells received per episode, over every collaborator (a cell from two collaborators counts twice): (E,)."""
+    m = np.asarray(masks, np.int64)
+    return sum(((m >> j) & 1).sum(-1) for j in range(n))
+
+
+def to_plain(cfg: Any) -> dict[str, Any]:
+    import dataclasses
+
+    return dataclasses.asdict(cfg)
+
+
 def mean_ci95(values: np.ndarray) -> tuple[float, float]:
     """Mean and the half-width of a 95% Student-t confidence interval (0 for one value)."""
     v = np.asarray(values, dtype=np.float64)
@@ -117,7 +134,7 @@ def resolve_methods(requested: list[str] | None, agents_dir: Path) -> list[str]:
             reward = "label-free" if m == "schedcp" else "label"
             raise SchedcpError(f"--methods {m}: no trained agent in {agents_dir / m}",
                                hint=f"run `schedcp train --reward {reward}` first")
-        if m not in BUILTIN and m not in BOUNDS and m not in LEARNED and ":" not in m:
+        if m not in BUILTIN and m not in REFERENCES and m not in LEARNED and ":" not in m:
             if (agents_dir / m).is_dir():
                 out.append(m)
                 continue
@@ -144,7 +161,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
     """Evaluate every method at every bandwidth over ``cfg.seeds`` channel seeds on the test frames."""
     from .data.frames import FramesCache
     from .perception.features import FeaturesCache
-    from .scheduling_data import decode_final, features_path_for, load_scheduling_data
+    from .scheduling_data import box_quality_tables, decode_final, features_path_for, load_scheduling_data
     from .perception.ap import ap_from_frame_matches, match_frame_thresholds
 
     progress = progress or NullProgress()
@@ -155,6 +172,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
         raise SchedcpError("--seeds must be at least 1")
     if cfg.first_seed < 0:
         raise SchedcpError("--first-seed must be 0 or more")
+    validate_oracle(cfg.oracle)
     root = Path(cache_root)
     ddir = root / cfg.dataset
     frames = FramesCache(ddir / "frames.h5")
@@ -174,6 +192,8 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
     frame_matches: dict[tuple[str, int, int], list] = {}  # (method, seed, bandwidth) -> per-frame matches
     n_frames = 0
     frame_ids = None
+    oracle_exact = None
+    box_iou = None
     for si in range(cfg.seeds):
         seed = cfg.first_seed + si
         data = load_scheduling_data(features, frames, cfg.split, cfg.channel, seed=seed, max_frames=cfg.frames)
@@ -182,13 +202,30 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
         n_frames = data.num_frames
         frame_ids = data.frame_ids
         ep_frames = np.arange(data.num_frames)
+        if ORACLE in methods and cfg.oracle.proxy == "localised":
+            if box_iou is None:  # labels and boxes only: the same for every seed
+                box_iou = box_quality_tables(features, np.array([rows_by_frame[int(f)] for f in frame_ids]))
+            data.box_iou = box_iou
         policies = {m: _make_policy(m, agents_dir, seed, data.num_collaborators) for m in methods
-                    if m not in BOUNDS}
+                    if m not in REFERENCES}
+        # the oracle runs last: the heuristics' schedules at the same seed and bandwidth are among its candidates
+        order = [m for m in methods if m != ORACLE] + ([ORACLE] if ORACLE in methods else [])
         for b, bw in enumerate(cfg.bandwidths_khz):
             env = SchedulingEnv(data, EnvConfig(interval_ms=cfg.interval_ms, bandwidth_khz=bw, seed=seed,
                                                 channel=cfg.channel))
-            for m in methods:
-                res = bound_result(env, ep_frames, m) if m in BOUNDS else rollout(env, policies[m], ep_frames)
+            heuristic_runs: dict[str, RolloutResult] = {}
+            for m in order:
+                if m in BOUNDS:
+                    res = bound_result(env, ep_frames, m)
+                elif m == ORACLE:
+                    if "greedy" not in heuristic_runs:
+                        heuristic_runs["greedy"] = rollout(env, load_policy("greedy"), ep_frames)
+                    res = oracle_rollout(env, ep_frames, cfg.oracle, list(heuristic_runs.values()))
+                    oracle_exact = bool(res.exact)
+                else:
+                    res = rollout(env, policies[m], ep_frames)
+                    if m in BUILTIN:
+                        heuristic_runs[m] = res
                 matches = []
                 for fid, mask in zip(data.frame_ids, res.masks):
                     key = (int(fid), mask.astype(np.uint8).tobytes())
@@ -208,6 +245,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
                 ps["loss_cls"][si, b] = float(res.loss_cls.mean())
                 ps["utility"][si, b] = float(res.utility.mean())
                 ps["objects_detected"][si, b] = float(env.objects_detected().mean())
+                ps["cells_delivered"][si, b] = float(cells_delivered(res.masks, env.n).mean())
                 progress.advance(task, 1, seed=seed, bw=f"{bw:g}kHz", method=m)
     scene_of_frame = frames.scene[frame_ids]
     paired, scene_intervals = paired_comparisons(per_seed, frame_matches, scene_of_frame, methods,
@@ -229,6 +267,12 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
             entry[f"{k}_ci95_scenes"] = [[_num(lo), _num(hi)] for lo, hi in scene_intervals[m][k]]
         summary["methods"][m] = entry
     summary["paired"] = paired
+    summary["cells_per_collaborator"] = int(features.h5["features/tau0"].shape[-1] ** 2)
+    if ORACLE in methods:
+        summary["oracle"] = {**to_plain(cfg.oracle), "exact": oracle_exact,
+                             "description": "label-aware schedule search (docs/scheduling.md): not a deployable "
+                                            "scheduler"}
+        summary["headroom"] = {k: paired["methods"][ORACLE][k]["best_heuristic"] for k in AP_METRICS}
     summary["elapsed_s"] = elapsed
     features.close()
     return EvalResult(summary, per_seed, {"eval_s": elapsed})

@@ -4,12 +4,15 @@ It knows what no scheduler at the ego knows: the labels and the whole interval's
 frame and channel draw it searches the schedules a_1..a_T (one collaborator per slot) for the one that maximises a
 per-frame proxy of AP computed from the labels on the exact subset tables:
 
-    proxy(mask) = sum over labelled object cells of 1[tau_e >= zeta]  -  fp_weight * sum over other cells of
-                  1[tau_e >= zeta]  +  tie_weight * (sum_object tau_e - sum_other tau_e)
+    proxy(mask) = sum over labelled object cells of 1[tau_e >= zeta] (1[IoU >= 0.5] + 1[IoU >= 0.7]) / 2
+                  - fp_weight * sum over other cells of 1[tau_e >= zeta]
+                  + tie_weight * (sum_object tau_e - sum_other tau_e)
 
 (object cells: the cells holding a positive anchor of a labelled vehicle; tau_e: the fused confidence at the
-cell's received subset; zeta: the detector's score threshold). The counts follow what AP pools: vehicles found and
-false detections; the small continuous term breaks the many ties between schedules that flip the same cells.
+cell's received subset; IoU: of the box the cell's best positive anchor predicts at that subset with its vehicle;
+zeta: the detector's score threshold). The counts follow what AP pools: vehicles found with a box good enough for
+each IoU threshold, and false detections; the small continuous term breaks the many ties between schedules that flip
+the same cells. ``proxy = "objects"`` drops the IoU factor.
 ``docs/scheduling.md`` gives the proxy's agreement with AP, measured on the training frames.
 
 Search: the final received set depends on the schedule only through how many cells each collaborator delivered,
@@ -29,18 +32,22 @@ import numpy as np
 
 from .errors import SchedcpError
 
-PROXIES = ("objects",)
+PROXIES = ("localised", "objects")
 
 
 @dataclass
 class OracleConfig:
     beam_width: int = 32  # candidates kept per frame after each slot
     exact_limit: int = 4096  # enumerate every schedule when N^T is at most this
+    proxy: str = "localised"  # "localised": object cells count when detected with a box of IoU >= 0.5 / 0.7;
+    #                          "objects": object cells count when detected at all
     fp_weight: float = 1.0  # weight of a detected cell that holds no labelled object
     tie_weight: float = 1e-3  # weight of the continuous confidence term (breaks ties between equal counts)
 
 
 def validate_oracle(cfg: OracleConfig) -> None:
+    if cfg.proxy not in PROXIES:
+        raise SchedcpError(f"oracle proxy '{cfg.proxy}': expected one of {', '.join(PROXIES)}")
     if int(cfg.beam_width) < 1:
         raise SchedcpError(f"oracle beam width {cfg.beam_width}: must be at least 1")
     if int(cfg.exact_limit) < 0:
@@ -51,12 +58,21 @@ def validate_oracle(cfg: OracleConfig) -> None:
             raise SchedcpError(f"oracle {name} {v}: must be a finite number >= 0")
 
 
-def cell_proxy_table(tau_e: np.ndarray, objects: np.ndarray, zeta: float, cfg: OracleConfig) -> np.ndarray:
-    """Per frame, received subset and cell, the cell's term of the proxy: (F, S, C) float64 from tau_e (F, S, C)
-    and the object cells (F, C)."""
+def cell_proxy_table(tau_e: np.ndarray, objects: np.ndarray, zeta: float, cfg: OracleConfig,
+                     box_iou: np.ndarray | None = None) -> np.ndarray:
+    """Per frame, received subset and cell, the cell's term of the proxy: (F, S, C) float64 from tau_e (F, S, C),
+    the object cells (F, C) and, for the "localised" proxy, the IoU of each cell's best positive box (F, S, C)
+    (:func:`schedcp_cli.scheduling_data.box_quality_tables`): a detected object cell counts 1/2 for a box of IoU >=
+    0.5 and 1/2 more for IoU >= 0.7, as AP@0.5 and AP@0.7 would."""
     obj = np.asarray(objects, bool)[:, None, :]
     hit = (tau_e >= zeta).astype(np.float64)
-    count = np.where(obj, hit, -cfg.fp_weight * hit)
+    if cfg.proxy == "localised":
+        if box_iou is None:
+            raise SchedcpError("the localised oracle proxy needs the box IoU tables")
+        gain = hit * 0.5 * ((box_iou >= 0.5).astype(np.float64) + (box_iou >= 0.7))
+    else:
+        gain = hit
+    count = np.where(obj, gain, -cfg.fp_weight * hit)
     cont = np.where(obj, tau_e, -tau_e).astype(np.float64)
     return count + cfg.tie_weight * cont
 
@@ -204,7 +220,8 @@ def oracle_rollout(env: Any, frames: np.ndarray, cfg: OracleConfig, candidates: 
         raise SchedcpError("the oracle needs the labelled object cells of each frame",
                            hint="load the data with load_scheduling_data (features caches hold them)")
     frames = np.asarray(frames, np.int64)
-    values = cell_proxy_table(data.tau_e[frames], data.objects[frames], env.zeta, cfg)
+    iou = None if data.box_iou is None else data.box_iou[frames]
+    values = cell_proxy_table(data.tau_e[frames], data.objects[frames], env.zeta, cfg, iou)
     env.reset(frames)
     acts, score, exact = schedule_search(values, data.order[frames], env.channel.grids_per_slot,
                                          data.present[frames], cfg.beam_width, cfg.exact_limit)

@@ -24,13 +24,18 @@ STYLE = {
     "greedy": dict(color="tab:brown", marker="*"),
     "no_collab": dict(color="black", ls=":", marker=""),
     "full_collab": dict(color="black", ls="--", marker=""),
+    "oracle": dict(color="black", ls="-", marker="_", lw=1.0),
+    "nearest_any": dict(color="tab:olive", marker="d", ls="--"),
 }
 LABELS = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "max_rate": "Max Rate", "round_robin": "RR",
           "nearest": "Nearest", "random": "Random", "proportional_fair": "Prop. fair", "greedy": "Greedy",
-          "no_collab": "No collab.", "full_collab": "Full collab."}
+          "no_collab": "No collab.", "full_collab": "Full collab.", "oracle": "Oracle (labels)",
+          "nearest_any": "Nearest (RSU incl.)"}
 YLABELS = {"ap50": "AP@0.50", "ap70": "AP@0.70", "rate_mbps": "Average rate (Mbps)", "loss_det": "Detection loss",
            "loss_cls": "Classification loss", "utility": "Label-free utility",
-           "objects_detected": "Object cells detected"}
+           "objects_detected": "Object cells detected", "cells_delivered": "Cells delivered per interval"}
+HEURISTICS = ("nearest", "nearest_any", "round_robin", "max_rate", "random", "proportional_fair", "greedy")
+PAPER_RANGE_KHZ = (200.0, 600.0)
 
 
 def _save(fig: plt.Figure, path: Path) -> Path:
@@ -60,18 +65,63 @@ def _metric_axes(ax: plt.Axes, summary: dict[str, Any], metric: str) -> None:
     ax.grid(alpha=0.3)
 
 
+def _headroom_band(ax: plt.Axes, summary: dict[str, Any], metric: str, keep: list[int]) -> None:
+    """Shade the oracle's headroom: from the best heuristic's mean up to the oracle's mean at each bandwidth."""
+    ms = summary["methods"]
+    if "oracle" not in ms:
+        return
+    bws = [summary["bandwidths_khz"][i] for i in keep]
+    best = []
+    for i in keep:
+        vals = [ms[m][metric][i] for m in HEURISTICS if m in ms and ms[m][metric][i] is not None]
+        best.append(max(vals) if vals else float("nan"))
+    top = [float("nan") if ms["oracle"][metric][i] is None else ms["oracle"][metric][i] for i in keep]
+    ax.fill_between(bws, best, top, color="0.5", alpha=0.18, lw=0, label="headroom (oracle - best heuristic)")
+
+
+def plot_ap_vs_bandwidth(summary: dict[str, Any], path: Path) -> Path:
+    """Fig. 7 in kind: AP@0.5 (top) and AP@0.7 (bottom) vs bandwidth; where the grid reaches below the paper's range,
+    the binding regime on a log axis (left) beside the paper's 200-600 kHz (right); the oracle's headroom shaded."""
+    bws = summary["bandwidths_khz"]
+    lo = [i for i, b in enumerate(bws) if b <= PAPER_RANGE_KHZ[0]]
+    hi = [i for i, b in enumerate(bws) if b >= PAPER_RANGE_KHZ[0]]
+    panels = [(lo, "binding regime (log scale)", True), (hi, "the paper's range", False)] \
+        if len(lo) >= 2 and len(hi) >= 2 else [(list(range(len(bws))), "", False)]
+    fig, axes = plt.subplots(2, len(panels), figsize=(6.2 * len(panels) + 2.5, 8.0), squeeze=False)
+    for col, (keep, title, log) in enumerate(panels):
+        sub = {**summary, "bandwidths_khz": [bws[i] for i in keep],
+               "methods": {n: {k: ([v[i] for i in keep] if isinstance(v, list) and len(v) == len(bws) else v)
+                               for k, v in m.items()} for n, m in summary["methods"].items()}}
+        for row, metric in enumerate(("ap50", "ap70")):
+            ax = axes[row, col]
+            _metric_axes(ax, sub, metric)
+            _headroom_band(ax, summary, metric, keep)
+            if log:
+                ax.set_xscale("log")
+                ax.set_xticks(sub["bandwidths_khz"])
+                ax.set_xticklabels([f"{b:g}" for b in sub["bandwidths_khz"]])
+            if title and row == 0:
+                ax.set_title(title)
+    axes[0, -1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    fig.suptitle(f"AP vs bandwidth ({summary['frames']} test frames, {summary['seeds']} seed(s), "
+                 f"{summary['interval_ms']:g} ms interval; error bars: 95% over seeds)")
+    return _save(fig, path)
+
+
 def plot_eval(summary: dict[str, Any], fig_dir: Path) -> list[Path]:
-    """Fig. 7 (AP@0.5 / AP@0.7 vs bandwidth), Table IV as a plot (rate), Fig. 8 (losses), Fig. 9 (utility)."""
+    """Fig. 7 (AP@0.5 / AP@0.7 vs bandwidth), Table IV as a plot (rate), Fig. 8 (losses), Fig. 9 (utility), and the
+    cells delivered per interval (the regime)."""
     fig_dir = Path(fig_dir)
     out = []
     suffix = "" if summary.get("interval_ms", 200) == 200 else f"_{summary['interval_ms']:g}ms"
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    for ax, metric in zip(axes, ("ap50", "ap70")):
-        _metric_axes(ax, summary, metric)
-    axes[1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
-    fig.suptitle(f"AP vs bandwidth ({summary['frames']} test frames, {summary['seeds']} seed(s), "
-                 f"{summary['interval_ms']:g} ms interval)")
-    out.append(_save(fig, fig_dir / f"ap_vs_bandwidth{suffix}.png"))
+    out.append(plot_ap_vs_bandwidth(summary, fig_dir / f"ap_vs_bandwidth{suffix}.png"))
+    if any("cells_delivered" in m for m in summary["methods"].values()):
+        fig, ax = plt.subplots(figsize=(6, 4.2))
+        _metric_axes(ax, summary, "cells_delivered")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+        out.append(_save(fig, fig_dir / f"cells_vs_bandwidth{suffix}.png"))
     fig, ax = plt.subplots(figsize=(6, 4.2))
     _metric_axes(ax, summary, "rate_mbps")
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))

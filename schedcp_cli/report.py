@@ -28,7 +28,7 @@ PAPER_CLAIMS = [  # Section IV-B, at 300 kHz: (method, baseline, AP@0.5 gain %, 
 PAPER_ORDER = ["schedcp_wl", "schedcp", "max_rate", "round_robin", "nearest"]
 NAMES = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "max_rate": "Max Rate", "round_robin": "RR",
          "nearest": "Nearest", "nearest_any": "Nearest (RSU incl.)", "random": "Random", "proportional_fair": "Prop. fair", "greedy": "Greedy",
-         "no_collab": "No collab.", "full_collab": "Full collab."}
+         "no_collab": "No collab.", "full_collab": "Full collab.", "oracle": "Oracle (labels)"}
 
 
 @dataclass
@@ -259,7 +259,8 @@ def _eval_section(r: Report, ev: dict, fig: Path) -> None:
     for b, bw in enumerate(bws):
         present = [m for m in PAPER_ORDER if m in ms and ms[m]["ap70"][b] is not None]
         ranked = sorted(present, key=lambda m: -ms[m]["ap70"][b])
-        sched = [m for m, e in ms.items() if m not in ("no_collab", "full_collab") and e["ap70"][b] is not None]
+        sched = [m for m, e in ms.items() if m not in ("no_collab", "full_collab", "oracle")
+                 and e["ap70"][b] is not None]
         best = max(sched, key=lambda m: ms[m]["ap70"][b]) if sched else None
         text = NAMES.get(ranked[0], ranked[0]) if ranked else "-"
         for prev, m in zip(ranked, ranked[1:]):

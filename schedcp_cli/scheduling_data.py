@@ -105,6 +105,52 @@ def load_scheduling_data(features, frames: FramesCache, split: str, channel: Cha
                           objects=objects, is_rsu=np.array([k == "rsu" for k in frames.agent_kinds[1:]]))
 
 
+def box_quality_tables(features, rows: np.ndarray) -> np.ndarray:
+    """Per frame, received subset and cell: the BEV IoU with its labelled vehicle of the box the cell's best positive
+    anchor predicts at that subset (0 where the cell holds no positive anchor): (F, S, C) float32.
+
+    A positive anchor's GT box is its regression target decoded; its prediction is the subset's regression output
+    decoded, with the direction bin applied to both, so the IoU is the localisation AP@0.5 / AP@0.7 checks."""
+    from .perception.anchors import apply_direction, decode_boxes
+    from .perception.config import detector_config_from_dict
+    from .perception.geometry import box_corners_bev, quad_intersection_area
+
+    cfg = detector_config_from_dict(features.detector_config)
+    anchors = features.anchors  # (H, W, A, 7)
+    h, w, a = anchors.shape[:3]
+    c = h * w
+    s = 1 << features.num_collaborators
+    out = np.zeros((len(rows), s, c), np.float32)
+    for i, r in enumerate(np.asarray(rows, np.int64)):
+        tg = features.targets(int(r))
+        pos = np.flatnonzero(tg.labels.reshape(-1) == 1)  # positive anchors, flat over (H, W, A)
+        if len(pos) == 0:
+            continue
+        flat_anchors = anchors.reshape(-1, 7)[pos]
+        gt = decode_boxes(tg.reg.reshape(-1, 7)[pos], flat_anchors)
+        gt[:, 6] = apply_direction(gt[:, 6], tg.dir.reshape(-1)[pos], cfg.dir_offset)
+        t = features.tables(int(r), ("cls", "reg", "dir"))
+        reg = np.asarray(t["reg"], np.float32).reshape(s, -1, 7)[:, pos]  # (S, P, 7)
+        dr = np.asarray(t["dir"], np.float32).reshape(s, -1, 2)[:, pos]
+        pred = decode_boxes(reg, flat_anchors[None])
+        pred[..., 6] = apply_direction(pred[..., 6], (dr[..., 1] > dr[..., 0]).astype(np.int64), cfg.dir_offset)
+        pa = pred.reshape(-1, 7)
+        gb = np.broadcast_to(gt[None], pred.shape).reshape(-1, 7)
+        inter = quad_intersection_area(box_corners_bev(pa), box_corners_bev(gb))
+        union = pa[:, 3] * pa[:, 4] + gb[:, 3] * gb[:, 4] - inter
+        iou = np.where(union > 0, inter / np.maximum(union, 1e-9), 0.0).reshape(s, len(pos))
+        # per cell: the positive anchor the detector scores highest at that subset
+        score = np.asarray(t["cls"], np.float32).reshape(s, -1)[:, pos]  # (S, P) logits
+        cell = pos // a
+        best = np.full((s, c), -np.inf, np.float32)
+        np.maximum.at(best, (slice(None), cell), score)
+        is_best = score >= best[:, cell]
+        q = np.zeros((s, c), np.float32)
+        np.maximum.at(q, (slice(None), cell), np.where(is_best, iou, 0.0).astype(np.float32))
+        out[i] = q
+    return out
+
+
 @dataclass
 class EpisodeOutcome:
     """Detections of each episode's final fused map, with the GT needed for AP."""

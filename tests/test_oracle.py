@@ -19,11 +19,13 @@ from envdata import random_scheduling_data
 
 def _problem(slots: int, frames: int = 5, bits: float = 1024.0, seed: int = 0):
     data = random_scheduling_data(frames=frames, n=3, hw=(8, 8), seed=seed)
-    data.objects = np.random.default_rng(seed).random((frames, data.num_cells)) < 0.2
+    rng = np.random.default_rng(seed)
+    data.objects = rng.random((frames, data.num_cells)) < 0.2
+    data.box_iou = rng.uniform(0.3, 1.0, data.tau_e.shape).astype(np.float32)  # box quality per subset and cell
     env = SchedulingEnv(data, EnvConfig(interval_ms=5.0 * slots, channel=ChannelConfig(bits_per_cell=bits)))
     fr = np.arange(frames)
     env.reset(fr)
-    values = cell_proxy_table(data.tau_e, data.objects, env.zeta, OracleConfig())
+    values = cell_proxy_table(data.tau_e, data.objects, env.zeta, OracleConfig(), data.box_iou)
     return data, env, fr, values
 
 

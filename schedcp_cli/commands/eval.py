@@ -10,7 +10,7 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from ..config import parse_bandwidths_khz, parse_duration_ms, resolve_cache_root
+from ..config import DEFAULT_BANDWIDTHS, parse_bandwidths_khz, parse_duration_ms, resolve_cache_root
 from ._common import CacheOption, console, handle_errors
 
 
@@ -40,6 +40,7 @@ def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
 
 def render_eval(summary: dict) -> None:
     """One compact table per figure of merit: a row per method, a column per bandwidth, the best scheduler in bold."""
+    from ..evaluate import REFERENCES
     bws = summary["bandwidths_khz"]
     k = summary["seeds"]
     for metric, title, fmt in (("ap50", "AP@0.5", "{:.3f}"), ("ap70", "AP@0.7", "{:.3f}"),
@@ -53,7 +54,7 @@ def render_eval(summary: dict) -> None:
         best = []
         for b in range(len(bws)):
             vals = [m[metric][b] for n, m in summary["methods"].items()
-                    if n not in ("full_collab", "no_collab") and m[metric][b] is not None]
+                    if n not in REFERENCES and m[metric][b] is not None]
             best.append(max(vals) if vals else None)
         for name, m in summary["methods"].items():
             cells = []
@@ -63,7 +64,7 @@ def render_eval(summary: dict) -> None:
                     cells.append("-")
                     continue
                 txt = fmt.format(v) + (f"±{fmt.format(c)}" if k > 1 and c is not None else "")
-                if metric != "rate_mbps" and best[b] is not None and name not in ("full_collab", "no_collab") \
+                if metric != "rate_mbps" and best[b] is not None and name not in REFERENCES \
                         and abs(v - best[b]) < 1e-12:
                     txt = f"[bold green]{txt}[/]"
                 cells.append(txt)
@@ -78,6 +79,8 @@ VERDICT_STYLE = {"better": "bold green", "worse": "red", "tie": "dim"}
 def render_paired(summary: dict) -> None:
     """Per AP metric: each scheduler's paired difference to the best paper baseline and to the best heuristic, with
     the verdict of its 95 % interval over scenes and seeds (eval.json's ``paired`` block has the intervals)."""
+    from ..policies import BOUNDS
+
     p = summary.get("paired")
     if not p:
         return
@@ -99,7 +102,7 @@ def render_paired(summary: dict) -> None:
         for bw in bws:
             t.add_column(f"{bw:g} kHz", justify="right")
         for name, entry in p["methods"].items():
-            if name in ("full_collab", "no_collab"):
+            if name in BOUNDS:
                 continue
             rows = entry[metric]
             t.add_row(name, *[f"{cell(a)} / {cell(h)}" for a, h in zip(rows["best_paper_baseline"],
@@ -111,7 +114,7 @@ def register(app: typer.Typer) -> None:
     @app.command("eval")
     @handle_errors
     def eval_cmd(
-        bandwidth: str = typer.Option("200-600kHz", "--bandwidth", help="e.g. 200-600kHz, 300kHz, 0.2-0.6MHz, 200,300,600kHz."),
+        bandwidth: str = typer.Option(DEFAULT_BANDWIDTHS, "--bandwidth", help="e.g. 200-600kHz, 300kHz, 0.2-0.6MHz, 25,50,100,200-600kHz (the default: the regime map)."),
         step: float = typer.Option(100.0, "--step", help="Step of a bandwidth range, kHz."),
         methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated: built-in names, trained agent names, or module:Class."),
         interval: str = typer.Option("200ms", "--interval", help="Sensor interval (a multiple of the 5 ms slot)."),
@@ -120,6 +123,7 @@ def register(app: typer.Typer) -> None:
         first_seed: int = typer.Option(0, "--first-seed", help="Seeds first..first+K-1: channel seed k meets agent seed k."),
         dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
         bits_per_cell: Optional[float] = typer.Option(None, "--bits-per-cell", help="D: feature bits per BEV cell."),
+        oracle_beam: int = typer.Option(32, "--oracle-beam", help="Beam width of the label-aware oracle's schedule search."),
         cache: Optional[Path] = CacheOption,
     ) -> None:
         """Evaluate every scheduler at every bandwidth on the test frames (paired channel draws)."""
@@ -131,6 +135,7 @@ def register(app: typer.Typer) -> None:
                          interval_ms=parse_duration_ms(interval), frames=frames, seeds=seeds, first_seed=first_seed)
         if bits_per_cell is not None:
             cfg.channel.bits_per_cell = bits_per_cell
+        cfg.oracle.beam_width = oracle_beam
         root = resolve_cache_root(cache)
         with RichProgress(console) as progress:
             result = run_eval(cfg, root, progress)
