@@ -148,7 +148,7 @@ def test_shipped_examples_parse():
     root = Path(__file__).resolve().parents[1] / "examples"
     sizes = {p.name: len(plan_trials(load_sweep_toml(p))) for p in sorted(root.glob("sweep_*.toml"))}
     assert sizes == {"sweep_interval.toml": 3, "sweep_lambda.toml": 18, "sweep_seeds.toml": 10,
-                     "sweep_variants.toml": 10}
+                     "sweep_train_bandwidth.toml": 15, "sweep_variants.toml": 10}
     from schedcp_cli.sweep import build_train_config
 
     variants = {t.sections["train"]["reward"]: build_train_config("synthetic-quick", t.sections, "x")
@@ -180,3 +180,24 @@ def test_tune_config_checks_and_best_config_roundtrip(tmp_path):
     tcfg = train_config_for(TuneConfig(episodes=500), params, "x")
     assert tcfg.train.ddqn.batch_size == 128 and isinstance(tcfg.train.ddqn.batch_size, int)
     assert tcfg.train.val_every == 200 and tcfg.train.episodes == 500
+
+
+def test_train_bandwidth_example_runs_on_the_tiny_preset(tiny_pipeline, tmp_path):
+    """examples/sweep_train_bandwidth.toml as shipped, on the tiny world with short trainings and two seeds."""
+    import tomllib
+
+    src = Path(__file__).resolve().parents[1] / "examples" / "sweep_train_bandwidth.toml"
+    doc = tomllib.loads(src.read_text())
+    text = src.read_text().replace('dataset = "synthetic-quick"', 'dataset = "synthetic-tiny"')
+    text = text.replace('"train.seed" = [0, 1, 2, 3, 4]', '"train.seed" = [0, 1]')
+    text = text.replace('reward = "label-free"', 'reward = "label-free"\nepisodes = 100')
+    cfg_path = tmp_path / "tb.toml"
+    cfg_path.write_text(text)
+    r = CliRunner().invoke(app, ["sweep", "--config", str(cfg_path), "--sequential", "--cache", str(tiny_pipeline)])
+    assert r.exit_code == 0, r.output
+    merged = json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "sweep_train_bandwidth.json").read_text())
+    trained = sorted({g["train.bandwidth_khz"] for g in merged["groups"]})
+    assert trained == doc["sweep"]["grid"]["train.bandwidth_khz"]
+    tested = sorted({g["bandwidth_khz"] for g in merged["groups"]})
+    assert tested == doc["eval"]["bandwidths_khz"]
+    assert all(g["n"] == 2 for g in merged["groups"])  # both seeds of every training bandwidth
