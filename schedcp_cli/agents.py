@@ -214,7 +214,11 @@ class DDQNPolicy:
         return np.argmax(q, axis=1)
 
 
-def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | None = None) -> DDQNPolicy:
+AGENT_WEIGHTS = ("best", "final")  # which weights of a trained agent schedule: best validation return, or the last
+
+
+def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | None = None,
+                      weights: str = "best") -> DDQNPolicy:
     """The agent of training seed ``seed`` under ``agents/<name>/``; evaluation pairs agent seed k with channel seed
     k, so a seed that was not trained is an error (never silently another seed's agent)."""
     d = name_dir / f"seed_{seed}"
@@ -233,9 +237,15 @@ def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | No
     if num_collaborators is not None and payload["num_actions"] != num_collaborators:
         raise CacheError(f"{d}: agent trained for {payload['num_actions']} collaborators, data has "
                          f"{num_collaborators}", hint="retrain with `schedcp train`")
+    if weights not in AGENT_WEIGHTS:
+        raise SchedcpError(f"--agent-weights '{weights}': expected {' or '.join(AGENT_WEIGHTS)}")
     dq = DDQNConfig(**{**cfg["train"]["ddqn"], "hidden": tuple(cfg["train"]["ddqn"]["hidden"])})
     agent = DDQNAgent(payload["obs_dim"], payload["num_actions"], dq)
     agent.load_state_dict(payload["agent"])
+    best = (payload.get("state") or {}).get("best_online")
+    if weights == "best" and best is not None:
+        # the weights of the highest validation return (validation frames, never the test split)
+        agent.online.load_state_dict(best)
     return DDQNPolicy(agent, name_dir.name, bool(cfg.get("time_feature", False)),
                       bool(cfg.get("lookahead_feature", False)))
 

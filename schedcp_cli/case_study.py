@@ -293,6 +293,8 @@ def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progr
     requested = cfg.methods
     if requested is None:
         requested = [m for m in CASE_METHODS if m not in ("schedcp", "schedcp_wl") or (agents_dir / m).is_dir()]
+    if "oracle" in requested:
+        raise SchedcpError("--methods oracle: the label-aware oracle is a reference of `schedcp eval` only")
     methods = resolve_methods([m for m in requested if m not in REFERENCE], agents_dir)
 
     data = load_scheduling_data(features, frames, "test", cfg.channel, seed=cfg.seed, rows=np.array([src.row]))

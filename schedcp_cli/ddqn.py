@@ -311,6 +311,19 @@ class TrainState:
     curve_returns: list[float] = field(default_factory=list)
     losses: list[float] = field(default_factory=list)
     rng_state: dict | None = None
+    best_episode: int = -1  # the validation point with the highest return so far (-1: none yet)
+    best_return: float = float("-inf")
+    best_online: dict | None = None  # the online network's weights at that point
+
+
+def record_validation(state: TrainState, agent: "DDQNAgent", value: float) -> None:
+    """Append a validation point to the curve (Fig. 6) and keep the weights of the best one (ties: the earlier)."""
+    state.curve_episodes.append(state.episode)
+    state.curve_returns.append(value)
+    if value > state.best_return:
+        state.best_return = float(value)
+        state.best_episode = int(state.episode)
+        state.best_online = {k: v.detach().clone() for k, v in agent.online.state_dict().items()}
 
 
 def greedy_return(agent: DDQNAgent, env: Any, frames: np.ndarray) -> float:
@@ -364,8 +377,7 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
     next_val = (state.episode // cfg.val_every + 1) * cfg.val_every
     next_ckpt = (state.episode // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     if state.episode == 0:
-        state.curve_episodes.append(0)
-        state.curve_returns.append(greedy_return(agent, val_env, val_frames))
+        record_validation(state, agent, greedy_return(agent, val_env, val_frames))
     while state.episode < cfg.episodes:
         e = min(cfg.parallel_episodes, cfg.episodes - state.episode)
         frames = rng.integers(0, n_frames, size=e)
@@ -392,8 +404,7 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
             if state.episode % dq.target_every == 0:
                 agent.sync_target()
         if state.episode >= next_val or state.episode >= cfg.episodes:
-            state.curve_episodes.append(state.episode)
-            state.curve_returns.append(greedy_return(agent, val_env, val_frames))
+            record_validation(state, agent, greedy_return(agent, val_env, val_frames))
             next_val = (state.episode // cfg.val_every + 1) * cfg.val_every
         state.rng_state = rng.bit_generator.state
         if on_checkpoint is not None and (state.episode >= next_ckpt or state.episode >= cfg.episodes):

@@ -45,6 +45,7 @@ class EvalConfig:
     split: str = "test"
     channel: ChannelConfig = field(default_factory=ChannelConfig)
     oracle: OracleConfig = field(default_factory=OracleConfig)
+    agent_weights: str = "best"  # trained agents: the weights of their best validation return, or "final"
 
 
 @dataclass
@@ -206,7 +207,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
             if box_iou is None:  # labels and boxes only: the same for every seed
                 box_iou = box_quality_tables(features, np.array([rows_by_frame[int(f)] for f in frame_ids]))
             data.box_iou = box_iou
-        policies = {m: _make_policy(m, agents_dir, seed, data.num_collaborators) for m in methods
+        policies = {m: _make_policy(m, agents_dir, seed, data.num_collaborators, cfg.agent_weights) for m in methods
                     if m not in REFERENCES}
         # the oracle runs last: the heuristics' schedules at the same seed and bandwidth are among its candidates
         order = [m for m in methods if m != ORACLE] + ([ORACLE] if ORACLE in methods else [])
@@ -254,7 +255,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
     summary: dict[str, Any] = {
         "dataset": cfg.dataset, "bandwidths_khz": list(cfg.bandwidths_khz), "interval_ms": cfg.interval_ms,
         "frames": n_frames, "scenes": int(len(np.unique(scene_of_frame))), "seeds": cfg.seeds,
-        "first_seed": cfg.first_seed, "split": cfg.split,
+        "first_seed": cfg.first_seed, "split": cfg.split, "agent_weights": cfg.agent_weights,
         "features_path": str(fpath), "bits_per_cell": cfg.channel.bits_per_cell, "methods": {},
     }
     for m in methods:
@@ -339,18 +340,53 @@ def paired_comparisons(per_seed: dict[str, dict[str, np.ndarray]], frame_matches
                                  "hi": _num(d["hi"]), "verdict": d["verdict"]})
                 entry[k][ref_name] = rows
         out["methods"][m] = entry
+    out["gap_growth"] = gap_growth(per_seed, reps, resamples, methods, bandwidths)
     return out, intervals
+
+
+GAP_GROWTH_RANGE_KHZ = (200.0, 600.0)  # the paper's "the gap grows with bandwidth" is read over its own range
+
+
+def gap_growth(per_seed: dict[str, dict[str, np.ndarray]], reps: dict[tuple[str, str, int], np.ndarray], resamples,
+               methods: list[str], bandwidths: list[float]) -> dict[str, Any]:
+    """Does a method's lead over each paper baseline and Greedy grow from 200 to 600 kHz? For every pair: the change
+    of the paired difference, [AP(m) - AP(ref)] at 600 kHz minus the same at 200 kHz, with its paired interval (the
+    same replicates). Empty when the grid lacks either end."""
+    from .significance import percentile_interval, seed_mean, verdict
+
+    lo_bw, hi_bw = GAP_GROWTH_RANGE_KHZ
+    idx = {bw: i for i, bw in enumerate(bandwidths)}
+    if lo_bw not in idx or hi_bw not in idx:
+        return {}
+    a, z = idx[lo_bw], idx[hi_bw]
+    out: dict[str, Any] = {"from_khz": lo_bw, "to_khz": hi_bw, "methods": {}}
+    for m in methods:
+        if m in REFERENCES:
+            continue
+        entry: dict[str, Any] = {}
+        for k in AP_METRICS:
+            entry[k] = {}
+            for ref in PAIRWISE:
+                if ref not in per_seed or ref == m:
+                    continue
+                point = float(np.mean((per_seed[m][k][:, z] - per_seed[ref][k][:, z])
+                                      - (per_seed[m][k][:, a] - per_seed[ref][k][:, a])))
+                rep = (reps[(m, k, z)] - reps[(ref, k, z)]) - (reps[(m, k, a)] - reps[(ref, k, a)])
+                lo, hi = percentile_interval(seed_mean(rep, resamples))
+                entry[k][ref] = {"delta": _num(point), "lo": _num(lo), "hi": _num(hi), "verdict": verdict(lo, hi)}
+        out["methods"][m] = entry
+    return out
 
 
 def _num(x: float) -> float | None:
     return None if not np.isfinite(x) else round(float(x), 6)
 
 
-def _make_policy(name: str, agents_dir: Path, seed: int, num_collaborators: int):
+def _make_policy(name: str, agents_dir: Path, seed: int, num_collaborators: int, weights: str = "best"):
     if (agents_dir / name).is_dir():
         from .agents import load_agent_policy
 
-        return load_agent_policy(agents_dir / name, seed=seed, num_collaborators=num_collaborators)
+        return load_agent_policy(agents_dir / name, seed=seed, num_collaborators=num_collaborators, weights=weights)
     if name == "random":
         return load_policy("random", seed=seed)
     return load_policy(name)

@@ -159,6 +159,10 @@ def build_report(ddir: Path) -> Report:
                 + [["total (wall clock of the last run; sum over stages)", "", _f(demo.get("total_s"), 1),
                     _f(demo.get("computed_total_s"), 1)]])
 
+    # ---- verdicts first
+    r.h(2, "The paper's claims on this data")
+    _verdict_section(r, ddir, ev)
+
     # ---- setup
     r.h(2, "Data and detector")
     if pre:
@@ -290,6 +294,94 @@ def _eval_section(r: Report, ev: dict, fig: Path) -> None:
         r.p(f"Rate order at {bws[0]:g} kHz, ours: " + " > ".join(NAMES[m] for m in rank) + "; paper's (Table IV): "
             "Max Rate > Nearest > SchedCP > SchedCP-wl > RR.")
     r.img(fig / "rate_vs_bandwidth.png", "Table IV as a plot: average rate of the scheduled links")
+
+
+CLAIM_WORDS = {"better": "holds", "tie": "tie", "worse": "does not hold"}
+CLAIMS = [  # (text, method, reference): the paper's comparisons (Section IV-B, IV-C)
+    ("SchedCP beats Nearest", "schedcp", "nearest"),
+    ("SchedCP beats RR", "schedcp", "round_robin"),
+    ("SchedCP beats Max Rate", "schedcp", "max_rate"),
+    ("SchedCP-wl beats Max Rate", "schedcp_wl", "max_rate"),
+    ("SchedCP-wl beats Nearest", "schedcp_wl", "nearest"),
+    ("SchedCP-wl beats RR", "schedcp_wl", "round_robin"),
+]
+BINDING_MAX_KHZ = 100.0  # the binding regime: where the schedulers separate (docs/study.md)
+
+
+def _claim_cell(rows: list[dict] | None, b: int | None) -> str:
+    if rows is None or b is None or rows[b].get("verdict") in (None, "reference"):
+        return "not measured"
+    row = rows[b]
+    return f"{CLAIM_WORDS[row['verdict']]} ({row['delta']:+.3f} [{row['lo']:+.3f}, {row['hi']:+.3f}])"
+
+
+def _claim_range(rows: list[dict] | None, idx: list[int], bws: list[float]) -> str:
+    if rows is None or not idx:
+        return "not measured"
+    groups: dict[str, list[str]] = {}
+    for b in idx:
+        v = rows[b].get("verdict")
+        if v in CLAIM_WORDS:
+            groups.setdefault(CLAIM_WORDS[v], []).append(f"{bws[b]:g}")
+    return "; ".join(f"{w} at {', '.join(x)} kHz" for w, x in groups.items()) or "not measured"
+
+
+def _verdict_section(r: Report, ddir: Path, ev: dict | None) -> None:
+    """One line per paper claim and regime: holds / tie / does not hold, from the paired intervals of eval.json."""
+    if not ev or not ev.get("paired"):
+        r.p("Not measured yet: `schedcp eval` (with the trained agents) writes the paired comparisons these "
+            "verdicts read.")
+        return
+    bws = ev["bandwidths_khz"]
+    pm = ev["paired"]["methods"]
+    b300 = _bw_index(ev, 300.0)
+    binding = [i for i, b in enumerate(bws) if b <= BINDING_MAX_KHZ]
+    paper = [i for i, b in enumerate(bws) if 200.0 <= b <= 600.0]
+    bt = ev["paired"]["bootstrap"]
+    r.p(f"Each claim is tested with the paired difference in AP on the same {ev['frames']} test frames and channel "
+        f"draws, mean over {bt['seeds']} seed(s), and its 95% bootstrap interval over the {bt['scenes']} test "
+        "scenes and the seeds: **holds** where the interval lies above zero, **does not hold** where it lies "
+        "below, **tie** where it contains zero. Numbers: difference [interval] in AP points.")
+    rows = []
+    for text, m, ref in CLAIMS:
+        if m not in pm:
+            rows.append([text, "agent not trained", "-", "-", "-"])
+            continue
+        for metric, label in (("ap50", "AP@0.5"), ("ap70", "AP@0.7")):
+            pr = pm[m][metric].get(ref)
+            rows.append([f"{text} ({label})", _claim_cell(pr, b300), _claim_range(pr, paper, bws),
+                         _claim_range(pr, binding, bws)])
+    growth = (ev["paired"].get("gap_growth") or {}).get("methods", {})
+    for m in ("schedcp", "schedcp_wl"):
+        for metric, label in (("ap50", "AP@0.5"), ("ap70", "AP@0.7")):
+            g = (growth.get(m) or {}).get(metric, {}).get("max_rate")
+            cell = "not measured" if not g else (f"{CLAIM_WORDS[g['verdict']]} ({g['delta']:+.3f} "
+                                                 f"[{g['lo']:+.3f}, {g['hi']:+.3f}])")
+            rows.append([f"{NAMES[m]}'s lead over Max Rate grows from 200 to 600 kHz ({label})", "-", cell, "-"])
+    for iv in (20, 50, 100):
+        short = _load(ddir / "results" / f"eval_{iv}ms.json")
+        if not short or "schedcp_wl" not in (short.get("paired") or {}).get("methods", {}):
+            rows.append([f"Fig. 10: SchedCP-wl ahead of the best paper baseline at {iv} ms", "not measured", "-", "-"])
+            continue
+        b = _bw_index(short, 300.0)
+        for metric, label in (("ap50", "AP@0.5"), ("ap70", "AP@0.7")):
+            pr = short["paired"]["methods"]["schedcp_wl"][metric]["best_paper_baseline"]
+            sb = short["bandwidths_khz"]
+            rows.append([f"Fig. 10: SchedCP-wl ahead of the best paper baseline at {iv} ms ({label})",
+                         _claim_cell(pr, b),
+                         _claim_range(pr, [i for i, x in enumerate(sb) if 200.0 <= x <= 600.0], sb),
+                         _claim_range(pr, [i for i, x in enumerate(sb) if x <= BINDING_MAX_KHZ], sb)])
+    r.table(["claim", "at 300 kHz (the paper's setting)", "200-600 kHz (the paper's range)",
+             f"binding regime (<= {BINDING_MAX_KHZ:g} kHz)"], rows)
+    head = ev.get("headroom")
+    if head:
+        cells = []
+        for metric, label in (("ap50", "AP@0.5"), ("ap70", "AP@0.7")):
+            cells.append(label + ": " + ", ".join(
+                f"{row['bandwidth_khz']:g} kHz {row['delta']:+.3f}" for row in head[metric]
+                if row.get("delta") is not None))
+        r.p("Headroom (the label-aware oracle minus the best heuristic, in AP points; what any scheduler could still "
+            "gain on this data): " + "; ".join(cells) + ".")
 
 
 def _paired_row(ev: dict, method: str, metric: str, reference: str, b: int | None) -> dict | None:

@@ -115,6 +115,18 @@ def test_curve_every_val_every_episodes_and_target_sync_count():
     assert agent.updates == len(st.losses) > 0
 
 
+def test_best_validation_weights_are_kept_and_score_the_best_return():
+    from schedcp_cli.ddqn import greedy_return
+
+    _, env, venv = small_setup()
+    agent, st = train_ddqn(env, venv, np.arange(4), tiny_train_cfg(episodes=600))
+    assert st.best_return == max(st.curve_returns)
+    assert st.best_episode == st.curve_episodes[int(np.argmax(st.curve_returns))]
+    best = DDQNAgent(env.obs_dim, env.n, agent.cfg)
+    best.online.load_state_dict(st.best_online)
+    assert greedy_return(best, venv, np.arange(4)) == pytest.approx(st.best_return, abs=1e-6)
+
+
 class _Bandit:
     """A two-link problem where link 1 always pays 1 and link 0 pays 0; the state is noise."""
 
