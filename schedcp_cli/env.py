@@ -79,6 +79,7 @@ class SchedulingData:
     objects: np.ndarray | None = None  # (F, C) bool: cells holding a positive anchor of a labelled object
     is_rsu: np.ndarray | None = None  # (N,) bool: collaborator j is a roadside unit (None: none is)
     box_iou: np.ndarray | None = None  # (F, S, C): IoU of each cell's best positive box (the oracle's proxy only)
+    vehicle_of_cell: np.ndarray | None = None  # (F, C): the labelled vehicle of each cell, -1 for none (the oracle)
 
     @property
     def num_frames(self) -> int:

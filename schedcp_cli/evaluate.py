@@ -162,7 +162,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
     """Evaluate every method at every bandwidth over ``cfg.seeds`` channel seeds on the test frames."""
     from .data.frames import FramesCache
     from .perception.features import FeaturesCache
-    from .scheduling_data import box_quality_tables, decode_final, features_path_for, load_scheduling_data
+    from .scheduling_data import decode_final, features_path_for, load_scheduling_data, vehicle_box_tables
     from .perception.ap import ap_from_frame_matches, match_frame_thresholds
 
     progress = progress or NullProgress()
@@ -194,7 +194,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
     n_frames = 0
     frame_ids = None
     oracle_exact = None
-    box_iou = None
+    vehicles = None
     for si in range(cfg.seeds):
         seed = cfg.first_seed + si
         data = load_scheduling_data(features, frames, cfg.split, cfg.channel, seed=seed, max_frames=cfg.frames)
@@ -203,10 +203,10 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
         n_frames = data.num_frames
         frame_ids = data.frame_ids
         ep_frames = np.arange(data.num_frames)
-        if ORACLE in methods and cfg.oracle.proxy == "localised":
-            if box_iou is None:  # labels and boxes only: the same for every seed
-                box_iou = box_quality_tables(features, np.array([rows_by_frame[int(f)] for f in frame_ids]))
-            data.box_iou = box_iou
+        if ORACLE in methods:
+            if vehicles is None:  # labels and boxes only: the same for every seed
+                vehicles = vehicle_box_tables(features, np.array([rows_by_frame[int(f)] for f in frame_ids]))
+            data.vehicle_of_cell, data.box_iou = vehicles
         policies = {m: _make_policy(m, agents_dir, seed, data.num_collaborators, cfg.agent_weights) for m in methods
                     if m not in REFERENCES}
         # the oracle runs last: the heuristics' schedules at the same seed and bandwidth are among its candidates

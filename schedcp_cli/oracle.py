@@ -2,25 +2,27 @@
 
 It knows what no scheduler at the ego knows: the labels and the whole interval's channel in advance. For each test
 frame and channel draw it searches the schedules a_1..a_T (one collaborator per slot) for the one that maximises a
-per-frame proxy of AP computed from the labels on the exact subset tables:
+per-frame proxy of AP computed from the labels on the exact subset tables. Per labelled vehicle o and received set:
 
-    proxy(mask) = sum over labelled object cells of 1[tau_e >= zeta] (1[IoU >= 0.5] + 1[IoU >= 0.7]) / 2
-                  - fp_weight * sum over other cells of 1[tau_e >= zeta]
-                  + tie_weight * (sum_object tau_e - sum_other tau_e)
+    q_o = 1[tau_e(c*) >= zeta] (1[IoU(c*) >= 0.5] + 1[IoU(c*) >= 0.7]) / 2,   c* = argmax over o's cells of tau_e
 
-(object cells: the cells holding a positive anchor of a labelled vehicle; tau_e: the fused confidence at the
-cell's received subset; IoU: of the box the cell's best positive anchor predicts at that subset with its vehicle;
-zeta: the detector's score threshold). The counts follow what AP pools: vehicles found with a box good enough for
-each IoU threshold, and false detections; the small continuous term breaks the many ties between schedules that flip
-the same cells. ``proxy = "objects"`` drops the IoU factor.
-``docs/scheduling.md`` gives the proxy's agreement with AP, measured on the training frames.
+(o's cells: those holding one of its positive anchors; tau_e: the fused confidence at the cell's received subset;
+IoU: of the box the cell's best positive anchor predicts there, with o's box), which is what AP@0.5 and AP@0.7 count
+for o: the detection the detector keeps for it (its highest-scoring cell) and whether its box is good enough. Then
+
+    proxy(mask) = sum_o q_o - fp_weight * sum over background cells of 1[tau_e >= zeta]
+                  + tie_weight * (sum over vehicle cells of tau_e - sum over background cells of tau_e)
+
+(background: cells whose anchors are all negatives) charges the false detections and breaks the many ties between schedules with the same counts. ``proxy =
+"detected"`` drops the IoU factor (q_o = 1[tau_e(c*) >= zeta]). ``docs/scheduling.md`` gives the proxy's agreement
+with AP, measured on the training frames.
 
 Search: the final received set depends on the schedule only through how many cells each collaborator delivered,
-and a slot adds a few cells, so the search keeps per candidate the received-subset mask and updates the proxy on the
-arriving cells only. Where N^T schedules are at most ``exact_limit`` (a 20 ms interval: 4 slots, 256 schedules) every
-schedule is kept: the result is the exact optimum of the proxy. Otherwise a beam of ``beam_width`` candidates per
-frame (distinct delivered-cell counts) survives each slot. The schedules of the heuristics evaluated beside it are
-candidates too, so the oracle is never below any of them on its proxy.
+and a slot adds a few cells, so a candidate keeps its received-subset mask and per-vehicle terms and its proxy is
+updated on the arriving cells only. Where N^T schedules are at most ``exact_limit`` (a 20 ms interval: 4 slots, 256
+schedules) every schedule is kept: the result is the exact optimum of the proxy. Otherwise a beam of ``beam_width``
+candidates per frame (distinct delivered-cell counts) survives each slot. The schedules of the heuristics evaluated
+beside it are candidates too, so the oracle is never below any of them on its proxy.
 """
 
 from __future__ import annotations
@@ -32,16 +34,15 @@ import numpy as np
 
 from .errors import SchedcpError
 
-PROXIES = ("localised", "objects")
+PROXIES = ("localised", "detected")
 
 
 @dataclass
 class OracleConfig:
     beam_width: int = 32  # candidates kept per frame after each slot
     exact_limit: int = 4096  # enumerate every schedule when N^T is at most this
-    proxy: str = "localised"  # "localised": object cells count when detected with a box of IoU >= 0.5 / 0.7;
-    #                          "objects": object cells count when detected at all
-    fp_weight: float = 1.0  # weight of a detected cell that holds no labelled object
+    proxy: str = "localised"  # "localised": a vehicle counts 1/2 at IoU >= 0.5 and 1/2 more at >= 0.7; "detected": 1
+    fp_weight: float = 1.0  # weight of a detected cell that holds no labelled vehicle
     tie_weight: float = 1e-3  # weight of the continuous confidence term (breaks ties between equal counts)
 
 
@@ -58,88 +59,173 @@ def validate_oracle(cfg: OracleConfig) -> None:
             raise SchedcpError(f"oracle {name} {v}: must be a finite number >= 0")
 
 
-def cell_proxy_table(tau_e: np.ndarray, objects: np.ndarray, zeta: float, cfg: OracleConfig,
-                     box_iou: np.ndarray | None = None) -> np.ndarray:
-    """Per frame, received subset and cell, the cell's term of the proxy: (F, S, C) float64 from tau_e (F, S, C),
-    the object cells (F, C) and, for the "localised" proxy, the IoU of each cell's best positive box (F, S, C)
-    (:func:`schedcp_cli.scheduling_data.box_quality_tables`): a detected object cell counts 1/2 for a box of IoU >=
-    0.5 and 1/2 more for IoU >= 0.7, as AP@0.5 and AP@0.7 would."""
-    obj = np.asarray(objects, bool)[:, None, :]
-    hit = (tau_e >= zeta).astype(np.float64)
+@dataclass
+class ProxyTables:
+    """What the proxy reads, for F frames (S subsets, C cells, O vehicles of at most M cells each)."""
+
+    cell_values: np.ndarray  # (F, S, C) float64: the per-cell terms (false detections, the tie-breaking term)
+    tau: np.ndarray  # (F, S, C) float32: tau_e per subset and cell
+    iou: np.ndarray  # (F, S, C) float32: the IoU of each cell's best positive box (1 for the "detected" proxy)
+    vehicle_cells: np.ndarray  # (F, O, M) int: each vehicle's cells, -1 padded
+    zeta: float
+
+    @property
+    def frames(self) -> int:
+        return int(self.tau.shape[0])
+
+    def vehicle_terms(self, masks: np.ndarray) -> np.ndarray:
+        """q_o of every vehicle at per-cell received subsets ``masks`` (F, ..., C) of these frames: (F, ..., O)."""
+        f = self.frames
+        vc = self.vehicle_cells
+        lead = masks.shape[1:-1]
+        flat = masks.reshape(f, -1, masks.shape[-1])  # (F, B, C)
+        safe = np.maximum(vc, 0)
+        sub = flat[np.arange(f)[:, None, None, None], np.arange(flat.shape[1])[None, :, None, None], safe[:, None]]
+        return self._terms(sub.astype(np.int64), safe[:, None], vc[:, None] >= 0).reshape(f, *lead, vc.shape[1])
+
+    def _terms(self, subsets: np.ndarray, cells: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """q_o from the subsets (F, ..., O, M) at vehicle cells ``cells`` (broadcastable): (F, ..., O)."""
+        f = self.frames
+        fi = np.arange(f).reshape((f,) + (1,) * (subsets.ndim - 1))
+        tau = np.where(valid, self.tau[fi, subsets, cells], -np.inf)
+        best = np.argmax(tau, axis=-1)[..., None]
+        t = np.take_along_axis(tau, best, -1)[..., 0]
+        q = np.take_along_axis(np.broadcast_to(self.iou[fi, subsets, cells], tau.shape), best, -1)[..., 0]
+        return (t >= self.zeta) * 0.5 * ((q >= 0.5).astype(np.float64) + (q >= 0.7))
+
+    def value(self, masks: np.ndarray) -> np.ndarray:
+        """The proxy of final received-subset masks (F, C), one per frame: (F,)."""
+        m = np.asarray(masks, np.int64)
+        cells = np.take_along_axis(self.cell_values, m[:, None, :], axis=1)[:, 0, :].sum(-1)
+        return cells + self.vehicle_terms(m).sum(-1)
+
+
+def proxy_tables(tau_e: np.ndarray, vehicle_of_cell: np.ndarray, zeta: float, cfg: OracleConfig,
+                 box_iou: np.ndarray | None = None) -> ProxyTables:
+    """The proxy's tables from tau_e (F, S, C), the labelled vehicle of each cell (F, C) (-1: none, -2: background,
+    where a detection is a false one) and, for the "localised" proxy, the IoU of each cell's best positive box
+    (F, S, C) (:func:`schedcp_cli.scheduling_data.vehicle_box_tables`). Cells beside a vehicle (neither its nor
+    background: their anchors overlap it) count neither way: non-maximum suppression folds them into its
+    detection."""
+    veh = np.asarray(vehicle_of_cell, np.int64)
+    f, s, c = tau_e.shape
     if cfg.proxy == "localised":
         if box_iou is None:
             raise SchedcpError("the localised oracle proxy needs the box IoU tables")
-        gain = hit * 0.5 * ((box_iou >= 0.5).astype(np.float64) + (box_iou >= 0.7))
+        iou = np.asarray(box_iou, np.float32)
     else:
-        gain = hit
-    count = np.where(obj, gain, -cfg.fp_weight * hit)
-    cont = np.where(obj, tau_e, -tau_e).astype(np.float64)
-    return count + cfg.tie_weight * cont
+        iou = np.ones_like(tau_e, dtype=np.float32)
+    obj = (veh >= 0)[:, None, :]
+    bg = (veh == -2)[:, None, :]
+    hit = (tau_e >= zeta).astype(np.float64)
+    cell_values = np.where(bg, -cfg.fp_weight * hit - cfg.tie_weight * tau_e, 0.0) \
+        + np.where(obj, cfg.tie_weight * tau_e, 0.0)
+    o = int(veh.max()) + 1 if veh.size and veh.max() >= 0 else 0
+    counts = np.zeros((f, max(o, 1)), np.int64)
+    for i in range(f):
+        counts[i, :o] = np.bincount(veh[i][veh[i] >= 0], minlength=o)[:o]
+    m = max(int(counts.max()), 1)
+    vehicle_cells = np.full((f, max(o, 1), m), -1, np.int64)
+    for i in range(f):
+        cells = np.flatnonzero(veh[i] >= 0)
+        ids = veh[i, cells]
+        order = np.argsort(ids, kind="stable")
+        cells, ids = cells[order], ids[order]
+        slot = np.arange(len(ids)) - np.searchsorted(ids, ids)
+        vehicle_cells[i, ids, slot] = cells
+    return ProxyTables(cell_values, np.asarray(tau_e, np.float32), iou, vehicle_cells, float(zeta))
 
 
-def proxy_of_masks(values: np.ndarray, masks: np.ndarray) -> np.ndarray:
-    """The proxy of final received-subset masks (E, C) of frames (E,) (``values``: (E, S, C) rows of those
-    frames): (E,)."""
-    e, c = masks.shape
-    return np.take_along_axis(values, masks.astype(np.int64)[:, None, :], axis=1)[:, 0, :].sum(-1)
-
-
-def schedule_search(values: np.ndarray, order: np.ndarray, grids: np.ndarray, present: np.ndarray,
-                    beam_width: int, exact_limit: int) -> tuple[np.ndarray, np.ndarray, bool]:
+def schedule_search(tables: ProxyTables, order: np.ndarray, rank: np.ndarray, grids: np.ndarray,
+                    present: np.ndarray, beam_width: int, exact_limit: int) -> tuple[np.ndarray, np.ndarray, bool]:
     """The best schedule per frame under the proxy.
 
-    ``values`` (F, S, C): :func:`cell_proxy_table` rows; ``order`` (F, N, C): each collaborator's transmission
-    order; ``grids`` (F, N, T): B_j^t per slot (the paired channel); ``present`` (F, N). Returns (actions (F, T),
-    proxy (F,), exact) where exact says every schedule was enumerated. The arithmetic of delivered cells is that of
+    ``order`` / ``rank`` (F, N, C): each collaborator's transmission order and each cell's position in it; ``grids``
+    (F, N, T): B_j^t per slot (the paired channel); ``present`` (F, N). Returns (actions (F, T), proxy (F,), exact)
+    where exact says every schedule was enumerated. The delivered-cell arithmetic is that of
     :meth:`schedcp_cli.env.SchedulingEnv.step`, so replaying the actions gives the same final masks."""
     f, n, c = order.shape
     t_slots = grids.shape[-1]
     exact = n ** t_slots <= exact_limit
     width = n ** t_slots if exact else int(beam_width)
-    chunk = max(1, int(4e7 // max(width * n * c, 1)))  # frames per pass: bounds the candidates' masks in memory
+    chunk = max(1, int(2e7 // max(width * n * c, 1)))  # frames per pass: bounds the candidates' masks in memory
     acts = np.zeros((f, t_slots), np.int64)
     best = np.zeros(f)
     for lo in range(0, f, chunk):
         sl = slice(lo, lo + chunk)
-        acts[sl], best[sl] = _search(values[sl], order[sl], grids[sl], present[sl], width, exact)
+        sub = ProxyTables(tables.cell_values[sl], tables.tau[sl], tables.iou[sl], tables.vehicle_cells[sl],
+                          tables.zeta)
+        acts[sl], best[sl] = _search(sub, order[sl], rank[sl], grids[sl], present[sl], width, exact)
     return acts, best, exact
 
 
-def _search(values: np.ndarray, order: np.ndarray, grids: np.ndarray, present: np.ndarray, width: int,
-            exact: bool) -> tuple[np.ndarray, np.ndarray]:
+def _search(tb: ProxyTables, order: np.ndarray, rank: np.ndarray, grids: np.ndarray, present: np.ndarray,
+            width: int, exact: bool) -> tuple[np.ndarray, np.ndarray]:
     f, n, c = order.shape
     t_slots = grids.shape[-1]
     bits = (1 << np.arange(n)).astype(np.int64)
     fi = np.arange(f)
-    none_present = ~present.any(1)
     allowed = present.copy()
-    allowed[none_present, 0] = True  # a frame with nobody present keeps link 0, as the baselines do
+    allowed[~present.any(1), 0] = True  # a frame with nobody present keeps link 0, as the baselines do
+    vc = tb.vehicle_cells  # (F, O, M)
+    o_max, m_max = vc.shape[1], vc.shape[2]
+    vsafe = np.maximum(vc, 0)
+    vvalid = vc >= 0
+    # the vehicle of each cell (-1: none), and the rank of each vehicle cell in every collaborator's order
+    veh_of = np.full((f, c), -1, np.int64)
+    ff, oo, mm = np.nonzero(vvalid)
+    veh_of[ff, vc[ff, oo, mm]] = oo
+    vrank = rank[fi[:, None, None, None], np.arange(n)[None, :, None, None], vsafe[:, None]]  # (F, N, O, M)
     # the candidates: W per frame; `score` is -inf for the padding of rows with fewer real candidates
     sent = np.zeros((f, 1, n), np.int64)
     carry = np.zeros((f, 1, n))
-    mask = np.zeros((f, 1, c), np.uint8 if n <= 8 else np.int64)
-    score = values[:, 0, :].sum(-1)[:, None].astype(np.float64)
+    mdt = np.uint8 if n <= 8 else np.int64
+    mask = np.zeros((f, 1, c), mdt)
+    terms = tb.vehicle_terms(mask)  # (F, 1, O)
+    score = (tb.cell_values[:, 0, :].sum(-1) + terms.sum(-1)[:, 0])[:, None]
     actions = np.zeros((f, 1, 0), np.int64)
+    ar = np.arange(n)
     for t in range(t_slots):
         w = sent.shape[1]
-        # every candidate extended by every collaborator: (F, W, N), as SchedulingEnv.step computes it
+        # every candidate extended by every collaborator, (F, W, N), as SchedulingEnv.step computes it
         g = grids[:, None, :, t] + carry
         n_new = np.floor(g).astype(np.int64)
         new_sent = np.minimum(sent + n_new, c)
         k = int((new_sent - sent).max())
-        delta = np.zeros((f, w, n))
+        delta = np.zeros(f * w * n)
+        upd_cand = upd_veh = upd_q = np.zeros(0, np.int64)
         if k > 0:
-            pos = sent[..., None] + np.arange(k)  # (F, W, N, K) ranks of the arriving cells
-            ok = pos < new_sent[..., None]
-            cells = np.take_along_axis(order[:, None, :, :], np.minimum(pos, c - 1), axis=3)
-            old = np.take_along_axis(mask[:, :, None, :], cells, axis=3).astype(np.int64)
-            new = old | bits[None, None, :, None]
-            fidx = fi[:, None, None, None]
-            delta = np.where(ok, values[fidx, new, cells] - values[fidx, old, cells], 0.0).sum(-1)
-        cand = np.where(np.isfinite(score)[:, :, None] & allowed[:, None, :], score[:, :, None] + delta, -np.inf)
+            # the arriving cells, as a flat list of (frame, candidate, link, cell) entries
+            pos = sent[..., None] + np.arange(k)
+            ef, ew, ej, ek = np.nonzero(pos < new_sent[..., None])
+            ecell = order[ef, ej, pos[ef, ew, ej, ek]]
+            ecand = (ef * w + ew) * n + ej
+            old = mask[ef, ew, ecell].astype(np.int64)
+            dv = tb.cell_values[ef, old | bits[ej], ecell] - tb.cell_values[ef, old, ecell]
+            delta += np.bincount(ecand, weights=dv, minlength=f * w * n)
+            # the vehicles they belong to, once per candidate, recomputed at the new received sets
+            ev = veh_of[ef, ecell]
+            keep = ev >= 0
+            key = ecand[keep] * o_max + ev[keep]
+            _, first = np.unique(key, return_index=True)
+            sel = np.flatnonzero(keep)[first]
+            lf, lw, lj, lv, lc = ef[sel], ew[sel], ej[sel], ev[sel], ecand[sel]
+            cells_v = vsafe[lf, lv]  # (L, M)
+            sub = mask[lf[:, None], lw[:, None], cells_v].astype(np.int64)
+            r_j = vrank[lf, lj, lv]  # (L, M)
+            arrived = (r_j >= sent[lf, lw, lj][:, None]) & (r_j < new_sent[lf, lw, lj][:, None])
+            sub = sub | np.where(arrived, bits[lj][:, None], 0)
+            tau = np.where(vvalid[lf, lv], tb.tau[lf[:, None], sub, cells_v], -np.inf)
+            best = np.argmax(tau, axis=1)
+            tb_ = tau[np.arange(len(lf)), best]
+            iou = tb.iou[lf, sub[np.arange(len(lf)), best], cells_v[np.arange(len(lf)), best]]
+            q = (tb_ >= tb.zeta) * 0.5 * ((iou >= 0.5).astype(np.float64) + (iou >= 0.7))
+            delta += np.bincount(lc, weights=q - terms[lf, lw, lv], minlength=f * w * n)
+            upd_cand, upd_veh, upd_q = lc, lv, q
+        cand = np.where(np.isfinite(score)[:, :, None] & allowed[:, None, :],
+                        score[:, :, None] + delta.reshape(f, w, n), -np.inf)
         flat = cand.reshape(f, w * n)
         # each child's delivered-cell counts and carried fractions: its parent's, with the chosen link's updated
-        ar = np.arange(n)
         child_sent = np.repeat(sent[:, :, None, :], n, axis=2)
         child_sent[:, :, ar, ar] = new_sent
         child_carry = np.repeat(carry[:, :, None, :], n, axis=2)
@@ -150,24 +236,36 @@ def _search(values: np.ndarray, order: np.ndarray, grids: np.ndarray, present: n
             pv = flat
         else:
             pick, pv = _top_distinct(flat, child_sent, c, min(width, w * n))
+        w2 = pick.shape[1]
         parent, choice = pick // n, pick % n
         old_sent = np.take_along_axis(sent, parent[..., None], 1)
         sent = np.take_along_axis(child_sent, pick[..., None], 1)
         carry = np.take_along_axis(child_carry, pick[..., None], 1)
-        mask = np.take_along_axis(mask, parent[..., None], 1)
+        rows = (fi[:, None] * w + parent).ravel()
+        mask = np.take(mask.reshape(f * w, c), rows, axis=0).reshape(f, w2, c)
+        terms = np.take(terms.reshape(f * w, -1), rows, axis=0).reshape(f, w2, -1)
         actions = np.concatenate([np.take_along_axis(actions, parent[..., None], 1), choice[..., None]], axis=2)
         score = np.array(pv, dtype=np.float64)
-        # the arriving cells of each kept candidate join its mask (valid entries only: no clipped duplicates)
+        alive = np.isfinite(score)
+        # the kept children's vehicle terms and masks at their arriving cells
+        child_of = np.full(f * w * n, -1, np.int64)
+        child_of[(fi[:, None] * (w * n) + pick).ravel()] = np.arange(f * w2)
+        if len(upd_cand):
+            ch = child_of[upd_cand]
+            ok = ch >= 0
+            ch = ch[ok]
+            ok2 = alive.ravel()[ch]
+            ch = ch[ok2]
+            terms.reshape(f * w2, -1)[ch, upd_veh[ok][ok2]] = upd_q[ok][ok2]
         lo = np.take_along_axis(old_sent, choice[..., None], 2)[..., 0]
         hi = np.take_along_axis(sent, choice[..., None], 2)[..., 0]
         kk = int((hi - lo).max())
         if kk > 0:
             pos = lo[..., None] + np.arange(kk)
-            ok = (pos < hi[..., None]) & np.isfinite(score)[..., None]
-            ff, ww, _ = np.nonzero(ok)
-            jj = choice[ff, ww]
-            cells = order[ff, jj, pos[ok]]
-            mask[ff, ww, cells] |= bits[jj].astype(mask.dtype)
+            ok = (pos < hi[..., None]) & alive[..., None]
+            af, aw, _ = np.nonzero(ok)
+            jj = choice[af, aw]
+            mask[af, aw, order[af, jj, pos[ok]]] |= bits[jj].astype(mask.dtype)
     best = np.argmax(score, axis=1)
     return actions[fi, best], score[fi, best]
 
@@ -207,6 +305,17 @@ class FixedSchedule:
         return self.actions[:, info["t"]]
 
 
+def oracle_tables(env: Any, frames: np.ndarray, cfg: OracleConfig) -> ProxyTables:
+    """The proxy's tables for the episodes of ``frames`` from the environment's data (labelled vehicles per cell
+    and, for the localised proxy, the box IoU tables)."""
+    data = env.data
+    if data.vehicle_of_cell is None:
+        raise SchedcpError("the oracle needs the labelled vehicle of each cell",
+                           hint="load the data with load_scheduling_data and vehicle_box_tables")
+    iou = None if data.box_iou is None else data.box_iou[frames]
+    return proxy_tables(data.tau_e[frames], data.vehicle_of_cell[frames], env.zeta, cfg, iou)
+
+
 def oracle_rollout(env: Any, frames: np.ndarray, cfg: OracleConfig, candidates: list[Any] = ()) -> Any:
     """The oracle on the episodes of ``frames`` at the environment's paired channel: the search's schedule, or a
     candidate's (RolloutResults of heuristics run on the same env and frames) where that one scores higher on the
@@ -215,22 +324,18 @@ def oracle_rollout(env: Any, frames: np.ndarray, cfg: OracleConfig, candidates: 
     from .evaluate import rollout
 
     validate_oracle(cfg)
-    data = env.data
-    if data.objects is None:
-        raise SchedcpError("the oracle needs the labelled object cells of each frame",
-                           hint="load the data with load_scheduling_data (features caches hold them)")
     frames = np.asarray(frames, np.int64)
-    iou = None if data.box_iou is None else data.box_iou[frames]
-    values = cell_proxy_table(data.tau_e[frames], data.objects[frames], env.zeta, cfg, iou)
+    tables = oracle_tables(env, frames, cfg)
     env.reset(frames)
-    acts, score, exact = schedule_search(values, data.order[frames], env.channel.grids_per_slot,
+    data = env.data
+    acts, score, exact = schedule_search(tables, data.order[frames], env.rank, env.channel.grids_per_slot,
                                          data.present[frames], cfg.beam_width, cfg.exact_limit)
     for res in candidates:
-        other = proxy_of_masks(values, res.masks)
+        other = tables.value(res.masks)
         better = other > score
         acts = np.where(better[:, None], res.actions, acts)
         score = np.where(better, other, score)
     out = rollout(env, FixedSchedule(acts), frames)
-    out.proxy = proxy_of_masks(values, out.masks)
+    out.proxy = tables.value(out.masks)
     out.exact = exact
     return out

@@ -105,12 +105,15 @@ def load_scheduling_data(features, frames: FramesCache, split: str, channel: Cha
                           objects=objects, is_rsu=np.array([k == "rsu" for k in frames.agent_kinds[1:]]))
 
 
-def box_quality_tables(features, rows: np.ndarray) -> np.ndarray:
-    """Per frame, received subset and cell: the BEV IoU with its labelled vehicle of the box the cell's best positive
-    anchor predicts at that subset (0 where the cell holds no positive anchor): (F, S, C) float32.
+def vehicle_box_tables(features, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame: the labelled vehicle of each cell (F, C) int: -1 where the cell holds no positive anchor, -2 where
+    every anchor of the cell is a negative (background: a detection there is a false one); and per received subset
+    and cell the BEV IoU with its vehicle of the box the cell's best positive anchor predicts at that subset
+    (F, S, C) float32 (0 where no positive anchor).
 
-    A positive anchor's GT box is its regression target decoded; its prediction is the subset's regression output
-    decoded, with the direction bin applied to both, so the IoU is the localisation AP@0.5 / AP@0.7 checks."""
+    A positive anchor's GT box is its regression target decoded (the labelled box nearest to it identifies the
+    vehicle); its prediction is the subset's regression output decoded, with the direction bin
+    applied to both, so the IoU is the localisation AP@0.5 / AP@0.7 checks."""
     from .perception.anchors import apply_direction, decode_boxes
     from .perception.config import detector_config_from_dict
     from .perception.geometry import box_corners_bev, quad_intersection_area
@@ -121,14 +124,20 @@ def box_quality_tables(features, rows: np.ndarray) -> np.ndarray:
     c = h * w
     s = 1 << features.num_collaborators
     out = np.zeros((len(rows), s, c), np.float32)
+    vehicle = np.full((len(rows), c), -1, np.int64)
     for i, r in enumerate(np.asarray(rows, np.int64)):
         tg = features.targets(int(r))
+        vehicle[i, (tg.labels.reshape(c, a) == 0).all(1)] = -2  # background cells
         pos = np.flatnonzero(tg.labels.reshape(-1) == 1)  # positive anchors, flat over (H, W, A)
         if len(pos) == 0:
             continue
         flat_anchors = anchors.reshape(-1, 7)[pos]
         gt = decode_boxes(tg.reg.reshape(-1, 7)[pos], flat_anchors)
         gt[:, 6] = apply_direction(gt[:, 6], tg.dir.reshape(-1)[pos], cfg.dir_offset)
+        # the vehicle of each positive anchor: the labelled box its decoded target lies on
+        boxes, _ = features.gt(int(r))
+        d = np.hypot(gt[:, None, 0] - boxes[None, :, 0], gt[:, None, 1] - boxes[None, :, 1])
+        veh = np.argmin(d, axis=1) if len(boxes) else np.zeros(len(pos), np.int64)
         t = features.tables(int(r), ("cls", "reg", "dir"))
         reg = np.asarray(t["reg"], np.float32).reshape(s, -1, 7)[:, pos]  # (S, P, 7)
         dr = np.asarray(t["dir"], np.float32).reshape(s, -1, 2)[:, pos]
@@ -148,7 +157,8 @@ def box_quality_tables(features, rows: np.ndarray) -> np.ndarray:
         q = np.zeros((s, c), np.float32)
         np.maximum.at(q, (slice(None), cell), np.where(is_best, iou, 0.0).astype(np.float32))
         out[i] = q
-    return out
+        vehicle[i, cell[::-1]] = veh[::-1]  # a cell with anchors of two vehicles keeps its first anchor's
+    return vehicle, out
 
 
 @dataclass

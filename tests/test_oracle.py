@@ -10,7 +10,7 @@ import pytest
 
 from schedcp_cli.channel import ChannelConfig
 from schedcp_cli.env import EnvConfig, SchedulingEnv
-from schedcp_cli.oracle import (FixedSchedule, OracleConfig, cell_proxy_table, proxy_of_masks, schedule_search)
+from schedcp_cli.oracle import FixedSchedule, OracleConfig, proxy_tables, schedule_search
 from schedcp_cli.evaluate import rollout
 from schedcp_cli.policies import load_policy
 
@@ -20,50 +20,56 @@ from envdata import random_scheduling_data
 def _problem(slots: int, frames: int = 5, bits: float = 1024.0, seed: int = 0):
     data = random_scheduling_data(frames=frames, n=3, hw=(8, 8), seed=seed)
     rng = np.random.default_rng(seed)
-    data.objects = rng.random((frames, data.num_cells)) < 0.2
+    # vehicles of 1-4 neighbouring cells on about a fifth of the grid
+    veh = np.full((frames, data.num_cells), -1)
+    for i in range(frames):
+        starts = np.sort(rng.choice(data.num_cells - 4, 4, replace=False))
+        for o, st in enumerate(starts):
+            veh[i, st:st + int(rng.integers(1, 5))] = o
+    data.vehicle_of_cell = veh
     data.box_iou = rng.uniform(0.3, 1.0, data.tau_e.shape).astype(np.float32)  # box quality per subset and cell
     env = SchedulingEnv(data, EnvConfig(interval_ms=5.0 * slots, channel=ChannelConfig(bits_per_cell=bits)))
     fr = np.arange(frames)
     env.reset(fr)
-    values = cell_proxy_table(data.tau_e, data.objects, env.zeta, OracleConfig(), data.box_iou)
-    return data, env, fr, values
+    tables = proxy_tables(data.tau_e, veh, env.zeta, OracleConfig(), data.box_iou)
+    return data, env, fr, tables
 
 
 def test_exact_search_equals_brute_force_on_three_slots():
-    data, env, fr, values = _problem(slots=3)
-    acts, best, exact = schedule_search(values, data.order, env.channel.grids_per_slot, data.present[fr],
+    data, env, fr, tables = _problem(slots=3)
+    acts, best, exact = schedule_search(tables, data.order, env.rank, env.channel.grids_per_slot, data.present[fr],
                                         beam_width=2, exact_limit=10_000)
     assert exact
     brute = np.full(len(fr), -np.inf)
     for sched in itertools.product(range(env.n), repeat=3):
         res = rollout(env, FixedSchedule(np.tile(sched, (len(fr), 1))), fr)
-        brute = np.maximum(brute, proxy_of_masks(values[fr], res.masks))
+        brute = np.maximum(brute, tables.value(res.masks))
     assert np.allclose(best, brute)
     # the schedule it returns, replayed through the environment, reaches the proxy it reports
     res = rollout(env, FixedSchedule(acts), fr)
-    assert np.allclose(proxy_of_masks(values[fr], res.masks), best)
+    assert np.allclose(tables.value(res.masks), best)
 
 
 @pytest.mark.parametrize("width", [1, 4, 16])
 def test_beam_is_consistent_and_never_below_the_heuristics_on_its_proxy(width):
     from schedcp_cli.oracle import oracle_rollout
 
-    data, env, fr, values = _problem(slots=12, frames=6, bits=512.0, seed=3)
-    acts, best, exact = schedule_search(values, data.order, env.channel.grids_per_slot, data.present[fr],
+    data, env, fr, tables = _problem(slots=12, frames=6, bits=512.0, seed=3)
+    acts, best, exact = schedule_search(tables, data.order, env.rank, env.channel.grids_per_slot, data.present[fr],
                                         beam_width=width, exact_limit=0)
     assert not exact
     res = rollout(env, FixedSchedule(acts), fr)
-    assert np.allclose(proxy_of_masks(values[fr], res.masks), best)  # the reported proxy is the replayed one
+    assert np.allclose(tables.value(res.masks), best)  # the reported proxy is the replayed one
     heuristics = [rollout(env, load_policy(m), fr) for m in ("greedy", "round_robin", "max_rate")]
     oracle = oracle_rollout(env, fr, OracleConfig(beam_width=width, exact_limit=0), heuristics)
     for h in heuristics:
-        assert np.all(oracle.proxy >= proxy_of_masks(values[fr], h.masks) - 1e-12)
+        assert np.all(oracle.proxy >= tables.value(h.masks) - 1e-12)
     assert np.all(oracle.proxy >= best - 1e-12)
 
 
 def test_no_beam_beats_the_exact_optimum():
-    data, env, fr, values = _problem(slots=4, frames=8, bits=512.0, seed=5)
-    args = (values, data.order, env.channel.grids_per_slot, data.present[fr])
+    data, env, fr, tables = _problem(slots=4, frames=8, bits=512.0, seed=5)
+    args = (tables, data.order, env.rank, env.channel.grids_per_slot, data.present[fr])
     exact = schedule_search(*args, beam_width=1, exact_limit=10_000)
     assert exact[2]
     for w in (1, 3, 9):
