@@ -162,8 +162,8 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
     """Evaluate every method at every bandwidth over ``cfg.seeds`` channel seeds on the test frames."""
     from .data.frames import FramesCache
     from .perception.features import FeaturesCache
-    from .scheduling_data import decode_final, features_path_for, load_scheduling_data, vehicle_box_tables
-    from .perception.ap import ap_from_frame_matches, match_frame_thresholds
+    from .scheduling_data import FrameMatcher, features_path_for, load_scheduling_data, vehicle_box_tables
+    from .perception.ap import ap_from_frame_matches
 
     progress = progress or NullProgress()
     validate_interval(cfg.channel, cfg.interval_ms)
@@ -188,8 +188,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
         m: {k: np.full((cfg.seeds, len(cfg.bandwidths_khz)), np.nan) for k in METRICS} for m in methods}
     total = cfg.seeds * len(cfg.bandwidths_khz) * len(methods)
     task = progress.add("evaluating", total)
-    decode_cache: dict[tuple[int, bytes], Any] = {}
-    tables_cache: dict[int, dict[str, np.ndarray]] = {}  # per test frame: about 2 MB (cls, reg, dir of 2^N subsets)
+    matcher = FrameMatcher(features, rows_by_frame)  # per test frame: about 2 MB of tables (cls, reg, dir of 2^N)
     frame_matches: dict[tuple[str, int, int], list] = {}  # (method, seed, bandwidth) -> per-frame matches
     n_frames = 0
     frame_ids = None
@@ -227,15 +226,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
                     res = rollout(env, policies[m], ep_frames)
                     if m in BUILTIN:
                         heuristic_runs[m] = res
-                matches = []
-                for fid, mask in zip(data.frame_ids, res.masks):
-                    key = (int(fid), mask.astype(np.uint8).tobytes())
-                    if key not in decode_cache:  # the same final received sets decode (and match) only once
-                        out = decode_final(features, rows_by_frame, np.array([fid]), mask[None], tables_cache)
-                        d = out.detections[0]
-                        decode_cache[key] = match_frame_thresholds(d.boxes, d.scores, out.gts[0], (0.5, 0.7),
-                                                                   out.ignores[0])
-                    matches.append(decode_cache[key])
+                matches = [matcher.matches(fid, mask) for fid, mask in zip(data.frame_ids, res.masks)]
                 frame_matches[(m, si, b)] = matches
                 ap = ap_from_frame_matches(matches, (0.5, 0.7))
                 ps = per_seed[m]
@@ -274,6 +265,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
                              "description": "label-aware schedule search (docs/scheduling.md): not a deployable "
                                             "scheduler"}
         summary["headroom"] = {k: paired["methods"][ORACLE][k]["best_heuristic"] for k in AP_METRICS}
+    summary["decodes"] = {"lookups": matcher.lookups, "decoded": matcher.decodes}
     summary["elapsed_s"] = elapsed
     features.close()
     return EvalResult(summary, per_seed, {"eval_s": elapsed})

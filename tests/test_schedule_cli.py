@@ -258,3 +258,37 @@ def test_train_objects_label_term_lands_in_the_config(tiny_pipeline):
         r = runner.invoke(app, ["train", *args, "--episodes", "10", "--dataset", "synthetic-tiny",
                                 "--cache", str(tiny_pipeline)])
         one_line_error(r, needle)
+
+
+def test_frame_matcher_equals_a_fresh_decode_for_every_mask(tiny_pipeline):
+    """Memoised matches (keyed by the cells where the detector fires and their subsets) equal a fresh decode and
+    match of every received-set pattern, including patterns that differ only where nothing fires."""
+    from schedcp_cli.perception.ap import match_frame_thresholds
+    from schedcp_cli.perception.features import FeaturesCache
+    from schedcp_cli.scheduling_data import FrameMatcher, decode_final, features_path_for
+
+    with FeaturesCache(features_path_for(tiny_pipeline, "synthetic-tiny")) as f:
+        rows = {int(fid): r for r, fid in enumerate(f.index)}
+        matcher = FrameMatcher(f, rows)
+        rng = np.random.default_rng(0)
+        s = 1 << f.num_collaborators
+        c = int(f.h5["features/tau0"].shape[-1]) ** 2
+        for fid in list(rows)[:3]:
+            base = rng.integers(0, s, c)
+            variants = [base, rng.integers(0, s, c), np.zeros(c, np.int64), np.full(c, s - 1)]
+            # cells where no anchor fires at any subset: changing their subsets cannot change the detections
+            cls = f.tables(rows[fid], ("cls",))["cls"].reshape(s, c, -1)
+            never = np.flatnonzero((cls < matcher.logit_threshold).all(axis=(0, 2)))
+            again = base.copy()
+            pick = rng.choice(never, min(50, len(never)), replace=False)
+            again[pick] = (again[pick] + 1) % s
+            assert not np.array_equal(again, base)
+            for mask in [*variants, again, base]:
+                got = matcher.matches(fid, mask)
+                out = decode_final(f, rows, np.array([fid]), mask[None])
+                d = out.detections[0]
+                want = match_frame_thresholds(d.boxes, d.scores, out.gts[0], (0.5, 0.7), out.ignores[0])
+                for t in (0.5, 0.7):
+                    assert np.array_equal(got[t][0], want[t][0]) and np.array_equal(got[t][1], want[t][1])
+                    assert got[t][2] == want[t][2]
+        assert matcher.decodes <= matcher.lookups - 2 * 3  # `again` and the repeated base came from the memo
