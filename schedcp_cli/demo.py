@@ -215,7 +215,7 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
                       and {*DEFAULT_METHODS, "schedcp", "schedcp_wl"} <= set(s.get("methods", {})))
         if not cached:
             ecfg = EvalConfig(dataset=cfg.dataset, bandwidths_khz=list(cfg.bandwidths_khz), interval_ms=interval,
-                              seeds=cfg.seeds)
+                              seeds=cfg.seeds, workers=1)  # the evaluations themselves run side by side
             pending.append((f"eval {interval:g} ms", _eval_job, (ecfg, root)))
         else:
             record(f"eval {interval:g} ms", time.perf_counter(), "cached")

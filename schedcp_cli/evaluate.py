@@ -46,6 +46,7 @@ class EvalConfig:
     channel: ChannelConfig = field(default_factory=ChannelConfig)
     oracle: OracleConfig = field(default_factory=OracleConfig)
     agent_weights: str = "best"  # trained agents: the weights of their best validation return, or "final"
+    workers: int = 0  # processes for the seeds (0: one per CPU core, at most 4); the result does not depend on it
 
 
 @dataclass
@@ -158,48 +159,58 @@ def validate_interval(channel: ChannelConfig, interval_ms: float) -> None:
         raise SchedcpError(f"--interval {interval_ms:g}ms is not a positive multiple of the {slot:g} ms slot")
 
 
-def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -> EvalResult:
-    """Evaluate every method at every bandwidth over ``cfg.seeds`` channel seeds on the test frames."""
-    from .data.frames import FramesCache
-    from .perception.features import FeaturesCache
-    from .scheduling_data import FrameMatcher, features_path_for, load_scheduling_data, vehicle_box_tables
-    from .perception.ap import ap_from_frame_matches
+@dataclass
+class SeedResults:
+    """What evaluating some channel seeds produced (picklable: it comes back from worker processes)."""
+
+    seeds: list[int]  # indices into 0..K-1
+    per_seed: dict[str, dict[str, np.ndarray]]  # method -> metric -> (len(seeds), B)
+    frame_matches: dict[tuple[str, int, int], list]  # (method, seed index, bandwidth index) -> per-frame matches
+    frame_ids: np.ndarray
+    oracle_exact: bool | None
+    decodes: tuple[int, int]  # (lookups, decoded)
+
+
+def evaluate_seeds(cfg: EvalConfig, cache_root: str | Path, methods: list[str], seed_indices: list[int],
+                   progress=None, task=None) -> SeedResults:
+    """Every method at every bandwidth for the channel seeds ``cfg.first_seed + i``, i in ``seed_indices``; each call
+    opens the caches itself, so it runs the same in this process or in a worker."""
+
+    import torch
 
     progress = progress or NullProgress()
-    validate_interval(cfg.channel, cfg.interval_ms)
-    for bw in cfg.bandwidths_khz:
-        validate_bandwidth(cfg.channel, bw)
-    if cfg.seeds < 1:
-        raise SchedcpError("--seeds must be at least 1")
-    if cfg.first_seed < 0:
-        raise SchedcpError("--first-seed must be 0 or more")
-    validate_oracle(cfg.oracle)
-    root = Path(cache_root)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # agents' Q-values on one thread wherever this runs: the same floats in every process
+    try:
+        return _evaluate_seeds(cfg, Path(cache_root), methods, seed_indices, progress, task)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indices: list[int], progress, task
+                    ) -> SeedResults:
+    from .data.frames import FramesCache
+    from .perception.ap import ap_from_frame_matches
+    from .perception.features import FeaturesCache
+    from .scheduling_data import FrameMatcher, features_path_for, load_scheduling_data, vehicle_box_tables
+
     ddir = root / cfg.dataset
     frames = FramesCache(ddir / "frames.h5")
-    fpath = features_path_for(root, cfg.dataset)
-    features = FeaturesCache(fpath)
-    _check_features_match(features, frames)
+    features = FeaturesCache(features_path_for(root, cfg.dataset))
     agents_dir = ddir / "agents"
-    methods = resolve_methods(cfg.methods, agents_dir)
-    t0 = time.perf_counter()
     rows_by_frame = {int(fid): int(r) for r, fid in enumerate(features.index)}
     per_seed: dict[str, dict[str, np.ndarray]] = {
-        m: {k: np.full((cfg.seeds, len(cfg.bandwidths_khz)), np.nan) for k in METRICS} for m in methods}
-    total = cfg.seeds * len(cfg.bandwidths_khz) * len(methods)
-    task = progress.add("evaluating", total)
+        m: {k: np.full((len(seed_indices), len(cfg.bandwidths_khz)), np.nan) for k in METRICS} for m in methods}
     matcher = FrameMatcher(features, rows_by_frame)  # per test frame: about 2 MB of tables (cls, reg, dir of 2^N)
-    frame_matches: dict[tuple[str, int, int], list] = {}  # (method, seed, bandwidth) -> per-frame matches
-    n_frames = 0
-    frame_ids = None
+    frame_matches: dict[tuple[str, int, int], list] = {}
+    frame_ids = np.zeros(0, np.int64)
     oracle_exact = None
     vehicles = None
-    for si in range(cfg.seeds):
+    for row, si in enumerate(seed_indices):
         seed = cfg.first_seed + si
         data = load_scheduling_data(features, frames, cfg.split, cfg.channel, seed=seed, max_frames=cfg.frames)
         if data.num_frames == 0:
             raise SchedcpError(f"the {cfg.split} split of {cfg.dataset} has no frames")
-        n_frames = data.num_frames
         frame_ids = data.frame_ids
         ep_frames = np.arange(data.num_frames)
         if ORACLE in methods:
@@ -230,15 +241,88 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
                 frame_matches[(m, si, b)] = matches
                 ap = ap_from_frame_matches(matches, (0.5, 0.7))
                 ps = per_seed[m]
-                ps["ap50"][si, b] = ap[0.5]
-                ps["ap70"][si, b] = ap[0.7]
-                ps["rate_mbps"][si, b] = float(np.nanmean(res.rates_mbps)) if m not in BOUNDS else np.nan
-                ps["loss_det"][si, b] = float(res.loss_det.mean())
-                ps["loss_cls"][si, b] = float(res.loss_cls.mean())
-                ps["utility"][si, b] = float(res.utility.mean())
-                ps["objects_detected"][si, b] = float(env.objects_detected().mean())
-                ps["cells_delivered"][si, b] = float(cells_delivered(res.masks, env.n).mean())
-                progress.advance(task, 1, seed=seed, bw=f"{bw:g}kHz", method=m)
+                ps["ap50"][row, b] = ap[0.5]
+                ps["ap70"][row, b] = ap[0.7]
+                ps["rate_mbps"][row, b] = float(np.nanmean(res.rates_mbps)) if m not in BOUNDS else np.nan
+                ps["loss_det"][row, b] = float(res.loss_det.mean())
+                ps["loss_cls"][row, b] = float(res.loss_cls.mean())
+                ps["utility"][row, b] = float(res.utility.mean())
+                ps["objects_detected"][row, b] = float(env.objects_detected().mean())
+                ps["cells_delivered"][row, b] = float(cells_delivered(res.masks, env.n).mean())
+                if task is not None:
+                    progress.advance(task, 1, seed=seed, bw=f"{bw:g}kHz", method=m)
+    features.close()
+    return SeedResults(list(seed_indices), per_seed, frame_matches, frame_ids, oracle_exact,
+                       (matcher.lookups, matcher.decodes))
+
+
+def eval_workers(cfg: EvalConfig) -> int:
+    """Processes for the seeds: ``cfg.workers``, or one per CPU core (at most 4, at most one per seed) when 0."""
+    import os
+
+    n = cfg.workers if cfg.workers > 0 else min(4, os.cpu_count() or 1)
+    return max(1, min(n, cfg.seeds))
+
+
+def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -> EvalResult:
+    """Evaluate every method at every bandwidth over ``cfg.seeds`` channel seeds on the test frames; the seeds run
+    in worker processes (``cfg.workers``), the result is the same as one after another."""
+    from .data.frames import FramesCache
+    from .perception.features import FeaturesCache
+    from .scheduling_data import features_path_for
+
+    progress = progress or NullProgress()
+    validate_interval(cfg.channel, cfg.interval_ms)
+    for bw in cfg.bandwidths_khz:
+        validate_bandwidth(cfg.channel, bw)
+    if cfg.seeds < 1:
+        raise SchedcpError("--seeds must be at least 1")
+    if cfg.first_seed < 0:
+        raise SchedcpError("--first-seed must be 0 or more")
+    if cfg.workers < 0:
+        raise SchedcpError("--workers must be 0 (one per core) or more")
+    validate_oracle(cfg.oracle)
+    root = Path(cache_root)
+    ddir = root / cfg.dataset
+    frames = FramesCache(ddir / "frames.h5")
+    fpath = features_path_for(root, cfg.dataset)
+    features = FeaturesCache(fpath)
+    _check_features_match(features, frames)
+    agents_dir = ddir / "agents"
+    methods = resolve_methods(cfg.methods, agents_dir)
+    for m in methods:  # a missing agent seed is reported before any work starts
+        if m not in REFERENCES and (agents_dir / m).is_dir():
+            for si in range(cfg.seeds):
+                _make_policy(m, agents_dir, cfg.first_seed + si, features.num_collaborators, cfg.agent_weights)
+    t0 = time.perf_counter()
+    n_bw = len(cfg.bandwidths_khz)
+    task = progress.add("evaluating", cfg.seeds * n_bw * len(methods))
+    workers = eval_workers(cfg)
+    if workers == 1:
+        parts = [evaluate_seeds(cfg, root, methods, list(range(cfg.seeds)), progress, task)]
+    else:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        groups = [list(range(cfg.seeds))[i::workers] for i in range(workers)]
+        parts = []
+        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = [pool.submit(evaluate_seeds, cfg, str(root), methods, g) for g in groups]
+            for fut in cf.as_completed(futures):
+                part = fut.result()
+                progress.advance(task, len(part.seeds) * n_bw * len(methods))
+                parts.append(part)
+    per_seed = {m: {k: np.full((cfg.seeds, n_bw), np.nan) for k in METRICS} for m in methods}
+    frame_matches: dict[tuple[str, int, int], list] = {}
+    for part in parts:
+        for m in methods:
+            for k in METRICS:
+                per_seed[m][k][part.seeds] = part.per_seed[m][k]
+        frame_matches.update(part.frame_matches)
+    frame_ids = parts[0].frame_ids
+    n_frames = len(frame_ids)
+    oracle_exact = parts[0].oracle_exact
+    lookups, decoded = (sum(p.decodes[i] for p in parts) for i in range(2))
     scene_of_frame = frames.scene[frame_ids]
     paired, scene_intervals = paired_comparisons(per_seed, frame_matches, scene_of_frame, methods,
                                                  list(cfg.bandwidths_khz), cfg.seeds)
@@ -265,7 +349,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
                              "description": "label-aware schedule search (docs/scheduling.md): not a deployable "
                                             "scheduler"}
         summary["headroom"] = {k: paired["methods"][ORACLE][k]["best_heuristic"] for k in AP_METRICS}
-    summary["decodes"] = {"lookups": matcher.lookups, "decoded": matcher.decodes}
+    summary["decodes"] = {"lookups": lookups, "decoded": decoded, "workers": workers}
     summary["elapsed_s"] = elapsed
     features.close()
     return EvalResult(summary, per_seed, {"eval_s": elapsed})

@@ -34,7 +34,7 @@ import numpy as np
 
 from .errors import SchedcpError
 
-PROXIES = ("localised", "detected")
+PROXIES = ("localised", "scored", "detected")
 
 
 @dataclass
@@ -68,6 +68,7 @@ class ProxyTables:
     iou: np.ndarray  # (F, S, C) float32: the IoU of each cell's best positive box (1 for the "detected" proxy)
     vehicle_cells: np.ndarray  # (F, O, M) int: each vehicle's cells, -1 padded
     zeta: float
+    scored: bool = False  # vehicles and false detections weighted by their score ("scored" proxy)
 
     @property
     def frames(self) -> int:
@@ -91,7 +92,14 @@ class ProxyTables:
         best = np.argmax(tau, axis=-1)[..., None]
         t = np.take_along_axis(tau, best, -1)[..., 0]
         q = np.take_along_axis(np.broadcast_to(self.iou[fi, subsets, cells], tau.shape), best, -1)[..., 0]
-        return (t >= self.zeta) * 0.5 * ((q >= 0.5).astype(np.float64) + (q >= 0.7))
+        hit = t >= self.zeta
+        return np.where(hit, self.score_factor(np.where(hit, t, 0.0)), 0.0) * 0.5 * (
+            (q >= 0.5).astype(np.float64) + (q >= 0.7))
+
+    def score_factor(self, tau: np.ndarray) -> np.ndarray | float:
+        """1 for the counting proxies; the detection's score for "scored" (a confident true positive ranks above
+        more false ones in the pooled AP)."""
+        return tau if self.scored else 1.0
 
     def value(self, masks: np.ndarray) -> np.ndarray:
         """The proxy of final received-subset masks (F, C), one per frame: (F,)."""
@@ -109,7 +117,7 @@ def proxy_tables(tau_e: np.ndarray, vehicle_of_cell: np.ndarray, zeta: float, cf
     detection."""
     veh = np.asarray(vehicle_of_cell, np.int64)
     f, s, c = tau_e.shape
-    if cfg.proxy == "localised":
+    if cfg.proxy in ("localised", "scored"):
         if box_iou is None:
             raise SchedcpError("the localised oracle proxy needs the box IoU tables")
         iou = np.asarray(box_iou, np.float32)
@@ -118,6 +126,8 @@ def proxy_tables(tau_e: np.ndarray, vehicle_of_cell: np.ndarray, zeta: float, cf
     obj = (veh >= 0)[:, None, :]
     bg = (veh == -2)[:, None, :]
     hit = (tau_e >= zeta).astype(np.float64)
+    if cfg.proxy == "scored":
+        hit = hit * tau_e
     cell_values = np.where(bg, -cfg.fp_weight * hit - cfg.tie_weight * tau_e, 0.0) \
         + np.where(obj, cfg.tie_weight * tau_e, 0.0)
     o = int(veh.max()) + 1 if veh.size and veh.max() >= 0 else 0
@@ -133,7 +143,8 @@ def proxy_tables(tau_e: np.ndarray, vehicle_of_cell: np.ndarray, zeta: float, cf
         cells, ids = cells[order], ids[order]
         slot = np.arange(len(ids)) - np.searchsorted(ids, ids)
         vehicle_cells[i, ids, slot] = cells
-    return ProxyTables(cell_values, np.asarray(tau_e, np.float32), iou, vehicle_cells, float(zeta))
+    return ProxyTables(cell_values, np.asarray(tau_e, np.float32), iou, vehicle_cells, float(zeta),
+                       scored=cfg.proxy == "scored")
 
 
 def schedule_search(tables: ProxyTables, order: np.ndarray, rank: np.ndarray, grids: np.ndarray,
@@ -154,7 +165,7 @@ def schedule_search(tables: ProxyTables, order: np.ndarray, rank: np.ndarray, gr
     for lo in range(0, f, chunk):
         sl = slice(lo, lo + chunk)
         sub = ProxyTables(tables.cell_values[sl], tables.tau[sl], tables.iou[sl], tables.vehicle_cells[sl],
-                          tables.zeta)
+                          tables.zeta, tables.scored)
         acts[sl], best[sl] = _search(sub, order[sl], rank[sl], grids[sl], present[sl], width, exact)
     return acts, best, exact
 
@@ -219,7 +230,7 @@ def _search(tb: ProxyTables, order: np.ndarray, rank: np.ndarray, grids: np.ndar
             best = np.argmax(tau, axis=1)
             tb_ = tau[np.arange(len(lf)), best]
             iou = tb.iou[lf, sub[np.arange(len(lf)), best], cells_v[np.arange(len(lf)), best]]
-            q = (tb_ >= tb.zeta) * 0.5 * ((iou >= 0.5).astype(np.float64) + (iou >= 0.7))
+            q = (tb_ >= tb.zeta) * tb.score_factor(tb_) * 0.5 * ((iou >= 0.5).astype(np.float64) + (iou >= 0.7))
             delta += np.bincount(lc, weights=q - terms[lf, lw, lv], minlength=f * w * n)
             upd_cand, upd_veh, upd_q = lc, lv, q
         cand = np.where(np.isfinite(score)[:, :, None] & allowed[:, None, :],

@@ -292,3 +292,16 @@ def test_frame_matcher_equals_a_fresh_decode_for_every_mask(tiny_pipeline):
                     assert np.array_equal(got[t][0], want[t][0]) and np.array_equal(got[t][1], want[t][1])
                     assert got[t][2] == want[t][2]
         assert matcher.decodes <= matcher.lookups - 2 * 3  # `again` and the repeated base came from the memo
+
+
+def test_eval_in_worker_processes_equals_one_after_another(tiny_pipeline):
+    from schedcp_cli.evaluate import EvalConfig, run_eval
+
+    kw = dict(dataset="synthetic-tiny", bandwidths_khz=[50.0, 300.0], seeds=3,
+              methods=["round_robin", "greedy", "random", "oracle"])
+    one = run_eval(EvalConfig(workers=1, **kw), tiny_pipeline).summary
+    two = run_eval(EvalConfig(workers=2, **kw), tiny_pipeline).summary
+    for s in (one, two):
+        s.pop("elapsed_s")
+        s.pop("decodes")
+    assert json.dumps(one, sort_keys=True) == json.dumps(two, sort_keys=True)

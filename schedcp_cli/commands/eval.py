@@ -125,6 +125,7 @@ def register(app: typer.Typer) -> None:
         bits_per_cell: Optional[float] = typer.Option(None, "--bits-per-cell", help="D: feature bits per BEV cell."),
         oracle_beam: int = typer.Option(32, "--oracle-beam", help="Beam width of the label-aware oracle's schedule search."),
         agent_weights: str = typer.Option("best", "--agent-weights", help="Trained agents: best (highest validation return) or final weights."),
+        workers: int = typer.Option(0, "--workers", help="Processes for the seeds (0: one per core); results do not depend on it."),
         cache: Optional[Path] = CacheOption,
     ) -> None:
         """Evaluate every scheduler at every bandwidth on the test frames (paired channel draws)."""
@@ -138,6 +139,7 @@ def register(app: typer.Typer) -> None:
             cfg.channel.bits_per_cell = bits_per_cell
         cfg.oracle.beam_width = oracle_beam
         cfg.agent_weights = agent_weights
+        cfg.workers = workers
         root = resolve_cache_root(cache)
         with RichProgress(console) as progress:
             result = run_eval(cfg, root, progress)
