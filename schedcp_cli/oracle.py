@@ -4,17 +4,20 @@ It knows what no scheduler at the ego knows: the labels and the whole interval's
 frame and channel draw it searches the schedules a_1..a_T (one collaborator per slot) for the one that maximises a
 per-frame proxy of AP computed from the labels on the exact subset tables. Per labelled vehicle o and received set:
 
-    q_o = 1[tau_e(c*) >= zeta] (1[IoU(c*) >= 0.5] + 1[IoU(c*) >= 0.7]) / 2,   c* = argmax over o's cells of tau_e
+    q_o = 1[tau_e(c*) >= zeta] tau_e(c*) (1[IoU(c*) >= 0.5] + 1[IoU(c*) >= 0.7]) / 2,
+    c* = argmax over o's cells of tau_e
 
 (o's cells: those holding one of its positive anchors; tau_e: the fused confidence at the cell's received subset;
 IoU: of the box the cell's best positive anchor predicts there, with o's box), which is what AP@0.5 and AP@0.7 count
-for o: the detection the detector keeps for it (its highest-scoring cell) and whether its box is good enough. Then
+for o: the detection the detector keeps for it (its highest-scoring cell), whether its box is good enough, and its
+score (a confident true positive ranks above more false ones in the pooled AP). Then
 
-    proxy(mask) = sum_o q_o - fp_weight * sum over background cells of 1[tau_e >= zeta]
+    proxy(mask) = sum_o q_o - fp_weight * sum over background cells of 1[tau_e >= zeta] tau_e
                   + tie_weight * (sum over vehicle cells of tau_e - sum over background cells of tau_e)
 
-(background: cells whose anchors are all negatives) charges the false detections and breaks the many ties between schedules with the same counts. ``proxy =
-"detected"`` drops the IoU factor (q_o = 1[tau_e(c*) >= zeta]). ``docs/scheduling.md`` gives the proxy's agreement
+(background: cells whose anchors are all negatives) charges the false detections and breaks the ties between
+schedules with the same counts. ``proxy = "localised"`` drops the score factors, ``"detected"`` the IoU factor too.
+The default weights were chosen on the training frames; ``docs/scheduling.md`` gives the proxy's agreement
 with AP, measured on the training frames.
 
 Search: the final received set depends on the schedule only through how many cells each collaborator delivered,
@@ -39,10 +42,11 @@ PROXIES = ("localised", "scored", "detected")
 
 @dataclass
 class OracleConfig:
-    beam_width: int = 32  # candidates kept per frame after each slot
+    beam_width: int = 16  # candidates kept per frame after each slot
     exact_limit: int = 4096  # enumerate every schedule when N^T is at most this
-    proxy: str = "localised"  # "localised": a vehicle counts 1/2 at IoU >= 0.5 and 1/2 more at >= 0.7; "detected": 1
-    fp_weight: float = 1.0  # weight of a detected cell that holds no labelled vehicle
+    proxy: str = "scored"  # "scored": a vehicle counts its detection score x (1/2 at IoU >= 0.5, 1/2 more at >= 0.7);
+    #                        "localised": the same without the score; "detected": 1 once its best cell fires
+    fp_weight: float = 0.1  # weight of a detection (its score for "scored") on a background cell
     tie_weight: float = 1e-3  # weight of the continuous confidence term (breaks ties between equal counts)
 
 

@@ -123,7 +123,7 @@ def register(app: typer.Typer) -> None:
         first_seed: int = typer.Option(0, "--first-seed", help="Seeds first..first+K-1: channel seed k meets agent seed k."),
         dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
         bits_per_cell: Optional[float] = typer.Option(None, "--bits-per-cell", help="D: feature bits per BEV cell."),
-        oracle_beam: int = typer.Option(32, "--oracle-beam", help="Beam width of the label-aware oracle's schedule search."),
+        oracle_beam: int = typer.Option(16, "--oracle-beam", help="Beam width of the label-aware oracle's schedule search."),
         agent_weights: str = typer.Option("best", "--agent-weights", help="Trained agents: best (highest validation return) or final weights."),
         workers: int = typer.Option(0, "--workers", help="Processes for the seeds (0: one per core); results do not depend on it."),
         cache: Optional[Path] = CacheOption,
