@@ -11,6 +11,7 @@ import typer
 from rich.table import Table
 
 from ..config import DEFAULT_BANDWIDTHS, parse_bandwidths_khz, parse_duration_ms, resolve_cache_root
+from ..errors import SchedcpError
 from ._common import CacheOption, console, handle_errors
 
 
@@ -124,6 +125,9 @@ def register(app: typer.Typer) -> None:
         dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
         bits_per_cell: Optional[float] = typer.Option(None, "--bits-per-cell", help="D: feature bits per BEV cell."),
         oracle_beam: int = typer.Option(16, "--oracle-beam", help="Beam width of the label-aware oracle's schedule search."),
+        oracle_proxy: str = typer.Option("scored", "--oracle-proxy", help="The oracle's proxy of AP: scored, localised or detected."),
+        oracle_fp_weight: float = typer.Option(0.1, "--oracle-fp-weight", help="The oracle's charge per background detection."),
+        split: str = typer.Option("test", "--split", help="Frames to evaluate: test (the study), val or train (for choices that must not see the test split)."),
         agent_weights: str = typer.Option("best", "--agent-weights", help="Trained agents: best (highest validation return) or final weights."),
         workers: int = typer.Option(0, "--workers", help="Processes for the seeds (0: one per core); results do not depend on it."),
         cache: Optional[Path] = CacheOption,
@@ -138,6 +142,11 @@ def register(app: typer.Typer) -> None:
         if bits_per_cell is not None:
             cfg.channel.bits_per_cell = bits_per_cell
         cfg.oracle.beam_width = oracle_beam
+        cfg.oracle.proxy = oracle_proxy
+        cfg.oracle.fp_weight = oracle_fp_weight
+        if split not in ("train", "val", "test"):
+            raise SchedcpError(f"--split '{split}': expected train, val or test")
+        cfg.split = split
         cfg.agent_weights = agent_weights
         cfg.workers = workers
         root = resolve_cache_root(cache)
