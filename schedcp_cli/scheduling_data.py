@@ -200,29 +200,39 @@ class FrameMatcher:
             self._gt[row] = self.features.gt(row)
         return self._tables[row], self._gt[row]
 
+    def _key(self, row: int, sub: np.ndarray) -> tuple[int, bytes]:
+        cls = self._frame(row)[0]["cls"]  # (S, H, W, A) logits
+        s, h, w, a = cls.shape
+        logits = cls.reshape(s, h * w, a)[sub, np.arange(h * w)]  # (C, A) at each cell's subset
+        fires = np.flatnonzero((logits >= self.logit_threshold).any(1))
+        return row, fires.astype(np.int32).tobytes() + sub[fires].astype(np.int16).tobytes()
+
+    def _inputs(self, row: int, sub: np.ndarray) -> tuple:
+        tables, (gt, ignore) = self._frame(row)
+        s, h, w = tables["cls"].shape[:3]
+        out = {k: np.asarray(v).reshape((s, h * w) + v.shape[3:])[sub, np.arange(h * w)]
+               .reshape((h, w) + v.shape[3:]) for k, v in tables.items()}
+        return out["cls"], out["reg"], out["dir"], gt, ignore
+
     def matches(self, frame_id: int, mask: np.ndarray) -> dict[float, tuple[np.ndarray, np.ndarray, int]]:
-        """Per IoU threshold, (scores, is_tp, num_gt) of the detections decoded at per-cell subsets ``mask``."""
+        """Per IoU threshold, (scores, is_tp, num_gt) of the detections decoded at per-cell subsets ``mask``: the
+        plain path, one frame through decode_detections and match_frame_thresholds."""
         from .perception.ap import match_frame_thresholds
         from .perception.decode import decode_detections
 
         self.lookups += 1
         row = self.rows[int(frame_id)]
-        tables, (gt, ignore) = self._frame(row)
-        cls = tables["cls"]  # (S, H, W, A) logits
-        s, h, w, a = cls.shape
         sub = np.asarray(mask, np.int64).reshape(-1)
-        logits = cls.reshape(s, h * w, a)[sub, np.arange(h * w)]  # (C, A) at each cell's subset
-        fires = np.flatnonzero((logits >= self.logit_threshold).any(1))
-        key = (row, fires.astype(np.int32).tobytes() + sub[fires].astype(np.int16).tobytes())
+        key = self._key(row, sub)
         hit = self._memo.get(key)
         if hit is None:
             self.decodes += 1
-            out = {k: np.asarray(v).reshape((s, h * w) + v.shape[3:])[sub, np.arange(h * w)]
-                   .reshape((h, w) + v.shape[3:]) for k, v in tables.items()}
-            d = decode_detections(out["cls"], out["reg"], out["dir"], self.anchors, self.cfg)
+            cls, reg, dr, gt, ignore = self._inputs(row, sub)
+            d = decode_detections(cls, reg, dr, self.anchors, self.cfg)
             hit = match_frame_thresholds(d.boxes, d.scores, gt, self.thresholds, ignore)
             self._memo[key] = hit
         return hit
+
 
 
 def decode_final(features, rows_by_frame: dict[int, int], frame_ids: np.ndarray, masks: np.ndarray,

@@ -80,8 +80,35 @@ def quad_intersection_area(ca: np.ndarray, cb: np.ndarray, eps: float = 1e-9) ->
     return np.where(n >= 3, area, 0.0)
 
 
+def iou_candidate_pairs(a: np.ndarray, b: np.ndarray, min_iou: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """The (i, j) pairs of (Na, 7) x (Nb, 7) boxes whose rotated BEV IoU can be non-zero (circumscribed circles
+    overlap) and, with ``min_iou`` > 0, can reach ``min_iou`` (bound from the axis-aligned bounding boxes)."""
+    ra = 0.5 * np.hypot(a[:, 3], a[:, 4])
+    rb = 0.5 * np.hypot(b[:, 3], b[:, 4])
+    dist = np.hypot(a[:, None, 0] - b[None, :, 0], a[:, None, 1] - b[None, :, 1])
+    ii, jj = np.nonzero(dist < ra[:, None] + rb[None, :])
+    if len(ii) == 0 or min_iou <= 0:
+        return ii, jj
+    area_a = a[:, 3] * a[:, 4]
+    area_b = b[:, 3] * b[:, 4]
+    ca, cb = box_corners_bev(a), box_corners_bev(b)
+    lo_a, hi_a, lo_b, hi_b = ca.min(1), ca.max(1), cb.min(1), cb.max(1)
+    ext = np.clip(np.minimum(hi_a[ii], hi_b[jj]) - np.maximum(lo_a[ii], lo_b[jj]), 0.0, None)
+    bound = ext[:, 0] * ext[:, 1]  # the intersection lies inside the intersection of the bounding boxes
+    ub = bound / np.maximum(area_a[ii] + area_b[jj] - bound, 1e-12)
+    ok = ub >= min_iou
+    return ii[ok], jj[ok]
+
+
+def pair_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Rotated BEV IoU of box pairs a[k], b[k]: (K, 7) x (K, 7) -> (K,)."""
+    inter = quad_intersection_area(box_corners_bev(a), box_corners_bev(b))
+    union = a[:, 3] * a[:, 4] + b[:, 3] * b[:, 4] - inter
+    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+
+
 def rotated_iou_bev(a: np.ndarray, b: np.ndarray, min_iou: float = 0.0) -> np.ndarray:
-    """BEV IoU of rotated boxes, (Na, 7) x (Nb, 7) -> (Na, Nb), from shapely polygon intersections.
+    """BEV IoU of rotated boxes, (Na, 7) x (Nb, 7) -> (Na, Nb), exact convex-quadrilateral intersections.
 
     Only pairs whose circumscribed circles overlap are intersected; all others are 0. With ``min_iou`` > 0, pairs
     whose IoU bound from their axis-aligned bounding boxes is below ``min_iou`` are also 0 (so every entry
@@ -92,27 +119,9 @@ def rotated_iou_bev(a: np.ndarray, b: np.ndarray, min_iou: float = 0.0) -> np.nd
     iou = np.zeros((len(a), len(b)), dtype=np.float64)
     if len(a) == 0 or len(b) == 0:
         return iou
-    ra = 0.5 * np.hypot(a[:, 3], a[:, 4])
-    rb = 0.5 * np.hypot(b[:, 3], b[:, 4])
-    dist = np.hypot(a[:, None, 0] - b[None, :, 0], a[:, None, 1] - b[None, :, 1])
-    ii, jj = np.nonzero(dist < ra[:, None] + rb[None, :])
-    if len(ii) == 0:
-        return iou
-    area_a = a[:, 3] * a[:, 4]
-    area_b = b[:, 3] * b[:, 4]
-    if min_iou > 0:
-        ca, cb = box_corners_bev(a), box_corners_bev(b)
-        lo_a, hi_a, lo_b, hi_b = ca.min(1), ca.max(1), cb.min(1), cb.max(1)
-        ext = np.clip(np.minimum(hi_a[ii], hi_b[jj]) - np.maximum(lo_a[ii], lo_b[jj]), 0.0, None)
-        bound = ext[:, 0] * ext[:, 1]  # the intersection lies inside the intersection of the bounding boxes
-        ub = bound / np.maximum(area_a[ii] + area_b[jj] - bound, 1e-12)
-        ok = ub >= min_iou
-        ii, jj = ii[ok], jj[ok]
-        if len(ii) == 0:
-            return iou
-    inter = quad_intersection_area(box_corners_bev(a)[ii], box_corners_bev(b)[jj])
-    union = area_a[ii] + area_b[jj] - inter
-    iou[ii, jj] = np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+    ii, jj = iou_candidate_pairs(a, b, min_iou)
+    if len(ii):
+        iou[ii, jj] = pair_iou(a[ii], b[jj])
     return iou
 
 
