@@ -1,14 +1,24 @@
 """``schedcp train``: SchedCP (label-free reward) and SchedCP-wl (label reward) on the table-driven environment.
 
-Artifacts in ``cache/<dataset>/agents/<name>/seed_<k>/``: ``checkpoint.pt`` (atomic, every N episodes and at the
-end), ``curve.json`` (the validation return every 100 episodes, Fig. 6), ``config.json``; the return curve as PNG in
-``cache/<dataset>/agents/<name>/figures/``.
+Artifacts in ``cache/<dataset>/agents/<name>/seed_<k>/``, all written atomically every ``checkpoint_every`` episodes
+(500 by default), on SIGINT / SIGTERM and at the end: ``checkpoint.pt`` (the agent: weights, optimiser, config and
+plain metadata; what eval loads), ``resume.pt`` (the same plus the replay memory and every RNG state, so that
+``--resume`` continues the run bit for bit), ``curve.json`` (the validation return every 100 episodes, Fig. 6),
+``config.json``; the return curve as PNG in ``cache/<dataset>/agents/<name>/figures/``.
+
+Both ``.pt`` files hold tensors and plain data only and are read with ``torch.load(weights_only=True)``: a cache
+never runs code. The features cache an agent was trained on is recorded by its file name (which carries the hash of
+the detector and frames cache); paths are never stored, so a copied or moved cache keeps its agents.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import pickle
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,10 +28,11 @@ import numpy as np
 import torch
 
 from . import __version__
-from .channel import ChannelConfig, validate_bandwidth
-from .config import to_dict
-from .ddqn import DDQNAgent, DDQNConfig, TrainConfig, TrainState, train_ddqn
-from .env import EnvConfig, RewardConfig, SchedulingEnv
+from .channel import ChannelConfig, validate_bandwidth, validate_channel_config
+from .config import check_number, to_dict, validate_name
+from .ddqn import (DDQNAgent, DDQNConfig, ReplayMemory, TrainConfig, TrainingInterrupted, TrainState, train_ddqn,
+                   validate_train_config)
+from .env import EnvConfig, RewardConfig, SchedulingEnv, validate_reward_config
 from .errors import CacheError, SchedcpError
 from .io import atomic_path, sha256_json, write_json
 from .progress import NullProgress
@@ -29,7 +40,10 @@ from .progress import NullProgress
 REWARDS = ("label-free", "label")
 DEFAULT_NAMES = {"label-free": "schedcp", "label": "schedcp_wl"}
 DEFAULT_EPISODES = {"label-free": 30_000, "label": 20_000}
-AGENT_SCHEMA_VERSION = 1
+AGENT_FORMAT = "schedcp-agent"
+RESUME_FORMAT = "schedcp-agent-resume"
+AGENT_SCHEMA_VERSION = 2
+LEGACY_SCHEMA_VERSIONS = (1,)  # earlier checkpoints: evaluated as they are (they load safely), never resumed
 ADDED_LATER = ((None, "lookahead_feature", False), ("rewards", "label_term", "det"), ("rewards", "lambda_obj", 4.0))
 
 
@@ -49,7 +63,7 @@ class TrainStageConfig:
 
     @property
     def agent_name(self) -> str:
-        return self.name or DEFAULT_NAMES[self.reward]
+        return self.name if self.name is not None else DEFAULT_NAMES[self.reward]
 
 
 @dataclass
@@ -64,7 +78,28 @@ class TrainResult:
 
 
 def agent_dir(cache_root: Path, dataset: str, name: str, seed: int) -> Path:
-    return Path(cache_root) / dataset / "agents" / name / f"seed_{seed}"
+    return (Path(cache_root) / validate_name(dataset, "--dataset") / "agents" / validate_name(name, "--name")
+            / f"seed_{seed}")
+
+
+def validate_train_stage(cfg: TrainStageConfig) -> None:
+    """Every option of a training in range before anything is read or allocated (one-line errors)."""
+    from .evaluate import validate_interval
+
+    if cfg.reward not in REWARDS:
+        raise SchedcpError(f"--reward '{cfg.reward}': expected one of {', '.join(REWARDS)}")
+    validate_name(cfg.dataset, "--dataset")
+    validate_name(cfg.agent_name, "--name")
+    check_number(cfg.seed, "--seed", minimum=0, integer=True)
+    validate_channel_config(cfg.channel)
+    check_number(cfg.bandwidth_khz, "--bandwidth")
+    validate_bandwidth(cfg.channel, cfg.bandwidth_khz)
+    check_number(cfg.interval_ms, "interval_ms", minimum=0.0, exclusive=True)
+    validate_interval(cfg.channel, cfg.interval_ms)
+    validate_reward_config(cfg.rewards)
+    if cfg.train.episodes < 1:
+        raise SchedcpError("--episodes must be at least 1")
+    validate_train_config(cfg.train)
 
 
 def config_signature(cfg: TrainStageConfig) -> dict[str, Any]:
@@ -84,27 +119,37 @@ def config_signature(cfg: TrainStageConfig) -> dict[str, Any]:
 
 
 def run_train(cfg: TrainStageConfig, cache_root: str | Path = "cache", *, resume: bool = False, progress=None,
-              on_progress=None) -> TrainResult:
+              on_progress=None, wait: bool = False, on_wait=None) -> TrainResult:
     """Train one DDQN agent; returns where it landed and its curve. ``on_progress(state, metrics)`` is called after
-    every block of parallel episodes (metrics: episodes/s, epsilon, loss, the latest validation return)."""
+    every block of parallel episodes (metrics: episodes/s, epsilon, loss, the latest validation return).
+
+    The seed folder is locked while the run writes it: a second run of the same agent and seed fails at once
+    (``wait``: waits for the first). ``resume`` continues from ``resume.pt`` exactly where the run stopped."""
+    from .locks import artifact_lock
+
+    validate_train_stage(cfg)
+    root = Path(cache_root)
+    out = agent_dir(root, cfg.dataset, cfg.agent_name, cfg.seed)
+    with artifact_lock(root / cfg.dataset, f"agent-{cfg.agent_name}-seed_{cfg.seed}", str(out), wait=wait,
+                       on_wait=on_wait):
+        return _run_train(cfg, root, out, resume=resume, progress=progress, on_progress=on_progress)
+
+
+def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, progress, on_progress) -> TrainResult:
     from .data.frames import FramesCache
     from .perception.features import FeaturesCache
     from .scheduling_data import features_path_for, load_scheduling_data
 
     progress = progress or NullProgress()
-    if cfg.reward not in REWARDS:
-        raise SchedcpError(f"--reward '{cfg.reward}': expected one of {', '.join(REWARDS)}")
-    validate_bandwidth(cfg.channel, cfg.bandwidth_khz)
-    if cfg.train.episodes < 1:
-        raise SchedcpError("--episodes must be at least 1")
-    root = Path(cache_root)
     ddir = root / cfg.dataset
     if not (ddir / "frames.h5").is_file():
         raise CacheError(f"{ddir / 'frames.h5'}: frames cache not found", hint="run `schedcp preprocess` first")
     frames = FramesCache(ddir / "frames.h5")
     fpath = features_path_for(root, cfg.dataset)
-    features = FeaturesCache(fpath)
     cfg.train.seed = cfg.seed
+    sig_hash = sha256_json(config_signature(cfg))
+    resume_payload = _resume_payload(out, sig_hash, fpath.name) if resume else None  # refused before any work
+    features = FeaturesCache(fpath)
     train_data = load_scheduling_data(features, frames, "train", cfg.channel, seed=cfg.seed)
     val_split = "val" if len(features.rows(1)) else "train"
     val_data = load_scheduling_data(features, frames, val_split, cfg.channel, seed=10_000 + cfg.seed,
@@ -120,29 +165,13 @@ def run_train(cfg: TrainStageConfig, cache_root: str | Path = "cache", *, resume
     val_env = SchedulingEnv(val_data, dataclasses.replace(env_cfg, seed=10_000 + cfg.seed))
     val_frames = np.arange(val_data.num_frames)
 
-    out = agent_dir(root, cfg.dataset, cfg.agent_name, cfg.seed)
-    ckpt = out / "checkpoint.pt"
-    signature = config_signature(cfg)
-    sig_hash = sha256_json(signature)
     agent = state = None
-    if resume:
-        if not ckpt.is_file():
-            raise CacheError(f"{ckpt}: no checkpoint to resume", hint="run without --resume")
-        payload = _load_checkpoint(ckpt)
-        if payload.get("signature_hash") != sig_hash:
-            raise SchedcpError(f"--resume: {ckpt} was trained with another config",
-                               hint="use the same options, or train afresh without --resume")
+    if resume_payload is not None:
         agent = DDQNAgent(env.obs_dim, env.n, cfg.train.ddqn, seed=cfg.seed)
-        agent.load_state_dict(payload["agent"])
-        state = TrainState(**payload["state"])
+        state = _restore(resume_payload, agent, env.obs_dim, cfg.train.ddqn, out / "resume.pt")
 
     def save(agent: DDQNAgent, st: TrainState) -> None:
-        payload = {"schema_version": AGENT_SCHEMA_VERSION, "package_version": __version__,
-                   "signature_hash": sig_hash, "config": to_dict(cfg), "obs_dim": env.obs_dim,
-                   "num_actions": env.n, "agent": agent.state_dict(), "state": dataclasses.asdict(st),
-                   "features_path": str(fpath)}
-        with atomic_path(ckpt) as tmp:
-            torch.save(payload, tmp)
+        save_agent(out, cfg, sig_hash, fpath.name, env.obs_dim, env.n, agent, st, val_split, len(val_frames))
 
     task = progress.add(f"training {cfg.agent_name} (seed {cfg.seed})", cfg.train.episodes)
     if state is not None:
@@ -159,16 +188,16 @@ def run_train(cfg: TrainStageConfig, cache_root: str | Path = "cache", *, resume
     t0 = time.perf_counter()
     updates0 = agent.updates if agent else 0
     start_episode = state.episode if state else 0
-    agent, state = train_ddqn(env, val_env, val_frames, cfg.train, agent=agent, state=state,
-                              on_progress=on_block, on_checkpoint=save)
+    with _stop_on_signals() as stop:
+        try:
+            agent, state = train_ddqn(env, val_env, val_frames, cfg.train, agent=agent, state=state,
+                                      on_progress=on_block, on_checkpoint=save, should_stop=stop)
+        except TrainingInterrupted as exc:
+            exc.hint = (f"checkpoint in {out}; continue it exactly with the same command and --resume")
+            raise
     elapsed = time.perf_counter() - t0
     done_eps = state.episode - start_episode
-    curve = {"episodes": state.curve_episodes, "val_return": state.curve_returns, "reward": cfg.reward,
-             "name": cfg.agent_name, "seed": cfg.seed, "val_frames": int(len(val_frames)), "val_split": val_split,
-             "bandwidth_khz": cfg.bandwidth_khz}
-    write_json(out / "curve.json", curve)
-    write_json(out / "config.json", {"config": to_dict(cfg), "signature_hash": sig_hash, "features_path": str(fpath),
-                                     "package_version": __version__})
+    curve = _curve(cfg, state, val_split, len(val_frames))
     try:
         from .plots import plot_training_curves
 
@@ -180,16 +209,182 @@ def run_train(cfg: TrainStageConfig, cache_root: str | Path = "cache", *, resume
                        updates_per_s=(agent.updates - updates0) / max(elapsed, 1e-9), elapsed_s=elapsed)
 
 
-def _load_checkpoint(path: Path) -> dict[str, Any]:
+def _curve(cfg: TrainStageConfig, st: TrainState, val_split: str, val_frames: int) -> dict[str, Any]:
+    return {"episodes": list(st.curve_episodes), "val_return": list(st.curve_returns), "reward": cfg.reward,
+            "name": cfg.agent_name, "seed": cfg.seed, "val_frames": int(val_frames), "val_split": val_split,
+            "bandwidth_khz": cfg.bandwidth_khz}
+
+
+def save_agent(out: Path, cfg: TrainStageConfig, sig_hash: str, features_file: str, obs_dim: int, num_actions: int,
+               agent: DDQNAgent, st: TrainState, val_split: str, val_frames: int) -> None:
+    """Write ``resume.pt``, then ``checkpoint.pt``, ``curve.json`` and ``config.json`` (each atomically). A run
+    killed between two of them resumes from ``resume.pt``, which is never older than the checkpoint."""
+    meta = {"schema_version": AGENT_SCHEMA_VERSION, "package_version": __version__, "signature_hash": sig_hash,
+            "config": to_dict(cfg), "obs_dim": int(obs_dim), "num_actions": int(num_actions),
+            "features_file": features_file}
+    curve_state = {"episode": int(st.episode), "curve_episodes": [int(e) for e in st.curve_episodes],
+                   "curve_returns": [float(v) for v in st.curve_returns]}
+    agent_sd = agent.state_dict()
+    resume_payload = {"format": RESUME_FORMAT, **meta, "agent": agent_sd,
+                      "state": {**curve_state, "losses": torch.tensor(st.losses, dtype=torch.float64)},
+                      "rng": {"numpy": _pcg64_to_tensor(st.rng_state), "torch": torch.get_rng_state()},
+                      "memory": st.memory.state_dict() if st.memory is not None else None}
+    with atomic_path(out / "resume.pt") as tmp:
+        torch.save(resume_payload, tmp)
+    with atomic_path(out / "checkpoint.pt") as tmp:
+        torch.save({"format": AGENT_FORMAT, **meta, "agent": agent_sd, "state": curve_state}, tmp)
+    write_json(out / "curve.json", _curve(cfg, st, val_split, val_frames))
+    write_json(out / "config.json", {"config": to_dict(cfg), "signature_hash": sig_hash,
+                                     "features_file": features_file, "episode": int(st.episode),
+                                     "package_version": __version__})
+
+
+_MASK64 = (1 << 64) - 1
+
+
+def _pcg64_to_tensor(state: dict | None) -> torch.Tensor:
+    """numpy's PCG64 state (two 128-bit integers and the buffered 32 bits) as 6 int64 words; empty for none."""
+    if state is None:
+        return torch.zeros(0, dtype=torch.int64)
+    if state.get("bit_generator") != "PCG64":  # pragma: no cover - the generator is always PCG64
+        raise TypeError(f"cannot checkpoint the {state.get('bit_generator')} generator")
+    s, inc = int(state["state"]["state"]), int(state["state"]["inc"])
+    words = np.array([s >> 64, s & _MASK64, inc >> 64, inc & _MASK64, int(state["has_uint32"]),
+                      int(state["uinteger"])], dtype=np.uint64)
+    return torch.from_numpy(words.view(np.int64).copy())
+
+
+def _pcg64_from_tensor(t: torch.Tensor) -> dict | None:
+    if t.numel() == 0:
+        return None
+    w = [int(x) for x in t.numpy().astype(np.int64).view(np.uint64)]
+    if len(w) != 6:
+        raise ValueError("a PCG64 state has 6 words")
+    return {"bit_generator": "PCG64", "state": {"state": (w[0] << 64) | w[1], "inc": (w[2] << 64) | w[3]},
+            "has_uint32": w[4], "uinteger": w[5]}
+
+
+def safe_load(path: Path, what: str, fix: str) -> dict[str, Any]:
+    """``torch.load(weights_only=True)``: tensors and plain data only. A file holding anything else (a pickled object
+    that would run code) is refused without running it; a corrupt one is a one-line error too."""
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # corrupt or truncated file
-        raise CacheError(f"{path}: unreadable agent checkpoint ({type(exc).__name__})",
-                         hint="delete it and rerun `schedcp train`") from None
-    if not isinstance(payload, dict) or payload.get("schema_version") != AGENT_SCHEMA_VERSION:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        if "Weights only load failed" in str(exc) or "weights_only" in str(exc):
+            raise CacheError(f"{path}: refused to load the {what}: it holds pickled objects other than tensors and "
+                             "plain data (a cache file never runs code)", hint=fix) from None
+        raise CacheError(f"{path}: unreadable {what} ({type(exc).__name__})", hint=fix) from None
+    except Exception as exc:  # noqa: BLE001 - corrupt or truncated file: zip, EOF, runtime errors
+        raise CacheError(f"{path}: unreadable {what} ({type(exc).__name__})", hint=fix) from None
+    if not isinstance(payload, dict):
+        raise CacheError(f"{path}: not a schedcp {what}", hint=fix)
+    return payload
+
+
+def _load_checkpoint(path: Path) -> dict[str, Any]:
+    """An agent checkpoint (this schema, or an earlier one that loads safely), validated."""
+    fix = "delete it and rerun `schedcp train`"
+    payload = safe_load(path, "agent checkpoint", fix)
+    version = payload.get("schema_version")
+    if version == AGENT_SCHEMA_VERSION and payload.get("format") != AGENT_FORMAT:
+        raise CacheError(f"{path}: not a schedcp agent checkpoint", hint=fix)
+    if version != AGENT_SCHEMA_VERSION and version not in LEGACY_SCHEMA_VERSIONS:
         raise CacheError(f"{path}: not a schedcp agent checkpoint of schema {AGENT_SCHEMA_VERSION}",
                          hint="rerun `schedcp train`")
+    try:
+        _check_fields(payload, {"config": dict, "obs_dim": int, "num_actions": int, "agent": dict, "state": dict})
+        _check_fields(payload["agent"], {"online": dict})
+        _check_fields(payload["config"], {"train": dict})
+        _check_fields(payload["config"]["train"], {"ddqn": dict})
+    except (KeyError, TypeError) as exc:
+        raise CacheError(f"{path}: malformed agent checkpoint ({exc})", hint=fix) from None
     return payload
+
+
+def _check_fields(d: dict, fields: dict[str, type]) -> None:
+    for k, t in fields.items():
+        if k not in d:
+            raise KeyError(f"no '{k}'")
+        if not isinstance(d[k], t) or isinstance(d[k], bool):
+            raise TypeError(f"'{k}' is a {type(d[k]).__name__}")
+
+
+def trained_features(payload: dict[str, Any]) -> str | None:
+    """The file name of the features cache an agent was trained on (older checkpoints stored its full path)."""
+    name = payload.get("features_file")
+    if name is None and payload.get("features_path"):
+        name = Path(str(payload["features_path"])).name
+    return None if name is None else str(name)
+
+
+def check_trained_on(payload: dict[str, Any], where: Path, features_file: str, name: str) -> None:
+    """Refuse an agent trained on another features cache than the current one (another detector or frames)."""
+    trained = trained_features(payload)
+    if trained != features_file:
+        raise CacheError(f"{where}: agent '{name}' was trained on the features cache {trained}, the current one is "
+                         f"{features_file} (`schedcp pretrain` has run since)",
+                         hint=f"retrain it with `schedcp train` (the same options), or `schedcp demo` retrains its "
+                              f"own agents")
+
+
+def _resume_payload(out: Path, sig_hash: str, features_file: str) -> dict[str, Any]:
+    """The resume state of ``out``, refused (one line) when missing, of another config or of other features."""
+    path = out / "resume.pt"
+    if not path.is_file():
+        if (out / "checkpoint.pt").is_file():
+            raise CacheError(f"{out}: the checkpoint holds no resume state (an earlier schedcp wrote it without its "
+                             "replay memory)", hint="train afresh without --resume")
+        raise CacheError(f"{out / 'checkpoint.pt'}: no checkpoint to resume", hint="run without --resume")
+    fix = "train afresh without --resume"
+    payload = safe_load(path, "resume state", fix)
+    if payload.get("format") != RESUME_FORMAT or payload.get("schema_version") != AGENT_SCHEMA_VERSION:
+        raise CacheError(f"{path}: not a schedcp resume state of schema {AGENT_SCHEMA_VERSION}", hint=fix)
+    if payload.get("signature_hash") != sig_hash:
+        raise SchedcpError(f"--resume: {path} was trained with another config",
+                           hint="use the same options, or train afresh without --resume")
+    check_trained_on(payload, path, features_file, str(out.parent.name))
+    return payload
+
+
+def _restore(payload: dict[str, Any], agent: DDQNAgent, obs_dim: int, dq: DDQNConfig, path: Path) -> TrainState:
+    """Agent, replay memory and RNG states from a resume payload (a malformed one is a one-line error)."""
+    try:
+        agent.load_state_dict(payload["agent"])
+        st = payload["state"]
+        memory = ReplayMemory(dq.memory_size, obs_dim)
+        if payload.get("memory") is not None:
+            memory.load_state_dict(payload["memory"])
+        state = TrainState(episode=int(st["episode"]), curve_episodes=[int(e) for e in st["curve_episodes"]],
+                           curve_returns=[float(v) for v in st["curve_returns"]],
+                           losses=[float(v) for v in st["losses"].tolist()],
+                           rng_state=_pcg64_from_tensor(payload["rng"]["numpy"]), memory=memory)
+        torch.set_rng_state(payload["rng"]["torch"])
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
+        raise CacheError(f"{path}: malformed resume state ({type(exc).__name__}: {str(exc)[:120]})",
+                         hint="train afresh without --resume") from None
+    return state
+
+
+@contextlib.contextmanager
+def _stop_on_signals():
+    """While training: SIGINT / SIGTERM ask the loop to checkpoint and stop at the end of its block of episodes (a
+    second signal stops at once). Yields the loop's ``should_stop``. Only in the main thread (signals go there)."""
+    received: list[str] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield lambda: None
+        return
+
+    def handler(signum, frame):  # noqa: ARG001
+        if received:
+            raise KeyboardInterrupt
+        received.append(signal.Signals(signum).name)
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield lambda: received[0] if received else None
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
 
 
 class DDQNPolicy:
@@ -214,8 +409,10 @@ class DDQNPolicy:
         return np.argmax(q, axis=1)
 
 
-def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | None = None) -> DDQNPolicy:
-    """The agent of ``seed`` under ``agents/<name>/`` (seed 0's if that seed was not trained)."""
+def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | None = None,
+                      features_file: str | None = None) -> DDQNPolicy:
+    """The agent of ``seed`` under ``agents/<name>/`` (seed 0's if that seed was not trained); ``features_file``:
+    the current features cache's file name, which the agent must have been trained on."""
     d = name_dir / f"seed_{seed}"
     if not (d / "checkpoint.pt").is_file():
         seeds = sorted(name_dir.glob("seed_*/checkpoint.pt"))
@@ -223,33 +420,44 @@ def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | No
             raise CacheError(f"{name_dir}: no trained checkpoint", hint="run `schedcp train` first")
         d = seeds[0].parent
     payload = _load_checkpoint(d / "checkpoint.pt")
+    if features_file is not None:
+        check_trained_on(payload, d / "checkpoint.pt", features_file, name_dir.name)
     cfg = payload["config"]
     if num_collaborators is not None and payload["num_actions"] != num_collaborators:
         raise CacheError(f"{d}: agent trained for {payload['num_actions']} collaborators, data has "
                          f"{num_collaborators}", hint="retrain with `schedcp train`")
-    dq = DDQNConfig(**{**cfg["train"]["ddqn"], "hidden": tuple(cfg["train"]["ddqn"]["hidden"])})
-    agent = DDQNAgent(payload["obs_dim"], payload["num_actions"], dq)
-    agent.load_state_dict(payload["agent"])
+    try:
+        dq = DDQNConfig(**{**cfg["train"]["ddqn"], "hidden": tuple(cfg["train"]["ddqn"]["hidden"])})
+        agent = DDQNAgent(payload["obs_dim"], payload["num_actions"], dq)
+        agent.load_state_dict(payload["agent"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise CacheError(f"{d / 'checkpoint.pt'}: malformed agent checkpoint ({type(exc).__name__})",
+                         hint="delete it and rerun `schedcp train`") from None
     return DDQNPolicy(agent, name_dir.name, bool(cfg.get("time_feature", False)),
                       bool(cfg.get("lookahead_feature", False)))
 
 
 def agent_status(cfg: TrainStageConfig, cache_root: str | Path = "cache") -> str:
     """``current``: a checkpoint of this config trained for ``cfg.train.episodes`` on the current features cache;
-    ``partial``: the same, fewer episodes (resume it); ``missing``: anything else (train afresh)."""
+    ``partial``: the same, fewer episodes, with its resume state (resume it); ``missing``: anything else, such as
+    an agent trained on other features (train afresh)."""
     from .scheduling_data import features_path_for
 
     root = Path(cache_root)
-    ckpt = agent_dir(root, cfg.dataset, cfg.agent_name, cfg.seed) / "checkpoint.pt"
+    out = agent_dir(root, cfg.dataset, cfg.agent_name, cfg.seed)
+    ckpt = out / "checkpoint.pt"
     if not ckpt.is_file():
         return "missing"
     try:
         payload = _load_checkpoint(ckpt)
-        fpath = str(features_path_for(root, cfg.dataset))
+        features_file = features_path_for(root, cfg.dataset).name
     except CacheError:
         return "missing"
     cfg.train.seed = cfg.seed
-    if payload.get("signature_hash") != sha256_json(config_signature(cfg)) or payload.get("features_path") != fpath:
+    if payload.get("signature_hash") != sha256_json(config_signature(cfg)) or \
+            trained_features(payload) != features_file:
         return "missing"
     done = int(payload.get("state", {}).get("episode", 0))
-    return "current" if done >= cfg.train.episodes else "partial"
+    if done >= cfg.train.episodes:
+        return "current"
+    return "partial" if (out / "resume.pt").is_file() else "missing"

@@ -46,6 +46,21 @@ class ChannelConfig:
         return self.slot_ms * 1e-3 / self.subslots_per_slot
 
 
+def validate_channel_config(cfg: ChannelConfig, where: str = "channel") -> None:
+    """Every Table II quantity a finite number, the positive ones positive."""
+    from .config import check_number
+
+    for name in ("carrier_ghz", "bandwidth_khz", "shadowing_decorrelation_m", "slot_ms", "bits_per_cell",
+                 "min_distance_m", "min_bandwidth_khz", "max_bandwidth_khz"):
+        check_number(getattr(cfg, name), f"{where}.{name}", minimum=0.0, exclusive=True)
+    for name in ("tx_power_dbm", "antenna_gain_dbi", "noise_figure_db", "noise_psd_dbm_hz"):
+        check_number(getattr(cfg, name), f"{where}.{name}")
+    check_number(cfg.shadowing_std_db, f"{where}.shadowing_std_db", minimum=0.0)
+    check_number(cfg.vehicle_antenna_m, f"{where}.vehicle_antenna_m", minimum=1.0, exclusive=True)
+    check_number(cfg.rsu_antenna_m, f"{where}.rsu_antenna_m", minimum=1.0, exclusive=True)
+    check_number(cfg.subslots_per_slot, f"{where}.subslots_per_slot", minimum=1, maximum=1000, integer=True)
+
+
 def validate_bandwidth(cfg: ChannelConfig, bandwidth_khz: float) -> None:
     from .errors import SchedcpError
 

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import re
 import tomllib
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
@@ -14,6 +17,36 @@ from .errors import SchedcpError
 
 DEFAULT_CACHE = Path("cache")
 CACHE_ENV = "SCHEDCP_CACHE"
+
+
+NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.,=+-]{0,119}")
+
+
+def validate_name(value: Any, option: str) -> str:
+    """A name that becomes one path component under the cache (a dataset, an agent, a sweep): letters, digits and
+    ``_ . , = + -``, starting with a letter or digit, at most 120 characters; no ``/``, no ``..``, not empty."""
+    if not isinstance(value, str) or not NAME_RE.fullmatch(value) or ".." in value:
+        shown = repr(value) if isinstance(value, str) else f"{value!r} ({type(value).__name__})"
+        raise SchedcpError(f"{option} {shown}: not a valid name",
+                           hint="one path component: letters, digits and _ . , = + - (starting with a letter or "
+                                "digit, no '..'), at most 120 characters")
+    return value
+
+
+def check_number(value: Any, option: str, *, minimum: float | None = None, exclusive: bool = False,
+                 maximum: float | None = None, integer: bool = False) -> None:
+    """A finite number (an int when ``integer``) within [minimum, maximum] ((minimum, ...] when ``exclusive``);
+    otherwise a one-line error naming ``option``."""
+    kind = "an integer" if integer else "a number"
+    ok_type = isinstance(value, int) if integer else isinstance(value, (int, float))
+    if isinstance(value, bool) or not ok_type:
+        raise SchedcpError(f"{option} = {value!r}: expected {kind}, got {type(value).__name__}")
+    if not math.isfinite(value):
+        raise SchedcpError(f"{option} = {value}: must be a finite number")
+    if minimum is not None and (value <= minimum if exclusive else value < minimum):
+        raise SchedcpError(f"{option} = {value:g}: must be {'>' if exclusive else '>='} {minimum:g}")
+    if maximum is not None and value > maximum:
+        raise SchedcpError(f"{option} = {value:g}: must be <= {maximum:g}")
 
 
 def resolve_cache_root(cache: str | os.PathLike | None = None) -> Path:
@@ -119,38 +152,129 @@ def to_dict(cfg: Any) -> dict[str, Any]:
 
 
 def from_dict(cls: type[T], data: dict[str, Any], *, where: str = "config") -> T:
-    """Build dataclass ``cls`` from a (nested) dict, rejecting unknown keys with a message naming them."""
+    """Build dataclass ``cls`` from a (nested) dict, rejecting unknown keys and values of the wrong type with a
+    message naming them."""
     if not isinstance(data, dict):
         raise SchedcpError(f"{where}: expected a table, got {type(data).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise SchedcpError(f"{where}: unknown key(s) {', '.join(unknown)}", hint=f"known: {', '.join(fields)}")
+    hints = _type_hints(cls)
     kwargs: dict[str, Any] = {}
     for name, value in data.items():
         f = fields[name]
         default = getattr(cls(), name) if _has_default(f) else None
         if dataclasses.is_dataclass(default):
             kwargs[name] = from_dict(type(default), value, where=f"{where}.{name}")
-        elif isinstance(default, tuple) and isinstance(value, list):
-            kwargs[name] = tuple(value)
         else:
-            kwargs[name] = value
+            kwargs[name] = typed_value(value, hints.get(name, Any), f"{where}.{name}")
     return cls(**kwargs)
+
+
+def set_field(obj: Any, name: str, value: Any, where: str) -> None:
+    """``setattr(obj, name, value)`` for a dataclass field, checking that the field exists and the value's type."""
+    fields = {f.name for f in dataclasses.fields(obj)}
+    if name not in fields:
+        raise SchedcpError(f"{where}: unknown key '{name}'", hint=f"known: {', '.join(sorted(fields))}")
+    current = getattr(obj, name)
+    if dataclasses.is_dataclass(current):
+        setattr(obj, name, from_dict(type(current), value, where=f"{where}.{name}"))
+    else:
+        setattr(obj, name, typed_value(value, _type_hints(type(obj)).get(name, Any), f"{where}.{name}"))
+
+
+def _type_hints(cls: type) -> dict[str, Any]:
+    try:
+        return typing.get_type_hints(cls)
+    except Exception:  # noqa: BLE001 - an annotation that cannot be evaluated: no type check for that class
+        return {}
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def typed_value(value: Any, tp: Any, where: str) -> Any:
+    """``value`` checked against the annotation ``tp`` (int, float, bool, str, X | None, tuple[...], list[X],
+    dict[K, V]); TOML arrays become tuples where a tuple is expected, ints are accepted as floats. A mismatch is a
+    one-line error naming ``where``."""
+    if tp is Any or tp is None:
+        return value
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return typed_value(value, a, where)
+            except SchedcpError:
+                pass
+        raise SchedcpError(f"{where} = {value!r}: expected {' or '.join(_type_name(a) for a in args)}")
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+    elif tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return value  # an int stays an int: the config (and its hash) is what was written
+    elif tp is str:
+        if isinstance(value, str):
+            return value
+    elif origin in (tuple, list):
+        if isinstance(value, (list, tuple)):
+            if origin is tuple and args and args[-1] is not Ellipsis:
+                if len(value) != len(args):
+                    raise SchedcpError(f"{where} = {value!r}: expected {len(args)} values")
+                items = [typed_value(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args))]
+            else:
+                elem = args[0] if args else Any
+                items = [typed_value(v, elem, f"{where}[{i}]") for i, v in enumerate(value)]
+            return tuple(items) if origin is tuple else list(items)
+    elif origin is dict:
+        if isinstance(value, dict):
+            kt, vt = args if len(args) == 2 else (Any, Any)
+            return {typed_value(k, kt, where): typed_value(v, vt, f"{where}.{k}") for k, v in value.items()}
+    elif isinstance(tp, type):
+        if isinstance(value, tp):
+            return value
+    else:
+        return value
+    raise SchedcpError(f"{where} = {value!r}: expected {_type_name(tp if origin is None else origin)}, "
+                       f"got {type(value).__name__}")
 
 
 def _has_default(f: dataclasses.Field) -> bool:
     return f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING  # type: ignore[misc]
 
 
-def load_toml(path: str | os.PathLike) -> dict[str, Any]:
+def load_toml(path: str | os.PathLike, sections: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """Read a TOML config; ``sections``: the top-level tables this command reads (any other is refused, as a
+    misspelt key is)."""
     path = Path(path)
     if not path.is_file():
         raise SchedcpError(f"{path}: config file not found")
     try:
-        return tomllib.loads(path.read_text())
+        doc = tomllib.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise SchedcpError(f"{path}: not UTF-8 text (byte {exc.start})", hint="save the TOML file as UTF-8") from None
     except tomllib.TOMLDecodeError as exc:
         raise SchedcpError(f"{path}: invalid TOML: {exc}") from None
+    except OSError as exc:
+        raise SchedcpError(f"{path}: cannot read the config file ({exc.strerror})") from None
+    if sections is not None:
+        for key, value in doc.items():
+            if key not in sections:
+                raise SchedcpError(f"{path}: unknown table [{key}]", hint=f"this command reads: "
+                                   + ", ".join(f"[{s}]" for s in sections))
+            if not isinstance(value, dict):
+                raise SchedcpError(f"{path}: '{key}' must be a table [{key}], got {type(value).__name__}")
+    return doc
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -158,10 +282,13 @@ def load_toml(path: str | os.PathLike) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------------------------------
 _FREQ_UNITS = {"hz": 1e-3, "khz": 1.0, "mhz": 1e3, "ghz": 1e6}
 _TIME_UNITS = {"us": 1e-3, "ms": 1.0, "s": 1e3}
+MAX_BANDWIDTHS = 200  # bandwidths one command evaluates (checked before the list is built)
+MAX_INTERVAL_MS = 2000.0  # 400 slots: ten times the paper's 200 ms (checked before anything is allocated)
 
 
 def parse_bandwidths_khz(text: str, step_khz: float = 100.0) -> list[float]:
-    """Parse ``200-600kHz`` (with ``step_khz``), ``300kHz``, ``0.2-0.6MHz`` or ``200,300,600kHz`` into kHz values."""
+    """Parse ``200-600kHz`` (with ``step_khz``), ``300kHz``, ``0.2-0.6MHz`` or ``200,300,600kHz`` into kHz values
+    (at most ``MAX_BANDWIDTHS`` of them)."""
     s = text.strip().lower().replace(" ", "")
     m = re.fullmatch(r"([0-9.,\-]+)(hz|khz|mhz|ghz)?", s)
     if not m:
@@ -176,25 +303,37 @@ def parse_bandwidths_khz(text: str, step_khz: float = 100.0) -> list[float]:
             lo, hi = float(lo_s) * scale, float(hi_s) * scale
             if hi < lo:
                 raise SchedcpError(f"--bandwidth '{text}': the range is reversed (write low-high, e.g. 200-600kHz)")
-            if step_khz <= 0:
+            if not (math.isfinite(step_khz) and step_khz > 0):
                 raise SchedcpError(f"--step {step_khz:g}: must be positive")
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                raise SchedcpError(f"--bandwidth '{text}': could not parse the numbers")
+            count = (hi - lo) / step_khz + 1
+            if count > MAX_BANDWIDTHS:
+                raise SchedcpError(f"--bandwidth '{text}': {count:.3g} bandwidths at a {step_khz:g} kHz step, at most "
+                                   f"{MAX_BANDWIDTHS}", hint="narrow the range or raise --step")
             n = int(round((hi - lo) / step_khz))
             vals = [lo + i * step_khz for i in range(n + 1)]
             if abs(vals[-1] - hi) > 1e-6:
                 vals.append(hi)
         else:
-            vals = [float(v) * scale for v in body.split(",") if v != ""]
+            parts = [v for v in body.split(",") if v != ""]
+            if len(parts) > MAX_BANDWIDTHS:
+                raise SchedcpError(f"--bandwidth '{text[:40]}...': {len(parts)} bandwidths, at most {MAX_BANDWIDTHS}")
+            vals = [float(v) * scale for v in parts]
     except ValueError:
         raise SchedcpError(f"--bandwidth '{text}': could not parse the numbers") from None
-    if not vals or any(v <= 0 for v in vals):
+    if not vals or any(v <= 0 or not math.isfinite(v) for v in vals):
         raise SchedcpError(f"--bandwidth '{text}': bandwidths must be positive")
     return [round(v, 6) for v in vals]
 
 
-def parse_duration_ms(text: str) -> float:
-    """Parse ``5ms``, ``200ms``, ``0.2s`` or a bare number (ms)."""
+def parse_duration_ms(text: str, option: str = "--interval") -> float:
+    """Parse ``5ms``, ``200ms``, ``0.2s`` or a bare number (ms); errors name ``option``."""
     s = text.strip().lower().replace(" ", "")
     m = re.fullmatch(r"([0-9.]+)(us|ms|s)?", s)
-    if not m:
-        raise SchedcpError(f"duration '{text}': expected e.g. 200ms or 0.2s")
-    return float(m.group(1)) * _TIME_UNITS[m.group(2) or "ms"]
+    try:
+        if not m:
+            raise ValueError
+        return float(m.group(1)) * _TIME_UNITS[m.group(2) or "ms"]
+    except ValueError:
+        raise SchedcpError(f"{option} '{text}': expected a duration, e.g. 200ms or 0.2s") from None

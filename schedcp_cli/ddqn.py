@@ -50,10 +50,49 @@ class TrainConfig:
     seed: int = 0
     val_every: int = 100  # episodes
     val_frames: int = 15  # fixed validation frames (Fig. 6)
-    checkpoint_every: int = 5_000
+    checkpoint_every: int = 500  # episodes; every checkpoint holds the replay memory and RNG states (exact resume)
     torch_threads: int = 1  # one per training, so that trainings run side by side (demo, sweep); 0: torch's default (all cores: about 1.1x for a lone run, `schedcp bench train`)
     fused_update: bool = True  # the hand-fused update; False: the autograd reference (same arithmetic up to float rounding)
     ddqn: DDQNConfig = field(default_factory=DDQNConfig)
+
+
+def validate_ddqn_config(cfg: DDQNConfig, where: str = "ddqn") -> None:
+    """Every hyperparameter in its range (a NaN, a negative learning rate or an empty batch is a one-line error)."""
+    from .config import check_number
+
+    if not isinstance(cfg.hidden, (tuple, list)) or not cfg.hidden:
+        raise SchedcpError(f"{where}.hidden = {cfg.hidden!r}: expected a list of layer widths")
+    for i, h in enumerate(cfg.hidden):
+        check_number(h, f"{where}.hidden[{i}]", minimum=1, integer=True)
+    check_number(cfg.lr, f"{where}.lr", minimum=0.0, exclusive=True)
+    check_number(cfg.batch_size, f"{where}.batch_size", minimum=1, integer=True)
+    check_number(cfg.gamma, f"{where}.gamma", minimum=0.0, maximum=1.0)
+    check_number(cfg.memory_size, f"{where}.memory_size", minimum=1, maximum=50_000_000, integer=True)
+    if cfg.loss not in ("huber", "mse"):
+        raise SchedcpError(f"{where}.loss = {cfg.loss!r}: expected 'huber' or 'mse'")
+    check_number(cfg.grad_clip, f"{where}.grad_clip", minimum=0.0, exclusive=True)
+    check_number(cfg.target_every, f"{where}.target_every", minimum=1, integer=True)
+    check_number(cfg.eps_start, f"{where}.eps_start", minimum=0.0, maximum=1.0)
+    check_number(cfg.eps_end, f"{where}.eps_end", minimum=0.0, maximum=1.0)
+    check_number(cfg.eps_decay_episodes, f"{where}.eps_decay_episodes", minimum=0, integer=True)
+    check_number(cfg.updates_per_episode, f"{where}.updates_per_episode", minimum=0, integer=True)
+    check_number(cfg.warmup_transitions, f"{where}.warmup_transitions", minimum=0, integer=True)
+
+
+def validate_train_config(cfg: TrainConfig, where: str = "train") -> None:
+    """The training schedule in range, and its DDQN hyperparameters (:func:`validate_ddqn_config`)."""
+    from .config import check_number
+
+    check_number(cfg.episodes, f"{where}.episodes", minimum=1, integer=True)
+    check_number(cfg.parallel_episodes, f"{where}.parallel_episodes", minimum=1, maximum=100_000, integer=True)
+    check_number(cfg.seed, f"{where}.seed", minimum=0, integer=True)
+    check_number(cfg.val_every, f"{where}.val_every", minimum=1, integer=True)
+    check_number(cfg.val_frames, f"{where}.val_frames", minimum=1, integer=True)
+    check_number(cfg.checkpoint_every, f"{where}.checkpoint_every", minimum=1, integer=True)
+    check_number(cfg.torch_threads, f"{where}.torch_threads", minimum=0, integer=True)
+    if not isinstance(cfg.fused_update, bool):
+        raise SchedcpError(f"{where}.fused_update = {cfg.fused_update!r}: expected true or false")
+    validate_ddqn_config(cfg.ddqn, "ddqn")
 
 
 class QNetwork(nn.Module):
@@ -96,6 +135,24 @@ class ReplayMemory:
     def sample(self, rng: np.random.Generator, batch: int) -> tuple[np.ndarray, ...]:
         idx = rng.integers(0, self.size, size=batch)
         return self.s[idx], self.a[idx], self.r[idx], self.s2[idx], self.d[idx]
+
+    def state_dict(self) -> dict[str, Any]:
+        """The filled rows as tensors (copies: a saved view would carry the whole buffer) and the ring position."""
+        n = self.size
+        return {"capacity": self.capacity, "pos": self.pos, "size": n,
+                **{k: torch.from_numpy(getattr(self, k)[:n].copy()) for k in ("s", "s2", "a", "r", "d")}}
+
+    def load_state_dict(self, sd: dict[str, Any]) -> None:
+        n = int(sd["size"])
+        if int(sd["capacity"]) != self.capacity or not 0 <= n <= self.capacity or not 0 <= int(sd["pos"]) < max(
+                self.capacity, 1):
+            raise ValueError("replay memory of another capacity")
+        for k in ("s", "s2", "a", "r", "d"):
+            v = sd[k].numpy()
+            if v.shape[0] != n or v.shape[1:] != getattr(self, k).shape[1:]:
+                raise ValueError(f"replay memory field {k} of shape {tuple(v.shape)}")
+            getattr(self, k)[:n] = v
+        self.pos, self.size = int(sd["pos"]), n
 
 
 def epsilon_at(episode: int, cfg: DDQNConfig) -> float:
@@ -304,13 +361,25 @@ class NaNLossError(SchedcpError):
     """The TD loss became NaN or infinite."""
 
 
+class TrainingInterrupted(SchedcpError):
+    """SIGINT / SIGTERM during training: a checkpoint was written at the end of the current block of episodes."""
+
+    def __init__(self, message: str, *, hint: str | None = None, exit_code: int = 130):
+        super().__init__(message, hint=hint)
+        self.exit_code = exit_code
+
+
 @dataclass
 class TrainState:
+    """Everything of a run besides the agent: with the agent it resumes the run exactly (the replay memory, the
+    generator of frames / exploration / mini-batches, the curve)."""
+
     episode: int = 0
     curve_episodes: list[int] = field(default_factory=list)
     curve_returns: list[float] = field(default_factory=list)
     losses: list[float] = field(default_factory=list)
     rng_state: dict | None = None
+    memory: ReplayMemory | None = None
 
 
 def greedy_return(agent: DDQNAgent, env: Any, frames: np.ndarray) -> float:
@@ -328,9 +397,14 @@ def greedy_return(agent: DDQNAgent, env: Any, frames: np.ndarray) -> float:
 def train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig, *,
                agent: DDQNAgent | None = None, state: TrainState | None = None,
                on_progress: Callable[[TrainState, dict[str, float]], None] | None = None,
-               on_checkpoint: Callable[[DDQNAgent, TrainState], None] | None = None) -> tuple[DDQNAgent, TrainState]:
+               on_checkpoint: Callable[[DDQNAgent, TrainState], None] | None = None,
+               should_stop: Callable[[], str | None] | None = None) -> tuple[DDQNAgent, TrainState]:
     """Algorithm 1: roll out episodes E at a time on random training frames, store transitions, one update per
-    finished episode, target copied every ``target_every`` episodes, validation every ``val_every`` episodes."""
+    finished episode, target copied every ``target_every`` episodes, validation every ``val_every`` episodes.
+
+    ``on_checkpoint`` is called every ``checkpoint_every`` episodes and at the end, between blocks of episodes, where
+    ``(agent, state)`` (state holding the replay memory and the generator's state) resumes the run exactly. When
+    ``should_stop()`` returns a reason (a signal's name), the run checkpoints and raises :class:`TrainingInterrupted`."""
     threads_before = torch.get_num_threads()
     if cfg.torch_threads > 0:
         torch.set_num_threads(cfg.torch_threads)
@@ -338,7 +412,7 @@ def train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig,
     # (torch cannot report the previous setting: it is switched back off afterwards, torch's default)
     flushing = torch.set_flush_denormal(True)
     try:
-        return _train_ddqn(env, val_env, val_frames, cfg, agent, state, on_progress, on_checkpoint)
+        return _train_ddqn(env, val_env, val_frames, cfg, agent, state, on_progress, on_checkpoint, should_stop)
     finally:
         torch.set_num_threads(threads_before)
         if flushing:
@@ -346,7 +420,7 @@ def train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig,
 
 
 def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig, agent: DDQNAgent | None,
-                state: TrainState | None, on_progress, on_checkpoint) -> tuple[DDQNAgent, TrainState]:
+                state: TrainState | None, on_progress, on_checkpoint, should_stop=None) -> tuple[DDQNAgent, TrainState]:
     dq = cfg.ddqn
     n_frames = env.data.num_frames
     if n_frames == 0:
@@ -357,8 +431,9 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
     rng = np.random.default_rng([cfg.seed, 0xD0])
     if state.rng_state is not None:
         rng.bit_generator.state = state.rng_state
-    # the replay memory is not checkpointed: a resumed run refills it (warm-up) from the current policy
-    memory = ReplayMemory(dq.memory_size, env.obs_dim)
+    memory = state.memory
+    if memory is None:
+        memory = state.memory = ReplayMemory(dq.memory_size, env.obs_dim)
     t_start = time.perf_counter()
     ep0 = state.episode
     next_val = (state.episode // cfg.val_every + 1) * cfg.val_every
@@ -395,9 +470,17 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
             state.curve_returns.append(greedy_return(agent, val_env, val_frames))
             next_val = (state.episode // cfg.val_every + 1) * cfg.val_every
         state.rng_state = rng.bit_generator.state
+        saved = False
         if on_checkpoint is not None and (state.episode >= next_ckpt or state.episode >= cfg.episodes):
             on_checkpoint(agent, state)
+            saved = True
             next_ckpt = (state.episode // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+        reason = should_stop() if should_stop is not None else None
+        if reason and state.episode < cfg.episodes:
+            if on_checkpoint is not None and not saved:
+                on_checkpoint(agent, state)
+            raise TrainingInterrupted(f"training stopped by {reason} at episode {state.episode} of {cfg.episodes}; "
+                                      "a checkpoint was written", exit_code=143 if reason == "SIGTERM" else 130)
         if on_progress is not None:
             elapsed = time.perf_counter() - t_start
             on_progress(state, {

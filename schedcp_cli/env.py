@@ -37,6 +37,18 @@ class RewardConfig:
     zeta: float | None = None  # T^t threshold; None: the detector's score threshold
 
 
+def validate_reward_config(cfg: RewardConfig, where: str = "reward") -> None:
+    """Every reward weight a finite number >= 0 (a NaN weight would train a NaN agent), zeta None or in [0, 1]."""
+    from .config import check_number
+
+    for name in ("lambda_rate_label", "lambda_det", "lambda_obj", "lambda_rate_free", "lambda_u", "xi"):
+        check_number(getattr(cfg, name), f"{where}.{name}", minimum=0.0)
+    if cfg.label_term not in LABEL_TERMS:
+        raise SchedcpError(f"{where}.label_term = {cfg.label_term!r}: expected {' or '.join(LABEL_TERMS)}")
+    if cfg.zeta is not None:
+        check_number(cfg.zeta, f"{where}.zeta", minimum=0.0, maximum=1.0)
+
+
 @dataclass
 class EnvConfig:
     """The scheduling problem: interval, slots, bandwidth, channel and rewards."""

@@ -1,29 +1,68 @@
-"""Atomic artifact writes and provenance hashing.
+"""Atomic artifact writes, stale temporaries and provenance hashing.
 
 Every artifact is written to a temporary sibling and renamed into place (``os.replace`` is atomic on POSIX), so a killed
-process leaves either the previous artifact or none, never a half-written one.
+process leaves either the previous artifact or none, never a half-written one. A temporary's name carries the host and
+process that writes it (``.<name>.<host>-<pid>.<random>.tmp``), so that one left behind by a killed run is recognised
+as stale (:func:`remove_stale_temporaries`) while one a live run is writing is left alone. A full disk while writing
+is a one-line :class:`~schedcp_cli.errors.CacheError` naming the artifact.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
+import math
 import os
+import re
 import shutil
+import socket
 import tempfile
+import time
 from pathlib import Path
 from typing import Any, Iterator
 
 from . import __version__
+from .errors import CacheError
+
+STALE_FOREIGN_S = 24 * 3600  # a temporary of another host (a shared cache) is stale only after a day
+
+
+def _host() -> str:
+    return re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname())[:40] or "host"
+
+
+def _tmp_prefix(path: Path) -> str:
+    return f".{path.name}.{_host()}-{os.getpid()}."
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """An OSError saying the device is full (errno ENOSPC / EDQUOT, or HDF5's message of it)."""
+    if not isinstance(exc, OSError):
+        return False
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return True
+    text = str(exc)
+    return "No space left on device" in text or "errno = 28" in text or "Disk quota exceeded" in text
+
+
+def disk_full_error(path: Path) -> CacheError:
+    return CacheError(f"{path}: no space left on device while writing it (nothing half-written was kept)",
+                      hint="free some disk space and rerun the command")
 
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success rename it onto ``path``, on failure delete it."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(path), suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        if is_disk_full(exc):
+            raise disk_full_error(path) from None
+        raise
     os.close(fd)
     tmp_path = Path(tmp)
     try:
@@ -31,9 +70,11 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         if tmp_path.exists():
             os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes 0600; artifacts get the usual permissions
         os.replace(tmp_path, path)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
+        if is_disk_full(exc):
+            raise disk_full_error(path) from None
         raise
 
 
@@ -42,20 +83,68 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary directory beside ``path``; on success swap it into place (old copy removed afterwards)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=_tmp_prefix(path), suffix=".tmp", dir=path.parent))
+    os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; artifacts get the usual permissions
     try:
         yield tmp
         if path.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
+            old = Path(tempfile.mkdtemp(prefix=_tmp_prefix(path), suffix=".old", dir=path.parent))
             os.rmdir(old)
             os.replace(path, old)
             os.replace(tmp, path)
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        if is_disk_full(exc):
+            raise disk_full_error(path) from None
         raise
+
+
+_TMP_RE = re.compile(r"^\..+\.(?P<host>[A-Za-z0-9-]+)-(?P<pid>\d+)\.[^.]+\.(?:tmp|old)$")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
+def is_stale_temporary(p: Path, now: float | None = None) -> bool:
+    """A ``.<name>.<host>-<pid>.<random>.tmp`` (or ``.old``) whose writer is gone: its process on this host no
+    longer runs, or (another host's, or written before temporaries were tagged) it is over a day old."""
+    m = _TMP_RE.match(p.name)
+    if m and m.group("host") == _host():
+        pid = int(m.group("pid"))
+        return pid != os.getpid() and not _pid_alive(pid)
+    try:
+        age = (time.time() if now is None else now) - p.lstat().st_mtime
+    except FileNotFoundError:
+        return False
+    return age > STALE_FOREIGN_S
+
+
+def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
+    """Remove the temporaries killed runs left anywhere under ``folder`` (never a live run's); returns them."""
+    folder = Path(folder)
+    removed: list[Path] = []
+    if not folder.is_dir():
+        return removed
+    for pattern in (".*.tmp", ".*.old"):
+        for p in folder.rglob(pattern):
+            if is_stale_temporary(p):
+                if p.is_dir() and not p.is_symlink():
+                    shutil.rmtree(p, ignore_errors=True)
+                else:
+                    with contextlib.suppress(FileNotFoundError):
+                        p.unlink()
+                removed.append(p)
+    return removed
 
 
 def _umask() -> int:
@@ -65,11 +154,29 @@ def _umask() -> int:
 
 
 def write_json(path: str | os.PathLike, obj: Any) -> Path:
-    """Write ``obj`` as indented JSON atomically."""
+    """Write ``obj`` as indented, strict JSON atomically (NaN and infinities become null)."""
     path = Path(path)
+    text = json.dumps(finite_json(obj), indent=2, sort_keys=False, default=_json_default, allow_nan=False) + "\n"
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n")
+        tmp.write_text(text)
     return path
+
+
+def finite_json(obj: Any) -> Any:
+    """``obj`` with every non-finite float (NaN, inf) replaced by None, so that the JSON written is valid."""
+    import numpy as np
+
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, np.floating):
+        return float(obj) if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_json(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return finite_json(obj.tolist())
+    return obj
 
 
 def _json_default(o: Any) -> Any:

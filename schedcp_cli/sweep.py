@@ -269,9 +269,9 @@ def weights_sha256(checkpoint: Path) -> str:
     """SHA-256 of the online Q-network's weights in a checkpoint (names and bytes, in order)."""
     import hashlib
 
-    import torch
+    from .agents import _load_checkpoint
 
-    sd = torch.load(checkpoint, map_location="cpu", weights_only=False)["agent"]["online"]
+    sd = _load_checkpoint(checkpoint)["agent"]["online"]  # tensors and plain data only (weights_only=True)
     h = hashlib.sha256()
     for k in sorted(sd):
         h.update(k.encode())

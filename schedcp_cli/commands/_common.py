@@ -29,21 +29,38 @@ CacheOption = typer.Option(
     None, "--cache", envvar=CACHE_ENV, help="Artifact root (default ./cache).", show_default=False
 )
 
+WaitOption = typer.Option(False, "--wait", help="If another run is writing the same artifact, wait for it "
+                          "instead of failing at once.")
+
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+def print_error(exc: BaseException) -> None:
+    console_err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
+
+
 def handle_errors(fn: F) -> F:
-    """Turn a SchedcpError raised inside a command into one red line and exit code 2 (traceback with --debug)."""
+    """Turn a SchedcpError raised inside a command into one red line and exit code 2 (traceback with --debug); a
+    full disk, whatever raised it, is one line too."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
+        from ..io import is_disk_full
+
         try:
             return fn(*args, **kwargs)
         except SchedcpError as exc:
             if STATE.debug:
                 raise
-            console_err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
+            print_error(exc)
             raise typer.Exit(code=exc.exit_code) from None
+        except OSError as exc:
+            if STATE.debug or not is_disk_full(exc):
+                raise
+            name = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+            print_error(SchedcpError(f"{name}no space left on device (nothing half-written was kept)",
+                                     hint="free some disk space and rerun the command"))
+            raise typer.Exit(code=2) from None
         except KeyboardInterrupt:
             console_err.print("[yellow]interrupted[/]: nothing half-written was kept")
             raise typer.Exit(code=130) from None

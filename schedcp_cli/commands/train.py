@@ -8,9 +8,9 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from ..config import load_toml, parse_bandwidths_khz, resolve_cache_root
+from ..config import check_number, load_toml, parse_bandwidths_khz, resolve_cache_root, set_field, validate_name
 from ..errors import SchedcpError
-from ._common import CacheOption, console, handle_errors
+from ._common import CacheOption, WaitOption, console, console_err, handle_errors
 
 
 def register(app: typer.Typer) -> None:
@@ -32,8 +32,9 @@ def register(app: typer.Typer) -> None:
         lambda_obj: Optional[float] = typer.Option(None, "--lambda-obj", help="Weight of the objects label term (default 4)."),
         lambda_rate: Optional[float] = typer.Option(None, "--lambda-rate", help="Weight of the rate term (paper: 0.04 label-free, 0.02 label)."),
         threads: int = typer.Option(1, "--threads", help="Torch CPU threads (1 is fastest for this small network; 0: torch's default)."),
-        config: Optional[Path] = typer.Option(None, "--config", help="TOML with [train] / [ddqn] tables."),
+        config: Optional[Path] = typer.Option(None, "--config", help="TOML with \\[train] / \\[ddqn] tables."),
         dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
+        wait: bool = WaitOption,
         cache: Optional[Path] = CacheOption,
     ) -> None:
         """Train the DDQN scheduler on the table-driven environment; validation return every 100 episodes."""
@@ -45,11 +46,23 @@ def register(app: typer.Typer) -> None:
 
         if reward not in REWARDS:
             raise SchedcpError(f"--reward '{reward}': expected one of {', '.join(REWARDS)}")
+        validate_name(dataset, "--dataset")
+        if name is not None:
+            validate_name(name, "--name")
+        check_number(seeds, "--seeds", minimum=1, integer=True)
+        check_number(seed, "--seed", minimum=0, integer=True)
+        check_number(threads, "--threads", minimum=0, integer=True)
+        if episodes is not None:
+            check_number(episodes, "--episodes", minimum=1, integer=True)
+        for opt, v in (("--lambda-u", lambda_u), ("--lambda-det", lambda_det), ("--lambda-obj", lambda_obj),
+                       ("--lambda-rate", lambda_rate)):
+            if v is not None:
+                check_number(v, opt, minimum=0.0)
         bws = parse_bandwidths_khz(bandwidth)
         if len(bws) != 1:
             raise SchedcpError(f"--bandwidth {bandwidth}: training takes one bandwidth")
         root = resolve_cache_root(cache)
-        doc = load_toml(config) if config is not None else {}
+        doc = load_toml(config, sections=("train", "ddqn")) if config is not None else {}
         rows = []
         for k in range(seeds):
             cfg = TrainStageConfig(dataset=dataset, reward=reward, name=name, bandwidth_khz=bws[0], seed=seed + k,
@@ -57,9 +70,9 @@ def register(app: typer.Typer) -> None:
             if "ddqn" in doc:
                 cfg.train.ddqn = from_dict(DDQNConfig, doc["ddqn"], where=f"{config} [ddqn]")
             for key, value in doc.get("train", {}).items():
-                if not hasattr(cfg.train, key) or key == "ddqn":
-                    raise SchedcpError(f"{config} [train]: unknown key '{key}'")
-                setattr(cfg.train, key, value)
+                if key == "ddqn":
+                    raise SchedcpError(f"{config} [train]: unknown key '{key}'", hint="use a [ddqn] table")
+                set_field(cfg.train, key, value, f"{config} [train]")
             cfg.train.torch_threads = threads
             if lambda_u is not None:
                 cfg.rewards.lambda_u = lambda_u
@@ -86,7 +99,8 @@ def register(app: typer.Typer) -> None:
             elif "episodes" not in doc.get("train", {}):
                 cfg.train.episodes = DEFAULT_EPISODES[reward]
             with RichProgress(console) as progress:
-                res = run_train(cfg, root, resume=resume, progress=progress)
+                res = run_train(cfg, root, resume=resume, progress=progress, wait=wait,
+                                on_wait=lambda m: console_err.print(m, highlight=False))
             rows.append(res)
         t = Table(title=f"trained {rows[0].name} ({reward} reward, {bws[0]:g} kHz)")
         for col in ("seed", "episodes", "final val return", "best val return", "episodes/s", "updates/s", "time"):

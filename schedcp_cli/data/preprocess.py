@@ -13,7 +13,7 @@ import numpy as np
 from .. import __version__
 from ..config import PreprocessConfig, to_dict
 from ..errors import CacheError, DataError
-from ..io import atomic_dir, atomic_path, provenance, sha256_bytes, sha256_json, write_json
+from ..io import atomic_dir, atomic_path, provenance, remove_stale_temporaries, sha256_bytes, sha256_json, write_json
 from ..progress import NullProgress
 from .frames import FRAMES_SCHEMA_VERSION, SPLITS, FramesCache, FramesWriter
 from .transforms import apply_transform, invert_transform, points_in_boxes, wrap_angle
@@ -36,19 +36,6 @@ class PreprocessResult:
 
 def dataset_dir(cache_root: Path, dataset: str) -> Path:
     return Path(cache_root) / dataset
-
-
-def remove_stale_temporaries(ddir: Path) -> None:
-    """Temporaries a killed run left behind (``.<name>.*.tmp`` / ``.old``) are never valid artifacts: remove them."""
-    import shutil
-
-    if not ddir.is_dir():
-        return
-    for p in list(ddir.glob(".*.tmp")) + list(ddir.glob(".*.old")):
-        if p.is_dir():
-            shutil.rmtree(p, ignore_errors=True)
-        else:
-            p.unlink(missing_ok=True)
 
 
 # --------------------------------------------------------------------------------------------------------------------

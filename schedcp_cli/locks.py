@@ -1,0 +1,103 @@
+"""One writer per artifact: an advisory lock (``fcntl.flock``) per artifact being written.
+
+A stage takes the lock of what it writes (the frames cache, the detector and features, an agent's seed folder, an
+evaluation's results, ...) before it reads anything it will overwrite. A second run of the same target fails at
+once with a one-line error naming the run that holds it, or, with ``wait=True`` (``--wait``), waits for it.
+
+Locks live in ``cache/<dataset>/.locks/<artifact>.lock``; each holds the pid, host and command of its holder. The
+kernel releases a lock when its holder exits, however it exits, so a killed run never leaves a lock behind (the file
+stays; only a held ``flock`` counts). Taking a lock the same process already holds is a no-op, so a stage that calls
+another (``schedcp demo``) may take both.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import socket
+import sys
+from pathlib import Path
+from typing import Callable, Iterator
+
+from .errors import SchedcpError
+
+LOCK_DIR = ".locks"
+
+
+class LockedError(SchedcpError):
+    """Another run is writing the same artifact."""
+
+
+_held: dict[str, int] = {}  # lock path -> depth, in this process
+
+
+def lock_path(dataset_dir: Path, artifact: str) -> Path:
+    """``<dataset>/.locks/<artifact>.lock``; ``artifact`` is a name such as ``agent-schedcp-seed_0``."""
+    return Path(dataset_dir) / LOCK_DIR / f"{artifact}.lock"
+
+
+def _holder(fd: int) -> str:
+    try:
+        raw = os.pread(fd, 4096, 0).decode("utf-8", "replace")
+        rec = json.loads(raw)
+        pid = rec.get("pid")
+        host = rec.get("host")
+        where = f" on {host}" if host and host != socket.gethostname() else ""
+        return f"pid {pid}{where}" if pid is not None else "pid unknown"
+    except (OSError, ValueError, AttributeError):
+        return "pid unknown"
+
+
+@contextlib.contextmanager
+def artifact_lock(dataset_dir: str | os.PathLike, artifact: str, what: str, *, wait: bool = False,
+                  on_wait: Callable[[str], None] | None = None) -> Iterator[Path]:
+    """Hold the lock of ``artifact`` under ``dataset_dir`` while the block runs; ``what`` names it in messages
+    (e.g. the folder being written). Raises :class:`LockedError` when another run holds it and ``wait`` is False.
+    Stale temporaries (of runs that were killed) anywhere in the dataset folder are removed once the lock is held."""
+    from .io import remove_stale_temporaries
+
+    path = lock_path(Path(dataset_dir), artifact)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise SchedcpError(f"{path.parent}: cannot create the lock folder ({exc.strerror})",
+                           hint="is the cache folder writable?") from None
+    key = str(path.resolve())
+    if key in _held:  # this process holds it already (a stage called from another)
+        _held[key] += 1
+        try:
+            yield path
+        finally:
+            _held[key] -= 1
+        return
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError as exc:
+        raise SchedcpError(f"{path}: cannot create the lock file ({exc.strerror})",
+                           hint="is the cache folder writable?") from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _holder(fd)
+            if not wait:
+                raise LockedError(f"{what}: another schedcp run ({holder}) is writing it",
+                                  hint="wait for it to finish, or rerun with --wait") from None
+            if on_wait is not None:
+                on_wait(f"waiting for the schedcp run ({holder}) writing {what} ...")
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        os.ftruncate(fd, 0)
+        rec = {"pid": os.getpid(), "host": socket.gethostname(), "argv": sys.argv[:8]}
+        os.pwrite(fd, json.dumps(rec).encode(), 0)
+        _held[key] = 1
+        try:
+            remove_stale_temporaries(dataset_dir)
+            yield path
+        finally:
+            del _held[key]
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, 0)
+    finally:
+        os.close(fd)  # releases the flock
