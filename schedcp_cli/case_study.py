@@ -94,7 +94,9 @@ def _world_lidar(ddir: Path):
 def _load_world_map(frames, frame: int) -> dict | None:
     """The scene's buildings and lanes from ``world_map.json`` beside the dataset's tables, when there is one."""
     try:
-        dataroot = Path(frames.attrs.get("dataroot", ""))
+        dataroot = frames.dataroot
+        if dataroot is None:
+            return None
         version = str(frames.attrs.get("version", ""))
         path = dataroot / version / "world_map.json"
         if not path.is_file():
@@ -278,10 +280,13 @@ def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progr
     from .env import EnvConfig, SchedulingEnv
     from .evaluate import _make_policy, bound_result, resolve_methods, rollout, validate_interval
     from .perception.ap import evaluate_ap
-    from .scheduling_data import decode_final, load_scheduling_data
+    from .config import validate_name
+    from .io import cache_relative
+    from .scheduling_data import decode_final, features_path_for, load_scheduling_data
 
     progress = progress or NullProgress()
     root = Path(cache_root)
+    validate_name(cfg.dataset, "--dataset")
     validate_bandwidth(cfg.channel, cfg.bandwidth_khz)
     validate_interval(cfg.channel, cfg.interval_ms)
     slot = cfg.channel.slot_ms
@@ -294,6 +299,10 @@ def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progr
     if requested is None:
         requested = [m for m in CASE_METHODS if m not in ("schedcp", "schedcp_wl") or (agents_dir / m).is_dir()]
     methods = resolve_methods([m for m in requested if m not in REFERENCE], agents_dir)
+    # the agents must have been trained on the dataset's current features (the occlusion scene has its own cache,
+    # encoded by the same detector)
+    trained_on = features_path_for(root, cfg.dataset).name if any((agents_dir / m).is_dir() for m in methods
+                                                                  if ":" not in m) else None
 
     data = load_scheduling_data(features, frames, "test", cfg.channel, seed=cfg.seed, rows=np.array([src.row]))
     env = SchedulingEnv(data, EnvConfig(interval_ms=cfg.interval_ms, bandwidth_khz=cfg.bandwidth_khz, seed=cfg.seed,
@@ -309,7 +318,8 @@ def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progr
     min_points = int(json.loads(frames.attrs["config"]).get("min_points_visible", 5))
     hidden = hidden_vehicles(num_points, ignore, fd.box_agent[inside], min_points)
     with frames:
-        instances = frames._file()["boxes/instance"][frames.box_offsets[src.frame]:frames.box_offsets[src.frame + 1]]
+        instances = frames.read("boxes/instance", slice(frames.box_offsets[src.frame],
+                                                        frames.box_offsets[src.frame + 1]))
     instances = [i.decode() if isinstance(i, bytes) else str(i) for i in np.asarray(instances)[inside]]
     hidden_names = [src.names.get(instances[i], f"vehicle {int(i)}") for i in hidden]
     present = data.present[0]
@@ -322,7 +332,7 @@ def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progr
         if m in REFERENCE:
             res = bound_result(env, np.array([0]), m)
         else:
-            policy = _make_policy(m, agents_dir, cfg.agent_seed, n)
+            policy = _make_policy(m, agents_dir, cfg.agent_seed, n, trained_on)
             res = rollout(env, policy, np.array([0]), record=True)
             if rates_all is None:
                 rates_all = res.rates_all[0]
@@ -366,7 +376,8 @@ def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progr
     summary: dict[str, Any] = {
         "schema_version": CASE_SCHEMA,
         "source": src.origin, "dataset": cfg.dataset, "frame": src.frame,
-        "frames_path": str(frames.path), "features_path": str(features.path),
+        "frames_path": cache_relative(frames.path, root / cfg.dataset),
+        "features_path": cache_relative(features.path, root / cfg.dataset),
         "config": {"bandwidth_khz": cfg.bandwidth_khz, "interval_ms": cfg.interval_ms, "slot_ms": slot,
                    "slots": env.slots, "collaborators": n, "seed": cfg.seed, "agent_seed": cfg.agent_seed,
                    "score_threshold": cfg.score_threshold, "iou_threshold": cfg.iou_threshold,
@@ -389,7 +400,7 @@ def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progr
 
 def _ego_global_pose(frames, frame: int) -> np.ndarray:
     with frames:
-        return np.asarray(frames._file()["agents/global_pose"][frame, 0], np.float64)
+        return np.asarray(frames.read("agents/global_pose", (frame, 0)), np.float64)
 
 
 def _num(x: float) -> float | None:

@@ -56,7 +56,8 @@ def main(argv: list[str] | None = None) -> None:
             raise
         from rich.markup import escape
 
-        console_err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
+        console_err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True,
+                          emoji=False)
         sys.exit(exc.exit_code)
 
 

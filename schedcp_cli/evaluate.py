@@ -101,11 +101,17 @@ def mean_ci95(values: np.ndarray) -> tuple[float, float]:
 
 def resolve_methods(requested: list[str] | None, agents_dir: Path) -> list[str]:
     """The methods to run; learned agents need their checkpoint (one-line error naming the command otherwise)."""
+    from .config import validate_name
+
     trained = [m for m in LEARNED if (agents_dir / m).is_dir()]
     if requested is None:
         return [*DEFAULT_METHODS, *trained]
     out = []
     for m in requested:
+        if ":" in m:
+            load_policy(m)  # a bad import path fails here, before any work
+        else:
+            validate_name(m, "--methods")
         if m in LEARNED and m not in trained:
             reward = "label-free" if m == "schedcp" else "label"
             raise SchedcpError(f"--methods {m}: no trained agent in {agents_dir / m}",
@@ -127,10 +133,45 @@ class EvalResult:
 
 
 def validate_interval(channel: ChannelConfig, interval_ms: float) -> None:
-    """The sensor interval must be a positive whole number of scheduling slots."""
+    """The sensor interval must be a positive whole number of scheduling slots, at most ``MAX_INTERVAL_MS`` (checked
+    before anything is allocated for it)."""
+    import math
+
+    from .config import MAX_INTERVAL_MS
+
     slot = channel.slot_ms
+    if isinstance(interval_ms, bool) or not isinstance(interval_ms, (int, float)) or not math.isfinite(interval_ms):
+        raise SchedcpError(f"--interval {interval_ms!r}: expected a duration, e.g. 200ms")
+    if interval_ms > MAX_INTERVAL_MS:
+        raise SchedcpError(f"--interval {interval_ms:g}ms: at most {MAX_INTERVAL_MS:g} ms "
+                           f"({MAX_INTERVAL_MS / slot:g} slots of {slot:g} ms)")
     if interval_ms <= 0 or abs(interval_ms / slot - round(interval_ms / slot)) > 1e-9:
         raise SchedcpError(f"--interval {interval_ms:g}ms is not a positive multiple of the {slot:g} ms slot")
+
+
+def validate_eval_config(cfg: EvalConfig) -> None:
+    """Every option of an evaluation in range before anything is read or allocated (one-line errors)."""
+    from .channel import validate_channel_config
+    from .config import MAX_BANDWIDTHS, check_number, validate_name
+    from .data.frames import SPLITS
+
+    validate_name(cfg.dataset, "--dataset")
+    validate_channel_config(cfg.channel)
+    validate_interval(cfg.channel, cfg.interval_ms)
+    if not isinstance(cfg.bandwidths_khz, (list, tuple)) or not cfg.bandwidths_khz:
+        raise SchedcpError("--bandwidth: no bandwidth given")
+    if len(cfg.bandwidths_khz) > MAX_BANDWIDTHS:
+        raise SchedcpError(f"--bandwidth: {len(cfg.bandwidths_khz)} bandwidths, at most {MAX_BANDWIDTHS}")
+    for bw in cfg.bandwidths_khz:
+        check_number(bw, "--bandwidth")
+        validate_bandwidth(cfg.channel, bw)
+    check_number(cfg.seeds, "--seeds", minimum=1, maximum=1000, integer=True)
+    if cfg.frames is not None:
+        check_number(cfg.frames, "--frames", minimum=1, integer=True)
+    if cfg.split not in SPLITS:
+        raise SchedcpError(f"split '{cfg.split}': expected one of {', '.join(SPLITS)}")
+    if cfg.methods is not None and (not isinstance(cfg.methods, list) or not cfg.methods):
+        raise SchedcpError("--methods: no method given")
 
 
 def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -> EvalResult:
@@ -141,11 +182,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
     from .perception.ap import ap_from_frame_matches, match_frame_thresholds
 
     progress = progress or NullProgress()
-    validate_interval(cfg.channel, cfg.interval_ms)
-    for bw in cfg.bandwidths_khz:
-        validate_bandwidth(cfg.channel, bw)
-    if cfg.seeds < 1:
-        raise SchedcpError("--seeds must be at least 1")
+    validate_eval_config(cfg)
     root = Path(cache_root)
     ddir = root / cfg.dataset
     frames = FramesCache(ddir / "frames.h5")
@@ -169,7 +206,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
             raise SchedcpError(f"the {cfg.split} split of {cfg.dataset} has no frames")
         n_frames = data.num_frames
         ep_frames = np.arange(data.num_frames)
-        policies = {m: _make_policy(m, agents_dir, seed, data.num_collaborators) for m in methods
+        policies = {m: _make_policy(m, agents_dir, seed, data.num_collaborators, fpath.name) for m in methods
                     if m not in BOUNDS}
         for b, bw in enumerate(cfg.bandwidths_khz):
             env = SchedulingEnv(data, EnvConfig(interval_ms=cfg.interval_ms, bandwidth_khz=bw, seed=seed,
@@ -198,7 +235,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
     elapsed = time.perf_counter() - t0
     summary: dict[str, Any] = {
         "dataset": cfg.dataset, "bandwidths_khz": list(cfg.bandwidths_khz), "interval_ms": cfg.interval_ms,
-        "frames": n_frames, "seeds": cfg.seeds, "split": cfg.split, "features_path": str(fpath),
+        "frames": n_frames, "seeds": cfg.seeds, "split": cfg.split, "features_path": fpath.name,
         "bits_per_cell": cfg.channel.bits_per_cell, "methods": {},
     }
     for m in methods:
@@ -217,11 +254,14 @@ def _num(x: float) -> float | None:
     return None if not np.isfinite(x) else round(float(x), 6)
 
 
-def _make_policy(name: str, agents_dir: Path, seed: int, num_collaborators: int):
-    if (agents_dir / name).is_dir():
+def _make_policy(name: str, agents_dir: Path, seed: int, num_collaborators: int, features_file: str | None = None):
+    """A built-in or imported scheduler, or a trained agent (refused when trained on another features cache than
+    ``features_file``)."""
+    if ":" not in name and (agents_dir / name).is_dir():
         from .agents import load_agent_policy
 
-        return load_agent_policy(agents_dir / name, seed=seed, num_collaborators=num_collaborators)
+        return load_agent_policy(agents_dir / name, seed=seed, num_collaborators=num_collaborators,
+                                 features_file=features_file)
     if name == "random":
         return load_policy("random", seed=seed)
     return load_policy(name)

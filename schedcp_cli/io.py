@@ -147,6 +147,16 @@ def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
     return removed
 
 
+def cache_relative(path: str | os.PathLike, base: str | os.PathLike) -> str:
+    """``path`` as stored in the cache: relative to ``base`` (its dataset folder), so that a copied or moved cache
+    stands on its own; a path outside it (an input such as a V2X-Sim copy) is stored absolute."""
+    p, b = Path(path).absolute(), Path(base).absolute()
+    try:
+        return p.relative_to(b).as_posix()
+    except ValueError:
+        return str(p)
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

@@ -10,6 +10,8 @@ import path: ``--methods mypkg.mod:MyPolicy`` (see examples/custom_scheduler.py)
 from __future__ import annotations
 
 import importlib
+import inspect
+import re
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -139,23 +141,42 @@ PAPER_BASELINES = ("nearest", "round_robin", "max_rate")
 
 
 def load_policy(spec: str, **kwargs: Any) -> BasePolicy:
-    """A built-in policy by name, or a user's class by import path ``package.module:ClassName``."""
+    """A built-in policy by name, or a user's class by import path ``package.module:ClassName``.
+
+    An import path imports that module, by design: it runs the module's code like any ``import`` (only name code
+    you trust). Nothing read from a cache is ever imported or unpickled."""
     if spec in BUILTIN:
         return BUILTIN[spec](**kwargs) if kwargs and spec == "random" else BUILTIN[spec]()
     if ":" not in spec:
         raise SchedcpError(f"--methods: unknown method '{spec}'",
                            hint=f"built-in: {', '.join([*BUILTIN, *BOUNDS])}, or an import path module:Class")
     mod_name, _, cls_name = spec.partition(":")
+    if not _DOTTED.fullmatch(mod_name) or not cls_name.isidentifier():
+        raise SchedcpError(f"--methods {spec}: expected an import path module:Class",
+                           hint="a dotted module name (e.g. mypkg.schedulers, no leading dot) and a class name")
     try:
         mod = importlib.import_module(mod_name)
     except ImportError as exc:
         raise SchedcpError(f"--methods {spec}: cannot import module '{mod_name}' ({exc})") from None
+    except Exception as exc:  # noqa: BLE001 - the module's own code failed while importing
+        raise SchedcpError(f"--methods {spec}: importing '{mod_name}' raised {type(exc).__name__}: "
+                           f"{str(exc)[:160]}") from None
     cls = getattr(mod, cls_name, None)
     if cls is None:
         raise SchedcpError(f"--methods {spec}: module '{mod_name}' has no '{cls_name}'")
-    pol = cls()
-    if not (hasattr(pol, "act") and hasattr(pol, "reset")):
+    if not inspect.isclass(cls):
+        raise SchedcpError(f"--methods {spec}: '{cls_name}' is a {type(cls).__name__}, not a class",
+                           hint="name a scheduler class with reset(env) and act(obs, info)")
+    try:
+        pol = cls()
+    except Exception as exc:  # noqa: BLE001 - the user's constructor
+        raise SchedcpError(f"--methods {spec}: {cls_name}() raised {type(exc).__name__}: {str(exc)[:160]}",
+                           hint="the class must be constructible without arguments") from None
+    if not (callable(getattr(pol, "act", None)) and callable(getattr(pol, "reset", None))):
         raise SchedcpError(f"--methods {spec}: {cls_name} must define reset(env) and act(obs, info)")
     if not getattr(pol, "name", None):
         pol.name = cls_name
     return pol
+
+
+_DOTTED = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")

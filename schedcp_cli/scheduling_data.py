@@ -18,9 +18,8 @@ def link_geometry(frames: FramesCache, indices: np.ndarray, channel: ChannelConf
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per frame and collaborator: distance to the ego (m), relative speed |v_j - v_e| (m/s), antenna height, present."""
     with frames:
-        f = frames._file()
-        pose = f["agents/pose"][...][indices]
-        vel = f["agents/velocity"][...][indices]
+        pose = frames.read("agents/pose")[indices]
+        vel = frames.read("agents/velocity")[indices]
     present = frames.present[indices][:, 1:]
     dist = np.hypot(pose[:, 1:, 0], pose[:, 1:, 1])
     rel = np.linalg.norm(vel[:, 1:, :2] - vel[:, :1, :2], axis=-1)
@@ -35,7 +34,7 @@ def scene_shadowing(frames: FramesCache, indices: np.ndarray, channel: ChannelCo
     The chain of a scene starts at its first keyframe from a generator keyed by (seed, scene), so a frame's
     shadowing does not depend on which other frames are loaded."""
     with frames:
-        gpose = frames._file()["agents/global_pose"][...]
+        gpose = frames.read("agents/global_pose")
     n = frames.num_collaborators
     out = np.zeros((len(indices), n))
     scenes = frames.scene
@@ -69,6 +68,10 @@ def load_scheduling_data(features, frames: FramesCache, split: str, channel: Cha
     """Everything the environment needs for the frames of ``split``: the subset tables from the features cache
     (tau_e, L_det = w_cls L_cls + w_loc L_loc + w_dir L_dir, L_cls), tau_j^0, the selection orders, and link
     geometry from frames.h5. ``rows`` (features-cache rows) overrides ``split``."""
+    if features.num_collaborators < 1:
+        raise CacheError(f"{features.path}: the dataset has no collaborators (its only LiDAR is the ego's): "
+                         "there is nobody to schedule",
+                         hint="preprocess a dataset with other agents' LiDAR sweeps (max_collaborators >= 1)")
     if not features.has_tables:
         raise CacheError(f"{features.path}: features cache has no subset tables",
                          hint="rerun `schedcp pretrain` with N <= 6 collaborators")
@@ -78,7 +81,7 @@ def load_scheduling_data(features, frames: FramesCache, split: str, channel: Cha
     det = features.detector_config
     w_cls, w_loc, w_dir = float(det["w_cls"]), float(det["w_loc"]), float(det["w_dir"])
     n = features.num_collaborators
-    h = int(features.h5["features/tau0"].shape[-1])
+    h = int(features.shape("features/tau0")[-1])
     c = h * h
     s = 1 << n
     tau0 = np.zeros((len(rows), n + 1, c), np.float32)
@@ -88,7 +91,7 @@ def load_scheduling_data(features, frames: FramesCache, split: str, channel: Cha
     l_cls = np.zeros((len(rows), s, c), np.float32)
     objects = np.zeros((len(rows), c), bool)
     for i, r in enumerate(rows):
-        tau0[i] = features.h5["features/tau0"][r].reshape(n + 1, c)
+        tau0[i] = features.read("features/tau0", r).reshape(n + 1, c)
         order[i] = features.order(r)
         t = features.tables(r, ("tau_e", "l_cls", "l_loc", "l_dir"))
         tau_e[i] = t["tau_e"].reshape(s, c)
@@ -143,17 +146,21 @@ def decode_final(features, rows_by_frame: dict[int, int], frame_ids: np.ndarray,
 
 
 def features_path_for(cache_root: Path, dataset: str) -> Path:
-    """The features cache that `schedcp pretrain` wrote last for ``dataset`` (recorded in results/pretrain.json)."""
+    """The features cache that `schedcp pretrain` wrote last for ``dataset`` (recorded in results/pretrain.json by
+    its file name; an older record's absolute path is read as that name in this folder, so that a copied or moved
+    cache never reads another's features)."""
     import json
 
-    ddir = Path(cache_root) / dataset
+    from .config import validate_name
+
+    ddir = Path(cache_root) / validate_name(dataset, "--dataset")
     rec = ddir / "results" / "pretrain.json"
     if rec.is_file():
         try:
             p = json.loads(rec.read_text()).get("features_path")
-            if p and Path(p).is_file():
-                return Path(p)
-        except json.JSONDecodeError:
+            if isinstance(p, str) and p and (ddir / Path(p).name).is_file():
+                return ddir / Path(p).name
+        except (OSError, ValueError, AttributeError):
             pass
     found = sorted(ddir.glob("features-*.h5"), key=lambda p: p.stat().st_mtime)
     if not found:

@@ -11,7 +11,12 @@ import typer
 from rich.table import Table
 
 from ..config import parse_bandwidths_khz, parse_duration_ms, resolve_cache_root
-from ._common import CacheOption, console, handle_errors
+from ._common import CacheOption, WaitOption, console, console_err, handle_errors
+
+
+def eval_suffix(interval_ms: float) -> str:
+    """``results/eval<suffix>.json``: none at the paper's 200 ms, ``_50ms`` at 50 ms."""
+    return "" if interval_ms == 200 else f"_{interval_ms:g}ms"
 
 
 def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
@@ -20,7 +25,7 @@ def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
     from ..evaluate import METRICS
     from ..plots import plot_eval
 
-    suffix = "" if summary["interval_ms"] == 200 else f"_{summary['interval_ms']:g}ms"
+    suffix = eval_suffix(summary["interval_ms"])
     res = ddir / "results"
     paths = [write_json(res / f"eval{suffix}.json", summary)]
     buf = io.StringIO()
@@ -83,21 +88,31 @@ def register(app: typer.Typer) -> None:
         seeds: int = typer.Option(1, "--seeds", help="Channel (and agent) seeds; K > 1 gives 95% confidence intervals."),
         dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
         bits_per_cell: Optional[float] = typer.Option(None, "--bits-per-cell", help="D: feature bits per BEV cell."),
+        wait: bool = WaitOption,
         cache: Optional[Path] = CacheOption,
     ) -> None:
         """Evaluate every scheduler at every bandwidth on the test frames (paired channel draws)."""
-        from ..evaluate import EvalConfig, run_eval
+        from ..errors import SchedcpError
+        from ..evaluate import EvalConfig, resolve_methods, run_eval, validate_eval_config
+        from ..locks import artifact_lock
         from ..progress import RichProgress
 
+        if methods is not None and not [m for m in methods.split(",") if m.strip()]:
+            raise SchedcpError(f"--methods '{methods}': no method given")
         cfg = EvalConfig(dataset=dataset, bandwidths_khz=parse_bandwidths_khz(bandwidth, step),
                          methods=[m.strip() for m in methods.split(",") if m.strip()] if methods else None,
-                         interval_ms=parse_duration_ms(interval), frames=frames, seeds=seeds)
+                         interval_ms=parse_duration_ms(interval, "--interval"), frames=frames, seeds=seeds)
         if bits_per_cell is not None:
             cfg.channel.bits_per_cell = bits_per_cell
+        validate_eval_config(cfg)
         root = resolve_cache_root(cache)
-        with RichProgress(console) as progress:
-            result = run_eval(cfg, root, progress)
-        render_eval(result.summary)
-        paths = write_eval_outputs(result.summary, root / dataset)
+        resolve_methods(cfg.methods, root / dataset / "agents")  # an unknown method fails before any work
+        suffix = eval_suffix(cfg.interval_ms)
+        with artifact_lock(root / dataset, f"eval{suffix}", str(root / dataset / "results" / f"eval{suffix}.json"),
+                           wait=wait, on_wait=lambda m: console_err.print(m, highlight=False)):
+            with RichProgress(console) as progress:
+                result = run_eval(cfg, root, progress)
+            render_eval(result.summary)
+            paths = write_eval_outputs(result.summary, root / dataset)
         console.print(f"results: [bold]{paths[0]}[/], figures under {root / dataset / 'figures'}  "
                       f"({result.summary['elapsed_s']:.1f} s)")

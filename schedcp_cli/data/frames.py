@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import h5py
 import numpy as np
@@ -35,22 +37,27 @@ class FrameData:
 
 
 class FramesCache:
-    """Read-only view of a ``frames.h5`` file. Opens lazily, so it can be handed to worker processes unopened."""
+    """Read-only view of a ``frames.h5`` file. Opens lazily, so it can be handed to worker processes unopened.
+
+    Every attribute is parsed and checked when it opens, and every read turns an HDF5 error (a corrupt chunk fails
+    its fletcher32 checksum) into a one-line :class:`CacheError` naming the file."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
         if not self.path.is_file():
             raise CacheError(f"{self.path}: frames cache not found", hint="run `schedcp preprocess` first")
+        fix = "rebuild it with `schedcp preprocess --force`"
         try:
             with h5py.File(self.path, "r") as f:
                 self.attrs: dict[str, Any] = {k: _attr(v) for k, v in f.attrs.items()}
-                version = int(self.attrs.get("schema_version", -1))
+                try:
+                    version = int(self.attrs.get("schema_version", -1))
+                except (TypeError, ValueError):
+                    version = -1
                 if version != FRAMES_SCHEMA_VERSION:
                     raise CacheError(
-                        f"{self.path}: frames cache schema version {version}, this schedcp reads "
-                        f"{FRAMES_SCHEMA_VERSION}",
-                        hint="rebuild it with `schedcp preprocess --force`",
-                    )
+                        f"{self.path}: frames cache schema version {self.attrs.get('schema_version')}, this schedcp "
+                        f"reads {FRAMES_SCHEMA_VERSION}", hint=fix)
                 self.scene = f["frames/scene"][...]
                 self.keyframe = f["frames/keyframe"][...]
                 self.split_code = f["frames/split"][...]
@@ -59,16 +66,79 @@ class FramesCache:
                 self.present = f["agents/present"][...]
         except CacheError:
             raise
-        except (OSError, KeyError) as exc:
-            raise CacheError(f"{self.path}: unreadable frames cache ({exc})",
-                             hint="rebuild it with `schedcp preprocess --force`") from None
-        self.agent_names: list[str] = json.loads(self.attrs["agent_names"])
-        self.agent_kinds: list[str] = json.loads(self.attrs["agent_kinds"])
+        except (OSError, KeyError, ValueError, TypeError, RuntimeError) as exc:
+            raise CacheError(f"{self.path}: unreadable frames cache ({_short(exc)})", hint=fix) from None
+        self.agent_names: list[str] = self._json_attr("agent_names", list, fix)
+        self.agent_kinds: list[str] = self._json_attr("agent_kinds", list, fix)
+        if not all(isinstance(a, str) for a in self.agent_names + self.agent_kinds) or \
+                len(self.agent_names) != len(self.agent_kinds) or not self.agent_names:
+            raise CacheError(f"{self.path}: malformed attributes agent_names / agent_kinds", hint=fix)
         self.num_agents = len(self.agent_names)
         self.num_collaborators = self.num_agents - 1
-        self.bev_range_m = float(self.attrs["bev_range_m"])
-        self.config = json.loads(self.attrs["config"])
+        try:
+            self.bev_range_m = float(self.attrs["bev_range_m"])
+        except (KeyError, TypeError, ValueError):
+            raise CacheError(f"{self.path}: missing or malformed attribute 'bev_range_m'", hint=fix) from None
+        if not (math.isfinite(self.bev_range_m) and self.bev_range_m > 0):
+            raise CacheError(f"{self.path}: attribute 'bev_range_m' = {self.bev_range_m}: not a positive range",
+                             hint=fix)
+        self.config = self._json_attr("config", dict, fix)
+        z = self.attrs.get("z_range_m", json.dumps([-1.0, 4.0]))
+        z = self._json_attr("z_range_m", list, fix) if isinstance(z, str) else np.asarray(z).tolist()
+        if len(z) != 2 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in z) or not z[0] < z[1]:
+            raise CacheError(f"{self.path}: malformed attribute 'z_range_m' ({z!r})", hint=fix)
+        self.z_range_m = (float(z[0]), float(z[1]))
+        n = len(self.scene)
+        a = self.num_agents
+        if (self.keyframe.shape != (n,) or self.split_code.shape != (n,) or self.present.shape != (n, a)
+                or self.point_offsets.shape != (n * a + 1,) or self.box_offsets.shape != (n + 1,)
+                or (n and (np.diff(self.point_offsets) < 0).any()) or (n and (np.diff(self.box_offsets) < 0).any())
+                or (len(self.split_code) and self.split_code.max() >= len(SPLITS))):
+            raise CacheError(f"{self.path}: inconsistent frames cache (index datasets do not agree with "
+                             f"{n} frames of {a} agents)", hint=fix)
         self._h5: h5py.File | None = None
+
+    def _json_attr(self, name: str, kind: type, fix: str) -> Any:
+        try:
+            value = json.loads(self.attrs[name])
+        except KeyError:
+            raise CacheError(f"{self.path}: missing attribute '{name}'", hint=fix) from None
+        except (TypeError, ValueError):
+            raise CacheError(f"{self.path}: malformed attribute '{name}' (not JSON)", hint=fix) from None
+        if not isinstance(value, kind):
+            raise CacheError(f"{self.path}: malformed attribute '{name}' (expected a JSON {kind.__name__})",
+                             hint=fix)
+        return value
+
+    @property
+    def dataroot(self) -> Path | None:
+        """The dataset the frames were read from: stored relative to the dataset folder (``raw`` for the synthetic
+        world); an older cache's absolute path to its own ``raw/`` is taken as this folder's ``raw/``."""
+        raw = self.attrs.get("dataroot")
+        if not raw:
+            return None
+        p = Path(str(raw))
+        if not p.is_absolute():
+            return self.path.parent / p
+        if p.name == "raw" and p.parent.name == self.path.parent.name:
+            return self.path.parent / "raw"
+        return p
+
+    @contextlib.contextmanager
+    def reading(self, what: str) -> Iterator[None]:
+        """Turn any HDF5 read error inside the block into a one-line CacheError naming the file and ``what``."""
+        try:
+            yield
+        except CacheError:
+            raise
+        except (OSError, KeyError, ValueError, TypeError, RuntimeError, IndexError) as exc:
+            raise CacheError(f"{self.path}: cannot read {what} ({_short(exc)}): the file is corrupt",
+                             hint="rebuild it with `schedcp preprocess --force`") from None
+
+    def read(self, name: str, sel: Any = Ellipsis) -> np.ndarray:
+        """``dataset[sel]`` of the file, with read errors as one-line CacheErrors."""
+        with self.reading(f"'{name}'"):
+            return self._file()[name][sel]
 
     # ---------------------------------------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -81,7 +151,8 @@ class FramesCache:
 
     def _file(self) -> h5py.File:
         if self._h5 is None:
-            self._h5 = h5py.File(self.path, "r")
+            with self.reading("the file"):
+                self._h5 = h5py.File(self.path, "r")
         return self._h5
 
     def close(self) -> None:
@@ -105,13 +176,17 @@ class FramesCache:
     def points(self, frame: int, agent: int) -> np.ndarray:
         a = self.num_agents
         lo, hi = self.point_offsets[frame * a + agent], self.point_offsets[frame * a + agent + 1]
-        return self._file()["points/data"][lo:hi].astype(np.float32)
+        return self.read("points/data", slice(lo, hi)).astype(np.float32)
 
     def boxes(self, frame: int) -> np.ndarray:
         lo, hi = self.box_offsets[frame], self.box_offsets[frame + 1]
-        return self._file()["boxes/data"][lo:hi].astype(np.float32)
+        return self.read("boxes/data", slice(lo, hi)).astype(np.float32)
 
     def frame(self, frame: int) -> FrameData:
+        with self.reading(f"frame {frame}"):
+            return self._frame(frame)
+
+    def _frame(self, frame: int) -> FrameData:
         f = self._file()
         a = self.num_agents
         plo, phi = self.point_offsets[frame * a], self.point_offsets[(frame + 1) * a]
@@ -135,10 +210,15 @@ class FramesCache:
 
 def _attr(v: Any) -> Any:
     if isinstance(v, bytes):
-        return v.decode()
+        return v.decode("utf-8", "replace")
     if isinstance(v, np.generic):
         return v.item()
     return v
+
+
+def _short(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text[:160]}" if text else type(exc).__name__
 
 
 class FramesWriter:
@@ -156,8 +236,8 @@ class FramesWriter:
         comp = dict(compression="lzf")
 
         def ds(name: str, shape: tuple, dtype: Any, chunk_rows: int, **kw: Any) -> h5py.Dataset:
-            return self.f.create_dataset(name, shape=(0,) + shape, maxshape=(None,) + shape, dtype=dtype,
-                                         chunks=(chunk_rows,) + shape, **kw)
+            return self._dataset(name, shape=(0,) + shape, maxshape=(None,) + shape, dtype=dtype,
+                                 chunks=(chunk_rows,) + shape, **kw)
 
         self.d = {
             "frames/scene": ds("frames/scene", (), np.int32, 1024),
@@ -179,6 +259,10 @@ class FramesWriter:
         self.point_offsets = [0]
         self.box_offsets = [0]
         self.frames = 0
+
+    def _dataset(self, name: str, **kw: Any) -> h5py.Dataset:
+        """Every dataset of the file, with a fletcher32 checksum per chunk: in-place corruption fails to read."""
+        return self.f.create_dataset(name, fletcher32=True, **kw)
 
     def _append(self, name: str, values: np.ndarray) -> None:
         d = self.d[name]
@@ -213,8 +297,8 @@ class FramesWriter:
         self.frames += 1
 
     def close(self) -> None:
-        self.f.create_dataset("points/offsets", data=np.asarray(self.point_offsets, np.int64))
-        self.f.create_dataset("boxes/offsets", data=np.asarray(self.box_offsets, np.int64))
+        self._dataset("points/offsets", data=np.asarray(self.point_offsets, np.int64))
+        self._dataset("boxes/offsets", data=np.asarray(self.box_offsets, np.int64))
         self.f.close()
 
     def abort(self) -> None:

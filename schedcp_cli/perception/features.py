@@ -11,10 +11,11 @@ stored features reproduces the tables to float32 round-off.
 
 from __future__ import annotations
 
+import contextlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import h5py
 import numpy as np
@@ -228,7 +229,8 @@ class FeaturesWriter:
         def ds(name: str, shape: tuple[int, ...], dtype: str, chunks: tuple[int, ...] | None = None,
                compression: str | None = None) -> None:
             ok = all(x > 0 for x in shape)  # HDF5 cannot chunk an empty dimension (N = 0 collaborators)
-            h5.create_dataset(name, shape, dtype, chunks=chunks if ok else None, compression=compression if ok else None)
+            create_dataset(h5, name, shape=shape, dtype=dtype, chunks=chunks if ok else None,
+                           compression=compression if ok else None)
         ds("frames/index", (fr,), "int64")
         ds("frames/split", (fr,), "uint8")
         ds("frames/present", (fr, a), "bool")
@@ -272,14 +274,22 @@ class FeaturesWriter:
         boxes = np.concatenate(self.gt_boxes) if self.gt_boxes else np.zeros((0, 7), np.float32)
         ign = np.concatenate(self.gt_ignore) if self.gt_ignore else np.zeros(0, bool)
         offs = np.concatenate([[0], np.cumsum([len(b) for b in self.gt_boxes])]).astype(np.int64)
-        self.h5.create_dataset("gt/boxes", data=boxes.astype(np.float32))
-        self.h5.create_dataset("gt/ignore", data=ign)
-        self.h5.create_dataset("gt/offsets", data=offs)
-        self.h5.create_dataset("anchors", data=anchors.astype(np.float32))
+        create_dataset(self.h5, "gt/boxes", data=boxes.astype(np.float32))
+        create_dataset(self.h5, "gt/ignore", data=ign)
+        create_dataset(self.h5, "gt/offsets", data=offs)
+        create_dataset(self.h5, "anchors", data=anchors.astype(np.float32))
+
+
+def create_dataset(h5: h5py.File, name: str, **kw: Any) -> h5py.Dataset:
+    """Every dataset of a features cache, with a fletcher32 checksum per chunk where it can be chunked (not an empty
+    one): in-place corruption fails to read instead of reading wrong numbers."""
+    shape = kw["data"].shape if "data" in kw else kw["shape"]
+    return h5.create_dataset(name, fletcher32=all(x > 0 for x in shape), **kw)
 
 
 class FeaturesCache:
-    """Read-only view of a ``features-<hash>.h5`` file (layout in docs/perception.md)."""
+    """Read-only view of a ``features-<hash>.h5`` file (layout in docs/perception.md). A read error (a chunk that
+    fails its checksum, a damaged file) is a one-line :class:`CacheError` naming the file."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -290,20 +300,31 @@ class FeaturesCache:
         except OSError as exc:
             raise CacheError(f"{self.path}: unreadable features cache ({exc})",
                              hint="delete it and run `schedcp pretrain --resume`") from None
-        self.attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in self.h5.attrs.items()}
-        version = int(self.attrs.get("schema_version", -1))
-        if version != FEATURES_SCHEMA_VERSION:
+        try:
+            self.attrs = {k: (v.decode("utf-8", "replace") if isinstance(v, bytes) else v)
+                          for k, v in self.h5.attrs.items()}
+            try:
+                version = int(self.attrs.get("schema_version", -1))
+            except (TypeError, ValueError):
+                version = -1
+            if version != FEATURES_SCHEMA_VERSION:
+                raise CacheError(f"{self.path}: features cache schema version {self.attrs.get('schema_version')}, "
+                                 f"this schedcp reads {FEATURES_SCHEMA_VERSION}",
+                                 hint="rebuild it with `schedcp pretrain`")
+            with self.reading("its index"):
+                self.index = self.h5["frames/index"][...]
+                self.split = self.h5["frames/split"][...]
+                self.present = self.h5["frames/present"][...]
+                self.gt_offsets = self.h5["gt/offsets"][...]
+                self.anchors = self.h5["anchors"][...]
+                self.num_collaborators = int(self.attrs["num_collaborators"])
+                self.has_tables = "tables" in self.h5
+                self.detector_config = json.loads(self.attrs["detector_config"])
+                if not isinstance(self.detector_config, dict):
+                    raise ValueError("detector_config is not a JSON object")
+        except BaseException:
             self.h5.close()
-            raise CacheError(f"{self.path}: features cache schema version {version}, this schedcp reads "
-                             f"{FEATURES_SCHEMA_VERSION}", hint="rebuild it with `schedcp pretrain`")
-        self.index = self.h5["frames/index"][...]
-        self.split = self.h5["frames/split"][...]
-        self.present = self.h5["frames/present"][...]
-        self.gt_offsets = self.h5["gt/offsets"][...]
-        self.anchors = self.h5["anchors"][...]
-        self.num_collaborators = int(self.attrs["num_collaborators"])
-        self.has_tables = "tables" in self.h5
-        self.detector_config = json.loads(self.attrs["detector_config"])
+            raise
 
     def __len__(self) -> int:
         return len(self.index)
@@ -317,23 +338,44 @@ class FeaturesCache:
     def __exit__(self, *exc: Any) -> None:
         self.close()
 
+    @contextlib.contextmanager
+    def reading(self, what: str) -> Iterator[None]:
+        """Turn any HDF5 read error inside the block into a one-line CacheError naming the file and ``what``."""
+        try:
+            yield
+        except CacheError:
+            raise
+        except (OSError, KeyError, ValueError, TypeError, RuntimeError, IndexError) as exc:
+            text = " ".join(str(exc).split())[:160]
+            raise CacheError(f"{self.path}: cannot read {what} ({type(exc).__name__}: {text}): the file is corrupt",
+                             hint="delete it and rerun `schedcp pretrain --resume`") from None
+
+    def read(self, name: str, sel: Any = Ellipsis) -> np.ndarray:
+        with self.reading(f"'{name}'"):
+            return self.h5[name][sel]
+
+    def shape(self, name: str) -> tuple[int, ...]:
+        with self.reading(f"'{name}'"):
+            return tuple(self.h5[name].shape)
+
     def rows(self, split_code: int) -> np.ndarray:
         """Rows (not frames.h5 indices) of the frames of a split (0 train, 1 val, 2 test)."""
         return np.flatnonzero(self.split == split_code)
 
     def features(self, row: int) -> np.ndarray:
-        return self.h5["features/F"][row]
+        return self.read("features/F", row)
 
     def tables(self, row: int, keys: tuple[str, ...] = tuple(TABLE_DTYPES)) -> dict[str, np.ndarray]:
-        return {k: self.h5[f"tables/{k}"][row].astype(np.float32) for k in keys}
+        return {k: self.read(f"tables/{k}", row).astype(np.float32) for k in keys}
 
     def gt(self, row: int) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = self.gt_offsets[row], self.gt_offsets[row + 1]
-        return self.h5["gt/boxes"][lo:hi], self.h5["gt/ignore"][lo:hi]
+        return self.read("gt/boxes", slice(lo, hi)), self.read("gt/ignore", slice(lo, hi))
 
     def targets(self, row: int) -> AnchorTargets:
-        return AnchorTargets(self.h5["targets/labels"][row], self.h5["targets/reg"][row],
-                             self.h5["targets/dir"][row].astype(np.int64), int(self.h5["targets/num_pos"][row]))
+        with self.reading(f"the targets of row {row}"):
+            return AnchorTargets(self.h5["targets/labels"][row], self.h5["targets/reg"][row],
+                                 self.h5["targets/dir"][row].astype(np.int64), int(self.h5["targets/num_pos"][row]))
 
     def order(self, row: int) -> np.ndarray:
-        return self.h5["selection/order"][row]
+        return self.read("selection/order", row)
