@@ -439,8 +439,8 @@ def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | No
 
 def agent_status(cfg: TrainStageConfig, cache_root: str | Path = "cache") -> str:
     """``current``: a checkpoint of this config trained for ``cfg.train.episodes`` on the current features cache;
-    ``partial``: the same, fewer episodes, with its resume state (resume it); ``missing``: anything else, such as
-    an agent trained on other features (train afresh)."""
+    ``partial``: the same, fewer episodes, with its resume state (resume it); ``stale``: this config trained on
+    another features cache (`schedcp pretrain` has run since: train afresh); ``missing``: anything else."""
     from .scheduling_data import features_path_for
 
     root = Path(cache_root)
@@ -454,9 +454,10 @@ def agent_status(cfg: TrainStageConfig, cache_root: str | Path = "cache") -> str
     except CacheError:
         return "missing"
     cfg.train.seed = cfg.seed
-    if payload.get("signature_hash") != sha256_json(config_signature(cfg)) or \
-            trained_features(payload) != features_file:
+    if payload.get("signature_hash") != sha256_json(config_signature(cfg)):
         return "missing"
+    if trained_features(payload) != features_file:
+        return "stale"
     done = int(payload.get("state", {}).get("episode", 0))
     if done >= cfg.train.episodes:
         return "current"

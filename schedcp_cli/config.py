@@ -19,17 +19,17 @@ DEFAULT_CACHE = Path("cache")
 CACHE_ENV = "SCHEDCP_CACHE"
 
 
-NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.,=+-]{0,119}")
+NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.,=+-]{0,199}")
 
 
 def validate_name(value: Any, option: str) -> str:
     """A name that becomes one path component under the cache (a dataset, an agent, a sweep): letters, digits and
-    ``_ . , = + -``, starting with a letter or digit, at most 120 characters; no ``/``, no ``..``, not empty."""
+    ``_ . , = + -``, starting with a letter or digit, at most 200 characters; no ``/``, no ``..``, not empty."""
     if not isinstance(value, str) or not NAME_RE.fullmatch(value) or ".." in value:
         shown = repr(value) if isinstance(value, str) else f"{value!r} ({type(value).__name__})"
         raise SchedcpError(f"{option} {shown}: not a valid name",
                            hint="one path component: letters, digits and _ . , = + - (starting with a letter or "
-                                "digit, no '..'), at most 120 characters")
+                                "digit, no '..'), at most 200 characters")
     return value
 
 

@@ -127,12 +127,30 @@ def _run_jobs(jobs: list[tuple[str, Callable, tuple]], workers: int, progress, l
 
 
 def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
-             on_stage: Callable[[StageRecord], None] | None = None, console=None) -> list[StageRecord]:
-    """Run (or skip) every stage; returns the per-stage records (also written to ``results/demo.json``)."""
+             on_stage: Callable[[StageRecord], None] | None = None, console=None, *,
+             wait: bool = False) -> list[StageRecord]:
+    """Run (or skip) every stage; returns the per-stage records (also written to ``results/demo.json``). The demo
+    holds its dataset's lock throughout (a second demo on it fails at once, or waits with ``wait``), and each stage
+    takes the lock of what it writes."""
+    from .config import PRESETS
+    from .locks import artifact_lock
+
+    if cfg.preset not in PRESETS:
+        raise SchedcpError(f"--preset '{cfg.preset}': expected one of {', '.join(PRESETS)}")
+    if cfg.seeds < 1:
+        raise SchedcpError("--seeds must be at least 1")
+    ddir = Path(cache_root) / cfg.dataset
+    on_wait = (lambda m: console.print(m, highlight=False)) if console is not None else None
+    with artifact_lock(ddir, "demo", f"the demo of {ddir}", wait=wait, on_wait=on_wait, create=True):
+        return _run_demo(cfg, cache_root, progress, on_stage, console)
+
+
+def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, console) -> list[StageRecord]:
     from .agents import DEFAULT_EPISODES, TrainStageConfig, agent_status
     from .case_study import CaseStudyConfig, run_case_study
     from .commands.case_study import write_case_outputs
-    from .commands.eval import write_eval_outputs
+    from .commands.eval import eval_suffix, write_eval_outputs
+    from .locks import artifact_lock
     from .config import preprocess_preset
     from .data.preprocess import run_preprocess
     from .evaluate import DEFAULT_METHODS, EvalConfig
@@ -144,8 +162,6 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
     from .report import write_report
     from .scheduling_data import features_path_for
 
-    if cfg.seeds < 1:
-        raise SchedcpError("--seeds must be at least 1")
     progress = progress or NullProgress()
     root = Path(cache_root)
     ddir = root / cfg.dataset
@@ -200,7 +216,9 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
     pending.sort(key=lambda j: -j[2][0].train.episodes)
     done = _run_jobs(pending, workers, progress, f"training {len(pending)} agent(s), {workers} at a time")
     for name, (status, tcfg) in states.items():
-        emit(name, done.get(name, 0.0), "ran" if name in done else "cached", f"{tcfg.train.episodes} episodes")
+        why = {"stale": ", retrained: the features changed since it was trained",
+               "partial": ", resumed"}.get(status, "") if name in done else ""
+        emit(name, done.get(name, 0.0), "ran" if name in done else "cached", f"{tcfg.train.episodes} episodes{why}")
     inputs = [features, *checkpoints]
 
     # 4. eval vs bandwidth, 5. short intervals (``jobs`` at a time)
@@ -221,7 +239,9 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
             record(f"eval {interval:g} ms", time.perf_counter(), "cached")
     done = _run_jobs(pending, workers, progress, f"evaluating {len(pending)} setting(s), {workers} at a time")
     for name, (summary, seconds) in done.items():
-        write_eval_outputs(summary, ddir)
+        suffix = eval_suffix(summary["interval_ms"])
+        with artifact_lock(ddir, f"eval{suffix}", str(ddir / "results" / f"eval{suffix}.json")):
+            write_eval_outputs(summary, ddir)
         emit(name, seconds, "ran")
 
     # 6. case study
@@ -229,7 +249,8 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
     out = ddir / "results" / "case_study.json"
     cached = _newer(out, inputs)
     if not cached:
-        write_case_outputs(run_case_study(CaseStudyConfig(dataset=cfg.dataset), root, progress), ddir)
+        with artifact_lock(ddir, "case_study", str(out)):
+            write_case_outputs(run_case_study(CaseStudyConfig(dataset=cfg.dataset), root, progress), ddir)
     record("case study", t0, "cached" if cached else "ran")
 
     # 7. Table I (and its 5-collaborator column)
@@ -237,9 +258,10 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
     out = ddir / "results" / "observations.json"
     cached = _newer(out, [features])
     if not cached:
-        s = run_observations(ObservationConfig(dataset=cfg.dataset), root, progress)
-        write_json(out, s)
-        plot_observations(s, ddir / "figures" / "observations.png")
+        with artifact_lock(ddir, "observations", str(out)):
+            s = run_observations(ObservationConfig(dataset=cfg.dataset), root, progress)
+            write_json(out, s)
+            plot_observations(s, ddir / "figures" / "observations.png")
     record("Table I", t0, "cached" if cached else "ran")
     if cfg.five_collaborators:
         t0 = time.perf_counter()
@@ -248,18 +270,22 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
         out = ddir / "results" / f"observations_{fcfg.dataset}.json"
         cached = _newer(out, [features, five.frames_path])
         if not cached:
-            s = run_observations(ObservationConfig(dataset=cfg.dataset, frames_from=fcfg.dataset), root, progress)
-            write_json(out, s)
-            plot_observations(s, ddir / "figures" / f"observations_{fcfg.dataset}.png")
+            with artifact_lock(ddir, f"observations_{fcfg.dataset}", str(out)):
+                s = run_observations(ObservationConfig(dataset=cfg.dataset, frames_from=fcfg.dataset), root,
+                                     progress)
+                write_json(out, s)
+                plot_observations(s, ddir / "figures" / f"observations_{fcfg.dataset}.png")
         record("Table I, 5 collaborators", t0, "cached" if cached else "ran")
 
     # 8. report (always: it only reads)
     write_json(ddir / "results" / "demo.json", _demo_summary(cfg, records, time.perf_counter() - t_start, workers))
     t0 = time.perf_counter()
-    md, page = write_report(ddir)
-    record("report", t0, "ran", str(md))
-    write_json(ddir / "results" / "demo.json", _demo_summary(cfg, records, time.perf_counter() - t_start, workers))
-    write_report(ddir)  # once more, so the report's stage table has the report's own line
+    with artifact_lock(ddir, "report", str(ddir / "report.md")):
+        md, page = write_report(ddir)
+        record("report", t0, "ran", md.name)
+        write_json(ddir / "results" / "demo.json", _demo_summary(cfg, records, time.perf_counter() - t_start,
+                                                                 workers))
+        write_report(ddir)  # once more, so the report's stage table has the report's own line
     return records
 
 

@@ -52,12 +52,16 @@ def _holder(fd: int) -> str:
 
 @contextlib.contextmanager
 def artifact_lock(dataset_dir: str | os.PathLike, artifact: str, what: str, *, wait: bool = False,
-                  on_wait: Callable[[str], None] | None = None) -> Iterator[Path]:
+                  on_wait: Callable[[str], None] | None = None, create: bool = False) -> Iterator[Path]:
     """Hold the lock of ``artifact`` under ``dataset_dir`` while the block runs; ``what`` names it in messages
     (e.g. the folder being written). Raises :class:`LockedError` when another run holds it and ``wait`` is False.
-    Stale temporaries (of runs that were killed) anywhere in the dataset folder are removed once the lock is held."""
+    A missing dataset folder is a one-line error unless ``create`` (the stage that makes it). Stale temporaries (of
+    runs that were killed) anywhere in the dataset folder are removed once the lock is held."""
+    from .errors import CacheError
     from .io import remove_stale_temporaries
 
+    if not create and not Path(dataset_dir).is_dir():
+        raise CacheError(f"{dataset_dir}: no such dataset in the cache", hint="run `schedcp preprocess` first")
     path = lock_path(Path(dataset_dir), artifact)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -120,7 +120,22 @@ def load_sweep_toml(path: Path) -> SweepConfig:
             raise SchedcpError(f"{path}: unknown table [{k}]", hint=f"tables: sweep, {', '.join(SECTIONS)}")
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", str(cfg.name)):
         raise SchedcpError(f"{path} [sweep]: name '{cfg.name}' may hold letters, digits, '_', '-', '.' only")
+    validate_sweep_config(cfg, f"{path} [sweep]")
     return cfg
+
+
+def validate_sweep_config(cfg: SweepConfig, where: str = "sweep") -> None:
+    """Names that become folders, and the resources, checked (one-line errors)."""
+    from .config import check_number, validate_name
+
+    validate_name(cfg.name, f"{where} name")
+    validate_name(cfg.dataset, f"{where} dataset")
+    check_number(cfg.cpus_per_trial, f"{where} cpus_per_trial", minimum=0.0, exclusive=True)
+    check_number(cfg.gpus_per_trial, f"{where} gpus_per_trial", minimum=0.0)
+    if cfg.max_concurrent is not None:
+        check_number(cfg.max_concurrent, f"{where} max_concurrent", minimum=1, integer=True)
+    if cfg.address is not None and not isinstance(cfg.address, str):
+        raise SchedcpError(f"{where} address = {cfg.address!r}: expected a string")
 
 
 def grid_points(cfg: SweepConfig) -> list[dict[str, Any]]:
@@ -160,6 +175,21 @@ def build_train_config(dataset: str, sections: dict[str, dict[str, Any]], agent_
     cfg.rewards = from_dict(RewardConfig, sections["reward"], where="reward")
     cfg.channel = from_dict(ChannelConfig, sections["channel"], where="channel")
     return cfg
+
+
+def _validate_trial(cfg: SweepConfig, trial: "Trial") -> None:
+    """The trial's training and every eval variant, checked as ``schedcp train`` / ``eval`` check their options."""
+    from .agents import validate_train_stage
+    from .config import from_dict
+    from .evaluate import EvalConfig, validate_eval_config
+
+    tcfg = build_train_config(cfg.dataset, trial.sections, trial.agent)
+    validate_train_stage(tcfg)
+    for ev in trial.evals:
+        ecfg = from_dict(EvalConfig, {"seeds": 1, **ev["eval"]}, where="eval")
+        ecfg.dataset = cfg.dataset
+        ecfg.channel = tcfg.channel
+        validate_eval_config(ecfg)
 
 
 def _slug(point: dict[str, Any]) -> str:
@@ -290,19 +320,29 @@ def _ray_trainable(config: dict[str, Any]) -> None:
 
 
 # --------------------------------------------------------------------------------------------------------------------
-def run_sweep(cfg: SweepConfig, cache_root: str | Path = "cache", *, backend: str = "ray") -> dict[str, Any]:
+def run_sweep(cfg: SweepConfig, cache_root: str | Path = "cache", *, backend: str = "ray", wait: bool = False,
+              on_wait=None) -> dict[str, Any]:
     """Run the missing trials (Ray Tune, or ``backend="sequential"`` in this process), then merge every trial's
-    result into ``results/sweep_<name>.json`` / ``.csv`` and the figure. Returns the merged summary."""
+    result into ``results/sweep_<name>.json`` / ``.csv`` and the figure. Returns the merged summary. The sweep is
+    locked while it runs (a second run of it fails at once, or waits with ``wait``)."""
+    from .locks import artifact_lock
+
+    validate_sweep_config(cfg)
     root = Path(cache_root).resolve()
     ddir = root / cfg.dataset
     if not (ddir / "frames.h5").is_file():
         raise SchedcpError(f"{ddir / 'frames.h5'}: no frames cache", hint="run `schedcp preprocess` first")
+    with artifact_lock(ddir, f"sweep-{cfg.name}", str(ddir / "sweeps" / cfg.name), wait=wait, on_wait=on_wait):
+        return _run_sweep(cfg, root, ddir, backend)
+
+
+def _run_sweep(cfg: SweepConfig, root: Path, ddir: Path, backend: str) -> dict[str, Any]:
     from .scheduling_data import features_path_for
 
     features_path_for(root, cfg.dataset)  # one-line error when pretrain has not run
     trials = plan_trials(cfg)
     for t in trials:  # validate every config before anything runs
-        build_train_config(cfg.dataset, t.sections, t.agent)
+        _validate_trial(cfg, t)
     pending = [t for t in trials if not _finished(trial_result_path(root, cfg, t), t)]
     t0 = time.perf_counter()
     if pending and backend == "ray":

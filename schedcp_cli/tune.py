@@ -54,9 +54,9 @@ class TuneConfig:
 
 
 def load_tune_toml(path: Path) -> TuneConfig:
-    from .config import load_toml
+    from .config import load_toml, set_field
 
-    doc = load_toml(path)
+    doc = load_toml(path, sections=("tune",))
     t = dict(doc.get("tune", {}))
     space = t.pop("space", None)
     cfg = TuneConfig()
@@ -64,7 +64,7 @@ def load_tune_toml(path: Path) -> TuneConfig:
     for k, v in t.items():
         if k not in known:
             raise SchedcpError(f"{path} [tune]: unknown key '{k}'", hint=f"known: {', '.join(sorted(known))}")
-        setattr(cfg, k, v)
+        set_field(cfg, k, v, f"{path} [tune]")
     if space is not None:
         cfg.space = space
     validate(cfg, str(path))
@@ -82,6 +82,15 @@ def validate(cfg: TuneConfig, where: str = "tune") -> None:
         raise SchedcpError(f"{where}: num_samples must be >= 1 and episodes >= 100")
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", str(cfg.name)):
         raise SchedcpError(f"{where}: name '{cfg.name}' may hold letters, digits, '_', '-', '.' only")
+    from .config import check_number, validate_name
+
+    validate_name(cfg.name, f"{where}: name")
+    validate_name(cfg.dataset, f"{where}: dataset")
+    check_number(cfg.bandwidth_khz, f"{where}: bandwidth_khz", minimum=0.0, exclusive=True)
+    check_number(cfg.grace_episodes, f"{where}: grace_episodes", minimum=1, integer=True)
+    check_number(cfg.reduction_factor, f"{where}: reduction_factor", minimum=2, integer=True)
+    check_number(cfg.cpus_per_trial, f"{where}: cpus_per_trial", minimum=0.0, exclusive=True)
+    check_number(cfg.gpus_per_trial, f"{where}: gpus_per_trial", minimum=0.0)
     ddqn_fields = {f.name for f in dataclasses.fields(DDQNConfig)}
     train_fields = {f.name for f in dataclasses.fields(TrainConfig)} - {"ddqn", "episodes", "seed"}
     for key, spec in cfg.space.items():
@@ -146,16 +155,25 @@ def _tune_trainable(config: dict[str, Any]) -> None:
     run_train(tcfg, Path(config["root"]), on_progress=on_progress)
 
 
-def run_tune(cfg: TuneConfig, cache_root: str | Path = "cache") -> dict[str, Any]:
-    """Run the search; write the best config as TOML and the search as JSON. Returns the summary."""
-    from .io import atomic_path, write_json
-    from .scheduling_data import features_path_for
+def run_tune(cfg: TuneConfig, cache_root: str | Path = "cache", *, wait: bool = False, on_wait=None
+             ) -> dict[str, Any]:
+    """Run the search; write the best config as TOML and the search as JSON. Returns the summary. The search is
+    locked while it runs (a second run of it fails at once, or waits with ``wait``)."""
+    from .locks import artifact_lock
 
     validate(cfg)
     root = Path(cache_root).resolve()
     ddir = root / cfg.dataset
     if not (ddir / "frames.h5").is_file():
         raise SchedcpError(f"{ddir / 'frames.h5'}: no frames cache", hint="run `schedcp preprocess` first")
+    with artifact_lock(ddir, f"tune-{cfg.name}", str(ddir / "tune" / cfg.name), wait=wait, on_wait=on_wait):
+        return _run_tune(cfg, root, ddir)
+
+
+def _run_tune(cfg: TuneConfig, root: Path, ddir: Path) -> dict[str, Any]:
+    from .io import atomic_path, write_json
+    from .scheduling_data import features_path_for
+
     features_path_for(root, cfg.dataset)
     require_ray()
     from ray import tune
@@ -206,7 +224,7 @@ def run_tune(cfg: TuneConfig, cache_root: str | Path = "cache") -> dict[str, Any
     toml_path = ddir / "results" / f"tune_{cfg.name}.toml"
     with atomic_path(toml_path) as tmp:
         tmp.write_text(best_config_toml(cfg, best["params"], best["val_return"]))
-    summary["toml"] = str(toml_path)
+    summary["toml"] = str(toml_path)  # (returned to the caller only, not stored in the cache)
     return summary
 
 

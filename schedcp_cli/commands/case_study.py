@@ -9,7 +9,7 @@ import typer
 from rich.table import Table
 
 from ..config import parse_bandwidths_khz, parse_duration_ms, resolve_cache_root
-from ._common import CacheOption, console, handle_errors
+from ._common import CacheOption, WaitOption, console, console_err, handle_errors
 
 RICH_COLOURS = ["white", "red", "blue", "green", "magenta", "yellow", "cyan"]
 SHADES = " ▁▂▃▄▅▆▇"
@@ -85,27 +85,33 @@ def register(app: typer.Typer) -> None:
         agent_seed: int = typer.Option(0, "--agent-seed", help="Which trained seed of each learned agent."),
         score_threshold: float = typer.Option(0.5, "--score-threshold", help="Detections drawn and counted at or above this score."),
         dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset whose detector and agents are replayed."),
+        wait: bool = WaitOption,
         cache: Optional[Path] = CacheOption,
     ) -> None:
         """Replay the occlusion case study slot by slot for every method (Figs. 11-13)."""
         from ..case_study import CaseStudyConfig, run_case_study
+        from ..config import validate_name
         from ..errors import SchedcpError
+        from ..locks import artifact_lock
         from ..progress import RichProgress
 
+        validate_name(dataset, "--dataset")
         bws = parse_bandwidths_khz(bandwidth, 100.0)
         if len(bws) != 1:
             raise SchedcpError(f"--bandwidth {bandwidth}: the case study takes one bandwidth")
         cfg = CaseStudyConfig(dataset=dataset, frame=frame, keyframe=keyframe, bandwidth_khz=bws[0],
-                              interval_ms=parse_duration_ms(interval), seed=seed, agent_seed=agent_seed,
+                              interval_ms=parse_duration_ms(interval, "--interval"), seed=seed, agent_seed=agent_seed,
                               methods=[m.strip() for m in methods.split(",") if m.strip()] if methods else None,
                               score_threshold=score_threshold)
         root = resolve_cache_root(cache)
-        with RichProgress(console) as progress:
-            result = run_case_study(cfg, root, progress)
-        s = result.summary
-        learned = [m for m in ("schedcp", "schedcp_wl") if m in s["methods"]]
-        for m in learned or [next(m for m, e in s["methods"].items() if "actions" in e)]:
-            console.print(slot_grid(s, m))
-        console.print(methods_table(s))
-        paths = write_case_outputs(result, root / dataset)
+        with artifact_lock(root / dataset, "case_study", str(root / dataset / "results" / "case_study.json"),
+                           wait=wait, on_wait=lambda m: console_err.print(m, highlight=False)):
+            with RichProgress(console) as progress:
+                result = run_case_study(cfg, root, progress)
+            s = result.summary
+            learned = [m for m in ("schedcp", "schedcp_wl") if m in s["methods"]]
+            for m in learned or [next(m for m, e in s["methods"].items() if "actions" in e)]:
+                console.print(slot_grid(s, m))
+            console.print(methods_table(s))
+            paths = write_case_outputs(result, root / dataset)
         console.print(f"results: [bold]{paths[0]}[/], figures: {', '.join(str(p) for p in paths[1:])}")

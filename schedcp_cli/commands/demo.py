@@ -9,7 +9,7 @@ import typer
 from rich.table import Table
 
 from ..config import resolve_cache_root
-from ._common import CacheOption, console, handle_errors
+from ._common import CacheOption, WaitOption, console, handle_errors
 
 
 def register(app: typer.Typer) -> None:
@@ -21,6 +21,7 @@ def register(app: typer.Typer) -> None:
         five: bool = typer.Option(True, "--five-collaborators/--no-five-collaborators", help="Also build a small 5-collaborator test world for Table I."),
         threads: int = typer.Option(1, "--threads", help="Torch CPU threads for training (1 is fastest for the DDQN; 0: torch's default)."),
         jobs: int = typer.Option(0, "--jobs", help="Trainings / evaluations at once in worker processes (0: one per core, at most 4)."),
+        wait: bool = WaitOption,
         cache: Optional[Path] = CacheOption,
     ) -> None:
         """Run the whole study (preprocess, pretrain, train, eval, case study, Table I, report)."""
@@ -39,7 +40,7 @@ def register(app: typer.Typer) -> None:
 
         t0 = time.perf_counter()
         with RichProgress(console) as progress:
-            records = run_demo(cfg, root, progress, on_stage=said, console=console)
+            records = run_demo(cfg, root, progress, on_stage=said, console=console, wait=wait)
         wall = time.perf_counter() - t0
         t = Table(title=f"schedcp demo ({preset}): time per stage", title_justify="left")
         t.add_column("stage")

@@ -37,12 +37,17 @@ def describe_cache(root: Path) -> list[dict]:
                 rec["frames_error"] = str(exc)
         for p in sorted(ddir.rglob("*")):
             parts = p.relative_to(ddir).parts
-            # raw sweeps (the synthetic world's, the case-study scene's) and Ray's own run folders are not listed
-            if p.is_file() and "raw" not in parts[:-1] and "ray" not in parts[:-1] and not p.name.startswith("."):
+            # raw sweeps (the synthetic world's, the case-study scene's), Ray's own run folders, locks and
+            # temporaries (hidden names) are not listed
+            if p.is_file() and "raw" not in parts[:-1] and "ray" not in parts[:-1] and \
+                    not any(x.startswith(".") for x in parts):
                 rec["artifacts"].append({"path": str(p.relative_to(ddir)), "bytes": p.stat().st_size})
         raw = ddir / "raw" / "world_manifest.json"
         if raw.is_file():
-            rec["synthetic_world"] = json.loads(raw.read_text()).get("world_hash", "")[:12]
+            try:
+                rec["synthetic_world"] = str(json.loads(raw.read_text()).get("world_hash", ""))[:12]
+            except (OSError, ValueError, AttributeError):
+                rec["synthetic_world"] = "(unreadable world_manifest.json)"
         out.append(rec)
     return out
 

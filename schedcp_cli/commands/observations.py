@@ -9,7 +9,7 @@ import typer
 from rich.table import Table
 
 from ..config import resolve_cache_root
-from ._common import CacheOption, console, handle_errors
+from ._common import CacheOption, WaitOption, console, console_err, handle_errors
 
 
 def render_observations(s: dict) -> None:
@@ -45,11 +45,14 @@ def register(app: typer.Typer) -> None:
         split: str = typer.Option("test", "--split", help="train, val or test."),
         frames: Optional[int] = typer.Option(None, "--frames", help="At most this many frames."),
         xi: str = typer.Option("0.001,0.005,0.01,0.05", "--xi", help="Comma-separated Observation 3 thresholds."),
+        wait: bool = WaitOption,
         cache: Optional[Path] = CacheOption,
     ) -> None:
         """Table I: True-to-False probability by collaborator count and the Observation 3 violation probability."""
+        from ..config import check_number, validate_name
         from ..errors import SchedcpError
         from ..io import write_json
+        from ..locks import artifact_lock
         from ..observations import ObservationConfig, run_observations
         from ..plots import plot_observations
         from ..progress import RichProgress
@@ -58,13 +61,22 @@ def register(app: typer.Typer) -> None:
             xis = [float(x) for x in xi.split(",") if x.strip()]
         except ValueError:
             raise SchedcpError(f"--xi {xi}: expected comma-separated numbers, e.g. 0.001,0.01") from None
+        for x in xis:
+            check_number(x, "--xi", minimum=0.0)
+        validate_name(dataset, "--dataset")
+        if frames_from is not None:
+            validate_name(frames_from, "--frames-from")
+        if frames is not None:
+            check_number(frames, "--frames", minimum=1, integer=True)
         cfg = ObservationConfig(dataset=dataset, frames_from=frames_from, split=split, max_frames=frames, xis=xis)
         root = resolve_cache_root(cache)
-        with RichProgress(console) as progress:
-            summary = run_observations(cfg, root, progress)
-        render_observations(summary)
         ddir = root / dataset
         name = "observations" if not frames_from or frames_from == dataset else f"observations_{frames_from}"
-        path = write_json(ddir / "results" / f"{name}.json", summary)
-        fig = plot_observations(summary, ddir / "figures" / f"{name}.png")
+        with artifact_lock(ddir, name, str(ddir / "results" / f"{name}.json"), wait=wait,
+                           on_wait=lambda m: console_err.print(m, highlight=False)):
+            with RichProgress(console) as progress:
+                summary = run_observations(cfg, root, progress)
+            render_observations(summary)
+            path = write_json(ddir / "results" / f"{name}.json", summary)
+            fig = plot_observations(summary, ddir / "figures" / f"{name}.png")
         console.print(f"results: [bold]{path}[/], figure: {fig}")

@@ -10,7 +10,7 @@ from rich.table import Table
 from ..config import resolve_cache_root
 from ..perception.config import PRETRAIN_PRESETS, pretrain_preset
 from ..perception.pretrain import PretrainResult, run_pretrain
-from ._common import CacheOption, console, console_err, handle_errors, is_tty
+from ._common import CacheOption, WaitOption, console, console_err, handle_errors, is_tty
 
 MODE_LABELS = {"no_collab": "no collaboration", "full_collab": "full collaboration",
                "partial_30": "partial (top 30% cells)"}
@@ -55,10 +55,11 @@ def register(app: typer.Typer) -> None:
                                     help="Torch CPU threads (0: auto, the faster of 1 and all cores, re-measured)."),
         max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1,
                                                 help="Cap on steps per epoch (smoke tests)."),
+        wait: bool = WaitOption,
     ) -> None:
         """Train PointPillars + per-cell fusion with random partial reception; write the features cache and AP."""
         cfg = pretrain_preset(preset, dataset=dataset, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
                               device=device, resume=resume, num_threads=threads, max_steps_per_epoch=max_steps)
         cfg.cache_root = str(resolve_cache_root(cache))
-        result = run_pretrain(cfg, console=console_err, progress=is_tty())
+        result = run_pretrain(cfg, console=console_err, progress=is_tty(), wait=wait)
         render(result)

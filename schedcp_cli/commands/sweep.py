@@ -10,7 +10,7 @@ import typer
 from rich.table import Table
 
 from ..config import resolve_cache_root
-from ._common import CacheOption, console, handle_errors
+from ._common import CacheOption, WaitOption, console, console_err, handle_errors
 
 
 def render_sweep(s: dict) -> None:
@@ -32,12 +32,13 @@ def register(app: typer.Typer) -> None:
     @app.command("sweep")
     @handle_errors
     def sweep_cmd(
-        config: Path = typer.Option(..., "--config", help="TOML with [sweep], [sweep.grid] and base [train]/[ddqn]/[reward]/[channel]/[eval] tables."),
+        config: Path = typer.Option(..., "--config", help="TOML with \\[sweep], \\[sweep.grid] and base \\[train]/\\[ddqn]/\\[reward]/\\[channel]/\\[eval] tables."),
         cpus_per_trial: Optional[float] = typer.Option(None, "--cpus-per-trial", help="CPUs Ray reserves per trial (default 1)."),
         gpus_per_trial: Optional[float] = typer.Option(None, "--gpus-per-trial", help="GPUs Ray reserves per trial (default 0)."),
         address: Optional[str] = typer.Option(None, "--address", help="Ray cluster: auto or ray://host:10001 (default: a local Ray)."),
         sequential: bool = typer.Option(False, "--sequential", help="Run the trials one after another in this process (no Ray)."),
         dataset: Optional[str] = typer.Option(None, "--dataset", help="Override the config's dataset."),
+        wait: bool = WaitOption,
         cache: Optional[Path] = CacheOption,
     ) -> None:
         """Run a grid of train/eval configurations as Ray Tune trials; finished trials are skipped on rerun."""
@@ -58,7 +59,8 @@ def register(app: typer.Typer) -> None:
         if not sequential:
             require_ray()
         root = resolve_cache_root(cache)
-        s = run_sweep(cfg, root, backend="sequential" if sequential else "ray")
+        s = run_sweep(cfg, root, backend="sequential" if sequential else "ray", wait=wait,
+                      on_wait=lambda m: console_err.print(m, highlight=False))
         render_sweep(s)
         console.print(f"results: [bold]{root / cfg.dataset / 'results' / ('sweep_' + cfg.name + '.json')}[/] "
                       f"(+ .csv), figure: {root / cfg.dataset / 'figures' / ('sweep_' + cfg.name + '.png')}")
@@ -66,13 +68,14 @@ def register(app: typer.Typer) -> None:
     @app.command("tune")
     @handle_errors
     def tune_cmd(
-        config: Optional[Path] = typer.Option(None, "--config", help="TOML with a [tune] table and [tune.space]."),
+        config: Optional[Path] = typer.Option(None, "--config", help="TOML with a \\[tune] table and \\[tune.space]."),
         reward: Optional[str] = typer.Option(None, "--reward", help="label-free or label."),
         samples: Optional[int] = typer.Option(None, "--samples", help="Trials to sample (default 8)."),
         episodes: Optional[int] = typer.Option(None, "--episodes", help="Episodes per trial (default 10,000)."),
         scheduler: Optional[str] = typer.Option(None, "--scheduler", help="asha (early stopping) or random."),
         address: Optional[str] = typer.Option(None, "--address", help="Ray cluster: auto or ray://host:10001."),
         dataset: Optional[str] = typer.Option(None, "--dataset", help="Dataset folder under the cache."),
+        wait: bool = WaitOption,
         cache: Optional[Path] = CacheOption,
     ) -> None:
         """Search the DDQN hyperparameters (Ray Tune, ASHA) on the validation return; write the best as TOML."""
@@ -89,7 +92,7 @@ def register(app: typer.Typer) -> None:
                 setattr(cfg, k, v)
         validate(cfg, "schedcp tune")
         require_ray()
-        s = run_tune(cfg, resolve_cache_root(cache))
+        s = run_tune(cfg, resolve_cache_root(cache), wait=wait, on_wait=lambda m: console_err.print(m, highlight=False))
         t = Table(title=f"schedcp tune {cfg.name}: {len(s['trials'])} trial(s), {cfg.scheduler}", title_justify="left")
         keys = list(cfg.space)
         for k in keys + ["episodes", "val return"]:

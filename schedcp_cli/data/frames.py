@@ -261,8 +261,11 @@ class FramesWriter:
         self.frames = 0
 
     def _dataset(self, name: str, **kw: Any) -> h5py.Dataset:
-        """Every dataset of the file, with a fletcher32 checksum per chunk: in-place corruption fails to read."""
-        return self.f.create_dataset(name, fletcher32=True, **kw)
+        """Every dataset of the file, with a fletcher32 checksum per chunk: in-place corruption fails to read (HDF5
+        cannot checksum variable-length strings: the two token datasets go without)."""
+        dtype = kw.get("dtype", kw["data"].dtype if "data" in kw else None)
+        vlen = dtype is not None and h5py.check_string_dtype(np.dtype(dtype)) is not None
+        return self.f.create_dataset(name, fletcher32=not vlen, **kw)
 
     def _append(self, name: str, values: np.ndarray) -> None:
         d = self.d[name]

@@ -13,7 +13,8 @@ import numpy as np
 from .. import __version__
 from ..config import PreprocessConfig, to_dict
 from ..errors import CacheError, DataError
-from ..io import atomic_dir, atomic_path, provenance, remove_stale_temporaries, sha256_bytes, sha256_json, write_json
+from ..io import (atomic_dir, atomic_path, cache_relative, provenance, remove_stale_temporaries, sha256_bytes,
+                  sha256_json, write_json)
 from ..progress import NullProgress
 from .frames import FRAMES_SCHEMA_VERSION, SPLITS, FramesCache, FramesWriter
 from .transforms import apply_transform, invert_transform, points_in_boxes, wrap_angle
@@ -183,11 +184,24 @@ def scene_velocities(timestamps_us: np.ndarray, positions: np.ndarray, present: 
 # The stage
 # --------------------------------------------------------------------------------------------------------------------
 def run_preprocess(cfg: PreprocessConfig, cache_root: str | Path = "cache", *, force: bool = False,
-                   progress=None) -> PreprocessResult:
-    """Build (or reuse) ``<cache_root>/<dataset>/frames.h5`` and ``results/preprocess.json``."""
+                   progress=None, wait: bool = False, on_wait=None) -> PreprocessResult:
+    """Build (or reuse) ``<cache_root>/<dataset>/frames.h5`` and ``results/preprocess.json`` (the dataset's frames
+    cache is locked meanwhile: a second run fails at once, or waits with ``wait``)."""
+    from ..config import check_number, validate_name
+    from ..locks import artifact_lock
+
+    validate_name(cfg.dataset, "--dataset")
+    check_number(cfg.max_collaborators, "max_collaborators", minimum=1, integer=True)
+    check_number(cfg.bev_range_m, "bev_range_m", minimum=0.0, exclusive=True)
+    check_number(cfg.min_points_visible, "min_points_visible", minimum=0, integer=True)
+    ddir = dataset_dir(Path(cache_root), cfg.dataset)
+    with artifact_lock(ddir, "preprocess", str(ddir / "frames.h5"), wait=wait, on_wait=on_wait, create=True):
+        return _run_preprocess(cfg, ddir, force=force, progress=progress)
+
+
+def _run_preprocess(cfg: PreprocessConfig, ddir: Path, *, force: bool, progress) -> PreprocessResult:
     progress = progress or NullProgress()
     timings: dict[str, float] = {}
-    ddir = dataset_dir(Path(cache_root), cfg.dataset)
     remove_stale_temporaries(ddir)
     generated = False
     t0 = time.perf_counter()
@@ -221,7 +235,7 @@ def run_preprocess(cfg: PreprocessConfig, cache_root: str | Path = "cache", *, f
 
     kinds = ["rsu" if s == RSU_AGENT else "vehicle" for s in slots]
     attrs = provenance(FRAMES_SCHEMA_VERSION, rcfg, input_hash, dataset=cfg.dataset,
-                       dataroot=str(dataroot), version=version, bev_range_m=float(cfg.bev_range_m),
+                       dataroot=cache_relative(dataroot, ddir), version=version, bev_range_m=float(cfg.bev_range_m),
                        z_range_m=json.dumps(list(cfg.z_range_m)), created_unix=time.time())
     warnings = ReadWarnings()
     stats = _Stats(len(slots), cfg.min_points_visible)
@@ -249,8 +263,9 @@ def run_preprocess(cfg: PreprocessConfig, cache_root: str | Path = "cache", *, f
             raise
     timings["preprocess_s"] = time.perf_counter() - t0
     summary = stats.summary(slots, kinds)
-    summary.update(dataset=cfg.dataset, dataroot=str(dataroot), version=version, warnings=warnings.as_dict(),
-                   frames_path=str(frames_path), input_hash=input_hash, timings_s=timings)
+    summary.update(dataset=cfg.dataset, dataroot=cache_relative(dataroot, ddir), version=version,
+                   warnings=warnings.as_dict(), frames_path=cache_relative(frames_path, ddir), input_hash=input_hash,
+                   timings_s=timings)
     write_json(summary_path, summary)
     return PreprocessResult(cfg.dataset, frames_path, summary, generated_world=generated, timings_s=timings)
 

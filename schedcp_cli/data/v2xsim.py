@@ -153,13 +153,30 @@ class V2XSimDataset:
         for i, rec in enumerate(self.tables[name]):
             if "token" not in rec:
                 raise DataError(f"{path}: record {i} has no 'token'")
+            if not isinstance(rec["token"], str):
+                raise DataError(f"{path}: record {i} has a 'token' of type {type(rec['token']).__name__}, "
+                                "expected a string")
             out[rec["token"]] = rec
         return out
 
-    def _field(self, table: str, rec: dict[str, Any], key: str) -> Any:
+    def _field(self, table: str, rec: dict[str, Any], key: str, kind: str | None = None) -> Any:
+        """``rec[key]``, a one-line DataError naming the table, the record and the key when it is missing or (with
+        ``kind``: str, int, vec3, vec4, bool) of the wrong type."""
         if key not in rec:
             raise DataError(f"{self.table_path(table)}: record {rec.get('token', '?')} has no '{key}'")
-        return rec[key]
+        value = rec[key]
+        ok = {None: lambda v: True,
+              "str": lambda v: isinstance(v, str),
+              "int": lambda v: isinstance(v, int) and not isinstance(v, bool),
+              "bool": lambda v: isinstance(v, bool),
+              "vec3": lambda v: _is_vector(v, 3),
+              "vec4": lambda v: _is_vector(v, 4)}[kind](value)
+        if not ok:
+            want = {"str": "a string", "int": "an integer", "bool": "true or false",
+                    "vec3": "a list of 3 finite numbers", "vec4": "a list of 4 finite numbers"}[kind]
+            raise DataError(f"{self.table_path(table)}: record {rec.get('token', '?')} has '{key}' = "
+                            f"{str(value)[:40]!s}, expected {want}")
+        return value
 
     def _index(self) -> None:
         self.scene_by_token = self._by_token("scene")
@@ -172,7 +189,7 @@ class V2XSimDataset:
         # which agent each calibrated sensor belongs to (LIDAR_TOP_id_k channels only)
         self.calib_agent: dict[str, str] = {}
         for tok, cs in self.calib_by_token.items():
-            sensor = self.sensor_by_token.get(self._field("calibrated_sensor", cs, "sensor_token"))
+            sensor = self.sensor_by_token.get(self._field("calibrated_sensor", cs, "sensor_token", "str"))
             if sensor is None:
                 raise DataError(f"{self.table_path('calibrated_sensor')}: record {tok} names an unknown sensor")
             m = _CHANNEL_RE.match(str(sensor.get("channel", "")))
@@ -180,27 +197,43 @@ class V2XSimDataset:
                 self.calib_agent[tok] = m.group(1)
         self.lidar_by_sample: dict[str, list[dict[str, Any]]] = defaultdict(list)
         for sd in self.tables["sample_data"]:
-            if not sd.get("is_key_frame", True):
+            if "is_key_frame" in sd and not self._field("sample_data", sd, "is_key_frame", "bool"):
                 continue
-            ctok = self._field("sample_data", sd, "calibrated_sensor_token")
+            ctok = self._field("sample_data", sd, "calibrated_sensor_token", "str")
             if ctok in self.calib_agent:
-                self.lidar_by_sample[self._field("sample_data", sd, "sample_token")].append(sd)
+                self._field("sample_data", sd, "token", "str")
+                self._field("sample_data", sd, "filename", "str")
+                self._field("sample_data", sd, "ego_pose_token", "str")
+                self.lidar_by_sample[self._field("sample_data", sd, "sample_token", "str")].append(sd)
         self.anns_by_sample: dict[str, list[dict[str, Any]]] = defaultdict(list)
         for ann in self.tables["sample_annotation"]:
-            self.anns_by_sample[self._field("sample_annotation", ann, "sample_token")].append(ann)
+            self.anns_by_sample[self._field("sample_annotation", ann, "sample_token", "str")].append(ann)
+        for scene in self.tables["scene"]:
+            self._field("scene", scene, "name", "str")
+            if "first_sample_token" in scene:
+                self._field("scene", scene, "first_sample_token", "str")
+        for rec in self.tables["sample"]:
+            if "next" in rec:
+                self._field("sample", rec, "next", "str")
+            if "timestamp" in rec:
+                self._field("sample", rec, "timestamp", "int")
         self.agents = sorted(set(self.calib_agent.values()), key=agent_sort_key)
         if not self.agents:
             raise DataError(f"{self.table_path('sensor')}: no LIDAR_TOP_id_<k> channel found")
 
     def _load_split(self) -> dict[str, str]:
         path = self.meta / "split.json"
-        names = [s["name"] for s in self.tables["scene"]]
+        names = [self._field("scene", s, "name", "str") for s in self.tables["scene"]]
         if not path.is_file():
             return {n: official_split(scene_number(n)) for n in names}
         try:
             data = json.loads(path.read_text())
         except json.JSONDecodeError as exc:
             raise DataError(f"{path}: malformed JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+        except UnicodeDecodeError:
+            raise DataError(f"{path}: not UTF-8 text") from None
+        if not isinstance(data, dict):
+            raise DataError(f"{path}: expected {{'train'|'val'|'test': [scene names]}}")
         out: dict[str, str] = {}
         for split, scenes in data.items():
             if split not in ("train", "val", "test") or not isinstance(scenes, list):
@@ -238,10 +271,10 @@ class V2XSimDataset:
         return samples
 
     def _pose(self, table: str, rec: dict[str, Any]) -> np.ndarray:
-        rot = self._field(table, rec, "rotation")
-        trans = self._field(table, rec, "translation")
-        if len(rot) != 4 or len(trans) != 3:
-            raise DataError(f"{self.table_path(table)}: record {rec.get('token')} has a malformed pose")
+        rot = self._field(table, rec, "rotation", "vec4")
+        trans = self._field(table, rec, "translation", "vec3")
+        if not np.linalg.norm(np.asarray(rot, np.float64)) > 0:
+            raise DataError(f"{self.table_path(table)}: record {rec.get('token')} has a zero rotation quaternion")
         return make_transform(quaternion_to_matrix(rot), trans)
 
     def keyframes(self, warnings: ReadWarnings | None = None) -> Iterator[Keyframe]:
@@ -250,39 +283,59 @@ class V2XSimDataset:
         for scene in self.scenes_in_order():
             name = scene["name"]
             for i, sample in enumerate(self._scene_samples(scene)):
-                sweeps: dict[str, AgentSweep] = {}
-                for sd in self.lidar_by_sample.get(sample["token"], []):
-                    agent = self.calib_agent[sd["calibrated_sensor_token"]]
-                    path = self.root / self._field("sample_data", sd, "filename")
-                    pts = read_pcd_bin(path)
-                    finite = np.isfinite(pts).all(axis=1)
-                    if not finite.all():
-                        warnings.nonfinite_points += int((~finite).sum())
-                        pts = pts[finite]
-                    if len(pts) == 0:
-                        warnings.empty_point_clouds += 1
-                    ep = self.ego_pose_by_token.get(sd["ego_pose_token"])
-                    if ep is None:
-                        raise DataError(f"{self.table_path('sample_data')}: {sd['token']} names an unknown ego_pose")
-                    cs = self.calib_by_token[sd["calibrated_sensor_token"]]
-                    sweeps[agent] = AgentSweep(agent, pts, self._pose("calibrated_sensor", cs),
-                                               self._pose("ego_pose", ep), sd["filename"])
-                boxes, instances = [], []
-                for ann in self.anns_by_sample.get(sample["token"], []):
-                    inst = self.instance_by_token.get(ann.get("instance_token", ""))
-                    cat = self.category_by_token.get(inst["category_token"]) if inst else None
-                    if cat is None or not str(cat.get("name", "")).startswith("vehicle."):
-                        continue
-                    t = self._field("sample_annotation", ann, "translation")
-                    s = self._field("sample_annotation", ann, "size")
-                    yaw = quaternion_yaw(self._field("sample_annotation", ann, "rotation"))
-                    boxes.append([t[0], t[1], t[2], s[0], s[1], s[2], yaw])
-                    instances.append(ann["instance_token"])
-                yield Keyframe(
-                    token=sample["token"], scene_name=name, scene_number=scene_number(name), index=i,
-                    timestamp_us=int(sample.get("timestamp", 0)), split=self.split_map[name], sweeps=sweeps,
-                    boxes_global=np.asarray(boxes, dtype=np.float64).reshape(-1, 7), box_instances=instances,
-                )
+                try:
+                    kf = self._keyframe(name, i, sample, warnings)
+                except DataError:
+                    raise
+                except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:  # a malformed record
+                    raise DataError(f"{self.meta}: malformed record in scene {name}, sample "
+                                    f"{sample.get('token', '?')} ({type(exc).__name__}: {str(exc)[:120]})") from None
+                yield kf
+
+    def _keyframe(self, name: str, i: int, sample: dict[str, Any], warnings: ReadWarnings) -> Keyframe:
+        sweeps: dict[str, AgentSweep] = {}
+        for sd in self.lidar_by_sample.get(sample["token"], []):
+            agent = self.calib_agent[sd["calibrated_sensor_token"]]
+            path = self.root / self._field("sample_data", sd, "filename", "str")
+            pts = read_pcd_bin(path)
+            finite = np.isfinite(pts).all(axis=1)
+            if not finite.all():
+                warnings.nonfinite_points += int((~finite).sum())
+                pts = pts[finite]
+            if len(pts) == 0:
+                warnings.empty_point_clouds += 1
+            ep = self.ego_pose_by_token.get(sd["ego_pose_token"])
+            if ep is None:
+                raise DataError(f"{self.table_path('sample_data')}: {sd['token']} names an unknown ego_pose")
+            cs = self.calib_by_token[sd["calibrated_sensor_token"]]
+            sweeps[agent] = AgentSweep(agent, pts, self._pose("calibrated_sensor", cs),
+                                       self._pose("ego_pose", ep), sd["filename"])
+        boxes, instances = [], []
+        for ann in self.anns_by_sample.get(sample["token"], []):
+            inst = self.instance_by_token.get(self._field("sample_annotation", ann, "instance_token", "str"))
+            cat = self.category_by_token.get(self._field("instance", inst, "category_token", "str")) \
+                if inst else None
+            if cat is None or not str(cat.get("name", "")).startswith("vehicle."):
+                continue
+            t = self._field("sample_annotation", ann, "translation", "vec3")
+            s = self._field("sample_annotation", ann, "size", "vec3")
+            rot = self._field("sample_annotation", ann, "rotation", "vec4")
+            if not np.linalg.norm(np.asarray(rot, np.float64)) > 0:
+                raise DataError(f"{self.table_path('sample_annotation')}: record {ann.get('token', '?')} "
+                                "has a zero rotation quaternion")
+            yaw = quaternion_yaw(rot)
+            boxes.append([t[0], t[1], t[2], s[0], s[1], s[2], yaw])
+            instances.append(ann["instance_token"])
+        return Keyframe(
+            token=sample["token"], scene_name=name, scene_number=scene_number(name), index=i,
+            timestamp_us=int(sample.get("timestamp", 0)), split=self.split_map[name], sweeps=sweeps,
+            boxes_global=np.asarray(boxes, dtype=np.float64).reshape(-1, 7), box_instances=instances,
+        )
+
+
+def _is_vector(v: Any, n: int) -> bool:
+    return (isinstance(v, list) and len(v) == n
+            and all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v))
 
 
 def boxes_to_frame(boxes_global: np.ndarray, global_to_frame: np.ndarray) -> np.ndarray:

@@ -126,6 +126,23 @@ def pretrain_preset(name: str, **overrides: Any) -> PretrainConfig:
     return cfg
 
 
+def validate_pretrain_config(cfg: PretrainConfig) -> None:
+    """The training options in range (a NaN or negative learning rate, an empty batch: one-line errors)."""
+    from ..config import check_number
+
+    check_number(cfg.epochs, "--epochs", minimum=1, integer=True)
+    check_number(cfg.batch_size, "--batch-size", minimum=1, integer=True)
+    check_number(cfg.lr, "--lr", minimum=0.0, exclusive=True)
+    check_number(cfg.weight_decay, "weight_decay", minimum=0.0)
+    check_number(cfg.grad_clip, "grad_clip", minimum=0.0)
+    check_number(cfg.seed, "--seed", minimum=0, integer=True)
+    check_number(cfg.partial_fraction, "partial_fraction", minimum=0.0, maximum=1.0)
+    if cfg.max_steps_per_epoch is not None:
+        check_number(cfg.max_steps_per_epoch, "--max-steps", minimum=1, integer=True)
+    if cfg.schedule not in ("onecycle", "cosine", "constant"):
+        raise SchedcpError(f"schedule '{cfg.schedule}': expected onecycle, cosine or constant")
+
+
 # Keys that may differ between a checkpoint and a --resume run (they do not change what is trained).
 RESUME_FREE_KEYS = ("cache_root", "device", "num_threads", "resume", "build_features", "max_table_collaborators")
 

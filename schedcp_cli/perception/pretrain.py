@@ -33,7 +33,7 @@ from ..io import atomic_path, sha256_file, sha256_json, write_json
 from .anchors import assign_targets
 from .checkpoint import (DetectorBundle, build_detector, bundle_from_payload, detector_payload, load_payload,
                          save_payload)
-from .config import PretrainConfig, training_signature
+from .config import PretrainConfig, training_signature, validate_pretrain_config
 from .dataset import FrameSample, TrainFrame, load_samples, sample_symmetry, to_train_frame
 from .evaluation import evaluate_features
 from .features import (FEATURES_SCHEMA_VERSION, FeaturesCache, FeaturesWriter, FrameRecord, encode_agents,
@@ -290,13 +290,13 @@ def build_features_cache(bundle: DetectorBundle, frames: FramesCache, path: Path
     g = bundle.grid
     attrs = {
         "schema_version": FEATURES_SCHEMA_VERSION,
-        "config": json.dumps(dataclasses.asdict(cfg), sort_keys=True),
+        "config": json.dumps(_portable(cfg), sort_keys=True),
         "input_hash": sha256_json({"detector": bundle.sha256, "frames": frames.attrs.get("input_hash", "")}),
         "package_version": __version__,
         "dataset": cfg.dataset,
-        "detector_path": str(bundle.path),
+        "detector_path": "detector/detector.pt",  # paths in a cache are relative to its dataset folder
         "detector_sha256": str(bundle.sha256),
-        "frames_path": str(frames.path),
+        "frames_path": "frames.h5",
         "frames_input_hash": str(frames.attrs.get("input_hash", "")),
         "frames_schema_version": FRAMES_SCHEMA_VERSION,
         "detector_config": json.dumps(dataclasses.asdict(bundle.cfg), sort_keys=True),
@@ -384,8 +384,29 @@ def _valid_features(path: Path, detector_sha: str) -> bool:
 
 
 # --------------------------------------------------------------------------------------------------------------------
-def run_pretrain(cfg: PretrainConfig, console: Console | None = None, progress: bool = True) -> PretrainResult:
-    """Train the detector on the cached training frames, write detector + features cache + results/pretrain.json."""
+def _portable(cfg: PretrainConfig) -> dict[str, Any]:
+    """The config as recorded in the cache: without the cache root (a cache stands on its own when moved)."""
+    return {k: v for k, v in dataclasses.asdict(cfg).items() if k != "cache_root"}
+
+
+def run_pretrain(cfg: PretrainConfig, console: Console | None = None, progress: bool = True, *,
+                 wait: bool = False) -> PretrainResult:
+    """Train the detector on the cached training frames, write detector + features cache + results/pretrain.json.
+
+    The options are checked first; the dataset's detector, features and results are locked while it runs (a second
+    run fails at once, or waits with ``wait``)."""
+    from ..config import validate_name
+    from ..locks import artifact_lock
+
+    validate_pretrain_config(cfg)
+    validate_name(cfg.dataset, "--dataset")
+    ddir = Path(cfg.cache_root) / cfg.dataset
+    on_wait = (lambda m: console.print(m, highlight=False)) if console is not None else None
+    with artifact_lock(ddir, "pretrain", f"{ddir / 'detector'} and its features cache", wait=wait, on_wait=on_wait):
+        return _run_pretrain(cfg, console, progress)
+
+
+def _run_pretrain(cfg: PretrainConfig, console: Console | None = None, progress: bool = True) -> PretrainResult:
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     frames = open_frames(cfg)
@@ -523,7 +544,7 @@ def run_pretrain(cfg: PretrainConfig, console: Console | None = None, progress: 
             save_payload(ckpt_path, detector_payload(
                 bundle, optimizer=opt.state_dict(), scheduler=sched.state_dict(), epoch=epoch + 1,
                 history=history, signature=signature, signature_hash=sig_hash, frames_input_hash=frames_hash,
-                frames_path=str(frames.path), train_time_s=train_time))
+                frames_path="frames.h5", train_time_s=train_time))
         timings["train_s"] = time.perf_counter() - t_train
         train_fps = frames_trained / timings["train_s"] if frames_trained else None
 
@@ -531,7 +552,7 @@ def run_pretrain(cfg: PretrainConfig, console: Console | None = None, progress: 
         if frames_trained or not _detector_matches(detector_path, sig_hash, frames_hash, cfg.epochs):
             save_payload(detector_path, detector_payload(
                 bundle, epochs=cfg.epochs, history=history, signature=signature, signature_hash=sig_hash,
-                frames_input_hash=frames_hash, frames_path=str(frames.path)))
+                frames_input_hash=frames_hash, frames_path="frames.h5"))
         bundle.path = detector_path
         bundle.sha256 = sha256_file(detector_path)
         model.eval()
@@ -577,17 +598,17 @@ def run_pretrain(cfg: PretrainConfig, console: Console | None = None, progress: 
         "train": {"epochs": cfg.epochs, "frames": int(n_train), "frames_per_s": train_fps,
                   "resumed_from_epoch": start_epoch if cfg.resume else None,
                   "final": history[-1] if history else None},
-        "features_path": str(features_path.resolve()) if features_path else None,
-        "detector_path": str(detector_path.resolve()),
-        "features": {"path": str(features_path.resolve()) if features_path else None, "frames_per_s": features_fps,
+        "features_path": features_path.name if features_path else None,  # relative to the dataset folder
+        "detector_path": "detector/detector.pt",
+        "features": {"path": features_path.name if features_path else None, "frames_per_s": features_fps,
                      "subset_tables": with_tables},
         "timings_s": {k: round(v, 2) for k, v in timings.items()},
         "device": str(device),
         "torch_threads": torch.get_num_threads(),
-        "detector": {"path": str(detector_path), "sha256": bundle.sha256,
+        "detector": {"path": "detector/detector.pt", "sha256": bundle.sha256,
                      "anchor_size": list(bundle.cfg.anchor_size), "anchor_z": bundle.cfg.anchor_z},
-        "provenance": {"config": dataclasses.asdict(cfg), "frames_input_hash": frames_hash,
-                       "frames_path": str(frames.path), "package_version": __version__},
+        "provenance": {"config": _portable(cfg), "frames_input_hash": frames_hash,
+                       "frames_path": "frames.h5", "package_version": __version__},
     }
     write_json(results_path, summary)
     frames.close()
@@ -616,5 +637,6 @@ def pretrained_is_current(cfg: PretrainConfig) -> bool:
         return False
     if not _detector_matches(detector_path, sha256_json(training_signature(cfg)), frames_hash, cfg.epochs):
         return False
-    fpath = summary.get("features_path")
-    return bool(fpath) and _valid_features(Path(fpath), sha256_file(detector_path))
+    fpath = summary.get("features_path")  # a name in the dataset folder (an older record: an absolute path)
+    return isinstance(fpath, str) and bool(fpath) and _valid_features(dataset_dir / Path(fpath).name,
+                                                                       sha256_file(detector_path))
