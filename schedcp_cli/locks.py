@@ -55,13 +55,14 @@ def artifact_lock(dataset_dir: str | os.PathLike, artifact: str, what: str, *, w
                   on_wait: Callable[[str], None] | None = None, create: bool = False) -> Iterator[Path]:
     """Hold the lock of ``artifact`` under ``dataset_dir`` while the block runs; ``what`` names it in messages
     (e.g. the folder being written). Raises :class:`LockedError` when another run holds it and ``wait`` is False.
-    A missing dataset folder is a one-line error unless ``create`` (the stage that makes it). Stale temporaries (of
-    runs that were killed) anywhere in the dataset folder are removed once the lock is held."""
-    from .errors import CacheError
+    A missing dataset folder is created only with ``create`` (the stage that makes it); without, nothing is locked
+    (the stage fails on its missing inputs with its own message). Stale temporaries (of runs that were killed)
+    anywhere in the dataset folder are removed once the lock is held."""
     from .io import remove_stale_temporaries
 
     if not create and not Path(dataset_dir).is_dir():
-        raise CacheError(f"{dataset_dir}: no such dataset in the cache", hint="run `schedcp preprocess` first")
+        yield lock_path(Path(dataset_dir), artifact)
+        return
     path = lock_path(Path(dataset_dir), artifact)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -58,7 +58,7 @@ def test_pretrain_writes_every_artifact(trained):
     for key in ("ap50", "ap70"):
         assert set(summary[key]) == {"no_collab", "full_collab", "partial_30"}
         assert all(0.0 <= v <= 1.0 for v in summary[key].values())
-    assert summary["features"]["path"] == summary["features_path"] == str(feats[0].resolve())
+    assert summary["features"]["path"] == summary["features_path"] == feats[0].name  # relative to the dataset
     assert "AP@0.5" in res.output and "full collaboration" in res.output
     with h5py.File(feats[0], "r") as h5:
         assert h5["features/F"].dtype == np.float16 and h5["features/F"].shape[:2] == (6, 3)

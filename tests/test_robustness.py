@@ -1,0 +1,763 @@
+"""Reliability and security, one case per failure mode: a cache never runs code, stands on its own when copied or
+moved, one writer per artifact, names that stay inside the cache, one line for every bad input, exact resume.
+
+Real caches (the tiny world, preprocessed and pretrained once per session), real CLI calls; the concurrency and
+kill tests run `schedcp` as real subprocesses.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import json
+import os
+import pickle
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from schedcp_cli.cli import app
+
+REPO = Path(__file__).resolve().parents[1]
+DS = "synthetic-tiny"
+runner = CliRunner()
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# helpers
+# --------------------------------------------------------------------------------------------------------------------
+def cli(root: Path, *args: str):
+    return runner.invoke(app, [*args, "--cache", str(root)])
+
+
+def one_line_error(r, *needles: str, code: int = 2) -> str:
+    """Exit code ``code``, no traceback, exactly one `error:` line holding every needle; returns the line."""
+    assert r.exit_code == code, (r.exit_code, r.output)
+    assert "Traceback" not in r.output, r.output
+    assert r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)
+    lines = [ln for ln in r.output.splitlines() if "error:" in ln]
+    assert len(lines) == 1, r.output
+    text = " ".join(r.output.split())
+    for n in needles:
+        assert n in text, (n, r.output)
+    return lines[0]
+
+
+def ok(r):
+    assert r.exit_code == 0, r.output
+    assert "Traceback" not in r.output
+    return r
+
+
+def env() -> dict[str, str]:
+    return dict(os.environ, PYTHONPATH=str(REPO), PYTHONHASHSEED="0", COLUMNS="200")
+
+
+SCHEDCP = [sys.executable, "-c", "from schedcp_cli.cli import main; main()"]
+
+TRAIN_TOML = """[train]
+parallel_episodes = 10
+checkpoint_every = 20
+val_every = 50
+val_frames = 2
+
+[ddqn]
+memory_size = 4000
+warmup_transitions = 200
+batch_size = 16
+eps_decay_episodes = 300
+"""
+
+
+@pytest.fixture(scope="module")
+def base(tiny_pipeline, tmp_path_factory):
+    """The tiny pipeline plus one trained agent ``a`` (seed 0), in a cache of this module's own."""
+    root = tmp_path_factory.mktemp("robust") / "cache"
+    shutil.copytree(tiny_pipeline, root, ignore=shutil.ignore_patterns("agents", ".locks"))
+    ok(cli(root, "train", "--episodes", "100", "--name", "a", "--dataset", DS))
+    ok(cli(root, "eval", "--bandwidth", "300kHz", "--methods", "a,round_robin", "--dataset", DS))
+    ok(cli(root, "case-study", "--methods", "a,round_robin", "--dataset", DS))  # the occlusion scene's caches
+    return root
+
+
+@pytest.fixture()
+def cache(base, tmp_path):
+    """A private copy of ``base`` to break."""
+    root = tmp_path / "cache"
+    shutil.copytree(base, root)
+    return root
+
+
+@contextlib.contextmanager
+def lock_held_elsewhere(ddir: Path, artifact: str):
+    """Another process holding the lock of ``artifact``; yields its pid."""
+    code = ("import sys, time\nfrom schedcp_cli.locks import artifact_lock\n"
+            "with artifact_lock(sys.argv[1], sys.argv[2], 'x', create=True):\n"
+            "    print('held', flush=True)\n    time.sleep(float(sys.argv[3]))\n")
+    p = subprocess.Popen([sys.executable, "-c", code, str(ddir), artifact, "60"], stdout=subprocess.PIPE,
+                         cwd=REPO, env=env())
+    try:
+        assert p.stdout.readline().strip() == b"held"
+        yield p.pid
+    finally:
+        p.kill()
+        p.wait()
+
+
+class Evil:
+    """Unpickling it opens (creates) a file: what a crafted cache file would do with any code."""
+
+    def __init__(self, marker: Path):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def write_evil(path: Path, marker: Path, raw: bool = False) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if raw:  # a bare pickle (torch.load reads the legacy format too)
+        path.write_bytes(pickle.dumps({"schema_version": 2, "x": Evil(marker)}))
+    else:
+        torch.save({"format": "schedcp-agent", "schema_version": 2, "x": Evil(marker)}, path)
+
+
+def chunk_offset(path: Path, name: str) -> int:
+    with h5py.File(path, "r") as f:
+        return int(f[name].id.get_chunk_info(0).byte_offset)
+
+
+def flip_bytes(path: Path, offset: int, n: int = 16) -> None:
+    with open(path, "r+b") as f:
+        f.seek(offset + 8)
+        old = f.read(n)
+        f.seek(offset + 8)
+        f.write(bytes((b ^ 0x5A) for b in old))
+
+
+def features_file(root: Path) -> Path:
+    return next((root / DS).glob("features-*.h5"))
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# A crafted cache file runs code
+# --------------------------------------------------------------------------------------------------------------------
+def test_the_crafted_pickle_is_real(tmp_path):
+    """The payload used below does run code when unpickled without weights_only (so the tests below mean it)."""
+    marker = tmp_path / "pwned"
+    write_evil(tmp_path / "x.pt", marker)
+    torch.load(tmp_path / "x.pt", weights_only=False)
+    assert marker.exists()
+
+
+@pytest.mark.parametrize("target, raw, args", [
+    ("agents/schedcp/seed_0/checkpoint.pt", False, ["eval", "--bandwidth", "300kHz", "--dataset", DS]),
+    ("agents/a/seed_0/checkpoint.pt", True, ["eval", "--bandwidth", "300kHz", "--methods", "a", "--dataset", DS]),
+    ("agents/a/seed_0/checkpoint.pt", False, ["case-study", "--frame", "0", "--methods", "a", "--dataset", DS]),
+    ("agents/a/seed_0/resume.pt", False, ["train", "--episodes", "200", "--name", "a", "--resume", "--dataset", DS]),
+    ("detector/checkpoint.pt", False, ["pretrain", "--preset", "tiny", "--resume"]),
+    ("detector/detector.pt", True, ["case-study", "--methods", "round_robin", "--dataset", DS]),
+])
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol")
+def test_crafted_pickle_in_a_cache_runs_no_code(cache, tmp_path, target, raw, args):
+    marker = tmp_path / "pwned"
+    write_evil(cache / DS / target, marker, raw=raw)
+    r = cli(cache, *args)
+    assert not marker.exists(), "code from the cache ran"
+    if r.exit_code != 0:
+        one_line_error(r)
+    if target.startswith("agents"):
+        one_line_error(r, target.split("/")[-1], "refused", "never runs code")
+
+
+def test_crafted_pickle_in_sweep_and_demo_paths_runs_no_code(cache, tmp_path):
+    """agent_status (demo, sweep) and the sweep's weight hash read checkpoints safely."""
+    from schedcp_cli.agents import TrainStageConfig, agent_status
+    from schedcp_cli.errors import CacheError
+    from schedcp_cli.sweep import weights_sha256
+
+    marker = tmp_path / "pwned"
+    ckpt = cache / DS / "agents" / "a" / "seed_0" / "checkpoint.pt"
+    write_evil(ckpt, marker)
+    assert agent_status(TrainStageConfig(dataset=DS, name="a"), cache) == "missing"
+    with pytest.raises(CacheError, match="refused"):
+        weights_sha256(ckpt)
+    assert not marker.exists()
+
+
+def test_checkpoints_hold_tensors_and_plain_data_only(base):
+    """Every .pt file of a cache loads with weights_only=True (the agent's, its resume state, the detector's)."""
+    files = sorted((base / DS).rglob("*.pt"))
+    assert {p.name for p in files} >= {"checkpoint.pt", "resume.pt", "detector.pt"}
+    for p in files:
+        torch.load(p, weights_only=True)
+
+
+def test_a_checkpoint_of_the_previous_schema_is_still_evaluated(cache):
+    """Checkpoints written before this schema (absolute features path, no resume state) load safely and evaluate;
+    they cannot resume exactly, which --resume says in one line."""
+    d = cache / DS / "agents" / "a" / "seed_0"
+    p = torch.load(d / "checkpoint.pt", weights_only=True)
+    old = {k: v for k, v in p.items() if k not in ("format", "features_file")}
+    old.update(schema_version=1, features_path=f"/elsewhere/cache/{DS}/{features_file(cache).name}",
+               state={**p["state"], "rng_state": {"bit_generator": "PCG64", "state": {"state": 1 << 100, "inc": 3},
+                                                  "has_uint32": 0, "uinteger": 0}, "losses": [0.5]})
+    torch.save(old, d / "checkpoint.pt")
+    (d / "resume.pt").unlink()
+    ok(cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "a,round_robin", "--dataset", DS))
+    r = cli(cache, "train", "--episodes", "200", "--name", "a", "--resume", "--dataset", DS)
+    one_line_error(r, "no resume state", "without --resume")
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# A cache is not self-contained
+# --------------------------------------------------------------------------------------------------------------------
+def _stored_strings(ddir: Path):
+    """Every string stored in the cache's JSON files, HDF5 attributes and checkpoints."""
+    def walk(x):
+        if isinstance(x, str):
+            yield x
+        elif isinstance(x, dict):
+            for k, v in x.items():
+                yield from walk(k)
+                yield from walk(v)
+        elif isinstance(x, (list, tuple)):
+            for v in x:
+                yield from walk(v)
+
+    for p in ddir.rglob("*"):
+        if not p.is_file() or "raw" in p.relative_to(ddir).parts[:-1]:
+            continue
+        if p.suffix == ".json":
+            yield p, list(walk(json.loads(p.read_text())))
+        elif p.suffix == ".h5":
+            with h5py.File(p, "r") as f:
+                yield p, [v.decode() if isinstance(v, bytes) else str(v) for v in f.attrs.values()]
+        elif p.suffix == ".pt":
+            yield p, list(walk(torch.load(p, weights_only=True)))
+
+
+def test_no_path_of_the_cache_is_stored_in_it(base):
+    root = str(base.resolve())
+    for p, strings in _stored_strings(base / DS):
+        bad = [s for s in strings if root in s or s.startswith(str(base))]
+        assert not bad, (p, bad[:3])
+
+
+@pytest.mark.parametrize("how", ["cp", "mv"])
+def test_a_copied_or_moved_cache_works_and_never_reads_the_other(base, tmp_path, how):
+    from schedcp_cli.agents import TrainStageConfig, agent_status
+
+    a = tmp_path / "A"
+    shutil.copytree(base, a)
+    b = tmp_path / "B"
+    if how == "cp":
+        shutil.copytree(a, b)
+    else:
+        shutil.move(a, b)
+    shutil.rmtree(a, ignore_errors=True)  # whatever B would read from A is gone
+    tcfg = TrainStageConfig(dataset=DS, name="a")
+    tcfg.train.episodes = 100
+    assert agent_status(tcfg, b) == "current"  # not "missing": the demo would not retrain it
+    ok(cli(b, "eval", "--bandwidth", "300kHz", "--methods", "a,max_rate", "--dataset", DS))
+    ok(cli(b, "case-study", "--frame", "0", "--methods", "a", "--dataset", DS))
+    ok(cli(b, "case-study", "--methods", "a", "--dataset", DS))
+    ok(cli(b, "train", "--episodes", "200", "--name", "a", "--resume", "--dataset", DS))
+    ok(cli(b, "info"))
+    assert not a.exists()
+    assert json.loads((b / DS / "results" / "eval.json").read_text())["features_path"] == features_file(b).name
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Two runs of one name mix
+# --------------------------------------------------------------------------------------------------------------------
+def test_two_concurrent_trainings_of_one_agent_exactly_one_proceeds(cache):
+    cfgf = cache / "train.toml"
+    cfgf.write_text(TRAIN_TOML)
+    cmd = SCHEDCP + ["train", "--episodes", "300", "--config", str(cfgf), "--name", "twin", "--dataset", DS,
+                     "--cache", str(cache)]
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO, env=env())
+             for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    codes = [p.returncode for p in procs]
+    assert sorted(codes) == [0, 2], (codes, outs)
+    loser = codes.index(2)
+    winner = 1 - loser
+    err = outs[loser][1].decode()
+    assert "another schedcp run" in err and f"pid {procs[winner].pid}" in err and "--wait" in err, err
+    assert "Traceback" not in err and len([ln for ln in err.splitlines() if "error:" in ln]) == 1
+    d = cache / DS / "agents" / "twin" / "seed_0"  # one run's files only: checkpoint, config and curve agree
+    ck = torch.load(d / "checkpoint.pt", weights_only=True)
+    assert ck["state"]["episode"] == 300
+    assert json.loads((d / "config.json").read_text())["episode"] == 300
+    assert json.loads((d / "curve.json").read_text())["episodes"] == ck["state"]["curve_episodes"]
+
+
+@pytest.mark.parametrize("artifact, args", [
+    ("agent-a-seed_0", ["train", "--episodes", "100", "--name", "a", "--dataset", DS]),
+    ("pretrain", ["pretrain", "--preset", "tiny"]),
+    ("preprocess", ["preprocess", "--preset", "tiny"]),
+    ("eval", ["eval", "--bandwidth", "300kHz", "--methods", "max_rate", "--dataset", DS]),
+    ("eval_50ms", ["eval", "--bandwidth", "300kHz", "--interval", "50ms", "--methods", "max_rate", "--dataset", DS]),
+    ("case_study", ["case-study", "--frame", "0", "--methods", "max_rate", "--dataset", DS]),
+    ("observations", ["observations", "--dataset", DS]),
+    ("report", ["report", "--dataset", DS]),
+])
+def test_a_second_run_of_a_target_fails_at_once_naming_the_other(cache, artifact, args):
+    before = {p: p.stat().st_mtime_ns for p in (cache / DS).rglob("*") if p.is_file() and ".locks" not in p.parts}
+    with lock_held_elsewhere(cache / DS, artifact) as pid:
+        t0 = time.perf_counter()
+        r = cli(cache, *args)
+        one_line_error(r, "another schedcp run", f"pid {pid}", "--wait")
+        assert time.perf_counter() - t0 < 30
+    after = {p: p.stat().st_mtime_ns for p in before if p.exists()}
+    assert after == before  # nothing was touched
+
+
+def test_wait_waits_for_the_other_run(cache):
+    code = ("import sys, time\nfrom schedcp_cli.locks import artifact_lock\n"
+            "with artifact_lock(sys.argv[1], 'eval', 'x'):\n    print('held', flush=True)\n    time.sleep(2)\n")
+    p = subprocess.Popen([sys.executable, "-c", code, str(cache / DS)], stdout=subprocess.PIPE, cwd=REPO, env=env())
+    assert p.stdout.readline().strip() == b"held"
+    r = cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "max_rate", "--dataset", DS, "--wait")
+    p.wait()
+    ok(r)
+    assert "waiting for the schedcp run" in r.output
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# --name and --dataset escape the cache
+# --------------------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("args, option", [
+    (["train", "--episodes", "10", "--name", "../../x", "--dataset", DS], "--name"),
+    (["train", "--episodes", "10", "--name", "/abs/x", "--dataset", DS], "--name"),
+    (["train", "--episodes", "10", "--name", "", "--dataset", DS], "--name"),
+    (["train", "--episodes", "10", "--dataset", "../../x"], "--dataset"),
+    (["eval", "--dataset", "../../x"], "--dataset"),
+    (["eval", "--methods", "../../a", "--dataset", DS], "--methods"),
+    (["preprocess", "--preset", "tiny", "--dataset", "../../x"], "--dataset"),
+    (["preprocess", "--preset", "tiny", "--dataset", ""], "--dataset"),
+    (["pretrain", "--preset", "tiny", "--dataset", "/abs"], "--dataset"),
+    (["case-study", "--dataset", "../x"], "--dataset"),
+    (["observations", "--dataset", "a/b"], "--dataset"),
+    (["report", "--dataset", ".."], "--dataset"),
+])
+def test_names_stay_one_path_component(cache, tmp_path, args, option):
+    before = sorted(p.name for p in tmp_path.iterdir())
+    r = cli(cache, *args)
+    one_line_error(r, option, "not a valid name")
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+    assert not (cache / "x").exists() and not Path("/abs").exists()
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# About 20 tracebacks where one line is promised
+# --------------------------------------------------------------------------------------------------------------------
+FRAME_COMMANDS = [
+    ["train", "--episodes", "10", "--dataset", DS],
+    ["eval", "--bandwidth", "300kHz", "--dataset", DS],
+    ["pretrain", "--preset", "tiny", "--resume"],
+    ["case-study", "--frame", "0", "--dataset", DS],
+    ["case-study", "--dataset", DS],
+    ["observations", "--dataset", DS],
+]
+
+
+def _set_attr(path: Path, name: str, value) -> None:
+    with h5py.File(path, "a") as f:
+        if value is None:
+            del f.attrs[name]
+        else:
+            f.attrs[name] = value
+
+
+@pytest.mark.parametrize("attr, value", [("agent_names", None), ("agent_names", "["), ("bev_range_m", "wide"),
+                                         ("schema_version", "one"), ("config", None), ("z_range_m", "[1]")])
+def test_frames_h5_with_a_missing_or_malformed_attribute(cache, attr, value):
+    frames = cache / DS / "frames.h5"
+    _set_attr(frames, attr, value)
+    for args in FRAME_COMMANDS:
+        one_line_error(cli(cache, *args), "frames.h5")
+    r = ok(cli(cache, "info"))  # info lists the problem instead of failing
+    assert "frames.h5" in r.output and ("attribute" in r.output or "schema" in r.output)
+    ok(cli(cache, "preprocess", "--preset", "tiny"))  # preprocess rebuilds it (the input did not change)
+    ok(cli(cache, "train", "--episodes", "10", "--name", "after", "--dataset", DS))
+
+
+def test_corruption_inside_frames_h5_is_detected(cache):
+    """frames.h5 carries fletcher32 checksums: a flipped chunk is a one-line error, not wrong numbers."""
+    frames = cache / DS / "frames.h5"
+    flip_bytes(frames, chunk_offset(frames, "agents/pose"))
+    one_line_error(cli(cache, "train", "--episodes", "10", "--dataset", DS), "frames.h5", "corrupt")
+    one_line_error(cli(cache, "eval", "--bandwidth", "300kHz", "--dataset", DS), "frames.h5", "corrupt")
+
+
+@pytest.mark.parametrize("dataset", ["tables/tau_e", "features/tau0", "selection/order", "gt/boxes"])
+def test_random_bytes_inside_features_h5(cache, dataset):
+    f = features_file(cache)
+    with h5py.File(f, "r") as h5:
+        offsets = [h5[dataset].id.get_chunk_info(i).byte_offset for i in range(h5[dataset].id.get_num_chunks())]
+    for off in offsets:  # every row's chunk
+        flip_bytes(f, int(off))
+    for args in (["train", "--episodes", "10", "--dataset", DS], ["eval", "--bandwidth", "300kHz", "--dataset", DS]):
+        r = cli(cache, *args)
+        if dataset == "gt/boxes" and args[0] == "train":
+            ok(r)  # training does not read the ground truth
+        else:
+            one_line_error(r, f.name, "corrupt")
+
+
+def test_random_bytes_anywhere_in_features_h5_never_give_a_traceback(cache):
+    f = features_file(cache)
+    data = bytearray(f.read_bytes())
+    rng = np.random.default_rng(0)
+    for off in rng.integers(512, len(data) - 64, size=24):
+        data[off:off + 32] = rng.integers(0, 256, 32, dtype=np.uint8).tobytes()
+    f.write_bytes(bytes(data))
+    for args in (["train", "--episodes", "10", "--dataset", DS], ["eval", "--bandwidth", "300kHz", "--dataset", DS]):
+        r = cli(cache, *args)
+        if r.exit_code != 0:
+            one_line_error(r, f.name)
+
+
+def _dataroot(tmp_path: Path, ego_only: bool = False) -> Path:
+    sys.path.insert(0, str(Path(__file__).parent))
+    from handmade import handmade_scene
+
+    from schedcp_cli.world.v2xsim_writer import write_v2xsim
+
+    scenes = [handmade_scene(1, "train"), handmade_scene(2, "test", seed=1)]
+    if ego_only:
+        for sc in scenes:
+            sc.agents = [a for a in sc.agents if a.name == "id_1"]
+            for kf in sc.keyframes:
+                kf.agents = {"id_1": kf.agents["id_1"]}
+    root = tmp_path / "v2xsim"
+    write_v2xsim(root, "v2.0-mini", scenes)
+    return root
+
+
+def _edit_table(root: Path, table: str, fn) -> None:
+    p = root / "v2.0-mini" / f"{table}.json"
+    recs = json.loads(p.read_text())
+    fn(recs)
+    p.write_text(json.dumps(recs))
+
+
+@pytest.mark.parametrize("table, edit, needle", [
+    ("sample_data", lambda r: r[0].pop("filename"), "has no 'filename'"),
+    ("sample_data", lambda r: r[0].update(filename=7), "'filename' = 7"),
+    ("sample_data", lambda r: r[0].pop("ego_pose_token"), "has no 'ego_pose_token'"),
+    ("ego_pose", lambda r: r[0].update(translation="abc"), "'translation' = abc"),
+    ("ego_pose", lambda r: r[0].update(rotation=[1, 0, 0]), "list of 4 finite numbers"),
+    ("calibrated_sensor", lambda r: r[0].update(sensor_token=None), "'sensor_token' = None"),
+    ("sample", lambda r: r[0].update(timestamp="soon"), "'timestamp' = soon"),
+    ("scene", lambda r: r[0].update(name=5), "'name' = 5"),
+    ("sample_annotation", lambda r: [x.update(size=[1, 2]) for x in r], "list of 3 finite numbers"),
+    ("sample_annotation", lambda r: [x.pop("instance_token") for x in r], "has no 'instance_token'"),
+    ("instance", lambda r: [x.pop("category_token") for x in r], "has no 'category_token'"),
+    ("sample_data", lambda r: r[0].update(token=["x"]), "'token' = ['x']"),
+    ("sample", lambda r: r[0].update(token=3), "'token' of type int"),
+])
+def test_table_records_with_missing_keys_or_wrong_types(tmp_path, table, edit, needle):
+    root = _dataroot(tmp_path)
+    _edit_table(root, table, edit)
+    r = cli(tmp_path / "c", "preprocess", "--dataroot", str(root))
+    one_line_error(r, f"{table}.json", needle)
+
+
+@pytest.mark.parametrize("toml, cmd, needles", [
+    ('[train]\nepisodes = "many"\n', "train", ["[train].episodes", "expected int"]),
+    ('[ddqn]\nlr = "fast"\n', "train", ["[ddqn].lr", "expected float"]),
+    ('[ddqn]\nhidden = [10, 20]\n', "train", ["[ddqn].hidden", "3 values"]),
+    ("[ddqn]\nlr = -0.001\n", "train", ["ddqn.lr", "must be > 0"]),
+    ("[ddqn]\nlr = nan\n", "train", ["ddqn.lr", "finite"]),
+    ("[train]\nparallel_episodes = 0\n", "train", ["train.parallel_episodes", ">= 1"]),
+    ("[ddqn]\nbatch_size = 0\n", "train", ["ddqn.batch_size", ">= 1"]),
+    ("[ddqn]\ngamma = 1.5\n", "train", ["ddqn.gamma", "<= 1"]),
+    ("[trian]\nepisodes = 10\n", "train", ["unknown table [trian]", "[train]"]),
+    ('[preprocess]\nmax_collaborators = "4"\n', "preprocess", ["max_collaborators", "expected int"]),
+    ("[preprocess]\n[preprocessing]\n", "preprocess", ["unknown table [preprocessing]"]),
+    ("[tune]\nepisodes = 1000\n[tune.spaces]\n", "tune", ["unknown key 'spaces'"]),
+    ("[tunes]\n", "tune", ["unknown table [tunes]"]),
+    ('[tune]\nnum_samples = "8"\n', "tune", ["num_samples", "expected int"]),
+    ('[sweep]\n[sweep.grid]\n"train.seed" = [0]\n[reward]\nlambda_u = nan\n', "sweep", ["reward.lambda_u", "finite"]),
+    ('[sweep]\n[sweep.grid]\n"train.seed" = [0]\n[reward]\nlambda_det = -1\n', "sweep",
+     ["reward.lambda_det", ">= 0"]),
+    ('[sweep]\n[sweep.grid]\n"ddqn.lr" = [0.001, "x"]\n', "sweep", ["ddqn.lr", "expected float"]),
+    ('[sweep]\ndataset = "../x"\n[sweep.grid]\n"train.seed" = [0]\n', "sweep", ["dataset", "not a valid name"]),
+    ('[sweep]\n[sweep.grid]\n"train.seed" = [0]\n[eval]\ninterval_ms = 99999000\n', "sweep", ["at most 2000 ms"]),
+])
+def test_toml_values_of_the_wrong_type_or_range(cache, tmp_path, toml, cmd, needles):
+    p = tmp_path / "c.toml"
+    p.write_text(toml)
+    args = {"train": ["train", "--episodes", "10", "--dataset", DS], "preprocess": ["preprocess", "--preset", "tiny"],
+            "tune": ["tune", "--dataset", DS], "sweep": ["sweep", "--sequential", "--dataset", DS]}[cmd]
+    r = cli(cache, *args, "--config", str(p))
+    one_line_error(r, *needles)
+
+
+def test_a_toml_file_that_is_not_utf8(cache, tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_bytes(b"[train]\nepisodes = 10 # \xff\xfe caf\xe9\n")
+    one_line_error(cli(cache, "train", "--dataset", DS, "--config", str(p)), "c.toml", "not UTF-8")
+
+
+@pytest.mark.parametrize("args, needles", [
+    (["pretrain", "--preset", "tiny", "--lr", "nan"], ["--lr", "finite"]),
+    (["pretrain", "--preset", "tiny", "--lr", "-1"], ["--lr", "> 0"]),
+    (["train", "--seeds", "0", "--dataset", DS], ["--seeds", ">= 1"]),
+    (["train", "--episodes", "0", "--dataset", DS], ["--episodes", ">= 1"]),
+    (["train", "--lambda-u", "nan", "--dataset", DS], ["--lambda-u", "finite"]),
+    (["train", "--lambda-u", "-0.3", "--dataset", DS], ["--lambda-u", ">= 0"]),
+    (["train", "--reward", "label", "--lambda-det", "inf", "--dataset", DS], ["--lambda-det", "finite"]),
+    (["eval", "--methods", ":X", "--dataset", DS], ["--methods :X", "module:Class"]),
+    (["eval", "--methods", ".x:X", "--dataset", DS], ["--methods .x:X", "no leading dot"]),
+    (["eval", "--methods", "json:loads", "--dataset", DS], ["json:loads", "not a class"]),
+    (["eval", "--methods", "os.path:sep", "--dataset", DS], ["not a class"]),
+    (["eval", "--methods", "nosuchmodule_xyz:X", "--dataset", DS], ["cannot import"]),
+    (["eval", "--methods", ",", "--dataset", DS], ["no method given"]),
+    (["eval", "--bandwidth", "1-100000000000000kHz", "--dataset", DS], ["--bandwidth", "at most 200"]),
+    (["eval", "--bandwidth", "1,2,3", "--step", "0", "--dataset", DS], ["outside the channel model's range"]),
+    (["eval", "--interval", "99999s", "--dataset", DS], ["--interval", "at most 2000 ms"]),
+    (["eval", "--interval", "fast", "--dataset", DS], ["--interval 'fast'", "expected a duration"]),
+    (["case-study", "--interval", "1.2.3ms", "--dataset", DS], ["--interval '1.2.3ms'"]),
+    (["eval", "--frames", "-1", "--dataset", DS], ["--frames", ">= 1"]),
+    (["eval", "--frames", "0", "--dataset", DS], ["--frames", ">= 1"]),
+    (["eval", "--seeds", "0", "--dataset", DS], ["--seeds", ">= 1"]),
+    (["eval", "--bits-per-cell", "nan", "--dataset", DS], ["bits_per_cell", "finite"]),
+    (["observations", "--xi", "nan", "--dataset", DS], ["--xi", "finite"]),
+])
+def test_bad_options_get_one_line(cache, args, needles):
+    one_line_error(cli(cache, *args), *needles)
+
+
+def test_eval_frames_caps_the_test_frames(cache):
+    ok(cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "max_rate", "--frames", "2", "--dataset", DS))
+    assert json.loads((cache / DS / "results" / "eval.json").read_text())["frames"] == 2
+
+
+def test_a_dataset_whose_only_lidar_is_the_egos(tmp_path):
+    root = _dataroot(tmp_path, ego_only=True)
+    c = tmp_path / "c"
+    ok(cli(c, "preprocess", "--dataroot", str(root), "--dataset", "egoonly"))
+    ok(cli(c, "pretrain", "--preset", "tiny", "--dataset", "egoonly"))
+    for args in (["train", "--episodes", "10", "--dataset", "egoonly"],
+                 ["eval", "--bandwidth", "300kHz", "--dataset", "egoonly"],
+                 ["case-study", "--frame", "0", "--dataset", "egoonly"]):
+        one_line_error(cli(c, *args), "no collaborators", "ego")
+
+
+def _enospc(*a, **k):
+    raise OSError(errno.ENOSPC, "No space left on device")
+
+
+@pytest.mark.parametrize("stage", ["preprocess", "train", "eval", "h5py"])
+def test_disk_full_is_one_line_and_loses_nothing(cache, monkeypatch, stage):
+    ddir = cache / DS
+    if stage == "preprocess":
+        from schedcp_cli.data import frames as frames_mod
+
+        monkeypatch.setattr(frames_mod.FramesWriter, "add_frame", _enospc)
+        args, keep = ["preprocess", "--preset", "tiny", "--force"], ddir / "frames.h5"
+    elif stage == "h5py":  # the HDF5 library's own message of a full disk (no errno)
+        from schedcp_cli.data import frames as frames_mod
+
+        def h5_full(*a, **k):
+            raise OSError("Can't write data (file write failed: time = x, errno = 28, error message = "
+                          "'No space left on device')")
+
+        monkeypatch.setattr(frames_mod.FramesWriter, "add_frame", h5_full)
+        args, keep = ["preprocess", "--preset", "tiny", "--force"], ddir / "frames.h5"
+    elif stage == "train":
+        monkeypatch.setattr(torch, "save", _enospc)
+        args, keep = ["train", "--episodes", "200", "--name", "a", "--dataset", DS], \
+            ddir / "agents" / "a" / "seed_0" / "checkpoint.pt"
+    else:
+        ok(cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "max_rate", "--dataset", DS))
+        import schedcp_cli.io as io_mod
+
+        real = io_mod.atomic_path
+
+        @contextlib.contextmanager
+        def full(path):
+            with real(path) as tmp:
+                yield tmp
+                if str(path).endswith(".json"):
+                    raise OSError(errno.ENOSPC, "No space left on device")
+
+        monkeypatch.setattr(io_mod, "atomic_path", full)
+        args, keep = ["eval", "--bandwidth", "300kHz", "--methods", "round_robin", "--dataset", DS], \
+            ddir / "results" / "eval.json"
+    before = keep.read_bytes()
+    r = cli(cache, *args)
+    one_line_error(r, "no space left on device")
+    assert keep.read_bytes() == before  # the previous artifact is intact
+    assert not list(ddir.rglob(".*.tmp"))  # and no temporary is left
+
+
+def test_an_agent_trained_on_other_features_is_refused(cache):
+    from schedcp_cli.agents import TrainStageConfig, agent_status
+
+    d = cache / DS / "agents" / "a" / "seed_0"
+    for name in ("checkpoint.pt", "resume.pt"):
+        p = torch.load(d / name, weights_only=True)
+        p["features_file"] = "features-000000000000.h5"  # as if `schedcp pretrain` had run since
+        torch.save(p, d / name)
+    r = cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "a", "--dataset", DS)
+    one_line_error(r, "trained on the features cache features-000000000000.h5", features_file(cache).name,
+                   "retrain")
+    tcfg = TrainStageConfig(dataset=DS, name="a")
+    tcfg.train.episodes = 100
+    assert agent_status(tcfg, cache) == "stale"  # the demo and sweeps retrain it
+    r = cli(cache, "train", "--episodes", "200", "--name", "a", "--resume", "--dataset", DS)
+    one_line_error(r, "trained on the features cache")
+
+
+def test_nan_never_reaches_a_json_file(tmp_path):
+    from schedcp_cli.io import write_json
+
+    p = write_json(tmp_path / "x.json", {"a": float("nan"), "b": [1.0, float("inf")], "c": np.float32("nan")})
+    assert json.loads(p.read_text(), parse_constant=lambda c: pytest.fail(c)) == {"a": None, "b": [1.0, None],
+                                                                                 "c": None}
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# A killed training cannot resume
+# --------------------------------------------------------------------------------------------------------------------
+def _online(d: Path) -> dict[str, torch.Tensor]:
+    return torch.load(d / "checkpoint.pt", weights_only=True)["agent"]
+
+
+def test_checkpoints_every_few_hundred_episodes_by_default():
+    from schedcp_cli.ddqn import TrainConfig
+
+    assert 100 <= TrainConfig().checkpoint_every <= 1000
+
+
+def _episode(d: Path) -> int:
+    try:
+        return int(json.loads((d / "config.json").read_text())["episode"])
+    except (OSError, ValueError, KeyError):
+        return 0
+
+
+def test_killed_training_resumes_bit_identical(cache):
+    """Kill `schedcp train` at 3 random moments (SIGKILL, SIGTERM, SIGINT), resume each time: the final weights,
+    optimiser state and curve equal an uninterrupted run's bit for bit."""
+    episodes = 400
+    cfgf = cache / "train.toml"
+    cfgf.write_text(TRAIN_TOML)
+    common = ["train", "--episodes", str(episodes), "--config", str(cfgf), "--dataset", DS, "--cache", str(cache)]
+    whole = cache / DS / "agents" / "whole" / "seed_0"
+    p = subprocess.Popen(SCHEDCP + common + ["--name", "whole"], cwd=REPO, env=env(), stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    seen = []  # (time, episode) of each checkpoint: the training speed, for kills that land mid-run
+    while p.poll() is None:
+        e = _episode(whole)
+        if e > (seen[-1][1] if seen else 0):
+            seen.append((time.perf_counter(), e))
+        time.sleep(0.01)
+    assert p.returncode == 0 and len(seen) >= 2
+    s_per_episode = (seen[-1][0] - seen[0][0]) / (seen[-1][1] - seen[0][1])
+    d = cache / DS / "agents" / "killed" / "seed_0"
+    rng = random.Random(14)
+    kills, at = 0, []
+    for sig in (signal.SIGKILL, signal.SIGTERM, signal.SIGINT):
+        resume = ["--resume"] if (d / "resume.pt").is_file() else []
+        done_before = _episode(d) if resume else 0
+        p = subprocess.Popen(SCHEDCP + common + ["--name", "killed"] + resume, cwd=REPO, env=env(),
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        deadline = time.perf_counter() + 300
+        while p.poll() is None and time.perf_counter() < deadline and _episode(d) <= done_before:
+            time.sleep(0.02)  # until this run is training (it has written a checkpoint)
+        time.sleep(rng.uniform(0.0, 0.6) * (episodes - _episode(d)) * s_per_episode)  # a random moment of the rest
+        if p.poll() is None:
+            p.send_signal(sig)
+            kills += 1
+        _, err = p.communicate(timeout=300)
+        at.append(_episode(d))
+        text = err.decode()
+        assert "Traceback" not in text, text
+        if sig == signal.SIGKILL:
+            assert p.returncode in (-signal.SIGKILL, 0)
+        elif p.returncode in (130, 143) and "stopped by" in text:  # the signal came during training
+            assert p.returncode == (143 if sig == signal.SIGTERM else 130), text
+            assert "a checkpoint was written" in text and "--resume" in text, text
+        else:  # it came as the run was finishing: it stops like any command
+            assert p.returncode in (0, 130, -signal.SIGTERM), (p.returncode, text)
+    print(f"killed {kills} times, at episodes {at}")
+    assert kills >= 2, "the kills landed after the run had finished"
+    subprocess.run(SCHEDCP + common + ["--name", "killed", "--resume"], check=True, cwd=REPO, env=env(),
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600)
+    a, b = _online(cache / DS / "agents" / "whole" / "seed_0"), _online(d)
+    for net in ("online", "target"):
+        assert a[net].keys() == b[net].keys()
+        for k in a[net]:
+            assert torch.equal(a[net][k], b[net][k]), (net, k)
+    sa, sb = a["opt"]["state"][0], b["opt"]["state"][0]
+    assert all(torch.equal(sa[k], sb[k]) for k in sa) and a["updates"] == b["updates"]
+    ca = json.loads((cache / DS / "agents" / "whole" / "seed_0" / "curve.json").read_text())
+    cb = json.loads((d / "curve.json").read_text())
+    assert ca["episodes"] == cb["episodes"] and ca["val_return"] == cb["val_return"]
+
+
+def test_resume_in_process_equals_uninterrupted(cache, tmp_path):
+    """--resume from any checkpoint (here: after 200 of 400 episodes) continues the very same run."""
+    cfgf = tmp_path / "t.toml"
+    cfgf.write_text(TRAIN_TOML)
+    base = ["train", "--config", str(cfgf), "--dataset", DS]
+    ok(cli(cache, *base, "--episodes", "400", "--name", "u"))
+    ok(cli(cache, *base, "--episodes", "200", "--name", "r"))
+    ok(cli(cache, *base, "--episodes", "400", "--name", "r", "--resume"))
+    a, b = _online(cache / DS / "agents" / "u" / "seed_0"), _online(cache / DS / "agents" / "r" / "seed_0")
+    assert all(torch.equal(a["online"][k], b["online"][k]) for k in a["online"])
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Small
+# --------------------------------------------------------------------------------------------------------------------
+def test_stale_temporaries_are_cleaned_live_ones_kept(cache):
+    from schedcp_cli.io import _host
+
+    res = cache / DS / "results"
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    stale = res / f".eval.json.{_host()}-{dead}.abc123.tmp"
+    stale.write_text("half")
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        live = res / f".eval.json.{_host()}-{sleeper.pid}.def456.tmp"
+        live.write_text("being written")
+        old_dir = cache / DS / f".raw.{_host()}-{dead}.xyz.old"
+        old_dir.mkdir()
+        ok(cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "max_rate", "--dataset", DS))
+        assert not stale.exists() and not old_dir.exists()
+        assert live.exists()
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+
+
+def test_raw_is_not_private(tmp_path):
+    ok(cli(tmp_path, "preprocess", "--preset", "tiny"))
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (tmp_path / DS / "raw").stat().st_mode & 0o777 == 0o777 & ~mask
+
+
+@pytest.mark.parametrize("cmd, table", [("train", "[train]"), ("train", "[ddqn]"), ("preprocess", "[preprocess]"),
+                                        ("sweep", "[sweep.grid]"), ("sweep", "[eval]"), ("tune", "[tune.space]")])
+def test_help_keeps_the_toml_table_names(cmd, table):
+    r = runner.invoke(app, [cmd, "--help"], env={"COLUMNS": "200"})
+    assert r.exit_code == 0 and table in r.output.replace("│", " "), r.output
