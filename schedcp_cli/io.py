@@ -37,19 +37,50 @@ def _tmp_prefix(path: Path) -> str:
     return f".{path.name}.{_host()}-{os.getpid()}."
 
 
-def is_disk_full(exc: BaseException) -> bool:
-    """An OSError saying the device is full (errno ENOSPC / EDQUOT, or HDF5's message of it)."""
-    if not isinstance(exc, OSError):
-        return False
-    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-        return True
-    text = str(exc)
-    return "No space left on device" in text or "errno = 28" in text or "Disk quota exceeded" in text
+LOW_SPACE_BYTES = 1 << 20  # a write that failed with less than this free on its device failed for want of space
+
+
+def is_disk_full(exc: BaseException, where: str | os.PathLike | None = None) -> bool:
+    """The device is full: an OSError with errno ENOSPC / EDQUOT or HDF5's message of it; or, for a write into
+    ``where`` that failed some other way (numpy's short write, torch's zip writer), less than 1 MiB left there."""
+    if isinstance(exc, OSError):
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        text = str(exc)
+        if "No space left on device" in text or "errno = 28" in text or "Disk quota exceeded" in text:
+            return True
+    if where is not None and isinstance(exc, (OSError, RuntimeError)):
+        try:
+            return shutil.disk_usage(where).free < LOW_SPACE_BYTES
+        except OSError:
+            return False
+    return False
 
 
 def disk_full_error(path: Path) -> CacheError:
     return CacheError(f"{path}: no space left on device while writing it (nothing half-written was kept)",
                       hint="free some disk space and rerun the command")
+
+
+def check_free_space(path: str | os.PathLike, need_bytes: float) -> None:
+    """Raise a one-line CacheError when the device that will hold ``path`` has less than ``need_bytes`` free. Large
+    writers call it before they start and as they go: HDF5 does not recover from a full disk (it can crash the
+    process while closing the file), so a writer stops while there is still room to close it cleanly."""
+    folder = Path(path).parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        return
+    if free < need_bytes:
+        path = artifact_of(path)
+        raise CacheError(f"{path}: no space left on device for it ({free / 2**20:.0f} MiB free, about "
+                         f"{need_bytes / 2**20:.0f} MiB needed; nothing half-written was kept)",
+                         hint="free some disk space and rerun the command")
+
+
+HEADROOM_BYTES = 16 << 20  # what a large HDF5 writer keeps free while writing, to close the file cleanly
 
 
 @contextlib.contextmanager
@@ -60,7 +91,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(path), suffix=".tmp", dir=path.parent)
     except OSError as exc:
-        if is_disk_full(exc):
+        if is_disk_full(exc, path.parent if path.parent.exists() else None):
             raise disk_full_error(path) from None
         raise
     os.close(fd)
@@ -71,9 +102,10 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
             os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes 0600; artifacts get the usual permissions
         os.replace(tmp_path, path)
     except BaseException as exc:
+        full = is_disk_full(exc, path.parent)  # before the temporary is removed (which frees its space)
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
-        if is_disk_full(exc):
+        if full:
             raise disk_full_error(path) from None
         raise
 
@@ -96,13 +128,22 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
         else:
             os.replace(tmp, path)
     except BaseException as exc:
+        full = is_disk_full(exc, path.parent)  # before the temporary is removed (which frees its space)
         shutil.rmtree(tmp, ignore_errors=True)
-        if is_disk_full(exc):
+        if full:
             raise disk_full_error(path) from None
         raise
 
 
 _TMP_RE = re.compile(r"^\..+\.(?P<host>[A-Za-z0-9-]+)-(?P<pid>\d+)\.[^.]+\.(?:tmp|old)$")
+
+
+def artifact_of(path: str | os.PathLike) -> Path:
+    """The artifact a temporary of :func:`atomic_path` / :func:`atomic_dir` stands for (other paths unchanged)."""
+    p = Path(path)
+    if _TMP_RE.match(p.name):
+        return p.with_name(p.name[1:].rsplit(".", 3)[0])
+    return p
 
 
 def _pid_alive(pid: int) -> bool:

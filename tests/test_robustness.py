@@ -562,10 +562,16 @@ def _enospc(*a, **k):
     raise OSError(errno.ENOSPC, "No space left on device")
 
 
-@pytest.mark.parametrize("stage", ["preprocess", "train", "eval", "h5py"])
+@pytest.mark.parametrize("stage", ["preprocess", "train", "eval", "h5py", "features"])
 def test_disk_full_is_one_line_and_loses_nothing(cache, monkeypatch, stage):
     ddir = cache / DS
-    if stage == "preprocess":
+    if stage == "features":  # HDF5 does not survive a full disk: the writer stops while there is room to close
+        import schedcp_cli.io as io_mod
+
+        usage = shutil.disk_usage(cache)
+        monkeypatch.setattr(io_mod.shutil, "disk_usage", lambda p: usage._replace(free=4 << 20))
+        args, keep = ["pretrain", "--preset", "tiny", "--seed", "4"], features_file(cache)
+    elif stage == "preprocess":
         from schedcp_cli.data import frames as frames_mod
 
         monkeypatch.setattr(frames_mod.FramesWriter, "add_frame", _enospc)

@@ -27,7 +27,7 @@ def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
 
     suffix = eval_suffix(summary["interval_ms"])
     res = ddir / "results"
-    paths = [write_json(res / f"eval{suffix}.json", summary)]
+    figures = plot_eval(summary, ddir / "figures")  # the JSON, which marks the evaluation done, is written last
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["method", "bandwidth_khz", "metric", "mean", "ci95", "seeds", "frames", "interval_ms"])
@@ -38,9 +38,7 @@ def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
                             summary["frames"], summary["interval_ms"]])
     with atomic_path(res / f"eval{suffix}.csv") as tmp:
         tmp.write_text(buf.getvalue())
-    paths.append(res / f"eval{suffix}.csv")
-    paths += plot_eval(summary, ddir / "figures")
-    return paths
+    return [write_json(res / f"eval{suffix}.json", summary), res / f"eval{suffix}.csv", *figures]
 
 
 def render_eval(summary: dict) -> None:

@@ -13,6 +13,7 @@ import h5py
 import numpy as np
 
 from ..errors import CacheError
+from ..io import HEADROOM_BYTES, check_free_space
 
 FRAMES_SCHEMA_VERSION = 1
 SPLITS = ("train", "val", "test")
@@ -279,6 +280,8 @@ class FramesWriter:
                   present: np.ndarray, pose: np.ndarray, global_pose: np.ndarray, velocity: np.ndarray,
                   sensor_height: np.ndarray, points: list[np.ndarray], boxes: np.ndarray,
                   box_num_points: np.ndarray, box_agent: np.ndarray, box_instance: list[str]) -> None:
+        # HDF5 does not survive a full disk: stop while there is room to close the file
+        check_free_space(self.path, 8 * sum(len(p) for p in points) + HEADROOM_BYTES)
         self._append("frames/scene", np.array([scene], np.int32))
         self._append("frames/keyframe", np.array([keyframe], np.int32))
         self._append("frames/split", np.array([SPLIT_CODES[split]], np.uint8))

@@ -31,7 +31,12 @@ def gt_ignore_mask(box_num_points: np.ndarray, present: np.ndarray, min_points: 
 
 
 def load_samples(cache: FramesCache, indices: np.ndarray, min_points_gt: int) -> list[FrameSample]:
-    """Read frames ``indices`` of ``cache`` into memory."""
+    """Read frames ``indices`` of ``cache`` into memory (a corrupt file is a one-line CacheError naming it)."""
+    with cache.reading("the frames"):
+        return _load_samples(cache, indices, min_points_gt)
+
+
+def _load_samples(cache: FramesCache, indices: np.ndarray, min_points_gt: int) -> list[FrameSample]:
     f5 = cache._file()
     data = f5["points/data"]
     box_data = f5["boxes/data"][...]

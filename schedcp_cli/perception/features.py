@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from ..errors import CacheError
+from ..io import HEADROOM_BYTES, check_free_space
 from .anchors import AnchorTargets
 from .config import DetectorConfig
 from .losses import TargetTensors, loss_maps
@@ -221,6 +222,11 @@ class FeaturesWriter:
         fr, a, d, h, n = num_frames, num_agents, feature_channels, cells, num_agents - 1
         s = 2 ** n
         self.with_tables = with_tables
+        # the subset tables (uncompressed) dominate: refuse at once when they cannot fit, and keep room while writing
+        k = num_anchors
+        self._frame_bytes = 4 * (a * h * h + n * h * h * 2 + s * h * h * 4 + s * h * h * k) + 2 * s * h * h * k * 9 \
+            if with_tables else 4 * (a * h * h + n * h * h * 2) + 2 * a * d * h * h
+        check_free_space(h5.filename, fr * self._frame_bytes)
         self.gt_boxes: list[np.ndarray] = []
         self.gt_ignore: list[np.ndarray] = []
         for k, v in attrs.items():
@@ -253,6 +259,7 @@ class FeaturesWriter:
 
     def write(self, i: int, rec: FrameRecord) -> None:
         h5 = self.h5
+        check_free_space(h5.filename, 2 * self._frame_bytes + HEADROOM_BYTES)
         h5["frames/index"][i] = rec.index
         h5["frames/split"][i] = rec.split
         h5["frames/present"][i] = rec.present
