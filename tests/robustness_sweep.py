@@ -258,7 +258,8 @@ def tiny_tmpfs(work: Path, size_kib: int):
         yield mnt if ok else None
     finally:
         if ok:
-            subprocess.run(["umount", str(mnt)], capture_output=True)
+            if subprocess.run(["umount", str(mnt)], capture_output=True).returncode != 0:
+                subprocess.run(["umount", "-l", str(mnt)], capture_output=True)  # busy: detach it lazily
 
 
 # --------------------------------------------------------------------------------------------------------------------

@@ -36,6 +36,9 @@ def register(app: typer.Typer) -> None:
         from ..bench import bench_env, bench_train_variants
         from ..io import write_json
 
+        from ..config import validate_name
+
+        validate_name(dataset, "--dataset")
         root = resolve_cache_root(cache)
         if what == "env":
             res = bench_env(root, dataset, frames=frames, steps=steps, repeats=repeats or 5, batch=batch)
@@ -86,7 +89,11 @@ def register(app: typer.Typer) -> None:
             t.add_row("identical weights and AP per trial", "yes" if res["identical"] else "[red]NO[/]")
         else:
             raise SchedcpError(f"bench '{what}': expected env, train or sweep")
-        write_json(root / dataset / "results" / f"bench_{what}.json", res)
+        from ..locks import artifact_lock
+
+        out = root / validate_name(dataset, "--dataset") / "results" / f"bench_{what}.json"
+        with artifact_lock(root / dataset, f"bench_{what}", str(out)):
+            write_json(out, res)
         console.print(t)
         if as_json:
             print(json.dumps(res))
