@@ -1,7 +1,7 @@
 """Reliability and security, one case per failure mode: a cache never runs code, stands on its own when copied or
 moved, one writer per artifact, names that stay inside the cache, one line for every bad input, exact resume.
 
-Real caches (the tiny world, preprocessed and pretrained once per session), real CLI calls; the concurrency and
+Real caches (the tiny world, preprocessed and pretrained once per test run), real CLI calls; the concurrency and
 kill tests run `schedcp` as real subprocesses.
 """
 

@@ -55,11 +55,16 @@ def handle_errors(fn: F) -> F:
             print_error(exc)
             raise typer.Exit(code=exc.exit_code) from None
         except OSError as exc:
-            if STATE.debug or not is_disk_full(exc):
+            if STATE.debug:
                 raise
             name = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
-            print_error(SchedcpError(f"{name}no space left on device (nothing half-written was kept)",
-                                     hint="free some disk space and rerun the command"))
+            if is_disk_full(exc):
+                print_error(SchedcpError(f"{name}no space left on device (nothing half-written was kept)",
+                                         hint="free some disk space and rerun the command"))
+            elif isinstance(exc, PermissionError) and name:
+                print_error(SchedcpError(f"{name}permission denied", hint="check who owns the cache folder"))
+            else:
+                raise
             raise typer.Exit(code=2) from None
         except KeyboardInterrupt:
             console_err.print("[yellow]interrupted[/]: nothing half-written was kept")
