@@ -127,11 +127,17 @@ def mean_ci95(values: np.ndarray) -> tuple[float, float]:
 
 def resolve_methods(requested: list[str] | None, agents_dir: Path) -> list[str]:
     """The methods to run; learned agents need their checkpoint (one-line error naming the command otherwise)."""
+    from .config import validate_name
+
     trained = [m for m in LEARNED if (agents_dir / m).is_dir()]
     if requested is None:
         return [*DEFAULT_METHODS, *trained]
     out = []
     for m in requested:
+        if ":" in m:
+            load_policy(m)  # a bad import path fails here, before any work
+        else:
+            validate_name(m, "--methods")
         if m in LEARNED and m not in trained:
             reward = "label-free" if m == "schedcp" else "label"
             raise SchedcpError(f"--methods {m}: no trained agent in {agents_dir / m}",
@@ -153,8 +159,18 @@ class EvalResult:
 
 
 def validate_interval(channel: ChannelConfig, interval_ms: float) -> None:
-    """The sensor interval must be a positive whole number of scheduling slots."""
+    """The sensor interval must be a positive whole number of scheduling slots, at most ``MAX_INTERVAL_MS`` (checked
+    before anything is allocated for it)."""
+    import math
+
+    from .config import MAX_INTERVAL_MS
+
     slot = channel.slot_ms
+    if isinstance(interval_ms, bool) or not isinstance(interval_ms, (int, float)) or not math.isfinite(interval_ms):
+        raise SchedcpError(f"--interval {interval_ms!r}: expected a duration, e.g. 200ms")
+    if interval_ms > MAX_INTERVAL_MS:
+        raise SchedcpError(f"--interval {interval_ms:g}ms: at most {MAX_INTERVAL_MS:g} ms "
+                           f"({MAX_INTERVAL_MS / slot:g} slots of {slot:g} ms)")
     if interval_ms <= 0 or abs(interval_ms / slot - round(interval_ms / slot)) > 1e-9:
         raise SchedcpError(f"--interval {interval_ms:g}ms is not a positive multiple of the {slot:g} ms slot")
 
@@ -196,7 +212,8 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
 
     ddir = root / cfg.dataset
     frames = FramesCache(ddir / "frames.h5")
-    features = FeaturesCache(features_path_for(root, cfg.dataset))
+    fpath = features_path_for(root, cfg.dataset)
+    features = FeaturesCache(fpath)
     agents_dir = ddir / "agents"
     rows_by_frame = {int(fid): int(r) for r, fid in enumerate(features.index)}
     per_seed: dict[str, dict[str, np.ndarray]] = {
@@ -217,8 +234,8 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
             if vehicles is None:  # labels and boxes only: the same for every seed
                 vehicles = vehicle_box_tables(features, np.array([rows_by_frame[int(f)] for f in frame_ids]))
             data.vehicle_of_cell, data.box_iou = vehicles
-        policies = {m: _make_policy(m, agents_dir, seed, data.num_collaborators, cfg.agent_weights) for m in methods
-                    if m not in REFERENCES}
+        policies = {m: _make_policy(m, agents_dir, seed, data.num_collaborators, cfg.agent_weights, fpath.name)
+                    for m in methods if m not in REFERENCES}
         # the oracle runs last: the heuristics' schedules at the same seed and bandwidth are among its candidates
         order = [m for m in methods if m != ORACLE] + ([ORACLE] if ORACLE in methods else [])
         for b, bw in enumerate(cfg.bandwidths_khz):
@@ -264,6 +281,38 @@ def eval_workers(cfg: EvalConfig) -> int:
     return max(1, min(n, cfg.seeds))
 
 
+def validate_eval_config(cfg: EvalConfig) -> None:
+    """Every option of an evaluation in range before anything is read or allocated (one-line errors)."""
+    from .channel import validate_channel_config
+    from .config import MAX_BANDWIDTHS, check_number, validate_name
+    from .data.frames import SPLITS
+
+    validate_name(cfg.dataset, "--dataset")
+    validate_channel_config(cfg.channel)
+    validate_interval(cfg.channel, cfg.interval_ms)
+    if not isinstance(cfg.bandwidths_khz, (list, tuple)) or not cfg.bandwidths_khz:
+        raise SchedcpError("--bandwidth: no bandwidth given")
+    if len(cfg.bandwidths_khz) > MAX_BANDWIDTHS:
+        raise SchedcpError(f"--bandwidth: {len(cfg.bandwidths_khz)} bandwidths, at most {MAX_BANDWIDTHS}")
+    for bw in cfg.bandwidths_khz:
+        check_number(bw, "--bandwidth")
+        validate_bandwidth(cfg.channel, bw)
+    check_number(cfg.seeds, "--seeds", minimum=1, maximum=1000, integer=True)
+    if cfg.frames is not None:
+        check_number(cfg.frames, "--frames", minimum=1, integer=True)
+    if cfg.split not in SPLITS:
+        raise SchedcpError(f"split '{cfg.split}': expected one of {', '.join(SPLITS)}")
+    if cfg.methods is not None and (not isinstance(cfg.methods, list) or not cfg.methods):
+        raise SchedcpError("--methods: no method given")
+    check_number(cfg.first_seed, "--first-seed", minimum=0, integer=True)
+    check_number(cfg.workers, "--workers", minimum=0, maximum=64, integer=True)
+    from .agents import AGENT_WEIGHTS
+
+    if cfg.agent_weights not in AGENT_WEIGHTS:
+        raise SchedcpError(f"--agent-weights '{cfg.agent_weights}': expected {' or '.join(AGENT_WEIGHTS)}")
+    validate_oracle(cfg.oracle)
+
+
 def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -> EvalResult:
     """Evaluate every method at every bandwidth over ``cfg.seeds`` channel seeds on the test frames; the seeds run
     in worker processes (``cfg.workers``), the result is the same as one after another."""
@@ -272,16 +321,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
     from .scheduling_data import features_path_for
 
     progress = progress or NullProgress()
-    validate_interval(cfg.channel, cfg.interval_ms)
-    for bw in cfg.bandwidths_khz:
-        validate_bandwidth(cfg.channel, bw)
-    if cfg.seeds < 1:
-        raise SchedcpError("--seeds must be at least 1")
-    if cfg.first_seed < 0:
-        raise SchedcpError("--first-seed must be 0 or more")
-    if cfg.workers < 0:
-        raise SchedcpError("--workers must be 0 (one per core) or more")
-    validate_oracle(cfg.oracle)
+    validate_eval_config(cfg)
     root = Path(cache_root)
     ddir = root / cfg.dataset
     frames = FramesCache(ddir / "frames.h5")
@@ -293,7 +333,8 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
     for m in methods:  # a missing agent seed is reported before any work starts
         if m not in REFERENCES and (agents_dir / m).is_dir():
             for si in range(cfg.seeds):
-                _make_policy(m, agents_dir, cfg.first_seed + si, features.num_collaborators, cfg.agent_weights)
+                _make_policy(m, agents_dir, cfg.first_seed + si, features.num_collaborators, cfg.agent_weights,
+                             fpath.name)
     t0 = time.perf_counter()
     n_bw = len(cfg.bandwidths_khz)
     task = progress.add("evaluating", cfg.seeds * n_bw * len(methods))
@@ -331,7 +372,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
         "dataset": cfg.dataset, "bandwidths_khz": list(cfg.bandwidths_khz), "interval_ms": cfg.interval_ms,
         "frames": n_frames, "scenes": int(len(np.unique(scene_of_frame))), "seeds": cfg.seeds,
         "first_seed": cfg.first_seed, "split": cfg.split, "agent_weights": cfg.agent_weights,
-        "features_path": str(fpath), "bits_per_cell": cfg.channel.bits_per_cell, "methods": {},
+        "features_path": fpath.name, "bits_per_cell": cfg.channel.bits_per_cell, "methods": {},
     }
     for m in methods:
         entry: dict[str, Any] = {}
@@ -458,11 +499,15 @@ def _num(x: float) -> float | None:
     return None if not np.isfinite(x) else round(float(x), 6)
 
 
-def _make_policy(name: str, agents_dir: Path, seed: int, num_collaborators: int, weights: str = "best"):
-    if (agents_dir / name).is_dir():
+def _make_policy(name: str, agents_dir: Path, seed: int, num_collaborators: int, weights: str = "best",
+                 features_file: str | None = None):
+    """A built-in or imported scheduler, or a trained agent (its ``weights``; refused when trained on another
+    features cache than ``features_file``)."""
+    if ":" not in name and (agents_dir / name).is_dir():
         from .agents import load_agent_policy
 
-        return load_agent_policy(agents_dir / name, seed=seed, num_collaborators=num_collaborators, weights=weights)
+        return load_agent_policy(agents_dir / name, seed=seed, num_collaborators=num_collaborators, weights=weights,
+                                 features_file=features_file)
     if name == "random":
         return load_policy("random", seed=seed)
     return load_policy(name)

@@ -12,7 +12,12 @@ from rich.table import Table
 
 from ..config import DEFAULT_BANDWIDTHS, parse_bandwidths_khz, parse_duration_ms, resolve_cache_root
 from ..errors import SchedcpError
-from ._common import CacheOption, console, handle_errors
+from ._common import CacheOption, WaitOption, console, console_err, handle_errors
+
+
+def eval_suffix(interval_ms: float) -> str:
+    """``results/eval<suffix>.json``: none at the paper's 200 ms, ``_50ms`` at 50 ms."""
+    return "" if interval_ms == 200 else f"_{interval_ms:g}ms"
 
 
 def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
@@ -21,9 +26,9 @@ def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
     from ..evaluate import METRICS
     from ..plots import plot_eval
 
-    suffix = "" if summary["interval_ms"] == 200 else f"_{summary['interval_ms']:g}ms"
+    suffix = eval_suffix(summary["interval_ms"])
     res = ddir / "results"
-    paths = [write_json(res / f"eval{suffix}.json", summary)]
+    figures = plot_eval(summary, ddir / "figures")  # the JSON, which marks the evaluation done, is written last
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["method", "bandwidth_khz", "metric", "mean", "ci95", "seeds", "frames", "interval_ms"])
@@ -34,9 +39,7 @@ def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
                             summary["frames"], summary["interval_ms"]])
     with atomic_path(res / f"eval{suffix}.csv") as tmp:
         tmp.write_text(buf.getvalue())
-    paths.append(res / f"eval{suffix}.csv")
-    paths += plot_eval(summary, ddir / "figures")
-    return paths
+    return [write_json(res / f"eval{suffix}.json", summary), res / f"eval{suffix}.csv", *figures]
 
 
 def render_eval(summary: dict) -> None:
@@ -130,15 +133,21 @@ def register(app: typer.Typer) -> None:
         split: str = typer.Option("test", "--split", help="Frames to evaluate: test (the study), val or train (for choices that must not see the test split)."),
         agent_weights: str = typer.Option("best", "--agent-weights", help="Trained agents: best (highest validation return) or final weights."),
         workers: int = typer.Option(0, "--workers", help="Processes for the seeds (0: one per core); results do not depend on it."),
+        wait: bool = WaitOption,
         cache: Optional[Path] = CacheOption,
     ) -> None:
         """Evaluate every scheduler at every bandwidth on the test frames (paired channel draws)."""
-        from ..evaluate import EvalConfig, run_eval
+        from ..errors import SchedcpError
+        from ..evaluate import EvalConfig, resolve_methods, run_eval, validate_eval_config
+        from ..locks import artifact_lock
         from ..progress import RichProgress
 
+        if methods is not None and not [m for m in methods.split(",") if m.strip()]:
+            raise SchedcpError(f"--methods '{methods}': no method given")
         cfg = EvalConfig(dataset=dataset, bandwidths_khz=parse_bandwidths_khz(bandwidth, step),
                          methods=[m.strip() for m in methods.split(",") if m.strip()] if methods else None,
-                         interval_ms=parse_duration_ms(interval), frames=frames, seeds=seeds, first_seed=first_seed)
+                         interval_ms=parse_duration_ms(interval, "--interval"), frames=frames, seeds=seeds,
+                         first_seed=first_seed)
         if bits_per_cell is not None:
             cfg.channel.bits_per_cell = bits_per_cell
         cfg.oracle.beam_width = oracle_beam
@@ -149,10 +158,15 @@ def register(app: typer.Typer) -> None:
         cfg.split = split
         cfg.agent_weights = agent_weights
         cfg.workers = workers
+        validate_eval_config(cfg)
         root = resolve_cache_root(cache)
-        with RichProgress(console) as progress:
-            result = run_eval(cfg, root, progress)
-        render_eval(result.summary)
-        paths = write_eval_outputs(result.summary, root / dataset)
+        resolve_methods(cfg.methods, root / dataset / "agents")  # an unknown method fails before any work
+        suffix = eval_suffix(cfg.interval_ms)
+        with artifact_lock(root / dataset, f"eval{suffix}", str(root / dataset / "results" / f"eval{suffix}.json"),
+                           wait=wait, on_wait=lambda m: console_err.print(m, highlight=False)):
+            with RichProgress(console) as progress:
+                result = run_eval(cfg, root, progress)
+            render_eval(result.summary)
+            paths = write_eval_outputs(result.summary, root / dataset)
         console.print(f"results: [bold]{paths[0]}[/], figures under {root / dataset / 'figures'}  "
                       f"({result.summary['elapsed_s']:.1f} s)")
