@@ -166,3 +166,79 @@ def bench_sweep(cache_root: Path, dataset: str = "synthetic-quick", trials: int 
     out["per_trial"] = {str(k): {"ray": results["ray"].get(k), "sequential": results["sequential"].get(k)}
                         for k in range(trials)}
     return out
+
+
+SB3_SCHEDULE_EPISODES = 30_000  # bench sb3 explores as the first episodes of a full label-free run would
+
+
+def _sb3_learn(kind: str, data: Any, cfg: EnvConfig, episodes: int, envs: int, algo: str, seed: int
+               ) -> dict[str, Any]:
+    """One SB3 training of ``episodes`` episodes on the single Gymnasium env (``kind="single"``, one episode at a
+    time, as SB3 runs any ``gymnasium.Env``) or on the batched VecEnv (``kind="batched"``, ``envs`` at once)."""
+    import torch
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from .gym_env import SchedulingGymEnv
+    from .sb3 import SchedulingVecEnv, dqn_settings
+
+    n_envs = 1 if kind == "single" else envs
+    kwargs = dqn_settings(episodes, cfg.slots, n_envs, schedule_episodes=max(episodes, SB3_SCHEDULE_EPISODES))
+    if algo == "qrdqn":
+        from sb3_contrib import QRDQN as Algo
+
+        kwargs.pop("max_grad_norm")  # QR-DQN clips at its own default
+    else:
+        from stable_baselines3 import DQN as Algo
+    env = SchedulingGymEnv(data, cfg) if kind == "single" else VecMonitor(SchedulingVecEnv(data, envs, cfg))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as `schedcp train` (fastest for this small network)
+    flushing = torch.set_flush_denormal(True)  # as `schedcp train`: Adam's subnormal moments are slow on x86
+    try:
+        model = Algo("MlpPolicy", env, seed=seed, device="cpu", **kwargs)
+        t0 = time.perf_counter()
+        model.learn(total_timesteps=episodes * cfg.slots)
+        el = time.perf_counter() - t0
+    finally:
+        torch.set_num_threads(threads)
+        if flushing:
+            torch.set_flush_denormal(False)
+    done = model.num_timesteps // cfg.slots
+    return {"kind": kind, "num_envs": n_envs, "episodes": int(done), "elapsed_s": el, "episodes_per_s": done / el,
+            "env_steps_per_s": model.num_timesteps / el, "gradient_steps": int(model._n_updates),
+            "gradient_steps_per_episode": model._n_updates / max(done, 1)}
+
+
+def bench_sb3(cache_root: Path, dataset: str = "synthetic-quick", episodes: int = 500, envs: int = 100,
+              algo: str = "dqn", reward: str = "label-free", repeats: int = 1, seed: int = 0) -> dict[str, Any]:
+    """SB3 (DQN or QR-DQN) on the single Gymnasium env vs on the batched VecEnv, same settings
+    (:func:`~schedcp_cli.sb3.dqn_settings`: one gradient step per finished episode in both), and ``schedcp train``'s
+    DDQN on the same episodes, side by side in this process: episodes/s, median of ``repeats`` interleaved runs."""
+    from .sb3 import require_sb3
+
+    require_sb3()
+    if algo == "qrdqn":
+        try:
+            import sb3_contrib  # noqa: F401
+        except ImportError:
+            raise SchedcpError("--algo qrdqn needs sb3-contrib", hint='pip install -e ".[sb3]"') from None
+    elif algo != "dqn":
+        raise SchedcpError(f"--algo {algo}: expected dqn or qrdqn")
+    if episodes < 1 or envs < 1 or repeats < 1:
+        raise SchedcpError("--episodes, --envs and --repeats must be at least 1")
+    _, features, data = _load(cache_root, dataset, "train", None)
+    features.close()
+    if data.num_frames == 0:
+        raise SchedcpError(f"{dataset}: the training split has no frames")
+    cfg = EnvConfig(reward=reward)
+    runs: dict[str, list[dict[str, Any]]] = {"single": [], "batched": [], "schedcp_train": []}
+    for _ in range(repeats):
+        runs["single"].append(_sb3_learn("single", data, cfg, episodes, envs, algo, seed))
+        runs["batched"].append(_sb3_learn("batched", data, cfg, episodes, envs, algo, seed))
+        runs["schedcp_train"].append(bench_train(cache_root, dataset, episodes=episodes, reward=reward, threads=1))
+    med = {k: float(np.median([r["episodes_per_s"] for r in v])) for k, v in runs.items()}
+    return {"algo": algo, "reward": reward, "episodes": episodes, "envs": envs, "repeats": repeats, "seed": seed,
+            "single_episodes_per_s": med["single"], "batched_episodes_per_s": med["batched"],
+            "schedcp_train_episodes_per_s": med["schedcp_train"],
+            "ratio_batched_to_single": med["batched"] / med["single"],
+            "ratio_schedcp_train_to_batched": med["schedcp_train"] / med["batched"],
+            "runs": runs, "frames": int(data.num_frames)}

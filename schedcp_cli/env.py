@@ -103,6 +103,7 @@ class SchedulingData:
 LABEL_TERMS = ("det", "objects")  # RewardConfig.label_term
 CHANNEL_CACHE_ELEMENTS = 4_000_000  # sub-slot samples of all frames (complex fading + rates: about 100 MB)
 CHANNEL_FIELDS = ("large_scale_loss_db", "fading", "rate_bps", "grids_per_slot", "mu")
+OBS_BOUND = 1e3  # every observation is clipped to +-OBS_BOUND (a fading null gives -inf dB)
 
 
 def state_dim(num_collaborators: int, time_feature: bool = False, lookahead_feature: bool = False) -> int:
@@ -248,7 +249,8 @@ class SchedulingEnv:
 
     def observation(self, time_feature: bool | None = None, lookahead_feature: bool | None = None) -> np.ndarray:
         """Eq. (state), normalised: log1p(sum R^2), max R^2, (alpha_dB + 80) / 20, |h^{t,0}|^2 in dB / 10; then the
-        optional features (``None``: as configured; an agent trained with other options asks for its own)."""
+        optional features (``None``: as configured; an agent trained with other options asks for its own); clipped to
+        +-OBS_BOUND by :func:`clip_observation`, the one observation of every path."""
         time_feature = self.cfg.time_feature if time_feature is None else time_feature
         lookahead_feature = self.cfg.lookahead_feature if lookahead_feature is None else lookahead_feature
         t = min(self.t, self.slots - 1)
@@ -262,7 +264,7 @@ class SchedulingEnv:
             parts.append(np.where(present, np.log1p(self.next_slot_gain()), -3.0))
         if time_feature:
             parts.append(np.full((self.e, 1), self.t / self.slots))
-        return np.concatenate(parts, axis=1).astype(np.float32)
+        return clip_observation(np.concatenate(parts, axis=1))
 
     def next_slot_gain(self) -> np.ndarray:
         """Greedy's one-step lookahead per link: sum of R_j^t = tau_j^2 (1 - tau_e^t) over the next B^_j unsent cells
@@ -424,6 +426,12 @@ class SchedulingEnv:
 
     def final_l_cls(self) -> np.ndarray:
         return self._gather(self.data.l_cls).sum(-1)
+
+
+def clip_observation(obs: np.ndarray) -> np.ndarray:
+    """The one observation every path sees (batched env, Gymnasium adapters, evaluation, SB3): float32 in
+    [-OBS_BOUND, OBS_BOUND]."""
+    return np.clip(obs, -OBS_BOUND, OBS_BOUND).astype(np.float32)
 
 
 def object_flips(tau_now: np.ndarray, tau_prev: np.ndarray, zeta: float, object_cells: np.ndarray) -> np.ndarray:

@@ -17,7 +17,7 @@ import numpy as np
 from .channel import ChannelConfig, validate_bandwidth
 from .env import EnvConfig, SchedulingEnv
 from .errors import SchedcpError
-from .policies import BOUNDS, BUILTIN, load_policy
+from .policies import BOUNDS, BUILTIN, load_policy, method_label, split_alias
 from .progress import NullProgress
 
 DEFAULT_METHODS = ("nearest", "round_robin", "max_rate", "random", "proportional_fair", "greedy",
@@ -36,6 +36,8 @@ class EvalConfig:
     seeds: int = 1
     split: str = "test"
     channel: ChannelConfig = field(default_factory=ChannelConfig)
+    # keyword options per method, keyed by its name (policies.method_label); "{seed}" in a string is the eval seed
+    method_options: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
 @dataclass
@@ -110,13 +112,39 @@ def resolve_methods(requested: list[str] | None, agents_dir: Path) -> list[str]:
             reward = "label-free" if m == "schedcp" else "label"
             raise SchedcpError(f"--methods {m}: no trained agent in {agents_dir / m}",
                                hint=f"run `schedcp train --reward {reward}` first")
-        if m not in BUILTIN and m not in BOUNDS and m not in LEARNED and ":" not in m:
+        if m not in BUILTIN and m not in BOUNDS and m not in LEARNED and ":" not in m and split_alias(m)[0] is None:
             if (agents_dir / m).is_dir():
                 out.append(m)
                 continue
             load_policy(m)  # raises the one-line unknown-method error
         out.append(m)
     return out
+
+
+def check_method_options(methods: list[str], options: dict[str, dict[str, Any]]) -> None:
+    """Every ``--method-option NAME.key`` must name a method that is run and that takes options."""
+    labels = {method_label(m): m for m in methods}
+    for name in options:
+        if name not in labels:
+            raise SchedcpError(f"--method-option {name}.{next(iter(options[name]))}: no method named '{name}' "
+                               f"in --methods", hint=f"methods: {', '.join(labels)}")
+        target = split_alias(labels[name])[1]
+        if not (target in BUILTIN or ":" in target):
+            raise SchedcpError(f"--method-option {name}.{next(iter(options[name]))}: '{name}' takes no options")
+
+
+def method_names(policies: dict[str, Any], methods: list[str]) -> dict[str, str]:
+    """Each method's name in the results: a policy's ``name`` attribute (the bounds by their own); two methods
+    with one name are an error."""
+    names: dict[str, str] = {}
+    for m in methods:
+        name = m if m in BOUNDS else str(policies[m].name)
+        clash = [k for k, v in names.items() if v == name]
+        if clash:
+            raise SchedcpError(f"--methods: {clash[0]} and {m} are both named '{name}'",
+                               hint="name one of them: NAME=module:Class")
+        names[m] = name
+    return names
 
 
 @dataclass
@@ -154,6 +182,8 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
     _check_features_match(features, frames)
     agents_dir = ddir / "agents"
     methods = resolve_methods(cfg.methods, agents_dir)
+    check_method_options(methods, cfg.method_options)
+    names: dict[str, str] = {}
     t0 = time.perf_counter()
     rows_by_frame = {int(fid): int(r) for r, fid in enumerate(features.index)}
     per_seed: dict[str, dict[str, np.ndarray]] = {
@@ -169,8 +199,9 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
             raise SchedcpError(f"the {cfg.split} split of {cfg.dataset} has no frames")
         n_frames = data.num_frames
         ep_frames = np.arange(data.num_frames)
-        policies = {m: _make_policy(m, agents_dir, seed, data.num_collaborators) for m in methods
-                    if m not in BOUNDS}
+        policies = {m: _make_policy(m, agents_dir, seed, data.num_collaborators, cfg.method_options)
+                    for m in methods if m not in BOUNDS}
+        names = names or method_names(policies, methods)
         for b, bw in enumerate(cfg.bandwidths_khz):
             env = SchedulingEnv(data, EnvConfig(interval_ms=cfg.interval_ms, bandwidth_khz=bw, seed=seed,
                                                 channel=cfg.channel))
@@ -194,7 +225,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
                 ps["loss_cls"][seed, b] = float(res.loss_cls.mean())
                 ps["utility"][seed, b] = float(res.utility.mean())
                 ps["objects_detected"][seed, b] = float(env.objects_detected().mean())
-                progress.advance(task, 1, seed=seed, bw=f"{bw:g}kHz", method=m)
+                progress.advance(task, 1, seed=seed, bw=f"{bw:g}kHz", method=names[m])
     elapsed = time.perf_counter() - t0
     summary: dict[str, Any] = {
         "dataset": cfg.dataset, "bandwidths_khz": list(cfg.bandwidths_khz), "interval_ms": cfg.interval_ms,
@@ -207,24 +238,23 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
             stats = [mean_ci95(per_seed[m][k][:, b]) for b in range(len(cfg.bandwidths_khz))]
             entry[k] = [_num(s[0]) for s in stats]
             entry[f"{k}_ci95"] = [_num(s[1]) for s in stats]
-        summary["methods"][m] = entry
+        summary["methods"][names[m]] = entry
     summary["elapsed_s"] = elapsed
     features.close()
-    return EvalResult(summary, per_seed, {"eval_s": elapsed})
+    return EvalResult(summary, {names[m]: v for m, v in per_seed.items()}, {"eval_s": elapsed})
 
 
 def _num(x: float) -> float | None:
     return None if not np.isfinite(x) else round(float(x), 6)
 
 
-def _make_policy(name: str, agents_dir: Path, seed: int, num_collaborators: int):
-    if (agents_dir / name).is_dir():
+def _make_policy(name: str, agents_dir: Path, seed: int, num_collaborators: int,
+                 options: dict[str, dict[str, Any]] | None = None):
+    if split_alias(name)[0] is None and (agents_dir / name).is_dir():
         from .agents import load_agent_policy
 
         return load_agent_policy(agents_dir / name, seed=seed, num_collaborators=num_collaborators)
-    if name == "random":
-        return load_policy("random", seed=seed)
-    return load_policy(name)
+    return load_policy(name, seed=seed, options=(options or {}).get(method_label(name), {}))
 
 
 def _check_features_match(features, frames) -> None:

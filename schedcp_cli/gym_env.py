@@ -2,9 +2,12 @@
 
 - ``SchedulingGymEnv``: one episode (one sensor interval of one frame) as a ``gymnasium.Env``, registered as
   ``schedcp/Scheduling-v0``; observation = eq. (state) (normalised, see :mod:`schedcp_cli.env`), action = which
-  collaborator transmits (``Discrete(N)``), reward = eq. (reward2) or eq. (reward).
+  collaborator transmits (``Discrete(N)``), reward = eq. (reward2) or eq. (reward). The observation is the batched
+  environment's own (:meth:`~schedcp_cli.env.SchedulingEnv.observation`, clipped to +-OBS_BOUND there), so a policy
+  trained here sees in ``schedcp eval`` exactly what it saw in training.
 - ``SchedulingVectorEnv``: a ``gymnasium.vector.VectorEnv`` view of the natively batched environment (all
-  episodes start and end together; same-step autoreset).
+  episodes start and end together; same-step autoreset). For Stable-Baselines3 use :mod:`schedcp_cli.sb3`, a
+  ``VecEnv`` of the same batched environment.
 
 Build either from a :class:`~schedcp_cli.env.SchedulingData` or from a cache
 (``gymnasium.make("schedcp/Scheduling-v0", cache="cache", dataset="synthetic-quick", split="train")``).
@@ -19,10 +22,9 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from .env import EnvConfig, SchedulingData, SchedulingEnv
+from .env import OBS_BOUND, EnvConfig, SchedulingData, SchedulingEnv
 
 ENV_ID = "schedcp/Scheduling-v0"
-OBS_BOUND = 1e3
 
 
 def _data_from_cache(cache: str, dataset: str, split: str, seed: int, max_frames: int | None) -> SchedulingData:
@@ -64,11 +66,11 @@ class SchedulingGymEnv(gym.Env):
         else:
             frame = int(self.np_random.integers(0, self.core.data.num_frames))
         obs, info = self.core.reset(np.array([frame]))
-        return np.clip(obs[0], -OBS_BOUND, OBS_BOUND), self._public(info, frame)
+        return obs[0], self._public(info, frame)
 
     def step(self, action):
         obs, reward, done, info = self.core.step(np.array([int(action)]))
-        return (np.clip(obs[0], -OBS_BOUND, OBS_BOUND), float(reward[0]), bool(done), False,
+        return (obs[0], float(reward[0]), bool(done), False,
                 self._public(info, int(self.core.frames[0])))
 
     def _public(self, info: dict[str, Any], frame: int) -> dict[str, Any]:

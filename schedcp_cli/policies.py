@@ -3,13 +3,25 @@
 The paper's baselines (Section IV-B): ``nearest`` (closest collaborator), ``round_robin``, ``max_rate`` (largest
 rate at the slot's start). Ours in addition: ``random``, ``proportional_fair`` (the classic cellular scheduler),
 ``greedy`` (one-step lookahead on the priority mass the next slot would deliver, from what the ego knows), and the
-bounds ``no_collab`` / ``full_collab`` (evaluated directly on the tables, no channel). A user's own policy plugs in by
-import path: ``--methods mypkg.mod:MyPolicy`` (see examples/custom_scheduler.py).
+bounds ``no_collab`` / ``full_collab`` (evaluated directly on the tables, no channel).
+
+A user's own scheduler plugs in by import path, ``--methods mypkg.mod:MyPolicy`` (or ``NAME=mypkg.mod:MyPolicy`` to
+name it), with keyword options ``--method-option NAME.key=value`` (see :func:`load_policy` and docs/plugins.md). The
+protocol, checked when the plug-in is loaded (:data:`Policy`):
+
+- ``name``: a non-empty string, the method's name in the result tables and ``eval.json``;
+- ``reset(env)``: called before every batch of episodes with the :class:`~schedcp_cli.env.SchedulingEnv` (``env.n``
+  collaborators, ``env.e`` episodes, ``env.cfg`` its config, ``env.observation(...)``);
+- ``act(obs, info) -> actions``: ``obs`` float32 (E, D), the observation of every training path
+  (:meth:`~schedcp_cli.env.SchedulingEnv.observation`); ``info`` what the ego knows at the slot's start; returns E
+  integers in [0, N).
 """
 
 from __future__ import annotations
 
 import importlib
+import inspect
+import tomllib
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -19,6 +31,8 @@ from .errors import SchedcpError
 
 @runtime_checkable
 class Policy(Protocol):
+    """What ``schedcp eval`` calls; :func:`check_policy` checks a loaded plug-in against it."""
+
     name: str
 
     def reset(self, env: Any) -> None: ...
@@ -138,24 +152,149 @@ BOUNDS = ("no_collab", "full_collab")
 PAPER_BASELINES = ("nearest", "round_robin", "max_rate")
 
 
-def load_policy(spec: str, **kwargs: Any) -> BasePolicy:
-    """A built-in policy by name, or a user's class by import path ``package.module:ClassName``."""
-    if spec in BUILTIN:
-        return BUILTIN[spec](**kwargs) if kwargs and spec == "random" else BUILTIN[spec]()
-    if ":" not in spec:
-        raise SchedcpError(f"--methods: unknown method '{spec}'",
-                           hint=f"built-in: {', '.join([*BUILTIN, *BOUNDS])}, or an import path module:Class")
+def split_alias(spec: str) -> tuple[str | None, str]:
+    """``NAME=module:Class`` (or ``NAME=<built-in>``) -> (NAME, target); any other spec -> (None, spec)."""
+    head, eq, tail = spec.partition("=")
+    if eq and head.strip() and (":" in tail or tail.strip() in BUILTIN):
+        return head.strip(), tail.strip()
+    return None, spec
+
+
+def _import_class(spec: str) -> type:
     mod_name, _, cls_name = spec.partition(":")
     try:
         mod = importlib.import_module(mod_name)
     except ImportError as exc:
-        raise SchedcpError(f"--methods {spec}: cannot import module '{mod_name}' ({exc})") from None
+        raise SchedcpError(f"--methods {spec}: cannot import module '{mod_name}' ({exc})",
+                           hint="is its folder on PYTHONPATH?") from None
     cls = getattr(mod, cls_name, None)
-    if cls is None:
-        raise SchedcpError(f"--methods {spec}: module '{mod_name}' has no '{cls_name}'")
-    pol = cls()
-    if not (hasattr(pol, "act") and hasattr(pol, "reset")):
-        raise SchedcpError(f"--methods {spec}: {cls_name} must define reset(env) and act(obs, info)")
-    if not getattr(pol, "name", None):
-        pol.name = cls_name
+    if cls is None or not callable(cls):
+        raise SchedcpError(f"--methods {spec}: module '{mod_name}' has no class '{cls_name}'")
+    return cls
+
+
+def method_label(spec: str) -> str:
+    """The name a method's options are given under (``--method-option NAME.key=value``), known before it is built:
+    the alias of ``NAME=module:Class``, else the class's ``name`` attribute, else the class name; a built-in's or a
+    trained agent's own name otherwise."""
+    alias, target = split_alias(spec)
+    if alias is not None:
+        return alias
+    if ":" not in target:
+        return target
+    cls = _import_class(target)
+    name = getattr(cls, "name", None)
+    return name if isinstance(name, str) and name else target.partition(":")[2]
+
+
+def parse_option_value(text: str) -> Any:
+    """A TOML value if ``text`` is one (``3``, ``0.5``, ``true``, ``"a b"``, ``[1, 2]``), else the text itself."""
+    try:
+        value = tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+    return value if isinstance(value, (bool, int, float, str, list)) else text  # a TOML date stays text
+
+
+def parse_method_options(items: list[str] | None) -> dict[str, dict[str, Any]]:
+    """``["sb3.model=a_{seed}.zip", "random.seed=3"]`` -> ``{"sb3": {"model": "a_{seed}.zip"}, "random": {...}}``."""
+    out: dict[str, dict[str, Any]] = {}
+    for item in items or []:
+        key, eq, value = item.partition("=")
+        name, dot, opt = key.strip().rpartition(".")
+        if not eq or not dot or not name or not opt.isidentifier():
+            raise SchedcpError(f"--method-option {item}: expected NAME.KEY=VALUE, e.g. sb3.model=model_{{seed}}.zip")
+        if opt in out.get(name, {}):
+            raise SchedcpError(f"--method-option {item}: {name}.{opt} is given twice")
+        out.setdefault(name, {})[opt] = parse_option_value(value.strip())
+    return out
+
+
+def substitute_seed(options: dict[str, Any], seed: int | None) -> dict[str, Any]:
+    """``{seed}`` in string option values replaced by the evaluation seed, then read as a TOML value if it is one
+    (``{seed}`` alone gives an int; ``model_{seed}.zip`` stays text)."""
+    if seed is None:
+        return dict(options)
+    return {k: parse_option_value(v.replace("{seed}", str(seed))) if isinstance(v, str) and "{seed}" in v else v
+            for k, v in options.items()}
+
+
+def _accepts(cls: type, keyword: str) -> bool:
+    try:
+        params = inspect.signature(cls).parameters.values()
+    except (TypeError, ValueError):
+        return False
+    return any(p.name == keyword or p.kind is p.VAR_KEYWORD for p in params)
+
+
+def _check_options(label: str, cls: type, options: dict[str, Any]) -> None:
+    try:
+        sig = inspect.signature(cls)
+    except (TypeError, ValueError):
+        return
+    try:
+        sig.bind_partial(**options)
+    except TypeError:
+        accepted = [p.name for p in sig.parameters.values() if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)]
+        if any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values()):
+            return
+        unknown = sorted(set(options) - set(accepted))
+        raise SchedcpError(f"--method-option {label}.{unknown[0] if unknown else '?'}: {cls.__name__} takes no such "
+                           f"option", hint=f"it accepts: {', '.join(accepted) or 'none'}") from None
+
+
+def check_policy(pol: Any, where: str) -> None:
+    """One-line error unless ``pol`` follows :class:`Policy`: a string ``name``, ``reset(env)``, ``act(obs, info)``."""
+    for method, args in (("reset", ("env",)), ("act", ("obs", "info"))):
+        fn = getattr(pol, method, None)
+        if not callable(fn):
+            raise SchedcpError(f"{where}: {type(pol).__name__} has no method {method}({', '.join(args)})",
+                               hint="a scheduler defines name, reset(env) and act(obs, info) -> actions (E,)")
+        try:
+            inspect.signature(fn).bind(*args)
+        except TypeError:
+            raise SchedcpError(f"{where}: {type(pol).__name__}.{method} must take ({', '.join(args)})",
+                               hint="a scheduler defines name, reset(env) and act(obs, info) -> actions (E,)") from None
+        except ValueError:  # no signature to inspect (a builtin): trust it
+            pass
+    name = getattr(pol, "name", None)
+    if not isinstance(name, str) or not name.strip():
+        raise SchedcpError(f"{where}: {type(pol).__name__}.name must be a non-empty string, not {name!r}")
+    if not isinstance(pol, Policy):  # pragma: no cover - implied by the checks above
+        raise SchedcpError(f"{where}: {type(pol).__name__} does not follow the scheduler protocol")
+
+
+def load_policy(spec: str, seed: int | None = None, options: dict[str, Any] | None = None, **kwargs: Any
+                ) -> BasePolicy:
+    """A built-in policy by name, or a user's class by import path ``package.module:ClassName`` (optionally named:
+    ``NAME=package.module:ClassName``), built with ``options`` and ``kwargs`` as keyword arguments.
+
+    ``{seed}`` in a string option becomes ``seed``; ``seed`` itself is passed as the keyword ``seed`` to a class that
+    takes one (unless an option sets it). The result is checked against :class:`Policy` (one-line error otherwise);
+    its ``name`` is the alias if one is given, else its own ``name``, else the class name."""
+    alias, target = split_alias(spec)
+    if target in BUILTIN:
+        cls = BUILTIN[target]
+    elif ":" in target:
+        cls = _import_class(target)
+    else:
+        raise SchedcpError(f"--methods: unknown method '{spec}'",
+                           hint=f"built-in: {', '.join([*BUILTIN, *BOUNDS])}, or an import path module:Class")
+    label = alias or (target if target in BUILTIN else method_label(target))
+    kwargs = substitute_seed({**(options or {}), **kwargs}, seed)
+    if seed is not None and "seed" not in kwargs and _accepts(cls, "seed"):
+        kwargs["seed"] = seed
+    _check_options(label, cls, kwargs)
+    try:
+        pol = cls(**kwargs)
+    except SchedcpError:
+        raise
+    except Exception as exc:  # the plug-in's own failure (a missing model file, a bad value): one line
+        raise SchedcpError(f"--methods {spec}: {cls.__name__}({', '.join(f'{k}={v!r}' for k, v in kwargs.items())}) "
+                           f"failed: {type(exc).__name__}: {exc}") from None
+    if alias is not None:
+        pol.name = alias
+    elif not getattr(pol, "name", None) and ":" in target:
+        pol.name = target.partition(":")[2]
+    check_policy(pol, f"--methods {spec}")
     return pol

@@ -1,4 +1,4 @@
-"""``schedcp bench env|train``: throughput measured side by side in one run (medians and ratios)."""
+"""``schedcp bench env|train|sweep|sb3``: throughput measured side by side in one run (medians and ratios)."""
 
 from __future__ import annotations
 
@@ -18,13 +18,15 @@ def register(app: typer.Typer) -> None:
     @app.command("bench")
     @handle_errors
     def bench(
-        what: str = typer.Argument(..., help="env (table vs direct environment), train (DDQN throughput) or sweep (Ray vs one after another)."),
+        what: str = typer.Argument(..., help="env (table vs direct environment), train (DDQN throughput), sweep (Ray vs one after another) or sb3 (Stable-Baselines3 on the single vs the batched env)."),
         dataset: str = typer.Option("synthetic-quick", "--dataset"),
         frames: int = typer.Option(8, "--frames", help="env: episodes of the direct mode."),
         steps: int = typer.Option(40, "--steps", help="env: slots per timed run (40 = a whole 200 ms interval)."),
-        repeats: Optional[int] = typer.Option(None, "--repeats", help="env / train: timed repeats, the median is reported (default 5 / 1)."),
+        repeats: Optional[int] = typer.Option(None, "--repeats", help="env / train / sb3: timed repeats, the median is reported (default 5 / 1 / 1)."),
         batch: int = typer.Option(512, "--batch", help="env: episodes the table-driven environment steps at once."),
-        episodes: int = typer.Option(3000, "--episodes", help="train: episodes to time."),
+        episodes: int = typer.Option(3000, "--episodes", help="train / sweep / sb3: episodes to time."),
+        envs: int = typer.Option(100, "--envs", help="sb3: episodes the batched VecEnv steps at once."),
+        algo: str = typer.Option("dqn", "--algo", help="sb3: dqn (Stable-Baselines3) or qrdqn (sb3-contrib)."),
         reward: str = typer.Option("label-free", "--reward", help="train / sweep: label-free or label."),
         trials: int = typer.Option(4, "--trials", help="sweep: trainings (seeds 0..trials-1)."),
         threads: str = typer.Option("1,0", "--threads", help="train: torch thread counts timed side by side (0: torch's default)."),
@@ -32,7 +34,8 @@ def register(app: typer.Typer) -> None:
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object on the last line."),
         cache: Optional[Path] = CacheOption,
     ) -> None:
-        """Benchmarks: `env` (table vs direct mode), `train` (episodes/s by thread count), `sweep` (Ray vs sequential)."""
+        """Benchmarks: `env` (table vs direct mode), `train` (episodes/s by thread count), `sweep` (Ray vs sequential),
+        `sb3` (Stable-Baselines3 on the single vs the batched environment)."""
         from ..bench import bench_env, bench_train_variants
         from ..io import write_json
 
@@ -84,8 +87,23 @@ def register(app: typer.Typer) -> None:
             t.add_row("one after another (s)", f"{res['sequential_s']:.1f}")
             t.add_row("[bold]speed-up[/]", f"[bold]{res['speedup']:.2f}x[/]")
             t.add_row("identical weights and AP per trial", "yes" if res["identical"] else "[red]NO[/]")
+        elif what == "sb3":
+            from ..bench import bench_sb3
+
+            res = bench_sb3(root, dataset, episodes=episodes, envs=envs, algo=algo, reward=reward,
+                            repeats=repeats or 1)
+            t = Table(title=f"schedcp bench sb3: {algo.upper()} at schedcp train's settings, {episodes} episodes "
+                            f"({reward}); median of {res['repeats']} interleaved run(s)")
+            t.add_column("trainer")
+            t.add_column("episodes/s", justify="right")
+            t.add_column("gradient steps", justify="right")
+            for key, label in (("single", "SB3 on the single Gymnasium env"),
+                               ("batched", f"SB3 on the batched VecEnv ({envs} episodes at once)")):
+                t.add_row(label, f"{res[f'{key}_episodes_per_s']:,.1f}", f"{res['runs'][key][0]['gradient_steps']:,}")
+            t.add_row("schedcp train (fused DDQN)", f"{res['schedcp_train_episodes_per_s']:,.1f}", "")
+            t.add_row("[bold]batched / single[/]", f"[bold]{res['ratio_batched_to_single']:.2f}x[/]", "")
         else:
-            raise SchedcpError(f"bench '{what}': expected env, train or sweep")
+            raise SchedcpError(f"bench '{what}': expected env, train, sweep or sb3")
         write_json(root / dataset / "results" / f"bench_{what}.json", res)
         console.print(t)
         if as_json:

@@ -77,7 +77,8 @@ def register(app: typer.Typer) -> None:
     def eval_cmd(
         bandwidth: str = typer.Option("200-600kHz", "--bandwidth", help="e.g. 200-600kHz, 300kHz, 0.2-0.6MHz, 200,300,600kHz."),
         step: float = typer.Option(100.0, "--step", help="Step of a bandwidth range, kHz."),
-        methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated: built-in names, trained agent names, or module:Class."),
+        methods: Optional[str] = typer.Option(None, "--methods", metavar="METHOD,...", help="Comma-separated: built-in names, trained agent names, or a plug-in module:Class (NAME=module:Class names it)."),
+        method_option: Optional[list[str]] = typer.Option(None, "--method-option", metavar="NAME.KEY=VALUE", help="A keyword argument for method NAME (repeatable); VALUE is a TOML value or plain text, {seed} becomes the evaluation seed."),
         interval: str = typer.Option("200ms", "--interval", help="Sensor interval (a multiple of the 5 ms slot)."),
         frames: Optional[int] = typer.Option(None, "--frames", help="Evaluate on at most this many test frames."),
         seeds: int = typer.Option(1, "--seeds", help="Channel (and agent) seeds; K > 1 gives 95% confidence intervals."),
@@ -87,11 +88,13 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Evaluate every scheduler at every bandwidth on the test frames (paired channel draws)."""
         from ..evaluate import EvalConfig, run_eval
+        from ..policies import parse_method_options
         from ..progress import RichProgress
 
         cfg = EvalConfig(dataset=dataset, bandwidths_khz=parse_bandwidths_khz(bandwidth, step),
                          methods=[m.strip() for m in methods.split(",") if m.strip()] if methods else None,
-                         interval_ms=parse_duration_ms(interval), frames=frames, seeds=seeds)
+                         interval_ms=parse_duration_ms(interval), frames=frames, seeds=seeds,
+                         method_options=parse_method_options(method_option))
         if bits_per_cell is not None:
             cfg.channel.bits_per_cell = bits_per_cell
         root = resolve_cache_root(cache)

@@ -1,0 +1,112 @@
+"""Stable-Baselines3 DQN (or sb3-contrib's QR-DQN) trained on schedcp's batched environment, then compared with the
+built-in schedulers and SchedCP by `schedcp eval`, with no wrapper code of your own:
+
+    pip install -e ".[sb3]"
+    python examples/sb3_dqn.py --episodes 30000 --seeds 3              # DQN, seeds 0, 1, 2, then schedcp eval
+    python examples/sb3_dqn.py --episodes 30000 --seeds 3 --algo qrdqn  # QR-DQN
+
+Each seed k trains on the training split with channel seed k (as `schedcp train --seed k`), E episodes at once
+through `schedcp_cli.sb3.SchedulingVecEnv`, at `schedcp train`'s settings (`schedcp_cli.sb3.dqn_settings`), and is
+saved as cache/<dataset>/sb3/<algo>_seed_<k>.zip (+ .json with its throughput). The evaluation it runs at the end is
+the plain command line, the models plugged in by import path with per-method options:
+
+    schedcp eval --seeds 3 --methods 'max_rate,greedy,schedcp,sb3_dqn=schedcp_cli.sb3:SB3Scheduler' \\
+        --method-option 'sb3_dqn.model=cache/synthetic-quick/sb3/dqn_seed_{seed}.zip'
+
+(`{seed}` becomes the evaluation seed, so evaluation seed k uses the model trained with seed k.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def train_one(root: Path, dataset: str, algo: str, seed: int, episodes: int, envs: int, reward: str) -> Path:
+    """Train one model and save it; returns the .zip path."""
+    import torch
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from schedcp_cli.channel import ChannelConfig
+    from schedcp_cli.data.frames import FramesCache
+    from schedcp_cli.env import EnvConfig
+    from schedcp_cli.perception.features import FeaturesCache
+    from schedcp_cli.sb3 import SchedulingVecEnv, dqn_settings
+    from schedcp_cli.scheduling_data import features_path_for, load_scheduling_data
+
+    frames = FramesCache(root / dataset / "frames.h5")
+    with FeaturesCache(features_path_for(root, dataset)) as features:
+        data = load_scheduling_data(features, frames, "train", ChannelConfig(), seed=seed)
+    cfg = EnvConfig(reward=reward, seed=seed)
+    venv = VecMonitor(SchedulingVecEnv(data, envs, cfg, seed=seed))
+    kwargs = dqn_settings(episodes, cfg.slots, envs)
+    if algo == "qrdqn":
+        from sb3_contrib import QRDQN as Algo
+
+        kwargs.pop("max_grad_norm")  # QR-DQN has no gradient clip option of this name
+    else:
+        from stable_baselines3 import DQN as Algo
+    torch.set_num_threads(1)  # fastest for this small network, as `schedcp train`
+    torch.set_flush_denormal(True)
+    model = Algo("MlpPolicy", venv, seed=seed, device="cpu", **kwargs)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=episodes * cfg.slots)
+    elapsed = time.perf_counter() - t0
+    out = root / dataset / "sb3" / f"{algo}_seed_{seed}.zip"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model.save(out)
+    done = model.num_timesteps // cfg.slots
+    info = {"algo": algo, "seed": seed, "episodes": done, "num_envs": envs, "reward": reward,
+            "elapsed_s": elapsed, "episodes_per_s": done / elapsed, "gradient_steps": int(model._n_updates),
+            "settings": {k: v for k, v in kwargs.items() if k != "policy_kwargs"} | {"net_arch": list(
+                kwargs["policy_kwargs"]["net_arch"])}}
+    out.with_suffix(".json").write_text(json.dumps(info, indent=1))
+    print(f"{algo} seed {seed}: {done} episodes in {elapsed:.1f} s ({done / elapsed:,.0f} episodes/s) -> {out}")
+    return out
+
+
+def eval_command(root: Path, dataset: str, algo: str, seeds: int, compare: str, bandwidth: str) -> list[str]:
+    """The `schedcp eval` command line that compares the saved models with ``compare``."""
+    name = f"sb3_{algo}"
+    model = root / dataset / "sb3" / f"{algo}_seed_{{seed}}.zip"
+    methods = [m for m in compare.split(",") if m and (m not in ("schedcp", "schedcp_wl")
+                                                       or (root / dataset / "agents" / m).is_dir())]
+    return [sys.executable, "-m", "schedcp_cli.cli", "eval", "--cache", str(root), "--dataset", dataset,
+            "--bandwidth", bandwidth, "--seeds", str(seeds),
+            "--methods", ",".join([*methods, f"{name}=schedcp_cli.sb3:SB3Scheduler"]),
+            "--method-option", f"{name}.model={model}"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--cache", default="cache", help="artifact root (default ./cache)")
+    p.add_argument("--dataset", default="synthetic-quick")
+    p.add_argument("--algo", choices=("dqn", "qrdqn"), default="dqn")
+    p.add_argument("--episodes", type=int, default=30_000)
+    p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument("--seeds", type=int, default=1, help="train seeds seed .. seed+seeds-1")
+    p.add_argument("--envs", type=int, default=100, help="episodes stepped at once")
+    p.add_argument("--reward", choices=("label-free", "label"), default="label-free")
+    p.add_argument("--compare", default="round_robin,max_rate,greedy,schedcp",
+                   help="methods evaluated beside the model (trained agents only if present)")
+    p.add_argument("--bandwidth", default="200-600kHz")
+    p.add_argument("--no-eval", dest="run_eval", action="store_false", help="train and save only")
+    args = p.parse_args(argv)
+    root = Path(args.cache)
+    for k in range(args.seed, args.seed + args.seeds):
+        train_one(root, args.dataset, args.algo, k, args.episodes, args.envs, args.reward)
+    if args.run_eval:
+        if args.seed != 0:
+            print("note: schedcp eval uses seeds 0..K-1; models of other seeds are not picked up")
+        cmd = eval_command(root, args.dataset, args.algo, args.seeds, args.compare, args.bandwidth)
+        print(" ".join(cmd[2:]))
+        return subprocess.call(cmd)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

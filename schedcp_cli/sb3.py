@@ -1,0 +1,238 @@
+"""Stable-Baselines3 on the batched scheduling environment (``pip install -e ".[sb3]"``).
+
+- :class:`SchedulingVecEnv`: the batched :class:`~schedcp_cli.env.SchedulingEnv` (E episodes stepped at once by
+  numpy) as an SB3 ``VecEnv``, so SB3's off-policy algorithms collect E transitions per call instead of one. All E
+  episodes start and end together (one sensor interval is T slots): at the last slot every ``done`` is True, each
+  ``info`` holds ``terminal_observation`` (what SB3 stores as s' of the terminal transition) and
+  ``TimeLimit.truncated = False`` (the interval's end is a real end, as in the Gymnasium adapter), and the returned
+  observations are those of E new episodes on frames drawn from the seeded generator (``VecEnv.seed(s)``: reseeded
+  at the next ``reset``). Observations are the environment's own, shared with every other path.
+- :func:`dqn_settings`: SB3 DQN keyword arguments at ``schedcp train``'s settings (network, optimiser, memory,
+  exploration, one update per finished episode, target copy every 10 episodes).
+- :class:`SB3Scheduler`: a saved SB3 DQN / QR-DQN model as a ``schedcp eval`` plug-in
+  (``--methods schedcp_cli.sb3:SB3Scheduler --method-option sb3.model=path/dqn_{seed}.zip``). The model file is read
+  as data (the JSON description and the ``policy.pth`` weights, ``torch.load(weights_only=True)``), never unpickled.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from .env import OBS_BOUND, EnvConfig, SchedulingData, SchedulingEnv, state_dim
+from .errors import SchedcpError
+
+INSTALL_HINT = 'pip install -e ".[sb3]" (stable-baselines3, sb3-contrib)'
+
+
+def require_sb3() -> None:
+    """One-line error unless Stable-Baselines3 is installed."""
+    try:
+        import stable_baselines3  # noqa: F401
+    except ImportError:
+        raise SchedcpError("Stable-Baselines3 is not installed", hint=INSTALL_HINT) from None
+
+
+try:
+    from gymnasium import spaces
+    from stable_baselines3.common.vec_env import VecEnv
+except ImportError:  # pragma: no cover - the sb3 extra is missing; SB3Scheduler still works
+    VecEnv = object  # type: ignore[misc,assignment]
+
+
+class SchedulingVecEnv(VecEnv):  # type: ignore[misc,valid-type]
+    """``num_envs`` scheduling episodes as one SB3 ``VecEnv`` over one batched :class:`SchedulingEnv`."""
+
+    render_mode = None
+
+    def __init__(self, data: SchedulingData, num_envs: int, config: EnvConfig | None = None, seed: int = 0):
+        require_sb3()
+        if num_envs < 1:
+            raise SchedcpError(f"num_envs {num_envs}: expected at least 1")
+        if data.num_frames == 0:
+            raise SchedcpError("SchedulingVecEnv: the data holds no frames")
+        self.core = SchedulingEnv(data, config)
+        obs_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (self.core.obs_dim,), np.float32)
+        super().__init__(int(num_envs), obs_space, spaces.Discrete(self.core.n))
+        self._rng = np.random.default_rng(seed)
+        self._actions: np.ndarray | None = None
+
+    # -- the VecEnv contract -----------------------------------------------------------------------------------------
+    def reset(self) -> np.ndarray:
+        if self._seeds[0] is not None:
+            self._rng = np.random.default_rng(self._seeds[0])
+        frames = self._options[0].get("frames")
+        obs = self._start(self._draw() if frames is None else np.asarray(frames, dtype=np.int64))
+        self._reset_seeds()
+        self._reset_options()
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        a = np.asarray(actions, dtype=np.int64).reshape(-1)
+        if a.shape != (self.num_envs,) or (a < 0).any() or (a >= self.core.n).any():
+            raise ValueError(f"expected {self.num_envs} actions in [0, {self.core.n}), got {actions!r}")
+        self._actions = a
+
+    def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
+        if self._actions is None:
+            raise RuntimeError("step_wait() without step_async()")
+        obs, reward, done, _ = self.core.step(self._actions)
+        self._actions = None
+        infos: list[dict[str, Any]] = [{"frame": int(f)} for f in self.core.frames]
+        if done:
+            for i, info in enumerate(infos):
+                info["terminal_observation"] = obs[i]
+                info["TimeLimit.truncated"] = False
+            obs = self._start(self._draw())
+        return obs, reward.astype(np.float32), np.full(self.num_envs, done), infos
+
+    def close(self) -> None:
+        pass
+
+    def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+        value = getattr(self, attr_name)
+        return [value for _ in self._indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices: Any = None, **method_kwargs) -> list[Any]:
+        out = getattr(self, method_name)(*method_args, **method_kwargs)  # one environment serves every index
+        return [out for _ in self._indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
+        return [False for _ in self._indices(indices)]
+
+    # -- helpers -----------------------------------------------------------------------------------------------------
+    def _indices(self, indices: Any) -> Iterable[int]:
+        if indices is None:
+            return range(self.num_envs)
+        if isinstance(indices, int):
+            return [indices]
+        return indices
+
+    def _draw(self) -> np.ndarray:
+        return self._rng.integers(0, self.core.data.num_frames, size=self.num_envs)
+
+    def _start(self, frames: np.ndarray) -> np.ndarray:
+        obs, _ = self.core.reset(frames)
+        self.reset_infos = [{"frame": int(f)} for f in frames]
+        return obs
+
+
+def dqn_settings(episodes: int, slots: int, num_envs: int, ddqn: Any = None,
+                 schedule_episodes: int | None = None) -> dict[str, Any]:
+    """SB3 ``DQN`` keyword arguments at ``schedcp train``'s settings (:class:`~schedcp_cli.ddqn.DDQNConfig`), in
+    SB3's units (transitions): one gradient step per finished episode (``train_freq`` T steps, ``num_envs`` gradient
+    steps), target copied every 10 episodes, epsilon 1 -> 0.02 over the first 16,000 episodes (of
+    ``schedule_episodes``, default ``episodes``: a shorter run with the schedule of a longer one), Huber loss, grad
+    norm clip 10, Adam with torch's fused kernel (the same step; SB3's default is the per-tensor loop). Not the same:
+    SB3's DQN target is not double-Q, and its exploration draws one coin per step for all E episodes."""
+    from .ddqn import DDQNConfig
+
+    dq = ddqn or DDQNConfig()
+    return {
+        "learning_rate": dq.lr, "batch_size": dq.batch_size, "gamma": dq.gamma, "buffer_size": dq.memory_size,
+        "learning_starts": max(dq.warmup_transitions, dq.batch_size), "max_grad_norm": dq.grad_clip,
+        "train_freq": (slots, "step"), "gradient_steps": num_envs * dq.updates_per_episode,
+        "target_update_interval": dq.target_every * slots, "exploration_initial_eps": dq.eps_start,
+        "exploration_final_eps": dq.eps_end,
+        "exploration_fraction": dq.eps_decay_episodes / max(schedule_episodes or episodes, 1),
+        "policy_kwargs": {"net_arch": list(dq.hidden), "optimizer_kwargs": {"fused": True}},
+    }
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# A saved SB3 model as a schedcp eval plug-in
+# ---------------------------------------------------------------------------------------------------------------------
+def read_sb3_q_network(path: str | Path) -> dict[str, Any]:
+    """From an SB3 DQN / QR-DQN ``.zip``, as data only: the algorithm (``dqn`` | ``qrdqn``), the observation size,
+    the number of actions, quantiles, and the online network's layers as (weight, bias) tensors (ReLU between)."""
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise SchedcpError(f"{path}: no such SB3 model file", hint="train one first (examples/sb3_dqn.py)")
+    try:
+        with zipfile.ZipFile(path) as zf:
+            data = json.loads(zf.read("data"))
+            with zf.open("policy.pth") as fh:
+                import io
+
+                state = torch.load(io.BytesIO(fh.read()), map_location="cpu", weights_only=True)
+    except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, RuntimeError, OSError) as exc:
+        raise SchedcpError(f"{path}: not a readable SB3 model ({type(exc).__name__}: {exc})") from None
+    policy = str(data.get("policy_class", ""))
+    kwargs = data.get("policy_kwargs", {})
+    act = str(kwargs.get("activation_fn", "ReLU")) if isinstance(kwargs, dict) else "ReLU"
+    if "ReLU" not in act:
+        raise SchedcpError(f"{path}: activation {act} is not supported (ReLU, SB3's default, is)")
+    for algo, prefix in (("qrdqn", "quantile_net.quantile_net."), ("dqn", "q_net.q_net.")):
+        idx = sorted({int(k[len(prefix):].split(".")[0]) for k in state if k.startswith(prefix)})
+        if idx:
+            break
+    else:
+        raise SchedcpError(f"{path}: neither a DQN nor a QR-DQN model (no q_net / quantile_net weights)",
+                           hint=f"policy: {policy[:80]}")
+    layers = [(state[f"{prefix}{i}.weight"], state[f"{prefix}{i}.bias"]) for i in idx]
+    obs_dim = int(layers[0][0].shape[1])
+    out = int(layers[-1][0].shape[0])
+    n_quantiles = int(kwargs.get("n_quantiles", 200)) if algo == "qrdqn" and isinstance(kwargs, dict) else 1
+    if out % n_quantiles:
+        raise SchedcpError(f"{path}: {out} outputs are not a multiple of {n_quantiles} quantiles")
+    return {"algo": algo, "obs_dim": obs_dim, "num_actions": out // n_quantiles, "n_quantiles": n_quantiles,
+            "layers": layers}
+
+
+class SB3Scheduler:
+    """A saved SB3 DQN or QR-DQN model: argmax of its Q-values (QR-DQN: the mean over quantiles) over the present
+    collaborators, as schedcp's own agents act. Options: ``model`` (the ``.zip``; ``{seed}`` in it becomes the
+    evaluation seed), ``time_feature`` / ``lookahead_feature`` as the model was trained."""
+
+    name = "sb3"
+
+    def __init__(self, model: str, time_feature: bool = False, lookahead_feature: bool = False):
+        net = read_sb3_q_network(model)
+        self.model_path = str(model)
+        self.algo = net["algo"]
+        self.obs_dim = net["obs_dim"]
+        self.num_actions = net["num_actions"]
+        self.n_quantiles = net["n_quantiles"]
+        self.layers = net["layers"]
+        self.time_feature = bool(time_feature)
+        self.lookahead_feature = bool(lookahead_feature)
+
+    def reset(self, env: Any) -> None:
+        want = state_dim(env.n, self.time_feature, self.lookahead_feature)
+        if (self.obs_dim, self.num_actions) != (want, env.n):
+            raise SchedcpError(
+                f"{self.model_path}: the model maps {self.obs_dim} observations to {self.num_actions} actions, the "
+                f"environment has {want} observations and {env.n} collaborators",
+                hint="set time_feature / lookahead_feature as in training (--method-option NAME.time_feature=true)")
+        self.env = env
+
+    def q_values(self, obs: np.ndarray) -> np.ndarray:
+        """(E, N) Q-values (QR-DQN: mean of the quantiles)."""
+        import torch
+
+        x = torch.as_tensor(np.asarray(obs, np.float32))
+        with torch.no_grad():
+            for k, (w, b) in enumerate(self.layers):
+                x = torch.nn.functional.linear(x, w, b)
+                if k < len(self.layers) - 1:
+                    x = torch.relu(x)
+        q = x.numpy()
+        if self.algo == "qrdqn":
+            q = q.reshape(len(q), self.n_quantiles, self.num_actions).mean(1)
+        return q
+
+    def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+        cfg = self.env.cfg
+        if (cfg.time_feature, cfg.lookahead_feature) != (self.time_feature, self.lookahead_feature):
+            obs = self.env.observation(self.time_feature, self.lookahead_feature)
+        q = np.where(info["present"], self.q_values(obs), -np.inf)
+        return np.argmax(q, axis=1)
