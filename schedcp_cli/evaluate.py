@@ -122,8 +122,15 @@ def resolve_methods(requested: list[str] | None, agents_dir: Path) -> list[str]:
 
 
 def check_method_options(methods: list[str], options: dict[str, dict[str, Any]]) -> None:
-    """Every ``--method-option NAME.key`` must name a method that is run and that takes options."""
-    labels = {method_label(m): m for m in methods}
+    """Methods have distinct names, and every ``--method-option NAME.key`` names a method that is run and that takes
+    options."""
+    labels: dict[str, str] = {}
+    for m in methods:
+        label = method_label(m)
+        if label in labels:
+            raise SchedcpError(f"--methods: {labels[label]} and {m} are both named '{label}'",
+                               hint="name one of them: NAME=module:Class")
+        labels[label] = m
     for name in options:
         if name not in labels:
             raise SchedcpError(f"--method-option {name}.{next(iter(options[name]))}: no method named '{name}' "

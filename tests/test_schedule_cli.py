@@ -84,7 +84,7 @@ def test_custom_policy_by_import_path(tiny_pipeline, monkeypatch):
                             "--cache", str(tiny_pipeline), "--dataset", "synthetic-tiny"])
     assert r.exit_code == 0, r.output
     s = json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "eval.json").read_text())
-    assert "custom_scheduler:BestSnrOfUnseen" in s["methods"]
+    assert "best_snr_of_unseen" in s["methods"]  # named by the plug-in's name attribute, not its import path
 
 
 def test_train_then_eval(tiny_pipeline):
@@ -182,7 +182,7 @@ def test_bench_env_and_train_print_json(tiny_pipeline):
                             str(tiny_pipeline), "--dataset", "synthetic-tiny"])
     one_line_error(r, "--update fused,sgd")
     r = runner.invoke(app, ["bench", "disk", "--cache", str(tiny_pipeline)])
-    one_line_error(r, "expected env, train or sweep")
+    one_line_error(r, "expected env, train, sweep or sb3")
 
 
 def test_eval_refuses_features_of_another_detector(tiny_pipeline, tmp_path):

@@ -1,0 +1,69 @@
+"""A test plug-in for `schedcp eval`: round-robin-like actions, and a record of what it was given."""
+
+from __future__ import annotations
+
+import numpy as np
+
+CALLS: list[dict] = []  # one entry per instance: its options and every observation it saw
+
+
+class Recorder:
+    name = "recorder"
+
+    def __init__(self, out: str, offset: int = 0, seed: int = -1):
+        self.record = {"out": out, "offset": offset, "seed": seed, "obs": [], "actions": []}
+        CALLS.append(self.record)
+
+    def reset(self, env):
+        self.n = env.n
+        self.record["obs"] = []
+        self.record["actions"] = []
+
+    def act(self, obs, info):
+        a = (np.arange(len(obs)) + info["t"] + self.offset_value()) % self.n
+        self.record["obs"].append(obs.copy())
+        self.record["actions"].append(a)
+        return a
+
+    def offset_value(self) -> int:
+        return int(self.record["offset"])
+
+
+class NoAct:
+    name = "no_act"
+
+    def reset(self, env):
+        pass
+
+
+class BadAct:
+    name = "bad_act"
+
+    def reset(self, env):
+        pass
+
+    def act(self, obs):
+        return obs
+
+
+class Nameless:
+    name = 3
+
+    def reset(self, env):
+        pass
+
+    def act(self, obs, info):
+        return np.zeros(len(obs), int)
+
+
+class Failing:
+    name = "failing"
+
+    def __init__(self, model: str = "missing.zip"):
+        raise FileNotFoundError(f"no such file: {model}")
+
+    def reset(self, env):
+        pass
+
+    def act(self, obs, info):
+        return np.zeros(len(obs), int)

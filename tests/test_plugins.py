@@ -1,0 +1,169 @@
+"""Plug-ins with options in `schedcp eval`, the scheduler protocol check, and one observation for every path."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from schedcp_cli.cli import app
+from schedcp_cli.env import OBS_BOUND, EnvConfig, SchedulingEnv
+from schedcp_cli.errors import SchedcpError
+from schedcp_cli.policies import BUILTIN, load_policy, parse_method_options
+
+from envdata import random_scheduling_data
+
+runner = CliRunner()
+
+
+def one_line_error(r, *needles):
+    assert r.exit_code == 2, r.output
+    assert "Traceback" not in r.output
+    text = " ".join(r.output.split())
+    assert text.count("error:") == 1, r.output
+    for n in needles:
+        assert n in text, (n, r.output)
+
+
+def test_load_policy_passes_keyword_arguments_to_every_builtin():
+    assert load_policy("proportional_fair", beta=0.25).beta == 0.25
+    assert load_policy("random", seed=7).seed == 7
+    assert load_policy("random", seed=7, options={"seed": 3}).seed == 3  # an explicit option wins
+    assert load_policy("nearest", seed=7).name == "nearest"  # the eval seed only goes where it is taken
+    for name in BUILTIN:
+        with pytest.raises(SchedcpError, match=f"{name}.bogus: .* takes no such option"):
+            load_policy(name, bogus=1)
+
+
+def test_option_values_and_seed_substitution():
+    opts = parse_method_options(["a.model=m_{seed}.zip", "a.k=3", "a.x=0.5", "a.flag=true", 'b.s="two words"',
+                                 "b.when=2024-01-01", "c.seed={seed}"])
+    assert opts == {"a": {"model": "m_{seed}.zip", "k": 3, "x": 0.5, "flag": True},
+                    "b": {"s": "two words", "when": "2024-01-01"}, "c": {"seed": "{seed}"}}
+    assert load_policy("random", seed=4, options=opts["c"]).seed == 4  # "{seed}" alone becomes the int
+    for bad in ("nodot=1", "a.b", "a.=1", ".b=1"):
+        with pytest.raises(SchedcpError, match="NAME.KEY=VALUE"):
+            parse_method_options([bad])
+    with pytest.raises(SchedcpError, match="given twice"):
+        parse_method_options(["a.k=1", "a.k=2"])
+
+
+@pytest.mark.parametrize("cls,needle", [
+    ("NoAct", "has no method act(obs, info)"),
+    ("BadAct", "act must take (obs, info)"),
+    ("Nameless", "name must be a non-empty string"),
+    ("Failing", "Failing(model='x.zip') failed: FileNotFoundError: no such file: x.zip"),
+])
+def test_protocol_is_checked_at_load(cls, needle):
+    with pytest.raises(SchedcpError) as exc:
+        load_policy(f"plugin_recorder:{cls}", options={"model": "x.zip"} if cls == "Failing" else {})
+    assert needle in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_plugin_options_seed_and_name_in_eval(tiny_pipeline, tmp_path):
+    import plugin_recorder
+
+    plugin_recorder.CALLS.clear()
+    r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--seeds", "2", "--cache", str(tiny_pipeline),
+                            "--dataset", "synthetic-tiny",
+                            "--methods", "plugin_recorder:Recorder,shifted=plugin_recorder:Recorder,r9=random",
+                            "--method-option", f"recorder.out={tmp_path}/obs_{{seed}}.npy",
+                            "--method-option", "shifted.out=elsewhere", "--method-option", "shifted.offset=1",
+                            "--method-option", "r9.seed=9"])
+    assert r.exit_code == 0, r.output
+    s = json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "eval.json").read_text())
+    assert set(s["methods"]) == {"recorder", "shifted", "r9"}  # named by name / by the alias
+    by_out = {c["out"]: c for c in plugin_recorder.CALLS}
+    assert set(by_out) == {f"{tmp_path}/obs_0.npy", f"{tmp_path}/obs_1.npy", "elsewhere"}
+    assert [c["seed"] for c in plugin_recorder.CALLS if c["out"] != "elsewhere"] == [0, 1]  # the eval seed
+    assert [c["offset"] for c in plugin_recorder.CALLS if c["out"] == "elsewhere"] == [1, 1]
+    assert "shifted" in r.output and "recorder" in r.output
+
+
+@pytest.mark.parametrize("args,needles", [
+    (["--methods", "random,random"], ["random and random are both named 'random'", "NAME=module:Class"]),
+    (["--methods", "plugin_recorder:Recorder,recorder=round_robin", "--method-option", "recorder.out=x"],
+     ["both named 'recorder'"]),
+    (["--methods", "random", "--method-option", "greedy.x=1"], ["no method named 'greedy'"]),
+    (["--methods", "random", "--method-option", "random.x=1"], ["random.x", "it accepts: seed"]),
+    (["--methods", "no_collab", "--method-option", "no_collab.x=1"], ["takes no options"]),
+    (["--methods", "random", "--method-option", "random"], ["expected NAME.KEY=VALUE"]),
+    (["--methods", "plugin_recorder:Nameless"], ["name must be a non-empty string"]),
+    (["--methods", "no_such_module:X"], ["cannot import module 'no_such_module'"]),
+])
+def test_plugin_bad_input_is_one_line(tiny_pipeline, args, needles):
+    r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--cache", str(tiny_pipeline), "--dataset",
+                            "synthetic-tiny", *args])
+    one_line_error(r, *needles)
+
+
+def test_one_observation_for_batched_gym_and_eval(tiny_pipeline):
+    """The batched env, the Gymnasium adapter, the SB3 VecEnv and what a plug-in receives in `schedcp eval` give
+    identical observations on the same frames and actions."""
+    pytest.importorskip("gymnasium")
+    import plugin_recorder
+
+    from schedcp_cli.channel import ChannelConfig
+    from schedcp_cli.data.frames import FramesCache
+    from schedcp_cli.gym_env import SchedulingGymEnv
+    from schedcp_cli.perception.features import FeaturesCache
+    from schedcp_cli.scheduling_data import features_path_for, load_scheduling_data
+
+    plugin_recorder.CALLS.clear()
+    r = runner.invoke(app, ["eval", "--bandwidth", "400kHz", "--cache", str(tiny_pipeline), "--dataset",
+                            "synthetic-tiny", "--methods", "plugin_recorder:Recorder",
+                            "--method-option", "recorder.out=-"])
+    assert r.exit_code == 0, r.output
+    (rec,) = plugin_recorder.CALLS
+    seen = np.stack(rec["obs"], 1)  # (E, T, D): what the plug-in got in eval
+    actions = np.stack(rec["actions"], 1)  # (E, T)
+    root = tiny_pipeline
+    with FeaturesCache(features_path_for(root, "synthetic-tiny")) as features:
+        data = load_scheduling_data(features, FramesCache(root / "synthetic-tiny" / "frames.h5"), "test",
+                                    ChannelConfig(), seed=0)
+    cfg = EnvConfig(bandwidth_khz=400.0, seed=0)
+    frames = np.arange(data.num_frames)
+    assert seen.shape == (len(frames), cfg.slots, 4 * data.num_collaborators)
+    env = SchedulingEnv(data, cfg)
+    obs, _ = env.reset(frames)
+    batched = [obs]
+    for t in range(cfg.slots - 1):
+        obs, *_ = env.step(actions[:, t])
+        batched.append(obs)
+    np.testing.assert_array_equal(np.stack(batched, 1), seen)
+    gym_env = SchedulingGymEnv(data, cfg)
+    for f in frames:
+        o, _ = gym_env.reset(options={"frame": int(f)})
+        single = [o]
+        for t in range(cfg.slots - 1):
+            o, *_ = gym_env.step(int(actions[f, t]))
+            single.append(o)
+        np.testing.assert_array_equal(np.stack(single), seen[f])
+    pytest.importorskip("stable_baselines3")
+    from schedcp_cli.sb3 import SchedulingVecEnv
+
+    venv = SchedulingVecEnv(data, len(frames), cfg)
+    venv.set_options({"frames": frames})
+    vec = [venv.reset()]
+    for t in range(cfg.slots - 1):
+        o, *_ = venv.step(actions[:, t])
+        vec.append(o)
+    np.testing.assert_array_equal(np.stack(vec, 1), seen)
+
+
+def test_observation_is_clipped_alike_everywhere():
+    pytest.importorskip("gymnasium")
+    from schedcp_cli.gym_env import SchedulingGymEnv, SchedulingVectorEnv
+
+    data = random_scheduling_data(frames=3, n=2)
+    data.shadowing_db[:] = -1e5  # an absurd link gain: (alpha_dB + 80) / 20 far past the bound
+    cfg = EnvConfig(interval_ms=10.0)
+    with np.errstate(all="ignore"):
+        obs, _ = SchedulingEnv(data, cfg).reset(np.arange(3))
+        g, _ = SchedulingGymEnv(data, cfg).reset(options={"frame": 1})
+        v, _ = SchedulingVectorEnv(data, 3, cfg).reset(options={"frames": np.arange(3)})
+    assert obs.dtype == np.float32 and np.abs(obs).max() == OBS_BOUND
+    np.testing.assert_array_equal(g, obs[1])
+    np.testing.assert_array_equal(v, obs)

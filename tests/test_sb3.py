@@ -1,0 +1,132 @@
+"""Stable-Baselines3 on the batched environment: the VecEnv contract as SB3 uses it, and the example end to end
+(train a few thousand steps, save, then one `schedcp eval` with the model plugged in by import path)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+from stable_baselines3 import DQN  # noqa: E402
+from stable_baselines3.common.env_checker import check_env  # noqa: E402
+from stable_baselines3.common.vec_env import VecCheckNan, VecMonitor  # noqa: E402
+from typer.testing import CliRunner  # noqa: E402
+
+from schedcp_cli.cli import app  # noqa: E402
+from schedcp_cli.env import EnvConfig  # noqa: E402
+from schedcp_cli.gym_env import SchedulingGymEnv  # noqa: E402
+from schedcp_cli.sb3 import SB3Scheduler, SchedulingVecEnv, dqn_settings  # noqa: E402
+
+from envdata import random_scheduling_data  # noqa: E402
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def small_settings(steps_per_episode: int, envs: int, episodes: int) -> dict:
+    kw = dqn_settings(episodes, steps_per_episode, envs)
+    kw.update(learning_starts=200, buffer_size=20_000)
+    kw["policy_kwargs"]["net_arch"] = [32, 32]
+    return kw
+
+
+def test_sb3_checks_the_single_env():
+    check_env(SchedulingGymEnv(random_scheduling_data(frames=4, n=3), EnvConfig(interval_ms=25.0)))
+
+
+def test_vec_env_follows_sb3s_contract_in_dqn_training():
+    """A real DQN run of 3,000 transitions: every stored transition is consistent (with t/T in the state, s' of a
+    terminal step is the interval's last state, t/T = 1, never the next episode's first), episodes are counted
+    by SB3's monitor, rewards match the single env replayed on the same frame and actions."""
+    data = random_scheduling_data(frames=5, n=3)
+    cfg = EnvConfig(interval_ms=50.0, time_feature=True)  # T = 10 slots
+    envs, slots = 6, cfg.slots
+    venv = VecCheckNan(VecMonitor(SchedulingVecEnv(data, envs, cfg, seed=1)), raise_exception=True)
+    model = DQN("MlpPolicy", venv, seed=0, device="cpu", **small_settings(slots, envs, 50))
+    model.learn(total_timesteps=3000)
+    assert model.num_timesteps >= 3000 and model.num_timesteps % (envs * slots) == 0  # whole rollouts of E
+    episodes = model.num_timesteps // slots
+    assert model._n_updates > 0 and model._n_updates == model._n_updates // envs * envs  # envs updates a rollout
+    ep = list(model.ep_info_buffer)
+    assert len(ep) == min(episodes, 100) and all(e["l"] == slots for e in ep)
+    buf = model.replay_buffer
+    n = buf.pos if not buf.full else buf.buffer_size
+    obs, nxt = buf.observations[:n], buf.next_observations[:n]
+    done = buf.dones[:n].astype(bool)
+    assert done.sum() == episodes and not buf.timeouts[:n].any()
+    t_obs, t_nxt = obs[..., -1], nxt[..., -1]
+    assert np.all(t_nxt[done] == 1.0)  # terminal_observation stored as s'
+    np.testing.assert_allclose(t_nxt[~done], t_obs[~done] + 1.0 / slots, atol=1e-6)
+    assert np.all(t_obs < 1.0)
+    np.testing.assert_array_equal(nxt[:-1][~done[:-1]], obs[1:][~done[:-1]])  # s' is the next step's s
+    # one stored episode against the single env on the same frame
+    inner = venv.unwrapped
+    venv.reset()
+    frame = inner.reset_infos[2]["frame"]
+    single = SchedulingGymEnv(data, cfg)
+    o1, _ = single.reset(options={"frame": frame})
+    rewards = []
+    for k in range(slots):
+        a = np.full(envs, k % 3)
+        o, r, d, infos = inner.step(a)
+        s1, r1, term, _, _ = single.step(k % 3)
+        rewards.append((r[2], r1))
+    assert d.all() and term and "terminal_observation" in infos[2]
+    np.testing.assert_array_equal(infos[2]["terminal_observation"], s1)
+    assert all(abs(a - b) < 1e-6 for a, b in rewards)
+
+
+def test_vec_env_seeding():
+    data = random_scheduling_data(frames=7, n=2)
+
+    def frames_after(seed):
+        v = SchedulingVecEnv(data, 4, EnvConfig(interval_ms=10.0))
+        v.seed(seed)
+        v.reset()
+        return [i["frame"] for i in v.reset_infos]
+
+    assert frames_after(3) == frames_after(3)
+    assert frames_after(3) != frames_after(4) or frames_after(3) != frames_after(5)
+
+
+def test_scheduler_plugin_matches_the_model(tmp_path):
+    data = random_scheduling_data(frames=4, n=3)
+    cfg = EnvConfig(interval_ms=20.0)
+    model = DQN("MlpPolicy", SchedulingVecEnv(data, 4, cfg), seed=0, device="cpu",
+                **small_settings(cfg.slots, 4, 20))
+    model.learn(400)
+    model.save(tmp_path / "m.zip")
+    pol = SB3Scheduler(str(tmp_path / "m.zip"))
+    from schedcp_cli.env import SchedulingEnv
+
+    env = SchedulingEnv(data, cfg)
+    obs, info = env.reset(np.arange(4))
+    pol.reset(env)
+    np.testing.assert_array_equal(pol.act(obs, info), model.predict(obs, deterministic=True)[0])
+    with pytest.raises(Exception, match="the environment has 13 observations"):
+        SB3Scheduler(str(tmp_path / "m.zip"), time_feature=True).reset(SchedulingEnv(data, EnvConfig(
+            interval_ms=20.0, time_feature=True)))
+
+
+def test_example_trains_saves_and_schedcp_eval_compares(tiny_pipeline, monkeypatch):
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    sys.modules.pop("sb3_dqn", None)
+    import sb3_dqn
+
+    root = tiny_pipeline
+    paths = [sb3_dqn.train_one(root, "synthetic-tiny", "dqn", k, episodes=100, envs=20, reward="label-free")
+             for k in (0, 1)]
+    info = json.loads(paths[0].with_suffix(".json").read_text())
+    assert info["episodes"] == 100 and info["gradient_steps"] > 0
+    cmd = sb3_dqn.eval_command(root, "synthetic-tiny", "dqn", 2, "max_rate,schedcp", "300kHz")
+    r = CliRunner().invoke(app, cmd[3:])  # the same command line, in this process
+    assert r.exit_code == 0, r.output
+    s = json.loads((root / "synthetic-tiny" / "results" / "eval.json").read_text())
+    assert "sb3_dqn" in s["methods"] and s["seeds"] == 2
+    assert s["methods"]["sb3_dqn"]["ap50"][0] is not None and s["methods"]["sb3_dqn"]["rate_mbps"][0] > 0
+    r = CliRunner().invoke(app, [*cmd[3:-1], "sb3_dqn.model=/nowhere/m_{seed}.zip"])
+    assert r.exit_code == 2 and "/nowhere/m_0.zip: no such SB3 model file" in " ".join(r.output.split())
