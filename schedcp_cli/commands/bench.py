@@ -31,7 +31,7 @@ def register(app: typer.Typer) -> None:
         trials: int = typer.Option(4, "--trials", help="sweep: trainings (seeds 0..trials-1)."),
         threads: str = typer.Option("1,0", "--threads", help="train: torch thread counts timed side by side (0: torch's default)."),
         update: str = typer.Option("fused,autograd", "--update", help="train: DDQN update implementations timed side by side (fused, autograd)."),
-        as_json: bool = typer.Option(False, "--json", help="Print one JSON object on the last line."),
+        as_json: bool = typer.Option(False, "--json/--no-json", help="Print one JSON object on the last line."),
         cache: Optional[Path] = CacheOption,
     ) -> None:
         """Benchmarks: `env` (table vs direct mode), `train` (episodes/s by thread count), `sweep` (Ray vs sequential),

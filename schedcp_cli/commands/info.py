@@ -60,7 +60,7 @@ def register(app: typer.Typer) -> None:
     @handle_errors
     def info(
         cache: Optional[Path] = CacheOption,
-        as_json: bool = typer.Option(False, "--json", help="Print the description as JSON."),
+        as_json: bool = typer.Option(False, "--json/--no-json", help="Print the description as JSON."),
     ) -> None:
         """Show what the cache holds: datasets, frames per split, agents and every artifact."""
         root = resolve_cache_root(cache)

@@ -22,8 +22,8 @@ def register(app: typer.Typer) -> None:
         preset: str = typer.Option("quick", "--preset", help=f"Synthetic world preset: {', '.join(PRESETS)}."),
         dataset: Optional[str] = typer.Option(None, "--dataset", help="Cache folder name (default synthetic-<preset> or v2xsim)."),
         seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the synthetic world."),
-        config: Optional[Path] = typer.Option(None, "--config", help="TOML file with a [preprocess] table."),
-        force: bool = typer.Option(False, "--force", help="Rebuild even if the cache is up to date."),
+        config: Optional[Path] = typer.Option(None, "--config", help="TOML file with a \\[preprocess] table."),
+        force: bool = typer.Option(False, "--force/--no-force", help="Rebuild even if the cache is up to date."),
         cache: Optional[Path] = CacheOption,
     ) -> None:
         """Build the frames cache: points per agent in the ego frame, poses, velocities, GT boxes, split."""

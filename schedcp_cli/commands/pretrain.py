@@ -50,7 +50,7 @@ def register(app: typer.Typer) -> None:
         lr: Optional[float] = typer.Option(None, "--lr", help="Peak Adam learning rate."),
         seed: Optional[int] = typer.Option(None, "--seed", help="Random seed."),
         device: str = typer.Option("auto", "--device", help="auto | cpu | cuda (CUDA used when present)."),
-        resume: bool = typer.Option(False, "--resume", help="Continue from detector/checkpoint.pt."),
+        resume: bool = typer.Option(False, "--resume/--no-resume", help="Continue from detector/checkpoint.pt."),
         threads: int = typer.Option(0, "--threads", min=0,
                                     help="Torch CPU threads (0: auto, the faster of 1 and all cores, re-measured)."),
         max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1,

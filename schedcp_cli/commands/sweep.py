@@ -32,11 +32,11 @@ def register(app: typer.Typer) -> None:
     @app.command("sweep")
     @handle_errors
     def sweep_cmd(
-        config: Path = typer.Option(..., "--config", help="TOML with [sweep], [sweep.grid] and base [train]/[ddqn]/[reward]/[channel]/[eval] tables."),
+        config: Path = typer.Option(..., "--config", help="TOML with \\[sweep], \\[sweep.grid] and base \\[train]/\\[ddqn]/\\[reward]/\\[channel]/\\[eval] tables."),
         cpus_per_trial: Optional[float] = typer.Option(None, "--cpus-per-trial", help="CPUs Ray reserves per trial (default 1)."),
         gpus_per_trial: Optional[float] = typer.Option(None, "--gpus-per-trial", help="GPUs Ray reserves per trial (default 0)."),
         address: Optional[str] = typer.Option(None, "--address", help="Ray cluster: auto or ray://host:10001 (default: a local Ray)."),
-        sequential: bool = typer.Option(False, "--sequential", help="Run the trials one after another in this process (no Ray)."),
+        sequential: bool = typer.Option(False, "--sequential/--no-sequential", help="Run the trials one after another in this process (no Ray)."),
         dataset: Optional[str] = typer.Option(None, "--dataset", help="Override the config's dataset."),
         cache: Optional[Path] = CacheOption,
     ) -> None:
@@ -66,7 +66,7 @@ def register(app: typer.Typer) -> None:
     @app.command("tune")
     @handle_errors
     def tune_cmd(
-        config: Optional[Path] = typer.Option(None, "--config", help="TOML with a [tune] table and [tune.space]."),
+        config: Optional[Path] = typer.Option(None, "--config", help="TOML with a \\[tune] table and \\[tune.space]."),
         reward: Optional[str] = typer.Option(None, "--reward", help="label-free or label."),
         samples: Optional[int] = typer.Option(None, "--samples", help="Trials to sample (default 8)."),
         episodes: Optional[int] = typer.Option(None, "--episodes", help="Episodes per trial (default 10,000)."),
