@@ -3,10 +3,8 @@
     schedcp preprocess && schedcp pretrain        # builds the caches this reads
     python examples/gymnasium_loop.py
 
-With Stable-Baselines3 installed (`pip install stable-baselines3`), the same env trains a DQN in three lines:
-
-    from stable_baselines3 import DQN
-    model = DQN("MlpPolicy", env, verbose=1).learn(total_timesteps=100_000)
+Any library that takes a `gymnasium.Env` trains on it one episode at a time. For Stable-Baselines3 use the batched
+VecEnv instead (`schedcp_cli.sb3.SchedulingVecEnv`, `examples/sb3_dqn.py`): same observations, E episodes per step.
 """
 
 from __future__ import annotations
