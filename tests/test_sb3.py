@@ -130,3 +130,20 @@ def test_example_trains_saves_and_schedcp_eval_compares(tiny_pipeline, monkeypat
     assert s["methods"]["sb3_dqn"]["ap50"][0] is not None and s["methods"]["sb3_dqn"]["rate_mbps"][0] > 0
     r = CliRunner().invoke(app, [*cmd[3:-1], "sb3_dqn.model=/nowhere/m_{seed}.zip"])
     assert r.exit_code == 2 and "/nowhere/m_0.zip: no such SB3 model file" in " ".join(r.output.split())
+
+
+def test_bench_sb3_runs_both_paths_at_the_same_settings(tiny_pipeline):
+    r = CliRunner().invoke(app, ["bench", "sb3", "--episodes", "60", "--envs", "20", "--dataset", "synthetic-tiny",
+                                 "--cache", str(tiny_pipeline), "--json"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.output.strip().splitlines()[-1])
+    assert res == json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "bench_sb3.json").read_text())
+    single, batched = res["runs"]["single"][0], res["runs"]["batched"][0]
+    assert single["episodes"] == batched["episodes"] == 60 and (single["num_envs"], batched["num_envs"]) == (1, 20)
+    # one gradient step per finished episode once past the 1,000 warm-up transitions, in both: the single run
+    # skips its first 25 episodes, the batched run its first rollout of 20 (800 transitions)
+    assert single["gradient_steps"] == 60 - 25 and batched["gradient_steps"] == 60 - 20
+    assert res["ratio_batched_to_single"] > 0 and res["schedcp_train_episodes_per_s"] > 0
+    r = CliRunner().invoke(app, ["bench", "sb3", "--algo", "ppo", "--dataset", "synthetic-tiny",
+                                 "--cache", str(tiny_pipeline)])
+    assert r.exit_code == 2 and "--algo ppo: expected dqn or qrdqn" in r.output
