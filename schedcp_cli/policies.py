@@ -7,7 +7,7 @@ bounds ``no_collab`` / ``full_collab`` (evaluated directly on the tables, no cha
 
 A user's own scheduler plugs in by import path, ``--methods mypkg.mod:MyPolicy`` (or ``NAME=mypkg.mod:MyPolicy`` to
 name it), with keyword options ``--method-option NAME.key=value`` (see :func:`load_policy` and docs/plugins.md). The
-protocol, checked when the plug-in is loaded (:data:`Policy`):
+protocol, checked when the plug-in is loaded (:class:`Policy`, :func:`check_policy`):
 
 - ``name``: a non-empty string, the method's name in the result tables and ``eval.json``;
 - ``reset(env)``: called before every batch of episodes with the :class:`~schedcp_cli.env.SchedulingEnv` (``env.n``
@@ -241,6 +241,11 @@ def _check_options(label: str, cls: type, options: dict[str, Any]) -> None:
         unknown = sorted(set(options) - set(accepted))
         raise SchedcpError(f"--method-option {label}.{unknown[0] if unknown else '?'}: {cls.__name__} takes no such "
                            f"option", hint=f"it accepts: {', '.join(accepted) or 'none'}") from None
+    missing = [p.name for p in sig.parameters.values() if p.default is p.empty and p.name not in options
+               and p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    if missing:
+        raise SchedcpError(f"--methods {label}: {cls.__name__} needs the option(s) {', '.join(missing)}",
+                           hint=f"--method-option {label}.{missing[0]}=...")
 
 
 def check_policy(pol: Any, where: str) -> None:

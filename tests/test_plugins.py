@@ -91,6 +91,7 @@ def test_plugin_options_seed_and_name_in_eval(tiny_pipeline, tmp_path):
     (["--methods", "no_collab", "--method-option", "no_collab.x=1"], ["takes no options"]),
     (["--methods", "random", "--method-option", "random"], ["expected NAME.KEY=VALUE"]),
     (["--methods", "plugin_recorder:Nameless"], ["name must be a non-empty string"]),
+    (["--methods", "plugin_recorder:Recorder"], ["Recorder needs the option(s) out", "--method-option recorder.out="]),
     (["--methods", "no_such_module:X"], ["cannot import module 'no_such_module'"]),
 ])
 def test_plugin_bad_input_is_one_line(tiny_pipeline, args, needles):
