@@ -3,7 +3,7 @@ built-in schedulers and SchedCP by `schedcp eval`, with no wrapper code of your 
 
     pip install -e ".[sb3]"
     python examples/sb3_dqn.py --episodes 30000 --seeds 3              # DQN, seeds 0, 1, 2, then schedcp eval
-    python examples/sb3_dqn.py --episodes 30000 --seeds 3 --algo qrdqn  # QR-DQN
+    python examples/sb3_dqn.py --episodes 30000 --seeds 3 --algo qrdqn  # QR-DQN (25 quantiles)
 
 Each seed k trains on the training split with channel seed k (as `schedcp train --seed k`), E episodes at once
 through `schedcp_cli.sb3.SchedulingVecEnv`, at `schedcp train`'s settings (`schedcp_cli.sb3.dqn_settings`), and is
@@ -43,11 +43,10 @@ def train_one(root: Path, dataset: str, algo: str, seed: int, episodes: int, env
         data = load_scheduling_data(features, frames, "train", ChannelConfig(), seed=seed)
     cfg = EnvConfig(reward=reward, seed=seed)
     venv = VecMonitor(SchedulingVecEnv(data, envs, cfg, seed=seed))
-    kwargs = dqn_settings(episodes, cfg.slots, envs)
+    kwargs = dqn_settings(episodes, cfg.slots, envs, algo=algo)
     if algo == "qrdqn":
         from sb3_contrib import QRDQN as Algo
 
-        kwargs.pop("max_grad_norm")  # QR-DQN has no gradient clip option of this name
     else:
         from stable_baselines3 import DQN as Algo
     torch.set_num_threads(1)  # fastest for this small network, as `schedcp train`
@@ -62,8 +61,8 @@ def train_one(root: Path, dataset: str, algo: str, seed: int, episodes: int, env
     done = model.num_timesteps // cfg.slots
     info = {"algo": algo, "seed": seed, "episodes": done, "num_envs": envs, "reward": reward,
             "elapsed_s": elapsed, "episodes_per_s": done / elapsed, "gradient_steps": int(model._n_updates),
-            "settings": {k: v for k, v in kwargs.items() if k != "policy_kwargs"} | {"net_arch": list(
-                kwargs["policy_kwargs"]["net_arch"])}}
+            "settings": {k: v for k, v in kwargs.items() if k != "policy_kwargs"} | {
+                k: v for k, v in kwargs["policy_kwargs"].items() if k in ("net_arch", "n_quantiles")}}
     out.with_suffix(".json").write_text(json.dumps(info, indent=1))
     print(f"{algo} seed {seed}: {done} episodes in {elapsed:.1f} s ({done / elapsed:,.0f} episodes/s) -> {out}")
     return out

@@ -182,11 +182,11 @@ def _sb3_learn(kind: str, data: Any, cfg: EnvConfig, episodes: int, envs: int, a
     from .sb3 import SchedulingVecEnv, dqn_settings
 
     n_envs = 1 if kind == "single" else envs
-    kwargs = dqn_settings(episodes, cfg.slots, n_envs, schedule_episodes=max(episodes, SB3_SCHEDULE_EPISODES))
+    kwargs = dqn_settings(episodes, cfg.slots, n_envs, schedule_episodes=max(episodes, SB3_SCHEDULE_EPISODES),
+                          algo=algo)
     if algo == "qrdqn":
         from sb3_contrib import QRDQN as Algo
 
-        kwargs.pop("max_grad_norm")  # QR-DQN clips at its own default
     else:
         from stable_baselines3 import DQN as Algo
     env = SchedulingGymEnv(data, cfg) if kind == "single" else VecMonitor(SchedulingVecEnv(data, envs, cfg))

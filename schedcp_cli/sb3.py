@@ -124,18 +124,23 @@ class SchedulingVecEnv(VecEnv):  # type: ignore[misc,valid-type]
         return obs
 
 
+QRDQN_QUANTILES = 25  # sb3-contrib's default of 200 makes each update about 30x dearer on a CPU
+
+
 def dqn_settings(episodes: int, slots: int, num_envs: int, ddqn: Any = None,
-                 schedule_episodes: int | None = None) -> dict[str, Any]:
+                 schedule_episodes: int | None = None, algo: str = "dqn",
+                 n_quantiles: int = QRDQN_QUANTILES) -> dict[str, Any]:
     """SB3 ``DQN`` keyword arguments at ``schedcp train``'s settings (:class:`~schedcp_cli.ddqn.DDQNConfig`), in
     SB3's units (transitions): one gradient step per finished episode (``train_freq`` T steps, ``num_envs`` gradient
     steps), target copied every 10 episodes, epsilon 1 -> 0.02 over the first 16,000 episodes (of
     ``schedule_episodes``, default ``episodes``: a shorter run with the schedule of a longer one), Huber loss, grad
     norm clip 10, Adam with torch's fused kernel (the same step; SB3's default is the per-tensor loop). Not the same:
-    SB3's DQN target is not double-Q, and its exploration draws one coin per step for all E episodes."""
+    SB3's DQN target is not double-Q, and its exploration draws one coin per step for all E episodes. For
+    ``algo="qrdqn"`` (sb3-contrib's QR-DQN) the same settings, with ``n_quantiles`` quantiles."""
     from .ddqn import DDQNConfig
 
     dq = ddqn or DDQNConfig()
-    return {
+    kwargs = {
         "learning_rate": dq.lr, "batch_size": dq.batch_size, "gamma": dq.gamma, "buffer_size": dq.memory_size,
         "learning_starts": max(dq.warmup_transitions, dq.batch_size), "max_grad_norm": dq.grad_clip,
         "train_freq": (slots, "step"), "gradient_steps": num_envs * dq.updates_per_episode,
@@ -144,6 +149,9 @@ def dqn_settings(episodes: int, slots: int, num_envs: int, ddqn: Any = None,
         "exploration_fraction": dq.eps_decay_episodes / max(schedule_episodes or episodes, 1),
         "policy_kwargs": {"net_arch": list(dq.hidden), "optimizer_kwargs": {"fused": True}},
     }
+    if algo == "qrdqn":
+        kwargs["policy_kwargs"]["n_quantiles"] = int(n_quantiles)
+    return kwargs
 
 
 # ---------------------------------------------------------------------------------------------------------------------

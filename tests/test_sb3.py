@@ -93,14 +93,21 @@ def test_vec_env_seeding():
     assert frames_after(3) != frames_after(4) or frames_after(3) != frames_after(5)
 
 
-def test_scheduler_plugin_matches_the_model(tmp_path):
+@pytest.mark.parametrize("algo", ["dqn", "qrdqn"])
+def test_scheduler_plugin_matches_the_model(tmp_path, algo):
     data = random_scheduling_data(frames=4, n=3)
     cfg = EnvConfig(interval_ms=20.0)
-    model = DQN("MlpPolicy", SchedulingVecEnv(data, 4, cfg), seed=0, device="cpu",
-                **small_settings(cfg.slots, 4, 20))
+    kwargs = small_settings(cfg.slots, 4, 20)
+    if algo == "qrdqn":
+        Algo = pytest.importorskip("sb3_contrib").QRDQN
+        kwargs["policy_kwargs"]["n_quantiles"] = 7
+    else:
+        Algo = DQN
+    model = Algo("MlpPolicy", SchedulingVecEnv(data, 4, cfg), seed=0, device="cpu", **kwargs)
     model.learn(400)
     model.save(tmp_path / "m.zip")
     pol = SB3Scheduler(str(tmp_path / "m.zip"))
+    assert (pol.algo, pol.n_quantiles) == (algo, 7 if algo == "qrdqn" else 1)
     from schedcp_cli.env import SchedulingEnv
 
     env = SchedulingEnv(data, cfg)
