@@ -27,7 +27,7 @@ def register(app: typer.Typer) -> None:
         episodes: int = typer.Option(3000, "--episodes", help="train / sweep / sb3: episodes to time."),
         envs: int = typer.Option(100, "--envs", help="sb3: episodes the batched VecEnv steps at once."),
         algo: str = typer.Option("dqn", "--algo", help="sb3: dqn (Stable-Baselines3) or qrdqn (sb3-contrib)."),
-        reward: str = typer.Option("label-free", "--reward", help="train / sweep: label-free or label."),
+        reward: str = typer.Option("label-free", "--reward", help="train / sweep / sb3: label-free or label."),
         trials: int = typer.Option(4, "--trials", help="sweep: trainings (seeds 0..trials-1)."),
         threads: str = typer.Option("1,0", "--threads", help="train: torch thread counts timed side by side (0: torch's default)."),
         update: str = typer.Option("fused,autograd", "--update", help="train: DDQN update implementations timed side by side (fused, autograd)."),

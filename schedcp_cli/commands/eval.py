@@ -77,8 +77,8 @@ def register(app: typer.Typer) -> None:
     def eval_cmd(
         bandwidth: str = typer.Option("200-600kHz", "--bandwidth", help="e.g. 200-600kHz, 300kHz, 0.2-0.6MHz, 200,300,600kHz."),
         step: float = typer.Option(100.0, "--step", help="Step of a bandwidth range, kHz."),
-        methods: Optional[str] = typer.Option(None, "--methods", metavar="METHOD,...", help="Comma-separated: built-in names, trained agent names, or a plug-in module:Class (NAME=module:Class names it)."),
-        method_option: Optional[list[str]] = typer.Option(None, "--method-option", metavar="NAME.KEY=VALUE", help="A keyword argument for method NAME (repeatable); VALUE is a TOML value or plain text, {seed} becomes the evaluation seed."),
+        methods: Optional[str] = typer.Option(None, "--methods", metavar="<method,...>", help="Comma-separated: built-in names, trained agent names, or a plug-in module:Class (NAME=module:Class names it)."),
+        method_option: Optional[list[str]] = typer.Option(None, "--method-option", metavar="<name.key=value>", help="A keyword argument for method NAME (repeatable); VALUE is a TOML value or plain text, {seed} becomes the evaluation seed."),
         interval: str = typer.Option("200ms", "--interval", help="Sensor interval (a multiple of the 5 ms slot)."),
         frames: Optional[int] = typer.Option(None, "--frames", help="Evaluate on at most this many test frames."),
         seeds: int = typer.Option(1, "--seeds", help="Channel (and agent) seeds; K > 1 gives 95% confidence intervals."),
