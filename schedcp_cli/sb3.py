@@ -124,7 +124,7 @@ class SchedulingVecEnv(VecEnv):  # type: ignore[misc,valid-type]
         return obs
 
 
-QRDQN_QUANTILES = 25  # sb3-contrib's default of 200 makes each update about 30x dearer on a CPU
+QRDQN_QUANTILES = 25  # sb3-contrib's default of 200 trained 8x fewer episodes/s here (tiny preset, 6 vs 50)
 
 
 def dqn_settings(episodes: int, slots: int, num_envs: int, ddqn: Any = None,
