@@ -19,7 +19,7 @@ from .config import DEFAULT_BANDWIDTHS, parse_bandwidths_khz
 from .env import EnvConfig, SchedulingEnv
 from .errors import SchedcpError
 from .oracle import OracleConfig, oracle_rollout, validate_oracle
-from .policies import BOUNDS, BUILTIN, PAPER_BASELINES, load_policy
+from .policies import BOUNDS, BUILTIN, PAPER_BASELINES, load_policy, method_label, split_alias
 from .progress import NullProgress
 
 DEFAULT_METHODS = ("nearest", "round_robin", "max_rate", "random", "proportional_fair", "greedy",
@@ -47,6 +47,8 @@ class EvalConfig:
     oracle: OracleConfig = field(default_factory=OracleConfig)
     agent_weights: str = "best"  # trained agents: the weights of their best validation return, or "final"
     workers: int = 0  # processes for the seeds (0: one per CPU core, at most 4); the result does not depend on it
+    # keyword options per method, keyed by its name (policies.method_label); "{seed}" in a string is the eval seed
+    method_options: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
 @dataclass
@@ -134,21 +136,40 @@ def resolve_methods(requested: list[str] | None, agents_dir: Path) -> list[str]:
         return [*DEFAULT_METHODS, *trained]
     out = []
     for m in requested:
-        if ":" in m:
-            load_policy(m)  # a bad import path fails here, before any work
-        else:
-            validate_name(m, "--methods")
+        alias, target = split_alias(m)
+        if ":" in target:
+            method_label(m)  # imports the class: a bad import path fails here, before any work
+        validate_name(alias if alias is not None else (m if ":" not in m else "plugin"), "--methods")
         if m in LEARNED and m not in trained:
             reward = "label-free" if m == "schedcp" else "label"
             raise SchedcpError(f"--methods {m}: no trained agent in {agents_dir / m}",
                                hint=f"run `schedcp train --reward {reward}` first")
-        if m not in BUILTIN and m not in REFERENCES and m not in LEARNED and ":" not in m:
+        if m not in BUILTIN and m not in REFERENCES and m not in LEARNED and ":" not in m and split_alias(m)[0] is None:
             if (agents_dir / m).is_dir():
                 out.append(m)
                 continue
             load_policy(m)  # raises the one-line unknown-method error
         out.append(m)
     return out
+
+
+def check_method_options(methods: list[str], options: dict[str, dict[str, Any]]) -> None:
+    """Methods have distinct names, and every ``--method-option NAME.key`` names a method that is run and that takes
+    options."""
+    labels: dict[str, str] = {}
+    for m in methods:
+        label = method_label(m)
+        if label in labels:
+            raise SchedcpError(f"--methods: {labels[label]} and {m} are both named '{label}'",
+                               hint="name one of them: NAME=module:Class")
+        labels[label] = m
+    for name in options:
+        if name not in labels:
+            raise SchedcpError(f"--method-option {name}.{next(iter(options[name]))}: no method named '{name}' "
+                               f"in --methods", hint=f"methods: {', '.join(labels)}")
+        target = split_alias(labels[name])[1]
+        if not (target in BUILTIN or ":" in target):
+            raise SchedcpError(f"--method-option {name}.{next(iter(options[name]))}: '{name}' takes no options")
 
 
 @dataclass
@@ -234,8 +255,8 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
             if vehicles is None:  # labels and boxes only: the same for every seed
                 vehicles = vehicle_box_tables(features, np.array([rows_by_frame[int(f)] for f in frame_ids]))
             data.vehicle_of_cell, data.box_iou = vehicles
-        policies = {m: _make_policy(m, agents_dir, seed, data.num_collaborators, cfg.agent_weights, fpath.name)
-                    for m in methods if m not in REFERENCES}
+        policies = {m: _make_policy(m, agents_dir, seed, data.num_collaborators, cfg.agent_weights, fpath.name,
+                                    cfg.method_options) for m in methods if m not in REFERENCES}
         # the oracle runs last: the heuristics' schedules at the same seed and bandwidth are among its candidates
         order = [m for m in methods if m != ORACLE] + ([ORACLE] if ORACLE in methods else [])
         for b, bw in enumerate(cfg.bandwidths_khz):
@@ -330,8 +351,10 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
     _check_features_match(features, frames)
     agents_dir = ddir / "agents"
     methods = resolve_methods(cfg.methods, agents_dir)
+    check_method_options(methods, cfg.method_options)  # distinct names, options only for methods that take them
+    names = {m: m if m in REFERENCES else method_label(m) for m in methods}  # results go by each method's name
     for m in methods:  # a missing agent seed is reported before any work starts
-        if m not in REFERENCES and (agents_dir / m).is_dir():
+        if m not in REFERENCES and split_alias(m)[0] is None and ":" not in m and (agents_dir / m).is_dir():
             for si in range(cfg.seeds):
                 _make_policy(m, agents_dir, cfg.first_seed + si, features.num_collaborators, cfg.agent_weights,
                              fpath.name)
@@ -349,7 +372,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
         parts = []
         with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
             futures = [pool.submit(evaluate_seeds, cfg, str(root), methods, g) for g in groups]
-            for fut in cf.as_completed(futures):
+            for fut in futures:  # in seed order: the first seed's error is the one reported, whichever ends first
                 part = fut.result()
                 progress.advance(task, len(part.seeds) * n_bw * len(methods))
                 parts.append(part)
@@ -364,6 +387,10 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
     n_frames = len(frame_ids)
     oracle_exact = parts[0].oracle_exact
     lookups, decoded = (sum(p.decodes[i] for p in parts) for i in range(2))
+    # from here on every method goes by its name
+    per_seed = {names[m]: v for m, v in per_seed.items()}
+    frame_matches = {(names[m], si, b): v for (m, si, b), v in frame_matches.items()}
+    methods = [names[m] for m in methods]
     scene_of_frame = frames.scene[frame_ids]
     paired, scene_intervals = paired_comparisons(per_seed, frame_matches, scene_of_frame, methods,
                                                  list(cfg.bandwidths_khz), cfg.seeds)
@@ -500,17 +527,15 @@ def _num(x: float) -> float | None:
 
 
 def _make_policy(name: str, agents_dir: Path, seed: int, num_collaborators: int, weights: str = "best",
-                 features_file: str | None = None):
-    """A built-in or imported scheduler, or a trained agent (its ``weights``; refused when trained on another
-    features cache than ``features_file``)."""
-    if ":" not in name and (agents_dir / name).is_dir():
+                 features_file: str | None = None, options: dict[str, dict[str, Any]] | None = None):
+    """A built-in or imported scheduler (with its ``options``, the evaluation seed passed on), or a trained agent
+    (its ``weights``; refused when trained on another features cache than ``features_file``)."""
+    if split_alias(name)[0] is None and ":" not in name and (agents_dir / name).is_dir():
         from .agents import load_agent_policy
 
         return load_agent_policy(agents_dir / name, seed=seed, num_collaborators=num_collaborators, weights=weights,
                                  features_file=features_file)
-    if name == "random":
-        return load_policy("random", seed=seed)
-    return load_policy(name)
+    return load_policy(name, seed=seed, options=(options or {}).get(method_label(name), {}))
 
 
 def _check_features_match(features, frames) -> None:

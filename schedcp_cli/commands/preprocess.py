@@ -23,7 +23,7 @@ def register(app: typer.Typer) -> None:
         dataset: Optional[str] = typer.Option(None, "--dataset", help="Cache folder name (default synthetic-<preset> or v2xsim)."),
         seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the synthetic world."),
         config: Optional[Path] = typer.Option(None, "--config", help="TOML file with a \\[preprocess] table."),
-        force: bool = typer.Option(False, "--force", help="Rebuild even if the cache is up to date."),
+        force: bool = typer.Option(False, "--force/--no-force", help="Rebuild even if the cache is up to date."),
         wait: bool = WaitOption,
         cache: Optional[Path] = CacheOption,
     ) -> None:

@@ -36,7 +36,7 @@ def register(app: typer.Typer) -> None:
         cpus_per_trial: Optional[float] = typer.Option(None, "--cpus-per-trial", help="CPUs Ray reserves per trial (default 1)."),
         gpus_per_trial: Optional[float] = typer.Option(None, "--gpus-per-trial", help="GPUs Ray reserves per trial (default 0)."),
         address: Optional[str] = typer.Option(None, "--address", help="Ray cluster: auto or ray://host:10001 (default: a local Ray)."),
-        sequential: bool = typer.Option(False, "--sequential", help="Run the trials one after another in this process (no Ray)."),
+        sequential: bool = typer.Option(False, "--sequential/--no-sequential", help="Run the trials one after another in this process (no Ray)."),
         dataset: Optional[str] = typer.Option(None, "--dataset", help="Override the config's dataset."),
         wait: bool = WaitOption,
         cache: Optional[Path] = CacheOption,
