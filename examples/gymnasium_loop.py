@@ -4,14 +4,14 @@
     python examples/gymnasium_loop.py
 
 Any library that takes a `gymnasium.Env` trains on it one episode at a time. For Stable-Baselines3 use the batched
-VecEnv instead (`schedcp_cli.sb3.SchedulingVecEnv`, `examples/sb3_dqn.py`): same observations, E episodes per step.
+VecEnv instead (`schedcp_cli.scheduling.sb3.SchedulingVecEnv`, `examples/sb3_dqn.py`): same observations, E episodes per step.
 """
 
 from __future__ import annotations
 
 import gymnasium as gym
 
-import schedcp_cli.gym_env  # noqa: F401  (registers schedcp/Scheduling-v0)
+import schedcp_cli.scheduling.gym_env  # noqa: F401  (registers schedcp/Scheduling-v0)
 
 env = gym.make("schedcp/Scheduling-v0", cache="cache", dataset="synthetic-quick", split="train")
 returns = []

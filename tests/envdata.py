@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from schedcp_cli.env import SchedulingData
+from schedcp_cli.scheduling.env import SchedulingData
 
 
 def random_scheduling_data(frames: int = 6, n: int = 4, hw: tuple[int, int] = (8, 8), seed: int = 0

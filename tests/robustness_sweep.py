@@ -336,7 +336,7 @@ def cases(sw: Sweep) -> list[tuple[str, Callable[[Case], None]]]:
 
     @case("`mv` a cache: its agents are current (not retrained), eval works")
     def _(c):
-        from schedcp_cli.agents import TrainStageConfig, agent_status
+        from schedcp_cli.rl.agents import TrainStageConfig, agent_status
 
         a = sw.fresh("A")
         b = w / "B"
@@ -616,7 +616,7 @@ def cases(sw: Sweep) -> list[tuple[str, Callable[[Case], None]]]:
 
     @case("after a pretrain rerun (another detector), eval refuses the old agents saying why")
     def _(c):
-        from schedcp_cli.agents import TrainStageConfig, agent_status
+        from schedcp_cli.rl.agents import TrainStageConfig, agent_status
 
         root = sw.fresh("rerun")
         invoke(c, root, "pretrain", "--preset", "tiny", "--seed", "5")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from schedcp_cli.case_study import CaseStudyConfig, hidden_vehicles, run_case_study, schedule_reading
+from schedcp_cli.study.case_study import CaseStudyConfig, hidden_vehicles, run_case_study, schedule_reading
 from schedcp_cli.cli import app
 
 
@@ -101,7 +101,7 @@ def test_bad_input(tiny_pipeline, args, needle):
 
 
 def test_decision_phases_rank_links_and_semantics():
-    from schedcp_cli.case_study import decision_phases
+    from schedcp_cli.study.case_study import decision_phases
 
     rates = np.array([[5.0, 1.0, 3.0]] * 4)
     remaining = np.array([[1.0, 9.0, 4.0], [1.0, 9.0, 4.0], [0.5, 8.0, 4.0], [0.5, 2.0, 4.0], [0.5, 2.0, 4.0]])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from schedcp_cli.channel import (ChannelConfig, ar1_fading, breakpoint_distance_m, channel_rng, fading_correlation,
+from schedcp_cli.scheduling.channel import (ChannelConfig, ar1_fading, breakpoint_distance_m, channel_rng, fading_correlation,
                                  mean_snr_db, simulate_interval, update_shadowing_db, validate_bandwidth,
                                  winner_b1_los_path_loss_db)
 from schedcp_cli.errors import SchedcpError

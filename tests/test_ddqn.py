@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from schedcp_cli.channel import ChannelConfig
-from schedcp_cli.ddqn import DDQNAgent, DDQNConfig, ReplayMemory, TrainConfig, epsilon_at, train_ddqn
-from schedcp_cli.env import EnvConfig, SchedulingEnv
+from schedcp_cli.scheduling.channel import ChannelConfig
+from schedcp_cli.rl.ddqn import DDQNAgent, DDQNConfig, ReplayMemory, TrainConfig, epsilon_at, train_ddqn
+from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv
 
 from envdata import random_scheduling_data
 
@@ -116,7 +116,7 @@ def test_curve_every_val_every_episodes_and_target_sync_count():
 
 
 def test_best_validation_weights_are_kept_and_score_the_best_return():
-    from schedcp_cli.ddqn import greedy_return
+    from schedcp_cli.rl.ddqn import greedy_return
 
     _, env, venv = small_setup()
     agent, st = train_ddqn(env, venv, np.arange(4), tiny_train_cfg(episodes=600))
@@ -153,7 +153,7 @@ def test_agent_learns_the_better_link():
 
 def crafted_one_informative_collaborator(frames=8, n=3, c=64, informative=2, seed=0):
     """Only collaborator ``informative`` sees the hidden objects: only its cells raise tau_e and lower L_det."""
-    from schedcp_cli.env import SchedulingData
+    from schedcp_cli.scheduling.env import SchedulingData
 
     rng = np.random.default_rng(seed)
     s = 1 << n
@@ -174,7 +174,7 @@ def crafted_one_informative_collaborator(frames=8, n=3, c=64, informative=2, see
 def test_agent_learns_to_schedule_the_collaborator_that_sees_the_hidden_objects(reward, term):
     import dataclasses
 
-    from schedcp_cli.env import RewardConfig
+    from schedcp_cli.scheduling.env import RewardConfig
 
     data = crafted_one_informative_collaborator()
     data = dataclasses.replace(data, objects=data.tau0[:, 3] > 0.5)  # the hidden objects' cells
@@ -199,7 +199,7 @@ def test_agent_learns_to_schedule_the_collaborator_that_sees_the_hidden_objects(
 
 
 def test_nan_loss_stops_with_a_clear_error():
-    from schedcp_cli.ddqn import NaNLossError
+    from schedcp_cli.rl.ddqn import NaNLossError
 
     class NaNBandit(_Bandit):
         def step(self, a):

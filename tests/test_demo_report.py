@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from schedcp_cli.cli import app
-from schedcp_cli.demo import DemoConfig, run_demo
+from schedcp_cli.study.demo import DemoConfig, run_demo
 
 
 def _cfg() -> DemoConfig:
@@ -94,7 +94,7 @@ def test_parallel_jobs_give_the_same_agents_as_one_at_a_time(demo_root, tmp_path
 
 def test_report_cli(demo_root, tmp_path):
     root, _ = demo_root
-    from schedcp_cli.sweep import SweepConfig, run_sweep
+    from schedcp_cli.scale.sweep import SweepConfig, run_sweep
 
     run_sweep(SweepConfig(name="rep", dataset="synthetic-tiny", grid={"train.seed": [0, 1]},
                           base={"train": {"episodes": 100}, "eval": {"bandwidths_khz": [300.0]}}),

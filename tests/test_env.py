@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from schedcp_cli.channel import ChannelConfig
-from schedcp_cli.env import EnvConfig, SchedulingEnv, label_free_utility
-from schedcp_cli.policies import BUILTIN, load_policy
+from schedcp_cli.scheduling.channel import ChannelConfig
+from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv, label_free_utility
+from schedcp_cli.scheduling.policies import BUILTIN, load_policy
 from schedcp_cli.errors import SchedcpError
 
 from envdata import random_scheduling_data
@@ -82,7 +82,7 @@ def test_observation_is_eq_state():
 def test_evaluation_draws_are_identical_across_methods_and_environments():
     """Two methods on two separately built environments (no shared memo) see the same channel, which is the draw
     keyed by (seed, frame id); whatever a method schedules does not change the channel."""
-    from schedcp_cli.channel import channel_rng, simulate_interval
+    from schedcp_cli.scheduling.channel import channel_rng, simulate_interval
 
     data, env_a = make_env()
     env_b = SchedulingEnv(data, env_a.cfg)
@@ -218,7 +218,7 @@ def test_utility_helper():
 
 def test_hand_worked_two_collaborator_frame():
     """Two collaborators, four cells, a fixed channel: the schedule, the masks and both rewards by hand."""
-    from schedcp_cli.env import SchedulingData
+    from schedcp_cli.scheduling.env import SchedulingData
 
     n, c = 2, 4
     tau0 = np.array([[[0.1, 0.1, 0.1, 0.1], [0.9, 0.8, 0.3, 0.0], [0.0, 0.2, 0.6, 0.9]]], np.float32)
@@ -293,7 +293,7 @@ def test_incremental_state_equals_full_recompute(hw, bits, block, monkeypatch):
 
 
 def test_greedy_and_proportional_fair_on_crafted_states():
-    from schedcp_cli.policies import Greedy, ProportionalFair
+    from schedcp_cli.scheduling.policies import Greedy, ProportionalFair
 
     e, n, c = 1, 2, 4
     rank = np.array([[[0, 1, 2, 3], [0, 1, 2, 3]]])
@@ -331,7 +331,7 @@ def test_memoised_channel_equals_a_fresh_draw_in_any_order():
 
 
 def test_lookahead_feature_is_greedys_gain_and_its_argmax_is_greedys_choice():
-    from schedcp_cli.policies import Greedy
+    from schedcp_cli.scheduling.policies import Greedy
 
     data, _ = make_env(frames=6, bits=1024.0, hw=(20, 20))
     env = SchedulingEnv(data, EnvConfig(channel=ChannelConfig(bits_per_cell=1024.0), interval_ms=50.0,
@@ -358,7 +358,7 @@ def test_lookahead_feature_is_greedys_gain_and_its_argmax_is_greedys_choice():
 def test_objects_label_term_sums_to_the_change_in_detected_object_cells():
     import dataclasses
 
-    from schedcp_cli.env import RewardConfig
+    from schedcp_cli.scheduling.env import RewardConfig
 
     data, _ = make_env(frames=5, hw=(12, 12))
     rng = np.random.default_rng(2)
@@ -380,7 +380,7 @@ def test_objects_label_term_sums_to_the_change_in_detected_object_cells():
 
 
 def test_objects_label_term_needs_object_cells_and_a_known_term():
-    from schedcp_cli.env import RewardConfig
+    from schedcp_cli.scheduling.env import RewardConfig
     from schedcp_cli.errors import SchedcpError
 
     data, _ = make_env(frames=2)

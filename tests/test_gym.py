@@ -9,8 +9,8 @@ gym = pytest.importorskip("gymnasium")
 
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
-from schedcp_cli.env import EnvConfig, SchedulingEnv  # noqa: E402
-from schedcp_cli.gym_env import ENV_ID, SchedulingGymEnv, SchedulingVectorEnv  # noqa: E402
+from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv  # noqa: E402
+from schedcp_cli.scheduling.gym_env import ENV_ID, SchedulingGymEnv, SchedulingVectorEnv  # noqa: E402
 
 from envdata import random_scheduling_data  # noqa: E402
 

@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from schedcp_cli.cli import app
-from schedcp_cli.observations import ChainCounts, FrameTau, ObservationConfig, run_observations
+from schedcp_cli.study.observations import ChainCounts, FrameTau, ObservationConfig, run_observations
 
 
 def _handmade() -> FrameTau:

@@ -8,11 +8,11 @@ import itertools
 import numpy as np
 import pytest
 
-from schedcp_cli.channel import ChannelConfig
-from schedcp_cli.env import EnvConfig, SchedulingEnv
-from schedcp_cli.oracle import FixedSchedule, OracleConfig, proxy_tables, schedule_search
-from schedcp_cli.evaluate import rollout
-from schedcp_cli.policies import load_policy
+from schedcp_cli.scheduling.channel import ChannelConfig
+from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv
+from schedcp_cli.scheduling.oracle import FixedSchedule, OracleConfig, proxy_tables, schedule_search
+from schedcp_cli.study.evaluate import rollout
+from schedcp_cli.scheduling.policies import load_policy
 
 from envdata import random_scheduling_data
 
@@ -52,7 +52,7 @@ def test_exact_search_equals_brute_force_on_three_slots():
 
 @pytest.mark.parametrize("width", [1, 4, 16])
 def test_beam_is_consistent_and_never_below_the_heuristics_on_its_proxy(width):
-    from schedcp_cli.oracle import oracle_rollout
+    from schedcp_cli.scheduling.oracle import oracle_rollout
 
     data, env, fr, tables = _problem(slots=12, frames=6, bits=512.0, seed=3)
     acts, best, exact = schedule_search(tables, data.order, env.rank, env.channel.grids_per_slot, data.present[fr],

@@ -9,9 +9,9 @@ import pytest
 from typer.testing import CliRunner
 
 from schedcp_cli.cli import app
-from schedcp_cli.env import OBS_BOUND, EnvConfig, SchedulingEnv
+from schedcp_cli.scheduling.env import OBS_BOUND, EnvConfig, SchedulingEnv
 from schedcp_cli.errors import SchedcpError
-from schedcp_cli.policies import BUILTIN, load_policy, parse_method_options
+from schedcp_cli.scheduling.policies import BUILTIN, load_policy, parse_method_options
 
 from envdata import random_scheduling_data
 
@@ -106,11 +106,11 @@ def test_one_observation_for_batched_gym_and_eval(tiny_pipeline):
     pytest.importorskip("gymnasium")
     import plugin_recorder
 
-    from schedcp_cli.channel import ChannelConfig
+    from schedcp_cli.scheduling.channel import ChannelConfig
     from schedcp_cli.data.frames import FramesCache
-    from schedcp_cli.gym_env import SchedulingGymEnv
+    from schedcp_cli.scheduling.gym_env import SchedulingGymEnv
     from schedcp_cli.perception.features import FeaturesCache
-    from schedcp_cli.scheduling_data import features_path_for, load_scheduling_data
+    from schedcp_cli.scheduling.data import features_path_for, load_scheduling_data
 
     plugin_recorder.CALLS.clear()
     r = runner.invoke(app, ["eval", "--bandwidth", "400kHz", "--cache", str(tiny_pipeline), "--dataset",
@@ -143,7 +143,7 @@ def test_one_observation_for_batched_gym_and_eval(tiny_pipeline):
             single.append(o)
         np.testing.assert_array_equal(np.stack(single), seen[f])
     pytest.importorskip("stable_baselines3")
-    from schedcp_cli.sb3 import SchedulingVecEnv
+    from schedcp_cli.scheduling.sb3 import SchedulingVecEnv
 
     venv = SchedulingVecEnv(data, len(frames), cfg)
     venv.set_options({"frames": frames})
@@ -156,7 +156,7 @@ def test_one_observation_for_batched_gym_and_eval(tiny_pipeline):
 
 def test_observation_is_clipped_alike_everywhere():
     pytest.importorskip("gymnasium")
-    from schedcp_cli.gym_env import SchedulingGymEnv, SchedulingVectorEnv
+    from schedcp_cli.scheduling.gym_env import SchedulingGymEnv, SchedulingVectorEnv
 
     data = random_scheduling_data(frames=3, n=2)
     data.shadowing_db[:] = -1e5  # an absurd link gain: (alpha_dB + 80) / 20 far past the bound

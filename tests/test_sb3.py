@@ -18,9 +18,9 @@ from stable_baselines3.common.vec_env import VecCheckNan, VecMonitor  # noqa: E4
 from typer.testing import CliRunner  # noqa: E402
 
 from schedcp_cli.cli import app  # noqa: E402
-from schedcp_cli.env import EnvConfig  # noqa: E402
-from schedcp_cli.gym_env import SchedulingGymEnv  # noqa: E402
-from schedcp_cli.sb3 import SB3Scheduler, SchedulingVecEnv, dqn_settings  # noqa: E402
+from schedcp_cli.scheduling.env import EnvConfig  # noqa: E402
+from schedcp_cli.scheduling.gym_env import SchedulingGymEnv  # noqa: E402
+from schedcp_cli.scheduling.sb3 import SB3Scheduler, SchedulingVecEnv, dqn_settings  # noqa: E402
 
 from envdata import random_scheduling_data  # noqa: E402
 
@@ -108,7 +108,7 @@ def test_scheduler_plugin_matches_the_model(tmp_path, algo):
     model.save(tmp_path / "m.zip")
     pol = SB3Scheduler(str(tmp_path / "m.zip"))
     assert (pol.algo, pol.n_quantiles) == (algo, 7 if algo == "qrdqn" else 1)
-    from schedcp_cli.env import SchedulingEnv
+    from schedcp_cli.scheduling.env import SchedulingEnv
 
     env = SchedulingEnv(data, cfg)
     obs, info = env.reset(np.arange(4))

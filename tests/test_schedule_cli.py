@@ -151,13 +151,13 @@ def test_train_before_pretrain(tmp_path):
 
 
 def test_table_env_equals_direct_mode(tiny_pipeline):
-    from schedcp_cli.channel import ChannelConfig
+    from schedcp_cli.scheduling.channel import ChannelConfig
     from schedcp_cli.data.frames import FramesCache
-    from schedcp_cli.env import EnvConfig, SchedulingEnv
-    from schedcp_cli.env_direct import DirectSchedulingEnv
+    from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv
+    from schedcp_cli.scheduling.direct import DirectSchedulingEnv
     from schedcp_cli.perception.checkpoint import load_detector
     from schedcp_cli.perception.features import FeaturesCache
-    from schedcp_cli.scheduling_data import features_path_for, load_scheduling_data
+    from schedcp_cli.scheduling.data import features_path_for, load_scheduling_data
 
     ddir = tiny_pipeline / "synthetic-tiny"
     frames = FramesCache(ddir / "frames.h5")
@@ -265,7 +265,7 @@ def test_frame_matcher_equals_a_fresh_decode_for_every_mask(tiny_pipeline):
     match of every received-set pattern, including patterns that differ only where nothing fires."""
     from schedcp_cli.perception.ap import match_frame_thresholds
     from schedcp_cli.perception.features import FeaturesCache
-    from schedcp_cli.scheduling_data import FrameMatcher, decode_final, features_path_for
+    from schedcp_cli.scheduling.data import FrameMatcher, decode_final, features_path_for
 
     with FeaturesCache(features_path_for(tiny_pipeline, "synthetic-tiny")) as f:
         rows = {int(fid): r for r, fid in enumerate(f.index)}
@@ -295,7 +295,7 @@ def test_frame_matcher_equals_a_fresh_decode_for_every_mask(tiny_pipeline):
 
 
 def test_eval_in_worker_processes_equals_one_after_another(tiny_pipeline):
-    from schedcp_cli.evaluate import EvalConfig, run_eval
+    from schedcp_cli.study.evaluate import EvalConfig, run_eval
 
     kw = dict(dataset="synthetic-tiny", bandwidths_khz=[50.0, 300.0], seeds=3,
               methods=["round_robin", "greedy", "random", "oracle"])

@@ -1,4 +1,4 @@
-"""The paired bootstrap over scenes and seeds (schedcp_cli.significance) on crafted detections."""
+"""The paired bootstrap over scenes and seeds (schedcp_cli.study.significance) on crafted detections."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from schedcp_cli.perception.ap import average_precision_from_matches
-from schedcp_cli.significance import (PooledMatches, ScenePrefixCounts, draw_resamples, paired_difference,
+from schedcp_cli.study.significance import (PooledMatches, ScenePrefixCounts, draw_resamples, paired_difference,
                                       replicate_aps, scene_weighted_average_precision,
                                       weighted_average_precision_reference)
 

@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from schedcp_cli.cli import app
-from schedcp_cli.sweep import SweepConfig, load_sweep_toml, plan_trials, run_sweep
+from schedcp_cli.scale.sweep import SweepConfig, load_sweep_toml, plan_trials, run_sweep
 
 SWEEP = """
 [sweep]
@@ -149,13 +149,13 @@ def test_shipped_examples_parse():
     sizes = {p.name: len(plan_trials(load_sweep_toml(p))) for p in sorted(root.glob("sweep_*.toml"))}
     assert sizes == {"sweep_interval.toml": 3, "sweep_lambda.toml": 18, "sweep_seeds.toml": 10,
                      "sweep_train_bandwidth.toml": 15, "sweep_variants.toml": 10}
-    from schedcp_cli.sweep import build_train_config
+    from schedcp_cli.scale.sweep import build_train_config
 
     variants = {t.sections["train"]["reward"]: build_train_config("synthetic-quick", t.sections, "x")
                 for t in plan_trials(load_sweep_toml(root / "sweep_variants.toml"))}
     assert variants["label"].rewards.label_term == "objects" and variants["label"].train.episodes == 20_000
     assert variants["label-free"].rewards.lambda_u == 1.0 and variants["label-free"].time_feature
-    from schedcp_cli.tune import load_tune_toml
+    from schedcp_cli.scale.tune import load_tune_toml
 
     assert load_tune_toml(root / "tune_ddqn.toml").num_samples == 16
 
@@ -164,7 +164,7 @@ def test_tune_config_checks_and_best_config_roundtrip(tmp_path):
     import tomllib
 
     from schedcp_cli.errors import SchedcpError
-    from schedcp_cli.tune import TuneConfig, best_config_toml, train_config_for, validate
+    from schedcp_cli.scale.tune import TuneConfig, best_config_toml, train_config_for, validate
 
     cfg = TuneConfig(space={"ddqn.nope": {"uniform": [0, 1]}})
     with pytest.raises(SchedcpError, match="unknown key 'ddqn.nope'"):

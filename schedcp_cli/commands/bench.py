@@ -36,7 +36,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Benchmarks: `env` (table vs direct mode), `train` (episodes/s by thread count), `sweep` (Ray vs sequential),
         `sb3` (Stable-Baselines3 on the single vs the batched environment)."""
-        from ..bench import bench_env, bench_train_variants
+        from ..scale.bench import bench_env, bench_train_variants
         from ..io import write_json
 
         from ..config import validate_name
@@ -78,7 +78,7 @@ def register(app: typer.Typer) -> None:
                 t.add_row(k, *[f"{r[k]:,.1f}" for r in runs])
             t.add_row("[bold]episodes/s ratio[/]", *[f"[bold]{x:.2f}x[/]" for x in res["ratios_to_first"]])
         elif what == "sweep":
-            from ..bench import bench_sweep
+            from ..scale.bench import bench_sweep
 
             if trials < 1:
                 raise SchedcpError("--trials must be at least 1")
@@ -91,7 +91,7 @@ def register(app: typer.Typer) -> None:
             t.add_row("[bold]speed-up[/]", f"[bold]{res['speedup']:.2f}x[/]")
             t.add_row("identical weights and AP per trial", "yes" if res["identical"] else "[red]NO[/]")
         elif what == "sb3":
-            from ..bench import bench_sb3
+            from ..scale.bench import bench_sb3
 
             res = bench_sb3(root, dataset, episodes=episodes, envs=envs, algo=algo, reward=reward,
                             repeats=repeats or 1)

@@ -61,7 +61,7 @@ def methods_table(summary: dict) -> Table:
 
 def write_case_outputs(result, ddir: Path) -> list[Path]:
     from ..io import write_json
-    from ..plots_case import plot_case_detections, plot_case_scene, plot_case_slots
+    from ..study.plots_case import plot_case_detections, plot_case_scene, plot_case_slots
 
     fig = ddir / "figures"
     paths = [write_json(ddir / "results" / "case_study.json", result.summary)]
@@ -89,7 +89,7 @@ def register(app: typer.Typer) -> None:
         cache: Optional[Path] = CacheOption,
     ) -> None:
         """Replay the occlusion case study slot by slot for every method (Figs. 11-13)."""
-        from ..case_study import CaseStudyConfig, run_case_study
+        from ..study.case_study import CaseStudyConfig, run_case_study
         from ..config import validate_name
         from ..errors import SchedcpError
         from ..locks import artifact_lock

@@ -25,7 +25,7 @@ def register(app: typer.Typer) -> None:
         cache: Optional[Path] = CacheOption,
     ) -> None:
         """Run the whole study (preprocess, pretrain, train, eval, case study, Table I, report)."""
-        from ..demo import DemoConfig, run_demo
+        from ..study.demo import DemoConfig, run_demo
         from ..progress import RichProgress
 
         cfg = DemoConfig(preset=preset, seeds=seeds, five_collaborators=five, threads=threads, jobs=jobs)

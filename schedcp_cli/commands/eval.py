@@ -23,8 +23,8 @@ def eval_suffix(interval_ms: float) -> str:
 def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
     """results/eval[_<interval>].json + .csv and the figures; returns the paths written."""
     from ..io import atomic_path, write_json
-    from ..evaluate import METRICS
-    from ..plots import plot_eval
+    from ..study.evaluate import METRICS
+    from ..study.plots import plot_eval
 
     suffix = eval_suffix(summary["interval_ms"])
     res = ddir / "results"
@@ -44,7 +44,7 @@ def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
 
 def render_eval(summary: dict) -> None:
     """One compact table per figure of merit: a row per method, a column per bandwidth, the best scheduler in bold."""
-    from ..evaluate import REFERENCES
+    from ..study.evaluate import REFERENCES
     bws = summary["bandwidths_khz"]
     k = summary["seeds"]
     for metric, title, fmt in (("ap50", "AP@0.5", "{:.3f}"), ("ap70", "AP@0.7", "{:.3f}"),
@@ -83,7 +83,7 @@ VERDICT_STYLE = {"better": "bold green", "worse": "red", "tie": "dim"}
 def render_paired(summary: dict) -> None:
     """Per AP metric: each scheduler's paired difference to the best paper baseline and to the best heuristic, with
     the verdict of its 95 % interval over scenes and seeds (eval.json's ``paired`` block has the intervals)."""
-    from ..policies import BOUNDS
+    from ..scheduling.policies import BOUNDS
 
     p = summary.get("paired")
     if not p:
@@ -139,9 +139,9 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Evaluate every scheduler at every bandwidth on the test frames (paired channel draws)."""
         from ..errors import SchedcpError
-        from ..evaluate import EvalConfig, resolve_methods, run_eval, validate_eval_config
+        from ..study.evaluate import EvalConfig, resolve_methods, run_eval, validate_eval_config
         from ..locks import artifact_lock
-        from ..policies import parse_method_options
+        from ..scheduling.policies import parse_method_options
         from ..progress import RichProgress
 
         if methods is not None and not [m for m in methods.split(",") if m.strip()]:

@@ -53,8 +53,8 @@ def register(app: typer.Typer) -> None:
         from ..errors import SchedcpError
         from ..io import write_json
         from ..locks import artifact_lock
-        from ..observations import ObservationConfig, run_observations
-        from ..plots import plot_observations
+        from ..study.observations import ObservationConfig, run_observations
+        from ..study.plots import plot_observations
         from ..progress import RichProgress
 
         try:

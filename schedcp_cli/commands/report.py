@@ -22,7 +22,7 @@ def register(app: typer.Typer) -> None:
         """Gather every figure and table, beside the paper's numbers, into report.md and report.html."""
         from ..config import validate_name
         from ..locks import artifact_lock
-        from ..report import write_report
+        from ..study.report import write_report
 
         ddir = resolve_cache_root(cache) / validate_name(dataset, "--dataset")
         with artifact_lock(ddir, "report", str(ddir / "report.md"), wait=wait,

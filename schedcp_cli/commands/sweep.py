@@ -43,7 +43,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Run a grid of train/eval configurations as Ray Tune trials; finished trials are skipped on rerun."""
         from ..errors import SchedcpError
-        from ..sweep import load_sweep_toml, require_ray, run_sweep
+        from ..scale.sweep import load_sweep_toml, require_ray, run_sweep
 
         if not config.is_file():
             raise SchedcpError(f"--config {config}: no such file")
@@ -80,8 +80,8 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Search the DDQN hyperparameters (Ray Tune, ASHA) on the validation return; write the best as TOML."""
         from ..errors import SchedcpError
-        from ..sweep import require_ray
-        from ..tune import TuneConfig, load_tune_toml, run_tune, validate
+        from ..scale.sweep import require_ray
+        from ..scale.tune import TuneConfig, load_tune_toml, run_tune, validate
 
         if config is not None and not config.is_file():
             raise SchedcpError(f"--config {config}: no such file")

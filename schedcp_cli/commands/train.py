@@ -38,10 +38,10 @@ def register(app: typer.Typer) -> None:
         cache: Optional[Path] = CacheOption,
     ) -> None:
         """Train the DDQN scheduler on the table-driven environment; validation return every 100 episodes."""
-        from ..agents import DEFAULT_EPISODES, REWARDS, TrainStageConfig, run_train
+        from ..rl.agents import DEFAULT_EPISODES, REWARDS, TrainStageConfig, run_train
         from ..config import from_dict
-        from ..ddqn import DDQNConfig
-        from ..env import LABEL_TERMS
+        from ..rl.ddqn import DDQNConfig
+        from ..scheduling.env import LABEL_TERMS
         from ..progress import RichProgress
 
         if reward not in REWARDS:

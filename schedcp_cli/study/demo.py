@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from .errors import SchedcpError
-from .progress import NullProgress
+from ..errors import SchedcpError
+from ..progress import NullProgress
 
 
 @dataclass
@@ -62,7 +62,7 @@ def _newer(output: Path, inputs: list[Path]) -> bool:
 
 def five_collaborator_config(preset: str):
     """A test-only world with 4 CAVs + the RSU: frames for Table I's 5-collaborator column (no training)."""
-    from .config import preprocess_preset
+    from ..config import preprocess_preset
 
     cfg = preprocess_preset(preset)
     cfg.dataset = f"synthetic-{preset}-n5"
@@ -82,7 +82,7 @@ def _jobs(cfg: DemoConfig) -> int:
 
 
 def _train_job(tcfg, root: Path, resume: bool) -> float:
-    from .agents import run_train
+    from ..rl.agents import run_train
 
     t0 = time.perf_counter()
     run_train(tcfg, root, resume=resume)
@@ -132,8 +132,8 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
     """Run (or skip) every stage; returns the per-stage records (also written to ``results/demo.json``). The demo
     holds its dataset's lock throughout (a second demo on it fails at once, or waits with ``wait``), and each stage
     takes the lock of what it writes."""
-    from .config import PRESETS
-    from .locks import artifact_lock
+    from ..config import PRESETS
+    from ..locks import artifact_lock
 
     if cfg.preset not in PRESETS:
         raise SchedcpError(f"--preset '{cfg.preset}': expected one of {', '.join(PRESETS)}")
@@ -146,21 +146,21 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
 
 
 def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, console) -> list[StageRecord]:
-    from .agents import DEFAULT_EPISODES, TrainStageConfig, agent_status
+    from ..rl.agents import DEFAULT_EPISODES, TrainStageConfig, agent_status
     from .case_study import CaseStudyConfig, run_case_study
-    from .commands.case_study import write_case_outputs
-    from .commands.eval import eval_suffix, write_eval_outputs
-    from .locks import artifact_lock
-    from .config import preprocess_preset
-    from .data.preprocess import run_preprocess
+    from ..commands.case_study import write_case_outputs
+    from ..commands.eval import eval_suffix, write_eval_outputs
+    from ..locks import artifact_lock
+    from ..config import preprocess_preset
+    from ..data.preprocess import run_preprocess
     from .evaluate import DEFAULT_METHODS, EvalConfig
-    from .io import write_json
+    from ..io import write_json
     from .observations import ObservationConfig, run_observations
-    from .perception.config import pretrain_preset
-    from .perception.pretrain import pretrained_is_current, run_pretrain
+    from ..perception.config import pretrain_preset
+    from ..perception.pretrain import pretrained_is_current, run_pretrain
     from .plots import plot_observations
     from .report import write_report
-    from .scheduling_data import features_path_for
+    from ..scheduling.data import features_path_for
 
     progress = progress or NullProgress()
     root = Path(cache_root)

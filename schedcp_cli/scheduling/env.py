@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import SchedcpError
+from ..errors import SchedcpError
 from .channel import (ChannelConfig, ChannelRealisation, channel_rng, draw_shadowing_db, episode_channel_rng,
                       simulate_interval)
 
@@ -40,7 +40,7 @@ class RewardConfig:
 
 def validate_reward_config(cfg: RewardConfig, where: str = "reward") -> None:
     """Every reward weight a finite number >= 0 (a NaN weight would train a NaN agent), zeta None or in [0, 1]."""
-    from .config import check_number
+    from ..config import check_number
 
     for name in ("lambda_rate_label", "lambda_det", "lambda_obj", "lambda_rate_free", "lambda_u", "xi"):
         check_number(getattr(cfg, name), f"{where}.{name}", minimum=0.0)
@@ -72,7 +72,7 @@ class EnvConfig:
 class SchedulingData:
     """Everything the environment needs for a set of frames, in memory (C = H*W cells, S = 2^N subsets).
 
-    Built by :func:`schedcp_cli.scheduling_data.load_scheduling_data` from the features cache, or by hand.
+    Built by :func:`schedcp_cli.scheduling.data.load_scheduling_data` from the features cache, or by hand.
     """
 
     frame_ids: np.ndarray  # (F,) frame indices in frames.h5

@@ -9,15 +9,15 @@ from typing import Any
 
 import numpy as np
 
-from .channel import ChannelConfig
-from .env import EnvConfig, SchedulingEnv
-from .errors import SchedcpError
+from ..scheduling.channel import ChannelConfig
+from ..scheduling.env import EnvConfig, SchedulingEnv
+from ..errors import SchedcpError
 
 
 def _load(cache_root: Path, dataset: str, split: str, frames_cap: int | None, seed: int = 0):
-    from .data.frames import FramesCache
-    from .perception.features import FeaturesCache
-    from .scheduling_data import features_path_for, load_scheduling_data
+    from ..data.frames import FramesCache
+    from ..perception.features import FeaturesCache
+    from ..scheduling.data import features_path_for, load_scheduling_data
 
     root = Path(cache_root)
     frames = FramesCache(root / dataset / "frames.h5")
@@ -41,8 +41,8 @@ def bench_env(cache_root: Path, dataset: str = "synthetic-quick", frames: int = 
 
     Each repeat times the direct mode on ``frames`` episodes and the table mode on ``batch`` episodes (its natural
     batched use), both for ``steps`` slots. It also checks that the two give the same tau_e^t (max |difference|)."""
-    from .env_direct import DirectSchedulingEnv
-    from .perception.checkpoint import load_detector
+    from ..scheduling.direct import DirectSchedulingEnv
+    from ..perception.checkpoint import load_detector
 
     fc, features, data = _load(cache_root, dataset, "test", None)
     if data.num_frames == 0:
@@ -79,10 +79,10 @@ def bench_env(cache_root: Path, dataset: str = "synthetic-quick", frames: int = 
 def bench_train(cache_root: Path, dataset: str = "synthetic-quick", episodes: int = 3000, reward: str = "label-free",
                 parallel: int | None = None, threads: int = 1, fused_update: bool = True) -> dict[str, Any]:
     """Training throughput at the paper's settings (one update per episode, batch 128, 40 slots) on ``dataset``."""
-    from .ddqn import TrainConfig, train_ddqn
-    from .perception.features import FeaturesCache
-    from .data.frames import FramesCache
-    from .scheduling_data import features_path_for, load_scheduling_data
+    from ..rl.ddqn import TrainConfig, train_ddqn
+    from ..perception.features import FeaturesCache
+    from ..data.frames import FramesCache
+    from ..scheduling.data import features_path_for, load_scheduling_data
 
     root = Path(cache_root)
     frames = FramesCache(root / dataset / "frames.h5")
@@ -178,8 +178,8 @@ def _sb3_learn(kind: str, data: Any, cfg: EnvConfig, episodes: int, envs: int, a
     import torch
     from stable_baselines3.common.vec_env import VecMonitor
 
-    from .gym_env import SchedulingGymEnv
-    from .sb3 import SchedulingVecEnv, dqn_settings
+    from ..scheduling.gym_env import SchedulingGymEnv
+    from ..scheduling.sb3 import SchedulingVecEnv, dqn_settings
 
     n_envs = 1 if kind == "single" else envs
     kwargs = dqn_settings(episodes, cfg.slots, n_envs, schedule_episodes=max(episodes, SB3_SCHEDULE_EPISODES),
@@ -211,9 +211,9 @@ def _sb3_learn(kind: str, data: Any, cfg: EnvConfig, episodes: int, envs: int, a
 def bench_sb3(cache_root: Path, dataset: str = "synthetic-quick", episodes: int = 500, envs: int = 100,
               algo: str = "dqn", reward: str = "label-free", repeats: int = 1, seed: int = 0) -> dict[str, Any]:
     """SB3 (DQN or QR-DQN) on the single Gymnasium env vs on the batched VecEnv, same settings
-    (:func:`~schedcp_cli.sb3.dqn_settings`: one gradient step per finished episode in both), and ``schedcp train``'s
+    (:func:`~schedcp_cli.scheduling.sb3.dqn_settings`: one gradient step per finished episode in both), and ``schedcp train``'s
     DDQN on the same episodes, side by side in this process: episodes/s, median of ``repeats`` interleaved runs."""
-    from .sb3 import require_sb3
+    from ..scheduling.sb3 import require_sb3
 
     require_sb3()
     if algo == "qrdqn":

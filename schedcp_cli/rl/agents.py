@@ -27,15 +27,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from . import __version__
-from .channel import ChannelConfig, validate_bandwidth, validate_channel_config
-from .config import check_number, to_dict, validate_name
+from .. import __version__
+from ..scheduling.channel import ChannelConfig, validate_bandwidth, validate_channel_config
+from ..config import check_number, to_dict, validate_name
 from .ddqn import (DDQNAgent, DDQNConfig, ReplayMemory, TrainConfig, TrainingInterrupted, TrainState, train_ddqn,
                    validate_train_config)
-from .env import EnvConfig, RewardConfig, SchedulingEnv, validate_reward_config
-from .errors import CacheError, SchedcpError
-from .io import atomic_path, sha256_json, write_json
-from .progress import NullProgress
+from ..scheduling.env import EnvConfig, RewardConfig, SchedulingEnv, validate_reward_config
+from ..errors import CacheError, SchedcpError
+from ..io import atomic_path, sha256_json, write_json
+from ..progress import NullProgress
 
 REWARDS = ("label-free", "label")
 DEFAULT_NAMES = {"label-free": "schedcp", "label": "schedcp_wl"}
@@ -84,7 +84,7 @@ def agent_dir(cache_root: Path, dataset: str, name: str, seed: int) -> Path:
 
 def validate_train_stage(cfg: TrainStageConfig) -> None:
     """Every option of a training in range before anything is read or allocated (one-line errors)."""
-    from .evaluate import validate_interval
+    from ..study.evaluate import validate_interval
 
     if cfg.reward not in REWARDS:
         raise SchedcpError(f"--reward '{cfg.reward}': expected one of {', '.join(REWARDS)}")
@@ -125,7 +125,7 @@ def run_train(cfg: TrainStageConfig, cache_root: str | Path = "cache", *, resume
 
     The seed folder is locked while the run writes it: a second run of the same agent and seed fails at once
     (``wait``: waits for the first). ``resume`` continues from ``resume.pt`` exactly where the run stopped."""
-    from .locks import artifact_lock
+    from ..locks import artifact_lock
 
     validate_train_stage(cfg)
     root = Path(cache_root)
@@ -136,9 +136,9 @@ def run_train(cfg: TrainStageConfig, cache_root: str | Path = "cache", *, resume
 
 
 def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, progress, on_progress) -> TrainResult:
-    from .data.frames import FramesCache
-    from .perception.features import FeaturesCache
-    from .scheduling_data import features_path_for, load_scheduling_data
+    from ..data.frames import FramesCache
+    from ..perception.features import FeaturesCache
+    from ..scheduling.data import features_path_for, load_scheduling_data
 
     progress = progress or NullProgress()
     ddir = root / cfg.dataset
@@ -199,7 +199,7 @@ def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, pr
     done_eps = state.episode - start_episode
     curve = _curve(cfg, state, val_split, len(val_frames))
     try:
-        from .plots import plot_training_curves
+        from ..study.plots import plot_training_curves
 
         plot_training_curves(out.parent)
     except ImportError:  # pragma: no cover - matplotlib is a dependency
@@ -461,7 +461,7 @@ def agent_status(cfg: TrainStageConfig, cache_root: str | Path = "cache") -> str
     """``current``: a checkpoint of this config trained for ``cfg.train.episodes`` on the current features cache;
     ``partial``: the same, fewer episodes, with its resume state (resume it); ``stale``: this config trained on
     another features cache (`schedcp pretrain` has run since: train afresh); ``missing``: anything else."""
-    from .scheduling_data import features_path_for
+    from ..scheduling.data import features_path_for
 
     root = Path(cache_root)
     out = agent_dir(root, cfg.dataset, cfg.agent_name, cfg.seed)

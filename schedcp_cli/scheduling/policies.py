@@ -10,10 +10,10 @@ name it), with keyword options ``--method-option NAME.key=value`` (see :func:`lo
 protocol, checked when the plug-in is loaded (:class:`Policy`, :func:`check_policy`):
 
 - ``name``: a non-empty string, the method's name in the result tables and ``eval.json``;
-- ``reset(env)``: called before every batch of episodes with the :class:`~schedcp_cli.env.SchedulingEnv` (``env.n``
+- ``reset(env)``: called before every batch of episodes with the :class:`~schedcp_cli.scheduling.env.SchedulingEnv` (``env.n``
   collaborators, ``env.e`` episodes, ``env.cfg`` its config, ``env.observation(...)``);
 - ``act(obs, info) -> actions``: ``obs`` float32 (E, D), the observation of every training path
-  (:meth:`~schedcp_cli.env.SchedulingEnv.observation`); ``info`` what the ego knows at the slot's start; returns E
+  (:meth:`~schedcp_cli.scheduling.env.SchedulingEnv.observation`); ``info`` what the ego knows at the slot's start; returns E
   integers in [0, N).
 """
 
@@ -27,7 +27,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from .errors import SchedcpError
+from ..errors import SchedcpError
 
 
 @runtime_checkable

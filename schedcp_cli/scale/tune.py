@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .errors import SchedcpError
+from ..errors import SchedcpError
 from .sweep import require_ray
 
 DEFAULT_SPACE = {
@@ -54,7 +54,7 @@ class TuneConfig:
 
 
 def load_tune_toml(path: Path) -> TuneConfig:
-    from .config import load_toml, set_field
+    from ..config import load_toml, set_field
 
     doc = load_toml(path, sections=("tune",))
     t = dict(doc.get("tune", {}))
@@ -72,7 +72,7 @@ def load_tune_toml(path: Path) -> TuneConfig:
 
 
 def validate(cfg: TuneConfig, where: str = "tune") -> None:
-    from .ddqn import DDQNConfig, TrainConfig
+    from ..rl.ddqn import DDQNConfig, TrainConfig
 
     if cfg.scheduler not in ("asha", "random"):
         raise SchedcpError(f"{where}: scheduler '{cfg.scheduler}'", hint="asha or random")
@@ -82,7 +82,7 @@ def validate(cfg: TuneConfig, where: str = "tune") -> None:
         raise SchedcpError(f"{where}: num_samples must be >= 1 and episodes >= 100")
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", str(cfg.name)):
         raise SchedcpError(f"{where}: name '{cfg.name}' may hold letters, digits, '_', '-', '.' only")
-    from .config import check_number, validate_name
+    from ..config import check_number, validate_name
 
     validate_name(cfg.name, f"{where}: name")
     validate_name(cfg.dataset, f"{where}: dataset")
@@ -121,7 +121,7 @@ def _ray_space(space: dict[str, dict[str, list]]) -> dict[str, Any]:
 
 
 def train_config_for(cfg: TuneConfig, params: dict[str, Any], agent_name: str):
-    from .agents import TrainStageConfig
+    from ..rl.agents import TrainStageConfig
 
     tcfg = TrainStageConfig(dataset=cfg.dataset, reward=cfg.reward, name=agent_name,
                             bandwidth_khz=cfg.bandwidth_khz, seed=cfg.seed)
@@ -137,7 +137,7 @@ def _tune_trainable(config: dict[str, Any]) -> None:
     import torch
     from ray import tune
 
-    from .agents import run_train
+    from ..rl.agents import run_train
 
     torch.set_num_threads(1)
     cfg = TuneConfig(**config["cfg"])
@@ -159,7 +159,7 @@ def run_tune(cfg: TuneConfig, cache_root: str | Path = "cache", *, wait: bool = 
              ) -> dict[str, Any]:
     """Run the search; write the best config as TOML and the search as JSON. Returns the summary. The search is
     locked while it runs (a second run of it fails at once, or waits with ``wait``)."""
-    from .locks import artifact_lock
+    from ..locks import artifact_lock
 
     validate(cfg)
     root = Path(cache_root).resolve()
@@ -171,8 +171,8 @@ def run_tune(cfg: TuneConfig, cache_root: str | Path = "cache", *, wait: bool = 
 
 
 def _run_tune(cfg: TuneConfig, root: Path, ddir: Path) -> dict[str, Any]:
-    from .io import atomic_path, write_json
-    from .scheduling_data import features_path_for
+    from ..io import atomic_path, write_json
+    from ..scheduling.data import features_path_for
 
     features_path_for(root, cfg.dataset)
     require_ray()
@@ -240,7 +240,7 @@ def _toml_value(v: Any) -> str:
 
 def _typed(params: dict[str, Any]) -> dict[str, Any]:
     """Values cast to the type of the config field they set (a sampled 128.0 batch is the int 128)."""
-    from .ddqn import DDQNConfig, TrainConfig
+    from ..rl.ddqn import DDQNConfig, TrainConfig
 
     out = {}
     for key, value in params.items():

@@ -29,8 +29,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .errors import CacheError, SchedcpError
-from .progress import NullProgress
+from ..errors import CacheError, SchedcpError
+from ..progress import NullProgress
 
 PAPER_TABLE_I = {
     "true_to_false_pct": {2: 0.80, 3: 0.78, 4: 0.78, 5: 0.71},
@@ -145,9 +145,9 @@ def cached_frames(features, rows: np.ndarray) -> Iterator[FrameTau]:
 
 def direct_frames(bundle, frames, indices: np.ndarray) -> Iterator[FrameTau]:
     """Encoded on the fly by ``bundle`` (frames of another dataset, e.g. with 5 collaborators)."""
-    from .perception.anchors import assign_targets
-    from .perception.dataset import load_samples
-    from .perception.features import encode_agents, subset_tables
+    from ..perception.anchors import assign_targets
+    from ..perception.dataset import load_samples
+    from ..perception.features import encode_agents, subset_tables
 
     for lo in range(0, len(indices), 16):
         for s in load_samples(frames, indices[lo:lo + 16], bundle.cfg.min_points_gt):
@@ -160,11 +160,11 @@ def direct_frames(bundle, frames, indices: np.ndarray) -> Iterator[FrameTau]:
 
 def run_observations(cfg: ObservationConfig, cache_root: str | Path = "cache", progress=None) -> dict[str, Any]:
     """Table I on the frames of ``cfg.frames_from`` (default ``cfg.dataset``) with ``cfg.dataset``'s detector."""
-    from .data.frames import SPLIT_CODES, FramesCache
-    from .io import sha256_file
-    from .perception.checkpoint import load_detector
-    from .perception.features import FeaturesCache
-    from .scheduling_data import features_path_for
+    from ..data.frames import SPLIT_CODES, FramesCache
+    from ..io import sha256_file
+    from ..perception.checkpoint import load_detector
+    from ..perception.features import FeaturesCache
+    from ..scheduling.data import features_path_for
 
     progress = progress or NullProgress()
     root = Path(cache_root)

@@ -1,6 +1,6 @@
 """Stable-Baselines3 on the batched scheduling environment (``pip install -e ".[sb3]"``).
 
-- :class:`SchedulingVecEnv`: the batched :class:`~schedcp_cli.env.SchedulingEnv` (E episodes stepped at once by
+- :class:`SchedulingVecEnv`: the batched :class:`~schedcp_cli.scheduling.env.SchedulingEnv` (E episodes stepped at once by
   numpy) as an SB3 ``VecEnv``, so SB3's off-policy algorithms collect E transitions per call instead of one. All E
   episodes start and end together (one sensor interval is T slots): at the last slot every ``done`` is True, each
   ``info`` holds ``terminal_observation`` (what SB3 stores as s' of the terminal transition) and
@@ -10,7 +10,7 @@
 - :func:`dqn_settings`: SB3 DQN keyword arguments at ``schedcp train``'s settings (network, optimiser, memory,
   exploration, one update per finished episode, target copy every 10 episodes).
 - :class:`SB3Scheduler`: a saved SB3 DQN / QR-DQN model as a ``schedcp eval`` plug-in
-  (``--methods schedcp_cli.sb3:SB3Scheduler --method-option sb3.model=path/dqn_{seed}.zip``). The model file is read
+  (``--methods schedcp_cli.scheduling.sb3:SB3Scheduler --method-option sb3.model=path/dqn_{seed}.zip``). The model file is read
   as data (the JSON description and the ``policy.pth`` weights, ``torch.load(weights_only=True)``), never unpickled.
 """
 
@@ -24,7 +24,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from .env import OBS_BOUND, EnvConfig, SchedulingData, SchedulingEnv, state_dim
-from .errors import SchedcpError
+from ..errors import SchedcpError
 
 INSTALL_HINT = 'pip install -e ".[sb3]" (stable-baselines3, sb3-contrib)'
 
@@ -130,14 +130,14 @@ QRDQN_QUANTILES = 25  # sb3-contrib's default of 200 trained 8x fewer episodes/s
 def dqn_settings(episodes: int, slots: int, num_envs: int, ddqn: Any = None,
                  schedule_episodes: int | None = None, algo: str = "dqn",
                  n_quantiles: int = QRDQN_QUANTILES) -> dict[str, Any]:
-    """SB3 ``DQN`` keyword arguments at ``schedcp train``'s settings (:class:`~schedcp_cli.ddqn.DDQNConfig`), in
+    """SB3 ``DQN`` keyword arguments at ``schedcp train``'s settings (:class:`~schedcp_cli.rl.ddqn.DDQNConfig`), in
     SB3's units (transitions): one gradient step per finished episode (``train_freq`` T steps, ``num_envs`` gradient
     steps), target copied every 10 episodes, epsilon 1 -> 0.02 over the first 16,000 episodes (of
     ``schedule_episodes``, default ``episodes``: a shorter run with the schedule of a longer one), Huber loss, grad
     norm clip 10, Adam with torch's fused kernel (the same step; SB3's default is the per-tensor loop). Not the same:
     SB3's DQN target is not double-Q, and its exploration draws one coin per step for all E episodes. For
     ``algo="qrdqn"`` (sb3-contrib's QR-DQN) the same settings, with ``n_quantiles`` quantiles."""
-    from .ddqn import DDQNConfig
+    from ..rl.ddqn import DDQNConfig
 
     dq = ddqn or DDQNConfig()
     kwargs = {

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .errors import SchedcpError
+from ..errors import SchedcpError
 
 
 @dataclass
@@ -58,7 +58,7 @@ class TrainConfig:
 
 def validate_ddqn_config(cfg: DDQNConfig, where: str = "ddqn") -> None:
     """Every hyperparameter in its range (a NaN, a negative learning rate or an empty batch is a one-line error)."""
-    from .config import check_number
+    from ..config import check_number
 
     if not isinstance(cfg.hidden, (tuple, list)) or not cfg.hidden:
         raise SchedcpError(f"{where}.hidden = {cfg.hidden!r}: expected a list of layer widths")
@@ -81,7 +81,7 @@ def validate_ddqn_config(cfg: DDQNConfig, where: str = "ddqn") -> None:
 
 def validate_train_config(cfg: TrainConfig, where: str = "train") -> None:
     """The training schedule in range, and its DDQN hyperparameters (:func:`validate_ddqn_config`)."""
-    from .config import check_number
+    from ..config import check_number
 
     check_number(cfg.episodes, f"{where}.episodes", minimum=1, integer=True)
     check_number(cfg.parallel_episodes, f"{where}.parallel_episodes", minimum=1, maximum=100_000, integer=True)

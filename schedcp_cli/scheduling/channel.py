@@ -52,7 +52,7 @@ class ChannelConfig:
 
 def validate_channel_config(cfg: ChannelConfig, where: str = "channel") -> None:
     """Every Table II quantity a finite number, the positive ones positive."""
-    from .config import check_number
+    from ..config import check_number
 
     for name in ("carrier_ghz", "bandwidth_khz", "shadowing_decorrelation_m", "slot_ms", "bits_per_cell",
                  "min_distance_m", "min_bandwidth_khz", "max_bandwidth_khz"):
@@ -66,7 +66,7 @@ def validate_channel_config(cfg: ChannelConfig, where: str = "channel") -> None:
 
 
 def validate_bandwidth(cfg: ChannelConfig, bandwidth_khz: float) -> None:
-    from .errors import SchedcpError
+    from ..errors import SchedcpError
 
     if not (cfg.min_bandwidth_khz <= bandwidth_khz <= cfg.max_bandwidth_khz):
         raise SchedcpError(

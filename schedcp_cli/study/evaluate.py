@@ -14,13 +14,13 @@ from typing import Any
 
 import numpy as np
 
-from .channel import ChannelConfig, validate_bandwidth
-from .config import DEFAULT_BANDWIDTHS, parse_bandwidths_khz
-from .env import EnvConfig, SchedulingEnv
-from .errors import SchedcpError
-from .oracle import OracleConfig, oracle_rollout, validate_oracle
-from .policies import BOUNDS, BUILTIN, PAPER_BASELINES, load_policy, method_label, split_alias
-from .progress import NullProgress
+from ..scheduling.channel import ChannelConfig, validate_bandwidth
+from ..config import DEFAULT_BANDWIDTHS, parse_bandwidths_khz
+from ..scheduling.env import EnvConfig, SchedulingEnv
+from ..errors import SchedcpError
+from ..scheduling.oracle import OracleConfig, oracle_rollout, validate_oracle
+from ..scheduling.policies import BOUNDS, BUILTIN, PAPER_BASELINES, load_policy, method_label, split_alias
+from ..progress import NullProgress
 
 DEFAULT_METHODS = ("nearest", "round_robin", "max_rate", "random", "proportional_fair", "greedy",
                    "no_collab", "full_collab", "oracle")
@@ -94,7 +94,7 @@ def bound_result(env: SchedulingEnv, frames: np.ndarray, which: str) -> RolloutR
         env.mask = np.broadcast_to(bits[:, None], env.mask.shape).astype(np.int64).copy()
     tau0 = env.tau_e.copy()
     env.tau_e = env._gather(env.data.tau_e)
-    from .env import label_free_utility
+    from ..scheduling.env import label_free_utility
 
     util = label_free_utility(env.tau_e, tau0, env.zeta, env.cfg.rewards.xi, env.mask != 0)
     e = len(frames)
@@ -129,7 +129,7 @@ def mean_ci95(values: np.ndarray) -> tuple[float, float]:
 
 def resolve_methods(requested: list[str] | None, agents_dir: Path) -> list[str]:
     """The methods to run; learned agents need their checkpoint (one-line error naming the command otherwise)."""
-    from .config import validate_name
+    from ..config import validate_name
 
     trained = [m for m in LEARNED if (agents_dir / m).is_dir()]
     if requested is None:
@@ -184,7 +184,7 @@ def validate_interval(channel: ChannelConfig, interval_ms: float) -> None:
     before anything is allocated for it)."""
     import math
 
-    from .config import MAX_INTERVAL_MS
+    from ..config import MAX_INTERVAL_MS
 
     slot = channel.slot_ms
     if isinstance(interval_ms, bool) or not isinstance(interval_ms, (int, float)) or not math.isfinite(interval_ms):
@@ -226,10 +226,10 @@ def evaluate_seeds(cfg: EvalConfig, cache_root: str | Path, methods: list[str], 
 
 def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indices: list[int], progress, task
                     ) -> SeedResults:
-    from .data.frames import FramesCache
-    from .perception.ap import ap_from_frame_matches
-    from .perception.features import FeaturesCache
-    from .scheduling_data import FrameMatcher, features_path_for, load_scheduling_data, vehicle_box_tables
+    from ..data.frames import FramesCache
+    from ..perception.ap import ap_from_frame_matches
+    from ..perception.features import FeaturesCache
+    from ..scheduling.data import FrameMatcher, features_path_for, load_scheduling_data, vehicle_box_tables
 
     ddir = root / cfg.dataset
     frames = FramesCache(ddir / "frames.h5")
@@ -304,9 +304,9 @@ def eval_workers(cfg: EvalConfig) -> int:
 
 def validate_eval_config(cfg: EvalConfig) -> None:
     """Every option of an evaluation in range before anything is read or allocated (one-line errors)."""
-    from .channel import validate_channel_config
-    from .config import MAX_BANDWIDTHS, check_number, validate_name
-    from .data.frames import SPLITS
+    from ..scheduling.channel import validate_channel_config
+    from ..config import MAX_BANDWIDTHS, check_number, validate_name
+    from ..data.frames import SPLITS
 
     validate_name(cfg.dataset, "--dataset")
     validate_channel_config(cfg.channel)
@@ -327,7 +327,7 @@ def validate_eval_config(cfg: EvalConfig) -> None:
         raise SchedcpError("--methods: no method given")
     check_number(cfg.first_seed, "--first-seed", minimum=0, integer=True)
     check_number(cfg.workers, "--workers", minimum=0, maximum=64, integer=True)
-    from .agents import AGENT_WEIGHTS
+    from ..rl.agents import AGENT_WEIGHTS
 
     if cfg.agent_weights not in AGENT_WEIGHTS:
         raise SchedcpError(f"--agent-weights '{cfg.agent_weights}': expected {' or '.join(AGENT_WEIGHTS)}")
@@ -337,9 +337,9 @@ def validate_eval_config(cfg: EvalConfig) -> None:
 def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -> EvalResult:
     """Evaluate every method at every bandwidth over ``cfg.seeds`` channel seeds on the test frames; the seeds run
     in worker processes (``cfg.workers``), the result is the same as one after another."""
-    from .data.frames import FramesCache
-    from .perception.features import FeaturesCache
-    from .scheduling_data import features_path_for
+    from ..data.frames import FramesCache
+    from ..perception.features import FeaturesCache
+    from ..scheduling.data import features_path_for
 
     progress = progress or NullProgress()
     validate_eval_config(cfg)
@@ -444,7 +444,7 @@ def paired_comparisons(per_seed: dict[str, dict[str, np.ndarray]], frame_matches
     For every method, bandwidth and AP metric: the difference to (a) the best of the paper's baselines (Nearest, RR,
     Max Rate; "best" by the mean at that bandwidth), (b) the best of every built-in heuristic, and (c) each of the
     paper's baselines and Greedy, each with its paired 95 % bootstrap interval that resamples test scenes and seeds
-    (:mod:`schedcp_cli.significance`)."""
+    (:mod:`schedcp_cli.study.significance`)."""
     from .significance import (BOOTSTRAP_REPLICATES, LEVEL, PooledMatches, draw_resamples, paired_difference,
                                percentile_interval, replicate_aps, seed_mean)
 
@@ -531,7 +531,7 @@ def _make_policy(name: str, agents_dir: Path, seed: int, num_collaborators: int,
     """A built-in or imported scheduler (with its ``options``, the evaluation seed passed on), or a trained agent
     (its ``weights``; refused when trained on another features cache than ``features_file``)."""
     if split_alias(name)[0] is None and ":" not in name and (agents_dir / name).is_dir():
-        from .agents import load_agent_policy
+        from ..rl.agents import load_agent_policy
 
         return load_agent_policy(agents_dir / name, seed=seed, num_collaborators=num_collaborators, weights=weights,
                                  features_file=features_file)
@@ -540,8 +540,8 @@ def _make_policy(name: str, agents_dir: Path, seed: int, num_collaborators: int,
 
 def _check_features_match(features, frames) -> None:
     """The features must come from this frames cache and from the detector now in ``detector/detector.pt``."""
-    from .errors import CacheError
-    from .io import sha256_file
+    from ..errors import CacheError
+    from ..io import sha256_file
 
     fh = features.attrs.get("frames_input_hash")
     if fh is not None and fh != frames.attrs.get("input_hash"):

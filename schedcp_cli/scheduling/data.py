@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 
 from .channel import ChannelConfig, update_shadowing_db
-from .data.frames import SPLIT_CODES, FramesCache
+from ..data.frames import SPLIT_CODES, FramesCache
 from .env import SchedulingData
-from .errors import CacheError
+from ..errors import CacheError
 
 
 def link_geometry(frames: FramesCache, indices: np.ndarray, channel: ChannelConfig
@@ -117,9 +117,9 @@ def vehicle_box_tables(features, rows: np.ndarray) -> tuple[np.ndarray, np.ndarr
     A positive anchor's GT box is its regression target decoded (the labelled box nearest to it identifies the
     vehicle); its prediction is the subset's regression output decoded, with the direction bin
     applied to both, so the IoU is the localisation AP@0.5 / AP@0.7 checks."""
-    from .perception.anchors import apply_direction, decode_boxes
-    from .perception.config import detector_config_from_dict
-    from .perception.geometry import box_corners_bev, quad_intersection_area
+    from ..perception.anchors import apply_direction, decode_boxes
+    from ..perception.config import detector_config_from_dict
+    from ..perception.geometry import box_corners_bev, quad_intersection_area
 
     cfg = detector_config_from_dict(features.detector_config)
     anchors = features.anchors  # (H, W, A, 7)
@@ -182,7 +182,7 @@ class FrameMatcher:
     detector fires share one decode and one match. Each frame's head-output tables and GT are read once."""
 
     def __init__(self, features, rows_by_frame: dict[int, int], thresholds: tuple[float, ...] = (0.5, 0.7)):
-        from .perception.config import detector_config_from_dict
+        from ..perception.config import detector_config_from_dict
 
         self.features = features
         self.rows = rows_by_frame
@@ -220,8 +220,8 @@ class FrameMatcher:
     def matches(self, frame_id: int, mask: np.ndarray) -> dict[float, tuple[np.ndarray, np.ndarray, int]]:
         """Per IoU threshold, (scores, is_tp, num_gt) of the detections decoded at per-cell subsets ``mask``: the
         plain path, one frame through decode_detections and match_frame_thresholds."""
-        from .perception.ap import match_frame_thresholds
-        from .perception.decode import decode_detections
+        from ..perception.ap import match_frame_thresholds
+        from ..perception.decode import decode_detections
 
         self.lookups += 1
         row = self.rows[int(frame_id)]
@@ -242,9 +242,9 @@ def decode_final(features, rows_by_frame: dict[int, int], frame_ids: np.ndarray,
                  tables_cache: dict[int, dict[str, np.ndarray]] | None = None) -> EpisodeOutcome:
     """Decode each episode's detections from the head-output tables at its final per-cell received sets
     (``tables_cache``: a dict the caller keeps, so each frame's tables are read from disk once)."""
-    from .perception.config import detector_config_from_dict
-    from .perception.decode import decode_detections
-    from .perception.features import gather_subset_tables
+    from ..perception.config import detector_config_from_dict
+    from ..perception.decode import decode_detections
+    from ..perception.features import gather_subset_tables
 
     cfg = detector_config_from_dict(features.detector_config)
     anchors = features.anchors
@@ -272,7 +272,7 @@ def features_path_for(cache_root: Path, dataset: str) -> Path:
     cache never reads another's features)."""
     import json
 
-    from .config import validate_name
+    from ..config import validate_name
 
     ddir = Path(cache_root) / validate_name(dataset, "--dataset")
     rec = ddir / "results" / "pretrain.json"

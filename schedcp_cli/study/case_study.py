@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from .channel import ChannelConfig, validate_bandwidth
-from .errors import CacheError, SchedcpError
-from .progress import NullProgress
+from ..scheduling.channel import ChannelConfig, validate_bandwidth
+from ..errors import CacheError, SchedcpError
+from ..progress import NullProgress
 
 CASE_METHODS = ("schedcp", "schedcp_wl", "nearest", "round_robin", "max_rate", "proportional_fair", "greedy")
 REFERENCE = ("no_collab", "full_collab")
@@ -78,7 +78,7 @@ def _require(path: Path, what: str, fix: str) -> None:
 
 def _world_lidar(ddir: Path):
     """The LiDAR of the dataset's synthetic world (so the scene is scanned like the training data)."""
-    from .config import LidarConfig, from_dict
+    from ..config import LidarConfig, from_dict
 
     manifest = ddir / "raw" / "world_manifest.json"
     if manifest.is_file():
@@ -120,18 +120,18 @@ def _slot_labels(frames) -> list[str]:
 
 def occlusion_scene_source(cfg: CaseStudyConfig, root: Path, progress=None) -> CaseSource:
     """Write the occlusion scene as a one-scene V2X-Sim dataset, preprocess it and encode it (each step cached)."""
-    from .config import PreprocessConfig, from_dict
-    from .data.frames import FramesCache
-    from .data.preprocess import run_preprocess
-    from .io import atomic_dir, sha256_file, write_json
-    from .perception.checkpoint import load_detector
-    from .perception.config import PretrainConfig
-    from .perception.features import FeaturesCache
-    from .perception.pretrain import build_features_cache, features_hash
-    from .world import CASE_STUDY_TARGETS, build_case_study_scene
-    from .world.case_study import CASE_AGENT_NAMES
-    from .world.traffic import instance_token
-    from .world.v2xsim_writer import write_v2xsim
+    from ..config import PreprocessConfig, from_dict
+    from ..data.frames import FramesCache
+    from ..data.preprocess import run_preprocess
+    from ..io import atomic_dir, sha256_file, write_json
+    from ..perception.checkpoint import load_detector
+    from ..perception.config import PretrainConfig
+    from ..perception.features import FeaturesCache
+    from ..perception.pretrain import build_features_cache, features_hash
+    from ..world import CASE_STUDY_TARGETS, build_case_study_scene
+    from ..world.case_study import CASE_AGENT_NAMES
+    from ..world.traffic import instance_token
+    from ..world.v2xsim_writer import write_v2xsim
 
     progress = progress or NullProgress()
     ddir = root / cfg.dataset
@@ -190,9 +190,9 @@ def occlusion_scene_source(cfg: CaseStudyConfig, root: Path, progress=None) -> C
 
 def dataset_frame_source(cfg: CaseStudyConfig, root: Path) -> CaseSource:
     """A frame of the dataset's own caches (any split)."""
-    from .data.frames import FramesCache
-    from .perception.features import FeaturesCache
-    from .scheduling_data import features_path_for
+    from ..data.frames import FramesCache
+    from ..perception.features import FeaturesCache
+    from ..scheduling.data import features_path_for
 
     ddir = root / cfg.dataset
     _require(ddir / "frames.h5", "frames cache", f"run `schedcp preprocess --dataset {cfg.dataset}` first")
@@ -224,7 +224,7 @@ def hidden_vehicles(num_points: np.ndarray, ignore: np.ndarray, owner: np.ndarra
 def recovered_by(det_boxes: np.ndarray, det_scores: np.ndarray, gt: np.ndarray, which: np.ndarray,
                  score_threshold: float, iou_threshold: float) -> np.ndarray:
     """Which GT boxes of ``which`` a detection (score >= threshold) overlaps with BEV IoU >= ``iou_threshold``."""
-    from .perception.ap import rotated_iou_bev
+    from ..perception.ap import rotated_iou_bev
 
     keep = det_scores >= score_threshold
     if len(which) == 0 or not keep.any():
@@ -277,12 +277,12 @@ def decision_phases(actions: np.ndarray, rates: np.ndarray, remaining: np.ndarra
 
 def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progress=None) -> CaseStudyResult:
     """Replay one frame for every method on one channel draw; returns the per-slot series and the detections."""
-    from .env import EnvConfig, SchedulingEnv
+    from ..scheduling.env import EnvConfig, SchedulingEnv
     from .evaluate import _make_policy, bound_result, resolve_methods, rollout, validate_interval
-    from .perception.ap import evaluate_ap
-    from .config import validate_name
-    from .io import cache_relative
-    from .scheduling_data import decode_final, features_path_for, load_scheduling_data
+    from ..perception.ap import evaluate_ap
+    from ..config import validate_name
+    from ..io import cache_relative
+    from ..scheduling.data import decode_final, features_path_for, load_scheduling_data
 
     progress = progress or NullProgress()
     root = Path(cache_root)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .errors import CacheError
+from ..errors import CacheError
 
 # The paper's stated numbers (V2X-Sim, DiscoNet backbone), for side-by-side reading only.
 PAPER_RATES_MBPS = {  # Table IV
@@ -443,7 +443,7 @@ def _interval_section(r: Report, ddir: Path, ev: dict | None) -> None:
                 cells.append("-" if b is None else _mci(s["methods"][m], metric, b))
             rows.append([NAMES.get(m, m)] + cells)
         r.table([f"{label} at {bw:g} kHz"] + [f"{iv:g} ms" for iv, _ in runs], rows)
-    from .io import write_json
+    from ..io import write_json
     from .plots import plot_ap_vs_interval
 
     table = {"bandwidth_khz": bw, "intervals_ms": [iv for iv, _ in runs], "methods": {}}
@@ -560,7 +560,7 @@ def _case_section(r: Report, cs: dict, fig: Path) -> None:
 
 def write_report(ddir: Path) -> tuple[Path, Path]:
     """Write report.md and report.html under ``ddir`` atomically; returns both paths."""
-    from .io import atomic_path
+    from ..io import atomic_path
 
     if not ddir.is_dir():
         raise CacheError(f"{ddir}: no such dataset in the cache", hint="run `schedcp demo` or the stages first")

@@ -1,6 +1,6 @@
 """Direct mode of the scheduling environment: fusion + heads run on the received features at every step.
 
-The same environment as :class:`~schedcp_cli.env.SchedulingEnv` (same channel, selection order, state and rewards),
+The same environment as :class:`~schedcp_cli.scheduling.env.SchedulingEnv` (same channel, selection order, state and rewards),
 but tau_e^t and the per-cell losses come from the network instead of the subset tables. It is the reference the
 tables are tested against and the baseline of ``schedcp bench env``, and the fallback for N too large for 2^N tables.
 """
@@ -27,7 +27,7 @@ class DirectSchedulingEnv(SchedulingEnv):
         self._cache: dict[int, tuple] = {}
 
     def _frame_inputs(self, f: int) -> tuple:
-        from .perception.features import targets_to_tensors
+        from ..perception.features import targets_to_tensors
 
         if f not in self._cache:
             row = self.rows_by_frame[int(self.data.frame_ids[f])]
@@ -38,7 +38,7 @@ class DirectSchedulingEnv(SchedulingEnv):
         return self._cache[f]
 
     def fused_outputs(self) -> tuple[np.ndarray, np.ndarray]:
-        from .perception.features import fuse_and_predict_direct
+        from ..perception.features import fuse_and_predict_direct
 
         h, w = self.data.grid_shape
         tau = np.zeros((self.e, self.c), np.float32)
@@ -58,7 +58,7 @@ class DirectSchedulingEnv(SchedulingEnv):
         return tau[ep, cells], loss[ep, cells]
 
     def final_l_cls(self) -> np.ndarray:
-        from .perception.features import fuse_and_predict_direct
+        from ..perception.features import fuse_and_predict_direct
 
         h, w = self.data.grid_shape
         out = np.zeros(self.e)

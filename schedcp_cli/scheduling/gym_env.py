@@ -1,19 +1,19 @@
 """Gymnasium adapters of the scheduling environment, so any RL library can train a scheduler on it.
 
 - ``SchedulingGymEnv``: one episode (one sensor interval of one frame) as a ``gymnasium.Env``, registered as
-  ``schedcp/Scheduling-v0``; observation = eq. (state) (normalised, see :mod:`schedcp_cli.env`), action = which
+  ``schedcp/Scheduling-v0``; observation = eq. (state) (normalised, see :mod:`schedcp_cli.scheduling.env`), action = which
   collaborator transmits (``Discrete(N)``), reward = eq. (reward2) or eq. (reward). The observation is the batched
-  environment's own (:meth:`~schedcp_cli.env.SchedulingEnv.observation`, clipped to +-OBS_BOUND there), so a policy
+  environment's own (:meth:`~schedcp_cli.scheduling.env.SchedulingEnv.observation`, clipped to +-OBS_BOUND there), so a policy
   trained here sees in ``schedcp eval`` exactly what it saw in training.
 - ``SchedulingVectorEnv``: a ``gymnasium.vector.VectorEnv`` view of the natively batched environment (all
-  episodes start and end together; same-step autoreset). For Stable-Baselines3 use :mod:`schedcp_cli.sb3`, a
+  episodes start and end together; same-step autoreset). For Stable-Baselines3 use :mod:`schedcp_cli.scheduling.sb3`, a
   ``VecEnv`` of the same batched environment.
 
 Episodes drawn by the adapters (training) get a fresh channel each, keyed by (channel seed, episode count), as
 ``schedcp train`` does; an episode on a frame named in ``options`` gets that frame's paired draw, the one
 ``schedcp eval`` uses.
 
-Build either from a :class:`~schedcp_cli.env.SchedulingData` or from a cache
+Build either from a :class:`~schedcp_cli.scheduling.env.SchedulingData` or from a cache
 (``gymnasium.make("schedcp/Scheduling-v0", cache="cache", dataset="synthetic-quick", split="train")``).
 """
 
@@ -35,9 +35,9 @@ def _data_from_cache(cache: str, dataset: str, split: str, seed: int, max_frames
     from pathlib import Path
 
     from .channel import ChannelConfig
-    from .data.frames import FramesCache
-    from .perception.features import FeaturesCache
-    from .scheduling_data import features_path_for, load_scheduling_data
+    from ..data.frames import FramesCache
+    from ..perception.features import FeaturesCache
+    from .data import features_path_for, load_scheduling_data
 
     root = Path(cache)
     frames = FramesCache(root / dataset / "frames.h5")
@@ -137,7 +137,7 @@ class SchedulingVectorEnv(VectorEnv):
 def register() -> None:
     """Register ``schedcp/Scheduling-v0`` with Gymnasium (idempotent)."""
     if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="schedcp_cli.gym_env:SchedulingGymEnv")
+        gym.register(id=ENV_ID, entry_point="schedcp_cli.scheduling.gym_env:SchedulingGymEnv")
 
 
 register()

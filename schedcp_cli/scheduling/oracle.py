@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import SchedcpError
+from ..errors import SchedcpError
 
 PROXIES = ("localised", "scored", "detected")
 
@@ -116,7 +116,7 @@ def proxy_tables(tau_e: np.ndarray, vehicle_of_cell: np.ndarray, zeta: float, cf
                  box_iou: np.ndarray | None = None) -> ProxyTables:
     """The proxy's tables from tau_e (F, S, C), the labelled vehicle of each cell (F, C) (-1: none, -2: background,
     where a detection is a false one) and, for the "localised" proxy, the IoU of each cell's best positive box
-    (F, S, C) (:func:`schedcp_cli.scheduling_data.vehicle_box_tables`). Cells beside a vehicle (neither its nor
+    (F, S, C) (:func:`schedcp_cli.scheduling.data.vehicle_box_tables`). Cells beside a vehicle (neither its nor
     background: their anchors overlap it) count neither way: non-maximum suppression folds them into its
     detection."""
     veh = np.asarray(vehicle_of_cell, np.int64)
@@ -158,7 +158,7 @@ def schedule_search(tables: ProxyTables, order: np.ndarray, rank: np.ndarray, gr
     ``order`` / ``rank`` (F, N, C): each collaborator's transmission order and each cell's position in it; ``grids``
     (F, N, T): B_j^t per slot (the paired channel); ``present`` (F, N). Returns (actions (F, T), proxy (F,), exact)
     where exact says every schedule was enumerated. The delivered-cell arithmetic is that of
-    :meth:`schedcp_cli.env.SchedulingEnv.step`, so replaying the actions gives the same final masks."""
+    :meth:`schedcp_cli.scheduling.env.SchedulingEnv.step`, so replaying the actions gives the same final masks."""
     f, n, c = order.shape
     t_slots = grids.shape[-1]
     exact = n ** t_slots <= exact_limit
@@ -336,7 +336,7 @@ def oracle_rollout(env: Any, frames: np.ndarray, cfg: OracleConfig, candidates: 
     candidate's (RolloutResults of heuristics run on the same env and frames) where that one scores higher on the
     proxy; replayed through the environment, so every metric is measured as for any scheduler. The result carries
     ``proxy`` (E,) and ``exact``."""
-    from .evaluate import rollout
+    from ..study.evaluate import rollout
 
     validate_oracle(cfg)
     frames = np.asarray(frames, np.int64)

@@ -29,7 +29,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .errors import SchedcpError
+from ..errors import SchedcpError
 
 SECTIONS = ("train", "ddqn", "reward", "channel", "eval")
 RAY_HINT = 'pip install -e ".[ray]"  (Ray Tune is an optional extra)'
@@ -66,11 +66,11 @@ def _fields(cls) -> set[str]:
 
 
 def _check_key(key: str, where: str) -> tuple[str, str]:
-    from .agents import TrainStageConfig
-    from .channel import ChannelConfig
-    from .ddqn import DDQNConfig, TrainConfig
-    from .env import RewardConfig
-    from .evaluate import EvalConfig
+    from ..rl.agents import TrainStageConfig
+    from ..scheduling.channel import ChannelConfig
+    from ..rl.ddqn import DDQNConfig, TrainConfig
+    from ..scheduling.env import RewardConfig
+    from ..study.evaluate import EvalConfig
 
     if "." not in key:
         raise SchedcpError(f"{where}: '{key}' is not of the form section.field",
@@ -91,7 +91,7 @@ def _check_key(key: str, where: str) -> tuple[str, str]:
 def load_sweep_toml(path: Path) -> SweepConfig:
     """``[sweep]`` (name, dataset, cpus_per_trial, gpus_per_trial, max_concurrent), ``[sweep.grid]`` and the base
     sections ``[train]``, ``[ddqn]``, ``[reward]``, ``[channel]``, ``[eval]``."""
-    from .config import load_toml
+    from ..config import load_toml
 
     doc = load_toml(path)
     if "sweep" not in doc:
@@ -130,7 +130,7 @@ def load_sweep_toml(path: Path) -> SweepConfig:
 
 def validate_sweep_config(cfg: SweepConfig, where: str = "sweep") -> None:
     """Names that become folders, and the resources, checked (one-line errors)."""
-    from .config import check_number, validate_name
+    from ..config import check_number, validate_name
 
     validate_name(cfg.name, f"{where} name")
     validate_name(cfg.dataset, f"{where} dataset")
@@ -158,11 +158,11 @@ def _sections(cfg: SweepConfig, point: dict[str, Any]) -> dict[str, dict[str, An
 
 def build_train_config(dataset: str, sections: dict[str, dict[str, Any]], agent_name: str):
     """A :class:`TrainStageConfig` from the train / ddqn / reward / channel sections."""
-    from .agents import DEFAULT_EPISODES, TrainStageConfig
-    from .channel import ChannelConfig
-    from .config import from_dict
-    from .ddqn import DDQNConfig, TrainConfig
-    from .env import RewardConfig
+    from ..rl.agents import DEFAULT_EPISODES, TrainStageConfig
+    from ..scheduling.channel import ChannelConfig
+    from ..config import from_dict
+    from ..rl.ddqn import DDQNConfig, TrainConfig
+    from ..scheduling.env import RewardConfig
 
     tr = dict(sections["train"])
     stage_keys = _fields(TrainStageConfig)
@@ -183,9 +183,9 @@ def build_train_config(dataset: str, sections: dict[str, dict[str, Any]], agent_
 
 def _validate_trial(cfg: SweepConfig, trial: "Trial") -> None:
     """The trial's training and every eval variant, checked as ``schedcp train`` / ``eval`` check their options."""
-    from .agents import validate_train_stage
-    from .config import from_dict
-    from .evaluate import EvalConfig, validate_eval_config
+    from ..rl.agents import validate_train_stage
+    from ..config import from_dict
+    from ..study.evaluate import EvalConfig, validate_eval_config
 
     tcfg = build_train_config(cfg.dataset, trial.sections, trial.agent)
     validate_train_stage(tcfg)
@@ -223,7 +223,7 @@ class Trial:
 
 def plan_trials(cfg: SweepConfig) -> list[Trial]:
     """Group the grid by its training part: each group is one trial (one agent) with its eval variants."""
-    from .io import sha256_json
+    from ..io import sha256_json
 
     groups: dict[str, Trial] = {}
     for point in grid_points(cfg):
@@ -261,10 +261,10 @@ def _finished(path: Path, trial: Trial) -> bool:
 def run_trial(trial: dict[str, Any], dataset: str, root: str, report: Callable[[dict], None] | None = None
               ) -> dict[str, Any]:
     """Train (or resume) the trial's agent, evaluate every eval variant, write the trial's result atomically."""
-    from .agents import agent_status, run_train
-    from .config import from_dict
-    from .evaluate import EvalConfig, run_eval
-    from .io import write_json
+    from ..rl.agents import agent_status, run_train
+    from ..config import from_dict
+    from ..study.evaluate import EvalConfig, run_eval
+    from ..io import write_json
 
     t0 = time.perf_counter()
     tr = Trial(**trial)
@@ -304,7 +304,7 @@ def weights_sha256(checkpoint: Path) -> str:
     """SHA-256 of the online Q-network's weights in a checkpoint (names and bytes, in order)."""
     import hashlib
 
-    from .agents import _load_checkpoint
+    from ..rl.agents import _load_checkpoint
 
     sd = _load_checkpoint(checkpoint)["agent"]["online"]  # tensors and plain data only (weights_only=True)
     h = hashlib.sha256()
@@ -330,7 +330,7 @@ def run_sweep(cfg: SweepConfig, cache_root: str | Path = "cache", *, backend: st
     """Run the missing trials (Ray Tune, or ``backend="sequential"`` in this process), then merge every trial's
     result into ``results/sweep_<name>.json`` / ``.csv`` and the figure. Returns the merged summary. The sweep is
     locked while it runs (a second run of it fails at once, or waits with ``wait``)."""
-    from .locks import artifact_lock
+    from ..locks import artifact_lock
 
     validate_sweep_config(cfg)
     root = Path(cache_root).resolve()
@@ -342,7 +342,7 @@ def run_sweep(cfg: SweepConfig, cache_root: str | Path = "cache", *, backend: st
 
 
 def _run_sweep(cfg: SweepConfig, root: Path, ddir: Path, backend: str) -> dict[str, Any]:
-    from .scheduling_data import features_path_for
+    from ..scheduling.data import features_path_for
 
     features_path_for(root, cfg.dataset)  # one-line error when pretrain has not run
     trials = plan_trials(cfg)
@@ -420,7 +420,7 @@ METRICS = ("ap50", "ap70", "rate_mbps", "loss_det", "utility")
 def merge_results(cfg: SweepConfig, root: Path, trials: list[Trial]) -> dict[str, Any]:
     """Rows per (trial, eval variant, bandwidth) and groups (every grid key but ``train.seed``) with mean and 95 %
     interval over the seeds."""
-    from .evaluate import mean_ci95
+    from ..study.evaluate import mean_ci95
 
     rows = []
     for t in trials:
@@ -459,8 +459,8 @@ def write_sweep_outputs(summary: dict[str, Any], ddir: Path) -> list[Path]:
     import csv
     import io
 
-    from .io import atomic_path, write_json
-    from .plots import plot_sweep
+    from ..io import atomic_path, write_json
+    from ..study.plots import plot_sweep
 
     name = summary["sweep"]
     paths = [write_json(ddir / "results" / f"sweep_{name}.json", summary)]
