@@ -4,7 +4,7 @@
     python examples/gymnasium_loop.py
 
 Any library that takes a `gymnasium.Env` trains on it one episode at a time. For Stable-Baselines3 use the batched
-VecEnv instead (`schedcp_cli.scheduling.sb3.SchedulingVecEnv`, `examples/sb3_dqn.py`): same observations, E episodes per step.
+VecEnv instead (`schedcp_cli.rl.sb3.SchedulingVecEnv`, `examples/sb3_dqn.py`): same observations, E episodes per step.
 """
 
 from __future__ import annotations

@@ -6,11 +6,11 @@ built-in schedulers and SchedCP by `schedcp eval`, with no wrapper code of your 
     python examples/sb3_dqn.py --episodes 30000 --seeds 3 --algo qrdqn  # QR-DQN (25 quantiles)
 
 Each seed k trains on the training split with channel seed k (as `schedcp train --seed k`), E episodes at once
-through `schedcp_cli.scheduling.sb3.SchedulingVecEnv`, at `schedcp train`'s settings (`schedcp_cli.scheduling.sb3.dqn_settings`), and is
+through `schedcp_cli.rl.sb3.SchedulingVecEnv`, at `schedcp train`'s settings (`schedcp_cli.rl.sb3.dqn_settings`), and is
 saved as cache/<dataset>/sb3/<algo>_seed_<k>.zip (+ .json with its throughput). The evaluation it runs at the end is
 the plain command line, the models plugged in by import path with per-method options:
 
-    schedcp eval --seeds 3 --methods 'max_rate,greedy,schedcp,sb3_dqn=schedcp_cli.scheduling.sb3:SB3Scheduler' \\
+    schedcp eval --seeds 3 --methods 'max_rate,greedy,schedcp,sb3_dqn=schedcp_cli.rl.sb3:SB3Scheduler' \\
         --method-option 'sb3_dqn.model=cache/synthetic-quick/sb3/dqn_seed_{seed}.zip'
 
 (`{seed}` becomes the evaluation seed, so evaluation seed k uses the model trained with seed k.)
@@ -35,7 +35,7 @@ def train_one(root: Path, dataset: str, algo: str, seed: int, episodes: int, env
     from schedcp_cli.data.frames import FramesCache
     from schedcp_cli.scheduling.env import EnvConfig
     from schedcp_cli.perception.features import FeaturesCache
-    from schedcp_cli.scheduling.sb3 import SchedulingVecEnv, dqn_settings
+    from schedcp_cli.rl.sb3 import SchedulingVecEnv, dqn_settings
     from schedcp_cli.scheduling.data import features_path_for, load_scheduling_data
 
     frames = FramesCache(root / dataset / "frames.h5")
@@ -76,7 +76,7 @@ def eval_command(root: Path, dataset: str, algo: str, seeds: int, compare: str, 
                                                        or (root / dataset / "agents" / m).is_dir())]
     return [sys.executable, "-m", "schedcp_cli.cli", "eval", "--cache", str(root), "--dataset", dataset,
             "--bandwidth", bandwidth, "--seeds", str(seeds),
-            "--methods", ",".join([*methods, f"{name}=schedcp_cli.scheduling.sb3:SB3Scheduler"]),
+            "--methods", ",".join([*methods, f"{name}=schedcp_cli.rl.sb3:SB3Scheduler"]),
             "--method-option", f"{name}.model={model}"]
 
 

@@ -143,7 +143,7 @@ def test_one_observation_for_batched_gym_and_eval(tiny_pipeline):
             single.append(o)
         np.testing.assert_array_equal(np.stack(single), seen[f])
     pytest.importorskip("stable_baselines3")
-    from schedcp_cli.scheduling.sb3 import SchedulingVecEnv
+    from schedcp_cli.rl.sb3 import SchedulingVecEnv
 
     venv = SchedulingVecEnv(data, len(frames), cfg)
     venv.set_options({"frames": frames})

@@ -20,7 +20,7 @@ from typer.testing import CliRunner  # noqa: E402
 from schedcp_cli.cli import app  # noqa: E402
 from schedcp_cli.scheduling.env import EnvConfig  # noqa: E402
 from schedcp_cli.scheduling.gym_env import SchedulingGymEnv  # noqa: E402
-from schedcp_cli.scheduling.sb3 import SB3Scheduler, SchedulingVecEnv, dqn_settings  # noqa: E402
+from schedcp_cli.rl.sb3 import SB3Scheduler, SchedulingVecEnv, dqn_settings  # noqa: E402
 
 from envdata import random_scheduling_data  # noqa: E402
 

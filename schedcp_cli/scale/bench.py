@@ -179,7 +179,7 @@ def _sb3_learn(kind: str, data: Any, cfg: EnvConfig, episodes: int, envs: int, a
     from stable_baselines3.common.vec_env import VecMonitor
 
     from ..scheduling.gym_env import SchedulingGymEnv
-    from ..scheduling.sb3 import SchedulingVecEnv, dqn_settings
+    from ..rl.sb3 import SchedulingVecEnv, dqn_settings
 
     n_envs = 1 if kind == "single" else envs
     kwargs = dqn_settings(episodes, cfg.slots, n_envs, schedule_episodes=max(episodes, SB3_SCHEDULE_EPISODES),
@@ -211,9 +211,9 @@ def _sb3_learn(kind: str, data: Any, cfg: EnvConfig, episodes: int, envs: int, a
 def bench_sb3(cache_root: Path, dataset: str = "synthetic-quick", episodes: int = 500, envs: int = 100,
               algo: str = "dqn", reward: str = "label-free", repeats: int = 1, seed: int = 0) -> dict[str, Any]:
     """SB3 (DQN or QR-DQN) on the single Gymnasium env vs on the batched VecEnv, same settings
-    (:func:`~schedcp_cli.scheduling.sb3.dqn_settings`: one gradient step per finished episode in both), and ``schedcp train``'s
+    (:func:`~schedcp_cli.rl.sb3.dqn_settings`: one gradient step per finished episode in both), and ``schedcp train``'s
     DDQN on the same episodes, side by side in this process: episodes/s, median of ``repeats`` interleaved runs."""
-    from ..scheduling.sb3 import require_sb3
+    from ..rl.sb3 import require_sb3
 
     require_sb3()
     if algo == "qrdqn":

@@ -6,7 +6,7 @@
   environment's own (:meth:`~schedcp_cli.scheduling.env.SchedulingEnv.observation`, clipped to +-OBS_BOUND there), so a policy
   trained here sees in ``schedcp eval`` exactly what it saw in training.
 - ``SchedulingVectorEnv``: a ``gymnasium.vector.VectorEnv`` view of the natively batched environment (all
-  episodes start and end together; same-step autoreset). For Stable-Baselines3 use :mod:`schedcp_cli.scheduling.sb3`, a
+  episodes start and end together; same-step autoreset). For Stable-Baselines3 use :mod:`schedcp_cli.rl.sb3`, a
   ``VecEnv`` of the same batched environment.
 
 Episodes drawn by the adapters (training) get a fresh channel each, keyed by (channel seed, episode count), as

@@ -10,7 +10,7 @@
 - :func:`dqn_settings`: SB3 DQN keyword arguments at ``schedcp train``'s settings (network, optimiser, memory,
   exploration, one update per finished episode, target copy every 10 episodes).
 - :class:`SB3Scheduler`: a saved SB3 DQN / QR-DQN model as a ``schedcp eval`` plug-in
-  (``--methods schedcp_cli.scheduling.sb3:SB3Scheduler --method-option sb3.model=path/dqn_{seed}.zip``). The model file is read
+  (``--methods schedcp_cli.rl.sb3:SB3Scheduler --method-option sb3.model=path/dqn_{seed}.zip``). The model file is read
   as data (the JSON description and the ``policy.pth`` weights, ``torch.load(weights_only=True)``), never unpickled.
 """
 
@@ -23,7 +23,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from .env import OBS_BOUND, EnvConfig, SchedulingData, SchedulingEnv, state_dim
+from ..scheduling.env import OBS_BOUND, EnvConfig, SchedulingData, SchedulingEnv, state_dim
 from ..errors import SchedcpError
 
 INSTALL_HINT = 'pip install -e ".[sb3]" (stable-baselines3, sb3-contrib)'
@@ -137,7 +137,7 @@ def dqn_settings(episodes: int, slots: int, num_envs: int, ddqn: Any = None,
     norm clip 10, Adam with torch's fused kernel (the same step; SB3's default is the per-tensor loop). Not the same:
     SB3's DQN target is not double-Q, and its exploration draws one coin per step for all E episodes. For
     ``algo="qrdqn"`` (sb3-contrib's QR-DQN) the same settings, with ``n_quantiles`` quantiles."""
-    from ..rl.ddqn import DDQNConfig
+    from .ddqn import DDQNConfig
 
     dq = ddqn or DDQNConfig()
     kwargs = {
