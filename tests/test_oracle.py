@@ -11,7 +11,7 @@ import pytest
 from schedcp_cli.scheduling.channel import ChannelConfig
 from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv
 from schedcp_cli.scheduling.oracle import FixedSchedule, OracleConfig, proxy_tables, schedule_search
-from schedcp_cli.study.evaluate import rollout
+from schedcp_cli.scheduling.rollout import rollout
 from schedcp_cli.scheduling.policies import load_policy
 
 from envdata import random_scheduling_data

@@ -265,7 +265,8 @@ def test_frame_matcher_equals_a_fresh_decode_for_every_mask(tiny_pipeline):
     match of every received-set pattern, including patterns that differ only where nothing fires."""
     from schedcp_cli.perception.ap import match_frame_thresholds
     from schedcp_cli.perception.features import FeaturesCache
-    from schedcp_cli.scheduling.data import FrameMatcher, decode_final, features_path_for
+    from schedcp_cli.scheduling.data import features_path_for
+    from schedcp_cli.study.detections import FrameMatcher, decode_final
 
     with FeaturesCache(features_path_for(tiny_pipeline, "synthetic-tiny")) as f:
         rows = {int(fid): r for r, fid in enumerate(f.index)}

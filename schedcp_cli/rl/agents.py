@@ -84,7 +84,7 @@ def agent_dir(cache_root: Path, dataset: str, name: str, seed: int) -> Path:
 
 def validate_train_stage(cfg: TrainStageConfig) -> None:
     """Every option of a training in range before anything is read or allocated (one-line errors)."""
-    from ..study.evaluate import validate_interval
+    from ..scheduling.env import validate_interval
 
     if cfg.reward not in REWARDS:
         raise SchedcpError(f"--reward '{cfg.reward}': expected one of {', '.join(REWARDS)}")
@@ -198,12 +198,9 @@ def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, pr
     elapsed = time.perf_counter() - t0
     done_eps = state.episode - start_episode
     curve = _curve(cfg, state, val_split, len(val_frames))
-    try:
-        from ..study.plots import plot_training_curves
+    from .plots import plot_training_curves
 
-        plot_training_curves(out.parent)
-    except ImportError:  # pragma: no cover - matplotlib is a dependency
-        pass
+    plot_training_curves(out.parent)
     return TrainResult(cfg.agent_name, cfg.seed, out, curve,
                        episodes_per_s=done_eps / max(elapsed, 1e-9),
                        updates_per_s=(agent.updates - updates0) / max(elapsed, 1e-9), elapsed_s=elapsed)

@@ -1,9 +1,8 @@
-"""From the caches to the scheduling environment: tables, geometry and channel inputs of a split, and detections
-decoded from the final per-cell received sets of episodes (for AP)."""
+"""From the caches to the scheduling environment: the subset tables, link geometry and channel inputs of a split,
+and the labelled vehicles and box IoUs the oracle reads."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -162,108 +161,6 @@ def vehicle_box_tables(features, rows: np.ndarray) -> tuple[np.ndarray, np.ndarr
         out[i] = q
         vehicle[i, cell[::-1]] = veh[::-1]  # a cell with anchors of two vehicles keeps its first anchor's
     return vehicle, out
-
-
-@dataclass
-class EpisodeOutcome:
-    """Detections of each episode's final fused map, with the GT needed for AP."""
-
-    detections: list
-    gts: list[np.ndarray]
-    ignores: list[np.ndarray]
-
-
-class FrameMatcher:
-    """AP matches of final received sets, frame by frame, computed once per distinct detection input.
-
-    A frame's detections depend on its received sets only through the anchors that pass the score threshold and the
-    subsets at their cells (every other anchor is dropped before decoding), so the matches are memoised per (frame,
-    those anchors and subsets): methods, seeds and bandwidths that end with the same received sets where the
-    detector fires share one decode and one match. Each frame's head-output tables and GT are read once."""
-
-    def __init__(self, features, rows_by_frame: dict[int, int], thresholds: tuple[float, ...] = (0.5, 0.7)):
-        from ..perception.config import detector_config_from_dict
-
-        self.features = features
-        self.rows = rows_by_frame
-        self.thresholds = thresholds
-        self.cfg = detector_config_from_dict(features.detector_config)
-        self.anchors = features.anchors
-        # a margin below logit(threshold): a cell whose float32 sigmoid lands on the threshold is in the key too
-        self.logit_threshold = float(np.log(self.cfg.score_threshold / (1.0 - self.cfg.score_threshold))) - 1e-3
-        self._tables: dict[int, dict[str, np.ndarray]] = {}
-        self._gt: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._memo: dict[tuple[int, bytes], dict[float, tuple[np.ndarray, np.ndarray, int]]] = {}
-        self.decodes = 0
-        self.lookups = 0
-
-    def _frame(self, row: int) -> tuple[dict[str, np.ndarray], tuple[np.ndarray, np.ndarray]]:
-        if row not in self._tables:
-            self._tables[row] = self.features.tables(row, ("cls", "reg", "dir"))
-            self._gt[row] = self.features.gt(row)
-        return self._tables[row], self._gt[row]
-
-    def _key(self, row: int, sub: np.ndarray) -> tuple[int, bytes]:
-        cls = self._frame(row)[0]["cls"]  # (S, H, W, A) logits
-        s, h, w, a = cls.shape
-        logits = cls.reshape(s, h * w, a)[sub, np.arange(h * w)]  # (C, A) at each cell's subset
-        fires = np.flatnonzero((logits >= self.logit_threshold).any(1))
-        return row, fires.astype(np.int32).tobytes() + sub[fires].astype(np.int16).tobytes()
-
-    def _inputs(self, row: int, sub: np.ndarray) -> tuple:
-        tables, (gt, ignore) = self._frame(row)
-        s, h, w = tables["cls"].shape[:3]
-        out = {k: np.asarray(v).reshape((s, h * w) + v.shape[3:])[sub, np.arange(h * w)]
-               .reshape((h, w) + v.shape[3:]) for k, v in tables.items()}
-        return out["cls"], out["reg"], out["dir"], gt, ignore
-
-    def matches(self, frame_id: int, mask: np.ndarray) -> dict[float, tuple[np.ndarray, np.ndarray, int]]:
-        """Per IoU threshold, (scores, is_tp, num_gt) of the detections decoded at per-cell subsets ``mask``: the
-        plain path, one frame through decode_detections and match_frame_thresholds."""
-        from ..perception.ap import match_frame_thresholds
-        from ..perception.decode import decode_detections
-
-        self.lookups += 1
-        row = self.rows[int(frame_id)]
-        sub = np.asarray(mask, np.int64).reshape(-1)
-        key = self._key(row, sub)
-        hit = self._memo.get(key)
-        if hit is None:
-            self.decodes += 1
-            cls, reg, dr, gt, ignore = self._inputs(row, sub)
-            d = decode_detections(cls, reg, dr, self.anchors, self.cfg)
-            hit = match_frame_thresholds(d.boxes, d.scores, gt, self.thresholds, ignore)
-            self._memo[key] = hit
-        return hit
-
-
-
-def decode_final(features, rows_by_frame: dict[int, int], frame_ids: np.ndarray, masks: np.ndarray,
-                 tables_cache: dict[int, dict[str, np.ndarray]] | None = None) -> EpisodeOutcome:
-    """Decode each episode's detections from the head-output tables at its final per-cell received sets
-    (``tables_cache``: a dict the caller keeps, so each frame's tables are read from disk once)."""
-    from ..perception.config import detector_config_from_dict
-    from ..perception.decode import decode_detections
-    from ..perception.features import gather_subset_tables
-
-    cfg = detector_config_from_dict(features.detector_config)
-    anchors = features.anchors
-    h = anchors.shape[0]
-    dets, gts, igns = [], [], []
-    for fid, mask in zip(frame_ids, masks):
-        row = rows_by_frame[int(fid)]
-        if tables_cache is None:
-            tables = features.tables(row, ("cls", "reg", "dir"))
-        else:
-            if row not in tables_cache:
-                tables_cache[row] = features.tables(row, ("cls", "reg", "dir"))
-            tables = tables_cache[row]
-        out = gather_subset_tables(tables, np.asarray(mask).reshape(h, h))
-        dets.append(decode_detections(out["cls"], out["reg"], out["dir"], anchors, cfg))
-        g, ign = features.gt(row)
-        gts.append(g)
-        igns.append(ign)
-    return EpisodeOutcome(dets, gts, igns)
 
 
 def features_path_for(cache_root: Path, dataset: str) -> Path:

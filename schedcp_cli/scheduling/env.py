@@ -495,3 +495,20 @@ def label_free_utility(tau_now: np.ndarray, tau_prev: np.ndarray, zeta: float, x
     flip = ((tau_now - zeta) * (tau_prev - zeta) < 0).astype(np.float64)
     gap = np.maximum((tau_now - tau_prev) ** 2 - xi, 0.0)
     return (np.maximum(flip, gap) * sent_cells).sum(-1)
+
+
+def validate_interval(channel: ChannelConfig, interval_ms: float) -> None:
+    """The sensor interval must be a positive whole number of scheduling slots, at most ``MAX_INTERVAL_MS`` (checked
+    before anything is allocated for it)."""
+    import math
+
+    from ..config import MAX_INTERVAL_MS
+
+    slot = channel.slot_ms
+    if isinstance(interval_ms, bool) or not isinstance(interval_ms, (int, float)) or not math.isfinite(interval_ms):
+        raise SchedcpError(f"--interval {interval_ms!r}: expected a duration, e.g. 200ms")
+    if interval_ms > MAX_INTERVAL_MS:
+        raise SchedcpError(f"--interval {interval_ms:g}ms: at most {MAX_INTERVAL_MS:g} ms "
+                           f"({MAX_INTERVAL_MS / slot:g} slots of {slot:g} ms)")
+    if interval_ms <= 0 or abs(interval_ms / slot - round(interval_ms / slot)) > 1e-9:
+        raise SchedcpError(f"--interval {interval_ms:g}ms is not a positive multiple of the {slot:g} ms slot")

@@ -336,7 +336,7 @@ def oracle_rollout(env: Any, frames: np.ndarray, cfg: OracleConfig, candidates: 
     candidate's (RolloutResults of heuristics run on the same env and frames) where that one scores higher on the
     proxy; replayed through the environment, so every metric is measured as for any scheduler. The result carries
     ``proxy`` (E,) and ``exact``."""
-    from ..study.evaluate import rollout
+    from .rollout import rollout
 
     validate_oracle(cfg)
     frames = np.asarray(frames, np.int64)

@@ -278,11 +278,14 @@ def decision_phases(actions: np.ndarray, rates: np.ndarray, remaining: np.ndarra
 def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progress=None) -> CaseStudyResult:
     """Replay one frame for every method on one channel draw; returns the per-slot series and the detections."""
     from ..scheduling.env import EnvConfig, SchedulingEnv
-    from .evaluate import _make_policy, bound_result, resolve_methods, rollout, validate_interval
+    from ..scheduling.env import validate_interval
+    from ..scheduling.rollout import bound_result, rollout
+    from .evaluate import _make_policy, resolve_methods
     from ..perception.ap import evaluate_ap
     from ..config import validate_name
     from ..io import cache_relative
-    from ..scheduling.data import decode_final, features_path_for, load_scheduling_data
+    from ..scheduling.data import features_path_for, load_scheduling_data
+    from .detections import decode_final
 
     progress = progress or NullProgress()
     root = Path(cache_root)

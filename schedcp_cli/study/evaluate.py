@@ -16,11 +16,12 @@ import numpy as np
 
 from ..scheduling.channel import ChannelConfig, validate_bandwidth
 from ..config import DEFAULT_BANDWIDTHS, parse_bandwidths_khz
-from ..scheduling.env import EnvConfig, SchedulingEnv
+from ..scheduling.env import EnvConfig, SchedulingEnv, validate_interval
 from ..errors import SchedcpError
 from ..scheduling.oracle import OracleConfig, oracle_rollout, validate_oracle
 from ..scheduling.policies import BOUNDS, BUILTIN, PAPER_BASELINES, load_policy, method_label, split_alias
 from ..progress import NullProgress
+from ..scheduling.rollout import RolloutResult, bound_result, cells_delivered, rollout
 
 DEFAULT_METHODS = ("nearest", "round_robin", "max_rate", "random", "proportional_fair", "greedy",
                    "no_collab", "full_collab", "oracle")
@@ -49,63 +50,6 @@ class EvalConfig:
     workers: int = 0  # processes for the seeds (0: one per CPU core, at most 4); the result does not depend on it
     # keyword options per method, keyed by its name (policies.method_label); "{seed}" in a string is the eval seed
     method_options: dict[str, dict[str, Any]] = field(default_factory=dict)
-
-
-@dataclass
-class RolloutResult:
-    actions: np.ndarray  # (E, T)
-    rates_mbps: np.ndarray  # (E, T)
-    utility: np.ndarray  # (E,)
-    masks: np.ndarray  # (E, C) final per-cell received sets
-    loss_det: np.ndarray  # (E,)
-    loss_cls: np.ndarray  # (E,)
-    remaining: np.ndarray | None = None  # (E, T+1, N) sum R_j^t^2 per slot, when recorded
-    rates_all: np.ndarray | None = None  # (E, T, N) every link's mean rate per slot (Mbps), when recorded
-    csi_rates_all: np.ndarray | None = None  # (E, T, N) every link's rate at its CSI sample h^{t,0} (Mbps), when recorded
-
-
-def rollout(env: SchedulingEnv, policy: Any, frames: np.ndarray, record: bool = False) -> RolloutResult:
-    """Run ``policy`` on one episode per frame (all at once) and collect what eval and the case study need."""
-    obs, info = env.reset(frames)
-    policy.reset(env)
-    remaining = [env.remaining_priority_squared().sum(-1)] if record else None
-    done = False
-    while not done:
-        a = np.asarray(policy.act(obs, info), dtype=np.int64)
-        if a.shape != (len(frames),) or (a < 0).any() or (a >= env.n).any():
-            raise SchedcpError(f"method '{getattr(policy, 'name', policy)}' returned invalid actions {a[:8]}...",
-                               hint=f"act() must return ints in [0, {env.n}) of shape (E,)")
-        obs, _, done, info = env.step(a)
-        if record:
-            remaining.append(env.remaining_priority_squared().sum(-1))
-    rates_all = env.channel.rate_bps.mean(-1).transpose(0, 2, 1) / 1e6 if record else None
-    csi_all = env.channel.csi_rate_bps.transpose(0, 2, 1) / 1e6 if record else None
-    return RolloutResult(env.actions.copy(), env.rates_mbps.copy(), env.utility.copy(), env.mask.copy(),
-                         env.l_det.copy(), env.final_l_cls(), np.stack(remaining, 1) if record else None, rates_all,
-                         csi_all)
-
-
-def bound_result(env: SchedulingEnv, frames: np.ndarray, which: str) -> RolloutResult:
-    """no_collab: nothing received; full_collab: every present collaborator's every cell (no channel limit)."""
-    env.reset(frames)
-    present = env.data.present[frames]
-    if which == "full_collab":
-        bits = (present * (1 << np.arange(env.n))[None]).sum(1)
-        env.mask = np.broadcast_to(bits[:, None], env.mask.shape).astype(np.int64).copy()
-    tau0 = env.tau_e.copy()
-    env.tau_e = env._gather(env.data.tau_e)
-    from ..scheduling.env import label_free_utility
-
-    util = label_free_utility(env.tau_e, tau0, env.zeta, env.cfg.rewards.xi, env.mask != 0)
-    e = len(frames)
-    return RolloutResult(np.full((e, env.slots), -1), np.full((e, env.slots), np.nan), util, env.mask.copy(),
-                         env._gather(env.data.l_det).sum(-1), env.final_l_cls())
-
-
-def cells_delivered(masks: np.ndarray, n: int) -> np.ndarray:
-    """Cells received per episode, over every collaborator (a cell from two collaborators counts twice): (E,)."""
-    m = np.asarray(masks, np.int64)
-    return sum(((m >> j) & 1).sum(-1) for j in range(n))
 
 
 def to_plain(cfg: Any) -> dict[str, Any]:
@@ -179,23 +123,6 @@ class EvalResult:
     timings_s: dict[str, float]
 
 
-def validate_interval(channel: ChannelConfig, interval_ms: float) -> None:
-    """The sensor interval must be a positive whole number of scheduling slots, at most ``MAX_INTERVAL_MS`` (checked
-    before anything is allocated for it)."""
-    import math
-
-    from ..config import MAX_INTERVAL_MS
-
-    slot = channel.slot_ms
-    if isinstance(interval_ms, bool) or not isinstance(interval_ms, (int, float)) or not math.isfinite(interval_ms):
-        raise SchedcpError(f"--interval {interval_ms!r}: expected a duration, e.g. 200ms")
-    if interval_ms > MAX_INTERVAL_MS:
-        raise SchedcpError(f"--interval {interval_ms:g}ms: at most {MAX_INTERVAL_MS:g} ms "
-                           f"({MAX_INTERVAL_MS / slot:g} slots of {slot:g} ms)")
-    if interval_ms <= 0 or abs(interval_ms / slot - round(interval_ms / slot)) > 1e-9:
-        raise SchedcpError(f"--interval {interval_ms:g}ms is not a positive multiple of the {slot:g} ms slot")
-
-
 @dataclass
 class SeedResults:
     """What evaluating some channel seeds produced (picklable: it comes back from worker processes)."""
@@ -229,7 +156,8 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
     from ..data.frames import FramesCache
     from ..perception.ap import ap_from_frame_matches
     from ..perception.features import FeaturesCache
-    from ..scheduling.data import FrameMatcher, features_path_for, load_scheduling_data, vehicle_box_tables
+    from ..scheduling.data import features_path_for, load_scheduling_data, vehicle_box_tables
+    from .detections import FrameMatcher
 
     ddir = root / cfg.dataset
     frames = FramesCache(ddir / "frames.h5")

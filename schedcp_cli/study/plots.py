@@ -1,4 +1,5 @@
-"""Figures (PNG, matplotlib's Agg backend): the paper's Figs. 6-9 in kind. Every figure has its numbers in JSON."""
+"""Figures of the study (PNG): the paper's Figs. 7-10 and Table I in kind, and the sweeps'. Every figure has its
+numbers in JSON."""
 
 from __future__ import annotations
 
@@ -6,44 +7,13 @@ import json
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+from ..figures import LABELS, STYLE, plt, save_figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-
-from ..io import atomic_path  # noqa: E402
-
-STYLE = {
-    "schedcp": dict(color="tab:red", marker="o", lw=2.2),
-    "schedcp_wl": dict(color="tab:purple", marker="s", lw=2.2),
-    "max_rate": dict(color="tab:blue", marker="^"),
-    "round_robin": dict(color="tab:green", marker="v"),
-    "nearest": dict(color="tab:orange", marker="D"),
-    "random": dict(color="tab:gray", marker="x", ls="--"),
-    "proportional_fair": dict(color="tab:cyan", marker="P"),
-    "greedy": dict(color="tab:brown", marker="*"),
-    "no_collab": dict(color="black", ls=":", marker=""),
-    "full_collab": dict(color="black", ls="--", marker=""),
-    "oracle": dict(color="black", ls="-", marker="_", lw=1.0),
-    "nearest_any": dict(color="tab:olive", marker="d", ls="--"),
-}
-LABELS = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "max_rate": "Max Rate", "round_robin": "RR",
-          "nearest": "Nearest", "random": "Random", "proportional_fair": "Prop. fair", "greedy": "Greedy",
-          "no_collab": "No collab.", "full_collab": "Full collab.", "oracle": "Oracle (labels)",
-          "nearest_any": "Nearest (RSU incl.)"}
 YLABELS = {"ap50": "AP@0.50", "ap70": "AP@0.70", "rate_mbps": "Average rate (Mbps)", "loss_det": "Detection loss",
            "loss_cls": "Classification loss", "utility": "Label-free utility",
            "objects_detected": "Object cells detected", "cells_delivered": "Cells delivered per interval"}
 HEURISTICS = ("nearest", "nearest_any", "round_robin", "max_rate", "random", "proportional_fair", "greedy")
 PAPER_RANGE_KHZ = (200.0, 600.0)
-
-
-def _save(fig: plt.Figure, path: Path) -> Path:
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=130, bbox_inches="tight")
-    plt.close(fig)
-    return path
 
 
 def _errorbars(ax: plt.Axes, x, values, cis, label: str, style: dict[str, Any]) -> None:
@@ -105,7 +75,7 @@ def plot_ap_vs_bandwidth(summary: dict[str, Any], path: Path) -> Path:
     axes[0, -1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig.suptitle(f"AP vs bandwidth ({summary['frames']} test frames, {summary['seeds']} seed(s), "
                  f"{summary['interval_ms']:g} ms interval; error bars: 95% over seeds)")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_eval(summary: dict[str, Any], fig_dir: Path) -> list[Path]:
@@ -121,43 +91,21 @@ def plot_eval(summary: dict[str, Any], fig_dir: Path) -> list[Path]:
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
-        out.append(_save(fig, fig_dir / f"cells_vs_bandwidth{suffix}.png"))
+        out.append(save_figure(fig, fig_dir / f"cells_vs_bandwidth{suffix}.png"))
     fig, ax = plt.subplots(figsize=(6, 4.2))
     _metric_axes(ax, summary, "rate_mbps")
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
-    out.append(_save(fig, fig_dir / f"rate_vs_bandwidth{suffix}.png"))
+    out.append(save_figure(fig, fig_dir / f"rate_vs_bandwidth{suffix}.png"))
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     for ax, metric in zip(axes, ("loss_det", "loss_cls")):
         _metric_axes(ax, summary, metric)
     axes[1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
-    out.append(_save(fig, fig_dir / f"losses_vs_bandwidth{suffix}.png"))
+    out.append(save_figure(fig, fig_dir / f"losses_vs_bandwidth{suffix}.png"))
     fig, ax = plt.subplots(figsize=(6, 4.2))
     _metric_axes(ax, summary, "utility")
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
-    out.append(_save(fig, fig_dir / f"utility_vs_bandwidth{suffix}.png"))
+    out.append(save_figure(fig, fig_dir / f"utility_vs_bandwidth{suffix}.png"))
     return out
-
-
-def plot_training_curves(name_dir: Path) -> Path | None:
-    """Fig. 6: validation return every 100 episodes, one line per seed, from ``seed_*/curve.json``."""
-    name_dir = Path(name_dir)
-    curves = []
-    for p in sorted(name_dir.glob("seed_*/curve.json")):
-        try:
-            curves.append(json.loads(p.read_text()))
-        except json.JSONDecodeError:
-            continue
-    if not curves:
-        return None
-    fig, ax = plt.subplots(figsize=(6.5, 4))
-    for c in curves:
-        ax.plot(c["episodes"], c["val_return"], label=f"seed {c['seed']}", lw=1.4)
-    ax.set_xlabel("Episode")
-    ax.set_ylabel(f"Validation return ({curves[0]['val_frames']} frames)")
-    ax.set_title(f"{LABELS.get(name_dir.name, name_dir.name)} ({curves[0]['reward']} reward)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    return _save(fig, name_dir / "figures" / "return_curve.png")
 
 
 def plot_observations(summary: dict[str, Any], path: Path) -> Path:
@@ -188,7 +136,7 @@ def plot_observations(summary: dict[str, Any], path: Path) -> Path:
         ax.legend(fontsize=8)
     fig.suptitle(f"Table I on {summary['frames']} {summary['split']} frames of {summary['frames_from']}")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_ap_vs_interval(table: dict[str, Any], path: Path) -> Path:
@@ -207,17 +155,15 @@ def plot_ap_vs_interval(table: dict[str, Any], path: Path) -> Path:
     axes[0].legend(fontsize=7)
     fig.suptitle(f"AP vs sensor interval at {table['bandwidth_khz']:g} kHz")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_sweep(summary: dict[str, Any], path: Path) -> Path:
     """AP@0.5 / AP@0.7 of every sweep group vs bandwidth, mean and 95 % interval over seeds."""
-    import json as _json
-
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     groups: dict[str, list[dict]] = {}
     for g in summary["groups"]:
-        label = ", ".join(f"{k.split('.', 1)[1]}={_json.dumps(g[k])}" for k in summary["group_by"]) or "all"
+        label = ", ".join(f"{k.split('.', 1)[1]}={json.dumps(g[k])}" for k in summary["group_by"]) or "all"
         label += f" ({g['interval_ms']:g} ms)" if len({x['interval_ms'] for x in summary['groups']}) > 1 else ""
         groups.setdefault(label, []).append(g)
     for ax, metric in zip(axes, ("ap50", "ap70")):
@@ -231,4 +177,4 @@ def plot_sweep(summary: dict[str, Any], path: Path) -> Path:
     axes[0].legend(fontsize=7)
     fig.suptitle(f"sweep {summary['sweep']}: {summary['finished']} trial(s), mean ± 95% CI over seeds")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)

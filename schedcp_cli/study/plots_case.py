@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from .plots import LABELS, _save, plt
+from ..figures import LABELS, plt, save_figure
 
 AGENT_COLOURS = ["#222222", "tab:red", "tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:olive"]
 
@@ -89,7 +89,7 @@ def plot_case_scene(scene: dict[str, Any], path: Path) -> Path:
     _frame_axes(ax, r)
     ax.set_title(f"Case-study scene: {len(hidden)} vehicles hidden from the ego (red)")
     ax.legend(loc="upper right", fontsize=7, markerscale=8, framealpha=0.8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_case_slots(summary: dict[str, Any], path: Path, method: str | None = None) -> Path:
@@ -131,7 +131,7 @@ def plot_case_slots(summary: dict[str, Any], path: Path, method: str | None = No
     for ax in axes:
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_case_detections(summary: dict[str, Any], scene: dict[str, Any], path: Path) -> Path:
@@ -166,4 +166,4 @@ def plot_case_detections(summary: dict[str, Any], scene: dict[str, Any], path: P
         ax.axis("off")
     fig.suptitle("Final detections (blue) vs GT; hidden vehicles: green when found, red when missed")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -1,0 +1,40 @@
+"""Figures: matplotlib on its Agg backend (no display), written atomically as PNG, one colour and label per method.
+
+Every figure's numbers are also in the JSON of the stage that draws it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from .io import atomic_path  # noqa: E402
+
+STYLE = {
+    "schedcp": dict(color="tab:red", marker="o", lw=2.2),
+    "schedcp_wl": dict(color="tab:purple", marker="s", lw=2.2),
+    "max_rate": dict(color="tab:blue", marker="^"),
+    "round_robin": dict(color="tab:green", marker="v"),
+    "nearest": dict(color="tab:orange", marker="D"),
+    "random": dict(color="tab:gray", marker="x", ls="--"),
+    "proportional_fair": dict(color="tab:cyan", marker="P"),
+    "greedy": dict(color="tab:brown", marker="*"),
+    "no_collab": dict(color="black", ls=":", marker=""),
+    "full_collab": dict(color="black", ls="--", marker=""),
+    "oracle": dict(color="black", ls="-", marker="_", lw=1.0),
+    "nearest_any": dict(color="tab:olive", marker="d", ls="--"),
+}
+LABELS = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "max_rate": "Max Rate", "round_robin": "RR",
+          "nearest": "Nearest", "random": "Random", "proportional_fair": "Prop. fair", "greedy": "Greedy",
+          "no_collab": "No collab.", "full_collab": "Full collab.", "oracle": "Oracle (labels)",
+          "nearest_any": "Nearest (RSU incl.)"}
+
+def save_figure(fig: plt.Figure, path: Path) -> Path:
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=130, bbox_inches="tight")
+    plt.close(fig)
+    return path

@@ -1,0 +1,69 @@
+"""Running a scheduler on the batched environment: one episode per frame, all at once, and the two reference bounds
+(nothing received, everything received) read straight from the subset tables."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..errors import SchedcpError
+from .env import SchedulingEnv, label_free_utility
+
+
+@dataclass
+class RolloutResult:
+    actions: np.ndarray  # (E, T)
+    rates_mbps: np.ndarray  # (E, T)
+    utility: np.ndarray  # (E,)
+    masks: np.ndarray  # (E, C) final per-cell received sets
+    loss_det: np.ndarray  # (E,)
+    loss_cls: np.ndarray  # (E,)
+    remaining: np.ndarray | None = None  # (E, T+1, N) sum R_j^t^2 per slot, when recorded
+    rates_all: np.ndarray | None = None  # (E, T, N) every link's mean rate per slot (Mbps), when recorded
+    csi_rates_all: np.ndarray | None = None  # (E, T, N) every link's rate at its CSI sample h^{t,0} (Mbps), when recorded
+
+
+def rollout(env: SchedulingEnv, policy: Any, frames: np.ndarray, record: bool = False) -> RolloutResult:
+    """Run ``policy`` on one episode per frame (all at once) and collect what eval and the case study need."""
+    obs, info = env.reset(frames)
+    policy.reset(env)
+    remaining = [env.remaining_priority_squared().sum(-1)] if record else None
+    done = False
+    while not done:
+        a = np.asarray(policy.act(obs, info), dtype=np.int64)
+        if a.shape != (len(frames),) or (a < 0).any() or (a >= env.n).any():
+            raise SchedcpError(f"method '{getattr(policy, 'name', policy)}' returned invalid actions {a[:8]}...",
+                               hint=f"act() must return ints in [0, {env.n}) of shape (E,)")
+        obs, _, done, info = env.step(a)
+        if record:
+            remaining.append(env.remaining_priority_squared().sum(-1))
+    rates_all = env.channel.rate_bps.mean(-1).transpose(0, 2, 1) / 1e6 if record else None
+    csi_all = env.channel.csi_rate_bps.transpose(0, 2, 1) / 1e6 if record else None
+    return RolloutResult(env.actions.copy(), env.rates_mbps.copy(), env.utility.copy(), env.mask.copy(),
+                         env.l_det.copy(), env.final_l_cls(), np.stack(remaining, 1) if record else None, rates_all,
+                         csi_all)
+
+
+def bound_result(env: SchedulingEnv, frames: np.ndarray, which: str) -> RolloutResult:
+    """no_collab: nothing received; full_collab: every present collaborator's every cell (no channel limit)."""
+    env.reset(frames)
+    present = env.data.present[frames]
+    if which == "full_collab":
+        bits = (present * (1 << np.arange(env.n))[None]).sum(1)
+        env.mask = np.broadcast_to(bits[:, None], env.mask.shape).astype(np.int64).copy()
+    tau0 = env.tau_e.copy()
+    env.tau_e = env._gather(env.data.tau_e)
+    from ..scheduling.env import label_free_utility
+
+    util = label_free_utility(env.tau_e, tau0, env.zeta, env.cfg.rewards.xi, env.mask != 0)
+    e = len(frames)
+    return RolloutResult(np.full((e, env.slots), -1), np.full((e, env.slots), np.nan), util, env.mask.copy(),
+                         env._gather(env.data.l_det).sum(-1), env.final_l_cls())
+
+
+def cells_delivered(masks: np.ndarray, n: int) -> np.ndarray:
+    """Cells received per episode, over every collaborator (a cell from two collaborators counts twice): (E,)."""
+    m = np.asarray(masks, np.int64)
+    return sum(((m >> j) & 1).sum(-1) for j in range(n))
