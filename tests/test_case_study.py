@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from schedcp_cli.study.case_study import CaseStudyConfig, hidden_vehicles, run_case_study, schedule_reading
+from schedcp_cli.study.case_study import CaseStudyConfig, hidden_vehicles, replay_case_study, schedule_reading
 from schedcp_cli.cli import app
 
 
@@ -62,13 +62,13 @@ def test_rerun_reuses_the_scanned_scene(case_result, tiny_pipeline):
     feats = sorted(cdir.glob("features-*.h5"))
     assert len(feats) == 1
     before = (feats[0].stat().st_mtime_ns, (cdir / "frames.h5").stat().st_mtime_ns)
-    res = run_case_study(CaseStudyConfig(dataset="synthetic-tiny", methods=["round_robin"]), tiny_pipeline)
+    res = replay_case_study(CaseStudyConfig(dataset="synthetic-tiny", methods=["round_robin"]), tiny_pipeline)
     assert list(res.summary["methods"]) == ["round_robin", "no_collab", "full_collab"]
     assert (feats[0].stat().st_mtime_ns, (cdir / "frames.h5").stat().st_mtime_ns) == before
 
 
 def test_replay_of_a_dataset_frame(tiny_pipeline):
-    res = run_case_study(CaseStudyConfig(dataset="synthetic-tiny", frame=0, methods=["nearest", "max_rate"]),
+    res = replay_case_study(CaseStudyConfig(dataset="synthetic-tiny", frame=0, methods=["nearest", "max_rate"]),
                          tiny_pipeline)
     assert res.summary["frame"] == 0 and "frame 0 of synthetic-tiny" in res.summary["source"]
     assert len(res.summary["methods"]["nearest"]["actions"]) == 40

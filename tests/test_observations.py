@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from schedcp_cli.cli import app
-from schedcp_cli.study.observations import ChainCounts, FrameTau, ObservationConfig, run_observations
+from schedcp_cli.study.observations import ChainCounts, FrameTau, ObservationConfig, observation_statistics
 
 
 def _handmade() -> FrameTau:
@@ -63,8 +63,8 @@ def test_absent_collaborators_and_invalid_cells_are_left_out():
 
 def test_tables_and_direct_agree_and_cli_writes_json(tiny_pipeline):
     root = tiny_pipeline
-    tables = run_observations(ObservationConfig(dataset="synthetic-tiny", split="train"), root)
-    direct = run_observations(ObservationConfig(dataset="synthetic-tiny", split="train", direct=True), root)
+    tables = observation_statistics(ObservationConfig(dataset="synthetic-tiny", split="train"), root)
+    direct = observation_statistics(ObservationConfig(dataset="synthetic-tiny", split="train", direct=True), root)
     assert tables["mode"] == "tables" and direct["mode"] == "direct"
     assert tables["true_to_false"]["eligible_cells"] == direct["true_to_false"]["eligible_cells"]
     for a, b in zip(tables["true_to_false"]["probability_pct"], direct["true_to_false"]["probability_pct"]):

@@ -296,12 +296,12 @@ def test_frame_matcher_equals_a_fresh_decode_for_every_mask(tiny_pipeline):
 
 
 def test_eval_in_worker_processes_equals_one_after_another(tiny_pipeline):
-    from schedcp_cli.study.evaluate import EvalConfig, run_eval
+    from schedcp_cli.study.evaluate import EvalConfig, evaluate_methods
 
     kw = dict(dataset="synthetic-tiny", bandwidths_khz=[50.0, 300.0], seeds=3,
               methods=["round_robin", "greedy", "random", "oracle"])
-    one = run_eval(EvalConfig(workers=1, **kw), tiny_pipeline).summary
-    two = run_eval(EvalConfig(workers=2, **kw), tiny_pipeline).summary
+    one = evaluate_methods(EvalConfig(workers=1, **kw), tiny_pipeline).summary
+    two = evaluate_methods(EvalConfig(workers=2, **kw), tiny_pipeline).summary
     for s in (one, two):
         s.pop("elapsed_s")
         s.pop("decodes")

@@ -59,19 +59,6 @@ def methods_table(summary: dict) -> Table:
     return t
 
 
-def write_case_outputs(result, ddir: Path) -> list[Path]:
-    from ..io import write_json
-    from ..study.plots_case import plot_case_detections, plot_case_scene, plot_case_slots
-
-    fig = ddir / "figures"
-    paths = [write_json(ddir / "results" / "case_study.json", result.summary)]
-    paths.append(plot_case_scene(result.scene, fig / "case_study_scene.png"))
-    if any("actions" in e for e in result.summary["methods"].values()):
-        paths.append(plot_case_slots(result.summary, fig / "case_study_slots.png"))
-    paths.append(plot_case_detections(result.summary, result.scene, fig / "case_study_detections.png"))
-    return paths
-
-
 def register(app: typer.Typer) -> None:
     @app.command("case-study")
     @handle_errors
@@ -92,7 +79,6 @@ def register(app: typer.Typer) -> None:
         from ..study.case_study import CaseStudyConfig, run_case_study
         from ..config import validate_name
         from ..errors import SchedcpError
-        from ..locks import artifact_lock
         from ..progress import RichProgress
 
         validate_name(dataset, "--dataset")
@@ -104,14 +90,13 @@ def register(app: typer.Typer) -> None:
                               methods=[m.strip() for m in methods.split(",") if m.strip()] if methods else None,
                               score_threshold=score_threshold)
         root = resolve_cache_root(cache)
-        with artifact_lock(root / dataset, "case_study", str(root / dataset / "results" / "case_study.json"),
-                           wait=wait, on_wait=lambda m: console_err.print(m, highlight=False)):
-            with RichProgress(console) as progress:
-                result = run_case_study(cfg, root, progress)
-            s = result.summary
-            learned = [m for m in ("schedcp", "schedcp_wl") if m in s["methods"]]
-            for m in learned or [next(m for m, e in s["methods"].items() if "actions" in e)]:
-                console.print(slot_grid(s, m))
-            console.print(methods_table(s))
-            paths = write_case_outputs(result, root / dataset)
+        with RichProgress(console) as progress:
+            result = run_case_study(cfg, root, progress, wait=wait,
+                                    on_wait=lambda m: console_err.print(m, highlight=False))
+        s = result.summary
+        learned = [m for m in ("schedcp", "schedcp_wl") if m in s["methods"]]
+        for m in learned or [next(m for m, e in s["methods"].items() if "actions" in e)]:
+            console.print(slot_grid(s, m))
+        console.print(methods_table(s))
+        paths = result.paths
         console.print(f"results: [bold]{paths[0]}[/], figures: {', '.join(str(p) for p in paths[1:])}")

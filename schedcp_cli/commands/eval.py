@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import csv
-import io
 from pathlib import Path
 from typing import Optional
 
@@ -13,33 +11,6 @@ from rich.table import Table
 from ..config import DEFAULT_BANDWIDTHS, parse_bandwidths_khz, parse_duration_ms, resolve_cache_root
 from ..errors import SchedcpError
 from ._common import CacheOption, WaitOption, console, console_err, handle_errors
-
-
-def eval_suffix(interval_ms: float) -> str:
-    """``results/eval<suffix>.json``: none at the paper's 200 ms, ``_50ms`` at 50 ms."""
-    return "" if interval_ms == 200 else f"_{interval_ms:g}ms"
-
-
-def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
-    """results/eval[_<interval>].json + .csv and the figures; returns the paths written."""
-    from ..io import atomic_path, write_json
-    from ..study.evaluate import METRICS
-    from ..study.plots import plot_eval
-
-    suffix = eval_suffix(summary["interval_ms"])
-    res = ddir / "results"
-    figures = plot_eval(summary, ddir / "figures")  # the JSON, which marks the evaluation done, is written last
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(["method", "bandwidth_khz", "metric", "mean", "ci95", "seeds", "frames", "interval_ms"])
-    for name, m in summary["methods"].items():
-        for metric in METRICS:
-            for bw, v, c in zip(summary["bandwidths_khz"], m[metric], m[f"{metric}_ci95"]):
-                w.writerow([name, bw, metric, "" if v is None else v, "" if c is None else c, summary["seeds"],
-                            summary["frames"], summary["interval_ms"]])
-    with atomic_path(res / f"eval{suffix}.csv") as tmp:
-        tmp.write_text(buf.getvalue())
-    return [write_json(res / f"eval{suffix}.json", summary), res / f"eval{suffix}.csv", *figures]
 
 
 def render_eval(summary: dict) -> None:
@@ -139,8 +110,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Evaluate every scheduler at every bandwidth on the test frames (paired channel draws)."""
         from ..errors import SchedcpError
-        from ..study.evaluate import EvalConfig, resolve_methods, run_eval, validate_eval_config
-        from ..locks import artifact_lock
+        from ..study.evaluate import EvalConfig, run_eval
         from ..scheduling.policies import parse_method_options
         from ..progress import RichProgress
 
@@ -160,15 +130,9 @@ def register(app: typer.Typer) -> None:
         cfg.split = split
         cfg.agent_weights = agent_weights
         cfg.workers = workers
-        validate_eval_config(cfg)
         root = resolve_cache_root(cache)
-        resolve_methods(cfg.methods, root / dataset / "agents")  # an unknown method fails before any work
-        suffix = eval_suffix(cfg.interval_ms)
-        with artifact_lock(root / dataset, f"eval{suffix}", str(root / dataset / "results" / f"eval{suffix}.json"),
-                           wait=wait, on_wait=lambda m: console_err.print(m, highlight=False)):
-            with RichProgress(console) as progress:
-                result = run_eval(cfg, root, progress)
-            render_eval(result.summary)
-            paths = write_eval_outputs(result.summary, root / dataset)
-        console.print(f"results: [bold]{paths[0]}[/], figures under {root / dataset / 'figures'}  "
+        with RichProgress(console) as progress:
+            result = run_eval(cfg, root, progress, wait=wait, on_wait=lambda m: console_err.print(m, highlight=False))
+        render_eval(result.summary)
+        console.print(f"results: [bold]{result.paths[0]}[/], figures under {root / dataset / 'figures'}  "
                       f"({result.summary['elapsed_s']:.1f} s)")

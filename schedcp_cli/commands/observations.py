@@ -49,34 +49,17 @@ def register(app: typer.Typer) -> None:
         cache: Optional[Path] = CacheOption,
     ) -> None:
         """Table I: True-to-False probability by collaborator count and the Observation 3 violation probability."""
-        from ..config import check_number, validate_name
         from ..errors import SchedcpError
-        from ..io import write_json
-        from ..locks import artifact_lock
         from ..study.observations import ObservationConfig, run_observations
-        from ..study.plots import plot_observations
         from ..progress import RichProgress
 
         try:
             xis = [float(x) for x in xi.split(",") if x.strip()]
         except ValueError:
             raise SchedcpError(f"--xi {xi}: expected comma-separated numbers, e.g. 0.001,0.01") from None
-        for x in xis:
-            check_number(x, "--xi", minimum=0.0)
-        validate_name(dataset, "--dataset")
-        if frames_from is not None:
-            validate_name(frames_from, "--frames-from")
-        if frames is not None:
-            check_number(frames, "--frames", minimum=1, integer=True)
         cfg = ObservationConfig(dataset=dataset, frames_from=frames_from, split=split, max_frames=frames, xis=xis)
-        root = resolve_cache_root(cache)
-        ddir = root / dataset
-        name = "observations" if not frames_from or frames_from == dataset else f"observations_{frames_from}"
-        with artifact_lock(ddir, name, str(ddir / "results" / f"{name}.json"), wait=wait,
-                           on_wait=lambda m: console_err.print(m, highlight=False)):
-            with RichProgress(console) as progress:
-                summary = run_observations(cfg, root, progress)
-            render_observations(summary)
-            path = write_json(ddir / "results" / f"{name}.json", summary)
-            fig = plot_observations(summary, ddir / "figures" / f"{name}.png")
-        console.print(f"results: [bold]{path}[/], figure: {fig}")
+        with RichProgress(console) as progress:
+            result = run_observations(cfg, resolve_cache_root(cache), progress, wait=wait,
+                                      on_wait=lambda m: console_err.print(m, highlight=False))
+        render_observations(result.summary)
+        console.print(f"results: [bold]{result.paths[0]}[/], figure: {result.paths[1]}")

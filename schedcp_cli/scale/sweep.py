@@ -2,7 +2,7 @@
 
 A *trial* is one training configuration: Ray runs it on a worker (one CPU by default), the worker opens the HDF5
 caches itself, trains with the same :func:`run_train` as ``schedcp train`` (resuming a partial checkpoint), then
-evaluates the agent with the same :func:`run_eval` as ``schedcp eval`` for every eval variant of the grid. Its
+evaluates the agent with the same :func:`evaluate_methods` as ``schedcp eval`` for every eval variant of the grid. Its
 artifacts land in the cache under a name derived from its configuration: the agent in
 ``agents/sweep-<sweep>-<trial>/``, the result in ``sweeps/<sweep>/trials/<trial>.json`` (written last,
 atomically). A rerun submits only the trials without a result, so a killed sweep finishes what is missing.
@@ -263,7 +263,7 @@ def run_trial(trial: dict[str, Any], dataset: str, root: str, report: Callable[[
     """Train (or resume) the trial's agent, evaluate every eval variant, write the trial's result atomically."""
     from ..rl.agents import agent_status, run_train
     from ..config import from_dict
-    from ..study.evaluate import EvalConfig, run_eval
+    from ..study.evaluate import EvalConfig, evaluate_methods
     from ..io import write_json
 
     t0 = time.perf_counter()
@@ -283,7 +283,7 @@ def run_trial(trial: dict[str, Any], dataset: str, root: str, report: Callable[[
         ecfg.methods = [tr.agent]
         ecfg.channel = tcfg.channel
         ecfg.first_seed = tcfg.seed  # the trial's agent (training seed k) meets channel seed k
-        s = run_eval(ecfg, root_p).summary
+        s = evaluate_methods(ecfg, root_p).summary
         evals.append({"point": ev["point"], "bandwidths_khz": s["bandwidths_khz"], "interval_ms": s["interval_ms"],
                       "seeds": s["seeds"], "frames": s["frames"], "metrics": s["methods"][tr.agent]})
     ckpt = root_p / dataset / "agents" / tr.agent / f"seed_{tcfg.seed}" / "checkpoint.pt"

@@ -66,6 +66,7 @@ class CaseSource:
 class CaseStudyResult:
     summary: dict[str, Any]
     scene: dict[str, Any]  # what the BEV figures need (points per agent, boxes, map), not written to JSON
+    paths: list[Path] = field(default_factory=list)  # what :func:`run_case_study` wrote (case_study.json first)
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -275,8 +276,38 @@ def decision_phases(actions: np.ndarray, rates: np.ndarray, remaining: np.ndarra
     return out
 
 
-def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progress=None) -> CaseStudyResult:
-    """Replay one frame for every method on one channel draw; returns the per-slot series and the detections."""
+def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progress=None, *, wait: bool = False,
+                   on_wait=None) -> CaseStudyResult:
+    """The case-study stage: :func:`replay_case_study`, then ``results/case_study.json`` and its three figures
+    (:func:`write_case_outputs`), with the result file locked while it runs."""
+    from ..config import validate_name
+    from ..locks import artifact_lock
+
+    ddir = Path(cache_root) / validate_name(cfg.dataset, "--dataset")
+    out = ddir / "results" / "case_study.json"
+    with artifact_lock(ddir, "case_study", str(out), wait=wait, on_wait=on_wait):
+        result = replay_case_study(cfg, cache_root, progress)
+        result.paths = write_case_outputs(result, ddir)
+    return result
+
+
+def write_case_outputs(result: CaseStudyResult, ddir: Path) -> list[Path]:
+    """``results/case_study.json``, then Figs. 11-13 under ``figures/``; returns the paths written."""
+    from ..io import write_json
+    from .plots_case import plot_case_detections, plot_case_scene, plot_case_slots
+
+    fig = ddir / "figures"
+    paths = [write_json(ddir / "results" / "case_study.json", result.summary)]
+    paths.append(plot_case_scene(result.scene, fig / "case_study_scene.png"))
+    if any("actions" in e for e in result.summary["methods"].values()):
+        paths.append(plot_case_slots(result.summary, fig / "case_study_slots.png"))
+    paths.append(plot_case_detections(result.summary, result.scene, fig / "case_study_detections.png"))
+    return paths
+
+
+def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progress=None) -> CaseStudyResult:
+    """Replay one frame for every method on one channel draw (nothing is written); returns the per-slot series and
+    the detections."""
     from ..scheduling.env import EnvConfig, SchedulingEnv
     from ..scheduling.env import validate_interval
     from ..scheduling.rollout import bound_result, rollout

@@ -89,12 +89,12 @@ def _train_job(tcfg, root: Path, resume: bool) -> float:
     return time.perf_counter() - t0
 
 
-def _eval_job(ecfg, root: Path) -> tuple[dict, float]:
+def _eval_job(ecfg, root: Path) -> float:
     from .evaluate import run_eval
 
     t0 = time.perf_counter()
-    summary = run_eval(ecfg, root).summary
-    return summary, time.perf_counter() - t0
+    run_eval(ecfg, root)  # writes its own results (under the lock of its result file)
+    return time.perf_counter() - t0
 
 
 def _run_jobs(jobs: list[tuple[str, Callable, tuple]], workers: int, progress, label: str
@@ -148,17 +148,14 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
 def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, console) -> list[StageRecord]:
     from ..rl.agents import DEFAULT_EPISODES, TrainStageConfig, agent_status
     from .case_study import CaseStudyConfig, run_case_study
-    from ..commands.case_study import write_case_outputs
-    from ..commands.eval import eval_suffix, write_eval_outputs
-    from ..locks import artifact_lock
     from ..config import preprocess_preset
     from ..data.preprocess import run_preprocess
-    from .evaluate import DEFAULT_METHODS, EvalConfig
+    from .evaluate import DEFAULT_METHODS, EvalConfig, eval_suffix
     from ..io import write_json
+    from ..locks import artifact_lock
     from .observations import ObservationConfig, run_observations
     from ..perception.config import pretrain_preset
     from ..perception.pretrain import pretrained_is_current, run_pretrain
-    from .plots import plot_observations
     from .report import write_report
     from ..scheduling.data import features_path_for
 
@@ -224,7 +221,7 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
     # 4. eval vs bandwidth, 5. short intervals (``jobs`` at a time)
     pending = []
     for interval in [200.0, *cfg.intervals_ms]:
-        suffix = "" if interval == 200 else f"_{interval:g}ms"
+        suffix = eval_suffix(interval)
         out = ddir / "results" / f"eval{suffix}.json"
         cached = False
         if _newer(out, inputs):
@@ -238,10 +235,7 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
         else:
             record(f"eval {interval:g} ms", time.perf_counter(), "cached")
     done = _run_jobs(pending, workers, progress, f"evaluating {len(pending)} setting(s), {workers} at a time")
-    for name, (summary, seconds) in done.items():
-        suffix = eval_suffix(summary["interval_ms"])
-        with artifact_lock(ddir, f"eval{suffix}", str(ddir / "results" / f"eval{suffix}.json")):
-            write_eval_outputs(summary, ddir)
+    for name, seconds in done.items():
         emit(name, seconds, "ran")
 
     # 6. case study
@@ -249,8 +243,7 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
     out = ddir / "results" / "case_study.json"
     cached = _newer(out, inputs)
     if not cached:
-        with artifact_lock(ddir, "case_study", str(out)):
-            write_case_outputs(run_case_study(CaseStudyConfig(dataset=cfg.dataset), root, progress), ddir)
+        run_case_study(CaseStudyConfig(dataset=cfg.dataset), root, progress)
     record("case study", t0, "cached" if cached else "ran")
 
     # 7. Table I (and its 5-collaborator column)
@@ -258,10 +251,7 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
     out = ddir / "results" / "observations.json"
     cached = _newer(out, [features])
     if not cached:
-        with artifact_lock(ddir, "observations", str(out)):
-            s = run_observations(ObservationConfig(dataset=cfg.dataset), root, progress)
-            write_json(out, s)
-            plot_observations(s, ddir / "figures" / "observations.png")
+        run_observations(ObservationConfig(dataset=cfg.dataset), root, progress)
     record("Table I", t0, "cached" if cached else "ran")
     if cfg.five_collaborators:
         t0 = time.perf_counter()
@@ -270,11 +260,7 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
         out = ddir / "results" / f"observations_{fcfg.dataset}.json"
         cached = _newer(out, [features, five.frames_path])
         if not cached:
-            with artifact_lock(ddir, f"observations_{fcfg.dataset}", str(out)):
-                s = run_observations(ObservationConfig(dataset=cfg.dataset, frames_from=fcfg.dataset), root,
-                                     progress)
-                write_json(out, s)
-                plot_observations(s, ddir / "figures" / f"observations_{fcfg.dataset}.png")
+            run_observations(ObservationConfig(dataset=cfg.dataset, frames_from=fcfg.dataset), root, progress)
         record("Table I, 5 collaborators", t0, "cached" if cached else "ran")
 
     # 8. report (always: it only reads)

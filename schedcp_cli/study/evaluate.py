@@ -121,6 +121,7 @@ class EvalResult:
     summary: dict[str, Any]
     per_seed: dict[str, dict[str, np.ndarray]]
     timings_s: dict[str, float]
+    paths: list[Path] = field(default_factory=list)  # what :func:`run_eval` wrote (eval.json first)
 
 
 @dataclass
@@ -262,9 +263,27 @@ def validate_eval_config(cfg: EvalConfig) -> None:
     validate_oracle(cfg.oracle)
 
 
-def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -> EvalResult:
-    """Evaluate every method at every bandwidth over ``cfg.seeds`` channel seeds on the test frames; the seeds run
-    in worker processes (``cfg.workers``), the result is the same as one after another."""
+def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None, *, wait: bool = False,
+             on_wait=None) -> EvalResult:
+    """The eval stage: :func:`evaluate_methods`, then ``results/eval[_<interval>].json`` + ``.csv``, the figures and
+    the interval table (:func:`write_eval_outputs`). The result file is locked while the stage runs (a second run
+    fails at once, or waits with ``wait``); an unknown method fails before anything is locked or computed."""
+    from ..locks import artifact_lock
+
+    validate_eval_config(cfg)
+    root = Path(cache_root)
+    ddir = root / cfg.dataset
+    resolve_methods(cfg.methods, ddir / "agents")
+    out = ddir / "results" / f"eval{eval_suffix(cfg.interval_ms)}.json"
+    with artifact_lock(ddir, out.stem, str(out), wait=wait, on_wait=on_wait):
+        result = evaluate_methods(cfg, root, progress)
+        result.paths = write_eval_outputs(result.summary, ddir)
+    return result
+
+
+def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -> EvalResult:
+    """Evaluate every method at every bandwidth over ``cfg.seeds`` channel seeds on the test frames (nothing is
+    written); the seeds run in worker processes (``cfg.workers``), the result is the same as one after another."""
     from ..data.frames import FramesCache
     from ..perception.features import FeaturesCache
     from ..scheduling.data import features_path_for
@@ -349,6 +368,91 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -
     summary["elapsed_s"] = elapsed
     features.close()
     return EvalResult(summary, per_seed, {"eval_s": elapsed})
+
+
+def eval_suffix(interval_ms: float) -> str:
+    """``results/eval<suffix>.json``: none at the paper's 200 ms, ``_50ms`` at 50 ms."""
+    return "" if interval_ms == 200 else f"_{interval_ms:g}ms"
+
+
+def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
+    """results/eval[_<interval>].json + .csv, the figures, and the interval table when two or more intervals have
+    been evaluated (:func:`write_interval_table`); returns the paths written (eval.json first)."""
+    import csv
+    import io
+
+    from ..io import atomic_path, write_json
+    from .plots import plot_eval
+
+    suffix = eval_suffix(summary["interval_ms"])
+    res = ddir / "results"
+    figures = plot_eval(summary, ddir / "figures")  # the JSON, which marks the evaluation done, is written last
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["method", "bandwidth_khz", "metric", "mean", "ci95", "seeds", "frames", "interval_ms"])
+    for name, m in summary["methods"].items():
+        for metric in METRICS:
+            for bw, v, c in zip(summary["bandwidths_khz"], m[metric], m[f"{metric}_ci95"]):
+                w.writerow([name, bw, metric, "" if v is None else v, "" if c is None else c, summary["seeds"],
+                            summary["frames"], summary["interval_ms"]])
+    with atomic_path(res / f"eval{suffix}.csv") as tmp:
+        tmp.write_text(buf.getvalue())
+    paths = [write_json(res / f"eval{suffix}.json", summary), res / f"eval{suffix}.csv", *figures]
+    return paths + write_interval_table(ddir)
+
+
+INTERVAL_TABLE_KHZ = 300.0  # Fig. 10 reads every interval at the paper's training bandwidth
+
+
+def interval_table(ddir: Path, bandwidth_khz: float = INTERVAL_TABLE_KHZ) -> dict[str, Any] | None:
+    """Fig. 10's table: AP@0.5 / AP@0.7 (mean and 95 % interval) of every method evaluated at every sensor interval,
+    at ``bandwidth_khz``, from ``results/eval.json`` and ``results/eval_<interval>ms.json``; None with fewer than
+    two intervals."""
+    import json
+
+    res = ddir / "results"
+
+    def load(path: Path) -> dict[str, Any] | None:
+        try:
+            return json.loads(path.read_text()) if path.is_file() else None
+        except (OSError, ValueError):
+            return None
+
+    files = sorted(res.glob("eval_*ms.json"), key=lambda p: float(p.stem[5:-2]))
+    runs = [(float(p.stem[5:-2]), load(p)) for p in files]
+    ev = load(res / "eval.json")
+    if ev:
+        runs.append((float(ev["interval_ms"]), ev))
+    runs = sorted([x for x in runs if x[1]], key=lambda x: x[0])
+    if len(runs) < 2:
+        return None
+    methods = [m for m in runs[0][1]["methods"] if all(m in s["methods"] for _, s in runs)]
+    table: dict[str, Any] = {"bandwidth_khz": bandwidth_khz, "intervals_ms": [iv for iv, _ in runs], "methods": {}}
+    for m in methods:
+        entry = table["methods"].setdefault(m, {})
+        for metric in ("ap50", "ap70"):
+            vals, cis = [], []
+            for _, s in runs:
+                b = next((i for i, x in enumerate(s["bandwidths_khz"]) if abs(x - bandwidth_khz) < 1e-9), None)
+                vals.append(None if b is None else s["methods"][m][metric][b])
+                cis.append(None if b is None else (s["methods"][m].get(f"{metric}_ci95") or [None] * 9)[b])
+            entry[metric], entry[f"{metric}_ci95"] = vals, cis
+    return table
+
+
+def write_interval_table(ddir: Path) -> list[Path]:
+    """``results/intervals.json`` and ``figures/ap_vs_interval.png`` (Fig. 10) from the evaluations written so far,
+    under their own lock (evaluations at several intervals may finish at once); nothing with fewer than two."""
+    from ..io import write_json
+    from ..locks import artifact_lock
+    from .plots import plot_ap_vs_interval
+
+    out = ddir / "results" / "intervals.json"
+    with artifact_lock(ddir, "intervals", str(out)):
+        table = interval_table(ddir)
+        if table is None:
+            return []
+        return [write_json(out, table), plot_ap_vs_interval(table, ddir / "figures" / "ap_vs_interval.png")]
 
 
 def best_reference(per_seed: dict[str, dict[str, np.ndarray]], candidates: tuple[str, ...], metric: str,

@@ -158,8 +158,53 @@ def direct_frames(bundle, frames, indices: np.ndarray) -> Iterator[FrameTau]:
             yield FrameTau(tau.reshape(tau.shape[0], -1), lab, valid, np.asarray(s.present[1:], bool))
 
 
-def run_observations(cfg: ObservationConfig, cache_root: str | Path = "cache", progress=None) -> dict[str, Any]:
-    """Table I on the frames of ``cfg.frames_from`` (default ``cfg.dataset``) with ``cfg.dataset``'s detector."""
+@dataclass
+class ObservationsResult:
+    summary: dict[str, Any]
+    paths: list[Path]  # results/<name>.json, figures/<name>.png
+
+
+def observations_name(cfg: ObservationConfig) -> str:
+    """``observations``, or ``observations_<frames_from>`` when another dataset's frames are scored: the stem of
+    the stage's result and figure."""
+    return "observations" if not cfg.frames_from or cfg.frames_from == cfg.dataset else f"observations_{cfg.frames_from}"
+
+
+def validate_observation_config(cfg: ObservationConfig) -> None:
+    """Names, frame cap and thresholds in range before anything is read (one-line errors)."""
+    from ..config import check_number, validate_name
+
+    for x in cfg.xis:
+        check_number(x, "--xi", minimum=0.0)
+    validate_name(cfg.dataset, "--dataset")
+    if cfg.frames_from is not None:
+        validate_name(cfg.frames_from, "--frames-from")
+    if cfg.max_frames is not None:
+        check_number(cfg.max_frames, "--frames", minimum=1, integer=True)
+
+
+def run_observations(cfg: ObservationConfig, cache_root: str | Path = "cache", progress=None, *, wait: bool = False,
+                     on_wait=None) -> ObservationsResult:
+    """The Table I stage: :func:`observation_statistics`, then ``results/<name>.json`` and ``figures/<name>.png``
+    (:func:`observations_name`), with the result file locked while it runs."""
+    from ..io import write_json
+    from ..locks import artifact_lock
+    from .plots import plot_observations
+
+    validate_observation_config(cfg)
+    ddir = Path(cache_root) / cfg.dataset
+    name = observations_name(cfg)
+    out = ddir / "results" / f"{name}.json"
+    with artifact_lock(ddir, name, str(out), wait=wait, on_wait=on_wait):
+        summary = observation_statistics(cfg, cache_root, progress)
+        paths = [write_json(out, summary), plot_observations(summary, ddir / "figures" / f"{name}.png")]
+    return ObservationsResult(summary, paths)
+
+
+def observation_statistics(cfg: ObservationConfig, cache_root: str | Path = "cache", progress=None
+                           ) -> dict[str, Any]:
+    """Table I on the frames of ``cfg.frames_from`` (default ``cfg.dataset``) with ``cfg.dataset``'s detector
+    (nothing is written)."""
     from ..data.frames import SPLIT_CODES, FramesCache
     from ..io import sha256_file
     from ..perception.checkpoint import load_detector

@@ -206,7 +206,7 @@ def build_report(ddir: Path) -> Report:
 
     # ---- Fig. 10
     r.h(2, "Short sensor intervals (Fig. 10)")
-    _interval_section(r, ddir, ev)
+    _interval_section(r, ddir)
 
     # ---- Table I
     r.h(2, "Observations 2 and 3 (Table I)")
@@ -423,41 +423,19 @@ def _paired_section(r: Report, ev: dict) -> None:
             r.table([f"{mlabel} vs {label}"] + [f"{b:g} kHz" for b in bws], rows)
 
 
-def _interval_section(r: Report, ddir: Path, ev: dict | None) -> None:
-    files = sorted((ddir / "results").glob("eval_*ms.json"), key=lambda p: float(p.stem[5:-2]))
-    runs = [(float(p.stem[5:-2]), _load(p)) for p in files]
-    if ev:
-        runs.append((float(ev["interval_ms"]), ev))
-    runs = sorted([x for x in runs if x[1]], key=lambda x: x[0])
-    if len(runs) < 2:
+def _interval_section(r: Report, ddir: Path) -> None:
+    """Fig. 10 from ``results/intervals.json``, which ``schedcp eval`` writes once two sensor intervals are
+    evaluated."""
+    table = _load(ddir / "results" / "intervals.json")
+    if not table:
         r.p("Not run yet: `schedcp eval --interval 20ms` (and 50ms, 100ms).")
         return
-    bw = 300.0
-    methods = [m for m in runs[0][1]["methods"] if all(m in s["methods"] for _, s in runs)]
+    bw = table["bandwidth_khz"]
+    intervals = table["intervals_ms"]
     for metric, label in (("ap50", "AP@0.5"), ("ap70", "AP@0.7")):
-        rows = []
-        for m in methods:
-            cells = []
-            for _, s in runs:
-                b = _bw_index(s, bw)
-                cells.append("-" if b is None else _mci(s["methods"][m], metric, b))
-            rows.append([NAMES.get(m, m)] + cells)
-        r.table([f"{label} at {bw:g} kHz"] + [f"{iv:g} ms" for iv, _ in runs], rows)
-    from ..io import write_json
-    from .plots import plot_ap_vs_interval
-
-    table = {"bandwidth_khz": bw, "intervals_ms": [iv for iv, _ in runs], "methods": {}}
-    for m in methods:
-        entry = table["methods"].setdefault(m, {})
-        for metric in ("ap50", "ap70"):
-            vals, cis = [], []
-            for _, s in runs:
-                b = _bw_index(s, bw)
-                vals.append(None if b is None else s["methods"][m][metric][b])
-                cis.append(None if b is None else (s["methods"][m].get(f"{metric}_ci95") or [None] * 9)[b])
-            entry[metric], entry[f"{metric}_ci95"] = vals, cis
-    write_json(ddir / "results" / "intervals.json", table)
-    plot_ap_vs_interval(table, ddir / "figures" / "ap_vs_interval.png")
+        rows = [[NAMES.get(m, m)] + [_mci(e, metric, i) for i in range(len(intervals))]
+                for m, e in table["methods"].items()]
+        r.table([f"{label} at {bw:g} kHz"] + [f"{iv:g} ms" for iv in intervals], rows)
     r.img(ddir / "figures" / "ap_vs_interval.png", f"Fig. 10: AP vs sensor interval at {bw:g} kHz")
 
 
