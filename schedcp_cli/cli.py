@@ -1,8 +1,8 @@
 """The ``schedcp`` command line: one thin command per stage, each wrapping a plain ``run_<stage>(config)`` function.
 
-Commands live in ``schedcp_cli/commands/<name>.py``, each exposing ``register(app)``; this module only assembles them
-and turns :class:`~schedcp_cli.errors.SchedcpError` into a one-line message and a non-zero exit (a traceback only with
-``--debug``).
+Commands live in ``schedcp_cli/commands/<name>.py``, each exposing ``register(app)``; this module only assembles them.
+A :class:`~schedcp_cli.errors.SchedcpError` becomes one line and a non-zero exit (a traceback only with ``--debug``),
+rendered by :func:`~schedcp_cli.commands._common.print_error` wherever it is raised.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import typer
 
 from . import __version__
 from .commands import COMMAND_MODULES
-from .commands._common import STATE, console_err
+from .commands._common import STATE, print_error
 from .errors import SchedcpError
 
 app = typer.Typer(
@@ -51,13 +51,10 @@ def main(argv: list[str] | None = None) -> None:
     debug = "--debug" in args
     try:
         app(args=args, prog_name="schedcp", standalone_mode=True)
-    except SchedcpError as exc:
+    except SchedcpError as exc:  # raised outside a command (commands render their own through handle_errors)
         if debug:
             raise
-        from rich.markup import escape
-
-        console_err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True,
-                          emoji=False)
+        print_error(exc)
         sys.exit(exc.exit_code)
 
 

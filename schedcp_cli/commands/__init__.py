@@ -1,10 +1,7 @@
-"""CLI command modules; each defines ``register(app: typer.Typer)``. Order here is the order in ``schedcp --help``."""
+"""CLI commands: each module defines module-level ``<name>_command`` functions (parse the options, call the stage,
+render) and ``register(app)``. The order here is the order in ``schedcp --help``."""
 
 from __future__ import annotations
 
-import importlib.util
-
-_ALL = ["preprocess", "pretrain", "train", "eval", "case_study", "observations", "report", "demo", "sweep", "bench", "info"]
-
-# A module that is not there yet (a stage still being built) is simply not offered.
-COMMAND_MODULES = [m for m in _ALL if importlib.util.find_spec(f"{__name__}.{m}") is not None]
+COMMAND_MODULES = ["preprocess", "pretrain", "train", "eval", "case_study", "observations", "report", "demo", "sweep",
+                   "bench", "info"]

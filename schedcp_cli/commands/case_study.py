@@ -59,44 +59,46 @@ def methods_table(summary: dict) -> Table:
     return t
 
 
-def register(app: typer.Typer) -> None:
-    @app.command("case-study")
-    @handle_errors
-    def case_study_cmd(
-        frame: Optional[int] = typer.Option(None, "--frame", help="Replay this frame of the dataset's frames.h5 instead of the occlusion scene."),
-        keyframe: int = typer.Option(0, "--keyframe", help="Keyframe of the occlusion scene (0, 1, 2)."),
-        bandwidth: str = typer.Option("200kHz", "--bandwidth", help="Channel bandwidth (Table V: 200 kHz)."),
-        interval: str = typer.Option("200ms", "--interval", help="Sensor interval (40 slots of 5 ms)."),
-        methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated methods (default: trained agents and the baselines)."),
-        seed: int = typer.Option(0, "--seed", help="Channel seed."),
-        agent_seed: int = typer.Option(0, "--agent-seed", help="Which trained seed of each learned agent."),
-        score_threshold: float = typer.Option(0.5, "--score-threshold", help="Detections drawn and counted at or above this score."),
-        dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset whose detector and agents are replayed."),
-        wait: bool = WaitOption,
-        cache: Optional[Path] = CacheOption,
-    ) -> None:
-        """Replay the occlusion case study slot by slot for every method (Figs. 11-13)."""
-        from ..study.case_study import CaseStudyConfig, run_case_study
-        from ..config import validate_name
-        from ..errors import SchedcpError
-        from ..progress import RichProgress
+@handle_errors
+def case_study_command(
+    frame: Optional[int] = typer.Option(None, "--frame", help="Replay this frame of the dataset's frames.h5 instead of the occlusion scene."),
+    keyframe: int = typer.Option(0, "--keyframe", help="Keyframe of the occlusion scene (0, 1, 2)."),
+    bandwidth: str = typer.Option("200kHz", "--bandwidth", help="Channel bandwidth (Table V: 200 kHz)."),
+    interval: str = typer.Option("200ms", "--interval", help="Sensor interval (40 slots of 5 ms)."),
+    methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated methods (default: trained agents and the baselines)."),
+    seed: int = typer.Option(0, "--seed", help="Channel seed."),
+    agent_seed: int = typer.Option(0, "--agent-seed", help="Which trained seed of each learned agent."),
+    score_threshold: float = typer.Option(0.5, "--score-threshold", help="Detections drawn and counted at or above this score."),
+    dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset whose detector and agents are replayed."),
+    wait: bool = WaitOption,
+    cache: Optional[Path] = CacheOption,
+) -> None:
+    """Replay the occlusion case study slot by slot for every method (Figs. 11-13)."""
+    from ..study.case_study import CaseStudyConfig, run_case_study
+    from ..config import validate_name
+    from ..errors import SchedcpError
+    from ..progress import RichProgress
 
-        validate_name(dataset, "--dataset")
-        bws = parse_bandwidths_khz(bandwidth, 100.0)
-        if len(bws) != 1:
-            raise SchedcpError(f"--bandwidth {bandwidth}: the case study takes one bandwidth")
-        cfg = CaseStudyConfig(dataset=dataset, frame=frame, keyframe=keyframe, bandwidth_khz=bws[0],
-                              interval_ms=parse_duration_ms(interval, "--interval"), seed=seed, agent_seed=agent_seed,
-                              methods=[m.strip() for m in methods.split(",") if m.strip()] if methods else None,
-                              score_threshold=score_threshold)
-        root = resolve_cache_root(cache)
-        with RichProgress(console) as progress:
-            result = run_case_study(cfg, root, progress, wait=wait,
-                                    on_wait=lambda m: console_err.print(m, highlight=False))
-        s = result.summary
-        learned = [m for m in ("schedcp", "schedcp_wl") if m in s["methods"]]
-        for m in learned or [next(m for m, e in s["methods"].items() if "actions" in e)]:
-            console.print(slot_grid(s, m))
-        console.print(methods_table(s))
-        paths = result.paths
-        console.print(f"results: [bold]{paths[0]}[/], figures: {', '.join(str(p) for p in paths[1:])}")
+    validate_name(dataset, "--dataset")
+    bws = parse_bandwidths_khz(bandwidth, 100.0)
+    if len(bws) != 1:
+        raise SchedcpError(f"--bandwidth {bandwidth}: the case study takes one bandwidth")
+    cfg = CaseStudyConfig(dataset=dataset, frame=frame, keyframe=keyframe, bandwidth_khz=bws[0],
+                          interval_ms=parse_duration_ms(interval, "--interval"), seed=seed, agent_seed=agent_seed,
+                          methods=[m.strip() for m in methods.split(",") if m.strip()] if methods else None,
+                          score_threshold=score_threshold)
+    root = resolve_cache_root(cache)
+    with RichProgress(console) as progress:
+        result = run_case_study(cfg, root, progress, wait=wait,
+                                on_wait=lambda m: console_err.print(m, highlight=False))
+    s = result.summary
+    learned = [m for m in ("schedcp", "schedcp_wl") if m in s["methods"]]
+    for m in learned or [next(m for m, e in s["methods"].items() if "actions" in e)]:
+        console.print(slot_grid(s, m))
+    console.print(methods_table(s))
+    paths = result.paths
+    console.print(f"results: [bold]{paths[0]}[/], figures: {', '.join(str(p) for p in paths[1:])}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("case-study")(case_study_command)

@@ -85,54 +85,56 @@ def render_paired(summary: dict) -> None:
         console.print(t)
 
 
-def register(app: typer.Typer) -> None:
-    @app.command("eval")
-    @handle_errors
-    def eval_cmd(
-        bandwidth: str = typer.Option(DEFAULT_BANDWIDTHS, "--bandwidth", help="e.g. 200-600kHz, 300kHz, 0.2-0.6MHz, 25,50,100,200-600kHz (the default: the regime map)."),
-        step: float = typer.Option(100.0, "--step", help="Step of a bandwidth range, kHz."),
-        methods: Optional[str] = typer.Option(None, "--methods", metavar="<method,...>", help="Comma-separated: built-in names, trained agent names, or a plug-in module:Class (NAME=module:Class names it)."),
-        method_option: Optional[list[str]] = typer.Option(None, "--method-option", metavar="<name.key=value>", help="A keyword argument for method NAME (repeatable); VALUE is a TOML value or plain text, {seed} becomes the evaluation seed."),
-        interval: str = typer.Option("200ms", "--interval", help="Sensor interval (a multiple of the 5 ms slot)."),
-        frames: Optional[int] = typer.Option(None, "--frames", help="Evaluate on at most this many test frames."),
-        seeds: int = typer.Option(1, "--seeds", help="Channel (and agent) seeds; K > 1 gives 95% confidence intervals."),
-        first_seed: int = typer.Option(0, "--first-seed", help="Seeds first..first+K-1: channel seed k meets agent seed k."),
-        dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
-        bits_per_cell: Optional[float] = typer.Option(None, "--bits-per-cell", help="D: feature bits per BEV cell."),
-        oracle_beam: int = typer.Option(16, "--oracle-beam", help="Beam width of the label-aware oracle's schedule search."),
-        oracle_proxy: str = typer.Option("scored", "--oracle-proxy", help="The oracle's proxy of AP: scored, localised or detected."),
-        oracle_fp_weight: float = typer.Option(0.1, "--oracle-fp-weight", help="The oracle's charge per background detection."),
-        split: str = typer.Option("test", "--split", help="Frames to evaluate: test (the study), val or train (for choices that must not see the test split)."),
-        agent_weights: str = typer.Option("best", "--agent-weights", help="Trained agents: best (highest validation return) or final weights."),
-        workers: int = typer.Option(0, "--workers", help="Processes for the seeds (0: one per core); results do not depend on it."),
-        wait: bool = WaitOption,
-        cache: Optional[Path] = CacheOption,
-    ) -> None:
-        """Evaluate every scheduler at every bandwidth on the test frames (paired channel draws)."""
-        from ..errors import SchedcpError
-        from ..study.evaluate import EvalConfig, run_eval
-        from ..scheduling.policies import parse_method_options
-        from ..progress import RichProgress
+@handle_errors
+def eval_command(
+    bandwidth: str = typer.Option(DEFAULT_BANDWIDTHS, "--bandwidth", help="e.g. 200-600kHz, 300kHz, 0.2-0.6MHz, 25,50,100,200-600kHz (the default: the regime map)."),
+    step: float = typer.Option(100.0, "--step", help="Step of a bandwidth range, kHz."),
+    methods: Optional[str] = typer.Option(None, "--methods", metavar="<method,...>", help="Comma-separated: built-in names, trained agent names, or a plug-in module:Class (NAME=module:Class names it)."),
+    method_option: Optional[list[str]] = typer.Option(None, "--method-option", metavar="<name.key=value>", help="A keyword argument for method NAME (repeatable); VALUE is a TOML value or plain text, {seed} becomes the evaluation seed."),
+    interval: str = typer.Option("200ms", "--interval", help="Sensor interval (a multiple of the 5 ms slot)."),
+    frames: Optional[int] = typer.Option(None, "--frames", help="Evaluate on at most this many test frames."),
+    seeds: int = typer.Option(1, "--seeds", help="Channel (and agent) seeds; K > 1 gives 95% confidence intervals."),
+    first_seed: int = typer.Option(0, "--first-seed", help="Seeds first..first+K-1: channel seed k meets agent seed k."),
+    dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
+    bits_per_cell: Optional[float] = typer.Option(None, "--bits-per-cell", help="D: feature bits per BEV cell."),
+    oracle_beam: int = typer.Option(16, "--oracle-beam", help="Beam width of the label-aware oracle's schedule search."),
+    oracle_proxy: str = typer.Option("scored", "--oracle-proxy", help="The oracle's proxy of AP: scored, localised or detected."),
+    oracle_fp_weight: float = typer.Option(0.1, "--oracle-fp-weight", help="The oracle's charge per background detection."),
+    split: str = typer.Option("test", "--split", help="Frames to evaluate: test (the study), val or train (for choices that must not see the test split)."),
+    agent_weights: str = typer.Option("best", "--agent-weights", help="Trained agents: best (highest validation return) or final weights."),
+    workers: int = typer.Option(0, "--workers", help="Processes for the seeds (0: one per core); results do not depend on it."),
+    wait: bool = WaitOption,
+    cache: Optional[Path] = CacheOption,
+) -> None:
+    """Evaluate every scheduler at every bandwidth on the test frames (paired channel draws)."""
+    from ..errors import SchedcpError
+    from ..study.evaluate import EvalConfig, run_eval
+    from ..scheduling.policies import parse_method_options
+    from ..progress import RichProgress
 
-        if methods is not None and not [m for m in methods.split(",") if m.strip()]:
-            raise SchedcpError(f"--methods '{methods}': no method given")
-        cfg = EvalConfig(dataset=dataset, bandwidths_khz=parse_bandwidths_khz(bandwidth, step),
-                         methods=[m.strip() for m in methods.split(",") if m.strip()] if methods else None,
-                         interval_ms=parse_duration_ms(interval, "--interval"), frames=frames, seeds=seeds,
-                         first_seed=first_seed, method_options=parse_method_options(method_option))
-        if bits_per_cell is not None:
-            cfg.channel.bits_per_cell = bits_per_cell
-        cfg.oracle.beam_width = oracle_beam
-        cfg.oracle.proxy = oracle_proxy
-        cfg.oracle.fp_weight = oracle_fp_weight
-        if split not in ("train", "val", "test"):
-            raise SchedcpError(f"--split '{split}': expected train, val or test")
-        cfg.split = split
-        cfg.agent_weights = agent_weights
-        cfg.workers = workers
-        root = resolve_cache_root(cache)
-        with RichProgress(console) as progress:
-            result = run_eval(cfg, root, progress, wait=wait, on_wait=lambda m: console_err.print(m, highlight=False))
-        render_eval(result.summary)
-        console.print(f"results: [bold]{result.paths[0]}[/], figures under {root / dataset / 'figures'}  "
-                      f"({result.summary['elapsed_s']:.1f} s)")
+    if methods is not None and not [m for m in methods.split(",") if m.strip()]:
+        raise SchedcpError(f"--methods '{methods}': no method given")
+    cfg = EvalConfig(dataset=dataset, bandwidths_khz=parse_bandwidths_khz(bandwidth, step),
+                     methods=[m.strip() for m in methods.split(",") if m.strip()] if methods else None,
+                     interval_ms=parse_duration_ms(interval, "--interval"), frames=frames, seeds=seeds,
+                     first_seed=first_seed, method_options=parse_method_options(method_option))
+    if bits_per_cell is not None:
+        cfg.channel.bits_per_cell = bits_per_cell
+    cfg.oracle.beam_width = oracle_beam
+    cfg.oracle.proxy = oracle_proxy
+    cfg.oracle.fp_weight = oracle_fp_weight
+    if split not in ("train", "val", "test"):
+        raise SchedcpError(f"--split '{split}': expected train, val or test")
+    cfg.split = split
+    cfg.agent_weights = agent_weights
+    cfg.workers = workers
+    root = resolve_cache_root(cache)
+    with RichProgress(console) as progress:
+        result = run_eval(cfg, root, progress, wait=wait, on_wait=lambda m: console_err.print(m, highlight=False))
+    render_eval(result.summary)
+    console.print(f"results: [bold]{result.paths[0]}[/], figures under {root / dataset / 'figures'}  "
+                  f"({result.summary['elapsed_s']:.1f} s)")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("eval")(eval_command)

@@ -60,34 +60,36 @@ def _size(n: int) -> str:
     return str(n)
 
 
+@handle_errors
+def info_command(
+    cache: Optional[Path] = CacheOption,
+    as_json: bool = typer.Option(False, "--json/--no-json", help="Print the description as JSON."),
+) -> None:
+    """Show what the cache holds: datasets, frames per split, agents and every artifact."""
+    root = resolve_cache_root(cache)
+    recs = describe_cache(root)
+    if as_json:
+        console.print_json(json.dumps(recs))
+        return
+    if not recs:
+        raise SchedcpError(f"{root}: no datasets cached yet", hint="run `schedcp preprocess` first")
+    for rec in recs:
+        t = Table(title=f"{rec['dataset']}  ({rec['path']})", show_header=True, title_justify="left")
+        t.add_column("artifact")
+        t.add_column("details")
+        if "frames" in rec:
+            fr = ", ".join(f"{k} {v}" for k, v in rec["frames"].items())
+            t.add_row("frames.h5", f"{fr}; agents: {', '.join(rec['agents'])}; schema v{rec['schema_version']}, "
+                                   f"input {rec['input_hash']}")
+        if "frames_error" in rec:
+            t.add_row("[red]frames.h5[/]", rec["frames_error"])
+        if "synthetic_world" in rec:
+            t.add_row("raw/", f"synthetic world in the V2X-Sim 2.0 layout (world {rec['synthetic_world']})")
+        for a in rec["artifacts"]:
+            if a["path"] != "frames.h5":
+                t.add_row(a["path"], _size(a["bytes"]))
+        console.print(t)
+
+
 def register(app: typer.Typer) -> None:
-    @app.command("info")
-    @handle_errors
-    def info(
-        cache: Optional[Path] = CacheOption,
-        as_json: bool = typer.Option(False, "--json/--no-json", help="Print the description as JSON."),
-    ) -> None:
-        """Show what the cache holds: datasets, frames per split, agents and every artifact."""
-        root = resolve_cache_root(cache)
-        recs = describe_cache(root)
-        if as_json:
-            console.print_json(json.dumps(recs))
-            return
-        if not recs:
-            raise SchedcpError(f"{root}: no datasets cached yet", hint="run `schedcp preprocess` first")
-        for rec in recs:
-            t = Table(title=f"{rec['dataset']}  ({rec['path']})", show_header=True, title_justify="left")
-            t.add_column("artifact")
-            t.add_column("details")
-            if "frames" in rec:
-                fr = ", ".join(f"{k} {v}" for k, v in rec["frames"].items())
-                t.add_row("frames.h5", f"{fr}; agents: {', '.join(rec['agents'])}; schema v{rec['schema_version']}, "
-                                       f"input {rec['input_hash']}")
-            if "frames_error" in rec:
-                t.add_row("[red]frames.h5[/]", rec["frames_error"])
-            if "synthetic_world" in rec:
-                t.add_row("raw/", f"synthetic world in the V2X-Sim 2.0 layout (world {rec['synthetic_world']})")
-            for a in rec["artifacts"]:
-                if a["path"] != "frames.h5":
-                    t.add_row(a["path"], _size(a["bytes"]))
-            console.print(t)
+    app.command("info")(info_command)

@@ -36,30 +36,32 @@ def render_observations(s: dict) -> None:
     console.print(v)
 
 
-def register(app: typer.Typer) -> None:
-    @app.command("observations")
-    @handle_errors
-    def observations_cmd(
-        dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset whose detector is used."),
-        frames_from: Optional[str] = typer.Option(None, "--frames-from", help="Score the frames of this dataset (e.g. a 5-collaborator world) with --dataset's detector."),
-        split: str = typer.Option("test", "--split", help="train, val or test."),
-        frames: Optional[int] = typer.Option(None, "--frames", help="At most this many frames."),
-        xi: str = typer.Option("0.001,0.005,0.01,0.05", "--xi", help="Comma-separated Observation 3 thresholds."),
-        wait: bool = WaitOption,
-        cache: Optional[Path] = CacheOption,
-    ) -> None:
-        """Table I: True-to-False probability by collaborator count and the Observation 3 violation probability."""
-        from ..errors import SchedcpError
-        from ..study.observations import ObservationConfig, run_observations
-        from ..progress import RichProgress
+@handle_errors
+def observations_command(
+    dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset whose detector is used."),
+    frames_from: Optional[str] = typer.Option(None, "--frames-from", help="Score the frames of this dataset (e.g. a 5-collaborator world) with --dataset's detector."),
+    split: str = typer.Option("test", "--split", help="train, val or test."),
+    frames: Optional[int] = typer.Option(None, "--frames", help="At most this many frames."),
+    xi: str = typer.Option("0.001,0.005,0.01,0.05", "--xi", help="Comma-separated Observation 3 thresholds."),
+    wait: bool = WaitOption,
+    cache: Optional[Path] = CacheOption,
+) -> None:
+    """Table I: True-to-False probability by collaborator count and the Observation 3 violation probability."""
+    from ..errors import SchedcpError
+    from ..study.observations import ObservationConfig, run_observations
+    from ..progress import RichProgress
 
-        try:
-            xis = [float(x) for x in xi.split(",") if x.strip()]
-        except ValueError:
-            raise SchedcpError(f"--xi {xi}: expected comma-separated numbers, e.g. 0.001,0.01") from None
-        cfg = ObservationConfig(dataset=dataset, frames_from=frames_from, split=split, max_frames=frames, xis=xis)
-        with RichProgress(console) as progress:
-            result = run_observations(cfg, resolve_cache_root(cache), progress, wait=wait,
-                                      on_wait=lambda m: console_err.print(m, highlight=False))
-        render_observations(result.summary)
-        console.print(f"results: [bold]{result.paths[0]}[/], figure: {result.paths[1]}")
+    try:
+        xis = [float(x) for x in xi.split(",") if x.strip()]
+    except ValueError:
+        raise SchedcpError(f"--xi {xi}: expected comma-separated numbers, e.g. 0.001,0.01") from None
+    cfg = ObservationConfig(dataset=dataset, frames_from=frames_from, split=split, max_frames=frames, xis=xis)
+    with RichProgress(console) as progress:
+        result = run_observations(cfg, resolve_cache_root(cache), progress, wait=wait,
+                                  on_wait=lambda m: console_err.print(m, highlight=False))
+    render_observations(result.summary)
+    console.print(f"results: [bold]{result.paths[0]}[/], figure: {result.paths[1]}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("observations")(observations_command)

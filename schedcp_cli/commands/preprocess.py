@@ -13,50 +13,52 @@ from ..errors import SchedcpError
 from ._common import CacheOption, WaitOption, console, console_err, handle_errors
 
 
-def register(app: typer.Typer) -> None:
-    @app.command("preprocess")
-    @handle_errors
-    def preprocess(
-        dataroot: Optional[Path] = typer.Option(None, "--dataroot", help="A V2X-Sim 2.0 copy; omit for the synthetic world."),
-        version: str = typer.Option("v2.0-mini", "--version", help="Metadata folder name of the V2X-Sim copy."),
-        preset: str = typer.Option("quick", "--preset", help=f"Synthetic world preset: {', '.join(PRESETS)}."),
-        dataset: Optional[str] = typer.Option(None, "--dataset", help="Cache folder name (default synthetic-<preset> or v2xsim)."),
-        seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the synthetic world."),
-        config: Optional[Path] = typer.Option(None, "--config", help="TOML file with a \\[preprocess] table."),
-        force: bool = typer.Option(False, "--force/--no-force", help="Rebuild even if the cache is up to date."),
-        wait: bool = WaitOption,
-        cache: Optional[Path] = CacheOption,
-    ) -> None:
-        """Build the frames cache: points per agent in the ego frame, poses, velocities, GT boxes, split."""
-        from ..data.preprocess import run_preprocess
-        from ..progress import RichProgress
+@handle_errors
+def preprocess_command(
+    dataroot: Optional[Path] = typer.Option(None, "--dataroot", help="A V2X-Sim 2.0 copy; omit for the synthetic world."),
+    version: str = typer.Option("v2.0-mini", "--version", help="Metadata folder name of the V2X-Sim copy."),
+    preset: str = typer.Option("quick", "--preset", help=f"Synthetic world preset: {', '.join(PRESETS)}."),
+    dataset: Optional[str] = typer.Option(None, "--dataset", help="Cache folder name (default synthetic-<preset> or v2xsim)."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the synthetic world."),
+    config: Optional[Path] = typer.Option(None, "--config", help="TOML file with a \\[preprocess] table."),
+    force: bool = typer.Option(False, "--force/--no-force", help="Rebuild even if the cache is up to date."),
+    wait: bool = WaitOption,
+    cache: Optional[Path] = CacheOption,
+) -> None:
+    """Build the frames cache: points per agent in the ego frame, poses, velocities, GT boxes, split."""
+    from ..data.preprocess import run_preprocess
+    from ..progress import RichProgress
 
-        cfg = preprocess_preset(preset)  # an unknown preset is a one-line error
-        if config is not None:
-            table = load_toml(config, sections=("preprocess",)).get("preprocess", {})
-            base = from_dict(PreprocessConfig, table, where=f"{config} [preprocess]")
-            if "world" not in table:
-                base.world = cfg.world
-            if "dataset" not in table:
-                base.dataset = cfg.dataset
-            cfg = base
-        if dataroot is not None:
-            cfg.dataroot = str(dataroot)
-            cfg.version = version
-            cfg.dataset = dataset if dataset is not None else "v2xsim"
-        elif dataset is not None:
-            cfg.dataset = dataset
-        if seed is not None:
-            cfg.world.seed = seed
-        if isinstance(cfg.max_collaborators, int) and cfg.max_collaborators < 1:
-            raise SchedcpError("max_collaborators must be at least 1")
-        root = resolve_cache_root(cache)
-        with RichProgress(console) as progress:
-            result = run_preprocess(cfg, root, force=force, progress=progress, wait=wait,
-                                    on_wait=lambda m: console_err.print(m, highlight=False))
-        render_summary(result.summary, reused=result.reused)
-        console.print(f"frames cache: [bold]{result.frames_path}[/]"
-                      + ("  (up to date, reused)" if result.reused else ""))
+    cfg = preprocess_preset(preset)  # an unknown preset is a one-line error
+    if config is not None:
+        table = load_toml(config, sections=("preprocess",)).get("preprocess", {})
+        base = from_dict(PreprocessConfig, table, where=f"{config} [preprocess]")
+        if "world" not in table:
+            base.world = cfg.world
+        if "dataset" not in table:
+            base.dataset = cfg.dataset
+        cfg = base
+    if dataroot is not None:
+        cfg.dataroot = str(dataroot)
+        cfg.version = version
+        cfg.dataset = dataset if dataset is not None else "v2xsim"
+    elif dataset is not None:
+        cfg.dataset = dataset
+    if seed is not None:
+        cfg.world.seed = seed
+    if isinstance(cfg.max_collaborators, int) and cfg.max_collaborators < 1:
+        raise SchedcpError("max_collaborators must be at least 1")
+    root = resolve_cache_root(cache)
+    with RichProgress(console) as progress:
+        result = run_preprocess(cfg, root, force=force, progress=progress, wait=wait,
+                                on_wait=lambda m: console_err.print(m, highlight=False))
+    render_summary(result.summary, reused=result.reused)
+    console.print(f"frames cache: [bold]{result.frames_path}[/]"
+                  + ("  (up to date, reused)" if result.reused else ""))
+
+
+def register(app: typer.Typer) -> None:
+    app.command("preprocess")(preprocess_command)
 
 
 def render_summary(s: dict, reused: bool = False) -> None:

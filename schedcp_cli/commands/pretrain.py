@@ -38,28 +38,30 @@ def render(result: PretrainResult) -> None:
     console.print(f"results   {result.results_path}")
 
 
+@handle_errors
+def pretrain_command(
+    preset: str = typer.Option("quick", "--preset", help=f"One of: {', '.join(PRETRAIN_PRESETS)}."),
+    dataset: Optional[str] = typer.Option(None, "--dataset", help="Dataset folder (default synthetic-<preset>)."),
+    cache: Optional[str] = CacheOption,
+    epochs: Optional[int] = typer.Option(None, "--epochs", min=1, help="Training epochs (preset default)."),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", min=1, help="Frames per step."),
+    lr: Optional[float] = typer.Option(None, "--lr", help="Peak Adam learning rate."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Random seed."),
+    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda (CUDA used when present)."),
+    resume: bool = typer.Option(False, "--resume/--no-resume", help="Continue from detector/checkpoint.pt."),
+    threads: int = typer.Option(0, "--threads", min=0,
+                                help="Torch CPU threads (0: auto, the faster of 1 and all cores, re-measured)."),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1,
+                                            help="Cap on steps per epoch (smoke tests)."),
+    wait: bool = WaitOption,
+) -> None:
+    """Train PointPillars + per-cell fusion with random partial reception; write the features cache and AP."""
+    cfg = pretrain_preset(preset, dataset=dataset, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
+                          device=device, resume=resume, num_threads=threads, max_steps_per_epoch=max_steps)
+    cfg.cache_root = str(resolve_cache_root(cache))
+    result = run_pretrain(cfg, console=console_err, progress=is_tty(), wait=wait)
+    render(result)
+
+
 def register(app: typer.Typer) -> None:
-    @app.command("pretrain")
-    @handle_errors
-    def pretrain(
-        preset: str = typer.Option("quick", "--preset", help=f"One of: {', '.join(PRETRAIN_PRESETS)}."),
-        dataset: Optional[str] = typer.Option(None, "--dataset", help="Dataset folder (default synthetic-<preset>)."),
-        cache: Optional[str] = CacheOption,
-        epochs: Optional[int] = typer.Option(None, "--epochs", min=1, help="Training epochs (preset default)."),
-        batch_size: Optional[int] = typer.Option(None, "--batch-size", min=1, help="Frames per step."),
-        lr: Optional[float] = typer.Option(None, "--lr", help="Peak Adam learning rate."),
-        seed: Optional[int] = typer.Option(None, "--seed", help="Random seed."),
-        device: str = typer.Option("auto", "--device", help="auto | cpu | cuda (CUDA used when present)."),
-        resume: bool = typer.Option(False, "--resume/--no-resume", help="Continue from detector/checkpoint.pt."),
-        threads: int = typer.Option(0, "--threads", min=0,
-                                    help="Torch CPU threads (0: auto, the faster of 1 and all cores, re-measured)."),
-        max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1,
-                                                help="Cap on steps per epoch (smoke tests)."),
-        wait: bool = WaitOption,
-    ) -> None:
-        """Train PointPillars + per-cell fusion with random partial reception; write the features cache and AP."""
-        cfg = pretrain_preset(preset, dataset=dataset, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
-                              device=device, resume=resume, num_threads=threads, max_steps_per_epoch=max_steps)
-        cfg.cache_root = str(resolve_cache_root(cache))
-        result = run_pretrain(cfg, console=console_err, progress=is_tty(), wait=wait)
-        render(result)
+    app.command("pretrain")(pretrain_command)

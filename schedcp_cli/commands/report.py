@@ -11,21 +11,23 @@ from ..config import resolve_cache_root
 from ._common import CacheOption, WaitOption, console, console_err, handle_errors
 
 
-def register(app: typer.Typer) -> None:
-    @app.command("report")
-    @handle_errors
-    def report_cmd(
-        dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
-        wait: bool = WaitOption,
-        cache: Optional[Path] = CacheOption,
-    ) -> None:
-        """Gather every figure and table, beside the paper's numbers, into report.md and report.html."""
-        from ..config import validate_name
-        from ..locks import artifact_lock
-        from ..study.report import write_report
+@handle_errors
+def report_command(
+    dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
+    wait: bool = WaitOption,
+    cache: Optional[Path] = CacheOption,
+) -> None:
+    """Gather every figure and table, beside the paper's numbers, into report.md and report.html."""
+    from ..config import validate_name
+    from ..locks import artifact_lock
+    from ..study.report import write_report
 
-        ddir = resolve_cache_root(cache) / validate_name(dataset, "--dataset")
-        with artifact_lock(ddir, "report", str(ddir / "report.md"), wait=wait,
-                           on_wait=lambda m: console_err.print(m, highlight=False)):
-            md, page = write_report(ddir)
-        console.print(f"report: [bold]{md}[/] and [bold]{page}[/] (figures embedded)")
+    ddir = resolve_cache_root(cache) / validate_name(dataset, "--dataset")
+    with artifact_lock(ddir, "report", str(ddir / "report.md"), wait=wait,
+                       on_wait=lambda m: console_err.print(m, highlight=False)):
+        md, page = write_report(ddir)
+    console.print(f"report: [bold]{md}[/] and [bold]{page}[/] (figures embedded)")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("report")(report_command)

@@ -28,78 +28,81 @@ def render_sweep(s: dict) -> None:
     console.print(t)
 
 
-def register(app: typer.Typer) -> None:
-    @app.command("sweep")
-    @handle_errors
-    def sweep_cmd(
-        config: Path = typer.Option(..., "--config", help="TOML with \\[sweep], \\[sweep.grid] and base \\[train]/\\[ddqn]/\\[reward]/\\[channel]/\\[eval] tables."),
-        cpus_per_trial: Optional[float] = typer.Option(None, "--cpus-per-trial", help="CPUs Ray reserves per trial (default 1)."),
-        gpus_per_trial: Optional[float] = typer.Option(None, "--gpus-per-trial", help="GPUs Ray reserves per trial (default 0)."),
-        address: Optional[str] = typer.Option(None, "--address", help="Ray cluster: auto or ray://host:10001 (default: a local Ray)."),
-        sequential: bool = typer.Option(False, "--sequential/--no-sequential", help="Run the trials one after another in this process (no Ray)."),
-        dataset: Optional[str] = typer.Option(None, "--dataset", help="Override the config's dataset."),
-        wait: bool = WaitOption,
-        cache: Optional[Path] = CacheOption,
-    ) -> None:
-        """Run a grid of train/eval configurations as Ray Tune trials; finished trials are skipped on rerun."""
-        from ..errors import SchedcpError
-        from ..scale.sweep import load_sweep_toml, require_ray, run_sweep
+@handle_errors
+def sweep_command(
+    config: Path = typer.Option(..., "--config", help="TOML with \\[sweep], \\[sweep.grid] and base \\[train]/\\[ddqn]/\\[reward]/\\[channel]/\\[eval] tables."),
+    cpus_per_trial: Optional[float] = typer.Option(None, "--cpus-per-trial", help="CPUs Ray reserves per trial (default 1)."),
+    gpus_per_trial: Optional[float] = typer.Option(None, "--gpus-per-trial", help="GPUs Ray reserves per trial (default 0)."),
+    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster: auto or ray://host:10001 (default: a local Ray)."),
+    sequential: bool = typer.Option(False, "--sequential/--no-sequential", help="Run the trials one after another in this process (no Ray)."),
+    dataset: Optional[str] = typer.Option(None, "--dataset", help="Override the config's dataset."),
+    wait: bool = WaitOption,
+    cache: Optional[Path] = CacheOption,
+) -> None:
+    """Run a grid of train/eval configurations as Ray Tune trials; finished trials are skipped on rerun."""
+    from ..errors import SchedcpError
+    from ..scale.sweep import load_sweep_toml, require_ray, run_sweep
 
-        if not config.is_file():
-            raise SchedcpError(f"--config {config}: no such file")
-        cfg = load_sweep_toml(config)
-        if cpus_per_trial is not None:
-            cfg.cpus_per_trial = cpus_per_trial
-        if gpus_per_trial is not None:
-            cfg.gpus_per_trial = gpus_per_trial
-        if address is not None:
-            cfg.address = address
-        if dataset is not None:
-            cfg.dataset = dataset
-        if not sequential:
-            require_ray()
-        root = resolve_cache_root(cache)
-        s = run_sweep(cfg, root, backend="sequential" if sequential else "ray", wait=wait,
-                      on_wait=lambda m: console_err.print(m, highlight=False))
-        render_sweep(s)
-        console.print(f"results: [bold]{root / cfg.dataset / 'results' / ('sweep_' + cfg.name + '.json')}[/] "
-                      f"(+ .csv), figure: {root / cfg.dataset / 'figures' / ('sweep_' + cfg.name + '.png')}")
-
-    @app.command("tune")
-    @handle_errors
-    def tune_cmd(
-        config: Optional[Path] = typer.Option(None, "--config", help="TOML with a \\[tune] table and \\[tune.space]."),
-        reward: Optional[str] = typer.Option(None, "--reward", help="label-free or label."),
-        samples: Optional[int] = typer.Option(None, "--samples", help="Trials to sample (default 8)."),
-        episodes: Optional[int] = typer.Option(None, "--episodes", help="Episodes per trial (default 10,000)."),
-        scheduler: Optional[str] = typer.Option(None, "--scheduler", help="asha (early stopping) or random."),
-        address: Optional[str] = typer.Option(None, "--address", help="Ray cluster: auto or ray://host:10001."),
-        dataset: Optional[str] = typer.Option(None, "--dataset", help="Dataset folder under the cache."),
-        wait: bool = WaitOption,
-        cache: Optional[Path] = CacheOption,
-    ) -> None:
-        """Search the DDQN hyperparameters (Ray Tune, ASHA) on the validation return; write the best as TOML."""
-        from ..errors import SchedcpError
-        from ..scale.sweep import require_ray
-        from ..scale.tune import TuneConfig, load_tune_toml, run_tune, validate
-
-        if config is not None and not config.is_file():
-            raise SchedcpError(f"--config {config}: no such file")
-        cfg = load_tune_toml(config) if config is not None else TuneConfig()
-        for k, v in (("reward", reward), ("num_samples", samples), ("episodes", episodes),
-                     ("scheduler", scheduler), ("address", address), ("dataset", dataset)):
-            if v is not None:
-                setattr(cfg, k, v)
-        validate(cfg, "schedcp tune")
+    if not config.is_file():
+        raise SchedcpError(f"--config {config}: no such file")
+    cfg = load_sweep_toml(config)
+    if cpus_per_trial is not None:
+        cfg.cpus_per_trial = cpus_per_trial
+    if gpus_per_trial is not None:
+        cfg.gpus_per_trial = gpus_per_trial
+    if address is not None:
+        cfg.address = address
+    if dataset is not None:
+        cfg.dataset = dataset
+    if not sequential:
         require_ray()
-        s = run_tune(cfg, resolve_cache_root(cache), wait=wait, on_wait=lambda m: console_err.print(m, highlight=False))
-        t = Table(title=f"schedcp tune {cfg.name}: {len(s['trials'])} trial(s), {cfg.scheduler}", title_justify="left")
-        keys = list(cfg.space)
-        for k in keys + ["episodes", "val return"]:
-            t.add_column(k, justify="right")
-        for tr in sorted(s["trials"], key=lambda x: -(x.get("val_return") or -1e9)):
-            t.add_row(*[f"{tr['params'][k]:.4g}" if isinstance(tr["params"][k], float) else str(tr["params"][k])
-                        for k in keys], str(tr.get("episodes", "-")),
-                      "failed" if "error" in tr else f"{tr['val_return']:.3f}")
-        console.print(t)
-        console.print(f"best config: [bold]{s['toml']}[/]  (schedcp train --reward {cfg.reward} --config {s['toml']})")
+    root = resolve_cache_root(cache)
+    s = run_sweep(cfg, root, backend="sequential" if sequential else "ray", wait=wait,
+                  on_wait=lambda m: console_err.print(m, highlight=False))
+    render_sweep(s)
+    console.print(f"results: [bold]{root / cfg.dataset / 'results' / ('sweep_' + cfg.name + '.json')}[/] "
+                  f"(+ .csv), figure: {root / cfg.dataset / 'figures' / ('sweep_' + cfg.name + '.png')}")
+
+
+@handle_errors
+def tune_command(
+    config: Optional[Path] = typer.Option(None, "--config", help="TOML with a \\[tune] table and \\[tune.space]."),
+    reward: Optional[str] = typer.Option(None, "--reward", help="label-free or label."),
+    samples: Optional[int] = typer.Option(None, "--samples", help="Trials to sample (default 8)."),
+    episodes: Optional[int] = typer.Option(None, "--episodes", help="Episodes per trial (default 10,000)."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="asha (early stopping) or random."),
+    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster: auto or ray://host:10001."),
+    dataset: Optional[str] = typer.Option(None, "--dataset", help="Dataset folder under the cache."),
+    wait: bool = WaitOption,
+    cache: Optional[Path] = CacheOption,
+) -> None:
+    """Search the DDQN hyperparameters (Ray Tune, ASHA) on the validation return; write the best as TOML."""
+    from ..errors import SchedcpError
+    from ..scale.sweep import require_ray
+    from ..scale.tune import TuneConfig, load_tune_toml, run_tune, validate
+
+    if config is not None and not config.is_file():
+        raise SchedcpError(f"--config {config}: no such file")
+    cfg = load_tune_toml(config) if config is not None else TuneConfig()
+    for k, v in (("reward", reward), ("num_samples", samples), ("episodes", episodes),
+                 ("scheduler", scheduler), ("address", address), ("dataset", dataset)):
+        if v is not None:
+            setattr(cfg, k, v)
+    validate(cfg, "schedcp tune")
+    require_ray()
+    s = run_tune(cfg, resolve_cache_root(cache), wait=wait, on_wait=lambda m: console_err.print(m, highlight=False))
+    t = Table(title=f"schedcp tune {cfg.name}: {len(s['trials'])} trial(s), {cfg.scheduler}", title_justify="left")
+    keys = list(cfg.space)
+    for k in keys + ["episodes", "val return"]:
+        t.add_column(k, justify="right")
+    for tr in sorted(s["trials"], key=lambda x: -(x.get("val_return") or -1e9)):
+        t.add_row(*[f"{tr['params'][k]:.4g}" if isinstance(tr["params"][k], float) else str(tr["params"][k])
+                    for k in keys], str(tr.get("episodes", "-")),
+                  "failed" if "error" in tr else f"{tr['val_return']:.3f}")
+    console.print(t)
+    console.print(f"best config: [bold]{s['toml']}[/]  (schedcp train --reward {cfg.reward} --config {s['toml']})")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("sweep")(sweep_command)
+    app.command("tune")(tune_command)
