@@ -31,16 +31,11 @@ def train_one(root: Path, dataset: str, algo: str, seed: int, episodes: int, env
     import torch
     from stable_baselines3.common.vec_env import VecMonitor
 
-    from schedcp_cli.scheduling.channel import ChannelConfig
-    from schedcp_cli.data.frames import FramesCache
-    from schedcp_cli.scheduling.env import EnvConfig
-    from schedcp_cli.perception.features import FeaturesCache
     from schedcp_cli.rl.sb3 import SchedulingVecEnv, dqn_settings
-    from schedcp_cli.scheduling.data import features_path_for, load_scheduling_data
+    from schedcp_cli.scheduling.data import open_split
+    from schedcp_cli.scheduling.env import EnvConfig
 
-    frames = FramesCache(root / dataset / "frames.h5")
-    with FeaturesCache(features_path_for(root, dataset)) as features:
-        data = load_scheduling_data(features, frames, "train", ChannelConfig(), seed=seed)
+    data = open_split(root, dataset, "train", seed=seed)
     cfg = EnvConfig(reward=reward, seed=seed)
     venv = VecMonitor(SchedulingVecEnv(data, envs, cfg, seed=seed))
     kwargs = dqn_settings(episodes, cfg.slots, envs, algo=algo)

@@ -106,11 +106,8 @@ def test_one_observation_for_batched_gym_and_eval(tiny_pipeline):
     pytest.importorskip("gymnasium")
     import plugin_recorder
 
-    from schedcp_cli.scheduling.channel import ChannelConfig
-    from schedcp_cli.data.frames import FramesCache
+    from schedcp_cli.scheduling.data import open_split
     from schedcp_cli.scheduling.gym_env import SchedulingGymEnv
-    from schedcp_cli.perception.features import FeaturesCache
-    from schedcp_cli.scheduling.data import features_path_for, load_scheduling_data
 
     plugin_recorder.CALLS.clear()
     r = runner.invoke(app, ["eval", "--bandwidth", "400kHz", "--cache", str(tiny_pipeline), "--dataset",
@@ -121,9 +118,7 @@ def test_one_observation_for_batched_gym_and_eval(tiny_pipeline):
     seen = np.stack(rec["obs"], 1)  # (E, T, D): what the plug-in got in eval
     actions = np.stack(rec["actions"], 1)  # (E, T)
     root = tiny_pipeline
-    with FeaturesCache(features_path_for(root, "synthetic-tiny")) as features:
-        data = load_scheduling_data(features, FramesCache(root / "synthetic-tiny" / "frames.h5"), "test",
-                                    ChannelConfig(), seed=0)
+    data = open_split(root, "synthetic-tiny", "test", seed=0)
     cfg = EnvConfig(bandwidth_khz=400.0, seed=0)
     frames = np.arange(data.num_frames)
     assert seen.shape == (len(frames), cfg.slots, 4 * data.num_collaborators)

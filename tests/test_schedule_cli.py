@@ -157,11 +157,12 @@ def test_table_env_equals_direct_mode(tiny_pipeline):
     from schedcp_cli.scheduling.direct import DirectSchedulingEnv
     from schedcp_cli.perception.checkpoint import load_detector
     from schedcp_cli.perception.features import FeaturesCache
-    from schedcp_cli.scheduling.data import features_path_for, load_scheduling_data
+    from schedcp_cli.paths import DatasetDir
+    from schedcp_cli.scheduling.data import load_scheduling_data
 
     ddir = tiny_pipeline / "synthetic-tiny"
     frames = FramesCache(ddir / "frames.h5")
-    with FeaturesCache(features_path_for(tiny_pipeline, "synthetic-tiny")) as fc:
+    with FeaturesCache(DatasetDir(tiny_pipeline, "synthetic-tiny").features()) as fc:
         data = load_scheduling_data(fc, frames, "train", ChannelConfig(bits_per_cell=256.0))
         rows = {int(f): r for r, f in enumerate(fc.index)}
         model = load_detector(ddir / "detector" / "detector.pt").model
@@ -265,10 +266,10 @@ def test_frame_matcher_equals_a_fresh_decode_for_every_mask(tiny_pipeline):
     match of every received-set pattern, including patterns that differ only where nothing fires."""
     from schedcp_cli.perception.ap import match_frame_thresholds
     from schedcp_cli.perception.features import FeaturesCache
-    from schedcp_cli.scheduling.data import features_path_for
+    from schedcp_cli.paths import DatasetDir
     from schedcp_cli.study.detections import FrameMatcher, decode_final
 
-    with FeaturesCache(features_path_for(tiny_pipeline, "synthetic-tiny")) as f:
+    with FeaturesCache(DatasetDir(tiny_pipeline, "synthetic-tiny").features()) as f:
         rows = {int(fid): r for r, fid in enumerate(f.index)}
         matcher = FrameMatcher(f, rows)
         rng = np.random.default_rng(0)

@@ -105,10 +105,11 @@ def bench_command(
         t.add_row("[bold]batched / single[/]", f"[bold]{res['ratio_batched_to_single']:.2f}x[/]", "")
     else:
         raise SchedcpError(f"bench '{what}': expected env, train, sweep or sb3")
-    from ..locks import artifact_lock
+    from ..paths import DatasetDir
 
-    out = root / validate_name(dataset, "--dataset") / "results" / f"bench_{what}.json"
-    with artifact_lock(root / dataset, f"bench_{what}", str(out)):
+    d = DatasetDir(root, dataset)
+    out = d.result(f"bench_{what}")
+    with d.lock(f"bench_{what}", out):
         write_json(out, res)
     console.print(t)
     if as_json:

@@ -35,6 +35,7 @@ from .ddqn import (DDQNAgent, DDQNConfig, ReplayMemory, TrainConfig, TrainingInt
 from ..scheduling.env import EnvConfig, RewardConfig, SchedulingEnv, validate_reward_config
 from ..errors import CacheError, SchedcpError
 from ..io import atomic_path, sha256_json, write_json
+from ..paths import DatasetDir
 from ..progress import NullProgress
 
 REWARDS = ("label-free", "label")
@@ -78,8 +79,8 @@ class TrainResult:
 
 
 def agent_dir(cache_root: Path, dataset: str, name: str, seed: int) -> Path:
-    return (Path(cache_root) / validate_name(dataset, "--dataset") / "agents" / validate_name(name, "--name")
-            / f"seed_{seed}")
+    """``<cache>/<dataset>/agents/<name>/seed_<seed>/``."""
+    return DatasetDir(cache_root, dataset).agent(name, seed)
 
 
 def validate_train_stage(cfg: TrainStageConfig) -> None:
@@ -138,14 +139,12 @@ def run_train(cfg: TrainStageConfig, cache_root: str | Path = "cache", *, resume
 def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, progress, on_progress) -> TrainResult:
     from ..data.frames import FramesCache
     from ..perception.features import FeaturesCache
-    from ..scheduling.data import features_path_for, load_scheduling_data
+    from ..scheduling.data import load_scheduling_data
 
     progress = progress or NullProgress()
-    ddir = root / cfg.dataset
-    if not (ddir / "frames.h5").is_file():
-        raise CacheError(f"{ddir / 'frames.h5'}: frames cache not found", hint="run `schedcp preprocess` first")
-    frames = FramesCache(ddir / "frames.h5")
-    fpath = features_path_for(root, cfg.dataset)
+    d = DatasetDir(root, cfg.dataset)
+    frames = FramesCache(d.require_frames())
+    fpath = d.features()
     cfg.train.seed = cfg.seed
     sig_hash = sha256_json(config_signature(cfg))
     resume_payload = _resume_payload(out, sig_hash, fpath.name) if resume else None  # refused before any work
@@ -458,8 +457,6 @@ def agent_status(cfg: TrainStageConfig, cache_root: str | Path = "cache") -> str
     """``current``: a checkpoint of this config trained for ``cfg.train.episodes`` on the current features cache;
     ``partial``: the same, fewer episodes, with its resume state (resume it); ``stale``: this config trained on
     another features cache (`schedcp pretrain` has run since: train afresh); ``missing``: anything else."""
-    from ..scheduling.data import features_path_for
-
     root = Path(cache_root)
     out = agent_dir(root, cfg.dataset, cfg.agent_name, cfg.seed)
     ckpt = out / "checkpoint.pt"
@@ -467,7 +464,7 @@ def agent_status(cfg: TrainStageConfig, cache_root: str | Path = "cache") -> str
         return "missing"
     try:
         payload = _load_checkpoint(ckpt)
-        features_file = features_path_for(root, cfg.dataset).name
+        features_file = DatasetDir(root, cfg.dataset).features().name
     except CacheError:
         return "missing"
     cfg.train.seed = cfg.seed

@@ -12,16 +12,18 @@ import numpy as np
 from ..scheduling.channel import ChannelConfig
 from ..scheduling.env import EnvConfig, SchedulingEnv
 from ..errors import SchedcpError
+from ..paths import DatasetDir
 
 
 def _load(cache_root: Path, dataset: str, split: str, frames_cap: int | None, seed: int = 0):
+    """The frames cache, the (open) features cache and the scheduling data of ``split``."""
     from ..data.frames import FramesCache
     from ..perception.features import FeaturesCache
-    from ..scheduling.data import features_path_for, load_scheduling_data
+    from ..scheduling.data import load_scheduling_data
 
-    root = Path(cache_root)
-    frames = FramesCache(root / dataset / "frames.h5")
-    features = FeaturesCache(features_path_for(root, dataset))
+    d = DatasetDir(cache_root, dataset)
+    frames = FramesCache(d.require_frames())
+    features = FeaturesCache(d.features())
     data = load_scheduling_data(features, frames, split, ChannelConfig(), seed=seed, max_frames=frames_cap)
     return frames, features, data
 
@@ -48,7 +50,7 @@ def bench_env(cache_root: Path, dataset: str = "synthetic-quick", frames: int = 
     if data.num_frames == 0:
         raise SchedcpError(f"{dataset}: the test split has no frames")
     rows_by_frame = {int(fid): int(r) for r, fid in enumerate(features.index)}
-    bundle = load_detector(Path(cache_root) / dataset / "detector" / "detector.pt")
+    bundle = load_detector(DatasetDir(cache_root, dataset).detector)
     cfg = EnvConfig()
     table = SchedulingEnv(data, cfg)
     direct = DirectSchedulingEnv(data, cfg, bundle.model, features, rows_by_frame)
@@ -80,17 +82,12 @@ def bench_train(cache_root: Path, dataset: str = "synthetic-quick", episodes: in
                 parallel: int | None = None, threads: int = 1, fused_update: bool = True) -> dict[str, Any]:
     """Training throughput at the paper's settings (one update per episode, batch 128, 40 slots) on ``dataset``."""
     from ..rl.ddqn import TrainConfig, train_ddqn
-    from ..perception.features import FeaturesCache
-    from ..data.frames import FramesCache
-    from ..scheduling.data import features_path_for, load_scheduling_data
+    from ..scheduling.data import load_scheduling_data, open_scheduling_caches
 
-    root = Path(cache_root)
-    frames = FramesCache(root / dataset / "frames.h5")
-    features = FeaturesCache(features_path_for(root, dataset))
-    train = load_scheduling_data(features, frames, "train", ChannelConfig())
-    val = load_scheduling_data(features, frames, "val" if len(features.rows(1)) else "train", ChannelConfig(),
-                               max_frames=15)
-    features.close()
+    with open_scheduling_caches(cache_root, dataset) as (frames, features):
+        train = load_scheduling_data(features, frames, "train", ChannelConfig())
+        val = load_scheduling_data(features, frames, "val" if len(features.rows(1)) else "train", ChannelConfig(),
+                                   max_frames=15)
     cfg = EnvConfig(reward=reward)
     tc = TrainConfig(episodes=episodes, torch_threads=threads, fused_update=fused_update)
     if parallel:
@@ -147,7 +144,7 @@ def bench_sweep(cache_root: Path, dataset: str = "synthetic-quick", trials: int 
     for backend in ("ray", "sequential"):
         name = f"bench-{backend}"
         shutil.rmtree(root / dataset / "sweeps" / name, ignore_errors=True)
-        for d in (root / dataset / "agents").glob(f"sweep-{name}-*"):
+        for d in DatasetDir(root, dataset).agents.glob(f"sweep-{name}-*"):
             shutil.rmtree(d, ignore_errors=True)
         cfg = SweepConfig(name=name, dataset=dataset, grid={"train.seed": list(range(trials))},
                           base={"train": {"reward": reward, "episodes": episodes},

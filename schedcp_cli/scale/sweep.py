@@ -30,6 +30,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..errors import SchedcpError
+from ..paths import DatasetDir
 
 SECTIONS = ("train", "ddqn", "reward", "channel", "eval")
 RAY_HINT = 'pip install -e ".[ray]"  (Ray Tune is an optional extra)'
@@ -286,7 +287,7 @@ def run_trial(trial: dict[str, Any], dataset: str, root: str, report: Callable[[
         s = evaluate_methods(ecfg, root_p).summary
         evals.append({"point": ev["point"], "bandwidths_khz": s["bandwidths_khz"], "interval_ms": s["interval_ms"],
                       "seeds": s["seeds"], "frames": s["frames"], "metrics": s["methods"][tr.agent]})
-    ckpt = root_p / dataset / "agents" / tr.agent / f"seed_{tcfg.seed}" / "checkpoint.pt"
+    ckpt = DatasetDir(root_p, dataset).agent(tr.agent, tcfg.seed) / "checkpoint.pt"
 
     result = {"schema_version": RESULT_SCHEMA, "trial": tr.name, "agent": tr.agent, "signature": tr.signature,
               "train_point": tr.train_point, "evals": evals, "train_s": round(train_s, 2),
@@ -334,17 +335,14 @@ def run_sweep(cfg: SweepConfig, cache_root: str | Path = "cache", *, backend: st
 
     validate_sweep_config(cfg)
     root = Path(cache_root).resolve()
-    ddir = root / cfg.dataset
-    if not (ddir / "frames.h5").is_file():
-        raise SchedcpError(f"{ddir / 'frames.h5'}: no frames cache", hint="run `schedcp preprocess` first")
+    ddir = DatasetDir(root, cfg.dataset).path
+    DatasetDir(root, cfg.dataset).require_frames()
     with artifact_lock(ddir, f"sweep-{cfg.name}", str(ddir / "sweeps" / cfg.name), wait=wait, on_wait=on_wait):
         return _run_sweep(cfg, root, ddir, backend)
 
 
 def _run_sweep(cfg: SweepConfig, root: Path, ddir: Path, backend: str) -> dict[str, Any]:
-    from ..scheduling.data import features_path_for
-
-    features_path_for(root, cfg.dataset)  # one-line error when pretrain has not run
+    DatasetDir(root, cfg.dataset).features()  # one-line error when pretrain has not run
     trials = plan_trials(cfg)
     for t in trials:  # validate every config before anything runs
         _validate_trial(cfg, t)
@@ -361,7 +359,7 @@ def _run_sweep(cfg: SweepConfig, root: Path, ddir: Path, backend: str) -> dict[s
     summary = merge_results(cfg, root, trials)
     summary.update(ran=[t.name for t in pending], skipped=[t.name for t in trials if t not in pending],
                    elapsed_s=round(elapsed, 2), backend=backend)
-    write_sweep_outputs(summary, ddir)
+    write_sweep_outputs(summary, DatasetDir(root, cfg.dataset))
     return summary
 
 
@@ -455,7 +453,8 @@ def merge_results(cfg: SweepConfig, root: Path, trials: list[Trial]) -> dict[str
             "trials": len(trials), "finished": len({r["trial"] for r in rows}), "rows": rows, "groups": out_groups}
 
 
-def write_sweep_outputs(summary: dict[str, Any], ddir: Path) -> list[Path]:
+def write_sweep_outputs(summary: dict[str, Any], d: DatasetDir) -> list[Path]:
+    """``results/sweep_<name>.json`` + ``.csv`` and ``figures/sweep_<name>.png``; returns the paths written."""
     import csv
     import io
 
@@ -463,7 +462,7 @@ def write_sweep_outputs(summary: dict[str, Any], ddir: Path) -> list[Path]:
     from ..study.plots import plot_sweep
 
     name = summary["sweep"]
-    paths = [write_json(ddir / "results" / f"sweep_{name}.json", summary)]
+    paths = [write_json(d.result(f"sweep_{name}"), summary)]
     buf = io.StringIO()
     keys = summary["group_by"] + ["bandwidth_khz", "interval_ms", "n"] + \
         [x for m in METRICS for x in (m, f"{m}_ci95")]
@@ -471,9 +470,9 @@ def write_sweep_outputs(summary: dict[str, Any], ddir: Path) -> list[Path]:
     w.writerow(keys)
     for g in summary["groups"]:
         w.writerow([json.dumps(g[k]) if isinstance(g[k], (list, dict)) else g[k] for k in keys])
-    with atomic_path(ddir / "results" / f"sweep_{name}.csv") as tmp:
+    with atomic_path(d.result(f"sweep_{name}", ".csv")) as tmp:
         tmp.write_text(buf.getvalue())
-    paths.append(ddir / "results" / f"sweep_{name}.csv")
+    paths.append(d.result(f"sweep_{name}", ".csv"))
     if summary["groups"]:
-        paths.append(plot_sweep(summary, ddir / "figures" / f"sweep_{name}.png"))
+        paths.append(plot_sweep(summary, d.figure(f"sweep_{name}")))
     return paths

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import SchedcpError
+from ..paths import DatasetDir
 from .sweep import require_ray
 
 DEFAULT_SPACE = {
@@ -163,18 +164,15 @@ def run_tune(cfg: TuneConfig, cache_root: str | Path = "cache", *, wait: bool = 
 
     validate(cfg)
     root = Path(cache_root).resolve()
-    ddir = root / cfg.dataset
-    if not (ddir / "frames.h5").is_file():
-        raise SchedcpError(f"{ddir / 'frames.h5'}: no frames cache", hint="run `schedcp preprocess` first")
+    ddir = DatasetDir(root, cfg.dataset).path
+    DatasetDir(root, cfg.dataset).require_frames()
     with artifact_lock(ddir, f"tune-{cfg.name}", str(ddir / "tune" / cfg.name), wait=wait, on_wait=on_wait):
         return _run_tune(cfg, root, ddir)
 
 
 def _run_tune(cfg: TuneConfig, root: Path, ddir: Path) -> dict[str, Any]:
     from ..io import atomic_path, write_json
-    from ..scheduling.data import features_path_for
-
-    features_path_for(root, cfg.dataset)
+    DatasetDir(root, cfg.dataset).features()  # one-line error when pretrain has not run
     require_ray()
     from ray import tune
     from ray.tune.schedulers import ASHAScheduler, FIFOScheduler
@@ -220,8 +218,9 @@ def _run_tune(cfg: TuneConfig, root: Path, ddir: Path) -> dict[str, Any]:
     summary = {"name": cfg.name, "dataset": cfg.dataset, "reward": cfg.reward, "scheduler": cfg.scheduler,
                "episodes": cfg.episodes, "num_samples": cfg.num_samples, "space": cfg.space, "trials": trials,
                "best": best, "elapsed_s": round(time.perf_counter() - t0, 2)}
-    write_json(ddir / "results" / f"tune_{cfg.name}.json", summary)
-    toml_path = ddir / "results" / f"tune_{cfg.name}.toml"
+    d = DatasetDir(root, cfg.dataset)
+    write_json(d.result(f"tune_{cfg.name}"), summary)
+    toml_path = d.result(f"tune_{cfg.name}", ".toml")
     with atomic_path(toml_path) as tmp:
         tmp.write_text(best_config_toml(cfg, best["params"], best["val_return"]))
     summary["toml"] = str(toml_path)  # (returned to the caller only, not stored in the cache)

@@ -3,7 +3,9 @@ and the labelled vehicles and box IoUs the oracle reads."""
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -11,6 +13,7 @@ from .channel import ChannelConfig, update_shadowing_db
 from ..data.frames import SPLIT_CODES, FramesCache
 from .env import SchedulingData
 from ..errors import CacheError
+from ..paths import DatasetDir
 
 
 def link_geometry(frames: FramesCache, indices: np.ndarray, channel: ChannelConfig
@@ -107,6 +110,29 @@ def load_scheduling_data(features, frames: FramesCache, split: str, channel: Cha
                           objects=objects, is_rsu=np.array([k == "rsu" for k in frames.agent_kinds[1:]]))
 
 
+@contextlib.contextmanager
+def open_scheduling_caches(cache_root: str | Path, dataset: str) -> Iterator[tuple[FramesCache, Any]]:
+    """The frames cache and the current features cache of ``dataset`` (one-line errors when either is missing); the
+    features cache is closed on leaving."""
+    from ..perception.features import FeaturesCache
+
+    d = DatasetDir(cache_root, dataset)
+    frames = FramesCache(d.require_frames())
+    features = FeaturesCache(d.features())
+    try:
+        yield frames, features
+    finally:
+        features.close()
+
+
+def open_split(cache_root: str | Path, dataset: str, split: str, channel: ChannelConfig | None = None, *,
+               seed: int = 0, max_frames: int | None = None) -> SchedulingData:
+    """:func:`load_scheduling_data` of ``split`` straight from the cache: what the environment needs, in memory."""
+    with open_scheduling_caches(cache_root, dataset) as (frames, features):
+        return load_scheduling_data(features, frames, split, channel or ChannelConfig(), seed=seed,
+                                    max_frames=max_frames)
+
+
 def vehicle_box_tables(features, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per frame: the labelled vehicle of each cell (F, C) int: -1 where the cell holds no positive anchor, -2 where
     every anchor of the cell is a negative (background: a detection there is a false one); and per received subset
@@ -161,26 +187,3 @@ def vehicle_box_tables(features, rows: np.ndarray) -> tuple[np.ndarray, np.ndarr
         out[i] = q
         vehicle[i, cell[::-1]] = veh[::-1]  # a cell with anchors of two vehicles keeps its first anchor's
     return vehicle, out
-
-
-def features_path_for(cache_root: Path, dataset: str) -> Path:
-    """The features cache that `schedcp pretrain` wrote last for ``dataset`` (recorded in results/pretrain.json by
-    its file name; an older record's absolute path is read as that name in this folder, so that a copied or moved
-    cache never reads another's features)."""
-    import json
-
-    from ..config import validate_name
-
-    ddir = Path(cache_root) / validate_name(dataset, "--dataset")
-    rec = ddir / "results" / "pretrain.json"
-    if rec.is_file():
-        try:
-            p = json.loads(rec.read_text()).get("features_path")
-            if isinstance(p, str) and p and (ddir / Path(p).name).is_file():
-                return ddir / Path(p).name
-        except (OSError, ValueError, AttributeError):
-            pass
-    found = sorted(ddir.glob("features-*.h5"), key=lambda p: p.stat().st_mtime)
-    if not found:
-        raise CacheError(f"{ddir}: no features cache", hint="run `schedcp pretrain` first")
-    return found[-1]

@@ -92,6 +92,9 @@ class SchedulingData:
     is_rsu: np.ndarray | None = None  # (N,) bool: collaborator j is a roadside unit (None: none is)
     box_iou: np.ndarray | None = None  # (F, S, C): IoU of each cell's best positive box (the oracle's proxy only)
     vehicle_of_cell: np.ndarray | None = None  # (F, C): the labelled vehicle of each cell, -1 for none (the oracle)
+    # derived from the arrays above once, then shared by every environment built on this data (e.g. one per
+    # bandwidth in evaluation): see :meth:`rank` and :meth:`initial_statistics`
+    _derived: dict[str, Any] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def num_frames(self) -> int:
@@ -111,14 +114,31 @@ class SchedulingData:
         return np.zeros(self.num_collaborators, bool) if self.is_rsu is None else np.asarray(self.is_rsu, bool)
 
     def rank(self) -> np.ndarray:
-        """(F, N, C): position of each cell in collaborator j's transmission order."""
-        f, n, c = self.order.shape
-        rank = np.empty_like(self.order)
-        idx = np.arange(c)
-        for i in range(f):
-            for j in range(n):
-                rank[i, j, self.order[i, j]] = idx
-        return rank
+        """(F, N, C): position of each cell in collaborator j's transmission order (computed once; read only)."""
+        if "rank" not in self._derived:
+            f, n, c = self.order.shape
+            rank = np.empty_like(self.order)
+            idx = np.arange(c)
+            for i in range(f):
+                for j in range(n):
+                    rank[i, j, self.order[i, j]] = idx
+            self._derived["rank"] = rank
+        return self._derived["rank"]
+
+    def initial_statistics(self) -> dict[str, np.ndarray]:
+        """Per frame, before any transmission: tau_j^4, its suffix maxima along each collaborator's transmission
+        order (since (1 - tau_e)^2 <= 1, the suffix maximum past a position bounds every R_j^t^2 there, which lets
+        the exact max stop scanning early), and sum / max / argmax of R_j^0^2 (computed once; read only)."""
+        if "initial" not in self._derived:
+            tau_j4 = self.tau0[:, 1:, :].astype(np.float32) ** 4
+            t4o = np.take_along_axis(tau_j4, self.order, axis=2)
+            suffix = np.maximum.accumulate(t4o[:, :, ::-1], axis=2)[:, :, ::-1]
+            r2 = tau_j4 * ((1.0 - self.tau_e[:, 0, :]) ** 2)[:, None, :]  # nothing sent: every cell is unsent
+            arg = r2.argmax(-1)
+            self._derived["initial"] = {"tau_j4": tau_j4, "t4_suffix_max": np.ascontiguousarray(suffix),
+                                        "r2_sum": r2.sum(-1, dtype=np.float64), "r2_argmax": arg,
+                                        "r2_max": np.take_along_axis(r2, arg[..., None], -1)[..., 0]}
+        return self._derived["initial"]
 
 
 LABEL_TERMS = ("det", "objects")  # RewardConfig.label_term
@@ -147,7 +167,6 @@ class SchedulingEnv:
         self.zeta = data.score_threshold if zeta is None else zeta
         self.obs_dim = state_dim(self.n, self.cfg.time_feature, self.cfg.lookahead_feature)
         self._channel_tables: dict[tuple, dict[str, np.ndarray]] = {}
-        self._initial: dict[str, np.ndarray] | None = None
         rw = self.cfg.rewards
         if rw.label_term not in LABEL_TERMS:
             raise SchedcpError(f"label term '{rw.label_term}': expected {' or '.join(LABEL_TERMS)}")
@@ -241,7 +260,7 @@ class SchedulingEnv:
         self.l_det0 = self.l_det.copy()
         # eq. (state) statistics at the interval's start, per frame (computed once), then kept up to date
         # incrementally: only the cells that arrive change them
-        init = self._initial_statistics()
+        init = self.data.initial_statistics()
         self._tau_j4 = init["tau_j4"][self.frames]  # for R_j^t^2 = tau_j^4 (1 - tau_e)^2
         self._t4_suffix_max = init["t4_suffix_max"][self.frames]
         self._r2_sum = init["r2_sum"][self.frames]
@@ -252,22 +271,6 @@ class SchedulingEnv:
         self.rates_mbps = np.zeros((e, self.slots))
         self.utility = np.zeros(e)
         return self.observation(), self.info()
-
-    def _initial_statistics(self) -> dict[str, np.ndarray]:
-        """Per frame, before any transmission: tau_j^4, its suffix maxima along each collaborator's transmission
-        order (since (1 - tau_e)^2 <= 1, the suffix maximum past a position bounds every R_j^t^2 there, which lets
-        the exact max stop scanning early), and sum / max / argmax of R_j^0^2. Computed once per environment."""
-        if self._initial is None:
-            d = self.data
-            tau_j4 = d.tau0[:, 1:, :].astype(np.float32) ** 4
-            t4o = np.take_along_axis(tau_j4, d.order, axis=2)
-            suffix = np.maximum.accumulate(t4o[:, :, ::-1], axis=2)[:, :, ::-1]
-            r2 = tau_j4 * ((1.0 - d.tau_e[:, 0, :]) ** 2)[:, None, :]  # nothing sent: every cell is unsent
-            arg = r2.argmax(-1)
-            self._initial = {"tau_j4": tau_j4, "t4_suffix_max": np.ascontiguousarray(suffix),
-                             "r2_sum": r2.sum(-1, dtype=np.float64), "r2_argmax": arg,
-                             "r2_max": np.take_along_axis(r2, arg[..., None], -1)[..., 0]}
-        return self._initial
 
     def fused_outputs(self) -> tuple[np.ndarray, np.ndarray]:
         """tau_e^t and the per-cell L_det of every episode at the current received sets: (E, C) each (a gather)."""

@@ -32,17 +32,9 @@ ENV_ID = "schedcp/Scheduling-v0"
 
 
 def _data_from_cache(cache: str, dataset: str, split: str, seed: int, max_frames: int | None) -> SchedulingData:
-    from pathlib import Path
+    from .data import open_split
 
-    from .channel import ChannelConfig
-    from ..data.frames import FramesCache
-    from ..perception.features import FeaturesCache
-    from .data import features_path_for, load_scheduling_data
-
-    root = Path(cache)
-    frames = FramesCache(root / dataset / "frames.h5")
-    with FeaturesCache(features_path_for(root, dataset)) as features:
-        return load_scheduling_data(features, frames, split, ChannelConfig(), seed=seed, max_frames=max_frames)
+    return open_split(cache, dataset, split, seed=seed, max_frames=max_frames)
 
 
 class SchedulingGymEnv(gym.Env):

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..scheduling.channel import ChannelConfig, validate_bandwidth
 from ..errors import CacheError, SchedcpError
+from ..paths import DatasetDir
 from ..progress import NullProgress
 
 CASE_METHODS = ("schedcp", "schedcp_wl", "nearest", "round_robin", "max_rate", "proportional_fair", "greedy")
@@ -135,9 +136,10 @@ def occlusion_scene_source(cfg: CaseStudyConfig, root: Path, progress=None) -> C
     from ..world.v2xsim_writer import write_v2xsim
 
     progress = progress or NullProgress()
-    ddir = root / cfg.dataset
-    frames_src = ddir / "frames.h5"
-    det_path = ddir / "detector" / "detector.pt"
+    d = DatasetDir(root, cfg.dataset)
+    ddir = d.path
+    frames_src = d.frames
+    det_path = d.detector
     _require(frames_src, "frames cache", f"run `schedcp preprocess --dataset {cfg.dataset}` first")
     _require(det_path, "pretrained detector", "run `schedcp pretrain` first")
     with FramesCache(frames_src) as src:
@@ -193,14 +195,13 @@ def dataset_frame_source(cfg: CaseStudyConfig, root: Path) -> CaseSource:
     """A frame of the dataset's own caches (any split)."""
     from ..data.frames import FramesCache
     from ..perception.features import FeaturesCache
-    from ..scheduling.data import features_path_for
 
-    ddir = root / cfg.dataset
-    _require(ddir / "frames.h5", "frames cache", f"run `schedcp preprocess --dataset {cfg.dataset}` first")
-    frames = FramesCache(ddir / "frames.h5")
+    d = DatasetDir(root, cfg.dataset)
+    _require(d.frames, "frames cache", f"run `schedcp preprocess --dataset {cfg.dataset}` first")
+    frames = FramesCache(d.frames)
     if not 0 <= int(cfg.frame) < len(frames):
-        raise SchedcpError(f"--frame {cfg.frame}: {ddir / 'frames.h5'} has frames 0..{len(frames) - 1}")
-    features = FeaturesCache(features_path_for(root, cfg.dataset))
+        raise SchedcpError(f"--frame {cfg.frame}: {d.frames} has frames 0..{len(frames) - 1}")
+    features = FeaturesCache(d.features())
     rows = np.flatnonzero(features.index == int(cfg.frame))
     if len(rows) == 0:
         raise CacheError(f"{features.path}: frame {cfg.frame} is not in the features cache",
@@ -280,28 +281,24 @@ def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progr
                    on_wait=None) -> CaseStudyResult:
     """The case-study stage: :func:`replay_case_study`, then ``results/case_study.json`` and its three figures
     (:func:`write_case_outputs`), with the result file locked while it runs."""
-    from ..config import validate_name
-    from ..locks import artifact_lock
-
-    ddir = Path(cache_root) / validate_name(cfg.dataset, "--dataset")
-    out = ddir / "results" / "case_study.json"
-    with artifact_lock(ddir, "case_study", str(out), wait=wait, on_wait=on_wait):
+    d = DatasetDir(cache_root, cfg.dataset)
+    out = d.result("case_study")
+    with d.lock("case_study", out, wait=wait, on_wait=on_wait):
         result = replay_case_study(cfg, cache_root, progress)
-        result.paths = write_case_outputs(result, ddir)
+        result.paths = write_case_outputs(result, d)
     return result
 
 
-def write_case_outputs(result: CaseStudyResult, ddir: Path) -> list[Path]:
+def write_case_outputs(result: CaseStudyResult, d: DatasetDir) -> list[Path]:
     """``results/case_study.json``, then Figs. 11-13 under ``figures/``; returns the paths written."""
     from ..io import write_json
     from .plots_case import plot_case_detections, plot_case_scene, plot_case_slots
 
-    fig = ddir / "figures"
-    paths = [write_json(ddir / "results" / "case_study.json", result.summary)]
-    paths.append(plot_case_scene(result.scene, fig / "case_study_scene.png"))
+    paths = [write_json(d.result("case_study"), result.summary)]
+    paths.append(plot_case_scene(result.scene, d.figure("case_study_scene")))
     if any("actions" in e for e in result.summary["methods"].values()):
-        paths.append(plot_case_slots(result.summary, fig / "case_study_slots.png"))
-    paths.append(plot_case_detections(result.summary, result.scene, fig / "case_study_detections.png"))
+        paths.append(plot_case_slots(result.summary, d.figure("case_study_slots")))
+    paths.append(plot_case_detections(result.summary, result.scene, d.figure("case_study_detections")))
     return paths
 
 
@@ -315,7 +312,7 @@ def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", pr
     from ..perception.ap import evaluate_ap
     from ..config import validate_name
     from ..io import cache_relative
-    from ..scheduling.data import features_path_for, load_scheduling_data
+    from ..scheduling.data import load_scheduling_data
     from .detections import decode_final
 
     progress = progress or NullProgress()
@@ -328,7 +325,7 @@ def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", pr
         raise SchedcpError(f"--score-threshold {cfg.score_threshold:g}: must be in (0, 1)")
     src = occlusion_scene_source(cfg, root, progress) if cfg.frame is None else dataset_frame_source(cfg, root)
     frames, features = src.frames, src.features
-    agents_dir = root / cfg.dataset / "agents"
+    agents_dir = DatasetDir(root, cfg.dataset).agents
     requested = cfg.methods
     if requested is None:
         requested = [m for m in CASE_METHODS if m not in ("schedcp", "schedcp_wl") or (agents_dir / m).is_dir()]
@@ -337,7 +334,7 @@ def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", pr
     methods = resolve_methods([m for m in requested if m not in REFERENCE], agents_dir)
     # the agents must have been trained on the dataset's current features (the occlusion scene has its own cache,
     # encoded by the same detector)
-    trained_on = features_path_for(root, cfg.dataset).name if any((agents_dir / m).is_dir() for m in methods
+    trained_on = DatasetDir(root, cfg.dataset).features().name if any((agents_dir / m).is_dir() for m in methods
                                                                   if ":" not in m) else None
 
     data = load_scheduling_data(features, frames, "test", cfg.channel, seed=cfg.seed, rows=np.array([src.row]))

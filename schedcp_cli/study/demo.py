@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ..errors import SchedcpError
+from ..paths import DatasetDir
 from ..progress import NullProgress
 
 
@@ -133,15 +134,14 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
     holds its dataset's lock throughout (a second demo on it fails at once, or waits with ``wait``), and each stage
     takes the lock of what it writes."""
     from ..config import PRESETS
-    from ..locks import artifact_lock
 
     if cfg.preset not in PRESETS:
         raise SchedcpError(f"--preset '{cfg.preset}': expected one of {', '.join(PRESETS)}")
     if cfg.seeds < 1:
         raise SchedcpError("--seeds must be at least 1")
-    ddir = Path(cache_root) / cfg.dataset
+    d = DatasetDir(cache_root, cfg.dataset)
     on_wait = (lambda m: console.print(m, highlight=False)) if console is not None else None
-    with artifact_lock(ddir, "demo", f"the demo of {ddir}", wait=wait, on_wait=on_wait, create=True):
+    with d.lock("demo", f"the demo of {d.path}", wait=wait, on_wait=on_wait, create=True):
         return _run_demo(cfg, cache_root, progress, on_stage, console)
 
 
@@ -152,21 +152,20 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
     from ..data.preprocess import run_preprocess
     from .evaluate import DEFAULT_METHODS, EvalConfig, eval_suffix
     from ..io import write_json
-    from ..locks import artifact_lock
     from .observations import ObservationConfig, run_observations
     from ..perception.config import pretrain_preset
     from ..perception.pretrain import pretrained_is_current, run_pretrain
     from .report import write_report
-    from ..scheduling.data import features_path_for
 
     progress = progress or NullProgress()
     root = Path(cache_root)
-    ddir = root / cfg.dataset
+    d = DatasetDir(root, cfg.dataset)
+    ddir = d.path
     records: list[StageRecord] = []
     t_start = time.perf_counter()
     previous = {}
     try:
-        previous = {s["stage"]: s for s in json.loads((ddir / "results" / "demo.json").read_text())["stages"]}
+        previous = {s["stage"]: s for s in json.loads(d.result("demo").read_text())["stages"]}
     except (OSError, ValueError, KeyError, TypeError):
         pass
 
@@ -194,7 +193,7 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
     else:
         res = run_pretrain(pcfg, console=console, progress=console is not None)
         record("pretrain", t0, "ran", f"AP@0.7 full {res.ap['ap70'].get('full_collab', float('nan')):.3f}")
-    features = features_path_for(root, cfg.dataset)
+    features = d.features()
 
     # 3. train both agents, K seeds each (the longest first, ``jobs`` at a time)
     workers = _jobs(cfg)
@@ -209,7 +208,7 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
             states[name] = (agent_status(tcfg, root), tcfg)
             if states[name][0] != "current":
                 pending.append((name, _train_job, (tcfg, root, states[name][0] == "partial")))
-            checkpoints.append(root / cfg.dataset / "agents" / tcfg.agent_name / f"seed_{seed}" / "checkpoint.pt")
+            checkpoints.append(d.agent(tcfg.agent_name, seed) / "checkpoint.pt")
     pending.sort(key=lambda j: -j[2][0].train.episodes)
     done = _run_jobs(pending, workers, progress, f"training {len(pending)} agent(s), {workers} at a time")
     for name, (status, tcfg) in states.items():
@@ -222,7 +221,7 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
     pending = []
     for interval in [200.0, *cfg.intervals_ms]:
         suffix = eval_suffix(interval)
-        out = ddir / "results" / f"eval{suffix}.json"
+        out = d.result(f"eval{suffix}")
         cached = False
         if _newer(out, inputs):
             s = json.loads(out.read_text())
@@ -240,7 +239,7 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
 
     # 6. case study
     t0 = time.perf_counter()
-    out = ddir / "results" / "case_study.json"
+    out = d.result("case_study")
     cached = _newer(out, inputs)
     if not cached:
         run_case_study(CaseStudyConfig(dataset=cfg.dataset), root, progress)
@@ -248,7 +247,7 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
 
     # 7. Table I (and its 5-collaborator column)
     t0 = time.perf_counter()
-    out = ddir / "results" / "observations.json"
+    out = d.result("observations")
     cached = _newer(out, [features])
     if not cached:
         run_observations(ObservationConfig(dataset=cfg.dataset), root, progress)
@@ -257,19 +256,19 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
         t0 = time.perf_counter()
         fcfg = five_collaborator_config(cfg.preset)
         five = run_preprocess(fcfg, root, progress=progress)
-        out = ddir / "results" / f"observations_{fcfg.dataset}.json"
+        out = d.result(f"observations_{fcfg.dataset}")
         cached = _newer(out, [features, five.frames_path])
         if not cached:
             run_observations(ObservationConfig(dataset=cfg.dataset, frames_from=fcfg.dataset), root, progress)
         record("Table I, 5 collaborators", t0, "cached" if cached else "ran")
 
     # 8. report (always: it only reads)
-    write_json(ddir / "results" / "demo.json", _demo_summary(cfg, records, time.perf_counter() - t_start, workers))
+    write_json(d.result("demo"), _demo_summary(cfg, records, time.perf_counter() - t_start, workers))
     t0 = time.perf_counter()
-    with artifact_lock(ddir, "report", str(ddir / "report.md")):
+    with d.lock("report", ddir / "report.md"):
         md, page = write_report(ddir)
         record("report", t0, "ran", md.name)
-        write_json(ddir / "results" / "demo.json", _demo_summary(cfg, records, time.perf_counter() - t_start,
+        write_json(d.result("demo"), _demo_summary(cfg, records, time.perf_counter() - t_start,
                                                                  workers))
         write_report(ddir)  # once more, so the report's stage table has the report's own line
     return records

@@ -20,6 +20,7 @@ from ..scheduling.env import EnvConfig, SchedulingEnv, validate_interval
 from ..errors import SchedcpError
 from ..scheduling.oracle import OracleConfig, oracle_rollout, validate_oracle
 from ..scheduling.policies import BOUNDS, BUILTIN, PAPER_BASELINES, load_policy, method_label, split_alias
+from ..paths import DatasetDir
 from ..progress import NullProgress
 from ..scheduling.rollout import RolloutResult, bound_result, cells_delivered, rollout
 
@@ -157,14 +158,14 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
     from ..data.frames import FramesCache
     from ..perception.ap import ap_from_frame_matches
     from ..perception.features import FeaturesCache
-    from ..scheduling.data import features_path_for, load_scheduling_data, vehicle_box_tables
+    from ..scheduling.data import load_scheduling_data, vehicle_box_tables
     from .detections import FrameMatcher
 
-    ddir = root / cfg.dataset
-    frames = FramesCache(ddir / "frames.h5")
-    fpath = features_path_for(root, cfg.dataset)
+    d = DatasetDir(root, cfg.dataset)
+    frames = FramesCache(d.require_frames())
+    fpath = d.features()
     features = FeaturesCache(fpath)
-    agents_dir = ddir / "agents"
+    agents_dir = d.agents
     rows_by_frame = {int(fid): int(r) for r, fid in enumerate(features.index)}
     per_seed: dict[str, dict[str, np.ndarray]] = {
         m: {k: np.full((len(seed_indices), len(cfg.bandwidths_khz)), np.nan) for k in METRICS} for m in methods}
@@ -268,16 +269,13 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None, *
     """The eval stage: :func:`evaluate_methods`, then ``results/eval[_<interval>].json`` + ``.csv``, the figures and
     the interval table (:func:`write_eval_outputs`). The result file is locked while the stage runs (a second run
     fails at once, or waits with ``wait``); an unknown method fails before anything is locked or computed."""
-    from ..locks import artifact_lock
-
     validate_eval_config(cfg)
-    root = Path(cache_root)
-    ddir = root / cfg.dataset
-    resolve_methods(cfg.methods, ddir / "agents")
-    out = ddir / "results" / f"eval{eval_suffix(cfg.interval_ms)}.json"
-    with artifact_lock(ddir, out.stem, str(out), wait=wait, on_wait=on_wait):
-        result = evaluate_methods(cfg, root, progress)
-        result.paths = write_eval_outputs(result.summary, ddir)
+    d = DatasetDir(cache_root, cfg.dataset)
+    resolve_methods(cfg.methods, d.agents)
+    out = d.result(f"eval{eval_suffix(cfg.interval_ms)}")
+    with d.lock(out.stem, out, wait=wait, on_wait=on_wait):
+        result = evaluate_methods(cfg, d.root, progress)
+        result.paths = write_eval_outputs(result.summary, d)
     return result
 
 
@@ -286,17 +284,16 @@ def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress
     written); the seeds run in worker processes (``cfg.workers``), the result is the same as one after another."""
     from ..data.frames import FramesCache
     from ..perception.features import FeaturesCache
-    from ..scheduling.data import features_path_for
 
     progress = progress or NullProgress()
     validate_eval_config(cfg)
     root = Path(cache_root)
-    ddir = root / cfg.dataset
-    frames = FramesCache(ddir / "frames.h5")
-    fpath = features_path_for(root, cfg.dataset)
+    d = DatasetDir(root, cfg.dataset)
+    frames = FramesCache(d.require_frames())
+    fpath = d.features()
     features = FeaturesCache(fpath)
-    _check_features_match(features, frames)
-    agents_dir = ddir / "agents"
+    _check_features_match(features, frames, d.detector)
+    agents_dir = d.agents
     methods = resolve_methods(cfg.methods, agents_dir)
     check_method_options(methods, cfg.method_options)  # distinct names, options only for methods that take them
     names = {m: m if m in REFERENCES else method_label(m) for m in methods}  # results go by each method's name
@@ -375,7 +372,7 @@ def eval_suffix(interval_ms: float) -> str:
     return "" if interval_ms == 200 else f"_{interval_ms:g}ms"
 
 
-def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
+def write_eval_outputs(summary: dict, d: DatasetDir) -> list[Path]:
     """results/eval[_<interval>].json + .csv, the figures, and the interval table when two or more intervals have
     been evaluated (:func:`write_interval_table`); returns the paths written (eval.json first)."""
     import csv
@@ -384,9 +381,8 @@ def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
     from ..io import atomic_path, write_json
     from .plots import plot_eval
 
-    suffix = eval_suffix(summary["interval_ms"])
-    res = ddir / "results"
-    figures = plot_eval(summary, ddir / "figures")  # the JSON, which marks the evaluation done, is written last
+    stem = f"eval{eval_suffix(summary['interval_ms'])}"
+    figures = plot_eval(summary, d.figures)  # the JSON, which marks the evaluation done, is written last
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["method", "bandwidth_khz", "metric", "mean", "ci95", "seeds", "frames", "interval_ms"])
@@ -395,22 +391,22 @@ def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
             for bw, v, c in zip(summary["bandwidths_khz"], m[metric], m[f"{metric}_ci95"]):
                 w.writerow([name, bw, metric, "" if v is None else v, "" if c is None else c, summary["seeds"],
                             summary["frames"], summary["interval_ms"]])
-    with atomic_path(res / f"eval{suffix}.csv") as tmp:
+    with atomic_path(d.result(stem, ".csv")) as tmp:
         tmp.write_text(buf.getvalue())
-    paths = [write_json(res / f"eval{suffix}.json", summary), res / f"eval{suffix}.csv", *figures]
-    return paths + write_interval_table(ddir)
+    paths = [write_json(d.result(stem), summary), d.result(stem, ".csv"), *figures]
+    return paths + write_interval_table(d)
 
 
 INTERVAL_TABLE_KHZ = 300.0  # Fig. 10 reads every interval at the paper's training bandwidth
 
 
-def interval_table(ddir: Path, bandwidth_khz: float = INTERVAL_TABLE_KHZ) -> dict[str, Any] | None:
+def interval_table(d: DatasetDir, bandwidth_khz: float = INTERVAL_TABLE_KHZ) -> dict[str, Any] | None:
     """Fig. 10's table: AP@0.5 / AP@0.7 (mean and 95 % interval) of every method evaluated at every sensor interval,
     at ``bandwidth_khz``, from ``results/eval.json`` and ``results/eval_<interval>ms.json``; None with fewer than
     two intervals."""
     import json
 
-    res = ddir / "results"
+    res = d.results
 
     def load(path: Path) -> dict[str, Any] | None:
         try:
@@ -440,19 +436,18 @@ def interval_table(ddir: Path, bandwidth_khz: float = INTERVAL_TABLE_KHZ) -> dic
     return table
 
 
-def write_interval_table(ddir: Path) -> list[Path]:
+def write_interval_table(d: DatasetDir) -> list[Path]:
     """``results/intervals.json`` and ``figures/ap_vs_interval.png`` (Fig. 10) from the evaluations written so far,
     under their own lock (evaluations at several intervals may finish at once); nothing with fewer than two."""
     from ..io import write_json
-    from ..locks import artifact_lock
     from .plots import plot_ap_vs_interval
 
-    out = ddir / "results" / "intervals.json"
-    with artifact_lock(ddir, "intervals", str(out)):
-        table = interval_table(ddir)
+    out = d.result("intervals")
+    with d.lock("intervals", out):
+        table = interval_table(d)
         if table is None:
             return []
-        return [write_json(out, table), plot_ap_vs_interval(table, ddir / "figures" / "ap_vs_interval.png")]
+        return [write_json(out, table), plot_ap_vs_interval(table, d.figure("ap_vs_interval"))]
 
 
 def best_reference(per_seed: dict[str, dict[str, np.ndarray]], candidates: tuple[str, ...], metric: str,
@@ -570,7 +565,7 @@ def _make_policy(name: str, agents_dir: Path, seed: int, num_collaborators: int,
     return load_policy(name, seed=seed, options=(options or {}).get(method_label(name), {}))
 
 
-def _check_features_match(features, frames) -> None:
+def _check_features_match(features, frames, detector: Path) -> None:
     """The features must come from this frames cache and from the detector now in ``detector/detector.pt``."""
     from ..errors import CacheError
     from ..io import sha256_file
@@ -579,7 +574,7 @@ def _check_features_match(features, frames) -> None:
     if fh is not None and fh != frames.attrs.get("input_hash"):
         raise CacheError(f"{features.path}: features were built from another frames cache",
                          hint="rerun `schedcp pretrain`")
-    det = frames.path.parent / "detector" / "detector.pt"
+    det = detector
     want = features.attrs.get("detector_sha256")
     if want is not None and det.is_file() and sha256_file(det) != want:
         raise CacheError(f"{features.path}: features were built by another detector than {det}",

@@ -30,6 +30,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from ..errors import CacheError, SchedcpError
+from ..paths import DatasetDir
 from ..progress import NullProgress
 
 PAPER_TABLE_I = {
@@ -188,16 +189,15 @@ def run_observations(cfg: ObservationConfig, cache_root: str | Path = "cache", p
     """The Table I stage: :func:`observation_statistics`, then ``results/<name>.json`` and ``figures/<name>.png``
     (:func:`observations_name`), with the result file locked while it runs."""
     from ..io import write_json
-    from ..locks import artifact_lock
     from .plots import plot_observations
 
     validate_observation_config(cfg)
-    ddir = Path(cache_root) / cfg.dataset
+    d = DatasetDir(cache_root, cfg.dataset)
     name = observations_name(cfg)
-    out = ddir / "results" / f"{name}.json"
-    with artifact_lock(ddir, name, str(out), wait=wait, on_wait=on_wait):
+    out = d.result(name)
+    with d.lock(name, out, wait=wait, on_wait=on_wait):
         summary = observation_statistics(cfg, cache_root, progress)
-        paths = [write_json(out, summary), plot_observations(summary, ddir / "figures" / f"{name}.png")]
+        paths = [write_json(out, summary), plot_observations(summary, d.figure(name))]
     return ObservationsResult(summary, paths)
 
 
@@ -209,7 +209,6 @@ def observation_statistics(cfg: ObservationConfig, cache_root: str | Path = "cac
     from ..io import sha256_file
     from ..perception.checkpoint import load_detector
     from ..perception.features import FeaturesCache
-    from ..scheduling.data import features_path_for
 
     progress = progress or NullProgress()
     root = Path(cache_root)
@@ -218,11 +217,11 @@ def observation_statistics(cfg: ObservationConfig, cache_root: str | Path = "cac
     bad = [x for x in cfg.xis if not x > 0]
     if bad:
         raise SchedcpError(f"--xi {bad[0]}: thresholds must be positive")
-    det_path = root / cfg.dataset / "detector" / "detector.pt"
+    det_path = DatasetDir(root, cfg.dataset).detector
     if not det_path.is_file():
         raise CacheError(f"{det_path}: no pretrained detector", hint=f"run `schedcp pretrain --dataset {cfg.dataset}`")
     source = cfg.frames_from or cfg.dataset
-    fpath = root / source / "frames.h5"
+    fpath = DatasetDir(root, source, "--frames-from").frames
     if not fpath.is_file():
         raise CacheError(f"{fpath}: no frames cache", hint=f"run `schedcp preprocess --dataset {source}` first")
     frames = FramesCache(fpath)
@@ -234,7 +233,7 @@ def observation_statistics(cfg: ObservationConfig, cache_root: str | Path = "cac
     features = None
     if source == cfg.dataset and not cfg.direct:
         try:
-            features = FeaturesCache(features_path_for(root, cfg.dataset))
+            features = FeaturesCache(DatasetDir(root, cfg.dataset).features())
             if features.has_tables and features.attrs.get("detector_sha256") == det_sha:
                 mode = "tables"
             else:
