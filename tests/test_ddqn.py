@@ -174,7 +174,7 @@ def crafted_one_informative_collaborator(frames=8, n=3, c=64, informative=2, see
 def test_agent_learns_to_schedule_the_collaborator_that_sees_the_hidden_objects(reward, term):
     import dataclasses
 
-    from schedcp_cli.scheduling.env import RewardConfig
+    from schedcp_cli.scheduling.rewards import RewardConfig
 
     data = crafted_one_informative_collaborator()
     data = dataclasses.replace(data, objects=data.tau0[:, 3] > 0.5)  # the hidden objects' cells

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from schedcp_cli.scheduling.channel import ChannelConfig
-from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv, label_free_utility
+from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv
+from schedcp_cli.scheduling.rewards import label_free_utility
 from schedcp_cli.scheduling.policies import BUILTIN, load_policy
 from schedcp_cli.errors import SchedcpError
 
@@ -358,7 +359,7 @@ def test_lookahead_feature_is_greedys_gain_and_its_argmax_is_greedys_choice():
 def test_objects_label_term_sums_to_the_change_in_detected_object_cells():
     import dataclasses
 
-    from schedcp_cli.scheduling.env import RewardConfig
+    from schedcp_cli.scheduling.rewards import RewardConfig
 
     data, _ = make_env(frames=5, hw=(12, 12))
     rng = np.random.default_rng(2)
@@ -380,7 +381,7 @@ def test_objects_label_term_sums_to_the_change_in_detected_object_cells():
 
 
 def test_objects_label_term_needs_object_cells_and_a_known_term():
-    from schedcp_cli.scheduling.env import RewardConfig
+    from schedcp_cli.scheduling.rewards import RewardConfig
     from schedcp_cli.errors import SchedcpError
 
     data, _ = make_env(frames=2)
@@ -388,3 +389,44 @@ def test_objects_label_term_needs_object_cells_and_a_known_term():
         SchedulingEnv(data, EnvConfig(reward="label", rewards=RewardConfig(label_term="objects")))
     with pytest.raises(SchedcpError, match="label term 'boxes'"):
         SchedulingEnv(data, EnvConfig(reward="label", rewards=RewardConfig(label_term="boxes")))
+
+
+def test_an_unknown_reward_kind_is_an_error_not_label_free():
+    from schedcp_cli.errors import SchedcpError
+    from schedcp_cli.scheduling.rewards import REWARDS
+
+    data, _ = make_env(frames=2)
+    with pytest.raises(SchedcpError, match="reward 'lable'"):
+        SchedulingEnv(data, EnvConfig(reward="lable"))
+    assert set(REWARDS) == {"label-free", "label"}
+
+
+def test_each_reward_is_its_equation():
+    """eq. (reward2) and eq. (reward) as named functions give the environment's reward, slot by slot."""
+    import dataclasses
+
+    from schedcp_cli.scheduling.rewards import RewardConfig
+
+    data, _ = make_env(frames=4, hw=(12, 12))
+    rng = np.random.default_rng(5)
+    data = dataclasses.replace(data, objects=rng.random((4, data.num_cells)) < 0.3)
+    rw = RewardConfig()
+    for kind, term in (("label-free", "det"), ("label", "det"), ("label", "objects")):
+        cfg = EnvConfig(reward=kind, rewards=dataclasses.replace(rw, label_term=term), interval_ms=50.0,
+                        channel=ChannelConfig(bits_per_cell=1024.0))
+        env = SchedulingEnv(data, cfg)
+        env.reset(np.arange(4))
+        done = False
+        while not done:
+            l_prev, util_prev = env.l_det.copy(), env.utility.copy()
+            a = rng.integers(0, env.n, 4)
+            rate = env.channel.rate_bps[np.arange(4), a, env.t].mean(-1) / 1e6
+            _, r, done, _ = env.step(a)
+            util = env.utility - util_prev
+            if kind == "label-free":
+                want = rw.lambda_rate_free * rate + rw.lambda_u * util
+            elif term == "det":
+                want = rw.lambda_rate_label * rate + rw.lambda_det * (l_prev - env.l_det)
+            else:
+                want = rw.lambda_rate_label * rate + rw.lambda_obj * env._object_flips
+            assert np.allclose(r, want.astype(np.float32), rtol=1e-6, atol=1e-6), (kind, term)

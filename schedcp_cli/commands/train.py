@@ -39,7 +39,7 @@ def train_command(
     from ..rl.agents import DEFAULT_EPISODES, REWARDS, TrainStageConfig, run_train
     from ..config import from_dict
     from ..rl.ddqn import DDQNConfig
-    from ..scheduling.env import LABEL_TERMS
+    from ..scheduling.rewards import LABEL_TERMS
     from ..progress import RichProgress
 
     if reward not in REWARDS:

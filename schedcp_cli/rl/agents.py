@@ -32,7 +32,8 @@ from ..scheduling.channel import ChannelConfig, validate_bandwidth, validate_cha
 from ..config import check_number, to_dict, validate_name
 from .ddqn import (DDQNAgent, DDQNConfig, ReplayMemory, TrainConfig, TrainingInterrupted, TrainState, train_ddqn,
                    validate_train_config)
-from ..scheduling.env import EnvConfig, RewardConfig, SchedulingEnv, validate_reward_config
+from ..scheduling.env import EnvConfig, SchedulingEnv
+from ..scheduling.rewards import RewardConfig, validate_reward_config
 from ..errors import CacheError, SchedcpError
 from ..io import atomic_path, sha256_json, write_json
 from ..paths import DatasetDir

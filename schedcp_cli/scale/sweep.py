@@ -70,7 +70,7 @@ def _check_key(key: str, where: str) -> tuple[str, str]:
     from ..rl.agents import TrainStageConfig
     from ..scheduling.channel import ChannelConfig
     from ..rl.ddqn import DDQNConfig, TrainConfig
-    from ..scheduling.env import RewardConfig
+    from ..scheduling.rewards import RewardConfig
     from ..study.evaluate import EvalConfig
 
     if "." not in key:
@@ -163,7 +163,7 @@ def build_train_config(dataset: str, sections: dict[str, dict[str, Any]], agent_
     from ..scheduling.channel import ChannelConfig
     from ..config import from_dict
     from ..rl.ddqn import DDQNConfig, TrainConfig
-    from ..scheduling.env import RewardConfig
+    from ..scheduling.rewards import RewardConfig
 
     tr = dict(sections["train"])
     stage_keys = _fields(TrainStageConfig)

@@ -65,10 +65,23 @@ def scene_shadowing(frames: FramesCache, indices: np.ndarray, channel: ChannelCo
     return out
 
 
+def detection_loss_weights(detector_config: dict) -> tuple[float, float, float]:
+    """(w_cls, w_loc, w_dir) of the detector a features cache was built with."""
+    return float(detector_config["w_cls"]), float(detector_config["w_loc"]), float(detector_config["w_dir"])
+
+
+def weighted_detection_loss(l_cls: np.ndarray, l_loc: np.ndarray, l_dir: np.ndarray,
+                            weights: tuple[float, float, float]) -> np.ndarray:
+    """L_det = w_cls L_cls + w_loc L_loc + w_dir L_dir (the line above eq. (loss_cls)), elementwise: per cell here,
+    summed over the cells by whoever needs a frame's total."""
+    w_cls, w_loc, w_dir = weights
+    return w_cls * l_cls + w_loc * l_loc + w_dir * l_dir
+
+
 def load_scheduling_data(features, frames: FramesCache, split: str, channel: ChannelConfig, seed: int = 0,
                          max_frames: int | None = None, rows: np.ndarray | None = None) -> SchedulingData:
     """Everything the environment needs for the frames of ``split``: the subset tables from the features cache
-    (tau_e, L_det = w_cls L_cls + w_loc L_loc + w_dir L_dir, L_cls), tau_j^0, the selection orders, and link
+    (tau_e, L_det by :func:`weighted_detection_loss`, L_cls), tau_j^0, the selection orders, and link
     geometry from frames.h5. ``rows`` (features-cache rows) overrides ``split``."""
     if features.num_collaborators < 1:
         raise CacheError(f"{features.path}: the dataset has no collaborators (its only LiDAR is the ego's): "
@@ -81,7 +94,7 @@ def load_scheduling_data(features, frames: FramesCache, split: str, channel: Cha
     if max_frames is not None:
         rows = rows[:max_frames]
     det = features.detector_config
-    w_cls, w_loc, w_dir = float(det["w_cls"]), float(det["w_loc"]), float(det["w_dir"])
+    weights = detection_loss_weights(det)
     n = features.num_collaborators
     h = int(features.shape("features/tau0")[-1])
     c = h * h
@@ -98,7 +111,7 @@ def load_scheduling_data(features, frames: FramesCache, split: str, channel: Cha
         t = features.tables(r, ("tau_e", "l_cls", "l_loc", "l_dir"))
         tau_e[i] = t["tau_e"].reshape(s, c)
         l_cls[i] = t["l_cls"].reshape(s, c)
-        l_det[i] = (w_cls * t["l_cls"] + w_loc * t["l_loc"] + w_dir * t["l_dir"]).reshape(s, c)
+        l_det[i] = weighted_detection_loss(t["l_cls"], t["l_loc"], t["l_dir"], weights).reshape(s, c)
         # the localisation loss is non-zero only at positive anchors, which the labels alone define
         objects[i] = (t["l_loc"].reshape(s, c) > 0).any(0)
     idx = features.index[rows]

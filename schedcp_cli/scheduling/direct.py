@@ -2,7 +2,8 @@
 
 The same environment as :class:`~schedcp_cli.scheduling.env.SchedulingEnv` (same channel, selection order, state and rewards),
 but tau_e^t and the per-cell losses come from the network instead of the subset tables. It is the reference the
-tables are tested against and the baseline of ``schedcp bench env``, and the fallback for N too large for 2^N tables.
+tables are tested against and the baseline of ``schedcp bench env``. (For N > 6 collaborators no tables are written; the
+training and evaluation stages need them, and only ``schedcp observations`` scores such frames directly.)
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from .data import detection_loss_weights, weighted_detection_loss
 from .env import EnvConfig, SchedulingData, SchedulingEnv
 
 
@@ -22,8 +24,7 @@ class DirectSchedulingEnv(SchedulingEnv):
         self.model = model.eval()
         self.features = features
         self.rows_by_frame = rows_by_frame
-        det = features.detector_config
-        self.w = (float(det["w_cls"]), float(det["w_loc"]), float(det["w_dir"]))
+        self.w = detection_loss_weights(features.detector_config)
         self._cache: dict[int, tuple] = {}
 
     def _frame_inputs(self, f: int) -> tuple:
@@ -49,7 +50,7 @@ class DirectSchedulingEnv(SchedulingEnv):
             out = fuse_and_predict_direct(self.model, feats, bits[i].reshape(self.n, h, w).astype(bool), present,
                                           targets)
             tau[i] = out["tau_e"].reshape(-1)
-            loss[i] = (self.w[0] * out["l_cls"] + self.w[1] * out["l_loc"] + self.w[2] * out["l_dir"]).reshape(-1)
+            loss[i] = weighted_detection_loss(out["l_cls"], out["l_loc"], out["l_dir"], self.w).reshape(-1)
         return tau, loss
 
     def cell_outputs(self, ep: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

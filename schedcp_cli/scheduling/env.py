@@ -22,32 +22,7 @@ import numpy as np
 from ..errors import SchedcpError
 from .channel import (ChannelConfig, ChannelRealisation, channel_rng, draw_shadowing_db, episode_channel_rng,
                       simulate_interval)
-
-
-@dataclass
-class RewardConfig:
-    """Weights of eqs. (reward) and (reward2); the paper's values (Section IV-A). Rates enter in Mbps."""
-
-    lambda_rate_label: float = 0.02  # lambda_{r,l}
-    lambda_det: float = 8.0  # lambda_det, on Delta L_det^t
-    label_term: str = "det"  # "det": eq. (reward), lambda_det Delta L_det^t; "objects": lambda_obj x object-cell flips
-    lambda_obj: float = 4.0  # weight of the signed detection flips of object cells (label_term "objects"; not the paper's)
-    lambda_rate_free: float = 0.04  # lambda_{r,nl}
-    lambda_u: float = 0.3  # lambda_u, on the label-free utility
-    xi: float = 0.05  # G^t = ReLU(|tau_e^t - tau_e^{t-1}|^2 - xi)
-    zeta: float | None = None  # T^t threshold; None: the detector's score threshold
-
-
-def validate_reward_config(cfg: RewardConfig, where: str = "reward") -> None:
-    """Every reward weight a finite number >= 0 (a NaN weight would train a NaN agent), zeta None or in [0, 1]."""
-    from ..config import check_number
-
-    for name in ("lambda_rate_label", "lambda_det", "lambda_obj", "lambda_rate_free", "lambda_u", "xi"):
-        check_number(getattr(cfg, name), f"{where}.{name}", minimum=0.0)
-    if cfg.label_term not in LABEL_TERMS:
-        raise SchedcpError(f"{where}.label_term = {cfg.label_term!r}: expected {' or '.join(LABEL_TERMS)}")
-    if cfg.zeta is not None:
-        check_number(cfg.zeta, f"{where}.zeta", minimum=0.0, maximum=1.0)
+from .rewards import RewardConfig, SlotOutcome, bind_reward, label_free_utility, object_flips
 
 
 @dataclass
@@ -56,7 +31,7 @@ class EnvConfig:
 
     interval_ms: float = 200.0
     bandwidth_khz: float = 300.0
-    reward: str = "label-free"  # "label-free" | "label"
+    reward: str = "label-free"  # a kind of rewards.REWARDS: "label-free" (eq. (reward2)) | "label" (eq. (reward))
     seed: int = 0  # channel seed; channel draws are keyed by (seed, frame)
     time_feature: bool = False  # append t / T to the state (not in the paper's eq. (state))
     lookahead_feature: bool = False  # append log1p of each link's next-slot gain (Greedy's; not in the paper)
@@ -141,7 +116,6 @@ class SchedulingData:
         return self._derived["initial"]
 
 
-LABEL_TERMS = ("det", "objects")  # RewardConfig.label_term
 CHANNEL_CACHE_ELEMENTS = 4_000_000  # sub-slot samples of all frames (complex fading + rates: about 100 MB)
 CHANNEL_FIELDS = ("large_scale_loss_db", "fading", "rate_bps", "csi_rate_bps", "grids_per_slot", "mu")
 OBS_BOUND = 1e3  # every observation is clipped to +-OBS_BOUND (a fading null gives -inf dB)
@@ -168,8 +142,7 @@ class SchedulingEnv:
         self.obs_dim = state_dim(self.n, self.cfg.time_feature, self.cfg.lookahead_feature)
         self._channel_tables: dict[tuple, dict[str, np.ndarray]] = {}
         rw = self.cfg.rewards
-        if rw.label_term not in LABEL_TERMS:
-            raise SchedcpError(f"label term '{rw.label_term}': expected {' or '.join(LABEL_TERMS)}")
+        self.reward_fn = bind_reward(self.cfg.reward, rw)  # the kind and its weights, checked once
         if self.cfg.reward == "label" and rw.label_term == "objects" and data.objects is None:
             raise SchedcpError("the label term 'objects' needs the object cells of each frame",
                                hint="load the data with load_scheduling_data (features caches hold them)")
@@ -287,8 +260,7 @@ class SchedulingEnv:
 
     def remaining_priority(self) -> np.ndarray:
         """R_j^t = tau_j^t^2 (1 - tau_e^t), tau_j^t = tau_j^0 on the cells j has not sent yet: (E, N, C)."""
-        unsent = self.rank >= self.sent[:, :, None]
-        tau_j = self.tau0[:, 1:, :] * unsent
+        tau_j = remaining_confidence(self.tau0[:, 1:, :], self.rank, self.sent)
         return tau_j ** 2 * (1.0 - self.tau_e[:, None, :])
 
     def remaining_priority_squared(self) -> np.ndarray:
@@ -372,13 +344,8 @@ class SchedulingEnv:
         rate_mbps = self.channel.rate_bps[e, a, t].mean(-1) / 1e6
         self.served_bits[e, a] += self.channel.rate_bps[e, a, t].sum(-1) * self.cfg.channel.subslot_s
         self.utility += util
-        rw = self.cfg.rewards
-        if self.cfg.reward == "label" and rw.label_term == "objects":
-            reward = rw.lambda_rate_label * rate_mbps + rw.lambda_obj * self._object_flips
-        elif self.cfg.reward == "label":
-            reward = rw.lambda_rate_label * rate_mbps + rw.lambda_det * (l_prev - self.l_det)
-        else:
-            reward = rw.lambda_rate_free * rate_mbps + rw.lambda_u * util
+        reward = self.reward_fn(SlotOutcome(rate_mbps=rate_mbps, utility=util, l_det_before=l_prev,
+                                            l_det_after=self.l_det, object_flips=self._object_flips))
         self.actions[:, t] = a
         self.rates_mbps[:, t] = rate_mbps
         self.t += 1
@@ -387,13 +354,27 @@ class SchedulingEnv:
 
     def _deliver(self, a: np.ndarray, lo: np.ndarray, hi: np.ndarray, sent_before: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
-        """Cells ranked [lo, hi) of collaborator a[e] arrive in episode e: update the received sets, tau_e^t, the
-        per-cell losses and the eq. (state) statistics at those cells only. Returns (utility (E,), Delta L_det (E,))."""
-        e_all = np.arange(self.e)
+        """Cells ranked [lo, hi) of collaborator a[e] arrive in episode e (:meth:`receive_cells`, eq. (conf_p));
+        then the slot's utility, Delta L_det and object-cell flips at those cells, and the eq. (state) statistics
+        (:meth:`_update_state_statistics`). Returns (utility (E,), Delta L_det (E,))."""
         k = int((hi - lo).max()) if self.e else 0
-        util = np.zeros(self.e)
         if k == 0:
-            return util, np.zeros(self.e)
+            return np.zeros(self.e), np.zeros(self.e)
+        cells, valid, tau_old, tau_new, l_old, l_new = self.receive_cells(a, lo, hi, k)
+        ep = np.broadcast_to(np.arange(self.e)[:, None], cells.shape)
+        util = label_free_utility(tau_new, tau_old, self.zeta, self.cfg.rewards.xi, valid)
+        dl = (l_new.astype(np.float64) - l_old).sum(-1)
+        if self._objects is not None:
+            self._object_flips = object_flips(tau_new, tau_old, self.zeta, valid & self._objects[ep, cells])
+        self._update_state_statistics(cells, valid, tau_old, tau_new, sent_before)
+        return util, dl
+
+    def receive_cells(self, a: np.ndarray, lo: np.ndarray, hi: np.ndarray, k: int) -> tuple[np.ndarray, ...]:
+        """eq. (conf_p): the cells ranked [lo, hi) of collaborator a[e]'s order arrive in episode e, so
+        tau_j^t = tau_j^{t-1} (1 - M_j^{t-1}) there (they leave j's unsent set, which ``sent`` already counts) and
+        the ego's tau_e^t and per-cell L_det are regenerated at those cells from their new received subsets.
+        ``k`` = max(hi - lo). Returns (cells (E, K), valid (E, K), tau_e before, after, L_det before, after)."""
+        e_all = np.arange(self.e)
         pos = lo[:, None] + np.arange(k)[None, :]  # (E, K) ranks
         valid = pos < hi[:, None]
         cells = self.order[e_all[:, None], a[:, None], np.minimum(pos, self.c - 1)]  # (E, K)
@@ -407,11 +388,14 @@ class SchedulingEnv:
         l_new = np.where(valid, l_new, l_old)
         self.tau_e[ev, cv] = tau_new[valid]
         self.l_map[ev, cv] = l_new[valid]
-        rw = self.cfg.rewards
-        util = label_free_utility(tau_new, tau_old, self.zeta, rw.xi, valid)
-        dl = (l_new.astype(np.float64) - l_old).sum(-1)
-        if self._objects is not None:
-            self._object_flips = object_flips(tau_new, tau_old, self.zeta, valid & self._objects[ep, cells])
+        return cells, valid, tau_old, tau_new, l_old, l_new
+
+    def _update_state_statistics(self, cells: np.ndarray, valid: np.ndarray, tau_old: np.ndarray,
+                                 tau_new: np.ndarray, sent_before: np.ndarray) -> None:
+        """sum and max of R_j^t^2 = tau_j^4 (1 - tau_e)^2 over j's unsent cells (eq. (state)), updated at the cells
+        that arrived only: their old terms out, their new ones in; the max exact (rescanned only where the current
+        argmax cell changed)."""
+        k = cells.shape[1]
         # R_j^t^2 = tau_j^4 (1 - tau_e)^2 on j's unsent cells, at the arrived cells, before and after
         c3 = np.broadcast_to(cells[:, None, :], (self.e, self.n, k))
         t4 = np.take_along_axis(self._tau_j4, c3, axis=2)
@@ -431,7 +415,6 @@ class SchedulingEnv:
                                        self._r2_argmax)
         if hit.any():
             self._rescan_max(*np.nonzero(hit))
-        return util, dl
 
     RESCAN_BLOCK = 64  # cells of a collaborator's order scanned per pass by :meth:`_rescan_max`
 
@@ -478,26 +461,16 @@ class SchedulingEnv:
         return self._gather(self.data.l_cls).sum(-1)
 
 
+def remaining_confidence(tau0: np.ndarray, rank: np.ndarray, sent: np.ndarray) -> np.ndarray:
+    """eq. (conf_p) after t slots: tau_j^t = tau_j^0 on the cells j has not sent yet, 0 on those it has (its first
+    ``sent[e, j]`` cells in transmission order). ``tau0``, ``rank``: (E, N, C); ``sent``: (E, N)."""
+    return tau0 * (rank >= sent[:, :, None])
+
+
 def clip_observation(obs: np.ndarray) -> np.ndarray:
     """The one observation every path sees (batched env, Gymnasium adapters, evaluation, SB3): float32 in
     [-OBS_BOUND, OBS_BOUND]."""
     return np.clip(obs, -OBS_BOUND, OBS_BOUND).astype(np.float32)
-
-
-def object_flips(tau_now: np.ndarray, tau_prev: np.ndarray, zeta: float, object_cells: np.ndarray) -> np.ndarray:
-    """Signed detection flips of labelled object cells this slot (the "objects" label term, not in the paper):
-    sum over the object cells that arrived of 1[tau^t >= zeta] - 1[tau^{t-1} >= zeta]."""
-    gained = (tau_now >= zeta).astype(np.float64) - (tau_prev >= zeta)
-    return (gained * object_cells).sum(-1)
-
-
-def label_free_utility(tau_now: np.ndarray, tau_prev: np.ndarray, zeta: float, xi: float,
-                       sent_cells: np.ndarray) -> np.ndarray:
-    """Sum over the cells sent this slot of max[T^t, G^t], eq. (reward2): T^t = 1[(tau^t - zeta)(tau^{t-1} - zeta) < 0],
-    G^t = ReLU(|tau^t - tau^{t-1}|^2 - xi)."""
-    flip = ((tau_now - zeta) * (tau_prev - zeta) < 0).astype(np.float64)
-    gap = np.maximum((tau_now - tau_prev) ** 2 - xi, 0.0)
-    return (np.maximum(flip, gap) * sent_cells).sum(-1)
 
 
 def validate_interval(channel: ChannelConfig, interval_ms: float) -> None:

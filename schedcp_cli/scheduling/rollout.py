@@ -9,7 +9,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import SchedcpError
-from .env import SchedulingEnv, label_free_utility
+from .env import SchedulingEnv
+from .rewards import label_free_utility
 
 
 @dataclass
@@ -55,8 +56,6 @@ def bound_result(env: SchedulingEnv, frames: np.ndarray, which: str) -> RolloutR
         env.mask = np.broadcast_to(bits[:, None], env.mask.shape).astype(np.int64).copy()
     tau0 = env.tau_e.copy()
     env.tau_e = env._gather(env.data.tau_e)
-    from ..scheduling.env import label_free_utility
-
     util = label_free_utility(env.tau_e, tau0, env.zeta, env.cfg.rewards.xi, env.mask != 0)
     e = len(frames)
     return RolloutResult(np.full((e, env.slots), -1), np.full((e, env.slots), np.nan), util, env.mask.copy(),

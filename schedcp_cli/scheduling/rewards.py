@@ -1,0 +1,126 @@
+"""The rewards of the scheduling environment (paper Section III-C), one function per equation.
+
+- eq. (reward2), SchedCP, label-free: r^t = lambda_{r,nl} C_r^t + lambda_u sum_{Xi^t} max[T^t, G^t]
+  (:func:`label_free_reward`, its utility :func:`label_free_utility`);
+- eq. (reward), SchedCP-wl, label-dependent: r^t = lambda_{r,l} C_r^t + lambda_det Delta L_det^t
+  (:func:`label_reward` with the paper's term :func:`detection_loss_gain`, or the "objects" term
+  :func:`object_detection_gain`, ours).
+
+:data:`REWARDS` is the one table of reward kinds; :func:`bind_reward` checks a kind and its weights and returns the
+function the environment calls every slot (an unknown kind is an error, never silently another reward).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from ..errors import SchedcpError
+
+
+@dataclass
+class RewardConfig:
+    """Weights of eqs. (reward) and (reward2); the paper's values (Section IV-A). Rates enter in Mbps."""
+
+    lambda_rate_label: float = 0.02  # lambda_{r,l}
+    lambda_det: float = 8.0  # lambda_det, on Delta L_det^t
+    label_term: str = "det"  # "det": eq. (reward), lambda_det Delta L_det^t; "objects": lambda_obj x object-cell flips
+    lambda_obj: float = 4.0  # weight of the signed detection flips of object cells (label_term "objects"; not the paper's)
+    lambda_rate_free: float = 0.04  # lambda_{r,nl}
+    lambda_u: float = 0.3  # lambda_u, on the label-free utility
+    xi: float = 0.05  # G^t = ReLU(|tau_e^t - tau_e^{t-1}|^2 - xi)
+    zeta: float | None = None  # T^t threshold; None: the detector's score threshold
+
+
+@dataclass
+class SlotOutcome:
+    """What one slot did in every episode, which the rewards weigh: arrays over the E episodes."""
+
+    rate_mbps: np.ndarray  # C_r^t: the scheduled link's mean rate over the slot's data sub-slots
+    utility: np.ndarray  # sum over the cells that arrived of max[T^t, G^t]
+    l_det_before: np.ndarray  # L_det^{t-1}
+    l_det_after: np.ndarray  # L_det^t
+    object_flips: np.ndarray  # signed detection flips of labelled object cells (zeros without object cells)
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# The terms
+# ---------------------------------------------------------------------------------------------------------------------
+def label_free_utility(tau_now: np.ndarray, tau_prev: np.ndarray, zeta: float, xi: float,
+                       sent_cells: np.ndarray) -> np.ndarray:
+    """Sum over the cells sent this slot of max[T^t, G^t], eq. (reward2): T^t = 1[(tau^t - zeta)(tau^{t-1} - zeta) < 0],
+    G^t = ReLU(|tau^t - tau^{t-1}|^2 - xi)."""
+    flip = ((tau_now - zeta) * (tau_prev - zeta) < 0).astype(np.float64)
+    gap = np.maximum((tau_now - tau_prev) ** 2 - xi, 0.0)
+    return (np.maximum(flip, gap) * sent_cells).sum(-1)
+
+
+def object_flips(tau_now: np.ndarray, tau_prev: np.ndarray, zeta: float, object_cells: np.ndarray) -> np.ndarray:
+    """Signed detection flips of labelled object cells this slot (the "objects" label term, not in the paper):
+    sum over the object cells that arrived of 1[tau^t >= zeta] - 1[tau^{t-1} >= zeta]."""
+    gained = (tau_now >= zeta).astype(np.float64) - (tau_prev >= zeta)
+    return (gained * object_cells).sum(-1)
+
+
+def detection_loss_gain(rw: RewardConfig, s: SlotOutcome) -> np.ndarray:
+    """lambda_det Delta L_det^t = lambda_det (L_det^{t-1} - L_det^t): the detection term of eq. (reward)."""
+    return rw.lambda_det * (s.l_det_before - s.l_det_after)
+
+
+def object_detection_gain(rw: RewardConfig, s: SlotOutcome) -> np.ndarray:
+    """lambda_obj x the signed detection flips of labelled object cells: the "objects" label term (not in the
+    paper; :func:`object_flips`)."""
+    return rw.lambda_obj * s.object_flips
+
+
+LABEL_TERMS: dict[str, Callable[[RewardConfig, SlotOutcome], np.ndarray]] = {
+    "det": detection_loss_gain, "objects": object_detection_gain}  # RewardConfig.label_term
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# The rewards
+# ---------------------------------------------------------------------------------------------------------------------
+def label_free_reward(rw: RewardConfig, s: SlotOutcome) -> np.ndarray:
+    """eq. (reward2), SchedCP: lambda_{r,nl} C_r^t + lambda_u sum_{Xi^t} max[T^t, G^t]."""
+    return rw.lambda_rate_free * s.rate_mbps + rw.lambda_u * s.utility
+
+
+def label_reward(rw: RewardConfig, s: SlotOutcome) -> np.ndarray:
+    """eq. (reward), SchedCP-wl: lambda_{r,l} C_r^t + the label term (the paper's lambda_det Delta L_det^t, or
+    ours, ``label_term = "objects"``)."""
+    return rw.lambda_rate_label * s.rate_mbps + LABEL_TERMS[rw.label_term](rw, s)
+
+
+REWARDS: dict[str, Callable[[RewardConfig, SlotOutcome], np.ndarray]] = {
+    "label-free": label_free_reward, "label": label_reward}  # EnvConfig.reward
+
+
+def check_reward_kind(kind: object, option: str = "--reward") -> str:
+    """``kind`` if it names a reward of :data:`REWARDS`, else a one-line error naming ``option``."""
+    if not isinstance(kind, str) or kind not in REWARDS:
+        raise SchedcpError(f"{option} '{kind}': expected one of {', '.join(REWARDS)}")
+    return kind
+
+
+def validate_reward_config(cfg: RewardConfig, where: str = "reward") -> None:
+    """Every reward weight a finite number >= 0 (a NaN weight would train a NaN agent), zeta None or in [0, 1]."""
+    from ..config import check_number
+
+    for name in ("lambda_rate_label", "lambda_det", "lambda_obj", "lambda_rate_free", "lambda_u", "xi"):
+        check_number(getattr(cfg, name), f"{where}.{name}", minimum=0.0)
+    if cfg.label_term not in LABEL_TERMS:
+        raise SchedcpError(f"{where}.label_term = {cfg.label_term!r}: expected {' or '.join(LABEL_TERMS)}")
+    if cfg.zeta is not None:
+        check_number(cfg.zeta, f"{where}.zeta", minimum=0.0, maximum=1.0)
+
+
+def bind_reward(kind: str, rw: RewardConfig) -> Callable[[SlotOutcome], np.ndarray]:
+    """The reward ``kind`` of :data:`REWARDS` with its weights ``rw`` bound: what the environment calls every slot.
+    An unknown kind or label term is a one-line error."""
+    check_reward_kind(kind, "reward")
+    if rw.label_term not in LABEL_TERMS:
+        raise SchedcpError(f"label term '{rw.label_term}': expected {' or '.join(LABEL_TERMS)}")
+    return functools.partial(REWARDS[kind], rw)
