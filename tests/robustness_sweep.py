@@ -336,15 +336,15 @@ def cases(sw: Sweep) -> list[tuple[str, Callable[[Case], None]]]:
 
     @case("`mv` a cache: its agents are current (not retrained), eval works")
     def _(c):
-        from schedcp_cli.rl.agents import TrainStageConfig, agent_status
+        from schedcp_cli.rl.agents import agent_status
+        from schedcp_cli.rl.train_config import build_train_config
 
         a = sw.fresh("A")
         b = w / "B"
         shutil.rmtree(b, ignore_errors=True)
         shutil.move(a, b)
         for reward, eps in (("label-free", 200), ("label", 200)):
-            t = TrainStageConfig(dataset=DS, reward=reward)
-            t.train.episodes = eps
+            t = build_train_config(DS, {"train": {"reward": reward, "episodes": eps}})
             c.check(agent_status(t, b) == "current", f"{reward} agent not current after mv")
         invoke(c, b, "eval", "--bandwidth", "300kHz", "--dataset", DS)
 
@@ -616,7 +616,8 @@ def cases(sw: Sweep) -> list[tuple[str, Callable[[Case], None]]]:
 
     @case("after a pretrain rerun (another detector), eval refuses the old agents saying why")
     def _(c):
-        from schedcp_cli.rl.agents import TrainStageConfig, agent_status
+        from schedcp_cli.rl.agents import agent_status
+        from schedcp_cli.rl.train_config import TrainStageConfig
 
         root = sw.fresh("rerun")
         invoke(c, root, "pretrain", "--preset", "tiny", "--seed", "5")

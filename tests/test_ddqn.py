@@ -87,22 +87,22 @@ def small_setup(seed=0):
     return data, SchedulingEnv(data, cfg), SchedulingEnv(data, cfg)
 
 
-def tiny_train_cfg(seed=0, episodes=300):
-    return TrainConfig(episodes=episodes, parallel_episodes=20, seed=seed, val_every=100,
+def tiny_train_cfg(episodes=300):
+    return TrainConfig(episodes=episodes, parallel_episodes=20, val_every=100,
                        ddqn=DDQNConfig(hidden=(32, 32, 16), eps_decay_episodes=200, warmup_transitions=100,
                                        batch_size=32))
 
 
 def test_same_seed_same_weights_bit_identical():
     _, env, venv = small_setup()
-    a1, s1 = train_ddqn(env, venv, np.arange(4), tiny_train_cfg(seed=5))
+    a1, s1 = train_ddqn(env, venv, np.arange(4), tiny_train_cfg(), seed=5)
     _, env, venv = small_setup()
-    a2, s2 = train_ddqn(env, venv, np.arange(4), tiny_train_cfg(seed=5))
+    a2, s2 = train_ddqn(env, venv, np.arange(4), tiny_train_cfg(), seed=5)
     for p, q in zip(a1.online.state_dict().values(), a2.online.state_dict().values()):
         assert torch.equal(p, q)
     assert s1.curve_returns == s2.curve_returns
     _, env, venv = small_setup()
-    a3, _ = train_ddqn(env, venv, np.arange(4), tiny_train_cfg(seed=6))
+    a3, _ = train_ddqn(env, venv, np.arange(4), tiny_train_cfg(), seed=6)
     assert not all(torch.equal(p, q) for p, q in zip(a1.online.state_dict().values(),
                                                      a3.online.state_dict().values()))
 
@@ -182,7 +182,7 @@ def test_agent_learns_to_schedule_the_collaborator_that_sees_the_hidden_objects(
                     rewards=RewardConfig(label_term=term))
     env, venv = SchedulingEnv(data, cfg), SchedulingEnv(data, cfg)
     # a short discount: the 10-slot toy gives no sense of time in the state, and a long horizon is aliased
-    tc = TrainConfig(episodes=600, parallel_episodes=20, seed=0, val_every=100,
+    tc = TrainConfig(episodes=600, parallel_episodes=20, val_every=100,
                      ddqn=DDQNConfig(hidden=(64, 64, 32), gamma=0.5, eps_decay_episodes=300, warmup_transitions=100,
                                      batch_size=32))
     agent, _ = train_ddqn(env, venv, np.arange(4), tc)
@@ -211,3 +211,15 @@ def test_nan_loss_stops_with_a_clear_error():
         train_ddqn(NaNBandit(), _Bandit(), np.arange(4), tiny_train_cfg(episodes=300),
                    on_checkpoint=lambda agent, st: saved.append(st.episode))
     assert saved == []  # nothing NaN was written as a checkpoint
+
+
+def test_the_config_signature_keeps_the_layout_agents_were_signed_in():
+    """Agents trained before the run's fields moved into ``env`` (and before the channel lost its unused bandwidth
+    field) stay current: the default run signs to the hash the earlier layout gave it."""
+    from schedcp_cli.io import sha256_json
+    from schedcp_cli.rl.train_config import build_train_config, config_signature
+
+    cfg = build_train_config("synthetic-tiny")
+    assert sha256_json(config_signature(cfg)) == "ff51d37a31d596eefce19479d4594767c4f603af78113c03415cc098f4552131"
+    other = build_train_config("synthetic-tiny", {"train": {"seed": 3, "reward": "label"}})
+    assert sha256_json(config_signature(other)) != sha256_json(config_signature(cfg))

@@ -182,7 +182,8 @@ def test_crafted_pickle_in_a_cache_runs_no_code(cache, tmp_path, target, raw, ar
 
 def test_crafted_pickle_in_sweep_and_demo_paths_runs_no_code(cache, tmp_path):
     """agent_status (demo, sweep) and the sweep's weight hash read checkpoints safely."""
-    from schedcp_cli.rl.agents import TrainStageConfig, agent_status
+    from schedcp_cli.rl.agents import agent_status
+    from schedcp_cli.rl.train_config import TrainStageConfig
     from schedcp_cli.errors import CacheError
     from schedcp_cli.scale.sweep import weights_sha256
 
@@ -256,7 +257,8 @@ def test_no_path_of_the_cache_is_stored_in_it(base):
 
 @pytest.mark.parametrize("how", ["cp", "mv"])
 def test_a_copied_or_moved_cache_works_and_never_reads_the_other(base, tmp_path, how):
-    from schedcp_cli.rl.agents import TrainStageConfig, agent_status
+    from schedcp_cli.rl.agents import agent_status
+    from schedcp_cli.rl.train_config import TrainStageConfig
 
     a = tmp_path / "A"
     shutil.copytree(base, a)
@@ -613,7 +615,8 @@ def test_disk_full_is_one_line_and_loses_nothing(cache, monkeypatch, stage):
 
 
 def test_an_agent_trained_on_other_features_is_refused(cache):
-    from schedcp_cli.rl.agents import TrainStageConfig, agent_status
+    from schedcp_cli.rl.agents import agent_status
+    from schedcp_cli.rl.train_config import TrainStageConfig
 
     d = cache / DS / "agents" / "a" / "seed_0"
     for name in ("checkpoint.pt", "resume.pt"):

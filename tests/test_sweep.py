@@ -149,12 +149,12 @@ def test_shipped_examples_parse():
     sizes = {p.name: len(plan_trials(load_sweep_toml(p))) for p in sorted(root.glob("sweep_*.toml"))}
     assert sizes == {"sweep_interval.toml": 3, "sweep_lambda.toml": 18, "sweep_seeds.toml": 10,
                      "sweep_train_bandwidth.toml": 15, "sweep_variants.toml": 10}
-    from schedcp_cli.scale.sweep import build_train_config
+    from schedcp_cli.rl.train_config import build_train_config
 
-    variants = {t.sections["train"]["reward"]: build_train_config("synthetic-quick", t.sections, "x")
+    variants = {t.sections["train"]["reward"]: build_train_config("synthetic-quick", t.sections, name="x")
                 for t in plan_trials(load_sweep_toml(root / "sweep_variants.toml"))}
-    assert variants["label"].rewards.label_term == "objects" and variants["label"].train.episodes == 20_000
-    assert variants["label-free"].rewards.lambda_u == 1.0 and variants["label-free"].time_feature
+    assert variants["label"].env.rewards.label_term == "objects" and variants["label"].train.episodes == 20_000
+    assert variants["label-free"].env.rewards.lambda_u == 1.0 and variants["label-free"].env.time_feature
     from schedcp_cli.scale.tune import load_tune_toml
 
     assert load_tune_toml(root / "tune_ddqn.toml").num_samples == 16

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Optional
 
 import typer
 from rich.table import Table
 
-from ..config import check_number, load_toml, parse_bandwidths_khz, resolve_cache_root, set_field, validate_name
+from ..config import check_number, from_dict, load_toml, parse_bandwidths_khz, resolve_cache_root, validate_name
 from ..errors import SchedcpError
 from ._common import CacheOption, WaitOption, console, console_err, handle_errors
 
@@ -36,14 +37,13 @@ def train_command(
     cache: Optional[Path] = CacheOption,
 ) -> None:
     """Train the DDQN scheduler on the table-driven environment; validation return every 100 episodes."""
-    from ..rl.agents import DEFAULT_EPISODES, REWARDS, TrainStageConfig, run_train
-    from ..config import from_dict
-    from ..rl.ddqn import DDQNConfig
-    from ..scheduling.rewards import LABEL_TERMS
     from ..progress import RichProgress
+    from ..rl.agents import run_train
+    from ..rl.ddqn import TrainConfig
+    from ..rl.train_config import build_train_config
+    from ..scheduling.rewards import LABEL_TERMS, check_reward_kind
 
-    if reward not in REWARDS:
-        raise SchedcpError(f"--reward '{reward}': expected one of {', '.join(REWARDS)}")
+    check_reward_kind(reward, "--reward")
     validate_name(dataset, "--dataset")
     if name is not None:
         validate_name(name, "--name")
@@ -59,43 +59,46 @@ def train_command(
     bws = parse_bandwidths_khz(bandwidth)
     if len(bws) != 1:
         raise SchedcpError(f"--bandwidth {bandwidth}: training takes one bandwidth")
-    root = resolve_cache_root(cache)
+    # the reward's weights from the options
+    weights: dict[str, float | str] = {}
+    if lambda_u is not None:
+        weights["lambda_u"] = lambda_u
+    if lambda_det is not None:
+        if reward != "label":
+            raise SchedcpError("--lambda-det weighs the label reward", hint="use it with --reward label")
+        weights["lambda_det"] = lambda_det
+    if label_term is not None or lambda_obj is not None:
+        if reward != "label":
+            raise SchedcpError("--label-term / --lambda-obj shape the label reward", hint="use them with --reward label")
+        if label_term is not None and label_term not in LABEL_TERMS:
+            raise SchedcpError(f"--label-term '{label_term}': expected {' or '.join(LABEL_TERMS)}")
+        if label_term is not None:
+            weights["label_term"] = label_term
+        if lambda_obj is not None:
+            weights["lambda_obj"] = lambda_obj
+    if lambda_rate is not None:
+        weights["lambda_rate_label" if reward == "label" else "lambda_rate_free"] = lambda_rate
+    # --config: [train] (the DDQN schedule: TrainConfig fields; the run is set by the options) and [ddqn]
     doc = load_toml(config, sections=("train", "ddqn")) if config is not None else {}
+    schedule = dict(doc.get("train", {}))
+    known = {f.name for f in dataclasses.fields(TrainConfig)} - {"ddqn"}
+    for key in schedule:
+        if key == "ddqn":
+            raise SchedcpError(f"{config} [train]: unknown key '{key}'", hint="use a [ddqn] table")
+        if key not in known:
+            raise SchedcpError(f"{config} [train]: unknown key '{key}'", hint=f"known: {', '.join(sorted(known))}")
+    from_dict(TrainConfig, schedule, where=f"{config} [train]")  # the file's own values type-checked
+    schedule["torch_threads"] = threads
+    if episodes is not None:
+        schedule["episodes"] = episodes
+    where = str(config or "schedcp train").replace("{", "{{").replace("}", "}}") + " [{section}]"
+    root = resolve_cache_root(cache)
     rows = []
     for k in range(seeds):
-        cfg = TrainStageConfig(dataset=dataset, reward=reward, name=name, bandwidth_khz=bws[0], seed=seed + k,
-                               time_feature=time_feature, lookahead_feature=lookahead_feature)
-        if "ddqn" in doc:
-            cfg.train.ddqn = from_dict(DDQNConfig, doc["ddqn"], where=f"{config} [ddqn]")
-        for key, value in doc.get("train", {}).items():
-            if key == "ddqn":
-                raise SchedcpError(f"{config} [train]: unknown key '{key}'", hint="use a [ddqn] table")
-            set_field(cfg.train, key, value, f"{config} [train]")
-        cfg.train.torch_threads = threads
-        if lambda_u is not None:
-            cfg.rewards.lambda_u = lambda_u
-        if lambda_det is not None:
-            if reward != "label":
-                raise SchedcpError("--lambda-det weighs the label reward", hint="use it with --reward label")
-            cfg.rewards.lambda_det = lambda_det
-        if label_term is not None or lambda_obj is not None:
-            if reward != "label":
-                raise SchedcpError("--label-term / --lambda-obj shape the label reward", hint="use them with --reward label")
-            if label_term is not None and label_term not in LABEL_TERMS:
-                raise SchedcpError(f"--label-term '{label_term}': expected {' or '.join(LABEL_TERMS)}")
-            if label_term is not None:
-                cfg.rewards.label_term = label_term
-            if lambda_obj is not None:
-                cfg.rewards.lambda_obj = lambda_obj
-        if lambda_rate is not None:
-            if reward == "label":
-                cfg.rewards.lambda_rate_label = lambda_rate
-            else:
-                cfg.rewards.lambda_rate_free = lambda_rate
-        if episodes is not None:
-            cfg.train.episodes = episodes
-        elif "episodes" not in doc.get("train", {}):
-            cfg.train.episodes = DEFAULT_EPISODES[reward]
+        run = {"reward": reward, "bandwidth_khz": bws[0], "seed": seed + k, "time_feature": time_feature,
+               "lookahead_feature": lookahead_feature}
+        cfg = build_train_config(dataset, {"train": {**schedule, **run}, "ddqn": doc.get("ddqn", {}),
+                                           "reward": weights}, name=name, where=where)
         with RichProgress(console) as progress:
             res = run_train(cfg, root, resume=resume, progress=progress, wait=wait,
                             on_wait=lambda m: console_err.print(m, highlight=False))

@@ -28,44 +28,19 @@ import numpy as np
 import torch
 
 from .. import __version__
-from ..scheduling.channel import ChannelConfig, validate_bandwidth, validate_channel_config
-from ..config import check_number, to_dict, validate_name
-from .ddqn import (DDQNAgent, DDQNConfig, ReplayMemory, TrainConfig, TrainingInterrupted, TrainState, train_ddqn,
-                   validate_train_config)
-from ..scheduling.env import EnvConfig, SchedulingEnv
-from ..scheduling.rewards import RewardConfig, validate_reward_config
+from ..config import to_dict
+from .ddqn import DDQNAgent, DDQNConfig, ReplayMemory, TrainingInterrupted, TrainState, train_ddqn
+from ..scheduling.env import SchedulingEnv
+from .train_config import VALIDATION_SEED_OFFSET, TrainStageConfig, config_signature, validate_train_stage
 from ..errors import CacheError, SchedcpError
 from ..io import atomic_path, sha256_json, write_json
 from ..paths import DatasetDir
 from ..progress import NullProgress
 
-REWARDS = ("label-free", "label")
-DEFAULT_NAMES = {"label-free": "schedcp", "label": "schedcp_wl"}
-DEFAULT_EPISODES = {"label-free": 30_000, "label": 20_000}
 AGENT_FORMAT = "schedcp-agent"
 RESUME_FORMAT = "schedcp-agent-resume"
 AGENT_SCHEMA_VERSION = 2
 LEGACY_SCHEMA_VERSIONS = (1,)  # earlier checkpoints: evaluated as they are (they load safely), never resumed
-ADDED_LATER = ((None, "lookahead_feature", False), ("rewards", "label_term", "det"), ("rewards", "lambda_obj", 4.0))
-
-
-@dataclass
-class TrainStageConfig:
-    dataset: str = "synthetic-quick"
-    reward: str = "label-free"
-    name: str | None = None  # default: schedcp / schedcp_wl
-    bandwidth_khz: float = 300.0
-    interval_ms: float = 200.0
-    seed: int = 0
-    time_feature: bool = False
-    lookahead_feature: bool = False  # Greedy's next-slot gain per link in the state (not in the paper)
-    train: TrainConfig = field(default_factory=TrainConfig)
-    channel: ChannelConfig = field(default_factory=ChannelConfig)
-    rewards: RewardConfig = field(default_factory=RewardConfig)
-
-    @property
-    def agent_name(self) -> str:
-        return self.name if self.name is not None else DEFAULT_NAMES[self.reward]
 
 
 @dataclass
@@ -84,42 +59,6 @@ def agent_dir(cache_root: Path, dataset: str, name: str, seed: int) -> Path:
     return DatasetDir(cache_root, dataset).agent(name, seed)
 
 
-def validate_train_stage(cfg: TrainStageConfig) -> None:
-    """Every option of a training in range before anything is read or allocated (one-line errors)."""
-    from ..scheduling.env import validate_interval
-
-    if cfg.reward not in REWARDS:
-        raise SchedcpError(f"--reward '{cfg.reward}': expected one of {', '.join(REWARDS)}")
-    validate_name(cfg.dataset, "--dataset")
-    validate_name(cfg.agent_name, "--name")
-    check_number(cfg.seed, "--seed", minimum=0, integer=True)
-    validate_channel_config(cfg.channel)
-    check_number(cfg.bandwidth_khz, "--bandwidth")
-    validate_bandwidth(cfg.channel, cfg.bandwidth_khz)
-    check_number(cfg.interval_ms, "interval_ms", minimum=0.0, exclusive=True)
-    validate_interval(cfg.channel, cfg.interval_ms)
-    validate_reward_config(cfg.rewards)
-    if cfg.train.episodes < 1:
-        raise SchedcpError("--episodes must be at least 1")
-    validate_train_config(cfg.train)
-
-
-def config_signature(cfg: TrainStageConfig) -> dict[str, Any]:
-    """What must match for ``--resume``: everything but the episode budget and how the arithmetic is run (threads,
-    fused or autograd update: the same step up to float rounding)."""
-    d = to_dict(cfg)
-    d["train"].pop("episodes", None)
-    d["train"].pop("checkpoint_every", None)
-    d["train"].pop("torch_threads", None)
-    d["train"].pop("fused_update", None)
-    # options added later are left out at their defaults, so that agents trained before them stay current
-    for section, key, default in ADDED_LATER:
-        where = d if section is None else d[section]
-        if where.get(key) == default:
-            where.pop(key, None)
-    return d
-
-
 def run_train(cfg: TrainStageConfig, cache_root: str | Path = "cache", *, resume: bool = False, progress=None,
               on_progress=None, wait: bool = False, on_wait=None) -> TrainResult:
     """Train one DDQN agent; returns where it landed and its curve. ``on_progress(state, metrics)`` is called after
@@ -127,14 +66,11 @@ def run_train(cfg: TrainStageConfig, cache_root: str | Path = "cache", *, resume
 
     The seed folder is locked while the run writes it: a second run of the same agent and seed fails at once
     (``wait``: waits for the first). ``resume`` continues from ``resume.pt`` exactly where the run stopped."""
-    from ..locks import artifact_lock
-
     validate_train_stage(cfg)
-    root = Path(cache_root)
-    out = agent_dir(root, cfg.dataset, cfg.agent_name, cfg.seed)
-    with artifact_lock(root / cfg.dataset, f"agent-{cfg.agent_name}-seed_{cfg.seed}", str(out), wait=wait,
-                       on_wait=on_wait):
-        return _run_train(cfg, root, out, resume=resume, progress=progress, on_progress=on_progress)
+    d = DatasetDir(cache_root, cfg.dataset)
+    out = d.agent(cfg.agent_name, cfg.seed)
+    with d.lock(f"agent-{cfg.agent_name}-seed_{cfg.seed}", out, wait=wait, on_wait=on_wait):
+        return _run_train(cfg, d.root, out, resume=resume, progress=progress, on_progress=on_progress)
 
 
 def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, progress, on_progress) -> TrainResult:
@@ -146,23 +82,20 @@ def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, pr
     d = DatasetDir(root, cfg.dataset)
     frames = FramesCache(d.require_frames())
     fpath = d.features()
-    cfg.train.seed = cfg.seed
     sig_hash = sha256_json(config_signature(cfg))
     resume_payload = _resume_payload(out, sig_hash, fpath.name) if resume else None  # refused before any work
+    val_seed = VALIDATION_SEED_OFFSET + cfg.seed
     features = FeaturesCache(fpath)
-    train_data = load_scheduling_data(features, frames, "train", cfg.channel, seed=cfg.seed)
+    train_data = load_scheduling_data(features, frames, "train", cfg.env.channel, seed=cfg.seed)
     val_split = "val" if len(features.rows(1)) else "train"
-    val_data = load_scheduling_data(features, frames, val_split, cfg.channel, seed=10_000 + cfg.seed,
+    val_data = load_scheduling_data(features, frames, val_split, cfg.env.channel, seed=val_seed,
                                     max_frames=cfg.train.val_frames)
     features.close()
     if train_data.num_frames == 0:
         raise SchedcpError(f"the training split of {cfg.dataset} has no frames",
                            hint="run `schedcp preprocess` with a world that has training scenes")
-    env_cfg = EnvConfig(interval_ms=cfg.interval_ms, bandwidth_khz=cfg.bandwidth_khz, reward=cfg.reward,
-                        seed=cfg.seed, time_feature=cfg.time_feature, lookahead_feature=cfg.lookahead_feature,
-                        channel=cfg.channel, rewards=cfg.rewards)
-    env = SchedulingEnv(train_data, env_cfg)
-    val_env = SchedulingEnv(val_data, dataclasses.replace(env_cfg, seed=10_000 + cfg.seed))
+    env = SchedulingEnv(train_data, cfg.env)
+    val_env = SchedulingEnv(val_data, dataclasses.replace(cfg.env, seed=val_seed))
     val_frames = np.arange(val_data.num_frames)
 
     agent = state = None
@@ -190,7 +123,7 @@ def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, pr
     start_episode = state.episode if state else 0
     with _stop_on_signals() as stop:
         try:
-            agent, state = train_ddqn(env, val_env, val_frames, cfg.train, agent=agent, state=state,
+            agent, state = train_ddqn(env, val_env, val_frames, cfg.train, seed=cfg.seed, agent=agent, state=state,
                                       on_progress=on_block, on_checkpoint=save, should_stop=stop)
         except TrainingInterrupted as exc:
             exc.hint = (f"checkpoint in {out}; continue it exactly with the same command and --resume")
@@ -209,7 +142,7 @@ def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, pr
 def _curve(cfg: TrainStageConfig, st: TrainState, val_split: str, val_frames: int) -> dict[str, Any]:
     return {"episodes": list(st.curve_episodes), "val_return": list(st.curve_returns), "reward": cfg.reward,
             "name": cfg.agent_name, "seed": cfg.seed, "val_frames": int(val_frames), "val_split": val_split,
-            "bandwidth_khz": cfg.bandwidth_khz}
+            "bandwidth_khz": cfg.env.bandwidth_khz}
 
 
 def save_agent(out: Path, cfg: TrainStageConfig, sig_hash: str, features_file: str, obs_dim: int, num_actions: int,
@@ -450,8 +383,9 @@ def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | No
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise CacheError(f"{d / 'checkpoint.pt'}: malformed agent checkpoint ({type(exc).__name__})",
                          hint="delete it and rerun `schedcp train`") from None
-    return DDQNPolicy(agent, name_dir.name, bool(cfg.get("time_feature", False)),
-                      bool(cfg.get("lookahead_feature", False)))
+    state_options = cfg.get("env", cfg)  # the run's environment; checkpoints before it held its fields flat
+    return DDQNPolicy(agent, name_dir.name, bool(state_options.get("time_feature", False)),
+                      bool(state_options.get("lookahead_feature", False)))
 
 
 def agent_status(cfg: TrainStageConfig, cache_root: str | Path = "cache") -> str:
@@ -468,7 +402,6 @@ def agent_status(cfg: TrainStageConfig, cache_root: str | Path = "cache") -> str
         features_file = DatasetDir(root, cfg.dataset).features().name
     except CacheError:
         return "missing"
-    cfg.train.seed = cfg.seed
     if payload.get("signature_hash") != sha256_json(config_signature(cfg)):
         return "missing"
     if trained_features(payload) != features_file:

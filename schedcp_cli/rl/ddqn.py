@@ -47,7 +47,6 @@ class DDQNConfig:
 class TrainConfig:
     episodes: int = 30_000
     parallel_episodes: int = 100  # E episodes rolled out at once
-    seed: int = 0
     val_every: int = 100  # episodes
     val_frames: int = 15  # fixed validation frames (Fig. 6)
     checkpoint_every: int = 500  # episodes; every checkpoint holds the replay memory and RNG states (exact resume)
@@ -85,7 +84,6 @@ def validate_train_config(cfg: TrainConfig, where: str = "train") -> None:
 
     check_number(cfg.episodes, f"{where}.episodes", minimum=1, integer=True)
     check_number(cfg.parallel_episodes, f"{where}.parallel_episodes", minimum=1, maximum=100_000, integer=True)
-    check_number(cfg.seed, f"{where}.seed", minimum=0, integer=True)
     check_number(cfg.val_every, f"{where}.val_every", minimum=1, integer=True)
     check_number(cfg.val_frames, f"{where}.val_frames", minimum=1, integer=True)
     check_number(cfg.checkpoint_every, f"{where}.checkpoint_every", minimum=1, integer=True)
@@ -407,7 +405,7 @@ def greedy_return(agent: DDQNAgent, env: Any, frames: np.ndarray) -> float:
     return float(total.mean())
 
 
-def train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig, *,
+def train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig, *, seed: int = 0,
                agent: DDQNAgent | None = None, state: TrainState | None = None,
                on_progress: Callable[[TrainState, dict[str, float]], None] | None = None,
                on_checkpoint: Callable[[DDQNAgent, TrainState], None] | None = None,
@@ -417,7 +415,8 @@ def train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig,
 
     ``on_checkpoint`` is called every ``checkpoint_every`` episodes and at the end, between blocks of episodes, where
     ``(agent, state)`` (state holding the replay memory and the generator's state) resumes the run exactly. When
-    ``should_stop()`` returns a reason (a signal's name), the run checkpoints and raises :class:`TrainingInterrupted`."""
+    ``should_stop()`` returns a reason (a signal's name), the run checkpoints and raises :class:`TrainingInterrupted`.
+    ``seed``: the agent's initial weights and the generator of frames, exploration and mini-batches."""
     threads_before = torch.get_num_threads()
     if cfg.torch_threads > 0:
         torch.set_num_threads(cfg.torch_threads)
@@ -425,23 +424,25 @@ def train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig,
     # (torch cannot report the previous setting: it is switched back off afterwards, torch's default)
     flushing = torch.set_flush_denormal(True)
     try:
-        return _train_ddqn(env, val_env, val_frames, cfg, agent, state, on_progress, on_checkpoint, should_stop)
+        return _train_ddqn(env, val_env, val_frames, cfg, seed, agent, state, on_progress, on_checkpoint,
+                           should_stop)
     finally:
         torch.set_num_threads(threads_before)
         if flushing:
             torch.set_flush_denormal(False)
 
 
-def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig, agent: DDQNAgent | None,
-                state: TrainState | None, on_progress, on_checkpoint, should_stop=None) -> tuple[DDQNAgent, TrainState]:
+def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig, seed: int,
+                agent: DDQNAgent | None, state: TrainState | None, on_progress, on_checkpoint,
+                should_stop=None) -> tuple[DDQNAgent, TrainState]:
     dq = cfg.ddqn
     n_frames = env.data.num_frames
     if n_frames == 0:
         raise SchedcpError("the training split has no frames", hint="run `schedcp preprocess` with more scenes")
-    agent = agent or DDQNAgent(env.obs_dim, env.n, dq, seed=cfg.seed)
+    agent = agent or DDQNAgent(env.obs_dim, env.n, dq, seed=seed)
     update = agent.update if cfg.fused_update else agent.reference_update
     state = state or TrainState()
-    rng = np.random.default_rng([cfg.seed, 0xD0])
+    rng = np.random.default_rng([seed, 0xD0])
     if state.rng_state is not None:
         rng.bit_generator.state = state.rng_state
     memory = state.memory

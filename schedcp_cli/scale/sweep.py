@@ -7,7 +7,7 @@ artifacts land in the cache under a name derived from its configuration: the age
 ``agents/sweep-<sweep>-<trial>/``, the result in ``sweeps/<sweep>/trials/<trial>.json`` (written last,
 atomically). A rerun submits only the trials without a result, so a killed sweep finishes what is missing.
 
-Grid keys are ``section.field``: ``train.<TrainStageConfig or TrainConfig field>`` (``train.seed``,
+Grid keys are ``section.field``: ``train.<run or TrainConfig field>`` (``train.seed``,
 ``train.reward``, ``train.episodes``, ...), ``ddqn.<DDQNConfig field>``, ``reward.<RewardConfig field>``,
 ``channel.<ChannelConfig field>``, ``eval.<EvalConfig field>`` (``eval.interval_ms``, ``eval.bandwidths_khz``).
 Results are merged into ``results/sweep_<sweep>.json`` + ``.csv`` with the mean and 95 % interval over
@@ -67,9 +67,9 @@ def _fields(cls) -> set[str]:
 
 
 def _check_key(key: str, where: str) -> tuple[str, str]:
-    from ..rl.agents import TrainStageConfig
+    from ..rl.ddqn import DDQNConfig
+    from ..rl.train_config import train_section_keys
     from ..scheduling.channel import ChannelConfig
-    from ..rl.ddqn import DDQNConfig, TrainConfig
     from ..scheduling.rewards import RewardConfig
     from ..study.evaluate import EvalConfig
 
@@ -77,8 +77,7 @@ def _check_key(key: str, where: str) -> tuple[str, str]:
         raise SchedcpError(f"{where}: '{key}' is not of the form section.field",
                            hint=f"sections: {', '.join(SECTIONS)}")
     section, name = key.split(".", 1)
-    known = {"train": (_fields(TrainStageConfig) | _fields(TrainConfig)) - {"train", "channel", "rewards", "ddqn",
-                                                                             "dataset", "name"},
+    known = {"train": train_section_keys(),
              "ddqn": _fields(DDQNConfig), "reward": _fields(RewardConfig), "channel": _fields(ChannelConfig),
              "eval": _fields(EvalConfig) - {"dataset", "channel", "split", "first_seed"}}
     if section not in known:
@@ -157,43 +156,18 @@ def _sections(cfg: SweepConfig, point: dict[str, Any]) -> dict[str, dict[str, An
     return out
 
 
-def build_train_config(dataset: str, sections: dict[str, dict[str, Any]], agent_name: str):
-    """A :class:`TrainStageConfig` from the train / ddqn / reward / channel sections."""
-    from ..rl.agents import DEFAULT_EPISODES, TrainStageConfig
-    from ..scheduling.channel import ChannelConfig
-    from ..config import from_dict
-    from ..rl.ddqn import DDQNConfig, TrainConfig
-    from ..scheduling.rewards import RewardConfig
-
-    tr = dict(sections["train"])
-    stage_keys = _fields(TrainStageConfig)
-    cfg = TrainStageConfig(dataset=dataset, name=agent_name,
-                           **{k: v for k, v in tr.items() if k in stage_keys})
-    tc = {k: v for k, v in tr.items() if k not in stage_keys}
-    cfg.train = from_dict(TrainConfig, tc, where="train") if tc else TrainConfig()
-    if "episodes" not in tc:
-        cfg.train.episodes = DEFAULT_EPISODES[cfg.reward]
-    dq = dict(sections["ddqn"])
-    if "hidden" in dq:
-        dq["hidden"] = tuple(dq["hidden"])
-    cfg.train.ddqn = from_dict(DDQNConfig, dq, where="ddqn")
-    cfg.rewards = from_dict(RewardConfig, sections["reward"], where="reward")
-    cfg.channel = from_dict(ChannelConfig, sections["channel"], where="channel")
-    return cfg
-
-
 def _validate_trial(cfg: SweepConfig, trial: "Trial") -> None:
     """The trial's training and every eval variant, checked as ``schedcp train`` / ``eval`` check their options."""
-    from ..rl.agents import validate_train_stage
     from ..config import from_dict
+    from ..rl.train_config import build_train_config, validate_train_stage
     from ..study.evaluate import EvalConfig, validate_eval_config
 
-    tcfg = build_train_config(cfg.dataset, trial.sections, trial.agent)
+    tcfg = build_train_config(cfg.dataset, trial.sections, name=trial.agent, where="{section}")
     validate_train_stage(tcfg)
     for ev in trial.evals:
         ecfg = from_dict(EvalConfig, {"seeds": 1, **ev["eval"]}, where="eval")
         ecfg.dataset = cfg.dataset
-        ecfg.channel = tcfg.channel
+        ecfg.channel = tcfg.env.channel
         validate_eval_config(ecfg)
 
 
@@ -262,15 +236,16 @@ def _finished(path: Path, trial: Trial) -> bool:
 def run_trial(trial: dict[str, Any], dataset: str, root: str, report: Callable[[dict], None] | None = None
               ) -> dict[str, Any]:
     """Train (or resume) the trial's agent, evaluate every eval variant, write the trial's result atomically."""
-    from ..rl.agents import agent_status, run_train
     from ..config import from_dict
-    from ..study.evaluate import EvalConfig, evaluate_methods
     from ..io import write_json
+    from ..rl.agents import agent_status, run_train
+    from ..rl.train_config import build_train_config
+    from ..study.evaluate import EvalConfig, evaluate_methods
 
     t0 = time.perf_counter()
     tr = Trial(**trial)
     root_p = Path(root)
-    tcfg = build_train_config(dataset, tr.sections, tr.agent)
+    tcfg = build_train_config(dataset, tr.sections, name=tr.agent, where="{section}")
     status = agent_status(tcfg, root_p)
     if status != "current":
         run_train(tcfg, root_p, resume=status == "partial")
@@ -282,7 +257,7 @@ def run_trial(trial: dict[str, Any], dataset: str, root: str, report: Callable[[
         ecfg = from_dict(EvalConfig, e, where="eval")
         ecfg.dataset = dataset
         ecfg.methods = [tr.agent]
-        ecfg.channel = tcfg.channel
+        ecfg.channel = tcfg.env.channel
         ecfg.first_seed = tcfg.seed  # the trial's agent (training seed k) meets channel seed k
         s = evaluate_methods(ecfg, root_p).summary
         evals.append({"point": ev["point"], "bandwidths_khz": s["bandwidths_khz"], "interval_ms": s["interval_ms"],

@@ -77,8 +77,10 @@ def validate(cfg: TuneConfig, where: str = "tune") -> None:
 
     if cfg.scheduler not in ("asha", "random"):
         raise SchedcpError(f"{where}: scheduler '{cfg.scheduler}'", hint="asha or random")
-    if cfg.reward not in ("label-free", "label"):
-        raise SchedcpError(f"{where}: reward '{cfg.reward}'", hint="label-free or label")
+    from ..scheduling.rewards import REWARDS
+
+    if cfg.reward not in REWARDS:
+        raise SchedcpError(f"{where}: reward '{cfg.reward}'", hint=" or ".join(REWARDS))
     if cfg.num_samples < 1 or cfg.episodes < 100:
         raise SchedcpError(f"{where}: num_samples must be >= 1 and episodes >= 100")
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", str(cfg.name)):
@@ -93,7 +95,7 @@ def validate(cfg: TuneConfig, where: str = "tune") -> None:
     check_number(cfg.cpus_per_trial, f"{where}: cpus_per_trial", minimum=0.0, exclusive=True)
     check_number(cfg.gpus_per_trial, f"{where}: gpus_per_trial", minimum=0.0)
     ddqn_fields = {f.name for f in dataclasses.fields(DDQNConfig)}
-    train_fields = {f.name for f in dataclasses.fields(TrainConfig)} - {"ddqn", "episodes", "seed"}
+    train_fields = {f.name for f in dataclasses.fields(TrainConfig)} - {"ddqn", "episodes"}
     for key, spec in cfg.space.items():
         section, _, name = key.partition(".")
         ok = (section == "ddqn" and name in ddqn_fields) or (section == "train" and name in train_fields)
@@ -122,15 +124,14 @@ def _ray_space(space: dict[str, dict[str, list]]) -> dict[str, Any]:
 
 
 def train_config_for(cfg: TuneConfig, params: dict[str, Any], agent_name: str):
-    from ..rl.agents import TrainStageConfig
+    """The training config of one search trial: the search's run settings and the sampled ``params``."""
+    from ..rl.train_config import build_train_config
 
-    tcfg = TrainStageConfig(dataset=cfg.dataset, reward=cfg.reward, name=agent_name,
-                            bandwidth_khz=cfg.bandwidth_khz, seed=cfg.seed)
-    tcfg.train.episodes = cfg.episodes
-    for key, value in _typed(params).items():
-        section, _, name = key.partition(".")
-        setattr(tcfg.train.ddqn if section == "ddqn" else tcfg.train, name, value)
-    return tcfg
+    typed = _typed(params)
+    train = {"reward": cfg.reward, "bandwidth_khz": cfg.bandwidth_khz, "seed": cfg.seed, "episodes": cfg.episodes}
+    train.update({k.split(".", 1)[1]: v for k, v in typed.items() if k.startswith("train.")})
+    ddqn = {k.split(".", 1)[1]: v for k, v in typed.items() if k.startswith("ddqn.")}
+    return build_train_config(cfg.dataset, {"train": train, "ddqn": ddqn}, name=agent_name, where="tune trial [{section}]")
 
 
 def _tune_trainable(config: dict[str, Any]) -> None:

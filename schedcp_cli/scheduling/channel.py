@@ -26,14 +26,14 @@ SPEED_OF_LIGHT = 299_792_458.0
 
 @dataclass
 class ChannelConfig:
-    """Table II of the paper, with units in the names."""
+    """Table II of the paper, with units in the names. The bandwidth is the problem's, not the channel's: it is set
+    where it varies (``EnvConfig.bandwidth_khz`` for training, ``EvalConfig.bandwidths_khz`` for evaluation)."""
 
     carrier_ghz: float = 5.9
     tx_power_dbm: float = 23.0
     antenna_gain_dbi: float = 3.0  # at each end
     noise_figure_db: float = 9.0
     noise_psd_dbm_hz: float = -174.0
-    bandwidth_khz: float = 300.0  # training bandwidth; eval sweeps 200-600 kHz
     shadowing_std_db: float = 3.0
     shadowing_decorrelation_m: float = 10.0
     vehicle_antenna_m: float = 1.5  # TR 36.885 vehicle antenna height
@@ -54,7 +54,7 @@ def validate_channel_config(cfg: ChannelConfig, where: str = "channel") -> None:
     """Every Table II quantity a finite number, the positive ones positive."""
     from ..config import check_number
 
-    for name in ("carrier_ghz", "bandwidth_khz", "shadowing_decorrelation_m", "slot_ms", "bits_per_cell",
+    for name in ("carrier_ghz", "shadowing_decorrelation_m", "slot_ms", "bits_per_cell",
                  "min_distance_m", "min_bandwidth_khz", "max_bandwidth_khz"):
         check_number(getattr(cfg, name), f"{where}.{name}", minimum=0.0, exclusive=True)
     for name in ("tx_power_dbm", "antenna_gain_dbi", "noise_figure_db", "noise_psd_dbm_hz"):

@@ -473,6 +473,24 @@ def clip_observation(obs: np.ndarray) -> np.ndarray:
     return np.clip(obs, -OBS_BOUND, OBS_BOUND).astype(np.float32)
 
 
+def validate_env_config(cfg: EnvConfig) -> None:
+    """The scheduling problem in range before anything is allocated for it: a known reward kind, the channel
+    (Table II), the bandwidth within the channel model's range, the interval a whole number of slots, the reward
+    weights (one-line errors)."""
+    from ..config import check_number
+    from .channel import validate_bandwidth, validate_channel_config
+    from .rewards import check_reward_kind, validate_reward_config
+
+    check_reward_kind(cfg.reward, "--reward")
+    check_number(cfg.seed, "--seed", minimum=0, integer=True)
+    validate_channel_config(cfg.channel)
+    check_number(cfg.bandwidth_khz, "--bandwidth")
+    validate_bandwidth(cfg.channel, cfg.bandwidth_khz)
+    check_number(cfg.interval_ms, "interval_ms", minimum=0.0, exclusive=True)
+    validate_interval(cfg.channel, cfg.interval_ms)
+    validate_reward_config(cfg.rewards)
+
+
 def validate_interval(channel: ChannelConfig, interval_ms: float) -> None:
     """The sensor interval must be a positive whole number of scheduling slots, at most ``MAX_INTERVAL_MS`` (checked
     before anything is allocated for it)."""

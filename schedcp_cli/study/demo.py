@@ -146,7 +146,8 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
 
 
 def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, console) -> list[StageRecord]:
-    from ..rl.agents import DEFAULT_EPISODES, TrainStageConfig, agent_status
+    from ..rl.agents import agent_status
+    from ..rl.train_config import DEFAULT_EPISODES, build_train_config
     from .case_study import CaseStudyConfig, run_case_study
     from ..config import preprocess_preset
     from ..data.preprocess import run_preprocess
@@ -200,10 +201,10 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
     checkpoints, pending, states = [], [], {}
     for reward in ("label-free", "label"):
         for seed in range(cfg.seeds):
-            tcfg = TrainStageConfig(dataset=cfg.dataset, reward=reward, bandwidth_khz=cfg.train_bandwidth_khz,
-                                    seed=seed)
-            tcfg.train.episodes = (cfg.episodes or DEFAULT_EPISODES)[reward]
-            tcfg.train.torch_threads = cfg.threads
+            tcfg = build_train_config(cfg.dataset, {"train": {
+                "reward": reward, "bandwidth_khz": cfg.train_bandwidth_khz, "seed": seed,
+                "episodes": (cfg.episodes or DEFAULT_EPISODES)[reward], "torch_threads": cfg.threads}},
+                where="demo [{section}]")
             name = f"train {tcfg.agent_name} seed {seed}"
             states[name] = (agent_status(tcfg, root), tcfg)
             if states[name][0] != "current":

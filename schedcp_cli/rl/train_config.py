@@ -1,0 +1,129 @@
+"""The configuration of one training run (``schedcp train``), and the one builder every entry point uses.
+
+A run is the scheduling problem it trains on (an :class:`~schedcp_cli.scheduling.env.EnvConfig`: reward, bandwidth,
+interval, state options, channel, reward weights, and the run's seed) and the DDQN schedule
+(:class:`~schedcp_cli.rl.ddqn.TrainConfig`). :func:`build_train_config` turns user input into it, the same for
+``schedcp train`` (options and ``--config`` TOML), sweep and tune trials and the demo.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from ..config import check_number, from_dict, to_dict, validate_name
+from ..errors import SchedcpError
+from ..scheduling.channel import ChannelConfig
+from ..scheduling.env import EnvConfig, validate_env_config
+from ..scheduling.rewards import RewardConfig, check_reward_kind
+from .ddqn import DDQNConfig, TrainConfig, validate_train_config
+
+DEFAULT_NAMES = {"label-free": "schedcp", "label": "schedcp_wl"}
+DEFAULT_EPISODES = {"label-free": 30_000, "label": 20_000}  # Table III
+# the run's fields a "train" section sets on the environment (every other key of it is a TrainConfig field)
+RUN_KEYS = ("reward", "bandwidth_khz", "interval_ms", "seed", "time_feature", "lookahead_feature")
+SECTIONS = ("train", "ddqn", "reward", "channel")
+VALIDATION_SEED_OFFSET = 10_000  # validation draws its channels with seed + 10,000 (never a training draw)
+
+
+@dataclass
+class TrainStageConfig:
+    """One training run: its dataset and agent name, the problem it trains on and the DDQN schedule.
+
+    ``env.seed`` is the run's one seed: the training channels (keyed by (seed, episode)), the agent's initial
+    weights and the generator of frames, exploration and mini-batches; validation uses seed + 10,000."""
+
+    dataset: str = "synthetic-quick"
+    name: str | None = None  # default: schedcp / schedcp_wl, by reward
+    env: EnvConfig = field(default_factory=EnvConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    @property
+    def reward(self) -> str:
+        return self.env.reward
+
+    @property
+    def seed(self) -> int:
+        return self.env.seed
+
+    @property
+    def agent_name(self) -> str:
+        return self.name if self.name is not None else DEFAULT_NAMES[self.env.reward]
+
+
+def build_train_config(dataset: str, sections: dict[str, dict[str, Any]] | None = None, *, name: str | None = None,
+                       where: str = "[{section}]") -> TrainStageConfig:
+    """A training config from sections of plain values, the one path from user input to a run.
+
+    ``sections``: ``train`` (the run's ``reward``, ``bandwidth_khz``, ``interval_ms``, ``seed``, ``time_feature``,
+    ``lookahead_feature``, and any :class:`TrainConfig` field), ``ddqn`` (:class:`DDQNConfig`), ``reward``
+    (:class:`~schedcp_cli.scheduling.rewards.RewardConfig`) and ``channel``
+    (:class:`~schedcp_cli.scheduling.channel.ChannelConfig`). Every value is type-checked and an unknown key is a
+    one-line error naming ``where`` (``{section}`` in it is the section's name); ``episodes`` defaults to the paper's
+    count for the reward (Table III)."""
+    sections = dict(sections or {})
+    unknown = sorted(set(sections) - set(SECTIONS))
+    if unknown:
+        raise SchedcpError(f"{where.format(section=unknown[0])}: unknown section(s) {', '.join(unknown)}",
+                           hint=f"sections: {', '.join(SECTIONS)}")
+    tr = dict(sections.get("train") or {})
+    if "ddqn" in tr:
+        raise SchedcpError(f"{where.format(section='train')}: unknown key 'ddqn'", hint="use a [ddqn] table")
+    run = {k: tr.pop(k) for k in RUN_KEYS if k in tr}
+    check_reward_kind(run.get("reward", EnvConfig.reward), "--reward")
+    env = from_dict(EnvConfig, run, where=where.format(section="train"))
+    env.channel = from_dict(ChannelConfig, dict(sections.get("channel") or {}), where=where.format(section="channel"))
+    env.rewards = from_dict(RewardConfig, dict(sections.get("reward") or {}), where=where.format(section="reward"))
+    train = from_dict(TrainConfig, tr, where=where.format(section="train"))
+    dq = dict(sections.get("ddqn") or {})
+    if isinstance(dq.get("hidden"), list):
+        dq["hidden"] = tuple(dq["hidden"])
+    train.ddqn = from_dict(DDQNConfig, dq, where=where.format(section="ddqn"))
+    if "episodes" not in tr:
+        train.episodes = DEFAULT_EPISODES[env.reward]
+    return TrainStageConfig(dataset=dataset, name=name, env=env, train=train)
+
+
+def train_section_keys() -> set[str]:
+    """The keys a ``train`` section takes: the run's, and the :class:`TrainConfig` fields."""
+    return set(RUN_KEYS) | ({f.name for f in dataclasses.fields(TrainConfig)} - {"ddqn"})
+
+
+def validate_train_stage(cfg: TrainStageConfig) -> None:
+    """Every option of a training in range before anything is read or allocated (one-line errors)."""
+    check_reward_kind(cfg.env.reward, "--reward")
+    validate_name(cfg.dataset, "--dataset")
+    validate_name(cfg.agent_name, "--name")
+    check_number(cfg.env.seed, "--seed", minimum=0, integer=True)
+    validate_env_config(cfg.env)
+    if cfg.train.episodes < 1:
+        raise SchedcpError("--episodes must be at least 1")
+    validate_train_config(cfg.train)
+
+
+# Fields added after agents had been trained: left out of the signature at their defaults, so that those agents stay
+# current. (section, key, default); section None: the top level of the signature.
+ADDED_LATER = ((None, "lookahead_feature", False), ("rewards", "label_term", "det"), ("rewards", "lambda_obj", 4.0))
+SIGNED_CHANNEL_BANDWIDTH_KHZ = 300.0  # a channel field that nothing read, removed since: signed at its only value
+
+
+def config_signature(cfg: TrainStageConfig) -> dict[str, Any]:
+    """What must match for ``--resume`` and for an agent to be current: everything but the episode budget and how
+    the arithmetic is run (threads, fused or autograd update: the same step up to float rounding).
+
+    It keeps the layout agents have always been signed in (the run's fields at the top level, the seed also under
+    ``train``, the channel's former ``bandwidth_khz``), so that every agent trained before stays current."""
+    env = to_dict(cfg.env)
+    train = to_dict(cfg.train)
+    for key in ("episodes", "checkpoint_every", "torch_threads", "fused_update"):
+        train.pop(key, None)
+    train["seed"] = cfg.env.seed
+    d: dict[str, Any] = {"dataset": cfg.dataset, "name": cfg.name, **{k: env[k] for k in RUN_KEYS},
+                         "train": train, "channel": {**env["channel"], "bandwidth_khz": SIGNED_CHANNEL_BANDWIDTH_KHZ},
+                         "rewards": env["rewards"]}
+    for section, key, default in ADDED_LATER:
+        where = d if section is None else d[section]
+        if where.get(key) == default:
+            where.pop(key, None)
+    return d
