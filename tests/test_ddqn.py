@@ -45,14 +45,17 @@ def test_double_q_target_uses_online_argmax_and_target_value():
 def test_fused_update_is_the_autograd_step(loss, clip):
     """The hand-fused forward / backward / clip / Adam equals the autograd reference step by step (clip 1e-3:
     the norm clip is active on every step; a fifth of the transitions are terminal)."""
+    from schedcp_cli.rl.fused import FusedUpdate
+
     cfg = DDQNConfig(hidden=(20, 12, 8), loss=loss, grad_clip=clip, gamma=0.9)
     fused, reference = DDQNAgent(5, 3, cfg, seed=1), DDQNAgent(5, 3, cfg, seed=1)
+    step = FusedUpdate(fused)
     rng = np.random.default_rng(0)
     for k in range(25):
         batch = (rng.normal(size=(16, 5)).astype(np.float32), rng.integers(0, 3, 16),
                  rng.normal(scale=3.0, size=16).astype(np.float32), rng.normal(size=(16, 5)).astype(np.float32),
                  (rng.random(16) < 0.2).astype(np.float32))
-        assert fused.update(batch) == pytest.approx(reference.reference_update(batch), rel=1e-5, abs=1e-7)
+        assert step(batch) == pytest.approx(reference.update(batch), rel=1e-5, abs=1e-7)
         if k % 5 == 4:
             fused.sync_target()
             reference.sync_target()

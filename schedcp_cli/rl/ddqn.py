@@ -51,7 +51,7 @@ class TrainConfig:
     val_frames: int = 15  # fixed validation frames (Fig. 6)
     checkpoint_every: int = 500  # episodes; every checkpoint holds the replay memory and RNG states (exact resume)
     torch_threads: int = 1  # one per training, so that trainings run side by side (demo, sweep); 0: torch's default (all cores: about 1.1x for a lone run, `schedcp bench train`)
-    fused_update: bool = True  # the hand-fused update; False: the autograd reference (same arithmetic up to float rounding)
+    fused_update: bool = True  # the hand-fused kernel (rl/fused.py, about 1.1-1.2x faster); False: DDQNAgent.update (same step up to float rounding)
     ddqn: DDQNConfig = field(default_factory=DDQNConfig)
 
 
@@ -186,22 +186,12 @@ def flatten_parameters(net: nn.Module) -> tuple[nn.Parameter, list[torch.Tensor]
     return flat, grads
 
 
-def _linear_layers(net: "QNetwork") -> list[nn.Linear]:
-    layers = [m for m in net.net if isinstance(m, nn.Linear)]
-    acts = [m for m in net.net if not isinstance(m, nn.Linear)]
-    if len(acts) != len(layers) - 1 or not all(isinstance(m, nn.ReLU) for m in acts):  # pragma: no cover
-        raise TypeError("the fused update expects Linear (ReLU Linear)* networks")
-    return layers
-
-
 class DDQNAgent:
-    """Online and target Q-networks, the optimiser, and the double-Q update.
+    """Online and target Q-networks, the optimiser, and the double-Q update (:meth:`update`, autograd).
 
-    :meth:`update` is a hand-fused forward / backward pass of the MLP (the same arithmetic as autograd on
-    :meth:`reference_update`, which the tests compare it with): one online pass over [s; s'] of which only the s half
-    is differentiated, the target pass over s', the Huber / MSE gradient written straight into one flat gradient
-    buffer, the norm clip as one reduction, and one fused Adam step over one flat parameter tensor. At the paper's
-    500 / 250 / 125 network and batch 64, training runs 1.15-1.24x faster with it (`schedcp bench train`).
+    Each network's parameters are views of one flat tensor (:func:`flatten_parameters`): Adam steps one tensor and
+    the gradient norm is one reduction. ``schedcp train`` runs the same step through the hand-fused kernel of
+    :mod:`schedcp_cli.rl.fused` (``TrainConfig.fused_update``), equal to :meth:`update` up to float rounding.
     """
 
     def __init__(self, state_dim: int, num_actions: int, cfg: DDQNConfig, seed: int = 0):
@@ -212,12 +202,9 @@ class DDQNAgent:
         self.online = QNetwork(state_dim, num_actions, cfg.hidden)
         self.target = QNetwork(state_dim, num_actions, cfg.hidden)
         self.target.load_state_dict(self.online.state_dict())
-        self.flat, grads = flatten_parameters(self.online)
+        self.flat, self.grad_views = flatten_parameters(self.online)  # grad_views: flat.grad shaped as each parameter
         self.target_flat, _ = flatten_parameters(self.target)
         self.opt = _adam([self.flat], cfg.lr)
-        self._layers = _linear_layers(self.online)
-        self._target_layers = _linear_layers(self.target)
-        self._grads = list(zip(grads[0::2], grads[1::2]))  # (weight, bias) gradient views per Linear layer
         self.updates = 0
 
     @torch.no_grad()
@@ -253,59 +240,11 @@ class DDQNAgent:
             return nn.functional.smooth_l1_loss(q, y)
         return nn.functional.mse_loss(q, y)
 
-    @torch.no_grad()
     def update(self, batch: tuple[np.ndarray, ...]) -> float:
-        """One mini-batch step on eq. (update)'s target; returns the TD loss before the step."""
+        """One mini-batch step of eq. (update): the TD loss between Q(s, a) and the double-Q target, its gradient
+        by autograd, the gradient norm clipped to ``grad_clip``, one Adam step. Returns the loss before the step."""
         s, a, r, s2, d = (torch.from_numpy(x) for x in batch)
-        b = s.shape[0]
-        rows = torch.arange(b)
-        # online forward over [s; s'], keeping the post-ReLU activations of the s half for the backward pass
-        h = torch.cat([s, s2])
-        inputs = []
-        last = len(self._layers) - 1
-        for i, layer in enumerate(self._layers):
-            inputs.append(h[:b])
-            h = torch.addmm(layer.bias, h, layer.weight.t())
-            if i < last:
-                h.clamp_min_(0.0)
-        q = h[:b][rows, a]
-        a2 = h[b:].argmax(dim=1)
-        g = s2
-        for i, layer in enumerate(self._target_layers):
-            g = torch.addmm(layer.bias, g, layer.weight.t())
-            if i < last:
-                g.clamp_min_(0.0)
-        y = r + self.cfg.gamma * (1.0 - d) * g[rows, a2]
-        diff = q - y
-        if self.cfg.loss == "huber":
-            ad = diff.abs()
-            loss = torch.where(ad < 1.0, 0.5 * diff * diff, ad - 0.5).mean()
-            dq = diff.clamp(-1.0, 1.0) / b
-        else:
-            loss = (diff * diff).mean()
-            dq = diff * (2.0 / b)
-        # backward over the s half only: dL/dQ is non-zero at the taken action
-        dz = torch.zeros(b, self.num_actions)
-        dz[rows, a] = dq
-        for i in range(last, -1, -1):
-            gw, gb = self._grads[i]
-            torch.mm(dz.t(), inputs[i], out=gw)
-            torch.sum(dz, 0, out=gb)
-            if i > 0:
-                dz = torch.mm(dz, self._layers[i].weight)
-                dz = torch.ops.aten.threshold_backward(dz, inputs[i], 0.0)
-        # clip_grad_norm_: scale by min(1, max_norm / (norm + 1e-6))
-        norm = torch.linalg.vector_norm(self.flat.grad)
-        self.flat.grad.mul_(torch.clamp(self.cfg.grad_clip / (norm + 1e-6), max=1.0))
-        with torch.enable_grad():
-            self.opt.step()
-        self.updates += 1
-        return float(loss)
-
-    def reference_update(self, batch: tuple[np.ndarray, ...]) -> float:
-        """The same step as :meth:`update` written with autograd (readable; used to check the fused version)."""
-        s, a, r, s2, d = (torch.from_numpy(x) for x in batch)
-        params = list(self.online.parameters())
+        params = list(self.online.parameters())  # views of self.flat, differentiated for this step only
         for p in params:
             p.requires_grad_(True)
             p.grad = None
@@ -440,7 +379,12 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
     if n_frames == 0:
         raise SchedcpError("the training split has no frames", hint="run `schedcp preprocess` with more scenes")
     agent = agent or DDQNAgent(env.obs_dim, env.n, dq, seed=seed)
-    update = agent.update if cfg.fused_update else agent.reference_update
+    if cfg.fused_update:
+        from .fused import FusedUpdate
+
+        update = FusedUpdate(agent)
+    else:
+        update = agent.update
     state = state or TrainState()
     rng = np.random.default_rng([seed, 0xD0])
     if state.rng_state is not None:

@@ -1,0 +1,88 @@
+"""The DDQN update as one hand-fused kernel: :meth:`~schedcp_cli.rl.ddqn.DDQNAgent.update`'s step, faster.
+
+The same arithmetic as the autograd step (the tests compare them step by step, to float rounding): one online pass
+over [s; s'] of which only the s half is differentiated (autograd would differentiate all 2B rows), the target pass
+over s', the Huber / MSE gradient written straight into the agent's flat gradient buffer, the norm clip as one
+reduction, and one fused Adam step over the flat parameter tensor. ``schedcp train`` uses it by default
+(``TrainConfig.fused_update``) because it pays: at the paper's 500 / 250 / 125 network and batch 64, training runs
+about 1.1-1.2x faster with it than with the autograd step (``schedcp bench train --update fused,autograd`` measures
+both side by side; docs/training.md has the figures).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from .ddqn import DDQNAgent, QNetwork
+
+
+def linear_layers(net: QNetwork) -> list[nn.Linear]:
+    """The Linear layers of a ``Linear (ReLU Linear)*`` network, in order (any other shape is refused)."""
+    layers = [m for m in net.net if isinstance(m, nn.Linear)]
+    acts = [m for m in net.net if not isinstance(m, nn.Linear)]
+    if len(acts) != len(layers) - 1 or not all(isinstance(m, nn.ReLU) for m in acts):  # pragma: no cover
+        raise TypeError("the fused update expects Linear (ReLU Linear)* networks")
+    return layers
+
+
+class FusedUpdate:
+    """``FusedUpdate(agent)(batch)``: one step of eq. (update) on ``agent``, as :meth:`DDQNAgent.update` takes it;
+    returns the TD loss before the step."""
+
+    def __init__(self, agent: DDQNAgent):
+        self.agent = agent
+        self.layers = linear_layers(agent.online)
+        self.target_layers = linear_layers(agent.target)
+        views = agent.grad_views  # flat.grad shaped as each parameter: (weight, bias) per Linear layer
+        self.grads = list(zip(views[0::2], views[1::2]))
+
+    @torch.no_grad()
+    def __call__(self, batch: tuple[np.ndarray, ...]) -> float:
+        agent, cfg = self.agent, self.agent.cfg
+        s, a, r, s2, d = (torch.from_numpy(x) for x in batch)
+        b = s.shape[0]
+        rows = torch.arange(b)
+        # online forward over [s; s'], keeping the post-ReLU activations of the s half for the backward pass
+        h = torch.cat([s, s2])
+        inputs = []
+        last = len(self.layers) - 1
+        for i, layer in enumerate(self.layers):
+            inputs.append(h[:b])
+            h = torch.addmm(layer.bias, h, layer.weight.t())
+            if i < last:
+                h.clamp_min_(0.0)
+        q = h[:b][rows, a]
+        a2 = h[b:].argmax(dim=1)
+        g = s2
+        for i, layer in enumerate(self.target_layers):
+            g = torch.addmm(layer.bias, g, layer.weight.t())
+            if i < last:
+                g.clamp_min_(0.0)
+        y = r + cfg.gamma * (1.0 - d) * g[rows, a2]  # the double-Q target of eq. (update)
+        diff = q - y
+        if cfg.loss == "huber":
+            ad = diff.abs()
+            loss = torch.where(ad < 1.0, 0.5 * diff * diff, ad - 0.5).mean()
+            dq = diff.clamp(-1.0, 1.0) / b
+        else:
+            loss = (diff * diff).mean()
+            dq = diff * (2.0 / b)
+        # backward over the s half only: dL/dQ is non-zero at the taken action
+        dz = torch.zeros(b, agent.num_actions)
+        dz[rows, a] = dq
+        for i in range(last, -1, -1):
+            gw, gb = self.grads[i]
+            torch.mm(dz.t(), inputs[i], out=gw)
+            torch.sum(dz, 0, out=gb)
+            if i > 0:
+                dz = torch.mm(dz, self.layers[i].weight)
+                dz = torch.ops.aten.threshold_backward(dz, inputs[i], 0.0)
+        # clip_grad_norm_: scale by min(1, max_norm / (norm + 1e-6))
+        norm = torch.linalg.vector_norm(agent.flat.grad)
+        agent.flat.grad.mul_(torch.clamp(cfg.grad_clip / (norm + 1e-6), max=1.0))
+        with torch.enable_grad():
+            agent.opt.step()
+        agent.updates += 1
+        return float(loss)
