@@ -10,6 +10,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402
 
 from .io import atomic_path  # noqa: E402
 
@@ -100,6 +101,7 @@ def plot_ap_vs_bandwidth(summary: dict[str, Any], path: Path) -> Path:
                 ax.set_xscale("log")
                 ax.set_xticks(sub["bandwidths_khz"])
                 ax.set_xticklabels([f"{b:g}" for b in sub["bandwidths_khz"]])
+                ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
             if title and row == 0:
                 ax.set_title(title)
     axes[0, -1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
@@ -120,6 +122,9 @@ def plot_eval(summary: dict[str, Any], fig_dir: Path) -> list[Path]:
         _metric_axes(ax, summary, "cells_delivered")
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.set_xticks(summary["bandwidths_khz"])
+        ax.set_xticklabels([f"{b:g}" for b in summary["bandwidths_khz"]])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
         out.append(_save(fig, fig_dir / f"cells_vs_bandwidth{suffix}.png"))
     fig, ax = plt.subplots(figsize=(6, 4.2))
