@@ -1,9 +1,11 @@
 """``schedcp demo``: the whole study on one preset, end to end, skipping every stage whose artifacts are current.
 
-Stages: preprocess -> pretrain -> train SchedCP and SchedCP-wl (K seeds each) -> eval over 200-600 kHz (K seeds)
--> eval at short sensor intervals (Fig. 10) -> case study -> Table I (plus a small 5-collaborator test world, scored
-with the same detector, for Table I's fifth column) -> report. Each stage is the same plain function the CLI
-command calls; the breakdown of seconds per stage goes to ``results/demo.json`` and into the report.
+Stages: preprocess -> pretrain -> train SchedCP and SchedCP-wl (K seeds each) and, beside them, Table I (plus a small
+5-collaborator test world, scored with the same detector, for Table I's fifth column) -> eval over the regime grid
+(25 kHz to 600 kHz, K seeds, with the oracle) and at short sensor intervals (Fig. 10), beside the case study ->
+report. Each stage is the same plain function the CLI command calls; work that does not depend on each other runs
+side by side in worker processes (``jobs``), which changes no result; the breakdown of seconds per stage goes to
+``results/demo.json`` and into the report.
 """
 
 from __future__ import annotations
@@ -22,9 +24,10 @@ from .progress import NullProgress
 class DemoConfig:
     preset: str = "quick"
     seeds: int = 3  # training seeds per agent; eval pairs seed k's channel with seed k's agents
-    bandwidths_khz: list[float] = field(default_factory=lambda: [200.0, 300.0, 400.0, 500.0, 600.0])
+    bandwidths_khz: list[float] = field(default_factory=lambda: [25.0, 50.0, 100.0, 200.0, 300.0, 400.0, 500.0, 600.0])
     train_bandwidth_khz: float = 300.0
     intervals_ms: list[float] = field(default_factory=lambda: [20.0, 50.0, 100.0])
+    interval_bandwidths_khz: list[float] = field(default_factory=lambda: [50.0, 300.0])  # Fig. 10: binding, paper
     five_collaborators: bool = True  # the extra world for Table I's 5-collaborator column
     episodes: dict[str, int] | None = None  # per reward; None: the paper's 30,000 / 20,000
     threads: int = 1  # torch threads for training (0: torch's default)
@@ -89,6 +92,25 @@ def _train_job(tcfg, root: Path, resume: bool) -> float:
     return time.perf_counter() - t0
 
 
+def _observations_job(ocfg, root: Path, five=None) -> tuple[dict, float]:
+    """Table I on the dataset's test frames, or (``five``: a preprocess config) on a 5-collaborator world built
+    first."""
+    from .data.preprocess import run_preprocess
+    from .observations import run_observations
+
+    t0 = time.perf_counter()
+    if five is not None:
+        run_preprocess(five, root)
+    return run_observations(ocfg, root), time.perf_counter() - t0
+
+
+def _case_job(ccfg, root: Path) -> tuple[dict, float]:
+    from .case_study import run_case_study
+
+    t0 = time.perf_counter()
+    return run_case_study(ccfg, root), time.perf_counter() - t0
+
+
 def _eval_job(ecfg, root: Path) -> tuple[dict, float]:
     from .evaluate import run_eval
 
@@ -147,7 +169,7 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
 
 def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, console) -> list[StageRecord]:
     from .agents import DEFAULT_EPISODES, TrainStageConfig, agent_status
-    from .case_study import CaseStudyConfig, run_case_study
+    from .case_study import CaseStudyConfig
     from .commands.case_study import write_case_outputs
     from .commands.eval import eval_suffix, write_eval_outputs
     from .locks import artifact_lock
@@ -155,7 +177,7 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
     from .data.preprocess import run_preprocess
     from .evaluate import DEFAULT_METHODS, EvalConfig
     from .io import write_json
-    from .observations import ObservationConfig, run_observations
+    from .observations import ObservationConfig
     from .perception.config import pretrain_preset
     from .perception.pretrain import pretrained_is_current, run_pretrain
     from .plots import plot_observations
@@ -199,7 +221,7 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
         record("pretrain", t0, "ran", f"AP@0.7 full {res.ap['ap70'].get('full_collab', float('nan')):.3f}")
     features = features_path_for(root, cfg.dataset)
 
-    # 3. train both agents, K seeds each (the longest first, ``jobs`` at a time)
+    # 3. train both agents, K seeds each (the longest first), and Table I beside them (it needs only the features)
     workers = _jobs(cfg)
     checkpoints, pending, states = [], [], {}
     for reward in ("label-free", "label"):
@@ -214,68 +236,68 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
                 pending.append((name, _train_job, (tcfg, root, states[name][0] == "partial")))
             checkpoints.append(root / cfg.dataset / "agents" / tcfg.agent_name / f"seed_{seed}" / "checkpoint.pt")
     pending.sort(key=lambda j: -j[2][0].train.episodes)
-    done = _run_jobs(pending, workers, progress, f"training {len(pending)} agent(s), {workers} at a time")
+    tables = [("Table I", "observations.json", ObservationConfig(dataset=cfg.dataset), None)]
+    if cfg.five_collaborators:
+        fcfg = five_collaborator_config(cfg.preset)
+        tables.append(("Table I, 5 collaborators", f"observations_{fcfg.dataset}.json",
+                       ObservationConfig(dataset=cfg.dataset, frames_from=fcfg.dataset), fcfg))
+    table_jobs = {}
+    for stage, fname, ocfg, five in tables:
+        out = ddir / "results" / fname
+        five_frames = root / five.dataset / "frames.h5" if five is not None else None
+        if _newer(out, [features] + ([five_frames] if five_frames is not None else [])) and \
+                (five_frames is None or five_frames.is_file()):
+            record(stage, time.perf_counter(), "cached")
+        else:
+            table_jobs[stage] = fname
+            pending.append((stage, _observations_job, (ocfg, root, five)))
+    done = _run_jobs(pending, workers, progress, f"training {len(states)} agent(s) and Table I, {workers} at a time")
     for name, (status, tcfg) in states.items():
         why = {"stale": ", retrained: the features changed since it was trained",
                "partial": ", resumed"}.get(status, "") if name in done else ""
         emit(name, done.get(name, 0.0), "ran" if name in done else "cached", f"{tcfg.train.episodes} episodes{why}")
+    for stage, fname in table_jobs.items():
+        s, seconds = done[stage]
+        out = ddir / "results" / fname
+        with artifact_lock(ddir, out.stem, str(out)):
+            write_json(out, s)
+            plot_observations(s, ddir / "figures" / f"{out.stem}.png")
+        emit(stage, seconds, "ran")
     inputs = [features, *checkpoints]
 
-    # 4. eval vs bandwidth, 5. short intervals (``jobs`` at a time)
+    # 4. eval over the regime grid, 5. short intervals, 6. the case study (``jobs`` at a time)
     pending = []
     for interval in [200.0, *cfg.intervals_ms]:
         suffix = "" if interval == 200 else f"_{interval:g}ms"
+        bws = list(cfg.bandwidths_khz) if interval == 200 else list(cfg.interval_bandwidths_khz)
         out = ddir / "results" / f"eval{suffix}.json"
         cached = False
         if _newer(out, inputs):
             s = json.loads(out.read_text())
-            cached = (s.get("seeds") == cfg.seeds and s.get("bandwidths_khz") == cfg.bandwidths_khz
+            cached = (s.get("seeds") == cfg.seeds and s.get("bandwidths_khz") == bws
                       and {*DEFAULT_METHODS, "schedcp", "schedcp_wl"} <= set(s.get("methods", {})))
         if not cached:
-            ecfg = EvalConfig(dataset=cfg.dataset, bandwidths_khz=list(cfg.bandwidths_khz), interval_ms=interval,
-                              seeds=cfg.seeds, workers=1)  # the evaluations themselves run side by side
+            ecfg = EvalConfig(dataset=cfg.dataset, bandwidths_khz=bws, interval_ms=interval, seeds=cfg.seeds,
+                              workers=1)  # the evaluations themselves run side by side
             pending.append((f"eval {interval:g} ms", _eval_job, (ecfg, root)))
         else:
             record(f"eval {interval:g} ms", time.perf_counter(), "cached")
+    case_out = ddir / "results" / "case_study.json"
+    if _newer(case_out, inputs):
+        record("case study", time.perf_counter(), "cached")
+    else:
+        pending.append(("case study", _case_job, (CaseStudyConfig(dataset=cfg.dataset), root)))
+    pending.sort(key=lambda j: j[0] != "eval 200 ms")  # the longest first
     done = _run_jobs(pending, workers, progress, f"evaluating {len(pending)} setting(s), {workers} at a time")
     for name, (summary, seconds) in done.items():
-        suffix = eval_suffix(summary["interval_ms"])
-        with artifact_lock(ddir, f"eval{suffix}", str(ddir / "results" / f"eval{suffix}.json")):
-            write_eval_outputs(summary, ddir)
+        if name == "case study":
+            with artifact_lock(ddir, "case_study", str(case_out)):
+                write_case_outputs(summary, ddir)
+        else:
+            suffix = eval_suffix(summary["interval_ms"])
+            with artifact_lock(ddir, f"eval{suffix}", str(ddir / "results" / f"eval{suffix}.json")):
+                write_eval_outputs(summary, ddir)
         emit(name, seconds, "ran")
-
-    # 6. case study
-    t0 = time.perf_counter()
-    out = ddir / "results" / "case_study.json"
-    cached = _newer(out, inputs)
-    if not cached:
-        with artifact_lock(ddir, "case_study", str(out)):
-            write_case_outputs(run_case_study(CaseStudyConfig(dataset=cfg.dataset), root, progress), ddir)
-    record("case study", t0, "cached" if cached else "ran")
-
-    # 7. Table I (and its 5-collaborator column)
-    t0 = time.perf_counter()
-    out = ddir / "results" / "observations.json"
-    cached = _newer(out, [features])
-    if not cached:
-        with artifact_lock(ddir, "observations", str(out)):
-            s = run_observations(ObservationConfig(dataset=cfg.dataset), root, progress)
-            write_json(out, s)
-            plot_observations(s, ddir / "figures" / "observations.png")
-    record("Table I", t0, "cached" if cached else "ran")
-    if cfg.five_collaborators:
-        t0 = time.perf_counter()
-        fcfg = five_collaborator_config(cfg.preset)
-        five = run_preprocess(fcfg, root, progress=progress)
-        out = ddir / "results" / f"observations_{fcfg.dataset}.json"
-        cached = _newer(out, [features, five.frames_path])
-        if not cached:
-            with artifact_lock(ddir, f"observations_{fcfg.dataset}", str(out)):
-                s = run_observations(ObservationConfig(dataset=cfg.dataset, frames_from=fcfg.dataset), root,
-                                     progress)
-                write_json(out, s)
-                plot_observations(s, ddir / "figures" / f"observations_{fcfg.dataset}.png")
-        record("Table I, 5 collaborators", t0, "cached" if cached else "ran")
 
     # 8. report (always: it only reads)
     write_json(ddir / "results" / "demo.json", _demo_summary(cfg, records, time.perf_counter() - t_start, workers))
