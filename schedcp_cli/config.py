@@ -81,9 +81,9 @@ class WorldConfig:
     seed: int = 0
     version: str = "v2.0-mini"  # metadata folder name, as in V2X-Sim 2.0
     train_scenes: int = 24
-    val_scenes: int = 2
+    val_scenes: int = 8  # 80 validation frames: what training keeps its best checkpoint on (docs/training.md)
     test_scenes: int = 40  # 400 test frames from 40 scenes: enough scenes for intervals that resample scenes
-    frames_per_scene: int = 10  # keyframes at 5 Hz (quick: many short scenes, 660 frames, for layout diversity)
+    frames_per_scene: int = 10  # keyframes at 5 Hz (quick: many short scenes, 720 frames, for layout diversity)
     max_train_frames: int | None = None  # cap (the paper preset uses 2,574 training frames)
     max_test_frames: int | None = None
     num_cavs: int = 3  # collaborating vehicles besides the ego (V2X-Sim has up to 5 vehicles)

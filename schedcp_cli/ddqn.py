@@ -49,7 +49,7 @@ class TrainConfig:
     parallel_episodes: int = 100  # E episodes rolled out at once
     seed: int = 0
     val_every: int = 100  # episodes
-    val_frames: int = 15  # fixed validation frames (Fig. 6)
+    val_frames: int = 80  # fixed validation frames (Fig. 6; the paper: 15) on which the best checkpoint is kept
     checkpoint_every: int = 500  # episodes; every checkpoint holds the replay memory and RNG states (exact resume)
     torch_threads: int = 1  # one per training, so that trainings run side by side (demo, sweep); 0: torch's default (all cores: about 1.1x for a lone run, `schedcp bench train`)
     fused_update: bool = True  # the hand-fused update; False: the autograd reference (same arithmetic up to float rounding)
