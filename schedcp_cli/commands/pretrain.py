@@ -8,7 +8,8 @@ import typer
 from rich.table import Table
 
 from ..config import resolve_cache_root
-from ..perception.config import PRETRAIN_PRESETS, pretrain_preset
+from ..errors import SchedcpError
+from ..perception.config import PRECISIONS, PRETRAIN_PRESETS, pretrain_preset
 from ..perception.pretrain import PretrainResult, run_pretrain
 from ._common import CacheOption, console, console_err, handle_errors, is_tty
 
@@ -38,6 +39,19 @@ def render(result: PretrainResult) -> None:
     console.print(f"results   {result.results_path}")
 
 
+def parse_threads(value: str) -> int:
+    """``--threads``: a positive integer, or ``auto`` (0 in the config: chosen by timing)."""
+    if value.strip().lower() == "auto":
+        return 0
+    try:
+        n = int(value)
+    except ValueError:
+        n = -1
+    if n < 1:
+        raise SchedcpError(f"--threads {value}: expected a positive integer or auto")
+    return n
+
+
 def register(app: typer.Typer) -> None:
     @app.command("pretrain")
     @handle_errors
@@ -51,14 +65,24 @@ def register(app: typer.Typer) -> None:
         seed: Optional[int] = typer.Option(None, "--seed", help="Random seed."),
         device: str = typer.Option("auto", "--device", help="auto | cpu | cuda (CUDA used when present)."),
         resume: bool = typer.Option(False, "--resume", help="Continue from detector/checkpoint.pt."),
-        threads: int = typer.Option(0, "--threads", min=0,
-                                    help="Torch CPU threads (0: auto, the faster of 1 and all cores, re-measured)."),
+        threads: str = typer.Option("2", "--threads",
+                                    help="Torch CPU threads, fixed (reproducible), or auto: the faster of 1 and all "
+                                         "cores, re-measured as it runs (not reproducible)."),
+        precision: str = typer.Option("auto", "--precision",
+                                      help="Backbone convolutions: auto (bfloat16 where the CPU/GPU has it natively), "
+                                           "float32 or bfloat16."),
+        prefetch: bool = typer.Option(True, "--prefetch/--no-prefetch",
+                                      help="Prepare the next batch in a worker thread (same result either way)."),
         max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1,
                                                 help="Cap on steps per epoch (smoke tests)."),
     ) -> None:
         """Train PointPillars + per-cell fusion with random partial reception; write the features cache and AP."""
         cfg = pretrain_preset(preset, dataset=dataset, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
-                              device=device, resume=resume, num_threads=threads, max_steps_per_epoch=max_steps)
+                              device=device, resume=resume, num_threads=parse_threads(threads),
+                              max_steps_per_epoch=max_steps, prefetch=prefetch)
+        if precision not in PRECISIONS:
+            raise SchedcpError(f"--precision {precision}: expected one of {', '.join(PRECISIONS)}")
+        cfg.detector.precision = precision
         cfg.cache_root = str(resolve_cache_root(cache))
         result = run_pretrain(cfg, console=console_err, progress=is_tty())
         render(result)

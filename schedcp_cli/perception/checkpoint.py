@@ -16,7 +16,7 @@ from ..errors import CacheError
 from ..io import atomic_path, sha256_file
 from .anchors import BevGrid, make_anchors
 from .config import DetectorConfig, detector_config_from_dict
-from .model import CollaborativeDetector
+from .model import CollaborativeDetector, resolve_precision
 
 CHECKPOINT_FORMAT = "schedcp-detector"
 CHECKPOINT_VERSION = 1
@@ -36,7 +36,10 @@ class DetectorBundle:
     sha256: str | None = None
 
 
-def build_detector(cfg: DetectorConfig, range_m: float, z_range: tuple[float, float]) -> DetectorBundle:
+def build_detector(cfg: DetectorConfig, range_m: float, z_range: tuple[float, float],
+                   device: torch.device | str = "cpu") -> DetectorBundle:
+    """A freshly initialised detector (weights from torch's RNG); ``precision="auto"`` is resolved for ``device``."""
+    cfg = dataclasses.replace(cfg, precision=resolve_precision(cfg.precision, device))
     grid = BevGrid.from_config(cfg, range_m)
     model = CollaborativeDetector(cfg, grid, z_range)
     anchors = make_anchors(grid, tuple(cfg.anchor_size), float(cfg.anchor_z), tuple(cfg.anchor_yaws))

@@ -27,6 +27,10 @@ class DetectorConfig:
     feature_channels: int = 64  # D: the transmitted BEV feature per cell (float16 on the air and in the cache)
     out_kernel: int = 3  # kernel of the last backbone conv (concatenated blocks -> F)
     stride: int = 4  # fusion grid = pseudo-image / 4 -> 40 x 40 cells of 1.6 m
+    # arithmetic of the backbone convolutions: "float32", "bfloat16" (autocast; weights, PFN, fusion, heads and
+    # losses stay float32) or "auto" (bfloat16 where the device computes it natively, else float32; resolved when
+    # the detector is built, so a checkpoint always holds the concrete value). A checkpoint without it is float32.
+    precision: str = "auto"
     # Phi_fus: DiscoNet PixelWeightedFusionSoftmax, 1x1 convs 2D -> 128 -> 32 -> 8 -> 1
     fusion_hidden: tuple[int, ...] = (128, 32, 8)
     # heads: one shared hidden 1x1 conv, then 1x1 convs for cls / reg / dir
@@ -88,7 +92,10 @@ class PretrainConfig:
     grad_clip: float = 10.0
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda
-    num_threads: int = 0  # torch CPU threads; 0 = auto: the faster of 1 and all cores, measured every epoch
+    # torch CPU threads, fixed so that a seed gives the same detector on a busy or an idle machine; 0 = "auto": the
+    # faster of 1 and all cores, measured as it runs (faster on a shared machine, but then not reproducible)
+    num_threads: int = 2
+    prefetch: bool = True  # prepare the next step's batch (pillars, targets, masks) in a worker thread
     max_steps_per_epoch: int | None = None  # cap (tests)
     max_train_frames: int | None = None
     resume: bool = False
@@ -127,7 +134,8 @@ def pretrain_preset(name: str, **overrides: Any) -> PretrainConfig:
 
 
 # Keys that may differ between a checkpoint and a --resume run (they do not change what is trained).
-RESUME_FREE_KEYS = ("cache_root", "device", "num_threads", "resume", "build_features", "max_table_collaborators")
+RESUME_FREE_KEYS = ("cache_root", "device", "num_threads", "prefetch", "resume", "build_features",
+                    "max_table_collaborators")
 
 
 def training_signature(cfg: PretrainConfig) -> dict[str, Any]:
@@ -138,8 +146,11 @@ def training_signature(cfg: PretrainConfig) -> dict[str, Any]:
     return d
 
 
+PRECISIONS = ("auto", "float32", "bfloat16")
+
+
 def detector_config_from_dict(d: dict[str, Any]) -> DetectorConfig:
-    kw = {}
+    kw: dict[str, Any] = {"precision": "float32"}  # detectors written before the field existed
     for f in dataclasses.fields(DetectorConfig):
         if f.name in d:
             v = d[f.name]

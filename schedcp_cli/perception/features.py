@@ -122,12 +122,24 @@ def _received_slots(received_collab: torch.Tensor, present: torch.Tensor) -> tor
     return rec & present.view(1, -1, 1, 1)
 
 
+def fuse_subsets(feats: torch.Tensor, logits: torch.Tensor, received: torch.Tensor) -> torch.Tensor:
+    """F_f of one frame for several received sets at once, as one contraction over the agents: ``feats`` (A, D, H, W)
+    finite, ``logits`` (1, A, H, W), ``received`` (S, A, H, W) -> (S, D, H, W). Equal (to float round-off) to
+    :meth:`PixelWeightedFusion.combine` on the expanded inputs, without materialising (S, A, D, H, W)."""
+    masked = logits.expand_as(received).masked_fill(~received, float("-inf"))
+    weights = torch.softmax(masked, dim=1)  # (S, A, H, W), exactly 0 where not received
+    return torch.einsum("sahw,adhw->sdhw", weights, feats)
+
+
 def _outputs(model: CollaborativeDetector, feats: torch.Tensor, logits: torch.Tensor, rec: torch.Tensor,
-             targets: TargetTensors | None) -> dict[str, torch.Tensor]:
+             targets: TargetTensors | None, fast: bool = False) -> dict[str, torch.Tensor]:
     s = rec.shape[0]
-    fx = feats.unsqueeze(0).expand(s, *feats.shape)
-    lx = logits.expand(s, *logits.shape[1:])
-    fused = PixelWeightedFusion.combine(fx, lx, rec)
+    if fast and bool(torch.isfinite(feats).all()):
+        fused = fuse_subsets(feats, logits, rec)
+    else:  # the plain form: unreceived features are never read, even when not finite
+        fx = feats.unsqueeze(0).expand(s, *feats.shape)
+        lx = logits.expand(s, *logits.shape[1:])
+        fused = PixelWeightedFusion.combine(fx, lx, rec)
     cls, reg, dr = model.heads(fused)
     out = {"cls": cls, "reg": reg, "dir": dr, "tau_e": confidence_map(cls)}
     if targets is not None:
@@ -156,10 +168,11 @@ def fuse_and_predict_direct(model: CollaborativeDetector, feats: torch.Tensor, r
 
 @torch.no_grad()
 def subset_tables(model: CollaborativeDetector, feats: torch.Tensor, present: np.ndarray,
-                  targets: TargetTensors | None = None) -> dict[str, np.ndarray]:
+                  targets: TargetTensors | None = None, fast: bool = True) -> dict[str, np.ndarray]:
     """Exact per-cell subset tables of one frame: for all 2^N received sets at once, the direct mode's outputs,
     shapes (S, H, W[, A[, k]]), float32. Entry [s, y, x] equals the direct mode at cell (y, x) for any masks whose
-    received set at (y, x) is s."""
+    received set at (y, x) is s. ``fast``: the fusion as one contraction (:func:`fuse_subsets`) rather than the plain
+    masked sum over (S, A, D, H, W); equal to float round-off (tested)."""
     dev = feats.device
     n = feats.shape[0] - 1
     member = torch.as_tensor(subset_membership(n), device=dev)  # (S, N)
@@ -169,7 +182,7 @@ def subset_tables(model: CollaborativeDetector, feats: torch.Tensor, present: np
     rec = _received_slots(rec_c, pres)
     safe = torch.where(pres.view(-1, 1, 1, 1), feats, torch.zeros((), device=dev))
     logits = model.fusion.pair_logits(safe.unsqueeze(0))
-    out = _outputs(model, safe, logits, rec, targets)
+    out = _outputs(model, safe, logits, rec, targets, fast=fast)
     return {k: v.float().cpu().numpy() for k, v in out.items()}
 
 

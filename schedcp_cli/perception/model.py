@@ -7,6 +7,7 @@ the exact subset tables (features.py) rest on.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import warnings
 from dataclasses import dataclass
@@ -35,11 +36,14 @@ class PillarFeatureNet(nn.Module):
     def forward(self, pillars: "PillarTensors") -> torch.Tensor:
         n_side = self.grid.pillars
         n = pillars.num_images
-        out = torch.zeros(n * n_side * n_side, self.channels, dtype=torch.float32, device=pillars.features.device)
+        dev = pillars.features.device
         if pillars.features.shape[0]:
             x = torch.relu(self.norm(self.linear(pillars.features)))
             pooled = _segment_max(x, pillars.lengths)
+            out = torch.zeros(n * n_side * n_side, self.channels, dtype=pooled.dtype, device=dev)
             out = out.index_put((pillars.canvas_index,), pooled)
+        else:
+            out = torch.zeros(n * n_side * n_side, self.channels, dtype=torch.float32, device=dev)
         # (n, Hp, Wp, C) viewed as (n, C, Hp, Wp): a channels-last tensor, as the convolutions like it
         return out.view(n, n_side, n_side, self.channels).permute(0, 3, 1, 2)
 
@@ -276,6 +280,29 @@ class DetectionHeads(nn.Module):
         return cls, reg, dr
 
 
+def native_bfloat16(device: torch.device | str = "cpu") -> bool:
+    """Whether ``device`` computes bfloat16 convolutions natively (CPU: AVX512-BF16 or AMX via oneDNN; CUDA:
+    compute capability 8.0+). Elsewhere bfloat16 is emulated and slower than float32."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+    if device.type != "cpu":
+        return False
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # pragma: no cover - builds without oneDNN
+        return False
+
+
+def resolve_precision(name: str, device: torch.device | str = "cpu") -> str:
+    """``auto`` -> ``bfloat16`` where :func:`native_bfloat16`, else ``float32``; others are returned as they are."""
+    if name == "auto":
+        return "bfloat16" if native_bfloat16(device) else "float32"
+    if name not in ("float32", "bfloat16"):
+        raise ValueError(f"precision '{name}': expected auto, float32 or bfloat16")
+    return name
+
+
 def confidence_map(cls_logits: torch.Tensor) -> torch.Tensor:
     """Phi_gen (eq. confmap_gen): tau(x, y) = max over the cell's anchors of sigmoid(cls logits); (..., A) -> (...)."""
     return torch.sigmoid(cls_logits).amax(dim=-1)
@@ -303,8 +330,18 @@ class CollaborativeDetector(nn.Module):
         return batch_pillars([self.sweep(p) for p in points], self.grid, transforms, dev)
 
     def encode(self, pillars: PillarTensors) -> torch.Tensor:
-        """Phi_enc (eq. F_j = Phi_enc(chi_{j->e})): the pillars of ``num_images`` agent sweeps -> (n, D, H, W)."""
-        return self.backbone(self.pfn(pillars))
+        """Phi_enc (eq. F_j = Phi_enc(chi_{j->e})): the pillars of ``num_images`` agent sweeps -> (n, D, H, W)
+        float32. The backbone's convolutions run in ``cfg.precision`` (bfloat16 under autocast, or float32)."""
+        image = self.pfn(pillars)
+        with self._backbone_precision(image.device):
+            return self.backbone(image).float()
+
+    def _backbone_precision(self, device: torch.device):
+        if self.cfg.precision == "bfloat16":
+            return torch.autocast(device.type, dtype=torch.bfloat16)
+        if self.cfg.precision != "float32":
+            raise ValueError(f"detector precision '{self.cfg.precision}' must be resolved before use")
+        return contextlib.nullcontext()
 
     def predict(self, feats: torch.Tensor, received: torch.Tensor):
         """Fusion + heads: ``feats`` (B, A, D, H, W), ``received`` (B, A, H, W) -> cls, reg, dir."""

@@ -15,9 +15,10 @@ import json
 import math
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import h5py
 import numpy as np
@@ -30,18 +31,19 @@ from .. import __version__
 from ..data.frames import FRAMES_SCHEMA_VERSION, SPLIT_CODES, FramesCache
 from ..errors import CacheError, SchedcpError
 from ..io import atomic_path, sha256_file, sha256_json, write_json
-from .anchors import assign_targets
+from .anchors import BevGrid, assign_targets
 from .checkpoint import (DetectorBundle, build_detector, bundle_from_payload, detector_payload, load_payload,
                          save_payload)
-from .config import PretrainConfig, training_signature
+from .config import DetectorConfig, PretrainConfig, training_signature
 from .dataset import FrameSample, TrainFrame, load_samples, sample_symmetry, to_train_frame
 from .evaluation import evaluate_features
 from .features import (FEATURES_SCHEMA_VERSION, FeaturesCache, FeaturesWriter, FrameRecord, encode_agents,
                        selection_order, selection_priority, subset_tables, targets_to_tensors)
-from .losses import detection_loss
-from .model import batch_pillars, confidence_map, transform_boxes
+from .losses import TargetTensors, detection_loss
+from .model import PillarTensors, batch_pillars, confidence_map, transform_boxes
 
 RESULTS_SCHEMA_VERSION = 1
+FRAMES_REL_PATH = "frames.h5"  # the frames cache, relative to the dataset folder (what payloads record)
 DEFAULT_ANCHOR = ((1.9, 4.5, 1.6), 0.8)  # (w, l, h), z centre: used only when the training split has no GT
 
 
@@ -126,60 +128,102 @@ def sample_reception(rng: np.random.Generator, cfg: PretrainConfig, present: np.
     return modes
 
 
-def reception_masks(modes: list[tuple[str, float]], tau: torch.Tensor | None, rng: np.random.Generator,
-                    shape: tuple[int, int]) -> np.ndarray:
-    """(N, H, W) received masks from the sampled modes; ``tau`` (A, H, W) for the priority mode (eq. Mask)."""
-    h, w = shape
-    out = np.zeros((len(modes), h, w), dtype=bool)
-    for j, (mode, rate) in enumerate(modes):
-        if mode == "all":
-            out[j] = True
-        elif mode == "random":
-            out[j] = rng.random((h, w)) < rate
-        elif mode == "priority":
-            assert tau is not None
-            pr = selection_priority(tau[j + 1:j + 2].cpu().numpy(), tau[0].cpu().numpy())
-            k = int(round(rate * h * w))
-            flat = np.zeros(h * w, dtype=bool)
-            flat[selection_order(pr)[0, :k]] = True
-            out[j] = flat.reshape(h, w)
-    return out
+def priority_mask(tau_collab: np.ndarray, tau_ego: np.ndarray, rate: float) -> np.ndarray:
+    """(H, W) mask of a collaborator's top ``rate`` H W cells by the selection priority tau_j^0^2 (1 - tau_e^0)
+    (eq. Mask), from the current network's confidence maps of the collaborator and the ego alone."""
+    h, w = tau_ego.shape
+    k = int(round(rate * h * w))
+    flat = np.zeros(h * w, dtype=bool)
+    flat[selection_order(selection_priority(tau_collab[None], tau_ego))[0, :k]] = True
+    return flat.reshape(h, w)
 
 
-def train_step(bundle: DetectorBundle, frames: list[TrainFrame], symmetries: list[int], cfg: PretrainConfig,
-               rng: np.random.Generator, device: torch.device) -> tuple[torch.Tensor, dict[str, float]]:
-    """One forward pass on a batch of frames (each under a grid symmetry) with random partial reception: L_det."""
-    model = bundle.model
-    a = len(frames[0].sweeps)
-    h = bundle.grid.cells
-    nb = len(frames)
+@dataclass
+class StepBatch:
+    """Everything a training step needs that does not depend on the network, drawn from the step's own RNG
+    (:func:`step_rng`), so that it can be prepared ahead of the step (``PretrainConfig.prefetch``) without
+    changing a bit of the result."""
+
+    num_frames: int
+    num_agents: int
+    modes: list[list[tuple[str, float]]]  # per frame and collaborator: ("none" | "all" | "random" | "priority", rate)
+    random_cells: np.ndarray  # (B, N, H, W) bool: the cells received from "random"-mode collaborators
+    images: list[tuple[int, int]]  # (frame, agent slot) of every encoded sweep, in pseudo-image order
+    pillars: PillarTensors
+    targets: TargetTensors
+
+
+def step_rng(seed: int, epoch: int, step: int) -> np.random.Generator:
+    """The RNG of one training step: symmetries, reception modes and random cells of its batch."""
+    return np.random.default_rng([seed, epoch, step])
+
+
+def prepare_step(frames: list[TrainFrame], cfg: PretrainConfig, rng: np.random.Generator, grid: BevGrid,
+                 anchors: np.ndarray, det_cfg: DetectorConfig, device: torch.device | str = "cpu") -> StepBatch:
+    """A step's inputs: per frame a grid symmetry (augmentation) and a reception mode per collaborator, the
+    "random"-mode cells, the pillars of the ego and of every collaborator that sends anything (under the frame's
+    symmetry) and the anchor targets of the transformed GT."""
+    nb, a, h = len(frames), len(frames[0].sweeps), grid.cells
+    symmetries = [sample_symmetry(rng, cfg.augment) for _ in frames]
     modes = [sample_reception(rng, cfg, f.present) for f in frames]
+    random_cells = np.zeros((nb, a - 1, h, h), dtype=bool)
+    for b in range(nb):
+        for j, (mode, rate) in enumerate(modes[b]):
+            if mode == "random":
+                random_cells[b, j] = rng.random((h, h)) < rate
     images = [(b, 0) for b in range(nb)]
     images += [(b, j) for b in range(nb) for j in range(1, a) if modes[b][j - 1][0] != "none"]
-    pillars = batch_pillars([frames[b].sweeps[j] for b, j in images], bundle.grid,
-                            [symmetries[b] for b, _ in images], device)
-    f_img = model.encode(pillars)
-    bi = torch.tensor([b for b, _ in images], device=device)
-    ai = torch.tensor([j for _, j in images], device=device)
+    pillars = batch_pillars([frames[b].sweeps[j] for b, j in images], grid, [symmetries[b] for b, _ in images],
+                            device)
+    targets = targets_to_tensors([assign_targets(anchors, transform_boxes(f.boxes, t), f.ignore, det_cfg)
+                                  for f, t in zip(frames, symmetries)], device)
+    return StepBatch(nb, a, modes, random_cells, images, pillars, targets)
+
+
+def train_step(bundle: DetectorBundle, batch: StepBatch,
+               device: torch.device | str = "cpu") -> tuple[torch.Tensor, dict[str, float]]:
+    """One forward pass on a prepared batch with random partial reception: L_det and its terms."""
+    model = bundle.model
+    nb, a, h = batch.num_frames, batch.num_agents, bundle.grid.cells
+    f_img = model.encode(batch.pillars)
+    bi = torch.tensor([b for b, _ in batch.images], device=device)
+    ai = torch.tensor([j for _, j in batch.images], device=device)
     feats = torch.zeros(nb, a, *f_img.shape[1:], device=device, dtype=f_img.dtype)
     feats = feats.index_put((bi, ai), f_img)
-    need_tau = any(m == "priority" for ms in modes for m, _ in ms)
     received = np.zeros((nb, a, h, h), dtype=bool)
     received[:, 0] = True
-    tau = None
-    if need_tau:
+    received[:, 1:] = batch.random_cells
+    if any(m == "priority" for ms in batch.modes for m, _ in ms):
         with torch.no_grad():
             cls_single = model.heads(feats.detach().reshape(-1, *feats.shape[2:]))[0]
-            tau = confidence_map(cls_single).reshape(nb, a, h, h)
+            tau = confidence_map(cls_single).reshape(nb, a, h, h).cpu().numpy()
     for b in range(nb):
-        received[b, 1:] = reception_masks(modes[b], None if tau is None else tau[b], rng, (h, h))
+        for j, (mode, rate) in enumerate(batch.modes[b]):
+            if mode == "all":
+                received[b, j + 1] = True
+            elif mode == "priority":
+                received[b, j + 1] = priority_mask(tau[b, j + 1], tau[b, 0], rate)
     rec = torch.from_numpy(received).to(device)
     cls, reg, dr = model.predict(feats, rec)
-    targets = [assign_targets(bundle.anchors, transform_boxes(f.boxes, t), f.ignore, bundle.cfg)
-               for f, t in zip(frames, symmetries)]
-    loss, parts = detection_loss(cls, reg, dr, targets_to_tensors(targets, device), bundle.cfg)
-    parts["sweeps"] = float(len(images))
+    loss, parts = detection_loss(cls, reg, dr, batch.targets, bundle.cfg)
+    parts["sweeps"] = float(len(batch.images))
     return loss, parts
+
+
+def iterate_steps(prepare: Callable[[int], StepBatch], steps: int, prefetch: bool) -> Iterator[StepBatch]:
+    """``prepare(0), prepare(1), ...``: in this thread, or (``prefetch``) each one prepared in a worker thread while
+    the previous step computes. Both give the very same batches (each step has its own RNG)."""
+    if not prefetch or steps <= 1:
+        for k in range(steps):
+            yield prepare(k)
+        return
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="pretrain-data") as pool:
+        nxt = pool.submit(prepare, 0)
+        for k in range(steps):
+            cur = nxt.result()
+            if k + 1 < steps:
+                nxt = pool.submit(prepare, k + 1)
+            yield cur
 
 
 def _make_scheduler(opt: torch.optim.Optimizer, cfg: PretrainConfig, total_steps: int):
@@ -281,6 +325,16 @@ def features_hash(detector_sha: str, frames_input_hash: str, with_tables: bool) 
                         "schema": FEATURES_SCHEMA_VERSION})[:12]
 
 
+def _relative_to(path: Path | str | None, root: Path) -> str:
+    """``path`` relative to ``root`` when it lies below it (what a cache records), else as it is."""
+    if path is None:
+        return ""
+    try:
+        return str(Path(path).resolve().relative_to(Path(root).resolve()))
+    except ValueError:
+        return str(path)
+
+
 def build_features_cache(bundle: DetectorBundle, frames: FramesCache, path: Path, cfg: PretrainConfig,
                          with_tables: bool, prog: Progress | None = None, device: torch.device | str = "cpu",
                          chunk: int = 32, tuner: ThreadTuner | None = None) -> float:
@@ -290,13 +344,13 @@ def build_features_cache(bundle: DetectorBundle, frames: FramesCache, path: Path
     g = bundle.grid
     attrs = {
         "schema_version": FEATURES_SCHEMA_VERSION,
-        "config": json.dumps(dataclasses.asdict(cfg), sort_keys=True),
+        "config": json.dumps(training_signature(cfg), sort_keys=True),
         "input_hash": sha256_json({"detector": bundle.sha256, "frames": frames.attrs.get("input_hash", "")}),
         "package_version": __version__,
         "dataset": cfg.dataset,
-        "detector_path": str(bundle.path),
+        "detector_path": _relative_to(bundle.path, path.parent),
         "detector_sha256": str(bundle.sha256),
-        "frames_path": str(frames.path),
+        "frames_path": _relative_to(frames.path, path.parent),
         "frames_input_hash": str(frames.attrs.get("input_hash", "")),
         "frames_schema_version": FRAMES_SCHEMA_VERSION,
         "detector_config": json.dumps(dataclasses.asdict(bundle.cfg), sort_keys=True),
@@ -385,7 +439,18 @@ def _valid_features(path: Path, detector_sha: str) -> bool:
 
 # --------------------------------------------------------------------------------------------------------------------
 def run_pretrain(cfg: PretrainConfig, console: Console | None = None, progress: bool = True) -> PretrainResult:
-    """Train the detector on the cached training frames, write detector + features cache + results/pretrain.json."""
+    """Train the detector on the cached training frames, write detector + features cache + results/pretrain.json.
+
+    The torch thread count is ``cfg.num_threads`` (fixed, the default) or chosen by timing (0, "auto"); the
+    process's own setting is restored afterwards."""
+    threads_before = torch.get_num_threads()
+    try:
+        return _run_pretrain(cfg, console, progress)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def _run_pretrain(cfg: PretrainConfig, console: Console | None, progress: bool) -> PretrainResult:
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     frames = open_frames(cfg)
@@ -437,7 +502,7 @@ def run_pretrain(cfg: PretrainConfig, console: Console | None = None, progress: 
             else tuple(np.asarray(frames.attrs.get("z_range_m", (-1.0, 4.0)), dtype=float).tolist())
         torch.manual_seed(cfg.seed)  # the initial weights
         try:
-            bundle = build_detector(dcfg, frames.bev_range_m, z_range)
+            bundle = build_detector(dcfg, frames.bev_range_m, z_range, device)
         except ValueError as exc:
             raise SchedcpError(f"detector config: {exc}") from None
         bundle.model.to(device)
@@ -457,6 +522,7 @@ def run_pretrain(cfg: PretrainConfig, console: Console | None = None, progress: 
     sched = _make_scheduler(opt, cfg, cfg.epochs * steps_per_epoch)
     start_epoch = 0
     history: list[dict[str, float]] = []
+    epoch_times: list[dict[str, Any]] = []
     train_time = 0.0
     if resume_payload is not None:
         try:
@@ -467,6 +533,7 @@ def run_pretrain(cfg: PretrainConfig, console: Console | None = None, progress: 
                              hint=_fresh_hint(cfg)) from None
         start_epoch = int(resume_payload["epoch"])
         history = list(resume_payload.get("history", []))
+        epoch_times = list(resume_payload.get("epoch_times", []))
         train_time = float(resume_payload.get("train_time_s", 0.0))
 
     tuner = ThreadTuner(cfg.num_threads, device)
@@ -481,17 +548,19 @@ def run_pretrain(cfg: PretrainConfig, console: Console | None = None, progress: 
             perm = rng.permutation(n_train)
             sums = {"loss": 0.0, "cls": 0.0, "loc": 0.0, "dir": 0.0}
             t_ep = time.perf_counter()
-            n_ep = 0
+            n_ep = frames_ep = 0
             tuner.start_epoch(steps_per_epoch)
-            for step in range(steps_per_epoch):
-                batch_ids = perm[step * cfg.batch_size:(step + 1) * cfg.batch_size]
-                if len(batch_ids) == 0:
-                    break
+            n_steps = min(steps_per_epoch, math.ceil(n_train / cfg.batch_size))
+
+            def prepare(k: int, perm: np.ndarray = perm, epoch: int = epoch) -> StepBatch:
+                ids = perm[k * cfg.batch_size:(k + 1) * cfg.batch_size]
+                return prepare_step([train_frames[i] for i in ids], cfg, step_rng(cfg.seed, epoch, k), bundle.grid,
+                                    bundle.anchors, bundle.cfg, device)
+
+            for step, batch in enumerate(iterate_steps(prepare, n_steps, cfg.prefetch and device.type == "cpu")):
                 tuner.before_step()
                 t_step = time.perf_counter()
-                batch = [train_frames[i] for i in batch_ids]
-                syms = [sample_symmetry(rng, cfg.augment) for _ in batch]
-                loss, parts = train_step(bundle, batch, syms, cfg, rng, device)
+                loss, parts = train_step(bundle, batch, device)
                 if not torch.isfinite(loss):
                     raise SchedcpError(f"pretrain: the loss diverged at epoch {epoch + 1} step {step + 1}",
                                        hint="lower --lr and run `schedcp pretrain` again")
@@ -506,24 +575,29 @@ def run_pretrain(cfg: PretrainConfig, console: Console | None = None, progress: 
                 for k in ("cls", "loc", "dir"):
                     sums[k] += parts[k]
                 n_ep += 1
-                frames_trained += len(batch)
+                frames_trained += batch.num_frames
+                frames_ep += batch.num_frames
                 fps = frames_trained / max(time.perf_counter() - t_train, 1e-9)
                 prog.update(task, advance=1, loss=f"{sums['loss'] / n_ep:.3f}", fps=f"{fps:.1f}",
                             description=f"pretrain epoch {epoch + 1}/{cfg.epochs}")
             ep_time = time.perf_counter() - t_ep
             train_time += ep_time
+            # what was learnt (in every payload) apart from how long it took (checkpoint and results only), so
+            # that the detector file is a function of the config, the data and the thread count alone
             history.append({"epoch": epoch + 1, **{k: round(v / max(n_ep, 1), 5) for k, v in sums.items()},
-                            "seconds": round(ep_time, 2), "lr": float(opt.param_groups[0]["lr"]),
-                            "threads": tuner.best, "probe_s": tuner.probe_times()})
+                            "lr": float(opt.param_groups[0]["lr"])})
+            epoch_times.append({"epoch": epoch + 1, "seconds": round(ep_time, 2), "threads": tuner.best,
+                                "probe_s": tuner.probe_times()})
             if not progress and console is not None:
                 h = history[-1]
                 console.print(f"epoch {epoch + 1}/{cfg.epochs}: loss {h['loss']:.4f} (cls {h['cls']:.4f} loc "
-                              f"{h['loc']:.4f} dir {h['dir']:.4f}), {n_ep * cfg.batch_size / ep_time:.1f} frames/s, "
+                              f"{h['loc']:.4f} dir {h['dir']:.4f}), {frames_ep / ep_time:.1f} frames/s, "
                               f"{tuner.best} thread(s)", highlight=False, soft_wrap=True)
             save_payload(ckpt_path, detector_payload(
                 bundle, optimizer=opt.state_dict(), scheduler=sched.state_dict(), epoch=epoch + 1,
                 history=history, signature=signature, signature_hash=sig_hash, frames_input_hash=frames_hash,
-                frames_path=str(frames.path), train_time_s=train_time))
+                frames_path=FRAMES_REL_PATH, train_time_s=train_time, epoch_times=epoch_times,
+                threads=torch.get_num_threads()))
         timings["train_s"] = time.perf_counter() - t_train
         train_fps = frames_trained / timings["train_s"] if frames_trained else None
 
@@ -531,7 +605,7 @@ def run_pretrain(cfg: PretrainConfig, console: Console | None = None, progress: 
         if frames_trained or not _detector_matches(detector_path, sig_hash, frames_hash, cfg.epochs):
             save_payload(detector_path, detector_payload(
                 bundle, epochs=cfg.epochs, history=history, signature=signature, signature_hash=sig_hash,
-                frames_input_hash=frames_hash, frames_path=str(frames.path)))
+                frames_input_hash=frames_hash, frames_path=FRAMES_REL_PATH))
         bundle.path = detector_path
         bundle.sha256 = sha256_file(detector_path)
         model.eval()
@@ -576,7 +650,8 @@ def run_pretrain(cfg: PretrainConfig, console: Console | None = None, progress: 
                     "min_points_gt": bundle.cfg.min_points_gt},
         "train": {"epochs": cfg.epochs, "frames": int(n_train), "frames_per_s": train_fps,
                   "resumed_from_epoch": start_epoch if cfg.resume else None,
-                  "final": history[-1] if history else None},
+                  "final": history[-1] if history else None, "epoch_times": epoch_times,
+                  "precision": bundle.cfg.precision, "prefetch": bool(cfg.prefetch)},
         "features_path": str(features_path.resolve()) if features_path else None,
         "detector_path": str(detector_path.resolve()),
         "features": {"path": str(features_path.resolve()) if features_path else None, "frames_per_s": features_fps,
@@ -584,6 +659,7 @@ def run_pretrain(cfg: PretrainConfig, console: Console | None = None, progress: 
         "timings_s": {k: round(v, 2) for k, v in timings.items()},
         "device": str(device),
         "torch_threads": torch.get_num_threads(),
+        "threads_requested": cfg.num_threads or "auto",
         "detector": {"path": str(detector_path), "sha256": bundle.sha256,
                      "anchor_size": list(bundle.cfg.anchor_size), "anchor_z": bundle.cfg.anchor_z},
         "provenance": {"config": dataclasses.asdict(cfg), "frames_input_hash": frames_hash,
