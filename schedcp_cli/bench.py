@@ -1,4 +1,4 @@
-"""Benchmarks measured side by side in one run: ``schedcp bench env`` and ``schedcp bench train``."""
+"""Benchmarks measured side by side in one run: ``schedcp bench env``, ``train``, ``sweep`` and ``pretrain``."""
 
 from __future__ import annotations
 
@@ -166,3 +166,27 @@ def bench_sweep(cache_root: Path, dataset: str = "synthetic-quick", trials: int 
     out["per_trial"] = {str(k): {"ray": results["ray"].get(k), "sequential": results["sequential"].get(k)}
                         for k in range(trials)}
     return out
+
+
+def bench_pretrain(cache_root: Path, dataset: str = "synthetic-quick", preset: str = "quick",
+                   threads: list[int] = (2, 1), precisions: list[str] = ("float32", "bfloat16"),
+                   data: list[str] = ("inline", "prefetch"), tables: list[str] = ("plain", "fast"),
+                   train_frames: int = 32, steps: int = 4, feature_frames: int = 6, repeats: int = 3) -> dict[str, Any]:
+    """``schedcp pretrain``'s training step and feature extraction, frames/s per variant side by side in one run
+    (medians of ``repeats``, variants interleaved), ratios to the first variant (float32, inline data, plain tables,
+    ``threads[0]`` threads: the code path before the optimisations), and a profile of a training step's stages."""
+    from .data.frames import FramesCache
+    from .perception.config import pretrain_preset
+    from .perception.throughput import FeatureVariant, TrainVariant, bench_pretrain as run
+
+    path = Path(cache_root) / dataset / "frames.h5"
+    if not path.is_file():
+        raise SchedcpError(f"{path}: frames cache not found", hint=f"run `schedcp preprocess --preset {preset}` first")
+    cfg = pretrain_preset(preset, dataset=dataset)
+    tv = [TrainVariant(t, p, d) for p in precisions for d in data for t in threads]
+    fv = [FeatureVariant(t, p, tb) for p in precisions for tb in tables for t in threads]
+    with FramesCache(path) as frames:
+        res = run(frames, cfg, tv, fv, train_frames=train_frames, steps=steps, feature_frames=feature_frames,
+                  repeats=repeats)
+    res["dataset"] = dataset
+    return res

@@ -1,4 +1,4 @@
-"""``schedcp bench env|train``: throughput measured side by side in one run (medians and ratios)."""
+"""``schedcp bench env|train|sweep|pretrain``: throughput measured side by side in one run (medians and ratios)."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ def register(app: typer.Typer) -> None:
     @app.command("bench")
     @handle_errors
     def bench(
-        what: str = typer.Argument(..., help="env (table vs direct environment), train (DDQN throughput) or sweep (Ray vs one after another)."),
+        what: str = typer.Argument(..., help="env (table vs direct environment), train (DDQN throughput), sweep (Ray vs one after another) or pretrain (detector training and feature extraction)."),
         dataset: str = typer.Option("synthetic-quick", "--dataset"),
         frames: int = typer.Option(8, "--frames", help="env: episodes of the direct mode."),
         steps: int = typer.Option(40, "--steps", help="env: slots per timed run (40 = a whole 200 ms interval)."),
@@ -27,12 +27,20 @@ def register(app: typer.Typer) -> None:
         episodes: int = typer.Option(3000, "--episodes", help="train: episodes to time."),
         reward: str = typer.Option("label-free", "--reward", help="train / sweep: label-free or label."),
         trials: int = typer.Option(4, "--trials", help="sweep: trainings (seeds 0..trials-1)."),
-        threads: str = typer.Option("1,0", "--threads", help="train: torch thread counts timed side by side (0: torch's default)."),
+        threads: Optional[str] = typer.Option(None, "--threads", help="train / pretrain: torch thread counts timed side by side (train default 1,0, 0: torch's default; pretrain default 2,1)."),
+        precision: str = typer.Option("float32,bfloat16", "--precision", help="pretrain: backbone precisions timed side by side."),
+        data: str = typer.Option("inline,prefetch", "--data", help="pretrain: data paths (batch prepared inline, or one step ahead in a worker thread)."),
+        tables: str = typer.Option("plain,fast", "--tables", help="pretrain: forms of the subset tables (plain masked sum, fast contraction)."),
+        preset: str = typer.Option("quick", "--preset", help="pretrain: the pretrain preset whose network and batch are timed."),
+        train_frames: int = typer.Option(32, "--train-frames", help="pretrain: training frames cycled through."),
+        feature_frames: int = typer.Option(6, "--feature-frames", help="pretrain: frames of feature extraction per repeat."),
         update: str = typer.Option("fused,autograd", "--update", help="train: DDQN update implementations timed side by side (fused, autograd)."),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object on the last line."),
         cache: Optional[Path] = CacheOption,
     ) -> None:
-        """Benchmarks: `env` (table vs direct mode), `train` (episodes/s by thread count), `sweep` (Ray vs sequential)."""
+        """Benchmarks: `env` (table vs direct mode), `train` (episodes/s by thread count), `sweep` (Ray vs sequential),
+        `pretrain` (detector training and feature extraction frames/s by threads, precision and data path, and a
+        profile of a training step)."""
         from ..bench import bench_env, bench_train_variants
         from ..io import write_json
 
@@ -47,6 +55,7 @@ def register(app: typer.Typer) -> None:
             t.add_row("[bold]ratio[/]", f"[bold]{res['ratio']:,.0f}x[/]")
             t.add_row("max |table - direct|", f"{res['max_abs_difference']:.2e}")
         elif what == "train":
+            threads = threads or "1,0"
             try:
                 counts = [int(x) for x in threads.split(",") if x.strip()]
             except ValueError:
@@ -84,9 +93,77 @@ def register(app: typer.Typer) -> None:
             t.add_row("one after another (s)", f"{res['sequential_s']:.1f}")
             t.add_row("[bold]speed-up[/]", f"[bold]{res['speedup']:.2f}x[/]")
             t.add_row("identical weights and AP per trial", "yes" if res["identical"] else "[red]NO[/]")
+        elif what == "pretrain":
+            res, t = _bench_pretrain(root, dataset, preset, threads or "2,1", precision, data, tables, train_frames,
+                                     steps if steps != 40 else 4, feature_frames, repeats or 3)
         else:
-            raise SchedcpError(f"bench '{what}': expected env, train or sweep")
+            raise SchedcpError(f"bench '{what}': expected env, train, sweep or pretrain")
         write_json(root / dataset / "results" / f"bench_{what}.json", res)
-        console.print(t)
+        for table in (t if isinstance(t, list) else [t]):
+            console.print(table)
         if as_json:
             print(json.dumps(res))
+
+
+def _choices(option: str, value: str, allowed: tuple[str, ...]) -> list[str]:
+    items = [x.strip() for x in value.split(",") if x.strip()]
+    if not items or any(x not in allowed for x in items):
+        raise SchedcpError(f"{option} {value}: expected a comma-separated list of {', '.join(allowed)}")
+    return list(dict.fromkeys(items))
+
+
+def _bench_pretrain(root: Path, dataset: str, preset: str, threads: str, precision: str, data: str, tables: str,
+                    train_frames: int, steps: int, feature_frames: int, repeats: int):
+    from ..bench import bench_pretrain
+    from ..perception.config import PRETRAIN_PRESETS
+
+    try:
+        counts = list(dict.fromkeys(int(x) for x in threads.split(",") if x.strip()))
+    except ValueError:
+        raise SchedcpError(f"--threads {threads}: expected comma-separated positive integers, e.g. 2,1") from None
+    if not counts or any(c < 1 for c in counts):
+        raise SchedcpError(f"--threads {threads}: expected positive integers")
+    if preset not in PRETRAIN_PRESETS:
+        raise SchedcpError(f"--preset {preset}: expected one of {', '.join(PRETRAIN_PRESETS)}")
+    for name, v in (("--repeats", repeats), ("--steps", steps), ("--train-frames", train_frames),
+                    ("--feature-frames", feature_frames)):
+        if v < 1:
+            raise SchedcpError(f"{name} must be at least 1")
+    res = bench_pretrain(root, dataset, preset, threads=counts,
+                         precisions=_choices("--precision", precision, ("float32", "bfloat16")),
+                         data=_choices("--data", data, ("inline", "prefetch")),
+                         tables=_choices("--tables", tables, ("plain", "fast")),
+                         train_frames=train_frames, steps=steps, feature_frames=feature_frames, repeats=repeats)
+    st = res["settings"]
+    out = []
+    for key, title in (("train", f"training step ({st['steps']} steps of {st['batch_size']} frames per repeat)"),
+                       ("features", f"feature extraction incl. subset tables and HDF5 write ({st['feature_frames']} "
+                                    "frames per repeat)")):
+        t = Table(title=f"schedcp bench pretrain: {title}; median of {st['repeats']}, variants interleaved")
+        t.add_column("variant")
+        t.add_column("frames/s", justify="right")
+        t.add_column("runs", justify="right")
+        t.add_column("ratio to the first (before)", justify="right")
+        for r in res[key]:
+            t.add_row(r["variant"], f"{r['frames_per_s']:.2f}", " ".join(f"{x:.2f}" for x in r["runs"]),
+                      f"[bold]{r['ratio']:.2f}x[/]")
+        out.append(t)
+    for p in res["profile"]:
+        t = Table(title=f"where a training step's time goes: {p['variant']} ({p['total_s'] * 1000:.0f} ms per step)")
+        t.add_column("stage")
+        t.add_column("ms", justify="right")
+        t.add_column("share", justify="right")
+        for k, v in p["stages_s"].items():
+            t.add_row(k, f"{v * 1000:.1f}", f"{p['share'][k]:.0%}")
+        out.append(t)
+    fr = res["features"][-1]
+    t = Table(title=f"where a frame of feature extraction goes: {fr['variant']}")
+    t.add_column("stage")
+    t.add_column("ms per frame", justify="right")
+    for k, v in fr["stages_s_per_frame"].items():
+        t.add_row(k, f"{v * 1000:.1f}")
+    one = res["one_time_per_frame_s"]
+    for k, v in one.items():
+        t.add_row(f"(once per training frame) {k}", f"{v * 1000:.1f}")
+    out.append(t)
+    return res, out

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import io
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,23 +48,33 @@ def build_detector(cfg: DetectorConfig, range_m: float, z_range: tuple[float, fl
     return DetectorBundle(model, cfg, grid, anchors, (float(z_range[0]), float(z_range[1])), {})
 
 
+TENSOR_ENTRIES = ("state_dict", "optimizer", "scheduler")  # payload entries holding tensors; the rest is JSON
+
+
 def detector_payload(bundle: DetectorBundle, **extra: Any) -> dict[str, Any]:
-    """The plain-typed dict saved with ``torch.save`` (loadable with ``weights_only=True``)."""
-    return {
+    """The plain-typed dict saved with ``torch.save`` (loadable with ``weights_only=True``): tensors in
+    ``TENSOR_ENTRIES``, everything else JSON-able metadata, passed through one JSON round trip so that equal
+    metadata always pickles to equal bytes (however its objects were built: fresh, or read from a checkpoint)."""
+    meta = {
         "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,
         "package_version": __version__,
         "detector_config": _plain(dataclasses.asdict(bundle.cfg)),
         "range_m": bundle.grid.range_m,
         "z_range": list(bundle.z_range),
-        "state_dict": bundle.model.state_dict(),
-        **extra,
+        **{k: v for k, v in extra.items() if k not in TENSOR_ENTRIES},
     }
+    payload = json.loads(json.dumps(meta))
+    payload["state_dict"] = bundle.model.state_dict()
+    payload.update({k: extra[k] for k in TENSOR_ENTRIES[1:] if k in extra})
+    return payload
 
 
 def save_payload(path: Path, payload: dict[str, Any]) -> Path:
+    buf = io.BytesIO()  # torch names the archive's folder after the file: a buffer keeps the temporary name out
+    torch.save(payload, buf)
     with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+        Path(tmp).write_bytes(buf.getvalue())
         os.chmod(tmp, 0o644)  # mkstemp makes 0600 files; artifacts are meant to be shared
     return path
 

@@ -180,22 +180,25 @@ def prepare_step(frames: list[TrainFrame], cfg: PretrainConfig, rng: np.random.G
     return StepBatch(nb, a, modes, random_cells, images, pillars, targets)
 
 
-def train_step(bundle: DetectorBundle, batch: StepBatch,
-               device: torch.device | str = "cpu") -> tuple[torch.Tensor, dict[str, float]]:
-    """One forward pass on a prepared batch with random partial reception: L_det and its terms."""
-    model = bundle.model
+def scatter_features(batch: StepBatch, f_img: torch.Tensor) -> torch.Tensor:
+    """The encoded sweeps (n, D, H, W) into their (frame, agent) slots: (B, A, D, H, W), zeros where not encoded."""
+    dev = f_img.device
+    bi = torch.tensor([b for b, _ in batch.images], device=dev)
+    ai = torch.tensor([j for _, j in batch.images], device=dev)
+    feats = torch.zeros(batch.num_frames, batch.num_agents, *f_img.shape[1:], device=dev, dtype=f_img.dtype)
+    return feats.index_put((bi, ai), f_img)
+
+
+def received_cells(bundle: DetectorBundle, batch: StepBatch, feats: torch.Tensor) -> torch.Tensor:
+    """(B, A, H, W) received cells of a step: the ego everywhere, per collaborator its mode's cells; "priority"
+    uses the current network's single-agent confidence maps (no gradient)."""
     nb, a, h = batch.num_frames, batch.num_agents, bundle.grid.cells
-    f_img = model.encode(batch.pillars)
-    bi = torch.tensor([b for b, _ in batch.images], device=device)
-    ai = torch.tensor([j for _, j in batch.images], device=device)
-    feats = torch.zeros(nb, a, *f_img.shape[1:], device=device, dtype=f_img.dtype)
-    feats = feats.index_put((bi, ai), f_img)
     received = np.zeros((nb, a, h, h), dtype=bool)
     received[:, 0] = True
     received[:, 1:] = batch.random_cells
     if any(m == "priority" for ms in batch.modes for m, _ in ms):
         with torch.no_grad():
-            cls_single = model.heads(feats.detach().reshape(-1, *feats.shape[2:]))[0]
+            cls_single = bundle.model.heads(feats.detach().reshape(-1, *feats.shape[2:]))[0]
             tau = confidence_map(cls_single).reshape(nb, a, h, h).cpu().numpy()
     for b in range(nb):
         for j, (mode, rate) in enumerate(batch.modes[b]):
@@ -203,8 +206,14 @@ def train_step(bundle: DetectorBundle, batch: StepBatch,
                 received[b, j + 1] = True
             elif mode == "priority":
                 received[b, j + 1] = priority_mask(tau[b, j + 1], tau[b, 0], rate)
-    rec = torch.from_numpy(received).to(device)
-    cls, reg, dr = model.predict(feats, rec)
+    return torch.from_numpy(received).to(feats.device)
+
+
+def train_step(bundle: DetectorBundle, batch: StepBatch) -> tuple[torch.Tensor, dict[str, float]]:
+    """One forward pass on a prepared batch with random partial reception: L_det and its terms."""
+    model = bundle.model
+    feats = scatter_features(batch, model.encode(batch.pillars))
+    cls, reg, dr = model.predict(feats, received_cells(bundle, batch, feats))
     loss, parts = detection_loss(cls, reg, dr, batch.targets, bundle.cfg)
     parts["sweeps"] = float(len(batch.images))
     return loss, parts
@@ -560,7 +569,7 @@ def _run_pretrain(cfg: PretrainConfig, console: Console | None, progress: bool) 
             for step, batch in enumerate(iterate_steps(prepare, n_steps, cfg.prefetch and device.type == "cpu")):
                 tuner.before_step()
                 t_step = time.perf_counter()
-                loss, parts = train_step(bundle, batch, device)
+                loss, parts = train_step(bundle, batch)
                 if not torch.isfinite(loss):
                     raise SchedcpError(f"pretrain: the loss diverged at epoch {epoch + 1} step {step + 1}",
                                        hint="lower --lr and run `schedcp pretrain` again")

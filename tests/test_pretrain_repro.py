@@ -1,0 +1,235 @@
+"""Reproducible and resumable pretraining, the optimised paths beside the plain ones, and ``schedcp bench pretrain``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from conftest_perception import write_frames_fixture
+from schedcp_cli.cli import app
+from schedcp_cli.io import sha256_file
+from schedcp_cli.perception.checkpoint import build_detector, load_detector
+from schedcp_cli.perception.config import detector_config_from_dict, pretrain_preset
+from schedcp_cli.perception.dataset import load_samples, to_train_frame
+from schedcp_cli.perception.features import encode_agents, subset_tables, targets_to_tensors
+from schedcp_cli.perception.model import native_bfloat16, resolve_precision
+
+runner = CliRunner()
+DATASET = "synthetic-tiny"
+
+
+def _cache(root: Path) -> Path:
+    (root / DATASET).mkdir(parents=True)
+    write_frames_fixture(root / DATASET / "frames.h5", num_frames=6, num_collaborators=2)
+    return root
+
+
+def _run(cache: Path, *args: str):
+    return runner.invoke(app, ["pretrain", "--preset", "tiny", "--cache", str(cache), "--device", "cpu", *args])
+
+
+def _weights(root: Path) -> dict[str, torch.Tensor]:
+    return torch.load(root / DATASET / "detector" / "detector.pt", weights_only=True)["state_dict"]
+
+
+def _features(root: Path) -> tuple[str, dict[str, bytes], dict[str, object]]:
+    path = next((root / DATASET).glob("features-*.h5"))
+    data: dict[str, bytes] = {}
+    with h5py.File(path, "r") as h5:
+        h5.visititems(lambda name, obj: data.__setitem__(name, obj[...].tobytes() + str(obj.dtype).encode())
+                      if isinstance(obj, h5py.Dataset) else None)
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in h5.attrs.items()}
+    return path.name, data, attrs
+
+
+def _assert_same_artifacts(a: Path, b: Path) -> None:
+    wa, wb = _weights(a), _weights(b)
+    assert list(wa) == list(wb)
+    for k in wa:
+        assert wa[k].dtype == wb[k].dtype and wa[k].numpy().tobytes() == wb[k].numpy().tobytes(), k
+    # the detector file is a function of config, data and thread count alone (no timings, no absolute paths)
+    assert sha256_file(a / DATASET / "detector" / "detector.pt") == sha256_file(b / DATASET / "detector" / "detector.pt")
+    name_a, data_a, attrs_a = _features(a)
+    name_b, data_b, attrs_b = _features(b)
+    assert name_a == name_b
+    assert sorted(data_a) == sorted(data_b) and len(data_a) > 15
+    for k in data_a:
+        assert data_a[k] == data_b[k], k
+    assert attrs_a == attrs_b
+
+
+def test_two_runs_with_one_seed_are_bit_identical(tmp_path):
+    a, b = _cache(tmp_path / "a"), _cache(tmp_path / "b")
+    for root in (a, b):
+        res = _run(root, "--epochs", "2", "--threads", "2")
+        assert res.exit_code == 0, res.output
+    _assert_same_artifacts(a, b)
+    summary = json.loads((a / DATASET / "results" / "pretrain.json").read_text())
+    assert summary["torch_threads"] == 2 and summary["threads_requested"] == 2
+    # another seed gives another detector (the comparison above can fail)
+    c = _cache(tmp_path / "c")
+    assert _run(c, "--epochs", "2", "--threads", "2", "--seed", "1").exit_code == 0
+    assert any(not torch.equal(x, y) for x, y in zip(_weights(a).values(), _weights(c).values()))
+
+
+def test_prefetching_the_batches_changes_no_bit(tmp_path):
+    a, b = _cache(tmp_path / "a"), _cache(tmp_path / "b")
+    assert _run(a, "--epochs", "2").exit_code == 0
+    assert _run(b, "--epochs", "2", "--no-prefetch").exit_code == 0
+    _assert_same_artifacts(a, b)
+
+
+def test_a_run_killed_after_an_epoch_and_resumed_equals_an_uninterrupted_one(tmp_path, monkeypatch):
+    import schedcp_cli.perception.pretrain as pt
+
+    whole, killed = _cache(tmp_path / "whole"), _cache(tmp_path / "killed")
+    assert _run(whole, "--epochs", "3").exit_code == 0
+    real_save = pt.save_payload
+    calls = {"n": 0}
+
+    def save_then_die(path, payload):
+        real_save(path, payload)
+        calls["n"] += 1
+        if calls["n"] == 2:  # killed right after the second epoch's checkpoint
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(pt, "save_payload", save_then_die)
+    res = _run(killed, "--epochs", "3")
+    assert res.exit_code == 130
+    ck = killed / DATASET / "detector" / "checkpoint.pt"
+    payload = torch.load(ck, weights_only=True)  # tensors and plain metadata only: no pickled objects
+    assert payload["epoch"] == 2
+    monkeypatch.setattr(pt, "save_payload", real_save)
+    res = _run(killed, "--epochs", "3", "--resume")
+    assert res.exit_code == 0, res.output
+    _assert_same_artifacts(whole, killed)
+
+
+def test_threads_are_fixed_unless_auto_is_asked_for(tmp_path):
+    cfg = pretrain_preset("quick")
+    assert cfg.num_threads == 2  # the default: reproducible on a busy or an idle machine
+    root = _cache(tmp_path)
+    res = _run(root, "--threads", "auto")
+    assert res.exit_code == 0, res.output
+    summary = json.loads((root / DATASET / "results" / "pretrain.json").read_text())
+    assert summary["threads_requested"] == "auto"
+    for bad in ("0", "-1", "two"):
+        res = _run(root, "--threads", bad)
+        assert res.exit_code == 2 and "--threads" in res.output and "Traceback" not in res.output
+
+
+def test_bad_precision_is_one_line(tmp_path):
+    res = _run(_cache(tmp_path), "--precision", "float8")
+    assert res.exit_code == 2 and "--precision float8" in res.output and "Traceback" not in res.output
+
+
+# ---------------------------------------------------------------------------------------------- precision
+def _bundle(precision: str):
+    cfg = pretrain_preset("tiny").detector
+    cfg.anchor_size, cfg.anchor_z, cfg.precision = (1.9, 4.5, 1.6), 0.8, precision
+    torch.manual_seed(0)
+    return build_detector(cfg, 32.0, (-1.0, 4.0))
+
+
+def test_precision_is_resolved_when_the_detector_is_built():
+    assert _bundle("auto").cfg.precision == resolve_precision("auto")
+    assert resolve_precision("auto") == ("bfloat16" if native_bfloat16() else "float32")
+    assert _bundle("float32").cfg.precision == "float32"
+    with pytest.raises(ValueError):
+        resolve_precision("float8")
+    # a checkpoint written before the field existed computes in float32
+    assert detector_config_from_dict({"pfn_channels": 8}).precision == "float32"
+
+
+def test_bfloat16_backbone_is_close_to_float32_on_the_same_weights(tmp_path):
+    root = _cache(tmp_path)
+    from schedcp_cli.data.frames import FramesCache
+
+    with FramesCache(root / DATASET / "frames.h5") as frames:
+        s = load_samples(frames, np.arange(2), 1)[1]
+    f32, b16 = _bundle("float32"), _bundle("bfloat16")
+    b16.model.load_state_dict(f32.model.state_dict())
+    f32.model.eval()
+    b16.model.eval()
+    x = encode_agents(f32.model, s.points, s.present)
+    y = encode_agents(b16.model, s.points, s.present)
+    assert y.dtype == torch.float32 and x.shape == y.shape
+    scale = float(x.abs().max())
+    assert scale > 0
+    err = float((x - y).abs().max()) / scale
+    assert 0 < err < 0.05  # bfloat16 has an 8-bit mantissa: different, but close
+
+
+def test_fast_subset_tables_equal_the_plain_ones():
+    b = _bundle("float32")
+    b.model.eval()
+    g = torch.Generator().manual_seed(0)
+    feats = torch.relu(torch.randn(3, b.cfg.feature_channels, 40, 40, generator=g))
+    present = np.array([True, True, False])
+    feats[2] = 0
+    labels = np.zeros((40, 40, 2), np.int8)
+    labels[5, 5, 0] = 1
+    from schedcp_cli.perception.anchors import AnchorTargets
+
+    t = targets_to_tensors([AnchorTargets(labels, np.zeros((40, 40, 2, 7), np.float32), np.zeros((40, 40, 2),
+                                                                                                  np.int64), 1)])
+    plain = subset_tables(b.model, feats, present, t, fast=False)
+    fast = subset_tables(b.model, feats, present, t, fast=True)
+    assert set(plain) == set(fast)
+    for k in plain:
+        np.testing.assert_allclose(fast[k], plain[k], rtol=0, atol=2e-6, err_msg=k)
+    # a non-finite feature of an absent agent falls back to the plain form, which never reads it
+    feats[2, 0, 0, 0] = float("inf")
+    again = subset_tables(b.model, feats, present, t, fast=True)
+    assert all(np.isfinite(v).all() for v in again.values())
+
+
+# ---------------------------------------------------------------------------------------------- the profile
+def test_the_profiled_step_computes_the_training_step(tmp_path):
+    from schedcp_cli.data.frames import FramesCache
+    from schedcp_cli.perception.pretrain import prepare_step, step_rng, train_step
+    from schedcp_cli.perception.throughput import profile_train_step
+
+    root = _cache(tmp_path)
+    cfg = pretrain_preset("tiny")
+    with FramesCache(root / DATASET / "frames.h5") as frames:
+        samples = load_samples(frames, np.arange(4), 1)
+    b = _bundle("float32")
+    b.model.train()
+    tfs = [to_train_frame(s, b.model) for s in samples]
+    batch = prepare_step(tfs[:2], cfg, step_rng(0, 0, 0), b.grid, b.anchors, b.cfg)
+    state = {k: v.clone() for k, v in b.model.state_dict().items()}
+    loss, _ = train_step(b, batch)
+    b.model.zero_grad(set_to_none=True)
+    loss.backward()
+    grads = {n: p.grad.clone() for n, p in b.model.named_parameters() if p.grad is not None}
+    b.model.load_state_dict(state)
+    opt = torch.optim.SGD(b.model.parameters(), lr=0.0)
+    stages, loss2 = profile_train_step(b, batch, opt, grad_clip=0.0)
+    assert float(loss2) == pytest.approx(float(loss.detach()), rel=1e-6)
+    for n, p in b.model.named_parameters():
+        if n in grads:
+            torch.testing.assert_close(p.grad, grads[n], rtol=1e-5, atol=1e-7)
+    assert {"backbone fwd", "backbone bwd", "PFN + scatter fwd", "losses fwd", "optimiser (clip + Adam)"} <= set(stages)
+    assert all(v >= 0 for v in stages.values())
+
+
+def test_bench_pretrain_prints_ratios_and_writes_json(tmp_path):
+    root = _cache(tmp_path)
+    res = runner.invoke(app, ["bench", "pretrain", "--preset", "tiny", "--dataset", DATASET, "--cache", str(root),
+                              "--threads", "1", "--precision", "float32", "--repeats", "1", "--steps", "1",
+                              "--train-frames", "2", "--feature-frames", "1", "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads((root / DATASET / "results" / "bench_pretrain.json").read_text())
+    assert [r["variant"] for r in out["train"]] == ["float32, inline, 1 thr", "float32, prefetch, 1 thr"]
+    assert out["train"][0]["ratio"] == 1.0 and all(r["frames_per_s"] > 0 for r in out["train"] + out["features"])
+    assert len(out["features"]) == 2 and out["profile"][0]["stages_s"]
+    assert "ratio to the first" in res.output and "where a training step's time goes" in res.output
+    bad = runner.invoke(app, ["bench", "pretrain", "--dataset", DATASET, "--cache", str(root), "--data", "disk"])
+    assert bad.exit_code == 2 and "--data disk" in bad.output and "Traceback" not in bad.output
