@@ -15,6 +15,7 @@ from conftest_perception import write_frames_fixture
 from schedcp_cli.cli import app
 from schedcp_cli.io import sha256_file
 from schedcp_cli.perception.checkpoint import load_detector
+from schedcp_cli.perception.decode import sigmoid
 from schedcp_cli.perception.features import (FeaturesCache, fuse_and_predict_direct, gather_subset_tables,
                                              received_subset_index, targets_to_tensors)
 
@@ -65,6 +66,7 @@ def test_pretrain_writes_every_artifact(trained):
         assert h5["features/F"].chunks[0] == 1
         assert h5["tables/tau_e"].shape[:2] == (6, 4) and h5["tables/tau_e"].dtype == np.float32
         assert h5["tables/reg"].shape[-2:] == (2, 7)
+        assert all(h5[f"tables/{k}"].compression == "lzf" for k in h5["tables"])  # lossless, see zero_undecodable
         assert h5["selection/order"].shape == (6, 2, 40 * 40)
         assert h5.attrs["detector_sha256"] == sha256_file(d / "detector" / "detector.pt")
         assert h5.attrs["frames_input_hash"] == "fixture-0-6"
@@ -87,8 +89,11 @@ def test_feature_tables_equal_direct_mode_on_the_written_cache(trained):
             gathered = gather_subset_tables(tables, received_subset_index(received))
             for k in ("tau_e", "l_cls", "l_loc", "l_dir", "cls"):
                 worst = max(worst, float(np.abs(direct[k] - gathered[k]).max()))
-            # float16-stored head outputs agree to their precision
-            assert np.abs(direct["reg"] - gathered["reg"]).max() < 2e-2
+            # float16-stored head outputs agree to their precision wherever a detection can be decoded, and are
+            # zero (never read) elsewhere
+            keep = sigmoid(gathered["cls"]) >= bundle.cfg.score_threshold
+            assert np.abs(direct["reg"] - gathered["reg"])[keep].max(initial=0.0) < 2e-2
+            assert not gathered["reg"][~keep].any() and not gathered["dir"][~keep].any()
             # order is tau_j^2 (1 - tau_e) descending
             pr = fc.h5["selection/priority"][row]
             order = fc.order(row)

@@ -190,6 +190,31 @@ def test_fast_subset_tables_equal_the_plain_ones():
     assert all(np.isfinite(v).all() for v in again.values())
 
 
+def test_zeroing_undecodable_anchors_changes_no_detection():
+    import dataclasses
+
+    from schedcp_cli.perception.decode import decode_detections
+    from schedcp_cli.perception.features import (gather_subset_tables, received_subset_index,
+                                                 zero_undecodable)
+
+    b = _bundle("float32")
+    b.model.eval()
+    g = torch.Generator().manual_seed(1)
+    feats = torch.relu(torch.randn(3, b.cfg.feature_channels, 40, 40, generator=g))
+    tables = subset_tables(b.model, feats, np.array([True, True, True]))
+    scores = 1 / (1 + np.exp(-tables["cls"]))
+    cfg = dataclasses.replace(b.cfg, score_threshold=float(np.quantile(scores, 0.9)))  # 10 % of anchors decodable
+    zeroed = zero_undecodable(tables, cfg.score_threshold)
+    assert (zeroed["reg"] == 0).mean() > 0.8 and np.array_equal(zeroed["cls"], tables["cls"])
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        s = received_subset_index(rng.random((2, 40, 40)) < 0.5)
+        full, kept = gather_subset_tables(tables, s), gather_subset_tables(zeroed, s)
+        d1 = decode_detections(full["cls"], full["reg"], full["dir"], b.anchors, cfg)
+        d2 = decode_detections(kept["cls"], kept["reg"], kept["dir"], b.anchors, cfg)
+        assert len(d1) > 0 and np.array_equal(d1.boxes, d2.boxes) and np.array_equal(d1.scores, d2.scores)
+
+
 # ---------------------------------------------------------------------------------------------- the profile
 def test_the_profiled_step_computes_the_training_step(tmp_path):
     from schedcp_cli.data.frames import FramesCache

@@ -186,6 +186,21 @@ def subset_tables(model: CollaborativeDetector, feats: torch.Tensor, present: np
     return {k: v.float().cpu().numpy() for k, v in out.items()}
 
 
+def zero_undecodable(tables: dict[str, np.ndarray], score_threshold: float) -> dict[str, np.ndarray]:
+    """The tables with ``reg`` and ``dir`` set to 0 at every (subset, cell, anchor) whose stored class logit is below
+    the score threshold. Decoding (:func:`decode.decode_detections`) only ever reads anchors at or above it, so
+    detections and AP are unchanged bit for bit, and the zeros compress to almost nothing: the two tables were
+    about half of the cache."""
+    from .decode import sigmoid
+
+    keep = sigmoid(np.asarray(tables["cls"], np.float32)) >= score_threshold  # (S, H, W, A), as decode computes it
+    out = dict(tables)
+    for key in ("reg", "dir"):
+        if key in tables:
+            out[key] = np.where(keep[..., None], tables[key], np.zeros((), dtype=tables[key].dtype))
+    return out
+
+
 def gather_subset_tables(tables: dict[str, np.ndarray], subset_index: np.ndarray) -> dict[str, np.ndarray]:
     """Per-cell lookup: ``tables[k]`` (S, H, W, ...) and ``subset_index`` (H, W) -> (H, W, ...) per key."""
     h, w = subset_index.shape
@@ -239,15 +254,16 @@ class FeaturesWriter:
             h5.attrs[k] = v
 
         def ds(name: str, shape: tuple[int, ...], dtype: str, chunks: tuple[int, ...] | None = None,
-               compression: str | None = None) -> None:
+               compression: str | None = None, shuffle: bool = False) -> None:
             ok = all(x > 0 for x in shape)  # HDF5 cannot chunk an empty dimension (N = 0 collaborators)
-            h5.create_dataset(name, shape, dtype, chunks=chunks if ok else None, compression=compression if ok else None)
+            h5.create_dataset(name, shape, dtype, chunks=chunks if ok else None, compression=compression if ok else None,
+                              shuffle=shuffle and ok)
         ds("frames/index", (fr,), "int64")
         ds("frames/split", (fr,), "uint8")
         ds("frames/present", (fr, a), "bool")
         ds("features/F", (fr, a, d, h, h), "float16", chunks=(1, a, d, h, h), compression="lzf")
-        ds("features/tau0", (fr, a, h, h), "float32", chunks=(1, a, h, h))
-        ds("selection/priority", (fr, n, h, h), "float32", chunks=(1, n, h, h))
+        ds("features/tau0", (fr, a, h, h), "float32", chunks=(1, a, h, h), compression="lzf", shuffle=True)
+        ds("selection/priority", (fr, n, h, h), "float32", chunks=(1, n, h, h), compression="lzf", shuffle=True)
         ds("selection/order", (fr, n, h * h), "int32", chunks=(1, n, h * h))
         ds("targets/labels", (fr, h, h, num_anchors), "int8", chunks=(1, h, h, num_anchors), compression="lzf")
         ds("targets/reg", (fr, h, h, num_anchors, 7), "float32", chunks=(1, h, h, num_anchors, 7),
@@ -255,12 +271,17 @@ class FeaturesWriter:
         ds("targets/dir", (fr, h, h, num_anchors), "int8", chunks=(1, h, h, num_anchors), compression="lzf")
         ds("targets/num_pos", (fr,), "int32")
         if with_tables:
+            # all lossless: lzf, with the byte shuffle where it helps (dense float32 maps; not the mostly-zero loss
+            # maps, nor reg / dir, zero wherever no detection can be decoded: see zero_undecodable)
             for key in ("tau_e", "l_cls", "l_loc", "l_dir"):
-                ds(f"tables/{key}", (fr, s, h, h), TABLE_DTYPES[key], chunks=(1, s, h, h),
-                   compression="lzf" if key in ("l_loc", "l_dir") else None)
-            ds("tables/cls", (fr, s, h, h, num_anchors), TABLE_DTYPES["cls"], chunks=(1, s, h, h, num_anchors))
-            ds("tables/reg", (fr, s, h, h, num_anchors, 7), TABLE_DTYPES["reg"], chunks=(1, s, h, h, num_anchors, 7))
-            ds("tables/dir", (fr, s, h, h, num_anchors, 2), TABLE_DTYPES["dir"], chunks=(1, s, h, h, num_anchors, 2))
+                ds(f"tables/{key}", (fr, s, h, h), TABLE_DTYPES[key], chunks=(1, s, h, h), compression="lzf",
+                   shuffle=key in ("tau_e", "l_cls"))
+            ds("tables/cls", (fr, s, h, h, num_anchors), TABLE_DTYPES["cls"], chunks=(1, s, h, h, num_anchors),
+               compression="lzf", shuffle=True)
+            ds("tables/reg", (fr, s, h, h, num_anchors, 7), TABLE_DTYPES["reg"], chunks=(1, s, h, h, num_anchors, 7),
+               compression="lzf")
+            ds("tables/dir", (fr, s, h, h, num_anchors, 2), TABLE_DTYPES["dir"], chunks=(1, s, h, h, num_anchors, 2),
+               compression="lzf")
 
     def write(self, i: int, rec: FrameRecord) -> None:
         h5 = self.h5

@@ -176,9 +176,9 @@ def transform_boxes(boxes: np.ndarray, t: int) -> np.ndarray:
     return b
 
 
-def _conv(ci: int, co: int, k: int = 3, s: int = 1) -> nn.Sequential:
+def _conv_bn_relu(ci: int, co: int, k: int = 3, s: int = 1, inplace: bool = True) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(ci, co, k, s, padding=k // 2 if k % 2 else 0, bias=False),
-                         nn.BatchNorm2d(co, eps=1e-3, momentum=0.01), nn.ReLU(inplace=True))
+                         nn.BatchNorm2d(co, eps=1e-3, momentum=0.01), nn.ReLU(inplace=inplace))
 
 
 class Backbone(nn.Module):
@@ -187,6 +187,12 @@ class Backbone(nn.Module):
 
     def __init__(self, cfg: DetectorConfig):
         super().__init__()
+        # an in-place ReLU on a bfloat16 channels-last tensor takes a slow path in torch 2.x on the CPU (about 5x
+        # the out-of-place one); the values are the same either way
+        ip = cfg.precision != "bfloat16"
+
+        def _conv(ci: int, co: int, k: int = 3, s: int = 1) -> nn.Sequential:
+            return _conv_bn_relu(ci, co, k, s, inplace=ip)
         self.blocks = nn.ModuleList()
         self.resample = nn.ModuleList()
         ci = cfg.pfn_channels
@@ -202,7 +208,7 @@ class Backbone(nn.Module):
                 k = stride // cfg.stride
                 self.resample.append(nn.Sequential(
                     nn.ConvTranspose2d(co, cfg.up_channels, k, k, bias=False),
-                    nn.BatchNorm2d(cfg.up_channels, eps=1e-3, momentum=0.01), nn.ReLU(inplace=True)))
+                    nn.BatchNorm2d(cfg.up_channels, eps=1e-3, momentum=0.01), nn.ReLU(inplace=ip)))
             else:
                 self.resample.append(_conv(co, cfg.up_channels, 1, 1))
             ci = co

@@ -38,7 +38,7 @@ from .config import DetectorConfig, PretrainConfig, training_signature
 from .dataset import FrameSample, TrainFrame, load_samples, sample_symmetry, to_train_frame
 from .evaluation import evaluate_features
 from .features import (FEATURES_SCHEMA_VERSION, FeaturesCache, FeaturesWriter, FrameRecord, encode_agents,
-                       selection_order, selection_priority, subset_tables, targets_to_tensors)
+                       selection_order, selection_priority, subset_tables, targets_to_tensors, zero_undecodable)
 from .losses import TargetTensors, detection_loss
 from .model import PillarTensors, batch_pillars, confidence_map, transform_boxes
 
@@ -414,7 +414,8 @@ def frame_record(bundle: DetectorBundle, s: FrameSample, split: int, with_tables
     targets = assign_targets(bundle.anchors, s.boxes, s.ignore, bundle.cfg)
     tables = None
     if with_tables:
-        tables = subset_tables(model, feats, s.present, targets_to_tensors([targets], feats.device))
+        tables = zero_undecodable(subset_tables(model, feats, s.present, targets_to_tensors([targets], feats.device)),
+                                  bundle.cfg.score_threshold)
     return FrameRecord(index=s.index, split=split, present=s.present, feats=feats.cpu().numpy().astype(np.float16),
                        tau0=tau0.astype(np.float32), priority=prio, order=selection_order(prio), targets=targets,
                        boxes=s.boxes, ignore=s.ignore, tables=tables)

@@ -25,7 +25,7 @@ from .checkpoint import DetectorBundle, build_detector
 from .config import PretrainConfig
 from .dataset import FrameSample, TrainFrame, load_samples, to_train_frame
 from .features import (FeaturesWriter, FrameRecord, encode_agents, selection_order, selection_priority,
-                       subset_tables, targets_to_tensors)
+                       subset_tables, targets_to_tensors, zero_undecodable)
 from .losses import detection_loss
 from .model import confidence_map, native_bfloat16
 from .pretrain import (StepBatch, anchor_from_gt, iterate_steps, prepare_step, received_cells, scatter_features,
@@ -130,7 +130,8 @@ def frame_record_timed(bundle: DetectorBundle, s: FrameSample, split: int, fast_
         t = tick("tau0 and selection order", t)
         targets = assign_targets(bundle.anchors, s.boxes, s.ignore, bundle.cfg)
         t = tick("anchor targets", t)
-        tables = subset_tables(model, feats, s.present, targets_to_tensors([targets]), fast=fast_tables)
+        tables = zero_undecodable(subset_tables(model, feats, s.present, targets_to_tensors([targets]),
+                                                fast=fast_tables), bundle.cfg.score_threshold)
         tick("subset tables", t)
     return FrameRecord(index=s.index, split=split, present=s.present, feats=feats.numpy().astype(np.float16),
                        tau0=tau0.astype(np.float32), priority=prio, order=order, targets=targets,
