@@ -65,9 +65,10 @@ def register(app: typer.Typer) -> None:
         seed: Optional[int] = typer.Option(None, "--seed", help="Random seed."),
         device: str = typer.Option("auto", "--device", help="auto | cpu | cuda (CUDA used when present)."),
         resume: bool = typer.Option(False, "--resume", help="Continue from detector/checkpoint.pt."),
-        threads: str = typer.Option("2", "--threads",
-                                    help="Torch CPU threads, fixed (reproducible), or auto: the faster of 1 and all "
-                                         "cores, re-measured as it runs (not reproducible)."),
+        threads: Optional[str] = typer.Option(None, "--threads",
+                                              help="Torch CPU threads, fixed (reproducible; default 2), or auto: the "
+                                                   "faster of 1 and all cores, re-measured as it runs (not "
+                                                   "reproducible)."),
         precision: str = typer.Option("auto", "--precision",
                                       help="Backbone convolutions: auto (bfloat16 where the CPU/GPU has it natively), "
                                            "float32 or bfloat16."),
@@ -77,9 +78,10 @@ def register(app: typer.Typer) -> None:
                                                 help="Cap on steps per epoch (smoke tests)."),
     ) -> None:
         """Train PointPillars + per-cell fusion with random partial reception; write the features cache and AP."""
+        n_threads = None if threads is None else parse_threads(threads)
         cfg = pretrain_preset(preset, dataset=dataset, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
-                              device=device, resume=resume, num_threads=parse_threads(threads),
-                              max_steps_per_epoch=max_steps, prefetch=prefetch)
+                              device=device, resume=resume, num_threads=n_threads, max_steps_per_epoch=max_steps,
+                              prefetch=prefetch)
         if precision not in PRECISIONS:
             raise SchedcpError(f"--precision {precision}: expected one of {', '.join(PRECISIONS)}")
         cfg.detector.precision = precision
