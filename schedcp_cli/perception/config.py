@@ -115,7 +115,8 @@ def pretrain_preset(name: str, **overrides: Any) -> PretrainConfig:
     if name == "quick":
         cfg = PretrainConfig(dataset="synthetic-quick", preset="quick")
     elif name == "paper":
-        cfg = PretrainConfig(dataset="synthetic-paper", preset="paper", epochs=20, batch_size=4, lr=2e-3)
+        # 10.7x the quick preset's training frames: 4 epochs are 2,574 updates, 3.6x the quick preset's 720
+        cfg = PretrainConfig(dataset="synthetic-paper", preset="paper", epochs=4, batch_size=4, lr=2e-3)
     elif name == "tiny":
         cfg = PretrainConfig(
             dataset="synthetic-tiny", preset="tiny", epochs=1, batch_size=2, max_steps_per_epoch=2,

@@ -41,7 +41,7 @@ class PillarFeatureNet(nn.Module):
             x = torch.relu(self.norm(self.linear(pillars.features)))
             pooled = _segment_max(x, pillars.lengths)
             out = torch.zeros(n * n_side * n_side, self.channels, dtype=pooled.dtype, device=dev)
-            out = out.index_put((pillars.canvas_index,), pooled)
+            out.index_put_((pillars.canvas_index,), pooled)  # in place: no copy of the (mostly empty) canvas
         else:
             out = torch.zeros(n * n_side * n_side, self.channels, dtype=torch.float32, device=dev)
         # (n, Hp, Wp, C) viewed as (n, C, Hp, Wp): a channels-last tensor, as the convolutions like it
