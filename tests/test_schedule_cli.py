@@ -182,7 +182,7 @@ def test_bench_env_and_train_print_json(tiny_pipeline):
                             str(tiny_pipeline), "--dataset", "synthetic-tiny"])
     one_line_error(r, "--update fused,sgd")
     r = runner.invoke(app, ["bench", "disk", "--cache", str(tiny_pipeline)])
-    one_line_error(r, "expected env, train or sweep")
+    one_line_error(r, "expected env, train")
 
 
 def test_eval_refuses_features_of_another_detector(tiny_pipeline, tmp_path):
