@@ -125,10 +125,15 @@ def _received_slots(received_collab: torch.Tensor, present: torch.Tensor) -> tor
 def fuse_subsets(feats: torch.Tensor, logits: torch.Tensor, received: torch.Tensor) -> torch.Tensor:
     """F_f of one frame for several received sets at once, as one contraction over the agents: ``feats`` (A, D, H, W)
     finite, ``logits`` (1, A, H, W), ``received`` (S, A, H, W) -> (S, D, H, W). Equal (to float round-off) to
-    :meth:`PixelWeightedFusion.combine` on the expanded inputs, without materialising (S, A, D, H, W)."""
+    :meth:`PixelWeightedFusion.combine` on the expanded inputs, without materialising (S, A, D, H, W): a weighted sum
+    over the A agents in (S, H, W, D) layout."""
     masked = logits.expand_as(received).masked_fill(~received, float("-inf"))
-    weights = torch.softmax(masked, dim=1)  # (S, A, H, W), exactly 0 where not received
-    return torch.einsum("sahw,adhw->sdhw", weights, feats)
+    weights = torch.softmax(masked, dim=1).permute(0, 2, 3, 1)  # (S, H, W, A), exactly 0 where not received
+    f = feats.permute(0, 2, 3, 1).contiguous()  # (A, H, W, D)
+    out = weights[..., 0, None] * f[0]
+    for a in range(1, f.shape[0]):
+        out.addcmul_(weights[..., a, None], f[a])
+    return out.permute(0, 3, 1, 2)  # (S, D, H, W) in channels-last memory, as the heads' convolutions like it
 
 
 def _outputs(model: CollaborativeDetector, feats: torch.Tensor, logits: torch.Tensor, rec: torch.Tensor,
