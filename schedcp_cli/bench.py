@@ -171,7 +171,7 @@ def bench_sweep(cache_root: Path, dataset: str = "synthetic-quick", trials: int 
 def bench_pretrain(cache_root: Path, dataset: str = "synthetic-quick", preset: str = "quick",
                    threads: list[int] = (2, 1), precisions: list[str] = ("float32", "bfloat16"),
                    data: list[str] = ("inline", "prefetch"), tables: list[str] = ("plain", "fast"),
-                   train_frames: int = 32, steps: int = 4, feature_frames: int = 6, repeats: int = 3) -> dict[str, Any]:
+                   train_frames: int = 32, steps: int = 3, feature_frames: int = 6, repeats: int = 5) -> dict[str, Any]:
     """``schedcp pretrain``'s training step and feature extraction, frames/s per variant side by side in one run
     (medians of ``repeats``, variants interleaved), ratios to the first variant (float32, inline data, plain tables,
     ``threads[0]`` threads: the code path before the optimisations), and a profile of a training step's stages."""

@@ -255,6 +255,8 @@ def test_bench_pretrain_prints_ratios_and_writes_json(tmp_path):
     assert [r["variant"] for r in out["train"]] == ["float32, inline, 1 thr", "float32, prefetch, 1 thr"]
     assert out["train"][0]["ratio"] == 1.0 and all(r["frames_per_s"] > 0 for r in out["train"] + out["features"])
     assert len(out["features"]) == 2 and out["profile"][0]["stages_s"]
-    assert "ratio to the first" in res.output and "where a training step's time goes" in res.output
+    text = " ".join(res.output.split())
+    assert "schedcp bench pretrain: training step" in text and "where a training step's time goes" in text
+    assert all(r["best"] >= r["frames_per_s"] for r in out["train"]) and out["train"][0]["best_ratio"] == 1.0
     bad = runner.invoke(app, ["bench", "pretrain", "--dataset", DATASET, "--cache", str(root), "--data", "disk"])
     assert bad.exit_code == 2 and "--data disk" in bad.output and "Traceback" not in bad.output

@@ -21,8 +21,8 @@ def register(app: typer.Typer) -> None:
         what: str = typer.Argument(..., help="env (table vs direct environment), train (DDQN throughput), sweep (Ray vs one after another) or pretrain (detector training and feature extraction)."),
         dataset: str = typer.Option("synthetic-quick", "--dataset"),
         frames: int = typer.Option(8, "--frames", help="env: episodes of the direct mode."),
-        steps: int = typer.Option(40, "--steps", help="env: slots per timed run (40 = a whole 200 ms interval)."),
-        repeats: Optional[int] = typer.Option(None, "--repeats", help="env / train: timed repeats, the median is reported (default 5 / 1)."),
+        steps: int = typer.Option(40, "--steps", help="env: slots per timed run (40 = a whole 200 ms interval); pretrain: optimiser steps per timed run (default 3)."),
+        repeats: Optional[int] = typer.Option(None, "--repeats", help="env / train / pretrain: timed repeats, the median is reported (default 5 / 1 / 5)."),
         batch: int = typer.Option(512, "--batch", help="env: episodes the table-driven environment steps at once."),
         episodes: int = typer.Option(3000, "--episodes", help="train: episodes to time."),
         reward: str = typer.Option("label-free", "--reward", help="train / sweep: label-free or label."),
@@ -95,7 +95,7 @@ def register(app: typer.Typer) -> None:
             t.add_row("identical weights and AP per trial", "yes" if res["identical"] else "[red]NO[/]")
         elif what == "pretrain":
             res, t = _bench_pretrain(root, dataset, preset, threads or "2,1", precision, data, tables, train_frames,
-                                     steps if steps != 40 else 4, feature_frames, repeats or 3)
+                                     steps if steps != 40 else 3, feature_frames, repeats or 5)
         else:
             raise SchedcpError(f"bench '{what}': expected env, train, sweep or pretrain")
         write_json(root / dataset / "results" / f"bench_{what}.json", res)
@@ -144,9 +144,10 @@ def _bench_pretrain(root: Path, dataset: str, preset: str, threads: str, precisi
         t.add_column("frames/s", justify="right")
         t.add_column("runs", justify="right")
         t.add_column("ratio to the first (before)", justify="right")
+        t.add_column("best run, its ratio", justify="right")
         for r in res[key]:
             t.add_row(r["variant"], f"{r['frames_per_s']:.2f}", " ".join(f"{x:.2f}" for x in r["runs"]),
-                      f"[bold]{r['ratio']:.2f}x[/]")
+                      f"[bold]{r['ratio']:.2f}x[/]", f"{r['best']:.2f}, {r['best_ratio']:.2f}x")
         out.append(t)
     for p in res["profile"]:
         t = Table(title=f"where a training step's time goes: {p['variant']} ({p['total_s'] * 1000:.0f} ms per step)")

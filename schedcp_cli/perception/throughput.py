@@ -216,8 +216,8 @@ def _median_dicts(ds: list[dict[str, float]]) -> dict[str, float]:
 
 
 def bench_pretrain(frames: FramesCache, cfg: PretrainConfig, train_variants: list[TrainVariant],
-                   feature_variants: list[FeatureVariant], train_frames: int = 32, steps: int = 4,
-                   feature_frames: int = 6, repeats: int = 3, profile_steps: int = 3) -> dict[str, Any]:
+                   feature_variants: list[FeatureVariant], train_frames: int = 32, steps: int = 3,
+                   feature_frames: int = 6, repeats: int = 5, profile_steps: int = 3) -> dict[str, Any]:
     """Every variant timed ``repeats`` times, interleaved, in this process; ratios are to the first variant of each
     table (the code path before the optimisations: float32, inline data, plain tables)."""
     threads_before = torch.get_num_threads()
@@ -259,11 +259,14 @@ def _bench(frames, cfg, train_variants, feature_variants, n_train, steps, n_feat
             feat_clock[v].append({k: s / len(feat_samples) for k, s in clock.items()})
 
     def table(runs: dict, key: str) -> list[dict[str, Any]]:
+        # the median is the figure; the best repeat is shown beside it, as on a shared machine a repeat that
+        # happened to run alone is the closest to an idle one
         out = []
-        first = statistics.median(next(iter(runs.values())))
+        first = next(iter(runs.values()))
         for v, r in runs.items():
             med = statistics.median(r)
-            out.append({"variant": v.label, **dataclasses.asdict(v), key: med, "runs": r, "ratio": med / first})
+            out.append({"variant": v.label, **dataclasses.asdict(v), key: med, "runs": r,
+                        "ratio": med / statistics.median(first), "best": max(r), "best_ratio": max(r) / max(first)})
         return out
 
     res: dict[str, Any] = {
