@@ -1,7 +1,8 @@
 """``run_pretrain``: train the detector with random partial reception, write the features cache, evaluate AP.
 
 Artifacts under ``<cache>/<dataset>/``:
-  detector/checkpoint.pt    every epoch (atomic): weights, optimiser, schedule, RNG, history (for --resume)
+  detector/checkpoint.pt    every epoch (atomic): weights, optimiser, schedule, history (for an exact --resume:
+                            every random stream is derived from the seed, the epoch and the step)
   detector/detector.pt      the trained detector (weights + config + anchors), what later stages load
   features-<hash>.h5        F_j, tau_j^0, selection orders, targets, GT and the 2^N subset tables
   results/pretrain.json     AP@0.5 / AP@0.7 for no / full / partial_30 collaboration, timings, provenance
