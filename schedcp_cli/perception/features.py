@@ -124,12 +124,29 @@ def _received_slots(received_collab: torch.Tensor, present: torch.Tensor) -> tor
     return rec & present.view(1, -1, 1, 1)
 
 
+def fuse_subsets(feats: torch.Tensor, logits: torch.Tensor, received: torch.Tensor) -> torch.Tensor:
+    """F_f of one frame for several received sets at once, as one contraction over the agents: ``feats`` (A, D, H, W)
+    finite, ``logits`` (1, A, H, W), ``received`` (S, A, H, W) -> (S, D, H, W). Equal (to float round-off) to
+    :meth:`PixelWeightedFusion.combine` on the expanded inputs, without materialising (S, A, D, H, W): a weighted sum
+    over the A agents in (S, H, W, D) layout."""
+    masked = logits.expand_as(received).masked_fill(~received, float("-inf"))
+    weights = torch.softmax(masked, dim=1).permute(0, 2, 3, 1)  # (S, H, W, A), exactly 0 where not received
+    f = feats.permute(0, 2, 3, 1).contiguous()  # (A, H, W, D)
+    out = weights[..., 0, None] * f[0]
+    for a in range(1, f.shape[0]):
+        out.addcmul_(weights[..., a, None], f[a])
+    return out.permute(0, 3, 1, 2)  # (S, D, H, W) in channels-last memory, as the heads' convolutions like it
+
+
 def _outputs(model: CollaborativeDetector, feats: torch.Tensor, logits: torch.Tensor, rec: torch.Tensor,
-             targets: TargetTensors | None) -> dict[str, torch.Tensor]:
+             targets: TargetTensors | None, fast: bool = False) -> dict[str, torch.Tensor]:
     s = rec.shape[0]
-    fx = feats.unsqueeze(0).expand(s, *feats.shape)
-    lx = logits.expand(s, *logits.shape[1:])
-    fused = PixelWeightedFusion.combine(fx, lx, rec)
+    if fast and bool(torch.isfinite(feats).all()):
+        fused = fuse_subsets(feats, logits, rec)
+    else:  # the plain form: unreceived features are never read, even when not finite
+        fx = feats.unsqueeze(0).expand(s, *feats.shape)
+        lx = logits.expand(s, *logits.shape[1:])
+        fused = PixelWeightedFusion.combine(fx, lx, rec)
     cls, reg, dr = model.heads(fused)
     out = {"cls": cls, "reg": reg, "dir": dr, "tau_e": confidence_map(cls)}
     if targets is not None:
@@ -158,10 +175,11 @@ def fuse_and_predict_direct(model: CollaborativeDetector, feats: torch.Tensor, r
 
 @torch.no_grad()
 def subset_tables(model: CollaborativeDetector, feats: torch.Tensor, present: np.ndarray,
-                  targets: TargetTensors | None = None) -> dict[str, np.ndarray]:
+                  targets: TargetTensors | None = None, fast: bool = True) -> dict[str, np.ndarray]:
     """Exact per-cell subset tables of one frame: for all 2^N received sets at once, the direct mode's outputs,
     shapes (S, H, W[, A[, k]]), float32. Entry [s, y, x] equals the direct mode at cell (y, x) for any masks whose
-    received set at (y, x) is s."""
+    received set at (y, x) is s. ``fast``: the fusion as one contraction (:func:`fuse_subsets`) rather than the plain
+    masked sum over (S, A, D, H, W); equal to float round-off (tested)."""
     dev = feats.device
     n = feats.shape[0] - 1
     member = torch.as_tensor(subset_membership(n), device=dev)  # (S, N)
@@ -171,8 +189,23 @@ def subset_tables(model: CollaborativeDetector, feats: torch.Tensor, present: np
     rec = _received_slots(rec_c, pres)
     safe = torch.where(pres.view(-1, 1, 1, 1), feats, torch.zeros((), device=dev))
     logits = model.fusion.pair_logits(safe.unsqueeze(0))
-    out = _outputs(model, safe, logits, rec, targets)
+    out = _outputs(model, safe, logits, rec, targets, fast=fast)
     return {k: v.float().cpu().numpy() for k, v in out.items()}
+
+
+def zero_undecodable(tables: dict[str, np.ndarray], score_threshold: float) -> dict[str, np.ndarray]:
+    """The tables with ``reg`` and ``dir`` set to 0 at every (subset, cell, anchor) whose stored class logit is below
+    the score threshold. Decoding (:func:`decode.decode_detections`) only ever reads anchors at or above it, so
+    detections and AP are unchanged bit for bit, and the zeros compress to almost nothing: the two tables were
+    about half of the cache."""
+    from .decode import sigmoid
+
+    keep = sigmoid(np.asarray(tables["cls"], np.float32)) >= score_threshold  # (S, H, W, A), as decode computes it
+    out = dict(tables)
+    for key in ("reg", "dir"):
+        if key in tables:
+            out[key] = np.where(keep[..., None], tables[key], np.zeros((), dtype=tables[key].dtype))
+    return out
 
 
 def gather_subset_tables(tables: dict[str, np.ndarray], subset_index: np.ndarray) -> dict[str, np.ndarray]:
@@ -233,16 +266,16 @@ class FeaturesWriter:
             h5.attrs[k] = v
 
         def ds(name: str, shape: tuple[int, ...], dtype: str, chunks: tuple[int, ...] | None = None,
-               compression: str | None = None) -> None:
+               compression: str | None = None, shuffle: bool = False) -> None:
             ok = all(x > 0 for x in shape)  # HDF5 cannot chunk an empty dimension (N = 0 collaborators)
             create_dataset(h5, name, shape=shape, dtype=dtype, chunks=chunks if ok else None,
-                           compression=compression if ok else None)
+                           compression=compression if ok else None, shuffle=shuffle and ok)
         ds("frames/index", (fr,), "int64")
         ds("frames/split", (fr,), "uint8")
         ds("frames/present", (fr, a), "bool")
         ds("features/F", (fr, a, d, h, h), "float16", chunks=(1, a, d, h, h), compression="lzf")
-        ds("features/tau0", (fr, a, h, h), "float32", chunks=(1, a, h, h))
-        ds("selection/priority", (fr, n, h, h), "float32", chunks=(1, n, h, h))
+        ds("features/tau0", (fr, a, h, h), "float32", chunks=(1, a, h, h), compression="lzf", shuffle=True)
+        ds("selection/priority", (fr, n, h, h), "float32", chunks=(1, n, h, h), compression="lzf", shuffle=True)
         ds("selection/order", (fr, n, h * h), "int32", chunks=(1, n, h * h))
         ds("targets/labels", (fr, h, h, num_anchors), "int8", chunks=(1, h, h, num_anchors), compression="lzf")
         ds("targets/reg", (fr, h, h, num_anchors, 7), "float32", chunks=(1, h, h, num_anchors, 7),
@@ -250,12 +283,17 @@ class FeaturesWriter:
         ds("targets/dir", (fr, h, h, num_anchors), "int8", chunks=(1, h, h, num_anchors), compression="lzf")
         ds("targets/num_pos", (fr,), "int32")
         if with_tables:
+            # all lossless: lzf, with the byte shuffle where it helps (dense float32 maps; not the mostly-zero loss
+            # maps, nor reg / dir, zero wherever no detection can be decoded: see zero_undecodable)
             for key in ("tau_e", "l_cls", "l_loc", "l_dir"):
-                ds(f"tables/{key}", (fr, s, h, h), TABLE_DTYPES[key], chunks=(1, s, h, h),
-                   compression="lzf" if key in ("l_loc", "l_dir") else None)
-            ds("tables/cls", (fr, s, h, h, num_anchors), TABLE_DTYPES["cls"], chunks=(1, s, h, h, num_anchors))
-            ds("tables/reg", (fr, s, h, h, num_anchors, 7), TABLE_DTYPES["reg"], chunks=(1, s, h, h, num_anchors, 7))
-            ds("tables/dir", (fr, s, h, h, num_anchors, 2), TABLE_DTYPES["dir"], chunks=(1, s, h, h, num_anchors, 2))
+                ds(f"tables/{key}", (fr, s, h, h), TABLE_DTYPES[key], chunks=(1, s, h, h), compression="lzf",
+                   shuffle=key in ("tau_e", "l_cls"))
+            ds("tables/cls", (fr, s, h, h, num_anchors), TABLE_DTYPES["cls"], chunks=(1, s, h, h, num_anchors),
+               compression="lzf", shuffle=True)
+            ds("tables/reg", (fr, s, h, h, num_anchors, 7), TABLE_DTYPES["reg"], chunks=(1, s, h, h, num_anchors, 7),
+               compression="lzf")
+            ds("tables/dir", (fr, s, h, h, num_anchors, 2), TABLE_DTYPES["dir"], chunks=(1, s, h, h, num_anchors, 2),
+               compression="lzf")
 
     def write(self, i: int, rec: FrameRecord) -> None:
         h5 = self.h5
