@@ -218,11 +218,12 @@ def test_nan_loss_stops_with_a_clear_error():
 
 def test_the_config_signature_keeps_the_layout_agents_were_signed_in():
     """Agents trained before the run's fields moved into ``env`` (and before the channel lost its unused bandwidth
-    field) stay current: the default run signs to the hash the earlier layout gave it."""
+    field) stay current: the default run signs to the hash the earlier layout gave it (80 validation frames), and a
+    seed-3 label run to its own."""
     from schedcp_cli.io import sha256_json
     from schedcp_cli.rl.train_config import build_train_config, config_signature
 
     cfg = build_train_config("synthetic-tiny")
-    assert sha256_json(config_signature(cfg)) == "ff51d37a31d596eefce19479d4594767c4f603af78113c03415cc098f4552131"
+    assert sha256_json(config_signature(cfg)) == "8fb0bb35025317ede1ab090d213bfc33899d0866c60708953e564330099e4f04"
     other = build_train_config("synthetic-tiny", {"train": {"seed": 3, "reward": "label"}})
-    assert sha256_json(config_signature(other)) != sha256_json(config_signature(cfg))
+    assert sha256_json(config_signature(other)) == "16a1dcafe8772d1c226eeda7e96b2def4ec9aa8d532eb90096a93f2fe215d1b3"

@@ -1,4 +1,4 @@
-"""``schedcp bench env|train|sweep|sb3``: throughput measured side by side in one run (medians and ratios)."""
+"""``schedcp bench env|train|sweep|sb3|pretrain``: throughput measured side by side in one run (medians and ratios)."""
 
 from __future__ import annotations
 
@@ -16,24 +16,31 @@ from ._common import CacheOption, console, handle_errors
 
 @handle_errors
 def bench_command(
-    what: str = typer.Argument(..., help="env (table vs direct environment), train (DDQN throughput), sweep (Ray vs one after another) or sb3 (Stable-Baselines3 on the single vs the batched env)."),
+    what: str = typer.Argument(..., help="env (table vs direct environment), train (DDQN throughput), sweep (Ray vs one after another), sb3 (Stable-Baselines3 on the single vs the batched env) or pretrain (detector training and feature extraction)."),
     dataset: str = typer.Option("synthetic-quick", "--dataset"),
     frames: int = typer.Option(8, "--frames", help="env: episodes of the direct mode."),
-    steps: int = typer.Option(40, "--steps", help="env: slots per timed run (40 = a whole 200 ms interval)."),
-    repeats: Optional[int] = typer.Option(None, "--repeats", help="env / train / sb3: timed repeats, the median is reported (default 5 / 1 / 1)."),
+    steps: int = typer.Option(40, "--steps", help="env: slots per timed run (40 = a whole 200 ms interval); pretrain: optimiser steps per timed run (default 3)."),
+    repeats: Optional[int] = typer.Option(None, "--repeats", help="env / train / sb3 / pretrain: timed repeats, the median is reported (default 5 / 1 / 1 / 5)."),
     batch: int = typer.Option(512, "--batch", help="env: episodes the table-driven environment steps at once."),
     episodes: int = typer.Option(3000, "--episodes", help="train / sweep / sb3: episodes to time."),
     envs: int = typer.Option(100, "--envs", help="sb3: episodes the batched VecEnv steps at once."),
     algo: str = typer.Option("dqn", "--algo", help="sb3: dqn (Stable-Baselines3) or qrdqn (sb3-contrib)."),
     reward: str = typer.Option("label-free", "--reward", help="train / sweep / sb3: label-free or label."),
     trials: int = typer.Option(4, "--trials", help="sweep: trainings (seeds 0..trials-1)."),
-    threads: str = typer.Option("1,0", "--threads", help="train: torch thread counts timed side by side (0: torch's default)."),
+    threads: Optional[str] = typer.Option(None, "--threads", help="train / pretrain: torch thread counts timed side by side (train default 1,0, 0: torch's default; pretrain default 2,1)."),
+    precision: str = typer.Option("float32,bfloat16", "--precision", help="pretrain: backbone precisions timed side by side."),
+    data: str = typer.Option("inline,prefetch", "--data", help="pretrain: data paths (batch prepared inline, or one step ahead in a worker thread)."),
+    tables: str = typer.Option("plain,fast", "--tables", help="pretrain: forms of the subset tables (plain masked sum, fast contraction)."),
+    preset: str = typer.Option("quick", "--preset", help="pretrain: the pretrain preset whose network and batch are timed."),
+    train_frames: int = typer.Option(32, "--train-frames", help="pretrain: training frames cycled through."),
+    feature_frames: int = typer.Option(6, "--feature-frames", help="pretrain: frames of feature extraction per repeat."),
     update: str = typer.Option("fused,autograd", "--update", help="train: DDQN update implementations timed side by side (fused, autograd)."),
     as_json: bool = typer.Option(False, "--json/--no-json", help="Print one JSON object on the last line."),
     cache: Optional[Path] = CacheOption,
 ) -> None:
     """Benchmarks: `env` (table vs direct mode), `train` (episodes/s by thread count), `sweep` (Ray vs sequential),
-    `sb3` (Stable-Baselines3 on the single vs the batched environment)."""
+    `sb3` (Stable-Baselines3 on the single vs the batched environment), `pretrain` (detector training and feature
+    extraction frames/s by threads, precision and data path, and a profile of a training step)."""
     from ..scale.bench import bench_env, bench_train_variants
     from ..io import write_json
 
@@ -51,6 +58,7 @@ def bench_command(
         t.add_row("[bold]ratio[/]", f"[bold]{res['ratio']:,.0f}x[/]")
         t.add_row("max |table - direct|", f"{res['max_abs_difference']:.2e}")
     elif what == "train":
+        threads = threads or "1,0"
         try:
             counts = [int(x) for x in threads.split(",") if x.strip()]
         except ValueError:
@@ -103,17 +111,86 @@ def bench_command(
             t.add_row(label, f"{res[f'{key}_episodes_per_s']:,.1f}", f"{res['runs'][key][0]['gradient_steps']:,}")
         t.add_row("schedcp train (fused DDQN)", f"{res['schedcp_train_episodes_per_s']:,.1f}", "")
         t.add_row("[bold]batched / single[/]", f"[bold]{res['ratio_batched_to_single']:.2f}x[/]", "")
+    elif what == "pretrain":
+        res, t = _bench_pretrain(root, dataset, preset, threads or "2,1", precision, data, tables, train_frames,
+                                 steps if steps != 40 else 3, feature_frames, repeats or 5)
     else:
-        raise SchedcpError(f"bench '{what}': expected env, train, sweep or sb3")
+        raise SchedcpError(f"bench '{what}': expected env, train, sweep, sb3 or pretrain")
     from ..paths import DatasetDir
 
     d = DatasetDir(root, dataset)
     out = d.result(f"bench_{what}")
     with d.lock(f"bench_{what}", out):
         write_json(out, res)
-    console.print(t)
+    for table in (t if isinstance(t, list) else [t]):
+        console.print(table)
     if as_json:
         print(json.dumps(res))
+
+
+def _choices(option: str, value: str, allowed: tuple[str, ...]) -> list[str]:
+    items = [x.strip() for x in value.split(",") if x.strip()]
+    if not items or any(x not in allowed for x in items):
+        raise SchedcpError(f"{option} {value}: expected a comma-separated list of {', '.join(allowed)}")
+    return list(dict.fromkeys(items))
+
+
+def _bench_pretrain(root: Path, dataset: str, preset: str, threads: str, precision: str, data: str, tables: str,
+                    train_frames: int, steps: int, feature_frames: int, repeats: int):
+    from ..scale.bench import bench_pretrain
+    from ..perception.config import PRETRAIN_PRESETS
+
+    try:
+        counts = list(dict.fromkeys(int(x) for x in threads.split(",") if x.strip()))
+    except ValueError:
+        raise SchedcpError(f"--threads {threads}: expected comma-separated positive integers, e.g. 2,1") from None
+    if not counts or any(c < 1 for c in counts):
+        raise SchedcpError(f"--threads {threads}: expected positive integers")
+    if preset not in PRETRAIN_PRESETS:
+        raise SchedcpError(f"--preset {preset}: expected one of {', '.join(PRETRAIN_PRESETS)}")
+    for name, v in (("--repeats", repeats), ("--steps", steps), ("--train-frames", train_frames),
+                    ("--feature-frames", feature_frames)):
+        if v < 1:
+            raise SchedcpError(f"{name} must be at least 1")
+    res = bench_pretrain(root, dataset, preset, threads=counts,
+                         precisions=_choices("--precision", precision, ("float32", "bfloat16")),
+                         data=_choices("--data", data, ("inline", "prefetch")),
+                         tables=_choices("--tables", tables, ("plain", "fast")),
+                         train_frames=train_frames, steps=steps, feature_frames=feature_frames, repeats=repeats)
+    st = res["settings"]
+    out = []
+    for key, title in (("train", f"training step ({st['steps']} steps of {st['batch_size']} frames per repeat)"),
+                       ("features", f"feature extraction incl. subset tables and HDF5 write ({st['feature_frames']} "
+                                    "frames per repeat)")):
+        t = Table(title=f"schedcp bench pretrain: {title}; median of {st['repeats']}, variants interleaved")
+        t.add_column("variant")
+        t.add_column("frames/s", justify="right")
+        t.add_column("runs", justify="right")
+        t.add_column("ratio to the first (before)", justify="right")
+        t.add_column("best run, its ratio", justify="right")
+        for r in res[key]:
+            t.add_row(r["variant"], f"{r['frames_per_s']:.2f}", " ".join(f"{x:.2f}" for x in r["runs"]),
+                      f"[bold]{r['ratio']:.2f}x[/]", f"{r['best']:.2f}, {r['best_ratio']:.2f}x")
+        out.append(t)
+    for p in res["profile"]:
+        t = Table(title=f"where a training step's time goes: {p['variant']} ({p['total_s'] * 1000:.0f} ms per step)")
+        t.add_column("stage")
+        t.add_column("ms", justify="right")
+        t.add_column("share", justify="right")
+        for k, v in p["stages_s"].items():
+            t.add_row(k, f"{v * 1000:.1f}", f"{p['share'][k]:.0%}")
+        out.append(t)
+    fr = res["features"][-1]
+    t = Table(title=f"where a frame of feature extraction goes: {fr['variant']}")
+    t.add_column("stage")
+    t.add_column("ms per frame", justify="right")
+    for k, v in fr["stages_s_per_frame"].items():
+        t.add_row(k, f"{v * 1000:.1f}")
+    one = res["one_time_per_frame_s"]
+    for k, v in one.items():
+        t.add_row(f"(once per training frame) {k}", f"{v * 1000:.1f}")
+    out.append(t)
+    return res, out
 
 
 def register(app: typer.Typer) -> None:

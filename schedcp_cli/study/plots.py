@@ -7,6 +7,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+import matplotlib.ticker
+
 from ..figures import LABELS, STYLE, plt, save_figure
 
 YLABELS = {"ap50": "AP@0.50", "ap70": "AP@0.70", "rate_mbps": "Average rate (Mbps)", "loss_det": "Detection loss",
@@ -70,6 +72,7 @@ def plot_ap_vs_bandwidth(summary: dict[str, Any], path: Path) -> Path:
                 ax.set_xscale("log")
                 ax.set_xticks(sub["bandwidths_khz"])
                 ax.set_xticklabels([f"{b:g}" for b in sub["bandwidths_khz"]])
+                ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
             if title and row == 0:
                 ax.set_title(title)
     axes[0, -1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
@@ -90,6 +93,9 @@ def plot_eval(summary: dict[str, Any], fig_dir: Path) -> list[Path]:
         _metric_axes(ax, summary, "cells_delivered")
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.set_xticks(summary["bandwidths_khz"])
+        ax.set_xticklabels([f"{b:g}" for b in summary["bandwidths_khz"]])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
         out.append(save_figure(fig, fig_dir / f"cells_vs_bandwidth{suffix}.png"))
     fig, ax = plt.subplots(figsize=(6, 4.2))
