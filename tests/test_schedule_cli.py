@@ -231,7 +231,7 @@ def train_and_read_config(root, name, *args):
 
 def test_train_reward_weight_options_land_in_the_config(tiny_pipeline):
     cfg = train_and_read_config(tiny_pipeline, "wl_heavy", "--lambda-det", "200", "--lambda-rate", "0.01")
-    assert cfg["env"]["rewards"]["lambda_det"] == 200.0 and cfg["env"]["rewards"]["lambda_rate_label"] == 0.01
+    assert cfg["rewards"]["lambda_det"] == 200.0 and cfg["rewards"]["lambda_rate_label"] == 0.01
     r = runner.invoke(app, ["train", "--reward", "label-free", "--lambda-det", "200", "--dataset", "synthetic-tiny",
                             "--cache", str(tiny_pipeline)])
     one_line_error(r, "--lambda-det")
@@ -243,7 +243,7 @@ def test_train_with_extra_state_features_then_eval(tiny_pipeline):
     assert r.exit_code == 0, r.output
     d = tiny_pipeline / "synthetic-tiny"
     cfg = json.loads((d / "agents" / "la" / "seed_0" / "config.json").read_text())["config"]
-    assert cfg["env"]["lookahead_feature"] is True and cfg["env"]["time_feature"] is True
+    assert cfg["lookahead_feature"] is True and cfg["time_feature"] is True
     r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--methods", "la,round_robin", "--dataset",
                             "synthetic-tiny", "--cache", str(tiny_pipeline)])
     assert r.exit_code == 0, r.output
@@ -253,7 +253,7 @@ def test_train_with_extra_state_features_then_eval(tiny_pipeline):
 
 def test_train_objects_label_term_lands_in_the_config(tiny_pipeline):
     cfg = train_and_read_config(tiny_pipeline, "wl_obj", "--label-term", "objects", "--lambda-obj", "3")
-    assert cfg["env"]["rewards"]["label_term"] == "objects" and cfg["env"]["rewards"]["lambda_obj"] == 3.0
+    assert cfg["rewards"]["label_term"] == "objects" and cfg["rewards"]["lambda_obj"] == 3.0
     for args, needle in ((["--reward", "label", "--label-term", "boxes"], "--label-term 'boxes'"),
                          (["--label-term", "objects"], "--label-term")):
         r = runner.invoke(app, ["train", *args, "--episodes", "10", "--dataset", "synthetic-tiny",

@@ -28,10 +28,10 @@ import numpy as np
 import torch
 
 from .. import __version__
-from ..config import to_dict
 from .ddqn import DDQNAgent, DDQNConfig, ReplayMemory, TrainingInterrupted, TrainState, train_ddqn
 from ..scheduling.env import SchedulingEnv
-from .train_config import VALIDATION_SEED_OFFSET, TrainStageConfig, config_signature, validate_train_stage
+from .train_config import (VALIDATION_SEED_OFFSET, TrainStageConfig, config_signature, stored_config,
+                           validate_train_stage)
 from ..errors import CacheError, SchedcpError
 from ..io import atomic_path, sha256_json, write_json
 from ..paths import DatasetDir
@@ -150,7 +150,7 @@ def save_agent(out: Path, cfg: TrainStageConfig, sig_hash: str, features_file: s
     """Write ``resume.pt``, then ``checkpoint.pt``, ``curve.json`` and ``config.json`` (each atomically). A run
     killed between two of them resumes from ``resume.pt``, which is never older than the checkpoint."""
     meta = {"schema_version": AGENT_SCHEMA_VERSION, "package_version": __version__, "signature_hash": sig_hash,
-            "config": to_dict(cfg), "obs_dim": int(obs_dim), "num_actions": int(num_actions),
+            "config": stored_config(cfg), "obs_dim": int(obs_dim), "num_actions": int(num_actions),
             "features_file": features_file}
     curve_state = {"episode": int(st.episode), "curve_episodes": [int(e) for e in st.curve_episodes],
                    "curve_returns": [float(v) for v in st.curve_returns], "best_episode": int(st.best_episode),
@@ -166,7 +166,7 @@ def save_agent(out: Path, cfg: TrainStageConfig, sig_hash: str, features_file: s
     with atomic_path(out / "checkpoint.pt") as tmp:
         torch.save({"format": AGENT_FORMAT, **meta, "agent": agent_sd, "state": curve_state}, tmp)
     write_json(out / "curve.json", _curve(cfg, st, val_split, val_frames))
-    write_json(out / "config.json", {"config": to_dict(cfg), "signature_hash": sig_hash,
+    write_json(out / "config.json", {"config": stored_config(cfg), "signature_hash": sig_hash,
                                      "features_file": features_file, "episode": int(st.episode),
                                      "package_version": __version__})
 
@@ -383,7 +383,7 @@ def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | No
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise CacheError(f"{d / 'checkpoint.pt'}: malformed agent checkpoint ({type(exc).__name__})",
                          hint="delete it and rerun `schedcp train`") from None
-    state_options = cfg.get("env", cfg)  # the run's environment; checkpoints before it held its fields flat
+    state_options = cfg.get("env", cfg)  # stored_config: the run's fields at the top level (an "env" table also read)
     return DDQNPolicy(agent, name_dir.name, bool(state_options.get("time_feature", False)),
                       bool(state_options.get("lookahead_feature", False)))
 

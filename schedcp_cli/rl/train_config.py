@@ -108,20 +108,34 @@ ADDED_LATER = ((None, "lookahead_feature", False), ("rewards", "label_term", "de
 SIGNED_CHANNEL_BANDWIDTH_KHZ = 300.0  # a channel field that nothing read, removed since: signed at its only value
 
 
-def config_signature(cfg: TrainStageConfig) -> dict[str, Any]:
-    """What must match for ``--resume`` and for an agent to be current: everything but the episode budget and how
-    the arithmetic is run (threads, fused or autograd update: the same step up to float rounding).
-
-    It keeps the layout agents have always been signed in (the run's fields at the top level, the seed also under
-    ``train``, the channel's former ``bandwidth_khz``), so that every agent trained before stays current."""
+def stored_config(cfg: TrainStageConfig) -> dict[str, Any]:
+    """The run's config as an agent's files store it (``checkpoint.pt``, ``resume.pt``, ``config.json``), in the
+    layout agents have always been written in: the run's fields at the top level, the seed also under ``train``, the
+    channel's former ``bandwidth_khz``; the same keys in the same order, so equal runs write equal bytes and every
+    reader of an older agent finds its fields (:func:`~schedcp_cli.rl.agents.load_policy` reads both layouts)."""
     env = to_dict(cfg.env)
-    train = to_dict(cfg.train)
+    train: dict[str, Any] = {}
+    for key, value in to_dict(cfg.train).items():
+        train[key] = value
+        if key == "parallel_episodes":
+            train["seed"] = cfg.env.seed
+    channel: dict[str, Any] = {}
+    for key, value in env["channel"].items():
+        if key == "shadowing_std_db":
+            channel["bandwidth_khz"] = SIGNED_CHANNEL_BANDWIDTH_KHZ
+        channel[key] = value
+    run = {k: env[k] for k in ("bandwidth_khz", "interval_ms", "seed", "time_feature", "lookahead_feature")}
+    return {"dataset": cfg.dataset, "reward": env["reward"], "name": cfg.name, **run, "train": train,
+            "channel": channel, "rewards": env["rewards"]}
+
+
+def config_signature(cfg: TrainStageConfig) -> dict[str, Any]:
+    """What must match for ``--resume`` and for an agent to be current: :func:`stored_config` but the episode budget
+    and how the arithmetic is run (threads, fused or autograd update: the same step up to float rounding), and the
+    fields added later while at their defaults, so that every agent trained before stays current."""
+    d = stored_config(cfg)
     for key in ("episodes", "checkpoint_every", "torch_threads", "fused_update"):
-        train.pop(key, None)
-    train["seed"] = cfg.env.seed
-    d: dict[str, Any] = {"dataset": cfg.dataset, "name": cfg.name, **{k: env[k] for k in RUN_KEYS},
-                         "train": train, "channel": {**env["channel"], "bandwidth_khz": SIGNED_CHANNEL_BANDWIDTH_KHZ},
-                         "rewards": env["rewards"]}
+        d["train"].pop(key, None)
     for section, key, default in ADDED_LATER:
         where = d if section is None else d[section]
         if where.get(key) == default:
