@@ -307,3 +307,21 @@ def test_eval_in_worker_processes_equals_one_after_another(tiny_pipeline):
         s.pop("elapsed_s")
         s.pop("decodes")
     assert json.dumps(one, sort_keys=True) == json.dumps(two, sort_keys=True)
+
+
+def test_the_same_training_writes_the_same_agent_bytes(tiny_pipeline):
+    """An agent's files are a function of its config and seed: a rerun writes checkpoint.pt, resume.pt and
+    config.json byte for byte (no temporary file name or timing inside)."""
+    import shutil
+
+    adir = tiny_pipeline / "synthetic-tiny" / "agents" / "twin" / "seed_0"
+    files = ("checkpoint.pt", "resume.pt", "config.json", "curve.json")
+    runs = []
+    for _ in range(2):
+        shutil.rmtree(adir.parent, ignore_errors=True)
+        r = runner.invoke(app, ["train", "--episodes", "100", "--name", "twin", "--dataset", "synthetic-tiny",
+                                "--cache", str(tiny_pipeline)])
+        assert r.exit_code == 0, r.output
+        runs.append({f: (adir / f).read_bytes() for f in files})
+    for f in files:
+        assert runs[0][f] == runs[1][f], f

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import io
 import json
 import pickle
 import signal
@@ -145,6 +146,15 @@ def _curve(cfg: TrainStageConfig, st: TrainState, val_split: str, val_frames: in
             "bandwidth_khz": cfg.env.bandwidth_khz}
 
 
+def _save_torch(path: Path, payload: dict[str, Any]) -> None:
+    """``torch.save`` through a buffer, then atomically into place: torch names the archive's folder after the file
+    it writes, so saving to the temporary file would put its random name into the bytes."""
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    with atomic_path(path) as tmp:
+        Path(tmp).write_bytes(buf.getvalue())
+
+
 def save_agent(out: Path, cfg: TrainStageConfig, sig_hash: str, features_file: str, obs_dim: int, num_actions: int,
                agent: DDQNAgent, st: TrainState, val_split: str, val_frames: int) -> None:
     """Write ``resume.pt``, then ``checkpoint.pt``, ``curve.json`` and ``config.json`` (each atomically). A run
@@ -161,10 +171,8 @@ def save_agent(out: Path, cfg: TrainStageConfig, sig_hash: str, features_file: s
                       "state": {**curve_state, "losses": torch.tensor(st.losses, dtype=torch.float64)},
                       "rng": {"numpy": _pcg64_to_tensor(st.rng_state), "torch": torch.get_rng_state()},
                       "memory": st.memory.state_dict() if st.memory is not None else None}
-    with atomic_path(out / "resume.pt") as tmp:
-        torch.save(resume_payload, tmp)
-    with atomic_path(out / "checkpoint.pt") as tmp:
-        torch.save({"format": AGENT_FORMAT, **meta, "agent": agent_sd, "state": curve_state}, tmp)
+    _save_torch(out / "resume.pt", resume_payload)
+    _save_torch(out / "checkpoint.pt", {"format": AGENT_FORMAT, **meta, "agent": agent_sd, "state": curve_state})
     write_json(out / "curve.json", _curve(cfg, st, val_split, val_frames))
     write_json(out / "config.json", {"config": stored_config(cfg), "signature_hash": sig_hash,
                                      "features_file": features_file, "episode": int(st.episode),
