@@ -294,7 +294,7 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
             with artifact_lock(ddir, "case_study", str(case_out)):
                 write_case_outputs(summary, ddir)
         else:
-            suffix = eval_suffix(summary["interval_ms"])
+            suffix = eval_suffix(summary["interval_ms"], summary.get("split", "test"))
             with artifact_lock(ddir, f"eval{suffix}", str(ddir / "results" / f"eval{suffix}.json")):
                 write_eval_outputs(summary, ddir)
         emit(name, seconds, "ran")

@@ -12,6 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import matplotlib.ticker  # noqa: E402
 
+from .evaluate_names import eval_suffix  # noqa: E402
 from .io import atomic_path  # noqa: E402
 
 STYLE = {
@@ -115,7 +116,7 @@ def plot_eval(summary: dict[str, Any], fig_dir: Path) -> list[Path]:
     cells delivered per interval (the regime)."""
     fig_dir = Path(fig_dir)
     out = []
-    suffix = "" if summary.get("interval_ms", 200) == 200 else f"_{summary['interval_ms']:g}ms"
+    suffix = eval_suffix(summary.get("interval_ms", 200), summary.get("split", "test"))
     out.append(plot_ap_vs_bandwidth(summary, fig_dir / f"ap_vs_bandwidth{suffix}.png"))
     if any("cells_delivered" in m for m in summary["methods"].values()):
         fig, ax = plt.subplots(figsize=(6, 4.2))

@@ -423,8 +423,16 @@ def _paired_section(r: Report, ev: dict) -> None:
             r.table([f"{mlabel} vs {label}"] + [f"{b:g} kHz" for b in bws], rows)
 
 
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def _interval_section(r: Report, ddir: Path, ev: dict | None) -> None:
-    files = sorted((ddir / "results").glob("eval_*ms.json"), key=lambda p: float(p.stem[5:-2]))
+    files = [p for p in (ddir / "results").glob("eval_*ms.json") if _is_number(p.stem[5:-2])]  # test split only
     runs = [(float(p.stem[5:-2]), _load(p)) for p in files]
     if ev:
         runs.append((float(ev["interval_ms"]), ev))

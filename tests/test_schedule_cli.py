@@ -73,6 +73,21 @@ def test_eval_interval_option(tiny_pipeline):
     assert s["interval_ms"] == 50
 
 
+def test_eval_on_validation_frames_leaves_the_test_results_alone(tiny_pipeline):
+    res = tiny_pipeline / "synthetic-tiny" / "results"
+    r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--interval", "50ms", "--methods", "max_rate",
+                            "--cache", str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    before = (res / "eval_50ms.json").read_bytes()
+    r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--interval", "50ms", "--methods", "max_rate,nearest",
+                            "--split", "val", "--cache", str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    val = json.loads((res / "eval_val_50ms.json").read_text())
+    assert val["split"] == "val" and "nearest" in val["methods"]
+    assert (res / "eval_50ms.json").read_bytes() == before
+    assert (tiny_pipeline / "synthetic-tiny" / "figures" / "ap_vs_bandwidth_val_50ms.png").exists()
+
+
 @pytest.mark.parametrize("args,needles", [
     (["--bandwidth", "600-200kHz"], ["reversed"]),
     (["--bandwidth", "abcHz"], ["--bandwidth"]),

@@ -12,12 +12,8 @@ from rich.table import Table
 
 from ..config import DEFAULT_BANDWIDTHS, parse_bandwidths_khz, parse_duration_ms, resolve_cache_root
 from ..errors import SchedcpError
+from ..evaluate_names import eval_suffix
 from ._common import CacheOption, WaitOption, console, console_err, handle_errors
-
-
-def eval_suffix(interval_ms: float) -> str:
-    """``results/eval<suffix>.json``: none at the paper's 200 ms, ``_50ms`` at 50 ms."""
-    return "" if interval_ms == 200 else f"_{interval_ms:g}ms"
 
 
 def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
@@ -26,7 +22,7 @@ def write_eval_outputs(summary: dict, ddir: Path) -> list[Path]:
     from ..evaluate import METRICS
     from ..plots import plot_eval
 
-    suffix = eval_suffix(summary["interval_ms"])
+    suffix = eval_suffix(summary["interval_ms"], summary.get("split", "test"))
     res = ddir / "results"
     figures = plot_eval(summary, ddir / "figures")  # the JSON, which marks the evaluation done, is written last
     buf = io.StringIO()
@@ -163,7 +159,7 @@ def register(app: typer.Typer) -> None:
         validate_eval_config(cfg)
         root = resolve_cache_root(cache)
         resolve_methods(cfg.methods, root / dataset / "agents")  # an unknown method fails before any work
-        suffix = eval_suffix(cfg.interval_ms)
+        suffix = eval_suffix(cfg.interval_ms, cfg.split)
         with artifact_lock(root / dataset, f"eval{suffix}", str(root / dataset / "results" / f"eval{suffix}.json"),
                            wait=wait, on_wait=lambda m: console_err.print(m, highlight=False)):
             with RichProgress(console) as progress:
