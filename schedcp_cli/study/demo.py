@@ -175,7 +175,8 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
     from .case_study import CaseStudyConfig
     from ..config import preprocess_preset
     from ..data.preprocess import run_preprocess
-    from .evaluate import DEFAULT_METHODS, EvalConfig, eval_suffix
+    from .evaluate import DEFAULT_METHODS, EvalConfig
+    from .evaluate_names import eval_suffix
     from ..io import write_json
     from .observations import ObservationConfig
     from ..perception.config import pretrain_preset

@@ -21,6 +21,7 @@ from ..errors import SchedcpError
 from ..scheduling.oracle import OracleConfig, oracle_rollout, validate_oracle
 from ..scheduling.policies import BOUNDS, BUILTIN, PAPER_BASELINES, load_policy, method_label, split_alias
 from ..paths import DatasetDir
+from .evaluate_names import eval_suffix
 from ..progress import NullProgress
 from ..scheduling.rollout import RolloutResult, bound_result, cells_delivered, rollout
 
@@ -272,7 +273,7 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None, *
     validate_eval_config(cfg)
     d = DatasetDir(cache_root, cfg.dataset)
     resolve_methods(cfg.methods, d.agents)
-    out = d.result(f"eval{eval_suffix(cfg.interval_ms)}")
+    out = d.result(f"eval{eval_suffix(cfg.interval_ms, cfg.split)}")
     with d.lock(out.stem, out, wait=wait, on_wait=on_wait):
         result = evaluate_methods(cfg, d.root, progress)
         result.paths = write_eval_outputs(result.summary, d)
@@ -367,11 +368,6 @@ def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress
     return EvalResult(summary, per_seed, {"eval_s": elapsed})
 
 
-def eval_suffix(interval_ms: float) -> str:
-    """``results/eval<suffix>.json``: none at the paper's 200 ms, ``_50ms`` at 50 ms."""
-    return "" if interval_ms == 200 else f"_{interval_ms:g}ms"
-
-
 def write_eval_outputs(summary: dict, d: DatasetDir) -> list[Path]:
     """results/eval[_<interval>].json + .csv, the figures, and the interval table when two or more intervals have
     been evaluated (:func:`write_interval_table`); returns the paths written (eval.json first)."""
@@ -381,7 +377,7 @@ def write_eval_outputs(summary: dict, d: DatasetDir) -> list[Path]:
     from ..io import atomic_path, write_json
     from .plots import plot_eval
 
-    stem = f"eval{eval_suffix(summary['interval_ms'])}"
+    stem = f"eval{eval_suffix(summary['interval_ms'], summary.get('split', 'test'))}"
     figures = plot_eval(summary, d.figures)  # the JSON, which marks the evaluation done, is written last
     buf = io.StringIO()
     w = csv.writer(buf)
@@ -400,6 +396,14 @@ def write_eval_outputs(summary: dict, d: DatasetDir) -> list[Path]:
 INTERVAL_TABLE_KHZ = 300.0  # Fig. 10 reads every interval at the paper's training bandwidth
 
 
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def interval_table(d: DatasetDir, bandwidth_khz: float = INTERVAL_TABLE_KHZ) -> dict[str, Any] | None:
     """Fig. 10's table: AP@0.5 / AP@0.7 (mean and 95 % interval) of every method evaluated at every sensor interval,
     at ``bandwidth_khz``, from ``results/eval.json`` and ``results/eval_<interval>ms.json``; None with fewer than
@@ -414,7 +418,8 @@ def interval_table(d: DatasetDir, bandwidth_khz: float = INTERVAL_TABLE_KHZ) -> 
         except (OSError, ValueError):
             return None
 
-    files = sorted(res.glob("eval_*ms.json"), key=lambda p: float(p.stem[5:-2]))
+    files = sorted((p for p in res.glob("eval_*ms.json") if _is_number(p.stem[5:-2])),  # the test split only
+                   key=lambda p: float(p.stem[5:-2]))
     runs = [(float(p.stem[5:-2]), load(p)) for p in files]
     ev = load(res / "eval.json")
     if ev:

@@ -10,6 +10,7 @@ from typing import Any
 import matplotlib.ticker
 
 from ..figures import LABELS, STYLE, plt, save_figure
+from .evaluate_names import eval_suffix
 
 YLABELS = {"ap50": "AP@0.50", "ap70": "AP@0.70", "rate_mbps": "Average rate (Mbps)", "loss_det": "Detection loss",
            "loss_cls": "Classification loss", "utility": "Label-free utility",
@@ -86,7 +87,7 @@ def plot_eval(summary: dict[str, Any], fig_dir: Path) -> list[Path]:
     cells delivered per interval (the regime)."""
     fig_dir = Path(fig_dir)
     out = []
-    suffix = "" if summary.get("interval_ms", 200) == 200 else f"_{summary['interval_ms']:g}ms"
+    suffix = eval_suffix(summary.get("interval_ms", 200), summary.get("split", "test"))
     out.append(plot_ap_vs_bandwidth(summary, fig_dir / f"ap_vs_bandwidth{suffix}.png"))
     if any("cells_delivered" in m for m in summary["methods"].values()):
         fig, ax = plt.subplots(figsize=(6, 4.2))
