@@ -76,7 +76,7 @@ class LidarConfig:
 
 @dataclass
 class WorldConfig:
-    """The built-in synthetic V2X world (DESIGN.md section 2); everything is deterministic from ``seed``."""
+    """The built-in synthetic V2X world (docs/world.md); everything is deterministic from ``seed``."""
 
     seed: int = 0
     version: str = "v2.0-mini"  # metadata folder name, as in V2X-Sim 2.0

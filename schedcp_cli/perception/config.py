@@ -15,7 +15,7 @@ from ..errors import SchedcpError
 
 @dataclass
 class DetectorConfig:
-    """PointPillars encoder + per-cell DiscoNet fusion + per-cell anchor heads (DESIGN.md section 3)."""
+    """PointPillars encoder + per-cell DiscoNet fusion + per-cell anchor heads (docs/perception.md)."""
 
     # Phi_enc: pillars and backbone
     pillar_size_m: float = 0.4  # 64 m / 0.4 m = 160 x 160 pseudo-image

@@ -1,4 +1,4 @@
-"""Per-frame features, confidence maps, selection orders and the exact per-cell subset tables (DESIGN.md section 3).
+"""Per-frame features, confidence maps, selection orders and the exact per-cell subset tables (docs/perception.md).
 
 Because fusion and heads are strictly per cell, the ego's outputs at a cell depend only on which collaborators' cells
 have arrived *there*: one of 2^N subsets (bit j-1 of the subset index for collaborator slot j). For every frame we

@@ -1,4 +1,4 @@
-"""The built-in synthetic V2X world (DESIGN.md section 2): an urban intersection, traffic and ray-cast LiDAR.
+"""The built-in synthetic V2X world (docs/world.md): an urban intersection, traffic and ray-cast LiDAR.
 
 Public API:
 - :func:`generate_world` yields :class:`~.records.SceneRecord` s one at a time, :func:`count_scenes` counts them;

@@ -8,7 +8,7 @@ Agents (V2X-Sim naming): ``id_1`` the ego vehicle, ``id_2 .. id_{1+num_cavs}`` t
 waits on or drives along a random approach 16-34 m before the crossing; the first three CAVs take the three other
 approaches (inbound or outbound), further ones any approach, each 10-40 m from the ego; the RSU stands on a pole at a
 corner within 40 m of the ego. So each collaborator looks down a road the ego cannot see into past the corner
-buildings, and their views overlap in the intersection (DESIGN.md section 2; the paper's Fig. 2 setting).
+buildings, and their views overlap in the intersection (docs/world.md; the paper's Fig. 2 setting).
 """
 
 from __future__ import annotations

@@ -2,9 +2,9 @@
 
 A spinning LiDAR (V2X-Sim: 32 channels, 70 m range) fires ``beams`` rays per azimuth step, at elevations spaced linearly
 from ``fov_down_deg`` to ``fov_up_deg``, over a full turn. Each ray returns the nearest surface it meets (ground z = 0,
-a building face, a vehicle face); anything farther along the ray is hidden, so occlusion is physical (DESIGN.md
-section 2). Returns beyond ``max_range_m`` are dropped, the range gets Gaussian noise and returns are lost at random
-with probability ``dropout``.
+a building face, a vehicle face); anything farther along the ray is hidden, so occlusion is physical (docs/world.md).
+Returns beyond ``max_range_m`` are dropped, the range gets Gaussian noise and returns are lost at random with
+probability ``dropout``.
 
 How it is fast. All boxes are vertical prisms (yaw-only), so a ray with elevation e and azimuth a meets a box where its
 horizontal projection meets the box footprint, scaled by 1 / cos(e), and inside the box's z slab. The horizontal part
