@@ -271,7 +271,7 @@ def load_toml(path: str | os.PathLike, sections: tuple[str, ...] | None = None) 
     if sections is not None:
         for key, value in doc.items():
             if key not in sections:
-                raise SchedcpError(f"{path}: unknown table [{key}]", hint=f"this command reads: "
+                raise SchedcpError(f"{path}: unknown table [{key}]", hint="this command reads: "
                                    + ", ".join(f"[{s}]" for s in sections))
             if not isinstance(value, dict):
                 raise SchedcpError(f"{path}: '{key}' must be a table [{key}], got {type(value).__name__}")

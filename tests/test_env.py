@@ -190,18 +190,33 @@ def test_baseline_semantics():
 
 
 def test_greedy_beats_random_on_utility():
+    """Greedy picks the link whose next cells carry the most remaining priority, the label-free utility's proxy: it
+    collects more utility than Random, and Random more than the opposite rule (the link with the least), so the
+    comparison can tell a good rule from a bad one."""
+    from schedcp_cli.scheduling.policies import BasePolicy
+
+    class LeastGain(BasePolicy):
+        name = "least_gain"
+
+        def act(self, obs, info):  # Greedy's gain, the present link with the least of it
+            b_hat = np.maximum(np.floor(info["grids_now"] + info["carry"]), 1).astype(np.int64)
+            rank, sent = info["rank"], info["sent"]
+            nxt = (rank >= sent[:, :, None]) & (rank < (sent + b_hat)[:, :, None])
+            gain = (info["remaining_priority"]() * nxt).sum(-1)
+            return np.argmin(np.where(info["present"], gain, np.inf), axis=1)
+
     _, env = make_env(frames=8, bits=1024.0)
     frames = np.arange(8)
     totals = {}
-    for name in ("greedy", "random"):
-        pol = load_policy(name)
+    for name, pol in (("greedy", load_policy("greedy")), ("random", load_policy("random", seed=0)),
+                      ("least_gain", LeastGain())):
         obs, info = env.reset(frames)
         pol.reset(env)
         done = False
         while not done:
             obs, _, done, info = env.step(pol.act(obs, info))
-        totals[name] = env.l_det.sum()
-    assert totals["greedy"] < totals["random"]
+        totals[name] = float(env.utility.sum())
+    assert totals["greedy"] > totals["random"] > totals["least_gain"], totals
 
 
 def test_unknown_method():
@@ -221,7 +236,6 @@ def test_hand_worked_two_collaborator_frame():
     """Two collaborators, four cells, a fixed channel: the schedule, the masks and both rewards by hand."""
     from schedcp_cli.scheduling.env import SchedulingData
 
-    n, c = 2, 4
     tau0 = np.array([[[0.1, 0.1, 0.1, 0.1], [0.9, 0.8, 0.3, 0.0], [0.0, 0.2, 0.6, 0.9]]], np.float32)
     order = np.array([[[0, 1, 2, 3], [3, 2, 1, 0]]])
     # tau_e per subset (0: none, 1: collaborator 0, 2: collaborator 1, 3: both), per cell

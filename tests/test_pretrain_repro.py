@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 from conftest_perception import write_frames_fixture
 from schedcp_cli.cli import app
 from schedcp_cli.io import sha256_file
-from schedcp_cli.perception.checkpoint import build_detector, load_detector
+from schedcp_cli.perception.checkpoint import build_detector
 from schedcp_cli.perception.config import detector_config_from_dict, pretrain_preset
 from schedcp_cli.perception.dataset import load_samples, to_train_frame
 from schedcp_cli.perception.features import encode_agents, subset_tables, targets_to_tensors

@@ -107,7 +107,6 @@ def eval_command(
     cache: Optional[Path] = CacheOption,
 ) -> None:
     """Evaluate every scheduler at every bandwidth on the test frames (paired channel draws)."""
-    from ..errors import SchedcpError
     from ..study.evaluate import EvalConfig, run_eval
     from ..scheduling.policies import parse_method_options
     from ..progress import RichProgress

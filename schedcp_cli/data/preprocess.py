@@ -17,7 +17,7 @@ from ..io import (atomic_dir, atomic_path, cache_relative, provenance, remove_st
                   sha256_json, write_json)
 from ..progress import NullProgress
 from .frames import FRAMES_SCHEMA_VERSION, SPLITS, FramesCache, FramesWriter
-from .transforms import apply_transform, invert_transform, points_in_boxes, wrap_angle
+from .transforms import invert_transform, points_in_boxes
 from .v2xsim import RSU_AGENT, Keyframe, ReadWarnings, V2XSimDataset, boxes_to_frame, sweep_points_in_frame
 
 OWN_BOX_RADIUS_M = 2.0  # a box centred this close to an agent's body origin is that agent's own vehicle

@@ -24,7 +24,6 @@ import torch
 from ..errors import CacheError
 from ..io import HEADROOM_BYTES, check_free_space
 from .anchors import AnchorTargets
-from .config import DetectorConfig
 from .losses import TargetTensors, loss_maps
 from .model import CollaborativeDetector, PixelWeightedFusion, confidence_map
 
@@ -213,13 +212,6 @@ def gather_subset_tables(tables: dict[str, np.ndarray], subset_index: np.ndarray
     h, w = subset_index.shape
     iy, ix = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
     return {k: np.asarray(v)[subset_index, iy, ix] for k, v in tables.items()}
-
-
-def detection_loss_of_pattern(tables: dict[str, np.ndarray], subset_index: np.ndarray,
-                              cfg: DetectorConfig) -> float:
-    """L_det = w_cls L_cls + w_loc L_loc + w_dir L_dir of a frame for a per-cell received-set pattern."""
-    g = gather_subset_tables({k: tables[k] for k in ("l_cls", "l_loc", "l_dir")}, subset_index)
-    return float(cfg.w_cls * g["l_cls"].sum() + cfg.w_loc * g["l_loc"].sum() + cfg.w_dir * g["l_dir"].sum())
 
 
 # --------------------------------------------------------------------------------------------------------------------

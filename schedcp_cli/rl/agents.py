@@ -16,12 +16,11 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
-import json
 import pickle
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -263,8 +262,8 @@ def check_trained_on(payload: dict[str, Any], where: Path, features_file: str, n
     if trained != features_file:
         raise CacheError(f"{where}: agent '{name}' was trained on the features cache {trained}, the current one is "
                          f"{features_file} (`schedcp pretrain` has run since)",
-                         hint=f"retrain it with `schedcp train` (the same options), or `schedcp demo` retrains its "
-                              f"own agents")
+                         hint="retrain it with `schedcp train` (the same options), or `schedcp demo` retrains its "
+                              "own agents")
 
 
 def _resume_payload(out: Path, sig_hash: str, features_file: str) -> dict[str, Any]:

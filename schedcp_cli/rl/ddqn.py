@@ -50,8 +50,12 @@ class TrainConfig:
     val_every: int = 100  # episodes
     val_frames: int = 80  # fixed validation frames (Fig. 6; the paper: 15) on which the best checkpoint is kept
     checkpoint_every: int = 500  # episodes; every checkpoint holds the replay memory and RNG states (exact resume)
-    torch_threads: int = 1  # one per training, so that trainings run side by side (demo, sweep); 0: torch's default (all cores: about 1.1x for a lone run, `schedcp bench train`)
-    fused_update: bool = True  # the hand-fused kernel (rl/fused.py, about 1.1-1.2x faster); False: DDQNAgent.update (same step up to float rounding)
+    # one torch thread per training, so that trainings run side by side (demo, sweep); 0: torch's default (all cores:
+    # about 1.1x for a lone run, `schedcp bench train`)
+    torch_threads: int = 1
+    # the hand-fused kernel (rl/fused.py, about 1.1-1.2x faster); False: DDQNAgent.update (the same step up to float
+    # rounding)
+    fused_update: bool = True
     ddqn: DDQNConfig = field(default_factory=DDQNConfig)
 
 

@@ -184,7 +184,6 @@ class SchedulingEnv:
         """A fresh channel per training episode (Algorithm 1): new shadowing and small-scale fading for episode
         ``episodes[e]`` on frame ``frames[e]``, keyed by (seed, episode index), so a run is reproducible and two
         seeds see different channels on the same frame. Never memoised."""
-        d = self.data
         rngs = [episode_channel_rng(self.cfg.seed, int(k)) for k in episodes]
         shadowing = draw_shadowing_db(self.cfg.channel, rngs, self.n)
         return self._simulate(frames, self.cfg.bandwidth_khz, rngs, shadowing)

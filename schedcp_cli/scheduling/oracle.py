@@ -183,7 +183,7 @@ def _search(tb: ProxyTables, order: np.ndarray, rank: np.ndarray, grids: np.ndar
     allowed = present.copy()
     allowed[~present.any(1), 0] = True  # a frame with nobody present keeps link 0, as the baselines do
     vc = tb.vehicle_cells  # (F, O, M)
-    o_max, m_max = vc.shape[1], vc.shape[2]
+    o_max = vc.shape[1]
     vsafe = np.maximum(vc, 0)
     vvalid = vc >= 0
     # the vehicle of each cell (-1: none), and the rank of each vehicle cell in every collaborator's order

@@ -1,9 +1,10 @@
 """Schedulers behind one small interface: ``reset(env)`` then ``act(obs, info) -> actions (E,)``, batched.
 
 The paper's baselines (Section IV-B): ``nearest`` (the link to the nearest CAV), ``round_robin``, ``max_rate`` (largest
-rate at the slot's start). Ours in addition: ``nearest_any`` (the nearest collaborator, the RSU included), ``random``, ``proportional_fair`` (the classic cellular scheduler),
-``greedy`` (one-step lookahead on the priority mass the next slot would deliver, from what the ego knows), and the
-bounds ``no_collab`` / ``full_collab`` (evaluated directly on the tables, no channel).
+rate at the slot's start). Ours in addition: ``nearest_any`` (the nearest collaborator, the RSU included),
+``random``, ``proportional_fair`` (the classic cellular scheduler), ``greedy`` (one-step lookahead on the priority
+mass the next slot would deliver, from what the ego knows), and the bounds ``no_collab`` / ``full_collab`` (evaluated
+directly on the tables, no channel).
 
 A user's own scheduler plugs in by import path, ``--methods mypkg.mod:MyPolicy`` (or ``NAME=mypkg.mod:MyPolicy`` to
 name it), with keyword options ``--method-option NAME.key=value`` (see :func:`load_policy` and docs/plugins.md). The

@@ -27,7 +27,8 @@ PAPER_CLAIMS = [  # Section IV-B, at 300 kHz: (method, baseline, AP@0.5 gain %, 
     ("schedcp", "nearest", 12.9, 16.3), ("schedcp_wl", "max_rate", 2.9, 4.0)]
 PAPER_ORDER = ["schedcp_wl", "schedcp", "max_rate", "round_robin", "nearest"]
 NAMES = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "max_rate": "Max Rate", "round_robin": "RR",
-         "nearest": "Nearest", "nearest_any": "Nearest (RSU incl.)", "random": "Random", "proportional_fair": "Prop. fair", "greedy": "Greedy",
+         "nearest": "Nearest", "nearest_any": "Nearest (RSU incl.)", "random": "Random",
+         "proportional_fair": "Prop. fair", "greedy": "Greedy",
          "no_collab": "No collab.", "full_collab": "Full collab.", "oracle": "Oracle (labels)"}
 
 
@@ -504,8 +505,9 @@ def _case_section(r: Report, cs: dict, fig: Path) -> None:
                      _f(e["ap70"]), e.get("first_scheduled", "-"),
                      " ".join(f"{k}:{v}" for k, v in (e.get("slots_per_collaborator") or {}).items()) or "-",
                      _f(rd.get("agrees_with_richest_while_high"), 2), _f(rd.get("agrees_with_max_rate_while_low"), 2)])
+    score_levels = (next(iter(cs["methods"].values())).get("hidden_recovered_at_score") or {}).keys()
     r.table(["method", f"hidden found (score >= {c['score_threshold']:g})",
-             "found at score >= " + " / ".join((next(iter(cs["methods"].values())).get("hidden_recovered_at_score") or {}).keys()),
+             "found at score >= " + " / ".join(score_levels),
              "AP@0.5", "AP@0.7", "first", "slots", "richest while semantics high",
              "best link once low"], rows)
     r.img(fig / "case_study_detections.png", "Fig. 13: final detections of each method against GT")

@@ -12,7 +12,7 @@ is called better only where the interval lies above zero, worse where it lies be
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -86,7 +86,6 @@ class ScenePrefixCounts:
     def from_pool(cls, pool: PooledMatches, frame_scene: np.ndarray, scenes: int) -> "ScenePrefixCounts":
         ds = np.asarray(frame_scene)[pool.frame]  # scene of each detection
         tp_idx = np.flatnonzero(pool.tp)
-        t = len(tp_idx)
         det = np.zeros((scenes, len(ds)), np.float32)
         det[ds, np.arange(len(ds))] = 1.0
         all_upto = np.cumsum(det, axis=1)[:, tp_idx]  # (S, T)
