@@ -318,7 +318,7 @@ def test_loss_maps_sum_to_loss_and_focal_matches_formula():
 
 
 def test_grid_symmetries_move_pillars_and_boxes_together():
-    from schedcp_cli.perception.model import DIHEDRAL, batch_pillars, transform_boxes, voxelize_sweep
+    from schedcp_cli.perception.pillars import DIHEDRAL, batch_pillars, transform_boxes, voxelize_sweep
     grid = BevGrid(32.0, 0.4, 4)
     rng = np.random.default_rng(2)
     b = box(10.3, -7.9, 2.0, 4.6, yaw=0.4)

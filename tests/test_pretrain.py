@@ -207,7 +207,7 @@ def test_without_subset_tables_ap_uses_the_direct_mode(tmp_path):
 
 
 def test_thread_tuner_picks_the_faster_setting(monkeypatch):
-    from schedcp_cli.perception import pretrain as pt
+    from schedcp_cli.perception import threads as pt
 
     monkeypatch.setattr(pt.os, "cpu_count", lambda: 2)
     before = torch.get_num_threads()

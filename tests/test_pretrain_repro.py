@@ -218,7 +218,7 @@ def test_zeroing_undecodable_anchors_changes_no_detection():
 # ---------------------------------------------------------------------------------------------- the profile
 def test_the_profiled_step_computes_the_training_step(tmp_path):
     from schedcp_cli.data.frames import FramesCache
-    from schedcp_cli.perception.pretrain import prepare_step, step_rng, train_step
+    from schedcp_cli.perception.training import prepare_step, step_rng, train_step
     from schedcp_cli.perception.throughput import profile_train_step
 
     root = _cache(tmp_path)

@@ -8,7 +8,8 @@ import numpy as np
 
 from ..data.frames import FramesCache
 from .config import AugmentConfig
-from .model import DIHEDRAL, CollaborativeDetector, PillarSweep
+from .model import CollaborativeDetector
+from .pillars import DIHEDRAL, PillarSweep
 
 
 @dataclass

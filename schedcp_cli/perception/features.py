@@ -12,20 +12,32 @@ stored features reproduces the tables to float32 round-off.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
+import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import TYPE_CHECKING, Any, Iterator
 
 import h5py
 import numpy as np
 import torch
 
+from .. import __version__
+from ..data.frames import FRAMES_SCHEMA_VERSION, FramesCache
 from ..errors import CacheError
-from ..io import HEADROOM_BYTES, check_free_space
-from .anchors import AnchorTargets
+from ..io import HEADROOM_BYTES, atomic_path, check_free_space, sha256_json
+from .anchors import AnchorTargets, assign_targets
+from .checkpoint import DetectorBundle
+from .config import PretrainConfig, training_signature
+from .dataset import FrameSample, load_samples
 from .losses import TargetTensors, loss_maps
 from .model import CollaborativeDetector, PixelWeightedFusion, confidence_map
+from .threads import ThreadTuner
+
+if TYPE_CHECKING:
+    from rich.progress import Progress
 
 FEATURES_SCHEMA_VERSION = 1
 
@@ -416,3 +428,103 @@ class FeaturesCache:
 
     def order(self, row: int) -> np.ndarray:
         return self.read("selection/order", row)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Building the features cache (the detector run over every frame, through the writer above)
+# --------------------------------------------------------------------------------------------------------------------
+def features_hash(detector_sha: str, frames_input_hash: str, with_tables: bool) -> str:
+    return sha256_json({"detector": detector_sha, "frames": frames_input_hash, "tables": with_tables,
+                        "schema": FEATURES_SCHEMA_VERSION})[:12]
+
+
+def build_features_cache(bundle: DetectorBundle, frames: FramesCache, path: Path, cfg: PretrainConfig,
+                         with_tables: bool, prog: Progress | None = None, device: torch.device | str = "cpu",
+                         chunk: int = 32, tuner: ThreadTuner | None = None) -> float:
+    """Encode every frame of ``frames`` and write the features cache atomically; returns frames/s."""
+    n_frames = len(frames)
+    a = frames.num_agents
+    g = bundle.grid
+    attrs = {
+        "schema_version": FEATURES_SCHEMA_VERSION,
+        "config": json.dumps(training_signature(cfg), sort_keys=True),
+        "input_hash": sha256_json({"detector": bundle.sha256, "frames": frames.attrs.get("input_hash", "")}),
+        "package_version": __version__,
+        "dataset": cfg.dataset,
+        "detector_path": "detector/detector.pt",  # paths in a cache are relative to its dataset folder
+        "detector_sha256": str(bundle.sha256),
+        "frames_path": "frames.h5",
+        "frames_input_hash": str(frames.attrs.get("input_hash", "")),
+        "frames_schema_version": FRAMES_SCHEMA_VERSION,
+        "detector_config": json.dumps(dataclasses.asdict(bundle.cfg), sort_keys=True),
+        "agent_names": json.dumps(frames.agent_names),
+        "agent_kinds": json.dumps(frames.agent_kinds),
+        "num_collaborators": a - 1,
+        "num_anchors": len(bundle.cfg.anchor_yaws),
+        "feature_channels": bundle.cfg.feature_channels,
+        "grid_cells": g.cells,
+        "cell_size_m": g.cell_size_m,
+        "bev_range_m": g.range_m,
+        "subset_tables": bool(with_tables),
+        "score_threshold": bundle.cfg.score_threshold,
+        "loss_weights": json.dumps({"cls": bundle.cfg.w_cls, "loc": bundle.cfg.w_loc, "dir": bundle.cfg.w_dir}),
+    }
+    task = prog.add_task("features", total=n_frames, loss="-", fps="-") if prog is not None else None
+    if tuner is not None:
+        tuner.start_epoch(n_frames)
+    t0 = time.perf_counter()
+    bundle.model.eval()
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w") as h5:
+            writer = FeaturesWriter(h5, n_frames, a, bundle.cfg.feature_channels, g.cells,
+                                    len(bundle.cfg.anchor_yaws), with_tables, attrs)
+            for lo in range(0, n_frames, chunk):
+                idx = np.arange(lo, min(lo + chunk, n_frames))
+                for s in load_samples(frames, idx, bundle.cfg.min_points_gt):
+                    if tuner is not None:
+                        tuner.before_step()
+                    t_frame = time.perf_counter()
+                    writer.write(s.index, frame_record(bundle, s, int(frames.split_code[s.index]), with_tables,
+                                                       device))
+                    if tuner is not None:
+                        tuner.after_step(time.perf_counter() - t_frame, float(s.present.sum()))
+                    if task is not None:
+                        done = s.index + 1
+                        prog.update(task, completed=done, fps=f"{done / (time.perf_counter() - t0):.1f}")
+            writer.finish(bundle.anchors)
+        os.chmod(tmp, 0o644)
+    return n_frames / max(time.perf_counter() - t0, 1e-9)
+
+
+@torch.no_grad()
+def frame_record(bundle: DetectorBundle, s: FrameSample, split: int, with_tables: bool,
+                 device: torch.device | str = "cpu") -> FrameRecord:
+    """Everything the features cache holds for one frame."""
+    model = bundle.model
+    feats = encode_agents(model, s.points, s.present, device)  # (A, D, H, W), float16 values
+    tau0 = confidence_map(model.heads(feats)[0])  # Phi_gen(F_j) of each agent alone: tau_j^0 (eq. confmap_gen)
+    tau0 = torch.where(torch.as_tensor(s.present, device=tau0.device)[:, None, None], tau0, 0.0).cpu().numpy()
+    prio = selection_priority(tau0[1:], tau0[0])
+    targets = assign_targets(bundle.anchors, s.boxes, s.ignore, bundle.cfg)
+    tables = None
+    if with_tables:
+        tables = zero_undecodable(subset_tables(model, feats, s.present, targets_to_tensors([targets], feats.device)),
+                                  bundle.cfg.score_threshold)
+    return FrameRecord(index=s.index, split=split, present=s.present, feats=feats.cpu().numpy().astype(np.float16),
+                       tau0=tau0.astype(np.float32), priority=prio, order=selection_order(prio), targets=targets,
+                       boxes=s.boxes, ignore=s.ignore, tables=tables)
+
+
+def remove_stale_features(dataset_dir: Path, keep: Path) -> None:
+    """Features caches of a detector that has been replaced are dead weight (hundreds of MB): remove them."""
+    for other in dataset_dir.glob("features-*.h5"):
+        if other != keep:
+            other.unlink(missing_ok=True)
+
+
+def features_match_detector(path: Path, detector_sha: str) -> bool:
+    try:
+        with FeaturesCache(path) as fc:
+            return fc.attrs.get("detector_sha256") == detector_sha
+    except (CacheError, OSError, KeyError):
+        return False

@@ -14,14 +14,11 @@ import contextlib
 import dataclasses
 import json
 import math
-import os
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Iterator
 
-import h5py
 import numpy as np
 import torch
 from rich.console import Console
@@ -29,23 +26,20 @@ from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, 
                            TimeRemainingColumn)
 
 from .. import __version__
-from ..data.frames import FRAMES_SCHEMA_VERSION, SPLIT_CODES, FramesCache
+from ..data.frames import SPLIT_CODES, FramesCache
 from ..errors import CacheError, SchedcpError
-from ..io import atomic_path, sha256_file, sha256_json, write_json
-from .anchors import BevGrid, assign_targets
-from .checkpoint import (DetectorBundle, build_detector, bundle_from_payload, detector_payload, load_payload,
-                         save_payload)
-from .config import DetectorConfig, PretrainConfig, training_signature, validate_pretrain_config
-from .dataset import FrameSample, TrainFrame, load_samples, sample_symmetry, to_train_frame
+from ..io import sha256_file, sha256_json, write_json
+from .checkpoint import build_detector, bundle_from_payload, detector_payload, load_payload, save_payload
+from .config import PretrainConfig, training_signature, validate_pretrain_config
+from .dataset import load_samples, to_train_frame
 from .evaluation import evaluate_features
-from .features import (FEATURES_SCHEMA_VERSION, FeaturesCache, FeaturesWriter, FrameRecord, encode_agents,
-                       selection_order, selection_priority, subset_tables, targets_to_tensors, zero_undecodable)
-from .losses import TargetTensors, detection_loss
-from .model import PillarTensors, batch_pillars, confidence_map, transform_boxes
+from .features import (FeaturesCache, build_features_cache, features_hash, features_match_detector,
+                       remove_stale_features)
+from .threads import ThreadTuner
+from .training import StepBatch, anchor_from_gt, iterate_steps, make_scheduler, prepare_step, step_rng, train_step
 
 RESULTS_SCHEMA_VERSION = 1
 FRAMES_REL_PATH = "frames.h5"  # the frames cache, relative to the dataset folder (what payloads record)
-DEFAULT_ANCHOR = ((1.9, 4.5, 1.6), 0.8)  # (w, l, h), z centre: used only when the training split has no GT
 
 
 @dataclass
@@ -100,153 +94,9 @@ def open_frames(cfg: PretrainConfig) -> FramesCache:
     return FramesCache(path)
 
 
-def anchor_from_gt(samples: list[FrameSample]) -> tuple[tuple[float, float, float], float]:
-    """Anchor (w, l, h) and z: medians of the observable training GT boxes."""
-    boxes = [s.boxes[~s.ignore] for s in samples if len(s.boxes)]
-    b = np.concatenate(boxes) if boxes else np.zeros((0, 7), np.float32)
-    if len(b) == 0:
-        return DEFAULT_ANCHOR
-    med = np.median(b, axis=0)
-    return (round(float(med[3]), 3), round(float(med[4]), 3), round(float(med[5]), 3)), round(float(med[2]), 3)
-
-
 # --------------------------------------------------------------------------------------------------------------------
 # Training
 # --------------------------------------------------------------------------------------------------------------------
-def sample_reception(rng: np.random.Generator, cfg: PretrainConfig, present: np.ndarray) -> list[tuple[str, float]]:
-    """Per collaborator: ("none" | "all" | "random" | "priority", kept fraction)."""
-    r = cfg.reception
-    modes = []
-    for j in range(1, len(present)):
-        u = rng.random()
-        if not present[j] or u < r.p_none:
-            modes.append(("none", 0.0))
-        elif u < r.p_none + r.p_all:
-            modes.append(("all", 1.0))
-        else:
-            rate = float(rng.uniform(r.min_rate, 1.0))
-            modes.append(("priority" if rng.random() < r.p_priority else "random", rate))
-    return modes
-
-
-def priority_mask(tau_collab: np.ndarray, tau_ego: np.ndarray, rate: float) -> np.ndarray:
-    """(H, W) mask of a collaborator's top ``rate`` H W cells by the selection priority tau_j^0^2 (1 - tau_e^0)
-    (eq. Mask), from the current network's confidence maps of the collaborator and the ego alone."""
-    h, w = tau_ego.shape
-    k = int(round(rate * h * w))
-    flat = np.zeros(h * w, dtype=bool)
-    flat[selection_order(selection_priority(tau_collab[None], tau_ego))[0, :k]] = True
-    return flat.reshape(h, w)
-
-
-@dataclass
-class StepBatch:
-    """Everything a training step needs that does not depend on the network, drawn from the step's own RNG
-    (:func:`step_rng`), so that it can be prepared ahead of the step (``PretrainConfig.prefetch``) without
-    changing a bit of the result."""
-
-    num_frames: int
-    num_agents: int
-    modes: list[list[tuple[str, float]]]  # per frame and collaborator: ("none" | "all" | "random" | "priority", rate)
-    random_cells: np.ndarray  # (B, N, H, W) bool: the cells received from "random"-mode collaborators
-    images: list[tuple[int, int]]  # (frame, agent slot) of every encoded sweep, in pseudo-image order
-    pillars: PillarTensors
-    targets: TargetTensors
-
-
-def step_rng(seed: int, epoch: int, step: int) -> np.random.Generator:
-    """The RNG of one training step: symmetries, reception modes and random cells of its batch."""
-    return np.random.default_rng([seed, epoch, step])
-
-
-def prepare_step(frames: list[TrainFrame], cfg: PretrainConfig, rng: np.random.Generator, grid: BevGrid,
-                 anchors: np.ndarray, det_cfg: DetectorConfig, device: torch.device | str = "cpu") -> StepBatch:
-    """A step's inputs: per frame a grid symmetry (augmentation) and a reception mode per collaborator, the
-    "random"-mode cells, the pillars of the ego and of every collaborator that sends anything (under the frame's
-    symmetry) and the anchor targets of the transformed GT."""
-    nb, a, h = len(frames), len(frames[0].sweeps), grid.cells
-    symmetries = [sample_symmetry(rng, cfg.augment) for _ in frames]
-    modes = [sample_reception(rng, cfg, f.present) for f in frames]
-    random_cells = np.zeros((nb, a - 1, h, h), dtype=bool)
-    for b in range(nb):
-        for j, (mode, rate) in enumerate(modes[b]):
-            if mode == "random":
-                random_cells[b, j] = rng.random((h, h)) < rate
-    images = [(b, 0) for b in range(nb)]
-    images += [(b, j) for b in range(nb) for j in range(1, a) if modes[b][j - 1][0] != "none"]
-    pillars = batch_pillars([frames[b].sweeps[j] for b, j in images], grid, [symmetries[b] for b, _ in images],
-                            device)
-    targets = targets_to_tensors([assign_targets(anchors, transform_boxes(f.boxes, t), f.ignore, det_cfg)
-                                  for f, t in zip(frames, symmetries)], device)
-    return StepBatch(nb, a, modes, random_cells, images, pillars, targets)
-
-
-def scatter_features(batch: StepBatch, f_img: torch.Tensor) -> torch.Tensor:
-    """The encoded sweeps (n, D, H, W) into their (frame, agent) slots: (B, A, D, H, W), zeros where not encoded."""
-    dev = f_img.device
-    bi = torch.tensor([b for b, _ in batch.images], device=dev)
-    ai = torch.tensor([j for _, j in batch.images], device=dev)
-    feats = torch.zeros(batch.num_frames, batch.num_agents, *f_img.shape[1:], device=dev, dtype=f_img.dtype)
-    return feats.index_put((bi, ai), f_img)
-
-
-def received_cells(bundle: DetectorBundle, batch: StepBatch, feats: torch.Tensor) -> torch.Tensor:
-    """(B, A, H, W) received cells of a step: the ego everywhere, per collaborator its mode's cells; "priority"
-    uses the current network's single-agent confidence maps (no gradient)."""
-    nb, a, h = batch.num_frames, batch.num_agents, bundle.grid.cells
-    received = np.zeros((nb, a, h, h), dtype=bool)
-    received[:, 0] = True
-    received[:, 1:] = batch.random_cells
-    if any(m == "priority" for ms in batch.modes for m, _ in ms):
-        with torch.no_grad():
-            cls_single = bundle.model.heads(feats.detach().reshape(-1, *feats.shape[2:]))[0]
-            tau = confidence_map(cls_single).reshape(nb, a, h, h).cpu().numpy()
-    for b in range(nb):
-        for j, (mode, rate) in enumerate(batch.modes[b]):
-            if mode == "all":
-                received[b, j + 1] = True
-            elif mode == "priority":
-                received[b, j + 1] = priority_mask(tau[b, j + 1], tau[b, 0], rate)
-    return torch.from_numpy(received).to(feats.device)
-
-
-def train_step(bundle: DetectorBundle, batch: StepBatch) -> tuple[torch.Tensor, dict[str, float]]:
-    """One forward pass on a prepared batch with random partial reception: L_det and its terms."""
-    model = bundle.model
-    feats = scatter_features(batch, model.encode(batch.pillars))
-    cls, reg, dr = model.predict(feats, received_cells(bundle, batch, feats))
-    loss, parts = detection_loss(cls, reg, dr, batch.targets, bundle.cfg)
-    parts["sweeps"] = float(len(batch.images))
-    return loss, parts
-
-
-def iterate_steps(prepare: Callable[[int], StepBatch], steps: int, prefetch: bool) -> Iterator[StepBatch]:
-    """``prepare(0), prepare(1), ...``: in this thread, or (``prefetch``) each one prepared in a worker thread while
-    the previous step computes. Both give the very same batches (each step has its own RNG)."""
-    if not prefetch or steps <= 1:
-        for k in range(steps):
-            yield prepare(k)
-        return
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="pretrain-data") as pool:
-        nxt = pool.submit(prepare, 0)
-        for k in range(steps):
-            cur = nxt.result()
-            if k + 1 < steps:
-                nxt = pool.submit(prepare, k + 1)
-            yield cur
-
-
-def _make_scheduler(opt: torch.optim.Optimizer, cfg: PretrainConfig, total_steps: int):
-    if cfg.schedule == "onecycle":
-        return torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(total_steps, 1),
-                                                   pct_start=0.3, div_factor=10.0, final_div_factor=100.0)
-    if cfg.schedule == "cosine":
-        return torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(total_steps, 1), eta_min=cfg.lr * 0.01)
-    if cfg.schedule == "constant":
-        return torch.optim.lr_scheduler.LambdaLR(opt, lambda _: 1.0)
-    raise SchedcpError(f"unknown schedule '{cfg.schedule}'", hint="choose onecycle, cosine or constant")
-
-
 @contextlib.contextmanager
 def _progress(console: Console | None, enabled: bool) -> Iterator[Progress]:
     prog = Progress(
@@ -268,60 +118,6 @@ def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
     return [] if a == b else [prefix.rstrip(".")]
 
 
-class ThreadTuner:
-    """Torch CPU threads: fixed, or (``requested == 0``) the faster of 1 and all cores, measured as it runs.
-
-    On a shared machine two OpenMP threads competing with other processes can be several times slower than one (the
-    threads wait for each other at every layer); on an idle one two are nearly twice as fast. So every epoch starts
-    with ``probe`` steps per candidate, and every ``every`` steps one more step per candidate re-checks the choice;
-    steps are compared by time per unit of work (encoded sweeps)."""
-
-    def __init__(self, requested: int, device: torch.device, probe: int = 2, every: int = 20):
-        cores = os.cpu_count() or 1
-        if requested > 0 or device.type != "cpu" or cores == 1:
-            self.candidates = [requested if requested > 0 else torch.get_num_threads()]
-        else:
-            self.candidates = [cores, 1]
-        self.probe = probe
-        self.every = every
-        self.best = self.candidates[0]
-        self._plan: list[int] = []
-        self._times: dict[int, list[float]] = {}
-        self._since = 0
-        torch.set_num_threads(self.best)
-
-    def _start_round(self, steps_each: int) -> None:
-        self._times = {c: [] for c in self.candidates}
-        others = [c for c in self.candidates if c != self.best]
-        self._plan = [c for c in others + [self.best] for _ in range(steps_each)]
-        self._since = 0
-
-    def start_epoch(self, steps: int) -> None:
-        self._plan = []
-        if len(self.candidates) > 1 and steps >= 2 * self.probe * len(self.candidates):
-            self._start_round(self.probe)
-
-    def before_step(self) -> None:
-        if not self._plan and len(self.candidates) > 1 and self._since >= self.every:
-            self._start_round(1)
-        n = self._plan[0] if self._plan else self.best
-        if torch.get_num_threads() != n:
-            torch.set_num_threads(n)
-
-    def after_step(self, seconds: float, work: float = 1.0) -> None:
-        self._since += 1
-        if not self._plan:
-            return
-        n = self._plan.pop(0)
-        self._times[n].append(seconds / max(work, 1e-9))
-        if not self._plan:
-            self.best = min(self.candidates, key=lambda c: min(self._times[c]) if self._times[c] else float("inf"))
-
-    def probe_times(self) -> dict[str, float]:
-        """Best time per unit of work per candidate in the last probe round (seconds)."""
-        return {str(c): round(min(t), 4) for c, t in self._times.items() if t}
-
-
 def _set_seeds(seed: int, epoch: int) -> np.random.Generator:
     torch.manual_seed(seed * 100003 + epoch)
     return np.random.default_rng([seed, epoch])
@@ -330,88 +126,6 @@ def _set_seeds(seed: int, epoch: int) -> np.random.Generator:
 # --------------------------------------------------------------------------------------------------------------------
 # Features cache
 # --------------------------------------------------------------------------------------------------------------------
-def features_hash(detector_sha: str, frames_input_hash: str, with_tables: bool) -> str:
-    return sha256_json({"detector": detector_sha, "frames": frames_input_hash, "tables": with_tables,
-                        "schema": FEATURES_SCHEMA_VERSION})[:12]
-
-
-def build_features_cache(bundle: DetectorBundle, frames: FramesCache, path: Path, cfg: PretrainConfig,
-                         with_tables: bool, prog: Progress | None = None, device: torch.device | str = "cpu",
-                         chunk: int = 32, tuner: ThreadTuner | None = None) -> float:
-    """Encode every frame of ``frames`` and write the features cache atomically; returns frames/s."""
-    n_frames = len(frames)
-    a = frames.num_agents
-    g = bundle.grid
-    attrs = {
-        "schema_version": FEATURES_SCHEMA_VERSION,
-        "config": json.dumps(training_signature(cfg), sort_keys=True),
-        "input_hash": sha256_json({"detector": bundle.sha256, "frames": frames.attrs.get("input_hash", "")}),
-        "package_version": __version__,
-        "dataset": cfg.dataset,
-        "detector_path": "detector/detector.pt",  # paths in a cache are relative to its dataset folder
-        "detector_sha256": str(bundle.sha256),
-        "frames_path": "frames.h5",
-        "frames_input_hash": str(frames.attrs.get("input_hash", "")),
-        "frames_schema_version": FRAMES_SCHEMA_VERSION,
-        "detector_config": json.dumps(dataclasses.asdict(bundle.cfg), sort_keys=True),
-        "agent_names": json.dumps(frames.agent_names),
-        "agent_kinds": json.dumps(frames.agent_kinds),
-        "num_collaborators": a - 1,
-        "num_anchors": len(bundle.cfg.anchor_yaws),
-        "feature_channels": bundle.cfg.feature_channels,
-        "grid_cells": g.cells,
-        "cell_size_m": g.cell_size_m,
-        "bev_range_m": g.range_m,
-        "subset_tables": bool(with_tables),
-        "score_threshold": bundle.cfg.score_threshold,
-        "loss_weights": json.dumps({"cls": bundle.cfg.w_cls, "loc": bundle.cfg.w_loc, "dir": bundle.cfg.w_dir}),
-    }
-    task = prog.add_task("features", total=n_frames, loss="-", fps="-") if prog is not None else None
-    if tuner is not None:
-        tuner.start_epoch(n_frames)
-    t0 = time.perf_counter()
-    bundle.model.eval()
-    with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as h5:
-            writer = FeaturesWriter(h5, n_frames, a, bundle.cfg.feature_channels, g.cells,
-                                    len(bundle.cfg.anchor_yaws), with_tables, attrs)
-            for lo in range(0, n_frames, chunk):
-                idx = np.arange(lo, min(lo + chunk, n_frames))
-                for s in load_samples(frames, idx, bundle.cfg.min_points_gt):
-                    if tuner is not None:
-                        tuner.before_step()
-                    t_frame = time.perf_counter()
-                    writer.write(s.index, frame_record(bundle, s, int(frames.split_code[s.index]), with_tables,
-                                                       device))
-                    if tuner is not None:
-                        tuner.after_step(time.perf_counter() - t_frame, float(s.present.sum()))
-                    if task is not None:
-                        done = s.index + 1
-                        prog.update(task, completed=done, fps=f"{done / (time.perf_counter() - t0):.1f}")
-            writer.finish(bundle.anchors)
-        os.chmod(tmp, 0o644)
-    return n_frames / max(time.perf_counter() - t0, 1e-9)
-
-
-@torch.no_grad()
-def frame_record(bundle: DetectorBundle, s: FrameSample, split: int, with_tables: bool,
-                 device: torch.device | str = "cpu") -> FrameRecord:
-    """Everything the features cache holds for one frame."""
-    model = bundle.model
-    feats = encode_agents(model, s.points, s.present, device)  # (A, D, H, W), float16 values
-    tau0 = confidence_map(model.heads(feats)[0])  # Phi_gen(F_j) of each agent alone: tau_j^0 (eq. confmap_gen)
-    tau0 = torch.where(torch.as_tensor(s.present, device=tau0.device)[:, None, None], tau0, 0.0).cpu().numpy()
-    prio = selection_priority(tau0[1:], tau0[0])
-    targets = assign_targets(bundle.anchors, s.boxes, s.ignore, bundle.cfg)
-    tables = None
-    if with_tables:
-        tables = zero_undecodable(subset_tables(model, feats, s.present, targets_to_tensors([targets], feats.device)),
-                                  bundle.cfg.score_threshold)
-    return FrameRecord(index=s.index, split=split, present=s.present, feats=feats.cpu().numpy().astype(np.float16),
-                       tau0=tau0.astype(np.float32), priority=prio, order=selection_order(prio), targets=targets,
-                       boxes=s.boxes, ignore=s.ignore, tables=tables)
-
-
 def _detector_matches(path: Path, sig_hash: str, frames_hash: str, epochs: int) -> bool:
     if not path.is_file():
         return False
@@ -421,21 +135,6 @@ def _detector_matches(path: Path, sig_hash: str, frames_hash: str, epochs: int) 
         return False
     return (p.get("signature_hash") == sig_hash and p.get("frames_input_hash") == frames_hash
             and p.get("epochs") == epochs)
-
-
-def _remove_stale_features(dataset_dir: Path, keep: Path) -> None:
-    """Features caches of a detector that has been replaced are dead weight (hundreds of MB): remove them."""
-    for other in dataset_dir.glob("features-*.h5"):
-        if other != keep:
-            other.unlink(missing_ok=True)
-
-
-def _valid_features(path: Path, detector_sha: str) -> bool:
-    try:
-        with FeaturesCache(path) as fc:
-            return fc.attrs.get("detector_sha256") == detector_sha
-    except (CacheError, OSError, KeyError):
-        return False
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -536,7 +235,7 @@ def _run_pretrain(cfg: PretrainConfig, console: Console | None, progress: bool) 
     if cfg.max_steps_per_epoch is not None:
         steps_per_epoch = min(steps_per_epoch, cfg.max_steps_per_epoch)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = _make_scheduler(opt, cfg, cfg.epochs * steps_per_epoch)
+    sched = make_scheduler(opt, cfg, cfg.epochs * steps_per_epoch)
     start_epoch = 0
     history: list[dict[str, float]] = []
     epoch_times: list[dict[str, Any]] = []
@@ -635,10 +334,10 @@ def _run_pretrain(cfg: PretrainConfig, console: Console | None, progress: bool) 
         t0 = time.perf_counter()
         if cfg.build_features:
             features_path = dataset_dir / f"features-{features_hash(bundle.sha256, frames_hash, with_tables)}.h5"
-            if not _valid_features(features_path, bundle.sha256):
+            if not features_match_detector(features_path, bundle.sha256):
                 features_fps = build_features_cache(bundle, frames, features_path, cfg, with_tables, prog, device,
                                                     tuner=tuner)
-            _remove_stale_features(dataset_dir, keep=features_path)
+            remove_stale_features(dataset_dir, keep=features_path)
         timings["features_s"] = time.perf_counter() - t0
 
         # AP on the test split
@@ -710,5 +409,5 @@ def pretrained_is_current(cfg: PretrainConfig) -> bool:
     if not _detector_matches(detector_path, sha256_json(training_signature(cfg)), frames_hash, cfg.epochs):
         return False
     fpath = summary.get("features_path")  # a name in the dataset folder (an older record: an absolute path)
-    return isinstance(fpath, str) and bool(fpath) and _valid_features(dataset_dir / Path(fpath).name,
+    return isinstance(fpath, str) and bool(fpath) and features_match_detector(dataset_dir / Path(fpath).name,
                                                                        sha256_file(detector_path))

@@ -28,7 +28,7 @@ from .features import (FeaturesWriter, FrameRecord, encode_agents, selection_ord
                        subset_tables, targets_to_tensors, zero_undecodable)
 from .losses import detection_loss
 from .model import confidence_map, native_bfloat16
-from .pretrain import (StepBatch, anchor_from_gt, iterate_steps, prepare_step, received_cells, scatter_features,
+from .training import (StepBatch, anchor_from_gt, iterate_steps, prepare_step, received_cells, scatter_features,
                        step_rng, train_step)
 
 DATA_PATHS = ("inline", "prefetch")  # the step's batch prepared in the training thread, or one step ahead in a worker
@@ -110,7 +110,7 @@ def time_training(bundle: DetectorBundle, train_frames: list[TrainFrame], cfg: P
 
 def frame_record_timed(bundle: DetectorBundle, s: FrameSample, split: int, fast_tables: bool,
                        clock: dict[str, float] | None = None) -> FrameRecord:
-    """:func:`pretrain.frame_record` with the time of each stage added to ``clock`` (seconds)."""
+    """:func:`features.frame_record` with the time of each stage added to ``clock`` (seconds)."""
     clock = {} if clock is None else clock
     model = bundle.model
 

@@ -129,7 +129,7 @@ def occlusion_scene_source(cfg: CaseStudyConfig, root: Path, progress=None) -> C
     from ..perception.checkpoint import load_detector
     from ..perception.config import PretrainConfig
     from ..perception.features import FeaturesCache
-    from ..perception.pretrain import build_features_cache, features_hash
+    from ..perception.features import build_features_cache, features_hash
     from ..world import CASE_STUDY_TARGETS, build_case_study_scene
     from ..world.case_study import CASE_AGENT_NAMES
     from ..world.traffic import instance_token
