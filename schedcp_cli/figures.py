@@ -32,6 +32,25 @@ LABELS = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "max_rate": "Max Rat
           "no_collab": "No collab.", "full_collab": "Full collab.", "oracle": "Oracle (labels)",
           "nearest_any": "Nearest (RSU incl.)"}
 
+# Methods without a style of their own (agent variants, plug-ins) take these in the order they are listed, so no
+# two curves of one figure share a colour and marker.
+EXTRA_STYLES = [dict(color=c, marker=m, ls="-.", lw=1.8) for c, m in (
+    ("crimson", "h"), ("darkviolet", "p"), ("teal", "X"), ("goldenrod", "d"), ("navy", "<"), ("olivedrab", ">"),
+    ("hotpink", "8"), ("sienna", "H"))]
+
+
+def method_styles(names) -> dict:
+    """A matplotlib style per method name: the fixed ones of STYLE, then EXTRA_STYLES in order for the rest."""
+    out, k = {}, 0
+    for name in names:
+        if name in STYLE:
+            out[name] = STYLE[name]
+        else:
+            out[name] = EXTRA_STYLES[k % len(EXTRA_STYLES)]
+            k += 1
+    return out
+
+
 def save_figure(fig: plt.Figure, path: Path) -> Path:
     path = Path(path)
     with atomic_path(path) as tmp:

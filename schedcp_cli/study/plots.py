@@ -9,7 +9,7 @@ from typing import Any
 
 import matplotlib.ticker
 
-from ..figures import LABELS, STYLE, plt, save_figure
+from ..figures import LABELS, method_styles, plt, save_figure
 from .evaluate_names import eval_suffix
 
 YLABELS = {"ap50": "AP@0.50", "ap70": "AP@0.70", "rate_mbps": "Average rate (Mbps)", "loss_det": "Detection loss",
@@ -28,11 +28,12 @@ def _errorbars(ax: plt.Axes, x, values, cis, label: str, style: dict[str, Any]) 
 
 def _metric_axes(ax: plt.Axes, summary: dict[str, Any], metric: str) -> None:
     bws = summary["bandwidths_khz"]
+    styles = method_styles(summary["methods"])
     for name, m in summary["methods"].items():
         ys = m.get(metric)
         if ys is None or all(v is None for v in ys):
             continue
-        _errorbars(ax, bws, ys, m.get(f"{metric}_ci95"), LABELS.get(name, name), STYLE.get(name, dict(marker="o")))
+        _errorbars(ax, bws, ys, m.get(f"{metric}_ci95"), LABELS.get(name, name), styles[name])
     ax.set_xlabel("Bandwidth (kHz)")
     ax.set_ylabel(YLABELS.get(metric, metric))
     ax.grid(alpha=0.3)
@@ -150,10 +151,10 @@ def plot_ap_vs_interval(table: dict[str, Any], path: Path) -> Path:
     """Fig. 10: AP@0.5 / AP@0.7 of every method vs the sensor interval, at one bandwidth."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     x = table["intervals_ms"]
+    styles = method_styles(table["methods"])
     for ax, metric in zip(axes, ("ap50", "ap70")):
         for name, m in table["methods"].items():
-            _errorbars(ax, x, m[metric], m[f"{metric}_ci95"], LABELS.get(name, name),
-                       STYLE.get(name, dict(marker="o")))
+            _errorbars(ax, x, m[metric], m[f"{metric}_ci95"], LABELS.get(name, name), styles[name])
         ax.set_xscale("log")
         ax.set_xticks(x, [f"{v:g}" for v in x])
         ax.set_xlabel("Sensor interval (ms)")
