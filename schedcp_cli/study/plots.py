@@ -160,7 +160,8 @@ def plot_ap_vs_interval(table: dict[str, Any], path: Path) -> Path:
         ax.set_xlabel("Sensor interval (ms)")
         ax.set_ylabel(YLABELS[metric])
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
+    if table["methods"]:  # an interval table of no method (none measured at two intervals) has no legend
+        axes[0].legend(fontsize=7)
     fig.suptitle(f"AP vs sensor interval at {table['bandwidth_khz']:g} kHz")
     fig.tight_layout()
     return save_figure(fig, path)
