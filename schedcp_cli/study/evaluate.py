@@ -27,7 +27,7 @@ from ..scheduling.rollout import RolloutResult, bound_result, cells_delivered, r
 
 DEFAULT_METHODS = ("nearest", "round_robin", "max_rate", "random", "proportional_fair", "greedy",
                    "no_collab", "full_collab", "oracle")
-ORACLE = "oracle"  # label-aware reference schedule (schedcp_cli/oracle.py): not a deployable scheduler
+ORACLE = "oracle"  # label-aware reference schedule (scheduling/oracle.py): not a deployable scheduler
 REFERENCES = (*BOUNDS, ORACLE)  # evaluated beside the schedulers, never one of them
 LEARNED = ("schedcp", "schedcp_wl")
 METRICS = ("ap50", "ap70", "rate_mbps", "loss_det", "loss_cls", "utility", "objects_detected", "cells_delivered")

@@ -273,5 +273,5 @@ def observation_statistics(cfg: ObservationConfig, cache_root: str | Path = "cac
                paper={"true_to_false_pct": {str(k): v for k, v in PAPER_TABLE_I["true_to_false_pct"].items()},
                       "violation_pct": {str(k): v for k, v in PAPER_TABLE_I["violation_pct"].items()}},
                estimator="reception chains: every ordering of n present collaborators, per cell; see "
-                         "schedcp_cli/observations.py and docs/paper-map.md")
+                         "schedcp_cli/study/observations.py and docs/paper-map.md")
     return out
