@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+from pathlib import Path
+from typing import Iterator
+
 
 class SchedcpError(Exception):
     """A problem the user can fix (bad input, missing or stale artifact). The message names the file or option."""
@@ -24,3 +28,24 @@ class DataError(SchedcpError):
 
 class CacheError(SchedcpError):
     """A cached artifact is missing, stale, corrupt or from another schema version."""
+
+
+# What h5py and numpy raise on a truncated, corrupt or foreign HDF5 file.
+READ_ERRORS = (OSError, KeyError, ValueError, TypeError, RuntimeError, IndexError)
+
+
+def short_error(exc: BaseException) -> str:
+    """``Type: message`` on one line, at most 160 characters of message."""
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text[:160]}" if text else type(exc).__name__
+
+
+@contextlib.contextmanager
+def cache_read_errors(path: Path, what: str, hint: str) -> Iterator[None]:
+    """Turn any HDF5 read error inside the block into a one-line CacheError naming the file and ``what``."""
+    try:
+        yield
+    except CacheError:
+        raise
+    except READ_ERRORS as exc:
+        raise CacheError(f"{path}: cannot read {what} ({short_error(exc)}): the file is corrupt", hint=hint) from None

@@ -7,12 +7,12 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import h5py
 import numpy as np
 
-from ..errors import CacheError
+from ..errors import CacheError, cache_read_errors, short_error
 from ..io import HEADROOM_BYTES, check_free_space
 
 FRAMES_SCHEMA_VERSION = 1
@@ -68,7 +68,7 @@ class FramesCache:
         except CacheError:
             raise
         except (OSError, KeyError, ValueError, TypeError, RuntimeError) as exc:
-            raise CacheError(f"{self.path}: unreadable frames cache ({_short(exc)})", hint=fix) from None
+            raise CacheError(f"{self.path}: unreadable frames cache ({short_error(exc)})", hint=fix) from None
         self.agent_names: list[str] = self._json_attr("agent_names", list, fix)
         self.agent_kinds: list[str] = self._json_attr("agent_kinds", list, fix)
         if not all(isinstance(a, str) for a in self.agent_names + self.agent_kinds) or \
@@ -125,16 +125,9 @@ class FramesCache:
             return self.path.parent / "raw"
         return p
 
-    @contextlib.contextmanager
-    def reading(self, what: str) -> Iterator[None]:
-        """Turn any HDF5 read error inside the block into a one-line CacheError naming the file and ``what``."""
-        try:
-            yield
-        except CacheError:
-            raise
-        except (OSError, KeyError, ValueError, TypeError, RuntimeError, IndexError) as exc:
-            raise CacheError(f"{self.path}: cannot read {what} ({_short(exc)}): the file is corrupt",
-                             hint="rebuild it with `schedcp preprocess --force`") from None
+    def reading(self, what: str) -> contextlib.AbstractContextManager[None]:
+        """Read errors inside the block become one-line CacheErrors naming the file and ``what``."""
+        return cache_read_errors(self.path, what, "rebuild it with `schedcp preprocess --force`")
 
     def read(self, name: str, sel: Any = Ellipsis) -> np.ndarray:
         """``dataset[sel]`` of the file, with read errors as one-line CacheErrors."""
@@ -215,11 +208,6 @@ def _attr(v: Any) -> Any:
     if isinstance(v, np.generic):
         return v.item()
     return v
-
-
-def _short(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    return f"{type(exc).__name__}: {text[:160]}" if text else type(exc).__name__
 
 
 class FramesWriter:

@@ -18,7 +18,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator
+from typing import TYPE_CHECKING, Any
 
 import h5py
 import numpy as np
@@ -26,7 +26,7 @@ import torch
 
 from .. import __version__
 from ..data.frames import FRAMES_SCHEMA_VERSION, FramesCache
-from ..errors import CacheError
+from ..errors import CacheError, cache_read_errors
 from ..io import HEADROOM_BYTES, atomic_path, check_free_space, sha256_json
 from .anchors import AnchorTargets, assign_targets
 from .checkpoint import DetectorBundle
@@ -387,17 +387,9 @@ class FeaturesCache:
     def __exit__(self, *exc: Any) -> None:
         self.close()
 
-    @contextlib.contextmanager
-    def reading(self, what: str) -> Iterator[None]:
-        """Turn any HDF5 read error inside the block into a one-line CacheError naming the file and ``what``."""
-        try:
-            yield
-        except CacheError:
-            raise
-        except (OSError, KeyError, ValueError, TypeError, RuntimeError, IndexError) as exc:
-            text = " ".join(str(exc).split())[:160]
-            raise CacheError(f"{self.path}: cannot read {what} ({type(exc).__name__}: {text}): the file is corrupt",
-                             hint="delete it and rerun `schedcp pretrain --resume`") from None
+    def reading(self, what: str) -> contextlib.AbstractContextManager[None]:
+        """Read errors inside the block become one-line CacheErrors naming the file and ``what``."""
+        return cache_read_errors(self.path, what, "delete it and rerun `schedcp pretrain --resume`")
 
     def read(self, name: str, sel: Any = Ellipsis) -> np.ndarray:
         with self.reading(f"'{name}'"):
