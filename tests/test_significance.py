@@ -1,4 +1,5 @@
-"""The paired bootstrap over scenes and seeds (schedcp_cli.study.significance) on crafted detections."""
+"""Paired comparisons of pooled AP (schedcp_cli.study.significance) on crafted detections: the weighted AP of a
+resample, tied scores, the public entry point, groups, the probability of improvement and the adjustment."""
 
 from __future__ import annotations
 
@@ -6,9 +7,10 @@ import numpy as np
 import pytest
 
 from schedcp_cli.perception.ap import average_precision_from_matches
-from schedcp_cli.study.significance import (PooledMatches, ScenePrefixCounts, draw_resamples, paired_difference,
-                                      replicate_aps, scene_weighted_average_precision,
-                                      weighted_average_precision_reference)
+from schedcp_cli.study.significance import (Interval, PooledMatches, ScenePool, compare_methods, compare_to_group,
+                                            draw_resamples, holm_adjust, interval_from_replicates, paired_difference,
+                                            probability_of_improvement, replicate_aps,
+                                            scene_weighted_average_precision, weighted_average_precision_reference)
 
 
 def random_frame_matches(frames: int, rng: np.random.Generator, p_detect: float, fp_rate: float = 2.0):
@@ -48,10 +50,10 @@ def test_scene_weighted_form_equals_the_plain_form():
     frame_scene = np.repeat(np.arange(10), 3)
     scene_w = rng.integers(0, 3, (50, 10)).astype(float)
     scene_w[0] = 0.0  # a replicate that draws nothing: AP 0
-    fast = scene_weighted_average_precision(ScenePrefixCounts.from_pool(pool, frame_scene, 10), scene_w)
+    fast = scene_weighted_average_precision(ScenePool.from_pool(pool, frame_scene, 10), scene_w)
     plain = weighted_average_precision_reference(pool, scene_w[:, frame_scene])
     assert np.allclose(fast, plain, atol=2e-6) and fast[0] == 0.0
-    ones = scene_weighted_average_precision(ScenePrefixCounts.from_pool(pool, frame_scene, 10), np.ones((1, 10)))
+    ones = scene_weighted_average_precision(ScenePool.from_pool(pool, frame_scene, 10), np.ones((1, 10)))
     assert ones[0] == pytest.approx(weighted_average_precision_reference(pool, np.ones(30)), abs=2e-6)
 
 
@@ -74,9 +76,10 @@ def _two_methods(p_a: float, p_b: float, scenes: int = 40, per_scene: int = 5, s
                                                                sum(m[2] for m in ms)))
     if not bootstrap:
         return {"delta": float(np.mean(np.array(points["a"]) - np.array(points["b"])))}
-    res = draw_resamples(scene_of_frame, seeds, replicates=1000)
+    res = draw_resamples(scene_of_frame, replicates=1000)
     ra, rb = replicate_aps(pools["a"], res), replicate_aps(pools["b"], res)
-    return paired_difference(ra, rb, np.array(points["a"]), np.array(points["b"]), res)
+    iv = paired_difference(ra, rb, np.array(points["a"]), np.array(points["b"]), trained=False, scenes=res.scenes)
+    return iv.as_dict()
 
 
 def test_a_known_difference_is_recovered_with_its_sign_and_covered():
@@ -97,12 +100,145 @@ def test_no_difference_is_a_tie():
 
 def test_resamples_are_reproducible_and_resample_whole_scenes():
     scene_of_frame = np.repeat([7, 3, 9], [2, 3, 1])
-    a = draw_resamples(scene_of_frame, 4, replicates=50)
-    b = draw_resamples(scene_of_frame, 4, replicates=50)
-    assert np.array_equal(a.frame_weights, b.frame_weights) and np.array_equal(a.seed_draws, b.seed_draws)
+    a = draw_resamples(scene_of_frame, replicates=50)
+    b = draw_resamples(scene_of_frame, replicates=50)
+    assert np.array_equal(a.frame_weights, b.frame_weights)
     # frames of one scene always share a weight, and each replicate draws as many scenes as there are
     assert np.all(a.frame_weights[:, 0] == a.frame_weights[:, 1])
     assert np.all(a.frame_weights[:, 2] == a.frame_weights[:, 4])
     per_scene = a.frame_weights[:, [0, 2, 5]]
     assert np.all(per_scene.sum(1) == 3)
-    assert a.seed_draws.min() >= 0 and a.seed_draws.max() < 4
+    assert not np.array_equal(draw_resamples(scene_of_frame, replicates=50, seed=1).frame_weights, a.frame_weights)
+
+
+def _tied_matches():
+    """Frames whose detections tie in score within a frame and across frames (true and false positives alike)."""
+    return [
+        (np.array([0.9, 0.9, 0.5]), np.array([True, False, True]), 3),
+        (np.array([0.9, 0.7, 0.5, 0.5]), np.array([False, True, False, True]), 4),
+        (np.array([0.7, 0.7]), np.array([True, True]), 2),
+        (np.array([0.5, 0.3]), np.array([False, True]), 3),
+    ]
+
+
+def _pooled_ap(matches):
+    return average_precision_from_matches(np.concatenate([m[0] for m in matches]),
+                                          np.concatenate([m[1] for m in matches]), sum(m[2] for m in matches))
+
+
+def test_tied_scores_give_one_ap_whatever_their_order():
+    matches = _tied_matches()
+    ap = _pooled_ap(matches)
+    # the same detections in other orders (frames reversed, boxes reversed within frames) give the same AP
+    assert _pooled_ap(matches[::-1]) == ap
+    assert _pooled_ap([(s[::-1], t[::-1], g) for s, t, g in matches]) == ap
+    # a hand count, one point per distinct score (12 GT): 0.9: 1 TP of 3 detections (recall 1/12, precision 1/3);
+    # 0.7: 4 of 6 (4/12, 2/3); 0.5: 6 of 10 (6/12, 0.6); 0.3: 7 of 11 (7/12, 7/11). The envelope lifts 0.9's point
+    # to 2/3 and 0.5's to 7/11
+    expect = (4 / 12) * (2 / 3) + (3 / 12) * (7 / 11)
+    assert ap == pytest.approx(expect, abs=1e-12)
+
+
+def test_weighted_ap_equals_duplicated_frames_with_tied_scores():
+    matches = _tied_matches()
+    pool = PooledMatches.from_frame_matches(matches)
+    scene = np.arange(len(matches))
+    for w in ([2, 1, 3, 1], [0, 2, 1, 4], [1, 1, 1, 1], [3, 0, 0, 2]):
+        dup = [m for m, k in zip(matches, w) for _ in range(k)]
+        dup_shuffled = [m for k in range(max(w)) for m, c in zip(matches, w) if c > k]  # the copies interleaved
+        expect = _pooled_ap(dup)
+        assert _pooled_ap(dup_shuffled) == pytest.approx(expect, abs=1e-12)
+        wf = np.asarray(w, float)
+        assert weighted_average_precision_reference(pool, wf) == pytest.approx(expect, abs=1e-12)
+        fast = scene_weighted_average_precision(ScenePool.from_pool(pool, scene, len(matches)), wf[None])
+        assert fast[0] == pytest.approx(expect, abs=2e-6)
+
+
+def _seeded_methods(rng, seeds, frames, p_a, p_b):
+    a = [random_frame_matches(frames, rng, p_a) for _ in range(seeds)]
+    b = [random_frame_matches(frames, rng, p_b) for _ in range(seeds)]
+    return a, b
+
+
+def test_compare_methods_is_the_public_form_of_the_evaluation_comparison():
+    rng = np.random.default_rng(7)
+    a, b = _seeded_methods(rng, 3, 60, 0.85, 0.55)
+    scenes = np.repeat(np.arange(20), 3)
+    out = compare_methods(a, b, scenes, replicates=500)
+    assert out["verdict"] == "better" and out["lo"] > 0 and out["probability_of_improvement"] is None
+    points = [(_pooled_ap(x), _pooled_ap(y)) for x, y in zip(a, b)]
+    assert out["delta"] == pytest.approx(np.mean([x - y for x, y in points]), abs=1e-6)
+    # the same numbers as assembling the pieces by hand with the same resamples
+    res = draw_resamples(scenes, replicates=500, seed=0)
+    ra = replicate_aps([PooledMatches.from_frame_matches(m) for m in a], res)
+    rb = replicate_aps([PooledMatches.from_frame_matches(m) for m in b], res)
+    iv = paired_difference(ra, rb, np.array([p[0] for p in points]), np.array([p[1] for p in points]),
+                           trained=False, scenes=20)
+    assert (out["lo"], out["hi"]) == pytest.approx((iv.lo, iv.hi), abs=1e-6)
+    swapped = compare_methods(b, a, scenes, replicates=500)
+    assert swapped["verdict"] == "worse" and swapped["delta"] == pytest.approx(-out["delta"], abs=1e-6)
+    both = compare_methods(a, b, scenes, trained=(True, True), replicates=500)
+    assert both["kind"] == "trained" and both["probability_of_improvement"] == 1.0
+    assert both["hi"] - both["lo"] > 0
+    with pytest.raises(ValueError, match="seed k of a is paired"):
+        compare_methods(a, b[:2], scenes)
+    with pytest.raises(ValueError, match="frames"):
+        compare_methods(a, b, scenes[:-1])
+
+
+def test_trained_interval_adds_the_between_seed_spread():
+    """The same scene replicates, with the per-seed differences spread apart: a fixed-method interval ignores the
+    spread, a trained one widens with it, with t quantiles of few degrees of freedom."""
+    rng = np.random.default_rng(3)
+    scene_part = rng.normal(0, 0.01, (400, 1))
+    reps = scene_part + rng.normal(0, 0.002, (400, 5))  # five seeds that covary through the scenes
+    tight = np.array([0.010, 0.011, 0.009, 0.010, 0.010])
+    spread = np.array([0.05, -0.03, 0.04, -0.02, 0.01])  # the same mean, seeds far apart
+    fixed = interval_from_replicates(reps, spread, trained=False, scenes=40)
+    narrow = interval_from_replicates(reps, tight, trained=True, scenes=40)
+    wide = interval_from_replicates(reps, spread, trained=True, scenes=40)
+    assert fixed.hi - fixed.lo == pytest.approx(narrow.hi - narrow.lo, rel=0.1)
+    assert wide.hi - wide.lo > 1.5 * (narrow.hi - narrow.lo)
+    assert wide.df < narrow.df and wide.p > narrow.p
+    one = interval_from_replicates(reps[:, :1], spread[:1], trained=True, scenes=40)
+    assert one.seed_variance is False and one.kind == "trained"
+
+
+def test_a_group_is_beaten_only_where_each_member_is():
+    def iv(delta, se):
+        from schedcp_cli.study.significance import t_interval
+
+        lo, hi, p = t_interval(delta, se ** 2, 39)
+        return Interval(delta, lo, hi, p, se, 39.0, "fixed", 5, True)
+
+    above_all = compare_to_group({"x": iv(0.05, 0.01), "y": iv(0.04, 0.01)})
+    assert above_all["verdict"] == "better" and above_all["vs"] == "y" and above_all["delta"] == 0.04
+    one_close = compare_to_group({"x": iv(0.05, 0.01), "y": iv(0.01, 0.01)})
+    assert one_close["verdict"] == "tie"
+    # worse than one member needs that member's bound at the Bonferroni level: -0.021 +- 1.96*0.01 excludes 0 alone,
+    # not at 1 - 0.05/2
+    alone = iv(-0.021, 0.01)
+    assert alone.verdict == "worse"
+    assert compare_to_group({"x": alone, "y": iv(0.03, 0.01)})["verdict"] == "tie"
+    assert compare_to_group({"x": iv(-0.05, 0.01), "y": iv(0.03, 0.01)})["verdict"] == "worse"
+    assert above_all["lo"] <= above_all["delta"] <= above_all["hi"]
+
+
+def test_probability_of_improvement_is_rliables():
+    a = [0.81, 0.83, 0.80, 0.85, 0.82]
+    b = [0.80, 0.84, 0.79, 0.79, 0.82]
+    wins = sum((x > y) + 0.5 * (x == y) for x in a for y in b) / 25
+    assert probability_of_improvement(a, b) == pytest.approx(wins)
+    assert probability_of_improvement(a, a) == 0.5 and probability_of_improvement([], b) is None
+    rliable = pytest.importorskip("rliable.metrics")
+    assert probability_of_improvement(a, b) == pytest.approx(
+        float(rliable.probability_of_improvement(np.array(a)[:, None], np.array(b)[:, None])))
+
+
+def test_holm_adjustment_is_step_down():
+    p = [0.01, 0.04, 0.03, 0.2]
+    reject, adjusted = holm_adjust(p)
+    # Holm by hand: sorted 0.01*4=0.04, 0.03*3=0.09, 0.04*2=0.08 -> running max 0.09, 0.2*1 -> 0.2
+    assert adjusted == pytest.approx([0.04, 0.09, 0.09, 0.2])
+    assert reject.tolist() == [True, False, False, False]
+    assert holm_adjust([])[0].shape == (0,)

@@ -53,7 +53,8 @@ VERDICT_STYLE = {"better": "bold green", "worse": "red", "tie": "dim"}
 
 def render_paired(summary: dict) -> None:
     """Per AP metric: each scheduler's paired difference to the best paper baseline and to the best heuristic, with
-    the verdict of its 95 % interval over scenes and seeds (eval.json's ``paired`` block has the intervals)."""
+    the verdict of its 95 % interval (eval.json's ``paired`` block has the intervals). Exploratory: the declared
+    claims, adjusted together, are :func:`render_claims`'s."""
     from ..scheduling.policies import BOUNDS
 
     p = summary.get("paired")
@@ -63,15 +64,14 @@ def render_paired(summary: dict) -> None:
     bt = p["bootstrap"]
 
     def cell(row: dict) -> str:
-        if row["verdict"] == "reference":
-            return "ref."
-        if row["verdict"] is None:
+        if row.get("verdict") is None:
             return "-"
         return f"{row['delta']:+.3f} [{VERDICT_STYLE[row['verdict']]}]{row['verdict']}[/]"
 
     for metric, title in (("ap50", "AP@0.5"), ("ap70", "AP@0.7")):
-        t = Table(title=f"{title} paired difference vs the best paper baseline / vs the best heuristic (95% interval "
-                        f"over {bt['scenes']} scenes x {bt['seeds']} seed(s): better only if it excludes 0)",
+        t = Table(title=f"{title} paired difference vs the best paper baseline / vs the best heuristic (95% interval: "
+                        f"{bt['scenes']} scenes resampled, between-seed variance added for trained methods; "
+                        "better than a group = better than each member; exploratory, unadjusted)",
                   title_justify="left")
         t.add_column("method")
         for bw in bws:
@@ -83,6 +83,25 @@ def render_paired(summary: dict) -> None:
             t.add_row(name, *[f"{cell(a)} / {cell(h)}" for a, h in zip(rows["best_paper_baseline"],
                                                                           rows["best_heuristic"])])
         console.print(t)
+
+
+OUTCOME_STYLE = {"holds": "bold green", "reversed": "red", "tie": "dim", "not measured": "dim"}
+
+
+def render_claims(table: dict) -> None:
+    """The declared claims measured so far, with their Holm-adjusted verdicts (``results/claims.json``)."""
+    rows = [c for c in table["claims"] if c["measured"]]
+    if not rows:
+        return
+    t = Table(title=f"The paper's claims: {table['measured']} of {table['declared']} measured, Holm-adjusted at "
+                    f"{table['level']:.0%} (holds {table['tally']['holds']}, tie {table['tally']['tie']}, reversed "
+                    f"{table['tally']['reversed']})", title_justify="left")
+    for col in ("claim", "difference [95% interval]", "p adjusted", "verdict"):
+        t.add_column(col, justify="left" if col == "claim" else "right")
+    for c in rows:
+        t.add_row(c["text"], f"{c['delta']:+.3f} [{c['lo']:+.3f}, {c['hi']:+.3f}]", f"{c['p_adjusted']:.3g}",
+                  f"[{OUTCOME_STYLE[c['outcome']]}]{c['outcome']}[/]")
+    console.print(t)
 
 
 @handle_errors
@@ -131,6 +150,11 @@ def eval_command(
     with RichProgress(console) as progress:
         result = run_eval(cfg, root, progress, wait=wait, on_wait=lambda m: console_err.print(m, highlight=False))
     render_eval(result.summary)
+    claims = next((p for p in result.paths if p.name == "claims.json"), None)
+    if claims is not None:
+        import json
+
+        render_claims(json.loads(claims.read_text()))
     console.print(f"results: [bold]{result.paths[0]}[/], figures under {root / dataset / 'figures'}  "
                   f"({result.summary['elapsed_s']:.1f} s)")
 

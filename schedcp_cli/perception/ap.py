@@ -8,7 +8,9 @@
   denominator.
 - Pooling: the matches of all frames are sorted by score together; frames without GT still contribute their false
   positives.
-- AP: all-point interpolation (VOC 2010+ "area" mode): the area under the precision envelope over recall.
+- AP: all-point interpolation (VOC 2010+ "area" mode): the area under the precision envelope over recall. Detections
+  of equal score form one point of the curve (read after the whole group), so tied scores give one AP whatever their
+  order.
 - Degenerate cases: no GT in the whole set gives 0.0; no detections gives 0.0.
 
 Detections come from :func:`~schedcp_cli.perception.decode.decode_detections` (score threshold and NMS rule there).
@@ -22,7 +24,7 @@ import numpy as np
 
 from .geometry import rotated_iou_bev
 
-__all__ = ["rotated_iou_bev", "match_frame", "match_frame_thresholds", "average_precision_from_matches",
+__all__ = ["rotated_iou_bev", "match_frame", "match_frame_thresholds", "average_precision_from_matches", "tie_group_ends",
            "average_precision", "evaluate_ap", "ap_from_frame_matches"]
 
 
@@ -70,20 +72,32 @@ def match_frame(boxes: np.ndarray, scores: np.ndarray, gt: np.ndarray, iou_thres
     return scores[counted], tp[counted], num_gt
 
 
+def tie_group_ends(sorted_scores: np.ndarray) -> np.ndarray:
+    """For detections in descending score order: (D,) the position of the last detection of each one's group of
+    equal scores. Tied scores are one operating point: precision and recall are read at the group's end, so the AP
+    does not depend on the order of tied detections (nor, for a weighted pool, on where duplicated frames stand)."""
+    s = np.asarray(sorted_scores)
+    if len(s) == 0:
+        return np.zeros(0, np.int64)
+    last = np.flatnonzero(np.r_[s[1:] != s[:-1], True])  # the end of every group, ascending
+    return last[np.searchsorted(last, np.arange(len(s)))]
+
+
 def average_precision_from_matches(scores: np.ndarray, tp: np.ndarray, num_gt: int) -> float:
-    """All-point interpolated AP of pooled matches (scores, is_tp) against ``num_gt`` GT boxes."""
+    """All-point interpolated AP of pooled matches (scores, is_tp) against ``num_gt`` GT boxes; a group of tied
+    scores is one point of the precision-recall curve (:func:`tie_group_ends`)."""
     if num_gt <= 0 or len(scores) == 0:
         return 0.0
-    order = np.argsort(-np.asarray(scores), kind="stable")
+    scores = np.asarray(scores, dtype=np.float64)
+    order = np.argsort(-scores, kind="stable")
     tp = np.asarray(tp, dtype=bool)[order]
-    ctp = np.cumsum(tp)
-    cfp = np.cumsum(~tp)
+    at = np.unique(tie_group_ends(scores[order]))  # one point per group of equal scores
+    ctp = np.cumsum(tp)[at]
     recall = ctp / num_gt
-    precision = ctp / np.maximum(ctp + cfp, 1)
+    precision = ctp / (at + 1.0)
     mrec = np.concatenate([[0.0], recall, [1.0]])
     mpre = np.concatenate([[0.0], precision, [0.0]])
-    for i in range(len(mpre) - 2, -1, -1):
-        mpre[i] = max(mpre[i], mpre[i + 1])
+    mpre = np.maximum.accumulate(mpre[::-1])[::-1]  # the precision envelope: max over every point of higher recall
     idx = np.flatnonzero(mrec[1:] != mrec[:-1])
     return float(np.sum((mrec[idx + 1] - mrec[idx]) * mpre[idx + 1]))
 

@@ -21,13 +21,13 @@ from ..errors import SchedcpError
 from ..scheduling.oracle import OracleConfig, oracle_rollout, validate_oracle
 from ..scheduling.policies import BOUNDS, BUILTIN, PAPER_BASELINES, load_policy, method_label, split_alias
 from ..paths import DatasetDir
-from .evaluate_names import eval_suffix
+from .evaluate_names import eval_suffix, load_test_evaluations
 from ..progress import NullProgress
 from ..scheduling.rollout import RolloutResult, bound_result, cells_delivered, rollout
 
 DEFAULT_METHODS = ("nearest", "round_robin", "max_rate", "random", "proportional_fair", "greedy",
                    "no_collab", "full_collab", "oracle")
-ORACLE = "oracle"  # label-aware reference schedule (scheduling/oracle.py): not a deployable scheduler
+ORACLE = "oracle"  # the label-aware reference schedule (scheduling/oracle.py): not a deployable scheduler
 REFERENCES = (*BOUNDS, ORACLE)  # evaluated beside the schedulers, never one of them
 LEARNED = ("schedcp", "schedcp_wl")
 METRICS = ("ap50", "ap70", "rate_mbps", "loss_det", "loss_cls", "utility", "objects_detected", "cells_delivered")
@@ -188,24 +188,23 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
             data.vehicle_of_cell, data.box_iou = vehicles
         policies = {m: _make_policy(m, agents_dir, seed, data.num_collaborators, cfg.agent_weights, fpath.name,
                                     cfg.method_options) for m in methods if m not in REFERENCES}
-        # the oracle runs last: the heuristics' schedules at the same seed and bandwidth are among its candidates
+        # the reference runs last: every method's schedule at the same seed and bandwidth is among its candidates
         order = [m for m in methods if m != ORACLE] + ([ORACLE] if ORACLE in methods else [])
         for b, bw in enumerate(cfg.bandwidths_khz):
             env = SchedulingEnv(data, EnvConfig(interval_ms=cfg.interval_ms, bandwidth_khz=bw, seed=seed,
                                                 channel=cfg.channel))
-            heuristic_runs: dict[str, RolloutResult] = {}
+            method_runs: dict[str, RolloutResult] = {}  # every scheduler's run: the reference's candidates
             for m in order:
                 if m in BOUNDS:
                     res = bound_result(env, ep_frames, m)
                 elif m == ORACLE:
-                    if "greedy" not in heuristic_runs:
-                        heuristic_runs["greedy"] = rollout(env, load_policy("greedy"), ep_frames)
-                    res = oracle_rollout(env, ep_frames, cfg.oracle, list(heuristic_runs.values()))
+                    if "greedy" not in method_runs:
+                        method_runs["greedy"] = rollout(env, load_policy("greedy"), ep_frames)
+                    res = oracle_rollout(env, ep_frames, cfg.oracle, list(method_runs.values()))
                     oracle_exact = bool(res.exact)
                 else:
                     res = rollout(env, policies[m], ep_frames)
-                    if m in BUILTIN:
-                        heuristic_runs[m] = res
+                    method_runs[m] = res
                 matches = [matcher.matches(fid, mask) for fid, mask in zip(data.frame_ids, res.masks)]
                 frame_matches[(m, si, b)] = matches
                 ap = ap_from_frame_matches(matches, (0.5, 0.7))
@@ -337,8 +336,9 @@ def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress
     frame_matches = {(names[m], si, b): v for (m, si, b), v in frame_matches.items()}
     methods = [names[m] for m in methods]
     scene_of_frame = frames.scene[frame_ids]
+    trained = {names[m]: varies_by_seed(m, agents_dir, cfg.method_options.get(names[m])) for m in names}
     paired, scene_intervals = paired_comparisons(per_seed, frame_matches, scene_of_frame, methods,
-                                                 list(cfg.bandwidths_khz), cfg.seeds)
+                                                 list(cfg.bandwidths_khz), cfg.seeds, trained, cfg.interval_ms)
     elapsed = time.perf_counter() - t0
     summary: dict[str, Any] = {
         "dataset": cfg.dataset, "bandwidths_khz": list(cfg.bandwidths_khz), "interval_ms": cfg.interval_ms,
@@ -352,16 +352,19 @@ def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress
             stats = [mean_ci95(per_seed[m][k][:, b]) for b in range(len(cfg.bandwidths_khz))]
             entry[k] = [_num(s[0]) for s in stats]
             entry[f"{k}_ci95"] = [_num(s[1]) for s in stats]
-        for k in AP_METRICS:
-            entry[f"{k}_ci95_scenes"] = [[_num(lo), _num(hi)] for lo, hi in scene_intervals[m][k]]
+        for k in AP_METRICS:  # the interval of the mean AP over what varies (scenes; and seeds if trained)
+            entry[f"{k}_interval"] = [[_num(iv.lo), _num(iv.hi)] for iv in scene_intervals[m][k]]
         summary["methods"][m] = entry
     summary["paired"] = paired
     summary["cells_per_collaborator"] = int(features.h5["features/tau0"].shape[-1] ** 2)
     if ORACLE in methods:
         summary["oracle"] = {**to_plain(cfg.oracle), "exact": oracle_exact,
-                             "description": "label-aware schedule search (docs/scheduling.md): not a deployable "
-                                            "scheduler"}
+                             "description": "the label-aware reference: a schedule search on a label-aware proxy of AP, "
+                                            "with every evaluated method's schedule among its candidates "
+                                            "(docs/scheduling.md); not a deployable scheduler, and a bound on its "
+                                            "proxy only, not on AP"}
         summary["headroom"] = {k: paired["methods"][ORACLE][k]["best_heuristic"] for k in AP_METRICS}
+        summary["reference_exceeded"] = reference_exceeded(per_seed, methods, list(cfg.bandwidths_khz))
     summary["decodes"] = {"lookups": lookups, "decoded": decoded, "workers": workers}
     summary["elapsed_s"] = elapsed
     features.close()
@@ -390,41 +393,19 @@ def write_eval_outputs(summary: dict, d: DatasetDir) -> list[Path]:
     with atomic_path(d.result(stem, ".csv")) as tmp:
         tmp.write_text(buf.getvalue())
     paths = [write_json(d.result(stem), summary), d.result(stem, ".csv"), *figures]
-    return paths + write_interval_table(d)
+    from .claims import write_claims_table
+
+    return paths + write_interval_table(d) + (write_claims_table(d) if summary.get("split", "test") == "test" else [])
 
 
 INTERVAL_TABLE_KHZ = 300.0  # Fig. 10 reads every interval at the paper's training bandwidth
-
-
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
 
 
 def interval_table(d: DatasetDir, bandwidth_khz: float = INTERVAL_TABLE_KHZ) -> dict[str, Any] | None:
     """Fig. 10's table: AP@0.5 / AP@0.7 (mean and 95 % interval) of every method evaluated at every sensor interval,
     at ``bandwidth_khz``, from ``results/eval.json`` and ``results/eval_<interval>ms.json``; None with fewer than
     two intervals."""
-    import json
-
-    res = d.results
-
-    def load(path: Path) -> dict[str, Any] | None:
-        try:
-            return json.loads(path.read_text()) if path.is_file() else None
-        except (OSError, ValueError):
-            return None
-
-    files = sorted((p for p in res.glob("eval_*ms.json") if _is_number(p.stem[5:-2])),  # the test split only
-                   key=lambda p: float(p.stem[5:-2]))
-    runs = [(float(p.stem[5:-2]), load(p)) for p in files]
-    ev = load(res / "eval.json")
-    if ev:
-        runs.append((float(ev["interval_ms"]), ev))
-    runs = sorted([x for x in runs if x[1]], key=lambda x: x[0])
+    runs = sorted(load_test_evaluations(d.results).items())
     if len(runs) < 2:
         return None
     methods = [m for m in runs[0][1]["methods"] if all(m in s["methods"] for _, s in runs)]
@@ -455,80 +436,129 @@ def write_interval_table(d: DatasetDir) -> list[Path]:
         return [write_json(out, table), plot_ap_vs_interval(table, d.figure("ap_vs_interval"))]
 
 
-def best_reference(per_seed: dict[str, dict[str, np.ndarray]], candidates: tuple[str, ...], metric: str,
-                   b: int) -> str | None:
-    """The candidate with the highest mean over seeds of ``metric`` at bandwidth index ``b`` (None if none ran);
-    ties go to the first in ``candidates`` order."""
-    best, best_v = None, -np.inf
-    for m in candidates:
-        if m in per_seed:
-            v = float(np.nanmean(per_seed[m][metric][:, b]))
-            if v > best_v:
-                best, best_v = m, v
-    return best
+def varies_by_seed(spec: str, agents_dir: Path, options: dict[str, Any] | None = None) -> bool:
+    """Whether a method's output varies by training seed (an agent, or a plug-in with a per-seed model), so that its
+    comparisons add the between-seed variance (``docs/scheduling.md``, "Paired verdicts"). Built-in schedulers and
+    the references are fixed given the channel draw (Random's coin flips are per frame, resampled with the scenes).
+    A plug-in is taken as trained where an option holds ``{seed}`` or its class takes ``seed``, unless the class says
+    otherwise with a ``trained_per_seed`` attribute."""
+    alias, target = split_alias(spec)
+    if target in BUILTIN or target in REFERENCES:
+        return False
+    if ":" not in target:
+        return (agents_dir / target).is_dir()
+    from ..scheduling.policies import _accepts, _import_class
+
+    cls = _import_class(target)
+    declared = getattr(cls, "trained_per_seed", None)
+    if isinstance(declared, bool):
+        return declared
+    seeded = any(isinstance(v, str) and "{seed}" in v for v in (options or {}).values())
+    return seeded or _accepts(cls, "seed")
 
 
 def paired_comparisons(per_seed: dict[str, dict[str, np.ndarray]], frame_matches: dict[tuple[str, int, int], list],
-                       scene_of_frame: np.ndarray, methods: list[str], bandwidths: list[float], seeds: int
-                       ) -> tuple[dict[str, Any], dict[str, dict[str, list[tuple[float, float]]]]]:
-    """The ``paired`` block of eval.json and each method's AP interval over scenes and seeds.
+                       scene_of_frame: np.ndarray, methods: list[str], bandwidths: list[float], seeds: int,
+                       trained: dict[str, bool], interval_ms: float = 200.0,
+                       replicates: int | None = None) -> tuple[dict[str, Any], dict[str, dict[str, list]]]:
+    """The ``paired`` block of eval.json and each method's AP interval over what varies.
 
-    For every method, bandwidth and AP metric: the difference to (a) the best of the paper's baselines (Nearest, RR,
-    Max Rate; "best" by the mean at that bandwidth), (b) the best of every built-in heuristic, and (c) each of the
-    paper's baselines and Greedy, each with its paired 95 % bootstrap interval that resamples test scenes and seeds
-    (:mod:`schedcp_cli.study.significance`)."""
-    from .significance import (BOOTSTRAP_REPLICATES, LEVEL, PooledMatches, draw_resamples, paired_difference,
-                               percentile_interval, replicate_aps, seed_mean)
+    For every method, bandwidth and AP metric: the paired difference to each of the paper's baselines and Greedy (and,
+    for a trained method, to every other trained method, with rliable's probability of improvement over seeds), and
+    to the best of two groups (the paper's baselines; every built-in heuristic) by :func:`~schedcp_cli.study.
+    significance.compare_to_group`. Intervals resample the test scenes of the seed-averaged difference, and add the
+    between-seed variance where a method is trained (:mod:`schedcp_cli.study.significance`). Each row is marked
+    with the declared claim it is (:mod:`schedcp_cli.study.claims`) or as exploratory."""
+    from .claims import claim_id
+    from .significance import (BOOTSTRAP_REPLICATES, BOOTSTRAP_SEED, LEVEL, PooledMatches, compare_to_group,
+                               draw_resamples, interval_from_replicates, paired_difference, probability_of_improvement,
+                               replicate_aps)
 
-    resamples = draw_resamples(scene_of_frame, seeds)
+    resamples = draw_resamples(scene_of_frame, replicates or BOOTSTRAP_REPLICATES, BOOTSTRAP_SEED)
     reps: dict[tuple[str, str, int], np.ndarray] = {}
+    memo: dict[bytes, np.ndarray] = {}  # identical pools (a bound at every bandwidth, a schedule that stops
+    #                                     mattering) share their replicates
     for m in methods:
         for k, thr in AP_METRICS.items():
             for b in range(len(bandwidths)):
-                pools = [PooledMatches.from_frame_matches([fm[thr] for fm in frame_matches[(m, s, b)]])
-                         for s in range(seeds)]
-                reps[(m, k, b)] = replicate_aps(pools, resamples)
-    intervals = {m: {k: [percentile_interval(seed_mean(reps[(m, k, b)], resamples)) for b in range(len(bandwidths))]
+                cols = []
+                for s in range(seeds):
+                    pool = PooledMatches.from_frame_matches([fm[thr] for fm in frame_matches[(m, s, b)]])
+                    key = pool.tp.tobytes() + b"|" + pool.frame.tobytes() + b"|" + pool.group_end.tobytes() + \
+                        b"|" + pool.num_gt.tobytes()
+                    if key not in memo:
+                        memo[key] = replicate_aps([pool], resamples)[:, 0]
+                    cols.append(memo[key])
+                reps[(m, k, b)] = np.stack(cols, axis=1)
+    n_scenes = resamples.scenes
+
+    def compare(m: str, ref: str, k: str, b: int):
+        return paired_difference(reps[(m, k, b)], reps[(ref, k, b)], per_seed[m][k][:, b], per_seed[ref][k][:, b],
+                                 trained=trained.get(m, False) or trained.get(ref, False), scenes=n_scenes)
+
+    intervals = {m: {k: [interval_from_replicates(reps[(m, k, b)], per_seed[m][k][:, b], trained=trained.get(m, False),
+                                                  scenes=n_scenes) for b in range(len(bandwidths))]
                      for k in AP_METRICS} for m in methods}
     groups = {"best_paper_baseline": PAPER_BASELINES, "best_heuristic": HEURISTICS}
-    references: dict[str, tuple[str, ...]] = {**groups, **{m: (m,) for m in PAIRWISE if m in per_seed}}
+    learned = [m for m in methods if trained.get(m, False)]
     out: dict[str, Any] = {
         "references": {name: [m for m in cands if m in per_seed] for name, cands in groups.items()},
-        "bootstrap": {"replicates": BOOTSTRAP_REPLICATES, "level": LEVEL, "resamples": ["scenes", "seeds"],
-                      "scenes": int(len(np.unique(scene_of_frame))), "seeds": seeds},
+        "bootstrap": {"replicates": resamples.replicates, "level": LEVEL, "resamples": ["scenes"],
+                      "scenes": n_scenes, "seeds": seeds, "seed": BOOTSTRAP_SEED,
+                      "interval": "t: fixed methods, the scene resamples' variance of the seed-averaged difference "
+                                  "(S - 1 df); trained, plus the between-seed variance (Welch-Satterthwaite df)",
+                      "groups": "better than every member (intersection-union); worse than at least one "
+                                "(Bonferroni over the members)"},
+        "kinds": {m: "trained" if trained.get(m, False) else "fixed" for m in methods},
         "methods": {},
     }
     for m in methods:
         entry: dict[str, Any] = {}
+        pairwise = [r for r in PAIRWISE if r in per_seed and r != m]
+        if trained.get(m, False):
+            pairwise += [r for r in learned if r != m and r not in pairwise]
         for k in AP_METRICS:
             entry[k] = {}
-            for ref_name, cands in references.items():
+            for ref in pairwise:
                 rows = []
                 for b, bw in enumerate(bandwidths):
-                    ref = best_reference(per_seed, cands, k, b)
-                    if ref is None or ref == m:
-                        rows.append({"bandwidth_khz": bw, "vs": ref, "delta": None, "lo": None, "hi": None,
-                                     "verdict": "reference" if ref == m else None})
+                    row = {"bandwidth_khz": bw, "vs": ref, **compare(m, ref, k, b).as_dict()}
+                    if trained.get(m, False) and trained.get(ref, False):
+                        row["probability_of_improvement"] = _num(probability_of_improvement(
+                            per_seed[m][k][:, b], per_seed[ref][k][:, b]) or np.nan)
+                    cid = claim_id(m, ref, k, bw, interval_ms)
+                    row["role"] = "claim" if cid else "exploratory"
+                    if cid:
+                        row["claim"] = cid
+                    rows.append(row)
+                entry[k][ref] = rows
+            for name, cands in groups.items():
+                members = [c for c in cands if c in per_seed and c != m]
+                rows = []
+                for b, bw in enumerate(bandwidths):
+                    if not members:
+                        rows.append({"bandwidth_khz": bw, "vs": None, "delta": None, "lo": None, "hi": None,
+                                     "verdict": None, "role": "exploratory"})
                         continue
-                    d = paired_difference(reps[(m, k, b)], reps[(ref, k, b)], per_seed[m][k][:, b],
-                                          per_seed[ref][k][:, b], resamples)
-                    rows.append({"bandwidth_khz": bw, "vs": ref, "delta": _num(d["delta"]), "lo": _num(d["lo"]),
-                                 "hi": _num(d["hi"]), "verdict": d["verdict"]})
-                entry[k][ref_name] = rows
+                    row = compare_to_group({c: compare(m, c, k, b) for c in members})
+                    rows.append({"bandwidth_khz": bw, **row, "role": "exploratory"})
+                entry[k][name] = rows
         out["methods"][m] = entry
-    out["gap_growth"] = gap_growth(per_seed, reps, resamples, methods, bandwidths)
+    out["gap_growth"] = gap_growth(per_seed, reps, methods, bandwidths, trained, n_scenes, interval_ms)
     return out, intervals
 
 
 GAP_GROWTH_RANGE_KHZ = (200.0, 600.0)  # the paper's "the gap grows with bandwidth" is read over its own range
 
 
-def gap_growth(per_seed: dict[str, dict[str, np.ndarray]], reps: dict[tuple[str, str, int], np.ndarray], resamples,
-               methods: list[str], bandwidths: list[float]) -> dict[str, Any]:
+def gap_growth(per_seed: dict[str, dict[str, np.ndarray]], reps: dict[tuple[str, str, int], np.ndarray],
+               methods: list[str], bandwidths: list[float], trained: dict[str, bool], scenes: int,
+               interval_ms: float = 200.0) -> dict[str, Any]:
     """Does a method's lead over each paper baseline and Greedy grow from 200 to 600 kHz? For every pair: the change
     of the paired difference, [AP(m) - AP(ref)] at 600 kHz minus the same at 200 kHz, with its paired interval (the
     same replicates). Empty when the grid lacks either end."""
-    from .significance import percentile_interval, seed_mean, verdict
+    from .claims import claim_id
+    from .significance import interval_from_replicates
 
     lo_bw, hi_bw = GAP_GROWTH_RANGE_KHZ
     idx = {bw: i for i, bw in enumerate(bandwidths)}
@@ -545,12 +575,35 @@ def gap_growth(per_seed: dict[str, dict[str, np.ndarray]], reps: dict[tuple[str,
             for ref in PAIRWISE:
                 if ref not in per_seed or ref == m:
                     continue
-                point = float(np.mean((per_seed[m][k][:, z] - per_seed[ref][k][:, z])
-                                      - (per_seed[m][k][:, a] - per_seed[ref][k][:, a])))
+                point = (per_seed[m][k][:, z] - per_seed[ref][k][:, z]) - (per_seed[m][k][:, a] - per_seed[ref][k][:, a])
                 rep = (reps[(m, k, z)] - reps[(ref, k, z)]) - (reps[(m, k, a)] - reps[(ref, k, a)])
-                lo, hi = percentile_interval(seed_mean(rep, resamples))
-                entry[k][ref] = {"delta": _num(point), "lo": _num(lo), "hi": _num(hi), "verdict": verdict(lo, hi)}
+                iv = interval_from_replicates(rep, point, trained=trained.get(m, False) or trained.get(ref, False),
+                                              scenes=scenes)
+                cid = claim_id(m, ref, k, hi_bw, interval_ms, kind="gap_growth")
+                entry[k][ref] = {**iv.as_dict(), "role": "claim" if cid else "exploratory",
+                                 **({"claim": cid} if cid else {})}
         out["methods"][m] = entry
+    return out
+
+
+def reference_exceeded(per_seed: dict[str, dict[str, np.ndarray]], methods: list[str],
+                       bandwidths: list[float]) -> list[dict[str, Any]]:
+    """Every (method, bandwidth, metric) where a scheduler's mean AP over seeds exceeds the label-aware reference's.
+    The reference is at least every method on its own proxy by construction (their schedules are its candidates), not
+    on AP: these cells are where the proxy and AP disagree."""
+    if ORACLE not in per_seed:
+        return []
+    out = []
+    for m in methods:
+        if m in REFERENCES:
+            continue
+        for k in AP_METRICS:
+            for b, bw in enumerate(bandwidths):
+                ap, ref = per_seed[m][k][:, b], per_seed[ORACLE][k][:, b]
+                if np.nanmean(ap) > np.nanmean(ref):
+                    out.append({"method": m, "bandwidth_khz": bw, "metric": k, "ap": _num(float(np.nanmean(ap))),
+                                "reference_ap": _num(float(np.nanmean(ref))),
+                                "seeds_above": int(np.sum(ap > ref)), "seeds": int(len(ap))})
     return out
 
 

@@ -1,33 +1,60 @@
-"""Paired significance of AP differences: a bootstrap that resamples test scenes and seeds together.
+"""Paired comparisons of pooled AP that resample what varies: test scenes, and training seeds where a method has them.
 
-AP is pooled over the test frames (eq. obj1's metric), so it is not a mean of per-frame values and frames of one scene
-are correlated. A replicate draws S of the S test scenes with replacement and K of the K seeds with replacement; every
-frame then counts with its scene's multiplicity (a weighted pooled AP, exact for integer weights: the same AP as
-pooling the duplicated frames), and the statistic is the mean over the drawn seeds of AP(method) - AP(reference).
-The same replicates serve every method, bandwidth and metric, so every comparison is paired: the same frames, the same
-channel draws (seed k's), the same resample. The 95 % interval is the percentile interval of the replicates; a method
-is called better only where the interval lies above zero, worse where it lies below, and a tie otherwise.
+AP is pooled over the test frames (eq. obj1's metric), so it is not a mean of per-frame values, and frames of one scene
+are correlated. Everything here works on *replicates*: the AP of seed k's pool with each frame counted as often as its
+scene was drawn in a bootstrap resample of the S test scenes (a weighted pooled AP; with integer weights exactly the AP
+of the pool with the frames duplicated, ties included: tied scores are one point of the curve). The same scene
+resamples serve every method, bandwidth and metric of one evaluation, so a difference is paired twice over: the same
+frames and channel draws (seed k's), and the same resample.
+
+Two kinds of method (``docs/scheduling.md``, "Paired verdicts"):
+
+- **Fixed given the channel draw** (the heuristics, the bounds, the label-aware reference): what varies between test
+  sets is the scenes and, within them, the frames' channel draws. The seed-averaged difference D(w) = mean_k
+  [AP_w(a, k) - AP_w(b, k)] is resampled over scenes only, which covers both; resampling the seeds on top would count
+  the seed x frame noise twice. Variance: the replicates' variance of D(w); t quantile with S - 1 degrees of freedom.
+- **Trained per seed** (agents, plug-ins with a per-seed model): seed k's difference D_k = mu + S + U_k, with S the
+  effect of which scenes were drawn (shared by all seeds: the same frames) and U_k what seed k adds (its training run
+  and its channel draw), independent across seeds. Var(mean_k D_k) = Var(S) + Var(U) / K: Var(S) is estimated by the
+  mean covariance between two different seeds' replicates (the channel noise of two seeds is independent, so only
+  the shared scene part covaries), Var(U) by the sample variance of the K per-seed differences (the shared S
+  cancels). The interval uses a t quantile with Welch-Satterthwaite degrees of freedom (S - 1 for the scene part,
+  K - 1 for the seed part), so few seeds widen it as they should.
+
+A difference is called **better** where its interval lies above zero, **worse** where it lies below, and a **tie**
+otherwise; the two-sided p-value of the same t statistic is what a multiplicity adjustment reads
+(:mod:`schedcp_cli.study.claims`). Comparisons against a group (the best of several methods) are the member-wise
+intersection-union: :func:`compare_to_group`. The error rates are measured by simulation in
+``tests/test_calibration.py`` and quoted in ``docs/scheduling.md``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
-BOOTSTRAP_REPLICATES = 1000
-BOOTSTRAP_SEED = 0xB007
+from ..perception.ap import average_precision_from_matches, tie_group_ends
+
+BOOTSTRAP_REPLICATES = 2000
+BOOTSTRAP_SEED = 0  # compare_methods' default seed: its numbers and schedcp eval's agree
 LEVEL = 0.95
+VERDICTS = ("better", "tie", "worse")
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# the weighted pooled AP of a resample
 
 
 @dataclass
 class PooledMatches:
     """One method's matches at one IoU threshold, pooled and sorted once: what a weighted AP needs."""
 
-    tp: np.ndarray  # (D,) bool, detections in descending score order (the order of the pooled AP)
+    tp: np.ndarray  # (D,) bool, detections in descending score order (the order of the pooled AP), ties by frame, box
     frame: np.ndarray  # (D,) int: the test frame (position) each detection belongs to
     num_gt: np.ndarray  # (F,) int: counted GT boxes per frame
+    group_end: np.ndarray  # (D,) int: the position of the last detection with the same score (one curve point)
 
     @classmethod
     def from_frame_matches(cls, matches: Sequence[tuple[np.ndarray, np.ndarray, int]]) -> "PooledMatches":
@@ -37,13 +64,22 @@ class PooledMatches:
         tp = np.concatenate([np.asarray(m[1], bool) for m in matches]) if matches else np.zeros(0, bool)
         frame = np.concatenate([np.full(len(m[0]), i, np.int64) for i, m in enumerate(matches)]) if matches else \
             np.zeros(0, np.int64)
+        return cls.from_arrays(scores, tp, frame, np.array([int(m[2]) for m in matches], np.int64))
+
+    @classmethod
+    def from_arrays(cls, scores: np.ndarray, tp: np.ndarray, frame: np.ndarray, num_gt: np.ndarray
+                    ) -> "PooledMatches":
+        """From every detection's (score, is_tp, frame) in frame order (box order within a frame) and the counted
+        GT boxes per frame."""
+        scores = np.asarray(scores, np.float64)
         order = np.argsort(-scores, kind="stable")
-        tp, frame = tp[order], frame[order]
-        # detections after the last true positive change no replicate's AP (recall is flat there and precision only
-        # falls): drop them
+        tp, frame, scores = np.asarray(tp, bool)[order], np.asarray(frame, np.int64)[order], scores[order]
+        group_end = tie_group_ends(scores)
+        # detections after the last true positive's group change no replicate's AP (recall is flat there and
+        # precision only falls): drop them
         last = np.flatnonzero(tp)
-        keep = int(last[-1]) + 1 if len(last) else 0
-        return cls(tp[:keep], frame[:keep], np.array([int(m[2]) for m in matches], np.int64))
+        keep = int(group_end[last[-1]]) + 1 if len(last) else 0
+        return cls(tp[:keep], frame[:keep], np.asarray(num_gt, np.int64), group_end[:keep])
 
     @property
     def num_frames(self) -> int:
@@ -54,15 +90,16 @@ def weighted_average_precision_reference(pool: PooledMatches, frame_weights: np.
     """All-point interpolated AP of the pool with each frame counted ``frame_weights[..., f]`` times: (...,).
 
     With all weights 1 this is :func:`~schedcp_cli.perception.ap.average_precision_from_matches` of the pool; with
-    integer weights it equals the AP of the pool in which frame f appears w_f times. The plain form, over every
-    detection; :func:`weighted_average_precision` is the same number from the true positives only."""
+    integer weights it equals the AP of the pool in which frame f appears w_f times (tied scores are one point, so the
+    duplicates' order does not matter). The plain form, over every detection; :func:`scene_weighted_average_precision`
+    is the same number from the true positives only."""
     w = np.asarray(frame_weights, dtype=np.float64)
     total_gt = w @ pool.num_gt.astype(np.float64)  # (...,)
     if len(pool.tp) == 0:
         return np.zeros(w.shape[:-1])
     wd = w[..., pool.frame]  # (..., D)
-    ctp = np.cumsum(wd * pool.tp, axis=-1)
-    cnt = np.cumsum(wd, axis=-1)
+    ctp = np.cumsum(wd * pool.tp, axis=-1)[..., pool.group_end]  # read at the end of each tie group
+    cnt = np.cumsum(wd, axis=-1)[..., pool.group_end]
     precision = np.divide(ctp, cnt, out=np.zeros_like(ctp), where=cnt > 0)
     envelope = np.maximum.accumulate(precision[..., ::-1], axis=-1)[..., ::-1]
     d_tp = wd * pool.tp  # the recall step of each detection, times the GT total
@@ -72,24 +109,25 @@ def weighted_average_precision_reference(pool: PooledMatches, frame_weights: np.
 
 
 @dataclass
-class ScenePrefixCounts:
+class ScenePool:
     """A pool reduced to what a scene-weighted AP needs: AP steps only at true positives, where it needs the
-    (weighted) counts of true positives and of all detections so far; with weights constant per scene, both are a
-    product of per-scene prefix counts with the scene weights."""
+    (weighted) counts of true positives and of all detections up to the end of the true positive's tie group; with
+    weights constant per scene, both are products of per-scene prefix counts with the scene weights."""
 
-    counts: np.ndarray  # (2T, S) float32: per scene, true positives up to each true positive (rows 0..T-1), then
-    #                     detections up to each true positive (rows T..2T-1); true positives in ascending score order
+    counts: np.ndarray  # (2T, S) float32: per scene, true positives up to each true positive's curve point (rows
+    #                     0..T-1), then detections up to it (rows T..2T-1); true positives in ascending score order
     tp_scene: np.ndarray  # (S, T) float32 one-hot: the scene of each true positive (same order)
     gt: np.ndarray  # (S,) float32: counted GT boxes per scene
 
     @classmethod
-    def from_pool(cls, pool: PooledMatches, frame_scene: np.ndarray, scenes: int) -> "ScenePrefixCounts":
+    def from_pool(cls, pool: PooledMatches, frame_scene: np.ndarray, scenes: int) -> "ScenePool":
         ds = np.asarray(frame_scene)[pool.frame]  # scene of each detection
         tp_idx = np.flatnonzero(pool.tp)
+        at = pool.group_end[tp_idx]  # where each true positive's curve point is read
         det = np.zeros((scenes, len(ds)), np.float32)
         det[ds, np.arange(len(ds))] = 1.0
-        all_upto = np.cumsum(det, axis=1)[:, tp_idx]  # (S, T)
-        tp_upto = np.cumsum(det[:, tp_idx], axis=1)  # (S, T)
+        all_upto = np.cumsum(det, axis=1)[:, at]  # (S, T)
+        tp_upto = np.cumsum(det * pool.tp, axis=1)[:, at]  # (S, T)
         rev = slice(None, None, -1)  # lowest-scoring true positive first: the envelope is then a running max
         counts = np.ascontiguousarray(np.concatenate([tp_upto[:, rev], all_upto[:, rev]], axis=1).T)
         tp_scene = np.ascontiguousarray(det[:, tp_idx][:, rev])
@@ -101,32 +139,30 @@ class ScenePrefixCounts:
         return int(self.tp_scene.shape[1])
 
 
-def scene_weighted_average_precision(pool: ScenePrefixCounts, scene_weights: np.ndarray) -> np.ndarray:
+def scene_weighted_average_precision(pool: ScenePool, scene_weights: np.ndarray) -> np.ndarray:
     """:func:`weighted_average_precision_reference` for frame weights constant per scene, ``scene_weights`` (B, S):
-    (B,). Two matrix products give the weighted counts at every true positive for all replicates; float32 (the
-    counts are small integers, exact; AP to about 1e-6). Tested equal to the plain form."""
+    (B,). Matrix products give the weighted counts at every true positive for all replicates; float32 (the counts are
+    small whole numbers, exact; AP to about 1e-6). Tested equal to the plain form."""
     c = np.ascontiguousarray(np.asarray(scene_weights, np.float32).T)  # (S, B)
     b = c.shape[1]
     total_gt = pool.gt @ c
     t = pool.true_positives
     if t == 0:
         return np.zeros(b)
-    x = pool.counts @ c  # (2T, B): weighted true positives, then detections, up to each true positive
+    x = pool.counts @ c  # (2T, B): weighted true positives, then detections, up to each true positive's point
     prec, cnt = x[:t], x[t:]
     np.maximum(cnt, 1.0, out=cnt)  # counts are whole numbers; none yet means no true positive yet either
     np.divide(prec, cnt, out=prec)
-    # the precision envelope (max over every point of higher recall: the rows below, which score lower) is final
-    # when its row is reached, so it is summed per scene in the same pass
-    scene_of = pool.tp_scene.argmax(0)
-    per_scene = np.zeros((pool.gt.shape[0], b), np.float32)
-    np.add(per_scene[scene_of[0]], prec[0], out=per_scene[scene_of[0]])
-    for i in range(1, t):
-        np.maximum(prec[i - 1], prec[i], out=prec[i])
-        row = per_scene[scene_of[i]]
-        np.add(row, prec[i], out=row)
+    # the precision envelope: the max over every point of higher recall, i.e. every row above (lower scores first)
+    np.maximum.accumulate(prec, axis=0, out=prec)
+    per_scene = pool.tp_scene @ prec  # (S, B): the envelope summed over each scene's true positives
     with np.errstate(invalid="ignore", divide="ignore"):
         ap = (c * per_scene).sum(0) / total_gt
     return np.where(total_gt > 0, ap, 0.0).astype(np.float64)
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# resamples and replicates
 
 
 def scene_resamples(scene_of_frame: np.ndarray, replicates: int, rng: np.random.Generator
@@ -134,6 +170,7 @@ def scene_resamples(scene_of_frame: np.ndarray, replicates: int, rng: np.random.
     """Each replicate draws the distinct scenes with replacement: (scene counts (B, S), scene index of each frame
     (F,)). A frame's weight in a replicate is its scene's count."""
     _, idx = np.unique(np.asarray(scene_of_frame), return_inverse=True)
+    idx = idx.reshape(-1)
     s = int(idx.max()) + 1 if len(idx) else 0
     draws = rng.integers(0, s, size=(replicates, s))
     counts = np.zeros((replicates, s), np.float64)
@@ -143,11 +180,10 @@ def scene_resamples(scene_of_frame: np.ndarray, replicates: int, rng: np.random.
 
 @dataclass
 class Resamples:
-    """The replicates every comparison of one evaluation shares."""
+    """The scene resamples every comparison of one evaluation shares."""
 
     scene_counts: np.ndarray  # (B, S) how often each scene was drawn
     frame_scene: np.ndarray  # (F,) the scene index of each test frame
-    seed_draws: np.ndarray  # (B, K) seed indices drawn with replacement
 
     @property
     def replicates(self) -> int:
@@ -163,33 +199,58 @@ class Resamples:
         return self.scene_counts[:, self.frame_scene]
 
 
-def draw_resamples(scene_of_frame: np.ndarray, seeds: int, replicates: int = BOOTSTRAP_REPLICATES,
+def draw_resamples(scene_of_frame: np.ndarray, replicates: int = BOOTSTRAP_REPLICATES,
                    seed: int = BOOTSTRAP_SEED) -> Resamples:
-    """Scene and seed resamples from one fixed generator: the same evaluation gives the same intervals."""
-    rng = np.random.default_rng([int(seed), len(scene_of_frame), int(seeds)])
+    """Scene resamples from one fixed generator: the same evaluation gives the same intervals."""
+    rng = np.random.default_rng([int(seed), len(scene_of_frame)])
     counts, frame_scene = scene_resamples(scene_of_frame, replicates, rng)
-    seed_draws = rng.integers(0, seeds, size=(replicates, seeds))
-    return Resamples(counts, frame_scene, seed_draws)
+    return Resamples(counts, frame_scene)
+
+
+def one_blas_thread():
+    """A context in which numpy's BLAS runs on one thread: the replicates' small products are faster so (a pool of
+    BLAS threads beside other work spins instead of computing) and the same on every machine."""
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def replicate_aps(pools: Sequence[PooledMatches], resamples: Resamples) -> np.ndarray:
     """(B, K) AP of seed k's pool under each replicate's scene weights (``pools[k]``)."""
     out = np.zeros((resamples.replicates, len(pools)))
-    for k, pool in enumerate(pools):
-        prefix = ScenePrefixCounts.from_pool(pool, resamples.frame_scene, resamples.scenes)
-        out[:, k] = scene_weighted_average_precision(prefix, resamples.scene_counts)
+    with one_blas_thread():
+        for k, pool in enumerate(pools):
+            prefix = ScenePool.from_pool(pool, resamples.frame_scene, resamples.scenes)
+            out[:, k] = scene_weighted_average_precision(prefix, resamples.scene_counts)
     return out
 
 
-def seed_mean(per_seed: np.ndarray, resamples: Resamples) -> np.ndarray:
-    """(B,) mean over each replicate's drawn seeds of a (B, K) per-seed statistic."""
-    return np.take_along_axis(per_seed, resamples.seed_draws, axis=1).mean(1)
+# ---------------------------------------------------------------------------------------------------------------------
+# intervals and verdicts
 
 
-def percentile_interval(values: np.ndarray, level: float = LEVEL) -> tuple[float, float]:
-    a = (1.0 - level) / 2.0
-    lo, hi = np.quantile(np.asarray(values, np.float64), [a, 1.0 - a])
-    return float(lo), float(hi)
+@dataclass
+class Interval:
+    """A paired difference (or one method's AP) with its interval, the t statistic's p-value and how it was formed."""
+
+    delta: float  # mean over seeds of the per-seed statistic on the test set as evaluated
+    lo: float
+    hi: float
+    p: float  # two-sided p-value of delta against 0 (the same t statistic as the interval)
+    se: float
+    df: float
+    kind: str  # "fixed" (scenes resampled) or "trained" (scenes + between-seed variance)
+    seeds: int
+    seed_variance: bool  # False: a trained method with one seed, whose between-seed variance cannot be estimated
+
+    @property
+    def verdict(self) -> str:
+        return verdict(self.lo, self.hi)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"delta": _num(self.delta), "lo": _num(self.lo), "hi": _num(self.hi), "verdict": self.verdict,
+                "p": _num(self.p), "se": _num(self.se), "df": _num(self.df), "kind": self.kind,
+                "seed_variance": self.seed_variance}
 
 
 def verdict(lo: float, hi: float) -> str:
@@ -201,11 +262,161 @@ def verdict(lo: float, hi: float) -> str:
     return "tie"
 
 
-def paired_difference(method_aps: np.ndarray, reference_aps: np.ndarray, method_point: np.ndarray,
-                      reference_point: np.ndarray, resamples: Resamples) -> dict[str, float | str]:
-    """Delta = mean over seeds of AP(method) - AP(reference) with its paired 95 % bootstrap interval.
+def t_interval(delta: float, variance: float, df: float, level: float = LEVEL) -> tuple[float, float, float]:
+    """(lo, hi, two-sided p) of ``delta`` with standard error sqrt(variance) and a t quantile with ``df`` degrees of
+    freedom. A zero variance gives the point itself and p 0 (or 1 for a zero delta)."""
+    from scipy.stats import t
 
-    ``*_aps``: (B, K) replicate APs; ``*_point``: (K,) the APs on the test set as evaluated."""
-    delta = float(np.mean(np.asarray(method_point) - np.asarray(reference_point)))
-    lo, hi = percentile_interval(seed_mean(method_aps - reference_aps, resamples))
-    return {"delta": delta, "lo": lo, "hi": hi, "verdict": verdict(lo, hi)}
+    se = float(np.sqrt(max(variance, 0.0)))
+    if se == 0.0 or not np.isfinite(se):
+        return delta, delta, (1.0 if delta == 0 else 0.0)
+    q = float(t.ppf(0.5 + level / 2.0, df))
+    return delta - q * se, delta + q * se, float(2.0 * t.sf(abs(delta) / se, df))
+
+
+def interval_from_replicates(replicates: np.ndarray, point: np.ndarray, *, trained: bool, level: float = LEVEL,
+                             scenes: int | None = None) -> Interval:
+    """The interval of mean_k point[k] from its (B, K) scene replicates (module docstring: which variance for which
+    kind). ``point`` (K,): the per-seed statistic on the test set as evaluated; ``scenes``: S, the resampled units
+    (the degrees of freedom of the scene part)."""
+    rep = np.asarray(replicates, np.float64)
+    point = np.asarray(point, np.float64)
+    k = int(point.shape[0])
+    s = int(scenes) if scenes is not None else 30
+    delta = float(point.mean())
+    df_scene = max(s - 1, 1)
+    if not trained or k < 2:
+        var = float(rep.mean(1).var(ddof=1)) if rep.shape[0] > 1 else 0.0
+        lo, hi, p = t_interval(delta, var, df_scene, level)
+        return Interval(delta, lo, hi, p, float(np.sqrt(var)), float(df_scene), "trained" if trained else "fixed",
+                        k, not trained)
+    cov = np.cov(rep, rowvar=False)  # (K, K) over replicates
+    off = (cov.sum() - np.trace(cov)) / (k * (k - 1))
+    v_scene = max(float(off), 0.0)
+    v_seed = float(point.var(ddof=1)) / k
+    var = v_scene + v_seed
+    denom = (v_scene ** 2) / df_scene + (v_seed ** 2) / (k - 1)
+    df = float(var ** 2 / denom) if denom > 0 else float(df_scene)
+    lo, hi, p = t_interval(delta, var, df, level)
+    return Interval(delta, lo, hi, p, float(np.sqrt(var)), df, "trained", k, True)
+
+
+def paired_difference(method_aps: np.ndarray, reference_aps: np.ndarray, method_point: np.ndarray,
+                      reference_point: np.ndarray, *, trained: bool, level: float = LEVEL,
+                      scenes: int | None = None) -> Interval:
+    """Delta = mean over seeds of AP(method) - AP(reference), seed k with seed k, with its paired interval.
+
+    ``*_aps``: (B, K) replicate APs under the same resamples; ``*_point``: (K,) the APs on the test set as evaluated;
+    ``trained``: whether either method varies by training seed."""
+    return interval_from_replicates(np.asarray(method_aps) - np.asarray(reference_aps),
+                                    np.asarray(method_point) - np.asarray(reference_point), trained=trained,
+                                    level=level, scenes=scenes)
+
+
+def compare_to_group(members: dict[str, Interval], level: float = LEVEL) -> dict[str, Any]:
+    """A method against the best of a group, from its paired comparison with each member (all at ``level``).
+
+    The quantity is min_g delta_g, the lead over the strongest member. Its lower bound is the smallest member-wise
+    lower bound (valid without adjustment: the strongest member's own bound is among them); its upper bound the
+    smallest member-wise upper bound at level 1 - (1 - level) / G (Bonferroni over the G members: "worse than the
+    best" is a claim about any one of them). So "better" means better than every member (intersection-union) and
+    "worse" worse than at least one after the adjustment; a choice of the best by its test mean never enters."""
+    if not members:
+        raise ValueError("a group needs at least one member")
+    g = len(members)
+    alpha = 1.0 - level
+    best = min(members, key=lambda name: members[name].delta)
+    lo = min(iv.lo for iv in members.values())
+    his = []
+    for iv in members.values():
+        _, hi, _ = t_interval(iv.delta, iv.se ** 2, iv.df, 1.0 - alpha / g)
+        his.append(hi)
+    hi = min(his)
+    # p-value of the same two one-sided decisions: better needs every member's, worse any one's (Bonferroni)
+    p_better = max(members[m].p / 2 if members[m].delta > 0 else 1 - members[m].p / 2 for m in members)
+    p_worse = min(1.0, g * min(members[m].p / 2 if members[m].delta < 0 else 1 - members[m].p / 2
+                              for m in members))
+    delta = members[best].delta
+    return {"delta": _num(delta), "lo": _num(lo), "hi": _num(hi), "verdict": verdict(lo, hi), "vs": best,
+            "members": list(members), "p": _num(min(1.0, 2 * min(p_better, p_worse))),
+            "kind": "trained" if any(iv.kind == "trained" for iv in members.values()) else "fixed",
+            "rule": "intersection-union lower bound, Bonferroni upper bound"}
+
+
+def probability_of_improvement(a: Sequence[float], b: Sequence[float]) -> float | None:
+    """P(X > Y) over runs, X a seed's score of method a and Y one of method b, ties counted half: rliable's
+    ``probability_of_improvement`` for one task (the Mann-Whitney U statistic over the K_a x K_b pairs). None with
+    no runs."""
+    x = np.asarray(a, np.float64)
+    y = np.asarray(b, np.float64)
+    x, y = x[np.isfinite(x)], y[np.isfinite(y)]
+    if len(x) == 0 or len(y) == 0:
+        return None
+    if np.array_equal(x, y):
+        return 0.5
+    from scipy.stats import mannwhitneyu
+
+    u = mannwhitneyu(x, y, alternative="greater").statistic
+    return float(u) / (len(x) * len(y))
+
+
+def holm_adjust(pvalues: Sequence[float], level: float = LEVEL) -> tuple[np.ndarray, np.ndarray]:
+    """Holm-Bonferroni over a family: (reject (n,) bool, adjusted p (n,)); statsmodels' ``multipletests``."""
+    p = np.asarray(pvalues, np.float64)
+    if len(p) == 0:
+        return np.zeros(0, bool), np.zeros(0)
+    from statsmodels.stats.multitest import multipletests
+
+    reject, adjusted, _, _ = multipletests(p, alpha=1.0 - level, method="holm")
+    return np.asarray(reject, bool), np.asarray(adjusted, np.float64)
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# the public entry point
+
+
+Matches = Sequence[tuple[np.ndarray, np.ndarray, int]]
+
+
+def _pools(method: Sequence[Matches], frames: int, name: str) -> list[PooledMatches]:
+    if len(method) == 0:
+        raise ValueError(f"{name}: no seeds")
+    for k, per_frame in enumerate(method):
+        if len(per_frame) != frames:
+            raise ValueError(f"{name}: seed {k} has {len(per_frame)} frames, the scenes list {frames}")
+    return [PooledMatches.from_frame_matches(list(per_frame)) for per_frame in method]
+
+
+def compare_methods(a: Sequence[Matches], b: Sequence[Matches], scenes: Sequence[Any], *,
+                    trained: tuple[bool, bool] = (False, False), level: float = LEVEL,
+                    replicates: int = BOOTSTRAP_REPLICATES, seed: int = 0) -> dict[str, Any]:
+    """Paired comparison of two methods' AP on the same test frames and seeds, as ``schedcp eval`` makes it.
+
+    ``a[k][f]`` / ``b[k][f]``: seed k's ``(scores, is_tp, num_gt)`` on test frame f at one IoU threshold
+    (:func:`~schedcp_cli.perception.ap.match_frame`); seed k of ``a`` is paired with seed k of ``b``; ``scenes[f]``:
+    the scene of frame f (the resampled unit); ``trained[i]``: whether method i varies by training seed. Returns
+    ``delta`` (mean over seeds of AP(a) - AP(b)), ``lo``, ``hi``, ``verdict`` ("better" / "tie" / "worse", for a
+    against b), ``p``, and ``probability_of_improvement`` (over seeds; where both are trained)."""
+    scenes = np.asarray(scenes)
+    if len(a) != len(b):
+        raise ValueError(f"a has {len(a)} seeds, b {len(b)}: seed k of a is paired with seed k of b")
+    pa, pb = _pools(a, len(scenes), "a"), _pools(b, len(scenes), "b")
+    res = draw_resamples(scenes, replicates, seed)
+    ra, rb = replicate_aps(pa, res), replicate_aps(pb, res)
+    point_a = np.array([average_precision_from_matches(*_pooled(m)) for m in a])
+    point_b = np.array([average_precision_from_matches(*_pooled(m)) for m in b])
+    iv = paired_difference(ra, rb, point_a, point_b, trained=any(trained), level=level, scenes=res.scenes)
+    out = iv.as_dict()
+    out["probability_of_improvement"] = probability_of_improvement(point_a, point_b) if all(trained) else None
+    return out
+
+
+def _pooled(per_frame: Matches) -> tuple[np.ndarray, np.ndarray, int]:
+    if not per_frame:
+        return np.zeros(0), np.zeros(0, bool), 0
+    return (np.concatenate([np.asarray(m[0], np.float64) for m in per_frame]),
+            np.concatenate([np.asarray(m[1], bool) for m in per_frame]), int(sum(int(m[2]) for m in per_frame)))
+
+
+def _num(x: float | None) -> float | None:
+    return None if x is None or not np.isfinite(x) else round(float(x), 6)
