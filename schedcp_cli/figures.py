@@ -29,7 +29,7 @@ STYLE = {
 }
 LABELS = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "max_rate": "Max Rate", "round_robin": "RR",
           "nearest": "Nearest", "random": "Random", "proportional_fair": "Prop. fair", "greedy": "Greedy",
-          "no_collab": "No collab.", "full_collab": "Full collab.", "oracle": "Oracle (labels)",
+          "no_collab": "No collab.", "full_collab": "Full collab.", "oracle": "Label-aware reference",
           "nearest_any": "Nearest (RSU incl.)"}
 
 # Methods without a style of their own (agent variants, plug-ins) take these in the order they are listed, so no

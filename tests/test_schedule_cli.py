@@ -49,20 +49,29 @@ def test_eval_writes_json_csv_and_figures(tiny_pipeline):
     # paired comparisons: every method at every bandwidth against the best paper baseline and the best heuristic
     p = s["paired"]
     assert p["references"]["best_paper_baseline"] == ["nearest", "round_robin", "max_rate"]
-    assert p["bootstrap"]["resamples"] == ["scenes", "seeds"] and p["bootstrap"]["seeds"] == 2
+    assert p["bootstrap"]["resamples"] == ["scenes"] and p["bootstrap"]["seeds"] == 2
+    assert p["kinds"]["greedy"] == "fixed" and p["kinds"]["random"] == "fixed"
     for m in ("greedy", "full_collab", "no_collab"):
         for metric in ("ap50", "ap70"):
             for ref in ("best_paper_baseline", "best_heuristic", "nearest", "greedy"):
+                if ref == m:
+                    assert ref not in p["methods"][m][metric]  # no method against itself
+                    continue
                 rows = p["methods"][m][metric][ref]
                 assert [r["bandwidth_khz"] for r in rows] == [200.0, 600.0]
-                for r in rows:
-                    cands = p["references"].get(ref, [ref])
-                    best = max(cands, key=lambda x: np.mean(s["methods"][x][metric][rows.index(r)]))
-                    assert r["vs"] == best or r["verdict"] == "reference"
-                    if r["verdict"] != "reference":
-                        assert r["lo"] <= r["hi"] and r["verdict"] in ("better", "tie", "worse")
-                        assert (r["verdict"] == "tie") == (r["lo"] <= 0 <= r["hi"])
-        assert len(s["methods"][m]["ap50_ci95_scenes"]) == 2
+                for b, r in enumerate(rows):
+                    members = [x for x in p["references"].get(ref, [ref]) if x != m]
+                    best = max(members, key=lambda x: np.mean(s["methods"][x][metric][b]))
+                    assert r["vs"] == best and r["role"] == "exploratory"
+                    assert r["lo"] <= r["delta"] <= r["hi"] and r["verdict"] in ("better", "tie", "worse")
+                    assert (r["verdict"] == "tie") == (r["lo"] <= 0 <= r["hi"])
+        assert len(s["methods"][m]["ap50_interval"]) == 2
+    # greedy is in the heuristic group: it is compared with the others only
+    assert "greedy" not in p["methods"]["greedy"]["ap50"]["best_heuristic"][0]["members"]
+    # the claims table: written beside eval.json, every declared claim listed, none measured without agents
+    claims = json.loads((ddir / "results" / "claims.json").read_text())
+    assert claims["declared"] == len(claims["claims"]) > 50 and claims["measured"] == 0
+    assert all(c["outcome"] == "not measured" for c in claims["claims"])
 
 
 def test_eval_interval_option(tiny_pipeline):

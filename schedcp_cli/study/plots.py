@@ -40,7 +40,7 @@ def _metric_axes(ax: plt.Axes, summary: dict[str, Any], metric: str) -> None:
 
 
 def _headroom_band(ax: plt.Axes, summary: dict[str, Any], metric: str, keep: list[int]) -> None:
-    """Shade the oracle's headroom: from the best heuristic's mean up to the oracle's mean at each bandwidth."""
+    """Shade the label-aware reference's headroom: from the best heuristic's mean up to the reference's mean at each bandwidth."""
     ms = summary["methods"]
     if "oracle" not in ms:
         return
@@ -50,12 +50,13 @@ def _headroom_band(ax: plt.Axes, summary: dict[str, Any], metric: str, keep: lis
         vals = [ms[m][metric][i] for m in HEURISTICS if m in ms and ms[m][metric][i] is not None]
         best.append(max(vals) if vals else float("nan"))
     top = [float("nan") if ms["oracle"][metric][i] is None else ms["oracle"][metric][i] for i in keep]
-    ax.fill_between(bws, best, top, color="0.5", alpha=0.18, lw=0, label="headroom (oracle - best heuristic)")
+    ax.fill_between(bws, best, top, color="0.5", alpha=0.18, lw=0, label="headroom (label-aware reference - best heuristic)")
 
 
 def plot_ap_vs_bandwidth(summary: dict[str, Any], path: Path) -> Path:
     """Fig. 7 in kind: AP@0.5 (top) and AP@0.7 (bottom) vs bandwidth; where the grid reaches below the paper's range,
-    the binding regime on a log axis (left) beside the paper's 200-600 kHz (right); the oracle's headroom shaded."""
+    the binding regime on a log axis (left) beside the paper's 200-600 kHz (right); the label-aware reference's
+    headroom shaded."""
     bws = summary["bandwidths_khz"]
     lo = [i for i, b in enumerate(bws) if b <= PAPER_RANGE_KHZ[0]]
     hi = [i for i, b in enumerate(bws) if b >= PAPER_RANGE_KHZ[0]]

@@ -29,7 +29,7 @@ PAPER_ORDER = ["schedcp_wl", "schedcp", "max_rate", "round_robin", "nearest"]
 NAMES = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "max_rate": "Max Rate", "round_robin": "RR",
          "nearest": "Nearest", "nearest_any": "Nearest (RSU incl.)", "random": "Random",
          "proportional_fair": "Prop. fair", "greedy": "Greedy",
-         "no_collab": "No collab.", "full_collab": "Full collab.", "oracle": "Oracle (labels)"}
+         "no_collab": "No collab.", "full_collab": "Full collab.", "oracle": "Label-aware reference"}
 
 
 @dataclass
@@ -297,92 +297,64 @@ def _eval_section(r: Report, ev: dict, fig: Path) -> None:
     r.img(fig / "rate_vs_bandwidth.png", "Table IV as a plot: average rate of the scheduled links")
 
 
-CLAIM_WORDS = {"better": "holds", "tie": "tie", "worse": "does not hold"}
-CLAIMS = [  # (text, method, reference): the paper's comparisons (Section IV-B, IV-C)
-    ("SchedCP beats Nearest", "schedcp", "nearest"),
-    ("SchedCP beats RR", "schedcp", "round_robin"),
-    ("SchedCP beats Max Rate", "schedcp", "max_rate"),
-    ("SchedCP-wl beats Max Rate", "schedcp_wl", "max_rate"),
-    ("SchedCP-wl beats Nearest", "schedcp_wl", "nearest"),
-    ("SchedCP-wl beats RR", "schedcp_wl", "round_robin"),
-]
-BINDING_MAX_KHZ = 100.0  # the binding regime: where the schedulers separate (docs/study.md)
-
-
-def _claim_cell(rows: list[dict] | None, b: int | None) -> str:
-    if rows is None or b is None or rows[b].get("verdict") in (None, "reference"):
-        return "not measured"
-    row = rows[b]
-    return f"{CLAIM_WORDS[row['verdict']]} ({row['delta']:+.3f} [{row['lo']:+.3f}, {row['hi']:+.3f}])"
-
-
-def _claim_range(rows: list[dict] | None, idx: list[int], bws: list[float]) -> str:
-    if rows is None or not idx:
-        return "not measured"
-    groups: dict[str, list[str]] = {}
-    for b in idx:
-        v = rows[b].get("verdict")
-        if v in CLAIM_WORDS:
-            groups.setdefault(CLAIM_WORDS[v], []).append(f"{bws[b]:g}")
-    return "; ".join(f"{w} at {', '.join(x)} kHz" for w, x in groups.items()) or "not measured"
-
-
 def _verdict_section(r: Report, ddir: Path, ev: dict | None) -> None:
-    """One line per paper claim and regime: holds / tie / does not hold, from the paired intervals of eval.json."""
-    if not ev or not ev.get("paired"):
-        r.p("Not measured yet: `schedcp eval` (with the trained agents) writes the paired comparisons these "
-            "verdicts read.")
+    """The declared claims of the paper (``results/claims.json``): the measurement and the Holm-adjusted verdict of
+    each, then the reference's headroom and any cell where a method's AP exceeds the reference's."""
+    table = _load(ddir / "results" / "claims.json")
+    if not table or not table.get("measured"):
+        r.p("Not measured yet: `schedcp eval` (with the trained agents) writes `results/claims.json`, the paper's "
+            "claims with their adjusted verdicts.")
         return
-    bws = ev["bandwidths_khz"]
-    pm = ev["paired"]["methods"]
-    b300 = _bw_index(ev, 300.0)
-    binding = [i for i, b in enumerate(bws) if b <= BINDING_MAX_KHZ]
-    paper = [i for i, b in enumerate(bws) if 200.0 <= b <= 600.0]
-    bt = ev["paired"]["bootstrap"]
-    r.p(f"Each claim is tested with the paired difference in AP on the same {ev['frames']} test frames and channel "
-        f"draws, mean over {bt['seeds']} seed(s), and its 95% bootstrap interval over the {bt['scenes']} test "
-        "scenes and the seeds: **holds** where the interval lies above zero, **does not hold** where it lies "
-        "below, **tie** where it contains zero. Numbers: difference [interval] in AP points.")
+    bt = (ev or {}).get("paired", {}).get("bootstrap", {})
+    r.p(f"The paper's claims, declared in advance (`study/claims.py`): {table['declared']} comparisons, of which "
+        f"{table['measured']} are measured here. Each is the paired difference in AP on the same test frames and "
+        f"channel draws, mean over {bt.get('seeds', '-')} seed(s), with a 95% interval that resamples the "
+        f"{bt.get('scenes', '-')} test scenes and adds the between-seed variance where a method is trained. Verdicts "
+        f"are Holm-adjusted over the measured family: **holds** where the adjusted p-value is below 0.05 and the "
+        f"difference positive, **reversed** where it is below and negative, **tie** otherwise. Tally: holds "
+        f"{table['tally']['holds']}, tie {table['tally']['tie']}, reversed {table['tally']['reversed']}. Every other "
+        "comparison in this report is exploratory (unadjusted).")
     rows = []
-    for text, m, ref in CLAIMS:
-        if m not in pm:
-            rows.append([text, "agent not trained", "-", "-", "-"])
+    for c in table["claims"]:
+        if not c["measured"]:
             continue
-        for metric, label in (("ap50", "AP@0.5"), ("ap70", "AP@0.7")):
-            pr = pm[m][metric].get(ref)
-            rows.append([f"{text} ({label})", _claim_cell(pr, b300), _claim_range(pr, paper, bws),
-                         _claim_range(pr, binding, bws)])
-    growth = (ev["paired"].get("gap_growth") or {}).get("methods", {})
-    for m in ("schedcp", "schedcp_wl"):
-        for metric, label in (("ap50", "AP@0.5"), ("ap70", "AP@0.7")):
-            g = (growth.get(m) or {}).get(metric, {}).get("max_rate")
-            cell = "not measured" if not g else (f"{CLAIM_WORDS[g['verdict']]} ({g['delta']:+.3f} "
-                                                 f"[{g['lo']:+.3f}, {g['hi']:+.3f}])")
-            rows.append([f"{NAMES[m]}'s lead over Max Rate grows from 200 to 600 kHz ({label})", "-", cell, "-"])
-    for iv in (20, 50, 100):
-        short = _load(ddir / "results" / f"eval_{iv}ms.json")
-        if not short or "schedcp_wl" not in (short.get("paired") or {}).get("methods", {}):
-            rows.append([f"Fig. 10: SchedCP-wl ahead of the best paper baseline at {iv} ms", "not measured", "-", "-"])
-            continue
-        b = _bw_index(short, 300.0)
-        for metric, label in (("ap50", "AP@0.5"), ("ap70", "AP@0.7")):
-            pr = short["paired"]["methods"]["schedcp_wl"][metric]["best_paper_baseline"]
-            sb = short["bandwidths_khz"]
-            rows.append([f"Fig. 10: SchedCP-wl ahead of the best paper baseline at {iv} ms ({label})",
-                         _claim_cell(pr, b),
-                         _claim_range(pr, [i for i, x in enumerate(sb) if 200.0 <= x <= 600.0], sb),
-                         _claim_range(pr, [i for i, x in enumerate(sb) if x <= BINDING_MAX_KHZ], sb)])
-    r.table(["claim", "at 300 kHz (the paper's setting)", "200-600 kHz (the paper's range)",
-             f"binding regime (<= {BINDING_MAX_KHZ:g} kHz)"], rows)
-    head = ev.get("headroom")
+        rows.append([c["text"], f"{c['delta']:+.3f} [{c['lo']:+.3f}, {c['hi']:+.3f}]", f"{c['p']:.2g}",
+                     f"{c['p_adjusted']:.2g}", f"**{c['outcome']}**" if c["outcome"] == "holds" else c["outcome"]])
+    r.table(["claim", "difference [95% interval]", "p", "p (Holm)", "verdict"], rows)
+    missing = [c for c in table["claims"] if not c["measured"]]
+    if missing:
+        r.p(f"Not measured ({len(missing)}): " + "; ".join(sorted({_missing_reason(c) for c in missing})) + ".")
+    head = (ev or {}).get("headroom")
     if head:
         cells = []
         for metric, label in (("ap50", "AP@0.5"), ("ap70", "AP@0.7")):
             cells.append(label + ": " + ", ".join(
                 f"{row['bandwidth_khz']:g} kHz {row['delta']:+.3f}" for row in head[metric]
                 if row.get("delta") is not None))
-        r.p("Headroom (the label-aware oracle minus the best heuristic, in AP points; what any scheduler could still "
-            "gain on this data): " + "; ".join(cells) + ".")
+        r.p("Headroom (the label-aware reference minus the best heuristic, in AP points; what a scheduler with labels "
+            "could still gain on this data): " + "; ".join(cells) + ".")
+    _exceeded_section(r, ev)
+
+
+def _missing_reason(c: dict) -> str:
+    where = "eval.json" if c["interval_ms"] == 200 else f"eval_{c['interval_ms']:g}ms.json"
+    return f"{NAMES.get(c['method'], c['method'])} vs {NAMES.get(c['vs'], c['vs'])} in {where}"
+
+
+def _exceeded_section(r: Report, ev: dict | None) -> None:
+    """Cells where a scheduler's AP exceeds the label-aware reference's (which bounds every method on its proxy,
+    not on AP)."""
+    if not ev or "oracle" not in ev.get("methods", {}):
+        return
+    cells = ev.get("reference_exceeded") or []
+    if not cells:
+        r.p("No scheduler's mean AP exceeds the label-aware reference's at any bandwidth of this evaluation.")
+        return
+    r.p("The label-aware reference is at least every evaluated method on its own proxy (their schedules are among "
+        "its candidates), not on AP. Cells where a scheduler's mean AP exceeds it: " + "; ".join(
+            f"{NAMES.get(c['method'], c['method'])} at {c['bandwidth_khz']:g} kHz, "
+            f"{'AP@0.5' if c['metric'] == 'ap50' else 'AP@0.7'} {c['ap']:.3f} vs {c['reference_ap']:.3f} "
+            f"({c['seeds_above']} of {c['seeds']} seeds)" for c in cells) + ".")
 
 
 def _paired_row(ev: dict, method: str, metric: str, reference: str, b: int | None) -> dict | None:
@@ -396,9 +368,7 @@ def _paired_row(ev: dict, method: str, metric: str, reference: str, b: int | Non
 def _paired_cell(row: dict | None, with_vs: bool = True) -> str:
     if not row or row.get("verdict") is None:
         return "-"
-    if row["verdict"] == "reference":
-        return "(is the reference)"
-    vs = f" vs {NAMES.get(row['vs'], row['vs'])}" if with_vs else ""
+    vs = f" vs {NAMES.get(row['vs'], row['vs'])}" if with_vs and row.get("vs") else ""
     return f"{row['delta']:+.3f} [{row['lo']:+.3f}, {row['hi']:+.3f}] **{row['verdict']}**{vs}"
 
 
@@ -410,11 +380,12 @@ def _paired_section(r: Report, ev: dict) -> None:
         return
     bts = p["bootstrap"]
     bws = ev["bandwidths_khz"]
-    r.p(f"Paired differences in AP: the mean over seeds of AP(method) - AP(reference), on the same test frames and "
-        f"the same channel draws, with a 95% percentile interval from {bts['replicates']} bootstrap replicates that "
-        f"resample the {bts['scenes']} test scenes and the {bts['seeds']} seed(s) together. A method is called "
-        "**better** only where the whole interval lies above zero, **worse** where it lies below, and a **tie** "
-        "otherwise. \"Best\" is the reference with the highest mean AP at that bandwidth.")
+    r.p(f"Exploratory, unadjusted: paired differences in AP, the mean over seeds of AP(method) - AP(reference), on "
+        f"the same test frames and channel draws, with a 95% interval from {bts['replicates']} bootstrap replicates "
+        f"of the {bts['scenes']} test scenes (the between-seed variance of the {bts['seeds']} seed(s) added where a "
+        "method is trained). A method is **better** than a group only where it is better than each member, "
+        "**worse** where it is worse than at least one (Bonferroni over the members), and a **tie** otherwise; "
+        "\"vs\" names the member with the highest mean AP.")
     sched = [m for m in ev["methods"] if m not in ("no_collab", "full_collab")]
     for ref, label in (("best_paper_baseline", "best of Nearest / RR / Max Rate"),
                        ("best_heuristic", "best heuristic (every built-in scheduler)")):
@@ -422,6 +393,21 @@ def _paired_section(r: Report, ev: dict) -> None:
             rows = [[NAMES.get(m, m)] + [_paired_cell(_paired_row(ev, m, metric, ref, b)) for b in range(len(bws))]
                     for m in sched]
             r.table([f"{mlabel} vs {label}"] + [f"{b:g} kHz" for b in bws], rows)
+    trained = [m for m, kind in (p.get("kinds") or {}).items() if kind == "trained"]
+    pairs = [(a, b) for i, a in enumerate(trained) for b in trained[i + 1:]]
+    if pairs:
+        r.p("Trained methods against each other (exploratory): the paired difference and, in parentheses, the "
+            "probability of improvement over seeds as rliable defines it (the chance that a seed of the first beats "
+            "a seed of the second).")
+        for metric, mlabel in (("ap50", "AP@0.5"), ("ap70", "AP@0.7")):
+            rows = []
+            for a, b in pairs:
+                cells = []
+                for row in (p["methods"][a][metric].get(b) or []):
+                    poi = row.get("probability_of_improvement")
+                    cells.append(_paired_cell(row, with_vs=False) + ("" if poi is None else f" ({poi:.2f})"))
+                rows.append([f"{NAMES.get(a, a)} vs {NAMES.get(b, b)}"] + cells)
+            r.table([mlabel] + [f"{b:g} kHz" for b in bws], rows)
 
 
 def _interval_section(r: Report, ddir: Path) -> None:
