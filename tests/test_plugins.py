@@ -80,6 +80,34 @@ def test_plugin_options_seed_and_name_in_eval(tiny_pipeline, tmp_path):
     assert [c["seed"] for c in plugin_recorder.CALLS if c["out"] != "elsewhere"] == [0, 1]  # the eval seed
     assert [c["offset"] for c in plugin_recorder.CALLS if c["out"] == "elsewhere"] == [1, 1]
     assert "shifted" in r.output and "recorder" in r.output
+    # a plug-in with a per-seed option or a seed argument is compared as a trained method; Random is not
+    assert s["paired"]["kinds"] == {"recorder": "trained", "shifted": "trained", "r9": "fixed"}
+
+
+def test_the_reference_bounds_every_evaluated_method_on_its_proxy(tiny_pipeline, monkeypatch, tmp_path):
+    """The label-aware reference's candidates are the schedules of every method evaluated beside it (a plug-in
+    included), so on its proxy it is at least each of them on every frame."""
+    from schedcp_cli.scheduling import oracle
+    from schedcp_cli.study import evaluate
+
+    seen = []
+
+    def spy(env, frames, cfg, candidates=()):
+        out = oracle.oracle_rollout(env, frames, cfg, candidates)
+        tables = oracle.oracle_tables(env, frames, cfg)
+        seen.append([bool(np.all(out.proxy >= tables.value(c.masks) - 1e-9)) for c in candidates])
+        return out
+
+    monkeypatch.setattr(evaluate, "oracle_rollout", spy)
+    r = runner.invoke(app, ["eval", "--bandwidth", "100,300kHz", "--cache", str(tiny_pipeline), "--dataset",
+                            "synthetic-tiny", "--methods", "round_robin,plugin_recorder:Recorder,oracle",
+                            "--method-option", f"recorder.out={tmp_path}/x", "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    assert len(seen) == 2 and all(len(c) == 3 and all(c) for c in seen)  # round robin, the plug-in, and Greedy
+    s = json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "eval.json").read_text())
+    assert isinstance(s["reference_exceeded"], list)
+    for cell in s["reference_exceeded"]:  # listed only where a method's mean AP is above the reference's
+        assert cell["ap"] > cell["reference_ap"]
 
 
 @pytest.mark.parametrize("args,needles", [
