@@ -137,7 +137,7 @@ class _Bandit:
         self.n, self.obs_dim, self.slots = 2, 3, 5
         self.data = type("D", (), {"num_frames": 4})()
 
-    def reset(self, frames, episodes=None):
+    def reset(self, frames, episodes=None, stream=0):
         self.e, self.t = len(frames), 0
         self.rng = np.random.default_rng(len(frames))
         return self.rng.normal(size=(self.e, 3)).astype(np.float32), {"present": np.ones((self.e, 2), bool)}

@@ -63,20 +63,23 @@ def test_vec_env_follows_sb3s_contract_in_dqn_training():
     np.testing.assert_allclose(t_nxt[~done], t_obs[~done] + 1.0 / slots, atol=1e-6)
     assert np.all(t_obs < 1.0)
     np.testing.assert_array_equal(nxt[:-1][~done[:-1]], obs[1:][~done[:-1]])  # s' is the next step's s
-    # one stored episode against the single env on the same frame
+    # one episode against the environment replayed alone on the same frame and channel key (episode, stream)
     inner = venv.unwrapped
     venv.reset()
     frame = inner.reset_infos[2]["frame"]
-    single = SchedulingGymEnv(data, cfg)
-    o1, _ = single.reset(options={"frame": frame})
+    episode, stream = inner.source.next_episode - envs + 2, inner.source.stream
+    from schedcp_cli.scheduling.env import SchedulingEnv
+
+    alone = SchedulingEnv(data, cfg)
+    alone.reset(np.array([frame]), episodes=np.array([episode]), stream=stream)
     rewards = []
     for k in range(slots):
         a = np.full(envs, k % 3)
         o, r, d, infos = inner.step(a)
-        s1, r1, term, _, _ = single.step(k % 3)
-        rewards.append((r[2], r1))
+        s1, r1, term, _ = alone.step(np.array([k % 3]))
+        rewards.append((r[2], r1[0]))
     assert d.all() and term and "terminal_observation" in infos[2]
-    np.testing.assert_array_equal(infos[2]["terminal_observation"], s1)
+    np.testing.assert_array_equal(infos[2]["terminal_observation"], s1[0])
     assert all(abs(a - b) < 1e-6 for a, b in rewards)
 
 

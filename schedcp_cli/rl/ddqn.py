@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from ..errors import SchedcpError
+from ..scheduling.episodes import TRAIN_STREAM, EpisodeSource
 
 
 @dataclass
@@ -402,12 +403,15 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
     next_ckpt = (state.episode // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     if state.episode == 0:
         record_validation(state, agent, greedy_return(agent, val_env, val_frames))
+    # the episodes: schedcp train's stream of the one episode source (frames from the run's generator, which also
+    # explores; channels keyed by the seed and the episode's index)
+    source = EpisodeSource(n_frames, TRAIN_STREAM, rng, state.episode)
     while state.episode < cfg.episodes:
         e = min(cfg.parallel_episodes, cfg.episodes - state.episode)
-        frames = rng.integers(0, n_frames, size=e)
+        batch = source.draw(e)
         eps = np.array([epsilon_at(state.episode + i, dq) for i in range(e)])
-        # Algorithm 1: every episode draws its own channel (keyed by the seed and the episode's index)
-        obs, info = env.reset(frames, episodes=state.episode + np.arange(e))
+        # Algorithm 1: every episode draws its own channel
+        obs, info = env.reset(batch.frames, episodes=batch.episodes, stream=batch.stream)
         done = False
         while not done:
             a = agent.act(obs, eps, rng, info["present"])

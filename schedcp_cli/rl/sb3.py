@@ -5,8 +5,10 @@
   episodes start and end together (one sensor interval is T slots): at the last slot every ``done`` is True, each
   ``info`` holds ``terminal_observation`` (what SB3 stores as s' of the terminal transition) and
   ``TimeLimit.truncated = False`` (the interval's end is a real end, as in the Gymnasium adapter), and the returned
-  observations are those of E new episodes on frames drawn from the seeded generator (``VecEnv.seed(s)``: reseeded
-  at the next ``reset``). Observations are the environment's own, shared with every other path.
+  observations are those of E new episodes from the one episode source every trainer uses
+  (:mod:`schedcp_cli.scheduling.episodes`: a fresh channel per episode, the stream following from ``VecEnv.seed(s)``,
+  applied at the next ``reset``). Observations are the environment's own, shared with every other path; each info
+  holds ``action_mask`` and ``action_masks()`` answers sb3-contrib's maskable algorithms.
 - :func:`dqn_settings`: SB3 DQN keyword arguments at ``schedcp train``'s settings (network, optimiser, memory,
   exploration, one update per finished episode, target copy every 10 episodes).
 - :class:`SB3Scheduler`: a saved SB3 DQN / QR-DQN model as a ``schedcp eval`` plug-in
@@ -24,6 +26,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from ..scheduling.env import OBS_BOUND, EnvConfig, SchedulingData, SchedulingEnv, state_dim
+from ..scheduling.episodes import EpisodeSource
 from ..errors import SchedcpError
 
 INSTALL_HINT = 'pip install -e ".[sb3]" (stable-baselines3, sb3-contrib)'
@@ -44,6 +47,9 @@ except ImportError:  # pragma: no cover - the sb3 extra is missing; SB3Scheduler
     VecEnv = object  # type: ignore[misc,assignment]
 
 
+PER_EPISODE_METHODS = ("action_masks",)  # env_method answers these per index, one episode each
+
+
 class SchedulingVecEnv(VecEnv):  # type: ignore[misc,valid-type]
     """``num_envs`` scheduling episodes as one SB3 ``VecEnv`` over one batched :class:`SchedulingEnv`."""
 
@@ -58,15 +64,15 @@ class SchedulingVecEnv(VecEnv):  # type: ignore[misc,valid-type]
         self.core = SchedulingEnv(data, config)
         obs_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (self.core.obs_dim,), np.float32)
         super().__init__(int(num_envs), obs_space, spaces.Discrete(self.core.n))
-        self._rng = np.random.default_rng(seed)
+        self.source = EpisodeSource.seeded(data.num_frames, seed)
         self._actions: np.ndarray | None = None
 
     # -- the VecEnv contract -----------------------------------------------------------------------------------------
     def reset(self) -> np.ndarray:
         if self._seeds[0] is not None:
-            self._rng = np.random.default_rng(self._seeds[0])
+            self.source = EpisodeSource.seeded(self.core.data.num_frames, self._seeds[0])
         frames = self._options[0].get("frames")
-        obs = self._start(self._draw() if frames is None else np.asarray(frames, dtype=np.int64))
+        obs = self._start() if frames is None else self._start_paired(np.asarray(frames, dtype=np.int64))
         self._reset_seeds()
         self._reset_options()
         return obs
@@ -82,12 +88,12 @@ class SchedulingVecEnv(VecEnv):  # type: ignore[misc,valid-type]
             raise RuntimeError("step_wait() without step_async()")
         obs, reward, done, _ = self.core.step(self._actions)
         self._actions = None
-        infos: list[dict[str, Any]] = [{"frame": int(f)} for f in self.core.frames]
+        infos = self._infos(self.core.frames)
         if done:
             for i, info in enumerate(infos):
                 info["terminal_observation"] = obs[i]
                 info["TimeLimit.truncated"] = False
-            obs = self._start(self._draw())
+            obs = self._start()
         return obs, reward.astype(np.float32), np.full(self.num_envs, done), infos
 
     def close(self) -> None:
@@ -102,6 +108,8 @@ class SchedulingVecEnv(VecEnv):  # type: ignore[misc,valid-type]
 
     def env_method(self, method_name: str, *method_args, indices: Any = None, **method_kwargs) -> list[Any]:
         out = getattr(self, method_name)(*method_args, **method_kwargs)  # one environment serves every index
+        if method_name in PER_EPISODE_METHODS:  # one row per episode: index i answers for episode i
+            return [out[i] for i in self._indices(indices)]
         return [out for _ in self._indices(indices)]
 
     def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
@@ -115,13 +123,27 @@ class SchedulingVecEnv(VecEnv):  # type: ignore[misc,valid-type]
             return [indices]
         return indices
 
-    def _draw(self) -> np.ndarray:
-        return self._rng.integers(0, self.core.data.num_frames, size=self.num_envs)
+    def _infos(self, frames: np.ndarray) -> list[dict[str, Any]]:
+        present = self.core.data.present[np.asarray(frames)]
+        return [{"frame": int(f), "action_mask": present[i].copy()} for i, f in enumerate(frames)]
 
-    def _start(self, frames: np.ndarray) -> np.ndarray:
-        obs, _ = self.core.reset(frames)
-        self.reset_infos = [{"frame": int(f)} for f in frames]
+    def _start(self) -> np.ndarray:
+        """E new training episodes from the episode source (fresh channels)."""
+        batch = self.source.draw(self.num_envs)
+        obs, _ = self.core.reset(batch.frames, episodes=batch.episodes, stream=batch.stream)
+        self.reset_infos = self._infos(batch.frames)
         return obs
+
+    def _start_paired(self, frames: np.ndarray) -> np.ndarray:
+        """Episodes on the given frames with their paired (evaluation) draws: ``reset`` with options ``frames``."""
+        obs, _ = self.core.reset(frames)
+        self.reset_infos = self._infos(frames)
+        return obs
+
+    def action_masks(self) -> np.ndarray:
+        """(num_envs, N) bool: the collaborators present in each episode's frame (sb3-contrib's maskable
+        algorithms call this through ``env_method``)."""
+        return self.core.data.present[self.core.frames].copy()
 
 
 QRDQN_QUANTILES = 25  # sb3-contrib's default of 200 trained 8x fewer episodes/s here (tiny preset, 6 vs 50)

@@ -174,10 +174,12 @@ def channel_rng(seed: int, frame: int, stream: int = 0) -> np.random.Generator:
     return np.random.default_rng([int(seed), int(frame), int(stream), 0x5C])
 
 
-def episode_channel_rng(seed: int, episode: int) -> np.random.Generator:
+def episode_channel_rng(seed: int, episode: int, stream: int = 0) -> np.random.Generator:
     """The generator of one training episode's channel (shadowing, then fading): a fresh realisation per episode,
-    as Algorithm 1 draws it, reproducible from (seed, episode index) and never equal to an evaluation draw."""
-    return np.random.default_rng([int(seed), int(episode), 0x5C, 0xE9])
+    as Algorithm 1 draws it, reproducible from (seed, episode index, stream) and never equal to an evaluation draw.
+    Stream 0 is ``schedcp train``'s (:mod:`schedcp_cli.scheduling.episodes`)."""
+    key = [int(seed), int(episode), 0x5C, 0xE9] + ([int(stream)] if stream else [])
+    return np.random.default_rng(key)
 
 
 def draw_shadowing_db(cfg: ChannelConfig, rngs: list[np.random.Generator], links: int) -> np.ndarray:

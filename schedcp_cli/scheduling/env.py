@@ -180,11 +180,11 @@ class SchedulingEnv:
         rngs = [channel_rng(self.cfg.seed, int(d.frame_ids[f])) for f in frames]
         return self._simulate(frames, bw, rngs, d.shadowing_db[frames])
 
-    def fresh_channel(self, frames: np.ndarray, episodes: np.ndarray) -> ChannelRealisation:
+    def fresh_channel(self, frames: np.ndarray, episodes: np.ndarray, stream: int = 0) -> ChannelRealisation:
         """A fresh channel per training episode (Algorithm 1): new shadowing and small-scale fading for episode
-        ``episodes[e]`` on frame ``frames[e]``, keyed by (seed, episode index), so a run is reproducible and two
-        seeds see different channels on the same frame. Never memoised."""
-        rngs = [episode_channel_rng(self.cfg.seed, int(k)) for k in episodes]
+        ``episodes[e]`` of ``stream`` on frame ``frames[e]``, keyed by (seed, episode index, stream), so a run is
+        reproducible, and two seeds or two streams see different channels on the same frame. Never memoised."""
+        rngs = [episode_channel_rng(self.cfg.seed, int(k), stream) for k in episodes]
         shadowing = draw_shadowing_db(self.cfg.channel, rngs, self.n)
         return self._simulate(frames, self.cfg.bandwidth_khz, rngs, shadowing)
 
@@ -200,12 +200,13 @@ class SchedulingEnv:
         ch.grids_per_slot[absent] = 0.0
         return ch
 
-    def reset(self, frames: np.ndarray | list[int], episodes: np.ndarray | list[int] | None = None
-              ) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(self, frames: np.ndarray | list[int], episodes: np.ndarray | list[int] | None = None,
+              stream: int = 0) -> tuple[np.ndarray, dict[str, Any]]:
         """Start one episode per entry of ``frames`` (indices into the data). Returns (obs (E, obs_dim), info).
 
-        ``episodes`` (training): the global index of each episode; its channel is then a fresh draw keyed by (seed,
-        episode). Without it (evaluation, validation) each frame gets its paired draw keyed by (seed, frame)."""
+        ``episodes`` (training, from an :class:`~schedcp_cli.scheduling.episodes.EpisodeSource`): each episode's
+        index in ``stream``; its channel is then a fresh draw keyed by (seed, episode, stream). Without it
+        (evaluation, validation) each frame gets its paired draw keyed by (seed, frame)."""
         self.frames = np.asarray(frames, dtype=np.int64)
         e = len(self.frames)
         self.e = e
@@ -216,7 +217,7 @@ class SchedulingEnv:
             episodes = np.asarray(episodes, dtype=np.int64)
             if episodes.shape != self.frames.shape:
                 raise SchedcpError(f"reset: {len(episodes)} episode indices for {e} frames")
-            self.channel = self.fresh_channel(self.frames, episodes)
+            self.channel = self.fresh_channel(self.frames, episodes, stream)
         self.sent = np.zeros((e, self.n), np.int64)
         self.carry = np.zeros((e, self.n))
         self.mask = np.zeros((e, self.c), np.int64)

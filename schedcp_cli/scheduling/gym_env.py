@@ -9,9 +9,12 @@
   episodes start and end together; same-step autoreset). For Stable-Baselines3 use :mod:`schedcp_cli.rl.sb3`, a
   ``VecEnv`` of the same batched environment.
 
-Episodes drawn by the adapters (training) get a fresh channel each, keyed by (channel seed, episode count), as
-``schedcp train`` does; an episode on a frame named in ``options`` gets that frame's paired draw, the one
-``schedcp eval`` uses.
+Episodes drawn by the adapters (training) come from the one episode source every trainer uses
+(:mod:`schedcp_cli.scheduling.episodes`): a fresh channel each, keyed by (channel seed, episode, stream), the stream
+following from the seed given to ``reset`` (copy i of a Gymnasium vector env gets seed + i, so copies never share
+channels). An episode on a frame named in ``options`` gets that frame's paired draw, the one ``schedcp eval`` uses.
+Absent collaborators are masked: ``info["action_mask"]`` (int8, 1 where the action is allowed), as Gymnasium's
+``Discrete.sample(mask=...)`` takes it.
 
 Build either from a :class:`~schedcp_cli.scheduling.env.SchedulingData` or from a cache
 (``gymnasium.make("schedcp/Scheduling-v0", cache="cache", dataset="synthetic-quick", split="train")``).
@@ -27,6 +30,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from .env import OBS_BOUND, EnvConfig, SchedulingData, SchedulingEnv
+from .episodes import EpisodeSource
 
 ENV_ID = "schedcp/Scheduling-v0"
 
@@ -54,19 +58,21 @@ class SchedulingGymEnv(gym.Env):
         self.action_space = spaces.Discrete(n)
         self.observation_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (self.core.obs_dim,), np.float32)
         self._info: dict[str, Any] = {}
-        self._episodes = 0
+        self.source: EpisodeSource | None = None
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        if seed is not None:
-            self._episodes = 0
+        if seed is not None:  # a seed fixes the stream: the same seed, the same episodes
+            self.source = EpisodeSource.seeded(self.core.data.num_frames, seed)
+        elif self.source is None:
+            self.source = EpisodeSource.unseeded(self.core.data.num_frames, self.np_random)
         if options and "frame" in options:
             frame = int(options["frame"])
             obs, info = self.core.reset(np.array([frame]))  # the paired evaluation draw of this frame
         else:
-            frame = int(self.np_random.integers(0, self.core.data.num_frames))
-            obs, info = self.core.reset(np.array([frame]), episodes=np.array([self._episodes]))
-            self._episodes += 1
+            batch = self.source.draw(1)
+            frame = int(batch.frames[0])
+            obs, info = self.core.reset(batch.frames, episodes=batch.episodes, stream=batch.stream)
         return obs[0], self._public(info, frame)
 
     def step(self, action):
@@ -76,7 +82,13 @@ class SchedulingGymEnv(gym.Env):
 
     def _public(self, info: dict[str, Any], frame: int) -> dict[str, Any]:
         return {"frame": frame, "t": int(info["t"]), "rate_now_bps": info["rate_now_bps"][0].copy(),
-                "distance_m": info["distance_m"][0].copy(), "present": info["present"][0].copy()}
+                "distance_m": info["distance_m"][0].copy(), "present": info["present"][0].copy(),
+                "action_mask": info["present"][0].astype(np.int8)}
+
+    def action_masks(self) -> np.ndarray:
+        """(N,) bool: the collaborators present in this episode's frame (the name sb3-contrib's maskable
+        algorithms call)."""
+        return self.core.data.present[self.core.frames[0]].copy()
 
 
 class SchedulingVectorEnv(VectorEnv):
@@ -91,39 +103,49 @@ class SchedulingVectorEnv(VectorEnv):
         self.single_observation_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (self.core.obs_dim,), np.float32)
         self.action_space = spaces.MultiDiscrete(np.full(self.num_envs, self.core.n))
         self.observation_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (self.num_envs, self.core.obs_dim), np.float32)
-        self._rng = np.random.default_rng(seed)
-        self._episodes = 0
+        self.source = EpisodeSource.seeded(self.core.data.num_frames, seed)
 
-    def _draw(self) -> np.ndarray:
-        return self._rng.integers(0, self.core.data.num_frames, size=self.num_envs)
+    @property
+    def autoreset_mode(self) -> AutoresetMode:
+        """Same-step autoreset (also in ``metadata``; wrappers such as TorchRL's ``GymWrapper`` read the attribute)."""
+        return AutoresetMode.SAME_STEP
 
     def _reset_drawn(self) -> tuple[np.ndarray, np.ndarray]:
-        frames = self._draw()
-        episodes = self._episodes + np.arange(self.num_envs)
-        self._episodes += self.num_envs
-        obs, _ = self.core.reset(frames, episodes=episodes)
-        return obs, frames
+        batch = self.source.draw(self.num_envs)
+        obs, _ = self.core.reset(batch.frames, episodes=batch.episodes, stream=batch.stream)
+        return obs, batch.frames
+
+    def _infos(self, frames: np.ndarray) -> dict[str, Any]:
+        return {"frame": np.asarray(frames).copy(),
+                "action_mask": self.core.data.present[np.asarray(frames)].astype(np.int8)}
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         if seed is not None:
-            self._rng = np.random.default_rng(seed)
-            self._episodes = 0
+            self.source = EpisodeSource.seeded(self.core.data.num_frames, seed)
         if options and "frames" in options:
             frames = np.asarray(options["frames"])
             obs, _ = self.core.reset(frames)  # the paired evaluation draws of these frames
         else:
             obs, frames = self._reset_drawn()
-        return obs, {"frame": frames.copy()}
+        return obs, self._infos(frames)
 
     def step(self, actions):
         obs, reward, done, _ = self.core.step(np.asarray(actions, dtype=np.int64))
         term = np.full(self.num_envs, done)
         trunc = np.zeros(self.num_envs, bool)
-        infos: dict[str, Any] = {"frame": self.core.frames.copy()}
+        frames = self.core.frames.copy()
         if done:
-            infos["final_obs"] = obs
-            obs, _ = self._reset_drawn()
+            final = obs
+            obs, frames = self._reset_drawn()
+            infos = self._infos(frames)
+            infos["final_obs"] = final
+        else:
+            infos = self._infos(frames)
         return obs, reward.astype(np.float64), term, trunc, infos
+
+    def action_masks(self) -> np.ndarray:
+        """(num_envs, N) bool: the collaborators present in each episode's frame."""
+        return self.core.data.present[self.core.frames].copy()
 
 
 def register() -> None:
