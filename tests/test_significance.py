@@ -242,3 +242,18 @@ def test_holm_adjustment_is_step_down():
     assert adjusted == pytest.approx([0.04, 0.09, 0.09, 0.2])
     assert reject.tolist() == [True, False, False, False]
     assert holm_adjust([])[0].shape == (0,)
+
+
+def test_compare_methods_reproduces_the_evaluation(tiny_pipeline):
+    """`schedcp eval`'s paired row and `compare_methods` on the same matches give the same numbers."""
+    from schedcp_cli.study.evaluate import EvalConfig, evaluate_methods
+
+    cfg = EvalConfig(dataset="synthetic-tiny", bandwidths_khz=[100.0], methods=["round_robin", "greedy"], seeds=2,
+                     workers=1)
+    res = evaluate_methods(cfg, tiny_pipeline)
+    row = res.summary["paired"]["methods"]["greedy"]["ap50"]["round_robin"][0]
+    a = [[fm[0.5] for fm in res.frame_matches[("greedy", k, 0)]] for k in range(2)]
+    b = [[fm[0.5] for fm in res.frame_matches[("round_robin", k, 0)]] for k in range(2)]
+    out = compare_methods(a, b, res.scene_of_frame)
+    for key in ("delta", "lo", "hi", "verdict", "p"):
+        assert out[key] == row[key], key

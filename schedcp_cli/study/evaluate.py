@@ -124,6 +124,10 @@ class EvalResult:
     per_seed: dict[str, dict[str, np.ndarray]]
     timings_s: dict[str, float]
     paths: list[Path] = field(default_factory=list)  # what :func:`run_eval` wrote (eval.json first)
+    # per (method, seed index, bandwidth index): per test frame, {IoU threshold: (scores, is_tp, num_gt)}, what
+    # significance.compare_methods takes; and the scene of each test frame (not written to the cache)
+    frame_matches: dict[tuple[str, int, int], list] = field(default_factory=dict)
+    scene_of_frame: np.ndarray | None = None
 
 
 @dataclass
@@ -337,8 +341,10 @@ def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress
     methods = [names[m] for m in methods]
     scene_of_frame = frames.scene[frame_ids]
     trained = {names[m]: varies_by_seed(m, agents_dir, cfg.method_options.get(names[m])) for m in names}
+    t_paired = time.perf_counter()
     paired, scene_intervals = paired_comparisons(per_seed, frame_matches, scene_of_frame, methods,
                                                  list(cfg.bandwidths_khz), cfg.seeds, trained, cfg.interval_ms)
+    paired_s = time.perf_counter() - t_paired
     elapsed = time.perf_counter() - t0
     summary: dict[str, Any] = {
         "dataset": cfg.dataset, "bandwidths_khz": list(cfg.bandwidths_khz), "interval_ms": cfg.interval_ms,
@@ -367,8 +373,10 @@ def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress
         summary["reference_exceeded"] = reference_exceeded(per_seed, methods, list(cfg.bandwidths_khz))
     summary["decodes"] = {"lookups": lookups, "decoded": decoded, "workers": workers}
     summary["elapsed_s"] = elapsed
+    summary["paired_s"] = paired_s  # of which the paired comparisons
     features.close()
-    return EvalResult(summary, per_seed, {"eval_s": elapsed})
+    return EvalResult(summary, per_seed, {"eval_s": elapsed, "paired_s": paired_s}, frame_matches=frame_matches,
+                      scene_of_frame=scene_of_frame)
 
 
 def write_eval_outputs(summary: dict, d: DatasetDir) -> list[Path]:
