@@ -138,7 +138,7 @@ def write_claims_table(d: DatasetDir) -> list[Path]:
     from ..io import write_json
 
     out = d.result("claims")
-    with d.lock("claims", out):
+    with d.lock("claims", out, wait=True):  # a short wait for another evaluation finishing at once
         evaluations = load_test_evaluations(d.results)
         if not evaluations:
             return []

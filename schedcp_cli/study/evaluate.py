@@ -437,7 +437,7 @@ def write_interval_table(d: DatasetDir) -> list[Path]:
     from .plots import plot_ap_vs_interval
 
     out = d.result("intervals")
-    with d.lock("intervals", out):
+    with d.lock("intervals", out, wait=True):  # several evaluations may finish at once: a short wait
         table = interval_table(d)
         if table is None:
             return []
