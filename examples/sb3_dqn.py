@@ -7,7 +7,9 @@ built-in schedulers and SchedCP by `schedcp eval`, with no wrapper code of your 
 
 Each seed k trains on the training split with channel seed k (as `schedcp train --seed k`), E episodes at once
 through `schedcp_cli.rl.sb3.SchedulingVecEnv`, at `schedcp train`'s settings (`schedcp_cli.rl.sb3.dqn_settings`), and is
-saved as cache/<dataset>/sb3/<algo>_seed_<k>.zip (+ .json with its throughput). The evaluation it runs at the end is
+saved as cache/<dataset>/sb3/<algo>_seed_<k>.zip (+ .json with its throughput), and also as
+<algo>_seed_<k>.qnet.pt, the Q-network format any library's model can be saved in
+(`schedcp_cli.rl.plugins:QNetworkScheduler`, `--method-option NAME.model=...qnet.pt`). The evaluation it runs at the end is
 the plain command line, the models plugged in by import path with per-method options:
 
     schedcp eval --seeds 3 --methods 'max_rate,greedy,schedcp,sb3_dqn=schedcp_cli.rl.sb3:SB3Scheduler' \\
@@ -53,6 +55,12 @@ def train_one(root: Path, dataset: str, algo: str, seed: int, episodes: int, env
     out = root / dataset / "sb3" / f"{algo}_seed_{seed}.zip"
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
+    # the same network in the one format every library's models share (schedcp_cli.rl.plugins:QNetworkScheduler)
+    from schedcp_cli.rl.plugins import q_network_layers, save_q_network
+
+    qnet = model.policy.quantile_net if algo == "qrdqn" else model.policy.q_net
+    save_q_network(out.with_suffix(".qnet.pt"), q_network_layers(qnet), collaborators=data.num_collaborators,
+                   quantiles=kwargs["policy_kwargs"].get("n_quantiles", 1), source=f"stable-baselines3 {algo}")
     done = model.num_timesteps // cfg.slots
     info = {"algo": algo, "seed": seed, "episodes": done, "num_envs": envs, "reward": reward,
             "elapsed_s": elapsed, "episodes_per_s": done / elapsed, "gradient_steps": int(model._n_updates),

@@ -157,3 +157,57 @@ def test_bench_sb3_runs_both_paths_at_the_same_settings(tiny_pipeline):
     r = CliRunner().invoke(app, ["bench", "sb3", "--algo", "ppo", "--dataset", "synthetic-tiny",
                                  "--cache", str(tiny_pipeline)])
     assert r.exit_code == 2 and "--algo ppo: expected dqn or qrdqn" in r.output
+
+
+def test_one_q_network_plugin_for_any_library(tmp_path):
+    """An SB3 model exported with q_network_layers / save_q_network acts through QNetworkScheduler exactly as
+    through SB3Scheduler; a hand-written nn.Sequential too; bad files and layouts are one-line errors."""
+    import torch
+
+    from schedcp_cli.errors import SchedcpError
+    from schedcp_cli.rl.plugins import QNetworkScheduler, q_network_layers, save_q_network
+    from schedcp_cli.scheduling.env import SchedulingEnv
+
+    data = random_scheduling_data(frames=4, n=3)
+    cfg = EnvConfig(interval_ms=20.0)
+    model = DQN("MlpPolicy", SchedulingVecEnv(data, 4, cfg), seed=0, device="cpu", **small_settings(cfg.slots, 4, 20))
+    model.learn(400)
+    model.save(tmp_path / "m.zip")
+    save_q_network(tmp_path / "m.qnet.pt", q_network_layers(model.policy.q_net), collaborators=3)
+    env = SchedulingEnv(data, cfg)
+    obs, info = env.reset(np.arange(4))
+    via_sb3, generic = SB3Scheduler(str(tmp_path / "m.zip")), QNetworkScheduler(str(tmp_path / "m.qnet.pt"))
+    for pol in (via_sb3, generic):
+        pol.reset(env)
+    np.testing.assert_array_equal(generic.q_values(obs), via_sb3.q_values(obs))
+    np.testing.assert_array_equal(generic.act(obs, info), model.predict(obs, deterministic=True)[0])
+    # a plain torch module, trained anywhere: absent collaborators are never chosen
+    net = torch.nn.Sequential(torch.nn.Linear(12, 8), torch.nn.ReLU(), torch.nn.Linear(8, 3))
+    with torch.no_grad():
+        net[2].bias.copy_(torch.tensor([0.0, 0.0, 100.0]))  # prefers collaborator 2
+    save_q_network(tmp_path / "h.pt", q_network_layers(net), collaborators=3)
+    hand = QNetworkScheduler(str(tmp_path / "h.pt"))
+    hand.reset(env)
+    present = info["present"].copy()
+    present[0, 2] = False
+    acts = hand.act(obs, {**info, "present": present})
+    assert acts[0] != 2 and all(a == 2 for a in acts[1:] if present[1:, 2].all())
+    with pytest.raises(SchedcpError, match="Conv1d is not a Linear or ReLU layer"):
+        q_network_layers(torch.nn.Sequential(torch.nn.Conv1d(1, 1, 1)))
+    with pytest.raises(SchedcpError, match="observation of 2 collaborators has 8"):
+        save_q_network(tmp_path / "x.pt", q_network_layers(net), collaborators=2)
+    with torch.no_grad():
+        net[0].weight[0, 0] = float("nan")
+    save_q_network(tmp_path / "nan.pt", q_network_layers(net), collaborators=3)
+    with pytest.raises(SchedcpError, match="not finite"):
+        QNetworkScheduler(str(tmp_path / "nan.pt"))
+    (tmp_path / "junk.pt").write_bytes(b"not a model")
+    with pytest.raises(SchedcpError, match="not a readable Q-network file"):
+        QNetworkScheduler(str(tmp_path / "junk.pt"))
+    # the layout comes from the file: in an environment whose own state has t/T, the plug-in still reads its own
+    timed = SchedulingEnv(data, EnvConfig(interval_ms=20.0, time_feature=True))
+    obs_t, info_t = timed.reset(np.arange(4))
+    generic.reset(timed)
+    np.testing.assert_array_equal(generic.act(obs_t, info_t), model.predict(obs, deterministic=True)[0])
+    with pytest.raises(SchedcpError, match="the environment has 8 observations and 2 collaborators"):
+        generic.reset(SchedulingEnv(random_scheduling_data(frames=2, n=2), cfg))

@@ -25,8 +25,9 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from ..scheduling.env import OBS_BOUND, EnvConfig, SchedulingData, SchedulingEnv, state_dim
+from ..scheduling.env import OBS_BOUND, EnvConfig, SchedulingData, SchedulingEnv
 from ..scheduling.episodes import EpisodeSource
+from .plugins import LinearQScheduler
 from ..errors import SchedcpError
 
 INSTALL_HINT = 'pip install -e ".[sb3]" (stable-baselines3, sb3-contrib)'
@@ -218,10 +219,11 @@ def read_sb3_q_network(path: str | Path) -> dict[str, Any]:
             "layers": layers}
 
 
-class SB3Scheduler:
+class SB3Scheduler(LinearQScheduler):
     """A saved SB3 DQN or QR-DQN model: argmax of its Q-values (QR-DQN: the mean over quantiles) over the present
     collaborators, as schedcp's own agents act. Options: ``model`` (the ``.zip``; ``{seed}`` in it becomes the
-    evaluation seed), ``time_feature`` / ``lookahead_feature`` as the model was trained."""
+    evaluation seed), ``time_feature`` / ``lookahead_feature`` as the model was trained. The acting is
+    :class:`~schedcp_cli.rl.plugins.LinearQScheduler`'s, shared with the plug-in for any Q-network."""
 
     name = "sb3"
 
@@ -235,34 +237,6 @@ class SB3Scheduler:
         self.layers = net["layers"]
         self.time_feature = bool(time_feature)
         self.lookahead_feature = bool(lookahead_feature)
-
-    def reset(self, env: Any) -> None:
-        want = state_dim(env.n, self.time_feature, self.lookahead_feature)
-        if (self.obs_dim, self.num_actions) != (want, env.n):
-            raise SchedcpError(
-                f"{self.model_path}: the model maps {self.obs_dim} observations to {self.num_actions} actions, the "
-                f"environment has {want} observations and {env.n} collaborators",
-                hint="set time_feature / lookahead_feature as in training (--method-option NAME.time_feature=true)")
-        self.env = env
-
-    def q_values(self, obs: np.ndarray) -> np.ndarray:
-        """(E, N) Q-values (QR-DQN: mean of the quantiles)."""
-        import torch
-
-        x = torch.as_tensor(np.asarray(obs, np.float32))
-        with torch.no_grad():
-            for k, (w, b) in enumerate(self.layers):
-                x = torch.nn.functional.linear(x, w, b)
-                if k < len(self.layers) - 1:
-                    x = torch.relu(x)
-        q = x.numpy()
-        if self.algo == "qrdqn":
-            q = q.reshape(len(q), self.n_quantiles, self.num_actions).mean(1)
-        return q
-
-    def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
-        cfg = self.env.cfg
-        if (cfg.time_feature, cfg.lookahead_feature) != (self.time_feature, self.lookahead_feature):
-            obs = self.env.observation(self.time_feature, self.lookahead_feature)
-        q = np.where(info["present"], self.q_values(obs), -np.inf)
-        return np.argmax(q, axis=1)
+        for i, (w, b) in enumerate(self.layers):
+            if not (w.isfinite().all() and b.isfinite().all()):
+                raise SchedcpError(f"{model}: layer {i} holds weights that are not finite (NaN or inf)")
