@@ -28,12 +28,15 @@ import time
 from pathlib import Path
 
 
-def train_one(root: Path, dataset: str, algo: str, seed: int, episodes: int, envs: int, reward: str) -> Path:
-    """Train one model and save it; returns the .zip path."""
+def train_one(root: Path, dataset: str, algo: str, seed: int, episodes: int, envs: int, reward: str,
+              val_every: int = 100) -> Path:
+    """Train one model and save it, validating every ``val_every`` episodes as `schedcp train` does (the best
+    network in ``<algo>_seed_<k>.best.qnet.pt``); returns the .zip path (the final weights)."""
     import torch
     from stable_baselines3.common.vec_env import VecMonitor
 
     from schedcp_cli.rl.sb3 import SchedulingVecEnv, dqn_settings
+    from schedcp_cli.rl.validation import Validator, sb3_best_validation
     from schedcp_cli.scheduling.data import open_split
     from schedcp_cli.scheduling.env import EnvConfig
 
@@ -49,10 +52,14 @@ def train_one(root: Path, dataset: str, algo: str, seed: int, episodes: int, env
     torch.set_num_threads(1)  # fastest for this small network, as `schedcp train`
     torch.set_flush_denormal(True)
     model = Algo("MlpPolicy", venv, seed=seed, device="cpu", **kwargs)
-    t0 = time.perf_counter()
-    model.learn(total_timesteps=episodes * cfg.slots)
-    elapsed = time.perf_counter() - t0
     out = root / dataset / "sb3" / f"{algo}_seed_{seed}.zip"
+    quantiles = kwargs["policy_kwargs"].get("n_quantiles", 1)
+    validator = Validator.from_cache(root, dataset, cfg)  # schedcp train's validation frames and draws
+    best = sb3_best_validation(validator, val_every, cfg.slots, envs, out.with_suffix(".best.qnet.pt"),
+                               data.num_collaborators, quantiles)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=episodes * cfg.slots, callback=best)
+    elapsed = time.perf_counter() - t0
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
     # the same network in the one format every library's models share (schedcp_cli.rl.plugins:QNetworkScheduler)
@@ -60,10 +67,11 @@ def train_one(root: Path, dataset: str, algo: str, seed: int, episodes: int, env
 
     qnet = model.policy.quantile_net if algo == "qrdqn" else model.policy.q_net
     save_q_network(out.with_suffix(".qnet.pt"), q_network_layers(qnet), collaborators=data.num_collaborators,
-                   quantiles=kwargs["policy_kwargs"].get("n_quantiles", 1), source=f"stable-baselines3 {algo}")
+                   quantiles=quantiles, source=f"stable-baselines3 {algo}, final weights")
     done = model.num_timesteps // cfg.slots
     info = {"algo": algo, "seed": seed, "episodes": done, "num_envs": envs, "reward": reward,
             "elapsed_s": elapsed, "episodes_per_s": done / elapsed, "gradient_steps": int(model._n_updates),
+            "validation": {"every_episodes": val_every, "curve": best.curve, "best_return": best.best},
             "settings": {k: v for k, v in kwargs.items() if k != "policy_kwargs"} | {
                 k: v for k, v in kwargs["policy_kwargs"].items() if k in ("net_arch", "n_quantiles")}}
     out.with_suffix(".json").write_text(json.dumps(info, indent=1))
@@ -74,12 +82,12 @@ def train_one(root: Path, dataset: str, algo: str, seed: int, episodes: int, env
 def eval_command(root: Path, dataset: str, algo: str, seeds: int, compare: str, bandwidth: str) -> list[str]:
     """The `schedcp eval` command line that compares the saved models with ``compare``."""
     name = f"sb3_{algo}"
-    model = root / dataset / "sb3" / f"{algo}_seed_{{seed}}.zip"
+    model = root / dataset / "sb3" / f"{algo}_seed_{{seed}}.best.qnet.pt"  # the best validation weights
     methods = [m for m in compare.split(",") if m and (m not in ("schedcp", "schedcp_wl")
                                                        or (root / dataset / "agents" / m).is_dir())]
     return [sys.executable, "-m", "schedcp_cli.cli", "eval", "--cache", str(root), "--dataset", dataset,
             "--bandwidth", bandwidth, "--seeds", str(seeds),
-            "--methods", ",".join([*methods, f"{name}=schedcp_cli.rl.sb3:SB3Scheduler"]),
+            "--methods", ",".join([*methods, f"{name}=schedcp_cli.rl.plugins:QNetworkScheduler"]),
             "--method-option", f"{name}.model={model}"]
 
 
@@ -93,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=1, help="train seeds seed .. seed+seeds-1")
     p.add_argument("--envs", type=int, default=100, help="episodes stepped at once")
     p.add_argument("--reward", choices=("label-free", "label"), default="label-free")
+    p.add_argument("--val-every", type=int, default=100, help="validate every N episodes (schedcp train's 100)")
     p.add_argument("--compare", default="round_robin,max_rate,greedy,schedcp",
                    help="methods evaluated beside the model (trained agents only if present)")
     p.add_argument("--bandwidth", default="200-600kHz")
@@ -100,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     root = Path(args.cache)
     for k in range(args.seed, args.seed + args.seeds):
-        train_one(root, args.dataset, args.algo, k, args.episodes, args.envs, args.reward)
+        train_one(root, args.dataset, args.algo, k, args.episodes, args.envs, args.reward, args.val_every)
     if args.run_eval:
         if args.seed != 0:
             print("note: schedcp eval uses seeds 0..K-1; models of other seeds are not picked up")

@@ -132,14 +132,18 @@ def test_example_trains_saves_and_schedcp_eval_compares(tiny_pipeline, monkeypat
              for k in (0, 1)]
     info = json.loads(paths[0].with_suffix(".json").read_text())
     assert info["episodes"] == 100 and info["gradient_steps"] > 0
+    # validated as schedcp train does (episodes 0, 100), the best network kept in the generic format
+    assert [e for e, _ in info["validation"]["curve"]] == [0, 100]
+    assert info["validation"]["best_return"] == max(r for _, r in info["validation"]["curve"])
+    assert paths[0].with_suffix(".best.qnet.pt").is_file()
     cmd = sb3_dqn.eval_command(root, "synthetic-tiny", "dqn", 2, "max_rate,schedcp", "300kHz")
     r = CliRunner().invoke(app, cmd[3:])  # the same command line, in this process
     assert r.exit_code == 0, r.output
     s = json.loads((root / "synthetic-tiny" / "results" / "eval.json").read_text())
     assert "sb3_dqn" in s["methods"] and s["seeds"] == 2
     assert s["methods"]["sb3_dqn"]["ap50"][0] is not None and s["methods"]["sb3_dqn"]["rate_mbps"][0] > 0
-    r = CliRunner().invoke(app, [*cmd[3:-1], "sb3_dqn.model=/nowhere/m_{seed}.zip"])
-    assert r.exit_code == 2 and "/nowhere/m_0.zip: no such SB3 model file" in " ".join(r.output.split())
+    r = CliRunner().invoke(app, [*cmd[3:-1], "sb3_dqn.model=/nowhere/m_{seed}.pt"])
+    assert r.exit_code == 2 and "/nowhere/m_0.pt: no such Q-network file" in " ".join(r.output.split())
 
 
 def test_bench_sb3_runs_both_paths_at_the_same_settings(tiny_pipeline):

@@ -14,7 +14,6 @@ the detector and frames cache); paths are never stored, so a copied or moved cac
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import io
 import pickle
 import signal
@@ -30,8 +29,8 @@ import torch
 from .. import __version__
 from .ddqn import DDQNAgent, DDQNConfig, ReplayMemory, TrainingInterrupted, TrainState, train_ddqn
 from ..scheduling.env import SchedulingEnv
-from .train_config import (VALIDATION_SEED_OFFSET, TrainStageConfig, config_signature, stored_config,
-                           validate_train_stage)
+from .train_config import TrainStageConfig, config_signature, stored_config, validate_train_stage
+from .validation import validation_data
 from ..errors import CacheError, SchedcpError
 from ..io import atomic_path, sha256_json, write_json
 from ..paths import DatasetDir
@@ -84,19 +83,14 @@ def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, pr
     fpath = d.features()
     sig_hash = sha256_json(config_signature(cfg))
     resume_payload = _resume_payload(out, sig_hash, fpath.name) if resume else None  # refused before any work
-    val_seed = VALIDATION_SEED_OFFSET + cfg.seed
     features = FeaturesCache(fpath)
     train_data = load_scheduling_data(features, frames, "train", cfg.env.channel, seed=cfg.seed)
-    val_split = "val" if len(features.rows(1)) else "train"
-    val_data = load_scheduling_data(features, frames, val_split, cfg.env.channel, seed=val_seed,
-                                    max_frames=cfg.train.val_frames)
+    val_env, val_frames, val_split = validation_data(features, frames, cfg.env, cfg.train.val_frames)
     features.close()
     if train_data.num_frames == 0:
         raise SchedcpError(f"the training split of {cfg.dataset} has no frames",
                            hint="run `schedcp preprocess` with a world that has training scenes")
     env = SchedulingEnv(train_data, cfg.env)
-    val_env = SchedulingEnv(val_data, dataclasses.replace(cfg.env, seed=val_seed))
-    val_frames = np.arange(val_data.num_frames)
 
     agent = state = None
     if resume_payload is not None:
