@@ -329,6 +329,7 @@ def test_eval_in_worker_processes_equals_one_after_another(tiny_pipeline):
     two = evaluate_methods(EvalConfig(workers=2, **kw), tiny_pipeline).summary
     for s in (one, two):
         s.pop("elapsed_s")
+        s.pop("paired_s")
         s.pop("decodes")
     assert json.dumps(one, sort_keys=True) == json.dumps(two, sort_keys=True)
 
