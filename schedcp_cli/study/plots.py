@@ -19,9 +19,16 @@ HEURISTICS = ("nearest", "nearest_any", "round_robin", "max_rate", "random", "pr
 PAPER_RANGE_KHZ = (200.0, 600.0)
 
 
-def _errorbars(ax: plt.Axes, x, values, cis, label: str, style: dict[str, Any]) -> None:
-    """One series with its 95 % intervals (None values drawn as gaps, None intervals as 0)."""
+def _errorbars(ax: plt.Axes, x, values, cis, label: str, style: dict[str, Any], bounds=None) -> None:
+    """One series with its 95 % intervals: half-widths ``cis``, or ``bounds`` [[lo, hi], ...] where given (AP: the
+    interval over what varies, :mod:`schedcp_cli.study.significance`); None values drawn as gaps, None intervals
+    as 0."""
     y = [float("nan") if v is None else v for v in values]
+    if bounds is not None:
+        lo = [0.0 if v is None or b is None or b[0] is None else max(v - b[0], 0.0) for v, b in zip(values, bounds)]
+        hi = [0.0 if v is None or b is None or b[1] is None else max(b[1] - v, 0.0) for v, b in zip(values, bounds)]
+        ax.errorbar(x, y, yerr=[lo, hi] if any(lo) or any(hi) else None, label=label, capsize=3, **style)
+        return
     e = [0 if c is None else c for c in (cis or [None] * len(y))]
     ax.errorbar(x, y, yerr=e if any(e) else None, label=label, capsize=3, **style)
 
@@ -33,14 +40,16 @@ def _metric_axes(ax: plt.Axes, summary: dict[str, Any], metric: str) -> None:
         ys = m.get(metric)
         if ys is None or all(v is None for v in ys):
             continue
-        _errorbars(ax, bws, ys, m.get(f"{metric}_ci95"), LABELS.get(name, name), styles[name])
+        _errorbars(ax, bws, ys, m.get(f"{metric}_ci95"), LABELS.get(name, name), styles[name],
+                   bounds=m.get(f"{metric}_interval"))
     ax.set_xlabel("Bandwidth (kHz)")
     ax.set_ylabel(YLABELS.get(metric, metric))
     ax.grid(alpha=0.3)
 
 
 def _headroom_band(ax: plt.Axes, summary: dict[str, Any], metric: str, keep: list[int]) -> None:
-    """Shade the label-aware reference's headroom: from the best heuristic's mean up to the reference's mean at each bandwidth."""
+    """Shade the label-aware reference's headroom: from the best heuristic's mean up to the reference's mean at each
+    bandwidth."""
     ms = summary["methods"]
     if "oracle" not in ms:
         return
