@@ -89,7 +89,7 @@ def plot_ap_vs_bandwidth(summary: dict[str, Any], path: Path) -> Path:
                 ax.set_title(title)
     axes[0, -1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig.suptitle(f"AP vs bandwidth ({summary['frames']} test frames, {summary['seeds']} seed(s), "
-                 f"{summary['interval_ms']:g} ms interval; error bars: 95% over seeds)")
+                 f"{summary['interval_ms']:g} ms interval; error bars: 95% over test scenes, and seeds for agents)")
     return save_figure(fig, path)
 
 
