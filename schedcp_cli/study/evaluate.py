@@ -49,6 +49,7 @@ class EvalConfig:
     channel: ChannelConfig = field(default_factory=ChannelConfig)
     oracle: OracleConfig = field(default_factory=OracleConfig)
     agent_weights: str = "best"  # trained agents: the weights of their best validation return, or "final"
+    replicates: int = 2000  # bootstrap resamples of the test scenes for the paired intervals (study/significance.py)
     workers: int = 0  # processes for the seeds (0: one per CPU core, at most 4); the result does not depend on it
     # keyword options per method, keyed by its name (policies.method_label); "{seed}" in a string is the eval seed
     method_options: dict[str, dict[str, Any]] = field(default_factory=dict)
@@ -140,6 +141,9 @@ class SeedResults:
     frame_ids: np.ndarray
     oracle_exact: bool | None
     decodes: tuple[int, int]  # (lookups, decoded)
+    # (method, AP metric, bandwidth index, seed index) -> (B,) the seed's AP under each scene resample, computed
+    # where the seed was evaluated (the workers share the work; the resamples are the same everywhere)
+    replicates: dict[tuple[str, str, int, int], np.ndarray] = field(default_factory=dict)
 
 
 def evaluate_seeds(cfg: EvalConfig, cache_root: str | Path, methods: list[str], seed_indices: list[int],
@@ -224,8 +228,38 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
                 if task is not None:
                     progress.advance(task, 1, seed=seed, bw=f"{bw:g}kHz", method=m)
     features.close()
+    resamples = draw_eval_resamples(frames.scene[frame_ids], cfg)
+    reps = {}
+    for si in seed_indices:
+        reps.update(seed_replicates(frame_matches, methods, len(cfg.bandwidths_khz), si, resamples))
     return SeedResults(list(seed_indices), per_seed, frame_matches, frame_ids, oracle_exact,
-                       (matcher.lookups, matcher.decodes))
+                       (matcher.lookups, matcher.decodes), reps)
+
+
+def draw_eval_resamples(scene_of_frame: np.ndarray, cfg: EvalConfig):
+    """The scene resamples of an evaluation: the same in every process (a fixed generator)."""
+    from .significance import BOOTSTRAP_SEED, draw_resamples
+
+    return draw_resamples(scene_of_frame, cfg.replicates, BOOTSTRAP_SEED)
+
+
+def seed_replicates(frame_matches: dict[tuple[str, int, int], list], methods: list[str], bandwidths: int, si: int,
+                    resamples) -> dict[tuple[str, str, int, int], np.ndarray]:
+    """Seed ``si``'s AP under every scene resample, per method, AP metric and bandwidth; identical pools (a bound at
+    every bandwidth, a schedule that no longer matters) are computed once."""
+    from .significance import PooledMatches, replicate_aps
+
+    out: dict[tuple[str, str, int, int], np.ndarray] = {}
+    memo: dict[bytes, np.ndarray] = {}
+    for m in methods:
+        for k, thr in AP_METRICS.items():
+            for b in range(bandwidths):
+                pool = PooledMatches.from_frame_matches([fm[thr] for fm in frame_matches[(m, si, b)]])
+                key = b"|".join(a.tobytes() for a in (pool.tp, pool.frame, pool.group_end, pool.num_gt))
+                if key not in memo:
+                    memo[key] = replicate_aps([pool], resamples)[:, 0]
+                out[(m, k, b, si)] = memo[key]
+    return out
 
 
 def eval_workers(cfg: EvalConfig) -> int:
@@ -261,6 +295,7 @@ def validate_eval_config(cfg: EvalConfig) -> None:
         raise SchedcpError("--methods: no method given")
     check_number(cfg.first_seed, "--first-seed", minimum=0, integer=True)
     check_number(cfg.workers, "--workers", minimum=0, maximum=64, integer=True)
+    check_number(cfg.replicates, "replicates", minimum=100, maximum=100_000, integer=True)
     from ..rl.agents import AGENT_WEIGHTS
 
     if cfg.agent_weights not in AGENT_WEIGHTS:
@@ -326,11 +361,13 @@ def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress
                 parts.append(part)
     per_seed = {m: {k: np.full((cfg.seeds, n_bw), np.nan) for k in METRICS} for m in methods}
     frame_matches: dict[tuple[str, int, int], list] = {}
+    seed_reps: dict[tuple[str, str, int, int], np.ndarray] = {}
     for part in parts:
         for m in methods:
             for k in METRICS:
                 per_seed[m][k][part.seeds] = part.per_seed[m][k]
         frame_matches.update(part.frame_matches)
+        seed_reps.update(part.replicates)
     frame_ids = parts[0].frame_ids
     n_frames = len(frame_ids)
     oracle_exact = parts[0].oracle_exact
@@ -338,11 +375,13 @@ def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress
     # from here on every method goes by its name
     per_seed = {names[m]: v for m, v in per_seed.items()}
     frame_matches = {(names[m], si, b): v for (m, si, b), v in frame_matches.items()}
+    reps = {(names[m], k, b): np.stack([seed_reps[(m, k, b, si)] for si in range(cfg.seeds)], axis=1)
+            for m in names for k in AP_METRICS for b in range(n_bw)}
     methods = [names[m] for m in methods]
     scene_of_frame = frames.scene[frame_ids]
     trained = {names[m]: varies_by_seed(m, agents_dir, cfg.method_options.get(names[m])) for m in names}
     t_paired = time.perf_counter()
-    paired, scene_intervals = paired_comparisons(per_seed, frame_matches, scene_of_frame, methods,
+    paired, scene_intervals = paired_comparisons(per_seed, reps, int(len(np.unique(scene_of_frame))), methods,
                                                  list(cfg.bandwidths_khz), cfg.seeds, trained, cfg.interval_ms)
     paired_s = time.perf_counter() - t_paired
     elapsed = time.perf_counter() - t0
@@ -465,40 +504,25 @@ def varies_by_seed(spec: str, agents_dir: Path, options: dict[str, Any] | None =
     return seeded or _accepts(cls, "seed")
 
 
-def paired_comparisons(per_seed: dict[str, dict[str, np.ndarray]], frame_matches: dict[tuple[str, int, int], list],
-                       scene_of_frame: np.ndarray, methods: list[str], bandwidths: list[float], seeds: int,
-                       trained: dict[str, bool], interval_ms: float = 200.0,
-                       replicates: int | None = None) -> tuple[dict[str, Any], dict[str, dict[str, list]]]:
+def paired_comparisons(per_seed: dict[str, dict[str, np.ndarray]], reps: dict[tuple[str, str, int], np.ndarray],
+                       n_scenes: int, methods: list[str], bandwidths: list[float], seeds: int,
+                       trained: dict[str, bool], interval_ms: float = 200.0
+                       ) -> tuple[dict[str, Any], dict[str, dict[str, list]]]:
     """The ``paired`` block of eval.json and each method's AP interval over what varies.
 
-    For every method, bandwidth and AP metric: the paired difference to each of the paper's baselines and Greedy (and,
-    for a trained method, to every other trained method, with rliable's probability of improvement over seeds), and
-    to the best of two groups (the paper's baselines; every built-in heuristic) by :func:`~schedcp_cli.study.
-    significance.compare_to_group`. Intervals resample the test scenes of the seed-averaged difference, and add the
-    between-seed variance where a method is trained (:mod:`schedcp_cli.study.significance`). Each row is marked
-    with the declared claim it is (:mod:`schedcp_cli.study.claims`) or as exploratory."""
+    ``reps[(method, metric, b)]``: (B, K) the AP of each seed under the evaluation's scene resamples
+    (:func:`seed_replicates`). For every method, bandwidth and AP metric: the paired difference to each of the
+    paper's baselines and Greedy (and, for a trained method, to every other trained method, with rliable's
+    probability of improvement over seeds), and to the best of two groups (the paper's baselines; every built-in
+    heuristic) by :func:`~schedcp_cli.study.significance.compare_to_group`. Intervals resample the test scenes of
+    the seed-averaged difference, and add the between-seed variance where a method is trained
+    (:mod:`schedcp_cli.study.significance`). Each row is marked with the declared claim it is
+    (:mod:`schedcp_cli.study.claims`) or as exploratory."""
     from .claims import claim_id
-    from .significance import (BOOTSTRAP_REPLICATES, BOOTSTRAP_SEED, LEVEL, PooledMatches, compare_to_group,
-                               draw_resamples, interval_from_replicates, paired_difference, probability_of_improvement,
-                               replicate_aps)
+    from .significance import (BOOTSTRAP_SEED, LEVEL, compare_to_group, interval_from_replicates, paired_difference,
+                               probability_of_improvement)
 
-    resamples = draw_resamples(scene_of_frame, replicates or BOOTSTRAP_REPLICATES, BOOTSTRAP_SEED)
-    reps: dict[tuple[str, str, int], np.ndarray] = {}
-    memo: dict[bytes, np.ndarray] = {}  # identical pools (a bound at every bandwidth, a schedule that stops
-    #                                     mattering) share their replicates
-    for m in methods:
-        for k, thr in AP_METRICS.items():
-            for b in range(len(bandwidths)):
-                cols = []
-                for s in range(seeds):
-                    pool = PooledMatches.from_frame_matches([fm[thr] for fm in frame_matches[(m, s, b)]])
-                    key = pool.tp.tobytes() + b"|" + pool.frame.tobytes() + b"|" + pool.group_end.tobytes() + \
-                        b"|" + pool.num_gt.tobytes()
-                    if key not in memo:
-                        memo[key] = replicate_aps([pool], resamples)[:, 0]
-                    cols.append(memo[key])
-                reps[(m, k, b)] = np.stack(cols, axis=1)
-    n_scenes = resamples.scenes
+    replicates = int(next(iter(reps.values())).shape[0]) if reps else 0
 
     def compare(m: str, ref: str, k: str, b: int):
         return paired_difference(reps[(m, k, b)], reps[(ref, k, b)], per_seed[m][k][:, b], per_seed[ref][k][:, b],
@@ -511,7 +535,7 @@ def paired_comparisons(per_seed: dict[str, dict[str, np.ndarray]], frame_matches
     learned = [m for m in methods if trained.get(m, False)]
     out: dict[str, Any] = {
         "references": {name: [m for m in cands if m in per_seed] for name, cands in groups.items()},
-        "bootstrap": {"replicates": resamples.replicates, "level": LEVEL, "resamples": ["scenes"],
+        "bootstrap": {"replicates": replicates, "level": LEVEL, "resamples": ["scenes"],
                       "scenes": n_scenes, "seeds": seeds, "seed": BOOTSTRAP_SEED,
                       "interval": "t: fixed methods, the scene resamples' variance of the seed-averaged difference "
                                   "(S - 1 df); trained, plus the between-seed variance (Welch-Satterthwaite df)",
