@@ -115,7 +115,7 @@ def claims_table(evaluations: dict[float, dict], level: float = LEVEL) -> dict[s
     measured = [r for r in rows if r["measured"]]
     reject, adjusted = holm_adjust([r["p"] for r in measured], level)
     for r, rej, pa in zip(measured, reject, adjusted):
-        r["p_adjusted"] = round(float(pa), 6)
+        r["p_adjusted"] = float(f"{float(pa):.4g}")
         r["verdict"] = ("better" if r["delta"] > 0 else "worse") if rej else "tie"
         r["outcome"] = OUTCOME[r["verdict"]]
     for r in rows:

@@ -249,7 +249,7 @@ class Interval:
 
     def as_dict(self) -> dict[str, Any]:
         return {"delta": _num(self.delta), "lo": _num(self.lo), "hi": _num(self.hi), "verdict": self.verdict,
-                "p": _num(self.p), "se": _num(self.se), "df": _num(self.df), "kind": self.kind,
+                "p": _p(self.p), "se": _num(self.se), "df": _num(self.df), "kind": self.kind,
                 "seed_variance": self.seed_variance}
 
 
@@ -338,7 +338,7 @@ def compare_to_group(members: dict[str, Interval], level: float = LEVEL) -> dict
                               for m in members))
     delta = members[best].delta
     return {"delta": _num(delta), "lo": _num(lo), "hi": _num(hi), "verdict": verdict(lo, hi), "vs": best,
-            "members": list(members), "p": _num(min(1.0, 2 * min(p_better, p_worse))),
+            "members": list(members), "p": _p(min(1.0, 2 * min(p_better, p_worse))),
             "kind": "trained" if any(iv.kind == "trained" for iv in members.values()) else "fixed",
             "rule": "intersection-union lower bound, Bonferroni upper bound"}
 
@@ -420,3 +420,8 @@ def _pooled(per_frame: Matches) -> tuple[np.ndarray, np.ndarray, int]:
 
 def _num(x: float | None) -> float | None:
     return None if x is None or not np.isfinite(x) else round(float(x), 6)
+
+
+def _p(x: float | None) -> float | None:
+    """A p-value to 4 significant digits (small ones stay readable, never rounded to 0)."""
+    return None if x is None or not np.isfinite(x) else float(f"{float(x):.4g}")
