@@ -153,8 +153,10 @@ def scene_weighted_average_precision(pool: ScenePool, scene_weights: np.ndarray)
     prec, cnt = x[:t], x[t:]
     np.maximum(cnt, 1.0, out=cnt)  # counts are whole numbers; none yet means no true positive yet either
     np.divide(prec, cnt, out=prec)
-    # the precision envelope: the max over every point of higher recall, i.e. every row above (lower scores first)
-    np.maximum.accumulate(prec, axis=0, out=prec)
+    # the precision envelope: the max over every point of higher recall, i.e. every row above (lower scores first).
+    # A loop over rows, in place: numpy's maximum.accumulate along this axis is several times slower (same values)
+    for i in range(1, t):
+        np.maximum(prec[i - 1], prec[i], out=prec[i])
     per_scene = pool.tp_scene @ prec  # (S, B): the envelope summed over each scene's true positives
     with np.errstate(invalid="ignore", divide="ignore"):
         ap = (c * per_scene).sum(0) / total_gt
