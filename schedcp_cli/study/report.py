@@ -310,7 +310,8 @@ def _verdict_section(r: Report, ddir: Path, ev: dict | None) -> None:
         f"{table['measured']} are measured here. Each is the paired difference in AP on the same test frames and "
         f"channel draws, mean over {bt.get('seeds', '-')} seed(s), with a 95% interval that resamples the "
         f"{bt.get('scenes', '-')} test scenes and adds the between-seed variance where a method is trained. Verdicts "
-        f"are Holm-adjusted over the measured family: **holds** where the adjusted p-value is below 0.05 and the "
+        f"are Holm-adjusted over the measured family (the intervals shown are not): **holds** where the adjusted "
+        f"p-value is below 0.05 and the "
         f"difference positive, **reversed** where it is below and negative, **tie** otherwise. Tally: holds "
         f"{table['tally']['holds']}, tie {table['tally']['tie']}, reversed {table['tally']['reversed']}. Every other "
         "comparison in this report is exploratory (unadjusted).")
