@@ -247,17 +247,18 @@ def seed_replicates(frame_matches: dict[tuple[str, int, int], list], methods: li
                     resamples) -> dict[tuple[str, str, int, int], np.ndarray]:
     """Seed ``si``'s AP under every scene resample, per method, AP metric and bandwidth; identical pools (a bound at
     every bandwidth, a schedule that no longer matters) are computed once."""
-    from .significance import PooledMatches, replicate_aps
+    from .significance import PooledMatches, Workspace, replicate_aps
 
     out: dict[tuple[str, str, int, int], np.ndarray] = {}
     memo: dict[bytes, np.ndarray] = {}
+    workspace = Workspace()
     for m in methods:
         for k, thr in AP_METRICS.items():
             for b in range(bandwidths):
                 pool = PooledMatches.from_frame_matches([fm[thr] for fm in frame_matches[(m, si, b)]])
                 key = b"|".join(a.tobytes() for a in (pool.tp, pool.frame, pool.group_end, pool.num_gt))
                 if key not in memo:
-                    memo[key] = replicate_aps([pool], resamples)[:, 0]
+                    memo[key] = replicate_aps([pool], resamples, workspace)[:, 0]
                 out[(m, k, b, si)] = memo[key]
     return out
 

@@ -139,7 +139,21 @@ class ScenePool:
         return int(self.tp_scene.shape[1])
 
 
-def scene_weighted_average_precision(pool: ScenePool, scene_weights: np.ndarray) -> np.ndarray:
+class Workspace:
+    """A reusable float32 buffer for :func:`scene_weighted_average_precision` (a pool's (2T, B) counts are about
+    100 MB on the quick preset; writing into memory already mapped saves a fifth of the product's time)."""
+
+    def __init__(self) -> None:
+        self._buf = np.zeros(0, np.float32)
+
+    def get(self, rows: int, cols: int) -> np.ndarray:
+        if self._buf.size < rows * cols:
+            self._buf = np.empty(rows * cols, np.float32)
+        return self._buf[: rows * cols].reshape(rows, cols)
+
+
+def scene_weighted_average_precision(pool: ScenePool, scene_weights: np.ndarray,
+                                     workspace: Workspace | None = None) -> np.ndarray:
     """:func:`weighted_average_precision_reference` for frame weights constant per scene, ``scene_weights`` (B, S):
     (B,). Matrix products give the weighted counts at every true positive for all replicates; float32 (the counts are
     small whole numbers, exact; AP to about 1e-6). Tested equal to the plain form."""
@@ -149,7 +163,8 @@ def scene_weighted_average_precision(pool: ScenePool, scene_weights: np.ndarray)
     t = pool.true_positives
     if t == 0:
         return np.zeros(b)
-    x = pool.counts @ c  # (2T, B): weighted true positives, then detections, up to each true positive's point
+    # (2T, B): weighted true positives, then detections, up to each true positive's point
+    x = np.matmul(pool.counts, c, out=(workspace or Workspace()).get(2 * t, b))
     prec, cnt = x[:t], x[t:]
     np.maximum(cnt, 1.0, out=cnt)  # counts are whole numbers; none yet means no true positive yet either
     np.divide(prec, cnt, out=prec)
@@ -217,13 +232,15 @@ def one_blas_thread():
     return threadpool_limits(limits=1, user_api="blas")
 
 
-def replicate_aps(pools: Sequence[PooledMatches], resamples: Resamples) -> np.ndarray:
+def replicate_aps(pools: Sequence[PooledMatches], resamples: Resamples,
+                  workspace: Workspace | None = None) -> np.ndarray:
     """(B, K) AP of seed k's pool under each replicate's scene weights (``pools[k]``)."""
     out = np.zeros((resamples.replicates, len(pools)))
+    workspace = workspace or Workspace()
     with one_blas_thread():
         for k, pool in enumerate(pools):
             prefix = ScenePool.from_pool(pool, resamples.frame_scene, resamples.scenes)
-            out[:, k] = scene_weighted_average_precision(prefix, resamples.scene_counts)
+            out[:, k] = scene_weighted_average_precision(prefix, resamples.scene_counts, workspace)
     return out
 
 
