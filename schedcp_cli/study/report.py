@@ -201,7 +201,7 @@ def build_report(ddir: Path) -> Report:
     # ---- Fig. 7-9, Table IV
     r.h(2, "AP vs bandwidth (Fig. 7), losses (Fig. 8), utility (Fig. 9), rates (Table IV)")
     if ev:
-        _eval_section(r, ev, fig)
+        _eval_section(r, ev, fig, _load(res / "claims.json"))
     else:
         r.p("Not run yet: `schedcp eval --bandwidth 200-600kHz`.")
 
@@ -235,7 +235,7 @@ def build_report(ddir: Path) -> Report:
     return r
 
 
-def _eval_section(r: Report, ev: dict, fig: Path) -> None:
+def _eval_section(r: Report, ev: dict, fig: Path, claims: dict | None = None) -> None:
     bws = ev["bandwidths_khz"]
     ms = ev["methods"]
     r.p(f"{ev['frames']} test frames, {ev['seeds']} seed(s) (each seed: its own channel draw and, for learned "
@@ -253,11 +253,11 @@ def _eval_section(r: Report, ev: dict, fig: Path) -> None:
             continue
         g50, d50 = _gain(ms[m]["ap50"][b300], ms[base]["ap50"][b300])
         g70, d70 = _gain(ms[m]["ap70"][b300], ms[base]["ap70"][b300])
-        paired = [_paired_cell(_paired_row(ev, m, metric, base, b300), with_vs=False) for metric in ("ap50", "ap70")]
+        paired = [_claim_cell(claims, _paired_row(ev, m, metric, base, b300)) for metric in ("ap50", "ap70")]
         rows.append([f"{NAMES[m]} vs {NAMES[base]}", f"+{p50}% / +{p70}%", f"{g50} / {g70}", f"{d50} / {d70}",
                      " / ".join(paired)])
     r.table(["at 300 kHz", "paper (AP@0.5 / AP@0.7)", "ours, relative", "ours, AP points",
-             "paired 95% interval (AP@0.5 / AP@0.7)"], rows)
+             "paired 95% interval, Holm-adjusted verdict (AP@0.5 / AP@0.7)"], rows)
     _paired_section(r, ev)
     # the paper's ordering, checked per bandwidth
     order_rows = []
@@ -356,6 +356,15 @@ def _exceeded_section(r: Report, ev: dict | None) -> None:
             f"{NAMES.get(c['method'], c['method'])} at {c['bandwidth_khz']:g} kHz, "
             f"{'AP@0.5' if c['metric'] == 'ap50' else 'AP@0.7'} {c['ap']:.3f} vs {c['reference_ap']:.3f} "
             f"({c['seeds_above']} of {c['seeds']} seeds)" for c in cells) + ".")
+
+
+def _claim_cell(claims: dict | None, row: dict | None) -> str:
+    """A declared claim's paired row with its adjusted outcome from ``claims.json`` (never the unadjusted verdict)."""
+    if not row or row.get("verdict") is None:
+        return "-"
+    outcome = next((c["outcome"] for c in (claims or {}).get("claims", []) if c["id"] == row.get("claim")), None)
+    return f"{row['delta']:+.3f} [{row['lo']:+.3f}, {row['hi']:+.3f}] " + (
+        f"**{outcome}**" if outcome else "(not in claims.json: rerun `schedcp eval`)")
 
 
 def _paired_row(ev: dict, method: str, metric: str, reference: str, b: int | None) -> dict | None:
