@@ -1,4 +1,4 @@
-"""The oracle: a label-aware reference schedule per frame, an upper reference no deployable scheduler can reach.
+"""The label-aware reference (``oracle``): a schedule per frame that no deployable scheduler can compute.
 
 It knows what no scheduler at the ego knows: the labels and the whole interval's channel in advance. For each test
 frame and channel draw it searches the schedules a_1..a_T (one collaborator per slot) for the one that maximises a
@@ -24,8 +24,9 @@ Search: the final received set depends on the schedule only through how many cel
 and a slot adds a few cells, so a candidate keeps its received-subset mask and per-vehicle terms and its proxy is
 updated on the arriving cells only. Where N^T schedules are at most ``exact_limit`` (a 20 ms interval: 4 slots, 256
 schedules) every schedule is kept: the result is the exact optimum of the proxy. Otherwise a beam of ``beam_width``
-candidates per frame (distinct delivered-cell counts) survives each slot. The schedules of the heuristics evaluated
-beside it are candidates too, so the oracle is never below any of them on its proxy.
+candidates per frame (distinct delivered-cell counts) survives each slot. The schedules of every method evaluated
+beside it (heuristics, agents, plug-ins) are candidates too, so it is never below any of them on its proxy; it is no
+bound on AP (``schedcp eval`` lists any cell where a method's AP exceeds it).
 """
 
 from __future__ import annotations
