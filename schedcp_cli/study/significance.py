@@ -293,15 +293,15 @@ def t_interval(delta: float, variance: float, df: float, level: float = LEVEL) -
     return delta - q * se, delta + q * se, float(2.0 * t.sf(abs(delta) / se, df))
 
 
-def interval_from_replicates(replicates: np.ndarray, point: np.ndarray, *, trained: bool, level: float = LEVEL,
-                             scenes: int | None = None) -> Interval:
+def interval_from_replicates(replicates: np.ndarray, point: np.ndarray, *, trained: bool, scenes: int,
+                             level: float = LEVEL) -> Interval:
     """The interval of mean_k point[k] from its (B, K) scene replicates (module docstring: which variance for which
     kind). ``point`` (K,): the per-seed statistic on the test set as evaluated; ``scenes``: S, the resampled units
     (the degrees of freedom of the scene part)."""
     rep = np.asarray(replicates, np.float64)
     point = np.asarray(point, np.float64)
     k = int(point.shape[0])
-    s = int(scenes) if scenes is not None else 30
+    s = int(scenes)
     delta = float(point.mean())
     df_scene = max(s - 1, 1)
     if not trained or k < 2:
@@ -321,8 +321,8 @@ def interval_from_replicates(replicates: np.ndarray, point: np.ndarray, *, train
 
 
 def paired_difference(method_aps: np.ndarray, reference_aps: np.ndarray, method_point: np.ndarray,
-                      reference_point: np.ndarray, *, trained: bool, level: float = LEVEL,
-                      scenes: int | None = None) -> Interval:
+                      reference_point: np.ndarray, *, trained: bool, scenes: int,
+                      level: float = LEVEL) -> Interval:
     """Delta = mean over seeds of AP(method) - AP(reference), seed k with seed k, with its paired interval.
 
     ``*_aps``: (B, K) replicate APs under the same resamples; ``*_point``: (K,) the APs on the test set as evaluated;
