@@ -81,14 +81,10 @@ def train_one(root: Path, dataset: str, algo: str, seed: int, episodes: int, env
 
 def eval_command(root: Path, dataset: str, algo: str, seeds: int, compare: str, bandwidth: str) -> list[str]:
     """The `schedcp eval` command line that compares the saved models with ``compare``."""
-    name = f"sb3_{algo}"
+    from schedcp_cli.rl.plugins import q_network_eval_command
+
     model = root / dataset / "sb3" / f"{algo}_seed_{{seed}}.best.qnet.pt"  # the best validation weights
-    methods = [m for m in compare.split(",") if m and (m not in ("schedcp", "schedcp_wl")
-                                                       or (root / dataset / "agents" / m).is_dir())]
-    return [sys.executable, "-m", "schedcp_cli.cli", "eval", "--cache", str(root), "--dataset", dataset,
-            "--bandwidth", bandwidth, "--seeds", str(seeds),
-            "--methods", ",".join([*methods, f"{name}=schedcp_cli.rl.plugins:QNetworkScheduler"]),
-            "--method-option", f"{name}.model={model}"]
+    return q_network_eval_command(root, dataset, f"sb3_{algo}", model, seeds, compare, bandwidth)
 
 
 def main(argv: list[str] | None = None) -> int:

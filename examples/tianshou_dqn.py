@@ -96,13 +96,10 @@ def train_one(root: Path, dataset: str, seed: int, episodes: int, envs: int, rew
 
 def eval_command(root: Path, dataset: str, seeds: int, compare: str, bandwidth: str) -> list[str]:
     """The `schedcp eval` command line comparing the saved networks with ``compare``."""
-    model = root / dataset / "tianshou" / "dqn_seed_{seed}.best.qnet.pt"
-    methods = [m for m in compare.split(",") if m and (m not in ("schedcp", "schedcp_wl")
-                                                       or (root / dataset / "agents" / m).is_dir())]
-    return [sys.executable, "-m", "schedcp_cli.cli", "eval", "--cache", str(root), "--dataset", dataset,
-            "--bandwidth", bandwidth, "--seeds", str(seeds),
-            "--methods", ",".join([*methods, "tianshou_dqn=schedcp_cli.rl.plugins:QNetworkScheduler"]),
-            "--method-option", f"tianshou_dqn.model={model}"]
+    from schedcp_cli.rl.plugins import q_network_eval_command
+
+    model = root / dataset / "tianshou" / "dqn_seed_{seed}.best.qnet.pt"  # the best validation weights
+    return q_network_eval_command(root, dataset, "tianshou_dqn", model, seeds, compare, bandwidth)
 
 
 def main(argv: list[str] | None = None) -> int:

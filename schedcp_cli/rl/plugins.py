@@ -172,3 +172,19 @@ class QNetworkScheduler(LinearQScheduler):
         self.num_actions = out // self.n_quantiles
         self.time_feature = bool(net["time_feature"])
         self.lookahead_feature = bool(net["lookahead_feature"])
+
+
+def q_network_eval_command(root: str | Path, dataset: str, name: str, model: str | Path, seeds: int, compare: str,
+                           bandwidth: str) -> list[str]:
+    """The ``schedcp eval`` command line (``python -m schedcp_cli.cli eval ...``) comparing the Q-network files
+    ``model`` (``{seed}`` in it: the evaluation seed) under the method name ``name`` with the methods of ``compare``
+    (trained agents only where they exist); what the library examples run at the end."""
+    import sys
+
+    root = Path(root)
+    methods = [m for m in compare.split(",") if m and (m not in ("schedcp", "schedcp_wl")
+                                                       or (root / dataset / "agents" / m).is_dir())]
+    return [sys.executable, "-m", "schedcp_cli.cli", "eval", "--cache", str(root), "--dataset", dataset,
+            "--bandwidth", bandwidth, "--seeds", str(seeds),
+            "--methods", ",".join([*methods, f"{name}=schedcp_cli.rl.plugins:QNetworkScheduler"]),
+            "--method-option", f"{name}.model={model}"]
