@@ -6,7 +6,8 @@ built-in schedulers and SchedCP by `schedcp eval`, with no wrapper code of your 
     python examples/sb3_dqn.py --episodes 30000 --seeds 3 --algo qrdqn  # QR-DQN (25 quantiles)
 
 Each seed k trains on the training split with channel seed k (as `schedcp train --seed k`), E episodes at once
-through `schedcp_cli.rl.sb3.SchedulingVecEnv`, at `schedcp train`'s settings (`schedcp_cli.rl.sb3.dqn_settings`), and is
+through `schedcp_cli.rl.sb3.SchedulingVecEnv`, at `schedcp train`'s settings (`schedcp_cli.rl.sb3.train_sb3_dqn`,
+validating every 100 episodes as `schedcp train` does and keeping the best network), and is
 saved as cache/<dataset>/sb3/<algo>_seed_<k>.zip (+ .json with its throughput), and also as
 <algo>_seed_<k>.qnet.pt, the Q-network format any library's model can be saved in
 (`schedcp_cli.rl.plugins:QNetworkScheduler`, `--method-option NAME.model=...qnet.pt`). The evaluation it runs at the end is
@@ -24,7 +25,6 @@ import argparse
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 
@@ -32,50 +32,28 @@ def train_one(root: Path, dataset: str, algo: str, seed: int, episodes: int, env
               val_every: int = 100) -> Path:
     """Train one model and save it, validating every ``val_every`` episodes as `schedcp train` does (the best
     network in ``<algo>_seed_<k>.best.qnet.pt``); returns the .zip path (the final weights)."""
-    import torch
-    from stable_baselines3.common.vec_env import VecMonitor
-
-    from schedcp_cli.rl.sb3 import SchedulingVecEnv, dqn_settings
-    from schedcp_cli.rl.validation import Validator, sb3_best_validation
+    from schedcp_cli.rl.plugins import q_network_layers, save_q_network
+    from schedcp_cli.rl.sb3 import train_sb3_dqn
+    from schedcp_cli.rl.validation import Validator
     from schedcp_cli.scheduling.data import open_split
     from schedcp_cli.scheduling.env import EnvConfig
 
     data = open_split(root, dataset, "train", seed=seed)
     cfg = EnvConfig(reward=reward, seed=seed)
-    venv = VecMonitor(SchedulingVecEnv(data, envs, cfg, seed=seed))
-    kwargs = dqn_settings(episodes, cfg.slots, envs, algo=algo)
-    if algo == "qrdqn":
-        from sb3_contrib import QRDQN as Algo
-
-    else:
-        from stable_baselines3 import DQN as Algo
-    torch.set_num_threads(1)  # fastest for this small network, as `schedcp train`
-    torch.set_flush_denormal(True)
-    model = Algo("MlpPolicy", venv, seed=seed, device="cpu", **kwargs)
     out = root / dataset / "sb3" / f"{algo}_seed_{seed}.zip"
-    quantiles = kwargs["policy_kwargs"].get("n_quantiles", 1)
     validator = Validator.from_cache(root, dataset, cfg)  # schedcp train's validation frames and draws
-    best = sb3_best_validation(validator, val_every, cfg.slots, envs, out.with_suffix(".best.qnet.pt"),
-                               data.num_collaborators, quantiles)
-    t0 = time.perf_counter()
-    model.learn(total_timesteps=episodes * cfg.slots, callback=best)
-    elapsed = time.perf_counter() - t0
+    model, info = train_sb3_dqn(data, cfg, episodes=episodes, seed=seed, envs=envs, algo=algo, validator=validator,
+                                val_every=val_every, best_path=out.with_suffix(".best.qnet.pt"))
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
     # the same network in the one format every library's models share (schedcp_cli.rl.plugins:QNetworkScheduler)
-    from schedcp_cli.rl.plugins import q_network_layers, save_q_network
-
     qnet = model.policy.quantile_net if algo == "qrdqn" else model.policy.q_net
     save_q_network(out.with_suffix(".qnet.pt"), q_network_layers(qnet), collaborators=data.num_collaborators,
-                   quantiles=quantiles, source=f"stable-baselines3 {algo}, final weights")
-    done = model.num_timesteps // cfg.slots
-    info = {"algo": algo, "seed": seed, "episodes": done, "num_envs": envs, "reward": reward,
-            "elapsed_s": elapsed, "episodes_per_s": done / elapsed, "gradient_steps": int(model._n_updates),
-            "validation": {"every_episodes": val_every, "curve": best.curve, "best_return": best.best},
-            "settings": {k: v for k, v in kwargs.items() if k != "policy_kwargs"} | {
-                k: v for k, v in kwargs["policy_kwargs"].items() if k in ("net_arch", "n_quantiles")}}
+                   quantiles=info["settings"].get("n_quantiles", 1), source=f"stable-baselines3 {algo}, final weights")
     out.with_suffix(".json").write_text(json.dumps(info, indent=1))
-    print(f"{algo} seed {seed}: {done} episodes in {elapsed:.1f} s ({done / elapsed:,.0f} episodes/s) -> {out}")
+    print(f"{algo} seed {seed}: {info['episodes']} episodes in {info['elapsed_s']:.1f} s "
+          f"({info['episodes_per_s']:,.0f} episodes/s), best validation return {info['validation']['best_return']:.3f}"
+          f" -> {out}")
     return out
 
 

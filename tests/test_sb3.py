@@ -146,23 +146,6 @@ def test_example_trains_saves_and_schedcp_eval_compares(tiny_pipeline, monkeypat
     assert r.exit_code == 2 and "/nowhere/m_0.pt: no such Q-network file" in " ".join(r.output.split())
 
 
-def test_bench_sb3_runs_both_paths_at_the_same_settings(tiny_pipeline):
-    r = CliRunner().invoke(app, ["bench", "sb3", "--episodes", "60", "--envs", "20", "--dataset", "synthetic-tiny",
-                                 "--cache", str(tiny_pipeline), "--json"])
-    assert r.exit_code == 0, r.output
-    res = json.loads(r.output.strip().splitlines()[-1])
-    assert res == json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "bench_sb3.json").read_text())
-    single, batched = res["runs"]["single"][0], res["runs"]["batched"][0]
-    assert single["episodes"] == batched["episodes"] == 60 and (single["num_envs"], batched["num_envs"]) == (1, 20)
-    # one gradient step per finished episode once past the 1,000 warm-up transitions, in both: the single run
-    # skips its first 25 episodes, the batched run its first rollout of 20 (800 transitions)
-    assert single["gradient_steps"] == 60 - 25 and batched["gradient_steps"] == 60 - 20
-    assert res["ratio_batched_to_single"] > 0 and res["schedcp_train_episodes_per_s"] > 0
-    r = CliRunner().invoke(app, ["bench", "sb3", "--algo", "ppo", "--dataset", "synthetic-tiny",
-                                 "--cache", str(tiny_pipeline)])
-    assert r.exit_code == 2 and "--algo ppo: expected dqn or qrdqn" in r.output
-
-
 def test_one_q_network_plugin_for_any_library(tmp_path):
     """An SB3 model exported with q_network_layers / save_q_network acts through QNetworkScheduler exactly as
     through SB3Scheduler; a hand-written nn.Sequential too; bad files and layouts are one-line errors."""

@@ -75,7 +75,7 @@ def test_example_trains_validates_and_schedcp_eval_compares(tiny_pipeline, monke
     paths = [tianshou_dqn.train_one(tiny_pipeline, "synthetic-tiny", k, episodes=200, envs=20, reward="label-free")
              for k in (0, 1)]
     info = json.loads(paths[0].with_suffix(".json").read_text())
-    assert info["episodes"] == 200 and [e for e, _ in info["validation"]["curve"]] == [20, 100, 200]
+    assert info["episodes"] == 200 and [e for e, _ in info["validation"]["curve"]] == [0, 100, 200]
     cmd = tianshou_dqn.eval_command(tiny_pipeline, "synthetic-tiny", 2, "max_rate", "300kHz")
     r = CliRunner().invoke(app, cmd[3:])
     assert r.exit_code == 0, r.output

@@ -1,4 +1,4 @@
-"""``schedcp bench env|train|sweep|sb3|pretrain``: throughput measured side by side in one run (medians and ratios)."""
+"""``schedcp bench env|train|sweep|rl|pretrain``: throughput measured side by side in one run (medians and ratios)."""
 
 from __future__ import annotations
 
@@ -16,16 +16,17 @@ from ._common import CacheOption, console, handle_errors
 
 @handle_errors
 def bench_command(
-    what: str = typer.Argument(..., help="env (table vs direct environment), train (DDQN throughput), sweep (Ray vs one after another), sb3 (Stable-Baselines3 on the single vs the batched env) or pretrain (detector training and feature extraction)."),
+    what: str = typer.Argument(..., help="env (table vs direct environment), train (DDQN throughput), sweep (Ray vs one after another), rl (Stable-Baselines3, TorchRL and Tianshou on their single-env path vs the batched env) or pretrain (detector training and feature extraction)."),
     dataset: str = typer.Option("synthetic-quick", "--dataset"),
     frames: int = typer.Option(8, "--frames", help="env: episodes of the direct mode."),
     steps: int = typer.Option(40, "--steps", help="env: slots per timed run (40 = a whole 200 ms interval); pretrain: optimiser steps per timed run (default 3)."),
-    repeats: Optional[int] = typer.Option(None, "--repeats", help="env / train / sb3 / pretrain: timed repeats, the median is reported (default 5 / 1 / 1 / 5)."),
+    repeats: Optional[int] = typer.Option(None, "--repeats", help="env / train / rl / pretrain: timed repeats, the median is reported (default 5 / 1 / 1 / 5)."),
     batch: int = typer.Option(512, "--batch", help="env: episodes the table-driven environment steps at once."),
-    episodes: int = typer.Option(3000, "--episodes", help="train / sweep / sb3: episodes to time."),
-    envs: int = typer.Option(100, "--envs", help="sb3: episodes the batched VecEnv steps at once."),
-    algo: str = typer.Option("dqn", "--algo", help="sb3: dqn (Stable-Baselines3) or qrdqn (sb3-contrib)."),
-    reward: str = typer.Option("label-free", "--reward", help="train / sweep / sb3: label-free or label."),
+    episodes: int = typer.Option(3000, "--episodes", help="train / sweep / rl: episodes to time."),
+    envs: int = typer.Option(100, "--envs", help="rl: episodes the batched environment steps at once."),
+    libraries: str = typer.Option("sb3,torchrl,tianshou", "--libraries", help="rl: the libraries timed (comma-separated)."),
+    algo: str = typer.Option("dqn", "--algo", help="rl: Stable-Baselines3's dqn or sb3-contrib's qrdqn."),
+    reward: str = typer.Option("label-free", "--reward", help="train / sweep / rl: label-free or label."),
     trials: int = typer.Option(4, "--trials", help="sweep: trainings (seeds 0..trials-1)."),
     threads: Optional[str] = typer.Option(None, "--threads", help="train / pretrain: torch thread counts timed side by side (train default 1,0, 0: torch's default; pretrain default 2,1)."),
     precision: str = typer.Option("float32,bfloat16", "--precision", help="pretrain: backbone precisions timed side by side."),
@@ -39,7 +40,7 @@ def bench_command(
     cache: Optional[Path] = CacheOption,
 ) -> None:
     """Benchmarks: `env` (table vs direct mode), `train` (episodes/s by thread count), `sweep` (Ray vs sequential),
-    `sb3` (Stable-Baselines3 on the single vs the batched environment), `pretrain` (detector training and feature
+    `rl` (Stable-Baselines3, TorchRL and Tianshou on their own single-env path vs the batched environment), `pretrain` (detector training and feature
     extraction frames/s by threads, precision and data path, and a profile of a training step)."""
     from ..scale.bench import bench_env, bench_train_variants
     from ..io import write_json
@@ -96,26 +97,28 @@ def bench_command(
         t.add_row("one after another (s)", f"{res['sequential_s']:.1f}")
         t.add_row("[bold]speed-up[/]", f"[bold]{res['speedup']:.2f}x[/]")
         t.add_row("identical weights and AP per trial", "yes" if res["identical"] else "[red]NO[/]")
-    elif what == "sb3":
-        from ..scale.bench import bench_sb3
+    elif what == "rl":
+        from ..scale.bench import RL_LIBRARIES, bench_rl
 
-        res = bench_sb3(root, dataset, episodes=episodes, envs=envs, algo=algo, reward=reward,
-                        repeats=repeats or 1)
-        t = Table(title=f"schedcp bench sb3: {algo.upper()} at schedcp train's settings, {episodes} episodes "
-                        f"({reward}); median of {res['repeats']} interleaved run(s)")
+        chosen = _choices("--libraries", libraries, RL_LIBRARIES)
+        res = bench_rl(root, dataset, tuple(chosen), episodes=episodes, envs=envs, algo=algo, reward=reward,
+                       repeats=repeats or 1)
+        t = Table(title=f"schedcp bench rl: DQN at schedcp train's settings, {episodes} episodes ({reward}); "
+                        f"median of {res['repeats']} interleaved run(s)")
         t.add_column("trainer")
-        t.add_column("episodes/s", justify="right")
-        t.add_column("gradient steps", justify="right")
-        for key, label in (("single", "SB3 on the single Gymnasium env"),
-                           ("batched", f"SB3 on the batched VecEnv ({envs} episodes at once)")):
-            t.add_row(label, f"{res[f'{key}_episodes_per_s']:,.1f}", f"{res['runs'][key][0]['gradient_steps']:,}")
-        t.add_row("schedcp train (fused DDQN)", f"{res['schedcp_train_episodes_per_s']:,.1f}", "")
-        t.add_row("[bold]batched / single[/]", f"[bold]{res['ratio_batched_to_single']:.2f}x[/]", "")
+        t.add_column("single env (episodes/s)", justify="right")
+        t.add_column(f"batched, {envs} at once (episodes/s)", justify="right")
+        t.add_column("batched / single", justify="right")
+        names = {"sb3": f"Stable-Baselines3 {algo.upper()}", "torchrl": "TorchRL DQN", "tianshou": "Tianshou DQN"}
+        for lib, r in res["libraries"].items():
+            t.add_row(names[lib], f"{r['single_episodes_per_s']:,.1f}", f"{r['batched_episodes_per_s']:,.1f}",
+                      f"[bold]{r['ratio_batched_to_single']:.1f}x[/]")
+        t.add_row("schedcp train (fused DDQN)", "", f"{res['schedcp_train_episodes_per_s']:,.1f}", "")
     elif what == "pretrain":
         res, t = _bench_pretrain(root, dataset, preset, threads or "2,1", precision, data, tables, train_frames,
                                  steps if steps != 40 else 3, feature_frames, repeats or 5)
     else:
-        raise SchedcpError(f"bench '{what}': expected env, train, sweep, sb3 or pretrain")
+        raise SchedcpError(f"bench '{what}': expected env, train, sweep, rl or pretrain")
     from ..paths import DatasetDir
 
     d = DatasetDir(root, dataset)

@@ -177,6 +177,65 @@ def dqn_settings(episodes: int, slots: int, num_envs: int, ddqn: Any = None,
     return kwargs
 
 
+def train_sb3_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, seed: int = 0, envs: int = 100,
+                  single: bool = False, algo: str = "dqn", validator: Any = None, val_every: int = 100,
+                  best_path: str | Path | None = None, schedule_episodes: int | None = None
+                  ) -> tuple[Any, dict[str, Any]]:
+    """SB3 DQN (or sb3-contrib's QR-DQN) at :func:`dqn_settings` for ``episodes`` episodes on the batched
+    :class:`SchedulingVecEnv` of ``envs`` episodes, or (``single=True``) on the single Gymnasium env, one episode at a
+    time, as SB3 runs any ``gymnasium.Env``; with a :class:`~schedcp_cli.rl.validation.Validator`, validation every
+    ``val_every`` episodes and the best network saved to ``best_path``. Returns (model, throughput and curve)."""
+    require_sb3()
+    import time
+
+    import torch
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from ..scheduling.gym_env import SchedulingGymEnv
+    from .validation import sb3_best_validation
+
+    if algo == "qrdqn":
+        try:
+            from sb3_contrib import QRDQN as Algo
+        except ImportError:
+            raise SchedcpError("QR-DQN needs sb3-contrib", hint=INSTALL_HINT) from None
+    elif algo == "dqn":
+        from stable_baselines3 import DQN as Algo
+    else:
+        raise SchedcpError(f"algo {algo}: expected dqn or qrdqn")
+    n_envs = 1 if single else envs
+    kwargs = dqn_settings(episodes, cfg.slots, n_envs, schedule_episodes=schedule_episodes, algo=algo)
+    quantiles = kwargs["policy_kwargs"].get("n_quantiles", 1)
+    env = SchedulingGymEnv(data, cfg) if single else VecMonitor(SchedulingVecEnv(data, envs, cfg, seed=seed))
+    callback = None
+    if validator is not None:
+        callback = sb3_best_validation(validator, val_every, cfg.slots, n_envs, best_path, data.num_collaborators,
+                                       quantiles)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as `schedcp train` (fastest for this small network)
+    flushing = torch.set_flush_denormal(True)  # as `schedcp train`: Adam's subnormal moments are slow on x86
+    try:
+        model = Algo("MlpPolicy", env, seed=seed, device="cpu", **kwargs)
+        t0 = time.perf_counter()
+        model.learn(total_timesteps=episodes * cfg.slots, callback=callback)
+        elapsed = time.perf_counter() - t0
+        if callback is not None:
+            callback.keeps.after(model.num_timesteps // cfg.slots, callback._net(), final=True)
+    finally:
+        torch.set_num_threads(threads)
+        if flushing:
+            torch.set_flush_denormal(False)
+    done = model.num_timesteps // cfg.slots
+    info = {"library": "sb3", "algo": algo, "path": "single" if single else "batched", "seed": seed,
+            "num_envs": n_envs, "episodes": int(done), "elapsed_s": elapsed, "episodes_per_s": done / elapsed,
+            "env_steps_per_s": model.num_timesteps / elapsed, "gradient_steps": int(model._n_updates),
+            "gradient_steps_per_episode": model._n_updates / max(done, 1), "reward": cfg.reward,
+            "validation": callback.keeps.summary() if callback is not None else None,
+            "settings": {k: v for k, v in kwargs.items() if k != "policy_kwargs"} | {
+                k: v for k, v in kwargs["policy_kwargs"].items() if k in ("net_arch", "n_quantiles")}}
+    return model, info
+
+
 # ---------------------------------------------------------------------------------------------------------------------
 # A saved SB3 model as a schedcp eval plug-in
 # ---------------------------------------------------------------------------------------------------------------------

@@ -86,3 +86,91 @@ class SchedulingTianshouEnv:
 
     def close(self) -> None:
         self.is_closed = True
+
+
+def require_tianshou() -> None:
+    try:
+        import tianshou  # noqa: F401
+    except ImportError:
+        raise SchedcpError("Tianshou is not installed", hint='pip install -e ".[tianshou]"') from None
+
+
+def tianshou_env(data: SchedulingData, cfg: EnvConfig, envs: int, seed: int, single: bool = False):
+    """The vector env Tianshou trains on: :class:`SchedulingTianshouEnv` of ``envs`` episodes, or (``single=True``)
+    Tianshou's own ``DummyVectorEnv`` over one :class:`~schedcp_cli.scheduling.gym_env.SchedulingGymEnv`."""
+    if not single:
+        return SchedulingTianshouEnv(data, envs, cfg, seed=seed)
+    from tianshou.env import DummyVectorEnv
+
+    from ..scheduling.gym_env import SchedulingGymEnv
+
+    env = DummyVectorEnv([lambda: SchedulingGymEnv(data, cfg)])
+    env.seed(seed)
+    return env
+
+
+def train_tianshou_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, seed: int = 0, envs: int = 100,
+                       single: bool = False, validator: Any = None, val_every: int = 100,
+                       best_path: Any = None) -> dict[str, Any]:
+    """Tianshou's ``DQN`` (double-Q, Huber loss, target copied every 10 updates) over a ``Net`` of ``schedcp
+    train``'s 500/250/125 layers at its settings (Adam 5e-4, gamma 0.95, batch 64, 200,000 transitions, one update per
+    finished episode, epsilon 1 -> 0.02 over the first 16,000 episodes) for ``episodes`` episodes, on the batched env
+    or (``single=True``) Tianshou's own path over one single env; with a
+    :class:`~schedcp_cli.rl.validation.Validator`, validation every ``val_every`` episodes and the best network saved
+    to ``best_path``. Exploration does not mask absent collaborators (choosing one delivers nothing); the Q-network
+    plug-in masks them when it schedules. Returns throughput, gradient steps and the validation curve."""
+    require_tianshou()
+    import time
+
+    import torch
+    from tianshou.algorithm import DQN
+    from tianshou.algorithm.algorithm_base import policy_within_training_step
+    from tianshou.algorithm.modelfree.dqn import DiscreteQLearningPolicy
+    from tianshou.algorithm.optim import AdamOptimizerFactory
+    from tianshou.data import Collector, VectorReplayBuffer
+    from tianshou.utils.net.common import Net
+
+    from .ddqn import DDQNConfig, epsilon_at
+    from .validation import BestNetwork
+
+    torch.manual_seed(seed)
+    dq = DDQNConfig()
+    slots, n = cfg.slots, data.num_collaborators
+    env = tianshou_env(data, cfg, envs, seed, single)
+    per_batch = len(env)
+    obs_shape = (SchedulingEnv(data, cfg).obs_dim,)
+    net = Net(state_shape=obs_shape, action_shape=n, hidden_sizes=list(dq.hidden))
+    from gymnasium import spaces
+
+    policy = DiscreteQLearningPolicy(model=net, action_space=spaces.Discrete(n), eps_training=dq.eps_start)
+    algo = DQN(policy=policy, optim=AdamOptimizerFactory(lr=dq.lr), gamma=dq.gamma,
+               target_update_freq=dq.target_every, is_double=True, huber_loss_delta=1.0)
+    buffer = VectorReplayBuffer(dq.memory_size, per_batch)
+    collector = Collector(algo, env, buffer, exploration_noise=True)
+    keeper = BestNetwork(validator, val_every, best_path, n, "tianshou dqn")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as `schedcp train` (fastest for this small network)
+    done_episodes, updates = 0, 0
+    t0 = time.perf_counter()
+    try:
+        collector.reset()
+        keeper.after(0, net)
+        while done_episodes < episodes:
+            policy.set_eps_training(float(epsilon_at(done_episodes, dq)))
+            stats = collector.collect(n_step=per_batch * slots)
+            finished = int(stats.n_collected_episodes)
+            done_episodes += finished
+            if len(buffer) >= max(dq.warmup_transitions, dq.batch_size):
+                with policy_within_training_step(policy):
+                    for _ in range(finished * dq.updates_per_episode):
+                        algo.update(buffer=buffer, sample_size=dq.batch_size)
+                        updates += 1
+            keeper.after(done_episodes, net)
+        keeper.after(done_episodes, net, final=True)
+    finally:
+        torch.set_num_threads(threads)
+        env.close()
+    elapsed = time.perf_counter() - t0
+    return {"library": "tianshou", "path": "single" if single else "batched", "seed": seed, "num_envs": per_batch,
+            "episodes": done_episodes, "elapsed_s": elapsed, "episodes_per_s": done_episodes / elapsed,
+            "gradient_steps": updates, "reward": cfg.reward, "validation": keeper.summary()}

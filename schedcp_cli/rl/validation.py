@@ -4,8 +4,9 @@
 validation scenes, their paired channel draws under seed + 10,000, never the test split) and keeps the weights of the
 best return; ``schedcp eval`` schedules with those. :func:`validation_data` builds exactly that split and channel for
 any trainer (``schedcp train`` included: one home), :class:`Validator` scores any Q-function on it, and
-:class:`SB3BestValidation` is the Stable-Baselines3 callback that validates every N episodes and keeps the best
-network in the format of :mod:`schedcp_cli.rl.plugins` (so ``QNetworkScheduler`` evaluates it).
+:class:`BestNetwork` validates a trainer's own loop every N episodes and keeps the best network in the format of
+:mod:`schedcp_cli.rl.plugins` (so ``QNetworkScheduler`` evaluates it); :func:`sb3_best_validation` is the same as a
+Stable-Baselines3 callback.
 """
 
 from __future__ import annotations
@@ -69,45 +70,79 @@ class Validator:
 def sb3_best_validation(validator: Validator, every_episodes: int, slots: int, num_envs: int, out: str | Path,
                         collaborators: int, quantiles: int = 1):
     """A Stable-Baselines3 callback: every ``every_episodes`` finished episodes, the model's greedy validation return;
-    the network of the best return so far saved to ``out`` (:func:`~schedcp_cli.rl.plugins.save_q_network`), the
-    curve in ``callback.curve`` [(episodes, return)]."""
+    the network of the best return so far saved to ``out`` (:class:`BestNetwork`), the curve in ``callback.curve``
+    [(episodes, return)]."""
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from .plugins import q_network_layers, save_q_network
+    keeper = BestNetwork(validator, every_episodes, out, collaborators, "stable-baselines3", quantiles)
 
     class SB3BestValidation(BaseCallback):
-        def __init__(self):
-            super().__init__()
-            self.curve: list[tuple[int, float]] = []
-            self.best = -np.inf
-            self.next_at = 0
+        keeps = keeper
 
-        def _q(self, obs: np.ndarray) -> np.ndarray:
-            import torch
+        @property
+        def curve(self) -> list[tuple[int, float]]:
+            return keeper.curve
 
-            net = self.model.policy.quantile_net if quantiles > 1 else self.model.policy.q_net
-            with torch.no_grad():
-                q = net(torch.as_tensor(np.asarray(obs, np.float32))).numpy()
-            return q.reshape(len(q), quantiles, -1).mean(1) if quantiles > 1 else q
+        @property
+        def best(self) -> float:
+            return keeper.best
 
-        def _validate(self) -> None:
-            episodes = self.num_timesteps // slots
-            value = validator.score(self._q)
-            self.curve.append((int(episodes), value))
-            if value > self.best:
-                self.best = value
-                net = self.model.policy.quantile_net if quantiles > 1 else self.model.policy.q_net
-                save_q_network(out, q_network_layers(net), collaborators=collaborators, quantiles=quantiles,
-                               source=f"stable-baselines3, best validation return {value:.4f} at episode {episodes}")
+        def _net(self):
+            return self.model.policy.quantile_net if quantiles > 1 else self.model.policy.q_net
 
         def _on_training_start(self) -> None:
-            self._validate()
-            self.next_at = every_episodes
+            keeper.after(self.num_timesteps // slots, self._net())
 
         def _on_step(self) -> bool:
-            if self.num_timesteps // slots >= self.next_at:
-                self._validate()
-                self.next_at += every_episodes
+            keeper.after(self.num_timesteps // slots, self._net())
             return True
 
     return SB3BestValidation()
+
+
+class BestNetwork:
+    """Validation every ``every_episodes`` finished episodes for a trainer's own loop (TorchRL, Tianshou): the
+    greedy validation return of a torch Q-network, and the network of the best return so far saved to ``out``
+    (:func:`~schedcp_cli.rl.plugins.save_q_network`). ``validator=None`` validates nothing (a timed run)."""
+
+    def __init__(self, validator: Validator | None, every_episodes: int, out: str | Path | None, collaborators: int,
+                 source: str, quantiles: int = 1):
+        if every_episodes < 1:
+            raise ValueError(f"every_episodes {every_episodes}: expected at least 1")
+        self.validator, self.every, self.out = validator, int(every_episodes), out
+        self.collaborators, self.source, self.quantiles = collaborators, source, quantiles
+        self.curve: list[tuple[int, float]] = []
+        self.best = -np.inf
+        self._next_at = 0
+
+    def after(self, episodes: int, net: Any, final: bool = False) -> None:
+        """Call after each collection with the episodes finished so far: validates at 0 and each multiple of
+        ``every_episodes`` passed since the last call; ``final=True`` (after the last) also at the end, as
+        ``schedcp train`` does."""
+        if self.validator is None or (self.curve and self.curve[-1][0] == episodes):
+            return
+        if episodes < self._next_at and not final:
+            return
+        import torch
+
+        def q_of(obs: np.ndarray) -> np.ndarray:
+            with torch.no_grad():
+                out = net(torch.as_tensor(np.asarray(obs, np.float32)))
+            q = (out[0] if isinstance(out, tuple) else out).numpy()
+            return q.reshape(len(q), self.quantiles, -1).mean(1) if self.quantiles > 1 else q
+
+        value = self.validator.score(q_of)
+        self.curve.append((int(episodes), value))
+        if value > self.best:
+            self.best = value
+            if self.out is not None:
+                from .plugins import q_network_layers, save_q_network
+
+                save_q_network(self.out, q_network_layers(net), collaborators=self.collaborators,
+                               quantiles=self.quantiles,
+                               source=f"{self.source}, best validation return {value:.4f} at episode {episodes}")
+        self._next_at = (int(episodes) // self.every + 1) * self.every
+
+    def summary(self) -> dict[str, Any]:
+        return {"every_episodes": self.every, "curve": self.curve,
+                "best_return": None if not self.curve else self.best}

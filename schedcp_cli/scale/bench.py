@@ -79,8 +79,10 @@ def bench_env(cache_root: Path, dataset: str = "synthetic-quick", frames: int = 
 
 
 def bench_train(cache_root: Path, dataset: str = "synthetic-quick", episodes: int = 3000, reward: str = "label-free",
-                parallel: int | None = None, threads: int = 1, fused_update: bool = True) -> dict[str, Any]:
-    """Training throughput at the paper's settings (one update per episode, batch 128, 40 slots) on ``dataset``."""
+                parallel: int | None = None, threads: int = 1, fused_update: bool = True,
+                val_every: int | None = None) -> dict[str, Any]:
+    """Training throughput at the paper's settings (one update per episode, batch 64, 40 slots) on ``dataset``
+    (validation every ``val_every`` episodes, default ``schedcp train``'s)."""
     from ..rl.ddqn import TrainConfig, train_ddqn
     from ..scheduling.data import load_scheduling_data, open_scheduling_caches
 
@@ -90,6 +92,8 @@ def bench_train(cache_root: Path, dataset: str = "synthetic-quick", episodes: in
                                    max_frames=15)
     cfg = EnvConfig(reward=reward)
     tc = TrainConfig(episodes=episodes, torch_threads=threads, fused_update=fused_update)
+    if val_every is not None:
+        tc.val_every = val_every
     if parallel:
         tc.parallel_episodes = parallel
     env, venv = SchedulingEnv(train, cfg), SchedulingEnv(val, cfg)
@@ -165,80 +169,75 @@ def bench_sweep(cache_root: Path, dataset: str = "synthetic-quick", trials: int 
     return out
 
 
-SB3_SCHEDULE_EPISODES = 30_000  # bench sb3 explores as the first episodes of a full label-free run would
+RL_SCHEDULE_EPISODES = 30_000  # bench rl explores as the first episodes of a full label-free run would
+RL_LIBRARIES = ("sb3", "torchrl", "tianshou")
 
 
-def _sb3_learn(kind: str, data: Any, cfg: EnvConfig, episodes: int, envs: int, algo: str, seed: int
-               ) -> dict[str, Any]:
-    """One SB3 training of ``episodes`` episodes on the single Gymnasium env (``kind="single"``, one episode at a
-    time, as SB3 runs any ``gymnasium.Env``) or on the batched VecEnv (``kind="batched"``, ``envs`` at once)."""
-    import torch
-    from stable_baselines3.common.vec_env import VecMonitor
+def _library_trainer(library: str, algo: str):
+    """The package's training loop of ``library`` (the one its example runs), or a one-line error if missing."""
+    if library == "sb3":
+        from ..rl.sb3 import require_sb3, train_sb3_dqn
 
-    from ..scheduling.gym_env import SchedulingGymEnv
-    from ..rl.sb3 import SchedulingVecEnv, dqn_settings
+        require_sb3()
+        if algo == "qrdqn":
+            try:
+                import sb3_contrib  # noqa: F401
+            except ImportError:
+                raise SchedcpError("--algo qrdqn needs sb3-contrib", hint='pip install -e ".[sb3]"') from None
+        elif algo != "dqn":
+            raise SchedcpError(f"--algo {algo}: expected dqn or qrdqn")
 
-    n_envs = 1 if kind == "single" else envs
-    kwargs = dqn_settings(episodes, cfg.slots, n_envs, schedule_episodes=max(episodes, SB3_SCHEDULE_EPISODES),
-                          algo=algo)
-    if algo == "qrdqn":
-        from sb3_contrib import QRDQN as Algo
+        def run(data, cfg, **kw):
+            return train_sb3_dqn(data, cfg, algo=algo, schedule_episodes=max(kw["episodes"], RL_SCHEDULE_EPISODES),
+                                 **kw)[1]
+        return run
+    if library == "torchrl":
+        from ..rl.torchrl import require_torchrl, train_torchrl_dqn
 
-    else:
-        from stable_baselines3 import DQN as Algo
-    env = SchedulingGymEnv(data, cfg) if kind == "single" else VecMonitor(SchedulingVecEnv(data, envs, cfg))
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # as `schedcp train` (fastest for this small network)
-    flushing = torch.set_flush_denormal(True)  # as `schedcp train`: Adam's subnormal moments are slow on x86
-    try:
-        model = Algo("MlpPolicy", env, seed=seed, device="cpu", **kwargs)
-        t0 = time.perf_counter()
-        model.learn(total_timesteps=episodes * cfg.slots)
-        el = time.perf_counter() - t0
-    finally:
-        torch.set_num_threads(threads)
-        if flushing:
-            torch.set_flush_denormal(False)
-    done = model.num_timesteps // cfg.slots
-    return {"kind": kind, "num_envs": n_envs, "episodes": int(done), "elapsed_s": el, "episodes_per_s": done / el,
-            "env_steps_per_s": model.num_timesteps / el, "gradient_steps": int(model._n_updates),
-            "gradient_steps_per_episode": model._n_updates / max(done, 1)}
+        require_torchrl()
+        return train_torchrl_dqn
+    if library == "tianshou":
+        from ..rl.tianshou import require_tianshou, train_tianshou_dqn
+
+        require_tianshou()
+        return train_tianshou_dqn
+    raise SchedcpError(f"--libraries: unknown library {library!r}; expected {', '.join(RL_LIBRARIES)}")
 
 
-def bench_sb3(cache_root: Path, dataset: str = "synthetic-quick", episodes: int = 500, envs: int = 100,
-              algo: str = "dqn", reward: str = "label-free", repeats: int = 1, seed: int = 0) -> dict[str, Any]:
-    """SB3 (DQN or QR-DQN) on the single Gymnasium env vs on the batched VecEnv, same settings
-    (:func:`~schedcp_cli.rl.sb3.dqn_settings`: one gradient step per finished episode in both), and ``schedcp train``'s
-    DDQN on the same episodes, side by side in this process: episodes/s, median of ``repeats`` interleaved runs."""
-    from ..rl.sb3 import require_sb3
-
-    require_sb3()
-    if algo == "qrdqn":
-        try:
-            import sb3_contrib  # noqa: F401
-        except ImportError:
-            raise SchedcpError("--algo qrdqn needs sb3-contrib", hint='pip install -e ".[sb3]"') from None
-    elif algo != "dqn":
-        raise SchedcpError(f"--algo {algo}: expected dqn or qrdqn")
+def bench_rl(cache_root: Path, dataset: str = "synthetic-quick", libraries: tuple[str, ...] = RL_LIBRARIES,
+             episodes: int = 1000, envs: int = 100, algo: str = "dqn", reward: str = "label-free", repeats: int = 1,
+             seed: int = 0) -> dict[str, Any]:
+    """Each RL library's DQN at ``schedcp train``'s settings on its own single-env path and on the batched path
+    (``envs`` episodes per step), and ``schedcp train`` on the same number of episodes, side by side in this process,
+    runs interleaved (library by library, single then batched, then ``schedcp train``; ``repeats`` rounds): episodes/s
+    (median over rounds) and the batched / single ratio of each library. No run validates except ``schedcp train``
+    at its first and last episode (a timed run measures training alone). One gradient step per finished episode on
+    every path, so the paths differ in how episodes are stepped and collected only."""
     if episodes < 1 or envs < 1 or repeats < 1:
         raise SchedcpError("--episodes, --envs and --repeats must be at least 1")
+    trainers = {lib: _library_trainer(lib, algo) for lib in dict.fromkeys(libraries)}
     _, features, data = _load(cache_root, dataset, "train", None)
     features.close()
     if data.num_frames == 0:
         raise SchedcpError(f"{dataset}: the training split has no frames")
     cfg = EnvConfig(reward=reward)
-    runs: dict[str, list[dict[str, Any]]] = {"single": [], "batched": [], "schedcp_train": []}
+    runs: dict[str, list[dict[str, Any]]] = {f"{lib}_{path}": [] for lib in trainers for path in ("single", "batched")}
+    runs["schedcp_train"] = []
     for _ in range(repeats):
-        runs["single"].append(_sb3_learn("single", data, cfg, episodes, envs, algo, seed))
-        runs["batched"].append(_sb3_learn("batched", data, cfg, episodes, envs, algo, seed))
-        runs["schedcp_train"].append(bench_train(cache_root, dataset, episodes=episodes, reward=reward, threads=1))
+        for lib, train in trainers.items():
+            for path in ("single", "batched"):
+                r = train(data, cfg, episodes=episodes, seed=seed, envs=envs, single=path == "single")
+                runs[f"{lib}_{path}"].append(r)
+        runs["schedcp_train"].append(bench_train(cache_root, dataset, episodes=episodes, reward=reward, threads=1,
+                                                 val_every=episodes))
     med = {k: float(np.median([r["episodes_per_s"] for r in v])) for k, v in runs.items()}
-    return {"algo": algo, "reward": reward, "episodes": episodes, "envs": envs, "repeats": repeats, "seed": seed,
-            "single_episodes_per_s": med["single"], "batched_episodes_per_s": med["batched"],
-            "schedcp_train_episodes_per_s": med["schedcp_train"],
-            "ratio_batched_to_single": med["batched"] / med["single"],
-            "ratio_schedcp_train_to_batched": med["schedcp_train"] / med["batched"],
-            "runs": runs, "frames": int(data.num_frames)}
+    libs = {lib: {"single_episodes_per_s": med[f"{lib}_single"], "batched_episodes_per_s": med[f"{lib}_batched"],
+                  "ratio_batched_to_single": med[f"{lib}_batched"] / med[f"{lib}_single"],
+                  "gradient_steps": {p: runs[f"{lib}_{p}"][0]["gradient_steps"] for p in ("single", "batched")}}
+            for lib in trainers}
+    return {"libraries": libs, "schedcp_train_episodes_per_s": med["schedcp_train"], "algo": algo,
+            "reward": reward, "episodes": episodes, "envs": envs, "repeats": repeats, "seed": seed,
+            "frames": int(data.num_frames), "runs": runs}
 
 
 def bench_pretrain(cache_root: Path, dataset: str = "synthetic-quick", preset: str = "quick",
