@@ -83,10 +83,47 @@ def check_free_space(path: str | os.PathLike, need_bytes: float) -> None:
 HEADROOM_BYTES = 16 << 20  # what a large HDF5 writer keeps free while writing, to close the file cleanly
 
 
+_dataset_folders: list[Path] = []  # the dataset folders whose locks this process holds (absolute, not resolved)
+
+
+@contextlib.contextmanager
+def writing_in(folder: str | os.PathLike) -> Iterator[None]:
+    """While the block runs, every write under ``folder`` (:func:`atomic_path`, :func:`atomic_dir`) refuses a path
+    that passes through a symbolic link below it (:func:`check_no_links`). A stage's lock does this for its dataset
+    folder."""
+    _dataset_folders.append(Path(os.path.abspath(folder)))
+    try:
+        yield
+    finally:
+        _dataset_folders.pop()
+
+
+def check_no_links(path: str | os.PathLike, base: str | os.PathLike | None = None) -> Path:
+    """``path``, after checking that neither it nor any folder between ``base`` and it is a symbolic link (so that
+    nothing is written or embedded from outside ``base``): a one-line :class:`CacheError` naming the link otherwise.
+    Without ``base``, the innermost dataset folder of :func:`writing_in` that holds ``path`` (none: no check). The
+    dataset folder itself may be a link (a cache kept on another disk)."""
+    p = Path(os.path.abspath(path))
+    bases = [Path(os.path.abspath(base))] if base is not None else list(_dataset_folders)
+    inside = [b for b in bases if p == b or b in p.parents]
+    if not inside:
+        return Path(path)
+    b = max(inside, key=lambda x: len(x.parts))
+    cur = b
+    for part in p.relative_to(b).parts:
+        cur = cur / part
+        if cur.is_symlink():
+            raise CacheError(f"{cur}: a symbolic link inside the cache folder {b}; schedcp does not write or embed "
+                             "through links (it could reach a file outside the cache)",
+                             hint="replace the link by a real file or folder, or remove it")
+    return Path(path)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success rename it onto ``path``, on failure delete it."""
     path = Path(path)
+    check_no_links(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(path), suffix=".tmp", dir=path.parent)
@@ -114,6 +151,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
 def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary directory beside ``path``; on success swap it into place (old copy removed afterwards)."""
     path = Path(path)
+    check_no_links(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=_tmp_prefix(path), suffix=".tmp", dir=path.parent))
     os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; artifacts get the usual permissions

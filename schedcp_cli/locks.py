@@ -13,6 +13,7 @@ another (``schedcp demo``) may take both.
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import json
 import os
@@ -58,12 +59,13 @@ def artifact_lock(dataset_dir: str | os.PathLike, artifact: str, what: str, *, w
     A missing dataset folder is created only with ``create`` (the stage that makes it); without, nothing is locked
     (the stage fails on its missing inputs with its own message). Stale temporaries (of runs that were killed)
     anywhere in the dataset folder are removed once the lock is held."""
-    from .io import remove_stale_temporaries
+    from .io import check_no_links, remove_stale_temporaries, writing_in
 
     if not create and not Path(dataset_dir).is_dir():
         yield lock_path(Path(dataset_dir), artifact)
         return
     path = lock_path(Path(dataset_dir), artifact)
+    check_no_links(path, dataset_dir)  # a lock file (or .locks) that is a link would be truncated where it points
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -78,8 +80,10 @@ def artifact_lock(dataset_dir: str | os.PathLike, artifact: str, what: str, *, w
             _held[key] -= 1
         return
     try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o666)
     except OSError as exc:
+        if exc.errno == errno.ELOOP:  # made a link since the check above
+            check_no_links(path, dataset_dir)
         raise SchedcpError(f"{path}: cannot create the lock file ({exc.strerror})",
                            hint="is the cache folder writable?") from None
     try:
@@ -99,7 +103,8 @@ def artifact_lock(dataset_dir: str | os.PathLike, artifact: str, what: str, *, w
         _held[key] = 1
         try:
             remove_stale_temporaries(dataset_dir)
-            yield path
+            with writing_in(dataset_dir):  # no write of this stage goes through a link below the dataset folder
+                yield path
         finally:
             del _held[key]
             with contextlib.suppress(OSError):

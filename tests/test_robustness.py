@@ -770,3 +770,142 @@ def test_raw_is_not_private(tmp_path):
 def test_help_keeps_the_toml_table_names(cmd, table):
     r = runner.invoke(app, [cmd, "--help"], env={"COLUMNS": "200"})
     assert r.exit_code == 0 and table in r.output.replace("│", " "), r.output
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Links out of the cache: nothing is written or embedded through a symbolic link below the dataset folder
+# --------------------------------------------------------------------------------------------------------------------
+def _link_lock(root: Path, outside: Path) -> Path:
+    (root / DS / ".locks").mkdir(exist_ok=True)
+    link = root / DS / ".locks" / "eval.lock"
+    link.unlink(missing_ok=True)
+    link.symlink_to(outside / "precious.txt")
+    return link
+
+
+def _link_results(root: Path, outside: Path) -> Path:
+    shutil.rmtree(root / DS / "results")
+    (root / DS / "results").symlink_to(outside, target_is_directory=True)
+    return root / DS / "results"
+
+
+def _link_agent(root: Path, outside: Path) -> Path:
+    shutil.rmtree(root / DS / "agents" / "a")
+    (root / DS / "agents" / "a").symlink_to(outside, target_is_directory=True)
+    return root / DS / "agents" / "a"
+
+
+@pytest.mark.parametrize("make_link, args", [
+    (_link_lock, ["eval", "--bandwidth", "300kHz", "--methods", "round_robin", "--dataset", DS]),
+    (_link_results, ["eval", "--bandwidth", "300kHz", "--methods", "round_robin", "--dataset", DS]),
+    (_link_agent, ["train", "--episodes", "20", "--name", "a", "--dataset", DS]),
+], ids=["lock-file", "results-folder", "agent-folder"])
+def test_no_stage_writes_through_a_link_out_of_the_cache(cache, tmp_path, make_link, args):
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "precious.txt").write_text("precious")
+    link = make_link(cache, outside)
+    one_line_error(cli(cache, *args), str(link), "symbolic link")
+    assert sorted(p.name for p in outside.iterdir()) == ["precious.txt"]
+    assert (outside / "precious.txt").read_text() == "precious"
+
+
+def test_the_report_never_embeds_a_file_through_a_link(cache, tmp_path):
+    secret = tmp_path / "secret.png"
+    secret.write_bytes(b"\x89PNG not the cache's figure: SECRET")
+    fig = next((cache / DS / "figures").glob("ap_vs_bandwidth*.png"))
+    fig.unlink()
+    fig.symlink_to(secret)
+    one_line_error(cli(cache, "report", "--dataset", DS), str(fig), "symbolic link")
+    page = cache / DS / "report.html"
+    assert not page.exists() or b"SECRET" not in page.read_bytes()
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Silently wrong comparisons
+# --------------------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name, needle", [("max_rate", "the name of a built-in method"),
+                                          ("oracle", "the name of a built-in method"),
+                                          ("a,b", "may not hold ',' or '='")])
+def test_an_agent_cannot_take_a_name_that_eval_would_confuse(cache, name, needle):
+    one_line_error(cli(cache, "train", "--episodes", "10", "--name", name, "--dataset", DS), "--name", needle)
+    assert not (cache / DS / "agents" / name).exists()
+
+
+def test_an_agent_folder_named_like_a_builtin_never_replaces_it(cache):
+    args = ["eval", "--bandwidth", "300kHz", "--methods", "max_rate", "--dataset", DS]
+    ok(cli(cache, *args))
+    clean = json.loads((cache / DS / "results" / "eval.json").read_text())["methods"]["max_rate"]
+    shutil.copytree(cache / DS / "agents" / "a", cache / DS / "agents" / "max_rate")  # made by hand
+    ok(cli(cache, *args))
+    again = json.loads((cache / DS / "results" / "eval.json").read_text())["methods"]["max_rate"]
+    assert again == clean
+
+
+def test_an_agent_with_weights_that_are_not_finite_is_refused(cache):
+    ckpt = cache / DS / "agents" / "a" / "seed_0" / "checkpoint.pt"
+    payload = torch.load(ckpt, weights_only=True)
+    best = payload.get("best_online") or payload["state"]["best_online"]
+    first = next(iter(best))
+    best[first] = torch.full_like(best[first], float("nan"))
+    torch.save(payload, ckpt)
+    one_line_error(cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "a", "--dataset", DS),
+                   str(ckpt), "not finite")
+
+
+@pytest.mark.parametrize("option, needle", [("proportional_fair.beta=nan", "must be a finite number"),
+                                            ("proportional_fair.beta=-5", "must be > 0"),
+                                            ("proportional_fair.beta=2", "must be <= 1"),
+                                            ("proportional_fair.beta='x'", "expected a number"),
+                                            ("random.seed=1.5", "expected an integer")])
+def test_method_options_out_of_range_or_of_the_wrong_type(cache, option, needle):
+    name = option.split(".")[0]
+    one_line_error(cli(cache, "eval", "--bandwidth", "300kHz", "--methods", name, "--method-option", option,
+                       "--dataset", DS), f"{name}.", needle)
+
+
+PLUGIN = '''
+import sys
+import numpy as np
+
+
+class Bad:
+    name = "bad"
+
+    def __init__(self, how="float"):
+        self.how = how
+
+    def reset(self, env):
+        self.n = env.n
+        if self.how == "reset-raises":
+            raise RuntimeError("boom in reset")
+
+    def act(self, obs, info):
+        e = len(obs)
+        if self.how == "float":
+            return np.full(e, 0.9)
+        if self.how == "raises":
+            raise ValueError("boom in act")
+        if self.how == "exit":
+            sys.exit(0)
+        if self.how == "text":
+            return "zero"
+        if self.how == "short":
+            return np.zeros(e - 1, dtype=int) if e > 1 else np.zeros(2, dtype=int)
+        if self.how == "range":
+            return np.full(e, self.n)
+        return np.zeros(e, dtype=int)
+'''
+
+
+@pytest.mark.parametrize("how, needle", [("float", "non-integer action 0.9"), ("raises", "ValueError: boom in act"),
+                                         ("exit", "called sys.exit(0)"), ("text", "not integers"),
+                                         ("short", "returned shape"), ("range", "outside [0,"),
+                                         ("reset-raises", "RuntimeError: boom in reset")])
+def test_a_failing_plugin_is_one_line_naming_it(cache, tmp_path, monkeypatch, how, needle):
+    (tmp_path / "badplug.py").write_text(PLUGIN)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    sys.modules.pop("badplug", None)
+    r = cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "round_robin,badplug:Bad", "--method-option",
+            f"bad.how={how}", "--workers", "1", "--dataset", DS)
+    one_line_error(r, "method 'bad'", needle)

@@ -228,7 +228,7 @@ def test_bench_env_and_train_print_json(tiny_pipeline):
                             str(tiny_pipeline), "--dataset", "synthetic-tiny"])
     one_line_error(r, "--update fused,sgd")
     r = runner.invoke(app, ["bench", "disk", "--cache", str(tiny_pipeline)])
-    one_line_error(r, "expected env, train, sweep, sb3 or pretrain")
+    one_line_error(r, "expected env, train, sweep, rl or pretrain")
 
 
 def test_eval_refuses_features_of_another_detector(tiny_pipeline, tmp_path):

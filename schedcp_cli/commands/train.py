@@ -41,12 +41,13 @@ def train_command(
     from ..rl.agents import run_train
     from ..rl.ddqn import TrainConfig
     from ..rl.train_config import build_train_config
+    from ..scheduling.policies import validate_method_name
     from ..scheduling.rewards import LABEL_TERMS, check_reward_kind
 
     check_reward_kind(reward, "--reward")
     validate_name(dataset, "--dataset")
     if name is not None:
-        validate_name(name, "--name")
+        validate_method_name(name, "--name")
     check_number(seeds, "--seeds", minimum=1, integer=True)
     check_number(seed, "--seed", minimum=0, integer=True)
     check_number(threads, "--threads", minimum=0, integer=True)

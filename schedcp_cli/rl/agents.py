@@ -384,6 +384,10 @@ def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | No
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise CacheError(f"{d / 'checkpoint.pt'}: malformed agent checkpoint ({type(exc).__name__})",
                          hint="delete it and rerun `schedcp train`") from None
+    bad = [k for k, v in agent.online.state_dict().items() if not bool(v.isfinite().all())]
+    if bad:
+        raise CacheError(f"{d / 'checkpoint.pt'}: the agent's {weights} weights are not finite ({bad[0]} holds NaN "
+                         "or inf); they are not evaluated", hint="delete the agent and rerun `schedcp train`")
     state_options = cfg.get("env", cfg)  # stored_config: the run's fields at the top level (an "env" table also read)
     return DDQNPolicy(agent, name_dir.name, bool(state_options.get("time_feature", False)),
                       bool(state_options.get("lookahead_feature", False)))

@@ -21,7 +21,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 
 from ..errors import SchedcpError
 from ..scheduling.env import EnvConfig, SchedulingData

@@ -16,6 +16,7 @@ from ..config import check_number, from_dict, to_dict, validate_name
 from ..errors import SchedcpError
 from ..scheduling.channel import ChannelConfig
 from ..scheduling.env import EnvConfig, validate_env_config
+from ..scheduling.policies import validate_method_name
 from ..scheduling.rewards import RewardConfig, check_reward_kind
 from .ddqn import DDQNConfig, TrainConfig, validate_train_config
 
@@ -94,7 +95,7 @@ def validate_train_stage(cfg: TrainStageConfig) -> None:
     """Every option of a training in range before anything is read or allocated (one-line errors)."""
     check_reward_kind(cfg.env.reward, "--reward")
     validate_name(cfg.dataset, "--dataset")
-    validate_name(cfg.agent_name, "--name")
+    validate_method_name(cfg.agent_name, "--name")
     check_number(cfg.env.seed, "--seed", minimum=0, integer=True)
     validate_env_config(cfg.env)
     if cfg.train.episodes < 1:

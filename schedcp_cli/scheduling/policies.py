@@ -107,6 +107,9 @@ class RandomPolicy(BasePolicy):
     name = "random"
 
     def __init__(self, seed: int = 0):
+        from ..config import check_number
+
+        check_number(seed, "--method-option random.seed", minimum=0, maximum=2 ** 63 - 1, integer=True)
         self.seed = seed
 
     def reset(self, env):
@@ -124,7 +127,10 @@ class ProportionalFair(BasePolicy):
     name = "proportional_fair"
 
     def __init__(self, beta: float = 0.1):
-        self.beta = beta
+        from ..config import check_number
+
+        check_number(beta, "--method-option proportional_fair.beta", minimum=0.0, exclusive=True, maximum=1.0)
+        self.beta = float(beta)
 
     def reset(self, env):
         super().reset(env)
@@ -165,6 +171,33 @@ BUILTIN: dict[str, type] = {
 }
 BOUNDS = ("no_collab", "full_collab")
 PAPER_BASELINES = ("nearest", "round_robin", "max_rate")
+REFERENCE = "oracle"  # the label-aware reference (scheduling/oracle.py)
+RESERVED_NAMES = (*BUILTIN, *BOUNDS, REFERENCE)  # method names no trained agent or plug-in alias may take
+
+
+def validate_method_name(name: Any, option: str) -> str:
+    """A name a trained agent or a plug-in alias may take: one path component (:func:`~schedcp_cli.config.
+    validate_name`) without the separators of ``--methods`` lists and aliases (``,`` ``=``), and not a built-in
+    method's name (it would shadow that method in every comparison)."""
+    from ..config import validate_name
+
+    validate_name(name, option)
+    if "," in name or "=" in name:
+        raise SchedcpError(f"{option} {name!r}: a method name may not hold ',' or '=' (they separate --methods "
+                           "entries and aliases)")
+    if name in RESERVED_NAMES:
+        raise SchedcpError(f"{option} {name!r}: the name of a built-in method; a trained agent or plug-in of that "
+                           "name would replace it in every comparison", hint=f"choose another name, e.g. {name}_2")
+    return name
+
+
+def names_agent(name: str, agents_dir: Any) -> bool:
+    """Whether a ``--methods`` entry means the trained agent under ``agents_dir``: a plain name (no alias, no
+    import path) that is not a built-in method's, with a folder there."""
+    from pathlib import Path
+
+    return (name not in RESERVED_NAMES and split_alias(name)[0] is None and ":" not in name
+            and (Path(agents_dir) / name).is_dir())
 
 
 def split_alias(spec: str) -> tuple[str | None, str]:

@@ -26,17 +26,51 @@ class RolloutResult:
     csi_rates_all: np.ndarray | None = None  # (E, T, N) every link's rate at its CSI sample h^{t,0} (Mbps), when recorded
 
 
+def _call(policy: Any, method: str, *args: Any) -> Any:
+    """``policy.<method>(*args)``; whatever the scheduler raises, ``sys.exit`` included, as one line naming it."""
+    try:
+        return getattr(policy, method)(*args)
+    except SchedcpError:
+        raise
+    except SystemExit as exc:
+        raise SchedcpError(f"method '{getattr(policy, 'name', policy)}': {method}() called sys.exit({exc.code!r})",
+                           hint="a scheduler returns actions; it does not end the evaluation") from None
+    except Exception as exc:
+        raise SchedcpError(f"method '{getattr(policy, 'name', policy)}': {method}() raised "
+                           f"{type(exc).__name__}: {exc}") from None
+
+
+def checked_actions(actions: Any, policy: Any, episodes: int, n: int) -> np.ndarray:
+    """The actions a scheduler's ``act`` returned as (E,) int64, or a one-line error: an array of E integers in
+    [0, N) (integer-valued floats are accepted; 1.9 is refused, never truncated)."""
+    label = f"method '{getattr(policy, 'name', policy)}'"
+    hint = f"act() must return {episodes} integers in [0, {n}), one per episode"
+    try:
+        a = np.asarray(actions)
+    except Exception:
+        raise SchedcpError(f"{label}: act() returned {type(actions).__name__}, not an array", hint=hint) from None
+    if a.dtype == bool or not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
+        raise SchedcpError(f"{label}: act() returned {type(actions).__name__} of {a.dtype}, not integers", hint=hint)
+    if a.shape != (episodes,):
+        raise SchedcpError(f"{label}: act() returned shape {a.shape}, expected ({episodes},)", hint=hint)
+    if np.issubdtype(a.dtype, np.floating):
+        bad = ~np.isfinite(a) | (a != np.round(a))
+        if bad.any():
+            raise SchedcpError(f"{label}: act() returned the non-integer action {a[bad][0].item()!r}", hint=hint)
+    if (a < 0).any() or (a >= n).any():
+        raise SchedcpError(f"{label}: act() returned the action {a[(a < 0) | (a >= n)][0].item()!r}, outside [0, {n})",
+                           hint=hint)
+    return a.astype(np.int64)
+
+
 def rollout(env: SchedulingEnv, policy: Any, frames: np.ndarray, record: bool = False) -> RolloutResult:
     """Run ``policy`` on one episode per frame (all at once) and collect what eval and the case study need."""
     obs, info = env.reset(frames)
-    policy.reset(env)
+    _call(policy, "reset", env)
     remaining = [env.remaining_priority_squared().sum(-1)] if record else None
     done = False
     while not done:
-        a = np.asarray(policy.act(obs, info), dtype=np.int64)
-        if a.shape != (len(frames),) or (a < 0).any() or (a >= env.n).any():
-            raise SchedcpError(f"method '{getattr(policy, 'name', policy)}' returned invalid actions {a[:8]}...",
-                               hint=f"act() must return ints in [0, {env.n}) of shape (E,)")
+        a = checked_actions(_call(policy, "act", obs, info), policy, len(frames), env.n)
         obs, _, done, info = env.step(a)
         if record:
             remaining.append(env.remaining_priority_squared().sum(-1))

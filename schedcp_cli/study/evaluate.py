@@ -19,7 +19,8 @@ from ..config import DEFAULT_BANDWIDTHS, parse_bandwidths_khz
 from ..scheduling.env import EnvConfig, SchedulingEnv, validate_interval
 from ..errors import SchedcpError
 from ..scheduling.oracle import OracleConfig, oracle_rollout, validate_oracle
-from ..scheduling.policies import BOUNDS, BUILTIN, PAPER_BASELINES, load_policy, method_label, split_alias
+from ..scheduling.policies import (BOUNDS, BUILTIN, PAPER_BASELINES, load_policy, method_label, names_agent, split_alias,
+                                   validate_method_name)
 from ..paths import DatasetDir
 from .evaluate_names import eval_suffix, load_test_evaluations
 from ..progress import NullProgress
@@ -86,13 +87,16 @@ def resolve_methods(requested: list[str] | None, agents_dir: Path) -> list[str]:
         alias, target = split_alias(m)
         if ":" in target:
             method_label(m)  # imports the class: a bad import path fails here, before any work
-        validate_name(alias if alias is not None else (m if ":" not in m else "plugin"), "--methods")
+        if alias is not None:
+            validate_method_name(alias, "--methods")  # an alias may not shadow a built-in method
+        elif ":" not in m:
+            validate_name(m, "--methods")
         if m in LEARNED and m not in trained:
             reward = "label-free" if m == "schedcp" else "label"
             raise SchedcpError(f"--methods {m}: no trained agent in {agents_dir / m}",
                                hint=f"run `schedcp train --reward {reward}` first")
         if m not in BUILTIN and m not in REFERENCES and m not in LEARNED and ":" not in m and split_alias(m)[0] is None:
-            if (agents_dir / m).is_dir():
+            if names_agent(m, agents_dir):
                 out.append(m)
                 continue
             load_policy(m)  # raises the one-line unknown-method error
@@ -338,7 +342,7 @@ def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress
     check_method_options(methods, cfg.method_options)  # distinct names, options only for methods that take them
     names = {m: m if m in REFERENCES else method_label(m) for m in methods}  # results go by each method's name
     for m in methods:  # a missing agent seed is reported before any work starts
-        if m not in REFERENCES and split_alias(m)[0] is None and ":" not in m and (agents_dir / m).is_dir():
+        if names_agent(m, agents_dir):
             for si in range(cfg.seeds):
                 _make_policy(m, agents_dir, cfg.first_seed + si, features.num_collaborators, cfg.agent_weights,
                              fpath.name)
@@ -494,7 +498,7 @@ def varies_by_seed(spec: str, agents_dir: Path, options: dict[str, Any] | None =
     if target in BUILTIN or target in REFERENCES:
         return False
     if ":" not in target:
-        return (agents_dir / target).is_dir()
+        return names_agent(target, agents_dir)
     from ..scheduling.policies import _accepts, _import_class
 
     cls = _import_class(target)
@@ -648,7 +652,7 @@ def _make_policy(name: str, agents_dir: Path, seed: int, num_collaborators: int,
                  features_file: str | None = None, options: dict[str, dict[str, Any]] | None = None):
     """A built-in or imported scheduler (with its ``options``, the evaluation seed passed on), or a trained agent
     (its ``weights``; refused when trained on another features cache than ``features_file``)."""
-    if split_alias(name)[0] is None and ":" not in name and (agents_dir / name).is_dir():
+    if names_agent(name, agents_dir):
         from ..rl.agents import load_agent_policy
 
         return load_agent_policy(agents_dir / name, seed=seed, num_collaborators=num_collaborators, weights=weights,

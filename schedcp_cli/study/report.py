@@ -35,6 +35,7 @@ NAMES = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "max_rate": "Max Rate
 @dataclass
 class Report:
     blocks: list[tuple]
+    base: Path | None = None  # the dataset folder: a figure embedded from it may not pass through a link
 
     def h(self, level: int, text: str) -> None:
         self.blocks.append(("h", level, text))
@@ -79,6 +80,10 @@ class Report:
                 rows = "".join("<tr>" + "".join(f"<td>{_inline(c)}</td>" for c in r) + "</tr>" for r in b[2])
                 body.append(f"<table><thead><tr>{head}</tr></thead><tbody>{rows}</tbody></table>")
             elif b[0] == "img":
+                from ..io import check_no_links
+
+                if self.base is not None:  # a link would embed (and share) a file from outside the cache
+                    check_no_links(b[1], self.base)
                 data = base64.b64encode(b[1].read_bytes()).decode()
                 body.append(f"<figure><img src=\"data:image/png;base64,{data}\" alt=\"{html.escape(b[2])}\">"
                             f"<figcaption>{_inline(b[2])}</figcaption></figure>")
@@ -143,7 +148,7 @@ def _gain(a: float | None, b: float | None) -> tuple[str, str]:
 # --------------------------------------------------------------------------------------------------------------------
 def build_report(ddir: Path) -> Report:
     """Assemble the report's blocks from the artifacts under ``ddir`` (cache/<dataset>)."""
-    r = Report([])
+    r = Report([], base=ddir)
     res, fig = ddir / "results", ddir / "figures"
     pre, pt, ev = _load(res / "preprocess.json"), _load(res / "pretrain.json"), _load(res / "eval.json")
     demo = _load(res / "demo.json")
