@@ -38,6 +38,9 @@ def check_number(value: Any, option: str, *, minimum: float | None = None, exclu
                  maximum: float | None = None, integer: bool = False) -> None:
     """A finite number (an int when ``integer``) within [minimum, maximum] ((minimum, ...] when ``exclusive``);
     otherwise a one-line error naming ``option``."""
+    def show(x: Any) -> str:
+        return str(x) if isinstance(x, int) else f"{x:g}"
+
     kind = "an integer" if integer else "a number"
     ok_type = isinstance(value, int) if integer else isinstance(value, (int, float))
     if isinstance(value, bool) or not ok_type:
@@ -45,9 +48,9 @@ def check_number(value: Any, option: str, *, minimum: float | None = None, exclu
     if not math.isfinite(value):
         raise SchedcpError(f"{option} = {value}: must be a finite number")
     if minimum is not None and (value <= minimum if exclusive else value < minimum):
-        raise SchedcpError(f"{option} = {value:g}: must be {'>' if exclusive else '>='} {minimum:g}")
+        raise SchedcpError(f"{option} = {show(value)}: must be {'>' if exclusive else '>='} {show(minimum)}")
     if maximum is not None and value > maximum:
-        raise SchedcpError(f"{option} = {value:g}: must be <= {maximum:g}")
+        raise SchedcpError(f"{option} = {show(value)}: must be <= {show(maximum)}")
 
 
 def resolve_cache_root(cache: str | os.PathLike | None = None) -> Path:
@@ -113,6 +116,78 @@ class PreprocessConfig:
     z_range_m: tuple[float, float] = (-1.0, 4.0)  # ego body frame, ground at z = 0
     min_points_visible: int = 5  # a GT box holding fewer of an agent's points is hidden from that agent
     world: WorldConfig = field(default_factory=WorldConfig)
+
+
+MAX_SEED = 2 ** 32 - 1  # every seed (world, channel, training, evaluation): what numpy and torch take everywhere
+MAX_SCENES = 10_000  # per split: a world larger than this is a typo, refused before anything is generated
+MAX_COLLABORATORS = 16
+
+
+def _check_range(pair: Any, option: str, *, minimum: float, maximum: float, integer: bool = False,
+                 strict: bool = False) -> None:
+    """A (low, high) pair of finite numbers in [minimum, maximum] with low <= high (low < high when ``strict``)."""
+    if not isinstance(pair, (tuple, list)) or len(pair) != 2:
+        raise SchedcpError(f"{option} = {pair!r}: expected [low, high]")
+    for i, v in enumerate(pair):
+        check_number(v, f"{option}[{i}]", minimum=minimum, maximum=maximum, integer=integer)
+    if pair[0] > pair[1] or (strict and pair[0] == pair[1]):
+        raise SchedcpError(f"{option} = [{pair[0]:g}, {pair[1]:g}]: the low end must be "
+                           f"{'below' if strict else 'at most'} the high end")
+
+
+def validate_world_config(w: WorldConfig, where: str = "[preprocess.world]") -> None:
+    """Every setting of the synthetic world in range before anything is generated (one-line errors naming it)."""
+    check_number(w.seed, f"{where}.seed", minimum=0, maximum=MAX_SEED, integer=True)
+    check_number(w.train_scenes, f"{where}.train_scenes", minimum=1, maximum=MAX_SCENES, integer=True)
+    check_number(w.val_scenes, f"{where}.val_scenes", minimum=0, maximum=MAX_SCENES, integer=True)
+    check_number(w.test_scenes, f"{where}.test_scenes", minimum=1, maximum=MAX_SCENES, integer=True)
+    check_number(w.frames_per_scene, f"{where}.frames_per_scene", minimum=1, maximum=10_000, integer=True)
+    for name in ("max_train_frames", "max_test_frames"):
+        if getattr(w, name) is not None:
+            check_number(getattr(w, name), f"{where}.{name}", minimum=1, integer=True)
+    check_number(w.num_cavs, f"{where}.num_cavs", minimum=0, maximum=MAX_COLLABORATORS, integer=True)
+    if w.num_cavs == 0 and not w.rsu:
+        raise SchedcpError(f"{where}: no collaborator (num_cavs = 0 and rsu = false); nothing to schedule")
+    _check_range(w.moving_vehicles, f"{where}.moving_vehicles", minimum=0, maximum=500, integer=True)
+    _check_range(w.parked_vehicles, f"{where}.parked_vehicles", minimum=0, maximum=500, integer=True)
+    _check_range(w.speed_kmh, f"{where}.speed_kmh", minimum=0.0, maximum=250.0)
+    _check_range(w.lanes_per_direction, f"{where}.lanes_per_direction", minimum=1, maximum=4, integer=True)
+    check_number(w.parking_lane_prob, f"{where}.parking_lane_prob", minimum=0.0, maximum=1.0)
+    check_number(w.keyframe_hz, f"{where}.keyframe_hz", minimum=0.0, exclusive=True, maximum=100.0)
+    lid, lw = w.lidar, f"{where}.lidar"
+    check_number(lid.beams, f"{lw}.beams", minimum=1, maximum=256, integer=True)
+    _check_range((lid.fov_down_deg, lid.fov_up_deg), f"{lw}.[fov_down_deg, fov_up_deg]", minimum=-90.0,
+                 maximum=90.0, strict=True)
+    check_number(lid.azimuth_step_deg, f"{lw}.azimuth_step_deg", minimum=0.01, maximum=45.0)
+    check_number(lid.max_range_m, f"{lw}.max_range_m", minimum=0.0, exclusive=True, maximum=1000.0)
+    check_number(lid.range_noise_m, f"{lw}.range_noise_m", minimum=0.0, maximum=10.0)
+    check_number(lid.dropout, f"{lw}.dropout", minimum=0.0, maximum=0.99)
+
+
+def validate_preprocess_config(cfg: "PreprocessConfig", where: str = "[preprocess]") -> None:
+    """Every preprocessing setting (and, for the synthetic world, every world setting) in range before any work."""
+    validate_name(cfg.dataset, "--dataset")
+    check_number(cfg.max_collaborators, f"{where}.max_collaborators", minimum=1, maximum=MAX_COLLABORATORS,
+                 integer=True)
+    check_number(cfg.bev_range_m, f"{where}.bev_range_m", minimum=0.0, exclusive=True, maximum=500.0)
+    _check_range(cfg.z_range_m, f"{where}.z_range_m", minimum=-100.0, maximum=100.0, strict=True)
+    check_number(cfg.min_points_visible, f"{where}.min_points_visible", minimum=0, maximum=100_000, integer=True)
+    if cfg.dataroot is None:
+        validate_world_config(cfg.world, f"{where}.world")
+
+
+def overlay(obj: Any, table: dict[str, Any], where: str) -> Any:
+    """``obj`` (a dataclass, e.g. a preset's config) with the keys of ``table`` set on it, nested tables onto nested
+    dataclasses (so that a TOML table changes only what it names, whatever preset it is applied to)."""
+    if not isinstance(table, dict):
+        raise SchedcpError(f"{where}: expected a table, got {type(table).__name__}")
+    for key, value in table.items():
+        current = getattr(obj, key, None) if key in {f.name for f in dataclasses.fields(obj)} else None
+        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+            overlay(current, value, f"{where}.{key}")
+        else:
+            set_field(obj, key, value, where)
+    return obj
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -254,6 +329,17 @@ def _has_default(f: dataclasses.Field) -> bool:
     return f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING  # type: ignore[misc]
 
 
+MAX_TOML_DEPTH = 16  # tables and arrays within each other: every config of this package needs 4 at most
+
+
+def _nesting(value: Any, limit: int = MAX_TOML_DEPTH + 1) -> int:
+    """How deeply tables and arrays nest in ``value`` (counted up to ``limit``)."""
+    if limit <= 0 or not isinstance(value, (dict, list)):
+        return 0
+    items = value.values() if isinstance(value, dict) else value
+    return 1 + max((_nesting(v, limit - 1) for v in items), default=0)
+
+
 def load_toml(path: str | os.PathLike, sections: tuple[str, ...] | None = None) -> dict[str, Any]:
     """Read a TOML config; ``sections``: the top-level tables this command reads (any other is refused, as a
     misspelt key is)."""
@@ -266,8 +352,12 @@ def load_toml(path: str | os.PathLike, sections: tuple[str, ...] | None = None) 
         raise SchedcpError(f"{path}: not UTF-8 text (byte {exc.start})", hint="save the TOML file as UTF-8") from None
     except tomllib.TOMLDecodeError as exc:
         raise SchedcpError(f"{path}: invalid TOML: {exc}") from None
+    except RecursionError:
+        raise SchedcpError(f"{path}: values nested too deeply (at most {MAX_TOML_DEPTH} levels)") from None
     except OSError as exc:
         raise SchedcpError(f"{path}: cannot read the config file ({exc.strerror})") from None
+    if _nesting(doc) > MAX_TOML_DEPTH:
+        raise SchedcpError(f"{path}: values nested too deeply (at most {MAX_TOML_DEPTH} levels)")
     if sections is not None:
         for key, value in doc.items():
             if key not in sections:

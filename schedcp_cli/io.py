@@ -57,6 +57,38 @@ def is_disk_full(exc: BaseException, where: str | os.PathLike | None = None) -> 
     return False
 
 
+def file_size_limit() -> int | None:
+    """This process's file-size limit in bytes (``ulimit -f``), or None when there is none."""
+    try:
+        import resource
+
+        soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    except (ImportError, OSError, ValueError):
+        return None
+    return None if soft == resource.RLIM_INFINITY or soft < 0 else int(soft)
+
+
+def hit_file_size_limit(exc: BaseException, written: str | os.PathLike | None = None) -> bool:
+    """A write failed on the file-size limit: EFBIG, or (for writers that do not say why, torch's zip writer) the
+    file ``written`` has reached the limit."""
+    if isinstance(exc, OSError) and exc.errno == errno.EFBIG:
+        return True
+    limit = file_size_limit()
+    if limit is None or written is None or not isinstance(exc, (OSError, RuntimeError)):
+        return False
+    try:
+        return os.path.getsize(written) >= limit - LOW_SPACE_BYTES
+    except OSError:
+        return False
+
+
+def file_size_error(path: Path) -> CacheError:
+    limit = file_size_limit()
+    shown = f" of {limit / 2**20:.1f} MiB" if limit is not None else ""
+    return CacheError(f"{path}: the file-size limit{shown} (ulimit -f) stopped writing it (nothing half-written was "
+                      "kept)", hint="raise the limit (ulimit -f unlimited) and rerun the command")
+
+
 def disk_full_error(path: Path) -> CacheError:
     return CacheError(f"{path}: no space left on device while writing it (nothing half-written was kept)",
                       hint="free some disk space and rerun the command")
@@ -73,6 +105,14 @@ def check_free_space(path: str | os.PathLike, need_bytes: float) -> None:
         free = shutil.disk_usage(folder).free
     except OSError:
         return
+    limit = file_size_limit()
+    if limit is not None:
+        try:
+            size = os.path.getsize(path)
+        except OSError:
+            size = 0
+        if size + need_bytes > limit:  # HDF5 does not recover from EFBIG either: stop while the file can close
+            raise file_size_error(artifact_of(path))
     if free < need_bytes:
         path = artifact_of(path)
         raise CacheError(f"{path}: no space left on device for it ({free / 2**20:.0f} MiB free, about "
@@ -140,8 +180,11 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         os.replace(tmp_path, path)
     except BaseException as exc:
         full = is_disk_full(exc, path.parent)  # before the temporary is removed (which frees its space)
+        too_big = hit_file_size_limit(exc, tmp_path)
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
+        if too_big:
+            raise file_size_error(path) from None
         if full:
             raise disk_full_error(path) from None
         raise
@@ -168,6 +211,8 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     except BaseException as exc:
         full = is_disk_full(exc, path.parent)  # before the temporary is removed (which frees its space)
         shutil.rmtree(tmp, ignore_errors=True)
+        if hit_file_size_limit(exc):
+            raise file_size_error(path) from None
         if full:
             raise disk_full_error(path) from None
         raise

@@ -125,7 +125,7 @@ def test_config_errors_are_one_line(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[preprocess]\nbev_range = 30\n")
     r = runner.invoke(app, ["preprocess", "--config", str(bad), "--cache", str(tmp_path)])
-    assert r.exit_code != 0 and "unknown key(s) bev_range" in " ".join(r.output.split())
+    assert r.exit_code != 0 and "unknown key 'bev_range'" in " ".join(r.output.split())
     bad.write_text("[preprocess\n")
     r = runner.invoke(app, ["preprocess", "--config", str(bad), "--cache", str(tmp_path)])
     assert r.exit_code != 0 and "invalid TOML" in r.output and "Traceback" not in r.output

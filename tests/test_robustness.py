@@ -909,3 +909,99 @@ def test_a_failing_plugin_is_one_line_naming_it(cache, tmp_path, monkeypatch, ho
     r = cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "round_robin,badplug:Bad", "--method-option",
             f"bad.how={how}", "--workers", "1", "--dataset", DS)
     one_line_error(r, "method 'bad'", needle)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Settings refused before any work: the world, sizes without a bound, nesting, the preset a config applies to
+# --------------------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("line, needle", [
+    ("lidar = { beams = 0 }", "lidar.beams = 0: must be >= 1"),
+    ("lidar = { max_range_m = nan }", "lidar.max_range_m = nan: must be a finite number"),
+    ("lidar = { dropout = 1.5 }", "lidar.dropout = 1.5: must be <= 0.99"),
+    ("lidar = { azimuth_step_deg = 0.0 }", "lidar.azimuth_step_deg = 0: must be >= 0.01"),
+    ("lidar = { fov_up_deg = -30.0 }", "the low end must be below the high end"),
+    ("train_scenes = -3", "train_scenes = -3: must be >= 1"),
+    ("keyframe_hz = 0.0", "keyframe_hz = 0: must be > 0"),
+    ("speed_kmh = [30.0, 10.0]", "speed_kmh = [30, 10]: the low end must be at most the high end"),
+    ("speed_kmh = [0.0, inf]", "speed_kmh[1] = inf: must be a finite number"),
+    ("num_cavs = 0\nrsu = false", "no collaborator"),
+    ("seed = 100000000000000000000", "seed = 100000000000000000000: must be <= 4294967295"),
+])
+def test_world_settings_out_of_range_are_refused_before_anything_is_written(tmp_path, line, needle):
+    cfg = tmp_path / "w.toml"
+    cfg.write_text(f"[preprocess.world]\n{line}\n")
+    root = tmp_path / "cache"
+    one_line_error(cli(root, "preprocess", "--preset", "tiny", "--config", str(cfg)), needle)
+    assert not (root / DS / "frames.h5").exists() and not (root / DS / "raw").exists()
+
+
+def test_reversed_z_range_is_refused(tmp_path):
+    cfg = tmp_path / "z.toml"
+    cfg.write_text("[preprocess]\nz_range_m = [4.0, -1.0]\n")
+    one_line_error(cli(tmp_path / "cache", "preprocess", "--preset", "tiny", "--config", str(cfg)),
+                   "z_range_m = [4, -1]: the low end must be below the high end")
+
+
+def test_a_config_changes_only_what_it_names_on_the_chosen_preset(tmp_path):
+    cfg = tmp_path / "seed.toml"
+    cfg.write_text("[preprocess.world]\nseed = 3\n")
+    root = tmp_path / "cache"
+    ok(cli(root, "preprocess", "--preset", "tiny", "--config", str(cfg)))
+    frames = json.loads((root / DS / "results" / "preprocess.json").read_text())["frames"]
+    assert frames == {"train": 6, "val": 3, "test": 3}  # the tiny world (2 + 1 + 1 scenes of 3), not the quick one
+
+
+@pytest.mark.parametrize("text", ["[train]\nx = " + "[" * 3000 + "]" * 3000,
+                                  "[train]\nx = " + "{a=" * 3000 + "1" + "}" * 3000,
+                                  "[train]\nx = " + "[" * 40 + "]" * 40])
+def test_toml_nested_too_deeply_is_one_line(cache, tmp_path, text):
+    cfg = tmp_path / "deep.toml"
+    cfg.write_text(text)
+    one_line_error(cli(cache, "train", "--config", str(cfg), "--dataset", DS), str(cfg), "nested too deeply")
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["train", "--episodes", "10", "--seed", "100000000000000000000000"], "--seed = 100000000000000000000000"),
+    (["eval", "--bandwidth", "300kHz", "--methods", "round_robin", "--oracle-beam", "100000000"],
+     "--oracle-beam = 100000000: must be <= 4096"),
+    (["eval", "--bandwidth", "300kHz", "--methods", "round_robin", "--bits-per-cell", "1e-300"],
+     "channel.bits_per_cell = 1e-300: must be >= 1"),
+])
+def test_sizes_without_an_upper_bound_are_refused(cache, args, needle):
+    one_line_error(cli(cache, *args, "--dataset", DS), needle)
+
+
+def test_an_enormous_q_network_is_refused_before_it_is_allocated(cache, tmp_path):
+    cfg = tmp_path / "wide.toml"
+    cfg.write_text("[ddqn]\nhidden = [100000000, 1, 1]\n")
+    one_line_error(cli(cache, "train", "--config", str(cfg), "--episodes", "10", "--dataset", DS),
+                   "ddqn.hidden[0] = 100000000: must be <= 65536")
+
+
+def _file_size_limit(kib: int):
+    import resource
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (kib * 1024, resource.RLIM_INFINITY))
+    return limit
+
+
+@pytest.mark.parametrize("stage, kib", [("preprocess", 200), ("pretrain", 150), ("pretrain", 1000)])
+def test_a_file_size_limit_is_one_line_and_keeps_the_old_artifacts(cache, tmp_path, stage, kib):
+    """``ulimit -f``: the write that meets it stops with one line, nothing half-written is left, and the previous
+    frames cache (or features cache) is still there (150 KiB stops pretrain at its checkpoint, 1 MiB at its
+    features)."""
+    if stage == "preprocess":
+        root = tmp_path / "fresh"
+        args = ["preprocess", "--preset", "tiny"]
+    else:
+        root = cache
+        args = ["pretrain", "--preset", "tiny", "--dataset", DS, "--seed", "5", "--epochs", "1", "--max-steps", "2"]
+    before = sorted(p.name for p in (root / DS).glob("*.h5")) if root.exists() else []
+    p = subprocess.run([*SCHEDCP, *args, "--cache", str(root)], cwd=REPO, env=env(), capture_output=True, text=True,
+                       preexec_fn=_file_size_limit(kib), timeout=600)
+    out = p.stdout + p.stderr
+    assert p.returncode == 2, out
+    assert "Traceback" not in out and "the file-size limit" in out and "(ulimit -f)" in out, out
+    assert not list((root / DS).rglob("*.tmp")), list((root / DS).rglob("*.tmp"))
+    assert sorted(p.name for p in (root / DS).glob("*.h5")) == before

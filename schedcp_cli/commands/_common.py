@@ -45,7 +45,7 @@ def handle_errors(fn: F) -> F:
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        from ..io import is_disk_full
+        from ..io import hit_file_size_limit, is_disk_full
 
         try:
             return fn(*args, **kwargs)
@@ -58,7 +58,10 @@ def handle_errors(fn: F) -> F:
             if STATE.debug:
                 raise
             name = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
-            if is_disk_full(exc):
+            if hit_file_size_limit(exc):
+                print_error(SchedcpError(f"{name}the file-size limit (ulimit -f) stopped a write (nothing "
+                                         "half-written was kept)", hint="raise the limit and rerun the command"))
+            elif is_disk_full(exc):
                 print_error(SchedcpError(f"{name}no space left on device (nothing half-written was kept)",
                                          hint="free some disk space and rerun the command"))
             elif isinstance(exc, PermissionError) and name:

@@ -8,8 +8,7 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from ..config import PRESETS, from_dict, load_toml, preprocess_preset, resolve_cache_root, PreprocessConfig
-from ..errors import SchedcpError
+from ..config import PRESETS, load_toml, overlay, preprocess_preset, resolve_cache_root
 from ._common import CacheOption, WaitOption, console, console_err, handle_errors
 
 
@@ -32,12 +31,7 @@ def preprocess_command(
     cfg = preprocess_preset(preset)  # an unknown preset is a one-line error
     if config is not None:
         table = load_toml(config, sections=("preprocess",)).get("preprocess", {})
-        base = from_dict(PreprocessConfig, table, where=f"{config} [preprocess]")
-        if "world" not in table:
-            base.world = cfg.world
-        if "dataset" not in table:
-            base.dataset = cfg.dataset
-        cfg = base
+        cfg = overlay(cfg, table, f"{config} [preprocess]")  # onto the preset: a table changes what it names only
     if dataroot is not None:
         cfg.dataroot = str(dataroot)
         cfg.version = version
@@ -46,8 +40,6 @@ def preprocess_command(
         cfg.dataset = dataset
     if seed is not None:
         cfg.world.seed = seed
-    if isinstance(cfg.max_collaborators, int) and cfg.max_collaborators < 1:
-        raise SchedcpError("max_collaborators must be at least 1")
     root = resolve_cache_root(cache)
     with RichProgress(console) as progress:
         result = run_preprocess(cfg, root, force=force, progress=progress, wait=wait,

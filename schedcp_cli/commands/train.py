@@ -9,7 +9,7 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from ..config import check_number, from_dict, load_toml, parse_bandwidths_khz, resolve_cache_root, validate_name
+from ..config import MAX_SEED, check_number, from_dict, load_toml, parse_bandwidths_khz, resolve_cache_root, validate_name
 from ..errors import SchedcpError
 from ._common import CacheOption, WaitOption, console, console_err, handle_errors
 
@@ -48,8 +48,8 @@ def train_command(
     validate_name(dataset, "--dataset")
     if name is not None:
         validate_method_name(name, "--name")
-    check_number(seeds, "--seeds", minimum=1, integer=True)
-    check_number(seed, "--seed", minimum=0, integer=True)
+    check_number(seeds, "--seeds", minimum=1, maximum=1000, integer=True)
+    check_number(seed, "--seed", minimum=0, maximum=MAX_SEED - seeds + 1, integer=True)
     check_number(threads, "--threads", minimum=0, integer=True)
     if episodes is not None:
         check_number(episodes, "--episodes", minimum=1, integer=True)

@@ -187,13 +187,10 @@ def run_preprocess(cfg: PreprocessConfig, cache_root: str | Path = "cache", *, f
                    progress=None, wait: bool = False, on_wait=None) -> PreprocessResult:
     """Build (or reuse) ``<cache_root>/<dataset>/frames.h5`` and ``results/preprocess.json`` (the dataset's frames
     cache is locked meanwhile: a second run fails at once, or waits with ``wait``)."""
-    from ..config import check_number, validate_name
+    from ..config import validate_preprocess_config
     from ..locks import artifact_lock
 
-    validate_name(cfg.dataset, "--dataset")
-    check_number(cfg.max_collaborators, "max_collaborators", minimum=1, integer=True)
-    check_number(cfg.bev_range_m, "bev_range_m", minimum=0.0, exclusive=True)
-    check_number(cfg.min_points_visible, "min_points_visible", minimum=0, integer=True)
+    validate_preprocess_config(cfg)  # every setting in range before anything is generated or read
     ddir = dataset_dir(Path(cache_root), cfg.dataset)
     with artifact_lock(ddir, "preprocess", str(ddir / "frames.h5"), wait=wait, on_wait=on_wait, create=True):
         return _run_preprocess(cfg, ddir, force=force, progress=progress)

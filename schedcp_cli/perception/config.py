@@ -136,14 +136,14 @@ def pretrain_preset(name: str, **overrides: Any) -> PretrainConfig:
 
 def validate_pretrain_config(cfg: PretrainConfig) -> None:
     """The training options in range (a NaN or negative learning rate, an empty batch: one-line errors)."""
-    from ..config import check_number
+    from ..config import MAX_SEED, check_number
 
     check_number(cfg.epochs, "--epochs", minimum=1, integer=True)
     check_number(cfg.batch_size, "--batch-size", minimum=1, integer=True)
     check_number(cfg.lr, "--lr", minimum=0.0, exclusive=True)
     check_number(cfg.weight_decay, "weight_decay", minimum=0.0)
     check_number(cfg.grad_clip, "grad_clip", minimum=0.0)
-    check_number(cfg.seed, "--seed", minimum=0, integer=True)
+    check_number(cfg.seed, "--seed", minimum=0, maximum=MAX_SEED, integer=True)
     check_number(cfg.partial_fraction, "partial_fraction", minimum=0.0, maximum=1.0)
     if cfg.max_steps_per_epoch is not None:
         check_number(cfg.max_steps_per_epoch, "--max-steps", minimum=1, integer=True)

@@ -60,6 +60,9 @@ class TrainConfig:
     ddqn: DDQNConfig = field(default_factory=DDQNConfig)
 
 
+MAX_LAYER_WIDTH = 65_536  # a wider Q-network layer is a typo (1e8 would ask for tens of GiB)
+
+
 def validate_ddqn_config(cfg: DDQNConfig, where: str = "ddqn") -> None:
     """Every hyperparameter in its range (a NaN, a negative learning rate or an empty batch is a one-line error)."""
     from ..config import check_number
@@ -67,32 +70,34 @@ def validate_ddqn_config(cfg: DDQNConfig, where: str = "ddqn") -> None:
     if not isinstance(cfg.hidden, (tuple, list)) or not cfg.hidden:
         raise SchedcpError(f"{where}.hidden = {cfg.hidden!r}: expected a list of layer widths")
     for i, h in enumerate(cfg.hidden):
-        check_number(h, f"{where}.hidden[{i}]", minimum=1, integer=True)
+        check_number(h, f"{where}.hidden[{i}]", minimum=1, maximum=MAX_LAYER_WIDTH, integer=True)
+    if len(cfg.hidden) > 32:
+        raise SchedcpError(f"{where}.hidden: {len(cfg.hidden)} layers; at most 32")
     check_number(cfg.lr, f"{where}.lr", minimum=0.0, exclusive=True)
-    check_number(cfg.batch_size, f"{where}.batch_size", minimum=1, integer=True)
+    check_number(cfg.batch_size, f"{where}.batch_size", minimum=1, maximum=1_000_000, integer=True)
     check_number(cfg.gamma, f"{where}.gamma", minimum=0.0, maximum=1.0)
     check_number(cfg.memory_size, f"{where}.memory_size", minimum=1, maximum=50_000_000, integer=True)
     if cfg.loss not in ("huber", "mse"):
         raise SchedcpError(f"{where}.loss = {cfg.loss!r}: expected 'huber' or 'mse'")
     check_number(cfg.grad_clip, f"{where}.grad_clip", minimum=0.0, exclusive=True)
-    check_number(cfg.target_every, f"{where}.target_every", minimum=1, integer=True)
+    check_number(cfg.target_every, f"{where}.target_every", minimum=1, maximum=10 ** 9, integer=True)
     check_number(cfg.eps_start, f"{where}.eps_start", minimum=0.0, maximum=1.0)
     check_number(cfg.eps_end, f"{where}.eps_end", minimum=0.0, maximum=1.0)
-    check_number(cfg.eps_decay_episodes, f"{where}.eps_decay_episodes", minimum=0, integer=True)
-    check_number(cfg.updates_per_episode, f"{where}.updates_per_episode", minimum=0, integer=True)
-    check_number(cfg.warmup_transitions, f"{where}.warmup_transitions", minimum=0, integer=True)
+    check_number(cfg.eps_decay_episodes, f"{where}.eps_decay_episodes", minimum=0, maximum=10 ** 9, integer=True)
+    check_number(cfg.updates_per_episode, f"{where}.updates_per_episode", minimum=0, maximum=1000, integer=True)
+    check_number(cfg.warmup_transitions, f"{where}.warmup_transitions", minimum=0, maximum=10 ** 9, integer=True)
 
 
 def validate_train_config(cfg: TrainConfig, where: str = "train") -> None:
     """The training schedule in range, and its DDQN hyperparameters (:func:`validate_ddqn_config`)."""
     from ..config import check_number
 
-    check_number(cfg.episodes, f"{where}.episodes", minimum=1, integer=True)
+    check_number(cfg.episodes, f"{where}.episodes", minimum=1, maximum=10 ** 9, integer=True)
     check_number(cfg.parallel_episodes, f"{where}.parallel_episodes", minimum=1, maximum=100_000, integer=True)
-    check_number(cfg.val_every, f"{where}.val_every", minimum=1, integer=True)
-    check_number(cfg.val_frames, f"{where}.val_frames", minimum=1, integer=True)
-    check_number(cfg.checkpoint_every, f"{where}.checkpoint_every", minimum=1, integer=True)
-    check_number(cfg.torch_threads, f"{where}.torch_threads", minimum=0, integer=True)
+    check_number(cfg.val_every, f"{where}.val_every", minimum=1, maximum=10 ** 9, integer=True)
+    check_number(cfg.val_frames, f"{where}.val_frames", minimum=1, maximum=1_000_000, integer=True)
+    check_number(cfg.checkpoint_every, f"{where}.checkpoint_every", minimum=1, maximum=10 ** 9, integer=True)
+    check_number(cfg.torch_threads, f"{where}.torch_threads", minimum=0, maximum=1024, integer=True)
     if not isinstance(cfg.fused_update, bool):
         raise SchedcpError(f"{where}.fused_update = {cfg.fused_update!r}: expected true or false")
     validate_ddqn_config(cfg.ddqn, "ddqn")

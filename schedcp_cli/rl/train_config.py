@@ -12,7 +12,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..config import check_number, from_dict, to_dict, validate_name
+from ..config import MAX_SEED, check_number, from_dict, to_dict, validate_name
 from ..errors import SchedcpError
 from ..scheduling.channel import ChannelConfig
 from ..scheduling.env import EnvConfig, validate_env_config
@@ -96,7 +96,7 @@ def validate_train_stage(cfg: TrainStageConfig) -> None:
     check_reward_kind(cfg.env.reward, "--reward")
     validate_name(cfg.dataset, "--dataset")
     validate_method_name(cfg.agent_name, "--name")
-    check_number(cfg.env.seed, "--seed", minimum=0, integer=True)
+    check_number(cfg.env.seed, "--seed", minimum=0, maximum=MAX_SEED, integer=True)
     validate_env_config(cfg.env)
     if cfg.train.episodes < 1:
         raise SchedcpError("--episodes must be at least 1")

@@ -54,9 +54,11 @@ def validate_channel_config(cfg: ChannelConfig, where: str = "channel") -> None:
     """Every Table II quantity a finite number, the positive ones positive."""
     from ..config import check_number
 
-    for name in ("carrier_ghz", "shadowing_decorrelation_m", "slot_ms", "bits_per_cell",
+    for name in ("carrier_ghz", "shadowing_decorrelation_m", "slot_ms",
                  "min_distance_m", "min_bandwidth_khz", "max_bandwidth_khz"):
         check_number(getattr(cfg, name), f"{where}.{name}", minimum=0.0, exclusive=True)
+    # a cell is at least one bit (fewer would deliver more cells per slot than a frame holds, in astronomical counts)
+    check_number(cfg.bits_per_cell, f"{where}.bits_per_cell", minimum=1.0, maximum=1e9)
     for name in ("tx_power_dbm", "antenna_gain_dbi", "noise_figure_db", "noise_psd_dbm_hz"):
         check_number(getattr(cfg, name), f"{where}.{name}")
     check_number(cfg.shadowing_std_db, f"{where}.shadowing_std_db", minimum=0.0)

@@ -477,12 +477,12 @@ def validate_env_config(cfg: EnvConfig) -> None:
     """The scheduling problem in range before anything is allocated for it: a known reward kind, the channel
     (Table II), the bandwidth within the channel model's range, the interval a whole number of slots, the reward
     weights (one-line errors)."""
-    from ..config import check_number
+    from ..config import MAX_SEED, check_number
     from .channel import validate_bandwidth, validate_channel_config
     from .rewards import check_reward_kind, validate_reward_config
 
     check_reward_kind(cfg.reward, "--reward")
-    check_number(cfg.seed, "--seed", minimum=0, integer=True)
+    check_number(cfg.seed, "--seed", minimum=0, maximum=MAX_SEED, integer=True)
     validate_channel_config(cfg.channel)
     check_number(cfg.bandwidth_khz, "--bandwidth")
     validate_bandwidth(cfg.channel, cfg.bandwidth_khz)

@@ -51,13 +51,17 @@ class OracleConfig:
     tie_weight: float = 1e-3  # weight of the continuous confidence term (breaks ties between equal counts)
 
 
+MAX_BEAM_WIDTH = 4096
+
+
 def validate_oracle(cfg: OracleConfig) -> None:
     if cfg.proxy not in PROXIES:
         raise SchedcpError(f"oracle proxy '{cfg.proxy}': expected one of {', '.join(PROXIES)}")
-    if int(cfg.beam_width) < 1:
-        raise SchedcpError(f"oracle beam width {cfg.beam_width}: must be at least 1")
-    if int(cfg.exact_limit) < 0:
-        raise SchedcpError(f"oracle exact limit {cfg.exact_limit}: must be 0 or more")
+    from ..config import check_number
+
+    # the beam's tables grow as beam x N per frame: 4,096 is 256 times the default, far past where it stops helping
+    check_number(cfg.beam_width, "--oracle-beam", minimum=1, maximum=MAX_BEAM_WIDTH, integer=True)
+    check_number(cfg.exact_limit, "oracle exact_limit", minimum=0, maximum=MAX_BEAM_WIDTH, integer=True)
     for name in ("fp_weight", "tie_weight"):
         v = float(getattr(cfg, name))
         if not np.isfinite(v) or v < 0:

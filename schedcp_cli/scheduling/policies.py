@@ -107,9 +107,9 @@ class RandomPolicy(BasePolicy):
     name = "random"
 
     def __init__(self, seed: int = 0):
-        from ..config import check_number
+        from ..config import MAX_SEED, check_number
 
-        check_number(seed, "--method-option random.seed", minimum=0, maximum=2 ** 63 - 1, integer=True)
+        check_number(seed, "--method-option random.seed", minimum=0, maximum=MAX_SEED, integer=True)
         self.seed = seed
 
     def reset(self, env):
@@ -253,7 +253,7 @@ def parse_option_value(text: str) -> Any:
     """A TOML value if ``text`` is one (``3``, ``0.5``, ``true``, ``"a b"``, ``[1, 2]``), else the text itself."""
     try:
         value = tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
+    except (tomllib.TOMLDecodeError, RecursionError):
         return text
     return value if isinstance(value, (bool, int, float, str, list)) else text  # a TOML date stays text
 

@@ -278,7 +278,7 @@ def eval_workers(cfg: EvalConfig) -> int:
 def validate_eval_config(cfg: EvalConfig) -> None:
     """Every option of an evaluation in range before anything is read or allocated (one-line errors)."""
     from ..scheduling.channel import validate_channel_config
-    from ..config import MAX_BANDWIDTHS, check_number, validate_name
+    from ..config import MAX_BANDWIDTHS, MAX_SEED, check_number, validate_name
     from ..data.frames import SPLITS
 
     validate_name(cfg.dataset, "--dataset")
@@ -298,7 +298,7 @@ def validate_eval_config(cfg: EvalConfig) -> None:
         raise SchedcpError(f"split '{cfg.split}': expected one of {', '.join(SPLITS)}")
     if cfg.methods is not None and (not isinstance(cfg.methods, list) or not cfg.methods):
         raise SchedcpError("--methods: no method given")
-    check_number(cfg.first_seed, "--first-seed", minimum=0, integer=True)
+    check_number(cfg.first_seed, "--first-seed", minimum=0, maximum=MAX_SEED - cfg.seeds + 1, integer=True)
     check_number(cfg.workers, "--workers", minimum=0, maximum=64, integer=True)
     check_number(cfg.replicates, "replicates", minimum=100, maximum=100_000, integer=True)
     from ..rl.agents import AGENT_WEIGHTS
