@@ -201,3 +201,31 @@ def test_train_bandwidth_example_runs_on_the_tiny_preset(tiny_pipeline, tmp_path
     tested = sorted({g["bandwidth_khz"] for g in merged["groups"]})
     assert tested == doc["eval"]["bandwidths_khz"]
     assert all(g["n"] == 2 for g in merged["groups"])  # both seeds of every training bandwidth
+
+
+def test_a_dead_ray_address_is_one_line_within_seconds(tiny_pipeline, tmp_path):
+    import socket
+    import time
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    t0 = time.perf_counter()
+    r = CliRunner().invoke(app, ["sweep", "--config", str(_toml(tmp_path, "dead")), "--address", f"127.0.0.1:{port}",
+                                 "--cache", str(tiny_pipeline)])
+    assert r.exit_code == 2 and f"--address 127.0.0.1:{port}: no Ray head answers there" in " ".join(r.output.split())
+    assert time.perf_counter() - t0 < 60  # Ray alone would retry the dead head for many minutes
+
+
+def test_without_an_address_ray_starts_its_own_local_instance(monkeypatch):
+    """A bare ``ray.init()`` joins whatever cluster this machine started last; ``schedcp`` asks for a new local one."""
+    ray = pytest.importorskip("ray")
+    from schedcp_cli.scale.sweep import ray_session
+
+    seen = {}
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", lambda **kw: seen.update(kw))
+    monkeypatch.setattr(ray, "shutdown", lambda: None)
+    with ray_session(None):
+        pass
+    assert seen["address"] == "local"

@@ -338,6 +338,29 @@ def _run_sweep(cfg: SweepConfig, root: Path, ddir: Path, backend: str) -> dict[s
     return summary
 
 
+RAY_CONNECT_TIMEOUT_S = 10.0
+
+
+def check_ray_address_reachable(address: str, timeout_s: float = RAY_CONNECT_TIMEOUT_S) -> None:
+    """A one-line error unless the head at ``address`` (``host:port`` or ``ray://host:port``) accepts a connection
+    within ``timeout_s`` (Ray itself retries a dead head for many minutes). ``auto`` is left to Ray."""
+    import socket
+
+    if address in ("auto", "local"):
+        return
+    target = address.split("://", 1)[-1]
+    host, sep, port = target.rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        raise SchedcpError(f"--address {address}: expected host:port (or ray://host:port, auto)")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            pass
+    except OSError as exc:
+        raise SchedcpError(f"--address {address}: no Ray head answers there within {timeout_s:g} s "
+                           f"({exc.strerror or type(exc).__name__})",
+                           hint="start the cluster (ray start --head) or leave --address out for a local Ray") from None
+
+
 @contextlib.contextmanager
 def ray_session(address: str | None):
     """A local Ray on this machine (``address`` None) or a connection to a cluster, shut down afterwards unless it
@@ -349,7 +372,10 @@ def ray_session(address: str | None):
         return
     kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
     if address:
+        check_ray_address_reachable(address)
         kw["address"] = address
+    else:
+        kw["address"] = "local"  # a new Ray on this machine, never a cluster a bare ray.init() would join
     try:
         ray.init(**kw)
     except Exception as exc:  # noqa: BLE001 - Ray raises many types for an unreachable cluster
