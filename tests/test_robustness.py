@@ -1005,3 +1005,48 @@ def test_a_file_size_limit_is_one_line_and_keeps_the_old_artifacts(cache, tmp_pa
     assert "Traceback" not in out and "the file-size limit" in out and "(ulimit -f)" in out, out
     assert not list((root / DS).rglob("*.tmp")), list((root / DS).rglob("*.tmp"))
     assert sorted(p.name for p in (root / DS).glob("*.h5")) == before
+
+
+@pytest.mark.parametrize("args", [["train", "--episodes", "10", "--name", "b"],
+                                  ["case-study", "--frame", "0", "--methods", "round_robin"],
+                                  ["eval", "--bandwidth", "300kHz", "--methods", "round_robin"],
+                                  ["bench", "env", "--frames", "2", "--steps", "2", "--repeats", "1"]])
+def test_every_reader_refuses_features_of_another_frames_cache(cache, args):
+    ok(cli(cache, "preprocess", "--preset", "tiny", "--seed", "7", "--force"))  # a new world; the old features stay
+    one_line_error(cli(cache, *args, "--dataset", DS), "features were built from another frames cache")
+
+
+def test_an_evaluation_never_writes_results_of_caches_replaced_while_it_ran(cache, monkeypatch):
+    import schedcp_cli.study.evaluate as ev
+
+    out = cache / DS / "results" / "eval.json"
+    before = out.read_bytes()
+    real = ev.evaluate_methods
+
+    def evaluate_then_replace(*a, **kw):  # a `preprocess --force` lands while the evaluation computes
+        result = real(*a, **kw)
+        ok(cli(cache, "preprocess", "--preset", "tiny", "--seed", "7", "--force"))
+        return result
+
+    monkeypatch.setattr(ev, "evaluate_methods", evaluate_then_replace)
+    r = cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "a,round_robin", "--dataset", DS)
+    one_line_error(r, "frames.h5", "changed while the evaluation ran", "nothing was written")
+    assert out.read_bytes() == before
+
+
+def test_a_frames_cache_beside_an_older_summary_is_never_up_to_date(tmp_path):
+    """preprocess killed between its two writes: the new frames.h5 is in place, preprocess.json is the earlier
+    run's. The next run must rebuild (or at least not report the old summary as this cache's)."""
+    root = tmp_path / "cache"
+    ok(cli(root, "preprocess", "--preset", "tiny"))
+    summary = root / DS / "results" / "preprocess.json"
+    old = summary.read_bytes()
+    cfg = tmp_path / "b.toml"
+    cfg.write_text("[preprocess]\nmin_points_visible = 3\n")
+    ok(cli(root, "preprocess", "--preset", "tiny", "--config", str(cfg)))
+    summary.write_bytes(old)  # as if killed before the summary of the second run was written
+    r = ok(cli(root, "preprocess", "--preset", "tiny", "--config", str(cfg)))
+    assert "up to date, reused" not in r.output
+    assert summary.read_bytes() != old
+    r = ok(cli(root, "preprocess", "--preset", "tiny", "--config", str(cfg)))
+    assert "up to date, reused" in r.output  # and a complete pair is reused

@@ -225,8 +225,12 @@ def _run_preprocess(cfg: PreprocessConfig, ddir: Path, *, force: bool, progress)
                     and json.loads(existing.attrs["config"]) == json.loads(json.dumps(rcfg)))
         except CacheError:
             same = False
-        if same:
+        try:  # the summary must be this frames cache's (written with it), not one of an earlier run
             summary = json.loads(summary_path.read_text())
+            same = same and summary.get("frames_created_unix") == float(existing.attrs["created_unix"])
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            same = False
+        if same:
             return PreprocessResult(cfg.dataset, frames_path, summary, reused=True, generated_world=generated,
                                     timings_s=timings)
 
@@ -262,7 +266,7 @@ def _run_preprocess(cfg: PreprocessConfig, ddir: Path, *, force: bool, progress)
     summary = stats.summary(slots, kinds)
     summary.update(dataset=cfg.dataset, dataroot=cache_relative(dataroot, ddir), version=version,
                    warnings=warnings.as_dict(), frames_path=cache_relative(frames_path, ddir), input_hash=input_hash,
-                   timings_s=timings)
+                   frames_created_unix=float(attrs["created_unix"]), timings_s=timings)
     write_json(summary_path, summary)
     return PreprocessResult(cfg.dataset, frames_path, summary, generated_world=generated, timings_s=timings)
 

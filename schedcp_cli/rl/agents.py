@@ -75,7 +75,7 @@ def run_train(cfg: TrainStageConfig, cache_root: str | Path = "cache", *, resume
 def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, progress, on_progress) -> TrainResult:
     from ..data.frames import FramesCache
     from ..perception.features import FeaturesCache
-    from ..scheduling.data import load_scheduling_data
+    from ..scheduling.data import check_features_match, load_scheduling_data
 
     progress = progress or NullProgress()
     d = DatasetDir(root, cfg.dataset)
@@ -84,6 +84,11 @@ def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, pr
     sig_hash = sha256_json(config_signature(cfg))
     resume_payload = _resume_payload(out, sig_hash, fpath.name) if resume else None  # refused before any work
     features = FeaturesCache(fpath)
+    try:
+        check_features_match(features, frames, d.detector)  # features of this frames cache and detector only
+    except BaseException:
+        features.close()
+        raise
     train_data = load_scheduling_data(features, frames, "train", cfg.env.channel, seed=cfg.seed)
     val_env, val_frames, val_split = validation_data(features, frames, cfg.env, cfg.train.val_frames)
     features.close()

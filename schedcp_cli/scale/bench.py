@@ -17,13 +17,9 @@ from ..paths import DatasetDir
 
 def _load(cache_root: Path, dataset: str, split: str, frames_cap: int | None, seed: int = 0):
     """The frames cache, the (open) features cache and the scheduling data of ``split``."""
-    from ..data.frames import FramesCache
-    from ..perception.features import FeaturesCache
-    from ..scheduling.data import load_scheduling_data
+    from ..scheduling.data import load_scheduling_data, open_dataset_caches
 
-    d = DatasetDir(cache_root, dataset)
-    frames = FramesCache(d.require_frames())
-    features = FeaturesCache(d.features())
+    frames, features = open_dataset_caches(DatasetDir(cache_root, dataset))
     data = load_scheduling_data(features, frames, split, ChannelConfig(), seed=seed, max_frames=frames_cap)
     return frames, features, data
 

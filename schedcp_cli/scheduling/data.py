@@ -124,14 +124,71 @@ def load_scheduling_data(features, frames: FramesCache, split: str, channel: Cha
 
 
 @contextlib.contextmanager
-def open_scheduling_caches(cache_root: str | Path, dataset: str) -> Iterator[tuple[FramesCache, Any]]:
-    """The frames cache and the current features cache of ``dataset`` (one-line errors when either is missing); the
-    features cache is closed on leaving."""
+def check_features_match(features: Any, frames: FramesCache, detector: Path) -> None:
+    """The features must come from this frames cache and from the detector now in ``detector/detector.pt`` (every
+    stage that reads both checks it: a features cache of another frames cache or detector is a one-line error)."""
+    from ..io import sha256_file
+
+    fh = features.attrs.get("frames_input_hash")
+    if fh is not None and fh != frames.attrs.get("input_hash"):
+        raise CacheError(f"{features.path}: features were built from another frames cache",
+                         hint="rerun `schedcp pretrain`")
+    want = features.attrs.get("detector_sha256")
+    if want is not None and detector.is_file() and sha256_file(detector) != want:
+        raise CacheError(f"{features.path}: features were built by another detector than {detector}",
+                         hint="rerun `schedcp pretrain` to rebuild the features")
+
+
+def inputs_fingerprint(d: DatasetDir) -> dict[str, tuple[int, int, int] | None]:
+    """What identifies the frames cache, the current features cache and the detector on disk now (inode, size,
+    modification time; None where absent): a stage takes it when it starts and compares before it writes
+    (:func:`check_inputs_unchanged`), so that a ``preprocess --force`` or ``pretrain`` meanwhile is never mixed
+    into its results."""
+    out: dict[str, tuple[int, int, int] | None] = {}
+    try:
+        features = d.features()
+    except CacheError:
+        features = None
+    for key, path in (("frames", d.frames), ("features", features), ("detector", d.detector)):
+        try:
+            st = path.stat() if path is not None else None
+        except OSError:
+            st = None
+        out[key] = None if st is None else (st.st_ino, st.st_size, st.st_mtime_ns)
+        out[f"{key}_name"] = None if path is None else path.name  # type: ignore[assignment]
+    return out
+
+
+def check_inputs_unchanged(d: DatasetDir, before: dict[str, Any], what: str) -> None:
+    """A one-line error (nothing written) if the inputs changed since ``before`` (:func:`inputs_fingerprint`)."""
+    now = inputs_fingerprint(d)
+    changed = [k for k in ("frames", "features", "detector") if now[k] != before[k]
+               or now[f"{k}_name"] != before[f"{k}_name"]]
+    if changed:
+        names = {"frames": "frames.h5", "features": "the features cache", "detector": "detector/detector.pt"}
+        raise CacheError(f"{d.path}: {' and '.join(names[k] for k in changed)} changed while {what} ran (another "
+                         "preprocess or pretrain); nothing was written", hint="rerun the command")
+
+
+def open_dataset_caches(d: DatasetDir) -> tuple[FramesCache, Any]:
+    """The frames cache and the current features cache of the dataset folder ``d``, checked to belong together
+    (:func:`check_features_match`); one-line errors when either is missing. The caller closes the features."""
     from ..perception.features import FeaturesCache
 
-    d = DatasetDir(cache_root, dataset)
     frames = FramesCache(d.require_frames())
     features = FeaturesCache(d.features())
+    try:
+        check_features_match(features, frames, d.detector)
+    except BaseException:
+        features.close()
+        raise
+    return frames, features
+
+
+def open_scheduling_caches(cache_root: str | Path, dataset: str) -> Iterator[tuple[FramesCache, Any]]:
+    """The frames cache and the current features cache of ``dataset`` (:func:`open_dataset_caches`); the
+    features cache is closed on leaving."""
+    frames, features = open_dataset_caches(DatasetDir(cache_root, dataset))
     try:
         yield frames, features
     finally:

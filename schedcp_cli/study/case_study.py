@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from ..scheduling.channel import ChannelConfig, validate_bandwidth
+from ..scheduling.data import check_features_match
 from ..errors import CacheError, SchedcpError
 from ..paths import DatasetDir
 from ..progress import NullProgress
@@ -183,6 +184,7 @@ def occlusion_scene_source(cfg: CaseStudyConfig, root: Path, progress=None) -> C
                              with_tables=True)
         progress.advance(task, 1)
     features = FeaturesCache(fpath)
+    check_features_match(features, frames, det_path)  # the scene's own frames, the dataset's detector
     frame = int(np.flatnonzero(frames.keyframe == cfg.keyframe)[0])
     row = int(np.flatnonzero(features.index == frame)[0])
     labels = [CASE_AGENT_NAMES.get(a, a) for a in frames.agent_names]
@@ -202,6 +204,7 @@ def dataset_frame_source(cfg: CaseStudyConfig, root: Path) -> CaseSource:
     if not 0 <= int(cfg.frame) < len(frames):
         raise SchedcpError(f"--frame {cfg.frame}: {d.frames} has frames 0..{len(frames) - 1}")
     features = FeaturesCache(d.features())
+    check_features_match(features, frames, d.detector)
     rows = np.flatnonzero(features.index == int(cfg.frame))
     if len(rows) == 0:
         raise CacheError(f"{features.path}: frame {cfg.frame} is not in the features cache",

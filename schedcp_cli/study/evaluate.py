@@ -171,13 +171,14 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
     from ..data.frames import FramesCache
     from ..perception.ap import ap_from_frame_matches
     from ..perception.features import FeaturesCache
-    from ..scheduling.data import load_scheduling_data, vehicle_box_tables
+    from ..scheduling.data import check_features_match, load_scheduling_data, vehicle_box_tables
     from .detections import FrameMatcher
 
     d = DatasetDir(root, cfg.dataset)
     frames = FramesCache(d.require_frames())
     fpath = d.features()
     features = FeaturesCache(fpath)
+    check_features_match(features, frames, d.detector)  # again in each worker: preprocess or pretrain may have run
     agents_dir = d.agents
     rows_by_frame = {int(fid): int(r) for r, fid in enumerate(features.index)}
     per_seed: dict[str, dict[str, np.ndarray]] = {
@@ -317,8 +318,12 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None, *
     d = DatasetDir(cache_root, cfg.dataset)
     resolve_methods(cfg.methods, d.agents)
     out = d.result(f"eval{eval_suffix(cfg.interval_ms, cfg.split)}")
+    from ..scheduling.data import check_inputs_unchanged, inputs_fingerprint
+
     with d.lock(out.stem, out, wait=wait, on_wait=on_wait):
+        inputs = inputs_fingerprint(d)
         result = evaluate_methods(cfg, d.root, progress)
+        check_inputs_unchanged(d, inputs, "the evaluation")  # never results that mix two caches
         result.paths = write_eval_outputs(result.summary, d)
     return result
 
@@ -328,6 +333,7 @@ def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress
     written); the seeds run in worker processes (``cfg.workers``), the result is the same as one after another."""
     from ..data.frames import FramesCache
     from ..perception.features import FeaturesCache
+    from ..scheduling.data import check_features_match
 
     progress = progress or NullProgress()
     validate_eval_config(cfg)
@@ -336,7 +342,7 @@ def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress
     frames = FramesCache(d.require_frames())
     fpath = d.features()
     features = FeaturesCache(fpath)
-    _check_features_match(features, frames, d.detector)
+    check_features_match(features, frames, d.detector)
     agents_dir = d.agents
     methods = resolve_methods(cfg.methods, agents_dir)
     check_method_options(methods, cfg.method_options)  # distinct names, options only for methods that take them
@@ -658,19 +664,3 @@ def _make_policy(name: str, agents_dir: Path, seed: int, num_collaborators: int,
         return load_agent_policy(agents_dir / name, seed=seed, num_collaborators=num_collaborators, weights=weights,
                                  features_file=features_file)
     return load_policy(name, seed=seed, options=(options or {}).get(method_label(name), {}))
-
-
-def _check_features_match(features, frames, detector: Path) -> None:
-    """The features must come from this frames cache and from the detector now in ``detector/detector.pt``."""
-    from ..errors import CacheError
-    from ..io import sha256_file
-
-    fh = features.attrs.get("frames_input_hash")
-    if fh is not None and fh != frames.attrs.get("input_hash"):
-        raise CacheError(f"{features.path}: features were built from another frames cache",
-                         hint="rerun `schedcp pretrain`")
-    det = detector
-    want = features.attrs.get("detector_sha256")
-    if want is not None and det.is_file() and sha256_file(det) != want:
-        raise CacheError(f"{features.path}: features were built by another detector than {det}",
-                         hint="rerun `schedcp pretrain` to rebuild the features")

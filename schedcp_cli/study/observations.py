@@ -234,7 +234,8 @@ def observation_statistics(cfg: ObservationConfig, cache_root: str | Path = "cac
     if source == cfg.dataset and not cfg.direct:
         try:
             features = FeaturesCache(DatasetDir(root, cfg.dataset).features())
-            if features.has_tables and features.attrs.get("detector_sha256") == det_sha:
+            if (features.has_tables and features.attrs.get("detector_sha256") == det_sha
+                    and features.attrs.get("frames_input_hash") == frames.attrs.get("input_hash")):
                 mode = "tables"
             else:
                 features.close()
