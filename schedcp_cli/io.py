@@ -355,3 +355,13 @@ def provenance(schema_version: int, config: Any, input_hash: str, **extra: Any) 
     }
     rec.update(extra)
     return rec
+
+
+def record_describes_detector(summary: Any, detector_path: str | os.PathLike) -> bool:
+    """Whether ``results/pretrain.json`` (``summary``) was written for the detector now in ``detector_path``: the
+    record is written last, so a pretrain stopped after replacing the detector leaves an older record, which
+    describes (and reports the AP of) another detector."""
+    try:
+        return summary["detector"]["sha256"] == sha256_file(detector_path)
+    except (KeyError, TypeError, OSError):
+        return False

@@ -1050,3 +1050,29 @@ def test_a_frames_cache_beside_an_older_summary_is_never_up_to_date(tmp_path):
     assert summary.read_bytes() != old
     r = ok(cli(root, "preprocess", "--preset", "tiny", "--config", str(cfg)))
     assert "up to date, reused" in r.output  # and a complete pair is reused
+
+
+@pytest.mark.parametrize("name, text, needle", [
+    ("eval.json", "[1, 2]", "not a schedcp record"),
+    ("eval.json", '{"methods": 3, "bandwidths_khz": "x"}', "a record of an unexpected shape"),
+    ("preprocess.json", '{"frames": 3}', "a record of an unexpected shape"),
+    ("pretrain.json", '"a string"', "not a schedcp record"),
+    ("case_study.json", '{"methods": [1]}', "a record of an unexpected shape"),
+])
+def test_report_over_records_of_the_wrong_shape_is_one_line(cache, name, text, needle):
+    path = cache / DS / "results" / name
+    path.write_text(text)
+    one_line_error(cli(cache, "report", "--dataset", DS), str(path), needle)
+
+
+def test_the_report_never_shows_the_ap_of_a_detector_that_is_gone(cache):
+    """pretrain stopped after replacing the detector and before writing its record: the record's AP is another
+    detector's, and the report says so instead of showing it."""
+    rec = cache / DS / "results" / "pretrain.json"
+    d = json.loads(rec.read_text())
+    d["detector"]["sha256"] = "0" * 64
+    rec.write_text(json.dumps(d))
+    ok(cli(cache, "report", "--dataset", DS))
+    md = (cache / DS / "report.md").read_text()
+    assert "**Stale:** `results/pretrain.json` describes another detector" in md
+    assert "| reception | AP@0.5 | AP@0.7 |" not in md

@@ -28,7 +28,7 @@ from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, 
 from .. import __version__
 from ..data.frames import SPLIT_CODES, FramesCache
 from ..errors import CacheError, SchedcpError
-from ..io import sha256_file, sha256_json, write_json
+from ..io import record_describes_detector, sha256_file, sha256_json, write_json
 from .checkpoint import build_detector, bundle_from_payload, detector_payload, load_payload, save_payload
 from .config import PretrainConfig, training_signature, validate_pretrain_config
 from .dataset import load_samples, to_train_frame
@@ -407,6 +407,8 @@ def pretrained_is_current(cfg: PretrainConfig) -> bool:
     except (CacheError, OSError, json.JSONDecodeError):
         return False
     if not _detector_matches(detector_path, sha256_json(training_signature(cfg)), frames_hash, cfg.epochs):
+        return False
+    if not record_describes_detector(summary, detector_path):  # a pretrain stopped before its record was written
         return False
     fpath = summary.get("features_path")  # a name in the dataset folder (an older record: an absolute path)
     return isinstance(fpath, str) and bool(fpath) and features_match_detector(dataset_dir / Path(fpath).name,

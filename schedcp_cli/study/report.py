@@ -9,6 +9,7 @@ that produces it.
 from __future__ import annotations
 
 import base64
+import contextlib
 import html
 import json
 from dataclasses import dataclass
@@ -116,9 +117,25 @@ def _load(path: Path) -> dict[str, Any] | None:
     if not path.is_file():
         return None
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError:
+        value = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
         raise CacheError(f"{path}: not valid JSON", hint="rerun the stage that writes it") from None
+    if not isinstance(value, dict):
+        raise CacheError(f"{path}: not a schedcp record (a JSON object was expected, not {type(value).__name__})",
+                         hint="rerun the stage that writes it, or delete the file")
+    return value
+
+
+@contextlib.contextmanager
+def _reading(*paths: Path):
+    """A section of the report built from ``paths``: a record of an unexpected shape (a key missing, a value of
+    the wrong type) is a one-line error naming them, never a traceback."""
+    try:
+        yield
+    except (KeyError, TypeError, AttributeError, ValueError, IndexError) as exc:
+        names = " or ".join(str(p) for p in paths)
+        raise CacheError(f"{names}: a record of an unexpected shape ({type(exc).__name__}: {exc})",
+                         hint="rerun the stage that writes it, or delete the file") from None
 
 
 def _f(v: Any, nd: int = 3) -> str:
@@ -151,92 +168,109 @@ def build_report(ddir: Path) -> Report:
     r = Report([], base=ddir)
     res, fig = ddir / "results", ddir / "figures"
     pre, pt, ev = _load(res / "preprocess.json"), _load(res / "pretrain.json"), _load(res / "eval.json")
+    stale_pretrain = False
+    if pt:
+        from ..io import record_describes_detector
+
+        stale_pretrain = not record_describes_detector(pt, ddir / "detector" / "detector.pt")
     demo = _load(res / "demo.json")
     r.h(1, f"SchedCP study on `{ddir.name}`")
     r.p("Every number below was measured by this toolkit on this dataset; the paper's numbers (V2X-Sim, DiscoNet) "
         "are given beside ours where the paper states them. Reproduction is *in kind*: our world, detector and "
         "channel differ from the paper's, so trends are comparable, absolute values are not.")
-    if demo:
-        r.p(f"`schedcp demo` ({demo.get('seeds')} training seeds, {demo.get('jobs', 1)} job(s) at a time): seconds "
-            "per stage in the last run, and what computing each stage took when it last ran.")
-        r.table(["stage", "status", "seconds (last run)", "seconds to compute"],
-                [[s["stage"], s["status"], _f(s["seconds"], 1), _f(s.get("computed_s"), 1)]
-                 for s in demo.get("stages", [])]
-                + [["total (wall clock of the last run; sum over stages)", "", _f(demo.get("total_s"), 1),
-                    _f(demo.get("computed_total_s"), 1)]])
+    with _reading(res / "demo.json"):
+        if demo:
+            r.p(f"`schedcp demo` ({demo.get('seeds')} training seeds, {demo.get('jobs', 1)} job(s) at a time): seconds "
+                "per stage in the last run, and what computing each stage took when it last ran.")
+            r.table(["stage", "status", "seconds (last run)", "seconds to compute"],
+                    [[s["stage"], s["status"], _f(s["seconds"], 1), _f(s.get("computed_s"), 1)]
+                     for s in demo.get("stages", [])]
+                    + [["total (wall clock of the last run; sum over stages)", "", _f(demo.get("total_s"), 1),
+                        _f(demo.get("computed_total_s"), 1)]])
 
     # ---- verdicts first
-    r.h(2, "The paper's claims on this data")
-    _verdict_section(r, ddir, ev)
+    with _reading(res / "eval.json", res / "claims.json"):
+        r.h(2, "The paper's claims on this data")
+        _verdict_section(r, ddir, ev)
 
     # ---- setup
-    r.h(2, "Data and detector")
-    if pre:
-        fr = pre.get("frames", {})
-        r.p(f"Frames: train {fr.get('train', '-')}, val {fr.get('val', '-')}, test {fr.get('test', '-')}; "
-            f"collaborators {max(len(pre.get('agents') or []) - 1, 0) or '-'}; "
-            f"GT vehicles hidden from the ego: {_f(pre.get('ego_occluded_fraction'))} of those visible to someone, "
-            f"of which a collaborator sees {_f(pre.get('collaborator_recovered_fraction'))}.")
-    else:
-        r.p("Not run yet: `schedcp preprocess`.")
-    if pt:
-        rows = [[k, _f(pt["ap50"].get(k)), _f(pt["ap70"].get(k))] for k in pt.get("ap50", {})]
-        r.table(["reception", "AP@0.5", "AP@0.7"], rows)
-    else:
-        r.p("Not run yet: `schedcp pretrain`.")
+    with _reading(res / "preprocess.json", res / "pretrain.json"):
+        r.h(2, "Data and detector")
+        if pre:
+            fr = pre.get("frames", {})
+            r.p(f"Frames: train {fr.get('train', '-')}, val {fr.get('val', '-')}, test {fr.get('test', '-')}; "
+                f"collaborators {max(len(pre.get('agents') or []) - 1, 0) or '-'}; "
+                f"GT vehicles hidden from the ego: {_f(pre.get('ego_occluded_fraction'))} of those visible to someone, "
+                f"of which a collaborator sees {_f(pre.get('collaborator_recovered_fraction'))}.")
+        else:
+            r.p("Not run yet: `schedcp preprocess`.")
+        if pt and stale_pretrain:
+            r.p("**Stale:** `results/pretrain.json` describes another detector than `detector/detector.pt` (a pretrain "
+                "stopped before it finished?); its AP is not shown. Rerun `schedcp pretrain`.")
+        elif pt:
+            rows = [[k, _f(pt["ap50"].get(k)), _f(pt["ap70"].get(k))] for k in pt.get("ap50", {})]
+            r.table(["reception", "AP@0.5", "AP@0.7"], rows)
+        else:
+            r.p("Not run yet: `schedcp pretrain`.")
 
     # ---- Fig. 6
-    r.h(2, "Convergence (Fig. 6)")
-    agents = sorted(p for p in (ddir / "agents").glob("*") if p.is_dir()) if (ddir / "agents").is_dir() else []
-    if agents:
-        rows = []
-        for a in agents:
-            curves = [_load(c) for c in sorted(a.glob("seed_*/curve.json"))]
-            curves = [c for c in curves if c and c.get("val_return")]
-            if not curves:
-                continue
-            finals = [c["val_return"][-1] for c in curves]
-            rows.append([a.name, curves[0].get("reward", "-"), str(len(curves)), str(curves[0]["episodes"][-1]),
-                         f"{sum(finals) / len(finals):.3f}"])
-            r.img(a / "figures" / "return_curve.png", f"Fig. 6: validation return of {a.name} every 100 episodes")
-        r.table(["agent", "reward", "seeds", "episodes", "final validation return (mean)"], rows)
-    else:
-        r.p("Not run yet: `schedcp train --reward label-free` and `--reward label`.")
+    with _reading(ddir / "agents"):
+        r.h(2, "Convergence (Fig. 6)")
+        agents = sorted(p for p in (ddir / "agents").glob("*") if p.is_dir()) if (ddir / "agents").is_dir() else []
+        if agents:
+            rows = []
+            for a in agents:
+                curves = [_load(c) for c in sorted(a.glob("seed_*/curve.json"))]
+                curves = [c for c in curves if c and c.get("val_return")]
+                if not curves:
+                    continue
+                finals = [c["val_return"][-1] for c in curves]
+                rows.append([a.name, curves[0].get("reward", "-"), str(len(curves)), str(curves[0]["episodes"][-1]),
+                             f"{sum(finals) / len(finals):.3f}"])
+                r.img(a / "figures" / "return_curve.png", f"Fig. 6: validation return of {a.name} every 100 episodes")
+            r.table(["agent", "reward", "seeds", "episodes", "final validation return (mean)"], rows)
+        else:
+            r.p("Not run yet: `schedcp train --reward label-free` and `--reward label`.")
 
     # ---- Fig. 7-9, Table IV
-    r.h(2, "AP vs bandwidth (Fig. 7), losses (Fig. 8), utility (Fig. 9), rates (Table IV)")
-    if ev:
-        _eval_section(r, ev, fig, _load(res / "claims.json"))
-    else:
-        r.p("Not run yet: `schedcp eval --bandwidth 200-600kHz`.")
+    with _reading(res / "eval.json", res / "claims.json"):
+        r.h(2, "AP vs bandwidth (Fig. 7), losses (Fig. 8), utility (Fig. 9), rates (Table IV)")
+        if ev:
+            _eval_section(r, ev, fig, _load(res / "claims.json"))
+        else:
+            r.p("Not run yet: `schedcp eval --bandwidth 200-600kHz`.")
 
     # ---- Fig. 10
-    r.h(2, "Short sensor intervals (Fig. 10)")
-    _interval_section(r, ddir)
+    with _reading(res / "intervals.json"):
+        r.h(2, "Short sensor intervals (Fig. 10)")
+        _interval_section(r, ddir)
 
     # ---- Table I
-    r.h(2, "Observations 2 and 3 (Table I)")
-    obs = sorted(res.glob("observations*.json"))
-    if obs:
-        for path in obs:
-            _observation_section(r, _load(path), fig / f"{path.stem}.png")
-    else:
-        r.p("Not run yet: `schedcp observations`.")
+    with _reading(*res.glob("observations*.json")):
+        r.h(2, "Observations 2 and 3 (Table I)")
+        obs = sorted(res.glob("observations*.json"))
+        if obs:
+            for path in obs:
+                _observation_section(r, _load(path), fig / f"{path.stem}.png")
+        else:
+            r.p("Not run yet: `schedcp observations`.")
 
     # ---- sweeps (schedcp sweep), when any ran
-    sweeps = sorted(res.glob("sweep_*.json"))
-    if sweeps:
-        r.h(2, "Sweeps (`schedcp sweep`)")
-        for path in sweeps:
-            _sweep_section(r, _load(path), fig / f"{path.stem}.png")
+    with _reading(*res.glob("sweep_*.json")):
+        sweeps = sorted(res.glob("sweep_*.json"))
+        if sweeps:
+            r.h(2, "Sweeps (`schedcp sweep`)")
+            for path in sweeps:
+                _sweep_section(r, _load(path), fig / f"{path.stem}.png")
 
     # ---- case study
-    r.h(2, "Case study (Figs. 11-13, Table V)")
-    cs = _load(res / "case_study.json")
-    if cs:
-        _case_section(r, cs, fig)
-    else:
-        r.p("Not run yet: `schedcp case-study`.")
+    with _reading(res / "case_study.json"):
+        r.h(2, "Case study (Figs. 11-13, Table V)")
+        cs = _load(res / "case_study.json")
+        if cs:
+            _case_section(r, cs, fig)
+        else:
+            r.p("Not run yet: `schedcp case-study`.")
     return r
 
 
