@@ -1076,3 +1076,49 @@ def test_the_report_never_shows_the_ap_of_a_detector_that_is_gone(cache):
     md = (cache / DS / "report.md").read_text()
     assert "**Stale:** `results/pretrain.json` describes another detector" in md
     assert "| reception | AP@0.5 | AP@0.7 |" not in md
+
+
+def test_seeds_resume_in_one_command_after_a_run_that_stopped_between_them(cache, tmp_path):
+    """`train --seeds 3` stopped after seed 0: `train --seeds 3 --resume` finishes seed 0's state as it is and trains
+    the seeds it never reached from the start, each equal to a run of that seed alone."""
+    cfgf = tmp_path / "train.toml"
+    cfgf.write_text(TRAIN_TOML)
+    common = ["train", "--episodes", "60", "--config", str(cfgf), "--dataset", DS]
+    ok(cli(cache, *common, "--name", "multi"))  # seed 0 only: as if the 3-seed run stopped there
+    r = ok(cli(cache, *common, "--name", "multi", "--seeds", "3", "--resume"))
+    assert "seed 1: nothing to resume, trained from the start" in r.output
+    ok(cli(cache, *common, "--name", "alone", "--seed", "2"))
+    a, b = _online(cache / DS / "agents" / "multi" / "seed_2"), _online(cache / DS / "agents" / "alone" / "seed_2")
+    assert all(torch.equal(a["online"][k], b["online"][k]) for k in a["online"])
+
+
+def _children(pid: int) -> list[int]:
+    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout
+    return [int(x) for x in out.split()]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return Path(f"/proc/{pid}").exists() and "zombie" not in Path(f"/proc/{pid}/status").read_text().lower()
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir() or shutil.which("pgrep") is None, reason="needs /proc and pgrep")
+def test_eval_workers_end_when_the_command_is_killed(cache):
+    p = subprocess.Popen([*SCHEDCP, "eval", "--seeds", "4", "--workers", "2", "--methods", "round_robin,greedy,oracle",
+                          "--dataset", DS, "--cache", str(cache)], cwd=REPO, env=env(), stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    deadline = time.perf_counter() + 120
+    workers: list[int] = []
+    while p.poll() is None and time.perf_counter() < deadline and len(workers) < 2:
+        workers = [c for c in _children(p.pid) if "spawn" in Path(f"/proc/{c}/cmdline").read_text(errors="replace")]
+        time.sleep(0.05)
+    assert p.poll() is None and len(workers) >= 2, "the evaluation ended before its workers could be seen"
+    p.kill()
+    p.wait()
+    deadline = time.perf_counter() + 20
+    while any(_alive(w) for w in workers) and time.perf_counter() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(w) for w in workers), "a worker outlived the killed evaluation"

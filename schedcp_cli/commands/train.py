@@ -38,7 +38,7 @@ def train_command(
 ) -> None:
     """Train the DDQN scheduler on the table-driven environment; validation return every 100 episodes."""
     from ..progress import RichProgress
-    from ..rl.agents import run_train
+    from ..rl.agents import agent_status, run_train
     from ..rl.ddqn import TrainConfig
     from ..rl.train_config import build_train_config
     from ..scheduling.policies import validate_method_name
@@ -100,8 +100,12 @@ def train_command(
                "lookahead_feature": lookahead_feature}
         cfg = build_train_config(dataset, {"train": {**schedule, **run}, "ddqn": doc.get("ddqn", {}),
                                            "reward": weights}, name=name, where=where)
+        # --seeds K --resume: each seed resumes where it stopped; a seed the interrupted run never reached starts
+        resume_seed = resume and (k == 0 or agent_status(cfg, root) != "missing")
+        if resume and not resume_seed:
+            console.print(f"seed {seed + k}: nothing to resume, trained from the start", highlight=False)
         with RichProgress(console) as progress:
-            res = run_train(cfg, root, resume=resume, progress=progress, wait=wait,
+            res = run_train(cfg, root, resume=resume_seed, progress=progress, wait=wait,
                             on_wait=lambda m: console_err.print(m, highlight=False))
         rows.append(res)
     t = Table(title=f"trained {rows[0].name} ({reward} reward, {bws[0]:g} kHz)")

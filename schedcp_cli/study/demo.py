@@ -11,6 +11,7 @@ side by side in worker processes (``jobs``), which changes no result; the breakd
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -138,7 +139,10 @@ def _run_jobs(jobs: list[tuple[str, Callable, tuple]], workers: int, progress, l
     import concurrent.futures as cf
     import multiprocessing as mp
 
-    with cf.ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
+    from ..scale.workers import exit_with_parent
+
+    with cf.ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
+                                initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
         futures = {pool.submit(fn, *args): name for name, fn, args in jobs}
         try:
             for fut in cf.as_completed(futures):

@@ -7,6 +7,7 @@ scheduled links (Table IV), the final L_det and L_cls (Fig. 8) and the label-fre
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -364,7 +365,10 @@ def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress
 
         groups = [list(range(cfg.seeds))[i::workers] for i in range(workers)]
         parts = []
-        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        from ..scale.workers import exit_with_parent
+
+        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                    initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
             futures = [pool.submit(evaluate_seeds, cfg, str(root), methods, g) for g in groups]
             for fut in futures:  # in seed order: the first seed's error is the one reported, whichever ends first
                 part = fut.result()
