@@ -123,7 +123,6 @@ def load_scheduling_data(features, frames: FramesCache, split: str, channel: Cha
                           objects=objects, is_rsu=np.array([k == "rsu" for k in frames.agent_kinds[1:]]))
 
 
-@contextlib.contextmanager
 def check_features_match(features: Any, frames: FramesCache, detector: Path) -> None:
     """The features must come from this frames cache and from the detector now in ``detector/detector.pt`` (every
     stage that reads both checks it: a features cache of another frames cache or detector is a one-line error)."""
@@ -185,6 +184,7 @@ def open_dataset_caches(d: DatasetDir) -> tuple[FramesCache, Any]:
     return frames, features
 
 
+@contextlib.contextmanager
 def open_scheduling_caches(cache_root: str | Path, dataset: str) -> Iterator[tuple[FramesCache, Any]]:
     """The frames cache and the current features cache of ``dataset`` (:func:`open_dataset_caches`); the
     features cache is closed on leaving."""
