@@ -51,6 +51,14 @@ def _holder(fd: int) -> str:
         return "pid unknown"
 
 
+def _own_lock_file(path: Path) -> int:
+    """Replace a lock file shared with another cache by a hard link with one of this cache's own (a new inode)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.new")
+    fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o666)
+    os.replace(tmp, path)  # the other cache keeps the old inode; this one gets its own
+    return fd
+
+
 @contextlib.contextmanager
 def artifact_lock(dataset_dir: str | os.PathLike, artifact: str, what: str, *, wait: bool = False,
                   on_wait: Callable[[str], None] | None = None, create: bool = False) -> Iterator[Path]:
@@ -86,6 +94,9 @@ def artifact_lock(dataset_dir: str | os.PathLike, artifact: str, what: str, *, w
             check_no_links(path, dataset_dir)
         raise SchedcpError(f"{path}: cannot create the lock file ({exc.strerror})",
                            hint="is the cache folder writable?") from None
+    if os.fstat(fd).st_nlink > 1:  # a hard-linked copy of the cache (cp -al) would share this lock with the other
+        os.close(fd)
+        fd = _own_lock_file(path)
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -1122,3 +1122,27 @@ def test_eval_workers_end_when_the_command_is_killed(cache):
     while any(_alive(w) for w in workers) and time.perf_counter() < deadline:
         time.sleep(0.1)
     assert not any(_alive(w) for w in workers), "a worker outlived the killed evaluation"
+
+
+def test_a_hard_linked_copy_of_the_cache_does_not_share_its_locks(base, tmp_path):
+    """`cp -al` links every file, lock files included: a run in the copy must not wait for (or block) a run in the
+    original."""
+    copy = tmp_path / "linked"
+    subprocess.run(["cp", "-al", str(base), str(copy)], check=True)
+    lock = next((copy / DS / ".locks").glob("*.lock"))
+    assert lock.stat().st_nlink > 1
+    with lock_held_elsewhere(base / DS, lock.stem):
+        from schedcp_cli.locks import artifact_lock
+
+        with artifact_lock(copy / DS, lock.stem, "the copy's artifact"):  # not held by the original's holder
+            pass
+    assert lock.stat().st_nlink == 1 and (base / DS / ".locks" / lock.name).is_file()
+
+
+def test_a_checkpoint_that_does_not_match_its_features_is_one_line(cache):
+    ckpt = cache / DS / "agents" / "a" / "seed_0" / "checkpoint.pt"
+    payload = torch.load(ckpt, weights_only=True)
+    payload["config"]["time_feature"] = not payload["config"]["time_feature"]
+    torch.save(payload, ckpt)
+    one_line_error(cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "a", "--dataset", DS), str(ckpt),
+                   "observations, but its config (time_feature=True")

@@ -394,8 +394,16 @@ def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | No
         raise CacheError(f"{d / 'checkpoint.pt'}: the agent's {weights} weights are not finite ({bad[0]} holds NaN "
                          "or inf); they are not evaluated", hint="delete the agent and rerun `schedcp train`")
     state_options = cfg.get("env", cfg)  # stored_config: the run's fields at the top level (an "env" table also read)
-    return DDQNPolicy(agent, name_dir.name, bool(state_options.get("time_feature", False)),
-                      bool(state_options.get("lookahead_feature", False)))
+    time_feature = bool(state_options.get("time_feature", False))
+    lookahead = bool(state_options.get("lookahead_feature", False))
+    from ..scheduling.env import state_dim
+
+    want = state_dim(payload["num_actions"], time_feature, lookahead)
+    if want != payload["obs_dim"]:
+        raise CacheError(f"{d / 'checkpoint.pt'}: its network reads {payload['obs_dim']} observations, but its config "
+                         f"(time_feature={time_feature}, lookahead_feature={lookahead}) gives {want}",
+                         hint="the checkpoint does not match its config: delete it and rerun `schedcp train`")
+    return DDQNPolicy(agent, name_dir.name, time_feature, lookahead)
 
 
 def agent_status(cfg: TrainStageConfig, cache_root: str | Path = "cache") -> str:
