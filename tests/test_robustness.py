@@ -1146,3 +1146,15 @@ def test_a_checkpoint_that_does_not_match_its_features_is_one_line(cache):
     torch.save(payload, ckpt)
     one_line_error(cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "a", "--dataset", DS), str(ckpt),
                    "observations, but its config (time_feature=True")
+
+
+def test_the_report_shows_no_figure_of_another_evaluation_beside_its_tables(cache):
+    """eval stopped after drawing its figures and before writing eval.json: the figures are another run's. The
+    report names them instead of showing them beside the older tables."""
+    ok(cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "a,round_robin", "--dataset", DS))
+    fig = cache / DS / "figures"
+    shutil.copy(fig / "losses_vs_bandwidth.png", fig / "ap_vs_bandwidth.png")  # not what eval.json's run drew
+    ok(cli(cache, "report", "--dataset", DS))
+    md = (cache / DS / "report.md").read_text()
+    assert "figure not shown: ap_vs_bandwidth.png was drawn by another run" in md
+    assert "figures/losses_vs_bandwidth.png" in md  # the figures of this run are shown

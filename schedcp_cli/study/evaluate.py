@@ -454,6 +454,11 @@ def write_eval_outputs(summary: dict, d: DatasetDir) -> list[Path]:
                             summary["frames"], summary["interval_ms"]])
     with atomic_path(d.result(stem, ".csv")) as tmp:
         tmp.write_text(buf.getvalue())
+    from ..io import sha256_file
+
+    # the figures this evaluation drew, by content: a reader shows a figure beside this record only if it is one of
+    # them (an evaluation stopped between its figures and this file leaves figures of another record)
+    summary["figures"] = {p.name: sha256_file(p) for p in figures}
     paths = [write_json(d.result(stem), summary), d.result(stem, ".csv"), *figures]
     from .claims import write_claims_table
 

@@ -47,7 +47,17 @@ class Report:
     def table(self, header: list[str], rows: list[list[str]]) -> None:
         self.blocks.append(("table", header, rows))
 
-    def img(self, path: Path, caption: str) -> None:
+    def img(self, path: Path, caption: str, record: dict | None = None) -> None:
+        """A figure; with ``record`` (the JSON that lists the figures its run drew by content), only the figure that
+        run drew: another is named as stale instead of shown."""
+        drawn = (record or {}).get("figures") if isinstance(record, dict) else None
+        if isinstance(drawn, dict) and path.name in drawn and path.is_file():
+            from ..io import sha256_file
+
+            if sha256_file(path) != drawn[path.name]:
+                self.blocks.append(("p", f"*(figure not shown: {path.name} was drawn by another run than the one "
+                                         "these tables come from (stopped before it finished?); rerun the stage)*"))
+                return
         if path.is_file():
             self.blocks.append(("img", path, caption))
         else:
@@ -282,7 +292,7 @@ def _eval_section(r: Report, ev: dict, fig: Path, claims: dict | None = None) ->
     for metric, label in (("ap50", "AP@0.5"), ("ap70", "AP@0.7")):
         r.table([label] + [f"{b:g} kHz" for b in bws],
                 [[NAMES.get(m, m)] + [_mci(e, metric, b) for b in range(len(bws))] for m, e in ms.items()])
-    r.img(fig / "ap_vs_bandwidth.png", "Fig. 7: AP@0.5 and AP@0.7 vs bandwidth")
+    r.img(fig / "ap_vs_bandwidth.png", "Fig. 7: AP@0.5 and AP@0.7 vs bandwidth", ev)
     # the paper's claims at 300 kHz
     b300 = _bw_index(ev, 300.0)
     rows = []
@@ -314,8 +324,8 @@ def _eval_section(r: Report, ev: dict, fig: Path, claims: dict | None = None) ->
     r.table(["bandwidth", "our order by AP@0.7 (paper's methods)", "same as paper's", "best scheduler overall"],
             order_rows)
     r.p("Paper's order: " + " ≥ ".join(NAMES[m] for m in PAPER_ORDER) + " (Fig. 7, roughly).")
-    r.img(fig / "losses_vs_bandwidth.png", "Fig. 8: detection and classification loss vs bandwidth")
-    r.img(fig / "utility_vs_bandwidth.png", "Fig. 9: label-free utility vs bandwidth")
+    r.img(fig / "losses_vs_bandwidth.png", "Fig. 8: detection and classification loss vs bandwidth", ev)
+    r.img(fig / "utility_vs_bandwidth.png", "Fig. 9: label-free utility vs bandwidth", ev)
     rows = []
     for m in ms:
         if all(v is None for v in ms[m]["rate_mbps"]):
@@ -333,7 +343,7 @@ def _eval_section(r: Report, ev: dict, fig: Path, claims: dict | None = None) ->
                       key=lambda m: -ms[m]["rate_mbps"][0])
         r.p(f"Rate order at {bws[0]:g} kHz, ours: " + " > ".join(NAMES[m] for m in rank) + "; paper's (Table IV): "
             "Max Rate > Nearest > SchedCP > SchedCP-wl > RR.")
-    r.img(fig / "rate_vs_bandwidth.png", "Table IV as a plot: average rate of the scheduled links")
+    r.img(fig / "rate_vs_bandwidth.png", "Table IV as a plot: average rate of the scheduled links", ev)
 
 
 def _verdict_section(r: Report, ddir: Path, ev: dict | None) -> None:
@@ -574,15 +584,16 @@ def _case_section(r: Report, cs: dict, fig: Path) -> None:
 
 
 def write_report(ddir: Path) -> tuple[Path, Path]:
-    """Write report.md and report.html under ``ddir`` atomically; returns both paths."""
+    """Write report.md and report.html under ``ddir`` atomically, as a pair; returns both paths."""
     from ..io import atomic_path
 
     if not ddir.is_dir():
         raise CacheError(f"{ddir}: no such dataset in the cache", hint="run `schedcp demo` or the stages first")
     rep = build_report(ddir)
     md, page = ddir / "report.md", ddir / "report.html"
-    with atomic_path(md) as tmp:
-        tmp.write_text(rep.markdown(ddir))
-    with atomic_path(page) as tmp:
-        tmp.write_text(rep.html(f"SchedCP study: {ddir.name}"))
+    # both written in full before either is renamed into place: a run stopped while writing leaves the previous
+    # pair; only the two renames themselves lie between the old pair and the new one
+    with atomic_path(md) as tmp_md, atomic_path(page) as tmp_page:
+        tmp_md.write_text(rep.markdown(ddir))
+        tmp_page.write_text(rep.html(f"SchedCP study: {ddir.name}"))
     return md, page
