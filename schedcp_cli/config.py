@@ -138,9 +138,10 @@ def _check_range(pair: Any, option: str, *, minimum: float, maximum: float, inte
 def validate_world_config(w: WorldConfig, where: str = "[preprocess.world]") -> None:
     """Every setting of the synthetic world in range before anything is generated (one-line errors naming it)."""
     check_number(w.seed, f"{where}.seed", minimum=0, maximum=MAX_SEED, integer=True)
-    check_number(w.train_scenes, f"{where}.train_scenes", minimum=1, maximum=MAX_SCENES, integer=True)
-    check_number(w.val_scenes, f"{where}.val_scenes", minimum=0, maximum=MAX_SCENES, integer=True)
-    check_number(w.test_scenes, f"{where}.test_scenes", minimum=1, maximum=MAX_SCENES, integer=True)
+    for name in ("train_scenes", "val_scenes", "test_scenes"):  # a split may be empty (a test-only world)
+        check_number(getattr(w, name), f"{where}.{name}", minimum=0, maximum=MAX_SCENES, integer=True)
+    if w.train_scenes + w.val_scenes + w.test_scenes == 0:
+        raise SchedcpError(f"{where}: no scenes (train_scenes, val_scenes and test_scenes are all 0)")
     check_number(w.frames_per_scene, f"{where}.frames_per_scene", minimum=1, maximum=10_000, integer=True)
     for name in ("max_train_frames", "max_test_frames"):
         if getattr(w, name) is not None:

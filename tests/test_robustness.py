@@ -813,7 +813,7 @@ def test_no_stage_writes_through_a_link_out_of_the_cache(cache, tmp_path, make_l
 def test_the_report_never_embeds_a_file_through_a_link(cache, tmp_path):
     secret = tmp_path / "secret.png"
     secret.write_bytes(b"\x89PNG not the cache's figure: SECRET")
-    fig = next((cache / DS / "figures").glob("ap_vs_bandwidth*.png"))
+    fig = cache / DS / "figures" / "case_study_scene.png"
     fig.unlink()
     fig.symlink_to(secret)
     one_line_error(cli(cache, "report", "--dataset", DS), str(fig), "symbolic link")
@@ -920,7 +920,8 @@ def test_a_failing_plugin_is_one_line_naming_it(cache, tmp_path, monkeypatch, ho
     ("lidar = { dropout = 1.5 }", "lidar.dropout = 1.5: must be <= 0.99"),
     ("lidar = { azimuth_step_deg = 0.0 }", "lidar.azimuth_step_deg = 0: must be >= 0.01"),
     ("lidar = { fov_up_deg = -30.0 }", "the low end must be below the high end"),
-    ("train_scenes = -3", "train_scenes = -3: must be >= 1"),
+    ("train_scenes = -3", "train_scenes = -3: must be >= 0"),
+    ("train_scenes = 0\nval_scenes = 0\ntest_scenes = 0", "no scenes"),
     ("keyframe_hz = 0.0", "keyframe_hz = 0: must be > 0"),
     ("speed_kmh = [30.0, 10.0]", "speed_kmh = [30, 10]: the low end must be at most the high end"),
     ("speed_kmh = [0.0, inf]", "speed_kmh[1] = inf: must be a finite number"),
