@@ -76,6 +76,10 @@ def test_example_trains_validates_and_schedcp_eval_compares(tiny_pipeline, monke
              for k in (0, 1)]
     info = json.loads(paths[0].with_suffix(".json").read_text())
     assert info["episodes"] == 200 and [e for e, _ in info["validation"]["curve"]] == [0, 100, 200]
+    # the first rollout explores at epsilon 1 (Tianshou explores only inside a training step): every collaborator
+    # about equally often, not the greedy action of an untrained network
+    acts = np.asarray(info["first_rollout_actions"], float)
+    assert acts.sum() == 20 * 40 and (acts / acts.sum()).min() > 0.15, acts
     cmd = tianshou_dqn.eval_command(tiny_pipeline, "synthetic-tiny", 2, "max_rate", "300kHz")
     r = CliRunner().invoke(app, cmd[3:])
     assert r.exit_code == 0, r.output

@@ -134,6 +134,7 @@ def train_tianshou_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, s
     from .validation import BestNetwork
 
     torch.manual_seed(seed)
+    np.random.seed(seed)  # Tianshou's epsilon-greedy draws from numpy's global generator
     dq = DDQNConfig()
     slots, n = cfg.slots, data.num_collaborators
     env = tianshou_env(data, cfg, envs, seed, single)
@@ -155,9 +156,16 @@ def train_tianshou_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, s
     try:
         collector.reset()
         keeper.after(0, net)
+        first_actions = None
         while done_episodes < episodes:
             policy.set_eps_training(float(epsilon_at(done_episodes, dq)))
-            stats = collector.collect(n_step=per_batch * slots)
+            # collection inside the training step too: Tianshou explores with eps_training only there (outside,
+            # with eps_inference, which is 0: a collector outside it never explores)
+            with policy_within_training_step(policy):
+                stats = collector.collect(n_step=per_batch * slots)
+            if first_actions is None:  # what the first rollout chose, at epsilon 1: every action about equally
+                acts = np.asarray(buffer[buffer.sample_indices(0)].act, np.int64)
+                first_actions = np.bincount(acts, minlength=n).tolist()
             finished = int(stats.n_collected_episodes)
             done_episodes += finished
             if len(buffer) >= max(dq.warmup_transitions, dq.batch_size):
@@ -173,4 +181,5 @@ def train_tianshou_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, s
     elapsed = time.perf_counter() - t0
     return {"library": "tianshou", "path": "single" if single else "batched", "seed": seed, "num_envs": per_batch,
             "episodes": done_episodes, "elapsed_s": elapsed, "episodes_per_s": done_episodes / elapsed,
-            "gradient_steps": updates, "reward": cfg.reward, "validation": keeper.summary()}
+            "gradient_steps": updates, "reward": cfg.reward, "validation": keeper.summary(),
+            "first_rollout_actions": first_actions}
