@@ -1159,3 +1159,24 @@ def test_the_report_shows_no_figure_of_another_evaluation_beside_its_tables(cach
     md = (cache / DS / "report.md").read_text()
     assert "figure not shown: ap_vs_bandwidth.png was drawn by another run" in md
     assert "figures/losses_vs_bandwidth.png" in md  # the figures of this run are shown
+
+
+def test_the_report_never_shows_an_evaluation_of_features_that_are_gone(cache):
+    ok(cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "a,round_robin", "--dataset", DS))
+    rec = cache / DS / "results" / "eval.json"
+    d = json.loads(rec.read_text())
+    d["features_path"] = "features-000000000000.h5"  # as if pretrain had run since
+    rec.write_text(json.dumps(d))
+    ok(cli(cache, "report", "--dataset", DS))
+    md = (cache / DS / "report.md").read_text()
+    assert md.count("**Stale:** `results/eval.json` was computed on `features-000000000000.h5`") == 2
+    assert "Fig. 7: AP@0.5 and AP@0.7 vs bandwidth" not in md
+
+
+def test_the_report_shows_no_case_study_figure_of_another_run(cache):
+    fig = cache / DS / "figures"
+    shutil.copy(fig / "case_study_scene.png", fig / "case_study_detections.png")
+    ok(cli(cache, "report", "--dataset", DS))
+    md = (cache / DS / "report.md").read_text()
+    assert "figure not shown: case_study_detections.png was drawn by another run" in md
+    assert "figures/case_study_scene.png" in md

@@ -293,16 +293,18 @@ def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progr
 
 
 def write_case_outputs(result: CaseStudyResult, d: DatasetDir) -> list[Path]:
-    """``results/case_study.json``, then Figs. 11-13 under ``figures/``; returns the paths written."""
-    from ..io import write_json
+    """Figs. 11-13 under ``figures/``, then ``results/case_study.json`` listing them by content (written last: a run
+    stopped before it leaves the earlier record, beside which the report shows no figure of this run); returns the
+    paths written, the record first."""
+    from ..io import sha256_file, write_json
     from .plots_case import plot_case_detections, plot_case_scene, plot_case_slots
 
-    paths = [write_json(d.result("case_study"), result.summary)]
-    paths.append(plot_case_scene(result.scene, d.figure("case_study_scene")))
+    figures = [plot_case_scene(result.scene, d.figure("case_study_scene"))]
     if any("actions" in e for e in result.summary["methods"].values()):
-        paths.append(plot_case_slots(result.summary, d.figure("case_study_slots")))
-    paths.append(plot_case_detections(result.summary, result.scene, d.figure("case_study_detections")))
-    return paths
+        figures.append(plot_case_slots(result.summary, d.figure("case_study_slots")))
+    figures.append(plot_case_detections(result.summary, result.scene, d.figure("case_study_detections")))
+    result.summary["figures"] = {p.name: sha256_file(p) for p in figures}
+    return [write_json(d.result("case_study"), result.summary), *figures]
 
 
 def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progress=None) -> CaseStudyResult:

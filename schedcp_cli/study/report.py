@@ -184,6 +184,9 @@ def build_report(ddir: Path) -> Report:
 
         stale_pretrain = not record_describes_detector(pt, ddir / "detector" / "detector.pt")
     demo = _load(res / "demo.json")
+    stale_eval = _stale_features(ddir, ev)
+    if stale_eval:  # computed on features that are no longer the dataset's: never shown as current
+        ev = None
     r.h(1, f"SchedCP study on `{ddir.name}`")
     r.p("Every number below was measured by this toolkit on this dataset; the paper's numbers (V2X-Sim, DiscoNet) "
         "are given beside ours where the paper states them. Reproduction is *in kind*: our world, detector and "
@@ -201,7 +204,10 @@ def build_report(ddir: Path) -> Report:
     # ---- verdicts first
     with _reading(res / "eval.json", res / "claims.json"):
         r.h(2, "The paper's claims on this data")
-        _verdict_section(r, ddir, ev)
+        if stale_eval:
+            r.p(f"**Stale:** {stale_eval}")
+        else:
+            _verdict_section(r, ddir, ev)
 
     # ---- setup
     with _reading(res / "preprocess.json", res / "pretrain.json"):
@@ -247,6 +253,8 @@ def build_report(ddir: Path) -> Report:
         r.h(2, "AP vs bandwidth (Fig. 7), losses (Fig. 8), utility (Fig. 9), rates (Table IV)")
         if ev:
             _eval_section(r, ev, fig, _load(res / "claims.json"))
+        elif stale_eval:
+            r.p(f"**Stale:** {stale_eval}")
         else:
             r.p("Not run yet: `schedcp eval --bandwidth 200-600kHz`.")
 
@@ -282,6 +290,23 @@ def build_report(ddir: Path) -> Report:
         else:
             r.p("Not run yet: `schedcp case-study`.")
     return r
+
+
+def _stale_features(ddir: Path, record: dict | None) -> str | None:
+    """Why ``record`` (an evaluation) is stale, or None: it names the features cache it was computed on, and the
+    dataset's features are now another (`schedcp pretrain` has run since)."""
+    if not record or not isinstance(record.get("features_path"), str):
+        return None
+    from ..paths import DatasetDir
+
+    try:
+        now = DatasetDir(ddir.parent, ddir.name).features().name
+    except CacheError:
+        return None
+    if record["features_path"] == now:
+        return None
+    return (f"`results/eval.json` was computed on `{record['features_path']}`, and the features are now `{now}` "
+            "(`schedcp pretrain` has run since); its tables and verdicts are not shown. Rerun `schedcp eval`.")
 
 
 def _eval_section(r: Report, ev: dict, fig: Path, claims: dict | None = None) -> None:
@@ -539,8 +564,8 @@ def _case_section(r: Report, cs: dict, fig: Path) -> None:
     r.p(f"{cs['source']}: {c['collaborators']} collaborators, {c['bandwidth_khz']:g} kHz, {c['slot_ms']:g} ms "
         f"slots, {c['slots']} slots (Table V), channel seed {c['seed']}. Hidden from the ego: "
         + (", ".join(f"{h['name']} (seen by {'/'.join(h['seen_by'])})" for h in cs["hidden"]) or "none") + ".")
-    r.img(fig / "case_study_scene.png", "Fig. 11: the scene in bird's-eye view; red: vehicles the ego cannot see")
-    r.img(fig / "case_study_slots.png", "Fig. 12: per-slot rates, remaining confidence and decisions")
+    r.img(fig / "case_study_scene.png", "Fig. 11: the scene in bird's-eye view; red: vehicles the ego cannot see", cs)
+    r.img(fig / "case_study_slots.png", "Fig. 12: per-slot rates, remaining confidence and decisions", cs)
     rows = []
     for m, e in cs["methods"].items():
         rd = e.get("reading") or {}
@@ -555,7 +580,7 @@ def _case_section(r: Report, cs: dict, fig: Path) -> None:
              "found at score >= " + " / ".join(score_levels),
              "AP@0.5", "AP@0.7", "first", "slots", "richest while semantics high",
              "best link once low"], rows)
-    r.img(fig / "case_study_detections.png", "Fig. 13: final detections of each method against GT")
+    r.img(fig / "case_study_detections.png", "Fig. 13: final detections of each method against GT", cs)
     main = next((m for m in ("schedcp", "schedcp_wl") if m in cs["methods"]), None)
     if main:
         e = cs["methods"][main]
