@@ -50,6 +50,10 @@ class Report:
     def img(self, path: Path, caption: str, record: dict | None = None) -> None:
         """A figure; with ``record`` (the JSON that lists the figures its run drew by content), only the figure that
         run drew: another is named as stale instead of shown."""
+        if self.base is not None:  # a link would embed (and share) a file from outside the cache
+            from ..io import check_no_links
+
+            check_no_links(path, self.base)
         drawn = (record or {}).get("figures") if isinstance(record, dict) else None
         if isinstance(drawn, dict) and path.name in drawn and path.is_file():
             from ..io import sha256_file
