@@ -414,12 +414,14 @@ def cases(sw: Sweep) -> list[tuple[str, Callable[[Case], None]]]:
     two_at_once("two `preprocess --force` at once: exactly one proceeds", ["preprocess", "--preset", "tiny",
                                                                            "--force"])
     two_at_once("two `eval` of one interval at once: exactly one proceeds",
-                ["eval", "--bandwidth", "200-600kHz", "--seeds", "2", "--dataset", DS])
+                ["eval", "--bandwidth", "200-600kHz", "--seeds", "2", "--methods", "round_robin,greedy,oracle",
+                 "--dataset", DS])
 
     @case("`eval --wait` while another eval runs: it waits, then both succeed")
     def _(c):
         root = sw.fresh("twin")
-        p1 = spawn("eval", "--bandwidth", "200-600kHz", "--seeds", "2", "--dataset", DS, "--cache", str(root))
+        p1 = spawn("eval", "--bandwidth", "200-600kHz", "--seeds", "2", "--methods", "round_robin,greedy,oracle",
+                   "--dataset", DS, "--cache", str(root))
         time.sleep(4.0)
         p2 = spawn("eval", "--bandwidth", "300kHz", "--dataset", DS, "--wait", "--cache", str(root))
         finish(c, p1, expect="ok")

@@ -30,7 +30,7 @@ def render_sweep(s: dict) -> None:
 
 @handle_errors
 def sweep_command(
-    config: Path = typer.Option(..., "--config", help="TOML with \\[sweep], \\[sweep.grid] and base \\[train]/\\[ddqn]/\\[reward]/\\[channel]/\\[eval] tables."),
+    config: Path = typer.Option(..., "--config", help="TOML with \\[sweep], \\[sweep.grid] and base \\[train], \\[ddqn], \\[reward], \\[channel] and \\[eval] tables."),
     cpus_per_trial: Optional[float] = typer.Option(None, "--cpus-per-trial", help="CPUs Ray reserves per trial (default 1)."),
     gpus_per_trial: Optional[float] = typer.Option(None, "--gpus-per-trial", help="GPUs Ray reserves per trial (default 0)."),
     address: Optional[str] = typer.Option(None, "--address", help="Ray cluster: auto or ray://host:10001 (default: a local Ray)."),
