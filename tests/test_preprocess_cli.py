@@ -81,33 +81,53 @@ def test_cache_env_variable(tmp_path, monkeypatch, tiny_cache):
     assert r.exit_code == 0 and "synthetic-tiny" in r.output
 
 
-def test_killed_run_leaves_old_cache_or_none(tmp_path):
-    """SIGKILL at several moments: afterwards frames.h5 is absent or complete, and a rerun succeeds."""
+def _sha(path):
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@pytest.mark.parametrize("moment", ["world", "frames"])
+def test_killed_run_leaves_old_cache_or_none(tmp_path, moment):
+    """SIGKILL of `preprocess --force --seed 7` at a moment observed on disk, not after a guessed delay: while the new
+    world's folder is being generated, or while the new frames.h5 is being written (its temporary exists). What the
+    run had not finished is still the earlier run's, byte for byte (the world, frames.h5 and preprocess.json; in the
+    second case the new world is complete), and a rerun succeeds."""
     import os
     import signal
     import subprocess
     import sys
     import time
 
-    cmd = [sys.executable, "-c", "from schedcp_cli.cli import main; main()", "preprocess", "--preset", "tiny",
-           "--cache", str(tmp_path)]
-    env = dict(os.environ, PYTHONHASHSEED="0")
-    for delay in (0.8, 1.6, 2.4):
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
-        time.sleep(delay)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-        frames = tmp_path / "synthetic-tiny" / "frames.h5"
-        if frames.exists():
-            fc = FramesCache(frames)  # opens: complete, not half-written
-            assert len(fc) > 0 and fc.point_offsets[-1] == fc._file()["points/data"].shape[0]
-            fc.close()
-        raw = tmp_path / "synthetic-tiny" / "raw"
-        if raw.exists():
-            assert (raw / "world_manifest.json").is_file()
     r = runner.invoke(app, ["preprocess", "--preset", "tiny", "--cache", str(tmp_path)])
     assert r.exit_code == 0, r.output
-    assert not list((tmp_path / "synthetic-tiny").glob(".*.tmp"))
+    ddir = tmp_path / "synthetic-tiny"
+    old = {p: _sha(p) for p in (ddir / "frames.h5", ddir / "results" / "preprocess.json",
+                                ddir / "raw" / "world_manifest.json")}
+    cmd = [sys.executable, "-c", "from schedcp_cli.cli import main; main()", "preprocess", "--preset", "tiny",
+           "--seed", "7", "--force", "--cache", str(tmp_path)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env=dict(os.environ, PYTHONHASHSEED="0"))
+    pattern = ".raw.*.tmp" if moment == "world" else ".frames.h5.*.tmp"
+    deadline = time.perf_counter() + 300
+    seen = False
+    while proc.poll() is None and time.perf_counter() < deadline:
+        if list(ddir.glob(pattern)):
+            seen = True
+            proc.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.002)
+    proc.wait()
+    assert seen, f"the run ended before its {moment} temporary could be seen"
+    if moment == "frames":  # the new world was complete and in place before the frames were written
+        assert _sha(ddir / "raw" / "world_manifest.json") != old.pop(ddir / "raw" / "world_manifest.json")
+    for path, sha in old.items():
+        assert path.is_file() and _sha(path) == sha, path  # the earlier cache, untouched
+    with FramesCache(ddir / "frames.h5") as fc:  # and it opens: complete
+        assert len(fc) > 0 and fc.point_offsets[-1] == fc._file()["points/data"].shape[0]
+    r = runner.invoke(app, ["preprocess", "--preset", "tiny", "--seed", "7", "--cache", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    assert not list(ddir.glob(".*.tmp")) and _sha(ddir / "frames.h5") != old[ddir / "frames.h5"]
 
 
 @pytest.mark.parametrize("name", ["quick", "paper"])
