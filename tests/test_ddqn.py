@@ -110,12 +110,45 @@ def test_same_seed_same_weights_bit_identical():
                                                      a3.online.state_dict().values()))
 
 
-def test_curve_every_val_every_episodes_and_target_sync_count():
+def test_curve_every_val_every_episodes_and_target_sync_count(monkeypatch):
+    """Validation every 100 episodes (and at 0); the target network copied every ``target_every`` (10) episodes:
+    30 copies in 300 episodes, the last at episode 300, so the run ends with the target equal to the online
+    network; 295 episodes end 5 updates after the last copy, with the two apart."""
+    syncs = []
+    real = DDQNAgent.sync_target
+
+    def counted(self):
+        syncs.append(self.updates)
+        real(self)
+
+    monkeypatch.setattr(DDQNAgent, "sync_target", counted)
     _, env, venv = small_setup()
     agent, st = train_ddqn(env, venv, np.arange(4), tiny_train_cfg(episodes=300))
     assert st.curve_episodes == [0, 100, 200, 300]
     assert st.episode == 300
     assert agent.updates == len(st.losses) > 0
+    assert len(syncs) == 300 // agent.cfg.target_every == 30
+    assert all(torch.equal(p, q) for p, q in zip(agent.online.parameters(), agent.target.parameters()))
+    syncs.clear()
+    cfg = tiny_train_cfg(episodes=295)
+    cfg.parallel_episodes = 5
+    _, env, venv = small_setup()
+    agent, _ = train_ddqn(env, venv, np.arange(4), cfg)
+    assert len(syncs) == 29 and agent.updates - syncs[-1] == 5
+    assert not all(torch.equal(p, q) for p, q in zip(agent.online.parameters(), agent.target.parameters()))
+
+
+def test_checkpoints_every_few_hundred_episodes_by_default():
+    """With the default schedule, a training hands out checkpoints a few hundred episodes apart, and one at its end."""
+    cfg = tiny_train_cfg(episodes=1200)
+    default = TrainConfig()
+    cfg.checkpoint_every = default.checkpoint_every  # the default, whatever it is
+    at = []
+    _, env, venv = small_setup()
+    train_ddqn(env, venv, np.arange(4), cfg, on_checkpoint=lambda agent, st: at.append(st.episode))
+    gaps = np.diff([0, *at])
+    assert at[-1] == 1200 and len(at) >= 2, at
+    assert gaps[:-1].min() >= 100 and gaps.max() <= 1000, at
 
 
 def test_best_validation_weights_are_kept_and_score_the_best_return():

@@ -648,12 +648,6 @@ def _online(d: Path) -> dict[str, torch.Tensor]:
     return torch.load(d / "checkpoint.pt", weights_only=True)["agent"]
 
 
-def test_checkpoints_every_few_hundred_episodes_by_default():
-    from schedcp_cli.rl.ddqn import TrainConfig
-
-    assert 100 <= TrainConfig().checkpoint_every <= 1000
-
-
 def _episode(d: Path) -> int:
     try:
         return int(json.loads((d / "config.json").read_text())["episode"])
