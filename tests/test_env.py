@@ -416,7 +416,8 @@ def test_an_unknown_reward_kind_is_an_error_not_label_free():
 
 
 def test_each_reward_is_its_equation():
-    """eq. (reward2) and eq. (reward) as named functions give the environment's reward, slot by slot."""
+    """The environment pays, slot by slot, eq. (reward2) / eq. (reward) of its own state (the wiring: which terms,
+    which weights; the equations themselves are checked on hand-worked numbers below)."""
     import dataclasses
 
     from schedcp_cli.scheduling.rewards import RewardConfig
@@ -444,3 +445,30 @@ def test_each_reward_is_its_equation():
             else:
                 want = rw.lambda_rate_label * rate + rw.lambda_obj * env._object_flips
             assert np.allclose(r, want.astype(np.float32), rtol=1e-6, atol=1e-6), (kind, term)
+
+
+def test_reward_equations_on_numbers_worked_by_hand():
+    """eq. (reward2) and eq. (reward) on a slot whose terms are worked out by hand (the paper's weights), so that the
+    expectation does not come from the code under test. Cells (zeta 0.5, xi 0.05):
+    0: 0.4 -> 0.6 crosses zeta (T = 1), gap 0.04 - 0.05 < 0: max = 1;
+    1: 0.35 -> 0.3 no crossing, gap 0.0025 - 0.05 < 0: 0;
+    2: 0.1 -> 0.45 no crossing, gap 0.1225 - 0.05 = 0.0725: 0.0725;
+    3: 0.2 -> 0.9 would count 1, but it was not sent this slot."""
+    from schedcp_cli.scheduling.rewards import (RewardConfig, SlotOutcome, label_free_reward, label_free_utility,
+                                                label_reward, object_flips)
+
+    prev = np.array([[0.4, 0.35, 0.1, 0.2]])
+    now = np.array([[0.6, 0.3, 0.45, 0.9]])
+    sent = np.array([[1.0, 1.0, 1.0, 0.0]])
+    util = label_free_utility(now, prev, 0.5, 0.05, sent)
+    assert util == pytest.approx([1.0725], abs=1e-12)
+    # object cells 0 and 3: cell 0 became detected (+1); cell 3 would too, but it was not sent
+    assert object_flips(now, prev, 0.5, np.array([[1.0, 0.0, 0.0, 0.0]])) == pytest.approx([1.0])
+    assert object_flips(prev, now, 0.5, np.array([[1.0, 0.0, 0.0, 0.0]])) == pytest.approx([-1.0])
+    rw = RewardConfig()  # lambda_{r,nl} 0.04, lambda_u 0.3, lambda_{r,l} 0.02, lambda_det 8, lambda_obj 4
+    s = SlotOutcome(rate_mbps=np.array([2.5]), utility=util, l_det_before=np.array([3.0]),
+                    l_det_after=np.array([2.75]), object_flips=np.array([1.0]))
+    assert label_free_reward(rw, s) == pytest.approx([0.04 * 2.5 + 0.3 * 1.0725])  # 0.42175
+    assert label_reward(rw, s) == pytest.approx([0.02 * 2.5 + 8.0 * 0.25])  # 2.05
+    obj = RewardConfig(label_term="objects")
+    assert label_reward(obj, s) == pytest.approx([0.02 * 2.5 + 4.0 * 1.0])  # 4.05
