@@ -128,32 +128,38 @@ def test_custom_policy_by_import_path(tiny_pipeline, monkeypatch):
     assert "best_snr_of_unseen" in s["methods"]  # named by the plug-in's name attribute, not its import path
 
 
-def test_train_then_eval(tiny_pipeline):
-    r = runner.invoke(app, ["train", "--reward", "label", "--episodes", "300", "--cache", str(tiny_pipeline),
+def test_train_then_eval(tiny_pipeline, tmp_path):
+    # a private copy: the agent trained here must not be seen by tests that expect none (the shared fixture is not
+    # shaped by this test's run)
+    import shutil
+
+    root = tmp_path / "cache"
+    shutil.copytree(tiny_pipeline, root, ignore=shutil.ignore_patterns("agents", ".locks"))
+    r = runner.invoke(app, ["train", "--reward", "label", "--episodes", "300", "--cache", str(root),
                             "--dataset", "synthetic-tiny"])
     assert r.exit_code == 0, r.output
-    adir = tiny_pipeline / "synthetic-tiny" / "agents" / "schedcp_wl"
+    adir = root / "synthetic-tiny" / "agents" / "schedcp_wl"
     curve = json.loads((adir / "seed_0" / "curve.json").read_text())
     assert curve["episodes"] == [0, 100, 200, 300] and len(curve["val_return"]) == 4
     assert (adir / "seed_0" / "checkpoint.pt").is_file() and (adir / "figures" / "return_curve.png").is_file()
     r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--methods", "schedcp_wl,max_rate",
-                            "--cache", str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+                            "--cache", str(root), "--dataset", "synthetic-tiny"])
     assert r.exit_code == 0, r.output
-    s = json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "eval.json").read_text())
+    s = json.loads((root / "synthetic-tiny" / "results" / "eval.json").read_text())
     assert s["methods"]["schedcp_wl"]["ap50"][0] is not None
     # channel seed 1 would need agent seed 1, which was not trained: a one-line error, no substitution
     r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--methods", "schedcp_wl,max_rate", "--seeds", "2",
-                            "--cache", str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+                            "--cache", str(root), "--dataset", "synthetic-tiny"])
     one_line_error(r, "agent 'schedcp_wl' has no seed 1", "trained seeds: 0")
     # --resume with another config is refused and keeps the checkpoint
     before = (adir / "seed_0" / "checkpoint.pt").read_bytes()
     r = runner.invoke(app, ["train", "--reward", "label", "--episodes", "400", "--bandwidth", "400kHz", "--resume",
-                            "--cache", str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+                            "--cache", str(root), "--dataset", "synthetic-tiny"])
     one_line_error(r, "another config")
     assert (adir / "seed_0" / "checkpoint.pt").read_bytes() == before
     # --resume with the same config continues to the new budget
     r = runner.invoke(app, ["train", "--reward", "label", "--episodes", "400", "--resume",
-                            "--cache", str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+                            "--cache", str(root), "--dataset", "synthetic-tiny"])
     assert r.exit_code == 0, r.output
     curve = json.loads((adir / "seed_0" / "curve.json").read_text())
     assert curve["episodes"][-1] == 400
