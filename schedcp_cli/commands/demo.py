@@ -14,7 +14,7 @@ from ._common import CacheOption, WaitOption, console, handle_errors
 
 @handle_errors
 def demo_command(
-    preset: str = typer.Option("quick", "--preset", help="World preset: quick (about 25 min on 2 cores) or paper."),
+    preset: str = typer.Option("quick", "--preset", help="World preset: quick (the README gives its measured time) or paper."),
     seeds: int = typer.Option(3, "--seeds", help="Training seeds per agent (confidence intervals need >= 2)."),
     five: bool = typer.Option(True, "--five-collaborators/--no-five-collaborators", help="Also build a small 5-collaborator test world for Table I."),
     threads: int = typer.Option(1, "--threads", help="Torch CPU threads for training (1 is fastest for the DDQN; 0: torch's default)."),

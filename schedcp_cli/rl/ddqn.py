@@ -54,7 +54,7 @@ class TrainConfig:
     # one torch thread per training, so that trainings run side by side (demo, sweep); 0: torch's default (all cores:
     # about 1.1x for a lone run, `schedcp bench train`)
     torch_threads: int = 1
-    # the hand-fused kernel (rl/fused.py, about 1.1-1.2x faster); False: DDQNAgent.update (the same step up to float
+    # the hand-fused kernel (rl/fused.py; `schedcp bench train --update fused,autograd` measures both); False: DDQNAgent.update (the same step up to float
     # rounding)
     fused_update: bool = True
     ddqn: DDQNConfig = field(default_factory=DDQNConfig)

@@ -147,7 +147,7 @@ class SchedulingVecEnv(VecEnv):  # type: ignore[misc,valid-type]
         return self.core.data.present[self.core.frames].copy()
 
 
-QRDQN_QUANTILES = 25  # sb3-contrib's default of 200 trained 8x fewer episodes/s here (tiny preset, 6 vs 50)
+QRDQN_QUANTILES = 25  # fewer than sb3-contrib's default of 200, which trains several times slower (`bench rl --algo qrdqn`)
 
 
 def dqn_settings(episodes: int, slots: int, num_envs: int, ddqn: Any = None,
