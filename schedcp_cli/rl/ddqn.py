@@ -51,11 +51,11 @@ class TrainConfig:
     val_every: int = 100  # episodes
     val_frames: int = 80  # fixed validation frames (Fig. 6; the paper: 15) on which the best checkpoint is kept
     checkpoint_every: int = 500  # episodes; every checkpoint holds the replay memory and RNG states (exact resume)
-    # one torch thread per training, so that trainings run side by side (demo, sweep); 0: torch's default (all cores:
-    # about 1.1x for a lone run, `schedcp bench train`)
+    # one torch thread per training, so that trainings run side by side (demo, sweep); 0: torch's default (all cores;
+    # `schedcp bench train --threads 1,0` measures both)
     torch_threads: int = 1
-    # the hand-fused kernel (rl/fused.py; `schedcp bench train --update fused,autograd` measures both); False: DDQNAgent.update (the same step up to float
-    # rounding)
+    # the hand-fused kernel (rl/fused.py; `schedcp bench train --update fused,autograd` measures both); False:
+    # DDQNAgent.update (the same step up to float rounding)
     fused_update: bool = True
     ddqn: DDQNConfig = field(default_factory=DDQNConfig)
 
