@@ -11,7 +11,7 @@ from rich.table import Table
 
 from ..config import resolve_cache_root
 from ..errors import SchedcpError
-from ._common import CacheOption, console, handle_errors
+from ._common import CacheOption, console, console_err, handle_errors
 
 
 @handle_errors
@@ -101,8 +101,15 @@ def bench_command(
         from ..scale.bench import RL_LIBRARIES, bench_rl
 
         chosen = _choices("--libraries", libraries, RL_LIBRARIES)
+        total = (2 * len(chosen) + 1) * (repeats or 1)
+        done = []
+
+        def on_run(name: str, run: dict) -> None:  # a line per timed run: the bench takes minutes
+            done.append(name)
+            console_err.print(f"[{len(done)}/{total}] {name}: {run['episodes_per_s']:,.1f} episodes/s", highlight=False)
+
         res = bench_rl(root, dataset, tuple(chosen), episodes=episodes, envs=envs, algo=algo, reward=reward,
-                       repeats=repeats or 1)
+                       repeats=repeats or 1, on_run=on_run)
         t = Table(title=f"schedcp bench rl: DQN at schedcp train's settings, {episodes} episodes ({reward}); "
                         f"median of {res['repeats']} interleaved run(s)")
         t.add_column("trainer")

@@ -202,13 +202,14 @@ def _library_trainer(library: str, algo: str):
 
 def bench_rl(cache_root: Path, dataset: str = "synthetic-quick", libraries: tuple[str, ...] = RL_LIBRARIES,
              episodes: int = 1000, envs: int = 100, algo: str = "dqn", reward: str = "label-free", repeats: int = 1,
-             seed: int = 0) -> dict[str, Any]:
+             seed: int = 0, on_run: Any = None) -> dict[str, Any]:
     """Each RL library's DQN at ``schedcp train``'s settings on its own single-env path and on the batched path
     (``envs`` episodes per step), and ``schedcp train`` on the same number of episodes, side by side in this process,
     runs interleaved (library by library, single then batched, then ``schedcp train``; ``repeats`` rounds): episodes/s
     (median over rounds) and the batched / single ratio of each library. No run validates except ``schedcp train``
     at its first and last episode (a timed run measures training alone). One gradient step per finished episode on
-    every path, so the paths differ in how episodes are stepped and collected only."""
+    every path, so the paths differ in how episodes are stepped and collected only. ``on_run(name, run)`` is called
+    after each timed run (progress)."""
     if episodes < 1 or envs < 1 or repeats < 1:
         raise SchedcpError("--episodes, --envs and --repeats must be at least 1")
     trainers = {lib: _library_trainer(lib, algo) for lib in dict.fromkeys(libraries)}
@@ -224,8 +225,12 @@ def bench_rl(cache_root: Path, dataset: str = "synthetic-quick", libraries: tupl
             for path in ("single", "batched"):
                 r = train(data, cfg, episodes=episodes, seed=seed, envs=envs, single=path == "single")
                 runs[f"{lib}_{path}"].append(r)
+                if on_run is not None:
+                    on_run(f"{lib}_{path}", r)
         runs["schedcp_train"].append(bench_train(cache_root, dataset, episodes=episodes, reward=reward, threads=1,
                                                  val_every=episodes))
+        if on_run is not None:
+            on_run("schedcp_train", runs["schedcp_train"][-1])
     med = {k: float(np.median([r["episodes_per_s"] for r in v])) for k, v in runs.items()}
     libs = {lib: {"single_episodes_per_s": med[f"{lib}_single"], "batched_episodes_per_s": med[f"{lib}_batched"],
                   "ratio_batched_to_single": med[f"{lib}_batched"] / med[f"{lib}_single"],
