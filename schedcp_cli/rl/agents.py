@@ -29,6 +29,7 @@ import torch
 from .. import __version__
 from .ddqn import DDQNAgent, DDQNConfig, ReplayMemory, TrainingInterrupted, TrainState, train_ddqn
 from ..scheduling.env import SchedulingEnv
+from ..scheduling.policies import masked_argmax
 from .train_config import TrainStageConfig, config_signature, stored_config, validate_train_stage
 from .validation import validation_data
 from ..errors import CacheError, SchedcpError
@@ -345,9 +346,7 @@ class DDQNPolicy:
         if (cfg.time_feature, cfg.lookahead_feature) != (self.time_feature, self.lookahead_feature):
             # the environment serves several methods: build this agent's own state from it
             obs = self.env.observation(self.time_feature, self.lookahead_feature)
-        q = self.agent.q_values(obs)
-        q = np.where(info["present"], q, -np.inf)
-        return np.argmax(q, axis=1)
+        return masked_argmax(self.agent.q_values(obs), info["present"])
 
 
 AGENT_WEIGHTS = ("best", "final")  # which weights of a trained agent schedule: best validation return, or the last

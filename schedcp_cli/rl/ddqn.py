@@ -23,6 +23,7 @@ from torch import nn
 
 from ..errors import SchedcpError
 from ..scheduling.episodes import TRAIN_STREAM, EpisodeSource
+from ..scheduling.policies import masked_argmax
 
 
 @dataclass
@@ -225,9 +226,7 @@ class DDQNAgent:
             present: np.ndarray | None = None) -> np.ndarray:
         """epsilon-greedy over the present collaborators; ``epsilon`` per episode."""
         q = self.q_values(obs)
-        if present is not None:
-            q = np.where(present, q, -np.inf)
-        greedy = np.argmax(q, axis=1)
+        greedy = masked_argmax(q, present) if present is not None else np.argmax(q, axis=1)
         e = len(greedy)
         explore = rng.random(e) < np.broadcast_to(np.asarray(epsilon), (e,))
         u = rng.random((e, self.num_actions))

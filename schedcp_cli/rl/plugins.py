@@ -23,6 +23,7 @@ import numpy as np
 
 from ..errors import SchedcpError
 from ..scheduling.env import state_dim
+from ..scheduling.policies import masked_argmax
 
 FORMAT = "schedcp-q-network/1"
 
@@ -150,8 +151,7 @@ class LinearQScheduler:
         cfg = self.env.cfg
         if (cfg.time_feature, cfg.lookahead_feature) != (self.time_feature, self.lookahead_feature):
             obs = self.env.observation(self.time_feature, self.lookahead_feature)
-        q = np.where(info["present"], self.q_values(obs), -np.inf)
-        return np.argmax(q, axis=1)
+        return masked_argmax(self.q_values(obs), info["present"])
 
 
 class QNetworkScheduler(LinearQScheduler):

@@ -18,6 +18,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..scheduling.env import EnvConfig, SchedulingEnv
+from ..scheduling.policies import masked_argmax
 from .train_config import VALIDATION_SEED_OFFSET
 
 DEFAULT_VALIDATION_FRAMES = 80
@@ -42,8 +43,7 @@ def greedy_return_of(q_values: Callable[[np.ndarray], np.ndarray], env: Any, fra
     total = np.zeros(len(frames))
     done = False
     while not done:
-        q = np.where(info["present"], np.asarray(q_values(obs), np.float64), -np.inf)
-        obs, r, done, info = env.step(np.argmax(q, axis=1))
+        obs, r, done, info = env.step(masked_argmax(np.asarray(q_values(obs), np.float64), info["present"]))
         total += r
     return float(total.mean())
 

@@ -46,6 +46,12 @@ def _mask_absent(score: np.ndarray, present: np.ndarray) -> np.ndarray:
     return np.where(present, score, -np.inf)
 
 
+def masked_argmax(score: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """(E,) the collaborator of the highest ``score`` (E, N) among those present: how every Q-value scheduler
+    (schedcp's agents, the Q-network plug-ins, validation) acts greedily."""
+    return np.argmax(_mask_absent(score, present), axis=1)
+
+
 class BasePolicy:
     name = "base"
 
