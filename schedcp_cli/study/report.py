@@ -95,11 +95,7 @@ class Report:
                 rows = "".join("<tr>" + "".join(f"<td>{_inline(c)}</td>" for c in r) + "</tr>" for r in b[2])
                 body.append(f"<table><thead><tr>{head}</tr></thead><tbody>{rows}</tbody></table>")
             elif b[0] == "img":
-                from ..io import check_no_links
-
-                if self.base is not None:  # a link would embed (and share) a file from outside the cache
-                    check_no_links(b[1], self.base)
-                data = base64.b64encode(b[1].read_bytes()).decode()
+                data = base64.b64encode(b[1].read_bytes()).decode()  # img() refused links when it was added
                 body.append(f"<figure><img src=\"data:image/png;base64,{data}\" alt=\"{html.escape(b[2])}\">"
                             f"<figcaption>{_inline(b[2])}</figcaption></figure>")
         css = ("body{font-family:system-ui,sans-serif;max-width:1000px;margin:2em auto;padding:0 1em;color:#222}"
