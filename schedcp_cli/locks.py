@@ -40,8 +40,20 @@ def lock_path(dataset_dir: Path, artifact: str) -> Path:
 
 
 def _holder(fd: int) -> str:
+    """Who holds the lock, from the record its holder writes right after taking it (read again for up to half a
+    second while it is still empty: the holder may have taken the lock an instant ago)."""
+    import time
+
+    raw = ""
+    for _ in range(50):
+        try:
+            raw = os.pread(fd, 4096, 0).decode("utf-8", "replace")
+        except OSError:
+            return "pid unknown"
+        if raw.strip():
+            break
+        time.sleep(0.01)
     try:
-        raw = os.pread(fd, 4096, 0).decode("utf-8", "replace")
         rec = json.loads(raw)
         pid = rec.get("pid")
         host = rec.get("host")
