@@ -175,11 +175,23 @@ def test_tune_config_checks_and_best_config_roundtrip(tmp_path):
         validate(TuneConfig(scheduler="bohb"))
     params = {"ddqn.lr": 3.2e-4, "ddqn.batch_size": 128.0, "train.val_every": 200}
     doc = tomllib.loads(best_config_toml(TuneConfig(), params, 21.5))
-    assert doc == {"train": {"val_every": 200}, "ddqn": {"lr": 3.2e-4, "batch_size": 128}}
+    assert doc == {"train": {"val_every": 200}, "ddqn": {"lr": 3.2e-4, "batch_size": 128}, "reward": {}}
     assert isinstance(doc["ddqn"]["batch_size"], int)
     tcfg = train_config_for(TuneConfig(episodes=500), params, "x")
     assert tcfg.train.ddqn.batch_size == 128 and isinstance(tcfg.train.ddqn.batch_size, int)
     assert tcfg.train.val_every == 200 and tcfg.train.episodes == 500
+    # the run's keys (state options, the bandwidth mixture) and reward weights are searchable too; not the seed
+    plus = {"train.bandwidth_mix_khz": [25.0, 600.0], "train.bandwidth_feature": True, "reward.lambda_u": 1,
+            "ddqn.n_step": 3.0}
+    validate(TuneConfig(space={k: {"choice": [v]} for k, v in plus.items()}))
+    with pytest.raises(SchedcpError, match="unknown key 'train.seed'"):
+        validate(TuneConfig(space={"train.seed": {"choice": [0, 1]}}))
+    tcfg = train_config_for(TuneConfig(episodes=500), plus, "x")
+    assert tcfg.env.bandwidth_mix_khz == (25.0, 600.0) and tcfg.env.bandwidth_feature
+    assert tcfg.env.rewards.lambda_u == 1.0 and tcfg.train.ddqn.n_step == 3
+    doc = tomllib.loads(best_config_toml(TuneConfig(), plus, 21.5))
+    assert doc["train"] == {"bandwidth_mix_khz": [25.0, 600.0], "bandwidth_feature": True}
+    assert doc["reward"] == {"lambda_u": 1.0} and doc["ddqn"] == {"n_step": 3}
 
 
 def test_train_bandwidth_example_runs_on_the_tiny_preset(tiny_pipeline, tmp_path):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from typing import Optional
 
@@ -16,22 +15,25 @@ from ._common import CacheOption, WaitOption, console, console_err, handle_error
 
 @handle_errors
 def train_command(
-    reward: str = typer.Option("label-free", "--reward", help="label-free (SchedCP) or label (SchedCP-wl)."),
+    reward: Optional[str] = typer.Option(None, "--reward", help="label-free (SchedCP, the default) or label (SchedCP-wl)."),
     episodes: Optional[int] = typer.Option(None, "--episodes", help="Default 30,000 (label-free) / 20,000 (label)."),
-    bandwidth: str = typer.Option("300kHz", "--bandwidth", help="Training bandwidth."),
+    bandwidth: Optional[str] = typer.Option(None, "--bandwidth", help="Training bandwidth (default 300kHz)."),
+    bandwidth_mix: Optional[str] = typer.Option(None, "--bandwidth-mix", help="Train over a mixture: each episode's bandwidth drawn log-uniformly over LOW,HIGH (e.g. 25,600kHz; not in the paper)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the first run."),
     seeds: int = typer.Option(1, "--seeds", help="Train this many seeds: seed, seed+1, ..."),
     name: Optional[str] = typer.Option(None, "--name", help="Agent name (default schedcp / schedcp_wl)."),
     resume: bool = typer.Option(False, "--resume/--no-resume", help="Continue from the last checkpoint."),
-    time_feature: bool = typer.Option(False, "--time-feature/--no-time-feature", help="Append t/T to the state (not in the paper)."),
-    lookahead_feature: bool = typer.Option(False, "--lookahead-feature/--no-lookahead-feature", help="Append each link's next-slot gain, Greedy's lookahead, to the state (not in the paper)."),
+    time_feature: Optional[bool] = typer.Option(None, "--time-feature/--no-time-feature", help="Append t/T to the state (not in the paper)."),
+    lookahead_feature: Optional[bool] = typer.Option(None, "--lookahead-feature/--no-lookahead-feature", help="Append each link's next-slot gain, Greedy's lookahead, to the state (not in the paper)."),
+    progress_feature: Optional[bool] = typer.Option(None, "--progress-feature/--no-progress-feature", help="Append the share of its cells each collaborator has sent (not in the paper)."),
+    bandwidth_feature: Optional[bool] = typer.Option(None, "--bandwidth-feature/--no-bandwidth-feature", help="Append log2(W / 300 kHz) to the state (not in the paper)."),
     lambda_u: Optional[float] = typer.Option(None, "--lambda-u", help="Weight of the label-free utility (paper: 0.3)."),
     lambda_det: Optional[float] = typer.Option(None, "--lambda-det", help="Weight of Delta L_det in the label reward (paper: 8)."),
     label_term: Optional[str] = typer.Option(None, "--label-term", help="Label reward's detection term: det (the paper's Delta L_det) or objects (signed detection flips of labelled object cells)."),
     lambda_obj: Optional[float] = typer.Option(None, "--lambda-obj", help="Weight of the objects label term (default 4)."),
     lambda_rate: Optional[float] = typer.Option(None, "--lambda-rate", help="Weight of the rate term (paper: 0.04 label-free, 0.02 label)."),
     threads: int = typer.Option(1, "--threads", help="Torch CPU threads (1 is fastest for this small network; 0: torch's default)."),
-    config: Optional[Path] = typer.Option(None, "--config", help="TOML with \\[train] / \\[ddqn] tables."),
+    config: Optional[Path] = typer.Option(None, "--config", help="TOML with \\[train] (the run and the schedule), \\[ddqn] and \\[reward] tables; options given override it."),
     dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
     wait: bool = WaitOption,
     cache: Optional[Path] = CacheOption,
@@ -39,12 +41,10 @@ def train_command(
     """Train the DDQN scheduler on the table-driven environment; validation return every 100 episodes."""
     from ..progress import RichProgress
     from ..rl.agents import agent_status, run_train
-    from ..rl.ddqn import TrainConfig
-    from ..rl.train_config import build_train_config
+    from ..rl.train_config import build_train_config, train_section_keys
     from ..scheduling.policies import validate_method_name
-    from ..scheduling.rewards import LABEL_TERMS, check_reward_kind
+    from ..scheduling.rewards import LABEL_TERMS, RewardConfig, check_reward_kind
 
-    check_reward_kind(reward, "--reward")
     validate_name(dataset, "--dataset")
     if name is not None:
         validate_method_name(name, "--name")
@@ -57,11 +57,38 @@ def train_command(
                    ("--lambda-rate", lambda_rate)):
         if v is not None:
             check_number(v, opt, minimum=0.0)
-    bws = parse_bandwidths_khz(bandwidth)
-    if len(bws) != 1:
-        raise SchedcpError(f"--bandwidth {bandwidth}: training takes one bandwidth")
-    # the reward's weights from the options
-    weights: dict[str, float | str] = {}
+    # --config: [train] (the run: reward, bandwidth, state options, bandwidth mixture; the DDQN schedule: TrainConfig
+    # fields), [ddqn], [reward]; the seed comes from --seed / --seeds only
+    doc = load_toml(config, sections=("train", "ddqn", "reward")) if config is not None else {}
+    schedule = dict(doc.get("train", {}))
+    known = train_section_keys() - {"seed"}
+    for key in schedule:
+        if key == "ddqn":
+            raise SchedcpError(f"{config} [train]: unknown key '{key}'", hint="use a [ddqn] table")
+        if key not in known:
+            hint = "use --seed / --seeds" if key == "seed" else f"known: {', '.join(sorted(known))}"
+            raise SchedcpError(f"{config} [train]: unknown key '{key}'", hint=hint)
+    file_weights = dict(doc.get("reward", {}))
+    from_dict(RewardConfig, file_weights, where=f"{config} [reward]")  # the file's own values type-checked
+    reward = reward if reward is not None else schedule.pop("reward", "label-free")
+    schedule.pop("reward", None)
+    check_reward_kind(reward, "--reward")
+    if bandwidth is not None:
+        bws = parse_bandwidths_khz(bandwidth)
+        if len(bws) != 1:
+            raise SchedcpError(f"--bandwidth {bandwidth}: training takes one bandwidth")
+        schedule["bandwidth_khz"] = bws[0]
+    if bandwidth_mix is not None:
+        mix = parse_bandwidths_khz(bandwidth_mix)
+        if len(mix) != 2:
+            raise SchedcpError(f"--bandwidth-mix {bandwidth_mix}: expected LOW,HIGH, e.g. 25,600kHz")
+        schedule["bandwidth_mix_khz"] = mix
+    for key, flag in (("time_feature", time_feature), ("lookahead_feature", lookahead_feature),
+                      ("progress_feature", progress_feature), ("bandwidth_feature", bandwidth_feature)):
+        if flag is not None:
+            schedule[key] = flag
+    # the reward's weights: the file's, then the options
+    weights: dict[str, float | str] = dict(file_weights)
     if lambda_u is not None:
         weights["lambda_u"] = lambda_u
     if lambda_det is not None:
@@ -79,16 +106,6 @@ def train_command(
             weights["lambda_obj"] = lambda_obj
     if lambda_rate is not None:
         weights["lambda_rate_label" if reward == "label" else "lambda_rate_free"] = lambda_rate
-    # --config: [train] (the DDQN schedule: TrainConfig fields; the run is set by the options) and [ddqn]
-    doc = load_toml(config, sections=("train", "ddqn")) if config is not None else {}
-    schedule = dict(doc.get("train", {}))
-    known = {f.name for f in dataclasses.fields(TrainConfig)} - {"ddqn"}
-    for key in schedule:
-        if key == "ddqn":
-            raise SchedcpError(f"{config} [train]: unknown key '{key}'", hint="use a [ddqn] table")
-        if key not in known:
-            raise SchedcpError(f"{config} [train]: unknown key '{key}'", hint=f"known: {', '.join(sorted(known))}")
-    from_dict(TrainConfig, schedule, where=f"{config} [train]")  # the file's own values type-checked
     schedule["torch_threads"] = threads
     if episodes is not None:
         schedule["episodes"] = episodes
@@ -96,10 +113,8 @@ def train_command(
     root = resolve_cache_root(cache)
     rows = []
     for k in range(seeds):
-        run = {"reward": reward, "bandwidth_khz": bws[0], "seed": seed + k, "time_feature": time_feature,
-               "lookahead_feature": lookahead_feature}
-        cfg = build_train_config(dataset, {"train": {**schedule, **run}, "ddqn": doc.get("ddqn", {}),
-                                           "reward": weights}, name=name, where=where)
+        cfg = build_train_config(dataset, {"train": {**schedule, "reward": reward, "seed": seed + k},
+                                           "ddqn": doc.get("ddqn", {}), "reward": weights}, name=name, where=where)
         # --seeds K --resume: each seed resumes where it stopped; a seed the interrupted run never reached starts
         resume_seed = resume and (k == 0 or agent_status(cfg, root) != "missing")
         if resume and not resume_seed:
@@ -108,7 +123,10 @@ def train_command(
             res = run_train(cfg, root, resume=resume_seed, progress=progress, wait=wait,
                             on_wait=lambda m: console_err.print(m, highlight=False))
         rows.append(res)
-    t = Table(title=f"trained {rows[0].name} ({reward} reward, {bws[0]:g} kHz)")
+    env0 = cfg.env
+    trained_at = (f"{env0.bandwidth_mix_khz[0]:g}-{env0.bandwidth_mix_khz[1]:g} kHz mixture"
+                  if env0.bandwidth_mix_khz else f"{env0.bandwidth_khz:g} kHz")
+    t = Table(title=f"trained {rows[0].name} ({reward} reward, {trained_at})")
     for col in ("seed", "episodes", "final val return", "best val return", "episodes/s", "updates/s", "time"):
         t.add_column(col, justify="right")
     for r in rows:

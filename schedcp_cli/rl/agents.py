@@ -28,10 +28,10 @@ import torch
 
 from .. import __version__
 from .ddqn import DDQNAgent, DDQNConfig, ReplayMemory, TrainingInterrupted, TrainState, train_ddqn
-from ..scheduling.env import SchedulingEnv
+from ..scheduling.env import SchedulingEnv, state_options_of
 from ..scheduling.policies import masked_argmax
 from .train_config import TrainStageConfig, config_signature, stored_config, validate_train_stage
-from .validation import validation_data
+from .validation import at_bandwidths, validation_data
 from ..errors import CacheError, SchedcpError
 from ..io import atomic_path, sha256_json, write_json
 from ..paths import DatasetDir
@@ -92,6 +92,7 @@ def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, pr
         raise
     train_data = load_scheduling_data(features, frames, "train", cfg.env.channel, seed=cfg.seed)
     val_env, val_frames, val_split = validation_data(features, frames, cfg.env, cfg.train.val_frames)
+    val_env = at_bandwidths(val_env, cfg.train.val_bandwidths_khz)
     features.close()
     if train_data.num_frames == 0:
         raise SchedcpError(f"the training split of {cfg.dataset} has no frames",
@@ -332,20 +333,28 @@ def _stop_on_signals():
 class DDQNPolicy:
     """A trained agent as a scheduler: argmax_a Q(s, a) over the present collaborators."""
 
-    def __init__(self, agent: DDQNAgent, name: str, time_feature: bool, lookahead_feature: bool = False):
+    def __init__(self, agent: DDQNAgent, name: str, time_feature: bool = False, lookahead_feature: bool = False,
+                 **state_options: bool):
         self.agent = agent
         self.name = name
-        self.time_feature = time_feature
-        self.lookahead_feature = lookahead_feature
+        self.state_options = {**state_options_of({}), **state_options, "time_feature": bool(time_feature),
+                              "lookahead_feature": bool(lookahead_feature)}
+
+    @property
+    def time_feature(self) -> bool:
+        return self.state_options["time_feature"]
+
+    @property
+    def lookahead_feature(self) -> bool:
+        return self.state_options["lookahead_feature"]
 
     def reset(self, env: Any) -> None:
         self.env = env
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
-        cfg = self.env.cfg
-        if (cfg.time_feature, cfg.lookahead_feature) != (self.time_feature, self.lookahead_feature):
+        if state_options_of(self.env.cfg) != self.state_options:
             # the environment serves several methods: build this agent's own state from it
-            obs = self.env.observation(self.time_feature, self.lookahead_feature)
+            obs = self.env.observation(**self.state_options)
         return masked_argmax(self.agent.q_values(obs), info["present"])
 
 
@@ -392,17 +401,17 @@ def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | No
     if bad:
         raise CacheError(f"{d / 'checkpoint.pt'}: the agent's {weights} weights are not finite ({bad[0]} holds NaN "
                          "or inf); they are not evaluated", hint="delete the agent and rerun `schedcp train`")
-    state_options = cfg.get("env", cfg)  # stored_config: the run's fields at the top level (an "env" table also read)
-    time_feature = bool(state_options.get("time_feature", False))
-    lookahead = bool(state_options.get("lookahead_feature", False))
+    # stored_config: the run's fields at the top level (an "env" table also read)
+    options = state_options_of(cfg.get("env", cfg))
     from ..scheduling.env import state_dim
 
-    want = state_dim(payload["num_actions"], time_feature, lookahead)
+    want = state_dim(payload["num_actions"], **options)
     if want != payload["obs_dim"]:
+        on = ", ".join(f"{k}={v}" for k, v in options.items())
         raise CacheError(f"{d / 'checkpoint.pt'}: its network reads {payload['obs_dim']} observations, but its config "
-                         f"(time_feature={time_feature}, lookahead_feature={lookahead}) gives {want}",
+                         f"({on}) gives {want}",
                          hint="the checkpoint does not match its config: delete it and rerun `schedcp train`")
-    return DDQNPolicy(agent, name_dir.name, time_feature, lookahead)
+    return DDQNPolicy(agent, name_dir.name, **options)
 
 
 def agent_status(cfg: TrainStageConfig, cache_root: str | Path = "cache") -> str:

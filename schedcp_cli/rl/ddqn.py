@@ -43,6 +43,16 @@ class DDQNConfig:
     eps_decay_episodes: int = 16_000
     updates_per_episode: int = 1
     warmup_transitions: int = 1_000  # no update before the memory holds this many transitions
+    # options beyond the paper, each off by default (docs/deviations.md)
+    n_step: int = 1  # n-step returns: r_t + ... + gamma^(n-1) r_(t+n-1) + gamma^n Q(s_(t+n)) (cut at the interval's end)
+    dueling: bool = False  # a dueling head: Q = V + A - mean(A) (trained by the autograd update)
+    lr_schedule: str = "constant"  # "constant" | "linear" | "cosine": lr to lr_end over the run's episodes
+    lr_end: float = 5e-5  # the learning rate at the last episode of a "linear" or "cosine" schedule
+
+    @property
+    def bootstrap_discount(self) -> float:
+        """gamma^n, the discount of the bootstrapped Q-value in the (n-step) double-Q target."""
+        return self.gamma if self.n_step == 1 else self.gamma ** self.n_step
 
 
 @dataclass
@@ -58,6 +68,9 @@ class TrainConfig:
     # the hand-fused kernel (rl/fused.py; `schedcp bench train --update fused,autograd` measures both); False:
     # DDQNAgent.update (the same step up to float rounding)
     fused_update: bool = True
+    # the bandwidths validation runs at, its return the mean over them (empty: the training bandwidth); for an agent
+    # trained over a mixture of bandwidths (not in the paper)
+    val_bandwidths_khz: tuple[float, ...] = ()
     ddqn: DDQNConfig = field(default_factory=DDQNConfig)
 
 
@@ -87,6 +100,28 @@ def validate_ddqn_config(cfg: DDQNConfig, where: str = "ddqn") -> None:
     check_number(cfg.eps_decay_episodes, f"{where}.eps_decay_episodes", minimum=0, maximum=10 ** 9, integer=True)
     check_number(cfg.updates_per_episode, f"{where}.updates_per_episode", minimum=0, maximum=1000, integer=True)
     check_number(cfg.warmup_transitions, f"{where}.warmup_transitions", minimum=0, maximum=10 ** 9, integer=True)
+    check_number(cfg.n_step, f"{where}.n_step", minimum=1, maximum=1000, integer=True)
+    if not isinstance(cfg.dueling, bool):
+        raise SchedcpError(f"{where}.dueling = {cfg.dueling!r}: expected true or false")
+    if cfg.lr_schedule not in LR_SCHEDULES:
+        raise SchedcpError(f"{where}.lr_schedule = {cfg.lr_schedule!r}: expected {', '.join(LR_SCHEDULES)}")
+    check_number(cfg.lr_end, f"{where}.lr_end", minimum=0.0)
+
+
+LR_SCHEDULES = ("constant", "linear", "cosine")
+
+
+def learning_rate_at(episode: int, episodes: int, cfg: DDQNConfig) -> float:
+    """The learning rate after ``episode`` of ``episodes``: ``lr`` throughout ("constant"), or from ``lr`` to
+    ``lr_end``, linearly or along half a cosine (not in the paper)."""
+    if cfg.lr_schedule == "constant":
+        return cfg.lr
+    frac = min(max(episode, 0) / max(episodes, 1), 1.0)
+    if cfg.lr_schedule == "linear":
+        w = 1.0 - frac
+    else:
+        w = 0.5 * (1.0 + math.cos(math.pi * frac))
+    return cfg.lr_end + (cfg.lr - cfg.lr_end) * w
 
 
 def validate_train_config(cfg: TrainConfig, where: str = "train") -> None:
@@ -101,24 +136,46 @@ def validate_train_config(cfg: TrainConfig, where: str = "train") -> None:
     check_number(cfg.torch_threads, f"{where}.torch_threads", minimum=0, maximum=1024, integer=True)
     if not isinstance(cfg.fused_update, bool):
         raise SchedcpError(f"{where}.fused_update = {cfg.fused_update!r}: expected true or false")
+    from ..scheduling.channel import ChannelConfig, validate_bandwidth
+
+    if not isinstance(cfg.val_bandwidths_khz, (tuple, list)) or len(cfg.val_bandwidths_khz) > 64:
+        raise SchedcpError(f"{where}.val_bandwidths_khz = {cfg.val_bandwidths_khz!r}: expected a list of at most 64 "
+                           "bandwidths in kHz")
+    for i, bw in enumerate(cfg.val_bandwidths_khz):
+        check_number(bw, f"{where}.val_bandwidths_khz[{i}]")
+        validate_bandwidth(ChannelConfig(), bw)
     validate_ddqn_config(cfg.ddqn, "ddqn")
 
 
 class QNetwork(nn.Module):
-    """Q(s, .) : R^{4N} -> R^N, hidden layers 500 / 250 / 125 with ReLU (Table III)."""
+    """Q(s, .) : R^{4N} -> R^N, hidden layers 500 / 250 / 125 with ReLU (Table III).
 
-    def __init__(self, state_dim: int, num_actions: int, hidden: tuple[int, ...] = (500, 250, 125)):
+    ``dueling`` (not in the paper): the last hidden layer feeds a value head V(s) and an advantage head A(s, .), and
+    Q = V + A - mean_a A (the dueling architecture of Wang et al., 2016)."""
+
+    def __init__(self, state_dim: int, num_actions: int, hidden: tuple[int, ...] = (500, 250, 125),
+                 dueling: bool = False):
         super().__init__()
         layers: list[nn.Module] = []
         d = state_dim
         for h in hidden:
             layers += [nn.Linear(d, h), nn.ReLU()]
             d = h
-        layers.append(nn.Linear(d, num_actions))
-        self.net = nn.Sequential(*layers)
+        self.dueling = bool(dueling)
+        if self.dueling:
+            self.net = nn.Sequential(*layers)
+            self.value = nn.Linear(d, 1)
+            self.advantage = nn.Linear(d, num_actions)
+        else:
+            layers.append(nn.Linear(d, num_actions))
+            self.net = nn.Sequential(*layers)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
+        if not self.dueling:
+            return self.net(x)
+        z = self.net(x)
+        a = self.advantage(z)
+        return self.value(z) + a - a.mean(dim=1, keepdim=True)
 
 
 class ReplayMemory:
@@ -210,8 +267,8 @@ class DDQNAgent:
         self.state_dim = state_dim
         self.num_actions = num_actions
         torch.manual_seed(seed)
-        self.online = QNetwork(state_dim, num_actions, cfg.hidden)
-        self.target = QNetwork(state_dim, num_actions, cfg.hidden)
+        self.online = QNetwork(state_dim, num_actions, cfg.hidden, cfg.dueling)
+        self.target = QNetwork(state_dim, num_actions, cfg.hidden, cfg.dueling)
         self.target.load_state_dict(self.online.state_dict())
         self.flat, self.grad_views = flatten_parameters(self.online)  # grad_views: flat.grad shaped as each parameter
         self.target_flat, _ = flatten_parameters(self.target)
@@ -236,12 +293,13 @@ class DDQNAgent:
 
     def double_q_target(self, r: torch.Tensor, s2: torch.Tensor, d: torch.Tensor,
                         q_online_next: torch.Tensor | None = None) -> torch.Tensor:
-        """y = r + gamma (1 - done) Q_target(s', argmax_a Q_online(s', a)), eq. (update)."""
+        """y = r + gamma (1 - done) Q_target(s', argmax_a Q_online(s', a)), eq. (update) (with n-step returns: r the
+        n-step return, s' the state n slots on, gamma^n)."""
         with torch.no_grad():
             q_on = self.online(s2) if q_online_next is None else q_online_next.detach()
             a2 = q_on.argmax(dim=1, keepdim=True)
             q2 = self.target(s2).gather(1, a2).squeeze(1)
-            return r + self.cfg.gamma * (1.0 - d) * q2
+            return r + self.cfg.bootstrap_discount * (1.0 - d) * q2
 
     def td_loss(self, q: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """Huber (smooth L1, beta 1) or MSE between Q(s, a) and the double-Q target, mean over the batch."""
@@ -341,6 +399,23 @@ def record_validation(state: TrainState, agent: "DDQNAgent", value: float) -> No
         state.best_online = {k: v.detach().clone() for k, v in agent.online.state_dict().items()}
 
 
+def n_step_transitions(states: np.ndarray, actions: np.ndarray, rewards: np.ndarray, gamma: float, n: int
+                       ) -> tuple[np.ndarray, ...]:
+    """n-step transitions of E episodes of T slots, slot-major like the one-step ones: (s_t, a_t, R_t, s_(t+n),
+    done) with R_t = sum_(k < n, t + k < T) gamma^k r_(t+k), and done where t + n >= T (no bootstrap past the
+    interval's end). ``states``: (T + 1, E, D), the last the state after the final slot; ``actions``, ``rewards``:
+    (T, E). n = 1 gives the one-step transitions of eq. (update)."""
+    t_len, e = rewards.shape
+    returns = np.zeros((t_len, e), np.float64)
+    for t in range(t_len):
+        for k in range(min(n, t_len - t)):
+            returns[t] += gamma ** k * rewards[t + k].astype(np.float64)
+    nxt = np.minimum(np.arange(t_len) + n, t_len)
+    done = (np.arange(t_len) + n >= t_len).astype(np.float32)
+    return (states[:t_len].reshape(t_len * e, -1), actions.reshape(-1), returns.astype(np.float32).reshape(-1),
+            states[nxt].reshape(t_len * e, -1), np.repeat(done, e))
+
+
 def greedy_return(agent: DDQNAgent, env: Any, frames: np.ndarray) -> float:
     """Mean undiscounted return of the greedy policy on ``frames`` (the validation curve of Fig. 6)."""
     obs, info = env.reset(frames)
@@ -351,6 +426,14 @@ def greedy_return(agent: DDQNAgent, env: Any, frames: np.ndarray) -> float:
         obs, r, done, info = env.step(a)
         total += r
     return float(total.mean())
+
+
+def validation_return(agent: DDQNAgent, val_env: Any, frames: np.ndarray) -> float:
+    """The validation return: :func:`greedy_return` on one environment, or the mean over several (one per
+    validation bandwidth, ``TrainConfig.val_bandwidths_khz``)."""
+    if isinstance(val_env, (list, tuple)):
+        return float(np.mean([greedy_return(agent, v, frames) for v in val_env]))
+    return greedy_return(agent, val_env, frames)
 
 
 def train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig, *, seed: int = 0,
@@ -388,7 +471,7 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
     if n_frames == 0:
         raise SchedcpError("the training split has no frames", hint="run `schedcp preprocess` with more scenes")
     agent = agent or DDQNAgent(env.obs_dim, env.n, dq, seed=seed)
-    if cfg.fused_update:
+    if cfg.fused_update and not dq.dueling:  # the fused kernel is the plain MLP's; a dueling head runs autograd
         from .fused import FusedUpdate
 
         update = FusedUpdate(agent)
@@ -406,7 +489,7 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
     next_val = (state.episode // cfg.val_every + 1) * cfg.val_every
     next_ckpt = (state.episode // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     if state.episode == 0:
-        record_validation(state, agent, greedy_return(agent, val_env, val_frames))
+        record_validation(state, agent, validation_return(agent, val_env, val_frames))
     # the episodes: schedcp train's stream of the one episode source (frames from the run's generator, which also
     # explores; channels keyed by the seed and the episode's index)
     source = EpisodeSource(n_frames, TRAIN_STREAM, rng, state.episode)
@@ -417,15 +500,26 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
         # Algorithm 1: every episode draws its own channel
         obs, info = env.reset(batch.frames, episodes=batch.episodes, stream=batch.stream)
         done = False
+        trajectory: list[tuple[np.ndarray, ...]] = []
         while not done:
             a = agent.act(obs, eps, rng, info["present"])
             obs2, r, done, info = env.step(a)
-            memory.add(obs, a, r, obs2, np.full(e, float(done), np.float32))
+            if dq.n_step == 1:
+                memory.add(obs, a, r, obs2, np.full(e, float(done), np.float32))
+            else:
+                trajectory.append((obs, a, r))
             obs = obs2
+        if trajectory:
+            states = np.stack([s for s, _, _ in trajectory] + [obs])
+            memory.add(*n_step_transitions(states, np.stack([a for _, a, _ in trajectory]),
+                                           np.stack([r for _, _, r in trajectory]), dq.gamma, dq.n_step))
         # per-episode semantics: every finished episode gets its update(s) and may trigger a target copy
         for _ in range(e):
             state.episode += 1
             if memory.size >= max(dq.warmup_transitions, dq.batch_size):
+                if dq.lr_schedule != "constant":
+                    for group in agent.opt.param_groups:
+                        group["lr"] = learning_rate_at(state.episode, cfg.episodes, dq)
                 for _ in range(dq.updates_per_episode):
                     loss = update(memory.sample(rng, dq.batch_size))
                     if not math.isfinite(loss):
@@ -436,7 +530,7 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
             if state.episode % dq.target_every == 0:
                 agent.sync_target()
         if state.episode >= next_val or state.episode >= cfg.episodes:
-            record_validation(state, agent, greedy_return(agent, val_env, val_frames))
+            record_validation(state, agent, validation_return(agent, val_env, val_frames))
             next_val = (state.episode // cfg.val_every + 1) * cfg.val_every
         state.rng_state = rng.bit_generator.state
         saved = False

@@ -59,7 +59,7 @@ class FusedUpdate:
             g = torch.addmm(layer.bias, g, layer.weight.t())
             if i < last:
                 g.clamp_min_(0.0)
-        y = r + cfg.gamma * (1.0 - d) * g[rows, a2]  # the double-Q target of eq. (update)
+        y = r + cfg.bootstrap_discount * (1.0 - d) * g[rows, a2]  # the double-Q target of eq. (update)
         diff = q - y
         if cfg.loss == "huber":
             ad = diff.abs()

@@ -23,7 +23,8 @@ from .ddqn import DDQNConfig, TrainConfig, validate_train_config
 DEFAULT_NAMES = {"label-free": "schedcp", "label": "schedcp_wl"}
 DEFAULT_EPISODES = {"label-free": 30_000, "label": 20_000}  # Table III
 # the run's fields a "train" section sets on the environment (every other key of it is a TrainConfig field)
-RUN_KEYS = ("reward", "bandwidth_khz", "interval_ms", "seed", "time_feature", "lookahead_feature")
+RUN_KEYS = ("reward", "bandwidth_khz", "interval_ms", "seed", "time_feature", "lookahead_feature", "progress_feature",
+            "bandwidth_feature", "bandwidth_mix_khz")
 SECTIONS = ("train", "ddqn", "reward", "channel")
 VALIDATION_SEED_OFFSET = 10_000  # validation draws its channels with seed + 10,000 (never a training draw)
 
@@ -57,8 +58,8 @@ def build_train_config(dataset: str, sections: dict[str, dict[str, Any]] | None 
                        where: str = "[{section}]") -> TrainStageConfig:
     """A training config from sections of plain values, the one path from user input to a run.
 
-    ``sections``: ``train`` (the run's ``reward``, ``bandwidth_khz``, ``interval_ms``, ``seed``, ``time_feature``,
-    ``lookahead_feature``, and any :class:`TrainConfig` field), ``ddqn`` (:class:`DDQNConfig`), ``reward``
+    ``sections``: ``train`` (the run's :data:`RUN_KEYS`: reward, bandwidth, interval, seed, state options, the
+    bandwidth mixture; and any :class:`TrainConfig` field), ``ddqn`` (:class:`DDQNConfig`), ``reward``
     (:class:`~schedcp_cli.scheduling.rewards.RewardConfig`) and ``channel``
     (:class:`~schedcp_cli.scheduling.channel.ChannelConfig`). Every value is type-checked and an unknown key is a
     one-line error naming ``where`` (``{section}`` in it is the section's name); ``episodes`` defaults to the paper's
@@ -80,6 +81,8 @@ def build_train_config(dataset: str, sections: dict[str, dict[str, Any]] | None 
     dq = dict(sections.get("ddqn") or {})
     if isinstance(dq.get("hidden"), list):
         dq["hidden"] = tuple(dq["hidden"])
+    if isinstance(env.bandwidth_mix_khz, list):
+        env.bandwidth_mix_khz = tuple(env.bandwidth_mix_khz)
     train.ddqn = from_dict(DDQNConfig, dq, where=where.format(section="ddqn"))
     if "episodes" not in tr:
         train.episodes = DEFAULT_EPISODES[env.reward]
@@ -104,8 +107,11 @@ def validate_train_stage(cfg: TrainStageConfig) -> None:
 
 
 # Fields added after agents had been trained: left out of the signature at their defaults, so that those agents stay
-# current. (section, key, default); section None: the top level of the signature.
-ADDED_LATER = ((None, "lookahead_feature", False), ("rewards", "label_term", "det"), ("rewards", "lambda_obj", 4.0))
+# current. (section, key, default); section None: the top level of the signature, "a.b": the table b inside a.
+ADDED_LATER = ((None, "lookahead_feature", False), ("rewards", "label_term", "det"), ("rewards", "lambda_obj", 4.0),
+               (None, "progress_feature", False), (None, "bandwidth_feature", False), (None, "bandwidth_mix_khz", []),
+               ("train", "val_bandwidths_khz", []), ("train.ddqn", "n_step", 1), ("train.ddqn", "dueling", False),
+               ("train.ddqn", "lr_schedule", "constant"), ("train.ddqn", "lr_end", 5e-5))
 SIGNED_CHANNEL_BANDWIDTH_KHZ = 300.0  # a channel field that nothing read, removed since: signed at its only value
 
 
@@ -125,7 +131,7 @@ def stored_config(cfg: TrainStageConfig) -> dict[str, Any]:
         if key == "shadowing_std_db":
             channel["bandwidth_khz"] = SIGNED_CHANNEL_BANDWIDTH_KHZ
         channel[key] = value
-    run = {k: env[k] for k in ("bandwidth_khz", "interval_ms", "seed", "time_feature", "lookahead_feature")}
+    run = {k: env[k] for k in RUN_KEYS if k != "reward"}
     return {"dataset": cfg.dataset, "reward": env["reward"], "name": cfg.name, **run, "train": train,
             "channel": channel, "rewards": env["rewards"]}
 
@@ -138,7 +144,10 @@ def config_signature(cfg: TrainStageConfig) -> dict[str, Any]:
     for key in ("episodes", "checkpoint_every", "torch_threads", "fused_update"):
         d["train"].pop(key, None)
     for section, key, default in ADDED_LATER:
-        where = d if section is None else d[section]
-        if where.get(key) == default:
+        where = d
+        for part in (section.split(".") if section else ()):
+            where = where[part]
+        value = where.get(key)
+        if (list(value) if isinstance(value, tuple) else value) == default:
             where.pop(key, None)
     return d

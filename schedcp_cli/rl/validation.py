@@ -36,6 +36,14 @@ def validation_data(features, frames, env_cfg: EnvConfig, max_frames: int = DEFA
     return env, np.arange(data.num_frames), split
 
 
+def at_bandwidths(env: SchedulingEnv, bandwidths_khz: tuple[float, ...] | list[float]) -> SchedulingEnv | list:
+    """The validation environment, or one copy per bandwidth on the same frames and channel seed (an agent trained
+    over a mixture of bandwidths validates on several; its validation return is the mean over them)."""
+    if not bandwidths_khz:
+        return env
+    return [SchedulingEnv(env.data, dataclasses.replace(env.cfg, bandwidth_khz=float(bw))) for bw in bandwidths_khz]
+
+
 def greedy_return_of(q_values: Callable[[np.ndarray], np.ndarray], env: Any, frames: np.ndarray) -> float:
     """Mean undiscounted return over ``frames`` of acting greedily on ``q_values(obs) -> (E, N)``, absent
     collaborators masked (the validation curve of Fig. 6)."""

@@ -6,8 +6,10 @@ runs every sampled trial to the end. The best trial's configuration is written a
 ``schedcp train --config`` takes (``[train]`` and ``[ddqn]`` tables), with the search itself in
 ``results/tune_<name>.json``.
 
-Search space (``[tune.space]`` in the TOML, keys ``ddqn.<field>`` or ``train.<TrainConfig field>``), each value one
-of ``{loguniform = [lo, hi]}``, ``{uniform = [lo, hi]}``, ``{randint = [lo, hi]}``, ``{choice = [...]}``.
+Search space (``[tune.space]`` in the TOML, keys ``ddqn.<field>``, ``train.<TrainConfig field or run key>`` (state
+options, the bandwidth mixture; not the seed or the reward kind) or ``reward.<RewardConfig field>``), each value one
+of ``{loguniform = [lo, hi]}``, ``{uniform = [lo, hi]}``, ``{randint = [lo, hi]}``, ``{choice = [...]}`` (a choice of
+one value fixes a setting for every trial). Every trial validates on the validation split only.
 """
 
 from __future__ import annotations
@@ -33,6 +35,19 @@ DEFAULT_SPACE = {
     "ddqn.memory_size": {"choice": [50_000, 200_000]},
 }
 KINDS = ("loguniform", "uniform", "randint", "choice")
+
+
+def searchable_keys() -> dict[str, set[str]]:
+    """The fields a search space may set, per section (``ddqn``, ``train``, ``reward``)."""
+    from ..rl.ddqn import DDQNConfig, TrainConfig
+    from ..rl.train_config import RUN_KEYS
+    from ..scheduling.rewards import RewardConfig
+
+    return {"ddqn": {f.name for f in dataclasses.fields(DDQNConfig)},
+            "train": ({f.name for f in dataclasses.fields(TrainConfig)} - {"ddqn", "episodes"})
+            | (set(RUN_KEYS) - {"seed", "reward"}),
+            "reward": {f.name for f in dataclasses.fields(RewardConfig)}}
+
 
 
 @dataclass
@@ -73,7 +88,6 @@ def load_tune_toml(path: Path) -> TuneConfig:
 
 
 def validate(cfg: TuneConfig, where: str = "tune") -> None:
-    from ..rl.ddqn import DDQNConfig, TrainConfig
 
     if cfg.scheduler not in ("asha", "random"):
         raise SchedcpError(f"{where}: scheduler '{cfg.scheduler}'", hint="asha or random")
@@ -94,14 +108,13 @@ def validate(cfg: TuneConfig, where: str = "tune") -> None:
     check_number(cfg.reduction_factor, f"{where}: reduction_factor", minimum=2, integer=True)
     check_number(cfg.cpus_per_trial, f"{where}: cpus_per_trial", minimum=0.0, exclusive=True)
     check_number(cfg.gpus_per_trial, f"{where}: gpus_per_trial", minimum=0.0)
-    ddqn_fields = {f.name for f in dataclasses.fields(DDQNConfig)}
-    train_fields = {f.name for f in dataclasses.fields(TrainConfig)} - {"ddqn", "episodes"}
+    searchable = searchable_keys()
     for key, spec in cfg.space.items():
         section, _, name = key.partition(".")
-        ok = (section == "ddqn" and name in ddqn_fields) or (section == "train" and name in train_fields)
-        if not ok:
+        if name not in searchable.get(section, ()):
             raise SchedcpError(f"{where} [tune.space]: unknown key '{key}'",
-                               hint="ddqn.<DDQNConfig field> or train.<TrainConfig field>")
+                               hint="ddqn.<DDQNConfig field>, train.<TrainConfig field or run key> or "
+                                    "reward.<RewardConfig field>")
         if not isinstance(spec, dict) or len(spec) != 1 or next(iter(spec)) not in KINDS:
             raise SchedcpError(f"{where} [tune.space]: '{key}' must be one of {{{' | '.join(KINDS)} = [...]}}")
         kind, vals = next(iter(spec.items()))
@@ -131,7 +144,9 @@ def train_config_for(cfg: TuneConfig, params: dict[str, Any], agent_name: str):
     train = {"reward": cfg.reward, "bandwidth_khz": cfg.bandwidth_khz, "seed": cfg.seed, "episodes": cfg.episodes}
     train.update({k.split(".", 1)[1]: v for k, v in typed.items() if k.startswith("train.")})
     ddqn = {k.split(".", 1)[1]: v for k, v in typed.items() if k.startswith("ddqn.")}
-    return build_train_config(cfg.dataset, {"train": train, "ddqn": ddqn}, name=agent_name, where="tune trial [{section}]")
+    reward = {k.split(".", 1)[1]: v for k, v in typed.items() if k.startswith("reward.")}
+    return build_train_config(cfg.dataset, {"train": train, "ddqn": ddqn, "reward": reward}, name=agent_name,
+                              where="tune trial [{section}]")
 
 
 def _tune_trainable(config: dict[str, Any]) -> None:
@@ -241,22 +256,36 @@ def _toml_value(v: Any) -> str:
 def _typed(params: dict[str, Any]) -> dict[str, Any]:
     """Values cast to the type of the config field they set (a sampled 128.0 batch is the int 128)."""
     from ..rl.ddqn import DDQNConfig, TrainConfig
+    from ..scheduling.env import EnvConfig
+    from ..scheduling.rewards import RewardConfig
 
     out = {}
     for key, value in params.items():
         section, _, name = key.partition(".")
-        cur = getattr(DDQNConfig() if section == "ddqn" else TrainConfig(), name)
-        out[key] = type(cur)(value) if isinstance(cur, (int, float)) and not isinstance(cur, bool) else value
+        if section == "train":
+            owner = TrainConfig() if name in {f.name for f in dataclasses.fields(TrainConfig)} else EnvConfig()
+        else:
+            owner = DDQNConfig() if section == "ddqn" else RewardConfig()
+        cur = getattr(owner, name)
+        if isinstance(cur, (int, float)) and not isinstance(cur, bool) and isinstance(value, (int, float)):
+            value = type(cur)(value)
+        elif isinstance(cur, tuple) and isinstance(value, list):
+            value = tuple(value)
+        out[key] = value
     return out
 
 
 def best_config_toml(cfg: TuneConfig, params: dict[str, Any], val_return: float) -> str:
-    """``[train]`` / ``[ddqn]`` tables for ``schedcp train --config``."""
+    """``[train]`` / ``[ddqn]`` / ``[reward]`` tables for ``schedcp train --config``."""
     params = _typed(params)
     lines = [f"# schedcp tune '{cfg.name}' on {cfg.dataset}: best validation return {val_return:.4f}",
              f"# ({cfg.scheduler}, {cfg.num_samples} samples, {cfg.episodes} episodes per trial, reward {cfg.reward})",
              f"# Use: schedcp train --reward {cfg.reward} --config <this file>", "", "[train]"]
+    if cfg.bandwidth_khz != 300.0:
+        lines.append(f"bandwidth_khz = {_toml_value(cfg.bandwidth_khz)}")
     lines += [f"{k.split('.', 1)[1]} = {_toml_value(v)}" for k, v in params.items() if k.startswith("train.")]
     lines += ["", "[ddqn]"]
     lines += [f"{k.split('.', 1)[1]} = {_toml_value(v)}" for k, v in params.items() if k.startswith("ddqn.")]
+    lines += ["", "[reward]"]
+    lines += [f"{k.split('.', 1)[1]} = {_toml_value(v)}" for k, v in params.items() if k.startswith("reward.")]
     return "\n".join(lines) + "\n"

@@ -134,7 +134,7 @@ def ar1_fading(mu: np.ndarray, steps: int, rng: np.random.Generator, h0: np.ndar
     return ar1_recursion(mu, innov, h_init if h0 is None else h0)
 
 
-def noise_power_dbm(cfg: ChannelConfig, bandwidth_khz: float) -> float:
+def noise_power_dbm(cfg: ChannelConfig, bandwidth_khz: float | np.ndarray) -> float | np.ndarray:
     return cfg.noise_psd_dbm_hz + 10.0 * np.log10(bandwidth_khz * 1e3) + cfg.noise_figure_db
 
 
@@ -184,6 +184,16 @@ def episode_channel_rng(seed: int, episode: int, stream: int = 0) -> np.random.G
     return np.random.default_rng(key)
 
 
+def episode_bandwidths_khz(bandwidth_range_khz: tuple[float, float], seed: int, episodes: np.ndarray,
+                           stream: int = 0) -> np.ndarray:
+    """Training over a mixture of bandwidths (not in the paper): episode i's bandwidth drawn log-uniformly over
+    [lo, hi] kHz, from a generator keyed by (seed, episode index, stream) of its own (the channel's draws unchanged)."""
+    lo, hi = (float(x) for x in bandwidth_range_khz)
+    u = np.array([np.random.default_rng([int(seed), int(k), 0xBA, 0x4D] + ([int(stream)] if stream else [])).random()
+                  for k in np.asarray(episodes)])
+    return np.exp(np.log(lo) + u * (np.log(hi) - np.log(lo)))
+
+
 def draw_shadowing_db(cfg: ChannelConfig, rngs: list[np.random.Generator], links: int) -> np.ndarray:
     """Independent log-normal shadowing of ``links`` links per generator, N(0, sigma^2) in dB: (E, N)."""
     return np.stack([rng.normal(0.0, cfg.shadowing_std_db, links) for rng in rngs]) if rngs else np.zeros((0, links))
@@ -191,10 +201,12 @@ def draw_shadowing_db(cfg: ChannelConfig, rngs: list[np.random.Generator], links
 
 def simulate_interval(cfg: ChannelConfig, distances_m: np.ndarray, relative_speed_mps: np.ndarray,
                       rx_height_m: float | np.ndarray, tx_height_m: np.ndarray, shadowing_db: np.ndarray,
-                      bandwidth_khz: float, slots: int, rngs: list[np.random.Generator]) -> ChannelRealisation:
+                      bandwidth_khz: float | np.ndarray, slots: int, rngs: list[np.random.Generator]
+                      ) -> ChannelRealisation:
     """Channel of E episodes x N links over ``slots`` scheduling slots of ``cfg.subslots_per_slot`` sub-slots.
 
     ``distances_m``, ``relative_speed_mps``, ``tx_height_m``, ``shadowing_db``: (E, N). One generator per episode.
+    ``bandwidth_khz``: one bandwidth, or one per episode (E,) (training over a mixture of bandwidths).
     """
     distances_m = np.asarray(distances_m, dtype=np.float64)
     e, n = distances_m.shape
@@ -211,8 +223,13 @@ def simulate_interval(cfg: ChannelConfig, distances_m: np.ndarray, relative_spee
     else:
         fading = np.zeros((0, n, steps), np.complex128)
     fading = fading.reshape(e, n, slots, ts + 1)
-    snr = 10.0 ** (mean_snr_db(cfg, loss, bandwidth_khz) / 10.0)
-    rate_all = shannon_rate_bps(snr[..., None, None] * np.abs(fading) ** 2, bandwidth_khz)
+    if np.ndim(bandwidth_khz) == 0:
+        bw_links, bw_samples = bandwidth_khz, bandwidth_khz
+    else:  # one bandwidth per episode, broadcast over links (and slots, sub-slots)
+        bw = np.asarray(bandwidth_khz, dtype=np.float64).reshape(e)
+        bw_links, bw_samples = bw[:, None], bw[:, None, None, None]
+    snr = 10.0 ** (mean_snr_db(cfg, loss, bw_links) / 10.0)
+    rate_all = shannon_rate_bps(snr[..., None, None] * np.abs(fading) ** 2, bw_samples)
     rate = np.ascontiguousarray(rate_all[..., 1:])
     csi_rate = np.ascontiguousarray(rate_all[..., 0])
     grids = rate.sum(-1) * cfg.subslot_s / cfg.bits_per_cell

@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import SchedcpError
-from .channel import (ChannelConfig, ChannelRealisation, channel_rng, draw_shadowing_db, episode_channel_rng,
-                      simulate_interval)
+from .channel import (ChannelConfig, ChannelRealisation, channel_rng, draw_shadowing_db, episode_bandwidths_khz,
+                      episode_channel_rng, simulate_interval)
 from .rewards import RewardConfig, SlotOutcome, bind_reward, label_free_utility, object_flips
 
 
@@ -35,6 +35,12 @@ class EnvConfig:
     seed: int = 0  # channel seed; channel draws are keyed by (seed, frame)
     time_feature: bool = False  # append t / T to the state (not in the paper's eq. (state))
     lookahead_feature: bool = False  # append log1p of each link's next-slot gain (Greedy's; not in the paper)
+    progress_feature: bool = False  # append the share of its cells each collaborator has sent (not in the paper)
+    bandwidth_feature: bool = False  # append log2(W / 300 kHz), the episode's bandwidth (not in the paper)
+    # training over a mixture of bandwidths (not in the paper): () trains at bandwidth_khz; (lo, hi) draws each
+    # training episode's bandwidth log-uniformly over [lo, hi] kHz (channel.episode_bandwidths_khz); evaluation and
+    # validation always run at bandwidth_khz
+    bandwidth_mix_khz: tuple[float, ...] = ()
     channel: ChannelConfig = field(default_factory=ChannelConfig)
     rewards: RewardConfig = field(default_factory=RewardConfig)
 
@@ -121,9 +127,22 @@ CHANNEL_FIELDS = ("large_scale_loss_db", "fading", "rate_bps", "csi_rate_bps", "
 OBS_BOUND = 1e3  # every observation is clipped to +-OBS_BOUND (a fading null gives -inf dB)
 
 
-def state_dim(num_collaborators: int, time_feature: bool = False, lookahead_feature: bool = False) -> int:
-    """4N (eq. (state)), then N lookahead gains if asked, then t / T if asked."""
-    return 4 * num_collaborators + (num_collaborators if lookahead_feature else 0) + (1 if time_feature else 0)
+STATE_OPTIONS = ("time_feature", "lookahead_feature", "progress_feature", "bandwidth_feature")
+BANDWIDTH_FEATURE_REFERENCE_KHZ = 300.0  # the bandwidth feature is log2(W / this)
+
+
+def state_options_of(source: Any) -> dict[str, bool]:
+    """The state options (:data:`STATE_OPTIONS`) of an :class:`EnvConfig` or of a stored config dict (absent: off)."""
+    get = source.get if isinstance(source, dict) else (lambda k, d: getattr(source, k, d))
+    return {k: bool(get(k, False)) for k in STATE_OPTIONS}
+
+
+def state_dim(num_collaborators: int, time_feature: bool = False, lookahead_feature: bool = False,
+              progress_feature: bool = False, bandwidth_feature: bool = False) -> int:
+    """4N (eq. (state)), then, each if asked: N lookahead gains, t / T, N sent shares, the bandwidth."""
+    n = num_collaborators
+    return (4 * n + (n if lookahead_feature else 0) + (1 if time_feature else 0) + (n if progress_feature else 0)
+            + (1 if bandwidth_feature else 0))
 
 
 class SchedulingEnv:
@@ -139,7 +158,7 @@ class SchedulingEnv:
         self._bits = (1 << np.arange(self.n)).astype(np.int64)
         zeta = self.cfg.rewards.zeta
         self.zeta = data.score_threshold if zeta is None else zeta
-        self.obs_dim = state_dim(self.n, self.cfg.time_feature, self.cfg.lookahead_feature)
+        self.obs_dim = state_dim(self.n, **state_options_of(self.cfg))
         self._channel_tables: dict[tuple, dict[str, np.ndarray]] = {}
         rw = self.cfg.rewards
         self.reward_fn = bind_reward(self.cfg.reward, rw)  # the kind and its weights, checked once
@@ -180,15 +199,25 @@ class SchedulingEnv:
         rngs = [channel_rng(self.cfg.seed, int(d.frame_ids[f])) for f in frames]
         return self._simulate(frames, bw, rngs, d.shadowing_db[frames])
 
-    def fresh_channel(self, frames: np.ndarray, episodes: np.ndarray, stream: int = 0) -> ChannelRealisation:
+    def fresh_channel(self, frames: np.ndarray, episodes: np.ndarray, stream: int = 0,
+                      bandwidths_khz: float | np.ndarray | None = None) -> ChannelRealisation:
         """A fresh channel per training episode (Algorithm 1): new shadowing and small-scale fading for episode
         ``episodes[e]`` of ``stream`` on frame ``frames[e]``, keyed by (seed, episode index, stream), so a run is
-        reproducible, and two seeds or two streams see different channels on the same frame. Never memoised."""
+        reproducible, and two seeds or two streams see different channels on the same frame. Never memoised.
+        ``bandwidths_khz``: the episodes' bandwidths (default :meth:`episode_bandwidths`)."""
+        if bandwidths_khz is None:
+            bandwidths_khz = self.episode_bandwidths(episodes, stream)
         rngs = [episode_channel_rng(self.cfg.seed, int(k), stream) for k in episodes]
         shadowing = draw_shadowing_db(self.cfg.channel, rngs, self.n)
-        return self._simulate(frames, self.cfg.bandwidth_khz, rngs, shadowing)
+        return self._simulate(frames, bandwidths_khz, rngs, shadowing)
 
-    def _simulate(self, frames: np.ndarray, bw: float, rngs: list[np.random.Generator], shadowing_db: np.ndarray
+    def episode_bandwidths(self, episodes: np.ndarray, stream: int = 0) -> float | np.ndarray:
+        """The bandwidth of each training episode: ``bandwidth_khz``, or (E,) draws over ``bandwidth_mix_khz``."""
+        if not self.cfg.bandwidth_mix_khz:
+            return self.cfg.bandwidth_khz
+        return episode_bandwidths_khz(self.cfg.bandwidth_mix_khz, self.cfg.seed, episodes, stream)
+
+    def _simulate(self, frames: np.ndarray, bw: float | np.ndarray, rngs: list[np.random.Generator], shadowing_db: np.ndarray
                   ) -> ChannelRealisation:
         d = self.data
         ch = simulate_interval(self.cfg.channel, d.distance_m[frames], d.relative_speed_mps[frames],
@@ -213,11 +242,14 @@ class SchedulingEnv:
         self.t = 0
         if episodes is None:
             self.channel = self.channel_for(self.frames)
+            self.bandwidths_khz = np.full(e, float(self.cfg.bandwidth_khz))
         else:
             episodes = np.asarray(episodes, dtype=np.int64)
             if episodes.shape != self.frames.shape:
                 raise SchedcpError(f"reset: {len(episodes)} episode indices for {e} frames")
-            self.channel = self.fresh_channel(self.frames, episodes, stream)
+            bws = self.episode_bandwidths(episodes, stream)
+            self.channel = self.fresh_channel(self.frames, episodes, stream, bws)
+            self.bandwidths_khz = np.broadcast_to(np.asarray(bws, np.float64), (e,)).copy()
         self.sent = np.zeros((e, self.n), np.int64)
         self.carry = np.zeros((e, self.n))
         self.mask = np.zeros((e, self.c), np.int64)
@@ -268,12 +300,15 @@ class SchedulingEnv:
         unsent = self.rank >= self.sent[:, :, None]
         return np.where(unsent, self._tau_j4 * ((1.0 - self.tau_e) ** 2)[:, None, :], np.float32(0.0))
 
-    def observation(self, time_feature: bool | None = None, lookahead_feature: bool | None = None) -> np.ndarray:
+    def observation(self, time_feature: bool | None = None, lookahead_feature: bool | None = None,
+                    progress_feature: bool | None = None, bandwidth_feature: bool | None = None) -> np.ndarray:
         """Eq. (state), normalised: log1p(sum R^2), max R^2, (alpha_dB + 80) / 20, |h^{t,0}|^2 in dB / 10; then the
         optional features (``None``: as configured; an agent trained with other options asks for its own); clipped to
         +-OBS_BOUND by :func:`clip_observation`, the one observation of every path."""
         time_feature = self.cfg.time_feature if time_feature is None else time_feature
         lookahead_feature = self.cfg.lookahead_feature if lookahead_feature is None else lookahead_feature
+        progress_feature = self.cfg.progress_feature if progress_feature is None else progress_feature
+        bandwidth_feature = self.cfg.bandwidth_feature if bandwidth_feature is None else bandwidth_feature
         t = min(self.t, self.slots - 1)
         alpha = (self.channel.alpha_db + 80.0) / 20.0
         h = self.channel.csi_power_db(t) / 10.0
@@ -285,6 +320,10 @@ class SchedulingEnv:
             parts.append(np.where(present, np.log1p(self.next_slot_gain()), -3.0))
         if time_feature:
             parts.append(np.full((self.e, 1), self.t / self.slots))
+        if progress_feature:
+            parts.append(np.where(present, self.sent / self.c, -3.0))
+        if bandwidth_feature:
+            parts.append(np.log2(self.bandwidths_khz / BANDWIDTH_FEATURE_REFERENCE_KHZ)[:, None])
         return clip_observation(np.concatenate(parts, axis=1))
 
     def next_slot_gain(self) -> np.ndarray:
@@ -486,6 +525,15 @@ def validate_env_config(cfg: EnvConfig) -> None:
     validate_channel_config(cfg.channel)
     check_number(cfg.bandwidth_khz, "--bandwidth")
     validate_bandwidth(cfg.channel, cfg.bandwidth_khz)
+    mix = cfg.bandwidth_mix_khz
+    if mix:
+        if not isinstance(mix, (tuple, list)) or len(mix) != 2:
+            raise SchedcpError(f"bandwidth_mix_khz = {mix!r}: expected [low, high] in kHz, or [] for none")
+        for i, x in enumerate(mix):
+            check_number(x, f"bandwidth_mix_khz[{i}]")
+            validate_bandwidth(cfg.channel, x)
+        if not mix[0] < mix[1]:
+            raise SchedcpError(f"bandwidth_mix_khz = {list(mix)}: expected low < high")
     check_number(cfg.interval_ms, "interval_ms", minimum=0.0, exclusive=True)
     validate_interval(cfg.channel, cfg.interval_ms)
     validate_reward_config(cfg.rewards)
