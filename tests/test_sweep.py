@@ -184,6 +184,10 @@ def test_tune_config_checks_and_best_config_roundtrip(tmp_path):
     plus = {"train.bandwidth_mix_khz": [25.0, 600.0], "train.bandwidth_feature": True, "reward.lambda_u": 1,
             "ddqn.n_step": 3.0}
     validate(TuneConfig(space={k: {"choice": [v]} for k, v in plus.items()}))
+    with pytest.raises(SchedcpError, match="different scales"):
+        validate(TuneConfig(space={"reward.lambda_u": {"choice": [0.3, 1.0]}}))
+    validate(TuneConfig(space={"reward.lambda_u": {"choice": [0.3, 1.0]},
+                               "train.val_reward_weights": {"choice": ["paper"]}}))
     with pytest.raises(SchedcpError, match="unknown key 'train.seed'"):
         validate(TuneConfig(space={"train.seed": {"choice": [0, 1]}}))
     tcfg = train_config_for(TuneConfig(episodes=500), plus, "x")

@@ -92,7 +92,7 @@ def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, pr
         raise
     train_data = load_scheduling_data(features, frames, "train", cfg.env.channel, seed=cfg.seed)
     val_env, val_frames, val_split = validation_data(features, frames, cfg.env, cfg.train.val_frames)
-    val_env = at_bandwidths(val_env, cfg.train.val_bandwidths_khz)
+    val_env = at_bandwidths(val_env, cfg.train.val_bandwidths_khz, cfg.train.val_reward_weights)
     features.close()
     if train_data.num_frames == 0:
         raise SchedcpError(f"the training split of {cfg.dataset} has no frames",

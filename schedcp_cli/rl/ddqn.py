@@ -71,6 +71,9 @@ class TrainConfig:
     # the bandwidths validation runs at, its return the mean over them (empty: the training bandwidth); for an agent
     # trained over a mixture of bandwidths (not in the paper)
     val_bandwidths_khz: tuple[float, ...] = ()
+    # the reward weights validation scores with: "run" (the run's own) or "paper" (the paper's weights of the run's
+    # reward kind), which makes validation returns comparable between runs of other weights (a search over them)
+    val_reward_weights: str = "run"
     ddqn: DDQNConfig = field(default_factory=DDQNConfig)
 
 
@@ -144,6 +147,8 @@ def validate_train_config(cfg: TrainConfig, where: str = "train") -> None:
     for i, bw in enumerate(cfg.val_bandwidths_khz):
         check_number(bw, f"{where}.val_bandwidths_khz[{i}]")
         validate_bandwidth(ChannelConfig(), bw)
+    if cfg.val_reward_weights not in ("run", "paper"):
+        raise SchedcpError(f"{where}.val_reward_weights = {cfg.val_reward_weights!r}: expected 'run' or 'paper'")
     validate_ddqn_config(cfg.ddqn, "ddqn")
 
 

@@ -110,7 +110,8 @@ def validate_train_stage(cfg: TrainStageConfig) -> None:
 # current. (section, key, default); section None: the top level of the signature, "a.b": the table b inside a.
 ADDED_LATER = ((None, "lookahead_feature", False), ("rewards", "label_term", "det"), ("rewards", "lambda_obj", 4.0),
                (None, "progress_feature", False), (None, "bandwidth_feature", False), (None, "bandwidth_mix_khz", []),
-               ("train", "val_bandwidths_khz", []), ("train.ddqn", "n_step", 1), ("train.ddqn", "dueling", False),
+               ("train", "val_bandwidths_khz", []), ("train", "val_reward_weights", "run"),
+               ("train.ddqn", "n_step", 1), ("train.ddqn", "dueling", False),
                ("train.ddqn", "lr_schedule", "constant"), ("train.ddqn", "lr_end", 5e-5))
 SIGNED_CHANNEL_BANDWIDTH_KHZ = 300.0  # a channel field that nothing read, removed since: signed at its only value
 

@@ -36,12 +36,17 @@ def validation_data(features, frames, env_cfg: EnvConfig, max_frames: int = DEFA
     return env, np.arange(data.num_frames), split
 
 
-def at_bandwidths(env: SchedulingEnv, bandwidths_khz: tuple[float, ...] | list[float]) -> SchedulingEnv | list:
+def at_bandwidths(env: SchedulingEnv, bandwidths_khz: tuple[float, ...] | list[float],
+                  reward_weights: str = "run") -> SchedulingEnv | list:
     """The validation environment, or one copy per bandwidth on the same frames and channel seed (an agent trained
-    over a mixture of bandwidths validates on several; its validation return is the mean over them)."""
+    over a mixture of bandwidths validates on several; its validation return is the mean over them).
+    ``reward_weights`` "paper": score with the paper's weights of the run's reward kind instead of the run's own."""
+    from ..scheduling.rewards import RewardConfig
+
+    cfg = env.cfg if reward_weights == "run" else dataclasses.replace(env.cfg, rewards=RewardConfig())
     if not bandwidths_khz:
-        return env
-    return [SchedulingEnv(env.data, dataclasses.replace(env.cfg, bandwidth_khz=float(bw))) for bw in bandwidths_khz]
+        return env if cfg is env.cfg else SchedulingEnv(env.data, cfg)
+    return [SchedulingEnv(env.data, dataclasses.replace(cfg, bandwidth_khz=float(bw))) for bw in bandwidths_khz]
 
 
 def greedy_return_of(q_values: Callable[[np.ndarray], np.ndarray], env: Any, frames: np.ndarray) -> float:

@@ -122,6 +122,19 @@ def validate(cfg: TuneConfig, where: str = "tune") -> None:
             raise SchedcpError(f"{where} [tune.space]: '{key}' {kind} needs [low, high] with low < high")
         if kind == "choice" and (not isinstance(vals, list) or not vals):
             raise SchedcpError(f"{where} [tune.space]: '{key}' choice needs a non-empty list")
+    # validation returns of runs trained with other reward weights are on other scales: comparable only when every
+    # trial validates with the paper's weights
+    weights = [k for k, spec in cfg.space.items() if k.startswith("reward.") and _varies(spec)]
+    if weights and cfg.space.get("train.val_reward_weights") != {"choice": ["paper"]}:
+        raise SchedcpError(f"{where} [tune.space]: '{weights[0]}' varies the reward's weights, so the trials' validation "
+                           "returns are on different scales",
+                           hint='add "train.val_reward_weights" = {choice = ["paper"]} (validation scored with the '
+                                "paper's weights in every trial)")
+
+
+def _varies(spec: dict[str, list]) -> bool:
+    kind, vals = next(iter(spec.items()))
+    return kind != "choice" or len(vals) > 1
 
 
 def _ray_space(space: dict[str, dict[str, list]]) -> dict[str, Any]:
