@@ -129,6 +129,8 @@ def test_tune_writes_a_config_train_accepts(tiny_pipeline, tmp_path):
     s = json.loads((ddir / "results" / "tune_t.json").read_text())
     assert len(s["trials"]) == 2 and all("error" not in t for t in s["trials"])
     assert max(t["episodes"] for t in s["trials"]) == 300
+    for t in s["trials"]:  # each trial names the agent it trained (scored further with `schedcp eval --split val`)
+        assert (ddir / "agents" / t["agent"] / "seed_0" / "checkpoint.pt").is_file()
     toml = ddir / "results" / "tune_t.toml"
     assert f"lr = {s['best']['params']['ddqn.lr']!r}" in toml.read_text()
     r = CliRunner().invoke(app, ["train", "--config", str(toml), "--episodes", "200", "--name", "tuned",
@@ -158,6 +160,8 @@ def test_shipped_examples_parse():
     from schedcp_cli.scale.tune import load_tune_toml
 
     assert load_tune_toml(root / "tune_ddqn.toml").num_samples == 16
+    plus = load_tune_toml(root / "tune_schedcp_plus.toml")
+    assert plus.space["train.val_reward_weights"] == {"choice": ["paper"]} and plus.reward == "label-free"
 
 
 def test_tune_config_checks_and_best_config_roundtrip(tmp_path):

@@ -234,7 +234,9 @@ def _run_tune(cfg: TuneConfig, root: Path, ddir: Path) -> dict[str, Any]:
             trials.append({"params": {k: r.config.get(k) for k in cfg.space}, "error": str(r.error)[:200]})
             continue
         hist = r.metrics_dataframe
+        trial_id = (r.metrics or {}).get("trial_id")
         trials.append({"params": {k: r.config[k] for k in cfg.space},
+                       "agent": f"tune-{cfg.name}-{trial_id}" if trial_id else None,
                        "episodes": int(r.metrics.get("episode", 0)),
                        "val_return": float(r.metrics.get("val_return", float("nan"))),
                        "best_val_return": float(hist["val_return"].max()) if hist is not None and len(hist) else None,
