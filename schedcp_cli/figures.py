@@ -28,7 +28,8 @@ STYLE = {
     "oracle": dict(color="black", ls="-", marker="_", lw=1.0),
     "nearest_any": dict(color="tab:olive", marker="d", ls="--"),
 }
-LABELS = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "schedcp_plus": "SchedCP+", "max_rate": "Max Rate", "round_robin": "RR",
+LABELS = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "schedcp_plus": "SchedCP+", "max_rate": "Max Rate",
+          "round_robin": "RR",
           "nearest": "Nearest", "random": "Random", "proportional_fair": "Prop. fair", "greedy": "Greedy",
           "no_collab": "No collab.", "full_collab": "Full collab.", "oracle": "Label-aware reference",
           "nearest_any": "Nearest (RSU incl.)"}

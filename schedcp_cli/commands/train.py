@@ -41,6 +41,7 @@ def train_command(
     """Train the DDQN scheduler on the table-driven environment; validation return every 100 episodes."""
     from ..progress import RichProgress
     from ..rl.agents import agent_status, run_train
+    from ..rl.ddqn import TrainConfig
     from ..rl.train_config import build_train_config, train_section_keys
     from ..scheduling.policies import validate_method_name
     from ..scheduling.rewards import LABEL_TERMS, RewardConfig, check_reward_kind
@@ -68,6 +69,12 @@ def train_command(
         if key not in known:
             hint = "use --seed / --seeds" if key == "seed" else f"known: {', '.join(sorted(known))}"
             raise SchedcpError(f"{config} [train]: unknown key '{key}'", hint=hint)
+    # the file's own values type-checked (an option given below may replace one, never hide a bad one)
+    from ..rl.train_config import RUN_KEYS
+    from ..scheduling.env import EnvConfig
+
+    from_dict(TrainConfig, {k: v for k, v in schedule.items() if k not in RUN_KEYS}, where=f"{config} [train]")
+    from_dict(EnvConfig, {k: v for k, v in schedule.items() if k in RUN_KEYS}, where=f"{config} [train]")
     file_weights = dict(doc.get("reward", {}))
     from_dict(RewardConfig, file_weights, where=f"{config} [reward]")  # the file's own values type-checked
     reward = reward if reward is not None else schedule.pop("reward", "label-free")
