@@ -17,6 +17,7 @@ STYLE = {
     "schedcp": dict(color="tab:red", marker="o", lw=2.2),
     "schedcp_wl": dict(color="tab:purple", marker="s", lw=2.2),
     "schedcp_plus": dict(color="darkred", marker="*", lw=2.6, ms=9),
+    "schedcp_wl_plus": dict(color="indigo", marker="*", lw=2.6, ms=9, ls="--"),
     "max_rate": dict(color="tab:blue", marker="^"),
     "round_robin": dict(color="tab:green", marker="v"),
     "nearest": dict(color="tab:orange", marker="D"),
@@ -28,8 +29,8 @@ STYLE = {
     "oracle": dict(color="black", ls="-", marker="_", lw=1.0),
     "nearest_any": dict(color="tab:olive", marker="d", ls="--"),
 }
-LABELS = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "schedcp_plus": "SchedCP+", "max_rate": "Max Rate",
-          "round_robin": "RR",
+LABELS = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "schedcp_plus": "SchedCP+", "schedcp_wl_plus": "SchedCP-wl+",
+          "max_rate": "Max Rate", "round_robin": "RR",
           "nearest": "Nearest", "random": "Random", "proportional_fair": "Prop. fair", "greedy": "Greedy",
           "no_collab": "No collab.", "full_collab": "Full collab.", "oracle": "Label-aware reference",
           "nearest_any": "Nearest (RSU incl.)"}

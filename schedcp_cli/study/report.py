@@ -27,8 +27,8 @@ PAPER_RATE_BANDWIDTHS = [200.0, 300.0, 400.0, 500.0, 600.0]
 PAPER_CLAIMS = [  # Section IV-B, at 300 kHz: (method, baseline, AP@0.5 gain %, AP@0.7 gain %)
     ("schedcp", "nearest", 12.9, 16.3), ("schedcp_wl", "max_rate", 2.9, 4.0)]
 PAPER_ORDER = ["schedcp_wl", "schedcp", "max_rate", "round_robin", "nearest"]
-NAMES = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "schedcp_plus": "SchedCP+", "max_rate": "Max Rate",
-         "round_robin": "RR",
+NAMES = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "schedcp_plus": "SchedCP+", "schedcp_wl_plus": "SchedCP-wl+",
+         "max_rate": "Max Rate", "round_robin": "RR",
          "nearest": "Nearest", "nearest_any": "Nearest (RSU incl.)", "random": "Random",
          "proportional_fair": "Prop. fair", "greedy": "Greedy",
          "no_collab": "No collab.", "full_collab": "Full collab.", "oracle": "Label-aware reference"}
