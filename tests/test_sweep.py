@@ -129,8 +129,12 @@ def test_tune_writes_a_config_train_accepts(tiny_pipeline, tmp_path):
     s = json.loads((ddir / "results" / "tune_t.json").read_text())
     assert len(s["trials"]) == 2 and all("error" not in t for t in s["trials"])
     assert max(t["episodes"] for t in s["trials"]) == 300
-    for t in s["trials"]:  # each trial names the agent it trained (scored further with `schedcp eval --split val`)
-        assert (ddir / "agents" / t["agent"] / "seed_0" / "checkpoint.pt").is_file()
+    # each trial names the agent it trained; those that ran to the end are scored further with `schedcp eval --split
+    # val` (a trial ASHA stops before its first checkpoint leaves none)
+    assert all(t["agent"].startswith("tune-t-") for t in s["trials"])
+    for t in s["trials"]:
+        if not t["stopped_early"]:
+            assert (ddir / "agents" / t["agent"] / "seed_0" / "checkpoint.pt").is_file()
     toml = ddir / "results" / "tune_t.toml"
     assert f"lr = {s['best']['params']['ddqn.lr']!r}" in toml.read_text()
     r = CliRunner().invoke(app, ["train", "--config", str(toml), "--episodes", "200", "--name", "tuned",
