@@ -42,7 +42,8 @@ def train_command(
     from ..progress import RichProgress
     from ..rl.agents import agent_status, run_train
     from ..rl.ddqn import TrainConfig
-    from ..rl.train_config import build_train_config, train_section_keys
+    from ..rl.train_config import RUN_KEYS, build_train_config, train_section_keys
+    from ..scheduling.env import EnvConfig
     from ..scheduling.policies import validate_method_name
     from ..scheduling.rewards import LABEL_TERMS, RewardConfig, check_reward_kind
 
@@ -70,9 +71,6 @@ def train_command(
             hint = "use --seed / --seeds" if key == "seed" else f"known: {', '.join(sorted(known))}"
             raise SchedcpError(f"{config} [train]: unknown key '{key}'", hint=hint)
     # the file's own values type-checked (an option given below may replace one, never hide a bad one)
-    from ..rl.train_config import RUN_KEYS
-    from ..scheduling.env import EnvConfig
-
     from_dict(TrainConfig, {k: v for k, v in schedule.items() if k not in RUN_KEYS}, where=f"{config} [train]")
     from_dict(EnvConfig, {k: v for k, v in schedule.items() if k in RUN_KEYS}, where=f"{config} [train]")
     file_weights = dict(doc.get("reward", {}))

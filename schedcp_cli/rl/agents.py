@@ -333,20 +333,10 @@ def _stop_on_signals():
 class DDQNPolicy:
     """A trained agent as a scheduler: argmax_a Q(s, a) over the present collaborators."""
 
-    def __init__(self, agent: DDQNAgent, name: str, time_feature: bool = False, lookahead_feature: bool = False,
-                 **state_options: bool):
+    def __init__(self, agent: DDQNAgent, name: str, **state_options: bool):
         self.agent = agent
         self.name = name
-        self.state_options = {**state_options_of({}), **state_options, "time_feature": bool(time_feature),
-                              "lookahead_feature": bool(lookahead_feature)}
-
-    @property
-    def time_feature(self) -> bool:
-        return self.state_options["time_feature"]
-
-    @property
-    def lookahead_feature(self) -> bool:
-        return self.state_options["lookahead_feature"]
+        self.state_options = state_options_of(state_options)  # the state it was trained on (env.STATE_OPTIONS)
 
     def reset(self, env: Any) -> None:
         self.env = env

@@ -49,7 +49,6 @@ def searchable_keys() -> dict[str, set[str]]:
             "reward": {f.name for f in dataclasses.fields(RewardConfig)}}
 
 
-
 @dataclass
 class TuneConfig:
     name: str = "ddqn"
