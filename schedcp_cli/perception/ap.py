@@ -22,10 +22,11 @@ from typing import Sequence
 
 import numpy as np
 
-from .geometry import rotated_iou_bev
+from .geometry import grouped_pair_iou, rotated_iou_bev
 
-__all__ = ["rotated_iou_bev", "match_frame", "match_frame_thresholds", "average_precision_from_matches", "tie_group_ends",
-           "average_precision", "evaluate_ap", "ap_from_frame_matches"]
+__all__ = ["rotated_iou_bev", "match_frame", "match_frame_thresholds", "match_frames_thresholds",
+           "average_precision_from_matches", "tie_group_ends", "average_precision", "evaluate_ap",
+           "ap_from_frame_matches"]
 
 
 def match_frame_thresholds(boxes: np.ndarray, scores: np.ndarray, gt: np.ndarray, thresholds: Sequence[float],
@@ -39,6 +40,73 @@ def match_frame_thresholds(boxes: np.ndarray, scores: np.ndarray, gt: np.ndarray
         order = np.argsort(-scores, kind="stable")
         iou = rotated_iou_bev(boxes[order], gt, min_iou=min(float(t) for t in thresholds))
     return {float(t): match_frame(boxes, scores, gt, t, gt_ignore, _iou_sorted=iou) for t in thresholds}
+
+
+def match_frames_thresholds(detections: Sequence[tuple[np.ndarray, np.ndarray]], gts: Sequence[np.ndarray],
+                            thresholds: Sequence[float], gt_ignores: Sequence[np.ndarray | None]
+                            ) -> list[dict[float, tuple[np.ndarray, np.ndarray, int]]]:
+    """:func:`match_frame_thresholds` of many frames in one vectorised pass (the same matches, bit for bit; tested):
+    the IoUs of every frame's (detection, GT) pairs in one call, then the greedy matching in score order, one
+    detection rank at a time across all frames. ``detections[f]`` = (boxes (K, 7), scores (K,))."""
+    g_n = len(detections)
+    if g_n == 0:
+        return []
+    det_b, det_s, det_f, gt_b, gt_f, ign_all, n_det, n_gt = [], [], [], [], [], [], [], []
+    for f, ((boxes, scores), gt, ign) in enumerate(zip(detections, gts, gt_ignores)):
+        boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+        scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+        order = np.argsort(-scores, kind="stable")
+        det_b.append(boxes[order])
+        det_s.append(scores[order])
+        det_f.append(np.full(len(scores), f, np.int64))
+        gt = np.asarray(gt, dtype=np.float64).reshape(-1, 7)
+        gt_b.append(gt)
+        gt_f.append(np.full(len(gt), f, np.int64))
+        ign_all.append(np.zeros(len(gt), bool) if ign is None else np.asarray(ign, dtype=bool).reshape(-1))
+        n_det.append(len(scores))
+        n_gt.append(len(gt))
+    n_det_a, n_gt_a = np.asarray(n_det), np.asarray(n_gt)
+    d_start = np.r_[0, np.cumsum(n_det_a)[:-1]]
+    g_start = np.r_[0, np.cumsum(n_gt_a)[:-1]]
+    dmax, gmax = int(n_det_a.max()), max(int(n_gt_a.max()), 1)
+    boxes_d, boxes_g = np.concatenate(det_b), np.concatenate(gt_b)
+    frame_d = np.concatenate(det_f)
+    # every (detection, GT) pair of a frame
+    per = n_gt_a[frame_d]
+    ii = np.repeat(np.arange(len(frame_d)), per)
+    jj = g_start[frame_d][ii] + (np.arange(len(ii)) - np.repeat(np.cumsum(per) - per, per))
+    iou = np.full((g_n, dmax, gmax), -1.0)  # -1: no such GT box (never an argmax where a real one exists)
+    rank_d = np.arange(len(frame_d)) - d_start[frame_d]
+    rank_g = np.arange(len(boxes_g)) - g_start[np.concatenate(gt_f)] if len(boxes_g) else np.zeros(0, np.int64)
+    iou[frame_d[ii], rank_d[ii], rank_g[jj]] = grouped_pair_iou(boxes_d, boxes_g, ii, jj,
+                                                                min_iou=min(float(t) for t in thresholds))
+    ignore = np.zeros((g_n, gmax), bool)
+    if len(boxes_g):
+        ignore[np.concatenate(gt_f), rank_g] = np.concatenate(ign_all)
+    num_gt = [int((~i).sum()) for i in ign_all]
+    rows = np.arange(g_n)
+    out: list[dict[float, tuple[np.ndarray, np.ndarray, int]]] = [{} for _ in range(g_n)]
+    for t in thresholds:
+        taken = np.zeros((g_n, gmax), bool)
+        counted = np.zeros((g_n, dmax), bool)
+        tp = np.zeros((g_n, dmax), bool)
+        for r in range(dmax):
+            row = iou[:, r, :]
+            j = np.argmax(row, axis=1)
+            valid = r < n_det_a
+            hit = valid & (row[rows, j] >= t)
+            ign = hit & ignore[rows, j]
+            new = hit & ~ign & ~taken[rows, j]
+            taken[rows[new], j[new]] = True
+            tp[:, r] = new
+            counted[:, r] = valid & ~ign
+        for f in range(g_n):
+            if n_gt[f] == 0:
+                out[f][float(t)] = (det_s[f], np.zeros(n_det[f], dtype=bool), 0)
+                continue
+            c = counted[f, :n_det[f]]
+            out[f][float(t)] = (det_s[f][c], tp[f, :n_det[f]][c], num_gt[f])
+    return out
 
 
 def match_frame(boxes: np.ndarray, scores: np.ndarray, gt: np.ndarray, iou_threshold: float,

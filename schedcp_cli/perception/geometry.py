@@ -145,3 +145,31 @@ def nearest_bev_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     area_b = (sb[:, 2] - sb[:, 0]) * (sb[:, 3] - sb[:, 1])
     union = area_a[:, None] + area_b[None, :] - inter
     return (inter / np.maximum(union, 1e-9)).astype(np.float32)
+
+
+def grouped_pair_iou(a: np.ndarray, b: np.ndarray, ii: np.ndarray, jj: np.ndarray, min_iou: float = 0.0
+                     ) -> np.ndarray:
+    """The IoU of box pairs (a[ii[k]], b[jj[k]]) as :func:`rotated_iou_bev` gives it entry by entry: 0 where the
+    circumscribed circles do not overlap or (``min_iou`` > 0) the bounding-box bound is below ``min_iou``, else the
+    exact intersection. For many small IoU matrices (frames, decodes) at once: one vectorised call over their pairs."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 7)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 7)
+    out = np.zeros(len(ii), np.float64)
+    if len(ii) == 0:
+        return out
+    ra = 0.5 * np.hypot(a[:, 3], a[:, 4])
+    rb = 0.5 * np.hypot(b[:, 3], b[:, 4])
+    ax, ay, bx, by = a[:, 0], a[:, 1], b[:, 0], b[:, 1]
+    k = np.flatnonzero(np.hypot(ax[ii] - bx[jj], ay[ii] - by[jj]) < ra[ii] + rb[jj])
+    ii, jj = ii[k], jj[k]
+    if min_iou > 0 and len(k):
+        ca, cb = box_corners_bev(a), box_corners_bev(b)
+        lo_a, hi_a, lo_b, hi_b = ca.min(1), ca.max(1), cb.min(1), cb.max(1)
+        ext = np.clip(np.minimum(hi_a[ii], hi_b[jj]) - np.maximum(lo_a[ii], lo_b[jj]), 0.0, None)
+        bound = ext[:, 0] * ext[:, 1]
+        area_a, area_b = a[:, 3] * a[:, 4], b[:, 3] * b[:, 4]
+        ok = bound / np.maximum(area_a[ii] + area_b[jj] - bound, 1e-12) >= min_iou
+        k, ii, jj = k[ok], ii[ok], jj[ok]
+    if len(k):
+        out[k] = pair_iou(a[ii], b[jj])
+    return out

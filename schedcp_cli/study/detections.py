@@ -80,6 +80,66 @@ class FrameMatcher:
         return hit
 
 
+class BatchFrameMatcher(FrameMatcher):
+    """:class:`FrameMatcher` with :meth:`matches_many`: the decodes and matches that the memo misses, for many
+    (frame, received sets) at once, through the vectorised :func:`decode_detections_batch` and
+    :func:`match_frames_thresholds` (the same matches as :meth:`FrameMatcher.matches`, bit for bit; tested). Each
+    frame's firing cells per subset are tabulated once, so a key is a lookup, and only those cells are decoded."""
+
+    def __init__(self, features, rows_by_frame: dict[int, int], thresholds: tuple[float, ...] = (0.5, 0.7)):
+        super().__init__(features, rows_by_frame, thresholds)
+        self._fires: dict[int, np.ndarray] = {}
+
+    def _fire_table(self, row: int) -> np.ndarray:
+        """(S, C): whether any anchor of cell c passes the score threshold's margin under subset s."""
+        if row not in self._fires:
+            cls = self._frame(row)[0]["cls"]
+            s, h, w, a = cls.shape
+            self._fires[row] = (cls.reshape(s, h * w, a) >= self.logit_threshold).any(2)
+        return self._fires[row]
+
+    def _key(self, row: int, sub: np.ndarray) -> tuple[int, bytes]:
+        fires = np.flatnonzero(self._fire_table(row)[sub, np.arange(len(sub))])
+        return row, fires.astype(np.int32).tobytes() + sub[fires].astype(np.int16).tobytes()
+
+    def _fired_inputs(self, row: int, sub: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The head outputs (cls, reg, dir, anchors) at the firing cells only, in ascending cell order."""
+        tables = self._frame(row)[0]
+        s, h, w, a = tables["cls"].shape
+        cells = np.flatnonzero(self._fire_table(row)[sub, np.arange(len(sub))])
+        pick = sub[cells]
+        cls = tables["cls"].reshape(s, h * w, a)[pick, cells]
+        reg = tables["reg"].reshape(s, h * w, a, -1)[pick, cells]
+        dr = tables["dir"].reshape(s, h * w, a, -1)[pick, cells]
+        return cls, reg, dr, self.anchors.reshape(h * w, a, -1)[cells]
+
+    def matches_many(self, frame_ids: np.ndarray, masks: np.ndarray
+                     ) -> list[dict[float, tuple[np.ndarray, np.ndarray, int]]]:
+        """:meth:`matches` of each (frame, per-cell subsets) pair, the memo's misses decoded and matched together."""
+        from ..perception.ap import match_frames_thresholds
+        from ..perception.decode import decode_detections_batch
+
+        keys, todo, subs = [], {}, []
+        for fid, mask in zip(frame_ids, masks):
+            self.lookups += 1
+            row = self.rows[int(fid)]
+            sub = np.asarray(mask, np.int64).reshape(-1)
+            key = self._key(row, sub)
+            keys.append(key)
+            if key not in self._memo and key not in todo:
+                todo[key] = len(subs)
+                subs.append((row, sub))
+        if subs:
+            self.decodes += len(subs)
+            dets = decode_detections_batch([self._fired_inputs(row, sub) for row, sub in subs], self.cfg)
+            gts = [self._frame(row)[1] for row, _ in subs]
+            found = match_frames_thresholds([(d.boxes, d.scores) for d in dets], [g for g, _ in gts],
+                                            self.thresholds, [i for _, i in gts])
+            for key, i in todo.items():
+                self._memo[key] = found[i]
+        return [self._memo[k] for k in keys]
+
+
 def decode_final(features, rows_by_frame: dict[int, int], frame_ids: np.ndarray, masks: np.ndarray,
                  tables_cache: dict[int, dict[str, np.ndarray]] | None = None) -> EpisodeOutcome:
     """Decode each episode's detections from the head-output tables at its final per-cell received sets

@@ -173,7 +173,7 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
     from ..perception.ap import ap_from_frame_matches
     from ..perception.features import FeaturesCache
     from ..scheduling.data import check_features_match, load_scheduling_data, vehicle_box_tables
-    from .detections import FrameMatcher
+    from .detections import BatchFrameMatcher
 
     d = DatasetDir(root, cfg.dataset)
     frames = FramesCache(d.require_frames())
@@ -184,7 +184,7 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
     rows_by_frame = {int(fid): int(r) for r, fid in enumerate(features.index)}
     per_seed: dict[str, dict[str, np.ndarray]] = {
         m: {k: np.full((len(seed_indices), len(cfg.bandwidths_khz)), np.nan) for k in METRICS} for m in methods}
-    matcher = FrameMatcher(features, rows_by_frame)  # per test frame: about 2 MB of tables (cls, reg, dir of 2^N)
+    matcher = BatchFrameMatcher(features, rows_by_frame)  # per test frame: about 2 MB of tables (cls, reg, dir of 2^N)
     frame_matches: dict[tuple[str, int, int], list] = {}
     frame_ids = np.zeros(0, np.int64)
     oracle_exact = None
@@ -219,7 +219,7 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
                 else:
                     res = rollout(env, policies[m], ep_frames)
                     method_runs[m] = res
-                matches = [matcher.matches(fid, mask) for fid, mask in zip(data.frame_ids, res.masks)]
+                matches = matcher.matches_many(data.frame_ids, res.masks)
                 frame_matches[(m, si, b)] = matches
                 ap = ap_from_frame_matches(matches, (0.5, 0.7))
                 ps = per_seed[m]
