@@ -302,6 +302,9 @@ def test_incremental_state_equals_full_recompute(hw, bits, block, monkeypatch):
         r2 = env.remaining_priority_squared()
         assert np.allclose(env._r2_sum, r2.sum(-1), rtol=1e-5, atol=1e-9)
         assert np.array_equal(env._r2_max, r2.max(-1))
+        # the argmax is a cell of that value (the first in j's order among equal ones is kept, however it is found)
+        at = np.take_along_axis(r2, env._r2_argmax[..., None], 2)[..., 0]
+        assert np.array_equal(np.where(env._r2_max > 0, at, 0.0), np.where(env._r2_max > 0, env._r2_max, 0.0))
         full_tau, full_l = env.fused_outputs()
         assert np.array_equal(env.tau_e, full_tau)
         assert np.allclose(env.l_det, full_l.sum(-1), rtol=1e-5)

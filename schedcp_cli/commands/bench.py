@@ -1,4 +1,4 @@
-"""``schedcp bench env|train|sweep|rl|pretrain``: throughput measured side by side in one run (medians and ratios)."""
+"""``schedcp bench env|train|sweep|rl|decode|pretrain``: throughput measured side by side in one run (medians and ratios)."""
 
 from __future__ import annotations
 
@@ -16,9 +16,9 @@ from ._common import CacheOption, console, console_err, handle_errors
 
 @handle_errors
 def bench_command(
-    what: str = typer.Argument(..., help="env (table vs direct environment), train (DDQN throughput), sweep (Ray vs one after another), rl (Stable-Baselines3, TorchRL and Tianshou on their single-env path vs the batched env) or pretrain (detector training and feature extraction)."),
+    what: str = typer.Argument(..., help="env (table vs direct environment), train (DDQN throughput), sweep (Ray vs one after another), rl (Stable-Baselines3, TorchRL and Tianshou on their single-env path vs the batched env), decode (evaluation's decoding per frame vs batched) or pretrain (detector training and feature extraction)."),
     dataset: str = typer.Option("synthetic-quick", "--dataset"),
-    frames: int = typer.Option(8, "--frames", help="env: episodes of the direct mode."),
+    frames: int = typer.Option(8, "--frames", help="env: episodes of the direct mode; decode: test frames (default 100)."),
     steps: int = typer.Option(40, "--steps", help="env: slots per timed run (40 = a whole 200 ms interval); pretrain: optimiser steps per timed run (default 3)."),
     repeats: Optional[int] = typer.Option(None, "--repeats", help="env / train / rl / pretrain: timed repeats, the median is reported (default 5 / 1 / 1 / 5)."),
     batch: int = typer.Option(512, "--batch", help="env: episodes the table-driven environment steps at once."),
@@ -40,7 +40,8 @@ def bench_command(
     cache: Optional[Path] = CacheOption,
 ) -> None:
     """Benchmarks: `env` (table vs direct mode), `train` (episodes/s by thread count), `sweep` (Ray vs sequential),
-    `rl` (Stable-Baselines3, TorchRL and Tianshou on their own single-env path vs the batched environment), `pretrain` (detector training and feature
+    `rl` (Stable-Baselines3, TorchRL and Tianshou on their own single-env path vs the batched environment), `decode`
+    (evaluation's decoding and AP matching per frame vs batched), `pretrain` (detector training and feature
     extraction frames/s by threads, precision and data path, and a profile of a training step)."""
     from ..scale.bench import bench_env, bench_train_variants
     from ..io import write_json
@@ -121,11 +122,28 @@ def bench_command(
             t.add_row(names[lib], f"{r['single_episodes_per_s']:,.1f}", f"{r['batched_episodes_per_s']:,.1f}",
                       f"[bold]{r['ratio_batched_to_single']:.1f}x[/]")
         t.add_row("schedcp train (fused DDQN)", "", f"{res['schedcp_train_episodes_per_s']:,.1f}", "")
+    elif what == "decode":
+        from ..scale.bench import bench_decode
+
+        if (repeats or 3) < 1 or frames < 1:
+            raise SchedcpError("--repeats and --frames must be at least 1")
+        res = bench_decode(root, dataset, frames=frames if frames != 8 else 100, repeats=repeats or 3)
+        t = Table(title=f"schedcp bench decode: {res['lookups']} received sets ({', '.join(res['policies'])} at "
+                        f"{', '.join(f'{b:g}' for b in res['bandwidths_khz'])} kHz on {res['frames']} test frames), "
+                        f"{res['decodes']} distinct decodes; median of {res['repeats']}")
+        t.add_column("path")
+        t.add_column("s", justify="right")
+        t.add_column("ms per decode", justify="right")
+        t.add_row("per frame (FrameMatcher.matches)", f"{res['per_frame_s']:.2f}", f"{res['per_frame_ms_per_decode']:.2f}")
+        t.add_row("batched (BatchFrameMatcher.matches_many)", f"{res['batched_s']:.2f}",
+                  f"{res['batched_ms_per_decode']:.2f}")
+        t.add_row("[bold]ratio[/]", f"[bold]{res['ratio']:.1f}x[/]", "")
+        t.add_row("identical matches", "yes" if res["identical"] else "[red]NO[/]", "")
     elif what == "pretrain":
         res, t = _bench_pretrain(root, dataset, preset, threads or "2,1", precision, data, tables, train_frames,
                                  steps if steps != 40 else 3, feature_frames, repeats or 5)
     else:
-        raise SchedcpError(f"bench '{what}': expected env, train, sweep, rl or pretrain")
+        raise SchedcpError(f"bench '{what}': expected env, train, sweep, rl, decode or pretrain")
     from ..paths import DatasetDir
 
     d = DatasetDir(root, dataset)

@@ -263,3 +263,54 @@ def bench_pretrain(cache_root: Path, dataset: str = "synthetic-quick", preset: s
                   repeats=repeats)
     res["dataset"] = dataset
     return res
+
+
+DECODE_POLICIES = ("round_robin", "max_rate", "greedy")
+
+
+def bench_decode(cache_root: Path, dataset: str = "synthetic-quick", frames: int = 100,
+                 bandwidths_khz: tuple[float, ...] = (25.0, 100.0, 600.0), repeats: int = 3) -> dict[str, Any]:
+    """Decoding and AP matching of evaluation's final received sets: the per-frame path
+    (:meth:`FrameMatcher.matches`) vs the batched one (:meth:`BatchFrameMatcher.matches_many`) on the same masks
+    (three heuristics at three bandwidths on ``frames`` test frames, seed 0), side by side, each repeat with an
+    empty memo and the head-output tables already read; the matches are checked equal."""
+    from ..scheduling.policies import load_policy
+    from ..scheduling.rollout import rollout
+    from ..study.detections import BatchFrameMatcher, FrameMatcher
+
+    _, features, data = _load(cache_root, dataset, "test", frames)
+    if data.num_frames == 0:
+        raise SchedcpError(f"{dataset}: the test split has no frames")
+    rows = {int(fid): int(r) for r, fid in enumerate(features.index)}
+    ep = np.arange(data.num_frames)
+    runs = []
+    for bw in bandwidths_khz:
+        env = SchedulingEnv(data, EnvConfig(bandwidth_khz=bw))
+        runs += [rollout(env, load_policy(p), ep).masks for p in DECODE_POLICIES]
+    plain, batch = FrameMatcher(features, rows), BatchFrameMatcher(features, rows)
+    for r in rows.values():  # the tables read once, outside the timings
+        if r in {rows[int(f)] for f in data.frame_ids}:
+            batch._frame(r)
+            plain._tables, plain._gt = batch._tables, batch._gt
+    times: dict[str, list[float]] = {"per_frame": [], "batched": []}
+    equal = True
+    for _ in range(repeats):
+        plain._memo, batch._memo = {}, {}
+        t0 = time.perf_counter()
+        want = [[plain.matches(f, m) for f, m in zip(data.frame_ids, masks)] for masks in runs]
+        times["per_frame"].append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        got = [batch.matches_many(data.frame_ids, masks) for masks in runs]
+        times["batched"].append(time.perf_counter() - t0)
+        equal &= all(np.array_equal(w[t][0], g[t][0]) and np.array_equal(w[t][1], g[t][1]) and w[t][2] == g[t][2]
+                     for ws, gs in zip(want, got) for w, g in zip(ws, gs) for t in w)
+    features.close()
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    lookups = len(runs) * data.num_frames
+    return {"frames": int(data.num_frames), "bandwidths_khz": list(bandwidths_khz), "policies": list(DECODE_POLICIES),
+            "lookups": lookups, "decodes": int(plain.decodes // repeats), "repeats": repeats,
+            "per_frame_s": med["per_frame"], "batched_s": med["batched"],
+            "runs_s": {k: [round(x, 4) for x in v] for k, v in times.items()},
+            "per_frame_ms_per_decode": 1000 * med["per_frame"] / max(plain.decodes // repeats, 1),
+            "batched_ms_per_decode": 1000 * med["batched"] / max(plain.decodes // repeats, 1),
+            "ratio": med["per_frame"] / max(med["batched"], 1e-12), "identical": bool(equal)}

@@ -459,7 +459,9 @@ class SchedulingEnv:
 
     def _rescan_max(self, he: np.ndarray, hj: np.ndarray, block: int | None = None) -> None:
         """Exact max of R_j^t^2 over j's unsent cells for the (episode, collaborator) pairs given: scan the unsent
-        suffix of j's order a block at a time, stopping once the suffix bound tau^4 cannot beat the best found."""
+        suffix of j's order a block at a time, stopping once the suffix bound tau^4 cannot beat the best found. The
+        block doubles with every pass (the few pairs left after the first passes are scanned in few, longer passes);
+        the first cell of the maximum in order wins, whatever the blocks."""
         block = block or self.RESCAN_BLOCK
         start = self.sent[he, hj]
         best = np.full(len(he), -1.0, np.float32)
@@ -480,6 +482,7 @@ class SchedulingEnv:
             best[todo] = np.where(better, v, best[todo])
             arg[todo] = np.where(better, cells[np.arange(len(todo)), i], arg[todo])
             pos[todo] += block
+            block *= 2
             nxt = pos[todo]
             more = nxt < self.c
             bound = np.where(more, self._t4_suffix_max[e_, j_, np.minimum(nxt, self.c - 1)], -1.0)
