@@ -356,3 +356,22 @@ def test_the_same_training_writes_the_same_agent_bytes(tiny_pipeline):
         runs.append({f: (adir / f).read_bytes() for f in files})
     for f in files:
         assert runs[0][f] == runs[1][f], f
+
+
+def test_seeds_in_worker_processes_write_the_same_agents(tiny_pipeline):
+    """train --seeds 2 --workers 2 (two spawned processes) writes each seed's files byte for byte as --workers 1."""
+    import shutil
+
+    base = tiny_pipeline / "synthetic-tiny" / "agents" / "pair"
+    files = ("checkpoint.pt", "resume.pt", "config.json", "curve.json")
+    runs = []
+    for workers in ("1", "2"):
+        shutil.rmtree(base, ignore_errors=True)
+        r = runner.invoke(app, ["train", "--episodes", "200", "--seeds", "2", "--workers", workers, "--name", "pair",
+                                "--dataset", "synthetic-tiny", "--cache", str(tiny_pipeline)])
+        assert r.exit_code == 0, r.output
+        assert "│    1 │" in r.output  # both seeds in the table
+        runs.append({(s, f): (base / f"seed_{s}" / f).read_bytes() for s in (0, 1) for f in files})
+    shutil.rmtree(base, ignore_errors=True)
+    assert runs[0] == runs[1]
+    assert runs[0][(0, "checkpoint.pt")] != runs[0][(1, "checkpoint.pt")]  # two seeds, two agents

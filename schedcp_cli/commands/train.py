@@ -32,6 +32,7 @@ def train_command(
     label_term: Optional[str] = typer.Option(None, "--label-term", help="Label reward's detection term: det (the paper's Delta L_det) or objects (signed detection flips of labelled object cells)."),
     lambda_obj: Optional[float] = typer.Option(None, "--lambda-obj", help="Weight of the objects label term (default 4)."),
     lambda_rate: Optional[float] = typer.Option(None, "--lambda-rate", help="Weight of the rate term (paper: 0.04 label-free, 0.02 label)."),
+    workers: int = typer.Option(0, "--workers", help="With --seeds: trainings run at once in worker processes (0: one per CPU core, at most one per seed); the agents are the same either way."),
     threads: int = typer.Option(1, "--threads", help="Torch CPU threads (1 is fastest for this small network; 0: torch's default)."),
     config: Optional[Path] = typer.Option(None, "--config", help="TOML with \\[train] (the run and the schedule), \\[ddqn] and \\[reward] tables; options given override it."),
     dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
@@ -40,7 +41,7 @@ def train_command(
 ) -> None:
     """Train the DDQN scheduler on the table-driven environment; validation return every 100 episodes."""
     from ..progress import RichProgress
-    from ..rl.agents import agent_status, run_train
+    from ..rl.agents import agent_status, run_train, run_train_seeds, train_workers
     from ..rl.ddqn import TrainConfig
     from ..rl.train_config import RUN_KEYS, build_train_config, train_section_keys
     from ..scheduling.env import EnvConfig
@@ -53,6 +54,7 @@ def train_command(
     check_number(seeds, "--seeds", minimum=1, maximum=1000, integer=True)
     check_number(seed, "--seed", minimum=0, maximum=MAX_SEED - seeds + 1, integer=True)
     check_number(threads, "--threads", minimum=0, integer=True)
+    check_number(workers, "--workers", minimum=0, maximum=256, integer=True)
     if episodes is not None:
         check_number(episodes, "--episodes", minimum=1, integer=True)
     for opt, v in (("--lambda-u", lambda_u), ("--lambda-det", lambda_det), ("--lambda-obj", lambda_obj),
@@ -116,7 +118,7 @@ def train_command(
         schedule["episodes"] = episodes
     where = str(config or "schedcp train").replace("{", "{{").replace("}", "}}") + " [{section}]"
     root = resolve_cache_root(cache)
-    rows = []
+    cfgs, resumes = [], []
     for k in range(seeds):
         cfg = build_train_config(dataset, {"train": {**schedule, "reward": reward, "seed": seed + k},
                                            "ddqn": doc.get("ddqn", {}), "reward": weights}, name=name, where=where)
@@ -124,10 +126,20 @@ def train_command(
         resume_seed = resume and (k == 0 or agent_status(cfg, root) != "missing")
         if resume and not resume_seed:
             console.print(f"seed {seed + k}: nothing to resume, trained from the start", highlight=False)
+        cfgs.append(cfg)
+        resumes.append(resume_seed)
+    n_workers = train_workers(seeds, workers)
+    rows = []
+    if n_workers == 1:
+        for cfg, resume_seed in zip(cfgs, resumes):
+            with RichProgress(console) as progress:
+                rows.append(run_train(cfg, root, resume=resume_seed, progress=progress, wait=wait,
+                                      on_wait=lambda m: console_err.print(m, highlight=False)))
+    else:
         with RichProgress(console) as progress:
-            res = run_train(cfg, root, resume=resume_seed, progress=progress, wait=wait,
-                            on_wait=lambda m: console_err.print(m, highlight=False))
-        rows.append(res)
+            task = progress.add(f"training {seeds} seeds of {cfgs[0].agent_name}, {n_workers} at a time", seeds)
+            rows = run_train_seeds(cfgs, root, resumes, n_workers, wait=wait,
+                                   on_done=lambda r: progress.advance(task, 1, seed=r.seed))
     env0 = cfg.env
     trained_at = (f"{env0.bandwidth_mix_khz[0]:g}-{env0.bandwidth_mix_khz[1]:g} kHz mixture"
                   if env0.bandwidth_mix_khz else f"{env0.bandwidth_khz:g} kHz")

@@ -15,13 +15,14 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
 import pickle
 import signal
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -71,6 +72,40 @@ def run_train(cfg: TrainStageConfig, cache_root: str | Path = "cache", *, resume
     out = d.agent(cfg.agent_name, cfg.seed)
     with d.lock(f"agent-{cfg.agent_name}-seed_{cfg.seed}", out, wait=wait, on_wait=on_wait):
         return _run_train(cfg, d.root, out, resume=resume, progress=progress, on_progress=on_progress)
+
+
+def train_workers(seeds: int, workers: int) -> int:
+    """Processes for ``seeds`` trainings: ``workers``, or one per CPU core (at most one per seed) when 0."""
+    if workers <= 0:
+        workers = os.cpu_count() or 1
+    return max(1, min(int(workers), int(seeds)))
+
+
+def _train_in_worker(cfg: TrainStageConfig, cache_root: str, resume: bool, wait: bool) -> TrainResult:
+    return run_train(cfg, cache_root, resume=resume, wait=wait)
+
+
+def run_train_seeds(cfgs: list[TrainStageConfig], cache_root: str | Path, resume: list[bool], workers: int,
+                    *, wait: bool = False, on_done: Callable[[TrainResult], None] | None = None) -> list[TrainResult]:
+    """:func:`run_train` of each config (the seeds of one agent), ``workers`` at a time in spawned processes. Each
+    training is the same computation as on its own (one torch thread, its own generators): the agents are the same
+    bytes as one after another (tested). Results in the order of ``cfgs``; the first failure in that order is raised
+    once every started training has stopped (an interrupted one has written its checkpoint)."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    from ..scale.workers import exit_with_parent
+
+    results: list[TrainResult] = []
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
+        futures = [pool.submit(_train_in_worker, c, str(cache_root), r, wait) for c, r in zip(cfgs, resume)]
+        for fut in futures:
+            res = fut.result()
+            results.append(res)
+            if on_done is not None:
+                on_done(res)
+    return results
 
 
 def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, progress, on_progress) -> TrainResult:

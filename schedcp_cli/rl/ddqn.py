@@ -284,11 +284,15 @@ class DDQNAgent:
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         return self.online(torch.from_numpy(np.asarray(obs, np.float32))).numpy()
 
+    def greedy_actions(self, obs: np.ndarray, present: np.ndarray | None = None) -> np.ndarray:
+        """argmax_a Q(s, a) over the present collaborators (what :meth:`act` does at epsilon 0, without drawing)."""
+        q = self.q_values(obs)
+        return masked_argmax(q, present) if present is not None else np.argmax(q, axis=1)
+
     def act(self, obs: np.ndarray, epsilon: np.ndarray | float, rng: np.random.Generator,
             present: np.ndarray | None = None) -> np.ndarray:
         """epsilon-greedy over the present collaborators; ``epsilon`` per episode."""
-        q = self.q_values(obs)
-        greedy = masked_argmax(q, present) if present is not None else np.argmax(q, axis=1)
+        greedy = self.greedy_actions(obs, present)
         e = len(greedy)
         explore = rng.random(e) < np.broadcast_to(np.asarray(epsilon), (e,))
         u = rng.random((e, self.num_actions))
@@ -427,8 +431,7 @@ def greedy_return(agent: DDQNAgent, env: Any, frames: np.ndarray) -> float:
     total = np.zeros(len(frames))
     done = False
     while not done:
-        a = agent.act(obs, 0.0, np.random.default_rng(0), info["present"])
-        obs, r, done, info = env.step(a)
+        obs, r, done, info = env.step(agent.greedy_actions(obs, info["present"]))
         total += r
     return float(total.mean())
 
