@@ -6,13 +6,13 @@ import dataclasses
 import math
 import os
 import re
-import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+import tomllib
 
 from .errors import SchedcpError
 
@@ -165,7 +165,7 @@ def validate_world_config(w: WorldConfig, where: str = "[preprocess.world]") -> 
     check_number(lid.dropout, f"{lw}.dropout", minimum=0.0, maximum=0.99)
 
 
-def validate_preprocess_config(cfg: "PreprocessConfig", where: str = "[preprocess]") -> None:
+def validate_preprocess_config(cfg: PreprocessConfig, where: str = "[preprocess]") -> None:
     """Every preprocessing setting (and, for the synthetic world, every world setting) in range before any work."""
     validate_name(cfg.dataset, "--dataset")
     check_number(cfg.max_collaborators, f"{where}.max_collaborators", minimum=1, maximum=MAX_COLLABORATORS,
@@ -308,7 +308,7 @@ def typed_value(value: Any, tp: Any, where: str) -> Any:
             if origin is tuple and args and args[-1] is not Ellipsis:
                 if len(value) != len(args):
                     raise SchedcpError(f"{where} = {value!r}: expected {len(args)} values")
-                items = [typed_value(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args))]
+                items = [typed_value(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True))]
             else:
                 elem = args[0] if args else Any
                 items = [typed_value(v, elem, f"{where}[{i}]") for i, v in enumerate(value)]

@@ -11,15 +11,23 @@ import math
 import numpy as np
 import pytest
 import torch
+from envdata import random_scheduling_data
 from typer.testing import CliRunner
 
 from schedcp_cli.cli import app
-from schedcp_cli.rl.ddqn import (DDQNAgent, DDQNConfig, QNetwork, TrainConfig, greedy_return, learning_rate_at,
-                                 n_step_transitions, train_ddqn, validation_return)
+from schedcp_cli.rl.ddqn import (
+    DDQNAgent,
+    DDQNConfig,
+    QNetwork,
+    TrainConfig,
+    greedy_return,
+    learning_rate_at,
+    n_step_transitions,
+    train_ddqn,
+    validation_return,
+)
 from schedcp_cli.scheduling.channel import ChannelConfig, episode_bandwidths_khz
 from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv, state_dim
-
-from envdata import random_scheduling_data
 
 runner = CliRunner()
 

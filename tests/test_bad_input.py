@@ -6,12 +6,11 @@ import json
 
 import numpy as np
 import pytest
+from handmade import handmade_scene
 from typer.testing import CliRunner
 
 from schedcp_cli.cli import app
 from schedcp_cli.world.v2xsim_writer import write_v2xsim
-
-from handmade import handmade_scene
 
 runner = CliRunner()
 

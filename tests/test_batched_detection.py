@@ -57,7 +57,7 @@ def test_decode_batch_equals_decode_frame_by_frame(cfg):
              for c, r, d in frames]
     got = decode_detections_batch(items, cfg)
     kept = 0
-    for (c, r, d), g in zip(frames, got):
+    for (c, r, d), g in zip(frames, got, strict=True):
         want = decode_detections(c, r, d, anchors, cfg)
         assert np.array_equal(want.boxes, g.boxes) and np.array_equal(want.scores, g.scores)
         assert want.boxes.dtype == g.boxes.dtype and want.scores.dtype == g.scores.dtype
@@ -84,10 +84,10 @@ def test_match_batch_equals_match_frame_by_frame():
         ignores.append(rng.random(len(gt)) < 0.2 if f % 2 else None)
     got = match_frames_thresholds(dets, gts, (0.5, 0.7), ignores)
     tps = 0
-    for (boxes, scores), gt, ign, g in zip(dets, gts, ignores, got):
+    for (boxes, scores), gt, ign, g in zip(dets, gts, ignores, got, strict=True):
         want = match_frame_thresholds(boxes, scores, gt, (0.5, 0.7), ign)
         for t in (0.5, 0.7):
-            for x, y in zip(want[t][:2], g[t][:2]):
+            for x, y in zip(want[t][:2], g[t][:2], strict=True):
                 assert np.array_equal(x, y) and np.asarray(x).dtype == np.asarray(y).dtype
             assert want[t][2] == g[t][2]
             tps += int(g[t][1].sum())
@@ -113,9 +113,18 @@ def test_batch_frame_matcher_equals_frame_matcher(tiny_pipeline):
             masks = [rng.integers(0, s, c) for _ in fids] + [np.full(c, s - 1), np.zeros(c, np.int64)]
             masks[-2:] = [np.full(c, s - 1), np.full(c, s - 1)]
             got = batch.matches_many(frame_ids, np.stack(masks))
-            for fid, mask, g in zip(frame_ids, masks, got):
+            for fid, mask, g in zip(frame_ids, masks, got, strict=True):
                 want = plain.matches(fid, mask)
                 for t in (0.5, 0.7):
                     assert np.array_equal(want[t][0], g[t][0]) and np.array_equal(want[t][1], g[t][1])
                     assert want[t][2] == g[t][2]
         assert batch.lookups == plain.lookups == 18 and batch.decodes == plain.decodes < 18
+
+
+def test_decode_batch_of_inputs_where_nothing_passes_the_threshold():
+    """No candidate in any input (the tiny world's first slots): empty detections, no pairs to intersect."""
+    cfg = DetectorConfig()
+    empty = (np.full((4, 2), -9.0, np.float32), np.zeros((4, 2, 7), np.float32), np.zeros((4, 2, 2), np.float32),
+             np.zeros((4, 2, 7), np.float32))
+    got = decode_detections_batch([empty, empty], cfg)
+    assert [len(d) for d in got] == [0, 0] and got[0].boxes.shape == (0, 7)

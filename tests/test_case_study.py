@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from schedcp_cli.study.case_study import CaseStudyConfig, hidden_vehicles, replay_case_study, schedule_reading
 from schedcp_cli.cli import app
+from schedcp_cli.study.case_study import CaseStudyConfig, hidden_vehicles, replay_case_study, schedule_reading
 
 
 @pytest.fixture(scope="module")

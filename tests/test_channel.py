@@ -5,10 +5,19 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from schedcp_cli.scheduling.channel import (ChannelConfig, ar1_fading, breakpoint_distance_m, channel_rng, fading_correlation,
-                                 mean_snr_db, simulate_interval, update_shadowing_db, validate_bandwidth,
-                                 winner_b1_los_path_loss_db)
 from schedcp_cli.errors import SchedcpError
+from schedcp_cli.scheduling.channel import (
+    ChannelConfig,
+    ar1_fading,
+    breakpoint_distance_m,
+    channel_rng,
+    fading_correlation,
+    mean_snr_db,
+    simulate_interval,
+    update_shadowing_db,
+    validate_bandwidth,
+    winner_b1_los_path_loss_db,
+)
 
 
 def test_path_loss_both_sides_of_the_breakpoint():

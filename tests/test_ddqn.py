@@ -5,12 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
-from schedcp_cli.scheduling.channel import ChannelConfig
-from schedcp_cli.rl.ddqn import DDQNAgent, DDQNConfig, ReplayMemory, TrainConfig, epsilon_at, train_ddqn
-from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv
-
 from envdata import random_scheduling_data
+
+from schedcp_cli.rl.ddqn import DDQNAgent, DDQNConfig, ReplayMemory, TrainConfig, epsilon_at, train_ddqn
+from schedcp_cli.scheduling.channel import ChannelConfig
+from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv
 
 
 def test_epsilon_schedule_is_the_papers():
@@ -60,7 +59,7 @@ def test_fused_update_is_the_autograd_step(loss, clip):
             fused.sync_target()
             reference.sync_target()
     assert fused.updates == reference.updates == 25
-    for a, b in zip(fused.online.parameters(), reference.online.parameters()):
+    for a, b in zip(fused.online.parameters(), reference.online.parameters(), strict=True):
         assert torch.allclose(a, b, rtol=1e-5, atol=1e-6)
     assert not torch.equal(fused.online.net[0].weight, DDQNAgent(5, 3, cfg, seed=1).online.net[0].weight)
 
@@ -101,13 +100,13 @@ def test_same_seed_same_weights_bit_identical():
     a1, s1 = train_ddqn(env, venv, np.arange(4), tiny_train_cfg(), seed=5)
     _, env, venv = small_setup()
     a2, s2 = train_ddqn(env, venv, np.arange(4), tiny_train_cfg(), seed=5)
-    for p, q in zip(a1.online.state_dict().values(), a2.online.state_dict().values()):
+    for p, q in zip(a1.online.state_dict().values(), a2.online.state_dict().values(), strict=True):
         assert torch.equal(p, q)
     assert s1.curve_returns == s2.curve_returns
     _, env, venv = small_setup()
     a3, _ = train_ddqn(env, venv, np.arange(4), tiny_train_cfg(), seed=6)
     assert not all(torch.equal(p, q) for p, q in zip(a1.online.state_dict().values(),
-                                                     a3.online.state_dict().values()))
+                                                     a3.online.state_dict().values(), strict=True))
 
 
 def test_curve_every_val_every_episodes_and_target_sync_count(monkeypatch):
@@ -128,14 +127,14 @@ def test_curve_every_val_every_episodes_and_target_sync_count(monkeypatch):
     assert st.episode == 300
     assert agent.updates == len(st.losses) > 0
     assert len(syncs) == 300 // agent.cfg.target_every == 30
-    assert all(torch.equal(p, q) for p, q in zip(agent.online.parameters(), agent.target.parameters()))
+    assert all(torch.equal(p, q) for p, q in zip(agent.online.parameters(), agent.target.parameters(), strict=True))
     syncs.clear()
     cfg = tiny_train_cfg(episodes=295)
     cfg.parallel_episodes = 5
     _, env, venv = small_setup()
     agent, _ = train_ddqn(env, venv, np.arange(4), cfg)
     assert len(syncs) == 29 and agent.updates - syncs[-1] == 5
-    assert not all(torch.equal(p, q) for p, q in zip(agent.online.parameters(), agent.target.parameters()))
+    assert not all(torch.equal(p, q) for p, q in zip(agent.online.parameters(), agent.target.parameters(), strict=True))
 
 
 def test_checkpoints_every_few_hundred_episodes_by_default():

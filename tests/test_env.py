@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from envdata import random_scheduling_data
 
+from schedcp_cli.errors import SchedcpError
 from schedcp_cli.scheduling.channel import ChannelConfig
 from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv
-from schedcp_cli.scheduling.rewards import label_free_utility
 from schedcp_cli.scheduling.policies import BUILTIN, load_policy
-from schedcp_cli.errors import SchedcpError
-
-from envdata import random_scheduling_data
+from schedcp_cli.scheduling.rewards import label_free_utility
 
 
 def make_env(reward="label-free", bits=2048.0, **kw):
@@ -398,8 +397,8 @@ def test_objects_label_term_sums_to_the_change_in_detected_object_cells():
 
 
 def test_objects_label_term_needs_object_cells_and_a_known_term():
-    from schedcp_cli.scheduling.rewards import RewardConfig
     from schedcp_cli.errors import SchedcpError
+    from schedcp_cli.scheduling.rewards import RewardConfig
 
     data, _ = make_env(frames=2)
     with pytest.raises(SchedcpError, match="object cells"):
@@ -457,8 +456,14 @@ def test_reward_equations_on_numbers_worked_by_hand():
     1: 0.35 -> 0.3 no crossing, gap 0.0025 - 0.05 < 0: 0;
     2: 0.1 -> 0.45 no crossing, gap 0.1225 - 0.05 = 0.0725: 0.0725;
     3: 0.2 -> 0.9 would count 1, but it was not sent this slot."""
-    from schedcp_cli.scheduling.rewards import (RewardConfig, SlotOutcome, label_free_reward, label_free_utility,
-                                                label_reward, object_flips)
+    from schedcp_cli.scheduling.rewards import (
+        RewardConfig,
+        SlotOutcome,
+        label_free_reward,
+        label_free_utility,
+        label_reward,
+        object_flips,
+    )
 
     prev = np.array([[0.4, 0.35, 0.1, 0.2]])
     now = np.array([[0.6, 0.3, 0.45, 0.9]])

@@ -7,11 +7,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from envdata import random_scheduling_data
 
 from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv
 from schedcp_cli.scheduling.episodes import TRAIN_STREAM, EpisodeSource, stream_of_seed
-
-from envdata import random_scheduling_data
 
 CFG = EnvConfig(interval_ms=20.0)  # 4 slots
 

@@ -7,12 +7,11 @@ import pytest
 
 gym = pytest.importorskip("gymnasium")
 
+from envdata import random_scheduling_data  # noqa: E402
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv  # noqa: E402
 from schedcp_cli.scheduling.gym_env import ENV_ID, SchedulingGymEnv, SchedulingVectorEnv  # noqa: E402
-
-from envdata import random_scheduling_data  # noqa: E402
 
 
 def test_check_env_passes():

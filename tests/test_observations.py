@@ -67,7 +67,7 @@ def test_tables_and_direct_agree_and_cli_writes_json(tiny_pipeline):
     direct = observation_statistics(ObservationConfig(dataset="synthetic-tiny", split="train", direct=True), root)
     assert tables["mode"] == "tables" and direct["mode"] == "direct"
     assert tables["true_to_false"]["eligible_cells"] == direct["true_to_false"]["eligible_cells"]
-    for a, b in zip(tables["true_to_false"]["probability_pct"], direct["true_to_false"]["probability_pct"]):
+    for a, b in zip(tables["true_to_false"]["probability_pct"], direct["true_to_false"]["probability_pct"], strict=True):
         assert a == pytest.approx(b, abs=1e-6)
     assert tables["true_to_false"]["collaborators"] == [2, 3, 4]
     r = CliRunner().invoke(app, ["observations", "--dataset", "synthetic-tiny", "--cache", str(root)])

@@ -7,14 +7,13 @@ import itertools
 
 import numpy as np
 import pytest
+from envdata import random_scheduling_data
 
 from schedcp_cli.scheduling.channel import ChannelConfig
 from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv
 from schedcp_cli.scheduling.oracle import FixedSchedule, OracleConfig, proxy_tables, schedule_search
-from schedcp_cli.scheduling.rollout import rollout
 from schedcp_cli.scheduling.policies import load_policy
-
-from envdata import random_scheduling_data
+from schedcp_cli.scheduling.rollout import rollout
 
 
 def _problem(slots: int, frames: int = 5, bits: float = 1024.0, seed: int = 0):

@@ -8,16 +8,31 @@ import numpy as np
 import pytest
 import torch
 
-from schedcp_cli.perception.anchors import (BevGrid, apply_direction, assign_targets, decode_boxes, direction_target,
-                                            encode_boxes, make_anchors)
+from schedcp_cli.perception.anchors import (
+    BevGrid,
+    apply_direction,
+    assign_targets,
+    decode_boxes,
+    direction_target,
+    encode_boxes,
+    make_anchors,
+)
 from schedcp_cli.perception.ap import average_precision, evaluate_ap, match_frame
 from schedcp_cli.perception.checkpoint import build_detector
 from schedcp_cli.perception.config import DetectorConfig, pretrain_preset
 from schedcp_cli.perception.decode import decode_detections, rotated_nms
-from schedcp_cli.perception.features import (cells_sent_mask, fuse_and_predict_direct, gather_subset_tables,
-                                             received_subset_index, selection_order, selection_priority,
-                                             subset_membership, subset_tables, targets_to_tensors,
-                                             top_fraction_mask)
+from schedcp_cli.perception.features import (
+    cells_sent_mask,
+    fuse_and_predict_direct,
+    gather_subset_tables,
+    received_subset_index,
+    selection_order,
+    selection_priority,
+    subset_membership,
+    subset_tables,
+    targets_to_tensors,
+    top_fraction_mask,
+)
 from schedcp_cli.perception.geometry import limit_period, nearest_bev_iou, rotated_iou_bev
 from schedcp_cli.perception.losses import detection_loss, loss_maps
 
@@ -251,7 +266,7 @@ def test_subset_tables_equal_direct_mode(tiny_model):
     tables = subset_tables(m, feats, present, tt)
     assert tables["tau_e"].shape == (8, h, h) and tables["reg"].shape == (8, h, h, 2, 7)
     worst = 0.0
-    for trial in range(4):
+    for _ in range(4):
         received = rng.random((a - 1, h, h)) < rng.uniform(0.1, 0.9)
         direct = fuse_and_predict_direct(m, feats, received, present, tt)
         gathered = gather_subset_tables(tables, received_subset_index(received))

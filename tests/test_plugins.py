@@ -6,14 +6,13 @@ import json
 
 import numpy as np
 import pytest
+from envdata import random_scheduling_data
 from typer.testing import CliRunner
 
 from schedcp_cli.cli import app
-from schedcp_cli.scheduling.env import OBS_BOUND, EnvConfig, SchedulingEnv
 from schedcp_cli.errors import SchedcpError
+from schedcp_cli.scheduling.env import OBS_BOUND, EnvConfig, SchedulingEnv
 from schedcp_cli.scheduling.policies import BUILTIN, load_policy, parse_method_options
-
-from envdata import random_scheduling_data
 
 runner = CliRunner()
 

@@ -9,15 +9,20 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from conftest_perception import write_frames_fixture
 from typer.testing import CliRunner
 
-from conftest_perception import write_frames_fixture
 from schedcp_cli.cli import app
 from schedcp_cli.io import sha256_file
 from schedcp_cli.perception.checkpoint import load_detector
 from schedcp_cli.perception.decode import sigmoid
-from schedcp_cli.perception.features import (FeaturesCache, fuse_and_predict_direct, gather_subset_tables,
-                                             received_subset_index, targets_to_tensors)
+from schedcp_cli.perception.features import (
+    FeaturesCache,
+    fuse_and_predict_direct,
+    gather_subset_tables,
+    received_subset_index,
+    targets_to_tensors,
+)
 
 runner = CliRunner()
 DATASET = "synthetic-tiny"

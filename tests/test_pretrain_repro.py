@@ -9,9 +9,9 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from conftest_perception import write_frames_fixture
 from typer.testing import CliRunner
 
-from conftest_perception import write_frames_fixture
 from schedcp_cli.cli import app
 from schedcp_cli.io import sha256_file
 from schedcp_cli.perception.checkpoint import build_detector
@@ -75,7 +75,7 @@ def test_two_runs_with_one_seed_are_bit_identical(tmp_path):
     # another seed gives another detector (the comparison above can fail)
     c = _cache(tmp_path / "c")
     assert _run(c, "--epochs", "2", "--threads", "2", "--seed", "1").exit_code == 0
-    assert any(not torch.equal(x, y) for x, y in zip(_weights(a).values(), _weights(c).values()))
+    assert any(not torch.equal(x, y) for x, y in zip(_weights(a).values(), _weights(c).values(), strict=True))
 
 
 def test_prefetching_the_batches_changes_no_bit(tmp_path):
@@ -194,8 +194,7 @@ def test_zeroing_undecodable_anchors_changes_no_detection():
     import dataclasses
 
     from schedcp_cli.perception.decode import decode_detections
-    from schedcp_cli.perception.features import (gather_subset_tables, received_subset_index,
-                                                 zero_undecodable)
+    from schedcp_cli.perception.features import gather_subset_tables, received_subset_index, zero_undecodable
 
     b = _bundle("float32")
     b.model.eval()
@@ -218,8 +217,8 @@ def test_zeroing_undecodable_anchors_changes_no_detection():
 # ---------------------------------------------------------------------------------------------- the profile
 def test_the_profiled_step_computes_the_training_step(tmp_path):
     from schedcp_cli.data.frames import FramesCache
-    from schedcp_cli.perception.training import prepare_step, step_rng, train_step
     from schedcp_cli.perception.throughput import profile_train_step
+    from schedcp_cli.perception.training import prepare_step, step_rng, train_step
 
     root = _cache(tmp_path)
     cfg = pretrain_preset("tiny")

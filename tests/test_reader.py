@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from handmade import handmade_scene
 
 from schedcp_cli.config import PreprocessConfig
 from schedcp_cli.data.frames import FramesCache
@@ -14,8 +15,6 @@ from schedcp_cli.data.transforms import points_in_boxes, quaternion_to_matrix, q
 from schedcp_cli.data.v2xsim import V2XSimDataset, official_split
 from schedcp_cli.errors import DataError
 from schedcp_cli.world.v2xsim_writer import write_v2xsim, yaw_to_quaternion
-
-from handmade import handmade_scene
 
 
 @pytest.fixture()

@@ -182,9 +182,9 @@ def test_crafted_pickle_in_a_cache_runs_no_code(cache, tmp_path, target, raw, ar
 
 def test_crafted_pickle_in_sweep_and_demo_paths_runs_no_code(cache, tmp_path):
     """agent_status (demo, sweep) and the sweep's weight hash read checkpoints safely."""
+    from schedcp_cli.errors import CacheError
     from schedcp_cli.rl.agents import agent_status
     from schedcp_cli.rl.train_config import TrainStageConfig
-    from schedcp_cli.errors import CacheError
     from schedcp_cli.scale.sweep import weights_sha256
 
     marker = tmp_path / "pwned"

@@ -12,17 +12,16 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
+from envdata import random_scheduling_data  # noqa: E402
 from stable_baselines3 import DQN  # noqa: E402
 from stable_baselines3.common.env_checker import check_env  # noqa: E402
 from stable_baselines3.common.vec_env import VecCheckNan, VecMonitor  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
 from schedcp_cli.cli import app  # noqa: E402
+from schedcp_cli.rl.sb3 import SB3Scheduler, SchedulingVecEnv, dqn_settings  # noqa: E402
 from schedcp_cli.scheduling.env import EnvConfig  # noqa: E402
 from schedcp_cli.scheduling.gym_env import SchedulingGymEnv  # noqa: E402
-from schedcp_cli.rl.sb3 import SB3Scheduler, SchedulingVecEnv, dqn_settings  # noqa: E402
-
-from envdata import random_scheduling_data  # noqa: E402
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 

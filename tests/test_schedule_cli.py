@@ -181,14 +181,14 @@ def test_train_before_pretrain(tmp_path):
 
 
 def test_table_env_equals_direct_mode(tiny_pipeline):
-    from schedcp_cli.scheduling.channel import ChannelConfig
     from schedcp_cli.data.frames import FramesCache
-    from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv
-    from schedcp_cli.scheduling.direct import DirectSchedulingEnv
+    from schedcp_cli.paths import DatasetDir
     from schedcp_cli.perception.checkpoint import load_detector
     from schedcp_cli.perception.features import FeaturesCache
-    from schedcp_cli.paths import DatasetDir
+    from schedcp_cli.scheduling.channel import ChannelConfig
     from schedcp_cli.scheduling.data import load_scheduling_data
+    from schedcp_cli.scheduling.direct import DirectSchedulingEnv
+    from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv
 
     ddir = tiny_pipeline / "synthetic-tiny"
     frames = FramesCache(ddir / "frames.h5")
@@ -234,7 +234,18 @@ def test_bench_env_and_train_print_json(tiny_pipeline):
                             str(tiny_pipeline), "--dataset", "synthetic-tiny"])
     one_line_error(r, "--update fused,sgd")
     r = runner.invoke(app, ["bench", "disk", "--cache", str(tiny_pipeline)])
-    one_line_error(r, "expected env, train, sweep, rl or pretrain")
+    one_line_error(r, "expected env, train, sweep, rl, decode or pretrain")
+
+
+def test_bench_decode_times_both_paths_on_the_same_masks(tiny_pipeline):
+    r = runner.invoke(app, ["bench", "decode", "--frames", "4", "--repeats", "1", "--json", "--cache",
+                            str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.output.strip().splitlines()[-1])
+    assert res["identical"] is True and res["lookups"] == 3 * 3 * res["frames"] and res["frames"] >= 1
+    assert res["per_frame_s"] > 0 and res["batched_s"] > 0
+    assert res["ratio"] == pytest.approx(res["per_frame_s"] / res["batched_s"])
+    assert (tiny_pipeline / "synthetic-tiny" / "results" / "bench_decode.json").is_file()
 
 
 def test_eval_refuses_features_of_another_detector(tiny_pipeline, tmp_path):
@@ -294,9 +305,9 @@ def test_train_objects_label_term_lands_in_the_config(tiny_pipeline):
 def test_frame_matcher_equals_a_fresh_decode_for_every_mask(tiny_pipeline):
     """Memoised matches (keyed by the cells where the detector fires and their subsets) equal a fresh decode and
     match of every received-set pattern, including patterns that differ only where nothing fires."""
+    from schedcp_cli.paths import DatasetDir
     from schedcp_cli.perception.ap import match_frame_thresholds
     from schedcp_cli.perception.features import FeaturesCache
-    from schedcp_cli.paths import DatasetDir
     from schedcp_cli.study.detections import FrameMatcher, decode_final
 
     with FeaturesCache(DatasetDir(tiny_pipeline, "synthetic-tiny").features()) as f:

@@ -7,10 +7,21 @@ import numpy as np
 import pytest
 
 from schedcp_cli.perception.ap import average_precision_from_matches
-from schedcp_cli.study.significance import (Interval, PooledMatches, ScenePool, compare_methods, compare_to_group,
-                                            draw_resamples, holm_adjust, interval_from_replicates, paired_difference,
-                                            probability_of_improvement, replicate_aps,
-                                            scene_weighted_average_precision, weighted_average_precision_reference)
+from schedcp_cli.study.significance import (
+    Interval,
+    PooledMatches,
+    ScenePool,
+    compare_methods,
+    compare_to_group,
+    draw_resamples,
+    holm_adjust,
+    interval_from_replicates,
+    paired_difference,
+    probability_of_improvement,
+    replicate_aps,
+    scene_weighted_average_precision,
+    weighted_average_precision_reference,
+)
 
 
 def random_frame_matches(frames: int, rng: np.random.Generator, p_detect: float, fp_rate: float = 2.0):
@@ -37,7 +48,7 @@ def test_weighted_ap_equals_the_pooled_ap_of_duplicated_frames():
                                            np.concatenate([m[1] for m in matches]), sum(m[2] for m in matches))
     assert weighted_average_precision_reference(pool, np.ones(12)) == pytest.approx(plain, abs=1e-12)
     w = rng.integers(0, 4, 12)
-    dup = [m for m, k in zip(matches, w) for _ in range(k)]
+    dup = [m for m, k in zip(matches, w, strict=True) for _ in range(k)]
     expect = average_precision_from_matches(np.concatenate([m[0] for m in dup]), np.concatenate([m[1] for m in dup]),
                                             sum(m[2] for m in dup))
     assert weighted_average_precision_reference(pool, w.astype(float)) == pytest.approx(expect, abs=1e-12)
@@ -144,8 +155,8 @@ def test_weighted_ap_equals_duplicated_frames_with_tied_scores():
     pool = PooledMatches.from_frame_matches(matches)
     scene = np.arange(len(matches))
     for w in ([2, 1, 3, 1], [0, 2, 1, 4], [1, 1, 1, 1], [3, 0, 0, 2]):
-        dup = [m for m, k in zip(matches, w) for _ in range(k)]
-        dup_shuffled = [m for k in range(max(w)) for m, c in zip(matches, w) if c > k]  # the copies interleaved
+        dup = [m for m, k in zip(matches, w, strict=True) for _ in range(k)]
+        dup_shuffled = [m for k in range(max(w)) for m, c in zip(matches, w, strict=True) if c > k]  # the copies interleaved
         expect = _pooled_ap(dup)
         assert _pooled_ap(dup_shuffled) == pytest.approx(expect, abs=1e-12)
         wf = np.asarray(w, float)
@@ -166,7 +177,7 @@ def test_compare_methods_is_the_public_form_of_the_evaluation_comparison():
     scenes = np.repeat(np.arange(20), 3)
     out = compare_methods(a, b, scenes, replicates=500)
     assert out["verdict"] == "better" and out["lo"] > 0 and out["probability_of_improvement"] is None
-    points = [(_pooled_ap(x), _pooled_ap(y)) for x, y in zip(a, b)]
+    points = [(_pooled_ap(x), _pooled_ap(y)) for x, y in zip(a, b, strict=True)]
     assert out["delta"] == pytest.approx(np.mean([x - y for x, y in points]), abs=1e-6)
     # the same numbers as assembling the pieces by hand with the same resamples
     res = draw_resamples(scenes, replicates=500, seed=0)

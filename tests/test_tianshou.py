@@ -13,14 +13,13 @@ import pytest
 
 pytest.importorskip("tianshou")
 
+from envdata import random_scheduling_data  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
 from schedcp_cli.cli import app  # noqa: E402
 from schedcp_cli.errors import SchedcpError  # noqa: E402
 from schedcp_cli.rl.tianshou import SchedulingTianshouEnv  # noqa: E402
 from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv  # noqa: E402
-
-from envdata import random_scheduling_data  # noqa: E402
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 

@@ -13,13 +13,12 @@ import pytest
 
 pytest.importorskip("torchrl")
 
+from envdata import random_scheduling_data  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
 from schedcp_cli.cli import app  # noqa: E402
 from schedcp_cli.scheduling.env import EnvConfig  # noqa: E402
 from schedcp_cli.scheduling.gym_env import SchedulingVectorEnv  # noqa: E402
-
-from envdata import random_scheduling_data  # noqa: E402
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 

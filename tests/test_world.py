@@ -8,10 +8,24 @@ import numpy as np
 import pytest
 
 from schedcp_cli.config import LidarConfig, WorldConfig, world_preset
-from schedcp_cli.world import (CASE_STUDY_TARGETS, build_case_study_scene, case_study_visibility, cast_lidar,
-                               count_frames, count_scenes, generate_scene, generate_world, occlusion_stats)
-from schedcp_cli.world.geometry import (agent_points_global, box_corners_xy, boxes_to_array, global_to_body,
-                                        points_in_boxes_count)
+from schedcp_cli.world import (
+    CASE_STUDY_TARGETS,
+    build_case_study_scene,
+    case_study_visibility,
+    cast_lidar,
+    count_frames,
+    count_scenes,
+    generate_scene,
+    generate_world,
+    occlusion_stats,
+)
+from schedcp_cli.world.geometry import (
+    agent_points_global,
+    box_corners_xy,
+    boxes_to_array,
+    global_to_body,
+    points_in_boxes_count,
+)
 from schedcp_cli.world.lidar import HIT_GROUND
 
 EMPTY_BOXES = np.zeros((0, 7))
@@ -27,7 +41,7 @@ def tiny_scenes():
 def _same_scene(a, b) -> bool:
     if len(a.keyframes) != len(b.keyframes):
         return False
-    for ka, kb in zip(a.keyframes, b.keyframes):
+    for ka, kb in zip(a.keyframes, b.keyframes, strict=True):
         if ka.timestamp_us != kb.timestamp_us or set(ka.agents) != set(kb.agents):
             return False
         for name in ka.agents:
@@ -45,7 +59,7 @@ def _same_scene(a, b) -> bool:
 def test_same_seed_gives_identical_scenes(tiny_scenes):
     again = list(generate_world(world_preset("tiny")))
     assert len(again) == len(tiny_scenes)
-    assert all(_same_scene(a, b) for a, b in zip(tiny_scenes, again))
+    assert all(_same_scene(a, b) for a, b in zip(tiny_scenes, again, strict=True))
 
 
 def test_different_seed_gives_different_scenes(tiny_scenes):
@@ -131,7 +145,7 @@ def test_vehicles_move_by_their_velocity(tiny_scenes):
     dt = 1.0 / world_preset("tiny").keyframe_hz
     moved = 0
     for scene in tiny_scenes:
-        for a, b in zip(scene.keyframes[:-1], scene.keyframes[1:]):
+        for a, b in zip(scene.keyframes[:-1], scene.keyframes[1:], strict=True):
             nxt = {x.instance_token: x for x in b.boxes}
             for box in a.boxes:
                 if box.instance_token in nxt:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.table import Table
@@ -20,7 +19,7 @@ def bench_command(
     dataset: str = typer.Option("synthetic-quick", "--dataset"),
     frames: int = typer.Option(8, "--frames", help="env: episodes of the direct mode; decode: test frames (default 100)."),
     steps: int = typer.Option(40, "--steps", help="env: slots per timed run (40 = a whole 200 ms interval); pretrain: optimiser steps per timed run (default 3)."),
-    repeats: Optional[int] = typer.Option(None, "--repeats", help="env / train / rl / pretrain: timed repeats, the median is reported (default 5 / 1 / 1 / 5)."),
+    repeats: int | None = typer.Option(None, "--repeats", help="env / train / rl / pretrain: timed repeats, the median is reported (default 5 / 1 / 1 / 5)."),
     batch: int = typer.Option(512, "--batch", help="env: episodes the table-driven environment steps at once."),
     episodes: int = typer.Option(3000, "--episodes", help="train / sweep / rl: episodes to time."),
     envs: int = typer.Option(100, "--envs", help="rl: episodes the batched environment steps at once."),
@@ -28,7 +27,7 @@ def bench_command(
     algo: str = typer.Option("dqn", "--algo", help="rl: Stable-Baselines3's dqn or sb3-contrib's qrdqn."),
     reward: str = typer.Option("label-free", "--reward", help="train / sweep / rl: label-free or label."),
     trials: int = typer.Option(4, "--trials", help="sweep: trainings (seeds 0..trials-1)."),
-    threads: Optional[str] = typer.Option(None, "--threads", help="train / pretrain: torch thread counts timed side by side (train default 1,0, 0: torch's default; pretrain default 2,1)."),
+    threads: str | None = typer.Option(None, "--threads", help="train / pretrain: torch thread counts timed side by side (train default 1,0, 0: torch's default; pretrain default 2,1)."),
     precision: str = typer.Option("float32,bfloat16", "--precision", help="pretrain: backbone precisions timed side by side."),
     data: str = typer.Option("inline,prefetch", "--data", help="pretrain: data paths (batch prepared inline, or one step ahead in a worker thread)."),
     tables: str = typer.Option("plain,fast", "--tables", help="pretrain: forms of the subset tables (plain masked sum, fast contraction)."),
@@ -37,16 +36,15 @@ def bench_command(
     feature_frames: int = typer.Option(6, "--feature-frames", help="pretrain: frames of feature extraction per repeat."),
     update: str = typer.Option("fused,autograd", "--update", help="train: DDQN update implementations timed side by side (fused, autograd)."),
     as_json: bool = typer.Option(False, "--json/--no-json", help="Print one JSON object on the last line."),
-    cache: Optional[Path] = CacheOption,
+    cache: Path | None = CacheOption,
 ) -> None:
     """Benchmarks: `env` (table vs direct mode), `train` (episodes/s by thread count), `sweep` (Ray vs sequential),
     `rl` (Stable-Baselines3, TorchRL and Tianshou on their own single-env path vs the batched environment), `decode`
     (evaluation's decoding and AP matching per frame vs batched), `pretrain` (detector training and feature
     extraction frames/s by threads, precision and data path, and a profile of a training step)."""
-    from ..scale.bench import bench_env, bench_train_variants
-    from ..io import write_json
-
     from ..config import validate_name
+    from ..io import write_json
+    from ..scale.bench import bench_env, bench_train_variants
 
     validate_name(dataset, "--dataset")
     root = resolve_cache_root(cache)
@@ -165,8 +163,8 @@ def _choices(option: str, value: str, allowed: tuple[str, ...]) -> list[str]:
 
 def _bench_pretrain(root: Path, dataset: str, preset: str, threads: str, precision: str, data: str, tables: str,
                     train_frames: int, steps: int, feature_frames: int, repeats: int):
-    from ..scale.bench import bench_pretrain
     from ..perception.config import PRETRAIN_PRESETS
+    from ..scale.bench import bench_pretrain
 
     try:
         counts = list(dict.fromkeys(int(x) for x in threads.split(",") if x.strip()))

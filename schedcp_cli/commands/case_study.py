@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.table import Table
@@ -61,23 +60,23 @@ def methods_table(summary: dict) -> Table:
 
 @handle_errors
 def case_study_command(
-    frame: Optional[int] = typer.Option(None, "--frame", help="Replay this frame of the dataset's frames.h5 instead of the occlusion scene."),
+    frame: int | None = typer.Option(None, "--frame", help="Replay this frame of the dataset's frames.h5 instead of the occlusion scene."),
     keyframe: int = typer.Option(0, "--keyframe", help="Keyframe of the occlusion scene (0, 1, 2)."),
     bandwidth: str = typer.Option("200kHz", "--bandwidth", help="Channel bandwidth (Table V: 200 kHz)."),
     interval: str = typer.Option("200ms", "--interval", help="Sensor interval (40 slots of 5 ms)."),
-    methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated methods (default: trained agents and the baselines)."),
+    methods: str | None = typer.Option(None, "--methods", help="Comma-separated methods (default: trained agents and the baselines)."),
     seed: int = typer.Option(0, "--seed", help="Channel seed."),
     agent_seed: int = typer.Option(0, "--agent-seed", help="Which trained seed of each learned agent."),
     score_threshold: float = typer.Option(0.5, "--score-threshold", help="Detections drawn and counted at or above this score."),
     dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset whose detector and agents are replayed."),
     wait: bool = WaitOption,
-    cache: Optional[Path] = CacheOption,
+    cache: Path | None = CacheOption,
 ) -> None:
     """Replay the occlusion case study slot by slot for every method (Figs. 11-13)."""
-    from ..study.case_study import CaseStudyConfig, run_case_study
     from ..config import validate_name
     from ..errors import SchedcpError
     from ..progress import RichProgress
+    from ..study.case_study import CaseStudyConfig, run_case_study
 
     validate_name(dataset, "--dataset")
     bws = parse_bandwidths_khz(bandwidth, 100.0)

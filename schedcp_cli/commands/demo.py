@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.table import Table
@@ -20,11 +19,11 @@ def demo_command(
     threads: int = typer.Option(1, "--threads", help="Torch CPU threads for training (1 is fastest for the DDQN; 0: torch's default)."),
     jobs: int = typer.Option(0, "--jobs", help="Trainings / evaluations at once in worker processes (0: one per core, at most 4)."),
     wait: bool = WaitOption,
-    cache: Optional[Path] = CacheOption,
+    cache: Path | None = CacheOption,
 ) -> None:
     """Run the whole study (preprocess, pretrain, train, eval, case study, Table I, report)."""
-    from ..study.demo import DemoConfig, run_demo
     from ..progress import RichProgress
+    from ..study.demo import DemoConfig, run_demo
 
     cfg = DemoConfig(preset=preset, seeds=seeds, five_collaborators=five, threads=threads, jobs=jobs)
     root = resolve_cache_root(cache)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.table import Table
@@ -81,7 +80,7 @@ def render_paired(summary: dict) -> None:
                 continue
             rows = entry[metric]
             t.add_row(name, *[f"{cell(a)} / {cell(h)}" for a, h in zip(rows["best_paper_baseline"],
-                                                                          rows["best_heuristic"])])
+                                                                          rows["best_heuristic"], strict=True)])
         console.print(t)
 
 
@@ -108,14 +107,14 @@ def render_claims(table: dict) -> None:
 def eval_command(
     bandwidth: str = typer.Option(DEFAULT_BANDWIDTHS, "--bandwidth", help="e.g. 200-600kHz, 300kHz, 0.2-0.6MHz, 25,50,100,200-600kHz (the default: the regime map)."),
     step: float = typer.Option(100.0, "--step", help="Step of a bandwidth range, kHz."),
-    methods: Optional[str] = typer.Option(None, "--methods", metavar="<method,...>", help="Comma-separated: built-in names, trained agent names, or a plug-in module:Class (NAME=module:Class names it)."),
-    method_option: Optional[list[str]] = typer.Option(None, "--method-option", metavar="<name.key=value>", help="A keyword argument for method NAME (repeatable); VALUE is a TOML value or plain text, {seed} becomes the evaluation seed."),
+    methods: str | None = typer.Option(None, "--methods", metavar="<method,...>", help="Comma-separated: built-in names, trained agent names, or a plug-in module:Class (NAME=module:Class names it)."),
+    method_option: list[str] | None = typer.Option(None, "--method-option", metavar="<name.key=value>", help="A keyword argument for method NAME (repeatable); VALUE is a TOML value or plain text, {seed} becomes the evaluation seed."),
     interval: str = typer.Option("200ms", "--interval", help="Sensor interval (a multiple of the 5 ms slot)."),
-    frames: Optional[int] = typer.Option(None, "--frames", help="Evaluate on at most this many test frames."),
+    frames: int | None = typer.Option(None, "--frames", help="Evaluate on at most this many test frames."),
     seeds: int = typer.Option(1, "--seeds", help="Channel (and agent) seeds; K > 1 gives 95% confidence intervals."),
     first_seed: int = typer.Option(0, "--first-seed", help="Seeds first..first+K-1: channel seed k meets agent seed k."),
     dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
-    bits_per_cell: Optional[float] = typer.Option(None, "--bits-per-cell", help="D: feature bits per BEV cell."),
+    bits_per_cell: float | None = typer.Option(None, "--bits-per-cell", help="D: feature bits per BEV cell."),
     oracle_beam: int = typer.Option(16, "--oracle-beam", help="Beam width of the label-aware reference's (oracle's) schedule search."),
     oracle_proxy: str = typer.Option("scored", "--oracle-proxy", help="The label-aware reference's proxy of AP: scored, localised or detected."),
     oracle_fp_weight: float = typer.Option(0.1, "--oracle-fp-weight", help="The label-aware reference's charge per background detection."),
@@ -123,12 +122,12 @@ def eval_command(
     agent_weights: str = typer.Option("best", "--agent-weights", help="Trained agents: best (highest validation return) or final weights."),
     workers: int = typer.Option(0, "--workers", help="Processes for the seeds (0: one per core); results do not depend on it."),
     wait: bool = WaitOption,
-    cache: Optional[Path] = CacheOption,
+    cache: Path | None = CacheOption,
 ) -> None:
     """Evaluate every scheduler at every bandwidth on the test frames (paired channel draws)."""
-    from ..study.evaluate import EvalConfig, run_eval
-    from ..scheduling.policies import parse_method_options
     from ..progress import RichProgress
+    from ..scheduling.policies import parse_method_options
+    from ..study.evaluate import EvalConfig, run_eval
 
     if methods is not None and not [m for m in methods.split(",") if m.strip()]:
         raise SchedcpError(f"--methods '{methods}': no method given")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.table import Table
@@ -16,7 +15,7 @@ from ._common import CacheOption, console, handle_errors
 
 def describe_cache(root: Path) -> list[dict]:
     """One record per dataset folder under ``root``: its artifacts and what they hold."""
-    from ..data.frames import FramesCache, SPLITS
+    from ..data.frames import SPLITS, FramesCache
     from ..errors import CacheError
 
     out = []
@@ -29,7 +28,7 @@ def describe_cache(root: Path) -> list[dict]:
             try:
                 fc = FramesCache(frames)
                 rec["frames"] = {s: int(len(fc.split_indices(s))) for s in SPLITS}
-                rec["agents"] = [f"{n} ({k})" for n, k in zip(fc.agent_names, fc.agent_kinds)]
+                rec["agents"] = [f"{n} ({k})" for n, k in zip(fc.agent_names, fc.agent_kinds, strict=True)]
                 rec["schema_version"] = fc.attrs.get("schema_version")
                 rec["package_version"] = fc.attrs.get("package_version")
                 rec["input_hash"] = str(fc.attrs.get("input_hash", ""))[:12]
@@ -62,7 +61,7 @@ def _size(n: int) -> str:
 
 @handle_errors
 def info_command(
-    cache: Optional[Path] = CacheOption,
+    cache: Path | None = CacheOption,
     as_json: bool = typer.Option(False, "--json/--no-json", help="Print the description as JSON."),
 ) -> None:
     """Show what the cache holds: datasets, frames per split, agents and every artifact."""

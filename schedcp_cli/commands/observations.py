@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.table import Table
@@ -39,17 +38,17 @@ def render_observations(s: dict) -> None:
 @handle_errors
 def observations_command(
     dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset whose detector is used."),
-    frames_from: Optional[str] = typer.Option(None, "--frames-from", help="Score the frames of this dataset (e.g. a 5-collaborator world) with --dataset's detector."),
+    frames_from: str | None = typer.Option(None, "--frames-from", help="Score the frames of this dataset (e.g. a 5-collaborator world) with --dataset's detector."),
     split: str = typer.Option("test", "--split", help="train, val or test."),
-    frames: Optional[int] = typer.Option(None, "--frames", help="At most this many frames."),
+    frames: int | None = typer.Option(None, "--frames", help="At most this many frames."),
     xi: str = typer.Option("0.001,0.005,0.01,0.05", "--xi", help="Comma-separated Observation 3 thresholds."),
     wait: bool = WaitOption,
-    cache: Optional[Path] = CacheOption,
+    cache: Path | None = CacheOption,
 ) -> None:
     """Table I: True-to-False probability by collaborator count and the Observation 3 violation probability."""
     from ..errors import SchedcpError
-    from ..study.observations import ObservationConfig, run_observations
     from ..progress import RichProgress
+    from ..study.observations import ObservationConfig, run_observations
 
     try:
         xis = [float(x) for x in xi.split(",") if x.strip()]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.table import Table
@@ -14,15 +13,15 @@ from ._common import CacheOption, WaitOption, console, console_err, handle_error
 
 @handle_errors
 def preprocess_command(
-    dataroot: Optional[Path] = typer.Option(None, "--dataroot", help="A V2X-Sim 2.0 copy; omit for the synthetic world."),
+    dataroot: Path | None = typer.Option(None, "--dataroot", help="A V2X-Sim 2.0 copy; omit for the synthetic world."),
     version: str = typer.Option("v2.0-mini", "--version", help="Metadata folder name of the V2X-Sim copy."),
     preset: str = typer.Option("quick", "--preset", help=f"Synthetic world preset: {', '.join(PRESETS)}."),
-    dataset: Optional[str] = typer.Option(None, "--dataset", help="Cache folder name (default synthetic-<preset> or v2xsim)."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the synthetic world."),
-    config: Optional[Path] = typer.Option(None, "--config", help="TOML file with a \\[preprocess] table."),
+    dataset: str | None = typer.Option(None, "--dataset", help="Cache folder name (default synthetic-<preset> or v2xsim)."),
+    seed: int | None = typer.Option(None, "--seed", help="Seed of the synthetic world."),
+    config: Path | None = typer.Option(None, "--config", help="TOML file with a \\[preprocess] table."),
     force: bool = typer.Option(False, "--force/--no-force", help="Rebuild even if the cache is up to date."),
     wait: bool = WaitOption,
-    cache: Optional[Path] = CacheOption,
+    cache: Path | None = CacheOption,
 ) -> None:
     """Build the frames cache: points per agent in the ego frame, poses, velocities, GT boxes, split."""
     from ..data.preprocess import run_preprocess

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Optional
-
 import typer
 from rich.table import Table
 
@@ -55,15 +53,15 @@ def parse_threads(value: str) -> int:
 @handle_errors
 def pretrain_command(
     preset: str = typer.Option("quick", "--preset", help=f"One of: {', '.join(PRETRAIN_PRESETS)}."),
-    dataset: Optional[str] = typer.Option(None, "--dataset", help="Dataset folder (default synthetic-<preset>)."),
-    cache: Optional[str] = CacheOption,
-    epochs: Optional[int] = typer.Option(None, "--epochs", min=1, help="Training epochs (preset default)."),
-    batch_size: Optional[int] = typer.Option(None, "--batch-size", min=1, help="Frames per step."),
-    lr: Optional[float] = typer.Option(None, "--lr", help="Peak Adam learning rate."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Random seed."),
+    dataset: str | None = typer.Option(None, "--dataset", help="Dataset folder (default synthetic-<preset>)."),
+    cache: str | None = CacheOption,
+    epochs: int | None = typer.Option(None, "--epochs", min=1, help="Training epochs (preset default)."),
+    batch_size: int | None = typer.Option(None, "--batch-size", min=1, help="Frames per step."),
+    lr: float | None = typer.Option(None, "--lr", help="Peak Adam learning rate."),
+    seed: int | None = typer.Option(None, "--seed", help="Random seed."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda (CUDA used when present)."),
     resume: bool = typer.Option(False, "--resume/--no-resume", help="Continue from detector/checkpoint.pt."),
-    threads: Optional[str] = typer.Option(None, "--threads",
+    threads: str | None = typer.Option(None, "--threads",
                                           help="Torch CPU threads, fixed (reproducible; default 2), or auto: the "
                                                "faster of 1 and all cores, re-measured as it runs (not "
                                                "reproducible)."),
@@ -72,7 +70,7 @@ def pretrain_command(
                                        "float32 or bfloat16."),
     prefetch: bool = typer.Option(True, "--prefetch/--no-prefetch",
                                   help="Prepare the next batch in a worker thread (same result either way)."),
-    max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1,
+    max_steps: int | None = typer.Option(None, "--max-steps", min=1,
                                             help="Cap on steps per epoch (smoke tests)."),
     wait: bool = WaitOption,
 ) -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -15,7 +14,7 @@ from ._common import CacheOption, WaitOption, console, console_err, handle_error
 def report_command(
     dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
     wait: bool = WaitOption,
-    cache: Optional[Path] = CacheOption,
+    cache: Path | None = CacheOption,
 ) -> None:
     """Gather every figure and table, beside the paper's numbers, into report.md and report.html."""
     from ..config import validate_name

@@ -4,7 +4,6 @@ functions (optional extra: ``pip install -e ".[ray]"``)."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.table import Table
@@ -31,13 +30,13 @@ def render_sweep(s: dict) -> None:
 @handle_errors
 def sweep_command(
     config: Path = typer.Option(..., "--config", help="TOML with \\[sweep], \\[sweep.grid] and base \\[train], \\[ddqn], \\[reward], \\[channel] and \\[eval] tables."),
-    cpus_per_trial: Optional[float] = typer.Option(None, "--cpus-per-trial", help="CPUs Ray reserves per trial (default 1)."),
-    gpus_per_trial: Optional[float] = typer.Option(None, "--gpus-per-trial", help="GPUs Ray reserves per trial (default 0)."),
-    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster: auto or ray://host:10001 (default: a local Ray)."),
+    cpus_per_trial: float | None = typer.Option(None, "--cpus-per-trial", help="CPUs Ray reserves per trial (default 1)."),
+    gpus_per_trial: float | None = typer.Option(None, "--gpus-per-trial", help="GPUs Ray reserves per trial (default 0)."),
+    address: str | None = typer.Option(None, "--address", help="Ray cluster: auto or ray://host:10001 (default: a local Ray)."),
     sequential: bool = typer.Option(False, "--sequential/--no-sequential", help="Run the trials one after another in this process (no Ray)."),
-    dataset: Optional[str] = typer.Option(None, "--dataset", help="Override the config's dataset."),
+    dataset: str | None = typer.Option(None, "--dataset", help="Override the config's dataset."),
     wait: bool = WaitOption,
-    cache: Optional[Path] = CacheOption,
+    cache: Path | None = CacheOption,
 ) -> None:
     """Run a grid of train/eval configurations as Ray Tune trials; finished trials are skipped on rerun."""
     from ..errors import SchedcpError
@@ -66,15 +65,15 @@ def sweep_command(
 
 @handle_errors
 def tune_command(
-    config: Optional[Path] = typer.Option(None, "--config", help="TOML with a \\[tune] table and \\[tune.space]."),
-    reward: Optional[str] = typer.Option(None, "--reward", help="label-free or label."),
-    samples: Optional[int] = typer.Option(None, "--samples", help="Trials to sample (default 8)."),
-    episodes: Optional[int] = typer.Option(None, "--episodes", help="Episodes per trial (default 10,000)."),
-    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="asha (early stopping) or random."),
-    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster: auto or ray://host:10001."),
-    dataset: Optional[str] = typer.Option(None, "--dataset", help="Dataset folder under the cache."),
+    config: Path | None = typer.Option(None, "--config", help="TOML with a \\[tune] table and \\[tune.space]."),
+    reward: str | None = typer.Option(None, "--reward", help="label-free or label."),
+    samples: int | None = typer.Option(None, "--samples", help="Trials to sample (default 8)."),
+    episodes: int | None = typer.Option(None, "--episodes", help="Episodes per trial (default 10,000)."),
+    scheduler: str | None = typer.Option(None, "--scheduler", help="asha (early stopping) or random."),
+    address: str | None = typer.Option(None, "--address", help="Ray cluster: auto or ray://host:10001."),
+    dataset: str | None = typer.Option(None, "--dataset", help="Dataset folder under the cache."),
     wait: bool = WaitOption,
-    cache: Optional[Path] = CacheOption,
+    cache: Path | None = CacheOption,
 ) -> None:
     """Search the DDQN hyperparameters (Ray Tune, ASHA) on the validation return; write the best as TOML."""
     from ..errors import SchedcpError

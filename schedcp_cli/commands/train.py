@@ -3,41 +3,48 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.table import Table
 
-from ..config import MAX_SEED, check_number, from_dict, load_toml, parse_bandwidths_khz, resolve_cache_root, validate_name
+from ..config import (
+    MAX_SEED,
+    check_number,
+    from_dict,
+    load_toml,
+    parse_bandwidths_khz,
+    resolve_cache_root,
+    validate_name,
+)
 from ..errors import SchedcpError
 from ._common import CacheOption, WaitOption, console, console_err, handle_errors
 
 
 @handle_errors
 def train_command(
-    reward: Optional[str] = typer.Option(None, "--reward", help="label-free (SchedCP, the default) or label (SchedCP-wl)."),
-    episodes: Optional[int] = typer.Option(None, "--episodes", help="Default 30,000 (label-free) / 20,000 (label)."),
-    bandwidth: Optional[str] = typer.Option(None, "--bandwidth", help="Training bandwidth (default 300kHz)."),
-    bandwidth_mix: Optional[str] = typer.Option(None, "--bandwidth-mix", help="Train over a mixture: each episode's bandwidth drawn log-uniformly over LOW,HIGH (e.g. 25,600kHz; not in the paper)."),
+    reward: str | None = typer.Option(None, "--reward", help="label-free (SchedCP, the default) or label (SchedCP-wl)."),
+    episodes: int | None = typer.Option(None, "--episodes", help="Default 30,000 (label-free) / 20,000 (label)."),
+    bandwidth: str | None = typer.Option(None, "--bandwidth", help="Training bandwidth (default 300kHz)."),
+    bandwidth_mix: str | None = typer.Option(None, "--bandwidth-mix", help="Train over a mixture: each episode's bandwidth drawn log-uniformly over LOW,HIGH (e.g. 25,600kHz; not in the paper)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the first run."),
     seeds: int = typer.Option(1, "--seeds", help="Train this many seeds: seed, seed+1, ..."),
-    name: Optional[str] = typer.Option(None, "--name", help="Agent name (default schedcp / schedcp_wl)."),
+    name: str | None = typer.Option(None, "--name", help="Agent name (default schedcp / schedcp_wl)."),
     resume: bool = typer.Option(False, "--resume/--no-resume", help="Continue from the last checkpoint."),
-    time_feature: Optional[bool] = typer.Option(None, "--time-feature/--no-time-feature", help="Append t/T to the state (not in the paper)."),
-    lookahead_feature: Optional[bool] = typer.Option(None, "--lookahead-feature/--no-lookahead-feature", help="Append each link's next-slot gain, Greedy's lookahead, to the state (not in the paper)."),
-    progress_feature: Optional[bool] = typer.Option(None, "--progress-feature/--no-progress-feature", help="Append the share of its cells each collaborator has sent (not in the paper)."),
-    bandwidth_feature: Optional[bool] = typer.Option(None, "--bandwidth-feature/--no-bandwidth-feature", help="Append log2(W / 300 kHz) to the state (not in the paper)."),
-    lambda_u: Optional[float] = typer.Option(None, "--lambda-u", help="Weight of the label-free utility (paper: 0.3)."),
-    lambda_det: Optional[float] = typer.Option(None, "--lambda-det", help="Weight of Delta L_det in the label reward (paper: 8)."),
-    label_term: Optional[str] = typer.Option(None, "--label-term", help="Label reward's detection term: det (the paper's Delta L_det) or objects (signed detection flips of labelled object cells)."),
-    lambda_obj: Optional[float] = typer.Option(None, "--lambda-obj", help="Weight of the objects label term (default 4)."),
-    lambda_rate: Optional[float] = typer.Option(None, "--lambda-rate", help="Weight of the rate term (paper: 0.04 label-free, 0.02 label)."),
+    time_feature: bool | None = typer.Option(None, "--time-feature/--no-time-feature", help="Append t/T to the state (not in the paper)."),
+    lookahead_feature: bool | None = typer.Option(None, "--lookahead-feature/--no-lookahead-feature", help="Append each link's next-slot gain, Greedy's lookahead, to the state (not in the paper)."),
+    progress_feature: bool | None = typer.Option(None, "--progress-feature/--no-progress-feature", help="Append the share of its cells each collaborator has sent (not in the paper)."),
+    bandwidth_feature: bool | None = typer.Option(None, "--bandwidth-feature/--no-bandwidth-feature", help="Append log2(W / 300 kHz) to the state (not in the paper)."),
+    lambda_u: float | None = typer.Option(None, "--lambda-u", help="Weight of the label-free utility (paper: 0.3)."),
+    lambda_det: float | None = typer.Option(None, "--lambda-det", help="Weight of Delta L_det in the label reward (paper: 8)."),
+    label_term: str | None = typer.Option(None, "--label-term", help="Label reward's detection term: det (the paper's Delta L_det) or objects (signed detection flips of labelled object cells)."),
+    lambda_obj: float | None = typer.Option(None, "--lambda-obj", help="Weight of the objects label term (default 4)."),
+    lambda_rate: float | None = typer.Option(None, "--lambda-rate", help="Weight of the rate term (paper: 0.04 label-free, 0.02 label)."),
     workers: int = typer.Option(0, "--workers", help="With --seeds: trainings run at once in worker processes (0: one per CPU core, at most one per seed); the agents are the same either way."),
     threads: int = typer.Option(1, "--threads", help="Torch CPU threads (1 is fastest for this small network; 0: torch's default)."),
-    config: Optional[Path] = typer.Option(None, "--config", help="TOML with \\[train] (the run and the schedule), \\[ddqn] and \\[reward] tables; options given override it."),
+    config: Path | None = typer.Option(None, "--config", help="TOML with \\[train] (the run and the schedule), \\[ddqn] and \\[reward] tables; options given override it."),
     dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
     wait: bool = WaitOption,
-    cache: Optional[Path] = CacheOption,
+    cache: Path | None = CacheOption,
 ) -> None:
     """Train the DDQN scheduler on the table-driven environment; validation return every 100 episodes."""
     from ..progress import RichProgress
@@ -131,7 +138,7 @@ def train_command(
     n_workers = train_workers(seeds, workers)
     rows = []
     if n_workers == 1:
-        for cfg, resume_seed in zip(cfgs, resumes):
+        for cfg, resume_seed in zip(cfgs, resumes, strict=True):
             with RichProgress(console) as progress:
                 rows.append(run_train(cfg, root, resume=resume_seed, progress=progress, wait=wait,
                                       on_wait=lambda m: console_err.print(m, highlight=False)))

@@ -154,7 +154,7 @@ class FramesCache:
             self._h5.close()
             self._h5 = None
 
-    def __enter__(self) -> "FramesCache":
+    def __enter__(self) -> FramesCache:
         return self
 
     def __exit__(self, *exc: Any) -> None:

@@ -13,8 +13,16 @@ import numpy as np
 from .. import __version__
 from ..config import PreprocessConfig, to_dict
 from ..errors import CacheError, DataError
-from ..io import (atomic_dir, atomic_path, cache_relative, provenance, remove_stale_temporaries, sha256_bytes,
-                  sha256_json, write_json)
+from ..io import (
+    atomic_dir,
+    atomic_path,
+    cache_relative,
+    provenance,
+    remove_stale_temporaries,
+    sha256_bytes,
+    sha256_json,
+    write_json,
+)
 from ..progress import NullProgress
 from .frames import FRAMES_SCHEMA_VERSION, SPLITS, FramesCache, FramesWriter
 from .transforms import invert_transform, points_in_boxes
@@ -147,7 +155,7 @@ def keyframe_to_ego(kf: Keyframe, slots: list[str], cfg: PreprocessConfig, warni
     r = cfg.bev_range_m
     keep = (np.abs(boxes[:, 0]) < r) & (np.abs(boxes[:, 1]) < r) & (box_agent != 0)
     boxes, box_agent = boxes[keep], box_agent[keep]
-    instances = [inst for inst, k in zip(instances, keep) if k]
+    instances = [inst for inst, k in zip(instances, keep, strict=True) if k]
     num_points = np.zeros((len(boxes), a), np.int32)
     if len(boxes):
         counted = boxes.copy()
@@ -271,14 +279,14 @@ def _run_preprocess(cfg: PreprocessConfig, ddir: Path, *, force: bool, progress)
     return PreprocessResult(cfg.dataset, frames_path, summary, generated_world=generated, timings_s=timings)
 
 
-def _flush_scene(writer: FramesWriter, buf: list[tuple[Keyframe, dict[str, Any]]], stats: "_Stats") -> None:
+def _flush_scene(writer: FramesWriter, buf: list[tuple[Keyframe, dict[str, Any]]], stats: _Stats) -> None:
     if not buf:
         return
     ts = np.array([kf.timestamp_us for kf, _ in buf])
     pos = np.stack([rec["global_pose"] for _, rec in buf])
     pres = np.stack([rec["present"] for _, rec in buf])
     vel = scene_velocities(ts, pos, pres)
-    for (kf, rec), v in zip(buf, vel):
+    for (kf, rec), v in zip(buf, vel, strict=True):
         writer.add_frame(scene=kf.scene_number, keyframe=kf.index, split=kf.split, timestamp_us=kf.timestamp_us,
                          token=kf.token, velocity=v, **rec)
         stats.add(kf.split, rec)
@@ -319,7 +327,7 @@ class _Stats:
             "agents": [{"slot": i, "name": s, "kind": k,
                         "mean_points": float(np.mean(self.points[i])) if self.points[i] else 0.0,
                         "frames_present": len(self.points[i])}
-                       for i, (s, k) in enumerate(zip(slots, kinds))],
+                       for i, (s, k) in enumerate(zip(slots, kinds, strict=True))],
             "boxes_per_frame": float(np.mean(self.boxes_per_frame)) if self.boxes_per_frame else 0.0,
             "gt_boxes_in_range": int(tot[0]),
             "ego_occluded_fraction": frac(tot[1], tot[0]),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 
-def quaternion_to_matrix(q: "np.ndarray | list[float]") -> np.ndarray:
+def quaternion_to_matrix(q: np.ndarray | list[float]) -> np.ndarray:
     """Rotation matrix of a (w, x, y, z) quaternion (normalised first)."""
     w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
     return np.array([
@@ -15,13 +15,13 @@ def quaternion_to_matrix(q: "np.ndarray | list[float]") -> np.ndarray:
     ])
 
 
-def quaternion_yaw(q: "np.ndarray | list[float]") -> float:
+def quaternion_yaw(q: np.ndarray | list[float]) -> float:
     """Heading (rotation about +z) of a (w, x, y, z) quaternion."""
     r = quaternion_to_matrix(q)
     return float(np.arctan2(r[1, 0], r[0, 0]))
 
 
-def make_transform(rotation: np.ndarray, translation: "np.ndarray | list[float]") -> np.ndarray:
+def make_transform(rotation: np.ndarray, translation: np.ndarray | list[float]) -> np.ndarray:
     """4x4 homogeneous transform ``x -> R x + t``."""
     t = np.eye(4)
     t[:3, :3] = rotation
@@ -43,7 +43,7 @@ def apply_transform(t: np.ndarray, xyz: np.ndarray) -> np.ndarray:
     return xyz @ t[:3, :3].T + t[:3, 3]
 
 
-def wrap_angle(a: "np.ndarray | float") -> "np.ndarray | float":
+def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
     """Wrap to [-pi, pi)."""
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 

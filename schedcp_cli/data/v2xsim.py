@@ -16,15 +16,22 @@ from __future__ import annotations
 import json
 import re
 from collections import defaultdict
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
 from ..errors import DataError
-from .transforms import (apply_transform, invert_transform, make_transform, quaternion_to_matrix, quaternion_yaw,
-                         wrap_angle)
+from .transforms import (
+    apply_transform,
+    invert_transform,
+    make_transform,
+    quaternion_to_matrix,
+    quaternion_yaw,
+    wrap_angle,
+)
 
 REQUIRED_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor",
                    "sample_annotation", "instance", "category")

@@ -42,7 +42,7 @@ class BevGrid:
         return xs.astype(np.float32), ys.astype(np.float32)
 
     @staticmethod
-    def from_config(cfg: DetectorConfig, range_m: float) -> "BevGrid":
+    def from_config(cfg: DetectorConfig, range_m: float) -> BevGrid:
         grid = BevGrid(float(range_m), float(cfg.pillar_size_m), int(cfg.stride))
         n = 2 * range_m / cfg.pillar_size_m
         if abs(n - round(n)) > 1e-6 or grid.pillars % 8 != 0 or grid.pillars % grid.stride != 0:

@@ -18,7 +18,7 @@ Detections come from :func:`~schedcp_cli.perception.decode.decode_detections` (s
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -52,7 +52,7 @@ def match_frames_thresholds(detections: Sequence[tuple[np.ndarray, np.ndarray]],
     if g_n == 0:
         return []
     det_b, det_s, det_f, gt_b, gt_f, ign_all, n_det, n_gt = [], [], [], [], [], [], [], []
-    for f, ((boxes, scores), gt, ign) in enumerate(zip(detections, gts, gt_ignores)):
+    for f, ((boxes, scores), gt, ign) in enumerate(zip(detections, gts, gt_ignores, strict=True)):
         boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
         scores = np.asarray(scores, dtype=np.float64).reshape(-1)
         order = np.argsort(-scores, kind="stable")

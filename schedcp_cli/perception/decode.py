@@ -94,18 +94,17 @@ def rank_in_group(group: np.ndarray) -> np.ndarray:
     return np.arange(len(group)) - np.repeat(start, np.diff(np.r_[start, len(group)]))
 
 
-def pairs_within_groups(group: np.ndarray, upper: bool) -> tuple[np.ndarray, np.ndarray]:
-    """All index pairs (i, j) of elements of the same group (``group`` sorted ascending): i < j if ``upper``."""
-    ii, jj = [], []
-    start = np.flatnonzero(np.r_[True, group[1:] != group[:-1]]) if len(group) else np.zeros(0, np.int64)
+def pairs_within_groups(group: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All index pairs (i, j), i < j, of elements of the same group (``group`` sorted ascending)."""
+    if len(group) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    start = np.flatnonzero(np.r_[True, group[1:] != group[:-1]])
     ends = np.r_[start[1:], len(group)]
-    for s, e in zip(start, ends):
-        n = int(e - s)
-        a, b = np.triu_indices(n, 1) if upper else np.indices((n, n)).reshape(2, -1)
+    ii, jj = [], []
+    for s, e in zip(start, ends, strict=True):
+        a, b = np.triu_indices(int(e - s), 1)
         ii.append(a + s)
         jj.append(b + s)
-    if not ii:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
     return np.concatenate(ii), np.concatenate(jj)
 
 
@@ -137,7 +136,7 @@ def decode_detections_batch(items: list[tuple[np.ndarray, np.ndarray, np.ndarray
     order = np.lexsort((-scores, group))
     boxes, scores, group = boxes[order], scores[order], group[order]
     rank = rank_in_group(group)
-    ii, jj = pairs_within_groups(group, upper=True)
+    ii, jj = pairs_within_groups(group)
     over = grouped_pair_iou(boxes, boxes, ii, jj, min_iou=cfg.nms_iou) > cfg.nms_iou
     keep = greedy_suppression(rank, group, ii, jj, over)
     kept = np.flatnonzero(keep)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -10,8 +10,13 @@ import torch
 from .ap import evaluate_ap
 from .config import DetectorConfig
 from .decode import Detections, decode_detections
-from .features import (FeaturesCache, fuse_and_predict_direct, gather_subset_tables, received_subset_index,
-                       top_fraction_mask)
+from .features import (
+    FeaturesCache,
+    fuse_and_predict_direct,
+    gather_subset_tables,
+    received_subset_index,
+    top_fraction_mask,
+)
 
 MODES = ("no_collab", "full_collab", "partial_30")
 

@@ -381,7 +381,7 @@ class FeaturesCache:
     def close(self) -> None:
         self.h5.close()
 
-    def __enter__(self) -> "FeaturesCache":
+    def __enter__(self) -> FeaturesCache:
         return self
 
     def __exit__(self, *exc: Any) -> None:

@@ -26,7 +26,7 @@ class TargetTensors:
     dir: torch.Tensor
     num_pos: torch.Tensor
 
-    def to(self, device: torch.device | str) -> "TargetTensors":
+    def to(self, device: torch.device | str) -> TargetTensors:
         return TargetTensors(self.labels.to(device), self.reg.to(device), self.dir.to(device), self.num_pos.to(device))
 
 

@@ -31,7 +31,7 @@ class PillarFeatureNet(nn.Module):
         self.linear = nn.Linear(POINT_FEATURES, channels, bias=False)
         self.norm = nn.BatchNorm1d(channels, eps=1e-3, momentum=0.01)
 
-    def forward(self, pillars: "PillarTensors") -> torch.Tensor:
+    def forward(self, pillars: PillarTensors) -> torch.Tensor:
         n_side = self.grid.pillars
         n = pillars.num_images
         dev = pillars.features.device
@@ -78,7 +78,7 @@ class Backbone(nn.Module):
         self.resample = nn.ModuleList()
         ci = cfg.pfn_channels
         stride = 1
-        for co, n in zip(cfg.block_channels, cfg.block_layers):
+        for co, n in zip(cfg.block_channels, cfg.block_layers, strict=True):
             stride *= 2
             layers = [_conv(ci, co, 3, 2)] + [_conv(co, co) for _ in range(n)]
             self.blocks.append(nn.Sequential(*layers))
@@ -97,7 +97,7 @@ class Backbone(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         ups = []
-        for block, res in zip(self.blocks, self.resample):
+        for block, res in zip(self.blocks, self.resample, strict=True):
             x = block(x)
             ups.append(res(x))
         return self.out(torch.cat(ups, dim=1))

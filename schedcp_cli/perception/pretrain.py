@@ -15,15 +15,15 @@ import dataclasses
 import json
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 import torch
 from rich.console import Console
-from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
-                           TimeRemainingColumn)
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from .. import __version__
 from ..data.frames import SPLIT_CODES, FramesCache
@@ -33,8 +33,7 @@ from .checkpoint import build_detector, bundle_from_payload, detector_payload, l
 from .config import PretrainConfig, training_signature, validate_pretrain_config
 from .dataset import load_samples, to_train_frame
 from .evaluation import evaluate_features
-from .features import (FeaturesCache, build_features_cache, features_hash, features_match_detector,
-                       remove_stale_features)
+from .features import FeaturesCache, build_features_cache, features_hash, features_match_detector, remove_stale_features
 from .threads import ThreadTuner
 from .training import StepBatch, anchor_from_gt, iterate_steps, make_scheduler, prepare_step, step_rng, train_step
 

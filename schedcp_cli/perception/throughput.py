@@ -12,8 +12,9 @@ from __future__ import annotations
 import dataclasses
 import statistics
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import h5py
 import numpy as np
@@ -24,12 +25,28 @@ from .anchors import assign_targets
 from .checkpoint import DetectorBundle, build_detector
 from .config import PretrainConfig
 from .dataset import FrameSample, TrainFrame, load_samples, to_train_frame
-from .features import (FeaturesWriter, FrameRecord, encode_agents, selection_order, selection_priority,
-                       subset_tables, targets_to_tensors, zero_undecodable)
+from .features import (
+    FeaturesWriter,
+    FrameRecord,
+    encode_agents,
+    selection_order,
+    selection_priority,
+    subset_tables,
+    targets_to_tensors,
+    zero_undecodable,
+)
 from .losses import detection_loss
 from .model import confidence_map, native_bfloat16
-from .training import (StepBatch, anchor_from_gt, iterate_steps, prepare_step, received_cells, scatter_features,
-                       step_rng, train_step)
+from .training import (
+    StepBatch,
+    anchor_from_gt,
+    iterate_steps,
+    prepare_step,
+    received_cells,
+    scatter_features,
+    step_rng,
+    train_step,
+)
 
 DATA_PATHS = ("inline", "prefetch")  # the step's batch prepared in the training thread, or one step ahead in a worker
 TABLE_FORMS = ("plain", "fast")  # subset tables: masked sum over (S, A, D, H, W), or one contraction (fuse_subsets)
@@ -277,7 +294,7 @@ def _bench(frames, cfg, train_variants, feature_variants, n_train, steps, n_feat
                      "native_bfloat16": native_bfloat16("cpu"), "cores": _cores()},
         "one_time_per_frame_s": {"load frames.h5": load_s / max(len(samples), 1), "voxelise (every agent)": voxelise_s},
     }
-    for row, v in zip(res["features"], feature_variants):
+    for row, v in zip(res["features"], feature_variants, strict=True):
         row["stages_s_per_frame"] = _median_dicts(feat_clock[v])
 
     # profile: the first training variant (before) and the one ``schedcp pretrain`` runs by default (else the last)

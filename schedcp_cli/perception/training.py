@@ -5,9 +5,9 @@ The loop around it, checkpoints and results are :mod:`schedcp_cli.perception.pre
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Callable, Iterator
 
 import numpy as np
 import torch
@@ -99,7 +99,7 @@ def prepare_step(frames: list[TrainFrame], cfg: PretrainConfig, rng: np.random.G
     pillars = batch_pillars([frames[b].sweeps[j] for b, j in images], grid, [symmetries[b] for b, _ in images],
                             device)
     targets = targets_to_tensors([assign_targets(anchors, transform_boxes(f.boxes, t), f.ignore, det_cfg)
-                                  for f, t in zip(frames, symmetries)], device)
+                                  for f, t in zip(frames, symmetries, strict=True)], device)
     return StepBatch(nb, a, modes, random_cells, images, pillars, targets)
 
 

@@ -20,23 +20,24 @@ import pickle
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
 
 from .. import __version__
-from .ddqn import DDQNAgent, DDQNConfig, ReplayMemory, TrainingInterrupted, TrainState, train_ddqn
-from ..scheduling.env import SchedulingEnv, state_options_of
-from ..scheduling.policies import masked_argmax
-from .train_config import TrainStageConfig, config_signature, stored_config, validate_train_stage
-from .validation import at_bandwidths, validation_data
 from ..errors import CacheError, SchedcpError
 from ..io import atomic_path, sha256_json, write_json
 from ..paths import DatasetDir
 from ..progress import NullProgress
+from ..scheduling.env import SchedulingEnv, state_options_of
+from ..scheduling.policies import masked_argmax
+from .ddqn import DDQNAgent, DDQNConfig, ReplayMemory, TrainingInterrupted, TrainState, train_ddqn
+from .train_config import TrainStageConfig, config_signature, stored_config, validate_train_stage
+from .validation import at_bandwidths, validation_data
 
 AGENT_FORMAT = "schedcp-agent"
 RESUME_FORMAT = "schedcp-agent-resume"
@@ -99,7 +100,7 @@ def run_train_seeds(cfgs: list[TrainStageConfig], cache_root: str | Path, resume
     results: list[TrainResult] = []
     with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                 initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
-        futures = [pool.submit(_train_in_worker, c, str(cache_root), r, wait) for c, r in zip(cfgs, resume)]
+        futures = [pool.submit(_train_in_worker, c, str(cache_root), r, wait) for c, r in zip(cfgs, resume, strict=True)]
         for fut in futures:
             res = fut.result()
             results.append(res)

@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -398,7 +399,7 @@ class TrainState:
     best_online: dict | None = None  # the online network's weights at that point
 
 
-def record_validation(state: TrainState, agent: "DDQNAgent", value: float) -> None:
+def record_validation(state: TrainState, agent: DDQNAgent, value: float) -> None:
     """Append a validation point to the curve (Fig. 6) and keep the weights of the best one (ties: the earlier)."""
     state.curve_episodes.append(state.episode)
     state.curve_returns.append(value)

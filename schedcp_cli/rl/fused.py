@@ -35,7 +35,7 @@ class FusedUpdate:
         self.layers = linear_layers(agent.online)
         self.target_layers = linear_layers(agent.target)
         views = agent.grad_views  # flat.grad shaped as each parameter: (weight, bias) per Linear layer
-        self.grads = list(zip(views[0::2], views[1::2]))
+        self.grads = list(zip(views[0::2], views[1::2], strict=True))
 
     @torch.no_grad()
     def __call__(self, batch: tuple[np.ndarray, ...]) -> float:

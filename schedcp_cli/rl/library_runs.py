@@ -12,8 +12,9 @@ from __future__ import annotations
 import argparse
 import json
 import subprocess
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 Trainer = Callable[..., dict[str, Any]]  # train_torchrl_dqn / train_tianshou_dqn
 

@@ -16,8 +16,9 @@ weights that are not finite. ``trained_per_seed = True``: its comparisons add th
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 

@@ -20,15 +20,16 @@ from __future__ import annotations
 
 import json
 import zipfile
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
+from ..errors import SchedcpError
 from ..scheduling.env import OBS_BOUND, EnvConfig, SchedulingData, SchedulingEnv
 from ..scheduling.episodes import EpisodeSource
 from .plugins import LinearQScheduler
-from ..errors import SchedcpError
 
 INSTALL_HINT = 'pip install -e ".[sb3]" (stable-baselines3, sb3-contrib)'
 
@@ -261,7 +262,7 @@ def read_sb3_q_network(path: str | Path) -> dict[str, Any]:
     act = str(kwargs.get("activation_fn", "ReLU")) if isinstance(kwargs, dict) else "ReLU"
     if "ReLU" not in act:
         raise SchedcpError(f"{path}: activation {act} is not supported (ReLU, SB3's default, is)")
-    for algo, prefix in (("qrdqn", "quantile_net.quantile_net."), ("dqn", "q_net.q_net.")):
+    for algo, prefix in (("qrdqn", "quantile_net.quantile_net."), ("dqn", "q_net.q_net.")):  # noqa: B007 (algo is read after the break)
         idx = sorted({int(k[len(prefix):].split(".")[0]) for k in state if k.startswith(prefix)})
         if idx:
             break

@@ -21,7 +21,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-
 from ..errors import SchedcpError
 from ..scheduling.env import EnvConfig, SchedulingData
 from .validation import BestNetwork, Validator

@@ -12,8 +12,9 @@ Stable-Baselines3 callback.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -69,7 +70,7 @@ class Validator:
 
     @classmethod
     def from_cache(cls, cache_root: str | Path, dataset: str, env_cfg: EnvConfig,
-                   max_frames: int = DEFAULT_VALIDATION_FRAMES) -> "Validator":
+                   max_frames: int = DEFAULT_VALIDATION_FRAMES) -> Validator:
         from ..scheduling.data import open_scheduling_caches
 
         with open_scheduling_caches(cache_root, dataset) as (frames, features):

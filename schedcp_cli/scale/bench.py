@@ -9,10 +9,10 @@ from typing import Any
 
 import numpy as np
 
-from ..scheduling.channel import ChannelConfig
-from ..scheduling.env import EnvConfig, SchedulingEnv
 from ..errors import SchedcpError
 from ..paths import DatasetDir
+from ..scheduling.channel import ChannelConfig
+from ..scheduling.env import EnvConfig, SchedulingEnv
 
 
 def _load(cache_root: Path, dataset: str, split: str, frames_cap: int | None, seed: int = 0):
@@ -39,8 +39,8 @@ def bench_env(cache_root: Path, dataset: str = "synthetic-quick", frames: int = 
 
     Each repeat times the direct mode on ``frames`` episodes and the table mode on ``batch`` episodes (its natural
     batched use), both for ``steps`` slots. It also checks that the two give the same tau_e^t (max |difference|)."""
-    from ..scheduling.direct import DirectSchedulingEnv
     from ..perception.checkpoint import load_detector
+    from ..scheduling.direct import DirectSchedulingEnv
 
     fc, features, data = _load(cache_root, dataset, "test", None)
     if data.num_frames == 0:
@@ -250,7 +250,8 @@ def bench_pretrain(cache_root: Path, dataset: str = "synthetic-quick", preset: s
     ``threads[0]`` threads: the code path before the optimisations), and a profile of a training step's stages."""
     from ..data.frames import FramesCache
     from ..perception.config import pretrain_preset
-    from ..perception.throughput import FeatureVariant, TrainVariant, bench_pretrain as run
+    from ..perception.throughput import FeatureVariant, TrainVariant
+    from ..perception.throughput import bench_pretrain as run
 
     path = DatasetDir(cache_root, dataset).frames
     if not path.is_file():
@@ -297,13 +298,13 @@ def bench_decode(cache_root: Path, dataset: str = "synthetic-quick", frames: int
     for _ in range(repeats):
         plain._memo, batch._memo = {}, {}
         t0 = time.perf_counter()
-        want = [[plain.matches(f, m) for f, m in zip(data.frame_ids, masks)] for masks in runs]
+        want = [[plain.matches(f, m) for f, m in zip(data.frame_ids, masks, strict=True)] for masks in runs]
         times["per_frame"].append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         got = [batch.matches_many(data.frame_ids, masks) for masks in runs]
         times["batched"].append(time.perf_counter() - t0)
         equal &= all(np.array_equal(w[t][0], g[t][0]) and np.array_equal(w[t][1], g[t][1]) and w[t][2] == g[t][2]
-                     for ws, gs in zip(want, got) for w, g in zip(ws, gs) for t in w)
+                     for ws, gs in zip(want, got, strict=True) for w, g in zip(ws, gs, strict=True) for t in w)
     features.close()
     med = {k: float(np.median(v)) for k, v in times.items()}
     lookups = len(runs) * data.num_frames

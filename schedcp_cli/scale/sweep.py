@@ -23,9 +23,10 @@ import json
 import os
 import re
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -145,7 +146,7 @@ def validate_sweep_config(cfg: SweepConfig, where: str = "sweep") -> None:
 def grid_points(cfg: SweepConfig) -> list[dict[str, Any]]:
     """Every combination of the grid, as {"section.field": value}."""
     keys = list(cfg.grid)
-    return [dict(zip(keys, combo)) for combo in itertools.product(*(cfg.grid[k] for k in keys))]
+    return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*(cfg.grid[k] for k in keys))]
 
 
 def _sections(cfg: SweepConfig, point: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -156,7 +157,7 @@ def _sections(cfg: SweepConfig, point: dict[str, Any]) -> dict[str, dict[str, An
     return out
 
 
-def _validate_trial(cfg: SweepConfig, trial: "Trial") -> None:
+def _validate_trial(cfg: SweepConfig, trial: Trial) -> None:
     """The trial's training and every eval variant, checked as ``schedcp train`` / ``eval`` check their options."""
     from ..config import from_dict
     from ..rl.train_config import build_train_config, validate_train_stage
@@ -292,9 +293,8 @@ def weights_sha256(checkpoint: Path) -> str:
 
 def _ray_trainable(config: dict[str, Any]) -> None:
     """The Ray Tune function trainable: one sweep trial."""
-    from ray import tune
-
     import torch
+    from ray import tune
 
     torch.set_num_threads(1)
     run_trial(config["trial"], config["dataset"], config["root"], report=tune.report)
@@ -440,7 +440,7 @@ def merge_results(cfg: SweepConfig, root: Path, trials: list[Trial]) -> dict[str
         key = tuple(json.dumps(r.get(k)) for k in group_keys) + (r["bandwidth_khz"], r["interval_ms"])
         groups.setdefault(key, []).append(r)
     out_groups = []
-    for key, members in groups.items():
+    for members in groups.values():
         g = {k: members[0].get(k) for k in group_keys}
         g.update(bandwidth_khz=members[0]["bandwidth_khz"], interval_ms=members[0]["interval_ms"],
                  n=len(members), trials=sorted({m["trial"] for m in members}))

@@ -4,16 +4,17 @@ and the labelled vehicles and box IoUs the oracle reads."""
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
-from .channel import ChannelConfig, update_shadowing_db
 from ..data.frames import SPLIT_CODES, FramesCache
-from .env import SchedulingData
 from ..errors import CacheError
 from ..paths import DatasetDir
+from .channel import ChannelConfig, update_shadowing_db
+from .env import SchedulingData
 
 
 def link_geometry(frames: FramesCache, indices: np.ndarray, channel: ChannelConfig

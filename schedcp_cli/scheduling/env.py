@@ -20,8 +20,15 @@ from typing import Any
 import numpy as np
 
 from ..errors import SchedcpError
-from .channel import (ChannelConfig, ChannelRealisation, channel_rng, draw_shadowing_db, episode_bandwidths_khz,
-                      episode_channel_rng, simulate_interval)
+from .channel import (
+    ChannelConfig,
+    ChannelRealisation,
+    channel_rng,
+    draw_shadowing_db,
+    episode_bandwidths_khz,
+    episode_channel_rng,
+    simulate_interval,
+)
 from .rewards import RewardConfig, SlotOutcome, bind_reward, label_free_utility, object_flips
 
 

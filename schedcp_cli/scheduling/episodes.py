@@ -55,13 +55,13 @@ class EpisodeSource:
             raise ValueError("an episode source needs at least one frame")
 
     @classmethod
-    def seeded(cls, num_frames: int, seed: int) -> "EpisodeSource":
+    def seeded(cls, num_frames: int, seed: int) -> EpisodeSource:
         """The stream of an adapter seeded with ``seed``: its frames and channels follow from the seed alone."""
         stream = stream_of_seed(seed)
         return cls(num_frames, stream, np.random.default_rng([stream, 0xE9_50]), 0)
 
     @classmethod
-    def unseeded(cls, num_frames: int, rng: np.random.Generator) -> "EpisodeSource":
+    def unseeded(cls, num_frames: int, rng: np.random.Generator) -> EpisodeSource:
         """A stream for an adapter nobody seeded, drawn from its own generator."""
         return cls.seeded(num_frames, int(rng.integers(0, MAX_STREAM - 1)))
 

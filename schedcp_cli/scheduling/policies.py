@@ -23,10 +23,10 @@ from __future__ import annotations
 import importlib
 import inspect
 import re
-import tomllib
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+import tomllib
 
 from ..errors import SchedcpError
 

@@ -13,8 +13,8 @@ function the environment calls every slot (an unknown kind is an error, never si
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 

@@ -20,8 +20,15 @@ from typing import Any
 
 import numpy as np
 
-from .significance import (PooledMatches, ScenePool, compare_to_group, draw_resamples, one_blas_thread,
-                           paired_difference, scene_weighted_average_precision)
+from .significance import (
+    PooledMatches,
+    ScenePool,
+    compare_to_group,
+    draw_resamples,
+    one_blas_thread,
+    paired_difference,
+    scene_weighted_average_precision,
+)
 
 
 @dataclass(frozen=True)

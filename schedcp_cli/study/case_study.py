@@ -21,11 +21,11 @@ from typing import Any
 
 import numpy as np
 
-from ..scheduling.channel import ChannelConfig, validate_bandwidth
-from ..scheduling.data import check_features_match
 from ..errors import CacheError, SchedcpError
 from ..paths import DatasetDir
 from ..progress import NullProgress
+from ..scheduling.channel import ChannelConfig, validate_bandwidth
+from ..scheduling.data import check_features_match
 
 CASE_METHODS = ("schedcp", "schedcp_wl", "nearest", "round_robin", "max_rate", "proportional_fair", "greedy")
 REFERENCE = ("no_collab", "full_collab")
@@ -129,8 +129,7 @@ def occlusion_scene_source(cfg: CaseStudyConfig, root: Path, progress=None) -> C
     from ..io import atomic_dir, sha256_file, write_json
     from ..perception.checkpoint import load_detector
     from ..perception.config import PretrainConfig
-    from ..perception.features import FeaturesCache
-    from ..perception.features import build_features_cache, features_hash
+    from ..perception.features import FeaturesCache, build_features_cache, features_hash
     from ..world import CASE_STUDY_TARGETS, build_case_study_scene
     from ..world.case_study import CASE_AGENT_NAMES
     from ..world.traffic import instance_token
@@ -310,15 +309,14 @@ def write_case_outputs(result: CaseStudyResult, d: DatasetDir) -> list[Path]:
 def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progress=None) -> CaseStudyResult:
     """Replay one frame for every method on one channel draw (nothing is written); returns the per-slot series and
     the detections."""
-    from ..scheduling.env import EnvConfig, SchedulingEnv
-    from ..scheduling.env import validate_interval
-    from ..scheduling.rollout import bound_result, rollout
-    from .evaluate import _make_policy, resolve_methods
-    from ..perception.ap import evaluate_ap
     from ..config import validate_name
     from ..io import cache_relative
+    from ..perception.ap import evaluate_ap
     from ..scheduling.data import load_scheduling_data
+    from ..scheduling.env import EnvConfig, SchedulingEnv, validate_interval
+    from ..scheduling.rollout import bound_result, rollout
     from .detections import decode_final
+    from .evaluate import _make_policy, resolve_methods
 
     progress = progress or NullProgress()
     root = Path(cache_root)
@@ -391,7 +389,7 @@ def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", pr
             "hidden_recovered_count": int(found.sum()), "hidden_total": int(len(hidden)),
             "hidden_recovered_at_score": found_at,
             "detections": [[round(float(v), 3) for v in b] + [round(float(s), 4)]
-                           for b, s in zip(det.boxes, det.scores) if s >= cfg.score_threshold],
+                           for b, s in zip(det.boxes, det.scores, strict=True) if s >= cfg.score_threshold],
         }
         if m not in REFERENCE:
             acts = res.actions[0].astype(int)

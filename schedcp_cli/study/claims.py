@@ -114,7 +114,7 @@ def claims_table(evaluations: dict[float, dict], level: float = LEVEL) -> dict[s
         rows.append(entry)
     measured = [r for r in rows if r["measured"]]
     reject, adjusted = holm_adjust([r["p"] for r in measured], level)
-    for r, rej, pa in zip(measured, reject, adjusted):
+    for r, rej, pa in zip(measured, reject, adjusted, strict=True):
         r["p_adjusted"] = float(f"{float(pa):.4g}")
         r["verdict"] = ("better" if r["delta"] > 0 else "worse") if rej else "tie"
         r["outcome"] = OUTCOME[r["verdict"]]

@@ -13,9 +13,10 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from ..errors import SchedcpError
 from ..paths import DatasetDir
@@ -174,17 +175,17 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
 
 
 def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, console) -> list[StageRecord]:
+    from ..config import preprocess_preset
+    from ..data.preprocess import run_preprocess
+    from ..io import write_json
+    from ..perception.config import pretrain_preset
+    from ..perception.pretrain import pretrained_is_current, run_pretrain
     from ..rl.agents import agent_status
     from ..rl.train_config import DEFAULT_EPISODES, build_train_config
     from .case_study import CaseStudyConfig
-    from ..config import preprocess_preset
-    from ..data.preprocess import run_preprocess
     from .evaluate import DEFAULT_METHODS, EvalConfig
     from .evaluate_names import eval_suffix
-    from ..io import write_json
     from .observations import ObservationConfig
-    from ..perception.config import pretrain_preset
-    from ..perception.pretrain import pretrained_is_current, run_pretrain
     from .report import write_report
 
     progress = progress or NullProgress()

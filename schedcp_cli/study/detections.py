@@ -120,7 +120,7 @@ class BatchFrameMatcher(FrameMatcher):
         from ..perception.decode import decode_detections_batch
 
         keys, todo, subs = [], {}, []
-        for fid, mask in zip(frame_ids, masks):
+        for fid, mask in zip(frame_ids, masks, strict=True):
             self.lookups += 1
             row = self.rows[int(fid)]
             sub = np.asarray(mask, np.int64).reshape(-1)
@@ -152,7 +152,7 @@ def decode_final(features, rows_by_frame: dict[int, int], frame_ids: np.ndarray,
     anchors = features.anchors
     h = anchors.shape[0]
     dets, gts, igns = [], [], []
-    for fid, mask in zip(frame_ids, masks):
+    for fid, mask in zip(frame_ids, masks, strict=True):
         row = rows_by_frame[int(fid)]
         if tables_cache is None:
             tables = features.tables(row, ("cls", "reg", "dir"))

@@ -15,17 +15,25 @@ from typing import Any
 
 import numpy as np
 
-from ..scheduling.channel import ChannelConfig, validate_bandwidth
 from ..config import DEFAULT_BANDWIDTHS, parse_bandwidths_khz
-from ..scheduling.env import EnvConfig, SchedulingEnv, validate_interval
 from ..errors import SchedcpError
-from ..scheduling.oracle import OracleConfig, oracle_rollout, validate_oracle
-from ..scheduling.policies import (BOUNDS, BUILTIN, PAPER_BASELINES, load_policy, method_label, names_agent, split_alias,
-                                   validate_method_name)
 from ..paths import DatasetDir
-from .evaluate_names import eval_suffix, load_test_evaluations
 from ..progress import NullProgress
+from ..scheduling.channel import ChannelConfig, validate_bandwidth
+from ..scheduling.env import EnvConfig, SchedulingEnv, validate_interval
+from ..scheduling.oracle import OracleConfig, oracle_rollout, validate_oracle
+from ..scheduling.policies import (
+    BOUNDS,
+    BUILTIN,
+    PAPER_BASELINES,
+    load_policy,
+    method_label,
+    names_agent,
+    split_alias,
+    validate_method_name,
+)
 from ..scheduling.rollout import RolloutResult, bound_result, cells_delivered, rollout
+from .evaluate_names import eval_suffix, load_test_evaluations
 
 DEFAULT_METHODS = ("nearest", "round_robin", "max_rate", "random", "proportional_fair", "greedy",
                    "no_collab", "full_collab", "oracle")
@@ -279,9 +287,9 @@ def eval_workers(cfg: EvalConfig) -> int:
 
 def validate_eval_config(cfg: EvalConfig) -> None:
     """Every option of an evaluation in range before anything is read or allocated (one-line errors)."""
-    from ..scheduling.channel import validate_channel_config
     from ..config import MAX_BANDWIDTHS, MAX_SEED, check_number, validate_name
     from ..data.frames import SPLITS
+    from ..scheduling.channel import validate_channel_config
 
     validate_name(cfg.dataset, "--dataset")
     validate_channel_config(cfg.channel)
@@ -449,7 +457,7 @@ def write_eval_outputs(summary: dict, d: DatasetDir) -> list[Path]:
     w.writerow(["method", "bandwidth_khz", "metric", "mean", "ci95", "seeds", "frames", "interval_ms"])
     for name, m in summary["methods"].items():
         for metric in METRICS:
-            for bw, v, c in zip(summary["bandwidths_khz"], m[metric], m[f"{metric}_ci95"]):
+            for bw, v, c in zip(summary["bandwidths_khz"], m[metric], m[f"{metric}_ci95"], strict=True):
                 w.writerow([name, bw, metric, "" if v is None else v, "" if c is None else c, summary["seeds"],
                             summary["frames"], summary["interval_ms"]])
     with atomic_path(d.result(stem, ".csv")) as tmp:
@@ -539,8 +547,14 @@ def paired_comparisons(per_seed: dict[str, dict[str, np.ndarray]], reps: dict[tu
     (:mod:`schedcp_cli.study.significance`). Each row is marked with the declared claim it is
     (:mod:`schedcp_cli.study.claims`) or as exploratory."""
     from .claims import claim_id
-    from .significance import (BOOTSTRAP_SEED, LEVEL, compare_to_group, interval_from_replicates, paired_difference,
-                               probability_of_improvement)
+    from .significance import (
+        BOOTSTRAP_SEED,
+        LEVEL,
+        compare_to_group,
+        interval_from_replicates,
+        paired_difference,
+        probability_of_improvement,
+    )
 
     replicates = int(next(iter(reps.values())).shape[0]) if reps else 0
 

@@ -23,9 +23,10 @@ sees) and not positive are left out. Frames with fewer than n present collaborat
 from __future__ import annotations
 
 import itertools
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 

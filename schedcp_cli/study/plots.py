@@ -25,8 +25,8 @@ def _errorbars(ax: plt.Axes, x, values, cis, label: str, style: dict[str, Any], 
     as 0."""
     y = [float("nan") if v is None else v for v in values]
     if bounds is not None:
-        lo = [0.0 if v is None or b is None or b[0] is None else max(v - b[0], 0.0) for v, b in zip(values, bounds)]
-        hi = [0.0 if v is None or b is None or b[1] is None else max(b[1] - v, 0.0) for v, b in zip(values, bounds)]
+        lo = [0.0 if v is None or b is None or b[0] is None else max(v - b[0], 0.0) for v, b in zip(values, bounds, strict=True)]
+        hi = [0.0 if v is None or b is None or b[1] is None else max(b[1] - v, 0.0) for v, b in zip(values, bounds, strict=True)]
         ax.errorbar(x, y, yerr=[lo, hi] if any(lo) or any(hi) else None, label=label, capsize=3, **style)
         return
     e = [0 if c is None else c for c in (cis or [None] * len(y))]
@@ -115,7 +115,7 @@ def plot_eval(summary: dict[str, Any], fig_dir: Path) -> list[Path]:
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     out.append(save_figure(fig, fig_dir / f"rate_vs_bandwidth{suffix}.png"))
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    for ax, metric in zip(axes, ("loss_det", "loss_cls")):
+    for ax, metric in zip(axes, ("loss_det", "loss_cls"), strict=True):
         _metric_axes(ax, summary, metric)
     axes[1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     out.append(save_figure(fig, fig_dir / f"losses_vs_bandwidth{suffix}.png"))
@@ -162,7 +162,7 @@ def plot_ap_vs_interval(table: dict[str, Any], path: Path) -> Path:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     x = table["intervals_ms"]
     styles = method_styles(table["methods"])
-    for ax, metric in zip(axes, ("ap50", "ap70")):
+    for ax, metric in zip(axes, ("ap50", "ap70"), strict=True):
         for name, m in table["methods"].items():
             _errorbars(ax, x, m[metric], m[f"{metric}_ci95"], LABELS.get(name, name), styles[name])
         ax.set_xscale("log")
@@ -185,7 +185,7 @@ def plot_sweep(summary: dict[str, Any], path: Path) -> Path:
         label = ", ".join(f"{k.split('.', 1)[1]}={json.dumps(g[k])}" for k in summary["group_by"]) or "all"
         label += f" ({g['interval_ms']:g} ms)" if len({x['interval_ms'] for x in summary['groups']}) > 1 else ""
         groups.setdefault(label, []).append(g)
-    for ax, metric in zip(axes, ("ap50", "ap70")):
+    for ax, metric in zip(axes, ("ap50", "ap70"), strict=True):
         for label, gs in groups.items():
             gs = sorted(gs, key=lambda g: g["bandwidth_khz"])
             _errorbars(ax, [g["bandwidth_khz"] for g in gs], [g[metric] for g in gs],

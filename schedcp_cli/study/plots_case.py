@@ -142,7 +142,7 @@ def plot_case_detections(summary: dict[str, Any], scene: dict[str, Any], path: P
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 4.2 * rows), squeeze=False)
     r = scene["range_m"]
     hidden = [int(i) for i in scene["hidden"]]
-    for ax, m in zip(axes.flat, methods):
+    for ax, m in zip(axes.flat, methods, strict=False):  # the grid may have spare axes
         e = summary["methods"][m]
         _draw_map(ax, scene["world_map"], scene["ego_global_pose"])
         found = set(e["hidden_recovered"])

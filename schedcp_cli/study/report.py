@@ -11,6 +11,7 @@ from __future__ import annotations
 import base64
 import contextlib
 import html
+import itertools
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -343,7 +344,7 @@ def _eval_section(r: Report, ev: dict, fig: Path, claims: dict | None = None) ->
                  and e["ap70"][b] is not None]
         best = max(sched, key=lambda m: ms[m]["ap70"][b]) if sched else None
         text = NAMES.get(ranked[0], ranked[0]) if ranked else "-"
-        for prev, m in zip(ranked, ranked[1:]):
+        for prev, m in itertools.pairwise(ranked):
             text += (" = " if abs(ms[prev]["ap70"][b] - ms[m]["ap70"][b]) < 5e-4 else " > ") + NAMES.get(m, m)
         order_rows.append([f"{bw:g} kHz", text,
                            "yes" if ranked == present else "no", NAMES.get(best, best or "-")])
@@ -362,7 +363,7 @@ def _eval_section(r: Report, ev: dict, fig: Path, claims: dict | None = None) ->
             pv = PAPER_RATES_MBPS.get(m)
             idx = next((i for i, x in enumerate(PAPER_RATE_BANDWIDTHS) if abs(x - bw) < 1e-9), None)
             paper.append(f"{pv[idx]:.2f}" if pv and idx is not None else "-")
-        rows.append([NAMES.get(m, m)] + [f"{o} ({p})" for o, p in zip(ours, paper)])
+        rows.append([NAMES.get(m, m)] + [f"{o} ({p})" for o, p in zip(ours, paper, strict=True)])
     r.table(["Mbps: ours (paper)"] + [f"{b:g} kHz" for b in bws], rows)
     if ev["bandwidths_khz"]:
         rank = sorted([m for m in ms if m in PAPER_RATES_MBPS and ms[m]["rate_mbps"][0] is not None],
@@ -529,8 +530,9 @@ def _observation_section(r: Report, s: dict, figure: Path) -> None:
         v = [x for x in values if x is not None]
         if len(v) < 2:
             return "-"
-        return "falls" if all(b < a for a, b in zip(v, v[1:])) else ("rises" if all(b > a for a, b in zip(v, v[1:]))
-                                                                       else "is not monotonic")
+        steps = list(itertools.pairwise(v))
+        return ("falls" if all(b < a for a, b in steps) else
+                "rises" if all(b > a for a, b in steps) else "is not monotonic")
 
     ns = t2f["collaborators"]
     if len(ns) >= 2:

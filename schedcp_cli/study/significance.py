@@ -30,8 +30,9 @@ intersection-union: :func:`compare_to_group`. The error rates are measured by si
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -57,7 +58,7 @@ class PooledMatches:
     group_end: np.ndarray  # (D,) int: the position of the last detection with the same score (one curve point)
 
     @classmethod
-    def from_frame_matches(cls, matches: Sequence[tuple[np.ndarray, np.ndarray, int]]) -> "PooledMatches":
+    def from_frame_matches(cls, matches: Sequence[tuple[np.ndarray, np.ndarray, int]]) -> PooledMatches:
         """From per-frame (scores, is_tp, num_gt) as :func:`~schedcp_cli.perception.ap.match_frame` returns them,
         sorted exactly as :func:`~schedcp_cli.perception.ap.average_precision_from_matches` sorts the pool."""
         scores = np.concatenate([np.asarray(m[0], np.float64) for m in matches]) if matches else np.zeros(0)
@@ -68,7 +69,7 @@ class PooledMatches:
 
     @classmethod
     def from_arrays(cls, scores: np.ndarray, tp: np.ndarray, frame: np.ndarray, num_gt: np.ndarray
-                    ) -> "PooledMatches":
+                    ) -> PooledMatches:
         """From every detection's (score, is_tp, frame) in frame order (box order within a frame) and the counted
         GT boxes per frame."""
         scores = np.asarray(scores, np.float64)
@@ -120,7 +121,7 @@ class ScenePool:
     gt: np.ndarray  # (S,) float32: counted GT boxes per scene
 
     @classmethod
-    def from_pool(cls, pool: PooledMatches, frame_scene: np.ndarray, scenes: int) -> "ScenePool":
+    def from_pool(cls, pool: PooledMatches, frame_scene: np.ndarray, scenes: int) -> ScenePool:
         ds = np.asarray(frame_scene)[pool.frame]  # scene of each detection
         tp_idx = np.flatnonzero(pool.tp)
         at = pool.group_end[tp_idx]  # where each true positive's curve point is read

@@ -7,7 +7,7 @@ import argparse
 import dataclasses
 import json
 import time
-from typing import Iterator
+from collections.abc import Iterator
 
 from ..config import PRESETS, world_preset
 from .generate import count_frames, generate_world

@@ -136,5 +136,5 @@ def case_study_visibility(scene: SceneRecord, frame_index: int = 0,
     out = {}
     for name, fr in kf.agents.items():
         counts = points_in_boxes_count(agent_points_global(fr, specs[name]), arr, inflate_m=inflate_m)
-        out[name] = dict(zip(TARGETS, map(int, counts)))
+        out[name] = dict(zip(TARGETS, map(int, counts), strict=True))
     return out

@@ -13,8 +13,8 @@ buildings, and their views overlap in the intersection (docs/world.md; the paper
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Iterator
 
 import numpy as np
 
@@ -22,8 +22,7 @@ from ..config import LidarConfig, WorldConfig
 from .layout import APPROACHES, RoadGeometry, make_buildings, make_lanes, world_map
 from .lidar import cast_lidar
 from .records import AgentFrame, AgentSpec, KeyframeRecord, SceneRecord
-from .traffic import (Traffic, TrafficLight, Vehicle, draw_vehicle_type, in_crossing, instance_token,
-                      overlaps_lane)
+from .traffic import Traffic, TrafficLight, Vehicle, draw_vehicle_type, in_crossing, instance_token, overlaps_lane
 
 VEHICLE_SENSOR_HEIGHT_M = 1.9  # roof-mounted LiDAR (V2X-Sim / CARLA: about 1.8-2.0 m above the ground)
 RSU_SENSOR_HEIGHT_M = 5.5  # pole-mounted LiDAR at the corner

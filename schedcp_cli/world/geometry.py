@@ -7,7 +7,7 @@ frame shifted by ``sensor_translation`` (see :mod:`schedcp_cli.world.records`).
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -11,7 +11,7 @@ paper's Fig. 1 and Section IV-D) and should be large enough for scheduling to ma
 from __future__ import annotations
 
 from collections import defaultdict
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 
@@ -36,7 +36,7 @@ def frame_visibility(scene: SceneRecord, frame_index: int, ego: str = "id_1", be
         centre_e = global_to_body(arr[:, :3], ego_frame.translation, ego_frame.yaw)
         in_range = (np.abs(centre_e[:, 0]) <= bev_range_m) & (np.abs(centre_e[:, 1]) <= bev_range_m)
         arr = arr[in_range]
-        boxes = [b for b, keep in zip(boxes, in_range) if keep]
+        boxes = [b for b, keep in zip(boxes, in_range, strict=True) if keep]
         # boxes in the ego frame: centres transformed, yaw relative to the ego
         arr_e = arr.copy()
         arr_e[:, :3] = centre_e[in_range]
