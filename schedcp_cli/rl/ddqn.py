@@ -25,6 +25,7 @@ from torch import nn
 from ..errors import SchedcpError
 from ..scheduling.episodes import TRAIN_STREAM, EpisodeSource
 from ..scheduling.policies import masked_argmax
+from .fused import FusedUpdate
 
 
 @dataclass
@@ -481,8 +482,6 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
         raise SchedcpError("the training split has no frames", hint="run `schedcp preprocess` with more scenes")
     agent = agent or DDQNAgent(env.obs_dim, env.n, dq, seed=seed)
     if cfg.fused_update and not dq.dueling:  # the fused kernel is the plain MLP's; a dueling head runs autograd
-        from .fused import FusedUpdate
-
         update = FusedUpdate(agent)
     else:
         update = agent.update

@@ -10,11 +10,14 @@ reduction, and one fused Adam step over the flat parameter tensor. ``schedcp tra
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import torch
 from torch import nn
 
-from .ddqn import DDQNAgent, QNetwork
+if TYPE_CHECKING:  # annotations only: rl/ddqn.py imports this module where it trains, not the other way round
+    from .ddqn import DDQNAgent, QNetwork
 
 
 def linear_layers(net: QNetwork) -> list[nn.Linear]:
