@@ -234,7 +234,12 @@ def test_bench_env_and_train_print_json(tiny_pipeline):
                             str(tiny_pipeline), "--dataset", "synthetic-tiny"])
     one_line_error(r, "--update fused,sgd")
     r = runner.invoke(app, ["bench", "disk", "--cache", str(tiny_pipeline)])
-    one_line_error(r, "expected env, train, sweep, rl, decode or pretrain")
+    assert r.exit_code == 2 and "No such command 'disk'" in r.output and "Traceback" not in r.output
+    r = runner.invoke(app, ["bench", "env", "--repeats", "0", "--cache", str(tiny_pipeline), "--dataset",
+                            "synthetic-tiny"])
+    one_line_error(r, "--repeats, --frames, --steps and --batch must be at least 1")
+    r = runner.invoke(app, ["bench", "--help"])  # one command per benchmark, each with its own options
+    assert r.exit_code == 0 and all(w in r.output for w in ("env", "train", "sweep", "rl", "decode", "pretrain"))
 
 
 def test_bench_decode_times_both_paths_on_the_same_masks(tiny_pipeline):

@@ -12,146 +12,224 @@ from ..config import resolve_cache_root
 from ..errors import SchedcpError
 from ._common import CacheOption, console, console_err, handle_errors
 
+bench_app = typer.Typer(help="Benchmarks measured side by side in one run (medians and ratios): env, train, sweep, "
+                             "rl, decode, pretrain; each writes results/bench_<name>.json.",
+                        no_args_is_help=True, rich_markup_mode="rich")
 
-@handle_errors
-def bench_command(
-    what: str = typer.Argument(..., help="env (table vs direct environment), train (DDQN throughput), sweep (Ray vs one after another), rl (Stable-Baselines3, TorchRL and Tianshou on their single-env path vs the batched env), decode (evaluation's decoding per frame vs batched) or pretrain (detector training and feature extraction)."),
-    dataset: str = typer.Option("synthetic-quick", "--dataset"),
-    frames: int = typer.Option(8, "--frames", help="env: episodes of the direct mode; decode: test frames (default 100)."),
-    steps: int = typer.Option(40, "--steps", help="env: slots per timed run (40 = a whole 200 ms interval); pretrain: optimiser steps per timed run (default 3)."),
-    repeats: int | None = typer.Option(None, "--repeats", help="env / train / rl / pretrain: timed repeats, the median is reported (default 5 / 1 / 1 / 5)."),
-    batch: int = typer.Option(512, "--batch", help="env: episodes the table-driven environment steps at once."),
-    episodes: int = typer.Option(3000, "--episodes", help="train / sweep / rl: episodes to time."),
-    envs: int = typer.Option(100, "--envs", help="rl: episodes the batched environment steps at once."),
-    libraries: str = typer.Option("sb3,torchrl,tianshou", "--libraries", help="rl: the libraries timed (comma-separated)."),
-    algo: str = typer.Option("dqn", "--algo", help="rl: Stable-Baselines3's dqn or sb3-contrib's qrdqn."),
-    reward: str = typer.Option("label-free", "--reward", help="train / sweep / rl: label-free or label."),
-    trials: int = typer.Option(4, "--trials", help="sweep: trainings (seeds 0..trials-1)."),
-    threads: str | None = typer.Option(None, "--threads", help="train / pretrain: torch thread counts timed side by side (train default 1,0, 0: torch's default; pretrain default 2,1)."),
-    precision: str = typer.Option("float32,bfloat16", "--precision", help="pretrain: backbone precisions timed side by side."),
-    data: str = typer.Option("inline,prefetch", "--data", help="pretrain: data paths (batch prepared inline, or one step ahead in a worker thread)."),
-    tables: str = typer.Option("plain,fast", "--tables", help="pretrain: forms of the subset tables (plain masked sum, fast contraction)."),
-    preset: str = typer.Option("quick", "--preset", help="pretrain: the pretrain preset whose network and batch are timed."),
-    train_frames: int = typer.Option(32, "--train-frames", help="pretrain: training frames cycled through."),
-    feature_frames: int = typer.Option(6, "--feature-frames", help="pretrain: frames of feature extraction per repeat."),
-    update: str = typer.Option("fused,autograd", "--update", help="train: DDQN update implementations timed side by side (fused, autograd)."),
-    as_json: bool = typer.Option(False, "--json/--no-json", help="Print one JSON object on the last line."),
-    cache: Path | None = CacheOption,
-) -> None:
-    """Benchmarks: `env` (table vs direct mode), `train` (episodes/s by thread count), `sweep` (Ray vs sequential),
-    `rl` (Stable-Baselines3, TorchRL and Tianshou on their own single-env path vs the batched environment), `decode`
-    (evaluation's decoding and AP matching per frame vs batched), `pretrain` (detector training and feature
-    extraction frames/s by threads, precision and data path, and a profile of a training step)."""
+
+def _start(dataset: str, cache: Path | None) -> Path:
     from ..config import validate_name
-    from ..io import write_json
-    from ..scale.bench import bench_env, bench_train_variants
 
     validate_name(dataset, "--dataset")
-    root = resolve_cache_root(cache)
-    if what == "env":
-        res = bench_env(root, dataset, frames=frames, steps=steps, repeats=repeats or 5, batch=batch)
-        t = Table(title="schedcp bench env (median of repeats)")
-        t.add_column("mode")
-        t.add_column("env-steps/s", justify="right")
-        t.add_row(f"table ({res['table_batch']} episodes batched)", f"{res['table_steps_per_s']:,.0f}")
-        t.add_row(f"direct ({res['direct_episodes']} episodes)", f"{res['direct_steps_per_s']:,.1f}")
-        t.add_row("[bold]ratio[/]", f"[bold]{res['ratio']:,.0f}x[/]")
-        t.add_row("max |table - direct|", f"{res['max_abs_difference']:.2e}")
-    elif what == "train":
-        threads = threads or "1,0"
-        try:
-            counts = [int(x) for x in threads.split(",") if x.strip()]
-        except ValueError:
-            raise SchedcpError(f"--threads {threads}: expected comma-separated integers, e.g. 1,0") from None
-        if not counts or any(c < 0 for c in counts):
-            raise SchedcpError(f"--threads {threads}: expected integers >= 0")
-        updates = [u.strip() for u in update.split(",") if u.strip()]
-        if not updates or any(u not in ("fused", "autograd") for u in updates):
-            raise SchedcpError(f"--update {update}: expected a comma-separated list of fused, autograd")
-        if (repeats or 1) < 1:
-            raise SchedcpError("--repeats must be at least 1")
-        res = bench_train_variants(root, dataset, episodes=episodes, reward=reward, threads=counts,
-                                   updates=updates, repeats=repeats or 1)
-        runs = res["runs"]
-        t = Table(title=f"schedcp bench train ({reward}, paper settings; median of {res['repeats']} run(s) "
-                        "per variant, variants interleaved)")
-        t.add_column("figure")
-        for r in runs:
-            th = f"{r['torch_threads']} thread(s)" if r["torch_threads"] else "torch default threads"
-            t.add_column(f"{r['update']}, {th}", justify="right")
-        for k in ("episodes", "elapsed_s", "episodes_per_s", "updates_per_s", "env_steps_per_s",
-                  "projected_30000_s", "projected_20000_s"):
-            t.add_row(k, *[f"{r[k]:,.1f}" for r in runs])
-        t.add_row("[bold]episodes/s ratio[/]", *[f"[bold]{x:.2f}x[/]" for x in res["ratios_to_first"]])
-    elif what == "sweep":
-        from ..scale.bench import bench_sweep
+    return resolve_cache_root(cache)
 
-        if trials < 1:
-            raise SchedcpError("--trials must be at least 1")
-        res = bench_sweep(root, dataset, trials=trials, episodes=episodes, reward=reward)
-        t = Table(title=f"schedcp bench sweep: {trials} trainings of {episodes} episodes")
-        t.add_column("figure")
-        t.add_column("value", justify="right")
-        t.add_row("Ray sweep (s)", f"{res['ray_s']:.1f}")
-        t.add_row("one after another (s)", f"{res['sequential_s']:.1f}")
-        t.add_row("[bold]speed-up[/]", f"[bold]{res['speedup']:.2f}x[/]")
-        t.add_row("identical weights and AP per trial", "yes" if res["identical"] else "[red]NO[/]")
-    elif what == "rl":
-        from ..scale.bench import RL_LIBRARIES, bench_rl
 
-        chosen = _choices("--libraries", libraries, RL_LIBRARIES)
-        total = (2 * len(chosen) + 1) * (repeats or 1)
-        done = []
-
-        def on_run(name: str, run: dict) -> None:  # a line per timed run: the bench takes minutes
-            done.append(name)
-            console_err.print(f"[{len(done)}/{total}] {name}: {run['episodes_per_s']:,.1f} episodes/s", highlight=False)
-
-        res = bench_rl(root, dataset, tuple(chosen), episodes=episodes, envs=envs, algo=algo, reward=reward,
-                       repeats=repeats or 1, on_run=on_run)
-        t = Table(title=f"schedcp bench rl: DQN at schedcp train's settings, {episodes} episodes ({reward}); "
-                        f"median of {res['repeats']} interleaved run(s)")
-        t.add_column("trainer")
-        t.add_column("single env (episodes/s)", justify="right")
-        t.add_column(f"batched, {envs} at once (episodes/s)", justify="right")
-        t.add_column("batched / single", justify="right")
-        names = {"sb3": f"Stable-Baselines3 {algo.upper()}", "torchrl": "TorchRL DQN", "tianshou": "Tianshou DQN"}
-        for lib, r in res["libraries"].items():
-            t.add_row(names[lib], f"{r['single_episodes_per_s']:,.1f}", f"{r['batched_episodes_per_s']:,.1f}",
-                      f"[bold]{r['ratio_batched_to_single']:.1f}x[/]")
-        t.add_row("schedcp train (fused DDQN)", "", f"{res['schedcp_train_episodes_per_s']:,.1f}", "")
-    elif what == "decode":
-        from ..scale.bench import bench_decode
-
-        if (repeats or 3) < 1 or frames < 1:
-            raise SchedcpError("--repeats and --frames must be at least 1")
-        res = bench_decode(root, dataset, frames=frames if frames != 8 else 100, repeats=repeats or 3)
-        t = Table(title=f"schedcp bench decode: {res['lookups']} received sets ({', '.join(res['policies'])} at "
-                        f"{', '.join(f'{b:g}' for b in res['bandwidths_khz'])} kHz on {res['frames']} test frames), "
-                        f"{res['decodes']} distinct decodes; median of {res['repeats']}")
-        t.add_column("path")
-        t.add_column("s", justify="right")
-        t.add_column("ms per decode", justify="right")
-        t.add_row("per frame (FrameMatcher.matches)", f"{res['per_frame_s']:.2f}", f"{res['per_frame_ms_per_decode']:.2f}")
-        t.add_row("batched (BatchFrameMatcher.matches_many)", f"{res['batched_s']:.2f}",
-                  f"{res['batched_ms_per_decode']:.2f}")
-        t.add_row("[bold]ratio[/]", f"[bold]{res['ratio']:.1f}x[/]", "")
-        t.add_row("identical matches", "yes" if res["identical"] else "[red]NO[/]", "")
-    elif what == "pretrain":
-        res, t = _bench_pretrain(root, dataset, preset, threads or "2,1", precision, data, tables, train_frames,
-                                 steps if steps != 40 else 3, feature_frames, repeats or 5)
-    else:
-        raise SchedcpError(f"bench '{what}': expected env, train, sweep, rl, decode or pretrain")
+def _finish(root: Path, dataset: str, what: str, res: dict, tables, as_json: bool) -> None:
+    """Write ``results/bench_<what>.json`` (under its lock), print the table(s) and, with --json, the JSON."""
+    from ..io import write_json
     from ..paths import DatasetDir
 
     d = DatasetDir(root, dataset)
     out = d.result(f"bench_{what}")
     with d.lock(f"bench_{what}", out):
         write_json(out, res)
-    for table in (t if isinstance(t, list) else [t]):
+    for table in (tables if isinstance(tables, list) else [tables]):
         console.print(table)
     if as_json:
         print(json.dumps(res))
+
+
+@bench_app.command("env")
+@handle_errors
+def bench_env_command(
+    frames: int = typer.Option(8, "--frames", help="Episodes of the direct mode."),
+    steps: int = typer.Option(40, "--steps", help="Slots per timed run (40 = a whole 200 ms interval)."),
+    repeats: int = typer.Option(5, "--repeats", help="Timed repeats; the median is reported."),
+    batch: int = typer.Option(512, "--batch", help="Episodes the table-driven environment steps at once."),
+    dataset: str = typer.Option("synthetic-quick", "--dataset"),
+    as_json: bool = typer.Option(False, "--json/--no-json", help="Print one JSON object on the last line."),
+    cache: Path | None = CacheOption,
+) -> None:
+    """The table-driven environment vs the direct mode (the detector run every slot): env-steps/s."""
+    from ..scale.bench import bench_env
+
+    root = _start(dataset, cache)
+    if repeats < 1 or frames < 1 or steps < 1 or batch < 1:
+        raise SchedcpError("--repeats, --frames, --steps and --batch must be at least 1")
+    res = bench_env(root, dataset, frames=frames, steps=steps, repeats=repeats, batch=batch)
+    t = Table(title="schedcp bench env (median of repeats)")
+    t.add_column("mode")
+    t.add_column("env-steps/s", justify="right")
+    t.add_row(f"table ({res['table_batch']} episodes batched)", f"{res['table_steps_per_s']:,.0f}")
+    t.add_row(f"direct ({res['direct_episodes']} episodes)", f"{res['direct_steps_per_s']:,.1f}")
+    t.add_row("[bold]ratio[/]", f"[bold]{res['ratio']:,.0f}x[/]")
+    t.add_row("max |table - direct|", f"{res['max_abs_difference']:.2e}")
+    _finish(root, dataset, "env", res, t, as_json)
+
+
+@bench_app.command("train")
+@handle_errors
+def bench_train_command(
+    episodes: int = typer.Option(3000, "--episodes", help="Episodes to time."),
+    reward: str = typer.Option("label-free", "--reward", help="label-free or label."),
+    threads: str = typer.Option("1,0", "--threads", help="Torch thread counts timed side by side (0: torch's default)."),
+    update: str = typer.Option("fused,autograd", "--update", help="DDQN update implementations timed side by side (fused, autograd)."),
+    repeats: int = typer.Option(1, "--repeats", help="Rounds of the variants, interleaved; medians are reported."),
+    dataset: str = typer.Option("synthetic-quick", "--dataset"),
+    as_json: bool = typer.Option(False, "--json/--no-json", help="Print one JSON object on the last line."),
+    cache: Path | None = CacheOption,
+) -> None:
+    """DDQN training throughput by update implementation and thread count."""
+    from ..scale.bench import bench_train_variants
+
+    root = _start(dataset, cache)
+    try:
+        counts = [int(x) for x in threads.split(",") if x.strip()]
+    except ValueError:
+        raise SchedcpError(f"--threads {threads}: expected comma-separated integers, e.g. 1,0") from None
+    if not counts or any(c < 0 for c in counts):
+        raise SchedcpError(f"--threads {threads}: expected integers >= 0")
+    updates = [u.strip() for u in update.split(",") if u.strip()]
+    if not updates or any(u not in ("fused", "autograd") for u in updates):
+        raise SchedcpError(f"--update {update}: expected a comma-separated list of fused, autograd")
+    if repeats < 1:
+        raise SchedcpError("--repeats must be at least 1")
+    res = bench_train_variants(root, dataset, episodes=episodes, reward=reward, threads=counts,
+                               updates=updates, repeats=repeats)
+    runs = res["runs"]
+    t = Table(title=f"schedcp bench train ({reward}, paper settings; median of {res['repeats']} run(s) "
+                    "per variant, variants interleaved)")
+    t.add_column("figure")
+    for r in runs:
+        th = f"{r['torch_threads']} thread(s)" if r["torch_threads"] else "torch default threads"
+        t.add_column(f"{r['update']}, {th}", justify="right")
+    for k in ("episodes", "elapsed_s", "episodes_per_s", "updates_per_s", "env_steps_per_s",
+              "projected_30000_s", "projected_20000_s"):
+        t.add_row(k, *[f"{r[k]:,.1f}" for r in runs])
+    t.add_row("[bold]episodes/s ratio[/]", *[f"[bold]{x:.2f}x[/]" for x in res["ratios_to_first"]])
+    _finish(root, dataset, "train", res, t, as_json)
+
+
+@bench_app.command("sweep")
+@handle_errors
+def bench_sweep_command(
+    trials: int = typer.Option(4, "--trials", help="Trainings (seeds 0..trials-1)."),
+    episodes: int = typer.Option(3000, "--episodes", help="Episodes per training."),
+    reward: str = typer.Option("label-free", "--reward", help="label-free or label."),
+    dataset: str = typer.Option("synthetic-quick", "--dataset"),
+    as_json: bool = typer.Option(False, "--json/--no-json", help="Print one JSON object on the last line."),
+    cache: Path | None = CacheOption,
+) -> None:
+    """Trainings as a Ray sweep vs one after another (identical weights and AP checked)."""
+    root = _start(dataset, cache)
+    from ..scale.bench import bench_sweep
+
+    if trials < 1:
+        raise SchedcpError("--trials must be at least 1")
+    res = bench_sweep(root, dataset, trials=trials, episodes=episodes, reward=reward)
+    t = Table(title=f"schedcp bench sweep: {trials} trainings of {episodes} episodes")
+    t.add_column("figure")
+    t.add_column("value", justify="right")
+    t.add_row("Ray sweep (s)", f"{res['ray_s']:.1f}")
+    t.add_row("one after another (s)", f"{res['sequential_s']:.1f}")
+    t.add_row("[bold]speed-up[/]", f"[bold]{res['speedup']:.2f}x[/]")
+    t.add_row("identical weights and AP per trial", "yes" if res["identical"] else "[red]NO[/]")
+    _finish(root, dataset, "sweep", res, t, as_json)
+
+
+@bench_app.command("rl")
+@handle_errors
+def bench_rl_command(
+    episodes: int = typer.Option(3000, "--episodes", help="Episodes to time."),
+    envs: int = typer.Option(100, "--envs", help="Episodes the batched environment steps at once."),
+    libraries: str = typer.Option("sb3,torchrl,tianshou", "--libraries", help="The libraries timed (comma-separated)."),
+    algo: str = typer.Option("dqn", "--algo", help="Stable-Baselines3's dqn or sb3-contrib's qrdqn."),
+    reward: str = typer.Option("label-free", "--reward", help="label-free or label."),
+    repeats: int = typer.Option(1, "--repeats", help="Interleaved rounds; medians are reported."),
+    dataset: str = typer.Option("synthetic-quick", "--dataset"),
+    as_json: bool = typer.Option(False, "--json/--no-json", help="Print one JSON object on the last line."),
+    cache: Path | None = CacheOption,
+) -> None:
+    """Stable-Baselines3, TorchRL and Tianshou on their own single-env path vs the batched environment."""
+    root = _start(dataset, cache)
+    from ..scale.bench import RL_LIBRARIES, bench_rl
+
+    chosen = _choices("--libraries", libraries, RL_LIBRARIES)
+    total = (2 * len(chosen) + 1) * repeats
+    done = []
+
+    def on_run(name: str, run: dict) -> None:  # a line per timed run: the bench takes minutes
+        done.append(name)
+        console_err.print(f"[{len(done)}/{total}] {name}: {run['episodes_per_s']:,.1f} episodes/s", highlight=False)
+
+    res = bench_rl(root, dataset, tuple(chosen), episodes=episodes, envs=envs, algo=algo, reward=reward,
+                   repeats=repeats, on_run=on_run)
+    t = Table(title=f"schedcp bench rl: DQN at schedcp train's settings, {episodes} episodes ({reward}); "
+                    f"median of {res['repeats']} interleaved run(s)")
+    t.add_column("trainer")
+    t.add_column("single env (episodes/s)", justify="right")
+    t.add_column(f"batched, {envs} at once (episodes/s)", justify="right")
+    t.add_column("batched / single", justify="right")
+    names = {"sb3": f"Stable-Baselines3 {algo.upper()}", "torchrl": "TorchRL DQN", "tianshou": "Tianshou DQN"}
+    for lib, r in res["libraries"].items():
+        t.add_row(names[lib], f"{r['single_episodes_per_s']:,.1f}", f"{r['batched_episodes_per_s']:,.1f}",
+                  f"[bold]{r['ratio_batched_to_single']:.1f}x[/]")
+    t.add_row("schedcp train (fused DDQN)", "", f"{res['schedcp_train_episodes_per_s']:,.1f}", "")
+    _finish(root, dataset, "rl", res, t, as_json)
+
+
+@bench_app.command("decode")
+@handle_errors
+def bench_decode_command(
+    frames: int = typer.Option(100, "--frames", help="Test frames."),
+    repeats: int = typer.Option(3, "--repeats", help="Timed repeats; the median is reported."),
+    dataset: str = typer.Option("synthetic-quick", "--dataset"),
+    as_json: bool = typer.Option(False, "--json/--no-json", help="Print one JSON object on the last line."),
+    cache: Path | None = CacheOption,
+) -> None:
+    """Evaluation's decoding and AP matching: per frame vs batched, on the same received sets."""
+    root = _start(dataset, cache)
+    from ..scale.bench import bench_decode
+
+    if repeats < 1 or frames < 1:
+        raise SchedcpError("--repeats and --frames must be at least 1")
+    res = bench_decode(root, dataset, frames=frames, repeats=repeats)
+    t = Table(title=f"schedcp bench decode: {res['lookups']} received sets ({', '.join(res['policies'])} at "
+                    f"{', '.join(f'{b:g}' for b in res['bandwidths_khz'])} kHz on {res['frames']} test frames), "
+                    f"{res['decodes']} distinct decodes; median of {res['repeats']}")
+    t.add_column("path")
+    t.add_column("s", justify="right")
+    t.add_column("ms per decode", justify="right")
+    t.add_row("per frame (FrameMatcher.matches)", f"{res['per_frame_s']:.2f}", f"{res['per_frame_ms_per_decode']:.2f}")
+    t.add_row("batched (BatchFrameMatcher.matches_many)", f"{res['batched_s']:.2f}",
+              f"{res['batched_ms_per_decode']:.2f}")
+    t.add_row("[bold]ratio[/]", f"[bold]{res['ratio']:.1f}x[/]", "")
+    t.add_row("identical matches", "yes" if res["identical"] else "[red]NO[/]", "")
+    _finish(root, dataset, "decode", res, t, as_json)
+
+
+@bench_app.command("pretrain")
+@handle_errors
+def bench_pretrain_command(
+    preset: str = typer.Option("quick", "--preset", help="The pretrain preset whose network and batch are timed."),
+    threads: str = typer.Option("2,1", "--threads", help="Torch thread counts timed side by side."),
+    precision: str = typer.Option("float32,bfloat16", "--precision", help="Backbone precisions timed side by side."),
+    data: str = typer.Option("inline,prefetch", "--data", help="Data paths (batch prepared inline, or one step ahead in a worker thread)."),
+    tables: str = typer.Option("plain,fast", "--tables", help="Forms of the subset tables (plain masked sum, fast contraction)."),
+    train_frames: int = typer.Option(32, "--train-frames", help="Training frames cycled through."),
+    steps: int = typer.Option(3, "--steps", help="Optimiser steps per timed run."),
+    feature_frames: int = typer.Option(6, "--feature-frames", help="Frames of feature extraction per repeat."),
+    repeats: int = typer.Option(5, "--repeats", help="Timed repeats; the median is reported."),
+    dataset: str = typer.Option("synthetic-quick", "--dataset"),
+    as_json: bool = typer.Option(False, "--json/--no-json", help="Print one JSON object on the last line."),
+    cache: Path | None = CacheOption,
+) -> None:
+    """Detector training and feature extraction frames/s by threads, precision and data path, and a profile of a
+    training step."""
+    root = _start(dataset, cache)
+    res, t = _bench_pretrain(root, dataset, preset, threads, precision, data, tables, train_frames,
+                             steps, feature_frames, repeats)
+    _finish(root, dataset, "pretrain", res, t, as_json)
 
 
 def _choices(option: str, value: str, allowed: tuple[str, ...]) -> list[str]:
@@ -220,4 +298,4 @@ def _bench_pretrain(root: Path, dataset: str, preset: str, threads: str, precisi
 
 
 def register(app: typer.Typer) -> None:
-    app.command("bench")(bench_command)
+    app.add_typer(bench_app, name="bench")
