@@ -47,13 +47,10 @@ def train_command(
     cache: Path | None = CacheOption,
 ) -> None:
     """Train the DDQN scheduler on the table-driven environment; validation return every 100 episodes."""
-    from ..progress import RichProgress
-    from ..rl.agents import agent_status, run_train, run_train_seeds, train_workers
-    from ..rl.ddqn import TrainConfig
-    from ..rl.train_config import RUN_KEYS, build_train_config, train_section_keys
-    from ..scheduling.env import EnvConfig
+    from ..rl.agents import agent_status, train_workers
+    from ..rl.train_config import build_train_config
     from ..scheduling.policies import validate_method_name
-    from ..scheduling.rewards import LABEL_TERMS, RewardConfig, check_reward_kind
+    from ..scheduling.rewards import check_reward_kind
 
     validate_name(dataset, "--dataset")
     if name is not None:
@@ -68,22 +65,7 @@ def train_command(
                    ("--lambda-rate", lambda_rate)):
         if v is not None:
             check_number(v, opt, minimum=0.0)
-    # --config: [train] (the run: reward, bandwidth, state options, bandwidth mixture; the DDQN schedule: TrainConfig
-    # fields), [ddqn], [reward]; the seed comes from --seed / --seeds only
-    doc = load_toml(config, sections=("train", "ddqn", "reward")) if config is not None else {}
-    schedule = dict(doc.get("train", {}))
-    known = train_section_keys() - {"seed"}
-    for key in schedule:
-        if key == "ddqn":
-            raise SchedcpError(f"{config} [train]: unknown key '{key}'", hint="use a [ddqn] table")
-        if key not in known:
-            hint = "use --seed / --seeds" if key == "seed" else f"known: {', '.join(sorted(known))}"
-            raise SchedcpError(f"{config} [train]: unknown key '{key}'", hint=hint)
-    # the file's own values type-checked (an option given below may replace one, never hide a bad one)
-    from_dict(TrainConfig, {k: v for k, v in schedule.items() if k not in RUN_KEYS}, where=f"{config} [train]")
-    from_dict(EnvConfig, {k: v for k, v in schedule.items() if k in RUN_KEYS}, where=f"{config} [train]")
-    file_weights = dict(doc.get("reward", {}))
-    from_dict(RewardConfig, file_weights, where=f"{config} [reward]")  # the file's own values type-checked
+    schedule, file_weights, ddqn = _read_config_file(config)
     reward = reward if reward is not None else schedule.pop("reward", "label-free")
     schedule.pop("reward", None)
     check_reward_kind(reward, "--reward")
@@ -101,7 +83,75 @@ def train_command(
                       ("progress_feature", progress_feature), ("bandwidth_feature", bandwidth_feature)):
         if flag is not None:
             schedule[key] = flag
-    # the reward's weights: the file's, then the options
+    weights = _reward_weights(reward, file_weights, lambda_u, lambda_det, label_term, lambda_obj, lambda_rate)
+    schedule["torch_threads"] = threads
+    if episodes is not None:
+        schedule["episodes"] = episodes
+    where = str(config or "schedcp train").replace("{", "{{").replace("}", "}}") + " [{section}]"
+    root = resolve_cache_root(cache)
+    cfgs, resumes = [], []
+    for k in range(seeds):
+        cfg = build_train_config(dataset, {"train": {**schedule, "reward": reward, "seed": seed + k},
+                                           "ddqn": ddqn, "reward": weights}, name=name, where=where)
+        # --seeds K --resume: each seed resumes where it stopped; a seed the interrupted run never reached starts
+        resume_seed = resume and (k == 0 or agent_status(cfg, root) != "missing")
+        if resume and not resume_seed:
+            console.print(f"seed {seed + k}: nothing to resume, trained from the start", highlight=False)
+        cfgs.append(cfg)
+        resumes.append(resume_seed)
+    rows = _train_seeds(cfgs, resumes, root, train_workers(seeds, workers), wait)
+    _print_trained(rows, cfgs[0], reward)
+
+
+def _train_seeds(cfgs: list, resumes: list[bool], root: Path, n_workers: int, wait: bool) -> list:
+    """The seeds one after another (a progress bar each) or ``n_workers`` at a time in worker processes."""
+    from ..progress import RichProgress
+    from ..rl.agents import run_train, run_train_seeds
+
+    rows = []
+    if n_workers == 1:
+        for cfg, resume_seed in zip(cfgs, resumes, strict=True):
+            with RichProgress(console) as progress:
+                rows.append(run_train(cfg, root, resume=resume_seed, progress=progress, wait=wait,
+                                      on_wait=lambda m: console_err.print(m, highlight=False)))
+    else:
+        with RichProgress(console) as progress:
+            task = progress.add(f"training {len(cfgs)} seeds of {cfgs[0].agent_name}, {n_workers} at a time", len(cfgs))
+            rows = run_train_seeds(cfgs, root, resumes, n_workers, wait=wait,
+                                   on_done=lambda r: progress.advance(task, 1, seed=r.seed))
+    return rows
+
+
+def _read_config_file(config: Path | None) -> tuple[dict, dict, dict]:
+    """--config's [train] (the run: reward, bandwidth, state options, bandwidth mixture; the DDQN schedule:
+    TrainConfig fields) and [reward] tables, each value type-checked (an option given later may replace one, never
+    hide a bad one), and [ddqn] (checked by build_train_config). The seed comes from --seed / --seeds only."""
+    from ..rl.ddqn import TrainConfig
+    from ..rl.train_config import RUN_KEYS, train_section_keys
+    from ..scheduling.env import EnvConfig
+    from ..scheduling.rewards import RewardConfig
+
+    doc = load_toml(config, sections=("train", "ddqn", "reward")) if config is not None else {}
+    schedule = dict(doc.get("train", {}))
+    known = train_section_keys() - {"seed"}
+    for key in schedule:
+        if key == "ddqn":
+            raise SchedcpError(f"{config} [train]: unknown key '{key}'", hint="use a [ddqn] table")
+        if key not in known:
+            hint = "use --seed / --seeds" if key == "seed" else f"known: {', '.join(sorted(known))}"
+            raise SchedcpError(f"{config} [train]: unknown key '{key}'", hint=hint)
+    from_dict(TrainConfig, {k: v for k, v in schedule.items() if k not in RUN_KEYS}, where=f"{config} [train]")
+    from_dict(EnvConfig, {k: v for k, v in schedule.items() if k in RUN_KEYS}, where=f"{config} [train]")
+    file_weights = dict(doc.get("reward", {}))
+    from_dict(RewardConfig, file_weights, where=f"{config} [reward]")
+    return schedule, file_weights, dict(doc.get("ddqn", {}))
+
+
+def _reward_weights(reward: str, file_weights: dict, lambda_u, lambda_det, label_term, lambda_obj,
+                    lambda_rate) -> dict[str, float | str]:
+    """The reward's weights: the file's, then the options (each refused for the reward kind it does not shape)."""
+    from ..scheduling.rewards import LABEL_TERMS
+
     weights: dict[str, float | str] = dict(file_weights)
     if lambda_u is not None:
         weights["lambda_u"] = lambda_u
@@ -120,33 +170,11 @@ def train_command(
             weights["lambda_obj"] = lambda_obj
     if lambda_rate is not None:
         weights["lambda_rate_label" if reward == "label" else "lambda_rate_free"] = lambda_rate
-    schedule["torch_threads"] = threads
-    if episodes is not None:
-        schedule["episodes"] = episodes
-    where = str(config or "schedcp train").replace("{", "{{").replace("}", "}}") + " [{section}]"
-    root = resolve_cache_root(cache)
-    cfgs, resumes = [], []
-    for k in range(seeds):
-        cfg = build_train_config(dataset, {"train": {**schedule, "reward": reward, "seed": seed + k},
-                                           "ddqn": doc.get("ddqn", {}), "reward": weights}, name=name, where=where)
-        # --seeds K --resume: each seed resumes where it stopped; a seed the interrupted run never reached starts
-        resume_seed = resume and (k == 0 or agent_status(cfg, root) != "missing")
-        if resume and not resume_seed:
-            console.print(f"seed {seed + k}: nothing to resume, trained from the start", highlight=False)
-        cfgs.append(cfg)
-        resumes.append(resume_seed)
-    n_workers = train_workers(seeds, workers)
-    rows = []
-    if n_workers == 1:
-        for cfg, resume_seed in zip(cfgs, resumes, strict=True):
-            with RichProgress(console) as progress:
-                rows.append(run_train(cfg, root, resume=resume_seed, progress=progress, wait=wait,
-                                      on_wait=lambda m: console_err.print(m, highlight=False)))
-    else:
-        with RichProgress(console) as progress:
-            task = progress.add(f"training {seeds} seeds of {cfgs[0].agent_name}, {n_workers} at a time", seeds)
-            rows = run_train_seeds(cfgs, root, resumes, n_workers, wait=wait,
-                                   on_done=lambda r: progress.advance(task, 1, seed=r.seed))
+    return weights
+
+
+def _print_trained(rows: list, cfg, reward: str) -> None:
+    """The table of trained seeds (episodes, validation returns, throughput) and where the agents landed."""
     env0 = cfg.env
     trained_at = (f"{env0.bandwidth_mix_khz[0]:g}-{env0.bandwidth_mix_khz[1]:g} kHz mixture"
                   if env0.bandwidth_mix_khz else f"{env0.bandwidth_khz:g} kHz")
