@@ -473,6 +473,52 @@ def train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig,
             torch.set_flush_denormal(False)
 
 
+def roll_out_block(env: Any, agent: DDQNAgent, batch: Any, eps: np.ndarray, rng: np.random.Generator,
+                   memory: ReplayMemory) -> None:
+    """E episodes at once, epsilon-greedy (``eps`` per episode), every episode on its own channel draw (Algorithm 1);
+    their (n-step) transitions into the replay memory."""
+    dq = agent.cfg
+    e = len(eps)
+    obs, info = env.reset(batch.frames, episodes=batch.episodes, stream=batch.stream)
+    done = False
+    trajectory: list[tuple[np.ndarray, ...]] = []
+    while not done:
+        a = agent.act(obs, eps, rng, info["present"])
+        obs2, r, done, info = env.step(a)
+        if dq.n_step == 1:
+            memory.add(obs, a, r, obs2, np.full(e, float(done), np.float32))
+        else:
+            trajectory.append((obs, a, r))
+        obs = obs2
+    if trajectory:
+        states = np.stack([s for s, _, _ in trajectory] + [obs])
+        memory.add(*n_step_transitions(states, np.stack([a for _, a, _ in trajectory]),
+                                       np.stack([r for _, _, r in trajectory]), dq.gamma, dq.n_step))
+
+
+def learn_from_block(agent: DDQNAgent, update: Callable, memory: ReplayMemory, state: TrainState, e: int,
+                     cfg: TrainConfig, rng: np.random.Generator) -> None:
+    """Per-episode semantics over a block of ``e`` finished episodes: each gets its mini-batch update(s) once the
+    memory holds the warm-up, and the target network is copied whenever the episode count passes a multiple of
+    ``target_every``."""
+    dq = cfg.ddqn
+    for _ in range(e):
+        state.episode += 1
+        if memory.size >= max(dq.warmup_transitions, dq.batch_size):
+            if dq.lr_schedule != "constant":
+                for group in agent.opt.param_groups:
+                    group["lr"] = learning_rate_at(state.episode, cfg.episodes, dq)
+            for _ in range(dq.updates_per_episode):
+                loss = update(memory.sample(rng, dq.batch_size))
+                if not math.isfinite(loss):
+                    raise NaNLossError(
+                        f"the TD loss became {loss} at episode {state.episode}",
+                        hint="the last good checkpoint was kept; lower --lr or check the reward scale")
+                state.losses.append(loss)
+        if state.episode % dq.target_every == 0:
+            agent.sync_target()
+
+
 def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig, seed: int,
                 agent: DDQNAgent | None, state: TrainState | None, on_progress, on_checkpoint,
                 should_stop=None) -> tuple[DDQNAgent, TrainState]:
@@ -503,40 +549,9 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
     source = EpisodeSource(n_frames, TRAIN_STREAM, rng, state.episode)
     while state.episode < cfg.episodes:
         e = min(cfg.parallel_episodes, cfg.episodes - state.episode)
-        batch = source.draw(e)
         eps = np.array([epsilon_at(state.episode + i, dq) for i in range(e)])
-        # Algorithm 1: every episode draws its own channel
-        obs, info = env.reset(batch.frames, episodes=batch.episodes, stream=batch.stream)
-        done = False
-        trajectory: list[tuple[np.ndarray, ...]] = []
-        while not done:
-            a = agent.act(obs, eps, rng, info["present"])
-            obs2, r, done, info = env.step(a)
-            if dq.n_step == 1:
-                memory.add(obs, a, r, obs2, np.full(e, float(done), np.float32))
-            else:
-                trajectory.append((obs, a, r))
-            obs = obs2
-        if trajectory:
-            states = np.stack([s for s, _, _ in trajectory] + [obs])
-            memory.add(*n_step_transitions(states, np.stack([a for _, a, _ in trajectory]),
-                                           np.stack([r for _, _, r in trajectory]), dq.gamma, dq.n_step))
-        # per-episode semantics: every finished episode gets its update(s) and may trigger a target copy
-        for _ in range(e):
-            state.episode += 1
-            if memory.size >= max(dq.warmup_transitions, dq.batch_size):
-                if dq.lr_schedule != "constant":
-                    for group in agent.opt.param_groups:
-                        group["lr"] = learning_rate_at(state.episode, cfg.episodes, dq)
-                for _ in range(dq.updates_per_episode):
-                    loss = update(memory.sample(rng, dq.batch_size))
-                    if not math.isfinite(loss):
-                        raise NaNLossError(
-                            f"the TD loss became {loss} at episode {state.episode}",
-                            hint="the last good checkpoint was kept; lower --lr or check the reward scale")
-                    state.losses.append(loss)
-            if state.episode % dq.target_every == 0:
-                agent.sync_target()
+        roll_out_block(env, agent, source.draw(e), eps, rng, memory)
+        learn_from_block(agent, update, memory, state, e, cfg, rng)
         if state.episode >= next_val or state.episode >= cfg.episodes:
             record_validation(state, agent, validation_return(agent, val_env, val_frames))
             next_val = (state.episode // cfg.val_every + 1) * cfg.val_every
