@@ -363,25 +363,8 @@ def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress
                              fpath.name)
     t0 = time.perf_counter()
     n_bw = len(cfg.bandwidths_khz)
-    task = progress.add("evaluating", cfg.seeds * n_bw * len(methods))
     workers = eval_workers(cfg)
-    if workers == 1:
-        parts = [evaluate_seeds(cfg, root, methods, list(range(cfg.seeds)), progress, task)]
-    else:
-        import concurrent.futures as cf
-        import multiprocessing as mp
-
-        groups = [list(range(cfg.seeds))[i::workers] for i in range(workers)]
-        parts = []
-        from ..scale.workers import exit_with_parent
-
-        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                    initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
-            futures = [pool.submit(evaluate_seeds, cfg, str(root), methods, g) for g in groups]
-            for fut in futures:  # in seed order: the first seed's error is the one reported, whichever ends first
-                part = fut.result()
-                progress.advance(task, len(part.seeds) * n_bw * len(methods))
-                parts.append(part)
+    parts = evaluate_seed_groups(cfg, root, methods, workers, progress)
     per_seed = {m: {k: np.full((cfg.seeds, n_bw), np.nan) for k in METRICS} for m in methods}
     frame_matches: dict[tuple[str, int, int], list] = {}
     seed_reps: dict[tuple[str, str, int, int], np.ndarray] = {}
@@ -408,22 +391,8 @@ def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress
                                                  list(cfg.bandwidths_khz), cfg.seeds, trained, cfg.interval_ms)
     paired_s = time.perf_counter() - t_paired
     elapsed = time.perf_counter() - t0
-    summary: dict[str, Any] = {
-        "dataset": cfg.dataset, "bandwidths_khz": list(cfg.bandwidths_khz), "interval_ms": cfg.interval_ms,
-        "frames": n_frames, "scenes": int(len(np.unique(scene_of_frame))), "seeds": cfg.seeds,
-        "first_seed": cfg.first_seed, "split": cfg.split, "agent_weights": cfg.agent_weights,
-        "features_path": fpath.name, "bits_per_cell": cfg.channel.bits_per_cell, "methods": {},
-    }
-    for m in methods:
-        entry: dict[str, Any] = {}
-        for k in METRICS:
-            stats = [mean_ci95(per_seed[m][k][:, b]) for b in range(len(cfg.bandwidths_khz))]
-            entry[k] = [_num(s[0]) for s in stats]
-            entry[f"{k}_ci95"] = [_num(s[1]) for s in stats]
-        for k in AP_METRICS:  # the interval of the mean AP over what varies (scenes; and seeds if trained)
-            entry[f"{k}_interval"] = [[_num(iv.lo), _num(iv.hi)] for iv in scene_intervals[m][k]]
-        summary["methods"][m] = entry
-    summary["paired"] = paired
+    summary = eval_summary(cfg, methods, per_seed, paired, scene_intervals, n_frames,
+                           int(len(np.unique(scene_of_frame))), fpath.name)
     summary["cells_per_collaborator"] = int(features.h5["features/tau0"].shape[-1] ** 2)
     if ORACLE in methods:
         summary["oracle"] = {**to_plain(cfg.oracle), "exact": oracle_exact,
@@ -439,6 +408,53 @@ def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress
     features.close()
     return EvalResult(summary, per_seed, {"eval_s": elapsed, "paired_s": paired_s}, frame_matches=frame_matches,
                       scene_of_frame=scene_of_frame)
+
+
+def evaluate_seed_groups(cfg: EvalConfig, root: Path, methods: list[str], workers: int, progress) -> list:
+    """:func:`evaluate_seeds` of all ``cfg.seeds`` seeds: in this process, or split round-robin over ``workers``
+    spawned processes (the same results; the first seed's error is the one reported, whichever ends first)."""
+    n_bw = len(cfg.bandwidths_khz)
+    task = progress.add("evaluating", cfg.seeds * n_bw * len(methods))
+    if workers == 1:
+        return [evaluate_seeds(cfg, root, methods, list(range(cfg.seeds)), progress, task)]
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    from ..scale.workers import exit_with_parent
+
+    groups = [list(range(cfg.seeds))[i::workers] for i in range(workers)]
+    parts = []
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
+        futures = [pool.submit(evaluate_seeds, cfg, str(root), methods, g) for g in groups]
+        for fut in futures:  # in seed order
+            part = fut.result()
+            progress.advance(task, len(part.seeds) * n_bw * len(methods))
+            parts.append(part)
+    return parts
+
+
+def eval_summary(cfg: EvalConfig, methods: list[str], per_seed: dict, paired: dict, scene_intervals: dict,
+                 n_frames: int, scenes: int, features_name: str) -> dict[str, Any]:
+    """eval.json's body: the run's settings and, per method, each metric's mean and 95 % interval over seeds per
+    bandwidth and the AP interval over what varies; with the paired verdicts."""
+    summary: dict[str, Any] = {
+        "dataset": cfg.dataset, "bandwidths_khz": list(cfg.bandwidths_khz), "interval_ms": cfg.interval_ms,
+        "frames": n_frames, "scenes": scenes, "seeds": cfg.seeds,
+        "first_seed": cfg.first_seed, "split": cfg.split, "agent_weights": cfg.agent_weights,
+        "features_path": features_name, "bits_per_cell": cfg.channel.bits_per_cell, "methods": {},
+    }
+    for m in methods:
+        entry: dict[str, Any] = {}
+        for k in METRICS:
+            stats = [mean_ci95(per_seed[m][k][:, b]) for b in range(len(cfg.bandwidths_khz))]
+            entry[k] = [_num(s[0]) for s in stats]
+            entry[f"{k}_ci95"] = [_num(s[1]) for s in stats]
+        for k in AP_METRICS:  # the interval of the mean AP over what varies (scenes; and seeds if trained)
+            entry[f"{k}_interval"] = [[_num(iv.lo), _num(iv.hi)] for iv in scene_intervals[m][k]]
+        summary["methods"][m] = entry
+    summary["paired"] = paired
+    return summary
 
 
 def write_eval_outputs(summary: dict, d: DatasetDir) -> list[Path]:
