@@ -174,60 +174,82 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
         return _run_demo(cfg, cache_root, progress, on_stage, console)
 
 
+class _StageLog:
+    """The demo's stage records as they happen (``on_stage`` sees each), with a cached stage's earlier computed time."""
+
+    def __init__(self, d: DatasetDir, on_stage):
+        self.records: list[StageRecord] = []
+        self.on_stage = on_stage
+        self.previous: dict[str, dict] = {}
+        try:
+            self.previous = {s["stage"]: s for s in json.loads(d.result("demo").read_text())["stages"]}
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+
+    def emit(self, stage: str, seconds: float, status: str, detail: str = "") -> None:
+        prev = self.previous.get(stage)
+        computed = prev.get("computed_s") if status == "cached" and prev is not None else None
+        rec = StageRecord(stage, seconds, status, detail, computed)
+        self.records.append(rec)
+        if self.on_stage is not None:
+            self.on_stage(rec)
+
+    def record(self, stage: str, t0: float, status: str, detail: str = "") -> None:
+        self.emit(stage, time.perf_counter() - t0, status, detail)
+
+
 def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, console) -> list[StageRecord]:
     from ..config import preprocess_preset
     from ..data.preprocess import run_preprocess
     from ..io import write_json
     from ..perception.config import pretrain_preset
     from ..perception.pretrain import pretrained_is_current, run_pretrain
-    from ..rl.agents import agent_status
-    from ..rl.train_config import DEFAULT_EPISODES, build_train_config
-    from .case_study import CaseStudyConfig
-    from .evaluate import DEFAULT_METHODS, EvalConfig
-    from .evaluate_names import eval_suffix
-    from .observations import ObservationConfig
     from .report import write_report
 
     progress = progress or NullProgress()
     root = Path(cache_root)
     d = DatasetDir(root, cfg.dataset)
-    ddir = d.path
-    records: list[StageRecord] = []
+    log = _StageLog(d, on_stage)
     t_start = time.perf_counter()
-    previous = {}
-    try:
-        previous = {s["stage"]: s for s in json.loads(d.result("demo").read_text())["stages"]}
-    except (OSError, ValueError, KeyError, TypeError):
-        pass
-
-    def emit(stage: str, seconds: float, status: str, detail: str = "") -> None:
-        computed = previous[stage].get("computed_s") if status == "cached" and stage in previous else None
-        rec = StageRecord(stage, seconds, status, detail, computed)
-        records.append(rec)
-        if on_stage is not None:
-            on_stage(rec)
-
-    def record(stage: str, t0: float, status: str, detail: str = "") -> None:
-        emit(stage, time.perf_counter() - t0, status, detail)
 
     # 1. preprocess
     t0 = time.perf_counter()
     pre = run_preprocess(preprocess_preset(cfg.preset), root, progress=progress)
-    record("preprocess", t0, "cached" if pre.reused else "ran", f"{pre.summary['frames_total']} frames")
+    log.record("preprocess", t0, "cached" if pre.reused else "ran", f"{pre.summary['frames_total']} frames")
 
     # 2. pretrain
     t0 = time.perf_counter()
     pcfg = pretrain_preset(cfg.preset)
     pcfg.cache_root = str(root)
     if pretrained_is_current(pcfg):
-        record("pretrain", t0, "cached")
+        log.record("pretrain", t0, "cached")
     else:
         res = run_pretrain(pcfg, console=console, progress=console is not None)
-        record("pretrain", t0, "ran", f"AP@0.7 full {res.ap['ap70'].get('full_collab', float('nan')):.3f}")
-    features = d.features()
+        log.record("pretrain", t0, "ran", f"AP@0.7 full {res.ap['ap70'].get('full_collab', float('nan')):.3f}")
 
-    # 3. train both agents, K seeds each (the longest first), and Table I beside them (it needs only the features)
     workers = _jobs(cfg)
+    inputs = _train_stage(cfg, root, d, log, progress, workers)  # 3. both agents, K seeds each, and Table I
+    _eval_stage(cfg, root, d, log, progress, workers, inputs)  # 4. the grid, 5. short intervals, 6. case study
+
+    # 8. report (always: it only reads)
+    write_json(d.result("demo"), _demo_summary(cfg, log.records, time.perf_counter() - t_start, workers))
+    t0 = time.perf_counter()
+    with d.lock("report", d.path / "report.md"):
+        md, page = write_report(d.path)
+        log.record("report", t0, "ran", md.name)
+        write_json(d.result("demo"), _demo_summary(cfg, log.records, time.perf_counter() - t_start, workers))
+        write_report(d.path)  # once more, so the report's stage table has the report's own line
+    return log.records
+
+
+def _train_stage(cfg: DemoConfig, root: Path, d: DatasetDir, log: _StageLog, progress, workers: int) -> list[Path]:
+    """Train both agents, K seeds each (the longest first), and Table I beside them (it needs only the features),
+    ``workers`` at a time; returns what the evaluations depend on (the features and every agent's checkpoint)."""
+    from ..rl.agents import agent_status
+    from ..rl.train_config import DEFAULT_EPISODES, build_train_config
+    from .observations import ObservationConfig
+
+    features = d.features()
     checkpoints, pending, states = [], [], {}
     for reward in ("label-free", "label"):
         for seed in range(cfg.seeds):
@@ -252,7 +274,7 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
         five_frames = DatasetDir(root, five.dataset).frames if five is not None else None
         if _newer(out, [features] + ([five_frames] if five_frames is not None else [])) and \
                 (five_frames is None or five_frames.is_file()):
-            record(stage, time.perf_counter(), "cached")
+            log.record(stage, time.perf_counter(), "cached")
         else:
             table_jobs.append(stage)
             pending.append((stage, _observations_job, (ocfg, root, five)))
@@ -260,12 +282,21 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
     for name, (status, tcfg) in states.items():
         why = {"stale": ", retrained: the features changed since it was trained",
                "partial": ", resumed"}.get(status, "") if name in done else ""
-        emit(name, done.get(name, 0.0), "ran" if name in done else "cached", f"{tcfg.train.episodes} episodes{why}")
+        log.emit(name, done.get(name, 0.0), "ran" if name in done else "cached",
+                 f"{tcfg.train.episodes} episodes{why}")
     for stage in table_jobs:
-        emit(stage, done[stage], "ran")
-    inputs = [features, *checkpoints]
+        log.emit(stage, done[stage], "ran")
+    return [features, *checkpoints]
 
-    # 4. eval over the regime grid, 5. short intervals, 6. the case study (``jobs`` at a time)
+
+def _eval_stage(cfg: DemoConfig, root: Path, d: DatasetDir, log: _StageLog, progress, workers: int,
+                inputs: list[Path]) -> None:
+    """The evaluation over the regime grid, at the short sensor intervals, and the case study (``workers`` at a
+    time, the 200 ms grid first); each skipped while its results are newer than ``inputs``."""
+    from .case_study import CaseStudyConfig
+    from .evaluate import DEFAULT_METHODS, EvalConfig
+    from .evaluate_names import eval_suffix
+
     pending = []
     for interval in [200.0, *cfg.intervals_ms]:
         suffix = eval_suffix(interval)
@@ -281,27 +312,16 @@ def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, conso
                               workers=1)  # the evaluations themselves run side by side
             pending.append((f"eval {interval:g} ms", _eval_job, (ecfg, root)))
         else:
-            record(f"eval {interval:g} ms", time.perf_counter(), "cached")
+            log.record(f"eval {interval:g} ms", time.perf_counter(), "cached")
     case_out = d.result("case_study")
     if _newer(case_out, inputs):
-        record("case study", time.perf_counter(), "cached")
+        log.record("case study", time.perf_counter(), "cached")
     else:
         pending.append(("case study", _case_job, (CaseStudyConfig(dataset=cfg.dataset), root)))
     pending.sort(key=lambda j: j[0] != "eval 200 ms")  # the longest first
     done = _run_jobs(pending, workers, progress, f"evaluating {len(pending)} setting(s), {workers} at a time")
     for name, seconds in done.items():
-        emit(name, seconds, "ran")
-
-    # 8. report (always: it only reads)
-    write_json(d.result("demo"), _demo_summary(cfg, records, time.perf_counter() - t_start, workers))
-    t0 = time.perf_counter()
-    with d.lock("report", ddir / "report.md"):
-        md, page = write_report(ddir)
-        record("report", t0, "ran", md.name)
-        write_json(d.result("demo"), _demo_summary(cfg, records, time.perf_counter() - t_start,
-                                                                 workers))
-        write_report(ddir)  # once more, so the report's stage table has the report's own line
-    return records
+        log.emit(name, seconds, "ran")
 
 
 def _demo_summary(cfg: DemoConfig, records: list[StageRecord], wall_s: float, workers: int) -> dict[str, Any]:
