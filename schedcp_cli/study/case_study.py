@@ -310,8 +310,6 @@ def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", pr
     """Replay one frame for every method on one channel draw (nothing is written); returns the per-slot series and
     the detections."""
     from ..config import validate_name
-    from ..io import cache_relative
-    from ..perception.ap import evaluate_ap
     from ..scheduling.data import load_scheduling_data
     from ..scheduling.env import EnvConfig, SchedulingEnv, validate_interval
     from ..scheduling.rollout import bound_result, rollout
@@ -323,7 +321,6 @@ def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", pr
     validate_name(cfg.dataset, "--dataset")
     validate_bandwidth(cfg.channel, cfg.bandwidth_khz)
     validate_interval(cfg.channel, cfg.interval_ms)
-    slot = cfg.channel.slot_ms
     if not (0.0 < cfg.score_threshold < 1.0):
         raise SchedcpError(f"--score-threshold {cfg.score_threshold:g}: must be in (0, 1)")
     src = occlusion_scene_source(cfg, root, progress) if cfg.frame is None else dataset_frame_source(cfg, root)
@@ -344,20 +341,7 @@ def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", pr
     env = SchedulingEnv(data, EnvConfig(interval_ms=cfg.interval_ms, bandwidth_khz=cfg.bandwidth_khz, seed=cfg.seed,
                                         channel=cfg.channel))
     n = data.num_collaborators
-    fd = frames.frame(src.frame)
-    gt, ignore = features.gt(src.row)
-    inside = (np.abs(fd.boxes[:, 0]) < frames.bev_range_m) & (np.abs(fd.boxes[:, 1]) < frames.bev_range_m)
-    num_points = fd.box_num_points[inside]
-    if len(num_points) != len(gt):
-        raise CacheError(f"{features.path}: GT of frame {src.frame} does not match {frames.path}",
-                         hint="rerun `schedcp pretrain`")
-    min_points = int(json.loads(frames.attrs["config"]).get("min_points_visible", 5))
-    hidden = hidden_vehicles(num_points, ignore, fd.box_agent[inside], min_points)
-    with frames:
-        instances = frames.read("boxes/instance", slice(frames.box_offsets[src.frame],
-                                                        frames.box_offsets[src.frame + 1]))
-    instances = [i.decode() if isinstance(i, bytes) else str(i) for i in np.asarray(instances)[inside]]
-    hidden_names = [src.names.get(instances[i], f"vehicle {int(i)}") for i in hidden]
+    fd, gt, ignore, num_points, min_points, hidden, hidden_names = _case_frame(frames, features, src)
     present = data.present[0]
 
     rows_by_frame = {int(data.frame_ids[0]): src.row}
@@ -374,39 +358,31 @@ def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", pr
                 rates_all, csi_all = res.rates_all[0], res.csi_rates_all[0]
             elif not np.allclose(rates_all, res.rates_all[0]):  # paired draws: a broken pairing must not pass
                 raise SchedcpError(f"method '{m}' saw another channel draw than the first method")
-        dec = decode_final(features, rows_by_frame, data.frame_ids, res.masks)
-        det = dec.detections[0]
-        ap = evaluate_ap([det], [gt], [ignore], (0.5, 0.7))
-        found = recovered_by(det.boxes, det.scores, gt, hidden, cfg.score_threshold, cfg.iou_threshold)
-        found_at = {f"{th:g}": int(recovered_by(det.boxes, det.scores, gt, hidden, th, cfg.iou_threshold).sum())
-                    for th in FOUND_THRESHOLDS}
-        mask = res.masks[0].astype(np.int64)
-        cells = {src.labels[j + 1]: int(((mask >> j) & 1).sum()) for j in range(n)}
-        entry: dict[str, Any] = {
-            "ap50": _num(ap[0.5]), "ap70": _num(ap[0.7]), "loss_det": _num(float(res.loss_det[0])),
-            "utility": _num(float(res.utility[0])), "cells_received": cells,
-            "hidden_recovered": [hidden_names[k] for k in np.flatnonzero(found)],
-            "hidden_recovered_count": int(found.sum()), "hidden_total": int(len(hidden)),
-            "hidden_recovered_at_score": found_at,
-            "detections": [[round(float(v), 3) for v in b] + [round(float(s), 4)]
-                           for b, s in zip(det.boxes, det.scores, strict=True) if s >= cfg.score_threshold],
-        }
-        if m not in REFERENCE:
-            acts = res.actions[0].astype(int)
-            rem = res.remaining[0]
-            entry.update(
-                actions=acts.tolist(), scheduled=[src.labels[a + 1] for a in acts],
-                rate_mbps=_num(float(np.nanmean(res.rates_mbps[0]))),
-                slot_rate_mbps=[_num(float(v)) for v in res.rates_mbps[0]],
-                remaining_confidence=np.round(rem, 4).tolist(),
-                slots_per_collaborator={src.labels[j + 1]: int((acts == j).sum()) for j in range(n)},
-                first_scheduled=src.labels[acts[0] + 1],
-                reading=schedule_reading(acts, rates_all, rem, present),
-                phases=decision_phases(acts, rates_all, rem, present, src.labels[1:]),
-            )
+        det = decode_final(features, rows_by_frame, data.frame_ids, res.masks).detections[0]
+        entry = _method_entry(m, res, det, gt, ignore, hidden, hidden_names, cfg, src, rates_all, present, n)
         out_methods[m] = entry
         progress.advance(task, 1, method=m)
 
+    summary = _case_summary(cfg, root, src, frames, features, env, data, gt, hidden, hidden_names, num_points,
+                            min_points, rates_all, csi_all, out_methods)
+    scene = {"points": fd.points, "pose": fd.pose, "present": fd.present, "gt": gt, "ignore": ignore,
+             "hidden": hidden, "hidden_names": hidden_names, "labels": src.labels, "world_map": src.world_map,
+             "ego_global_pose": _ego_global_pose(frames, src.frame), "range_m": float(frames.bev_range_m)}
+    features.close()
+    frames.close()
+    return CaseStudyResult(summary, scene)
+
+
+def _case_summary(cfg: CaseStudyConfig, root: Path, src, frames, features, env, data, gt: np.ndarray,
+                  hidden: np.ndarray, hidden_names: list[str], num_points: np.ndarray, min_points: int, rates_all,
+                  csi_all, out_methods: dict[str, Any]) -> dict[str, Any]:
+    """case_study.json: the source, the settings, the channel of the draw, the hidden vehicles (who sees them) and
+    every method's record."""
+    from ..io import cache_relative
+
+    n = data.num_collaborators
+    present = data.present[0]
+    slot = cfg.channel.slot_ms
     seen_by = {hidden_names[k]: [src.labels[a] for a in range(1, n + 1) if num_points[i, a] >= min_points]
                for k, i in enumerate(hidden)}
     summary: dict[str, Any] = {
@@ -427,12 +403,64 @@ def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", pr
                    for k, i in enumerate(hidden)],
         "methods": out_methods,
     }
-    scene = {"points": fd.points, "pose": fd.pose, "present": fd.present, "gt": gt, "ignore": ignore,
-             "hidden": hidden, "hidden_names": hidden_names, "labels": src.labels, "world_map": src.world_map,
-             "ego_global_pose": _ego_global_pose(frames, src.frame), "range_m": float(frames.bev_range_m)}
-    features.close()
-    frames.close()
-    return CaseStudyResult(summary, scene)
+    return summary
+
+
+def _method_entry(m: str, res, det, gt: np.ndarray, ignore: np.ndarray, hidden: np.ndarray, hidden_names: list[str],
+                  cfg: CaseStudyConfig, src, rates_all, present: np.ndarray, n: int) -> dict[str, Any]:
+    """One method's case-study record: AP, L_det, utility, cells received per collaborator, the hidden vehicles it
+    recovered, its detections, and for a scheduler its slot-by-slot schedule and how to read it."""
+    from ..perception.ap import evaluate_ap
+
+    ap = evaluate_ap([det], [gt], [ignore], (0.5, 0.7))
+    found = recovered_by(det.boxes, det.scores, gt, hidden, cfg.score_threshold, cfg.iou_threshold)
+    found_at = {f"{th:g}": int(recovered_by(det.boxes, det.scores, gt, hidden, th, cfg.iou_threshold).sum())
+                for th in FOUND_THRESHOLDS}
+    mask = res.masks[0].astype(np.int64)
+    cells = {src.labels[j + 1]: int(((mask >> j) & 1).sum()) for j in range(n)}
+    entry: dict[str, Any] = {
+        "ap50": _num(ap[0.5]), "ap70": _num(ap[0.7]), "loss_det": _num(float(res.loss_det[0])),
+        "utility": _num(float(res.utility[0])), "cells_received": cells,
+        "hidden_recovered": [hidden_names[k] for k in np.flatnonzero(found)],
+        "hidden_recovered_count": int(found.sum()), "hidden_total": int(len(hidden)),
+        "hidden_recovered_at_score": found_at,
+        "detections": [[round(float(v), 3) for v in b] + [round(float(s), 4)]
+                       for b, s in zip(det.boxes, det.scores, strict=True) if s >= cfg.score_threshold],
+    }
+    if m not in REFERENCE:
+        acts = res.actions[0].astype(int)
+        rem = res.remaining[0]
+        entry.update(
+            actions=acts.tolist(), scheduled=[src.labels[a + 1] for a in acts],
+            rate_mbps=_num(float(np.nanmean(res.rates_mbps[0]))),
+            slot_rate_mbps=[_num(float(v)) for v in res.rates_mbps[0]],
+            remaining_confidence=np.round(rem, 4).tolist(),
+            slots_per_collaborator={src.labels[j + 1]: int((acts == j).sum()) for j in range(n)},
+            first_scheduled=src.labels[acts[0] + 1],
+            reading=schedule_reading(acts, rates_all, rem, present),
+            phases=decision_phases(acts, rates_all, rem, present, src.labels[1:]),
+        )
+    return entry
+
+
+def _case_frame(frames, features, src) -> tuple:
+    """The case frame, its GT and ignore flags, each GT box's LiDAR points per agent, the visibility threshold, the
+    vehicles the ego cannot see (indices and names)."""
+    fd = frames.frame(src.frame)
+    gt, ignore = features.gt(src.row)
+    inside = (np.abs(fd.boxes[:, 0]) < frames.bev_range_m) & (np.abs(fd.boxes[:, 1]) < frames.bev_range_m)
+    num_points = fd.box_num_points[inside]
+    if len(num_points) != len(gt):
+        raise CacheError(f"{features.path}: GT of frame {src.frame} does not match {frames.path}",
+                         hint="rerun `schedcp pretrain`")
+    min_points = int(json.loads(frames.attrs["config"]).get("min_points_visible", 5))
+    hidden = hidden_vehicles(num_points, ignore, fd.box_agent[inside], min_points)
+    with frames:
+        instances = frames.read("boxes/instance", slice(frames.box_offsets[src.frame],
+                                                        frames.box_offsets[src.frame + 1]))
+    instances = [i.decode() if isinstance(i, bytes) else str(i) for i in np.asarray(instances)[inside]]
+    hidden_names = [src.names.get(instances[i], f"vehicle {int(i)}") for i in hidden]
+    return fd, gt, ignore, num_points, min_points, hidden, hidden_names
 
 
 def _ego_global_pose(frames, frame: int) -> np.ndarray:
