@@ -193,15 +193,7 @@ def build_report(ddir: Path) -> Report:
     r.p("Every number below was measured by this toolkit on this dataset; the paper's numbers (V2X-Sim, DiscoNet) "
         "are given beside ours where the paper states them. Reproduction is *in kind*: our world, detector and "
         "channel differ from the paper's, so trends are comparable, absolute values are not.")
-    with _reading(res / "demo.json"):
-        if demo:
-            r.p(f"`schedcp demo` ({demo.get('seeds')} training seeds, {demo.get('jobs', 1)} job(s) at a time): seconds "
-                "per stage in the last run, and what computing each stage took when it last ran.")
-            r.table(["stage", "status", "seconds (last run)", "seconds to compute"],
-                    [[s["stage"], s["status"], _f(s["seconds"], 1), _f(s.get("computed_s"), 1)]
-                     for s in demo.get("stages", [])]
-                    + [["total (wall clock of the last run; sum over stages)", "", _f(demo.get("total_s"), 1),
-                        _f(demo.get("computed_total_s"), 1)]])
+    _demo_section(r, res, demo)
 
     # ---- verdicts first
     with _reading(res / "eval.json", res / "claims.json"):
@@ -211,44 +203,9 @@ def build_report(ddir: Path) -> Report:
         else:
             _verdict_section(r, ddir, ev)
 
-    # ---- setup
-    with _reading(res / "preprocess.json", res / "pretrain.json"):
-        r.h(2, "Data and detector")
-        if pre:
-            fr = pre.get("frames", {})
-            r.p(f"Frames: train {fr.get('train', '-')}, val {fr.get('val', '-')}, test {fr.get('test', '-')}; "
-                f"collaborators {max(len(pre.get('agents') or []) - 1, 0) or '-'}; "
-                f"GT vehicles hidden from the ego: {_f(pre.get('ego_occluded_fraction'))} of those visible to someone, "
-                f"of which a collaborator sees {_f(pre.get('collaborator_recovered_fraction'))}.")
-        else:
-            r.p("Not run yet: `schedcp preprocess`.")
-        if pt and stale_pretrain:
-            r.p("**Stale:** `results/pretrain.json` describes another detector than `detector/detector.pt` (a pretrain "
-                "stopped before it finished?); its AP is not shown. Rerun `schedcp pretrain`.")
-        elif pt:
-            rows = [[k, _f(pt["ap50"].get(k)), _f(pt["ap70"].get(k))] for k in pt.get("ap50", {})]
-            r.table(["reception", "AP@0.5", "AP@0.7"], rows)
-        else:
-            r.p("Not run yet: `schedcp pretrain`.")
+    _setup_section(r, res, pre, pt, stale_pretrain)
 
-    # ---- Fig. 6
-    with _reading(ddir / "agents"):
-        r.h(2, "Convergence (Fig. 6)")
-        agents = sorted(p for p in (ddir / "agents").glob("*") if p.is_dir()) if (ddir / "agents").is_dir() else []
-        if agents:
-            rows = []
-            for a in agents:
-                curves = [_load(c) for c in sorted(a.glob("seed_*/curve.json"))]
-                curves = [c for c in curves if c and c.get("val_return")]
-                if not curves:
-                    continue
-                finals = [c["val_return"][-1] for c in curves]
-                rows.append([a.name, curves[0].get("reward", "-"), str(len(curves)), str(curves[0]["episodes"][-1]),
-                             f"{sum(finals) / len(finals):.3f}"])
-                r.img(a / "figures" / "return_curve.png", f"Fig. 6: validation return of {a.name} every 100 episodes")
-            r.table(["agent", "reward", "seeds", "episodes", "final validation return (mean)"], rows)
-        else:
-            r.p("Not run yet: `schedcp train --reward label-free` and `--reward label`.")
+    _convergence_section(r, ddir)
 
     # ---- Fig. 7-9, Table IV
     with _reading(res / "eval.json", res / "claims.json"):
@@ -292,6 +249,62 @@ def build_report(ddir: Path) -> Report:
         else:
             r.p("Not run yet: `schedcp case-study`.")
     return r
+
+
+def _demo_section(r: Report, res: Path, demo: dict | None) -> None:
+    """The demo's stage table: seconds per stage in the last run and what computing each took."""
+    with _reading(res / "demo.json"):
+        if demo:
+            r.p(f"`schedcp demo` ({demo.get('seeds')} training seeds, {demo.get('jobs', 1)} job(s) at a time): seconds "
+                "per stage in the last run, and what computing each stage took when it last ran.")
+            r.table(["stage", "status", "seconds (last run)", "seconds to compute"],
+                    [[s["stage"], s["status"], _f(s["seconds"], 1), _f(s.get("computed_s"), 1)]
+                     for s in demo.get("stages", [])]
+                    + [["total (wall clock of the last run; sum over stages)", "", _f(demo.get("total_s"), 1),
+                        _f(demo.get("computed_total_s"), 1)]])
+
+
+def _setup_section(r: Report, res: Path, pre: dict | None, pt: dict | None, stale_pretrain: bool) -> None:
+    """Data and detector: the frames per split, the occlusion statistics, the detector's AP per reception mode."""
+    with _reading(res / "preprocess.json", res / "pretrain.json"):
+        r.h(2, "Data and detector")
+        if pre:
+            fr = pre.get("frames", {})
+            r.p(f"Frames: train {fr.get('train', '-')}, val {fr.get('val', '-')}, test {fr.get('test', '-')}; "
+                f"collaborators {max(len(pre.get('agents') or []) - 1, 0) or '-'}; "
+                f"GT vehicles hidden from the ego: {_f(pre.get('ego_occluded_fraction'))} of those visible to someone, "
+                f"of which a collaborator sees {_f(pre.get('collaborator_recovered_fraction'))}.")
+        else:
+            r.p("Not run yet: `schedcp preprocess`.")
+        if pt and stale_pretrain:
+            r.p("**Stale:** `results/pretrain.json` describes another detector than `detector/detector.pt` (a pretrain "
+                "stopped before it finished?); its AP is not shown. Rerun `schedcp pretrain`.")
+        elif pt:
+            rows = [[k, _f(pt["ap50"].get(k)), _f(pt["ap70"].get(k))] for k in pt.get("ap50", {})]
+            r.table(["reception", "AP@0.5", "AP@0.7"], rows)
+        else:
+            r.p("Not run yet: `schedcp pretrain`.")
+
+
+def _convergence_section(r: Report, ddir: Path) -> None:
+    """Fig. 6: each agent's validation curve and its final validation return over seeds."""
+    with _reading(ddir / "agents"):
+        r.h(2, "Convergence (Fig. 6)")
+        agents = sorted(p for p in (ddir / "agents").glob("*") if p.is_dir()) if (ddir / "agents").is_dir() else []
+        if agents:
+            rows = []
+            for a in agents:
+                curves = [_load(c) for c in sorted(a.glob("seed_*/curve.json"))]
+                curves = [c for c in curves if c and c.get("val_return")]
+                if not curves:
+                    continue
+                finals = [c["val_return"][-1] for c in curves]
+                rows.append([a.name, curves[0].get("reward", "-"), str(len(curves)), str(curves[0]["episodes"][-1]),
+                             f"{sum(finals) / len(finals):.3f}"])
+                r.img(a / "figures" / "return_curve.png", f"Fig. 6: validation return of {a.name} every 100 episodes")
+            r.table(["agent", "reward", "seeds", "episodes", "final validation return (mean)"], rows)
+        else:
+            r.p("Not run yet: `schedcp train --reward label-free` and `--reward label`.")
 
 
 def _stale_features(ddir: Path, record: dict | None) -> str | None:
