@@ -61,48 +61,9 @@ def buildings_to_boxes(buildings) -> np.ndarray:
                      b[:, 3] - b[:, 1], b[:, 2] - b[:, 0], b[:, 4], np.zeros(len(b))], axis=1)
 
 
-def cast_lidar(sensor_origin, sensor_yaw: float, boxes, buildings, cfg: LidarConfig, rng: np.random.Generator,
-               exclude=(), *, road_half_width=None, box_reflectivity=None,
-               return_hits: bool = False):
-    """Cast one full LiDAR scan and return its points in the sensor frame.
-
-    Parameters
-    ----------
-    sensor_origin: (3,) sensor position in the global frame (z = mounting height above the ground plane z = 0).
-    sensor_yaw: heading of the sensor (= its agent's body yaw) in the global frame, radians; no pitch or roll.
-    boxes: (M, 7) oriented boxes ``cx, cy, cz, w, l, h, yaw`` in the global frame (length ``l`` along the heading).
-    buildings: (Nb, 5) axis-aligned buildings ``xmin, ymin, xmax, ymax, height`` standing on the ground.
-    cfg: the scan pattern, range, noise and dropout.
-    rng: source of the range noise and dropout (the geometry itself is deterministic).
-    exclude: indices into ``boxes`` the rays pass through (the agent's own vehicle).
-    road_half_width: for the intensity of ground returns: ``(hx, hy)`` (or one number for both) makes the ground with
-        |x| <= hx or |y| <= hy asphalt (the two crossing roads), the rest pavement; None: all asphalt.
-    box_reflectivity: optional (M,) reflectivity per box (default ``REFLECTIVITY_VEHICLE``).
-    return_hits: also return, per point, what it hit: -1 ground, m for ``boxes[m]``, M + j for ``buildings[j]``.
-
-    Returns
-    -------
-    (P, 5) float32 ``x, y, z, intensity, ring`` in the sensor frame (intensity in [0, 1], ring = beam index), and the
-    (P,) int hit codes when ``return_hits``.
-    """
-    origin = np.asarray(sensor_origin, dtype=np.float64).reshape(3)
-    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
-    n_boxes = len(boxes)
-    bld = buildings_to_boxes(buildings)
-    allb = np.concatenate([boxes, bld], axis=0)
-    refl = np.concatenate([
-        np.full(n_boxes, REFLECTIVITY_VEHICLE) if box_reflectivity is None
-        else np.asarray(box_reflectivity, dtype=np.float64).reshape(n_boxes),
-        np.full(len(bld), REFLECTIVITY_BUILDING)])
-
-    pattern = beam_pattern(cfg)
-    elev, az_s = pattern.elevation, pattern.azimuth
-    n_beam, n_az = len(elev), len(az_s)
-    cos_e, sin_e = np.cos(elev), np.sin(elev)
-    az_g = az_s + sensor_yaw  # global azimuths
-    rmax = float(cfg.max_range_m)
-
-    # ---- candidate boxes: not excluded, footprint within range of the sensor --------------------------------------
+def boxes_in_range(allb: np.ndarray, origin: np.ndarray, exclude, n_boxes: int, rmax: float) -> np.ndarray:
+    """Indices of the boxes and buildings a ray can hit: not excluded (the agent's own vehicle), footprint within
+    ``rmax`` of the sensor."""
     keep = np.ones(len(allb), dtype=bool)
     ex = np.asarray(list(exclude), dtype=np.int64)
     if ex.size:
@@ -110,9 +71,16 @@ def cast_lidar(sensor_origin, sensor_yaw: float, boxes, buildings, cfg: LidarCon
     if len(allb):
         centre_dist = np.hypot(allb[:, 0] - origin[0], allb[:, 1] - origin[1])
         keep &= centre_dist - 0.5 * np.hypot(allb[:, 3], allb[:, 4]) < rmax
-    cand = np.nonzero(keep)[0]
+    return np.nonzero(keep)[0]
 
-    # ---- per (box, azimuth): horizontal entry / exit distance (2-D slab test in the box frame) --------------------
+
+def nearest_object_hits(allb: np.ndarray, cand: np.ndarray, origin: np.ndarray, az_g: np.ndarray, elev: np.ndarray,
+                        rmax: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per (azimuth, beam): the distance to the nearest box or building the ray enters (inf: none), the cosine of its
+    incidence on the entered face, and which box (index into ``allb``; -2: none). A 2-D slab test per (box, azimuth)
+    in the box frame, then the vertical slab per beam; ``cand``: the boxes within range."""
+    n_az, n_beam = len(az_g), len(elev)
+    cos_e, sin_e = np.cos(elev), np.sin(elev)
     t_obj = np.full((n_az, n_beam), np.inf)
     cos_obj = np.zeros((n_az, n_beam))
     hit_obj = np.full((n_az, n_beam), -2, dtype=np.int64)
@@ -163,6 +131,73 @@ def cast_lidar(sensor_origin, sensor_yaw: float, boxes, buildings, cfg: LidarCon
             top_face = tz_near[k_idx[pw], bw] >= t_h_in[pw, bw]
             cos_obj[a_idx[pw], bw] = np.where(top_face, np.abs(sin_e[bw]), cos_h[k_idx[pw], a_idx[pw]] * cos_e[bw])
             hit_obj[a_idx[pw], bw] = cand[k_idx[pw]]
+    return t_obj, cos_obj, hit_obj
+
+
+def return_intensity(hit: np.ndarray, r_true: np.ndarray, ce: np.ndarray, az_k: np.ndarray, cos_inc: np.ndarray,
+                     refl: np.ndarray, origin: np.ndarray, sensor_yaw: float, road_half_width) -> np.ndarray:
+    """Each return's intensity in [0, 1]: the surface's reflectivity (asphalt on the crossing roads, pavement off
+    them, the box's own) x (0.2 + 0.8 cos incidence) x atmospheric attenuation over the true range."""
+    surf = np.empty(len(hit))
+    is_gnd = hit == HIT_GROUND
+    if road_half_width is None:
+        surf[is_gnd] = REFLECTIVITY_ROAD
+    else:
+        gx = origin[0] + r_true[is_gnd] * ce[is_gnd] * np.cos(az_k[is_gnd] + sensor_yaw)
+        gy = origin[1] + r_true[is_gnd] * ce[is_gnd] * np.sin(az_k[is_gnd] + sensor_yaw)
+        hx, hy = np.broadcast_to(np.asarray(road_half_width, dtype=np.float64), (2,))
+        on_road = (np.abs(gx) <= hx) | (np.abs(gy) <= hy)
+        surf[is_gnd] = np.where(on_road, REFLECTIVITY_ROAD, REFLECTIVITY_PAVEMENT)
+    surf[~is_gnd] = refl[hit[~is_gnd]]
+    return np.clip(surf * (0.2 + 0.8 * cos_inc) * np.exp(-ATTENUATION_PER_M * r_true), 0.0, 1.0)
+
+
+def cast_lidar(sensor_origin, sensor_yaw: float, boxes, buildings, cfg: LidarConfig, rng: np.random.Generator,
+               exclude=(), *, road_half_width=None, box_reflectivity=None,
+               return_hits: bool = False):
+    """Cast one full LiDAR scan and return its points in the sensor frame.
+
+    Parameters
+    ----------
+    sensor_origin: (3,) sensor position in the global frame (z = mounting height above the ground plane z = 0).
+    sensor_yaw: heading of the sensor (= its agent's body yaw) in the global frame, radians; no pitch or roll.
+    boxes: (M, 7) oriented boxes ``cx, cy, cz, w, l, h, yaw`` in the global frame (length ``l`` along the heading).
+    buildings: (Nb, 5) axis-aligned buildings ``xmin, ymin, xmax, ymax, height`` standing on the ground.
+    cfg: the scan pattern, range, noise and dropout.
+    rng: source of the range noise and dropout (the geometry itself is deterministic).
+    exclude: indices into ``boxes`` the rays pass through (the agent's own vehicle).
+    road_half_width: for the intensity of ground returns: ``(hx, hy)`` (or one number for both) makes the ground with
+        |x| <= hx or |y| <= hy asphalt (the two crossing roads), the rest pavement; None: all asphalt.
+    box_reflectivity: optional (M,) reflectivity per box (default ``REFLECTIVITY_VEHICLE``).
+    return_hits: also return, per point, what it hit: -1 ground, m for ``boxes[m]``, M + j for ``buildings[j]``.
+
+    Returns
+    -------
+    (P, 5) float32 ``x, y, z, intensity, ring`` in the sensor frame (intensity in [0, 1], ring = beam index), and the
+    (P,) int hit codes when ``return_hits``.
+    """
+    origin = np.asarray(sensor_origin, dtype=np.float64).reshape(3)
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    n_boxes = len(boxes)
+    bld = buildings_to_boxes(buildings)
+    allb = np.concatenate([boxes, bld], axis=0)
+    refl = np.concatenate([
+        np.full(n_boxes, REFLECTIVITY_VEHICLE) if box_reflectivity is None
+        else np.asarray(box_reflectivity, dtype=np.float64).reshape(n_boxes),
+        np.full(len(bld), REFLECTIVITY_BUILDING)])
+
+    pattern = beam_pattern(cfg)
+    elev, az_s = pattern.elevation, pattern.azimuth
+    n_beam, n_az = len(elev), len(az_s)
+    sin_e = np.sin(elev)
+    az_g = az_s + sensor_yaw  # global azimuths
+    rmax = float(cfg.max_range_m)
+
+    # ---- candidate boxes: not excluded, footprint within range of the sensor --------------------------------------
+    cand = boxes_in_range(allb, origin, exclude, n_boxes, rmax)
+
+    # ---- per (box, azimuth): horizontal entry / exit distance (2-D slab test in the box frame) --------------------
+    t_obj, cos_obj, hit_obj = nearest_object_hits(allb, cand, origin, az_g, elev, rmax)
 
     # ---- ground plane z = 0 ---------------------------------------------------------------------------------------
     with np.errstate(divide="ignore"):
@@ -192,19 +227,7 @@ def cast_lidar(sensor_origin, sensor_yaw: float, boxes, buildings, cfg: LidarCon
     y = r * ce * np.sin(az_k)
     z = r * se_k
 
-    # ---- intensity: reflectivity x incidence x atmospheric attenuation -------------------------------------------
-    surf = np.empty(idx.size)
-    is_gnd = hit == HIT_GROUND
-    if road_half_width is None:
-        surf[is_gnd] = REFLECTIVITY_ROAD
-    else:
-        gx = origin[0] + r_true[is_gnd] * ce[is_gnd] * np.cos(az_k[is_gnd] + sensor_yaw)
-        gy = origin[1] + r_true[is_gnd] * ce[is_gnd] * np.sin(az_k[is_gnd] + sensor_yaw)
-        hx, hy = np.broadcast_to(np.asarray(road_half_width, dtype=np.float64), (2,))
-        on_road = (np.abs(gx) <= hx) | (np.abs(gy) <= hy)
-        surf[is_gnd] = np.where(on_road, REFLECTIVITY_ROAD, REFLECTIVITY_PAVEMENT)
-    surf[~is_gnd] = refl[hit[~is_gnd]]
-    intensity = np.clip(surf * (0.2 + 0.8 * cos_inc[idx]) * np.exp(-ATTENUATION_PER_M * r_true), 0.0, 1.0)
+    intensity = return_intensity(hit, r_true, ce, az_k, cos_inc[idx], refl, origin, sensor_yaw, road_half_width)
 
     pts = np.stack([x, y, z, intensity, ring_k.astype(np.float64)], axis=1).astype(np.float32)
     if return_hits:
