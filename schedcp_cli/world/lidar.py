@@ -61,6 +61,13 @@ def buildings_to_boxes(buildings) -> np.ndarray:
                      b[:, 3] - b[:, 1], b[:, 2] - b[:, 0], b[:, 4], np.zeros(len(b))], axis=1)
 
 
+def ground_distance(height: float, sin_e: np.ndarray) -> np.ndarray:
+    """Per beam, the distance along the ray to the ground plane z = 0 from ``height`` (inf for beams at or above
+    the horizon)."""
+    with np.errstate(divide="ignore"):
+        return np.where(sin_e < 0, height / -np.where(sin_e < 0, sin_e, -1.0), np.inf)
+
+
 def boxes_in_range(allb: np.ndarray, origin: np.ndarray, exclude, n_boxes: int, rmax: float) -> np.ndarray:
     """Indices of the boxes and buildings a ray can hit: not excluded (the agent's own vehicle), footprint within
     ``rmax`` of the sensor."""
@@ -200,8 +207,7 @@ def cast_lidar(sensor_origin, sensor_yaw: float, boxes, buildings, cfg: LidarCon
     t_obj, cos_obj, hit_obj = nearest_object_hits(allb, cand, origin, az_g, elev, rmax)
 
     # ---- ground plane z = 0 ---------------------------------------------------------------------------------------
-    with np.errstate(divide="ignore"):
-        t_gnd = np.where(sin_e < 0, origin[2] / -np.where(sin_e < 0, sin_e, -1.0), np.inf)  # (B,)
+    t_gnd = ground_distance(origin[2], sin_e)
     ground_wins = t_gnd[None, :] <= t_obj
     t_hit = np.where(ground_wins, t_gnd[None, :], t_obj)  # (A, B)
     hit = np.where(ground_wins, HIT_GROUND, hit_obj)
