@@ -171,56 +171,20 @@ def _run_pretrain(cfg: PretrainConfig, console: Console | None, progress: bool) 
     frames = open_frames(cfg)
     dataset_dir = Path(cfg.cache_root) / cfg.dataset
     device = resolve_device(cfg.device)
-    det_dir = dataset_dir / "detector"
-    ckpt_path = det_dir / "checkpoint.pt"
-    detector_path = det_dir / "detector.pt"
+    ckpt_path, detector_path = dataset_dir / "detector" / "checkpoint.pt", dataset_dir / "detector" / "detector.pt"
     results_path = dataset_dir / "results" / "pretrain.json"
     frames_hash = str(frames.attrs.get("input_hash", ""))
     signature = training_signature(cfg)
     sig_hash = sha256_json(signature)
 
-    train_idx = frames.split_indices("train")
-    if cfg.max_train_frames is not None:
-        train_idx = train_idx[:cfg.max_train_frames]
-    if len(train_idx) == 0:
-        raise CacheError(f"{frames.path}: the training split is empty",
-                         hint="rebuild it with training scenes: `schedcp preprocess --force`")
-    test_idx = frames.split_indices("test")
-
+    train_idx, test_idx = _split_indices(frames, cfg)
     # --resume: validate everything before anything is touched
-    resume_payload = None
-    if cfg.resume:
-        resume_payload = load_payload(ckpt_path, fix=_fresh_hint(cfg))
-        if resume_payload.get("signature_hash") != sig_hash:
-            diff = _diff_keys(json.loads(json.dumps(resume_payload.get("signature", {}))),
-                              json.loads(json.dumps(signature)))
-            raise CacheError(f"{ckpt_path}: --resume with another config (differs in: {', '.join(diff) or '?'})",
-                             hint=f"rerun with the checkpoint's options or {_fresh_hint(cfg)}")
-        if resume_payload.get("frames_input_hash") != frames_hash:
-            raise CacheError(f"{ckpt_path}: the frames cache changed since this checkpoint was written",
-                             hint=_fresh_hint(cfg))
+    resume_payload = _resume_payload(cfg, ckpt_path, signature, sig_hash, frames_hash) if cfg.resume else None
 
     t0 = time.perf_counter()
     samples = load_samples(frames, train_idx, cfg.detector.min_points_gt)
     timings["load_s"] = time.perf_counter() - t0
-
-    if resume_payload is not None:
-        bundle = bundle_from_payload(resume_payload, ckpt_path, fix=_fresh_hint(cfg), device=device)
-        bundle.model.train()
-    else:
-        dcfg = dataclasses.replace(cfg.detector)
-        if dcfg.anchor_size is None or dcfg.anchor_z is None:
-            size, z = anchor_from_gt(samples)
-            dcfg.anchor_size = dcfg.anchor_size or size
-            dcfg.anchor_z = z if dcfg.anchor_z is None else dcfg.anchor_z
-        z_range = tuple(json.loads(frames.attrs["z_range_m"])) if isinstance(frames.attrs.get("z_range_m"), str) \
-            else tuple(np.asarray(frames.attrs.get("z_range_m", (-1.0, 4.0)), dtype=float).tolist())
-        torch.manual_seed(cfg.seed)  # the initial weights
-        try:
-            bundle = build_detector(dcfg, frames.bev_range_m, z_range, device)
-        except ValueError as exc:
-            raise SchedcpError(f"detector config: {exc}") from None
-        bundle.model.to(device)
+    bundle = _detector_bundle(cfg, resume_payload, samples, frames, device, ckpt_path)
     model = bundle.model
     if device.type == "cpu":
         model.to(memory_format=torch.channels_last)
@@ -230,130 +194,241 @@ def _run_pretrain(cfg: PretrainConfig, console: Console | None, progress: bool) 
     n_train = len(train_frames)
     del samples  # the pillars are all training needs
 
-    steps_per_epoch = math.ceil(n_train / cfg.batch_size)
-    if cfg.max_steps_per_epoch is not None:
-        steps_per_epoch = min(steps_per_epoch, cfg.max_steps_per_epoch)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = make_scheduler(opt, cfg, cfg.epochs * steps_per_epoch)
-    start_epoch = 0
-    history: list[dict[str, float]] = []
-    epoch_times: list[dict[str, Any]] = []
-    train_time = 0.0
-    if resume_payload is not None:
-        try:
-            opt.load_state_dict(resume_payload["optimizer"])
-            sched.load_state_dict(resume_payload["scheduler"])
-        except Exception as exc:
-            raise CacheError(f"{ckpt_path}: corrupt optimiser state ({type(exc).__name__})",
-                             hint=_fresh_hint(cfg)) from None
-        start_epoch = int(resume_payload["epoch"])
-        history = list(resume_payload.get("history", []))
-        epoch_times = list(resume_payload.get("epoch_times", []))
-        train_time = float(resume_payload.get("train_time_s", 0.0))
+    steps_per_epoch, opt, sched, run = _optimiser(cfg, model, n_train, resume_payload, ckpt_path)
+    start_epoch = run.start_epoch
 
     tuner = ThreadTuner(cfg.num_threads, device)
-    frames_trained = 0
     t_train = time.perf_counter()
     with _progress(console, progress) as prog:
-        if start_epoch < cfg.epochs:
-            task = prog.add_task("pretrain", total=(cfg.epochs - start_epoch) * steps_per_epoch, loss="-", fps="-")
+        task = (prog.add_task("pretrain", total=(cfg.epochs - start_epoch) * steps_per_epoch, loss="-", fps="-")
+                if start_epoch < cfg.epochs else None)
         for epoch in range(start_epoch, cfg.epochs):
-            model.train()
-            rng = _set_seeds(cfg.seed, epoch)
-            perm = rng.permutation(n_train)
-            sums = {"loss": 0.0, "cls": 0.0, "loc": 0.0, "dir": 0.0}
-            t_ep = time.perf_counter()
-            n_ep = frames_ep = 0
-            tuner.start_epoch(steps_per_epoch)
-            n_steps = min(steps_per_epoch, math.ceil(n_train / cfg.batch_size))
-
-            def prepare(k: int, perm: np.ndarray = perm, epoch: int = epoch) -> StepBatch:
-                ids = perm[k * cfg.batch_size:(k + 1) * cfg.batch_size]
-                return prepare_step([train_frames[i] for i in ids], cfg, step_rng(cfg.seed, epoch, k), bundle.grid,
-                                    bundle.anchors, bundle.cfg, device)
-
-            for step, batch in enumerate(iterate_steps(prepare, n_steps, cfg.prefetch and device.type == "cpu")):
-                tuner.before_step()
-                t_step = time.perf_counter()
-                loss, parts = train_step(bundle, batch)
-                if not torch.isfinite(loss):
-                    raise SchedcpError(f"pretrain: the loss diverged at epoch {epoch + 1} step {step + 1}",
-                                       hint="lower --lr and run `schedcp pretrain` again")
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if cfg.grad_clip:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                opt.step()
-                sched.step()
-                tuner.after_step(time.perf_counter() - t_step, parts["sweeps"])
-                sums["loss"] += float(loss.detach())
-                for k in ("cls", "loc", "dir"):
-                    sums[k] += parts[k]
-                n_ep += 1
-                frames_trained += batch.num_frames
-                frames_ep += batch.num_frames
-                fps = frames_trained / max(time.perf_counter() - t_train, 1e-9)
-                prog.update(task, advance=1, loss=f"{sums['loss'] / n_ep:.3f}", fps=f"{fps:.1f}",
-                            description=f"pretrain epoch {epoch + 1}/{cfg.epochs}")
-            ep_time = time.perf_counter() - t_ep
-            train_time += ep_time
-            # what was learnt (in every payload) apart from how long it took (checkpoint and results only), so
-            # that the detector file is a function of the config, the data and the thread count alone
-            history.append({"epoch": epoch + 1, **{k: round(v / max(n_ep, 1), 5) for k, v in sums.items()},
-                            "lr": float(opt.param_groups[0]["lr"])})
-            epoch_times.append({"epoch": epoch + 1, "seconds": round(ep_time, 2), "threads": tuner.best,
-                                "probe_s": tuner.probe_times()})
+            sums, n_ep, frames_ep, ep_time = _train_epoch(cfg, bundle, train_frames, epoch, steps_per_epoch, opt,
+                                                          sched, tuner, device, prog, task, run, t_train)
+            _record_epoch(run, epoch, sums, n_ep, ep_time, opt, tuner)
             if not progress and console is not None:
-                h = history[-1]
-                console.print(f"epoch {epoch + 1}/{cfg.epochs}: loss {h['loss']:.4f} (cls {h['cls']:.4f} loc "
-                              f"{h['loc']:.4f} dir {h['dir']:.4f}), {frames_ep / ep_time:.1f} frames/s, "
-                              f"{tuner.best} thread(s)", highlight=False, soft_wrap=True)
+                _print_epoch(console, run.history[-1], cfg.epochs, frames_ep / ep_time, tuner.best)
             save_payload(ckpt_path, detector_payload(
                 bundle, optimizer=opt.state_dict(), scheduler=sched.state_dict(), epoch=epoch + 1,
-                history=history, signature=signature, signature_hash=sig_hash, frames_input_hash=frames_hash,
-                frames_path=FRAMES_REL_PATH, train_time_s=train_time, epoch_times=epoch_times,
+                history=run.history, signature=signature, signature_hash=sig_hash, frames_input_hash=frames_hash,
+                frames_path=FRAMES_REL_PATH, train_time_s=run.train_time, epoch_times=run.epoch_times,
                 threads=torch.get_num_threads()))
         timings["train_s"] = time.perf_counter() - t_train
-        train_fps = frames_trained / timings["train_s"] if frames_trained else None
+        train_fps = run.frames_trained / timings["train_s"] if run.frames_trained else None
 
         # the trained detector (kept as is when a --resume had nothing left to train and it matches)
-        if frames_trained or not _detector_matches(detector_path, sig_hash, frames_hash, cfg.epochs):
-            save_payload(detector_path, detector_payload(
-                bundle, epochs=cfg.epochs, history=history, signature=signature, signature_hash=sig_hash,
-                frames_input_hash=frames_hash, frames_path=FRAMES_REL_PATH))
+        if run.frames_trained or not _detector_matches(detector_path, sig_hash, frames_hash, cfg.epochs):
+            save_payload(detector_path, detector_payload(bundle, epochs=cfg.epochs, history=run.history,
+                                                         signature=signature, signature_hash=sig_hash,
+                                                         frames_input_hash=frames_hash, frames_path=FRAMES_REL_PATH))
         bundle.path = detector_path
         bundle.sha256 = sha256_file(detector_path)
         model.eval()
 
         # features cache (reused when it is there for this very detector and frames cache)
-        n = frames.num_collaborators
-        with_tables = n <= cfg.max_table_collaborators
-        features_path = None
-        features_fps = None
         t0 = time.perf_counter()
-        if cfg.build_features:
-            features_path = dataset_dir / f"features-{features_hash(bundle.sha256, frames_hash, with_tables)}.h5"
-            if not features_match_detector(features_path, bundle.sha256):
-                features_fps = build_features_cache(bundle, frames, features_path, cfg, with_tables, prog, device,
-                                                    tuner=tuner)
-            remove_stale_features(dataset_dir, keep=features_path)
+        features_path, features_fps, with_tables = _features_cache(cfg, bundle, frames, dataset_dir, frames_hash, prog,
+                                                                   device, tuner)
         timings["features_s"] = time.perf_counter() - t0
-
-        # AP on the test split
         t0 = time.perf_counter()
-        if features_path is not None and len(test_idx):
-            with FeaturesCache(features_path) as fc:
-                rows = fc.rows(SPLIT_CODES["test"])
-                etask = prog.add_task("AP (test)", total=len(rows), loss="-", fps="-")
-                ev = evaluate_features(fc, rows, bundle.cfg, bundle.anchors, cfg.partial_fraction, model,
-                                       on_frame=lambda: prog.update(etask, advance=1))
-        else:
-            ev = {"ap50": {}, "ap70": {}, "num_frames": 0, "num_gt": 0,
-                  "note": "no test frames" if not len(test_idx) else "features cache not built"}
+        ev = _test_ap(features_path, test_idx, bundle, cfg, model, prog)
         timings["eval_s"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_start
 
-    summary = {
+    summary = _pretrain_summary(cfg, ev, bundle, run, n_train, train_fps, features_path, features_fps, with_tables,
+                                timings, device, frames_hash)
+    write_json(results_path, summary)
+    frames.close()
+    return PretrainResult(
+        dataset_dir=dataset_dir, detector_path=detector_path, checkpoint_path=ckpt_path, features_path=features_path,
+        results_path=results_path, ap={"ap50": ev["ap50"], "ap70": ev["ap70"]}, device=str(device),
+        epochs_run=cfg.epochs - start_epoch, train_frames=n_train, test_frames=int(len(test_idx)),
+        train_fps=train_fps, features_fps=features_fps, timings=timings, history=run.history,
+        resumed_from_epoch=start_epoch if cfg.resume else None, summary=summary)
+
+
+@dataclass
+class _TrainingRun:
+    """What a pretraining carries from epoch to epoch (restored on --resume)."""
+
+    start_epoch: int
+    history: list[dict[str, float]]
+    epoch_times: list[dict[str, Any]]
+    train_time: float
+    frames_trained: int = 0
+
+
+def _resume_payload(cfg: PretrainConfig, ckpt_path: Path, signature: dict, sig_hash: str, frames_hash: str) -> dict:
+    """The checkpoint --resume continues from, refused (one line) if it was written for another config or frames
+    cache."""
+    payload = load_payload(ckpt_path, fix=_fresh_hint(cfg))
+    if payload.get("signature_hash") != sig_hash:
+        diff = _diff_keys(json.loads(json.dumps(payload.get("signature", {}))), json.loads(json.dumps(signature)))
+        raise CacheError(f"{ckpt_path}: --resume with another config (differs in: {', '.join(diff) or '?'})",
+                         hint=f"rerun with the checkpoint's options or {_fresh_hint(cfg)}")
+    if payload.get("frames_input_hash") != frames_hash:
+        raise CacheError(f"{ckpt_path}: the frames cache changed since this checkpoint was written",
+                         hint=_fresh_hint(cfg))
+    return payload
+
+
+def _detector_bundle(cfg: PretrainConfig, resume_payload: dict | None, samples, frames, device, ckpt_path: Path):
+    """The detector to train: the checkpoint's (--resume), or a new one with the anchor from the training GT and
+    initial weights from the seed."""
+    if resume_payload is not None:
+        bundle = bundle_from_payload(resume_payload, ckpt_path, fix=_fresh_hint(cfg), device=device)
+        bundle.model.train()
+        return bundle
+    dcfg = dataclasses.replace(cfg.detector)
+    if dcfg.anchor_size is None or dcfg.anchor_z is None:
+        size, z = anchor_from_gt(samples)
+        dcfg.anchor_size = dcfg.anchor_size or size
+        dcfg.anchor_z = z if dcfg.anchor_z is None else dcfg.anchor_z
+    z_range = tuple(json.loads(frames.attrs["z_range_m"])) if isinstance(frames.attrs.get("z_range_m"), str) \
+        else tuple(np.asarray(frames.attrs.get("z_range_m", (-1.0, 4.0)), dtype=float).tolist())
+    torch.manual_seed(cfg.seed)  # the initial weights
+    try:
+        bundle = build_detector(dcfg, frames.bev_range_m, z_range, device)
+    except ValueError as exc:
+        raise SchedcpError(f"detector config: {exc}") from None
+    bundle.model.to(device)
+    return bundle
+
+
+def _optimiser(cfg: PretrainConfig, model, n_train: int, resume_payload: dict | None, ckpt_path: Path):
+    """Steps per epoch, Adam and its learning-rate schedule over the whole run, and where the run stands (restored
+    from the checkpoint on --resume)."""
+    steps_per_epoch = math.ceil(n_train / cfg.batch_size)
+    if cfg.max_steps_per_epoch is not None:
+        steps_per_epoch = min(steps_per_epoch, cfg.max_steps_per_epoch)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = make_scheduler(opt, cfg, cfg.epochs * steps_per_epoch)
+    run = _TrainingRun(start_epoch=0, history=[], epoch_times=[], train_time=0.0)
+    if resume_payload is not None:
+        run = _restore_optimiser(opt, sched, resume_payload, ckpt_path, cfg)
+    return steps_per_epoch, opt, sched, run
+
+
+def _restore_optimiser(opt, sched, payload: dict, ckpt_path: Path, cfg: PretrainConfig) -> _TrainingRun:
+    """The optimiser and schedule states of a --resume, and where the run stood."""
+    try:
+        opt.load_state_dict(payload["optimizer"])
+        sched.load_state_dict(payload["scheduler"])
+    except Exception as exc:
+        raise CacheError(f"{ckpt_path}: corrupt optimiser state ({type(exc).__name__})",
+                         hint=_fresh_hint(cfg)) from None
+    return _TrainingRun(start_epoch=int(payload["epoch"]), history=list(payload.get("history", [])),
+                        epoch_times=list(payload.get("epoch_times", [])),
+                        train_time=float(payload.get("train_time_s", 0.0)))
+
+
+def _train_epoch(cfg: PretrainConfig, bundle, train_frames: list, epoch: int, steps_per_epoch: int, opt, sched,
+                 tuner: ThreadTuner, device, prog, task, run: _TrainingRun, t_train: float
+                 ) -> tuple[dict[str, float], int, int, float]:
+    """One epoch of optimiser steps over the training frames in this epoch's order (every step's inputs from its
+    own generator); returns the summed losses, the steps and frames trained, and the epoch's seconds."""
+    model = bundle.model
+    n_train = len(train_frames)
+    model.train()
+    rng = _set_seeds(cfg.seed, epoch)
+    perm = rng.permutation(n_train)
+    sums = {"loss": 0.0, "cls": 0.0, "loc": 0.0, "dir": 0.0}
+    t_ep = time.perf_counter()
+    n_ep = frames_ep = 0
+    tuner.start_epoch(steps_per_epoch)
+    n_steps = min(steps_per_epoch, math.ceil(n_train / cfg.batch_size))
+
+    def prepare(k: int) -> StepBatch:
+        ids = perm[k * cfg.batch_size:(k + 1) * cfg.batch_size]
+        return prepare_step([train_frames[i] for i in ids], cfg, step_rng(cfg.seed, epoch, k), bundle.grid,
+                            bundle.anchors, bundle.cfg, device)
+
+    for step, batch in enumerate(iterate_steps(prepare, n_steps, cfg.prefetch and device.type == "cpu")):
+        tuner.before_step()
+        t_step = time.perf_counter()
+        loss, parts = train_step(bundle, batch)
+        if not torch.isfinite(loss):
+            raise SchedcpError(f"pretrain: the loss diverged at epoch {epoch + 1} step {step + 1}",
+                               hint="lower --lr and run `schedcp pretrain` again")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        opt.step()
+        sched.step()
+        tuner.after_step(time.perf_counter() - t_step, parts["sweeps"])
+        sums["loss"] += float(loss.detach())
+        for k in ("cls", "loc", "dir"):
+            sums[k] += parts[k]
+        n_ep += 1
+        run.frames_trained += batch.num_frames
+        frames_ep += batch.num_frames
+        fps = run.frames_trained / max(time.perf_counter() - t_train, 1e-9)
+        prog.update(task, advance=1, loss=f"{sums['loss'] / n_ep:.3f}", fps=f"{fps:.1f}",
+                    description=f"pretrain epoch {epoch + 1}/{cfg.epochs}")
+    return sums, n_ep, frames_ep, time.perf_counter() - t_ep
+
+
+def _split_indices(frames, cfg: PretrainConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The training frames (at most ``max_train_frames``; none is a one-line error) and the test frames."""
+    train_idx = frames.split_indices("train")
+    if cfg.max_train_frames is not None:
+        train_idx = train_idx[:cfg.max_train_frames]
+    if len(train_idx) == 0:
+        raise CacheError(f"{frames.path}: the training split is empty",
+                         hint="rebuild it with training scenes: `schedcp preprocess --force`")
+    return train_idx, frames.split_indices("test")
+
+
+def _print_epoch(console: Console, h: dict[str, float], epochs: int, fps: float, threads: int) -> None:
+    console.print(f"epoch {h['epoch']}/{epochs}: loss {h['loss']:.4f} (cls {h['cls']:.4f} loc {h['loc']:.4f} dir "
+                  f"{h['dir']:.4f}), {fps:.1f} frames/s, {threads} thread(s)", highlight=False, soft_wrap=True)
+
+
+def _record_epoch(run: _TrainingRun, epoch: int, sums: dict[str, float], n_ep: int, ep_time: float, opt,
+                  tuner: ThreadTuner) -> None:
+    """An epoch's mean losses and learning rate into the history; its time and threads apart (checkpoint and results
+    only), so that the detector file is a function of the config, the data and the thread count alone."""
+    run.train_time += ep_time
+    run.history.append({"epoch": epoch + 1, **{k: round(v / max(n_ep, 1), 5) for k, v in sums.items()},
+                        "lr": float(opt.param_groups[0]["lr"])})
+    run.epoch_times.append({"epoch": epoch + 1, "seconds": round(ep_time, 2), "threads": tuner.best,
+                            "probe_s": tuner.probe_times()})
+
+
+def _features_cache(cfg: PretrainConfig, bundle, frames, dataset_dir: Path, frames_hash: str, prog, device,
+                    tuner: ThreadTuner) -> tuple[Path | None, float | None, bool]:
+    """The features cache of this detector and frames cache (built unless it is already there; stale ones removed):
+    (its path or None when not built, frames/s of building it or None, whether it holds the subset tables)."""
+    with_tables = frames.num_collaborators <= cfg.max_table_collaborators
+    if not cfg.build_features:
+        return None, None, with_tables
+    features_path = dataset_dir / f"features-{features_hash(bundle.sha256, frames_hash, with_tables)}.h5"
+    features_fps = None
+    if not features_match_detector(features_path, bundle.sha256):
+        features_fps = build_features_cache(bundle, frames, features_path, cfg, with_tables, prog, device, tuner=tuner)
+    remove_stale_features(dataset_dir, keep=features_path)
+    return features_path, features_fps, with_tables
+
+
+def _test_ap(features_path: Path | None, test_idx, bundle, cfg: PretrainConfig, model, prog) -> dict:
+    """AP per reception mode on the test split, from the features cache (empty without test frames or cache)."""
+    if features_path is not None and len(test_idx):
+        with FeaturesCache(features_path) as fc:
+            rows = fc.rows(SPLIT_CODES["test"])
+            etask = prog.add_task("AP (test)", total=len(rows), loss="-", fps="-")
+            return evaluate_features(fc, rows, bundle.cfg, bundle.anchors, cfg.partial_fraction, model,
+                                     on_frame=lambda: prog.update(etask, advance=1))
+    return {"ap50": {}, "ap70": {}, "num_frames": 0, "num_gt": 0,
+            "note": "no test frames" if not len(test_idx) else "features cache not built"}
+
+
+def _pretrain_summary(cfg: PretrainConfig, ev: dict, bundle, run: _TrainingRun, n_train: int, train_fps,
+                      features_path: Path | None, features_fps, with_tables: bool, timings: dict[str, float], device,
+                      frames_hash: str) -> dict[str, Any]:
+    """results/pretrain.json: the AP per reception mode, the AP rule, the training and feature-extraction figures,
+    the detector's checksum and anchor, and the provenance."""
+    return {
         "schema_version": RESULTS_SCHEMA_VERSION,
         "dataset": cfg.dataset,
         "ap50": ev["ap50"],
@@ -364,8 +439,8 @@ def _run_pretrain(cfg: PretrainConfig, console: Console | None, progress: bool) 
                     "max_detections": bundle.cfg.max_detections, "partial_fraction": cfg.partial_fraction,
                     "min_points_gt": bundle.cfg.min_points_gt},
         "train": {"epochs": cfg.epochs, "frames": int(n_train), "frames_per_s": train_fps,
-                  "resumed_from_epoch": start_epoch if cfg.resume else None,
-                  "final": history[-1] if history else None, "epoch_times": epoch_times,
+                  "resumed_from_epoch": run.start_epoch if cfg.resume else None,
+                  "final": run.history[-1] if run.history else None, "epoch_times": run.epoch_times,
                   "precision": bundle.cfg.precision, "prefetch": bool(cfg.prefetch)},
         "features_path": features_path.name if features_path else None,  # relative to the dataset folder
         "detector_path": "detector/detector.pt",
@@ -380,14 +455,6 @@ def _run_pretrain(cfg: PretrainConfig, console: Console | None, progress: bool) 
         "provenance": {"config": _portable(cfg), "frames_input_hash": frames_hash,
                        "frames_path": "frames.h5", "package_version": __version__},
     }
-    write_json(results_path, summary)
-    frames.close()
-    return PretrainResult(
-        dataset_dir=dataset_dir, detector_path=detector_path, checkpoint_path=ckpt_path, features_path=features_path,
-        results_path=results_path, ap={"ap50": ev["ap50"], "ap70": ev["ap70"]}, device=str(device),
-        epochs_run=cfg.epochs - start_epoch, train_frames=n_train, test_frames=int(len(test_idx)),
-        train_fps=train_fps, features_fps=features_fps, timings=timings, history=history,
-        resumed_from_epoch=start_epoch if cfg.resume else None, summary=summary)
 
 
 def pretrained_is_current(cfg: PretrainConfig) -> bool:
