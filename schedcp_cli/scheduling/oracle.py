@@ -215,33 +215,8 @@ def _search(tb: ProxyTables, order: np.ndarray, rank: np.ndarray, grids: np.ndar
         delta = np.zeros(f * w * n)
         upd_cand = upd_veh = upd_q = np.zeros(0, np.int64)
         if k > 0:
-            # the arriving cells, as a flat list of (frame, candidate, link, cell) entries
-            pos = sent[..., None] + np.arange(k)
-            ef, ew, ej, ek = np.nonzero(pos < new_sent[..., None])
-            ecell = order[ef, ej, pos[ef, ew, ej, ek]]
-            ecand = (ef * w + ew) * n + ej
-            old = mask[ef, ew, ecell].astype(np.int64)
-            dv = tb.cell_values[ef, old | bits[ej], ecell] - tb.cell_values[ef, old, ecell]
-            delta += np.bincount(ecand, weights=dv, minlength=f * w * n)
-            # the vehicles they belong to, once per candidate, recomputed at the new received sets
-            ev = veh_of[ef, ecell]
-            keep = ev >= 0
-            key = ecand[keep] * o_max + ev[keep]
-            _, first = np.unique(key, return_index=True)
-            sel = np.flatnonzero(keep)[first]
-            lf, lw, lj, lv, lc = ef[sel], ew[sel], ej[sel], ev[sel], ecand[sel]
-            cells_v = vsafe[lf, lv]  # (L, M)
-            sub = mask[lf[:, None], lw[:, None], cells_v].astype(np.int64)
-            r_j = vrank[lf, lj, lv]  # (L, M)
-            arrived = (r_j >= sent[lf, lw, lj][:, None]) & (r_j < new_sent[lf, lw, lj][:, None])
-            sub = sub | np.where(arrived, bits[lj][:, None], 0)
-            tau = np.where(vvalid[lf, lv], tb.tau[lf[:, None], sub, cells_v], -np.inf)
-            best = np.argmax(tau, axis=1)
-            tb_ = tau[np.arange(len(lf)), best]
-            iou = tb.iou[lf, sub[np.arange(len(lf)), best], cells_v[np.arange(len(lf)), best]]
-            q = (tb_ >= tb.zeta) * tb.score_factor(tb_) * 0.5 * ((iou >= 0.5).astype(np.float64) + (iou >= 0.7))
-            delta += np.bincount(lc, weights=q - terms[lf, lw, lv], minlength=f * w * n)
-            upd_cand, upd_veh, upd_q = lc, lv, q
+            delta, upd_cand, upd_veh, upd_q = _arrival_deltas(tb, order, bits, veh_of, vsafe, vvalid, vrank, mask,
+                                                              terms, sent, new_sent, k, o_max)
         cand = np.where(np.isfinite(score)[:, :, None] & allowed[:, None, :],
                         score[:, :, None] + delta.reshape(f, w, n), -np.inf)
         flat = cand.reshape(f, w * n)
@@ -268,26 +243,76 @@ def _search(tb: ProxyTables, order: np.ndarray, rank: np.ndarray, grids: np.ndar
         score = np.array(pv, dtype=np.float64)
         alive = np.isfinite(score)
         # the kept children's vehicle terms and masks at their arriving cells
-        child_of = np.full(f * w * n, -1, np.int64)
-        child_of[(fi[:, None] * (w * n) + pick).ravel()] = np.arange(f * w2)
-        if len(upd_cand):
-            ch = child_of[upd_cand]
-            ok = ch >= 0
-            ch = ch[ok]
-            ok2 = alive.ravel()[ch]
-            ch = ch[ok2]
-            terms.reshape(f * w2, -1)[ch, upd_veh[ok][ok2]] = upd_q[ok][ok2]
-        lo = np.take_along_axis(old_sent, choice[..., None], 2)[..., 0]
-        hi = np.take_along_axis(sent, choice[..., None], 2)[..., 0]
-        kk = int((hi - lo).max())
-        if kk > 0:
-            pos = lo[..., None] + np.arange(kk)
-            ok = (pos < hi[..., None]) & alive[..., None]
-            af, aw, _ = np.nonzero(ok)
-            jj = choice[af, aw]
-            mask[af, aw, order[af, jj, pos[ok]]] |= bits[jj].astype(mask.dtype)
+        _update_children(terms, mask, pick, choice, alive, old_sent, sent, order, bits, w, upd_cand, upd_veh, upd_q)
     best = np.argmax(score, axis=1)
     return actions[fi, best], score[fi, best]
+
+
+def _arrival_deltas(tb: ProxyTables, order: np.ndarray, bits: np.ndarray, veh_of: np.ndarray, vsafe: np.ndarray,
+                    vvalid: np.ndarray, vrank: np.ndarray, mask: np.ndarray, terms: np.ndarray, sent: np.ndarray,
+                    new_sent: np.ndarray, k: int, o_max: int) -> tuple[np.ndarray, ...]:
+    """Every candidate extended by every collaborator, (F, W, N) flattened: the change of the proxy from the cells
+    that arrive (their cell values, and the vehicle terms recomputed at the new received sets, once per candidate
+    and vehicle). Returns (delta (F W N,), and the vehicle terms to write into the kept children: candidate,
+    vehicle, value)."""
+    f, w, n = sent.shape
+    delta = np.zeros(f * w * n)
+    # the arriving cells, as a flat list of (frame, candidate, link, cell) entries
+    pos = sent[..., None] + np.arange(k)
+    ef, ew, ej, ek = np.nonzero(pos < new_sent[..., None])
+    ecell = order[ef, ej, pos[ef, ew, ej, ek]]
+    ecand = (ef * w + ew) * n + ej
+    old = mask[ef, ew, ecell].astype(np.int64)
+    dv = tb.cell_values[ef, old | bits[ej], ecell] - tb.cell_values[ef, old, ecell]
+    delta += np.bincount(ecand, weights=dv, minlength=f * w * n)
+    # the vehicles they belong to, once per candidate, recomputed at the new received sets
+    ev = veh_of[ef, ecell]
+    keep = ev >= 0
+    key = ecand[keep] * o_max + ev[keep]
+    _, first = np.unique(key, return_index=True)
+    sel = np.flatnonzero(keep)[first]
+    lf, lw, lj, lv, lc = ef[sel], ew[sel], ej[sel], ev[sel], ecand[sel]
+    cells_v = vsafe[lf, lv]  # (L, M)
+    sub = mask[lf[:, None], lw[:, None], cells_v].astype(np.int64)
+    r_j = vrank[lf, lj, lv]  # (L, M)
+    arrived = (r_j >= sent[lf, lw, lj][:, None]) & (r_j < new_sent[lf, lw, lj][:, None])
+    sub = sub | np.where(arrived, bits[lj][:, None], 0)
+    tau = np.where(vvalid[lf, lv], tb.tau[lf[:, None], sub, cells_v], -np.inf)
+    best = np.argmax(tau, axis=1)
+    tb_ = tau[np.arange(len(lf)), best]
+    iou = tb.iou[lf, sub[np.arange(len(lf)), best], cells_v[np.arange(len(lf)), best]]
+    q = (tb_ >= tb.zeta) * tb.score_factor(tb_) * 0.5 * ((iou >= 0.5).astype(np.float64) + (iou >= 0.7))
+    delta += np.bincount(lc, weights=q - terms[lf, lw, lv], minlength=f * w * n)
+    upd_cand, upd_veh, upd_q = lc, lv, q
+    return delta, upd_cand, upd_veh, upd_q
+
+
+def _update_children(terms: np.ndarray, mask: np.ndarray, pick: np.ndarray, choice: np.ndarray, alive: np.ndarray,
+                     old_sent: np.ndarray, sent: np.ndarray, order: np.ndarray, bits: np.ndarray, w: int,
+                     upd_cand: np.ndarray, upd_veh: np.ndarray, upd_q: np.ndarray) -> None:
+    """In place, for the kept (alive) children: the vehicle terms recomputed for them (:func:`_arrival_deltas`) and
+    their masks at the cells that arrived from the chosen link."""
+    f, w2, _ = mask.shape
+    n = sent.shape[-1]
+    fi = np.arange(f)
+    child_of = np.full(f * w * n, -1, np.int64)
+    child_of[(fi[:, None] * (w * n) + pick).ravel()] = np.arange(f * w2)
+    if len(upd_cand):
+        ch = child_of[upd_cand]
+        ok = ch >= 0
+        ch = ch[ok]
+        ok2 = alive.ravel()[ch]
+        ch = ch[ok2]
+        terms.reshape(f * w2, -1)[ch, upd_veh[ok][ok2]] = upd_q[ok][ok2]
+    lo = np.take_along_axis(old_sent, choice[..., None], 2)[..., 0]
+    hi = np.take_along_axis(sent, choice[..., None], 2)[..., 0]
+    kk = int((hi - lo).max())
+    if kk > 0:
+        pos = lo[..., None] + np.arange(kk)
+        ok = (pos < hi[..., None]) & alive[..., None]
+        af, aw, _ = np.nonzero(ok)
+        jj = choice[af, aw]
+        mask[af, aw, order[af, jj, pos[ok]]] |= bits[jj].astype(mask.dtype)
 
 
 def _top_distinct(flat: np.ndarray, keys: np.ndarray, cells: int, keep: int) -> tuple[np.ndarray, np.ndarray]:
