@@ -66,6 +66,8 @@ def eval_command(root: Path, dataset: str, algo: str, seeds: int, compare: str, 
 
 
 def main(argv: list[str] | None = None) -> int:
+    from schedcp_cli.scheduling.rewards import REWARD_KINDS
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--cache", default="cache", help="artifact root (default ./cache)")
     p.add_argument("--dataset", default="synthetic-quick")
@@ -74,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="first seed")
     p.add_argument("--seeds", type=int, default=1, help="train seeds seed .. seed+seeds-1")
     p.add_argument("--envs", type=int, default=100, help="episodes stepped at once")
-    p.add_argument("--reward", choices=("label-free", "label"), default="label-free")
+    p.add_argument("--reward", choices=tuple(REWARD_KINDS), default="label-free")
     p.add_argument("--val-every", type=int, default=100, help="validate every N episodes (schedcp train's 100)")
     p.add_argument("--compare", default="round_robin,max_rate,greedy,schedcp",
                    help="methods evaluated beside the model (trained agents only if present)")

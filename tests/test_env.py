@@ -480,3 +480,21 @@ def test_reward_equations_on_numbers_worked_by_hand():
     assert label_reward(rw, s) == pytest.approx([0.02 * 2.5 + 8.0 * 0.25])  # 2.05
     obj = RewardConfig(label_term="objects")
     assert label_reward(obj, s) == pytest.approx([0.02 * 2.5 + 4.0 * 1.0])  # 4.05
+
+
+def test_reward_kinds_table_is_what_every_stage_reads():
+    """One table of reward kinds: the default agents and episodes, the methods evaluation knows as learned, the
+    demo's agents and the train options' weights all come from REWARD_KINDS (a new kind is one entry there)."""
+    from schedcp_cli.rl.train_config import DEFAULT_EPISODES, DEFAULT_NAMES
+    from schedcp_cli.scheduling.rewards import REWARD_KINDS, RewardConfig, reward_kind_of_agent
+    from schedcp_cli.study.evaluate import LEARNED
+
+    assert DEFAULT_NAMES == {"label-free": "schedcp", "label": "schedcp_wl"}  # the paper's agents, Table III
+    assert DEFAULT_EPISODES == {"label-free": 30_000, "label": 20_000}
+    assert LEARNED == ("schedcp", "schedcp_wl")
+    assert [reward_kind_of_agent(a) for a in LEARNED] == ["label-free", "label"]
+    assert reward_kind_of_agent("my_agent") is None
+    fields = set(RewardConfig.__dataclass_fields__)
+    for kind in REWARD_KINDS.values():
+        assert kind.rate_weight in kind.weights and set(kind.weights) <= fields, kind.name
+    assert not REWARD_KINDS["label-free"].labels and REWARD_KINDS["label"].labels

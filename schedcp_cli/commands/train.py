@@ -149,19 +149,26 @@ def _read_config_file(config: Path | None) -> tuple[dict, dict, dict]:
 
 def _reward_weights(reward: str, file_weights: dict, lambda_u, lambda_det, label_term, lambda_obj,
                     lambda_rate) -> dict[str, float | str]:
-    """The reward's weights: the file's, then the options (each refused for the reward kind it does not shape)."""
-    from ..scheduling.rewards import LABEL_TERMS
+    """The reward's weights: the file's, then the options (one that shapes only other kinds' rewards is refused);
+    which kind reads which weight is the kind's own (:data:`~schedcp_cli.scheduling.rewards.REWARD_KINDS`)."""
+    from ..scheduling.rewards import LABEL_TERMS, REWARD_KINDS
 
+    def readers(field: str) -> str:
+        return " / ".join(k.name for k in REWARD_KINDS.values() if field in k.weights)
+
+    kind = REWARD_KINDS[reward]
     weights: dict[str, float | str] = dict(file_weights)
     if lambda_u is not None:
         weights["lambda_u"] = lambda_u
     if lambda_det is not None:
-        if reward != "label":
-            raise SchedcpError("--lambda-det weighs the label reward", hint="use it with --reward label")
+        if "lambda_det" not in kind.weights:
+            raise SchedcpError(f"--lambda-det weighs the {readers('lambda_det')} reward",
+                               hint=f"use it with --reward {readers('lambda_det')}")
         weights["lambda_det"] = lambda_det
     if label_term is not None or lambda_obj is not None:
-        if reward != "label":
-            raise SchedcpError("--label-term / --lambda-obj shape the label reward", hint="use them with --reward label")
+        if "label_term" not in kind.weights:
+            raise SchedcpError(f"--label-term / --lambda-obj shape the {readers('label_term')} reward",
+                               hint=f"use them with --reward {readers('label_term')}")
         if label_term is not None and label_term not in LABEL_TERMS:
             raise SchedcpError(f"--label-term '{label_term}': expected {' or '.join(LABEL_TERMS)}")
         if label_term is not None:
@@ -169,7 +176,7 @@ def _reward_weights(reward: str, file_weights: dict, lambda_u, lambda_det, label
         if lambda_obj is not None:
             weights["lambda_obj"] = lambda_obj
     if lambda_rate is not None:
-        weights["lambda_rate_label" if reward == "label" else "lambda_rate_free"] = lambda_rate
+        weights[kind.rate_weight] = lambda_rate
     return weights
 
 

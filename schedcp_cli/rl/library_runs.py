@@ -16,6 +16,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from ..scheduling.rewards import REWARD_KINDS
+
 Trainer = Callable[..., dict[str, Any]]  # train_torchrl_dqn / train_tianshou_dqn
 
 
@@ -61,7 +63,7 @@ def library_example_main(library: str, trainer: Trainer, description: str, argv:
     p.add_argument("--episodes", type=int, default=30_000)
     p.add_argument("--seeds", type=int, default=1, help="train seeds 0 .. seeds-1")
     p.add_argument("--envs", type=int, default=100, help="episodes stepped at once")
-    p.add_argument("--reward", choices=("label-free", "label"), default="label-free")
+    p.add_argument("--reward", choices=tuple(REWARD_KINDS), default="label-free")
     p.add_argument("--val-every", type=int, default=100)
     p.add_argument("--compare", default="round_robin,max_rate,greedy,schedcp")
     p.add_argument("--bandwidth", default="50,300kHz")

@@ -17,11 +17,11 @@ from ..errors import SchedcpError
 from ..scheduling.channel import ChannelConfig
 from ..scheduling.env import EnvConfig, validate_env_config
 from ..scheduling.policies import validate_method_name
-from ..scheduling.rewards import RewardConfig, check_reward_kind
+from ..scheduling.rewards import REWARD_KINDS, RewardConfig, check_reward_kind
 from .ddqn import DDQNConfig, TrainConfig, validate_train_config
 
-DEFAULT_NAMES = {"label-free": "schedcp", "label": "schedcp_wl"}
-DEFAULT_EPISODES = {"label-free": 30_000, "label": 20_000}  # Table III
+DEFAULT_NAMES = {name: kind.default_agent for name, kind in REWARD_KINDS.items()}
+DEFAULT_EPISODES = {name: kind.default_episodes for name, kind in REWARD_KINDS.items()}  # Table III
 # the run's fields a "train" section sets on the environment (every other key of it is a TrainConfig field)
 RUN_KEYS = ("reward", "bandwidth_khz", "interval_ms", "seed", "time_feature", "lookahead_feature", "progress_feature",
             "bandwidth_feature", "bandwidth_mix_khz")

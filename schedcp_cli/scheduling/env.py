@@ -29,7 +29,7 @@ from .channel import (
     episode_channel_rng,
     simulate_interval,
 )
-from .rewards import RewardConfig, SlotOutcome, bind_reward, label_free_utility, object_flips
+from .rewards import REWARD_KINDS, RewardConfig, SlotOutcome, bind_reward, label_free_utility, object_flips
 
 
 @dataclass
@@ -169,7 +169,7 @@ class SchedulingEnv:
         self._channel_tables: dict[tuple, dict[str, np.ndarray]] = {}
         rw = self.cfg.rewards
         self.reward_fn = bind_reward(self.cfg.reward, rw)  # the kind and its weights, checked once
-        if self.cfg.reward == "label" and rw.label_term == "objects" and data.objects is None:
+        if "label_term" in REWARD_KINDS[self.cfg.reward].weights and rw.label_term == "objects" and data.objects is None:
             raise SchedcpError("the label term 'objects' needs the object cells of each frame",
                                hint="load the data with load_scheduling_data (features caches hold them)")
 

@@ -6,8 +6,9 @@
   (:func:`label_reward` with the paper's term :func:`detection_loss_gain`, or the "objects" term
   :func:`object_detection_gain`, ours).
 
-:data:`REWARDS` is the one table of reward kinds; :func:`bind_reward` checks a kind and its weights and returns the
-function the environment calls every slot (an unknown kind is an error, never silently another reward).
+:data:`REWARD_KINDS` is the one table of reward kinds (equation, default agent and episodes, weights);
+:func:`bind_reward` checks a kind and its weights and returns the function the environment calls every slot (an
+unknown kind is an error, never silently another reward).
 """
 
 from __future__ import annotations
@@ -94,8 +95,34 @@ def label_reward(rw: RewardConfig, s: SlotOutcome) -> np.ndarray:
     return rw.lambda_rate_label * s.rate_mbps + LABEL_TERMS[rw.label_term](rw, s)
 
 
+@dataclass(frozen=True)
+class RewardKind:
+    """One kind of reward (``EnvConfig.reward``): its equation and what a run of it defaults to. Every stage reads
+    this table (the environment, ``schedcp train`` and its options, evaluation's hints, the demo, the examples), so a
+    new kind is one entry here, its function above, and its test."""
+
+    name: str
+    reward: Callable[[RewardConfig, SlotOutcome], np.ndarray]  # r^t from the weights and the slot's outcome
+    default_agent: str  # the agent name a run of this kind trains by default
+    default_episodes: int  # Table III
+    rate_weight: str  # the RewardConfig field of its rate term (what --lambda-rate sets)
+    weights: tuple[str, ...]  # the RewardConfig fields it reads (the options that shape it)
+    labels: bool  # reads the labels (L_det, object cells): not deployable
+
+
+REWARD_KINDS: dict[str, RewardKind] = {k.name: k for k in (
+    RewardKind("label-free", label_free_reward, "schedcp", 30_000, "lambda_rate_free",
+               ("lambda_rate_free", "lambda_u", "xi", "zeta"), labels=False),
+    RewardKind("label", label_reward, "schedcp_wl", 20_000, "lambda_rate_label",
+               ("lambda_rate_label", "lambda_det", "label_term", "lambda_obj"), labels=True),
+)}
 REWARDS: dict[str, Callable[[RewardConfig, SlotOutcome], np.ndarray]] = {
-    "label-free": label_free_reward, "label": label_reward}  # EnvConfig.reward
+    name: kind.reward for name, kind in REWARD_KINDS.items()}  # kind -> equation
+
+
+def reward_kind_of_agent(agent_name: str) -> str | None:
+    """The reward kind whose default agent is ``agent_name`` (None: a name of the user's)."""
+    return next((k.name for k in REWARD_KINDS.values() if k.default_agent == agent_name), None)
 
 
 def check_reward_kind(kind: object, option: str = "--reward") -> str:

@@ -247,11 +247,12 @@ def _train_stage(cfg: DemoConfig, root: Path, d: DatasetDir, log: _StageLog, pro
     ``workers`` at a time; returns what the evaluations depend on (the features and every agent's checkpoint)."""
     from ..rl.agents import agent_status
     from ..rl.train_config import DEFAULT_EPISODES, build_train_config
+    from ..scheduling.rewards import REWARD_KINDS
     from .observations import ObservationConfig
 
     features = d.features()
     checkpoints, pending, states = [], [], {}
-    for reward in ("label-free", "label"):
+    for reward in REWARD_KINDS:  # every reward kind's default agent
         for seed in range(cfg.seeds):
             tcfg = build_train_config(cfg.dataset, {"train": {
                 "reward": reward, "bandwidth_khz": cfg.train_bandwidth_khz, "seed": seed,
@@ -294,7 +295,7 @@ def _eval_stage(cfg: DemoConfig, root: Path, d: DatasetDir, log: _StageLog, prog
     """The evaluation over the regime grid, at the short sensor intervals, and the case study (``workers`` at a
     time, the 200 ms grid first); each skipped while its results are newer than ``inputs``."""
     from .case_study import CaseStudyConfig
-    from .evaluate import DEFAULT_METHODS, EvalConfig
+    from .evaluate import DEFAULT_METHODS, LEARNED, EvalConfig
     from .evaluate_names import eval_suffix
 
     pending = []
@@ -306,7 +307,7 @@ def _eval_stage(cfg: DemoConfig, root: Path, d: DatasetDir, log: _StageLog, prog
         if _newer(out, inputs):
             s = json.loads(out.read_text())
             cached = (s.get("seeds") == cfg.seeds and s.get("bandwidths_khz") == bws
-                      and {*DEFAULT_METHODS, "schedcp", "schedcp_wl"} <= set(s.get("methods", {})))
+                      and {*DEFAULT_METHODS, *LEARNED} <= set(s.get("methods", {})))
         if not cached:
             ecfg = EvalConfig(dataset=cfg.dataset, bandwidths_khz=bws, interval_ms=interval, seeds=cfg.seeds,
                               workers=1)  # the evaluations themselves run side by side

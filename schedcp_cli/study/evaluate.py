@@ -32,6 +32,7 @@ from ..scheduling.policies import (
     split_alias,
     validate_method_name,
 )
+from ..scheduling.rewards import REWARD_KINDS, reward_kind_of_agent
 from ..scheduling.rollout import RolloutResult, bound_result, cells_delivered, rollout
 from .evaluate_names import eval_suffix, load_test_evaluations
 
@@ -39,7 +40,7 @@ DEFAULT_METHODS = ("nearest", "round_robin", "max_rate", "random", "proportional
                    "no_collab", "full_collab", "oracle")
 ORACLE = "oracle"  # the label-aware reference schedule (scheduling/oracle.py): not a deployable scheduler
 REFERENCES = (*BOUNDS, ORACLE)  # evaluated beside the schedulers, never one of them
-LEARNED = ("schedcp", "schedcp_wl")
+LEARNED = tuple(k.default_agent for k in REWARD_KINDS.values())  # the default agent of every reward kind
 METRICS = ("ap50", "ap70", "rate_mbps", "loss_det", "loss_cls", "utility", "objects_detected", "cells_delivered")
 AP_METRICS = {"ap50": 0.5, "ap70": 0.7}
 HEURISTICS = tuple(BUILTIN)  # every built-in scheduler (the paper's baselines and ours)
@@ -101,9 +102,8 @@ def resolve_methods(requested: list[str] | None, agents_dir: Path) -> list[str]:
         elif ":" not in m:
             validate_name(m, "--methods")
         if m in LEARNED and m not in trained:
-            reward = "label-free" if m == "schedcp" else "label"
             raise SchedcpError(f"--methods {m}: no trained agent in {agents_dir / m}",
-                               hint=f"run `schedcp train --reward {reward}` first")
+                               hint=f"run `schedcp train --reward {reward_kind_of_agent(m)}` first")
         if m not in BUILTIN and m not in REFERENCES and m not in LEARNED and ":" not in m and split_alias(m)[0] is None:
             if names_agent(m, agents_dir):
                 out.append(m)
