@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..config import DEFAULT_BANDWIDTHS, parse_bandwidths_khz
 from ..errors import SchedcpError
 from ..paths import DatasetDir
 from ..progress import NullProgress
@@ -27,7 +28,7 @@ from ..progress import NullProgress
 class DemoConfig:
     preset: str = "quick"
     seeds: int = 3  # training seeds per agent; eval pairs seed k's channel with seed k's agents
-    bandwidths_khz: list[float] = field(default_factory=lambda: [25.0, 50.0, 100.0, 200.0, 300.0, 400.0, 500.0, 600.0])
+    bandwidths_khz: list[float] = field(default_factory=lambda: parse_bandwidths_khz(DEFAULT_BANDWIDTHS))  # eval's
     train_bandwidth_khz: float = 300.0
     intervals_ms: list[float] = field(default_factory=lambda: [20.0, 50.0, 100.0])
     interval_bandwidths_khz: list[float] = field(default_factory=lambda: [50.0, 300.0])  # Fig. 10: binding, paper
