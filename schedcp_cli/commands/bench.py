@@ -17,6 +17,12 @@ bench_app = typer.Typer(help="Benchmarks measured side by side in one run (media
                         no_args_is_help=True, rich_markup_mode="rich")
 
 
+# the options every benchmark (or every training benchmark) takes, declared once
+DatasetOption = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache.")
+JsonOption = typer.Option(False, "--json/--no-json", help="Print one JSON object on the last line.")
+RewardOption = typer.Option("label-free", "--reward", help="label-free or label.")
+
+
 def _start(dataset: str, cache: Path | None) -> Path:
     from ..config import validate_name
 
@@ -46,8 +52,8 @@ def bench_env_command(
     steps: int = typer.Option(40, "--steps", help="Slots per timed run (40 = a whole 200 ms interval)."),
     repeats: int = typer.Option(5, "--repeats", help="Timed repeats; the median is reported."),
     batch: int = typer.Option(512, "--batch", help="Episodes the table-driven environment steps at once."),
-    dataset: str = typer.Option("synthetic-quick", "--dataset"),
-    as_json: bool = typer.Option(False, "--json/--no-json", help="Print one JSON object on the last line."),
+    dataset: str = DatasetOption,
+    as_json: bool = JsonOption,
     cache: Path | None = CacheOption,
 ) -> None:
     """The table-driven environment vs the direct mode (the detector run every slot): env-steps/s."""
@@ -71,12 +77,12 @@ def bench_env_command(
 @handle_errors
 def bench_train_command(
     episodes: int = typer.Option(3000, "--episodes", help="Episodes to time."),
-    reward: str = typer.Option("label-free", "--reward", help="label-free or label."),
+    reward: str = RewardOption,
     threads: str = typer.Option("1,0", "--threads", help="Torch thread counts timed side by side (0: torch's default)."),
     update: str = typer.Option("fused,autograd", "--update", help="DDQN update implementations timed side by side (fused, autograd)."),
     repeats: int = typer.Option(1, "--repeats", help="Rounds of the variants, interleaved; medians are reported."),
-    dataset: str = typer.Option("synthetic-quick", "--dataset"),
-    as_json: bool = typer.Option(False, "--json/--no-json", help="Print one JSON object on the last line."),
+    dataset: str = DatasetOption,
+    as_json: bool = JsonOption,
     cache: Path | None = CacheOption,
 ) -> None:
     """DDQN training throughput by update implementation and thread count."""
@@ -115,9 +121,9 @@ def bench_train_command(
 def bench_sweep_command(
     trials: int = typer.Option(4, "--trials", help="Trainings (seeds 0..trials-1)."),
     episodes: int = typer.Option(3000, "--episodes", help="Episodes per training."),
-    reward: str = typer.Option("label-free", "--reward", help="label-free or label."),
-    dataset: str = typer.Option("synthetic-quick", "--dataset"),
-    as_json: bool = typer.Option(False, "--json/--no-json", help="Print one JSON object on the last line."),
+    reward: str = RewardOption,
+    dataset: str = DatasetOption,
+    as_json: bool = JsonOption,
     cache: Path | None = CacheOption,
 ) -> None:
     """Trainings as a Ray sweep vs one after another (identical weights and AP checked)."""
@@ -144,16 +150,16 @@ def bench_rl_command(
     envs: int = typer.Option(100, "--envs", help="Episodes the batched environment steps at once."),
     libraries: str = typer.Option("sb3,torchrl,tianshou", "--libraries", help="The libraries timed (comma-separated)."),
     algo: str = typer.Option("dqn", "--algo", help="Stable-Baselines3's dqn or sb3-contrib's qrdqn."),
-    reward: str = typer.Option("label-free", "--reward", help="label-free or label."),
+    reward: str = RewardOption,
     repeats: int = typer.Option(1, "--repeats", help="Interleaved rounds; medians are reported."),
-    dataset: str = typer.Option("synthetic-quick", "--dataset"),
-    as_json: bool = typer.Option(False, "--json/--no-json", help="Print one JSON object on the last line."),
+    dataset: str = DatasetOption,
+    as_json: bool = JsonOption,
     cache: Path | None = CacheOption,
 ) -> None:
     """Stable-Baselines3, TorchRL and Tianshou on their own single-env path vs the batched environment."""
-    root = _start(dataset, cache)
     from ..scale.bench import RL_LIBRARIES, bench_rl
 
+    root = _start(dataset, cache)
     chosen = _choices("--libraries", libraries, RL_LIBRARIES)
     total = (2 * len(chosen) + 1) * repeats
     done = []
@@ -183,8 +189,8 @@ def bench_rl_command(
 def bench_decode_command(
     frames: int = typer.Option(100, "--frames", help="Test frames."),
     repeats: int = typer.Option(3, "--repeats", help="Timed repeats; the median is reported."),
-    dataset: str = typer.Option("synthetic-quick", "--dataset"),
-    as_json: bool = typer.Option(False, "--json/--no-json", help="Print one JSON object on the last line."),
+    dataset: str = DatasetOption,
+    as_json: bool = JsonOption,
     cache: Path | None = CacheOption,
 ) -> None:
     """Evaluation's decoding and AP matching: per frame vs batched, on the same received sets."""
@@ -220,8 +226,8 @@ def bench_pretrain_command(
     steps: int = typer.Option(3, "--steps", help="Optimiser steps per timed run."),
     feature_frames: int = typer.Option(6, "--feature-frames", help="Frames of feature extraction per repeat."),
     repeats: int = typer.Option(5, "--repeats", help="Timed repeats; the median is reported."),
-    dataset: str = typer.Option("synthetic-quick", "--dataset"),
-    as_json: bool = typer.Option(False, "--json/--no-json", help="Print one JSON object on the last line."),
+    dataset: str = DatasetOption,
+    as_json: bool = JsonOption,
     cache: Path | None = CacheOption,
 ) -> None:
     """Detector training and feature extraction frames/s by threads, precision and data path, and a profile of a

@@ -98,15 +98,18 @@ class BatchFrameMatcher(FrameMatcher):
             self._fires[row] = (cls.reshape(s, h * w, a) >= self.logit_threshold).any(2)
         return self._fires[row]
 
-    def _key(self, row: int, sub: np.ndarray) -> tuple[int, bytes]:
-        fires = np.flatnonzero(self._fire_table(row)[sub, np.arange(len(sub))])
+    def _firing_cells(self, row: int, sub: np.ndarray) -> np.ndarray:
+        """The cells, ascending, where some anchor can pass the score threshold at their received subsets ``sub``."""
+        return np.flatnonzero(self._fire_table(row)[sub, np.arange(len(sub))])
+
+    def _key(self, row: int, sub: np.ndarray, cells: np.ndarray | None = None) -> tuple[int, bytes]:
+        fires = self._firing_cells(row, sub) if cells is None else cells
         return row, fires.astype(np.int32).tobytes() + sub[fires].astype(np.int16).tobytes()
 
-    def _fired_inputs(self, row: int, sub: np.ndarray) -> tuple[np.ndarray, ...]:
-        """The head outputs (cls, reg, dir, anchors) at the firing cells only, in ascending cell order."""
+    def _fired_inputs(self, row: int, sub: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The head outputs (cls, reg, dir, anchors) at the firing ``cells`` only, in ascending cell order."""
         tables = self._frame(row)[0]
         s, h, w, a = tables["cls"].shape
-        cells = np.flatnonzero(self._fire_table(row)[sub, np.arange(len(sub))])
         pick = sub[cells]
         cls = tables["cls"].reshape(s, h * w, a)[pick, cells]
         reg = tables["reg"].reshape(s, h * w, a, -1)[pick, cells]
@@ -124,15 +127,16 @@ class BatchFrameMatcher(FrameMatcher):
             self.lookups += 1
             row = self.rows[int(fid)]
             sub = np.asarray(mask, np.int64).reshape(-1)
-            key = self._key(row, sub)
+            cells = self._firing_cells(row, sub)
+            key = self._key(row, sub, cells)
             keys.append(key)
             if key not in self._memo and key not in todo:
                 todo[key] = len(subs)
-                subs.append((row, sub))
+                subs.append((row, sub, cells))
         if subs:
             self.decodes += len(subs)
-            dets = decode_detections_batch([self._fired_inputs(row, sub) for row, sub in subs], self.cfg)
-            gts = [self._frame(row)[1] for row, _ in subs]
+            dets = decode_detections_batch([self._fired_inputs(*item) for item in subs], self.cfg)
+            gts = [self._frame(row)[1] for row, _, _ in subs]
             found = match_frames_thresholds([(d.boxes, d.scores) for d in dets], [g for g, _ in gts],
                                             self.thresholds, [i for _, i in gts])
             for key, i in todo.items():
