@@ -228,6 +228,40 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 
 
+# --------------------------------------------------------------------------------------------------------------------
+# Signatures: which config fields an artifact must match to be current
+# --------------------------------------------------------------------------------------------------------------------
+SIGNED_SINCE = "signed_since"  # the dataclass field metadata key of :func:`signed_since`
+
+
+def signed_since(version: int, default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING) -> Any:
+    """A config field that joined the signatures at signature ``version`` (1: the first release's fields, which carry
+    no mark). While at its default it is left out of every signature (:func:`drop_unsigned_defaults`), so artifacts
+    written before it existed stay current; a new field that changes results is declared with the next version."""
+    return field(default=default, default_factory=default_factory, metadata={SIGNED_SINCE: int(version)})
+
+
+def signature_version(*classes: type) -> int:
+    """The highest :func:`signed_since` version among the fields of ``classes`` (1 when none is marked)."""
+    return max([1, *(f.metadata.get(SIGNED_SINCE, 1) for cls in classes for f in dataclasses.fields(cls))])
+
+
+def _plain_value(value: Any) -> Any:
+    return [_plain_value(v) for v in value] if isinstance(value, (tuple, list)) else value
+
+
+def drop_unsigned_defaults(section: dict[str, Any], cls: type) -> dict[str, Any]:
+    """``section`` (a dict of ``cls``'s fields, as :func:`to_dict` gives) without the :func:`signed_since` fields that
+    are at their defaults; the dict is changed in place and returned."""
+    for f in dataclasses.fields(cls):
+        if SIGNED_SINCE not in f.metadata or f.name not in section:
+            continue
+        default = f.default_factory() if f.default is dataclasses.MISSING else f.default
+        if _plain_value(section[f.name]) == _plain_value(default):
+            del section[f.name]
+    return section
+
+
 def from_dict(cls: type[T], data: dict[str, Any], *, where: str = "config") -> T:
     """Build dataclass ``cls`` from a (nested) dict, rejecting unknown keys and values of the wrong type with a
     message naming them."""

@@ -259,3 +259,26 @@ def test_the_config_signature_keeps_the_layout_agents_were_signed_in():
     assert sha256_json(config_signature(cfg)) == "8fb0bb35025317ede1ab090d213bfc33899d0866c60708953e564330099e4f04"
     other = build_train_config("synthetic-tiny", {"train": {"seed": 3, "reward": "label"}})
     assert sha256_json(config_signature(other)) == "16a1dcafe8772d1c226eeda7e96b2def4ec9aa8d532eb90096a93f2fe215d1b3"
+
+
+def test_fields_signed_since_a_later_version_leave_older_signatures_alone():
+    """A field declared with ``signed_since`` is left out of a signature while at its default (so artifacts written
+    before it stay current) and signed once set; an unmarked field is always signed; the signature version is the
+    highest mark."""
+    import dataclasses
+
+    from schedcp_cli.config import drop_unsigned_defaults, signature_version, signed_since
+    from schedcp_cli.rl.ddqn import DDQNConfig
+    from schedcp_cli.rl.train_config import SIGNED_SECTIONS
+
+    @dataclasses.dataclass
+    class Section:
+        old: int = 1
+        new: tuple[float, ...] = signed_since(4, ())
+        newer: str = signed_since(5, "plain")
+
+    assert drop_unsigned_defaults(dataclasses.asdict(Section()), Section) == {"old": 1}
+    assert drop_unsigned_defaults(dataclasses.asdict(Section(new=(2.0,))), Section) == {"old": 1, "new": (2.0,)}
+    assert drop_unsigned_defaults({"old": 1, "new": [], "newer": "x"}, Section) == {"old": 1, "newer": "x"}
+    assert signature_version(Section) == 5 and signature_version(DDQNConfig) == 3
+    assert signature_version(*(cls for _, cls in SIGNED_SECTIONS)) == 3

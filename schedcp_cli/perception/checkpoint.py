@@ -17,7 +17,7 @@ from .. import __version__
 from ..errors import CacheError
 from ..io import atomic_path, sha256_file
 from .anchors import BevGrid, make_anchors
-from .config import DetectorConfig, detector_config_from_dict
+from .config import DetectorConfig, detector_config_dict, detector_config_from_dict
 from .model import CollaborativeDetector, resolve_precision
 
 CHECKPOINT_FORMAT = "schedcp-detector"
@@ -59,7 +59,7 @@ def detector_payload(bundle: DetectorBundle, **extra: Any) -> dict[str, Any]:
         "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,
         "package_version": __version__,
-        "detector_config": _plain(dataclasses.asdict(bundle.cfg)),
+        "detector_config": _plain(detector_config_dict(bundle.cfg)),
         "range_m": bundle.grid.range_m,
         "z_range": list(bundle.z_range),
         **{k: v for k, v in extra.items() if k not in TENSOR_ENTRIES},

@@ -10,6 +10,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..config import drop_unsigned_defaults, signed_since
 from ..errors import SchedcpError
 
 
@@ -31,7 +32,9 @@ class DetectorConfig:
     # losses stay float32) or "auto" (bfloat16 where the device computes it natively, else float32; resolved when
     # the detector is built, so a checkpoint always holds the concrete value). A checkpoint without it is float32.
     precision: str = "auto"
-    # Phi_fus: DiscoNet PixelWeightedFusionSoftmax, 1x1 convs 2D -> 128 -> 32 -> 8 -> 1
+    # Phi_fus: a fusion of fusion.FUSIONS; "disconet": DiscoNet PixelWeightedFusionSoftmax, 1x1 convs 2D -> 128 ->
+    # 32 -> 8 -> 1 of fusion_hidden
+    fusion: str = signed_since(2, "disconet")
     fusion_hidden: tuple[int, ...] = (128, 32, 8)
     # heads: one shared hidden 1x1 conv, then 1x1 convs for cls / reg / dir
     head_hidden: int = 64
@@ -157,14 +160,22 @@ RESUME_FREE_KEYS = ("cache_root", "device", "num_threads", "prefetch", "resume",
 
 
 def training_signature(cfg: PretrainConfig) -> dict[str, Any]:
-    """The part of the config a checkpoint must match for ``--resume``."""
+    """The part of the config a checkpoint must match for ``--resume`` (the detector's later fields,
+    ``config.signed_since``, left out while at their defaults)."""
     d = dataclasses.asdict(cfg)
+    d["detector"] = detector_config_dict(cfg.detector)
     for k in RESUME_FREE_KEYS:
         d.pop(k, None)
     return d
 
 
 PRECISIONS = ("auto", "float32", "bfloat16")
+
+
+def detector_config_dict(cfg: DetectorConfig) -> dict[str, Any]:
+    """The detector config as checkpoints and signatures store it: its fields but the later ones at their defaults,
+    so detectors written before those fields existed keep their bytes and stay current."""
+    return drop_unsigned_defaults(dataclasses.asdict(cfg), DetectorConfig)
 
 
 def detector_config_from_dict(d: dict[str, Any]) -> DetectorConfig:

@@ -33,7 +33,7 @@ from .checkpoint import DetectorBundle
 from .config import PretrainConfig, training_signature
 from .dataset import FrameSample, load_samples
 from .losses import TargetTensors, loss_maps
-from .model import CollaborativeDetector, PixelWeightedFusion, confidence_map
+from .model import CollaborativeDetector, confidence_map
 from .threads import ThreadTuner
 
 if TYPE_CHECKING:
@@ -135,29 +135,12 @@ def _received_slots(received_collab: torch.Tensor, present: torch.Tensor) -> tor
     return rec & present.view(1, -1, 1, 1)
 
 
-def fuse_subsets(feats: torch.Tensor, logits: torch.Tensor, received: torch.Tensor) -> torch.Tensor:
-    """F_f of one frame for several received sets at once, as one contraction over the agents: ``feats`` (A, D, H, W)
-    finite, ``logits`` (1, A, H, W), ``received`` (S, A, H, W) -> (S, D, H, W). Equal (to float round-off) to
-    :meth:`PixelWeightedFusion.combine` on the expanded inputs, without materialising (S, A, D, H, W): a weighted sum
-    over the A agents in (S, H, W, D) layout."""
-    masked = logits.expand_as(received).masked_fill(~received, float("-inf"))
-    weights = torch.softmax(masked, dim=1).permute(0, 2, 3, 1)  # (S, H, W, A), exactly 0 where not received
-    f = feats.permute(0, 2, 3, 1).contiguous()  # (A, H, W, D)
-    out = weights[..., 0, None] * f[0]
-    for a in range(1, f.shape[0]):
-        out.addcmul_(weights[..., a, None], f[a])
-    return out.permute(0, 3, 1, 2)  # (S, D, H, W) in channels-last memory, as the heads' convolutions like it
-
-
-def _outputs(model: CollaborativeDetector, feats: torch.Tensor, logits: torch.Tensor, rec: torch.Tensor,
-             targets: TargetTensors | None, fast: bool = False) -> dict[str, torch.Tensor]:
+def _outputs(model: CollaborativeDetector, feats: torch.Tensor, rec: torch.Tensor, targets: TargetTensors | None,
+             fast: bool = False) -> dict[str, torch.Tensor]:
+    """The heads' outputs (and, with targets, the per-cell losses) of one frame for the received sets ``rec``
+    (S, A, H, W); ``feats`` (A, D, H, W) zero where an agent is absent (the fusion's ``fuse_sets``)."""
     s = rec.shape[0]
-    if fast and bool(torch.isfinite(feats).all()):
-        fused = fuse_subsets(feats, logits, rec)
-    else:  # the plain form: unreceived features are never read, even when not finite
-        fx = feats.unsqueeze(0).expand(s, *feats.shape)
-        lx = logits.expand(s, *logits.shape[1:])
-        fused = PixelWeightedFusion.combine(fx, lx, rec)
+    fused = model.fusion.fuse_sets(feats, rec, fast=fast)
     cls, reg, dr = model.heads(fused)
     out = {"cls": cls, "reg": reg, "dir": dr, "tau_e": confidence_map(cls)}
     if targets is not None:
@@ -179,8 +162,7 @@ def fuse_and_predict_direct(model: CollaborativeDetector, feats: torch.Tensor, r
     pres = torch.as_tensor(np.asarray(present, dtype=bool), device=dev)
     rec = _received_slots(rec_c, pres)
     safe = torch.where(rec[0][:, None], feats, torch.zeros((), device=dev))
-    logits = model.fusion.pair_logits(safe.unsqueeze(0))
-    out = _outputs(model, safe, logits, rec, targets)
+    out = _outputs(model, safe, rec, targets)
     return {k: v[0].float().cpu().numpy() for k, v in out.items()}
 
 
@@ -189,8 +171,8 @@ def subset_tables(model: CollaborativeDetector, feats: torch.Tensor, present: np
                   targets: TargetTensors | None = None, fast: bool = True) -> dict[str, np.ndarray]:
     """Exact per-cell subset tables of one frame: for all 2^N received sets at once, the direct mode's outputs,
     shapes (S, H, W[, A[, k]]), float32. Entry [s, y, x] equals the direct mode at cell (y, x) for any masks whose
-    received set at (y, x) is s. ``fast``: the fusion as one contraction (:func:`fuse_subsets`) rather than the plain
-    masked sum over (S, A, D, H, W); equal to float round-off (tested)."""
+    received set at (y, x) is s. ``fast``: the fusion's fast form of ``fuse_sets`` (DiscoNet's: one contraction,
+    ``fusion.softmax_weighted_sum``) rather than its plain one; equal to float round-off (tested)."""
     dev = feats.device
     n = feats.shape[0] - 1
     member = torch.as_tensor(subset_membership(n), device=dev)  # (S, N)
@@ -199,8 +181,7 @@ def subset_tables(model: CollaborativeDetector, feats: torch.Tensor, present: np
     pres = torch.as_tensor(np.asarray(present, dtype=bool), device=dev)
     rec = _received_slots(rec_c, pres)
     safe = torch.where(pres.view(-1, 1, 1, 1), feats, torch.zeros((), device=dev))
-    logits = model.fusion.pair_logits(safe.unsqueeze(0))
-    out = _outputs(model, safe, logits, rec, targets, fast=fast)
+    out = _outputs(model, safe, rec, targets, fast=fast)
     return {k: v.float().cpu().numpy() for k, v in out.items()}
 
 

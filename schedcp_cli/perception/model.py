@@ -1,6 +1,7 @@
-"""The collaborative detector: Phi_enc (PointPillars + strided CNN), Phi_fus (per-cell softmax fusion), per-cell heads.
+"""The collaborative detector: Phi_enc (PointPillars + strided CNN), Phi_fus (a cell-wise fusion of fusion.py, by
+default DiscoNet's per-cell softmax), per-cell heads.
 
-Everything after the encoder is strictly per cell (1x1 convolutions and a per-cell softmax), so the ego's output at a
+Everything after the encoder is strictly per cell (a cell-wise fusion, 1x1 convolutions), so the ego's output at a
 cell depends only on the features at that cell and on which collaborators' cells have arrived there: the property
 the exact subset tables (features.py) rest on.
 """
@@ -17,6 +18,7 @@ from torch import nn
 
 from .anchors import BevGrid
 from .config import DetectorConfig
+from .fusion import build_fusion
 from .pillars import POINT_FEATURES, PillarSweep, PillarTensors, batch_pillars, voxelize_sweep
 
 
@@ -103,44 +105,6 @@ class Backbone(nn.Module):
         return self.out(torch.cat(ups, dim=1))
 
 
-class PixelWeightedFusion(nn.Module):
-    """DiscoNet's PixelWeightedFusionSoftmax: per-cell logits from 1x1 convs on concat[F_e, F_j] (2D -> 128 -> 32
-    -> 8 -> 1); a softmax over the ego and the collaborators whose cell arrived (others excluded, not zero-filled)."""
-
-    def __init__(self, cfg: DetectorConfig):
-        super().__init__()
-        layers: list[nn.Module] = []
-        ci = 2 * cfg.feature_channels
-        for co in cfg.fusion_hidden:
-            layers += [nn.Conv2d(ci, co, 1), nn.ReLU(inplace=True)]
-            ci = co
-        layers.append(nn.Conv2d(ci, 1, 1))
-        self.net = nn.Sequential(*layers)
-
-    def pair_logits(self, feats: torch.Tensor) -> torch.Tensor:
-        """``feats`` (B, A, D, H, W) with slot 0 the ego -> (B, A, H, W) logits of concat[F_e, F_j] per cell."""
-        b, a, d, h, w = feats.shape
-        ego = feats[:, :1].expand(b, a, d, h, w)
-        pair = torch.cat([ego, feats], dim=2).reshape(b * a, 2 * d, h, w)
-        return self.net(pair).reshape(b, a, h, w)
-
-    @staticmethod
-    def combine(feats: torch.Tensor, logits: torch.Tensor, received: torch.Tensor) -> torch.Tensor:
-        """F_f(x,y) = sum_j W_j(x,y) F_j(x,y), W = softmax over the received slots (paper, fusion form of Sec. III-A).
-
-        ``received`` (B, A, H, W) bool; slot 0 (the ego) must be True everywhere. Unreceived slots get weight 0 and
-        their features are never read (``where``, not multiplication), so they cannot leak even as NaN or inf."""
-        masked = logits.masked_fill(~received, float("-inf"))
-        weights = torch.softmax(masked, dim=1)  # (B, A, H, W)
-        contrib = torch.where(received[:, :, None], weights[:, :, None] * feats, torch.zeros((), dtype=feats.dtype,
-                                                                                              device=feats.device))
-        return contrib.sum(dim=1)
-
-    def forward(self, feats: torch.Tensor, received: torch.Tensor) -> torch.Tensor:
-        safe = torch.where(received[:, :, None], feats, torch.zeros((), dtype=feats.dtype, device=feats.device))
-        return self.combine(safe, self.pair_logits(safe), received)
-
-
 class DetectionHeads(nn.Module):
     """Per-cell heads: a shared hidden 1x1 conv, then 1x1 convs for anchor classification (A logits), box regression
     (7A) and direction (2A)."""
@@ -205,7 +169,7 @@ class CollaborativeDetector(nn.Module):
         self.z_range = (float(z_range[0]), float(z_range[1]))
         self.pfn = PillarFeatureNet(grid, cfg.pfn_channels)
         self.backbone = Backbone(cfg)
-        self.fusion = PixelWeightedFusion(cfg)
+        self.fusion = build_fusion(cfg)  # DetectorConfig.fusion, from fusion.FUSIONS
         self.heads = DetectionHeads(cfg, len(cfg.anchor_yaws))
 
     def sweep(self, points: np.ndarray) -> PillarSweep:

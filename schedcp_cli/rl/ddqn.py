@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..config import signed_since
 from ..errors import SchedcpError
 from ..scheduling.episodes import TRAIN_STREAM, EpisodeSource
 from ..scheduling.policies import masked_argmax
@@ -46,10 +47,11 @@ class DDQNConfig:
     updates_per_episode: int = 1
     warmup_transitions: int = 1_000  # no update before the memory holds this many transitions
     # options beyond the paper, each off by default (docs/deviations.md)
-    n_step: int = 1  # n-step returns: r_t + ... + gamma^(n-1) r_(t+n-1) + gamma^n Q(s_(t+n)) (cut at the interval's end)
-    dueling: bool = False  # a dueling head: Q = V + A - mean(A) (trained by the autograd update)
-    lr_schedule: str = "constant"  # "constant" | "linear" | "cosine": lr to lr_end over the run's episodes
-    lr_end: float = 5e-5  # the learning rate at the last episode of a "linear" or "cosine" schedule
+    # n-step returns: r_t + ... + gamma^(n-1) r_(t+n-1) + gamma^n Q(s_(t+n)) (cut at the interval's end)
+    n_step: int = signed_since(3, 1)
+    dueling: bool = signed_since(3, False)  # a dueling head: Q = V + A - mean(A) (trained by the autograd update)
+    lr_schedule: str = signed_since(3, "constant")  # "constant" | "linear" | "cosine": lr to lr_end over the run's episodes
+    lr_end: float = signed_since(3, 5e-5)  # the learning rate at the last episode of a "linear" or "cosine" schedule
 
     @property
     def bootstrap_discount(self) -> float:
@@ -72,10 +74,10 @@ class TrainConfig:
     fused_update: bool = True
     # the bandwidths validation runs at, its return the mean over them (empty: the training bandwidth); for an agent
     # trained over a mixture of bandwidths (not in the paper)
-    val_bandwidths_khz: tuple[float, ...] = ()
+    val_bandwidths_khz: tuple[float, ...] = signed_since(3, ())
     # the reward weights validation scores with: "run" (the run's own) or "paper" (the paper's weights of the run's
     # reward kind), which makes validation returns comparable between runs of other weights (a search over them)
-    val_reward_weights: str = "run"
+    val_reward_weights: str = signed_since(3, "run")
     ddqn: DDQNConfig = field(default_factory=DDQNConfig)
 
 

@@ -12,7 +12,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..config import MAX_SEED, check_number, from_dict, to_dict, validate_name
+from ..config import MAX_SEED, check_number, drop_unsigned_defaults, from_dict, to_dict, validate_name
 from ..errors import SchedcpError
 from ..scheduling.channel import ChannelConfig
 from ..scheduling.env import EnvConfig, validate_env_config
@@ -106,13 +106,10 @@ def validate_train_stage(cfg: TrainStageConfig) -> None:
     validate_train_config(cfg.train)
 
 
-# Fields added after agents had been trained: left out of the signature at their defaults, so that those agents stay
-# current. (section, key, default); section None: the top level of the signature, "a.b": the table b inside a.
-ADDED_LATER = ((None, "lookahead_feature", False), ("rewards", "label_term", "det"), ("rewards", "lambda_obj", 4.0),
-               (None, "progress_feature", False), (None, "bandwidth_feature", False), (None, "bandwidth_mix_khz", []),
-               ("train", "val_bandwidths_khz", []), ("train", "val_reward_weights", "run"),
-               ("train.ddqn", "n_step", 1), ("train.ddqn", "dueling", False),
-               ("train.ddqn", "lr_schedule", "constant"), ("train.ddqn", "lr_end", 5e-5))
+# The signature's sections and the config classes their fields come from: a field declared with
+# config.signed_since(version, default) is left out of the signature while at its default, so that the agents trained
+# before it existed stay current. The top level holds the run's fields of the EnvConfig.
+SIGNED_SECTIONS = ((None, EnvConfig), ("rewards", RewardConfig), ("train", TrainConfig), ("train.ddqn", DDQNConfig))
 SIGNED_CHANNEL_BANDWIDTH_KHZ = 300.0  # a channel field that nothing read, removed since: signed at its only value
 
 
@@ -140,15 +137,14 @@ def stored_config(cfg: TrainStageConfig) -> dict[str, Any]:
 def config_signature(cfg: TrainStageConfig) -> dict[str, Any]:
     """What must match for ``--resume`` and for an agent to be current: :func:`stored_config` but the episode budget
     and how the arithmetic is run (threads, fused or autograd update: the same step up to float rounding), and the
-    fields added later while at their defaults, so that every agent trained before stays current."""
+    fields added later (``config.signed_since``) while at their defaults, so that every agent trained before stays
+    current."""
     d = stored_config(cfg)
     for key in ("episodes", "checkpoint_every", "torch_threads", "fused_update"):
         d["train"].pop(key, None)
-    for section, key, default in ADDED_LATER:
+    for section, cls in SIGNED_SECTIONS:
         where = d
         for part in (section.split(".") if section else ()):
             where = where[part]
-        value = where.get(key)
-        if (list(value) if isinstance(value, tuple) else value) == default:
-            where.pop(key, None)
+        drop_unsigned_defaults(where, cls)
     return d

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from ..config import signed_since
 from ..errors import SchedcpError
 from .channel import (
     ChannelConfig,
@@ -41,13 +42,13 @@ class EnvConfig:
     reward: str = "label-free"  # a kind of rewards.REWARDS: "label-free" (eq. (reward2)) | "label" (eq. (reward))
     seed: int = 0  # channel seed; channel draws are keyed by (seed, frame)
     time_feature: bool = False  # append t / T to the state (not in the paper's eq. (state))
-    lookahead_feature: bool = False  # append log1p of each link's next-slot gain (Greedy's; not in the paper)
-    progress_feature: bool = False  # append the share of its cells each collaborator has sent (not in the paper)
-    bandwidth_feature: bool = False  # append log2(W / 300 kHz), the episode's bandwidth (not in the paper)
+    lookahead_feature: bool = signed_since(2, False)  # append log1p of each link's next-slot gain (Greedy's; not in the paper)
+    progress_feature: bool = signed_since(3, False)  # append the share of its cells each collaborator has sent (not in the paper)
+    bandwidth_feature: bool = signed_since(3, False)  # append log2(W / 300 kHz), the episode's bandwidth (not in the paper)
     # training over a mixture of bandwidths (not in the paper): () trains at bandwidth_khz; (lo, hi) draws each
     # training episode's bandwidth log-uniformly over [lo, hi] kHz (channel.episode_bandwidths_khz); evaluation and
     # validation always run at bandwidth_khz
-    bandwidth_mix_khz: tuple[float, ...] = ()
+    bandwidth_mix_khz: tuple[float, ...] = signed_since(3, ())
     channel: ChannelConfig = field(default_factory=ChannelConfig)
     rewards: RewardConfig = field(default_factory=RewardConfig)
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..config import signed_since
 from ..errors import SchedcpError
 
 
@@ -28,8 +29,9 @@ class RewardConfig:
 
     lambda_rate_label: float = 0.02  # lambda_{r,l}
     lambda_det: float = 8.0  # lambda_det, on Delta L_det^t
-    label_term: str = "det"  # "det": eq. (reward), lambda_det Delta L_det^t; "objects": lambda_obj x object-cell flips
-    lambda_obj: float = 4.0  # weight of the signed detection flips of object cells (label_term "objects"; not the paper's)
+    # "det": eq. (reward), lambda_det Delta L_det^t; "objects": lambda_obj x object-cell flips (not the paper's)
+    label_term: str = signed_since(2, "det")
+    lambda_obj: float = signed_since(2, 4.0)  # weight of the signed detection flips of object cells (label_term "objects")
     lambda_rate_free: float = 0.04  # lambda_{r,nl}
     lambda_u: float = 0.3  # lambda_u, on the label-free utility
     xi: float = 0.05  # G^t = ReLU(|tau_e^t - tau_e^{t-1}|^2 - xi)
