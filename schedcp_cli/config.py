@@ -413,14 +413,16 @@ MAX_INTERVAL_MS = 2000.0  # 400 slots: ten times the paper's 200 ms (checked bef
 DEFAULT_BANDWIDTHS = "25,50,100,200-600kHz"  # the regime map: log-spaced where bandwidth binds, then the paper's range
 
 
-def parse_bandwidths_khz(text: str, step_khz: float = 100.0) -> list[float]:
+def parse_bandwidths_khz(text: str, step_khz: float = 100.0, *, option: str = "--bandwidth", count: int | None = None,
+                         expected: str = "") -> list[float]:
     """Parse ``200-600kHz`` (with ``step_khz``), ``300kHz``, ``0.2-0.6MHz``, ``200,300,600kHz`` or a mix such as
     ``25,50,100,200-600kHz`` (one unit, at the end) into kHz values, in the order given (at most
-    ``MAX_BANDWIDTHS``, checked before the list is built)."""
+    ``MAX_BANDWIDTHS``, checked before the list is built). Errors name ``option``; with ``count``, any other number of
+    bandwidths is an error saying ``expected``."""
     s = text.strip().lower().replace(" ", "")
     m = re.fullmatch(r"([0-9.,\-]+)(hz|khz|mhz|ghz)?", s)
     if not m:
-        raise SchedcpError(f"--bandwidth '{text}': expected e.g. 200-600kHz, 300kHz, 0.2-0.6MHz or 200,300,600kHz")
+        raise SchedcpError(f"{option} '{text}': expected e.g. 200-600kHz, 300kHz, 0.2-0.6MHz or 200,300,600kHz")
     body, unit = m.group(1), m.group(2) or "khz"
     scale = _FREQ_UNITS[unit]
     vals: list[float] = []
@@ -428,18 +430,18 @@ def parse_bandwidths_khz(text: str, step_khz: float = 100.0) -> list[float]:
         if item == "":
             continue
         if item.startswith("-"):
-            raise SchedcpError(f"--bandwidth '{text}': bandwidths must be positive")
+            raise SchedcpError(f"{option} '{text}': bandwidths must be positive")
         try:
             if "-" in item:
                 lo_s, hi_s = item.split("-", 1)
                 lo, hi = float(lo_s) * scale, float(hi_s) * scale
                 if hi < lo:
-                    raise SchedcpError(f"--bandwidth '{text}': the range is reversed (write low-high, e.g. 200-600kHz)")
+                    raise SchedcpError(f"{option} '{text}': the range is reversed (write low-high, e.g. 200-600kHz)")
                 if step_khz <= 0 or not math.isfinite(step_khz):
                     raise SchedcpError(f"--step {step_khz:g}: must be a positive number")
                 n = int(round((hi - lo) / step_khz)) if math.isfinite(hi - lo) else MAX_BANDWIDTHS
                 if len(vals) + n + 1 > MAX_BANDWIDTHS:
-                    raise SchedcpError(f"--bandwidth '{text}': {len(vals) + n + 1:.3g} bandwidths, at most "
+                    raise SchedcpError(f"{option} '{text}': {len(vals) + n + 1:.3g} bandwidths, at most "
                                        f"{MAX_BANDWIDTHS}", hint="use a larger --step or a shorter range")
                 part = [lo + i * step_khz for i in range(n + 1)]
                 if abs(part[-1] - hi) > 1e-6:
@@ -448,11 +450,13 @@ def parse_bandwidths_khz(text: str, step_khz: float = 100.0) -> list[float]:
             else:
                 vals.append(float(item) * scale)
         except ValueError:
-            raise SchedcpError(f"--bandwidth '{text}': could not parse the numbers") from None
+            raise SchedcpError(f"{option} '{text}': could not parse the numbers") from None
         if len(vals) > MAX_BANDWIDTHS:
-            raise SchedcpError(f"--bandwidth '{text[:40]}': {len(vals)} bandwidths, at most {MAX_BANDWIDTHS}")
+            raise SchedcpError(f"{option} '{text[:40]}': {len(vals)} bandwidths, at most {MAX_BANDWIDTHS}")
     if not vals or any(not math.isfinite(v) or v <= 0 for v in vals):
-        raise SchedcpError(f"--bandwidth '{text}': bandwidths must be positive")
+        raise SchedcpError(f"{option} '{text}': bandwidths must be positive")
+    if count is not None and len(vals) != count:
+        raise SchedcpError(f"{option} {text}: {expected or f'expected {count} bandwidth(s)'}")
     return [round(v, 6) for v in vals]
 
 

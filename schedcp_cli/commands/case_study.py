@@ -74,14 +74,11 @@ def case_study_command(
 ) -> None:
     """Replay the occlusion case study slot by slot for every method (Figs. 11-13)."""
     from ..config import validate_name
-    from ..errors import SchedcpError
     from ..progress import RichProgress
     from ..study.case_study import CaseStudyConfig, run_case_study
 
     validate_name(dataset, "--dataset")
-    bws = parse_bandwidths_khz(bandwidth, 100.0)
-    if len(bws) != 1:
-        raise SchedcpError(f"--bandwidth {bandwidth}: the case study takes one bandwidth")
+    bws = parse_bandwidths_khz(bandwidth, count=1, expected="the case study takes one bandwidth")
     cfg = CaseStudyConfig(dataset=dataset, frame=frame, keyframe=keyframe, bandwidth_khz=bws[0],
                           interval_ms=parse_duration_ms(interval, "--interval"), seed=seed, agent_seed=agent_seed,
                           methods=[m.strip() for m in methods.split(",") if m.strip()] if methods else None,

@@ -70,15 +70,10 @@ def train_command(
     schedule.pop("reward", None)
     check_reward_kind(reward, "--reward")
     if bandwidth is not None:
-        bws = parse_bandwidths_khz(bandwidth)
-        if len(bws) != 1:
-            raise SchedcpError(f"--bandwidth {bandwidth}: training takes one bandwidth")
-        schedule["bandwidth_khz"] = bws[0]
+        schedule["bandwidth_khz"] = parse_bandwidths_khz(bandwidth, count=1, expected="training takes one bandwidth")[0]
     if bandwidth_mix is not None:
-        mix = parse_bandwidths_khz(bandwidth_mix)
-        if len(mix) != 2:
-            raise SchedcpError(f"--bandwidth-mix {bandwidth_mix}: expected LOW,HIGH, e.g. 25,600kHz")
-        schedule["bandwidth_mix_khz"] = mix
+        schedule["bandwidth_mix_khz"] = parse_bandwidths_khz(bandwidth_mix, option="--bandwidth-mix", count=2,
+                                                             expected="expected LOW,HIGH, e.g. 25,600kHz")
     for key, flag in (("time_feature", time_feature), ("lookahead_feature", lookahead_feature),
                       ("progress_feature", progress_feature), ("bandwidth_feature", bandwidth_feature)):
         if flag is not None:

@@ -122,6 +122,20 @@ class AnchorTargets:
     num_pos: int
 
 
+def object_cells(labels: np.ndarray) -> np.ndarray:
+    """The object cells of a frame: the cells holding at least one positive anchor, from the anchor labels
+    (..., H, W, A) -> (..., H * W) bool. What the "objects" label term, the oracle's vehicle cells and the
+    observations' O_cls all count."""
+    labels = np.asarray(labels)
+    return (labels == 1).any(-1).reshape(*labels.shape[:-3], -1)
+
+
+def background_cells(labels: np.ndarray) -> np.ndarray:
+    """The cells whose every anchor is a negative (a detection there is a false one): (..., H * W) bool."""
+    labels = np.asarray(labels)
+    return (labels == 0).all(-1).reshape(*labels.shape[:-3], -1)
+
+
 def assign_targets(anchors: np.ndarray, gt: np.ndarray, gt_ignore: np.ndarray | None,
                    cfg: DetectorConfig) -> AnchorTargets:
     """Anchor labels: positive at nearest-BEV IoU >= pos_iou with a GT box, plus every GT's best anchor; negative

@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from .config import DetectorConfig
+from .ldet import detection_loss_weights, weighted_detection_loss
 
 
 @dataclass
@@ -73,5 +74,5 @@ def detection_loss(cls: torch.Tensor, reg: torch.Tensor, dr: torch.Tensor, targe
     c = l_cls.sum((1, 2)).mean()
     lo = l_loc.sum((1, 2)).mean()
     di = l_dir.sum((1, 2)).mean()
-    total = cfg.w_cls * c + cfg.w_loc * lo + cfg.w_dir * di
+    total = weighted_detection_loss(c, lo, di, detection_loss_weights(cfg))
     return total, {"cls": float(c.detach()), "loc": float(lo.detach()), "dir": float(di.detach())}

@@ -170,6 +170,23 @@ class ChannelRealisation:
         return 10.0 * np.log10(np.abs(self.fading[:, :, slot, 0]) ** 2 + 1e-12)
 
 
+def delivered_cells(grids: np.ndarray, carry: np.ndarray, sent: np.ndarray, total: int | np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Cells a scheduled link delivers in its slot, eq. (7): floor(B_j^t + the fraction carried from its earlier
+    slots), the new fraction carried on, never past its ``total`` cells. Returns (cells sent after the slot, carry)."""
+    g = grids + carry
+    n_new = np.floor(g).astype(np.int64)
+    return np.minimum(sent + n_new, total), g - n_new
+
+
+def lookahead_cells(grids_now: np.ndarray, carry: np.ndarray, sent: np.ndarray, total: int | np.ndarray
+                    ) -> np.ndarray:
+    """B^_j, the cells link j would deliver if scheduled now, as the ego knows it at the slot's start: eq. (7) at the
+    CSI rate, floor(B_j^t at h^{t,0} + carried fraction), at least 1 (a link too slow to finish a cell this slot is
+    judged by the cell it is working on), at most its unsent cells: int64, shape of ``sent``."""
+    return np.minimum(np.maximum(np.floor(grids_now + carry), 1).astype(np.int64), total - sent)
+
+
 def channel_rng(seed: int, frame: int, stream: int = 0) -> np.random.Generator:
     """The generator of one frame's channel in evaluation and validation: the same for every method (paired
     comparisons)."""

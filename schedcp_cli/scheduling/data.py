@@ -13,6 +13,8 @@ import numpy as np
 from ..data.frames import SPLIT_CODES, FramesCache
 from ..errors import CacheError
 from ..paths import DatasetDir
+from ..perception.anchors import object_cells
+from ..perception.ldet import detection_loss_weights, weighted_detection_loss
 from .channel import ChannelConfig, update_shadowing_db
 from .env import SchedulingData
 
@@ -66,19 +68,6 @@ def scene_shadowing(frames: FramesCache, indices: np.ndarray, channel: ChannelCo
     return out
 
 
-def detection_loss_weights(detector_config: dict) -> tuple[float, float, float]:
-    """(w_cls, w_loc, w_dir) of the detector a features cache was built with."""
-    return float(detector_config["w_cls"]), float(detector_config["w_loc"]), float(detector_config["w_dir"])
-
-
-def weighted_detection_loss(l_cls: np.ndarray, l_loc: np.ndarray, l_dir: np.ndarray,
-                            weights: tuple[float, float, float]) -> np.ndarray:
-    """L_det = w_cls L_cls + w_loc L_loc + w_dir L_dir (the line above eq. (loss_cls)), elementwise: per cell here,
-    summed over the cells by whoever needs a frame's total."""
-    w_cls, w_loc, w_dir = weights
-    return w_cls * l_cls + w_loc * l_loc + w_dir * l_dir
-
-
 def load_scheduling_data(features, frames: FramesCache, split: str, channel: ChannelConfig, seed: int = 0,
                          max_frames: int | None = None, rows: np.ndarray | None = None) -> SchedulingData:
     """Everything the environment needs for the frames of ``split``: the subset tables from the features cache
@@ -113,8 +102,7 @@ def load_scheduling_data(features, frames: FramesCache, split: str, channel: Cha
         tau_e[i] = t["tau_e"].reshape(s, c)
         l_cls[i] = t["l_cls"].reshape(s, c)
         l_det[i] = weighted_detection_loss(t["l_cls"], t["l_loc"], t["l_dir"], weights).reshape(s, c)
-        # the localisation loss is non-zero only at positive anchors, which the labels alone define
-        objects[i] = (t["l_loc"].reshape(s, c) > 0).any(0)
+        objects[i] = object_cells(features.targets(r).labels)
     idx = features.index[rows]
     dist, rel, height, present = link_geometry(frames, idx, channel)
     shadow = scene_shadowing(frames, idx, channel, seed)
@@ -213,7 +201,7 @@ def vehicle_box_tables(features, rows: np.ndarray) -> tuple[np.ndarray, np.ndarr
     A positive anchor's GT box is its regression target decoded (the labelled box nearest to it identifies the
     vehicle); its prediction is the subset's regression output decoded, with the direction bin
     applied to both, so the IoU is the localisation AP@0.5 / AP@0.7 checks."""
-    from ..perception.anchors import apply_direction, decode_boxes
+    from ..perception.anchors import apply_direction, background_cells, decode_boxes
     from ..perception.config import detector_config_from_dict
     from ..perception.geometry import box_corners_bev, quad_intersection_area
 
@@ -226,7 +214,7 @@ def vehicle_box_tables(features, rows: np.ndarray) -> tuple[np.ndarray, np.ndarr
     vehicle = np.full((len(rows), c), -1, np.int64)
     for i, r in enumerate(np.asarray(rows, np.int64)):
         tg = features.targets(int(r))
-        vehicle[i, (tg.labels.reshape(c, a) == 0).all(1)] = -2  # background cells
+        vehicle[i, background_cells(tg.labels)] = -2
         pos = np.flatnonzero(tg.labels.reshape(-1) == 1)  # positive anchors, flat over (H, W, A)
         if len(pos) == 0:
             continue

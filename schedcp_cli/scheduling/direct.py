@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .data import detection_loss_weights, weighted_detection_loss
+from ..perception.ldet import detection_loss_weights, weighted_detection_loss
 from .env import EnvConfig, SchedulingData, SchedulingEnv
 
 

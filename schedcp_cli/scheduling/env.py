@@ -25,9 +25,11 @@ from .channel import (
     ChannelConfig,
     ChannelRealisation,
     channel_rng,
+    delivered_cells,
     draw_shadowing_db,
     episode_bandwidths_khz,
     episode_channel_rng,
+    lookahead_cells,
     simulate_interval,
 )
 from .rewards import REWARD_KINDS, RewardConfig, SlotOutcome, bind_reward, label_free_utility, object_flips
@@ -337,7 +339,7 @@ class SchedulingEnv:
     def next_slot_gain(self) -> np.ndarray:
         """Greedy's one-step lookahead per link: sum of R_j^t = tau_j^2 (1 - tau_e^t) over the next B^_j unsent cells
         of j's order, B^_j = max(floor(B_j^t at h^{t,0} + carried bits), 1) (what the ego knows at the slot's start): (E, N)."""
-        b_hat = np.minimum(np.maximum(np.floor(self.grids_now() + self.carry), 1).astype(np.int64), self.c - self.sent)
+        b_hat = lookahead_cells(self.grids_now(), self.carry, self.sent, self.c)
         k = int(b_hat.max()) if b_hat.size else 0
         if k <= 0:
             return np.zeros((self.e, self.n))
@@ -379,12 +381,10 @@ class SchedulingEnv:
         e = np.arange(self.e)
         t = self.t
         self._object_flips = np.zeros(self.e)
-        grids = self.channel.grids_per_slot[e, a, t] + self.carry[e, a]
-        n_new = np.floor(grids).astype(np.int64)
-        self.carry[e, a] = grids - n_new
         sent_before = self.sent.copy()
         before = sent_before[e, a]
-        self.sent[e, a] = np.minimum(before + n_new, self.c)
+        self.sent[e, a], self.carry[e, a] = delivered_cells(self.channel.grids_per_slot[e, a, t], self.carry[e, a],
+                                                            before, self.c)
         util, dl = self._deliver(a, before, self.sent[e, a], sent_before)
         l_prev = self.l_det
         self.l_det = self.l_det + dl

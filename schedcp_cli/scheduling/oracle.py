@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import SchedcpError
+from .channel import delivered_cells
 
 PROXIES = ("localised", "scored", "detected")
 
@@ -208,9 +209,7 @@ def _search(tb: ProxyTables, order: np.ndarray, rank: np.ndarray, grids: np.ndar
     for t in range(t_slots):
         w = sent.shape[1]
         # every candidate extended by every collaborator, (F, W, N), as SchedulingEnv.step computes it
-        g = grids[:, None, :, t] + carry
-        n_new = np.floor(g).astype(np.int64)
-        new_sent = np.minimum(sent + n_new, c)
+        new_sent, new_carry = delivered_cells(grids[:, None, :, t], carry, sent, c)
         k = int((new_sent - sent).max())
         delta = np.zeros(f * w * n)
         upd_cand = upd_veh = upd_q = np.zeros(0, np.int64)
@@ -224,7 +223,7 @@ def _search(tb: ProxyTables, order: np.ndarray, rank: np.ndarray, grids: np.ndar
         child_sent = np.repeat(sent[:, :, None, :], n, axis=2)
         child_sent[:, :, ar, ar] = new_sent
         child_carry = np.repeat(carry[:, :, None, :], n, axis=2)
-        child_carry[:, :, ar, ar] = g - n_new
+        child_carry[:, :, ar, ar] = new_carry
         child_sent, child_carry = child_sent.reshape(f, w * n, n), child_carry.reshape(f, w * n, n)
         if exact:
             pick = np.broadcast_to(np.arange(w * n), (f, w * n))

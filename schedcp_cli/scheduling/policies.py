@@ -29,6 +29,7 @@ import numpy as np
 import tomllib
 
 from ..errors import SchedcpError
+from .channel import lookahead_cells
 
 
 @runtime_checkable
@@ -42,14 +43,11 @@ class Policy(Protocol):
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray: ...
 
 
-def _mask_absent(score: np.ndarray, present: np.ndarray) -> np.ndarray:
-    return np.where(present, score, -np.inf)
-
-
 def masked_argmax(score: np.ndarray, present: np.ndarray) -> np.ndarray:
-    """(E,) the collaborator of the highest ``score`` (E, N) among those present: how every Q-value scheduler
-    (schedcp's agents, the Q-network plug-ins, validation) acts greedily."""
-    return np.argmax(_mask_absent(score, present), axis=1)
+    """(E,) the collaborator of the highest ``score`` (E, N) among those present (the first on ties): how every
+    scorer acts, the heuristics below and every Q-value scheduler (schedcp's agents, the Q-network plug-ins,
+    validation)."""
+    return np.argmax(np.where(present, score, -np.inf), axis=1)
 
 
 class BasePolicy:
@@ -72,7 +70,7 @@ class Nearest(BasePolicy):
         present = info["present"]
         cav = present & ~info["is_rsu"]
         eligible = np.where(cav.any(1, keepdims=True), cav, present)
-        return np.argmax(_mask_absent(-info["distance_m"], eligible), axis=1)
+        return masked_argmax(-info["distance_m"], eligible)
 
 
 class NearestAny(BasePolicy):
@@ -81,7 +79,7 @@ class NearestAny(BasePolicy):
     name = "nearest_any"
 
     def act(self, obs, info):
-        return np.argmax(_mask_absent(-info["distance_m"], info["present"]), axis=1)
+        return masked_argmax(-info["distance_m"], info["present"])
 
 
 class RoundRobin(BasePolicy):
@@ -104,7 +102,7 @@ class MaxRate(BasePolicy):
     name = "max_rate"
 
     def act(self, obs, info):
-        return np.argmax(_mask_absent(info["rate_now_bps"], info["present"]), axis=1)
+        return masked_argmax(info["rate_now_bps"], info["present"])
 
 
 class RandomPolicy(BasePolicy):
@@ -124,7 +122,7 @@ class RandomPolicy(BasePolicy):
 
     def act(self, obs, info):
         u = self.rng.random(info["present"].shape)
-        return np.argmax(_mask_absent(u, info["present"]), axis=1)
+        return masked_argmax(u, info["present"])
 
 
 class ProportionalFair(BasePolicy):
@@ -146,7 +144,7 @@ class ProportionalFair(BasePolicy):
         r = info["rate_now_bps"]
         if self.avg is None or info["t"] == 0:
             self.avg = np.maximum(r.mean(1, keepdims=True) * np.ones_like(r) * 0.1, 1.0)
-        a = np.argmax(_mask_absent(r / self.avg, info["present"]), axis=1)
+        a = masked_argmax(r / self.avg, info["present"])
         served = np.zeros_like(r)
         served[np.arange(len(a)), a] = r[np.arange(len(a)), a]
         self.avg = (1 - self.beta) * self.avg + self.beta * served
@@ -162,14 +160,12 @@ class Greedy(BasePolicy):
     def act(self, obs, info):
         r = info["remaining_priority"]()  # (E, N, C)
         sent = info["sent"]
-        # cells the next slot would deliver at the slot-start rate, fractional bits carried over; at least one, so that
-        # a link too slow to finish a cell this slot is still judged by the cell it is working on
-        b_hat = np.maximum(np.floor(info["grids_now"] + info["carry"]), 1).astype(np.int64)
         rank = info["rank"]
+        b_hat = lookahead_cells(info["grids_now"], info["carry"], sent, rank.shape[-1])  # B^_j, eq. (7) at the CSI
         nxt = (rank >= sent[:, :, None]) & (rank < (sent + b_hat)[:, :, None])
         gain = (r * nxt).sum(-1)
         gain = gain + 1e-9 * info["rate_now_bps"]  # ties (nothing left anywhere) go to the faster link
-        return np.argmax(_mask_absent(gain, info["present"]), axis=1)
+        return masked_argmax(gain, info["present"])
 
 
 BUILTIN: dict[str, type] = {

@@ -131,9 +131,11 @@ class ChainCounts:
 
 def _cell_labels(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Anchor targets (H, W, A) -> per-cell O_cls and validity."""
-    pos = (labels == 1).any(-1)
-    ign = (labels == -1).any(-1)
-    return pos.reshape(-1).astype(np.int8), (pos | ~ign).reshape(-1)
+    from ..perception.anchors import object_cells
+
+    pos = object_cells(labels)
+    ign = (labels == -1).any(-1).reshape(-1)
+    return pos.astype(np.int8), pos | ~ign
 
 
 def cached_frames(features, rows: np.ndarray) -> Iterator[FrameTau]:
