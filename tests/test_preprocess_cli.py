@@ -87,47 +87,101 @@ def _sha(path):
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-@pytest.mark.parametrize("moment", ["world", "frames"])
-def test_killed_run_leaves_old_cache_or_none(tmp_path, moment):
-    """SIGKILL of `preprocess --force --seed 7` at a moment observed on disk, not after a guessed delay: while the new
-    world's folder is being generated, or while the new frames.h5 is being written (its temporary exists). What the
-    run had not finished is still the earlier run's, byte for byte (the world, frames.h5 and preprocess.json; in the
-    second case the new world is complete), and a rerun succeeds."""
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
+def _tree_sha(folder):
+    """Every file under ``folder`` (relative path -> SHA-256): a whole world, byte for byte."""
+    return {str(p.relative_to(folder)): _sha(p) for p in sorted(folder.rglob("*")) if p.is_file()}
 
-    r = runner.invoke(app, ["preprocess", "--preset", "tiny", "--cache", str(tmp_path)])
+
+# where `preprocess --seed 7 --force` is stopped and killed: (the call it stops at, what has been replaced by then)
+KILL_MOMENTS = {
+    # generating the new world, before its k-th scene (the world's temporary folder partly written)
+    "world": ("schedcp_cli.world.v2xsim_writer:V2XSimWriter.add_scene", 4, ".raw.*.tmp"),
+    # writing the new frames.h5, before its k-th frame (the new world in place, frames.h5's temporary partly written)
+    "frames": ("schedcp_cli.data.frames:FramesWriter.add_frame", 12, ".frames.h5.*.tmp"),
+    # between the two writes: the new frames.h5 in place, its summary (results/preprocess.json) not yet written
+    "summary": ("schedcp_cli.data.preprocess:write_json", 1, None),
+}
+
+
+@pytest.mark.parametrize("earlier", [True, False], ids=["over-an-earlier-cache", "into-an-empty-cache"])
+@pytest.mark.parametrize("moment", list(KILL_MOMENTS))
+def test_killed_run_leaves_old_cache_or_none(tmp_path, tiny_cache, moment, earlier):
+    """SIGKILL of `preprocess --seed 7 --force` stopped at a chosen call (the k-th scene of the new world, the k-th
+    frame of the new frames.h5, k drawn from a seeded generator; or just before the summary is written), not after
+    a guessed delay. Every artifact the run had not replaced is the earlier run's byte for byte, or, with no earlier
+    run, absent; nothing half-written is at an artifact's path: what the kill left is the run's temporary (the
+    proof that it was killed mid-write), recognised as stale, and the next run removes it and completes."""
+    import random
+    import shutil
+    import signal
+
+    from _helpers import PausedRun
+
+    from schedcp_cli.io import is_stale_temporary
+
+    target, calls, temporary = KILL_MOMENTS[moment]
+    nth = random.Random(f"{moment}-{earlier}").randint(1, calls)
+    root = tmp_path / "cache"
+    ddir = root / "synthetic-tiny"
+    frames, summary, world = ddir / "frames.h5", ddir / "results" / "preprocess.json", ddir / "raw"
+    old = {}
+    if earlier:  # the seed-0 cache of this module, copied (the module's own stays as it is)
+        shutil.copytree(tiny_cache, root)
+        old = {"frames": _sha(frames), "summary": _sha(summary), "world": _tree_sha(world)}
+    run = PausedRun(["preprocess", "--preset", "tiny", "--seed", "7", "--force", "--cache", str(root)], target, nth,
+                    workdir=tmp_path / "logs")
+    try:
+        assert run.wait_paused(), f"the run ended before call {nth} of {target}: {run.finish()}"
+        if temporary is not None:  # the kill lands mid-write: the temporary is there
+            assert len(list(ddir.glob(temporary))) == 1, sorted(p.name for p in ddir.iterdir())
+        run.send_signal(signal.SIGKILL)
+        code, _, err = run.finish()
+    finally:
+        run.kill()
+    assert code == -signal.SIGKILL, (code, err)
+
+    # the world: the earlier one (or none) until the new one was complete, then the new one
+    if moment == "world":
+        if earlier:
+            assert _tree_sha(world) == old["world"]
+        else:
+            assert not world.exists()
+    else:
+        assert (world / "world_manifest.json").is_file()
+        assert json.loads((world / "world_manifest.json").read_text())["world"]["seed"] == 7
+        if earlier:
+            assert _tree_sha(world) != old["world"]
+    # frames.h5: the earlier one (or none) until the new one was complete, then the new one, complete
+    if moment in ("world", "frames"):
+        if earlier:
+            assert _sha(frames) == old["frames"]
+        else:
+            assert not frames.exists()
+    else:
+        assert not earlier or _sha(frames) != old["frames"]
+    if frames.exists():
+        with FramesCache(frames) as fc:  # it opens: complete
+            assert len(fc) == 12 and fc.point_offsets[-1] == fc._file()["points/data"].shape[0]
+    # the summary is written last: always the earlier one (or none)
+    if earlier:
+        assert _sha(summary) == old["summary"]
+    else:
+        assert not summary.exists()
+    # nothing else was left but the killed run's temporary, which is stale (its writer is gone)
+    left = sorted(p for p in ddir.rglob(".*") if p.name.endswith((".tmp", ".old")))
+    if temporary is None:
+        assert left == []
+    else:
+        assert len(left) == 1 and left[0].match(temporary) and is_stale_temporary(left[0]), left
+
+    r = runner.invoke(app, ["preprocess", "--preset", "tiny", "--seed", "7", "--cache", str(root)])
     assert r.exit_code == 0, r.output
-    ddir = tmp_path / "synthetic-tiny"
-    old = {p: _sha(p) for p in (ddir / "frames.h5", ddir / "results" / "preprocess.json",
-                                ddir / "raw" / "world_manifest.json")}
-    cmd = [sys.executable, "-c", "from schedcp_cli.cli import main; main()", "preprocess", "--preset", "tiny",
-           "--seed", "7", "--force", "--cache", str(tmp_path)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            env=dict(os.environ, PYTHONHASHSEED="0"))
-    pattern = ".raw.*.tmp" if moment == "world" else ".frames.h5.*.tmp"
-    deadline = time.perf_counter() + 300
-    seen = False
-    while proc.poll() is None and time.perf_counter() < deadline:
-        if list(ddir.glob(pattern)):
-            seen = True
-            proc.send_signal(signal.SIGKILL)
-            break
-        time.sleep(0.002)
-    proc.wait()
-    assert seen, f"the run ended before its {moment} temporary could be seen"
-    if moment == "frames":  # the new world was complete and in place before the frames were written
-        assert _sha(ddir / "raw" / "world_manifest.json") != old.pop(ddir / "raw" / "world_manifest.json")
-    for path, sha in old.items():
-        assert path.is_file() and _sha(path) == sha, path  # the earlier cache, untouched
-    with FramesCache(ddir / "frames.h5") as fc:  # and it opens: complete
-        assert len(fc) > 0 and fc.point_offsets[-1] == fc._file()["points/data"].shape[0]
-    r = runner.invoke(app, ["preprocess", "--preset", "tiny", "--seed", "7", "--cache", str(tmp_path)])
-    assert r.exit_code == 0, r.output
-    assert not list(ddir.glob(".*.tmp")) and _sha(ddir / "frames.h5") != old[ddir / "frames.h5"]
+    assert "reused" not in r.output  # the new frames.h5 beside the earlier summary is not taken as up to date
+    assert not [p for p in ddir.rglob(".*") if p.name.endswith((".tmp", ".old"))]
+    assert json.loads(summary.read_text())["frames"] == {"train": 6, "val": 3, "test": 3}
+    assert not earlier or (_sha(frames) != old["frames"] and _sha(summary) != old["summary"])
+    r = runner.invoke(app, ["preprocess", "--preset", "tiny", "--seed", "7", "--cache", str(root)])
+    assert r.exit_code == 0 and "reused" in r.output, r.output  # and the completed pair is reused
 
 
 @pytest.mark.parametrize("name", ["quick", "paper"])
