@@ -109,45 +109,66 @@ def test_same_seed_same_weights_bit_identical():
                                                      a3.online.state_dict().values(), strict=True))
 
 
+def _flat(net):
+    return torch.cat([p.detach().reshape(-1) for p in net.parameters()]).clone()
+
+
 def test_curve_every_val_every_episodes_and_target_sync_count(monkeypatch):
-    """Validation every 100 episodes (and at 0); the target network copied every ``target_every`` (10) episodes:
-    30 copies in 300 episodes, the last at episode 300, so the run ends with the target equal to the online
-    network; 295 episodes end 5 updates after the last copy, with the two apart."""
-    syncs = []
-    real = DDQNAgent.sync_target
+    """Validation every 100 episodes (and at 0). The target network, observed before every update (one per
+    episode, from the first episode on), changes only right after an episode that is a multiple of ``target_every``
+    (10), and then equals the online network: 29 copies seen between updates and the 30th at the end of a
+    300-episode run, which ends with the two equal; a 295-episode run shows the same 29 copies and ends 5 updates
+    after the last, with the two apart."""
+    from schedcp_cli.rl.fused import FusedUpdate
 
-    def counted(self):
-        syncs.append(self.updates)
-        real(self)
+    seen = []  # (target, online) parameters as each update starts
+    real = FusedUpdate.__call__
 
-    monkeypatch.setattr(DDQNAgent, "sync_target", counted)
+    def observed(self, batch):
+        seen.append((_flat(self.agent.target), _flat(self.agent.online)))
+        return real(self, batch)
+
+    monkeypatch.setattr(FusedUpdate, "__call__", observed)
+
+    def copies(agent):
+        """The updates (1-based) before which the target had changed since the previous one."""
+        changed = [u + 1 for u in range(1, len(seen)) if not torch.equal(seen[u][0], seen[u - 1][0])]
+        for u in changed:
+            assert torch.equal(seen[u - 1][0], seen[u - 1][1]), u  # the change is a copy of the online network
+        return changed
+
     _, env, venv = small_setup()
-    agent, st = train_ddqn(env, venv, np.arange(4), tiny_train_cfg(episodes=300))
+    cfg = tiny_train_cfg(episodes=300)
+    agent, st = train_ddqn(env, venv, np.arange(4), cfg)
+    every = cfg.ddqn.target_every
     assert st.curve_episodes == [0, 100, 200, 300]
     assert st.episode == 300
-    assert agent.updates == len(st.losses) > 0
-    assert len(syncs) == 300 // agent.cfg.target_every == 30
-    assert all(torch.equal(p, q) for p, q in zip(agent.online.parameters(), agent.target.parameters(), strict=True))
-    syncs.clear()
+    assert agent.updates == len(st.losses) == len(seen) == 300  # one update per episode, from the first
+    assert copies(agent) == list(range(every + 1, 300, every)) and len(copies(agent)) == 29
+    final_target = _flat(agent.target)
+    assert not torch.equal(final_target, seen[-1][0])  # the 30th copy, after the last update
+    assert torch.equal(final_target, _flat(agent.online))
+
+    seen.clear()
     cfg = tiny_train_cfg(episodes=295)
     cfg.parallel_episodes = 5
+    cfg.ddqn.warmup_transitions = 5 * env.slots  # the first block fills the warm-up: updates from episode 1 on
     _, env, venv = small_setup()
     agent, _ = train_ddqn(env, venv, np.arange(4), cfg)
-    assert len(syncs) == 29 and agent.updates - syncs[-1] == 5
-    assert not all(torch.equal(p, q) for p, q in zip(agent.online.parameters(), agent.target.parameters(), strict=True))
+    assert agent.updates == len(seen) == 295
+    assert copies(agent) == list(range(every + 1, 295, every)) and len(copies(agent)) == 29
+    assert torch.equal(_flat(agent.target), seen[290][0])  # no copy after episode 290: 5 updates since
+    assert not torch.equal(_flat(agent.target), _flat(agent.online))
 
 
-def test_checkpoints_every_few_hundred_episodes_by_default():
-    """With the default schedule, a training hands out checkpoints a few hundred episodes apart, and one at its end."""
-    cfg = tiny_train_cfg(episodes=1200)
-    default = TrainConfig()
-    cfg.checkpoint_every = default.checkpoint_every  # the default, whatever it is
+def test_checkpoints_every_500_episodes_by_default():
+    """A training with every setting at its default but the episode budget hands out a checkpoint every 500
+    episodes (docs/cache.md) and one at its end: 1,100 episodes checkpoint at 500, 1,000 and 1,100."""
     at = []
     _, env, venv = small_setup()
-    train_ddqn(env, venv, np.arange(4), cfg, on_checkpoint=lambda agent, st: at.append(st.episode))
-    gaps = np.diff([0, *at])
-    assert at[-1] == 1200 and len(at) >= 2, at
-    assert gaps[:-1].min() >= 100 and gaps.max() <= 1000, at
+    train_ddqn(env, venv, np.arange(4), TrainConfig(episodes=1100),
+               on_checkpoint=lambda agent, st: at.append(st.episode))
+    assert at == [500, 1000, 1100]
 
 
 def test_best_validation_weights_are_kept_and_score_the_best_return():
