@@ -79,7 +79,7 @@ def bench_train_command(
     episodes: int = typer.Option(3000, "--episodes", help="Episodes to time."),
     reward: str = RewardOption,
     threads: str = typer.Option("1,0", "--threads", help="Torch thread counts timed side by side (0: torch's default)."),
-    update: str = typer.Option("fused,autograd", "--update", help="DDQN update implementations timed side by side (fused, autograd)."),
+    update: str = typer.Option("autograd,fused", "--update", help="DDQN update implementations timed side by side (fused, autograd)."),
     repeats: int = typer.Option(1, "--repeats", help="Rounds of the variants, interleaved; medians are reported."),
     dataset: str = DatasetOption,
     as_json: bool = JsonOption,

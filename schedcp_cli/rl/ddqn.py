@@ -52,6 +52,10 @@ class DDQNConfig:
     dueling: bool = signed_since(3, False)  # a dueling head: Q = V + A - mean(A) (trained by the autograd update)
     lr_schedule: str = signed_since(3, "constant")  # "constant" | "linear" | "cosine": lr to lr_end over the run's episodes
     lr_end: float = signed_since(3, 5e-5)  # the learning rate at the last episode of a "linear" or "cosine" schedule
+    # how the update is computed, not what it computes (left out of signatures): False, DDQNAgent.update (autograd);
+    # True, the hand-fused kernel of rl/fused.py, the same step up to float rounding and faster on CPU (`schedcp
+    # bench train --update fused,autograd` measures both); a dueling head always runs autograd
+    fused: bool = False
 
     @property
     def bootstrap_discount(self) -> float:
@@ -69,9 +73,6 @@ class TrainConfig:
     # one torch thread per training, so that trainings run side by side (demo, sweep); 0: torch's default (all cores;
     # `schedcp bench train --threads 1,0` measures both)
     torch_threads: int = 1
-    # the hand-fused kernel (rl/fused.py; `schedcp bench train --update fused,autograd` measures both); False:
-    # DDQNAgent.update (the same step up to float rounding)
-    fused_update: bool = True
     # the bandwidths validation runs at, its return the mean over them (empty: the training bandwidth); for an agent
     # trained over a mixture of bandwidths (not in the paper)
     val_bandwidths_khz: tuple[float, ...] = signed_since(3, ())
@@ -95,6 +96,8 @@ def validate_ddqn_config(cfg: DDQNConfig, where: str = "ddqn") -> None:
     if len(cfg.hidden) > 32:
         raise SchedcpError(f"{where}.hidden: {len(cfg.hidden)} layers; at most 32")
     check_number(cfg.lr, f"{where}.lr", minimum=0.0, exclusive=True)
+    if not isinstance(cfg.fused, bool):
+        raise SchedcpError(f"{where}.fused = {cfg.fused!r}: expected true or false")
     check_number(cfg.batch_size, f"{where}.batch_size", minimum=1, maximum=1_000_000, integer=True)
     check_number(cfg.gamma, f"{where}.gamma", minimum=0.0, maximum=1.0)
     check_number(cfg.memory_size, f"{where}.memory_size", minimum=1, maximum=50_000_000, integer=True)
@@ -141,8 +144,6 @@ def validate_train_config(cfg: TrainConfig, where: str = "train") -> None:
     check_number(cfg.val_frames, f"{where}.val_frames", minimum=1, maximum=1_000_000, integer=True)
     check_number(cfg.checkpoint_every, f"{where}.checkpoint_every", minimum=1, maximum=10 ** 9, integer=True)
     check_number(cfg.torch_threads, f"{where}.torch_threads", minimum=0, maximum=1024, integer=True)
-    if not isinstance(cfg.fused_update, bool):
-        raise SchedcpError(f"{where}.fused_update = {cfg.fused_update!r}: expected true or false")
     from ..scheduling.channel import ChannelConfig, validate_bandwidth
 
     if not isinstance(cfg.val_bandwidths_khz, (tuple, list)) or len(cfg.val_bandwidths_khz) > 64:
@@ -267,8 +268,8 @@ class DDQNAgent:
     """Online and target Q-networks, the optimiser, and the double-Q update (:meth:`update`, autograd).
 
     Each network's parameters are views of one flat tensor (:func:`flatten_parameters`): Adam steps one tensor and
-    the gradient norm is one reduction. ``schedcp train`` runs the same step through the hand-fused kernel of
-    :mod:`schedcp_cli.rl.fused` (``TrainConfig.fused_update``), equal to :meth:`update` up to float rounding.
+    the gradient norm is one reduction. With ``[ddqn] fused = true`` (``DDQNConfig.fused``) training runs the same
+    step through the hand-fused kernel of :mod:`schedcp_cli.rl.fused`, equal to :meth:`update` up to float rounding.
     """
 
     def __init__(self, state_dim: int, num_actions: int, cfg: DDQNConfig, seed: int = 0):
@@ -529,7 +530,7 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
     if n_frames == 0:
         raise SchedcpError("the training split has no frames", hint="run `schedcp preprocess` with more scenes")
     agent = agent or DDQNAgent(env.obs_dim, env.n, dq, seed=seed)
-    if cfg.fused_update and not dq.dueling:  # the fused kernel is the plain MLP's; a dueling head runs autograd
+    if dq.fused and not dq.dueling:  # the fused kernel is the plain MLP's; a dueling head runs autograd
         update = FusedUpdate(agent)
     else:
         update = agent.update

@@ -3,9 +3,10 @@
 The same arithmetic as the autograd step (the tests compare them step by step, to float rounding): one online pass
 over [s; s'] of which only the s half is differentiated (autograd would differentiate all 2B rows), the target pass
 over s', the Huber / MSE gradient written straight into the agent's flat gradient buffer, the norm clip as one
-reduction, and one fused Adam step over the flat parameter tensor. ``schedcp train`` uses it by default
-(``TrainConfig.fused_update``) because it pays at the paper's 500 / 250 / 125 network and batch 64
-(``schedcp bench train --update fused,autograd`` measures both side by side; docs/training.md has the figures).
+reduction, and one fused Adam step over the flat parameter tensor. Opt-in (``[ddqn] fused = true``,
+``DDQNConfig.fused``): the autograd step is the one a reader meets first and the default; this kernel pays at the
+paper's 500 / 250 / 125 network and batch 64 (``schedcp bench train --update fused,autograd`` measures both side by
+side; docs/training.md has the figures).
 """
 
 from __future__ import annotations

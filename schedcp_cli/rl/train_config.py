@@ -140,8 +140,9 @@ def config_signature(cfg: TrainStageConfig) -> dict[str, Any]:
     fields added later (``config.signed_since``) while at their defaults, so that every agent trained before stays
     current."""
     d = stored_config(cfg)
-    for key in ("episodes", "checkpoint_every", "torch_threads", "fused_update"):
+    for key in ("episodes", "checkpoint_every", "torch_threads"):
         d["train"].pop(key, None)
+    d["train"]["ddqn"].pop("fused", None)
     for section, cls in SIGNED_SECTIONS:
         where = d
         for part in (section.split(".") if section else ()):

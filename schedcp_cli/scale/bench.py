@@ -75,11 +75,11 @@ def bench_env(cache_root: Path, dataset: str = "synthetic-quick", frames: int = 
 
 
 def bench_train(cache_root: Path, dataset: str = "synthetic-quick", episodes: int = 3000, reward: str = "label-free",
-                parallel: int | None = None, threads: int = 1, fused_update: bool = True,
+                parallel: int | None = None, threads: int = 1, fused: bool = False,
                 val_every: int | None = None) -> dict[str, Any]:
     """Training throughput at the paper's settings (one update per episode, batch 64, 40 slots) on ``dataset``
     (validation every ``val_every`` episodes, default ``schedcp train``'s)."""
-    from ..rl.ddqn import TrainConfig, train_ddqn
+    from ..rl.ddqn import DDQNConfig, TrainConfig, train_ddqn
     from ..scheduling.data import load_scheduling_data, open_scheduling_caches
 
     with open_scheduling_caches(cache_root, dataset) as (frames, features):
@@ -87,7 +87,7 @@ def bench_train(cache_root: Path, dataset: str = "synthetic-quick", episodes: in
         val = load_scheduling_data(features, frames, "val" if len(features.rows(1)) else "train", ChannelConfig(),
                                    max_frames=15)
     cfg = EnvConfig(reward=reward)
-    tc = TrainConfig(episodes=episodes, torch_threads=threads, fused_update=fused_update)
+    tc = TrainConfig(episodes=episodes, torch_threads=threads, ddqn=DDQNConfig(fused=fused))
     if val_every is not None:
         tc.val_every = val_every
     if parallel:
@@ -99,11 +99,11 @@ def bench_train(cache_root: Path, dataset: str = "synthetic-quick", episodes: in
     return {"episodes": episodes, "elapsed_s": el, "episodes_per_s": episodes / el, "updates_per_s": agent.updates / el,
             "env_steps_per_s": episodes * cfg.slots / el, "parallel_episodes": tc.parallel_episodes,
             "projected_30000_s": 30000 / (episodes / el), "projected_20000_s": 20000 / (episodes / el),
-            "reward": reward, "torch_threads": threads, "update": "fused" if fused_update else "autograd"}
+            "reward": reward, "torch_threads": threads, "update": "fused" if fused else "autograd"}
 
 
 def bench_train_variants(cache_root: Path, dataset: str = "synthetic-quick", episodes: int = 3000,
-                         reward: str = "label-free", threads: list[int] = (1,), updates: list[str] = ("fused",),
+                         reward: str = "label-free", threads: list[int] = (1,), updates: list[str] = ("autograd",),
                          repeats: int = 1) -> dict[str, Any]:
     """:func:`bench_train` for every (update, threads) variant, the variants interleaved ``repeats`` times in this
     process; each figure is the median over the repeats, ratios are to the first variant."""
@@ -112,7 +112,7 @@ def bench_train_variants(cache_root: Path, dataset: str = "synthetic-quick", epi
     for _ in range(repeats):
         for u, c in variants:
             runs[(u, c)].append(bench_train(cache_root, dataset, episodes=episodes, reward=reward, threads=c,
-                                            fused_update=(u == "fused")))
+                                            fused=(u == "fused")))
     med = []
     for v in variants:
         rs = runs[v]
