@@ -417,36 +417,154 @@ def test_an_unknown_reward_kind_is_an_error_not_label_free():
     assert set(REWARDS) == {"label-free", "label"}
 
 
+PAPER_WEIGHTS = {"lambda_rate_free": 0.04, "lambda_u": 0.3, "lambda_rate_label": 0.02, "lambda_det": 8.0,
+                 "lambda_obj": 4.0, "xi": 0.05}  # Section IV-A (lambda_obj: ours, the "objects" label term)
+
+
+def _slot_terms(tau_prev, tau_now, arrived, objects, l_prev, l_now, zeta, xi=PAPER_WEIGHTS["xi"]):
+    """The terms of eqs. (reward2) and (reward) for one slot, written out in numpy: (E, C) arrays over the cells.
+    Utility: sum over the cells that arrived (Xi^t) of max[T, G], T = 1[(tau^t - zeta)(tau^{t-1} - zeta) < 0],
+    G = ReLU((tau^t - tau^{t-1})^2 - xi); Delta L_det = L_det^{t-1} - L_det^t (sums over all cells); object flips:
+    sum over the object cells that arrived of 1[tau^t >= zeta] - 1[tau^{t-1} >= zeta]."""
+    crossed = ((tau_now - zeta) * (tau_prev - zeta) < 0).astype(float)
+    gap = np.maximum((tau_now.astype(float) - tau_prev) ** 2 - xi, 0.0)
+    utility = (np.maximum(crossed, gap) * arrived).sum(-1)
+    gain = l_prev.sum(-1, dtype=float) - l_now.sum(-1, dtype=float)
+    flips = (((tau_now >= zeta).astype(float) - (tau_prev >= zeta)) * (arrived & objects)).sum(-1)
+    return utility, gain, flips
+
+
+def _paper_reward(kind, term, rate_mbps, utility, gain, flips):
+    w = PAPER_WEIGHTS
+    if kind == "label-free":  # eq. (reward2)
+        return w["lambda_rate_free"] * rate_mbps + w["lambda_u"] * utility
+    if term == "det":  # eq. (reward)
+        return w["lambda_rate_label"] * rate_mbps + w["lambda_det"] * gain
+    return w["lambda_rate_label"] * rate_mbps + w["lambda_obj"] * flips
+
+
+REWARD_CASES = [("label-free", "det"), ("label", "det"), ("label", "objects")]
+
+
+def _hand_made_data():
+    """One frame, two collaborators, four cells; every subset's ego confidence and per-cell L_det by hand (zeta 0.5).
+    Subsets (bit j: collaborator j): 0 = none, 1 = {0}, 2 = {1}, 3 = {0, 1}."""
+    from schedcp_cli.scheduling.env import SchedulingData
+
+    tau_e = np.array([[0.40, 0.35, 0.10, 0.20],    # nothing received: the ego's own
+                      [0.60, 0.30, 0.55, 0.45],    # {0}
+                      [0.45, 0.55, 0.42, 0.75],    # {1}
+                      [0.95, 0.65, 0.05, 0.48]],   # {0, 1}
+                     np.float32)[None]
+    l_det = np.array([[0.9, 0.8, 0.3, 0.6],        # sum 2.6
+                      [0.5, 0.8, 0.2, 0.6],        # 2.1
+                      [0.7, 0.6, 0.3, 0.2],        # 1.8
+                      [0.4, 0.3, 0.25, 0.1]],      # 1.05
+                     np.float32)[None]
+    tau0 = np.stack([tau_e[0, 0], tau_e[0, 1], tau_e[0, 2]])[None]
+    order = np.array([[[0, 1, 2, 3], [3, 2, 1, 0]]])
+    objects = np.array([[True, False, True, False]])  # labelled objects at cells 0 and 2
+    return SchedulingData(frame_ids=np.array([0]), tau0=tau0, order=order, tau_e=tau_e, l_det=l_det, l_cls=l_det,
+                          distance_m=np.array([[10.0, 12.0]]), relative_speed_mps=np.array([[1.0, 2.0]]),
+                          tx_height_m=np.array([[1.5, 1.5]]), present=np.ones((1, 2), bool),
+                          shadowing_db=np.zeros((1, 2)), score_threshold=0.5, grid_shape=(2, 2), objects=objects)
+
+
+# per episode (schedule), per slot: utility, Delta L_det and object flips, worked by hand from the tables above
+# (zeta 0.5, xi 0.05). Episode A schedules 0, 1, 0; episode B 1, 0, 1. A scheduled link sends all its cells in its
+# first slot (8 bits a cell), so its second slot sends nothing.
+#   A1, none -> {0}: c0 .40->.60 crosses (1); c1 .35->.30 gap .0025-.05 < 0 (0); c2 .10->.55 crosses (1);
+#       c3 .20->.45 gap .0625-.05 = .0125: utility 2.0125; L_det 2.6 -> 2.1: 0.5; objects c0 +1, c2 +1: 2
+#   A2, {0} -> {0,1}: c0 .60->.95 gap .1225-.05 = .0725 (no crossing); c1 .30->.65 crosses; c2 .55->.05 crosses;
+#       c3 .45->.48 gap < 0: utility 2.0725; L_det 2.1 -> 1.05: 1.05; objects c0 stays, c2 -1: -1
+#   B1, none -> {1}: c0 .40->.45 (0); c1 .35->.55 crosses; c2 .10->.42 gap .1024-.05 = .0524; c3 .20->.75 crosses:
+#       utility 2.0524; L_det 2.6 -> 1.8: 0.8; objects: no change, 0
+#   B2, {1} -> {0,1}: c0 .45->.95 crosses; c1 .55->.65 (0); c2 .42->.05 gap .1369-.05 = .0869; c3 .75->.48 crosses:
+#       utility 2.0869; L_det 1.8 -> 1.05: 0.75; objects c0 +1: 1
+HAND_SCHEDULE = np.array([[0, 1, 0], [1, 0, 1]])
+HAND_TERMS = {"utility": [[2.0125, 2.0725, 0.0], [2.0524, 2.0869, 0.0]],
+              "gain": [[0.5, 1.05, 0.0], [0.8, 0.75, 0.0]],
+              "flips": [[2.0, -1.0, 0.0], [0.0, 1.0, 0.0]]}
+
+
 def test_each_reward_is_its_equation():
-    """The environment pays, slot by slot, eq. (reward2) / eq. (reward) of its own state (the wiring: which terms,
-    which weights; the equations themselves are checked on hand-worked numbers below)."""
+    """The environment pays, slot by slot, eq. (reward2) / eq. (reward) with the paper's weights, on a hand-made
+    frame whose utility, Delta L_det and object flips are worked out above; the only input taken from the run is
+    its channel (the scheduled link's rate over the slot's data sub-slots)."""
     import dataclasses
 
-    from schedcp_cli.scheduling.rewards import RewardConfig
+    data = _hand_made_data()
+    subsets = np.array([[1, 3, 3], [2, 3, 3]])  # the received set after each slot
+    for kind, term in REWARD_CASES:
+        cfg = EnvConfig(reward=kind, interval_ms=15.0, channel=ChannelConfig(bits_per_cell=8.0))
+        cfg.rewards = dataclasses.replace(cfg.rewards, label_term=term)
+        env = SchedulingEnv(data, cfg)
+        assert env.slots == 3
+        env.reset(np.array([0, 0]))
+        prev = np.zeros(2, int)
+        for t in range(3):
+            a = HAND_SCHEDULE[:, t]
+            rate = env.channel.rate_bps[np.arange(2), a, t].mean(-1) / 1e6
+            _, r, done, info = env.step(a)
+            assert (info["sent"][np.arange(2), a] == 4).all()  # the whole of the link's cells, at once
+            now = subsets[:, t]
+            arrived = np.zeros((2, 4), bool) if t == 2 else np.ones((2, 4), bool)
+            utility, gain, flips = _slot_terms(data.tau_e[0, prev], data.tau_e[0, now], arrived,
+                                               np.repeat(data.objects, 2, 0), data.l_det[0, prev], data.l_det[0, now],
+                                               zeta=0.5)
+            for name, got in (("utility", utility), ("gain", gain), ("flips", flips)):  # the arithmetic above
+                assert got == pytest.approx([HAND_TERMS[name][0][t], HAND_TERMS[name][1][t]], abs=1e-6), (name, t)
+            want = _paper_reward(kind, term, rate, utility, gain, flips)
+            assert r == pytest.approx(want, rel=1e-6, abs=1e-5), (kind, term, t)
+            assert (rate > 0).all()
+            prev = now
+        assert done
+
+
+def test_each_reward_is_its_equation_over_partial_deliveries():
+    """The same equations over a whole interval of random tables where links deliver a few cells a slot: which
+    cells arrived is worked out here from the links' cumulative cells (eq. (7): floor of the grids so far) and
+    their priority orders, the confidences and losses looked up in the tables; none of it from the environment's
+    state."""
+    import dataclasses
 
     data, _ = make_env(frames=4, hw=(12, 12))
     rng = np.random.default_rng(5)
     data = dataclasses.replace(data, objects=rng.random((4, data.num_cells)) < 0.3)
-    rw = RewardConfig()
-    for kind, term in (("label-free", "det"), ("label", "det"), ("label", "objects")):
-        cfg = EnvConfig(reward=kind, rewards=dataclasses.replace(rw, label_term=term), interval_ms=50.0,
-                        channel=ChannelConfig(bits_per_cell=1024.0))
+    frames = np.arange(4)
+    cells = np.arange(data.num_cells)
+    rank = np.argsort(data.order, axis=2)  # rank[f, j, c]: the position of cell c in j's order
+
+    def received(sent):  # the subset received at every cell: bit j where j has sent the cell
+        return ((rank[frames] < sent[:, :, None]) * (1 << np.arange(data.num_collaborators))[None, :, None]).sum(1)
+
+    for kind, term in REWARD_CASES:
+        cfg = EnvConfig(reward=kind, interval_ms=50.0, channel=ChannelConfig(bits_per_cell=1024.0))
+        cfg.rewards = dataclasses.replace(cfg.rewards, label_term=term)
         env = SchedulingEnv(data, cfg)
-        env.reset(np.arange(4))
-        done = False
-        while not done:
-            l_prev, util_prev = env.l_det.copy(), env.utility.copy()
+        env.reset(frames)
+        grids = np.zeros((4, env.n))
+        sent = np.zeros((4, env.n), int)
+        partial = 0
+        for t in range(env.slots):
             a = rng.integers(0, env.n, 4)
-            rate = env.channel.rate_bps[np.arange(4), a, env.t].mean(-1) / 1e6
-            _, r, done, _ = env.step(a)
-            util = env.utility - util_prev
-            if kind == "label-free":
-                want = rw.lambda_rate_free * rate + rw.lambda_u * util
-            elif term == "det":
-                want = rw.lambda_rate_label * rate + rw.lambda_det * (l_prev - env.l_det)
-            else:
-                want = rw.lambda_rate_label * rate + rw.lambda_obj * env._object_flips
-            assert np.allclose(r, want.astype(np.float32), rtol=1e-6, atol=1e-6), (kind, term)
+            e = np.arange(4)
+            rate = env.channel.rate_bps[e, a, t].mean(-1) / 1e6
+            before = received(sent)
+            grids[e, a] += env.channel.grids_per_slot[e, a, t]
+            sent_before = sent[e, a].copy()
+            sent = np.minimum(np.floor(grids + 1e-9).astype(int), data.num_cells)
+            partial += int(((sent[e, a] > sent_before) & (sent[e, a] < data.num_cells)).sum())
+            now = received(sent)
+            arrived = (rank[frames, a] >= sent_before[:, None]) & (rank[frames, a] < sent[e, a][:, None])
+            utility, gain, flips = _slot_terms(data.tau_e[frames[:, None], before, cells],
+                                               data.tau_e[frames[:, None], now, cells], arrived, data.objects[frames],
+                                               data.l_det[frames[:, None], before, cells],
+                                               data.l_det[frames[:, None], now, cells], zeta=data.score_threshold)
+            _, r, _, _ = env.step(a)
+            want = _paper_reward(kind, term, rate, utility, gain, flips)
+            assert r == pytest.approx(want.astype(np.float32), rel=1e-5, abs=1e-5), (kind, term, t)
+        assert partial > 10  # links did deliver part of their cells, slot after slot
 
 
 def test_reward_equations_on_numbers_worked_by_hand():
