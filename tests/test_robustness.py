@@ -31,6 +31,10 @@ from schedcp_cli.cli import app
 REPO = Path(__file__).resolve().parents[1]
 DS = "synthetic-tiny"
 runner = CliRunner()
+# a lock held by another process until the test lets it go (a line on its stdin), never for a guessed time
+HOLD_LOCK = ("import sys\nfrom schedcp_cli.locks import artifact_lock\n"
+             "with artifact_lock(sys.argv[1], sys.argv[2], 'x', create=True):\n"
+             "    print('held', flush=True)\n    sys.stdin.readline()\n")
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -100,15 +104,12 @@ def cache(base, tmp_path):
 
 @contextlib.contextmanager
 def lock_held_elsewhere(ddir: Path, artifact: str):
-    """Another process holding the lock of ``artifact``; yields its pid."""
-    code = ("import sys, time\nfrom schedcp_cli.locks import artifact_lock\n"
-            "with artifact_lock(sys.argv[1], sys.argv[2], 'x', create=True):\n"
-            "    print('held', flush=True)\n    time.sleep(float(sys.argv[3]))\n")
-    p = subprocess.Popen([sys.executable, "-c", code, str(ddir), artifact, "60"], stdout=subprocess.PIPE,
-                         cwd=REPO, env=env())
+    """Another process holding the lock of ``artifact`` until the block ends; yields the process."""
+    p = subprocess.Popen([sys.executable, "-c", HOLD_LOCK, str(ddir), artifact], stdin=subprocess.PIPE,
+                         stdout=subprocess.PIPE, cwd=REPO, env=env())
     try:
-        assert p.stdout.readline().strip() == b"held"
-        yield p.pid
+        assert p.stdout.readline().strip() == b"held"  # blocks until it holds the lock (or ends: b"")
+        yield p
     finally:
         p.kill()
         p.wait()
@@ -283,21 +284,32 @@ def test_a_copied_or_moved_cache_works_and_never_reads_the_other(base, tmp_path,
 # --------------------------------------------------------------------------------------------------------------------
 # Two runs of one name mix
 # --------------------------------------------------------------------------------------------------------------------
-def test_two_concurrent_trainings_of_one_agent_exactly_one_proceeds(cache):
+def test_two_concurrent_trainings_of_one_agent_exactly_one_proceeds(cache, tmp_path):
+    """Two `train` of one agent started together race for its lock: the one that takes it stops before its first
+    block of episodes until the other has ended, so the other always finds the lock held (not, by chance, already
+    released); it fails at once naming the winner's pid, and the winner, let go, writes the agent alone."""
+    from _helpers import PausedRun
+
     cfgf = cache / "train.toml"
     cfgf.write_text(TRAIN_TOML)
-    cmd = SCHEDCP + ["train", "--episodes", "300", "--config", str(cfgf), "--name", "twin", "--dataset", DS,
-                     "--cache", str(cache)]
-    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO, env=env())
-             for _ in range(2)]
-    outs = [p.communicate(timeout=300) for p in procs]
-    codes = [p.returncode for p in procs]
-    assert sorted(codes) == [0, 2], (codes, outs)
-    loser = codes.index(2)
-    winner = 1 - loser
-    err = outs[loser][1].decode()
-    assert "another schedcp run" in err and f"pid {procs[winner].pid}" in err and "--wait" in err, err
-    assert "Traceback" not in err and len([ln for ln in err.splitlines() if "error:" in ln]) == 1
+    args = ["train", "--episodes", "300", "--config", str(cfgf), "--name", "twin", "--dataset", DS,
+            "--cache", str(cache)]
+    runs = [PausedRun(args, "schedcp_cli.rl.ddqn:roll_out_block", 1, workdir=tmp_path / "logs", tag=f"twin{k}")
+            for k in range(2)]
+    try:
+        paused = [run.wait_paused() for run in runs]  # the winner stops there; the loser ends first
+        assert sorted(paused) == [False, True], paused
+        winner, loser = runs[paused.index(True)], runs[paused.index(False)]
+        code, _, err = loser.finish()
+        assert code == 2, (code, err)
+        assert "another schedcp run" in err and f"pid {winner.pid}" in err and "--wait" in err, err
+        assert "Traceback" not in err and len([ln for ln in err.splitlines() if "error:" in ln]) == 1
+        winner.release()
+        code, _, err = winner.finish()
+        assert code == 0, err
+    finally:
+        for run in runs:
+            run.kill()
     d = cache / DS / "agents" / "twin" / "seed_0"  # one run's files only: checkpoint, config and curve agree
     ck = torch.load(d / "checkpoint.pt", weights_only=True)
     assert ck["state"]["episode"] == 300
@@ -317,24 +329,37 @@ def test_two_concurrent_trainings_of_one_agent_exactly_one_proceeds(cache):
 ])
 def test_a_second_run_of_a_target_fails_at_once_naming_the_other(cache, artifact, args):
     before = {p: p.stat().st_mtime_ns for p in (cache / DS).rglob("*") if p.is_file() and ".locks" not in p.parts}
-    with lock_held_elsewhere(cache / DS, artifact) as pid:
+    with lock_held_elsewhere(cache / DS, artifact) as holder:
         t0 = time.perf_counter()
         r = cli(cache, *args)
-        one_line_error(r, "another schedcp run", f"pid {pid}", "--wait")
+        one_line_error(r, "another schedcp run", f"pid {holder.pid}", "--wait")
         assert time.perf_counter() - t0 < 30
     after = {p: p.stat().st_mtime_ns for p in before if p.exists()}
     assert after == before  # nothing was touched
 
 
 def test_wait_waits_for_the_other_run(cache):
-    code = ("import sys, time\nfrom schedcp_cli.locks import artifact_lock\n"
-            "with artifact_lock(sys.argv[1], 'eval', 'x'):\n    print('held', flush=True)\n    time.sleep(2)\n")
-    p = subprocess.Popen([sys.executable, "-c", code, str(cache / DS)], stdout=subprocess.PIPE, cwd=REPO, env=env())
-    assert p.stdout.readline().strip() == b"held"
-    r = cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "max_rate", "--dataset", DS, "--wait")
-    p.wait()
-    ok(r)
-    assert "waiting for the schedcp run" in r.output
+    """`eval --wait` while another run holds the evaluation's lock: it says it waits, writes nothing meanwhile, and
+    completes once the other run lets go (which the test does only after seeing the waiting line)."""
+    from _helpers import wait_for_line
+
+    out = cache / DS / "results" / "eval.json"
+    before = out.read_bytes()
+    with lock_held_elsewhere(cache / DS, "eval") as holder:
+        p = subprocess.Popen([*SCHEDCP, "eval", "--bandwidth", "300kHz", "--methods", "max_rate", "--dataset", DS,
+                              "--wait", "--cache", str(cache)], cwd=REPO, env=env(), stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE, text=True)
+        try:
+            lines = wait_for_line(p, "waiting for the schedcp run", timeout=120)
+            assert f"pid {holder.pid}" in lines[-1], lines
+            assert p.poll() is None and out.read_bytes() == before  # it waits: nothing written yet
+            holder.stdin.write(b"\n")  # the other run ends
+            holder.stdin.flush()
+            assert p.wait(timeout=300) == 0, "".join(lines)
+            assert holder.wait(timeout=60) == 0  # the other run ended on its own
+        finally:
+            p.kill()
+    assert out.read_bytes() != before and "max_rate" in json.loads(out.read_text())["methods"]
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -655,54 +680,82 @@ def _episode(d: Path) -> int:
         return 0
 
 
-def test_killed_training_resumes_bit_identical(cache):
-    """Kill `schedcp train` at 3 random moments (SIGKILL, SIGTERM, SIGINT), resume each time: the final weights,
-    optimiser state and curve equal an uninterrupted run's bit for bit."""
-    episodes = 400
+def _saved_episode(path: Path) -> int:
+    return int(torch.load(path, weights_only=True)["state"]["episode"])
+
+
+def test_killed_training_resumes_bit_identical(cache, tmp_path):
+    """Kill `schedcp train` four times, each at a call it was stopped at (not after a guessed delay), and resume:
+    SIGKILL while its first checkpoint file is written (nothing to resume: --resume says so in one line, a fresh
+    run starts over); SIGKILL while it writes its w-th checkpoint file, w from a seeded generator (the file written
+    first, resume.pt, never older than checkpoint.pt); SIGTERM and SIGINT before a block of episodes drawn the same
+    way (it stops at the end of that block with a checkpoint, exit 143 / 130). The final weights, optimiser state
+    and curve equal an uninterrupted run's bit for bit."""
+    from _helpers import PausedRun
+
+    episodes, block, every = 400, 10, 20  # TRAIN_TOML: 10 parallel episodes, a checkpoint every 20
     cfgf = cache / "train.toml"
     cfgf.write_text(TRAIN_TOML)
-    common = ["train", "--episodes", str(episodes), "--config", str(cfgf), "--dataset", DS, "--cache", str(cache)]
-    whole = cache / DS / "agents" / "whole" / "seed_0"
-    p = subprocess.Popen(SCHEDCP + common + ["--name", "whole"], cwd=REPO, env=env(), stdout=subprocess.DEVNULL,
-                         stderr=subprocess.DEVNULL)
-    seen = []  # (time, episode) of each checkpoint: the training speed, for kills that land mid-run
-    while p.poll() is None:
-        e = _episode(whole)
-        if e > (seen[-1][1] if seen else 0):
-            seen.append((time.perf_counter(), e))
-        time.sleep(0.01)
-    assert p.returncode == 0 and len(seen) >= 2
-    s_per_episode = (seen[-1][0] - seen[0][0]) / (seen[-1][1] - seen[0][1])
+    common = ["train", "--episodes", str(episodes), "--config", str(cfgf), "--dataset", DS]
+    whole = subprocess.Popen(SCHEDCP + common + ["--name", "whole", "--cache", str(cache)], cwd=REPO, env=env(),
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # the uninterrupted run, alongside
     d = cache / DS / "agents" / "killed" / "seed_0"
     rng = random.Random(14)
-    kills, at = 0, []
-    for sig in (signal.SIGKILL, signal.SIGTERM, signal.SIGINT):
-        resume = ["--resume"] if (d / "resume.pt").is_file() else []
-        done_before = _episode(d) if resume else 0
-        p = subprocess.Popen(SCHEDCP + common + ["--name", "killed"] + resume, cwd=REPO, env=env(),
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        deadline = time.perf_counter() + 300
-        while p.poll() is None and time.perf_counter() < deadline and _episode(d) <= done_before:
-            time.sleep(0.02)  # until this run is training (it has written a checkpoint)
-        time.sleep(rng.uniform(0.0, 0.6) * (episodes - _episode(d)) * s_per_episode)  # a random moment of the rest
-        if p.poll() is None:
-            p.send_signal(sig)
-            kills += 1
-        _, err = p.communicate(timeout=300)
-        at.append(_episode(d))
-        text = err.decode()
-        assert "Traceback" not in text, text
-        if sig == signal.SIGKILL:
-            assert p.returncode in (-signal.SIGKILL, 0)
-        elif p.returncode in (130, 143) and "stopped by" in text:  # the signal came during training
-            assert p.returncode == (143 if sig == signal.SIGTERM else 130), text
-            assert "a checkpoint was written" in text and "--resume" in text, text
-        else:  # it came as the run was finishing: it stops like any command
-            assert p.returncode in (0, 130, -signal.SIGTERM), (p.returncode, text)
-    print(f"killed {kills} times, at episodes {at}")
-    assert kills >= 2, "the kills landed after the run had finished"
-    subprocess.run(SCHEDCP + common + ["--name", "killed", "--resume"], check=True, cwd=REPO, env=env(),
-                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600)
+    writes = "schedcp_cli.rl.agents:atomic_path"  # at every checkpoint: resume.pt, then checkpoint.pt
+
+    def run_until(tag: str, resume: bool, target: str, nth: int, mode: str) -> PausedRun:
+        run = PausedRun([*common, "--name", "killed", "--cache", str(cache), *(["--resume"] if resume else [])],
+                        target, nth, mode, workdir=tmp_path / "logs", tag=tag)
+        assert run.wait_paused(), (tag, run.finish())
+        return run
+
+    def temporaries() -> list[str]:
+        return sorted(".".join(p.name.split(".")[1:3]) for p in d.glob(".*.tmp"))
+
+    run = None
+    try:
+        # 1. SIGKILL while resume.pt of the first checkpoint is written (its temporary full, not yet renamed)
+        run = run_until("first-write", False, writes, 1, "inside")
+        assert temporaries() == ["resume.pt"]
+        run.send_signal(signal.SIGKILL)
+        assert run.finish()[0] == -signal.SIGKILL
+        assert not any((d / f).exists() for f in ("resume.pt", "checkpoint.pt", "config.json", "curve.json"))
+        one_line_error(cli(cache, *common, "--name", "killed", "--resume"), "no checkpoint to resume",
+                       "without --resume")
+
+        # 2. SIGKILL while the w-th checkpoint file is written: checkpoint (w + 1) // 2, resume.pt when w is odd
+        w = rng.randint(3, 30)
+        run = run_until("write", False, writes, w, "inside")
+        assert temporaries() == ["resume.pt" if w % 2 else "checkpoint.pt"]
+        run.send_signal(signal.SIGKILL)
+        assert run.finish()[0] == -signal.SIGKILL
+        assert _saved_episode(d / "resume.pt") == every * (w // 2)
+        assert _saved_episode(d / "checkpoint.pt") == _episode(d) == every * ((w - 1) // 2)
+        at = [_saved_episode(d / "resume.pt")]
+
+        # 3., 4. SIGTERM / SIGINT before the b-th block of episodes of a resumed run
+        for sig, code in ((signal.SIGTERM, 143), (signal.SIGINT, 130)):
+            left = (episodes - at[-1]) // block
+            b = rng.randint(1, left // 2 if sig == signal.SIGTERM else left - 1)
+            run = run_until(sig.name, True, "schedcp_cli.rl.ddqn:roll_out_block", b, "before")
+            run.send_signal(sig)
+            run.release()
+            rc, _, err = run.finish()
+            stop = at[-1] + block * b
+            assert rc == code, (rc, err)
+            assert f"training stopped by {sig.name} at episode {stop} of {episodes}" in " ".join(err.split()), err
+            assert "a checkpoint was written" in err and "--resume" in err and "Traceback" not in err, err
+            assert _saved_episode(d / "resume.pt") == _saved_episode(d / "checkpoint.pt") == _episode(d) == stop
+            assert temporaries() == []
+            at.append(stop)
+    finally:
+        if run is not None:
+            run.kill()
+    print(f"stopped at episodes {at}")
+    ok(cli(cache, *common, "--name", "killed", "--resume"))
+    _, err = whole.communicate(timeout=600)
+    assert whole.returncode == 0, err.decode()
+    assert temporaries() == []
     a, b = _online(cache / DS / "agents" / "whole" / "seed_0"), _online(d)
     for net in ("online", "target"):
         assert a[net].keys() == b[net].keys()
@@ -738,7 +791,7 @@ def test_stale_temporaries_are_cleaned_live_ones_kept(cache):
                           text=True).stdout.strip()
     stale = res / f".eval.json.{_host()}-{dead}.abc123.tmp"
     stale.write_text("half")
-    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    sleeper = subprocess.Popen([sys.executable, "-c", "import sys; sys.stdin.read()"], stdin=subprocess.PIPE)
     try:
         live = res / f".eval.json.{_host()}-{sleeper.pid}.def456.tmp"
         live.write_text("being written")
@@ -1092,6 +1145,13 @@ def _children(pid: int) -> list[int]:
     return [int(x) for x in out.split()]
 
 
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_text(errors="replace")
+    except OSError:  # it has ended since
+        return ""
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -1101,18 +1161,26 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not Path("/proc").is_dir() or shutil.which("pgrep") is None, reason="needs /proc and pgrep")
-def test_eval_workers_end_when_the_command_is_killed(cache):
-    p = subprocess.Popen([*SCHEDCP, "eval", "--seeds", "4", "--workers", "2", "--methods", "round_robin,greedy,oracle",
-                          "--dataset", DS, "--cache", str(cache)], cwd=REPO, env=env(), stdout=subprocess.DEVNULL,
-                         stderr=subprocess.DEVNULL)
-    deadline = time.perf_counter() + 120
-    workers: list[int] = []
-    while p.poll() is None and time.perf_counter() < deadline and len(workers) < 2:
-        workers = [c for c in _children(p.pid) if "spawn" in Path(f"/proc/{c}/cmdline").read_text(errors="replace")]
-        time.sleep(0.05)
-    assert p.poll() is None and len(workers) >= 2, "the evaluation ended before its workers could be seen"
-    p.kill()
-    p.wait()
+def test_eval_workers_end_when_the_command_is_killed(cache, tmp_path):
+    """`eval --workers 2` stopped right after it has handed its seeds to its two worker processes (not after a
+    guessed delay, by which it might have finished), then SIGKILLed: the workers end too."""
+    from _helpers import PausedRun
+
+    run = PausedRun(["eval", "--seeds", "4", "--workers", "2", "--methods", "round_robin,greedy,oracle", "--dataset",
+                     DS, "--cache", str(cache)], "concurrent.futures.process:ProcessPoolExecutor.submit", 2, "after",
+                    workdir=tmp_path / "logs")
+    try:
+        assert run.wait_paused(), run.finish()
+        deadline = time.perf_counter() + 60
+        workers: list[int] = []
+        while len(workers) < 2 and time.perf_counter() < deadline:  # started: until they have exec'd
+            workers = [c for c in _children(run.pid) if "spawn" in _cmdline(c)]
+            time.sleep(0.05)
+        assert len(workers) == 2, "the evaluation's two workers were not seen"
+        run.send_signal(signal.SIGKILL)
+        assert run.finish()[0] == -signal.SIGKILL
+    finally:
+        run.kill()
     deadline = time.perf_counter() + 20
     while any(_alive(w) for w in workers) and time.perf_counter() < deadline:
         time.sleep(0.1)
