@@ -14,7 +14,7 @@ from ._common import CacheOption, WaitOption, console, console_err, handle_error
 
 def render_eval(summary: dict) -> None:
     """One compact table per figure of merit: a row per method, a column per bandwidth, the best scheduler in bold."""
-    from ..study.evaluate import REFERENCES
+    from ..study.evaluate_names import REFERENCES
     bws = summary["bandwidths_khz"]
     k = summary["seeds"]
     for metric, title, fmt in (("ap50", "AP@0.5", "{:.3f}"), ("ap70", "AP@0.7", "{:.3f}"),

@@ -419,7 +419,7 @@ METRICS = ("ap50", "ap70", "rate_mbps", "loss_det", "utility")
 def merge_results(cfg: SweepConfig, root: Path, trials: list[Trial]) -> dict[str, Any]:
     """Rows per (trial, eval variant, bandwidth) and groups (every grid key but ``train.seed``) with mean and 95 %
     interval over the seeds."""
-    from ..study.evaluate import mean_ci95
+    from ..study.eval_outputs import mean_ci95
 
     rows = []
     for t in trials:

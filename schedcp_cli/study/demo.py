@@ -296,8 +296,8 @@ def _eval_stage(cfg: DemoConfig, root: Path, d: DatasetDir, log: _StageLog, prog
     """The evaluation over the regime grid, at the short sensor intervals, and the case study (``workers`` at a
     time, the 200 ms grid first); each skipped while its results are newer than ``inputs``."""
     from .case_study import CaseStudyConfig
-    from .evaluate import DEFAULT_METHODS, LEARNED, EvalConfig
-    from .evaluate_names import eval_suffix
+    from .evaluate import EvalConfig
+    from .evaluate_names import DEFAULT_METHODS, LEARNED, eval_suffix
 
     pending = []
     for interval in [200.0, *cfg.intervals_ms]:

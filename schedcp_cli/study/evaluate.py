@@ -25,26 +25,25 @@ from ..scheduling.oracle import OracleConfig, oracle_rollout, validate_oracle
 from ..scheduling.policies import (
     BOUNDS,
     BUILTIN,
-    PAPER_BASELINES,
     load_policy,
     method_label,
     names_agent,
     split_alias,
     validate_method_name,
 )
-from ..scheduling.rewards import REWARD_KINDS, reward_kind_of_agent
+from ..scheduling.rewards import reward_kind_of_agent
 from ..scheduling.rollout import RolloutResult, bound_result, cells_delivered, rollout
-from .evaluate_names import eval_suffix, load_test_evaluations
-
-DEFAULT_METHODS = ("nearest", "round_robin", "max_rate", "random", "proportional_fair", "greedy",
-                   "no_collab", "full_collab", "oracle")
-ORACLE = "oracle"  # the label-aware reference schedule (scheduling/oracle.py): not a deployable scheduler
-REFERENCES = (*BOUNDS, ORACLE)  # evaluated beside the schedulers, never one of them
-LEARNED = tuple(k.default_agent for k in REWARD_KINDS.values())  # the default agent of every reward kind
-METRICS = ("ap50", "ap70", "rate_mbps", "loss_det", "loss_cls", "utility", "objects_detected", "cells_delivered")
-AP_METRICS = {"ap50": 0.5, "ap70": 0.7}
-HEURISTICS = tuple(BUILTIN)  # every built-in scheduler (the paper's baselines and ours)
-PAIRWISE = (*PAPER_BASELINES, "greedy")  # references compared one by one as well as through the best of a group
+from .comparisons import paired_comparisons, reference_exceeded
+from .eval_outputs import eval_summary, write_eval_outputs
+from .evaluate_names import (
+    AP_METRICS,
+    DEFAULT_METHODS,
+    LEARNED,
+    METRICS,
+    ORACLE,
+    REFERENCES,
+    eval_suffix,
+)
 
 
 @dataclass
@@ -70,19 +69,6 @@ def to_plain(cfg: Any) -> dict[str, Any]:
     import dataclasses
 
     return dataclasses.asdict(cfg)
-
-
-def mean_ci95(values: np.ndarray) -> tuple[float, float]:
-    """Mean and the half-width of a 95% Student-t confidence interval (0 for one value)."""
-    v = np.asarray(values, dtype=np.float64)
-    v = v[np.isfinite(v)]
-    if len(v) == 0:
-        return float("nan"), float("nan")
-    if len(v) == 1:
-        return float(v[0]), 0.0
-    from scipy.stats import t
-
-    return float(v.mean()), float(t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v)))
 
 
 def resolve_methods(requested: list[str] | None, agents_dir: Path) -> list[str]:
@@ -325,13 +311,13 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None, *
     fails at once, or waits with ``wait``); an unknown method fails before anything is locked or computed."""
     validate_eval_config(cfg)
     d = DatasetDir(cache_root, cfg.dataset)
-    resolve_methods(cfg.methods, d.agents)
+    methods = resolve_methods(cfg.methods, d.agents)
     out = d.result(f"eval{eval_suffix(cfg.interval_ms, cfg.split)}")
     from ..scheduling.data import check_inputs_unchanged, inputs_fingerprint
 
     with d.lock(out.stem, out, wait=wait, on_wait=on_wait):
         inputs = inputs_fingerprint(d)
-        result = evaluate_methods(cfg, d.root, progress)
+        result = _evaluate_resolved(cfg, d, methods, progress or NullProgress())
         check_inputs_unchanged(d, inputs, "the evaluation")  # never results that mix two caches
         result.paths = write_eval_outputs(result.summary, d)
     return result
@@ -340,20 +326,23 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None, *
 def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -> EvalResult:
     """Evaluate every method at every bandwidth over ``cfg.seeds`` channel seeds on the test frames (nothing is
     written); the seeds run in worker processes (``cfg.workers``), the result is the same as one after another."""
+    validate_eval_config(cfg)
+    d = DatasetDir(cache_root, cfg.dataset)
+    return _evaluate_resolved(cfg, d, resolve_methods(cfg.methods, d.agents), progress or NullProgress())
+
+
+def _evaluate_resolved(cfg: EvalConfig, d: DatasetDir, methods: list[str], progress) -> EvalResult:
+    """:func:`evaluate_methods` of a validated config and its resolved methods."""
     from ..data.frames import FramesCache
     from ..perception.features import FeaturesCache
     from ..scheduling.data import check_features_match
 
-    progress = progress or NullProgress()
-    validate_eval_config(cfg)
-    root = Path(cache_root)
-    d = DatasetDir(root, cfg.dataset)
+    root = d.root
     frames = FramesCache(d.require_frames())
     fpath = d.features()
     features = FeaturesCache(fpath)
     check_features_match(features, frames, d.detector)
     agents_dir = d.agents
-    methods = resolve_methods(cfg.methods, agents_dir)
     check_method_options(methods, cfg.method_options)  # distinct names, options only for methods that take them
     names = {m: m if m in REFERENCES else method_label(m) for m in methods}  # results go by each method's name
     for m in methods:  # a missing agent seed is reported before any work starts
@@ -434,99 +423,6 @@ def evaluate_seed_groups(cfg: EvalConfig, root: Path, methods: list[str], worker
     return parts
 
 
-def eval_summary(cfg: EvalConfig, methods: list[str], per_seed: dict, paired: dict, scene_intervals: dict,
-                 n_frames: int, scenes: int, features_name: str) -> dict[str, Any]:
-    """eval.json's body: the run's settings and, per method, each metric's mean and 95 % interval over seeds per
-    bandwidth and the AP interval over what varies; with the paired verdicts."""
-    summary: dict[str, Any] = {
-        "dataset": cfg.dataset, "bandwidths_khz": list(cfg.bandwidths_khz), "interval_ms": cfg.interval_ms,
-        "frames": n_frames, "scenes": scenes, "seeds": cfg.seeds,
-        "first_seed": cfg.first_seed, "split": cfg.split, "agent_weights": cfg.agent_weights,
-        "features_path": features_name, "bits_per_cell": cfg.channel.bits_per_cell, "methods": {},
-    }
-    for m in methods:
-        entry: dict[str, Any] = {}
-        for k in METRICS:
-            stats = [mean_ci95(per_seed[m][k][:, b]) for b in range(len(cfg.bandwidths_khz))]
-            entry[k] = [_num(s[0]) for s in stats]
-            entry[f"{k}_ci95"] = [_num(s[1]) for s in stats]
-        for k in AP_METRICS:  # the interval of the mean AP over what varies (scenes; and seeds if trained)
-            entry[f"{k}_interval"] = [[_num(iv.lo), _num(iv.hi)] for iv in scene_intervals[m][k]]
-        summary["methods"][m] = entry
-    summary["paired"] = paired
-    return summary
-
-
-def write_eval_outputs(summary: dict, d: DatasetDir) -> list[Path]:
-    """results/eval[_<interval>].json + .csv, the figures, and the interval table when two or more intervals have
-    been evaluated (:func:`write_interval_table`); returns the paths written (eval.json first)."""
-    import csv
-    import io
-
-    from ..io import atomic_path, write_json
-    from .plots import plot_eval
-
-    stem = f"eval{eval_suffix(summary['interval_ms'], summary.get('split', 'test'))}"
-    figures = plot_eval(summary, d.figures)  # the JSON, which marks the evaluation done, is written last
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(["method", "bandwidth_khz", "metric", "mean", "ci95", "seeds", "frames", "interval_ms"])
-    for name, m in summary["methods"].items():
-        for metric in METRICS:
-            for bw, v, c in zip(summary["bandwidths_khz"], m[metric], m[f"{metric}_ci95"], strict=True):
-                w.writerow([name, bw, metric, "" if v is None else v, "" if c is None else c, summary["seeds"],
-                            summary["frames"], summary["interval_ms"]])
-    with atomic_path(d.result(stem, ".csv")) as tmp:
-        tmp.write_text(buf.getvalue())
-    from ..io import sha256_file
-
-    # the figures this evaluation drew, by content: a reader shows a figure beside this record only if it is one of
-    # them (an evaluation stopped between its figures and this file leaves figures of another record)
-    summary["figures"] = {p.name: sha256_file(p) for p in figures}
-    paths = [write_json(d.result(stem), summary), d.result(stem, ".csv"), *figures]
-    from .claims import write_claims_table
-
-    return paths + write_interval_table(d) + (write_claims_table(d) if summary.get("split", "test") == "test" else [])
-
-
-INTERVAL_TABLE_KHZ = 300.0  # Fig. 10 reads every interval at the paper's training bandwidth
-
-
-def interval_table(d: DatasetDir, bandwidth_khz: float = INTERVAL_TABLE_KHZ) -> dict[str, Any] | None:
-    """Fig. 10's table: AP@0.5 / AP@0.7 (mean and 95 % interval) of every method evaluated at every sensor interval,
-    at ``bandwidth_khz``, from ``results/eval.json`` and ``results/eval_<interval>ms.json``; None with fewer than
-    two intervals."""
-    runs = sorted(load_test_evaluations(d.results).items())
-    if len(runs) < 2:
-        return None
-    methods = [m for m in runs[0][1]["methods"] if all(m in s["methods"] for _, s in runs)]
-    table: dict[str, Any] = {"bandwidth_khz": bandwidth_khz, "intervals_ms": [iv for iv, _ in runs], "methods": {}}
-    for m in methods:
-        entry = table["methods"].setdefault(m, {})
-        for metric in ("ap50", "ap70"):
-            vals, cis = [], []
-            for _, s in runs:
-                b = next((i for i, x in enumerate(s["bandwidths_khz"]) if abs(x - bandwidth_khz) < 1e-9), None)
-                vals.append(None if b is None else s["methods"][m][metric][b])
-                cis.append(None if b is None else (s["methods"][m].get(f"{metric}_ci95") or [None] * 9)[b])
-            entry[metric], entry[f"{metric}_ci95"] = vals, cis
-    return table
-
-
-def write_interval_table(d: DatasetDir) -> list[Path]:
-    """``results/intervals.json`` and ``figures/ap_vs_interval.png`` (Fig. 10) from the evaluations written so far,
-    under their own lock (evaluations at several intervals may finish at once); nothing with fewer than two."""
-    from ..io import write_json
-    from .plots import plot_ap_vs_interval
-
-    out = d.result("intervals")
-    with d.lock("intervals", out, wait=True):  # several evaluations may finish at once: a short wait
-        table = interval_table(d)
-        if table is None:
-            return []
-        return [write_json(out, table), plot_ap_vs_interval(table, d.figure("ap_vs_interval"))]
-
-
 def varies_by_seed(spec: str, agents_dir: Path, options: dict[str, Any] | None = None) -> bool:
     """Whether a method's output varies by training seed (an agent, or a plug-in with a per-seed model), so that its
     comparisons add the between-seed variance (``docs/scheduling.md``, "Paired verdicts"). Built-in schedulers and
@@ -546,151 +442,6 @@ def varies_by_seed(spec: str, agents_dir: Path, options: dict[str, Any] | None =
         return declared
     seeded = any(isinstance(v, str) and "{seed}" in v for v in (options or {}).values())
     return seeded or _accepts(cls, "seed")
-
-
-def paired_comparisons(per_seed: dict[str, dict[str, np.ndarray]], reps: dict[tuple[str, str, int], np.ndarray],
-                       n_scenes: int, methods: list[str], bandwidths: list[float], seeds: int,
-                       trained: dict[str, bool], interval_ms: float = 200.0
-                       ) -> tuple[dict[str, Any], dict[str, dict[str, list]]]:
-    """The ``paired`` block of eval.json and each method's AP interval over what varies.
-
-    ``reps[(method, metric, b)]``: (B, K) the AP of each seed under the evaluation's scene resamples
-    (:func:`seed_replicates`). For every method, bandwidth and AP metric: the paired difference to each of the
-    paper's baselines and Greedy (and, for a trained method, to every other trained method, with rliable's
-    probability of improvement over seeds), and to the best of two groups (the paper's baselines; every built-in
-    heuristic) by :func:`~schedcp_cli.study.significance.compare_to_group`. Intervals resample the test scenes of
-    the seed-averaged difference, and add the between-seed variance where a method is trained
-    (:mod:`schedcp_cli.study.significance`). Each row is marked with the declared claim it is
-    (:mod:`schedcp_cli.study.claims`) or as exploratory."""
-    from .claims import claim_id
-    from .significance import (
-        BOOTSTRAP_SEED,
-        LEVEL,
-        compare_to_group,
-        interval_from_replicates,
-        paired_difference,
-        probability_of_improvement,
-    )
-
-    replicates = int(next(iter(reps.values())).shape[0]) if reps else 0
-
-    def compare(m: str, ref: str, k: str, b: int):
-        return paired_difference(reps[(m, k, b)], reps[(ref, k, b)], per_seed[m][k][:, b], per_seed[ref][k][:, b],
-                                 trained=trained.get(m, False) or trained.get(ref, False), scenes=n_scenes)
-
-    intervals = {m: {k: [interval_from_replicates(reps[(m, k, b)], per_seed[m][k][:, b], trained=trained.get(m, False),
-                                                  scenes=n_scenes) for b in range(len(bandwidths))]
-                     for k in AP_METRICS} for m in methods}
-    groups = {"best_paper_baseline": PAPER_BASELINES, "best_heuristic": HEURISTICS}
-    learned = [m for m in methods if trained.get(m, False)]
-    out: dict[str, Any] = {
-        "references": {name: [m for m in cands if m in per_seed] for name, cands in groups.items()},
-        "bootstrap": {"replicates": replicates, "level": LEVEL, "resamples": ["scenes"],
-                      "scenes": n_scenes, "seeds": seeds, "seed": BOOTSTRAP_SEED,
-                      "interval": "t: fixed methods, the scene resamples' variance of the seed-averaged difference "
-                                  "(S - 1 df); trained, plus the between-seed variance (Welch-Satterthwaite df)",
-                      "groups": "better than every member (intersection-union); worse than at least one "
-                                "(Bonferroni over the members)"},
-        "kinds": {m: "trained" if trained.get(m, False) else "fixed" for m in methods},
-        "methods": {},
-    }
-    for m in methods:
-        entry: dict[str, Any] = {}
-        pairwise = [r for r in PAIRWISE if r in per_seed and r != m]
-        if trained.get(m, False):
-            pairwise += [r for r in learned if r != m and r not in pairwise]
-        for k in AP_METRICS:
-            entry[k] = {}
-            for ref in pairwise:
-                rows = []
-                for b, bw in enumerate(bandwidths):
-                    row = {"bandwidth_khz": bw, "vs": ref, **compare(m, ref, k, b).as_dict()}
-                    if trained.get(m, False) and trained.get(ref, False):
-                        row["probability_of_improvement"] = _num(probability_of_improvement(
-                            per_seed[m][k][:, b], per_seed[ref][k][:, b]) or np.nan)
-                    cid = claim_id(m, ref, k, bw, interval_ms)
-                    row["role"] = "claim" if cid else "exploratory"
-                    if cid:
-                        row["claim"] = cid
-                    rows.append(row)
-                entry[k][ref] = rows
-            for name, cands in groups.items():
-                members = [c for c in cands if c in per_seed and c != m]
-                rows = []
-                for b, bw in enumerate(bandwidths):
-                    if not members:
-                        rows.append({"bandwidth_khz": bw, "vs": None, "delta": None, "lo": None, "hi": None,
-                                     "verdict": None, "role": "exploratory"})
-                        continue
-                    row = compare_to_group({c: compare(m, c, k, b) for c in members})
-                    rows.append({"bandwidth_khz": bw, **row, "role": "exploratory"})
-                entry[k][name] = rows
-        out["methods"][m] = entry
-    out["gap_growth"] = gap_growth(per_seed, reps, methods, bandwidths, trained, n_scenes, interval_ms)
-    return out, intervals
-
-
-GAP_GROWTH_RANGE_KHZ = (200.0, 600.0)  # the paper's "the gap grows with bandwidth" is read over its own range
-
-
-def gap_growth(per_seed: dict[str, dict[str, np.ndarray]], reps: dict[tuple[str, str, int], np.ndarray],
-               methods: list[str], bandwidths: list[float], trained: dict[str, bool], scenes: int,
-               interval_ms: float = 200.0) -> dict[str, Any]:
-    """Does a method's lead over each paper baseline and Greedy grow from 200 to 600 kHz? For every pair: the change
-    of the paired difference, [AP(m) - AP(ref)] at 600 kHz minus the same at 200 kHz, with its paired interval (the
-    same replicates). Empty when the grid lacks either end."""
-    from .claims import claim_id
-    from .significance import interval_from_replicates
-
-    lo_bw, hi_bw = GAP_GROWTH_RANGE_KHZ
-    idx = {bw: i for i, bw in enumerate(bandwidths)}
-    if lo_bw not in idx or hi_bw not in idx:
-        return {}
-    a, z = idx[lo_bw], idx[hi_bw]
-    out: dict[str, Any] = {"from_khz": lo_bw, "to_khz": hi_bw, "methods": {}}
-    for m in methods:
-        if m in REFERENCES:
-            continue
-        entry: dict[str, Any] = {}
-        for k in AP_METRICS:
-            entry[k] = {}
-            for ref in PAIRWISE:
-                if ref not in per_seed or ref == m:
-                    continue
-                point = (per_seed[m][k][:, z] - per_seed[ref][k][:, z]) - (per_seed[m][k][:, a] - per_seed[ref][k][:, a])
-                rep = (reps[(m, k, z)] - reps[(ref, k, z)]) - (reps[(m, k, a)] - reps[(ref, k, a)])
-                iv = interval_from_replicates(rep, point, trained=trained.get(m, False) or trained.get(ref, False),
-                                              scenes=scenes)
-                cid = claim_id(m, ref, k, hi_bw, interval_ms, kind="gap_growth")
-                entry[k][ref] = {**iv.as_dict(), "role": "claim" if cid else "exploratory",
-                                 **({"claim": cid} if cid else {})}
-        out["methods"][m] = entry
-    return out
-
-
-def reference_exceeded(per_seed: dict[str, dict[str, np.ndarray]], methods: list[str],
-                       bandwidths: list[float]) -> list[dict[str, Any]]:
-    """Every (method, bandwidth, metric) where a scheduler's mean AP over seeds exceeds the label-aware reference's.
-    The reference is at least every method on its own proxy by construction (their schedules are its candidates), not
-    on AP: these cells are where the proxy and AP disagree."""
-    if ORACLE not in per_seed:
-        return []
-    out = []
-    for m in methods:
-        if m in REFERENCES:
-            continue
-        for k in AP_METRICS:
-            for b, bw in enumerate(bandwidths):
-                ap, ref = per_seed[m][k][:, b], per_seed[ORACLE][k][:, b]
-                if np.nanmean(ap) > np.nanmean(ref):
-                    out.append({"method": m, "bandwidth_khz": bw, "metric": k, "ap": _num(float(np.nanmean(ap))),
-                                "reference_ap": _num(float(np.nanmean(ref))),
-                                "seeds_above": int(np.sum(ap > ref)), "seeds": int(len(ap))})
-    return out
-
-
-def _num(x: float) -> float | None:
-    return None if not np.isfinite(x) else round(float(x), 6)
 
 
 def _make_policy(name: str, agents_dir: Path, seed: int, num_collaborators: int, weights: str = "best",

@@ -1,9 +1,29 @@
-"""File names of an evaluation's artifacts, and finding them (shared by the evaluation, its figures, the claims, the
-report and the demo)."""
+"""The names an evaluation uses: its method groups and metrics, its artifacts' file names and finding them (shared
+by the evaluation, its outputs and comparisons, its figures, the claims, the report and the demo)."""
 
 from __future__ import annotations
 
 from pathlib import Path
+
+import numpy as np
+
+from ..scheduling.policies import BOUNDS, BUILTIN, PAPER_BASELINES
+from ..scheduling.rewards import REWARD_KINDS
+
+DEFAULT_METHODS = ("nearest", "round_robin", "max_rate", "random", "proportional_fair", "greedy",
+                   "no_collab", "full_collab", "oracle")
+ORACLE = "oracle"  # the label-aware reference schedule (scheduling/oracle.py): not a deployable scheduler
+REFERENCES = (*BOUNDS, ORACLE)  # evaluated beside the schedulers, never one of them
+LEARNED = tuple(k.default_agent for k in REWARD_KINDS.values())  # the default agent of every reward kind
+METRICS = ("ap50", "ap70", "rate_mbps", "loss_det", "loss_cls", "utility", "objects_detected", "cells_delivered")
+AP_METRICS = {"ap50": 0.5, "ap70": 0.7}
+HEURISTICS = tuple(BUILTIN)  # every built-in scheduler (the paper's baselines and ours)
+PAIRWISE = (*PAPER_BASELINES, "greedy")  # references compared one by one as well as through the best of a group
+
+
+def finite_or_none(x: float) -> float | None:
+    """``x`` as a JSON number, rounded to 6 decimals, or None where it is NaN or infinite (JSON has no NaN)."""
+    return None if not np.isfinite(x) else round(float(x), 6)
 
 
 def eval_suffix(interval_ms: float, split: str = "test") -> str:
