@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import typer
@@ -10,7 +11,6 @@ from rich.table import Table
 from ..config import (
     MAX_SEED,
     check_number,
-    from_dict,
     load_toml,
     parse_bandwidths_khz,
     resolve_cache_root,
@@ -65,29 +65,34 @@ def train_command(
                    ("--lambda-rate", lambda_rate)):
         if v is not None:
             check_number(v, opt, minimum=0.0)
-    schedule, file_weights, ddqn = _read_config_file(config)
-    reward = reward if reward is not None else schedule.pop("reward", "label-free")
-    schedule.pop("reward", None)
+    sections = _read_config_file(config)
+    reward = reward if reward is not None else sections["train"].get("reward", "label-free")
     check_reward_kind(reward, "--reward")
+    sections["train"]["reward"] = reward
+    where = str(config or "schedcp train").replace("{", "{{").replace("}", "}}") + " [{section}]"
+    # the file's run, every key and value checked once (an option given below may replace a value, never hide a bad
+    # one); then the options, typed by their declarations and range-checked where the stage starts
+    base = build_train_config(dataset, sections, name=name, where=where)
+    env, train = base.env, base.train
     if bandwidth is not None:
-        schedule["bandwidth_khz"] = parse_bandwidths_khz(bandwidth, count=1, expected="training takes one bandwidth")[0]
+        env.bandwidth_khz = parse_bandwidths_khz(bandwidth, count=1, expected="training takes one bandwidth")[0]
     if bandwidth_mix is not None:
-        schedule["bandwidth_mix_khz"] = parse_bandwidths_khz(bandwidth_mix, option="--bandwidth-mix", count=2,
-                                                             expected="expected LOW,HIGH, e.g. 25,600kHz")
+        env.bandwidth_mix_khz = tuple(parse_bandwidths_khz(bandwidth_mix, option="--bandwidth-mix", count=2,
+                                                           expected="expected LOW,HIGH, e.g. 25,600kHz"))
     for key, flag in (("time_feature", time_feature), ("lookahead_feature", lookahead_feature),
                       ("progress_feature", progress_feature), ("bandwidth_feature", bandwidth_feature)):
         if flag is not None:
-            schedule[key] = flag
-    weights = _reward_weights(reward, file_weights, lambda_u, lambda_det, label_term, lambda_obj, lambda_rate)
-    schedule["torch_threads"] = threads
+            setattr(env, key, flag)
+    for key, value in _reward_options(reward, lambda_u, lambda_det, label_term, lambda_obj, lambda_rate).items():
+        setattr(env.rewards, key, value)
+    train.torch_threads = threads
     if episodes is not None:
-        schedule["episodes"] = episodes
-    where = str(config or "schedcp train").replace("{", "{{").replace("}", "}}") + " [{section}]"
+        train.episodes = episodes
     root = resolve_cache_root(cache)
     cfgs, resumes = [], []
     for k in range(seeds):
-        cfg = build_train_config(dataset, {"train": {**schedule, "reward": reward, "seed": seed + k},
-                                           "ddqn": ddqn, "reward": weights}, name=name, where=where)
+        cfg = copy.deepcopy(base)
+        cfg.env.seed = seed + k
         # --seeds K --resume: each seed resumes where it stopped; a seed the interrupted run never reached starts
         resume_seed = resume and (k == 0 or agent_status(cfg, root) != "missing")
         if resume and not resume_seed:
@@ -117,42 +122,26 @@ def _train_seeds(cfgs: list, resumes: list[bool], root: Path, n_workers: int, wa
     return rows
 
 
-def _read_config_file(config: Path | None) -> tuple[dict, dict, dict]:
+def _read_config_file(config: Path | None) -> dict[str, dict]:
     """--config's [train] (the run: reward, bandwidth, state options, bandwidth mixture; the DDQN schedule:
-    TrainConfig fields) and [reward] tables, each value type-checked (an option given later may replace one, never
-    hide a bad one), and [ddqn] (checked by build_train_config). The seed comes from --seed / --seeds only."""
-    from ..rl.ddqn import TrainConfig
-    from ..rl.train_config import RUN_KEYS, train_section_keys
-    from ..scheduling.env import EnvConfig
-    from ..scheduling.rewards import RewardConfig
-
+    TrainConfig fields), [ddqn] and [reward] tables as sections of :func:`~schedcp_cli.rl.train_config.
+    build_train_config`, which checks every key and value. The seed comes from --seed / --seeds only."""
     doc = load_toml(config, sections=("train", "ddqn", "reward")) if config is not None else {}
-    schedule = dict(doc.get("train", {}))
-    known = train_section_keys() - {"seed"}
-    for key in schedule:
-        if key == "ddqn":
-            raise SchedcpError(f"{config} [train]: unknown key '{key}'", hint="use a [ddqn] table")
-        if key not in known:
-            hint = "use --seed / --seeds" if key == "seed" else f"known: {', '.join(sorted(known))}"
-            raise SchedcpError(f"{config} [train]: unknown key '{key}'", hint=hint)
-    from_dict(TrainConfig, {k: v for k, v in schedule.items() if k not in RUN_KEYS}, where=f"{config} [train]")
-    from_dict(EnvConfig, {k: v for k, v in schedule.items() if k in RUN_KEYS}, where=f"{config} [train]")
-    file_weights = dict(doc.get("reward", {}))
-    from_dict(RewardConfig, file_weights, where=f"{config} [reward]")
-    return schedule, file_weights, dict(doc.get("ddqn", {}))
+    if "seed" in doc.get("train", {}):
+        raise SchedcpError(f"{config} [train]: unknown key 'seed'", hint="use --seed / --seeds")
+    return {"train": dict(doc.get("train", {})), "ddqn": dict(doc.get("ddqn", {})), "reward": dict(doc.get("reward", {}))}
 
 
-def _reward_weights(reward: str, file_weights: dict, lambda_u, lambda_det, label_term, lambda_obj,
-                    lambda_rate) -> dict[str, float | str]:
-    """The reward's weights: the file's, then the options (one that shapes only other kinds' rewards is refused);
-    which kind reads which weight is the kind's own (:data:`~schedcp_cli.scheduling.rewards.REWARD_KINDS`)."""
+def _reward_options(reward: str, lambda_u, lambda_det, label_term, lambda_obj, lambda_rate) -> dict[str, float | str]:
+    """The reward weights the options set (one that shapes only other kinds' rewards is refused); which kind reads
+    which weight is the kind's own (:data:`~schedcp_cli.scheduling.rewards.REWARD_KINDS`)."""
     from ..scheduling.rewards import LABEL_TERMS, REWARD_KINDS
 
     def readers(field: str) -> str:
         return " / ".join(k.name for k in REWARD_KINDS.values() if field in k.weights)
 
     kind = REWARD_KINDS[reward]
-    weights: dict[str, float | str] = dict(file_weights)
+    weights: dict[str, float | str] = {}
     if lambda_u is not None:
         weights["lambda_u"] = lambda_u
     if lambda_det is not None:

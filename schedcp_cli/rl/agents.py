@@ -97,6 +97,8 @@ def run_train_seeds(cfgs: list[TrainStageConfig], cache_root: str | Path, resume
 
     from ..scale.workers import exit_with_parent
 
+    for cfg in cfgs:  # every seed's options in range before a process starts
+        validate_train_stage(cfg)
     results: list[TrainResult] = []
     with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                 initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
