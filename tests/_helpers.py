@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import select
+import shutil
 import subprocess
 import sys
 import threading
@@ -18,6 +19,12 @@ SCHEDCP = [sys.executable, "-c", "from schedcp_cli.cli import main; main()"]
 def env(**extra: str) -> dict[str, str]:
     """The environment `schedcp` subprocesses run in (the checkout first on the path, fixed hash seed, wide)."""
     return dict(os.environ, PYTHONPATH=str(REPO), PYTHONHASHSEED="0", COLUMNS="200", **extra)
+
+
+def copy_pipeline(src: Path, dst: Path) -> Path:
+    """A private copy of a cache root (its lock files aside): what a test may change."""
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns(".locks"))
+    return dst
 
 
 def one_line_error(r, *needles: str) -> None:

@@ -14,14 +14,22 @@ from schedcp_cli.study.case_study import CaseStudyConfig, hidden_vehicles, repla
 
 
 @pytest.fixture(scope="module")
-def case_result(tiny_pipeline):
-    r = CliRunner().invoke(app, ["case-study", "--dataset", "synthetic-tiny", "--cache", str(tiny_pipeline)])
+def case_root(tiny_pipeline_pristine, tmp_path_factory):
+    """This module's copy of the tiny pipeline, where `case-study` runs once (``case_result``)."""
+    from _helpers import copy_pipeline
+
+    return copy_pipeline(tiny_pipeline_pristine, tmp_path_factory.mktemp("case") / "cache")
+
+
+@pytest.fixture(scope="module")
+def case_result(case_root):
+    r = CliRunner().invoke(app, ["case-study", "--dataset", "synthetic-tiny", "--cache", str(case_root)])
     assert r.exit_code == 0, r.output
-    path = tiny_pipeline / "synthetic-tiny" / "results" / "case_study.json"
+    path = case_root / "synthetic-tiny" / "results" / "case_study.json"
     return json.loads(path.read_text()), r.output
 
 
-def test_case_study_outputs(case_result, tiny_pipeline):
+def test_case_study_outputs(case_result, case_root):
     s, output = case_result
     assert s["config"]["slots"] == 40 and s["config"]["bandwidth_khz"] == 200.0  # Table V
     assert s["agents"] == ["ego", "CAV1", "CAV2", "CAV3", "RSU"]
@@ -31,7 +39,7 @@ def test_case_study_outputs(case_result, tiny_pipeline):
     assert all(h["points_by_agent"]["ego"] < 5 for h in s["hidden"])
     for m in ("nearest", "round_robin", "max_rate", "greedy", "no_collab", "full_collab"):
         assert m in s["methods"]
-    figs = tiny_pipeline / "synthetic-tiny" / "figures"
+    figs = case_root / "synthetic-tiny" / "figures"
     for name in ("case_study_scene.png", "case_study_slots.png", "case_study_detections.png"):
         assert (figs / name).stat().st_size > 10_000
     assert "█" in output  # the terminal grid marks the scheduled collaborator
@@ -57,12 +65,12 @@ def test_decisions_match_the_recorded_channel(case_result):
     assert s["methods"]["full_collab"]["cells_received"]["CAV1"] >= s["methods"]["nearest"]["cells_received"]["CAV1"]
 
 
-def test_rerun_reuses_the_scanned_scene(case_result, tiny_pipeline):
-    cdir = tiny_pipeline / "synthetic-tiny" / "case_study"
+def test_rerun_reuses_the_scanned_scene(case_result, case_root):
+    cdir = case_root / "synthetic-tiny" / "case_study"
     feats = sorted(cdir.glob("features-*.h5"))
     assert len(feats) == 1
     before = (feats[0].stat().st_mtime_ns, (cdir / "frames.h5").stat().st_mtime_ns)
-    res = replay_case_study(CaseStudyConfig(dataset="synthetic-tiny", methods=["round_robin"]), tiny_pipeline)
+    res = replay_case_study(CaseStudyConfig(dataset="synthetic-tiny", methods=["round_robin"]), case_root)
     assert list(res.summary["methods"]) == ["round_robin", "no_collab", "full_collab"]
     assert (feats[0].stat().st_mtime_ns, (cdir / "frames.h5").stat().st_mtime_ns) == before
 

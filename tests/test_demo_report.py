@@ -19,9 +19,19 @@ def _cfg() -> DemoConfig:
 
 @pytest.fixture(scope="module")
 def demo_root(tmp_path_factory):
+    """The cache of one demo run, as that run left it: tests that run more stages (or break something) do so on
+    their own copy (``demo_copy``), so that no test sees what another did."""
     root = tmp_path_factory.mktemp("demo")
     first = run_demo(_cfg(), root)
     return root, first
+
+
+@pytest.fixture()
+def demo_copy(demo_root, tmp_path):
+    from _helpers import copy_pipeline
+
+    root, first = demo_root
+    return copy_pipeline(root, tmp_path / "demo"), first
 
 
 def test_every_stage_runs_and_the_report_has_everything(demo_root):
@@ -53,8 +63,8 @@ def test_every_stage_runs_and_the_report_has_everything(demo_root):
     assert md.index("p (Holm)") < md.index("Fig. 7: AP@0.5 and AP@0.7 vs bandwidth")
 
 
-def test_rerun_skips_what_is_cached(demo_root):
-    root, first = demo_root
+def test_rerun_skips_what_is_cached(demo_copy):
+    root, first = demo_copy
     ddir = root / "synthetic-tiny"
     (ddir / "results" / "case_study.json").unlink()
     again = run_demo(_cfg(), root)
@@ -65,8 +75,8 @@ def test_rerun_skips_what_is_cached(demo_root):
     assert cached["pretrain"].computed_s == pytest.approx(next(r.seconds for r in first if r.stage == "pretrain"), abs=0.01)
 
 
-def test_more_episodes_resume_the_agents(demo_root):
-    root, _ = demo_root
+def test_more_episodes_resume_the_agents(demo_copy):
+    root, _ = demo_copy
     cfg = _cfg()
     cfg.episodes = {"label-free": 300, "label": 200}
     status = {r.stage: r.status for r in run_demo(cfg, root)}
@@ -89,7 +99,7 @@ def test_parallel_jobs_give_the_same_agents_as_one_at_a_time(demo_root, tmp_path
     cfg.jobs = 2
     recs = {r.stage: r.status for r in run_demo(cfg, other)}
     assert recs["train schedcp seed 1"] == "ran" and recs["eval 50 ms"] == "ran"
-    for name in ("schedcp_wl",):  # (both schedcp seeds were resumed to 300 episodes by the test above)
+    for name in ("schedcp", "schedcp_wl"):
         for seed in (0, 1):
             a = torch.load(root / "synthetic-tiny" / "agents" / name / f"seed_{seed}" / "checkpoint.pt",
                            weights_only=False)["agent"]["online"]
@@ -98,8 +108,8 @@ def test_parallel_jobs_give_the_same_agents_as_one_at_a_time(demo_root, tmp_path
             assert all(torch.equal(a[k], b[k]) for k in a), (name, seed)
 
 
-def test_report_cli(demo_root, tmp_path):
-    root, _ = demo_root
+def test_report_cli(demo_copy, tmp_path):
+    root, _ = demo_copy
     from schedcp_cli.scale.sweep import SweepConfig, run_sweep
 
     run_sweep(SweepConfig(name="rep", dataset="synthetic-tiny", grid={"train.seed": [0, 1]},

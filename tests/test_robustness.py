@@ -84,10 +84,12 @@ eps_decay_episodes = 300
 
 
 @pytest.fixture(scope="module")
-def base(tiny_pipeline, tmp_path_factory):
-    """The tiny pipeline plus one trained agent ``a`` (seed 0), in a cache of this module's own."""
-    root = tmp_path_factory.mktemp("robust") / "cache"
-    shutil.copytree(tiny_pipeline, root, ignore=shutil.ignore_patterns("agents", ".locks"))
+def base(tiny_pipeline_pristine, tmp_path_factory):
+    """The tiny pipeline plus one trained agent ``a`` (seed 0), in a cache of this module's own (built from the
+    pipeline as it was made, whatever other modules did with their copies); tests break copies of it (``cache``)."""
+    from _helpers import copy_pipeline
+
+    root = copy_pipeline(tiny_pipeline_pristine, tmp_path_factory.mktemp("robust") / "cache")
     ok(cli(root, "train", "--episodes", "100", "--name", "a", "--dataset", DS))
     ok(cli(root, "eval", "--bandwidth", "300kHz", "--methods", "a,round_robin", "--dataset", DS))
     ok(cli(root, "case-study", "--methods", "a,round_robin", "--dataset", DS))  # the occlusion scene's caches

@@ -128,13 +128,8 @@ def test_custom_policy_by_import_path(tiny_pipeline, monkeypatch):
     assert "best_snr_of_unseen" in s["methods"]  # named by the plug-in's name attribute, not its import path
 
 
-def test_train_then_eval(tiny_pipeline, tmp_path):
-    # a private copy: the agent trained here must not be seen by tests that expect none (the shared fixture is not
-    # shaped by this test's run)
-    import shutil
-
-    root = tmp_path / "cache"
-    shutil.copytree(tiny_pipeline, root, ignore=shutil.ignore_patterns("agents", ".locks"))
+def test_train_then_eval(tiny_pipeline):
+    root = tiny_pipeline  # this test's own copy (conftest): the agent trained here is seen by no other test
     r = runner.invoke(app, ["train", "--reward", "label", "--episodes", "300", "--cache", str(root),
                             "--dataset", "synthetic-tiny"])
     assert r.exit_code == 0, r.output
@@ -228,7 +223,7 @@ def test_bench_env_and_train_print_json(tiny_pipeline):
     assert res["episodes"] == 200 and res["episodes_per_s"] > 0
     # every (update, threads) variant timed side by side in one run
     assert [(x["update"], x["torch_threads"]) for x in res["runs"]] == [
-        ("fused", 1), ("fused", 0), ("autograd", 1), ("autograd", 0)]
+        ("autograd", 1), ("autograd", 0), ("fused", 1), ("fused", 0)]
     assert res["ratios_to_first"][0] == 1.0 and all(x > 0 for x in res["ratios_to_first"])
     r = runner.invoke(app, ["bench", "train", "--episodes", "50", "--update", "fused,sgd", "--cache",
                             str(tiny_pipeline), "--dataset", "synthetic-tiny"])
