@@ -152,6 +152,13 @@ def features_file(root: Path) -> Path:
     return next((root / DS).glob("features-*.h5"))
 
 
+def artifacts(root: Path) -> dict[str, tuple[int, int]]:
+    """Size and modification time of every artifact under ``root`` (lock files and temporaries aside): what a
+    command that failed must leave as it was."""
+    return {str(p.relative_to(root)): (p.stat().st_size, p.stat().st_mtime_ns) for p in sorted(root.rglob("*"))
+            if p.is_file() and not any(x.startswith(".") for x in p.relative_to(root).parts)}
+
+
 # --------------------------------------------------------------------------------------------------------------------
 # A crafted cache file runs code
 # --------------------------------------------------------------------------------------------------------------------
@@ -167,6 +174,7 @@ def test_the_crafted_pickle_is_real(tmp_path):
     ("agents/schedcp/seed_0/checkpoint.pt", False, ["eval", "--bandwidth", "300kHz", "--dataset", DS]),
     ("agents/a/seed_0/checkpoint.pt", True, ["eval", "--bandwidth", "300kHz", "--methods", "a", "--dataset", DS]),
     ("agents/a/seed_0/checkpoint.pt", False, ["case-study", "--frame", "0", "--methods", "a", "--dataset", DS]),
+    ("agents/a/seed_0/checkpoint.pt", False, ["case-study", "--methods", "a", "--dataset", DS]),
     ("agents/a/seed_0/resume.pt", False, ["train", "--episodes", "200", "--name", "a", "--resume", "--dataset", DS]),
     ("detector/checkpoint.pt", False, ["pretrain", "--preset", "tiny", "--resume"]),
     ("detector/detector.pt", True, ["case-study", "--methods", "round_robin", "--dataset", DS]),
@@ -181,6 +189,18 @@ def test_crafted_pickle_in_a_cache_runs_no_code(cache, tmp_path, target, raw, ar
         one_line_error(r)
     if target.startswith("agents"):
         one_line_error(r, target.split("/")[-1], "refused", "never runs code")
+
+
+def test_info_over_crafted_pickles_everywhere_runs_no_code(cache, tmp_path):
+    """Every checkpoint of the cache replaced by a crafted pickle: `schedcp info` still lists the cache and runs
+    none of them."""
+    marker = tmp_path / "pwned"
+    files = sorted((cache / DS).rglob("*.pt"))
+    assert len(files) >= 4
+    for p in files:
+        write_evil(p, marker)
+    r = ok(cli(cache, "info"))
+    assert DS in r.output and not marker.exists(), "code from the cache ran"
 
 
 def test_crafted_pickle_in_sweep_and_demo_paths_runs_no_code(cache, tmp_path):
@@ -251,10 +271,11 @@ def _stored_strings(ddir: Path):
             yield p, list(walk(torch.load(p, weights_only=True)))
 
 
-def test_no_path_of_the_cache_is_stored_in_it(base):
-    root = str(base.resolve())
-    for p, strings in _stored_strings(base / DS):
-        bad = [s for s in strings if root in s or s.startswith(str(base))]
+def test_no_path_of_the_cache_is_stored_in_it(cache):
+    ok(cli(cache, "observations", "--dataset", DS))  # every stage has written into it
+    root = str(cache.resolve())
+    for p, strings in _stored_strings(cache / DS):
+        bad = [s for s in strings if root in s or s.startswith(str(cache))]
         assert not bad, (p, bad[:3])
 
 
@@ -278,6 +299,8 @@ def test_a_copied_or_moved_cache_works_and_never_reads_the_other(base, tmp_path,
     ok(cli(b, "case-study", "--frame", "0", "--methods", "a", "--dataset", DS))
     ok(cli(b, "case-study", "--methods", "a", "--dataset", DS))
     ok(cli(b, "train", "--episodes", "200", "--name", "a", "--resume", "--dataset", DS))
+    if how == "cp":
+        ok(cli(b, "observations", "--dataset", DS))
     ok(cli(b, "info"))
     assert not a.exists()
     assert json.loads((b / DS / "results" / "eval.json").read_text())["features_path"] == features_file(b).name
@@ -419,16 +442,29 @@ def test_frames_h5_with_a_missing_or_malformed_attribute(cache, attr, value):
         one_line_error(cli(cache, *args), "frames.h5")
     r = ok(cli(cache, "info"))  # info lists the problem instead of failing
     assert "frames.h5" in r.output and ("attribute" in r.output or "schema" in r.output)
+    if attr == "agent_names":
+        ok(cli(cache, "report", "--dataset", DS))  # the report reads the results only
     ok(cli(cache, "preprocess", "--preset", "tiny"))  # preprocess rebuilds it (the input did not change)
     ok(cli(cache, "train", "--episodes", "10", "--name", "after", "--dataset", DS))
 
 
-def test_corruption_inside_frames_h5_is_detected(cache):
-    """frames.h5 carries fletcher32 checksums: a flipped chunk is a one-line error, not wrong numbers."""
+@pytest.mark.parametrize("dataset, commands", [
+    ("agents/pose", (["train", "--episodes", "10", "--dataset", DS], ["eval", "--bandwidth", "300kHz", "--dataset", DS],
+                     ["case-study", "--frame", "0", "--dataset", DS])),
+    ("points/data", (["pretrain", "--preset", "tiny", "--seed", "9"],)),
+])
+def test_corruption_inside_frames_h5_is_detected(cache, dataset, commands):
+    """frames.h5 carries fletcher32 checksums: a flipped chunk is a one-line error, not wrong numbers, and the
+    cache is left as it was."""
     frames = cache / DS / "frames.h5"
-    flip_bytes(frames, chunk_offset(frames, "agents/pose"))
-    one_line_error(cli(cache, "train", "--episodes", "10", "--dataset", DS), "frames.h5", "corrupt")
-    one_line_error(cli(cache, "eval", "--bandwidth", "300kHz", "--dataset", DS), "frames.h5", "corrupt")
+    with h5py.File(frames, "r") as f:
+        offsets = [f[dataset].id.get_chunk_info(i).byte_offset for i in range(f[dataset].id.get_num_chunks())]
+    for off in offsets:
+        flip_bytes(frames, int(off))
+    before = artifacts(cache)
+    for args in commands:
+        one_line_error(cli(cache, *args), "frames.h5", "corrupt")
+    assert artifacts(cache) == before
 
 
 @pytest.mark.parametrize("dataset", ["tables/tau_e", "features/tau0", "selection/order", "gt/boxes"])
@@ -438,7 +474,10 @@ def test_random_bytes_inside_features_h5(cache, dataset):
         offsets = [h5[dataset].id.get_chunk_info(i).byte_offset for i in range(h5[dataset].id.get_num_chunks())]
     for off in offsets:  # every row's chunk
         flip_bytes(f, int(off))
-    for args in (["train", "--episodes", "10", "--dataset", DS], ["eval", "--bandwidth", "300kHz", "--dataset", DS]):
+    commands = [["train", "--episodes", "10", "--dataset", DS], ["eval", "--bandwidth", "300kHz", "--dataset", DS]]
+    if dataset == "tables/tau_e":
+        commands += [["case-study", "--frame", "0", "--dataset", DS], ["observations", "--dataset", DS]]
+    for args in commands:
         r = cli(cache, *args)
         if dataset == "gt/boxes" and args[0] == "train":
             ok(r)  # training does not read the ground truth
@@ -525,6 +564,8 @@ def test_table_records_with_missing_keys_or_wrong_types(tmp_path, table, edit, n
      ["reward.lambda_det", ">= 0"]),
     ('[sweep]\n[sweep.grid]\n"ddqn.lr" = [0.001, "x"]\n', "sweep", ["ddqn.lr", "expected float"]),
     ('[sweep]\ndataset = "../x"\n[sweep.grid]\n"train.seed" = [0]\n', "sweep", ["dataset", "not a valid name"]),
+    ('[sweep]\nname = "../../x"\n[sweep.grid]\n"train.seed" = [0]\n', "sweep",
+     ["[sweep]: name '../../x'", "letters, digits"]),
     ('[sweep]\n[sweep.grid]\n"train.seed" = [0]\n[eval]\ninterval_ms = 99999000\n', "sweep", ["at most 2000 ms"]),
 ])
 def test_toml_values_of_the_wrong_type_or_range(cache, tmp_path, toml, cmd, needles):
@@ -532,14 +573,19 @@ def test_toml_values_of_the_wrong_type_or_range(cache, tmp_path, toml, cmd, need
     p.write_text(toml)
     args = {"train": ["train", "--episodes", "10", "--dataset", DS], "preprocess": ["preprocess", "--preset", "tiny"],
             "tune": ["tune", "--dataset", DS], "sweep": ["sweep", "--sequential", "--dataset", DS]}[cmd]
+    before = artifacts(cache)
     r = cli(cache, *args, "--config", str(p))
     one_line_error(r, *needles)
+    if "lr" not in toml:
+        assert "--lr" not in r.output, r.output  # the hint names what is wrong, not the learning rate
+    assert artifacts(cache) == before
 
 
 def test_a_toml_file_that_is_not_utf8(cache, tmp_path):
     p = tmp_path / "c.toml"
     p.write_bytes(b"[train]\nepisodes = 10 # \xff\xfe caf\xe9\n")
     one_line_error(cli(cache, "train", "--dataset", DS, "--config", str(p)), "c.toml", "not UTF-8")
+    one_line_error(cli(cache, "preprocess", "--config", str(p)), "c.toml", "not UTF-8")
 
 
 @pytest.mark.parametrize("args, needles", [
@@ -550,6 +596,7 @@ def test_a_toml_file_that_is_not_utf8(cache, tmp_path):
     (["train", "--lambda-u", "nan", "--dataset", DS], ["--lambda-u", "finite"]),
     (["train", "--lambda-u", "-0.3", "--dataset", DS], ["--lambda-u", ">= 0"]),
     (["train", "--reward", "label", "--lambda-det", "inf", "--dataset", DS], ["--lambda-det", "finite"]),
+    (["train", "--reward", "label", "--lambda-det", "-8", "--dataset", DS], ["--lambda-det", ">= 0"]),
     (["eval", "--methods", ":X", "--dataset", DS], ["--methods :X", "module:Class"]),
     (["eval", "--methods", ".x:X", "--dataset", DS], ["--methods .x:X", "no leading dot"]),
     (["eval", "--methods", "json:loads", "--dataset", DS], ["json:loads", "not a class"]),
@@ -560,6 +607,7 @@ def test_a_toml_file_that_is_not_utf8(cache, tmp_path):
     (["eval", "--bandwidth", "1,2,3", "--step", "0", "--dataset", DS], ["outside the channel model's range"]),
     (["eval", "--interval", "99999s", "--dataset", DS], ["--interval", "at most 2000 ms"]),
     (["eval", "--interval", "fast", "--dataset", DS], ["--interval 'fast'", "expected a duration"]),
+    (["eval", "--interval", "50 milliseconds", "--dataset", DS], ["--interval '50 milliseconds'"]),
     (["case-study", "--interval", "1.2.3ms", "--dataset", DS], ["--interval '1.2.3ms'"]),
     (["eval", "--frames", "-1", "--dataset", DS], ["--frames", ">= 1"]),
     (["eval", "--frames", "0", "--dataset", DS], ["--frames", ">= 1"]),
@@ -568,7 +616,9 @@ def test_a_toml_file_that_is_not_utf8(cache, tmp_path):
     (["observations", "--xi", "nan", "--dataset", DS], ["--xi", "finite"]),
 ])
 def test_bad_options_get_one_line(cache, args, needles):
+    before = artifacts(cache)
     one_line_error(cli(cache, *args), *needles)
+    assert artifacts(cache) == before
 
 
 def test_eval_frames_caps_the_test_frames(cache):
@@ -591,8 +641,10 @@ def _enospc(*a, **k):
     raise OSError(errno.ENOSPC, "No space left on device")
 
 
-@pytest.mark.parametrize("stage", ["preprocess", "train", "eval", "h5py", "features"])
+@pytest.mark.parametrize("stage", ["preprocess", "train", "eval", "case_study", "h5py", "features"])
 def test_disk_full_is_one_line_and_loses_nothing(cache, monkeypatch, stage):
+    """A full disk while a stage writes: one line, the previous artifact intact, no temporary left; once there is
+    space again, the same command completes (eval, pretrain)."""
     ddir = cache / DS
     if stage == "features":  # HDF5 does not survive a full disk: the writer stops while there is room to close
         import schedcp_cli.io as io_mod
@@ -618,8 +670,9 @@ def test_disk_full_is_one_line_and_loses_nothing(cache, monkeypatch, stage):
         monkeypatch.setattr(torch, "save", _enospc)
         args, keep = ["train", "--episodes", "200", "--name", "a", "--dataset", DS], \
             ddir / "agents" / "a" / "seed_0" / "checkpoint.pt"
-    else:
-        ok(cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "max_rate", "--dataset", DS))
+    else:  # eval, case study: their results (JSON) meet a full disk
+        if stage == "eval":
+            ok(cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "max_rate", "--dataset", DS))
         import schedcp_cli.io as io_mod
 
         real = io_mod.atomic_path
@@ -632,13 +685,25 @@ def test_disk_full_is_one_line_and_loses_nothing(cache, monkeypatch, stage):
                     raise OSError(errno.ENOSPC, "No space left on device")
 
         monkeypatch.setattr(io_mod, "atomic_path", full)
-        args, keep = ["eval", "--bandwidth", "300kHz", "--methods", "round_robin", "--dataset", DS], \
-            ddir / "results" / "eval.json"
+        if stage == "eval":
+            args, keep = ["eval", "--bandwidth", "300kHz", "--methods", "round_robin", "--dataset", DS], \
+                ddir / "results" / "eval.json"
+        else:
+            args, keep = ["case-study", "--methods", "round_robin", "--dataset", DS], \
+                ddir / "results" / "case_study.json"
     before = keep.read_bytes()
     r = cli(cache, *args)
     one_line_error(r, "no space left on device")
     assert keep.read_bytes() == before  # the previous artifact is intact
     assert not list(ddir.rglob(".*.tmp"))  # and no temporary is left
+    if stage in ("eval", "features"):  # space again: the same command completes
+        monkeypatch.undo()
+        ok(cli(cache, *args))
+        assert not list(ddir.rglob(".*.tmp"))
+        if stage == "eval":
+            assert keep.read_bytes() != before
+        else:  # the new detector's features in place of the earlier ones
+            assert features_file(cache).name != keep.name and not keep.exists()
 
 
 def test_an_agent_trained_on_other_features_is_refused(cache):
@@ -815,7 +880,8 @@ def test_raw_is_not_private(tmp_path):
 
 
 @pytest.mark.parametrize("cmd, table", [("train", "[train]"), ("train", "[ddqn]"), ("preprocess", "[preprocess]"),
-                                        ("sweep", "[sweep.grid]"), ("sweep", "[eval]"), ("tune", "[tune.space]")])
+                                        ("sweep", "[sweep]"), ("sweep", "[sweep.grid]"), ("sweep", "[eval]"),
+                                        ("tune", "[tune]"), ("tune", "[tune.space]")])
 def test_help_keeps_the_toml_table_names(cmd, table):
     r = runner.invoke(app, [cmd, "--help"], env={"COLUMNS": "200"})
     assert r.exit_code == 0 and table in r.output.replace("│", " "), r.output
