@@ -1,0 +1,54 @@
+"""`schedcp bench` on the tiny pipeline, through Typer's CliRunner: each benchmark's JSON, its variants side by side,
+its options and one-line errors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from _helpers import one_line_error
+from typer.testing import CliRunner
+
+from schedcp_cli.cli import app
+
+runner = CliRunner()
+
+
+def test_bench_env_and_train_print_json(tiny_pipeline):
+    r = runner.invoke(app, ["bench", "env", "--frames", "2", "--steps", "3", "--repeats", "1", "--batch", "8",
+                            "--json", "--cache", str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.output.strip().splitlines()[-1])
+    assert res["table_steps_per_s"] > 0 and res["direct_steps_per_s"] > 0
+    assert res["ratio"] == pytest.approx(res["table_steps_per_s"] / res["direct_steps_per_s"])
+    assert res["max_abs_difference"] <= 1e-5
+    r = runner.invoke(app, ["bench", "train", "--episodes", "200", "--json", "--cache", str(tiny_pipeline),
+                            "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.output.strip().splitlines()[-1])
+    assert res["episodes"] == 200 and res["episodes_per_s"] > 0
+    # every (update, threads) variant timed side by side in one run
+    assert [(x["update"], x["torch_threads"]) for x in res["runs"]] == [
+        ("autograd", 1), ("autograd", 0), ("fused", 1), ("fused", 0)]
+    assert res["ratios_to_first"][0] == 1.0 and all(x > 0 for x in res["ratios_to_first"])
+    r = runner.invoke(app, ["bench", "train", "--episodes", "50", "--update", "fused,sgd", "--cache",
+                            str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+    one_line_error(r, "--update fused,sgd")
+    r = runner.invoke(app, ["bench", "disk", "--cache", str(tiny_pipeline)])
+    assert r.exit_code == 2 and "No such command 'disk'" in r.output and "Traceback" not in r.output
+    r = runner.invoke(app, ["bench", "env", "--repeats", "0", "--cache", str(tiny_pipeline), "--dataset",
+                            "synthetic-tiny"])
+    one_line_error(r, "--repeats, --frames, --steps and --batch must be at least 1")
+    r = runner.invoke(app, ["bench", "--help"])  # one command per benchmark, each with its own options
+    assert r.exit_code == 0 and all(w in r.output for w in ("env", "train", "sweep", "rl", "decode", "pretrain"))
+
+
+def test_bench_decode_times_both_paths_on_the_same_masks(tiny_pipeline):
+    r = runner.invoke(app, ["bench", "decode", "--frames", "4", "--repeats", "1", "--json", "--cache",
+                            str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.output.strip().splitlines()[-1])
+    assert res["identical"] is True and res["lookups"] == 3 * 3 * res["frames"] and res["frames"] >= 1
+    assert res["per_frame_s"] > 0 and res["batched_s"] > 0
+    assert res["ratio"] == pytest.approx(res["per_frame_s"] / res["batched_s"])
+    assert (tiny_pipeline / "synthetic-tiny" / "results" / "bench_decode.json").is_file()
