@@ -36,6 +36,16 @@ class DatasetDir:
         return self.path / "frames.h5"
 
     @property
+    def raw(self) -> Path:
+        """``raw/``: the V2X-Sim layout the synthetic world writes (and its ``world_manifest.json``)."""
+        return self.path / "raw"
+
+    @property
+    def detector_checkpoint(self) -> Path:
+        """``detector/checkpoint.pt``: pretraining's resume state (optimiser, schedule, epoch)."""
+        return self.path / "detector" / "checkpoint.pt"
+
+    @property
     def detector(self) -> Path:
         """``detector/detector.pt``, written by ``schedcp pretrain``."""
         return self.path / "detector" / "detector.pt"
@@ -74,6 +84,19 @@ class DatasetDir:
         d = self.agents / validate_name(name, "--name")
         return d if seed is None else d / f"seed_{int(seed)}"
 
+    # -- sweeps and tuning ----------------------------------------------------------------------------------------------
+    def sweep(self, name: str) -> Path:
+        """``sweeps/<name>/``: a sweep's trials (``trials/<trial>.json``) and Ray's files."""
+        return self.path / "sweeps" / validate_name(name, "--name")
+
+    def sweep_trial(self, sweep: str, trial: str) -> Path:
+        """``sweeps/<sweep>/trials/<trial>.json``: one trial's result."""
+        return self.sweep(sweep) / "trials" / f"{trial}.json"
+
+    def tune(self, name: str) -> Path:
+        """``tune/<name>/``: a tuning run's files (Ray's under ``ray/``)."""
+        return self.path / "tune" / validate_name(name, "--name")
+
     # -- results and figures ------------------------------------------------------------------------------------------
     @property
     def results(self) -> Path:
@@ -97,3 +120,10 @@ class DatasetDir:
         from .locks import artifact_lock
 
         return artifact_lock(self.path, artifact, str(what), **kwargs)
+
+
+# The files of one agent seed's folder (DatasetDir.agent(name, seed)).
+AGENT_CHECKPOINT = "checkpoint.pt"  # the weights kept (best validation return) and the final ones, the run's config
+AGENT_RESUME = "resume.pt"  # the replay memory and generator states: an exact resume
+AGENT_CURVE = "curve.json"
+AGENT_CONFIG = "config.json"

@@ -23,6 +23,7 @@ from ..io import (
     sha256_json,
     write_json,
 )
+from ..paths import DatasetDir
 from ..progress import NullProgress
 from .frames import FRAMES_SCHEMA_VERSION, SPLITS, FramesCache, FramesWriter
 from .transforms import invert_transform, points_in_boxes
@@ -41,10 +42,6 @@ class PreprocessResult:
     reused: bool = False
     generated_world: bool = False
     timings_s: dict[str, float] = field(default_factory=dict)
-
-
-def dataset_dir(cache_root: Path, dataset: str) -> Path:
-    return Path(cache_root) / dataset
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -196,22 +193,22 @@ def run_preprocess(cfg: PreprocessConfig, cache_root: str | Path = "cache", *, f
     """Build (or reuse) ``<cache_root>/<dataset>/frames.h5`` and ``results/preprocess.json`` (the dataset's frames
     cache is locked meanwhile: a second run fails at once, or waits with ``wait``)."""
     from ..config import validate_preprocess_config
-    from ..locks import artifact_lock
 
     validate_preprocess_config(cfg)  # every setting in range before anything is generated or read
-    ddir = dataset_dir(Path(cache_root), cfg.dataset)
-    with artifact_lock(ddir, "preprocess", str(ddir / "frames.h5"), wait=wait, on_wait=on_wait, create=True):
-        return _run_preprocess(cfg, ddir, force=force, progress=progress)
+    d = DatasetDir(cache_root, cfg.dataset)
+    with d.lock("preprocess", d.frames, wait=wait, on_wait=on_wait, create=True):
+        return _run_preprocess(cfg, d, force=force, progress=progress)
 
 
-def _run_preprocess(cfg: PreprocessConfig, ddir: Path, *, force: bool, progress) -> PreprocessResult:
+def _run_preprocess(cfg: PreprocessConfig, d: DatasetDir, *, force: bool, progress) -> PreprocessResult:
+    ddir = d.path
     progress = progress or NullProgress()
     timings: dict[str, float] = {}
     remove_stale_temporaries(ddir)
     generated = False
     t0 = time.perf_counter()
     if cfg.dataroot is None:
-        dataroot = ddir / "raw"
+        dataroot = d.raw
         generated = ensure_synthetic_world(cfg, dataroot, progress, force=force)
         version = cfg.world.version
     else:
@@ -224,8 +221,7 @@ def _run_preprocess(cfg: PreprocessConfig, ddir: Path, *, force: bool, progress)
     slots = ds.collaborator_order(cfg.ego_agent, cfg.max_collaborators)
     input_hash = dataset_input_hash(ds)
     rcfg = reader_config(cfg)
-    frames_path = ddir / "frames.h5"
-    summary_path = ddir / "results" / "preprocess.json"
+    frames_path, summary_path = d.frames, d.result("preprocess")
     if not force and frames_path.is_file() and summary_path.is_file():
         try:
             existing = FramesCache(frames_path)

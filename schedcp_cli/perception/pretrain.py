@@ -29,6 +29,7 @@ from .. import __version__
 from ..data.frames import SPLIT_CODES, FramesCache
 from ..errors import CacheError, SchedcpError
 from ..io import record_describes_detector, sha256_file, sha256_json, write_json
+from ..paths import DatasetDir
 from .checkpoint import build_detector, bundle_from_payload, detector_payload, load_payload, save_payload
 from .config import PretrainConfig, training_signature, validate_pretrain_config
 from .dataset import load_samples, to_train_frame
@@ -87,7 +88,7 @@ def resolve_device(name: str) -> torch.device:
 
 
 def open_frames(cfg: PretrainConfig) -> FramesCache:
-    path = Path(cfg.cache_root) / cfg.dataset / "frames.h5"
+    path = DatasetDir(cfg.cache_root, cfg.dataset).frames
     if not path.is_file():
         raise CacheError(f"{path}: frames cache not found", hint=_preprocess_hint(cfg))
     return FramesCache(path)
@@ -169,10 +170,10 @@ def _run_pretrain(cfg: PretrainConfig, console: Console | None, progress: bool) 
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     frames = open_frames(cfg)
-    dataset_dir = Path(cfg.cache_root) / cfg.dataset
+    d = DatasetDir(cfg.cache_root, cfg.dataset)
+    dataset_dir = d.path
     device = resolve_device(cfg.device)
-    ckpt_path, detector_path = dataset_dir / "detector" / "checkpoint.pt", dataset_dir / "detector" / "detector.pt"
-    results_path = dataset_dir / "results" / "pretrain.json"
+    ckpt_path, detector_path, results_path = d.detector_checkpoint, d.detector, d.result("pretrain")
     frames_hash = str(frames.attrs.get("input_hash", ""))
     signature = training_signature(cfg)
     sig_hash = sha256_json(signature)
@@ -460,10 +461,8 @@ def _pretrain_summary(cfg: PretrainConfig, ev: dict, bundle, run: _TrainingRun, 
 def pretrained_is_current(cfg: PretrainConfig) -> bool:
     """True when ``detector.pt``, its features cache and ``results/pretrain.json`` are there for this very config
     and frames cache (what `schedcp demo` skips)."""
-    dataset_dir = Path(cfg.cache_root) / cfg.dataset
-    detector_path = dataset_dir / "detector" / "detector.pt"
-    results = dataset_dir / "results" / "pretrain.json"
-    frames_path = dataset_dir / "frames.h5"
+    d = DatasetDir(cfg.cache_root, cfg.dataset)
+    dataset_dir, detector_path, results, frames_path = d.path, d.detector, d.result("pretrain"), d.frames
     if not (detector_path.is_file() and results.is_file() and frames_path.is_file()):
         return False
     try:

@@ -31,7 +31,7 @@ import torch
 from .. import __version__
 from ..errors import CacheError, SchedcpError
 from ..io import atomic_path, sha256_json, write_json
-from ..paths import DatasetDir
+from ..paths import AGENT_CHECKPOINT, AGENT_CONFIG, AGENT_CURVE, AGENT_RESUME, DatasetDir
 from ..progress import NullProgress
 from ..scheduling.env import SchedulingEnv, state_options_of
 from ..scheduling.policies import masked_argmax
@@ -140,7 +140,7 @@ def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, pr
     agent = state = None
     if resume_payload is not None:
         agent = DDQNAgent(env.obs_dim, env.n, cfg.train.ddqn, seed=cfg.seed)
-        state = _restore(resume_payload, agent, env.obs_dim, cfg.train.ddqn, out / "resume.pt")
+        state = _restore(resume_payload, agent, env.obs_dim, cfg.train.ddqn, out / AGENT_RESUME)
 
     def save(agent: DDQNAgent, st: TrainState) -> None:
         save_agent(out, cfg, sig_hash, fpath.name, env.obs_dim, env.n, agent, st, val_split, len(val_frames))
@@ -209,10 +209,10 @@ def save_agent(out: Path, cfg: TrainStageConfig, sig_hash: str, features_file: s
                       "state": {**curve_state, "losses": torch.tensor(st.losses, dtype=torch.float64)},
                       "rng": {"numpy": _pcg64_to_tensor(st.rng_state), "torch": torch.get_rng_state()},
                       "memory": st.memory.state_dict() if st.memory is not None else None}
-    _save_torch(out / "resume.pt", resume_payload)
-    _save_torch(out / "checkpoint.pt", {"format": AGENT_FORMAT, **meta, "agent": agent_sd, "state": curve_state})
-    write_json(out / "curve.json", _curve(cfg, st, val_split, val_frames))
-    write_json(out / "config.json", {"config": stored_config(cfg), "signature_hash": sig_hash,
+    _save_torch(out / AGENT_RESUME, resume_payload)
+    _save_torch(out / AGENT_CHECKPOINT, {"format": AGENT_FORMAT, **meta, "agent": agent_sd, "state": curve_state})
+    write_json(out / AGENT_CURVE, _curve(cfg, st, val_split, val_frames))
+    write_json(out / AGENT_CONFIG, {"config": stored_config(cfg), "signature_hash": sig_hash,
                                      "features_file": features_file, "episode": int(st.episode),
                                      "package_version": __version__})
 
@@ -307,9 +307,9 @@ def check_trained_on(payload: dict[str, Any], where: Path, features_file: str, n
 
 def _resume_payload(out: Path, sig_hash: str, features_file: str) -> dict[str, Any]:
     """The resume state of ``out``, refused (one line) when missing, of another config or of other features."""
-    path = out / "resume.pt"
+    path = out / AGENT_RESUME
     if not path.is_file():
-        if (out / "checkpoint.pt").is_file():
+        if (out / AGENT_CHECKPOINT).is_file():
             raise CacheError(f"{out}: the checkpoint holds no resume state (an earlier schedcp wrote it without its "
                              "replay memory)", hint="train afresh without --resume")
         raise CacheError(f"{out / 'checkpoint.pt'}: no checkpoint to resume", hint="run without --resume")
@@ -395,7 +395,7 @@ def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | No
     k, so a seed that was not trained is an error (never silently another seed's agent). ``features_file``: the
     current features cache's file name, which the agent must have been trained on."""
     d = name_dir / f"seed_{seed}"
-    if not (d / "checkpoint.pt").is_file():
+    if not (d / AGENT_CHECKPOINT).is_file():
         trained = sorted(int(p.parent.name.split("_", 1)[1]) for p in name_dir.glob("seed_*/checkpoint.pt")
                          if p.parent.name.split("_", 1)[1].isdigit())
         if not trained:
@@ -405,9 +405,9 @@ def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | No
                          f"seed k with channel seed k",
                          hint=f"train it with `schedcp train --name {name_dir.name} --seeds {seed + 1}` (with the same "
                               f"options), or evaluate with fewer --seeds")
-    payload = _load_checkpoint(d / "checkpoint.pt")
+    payload = _load_checkpoint(d / AGENT_CHECKPOINT)
     if features_file is not None:
-        check_trained_on(payload, d / "checkpoint.pt", features_file, name_dir.name)
+        check_trained_on(payload, d / AGENT_CHECKPOINT, features_file, name_dir.name)
     cfg = payload["config"]
     if num_collaborators is not None and payload["num_actions"] != num_collaborators:
         raise CacheError(f"{d}: agent trained for {payload['num_actions']} collaborators, data has "
@@ -448,7 +448,7 @@ def agent_status(cfg: TrainStageConfig, cache_root: str | Path = "cache") -> str
     another features cache (`schedcp pretrain` has run since: train afresh); ``missing``: anything else."""
     root = Path(cache_root)
     out = agent_dir(root, cfg.dataset, cfg.agent_name, cfg.seed)
-    ckpt = out / "checkpoint.pt"
+    ckpt = out / AGENT_CHECKPOINT
     if not ckpt.is_file():
         return "missing"
     try:
@@ -463,4 +463,4 @@ def agent_status(cfg: TrainStageConfig, cache_root: str | Path = "cache") -> str
     done = int(payload.get("state", {}).get("episode", 0))
     if done >= cfg.train.episodes:
         return "current"
-    return "partial" if (out / "resume.pt").is_file() else "missing"
+    return "partial" if (out / AGENT_RESUME).is_file() else "missing"

@@ -23,8 +23,10 @@ from typing import Any
 import numpy as np
 
 from ..errors import SchedcpError
+from ..paths import DatasetDir
 from ..scheduling.env import state_dim
 from ..scheduling.policies import masked_argmax
+from ..scheduling.rewards import REWARD_KINDS
 
 FORMAT = "schedcp-q-network/1"
 
@@ -183,8 +185,8 @@ def q_network_eval_command(root: str | Path, dataset: str, name: str, model: str
     import sys
 
     root = Path(root)
-    methods = [m for m in compare.split(",") if m and (m not in ("schedcp", "schedcp_wl")
-                                                       or (root / dataset / "agents" / m).is_dir())]
+    learned = {k.default_agent for k in REWARD_KINDS.values()}  # a default agent only where it has been trained
+    methods = [m for m in compare.split(",") if m and (m not in learned or DatasetDir(root, dataset).agent(m).is_dir())]
     return [sys.executable, "-m", "schedcp_cli.cli", "eval", "--cache", str(root), "--dataset", dataset,
             "--bandwidth", bandwidth, "--seeds", str(seeds),
             "--methods", ",".join([*methods, f"{name}=schedcp_cli.rl.plugins:QNetworkScheduler"]),

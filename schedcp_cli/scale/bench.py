@@ -143,7 +143,7 @@ def bench_sweep(cache_root: Path, dataset: str = "synthetic-quick", trials: int 
     results = {}
     for backend in ("ray", "sequential"):
         name = f"bench-{backend}"
-        shutil.rmtree(root / dataset / "sweeps" / name, ignore_errors=True)
+        shutil.rmtree(DatasetDir(root, dataset).sweep(name), ignore_errors=True)
         for d in DatasetDir(root, dataset).agents.glob(f"sweep-{name}-*"):
             shutil.rmtree(d, ignore_errors=True)
         cfg = SweepConfig(name=name, dataset=dataset, grid={"train.seed": list(range(trials))},
@@ -154,7 +154,7 @@ def bench_sweep(cache_root: Path, dataset: str = "synthetic-quick", trials: int 
         out[f"{backend}_s"] = time.perf_counter() - t0
         results[backend] = {}
         for t in s["ran"]:
-            r = json.loads((root / dataset / "sweeps" / name / "trials" / f"{t}.json").read_text())
+            r = json.loads(DatasetDir(root, dataset).sweep_trial(name, t).read_text())
             seed = r["train_point"]["train.seed"]
             results[backend][seed] = (r["weights_sha256"], r["evals"][0]["metrics"]["ap50"],
                                       r["evals"][0]["metrics"]["ap70"])

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import SchedcpError
-from ..paths import DatasetDir
+from ..paths import AGENT_CHECKPOINT, DatasetDir
 
 SECTIONS = ("train", "ddqn", "reward", "channel", "eval")
 RAY_HINT = 'pip install -e ".[ray]"  (Ray Tune is an optional extra)'
@@ -217,7 +217,7 @@ def plan_trials(cfg: SweepConfig) -> list[Trial]:
 
 
 def trial_result_path(root: Path, cfg: SweepConfig, trial: Trial) -> Path:
-    return Path(root) / cfg.dataset / "sweeps" / cfg.name / "trials" / f"{trial.name}.json"
+    return DatasetDir(root, cfg.dataset).sweep_trial(cfg.name, trial.name)
 
 
 def _finished(path: Path, trial: Trial) -> bool:
@@ -263,13 +263,13 @@ def run_trial(trial: dict[str, Any], dataset: str, root: str, report: Callable[[
         s = evaluate_methods(ecfg, root_p).summary
         evals.append({"point": ev["point"], "bandwidths_khz": s["bandwidths_khz"], "interval_ms": s["interval_ms"],
                       "seeds": s["seeds"], "frames": s["frames"], "metrics": s["methods"][tr.agent]})
-    ckpt = DatasetDir(root_p, dataset).agent(tr.agent, tcfg.seed) / "checkpoint.pt"
+    ckpt = DatasetDir(root_p, dataset).agent(tr.agent, tcfg.seed) / AGENT_CHECKPOINT
 
     result = {"schema_version": RESULT_SCHEMA, "trial": tr.name, "agent": tr.agent, "signature": tr.signature,
               "train_point": tr.train_point, "evals": evals, "train_s": round(train_s, 2),
               "elapsed_s": round(time.perf_counter() - t0, 2), "trained": status != "current",
               "weights_sha256": weights_sha256(ckpt), "pid": os.getpid()}
-    write_json(root_p / dataset / "sweeps" / tr.sweep / "trials" / f"{tr.name}.json", result)
+    write_json(DatasetDir(root_p, dataset).sweep_trial(tr.sweep, tr.name), result)
     if report is not None:
         first = evals[0]["metrics"] if evals else {}
         report({"ap50": (first.get("ap50") or [None])[0], "ap70": (first.get("ap70") or [None])[0],
@@ -306,14 +306,13 @@ def run_sweep(cfg: SweepConfig, cache_root: str | Path = "cache", *, backend: st
     """Run the missing trials (Ray Tune, or ``backend="sequential"`` in this process), then merge every trial's
     result into ``results/sweep_<name>.json`` / ``.csv`` and the figure. Returns the merged summary. The sweep is
     locked while it runs (a second run of it fails at once, or waits with ``wait``)."""
-    from ..locks import artifact_lock
 
     validate_sweep_config(cfg)
     root = Path(cache_root).resolve()
-    ddir = DatasetDir(root, cfg.dataset).path
-    DatasetDir(root, cfg.dataset).require_frames()
-    with artifact_lock(ddir, f"sweep-{cfg.name}", str(ddir / "sweeps" / cfg.name), wait=wait, on_wait=on_wait):
-        return _run_sweep(cfg, root, ddir, backend)
+    d = DatasetDir(root, cfg.dataset)
+    d.require_frames()
+    with d.lock(f"sweep-{cfg.name}", d.sweep(cfg.name), wait=wait, on_wait=on_wait):
+        return _run_sweep(cfg, root, d.path, backend)
 
 
 def _run_sweep(cfg: SweepConfig, root: Path, ddir: Path, backend: str) -> dict[str, Any]:
@@ -393,7 +392,7 @@ def _run_with_ray(cfg: SweepConfig, root: Path, pending: list[Trial]) -> None:
     with ray_session(cfg.address):
         resources = {"cpu": cfg.cpus_per_trial, "gpu": cfg.gpus_per_trial}
         trainable = tune.with_resources(_ray_trainable, resources)
-        storage = root / cfg.dataset / "sweeps" / cfg.name / "ray"
+        storage = DatasetDir(root, cfg.dataset).sweep(cfg.name) / "ray"
         tuner = tune.Tuner(
             trainable,
             param_space={"trial": tune.grid_search([t.to_dict() for t in pending]), "dataset": cfg.dataset,

@@ -188,13 +188,13 @@ def run_tune(cfg: TuneConfig, cache_root: str | Path = "cache", *, wait: bool = 
              ) -> dict[str, Any]:
     """Run the search; write the best config as TOML and the search as JSON. Returns the summary. The search is
     locked while it runs (a second run of it fails at once, or waits with ``wait``)."""
-    from ..locks import artifact_lock
 
     validate(cfg)
     root = Path(cache_root).resolve()
-    ddir = DatasetDir(root, cfg.dataset).path
+    d = DatasetDir(root, cfg.dataset)
+    ddir = d.path
     DatasetDir(root, cfg.dataset).require_frames()
-    with artifact_lock(ddir, f"tune-{cfg.name}", str(ddir / "tune" / cfg.name), wait=wait, on_wait=on_wait):
+    with d.lock(f"tune-{cfg.name}", d.tune(cfg.name), wait=wait, on_wait=on_wait):
         return _run_tune(cfg, root, ddir)
 
 
@@ -224,7 +224,7 @@ def _run_tune(cfg: TuneConfig, root: Path, ddir: Path) -> dict[str, Any]:
                                         scheduler=sched, max_concurrent_trials=cfg.max_concurrent or 0,
                                         search_alg=BasicVariantGenerator(random_state=cfg.seed)),
             run_config=tune.RunConfig(name=f"tune-{cfg.name}-{int(time.time())}",
-                                      storage_path=str(ddir / "tune" / cfg.name / "ray"), verbose=0),
+                                      storage_path=str(DatasetDir(root, cfg.dataset).tune(cfg.name) / "ray"), verbose=0),
         )
         grid = tuner.fit()
     trials = []

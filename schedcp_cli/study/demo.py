@@ -20,7 +20,7 @@ from typing import Any
 
 from ..config import DEFAULT_BANDWIDTHS, parse_bandwidths_khz
 from ..errors import SchedcpError
-from ..paths import DatasetDir
+from ..paths import AGENT_CHECKPOINT, DatasetDir
 from ..progress import NullProgress
 
 
@@ -263,7 +263,7 @@ def _train_stage(cfg: DemoConfig, root: Path, d: DatasetDir, log: _StageLog, pro
             states[name] = (agent_status(tcfg, root), tcfg)
             if states[name][0] != "current":
                 pending.append((name, _train_job, (tcfg, root, states[name][0] == "partial")))
-            checkpoints.append(d.agent(tcfg.agent_name, seed) / "checkpoint.pt")
+            checkpoints.append(d.agent(tcfg.agent_name, seed) / AGENT_CHECKPOINT)
     pending.sort(key=lambda j: -j[2][0].train.episodes)
     tables = [("Table I", "observations.json", ObservationConfig(dataset=cfg.dataset), None)]
     if cfg.five_collaborators:
