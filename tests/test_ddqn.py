@@ -119,16 +119,16 @@ def test_curve_every_val_every_episodes_and_target_sync_count(monkeypatch):
     (10), and then equals the online network: 29 copies seen between updates and the 30th at the end of a
     300-episode run, which ends with the two equal; a 295-episode run shows the same 29 copies and ends 5 updates
     after the last, with the two apart."""
-    from schedcp_cli.rl.fused import FusedUpdate
+    from schedcp_cli.rl.ddqn import DDQNAgent
 
     seen = []  # (target, online) parameters as each update starts
-    real = FusedUpdate.__call__
+    real = DDQNAgent.update  # the default update (autograd)
 
-    def observed(self, batch):
-        seen.append((_flat(self.agent.target), _flat(self.agent.online)))
-        return real(self, batch)
+    def observed(self, *args, **kwargs):
+        seen.append((_flat(self.target), _flat(self.online)))
+        return real(self, *args, **kwargs)
 
-    monkeypatch.setattr(FusedUpdate, "__call__", observed)
+    monkeypatch.setattr(DDQNAgent, "update", observed)
 
     def copies(agent):
         """The updates (1-based) before which the target had changed since the previous one."""
