@@ -347,7 +347,11 @@ def test_memoised_channel_equals_a_fresh_draw_in_any_order():
     assert np.array_equal(env.channel_for(np.array([1])).rate_bps[0], fresh.rate_bps[0])
 
 
-def test_lookahead_feature_is_greedys_gain_and_its_argmax_is_greedys_choice():
+def test_lookahead_feature_is_greedys_gain_and_greedy_picks_its_maximum():
+    """The lookahead feature is Greedy's one-step gain, written out here from the paper's quantities: the remaining
+    priority R_j^t of the next B^_j cells of j's order, B^_j = max(floor(B_j^t at h^{t,0} + carried fraction), 1)
+    (at most the cells left); and Greedy's choice, in every slot of every episode, is a link of maximal gain (its
+    rate tie-break only ever chooses among equal gains)."""
     from schedcp_cli.scheduling.policies import Greedy
 
     data, _ = make_env(frames=6, bits=1024.0, hw=(20, 20))
@@ -356,20 +360,22 @@ def test_lookahead_feature_is_greedys_gain_and_its_argmax_is_greedys_choice():
     assert env.obs_dim == 4 * env.n + env.n + 1
     obs, info = env.reset(np.arange(6))
     rng = np.random.default_rng(5)
-    greedy, agree, done = Greedy(), 0, False
+    greedy, done, checked, c = Greedy(), False, 0, env.c
     while not done:
-        # Greedy's gain, from the whole (E, N, C) remaining priority
-        r = info["remaining_priority"]()
-        b_hat = np.maximum(np.floor(info["grids_now"] + info["carry"]), 1)
+        r = info["remaining_priority"]()  # (E, N, C)
+        b_hat = np.minimum(np.maximum(np.floor(info["grids_now"] + info["carry"]), 1), c - info["sent"])
         nxt = (info["rank"] >= info["sent"][:, :, None]) & (info["rank"] < (info["sent"] + b_hat)[:, :, None])
         gain = (r * nxt).sum(-1)
         assert np.allclose(env.next_slot_gain(), gain, rtol=1e-5, atol=1e-7)
         assert np.allclose(obs[:, 4 * env.n:5 * env.n], np.where(info["present"], np.log1p(gain), -3.0), atol=1e-6)
         assert np.allclose(obs[:, -1], env.t / env.slots)
-        choice = np.argmax(np.where(info["present"], obs[:, 4 * env.n:5 * env.n], -np.inf), axis=1)
-        agree += int((choice == greedy.act(obs, info)).sum())
+        choice = greedy.act(obs, info)
+        best = np.where(info["present"], gain, -np.inf).max(axis=1)
+        assert info["present"][np.arange(6), choice].all()
+        np.testing.assert_allclose(gain[np.arange(6), choice], best, rtol=1e-9, atol=1e-12)
+        checked += int((np.sort(np.where(info["present"], gain, -np.inf), axis=1)[:, -2] < best).sum())
         obs, _, done, info = env.step(rng.integers(0, env.n, 6))
-    assert agree >= 0.9 * 6 * env.slots  # ties (nothing left) are broken by rate in Greedy only
+    assert checked >= 0.5 * 6 * env.slots  # most slots have one best link, so the check has teeth
 
 
 def test_objects_label_term_sums_to_the_change_in_detected_object_cells():
