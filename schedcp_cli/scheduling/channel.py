@@ -21,6 +21,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import j0
 
+from ..config import check_number
+from ..errors import SchedcpError
+
 SPEED_OF_LIGHT = 299_792_458.0
 
 
@@ -52,8 +55,6 @@ class ChannelConfig:
 
 def validate_channel_config(cfg: ChannelConfig, where: str = "channel") -> None:
     """Every Table II quantity a finite number, the positive ones positive."""
-    from ..config import check_number
-
     for name in ("carrier_ghz", "shadowing_decorrelation_m", "slot_ms",
                  "min_distance_m", "min_bandwidth_khz", "max_bandwidth_khz"):
         check_number(getattr(cfg, name), f"{where}.{name}", minimum=0.0, exclusive=True)
@@ -68,8 +69,6 @@ def validate_channel_config(cfg: ChannelConfig, where: str = "channel") -> None:
 
 
 def validate_bandwidth(cfg: ChannelConfig, bandwidth_khz: float) -> None:
-    from ..errors import SchedcpError
-
     if not (cfg.min_bandwidth_khz <= bandwidth_khz <= cfg.max_bandwidth_khz):
         raise SchedcpError(
             f"--bandwidth {bandwidth_khz:g} kHz is outside the channel model's range "

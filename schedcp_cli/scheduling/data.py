@@ -12,8 +12,11 @@ import numpy as np
 
 from ..data.frames import SPLIT_CODES, FramesCache
 from ..errors import CacheError
+from ..io import sha256_file
 from ..paths import DatasetDir
-from ..perception.anchors import object_cells
+from ..perception.anchors import apply_direction, background_cells, decode_boxes, object_cells
+from ..perception.config import detector_config_from_dict
+from ..perception.geometry import box_corners_bev, quad_intersection_area
 from ..perception.ldet import detection_loss_weights, weighted_detection_loss
 from .channel import ChannelConfig, update_shadowing_db
 from .env import SchedulingData
@@ -115,8 +118,6 @@ def load_scheduling_data(features, frames: FramesCache, split: str, channel: Cha
 def check_features_match(features: Any, frames: FramesCache, detector: Path) -> None:
     """The features must come from this frames cache and from the detector now in ``detector/detector.pt`` (every
     stage that reads both checks it: a features cache of another frames cache or detector is a one-line error)."""
-    from ..io import sha256_file
-
     fh = features.attrs.get("frames_input_hash")
     if fh is not None and fh != frames.attrs.get("input_hash"):
         raise CacheError(f"{features.path}: features were built from another frames cache",
@@ -201,10 +202,6 @@ def vehicle_box_tables(features, rows: np.ndarray) -> tuple[np.ndarray, np.ndarr
     A positive anchor's GT box is its regression target decoded (the labelled box nearest to it identifies the
     vehicle); its prediction is the subset's regression output decoded, with the direction bin
     applied to both, so the IoU is the localisation AP@0.5 / AP@0.7 checks."""
-    from ..perception.anchors import apply_direction, background_cells, decode_boxes
-    from ..perception.config import detector_config_from_dict
-    from ..perception.geometry import box_corners_bev, quad_intersection_area
-
     cfg = detector_config_from_dict(features.detector_config)
     anchors = features.anchors  # (H, W, A, 7)
     h, w, a = anchors.shape[:3]

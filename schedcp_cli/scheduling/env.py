@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from ..config import signed_since
+from ..config import MAX_INTERVAL_MS, MAX_SEED, check_number, signed_since
 from ..errors import SchedcpError
 from .channel import (
     ChannelConfig,
@@ -32,7 +32,16 @@ from .channel import (
     lookahead_cells,
     simulate_interval,
 )
-from .rewards import REWARD_KINDS, RewardConfig, SlotOutcome, bind_reward, label_free_utility, object_flips
+from .rewards import (
+    REWARD_KINDS,
+    RewardConfig,
+    SlotOutcome,
+    bind_reward,
+    check_reward_kind,
+    label_free_utility,
+    object_flips,
+    validate_reward_config,
+)
 
 
 @dataclass
@@ -527,9 +536,7 @@ def validate_env_config(cfg: EnvConfig) -> None:
     """The scheduling problem in range before anything is allocated for it: a known reward kind, the channel
     (Table II), the bandwidth within the channel model's range, the interval a whole number of slots, the reward
     weights (one-line errors)."""
-    from ..config import MAX_SEED, check_number
     from .channel import validate_bandwidth, validate_channel_config
-    from .rewards import check_reward_kind, validate_reward_config
 
     check_reward_kind(cfg.reward, "--reward")
     check_number(cfg.seed, "--seed", minimum=0, maximum=MAX_SEED, integer=True)
@@ -554,8 +561,6 @@ def validate_interval(channel: ChannelConfig, interval_ms: float) -> None:
     """The sensor interval must be a positive whole number of scheduling slots, at most ``MAX_INTERVAL_MS`` (checked
     before anything is allocated for it)."""
     import math
-
-    from ..config import MAX_INTERVAL_MS
 
     slot = channel.slot_ms
     if isinstance(interval_ms, bool) or not isinstance(interval_ms, (int, float)) or not math.isfinite(interval_ms):

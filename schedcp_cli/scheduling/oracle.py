@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from ..config import check_number
 from ..errors import SchedcpError
 from .channel import delivered_cells
 
@@ -58,8 +59,6 @@ MAX_BEAM_WIDTH = 4096
 def validate_oracle(cfg: OracleConfig) -> None:
     if cfg.proxy not in PROXIES:
         raise SchedcpError(f"oracle proxy '{cfg.proxy}': expected one of {', '.join(PROXIES)}")
-    from ..config import check_number
-
     # the beam's tables grow as beam x N per frame: 4,096 is 256 times the default, far past where it stops helping
     check_number(cfg.beam_width, "--oracle-beam", minimum=1, maximum=MAX_BEAM_WIDTH, integer=True)
     check_number(cfg.exact_limit, "oracle exact_limit", minimum=0, maximum=MAX_BEAM_WIDTH, integer=True)

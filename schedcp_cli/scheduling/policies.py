@@ -28,6 +28,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import tomllib
 
+from ..config import MAX_SEED, check_number, validate_name
 from ..errors import SchedcpError
 from .channel import lookahead_cells
 
@@ -111,8 +112,6 @@ class RandomPolicy(BasePolicy):
     name = "random"
 
     def __init__(self, seed: int = 0):
-        from ..config import MAX_SEED, check_number
-
         check_number(seed, "--method-option random.seed", minimum=0, maximum=MAX_SEED, integer=True)
         self.seed = seed
 
@@ -131,8 +130,6 @@ class ProportionalFair(BasePolicy):
     name = "proportional_fair"
 
     def __init__(self, beta: float = 0.1):
-        from ..config import check_number
-
         check_number(beta, "--method-option proportional_fair.beta", minimum=0.0, exclusive=True, maximum=1.0)
         self.beta = float(beta)
 
@@ -181,8 +178,6 @@ def validate_method_name(name: Any, option: str) -> str:
     """A name a trained agent or a plug-in alias may take: one path component (:func:`~schedcp_cli.config.
     validate_name`) without the separators of ``--methods`` lists and aliases (``,`` ``=``), and not a built-in
     method's name (it would shadow that method in every comparison)."""
-    from ..config import validate_name
-
     validate_name(name, option)
     if "," in name or "=" in name:
         raise SchedcpError(f"{option} {name!r}: a method name may not hold ',' or '=' (they separate --methods "

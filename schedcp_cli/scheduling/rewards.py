@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import signed_since
+from ..config import check_number, signed_since
 from ..errors import SchedcpError
 
 
@@ -136,8 +136,6 @@ def check_reward_kind(kind: object, option: str = "--reward") -> str:
 
 def validate_reward_config(cfg: RewardConfig, where: str = "reward") -> None:
     """Every reward weight a finite number >= 0 (a NaN weight would train a NaN agent), zeta None or in [0, 1]."""
-    from ..config import check_number
-
     for name in ("lambda_rate_label", "lambda_det", "lambda_obj", "lambda_rate_free", "lambda_u", "xi"):
         check_number(getattr(cfg, name), f"{where}.{name}", minimum=0.0)
     if cfg.label_term not in LABEL_TERMS:
