@@ -651,7 +651,8 @@ def test_disk_full_is_one_line_and_loses_nothing(cache, monkeypatch, stage):
 
         usage = shutil.disk_usage(cache)
         monkeypatch.setattr(io_mod.shutil, "disk_usage", lambda p: usage._replace(free=4 << 20))
-        args, keep = ["pretrain", "--preset", "tiny", "--seed", "4"], features_file(cache)
+        args, keep = ["pretrain", "--preset", "tiny", "--seed", "4", "--epochs", "1", "--max-steps", "2"], \
+            features_file(cache)
     elif stage == "preprocess":
         from schedcp_cli.data import frames as frames_mod
 
