@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..config import drop_unsigned_defaults, signed_since
+from ..config import MAX_SEED, check_number, drop_unsigned_defaults, signed_since
 from ..errors import SchedcpError
 
 
@@ -139,8 +139,6 @@ def pretrain_preset(name: str, **overrides: Any) -> PretrainConfig:
 
 def validate_pretrain_config(cfg: PretrainConfig) -> None:
     """The training options in range (a NaN or negative learning rate, an empty batch: one-line errors)."""
-    from ..config import MAX_SEED, check_number
-
     check_number(cfg.epochs, "--epochs", minimum=1, integer=True)
     check_number(cfg.batch_size, "--batch-size", minimum=1, integer=True)
     check_number(cfg.lr, "--lr", minimum=0.0, exclusive=True)

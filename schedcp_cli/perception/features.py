@@ -32,6 +32,7 @@ from .anchors import AnchorTargets, assign_targets
 from .checkpoint import DetectorBundle
 from .config import PretrainConfig, training_signature
 from .dataset import FrameSample, load_samples
+from .decode import sigmoid
 from .losses import TargetTensors, loss_maps
 from .model import CollaborativeDetector, confidence_map
 from .threads import ThreadTuner
@@ -190,8 +191,6 @@ def zero_undecodable(tables: dict[str, np.ndarray], score_threshold: float) -> d
     the score threshold. Decoding (:func:`decode.decode_detections`) only ever reads anchors at or above it, so
     detections and AP are unchanged bit for bit, and the zeros compress to almost nothing: the two tables were
     about half of the cache."""
-    from .decode import sigmoid
-
     keep = sigmoid(np.asarray(tables["cls"], np.float32)) >= score_threshold  # (S, H, W, A), as decode computes it
     out = dict(tables)
     for key in ("reg", "dir"):
