@@ -29,10 +29,12 @@ import numpy as np
 import torch
 
 from .. import __version__
+from ..data.frames import FramesCache
 from ..errors import CacheError, SchedcpError
 from ..io import atomic_path, sha256_json, write_json
 from ..paths import AGENT_CHECKPOINT, AGENT_CONFIG, AGENT_CURVE, AGENT_RESUME, DatasetDir
 from ..progress import NullProgress
+from ..scale.workers import exit_with_parent
 from ..scheduling.env import SchedulingEnv, state_options_of
 from ..scheduling.policies import masked_argmax
 from .ddqn import DDQNAgent, DDQNConfig, ReplayMemory, TrainingInterrupted, TrainState, train_ddqn
@@ -95,8 +97,6 @@ def run_train_seeds(cfgs: list[TrainStageConfig], cache_root: str | Path, resume
     import concurrent.futures as cf
     import multiprocessing as mp
 
-    from ..scale.workers import exit_with_parent
-
     for cfg in cfgs:  # every seed's options in range before a process starts
         validate_train_stage(cfg)
     results: list[TrainResult] = []
@@ -112,7 +112,6 @@ def run_train_seeds(cfgs: list[TrainStageConfig], cache_root: str | Path, resume
 
 
 def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, progress, on_progress) -> TrainResult:
-    from ..data.frames import FramesCache
     from ..perception.features import FeaturesCache
     from ..scheduling.data import check_features_match, load_scheduling_data
 

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..config import signed_since
+from ..config import check_number, signed_since
 from ..errors import SchedcpError
 from ..scheduling.episodes import TRAIN_STREAM, EpisodeSource
 from ..scheduling.policies import masked_argmax
@@ -87,8 +87,6 @@ MAX_LAYER_WIDTH = 65_536  # a wider Q-network layer is a typo (1e8 would ask for
 
 def validate_ddqn_config(cfg: DDQNConfig, where: str = "ddqn") -> None:
     """Every hyperparameter in its range (a NaN, a negative learning rate or an empty batch is a one-line error)."""
-    from ..config import check_number
-
     if not isinstance(cfg.hidden, (tuple, list)) or not cfg.hidden:
         raise SchedcpError(f"{where}.hidden = {cfg.hidden!r}: expected a list of layer widths")
     for i, h in enumerate(cfg.hidden):
@@ -136,8 +134,6 @@ def learning_rate_at(episode: int, episodes: int, cfg: DDQNConfig) -> float:
 
 def validate_train_config(cfg: TrainConfig, where: str = "train") -> None:
     """The training schedule in range, and its DDQN hyperparameters (:func:`validate_ddqn_config`)."""
-    from ..config import check_number
-
     check_number(cfg.episodes, f"{where}.episodes", minimum=1, maximum=10 ** 9, integer=True)
     check_number(cfg.parallel_episodes, f"{where}.parallel_episodes", minimum=1, maximum=100_000, integer=True)
     check_number(cfg.val_every, f"{where}.val_every", minimum=1, maximum=10 ** 9, integer=True)

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import SchedcpError
+from ..io import atomic_path
 from ..paths import DatasetDir
 from ..scheduling.env import state_dim
 from ..scheduling.policies import masked_argmax
@@ -61,8 +62,6 @@ def save_q_network(path: str | Path, layers: Sequence[tuple[Any, Any]], *, colla
     import io
 
     import torch
-
-    from ..io import atomic_path
 
     tensors = {}
     for i, (w, b) in enumerate(layers):

@@ -20,6 +20,7 @@ import numpy as np
 
 from ..scheduling.env import EnvConfig, SchedulingEnv
 from ..scheduling.policies import masked_argmax
+from ..scheduling.rewards import RewardConfig
 from .train_config import VALIDATION_SEED_OFFSET
 
 DEFAULT_VALIDATION_FRAMES = 80
@@ -42,8 +43,6 @@ def at_bandwidths(env: SchedulingEnv, bandwidths_khz: tuple[float, ...] | list[f
     """The validation environment, or one copy per bandwidth on the same frames and channel seed (an agent trained
     over a mixture of bandwidths validates on several; its validation return is the mean over them).
     ``reward_weights`` "paper": score with the paper's weights of the run's reward kind instead of the run's own."""
-    from ..scheduling.rewards import RewardConfig
-
     cfg = env.cfg if reward_weights == "run" else dataclasses.replace(env.cfg, rewards=RewardConfig())
     if not bandwidths_khz:
         return env if cfg is env.cfg else SchedulingEnv(env.data, cfg)
