@@ -1138,14 +1138,14 @@ def test_an_evaluation_never_writes_results_of_caches_replaced_while_it_ran(cach
 
     out = cache / DS / "results" / "eval.json"
     before = out.read_bytes()
-    real = ev.evaluate_methods
+    real = ev.evaluate_seed_groups
 
     def evaluate_then_replace(*a, **kw):  # a `preprocess --force` lands while the evaluation computes
         result = real(*a, **kw)
         ok(cli(cache, "preprocess", "--preset", "tiny", "--seed", "7", "--force"))
         return result
 
-    monkeypatch.setattr(ev, "evaluate_methods", evaluate_then_replace)
+    monkeypatch.setattr(ev, "evaluate_seed_groups", evaluate_then_replace)
     r = cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "a,round_robin", "--dataset", DS)
     one_line_error(r, "frames.h5", "changed while the evaluation ran", "nothing was written")
     assert out.read_bytes() == before
