@@ -21,11 +21,22 @@ from typing import Any
 
 import numpy as np
 
+from ..config import LidarConfig, PreprocessConfig, from_dict, validate_name
+from ..data.frames import FramesCache
+from ..data.preprocess import run_preprocess
 from ..errors import CacheError, SchedcpError
+from ..io import atomic_dir, cache_relative, sha256_file, write_json
 from ..paths import DatasetDir
+from ..perception.ap import evaluate_ap, rotated_iou_bev
+from ..perception.config import PretrainConfig
 from ..progress import NullProgress
 from ..scheduling.channel import ChannelConfig, validate_bandwidth
 from ..scheduling.data import check_features_match
+from ..world import CASE_STUDY_TARGETS, build_case_study_scene
+from ..world.case_study import CASE_AGENT_NAMES
+from ..world.traffic import instance_token
+from ..world.v2xsim_writer import write_v2xsim
+from .detections import decode_final
 
 CASE_METHODS = ("schedcp", "schedcp_wl", "nearest", "round_robin", "max_rate", "proportional_fair", "greedy")
 REFERENCE = ("no_collab", "full_collab")
@@ -81,8 +92,6 @@ def _require(path: Path, what: str, fix: str) -> None:
 
 def _world_lidar(ddir: Path):
     """The LiDAR of the dataset's synthetic world (so the scene is scanned like the training data)."""
-    from ..config import LidarConfig, from_dict
-
     manifest = ddir / "raw" / "world_manifest.json"
     if manifest.is_file():
         try:
@@ -123,17 +132,8 @@ def _slot_labels(frames) -> list[str]:
 
 def occlusion_scene_source(cfg: CaseStudyConfig, root: Path, progress=None) -> CaseSource:
     """Write the occlusion scene as a one-scene V2X-Sim dataset, preprocess it and encode it (each step cached)."""
-    from ..config import PreprocessConfig, from_dict
-    from ..data.frames import FramesCache
-    from ..data.preprocess import run_preprocess
-    from ..io import atomic_dir, sha256_file, write_json
     from ..perception.checkpoint import load_detector
-    from ..perception.config import PretrainConfig
     from ..perception.features import FeaturesCache, build_features_cache, features_hash
-    from ..world import CASE_STUDY_TARGETS, build_case_study_scene
-    from ..world.case_study import CASE_AGENT_NAMES
-    from ..world.traffic import instance_token
-    from ..world.v2xsim_writer import write_v2xsim
 
     progress = progress or NullProgress()
     d = DatasetDir(root, cfg.dataset)
@@ -194,7 +194,6 @@ def occlusion_scene_source(cfg: CaseStudyConfig, root: Path, progress=None) -> C
 
 def dataset_frame_source(cfg: CaseStudyConfig, root: Path) -> CaseSource:
     """A frame of the dataset's own caches (any split)."""
-    from ..data.frames import FramesCache
     from ..perception.features import FeaturesCache
 
     d = DatasetDir(root, cfg.dataset)
@@ -228,8 +227,6 @@ def hidden_vehicles(num_points: np.ndarray, ignore: np.ndarray, owner: np.ndarra
 def recovered_by(det_boxes: np.ndarray, det_scores: np.ndarray, gt: np.ndarray, which: np.ndarray,
                  score_threshold: float, iou_threshold: float) -> np.ndarray:
     """Which GT boxes of ``which`` a detection (score >= threshold) overlaps with BEV IoU >= ``iou_threshold``."""
-    from ..perception.ap import rotated_iou_bev
-
     keep = det_scores >= score_threshold
     if len(which) == 0 or not keep.any():
         return np.zeros(len(which), dtype=bool)
@@ -295,7 +292,6 @@ def write_case_outputs(result: CaseStudyResult, d: DatasetDir) -> list[Path]:
     """Figs. 11-13 under ``figures/``, then ``results/case_study.json`` listing them by content (written last: a run
     stopped before it leaves the earlier record, beside which the report shows no figure of this run); returns the
     paths written, the record first."""
-    from ..io import sha256_file, write_json
     from .plots_case import plot_case_detections, plot_case_scene, plot_case_slots
 
     figures = [plot_case_scene(result.scene, d.figure("case_study_scene"))]
@@ -309,11 +305,9 @@ def write_case_outputs(result: CaseStudyResult, d: DatasetDir) -> list[Path]:
 def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progress=None) -> CaseStudyResult:
     """Replay one frame for every method on one channel draw (nothing is written); returns the per-slot series and
     the detections."""
-    from ..config import validate_name
     from ..scheduling.data import load_scheduling_data
     from ..scheduling.env import EnvConfig, SchedulingEnv, validate_interval
     from ..scheduling.rollout import bound_result, rollout
-    from .detections import decode_final
     from .evaluate import _make_policy, resolve_methods
 
     progress = progress or NullProgress()
@@ -378,8 +372,6 @@ def _case_summary(cfg: CaseStudyConfig, root: Path, src, frames, features, env, 
                   csi_all, out_methods: dict[str, Any]) -> dict[str, Any]:
     """case_study.json: the source, the settings, the channel of the draw, the hidden vehicles (who sees them) and
     every method's record."""
-    from ..io import cache_relative
-
     n = data.num_collaborators
     present = data.present[0]
     slot = cfg.channel.slot_ms
@@ -410,8 +402,6 @@ def _method_entry(m: str, res, det, gt: np.ndarray, ignore: np.ndarray, hidden: 
                   cfg: CaseStudyConfig, src, rates_all, present: np.ndarray, n: int) -> dict[str, Any]:
     """One method's case-study record: AP, L_det, utility, cells received per collaborator, the hidden vehicles it
     recovered, its detections, and for a scheduler its slot-by-slot schedule and how to read it."""
-    from ..perception.ap import evaluate_ap
-
     ap = evaluate_ap([det], [gt], [ignore], (0.5, 0.7))
     found = recovered_by(det.boxes, det.scores, gt, hidden, cfg.score_threshold, cfg.iou_threshold)
     found_at = {f"{th:g}": int(recovered_by(det.boxes, det.scores, gt, hidden, th, cfg.iou_threshold).sum())

@@ -26,6 +26,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from ..io import write_json
 from ..paths import DatasetDir
 from .evaluate_names import load_test_evaluations
 from .significance import LEVEL, holm_adjust
@@ -135,8 +136,6 @@ def _source_name(interval_ms: float) -> str:
 def write_claims_table(d: DatasetDir) -> list[Path]:
     """``results/claims.json`` from the test evaluations on disk, under its own lock (evaluations at several
     intervals may finish at once); nothing when there is no test evaluation."""
-    from ..io import write_json
-
     out = d.result("claims")
     with d.lock("claims", out, wait=True):  # a short wait for another evaluation finishing at once
         evaluations = load_test_evaluations(d.results)

@@ -11,6 +11,14 @@ import numpy as np
 
 from ..scheduling.policies import PAPER_BASELINES
 from .evaluate_names import AP_METRICS, HEURISTICS, ORACLE, PAIRWISE, REFERENCES, finite_or_none
+from .significance import (
+    BOOTSTRAP_SEED,
+    LEVEL,
+    compare_to_group,
+    interval_from_replicates,
+    paired_difference,
+    probability_of_improvement,
+)
 
 
 def paired_comparisons(per_seed: dict[str, dict[str, np.ndarray]], reps: dict[tuple[str, str, int], np.ndarray],
@@ -28,14 +36,6 @@ def paired_comparisons(per_seed: dict[str, dict[str, np.ndarray]], reps: dict[tu
     (:mod:`schedcp_cli.study.significance`). Each row is marked with the declared claim it is
     (:mod:`schedcp_cli.study.claims`) or as exploratory."""
     from .claims import claim_id
-    from .significance import (
-        BOOTSTRAP_SEED,
-        LEVEL,
-        compare_to_group,
-        interval_from_replicates,
-        paired_difference,
-        probability_of_improvement,
-    )
 
     replicates = int(next(iter(reps.values())).shape[0]) if reps else 0
 
@@ -105,7 +105,6 @@ def gap_growth(per_seed: dict[str, dict[str, np.ndarray]], reps: dict[tuple[str,
     of the paired difference, [AP(m) - AP(ref)] at 600 kHz minus the same at 200 kHz, with its paired interval (the
     same replicates). Empty when the grid lacks either end."""
     from .claims import claim_id
-    from .significance import interval_from_replicates
 
     lo_bw, hi_bw = GAP_GROWTH_RANGE_KHZ
     idx = {bw: i for i, bw in enumerate(bandwidths)}

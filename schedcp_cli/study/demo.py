@@ -18,10 +18,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..config import DEFAULT_BANDWIDTHS, parse_bandwidths_khz
+from ..config import DEFAULT_BANDWIDTHS, PRESETS, parse_bandwidths_khz, preprocess_preset
+from ..data.preprocess import run_preprocess
 from ..errors import SchedcpError
+from ..io import write_json
 from ..paths import AGENT_CHECKPOINT, DatasetDir
+from ..perception.config import pretrain_preset
 from ..progress import NullProgress
+from ..scale.workers import exit_with_parent
+from ..scheduling.rewards import REWARD_KINDS
+from .observations import ObservationConfig, run_observations
+from .report import write_report
 
 
 @dataclass
@@ -69,8 +76,6 @@ def _newer(output: Path, inputs: list[Path]) -> bool:
 
 def five_collaborator_config(preset: str):
     """A test-only world with 4 CAVs + the RSU: frames for Table I's 5-collaborator column (no training)."""
-    from ..config import preprocess_preset
-
     cfg = preprocess_preset(preset)
     cfg.dataset = f"synthetic-{preset}-n5"
     cfg.max_collaborators = 5
@@ -99,9 +104,6 @@ def _train_job(tcfg, root: Path, resume: bool) -> float:
 def _observations_job(ocfg, root: Path, five=None) -> float:
     """Table I on the dataset's test frames, or (``five``: a preprocess config) on a 5-collaborator world built
     first; the stage writes its own results."""
-    from ..data.preprocess import run_preprocess
-    from .observations import run_observations
-
     t0 = time.perf_counter()
     if five is not None:
         run_preprocess(five, root)
@@ -141,8 +143,6 @@ def _run_jobs(jobs: list[tuple[str, Callable, tuple]], workers: int, progress, l
     import concurrent.futures as cf
     import multiprocessing as mp
 
-    from ..scale.workers import exit_with_parent
-
     with cf.ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
                                 initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
         futures = {pool.submit(fn, *args): name for name, fn, args in jobs}
@@ -163,8 +163,6 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
     """Run (or skip) every stage; returns the per-stage records (also written to ``results/demo.json``). The demo
     holds its dataset's lock throughout (a second demo on it fails at once, or waits with ``wait``), and each stage
     takes the lock of what it writes."""
-    from ..config import PRESETS
-
     if cfg.preset not in PRESETS:
         raise SchedcpError(f"--preset '{cfg.preset}': expected one of {', '.join(PRESETS)}")
     if cfg.seeds < 1:
@@ -200,12 +198,7 @@ class _StageLog:
 
 
 def _run_demo(cfg: DemoConfig, cache_root: str | Path, progress, on_stage, console) -> list[StageRecord]:
-    from ..config import preprocess_preset
-    from ..data.preprocess import run_preprocess
-    from ..io import write_json
-    from ..perception.config import pretrain_preset
     from ..perception.pretrain import pretrained_is_current, run_pretrain
-    from .report import write_report
 
     progress = progress or NullProgress()
     root = Path(cache_root)
@@ -248,8 +241,6 @@ def _train_stage(cfg: DemoConfig, root: Path, d: DatasetDir, log: _StageLog, pro
     ``workers`` at a time; returns what the evaluations depend on (the features and every agent's checkpoint)."""
     from ..rl.agents import agent_status
     from ..rl.train_config import DEFAULT_EPISODES, build_train_config
-    from ..scheduling.rewards import REWARD_KINDS
-    from .observations import ObservationConfig
 
     features = d.features()
     checkpoints, pending, states = [], [], {}

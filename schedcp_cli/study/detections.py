@@ -6,6 +6,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..perception.ap import match_frame_thresholds, match_frames_thresholds
+from ..perception.config import detector_config_from_dict
+from ..perception.decode import decode_detections, decode_detections_batch
+
 
 @dataclass
 class EpisodeOutcome:
@@ -25,8 +29,6 @@ class FrameMatcher:
     detector fires share one decode and one match. Each frame's head-output tables and GT are read once."""
 
     def __init__(self, features, rows_by_frame: dict[int, int], thresholds: tuple[float, ...] = (0.5, 0.7)):
-        from ..perception.config import detector_config_from_dict
-
         self.features = features
         self.rows = rows_by_frame
         self.thresholds = thresholds
@@ -63,9 +65,6 @@ class FrameMatcher:
     def matches(self, frame_id: int, mask: np.ndarray) -> dict[float, tuple[np.ndarray, np.ndarray, int]]:
         """Per IoU threshold, (scores, is_tp, num_gt) of the detections decoded at per-cell subsets ``mask``: the
         plain path, one frame through decode_detections and match_frame_thresholds."""
-        from ..perception.ap import match_frame_thresholds
-        from ..perception.decode import decode_detections
-
         self.lookups += 1
         row = self.rows[int(frame_id)]
         sub = np.asarray(mask, np.int64).reshape(-1)
@@ -119,9 +118,6 @@ class BatchFrameMatcher(FrameMatcher):
     def matches_many(self, frame_ids: np.ndarray, masks: np.ndarray
                      ) -> list[dict[float, tuple[np.ndarray, np.ndarray, int]]]:
         """:meth:`matches` of each (frame, per-cell subsets) pair, the memo's misses decoded and matched together."""
-        from ..perception.ap import match_frames_thresholds
-        from ..perception.decode import decode_detections_batch
-
         keys, todo, subs = [], {}, []
         for fid, mask in zip(frame_ids, masks, strict=True):
             self.lookups += 1
@@ -148,8 +144,6 @@ def decode_final(features, rows_by_frame: dict[int, int], frame_ids: np.ndarray,
                  tables_cache: dict[int, dict[str, np.ndarray]] | None = None) -> EpisodeOutcome:
     """Decode each episode's detections from the head-output tables at its final per-cell received sets
     (``tables_cache``: a dict the caller keeps, so each frame's tables are read from disk once)."""
-    from ..perception.config import detector_config_from_dict
-    from ..perception.decode import decode_detections
     from ..perception.features import gather_subset_tables
 
     cfg = detector_config_from_dict(features.detector_config)

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..io import atomic_path, sha256_file, write_json
 from ..paths import DatasetDir
 from .evaluate_names import AP_METRICS, METRICS, eval_suffix, finite_or_none, load_test_evaluations
 
@@ -57,7 +58,6 @@ def write_eval_outputs(summary: dict, d: DatasetDir) -> list[Path]:
     import csv
     import io
 
-    from ..io import atomic_path, write_json
     from .plots import plot_eval
 
     stem = f"eval{eval_suffix(summary['interval_ms'], summary.get('split', 'test'))}"
@@ -72,8 +72,6 @@ def write_eval_outputs(summary: dict, d: DatasetDir) -> list[Path]:
                             summary["frames"], summary["interval_ms"]])
     with atomic_path(d.result(stem, ".csv")) as tmp:
         tmp.write_text(buf.getvalue())
-    from ..io import sha256_file
-
     # the figures this evaluation drew, by content: a reader shows a figure beside this record only if it is one of
     # them (an evaluation stopped between its figures and this file leaves figures of another record)
     summary["figures"] = {p.name: sha256_file(p) for p in figures}
@@ -110,7 +108,6 @@ def interval_table(d: DatasetDir, bandwidth_khz: float = INTERVAL_TABLE_KHZ) -> 
 def write_interval_table(d: DatasetDir) -> list[Path]:
     """``results/intervals.json`` and ``figures/ap_vs_interval.png`` (Fig. 10) from the evaluations written so far,
     under their own lock (evaluations at several intervals may finish at once); nothing with fewer than two."""
-    from ..io import write_json
     from .plots import plot_ap_vs_interval
 
     out = d.result("intervals")

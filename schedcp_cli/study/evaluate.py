@@ -15,10 +15,13 @@ from typing import Any
 
 import numpy as np
 
-from ..config import DEFAULT_BANDWIDTHS, parse_bandwidths_khz
+from ..config import DEFAULT_BANDWIDTHS, MAX_BANDWIDTHS, MAX_SEED, check_number, parse_bandwidths_khz, validate_name
+from ..data.frames import SPLITS, FramesCache
 from ..errors import SchedcpError
 from ..paths import DatasetDir
+from ..perception.ap import ap_from_frame_matches
 from ..progress import NullProgress
+from ..scale.workers import exit_with_parent
 from ..scheduling.channel import ChannelConfig, validate_bandwidth
 from ..scheduling.env import EnvConfig, SchedulingEnv, validate_interval
 from ..scheduling.oracle import OracleConfig, oracle_rollout, validate_oracle
@@ -34,6 +37,7 @@ from ..scheduling.policies import (
 from ..scheduling.rewards import reward_kind_of_agent
 from ..scheduling.rollout import RolloutResult, bound_result, cells_delivered, rollout
 from .comparisons import paired_comparisons, reference_exceeded
+from .detections import BatchFrameMatcher
 from .eval_outputs import eval_summary, write_eval_outputs
 from .evaluate_names import (
     AP_METRICS,
@@ -44,6 +48,7 @@ from .evaluate_names import (
     REFERENCES,
     eval_suffix,
 )
+from .significance import BOOTSTRAP_SEED, PooledMatches, Workspace, draw_resamples, replicate_aps
 
 
 @dataclass
@@ -73,8 +78,6 @@ def to_plain(cfg: Any) -> dict[str, Any]:
 
 def resolve_methods(requested: list[str] | None, agents_dir: Path) -> list[str]:
     """The methods to run; learned agents need their checkpoint (one-line error naming the command otherwise)."""
-    from ..config import validate_name
-
     trained = [m for m in LEARNED if (agents_dir / m).is_dir()]
     if requested is None:
         return [*DEFAULT_METHODS, *trained]
@@ -163,11 +166,8 @@ def evaluate_seeds(cfg: EvalConfig, cache_root: str | Path, methods: list[str], 
 
 def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indices: list[int], progress, task
                     ) -> SeedResults:
-    from ..data.frames import FramesCache
-    from ..perception.ap import ap_from_frame_matches
     from ..perception.features import FeaturesCache
     from ..scheduling.data import check_features_match, load_scheduling_data, vehicle_box_tables
-    from .detections import BatchFrameMatcher
 
     d = DatasetDir(root, cfg.dataset)
     frames = FramesCache(d.require_frames())
@@ -238,8 +238,6 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
 
 def draw_eval_resamples(scene_of_frame: np.ndarray, cfg: EvalConfig):
     """The scene resamples of an evaluation: the same in every process (a fixed generator)."""
-    from .significance import BOOTSTRAP_SEED, draw_resamples
-
     return draw_resamples(scene_of_frame, cfg.replicates, BOOTSTRAP_SEED)
 
 
@@ -247,8 +245,6 @@ def seed_replicates(frame_matches: dict[tuple[str, int, int], list], methods: li
                     resamples) -> dict[tuple[str, str, int, int], np.ndarray]:
     """Seed ``si``'s AP under every scene resample, per method, AP metric and bandwidth; identical pools (a bound at
     every bandwidth, a schedule that no longer matters) are computed once."""
-    from .significance import PooledMatches, Workspace, replicate_aps
-
     out: dict[tuple[str, str, int, int], np.ndarray] = {}
     memo: dict[bytes, np.ndarray] = {}
     workspace = Workspace()
@@ -273,8 +269,6 @@ def eval_workers(cfg: EvalConfig) -> int:
 
 def validate_eval_config(cfg: EvalConfig) -> None:
     """Every option of an evaluation in range before anything is read or allocated (one-line errors)."""
-    from ..config import MAX_BANDWIDTHS, MAX_SEED, check_number, validate_name
-    from ..data.frames import SPLITS
     from ..scheduling.channel import validate_channel_config
 
     validate_name(cfg.dataset, "--dataset")
@@ -333,7 +327,6 @@ def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress
 
 def _evaluate_resolved(cfg: EvalConfig, d: DatasetDir, methods: list[str], progress) -> EvalResult:
     """:func:`evaluate_methods` of a validated config and its resolved methods."""
-    from ..data.frames import FramesCache
     from ..perception.features import FeaturesCache
     from ..scheduling.data import check_features_match
 
@@ -408,8 +401,6 @@ def evaluate_seed_groups(cfg: EvalConfig, root: Path, methods: list[str], worker
         return [evaluate_seeds(cfg, root, methods, list(range(cfg.seeds)), progress, task)]
     import concurrent.futures as cf
     import multiprocessing as mp
-
-    from ..scale.workers import exit_with_parent
 
     groups = [list(range(cfg.seeds))[i::workers] for i in range(workers)]
     parts = []

@@ -30,8 +30,12 @@ from typing import Any
 
 import numpy as np
 
+from ..config import check_number, validate_name
+from ..data.frames import SPLIT_CODES, FramesCache
 from ..errors import CacheError, SchedcpError
+from ..io import sha256_file, write_json
 from ..paths import DatasetDir
+from ..perception.anchors import assign_targets, object_cells
 from ..progress import NullProgress
 
 PAPER_TABLE_I = {
@@ -131,8 +135,6 @@ class ChainCounts:
 
 def _cell_labels(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Anchor targets (H, W, A) -> per-cell O_cls and validity."""
-    from ..perception.anchors import object_cells
-
     pos = object_cells(labels)
     ign = (labels == -1).any(-1).reshape(-1)
     return pos.astype(np.int8), pos | ~ign
@@ -149,7 +151,6 @@ def cached_frames(features, rows: np.ndarray) -> Iterator[FrameTau]:
 
 def direct_frames(bundle, frames, indices: np.ndarray) -> Iterator[FrameTau]:
     """Encoded on the fly by ``bundle`` (frames of another dataset, e.g. with 5 collaborators)."""
-    from ..perception.anchors import assign_targets
     from ..perception.dataset import load_samples
     from ..perception.features import encode_agents, subset_tables
 
@@ -176,8 +177,6 @@ def observations_name(cfg: ObservationConfig) -> str:
 
 def validate_observation_config(cfg: ObservationConfig) -> None:
     """Names, frame cap and thresholds in range before anything is read (one-line errors)."""
-    from ..config import check_number, validate_name
-
     for x in cfg.xis:
         check_number(x, "--xi", minimum=0.0)
     validate_name(cfg.dataset, "--dataset")
@@ -191,7 +190,6 @@ def run_observations(cfg: ObservationConfig, cache_root: str | Path = "cache", p
                      on_wait=None) -> ObservationsResult:
     """The Table I stage: :func:`observation_statistics`, then ``results/<name>.json`` and ``figures/<name>.png``
     (:func:`observations_name`), with the result file locked while it runs."""
-    from ..io import write_json
     from .plots import plot_observations
 
     validate_observation_config(cfg)
@@ -208,8 +206,6 @@ def observation_statistics(cfg: ObservationConfig, cache_root: str | Path = "cac
                            ) -> dict[str, Any]:
     """Table I on the frames of ``cfg.frames_from`` (default ``cfg.dataset``) with ``cfg.dataset``'s detector
     (nothing is written)."""
-    from ..data.frames import SPLIT_CODES, FramesCache
-    from ..io import sha256_file
     from ..perception.checkpoint import load_detector
     from ..perception.features import FeaturesCache
 

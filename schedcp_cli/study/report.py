@@ -18,6 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import CacheError
+from ..io import atomic_path, check_no_links, record_describes_detector, sha256_file
+from ..paths import DatasetDir
 
 # The paper's stated numbers (V2X-Sim, DiscoNet backbone), for side-by-side reading only.
 PAPER_RATES_MBPS = {  # Table IV
@@ -53,13 +55,9 @@ class Report:
         """A figure; with ``record`` (the JSON that lists the figures its run drew by content), only the figure that
         run drew: another is named as stale instead of shown."""
         if self.base is not None:  # a link would embed (and share) a file from outside the cache
-            from ..io import check_no_links
-
             check_no_links(path, self.base)
         drawn = (record or {}).get("figures") if isinstance(record, dict) else None
         if isinstance(drawn, dict) and path.name in drawn and path.is_file():
-            from ..io import sha256_file
-
             if sha256_file(path) != drawn[path.name]:
                 self.blocks.append(("p", f"*(figure not shown: {path.name} was drawn by another run than the one "
                                          "these tables come from (stopped before it finished?); rerun the stage)*"))
@@ -182,8 +180,6 @@ def build_report(ddir: Path) -> Report:
     pre, pt, ev = _load(res / "preprocess.json"), _load(res / "pretrain.json"), _load(res / "eval.json")
     stale_pretrain = False
     if pt:
-        from ..io import record_describes_detector
-
         stale_pretrain = not record_describes_detector(pt, ddir / "detector" / "detector.pt")
     demo = _load(res / "demo.json")
     stale_eval = _stale_features(ddir, ev)
@@ -312,8 +308,6 @@ def _stale_features(ddir: Path, record: dict | None) -> str | None:
     dataset's features are now another (`schedcp pretrain` has run since)."""
     if not record or not isinstance(record.get("features_path"), str):
         return None
-    from ..paths import DatasetDir
-
     try:
         now = DatasetDir(ddir.parent, ddir.name).features().name
     except CacheError:
@@ -626,8 +620,6 @@ def _case_section(r: Report, cs: dict, fig: Path) -> None:
 
 def write_report(ddir: Path) -> tuple[Path, Path]:
     """Write report.md and report.html under ``ddir`` atomically, as a pair; returns both paths."""
-    from ..io import atomic_path
-
     if not ddir.is_dir():
         raise CacheError(f"{ddir}: no such dataset in the cache", hint="run `schedcp demo` or the stages first")
     rep = build_report(ddir)
