@@ -9,10 +9,14 @@ from typing import Any
 
 import numpy as np
 
+from ..data.frames import FramesCache
 from ..errors import SchedcpError
 from ..paths import DatasetDir
+from ..perception.config import pretrain_preset
 from ..scheduling.channel import ChannelConfig
 from ..scheduling.env import EnvConfig, SchedulingEnv
+from ..study.detections import BatchFrameMatcher, FrameMatcher
+from .sweep import SweepConfig, require_ray, run_sweep
 
 
 def _load(cache_root: Path, dataset: str, split: str, frames_cap: int | None, seed: int = 0):
@@ -135,8 +139,6 @@ def bench_sweep(cache_root: Path, dataset: str = "synthetic-quick", trials: int 
     one run: wall times, their ratio, and whether every trial's weights and AP are identical."""
     import shutil
 
-    from .sweep import SweepConfig, require_ray, run_sweep
-
     require_ray()
     root = Path(cache_root).resolve()
     out: dict[str, Any] = {"trials": trials, "episodes": episodes, "reward": reward}
@@ -248,8 +250,6 @@ def bench_pretrain(cache_root: Path, dataset: str = "synthetic-quick", preset: s
     """``schedcp pretrain``'s training step and feature extraction, frames/s per variant side by side in one run
     (medians of ``repeats``, variants interleaved), ratios to the first variant (float32, inline data, plain tables,
     ``threads[0]`` threads: the code path before the optimisations), and a profile of a training step's stages."""
-    from ..data.frames import FramesCache
-    from ..perception.config import pretrain_preset
     from ..perception.throughput import FeatureVariant, TrainVariant
     from ..perception.throughput import bench_pretrain as run
 
@@ -277,7 +277,6 @@ def bench_decode(cache_root: Path, dataset: str = "synthetic-quick", frames: int
     empty memo and the head-output tables already read; the matches are checked equal."""
     from ..scheduling.policies import load_policy
     from ..scheduling.rollout import rollout
-    from ..study.detections import BatchFrameMatcher, FrameMatcher
 
     _, features, data = _load(cache_root, dataset, "test", frames)
     if data.num_frames == 0:

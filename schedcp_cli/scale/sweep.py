@@ -30,8 +30,11 @@ from typing import Any
 
 import numpy as np
 
+from ..config import check_number, from_dict, load_toml, validate_name
 from ..errors import SchedcpError
+from ..io import atomic_path, sha256_json, write_json
 from ..paths import AGENT_CHECKPOINT, DatasetDir
+from ..scheduling.rewards import RewardConfig
 
 SECTIONS = ("train", "ddqn", "reward", "channel", "eval")
 RAY_HINT = 'pip install -e ".[ray]"  (Ray Tune is an optional extra)'
@@ -71,7 +74,6 @@ def _check_key(key: str, where: str) -> tuple[str, str]:
     from ..rl.ddqn import DDQNConfig
     from ..rl.train_config import train_section_keys
     from ..scheduling.channel import ChannelConfig
-    from ..scheduling.rewards import RewardConfig
     from ..study.evaluate import EvalConfig
 
     if "." not in key:
@@ -92,8 +94,6 @@ def _check_key(key: str, where: str) -> tuple[str, str]:
 def load_sweep_toml(path: Path) -> SweepConfig:
     """``[sweep]`` (name, dataset, cpus_per_trial, gpus_per_trial, max_concurrent), ``[sweep.grid]`` and the base
     sections ``[train]``, ``[ddqn]``, ``[reward]``, ``[channel]``, ``[eval]``."""
-    from ..config import load_toml
-
     doc = load_toml(path)
     if "sweep" not in doc:
         raise SchedcpError(f"{path}: no [sweep] table")
@@ -131,8 +131,6 @@ def load_sweep_toml(path: Path) -> SweepConfig:
 
 def validate_sweep_config(cfg: SweepConfig, where: str = "sweep") -> None:
     """Names that become folders, and the resources, checked (one-line errors)."""
-    from ..config import check_number, validate_name
-
     validate_name(cfg.name, f"{where} name")
     validate_name(cfg.dataset, f"{where} dataset")
     check_number(cfg.cpus_per_trial, f"{where} cpus_per_trial", minimum=0.0, exclusive=True)
@@ -159,7 +157,6 @@ def _sections(cfg: SweepConfig, point: dict[str, Any]) -> dict[str, dict[str, An
 
 def _validate_trial(cfg: SweepConfig, trial: Trial) -> None:
     """The trial's training and every eval variant, checked as ``schedcp train`` / ``eval`` check their options."""
-    from ..config import from_dict
     from ..rl.train_config import build_train_config, validate_train_stage
     from ..study.evaluate import EvalConfig, validate_eval_config
 
@@ -199,8 +196,6 @@ class Trial:
 
 def plan_trials(cfg: SweepConfig) -> list[Trial]:
     """Group the grid by its training part: each group is one trial (one agent) with its eval variants."""
-    from ..io import sha256_json
-
     groups: dict[str, Trial] = {}
     for point in grid_points(cfg):
         train_point = {k: v for k, v in point.items() if not k.startswith("eval.")}
@@ -237,8 +232,6 @@ def _finished(path: Path, trial: Trial) -> bool:
 def run_trial(trial: dict[str, Any], dataset: str, root: str, report: Callable[[dict], None] | None = None
               ) -> dict[str, Any]:
     """Train (or resume) the trial's agent, evaluate every eval variant, write the trial's result atomically."""
-    from ..config import from_dict
-    from ..io import write_json
     from ..rl.agents import agent_status, run_train
     from ..rl.train_config import build_train_config
     from ..study.evaluate import EvalConfig, evaluate_methods
@@ -306,7 +299,6 @@ def run_sweep(cfg: SweepConfig, cache_root: str | Path = "cache", *, backend: st
     """Run the missing trials (Ray Tune, or ``backend="sequential"`` in this process), then merge every trial's
     result into ``results/sweep_<name>.json`` / ``.csv`` and the figure. Returns the merged summary. The sweep is
     locked while it runs (a second run of it fails at once, or waits with ``wait``)."""
-
     validate_sweep_config(cfg)
     root = Path(cache_root).resolve()
     d = DatasetDir(root, cfg.dataset)
@@ -458,7 +450,6 @@ def write_sweep_outputs(summary: dict[str, Any], d: DatasetDir) -> list[Path]:
     import csv
     import io
 
-    from ..io import atomic_path, write_json
     from ..study.plots import plot_sweep
 
     name = summary["sweep"]

@@ -23,9 +23,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..config import check_number, load_toml, set_field, validate_name
 from ..errors import SchedcpError
+from ..io import atomic_path, write_json
 from ..paths import DatasetDir
-from .sweep import require_ray
+from ..scheduling.rewards import REWARDS, RewardConfig
+from .sweep import ray_session, require_ray
 
 DEFAULT_SPACE = {
     "ddqn.lr": {"loguniform": [1e-4, 2e-3]},
@@ -41,7 +44,6 @@ def searchable_keys() -> dict[str, set[str]]:
     """The fields a search space may set, per section (``ddqn``, ``train``, ``reward``)."""
     from ..rl.ddqn import DDQNConfig, TrainConfig
     from ..rl.train_config import RUN_KEYS
-    from ..scheduling.rewards import RewardConfig
 
     return {"ddqn": {f.name for f in dataclasses.fields(DDQNConfig)},
             "train": ({f.name for f in dataclasses.fields(TrainConfig)} - {"ddqn", "episodes"})
@@ -69,8 +71,6 @@ class TuneConfig:
 
 
 def load_tune_toml(path: Path) -> TuneConfig:
-    from ..config import load_toml, set_field
-
     doc = load_toml(path, sections=("tune",))
     t = dict(doc.get("tune", {}))
     space = t.pop("space", None)
@@ -87,19 +87,14 @@ def load_tune_toml(path: Path) -> TuneConfig:
 
 
 def validate(cfg: TuneConfig, where: str = "tune") -> None:
-
     if cfg.scheduler not in ("asha", "random"):
         raise SchedcpError(f"{where}: scheduler '{cfg.scheduler}'", hint="asha or random")
-    from ..scheduling.rewards import REWARDS
-
     if cfg.reward not in REWARDS:
         raise SchedcpError(f"{where}: reward '{cfg.reward}'", hint=" or ".join(REWARDS))
     if cfg.num_samples < 1 or cfg.episodes < 100:
         raise SchedcpError(f"{where}: num_samples must be >= 1 and episodes >= 100")
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", str(cfg.name)):
         raise SchedcpError(f"{where}: name '{cfg.name}' may hold letters, digits, '_', '-', '.' only")
-    from ..config import check_number, validate_name
-
     validate_name(cfg.name, f"{where}: name")
     validate_name(cfg.dataset, f"{where}: dataset")
     check_number(cfg.bandwidth_khz, f"{where}: bandwidth_khz", minimum=0.0, exclusive=True)
@@ -188,7 +183,6 @@ def run_tune(cfg: TuneConfig, cache_root: str | Path = "cache", *, wait: bool = 
              ) -> dict[str, Any]:
     """Run the search; write the best config as TOML and the search as JSON. Returns the summary. The search is
     locked while it runs (a second run of it fails at once, or waits with ``wait``)."""
-
     validate(cfg)
     root = Path(cache_root).resolve()
     d = DatasetDir(root, cfg.dataset)
@@ -199,14 +193,11 @@ def run_tune(cfg: TuneConfig, cache_root: str | Path = "cache", *, wait: bool = 
 
 
 def _run_tune(cfg: TuneConfig, root: Path, ddir: Path) -> dict[str, Any]:
-    from ..io import atomic_path, write_json
     DatasetDir(root, cfg.dataset).features()  # one-line error when pretrain has not run
     require_ray()
     from ray import tune
     from ray.tune.schedulers import ASHAScheduler, FIFOScheduler
     from ray.tune.search.basic_variant import BasicVariantGenerator
-
-    from .sweep import ray_session
 
     t0 = time.perf_counter()
     with ray_session(cfg.address):
@@ -271,7 +262,6 @@ def _typed(params: dict[str, Any]) -> dict[str, Any]:
     """Values cast to the type of the config field they set (a sampled 128.0 batch is the int 128)."""
     from ..rl.ddqn import DDQNConfig, TrainConfig
     from ..scheduling.env import EnvConfig
-    from ..scheduling.rewards import RewardConfig
 
     out = {}
     for key, value in params.items():
