@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
-from ..config import PreprocessConfig, to_dict
+from ..config import PreprocessConfig, to_dict, validate_preprocess_config
 from ..errors import CacheError, DataError
 from ..io import (
     atomic_dir,
@@ -25,6 +25,8 @@ from ..io import (
 )
 from ..paths import DatasetDir
 from ..progress import NullProgress
+from ..world import count_scenes, generate_world
+from ..world.v2xsim_writer import V2XSimWriter
 from .frames import FRAMES_SCHEMA_VERSION, SPLITS, FramesCache, FramesWriter
 from .transforms import invert_transform, points_in_boxes
 from .v2xsim import RSU_AGENT, Keyframe, ReadWarnings, V2XSimDataset, boxes_to_frame, sweep_points_in_frame
@@ -52,9 +54,6 @@ def ensure_synthetic_world(cfg: PreprocessConfig, raw_dir: Path, progress=None, 
 
     Returns True when it (re)generated. The folder is swapped in atomically: a killed run leaves the old world or none.
     """
-    from ..world import count_scenes, generate_world
-    from ..world.v2xsim_writer import V2XSimWriter
-
     progress = progress or NullProgress()
     world_cfg = to_dict(cfg.world)
     world_hash = sha256_json({"world": world_cfg, "package": __version__})
@@ -192,8 +191,6 @@ def run_preprocess(cfg: PreprocessConfig, cache_root: str | Path = "cache", *, f
                    progress=None, wait: bool = False, on_wait=None) -> PreprocessResult:
     """Build (or reuse) ``<cache_root>/<dataset>/frames.h5`` and ``results/preprocess.json`` (the dataset's frames
     cache is locked meanwhile: a second run fails at once, or waits with ``wait``)."""
-    from ..config import validate_preprocess_config
-
     validate_preprocess_config(cfg)  # every setting in range before anything is generated or read
     d = DatasetDir(cache_root, cfg.dataset)
     with d.lock("preprocess", d.frames, wait=wait, on_wait=on_wait, create=True):
