@@ -20,6 +20,7 @@ import numpy as np
 
 from ..config import LidarConfig
 from .generate import RSU_SENSOR_HEIGHT_M, TIMESTAMP_ORIGIN_US, VEHICLE_SENSOR_HEIGHT_M, scan_agents
+from .geometry import agent_points_global, boxes_to_array, points_in_boxes_count
 from .layout import RoadGeometry, make_lanes, world_map
 from .records import AgentSpec, KeyframeRecord, SceneRecord
 from .traffic import VEHICLE_TYPES, Traffic, TrafficLight, Vehicle, instance_token
@@ -127,8 +128,6 @@ def build_case_study_scene(seed: int = 0, lidar: LidarConfig | None = None, fram
 def case_study_visibility(scene: SceneRecord, frame_index: int = 0,
                           inflate_m: float = 0.1) -> dict[str, dict[str, int]]:
     """Per agent, the number of its points inside each of the six target boxes at one keyframe (global frame)."""
-    from .geometry import agent_points_global, boxes_to_array, points_in_boxes_count
-
     kf = scene.keyframes[frame_index]
     by_token = {b.instance_token: b for b in kf.boxes}
     arr = boxes_to_array([by_token[instance_token("case-study", t)] for t in TARGETS])
