@@ -14,6 +14,7 @@ from rich.markup import escape
 
 from ..config import CACHE_ENV
 from ..errors import SchedcpError
+from ..io import hit_file_size_limit, is_disk_full
 
 console = Console()
 console_err = Console(stderr=True)
@@ -46,8 +47,6 @@ def handle_errors(fn: F) -> F:
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        from ..io import hit_file_size_limit, is_disk_full
-
         try:
             return fn(*args, **kwargs)
         except SchedcpError as exc:

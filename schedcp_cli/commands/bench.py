@@ -8,8 +8,11 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from ..config import resolve_cache_root
+from ..config import resolve_cache_root, validate_name
 from ..errors import SchedcpError
+from ..io import write_json
+from ..paths import DatasetDir
+from ..perception.config import PRETRAIN_PRESETS
 from ._common import CacheOption, console, console_err, handle_errors
 
 bench_app = typer.Typer(help="Benchmarks measured side by side in one run (medians and ratios): env, train, sweep, "
@@ -24,17 +27,12 @@ RewardOption = typer.Option("label-free", "--reward", help="label-free or label.
 
 
 def _start(dataset: str, cache: Path | None) -> Path:
-    from ..config import validate_name
-
     validate_name(dataset, "--dataset")
     return resolve_cache_root(cache)
 
 
 def _finish(root: Path, dataset: str, what: str, res: dict, tables, as_json: bool) -> None:
     """Write ``results/bench_<what>.json`` (under its lock), print the table(s) and, with --json, the JSON."""
-    from ..io import write_json
-    from ..paths import DatasetDir
-
     d = DatasetDir(root, dataset)
     out = d.result(f"bench_{what}")
     with d.lock(f"bench_{what}", out):
@@ -247,7 +245,6 @@ def _choices(option: str, value: str, allowed: tuple[str, ...]) -> list[str]:
 
 def _bench_pretrain(root: Path, dataset: str, preset: str, threads: str, precision: str, data: str, tables: str,
                     train_frames: int, steps: int, feature_frames: int, repeats: int):
-    from ..perception.config import PRETRAIN_PRESETS
     from ..scale.bench import bench_pretrain
 
     try:

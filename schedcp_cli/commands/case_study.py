@@ -7,7 +7,8 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from ..config import parse_bandwidths_khz, parse_duration_ms, resolve_cache_root
+from ..config import parse_bandwidths_khz, parse_duration_ms, resolve_cache_root, validate_name
+from ..progress import RichProgress
 from ._common import CacheOption, WaitOption, console, console_err, handle_errors
 
 RICH_COLOURS = ["white", "red", "blue", "green", "magenta", "yellow", "cyan"]
@@ -73,8 +74,6 @@ def case_study_command(
     cache: Path | None = CacheOption,
 ) -> None:
     """Replay the occlusion case study slot by slot for every method (Figs. 11-13)."""
-    from ..config import validate_name
-    from ..progress import RichProgress
     from ..study.case_study import CaseStudyConfig, run_case_study
 
     validate_name(dataset, "--dataset")

@@ -8,6 +8,8 @@ import typer
 from rich.table import Table
 
 from ..config import resolve_cache_root
+from ..progress import RichProgress
+from ..study.demo import DemoConfig, run_demo
 from ._common import CacheOption, WaitOption, console, handle_errors
 
 
@@ -22,9 +24,6 @@ def demo_command(
     cache: Path | None = CacheOption,
 ) -> None:
     """Run the whole study (preprocess, pretrain, train, eval, case study, Table I, report)."""
-    from ..progress import RichProgress
-    from ..study.demo import DemoConfig, run_demo
-
     cfg = DemoConfig(preset=preset, seeds=seeds, five_collaborators=five, threads=threads, jobs=jobs)
     root = resolve_cache_root(cache)
 

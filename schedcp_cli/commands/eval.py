@@ -9,6 +9,7 @@ from rich.table import Table
 
 from ..config import DEFAULT_BANDWIDTHS, parse_bandwidths_khz, parse_duration_ms, resolve_cache_root
 from ..errors import SchedcpError
+from ..progress import RichProgress
 from ._common import CacheOption, WaitOption, console, console_err, handle_errors
 
 
@@ -125,7 +126,6 @@ def eval_command(
     cache: Path | None = CacheOption,
 ) -> None:
     """Evaluate every scheduler at every bandwidth on the test frames (paired channel draws)."""
-    from ..progress import RichProgress
     from ..scheduling.policies import parse_method_options
     from ..study.evaluate import EvalConfig, run_eval
 

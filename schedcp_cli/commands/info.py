@@ -9,15 +9,13 @@ import typer
 from rich.table import Table
 
 from ..config import resolve_cache_root
-from ..errors import SchedcpError
+from ..data.frames import SPLITS, FramesCache
+from ..errors import CacheError, SchedcpError
 from ._common import CacheOption, console, handle_errors
 
 
 def describe_cache(root: Path) -> list[dict]:
     """One record per dataset folder under ``root``: its artifacts and what they hold."""
-    from ..data.frames import SPLITS, FramesCache
-    from ..errors import CacheError
-
     out = []
     if not root.is_dir():
         return out

@@ -8,6 +8,9 @@ import typer
 from rich.table import Table
 
 from ..config import resolve_cache_root
+from ..errors import SchedcpError
+from ..progress import RichProgress
+from ..study.observations import ObservationConfig, run_observations
 from ._common import CacheOption, WaitOption, console, console_err, handle_errors
 
 
@@ -46,10 +49,6 @@ def observations_command(
     cache: Path | None = CacheOption,
 ) -> None:
     """Table I: True-to-False probability by collaborator count and the Observation 3 violation probability."""
-    from ..errors import SchedcpError
-    from ..progress import RichProgress
-    from ..study.observations import ObservationConfig, run_observations
-
     try:
         xis = [float(x) for x in xi.split(",") if x.strip()]
     except ValueError:

@@ -8,6 +8,8 @@ import typer
 from rich.table import Table
 
 from ..config import PRESETS, load_toml, overlay, preprocess_preset, resolve_cache_root
+from ..data.preprocess import run_preprocess
+from ..progress import RichProgress
 from ._common import CacheOption, WaitOption, console, console_err, handle_errors
 
 
@@ -24,9 +26,6 @@ def preprocess_command(
     cache: Path | None = CacheOption,
 ) -> None:
     """Build the frames cache: points per agent in the ego frame, poses, velocities, GT boxes, split."""
-    from ..data.preprocess import run_preprocess
-    from ..progress import RichProgress
-
     cfg = preprocess_preset(preset)  # an unknown preset is a one-line error
     if config is not None:
         table = load_toml(config, sections=("preprocess",)).get("preprocess", {})

@@ -6,7 +6,9 @@ from pathlib import Path
 
 import typer
 
-from ..config import resolve_cache_root
+from ..config import resolve_cache_root, validate_name
+from ..locks import artifact_lock
+from ..study.report import write_report
 from ._common import CacheOption, WaitOption, console, console_err, handle_errors
 
 
@@ -17,10 +19,6 @@ def report_command(
     cache: Path | None = CacheOption,
 ) -> None:
     """Gather every figure and table, beside the paper's numbers, into report.md and report.html."""
-    from ..config import validate_name
-    from ..locks import artifact_lock
-    from ..study.report import write_report
-
     ddir = resolve_cache_root(cache) / validate_name(dataset, "--dataset")
     with artifact_lock(ddir, "report", str(ddir / "report.md"), wait=wait,
                        on_wait=lambda m: console_err.print(m, highlight=False)):

@@ -9,6 +9,9 @@ import typer
 from rich.table import Table
 
 from ..config import resolve_cache_root
+from ..errors import SchedcpError
+from ..scale.sweep import load_sweep_toml, require_ray, run_sweep
+from ..scale.tune import TuneConfig, load_tune_toml, run_tune, validate
 from ._common import CacheOption, WaitOption, console, console_err, handle_errors
 
 
@@ -39,9 +42,6 @@ def sweep_command(
     cache: Path | None = CacheOption,
 ) -> None:
     """Run a grid of train/eval configurations as Ray Tune trials; finished trials are skipped on rerun."""
-    from ..errors import SchedcpError
-    from ..scale.sweep import load_sweep_toml, require_ray, run_sweep
-
     if not config.is_file():
         raise SchedcpError(f"--config {config}: no such file")
     cfg = load_sweep_toml(config)
@@ -76,10 +76,6 @@ def tune_command(
     cache: Path | None = CacheOption,
 ) -> None:
     """Search the DDQN hyperparameters (Ray Tune, ASHA) on the validation return; write the best as TOML."""
-    from ..errors import SchedcpError
-    from ..scale.sweep import require_ray
-    from ..scale.tune import TuneConfig, load_tune_toml, run_tune, validate
-
     if config is not None and not config.is_file():
         raise SchedcpError(f"--config {config}: no such file")
     cfg = load_tune_toml(config) if config is not None else TuneConfig()

@@ -17,6 +17,8 @@ from ..config import (
     validate_name,
 )
 from ..errors import SchedcpError
+from ..progress import RichProgress
+from ..scheduling.rewards import LABEL_TERMS, REWARD_KINDS, check_reward_kind
 from ._common import CacheOption, WaitOption, console, console_err, handle_errors
 
 
@@ -50,7 +52,6 @@ def train_command(
     from ..rl.agents import agent_status, train_workers
     from ..rl.train_config import build_train_config
     from ..scheduling.policies import validate_method_name
-    from ..scheduling.rewards import check_reward_kind
 
     validate_name(dataset, "--dataset")
     if name is not None:
@@ -105,7 +106,6 @@ def train_command(
 
 def _train_seeds(cfgs: list, resumes: list[bool], root: Path, n_workers: int, wait: bool) -> list:
     """The seeds one after another (a progress bar each) or ``n_workers`` at a time in worker processes."""
-    from ..progress import RichProgress
     from ..rl.agents import run_train, run_train_seeds
 
     rows = []
@@ -135,8 +135,6 @@ def _read_config_file(config: Path | None) -> dict[str, dict]:
 def _reward_options(reward: str, lambda_u, lambda_det, label_term, lambda_obj, lambda_rate) -> dict[str, float | str]:
     """The reward weights the options set (one that shapes only other kinds' rewards is refused); which kind reads
     which weight is the kind's own (:data:`~schedcp_cli.scheduling.rewards.REWARD_KINDS`)."""
-    from ..scheduling.rewards import LABEL_TERMS, REWARD_KINDS
-
     def readers(field: str) -> str:
         return " / ".join(k.name for k in REWARD_KINDS.values() if field in k.weights)
 
