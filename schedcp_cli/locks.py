@@ -23,6 +23,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from .errors import SchedcpError
+from .io import check_no_links, remove_stale_temporaries, writing_in
 
 LOCK_DIR = ".locks"
 
@@ -79,8 +80,6 @@ def artifact_lock(dataset_dir: str | os.PathLike, artifact: str, what: str, *, w
     A missing dataset folder is created only with ``create`` (the stage that makes it); without, nothing is locked
     (the stage fails on its missing inputs with its own message). Stale temporaries (of runs that were killed)
     anywhere in the dataset folder are removed once the lock is held."""
-    from .io import check_no_links, remove_stale_temporaries, writing_in
-
     if not create and not Path(dataset_dir).is_dir():
         yield lock_path(Path(dataset_dir), artifact)
         return

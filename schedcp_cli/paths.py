@@ -12,6 +12,7 @@ from pathlib import Path
 
 from .config import validate_name
 from .errors import CacheError
+from .locks import artifact_lock
 
 
 @dataclass(frozen=True)
@@ -117,8 +118,6 @@ class DatasetDir:
     # -- locks --------------------------------------------------------------------------------------------------------
     def lock(self, artifact: str, what: str | Path, **kwargs):
         """:func:`~schedcp_cli.locks.artifact_lock` of ``artifact`` in this folder (``what`` names it in messages)."""
-        from .locks import artifact_lock
-
         return artifact_lock(self.path, artifact, str(what), **kwargs)
 
 
