@@ -152,7 +152,6 @@ def evaluate_seeds(cfg: EvalConfig, cache_root: str | Path, methods: list[str], 
                    progress=None, task=None) -> SeedResults:
     """Every method at every bandwidth for the channel seeds ``cfg.first_seed + i``, i in ``seed_indices``; each call
     opens the caches itself, so it runs the same in this process or in a worker."""
-
     import torch
 
     progress = progress or NullProgress()
