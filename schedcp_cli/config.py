@@ -10,11 +10,14 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 import tomllib
 
 from .errors import SchedcpError
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
 
 DEFAULT_CACHE = Path("cache")
 CACHE_ENV = "SCHEDCP_CACHE"
@@ -221,7 +224,7 @@ def preprocess_preset(name: str) -> PreprocessConfig:
 # --------------------------------------------------------------------------------------------------------------------
 # TOML and dict round trips
 # --------------------------------------------------------------------------------------------------------------------
-T = TypeVar("T")
+T = TypeVar("T", bound="DataclassInstance")
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
@@ -256,7 +259,12 @@ def drop_unsigned_defaults(section: dict[str, Any], cls: type) -> dict[str, Any]
     for f in dataclasses.fields(cls):
         if SIGNED_SINCE not in f.metadata or f.name not in section:
             continue
-        default = f.default_factory() if f.default is dataclasses.MISSING else f.default
+        if f.default is not dataclasses.MISSING:
+            default = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+        else:  # what calling the MISSING default_factory raised before the check: the field has no default
+            raise TypeError(f"{cls.__name__}.{f.name}: a signed_since field without a default")
         if _plain_value(section[f.name]) == _plain_value(default):
             del section[f.name]
     return section
@@ -276,8 +284,8 @@ def from_dict(cls: type[T], data: dict[str, Any], *, where: str = "config") -> T
     for name, value in data.items():
         f = fields[name]
         default = getattr(cls(), name) if _has_default(f) else None
-        if dataclasses.is_dataclass(default):
-            kwargs[name] = from_dict(type(default), value, where=f"{where}.{name}")
+        if dataclasses.is_dataclass(default):  # a nested config (is_dataclass's narrowing also admits a class)
+            kwargs[name] = from_dict(cast("type[DataclassInstance]", type(default)), value, where=f"{where}.{name}")
         else:
             kwargs[name] = typed_value(value, hints.get(name, Any), f"{where}.{name}")
     return cls(**kwargs)
@@ -289,8 +297,8 @@ def set_field(obj: Any, name: str, value: Any, where: str) -> None:
     if name not in fields:
         raise SchedcpError(f"{where}: unknown key '{name}'", hint=f"known: {', '.join(sorted(fields))}")
     current = getattr(obj, name)
-    if dataclasses.is_dataclass(current):
-        setattr(obj, name, from_dict(type(current), value, where=f"{where}.{name}"))
+    if dataclasses.is_dataclass(current):  # a nested config, as in from_dict
+        setattr(obj, name, from_dict(cast("type[DataclassInstance]", type(current)), value, where=f"{where}.{name}"))
     else:
         setattr(obj, name, typed_value(value, _type_hints(type(obj)).get(name, Any), f"{where}.{name}"))
 
@@ -298,7 +306,7 @@ def set_field(obj: Any, name: str, value: Any, where: str) -> None:
 def _type_hints(cls: type) -> dict[str, Any]:
     try:
         return typing.get_type_hints(cls)
-    except Exception:  # noqa: BLE001 - an annotation that cannot be evaluated: no type check for that class
+    except Exception:  # an annotation that cannot be evaluated: no type check for that class
         return {}
 
 
@@ -361,7 +369,7 @@ def typed_value(value: Any, tp: Any, where: str) -> Any:
 
 
 def _has_default(f: dataclasses.Field) -> bool:
-    return f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING  # type: ignore[misc]
+    return f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
 
 
 MAX_TOML_DEPTH = 16  # tables and arrays within each other: every config of this package needs 4 at most

@@ -13,6 +13,7 @@ from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
     Progress,
+    TaskID,
     TaskProgressColumn,
     TextColumn,
     TimeElapsedColumn,
@@ -61,10 +62,10 @@ class RichProgress(NullProgress):
         return self.progress.add_task(description, total=total, info="")
 
     def advance(self, task: int, n: float = 1, **fields: Any) -> None:
-        self.progress.update(task, advance=n, **self._fields(fields))
+        self.progress.update(TaskID(task), advance=n, **self._fields(fields))
 
     def update(self, task: int, **fields: Any) -> None:
-        self.progress.update(task, **self._fields(fields))
+        self.progress.update(TaskID(task), **self._fields(fields))
 
     def log(self, message: str) -> None:
         self.progress.console.print(message)

@@ -18,7 +18,7 @@ def describe_cache(root: Path) -> list[dict]:
     from ..data.frames import SPLITS, FramesCache
     from ..errors import CacheError
 
-    out = []
+    out: list[dict] = []
     if not root.is_dir():
         return out
     for ddir in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
@@ -51,7 +51,7 @@ def describe_cache(root: Path) -> list[dict]:
     return out
 
 
-def _size(n: int) -> str:
+def _size(n: float) -> str:
     for unit in ("B", "KiB", "MiB", "GiB"):
         if n < 1024 or unit == "GiB":
             return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
