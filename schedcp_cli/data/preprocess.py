@@ -298,7 +298,7 @@ class _Stats:
     def __init__(self, num_agents: int, min_points: int):
         self.min_points = min_points
         self.frames = {s: 0 for s in SPLITS}
-        self.points = [[] for _ in range(num_agents)]
+        self.points: list[list[int]] = [[] for _ in range(num_agents)]  # each agent's point count per frame
         self.boxes_per_frame: list[int] = []
         self.hidden = 0
         self.recovered = 0

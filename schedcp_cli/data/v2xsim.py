@@ -179,6 +179,7 @@ class V2XSimDataset:
               "vec3": lambda v: _is_vector(v, 3),
               "vec4": lambda v: _is_vector(v, 4)}[kind](value)
         if not ok:
+            assert kind is not None  # kind None accepts every value
             want = {"str": "a string", "int": "an integer", "bool": "true or false",
                     "vec3": "a list of 3 finite numbers", "vec4": "a list of 4 finite numbers"}[kind]
             raise DataError(f"{self.table_path(table)}: record {rec.get('token', '?')} has '{key}' = "
