@@ -28,7 +28,7 @@ CASE_STUDY_INDEX = 0  # scene_0: outside the generated world's 1..S
 TARGETS = ("target_1", "target_2", "target_3", "target_4", "target_5", "target_6")  # 1-3 front left, 4-6 front right
 CASE_AGENT_NAMES = {"id_1": "ego", "id_2": "CAV1", "id_3": "CAV2", "id_4": "CAV3", "id_0": "RSU"}
 
-_MEAN_SIZE = {}
+_MEAN_SIZE: dict[str, np.ndarray] = {}
 for _name, _p, _mean, _std in VEHICLE_TYPES:
     _MEAN_SIZE.setdefault(_name, np.array(_mean, dtype=np.float64))
 SUV = np.array([1.95, 4.75, 1.75])
@@ -98,8 +98,8 @@ def build_case_study_scene(seed: int = 0, lidar: LidarConfig | None = None, fram
     ]
     traffic = Traffic(road, lanes, light, vehicles=vehicles, token_prefix="case-study")
     agents = [AgentSpec("id_0", "rsu", (0.0, 0.0, RSU_SENSOR_HEIGHT_M))] + [
-        AgentSpec(v.agent, "vehicle", (0.0, 0.0, VEHICLE_SENSOR_HEIGHT_M), instance_token=v.token)
-        for v in sorted((v for v in vehicles if v.agent), key=lambda v: v.agent)]
+        AgentSpec(agent, "vehicle", (0.0, 0.0, VEHICLE_SENSOR_HEIGHT_M), instance_token=v.token)
+        for agent, v in sorted(((v.agent, v) for v in vehicles if v.agent), key=lambda av: av[0])]
     rsu_xy = np.array([road.half_widths[0] + 1.5, -(road.half_widths[1] + 1.5)])  # south-east corner
     rsu_yaw = float(np.arctan2(-rsu_xy[1], -rsu_xy[0]))
     bld = np.asarray(_BUILDINGS, dtype=np.float64)

@@ -81,7 +81,9 @@ def generate_world(cfg: WorldConfig) -> Iterator[SceneRecord]:
 
 def _scene_rngs(seed: int, index: int) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
     """Independent generators for the layout, the initial traffic and the traffic's evolution of one scene."""
-    return tuple(np.random.default_rng(np.random.SeedSequence([int(seed), int(index), k])) for k in range(3))
+    layout, traffic, evolution = (np.random.default_rng(np.random.SeedSequence([int(seed), int(index), k]))
+                                  for k in range(3))
+    return layout, traffic, evolution
 
 
 def lidar_rng(seed: int, index: int, frame: int, agent_number: int) -> np.random.Generator:
@@ -228,7 +230,9 @@ def scan_agents(traffic: Traffic, agents: list[AgentSpec], rsu_xy: np.ndarray | 
     pos = {v.agent: i for i, v in enumerate(traffic.vehicles) if v.agent is not None}
     for spec in agents:
         number = int(spec.name.split("_")[1])
+        exclude: tuple[int, ...]
         if spec.kind == "rsu":
+            assert rsu_xy is not None  # the callers place an "rsu" agent only with its position
             translation, yaw, exclude = np.array([rsu_xy[0], rsu_xy[1], 0.0]), rsu_yaw, ()
         else:
             i = pos[spec.name]

@@ -13,6 +13,7 @@ Lane coordinates: a lane is a straight line ``p(s) = s * u + c`` with unit direc
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -100,7 +101,8 @@ _DIRS = {  # approach -> (road, direction u, unit vector of the lane offset for 
 def make_lanes(road: RoadGeometry) -> tuple[list[Lane], list[Lane]]:
     """The traffic lanes (lane 0 of each direction is the inner one) and the parking strips, one per curb of a road
     that has them."""
-    lanes, parking = [], []
+    lanes: list[Lane] = []
+    parking: list[Lane] = []
     for approach in APPROACHES:
         rd, u, n = _DIRS[approach]
         for k in range(road.lanes_per_direction(rd)):
@@ -153,11 +155,17 @@ def make_buildings(rng: np.random.Generator, road: RoadGeometry) -> list[tuple[f
     return out
 
 
-def world_map(name: str, road: RoadGeometry, buildings) -> WorldMap:
+def _xy(p: np.ndarray) -> tuple[float, float]:
+    return float(p[0]), float(p[1])
+
+
+def world_map(name: str, road: RoadGeometry,
+              buildings: Sequence[tuple[float, float, float, float, float]]) -> WorldMap:
     """The :class:`WorldMap` record: buildings and lane centre polylines (traffic lanes and parking strips)."""
     lanes, parking = make_lanes(road)
-    polylines = [[tuple(map(float, ln.point(-road.extent))), tuple(map(float, ln.point(road.extent)))]
-                 for ln in lanes + parking]
-    return WorldMap(name=name, buildings=[tuple(map(float, b)) for b in buildings], lanes=polylines,
+    polylines = [[_xy(ln.point(-road.extent)), _xy(ln.point(road.extent))] for ln in lanes + parking]
+    hx, hy = road.half_widths
+    return WorldMap(name=name, buildings=[(float(x0), float(y0), float(x1), float(y1), float(h))
+                                          for x0, y0, x1, y1, h in buildings], lanes=polylines,
                     road_half_width=float(max(road.half_widths)),
-                    road_half_widths=tuple(float(h) for h in road.half_widths))
+                    road_half_widths=(float(hx), float(hy)))

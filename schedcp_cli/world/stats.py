@@ -69,8 +69,8 @@ def occlusion_stats(scene_records: Iterable[SceneRecord], ego: str = "id_1", bev
     - ``points_per_scan``: mean number of points per agent scan.
     """
     frames = n_boxes = n_hidden = n_recovered = n_none = 0
-    seen = defaultdict(int)
-    exclusive = defaultdict(int)
+    seen: defaultdict[str, int] = defaultdict(int)
+    exclusive: defaultdict[str, int] = defaultdict(int)
     pts_total = scans = 0
     for scene in scene_records:
         for fi, kf in enumerate(scene.keyframes):
