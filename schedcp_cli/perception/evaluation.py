@@ -17,6 +17,7 @@ from .features import (
     received_subset_index,
     top_fraction_mask,
 )
+from .model import CollaborativeDetector
 
 MODES = ("no_collab", "full_collab", "partial_30")
 
@@ -36,7 +37,7 @@ def mode_masks(mode: str, present: np.ndarray, order: np.ndarray, shape: tuple[i
 
 
 def evaluate_features(fc: FeaturesCache, rows: np.ndarray, cfg: DetectorConfig, anchors: np.ndarray,
-                      partial_fraction: float = 0.3, model: torch.nn.Module | None = None,
+                      partial_fraction: float = 0.3, model: CollaborativeDetector | None = None,
                       on_frame: Callable[[], None] | None = None) -> dict:
     """AP@0.5 / AP@0.7 per mode over ``rows`` of a features cache; the tables when present, else the direct mode
     (``model`` required then). Returns ``{"ap50": {mode: ap}, "ap70": {...}, "num_frames", "num_gt"}``."""

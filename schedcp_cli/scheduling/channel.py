@@ -138,13 +138,13 @@ def noise_power_dbm(cfg: ChannelConfig, bandwidth_khz: float | np.ndarray) -> fl
     return cfg.noise_psd_dbm_hz + 10.0 * np.log10(bandwidth_khz * 1e3) + cfg.noise_figure_db
 
 
-def mean_snr_db(cfg: ChannelConfig, large_scale_loss_db: np.ndarray, bandwidth_khz: float) -> np.ndarray:
+def mean_snr_db(cfg: ChannelConfig, large_scale_loss_db: np.ndarray, bandwidth_khz: float | np.ndarray) -> np.ndarray:
     """P alpha / (N0 W) in dB, alpha including both antenna gains."""
     rx = cfg.tx_power_dbm + 2.0 * cfg.antenna_gain_dbi - np.asarray(large_scale_loss_db)
     return rx - noise_power_dbm(cfg, bandwidth_khz)
 
 
-def shannon_rate_bps(snr_linear: np.ndarray, bandwidth_khz: float) -> np.ndarray:
+def shannon_rate_bps(snr_linear: np.ndarray, bandwidth_khz: float | np.ndarray) -> np.ndarray:
     """C = W log2(1 + SNR)."""
     return bandwidth_khz * 1e3 * np.log2(1.0 + snr_linear)
 
@@ -184,7 +184,7 @@ def episode_channel_rng(seed: int, episode: int, stream: int = 0) -> np.random.G
     return np.random.default_rng(key)
 
 
-def episode_bandwidths_khz(bandwidth_range_khz: tuple[float, float], seed: int, episodes: np.ndarray,
+def episode_bandwidths_khz(bandwidth_range_khz: tuple[float, ...], seed: int, episodes: np.ndarray,
                            stream: int = 0) -> np.ndarray:
     """Training over a mixture of bandwidths (not in the paper): episode i's bandwidth drawn log-uniformly over
     [lo, hi] kHz, from a generator keyed by (seed, episode index, stream) of its own (the channel's draws unchanged)."""

@@ -251,10 +251,10 @@ def vehicle_box_tables(features, rows: np.ndarray) -> tuple[np.ndarray, np.ndarr
         score = np.asarray(t["cls"], np.float32).reshape(s, -1)[:, pos]  # (S, P) logits
         cell = pos // a
         best = np.full((s, c), -np.inf, np.float32)
-        np.maximum.at(best, (slice(None), cell), score)
+        np.maximum.at(best, (slice(None), cell), score)  # type: ignore[arg-type]  # numpy's stubs: no tuple index
         is_best = score >= best[:, cell]
         q = np.zeros((s, c), np.float32)
-        np.maximum.at(q, (slice(None), cell), np.where(is_best, iou, 0.0).astype(np.float32))
+        np.maximum.at(q, (slice(None), cell), np.where(is_best, iou, 0.0).astype(np.float32))  # type: ignore[arg-type]  # as above
         out[i] = q
         vehicle[i, cell[::-1]] = veh[::-1]  # a cell with anchors of two vehicles keeps its first anchor's
     return vehicle, out

@@ -8,17 +8,22 @@ training and evaluation stages need them, and only ``schedcp observations`` scor
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import torch
 
 from .data import detection_loss_weights, weighted_detection_loss
 from .env import EnvConfig, SchedulingData, SchedulingEnv
 
+if TYPE_CHECKING:
+    from ..perception.model import CollaborativeDetector
+
 
 class DirectSchedulingEnv(SchedulingEnv):
     """Runs ``fuse_and_predict_direct`` on each episode's per-collaborator received-cell masks every step."""
 
-    def __init__(self, data: SchedulingData, cfg: EnvConfig | None, model: torch.nn.Module, features,
+    def __init__(self, data: SchedulingData, cfg: EnvConfig | None, model: CollaborativeDetector, features,
                  rows_by_frame: dict[int, int]):
         super().__init__(data, cfg)
         self.model = model.eval()

@@ -461,7 +461,8 @@ class SchedulingEnv:
             self._r2_argmax = np.where(better, np.take_along_axis(c3, v_new.argmax(-1)[..., None], 2)[..., 0],
                                        self._r2_argmax)
         if hit.any():
-            self._rescan_max(*np.nonzero(hit))
+            he, hj = np.nonzero(hit)
+            self._rescan_max(he, hj)
 
     RESCAN_BLOCK = 64  # cells of a collaborator's order scanned per pass by :meth:`_rescan_max`
 

@@ -31,12 +31,16 @@ bound on AP (``schedcp eval`` lists any cell where a method's AP exceeds it).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..errors import SchedcpError
+
+if TYPE_CHECKING:
+    from .rollout import RolloutResult
 
 PROXIES = ("localised", "scored", "detected")
 
@@ -361,7 +365,7 @@ def oracle_tables(env: Any, frames: np.ndarray, cfg: OracleConfig) -> ProxyTable
     return proxy_tables(data.tau_e[frames], data.vehicle_of_cell[frames], env.zeta, cfg, iou)
 
 
-def oracle_rollout(env: Any, frames: np.ndarray, cfg: OracleConfig, candidates: list[Any] = ()) -> Any:
+def oracle_rollout(env: Any, frames: np.ndarray, cfg: OracleConfig, candidates: Sequence[RolloutResult] = ()) -> Any:
     """The oracle on the episodes of ``frames`` at the environment's paired channel: the search's schedule, or a
     candidate's (RolloutResults of heuristics run on the same env and frames) where that one scores higher on the
     proxy; replayed through the environment, so every metric is measured as for any scheduler. The result carries
@@ -380,7 +384,7 @@ def oracle_rollout(env: Any, frames: np.ndarray, cfg: OracleConfig, candidates: 
         better = other > score
         acts = np.where(better[:, None], res.actions, acts)
         score = np.where(better, other, score)
-    out = rollout(env, FixedSchedule(acts), frames)
+    out: Any = rollout(env, FixedSchedule(acts), frames)  # a RolloutResult, given two attributes of the oracle's own
     out.proxy = tables.value(out.masks)
     out.exact = exact
     return out

@@ -229,7 +229,7 @@ def _import_class(spec: str) -> type:
     except ImportError as exc:
         raise SchedcpError(f"--methods {spec}: cannot import module '{mod_name}' ({exc})",
                            hint="is its folder on PYTHONPATH?") from None
-    except Exception as exc:  # noqa: BLE001 - the module's own code failed while importing
+    except Exception as exc:  # the module's own code failed while importing
         raise SchedcpError(f"--methods {spec}: importing '{mod_name}' raised {type(exc).__name__}: "
                            f"{str(exc)[:160]}") from None
     cls = getattr(mod, cls_name, None)

@@ -67,7 +67,7 @@ def rollout(env: SchedulingEnv, policy: Any, frames: np.ndarray, record: bool = 
     """Run ``policy`` on one episode per frame (all at once) and collect what eval and the case study need."""
     obs, info = env.reset(frames)
     _call(policy, "reset", env)
-    remaining = [env.remaining_priority_squared().sum(-1)] if record else None
+    remaining: list[np.ndarray] = [env.remaining_priority_squared().sum(-1)] if record else []
     done = False
     while not done:
         a = checked_actions(_call(policy, "act", obs, info), policy, len(frames), env.n)
