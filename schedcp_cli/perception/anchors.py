@@ -7,6 +7,7 @@ centre at ``x = -R + (ix + 0.5) c``, ``y = -R + (iy + 0.5) c``. Anchors are ``(H
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,7 +52,7 @@ class BevGrid:
         return grid
 
 
-def make_anchors(grid: BevGrid, size_wlh: tuple[float, float, float], z: float,
+def make_anchors(grid: BevGrid, size_wlh: Sequence[float], z: float,
                  yaws: tuple[float, ...]) -> np.ndarray:
     """(H, W, A, 7) anchors: every cell centre x every yaw, one vehicle size."""
     xs, ys = grid.cell_centres()

@@ -44,6 +44,8 @@ def build_detector(cfg: DetectorConfig, range_m: float, z_range: tuple[float, fl
     cfg = dataclasses.replace(cfg, precision=resolve_precision(cfg.precision, device))
     grid = BevGrid.from_config(cfg, range_m)
     model = CollaborativeDetector(cfg, grid, z_range)
+    if cfg.anchor_size is None or cfg.anchor_z is None:  # what tuple(None) / float(None) raised before the check
+        raise TypeError("build_detector: the detector config's anchor_size and anchor_z are not filled in")
     anchors = make_anchors(grid, tuple(cfg.anchor_size), float(cfg.anchor_z), tuple(cfg.anchor_yaws))
     return DetectorBundle(model, cfg, grid, anchors, (float(z_range[0]), float(z_range[1])), {})
 

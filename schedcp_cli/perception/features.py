@@ -247,8 +247,8 @@ class FeaturesWriter:
         check_free_space(h5.filename, fr * self._frame_bytes)
         self.gt_boxes: list[np.ndarray] = []
         self.gt_ignore: list[np.ndarray] = []
-        for k, v in attrs.items():
-            h5.attrs[k] = v
+        for key, v in attrs.items():
+            h5.attrs[key] = v
 
         def ds(name: str, shape: tuple[int, ...], dtype: str, chunks: tuple[int, ...] | None = None,
                compression: str | None = None, shuffle: bool = False) -> None:
@@ -462,6 +462,7 @@ def build_features_cache(bundle: DetectorBundle, frames: FramesCache, path: Path
                     if tuner is not None:
                         tuner.after_step(time.perf_counter() - t_frame, float(s.present.sum()))
                     if task is not None:
+                        assert prog is not None  # task is only set with prog
                         done = s.index + 1
                         prog.update(task, completed=done, fps=f"{done / (time.perf_counter() - t0):.1f}")
             writer.finish(bundle.anchors)
@@ -475,8 +476,8 @@ def frame_record(bundle: DetectorBundle, s: FrameSample, split: int, with_tables
     """Everything the features cache holds for one frame."""
     model = bundle.model
     feats = encode_agents(model, s.points, s.present, device)  # (A, D, H, W), float16 values
-    tau0 = confidence_map(model.heads(feats)[0])  # Phi_gen(F_j) of each agent alone: tau_j^0 (eq. confmap_gen)
-    tau0 = torch.where(torch.as_tensor(s.present, device=tau0.device)[:, None, None], tau0, 0.0).cpu().numpy()
+    tau0_t = confidence_map(model.heads(feats)[0])  # Phi_gen(F_j) of each agent alone: tau_j^0 (eq. confmap_gen)
+    tau0 = torch.where(torch.as_tensor(s.present, device=tau0_t.device)[:, None, None], tau0_t, 0.0).cpu().numpy()
     prio = selection_priority(tau0[1:], tau0[0])
     targets = assign_targets(bundle.anchors, s.boxes, s.ignore, bundle.cfg)
     tables = None

@@ -116,6 +116,7 @@ class DetectionHeads(nn.Module):
         self.cls = nn.Conv2d(cfg.head_hidden, num_anchors, 1)
         self.reg = nn.Conv2d(cfg.head_hidden, 7 * num_anchors, 1)
         self.dir = nn.Conv2d(cfg.head_hidden, 2 * num_anchors, 1)
+        assert self.cls.bias is not None and self.reg.bias is not None  # nn.Conv2d's bias=True
         nn.init.constant_(self.cls.bias, -math.log((1 - 0.01) / 0.01))  # prior 0.01 (RetinaNet)
         nn.init.normal_(self.reg.weight, std=0.01)
         nn.init.zeros_(self.reg.bias)

@@ -14,7 +14,7 @@ import statistics
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import h5py
 import numpy as np
@@ -80,7 +80,7 @@ def _z_range(frames: FramesCache) -> tuple[float, float]:
         import json
 
         z = json.loads(z)
-    return tuple(float(v) for v in np.asarray(z, dtype=float).tolist())
+    return cast("tuple[float, float]", tuple(float(v) for v in np.asarray(z, dtype=float).tolist()))  # read from HDF5
 
 
 def _detector(cfg: PretrainConfig, frames: FramesCache, samples: list[FrameSample], precision: str,
@@ -90,7 +90,7 @@ def _detector(cfg: PretrainConfig, frames: FramesCache, samples: list[FrameSampl
     dcfg = dataclasses.replace(cfg.detector, anchor_size=size, anchor_z=z, precision=precision)
     torch.manual_seed(seed)
     bundle = build_detector(dcfg, frames.bev_range_m, _z_range(frames))
-    bundle.model.to(memory_format=torch.channels_last)
+    bundle.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # torch's stubs omit memory_format
     return bundle
 
 
@@ -122,6 +122,8 @@ def time_training(bundle: DetectorBundle, train_frames: list[TrainFrame], cfg: P
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         opt.step()
+    if t0 is None:  # no step after the warmup: what float - None raised before the check
+        raise TypeError(f"time_training: steps={steps}, no step after the warmup was timed")
     return steps * cfg.batch_size / (time.perf_counter() - t0)
 
 
@@ -140,8 +142,8 @@ def frame_record_timed(bundle: DetectorBundle, s: FrameSample, split: int, fast_
         t = time.perf_counter()
         feats = encode_agents(model, s.points, s.present)
         t = tick("encode (voxelise, PFN, backbone)", t)
-        tau0 = confidence_map(model.heads(feats)[0])
-        tau0 = torch.where(torch.as_tensor(s.present)[:, None, None], tau0, 0.0).numpy()
+        tau0_t = confidence_map(model.heads(feats)[0])
+        tau0 = torch.where(torch.as_tensor(s.present)[:, None, None], tau0_t, 0.0).numpy()
         prio = selection_priority(tau0[1:], tau0[0])
         order = selection_order(prio)
         t = tick("tau0 and selection order", t)
@@ -208,7 +210,7 @@ def profile_train_step(bundle: DetectorBundle, batch: StepBatch, opt: torch.opti
     outs = model.heads(fused_in)
     t = tick("heads fwd", t)
     outs_in = [cut(o) for o in outs]
-    loss, _ = detection_loss(*outs_in, batch.targets, bundle.cfg)
+    loss, _ = detection_loss(outs_in[0], outs_in[1], outs_in[2], batch.targets, bundle.cfg)  # cls, reg, dir
     t = tick("losses fwd", t)
     opt.zero_grad(set_to_none=True)
     loss.backward()
@@ -245,7 +247,9 @@ def bench_pretrain(frames: FramesCache, cfg: PretrainConfig, train_variants: lis
         torch.set_num_threads(threads_before)
 
 
-def _bench(frames, cfg, train_variants, feature_variants, n_train, steps, n_feat, repeats, profile_steps):
+def _bench(frames: FramesCache, cfg: PretrainConfig, train_variants: list[TrainVariant],
+           feature_variants: list[FeatureVariant], n_train: int, steps: int, n_feat: int, repeats: int,
+           profile_steps: int) -> dict[str, Any]:
     t_load = time.perf_counter()
     train_idx = frames.split_indices("train")[:n_train]
     samples = load_samples(frames, train_idx, cfg.detector.min_points_gt)
@@ -268,12 +272,12 @@ def _bench(frames, cfg, train_variants, feature_variants, n_train, steps, n_feat
             b = bundles[v.precision]
             b.model.load_state_dict(init_state[v.precision])  # every variant from the same weights
             train_runs[v].append(time_training(b, tfs, cfg, v, steps))
-        for v in feature_variants:
-            b = bundles[v.precision]
-            b.model.load_state_dict(init_state[v.precision])
+        for fv in feature_variants:
+            b = bundles[fv.precision]
+            b.model.load_state_dict(init_state[fv.precision])
             clock: dict[str, float] = {}
-            feat_runs[v].append(time_features(b, feat_samples, v, clock))
-            feat_clock[v].append({k: s / len(feat_samples) for k, s in clock.items()})
+            feat_runs[fv].append(time_features(b, feat_samples, fv, clock))
+            feat_clock[fv].append({k: s / len(feat_samples) for k, s in clock.items()})
 
     def table(runs: dict, key: str) -> list[dict[str, Any]]:
         # the median is the figure; the best repeat is shown beside it, as on a shared machine a repeat that
@@ -294,8 +298,8 @@ def _bench(frames, cfg, train_variants, feature_variants, n_train, steps, n_feat
                      "native_bfloat16": native_bfloat16("cpu"), "cores": _cores()},
         "one_time_per_frame_s": {"load frames.h5": load_s / max(len(samples), 1), "voxelise (every agent)": voxelise_s},
     }
-    for row, v in zip(res["features"], feature_variants, strict=True):
-        row["stages_s_per_frame"] = _median_dicts(feat_clock[v])
+    for row, fv in zip(res["features"], feature_variants, strict=True):
+        row["stages_s_per_frame"] = _median_dicts(feat_clock[fv])
 
     # profile: the first training variant (before) and the one ``schedcp pretrain`` runs by default (else the last)
     default = TrainVariant(cfg.num_threads or _cores(), _default_precision(cfg), "prefetch" if cfg.prefetch else "inline")
