@@ -20,9 +20,10 @@ import pickle
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 import numpy as np
@@ -218,7 +219,7 @@ def save_agent(out: Path, cfg: TrainStageConfig, sig_hash: str, features_file: s
 _MASK64 = (1 << 64) - 1
 
 
-def _pcg64_to_tensor(state: dict | None) -> torch.Tensor:
+def _pcg64_to_tensor(state: Mapping[str, Any] | None) -> torch.Tensor:
     """numpy's PCG64 state (two 128-bit integers and the buffered 32 bits) as 6 int64 words; empty for none."""
     if state is None:
         return torch.zeros(0, dtype=torch.int64)
@@ -250,7 +251,7 @@ def safe_load(path: Path, what: str, fix: str) -> dict[str, Any]:
             raise CacheError(f"{path}: refused to load the {what}: it holds pickled objects other than tensors and "
                              "plain data (a cache file never runs code)", hint=fix) from None
         raise CacheError(f"{path}: unreadable {what} ({type(exc).__name__})", hint=fix) from None
-    except Exception as exc:  # noqa: BLE001 - corrupt or truncated file: zip, EOF, runtime errors
+    except Exception as exc:  # corrupt or truncated file: zip, EOF, runtime errors
         raise CacheError(f"{path}: unreadable {what} ({type(exc).__name__})", hint=fix) from None
     if not isinstance(payload, dict):
         raise CacheError(f"{path}: not a schedcp {what}", hint=fix)
@@ -345,7 +346,7 @@ def _restore(payload: dict[str, Any], agent: DDQNAgent, obs_dim: int, dq: DDQNCo
 
 
 @contextlib.contextmanager
-def _stop_on_signals():
+def _stop_on_signals() -> Iterator[Callable[[], str | None]]:
     """While training: SIGINT / SIGTERM ask the loop to checkpoint and stop at the end of its block of episodes (a
     second signal stops at once). Yields the loop's ``should_stop``. Only in the main thread (signals go there)."""
     received: list[str] = []
@@ -353,7 +354,7 @@ def _stop_on_signals():
         yield lambda: None
         return
 
-    def handler(signum, frame):  # noqa: ARG001
+    def handler(signum: int, frame: FrameType | None) -> None:  # frame: unused, the signal API passes it
         if received:
             raise KeyboardInterrupt
         received.append(signal.Signals(signum).name)

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -245,6 +245,12 @@ def _adam(params, lr: float) -> torch.optim.Optimizer:
         return torch.optim.Adam(params, lr=lr, foreach=True)
 
 
+def _backward_grad(p: torch.Tensor) -> torch.Tensor:
+    """``p.grad`` after ``backward()``: every parameter of the network takes part in its forward pass."""
+    assert p.grad is not None
+    return p.grad
+
+
 def flatten_parameters(net: nn.Module) -> tuple[nn.Parameter, list[torch.Tensor]]:
     """Move every parameter of ``net`` into one flat buffer (in ``net.parameters()`` order) and rebind the module's
     parameters as views of it: the optimiser then steps one tensor and the gradient norm is one reduction. Returns
@@ -334,7 +340,9 @@ class DDQNAgent:
             loss = self.td_loss(q, y)
             loss.backward()
             nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
-            self.flat.grad.copy_(torch.cat([p.grad.reshape(-1) for p in params]))
+            flat_grad = self.flat.grad
+            assert flat_grad is not None  # allocated by flatten_parameters, never unset
+            flat_grad.copy_(torch.cat([_backward_grad(p).reshape(-1) for p in params]))
         finally:
             for p in params:
                 p.requires_grad_(False)
@@ -395,7 +403,7 @@ class TrainState:
     curve_episodes: list[int] = field(default_factory=list)
     curve_returns: list[float] = field(default_factory=list)
     losses: list[float] = field(default_factory=list)
-    rng_state: dict | None = None
+    rng_state: Mapping[str, Any] | None = None
     memory: ReplayMemory | None = None
     best_episode: int = -1  # the validation point with the highest return so far (-1: none yet)
     best_return: float = float("-inf")
@@ -529,6 +537,7 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
     if n_frames == 0:
         raise SchedcpError("the training split has no frames", hint="run `schedcp preprocess` with more scenes")
     agent = agent or DDQNAgent(env.obs_dim, env.n, dq, seed=seed)
+    update: Callable[[tuple[np.ndarray, ...]], float]
     if cfg.fused_update and not dq.dueling:  # the fused kernel is the plain MLP's; a dueling head runs autograd
         update = FusedUpdate(agent)
     else:

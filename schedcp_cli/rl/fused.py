@@ -82,8 +82,10 @@ class FusedUpdate:
                 dz = torch.mm(dz, self.layers[i].weight)
                 dz = torch.ops.aten.threshold_backward(dz, inputs[i], 0.0)
         # clip_grad_norm_: scale by min(1, max_norm / (norm + 1e-6))
-        norm = torch.linalg.vector_norm(agent.flat.grad)
-        agent.flat.grad.mul_(torch.clamp(cfg.grad_clip / (norm + 1e-6), max=1.0))
+        flat_grad = agent.flat.grad
+        assert flat_grad is not None  # allocated by flatten_parameters, never unset
+        norm = torch.linalg.vector_norm(flat_grad)
+        flat_grad.mul_(torch.clamp(cfg.grad_clip / (norm + 1e-6), max=1.0))
         with torch.enable_grad():
             agent.opt.step()
         agent.updates += 1

@@ -22,7 +22,7 @@ import json
 import zipfile
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -30,6 +30,10 @@ from ..errors import SchedcpError
 from ..scheduling.env import OBS_BOUND, EnvConfig, SchedulingData, SchedulingEnv
 from ..scheduling.episodes import EpisodeSource
 from .plugins import LinearQScheduler
+
+if TYPE_CHECKING:
+    from sb3_contrib import QRDQN
+    from stable_baselines3 import DQN
 
 INSTALL_HINT = 'pip install -e ".[sb3]" (stable-baselines3, sb3-contrib)'
 
@@ -52,7 +56,7 @@ except ImportError:  # pragma: no cover - the sb3 extra is missing; SB3Scheduler
 PER_EPISODE_METHODS = ("action_masks",)  # env_method answers these per index, one episode each
 
 
-class SchedulingVecEnv(VecEnv):  # type: ignore[misc,valid-type]
+class SchedulingVecEnv(VecEnv):
     """``num_envs`` scheduling episodes as one SB3 ``VecEnv`` over one batched :class:`SchedulingEnv`."""
 
     render_mode = None
@@ -164,7 +168,7 @@ def dqn_settings(episodes: int, slots: int, num_envs: int, ddqn: Any = None,
     from .ddqn import DDQNConfig
 
     dq = ddqn or DDQNConfig()
-    kwargs = {
+    kwargs: dict[str, Any] = {
         "learning_rate": dq.lr, "batch_size": dq.batch_size, "gamma": dq.gamma, "buffer_size": dq.memory_size,
         "learning_starts": max(dq.warmup_transitions, dq.batch_size), "max_grad_norm": dq.grad_clip,
         "train_freq": (slots, "step"), "gradient_steps": num_envs * dq.updates_per_episode,
@@ -195,6 +199,7 @@ def train_sb3_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, seed: 
     from ..scheduling.gym_env import SchedulingGymEnv
     from .validation import sb3_best_validation
 
+    Algo: type[DQN] | type[QRDQN]
     if algo == "qrdqn":
         try:
             from sb3_contrib import QRDQN as Algo

@@ -127,7 +127,7 @@ def train_tianshou_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, s
     from tianshou.algorithm.algorithm_base import policy_within_training_step
     from tianshou.algorithm.modelfree.dqn import DiscreteQLearningPolicy
     from tianshou.algorithm.optim import AdamOptimizerFactory
-    from tianshou.data import Collector, VectorReplayBuffer
+    from tianshou.data import Collector, CollectStats, VectorReplayBuffer
     from tianshou.utils.net.common import Net
 
     from .ddqn import DDQNConfig, epsilon_at
@@ -147,7 +147,7 @@ def train_tianshou_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, s
     algo = DQN(policy=policy, optim=AdamOptimizerFactory(lr=dq.lr), gamma=dq.gamma,
                target_update_freq=dq.target_every, is_double=True, huber_loss_delta=1.0)
     buffer = VectorReplayBuffer(dq.memory_size, per_batch)
-    collector = Collector(algo, env, buffer, exploration_noise=True)
+    collector: Collector[CollectStats] = Collector(algo, env, buffer, exploration_noise=True)
     keeper = BestNetwork(validator, val_every, best_path, n, "tianshou dqn")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as `schedcp train` (fastest for this small network)

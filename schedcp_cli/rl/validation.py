@@ -81,7 +81,7 @@ class Validator:
         return greedy_return_of(q_values, self.env, self.frames)
 
 
-def sb3_best_validation(validator: Validator, every_episodes: int, slots: int, num_envs: int, out: str | Path,
+def sb3_best_validation(validator: Validator, every_episodes: int, slots: int, num_envs: int, out: str | Path | None,
                         collaborators: int, quantiles: int = 1):
     """A Stable-Baselines3 callback: every ``every_episodes`` finished episodes, the model's greedy validation return;
     the network of the best return so far saved to ``out`` (:class:`BestNetwork`), the curve in ``callback.curve``
