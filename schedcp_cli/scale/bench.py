@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -103,7 +104,7 @@ def bench_train(cache_root: Path, dataset: str = "synthetic-quick", episodes: in
 
 
 def bench_train_variants(cache_root: Path, dataset: str = "synthetic-quick", episodes: int = 3000,
-                         reward: str = "label-free", threads: list[int] = (1,), updates: list[str] = ("fused",),
+                         reward: str = "label-free", threads: Sequence[int] = (1,), updates: Sequence[str] = ("fused",),
                          repeats: int = 1) -> dict[str, Any]:
     """:func:`bench_train` for every (update, threads) variant, the variants interleaved ``repeats`` times in this
     process; each figure is the median over the repeats, ratios are to the first variant."""
@@ -140,7 +141,7 @@ def bench_sweep(cache_root: Path, dataset: str = "synthetic-quick", trials: int 
     require_ray()
     root = Path(cache_root).resolve()
     out: dict[str, Any] = {"trials": trials, "episodes": episodes, "reward": reward}
-    results = {}
+    results: dict[str, dict[int, tuple[Any, Any, Any]]] = {}  # (weights sha256, AP@0.5, AP@0.7) per seed, from JSON
     for backend in ("ray", "sequential"):
         name = f"bench-{backend}"
         shutil.rmtree(root / dataset / "sweeps" / name, ignore_errors=True)
@@ -242,8 +243,8 @@ def bench_rl(cache_root: Path, dataset: str = "synthetic-quick", libraries: tupl
 
 
 def bench_pretrain(cache_root: Path, dataset: str = "synthetic-quick", preset: str = "quick",
-                   threads: list[int] = (2, 1), precisions: list[str] = ("float32", "bfloat16"),
-                   data: list[str] = ("inline", "prefetch"), tables: list[str] = ("plain", "fast"),
+                   threads: Sequence[int] = (2, 1), precisions: Sequence[str] = ("float32", "bfloat16"),
+                   data: Sequence[str] = ("inline", "prefetch"), tables: Sequence[str] = ("plain", "fast"),
                    train_frames: int = 32, steps: int = 3, feature_frames: int = 6, repeats: int = 5) -> dict[str, Any]:
     """``schedcp pretrain``'s training step and feature extraction, frames/s per variant side by side in one run
     (medians of ``repeats``, variants interleaved), ratios to the first variant (float32, inline data, plain tables,

@@ -378,7 +378,7 @@ def ray_session(address: str | None):
         kw["address"] = "local"  # a new Ray on this machine, never a cluster a bare ray.init() would join
     try:
         ray.init(**kw)
-    except Exception as exc:  # noqa: BLE001 - Ray raises many types for an unreachable cluster
+    except Exception as exc:  # Ray raises many types for an unreachable cluster
         raise SchedcpError(f"--address {address or '(local)'}: Ray could not start or connect "
                            f"({type(exc).__name__}: {str(exc).splitlines()[0][:160] if str(exc) else ''})") from None
     try:
@@ -402,7 +402,7 @@ def _run_with_ray(cfg: SweepConfig, root: Path, pending: list[Trial]) -> None:
             run_config=tune.RunConfig(name=f"run-{int(time.time())}", storage_path=str(storage), verbose=0),
         )
         results = tuner.fit()
-        errors = [r.error for r in results if r.error is not None]
+        errors = [r.error for r in results if r.error is not None]  # type: ignore[attr-defined]  # iterated by __getitem__
         if errors:
             first = str(errors[0]).strip().splitlines()
             raise SchedcpError(f"{len(errors)} of {len(pending)} sweep trial(s) failed; first: "

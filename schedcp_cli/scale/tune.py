@@ -27,7 +27,7 @@ from ..errors import SchedcpError
 from ..paths import DatasetDir
 from .sweep import require_ray
 
-DEFAULT_SPACE = {
+DEFAULT_SPACE: dict[str, dict[str, list]] = {
     "ddqn.lr": {"loguniform": [1e-4, 2e-3]},
     "ddqn.batch_size": {"choice": [32, 64, 128]},
     "ddqn.gamma": {"uniform": [0.8, 0.99]},
@@ -210,6 +210,7 @@ def _run_tune(cfg: TuneConfig, root: Path, ddir: Path) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     with ray_session(cfg.address):
+        sched: ASHAScheduler | FIFOScheduler
         if cfg.scheduler == "asha":
             sched = ASHAScheduler(time_attr="episode", max_t=cfg.episodes, grace_period=cfg.grace_episodes,
                                   reduction_factor=cfg.reduction_factor)
@@ -227,8 +228,8 @@ def _run_tune(cfg: TuneConfig, root: Path, ddir: Path) -> dict[str, Any]:
                                       storage_path=str(ddir / "tune" / cfg.name / "ray"), verbose=0),
         )
         grid = tuner.fit()
-    trials = []
-    for r in grid:
+    trials: list[dict[str, Any]] = []  # params and metrics as Ray reports them
+    for r in grid:  # type: ignore[attr-defined]  # ResultGrid iterates by __getitem__, which mypy does not follow
         if r.error is not None:
             trials.append({"params": {k: r.config.get(k) for k in cfg.space}, "error": str(r.error)[:200]})
             continue
@@ -276,6 +277,7 @@ def _typed(params: dict[str, Any]) -> dict[str, Any]:
     out = {}
     for key, value in params.items():
         section, _, name = key.partition(".")
+        owner: TrainConfig | EnvConfig | DDQNConfig | RewardConfig
         if section == "train":
             owner = TrainConfig() if name in {f.name for f in dataclasses.fields(TrainConfig)} else EnvConfig()
         else:
