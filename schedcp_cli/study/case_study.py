@@ -200,6 +200,8 @@ def dataset_frame_source(cfg: CaseStudyConfig, root: Path) -> CaseSource:
     d = DatasetDir(root, cfg.dataset)
     _require(d.frames, "frames cache", f"run `schedcp preprocess --dataset {cfg.dataset}` first")
     frames = FramesCache(d.frames)
+    if cfg.frame is None:  # what int(None) raised here before the check (the occlusion scene has its own source)
+        raise TypeError("dataset_frame_source: no --frame (occlusion_scene_source serves frame None)")
     if not 0 <= int(cfg.frame) < len(frames):
         raise SchedcpError(f"--frame {cfg.frame}: {d.frames} has frames 0..{len(frames) - 1}")
     features = FeaturesCache(d.features())
@@ -354,6 +356,7 @@ def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", pr
         else:
             policy = _make_policy(m, agents_dir, cfg.agent_seed, n, features_file=trained_on)
             res = rollout(env, policy, np.array([0]), record=True)
+            assert res.rates_all is not None and res.csi_rates_all is not None  # record=True fills them
             if rates_all is None:
                 rates_all, csi_all = res.rates_all[0], res.csi_rates_all[0]
             elif not np.allclose(rates_all, res.rates_all[0]):  # paired draws: a broken pairing must not pass

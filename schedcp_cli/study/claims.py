@@ -106,6 +106,7 @@ def claims_table(evaluations: dict[float, dict], level: float = LEVEL) -> dict[s
         row = _row_of(ev, c) if ev else None
         entry: dict[str, Any] = {**asdict(c), "measured": bool(row and row.get("p") is not None)}
         if entry["measured"]:
+            assert row is not None  # measured only with a row
             entry.update({k: row.get(k) for k in ("delta", "lo", "hi", "p", "kind", "seed_variance")})
             entry["kind_of_method"] = entry.pop("kind")
             entry["kind"] = c.kind

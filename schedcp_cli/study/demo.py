@@ -252,7 +252,8 @@ def _train_stage(cfg: DemoConfig, root: Path, d: DatasetDir, log: _StageLog, pro
     from .observations import ObservationConfig
 
     features = d.features()
-    checkpoints, pending, states = [], [], {}
+    checkpoints, states = [], {}
+    pending: list[tuple[str, Callable[..., float], tuple]] = []  # (name, job, its arguments)
     for reward in REWARD_KINDS:  # every reward kind's default agent
         for seed in range(cfg.seeds):
             tcfg = build_train_config(cfg.dataset, {"train": {
@@ -299,7 +300,7 @@ def _eval_stage(cfg: DemoConfig, root: Path, d: DatasetDir, log: _StageLog, prog
     from .evaluate import DEFAULT_METHODS, LEARNED, EvalConfig
     from .evaluate_names import eval_suffix
 
-    pending = []
+    pending: list[tuple[str, Callable[..., float], tuple]] = []  # (name, job, its arguments)
     for interval in [200.0, *cfg.intervals_ms]:
         suffix = eval_suffix(interval)
         bws = list(cfg.bandwidths_khz) if interval == 200 else list(cfg.interval_bandwidths_khz)

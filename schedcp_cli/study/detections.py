@@ -95,7 +95,8 @@ class BatchFrameMatcher(FrameMatcher):
         if row not in self._fires:
             cls = self._frame(row)[0]["cls"]
             s, h, w, a = cls.shape
-            self._fires[row] = (cls.reshape(s, h * w, a) >= self.logit_threshold).any(2)
+            # asarray: an array already (numpy's stubs also allow a scalar for any(axis))
+            self._fires[row] = np.asarray((cls.reshape(s, h * w, a) >= self.logit_threshold).any(2))
         return self._fires[row]
 
     def _firing_cells(self, row: int, sub: np.ndarray) -> np.ndarray:
@@ -106,7 +107,8 @@ class BatchFrameMatcher(FrameMatcher):
         fires = self._firing_cells(row, sub) if cells is None else cells
         return row, fires.astype(np.int32).tobytes() + sub[fires].astype(np.int16).tobytes()
 
-    def _fired_inputs(self, row: int, sub: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, ...]:
+    def _fired_inputs(self, row: int, sub: np.ndarray, cells: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The head outputs (cls, reg, dir, anchors) at the firing ``cells`` only, in ascending cell order."""
         tables = self._frame(row)[0]
         s, h, w, a = tables["cls"].shape
@@ -122,7 +124,9 @@ class BatchFrameMatcher(FrameMatcher):
         from ..perception.ap import match_frames_thresholds
         from ..perception.decode import decode_detections_batch
 
-        keys, todo, subs = [], {}, []
+        keys: list[tuple[int, bytes]] = []
+        todo: dict[tuple[int, bytes], int] = {}  # a memo miss: its index in subs
+        subs: list[tuple[int, np.ndarray, np.ndarray]] = []  # (row, per-cell subsets, firing cells)
         for fid, mask in zip(frame_ids, masks, strict=True):
             self.lookups += 1
             row = self.rows[int(fid)]

@@ -34,7 +34,7 @@ from ..errors import CacheError, SchedcpError
 from ..paths import DatasetDir
 from ..progress import NullProgress
 
-PAPER_TABLE_I = {
+PAPER_TABLE_I: dict[str, dict[float, float]] = {
     "true_to_false_pct": {2: 0.80, 3: 0.78, 4: 0.78, 5: 0.71},
     "violation_pct": {0.001: 6.9, 0.005: 1.9, 0.01: 1.3, 0.05: 0.5},
 }
@@ -85,7 +85,7 @@ class ChainCounts:
                 correct = (seq - zeta) * (lab - zeta) > 0
                 before = np.logical_or.accumulate(correct, axis=0)[:-1]  # true at some step <= k
                 broke = (~correct[1:] & before).any(0)
-                elig = before.any(0)
+                elig = np.asarray(before.any(0))  # an array (numpy's stubs also allow a scalar)
                 self.eligible[n] += int(elig.sum())
                 self.broken[n] += int(broke.sum())
                 self.eligible_obj[n] += int(elig[obj].sum())
@@ -244,6 +244,7 @@ def observation_statistics(cfg: ObservationConfig, cache_root: str | Path = "cac
         except CacheError:
             features = None
     if mode == "tables":
+        assert features is not None  # mode "tables" only with the features cache open
         rows = features.rows(SPLIT_CODES[cfg.split])
         if cfg.max_frames is not None:
             rows = rows[:cfg.max_frames]

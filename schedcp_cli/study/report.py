@@ -138,6 +138,15 @@ def _load(path: Path) -> dict[str, Any] | None:
     return value
 
 
+def _load_listed(path: Path) -> dict[str, Any]:
+    """:func:`_load` of a path a glob listed. Gone since (or not a file), it is the TypeError the section's first
+    read of None raised before this check, which :func:`_reading` reports as a record of an unexpected shape."""
+    rec = _load(path)
+    if rec is None:
+        raise TypeError(f"{path.name}: not a file")
+    return rec
+
+
 @contextlib.contextmanager
 def _reading(*paths: Path):
     """A section of the report built from ``paths``: a record of an unexpected shape (a key missing, a value of
@@ -228,7 +237,7 @@ def build_report(ddir: Path) -> Report:
         obs = sorted(res.glob("observations*.json"))
         if obs:
             for path in obs:
-                _observation_section(r, _load(path), fig / f"{path.stem}.png")
+                _observation_section(r, _load_listed(path), fig / f"{path.stem}.png")
         else:
             r.p("Not run yet: `schedcp observations`.")
 
@@ -238,7 +247,7 @@ def build_report(ddir: Path) -> Report:
         if sweeps:
             r.h(2, "Sweeps (`schedcp sweep`)")
             for path in sweeps:
-                _sweep_section(r, _load(path), fig / f"{path.stem}.png")
+                _sweep_section(r, _load_listed(path), fig / f"{path.stem}.png")
 
     # ---- case study
     with _reading(res / "case_study.json"):
@@ -294,8 +303,8 @@ def _convergence_section(r: Report, ddir: Path) -> None:
         if agents:
             rows = []
             for a in agents:
-                curves = [_load(c) for c in sorted(a.glob("seed_*/curve.json"))]
-                curves = [c for c in curves if c and c.get("val_return")]
+                loaded = [_load(c) for c in sorted(a.glob("seed_*/curve.json"))]
+                curves = [c for c in loaded if c and c.get("val_return")]
                 if not curves:
                     continue
                 finals = [c["val_return"][-1] for c in curves]
@@ -360,7 +369,8 @@ def _eval_section(r: Report, ev: dict, fig: Path, claims: dict | None = None) ->
         for prev, m in itertools.pairwise(ranked):
             text += (" = " if abs(ms[prev]["ap70"][b] - ms[m]["ap70"][b]) < 5e-4 else " > ") + NAMES.get(m, m)
         order_rows.append([f"{bw:g} kHz", text,
-                           "yes" if ranked == present else "no", NAMES.get(best, best or "-")])
+                           "yes" if ranked == present else "no",
+                           "-" if best is None else NAMES.get(best, best or "-")])
     r.table(["bandwidth", "our order by AP@0.7 (paper's methods)", "same as paper's", "best scheduler overall"],
             order_rows)
     r.p("Paper's order: " + " ≥ ".join(NAMES[m] for m in PAPER_ORDER) + " (Fig. 7, roughly).")
@@ -601,11 +611,11 @@ def _case_section(r: Report, cs: dict, fig: Path) -> None:
     if main:
         e = cs["methods"][main]
         rd = e["reading"]
-        holders = {}
+        holders: dict[str, int] = {}  # collaborator: hidden vehicles it sees
         for h in cs["hidden"]:
             for a in h["seen_by"]:
                 holders[a] = holders.get(a, 0) + 1
-        top = max(holders, key=holders.get) if holders else "-"
+        top = max(holders, key=holders.__getitem__) if holders else "-"
         base = [m for m in ("nearest", "round_robin", "max_rate") if m in cs["methods"]]
         best_base = max((cs["methods"][m]["hidden_recovered_count"] for m in base), default=None)
         phases = e.get("phases") or []

@@ -363,7 +363,7 @@ def compare_to_group(members: dict[str, Interval], level: float = LEVEL) -> dict
             "rule": "intersection-union lower bound, Bonferroni upper bound"}
 
 
-def probability_of_improvement(a: Sequence[float], b: Sequence[float]) -> float | None:
+def probability_of_improvement(a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray) -> float | None:
     """P(X > Y) over runs, X a seed's score of method a and Y one of method b, ties counted half: rliable's
     ``probability_of_improvement`` for one task (the Mann-Whitney U statistic over the K_a x K_b pairs). None with
     no runs."""
@@ -407,7 +407,7 @@ def _pools(method: Sequence[Matches], frames: int, name: str) -> list[PooledMatc
     return [PooledMatches.from_frame_matches(list(per_frame)) for per_frame in method]
 
 
-def compare_methods(a: Sequence[Matches], b: Sequence[Matches], scenes: Sequence[Any], *,
+def compare_methods(a: Sequence[Matches], b: Sequence[Matches], scenes: Sequence[Any] | np.ndarray, *,
                     trained: tuple[bool, bool] = (False, False), level: float = LEVEL,
                     replicates: int = BOOTSTRAP_REPLICATES, seed: int = 0) -> dict[str, Any]:
     """Paired comparison of two methods' AP on the same test frames and seeds, as ``schedcp eval`` makes it.
