@@ -92,7 +92,7 @@ def readable(p: Path) -> bool:
         elif p.suffix == ".png":
             return p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         return True
-    except Exception:  # noqa: BLE001
+    except Exception:
         return False
 
 
@@ -768,7 +768,7 @@ def main() -> None:
         t = time.perf_counter()
         try:
             fn(c)
-        except Exception as exc:  # noqa: BLE001 - a broken case is reported, the sweep goes on
+        except Exception as exc:  # a broken case is reported, the sweep goes on
             c.problems.append(f"the case itself failed: {type(exc).__name__}: {exc}")
         status = "ok" if not c.problems else "FAIL"
         print(f"{i:2d} {status:4s} {len(c.outcomes):2d} inv {time.perf_counter() - t:6.1f}s  {title}", flush=True)

@@ -74,7 +74,7 @@ def handle_errors(fn: F) -> F:
             console_err.print("[yellow]interrupted[/]: nothing half-written was kept")
             raise typer.Exit(code=130) from None
 
-    return wrapper  # type: ignore[return-value]
+    return wrapper  # type: ignore[return-value]  # functools.wraps: the wrapper stands in for fn, as F
 
 
 def is_tty() -> bool:

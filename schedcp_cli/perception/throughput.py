@@ -90,7 +90,8 @@ def _detector(cfg: PretrainConfig, frames: FramesCache, samples: list[FrameSampl
     dcfg = dataclasses.replace(cfg.detector, anchor_size=size, anchor_z=z, precision=precision)
     torch.manual_seed(seed)
     bundle = build_detector(dcfg, frames.bev_range_m, _z_range(frames))
-    bundle.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # torch's stubs omit memory_format
+    # Module.to takes memory_format at run time; torch's stubs do not list it
+    bundle.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     return bundle
 
 

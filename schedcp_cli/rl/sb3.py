@@ -50,7 +50,7 @@ try:
     from gymnasium import spaces
     from stable_baselines3.common.vec_env import VecEnv
 except ImportError:  # pragma: no cover - the sb3 extra is missing; SB3Scheduler still works
-    VecEnv = object  # type: ignore[misc,assignment]
+    VecEnv = object  # type: ignore[misc,assignment]  # a stand-in base class
 
 
 PER_EPISODE_METHODS = ("action_masks",)  # env_method answers these per index, one episode each

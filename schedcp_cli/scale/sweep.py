@@ -402,7 +402,8 @@ def _run_with_ray(cfg: SweepConfig, root: Path, pending: list[Trial]) -> None:
             run_config=tune.RunConfig(name=f"run-{int(time.time())}", storage_path=str(storage), verbose=0),
         )
         results = tuner.fit()
-        errors = [r.error for r in results if r.error is not None]  # type: ignore[attr-defined]  # iterated by __getitem__
+        # a ResultGrid iterates by __getitem__, which mypy does not follow
+        errors = [r.error for r in results if r.error is not None]  # type: ignore[attr-defined]
         if errors:
             first = str(errors[0]).strip().splitlines()
             raise SchedcpError(f"{len(errors)} of {len(pending)} sweep trial(s) failed; first: "

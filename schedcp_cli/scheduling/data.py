@@ -139,12 +139,12 @@ def check_features_match(features: Any, frames: FramesCache, detector: Path) -> 
                          hint="rerun `schedcp pretrain` to rebuild the features")
 
 
-def inputs_fingerprint(d: DatasetDir) -> dict[str, tuple[int, int, int] | None]:
+def inputs_fingerprint(d: DatasetDir) -> dict[str, tuple[int, int, int] | str | None]:
     """What identifies the frames cache, the current features cache and the detector on disk now (inode, size,
     modification time; None where absent): a stage takes it when it starts and compares before it writes
     (:func:`check_inputs_unchanged`), so that a ``preprocess --force`` or ``pretrain`` meanwhile is never mixed
     into its results."""
-    out: dict[str, tuple[int, int, int] | None] = {}
+    out: dict[str, tuple[int, int, int] | str | None] = {}  # (inode, size, mtime) per input, and its file name
     try:
         features = d.features()
     except CacheError:
@@ -155,7 +155,7 @@ def inputs_fingerprint(d: DatasetDir) -> dict[str, tuple[int, int, int] | None]:
         except OSError:
             st = None
         out[key] = None if st is None else (st.st_ino, st.st_size, st.st_mtime_ns)
-        out[f"{key}_name"] = None if path is None else path.name  # type: ignore[assignment]
+        out[f"{key}_name"] = None if path is None else path.name
     return out
 
 
@@ -251,10 +251,11 @@ def vehicle_box_tables(features, rows: np.ndarray) -> tuple[np.ndarray, np.ndarr
         score = np.asarray(t["cls"], np.float32).reshape(s, -1)[:, pos]  # (S, P) logits
         cell = pos // a
         best = np.full((s, c), -np.inf, np.float32)
-        np.maximum.at(best, (slice(None), cell), score)  # type: ignore[arg-type]  # numpy's stubs: no tuple index
+        # ufunc.at takes a tuple index; numpy's stubs do not list one (the two ignores below)
+        np.maximum.at(best, (slice(None), cell), score)  # type: ignore[arg-type]
         is_best = score >= best[:, cell]
         q = np.zeros((s, c), np.float32)
-        np.maximum.at(q, (slice(None), cell), np.where(is_best, iou, 0.0).astype(np.float32))  # type: ignore[arg-type]  # as above
+        np.maximum.at(q, (slice(None), cell), np.where(is_best, iou, 0.0).astype(np.float32))  # type: ignore[arg-type]
         out[i] = q
         vehicle[i, cell[::-1]] = veh[::-1]  # a cell with anchors of two vehicles keeps its first anchor's
     return vehicle, out
