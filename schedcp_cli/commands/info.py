@@ -16,7 +16,7 @@ from ._common import CacheOption, console, handle_errors
 
 def describe_cache(root: Path) -> list[dict]:
     """One record per dataset folder under ``root``: its artifacts and what they hold."""
-    out = []
+    out: list[dict] = []
     if not root.is_dir():
         return out
     for ddir in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
@@ -49,7 +49,7 @@ def describe_cache(root: Path) -> list[dict]:
     return out
 
 
-def _size(n: int) -> str:
+def _size(n: float) -> str:
     for unit in ("B", "KiB", "MiB", "GiB"):
         if n < 1024 or unit == "GiB":
             return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"

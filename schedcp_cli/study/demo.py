@@ -243,7 +243,8 @@ def _train_stage(cfg: DemoConfig, root: Path, d: DatasetDir, log: _StageLog, pro
     from ..rl.train_config import DEFAULT_EPISODES, build_train_config
 
     features = d.features()
-    checkpoints, pending, states = [], [], {}
+    checkpoints, states = [], {}
+    pending: list[tuple[str, Callable[..., float], tuple]] = []  # (name, job, its arguments)
     for reward in REWARD_KINDS:  # every reward kind's default agent
         for seed in range(cfg.seeds):
             tcfg = build_train_config(cfg.dataset, {"train": {
@@ -290,7 +291,7 @@ def _eval_stage(cfg: DemoConfig, root: Path, d: DatasetDir, log: _StageLog, prog
     from .evaluate import EvalConfig
     from .evaluate_names import DEFAULT_METHODS, LEARNED, eval_suffix
 
-    pending = []
+    pending: list[tuple[str, Callable[..., float], tuple]] = []  # (name, job, its arguments)
     for interval in [200.0, *cfg.intervals_ms]:
         suffix = eval_suffix(interval)
         bws = list(cfg.bandwidths_khz) if interval == 200 else list(cfg.interval_bandwidths_khz)
