@@ -70,8 +70,8 @@ class Backbone(nn.Module):
 
     def __init__(self, cfg: DetectorConfig):
         super().__init__()
-        # an in-place ReLU on a bfloat16 channels-last tensor takes a slow path in torch 2.x on the CPU (about 5x
-        # the out-of-place one); the values are the same either way
+        # an in-place ReLU on a bfloat16 channels-last tensor takes a slow path in torch 2.x on the CPU (several
+        # times the out-of-place one's time); the values are the same either way
         ip = cfg.precision != "bfloat16"
 
         def _conv(ci: int, co: int, k: int = 3, s: int = 1) -> nn.Sequential:

@@ -234,7 +234,7 @@ def epsilon_at(episode: int, cfg: DDQNConfig) -> float:
 
 
 def _adam(params, lr: float) -> torch.optim.Optimizer:
-    """Adam with the fused kernel where this torch build has it (about 20% faster updates on CPU), else foreach."""
+    """Adam with torch's fused kernel where this torch build has it (faster updates on CPU), else foreach."""
     params = list(params)
     try:
         return torch.optim.Adam(params, lr=lr, fused=True)

@@ -27,7 +27,7 @@ from ..config import check_number, load_toml, set_field, validate_name
 from ..errors import SchedcpError
 from ..io import atomic_path, write_json
 from ..paths import DatasetDir
-from ..scheduling.rewards import REWARDS, RewardConfig
+from ..scheduling.rewards import RewardConfig, check_reward_kind
 from .sweep import ray_session, require_ray
 
 DEFAULT_SPACE: dict[str, dict[str, list]] = {
@@ -89,8 +89,7 @@ def load_tune_toml(path: Path) -> TuneConfig:
 def validate(cfg: TuneConfig, where: str = "tune") -> None:
     if cfg.scheduler not in ("asha", "random"):
         raise SchedcpError(f"{where}: scheduler '{cfg.scheduler}'", hint="asha or random")
-    if cfg.reward not in REWARDS:
-        raise SchedcpError(f"{where}: reward '{cfg.reward}'", hint=" or ".join(REWARDS))
+    check_reward_kind(cfg.reward, f"{where}: reward")
     if cfg.num_samples < 1 or cfg.episodes < 100:
         raise SchedcpError(f"{where}: num_samples must be >= 1 and episodes >= 100")
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", str(cfg.name)):
