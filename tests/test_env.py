@@ -609,14 +609,14 @@ def test_reward_equations_on_numbers_worked_by_hand():
 def test_reward_kinds_table_is_what_every_stage_reads():
     """One table of reward kinds: the default agents and episodes, the methods evaluation knows as learned, the
     demo's agents and the train options' weights all come from REWARD_KINDS (a new kind is one entry there)."""
-    from schedcp_cli.rl.train_config import DEFAULT_EPISODES, DEFAULT_NAMES
-    from schedcp_cli.scheduling.rewards import REWARD_KINDS, RewardConfig, reward_kind_of_agent
-    from schedcp_cli.study.evaluate import LEARNED
+    from schedcp_cli.rl.train_config import build_train_config
+    from schedcp_cli.scheduling.rewards import REWARD_KINDS, RewardConfig, default_agents, reward_kind_of_agent
 
-    assert DEFAULT_NAMES == {"label-free": "schedcp", "label": "schedcp_wl"}  # the paper's agents, Table III
-    assert DEFAULT_EPISODES == {"label-free": 30_000, "label": 20_000}
-    assert LEARNED == ("schedcp", "schedcp_wl")
-    assert [reward_kind_of_agent(a) for a in LEARNED] == ["label-free", "label"]
+    for reward, agent, episodes in (("label-free", "schedcp", 30_000), ("label", "schedcp_wl", 20_000)):  # Table III
+        cfg = build_train_config("synthetic-tiny", {"train": {"reward": reward}})
+        assert (cfg.agent_name, cfg.train.episodes) == (agent, episodes)
+    assert default_agents() == ("schedcp", "schedcp_wl")
+    assert [reward_kind_of_agent(a) for a in default_agents()] == ["label-free", "label"]
     assert reward_kind_of_agent("my_agent") is None
     fields = set(RewardConfig.__dataclass_fields__)
     for kind in REWARD_KINDS.values():

@@ -20,8 +20,6 @@ from ..scheduling.policies import validate_method_name
 from ..scheduling.rewards import REWARD_KINDS, RewardConfig, check_reward_kind
 from .ddqn import DDQNConfig, TrainConfig, validate_train_config
 
-DEFAULT_NAMES = {name: kind.default_agent for name, kind in REWARD_KINDS.items()}
-DEFAULT_EPISODES = {name: kind.default_episodes for name, kind in REWARD_KINDS.items()}  # Table III
 # the run's fields a "train" section sets on the environment (every other key of it is a TrainConfig field)
 RUN_KEYS = ("reward", "bandwidth_khz", "interval_ms", "seed", "time_feature", "lookahead_feature", "progress_feature",
             "bandwidth_feature", "bandwidth_mix_khz")
@@ -51,7 +49,7 @@ class TrainStageConfig:
 
     @property
     def agent_name(self) -> str:
-        return self.name if self.name is not None else DEFAULT_NAMES[self.env.reward]
+        return self.name if self.name is not None else REWARD_KINDS[self.env.reward].default_agent
 
 
 def build_train_config(dataset: str, sections: dict[str, dict[str, Any]] | None = None, *, name: str | None = None,
@@ -85,7 +83,7 @@ def build_train_config(dataset: str, sections: dict[str, dict[str, Any]] | None 
         env.bandwidth_mix_khz = tuple(env.bandwidth_mix_khz)
     train.ddqn = from_dict(DDQNConfig, dq, where=where.format(section="ddqn"))
     if "episodes" not in tr:
-        train.episodes = DEFAULT_EPISODES[env.reward]
+        train.episodes = REWARD_KINDS[env.reward].default_episodes  # Table III
     return TrainStageConfig(dataset=dataset, name=name, env=env, train=train)
 
 

@@ -122,6 +122,26 @@ REWARDS: dict[str, Callable[[RewardConfig, SlotOutcome], np.ndarray]] = {
     name: kind.reward for name, kind in REWARD_KINDS.items()}  # kind -> equation
 
 
+def register_reward_kind(kind: RewardKind) -> None:
+    """Add ``kind`` to :data:`REWARD_KINDS` (and :data:`REWARDS`), where every stage reads it: ``schedcp train
+    --reward <name>``, its default agent and episodes, evaluation's learned methods, the demo. A kind of the package
+    is a row of the table above; this is for a kind defined elsewhere (a test, a user's script). Its weights must be
+    :class:`RewardConfig` fields, its rate weight among them; its name and default agent new."""
+    fields = {f for f in RewardConfig.__dataclass_fields__}
+    if kind.name in REWARD_KINDS or any(k.default_agent == kind.default_agent for k in REWARD_KINDS.values()):
+        raise SchedcpError(f"reward kind '{kind.name}' (agent '{kind.default_agent}'): the name or agent is taken")
+    if kind.rate_weight not in kind.weights or not set(kind.weights) <= fields:
+        raise SchedcpError(f"reward kind '{kind.name}': weights {kind.weights} must be RewardConfig fields and hold "
+                           f"its rate weight '{kind.rate_weight}'")
+    REWARD_KINDS[kind.name] = kind
+    REWARDS[kind.name] = kind.reward
+
+
+def default_agents() -> tuple[str, ...]:
+    """The default agent of every reward kind, in the table's order (the methods evaluation knows as learned)."""
+    return tuple(k.default_agent for k in REWARD_KINDS.values())
+
+
 def reward_kind_of_agent(agent_name: str) -> str | None:
     """The reward kind whose default agent is ``agent_name`` (None: a name of the user's)."""
     return next((k.name for k in REWARD_KINDS.values() if k.default_agent == agent_name), None)

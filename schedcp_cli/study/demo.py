@@ -240,16 +240,17 @@ def _train_stage(cfg: DemoConfig, root: Path, d: DatasetDir, log: _StageLog, pro
     """Train both agents, K seeds each (the longest first), and Table I beside them (it needs only the features),
     ``workers`` at a time; returns what the evaluations depend on (the features and every agent's checkpoint)."""
     from ..rl.agents import agent_status
-    from ..rl.train_config import DEFAULT_EPISODES, build_train_config
+    from ..rl.train_config import build_train_config
 
     features = d.features()
     checkpoints, states = [], {}
     pending: list[tuple[str, Callable[..., float], tuple]] = []  # (name, job, its arguments)
     for reward in REWARD_KINDS:  # every reward kind's default agent
+        episodes = cfg.episodes[reward] if cfg.episodes else REWARD_KINDS[reward].default_episodes
         for seed in range(cfg.seeds):
             tcfg = build_train_config(cfg.dataset, {"train": {
                 "reward": reward, "bandwidth_khz": cfg.train_bandwidth_khz, "seed": seed,
-                "episodes": (cfg.episodes or DEFAULT_EPISODES)[reward], "torch_threads": cfg.threads}},
+                "episodes": episodes, "torch_threads": cfg.threads}},
                 where="demo [{section}]")
             name = f"train {tcfg.agent_name} seed {seed}"
             states[name] = (agent_status(tcfg, root), tcfg)
@@ -287,9 +288,10 @@ def _eval_stage(cfg: DemoConfig, root: Path, d: DatasetDir, log: _StageLog, prog
                 inputs: list[Path]) -> None:
     """The evaluation over the regime grid, at the short sensor intervals, and the case study (``workers`` at a
     time, the 200 ms grid first); each skipped while its results are newer than ``inputs``."""
+    from ..scheduling.rewards import default_agents
     from .case_study import CaseStudyConfig
     from .evaluate import EvalConfig
-    from .evaluate_names import DEFAULT_METHODS, LEARNED, eval_suffix
+    from .evaluate_names import DEFAULT_METHODS, eval_suffix
 
     pending: list[tuple[str, Callable[..., float], tuple]] = []  # (name, job, its arguments)
     for interval in [200.0, *cfg.intervals_ms]:
@@ -300,7 +302,7 @@ def _eval_stage(cfg: DemoConfig, root: Path, d: DatasetDir, log: _StageLog, prog
         if _newer(out, inputs):
             s = json.loads(out.read_text())
             cached = (s.get("seeds") == cfg.seeds and s.get("bandwidths_khz") == bws
-                      and {*DEFAULT_METHODS, *LEARNED} <= set(s.get("methods", {})))
+                      and {*DEFAULT_METHODS, *default_agents()} <= set(s.get("methods", {})))
         if not cached:
             ecfg = EvalConfig(dataset=cfg.dataset, bandwidths_khz=bws, interval_ms=interval, seeds=cfg.seeds,
                               workers=1)  # the evaluations themselves run side by side

@@ -34,7 +34,7 @@ from ..scheduling.policies import (
     split_alias,
     validate_method_name,
 )
-from ..scheduling.rewards import reward_kind_of_agent
+from ..scheduling.rewards import default_agents, reward_kind_of_agent
 from ..scheduling.rollout import RolloutResult, bound_result, cells_delivered, rollout
 from .comparisons import paired_comparisons, reference_exceeded
 from .detections import BatchFrameMatcher
@@ -42,7 +42,6 @@ from .eval_outputs import eval_summary, write_eval_outputs
 from .evaluate_names import (
     AP_METRICS,
     DEFAULT_METHODS,
-    LEARNED,
     METRICS,
     ORACLE,
     REFERENCES,
@@ -78,7 +77,8 @@ def to_plain(cfg: Any) -> dict[str, Any]:
 
 def resolve_methods(requested: list[str] | None, agents_dir: Path) -> list[str]:
     """The methods to run; learned agents need their checkpoint (one-line error naming the command otherwise)."""
-    trained = [m for m in LEARNED if (agents_dir / m).is_dir()]
+    learned = default_agents()  # the default agent of every reward kind
+    trained = [m for m in learned if (agents_dir / m).is_dir()]
     if requested is None:
         return [*DEFAULT_METHODS, *trained]
     out = []
@@ -90,10 +90,10 @@ def resolve_methods(requested: list[str] | None, agents_dir: Path) -> list[str]:
             validate_method_name(alias, "--methods")  # an alias may not shadow a built-in method
         elif ":" not in m:
             validate_name(m, "--methods")
-        if m in LEARNED and m not in trained:
+        if m in learned and m not in trained:
             raise SchedcpError(f"--methods {m}: no trained agent in {agents_dir / m}",
                                hint=f"run `schedcp train --reward {reward_kind_of_agent(m)}` first")
-        if m not in BUILTIN and m not in REFERENCES and m not in LEARNED and ":" not in m and split_alias(m)[0] is None:
+        if m not in BUILTIN and m not in REFERENCES and m not in learned and ":" not in m and split_alias(m)[0] is None:
             if names_agent(m, agents_dir):
                 out.append(m)
                 continue

@@ -8,13 +8,11 @@ from pathlib import Path
 import numpy as np
 
 from ..scheduling.policies import BOUNDS, BUILTIN, PAPER_BASELINES
-from ..scheduling.rewards import REWARD_KINDS
 
 DEFAULT_METHODS = ("nearest", "round_robin", "max_rate", "random", "proportional_fair", "greedy",
                    "no_collab", "full_collab", "oracle")
 ORACLE = "oracle"  # the label-aware reference schedule (scheduling/oracle.py): not a deployable scheduler
 REFERENCES = (*BOUNDS, ORACLE)  # evaluated beside the schedulers, never one of them
-LEARNED = tuple(k.default_agent for k in REWARD_KINDS.values())  # the default agent of every reward kind
 METRICS = ("ap50", "ap70", "rate_mbps", "loss_det", "loss_cls", "utility", "objects_detected", "cells_delivered")
 AP_METRICS = {"ap50": 0.5, "ap70": 0.7}
 HEURISTICS = tuple(BUILTIN)  # every built-in scheduler (the paper's baselines and ours)
