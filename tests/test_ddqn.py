@@ -188,17 +188,18 @@ class _Bandit:
 
     def __init__(self):
         self.n, self.obs_dim, self.slots = 2, 3, 5
+        self.num_actions = self.n
         self.data = type("D", (), {"num_frames": 4})()
 
     def reset(self, frames, episodes=None, stream=0):
         self.e, self.t = len(frames), 0
         self.rng = np.random.default_rng(len(frames))
-        return self.rng.normal(size=(self.e, 3)).astype(np.float32), {"present": np.ones((self.e, 2), bool)}
+        return self.rng.normal(size=(self.e, 3)).astype(np.float32), {"action_mask": np.ones((self.e, 2), bool)}
 
     def step(self, a):
         self.t += 1
         obs = self.rng.normal(size=(self.e, 3)).astype(np.float32)
-        return obs, (np.asarray(a) == 1).astype(np.float32), self.t >= self.slots, {"present": np.ones((self.e, 2), bool)}
+        return obs, (np.asarray(a) == 1).astype(np.float32), self.t >= self.slots, {"action_mask": np.ones((self.e, 2), bool)}
 
 
 def test_agent_learns_the_better_link():
@@ -302,4 +303,4 @@ def test_fields_signed_since_a_later_version_leave_older_signatures_alone():
     assert drop_unsigned_defaults(dataclasses.asdict(Section(new=(2.0,))), Section) == {"old": 1, "new": (2.0,)}
     assert drop_unsigned_defaults({"old": 1, "new": [], "newer": "x"}, Section) == {"old": 1, "newer": "x"}
     assert signature_version(Section) == 5 and signature_version(DDQNConfig) == 3
-    assert signature_version(*(cls for _, cls in SIGNED_SECTIONS)) == 3
+    assert signature_version(*(cls for _, cls in SIGNED_SECTIONS)) == 4  # EnvConfig.subchannels

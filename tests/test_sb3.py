@@ -176,7 +176,7 @@ def test_one_q_network_plugin_for_any_library(tmp_path):
     hand.reset(env)
     present = info["present"].copy()
     present[0, 2] = False
-    acts = hand.act(obs, {**info, "present": present})
+    acts = hand.act(obs, {**info, "present": present, "action_mask": present})
     assert acts[0] != 2 and all(a == 2 for a in acts[1:] if present[1:, 2].all())
     with pytest.raises(SchedcpError, match="Conv1d is not a Linear or ReLU layer"):
         q_network_layers(torch.nn.Sequential(torch.nn.Conv1d(1, 1, 1)))
@@ -195,5 +195,5 @@ def test_one_q_network_plugin_for_any_library(tmp_path):
     obs_t, info_t = timed.reset(np.arange(4))
     generic.reset(timed)
     np.testing.assert_array_equal(generic.act(obs_t, info_t), model.predict(obs, deterministic=True)[0])
-    with pytest.raises(SchedcpError, match="the environment has 8 observations and 2 collaborators"):
+    with pytest.raises(SchedcpError, match="the environment has 8 observations and 2 actions"):
         generic.reset(SchedulingEnv(random_scheduling_data(frames=2, n=2), cfg))

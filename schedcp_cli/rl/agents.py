@@ -38,6 +38,7 @@ from ..progress import NullProgress
 from ..scale.workers import exit_with_parent
 from ..scheduling.env import SchedulingEnv, state_options_of
 from ..scheduling.policies import masked_argmax
+from ..scheduling.subchannels import num_assignments
 from .ddqn import DDQNAgent, DDQNConfig, ReplayMemory, TrainingInterrupted, TrainState, train_ddqn
 from .train_config import TrainStageConfig, config_signature, stored_config, validate_train_stage
 from .validation import at_bandwidths, validation_data
@@ -139,11 +140,11 @@ def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, pr
 
     agent = state = None
     if resume_payload is not None:
-        agent = DDQNAgent(env.obs_dim, env.n, cfg.train.ddqn, seed=cfg.seed)
+        agent = DDQNAgent(env.obs_dim, env.num_actions, cfg.train.ddqn, seed=cfg.seed)
         state = _restore(resume_payload, agent, env.obs_dim, cfg.train.ddqn, out / AGENT_RESUME)
 
     def save(agent: DDQNAgent, st: TrainState) -> None:
-        save_agent(out, cfg, sig_hash, fpath.name, env.obs_dim, env.n, agent, st, val_split, len(val_frames))
+        save_agent(out, cfg, sig_hash, fpath.name, env.obs_dim, env.num_actions, agent, st, val_split, len(val_frames))
 
     task = progress.add(f"training {cfg.agent_name} (seed {cfg.seed})", cfg.train.episodes)
     if state is not None:
@@ -369,21 +370,32 @@ def _stop_on_signals() -> Iterator[Callable[[], str | None]]:
 
 
 class DDQNPolicy:
-    """A trained agent as a scheduler: argmax_a Q(s, a) over the present collaborators."""
+    """A trained agent as a scheduler: argmax_a Q(s, a) over the open actions (the present collaborators; with K > 1
+    subchannels, the assignments to present collaborators)."""
 
-    def __init__(self, agent: DDQNAgent, name: str, **state_options: bool):
+    def __init__(self, agent: DDQNAgent, name: str, subchannels: int = 1, **state_options: bool):
         self.agent = agent
         self.name = name
+        self.subchannels = int(subchannels)  # the K it was trained at: its actions are that K's assignments
         self.state_options = state_options_of(state_options)  # the state it was trained on (env.STATE_OPTIONS)
 
     def reset(self, env: Any) -> None:
+        if getattr(env, "subchannels", 1) != self.subchannels:
+            raise SchedcpError(f"agent '{self.name}' was trained with {self.subchannels} subchannel(s) per slot, the "
+                               f"environment has {env.subchannels}",
+                               hint=f"evaluate it with --subchannels {self.subchannels}, or train one at that K")
         self.env = env
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
         if state_options_of(self.env.cfg) != self.state_options:
             # the environment serves several methods: build this agent's own state from it
             obs = self.env.observation(**self.state_options)
-        return masked_argmax(self.agent.q_values(obs), info["present"])
+        return masked_argmax(self.agent.q_values(obs), info["action_mask"])
+
+
+def agent_subchannels(stored_config: dict[str, Any]) -> int:
+    """The subchannels per slot an agent was trained with, from its stored config (absent: 1, the paper's)."""
+    return int(stored_config.get("env", stored_config).get("subchannels", 1))
 
 
 AGENT_WEIGHTS = ("best", "final")  # which weights of a trained agent schedule: best validation return, or the last
@@ -409,8 +421,13 @@ def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | No
     if features_file is not None:
         check_trained_on(payload, d / AGENT_CHECKPOINT, features_file, name_dir.name)
     cfg = payload["config"]
-    if num_collaborators is not None and payload["num_actions"] != num_collaborators:
-        raise CacheError(f"{d}: agent trained for {payload['num_actions']} collaborators, data has "
+    k = agent_subchannels(cfg)
+    n = collaborators_of(payload["num_actions"], k)
+    if n is None:
+        raise CacheError(f"{d / AGENT_CHECKPOINT}: {payload['num_actions']} actions fit no number of collaborators at "
+                         f"{k} subchannels", hint="delete it and rerun `schedcp train`")
+    if num_collaborators is not None and n != num_collaborators:
+        raise CacheError(f"{d}: agent trained for {n} collaborators, data has "
                          f"{num_collaborators}", hint="retrain with `schedcp train`")
     if weights not in AGENT_WEIGHTS:
         raise SchedcpError(f"--agent-weights '{weights}': expected {' or '.join(AGENT_WEIGHTS)}")
@@ -433,13 +450,23 @@ def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | No
     options = state_options_of(cfg.get("env", cfg))
     from ..scheduling.env import state_dim
 
-    want = state_dim(payload["num_actions"], **options)
+    want = state_dim(n, **options)
     if want != payload["obs_dim"]:
         on = ", ".join(f"{k}={v}" for k, v in options.items())
         raise CacheError(f"{d / 'checkpoint.pt'}: its network reads {payload['obs_dim']} observations, but its config "
                          f"({on}) gives {want}",
                          hint="the checkpoint does not match its config: delete it and rerun `schedcp train`")
-    return DDQNPolicy(agent, name_dir.name, **options)
+    return DDQNPolicy(agent, name_dir.name, subchannels=k, **options)
+
+
+def collaborators_of(num_actions: int, subchannels: int) -> int | None:
+    """N from a Q-network's A = C(N + K - 1, K) outputs at K subchannels (None when no N gives A)."""
+    if subchannels == 1:
+        return int(num_actions)
+    for n in range(1, int(num_actions) + 1):
+        if num_assignments(n, subchannels) == num_actions:
+            return n
+    return None
 
 
 def agent_status(cfg: TrainStageConfig, cache_root: str | Path = "cache") -> str:

@@ -440,7 +440,7 @@ def greedy_return(agent: DDQNAgent, env: Any, frames: np.ndarray) -> float:
     total = np.zeros(len(frames))
     done = False
     while not done:
-        obs, r, done, info = env.step(agent.greedy_actions(obs, info["present"]))
+        obs, r, done, info = env.step(agent.greedy_actions(obs, info["action_mask"]))
         total += r
     return float(total.mean())
 
@@ -490,7 +490,7 @@ def roll_out_block(env: Any, agent: DDQNAgent, batch: Any, eps: np.ndarray, rng:
     done = False
     trajectory: list[tuple[np.ndarray, ...]] = []
     while not done:
-        a = agent.act(obs, eps, rng, info["present"])
+        a = agent.act(obs, eps, rng, info["action_mask"])
         obs2, r, done, info = env.step(a)
         if dq.n_step == 1:
             memory.add(obs, a, r, obs2, np.full(e, float(done), np.float32))
@@ -533,7 +533,7 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
     n_frames = env.data.num_frames
     if n_frames == 0:
         raise SchedcpError("the training split has no frames", hint="run `schedcp preprocess` with more scenes")
-    agent = agent or DDQNAgent(env.obs_dim, env.n, dq, seed=seed)
+    agent = agent or DDQNAgent(env.obs_dim, env.num_actions, dq, seed=seed)
     update: Callable[[tuple[np.ndarray, ...]], float]
     if dq.fused and not dq.dueling:  # the fused kernel is the plain MLP's; a dueling head runs autograd
         update = FusedUpdate(agent)

@@ -127,10 +127,10 @@ class LinearQScheduler:
 
     def reset(self, env: Any) -> None:
         want = state_dim(env.n, self.time_feature, self.lookahead_feature)
-        if (self.obs_dim, self.num_actions) != (want, env.n):
+        if (self.obs_dim, self.num_actions) != (want, env.num_actions):
             raise SchedcpError(
                 f"{self.model_path}: the model maps {self.obs_dim} observations to {self.num_actions} actions, the "
-                f"environment has {want} observations and {env.n} collaborators",
+                f"environment has {want} observations and {env.num_actions} actions",
                 hint="set time_feature / lookahead_feature as in training (--method-option NAME.time_feature=true)")
         self.env = env
 
@@ -153,7 +153,7 @@ class LinearQScheduler:
         cfg = self.env.cfg
         if (cfg.time_feature, cfg.lookahead_feature) != (self.time_feature, self.lookahead_feature):
             obs = self.env.observation(self.time_feature, self.lookahead_feature)
-        return masked_argmax(self.q_values(obs), info["present"])
+        return masked_argmax(self.q_values(obs), info["action_mask"])
 
 
 class QNetworkScheduler(LinearQScheduler):

@@ -69,7 +69,7 @@ class SchedulingVecEnv(VecEnv):
             raise SchedcpError("SchedulingVecEnv: the data holds no frames")
         self.core = SchedulingEnv(data, config)
         obs_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (self.core.obs_dim,), np.float32)
-        super().__init__(int(num_envs), obs_space, spaces.Discrete(self.core.n))
+        super().__init__(int(num_envs), obs_space, spaces.Discrete(self.core.num_actions))
         self.source = EpisodeSource.seeded(data.num_frames, seed)
         self._actions: np.ndarray | None = None
 
@@ -85,8 +85,8 @@ class SchedulingVecEnv(VecEnv):
 
     def step_async(self, actions: np.ndarray) -> None:
         a = np.asarray(actions, dtype=np.int64).reshape(-1)
-        if a.shape != (self.num_envs,) or (a < 0).any() or (a >= self.core.n).any():
-            raise ValueError(f"expected {self.num_envs} actions in [0, {self.core.n}), got {actions!r}")
+        if a.shape != (self.num_envs,) or (a < 0).any() or (a >= self.core.num_actions).any():
+            raise ValueError(f"expected {self.num_envs} actions in [0, {self.core.num_actions}), got {actions!r}")
         self._actions = a
 
     def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
@@ -130,7 +130,7 @@ class SchedulingVecEnv(VecEnv):
         return indices
 
     def _infos(self, frames: np.ndarray) -> list[dict[str, Any]]:
-        present = self.core.data.present[np.asarray(frames)]
+        present = self.core.action_mask(frames)
         return [{"frame": int(f), "action_mask": present[i].copy()} for i, f in enumerate(frames)]
 
     def _start(self) -> np.ndarray:
@@ -147,9 +147,9 @@ class SchedulingVecEnv(VecEnv):
         return obs
 
     def action_masks(self) -> np.ndarray:
-        """(num_envs, N) bool: the collaborators present in each episode's frame (sb3-contrib's maskable
+        """(num_envs, A) bool: the actions open in each episode's frame (K = 1: the collaborators present; sb3-contrib's maskable
         algorithms call this through ``env_method``)."""
-        return self.core.data.present[self.core.frames].copy()
+        return self.core.action_mask()
 
 
 QRDQN_QUANTILES = 25  # fewer than sb3-contrib's default of 200, which trains several times slower (`bench rl --algo qrdqn`)

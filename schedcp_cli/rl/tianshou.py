@@ -33,7 +33,7 @@ class SchedulingTianshouEnv:
         self.core = SchedulingEnv(data, config)
         self.env_num = int(num_envs)
         self.source = EpisodeSource.seeded(data.num_frames, seed)
-        self.action_space = [spaces.Discrete(self.core.n) for _ in range(self.env_num)]
+        self.action_space = [spaces.Discrete(self.core.num_actions) for _ in range(self.env_num)]
         self.observation_space = [spaces.Box(-OBS_BOUND, OBS_BOUND, (self.core.obs_dim,), np.float32)
                                   for _ in range(self.env_num)]
         self.waiting_id: list[int] = []
@@ -51,7 +51,7 @@ class SchedulingTianshouEnv:
                                "episodes of the batched environment start and end together")
 
     def _infos(self, frames: np.ndarray) -> np.ndarray:
-        present = self.core.data.present[np.asarray(frames)]
+        present = self.core.action_mask(frames)
         return np.array([{"env_id": i, "frame": int(f), "action_mask": present[i].copy()}
                          for i, f in enumerate(frames)], dtype=object)
 
@@ -66,8 +66,8 @@ class SchedulingTianshouEnv:
     def step(self, action: Any, id: Any = None) -> tuple[np.ndarray, ...]:
         self._all(id, "step")
         a = np.asarray(action, dtype=np.int64).reshape(-1)
-        if a.shape != (self.env_num,) or (a < 0).any() or (a >= self.core.n).any():
-            raise SchedcpError(f"SchedulingTianshouEnv.step: expected {self.env_num} actions in [0, {self.core.n})")
+        if a.shape != (self.env_num,) or (a < 0).any() or (a >= self.core.num_actions).any():
+            raise SchedcpError(f"SchedulingTianshouEnv.step: expected {self.env_num} actions in [0, {self.core.num_actions})")
         obs, reward, done, _ = self.core.step(a)
         term = np.full(self.env_num, bool(done))
         return obs, reward.astype(np.float64), term, np.zeros(self.env_num, bool), self._infos(self.core.frames)
@@ -78,8 +78,8 @@ class SchedulingTianshouEnv:
         return [seed] * self.env_num
 
     def action_masks(self) -> np.ndarray:
-        """(num_envs, N) bool: the collaborators present in each episode's frame."""
-        return self.core.data.present[self.core.frames].copy()
+        """(num_envs, A) bool: the actions open in each episode's frame (K = 1: the collaborators present)."""
+        return self.core.action_mask()
 
     def render(self, **kwargs: Any) -> list[Any]:
         raise SchedcpError("SchedulingTianshouEnv has no rendering")

@@ -56,7 +56,7 @@ def greedy_return_of(q_values: Callable[[np.ndarray], np.ndarray], env: Any, fra
     total = np.zeros(len(frames))
     done = False
     while not done:
-        obs, r, done, info = env.step(masked_argmax(np.asarray(q_values(obs), np.float64), info["present"]))
+        obs, r, done, info = env.step(masked_argmax(np.asarray(q_values(obs), np.float64), info["action_mask"]))
         total += r
     return float(total.mean())
 

@@ -158,6 +158,10 @@ class ChannelRealisation:
     csi_rate_bps: np.ndarray  # (E, N, T) the rate at h^{t,0}: what the ego knows when it decides slot t
     grids_per_slot: np.ndarray  # (E, N, T) B_j^t = sum_{ts=1..Ts} C dt / D (fractional)
     mu: np.ndarray  # (E, N)
+    # with K > 1 subchannels (scheduling/subchannels.py), per link and slot with m = 1..K of them (last axis):
+    share_rate_bps: np.ndarray | None = None  # (E, N, T, Ts, K) the rate of each data sub-slot
+    share_csi_rate_bps: np.ndarray | None = None  # (E, N, T, K) the rate at the CSI sample h^{t,0}
+    share_grids: np.ndarray | None = None  # (E, N, T, K) B_j^t(m) = sum_{ts=1..Ts} C_j(m) dt / D
 
     @property
     def alpha_db(self) -> np.ndarray:

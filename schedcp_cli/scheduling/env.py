@@ -32,6 +32,14 @@ from .channel import (
     lookahead_cells,
     simulate_interval,
 )
+from .subchannels import (
+    assignment_index,
+    assignment_mask,
+    assignment_table,
+    num_assignments,
+    share_rates_bps,
+    validate_subchannels,
+)
 from .rewards import (
     REWARD_KINDS,
     RewardConfig,
@@ -60,6 +68,9 @@ class EnvConfig:
     # training episode's bandwidth log-uniformly over [lo, hi] kHz (channel.episode_bandwidths_khz); evaluation and
     # validation always run at bandwidth_khz
     bandwidth_mix_khz: tuple[float, ...] = signed_since(3, ())
+    # K subchannels of W / K per slot, each to one collaborator (scheduling/subchannels.py; not in the paper): 1 is
+    # the paper's rule, one link over the whole band per slot
+    subchannels: int = signed_since(4, 1)
     channel: ChannelConfig = field(default_factory=ChannelConfig)
     rewards: RewardConfig = field(default_factory=RewardConfig)
 
@@ -143,6 +154,7 @@ class SchedulingData:
 
 CHANNEL_CACHE_ELEMENTS = 4_000_000  # sub-slot samples of all frames (complex fading + rates: about 100 MB)
 CHANNEL_FIELDS = ("large_scale_loss_db", "fading", "rate_bps", "csi_rate_bps", "grids_per_slot", "mu")
+SHARE_FIELDS = ("share_rate_bps", "share_csi_rate_bps", "share_grids")  # with K > 1 subchannels only
 OBS_BOUND = 1e3  # every observation is clipped to +-OBS_BOUND (a fading null gives -inf dB)
 
 
@@ -178,6 +190,9 @@ class SchedulingEnv:
         zeta = self.cfg.rewards.zeta
         self.zeta = data.score_threshold if zeta is None else zeta
         self.obs_dim = state_dim(self.n, **state_options_of(self.cfg))
+        self.subchannels = validate_subchannels(self.cfg.subchannels, "subchannels", self.n)
+        self.assignments = assignment_table(self.n, self.subchannels)  # (A, N) subchannel counts per action
+        self.num_actions = num_assignments(self.n, self.subchannels)  # A (= N at K = 1)
         self._channel_tables: dict[tuple, dict[str, np.ndarray]] = {}
         rw = self.cfg.rewards
         self.reward_fn = bind_reward(self.cfg.reward, rw)  # the kind and its weights, checked once
@@ -196,7 +211,7 @@ class SchedulingEnv:
         bw = self.cfg.bandwidth_khz if bandwidth_khz is None else bandwidth_khz
         frames = np.asarray(frames, dtype=np.int64)
         sub = self.cfg.channel.subslots_per_slot + 1
-        if d.num_frames * self.n * self.slots * sub > CHANNEL_CACHE_ELEMENTS:
+        if d.num_frames * self.n * self.slots * sub * self.subchannels > CHANNEL_CACHE_ELEMENTS:
             return self._simulate_channel(frames, bw)
         key = (int(self.cfg.seed), float(bw), int(self.slots), repr(self.cfg.channel))
         table = self._channel_tables.get(key)
@@ -205,13 +220,16 @@ class SchedulingEnv:
         todo = np.unique(frames[~table["done"][frames]])
         if len(todo):
             ch = self._simulate_channel(todo, bw)
-            for name in CHANNEL_FIELDS:
+            for name in self._channel_fields():
                 values = getattr(ch, name)
                 if name not in table:
                     table[name] = np.zeros((d.num_frames,) + values.shape[1:], values.dtype)
                 table[name][todo] = values
             table["done"][todo] = True
-        return ChannelRealisation(**{name: table[name][frames] for name in CHANNEL_FIELDS})
+        return ChannelRealisation(**{name: table[name][frames] for name in self._channel_fields()})
+
+    def _channel_fields(self) -> tuple[str, ...]:
+        return CHANNEL_FIELDS + (SHARE_FIELDS if self.subchannels > 1 else ())
 
     def _simulate_channel(self, frames: np.ndarray, bw: float) -> ChannelRealisation:
         d = self.data
@@ -246,6 +264,13 @@ class SchedulingEnv:
         ch.rate_bps[absent] = 0.0
         ch.csi_rate_bps[absent] = 0.0
         ch.grids_per_slot[absent] = 0.0
+        if self.subchannels > 1:
+            k, cfg = self.subchannels, self.cfg.channel
+            share = share_rates_bps(cfg, ch.large_scale_loss_db, ch.fading, bw, k)  # (E, N, T, Ts + 1, K)
+            share[absent] = 0.0
+            ch.share_rate_bps = np.ascontiguousarray(share[:, :, :, 1:])
+            ch.share_csi_rate_bps = np.ascontiguousarray(share[:, :, :, 0])
+            ch.share_grids = ch.share_rate_bps.sum(3) * cfg.subslot_s / cfg.bits_per_cell
         return ch
 
     def reset(self, frames: np.ndarray | list[int], episodes: np.ndarray | list[int] | None = None,
@@ -380,13 +405,42 @@ class SchedulingEnv:
             "sent": self.sent,
             "carry": self.carry,
             "rank": self.rank,
+            "order": self.order,
             "tau0": self.tau0,
             "tau_e": self.tau_e,
+            "action_mask": self.action_mask(),  # (E, A): the actions open in each episode (K = 1: "present")
+            "subchannels": self.subchannels,
+            **({"share_rate_now_bps": self.channel.share_csi_rate_bps[:, :, t],  # (E, N, K): m = 1..K subchannels
+                "share_grids_now": self.share_grids_now()} if self.subchannels > 1 else {}),
         }
 
+    def action_mask(self, frames: np.ndarray | None = None) -> np.ndarray:
+        """(E, A) bool: the assignments whose every subchannel goes to a collaborator present in the episode's frame
+        (at K = 1 the present collaborators themselves); ``frames``: of those frames instead of the current ones."""
+        return assignment_mask(self.data.present[self.frames if frames is None else np.asarray(frames)],
+                               self.subchannels)
+
+    def share_grids_now(self) -> np.ndarray:
+        """K > 1: cells each link would deliver this slot with m = 1..K subchannels at its CSI rate: (E, N, K)."""
+        t = min(self.t, self.slots - 1)
+        ch = self.cfg.channel
+        assert self.channel.share_csi_rate_bps is not None
+        return self.channel.share_csi_rate_bps[:, :, t] * ch.slot_ms * 1e-3 / ch.bits_per_cell
+
+    def counts_of(self, actions: np.ndarray) -> np.ndarray:
+        """(E, N) the subchannels each collaborator takes under each episode's action (an assignment index)."""
+        return self.assignments[np.asarray(actions, np.int64)]
+
+    def action_of(self, counts: np.ndarray) -> np.ndarray:
+        """(E,) the assignment index of subchannel counts (E, N) (each row summing to K)."""
+        return assignment_index(counts, self.subchannels)
+
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, dict[str, Any]]:
-        """Schedule link ``actions[e]`` in every episode for one slot. Returns (obs, reward (E,), done, info)."""
+        """Schedule link ``actions[e]`` in every episode for one slot (with K > 1 subchannels: assignment
+        ``actions[e]``, :mod:`~schedcp_cli.scheduling.subchannels`). Returns (obs, reward (E,), done, info)."""
         a = np.asarray(actions, dtype=np.int64)
+        if self.subchannels > 1:
+            return self._step_subchannels(a)
         e = np.arange(self.e)
         t = self.t
         self._object_flips = np.zeros(self.e)
@@ -407,6 +461,77 @@ class SchedulingEnv:
         self.t += 1
         done = self.t >= self.slots
         return self.observation(), reward.astype(np.float32), done, self.info()
+
+    def _step_subchannels(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, dict[str, Any]]:
+        """:meth:`step` with K > 1 subchannels: every collaborator j with m_j > 0 subchannels delivers
+        floor(B_j^t(m_j) + its carried fraction) cells of its order at its own rate C_j(m_j) (eq. (7) per link), all in
+        the same slot; the slot's rate C_r^t is the sum of the scheduled links' mean rates."""
+        e = np.arange(self.e)
+        t = self.t
+        self._object_flips = np.zeros(self.e)
+        counts = self.counts_of(a)  # (E, N)
+        on = counts > 0
+        mi = np.maximum(counts - 1, 0)[:, :, None]
+        ch = self.channel
+        assert ch.share_grids is not None and ch.share_rate_bps is not None
+        grids = np.where(on, np.take_along_axis(ch.share_grids[:, :, t], mi, 2)[..., 0], 0.0)
+        sent_before = self.sent.copy()
+        new_sent, new_carry = delivered_cells(grids, self.carry, sent_before, self.c)
+        self.sent = np.where(on, new_sent, sent_before)
+        self.carry = np.where(on, new_carry, self.carry)
+        util, dl = self._deliver_links(sent_before, self.sent)
+        l_prev = self.l_det
+        self.l_det = self.l_det + dl
+        sub_rates = np.take_along_axis(ch.share_rate_bps[:, :, t], mi[:, :, None, :], 3)[..., 0]  # (E, N, Ts)
+        sub_rates = np.where(on[:, :, None], sub_rates, 0.0)
+        rate_mbps = sub_rates.mean(-1).sum(-1) / 1e6
+        self.served_bits += sub_rates.sum(-1) * self.cfg.channel.subslot_s
+        self.utility += util
+        reward = self.reward_fn(SlotOutcome(rate_mbps=rate_mbps, utility=util, l_det_before=l_prev,
+                                            l_det_after=self.l_det, object_flips=self._object_flips))
+        self.actions[e, t] = a
+        self.rates_mbps[:, t] = rate_mbps
+        self.t += 1
+        done = self.t >= self.slots
+        return self.observation(), reward.astype(np.float32), done, self.info()
+
+    def _deliver_links(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """K > 1: the cells ranked [lo[e, j], hi[e, j]) of every collaborator j arrive in episode e in one slot. A
+        cell two collaborators deliver in the same slot gets both (its received set is regenerated once, and counts
+        once in the utility, the flips and Delta L_det). Returns (utility (E,), Delta L_det (E,))."""
+        k = int((hi - lo).max()) if self.e else 0
+        if k == 0:
+            return np.zeros(self.e), np.zeros(self.e)
+        n, c = self.n, self.c
+        e_all = np.arange(self.e)
+        pos = lo[:, :, None] + np.arange(k)[None, None, :]  # (E, N, K) ranks
+        valid = (pos < hi[:, :, None]).reshape(self.e, n * k)
+        cells = np.take_along_axis(self.order, np.minimum(pos, c - 1), 2).reshape(self.e, n * k)
+        link = np.broadcast_to(np.arange(n)[None, :, None], (self.e, n, k)).reshape(self.e, n * k)
+        # one entry per distinct arrived cell: the first (in link order) of each cell's valid entries
+        key = np.where(valid, cells, c + np.arange(n * k)[None, :])
+        srt = np.argsort(key, axis=1, kind="stable")
+        sk = np.take_along_axis(key, srt, 1)
+        dup_sorted = np.zeros_like(valid)
+        dup_sorted[:, 1:] = sk[:, 1:] == sk[:, :-1]
+        dup = np.empty_like(valid)
+        np.put_along_axis(dup, srt, dup_sorted, 1)
+        first = valid & ~dup
+        ep = np.broadcast_to(e_all[:, None], cells.shape)
+        tau_old = self.tau_e[ep, cells]
+        l_old = self.l_map[ep, cells]
+        np.bitwise_or.at(self.mask, (ep[valid], cells[valid]), self._bits[link[valid]])
+        tau_new, l_new = self.cell_outputs(ep, cells)
+        tau_new = np.where(first, tau_new, tau_old)
+        l_new = np.where(first, l_new, l_old)
+        self.tau_e[ep[first], cells[first]] = tau_new[first]
+        self.l_map[ep[first], cells[first]] = l_new[first]
+        util = label_free_utility(tau_new, tau_old, self.zeta, self.cfg.rewards.xi, first)
+        dl = (l_new.astype(np.float64) - l_old).sum(-1)
+        if self._objects is not None:
+            self._object_flips = object_flips(tau_new, tau_old, self.zeta, first & self._objects[ep, cells])
+        self._update_state_statistics(cells, first, tau_old, tau_new, lo)
+        return util, dl
 
     def _deliver(self, a: np.ndarray, lo: np.ndarray, hi: np.ndarray, sent_before: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:

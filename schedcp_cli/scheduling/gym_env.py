@@ -54,8 +54,7 @@ class SchedulingGymEnv(gym.Env):
                 raise ValueError("pass data=SchedulingData or cache=<cache dir>")
             data = _data_from_cache(cache, dataset, split, (config or EnvConfig()).seed, max_frames)
         self.core = SchedulingEnv(data, config)
-        n = self.core.n
-        self.action_space = spaces.Discrete(n)
+        self.action_space = spaces.Discrete(self.core.num_actions)
         self.observation_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (self.core.obs_dim,), np.float32)
         self._info: dict[str, Any] = {}
         self.source: EpisodeSource | None = None
@@ -83,12 +82,12 @@ class SchedulingGymEnv(gym.Env):
     def _public(self, info: dict[str, Any], frame: int) -> dict[str, Any]:
         return {"frame": frame, "t": int(info["t"]), "rate_now_bps": info["rate_now_bps"][0].copy(),
                 "distance_m": info["distance_m"][0].copy(), "present": info["present"][0].copy(),
-                "action_mask": info["present"][0].astype(np.int8)}
+                "action_mask": info["action_mask"][0].astype(np.int8)}
 
     def action_masks(self) -> np.ndarray:
-        """(N,) bool: the collaborators present in this episode's frame (the name sb3-contrib's maskable
+        """(A,) bool: the actions open in this episode's frame (K = 1: the collaborators present; the name sb3-contrib's maskable
         algorithms call)."""
-        return self.core.data.present[self.core.frames[0]].copy()
+        return self.core.action_mask()[0]
 
 
 class SchedulingVectorEnv(VectorEnv):
@@ -99,9 +98,9 @@ class SchedulingVectorEnv(VectorEnv):
     def __init__(self, data: SchedulingData, num_envs: int, config: EnvConfig | None = None, seed: int = 0):
         self.core = SchedulingEnv(data, config)
         self.num_envs = int(num_envs)
-        self.single_action_space = spaces.Discrete(self.core.n)
+        self.single_action_space = spaces.Discrete(self.core.num_actions)
         self.single_observation_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (self.core.obs_dim,), np.float32)
-        self.action_space = spaces.MultiDiscrete(np.full(self.num_envs, self.core.n))
+        self.action_space = spaces.MultiDiscrete(np.full(self.num_envs, self.core.num_actions))
         self.observation_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (self.num_envs, self.core.obs_dim), np.float32)
         self.source = EpisodeSource.seeded(self.core.data.num_frames, seed)
 
@@ -117,7 +116,7 @@ class SchedulingVectorEnv(VectorEnv):
 
     def _infos(self, frames: np.ndarray) -> dict[str, Any]:
         return {"frame": np.asarray(frames).copy(),
-                "action_mask": self.core.data.present[np.asarray(frames)].astype(np.int8)}
+                "action_mask": self.core.action_mask(frames).astype(np.int8)}
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         if seed is not None:
@@ -144,8 +143,8 @@ class SchedulingVectorEnv(VectorEnv):
         return obs, reward.astype(np.float64), term, trunc, infos
 
     def action_masks(self) -> np.ndarray:
-        """(num_envs, N) bool: the collaborators present in each episode's frame."""
-        return self.core.data.present[self.core.frames].copy()
+        """(num_envs, A) bool: the actions open in each episode's frame (K = 1: the collaborators present)."""
+        return self.core.action_mask()
 
 
 def register() -> None:

@@ -31,6 +31,7 @@ import numpy as np
 from ..config import MAX_SEED, check_number, validate_name
 from ..errors import SchedcpError
 from .channel import lookahead_cells
+from .subchannels import allocate_greedy, assignment_index, spread_counts
 
 
 @runtime_checkable
@@ -52,13 +53,36 @@ def masked_argmax(score: np.ndarray, present: np.ndarray) -> np.ndarray:
 
 
 class BasePolicy:
+    """A built-in scheduler: :meth:`pick` one collaborator per episode (K = 1, the paper's rule), or, with K > 1
+    subchannels, :meth:`assign` each collaborator its subchannel counts (E, N) (scheduling/subchannels.py); ``act``
+    returns the assignment's index either way."""
+
     name = "base"
 
     def reset(self, env: Any) -> None:
         self.env = env
 
-    def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:  # pragma: no cover - interface
+    def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+        k = int(info.get("subchannels", 1))
+        if k == 1:
+            return self.pick(obs, info)
+        return assignment_index(self.assign(obs, info, k), k)
+
+    def pick(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:  # pragma: no cover - interface
         raise NotImplementedError
+
+    def assign(self, obs: np.ndarray, info: dict[str, Any], k: int) -> np.ndarray:  # pragma: no cover - interface
+        raise SchedcpError(f"method '{self.name}' has no rule for {k} subchannels per slot")
+
+
+def _by_distance(info: dict[str, Any]) -> np.ndarray:
+    """(E, N) collaborators from the nearest to the farthest (stable: the lower index first on ties)."""
+    return np.argsort(info["distance_m"], axis=1, kind="stable")
+
+
+def _share_value(info: dict[str, Any], per_share: np.ndarray) -> np.ndarray:
+    """(E, N, K + 1): a score with 0 subchannels (0), then ``per_share`` (E, N, K) with 1..K."""
+    return np.concatenate([np.zeros(per_share.shape[:2] + (1,)), per_share], axis=2)
 
 
 class Nearest(BasePolicy):
@@ -67,11 +91,18 @@ class Nearest(BasePolicy):
 
     name = "nearest"
 
-    def act(self, obs, info):
+    @staticmethod
+    def eligible(info):
         present = info["present"]
         cav = present & ~info["is_rsu"]
-        eligible = np.where(cav.any(1, keepdims=True), cav, present)
-        return masked_argmax(-info["distance_m"], eligible)
+        return np.where(cav.any(1, keepdims=True), cav, present)
+
+    def pick(self, obs, info):
+        return masked_argmax(-info["distance_m"], self.eligible(info))
+
+    def assign(self, obs, info, k):
+        """One subchannel each to the K nearest CAVs (with fewer, the nearest take several)."""
+        return spread_counts(_by_distance(info), self.eligible(info), k)
 
 
 class NearestAny(BasePolicy):
@@ -79,8 +110,12 @@ class NearestAny(BasePolicy):
 
     name = "nearest_any"
 
-    def act(self, obs, info):
+    def pick(self, obs, info):
         return masked_argmax(-info["distance_m"], info["present"])
+
+    def assign(self, obs, info, k):
+        """One subchannel each to the K nearest collaborators."""
+        return spread_counts(_by_distance(info), info["present"], k)
 
 
 class RoundRobin(BasePolicy):
@@ -88,7 +123,13 @@ class RoundRobin(BasePolicy):
 
     name = "round_robin"
 
-    def act(self, obs, info):
+    def assign(self, obs, info, k):
+        """K at a time: slot t's subchannels to the present collaborators tK .. tK + K - 1 (mod their count)."""
+        present = info["present"]
+        ranked = np.broadcast_to(np.arange(present.shape[1]), present.shape)
+        return spread_counts(ranked, present, k, start=info["t"] * k)
+
+    def pick(self, obs, info):
         present = info["present"]
         n_present = np.maximum(present.sum(1), 1)
         k = info["t"] % n_present  # the k-th present collaborator
@@ -102,8 +143,13 @@ class MaxRate(BasePolicy):
 
     name = "max_rate"
 
-    def act(self, obs, info):
+    def pick(self, obs, info):
         return masked_argmax(info["rate_now_bps"], info["present"])
+
+    def assign(self, obs, info, k):
+        """The assignment of the largest sum rate at the slot's start (greedy on the marginal rate of one more
+        subchannel: exact, the rate being concave in the subchannels)."""
+        return allocate_greedy(_share_value(info, info["share_rate_now_bps"]), info["present"], k)
 
 
 class RandomPolicy(BasePolicy):
@@ -119,9 +165,18 @@ class RandomPolicy(BasePolicy):
         super().reset(env)
         self.rng = np.random.default_rng([self.seed, 0x7A])
 
-    def act(self, obs, info):
+    def pick(self, obs, info):
         u = self.rng.random(info["present"].shape)
         return masked_argmax(u, info["present"])
+
+    def assign(self, obs, info, k):
+        """Each subchannel to a uniformly random present collaborator."""
+        present = info["present"]
+        counts = np.zeros(present.shape, np.int64)
+        rows = np.arange(present.shape[0])
+        for _ in range(k):
+            counts[rows, masked_argmax(self.rng.random(present.shape), present)] += 1
+        return counts
 
 
 class ProportionalFair(BasePolicy):
@@ -137,7 +192,19 @@ class ProportionalFair(BasePolicy):
         super().reset(env)
         self.avg = None
 
-    def act(self, obs, info):
+    def assign(self, obs, info, k):
+        """Greedy on r_j(m) / T_j per subchannel (r_j(m): the rate with m subchannels); T_j is updated with the
+        rate served under the assignment."""
+        share = info["share_rate_now_bps"]  # (E, N, K)
+        full = share[..., -1]
+        if self.avg is None or info["t"] == 0:
+            self.avg = np.maximum(full.mean(1, keepdims=True) * np.ones_like(full) * 0.1, 1.0)
+        counts = allocate_greedy(_share_value(info, share / self.avg[:, :, None]), info["present"], k)
+        served = np.where(counts > 0, np.take_along_axis(share, np.maximum(counts - 1, 0)[:, :, None], 2)[..., 0], 0.0)
+        self.avg = (1 - self.beta) * self.avg + self.beta * served
+        return counts
+
+    def pick(self, obs, info):
         r = info["rate_now_bps"]
         if self.avg is None or info["t"] == 0:
             self.avg = np.maximum(r.mean(1, keepdims=True) * np.ones_like(r) * 0.1, 1.0)
@@ -154,7 +221,26 @@ class Greedy(BasePolicy):
 
     name = "greedy"
 
-    def act(self, obs, info):
+    def assign(self, obs, info, k):
+        """Marginal utility per subchannel: collaborator j's score with m subchannels is the remaining priority
+        sum R_j^t over its next B^_j(m) cells (B^_j(m) at the CSI rate C_j(m)); greedy one subchannel at a time."""
+        r = info["remaining_priority"]()  # (E, N, C)
+        sent = info["sent"]
+        rank = info["rank"]
+        c = rank.shape[-1]
+        order = info["order"]  # (E, N, C) each collaborator's cells in transmission order
+        cum = np.concatenate([np.zeros(r.shape[:2] + (1,)), np.cumsum(np.take_along_axis(r, order, 2), 2,
+                                                                          dtype=np.float64)], axis=2)
+        grids = info["share_grids_now"]  # (E, N, K)
+        base = np.take_along_axis(cum, sent[:, :, None], 2)[..., 0]
+        per_share = np.empty(grids.shape)
+        for m in range(k):
+            b_hat = lookahead_cells(grids[..., m], info["carry"], sent, c)
+            per_share[..., m] = np.take_along_axis(cum, (sent + b_hat)[:, :, None], 2)[..., 0] - base
+        per_share = per_share + 1e-9 * info["share_rate_now_bps"]  # ties (nothing left anywhere): the faster link
+        return allocate_greedy(_share_value(info, per_share), info["present"], k)
+
+    def pick(self, obs, info):
         r = info["remaining_priority"]()  # (E, N, C)
         sent = info["sent"]
         rank = info["rank"]

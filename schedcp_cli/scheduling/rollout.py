@@ -42,7 +42,7 @@ def _call(policy: Any, method: str, *args: Any) -> Any:
 
 def checked_actions(actions: Any, policy: Any, episodes: int, n: int) -> np.ndarray:
     """The actions a scheduler's ``act`` returned as (E,) int64, or a one-line error: an array of E integers in
-    [0, N) (integer-valued floats are accepted; 1.9 is refused, never truncated)."""
+    [0, n), n = ``env.num_actions`` (the N collaborators; the assignments with K > 1 subchannels) (integer-valued floats are accepted; 1.9 is refused, never truncated)."""
     label = f"method '{getattr(policy, 'name', policy)}'"
     hint = f"act() must return {episodes} integers in [0, {n}), one per episode"
     try:
@@ -70,7 +70,7 @@ def rollout(env: SchedulingEnv, policy: Any, frames: np.ndarray, record: bool = 
     remaining: list[np.ndarray] = [env.remaining_priority_squared().sum(-1)] if record else []
     done = False
     while not done:
-        a = checked_actions(_call(policy, "act", obs, info), policy, len(frames), env.n)
+        a = checked_actions(_call(policy, "act", obs, info), policy, len(frames), env.num_actions)
         obs, _, done, info = env.step(a)
         if record:
             remaining.append(env.remaining_priority_squared().sum(-1))
