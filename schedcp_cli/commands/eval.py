@@ -104,6 +104,25 @@ def render_claims(table: dict) -> None:
     console.print(t)
 
 
+def render_subchannel_gains(summary: dict) -> None:
+    """AP@0.7 gain of each scheduler at each K over the smallest K, per bandwidth, with its Holm-adjusted verdict."""
+    bws = summary["bandwidths_khz"]
+    t = Table(title=f"AP@0.70 gain over K = {summary['base_subchannels']} (Holm-adjusted verdicts; '=' a tie)")
+    t.add_column("method at K")
+    for bw in bws:
+        t.add_column(f"{bw:g} kHz", justify="right")
+    rows: dict[tuple[int, str], list[str]] = {}
+    for r in summary["gains"]:
+        if r["metric"] != "ap70":
+            continue
+        cells = rows.setdefault((r["subchannels"], r["method"]), [""] * len(bws))
+        mark = {"better": "+", "worse": "-", "tie": "="}[r["verdict"]]
+        cells[bws.index(r["bandwidth_khz"])] = "" if r["delta"] is None else f"{r['delta']:+.3f} {mark}"
+    for (k, m), cells in rows.items():
+        t.add_row(f"{m} (K={k})", *cells)
+    console.print(t)
+
+
 @handle_errors
 def eval_command(
     bandwidth: str = typer.Option(DEFAULT_BANDWIDTHS, "--bandwidth", help="e.g. 200-600kHz, 300kHz, 0.2-0.6MHz, 25,50,100,200-600kHz (the default: the regime map)."),
@@ -122,13 +141,16 @@ def eval_command(
     split: str = typer.Option("test", "--split", help="Frames to evaluate: test (the study), val or train (for choices that must not see the test split)."),
     agent_weights: str = typer.Option("best", "--agent-weights", help="Trained agents: best (highest validation return) or final weights."),
     workers: int = typer.Option(0, "--workers", help="Processes for the seeds (0: one per core); results do not depend on it."),
+    subchannels: str = typer.Option("1", "--subchannels", help="K subchannels of W/K per slot (default 1, the paper's one link per slot); a list such as 1,2,4 evaluates each K at equal total bandwidth and the gains over the smallest."),
     wait: bool = WaitOption,
     cache: Path | None = CacheOption,
 ) -> None:
     """Evaluate every scheduler at every bandwidth on the test frames (paired channel draws)."""
     from ..scheduling.policies import parse_method_options
     from ..study.evaluate import EvalConfig, run_eval
+    from ..study.subchannel_study import parse_subchannels, run_subchannel_eval
 
+    ks = parse_subchannels(subchannels)
     if methods is not None and not [m for m in methods.split(",") if m.strip()]:
         raise SchedcpError(f"--methods '{methods}': no method given")
     cfg = EvalConfig(dataset=dataset, bandwidths_khz=parse_bandwidths_khz(bandwidth, step),
@@ -146,6 +168,17 @@ def eval_command(
     cfg.agent_weights = agent_weights
     cfg.workers = workers
     root = resolve_cache_root(cache)
+    if len(ks) > 1:
+        with RichProgress(console) as progress:
+            results, summary, paths = run_subchannel_eval(cfg, ks, root, progress, wait=wait,
+                                                          on_wait=lambda m: console_err.print(m, highlight=False))
+        for k, res in results.items():
+            console.print(f"[bold]K = {k}[/] subchannel(s) per slot: {res.paths[0]}", highlight=False)
+            render_eval(res.summary)
+        render_subchannel_gains(summary)
+        console.print(f"results: [bold]{paths[0]}[/], figure {paths[1]}")
+        return
+    cfg.subchannels = ks[0]
     with RichProgress(console) as progress:
         result = run_eval(cfg, root, progress, wait=wait, on_wait=lambda m: console_err.print(m, highlight=False))
     render_eval(result.summary)

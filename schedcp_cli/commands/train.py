@@ -28,6 +28,7 @@ def train_command(
     episodes: int | None = typer.Option(None, "--episodes", help="Default 30,000 (label-free) / 20,000 (label)."),
     bandwidth: str | None = typer.Option(None, "--bandwidth", help="Training bandwidth (default 300kHz)."),
     bandwidth_mix: str | None = typer.Option(None, "--bandwidth-mix", help="Train over a mixture: each episode's bandwidth drawn log-uniformly over LOW,HIGH (e.g. 25,600kHz; not in the paper)."),
+    subchannels: int | None = typer.Option(None, "--subchannels", help="K subchannels of W/K per slot, each to one collaborator (default 1, the paper's one link per slot; docs/scheduling.md)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the first run."),
     seeds: int = typer.Option(1, "--seeds", help="Train this many seeds: seed, seed+1, ..."),
     name: str | None = typer.Option(None, "--name", help="Agent name (default schedcp / schedcp_wl)."),
@@ -80,6 +81,8 @@ def train_command(
     if bandwidth_mix is not None:
         env.bandwidth_mix_khz = tuple(parse_bandwidths_khz(bandwidth_mix, option="--bandwidth-mix", count=2,
                                                            expected="expected LOW,HIGH, e.g. 25,600kHz"))
+    if subchannels is not None:
+        env.subchannels = subchannels
     for key, flag in (("time_feature", time_feature), ("lookahead_feature", lookahead_feature),
                       ("progress_feature", progress_feature), ("bandwidth_feature", bandwidth_feature)):
         if flag is not None:

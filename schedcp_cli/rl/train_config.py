@@ -18,11 +18,15 @@ from ..scheduling.channel import ChannelConfig
 from ..scheduling.env import EnvConfig, validate_env_config
 from ..scheduling.policies import validate_method_name
 from ..scheduling.rewards import REWARD_KINDS, RewardConfig, check_reward_kind
+from ..scheduling.subchannels import subchannel_agent_name
 from .ddqn import DDQNConfig, TrainConfig, validate_train_config
 
 # the run's fields a "train" section sets on the environment (every other key of it is a TrainConfig field)
 RUN_KEYS = ("reward", "bandwidth_khz", "interval_ms", "seed", "time_feature", "lookahead_feature", "progress_feature",
-            "bandwidth_feature", "bandwidth_mix_khz")
+            "bandwidth_feature", "bandwidth_mix_khz", "subchannels")
+# run fields an agent's files store only when set off their default (absent: the default), so that the files of a
+# run that leaves them alone are byte for byte those written before the field existed
+STORED_WHEN_SET = {"subchannels": 1}
 SECTIONS = ("train", "ddqn", "reward", "channel")
 VALIDATION_SEED_OFFSET = 10_000  # validation draws its channels with seed + 10,000 (never a training draw)
 
@@ -49,7 +53,9 @@ class TrainStageConfig:
 
     @property
     def agent_name(self) -> str:
-        return self.name if self.name is not None else REWARD_KINDS[self.env.reward].default_agent
+        if self.name is not None:
+            return self.name
+        return subchannel_agent_name(REWARD_KINDS[self.env.reward].default_agent, self.env.subchannels)
 
 
 def build_train_config(dataset: str, sections: dict[str, dict[str, Any]] | None = None, *, name: str | None = None,
@@ -127,7 +133,8 @@ def stored_config(cfg: TrainStageConfig) -> dict[str, Any]:
         if key == "shadowing_std_db":
             channel["bandwidth_khz"] = SIGNED_CHANNEL_BANDWIDTH_KHZ
         channel[key] = value
-    run = {k: env[k] for k in RUN_KEYS if k != "reward"}
+    run = {k: env[k] for k in RUN_KEYS
+           if k != "reward" and not (k in STORED_WHEN_SET and env[k] == STORED_WHEN_SET[k])}
     return {"dataset": cfg.dataset, "reward": env["reward"], "name": cfg.name, **run, "train": train,
             "channel": channel, "rewards": env["rewards"]}
 

@@ -680,6 +680,7 @@ def validate_env_config(cfg: EnvConfig) -> None:
             raise SchedcpError(f"bandwidth_mix_khz = {list(mix)}: expected low < high")
     check_number(cfg.interval_ms, "interval_ms", minimum=0.0, exclusive=True)
     validate_interval(cfg.channel, cfg.interval_ms)
+    validate_subchannels(cfg.subchannels, "--subchannels")
     validate_reward_config(cfg.rewards)
 
 

@@ -21,6 +21,7 @@ import numpy as np
 
 from ..config import check_number, signed_since
 from ..errors import SchedcpError
+from .subchannels import subchannel_agent_name
 
 
 @dataclass
@@ -142,9 +143,10 @@ def default_agents() -> tuple[str, ...]:
     return tuple(k.default_agent for k in REWARD_KINDS.values())
 
 
-def reward_kind_of_agent(agent_name: str) -> str | None:
-    """The reward kind whose default agent is ``agent_name`` (None: a name of the user's)."""
-    return next((k.name for k in REWARD_KINDS.values() if k.default_agent == agent_name), None)
+def reward_kind_of_agent(agent_name: str, subchannels: int = 1) -> str | None:
+    """The reward kind whose default agent (at K ``subchannels``) is ``agent_name`` (None: a name of the user's)."""
+    return next((k.name for k in REWARD_KINDS.values()
+                 if subchannel_agent_name(k.default_agent, subchannels) == agent_name), None)
 
 
 def check_reward_kind(kind: object, option: str = "--reward") -> str:

@@ -32,6 +32,11 @@ MAX_SUBCHANNELS = 16
 MAX_ASSIGNMENTS = 4096  # C(N + K - 1, K) actions at most (a DDQN head of that many outputs)
 
 
+def subchannel_agent_name(agent: str, subchannels: int) -> str:
+    """The default name of an agent trained with K subchannels: the K = 1 name, then ``_k<K>`` for K > 1."""
+    return agent if subchannels == 1 else f"{agent}_k{subchannels}"
+
+
 def num_assignments(n: int, k: int) -> int:
     """A = C(N + K - 1, K): the multisets of size K over N collaborators."""
     return math.comb(int(n) + int(k) - 1, int(k))

@@ -39,6 +39,8 @@ def eval_summary(cfg: EvalConfig, methods: list[str], per_seed: dict, paired: di
         "first_seed": cfg.first_seed, "split": cfg.split, "agent_weights": cfg.agent_weights,
         "features_path": features_name, "bits_per_cell": cfg.channel.bits_per_cell, "methods": {},
     }
+    if cfg.subchannels != 1:  # K subchannels per slot (absent: 1, the paper's one link per slot)
+        summary["subchannels"] = cfg.subchannels
     for m in methods:
         entry: dict[str, Any] = {}
         for k in METRICS:
@@ -60,7 +62,7 @@ def write_eval_outputs(summary: dict, d: DatasetDir) -> list[Path]:
 
     from .plots import plot_eval
 
-    stem = f"eval{eval_suffix(summary['interval_ms'], summary.get('split', 'test'))}"
+    stem = f"eval{eval_suffix(summary['interval_ms'], summary.get('split', 'test'), summary.get('subchannels', 1))}"
     figures = plot_eval(summary, d.figures)  # the JSON, which marks the evaluation done, is written last
     buf = io.StringIO()
     w = csv.writer(buf)

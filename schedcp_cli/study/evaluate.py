@@ -36,6 +36,7 @@ from ..scheduling.policies import (
 )
 from ..scheduling.rewards import default_agents, reward_kind_of_agent
 from ..scheduling.rollout import RolloutResult, bound_result, cells_delivered, rollout
+from ..scheduling.subchannels import subchannel_agent_name, validate_subchannels
 from .comparisons import paired_comparisons, reference_exceeded
 from .detections import BatchFrameMatcher
 from .eval_outputs import eval_summary, write_eval_outputs
@@ -65,6 +66,7 @@ class EvalConfig:
     agent_weights: str = "best"  # trained agents: the weights of their best validation return, or "final"
     replicates: int = 2000  # bootstrap resamples of the test scenes for the paired intervals (study/significance.py)
     workers: int = 0  # processes for the seeds (0: one per CPU core, at most 4); the result does not depend on it
+    subchannels: int = 1  # K subchannels of W / K per slot (scheduling/subchannels.py); 1: the paper's one link
     # keyword options per method, keyed by its name (policies.method_label); "{seed}" in a string is the eval seed
     method_options: dict[str, dict[str, Any]] = field(default_factory=dict)
 
@@ -75,12 +77,17 @@ def to_plain(cfg: Any) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 
 
-def resolve_methods(requested: list[str] | None, agents_dir: Path) -> list[str]:
-    """The methods to run; learned agents need their checkpoint (one-line error naming the command otherwise)."""
-    learned = default_agents()  # the default agent of every reward kind
+def resolve_methods(requested: list[str] | None, agents_dir: Path, subchannels: int = 1) -> list[str]:
+    """The methods to run; learned agents need their checkpoint (one-line error naming the command otherwise). With
+    K > 1 subchannels the default agents are those trained at K (``schedcp_k2``, ...), and the label-aware reference,
+    whose search schedules one link per slot, is left out."""
+    learned = tuple(subchannel_agent_name(a, subchannels) for a in default_agents())  # every reward kind's default
     trained = [m for m in learned if (agents_dir / m).is_dir()]
     if requested is None:
-        return [*DEFAULT_METHODS, *trained]
+        return [*(m for m in DEFAULT_METHODS if subchannels == 1 or m != ORACLE), *trained]
+    if subchannels > 1 and ORACLE in requested:
+        raise SchedcpError(f"--methods {ORACLE}: the label-aware reference searches one link per slot; it is not "
+                           f"available with --subchannels {subchannels}", hint=f"leave {ORACLE} out at K > 1")
     out = []
     for m in requested:
         alias, target = split_alias(m)
@@ -91,8 +98,10 @@ def resolve_methods(requested: list[str] | None, agents_dir: Path) -> list[str]:
         elif ":" not in m:
             validate_name(m, "--methods")
         if m in learned and m not in trained:
+            k_option = "" if subchannels == 1 else f" --subchannels {subchannels}"
             raise SchedcpError(f"--methods {m}: no trained agent in {agents_dir / m}",
-                               hint=f"run `schedcp train --reward {reward_kind_of_agent(m)}` first")
+                               hint=f"run `schedcp train --reward {reward_kind_of_agent(m, subchannels)}{k_option}` "
+                                    "first")
         if m not in BUILTIN and m not in REFERENCES and m not in learned and ":" not in m and split_alias(m)[0] is None:
             if names_agent(m, agents_dir):
                 out.append(m)
@@ -131,6 +140,8 @@ class EvalResult:
     # significance.compare_methods takes; and the scene of each test frame (not written to the cache)
     frame_matches: dict[tuple[str, int, int], list] = field(default_factory=dict)
     scene_of_frame: np.ndarray | None = None
+    # per (method name, AP metric, bandwidth index): (B, seeds) each seed's AP under the scene resamples
+    replicates: dict[tuple[str, str, int], np.ndarray] = field(default_factory=dict)
 
 
 @dataclass
@@ -199,7 +210,7 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
         order = [m for m in methods if m != ORACLE] + ([ORACLE] if ORACLE in methods else [])
         for b, bw in enumerate(cfg.bandwidths_khz):
             env = SchedulingEnv(data, EnvConfig(interval_ms=cfg.interval_ms, bandwidth_khz=bw, seed=seed,
-                                                channel=cfg.channel))
+                                                channel=cfg.channel, subchannels=cfg.subchannels))
             method_runs: dict[str, RolloutResult] = {}  # every scheduler's run: the reference's candidates
             for m in order:
                 if m in BOUNDS:
@@ -290,6 +301,7 @@ def validate_eval_config(cfg: EvalConfig) -> None:
     check_number(cfg.first_seed, "--first-seed", minimum=0, maximum=MAX_SEED - cfg.seeds + 1, integer=True)
     check_number(cfg.workers, "--workers", minimum=0, maximum=64, integer=True)
     check_number(cfg.replicates, "replicates", minimum=100, maximum=100_000, integer=True)
+    validate_subchannels(cfg.subchannels, "--subchannels")
     from ..rl.agents import AGENT_WEIGHTS
 
     if cfg.agent_weights not in AGENT_WEIGHTS:
@@ -304,8 +316,8 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None, *
     fails at once, or waits with ``wait``); an unknown method fails before anything is locked or computed."""
     validate_eval_config(cfg)
     d = DatasetDir(cache_root, cfg.dataset)
-    methods = resolve_methods(cfg.methods, d.agents)
-    out = d.result(f"eval{eval_suffix(cfg.interval_ms, cfg.split)}")
+    methods = resolve_methods(cfg.methods, d.agents, cfg.subchannels)
+    out = d.result(f"eval{eval_suffix(cfg.interval_ms, cfg.split, cfg.subchannels)}")
     from ..scheduling.data import check_inputs_unchanged, inputs_fingerprint
 
     with d.lock(out.stem, out, wait=wait, on_wait=on_wait):
@@ -321,7 +333,8 @@ def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress
     written); the seeds run in worker processes (``cfg.workers``), the result is the same as one after another."""
     validate_eval_config(cfg)
     d = DatasetDir(cache_root, cfg.dataset)
-    return _evaluate_resolved(cfg, d, resolve_methods(cfg.methods, d.agents), progress or NullProgress())
+    return _evaluate_resolved(cfg, d, resolve_methods(cfg.methods, d.agents, cfg.subchannels),
+                              progress or NullProgress())
 
 
 def _evaluate_resolved(cfg: EvalConfig, d: DatasetDir, methods: list[str], progress) -> EvalResult:
@@ -337,11 +350,15 @@ def _evaluate_resolved(cfg: EvalConfig, d: DatasetDir, methods: list[str], progr
     agents_dir = d.agents
     check_method_options(methods, cfg.method_options)  # distinct names, options only for methods that take them
     names = {m: m if m in REFERENCES else method_label(m) for m in methods}  # results go by each method's name
-    for m in methods:  # a missing agent seed is reported before any work starts
+    for m in methods:  # a missing agent seed, or one trained at another K, is reported before any work starts
         if names_agent(m, agents_dir):
             for si in range(cfg.seeds):
-                _make_policy(m, agents_dir, cfg.first_seed + si, features.num_collaborators, cfg.agent_weights,
-                             fpath.name)
+                pol = _make_policy(m, agents_dir, cfg.first_seed + si, features.num_collaborators, cfg.agent_weights,
+                                   fpath.name)
+                if pol.subchannels != cfg.subchannels:
+                    raise SchedcpError(f"--methods {m}: trained with {pol.subchannels} subchannel(s) per slot, "
+                                       f"evaluated with {cfg.subchannels}",
+                                       hint=f"evaluate it with --subchannels {pol.subchannels}")
     t0 = time.perf_counter()
     n_bw = len(cfg.bandwidths_khz)
     workers = eval_workers(cfg)
@@ -388,7 +405,7 @@ def _evaluate_resolved(cfg: EvalConfig, d: DatasetDir, methods: list[str], progr
     summary["paired_s"] = paired_s  # of which the paired comparisons
     features.close()
     return EvalResult(summary, per_seed, {"eval_s": elapsed, "paired_s": paired_s}, frame_matches=frame_matches,
-                      scene_of_frame=scene_of_frame)
+                      scene_of_frame=scene_of_frame, replicates=reps)
 
 
 def evaluate_seed_groups(cfg: EvalConfig, root: Path, methods: list[str], workers: int, progress) -> list:

@@ -24,10 +24,12 @@ def finite_or_none(x: float) -> float | None:
     return None if not np.isfinite(x) else round(float(x), 6)
 
 
-def eval_suffix(interval_ms: float, split: str = "test") -> str:
-    """``results/eval<suffix>.json``: none at the paper's 200 ms on the test split, ``_50ms`` at 50 ms, ``_val`` /
-    ``_train`` for the other splits (so a choice made on validation frames never replaces the study's results)."""
-    return ("" if split == "test" else f"_{split}") + ("" if interval_ms == 200 else f"_{interval_ms:g}ms")
+def eval_suffix(interval_ms: float, split: str = "test", subchannels: int = 1) -> str:
+    """``results/eval<suffix>.json``: none at the paper's 200 ms on the test split with one link per slot, ``_50ms``
+    at 50 ms, ``_val`` / ``_train`` for the other splits (so a choice made on validation frames never replaces the
+    study's results), ``_k2`` with 2 subchannels per slot (scheduling/subchannels.py)."""
+    return (("" if split == "test" else f"_{split}") + ("" if subchannels == 1 else f"_k{subchannels}")
+            + ("" if interval_ms == 200 else f"_{interval_ms:g}ms"))
 
 
 def load_test_evaluations(results: Path) -> dict[float, dict]:

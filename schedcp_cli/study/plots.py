@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import matplotlib.ticker
+import numpy as np
 
 from ..figures import LABELS, method_styles, plt, save_figure
 from .evaluate_names import eval_suffix
@@ -98,7 +99,7 @@ def plot_eval(summary: dict[str, Any], fig_dir: Path) -> list[Path]:
     cells delivered per interval (the regime)."""
     fig_dir = Path(fig_dir)
     out = []
-    suffix = eval_suffix(summary.get("interval_ms", 200), summary.get("split", "test"))
+    suffix = eval_suffix(summary.get("interval_ms", 200), summary.get("split", "test"), summary.get("subchannels", 1))
     out.append(plot_ap_vs_bandwidth(summary, fig_dir / f"ap_vs_bandwidth{suffix}.png"))
     if any("cells_delivered" in m for m in summary["methods"].values()):
         fig, ax = plt.subplots(figsize=(6, 4.2))
@@ -196,4 +197,58 @@ def plot_sweep(summary: dict[str, Any], path: Path) -> Path:
     axes[0].legend(fontsize=7)
     fig.suptitle(f"sweep {summary['sweep']}: {summary['finished']} trial(s), mean ± 95% CI over seeds")
     fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def plot_subchannels(summary: dict[str, Any], path: Path) -> Path:
+    """AP@0.7 vs bandwidth at each number K of subchannels per slot (top row, one panel per K, equal total bandwidth),
+    and each scheduler's AP@0.7 gain over the smallest K (bottom row; a hollow marker where the Holm-adjusted verdict
+    is a tie): from ``results/subchannels*.json``."""
+    from .subchannel_study import finite_array, role_of
+
+    ks = summary["subchannels"]
+    bws = summary["bandwidths_khz"]
+    log = min(bws) < PAPER_RANGE_KHZ[0] and len(bws) > 2
+    fig, axes = plt.subplots(2, len(ks), figsize=(4.6 * len(ks) + 2.5, 7.6), squeeze=False, sharey="row")
+    roles = sorted({role_of(m, int(k)) for k, ms in summary["ap"].items() for m in ms})
+    styles = method_styles(roles)
+    for col, k in enumerate(ks):
+        ax = axes[0, col]
+        for m, entry in summary["ap"][str(k)].items():
+            role = role_of(m, k)
+            _errorbars(ax, bws, entry["ap70"], None, LABELS.get(role, role), styles[role], bounds=entry["ap70_interval"])
+        ax.set_title(f"K = {k} subchannel{'s' if k > 1 else ''} of W/{k}")
+        ax.set_ylabel(YLABELS["ap70"] if col == 0 else "")
+        ax.grid(alpha=0.3)
+        gx = axes[1, col]
+        gx.axhline(0.0, color="0.3", lw=0.8)
+        if k != summary["base_subchannels"]:
+            for role in roles:
+                rows = [r for r in summary["gains"] if r["metric"] == "ap70" and r["subchannels"] == k
+                        and role_of(r["method"], k) == role]
+                if not rows:
+                    continue
+                rows.sort(key=lambda r: bws.index(r["bandwidth_khz"]))
+                x = [r["bandwidth_khz"] for r in rows]
+                y = finite_array([r["delta"] for r in rows])
+                style = dict(styles[role])
+                gx.plot(x, y, label=LABELS.get(role, role), **{k_: v for k_, v in style.items() if k_ != "marker"})
+                tie = np.array([r["verdict"] == "tie" for r in rows])
+                mk = style.get("marker", "o")
+                gx.scatter(np.array(x)[~tie], y[~tie], marker=mk, color=style.get("color"), zorder=3)
+                gx.scatter(np.array(x)[tie], y[tie], marker=mk, facecolors="none", edgecolors=style.get("color"),
+                           zorder=3)
+        gx.set_title(f"AP@0.70 gain over K = {summary['base_subchannels']}" if k != summary["base_subchannels"]
+                     else f"K = {k}: the reference row")
+        gx.set_xlabel("Total bandwidth W (kHz)")
+        gx.grid(alpha=0.3)
+        for a in (ax, gx):
+            if log:
+                a.set_xscale("log")
+                a.set_xticks(bws)
+                a.set_xticklabels([f"{b:g}" for b in bws], fontsize=7)
+                a.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    axes[0, -1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    fig.suptitle(f"Subchannels at equal total bandwidth ({summary['frames']} {summary['split']} frames, "
+                 f"{summary['seeds']} seed(s); hollow: tie after Holm over the gains)")
     return save_figure(fig, path)
