@@ -50,17 +50,20 @@ def bench_env_command(
     steps: int = typer.Option(40, "--steps", help="Slots per timed run (40 = a whole 200 ms interval)."),
     repeats: int = typer.Option(5, "--repeats", help="Timed repeats; the median is reported."),
     batch: int = typer.Option(512, "--batch", help="Episodes the table-driven environment steps at once."),
+    subchannels: str = typer.Option("1", "--subchannels", help="Also time the table mode with K subchannels per slot, e.g. 1,4 (side by side with K = 1)."),
     dataset: str = DatasetOption,
     as_json: bool = JsonOption,
     cache: Path | None = CacheOption,
 ) -> None:
     """The table-driven environment vs the direct mode (the detector run every slot): env-steps/s."""
     from ..scale.bench import bench_env
+    from ..scheduling.subchannels import parse_subchannels
 
+    ks = parse_subchannels(subchannels)
     root = _start(dataset, cache)
     if repeats < 1 or frames < 1 or steps < 1 or batch < 1:
         raise SchedcpError("--repeats, --frames, --steps and --batch must be at least 1")
-    res = bench_env(root, dataset, frames=frames, steps=steps, repeats=repeats, batch=batch)
+    res = bench_env(root, dataset, frames=frames, steps=steps, repeats=repeats, batch=batch, subchannels=tuple(ks))
     t = Table(title="schedcp bench env (median of repeats)")
     t.add_column("mode")
     t.add_column("env-steps/s", justify="right")
@@ -68,6 +71,9 @@ def bench_env_command(
     t.add_row(f"direct ({res['direct_episodes']} episodes)", f"{res['direct_steps_per_s']:,.1f}")
     t.add_row("[bold]ratio[/]", f"[bold]{res['ratio']:,.0f}x[/]")
     t.add_row("max |table - direct|", f"{res['max_abs_difference']:.2e}")
+    for k, r in res.get("subchannels", {}).items():
+        t.add_row(f"table, K = {k} subchannels ({r['actions']} actions)",
+                  f"{r['table_steps_per_s']:,.0f} ({r['slowdown_vs_k1']:.2f}x slower than K = 1)")
     _finish(root, dataset, "env", res, t, as_json)
 
 

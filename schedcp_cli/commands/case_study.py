@@ -65,6 +65,7 @@ def case_study_command(
     keyframe: int = typer.Option(0, "--keyframe", help="Keyframe of the occlusion scene (0, 1, 2)."),
     bandwidth: str = typer.Option("200kHz", "--bandwidth", help="Channel bandwidth (Table V: 200 kHz)."),
     interval: str = typer.Option("200ms", "--interval", help="Sensor interval (40 slots of 5 ms)."),
+    subchannels: int = typer.Option(1, "--subchannels", help="K subchannels of W/K per slot (default 1, the paper's one link per slot); K > 1 writes case_study_k<K>.json."),
     methods: str | None = typer.Option(None, "--methods", help="Comma-separated methods (default: trained agents and the baselines)."),
     seed: int = typer.Option(0, "--seed", help="Channel seed."),
     agent_seed: int = typer.Option(0, "--agent-seed", help="Which trained seed of each learned agent."),
@@ -81,7 +82,7 @@ def case_study_command(
     cfg = CaseStudyConfig(dataset=dataset, frame=frame, keyframe=keyframe, bandwidth_khz=bws[0],
                           interval_ms=parse_duration_ms(interval, "--interval"), seed=seed, agent_seed=agent_seed,
                           methods=[m.strip() for m in methods.split(",") if m.strip()] if methods else None,
-                          score_threshold=score_threshold)
+                          score_threshold=score_threshold, subchannels=subchannels)
     root = resolve_cache_root(cache)
     with RichProgress(console) as progress:
         result = run_case_study(cfg, root, progress, wait=wait,

@@ -147,8 +147,9 @@ def eval_command(
 ) -> None:
     """Evaluate every scheduler at every bandwidth on the test frames (paired channel draws)."""
     from ..scheduling.policies import parse_method_options
+    from ..scheduling.subchannels import parse_subchannels
     from ..study.evaluate import EvalConfig, run_eval
-    from ..study.subchannel_study import parse_subchannels, run_subchannel_eval
+    from ..study.subchannel_study import run_subchannel_eval
 
     ks = parse_subchannels(subchannels)
     if methods is not None and not [m for m in methods.split(",") if m.strip()]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Sequence
@@ -29,21 +30,38 @@ def _load(cache_root: Path, dataset: str, split: str, frames_cap: int | None, se
     return frames, features, data
 
 
+def round_robin_actions(env: SchedulingEnv, frames: np.ndarray, steps: int) -> list[np.ndarray]:
+    """The actions of ``steps`` slots of round robin on ``frames``: collaborator t mod N in slot t; with K > 1
+    subchannels, subchannel s of slot t to collaborator (tK + s) mod N."""
+    k = env.subchannels
+    out = []
+    for t in range(steps):
+        if k == 1:
+            out.append(np.full(len(frames), t % env.n))
+            continue
+        counts = np.bincount((t * k + np.arange(k)) % env.n, minlength=env.n)
+        out.append(np.broadcast_to(env.action_of(counts[None]), (len(frames),)).copy())
+    return out
+
+
 def _time_steps(env: SchedulingEnv, frames: np.ndarray, steps: int) -> float:
     """Seconds for ``steps`` slots of round-robin scheduling on ``frames`` (one episode each), reset excluded."""
+    actions = round_robin_actions(env, frames, steps)
     env.reset(frames)
     t0 = time.perf_counter()
-    for k in range(steps):
-        env.step(np.full(len(frames), k % env.n))
+    for a in actions:
+        env.step(a)
     return time.perf_counter() - t0
 
 
 def bench_env(cache_root: Path, dataset: str = "synthetic-quick", frames: int = 8, steps: int = 40,
-              repeats: int = 5, batch: int = 512) -> dict[str, Any]:
+              repeats: int = 5, batch: int = 512, subchannels: tuple[int, ...] = ()) -> dict[str, Any]:
     """Table-driven vs direct environment on the same frames, side by side; env-steps/s, median of ``repeats``.
 
     Each repeat times the direct mode on ``frames`` episodes and the table mode on ``batch`` episodes (its natural
-    batched use), both for ``steps`` slots. It also checks that the two give the same tau_e^t (max |difference|)."""
+    batched use), both for ``steps`` slots. It also checks that the two give the same tau_e^t (max |difference|).
+    ``subchannels``: the table mode also at each of these K > 1 (round robin K at a time), in the same run, with its
+    steps/s relative to K = 1's."""
     from ..perception.checkpoint import load_detector
     from ..scheduling.direct import DirectSchedulingEnv
 
@@ -70,13 +88,24 @@ def bench_env(cache_root: Path, dataset: str = "synthetic-quick", frames: int = 
                        float(np.abs(table.l_det - direct.l_det).max() / max(np.abs(table.l_det).max(), 1e-9)))
     # all table repeats, then all direct repeats: torch's worker threads keep spinning for a while after the
     # network ran, which would slow a numpy run placed right after it
-    t_tab = [len(f_table) * steps / _time_steps(table, f_table, steps) for _ in range(repeats)]
+    ks = [k for k in subchannels if k != 1]
+    envs = {k: SchedulingEnv(data, dataclasses.replace(cfg, subchannels=k)) for k in ks}
+    t_tab, t_k = [], {k: [] for k in ks}  # type: ignore[var-annotated]
+    for _ in range(repeats):  # K = 1 and every K > 1 in turn within each repeat: the same machine load for each
+        t_tab.append(len(f_table) * steps / _time_steps(table, f_table, steps))
+        for k in ks:
+            t_k[k].append(len(f_table) * steps / _time_steps(envs[k], f_table, steps))
     t_dir = [len(f_direct) * steps / _time_steps(direct, f_direct, steps) for _ in range(repeats)]
     features.close()
     tab, dirr = float(np.median(t_tab)), float(np.median(t_dir))
-    return {"table_steps_per_s": tab, "direct_steps_per_s": dirr, "ratio": tab / dirr,
-            "table_batch": int(len(f_table)), "direct_episodes": int(len(f_direct)), "steps": steps,
-            "repeats": repeats, "max_abs_difference": max_diff, "frames": int(data.num_frames)}
+    out: dict[str, Any] = {"table_steps_per_s": tab, "direct_steps_per_s": dirr, "ratio": tab / dirr,
+                           "table_batch": int(len(f_table)), "direct_episodes": int(len(f_direct)), "steps": steps,
+                           "repeats": repeats, "max_abs_difference": max_diff, "frames": int(data.num_frames)}
+    if ks:
+        out["subchannels"] = {str(k): {"table_steps_per_s": float(np.median(t_k[k])),
+                                       "slowdown_vs_k1": tab / float(np.median(t_k[k])),
+                                       "actions": envs[k].num_actions} for k in ks}
+    return out
 
 
 def bench_train(cache_root: Path, dataset: str = "synthetic-quick", episodes: int = 3000, reward: str = "label-free",

@@ -32,14 +32,6 @@ from .channel import (
     lookahead_cells,
     simulate_interval,
 )
-from .subchannels import (
-    assignment_index,
-    assignment_mask,
-    assignment_table,
-    num_assignments,
-    share_rates_bps,
-    validate_subchannels,
-)
 from .rewards import (
     REWARD_KINDS,
     RewardConfig,
@@ -49,6 +41,14 @@ from .rewards import (
     label_free_utility,
     object_flips,
     validate_reward_config,
+)
+from .subchannels import (
+    assignment_index,
+    assignment_mask,
+    assignment_table,
+    num_assignments,
+    share_rates_bps,
+    validate_subchannels,
 )
 
 
@@ -410,9 +410,13 @@ class SchedulingEnv:
             "tau_e": self.tau_e,
             "action_mask": self.action_mask(),  # (E, A): the actions open in each episode (K = 1: "present")
             "subchannels": self.subchannels,
-            **({"share_rate_now_bps": self.channel.share_csi_rate_bps[:, :, t],  # (E, N, K): m = 1..K subchannels
-                "share_grids_now": self.share_grids_now()} if self.subchannels > 1 else {}),
+            **(self._share_info(t) if self.subchannels > 1 else {}),
         }
+
+    def _share_info(self, t: int) -> dict[str, np.ndarray]:
+        """K > 1: each link's CSI rate and cells with m = 1..K subchannels this slot: (E, N, K) each."""
+        assert self.channel.share_csi_rate_bps is not None
+        return {"share_rate_now_bps": self.channel.share_csi_rate_bps[:, :, t], "share_grids_now": self.share_grids_now()}
 
     def action_mask(self, frames: np.ndarray | None = None) -> np.ndarray:
         """(E, A) bool: the assignments whose every subchannel goes to a collaborator present in the episode's frame

@@ -42,7 +42,8 @@ def _call(policy: Any, method: str, *args: Any) -> Any:
 
 def checked_actions(actions: Any, policy: Any, episodes: int, n: int) -> np.ndarray:
     """The actions a scheduler's ``act`` returned as (E,) int64, or a one-line error: an array of E integers in
-    [0, n), n = ``env.num_actions`` (the N collaborators; the assignments with K > 1 subchannels) (integer-valued floats are accepted; 1.9 is refused, never truncated)."""
+    [0, n), n = ``env.num_actions`` (the N collaborators; with K > 1 subchannels, the assignments); integer-valued
+    floats are accepted, 1.9 is refused, never truncated."""
     label = f"method '{getattr(policy, 'name', policy)}'"
     hint = f"act() must return {episodes} integers in [0, {n}), one per episode"
     try:

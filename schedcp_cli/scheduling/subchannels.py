@@ -30,6 +30,26 @@ from .channel import ChannelConfig, mean_snr_db, shannon_rate_bps
 
 MAX_SUBCHANNELS = 16
 MAX_ASSIGNMENTS = 4096  # C(N + K - 1, K) actions at most (a DDQN head of that many outputs)
+MAX_SUBCHANNEL_RUNS = 6  # values of K in one ``--subchannels`` list
+
+
+def parse_subchannels(text: str, option: str = "--subchannels") -> list[int]:
+    """``"1,2,4"`` -> [1, 2, 4]: distinct whole numbers, each a valid K (one-line errors)."""
+    parts = [p.strip() for p in str(text).split(",") if p.strip()]
+    if not parts:
+        raise SchedcpError(f"{option} '{text}': no value given", hint="e.g. --subchannels 1,2,4")
+    out = []
+    for p in parts:
+        try:
+            k = int(p)
+        except ValueError:
+            raise SchedcpError(f"{option} '{text}': '{p}' is not a whole number", hint="e.g. --subchannels 1,2,4") from None
+        out.append(validate_subchannels(k, option))
+    if len(set(out)) != len(out):
+        raise SchedcpError(f"{option} '{text}': a value is given twice")
+    if len(out) > MAX_SUBCHANNEL_RUNS:
+        raise SchedcpError(f"{option} '{text}': {len(out)} values, at most {MAX_SUBCHANNEL_RUNS}")
+    return sorted(out)
 
 
 def subchannel_agent_name(agent: str, subchannels: int) -> str:
@@ -45,11 +65,11 @@ def num_assignments(n: int, k: int) -> int:
 def validate_subchannels(k: object, option: str = "--subchannels", collaborators: int | None = None) -> int:
     """K a whole number in [1, MAX_SUBCHANNELS]; with ``collaborators``, at most MAX_ASSIGNMENTS assignments."""
     check_number(k, option, minimum=1, maximum=MAX_SUBCHANNELS, integer=True)
-    k = int(k)  # type: ignore[call-overload]  # checked just above
-    if collaborators is not None and num_assignments(collaborators, k) > MAX_ASSIGNMENTS:
-        raise SchedcpError(f"{option} {k}: {num_assignments(collaborators, k)} assignments of {k} subchannels to "
-                           f"{collaborators} collaborators, at most {MAX_ASSIGNMENTS}")
-    return k
+    count = int(k)  # type: ignore[call-overload]  # a whole number, checked just above
+    if collaborators is not None and num_assignments(collaborators, count) > MAX_ASSIGNMENTS:
+        raise SchedcpError(f"{option} {count}: {num_assignments(collaborators, count)} assignments of {count} "
+                           f"subchannels to {collaborators} collaborators, at most {MAX_ASSIGNMENTS}")
+    return count
 
 
 @functools.lru_cache(maxsize=64)

@@ -32,6 +32,7 @@ from ..perception.config import PretrainConfig
 from ..progress import NullProgress
 from ..scheduling.channel import ChannelConfig, validate_bandwidth
 from ..scheduling.data import check_features_match
+from ..scheduling.subchannels import subchannel_agent_name, validate_subchannels
 from ..world import CASE_STUDY_TARGETS, build_case_study_scene
 from ..world.case_study import CASE_AGENT_NAMES
 from ..world.traffic import instance_token
@@ -59,6 +60,12 @@ class CaseStudyConfig:
     score_threshold: float = 0.5  # detections drawn and counted as "found" at or above this score
     iou_threshold: float = 0.5  # a hidden vehicle is recovered by a detection with BEV IoU >= this
     channel: ChannelConfig = field(default_factory=ChannelConfig)
+    subchannels: int = 1  # K subchannels of W / K per slot (scheduling/subchannels.py); 1: the paper's one link
+
+    @property
+    def suffix(self) -> str:
+        """The artifacts' suffix: none at K = 1, ``_k<K>`` with K > 1 subchannels (never overwriting K = 1's)."""
+        return "" if self.subchannels == 1 else f"_k{self.subchannels}"
 
 
 @dataclass
@@ -283,25 +290,25 @@ def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progr
     """The case-study stage: :func:`replay_case_study`, then ``results/case_study.json`` and its three figures
     (:func:`write_case_outputs`), with the result file locked while it runs."""
     d = DatasetDir(cache_root, cfg.dataset)
-    out = d.result("case_study")
-    with d.lock("case_study", out, wait=wait, on_wait=on_wait):
+    out = d.result(f"case_study{cfg.suffix}")
+    with d.lock(out.stem, out, wait=wait, on_wait=on_wait):
         result = replay_case_study(cfg, cache_root, progress)
-        result.paths = write_case_outputs(result, d)
+        result.paths = write_case_outputs(result, d, cfg.suffix)
     return result
 
 
-def write_case_outputs(result: CaseStudyResult, d: DatasetDir) -> list[Path]:
-    """Figs. 11-13 under ``figures/``, then ``results/case_study.json`` listing them by content (written last: a run
-    stopped before it leaves the earlier record, beside which the report shows no figure of this run); returns the
-    paths written, the record first."""
+def write_case_outputs(result: CaseStudyResult, d: DatasetDir, suffix: str = "") -> list[Path]:
+    """Figs. 11-13 under ``figures/``, then ``results/case_study<suffix>.json`` listing them by content (written last:
+    a run stopped before it leaves the earlier record, beside which the report shows no figure of this run); returns
+    the paths written, the record first. The slot-by-slot figure (one link per slot) is drawn at K = 1 only."""
     from .plots_case import plot_case_detections, plot_case_scene, plot_case_slots
 
-    figures = [plot_case_scene(result.scene, d.figure("case_study_scene"))]
+    figures = [plot_case_scene(result.scene, d.figure(f"case_study_scene{suffix}"))]
     if any("actions" in e for e in result.summary["methods"].values()):
-        figures.append(plot_case_slots(result.summary, d.figure("case_study_slots")))
-    figures.append(plot_case_detections(result.summary, result.scene, d.figure("case_study_detections")))
+        figures.append(plot_case_slots(result.summary, d.figure(f"case_study_slots{suffix}")))
+    figures.append(plot_case_detections(result.summary, result.scene, d.figure(f"case_study_detections{suffix}")))
     result.summary["figures"] = {p.name: sha256_file(p) for p in figures}
-    return [write_json(d.result("case_study"), result.summary), *figures]
+    return [write_json(d.result(f"case_study{suffix}"), result.summary), *figures]
 
 
 def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progress=None) -> CaseStudyResult:
@@ -317,6 +324,7 @@ def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", pr
     validate_name(cfg.dataset, "--dataset")
     validate_bandwidth(cfg.channel, cfg.bandwidth_khz)
     validate_interval(cfg.channel, cfg.interval_ms)
+    validate_subchannels(cfg.subchannels, "--subchannels")
     if not (0.0 < cfg.score_threshold < 1.0):
         raise SchedcpError(f"--score-threshold {cfg.score_threshold:g}: must be in (0, 1)")
     src = occlusion_scene_source(cfg, root, progress) if cfg.frame is None else dataset_frame_source(cfg, root)
@@ -324,10 +332,11 @@ def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", pr
     agents_dir = DatasetDir(root, cfg.dataset).agents
     requested = cfg.methods
     if requested is None:
-        requested = [m for m in CASE_METHODS if m not in ("schedcp", "schedcp_wl") or (agents_dir / m).is_dir()]
+        agents = {m: subchannel_agent_name(m, cfg.subchannels) for m in ("schedcp", "schedcp_wl")}  # at this K
+        requested = [agents.get(m, m) for m in CASE_METHODS if m not in agents or (agents_dir / agents[m]).is_dir()]
     if "oracle" in requested:
         raise SchedcpError("--methods oracle: the label-aware oracle is a reference of `schedcp eval` only")
-    methods = resolve_methods([m for m in requested if m not in REFERENCE], agents_dir)
+    methods = resolve_methods([m for m in requested if m not in REFERENCE], agents_dir, cfg.subchannels)
     # the agents must have been trained on the dataset's current features (the occlusion scene has its own cache,
     # encoded by the same detector)
     trained_on = DatasetDir(root, cfg.dataset).features().name if any((agents_dir / m).is_dir() for m in methods
@@ -335,7 +344,7 @@ def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", pr
 
     data = load_scheduling_data(features, frames, "test", cfg.channel, seed=cfg.seed, rows=np.array([src.row]))
     env = SchedulingEnv(data, EnvConfig(interval_ms=cfg.interval_ms, bandwidth_khz=cfg.bandwidth_khz, seed=cfg.seed,
-                                        channel=cfg.channel))
+                                        channel=cfg.channel, subchannels=cfg.subchannels))
     n = data.num_collaborators
     fd, gt, ignore, num_points, min_points, hidden, hidden_names = _case_frame(frames, features, src)
     present = data.present[0]
@@ -356,7 +365,8 @@ def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", pr
             elif not np.allclose(rates_all, res.rates_all[0]):  # paired draws: a broken pairing must not pass
                 raise SchedcpError(f"method '{m}' saw another channel draw than the first method")
         det = decode_final(features, rows_by_frame, data.frame_ids, res.masks).detections[0]
-        entry = _method_entry(m, res, det, gt, ignore, hidden, hidden_names, cfg, src, rates_all, present, n)
+        entry = _method_entry(m, res, det, gt, ignore, hidden, hidden_names, cfg, src, rates_all, present, n,
+                              env.assignments)
         out_methods[m] = entry
         progress.advance(task, 1, method=m)
 
@@ -388,7 +398,8 @@ def _case_summary(cfg: CaseStudyConfig, root: Path, src, frames, features, env, 
         "config": {"bandwidth_khz": cfg.bandwidth_khz, "interval_ms": cfg.interval_ms, "slot_ms": slot,
                    "slots": env.slots, "collaborators": n, "seed": cfg.seed, "agent_seed": cfg.agent_seed,
                    "score_threshold": cfg.score_threshold, "iou_threshold": cfg.iou_threshold,
-                   "bits_per_cell": cfg.channel.bits_per_cell},
+                   "bits_per_cell": cfg.channel.bits_per_cell,
+                   **({"subchannels": cfg.subchannels} if cfg.subchannels > 1 else {})},
         "agents": src.labels, "present": [bool(p) for p in present],
         "distance_m": [_num(float(v)) for v in data.distance_m[0]],
         "rates_mbps": np.round(rates_all, 4).tolist() if rates_all is not None else None,
@@ -402,7 +413,8 @@ def _case_summary(cfg: CaseStudyConfig, root: Path, src, frames, features, env, 
 
 
 def _method_entry(m: str, res, det, gt: np.ndarray, ignore: np.ndarray, hidden: np.ndarray, hidden_names: list[str],
-                  cfg: CaseStudyConfig, src, rates_all, present: np.ndarray, n: int) -> dict[str, Any]:
+                  cfg: CaseStudyConfig, src, rates_all, present: np.ndarray, n: int,
+                  assignments: np.ndarray | None = None) -> dict[str, Any]:
     """One method's case-study record: AP, L_det, utility, cells received per collaborator, the hidden vehicles it
     recovered, its detections, and for a scheduler its slot-by-slot schedule and how to read it."""
     ap = evaluate_ap([det], [gt], [ignore], (0.5, 0.7))
@@ -420,7 +432,20 @@ def _method_entry(m: str, res, det, gt: np.ndarray, ignore: np.ndarray, hidden: 
         "detections": [[round(float(v), 3) for v in b] + [round(float(s), 4)]
                        for b, s in zip(det.boxes, det.scores, strict=True) if s >= cfg.score_threshold],
     }
-    if m not in REFERENCE:
+    if m not in REFERENCE and cfg.subchannels > 1:
+        assert assignments is not None and res.remaining is not None
+        counts = assignments[res.actions[0].astype(int)]  # (T, N) subchannels per collaborator per slot
+        scheduled = ["+".join(f"{src.labels[j + 1]}x{c}" if c > 1 else src.labels[j + 1]
+                              for j, c in enumerate(row) if c) for row in counts]
+        entry.update(
+            subchannel_counts=counts.tolist(), scheduled=scheduled,
+            rate_mbps=_num(float(np.nanmean(res.rates_mbps[0]))),
+            slot_rate_mbps=[_num(float(v)) for v in res.rates_mbps[0]],
+            remaining_confidence=np.round(res.remaining[0], 4).tolist(),
+            subchannel_slots_per_collaborator={src.labels[j + 1]: int(counts[:, j].sum()) for j in range(n)},
+            first_scheduled=scheduled[0],
+        )
+    elif m not in REFERENCE:
         acts = res.actions[0].astype(int)
         rem = res.remaining[0]
         entry.update(

@@ -33,29 +33,6 @@ from .evaluate import EvalConfig, EvalResult, run_eval
 from .evaluate_names import AP_METRICS, HEURISTICS, ORACLE, finite_or_none
 from .significance import LEVEL, holm_adjust, paired_difference
 
-MAX_SUBCHANNEL_RUNS = 6  # values of K in one call
-
-
-def parse_subchannels(text: str, option: str = "--subchannels") -> list[int]:
-    """``"1,2,4"`` -> [1, 2, 4]: distinct whole numbers, each a valid K (one-line errors)."""
-    from ..scheduling.subchannels import validate_subchannels
-
-    parts = [p.strip() for p in str(text).split(",") if p.strip()]
-    if not parts:
-        raise SchedcpError(f"{option} '{text}': no value given", hint="e.g. --subchannels 1,2,4")
-    out = []
-    for p in parts:
-        try:
-            k = int(p)
-        except ValueError:
-            raise SchedcpError(f"{option} '{text}': '{p}' is not a whole number", hint="e.g. --subchannels 1,2,4") from None
-        out.append(validate_subchannels(k, option))
-    if len(set(out)) != len(out):
-        raise SchedcpError(f"{option} '{text}': a value is given twice")
-    if len(out) > MAX_SUBCHANNEL_RUNS:
-        raise SchedcpError(f"{option} '{text}': {len(out)} values, at most {MAX_SUBCHANNEL_RUNS}")
-    return sorted(out)
-
 
 def agent_trained_subchannels(agents_dir: Path, name: str) -> int | None:
     """The K an agent under ``agents/<name>/`` was trained at, from its first seed's stored config (None: no agent)."""
