@@ -303,12 +303,12 @@ def test_train_eval_case_study_and_bench_at_k(tiny_pipeline):
     r = _cli("train", "--reward", "label-free", "--episodes", "200", "--subchannels", "2", *ds)
     assert r.exit_code == 0, r.output
     seed_dir = tiny_pipeline / "synthetic-tiny" / "agents" / "schedcp_k2" / "seed_0"
-    stored = json.loads((seed_dir / "config.json").read_text())
+    stored = json.loads((seed_dir / "config.json").read_text())["config"]
     assert stored["subchannels"] == 2
     r = _cli("train", "--reward", "label-free", "--episodes", "200", *ds)
     assert r.exit_code == 0, r.output
     assert "subchannels" not in json.loads((tiny_pipeline / "synthetic-tiny" / "agents" / "schedcp" / "seed_0"
-                                            / "config.json").read_text())  # K = 1 files as before the option existed
+                                            / "config.json").read_text())["config"]  # as before the option existed
     r = _cli("eval", "--bandwidth", "50,300kHz", "--subchannels", "1,2", "--methods",
              "max_rate,greedy,round_robin,schedcp,schedcp_k2,no_collab", *ds)
     assert r.exit_code == 0, r.output

@@ -38,7 +38,7 @@ from ..progress import NullProgress
 from ..scale.workers import exit_with_parent
 from ..scheduling.env import SchedulingEnv, state_options_of
 from ..scheduling.policies import masked_argmax
-from ..scheduling.subchannels import num_assignments
+from ..scheduling.subchannels import num_assignments, stored_subchannels
 from .ddqn import DDQNAgent, DDQNConfig, ReplayMemory, TrainingInterrupted, TrainState, train_ddqn
 from .train_config import TrainStageConfig, config_signature, stored_config, validate_train_stage
 from .validation import at_bandwidths, validation_data
@@ -393,11 +393,6 @@ class DDQNPolicy:
         return masked_argmax(self.agent.q_values(obs), info["action_mask"])
 
 
-def agent_subchannels(stored_config: dict[str, Any]) -> int:
-    """The subchannels per slot an agent was trained with, from its stored config (absent: 1, the paper's)."""
-    return int(stored_config.get("env", stored_config).get("subchannels", 1))
-
-
 AGENT_WEIGHTS = ("best", "final")  # which weights of a trained agent schedule: best validation return, or the last
 
 
@@ -421,7 +416,7 @@ def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | No
     if features_file is not None:
         check_trained_on(payload, d / AGENT_CHECKPOINT, features_file, name_dir.name)
     cfg = payload["config"]
-    k = agent_subchannels(cfg)
+    k = stored_subchannels(cfg)
     n = collaborators_of(payload["num_actions"], k)
     if n is None:
         raise CacheError(f"{d / AGENT_CHECKPOINT}: {payload['num_actions']} actions fit no number of collaborators at "

@@ -57,6 +57,13 @@ def subchannel_agent_name(agent: str, subchannels: int) -> str:
     return agent if subchannels == 1 else f"{agent}_k{subchannels}"
 
 
+def stored_subchannels(stored_config: dict) -> int:
+    """The K an agent was trained at, from the run config its files store (absent: 1, as every agent trained before
+    the option existed)."""
+    section = stored_config.get("env", stored_config)  # the run's fields at the top level; an "env" table also read
+    return int(section.get("subchannels", 1)) if isinstance(section, dict) else 1
+
+
 def num_assignments(n: int, k: int) -> int:
     """A = C(N + K - 1, K): the multisets of size K over N collaborators."""
     return math.comb(int(n) + int(k) - 1, int(k))

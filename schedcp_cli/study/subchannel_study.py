@@ -29,6 +29,7 @@ from ..io import write_json
 from ..paths import AGENT_CONFIG, DatasetDir
 from ..progress import NullProgress
 from ..scheduling.policies import BOUNDS, split_alias
+from ..scheduling.subchannels import stored_subchannels
 from .evaluate import EvalConfig, EvalResult, run_eval
 from .evaluate_names import AP_METRICS, HEURISTICS, ORACLE, finite_or_none
 from .significance import LEVEL, holm_adjust, paired_difference
@@ -40,11 +41,10 @@ def agent_trained_subchannels(agents_dir: Path, name: str) -> int | None:
     if not seeds:
         return None
     try:
-        stored = json.loads((seeds[0] / AGENT_CONFIG).read_text())
-    except (OSError, ValueError):
+        stored = json.loads((seeds[0] / AGENT_CONFIG).read_text())["config"]
+    except (OSError, ValueError, KeyError, TypeError):
         return None
-    env = stored.get("env", stored) if isinstance(stored, dict) else {}
-    return int(env.get("subchannels", 1)) if isinstance(env, dict) else 1
+    return stored_subchannels(stored) if isinstance(stored, dict) else None
 
 
 def methods_at(requested: list[str] | None, agents_dir: Path, k: int) -> list[str] | None:
