@@ -330,6 +330,10 @@ def test_train_eval_case_study_and_bench_at_k(tiny_pipeline):
                                         abs=2e-6)
     assert (tiny_pipeline / "synthetic-tiny" / "figures" / "subchannels.png").is_file()
     assert (tiny_pipeline / "synthetic-tiny" / "figures" / "ap_vs_bandwidth_k2.png").is_file()
+    r = _cli("report", *ds)
+    assert r.exit_code == 0, r.output
+    report = (tiny_pipeline / "synthetic-tiny" / "report.md").read_text()
+    assert "K subchannels" in report and "gain over K = 1" in report and "subchannels.png" in report
     r = _cli("eval", "--bandwidth", "300kHz", "--methods", "schedcp_k2", *ds)
     assert r.exit_code == 2 and "trained with 2 subchannel(s) per slot, evaluated with 1" in r.output
     r = _cli("eval", "--bandwidth", "300kHz", "--subchannels", "2", "--methods", "oracle", *ds)

@@ -9,6 +9,7 @@ from rich.table import Table
 
 from ..config import parse_bandwidths_khz, parse_duration_ms, resolve_cache_root, validate_name
 from ..progress import RichProgress
+from ..scheduling.subchannels import subchannel_agent_name
 from ._common import CacheOption, WaitOption, console, console_err, handle_errors
 
 RICH_COLOURS = ["white", "red", "blue", "green", "magenta", "yellow", "cyan"]
@@ -16,28 +17,33 @@ SHADES = " ▁▂▃▄▅▆▇"
 
 
 def slot_grid(summary: dict, method: str) -> Table:
-    """A row per collaborator, a column per slot: the scheduled one marked █, else its link's rate as a shade."""
+    """A row per collaborator, a column per slot: the scheduled one marked █ (with K > 1 subchannels: the number it
+    took, █ for all K), else its link's rate as a shade."""
     e = summary["methods"][method]
     rates = summary["rates_mbps"]
     top = max(max(r) for r in rates) or 1.0
     labels = summary["agents"][1:]
+    k = int(summary["config"].get("subchannels", 1))
+    counts = e["subchannel_counts"] if k > 1 else [[int(a == j) for j in range(len(labels))] for a in e["actions"]]
+    per_collaborator = e["subchannel_slots_per_collaborator"] if k > 1 else e["slots_per_collaborator"]
+    marks = "█ scheduled" if k == 1 else f"1..{k - 1} subchannels taken, █ all {k}"
     t = Table(title=f"{method}: decisions per {summary['config']['slot_ms']:g} ms slot "
-                    f"(█ scheduled; otherwise the link's rate, ▁ low to ▇ high)", title_justify="left")
+                    f"({marks}; otherwise the link's rate, ▁ low to ▇ high)", title_justify="left")
     t.add_column("collaborator")
-    t.add_column("slots 1.." + str(len(e["actions"])), no_wrap=True)
-    t.add_column("slots", justify="right")
+    t.add_column("slots 1.." + str(len(counts)), no_wrap=True)
+    t.add_column("slots" if k == 1 else "subchannel-slots", justify="right")
     t.add_column("remaining conf. (start → end)", justify="right")
     for j, name in enumerate(labels):
         colour = RICH_COLOURS[(j + 1) % len(RICH_COLOURS)]
         cells = []
-        for s, a in enumerate(e["actions"]):
-            if a == j:
-                cells.append(f"[bold {colour}]█[/]")
+        for s, row in enumerate(counts):
+            if row[j]:
+                cells.append(f"[bold {colour}]{'█' if row[j] == k else row[j]}[/]")
             else:
                 level = int(round(rates[s][j] / top * (len(SHADES) - 2))) + 1 if rates[s][j] > 0 else 0
                 cells.append(f"[dim]{SHADES[min(level, len(SHADES) - 1)]}[/]")
         rem = e["remaining_confidence"]
-        t.add_row(f"[{colour}]{name}[/]", "".join(cells), str(e["slots_per_collaborator"][name]),
+        t.add_row(f"[{colour}]{name}[/]", "".join(cells), str(per_collaborator[name]),
                   f"{rem[0][j]:.1f} → {rem[-1][j]:.1f}")
     return t
 
@@ -52,7 +58,7 @@ def methods_table(summary: dict) -> Table:
                      no_wrap=True)
     for m, e in summary["methods"].items():
         fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
-        per = e.get("slots_per_collaborator")
+        per = e.get("slots_per_collaborator", e.get("subchannel_slots_per_collaborator"))
         t.add_row(m, f"{e['hidden_recovered_count']}/{e['hidden_total']}", fmt(e["ap50"]), fmt(e["ap70"]),
                   "-" if e.get("rate_mbps") is None else f"{e['rate_mbps']:.2f}", e.get("first_scheduled", "-"),
                   " ".join(f"{k}:{v}" for k, v in per.items()) if per else "-")
@@ -88,8 +94,10 @@ def case_study_command(
         result = run_case_study(cfg, root, progress, wait=wait,
                                 on_wait=lambda m: console_err.print(m, highlight=False))
     s = result.summary
-    learned = [m for m in ("schedcp", "schedcp_wl") if m in s["methods"]]
-    for m in learned or [next(m for m, e in s["methods"].items() if "actions" in e)]:
+    learned = [subchannel_agent_name(m, subchannels) for m in ("schedcp", "schedcp_wl")
+               if subchannel_agent_name(m, subchannels) in s["methods"]]
+    scheduled = [m for m, e in s["methods"].items() if "actions" in e or "subchannel_counts" in e]
+    for m in learned or scheduled[:1]:
         console.print(slot_grid(s, m))
     console.print(methods_table(s))
     paths = result.paths

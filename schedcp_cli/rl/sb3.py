@@ -149,7 +149,7 @@ class SchedulingVecEnv(VecEnv):
     def action_masks(self) -> np.ndarray:
         """(num_envs, A) bool: the actions open in each episode's frame (K = 1: the collaborators present; sb3-contrib's maskable
         algorithms call this through ``env_method``)."""
-        return self.core.action_mask()
+        return self.core.action_mask().copy()
 
 
 QRDQN_QUANTILES = 25  # fewer than sb3-contrib's default of 200, which trains several times slower (`bench rl --algo qrdqn`)

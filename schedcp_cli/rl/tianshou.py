@@ -79,7 +79,7 @@ class SchedulingTianshouEnv:
 
     def action_masks(self) -> np.ndarray:
         """(num_envs, A) bool: the actions open in each episode's frame (K = 1: the collaborators present)."""
-        return self.core.action_mask()
+        return self.core.action_mask().copy()
 
     def render(self, **kwargs: Any) -> list[Any]:
         raise SchedcpError("SchedulingTianshouEnv has no rendering")

@@ -281,6 +281,7 @@ class SchedulingEnv:
         index in ``stream``; its channel is then a fresh draw keyed by (seed, episode, stream). Without it
         (evaluation, validation) each frame gets its paired draw keyed by (seed, frame)."""
         self.frames = np.asarray(frames, dtype=np.int64)
+        self._action_mask: np.ndarray | None = None
         e = len(self.frames)
         self.e = e
         self.t = 0
@@ -420,9 +421,14 @@ class SchedulingEnv:
 
     def action_mask(self, frames: np.ndarray | None = None) -> np.ndarray:
         """(E, A) bool: the assignments whose every subchannel goes to a collaborator present in the episode's frame
-        (at K = 1 the present collaborators themselves); ``frames``: of those frames instead of the current ones."""
-        return assignment_mask(self.data.present[self.frames if frames is None else np.asarray(frames)],
-                               self.subchannels)
+        (at K = 1 the present collaborators themselves); ``frames``: of those frames instead of the current ones.
+        The current episodes' mask is computed once per reset and read only."""
+        if frames is None:
+            if self._action_mask is None:
+                self._action_mask = assignment_mask(self.data.present[self.frames], self.subchannels)
+                self._action_mask.setflags(write=False)
+            return self._action_mask
+        return assignment_mask(self.data.present[np.asarray(frames)], self.subchannels)
 
     def share_grids_now(self) -> np.ndarray:
         """K > 1: cells each link would deliver this slot with m = 1..K subchannels at its CSI rate: (E, N, K)."""
@@ -512,19 +518,17 @@ class SchedulingEnv:
         valid = (pos < hi[:, :, None]).reshape(self.e, n * k)
         cells = np.take_along_axis(self.order, np.minimum(pos, c - 1), 2).reshape(self.e, n * k)
         link = np.broadcast_to(np.arange(n)[None, :, None], (self.e, n, k)).reshape(self.e, n * k)
-        # one entry per distinct arrived cell: the first (in link order) of each cell's valid entries
-        key = np.where(valid, cells, c + np.arange(n * k)[None, :])
-        srt = np.argsort(key, axis=1, kind="stable")
-        sk = np.take_along_axis(key, srt, 1)
-        dup_sorted = np.zeros_like(valid)
-        dup_sorted[:, 1:] = sk[:, 1:] == sk[:, :-1]
-        dup = np.empty_like(valid)
-        np.put_along_axis(dup, srt, dup_sorted, 1)
-        first = valid & ~dup
         ep = np.broadcast_to(e_all[:, None], cells.shape)
         tau_old = self.tau_e[ep, cells]
         l_old = self.l_map[ep, cells]
-        np.bitwise_or.at(self.mask, (ep[valid], cells[valid]), self._bits[link[valid]])
+        before = self.mask[ep, cells]
+        for j in range(n):  # a collaborator's cells are distinct, so one plain assignment per collaborator
+            vj = valid[:, j * k:(j + 1) * k]
+            ev, cv = ep[:, j * k:(j + 1) * k][vj], cells[:, j * k:(j + 1) * k][vj]
+            self.mask[ev, cv] |= self._bits[j]
+        # one entry per distinct arrived cell: the one of the lowest collaborator among those that delivered it
+        new = self.mask[ep, cells] & ~before
+        first = valid & ((new & -new) == self._bits[link])
         tau_new, l_new = self.cell_outputs(ep, cells)
         tau_new = np.where(first, tau_new, tau_old)
         l_new = np.where(first, l_new, l_old)
@@ -600,9 +604,12 @@ class SchedulingEnv:
                                        self._r2_argmax)
         if hit.any():
             he, hj = np.nonzero(hit)
-            self._rescan_max(he, hj)
+            self._rescan_max(he, hj, self.RESCAN_BLOCK if self.subchannels == 1 else self.RESCAN_BLOCK_SUBCHANNELS)
 
     RESCAN_BLOCK = 64  # cells of a collaborator's order scanned per pass by :meth:`_rescan_max`
+    # with K > 1 subchannels every scheduled link sends fewer cells, and its next maximum lies nearer: a shorter first
+    # pass (the result is the same whatever the blocks)
+    RESCAN_BLOCK_SUBCHANNELS = 16
 
     def _rescan_max(self, he: np.ndarray, hj: np.ndarray, block: int | None = None) -> None:
         """Exact max of R_j^t^2 over j's unsent cells for the (episode, collaborator) pairs given: scan the unsent

@@ -87,7 +87,7 @@ class SchedulingGymEnv(gym.Env):
     def action_masks(self) -> np.ndarray:
         """(A,) bool: the actions open in this episode's frame (K = 1: the collaborators present; the name sb3-contrib's maskable
         algorithms call)."""
-        return self.core.action_mask()[0]
+        return self.core.action_mask()[0].copy()
 
 
 class SchedulingVectorEnv(VectorEnv):
@@ -144,7 +144,7 @@ class SchedulingVectorEnv(VectorEnv):
 
     def action_masks(self) -> np.ndarray:
         """(num_envs, A) bool: the actions open in each episode's frame (K = 1: the collaborators present)."""
-        return self.core.action_mask()
+        return self.core.action_mask().copy()
 
 
 def register() -> None:

@@ -227,6 +227,13 @@ def build_report(ddir: Path) -> Report:
         r.h(2, "Short sensor intervals (Fig. 10)")
         _interval_section(r, ddir)
 
+    # ---- K subchannels per slot (schedcp eval --subchannels 1,2,4), when it ran
+    with _reading(res / "subchannels.json"):
+        sub = _load(res / "subchannels.json")
+        if sub:
+            r.h(2, "More than one link per slot: K subchannels (not in the paper)")
+            _subchannel_section(r, sub, fig / "subchannels.png")
+
     # ---- Table I
     with _reading(*res.glob("observations*.json")):
         r.h(2, "Observations 2 and 3 (Table I)")
@@ -527,6 +534,38 @@ def _interval_section(r: Report, ddir: Path) -> None:
                 for m, e in table["methods"].items()]
         r.table([f"{label} at {bw:g} kHz"] + [f"{iv:g} ms" for iv in intervals], rows)
     r.img(ddir / "figures" / "ap_vs_interval.png", f"Fig. 10: AP vs sensor interval at {bw:g} kHz")
+
+
+def _subchannel_section(r: Report, s: dict, figure: Path) -> None:
+    """``results/subchannels.json``: AP@0.7 at each K, each scheduler's gain over the smallest K with its
+    Holm-adjusted verdict, and the learned agents against the best heuristic at each K."""
+    bws = s["bandwidths_khz"]
+    base = s["base_subchannels"]
+    r.p(f"The total bandwidth W split into K subchannels of W/K, each slot every subchannel to one collaborator "
+        f"(docs/scheduling.md, \"Subchannels\"); {s['frames']} {s['split']} frames, {s['seeds']} seed(s). "
+        f"Gains are paired (same frames, channel draws and scene resamples) against the same scheduler at "
+        f"K = {base}, Holm-adjusted over all {len(s['gains'])} of them; '=' marks a tie.")
+    head = [f"AP@0.7 at K = {k}" for k in s["subchannels"]]
+    for k, label in zip(s["subchannels"], head, strict=True):
+        rows = [[NAMES.get(m, m)] + [_f(v) for v in e["ap70"]] for m, e in s["ap"][str(k)].items()]
+        r.table([label] + [f"{b:g} kHz" for b in bws], rows)
+    gains: dict[tuple[int, str], list[str]] = {}
+    for g in s["gains"]:
+        if g["metric"] == "ap70":
+            cells = gains.setdefault((g["subchannels"], g["method"]), ["-"] * len(bws))
+            mark = {"better": "better", "worse": "worse", "tie": "="}[g["verdict"]]
+            cells[bws.index(g["bandwidth_khz"])] = f"{_f(g['delta'])} {mark}"
+    r.table([f"AP@0.7 gain over K = {base}"] + [f"{b:g} kHz" for b in bws],
+            [[f"{NAMES.get(m, m)} (K = {k})"] + cells for (k, m), cells in gains.items()])
+    learned: dict[tuple[int, str], list[str]] = {}
+    for row in s["learned_vs_best_heuristic"]:
+        if row["metric"] == "ap70":
+            cells = learned.setdefault((row["subchannels"], row["method"]), ["-"] * len(bws))
+            cells[bws.index(row["bandwidth_khz"])] = f"{_f(row['delta'])} {row['verdict']} (vs {row['vs']})"
+    if learned:
+        r.table(["learned agent vs the best heuristic at its K, AP@0.7 (Holm)"] + [f"{b:g} kHz" for b in bws],
+                [[f"{NAMES.get(m, m)} (K = {k})"] + cells for (k, m), cells in learned.items()])
+    r.img(figure, "AP@0.7 vs total bandwidth at each K, and the gain over the smallest K", s)
 
 
 def _observation_section(r: Report, s: dict, figure: Path) -> None:

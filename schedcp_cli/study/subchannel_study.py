@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import SchedcpError
-from ..io import write_json
+from ..io import sha256_file, write_json
 from ..paths import AGENT_CONFIG, DatasetDir
 from ..progress import NullProgress
 from ..scheduling.policies import BOUNDS, split_alias
@@ -93,7 +93,7 @@ def run_subchannel_eval(cfg: EvalConfig, subchannels: list[int], cache_root: str
     suffix = "" if cfg.interval_ms == 200 else f"_{cfg.interval_ms:g}ms"
     split = "" if cfg.split == "test" else f"_{cfg.split}"
     fig = plot_subchannels(summary, d.figures / f"subchannels{split}{suffix}.png")
-    summary["figures"] = [fig.name]
+    summary["figures"] = {fig.name: sha256_file(fig)}  # by content, as every record lists the figures its run drew
     out = write_json(d.result(f"subchannels{split}{suffix}"), summary)
     return results, summary, [out, fig]
 
