@@ -57,3 +57,28 @@ def test_vector_env_autoresets():
     obs, rew, term, trunc, info = venv.step(np.ones(4, int))
     assert term.all() and "final_obs" in info and rew.shape == (4,)
     assert venv.core.t == 0  # already reset for the next episodes
+
+
+def test_gym_adapters_act_over_assignments_with_subchannels():
+    """With K = 2 subchannels the Gymnasium env and its vector view act over the C(N + 1, 2) assignments, pass
+    Gymnasium's checker, mask the assignments that use an absent collaborator, and step as the batched env does."""
+    data = random_scheduling_data(frames=4, n=3)
+    data.present[1, 2] = False
+    cfg = EnvConfig(interval_ms=20.0, subchannels=2)
+    env = SchedulingGymEnv(data, cfg)
+    check_env(env, skip_render_check=True)
+    assert env.action_space.n == 6
+    _, info = env.reset(seed=0, options={"frame": 1})
+    mask = env.action_masks()
+    np.testing.assert_array_equal(mask, env.core.assignments[:, 2] == 0)
+    np.testing.assert_array_equal(info["action_mask"], mask.astype(np.int8))
+    core = SchedulingEnv(data, cfg)
+    core.reset(np.array([1]))
+    a = int(np.flatnonzero(mask)[-1])
+    obs, r, *_ = env.step(a)
+    obs2, r2, _, _ = core.step(np.array([a]))
+    np.testing.assert_array_equal(obs, obs2[0])
+    assert r == pytest.approx(float(r2[0]))
+    venv = SchedulingVectorEnv(data, 3, cfg)
+    venv.reset(seed=0)
+    assert venv.single_action_space.n == 6 and venv.action_masks().shape == (3, 6)
