@@ -50,7 +50,7 @@ def train_command(
     cache: Path | None = CacheOption,
 ) -> None:
     """Train the DDQN scheduler on the table-driven environment; validation return every 100 episodes."""
-    from ..rl.agents import agent_status, train_workers
+    from ..rl.agents import train_workers
     from ..rl.train_config import build_train_config
     from ..scheduling.policies import validate_method_name
 
@@ -81,30 +81,37 @@ def train_command(
     if bandwidth_mix is not None:
         env.bandwidth_mix_khz = tuple(parse_bandwidths_khz(bandwidth_mix, option="--bandwidth-mix", count=2,
                                                            expected="expected LOW,HIGH, e.g. 25,600kHz"))
-    if subchannels is not None:
-        env.subchannels = subchannels
-    for key, flag in (("time_feature", time_feature), ("lookahead_feature", lookahead_feature),
-                      ("progress_feature", progress_feature), ("bandwidth_feature", bandwidth_feature)):
-        if flag is not None:
-            setattr(env, key, flag)
+    for key, setting in (("time_feature", time_feature), ("lookahead_feature", lookahead_feature),
+                         ("progress_feature", progress_feature), ("bandwidth_feature", bandwidth_feature),
+                         ("subchannels", subchannels)):
+        if setting is not None:
+            setattr(env, key, setting)
     for key, value in _reward_options(reward, lambda_u, lambda_det, label_term, lambda_obj, lambda_rate).items():
         setattr(env.rewards, key, value)
     train.torch_threads = threads
     if episodes is not None:
         train.episodes = episodes
     root = resolve_cache_root(cache)
+    cfgs, resumes = _seed_runs(base, seed, seeds, resume, root)
+    rows = _train_seeds(cfgs, resumes, root, train_workers(seeds, workers), wait)
+    _print_trained(rows, cfgs[0], reward)
+
+
+def _seed_runs(base, seed: int, seeds: int, resume: bool, root: Path) -> tuple[list, list[bool]]:
+    """The run of each seed (``base`` with seed, seed + 1, ...) and whether it resumes: with ``--seeds K --resume``
+    each seed resumes where it stopped; a seed the interrupted run never reached starts afresh."""
+    from ..rl.agents import agent_status
+
     cfgs, resumes = [], []
     for k in range(seeds):
         cfg = copy.deepcopy(base)
         cfg.env.seed = seed + k
-        # --seeds K --resume: each seed resumes where it stopped; a seed the interrupted run never reached starts
         resume_seed = resume and (k == 0 or agent_status(cfg, root) != "missing")
         if resume and not resume_seed:
             console.print(f"seed {seed + k}: nothing to resume, trained from the start", highlight=False)
         cfgs.append(cfg)
         resumes.append(resume_seed)
-    rows = _train_seeds(cfgs, resumes, root, train_workers(seeds, workers), wait)
-    _print_trained(rows, cfgs[0], reward)
+    return cfgs, resumes
 
 
 def _train_seeds(cfgs: list, resumes: list[bool], root: Path, n_workers: int, wait: bool) -> list:
