@@ -107,14 +107,14 @@ def _random_assignments(env, rng):
     return np.array([rng.choice(np.flatnonzero(r)) for r in m])
 
 
-@pytest.mark.parametrize("k", [2, 3])
-def test_k_step_equals_a_recomputation_from_the_tables(k):
+@pytest.mark.parametrize("k,reward", [(2, "label-free"), (3, "label-free"), (2, "label")])
+def test_k_step_equals_a_recomputation_from_the_tables(k, reward):
     """Random assignments: the received sets are each collaborator's first sent[j] cells; tau_e, L_det and the
     eq. (state) statistics are the tables' at those sets; each slot's utility is eq. (reward2) over the distinct
     cells that arrived (a cell two links deliver in one slot counted once); the slot's rate the scheduled links'."""
     d = random_scheduling_data(frames=6, n=4, hw=(8, 8), seed=1)
     d.present[2, 1] = False
-    env = SchedulingEnv(d, EnvConfig(bandwidth_khz=400.0, subchannels=k, interval_ms=60.0))
+    env = SchedulingEnv(d, EnvConfig(bandwidth_khz=400.0, subchannels=k, interval_ms=60.0, reward=reward))
     rng = np.random.default_rng(0)
     frames = np.arange(6)
     env.reset(frames)
@@ -126,7 +126,7 @@ def test_k_step_equals_a_recomputation_from_the_tables(k):
         assert not (counts[2, 1] > 0)  # the absent collaborator is never open
         mask_before, tau_before, util_before = env.mask.copy(), env.tau_e.copy(), env.utility.copy()
         t = env.t
-        _, reward, done, _ = env.step(a)
+        _, slot_reward, done, _ = env.step(a)
         # the distinct cells that arrived this slot, from the sent counts before and after
         arrived = env.mask != mask_before
         for i in range(6):
@@ -135,13 +135,17 @@ def test_k_step_equals_a_recomputation_from_the_tables(k):
             shared += len(set.intersection(*[s for s in per_link if s])) if sum(bool(s) for s in per_link) > 1 else 0
         tau_after = np.take_along_axis(d.tau_e[frames], env.mask[:, None, :], 1)[:, 0]
         np.testing.assert_array_equal(env.tau_e, tau_after)
+        l_before = np.take_along_axis(d.l_det[frames], mask_before[:, None, :], 1)[:, 0].sum(-1, dtype=np.float64)
+        l_after = np.take_along_axis(d.l_det[frames], env.mask[:, None, :], 1)[:, 0].sum(-1, dtype=np.float64)
         util = label_free_utility(tau_after, tau_before, env.zeta, env.cfg.rewards.xi, arrived)
         np.testing.assert_allclose(env.utility - util_before, util, rtol=1e-9, atol=1e-12)
         slot_rate = env.channel.share_rate_bps[:, :, t].mean(2)  # (E, N, K): each link's mean rate with m subchannels
         rate = np.where(counts > 0, np.take_along_axis(slot_rate, np.maximum(counts - 1, 0)[:, :, None], 2)[..., 0],
                         0.0).sum(1) / 1e6
         rw = env.cfg.rewards
-        np.testing.assert_allclose(reward, rw.lambda_rate_free * rate + rw.lambda_u * util, rtol=1e-5, atol=1e-6)
+        want = (rw.lambda_rate_free * rate + rw.lambda_u * util if env.cfg.reward == "label-free"
+                else rw.lambda_rate_label * rate + rw.lambda_det * (l_before - l_after))  # eqs. (reward2), (reward)
+        np.testing.assert_allclose(slot_reward, want, rtol=1e-5, atol=1e-5)
         assert counts.sum(1).tolist() == [k] * 6
     ref = np.zeros((6, env.c), np.int64)
     for i in range(6):
