@@ -15,7 +15,8 @@ protocol, checked when the plug-in is loaded (:class:`Policy`, :func:`check_poli
   collaborators, ``env.e`` episodes, ``env.cfg`` its config, ``env.observation(...)``);
 - ``act(obs, info) -> actions``: ``obs`` float32 (E, D), the observation of every training path
   (:meth:`~schedcp_cli.scheduling.env.SchedulingEnv.observation`); ``info`` what the ego knows at the slot's start; returns E
-  integers in [0, N).
+  integers in [0, N) (with K > 1 subchannels per slot, in [0, ``env.num_actions``): indices of assignments,
+  :mod:`~schedcp_cli.scheduling.subchannels`; :class:`BasePolicy` encodes the counts its ``assign`` returns).
 """
 
 from __future__ import annotations
