@@ -202,14 +202,14 @@ def plot_sweep(summary: dict[str, Any], path: Path) -> Path:
 
 def plot_subchannels(summary: dict[str, Any], path: Path) -> Path:
     """AP@0.7 vs bandwidth at each number K of subchannels per slot (top row, one panel per K, equal total bandwidth),
-    and each scheduler's AP@0.7 gain over the smallest K (bottom row; a hollow marker where the Holm-adjusted verdict
+    and each scheduler's AP@0.7 gain over the smallest K (bottom row; a hollow circle where the Holm-adjusted verdict
     is a tie): from ``results/subchannels*.json``."""
     from .subchannel_study import finite_array, role_of
 
     ks = summary["subchannels"]
     bws = summary["bandwidths_khz"]
     log = min(bws) < PAPER_RANGE_KHZ[0] and len(bws) > 2
-    fig, axes = plt.subplots(2, len(ks), figsize=(4.6 * len(ks) + 2.5, 7.6), squeeze=False, sharey="row")
+    fig, axes = plt.subplots(2, len(ks), figsize=(4.6 * len(ks) + 2.5, 7.6), squeeze=False)
     roles = sorted({role_of(m, int(k)) for k, ms in summary["ap"].items() for m in ms})
     styles = method_styles(roles)
     for col, k in enumerate(ks):
@@ -221,8 +221,12 @@ def plot_subchannels(summary: dict[str, Any], path: Path) -> Path:
         ax.set_ylabel(YLABELS["ap70"] if col == 0 else "")
         ax.grid(alpha=0.3)
         gx = axes[1, col]
-        gx.axhline(0.0, color="0.3", lw=0.8)
-        if k != summary["base_subchannels"]:
+        if k == summary["base_subchannels"]:  # the row the gains are taken against: no gain panel of its own
+            gx.axis("off")
+            gx.text(0.5, 0.5, f"gains below are over K = {k}\n(paired: same frames, channel draws, scenes)",
+                    ha="center", va="center", transform=gx.transAxes, fontsize=9, color="0.3")
+        else:
+            gx.axhline(0.0, color="0.3", lw=0.8)
             for role in roles:
                 rows = [r for r in summary["gains"] if r["metric"] == "ap70" and r["subchannels"] == k
                         and role_of(r["method"], k) == role]
@@ -236,19 +240,29 @@ def plot_subchannels(summary: dict[str, Any], path: Path) -> Path:
                 tie = np.array([r["verdict"] == "tie" for r in rows])
                 mk = style.get("marker", "o")
                 gx.scatter(np.array(x)[~tie], y[~tie], marker=mk, color=style.get("color"), zorder=3)
-                gx.scatter(np.array(x)[tie], y[tie], marker=mk, facecolors="none", edgecolors=style.get("color"),
-                           zorder=3)
-        gx.set_title(f"AP@0.70 gain over K = {summary['base_subchannels']}" if k != summary["base_subchannels"]
-                     else f"K = {k}: the reference row")
-        gx.set_xlabel("Total bandwidth W (kHz)")
-        gx.grid(alpha=0.3)
-        for a in (ax, gx):
+                gx.scatter(np.array(x)[tie], y[tie], marker="o", facecolors="none", edgecolors=style.get("color"),
+                           zorder=3)  # a tie: a hollow circle whatever the method's marker (some have no face)
+            gx.set_title(f"AP@0.70 gain over K = {summary['base_subchannels']}")
+            gx.set_xlabel("Total bandwidth W (kHz)")
+            gx.grid(alpha=0.3)
+        for a in (ax, gx) if k != summary["base_subchannels"] else (ax,):
             if log:
                 a.set_xscale("log")
                 a.set_xticks(bws)
                 a.set_xticklabels([f"{b:g}" for b in bws], fontsize=7)
                 a.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-    axes[0, -1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    gain_axes = [axes[1, c] for c, k in enumerate(ks) if k != summary["base_subchannels"]]
+    for row in (list(axes[0]), gain_axes):  # one y scale per row, so that the panels read against each other
+        lims = [a.get_ylim() for a in row]
+        for a in row:
+            a.set_ylim(min(lo for lo, _ in lims), max(hi for _, hi in lims))
+    if gain_axes:
+        gain_axes[0].set_ylabel("AP@0.70 gain")
+    handles: dict[str, Any] = {}  # every method of every panel (the reference is at K = 1 only)
+    for a in axes[0]:
+        for h, label in zip(*a.get_legend_handles_labels(), strict=True):
+            handles.setdefault(label, h)
+    axes[0, -1].legend(list(handles.values()), list(handles), fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig.suptitle(f"Subchannels at equal total bandwidth ({summary['frames']} {summary['split']} frames, "
-                 f"{summary['seeds']} seed(s); hollow: tie after Holm over the gains)")
+                 f"{summary['seeds']} seed(s); hollow circle: a tie after Holm over the gains)")
     return save_figure(fig, path)
