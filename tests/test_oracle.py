@@ -74,3 +74,49 @@ def test_no_beam_beats_the_exact_optimum():
     for w in (1, 3, 9):
         beam = schedule_search(*args, beam_width=w, exact_limit=0)
         assert np.all(beam[1] <= exact[1] + 1e-12)
+
+
+def _problem_k(slots: int, k: int, frames: int = 5, bits: float = 1024.0, seed: int = 0):
+    data, _, fr, tables = _problem(slots, frames, bits, seed)
+    env = SchedulingEnv(data, EnvConfig(interval_ms=5.0 * slots, subchannels=k,
+                                        channel=ChannelConfig(bits_per_cell=bits)))
+    env.reset(fr)
+    return data, env, fr, tables
+
+
+def test_assignment_search_at_k2_equals_brute_force_and_replays_to_its_proxy():
+    """K = 2 subchannels, 2 slots: the 6^2 assignment sequences enumerated (exact) give the brute-force optimum of
+    the proxy over every sequence replayed through the environment, and the returned sequence replays to it."""
+    from schedcp_cli.scheduling.oracle import assignment_search
+
+    data, env, fr, tables = _problem_k(slots=2, k=2, bits=256.0)
+    acts, best, exact = assignment_search(tables, data.order, env.rank, env.channel.share_grids, data.present[fr],
+                                          env.assignments, beam_width=2, exact_limit=10_000)
+    assert exact and env.num_actions == 6
+    brute = np.full(len(fr), -np.inf)
+    for sched in itertools.product(range(env.num_actions), repeat=2):
+        res = rollout(env, FixedSchedule(np.tile(sched, (len(fr), 1))), fr)
+        brute = np.maximum(brute, tables.value(res.masks))
+    np.testing.assert_allclose(best, brute, rtol=1e-12)
+    res = rollout(env, FixedSchedule(acts), fr)
+    np.testing.assert_allclose(tables.value(res.masks), best, rtol=1e-12)
+
+
+@pytest.mark.parametrize("width", [1, 8])
+def test_assignment_beam_replays_to_its_proxy_and_is_never_below_the_heuristics(width):
+    from schedcp_cli.scheduling.oracle import assignment_search, oracle_rollout
+
+    data, env, fr, tables = _problem_k(slots=10, k=3, frames=6, bits=512.0, seed=3)
+    data.present[2, 1] = False
+    env.reset(fr)
+    acts, best, exact = assignment_search(tables, data.order, env.rank, env.channel.share_grids, data.present[fr],
+                                          env.assignments, beam_width=width, exact_limit=0)
+    assert not exact
+    res = rollout(env, FixedSchedule(acts), fr)
+    np.testing.assert_allclose(tables.value(res.masks), best, rtol=1e-12)
+    assert not env.counts_of(acts[2])[:, 1].any()  # never a subchannel to the absent collaborator
+    heuristics = [rollout(env, load_policy(m), fr) for m in ("greedy", "round_robin", "max_rate")]
+    oracle = oracle_rollout(env, fr, OracleConfig(beam_width=width, exact_limit=0), heuristics)
+    for h in heuristics:
+        assert np.all(oracle.proxy >= tables.value(h.masks) - 1e-12)
+    assert np.all(oracle.proxy >= best - 1e-12)

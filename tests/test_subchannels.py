@@ -301,7 +301,8 @@ def _cli(*args):
 def test_train_eval_case_study_and_bench_at_k(tiny_pipeline):
     """train --subchannels 2 names its agent schedcp_k2 and stores K; eval --subchannels 1,2 evaluates each K (the
     agent at its own K only) and writes the gains with Holm-adjusted verdicts, a figure and K = 1's eval.json as
-    before; an agent evaluated at another K is a one-line error; the case study and bench env run at K > 1."""
+    before; an agent evaluated at another K is a one-line error; the reference, the case study and bench env run at
+    K > 1."""
     root = str(tiny_pipeline)
     ds = ("--dataset", "synthetic-tiny", "--cache", root)
     r = _cli("train", "--reward", "label-free", "--episodes", "200", "--subchannels", "2", *ds)
@@ -340,8 +341,10 @@ def test_train_eval_case_study_and_bench_at_k(tiny_pipeline):
     assert "K subchannels" in report and "gain over K = 1" in report and "subchannels.png" in report
     r = _cli("eval", "--bandwidth", "300kHz", "--methods", "schedcp_k2", *ds)
     assert r.exit_code == 2 and "trained with 2 subchannel(s) per slot, evaluated with 1" in r.output
-    r = _cli("eval", "--bandwidth", "300kHz", "--subchannels", "2", "--methods", "oracle", *ds)
-    assert r.exit_code == 2 and "not available with --subchannels 2" in r.output
+    r = _cli("eval", "--bandwidth", "50kHz", "--subchannels", "2", "--methods", "greedy,oracle", *ds)
+    assert r.exit_code == 0, r.output  # the label-aware reference searches assignments at K > 1
+    k2 = json.loads((res / "eval_k2.json").read_text())
+    assert set(k2["methods"]) == {"greedy", "oracle"} and k2["oracle"]["exact"] is False
     r = _cli("case-study", "--subchannels", "2", "--frame", "0", *ds)
     assert r.exit_code == 0, r.output
     case = json.loads((res / "case_study_k2.json").read_text())

@@ -250,6 +250,120 @@ def _search(tb: ProxyTables, order: np.ndarray, rank: np.ndarray, grids: np.ndar
     return actions[fi, best], score[fi, best]
 
 
+def assignment_search(tables: ProxyTables, order: np.ndarray, rank: np.ndarray, share_grids: np.ndarray,
+                      present: np.ndarray, assignments: np.ndarray, beam_width: int, exact_limit: int
+                      ) -> tuple[np.ndarray, np.ndarray, bool]:
+    """:func:`schedule_search` with K > 1 subchannels per slot: the best sequence of assignments per frame.
+
+    ``share_grids`` (F, N, T, K): B_j^t(m) with m = 1..K subchannels (the paired channel); ``assignments`` (A, N):
+    each assignment's subchannel counts (scheduling/subchannels.py). A child of a candidate is the candidate with
+    one assignment more: every collaborator with m_j > 0 subchannels delivers its next cells (as
+    :meth:`~schedcp_cli.scheduling.env.SchedulingEnv.step` computes them). The children are ranked by the sum of
+    the proxy changes each scheduled link would make alone (:func:`_arrival_deltas` at each share; cells two links
+    deliver in one slot and a vehicle seen by two are counted twice in this ranking only), the best ``beam_width``
+    distinct ones kept, and the kept ones scored exactly on their received sets. Where A^T schedules are at most
+    ``exact_limit`` every one is kept and scored (the exact optimum of the proxy). Returns (actions (F, T) assignment
+    indices, proxy (F,), exact)."""
+    f, n, c = order.shape
+    t_slots, k = share_grids.shape[2], share_grids.shape[3]
+    a_count = len(assignments)
+    exact = a_count ** t_slots <= exact_limit
+    width = a_count ** t_slots if exact else int(beam_width)
+    chunk = max(1, int(2e7 // max(width * a_count * n, width * c, 1)))  # frames per pass: bounds the children
+    acts = np.zeros((f, t_slots), np.int64)
+    best = np.zeros(f)
+    for lo in range(0, f, chunk):
+        sl = slice(lo, lo + chunk)
+        sub = ProxyTables(tables.cell_values[sl], tables.tau[sl], tables.iou[sl], tables.vehicle_cells[sl],
+                          tables.zeta, tables.scored)
+        acts[sl], best[sl] = _assignment_search(sub, order[sl], rank[sl], share_grids[sl], present[sl], assignments,
+                                                width, exact, k)
+    return acts, best, exact
+
+
+def _assignment_search(tb: ProxyTables, order: np.ndarray, rank: np.ndarray, share_grids: np.ndarray,
+                       present: np.ndarray, assignments: np.ndarray, width: int, exact: bool, k: int
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    f, n, c = order.shape
+    t_slots = share_grids.shape[2]
+    a_count = len(assignments)
+    bits = (1 << np.arange(n)).astype(np.int64)
+    fi = np.arange(f)
+    open_ = ~((assignments[None, :, :] > 0) & ~present[:, None, :]).any(-1)  # (F, A)
+    open_[~open_.any(1), 0] = True  # a frame with nobody present keeps assignment 0, as the baselines do
+    vc = tb.vehicle_cells
+    o_max = vc.shape[1]
+    vsafe = np.maximum(vc, 0)
+    vvalid = vc >= 0
+    veh_of = np.full((f, c), -1, np.int64)
+    ff, oo, mm = np.nonzero(vvalid)
+    veh_of[ff, vc[ff, oo, mm]] = oo
+    vrank = rank[fi[:, None, None, None], np.arange(n)[None, :, None, None], vsafe[:, None]]
+    sent = np.zeros((f, 1, n), np.int64)
+    carry = np.zeros((f, 1, n))
+    mdt = np.uint8 if n <= 8 else np.int64
+    mask = np.zeros((f, 1, c), mdt)
+    score = _masks_value(tb, mask)
+    actions = np.zeros((f, 1, 0), np.int64)
+    jj = np.arange(n)
+    for t in range(t_slots):
+        w = sent.shape[1]
+        terms = tb.vehicle_terms(mask)  # (F, W, O) at the candidates' received sets
+        # per share m: every link's delivery alone and the proxy change it makes, (F, W, N) each
+        shares_sent, shares_carry, deltas = [], [], [np.zeros((f, w, n))]
+        for m in range(k):
+            ns, nc = delivered_cells(share_grids[:, None, :, t, m], carry, sent, c)
+            shares_sent.append(ns)
+            shares_carry.append(nc)
+            kk = int((ns - sent).max())
+            d = np.zeros(f * w * n)
+            if kk > 0:
+                d = _arrival_deltas(tb, order, bits, veh_of, vsafe, vvalid, vrank, mask, terms, sent, ns, kk,
+                                    o_max)[0]
+            deltas.append(d.reshape(f, w, n))
+        dm = np.stack(deltas, -1)  # (F, W, N, K + 1): the change with 0..K subchannels
+        approx = score[:, :, None] + dm[:, :, jj[None, :], assignments].sum(-1)  # (F, W, A)
+        approx = np.where(np.isfinite(score)[:, :, None] & open_[:, None, :], approx, -np.inf)
+        all_sent = np.stack([sent, *shares_sent], -1)  # (F, W, N, K + 1)
+        all_carry = np.stack([carry, *shares_carry], -1)
+        child_sent = all_sent[:, :, jj[None, :], assignments]  # (F, W, A, N)
+        flat = approx.reshape(f, w * a_count)
+        if exact:
+            pick = np.broadcast_to(np.arange(w * a_count), (f, w * a_count))
+            pv = flat
+        else:
+            pick, pv = _top_distinct(flat, child_sent.reshape(f, w * a_count, n), c, min(width, w * a_count))
+        parent, choice = pick // a_count, pick % a_count
+        rows = (fi[:, None] * w + parent).ravel()
+        w2 = pick.shape[1]
+        old_sent = np.take_along_axis(sent, parent[..., None], 1)
+        counts = assignments[choice]  # (F, W2, N)
+        sent = np.take_along_axis(child_sent.reshape(f, w * a_count, n), pick[..., None], 1)
+        carry = np.take_along_axis(all_carry[:, :, jj[None, :], assignments].reshape(f, w * a_count, n),
+                                   pick[..., None], 1)
+        mask = np.take(mask.reshape(f * w, c), rows, axis=0).reshape(f, w2, c)
+        alive = np.isfinite(np.asarray(pv, np.float64))
+        for j in range(n):  # the arriving cells of each scheduled link into the kept children's received sets
+            lo_j, hi_j = old_sent[..., j], np.where(counts[..., j] > 0, sent[..., j], old_sent[..., j])
+            kk = int((hi_j - lo_j).max()) if hi_j.size else 0
+            if kk > 0:
+                pos = lo_j[..., None] + np.arange(kk)
+                ok = (pos < hi_j[..., None]) & alive[..., None]
+                af, aw, _ = np.nonzero(ok)
+                mask[af, aw, order[af, j, pos[ok]]] |= mdt(bits[j])
+        actions = np.concatenate([np.take_along_axis(actions, parent[..., None], 1), choice[..., None]], axis=2)
+        score = np.where(alive, _masks_value(tb, mask), -np.inf)  # the kept children's exact proxy
+    top = np.argmax(score, axis=1)
+    return actions[fi, top], score[fi, top]
+
+
+def _masks_value(tb: ProxyTables, masks: np.ndarray) -> np.ndarray:
+    """:meth:`ProxyTables.value` of W candidates' received sets (F, W, C) per frame: (F, W)."""
+    m = masks.astype(np.int64)
+    cells = np.take_along_axis(tb.cell_values, m, axis=1).sum(-1)
+    return cells + tb.vehicle_terms(m).sum(-1)
+
+
 def _arrival_deltas(tb: ProxyTables, order: np.ndarray, bits: np.ndarray, veh_of: np.ndarray, vsafe: np.ndarray,
                     vvalid: np.ndarray, vrank: np.ndarray, mask: np.ndarray, terms: np.ndarray, sent: np.ndarray,
                     new_sent: np.ndarray, k: int, o_max: int) -> tuple[np.ndarray, ...]:
@@ -375,8 +489,13 @@ def oracle_rollout(env: Any, frames: np.ndarray, cfg: OracleConfig, candidates: 
     tables = oracle_tables(env, frames, cfg)
     env.reset(frames)
     data = env.data
-    acts, score, exact = schedule_search(tables, data.order[frames], env.rank, env.channel.grids_per_slot,
-                                         data.present[frames], cfg.beam_width, cfg.exact_limit)
+    if getattr(env, "subchannels", 1) > 1:
+        acts, score, exact = assignment_search(tables, data.order[frames], env.rank, env.channel.share_grids,
+                                               data.present[frames], env.assignments, cfg.beam_width,
+                                               cfg.exact_limit)
+    else:
+        acts, score, exact = schedule_search(tables, data.order[frames], env.rank, env.channel.grids_per_slot,
+                                             data.present[frames], cfg.beam_width, cfg.exact_limit)
     for res in candidates:
         other = tables.value(res.masks)
         better = other > score

@@ -79,15 +79,11 @@ def to_plain(cfg: Any) -> dict[str, Any]:
 
 def resolve_methods(requested: list[str] | None, agents_dir: Path, subchannels: int = 1) -> list[str]:
     """The methods to run; learned agents need their checkpoint (one-line error naming the command otherwise). With
-    K > 1 subchannels the default agents are those trained at K (``schedcp_k2``, ...), and the label-aware reference,
-    whose search schedules one link per slot, is left out."""
+    K > 1 subchannels the default agents are those trained at K (``schedcp_k2``, ...)."""
     learned = tuple(subchannel_agent_name(a, subchannels) for a in default_agents())  # every reward kind's default
     trained = [m for m in learned if (agents_dir / m).is_dir()]
     if requested is None:
-        return [*(m for m in DEFAULT_METHODS if subchannels == 1 or m != ORACLE), *trained]
-    if subchannels > 1 and ORACLE in requested:
-        raise SchedcpError(f"--methods {ORACLE}: the label-aware reference searches one link per slot; it is not "
-                           f"available with --subchannels {subchannels}", hint=f"leave {ORACLE} out at K > 1")
+        return [*DEFAULT_METHODS, *trained]
     out = []
     for m in requested:
         alias, target = split_alias(m)

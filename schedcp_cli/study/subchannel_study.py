@@ -31,7 +31,7 @@ from ..progress import NullProgress
 from ..scheduling.policies import BOUNDS, split_alias
 from ..scheduling.subchannels import stored_subchannels
 from .evaluate import EvalConfig, EvalResult, run_eval
-from .evaluate_names import AP_METRICS, HEURISTICS, ORACLE, finite_or_none
+from .evaluate_names import AP_METRICS, HEURISTICS, finite_or_none
 from .significance import LEVEL, holm_adjust, paired_difference
 
 
@@ -48,14 +48,12 @@ def agent_trained_subchannels(agents_dir: Path, name: str) -> int | None:
 
 
 def methods_at(requested: list[str] | None, agents_dir: Path, k: int) -> list[str] | None:
-    """The requested methods that apply at K: every built-in and plug-in; a trained agent at the K it was trained at;
-    the label-aware reference at K = 1 only. None (the defaults of each K) stays None."""
+    """The requested methods that apply at K: every built-in, reference and plug-in; a trained agent at the K it was
+    trained at. None (the defaults of each K) stays None."""
     if requested is None:
         return None
     out = []
     for m in requested:
-        if m == ORACLE and k > 1:
-            continue
         if split_alias(m)[0] is None and ":" not in m:
             trained_at = agent_trained_subchannels(agents_dir, m)
             if trained_at is not None and trained_at != k:
