@@ -105,22 +105,27 @@ def render_claims(table: dict) -> None:
 
 
 def render_subchannel_gains(summary: dict) -> None:
-    """AP@0.7 gain of each scheduler at each K over the smallest K, per bandwidth, with its Holm-adjusted verdict."""
+    """AP@0.7 gain of each scheduler at each K over the smallest K, per bandwidth, coloured by its Holm-adjusted
+    verdict (green better, red worse, dim a tie)."""
     bws = summary["bandwidths_khz"]
-    t = Table(title=f"AP@0.70 gain over K = {summary['base_subchannels']} (Holm-adjusted verdicts; '=' a tie)")
-    t.add_column("method at K")
+    t = Table(title=f"AP@0.70 gain over K = {summary['base_subchannels']} (Holm-adjusted: [green]better[/], "
+                    f"[red]worse[/], [dim]tie[/])", pad_edge=False)
+    t.add_column("method")
+    t.add_column("K", justify="right")
     for bw in bws:
-        t.add_column(f"{bw:g} kHz", justify="right")
+        t.add_column(f"{bw:g}", justify="right")
     rows: dict[tuple[int, str], list[str]] = {}
+    style = {"better": "green", "worse": "red", "tie": "dim"}
     for r in summary["gains"]:
         if r["metric"] != "ap70":
             continue
         cells = rows.setdefault((r["subchannels"], r["method"]), [""] * len(bws))
-        mark = {"better": "+", "worse": "-", "tie": "="}[r["verdict"]]
-        cells[bws.index(r["bandwidth_khz"])] = "" if r["delta"] is None else f"{r['delta']:+.3f} {mark}"
+        cells[bws.index(r["bandwidth_khz"])] = "" if r["delta"] is None else \
+            f"[{style[r['verdict']]}]{r['delta']:+.3f}[/]"
     for (k, m), cells in rows.items():
-        t.add_row(f"{m} (K={k})", *cells)
+        t.add_row(m, str(k), *cells)
     console.print(t)
+    console.print("columns: total bandwidth W in kHz", style="dim")
 
 
 @handle_errors
