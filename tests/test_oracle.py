@@ -64,6 +64,12 @@ def test_beam_is_consistent_and_never_below_the_heuristics_on_its_proxy(width):
     for h in heuristics:
         assert np.all(oracle.proxy >= tables.value(h.masks) - 1e-12)
     assert np.all(oracle.proxy >= best - 1e-12)
+    if env.subchannels > 1:  # never below the one-link-per-slot search, whose schedules are schedules at K too
+        one = SchedulingEnv(data, EnvConfig(interval_ms=env.cfg.interval_ms, channel=env.cfg.channel))
+        one.reset(fr)
+        _, single, _ = schedule_search(tables, data.order, one.rank, one.channel.grids_per_slot, data.present[fr],
+                                       beam_width=width, exact_limit=0)
+        assert np.all(oracle.proxy >= single - 1e-12)
 
 
 def test_no_beam_beats_the_exact_optimum():
@@ -120,3 +126,9 @@ def test_assignment_beam_replays_to_its_proxy_and_is_never_below_the_heuristics(
     for h in heuristics:
         assert np.all(oracle.proxy >= tables.value(h.masks) - 1e-12)
     assert np.all(oracle.proxy >= best - 1e-12)
+    if env.subchannels > 1:  # never below the one-link-per-slot search, whose schedules are schedules at K too
+        one = SchedulingEnv(data, EnvConfig(interval_ms=env.cfg.interval_ms, channel=env.cfg.channel))
+        one.reset(fr)
+        _, single, _ = schedule_search(tables, data.order, one.rank, one.channel.grids_per_slot, data.present[fr],
+                                       beam_width=width, exact_limit=0)
+        assert np.all(oracle.proxy >= single - 1e-12)

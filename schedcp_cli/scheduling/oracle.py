@@ -493,6 +493,15 @@ def oracle_rollout(env: Any, frames: np.ndarray, cfg: OracleConfig, candidates: 
         acts, score, exact = assignment_search(tables, data.order[frames], env.rank, env.channel.share_grids,
                                                data.present[frames], env.assignments, cfg.beam_width,
                                                cfg.exact_limit)
+        # a schedule of one link per slot is a schedule at K (all K subchannels to that link is the paper's slot of
+        # it), so the one-link search's schedule is a candidate too: the reference at K is never below it
+        whole = env.action_of(env.subchannels * np.eye(env.n, dtype=np.int64))  # (N,) all K to link j
+        single, single_score, _ = schedule_search(tables, data.order[frames], env.rank,
+                                                  env.channel.share_grids[..., -1], data.present[frames],
+                                                  cfg.beam_width, cfg.exact_limit)
+        better = single_score > score
+        acts = np.where(better[:, None], whole[single], acts)
+        score = np.where(better, single_score, score)
     else:
         acts, score, exact = schedule_search(tables, data.order[frames], env.rank, env.channel.grids_per_slot,
                                              data.present[frames], cfg.beam_width, cfg.exact_limit)
