@@ -163,17 +163,6 @@ def _holm(rows: list[dict[str, Any]]) -> None:
         r["verdict"] = ("better" if delta > 0 else "worse") if rej and delta != 0 else "tie"
 
 
-def gains_table(summary: dict[str, Any], metric: str = "ap70") -> dict[str, dict[int, list[float | None]]]:
-    """{method: {K: [gain per bandwidth]}} of ``metric`` from a subchannel summary (for the report and the CLI)."""
-    out: dict[str, dict[int, list[float | None]]] = {}
-    bws = summary["bandwidths_khz"]
-    for r in summary["gains"]:
-        if r["metric"] != metric:
-            continue
-        row = out.setdefault(role_of(r["method"], r["subchannels"]), {}).setdefault(r["subchannels"], [None] * len(bws))
-        row[bws.index(r["bandwidth_khz"])] = r["delta"]
-    return out
-
-
 def finite_array(values: list[float | None]) -> np.ndarray:
+    """JSON numbers (None for a missing value) as a float array with NaN for None (for the figure)."""
     return np.array([np.nan if v is None else v for v in values], np.float64)
