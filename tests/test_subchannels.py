@@ -262,14 +262,19 @@ def test_greedy_at_k_spends_subchannels_where_its_lookahead_gains_most():
 # ---------------------------------------------------------------------------------------------------------------------
 # the verdict rule of the gains: false verdicts and power, by simulation
 # ---------------------------------------------------------------------------------------------------------------------
-def test_holm_verdicts_of_a_gain_family_hold_their_error_rates():
+def test_holm_verdicts_of_a_gain_family_hold_their_error_rates(monkeypatch):
     """The family rule (study/subchannel_study._holm on t-test p-values): with no true gain anywhere, the chance of
-    any false verdict in a family of 24 stays at or under 5 %; with a gain of 3 standard errors in every row, most
+    any false verdict in a family of 24 stays at or under 5 %; with a gain of 4 standard errors in every row, most
     rows say better."""
+    import gc
+
     from scipy.stats import norm
 
     from schedcp_cli.study.subchannel_study import _holm
 
+    # statsmodels' multipletests calls gc.collect() on every call (slow in a process holding torch); it changes no
+    # number, so the simulation skips it
+    monkeypatch.setattr(gc, "collect", lambda *args: 0)
     rng = np.random.default_rng(0)
 
     def family(shift):
@@ -277,14 +282,14 @@ def test_holm_verdicts_of_a_gain_family_hold_their_error_rates():
         return [{"delta": float(v), "p": float(2 * norm.sf(abs(v)))} for v in z]
 
     false_any = 0
-    runs = 300  # a per-row 5 % rule (no adjustment) would give about 70 % families with a false verdict
+    runs = 2000  # a per-row 5 % rule (no adjustment) would give about 70 % families with a false verdict
     for _ in range(runs):
         rows = family(0.0)
         _holm(rows)
         false_any += any(r["verdict"] != "tie" for r in rows)
     assert false_any / runs <= 0.05 + 3 * np.sqrt(0.05 * 0.95 / runs)
     power = []
-    for _ in range(50):
+    for _ in range(200):
         rows = family(4.0)
         _holm(rows)
         power.append(np.mean([r["verdict"] == "better" for r in rows]))
