@@ -114,6 +114,24 @@ class ProxyTables:
         more false ones in the pooled AP)."""
         return tau if self.scored else 1.0
 
+    def rows(self, sl: slice) -> ProxyTables:
+        """The tables of the frames ``sl`` (the searches run a chunk of frames at a time)."""
+        return ProxyTables(self.cell_values[sl], self.tau[sl], self.iou[sl], self.vehicle_cells[sl], self.zeta,
+                           self.scored)
+
+    def vehicle_index(self, rank: np.ndarray) -> tuple[np.ndarray, ...]:
+        """What the searches' arrival deltas read: (vehicle cells clipped to >= 0 (F, O, M), which are real, the vehicle
+        of each cell (F, C) (-1: none), the rank of each vehicle cell in every collaborator's order (F, N, O, M))."""
+        vc = self.vehicle_cells
+        f, n = rank.shape[0], rank.shape[1]
+        vsafe = np.maximum(vc, 0)
+        vvalid = vc >= 0
+        veh_of = np.full((f, rank.shape[2]), -1, np.int64)
+        ff, oo, mm = np.nonzero(vvalid)
+        veh_of[ff, vc[ff, oo, mm]] = oo
+        vrank = rank[np.arange(f)[:, None, None, None], np.arange(n)[None, :, None, None], vsafe[:, None]]
+        return vsafe, vvalid, veh_of, vrank
+
     def value(self, masks: np.ndarray) -> np.ndarray:
         """The proxy of final received-subset masks (F, C), one per frame: (F,)."""
         m = np.asarray(masks, np.int64)
@@ -177,9 +195,7 @@ def schedule_search(tables: ProxyTables, order: np.ndarray, rank: np.ndarray, gr
     best = np.zeros(f)
     for lo in range(0, f, chunk):
         sl = slice(lo, lo + chunk)
-        sub = ProxyTables(tables.cell_values[sl], tables.tau[sl], tables.iou[sl], tables.vehicle_cells[sl],
-                          tables.zeta, tables.scored)
-        acts[sl], best[sl] = _search(sub, order[sl], rank[sl], grids[sl], present[sl], width, exact)
+        acts[sl], best[sl] = _search(tables.rows(sl), order[sl], rank[sl], grids[sl], present[sl], width, exact)
     return acts, best, exact
 
 
@@ -191,15 +207,8 @@ def _search(tb: ProxyTables, order: np.ndarray, rank: np.ndarray, grids: np.ndar
     fi = np.arange(f)
     allowed = present.copy()
     allowed[~present.any(1), 0] = True  # a frame with nobody present keeps link 0, as the baselines do
-    vc = tb.vehicle_cells  # (F, O, M)
-    o_max = vc.shape[1]
-    vsafe = np.maximum(vc, 0)
-    vvalid = vc >= 0
-    # the vehicle of each cell (-1: none), and the rank of each vehicle cell in every collaborator's order
-    veh_of = np.full((f, c), -1, np.int64)
-    ff, oo, mm = np.nonzero(vvalid)
-    veh_of[ff, vc[ff, oo, mm]] = oo
-    vrank = rank[fi[:, None, None, None], np.arange(n)[None, :, None, None], vsafe[:, None]]  # (F, N, O, M)
+    o_max = tb.vehicle_cells.shape[1]
+    vsafe, vvalid, veh_of, vrank = tb.vehicle_index(rank)
     # the candidates: W per frame; `score` is -inf for the padding of rows with fewer real candidates
     sent = np.zeros((f, 1, n), np.int64)
     carry = np.zeros((f, 1, n))
@@ -274,10 +283,8 @@ def assignment_search(tables: ProxyTables, order: np.ndarray, rank: np.ndarray, 
     best = np.zeros(f)
     for lo in range(0, f, chunk):
         sl = slice(lo, lo + chunk)
-        sub = ProxyTables(tables.cell_values[sl], tables.tau[sl], tables.iou[sl], tables.vehicle_cells[sl],
-                          tables.zeta, tables.scored)
-        acts[sl], best[sl] = _assignment_search(sub, order[sl], rank[sl], share_grids[sl], present[sl], assignments,
-                                                width, exact, k)
+        acts[sl], best[sl] = _assignment_search(tables.rows(sl), order[sl], rank[sl], share_grids[sl], present[sl],
+                                                assignments, width, exact, k)
     return acts, best, exact
 
 
@@ -291,14 +298,8 @@ def _assignment_search(tb: ProxyTables, order: np.ndarray, rank: np.ndarray, sha
     fi = np.arange(f)
     open_ = ~((assignments[None, :, :] > 0) & ~present[:, None, :]).any(-1)  # (F, A)
     open_[~open_.any(1), 0] = True  # a frame with nobody present keeps assignment 0, as the baselines do
-    vc = tb.vehicle_cells
-    o_max = vc.shape[1]
-    vsafe = np.maximum(vc, 0)
-    vvalid = vc >= 0
-    veh_of = np.full((f, c), -1, np.int64)
-    ff, oo, mm = np.nonzero(vvalid)
-    veh_of[ff, vc[ff, oo, mm]] = oo
-    vrank = rank[fi[:, None, None, None], np.arange(n)[None, :, None, None], vsafe[:, None]]
+    o_max = tb.vehicle_cells.shape[1]
+    vsafe, vvalid, veh_of, vrank = tb.vehicle_index(rank)
     sent = np.zeros((f, 1, n), np.int64)
     carry = np.zeros((f, 1, n))
     mdt = np.uint8 if n <= 8 else np.int64
