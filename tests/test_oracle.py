@@ -49,27 +49,33 @@ def test_exact_search_equals_brute_force_on_three_slots():
     assert np.allclose(tables.value(res.masks), best)
 
 
-@pytest.mark.parametrize("width", [1, 4, 16])
-def test_beam_is_consistent_and_never_below_the_heuristics_on_its_proxy(width):
+def _check_reference_over_its_candidates(data, env, fr, tables, best, width):
+    """The reference on its proxy: at least every heuristic's schedule and its own search's; with K > 1
+    subchannels also at least the one-link-per-slot search, whose schedules are schedules at K too."""
     from schedcp_cli.scheduling.oracle import oracle_rollout
 
+    heuristics = [rollout(env, load_policy(m), fr) for m in ("greedy", "round_robin", "max_rate")]
+    oracle = oracle_rollout(env, fr, OracleConfig(beam_width=width, exact_limit=0), heuristics)
+    for h in heuristics:
+        assert np.all(oracle.proxy >= tables.value(h.masks) - 1e-12)
+    assert np.all(oracle.proxy >= best - 1e-12)
+    if env.subchannels > 1:
+        one = SchedulingEnv(data, EnvConfig(interval_ms=env.cfg.interval_ms, channel=env.cfg.channel))
+        one.reset(fr)
+        _, single, _ = schedule_search(tables, data.order, one.rank, one.channel.grids_per_slot, data.present[fr],
+                                       beam_width=width, exact_limit=0)
+        assert np.all(oracle.proxy >= single - 1e-12)
+
+
+@pytest.mark.parametrize("width", [1, 4, 16])
+def test_beam_is_consistent_and_never_below_the_heuristics_on_its_proxy(width):
     data, env, fr, tables = _problem(slots=12, frames=6, bits=512.0, seed=3)
     acts, best, exact = schedule_search(tables, data.order, env.rank, env.channel.grids_per_slot, data.present[fr],
                                         beam_width=width, exact_limit=0)
     assert not exact
     res = rollout(env, FixedSchedule(acts), fr)
     assert np.allclose(tables.value(res.masks), best)  # the reported proxy is the replayed one
-    heuristics = [rollout(env, load_policy(m), fr) for m in ("greedy", "round_robin", "max_rate")]
-    oracle = oracle_rollout(env, fr, OracleConfig(beam_width=width, exact_limit=0), heuristics)
-    for h in heuristics:
-        assert np.all(oracle.proxy >= tables.value(h.masks) - 1e-12)
-    assert np.all(oracle.proxy >= best - 1e-12)
-    if env.subchannels > 1:  # never below the one-link-per-slot search, whose schedules are schedules at K too
-        one = SchedulingEnv(data, EnvConfig(interval_ms=env.cfg.interval_ms, channel=env.cfg.channel))
-        one.reset(fr)
-        _, single, _ = schedule_search(tables, data.order, one.rank, one.channel.grids_per_slot, data.present[fr],
-                                       beam_width=width, exact_limit=0)
-        assert np.all(oracle.proxy >= single - 1e-12)
+    _check_reference_over_its_candidates(data, env, fr, tables, best, width)
 
 
 def test_no_beam_beats_the_exact_optimum():
@@ -110,7 +116,7 @@ def test_assignment_search_at_k2_equals_brute_force_and_replays_to_its_proxy():
 
 @pytest.mark.parametrize("width", [1, 8])
 def test_assignment_beam_replays_to_its_proxy_and_is_never_below_the_heuristics(width):
-    from schedcp_cli.scheduling.oracle import assignment_search, oracle_rollout
+    from schedcp_cli.scheduling.oracle import assignment_search
 
     data, env, fr, tables = _problem_k(slots=10, k=3, frames=6, bits=512.0, seed=3)
     data.present[2, 1] = False
@@ -121,14 +127,4 @@ def test_assignment_beam_replays_to_its_proxy_and_is_never_below_the_heuristics(
     res = rollout(env, FixedSchedule(acts), fr)
     np.testing.assert_allclose(tables.value(res.masks), best, rtol=1e-12)
     assert not env.counts_of(acts[2])[:, 1].any()  # never a subchannel to the absent collaborator
-    heuristics = [rollout(env, load_policy(m), fr) for m in ("greedy", "round_robin", "max_rate")]
-    oracle = oracle_rollout(env, fr, OracleConfig(beam_width=width, exact_limit=0), heuristics)
-    for h in heuristics:
-        assert np.all(oracle.proxy >= tables.value(h.masks) - 1e-12)
-    assert np.all(oracle.proxy >= best - 1e-12)
-    if env.subchannels > 1:  # never below the one-link-per-slot search, whose schedules are schedules at K too
-        one = SchedulingEnv(data, EnvConfig(interval_ms=env.cfg.interval_ms, channel=env.cfg.channel))
-        one.reset(fr)
-        _, single, _ = schedule_search(tables, data.order, one.rank, one.channel.grids_per_slot, data.present[fr],
-                                       beam_width=width, exact_limit=0)
-        assert np.all(oracle.proxy >= single - 1e-12)
+    _check_reference_over_its_candidates(data, env, fr, tables, best, width)

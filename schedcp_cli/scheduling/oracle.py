@@ -40,6 +40,7 @@ import numpy as np
 from ..config import check_number
 from ..errors import SchedcpError
 from .channel import delivered_cells
+from .subchannels import assignment_mask
 
 if TYPE_CHECKING:
     from .rollout import RolloutResult
@@ -210,10 +211,7 @@ def _search(tb: ProxyTables, order: np.ndarray, rank: np.ndarray, grids: np.ndar
     o_max = tb.vehicle_cells.shape[1]
     vsafe, vvalid, veh_of, vrank = tb.vehicle_index(rank)
     # the candidates: W per frame; `score` is -inf for the padding of rows with fewer real candidates
-    sent = np.zeros((f, 1, n), np.int64)
-    carry = np.zeros((f, 1, n))
-    mdt = np.uint8 if n <= 8 else np.int64
-    mask = np.zeros((f, 1, c), mdt)
+    sent, carry, mask = _first_candidate(f, n, c)
     terms = tb.vehicle_terms(mask)  # (F, 1, O)
     score = (tb.cell_values[:, 0, :].sum(-1) + terms.sum(-1)[:, 0])[:, None]
     actions = np.zeros((f, 1, 0), np.int64)
@@ -296,14 +294,12 @@ def _assignment_search(tb: ProxyTables, order: np.ndarray, rank: np.ndarray, sha
     a_count = len(assignments)
     bits = (1 << np.arange(n)).astype(np.int64)
     fi = np.arange(f)
-    open_ = ~((assignments[None, :, :] > 0) & ~present[:, None, :]).any(-1)  # (F, A)
+    open_ = assignment_mask(present, k)  # (F, A)
     open_[~open_.any(1), 0] = True  # a frame with nobody present keeps assignment 0, as the baselines do
     o_max = tb.vehicle_cells.shape[1]
     vsafe, vvalid, veh_of, vrank = tb.vehicle_index(rank)
-    sent = np.zeros((f, 1, n), np.int64)
-    carry = np.zeros((f, 1, n))
-    mdt = np.uint8 if n <= 8 else np.int64
-    mask = np.zeros((f, 1, c), mdt)
+    sent, carry, mask = _first_candidate(f, n, c)
+    mdt = mask.dtype.type
     score = _masks_value(tb, mask)
     actions = np.zeros((f, 1, 0), np.int64)
     jj = np.arange(n)
@@ -356,6 +352,13 @@ def _assignment_search(tb: ProxyTables, order: np.ndarray, rank: np.ndarray, sha
         score = np.where(alive, _masks_value(tb, mask), -np.inf)  # the kept children's exact proxy
     top = np.argmax(score, axis=1)
     return actions[fi, top], score[fi, top]
+
+
+def _first_candidate(f: int, n: int, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The searches' start, one candidate per frame with nothing sent: (sent (F, 1, N), carry (F, 1, N), received
+    sets (F, 1, C), uint8 for up to 8 collaborators)."""
+    return (np.zeros((f, 1, n), np.int64), np.zeros((f, 1, n)),
+            np.zeros((f, 1, c), np.uint8 if n <= 8 else np.int64))
 
 
 def _masks_value(tb: ProxyTables, masks: np.ndarray) -> np.ndarray:
