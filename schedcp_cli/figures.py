@@ -27,12 +27,14 @@ STYLE = {
     "no_collab": dict(color="black", ls=":", marker=""),
     "full_collab": dict(color="black", ls="--", marker=""),
     "oracle": dict(color="black", ls="-", marker="_", lw=1.0),
+    "teacher": dict(color="dimgray", ls="-.", marker="_", lw=1.0),
     "nearest_any": dict(color="tab:olive", marker="d", ls="--"),
 }
 LABELS = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "schedcp_plus": "SchedCP+", "schedcp_wl_plus": "SchedCP-wl+",
           "max_rate": "Max Rate", "round_robin": "RR",
           "nearest": "Nearest", "random": "Random", "proportional_fair": "Prop. fair", "greedy": "Greedy",
           "no_collab": "No collab.", "full_collab": "Full collab.", "oracle": "Label-aware reference",
+          "teacher": "Label-free reference",
           "nearest_any": "Nearest (RSU incl.)"}
 
 # Methods without a style of their own (agent variants, plug-ins) take these in the order they are listed, so no

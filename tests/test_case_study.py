@@ -101,6 +101,8 @@ def test_hidden_vehicles_and_reading():
     (["--keyframe", "7"], "--keyframe 7"),
     (["--bandwidth", "200,300kHz"], "one bandwidth"),
     (["--methods", "schedcp_wl"], "schedcp_wl"),
+    (["--methods", "oracle"], "--methods oracle: the label-aware reference"),
+    (["--methods", "greedy,teacher"], "--methods teacher: the label-free reference"),
 ])
 def test_bad_input(tiny_pipeline, args, needle):
     r = CliRunner().invoke(app, ["case-study", "--dataset", "synthetic-tiny", "--cache", str(tiny_pipeline), *args])

@@ -128,3 +128,26 @@ def test_assignment_beam_replays_to_its_proxy_and_is_never_below_the_heuristics(
     np.testing.assert_allclose(tables.value(res.masks), best, rtol=1e-12)
     assert not env.counts_of(acts[2])[:, 1].any()  # never a subchannel to the absent collaborator
     _check_reference_over_its_candidates(data, env, fr, tables, best, width)
+
+
+def test_the_reference_searches_the_vehicles_it_is_given_and_reads_no_labels():
+    """The label-free reference is the same search on other vehicles (full collaboration's detections): given
+    ``vehicles`` it never reads the labelled ones, its proxy is theirs, and it is at least every candidate on it."""
+    from schedcp_cli.scheduling.oracle import oracle_rollout
+
+    data, env, fr, labelled = _problem(slots=10, frames=6, bits=512.0, seed=4)
+    rng = np.random.default_rng(9)
+    other = np.roll(data.vehicle_of_cell, 7, axis=1)  # other vehicles on other cells
+    other_iou = rng.uniform(0.3, 1.0, data.tau_e.shape).astype(np.float32)
+    theirs = proxy_tables(data.tau_e, other, env.zeta, OracleConfig(), other_iou)
+    heuristics = [rollout(env, load_policy(m), fr) for m in ("greedy", "round_robin", "max_rate")]
+    cfg = OracleConfig(beam_width=4, exact_limit=0)
+    with_labels = oracle_rollout(env, fr, cfg, heuristics)
+    data.vehicle_of_cell = data.box_iou = None  # the labels are gone: only the vehicles given are read
+    res = oracle_rollout(env, fr, cfg, heuristics, vehicles=(other, other_iou))
+    assert np.allclose(res.proxy, theirs.value(res.masks))
+    for h in heuristics:
+        assert np.all(res.proxy >= theirs.value(h.masks) - 1e-12)
+    # another objective, another schedule
+    assert np.allclose(with_labels.proxy, labelled.value(with_labels.masks))
+    assert not np.array_equal(res.actions, with_labels.actions)

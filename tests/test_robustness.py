@@ -942,6 +942,7 @@ def test_the_report_never_embeds_a_file_through_a_link(cache, tmp_path):
 # --------------------------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("name, needle", [("max_rate", "the name of a built-in method"),
                                           ("oracle", "the name of a built-in method"),
+                                          ("teacher", "the name of a built-in method"),
                                           ("a,b", "may not hold ',' or '='")])
 def test_an_agent_cannot_take_a_name_that_eval_would_confuse(cache, name, needle):
     one_line_error(cli(cache, "train", "--episodes", "10", "--name", name, "--dataset", DS), "--name", needle)

@@ -4,7 +4,7 @@ and the labelled vehicles and box IoUs the oracle reads."""
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -14,8 +14,9 @@ from ..data.frames import SPLIT_CODES, FramesCache
 from ..errors import CacheError
 from ..io import sha256_file
 from ..paths import DatasetDir
-from ..perception.anchors import apply_direction, background_cells, decode_boxes, object_cells
+from ..perception.anchors import apply_direction, assign_targets, background_cells, decode_boxes, object_cells
 from ..perception.config import detector_config_from_dict
+from ..perception.decode import decode_detections
 from ..perception.geometry import box_corners_bev, quad_intersection_area
 from ..perception.ldet import detection_loss_weights, weighted_detection_loss
 from .channel import ChannelConfig, update_shadowing_db
@@ -202,6 +203,32 @@ def vehicle_box_tables(features, rows: np.ndarray) -> tuple[np.ndarray, np.ndarr
     A positive anchor's GT box is its regression target decoded (the labelled box nearest to it identifies the
     vehicle); its prediction is the subset's regression output decoded, with the direction bin
     applied to both, so the IoU is the localisation AP@0.5 / AP@0.7 checks."""
+    return _box_tables(features, rows, lambda r, t: (features.targets(r), features.gt(r)[0]))
+
+
+def teacher_box_tables(features, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`vehicle_box_tables` with full collaboration's detections in place of the labels (the label-free
+    reference, ``teacher``): each frame's vehicles are the boxes the detector keeps on every collaborator's features
+    (decoded and suppressed as in evaluation), its anchors labelled against them by the training rule
+    (:func:`~schedcp_cli.perception.anchors.assign_targets`). Reads no label: only the features cache's head
+    outputs."""
+    cfg = detector_config_from_dict(features.detector_config)
+    anchors = features.anchors
+
+    def pseudo_labels(r: int, t: dict[str, np.ndarray]) -> tuple[Any, np.ndarray]:
+        s = 1 << features.num_collaborators
+        full = s - 1  # the subset of every collaborator
+        cls, reg, dr = (np.asarray(t[k], np.float32).reshape(s, -1)[full] for k in ("cls", "reg", "dir"))
+        det = decode_detections(cls, reg, dr, anchors, cfg)
+        return assign_targets(anchors, det.boxes, None, cfg), det.boxes
+
+    return _box_tables(features, rows, pseudo_labels)
+
+
+def _box_tables(features, rows: np.ndarray, labels_of: Callable[[int, dict[str, np.ndarray]], tuple[Any, np.ndarray]]
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The tables of :func:`vehicle_box_tables` from ``labels_of(row, head outputs) -> (anchor targets, boxes
+    (G, 7))``: the labels or full collaboration's detections."""
     cfg = detector_config_from_dict(features.detector_config)
     anchors = features.anchors  # (H, W, A, 7)
     h, w, a = anchors.shape[:3]
@@ -210,7 +237,8 @@ def vehicle_box_tables(features, rows: np.ndarray) -> tuple[np.ndarray, np.ndarr
     out = np.zeros((len(rows), s, c), np.float32)
     vehicle = np.full((len(rows), c), -1, np.int64)
     for i, r in enumerate(np.asarray(rows, np.int64)):
-        tg = features.targets(int(r))
+        t = features.tables(int(r), ("cls", "reg", "dir"))
+        tg, boxes = labels_of(int(r), t)
         vehicle[i, background_cells(tg.labels)] = -2
         pos = np.flatnonzero(tg.labels.reshape(-1) == 1)  # positive anchors, flat over (H, W, A)
         if len(pos) == 0:
@@ -219,10 +247,8 @@ def vehicle_box_tables(features, rows: np.ndarray) -> tuple[np.ndarray, np.ndarr
         gt = decode_boxes(tg.reg.reshape(-1, 7)[pos], flat_anchors)
         gt[:, 6] = apply_direction(gt[:, 6], tg.dir.reshape(-1)[pos], cfg.dir_offset)
         # the vehicle of each positive anchor: the labelled box its decoded target lies on
-        boxes, _ = features.gt(int(r))
         d = np.hypot(gt[:, None, 0] - boxes[None, :, 0], gt[:, None, 1] - boxes[None, :, 1])
         veh = np.argmin(d, axis=1) if len(boxes) else np.zeros(len(pos), np.int64)
-        t = features.tables(int(r), ("cls", "reg", "dir"))
         reg = np.asarray(t["reg"], np.float32).reshape(s, -1, 7)[:, pos]  # (S, P, 7)
         dr = np.asarray(t["dir"], np.float32).reshape(s, -1, 2)[:, pos]
         pred = decode_boxes(reg, flat_anchors[None])

@@ -470,27 +470,33 @@ class FixedSchedule:
         return self.actions[:, info["t"]]
 
 
-def oracle_tables(env: Any, frames: np.ndarray, cfg: OracleConfig) -> ProxyTables:
+def oracle_tables(env: Any, frames: np.ndarray, cfg: OracleConfig,
+                  vehicles: tuple[np.ndarray, np.ndarray] | None = None) -> ProxyTables:
     """The proxy's tables for the episodes of ``frames`` from the environment's data (labelled vehicles per cell
-    and, for the localised proxy, the box IoU tables)."""
+    and, for the localised proxy, the box IoU tables), or from ``vehicles`` (the vehicle of each cell, the box IoU
+    tables; e.g. :func:`~schedcp_cli.scheduling.data.teacher_box_tables`, the label-free reference's) of the data's
+    frames."""
     data = env.data
-    if data.vehicle_of_cell is None:
+    vehicle_of_cell, box_iou = (data.vehicle_of_cell, data.box_iou) if vehicles is None else vehicles
+    if vehicle_of_cell is None:
         raise SchedcpError("the oracle needs the labelled vehicle of each cell",
                            hint="load the data with load_scheduling_data and vehicle_box_tables")
-    iou = None if data.box_iou is None else data.box_iou[frames]
-    return proxy_tables(data.tau_e[frames], data.vehicle_of_cell[frames], env.zeta, cfg, iou)
+    iou = None if box_iou is None else box_iou[frames]
+    return proxy_tables(data.tau_e[frames], vehicle_of_cell[frames], env.zeta, cfg, iou)
 
 
-def oracle_rollout(env: Any, frames: np.ndarray, cfg: OracleConfig, candidates: Sequence[RolloutResult] = ()) -> Any:
+def oracle_rollout(env: Any, frames: np.ndarray, cfg: OracleConfig, candidates: Sequence[RolloutResult] = (),
+                   vehicles: tuple[np.ndarray, np.ndarray] | None = None) -> Any:
     """The oracle on the episodes of ``frames`` at the environment's paired channel: the search's schedule, or a
     candidate's (RolloutResults of heuristics run on the same env and frames) where that one scores higher on the
     proxy; replayed through the environment, so every metric is measured as for any scheduler. The result carries
-    ``proxy`` (E,) and ``exact``."""
+    ``proxy`` (E,) and ``exact``. ``vehicles``: the proxy's vehicles in place of the labelled ones
+    (:func:`oracle_tables`; the label-free reference passes full collaboration's detections)."""
     from .rollout import rollout
 
     validate_oracle(cfg)
     frames = np.asarray(frames, np.int64)
-    tables = oracle_tables(env, frames, cfg)
+    tables = oracle_tables(env, frames, cfg, vehicles)
     env.reset(frames)
     data = env.data
     if getattr(env, "subchannels", 1) > 1:

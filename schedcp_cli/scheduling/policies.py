@@ -258,7 +258,9 @@ BUILTIN: dict[str, type] = {
 BOUNDS = ("no_collab", "full_collab")
 PAPER_BASELINES = ("nearest", "round_robin", "max_rate")
 REFERENCE = "oracle"  # the label-aware reference (scheduling/oracle.py)
-RESERVED_NAMES = (*BUILTIN, *BOUNDS, REFERENCE)  # method names no trained agent or plug-in alias may take
+LABEL_FREE_REFERENCE = "teacher"  # the same search on full collaboration's detections (scheduling/oracle.py)
+# method names no trained agent or plug-in alias may take
+RESERVED_NAMES = (*BUILTIN, *BOUNDS, LABEL_FREE_REFERENCE, REFERENCE)
 
 
 def validate_method_name(name: Any, option: str) -> str:

@@ -38,6 +38,7 @@ from ..world.case_study import CASE_AGENT_NAMES
 from ..world.traffic import instance_token
 from ..world.v2xsim_writer import write_v2xsim
 from .detections import decode_final
+from .evaluate_names import ORACLE, SEARCHES
 
 CASE_METHODS = ("schedcp", "schedcp_wl", "nearest", "round_robin", "max_rate", "proportional_fair", "greedy")
 REFERENCE = ("no_collab", "full_collab")
@@ -334,8 +335,10 @@ def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", pr
     if requested is None:
         agents = {m: subchannel_agent_name(m, cfg.subchannels) for m in ("schedcp", "schedcp_wl")}  # at this K
         requested = [agents.get(m, m) for m in CASE_METHODS if m not in agents or (agents_dir / agents[m]).is_dir()]
-    if "oracle" in requested:
-        raise SchedcpError("--methods oracle: the label-aware oracle is a reference of `schedcp eval` only")
+    for ref in SEARCHES:
+        if ref in requested:
+            raise SchedcpError(f"--methods {ref}: the {'label-aware' if ref == ORACLE else 'label-free'} reference "
+                               "is a reference of `schedcp eval` only")
     methods = resolve_methods([m for m in requested if m not in REFERENCE], agents_dir, cfg.subchannels)
     # the agents must have been trained on the dataset's current features (the occlusion scene has its own cache,
     # encoded by the same detector)

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from ..scheduling.policies import PAPER_BASELINES
-from .evaluate_names import AP_METRICS, HEURISTICS, ORACLE, PAIRWISE, REFERENCES, finite_or_none
+from .evaluate_names import AP_METRICS, HEURISTICS, ORACLE, PAIRWISE, REFERENCES, TEACHER, finite_or_none
 from .significance import (
     BOOTSTRAP_SEED,
     LEVEL,
@@ -150,4 +150,30 @@ def reference_exceeded(per_seed: dict[str, dict[str, np.ndarray]], methods: list
                     out.append({"method": m, "bandwidth_khz": bw, "metric": k, "ap": finite_or_none(float(np.nanmean(ap))),
                                 "reference_ap": finite_or_none(float(np.nanmean(ref))),
                                 "seeds_above": int(np.sum(ap > ref)), "seeds": int(len(ap))})
+    return out
+
+
+def label_free_share(per_seed: dict[str, dict[str, np.ndarray]], reps: dict[tuple[str, str, int], np.ndarray],
+                     bandwidths: list[float], scenes: int) -> dict[str, list[dict[str, Any]]]:
+    """How much of the label-aware reference's headroom the label-free one takes, per AP metric and bandwidth: the
+    heuristic of the highest mean AP there (``best``), the share (AP(teacher) - AP(best)) / (AP(oracle) - AP(best))
+    of the means (None where the headroom is not positive), and the paired interval of AP(oracle) - AP(teacher) on
+    the same frames, draws and scene resamples. Empty unless both references were evaluated."""
+    if TEACHER not in per_seed or ORACLE not in per_seed:
+        return {}
+    heuristics = [h for h in HEURISTICS if h in per_seed]
+    out: dict[str, list[dict[str, Any]]] = {}
+    for k in AP_METRICS:
+        rows = []
+        for b, bw in enumerate(bandwidths):
+            mean = {m: float(np.mean(per_seed[m][k][:, b])) for m in (*heuristics, TEACHER, ORACLE)}
+            best = max(heuristics, key=lambda h: mean[h]) if heuristics else None
+            gap = paired_difference(reps[(ORACLE, k, b)], reps[(TEACHER, k, b)], per_seed[ORACLE][k][:, b],
+                                    per_seed[TEACHER][k][:, b], trained=False, scenes=scenes)
+            share = None
+            if best is not None and mean[ORACLE] - mean[best] > 0:
+                share = finite_or_none((mean[TEACHER] - mean[best]) / (mean[ORACLE] - mean[best]))
+            rows.append({"bandwidth_khz": bw, "best_heuristic": best, "share": share,
+                         "oracle_minus_teacher": gap.as_dict()})
+        out[k] = rows
     return out

@@ -37,7 +37,7 @@ from ..scheduling.policies import (
 from ..scheduling.rewards import default_agents, reward_kind_of_agent
 from ..scheduling.rollout import RolloutResult, bound_result, cells_delivered, rollout
 from ..scheduling.subchannels import subchannel_agent_name, validate_subchannels
-from .comparisons import paired_comparisons, reference_exceeded
+from .comparisons import label_free_share, paired_comparisons, reference_exceeded
 from .detections import BatchFrameMatcher
 from .eval_outputs import eval_summary, write_eval_outputs
 from .evaluate_names import (
@@ -46,6 +46,8 @@ from .evaluate_names import (
     METRICS,
     ORACLE,
     REFERENCES,
+    SEARCHES,
+    TEACHER,
     eval_suffix,
 )
 from .significance import BOOTSTRAP_SEED, PooledMatches, Workspace, draw_resamples, replicate_aps
@@ -173,7 +175,12 @@ def evaluate_seeds(cfg: EvalConfig, cache_root: str | Path, methods: list[str], 
 def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indices: list[int], progress, task
                     ) -> SeedResults:
     from ..perception.features import FeaturesCache
-    from ..scheduling.data import check_features_match, load_scheduling_data, vehicle_box_tables
+    from ..scheduling.data import (
+        check_features_match,
+        load_scheduling_data,
+        teacher_box_tables,
+        vehicle_box_tables,
+    )
 
     d = DatasetDir(root, cfg.dataset)
     frames = FramesCache(d.require_frames())
@@ -189,6 +196,7 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
     frame_ids = np.zeros(0, np.int64)
     oracle_exact = None
     vehicles = None
+    teacher = None
     for row, si in enumerate(seed_indices):
         seed = cfg.first_seed + si
         data = load_scheduling_data(features, frames, cfg.split, cfg.channel, seed=seed, max_frames=cfg.frames)
@@ -196,14 +204,18 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
             raise SchedcpError(f"the {cfg.split} split of {cfg.dataset} has no frames")
         frame_ids = data.frame_ids
         ep_frames = np.arange(data.num_frames)
+        rows = np.array([rows_by_frame[int(f)] for f in frame_ids])
         if ORACLE in methods:
             if vehicles is None:  # labels and boxes only: the same for every seed
-                vehicles = vehicle_box_tables(features, np.array([rows_by_frame[int(f)] for f in frame_ids]))
+                vehicles = vehicle_box_tables(features, rows)
             data.vehicle_of_cell, data.box_iou = vehicles
+        if TEACHER in methods and teacher is None:  # full collaboration's detections: the same for every seed
+            teacher = teacher_box_tables(features, rows)
         policies = {m: _make_policy(m, agents_dir, seed, data.num_collaborators, cfg.agent_weights, fpath.name,
                                     cfg.method_options) for m in methods if m not in REFERENCES}
-        # the reference runs last: every method's schedule at the same seed and bandwidth is among its candidates
-        order = [m for m in methods if m != ORACLE] + ([ORACLE] if ORACLE in methods else [])
+        # the searches run last: every scheduler's schedule at the same seed and bandwidth is among their candidates
+        # (and the label-free reference's among the label-aware one's)
+        order = [m for m in methods if m not in SEARCHES] + [m for m in SEARCHES if m in methods]
         for b, bw in enumerate(cfg.bandwidths_khz):
             env = SchedulingEnv(data, EnvConfig(interval_ms=cfg.interval_ms, bandwidth_khz=bw, seed=seed,
                                                 channel=cfg.channel, subchannels=cfg.subchannels))
@@ -211,11 +223,15 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
             for m in order:
                 if m in BOUNDS:
                     res = bound_result(env, ep_frames, m)
-                elif m == ORACLE:
+                elif m in SEARCHES:
                     if "greedy" not in method_runs:
                         method_runs["greedy"] = rollout(env, load_policy("greedy"), ep_frames)
-                    res = oracle_rollout(env, ep_frames, cfg.oracle, list(method_runs.values()))
-                    oracle_exact = bool(res.exact)
+                    res = oracle_rollout(env, ep_frames, cfg.oracle, list(method_runs.values()),
+                                         vehicles=teacher if m == TEACHER else None)
+                    if m == ORACLE:
+                        oracle_exact = bool(res.exact)
+                    else:
+                        method_runs[m] = res
                 else:
                     res = rollout(env, policies[m], ep_frames)
                     method_runs[m] = res
@@ -396,6 +412,14 @@ def _evaluate_resolved(cfg: EvalConfig, d: DatasetDir, methods: list[str], progr
                                             "proxy only, not on AP"}
         summary["headroom"] = {k: paired["methods"][ORACLE][k]["best_heuristic"] for k in AP_METRICS}
         summary["reference_exceeded"] = reference_exceeded(per_seed, methods, list(cfg.bandwidths_khz))
+    if TEACHER in methods:
+        summary["teacher"] = {
+            "description": "the label-free reference: the label-aware reference's search with full collaboration's "
+                           "detections in place of the labels (docs/scheduling.md); it knows the channel in advance, "
+                           "so it is not deployable either",
+            "headroom": {k: paired["methods"][TEACHER][k]["best_heuristic"] for k in AP_METRICS},
+            "share_of_headroom": label_free_share(per_seed, reps, list(cfg.bandwidths_khz),
+                                                  int(len(np.unique(scene_of_frame))))}
     summary["decodes"] = {"lookups": lookups, "decoded": decoded, "workers": workers}
     summary["elapsed_s"] = elapsed
     summary["paired_s"] = paired_s  # of which the paired comparisons

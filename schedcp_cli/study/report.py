@@ -20,6 +20,7 @@ from typing import Any
 from ..errors import CacheError
 from ..io import atomic_path, check_no_links, record_describes_detector, sha256_file
 from ..paths import DatasetDir
+from .evaluate_names import REFERENCES
 
 # The paper's stated numbers (V2X-Sim, DiscoNet backbone), for side-by-side reading only.
 PAPER_RATES_MBPS = {  # Table IV
@@ -34,7 +35,8 @@ NAMES = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "schedcp_plus": "Sche
          "max_rate": "Max Rate", "round_robin": "RR",
          "nearest": "Nearest", "nearest_any": "Nearest (RSU incl.)", "random": "Random",
          "proportional_fair": "Prop. fair", "greedy": "Greedy",
-         "no_collab": "No collab.", "full_collab": "Full collab.", "oracle": "Label-aware reference"}
+         "no_collab": "No collab.", "full_collab": "Full collab.", "oracle": "Label-aware reference",
+         "teacher": "Label-free reference"}
 
 
 @dataclass
@@ -363,7 +365,7 @@ def _eval_section(r: Report, ev: dict, fig: Path, claims: dict | None = None) ->
     for b, bw in enumerate(bws):
         present = [m for m in PAPER_ORDER if m in ms and ms[m]["ap70"][b] is not None]
         ranked = sorted(present, key=lambda m: -ms[m]["ap70"][b])
-        sched = [m for m, e in ms.items() if m not in ("no_collab", "full_collab", "oracle")
+        sched = [m for m, e in ms.items() if m not in REFERENCES
                  and e["ap70"][b] is not None]
         best = max(sched, key=lambda m: ms[m]["ap70"][b]) if sched else None
         text = NAMES.get(ranked[0], ranked[0]) if ranked else "-"
