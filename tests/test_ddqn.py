@@ -40,13 +40,15 @@ def test_double_q_target_uses_online_argmax_and_target_value():
     assert y.tolist() == pytest.approx([1.0 + 0.5 * 2.0, 1.0])
 
 
-@pytest.mark.parametrize("loss,clip", [("huber", 10.0), ("huber", 1e-3), ("mse", 10.0)])
-def test_fused_update_is_the_autograd_step(loss, clip):
+@pytest.mark.parametrize("loss,clip,dueling", [("huber", 10.0, False), ("huber", 1e-3, False), ("mse", 10.0, False),
+                                               ("huber", 10.0, True), ("huber", 1e-3, True), ("mse", 10.0, True)])
+def test_fused_update_is_the_autograd_step(loss, clip, dueling):
     """The hand-fused forward / backward / clip / Adam equals the autograd reference step by step (clip 1e-3:
-    the norm clip is active on every step; a fifth of the transitions are terminal)."""
+    the norm clip is active on every step; a fifth of the transitions are terminal), with a plain or a dueling
+    head."""
     from schedcp_cli.rl.fused import FusedUpdate
 
-    cfg = DDQNConfig(hidden=(20, 12, 8), loss=loss, grad_clip=clip, gamma=0.9)
+    cfg = DDQNConfig(hidden=(20, 12, 8), loss=loss, grad_clip=clip, gamma=0.9, dueling=dueling)
     fused, reference = DDQNAgent(5, 3, cfg, seed=1), DDQNAgent(5, 3, cfg, seed=1)
     step = FusedUpdate(fused)
     rng = np.random.default_rng(0)
@@ -62,6 +64,10 @@ def test_fused_update_is_the_autograd_step(loss, clip):
     for a, b in zip(fused.online.parameters(), reference.online.parameters(), strict=True):
         assert torch.allclose(a, b, rtol=1e-5, atol=1e-6)
     assert not torch.equal(fused.online.net[0].weight, DDQNAgent(5, 3, cfg, seed=1).online.net[0].weight)
+    if dueling:  # both heads were trained
+        fresh = DDQNAgent(5, 3, cfg, seed=1).online
+        assert not torch.equal(fused.online.value.weight, fresh.value.weight)
+        assert not torch.equal(fused.online.advantage.bias, fresh.advantage.bias)
 
 
 def test_optimiser_state_of_per_layer_checkpoints_is_converted():

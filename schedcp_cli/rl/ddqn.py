@@ -49,12 +49,12 @@ class DDQNConfig:
     # options beyond the paper, each off by default (docs/deviations.md)
     # n-step returns: r_t + ... + gamma^(n-1) r_(t+n-1) + gamma^n Q(s_(t+n)) (cut at the interval's end)
     n_step: int = signed_since(3, 1)
-    dueling: bool = signed_since(3, False)  # a dueling head: Q = V + A - mean(A) (trained by the autograd update)
+    dueling: bool = signed_since(3, False)  # a dueling head: Q = V + A - mean(A)
     lr_schedule: str = signed_since(3, "constant")  # "constant" | "linear" | "cosine": lr to lr_end over the run's episodes
     lr_end: float = signed_since(3, 5e-5)  # the learning rate at the last episode of a "linear" or "cosine" schedule
     # how the update is computed, not what it computes (left out of signatures): False, DDQNAgent.update (autograd);
     # True, the hand-fused kernel of rl/fused.py, the same step up to float rounding and faster on CPU (`schedcp
-    # bench train --update fused,autograd` measures both); a dueling head always runs autograd
+    # bench train --update fused,autograd` measures both), the plain and the dueling network alike
     fused: bool = False
 
     @property
@@ -535,7 +535,7 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
         raise SchedcpError("the training split has no frames", hint="run `schedcp preprocess` with more scenes")
     agent = agent or DDQNAgent(env.obs_dim, env.num_actions, dq, seed=seed)
     update: Callable[[tuple[np.ndarray, ...]], float]
-    if dq.fused and not dq.dueling:  # the fused kernel is the plain MLP's; a dueling head runs autograd
+    if dq.fused:
         update = FusedUpdate(agent)
     else:
         update = agent.update
