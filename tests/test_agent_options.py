@@ -15,6 +15,7 @@ from envdata import random_scheduling_data
 from typer.testing import CliRunner
 
 from schedcp_cli.cli import app
+from schedcp_cli.errors import SchedcpError
 from schedcp_cli.rl.ddqn import (
     DDQNAgent,
     DDQNConfig,
@@ -147,15 +148,48 @@ def test_progress_feature_is_each_collaborators_sent_share():
 
 
 def test_validation_over_several_bandwidths_is_the_mean_of_their_returns():
-    from schedcp_cli.rl.validation import at_bandwidths
+    from schedcp_cli.rl.ddqn import greedy_returns_at_bandwidths
+    from schedcp_cli.rl.validation import at_bandwidths, one_env_per_bandwidth
 
-    env, venv = small_env()
+    env, venv = small_env(bandwidth_feature=True)
     agent = DDQNAgent(env.obs_dim, env.n, DDQNConfig(hidden=(8,)), seed=0)
-    envs = at_bandwidths(venv, (50.0, 300.0))
-    assert [v.cfg.bandwidth_khz for v in envs] == [50.0, 300.0] and at_bandwidths(venv, ()) is venv
+    grid = at_bandwidths(venv, (50.0, 300.0, 25.0))
+    envs = one_env_per_bandwidth(grid)
+    assert [v.cfg.bandwidth_khz for v in envs] == [50.0, 300.0, 25.0] and at_bandwidths(venv, ()) is venv
     each = [greedy_return(agent, v, np.arange(4)) for v in envs]
-    assert each[0] != each[1]
+    assert len(set(each)) == 3
+    # the batch of every bandwidth is one environment per bandwidth, bit for bit
+    assert greedy_returns_at_bandwidths(agent, grid, np.arange(4)) == each
+    assert validation_return(agent, grid, np.arange(4)) == validation_return(agent, envs, np.arange(4))
     assert validation_return(agent, envs, np.arange(4)) == pytest.approx(np.mean(each))
+
+
+def test_training_validated_in_one_batch_equals_one_environment_per_bandwidth():
+    from schedcp_cli.rl.validation import at_bandwidths, one_env_per_bandwidth
+
+    env, venv = small_env(bandwidth_feature=True, time_feature=True, bandwidth_mix_khz=(25.0, 600.0))
+    grid = at_bandwidths(venv, (25.0, 100.0, 400.0))
+    runs = [train_ddqn(env, val, np.arange(4), tiny_cfg(episodes=300), seed=2)
+            for val in (grid, one_env_per_bandwidth(grid))]
+    (a, sa), (b, sb) = runs
+    assert sa.curve_returns == sb.curve_returns and len(sa.curve_returns) == 4
+    assert sa.best_episode == sb.best_episode
+    for x, y in zip(a.online.parameters(), b.online.parameters(), strict=True):
+        assert torch.equal(x, y)
+
+
+def test_a_batch_of_bandwidths_resets_each_episode_on_its_paired_draw():
+    env, _ = small_env()
+    frames = np.array([0, 1, 2, 0, 1])
+    bws = np.array([50.0, 50.0, 300.0, 300.0, 25.0])
+    env.reset(frames, bandwidths_khz=bws)
+    for i, (f, bw) in enumerate(zip(frames, bws, strict=True)):
+        alone = env.channel_for(np.array([f]), bw)
+        assert np.array_equal(env.channel.grids_per_slot[i], alone.grids_per_slot[0])
+        assert np.array_equal(env.channel.fading[i], alone.fading[0])
+    assert env.bandwidths_khz.tolist() == bws.tolist()
+    with pytest.raises(SchedcpError, match="2 bandwidths for 5 frames"):
+        env.reset(frames, bandwidths_khz=bws[:2])
 
 
 def test_validation_with_the_papers_weights_ignores_the_runs_own():
@@ -169,7 +203,7 @@ def test_validation_with_the_papers_weights_ignores_the_runs_own():
     assert greedy_return(agent, heavy, frames) != greedy_return(agent, paper, frames)
     assert greedy_return(agent, at_bandwidths(heavy, (), "paper"), frames) == greedy_return(agent, paper, frames)
     both = at_bandwidths(heavy, (50.0, 300.0), "paper")
-    assert all(v.cfg.rewards == RewardConfig() for v in both)
+    assert both.env.cfg.rewards == RewardConfig()
 
 
 def test_options_off_by_default_leave_the_signature_and_layout_alone():

@@ -434,6 +434,21 @@ def n_step_transitions(states: np.ndarray, actions: np.ndarray, rewards: np.ndar
             states[nxt].reshape(t_len * e, -1), np.repeat(done, e))
 
 
+@dataclass(frozen=True)
+class AtBandwidths:
+    """Validation at several bandwidths in one batch: every validation frame once per bandwidth, each on its paired
+    draw at that bandwidth (the draws of one environment per bandwidth), stepped together
+    (:func:`~schedcp_cli.rl.ddqn.validation_return`; tested equal to one environment per bandwidth)."""
+
+    env: Any  # a SchedulingEnv
+    bandwidths_khz: tuple[float, ...]
+
+    def episodes(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(frames, bandwidths) of the batch: ``frames`` once per bandwidth, bandwidth-major."""
+        frames = np.asarray(frames)
+        return np.tile(frames, len(self.bandwidths_khz)), np.repeat(np.asarray(self.bandwidths_khz), len(frames))
+
+
 def greedy_return(agent: DDQNAgent, env: Any, frames: np.ndarray) -> float:
     """Mean undiscounted return of the greedy policy on ``frames`` (the validation curve of Fig. 6)."""
     obs, info = env.reset(frames)
@@ -445,11 +460,32 @@ def greedy_return(agent: DDQNAgent, env: Any, frames: np.ndarray) -> float:
     return float(total.mean())
 
 
+def greedy_returns_at_bandwidths(agent: DDQNAgent, val: AtBandwidths, frames: np.ndarray) -> list[float]:
+    """:func:`greedy_return` at each bandwidth of ``val`` (:class:`AtBandwidths`), all
+    bandwidths stepped as one batch. The Q-network runs on each bandwidth's block of episodes apart, as on one
+    environment per bandwidth, so the actions and returns are theirs bit for bit."""
+    nb, f = len(val.bandwidths_khz), len(frames)
+    ep_frames, bws = val.episodes(frames)
+    obs, info = val.env.reset(ep_frames, bandwidths_khz=bws)
+    total = np.zeros(len(ep_frames))
+    blocks = [slice(i * f, (i + 1) * f) for i in range(nb)]
+    done = False
+    while not done:
+        mask = info["action_mask"]
+        actions = np.concatenate([agent.greedy_actions(obs[b], mask[b]) for b in blocks])
+        obs, r, done, info = val.env.step(actions)
+        total += r
+    return [float(total[b].mean()) for b in blocks]
+
+
 def validation_return(agent: DDQNAgent, val_env: Any, frames: np.ndarray) -> float:
-    """The validation return: :func:`greedy_return` on one environment, or the mean over several (one per
-    validation bandwidth, ``TrainConfig.val_bandwidths_khz``)."""
+    """The validation return: :func:`greedy_return` on one environment, or the mean over several bandwidths
+    (``TrainConfig.val_bandwidths_khz``): one environment per bandwidth (a list; the plain form) or one batch of
+    them (:class:`AtBandwidths`, what ``schedcp train`` runs)."""
     if isinstance(val_env, (list, tuple)):
         return float(np.mean([greedy_return(agent, v, frames) for v in val_env]))
+    if isinstance(val_env, AtBandwidths):
+        return float(np.mean(greedy_returns_at_bandwidths(agent, val_env, frames)))
     return greedy_return(agent, val_env, frames)
 
 

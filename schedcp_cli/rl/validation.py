@@ -21,6 +21,7 @@ import numpy as np
 from ..scheduling.env import EnvConfig, SchedulingEnv
 from ..scheduling.policies import masked_argmax
 from ..scheduling.rewards import RewardConfig
+from .ddqn import AtBandwidths
 from .train_config import VALIDATION_SEED_OFFSET
 
 DEFAULT_VALIDATION_FRAMES = 80
@@ -39,14 +40,22 @@ def validation_data(features, frames, env_cfg: EnvConfig, max_frames: int = DEFA
 
 
 def at_bandwidths(env: SchedulingEnv, bandwidths_khz: tuple[float, ...] | list[float],
-                  reward_weights: str = "run") -> SchedulingEnv | list:
-    """The validation environment, or one copy per bandwidth on the same frames and channel seed (an agent trained
-    over a mixture of bandwidths validates on several; its validation return is the mean over them).
-    ``reward_weights`` "paper": score with the paper's weights of the run's reward kind instead of the run's own."""
+                  reward_weights: str = "run") -> SchedulingEnv | AtBandwidths:
+    """The validation environment, or that environment at several bandwidths on the same frames and channel seed
+    (an agent trained over a mixture of bandwidths validates on several; its validation return is the mean over
+    them). ``reward_weights`` "paper": score with the paper's weights of the run's reward kind instead of the run's
+    own."""
     cfg = env.cfg if reward_weights == "run" else dataclasses.replace(env.cfg, rewards=RewardConfig())
     if not bandwidths_khz:
         return env if cfg is env.cfg else SchedulingEnv(env.data, cfg)
-    return [SchedulingEnv(env.data, dataclasses.replace(cfg, bandwidth_khz=float(bw))) for bw in bandwidths_khz]
+    return AtBandwidths(SchedulingEnv(env.data, cfg), tuple(float(bw) for bw in bandwidths_khz))
+
+
+def one_env_per_bandwidth(val: AtBandwidths) -> list[SchedulingEnv]:
+    """The plain form of :class:`AtBandwidths`: one environment per bandwidth (the mean of their greedy returns is
+    the batch's validation return)."""
+    return [SchedulingEnv(val.env.data, dataclasses.replace(val.env.cfg, bandwidth_khz=bw))
+            for bw in val.bandwidths_khz]
 
 
 def greedy_return_of(q_values: Callable[[np.ndarray], np.ndarray], env: Any, frames: np.ndarray) -> float:

@@ -228,6 +228,22 @@ class SchedulingEnv:
             table["done"][todo] = True
         return ChannelRealisation(**{name: table[name][frames] for name in self._channel_fields()})
 
+    def paired_channel_at(self, frames: np.ndarray, bandwidths_khz: np.ndarray) -> ChannelRealisation:
+        """:meth:`channel_for` with a bandwidth per episode: each episode's paired draw at its own bandwidth (the same
+        draw as an environment at that bandwidth gives its frame), so several bandwidths step as one batch."""
+        frames = np.asarray(frames, dtype=np.int64)
+        bws = np.asarray(bandwidths_khz, np.float64)
+        out: dict[str, np.ndarray] = {}
+        for bw in dict.fromkeys(bws.tolist()):  # each distinct bandwidth once, in order of appearance
+            sel = np.flatnonzero(bws == bw)
+            part = self.channel_for(frames[sel], bw)
+            for name in self._channel_fields():
+                values = getattr(part, name)
+                if name not in out:
+                    out[name] = np.zeros((len(frames),) + values.shape[1:], values.dtype)
+                out[name][sel] = values
+        return ChannelRealisation(**out)
+
     def _channel_fields(self) -> tuple[str, ...]:
         return CHANNEL_FIELDS + (SHARE_FIELDS if self.subchannels > 1 else ())
 
@@ -274,18 +290,25 @@ class SchedulingEnv:
         return ch
 
     def reset(self, frames: np.ndarray | list[int], episodes: np.ndarray | list[int] | None = None,
-              stream: int = 0) -> tuple[np.ndarray, dict[str, Any]]:
+              stream: int = 0, bandwidths_khz: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         """Start one episode per entry of ``frames`` (indices into the data). Returns (obs (E, obs_dim), info).
 
         ``episodes`` (training, from an :class:`~schedcp_cli.scheduling.episodes.EpisodeSource`): each episode's
         index in ``stream``; its channel is then a fresh draw keyed by (seed, episode, stream). Without it
-        (evaluation, validation) each frame gets its paired draw keyed by (seed, frame)."""
+        (evaluation, validation) each frame gets its paired draw keyed by (seed, frame), at ``bandwidth_khz`` or at
+        each episode's entry of ``bandwidths_khz`` (E,) (validation at several bandwidths in one batch)."""
         self.frames = np.asarray(frames, dtype=np.int64)
         self._action_mask: np.ndarray | None = None
         e = len(self.frames)
         self.e = e
         self.t = 0
-        if episodes is None:
+        if episodes is None and bandwidths_khz is not None:
+            per_episode = np.asarray(bandwidths_khz, np.float64)
+            if per_episode.shape != self.frames.shape:
+                raise SchedcpError(f"reset: {per_episode.size} bandwidths for {e} frames")
+            self.channel = self.paired_channel_at(self.frames, per_episode)
+            self.bandwidths_khz = per_episode.copy()
+        elif episodes is None:
             self.channel = self.channel_for(self.frames)
             self.bandwidths_khz = np.full(e, float(self.cfg.bandwidth_khz))
         else:
