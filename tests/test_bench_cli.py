@@ -52,3 +52,28 @@ def test_bench_decode_times_both_paths_on_the_same_masks(tiny_pipeline):
     assert res["per_frame_s"] > 0 and res["batched_s"] > 0
     assert res["ratio"] == pytest.approx(res["per_frame_s"] / res["batched_s"])
     assert (tiny_pipeline / "synthetic-tiny" / "results" / "bench_decode.json").is_file()
+
+
+def test_bench_train_times_a_config_files_training_with_both_updates_and_validations(tiny_pipeline, tmp_path):
+    cfg = tmp_path / "plus.toml"
+    cfg.write_text('[train]\nepisodes = 1000\nval_every = 20\nval_frames = 4\nbandwidth_mix_khz = [25.0, 600.0]\n'
+                   'bandwidth_feature = true\nval_bandwidths_khz = [25.0, 400.0]\n'
+                   '[ddqn]\ndueling = true\nwarmup_transitions = 50\nbatch_size = 16\n')
+    r = runner.invoke(app, ["bench", "train", "--config", str(cfg), "--episodes", "60", "--threads", "1",
+                            "--validation", "batched,per-bandwidth", "--json", "--cache", str(tiny_pipeline),
+                            "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.output.strip().splitlines()[-1])
+    assert [(x["update"], x["validation"]) for x in res["runs"]] == [
+        ("autograd", "batched"), ("autograd", "per-bandwidth"), ("fused", "batched"), ("fused", "per-bandwidth")]
+    assert all(x["episodes"] == 60 and x["projected_1000_s"] > 0 for x in res["runs"])
+    # the batch validates as one environment per bandwidth does: the same best validation return, per update
+    by = {(x["update"], x["validation"]): x["best_validation_return"] for x in res["runs"]}
+    assert by[("autograd", "batched")] == by[("autograd", "per-bandwidth")]
+    assert by[("fused", "batched")] == by[("fused", "per-bandwidth")]
+    r = runner.invoke(app, ["bench", "train", "--validation", "per-bandwidth", "--cache", str(tiny_pipeline),
+                            "--dataset", "synthetic-tiny"])
+    one_line_error(r, "--validation", "only with --config")
+    r = runner.invoke(app, ["bench", "train", "--config", str(cfg), "--validation", "lazy", "--cache",
+                            str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+    one_line_error(r, "--validation lazy")

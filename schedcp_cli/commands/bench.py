@@ -85,14 +85,28 @@ def bench_train_command(
     threads: str = typer.Option("1,0", "--threads", help="Torch thread counts timed side by side (0: torch's default)."),
     update: str = typer.Option("autograd,fused", "--update", help="DDQN update implementations timed side by side (fused, autograd)."),
     repeats: int = typer.Option(1, "--repeats", help="Rounds of the variants, interleaved; medians are reported."),
+    config: Path | None = typer.Option(None, "--config", help="Time this `schedcp train --config` file's training (seed 0) as `schedcp train` runs it, instead of the paper's settings."),
+    validation: str = typer.Option("batched", "--validation", help="With --config: how a run validating at several bandwidths does it, timed side by side (batched, per-bandwidth)."),
     dataset: str = DatasetOption,
     as_json: bool = JsonOption,
     cache: Path | None = CacheOption,
 ) -> None:
     """DDQN training throughput by update implementation and thread count."""
-    from ..scale.bench import bench_train_variants
+    from ..scale.bench import VALIDATIONS, bench_train_variants
 
     root = _start(dataset, cache)
+    validations = [v.strip() for v in validation.split(",") if v.strip()]
+    if not validations or any(v not in VALIDATIONS for v in validations):
+        raise SchedcpError(f"--validation {validation}: expected a comma-separated list of {', '.join(VALIDATIONS)}")
+    run = None
+    if config is not None:
+        from ..rl.train_config import build_train_config
+        from .train import _read_config_file
+
+        where = str(config).replace("{", "{{").replace("}", "}}") + " [{section}]"
+        run = build_train_config(dataset, _read_config_file(config), where=where)
+    elif validation != "batched":
+        raise SchedcpError("--validation: only with --config (the paper's settings validate at one bandwidth)")
     try:
         counts = [int(x) for x in threads.split(",") if x.strip()]
     except ValueError:
@@ -105,17 +119,24 @@ def bench_train_command(
     if repeats < 1:
         raise SchedcpError("--repeats must be at least 1")
     res = bench_train_variants(root, dataset, episodes=episodes, reward=reward, threads=counts,
-                               updates=updates, repeats=repeats)
+                               updates=updates, repeats=repeats, run=run, validations=validations)
     runs = res["runs"]
-    t = Table(title=f"schedcp bench train ({reward}, paper settings; median of {res['repeats']} run(s) "
-                    "per variant, variants interleaved)")
+    what = f"{config}" if config is not None else f"{reward}, paper settings"
+    t = Table(title=f"schedcp bench train ({what}; median of {res['repeats']} run(s) per variant, variants "
+                    "interleaved)")
     t.add_column("figure")
     for r in runs:
         th = f"{r['torch_threads']} thread(s)" if r["torch_threads"] else "torch default threads"
-        t.add_column(f"{r['update']}, {th}", justify="right")
-    for k in ("episodes", "elapsed_s", "episodes_per_s", "updates_per_s", "env_steps_per_s",
-              "projected_30000_s", "projected_20000_s"):
+        t.add_column(f"{r['update']}, {th}" + (f", {r['validation']} validation" if config is not None else ""),
+                     justify="right")
+    keys = ["episodes", "elapsed_s", "episodes_per_s", "updates_per_s", "env_steps_per_s", "projected_30000_s",
+            "projected_20000_s"]
+    if run is not None and f"projected_{run.train.episodes}_s" not in keys:
+        keys.append(f"projected_{run.train.episodes}_s")
+    for k in keys:
         t.add_row(k, *[f"{r[k]:,.1f}" for r in runs])
+    if run is not None:
+        t.add_row("best validation return", *[f"{r['best_validation_return']:.4f}" for r in runs])
     t.add_row("[bold]episodes/s ratio[/]", *[f"[bold]{x:.2f}x[/]" for x in res["ratios_to_first"]])
     _finish(root, dataset, "train", res, t, as_json)
 

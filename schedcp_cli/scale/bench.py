@@ -136,23 +136,63 @@ def bench_train(cache_root: Path, dataset: str = "synthetic-quick", episodes: in
             "reward": reward, "torch_threads": threads, "update": "fused" if fused else "autograd"}
 
 
+VALIDATIONS = ("batched", "per-bandwidth")  # how a run validates at several bandwidths (rl/ddqn.py AtBandwidths)
+
+
+def bench_train_run(cache_root: Path, run: Any, episodes: int, threads: int = 1, fused: bool = False,
+                    validation: str = "batched") -> dict[str, Any]:
+    """One training of ``run`` (a :class:`~schedcp_cli.rl.train_config.TrainStageConfig`, e.g. a ``--config`` file's)
+    as ``schedcp train`` runs it, nothing written: its environment, schedule, validation frames and bandwidths, for
+    ``episodes`` episodes; ``validation`` "per-bandwidth" validates on one environment per bandwidth (the plain
+    form) instead of one batch."""
+    from ..rl.ddqn import train_ddqn
+    from ..rl.validation import at_bandwidths, one_env_per_bandwidth, validation_data
+    from ..scheduling.data import load_scheduling_data, open_scheduling_caches
+
+    with open_scheduling_caches(cache_root, run.dataset) as (frames, features):
+        train = load_scheduling_data(features, frames, "train", run.env.channel, seed=run.seed)
+        venv, vframes, _ = validation_data(features, frames, run.env, run.train.val_frames)
+    val: Any = at_bandwidths(venv, run.train.val_bandwidths_khz, run.train.val_reward_weights)
+    if validation == "per-bandwidth" and not isinstance(val, SchedulingEnv):
+        val = one_env_per_bandwidth(val)
+    tc = dataclasses.replace(run.train, episodes=episodes, torch_threads=threads,
+                             ddqn=dataclasses.replace(run.train.ddqn, fused=fused))
+    env = SchedulingEnv(train, run.env)
+    t0 = time.perf_counter()
+    agent, state = train_ddqn(env, val, vframes, tc, seed=run.seed)
+    el = time.perf_counter() - t0
+    return {"episodes": episodes, "elapsed_s": el, "episodes_per_s": episodes / el, "updates_per_s": agent.updates / el,
+            "env_steps_per_s": episodes * run.env.slots / el, "parallel_episodes": tc.parallel_episodes,
+            "projected_30000_s": 30000 / (episodes / el), "projected_20000_s": 20000 / (episodes / el),
+            f"projected_{run.train.episodes}_s": run.train.episodes / (episodes / el),
+            "reward": run.env.reward, "torch_threads": threads, "update": "fused" if fused else "autograd",
+            "validation": validation, "best_validation_return": float(state.best_return)}
+
+
 def bench_train_variants(cache_root: Path, dataset: str = "synthetic-quick", episodes: int = 3000,
                          reward: str = "label-free", threads: Sequence[int] = (1,), updates: Sequence[str] = ("autograd",),
-                         repeats: int = 1) -> dict[str, Any]:
+                         repeats: int = 1, run: Any = None, validations: Sequence[str] = ("batched",)
+                         ) -> dict[str, Any]:
     """:func:`bench_train` for every (update, threads) variant, the variants interleaved ``repeats`` times in this
-    process; each figure is the median over the repeats, ratios are to the first variant."""
-    variants = [(u, c) for u in updates for c in threads]
-    runs: dict[tuple[str, int], list[dict[str, Any]]] = {v: [] for v in variants}
+    process; each figure is the median over the repeats, ratios are to the first variant. With ``run`` (a
+    ``--config`` file's training), :func:`bench_train_run` of it instead, for every (update, threads,
+    validation) variant."""
+    variants = [(u, c, v) for u in updates for c in threads for v in (validations if run is not None else ("",))]
+    runs: dict[tuple[str, int, str], list[dict[str, Any]]] = {v: [] for v in variants}
     for _ in range(repeats):
-        for u, c in variants:
-            runs[(u, c)].append(bench_train(cache_root, dataset, episodes=episodes, reward=reward, threads=c,
-                                            fused=(u == "fused")))
+        for u, c, v in variants:
+            if run is not None:
+                runs[(u, c, v)].append(bench_train_run(cache_root, run, episodes, threads=c, fused=(u == "fused"),
+                                                       validation=v))
+            else:
+                runs[(u, c, v)].append(bench_train(cache_root, dataset, episodes=episodes, reward=reward, threads=c,
+                                                   fused=(u == "fused")))
     med = []
-    for v in variants:
-        rs = runs[v]
+    for variant in variants:
+        rs = runs[variant]
         m = dict(rs[0])
-        for k in ("elapsed_s", "episodes_per_s", "updates_per_s", "env_steps_per_s", "projected_30000_s",
-                  "projected_20000_s"):
+        for k in ("elapsed_s", "episodes_per_s", "updates_per_s", "env_steps_per_s",
+                  *(k for k in m if k.startswith("projected_"))):
             m[k] = float(np.median([r[k] for r in rs]))
         m["repeats_elapsed_s"] = [r["elapsed_s"] for r in rs]
         med.append(m)
