@@ -100,3 +100,79 @@ def test_case_study_refuses_the_references(tiny_pipeline):
     r = runner.invoke(app, ["case-study", "--methods", "teacher", "--dataset", "synthetic-tiny", "--cache",
                             str(tiny_pipeline)])
     one_line_error(r, "--methods teacher", "`schedcp eval` only")
+
+
+def _teacher_problem(**rewards):
+    from envdata import random_scheduling_data
+
+    from schedcp_cli.scheduling.channel import ChannelConfig
+    from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv
+    from schedcp_cli.scheduling.rewards import RewardConfig
+
+    data = random_scheduling_data(frames=6, n=3, hw=(8, 8), seed=2)
+    rng = np.random.default_rng(2)
+    veh = np.full((6, data.num_cells), -2)  # background, with vehicles of 1-3 cells
+    for i in range(6):
+        for o, st in enumerate(np.sort(rng.choice(data.num_cells - 3, 4, replace=False))):
+            veh[i, st:st + int(rng.integers(1, 4))] = o
+    data.teacher_vehicle_of_cell = veh
+    data.teacher_box_iou = rng.uniform(0.3, 1.0, data.tau_e.shape).astype(np.float32)
+    cfg = EnvConfig(interval_ms=50.0, channel=ChannelConfig(bits_per_cell=512.0),
+                    rewards=RewardConfig(free_term="teacher", **rewards))
+    return data, SchedulingEnv(data, cfg)
+
+
+def test_the_teacher_term_is_the_change_of_the_label_free_references_proxy():
+    """r^t = lambda_{r,nl} C_r^t + lambda_teacher (P(mask^t) - P(mask^{t-1})), P the label-free reference's proxy
+    on the teacher tables; over an interval the term sums to P(final) - P(nothing received)."""
+    from schedcp_cli.scheduling.oracle import OracleConfig, proxy_tables
+
+    data, env = _teacher_problem(lambda_teacher=2.5)
+    tables = proxy_tables(data.tau_e, data.teacher_vehicle_of_cell, env.zeta, OracleConfig(), data.teacher_box_iou)
+    frames = np.array([0, 1, 2, 3, 4, 5, 0])
+    env.reset(frames)
+    prev = tables.take(frames).value(env.mask)
+    start = prev.copy()
+    rng = np.random.default_rng(0)
+    total = np.zeros(len(frames))
+    done = False
+    while not done:
+        _, r, done, info = env.step(rng.integers(0, env.n, len(frames)))
+        now = tables.take(frames).value(env.mask)
+        rate = env.rates_mbps[:, env.t - 1]
+        assert np.allclose(r, 0.04 * rate + 2.5 * (now - prev), rtol=1e-5, atol=1e-6)
+        total += r - 0.04 * rate
+        prev = now
+    assert np.allclose(total, 2.5 * (prev - start), rtol=1e-5, atol=1e-5)
+    assert np.abs(prev - start).max() > 0  # the schedule found something
+
+
+def test_the_teacher_term_needs_the_teacher_tables():
+    from schedcp_cli.errors import SchedcpError
+    from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv
+
+    data, env = _teacher_problem()
+    data.teacher_vehicle_of_cell = None
+    with pytest.raises(SchedcpError, match="needs the label-free reference's tables"):
+        SchedulingEnv(data, EnvConfig(rewards=env.cfg.rewards))
+
+
+def test_schedcp_train_with_the_teacher_term_from_a_config_file(tiny_pipeline, tmp_path):
+    cfg = tmp_path / "teacher.toml"
+    cfg.write_text('[train]\nepisodes = 60\nval_every = 20\nval_frames = 4\n[ddqn]\nwarmup_transitions = 50\n'
+                   'batch_size = 16\n[reward]\nfree_term = "teacher"\nlambda_teacher = 2.0\n')
+    r = runner.invoke(app, ["train", "--config", str(cfg), "--name", "teach", "--cache", str(tiny_pipeline),
+                            "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    agent = tiny_pipeline / "synthetic-tiny" / "agents" / "teach" / "seed_0"
+    stored = json.loads((agent / "config.json").read_text())
+    assert stored["config"]["rewards"]["free_term"] == "teacher" and stored["config"]["rewards"]["lambda_teacher"] == 2.0
+    # deployable: evaluation schedules with it on data without the teacher tables
+    r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--methods", "greedy,teach", "--cache", str(tiny_pipeline),
+                            "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    assert "teach" in json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "eval.json").read_text())["methods"]
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[reward]\nfree_term = "labels"\n')
+    one_line_error(runner.invoke(app, ["train", "--config", str(bad), "--cache", str(tiny_pipeline), "--dataset",
+                                       "synthetic-tiny"]), "free_term", "utility or teacher")

@@ -36,7 +36,7 @@ from ..io import atomic_path, sha256_json, write_json
 from ..paths import AGENT_CHECKPOINT, AGENT_CONFIG, AGENT_CURVE, AGENT_RESUME, DatasetDir
 from ..progress import NullProgress
 from ..scale.workers import exit_with_parent
-from ..scheduling.env import SchedulingEnv, state_options_of
+from ..scheduling.env import SchedulingEnv, reads_teacher_tables, state_options_of
 from ..scheduling.policies import masked_argmax
 from ..scheduling.subchannels import num_assignments, stored_subchannels
 from .ddqn import DDQNAgent, DDQNConfig, ReplayMemory, TrainingInterrupted, TrainState, train_ddqn
@@ -129,7 +129,8 @@ def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, pr
     except BaseException:
         features.close()
         raise
-    train_data = load_scheduling_data(features, frames, "train", cfg.env.channel, seed=cfg.seed)
+    train_data = load_scheduling_data(features, frames, "train", cfg.env.channel, seed=cfg.seed,
+                                      teacher=reads_teacher_tables(cfg.env))
     val_env, val_frames, val_split = validation_data(features, frames, cfg.env, cfg.train.val_frames)
     val_env = at_bandwidths(val_env, cfg.train.val_bandwidths_khz, cfg.train.val_reward_weights)
     features.close()

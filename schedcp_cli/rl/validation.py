@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from ..scheduling.env import EnvConfig, SchedulingEnv
+from ..scheduling.env import EnvConfig, SchedulingEnv, reads_teacher_tables
 from ..scheduling.policies import masked_argmax
 from ..scheduling.rewards import RewardConfig
 from .ddqn import AtBandwidths
@@ -34,7 +34,8 @@ def validation_data(features, frames, env_cfg: EnvConfig, max_frames: int = DEFA
 
     val_seed = VALIDATION_SEED_OFFSET + env_cfg.seed
     split = "val" if len(features.rows(1)) else "train"
-    data = load_scheduling_data(features, frames, split, env_cfg.channel, seed=val_seed, max_frames=max_frames)
+    data = load_scheduling_data(features, frames, split, env_cfg.channel, seed=val_seed, max_frames=max_frames,
+                                teacher=reads_teacher_tables(env_cfg))
     env = SchedulingEnv(data, dataclasses.replace(env_cfg, seed=val_seed))
     return env, np.arange(data.num_frames), split
 

@@ -16,7 +16,7 @@ from ..errors import SchedcpError
 from ..paths import DatasetDir
 from ..perception.config import pretrain_preset
 from ..scheduling.channel import ChannelConfig
-from ..scheduling.env import EnvConfig, SchedulingEnv
+from ..scheduling.env import EnvConfig, SchedulingEnv, reads_teacher_tables
 from ..study.detections import BatchFrameMatcher, FrameMatcher
 from .sweep import SweepConfig, require_ray, run_sweep
 
@@ -150,7 +150,8 @@ def bench_train_run(cache_root: Path, run: Any, episodes: int, threads: int = 1,
     from ..scheduling.data import load_scheduling_data, open_scheduling_caches
 
     with open_scheduling_caches(cache_root, run.dataset) as (frames, features):
-        train = load_scheduling_data(features, frames, "train", run.env.channel, seed=run.seed)
+        train = load_scheduling_data(features, frames, "train", run.env.channel, seed=run.seed,
+                                     teacher=reads_teacher_tables(run.env))
         venv, vframes, _ = validation_data(features, frames, run.env, run.train.val_frames)
     val: Any = at_bandwidths(venv, run.train.val_bandwidths_khz, run.train.val_reward_weights)
     if validation == "per-bandwidth" and not isinstance(val, SchedulingEnv):

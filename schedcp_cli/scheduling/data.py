@@ -73,10 +73,12 @@ def scene_shadowing(frames: FramesCache, indices: np.ndarray, channel: ChannelCo
 
 
 def load_scheduling_data(features, frames: FramesCache, split: str, channel: ChannelConfig, seed: int = 0,
-                         max_frames: int | None = None, rows: np.ndarray | None = None) -> SchedulingData:
+                         max_frames: int | None = None, rows: np.ndarray | None = None,
+                         teacher: bool = False) -> SchedulingData:
     """Everything the environment needs for the frames of ``split``: the subset tables from the features cache
     (tau_e, L_det by :func:`weighted_detection_loss`, L_cls), tau_j^0, the selection orders, and link
-    geometry from frames.h5. ``rows`` (features-cache rows) overrides ``split``."""
+    geometry from frames.h5. ``rows`` (features-cache rows) overrides ``split``. ``teacher``: also the label-free
+    reference's tables (:func:`teacher_box_tables`; the label-free reward's "teacher" term reads them)."""
     if features.num_collaborators < 1:
         raise CacheError(f"{features.path}: the dataset has no collaborators (its only LiDAR is the ego's): "
                          "there is nobody to schedule",
@@ -110,10 +112,13 @@ def load_scheduling_data(features, frames: FramesCache, split: str, channel: Cha
     idx = features.index[rows]
     dist, rel, height, present = link_geometry(frames, idx, channel)
     shadow = scene_shadowing(frames, idx, channel, seed)
-    return SchedulingData(frame_ids=idx, tau0=tau0, order=order, tau_e=tau_e, l_det=l_det, l_cls=l_cls,
+    data = SchedulingData(frame_ids=idx, tau0=tau0, order=order, tau_e=tau_e, l_det=l_det, l_cls=l_cls,
                           distance_m=dist, relative_speed_mps=rel, tx_height_m=height, present=present,
                           shadowing_db=shadow, score_threshold=float(det["score_threshold"]), grid_shape=(h, h),
                           objects=objects, is_rsu=np.array([k == "rsu" for k in frames.agent_kinds[1:]]))
+    if teacher:
+        data.teacher_vehicle_of_cell, data.teacher_box_iou = teacher_box_tables(features, rows)
+    return data
 
 
 def check_features_match(features: Any, frames: FramesCache, detector: Path) -> None:

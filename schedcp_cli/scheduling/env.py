@@ -103,9 +103,27 @@ class SchedulingData:
     is_rsu: np.ndarray | None = None  # (N,) bool: collaborator j is a roadside unit (None: none is)
     box_iou: np.ndarray | None = None  # (F, S, C): IoU of each cell's best positive box (the oracle's proxy only)
     vehicle_of_cell: np.ndarray | None = None  # (F, C): the labelled vehicle of each cell, -1 for none (the oracle)
+    # the same two tables with full collaboration's detections as the vehicles (data.teacher_box_tables): the
+    # label-free reward's "teacher" term reads them (they hold no label)
+    teacher_vehicle_of_cell: np.ndarray | None = None
+    teacher_box_iou: np.ndarray | None = None
     # derived from the arrays above once, then shared by every environment built on this data (e.g. one per
     # bandwidth in evaluation): see :meth:`rank` and :meth:`initial_statistics`
     _derived: dict[str, Any] = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def teacher_tables(self, zeta: float) -> Any:
+        """The label-free reference's proxy tables of every frame (:func:`~schedcp_cli.scheduling.oracle.proxy_tables`
+        on the teacher tables, the reference's default proxy), built once."""
+        key = f"teacher@{float(zeta)!r}"
+        if key not in self._derived:
+            from .oracle import OracleConfig, proxy_tables
+
+            if self.teacher_vehicle_of_cell is None:
+                raise SchedcpError("no label-free reference tables in this data",
+                                   hint="load the data with load_scheduling_data(..., teacher=True)")
+            self._derived[key] = proxy_tables(self.tau_e, self.teacher_vehicle_of_cell, zeta, OracleConfig(),
+                                              self.teacher_box_iou)
+        return self._derived[key]
 
     @property
     def num_frames(self) -> int:
@@ -199,6 +217,10 @@ class SchedulingEnv:
         if "label_term" in REWARD_KINDS[self.cfg.reward].weights and rw.label_term == "objects" and data.objects is None:
             raise SchedcpError("the label term 'objects' needs the object cells of each frame",
                                hint="load the data with load_scheduling_data (features caches hold them)")
+        self.teacher = reads_teacher_tables(self.cfg)
+        if self.teacher and data.teacher_vehicle_of_cell is None:
+            raise SchedcpError("the label-free term 'teacher' needs the label-free reference's tables of each frame",
+                               hint="load the data with load_scheduling_data(..., teacher=True)")
 
     # ----------------------------------------------------------------------------------------------------------------
     def channel_for(self, frames: np.ndarray, bandwidth_khz: float | None = None) -> ChannelRealisation:
@@ -339,6 +361,9 @@ class SchedulingEnv:
         self._r2_sum = init["r2_sum"][self.frames]
         self._r2_argmax = init["r2_argmax"][self.frames]
         self._r2_max = init["r2_max"][self.frames]
+        if self.teacher:
+            self._teacher_tables = self.data.teacher_tables(self.zeta).take(self.frames)
+            self._teacher_value = self._teacher_tables.value(self.mask)
         self.served_bits = np.zeros((e, self.n))
         self.actions = np.zeros((e, self.slots), np.int64)
         self.rates_mbps = np.zeros((e, self.slots))
@@ -488,12 +513,22 @@ class SchedulingEnv:
         self.served_bits[e, a] += self.channel.rate_bps[e, a, t].sum(-1) * self.cfg.channel.subslot_s
         self.utility += util
         reward = self.reward_fn(SlotOutcome(rate_mbps=rate_mbps, utility=util, l_det_before=l_prev,
-                                            l_det_after=self.l_det, object_flips=self._object_flips))
+                                            l_det_after=self.l_det, object_flips=self._object_flips,
+                                            teacher_gain=self._teacher_gain()))
         self.actions[:, t] = a
         self.rates_mbps[:, t] = rate_mbps
         self.t += 1
         done = self.t >= self.slots
         return self.observation(), reward.astype(np.float32), done, self.info()
+
+    def _teacher_gain(self) -> np.ndarray | None:
+        """The change of the label-free reference's proxy over the slot just delivered (free term "teacher"), else
+        None."""
+        if not self.teacher:
+            return None
+        before = self._teacher_value
+        self._teacher_value = self._teacher_tables.value(self.mask)
+        return self._teacher_value - before
 
     def _step_subchannels(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, dict[str, Any]]:
         """:meth:`step` with K > 1 subchannels: every collaborator j with m_j > 0 subchannels delivers
@@ -521,7 +556,8 @@ class SchedulingEnv:
         self.served_bits += sub_rates.sum(-1) * self.cfg.channel.subslot_s
         self.utility += util
         reward = self.reward_fn(SlotOutcome(rate_mbps=rate_mbps, utility=util, l_det_before=l_prev,
-                                            l_det_after=self.l_det, object_flips=self._object_flips))
+                                            l_det_after=self.l_det, object_flips=self._object_flips,
+                                            teacher_gain=self._teacher_gain()))
         self.actions[e, t] = a
         self.rates_mbps[:, t] = rate_mbps
         self.t += 1
@@ -690,6 +726,12 @@ def clip_observation(obs: np.ndarray) -> np.ndarray:
     """The one observation every path sees (batched env, Gymnasium adapters, evaluation, SB3): float32 in
     [-OBS_BOUND, OBS_BOUND]."""
     return np.clip(obs, -OBS_BOUND, OBS_BOUND).astype(np.float32)
+
+
+def reads_teacher_tables(cfg: EnvConfig) -> bool:
+    """Whether an environment of ``cfg`` rewards with the label-free reference's proxy (the label-free reward's
+    "teacher" term): its data must hold the teacher tables (``load_scheduling_data(..., teacher=True)``)."""
+    return "free_term" in REWARD_KINDS[cfg.reward].weights and cfg.rewards.free_term == "teacher"
 
 
 def validate_env_config(cfg: EnvConfig) -> None:

@@ -115,6 +115,12 @@ class ProxyTables:
         more false ones in the pooled AP)."""
         return tau if self.scored else 1.0
 
+    def take(self, frames: np.ndarray) -> ProxyTables:
+        """The tables of ``frames`` (indices, repeats allowed: one row per episode)."""
+        f = np.asarray(frames, np.int64)
+        return ProxyTables(self.cell_values[f], self.tau[f], self.iou[f], self.vehicle_cells[f], self.zeta,
+                           self.scored)
+
     def rows(self, sl: slice) -> ProxyTables:
         """The tables of the frames ``sl`` (the searches run a chunk of frames at a time)."""
         return ProxyTables(self.cell_values[sl], self.tau[sl], self.iou[sl], self.vehicle_cells[sl], self.zeta,

@@ -4,7 +4,9 @@
   (:func:`label_free_reward`, its utility :func:`label_free_utility`);
 - eq. (reward), SchedCP-wl, label-dependent: r^t = lambda_{r,l} C_r^t + lambda_det Delta L_det^t
   (:func:`label_reward` with the paper's term :func:`detection_loss_gain`, or the "objects" term
-  :func:`object_detection_gain`, ours).
+  :func:`object_detection_gain`, ours);
+- the label-free reward's "teacher" term (ours): lambda_teacher x the change of the label-free reference's proxy in
+  place of the utility (:func:`teacher_gain`).
 
 :data:`REWARD_KINDS` is the one table of reward kinds (equation, default agent and episodes, weights);
 :func:`bind_reward` checks a kind and its weights and returns the function the environment calls every slot (an
@@ -37,6 +39,10 @@ class RewardConfig:
     lambda_u: float = 0.3  # lambda_u, on the label-free utility
     xi: float = 0.05  # G^t = ReLU(|tau_e^t - tau_e^{t-1}|^2 - xi)
     zeta: float | None = None  # T^t threshold; None: the detector's score threshold
+    # "utility": eq. (reward2)'s lambda_u term; "teacher": lambda_teacher x the change of the label-free reference's
+    # proxy (full collaboration's detections as labels; not the paper's)
+    free_term: str = signed_since(5, "utility")
+    lambda_teacher: float = signed_since(5, 4.0)
 
 
 @dataclass
@@ -48,6 +54,8 @@ class SlotOutcome:
     l_det_before: np.ndarray  # L_det^{t-1}
     l_det_after: np.ndarray  # L_det^t
     object_flips: np.ndarray  # signed detection flips of labelled object cells (zeros without object cells)
+    # the change of the label-free reference's proxy over the slot (free term "teacher" only; None otherwise)
+    teacher_gain: np.ndarray | None = None
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -80,6 +88,16 @@ def object_detection_gain(rw: RewardConfig, s: SlotOutcome) -> np.ndarray:
     return rw.lambda_obj * s.object_flips
 
 
+def teacher_gain(rw: RewardConfig, s: SlotOutcome) -> np.ndarray:
+    """lambda_teacher x the change of the label-free reference's proxy over the slot: the reference's per-frame
+    proxy of AP (scheduling/oracle.py) with full collaboration's detections in place of the labels (the label-free
+    reward's "teacher" term, not in the paper)."""
+    if s.teacher_gain is None:
+        raise SchedcpError("the teacher reward needs the label-free reference's tables",
+                           hint="load the data with load_scheduling_data(..., teacher=True)")
+    return rw.lambda_teacher * s.teacher_gain
+
+
 LABEL_TERMS: dict[str, Callable[[RewardConfig, SlotOutcome], np.ndarray]] = {
     "det": detection_loss_gain, "objects": object_detection_gain}  # RewardConfig.label_term
 
@@ -87,9 +105,19 @@ LABEL_TERMS: dict[str, Callable[[RewardConfig, SlotOutcome], np.ndarray]] = {
 # ---------------------------------------------------------------------------------------------------------------------
 # The rewards
 # ---------------------------------------------------------------------------------------------------------------------
+def utility_gain(rw: RewardConfig, s: SlotOutcome) -> np.ndarray:
+    """lambda_u sum_{Xi^t} max[T^t, G^t]: the utility term of eq. (reward2)."""
+    return rw.lambda_u * s.utility
+
+
+FREE_TERMS: dict[str, Callable[[RewardConfig, SlotOutcome], np.ndarray]] = {
+    "utility": utility_gain, "teacher": teacher_gain}  # RewardConfig.free_term
+
+
 def label_free_reward(rw: RewardConfig, s: SlotOutcome) -> np.ndarray:
-    """eq. (reward2), SchedCP: lambda_{r,nl} C_r^t + lambda_u sum_{Xi^t} max[T^t, G^t]."""
-    return rw.lambda_rate_free * s.rate_mbps + rw.lambda_u * s.utility
+    """eq. (reward2), SchedCP: lambda_{r,nl} C_r^t + lambda_u sum_{Xi^t} max[T^t, G^t] (with ``free_term =
+    "teacher"``, ours: lambda_{r,nl} C_r^t + lambda_teacher x the change of the label-free reference's proxy)."""
+    return rw.lambda_rate_free * s.rate_mbps + FREE_TERMS[rw.free_term](rw, s)
 
 
 def label_reward(rw: RewardConfig, s: SlotOutcome) -> np.ndarray:
@@ -115,7 +143,7 @@ class RewardKind:
 
 REWARD_KINDS: dict[str, RewardKind] = {k.name: k for k in (
     RewardKind("label-free", label_free_reward, "schedcp", 30_000, "lambda_rate_free",
-               ("lambda_rate_free", "lambda_u", "xi", "zeta"), labels=False),
+               ("lambda_rate_free", "lambda_u", "xi", "zeta", "free_term", "lambda_teacher"), labels=False),
     RewardKind("label", label_reward, "schedcp_wl", 20_000, "lambda_rate_label",
                ("lambda_rate_label", "lambda_det", "label_term", "lambda_obj"), labels=True),
 )}
@@ -158,10 +186,13 @@ def check_reward_kind(kind: object, option: str = "--reward") -> str:
 
 def validate_reward_config(cfg: RewardConfig, where: str = "reward") -> None:
     """Every reward weight a finite number >= 0 (a NaN weight would train a NaN agent), zeta None or in [0, 1]."""
-    for name in ("lambda_rate_label", "lambda_det", "lambda_obj", "lambda_rate_free", "lambda_u", "xi"):
+    for name in ("lambda_rate_label", "lambda_det", "lambda_obj", "lambda_rate_free", "lambda_u", "xi",
+                 "lambda_teacher"):
         check_number(getattr(cfg, name), f"{where}.{name}", minimum=0.0)
     if cfg.label_term not in LABEL_TERMS:
         raise SchedcpError(f"{where}.label_term = {cfg.label_term!r}: expected {' or '.join(LABEL_TERMS)}")
+    if cfg.free_term not in FREE_TERMS:
+        raise SchedcpError(f"{where}.free_term = {cfg.free_term!r}: expected {' or '.join(FREE_TERMS)}")
     if cfg.zeta is not None:
         check_number(cfg.zeta, f"{where}.zeta", minimum=0.0, maximum=1.0)
 
@@ -172,4 +203,6 @@ def bind_reward(kind: str, rw: RewardConfig) -> Callable[[SlotOutcome], np.ndarr
     check_reward_kind(kind, "reward")
     if rw.label_term not in LABEL_TERMS:
         raise SchedcpError(f"label term '{rw.label_term}': expected {' or '.join(LABEL_TERMS)}")
+    if rw.free_term not in FREE_TERMS:
+        raise SchedcpError(f"label-free term '{rw.free_term}': expected {' or '.join(FREE_TERMS)}")
     return functools.partial(REWARDS[kind], rw)
