@@ -70,6 +70,11 @@ def test_eval_with_both_references_reports_the_label_free_share(tiny_pipeline):
     assert r.exit_code == 0, r.output
     s = json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "eval.json").read_text())
     assert {"teacher", "oracle"} <= set(s["methods"])
+    assert "gain_vs_bandwidth.png" in s["figures"]  # the references' gains over the best heuristic, drawn
+    r = runner.invoke(app, ["report", "--cache", str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    page = (tiny_pipeline / "synthetic-tiny" / "report.md").read_text()
+    assert "The label-free reference" in page and "gain_vs_bandwidth.png" in page
     t = s["teacher"]
     assert [row["bandwidth_khz"] for row in t["headroom"]["ap70"]] == [50.0, 300.0]
     for k in ("ap50", "ap70"):

@@ -94,6 +94,41 @@ def plot_ap_vs_bandwidth(summary: dict[str, Any], path: Path) -> Path:
     return save_figure(fig, path)
 
 
+def plot_gain_over_best_heuristic(summary: dict[str, Any], path: Path) -> Path | None:
+    """What each reference and learned agent gains over the best heuristic (the group rule's paired difference
+    and interval, ``paired`` in eval.json), AP@0.5 and AP@0.7 vs bandwidth: the label-aware reference's headroom,
+    how much of it the label-free reference and the agents take. None when the evaluation has neither."""
+    paired = summary.get("paired", {}).get("methods", {})
+    kinds = summary.get("paired", {}).get("kinds", {})
+    shown = [m for m in ("oracle", "teacher") if m in paired] + [m for m in paired if kinds.get(m) == "trained"]
+    if not shown:
+        return None
+    styles = method_styles(list(summary["methods"]))
+    bws = summary["bandwidths_khz"]
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.4))
+    for ax, metric in zip(axes, ("ap50", "ap70"), strict=True):
+        for m in shown:
+            rows = paired[m][metric].get("best_heuristic") or []
+            if len(rows) != len(bws) or all(r.get("delta") is None for r in rows):
+                continue
+            d = np.array([np.nan if r["delta"] is None else r["delta"] for r in rows], float)
+            lo = np.array([np.nan if r["lo"] is None else r["lo"] for r in rows], float)
+            hi = np.array([np.nan if r["hi"] is None else r["hi"] for r in rows], float)
+            st = {k: v for k, v in styles[m].items() if k in ("color", "marker", "ls", "lw", "ms")}
+            ax.errorbar(bws, d, yerr=[d - lo, hi - d], capsize=3, label=LABELS.get(m, m), **st)
+        ax.axhline(0.0, color="black", lw=0.8)
+        ax.set_xscale("log")
+        ax.set_xticks(bws)
+        ax.set_xticklabels([f"{b:g}" for b in bws])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.set_xlabel("Bandwidth (kHz)")
+        ax.set_ylabel(f"{YLABELS.get(metric, metric)} - best heuristic")
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    fig.suptitle("Gain over the best heuristic (paired, 95 % intervals; above zero: better than each of the six)")
+    return save_figure(fig, path)
+
+
 def plot_eval(summary: dict[str, Any], fig_dir: Path) -> list[Path]:
     """Fig. 7 (AP@0.5 / AP@0.7 vs bandwidth), Table IV as a plot (rate), Fig. 8 (losses), Fig. 9 (utility), and the
     cells delivered per interval (the regime)."""
@@ -101,6 +136,9 @@ def plot_eval(summary: dict[str, Any], fig_dir: Path) -> list[Path]:
     out = []
     suffix = eval_suffix(summary.get("interval_ms", 200), summary.get("split", "test"), summary.get("subchannels", 1))
     out.append(plot_ap_vs_bandwidth(summary, fig_dir / f"ap_vs_bandwidth{suffix}.png"))
+    gain = plot_gain_over_best_heuristic(summary, fig_dir / f"gain_vs_bandwidth{suffix}.png")
+    if gain is not None:
+        out.append(gain)
     if any("cells_delivered" in m for m in summary["methods"].values()):
         fig, ax = plt.subplots(figsize=(6, 4.2))
         _metric_axes(ax, summary, "cells_delivered")

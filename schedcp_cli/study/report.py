@@ -345,6 +345,9 @@ def _eval_section(r: Report, ev: dict, fig: Path, claims: dict | None = None) ->
         r.table([label] + [f"{b:g} kHz" for b in bws],
                 [[NAMES.get(m, m)] + [_mci(e, metric, b) for b in range(len(bws))] for m, e in ms.items()])
     r.img(fig / "ap_vs_bandwidth.png", "Fig. 7: AP@0.5 and AP@0.7 vs bandwidth", ev)
+    if "gain_vs_bandwidth.png" in ((ev or {}).get("figures") or {}):  # drawn where there are references or agents
+        r.img(fig / "gain_vs_bandwidth.png", "Gain over the best heuristic: the references and the learned agents", ev)
+    _label_free_section(r, ev)
     # the paper's claims at 300 kHz
     b300 = _bw_index(ev, 300.0)
     rows = []
@@ -437,6 +440,25 @@ def _verdict_section(r: Report, ddir: Path, ev: dict | None) -> None:
         r.p("Headroom (the label-aware reference minus the best heuristic, in AP points; what a scheduler with labels "
             "could still gain on this data): " + "; ".join(cells) + ".")
     _exceeded_section(r, ev)
+
+
+def _label_free_section(r: Report, ev: dict | None) -> None:
+    """The label-free reference (``teacher``): its gain over the best heuristic and its share of the label-aware
+    reference's headroom, and the figure of every reference's and agent's gain."""
+    teacher = (ev or {}).get("teacher")
+    if not teacher:
+        return
+    cells = []
+    for metric, label in (("ap50", "AP@0.5"), ("ap70", "AP@0.7")):
+        shares = {row["bandwidth_khz"]: row["share"] for row in teacher.get("share_of_headroom", {}).get(metric, [])}
+        cells.append(label + ": " + ", ".join(
+            f"{row['bandwidth_khz']:g} kHz {row['delta']:+.3f} ({row['verdict']}"
+            + (f", {shares[row['bandwidth_khz']]:.2f} of the headroom" if shares.get(row["bandwidth_khz"]) is not None
+               and shares[row["bandwidth_khz"]] > 0 else "") + ")"
+            for row in teacher["headroom"][metric] if row.get("delta") is not None))
+    r.p("The label-free reference (the same search with full collaboration's detections in place of the labels; it "
+        "knows the channel in advance, reads no label) against the best heuristic, and its share of the label-aware "
+        "reference's headroom: " + "; ".join(cells) + ".")
 
 
 def _missing_reason(c: dict) -> str:
