@@ -65,6 +65,7 @@ class FusedUpdate:
         self.heads = (agent.online.value, agent.online.advantage) if self.dueling else None
         self.target_heads = (agent.target.value, agent.target.advantage) if self.dueling else None
         views = agent.grad_views  # flat.grad shaped as each parameter: (weight, bias) per Linear layer, heads last
+        self.views = list(views)
         self.grads = list(zip(views[0::2], views[1::2], strict=True))
 
     @torch.no_grad()
@@ -96,7 +97,7 @@ class FusedUpdate:
             dv = dz.sum(1, keepdim=True)
             da = dz - dz.mean(1, keepdim=True)
             for (gw, gb), grad in zip(self.grads[-2:], (dv, da), strict=True):
-                torch.mm(grad.t(), z, out=gw)
+                gw.copy_(torch.mm(grad.t(), z))
                 torch.sum(grad, 0, out=gb)
             dz = torch.mm(dv, self.heads[0].weight) + torch.mm(da, self.heads[1].weight)
             dz = torch.ops.aten.threshold_backward(dz, z, 0.0)
@@ -107,10 +108,11 @@ class FusedUpdate:
             if i > 0:
                 dz = torch.mm(dz, self.layers[i].weight)
                 dz = torch.ops.aten.threshold_backward(dz, inputs[i], 0.0)
-        # clip_grad_norm_: scale by min(1, max_norm / (norm + 1e-6))
+        # clip_grad_norm_: scale by min(1, max_norm / (norm + 1e-6)), the norm taken as torch takes it (the norm of
+        # the per-parameter norms), so that a clipped step rounds as the autograd step's does
         flat_grad = agent.flat.grad
         assert flat_grad is not None  # allocated by flatten_parameters, never unset
-        norm = torch.linalg.vector_norm(flat_grad)
+        norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(self.views)))
         flat_grad.mul_(torch.clamp(cfg.grad_clip / (norm + 1e-6), max=1.0))
         with torch.enable_grad():
             agent.opt.step()
