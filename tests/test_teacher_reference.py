@@ -107,7 +107,7 @@ def test_case_study_refuses_the_references(tiny_pipeline):
     one_line_error(r, "--methods teacher", "`schedcp eval` only")
 
 
-def _teacher_problem(**rewards):
+def _teacher_problem(free_term="teacher", **rewards):
     from envdata import random_scheduling_data
 
     from schedcp_cli.scheduling.channel import ChannelConfig
@@ -123,16 +123,19 @@ def _teacher_problem(**rewards):
     data.teacher_vehicle_of_cell = veh
     data.teacher_box_iou = rng.uniform(0.3, 1.0, data.tau_e.shape).astype(np.float32)
     cfg = EnvConfig(interval_ms=50.0, channel=ChannelConfig(bits_per_cell=512.0),
-                    rewards=RewardConfig(free_term="teacher", **rewards))
+                    rewards=RewardConfig(free_term=free_term, **rewards))
     return data, SchedulingEnv(data, cfg)
 
 
-def test_the_teacher_term_is_the_change_of_the_label_free_references_proxy():
-    """r^t = lambda_{r,nl} C_r^t + lambda_teacher (P(mask^t) - P(mask^{t-1})), P the label-free reference's proxy
-    on the teacher tables; over an interval the term sums to P(final) - P(nothing received)."""
+@pytest.mark.parametrize("free_term", ["teacher", "utility+teacher"])
+def test_the_teacher_term_is_the_change_of_the_label_free_references_proxy(free_term):
+    """r^t = lambda_{r,nl} C_r^t + lambda_teacher (P(mask^t) - P(mask^{t-1})) (+ eq. (reward2)'s utility term with
+    "utility+teacher"), P the label-free reference's proxy on the teacher tables; over an interval the teacher term
+    sums to P(final) - P(nothing received)."""
     from schedcp_cli.scheduling.oracle import OracleConfig, proxy_tables
 
-    data, env = _teacher_problem(lambda_teacher=2.5)
+    data, env = _teacher_problem(free_term, lambda_teacher=2.5, lambda_u=0.7)
+    util_weight = 0.7 if free_term == "utility+teacher" else 0.0
     tables = proxy_tables(data.tau_e, data.teacher_vehicle_of_cell, env.zeta, OracleConfig(), data.teacher_box_iou)
     frames = np.array([0, 1, 2, 3, 4, 5, 0])
     env.reset(frames)
@@ -142,14 +145,17 @@ def test_the_teacher_term_is_the_change_of_the_label_free_references_proxy():
     total = np.zeros(len(frames))
     done = False
     while not done:
+        util_before = env.utility.copy()
         _, r, done, info = env.step(rng.integers(0, env.n, len(frames)))
         now = tables.take(frames).value(env.mask)
         rate = env.rates_mbps[:, env.t - 1]
-        assert np.allclose(r, 0.04 * rate + 2.5 * (now - prev), rtol=1e-5, atol=1e-6)
-        total += r - 0.04 * rate
+        util = util_weight * (env.utility - util_before)
+        assert np.allclose(r, 0.04 * rate + util + 2.5 * (now - prev), rtol=1e-5, atol=1e-5)
+        total += r - 0.04 * rate - util
         prev = now
     assert np.allclose(total, 2.5 * (prev - start), rtol=1e-5, atol=1e-5)
     assert np.abs(prev - start).max() > 0  # the schedule found something
+    assert util_weight == 0.0 or env.utility.max() > 0  # and with "utility+teacher" the utility term counted
 
 
 def test_the_teacher_term_needs_the_teacher_tables():
@@ -180,4 +186,4 @@ def test_schedcp_train_with_the_teacher_term_from_a_config_file(tiny_pipeline, t
     bad = tmp_path / "bad.toml"
     bad.write_text('[reward]\nfree_term = "labels"\n')
     one_line_error(runner.invoke(app, ["train", "--config", str(bad), "--cache", str(tiny_pipeline), "--dataset",
-                                       "synthetic-tiny"]), "free_term", "utility or teacher")
+                                       "synthetic-tiny"]), "free_term", "utility, teacher, utility+teacher")

@@ -731,7 +731,7 @@ def clip_observation(obs: np.ndarray) -> np.ndarray:
 def reads_teacher_tables(cfg: EnvConfig) -> bool:
     """Whether an environment of ``cfg`` rewards with the label-free reference's proxy (the label-free reward's
     "teacher" term): its data must hold the teacher tables (``load_scheduling_data(..., teacher=True)``)."""
-    return "free_term" in REWARD_KINDS[cfg.reward].weights and cfg.rewards.free_term == "teacher"
+    return "free_term" in REWARD_KINDS[cfg.reward].weights and "teacher" in str(cfg.rewards.free_term).split("+")
 
 
 def validate_env_config(cfg: EnvConfig) -> None:

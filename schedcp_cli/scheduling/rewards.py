@@ -40,7 +40,7 @@ class RewardConfig:
     xi: float = 0.05  # G^t = ReLU(|tau_e^t - tau_e^{t-1}|^2 - xi)
     zeta: float | None = None  # T^t threshold; None: the detector's score threshold
     # "utility": eq. (reward2)'s lambda_u term; "teacher": lambda_teacher x the change of the label-free reference's
-    # proxy (full collaboration's detections as labels; not the paper's)
+    # proxy (full collaboration's detections as labels; not the paper's); "utility+teacher": both
     free_term: str = signed_since(5, "utility")
     lambda_teacher: float = signed_since(5, 4.0)
 
@@ -110,8 +110,15 @@ def utility_gain(rw: RewardConfig, s: SlotOutcome) -> np.ndarray:
     return rw.lambda_u * s.utility
 
 
+def utility_and_teacher_gain(rw: RewardConfig, s: SlotOutcome) -> np.ndarray:
+    """Both terms: eq. (reward2)'s utility term plus :func:`teacher_gain` (the label-free reward's
+    ``"utility+teacher"`` term, not in the paper)."""
+    return utility_gain(rw, s) + teacher_gain(rw, s)
+
+
 FREE_TERMS: dict[str, Callable[[RewardConfig, SlotOutcome], np.ndarray]] = {
-    "utility": utility_gain, "teacher": teacher_gain}  # RewardConfig.free_term
+    "utility": utility_gain, "teacher": teacher_gain,
+    "utility+teacher": utility_and_teacher_gain}  # RewardConfig.free_term
 
 
 def label_free_reward(rw: RewardConfig, s: SlotOutcome) -> np.ndarray:
@@ -192,7 +199,7 @@ def validate_reward_config(cfg: RewardConfig, where: str = "reward") -> None:
     if cfg.label_term not in LABEL_TERMS:
         raise SchedcpError(f"{where}.label_term = {cfg.label_term!r}: expected {' or '.join(LABEL_TERMS)}")
     if cfg.free_term not in FREE_TERMS:
-        raise SchedcpError(f"{where}.free_term = {cfg.free_term!r}: expected {' or '.join(FREE_TERMS)}")
+        raise SchedcpError(f"{where}.free_term = {cfg.free_term!r}: expected one of {', '.join(FREE_TERMS)}")
     if cfg.zeta is not None:
         check_number(cfg.zeta, f"{where}.zeta", minimum=0.0, maximum=1.0)
 
@@ -204,5 +211,5 @@ def bind_reward(kind: str, rw: RewardConfig) -> Callable[[SlotOutcome], np.ndarr
     if rw.label_term not in LABEL_TERMS:
         raise SchedcpError(f"label term '{rw.label_term}': expected {' or '.join(LABEL_TERMS)}")
     if rw.free_term not in FREE_TERMS:
-        raise SchedcpError(f"label-free term '{rw.free_term}': expected {' or '.join(FREE_TERMS)}")
+        raise SchedcpError(f"label-free term '{rw.free_term}': expected one of {', '.join(FREE_TERMS)}")
     return functools.partial(REWARDS[kind], rw)
