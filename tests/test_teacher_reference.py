@@ -187,3 +187,23 @@ def test_schedcp_train_with_the_teacher_term_from_a_config_file(tiny_pipeline, t
     bad.write_text('[reward]\nfree_term = "labels"\n')
     one_line_error(runner.invoke(app, ["train", "--config", str(bad), "--cache", str(tiny_pipeline), "--dataset",
                                        "synthetic-tiny"]), "free_term", "utility, teacher, utility+teacher")
+
+
+def test_the_shipped_schedcp_plus_configs_build():
+    from pathlib import Path
+
+    from schedcp_cli.commands.train import _read_config_file
+    from schedcp_cli.rl.train_config import build_train_config
+    from schedcp_cli.scheduling.env import reads_teacher_tables
+
+    root = Path(__file__).resolve().parents[1] / "examples"
+    runs = {n: build_train_config("synthetic-quick", _read_config_file(root / f"{n}.toml"), name=n)
+            for n in ("schedcp_plus", "schedcp_plus_teacher", "schedcp_wl_plus")}
+    plus, teach = runs["schedcp_plus"], runs["schedcp_plus_teacher"]
+    assert plus.train.ddqn.fused and plus.train.ddqn.dueling and not reads_teacher_tables(plus.env)
+    assert teach.env.rewards.free_term == "utility+teacher" and reads_teacher_tables(teach.env)
+    # the teacher config is SchedCP+'s but for the reward's term and how validation scores
+    assert (teach.train.ddqn, teach.env.bandwidth_mix_khz, teach.env.rewards.lambda_u) == (
+        plus.train.ddqn, plus.env.bandwidth_mix_khz, plus.env.rewards.lambda_u)
+    assert teach.train.val_reward_weights == "run" and plus.train.val_reward_weights == "paper"
+    assert runs["schedcp_wl_plus"].env.reward == "label"
