@@ -172,6 +172,21 @@ def evaluate_seeds(cfg: EvalConfig, cache_root: str | Path, methods: list[str], 
         torch.set_num_threads(threads)
 
 
+def _record_metrics(ps: dict[str, np.ndarray], row: int, b: int, res: RolloutResult, env: SchedulingEnv,
+                    matches: list, bound: bool) -> None:
+    """One (seed, bandwidth) cell of every metric of a method's run: AP@0.5 / AP@0.7 from its frame matches, the
+    scheduled links' rate (none for a bound), the final losses, the utility, the objects detected, the cells."""
+    ap = ap_from_frame_matches(matches, (0.5, 0.7))
+    ps["ap50"][row, b] = ap[0.5]
+    ps["ap70"][row, b] = ap[0.7]
+    ps["rate_mbps"][row, b] = float(np.nanmean(res.rates_mbps)) if not bound else np.nan
+    ps["loss_det"][row, b] = float(res.loss_det.mean())
+    ps["loss_cls"][row, b] = float(res.loss_cls.mean())
+    ps["utility"][row, b] = float(res.utility.mean())
+    ps["objects_detected"][row, b] = float(env.objects_detected().mean())
+    ps["cells_delivered"][row, b] = float(cells_delivered(res.masks, env.n).mean())
+
+
 def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indices: list[int], progress, task
                     ) -> SeedResults:
     from ..perception.features import FeaturesCache
@@ -237,16 +252,7 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
                     method_runs[m] = res
                 matches = matcher.matches_many(data.frame_ids, res.masks)
                 frame_matches[(m, si, b)] = matches
-                ap = ap_from_frame_matches(matches, (0.5, 0.7))
-                ps = per_seed[m]
-                ps["ap50"][row, b] = ap[0.5]
-                ps["ap70"][row, b] = ap[0.7]
-                ps["rate_mbps"][row, b] = float(np.nanmean(res.rates_mbps)) if m not in BOUNDS else np.nan
-                ps["loss_det"][row, b] = float(res.loss_det.mean())
-                ps["loss_cls"][row, b] = float(res.loss_cls.mean())
-                ps["utility"][row, b] = float(res.utility.mean())
-                ps["objects_detected"][row, b] = float(env.objects_detected().mean())
-                ps["cells_delivered"][row, b] = float(cells_delivered(res.masks, env.n).mean())
+                _record_metrics(per_seed[m], row, b, res, env, matches, bound=m in BOUNDS)
                 if task is not None:
                     progress.advance(task, 1, seed=seed, bw=f"{bw:g}kHz", method=m)
     features.close()
