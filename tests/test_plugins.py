@@ -91,9 +91,9 @@ def test_the_reference_bounds_every_evaluated_method_on_its_proxy(tiny_pipeline,
 
     seen = []
 
-    def spy(env, frames, cfg, candidates=()):
-        out = oracle.oracle_rollout(env, frames, cfg, candidates)
-        tables = oracle.oracle_tables(env, frames, cfg)
+    def spy(env, frames, cfg, candidates=(), vehicles=None):
+        out = oracle.oracle_rollout(env, frames, cfg, candidates, vehicles)
+        tables = oracle.oracle_tables(env, frames, cfg, vehicles)
         seen.append([bool(np.all(out.proxy >= tables.value(c.masks) - 1e-9)) for c in candidates])
         return out
 
