@@ -18,6 +18,7 @@ STYLE = {
     "schedcp_wl": dict(color="tab:purple", marker="s", lw=2.2),
     "schedcp_plus": dict(color="darkred", marker="*", lw=2.6, ms=9),
     "schedcp_wl_plus": dict(color="indigo", marker="*", lw=2.6, ms=9, ls="--"),
+    "schedcp_plus_teacher": dict(color="teal", marker="*", lw=2.6, ms=9, ls="-"),
     "max_rate": dict(color="tab:blue", marker="^"),
     "round_robin": dict(color="tab:green", marker="v"),
     "nearest": dict(color="tab:orange", marker="D"),
@@ -31,6 +32,7 @@ STYLE = {
     "nearest_any": dict(color="tab:olive", marker="d", ls="--"),
 }
 LABELS = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "schedcp_plus": "SchedCP+", "schedcp_wl_plus": "SchedCP-wl+",
+          "schedcp_plus_teacher": "SchedCP+ (teacher term)",
           "max_rate": "Max Rate", "round_robin": "RR",
           "nearest": "Nearest", "random": "Random", "proportional_fair": "Prop. fair", "greedy": "Greedy",
           "no_collab": "No collab.", "full_collab": "Full collab.", "oracle": "Label-aware reference",

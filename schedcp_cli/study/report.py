@@ -32,6 +32,7 @@ PAPER_CLAIMS = [  # Section IV-B, at 300 kHz: (method, baseline, AP@0.5 gain %, 
     ("schedcp", "nearest", 12.9, 16.3), ("schedcp_wl", "max_rate", 2.9, 4.0)]
 PAPER_ORDER = ["schedcp_wl", "schedcp", "max_rate", "round_robin", "nearest"]
 NAMES = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "schedcp_plus": "SchedCP+", "schedcp_wl_plus": "SchedCP-wl+",
+         "schedcp_plus_teacher": "SchedCP+ (teacher term)",
          "max_rate": "Max Rate", "round_robin": "RR",
          "nearest": "Nearest", "nearest_any": "Nearest (RSU incl.)", "random": "Random",
          "proportional_fair": "Prop. fair", "greedy": "Greedy",
