@@ -113,9 +113,23 @@ def run_train_seeds(cfgs: list[TrainStageConfig], cache_root: str | Path, resume
     return results
 
 
+def run_data(features, frames, cfg: TrainStageConfig) -> tuple[Any, Any, np.ndarray, str]:
+    """What a run of ``cfg`` trains and validates on, as ``schedcp train`` builds it (and ``schedcp bench train
+    --config``): the training split's data (with the teacher tables where its reward reads them), the validation
+    environment (at its validation bandwidths, scored with its validation weights), the validation frames and the
+    split they come from."""
+    from ..scheduling.data import load_scheduling_data
+
+    train_data = load_scheduling_data(features, frames, "train", cfg.env.channel, seed=cfg.seed,
+                                      teacher=reads_teacher_tables(cfg.env))
+    val_env, val_frames, val_split = validation_data(features, frames, cfg.env, cfg.train.val_frames)
+    return (train_data, at_bandwidths(val_env, cfg.train.val_bandwidths_khz, cfg.train.val_reward_weights),
+            val_frames, val_split)
+
+
 def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, progress, on_progress) -> TrainResult:
     from ..perception.features import FeaturesCache
-    from ..scheduling.data import check_features_match, load_scheduling_data
+    from ..scheduling.data import check_features_match
 
     progress = progress or NullProgress()
     d = DatasetDir(root, cfg.dataset)
@@ -129,10 +143,7 @@ def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, pr
     except BaseException:
         features.close()
         raise
-    train_data = load_scheduling_data(features, frames, "train", cfg.env.channel, seed=cfg.seed,
-                                      teacher=reads_teacher_tables(cfg.env))
-    val_env, val_frames, val_split = validation_data(features, frames, cfg.env, cfg.train.val_frames)
-    val_env = at_bandwidths(val_env, cfg.train.val_bandwidths_khz, cfg.train.val_reward_weights)
+    train_data, val_env, val_frames, val_split = run_data(features, frames, cfg)
     features.close()
     if train_data.num_frames == 0:
         raise SchedcpError(f"the training split of {cfg.dataset} has no frames",

@@ -16,7 +16,7 @@ from ..errors import SchedcpError
 from ..paths import DatasetDir
 from ..perception.config import pretrain_preset
 from ..scheduling.channel import ChannelConfig
-from ..scheduling.env import EnvConfig, SchedulingEnv, reads_teacher_tables
+from ..scheduling.env import EnvConfig, SchedulingEnv
 from ..study.detections import BatchFrameMatcher, FrameMatcher
 from .sweep import SweepConfig, require_ray, run_sweep
 
@@ -145,15 +145,13 @@ def bench_train_run(cache_root: Path, run: Any, episodes: int, threads: int = 1,
     as ``schedcp train`` runs it, nothing written: its environment, schedule, validation frames and bandwidths, for
     ``episodes`` episodes; ``validation`` "per-bandwidth" validates on one environment per bandwidth (the plain
     form) instead of one batch."""
+    from ..rl.agents import run_data
     from ..rl.ddqn import train_ddqn
-    from ..rl.validation import at_bandwidths, one_env_per_bandwidth, validation_data
-    from ..scheduling.data import load_scheduling_data, open_scheduling_caches
+    from ..rl.validation import one_env_per_bandwidth
+    from ..scheduling.data import open_scheduling_caches
 
     with open_scheduling_caches(cache_root, run.dataset) as (frames, features):
-        train = load_scheduling_data(features, frames, "train", run.env.channel, seed=run.seed,
-                                     teacher=reads_teacher_tables(run.env))
-        venv, vframes, _ = validation_data(features, frames, run.env, run.train.val_frames)
-    val: Any = at_bandwidths(venv, run.train.val_bandwidths_khz, run.train.val_reward_weights)
+        train, val, vframes, _ = run_data(features, frames, run)
     if validation == "per-bandwidth" and not isinstance(val, SchedulingEnv):
         val = one_env_per_bandwidth(val)
     tc = dataclasses.replace(run.train, episodes=episodes, torch_threads=threads,
