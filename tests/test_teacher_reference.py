@@ -158,6 +158,58 @@ def test_the_teacher_term_is_the_change_of_the_label_free_references_proxy(free_
     assert util_weight == 0.0 or env.utility.max() > 0  # and with "utility+teacher" the utility term counted
 
 
+def test_the_running_proxy_is_the_full_recompute_bit_for_bit():
+    """RunningProxy rewrites only the arrived cells' terms; every value equals ProxyTables.value of the whole masks
+    exactly (the reward it feeds must not drift from the plain form by float rounding)."""
+    from schedcp_cli.scheduling.oracle import OracleConfig, proxy_tables
+
+    data, _ = _teacher_problem()
+    tables = proxy_tables(data.tau_e, data.teacher_vehicle_of_cell, 0.2, OracleConfig(), data.teacher_box_iou)
+    frames = np.array([0, 3, 3, 5, 1])
+    t = tables.take(frames)
+    rng = np.random.default_rng(4)
+    masks = np.zeros((len(frames), data.num_cells), np.int64)
+    run = t.running(masks)
+    assert np.array_equal(run.value(masks), t.value(masks))
+    for _ in range(12):
+        k = int(rng.integers(1, 9))
+        ev = np.repeat(np.arange(len(frames)), k)
+        cv = rng.integers(0, data.num_cells, ev.size)  # repeats within a slot allowed
+        masks[ev, cv] |= 1 << rng.integers(0, 3, ev.size)
+        run.arrive(ev, cv, masks)
+        assert np.array_equal(run.value(masks), t.value(masks))
+    assert t.value(masks).max() != t.value(np.zeros_like(masks)).max()  # the masks moved the proxy
+
+
+@pytest.mark.parametrize("subchannels", [1, 2])
+def test_the_teacher_reward_is_exactly_the_plain_proxys_change(subchannels):
+    """Each slot's reward is the reward function of the plain proxy's change, P(mask^t) - P(mask^{t-1}) recomputed
+    from the whole masks, to the last bit, with one link per slot and with K = 2 subchannels."""
+    import dataclasses
+
+    from schedcp_cli.scheduling.env import SchedulingEnv
+    from schedcp_cli.scheduling.oracle import OracleConfig, proxy_tables
+    from schedcp_cli.scheduling.rewards import SlotOutcome
+
+    data, env = _teacher_problem(lambda_teacher=3.0)
+    env = SchedulingEnv(data, dataclasses.replace(env.cfg, subchannels=subchannels))
+    tables = proxy_tables(data.tau_e, data.teacher_vehicle_of_cell, env.zeta, OracleConfig(), data.teacher_box_iou)
+    frames = np.array([5, 4, 3, 2, 1, 0, 2])
+    env.reset(frames)
+    prev = tables.take(frames).value(env.mask)
+    rng = np.random.default_rng(1)
+    done = False
+    while not done:
+        _, r, done, _ = env.step(rng.integers(0, env.num_actions, len(frames)))
+        now = tables.take(frames).value(env.mask)
+        rate = env.rates_mbps[:, env.t - 1]
+        zero = np.zeros(len(frames))
+        want = env.reward_fn(SlotOutcome(rate_mbps=rate, utility=zero, l_det_before=zero, l_det_after=zero,
+                                         object_flips=zero, teacher_gain=now - prev)).astype(np.float32)
+        assert np.array_equal(r, want)
+        prev = now
+
+
 def test_the_teacher_term_needs_the_teacher_tables():
     from schedcp_cli.errors import SchedcpError
     from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv

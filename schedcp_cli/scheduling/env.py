@@ -362,8 +362,8 @@ class SchedulingEnv:
         self._r2_argmax = init["r2_argmax"][self.frames]
         self._r2_max = init["r2_max"][self.frames]
         if self.teacher:
-            self._teacher_tables = self.data.teacher_tables(self.zeta).take(self.frames)
-            self._teacher_value = self._teacher_tables.value(self.mask)
+            self._teacher = self.data.teacher_tables(self.zeta).take(self.frames).running(self.mask)
+            self._teacher_value = self._teacher.value(self.mask)
         self.served_bits = np.zeros((e, self.n))
         self.actions = np.zeros((e, self.slots), np.int64)
         self.rates_mbps = np.zeros((e, self.slots))
@@ -527,7 +527,7 @@ class SchedulingEnv:
         if not self.teacher:
             return None
         before = self._teacher_value
-        self._teacher_value = self._teacher_tables.value(self.mask)
+        self._teacher_value = self._teacher.value(self.mask)
         return self._teacher_value - before
 
     def _step_subchannels(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, dict[str, Any]]:
@@ -585,6 +585,8 @@ class SchedulingEnv:
             vj = valid[:, j * k:(j + 1) * k]
             ev, cv = ep[:, j * k:(j + 1) * k][vj], cells[:, j * k:(j + 1) * k][vj]
             self.mask[ev, cv] |= self._bits[j]
+            if self.teacher:
+                self._teacher.arrive(ev, cv, self.mask)
         # one entry per distinct arrived cell: the one of the lowest collaborator among those that delivered it
         new = self.mask[ep, cells] & ~before
         first = valid & ((new & -new) == self._bits[link])
@@ -631,6 +633,8 @@ class SchedulingEnv:
         l_old = self.l_map[ep, cells]
         ev, cv = ep[valid], cells[valid]
         self.mask[ev, cv] |= self._bits[a][ev]
+        if self.teacher:
+            self._teacher.arrive(ev, cv, self.mask)
         tau_new, l_new = self.cell_outputs(ep, cells)
         tau_new = np.where(valid, tau_new, tau_old)
         l_new = np.where(valid, l_new, l_old)

@@ -139,11 +139,43 @@ class ProxyTables:
         vrank = rank[np.arange(f)[:, None, None, None], np.arange(n)[None, :, None, None], vsafe[:, None]]
         return vsafe, vvalid, veh_of, vrank
 
+    def cell_terms(self, masks: np.ndarray) -> np.ndarray:
+        """The per-cell terms at received-subset masks (F, C): (F, C)."""
+        m = np.asarray(masks, np.int64)
+        return np.take_along_axis(self.cell_values, m[:, None, :], axis=1)[:, 0, :]
+
     def value(self, masks: np.ndarray) -> np.ndarray:
         """The proxy of final received-subset masks (F, C), one per frame: (F,)."""
         m = np.asarray(masks, np.int64)
-        cells = np.take_along_axis(self.cell_values, m[:, None, :], axis=1)[:, 0, :].sum(-1)
-        return cells + self.vehicle_terms(m).sum(-1)
+        return self.cell_terms(m).sum(-1) + self.vehicle_terms(m).sum(-1)
+
+    def running(self, masks: np.ndarray) -> RunningProxy:
+        """:meth:`value` kept up to date while cells arrive (:class:`RunningProxy`), from the masks (F, C) now."""
+        return RunningProxy(self, masks)
+
+
+class RunningProxy:
+    """:meth:`ProxyTables.value` of masks that change a few cells at a time (the environment's slots): the per-cell
+    terms are kept and rewritten only at the cells that arrive, then summed as :meth:`ProxyTables.value` sums them,
+    so every value is the one a full recompute gives, bit for bit (the tests check it over whole episodes)."""
+
+    def __init__(self, tables: ProxyTables, masks: np.ndarray) -> None:
+        self.tables = tables
+        self._cells = np.ascontiguousarray(tables.cell_terms(masks))  # (F, C)
+        f, s, c = tables.cell_values.shape
+        self._flat = tables.cell_values.reshape(-1)
+        self._base = np.arange(f, dtype=np.int64) * (s * c)  # where frame f's (S, C) table starts
+        self._c = c
+
+    def arrive(self, frames: np.ndarray, cells: np.ndarray, masks: np.ndarray) -> None:
+        """Cells ``cells`` of frames ``frames`` (paired 1-D indices; repeats allowed) now have subsets ``masks``
+        (F, C), the whole current masks: their terms are read again."""
+        sub = masks[frames, cells].astype(np.int64)
+        self._cells[frames, cells] = self._flat[self._base[frames] + sub * self._c + cells]
+
+    def value(self, masks: np.ndarray) -> np.ndarray:
+        """The proxy at the current masks (F, C), which must be those of the last :meth:`arrive`: (F,)."""
+        return self._cells.sum(-1) + self.tables.vehicle_terms(np.asarray(masks, np.int64)).sum(-1)
 
 
 def proxy_tables(tau_e: np.ndarray, vehicle_of_cell: np.ndarray, zeta: float, cfg: OracleConfig,
