@@ -134,6 +134,21 @@ def test_eval_refuses_features_of_another_detector(tiny_pipeline, tmp_path):
     one_line_error(r, "another detector", "schedcp pretrain")
 
 
+@pytest.mark.parametrize("seeds,bandwidths,workers", [(5, 8, 2), (3, 2, 2), (1, 8, 2), (4, 3, 4), (2, 1, 4),
+                                                       (7, 5, 3), (1, 1, 1)])
+def test_evaluation_cells_cover_every_cell_once_and_balance_the_workers(seeds, bandwidths, workers):
+    from schedcp_cli.study.evaluate import evaluation_cells
+
+    parts = evaluation_cells(seeds, bandwidths, workers)
+    every = [c for p in parts for c in p]
+    assert sorted(every) == [(s, b) for s in range(seeds) for b in range(bandwidths)]  # each cell exactly once
+    sizes = [len(p) for p in parts]
+    assert len(parts) == min(workers, seeds * bandwidths) and max(sizes) - min(sizes) <= 1
+    # a process loads a seed's data for each seed it has a cell of: whole seeds stay whole where they can
+    loads = sum(len({s for s, _ in p}) for p in parts)
+    assert loads <= seeds + min(workers, seeds * bandwidths) - 1
+
+
 def test_eval_in_worker_processes_equals_one_after_another(tiny_pipeline):
     from schedcp_cli.study.evaluate import EvalConfig, evaluate_methods
 

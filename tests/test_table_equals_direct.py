@@ -73,3 +73,32 @@ def test_frame_matcher_equals_a_fresh_decode_for_every_mask(tiny_pipeline):
                     assert np.array_equal(got[t][0], want[t][0]) and np.array_equal(got[t][1], want[t][1])
                     assert got[t][2] == want[t][2]
         assert matcher.decodes <= matcher.lookups - 2 * 3  # `again` and the repeated base came from the memo
+
+
+def test_data_for_another_channel_seed_is_what_loading_it_gives(tiny_pipeline):
+    """Evaluation loads a split once and redraws only the shadowing for every further seed (with_channel_seed):
+    every array must be what load_scheduling_data gives for that seed."""
+    import dataclasses
+
+    from schedcp_cli.data.frames import FramesCache
+    from schedcp_cli.paths import DatasetDir
+    from schedcp_cli.perception.features import FeaturesCache
+    from schedcp_cli.scheduling.channel import ChannelConfig
+    from schedcp_cli.scheduling.data import load_scheduling_data, with_channel_seed
+
+    frames = FramesCache(tiny_pipeline / "synthetic-tiny" / "frames.h5")
+    ch = ChannelConfig(bits_per_cell=256.0)
+    with FeaturesCache(DatasetDir(tiny_pipeline, "synthetic-tiny").features()) as fc:
+        first = load_scheduling_data(fc, frames, "test", ch, seed=0)
+        first.rank()  # something derived, shared with the copies
+        for seed in (1, 7):
+            want = load_scheduling_data(fc, frames, "test", ch, seed=seed)
+            got = with_channel_seed(first, frames, ch, seed)
+            for f in dataclasses.fields(want):
+                a, b = getattr(want, f.name), getattr(got, f.name)
+                if isinstance(a, np.ndarray):
+                    assert np.array_equal(a, b), f.name
+                elif f.name != "_derived":
+                    assert a == b, f.name
+            assert np.array_equal(got.rank(), want.rank())
+        assert not np.array_equal(with_channel_seed(first, frames, ch, 1).shadowing_db, first.shadowing_db)

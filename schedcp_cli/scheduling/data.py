@@ -4,6 +4,7 @@ and the labelled vehicles and box IoUs the oracle reads."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -119,6 +120,14 @@ def load_scheduling_data(features, frames: FramesCache, split: str, channel: Cha
     if teacher:
         data.teacher_vehicle_of_cell, data.teacher_box_iou = teacher_box_tables(features, rows)
     return data
+
+
+def with_channel_seed(data: SchedulingData, frames: FramesCache, channel: ChannelConfig, seed: int) -> SchedulingData:
+    """``data`` (from :func:`load_scheduling_data`) as it loads for channel seed ``seed``: the seed draws only the
+    links' shadowing, so that is drawn again and every table, with what is derived from them, is shared."""
+    out = dataclasses.replace(data, shadowing_db=scene_shadowing(frames, data.frame_ids, channel, seed))
+    out._derived = data._derived  # rank, initial statistics, teacher tables: the same for every seed
+    return out
 
 
 def check_features_match(features: Any, frames: FramesCache, detector: Path) -> None:

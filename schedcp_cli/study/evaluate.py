@@ -144,10 +144,11 @@ class EvalResult:
 
 @dataclass
 class SeedResults:
-    """What evaluating some channel seeds produced (picklable: it comes back from worker processes)."""
+    """What evaluating some (channel seed, bandwidth) cells produced (picklable: it comes back from worker
+    processes)."""
 
-    seeds: list[int]  # indices into 0..K-1
-    per_seed: dict[str, dict[str, np.ndarray]]  # method -> metric -> (len(seeds), B)
+    cells: list[tuple[int, int]]  # (seed index into 0..K-1, bandwidth index)
+    per_seed: dict[str, dict[str, np.ndarray]]  # method -> metric -> (K, B), NaN outside ``cells``
     frame_matches: dict[tuple[str, int, int], list]  # (method, seed index, bandwidth index) -> per-frame matches
     frame_ids: np.ndarray
     oracle_exact: bool | None
@@ -157,17 +158,35 @@ class SeedResults:
     replicates: dict[tuple[str, str, int, int], np.ndarray] = field(default_factory=dict)
 
 
-def evaluate_seeds(cfg: EvalConfig, cache_root: str | Path, methods: list[str], seed_indices: list[int],
+def evaluation_cells(seeds: int, bandwidths: int, workers: int) -> list[list[tuple[int, int]]]:
+    """The (seed index, bandwidth index) cells of an evaluation dealt to ``workers`` processes: whole seeds first
+    (each seed's data is loaded once per process that has a cell of it), then the bandwidths of the seeds left over
+    round-robin, so that every process gets the same number of cells give or take one (5 seeds of 8 bandwidths on
+    2 processes: 20 cells each, not 24 and 16)."""
+    workers = max(1, min(int(workers), seeds * bandwidths))
+    whole, _ = divmod(seeds, workers)
+    parts: list[list[tuple[int, int]]] = [[] for _ in range(workers)]
+    for w in range(workers):
+        for si in range(w * whole, (w + 1) * whole):
+            parts[w].extend((si, b) for b in range(bandwidths))
+    rest = [(si, b) for si in range(whole * workers, seeds) for b in range(bandwidths)]
+    for i, cell in enumerate(rest):
+        parts[i % workers].append(cell)
+    return [sorted(p) for p in parts if p]
+
+
+def evaluate_seeds(cfg: EvalConfig, cache_root: str | Path, methods: list[str], cells: list[tuple[int, int]],
                    progress=None, task=None) -> SeedResults:
-    """Every method at every bandwidth for the channel seeds ``cfg.first_seed + i``, i in ``seed_indices``; each call
-    opens the caches itself, so it runs the same in this process or in a worker."""
+    """Every method at the (seed index i, bandwidth index b) ``cells`` (channel seed ``cfg.first_seed + i``,
+    bandwidth ``cfg.bandwidths_khz[b]``); each call opens the caches itself, so it runs the same in this process or
+    in a worker, and a cell's results do not depend on which other cells the call has."""
     import torch
 
     progress = progress or NullProgress()
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # agents' Q-values on one thread wherever this runs: the same floats in every process
     try:
-        return _evaluate_seeds(cfg, Path(cache_root), methods, seed_indices, progress, task)
+        return _evaluate_seeds(cfg, Path(cache_root), methods, cells, progress, task)
     finally:
         torch.set_num_threads(threads)
 
@@ -187,7 +206,7 @@ def _record_metrics(ps: dict[str, np.ndarray], row: int, b: int, res: RolloutRes
     ps["cells_delivered"][row, b] = float(cells_delivered(res.masks, env.n).mean())
 
 
-def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indices: list[int], progress, task
+def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], cells: list[tuple[int, int]], progress, task
                     ) -> SeedResults:
     from ..perception.features import FeaturesCache
     from ..scheduling.data import (
@@ -195,6 +214,7 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
         load_scheduling_data,
         teacher_box_tables,
         vehicle_box_tables,
+        with_channel_seed,
     )
 
     d = DatasetDir(root, cfg.dataset)
@@ -205,16 +225,22 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
     agents_dir = d.agents
     rows_by_frame = {int(fid): int(r) for r, fid in enumerate(features.index)}
     per_seed: dict[str, dict[str, np.ndarray]] = {
-        m: {k: np.full((len(seed_indices), len(cfg.bandwidths_khz)), np.nan) for k in METRICS} for m in methods}
+        m: {k: np.full((cfg.seeds, len(cfg.bandwidths_khz)), np.nan) for k in METRICS} for m in methods}
+    seed_indices = sorted({si for si, _ in cells})
     matcher = BatchFrameMatcher(features, rows_by_frame)  # per test frame: about 2 MB of tables (cls, reg, dir of 2^N)
     frame_matches: dict[tuple[str, int, int], list] = {}
     frame_ids = np.zeros(0, np.int64)
     oracle_exact = None
     vehicles = None
     teacher = None
-    for row, si in enumerate(seed_indices):
+    loaded = None
+    for si in seed_indices:
         seed = cfg.first_seed + si
-        data = load_scheduling_data(features, frames, cfg.split, cfg.channel, seed=seed, max_frames=cfg.frames)
+        if loaded is None:
+            loaded = data = load_scheduling_data(features, frames, cfg.split, cfg.channel, seed=seed,
+                                                 max_frames=cfg.frames)
+        else:  # another seed draws only the links' shadowing again
+            data = with_channel_seed(loaded, frames, cfg.channel, seed)
         if data.num_frames == 0:
             raise SchedcpError(f"the {cfg.split} split of {cfg.dataset} has no frames")
         frame_ids = data.frame_ids
@@ -226,12 +252,14 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
             data.vehicle_of_cell, data.box_iou = vehicles
         if TEACHER in methods and teacher is None:  # full collaboration's detections: the same for every seed
             teacher = teacher_box_tables(features, rows)
-        policies = {m: _make_policy(m, agents_dir, seed, data.num_collaborators, cfg.agent_weights, fpath.name,
-                                    cfg.method_options) for m in methods if m not in REFERENCES}
         # the searches run last: every scheduler's schedule at the same seed and bandwidth is among their candidates
         # (and the label-free reference's among the label-aware one's)
         order = [m for m in methods if m not in SEARCHES] + [m for m in SEARCHES if m in methods]
-        for b, bw in enumerate(cfg.bandwidths_khz):
+        for b in sorted(b for s_, b in cells if s_ == si):
+            bw = cfg.bandwidths_khz[b]
+            # a fresh scheduler per cell: what it computes cannot depend on the cells a process was dealt
+            policies = {m: _make_policy(m, agents_dir, seed, data.num_collaborators, cfg.agent_weights, fpath.name,
+                                        cfg.method_options) for m in methods if m not in REFERENCES}
             env = SchedulingEnv(data, EnvConfig(interval_ms=cfg.interval_ms, bandwidth_khz=bw, seed=seed,
                                                 channel=cfg.channel, subchannels=cfg.subchannels))
             method_runs: dict[str, RolloutResult] = {}  # every scheduler's run: the reference's candidates
@@ -252,15 +280,13 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], seed_indice
                     method_runs[m] = res
                 matches = matcher.matches_many(data.frame_ids, res.masks)
                 frame_matches[(m, si, b)] = matches
-                _record_metrics(per_seed[m], row, b, res, env, matches, bound=m in BOUNDS)
+                _record_metrics(per_seed[m], si, b, res, env, matches, bound=m in BOUNDS)
                 if task is not None:
                     progress.advance(task, 1, seed=seed, bw=f"{bw:g}kHz", method=m)
     features.close()
     resamples = draw_eval_resamples(frames.scene[frame_ids], cfg)
-    reps = {}
-    for si in seed_indices:
-        reps.update(seed_replicates(frame_matches, methods, len(cfg.bandwidths_khz), si, resamples))
-    return SeedResults(list(seed_indices), per_seed, frame_matches, frame_ids, oracle_exact,
+    reps = seed_replicates(frame_matches, methods, cells, resamples)
+    return SeedResults(list(cells), per_seed, frame_matches, frame_ids, oracle_exact,
                        (matcher.lookups, matcher.decodes), reps)
 
 
@@ -269,16 +295,16 @@ def draw_eval_resamples(scene_of_frame: np.ndarray, cfg: EvalConfig):
     return draw_resamples(scene_of_frame, cfg.replicates, BOOTSTRAP_SEED)
 
 
-def seed_replicates(frame_matches: dict[tuple[str, int, int], list], methods: list[str], bandwidths: int, si: int,
-                    resamples) -> dict[tuple[str, str, int, int], np.ndarray]:
-    """Seed ``si``'s AP under every scene resample, per method, AP metric and bandwidth; identical pools (a bound at
-    every bandwidth, a schedule that no longer matters) are computed once."""
+def seed_replicates(frame_matches: dict[tuple[str, int, int], list], methods: list[str],
+                    cells: list[tuple[int, int]], resamples) -> dict[tuple[str, str, int, int], np.ndarray]:
+    """The AP under every scene resample of each (seed index, bandwidth index) cell, per method and AP metric;
+    identical pools (a bound at every bandwidth, a schedule that no longer matters) are computed once."""
     out: dict[tuple[str, str, int, int], np.ndarray] = {}
     memo: dict[bytes, np.ndarray] = {}
     workspace = Workspace()
     for m in methods:
         for k, thr in AP_METRICS.items():
-            for b in range(bandwidths):
+            for si, b in cells:
                 pool = PooledMatches.from_frame_matches([fm[thr] for fm in frame_matches[(m, si, b)]])
                 key = b"|".join(a.tobytes() for a in (pool.tp, pool.frame, pool.group_end, pool.num_gt))
                 if key not in memo:
@@ -385,9 +411,10 @@ def _evaluate_resolved(cfg: EvalConfig, d: DatasetDir, methods: list[str], progr
     frame_matches: dict[tuple[str, int, int], list] = {}
     seed_reps: dict[tuple[str, str, int, int], np.ndarray] = {}
     for part in parts:
+        at = tuple(np.array([c[i] for c in part.cells], np.int64) for i in range(2))  # the part's (seed, bandwidth)s
         for m in methods:
             for k in METRICS:
-                per_seed[m][k][part.seeds] = part.per_seed[m][k]
+                per_seed[m][k][at] = part.per_seed[m][k][at]
         frame_matches.update(part.frame_matches)
         seed_reps.update(part.replicates)
     frame_ids = parts[0].frame_ids
@@ -435,23 +462,24 @@ def _evaluate_resolved(cfg: EvalConfig, d: DatasetDir, methods: list[str], progr
 
 
 def evaluate_seed_groups(cfg: EvalConfig, root: Path, methods: list[str], workers: int, progress) -> list:
-    """:func:`evaluate_seeds` of all ``cfg.seeds`` seeds: in this process, or split round-robin over ``workers``
-    spawned processes (the same results; the first seed's error is the one reported, whichever ends first)."""
+    """:func:`evaluate_seeds` of all ``cfg.seeds`` seeds at every bandwidth: in this process, or the cells dealt to
+    ``workers`` spawned processes (:func:`evaluation_cells`; the same results; the first part's error is the one
+    reported, whichever ends first)."""
     n_bw = len(cfg.bandwidths_khz)
     task = progress.add("evaluating", cfg.seeds * n_bw * len(methods))
-    if workers == 1:
-        return [evaluate_seeds(cfg, root, methods, list(range(cfg.seeds)), progress, task)]
+    groups = evaluation_cells(cfg.seeds, n_bw, workers)
+    if len(groups) == 1:
+        return [evaluate_seeds(cfg, root, methods, groups[0], progress, task)]
     import concurrent.futures as cf
     import multiprocessing as mp
 
-    groups = [list(range(cfg.seeds))[i::workers] for i in range(workers)]
     parts = []
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+    with cf.ProcessPoolExecutor(max_workers=len(groups), mp_context=mp.get_context("spawn"),
                                 initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
         futures = [pool.submit(evaluate_seeds, cfg, str(root), methods, g) for g in groups]
-        for fut in futures:  # in seed order
+        for fut in futures:  # in order
             part = fut.result()
-            progress.advance(task, len(part.seeds) * n_bw * len(methods))
+            progress.advance(task, len(part.cells) * len(methods))
             parts.append(part)
     return parts
 
