@@ -622,3 +622,42 @@ def test_reward_kinds_table_is_what_every_stage_reads():
     for kind in REWARD_KINDS.values():
         assert kind.rate_weight in kind.weights and set(kind.weights) <= fields, kind.name
     assert not REWARD_KINDS["label-free"].labels and REWARD_KINDS["label"].labels
+
+
+class _Observing:
+    """A built-in heuristic as a plug-in that did not say it reads info only (reads_observation left True)."""
+
+    def __init__(self, inner):
+        self.inner, self.name = inner, inner.name
+        self.seen: list[bool] = []
+
+    def reset(self, env):
+        self.inner.reset(env)
+
+    def act(self, obs, info):
+        self.seen.append(obs is not None)
+        return self.inner.act(obs, info)
+
+
+@pytest.mark.parametrize("subchannels", [1, 2])
+@pytest.mark.parametrize("name", sorted(BUILTIN))
+def test_heuristics_without_the_state_statistics_give_the_same_rollout(name, subchannels):
+    """Evaluation steps the built-in heuristics (reads_observation = False) without keeping the eq. (state)
+    statistics: every output of the rollout is the same as with them, and a plug-in that does not opt out gets its
+    observation."""
+    from schedcp_cli.scheduling.rollout import rollout
+
+    data = random_scheduling_data(frames=6, n=3, hw=(8, 8), seed=5)
+    env = SchedulingEnv(data, EnvConfig(interval_ms=60.0, channel=ChannelConfig(bits_per_cell=256.0),
+                                        subchannels=subchannels))
+    frames = np.arange(6)
+    assert load_policy(name).reads_observation is False
+    fast = rollout(env, load_policy(name, seed=3), frames, record=True)
+    assert not env.observed
+    with pytest.raises(SchedcpError, match="observe=False"):
+        env.observation()
+    plain = _Observing(load_policy(name, seed=3))
+    full = rollout(env, plain, frames, record=True)
+    assert env.observed and all(plain.seen) and len(plain.seen) == env.slots
+    for field in ("actions", "rates_mbps", "utility", "masks", "loss_det", "loss_cls", "remaining"):
+        assert np.array_equal(getattr(fast, field), getattr(full, field)), field

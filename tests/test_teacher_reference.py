@@ -169,15 +169,17 @@ def test_the_running_proxy_is_the_full_recompute_bit_for_bit():
     t = tables.take(frames)
     rng = np.random.default_rng(4)
     masks = np.zeros((len(frames), data.num_cells), np.int64)
-    run = t.running(masks)
-    assert np.array_equal(run.value(masks), t.value(masks))
+    runs = [t.running(masks), tables.running(masks, rows=frames)]  # on the taken tables, and on all of them
+    for run in runs:
+        assert np.array_equal(run.value(masks), t.value(masks))
     for _ in range(12):
         k = int(rng.integers(1, 9))
         ev = np.repeat(np.arange(len(frames)), k)
         cv = rng.integers(0, data.num_cells, ev.size)  # repeats within a slot allowed
         masks[ev, cv] |= 1 << rng.integers(0, 3, ev.size)
-        run.arrive(ev, cv, masks)
-        assert np.array_equal(run.value(masks), t.value(masks))
+        for run in runs:
+            run.arrive(ev, cv, masks)
+            assert np.array_equal(run.value(masks), t.value(masks))
     assert t.value(masks).max() != t.value(np.zeros_like(masks)).max()  # the masks moved the proxy
 
 

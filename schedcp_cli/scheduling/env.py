@@ -312,8 +312,13 @@ class SchedulingEnv:
         return ch
 
     def reset(self, frames: np.ndarray | list[int], episodes: np.ndarray | list[int] | None = None,
-              stream: int = 0, bandwidths_khz: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+              stream: int = 0, bandwidths_khz: np.ndarray | None = None, observe: bool = True
+              ) -> tuple[np.ndarray, dict[str, Any]]:
         """Start one episode per entry of ``frames`` (indices into the data). Returns (obs (E, obs_dim), info).
+
+        ``observe=False`` (a scheduler that reads ``info`` only, e.g. the built-in heuristics in evaluation): the
+        eq. (state) statistics are not kept, so these episodes have no observation (``obs`` is None, and
+        :meth:`observation` is an error); everything else (deliveries, rewards, ``info``) is the same.
 
         ``episodes`` (training, from an :class:`~schedcp_cli.scheduling.episodes.EpisodeSource`): each episode's
         index in ``stream``; its channel is then a fresh draw keyed by (seed, episode, stream). Without it
@@ -321,6 +326,7 @@ class SchedulingEnv:
         each episode's entry of ``bandwidths_khz`` (E,) (validation at several bandwidths in one batch)."""
         self.frames = np.asarray(frames, dtype=np.int64)
         self._action_mask: np.ndarray | None = None
+        self.observed = bool(observe)
         e = len(self.frames)
         self.e = e
         self.t = 0
@@ -362,13 +368,17 @@ class SchedulingEnv:
         self._r2_argmax = init["r2_argmax"][self.frames]
         self._r2_max = init["r2_max"][self.frames]
         if self.teacher:
-            self._teacher = self.data.teacher_tables(self.zeta).take(self.frames).running(self.mask)
+            self._teacher = self.data.teacher_tables(self.zeta).running(self.mask, rows=self.frames)
             self._teacher_value = self._teacher.value(self.mask)
         self.served_bits = np.zeros((e, self.n))
         self.actions = np.zeros((e, self.slots), np.int64)
         self.rates_mbps = np.zeros((e, self.slots))
         self.utility = np.zeros(e)
-        return self.observation(), self.info()
+        return self._observation_if_kept(), self.info()
+
+    def _observation_if_kept(self) -> Any:
+        """:meth:`observation`, or None for episodes reset with ``observe=False``."""
+        return self.observation() if self.observed else None
 
     def fused_outputs(self) -> tuple[np.ndarray, np.ndarray]:
         """tau_e^t and the per-cell L_det of every episode at the current received sets: (E, C) each (a gather)."""
@@ -408,6 +418,9 @@ class SchedulingEnv:
         present = self.data.present[self.frames]
         alpha = np.where(present, alpha, -3.0)
         h = np.where(present, h, -3.0)
+        if not self.observed:
+            raise SchedcpError("these episodes were reset with observe=False: the eq. (state) statistics are not kept",
+                               hint="reset(frames) (observe=True, the default) to read observations")
         parts = [np.log1p(self._r2_sum), self._r2_max, alpha, h]
         if lookahead_feature:
             parts.append(np.where(present, np.log1p(self.next_slot_gain()), -3.0))
@@ -519,7 +532,7 @@ class SchedulingEnv:
         self.rates_mbps[:, t] = rate_mbps
         self.t += 1
         done = self.t >= self.slots
-        return self.observation(), reward.astype(np.float32), done, self.info()
+        return self._observation_if_kept(), reward.astype(np.float32), done, self.info()
 
     def _teacher_gain(self) -> np.ndarray | None:
         """The change of the label-free reference's proxy over the slot just delivered (free term "teacher"), else
@@ -562,7 +575,7 @@ class SchedulingEnv:
         self.rates_mbps[:, t] = rate_mbps
         self.t += 1
         done = self.t >= self.slots
-        return self.observation(), reward.astype(np.float32), done, self.info()
+        return self._observation_if_kept(), reward.astype(np.float32), done, self.info()
 
     def _deliver_links(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """K > 1: the cells ranked [lo[e, j], hi[e, j]) of every collaborator j arrive in episode e in one slot. A
@@ -599,7 +612,8 @@ class SchedulingEnv:
         dl = (l_new.astype(np.float64) - l_old).sum(-1)
         if self._objects is not None:
             self._object_flips = object_flips(tau_new, tau_old, self.zeta, first & self._objects[ep, cells])
-        self._update_state_statistics(cells, first, tau_old, tau_new, lo)
+        if self.observed:
+            self._update_state_statistics(cells, first, tau_old, tau_new, lo)
         return util, dl
 
     def _deliver(self, a: np.ndarray, lo: np.ndarray, hi: np.ndarray, sent_before: np.ndarray
@@ -616,7 +630,8 @@ class SchedulingEnv:
         dl = (l_new.astype(np.float64) - l_old).sum(-1)
         if self._objects is not None:
             self._object_flips = object_flips(tau_new, tau_old, self.zeta, valid & self._objects[ep, cells])
-        self._update_state_statistics(cells, valid, tau_old, tau_new, sent_before)
+        if self.observed:
+            self._update_state_statistics(cells, valid, tau_old, tau_new, sent_before)
         return util, dl
 
     def receive_cells(self, a: np.ndarray, lo: np.ndarray, hi: np.ndarray, k: int) -> tuple[np.ndarray, ...]:

@@ -88,20 +88,23 @@ class ProxyTables:
     def frames(self) -> int:
         return int(self.tau.shape[0])
 
-    def vehicle_terms(self, masks: np.ndarray) -> np.ndarray:
-        """q_o of every vehicle at per-cell received subsets ``masks`` (F, ..., C) of these frames: (F, ..., O)."""
-        f = self.frames
-        vc = self.vehicle_cells
+    def vehicle_terms(self, masks: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        """q_o of every vehicle at per-cell received subsets ``masks`` (F, ..., C) of these frames: (F, ..., O).
+        ``rows`` (E,): masks (E, ..., C) of frames ``rows`` instead (what ``take(rows)`` would read, uncopied)."""
+        f = self.frames if rows is None else len(rows)
+        vc = self.vehicle_cells if rows is None else self.vehicle_cells[rows]
         lead = masks.shape[1:-1]
         flat = masks.reshape(f, -1, masks.shape[-1])  # (F, B, C)
         safe = np.maximum(vc, 0)
         sub = flat[np.arange(f)[:, None, None, None], np.arange(flat.shape[1])[None, :, None, None], safe[:, None]]
-        return self._terms(sub.astype(np.int64), safe[:, None], vc[:, None] >= 0).reshape(f, *lead, vc.shape[1])
+        return self._terms(sub.astype(np.int64), safe[:, None], vc[:, None] >= 0, rows).reshape(f, *lead, vc.shape[1])
 
-    def _terms(self, subsets: np.ndarray, cells: np.ndarray, valid: np.ndarray) -> np.ndarray:
-        """q_o from the subsets (F, ..., O, M) at vehicle cells ``cells`` (broadcastable): (F, ..., O)."""
-        f = self.frames
-        fi = np.arange(f).reshape((f,) + (1,) * (subsets.ndim - 1))
+    def _terms(self, subsets: np.ndarray, cells: np.ndarray, valid: np.ndarray, rows: np.ndarray | None = None
+               ) -> np.ndarray:
+        """q_o from the subsets (F, ..., O, M) at vehicle cells ``cells`` (broadcastable): (F, ..., O) (of frames
+        ``rows``, if given)."""
+        f = subsets.shape[0]
+        fi = (np.arange(f) if rows is None else np.asarray(rows, np.int64)).reshape((f,) + (1,) * (subsets.ndim - 1))
         tau = np.where(valid, self.tau[fi, subsets, cells], -np.inf)
         best = np.argmax(tau, axis=-1)[..., None]
         t = np.take_along_axis(tau, best, -1)[..., 0]
@@ -149,9 +152,10 @@ class ProxyTables:
         m = np.asarray(masks, np.int64)
         return self.cell_terms(m).sum(-1) + self.vehicle_terms(m).sum(-1)
 
-    def running(self, masks: np.ndarray) -> RunningProxy:
-        """:meth:`value` kept up to date while cells arrive (:class:`RunningProxy`), from the masks (F, C) now."""
-        return RunningProxy(self, masks)
+    def running(self, masks: np.ndarray, rows: np.ndarray | None = None) -> RunningProxy:
+        """:meth:`value` kept up to date while cells arrive (:class:`RunningProxy`), from the masks (F, C) now; with
+        ``rows`` (E,), of masks (E, C) of those frames (``take(rows).running(masks)`` without copying the tables)."""
+        return RunningProxy(self, masks, rows)
 
 
 class RunningProxy:
@@ -159,23 +163,25 @@ class RunningProxy:
     terms are kept and rewritten only at the cells that arrive, then summed as :meth:`ProxyTables.value` sums them,
     so every value is the one a full recompute gives, bit for bit (the tests check it over whole episodes)."""
 
-    def __init__(self, tables: ProxyTables, masks: np.ndarray) -> None:
+    def __init__(self, tables: ProxyTables, masks: np.ndarray, rows: np.ndarray | None = None) -> None:
         self.tables = tables
-        self._cells = np.ascontiguousarray(tables.cell_terms(masks))  # (F, C)
         f, s, c = tables.cell_values.shape
+        self.rows = np.arange(f, dtype=np.int64) if rows is None else np.asarray(rows, np.int64)
         self._flat = tables.cell_values.reshape(-1)
-        self._base = np.arange(f, dtype=np.int64) * (s * c)  # where frame f's (S, C) table starts
+        self._base = self.rows * (s * c)  # where each episode's frame's (S, C) table starts
         self._c = c
+        m = np.asarray(masks, np.int64)
+        self._cells = self._flat[self._base[:, None] + m * c + np.arange(c)]  # (E, C): the terms now
 
-    def arrive(self, frames: np.ndarray, cells: np.ndarray, masks: np.ndarray) -> None:
-        """Cells ``cells`` of frames ``frames`` (paired 1-D indices; repeats allowed) now have subsets ``masks``
-        (F, C), the whole current masks: their terms are read again."""
-        sub = masks[frames, cells].astype(np.int64)
-        self._cells[frames, cells] = self._flat[self._base[frames] + sub * self._c + cells]
+    def arrive(self, episodes: np.ndarray, cells: np.ndarray, masks: np.ndarray) -> None:
+        """Cells ``cells`` of episodes ``episodes`` (paired 1-D indices; repeats allowed) now have subsets ``masks``
+        (E, C), the whole current masks: their terms are read again."""
+        sub = masks[episodes, cells].astype(np.int64)
+        self._cells[episodes, cells] = self._flat[self._base[episodes] + sub * self._c + cells]
 
     def value(self, masks: np.ndarray) -> np.ndarray:
-        """The proxy at the current masks (F, C), which must be those of the last :meth:`arrive`: (F,)."""
-        return self._cells.sum(-1) + self.tables.vehicle_terms(np.asarray(masks, np.int64)).sum(-1)
+        """The proxy at the current masks (E, C), which must be those of the last :meth:`arrive`: (E,)."""
+        return self._cells.sum(-1) + self.tables.vehicle_terms(np.asarray(masks, np.int64), self.rows).sum(-1)
 
 
 def proxy_tables(tau_e: np.ndarray, vehicle_of_cell: np.ndarray, zeta: float, cfg: OracleConfig,

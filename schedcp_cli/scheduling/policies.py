@@ -16,7 +16,9 @@ protocol, checked when the plug-in is loaded (:class:`Policy`, :func:`check_poli
 - ``act(obs, info) -> actions``: ``obs`` float32 (E, D), the observation of every training path
   (:meth:`~schedcp_cli.scheduling.env.SchedulingEnv.observation`); ``info`` what the ego knows at the slot's start; returns E
   integers in [0, N) (with K > 1 subchannels per slot, in [0, ``env.num_actions``): indices of assignments,
-  :mod:`~schedcp_cli.scheduling.subchannels`; :class:`BasePolicy` encodes the counts its ``assign`` returns).
+  :mod:`~schedcp_cli.scheduling.subchannels`; :class:`BasePolicy` encodes the counts its ``assign`` returns);
+- optional ``reads_observation = False``: the scheduler reads ``info`` only, so evaluation steps it without the
+  eq. (state) statistics (``obs`` is None; the built-ins say so, a plug-in without the attribute gets ``obs``).
 """
 
 from __future__ import annotations
@@ -59,6 +61,9 @@ class BasePolicy:
     returns the assignment's index either way."""
 
     name = "base"
+    # the built-ins read ``info`` only, so evaluation runs them without the eq. (state) statistics (``obs`` None;
+    # scheduling/rollout.py); a subclass that reads ``obs`` inherits True from this default
+    reads_observation = True
 
     def reset(self, env: Any) -> None:
         self.env = env
@@ -91,6 +96,7 @@ class Nearest(BasePolicy):
     with no CAV present, the nearest present collaborator."""
 
     name = "nearest"
+    reads_observation = False
 
     @staticmethod
     def eligible(info):
@@ -110,6 +116,7 @@ class NearestAny(BasePolicy):
     """Always the closest collaborator, a roadside unit included (not the paper's rule: its Nearest is a CAV)."""
 
     name = "nearest_any"
+    reads_observation = False
 
     def pick(self, obs, info):
         return masked_argmax(-info["distance_m"], info["present"])
@@ -123,6 +130,7 @@ class RoundRobin(BasePolicy):
     """Cycle through the present collaborators, one slot each (the paper's RR)."""
 
     name = "round_robin"
+    reads_observation = False
 
     def assign(self, obs, info, k):
         """K at a time: slot t's subchannels to the present collaborators tK .. tK + K - 1 (mod their count)."""
@@ -143,6 +151,7 @@ class MaxRate(BasePolicy):
     """The link with the largest instantaneous rate at the slot's start (the paper's Max Rate)."""
 
     name = "max_rate"
+    reads_observation = False
 
     def pick(self, obs, info):
         return masked_argmax(info["rate_now_bps"], info["present"])
@@ -157,6 +166,7 @@ class RandomPolicy(BasePolicy):
     """A uniformly random present collaborator each slot (seeded)."""
 
     name = "random"
+    reads_observation = False
 
     def __init__(self, seed: int = 0):
         check_number(seed, "--method-option random.seed", minimum=0, maximum=MAX_SEED, integer=True)
@@ -184,6 +194,7 @@ class ProportionalFair(BasePolicy):
     """argmax_j r_j(t) / T_j(t), T_j an exponential average of the throughput served to j (beta = 0.1)."""
 
     name = "proportional_fair"
+    reads_observation = False
 
     def __init__(self, beta: float = 0.1):
         check_number(beta, "--method-option proportional_fair.beta", minimum=0.0, exclusive=True, maximum=1.0)
@@ -221,6 +232,7 @@ class Greedy(BasePolicy):
     sum R_j^t (the label-free utility's proxy), using only what the ego knows."""
 
     name = "greedy"
+    reads_observation = False
 
     def assign(self, obs, info, k):
         """Marginal utility per subchannel: collaborator j's score with m subchannels is the remaining priority

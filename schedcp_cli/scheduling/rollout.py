@@ -65,8 +65,10 @@ def checked_actions(actions: Any, policy: Any, episodes: int, n: int) -> np.ndar
 
 
 def rollout(env: SchedulingEnv, policy: Any, frames: np.ndarray, record: bool = False) -> RolloutResult:
-    """Run ``policy`` on one episode per frame (all at once) and collect what eval and the case study need."""
-    obs, info = env.reset(frames)
+    """Run ``policy`` on one episode per frame (all at once) and collect what eval and the case study need. A
+    scheduler whose ``reads_observation`` is False (the built-in heuristics: they read ``info`` only) gets ``obs``
+    None, and the environment skips the eq. (state) statistics for it."""
+    obs, info = env.reset(frames, observe=bool(getattr(policy, "reads_observation", True)))
     _call(policy, "reset", env)
     remaining: list[np.ndarray] = [env.remaining_priority_squared().sum(-1)] if record else []
     done = False
