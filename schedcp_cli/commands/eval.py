@@ -145,7 +145,7 @@ def eval_command(
     oracle_fp_weight: float = typer.Option(0.1, "--oracle-fp-weight", help="The label-aware reference's charge per background detection."),
     split: str = typer.Option("test", "--split", help="Frames to evaluate: test (the study), val or train (for choices that must not see the test split)."),
     agent_weights: str = typer.Option("best", "--agent-weights", help="Trained agents: best (highest validation return) or final weights."),
-    workers: int = typer.Option(0, "--workers", help="Processes for the seeds (0: one per core); results do not depend on it."),
+    workers: int = typer.Option(0, "--workers", help="Processes for the seeds (0: one per core, at most one per seed), each dealt an even share of the (seed, bandwidth) cells; results do not depend on it."),
     subchannels: str = typer.Option("1", "--subchannels", help="K subchannels of W/K per slot (default 1, the paper's one link per slot); a list such as 1,2,4 evaluates each K at equal total bandwidth and the gains over the smallest."),
     wait: bool = WaitOption,
     cache: Path | None = CacheOption,

@@ -412,15 +412,15 @@ class SchedulingEnv:
         lookahead_feature = self.cfg.lookahead_feature if lookahead_feature is None else lookahead_feature
         progress_feature = self.cfg.progress_feature if progress_feature is None else progress_feature
         bandwidth_feature = self.cfg.bandwidth_feature if bandwidth_feature is None else bandwidth_feature
+        if not self.observed:
+            raise SchedcpError("these episodes were reset with observe=False: the eq. (state) statistics are not kept",
+                               hint="reset(frames) (observe=True, the default) to read observations")
         t = min(self.t, self.slots - 1)
         alpha = (self.channel.alpha_db + 80.0) / 20.0
         h = self.channel.csi_power_db(t) / 10.0
         present = self.data.present[self.frames]
         alpha = np.where(present, alpha, -3.0)
         h = np.where(present, h, -3.0)
-        if not self.observed:
-            raise SchedcpError("these episodes were reset with observe=False: the eq. (state) statistics are not kept",
-                               hint="reset(frames) (observe=True, the default) to read observations")
         parts = [np.log1p(self._r2_sum), self._r2_max, alpha, h]
         if lookahead_feature:
             parts.append(np.where(present, np.log1p(self.next_slot_gain()), -3.0))
