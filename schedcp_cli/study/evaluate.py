@@ -264,20 +264,9 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], cells: list
                                                 channel=cfg.channel, subchannels=cfg.subchannels))
             method_runs: dict[str, RolloutResult] = {}  # every scheduler's run: the reference's candidates
             for m in order:
-                if m in BOUNDS:
-                    res = bound_result(env, ep_frames, m)
-                elif m in SEARCHES:
-                    if "greedy" not in method_runs:
-                        method_runs["greedy"] = rollout(env, load_policy("greedy"), ep_frames)
-                    res = oracle_rollout(env, ep_frames, cfg.oracle, list(method_runs.values()),
-                                         vehicles=teacher if m == TEACHER else None)
-                    if m == ORACLE:
-                        oracle_exact = bool(res.exact)
-                    else:
-                        method_runs[m] = res
-                else:
-                    res = rollout(env, policies[m], ep_frames)
-                    method_runs[m] = res
+                res = _run_method(m, env, ep_frames, cfg, policies, method_runs, teacher)
+                if m == ORACLE:
+                    oracle_exact = bool(res.exact)
                 matches = matcher.matches_many(data.frame_ids, res.masks)
                 frame_matches[(m, si, b)] = matches
                 _record_metrics(per_seed[m], si, b, res, env, matches, bound=m in BOUNDS)
@@ -288,6 +277,26 @@ def _evaluate_seeds(cfg: EvalConfig, root: Path, methods: list[str], cells: list
     reps = seed_replicates(frame_matches, methods, cells, resamples)
     return SeedResults(list(cells), per_seed, frame_matches, frame_ids, oracle_exact,
                        (matcher.lookups, matcher.decodes), reps)
+
+
+def _run_method(m: str, env: SchedulingEnv, ep_frames: np.ndarray, cfg: EvalConfig, policies: dict[str, Any],
+                method_runs: dict[str, RolloutResult], teacher: Any) -> Any:
+    """Method ``m``'s run at one (seed, bandwidth): a bound from the tables, a reference's search over the schedules
+    in ``method_runs`` (Greedy's run first added if missing; a search's result also says whether it was ``exact``),
+    or a scheduler's rollout. Every run but the label-aware reference's is added to ``method_runs``, the later
+    searches' candidates."""
+    if m in BOUNDS:
+        return bound_result(env, ep_frames, m)
+    if m in SEARCHES:
+        if "greedy" not in method_runs:
+            method_runs["greedy"] = rollout(env, load_policy("greedy"), ep_frames)
+        res = oracle_rollout(env, ep_frames, cfg.oracle, list(method_runs.values()),
+                             vehicles=teacher if m == TEACHER else None)
+    else:
+        res = rollout(env, policies[m], ep_frames)
+    if m != ORACLE:
+        method_runs[m] = res
+    return res
 
 
 def draw_eval_resamples(scene_of_frame: np.ndarray, cfg: EvalConfig):
