@@ -57,8 +57,9 @@ def test_every_stage_runs_and_the_report_has_everything(demo_root):
     assert intervals["intervals_ms"] == [50.0, 200.0]
     # the paper's claims at 200 and 300 kHz measured, adjusted together, and read first by the report
     claims = json.loads((ddir / "results" / "claims.json").read_text())
-    assert claims["measured"] >= 24 and sum(claims["tally"].values()) == claims["measured"]
-    assert all(c["p_adjusted"] >= c["p"] for c in claims["claims"] if c["measured"])
+    assert claims["measured"] >= 24 and sum(claims["tally"].values()) == claims["declared"]
+    assert claims["tally"]["not measured"] == claims["declared"] - claims["measured"]
+    assert all(c["p_adjusted"] >= c["p"] for c in claims["claims"] if c["tested"])
     assert "p (Holm)" in md and "exploratory" in md
     assert md.index("p (Holm)") < md.index("Fig. 7: AP@0.5 and AP@0.7 vs bandwidth")
 

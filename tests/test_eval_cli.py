@@ -56,8 +56,12 @@ def test_eval_writes_json_csv_and_figures(tiny_pipeline):
                     members = [x for x in p["references"].get(ref, [ref]) if x != m]
                     best = max(members, key=lambda x: np.mean(s["methods"][x][metric][b]))
                     assert r["vs"] == best and r["role"] == "exploratory"
-                    assert r["lo"] <= r["delta"] <= r["hi"] and r["verdict"] in ("better", "tie", "worse")
-                    assert (r["verdict"] == "tie") == (r["lo"] <= 0 <= r["hi"])
+                    assert r["lo"] <= r["delta"] <= r["hi"]
+                    if r["kind"] == "trained" and s["seeds"] == 1:
+                        assert r["verdict"] == "untested" and r["p"] is None  # one training run: no verdict
+                    else:
+                        assert r["verdict"] in ("better", "tie", "worse")
+                        assert (r["verdict"] == "tie") == (r["lo"] <= 0 <= r["hi"])
         assert len(s["methods"][m]["ap50_interval"]) == 2
     # greedy is in the heuristic group: it is compared with the others only
     assert "greedy" not in p["methods"]["greedy"]["ap50"]["best_heuristic"][0]["members"]

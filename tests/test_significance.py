@@ -68,6 +68,23 @@ def test_scene_weighted_form_equals_the_plain_form():
     assert ones[0] == pytest.approx(weighted_average_precision_reference(pool, np.ones(30)), abs=2e-6)
 
 
+def test_the_envelope_by_accumulate_and_by_loop_are_equal(monkeypatch):
+    """Up to ACCUMULATE_MAX_REPLICATES the envelope is numpy's maximum.accumulate, above it a loop over rows: the
+    same replicates give the same AP to the last bit either way."""
+    from schedcp_cli.study import significance as sig
+
+    rng = np.random.default_rng(5)
+    matches = random_frame_matches(40, rng, 0.6, fp_rate=4.0)
+    pool = ScenePool.from_pool(PooledMatches.from_frame_matches(matches), np.repeat(np.arange(8), 5), 8)
+    w = rng.integers(0, 3, (300, 8)).astype(float)
+    by_accumulate = scene_weighted_average_precision(pool, w)
+    monkeypatch.setattr(sig, "ACCUMULATE_MAX_REPLICATES", 100)
+    by_loop = scene_weighted_average_precision(pool, w)
+    assert np.array_equal(by_accumulate, by_loop)
+    assert np.allclose(by_loop, weighted_average_precision_reference(
+        PooledMatches.from_frame_matches(matches), w[:, np.repeat(np.arange(8), 5)]), atol=2e-6)
+
+
 def _two_methods(p_a: float, p_b: float, scenes: int = 40, per_scene: int = 5, seeds: int = 3, bootstrap: bool = True):
     """Per seed, the matches of two methods on the same frames; each scene has its own difficulty (correlated
     frames), the method difference is p_a - p_b in detection probability."""
@@ -268,3 +285,80 @@ def test_compare_methods_reproduces_the_evaluation(tiny_pipeline):
     out = compare_methods(a, b, res.scene_of_frame)
     for key in ("delta", "lo", "hi", "verdict", "p"):
         assert out[key] == row[key], key
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# one seed of a trained method, and the fixed family of claims
+
+
+def test_one_seed_of_a_trained_method_is_untested():
+    rng = np.random.default_rng(3)
+    rep = rng.normal(0.05, 0.01, (200, 1))
+    iv = interval_from_replicates(rep, np.array([0.05]), trained=True, scenes=40)
+    assert iv.verdict == "untested" and iv.as_dict()["p"] is None and iv.lo > 0  # its one-run interval clears 0
+    fixed = interval_from_replicates(rep, np.array([0.05]), trained=False, scenes=40)
+    assert fixed.verdict == "better" and fixed.as_dict()["p"] < 0.05
+    group = compare_to_group({"a": iv, "b": fixed})
+    assert group["verdict"] == "untested" and group["p"] is None
+    assert compare_to_group({"b": fixed})["verdict"] == "better"
+
+
+def test_scene_part_is_corrected_for_the_bootstrap_shrinkage():
+    """With S scenes the replicates' variance times S / (S - 1): at S = 5 the standard error is sqrt(1.25) times the
+    replicates' standard deviation."""
+    rng = np.random.default_rng(4)
+    rep = rng.normal(0.0, 0.02, (500, 1))
+    iv = interval_from_replicates(rep, np.array([0.01]), trained=False, scenes=5)
+    assert iv.se == pytest.approx(float(rep[:, 0].std(ddof=1)) * np.sqrt(5 / 4), rel=1e-12)
+    assert iv.df == 4
+
+
+def test_seed_weighted_df_is_at_most_the_plain_rule_and_near_k_minus_1_where_seeds_dominate():
+    from schedcp_cli.study.significance import seed_weighted_df
+
+    plain = (1e-4 + 1e-4) ** 2 / (1e-8 / 39 + 1e-8 / 1)
+    assert seed_weighted_df(1e-4, 1e-4, 39, 2) < plain
+    assert seed_weighted_df(1e-6, 1e-3, 39, 2) == pytest.approx(1.0, abs=0.01)  # the seed part alone: K - 1
+    assert seed_weighted_df(1e-3, 1e-9, 39, 2) == pytest.approx(39, rel=1e-3)  # the scene part alone: S - 1
+    for k in (2, 3, 5):
+        for ratio in (0.01, 0.3, 1.0, 3.0, 100.0):
+            d = seed_weighted_df(1e-4, 1e-4 * ratio, 39, k)
+            assert k - 1 - 1e-9 <= d <= 39 + k - 1 + 1e-9  # between the smaller part and the sum
+
+
+def _claim_row(p: float, delta: float = 0.02, verdict: str = "better") -> dict:
+    return {"bandwidth_khz": 200.0, "delta": delta, "lo": delta - 0.01, "hi": delta + 0.01, "p": p,
+            "verdict": verdict, "kind": "trained", "seed_variance": p is not None}
+
+
+def _evaluation(rows: dict[tuple[str, str], dict]) -> dict:
+    methods: dict = {}
+    for (m, vs), row in rows.items():
+        methods.setdefault(m, {}).setdefault("ap70", {})[vs] = [row]
+    return {"paired": {"methods": methods}}
+
+
+def test_the_claims_family_is_the_declared_list_whatever_was_run():
+    """One claim measured with p = 0.001: Holm over the declared family (80) gives 0.08, a tie, however few claims
+    were measured; a further evaluation adds measurements but never changes the family's size; a claim on one seed
+    of a trained method is untested and enters with p = 1."""
+    from schedcp_cli.study.claims import claims_table, declared_claims
+
+    n = len(declared_claims())
+    one = claims_table({200.0: _evaluation({("schedcp", "nearest"): _claim_row(0.001)})})
+    row = next(c for c in one["claims"] if c["id"] == "fig7/schedcp>nearest/200kHz/ap70")
+    assert one["declared"] == n and one["measured"] == 1 and len(one["family_ids"]) == n
+    assert row["p_adjusted"] == pytest.approx(min(1.0, 0.001 * n), rel=1e-3) and row["outcome"] == "tie"
+    assert one["tally"]["not measured"] == n - 1 and sum(one["tally"].values()) == n
+    fig10 = {**_claim_row(0.3), "bandwidth_khz": 300.0}
+    more = claims_table({200.0: _evaluation({("schedcp", "nearest"): _claim_row(0.001)}),
+                         50.0: _evaluation({("schedcp_wl", "nearest"): fig10})})
+    row2 = next(c for c in more["claims"] if c["id"] == "fig7/schedcp>nearest/200kHz/ap70")
+    assert more["measured"] == 2 and more["declared"] == n and row2["p_adjusted"] == row["p_adjusted"]
+    tiny = claims_table({200.0: _evaluation({("schedcp", "nearest"): _claim_row(1e-6),
+                                             ("schedcp", "max_rate"): _claim_row(None, verdict="untested")})})
+    held = next(c for c in tiny["claims"] if c["id"] == "fig7/schedcp>nearest/200kHz/ap70")
+    untested = next(c for c in tiny["claims"] if c["id"] == "fig7/schedcp>max_rate/200kHz/ap70")
+    assert held["outcome"] == "holds" and held["p_adjusted"] == pytest.approx(1e-6 * n, rel=1e-3)
+    assert untested["measured"] and not untested["tested"] and untested["outcome"] == "untested (1 seed)"
+    assert untested["p_adjusted"] == 1.0 and tiny["tally"]["untested (1 seed)"] == 1

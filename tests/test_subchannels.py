@@ -21,6 +21,7 @@ from schedcp_cli.scheduling.policies import BUILTIN, load_policy
 from schedcp_cli.scheduling.rewards import label_free_utility
 from schedcp_cli.scheduling.rollout import rollout
 from schedcp_cli.scheduling.subchannels import (
+    allocate_best,
     allocate_greedy,
     assignment_index,
     assignment_mask,
@@ -89,6 +90,48 @@ def test_greedy_allocation_is_the_best_assignment_for_concave_scores():
     got = np.take_along_axis(value, counts[:, :, None], 2)[..., 0].sum(-1)
     np.testing.assert_allclose(got, best, rtol=1e-12)
     assert ((counts == 0) | present).all()
+
+
+def _brute_force_best(value, present, k):
+    """The best total over every assignment, one (E,) loop over itertools' multisets (the plain definition)."""
+    import itertools
+
+    e, n = present.shape
+    best = np.full(e, -np.inf)
+    for members in itertools.combinations_with_replacement(range(n), k):
+        m = np.bincount(np.array(members), minlength=n)
+        ok = present[:, m > 0].all(1)
+        total = value[:, np.arange(n), m].sum(-1)
+        best = np.where(ok & (total > best), total, best)
+    return best
+
+
+@pytest.mark.parametrize("n,k", [(4, 2), (4, 4), (3, 5), (7, 3)])
+def test_best_allocation_is_the_best_assignment_for_any_score(n, k):
+    """Non-concave scores (a floor, steps and a cap, as Greedy's lookahead has): enumeration finds the brute-force
+    best in every episode, where one subchannel at a time misses it in some."""
+    rng = np.random.default_rng(n * 10 + k)
+    e = 300
+    steps = np.floor(rng.random((e, n, k)) * 3) * rng.random((e, n, 1))  # jumps that may come late: not concave
+    value = np.concatenate([np.zeros((e, n, 1)), np.minimum(np.cumsum(steps, -1), 2.5)], -1)
+    present = rng.random((e, n)) < 0.8
+    present[:, 0] = True
+    counts = allocate_best(value, present, k)
+    assert (counts.sum(1) == k).all() and ((counts == 0) | present).all()
+    got = np.take_along_axis(value, counts[:, :, None], 2)[..., 0].sum(-1)
+    np.testing.assert_allclose(got, _brute_force_best(value, present, k), rtol=1e-12)
+    greedy = np.take_along_axis(value, allocate_greedy(value, present, k)[:, :, None], 2)[..., 0].sum(-1)
+    assert (greedy < got - 1e-12).any() and (greedy <= got + 1e-12).all()
+
+
+def test_best_allocation_falls_back_to_greedy_beyond_its_size():
+    rng = np.random.default_rng(9)
+    value = np.concatenate([np.zeros((20, 5, 1)), np.cumsum(rng.random((20, 5, 4)), -1)], -1)
+    present = np.ones((20, 5), bool)
+    np.testing.assert_array_equal(allocate_best(value, present, 4, max_assignments=10),
+                                  allocate_greedy(value, present, 4))
+    nobody = np.zeros((20, 5), bool)
+    np.testing.assert_array_equal(allocate_best(value, nobody, 4), allocate_greedy(value, nobody, 4))
 
 
 def test_parse_subchannels_errors():
@@ -332,6 +375,9 @@ def test_train_eval_case_study_and_bench_at_k(tiny_pipeline):
     rows = [g for g in summary["gains"] if g["method"] == "schedcp_k2"]
     assert {g["vs"] for g in rows} == {"schedcp at K=1"} and len(rows) == 4  # 2 bandwidths x 2 AP metrics
     for g in summary["gains"]:
+        if g["kind"] == "trained":  # one seed of an agent: no verdict, in the family with p = 1
+            assert g["verdict"] == "untested" and g["p"] is None and g["p_adjusted"] == 1.0
+            continue
         assert g["verdict"] in ("better", "worse", "tie") and g["p_adjusted"] >= g["p"] - 1e-12
         assert (g["verdict"] == "tie") == (g["p_adjusted"] >= 0.05 or g["delta"] == 0)
     gm = next(g for g in summary["gains"] if g["method"] == "max_rate" and g["metric"] == "ap70")

@@ -48,7 +48,7 @@ def render_eval(summary: dict) -> None:
     render_paired(summary)
 
 
-VERDICT_STYLE = {"better": "bold green", "worse": "red", "tie": "dim"}
+VERDICT_STYLE = {"better": "bold green", "worse": "red", "tie": "dim", "untested": "yellow"}
 
 
 def render_paired(summary: dict) -> None:
@@ -85,7 +85,8 @@ def render_paired(summary: dict) -> None:
         console.print(t)
 
 
-OUTCOME_STYLE = {"holds": "bold green", "reversed": "red", "tie": "dim", "not measured": "dim"}
+OUTCOME_STYLE = {"holds": "bold green", "reversed": "red", "tie": "dim", "not measured": "dim",
+                 "untested (1 seed)": "yellow"}
 
 
 def render_claims(table: dict) -> None:
@@ -93,9 +94,12 @@ def render_claims(table: dict) -> None:
     rows = [c for c in table["claims"] if c["measured"]]
     if not rows:
         return
+    tally = table["tally"]
+    untested = tally.get("untested (1 seed)", 0)
     t = Table(title=f"The paper's claims: {table['measured']} of {table['declared']} measured, Holm-adjusted at "
-                    f"{table['level']:.0%} (holds {table['tally']['holds']}, tie {table['tally']['tie']}, reversed "
-                    f"{table['tally']['reversed']})", title_justify="left")
+                    f"{table['level']:.0%} over all {table['declared']} (holds {tally['holds']}, tie {tally['tie']}, "
+                    f"reversed {tally['reversed']}" + (f", untested with one seed {untested}" if untested else "")
+                    + ")", title_justify="left")
     for col in ("claim", "difference [95% interval]", "p adjusted", "verdict"):
         t.add_column(col, justify="left" if col == "claim" else "right")
     for c in rows:
@@ -115,7 +119,7 @@ def render_subchannel_gains(summary: dict) -> None:
     for bw in bws:
         t.add_column(f"{bw:g}", justify="right")
     rows: dict[tuple[int, str], list[str]] = {}
-    style = {"better": "green", "worse": "red", "tie": "dim"}
+    style = {"better": "green", "worse": "red", "tie": "dim", "untested": "yellow"}
     for r in summary["gains"]:
         if r["metric"] != "ap70":
             continue
@@ -136,7 +140,7 @@ def eval_command(
     method_option: list[str] | None = typer.Option(None, "--method-option", metavar="<name.key=value>", help="A keyword argument for method NAME (repeatable); VALUE is a TOML value or plain text, {seed} becomes the evaluation seed."),
     interval: str = typer.Option("200ms", "--interval", help="Sensor interval (a multiple of the 5 ms slot)."),
     frames: int | None = typer.Option(None, "--frames", help="Evaluate on at most this many test frames."),
-    seeds: int = typer.Option(1, "--seeds", help="Channel (and agent) seeds; K > 1 gives 95% confidence intervals."),
+    seeds: int = typer.Option(1, "--seeds", help="Channel (and agent) seeds 0..K-1; with K = 1 a trained method's verdicts are 'untested' (one training run says nothing of training variation), K >= 2 adds the between-seed variance."),
     first_seed: int = typer.Option(0, "--first-seed", help="Seeds first..first+K-1: channel seed k meets agent seed k."),
     dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
     bits_per_cell: float | None = typer.Option(None, "--bits-per-cell", help="D: feature bits per BEV cell."),

@@ -34,7 +34,7 @@ import numpy as np
 from ..config import MAX_SEED, check_number, validate_name
 from ..errors import SchedcpError
 from .channel import lookahead_cells
-from .subchannels import allocate_greedy, assignment_index, spread_counts
+from .subchannels import allocate_best, allocate_greedy, assignment_index, spread_counts
 
 
 @runtime_checkable
@@ -235,8 +235,10 @@ class Greedy(BasePolicy):
     reads_observation = False
 
     def assign(self, obs, info, k):
-        """Marginal utility per subchannel: collaborator j's score with m subchannels is the remaining priority
-        sum R_j^t over its next B^_j(m) cells (B^_j(m) at the CSI rate C_j(m)); greedy one subchannel at a time."""
+        """Collaborator j's score with m subchannels is the remaining priority sum R_j^t over its next B^_j(m) cells
+        (B^_j(m) at the CSI rate C_j(m)); the assignment of the highest total. The score is not concave in m (the
+        lookahead's floor, minimum of one cell and cap), so the assignments are enumerated where they are few and
+        allocated one subchannel at a time beyond (:func:`~schedcp_cli.scheduling.subchannels.allocate_best`)."""
         r = info["remaining_priority"]()  # (E, N, C)
         sent = info["sent"]
         rank = info["rank"]
@@ -251,7 +253,7 @@ class Greedy(BasePolicy):
             b_hat = lookahead_cells(grids[..., m], info["carry"], sent, c)
             per_share[..., m] = np.take_along_axis(cum, (sent + b_hat)[:, :, None], 2)[..., 0] - base
         per_share = per_share + 1e-9 * info["share_rate_now_bps"]  # ties (nothing left anywhere): the faster link
-        return allocate_greedy(_share_value(info, per_share), info["present"], k)
+        return allocate_best(_share_value(info, per_share), info["present"], k)
 
     def pick(self, obs, info):
         r = info["remaining_priority"]()  # (E, N, C)

@@ -102,4 +102,4 @@ def bound_result(env: SchedulingEnv, frames: np.ndarray, which: str) -> RolloutR
 def cells_delivered(masks: np.ndarray, n: int) -> np.ndarray:
     """Cells received per episode, over every collaborator (a cell from two collaborators counts twice): (E,)."""
     m = np.asarray(masks, np.int64)
-    return sum(((m >> j) & 1).sum(-1) for j in range(n))
+    return np.asarray(sum(((m >> j) & 1).sum(-1) for j in range(n)))

@@ -13,7 +13,9 @@ interference between them), so its rate per sub-slot is (:func:`share_rates_bps`
 
 with the same fading h_j on every subchannel (flat over W: the bandwidths studied, at most a few hundred kHz, lie
 within the channel's coherence bandwidth). C_j(K) is the paper's W log2(1 + SNR), and C_j(m) is concave in m, which
-makes the per-subchannel greedy allocations below exact for separable concave scores (:func:`allocate_greedy`).
+makes the per-subchannel greedy allocation exact for separable concave scores (:func:`allocate_greedy`); a score that
+is not concave (Greedy's lookahead, with its floor, minimum of one cell and cap) is maximised by enumerating the
+assignments where they are few (:func:`allocate_best`).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from .channel import ChannelConfig, mean_snr_db, shannon_rate_bps
 MAX_SUBCHANNELS = 16
 MAX_ASSIGNMENTS = 4096  # C(N + K - 1, K) actions at most (a DDQN head of that many outputs)
 MAX_SUBCHANNEL_RUNS = 6  # values of K in one ``--subchannels`` list
+EXACT_MAX_ASSIGNMENTS = 256  # allocate_best enumerates up to this many assignments (N = 4: K <= 8; N = 7: K <= 3)
 
 
 def parse_subchannels(text: str, option: str = "--subchannels") -> list[int]:
@@ -155,6 +158,23 @@ def allocate_greedy(value: np.ndarray, present: np.ndarray, k: int) -> np.ndarra
         pick = np.where(present.any(1), pick, 0)  # nobody present: every subchannel to collaborator 0 (masked out)
         counts[rows, pick] += 1
     return counts
+
+
+def allocate_best(value: np.ndarray, present: np.ndarray, k: int,
+                  max_assignments: int = EXACT_MAX_ASSIGNMENTS) -> np.ndarray:
+    """Subchannel counts (E, N) maximising sum_j value[e, j, m_j] over the assignments of every subchannel to a
+    present collaborator, ``value`` (E, N, K + 1) as for :func:`allocate_greedy`, for scores of any shape: every
+    assignment is scored where there are at most ``max_assignments`` of them (ties to the first in table order);
+    beyond that :func:`allocate_greedy`, exact only for concave scores. Nobody present: every subchannel to
+    collaborator 0 (masked out), as the greedy rule does."""
+    e, n = present.shape
+    if num_assignments(n, k) > max_assignments:
+        return allocate_greedy(value, present, k)
+    table = assignment_table(n, k)  # (A, N)
+    totals = np.take_along_axis(value[:, None, :, :], np.broadcast_to(table[None, :, :, None], (e,) + table.shape
+                                                                       + (1,)), 3)[..., 0].sum(-1)  # (E, A)
+    totals = np.where(assignment_mask(present, k), totals, -np.inf)
+    return table[np.argmax(totals, axis=1)].copy()
 
 
 def spread_counts(ranked: np.ndarray, eligible: np.ndarray, k: int, start: np.ndarray | int = 0) -> np.ndarray:

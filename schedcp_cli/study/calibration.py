@@ -15,12 +15,13 @@ the figures of a larger run (the command is there).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from .significance import (
+    VERDICTS,
     PooledMatches,
     ScenePool,
     compare_to_group,
@@ -28,6 +29,8 @@ from .significance import (
     one_blas_thread,
     paired_difference,
     scene_weighted_average_precision,
+    t_interval,
+    verdict,
 )
 
 
@@ -50,14 +53,17 @@ class SimulatedTestSet:
     response_sd: float = 0.04  # each method's own response to that draw
     method_scene_sd: float = 0.03  # each method's own strength per scene, the same in every seed
     false_positives: float = 1.0  # per frame (Poisson)
+    scene_frames: tuple[int, int] | None = None  # (lo, hi): each scene of each set draws its frame count from lo..hi
     methods: tuple[SimulatedMethod, ...] = field(default_factory=lambda: (SimulatedMethod(), SimulatedMethod()))
 
 
 def simulate_pools(cfg: SimulatedTestSet, rng: np.random.Generator) -> tuple[list[list[PooledMatches]], np.ndarray]:
     """One simulated test set: per method, per seed, the pooled matches; and the scene of each frame."""
-    s, fps, g, k = cfg.scenes, cfg.frames_per_scene, cfg.gt_per_frame, cfg.seeds
-    f = s * fps
-    scene_of_frame = np.repeat(np.arange(s), fps)
+    s, g, k = cfg.scenes, cfg.gt_per_frame, cfg.seeds
+    sizes = rng.integers(cfg.scene_frames[0], cfg.scene_frames[1] + 1, s) if cfg.scene_frames else \
+        np.full(s, cfg.frames_per_scene)
+    scene_of_frame = np.repeat(np.arange(s), sizes)
+    f = len(scene_of_frame)
     shared = rng.normal(0, cfg.scene_sd, s)[scene_of_frame] + rng.normal(0, cfg.frame_sd, f)
     channel = rng.normal(0, cfg.channel_sd, (k, f))
     out = []
@@ -93,51 +99,108 @@ def _replicates_and_points(pools: list[PooledMatches], resamples) -> tuple[np.nd
     return reps, points
 
 
+RULES = ("project", "previous", "naive_seed_t", "double_bootstrap")
+"""``project``: :func:`~schedcp_cli.study.significance.paired_difference`, as ``schedcp eval`` decides. ``previous``:
+the rule before the small-sample corrections (no S / (S - 1), plain Welch-Satterthwaite df), for comparison. Two
+wrong rules to show that the simulation can tell them from the project's: ``naive_seed_t``, a t-test over the K
+per-seed differences that ignores which scenes were drawn (K - 1 df); ``double_bootstrap``, this project's first
+rule, seeds and scenes resampled together with a percentile interval (it counts the seed x frame noise twice)."""
+
+
+def previous_interval(rep: np.ndarray, point: np.ndarray, *, trained: bool, scenes: int, level: float
+                      ) -> tuple[float, float]:
+    """The interval before the small-sample corrections: the scene bootstrap's variance as it comes, and for a
+    trained pair the plain Welch-Satterthwaite df."""
+    k = len(point)
+    df_scene = max(scenes - 1, 1)
+    if not trained or k < 2:
+        lo, hi, _ = t_interval(float(point.mean()), float(rep.mean(1).var(ddof=1)), df_scene, level)
+        return lo, hi
+    cov = np.cov(rep, rowvar=False)
+    v_scene = max(float((cov.sum() - np.trace(cov)) / (k * (k - 1))), 0.0)
+    v_seed = float(point.var(ddof=1)) / k
+    denom = v_scene ** 2 / df_scene + v_seed ** 2 / (k - 1)
+    df = (v_scene + v_seed) ** 2 / denom if denom > 0 else df_scene
+    lo, hi, _ = t_interval(float(point.mean()), v_scene + v_seed, df, level)
+    return lo, hi
+
+
+def naive_seed_t_interval(point: np.ndarray, level: float) -> tuple[float, float]:
+    """The per-seed t interval: mean +- t_{K-1} sd / sqrt(K) of the K per-seed differences (a point for K = 1)."""
+    from scipy.stats import t
+
+    k = len(point)
+    if k < 2:
+        return float(point.mean()), float(point.mean())
+    half = float(t.ppf(0.5 + level / 2, k - 1)) * float(point.std(ddof=1)) / np.sqrt(k)
+    return float(point.mean()) - half, float(point.mean()) + half
+
+
+def double_bootstrap_interval(rep: np.ndarray, level: float, rng: np.random.Generator) -> tuple[float, float]:
+    """Each replicate also draws the K seeds with replacement; percentile interval of the drawn seeds' mean."""
+    b, k = rep.shape
+    draws = rng.integers(0, k, size=(b, k))
+    stat = np.take_along_axis(rep, draws, axis=1).mean(1)
+    return float(np.quantile(stat, 0.5 - level / 2)), float(np.quantile(stat, 0.5 + level / 2))
+
+
+def _verdicts(ra, pa, others, *, trained: bool, level: float, scenes: int, group: bool, rules: tuple[str, ...],
+              rng: np.random.Generator) -> dict[str, tuple[str, float, float, float]]:
+    """(verdict, delta, lo, hi) of method 0 against method 1 (or the best of the others) under each rule."""
+    out = {}
+    ivs = {f"m{j}": paired_difference(ra, rb, pa, pb, trained=trained, level=level, scenes=scenes)
+           for j, (rb, pb) in enumerate(others, start=1)}
+    for rule in rules:
+        if rule == "project":
+            if group:
+                row = compare_to_group(ivs, level)
+                out[rule] = (row["verdict"], row["delta"], row["lo"], row["hi"])
+            else:
+                iv = ivs["m1"]
+                out[rule] = (iv.verdict, iv.delta, iv.lo, iv.hi)
+            continue
+        if group:
+            raise ValueError(f"rule {rule!r} has no group form")
+        rb, pb = others[0]
+        if rule == "previous":
+            lo, hi = previous_interval(ra - rb, pa - pb, trained=trained, scenes=scenes, level=level)
+        elif rule == "naive_seed_t":
+            lo, hi = naive_seed_t_interval(pa - pb, level)
+        elif rule == "double_bootstrap":
+            lo, hi = double_bootstrap_interval(ra - rb, level, rng)
+        else:
+            raise ValueError(f"unknown rule {rule!r}: one of {', '.join(RULES)}")
+        out[rule] = (verdict(lo, hi), float((pa - pb).mean()), lo, hi)
+    return out
+
+
 def calibration_rates(cfg: SimulatedTestSet, sets: int, *, trained: bool, replicates: int = 300, seed: int = 0,
-                      level: float = 0.95, group: bool = False) -> dict[str, Any]:
+                      level: float = 0.95, group: bool = False, rules: tuple[str, ...] = ("project",)
+                      ) -> dict[str, Any]:
     """Verdict rates of method 0 against method 1 (or, with ``group``, against the best of methods 1..M-1) over
-    ``sets`` simulated test sets, with the mean estimated difference and the mean interval width."""
+    ``sets`` simulated test sets, with the mean estimated difference and the mean interval width: the first rule's
+    at the top level, every rule's under ``by_rule`` (all on the same sets)."""
     rng = np.random.default_rng([int(seed), 0xCA1])
-    counts = {"better": 0, "tie": 0, "worse": 0}
-    deltas, widths = [], []
+    rule_rng = np.random.default_rng([int(seed), 0xB007])
+    counts = {r: dict.fromkeys(VERDICTS, 0) for r in rules}
+    deltas: dict[str, list[float]] = {r: [] for r in rules}
+    widths: dict[str, list[float]] = {r: [] for r in rules}
+    scenes = cfg.scenes
     with one_blas_thread():
         for i in range(sets):
             per_method, scene_of_frame = simulate_pools(cfg, rng)
             resamples = draw_resamples(scene_of_frame, replicates, seed=i)
             (ra, pa), *others = [_replicates_and_points(pools, resamples) for pools in per_method]
-            ivs = {f"m{j}": paired_difference(ra, rb, pa, pb, trained=trained, level=level, scenes=resamples.scenes)
-                   for j, (rb, pb) in enumerate(others, start=1)}
-            if group:
-                row = compare_to_group(ivs, level)
-                v, lo, hi, d = row["verdict"], row["lo"], row["hi"], row["delta"]
-            else:
-                iv = ivs["m1"]
-                v, lo, hi, d = iv.verdict, iv.lo, iv.hi, iv.delta
-            counts[v] += 1
-            deltas.append(d)
-            widths.append(hi - lo)
-    return {"sets": sets, "trained": trained, "group": group, "seeds": cfg.seeds, "scenes": cfg.scenes,
-            "replicates": replicates, "level": level, "rates": {k: v / sets for k, v in counts.items()},
-            "false_or_power": (counts["better"] + counts["worse"]) / sets,
-            "mean_delta": float(np.mean(deltas)), "mean_width": float(np.mean(widths))}
-
-
-def standard_scenarios(sets: int = 1000, replicates: int = 300, agent_seed_sd: float = 0.02,
-                       fixed_shift: float = 0.02, trained_shift: float = 0.04) -> dict[str, dict[str, Any]]:
-    """The scenarios ``docs/scheduling.md`` quotes: no difference and a known shift, for fixed and trained methods,
-    and the best-of-a-group comparison with one seed and four identical methods."""
-    base = SimulatedTestSet()
-    agent = SimulatedMethod(seed_sd=agent_seed_sd)
-    out = {
-        "fixed_null": calibration_rates(base, sets, trained=False, replicates=replicates, seed=1),
-        "trained_null": calibration_rates(replace(base, methods=(agent, agent)), sets, trained=True,
-                                          replicates=replicates, seed=2),
-        "fixed_shift": calibration_rates(replace(base, methods=(SimulatedMethod(fixed_shift), SimulatedMethod())),
-                                         sets, trained=False, replicates=replicates, seed=3),
-        "trained_shift": calibration_rates(
-            replace(base, methods=(SimulatedMethod(trained_shift, agent_seed_sd), agent)), sets, trained=True,
-            replicates=replicates, seed=4),
-        "group_null_one_seed": calibration_rates(replace(base, seeds=1, methods=(SimulatedMethod(),) * 4), sets,
-                                                 trained=False, replicates=replicates, seed=5, group=True),
-    }
-    return out
+            for rule, (v, d, lo, hi) in _verdicts(ra, pa, others, trained=trained, level=level,
+                                                  scenes=resamples.scenes, group=group, rules=rules,
+                                                  rng=rule_rng).items():
+                counts[rule][v] += 1
+                deltas[rule].append(d)
+                widths[rule].append(hi - lo)
+    by_rule = {r: {"rates": {k: v / sets for k, v in counts[r].items()},
+                   "false_or_power": (counts[r]["better"] + counts[r]["worse"]) / sets,
+                   "mean_delta": float(np.mean(deltas[r])), "mean_width": float(np.mean(widths[r]))}
+               for r in rules}
+    return {"sets": sets, "trained": trained, "group": group, "seeds": cfg.seeds, "scenes": scenes,
+            "scene_frames": list(cfg.scene_frames) if cfg.scene_frames else cfg.frames_per_scene,
+            "replicates": replicates, "level": level, **by_rule[rules[0]], "by_rule": by_rule}

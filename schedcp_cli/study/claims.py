@@ -3,9 +3,9 @@
 ``schedcp eval`` makes several hundred paired comparisons per evaluation; read as independent claims, some would be
 "better" by chance alone. The claims below are the paper's own (Section IV-B, Fig. 7 and Fig. 10), fixed here and not
 chosen from the results: every other comparison in ``eval.json`` is marked exploratory. After each test-split
-evaluation, :func:`write_claims_table` collects every declared claim that the evaluations on disk measure (the 200 ms
-``eval.json`` and the short-interval ``eval_<interval>ms.json``), adjusts their p-values together (Holm, statsmodels),
-and writes ``results/claims.json``, which the report reads.
+evaluation, :func:`write_claims_table` reads every declared claim's row from the evaluations on disk (the 200 ms
+``eval.json`` and the short-interval ``eval_<interval>ms.json``), adjusts the p-values of the whole declared family
+together (Holm, statsmodels), and writes ``results/claims.json``, which the report reads.
 
 The declared family:
 
@@ -16,8 +16,11 @@ The declared family:
 - Fig. 10, "SchedCP-wl still demonstrates performance improvement over the baseline methods" at 20, 50 and 100 ms:
   SchedCP-wl against each paper baseline at 300 kHz (the paper's training bandwidth), both metrics.
 
-A claim **holds** where its adjusted p-value is below 1 - level and the difference is positive, is **reversed**
-where it is below and negative, and is a **tie** otherwise.
+The family is fixed: it is this declared list, whatever has been evaluated. A claim that no evaluation on disk
+measures enters the Holm adjustment with p = 1 and is shown as "not measured"; so is a claim measured on a trained
+method with one seed, whose interval cannot cover training variation ("untested (1 seed)"). A claim **holds** where
+its adjusted p-value is below 1 - level and the difference is positive, is **reversed** where it is below and
+negative, and is a **tie** otherwise.
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ METRIC_LABELS = {"ap50": "AP@0.5", "ap70": "AP@0.7"}
 NAMES = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "nearest": "Nearest", "round_robin": "RR",
          "max_rate": "Max Rate"}
 OUTCOME = {"better": "holds", "tie": "tie", "worse": "reversed"}
+UNTESTED_OUTCOME = "untested (1 seed)"  # a trained method evaluated with one seed: no claim holds or fails on it
 
 
 @dataclass(frozen=True)
@@ -100,12 +104,16 @@ def _row_of(ev: dict, c: Claim) -> dict | None:
 
 def claims_table(evaluations: dict[float, dict], level: float = LEVEL) -> dict[str, Any]:
     """Every declared claim with its measurement (from the evaluation at its interval, keyed by interval in ms) and
-    the Holm-adjusted verdict over the claims measured."""
+    its Holm-adjusted verdict over the whole declared family.
+
+    The family is the declared list, always, never the claims that happen to be measured: a claim without a row
+    (its evaluation not run, a method not evaluated) or whose row has no verdict (a trained method with one seed,
+    ``untested``) enters with p = 1, so what was run cannot change another claim's adjusted p-value."""
     rows: list[dict[str, Any]] = []
     for c in _CLAIMS:
         ev = evaluations.get(c.interval_ms)
         row = _row_of(ev, c) if ev else None
-        entry: dict[str, Any] = {**asdict(c), "measured": bool(row and row.get("p") is not None)}
+        entry: dict[str, Any] = {**asdict(c), "measured": bool(row and row.get("delta") is not None)}
         if entry["measured"]:
             assert row is not None  # measured only with a row
             entry.update({k: row.get(k) for k in ("delta", "lo", "hi", "p", "kind", "seed_variance")})
@@ -113,20 +121,24 @@ def claims_table(evaluations: dict[float, dict], level: float = LEVEL) -> dict[s
             entry["kind"] = c.kind
             entry["unadjusted_verdict"] = row["verdict"]
             entry["source"] = _source_name(c.interval_ms)
+        entry["tested"] = bool(entry["measured"] and entry.get("p") is not None)
         rows.append(entry)
-    measured = [r for r in rows if r["measured"]]
-    reject, adjusted = holm_adjust([r["p"] for r in measured], level)
-    for r, rej, pa in zip(measured, reject, adjusted, strict=True):
+    reject, adjusted = holm_adjust([r["p"] if r["tested"] else 1.0 for r in rows], level)
+    for r, rej, pa in zip(rows, reject, adjusted, strict=True):
         r["p_adjusted"] = float(f"{float(pa):.4g}")
-        r["verdict"] = ("better" if r["delta"] > 0 else "worse") if rej else "tie"
-        r["outcome"] = OUTCOME[r["verdict"]]
-    for r in rows:
-        if not r["measured"]:
+        if r["tested"]:
+            r["verdict"] = ("better" if r["delta"] > 0 else "worse") if rej else "tie"
+            r["outcome"] = OUTCOME[r["verdict"]]
+        else:
             r["verdict"] = None
-            r["outcome"] = "not measured"
-    tally = {k: sum(1 for r in measured if r["outcome"] == k) for k in OUTCOME.values()}
+            r["outcome"] = UNTESTED_OUTCOME if r["measured"] else "not measured"
+    tally = {k: sum(1 for r in rows if r["outcome"] == k) for k in (*OUTCOME.values(), UNTESTED_OUTCOME,
+                                                                      "not measured")}
     return {"level": level, "adjustment": "holm (statsmodels.stats.multitest.multipletests)",
-            "declared": len(rows), "measured": len(measured), "tally": tally,
+            "family": "declared: every claim of study/claims.py, an unmeasured or untested one with p = 1",
+            "family_ids": [r["id"] for r in rows],
+            "declared": len(rows), "measured": sum(1 for r in rows if r["measured"]),
+            "tested": sum(1 for r in rows if r["tested"]), "tally": tally,
             "sources": {f"{iv:g}": _source_name(iv) for iv in sorted(evaluations)}, "claims": rows}
 
 

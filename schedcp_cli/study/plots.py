@@ -275,7 +275,7 @@ def plot_subchannels(summary: dict[str, Any], path: Path) -> Path:
                 y = finite_array([r["delta"] for r in rows])
                 style = dict(styles[role])
                 gx.plot(x, y, label=LABELS.get(role, role), **{k_: v for k_, v in style.items() if k_ != "marker"})
-                tie = np.array([r["verdict"] == "tie" for r in rows])
+                tie = np.array([r["verdict"] in ("tie", "untested") for r in rows])
                 mk = style.get("marker", "o")
                 gx.scatter(np.array(x)[~tie], y[~tie], marker=mk, color=style.get("color"), zorder=3)
                 gx.scatter(np.array(x)[tie], y[tie], marker="o", facecolors="none", edgecolors=style.get("color"),

@@ -412,25 +412,34 @@ def _verdict_section(r: Report, ddir: Path, ev: dict | None) -> None:
             "claims with their adjusted verdicts.")
         return
     bt = (ev or {}).get("paired", {}).get("bootstrap", {})
+    tally = table["tally"]
+    seeds = bt.get("seeds", "-")
+    untested = tally.get("untested (1 seed)", 0)
     r.p(f"The paper's claims, declared in advance (`study/claims.py`): {table['declared']} comparisons, of which "
         f"{table['measured']} are measured here. Each is the paired difference in AP on the same test frames and "
-        f"channel draws, mean over {bt.get('seeds', '-')} seed(s), with a 95% interval that resamples the "
-        f"{bt.get('scenes', '-')} test scenes and adds the between-seed variance where a method is trained. Verdicts "
-        f"are Holm-adjusted over the measured family (the intervals shown are not): **holds** where the adjusted "
-        f"p-value is below 0.05 and the "
-        f"difference positive, **reversed** where it is below and negative, **tie** otherwise. Tally: holds "
-        f"{table['tally']['holds']}, tie {table['tally']['tie']}, reversed {table['tally']['reversed']}. Every other "
-        "comparison in this report is exploratory (unadjusted).")
+        f"channel draws, mean over {seeds} seed(s), with a 95% interval that resamples the "
+        f"{bt.get('scenes', '-')} test scenes"
+        + (" and adds the between-seed variance where a method is trained" if seeds != 1 else
+           "; with one seed a trained method's interval covers that one training run only, so no claim on it holds "
+           "or fails (untested)")
+        + ". Verdicts are Holm-adjusted over the whole declared family (a claim not measured, or untested, enters "
+          "with p = 1; the intervals shown are not adjusted): **holds** where the adjusted p-value is below 0.05 and "
+          "the difference positive, **reversed** where it is below and negative, **tie** otherwise. Tally: holds "
+        f"{tally['holds']}, tie {tally['tie']}, reversed {tally['reversed']}"
+        + (f", untested (1 seed) {untested}" if untested else "") + ". Every other comparison in this report is "
+        "exploratory (unadjusted).")
     rows = []
     for c in table["claims"]:
         if not c["measured"]:
             continue
-        rows.append([c["text"], f"{c['delta']:+.3f} [{c['lo']:+.3f}, {c['hi']:+.3f}]", f"{c['p']:.2g}",
+        p = "-" if c.get("p") is None else f"{c['p']:.2g}"
+        rows.append([c["text"], f"{c['delta']:+.3f} [{c['lo']:+.3f}, {c['hi']:+.3f}]", p,
                      f"{c['p_adjusted']:.2g}", f"**{c['outcome']}**" if c["outcome"] == "holds" else c["outcome"]])
     r.table(["claim", "difference [95% interval]", "p", "p (Holm)", "verdict"], rows)
     missing = [c for c in table["claims"] if not c["measured"]]
     if missing:
-        r.p(f"Not measured ({len(missing)}): " + "; ".join(sorted({_missing_reason(c) for c in missing})) + ".")
+        r.p(f"Not measured ({len(missing)}, each in the family with p = 1): "
+            + "; ".join(sorted({_missing_reason(c) for c in missing})) + ".")
     head = (ev or {}).get("headroom")
     if head:
         cells = []
@@ -578,7 +587,7 @@ def _subchannel_section(r: Report, s: dict, figure: Path) -> None:
     for g in s["gains"]:
         if g["metric"] == "ap70":
             cells = gains.setdefault((g["subchannels"], g["method"]), ["-"] * len(bws))
-            mark = {"better": "better", "worse": "worse", "tie": "="}[g["verdict"]]
+            mark = {"better": "better", "worse": "worse", "tie": "=", "untested": "untested"}[g["verdict"]]
             cells[bws.index(g["bandwidth_khz"])] = f"{_f(g['delta'])} {mark}"
     r.table([f"AP@0.7 gain over K = {base}"] + [f"{b:g} kHz" for b in bws],
             [[f"{NAMES.get(m, m)} (K = {k})"] + cells for (k, m), cells in gains.items()])

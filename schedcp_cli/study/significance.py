@@ -12,14 +12,21 @@ Two kinds of method (``docs/scheduling.md``, "Paired verdicts"):
 - **Fixed given the channel draw** (the heuristics, the bounds, the label-aware reference): what varies between test
   sets is the scenes and, within them, the frames' channel draws. The seed-averaged difference D(w) = mean_k
   [AP_w(a, k) - AP_w(b, k)] is resampled over scenes only, which covers both; resampling the seeds on top would count
-  the seed x frame noise twice. Variance: the replicates' variance of D(w); t quantile with S - 1 degrees of freedom.
+  the seed x frame noise twice. Variance: the replicates' variance of D(w) times S / (S - 1) (a bootstrap over S
+  units shrinks the variance of a mean by (S - 1) / S: 0.8 at the paper preset's 5 test scenes); t quantile with S -
+  1 degrees of freedom.
 - **Trained per seed** (agents, plug-ins with a per-seed model): seed k's difference D_k = mu + S + U_k, with S the
   effect of which scenes were drawn (shared by all seeds: the same frames) and U_k what seed k adds (its training run
   and its channel draw), independent across seeds. Var(mean_k D_k) = Var(S) + Var(U) / K: Var(S) is estimated by the
-  mean covariance between two different seeds' replicates (the channel noise of two seeds is independent, so only
-  the shared scene part covaries), Var(U) by the sample variance of the K per-seed differences (the shared S
-  cancels). The interval uses a t quantile with Welch-Satterthwaite degrees of freedom (S - 1 for the scene part,
-  K - 1 for the seed part), so few seeds widen it as they should.
+  mean covariance between two different seeds' replicates, times S / (S - 1) (the channel noise of two seeds is
+  independent, so only the shared scene part covaries), Var(U) by the sample variance of the K per-seed differences
+  (the shared S cancels). The t quantile's degrees of freedom are Welch-Satterthwaite's (S - 1 for the scene part,
+  K - 1 for the seed part) with the seed part weighted at the upper 70 % confidence bound of its variance
+  (:func:`seed_weighted_df`): the plain rule is liberal exactly when the K - 1 df estimate of the seed variance comes
+  out small (up to 12 % false verdicts at K = 2), this one stays within 2.4-6.6 % at K = 2, 3, 5 and S = 5-40 for any
+  share of seed variance (``docs/scheduling.md``). **One seed** of a trained method cannot estimate what training
+  varies: its verdict is ``untested`` (no p-value: it never enters a family of claims as holding or failing); its
+  interval, kept for reading, covers that one training run only.
 
 A difference is called **better** where its interval lies above zero, **worse** where it lies below, and a **tie**
 otherwise; the two-sided p-value of the same t statistic is what a multiplicity adjustment reads
@@ -39,9 +46,12 @@ import numpy as np
 from ..perception.ap import average_precision_from_matches, tie_group_ends
 
 BOOTSTRAP_REPLICATES = 2000
+ACCUMULATE_MAX_REPLICATES = 512  # the envelope by maximum.accumulate up to this many replicates, by a loop above
 BOOTSTRAP_SEED = 0  # compare_methods' default seed: its numbers and schedcp eval's agree
 LEVEL = 0.95
-VERDICTS = ("better", "tie", "worse")
+VERDICTS = ("better", "tie", "worse", "untested")
+UNTESTED = "untested"  # a trained method with one seed: no estimate of what training varies, so no verdict
+SEED_DF_CONFIDENCE = 0.7  # the seed variance's weight in the df at its upper 70 % bound (seed_weighted_df)
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -170,9 +180,13 @@ def scene_weighted_average_precision(pool: ScenePool, scene_weights: np.ndarray,
     np.maximum(cnt, 1.0, out=cnt)  # counts are whole numbers; none yet means no true positive yet either
     np.divide(prec, cnt, out=prec)
     # the precision envelope: the max over every point of higher recall, i.e. every row above (lower scores first).
-    # A loop over rows, in place: numpy's maximum.accumulate along this axis is several times slower (same values)
-    for i in range(1, t):
-        np.maximum(prec[i - 1], prec[i], out=prec[i])
+    # The same values two ways: numpy's maximum.accumulate is about 3x faster for a few hundred replicates (the
+    # simulations), a loop over rows in place 2-5x faster for thousands (schedcp eval's 2,000)
+    if b <= ACCUMULATE_MAX_REPLICATES:
+        np.maximum.accumulate(prec, axis=0, out=prec)
+    else:
+        for i in range(1, t):
+            np.maximum(prec[i - 1], prec[i], out=prec[i])
     per_scene = pool.tp_scene @ prec  # (S, B): the envelope summed over each scene's true positives
     with np.errstate(invalid="ignore", divide="ignore"):
         ap = (c * per_scene).sum(0) / total_gt
@@ -264,13 +278,18 @@ class Interval:
     seed_variance: bool  # False: a trained method with one seed, whose between-seed variance cannot be estimated
 
     @property
+    def tested(self) -> bool:
+        """False for a trained method with one seed: what training varies is not in the interval."""
+        return self.kind != "trained" or self.seed_variance
+
+    @property
     def verdict(self) -> str:
-        return verdict(self.lo, self.hi)
+        return verdict(self.lo, self.hi) if self.tested else UNTESTED
 
     def as_dict(self) -> dict[str, Any]:
         return {"delta": _num(self.delta), "lo": _num(self.lo), "hi": _num(self.hi), "verdict": self.verdict,
-                "p": _p(self.p), "se": _num(self.se), "df": _num(self.df), "kind": self.kind,
-                "seed_variance": self.seed_variance}
+                "p": _p(self.p) if self.tested else None, "se": _num(self.se), "df": _num(self.df),
+                "kind": self.kind, "seed_variance": self.seed_variance}
 
 
 def verdict(lo: float, hi: float) -> str:
@@ -294,29 +313,55 @@ def t_interval(delta: float, variance: float, df: float, level: float = LEVEL) -
     return delta - q * se, delta + q * se, float(2.0 * t.sf(abs(delta) / se, df))
 
 
+def scene_variance_correction(scenes: int) -> float:
+    """S / (S - 1): a bootstrap over S resampled units estimates the variance of their mean with the divisor S, the
+    unbiased estimate has S - 1 (1 for a single scene, where nothing can be estimated)."""
+    return scenes / (scenes - 1) if scenes > 1 else 1.0
+
+
+def seed_weighted_df(v_scene: float, v_seed: float, df_scene: float, seeds: int,
+                     confidence: float = SEED_DF_CONFIDENCE) -> float:
+    """Degrees of freedom of v_scene + v_seed: Welch-Satterthwaite's, with the seed part's weight taken at the upper
+    ``confidence`` bound of its variance, v_seed (K - 1) / chi2_{1 - confidence}(K - 1), and never more than the plain
+    rule's. With K - 1 = 1 or 2 degrees of freedom the seed variance's estimate is usually below its true value, and
+    the plain rule then gives both a small variance and many degrees of freedom: liberal (8-12 % false verdicts at
+    K = 2 where the seed part dominates). The bound keeps the df near K - 1 until the scene part clearly dominates."""
+    from scipy.stats import chi2
+
+    df_seed = seeds - 1
+
+    def satterthwaite(vs: float, vu: float) -> float:
+        denom = vs ** 2 / df_scene + vu ** 2 / df_seed
+        return float((vs + vu) ** 2 / denom) if denom > 0 else float(df_scene)
+
+    upper = v_seed * df_seed / float(chi2.ppf(1.0 - confidence, df_seed))
+    return min(satterthwaite(v_scene, upper), satterthwaite(v_scene, v_seed))
+
+
 def interval_from_replicates(replicates: np.ndarray, point: np.ndarray, *, trained: bool, scenes: int,
                              level: float = LEVEL) -> Interval:
     """The interval of mean_k point[k] from its (B, K) scene replicates (module docstring: which variance for which
     kind). ``point`` (K,): the per-seed statistic on the test set as evaluated; ``scenes``: S, the resampled units
-    (the degrees of freedom of the scene part)."""
+    (the degrees of freedom of the scene part). A trained method with one seed gets the scene interval of that one
+    run and the verdict ``untested``."""
     rep = np.asarray(replicates, np.float64)
     point = np.asarray(point, np.float64)
     k = int(point.shape[0])
     s = int(scenes)
     delta = float(point.mean())
     df_scene = max(s - 1, 1)
+    correction = scene_variance_correction(s)
     if not trained or k < 2:
-        var = float(rep.mean(1).var(ddof=1)) if rep.shape[0] > 1 else 0.0
+        var = float(rep.mean(1).var(ddof=1)) * correction if rep.shape[0] > 1 else 0.0
         lo, hi, p = t_interval(delta, var, df_scene, level)
         return Interval(delta, lo, hi, p, float(np.sqrt(var)), float(df_scene), "trained" if trained else "fixed",
                         k, not trained)
     cov = np.cov(rep, rowvar=False)  # (K, K) over replicates
     off = (cov.sum() - np.trace(cov)) / (k * (k - 1))
-    v_scene = max(float(off), 0.0)
+    v_scene = max(float(off), 0.0) * correction
     v_seed = float(point.var(ddof=1)) / k
     var = v_scene + v_seed
-    denom = (v_scene ** 2) / df_scene + (v_seed ** 2) / (k - 1)
-    df = float(var ** 2 / denom) if denom > 0 else float(df_scene)
+    df = seed_weighted_df(v_scene, v_seed, df_scene, k)
     lo, hi, p = t_interval(delta, var, df, level)
     return Interval(delta, lo, hi, p, float(np.sqrt(var)), df, "trained", k, True)
 
@@ -346,6 +391,7 @@ def compare_to_group(members: dict[str, Interval], level: float = LEVEL) -> dict
     g = len(members)
     alpha = 1.0 - level
     best = min(members, key=lambda name: members[name].delta)
+    kind = "trained" if any(iv.kind == "trained" for iv in members.values()) else "fixed"
     lo = min(iv.lo for iv in members.values())
     his = []
     for iv in members.values():
@@ -357,10 +403,10 @@ def compare_to_group(members: dict[str, Interval], level: float = LEVEL) -> dict
     p_worse = min(1.0, g * min(members[m].p / 2 if members[m].delta < 0 else 1 - members[m].p / 2
                               for m in members))
     delta = members[best].delta
-    return {"delta": _num(delta), "lo": _num(lo), "hi": _num(hi), "verdict": verdict(lo, hi), "vs": best,
-            "members": list(members), "p": _p(min(1.0, 2 * min(p_better, p_worse))),
-            "kind": "trained" if any(iv.kind == "trained" for iv in members.values()) else "fixed",
-            "rule": "intersection-union lower bound, Bonferroni upper bound"}
+    tested = all(iv.tested for iv in members.values())
+    return {"delta": _num(delta), "lo": _num(lo), "hi": _num(hi), "verdict": verdict(lo, hi) if tested else UNTESTED,
+            "vs": best, "members": list(members), "p": _p(min(1.0, 2 * min(p_better, p_worse))) if tested else None,
+            "kind": kind, "seed_variance": tested, "rule": "intersection-union lower bound, Bonferroni upper bound"}
 
 
 def probability_of_improvement(a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray) -> float | None:

@@ -32,7 +32,7 @@ from ..scheduling.policies import BOUNDS, split_alias
 from ..scheduling.subchannels import stored_subchannels
 from .evaluate import EvalConfig, EvalResult, run_eval
 from .evaluate_names import AP_METRICS, HEURISTICS, finite_or_none
-from .significance import LEVEL, holm_adjust, paired_difference
+from .significance import LEVEL, UNTESTED, holm_adjust, paired_difference
 
 
 def agent_trained_subchannels(agents_dir: Path, name: str) -> int | None:
@@ -160,6 +160,9 @@ def _holm(rows: list[dict[str, Any]]) -> None:
     for r, rej, p in zip(rows, reject, adjusted, strict=True):
         r["p_adjusted"] = finite_or_none(float(p))
         delta = r["delta"] if r["delta"] is not None else 0.0
+        if r["p"] is None and r.get("verdict_unadjusted", r.get("verdict")) == UNTESTED:
+            r["verdict"] = UNTESTED  # a trained method with one seed: in the family with p = 1, never a verdict
+            continue
         r["verdict"] = ("better" if delta > 0 else "worse") if rej and delta != 0 else "tie"
 
 
