@@ -107,3 +107,17 @@ def test_against_a_group_a_known_lead_is_found():
     cfg = replace(SMALL, seeds=1, methods=(SimulatedMethod(0.14),) + (SimulatedMethod(),) * 3)
     r = calibration_rates(cfg, 200, trained=False, replicates=200, seed=14, group=True)
     assert r["mean_delta"] > 0.08 and r["rates"]["better"] > 0.8 and r["rates"]["worse"] == 0.0, r
+
+
+@pytest.mark.parametrize("seeds", [2, 3, 5])
+def test_the_df_rule_is_never_liberal_for_any_mix_of_scene_and_seed_variance(seeds):
+    """The normal model of the two variance parts (the scene part with S - 1 df, the seed part with K - 1), every
+    share of the seed part from 0 to 1: the seed-weighted df stays within 2-7 %; the plain Welch-Satterthwaite df,
+    the rule before, reaches 10 % and more at two seeds where the seed part dominates."""
+    from schedcp_cli.study.calibration import df_rule_rates
+
+    for scenes in (5, 40):
+        r = df_rule_rates(seeds, scenes, draws=100_000, seed=31)
+        assert all(0.02 <= v <= 0.07 for v in r["seed_weighted"]), (scenes, r)
+        if seeds == 2:
+            assert max(r["plain"]) > 0.09, (scenes, r)

@@ -204,3 +204,84 @@ def calibration_rates(cfg: SimulatedTestSet, sets: int, *, trained: bool, replic
     return {"sets": sets, "trained": trained, "group": group, "seeds": cfg.seeds, "scenes": scenes,
             "scene_frames": list(cfg.scene_frames) if cfg.scene_frames else cfg.frames_per_scene,
             "replicates": replicates, "level": level, **by_rule[rules[0]], "by_rule": by_rule}
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# the df rule alone, on the normal model of its two variance parts
+
+
+def df_rule_rates(seeds: int, scenes: int, seed_shares: tuple[float, ...] = (0.0, 0.1, 0.3, 0.5, 0.7, 0.9, 0.95, 1.0),
+                  draws: int = 200_000, seed: int = 0, level: float = 0.95) -> dict[str, list[float]]:
+    """False-verdict rates of the trained rule's t interval where both variance parts are exactly what the rule
+    assumes: the scene part estimated with S - 1 degrees of freedom, the seed part with K - 1, the true share of the
+    seed part in the variance of the mean given (``seed_shares``). Per share: the rate of the plain
+    Welch-Satterthwaite df (``plain``) and of :func:`~schedcp_cli.study.significance.seed_weighted_df`
+    (``seed_weighted``). No AP in it: what the df rule does on its own, for every mix of the two parts."""
+    from scipy.stats import chi2, t
+
+    from .significance import SEED_DF_CONFIDENCE
+
+    rng = np.random.default_rng([int(seed), int(seeds), int(scenes)])
+    df_a, df_b = max(scenes - 1, 1), seeds - 1
+    inflate = df_b / float(chi2.ppf(1.0 - SEED_DF_CONFIDENCE, df_b))
+    out: dict[str, list[float]] = {"seed_share": list(seed_shares), "plain": [], "seed_weighted": []}
+
+    def satterthwaite(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return (a + b) ** 2 / (a ** 2 / df_a + b ** 2 / df_b)
+
+    for share in seed_shares:
+        z = rng.standard_normal(draws)
+        a = (1.0 - share) * rng.chisquare(df_a, draws) / df_a
+        b = share * rng.chisquare(df_b, draws) / df_b
+        stat = np.abs(z) / np.sqrt(a + b)
+        q = 0.5 + level / 2
+        with np.errstate(invalid="ignore", divide="ignore"):
+            plain = satterthwaite(a, b)
+            weighted = np.minimum(satterthwaite(a, b * inflate), plain)
+        out["plain"].append(float(np.mean(stat > t.ppf(q, np.nan_to_num(plain, nan=df_a)))))
+        out["seed_weighted"].append(float(np.mean(stat > t.ppf(q, np.nan_to_num(weighted, nan=df_a)))))
+    return out
+
+
+def calibration_grid(out: str | None = None, sets: int = 1000, replicates: int = 200) -> dict[str, Any]:
+    """The figures ``docs/scheduling.md`` quotes: under no difference, fixed and trained pairs at K = 2, 3, 5 seeds
+    and S = 5, 10, 40 scenes, unequal scenes (1-30 frames), the two scenarios that tell the wrong rules, every rule
+    on the same sets; the power at a known shift for each K; the df rule on its normal model. Written as JSON to
+    ``out`` (through a temporary file) when given. Minutes on one core."""
+    from dataclasses import replace as with_
+
+    from ..io import write_json
+
+    base = SimulatedTestSet(frames_per_scene=3, gt_per_frame=3, false_positives=0.5)
+    agent = SimulatedMethod(seed_sd=0.02)
+    wide = SimulatedMethod(seed_sd=0.05)
+    rows: list[dict[str, Any]] = []
+
+    def run(name: str, cfg: SimulatedTestSet, trained: bool, n: int = sets, shift: float = 0.0) -> None:
+        r = calibration_rates(cfg, n, trained=trained, replicates=replicates, seed=len(rows), rules=RULES)
+        rows.append({"scenario": name, "shift": shift, **r})
+        print(f"{name}: " + ", ".join(f"{k} {v['false_or_power']:.3f}" for k, v in r["by_rule"].items()),
+              flush=True)
+
+    for trained in (False, True):
+        kind = "trained" if trained else "fixed"
+        for k in (2, 3, 5):
+            for s in (5, 10, 40):
+                run(f"{kind} K={k} S={s}", with_(base, seeds=k, scenes=s,
+                                                 methods=(agent, agent) if trained else base.methods), trained)
+        run(f"{kind} unequal scenes K=3 S=10", with_(base, seeds=3, scenes=10, scene_frames=(1, 30),
+                                                      methods=(agent, agent) if trained else base.methods), trained)
+    run("scene-dominated fixed K=5 S=20", with_(base, seeds=5, scenes=20, frames_per_scene=5, method_scene_sd=0.1,
+                                                response_sd=0.1), False)
+    run("spread agents K=2 S=40", with_(base, seeds=2, scenes=40, frames_per_scene=5, method_scene_sd=0.1,
+                                        methods=(wide, wide)), True)
+    for k in (2, 3, 5):
+        run(f"fixed K={k} S=40, shift 0.05", with_(base, seeds=k, methods=(SimulatedMethod(0.05), SimulatedMethod())),
+            False, n=sets // 2, shift=0.05)
+        run(f"trained K={k} S=40, shift 0.08", with_(base, seeds=k, methods=(SimulatedMethod(0.08, 0.02), agent)),
+            True, n=sets // 2, shift=0.08)
+    df_rule = {f"K={k} S={s}": df_rule_rates(k, s) for k in (2, 3, 5) for s in (5, 10, 40)}
+    result = {"sets": sets, "replicates": replicates, "rules": list(RULES), "scenarios": rows, "df_rule": df_rule}
+    if out:
+        write_json(out, result)
+    return result

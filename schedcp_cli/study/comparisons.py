@@ -32,9 +32,9 @@ def paired_comparisons(per_seed: dict[str, dict[str, np.ndarray]], reps: dict[tu
     paper's baselines and Greedy (and, for a trained method, to every other trained method, with rliable's
     probability of improvement over seeds), and to the best of two groups (the paper's baselines; every built-in
     heuristic) by :func:`~schedcp_cli.study.significance.compare_to_group`. Intervals resample the test scenes of
-    the seed-averaged difference, and add the between-seed variance where a method is trained
-    (:mod:`schedcp_cli.study.significance`). Each row is marked with the declared claim it is
-    (:mod:`schedcp_cli.study.claims`) or as exploratory."""
+    the seed-averaged difference, and add the between-seed variance where a method is trained; with one seed a
+    trained method's rows are ``untested`` (:mod:`schedcp_cli.study.significance`). Each row is marked with the
+    declared claim it is (:mod:`schedcp_cli.study.claims`) or as exploratory."""
     from .claims import claim_id
 
     replicates = int(next(iter(reps.values())).shape[0]) if reps else 0
@@ -53,7 +53,9 @@ def paired_comparisons(per_seed: dict[str, dict[str, np.ndarray]], reps: dict[tu
         "bootstrap": {"replicates": replicates, "level": LEVEL, "resamples": ["scenes"],
                       "scenes": n_scenes, "seeds": seeds, "seed": BOOTSTRAP_SEED,
                       "interval": "t: fixed methods, the scene resamples' variance of the seed-averaged difference "
-                                  "(S - 1 df); trained, plus the between-seed variance (Welch-Satterthwaite df)",
+                                  "times S / (S - 1) (S - 1 df); trained, plus the between-seed variance "
+                                  "(Welch-Satterthwaite df, the seed part weighted at its upper 70 % bound); one seed "
+                                  "of a trained method: untested",
                       "groups": "better than every member (intersection-union); worse than at least one "
                                 "(Bonferroni over the members)"},
         "kinds": {m: "trained" if trained.get(m, False) else "fixed" for m in methods},
