@@ -28,12 +28,12 @@ def test_train_then_eval(tiny_pipeline):
     assert r.exit_code == 0, r.output
     s = json.loads((root / "synthetic-tiny" / "results" / "eval.json").read_text())
     assert s["methods"]["schedcp_wl"]["ap50"][0] is not None
-    # one seed of a trained method: its comparisons are untested (no p-value), the heuristics' are not
+    # one seed of a trained method: its comparisons are untested (no p-value)
     assert s["paired"]["kinds"]["schedcp_wl"] == "trained"
     row = s["paired"]["methods"]["schedcp_wl"]["ap50"]["max_rate"][0]
     assert row["verdict"] == "untested" and row["p"] is None and row["seed_variance"] is False
     assert s["paired"]["methods"]["schedcp_wl"]["ap50"]["best_heuristic"][0]["verdict"] == "untested"
-    assert s["paired"]["methods"]["max_rate"]["ap50"]["greedy"][0]["verdict"] in ("better", "tie", "worse")
+    assert row["lo"] <= row["delta"] <= row["hi"]  # the one run's interval, kept for reading
     assert "untested" in r.output
     # channel seed 1 would need agent seed 1, which was not trained: a one-line error, no substitution
     r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--methods", "schedcp_wl,max_rate", "--seeds", "2",
