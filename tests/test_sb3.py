@@ -197,3 +197,43 @@ def test_one_q_network_plugin_for_any_library(tmp_path):
     np.testing.assert_array_equal(generic.act(obs_t, info_t), model.predict(obs, deterministic=True)[0])
     with pytest.raises(SchedcpError, match="the environment has 8 observations and 2 actions"):
         generic.reset(SchedulingEnv(random_scheduling_data(frames=2, n=2), cfg))
+
+
+@pytest.mark.parametrize("algo", ["dqn", "qrdqn"])
+def test_the_target_is_copied_every_ten_updates_not_during_collection(algo):
+    """``schedcp train`` copies its target after every 10th update. SB3 copies in ``_on_step`` (collection, by env
+    steps): on the batched env that is once per burst of E updates. target_every_updates: after each single update
+    the target equals the online network exactly when the update count is a multiple of 10, and collection steps
+    never copy."""
+    import torch
+
+    from schedcp_cli.rl.sb3 import target_every_updates
+
+    if algo == "qrdqn":
+        sb3_contrib = pytest.importorskip("sb3_contrib")
+        base, nets = sb3_contrib.QRDQN, ("quantile_net", "quantile_net_target")
+    else:
+        base, nets = DQN, ("q_net", "q_net_target")
+    data = random_scheduling_data(frames=5, n=3)
+    cfg = EnvConfig(interval_ms=20.0)  # T = 4 slots
+    kw = small_settings(cfg.slots, 4, 30)
+    if algo == "qrdqn":
+        kw["policy_kwargs"]["n_quantiles"] = 5
+    model = target_every_updates(base, 10)("MlpPolicy", SchedulingVecEnv(data, 4, cfg), seed=0, device="cpu", **kw)
+    model.learn(total_timesteps=80 * cfg.slots)  # fills the buffer past learning_starts; some bursts of 4 updates
+
+    def same() -> bool:
+        online, target = (getattr(model, n) for n in nets)
+        return all(torch.equal(a, b) for a, b in zip(online.parameters(), target.parameters(), strict=True))
+
+    seen = []
+    for _ in range(25):
+        model.train(gradient_steps=1, batch_size=16)
+        seen.append((model._n_updates, same()))
+    assert all(eq == (n % 10 == 0) for n, eq in seen), seen
+    assert sum(eq for _, eq in seen) >= 2
+    while model._n_updates % 10 == 0:
+        model.train(gradient_steps=1, batch_size=16)
+    for _ in range(50):  # collection steps: SB3's own copy is off
+        model._on_step()
+    assert not same()

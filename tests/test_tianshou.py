@@ -84,3 +84,51 @@ def test_example_trains_validates_and_schedcp_eval_compares(tiny_pipeline, monke
     assert r.exit_code == 0, r.output
     s = json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "eval.json").read_text())
     assert s["methods"]["tianshou_dqn"]["ap50"][0] is not None and s["paired"]["kinds"]["tianshou_dqn"] == "trained"
+
+
+def test_the_update_clips_the_gradient_norm_as_schedcp_train_does():
+    """Observations 10,000 times the environment's make a gradient far above ``schedcp train``'s clip of 10: every
+    optimiser step of clipped_dqn sees a norm of at most 10, Tianshou's plain DQN the raw norm."""
+    import torch
+    from tianshou.algorithm import DQN
+    from tianshou.algorithm.algorithm_base import policy_within_training_step
+    from tianshou.algorithm.modelfree.dqn import DiscreteQLearningPolicy
+    from tianshou.algorithm.optim import AdamOptimizerFactory
+    from tianshou.data import Collector, VectorReplayBuffer
+    from tianshou.utils.net.common import Net
+
+    from schedcp_cli.rl.ddqn import DDQNConfig
+    from schedcp_cli.rl.tianshou import clipped_dqn
+
+    def norms_seen(make_algo) -> list[float]:
+        torch.manual_seed(0)
+        env = SchedulingTianshouEnv(random_scheduling_data(frames=5, n=3), 4, EnvConfig(interval_ms=20.0), seed=3)
+        net = Net(state_shape=env.observation_space[0].shape, action_shape=3, hidden_sizes=[16, 16])
+        policy = DiscreteQLearningPolicy(model=net, action_space=env.action_space[0], eps_training=1.0)
+        algo = make_algo(policy)
+        buf = VectorReplayBuffer(1000, len(env))
+        Collector(algo, env, buf, exploration_noise=True).collect(n_step=48, reset_before_collect=True)
+        buf.obs[:] = buf.obs * 1e4  # (the Huber loss bounds the output's gradient: inflate the inputs instead)
+        buf.obs_next[:] = buf.obs_next * 1e4
+        seen: list[float] = []
+        optim = algo.optim._optim
+        step = optim.step
+
+        def recording_step(*args, **kwargs):
+            grads = [p.grad.norm() for p in net.parameters() if p.grad is not None]
+            seen.append(float(torch.linalg.vector_norm(torch.stack(grads))))
+            return step(*args, **kwargs)
+
+        optim.step = recording_step
+        with policy_within_training_step(policy):
+            for _ in range(3):
+                algo.update(buffer=buf, sample_size=16)
+        env.close()
+        return seen
+
+    clip = DDQNConfig().grad_clip
+    clipped = norms_seen(clipped_dqn)
+    plain = norms_seen(lambda policy: DQN(policy=policy, optim=AdamOptimizerFactory(lr=5e-4), gamma=0.95,
+                                          target_update_freq=10, is_double=True, huber_loss_delta=1.0))
+    assert len(clipped) == 3 and all(n <= clip * (1 + 1e-5) for n in clipped)
+    assert min(plain) > 10 * clip

@@ -52,3 +52,32 @@ def test_example_trains_validates_and_schedcp_eval_compares(tiny_pipeline, monke
     assert r.exit_code == 0, r.output
     s = json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "eval.json").read_text())
     assert s["methods"]["torchrl_dqn"]["ap50"][0] is not None and s["paired"]["kinds"]["torchrl_dqn"] == "trained"
+
+
+def test_the_target_is_copied_every_ten_updates():
+    """``schedcp train`` copies its target after every 10th update; TorchRL's HardUpdate, given the interval n,
+    after every (n + 1)th: hard_update_every corrects it. The online net changes at every step; the target equals it
+    exactly after steps 10, 20 and 30 and at no other step."""
+    import torch
+    from torchrl.data import OneHot
+    from torchrl.modules import MLP, QValueActor
+    from torchrl.objectives import DQNLoss
+
+    from schedcp_cli.rl.torchrl import hard_update_every
+
+    torch.manual_seed(0)
+    spec = OneHot(3)
+    net = MLP(in_features=4, out_features=3, num_cells=[8])
+    loss = DQNLoss(QValueActor(net, in_keys=["observation"], spec=spec), delay_value=True, action_space=spec)
+    target = hard_update_every(loss, 10)
+    source = list(loss.value_network_params.values(True, True))
+    targets = list(loss.target_value_network_params.values(True, True))
+    copied = []
+    for step in range(1, 31):
+        with torch.no_grad():
+            for p in source:
+                p.add_(0.01)  # an update
+        target.step()
+        if all(torch.equal(a, b) for a, b in zip(source, targets, strict=True)):
+            copied.append(step)
+    assert copied == [10, 20, 30]

@@ -10,7 +10,8 @@
   applied at the next ``reset``). Observations are the environment's own, shared with every other path; each info
   holds ``action_mask`` and ``action_masks()`` answers sb3-contrib's maskable algorithms.
 - :func:`dqn_settings`: SB3 DQN keyword arguments at ``schedcp train``'s settings (network, optimiser, memory,
-  exploration, one update per finished episode, target copy every 10 episodes).
+  exploration, one update per finished episode); :func:`target_every_updates`: the algorithm class with its target
+  copied every 10 updates, as ``schedcp train`` copies (SB3 copies during collection only).
 - :class:`SB3Scheduler`: a saved SB3 DQN / QR-DQN model as a ``schedcp eval`` plug-in
   (``--methods schedcp_cli.rl.sb3:SB3Scheduler --method-option sb3.model=path/dqn_{seed}.zip``). The model file is read
   as data (the JSON description and the ``policy.pth`` weights, ``torch.load(weights_only=True)``), never unpickled.
@@ -160,9 +161,12 @@ def dqn_settings(episodes: int, slots: int, num_envs: int, ddqn: Any = None,
                  n_quantiles: int = QRDQN_QUANTILES) -> dict[str, Any]:
     """SB3 ``DQN`` keyword arguments at ``schedcp train``'s settings (:class:`~schedcp_cli.rl.ddqn.DDQNConfig`), in
     SB3's units (transitions): one gradient step per finished episode (``train_freq`` T steps, ``num_envs`` gradient
-    steps), target copied every 10 episodes, epsilon 1 -> 0.02 over the first 16,000 episodes (of
+    steps), epsilon 1 -> 0.02 over the first 16,000 episodes (of
     ``schedule_episodes``, default ``episodes``: a shorter run with the schedule of a longer one), Huber loss, grad
-    norm clip 10, Adam with torch's fused kernel (the same step; SB3's default is the per-tensor loop). Not the same:
+    norm clip 10, Adam with torch's fused kernel (the same step; SB3's default is the per-tensor loop). The target:
+    ``target_update_interval`` is every 10 episodes in env steps, which SB3 counts during collection only (one copy
+    per burst of ``num_envs`` updates on the batched env); :func:`target_every_updates`, which
+    :func:`train_sb3_dqn` uses, copies every 10 updates instead. Not the same:
     SB3's DQN target is not double-Q, and its exploration draws one coin per step for all E episodes. For
     ``algo="qrdqn"`` (sb3-contrib's QR-DQN) the same settings, with ``n_quantiles`` quantiles."""
     from .ddqn import DDQNConfig
@@ -182,6 +186,43 @@ def dqn_settings(episodes: int, slots: int, num_envs: int, ddqn: Any = None,
     return kwargs
 
 
+SB3_COPY_OFF = 2 ** 62  # an env-step interval no run reaches: SB3's own target copy never fires
+
+
+def target_every_updates(algo_cls: Any, updates: int) -> Any:
+    """``algo_cls`` (SB3's ``DQN`` or sb3-contrib's ``QRDQN``) with its target network copied after every ``updates``
+    gradient steps, inside ``train()``, as ``schedcp train`` copies. SB3 itself copies in ``_on_step``, during
+    collection, counting env steps: with a collection of E episodes followed by E gradient steps, every copy falls
+    between two bursts, so the target was refreshed once per burst of E = 100 updates, not every 10. Here
+    ``_on_step`` runs as SB3's with its copy switched off (exploration is updated as before) and ``train(n)`` runs
+    SB3's ``train(1)`` n times, the same samples and steps, with a copy after every ``updates``-th."""
+    from stable_baselines3.common.utils import polyak_update
+
+    if updates < 1:
+        raise ValueError(f"target copy every {updates} updates: at least 1")
+
+    class TargetEveryUpdates(algo_cls):
+        def _on_step(self) -> None:
+            interval = getattr(self, "target_update_interval")  # noqa: B009 (SB3's attribute, untyped here)
+            setattr(self, "target_update_interval", SB3_COPY_OFF)  # noqa: B010
+            try:
+                super()._on_step()
+            finally:
+                setattr(self, "target_update_interval", interval)  # noqa: B010
+
+        def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+            for _ in range(gradient_steps):
+                super().train(1, batch_size)
+                if self._n_updates % updates == 0:
+                    online, target = (self.quantile_net, self.quantile_net_target) if hasattr(self, "quantile_net") \
+                        else (self.q_net, self.q_net_target)
+                    polyak_update(online.parameters(), target.parameters(), 1.0)
+                    polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
+
+    TargetEveryUpdates.__name__ = TargetEveryUpdates.__qualname__ = f"{algo_cls.__name__}TargetEvery{updates}"
+    return TargetEveryUpdates
+
+
 def train_sb3_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, seed: int = 0, envs: int = 100,
                   single: bool = False, algo: str = "dqn", validator: Any = None, val_every: int = 100,
                   best_path: str | Path | None = None, schedule_episodes: int | None = None
@@ -197,6 +238,7 @@ def train_sb3_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, seed: 
     from stable_baselines3.common.vec_env import VecMonitor
 
     from ..scheduling.gym_env import SchedulingGymEnv
+    from .ddqn import DDQNConfig
     from .validation import sb3_best_validation
 
     Algo: type[DQN] | type[QRDQN]
@@ -209,6 +251,7 @@ def train_sb3_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, seed: 
         from stable_baselines3 import DQN as Algo
     else:
         raise SchedcpError(f"algo {algo}: expected dqn or qrdqn")
+    Algo = target_every_updates(Algo, DDQNConfig().target_every)
     n_envs = 1 if single else envs
     kwargs = dqn_settings(episodes, cfg.slots, n_envs, schedule_episodes=schedule_episodes, algo=algo)
     quantiles = kwargs["policy_kwargs"].get("n_quantiles", 1)

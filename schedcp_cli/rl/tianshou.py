@@ -109,10 +109,31 @@ def tianshou_env(data: SchedulingData, cfg: EnvConfig, envs: int, seed: int, sin
     return env
 
 
+def clipped_dqn(policy: Any, dq: Any = None) -> Any:
+    """Tianshou's double ``DQN`` at ``schedcp train``'s settings (:class:`~schedcp_cli.rl.ddqn.DDQNConfig`: Adam at
+    its learning rate, gamma, target copied every ``target_every`` updates, Huber loss) with the gradient norm
+    clipped at its ``grad_clip`` before every step, as ``schedcp train`` clips (Tianshou's DQN builds its optimiser
+    without a norm bound; its ``Algorithm._create_optimizer`` takes one)."""
+    from tianshou.algorithm import DQN
+    from tianshou.algorithm.optim import AdamOptimizerFactory
+
+    from .ddqn import DDQNConfig
+
+    dq = dq or DDQNConfig()
+
+    class ClippedDQN(DQN):
+        def _create_policy_optimizer(self, optim: Any) -> Any:
+            return self._create_optimizer(self.policy, optim, max_grad_norm=float(dq.grad_clip))
+
+    return ClippedDQN(policy=policy, optim=AdamOptimizerFactory(lr=dq.lr), gamma=dq.gamma,
+                      target_update_freq=dq.target_every, is_double=True, huber_loss_delta=1.0)
+
+
 def train_tianshou_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, seed: int = 0, envs: int = 100,
                        single: bool = False, validator: Any = None, val_every: int = 100,
                        best_path: Any = None) -> dict[str, Any]:
-    """Tianshou's ``DQN`` (double-Q, Huber loss, target copied every 10 updates) over a ``Net`` of ``schedcp
+    """Tianshou's ``DQN`` (double-Q, Huber loss, target copied every 10 updates, gradient norm clipped at 10:
+    :func:`clipped_dqn`) over a ``Net`` of ``schedcp
     train``'s 500/250/125 layers at its settings (Adam 5e-4, gamma 0.95, batch 64, 200,000 transitions, one update per
     finished episode, epsilon 1 -> 0.02 over the first 16,000 episodes) for ``episodes`` episodes, on the batched env
     or (``single=True``) Tianshou's own path over one single env; with a
@@ -123,10 +144,8 @@ def train_tianshou_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, s
     import time
 
     import torch
-    from tianshou.algorithm import DQN
     from tianshou.algorithm.algorithm_base import policy_within_training_step
     from tianshou.algorithm.modelfree.dqn import DiscreteQLearningPolicy
-    from tianshou.algorithm.optim import AdamOptimizerFactory
     from tianshou.data import Collector, CollectStats, VectorReplayBuffer
     from tianshou.utils.net.common import Net
 
@@ -144,8 +163,7 @@ def train_tianshou_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, s
     from gymnasium import spaces
 
     policy = DiscreteQLearningPolicy(model=net, action_space=spaces.Discrete(n), eps_training=dq.eps_start)
-    algo = DQN(policy=policy, optim=AdamOptimizerFactory(lr=dq.lr), gamma=dq.gamma,
-               target_update_freq=dq.target_every, is_double=True, huber_loss_delta=1.0)
+    algo = clipped_dqn(policy, dq)
     buffer = VectorReplayBuffer(dq.memory_size, per_batch)
     collector: Collector[CollectStats] = Collector(algo, env, buffer, exploration_noise=True)
     keeper = BestNetwork(validator, val_every, best_path, n, "tianshou dqn")

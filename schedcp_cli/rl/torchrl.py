@@ -53,6 +53,17 @@ def torchrl_env(data: SchedulingData, cfg: EnvConfig, envs: int, seed: int, sing
     return env
 
 
+def hard_update_every(loss: Any, updates: int) -> Any:
+    """TorchRL's ``HardUpdate`` copying the target every ``updates`` calls of ``step()``: its counter starts at 0 and
+    copies when it equals the interval, so ``value_network_update_interval = n`` copies after n + 1 steps; n =
+    ``updates`` - 1 gives a copy after every ``updates`` steps (``schedcp train``'s every 10 updates)."""
+    from torchrl.objectives import HardUpdate
+
+    if updates < 1:
+        raise ValueError(f"target copy every {updates} updates: at least 1")
+    return HardUpdate(loss, value_network_update_interval=updates - 1)
+
+
 def train_torchrl_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, seed: int = 0, envs: int = 100,
                       single: bool = False, validator: Validator | None = None, val_every: int = 100,
                       best_path: str | Path | None = None) -> dict[str, Any]:
@@ -64,7 +75,7 @@ def train_torchrl_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, se
     from torchrl.collectors import Collector
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
     from torchrl.modules import MLP, EGreedyModule, QValueActor
-    from torchrl.objectives import DQNLoss, HardUpdate
+    from torchrl.objectives import DQNLoss
 
     from .ddqn import DDQNConfig
 
@@ -89,7 +100,7 @@ def train_torchrl_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, se
     policy = TensorDictSequential(with_mask, actor, explore)
     loss = DQNLoss(learner, loss_function="smooth_l1", delay_value=True, double_dqn=True, action_space=env.action_spec)
     loss.make_value_estimator(gamma=dq.gamma)
-    target = HardUpdate(loss, value_network_update_interval=dq.target_every)
+    target = hard_update_every(loss, dq.target_every)
     optim = torch.optim.Adam(loss.parameters(), lr=dq.lr)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(dq.memory_size), batch_size=dq.batch_size)
     collector = Collector(env, policy, frames_per_batch=per_batch * slots, total_frames=episodes * slots)
