@@ -35,6 +35,14 @@ def test_train_then_eval(tiny_pipeline):
     assert s["paired"]["methods"]["schedcp_wl"]["ap50"]["best_heuristic"][0]["verdict"] == "untested"
     assert row["lo"] <= row["delta"] <= row["hi"]  # the one run's interval, kept for reading
     assert "untested" in r.output
+    claims = json.loads((root / "synthetic-tiny" / "results" / "claims.json").read_text())
+    on_agent = [c for c in claims["claims"] if c["method"] == "schedcp_wl" and c["measured"]]
+    assert on_agent and all(c["outcome"] == "untested (1 seed)" and c["p_adjusted"] == 1.0 for c in on_agent)
+    assert claims["tally"]["holds"] == claims["tally"]["reversed"] == 0
+    r = runner.invoke(app, ["report", "--cache", str(root), "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    md = (root / "synthetic-tiny" / "report.md").read_text()
+    assert "untested (1 seed)" in md and "covers that one training run only" in md
     # channel seed 1 would need agent seed 1, which was not trained: a one-line error, no substitution
     r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--methods", "schedcp_wl,max_rate", "--seeds", "2",
                             "--cache", str(root), "--dataset", "synthetic-tiny"])
