@@ -3,7 +3,8 @@
 Every artifact is written to a temporary sibling and renamed into place (``os.replace`` is atomic on POSIX), so a killed
 process leaves either the previous artifact or none, never a half-written one. A temporary's name carries the host and
 process that writes it (``.<name>.<host>-<pid>.<random>.tmp``), so that one left behind by a killed run is recognised
-as stale (:func:`remove_stale_temporaries`) while one a live run is writing is left alone. A full disk while writing
+as stale (:func:`remove_stale_temporaries`) while one a live run is writing is left alone; a file not named so (a
+user's own ``.notes.tmp``), or anything inside ``raw/``, is never taken for one. A full disk while writing
 is a one-line :class:`~schedcp_cli.errors.CacheError` naming the artifact.
 """
 
@@ -219,7 +220,10 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
-_TMP_RE = re.compile(r"^\..+\.(?P<host>[A-Za-z0-9-]+)-(?P<pid>\d+)\.[^.]+\.(?:tmp|old)$")
+# the names atomic_path / atomic_dir give their temporaries: ".<name>.<host>-<pid>.<tempfile's 8 characters>.tmp"
+# (or ".old"); nothing else is ever taken for a temporary of the toolkit's
+_TMP_RE = re.compile(r"^\..+\.(?P<host>[A-Za-z0-9-]+)-(?P<pid>\d+)\.[a-z0-9_]{8}\.(?:tmp|old)$")
+INPUT_FOLDERS = ("raw",)  # input data below a dataset folder: the sweep for stale temporaries never enters them
 
 
 def artifact_of(path: str | os.PathLike) -> Path:
@@ -241,10 +245,13 @@ def _pid_alive(pid: int) -> bool:
 
 
 def is_stale_temporary(p: Path, now: float | None = None) -> bool:
-    """A ``.<name>.<host>-<pid>.<random>.tmp`` (or ``.old``) whose writer is gone: its process on this host no
-    longer runs, or (another host's, or written before temporaries were tagged) it is over a day old."""
+    """A ``.<name>.<host>-<pid>.<random>.tmp`` (or ``.old``), named as the toolkit names its temporaries, whose
+    writer is gone: its process on this host no longer runs, or, another host's (a shared cache, where the process
+    cannot be asked), it is over a day old. A file not named so is never one, however old."""
     m = _TMP_RE.match(p.name)
-    if m and m.group("host") == _host():
+    if not m:
+        return False
+    if m.group("host") == _host():
         pid = int(m.group("pid"))
         return pid != os.getpid() and not _pid_alive(pid)
     try:
@@ -255,20 +262,29 @@ def is_stale_temporary(p: Path, now: float | None = None) -> bool:
 
 
 def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
-    """Remove the temporaries killed runs left anywhere under ``folder`` (never a live run's); returns them."""
+    """Remove the temporaries killed runs left under ``folder``: only files and folders the toolkit named
+    (:func:`is_stale_temporary`; never a live run's, never a user's file by its age), and nothing inside the
+    dataset's input folders (``raw/``). Returns them, in a fixed (sorted) order."""
     folder = Path(folder)
     removed: list[Path] = []
     if not folder.is_dir():
         return removed
-    for pattern in (".*.tmp", ".*.old"):
-        for p in folder.rglob(pattern):
-            if is_stale_temporary(p):
-                if p.is_dir() and not p.is_symlink():
-                    shutil.rmtree(p, ignore_errors=True)
-                else:
-                    with contextlib.suppress(FileNotFoundError):
-                        p.unlink()
-                removed.append(p)
+    for root, dirs, files in os.walk(folder):
+        here = Path(root)
+        if here == folder:
+            dirs[:] = [d for d in dirs if d not in INPUT_FOLDERS]
+        dirs.sort()
+        for name in sorted(files) + list(dirs):
+            p = here / name
+            if not is_stale_temporary(p):
+                continue
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                with contextlib.suppress(FileNotFoundError):
+                    p.unlink()
+            removed.append(p)
+        dirs[:] = [d for d in dirs if not _TMP_RE.match(d)]  # a temporary folder's own contents are its own
     return removed
 
 

@@ -852,22 +852,35 @@ def test_resume_in_process_equals_uninterrupted(cache, tmp_path):
 # Small
 # --------------------------------------------------------------------------------------------------------------------
 def test_stale_temporaries_are_cleaned_live_ones_kept(cache):
+    """What a killed run left (named as the toolkit names its temporaries, its writer gone) is removed by the next
+    stage; a live run's is kept; and nothing the toolkit did not name, however old, nor anything inside ``raw/``
+    (input data) is ever touched."""
     from schedcp_cli.io import _host
 
     res = cache / DS / "results"
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
                           text=True).stdout.strip()
-    stale = res / f".eval.json.{_host()}-{dead}.abc123.tmp"
+    stale = res / f".eval.json.{_host()}-{dead}.abc123de.tmp"
     stale.write_text("half")
+    day_old = time.time() - 3 * 24 * 3600
+    users = [res / ".my-notes.tmp", cache / DS / ".draft.old", cache / DS / f".x.{_host()}-{dead}.short.tmp"]
+    for f in users:
+        f.write_text("a user's file")
+        os.utime(f, (day_old, day_old))
+    in_raw = cache / DS / "raw" / f".scene.{_host()}-{dead}.abc123de.tmp"
+    in_raw.parent.mkdir(exist_ok=True)
+    in_raw.write_text("input data")
+    os.utime(in_raw, (day_old, day_old))
     sleeper = subprocess.Popen([sys.executable, "-c", "import sys; sys.stdin.read()"], stdin=subprocess.PIPE)
     try:
-        live = res / f".eval.json.{_host()}-{sleeper.pid}.def456.tmp"
+        live = res / f".eval.json.{_host()}-{sleeper.pid}.def456gh.tmp"
         live.write_text("being written")
-        old_dir = cache / DS / f".raw.{_host()}-{dead}.xyz.old"
+        old_dir = cache / DS / f".raw.{_host()}-{dead}.xyz_1234.old"
         old_dir.mkdir()
+        (old_dir / "inside").write_text("the old copy")
         ok(cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "max_rate", "--dataset", DS))
         assert not stale.exists() and not old_dir.exists()
-        assert live.exists()
+        assert live.exists() and in_raw.exists() and all(f.exists() for f in users)
     finally:
         sleeper.kill()
         sleeper.wait()
