@@ -67,3 +67,18 @@ class Failing:
 
     def act(self, obs, info):
         return np.zeros(len(obs), int)
+
+
+class Impostor(Recorder):
+    """Takes a built-in's name: its results would be filed as Max Rate's."""
+
+    name = "max_rate"
+
+    def __init__(self, out: str = "x"):
+        super().__init__(out)
+
+
+class Injector(Impostor):
+    """A name that would write a heading and a remote image into report.md."""
+
+    name = "evil\n# heading ![](http://example.invalid/x.png)"

@@ -120,6 +120,10 @@ def test_the_reference_bounds_every_evaluated_method_on_its_proxy(tiny_pipeline,
     (["--methods", "plugin_recorder:Nameless"], ["name must be a non-empty string"]),
     (["--methods", "plugin_recorder:Recorder"], ["Recorder needs the option(s) out", "--method-option recorder.out="]),
     (["--methods", "no_such_module:X"], ["cannot import module 'no_such_module'"]),
+    # a plug-in's own name is held to what an alias is: never a built-in's, nothing a report would render
+    (["--methods", "max_rate,plugin_recorder:Impostor"], ["plugin_recorder:Impostor: the class's name 'max_rate'",
+                                                         "the name of a built-in method"]),
+    (["--methods", "plugin_recorder:Injector"], ["the class's name", "not a valid name"]),
 ])
 def test_plugin_bad_input_is_one_line(tiny_pipeline, args, needles):
     r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--cache", str(tiny_pipeline), "--dataset",
@@ -190,3 +194,12 @@ def test_observation_is_clipped_alike_everywhere():
     assert obs.dtype == np.float32 and np.abs(obs).max() == OBS_BOUND
     np.testing.assert_array_equal(g, obs[1])
     np.testing.assert_array_equal(v, obs)
+
+
+def test_a_plugin_named_like_a_builtin_runs_under_an_alias(tiny_pipeline):
+    """With an alias the plug-in reports under it, and the real Max Rate keeps its own name and results."""
+    r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--cache", str(tiny_pipeline), "--dataset",
+                            "synthetic-tiny", "--methods", "max_rate,mine=plugin_recorder:Impostor", "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    s = json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "eval.json").read_text())
+    assert {"max_rate", "mine"} <= set(s["methods"])

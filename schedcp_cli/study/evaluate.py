@@ -93,7 +93,9 @@ def resolve_methods(requested: list[str] | None, agents_dir: Path, subchannels: 
             method_label(m)  # imports the class: a bad import path fails here, before any work
         if alias is not None:
             validate_method_name(alias, "--methods")  # an alias may not shadow a built-in method
-        elif ":" not in m:
+        elif ":" in m:  # a plug-in's results go under its class's name: neither a built-in's nor unsafe in a report
+            validate_method_name(method_label(m), f"--methods {m}: the class's name")
+        else:
             validate_name(m, "--methods")
         if m in learned and m not in trained:
             k_option = "" if subchannels == 1 else f" --subchannels {subchannels}"
