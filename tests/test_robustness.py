@@ -886,6 +886,14 @@ def test_stale_temporaries_are_cleaned_live_ones_kept(cache):
         sleeper.wait()
 
 
+def test_a_cache_path_that_looks_like_markup_is_printed_as_it_is(tmp_path):
+    """Rich reads "[/]" in a printed f-string as a closing tag: a cache under a folder named so made preprocess end
+    in a MarkupError traceback after its work was done. Paths are shown as text."""
+    root = tmp_path / "C[/]x [bold]"
+    r = ok(cli(root, "preprocess", "--preset", "tiny"))
+    assert f"{root}/{DS}/frames.h5" in " ".join(r.output.split()).replace(" /", "/")
+
+
 def test_raw_is_not_private(tmp_path):
     ok(cli(tmp_path, "preprocess", "--preset", "tiny"))
     mask = os.umask(0)

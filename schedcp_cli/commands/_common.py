@@ -37,6 +37,12 @@ WaitOption = typer.Option(False, "--wait", help="If another run is writing the s
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+def shown(value: object) -> str:
+    """``value`` as text for a rich print with markup: a path or name of the user's (``C/mk[/]x``) is shown as it
+    is, never read as markup (which would fail on an unmatched tag, or restyle the line)."""
+    return escape(str(value))
+
+
 def print_error(exc: BaseException) -> None:
     console_err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True, emoji=False)
 

@@ -10,7 +10,7 @@ from rich.table import Table
 from ..config import parse_bandwidths_khz, parse_duration_ms, resolve_cache_root, validate_name
 from ..progress import RichProgress
 from ..scheduling.subchannels import subchannel_agent_name
-from ._common import CacheOption, WaitOption, console, console_err, handle_errors
+from ._common import CacheOption, WaitOption, console, console_err, handle_errors, shown
 
 RICH_COLOURS = ["white", "red", "blue", "green", "magenta", "yellow", "cyan"]
 SHADES = " ▁▂▃▄▅▆▇"
@@ -92,7 +92,7 @@ def case_study_command(
     root = resolve_cache_root(cache)
     with RichProgress(console) as progress:
         result = run_case_study(cfg, root, progress, wait=wait,
-                                on_wait=lambda m: console_err.print(m, highlight=False))
+                                on_wait=lambda m: console_err.print(m, highlight=False, markup=False))
     s = result.summary
     learned = [subchannel_agent_name(m, subchannels) for m in ("schedcp", "schedcp_wl")
                if subchannel_agent_name(m, subchannels) in s["methods"]]
@@ -101,7 +101,7 @@ def case_study_command(
         console.print(slot_grid(s, m))
     console.print(methods_table(s))
     paths = result.paths
-    console.print(f"results: [bold]{paths[0]}[/], figures: {', '.join(str(p) for p in paths[1:])}")
+    console.print(f"results: [bold]{shown(paths[0])}[/], figures: {shown(', '.join(str(p) for p in paths[1:]))}")
 
 
 def register(app: typer.Typer) -> None:

@@ -10,7 +10,7 @@ from rich.table import Table
 from ..config import resolve_cache_root
 from ..progress import RichProgress
 from ..study.demo import DemoConfig, run_demo
-from ._common import CacheOption, WaitOption, console, handle_errors
+from ._common import CacheOption, WaitOption, console, handle_errors, shown
 
 
 @handle_errors
@@ -47,7 +47,7 @@ def demo_command(
     t.add_row("[bold]total (wall clock; trainings and evaluations overlap)[/]", "", f"[bold]{wall:.1f}[/]")
     console.print(t)
     ddir = root / cfg.dataset
-    console.print(f"report: [bold]{ddir / 'report.md'}[/]  (self-contained page: {ddir / 'report.html'})")
+    console.print(f"report: [bold]{shown(ddir / 'report.md')}[/]  (self-contained page: {shown(ddir / 'report.html')})")
 
 
 def register(app: typer.Typer) -> None:

@@ -10,7 +10,7 @@ from rich.table import Table
 from ..config import DEFAULT_BANDWIDTHS, parse_bandwidths_khz, parse_duration_ms, resolve_cache_root
 from ..errors import SchedcpError
 from ..progress import RichProgress
-from ._common import CacheOption, WaitOption, console, console_err, handle_errors
+from ._common import CacheOption, WaitOption, console, console_err, handle_errors, shown
 
 
 def render_eval(summary: dict) -> None:
@@ -181,23 +181,23 @@ def eval_command(
     if len(ks) > 1:
         with RichProgress(console) as progress:
             results, summary, paths = run_subchannel_eval(cfg, ks, root, progress, wait=wait,
-                                                          on_wait=lambda m: console_err.print(m, highlight=False))
+                                                          on_wait=lambda m: console_err.print(m, highlight=False, markup=False))
         for k, res in results.items():
-            console.print(f"[bold]K = {k}[/] subchannel(s) per slot: {res.paths[0]}", highlight=False)
+            console.print(f"[bold]K = {k}[/] subchannel(s) per slot: {shown(res.paths[0])}", highlight=False)
             render_eval(res.summary)
         render_subchannel_gains(summary)
-        console.print(f"results: [bold]{paths[0]}[/], figure {paths[1]}")
+        console.print(f"results: [bold]{shown(paths[0])}[/], figure {shown(paths[1])}")
         return
     cfg.subchannels = ks[0]
     with RichProgress(console) as progress:
-        result = run_eval(cfg, root, progress, wait=wait, on_wait=lambda m: console_err.print(m, highlight=False))
+        result = run_eval(cfg, root, progress, wait=wait, on_wait=lambda m: console_err.print(m, highlight=False, markup=False))
     render_eval(result.summary)
     claims = next((p for p in result.paths if p.name == "claims.json"), None)
     if claims is not None:
         import json
 
         render_claims(json.loads(claims.read_text()))
-    console.print(f"results: [bold]{result.paths[0]}[/], figures under {root / dataset / 'figures'}  "
+    console.print(f"results: [bold]{shown(result.paths[0])}[/], figures under {shown(root / dataset / 'figures')}  "
                   f"({result.summary['elapsed_s']:.1f} s)")
 
 

@@ -11,7 +11,7 @@ from ..config import resolve_cache_root
 from ..errors import SchedcpError
 from ..progress import RichProgress
 from ..study.observations import ObservationConfig, run_observations
-from ._common import CacheOption, WaitOption, console, console_err, handle_errors
+from ._common import CacheOption, WaitOption, console, console_err, handle_errors, shown
 
 
 def render_observations(s: dict) -> None:
@@ -56,9 +56,9 @@ def observations_command(
     cfg = ObservationConfig(dataset=dataset, frames_from=frames_from, split=split, max_frames=frames, xis=xis)
     with RichProgress(console) as progress:
         result = run_observations(cfg, resolve_cache_root(cache), progress, wait=wait,
-                                  on_wait=lambda m: console_err.print(m, highlight=False))
+                                  on_wait=lambda m: console_err.print(m, highlight=False, markup=False))
     render_observations(result.summary)
-    console.print(f"results: [bold]{result.paths[0]}[/], figure: {result.paths[1]}")
+    console.print(f"results: [bold]{shown(result.paths[0])}[/], figure: {shown(result.paths[1])}")
 
 
 def register(app: typer.Typer) -> None:

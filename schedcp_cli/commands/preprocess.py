@@ -10,7 +10,7 @@ from rich.table import Table
 from ..config import PRESETS, load_toml, overlay, preprocess_preset, resolve_cache_root
 from ..data.preprocess import run_preprocess
 from ..progress import RichProgress
-from ._common import CacheOption, WaitOption, console, console_err, handle_errors
+from ._common import CacheOption, WaitOption, console, console_err, handle_errors, shown
 
 
 @handle_errors
@@ -41,9 +41,9 @@ def preprocess_command(
     root = resolve_cache_root(cache)
     with RichProgress(console) as progress:
         result = run_preprocess(cfg, root, force=force, progress=progress, wait=wait,
-                                on_wait=lambda m: console_err.print(m, highlight=False))
+                                on_wait=lambda m: console_err.print(m, highlight=False, markup=False))
     render_summary(result.summary, reused=result.reused)
-    console.print(f"frames cache: [bold]{result.frames_path}[/]"
+    console.print(f"frames cache: [bold]{shown(result.frames_path)}[/]"
                   + ("  (up to date, reused)" if result.reused else ""))
 
 

@@ -9,7 +9,7 @@ from ..config import resolve_cache_root
 from ..errors import SchedcpError
 from ..perception.config import PRECISIONS, PRETRAIN_PRESETS, pretrain_preset
 from ..perception.pretrain import PretrainResult, run_pretrain
-from ._common import CacheOption, WaitOption, console, console_err, handle_errors, is_tty
+from ._common import CacheOption, WaitOption, console, console_err, handle_errors, is_tty, shown
 
 MODE_LABELS = {"no_collab": "no collaboration", "full_collab": "full collaboration",
                "partial_30": "partial (top 30% cells)"}
@@ -31,10 +31,10 @@ def render(result: PretrainResult) -> None:
     console.print(f"training: {result.epochs_run} epoch(s) on {result.train_frames} frames, {tr}, "
                   f"{t.get('train_s', 0):.0f} s on {result.device}; features: {fe}, {t.get('features_s', 0):.0f} s; "
                   f"total {t.get('total_s', 0):.0f} s", highlight=False)
-    console.print(f"detector  {result.detector_path}")
+    console.print(f"detector  {shown(result.detector_path)}")
     if result.features_path:
-        console.print(f"features  {result.features_path}")
-    console.print(f"results   {result.results_path}")
+        console.print(f"features  {shown(result.features_path)}")
+    console.print(f"results   {shown(result.results_path)}")
 
 
 def parse_threads(value: str) -> int:

@@ -9,7 +9,7 @@ import typer
 from ..config import resolve_cache_root, validate_name
 from ..locks import artifact_lock
 from ..study.report import write_report
-from ._common import CacheOption, WaitOption, console, console_err, handle_errors
+from ._common import CacheOption, WaitOption, console, console_err, handle_errors, shown
 
 
 @handle_errors
@@ -21,9 +21,9 @@ def report_command(
     """Gather every figure and table, beside the paper's numbers, into report.md and report.html."""
     ddir = resolve_cache_root(cache) / validate_name(dataset, "--dataset")
     with artifact_lock(ddir, "report", str(ddir / "report.md"), wait=wait,
-                       on_wait=lambda m: console_err.print(m, highlight=False)):
+                       on_wait=lambda m: console_err.print(m, highlight=False, markup=False)):
         md, page = write_report(ddir)
-    console.print(f"report: [bold]{md}[/] and [bold]{page}[/] (figures embedded)")
+    console.print(f"report: [bold]{shown(md)}[/] and [bold]{shown(page)}[/] (figures embedded)")
 
 
 def register(app: typer.Typer) -> None:

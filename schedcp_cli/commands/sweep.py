@@ -12,7 +12,7 @@ from ..config import resolve_cache_root
 from ..errors import SchedcpError
 from ..scale.sweep import load_sweep_toml, require_ray, run_sweep
 from ..scale.tune import TuneConfig, load_tune_toml, run_tune, validate
-from ._common import CacheOption, WaitOption, console, console_err, handle_errors
+from ._common import CacheOption, WaitOption, console, console_err, handle_errors, shown
 
 
 def render_sweep(s: dict) -> None:
@@ -57,9 +57,9 @@ def sweep_command(
         require_ray()
     root = resolve_cache_root(cache)
     s = run_sweep(cfg, root, backend="sequential" if sequential else "ray", wait=wait,
-                  on_wait=lambda m: console_err.print(m, highlight=False))
+                  on_wait=lambda m: console_err.print(m, highlight=False, markup=False))
     render_sweep(s)
-    console.print(f"results: [bold]{root / cfg.dataset / 'results' / ('sweep_' + cfg.name + '.json')}[/] "
+    console.print(f"results: [bold]{shown(root / cfg.dataset / 'results' / ('sweep_' + cfg.name + '.json'))}[/] "
                   f"(+ .csv), figure: {root / cfg.dataset / 'figures' / ('sweep_' + cfg.name + '.png')}")
 
 
@@ -85,7 +85,7 @@ def tune_command(
             setattr(cfg, k, v)
     validate(cfg, "schedcp tune")
     require_ray()
-    s = run_tune(cfg, resolve_cache_root(cache), wait=wait, on_wait=lambda m: console_err.print(m, highlight=False))
+    s = run_tune(cfg, resolve_cache_root(cache), wait=wait, on_wait=lambda m: console_err.print(m, highlight=False, markup=False))
     t = Table(title=f"schedcp tune {cfg.name}: {len(s['trials'])} trial(s), {cfg.scheduler}", title_justify="left")
     keys = list(cfg.space)
     for k in keys + ["episodes", "val return"]:
@@ -95,7 +95,7 @@ def tune_command(
                     for k in keys], str(tr.get("episodes", "-")),
                   "failed" if "error" in tr else f"{tr['val_return']:.3f}")
     console.print(t)
-    console.print(f"best config: [bold]{s['toml']}[/]  (schedcp train --reward {cfg.reward} --config {s['toml']})")
+    console.print(f"best config: [bold]{shown(s['toml'])}[/]  (schedcp train --reward {cfg.reward} --config {shown(s['toml'])})")
 
 
 def register(app: typer.Typer) -> None:

@@ -19,7 +19,7 @@ from ..config import (
 from ..errors import SchedcpError
 from ..progress import RichProgress
 from ..scheduling.rewards import LABEL_TERMS, REWARD_KINDS, check_reward_kind
-from ._common import CacheOption, WaitOption, console, console_err, handle_errors
+from ._common import CacheOption, WaitOption, console, console_err, handle_errors, shown
 
 
 @handle_errors
@@ -123,7 +123,7 @@ def _train_seeds(cfgs: list, resumes: list[bool], root: Path, n_workers: int, wa
         for cfg, resume_seed in zip(cfgs, resumes, strict=True):
             with RichProgress(console) as progress:
                 rows.append(run_train(cfg, root, resume=resume_seed, progress=progress, wait=wait,
-                                      on_wait=lambda m: console_err.print(m, highlight=False)))
+                                      on_wait=lambda m: console_err.print(m, highlight=False, markup=False)))
     else:
         with RichProgress(console) as progress:
             task = progress.add(f"training {len(cfgs)} seeds of {cfgs[0].agent_name}, {n_workers} at a time", len(cfgs))
@@ -185,7 +185,7 @@ def _print_trained(rows: list, cfg, reward: str) -> None:
         t.add_row(str(r.seed), str(r.curve["episodes"][-1]), f"{v[-1]:.3f}", f"{max(v):.3f}",
                   f"{r.episodes_per_s:.0f}", f"{r.updates_per_s:.0f}", f"{r.elapsed_s:.1f} s")
     console.print(t)
-    console.print(f"agents: [bold]{rows[0].agent_dir.parent}[/] (curve: figures/return_curve.png)")
+    console.print(f"agents: [bold]{shown(rows[0].agent_dir.parent)}[/] (curve: figures/return_curve.png)")
 
 
 def register(app: typer.Typer) -> None:
