@@ -49,6 +49,11 @@ def main(argv: list[str] | None = None) -> None:
     """Console-script entry point."""
     args = sys.argv[1:] if argv is None else argv
     debug = "--debug" in args
+    for stream in (sys.stdout, sys.stderr):  # a terminal that cannot show a character gets a replacement, not a
+        try:  # traceback (PYTHONIOENCODING=ascii, LANG=C): "±" in a table, a path with "é"
+            stream.reconfigure(errors="backslashreplace")  # type: ignore[union-attr]
+        except (AttributeError, ValueError):  # not a text stream of its own (captured, detached)
+            pass
     try:
         app(args=args, prog_name="schedcp", standalone_mode=True)
     except SchedcpError as exc:  # raised outside a command (commands render their own through handle_errors)

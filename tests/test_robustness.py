@@ -894,6 +894,16 @@ def test_a_cache_path_that_looks_like_markup_is_printed_as_it_is(tmp_path):
     assert f"{root}/{DS}/frames.h5" in " ".join(r.output.split()).replace(" /", "/")
 
 
+def test_a_terminal_that_cannot_show_a_character_gets_a_replacement_not_a_traceback(tmp_path):
+    """PYTHONIOENCODING=ascii (or LANG=C): a cache path with "é" printed on stdout was a UnicodeEncodeError."""
+    root = tmp_path / "café"
+    ok(cli(root, "preprocess", "--preset", "tiny"))
+    r = subprocess.run([*SCHEDCP, "info", "--cache", str(root)], capture_output=True, text=True,
+                       env=dict(env(), PYTHONIOENCODING="ascii"), timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "Traceback" not in r.stderr and "caf\\xe9" in r.stdout and "frames.h5" in r.stdout
+
+
 def test_raw_is_not_private(tmp_path):
     ok(cli(tmp_path, "preprocess", "--preset", "tiny"))
     mask = os.umask(0)

@@ -11,7 +11,7 @@ from rich.table import Table
 from ..config import resolve_cache_root
 from ..data.frames import SPLITS, FramesCache
 from ..errors import CacheError, SchedcpError
-from ._common import CacheOption, console, handle_errors
+from ._common import CacheOption, console, handle_errors, shown
 
 
 def describe_cache(root: Path) -> list[dict]:
@@ -71,7 +71,7 @@ def info_command(
     if not recs:
         raise SchedcpError(f"{root}: no datasets cached yet", hint="run `schedcp preprocess` first")
     for rec in recs:
-        t = Table(title=f"{rec['dataset']}  ({rec['path']})", show_header=True, title_justify="left")
+        t = Table(title=shown(f"{rec['dataset']}  ({rec['path']})"), show_header=True, title_justify="left")
         t.add_column("artifact")
         t.add_column("details")
         if "frames" in rec:
@@ -79,12 +79,12 @@ def info_command(
             t.add_row("frames.h5", f"{fr}; agents: {', '.join(rec['agents'])}; schema v{rec['schema_version']}, "
                                    f"input {rec['input_hash']}")
         if "frames_error" in rec:
-            t.add_row("[red]frames.h5[/]", rec["frames_error"])
+            t.add_row("[red]frames.h5[/]", shown(rec["frames_error"]))
         if "synthetic_world" in rec:
             t.add_row("raw/", f"synthetic world in the V2X-Sim 2.0 layout (world {rec['synthetic_world']})")
         for a in rec["artifacts"]:
             if a["path"] != "frames.h5":
-                t.add_row(a["path"], _size(a["bytes"]))
+                t.add_row(shown(a["path"]), _size(a["bytes"]))
         console.print(t)
 
 
