@@ -288,6 +288,23 @@ def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
     return removed
 
 
+def confined_path(root: str | os.PathLike, relative: object, what: str) -> Path:
+    """``root / relative`` for a path named by a string of the user's or of a dataset's tables (a version folder, a
+    point cloud's ``filename``): refused in one line naming ``what`` when it is not a relative path that stays
+    below ``root`` (absolute, empty, or climbing out with ``..``). Lexical: links inside a dataset copy are its
+    owner's layout and are followed as they are."""
+    from pathlib import PurePosixPath
+
+    from .errors import DataError
+
+    text = relative if isinstance(relative, str) else ""
+    rel = PurePosixPath(text)
+    if not text or rel.is_absolute() or ".." in rel.parts or "\x00" in text:
+        raise DataError(f"{what} {relative!r}: not a relative path below {root}",
+                        hint="a path inside the dataset folder, without a leading / or '..'")
+    return Path(root) / rel
+
+
 def cache_relative(path: str | os.PathLike, base: str | os.PathLike) -> str:
     """``path`` as stored in the cache: relative to ``base`` (its dataset folder), so that a copied or moved cache
     stands on its own; a path outside it (an input such as a V2X-Sim copy) is stored absolute."""

@@ -1084,6 +1084,39 @@ def test_world_settings_out_of_range_are_refused_before_anything_is_written(tmp_
     assert not (root / DS / "frames.h5").exists() and not (root / DS / "raw").exists()
 
 
+@pytest.mark.parametrize("version", ["ABS", "../outside", "v/../../outside"])
+def test_a_world_version_is_a_folder_inside_raw_never_a_path_out(tmp_path, version):
+    """The version names the metadata folder below raw/: an absolute path or one climbing out wrote the world's 14
+    tables there (exit 0)."""
+    outside = tmp_path / "outside"
+    text = str(outside) if version == "ABS" else version
+    cfg = tmp_path / "w.toml"
+    cfg.write_text(f'[preprocess.world]\nversion = "{text}"\n')
+    root = tmp_path / "cache"
+    one_line_error(cli(root, "preprocess", "--preset", "tiny", "--config", str(cfg)), "version",
+                   "not a relative path below")
+    assert not outside.exists() and not (root / DS / "frames.h5").exists() and not (root / DS / "raw").exists()
+    assert not (root / "outside").exists()
+
+
+def test_a_point_cloud_filename_outside_the_dataset_is_refused(tmp_path):
+    """sample_data.filename is read below the dataroot only: an absolute path was read from anywhere."""
+    from handmade import handmade_scene
+
+    from schedcp_cli.world.v2xsim_writer import write_v2xsim
+
+    data = tmp_path / "v2xsim"
+    write_v2xsim(data, "v2.0-mini", [handmade_scene(1, "train"), handmade_scene(2, "test", seed=1)])
+    table = data / "v2.0-mini" / "sample_data.json"
+    rows = json.loads(table.read_text())
+    elsewhere = tmp_path / "elsewhere.bin"
+    elsewhere.write_bytes((data / rows[0]["filename"]).read_bytes())
+    rows[0]["filename"] = str(elsewhere)
+    table.write_text(json.dumps(rows))
+    one_line_error(cli(tmp_path / "c", "preprocess", "--dataroot", str(data)), "sample_data.json",
+                   "filename", "not a relative path below")
+
+
 def test_reversed_z_range_is_refused(tmp_path):
     cfg = tmp_path / "z.toml"
     cfg.write_text("[preprocess]\nz_range_m = [4.0, -1.0]\n")

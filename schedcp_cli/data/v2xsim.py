@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import DataError
+from ..io import confined_path
 from .transforms import (
     apply_transform,
     invert_transform,
@@ -121,7 +122,7 @@ class V2XSimDataset:
         self.version = version
         if not self.root.is_dir():
             raise DataError(f"--dataroot {self.root}: directory not found")
-        self.meta = self.root / version
+        self.meta = confined_path(self.root, version, "--version")
         if not self.meta.is_dir():
             found = sorted(p.name for p in self.root.iterdir() if p.is_dir() and (p / "scene.json").is_file())
             hint = f"versions found: {', '.join(found)}" if found else "no version folder with scene.json found"
@@ -304,7 +305,8 @@ class V2XSimDataset:
         sweeps: dict[str, AgentSweep] = {}
         for sd in self.lidar_by_sample.get(sample["token"], []):
             agent = self.calib_agent[sd["calibrated_sensor_token"]]
-            path = self.root / self._field("sample_data", sd, "filename", "str")
+            path = confined_path(self.root, self._field("sample_data", sd, "filename", "str"),
+                                 f"{self.table_path('sample_data')}: {sd.get('token', '?')} filename")
             pts = read_pcd_bin(path)
             finite = np.isfinite(pts).all(axis=1)
             if not finite.all():

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..io import confined_path
 from .records import SceneRecord
 
 TABLES = (
@@ -46,7 +47,7 @@ class V2XSimWriter:
     def __init__(self, dataroot: str | Path, version: str, map_name: str = "synthetic-intersection"):
         self.root = Path(dataroot)
         self.version = version
-        self.meta = self.root / version
+        self.meta = confined_path(self.root, version, "[preprocess.world] version")
         self.meta.mkdir(parents=True, exist_ok=True)
         self.tables: dict[str, list[dict]] = {name: [] for name in TABLES}
         self.split: dict[str, list[str]] = {"train": [], "val": [], "test": []}
