@@ -101,6 +101,7 @@ def test_eval_on_validation_frames_leaves_the_test_results_alone(tiny_pipeline):
     (["--methods", "fastest"], ["unknown method 'fastest'"]),
     (["--methods", "schedcp_wl"], ["schedcp train --reward label"]),
     (["--interval", "12ms"], ["not a positive multiple of the 5 ms slot"]),
+    (["--interval", "0.0000000001ms"], ["not a positive multiple of the 5 ms slot"]),  # 0 slots, not 1
 ])
 def test_eval_bad_input(tiny_pipeline, args, needles):
     r = runner.invoke(app, ["eval", *args, "--cache", str(tiny_pipeline), "--dataset", "synthetic-tiny"])

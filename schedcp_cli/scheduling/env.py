@@ -790,5 +790,6 @@ def validate_interval(channel: ChannelConfig, interval_ms: float) -> None:
     if interval_ms > MAX_INTERVAL_MS:
         raise SchedcpError(f"--interval {interval_ms:g}ms: at most {MAX_INTERVAL_MS:g} ms "
                            f"({MAX_INTERVAL_MS / slot:g} slots of {slot:g} ms)")
-    if interval_ms <= 0 or abs(interval_ms / slot - round(interval_ms / slot)) > 1e-9:
+    slots = interval_ms / slot
+    if interval_ms <= 0 or round(slots) < 1 or abs(slots - round(slots)) > 1e-9:  # 1e-10 ms is 0 slots, not 1
         raise SchedcpError(f"--interval {interval_ms:g}ms is not a positive multiple of the {slot:g} ms slot")
