@@ -77,3 +77,19 @@ def test_bench_train_times_a_config_files_training_with_both_updates_and_validat
     r = runner.invoke(app, ["bench", "train", "--config", str(cfg), "--validation", "lazy", "--cache",
                             str(tiny_pipeline), "--dataset", "synthetic-tiny"])
     one_line_error(r, "--validation lazy")
+
+
+@pytest.mark.parametrize("args,needles", [
+    (["train", "--episodes", "0"], ["--episodes 0: must be at least 1"]),
+    (["train", "--episodes", "-5"], ["--episodes -5: must be at least 1"]),
+    (["train", "--threads", "100000"], ["--threads 100000", "this machine's cores"]),
+    (["env", "--batch", "1000000000"], ["--batch 1000000000", "at most 100,000 episodes"]),
+    (["sweep", "--trials", "100000000"], ["--trials 100000000: from 1 to 64"]),
+    (["sweep", "--episodes", "0"], ["--episodes 0: must be at least 1"]),
+    (["rl", "--envs", "0"], ["--envs must be at least 1"]),
+])
+def test_bench_counts_are_checked_before_any_work(tiny_pipeline, args, needles):
+    """Counts that ran and wrote negative rates (--episodes -5), segfaulted (--threads 100000), ran out of memory
+    (--batch 1e9) or never printed (--trials 1e8): one line, exit 2."""
+    r = runner.invoke(app, ["bench", *args, "--cache", str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+    one_line_error(r, *needles)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import typer
@@ -21,6 +22,8 @@ bench_app = typer.Typer(help="Benchmarks measured side by side in one run (media
 
 
 # the options every benchmark (or every training benchmark) takes, declared once
+MAX_BENCH_TRIALS = 64  # trainings one bench sweep times
+MAX_BENCH_BATCH = 100_000  # episodes one bench steps at once: far past any useful batch, checked before allocating
 DatasetOption = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache.")
 JsonOption = typer.Option(False, "--json/--no-json", help="Print one JSON object on the last line.")
 RewardOption = typer.Option("label-free", "--reward", help="label-free or label.")
@@ -63,6 +66,8 @@ def bench_env_command(
     root = _start(dataset, cache)
     if repeats < 1 or frames < 1 or steps < 1 or batch < 1:
         raise SchedcpError("--repeats, --frames, --steps and --batch must be at least 1")
+    if batch > MAX_BENCH_BATCH or frames > MAX_BENCH_BATCH:  # checked before anything is allocated for them
+        raise SchedcpError(f"--batch {batch} / --frames {frames}: at most {MAX_BENCH_BATCH:,} episodes at once")
     res = bench_env(root, dataset, frames=frames, steps=steps, repeats=repeats, batch=batch, subchannels=tuple(ks))
     t = Table(title="schedcp bench env (median of repeats)")
     t.add_column("mode")
@@ -111,8 +116,12 @@ def bench_train_command(
         counts = [int(x) for x in threads.split(",") if x.strip()]
     except ValueError:
         raise SchedcpError(f"--threads {threads}: expected comma-separated integers, e.g. 1,0") from None
-    if not counts or any(c < 0 for c in counts):
-        raise SchedcpError(f"--threads {threads}: expected integers >= 0")
+    cores = os.cpu_count() or 1
+    if not counts or any(c < 0 or c > cores for c in counts):
+        raise SchedcpError(f"--threads {threads}: expected integers from 0 (torch's default) to {cores} (this "
+                           "machine's cores)")
+    if episodes < 1:
+        raise SchedcpError(f"--episodes {episodes}: must be at least 1")
     updates = [u.strip() for u in update.split(",") if u.strip()]
     if not updates or any(u not in ("fused", "autograd") for u in updates):
         raise SchedcpError(f"--update {update}: expected a comma-separated list of fused, autograd")
@@ -155,8 +164,10 @@ def bench_sweep_command(
     root = _start(dataset, cache)
     from ..scale.bench import bench_sweep
 
-    if trials < 1:
-        raise SchedcpError("--trials must be at least 1")
+    if trials < 1 or trials > MAX_BENCH_TRIALS:
+        raise SchedcpError(f"--trials {trials}: from 1 to {MAX_BENCH_TRIALS}")
+    if episodes < 1:
+        raise SchedcpError(f"--episodes {episodes}: must be at least 1")
     res = bench_sweep(root, dataset, trials=trials, episodes=episodes, reward=reward)
     t = Table(title=f"schedcp bench sweep: {trials} trainings of {episodes} episodes")
     t.add_column("figure")
@@ -186,6 +197,8 @@ def bench_rl_command(
 
     root = _start(dataset, cache)
     chosen = _choices("--libraries", libraries, RL_LIBRARIES)
+    if episodes < 1 or repeats < 1 or envs < 1 or envs > MAX_BENCH_BATCH:
+        raise SchedcpError(f"--episodes, --repeats and --envs must be at least 1 (--envs at most {MAX_BENCH_BATCH:,})")
     total = (2 * len(chosen) + 1) * repeats
     done = []
 
