@@ -82,3 +82,17 @@ class Injector(Impostor):
     """A name that would write a heading and a remote image into report.md."""
 
     name = "evil\n# heading ![](http://example.invalid/x.png)"
+
+
+class Exiter:
+    """Ends its process when it first acts, as a crashing extension or an out-of-memory kill would."""
+
+    name = "exiter"
+
+    def reset(self, env):
+        pass
+
+    def act(self, obs, info):
+        import os
+
+        os._exit(3)

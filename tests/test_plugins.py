@@ -203,3 +203,14 @@ def test_a_plugin_named_like_a_builtin_runs_under_an_alias(tiny_pipeline):
     assert r.exit_code == 0, r.output
     s = json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "eval.json").read_text())
     assert {"max_rate", "mine"} <= set(s["methods"])
+
+
+def test_a_worker_that_dies_is_one_line_naming_it(tiny_pipeline):
+    """A plug-in that ends its process under --workers 2 was a BrokenProcessPool traceback; nothing is written."""
+    results = tiny_pipeline / "synthetic-tiny" / "results"
+    before = sorted(p.name for p in results.iterdir()) if results.is_dir() else []
+    r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--seeds", "2", "--workers", "2", "--cache",
+                            str(tiny_pipeline), "--dataset", "synthetic-tiny", "--methods", "plugin_recorder:Exiter"])
+    one_line_error(r, "eval worker", "ended abruptly", "--workers 1")
+    after = sorted(p.name for p in results.iterdir()) if results.is_dir() else []
+    assert after == before

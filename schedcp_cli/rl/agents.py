@@ -35,7 +35,7 @@ from ..errors import CacheError, SchedcpError
 from ..io import atomic_path, sha256_json, write_json
 from ..paths import AGENT_CHECKPOINT, AGENT_CONFIG, AGENT_CURVE, AGENT_RESUME, DatasetDir
 from ..progress import NullProgress
-from ..scale.workers import exit_with_parent
+from ..scale.workers import exit_with_parent, worker_result
 from ..scheduling.env import SchedulingEnv, reads_teacher_tables, state_options_of
 from ..scheduling.policies import masked_argmax
 from ..scheduling.subchannels import num_assignments, stored_subchannels
@@ -106,7 +106,7 @@ def run_train_seeds(cfgs: list[TrainStageConfig], cache_root: str | Path, resume
                                 initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
         futures = [pool.submit(_train_in_worker, c, str(cache_root), r, wait) for c, r in zip(cfgs, resume, strict=True)]
         for fut in futures:
-            res = fut.result()
+            res = worker_result(fut, "train")
             results.append(res)
             if on_done is not None:
                 on_done(res)

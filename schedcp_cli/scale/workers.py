@@ -24,3 +24,19 @@ def _watch(parent_pid: int) -> None:
 def exit_with_parent(parent_pid: int) -> None:
     """Pool initializer: end this worker within half a second of its parent's death, however the parent died."""
     threading.Thread(target=_watch, args=(parent_pid,), daemon=True, name="exit-with-parent").start()
+
+
+def worker_result(future, what: str):
+    """``future.result()``, with a worker that died (killed, out of memory, a plug-in that called ``os._exit``) as a
+    one-line error naming ``what`` instead of the pool's BrokenProcessPool traceback; the stage has written nothing
+    of that part."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    from ..errors import SchedcpError
+
+    try:
+        return future.result()
+    except BrokenProcessPool:
+        raise SchedcpError(f"{what}: a worker process ended abruptly (killed, out of memory, or a plug-in that ended "
+                           "the process) before returning its part; nothing of it was written",
+                           hint="rerun with --workers 1 to see the failure in this process") from None

@@ -25,7 +25,7 @@ from ..io import write_json
 from ..paths import AGENT_CHECKPOINT, DatasetDir
 from ..perception.config import pretrain_preset
 from ..progress import NullProgress
-from ..scale.workers import exit_with_parent
+from ..scale.workers import exit_with_parent, worker_result
 from ..scheduling.rewards import REWARD_KINDS
 from .observations import ObservationConfig, run_observations
 from .report import write_report
@@ -148,7 +148,7 @@ def _run_jobs(jobs: list[tuple[str, Callable, tuple]], workers: int, progress, l
         futures = {pool.submit(fn, *args): name for name, fn, args in jobs}
         try:
             for fut in cf.as_completed(futures):
-                out[futures[fut]] = fut.result()
+                out[futures[fut]] = worker_result(fut, f"demo, {futures[fut]}")
                 progress.advance(task, 1, job=futures[fut])
         except BaseException:
             for f in futures:

@@ -21,7 +21,7 @@ from ..errors import SchedcpError
 from ..paths import DatasetDir
 from ..perception.ap import ap_from_frame_matches
 from ..progress import NullProgress
-from ..scale.workers import exit_with_parent
+from ..scale.workers import exit_with_parent, worker_result
 from ..scheduling.channel import ChannelConfig, validate_bandwidth
 from ..scheduling.env import EnvConfig, SchedulingEnv, validate_interval
 from ..scheduling.oracle import OracleConfig, oracle_rollout, validate_oracle
@@ -488,8 +488,8 @@ def evaluate_seed_groups(cfg: EvalConfig, root: Path, methods: list[str], worker
     with cf.ProcessPoolExecutor(max_workers=len(groups), mp_context=mp.get_context("spawn"),
                                 initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
         futures = [pool.submit(evaluate_seeds, cfg, str(root), methods, g) for g in groups]
-        for fut in futures:  # in order
-            part = fut.result()
+        for i, fut in enumerate(futures):  # in order
+            part = worker_result(fut, f"eval worker {i + 1} of {len(groups)}")
             progress.advance(task, len(part.cells) * len(methods))
             parts.append(part)
     return parts
