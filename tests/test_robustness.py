@@ -1260,6 +1260,27 @@ def test_the_report_never_shows_the_ap_of_a_detector_that_is_gone(cache):
     assert "| reception | AP@0.5 | AP@0.7 |" not in md
 
 
+def test_resume_is_one_rule_for_the_first_seed_and_the_others(cache, tmp_path):
+    """Only seed 1 has a checkpoint: `--seeds 2 --resume` starts seed 0 from the start (it refused before, while a
+    later seed with nothing was started), and resumes seed 1; a seed holding another config's checkpoint is refused,
+    never overwritten; with nothing anywhere, --resume refuses in one line."""
+    cfgf = tmp_path / "train.toml"
+    cfgf.write_text(TRAIN_TOML)
+    common = ["train", "--episodes", "60", "--config", str(cfgf), "--dataset", DS]
+    ok(cli(cache, *common, "--name", "rule", "--seed", "1"))
+    r = ok(cli(cache, *common, "--name", "rule", "--seeds", "2", "--resume"))
+    assert "seed 0: nothing to resume, trained from the start" in r.output
+    assert "seed 1: nothing to resume" not in r.output
+    agents = cache / DS / "agents" / "rule"
+    assert (agents / "seed_0" / "checkpoint.pt").is_file()
+    one_line_error(cli(cache, *common, "--name", "nothing", "--seeds", "2", "--resume"), "no checkpoint to resume")
+    ok(cli(cache, *common, "--name", "other", "--seed", "1", "--bandwidth", "400kHz"))
+    ok(cli(cache, *common, "--name", "other", "--seed", "0"))
+    before = (agents.parent / "other" / "seed_1" / "checkpoint.pt").read_bytes()
+    one_line_error(cli(cache, *common, "--name", "other", "--seeds", "2", "--resume"), "another config")
+    assert (agents.parent / "other" / "seed_1" / "checkpoint.pt").read_bytes() == before
+
+
 def test_seeds_resume_in_one_command_after_a_run_that_stopped_between_them(cache, tmp_path):
     """`train --seeds 3` stopped after seed 0: `train --seeds 3 --resume` finishes seed 0's state as it is and trains
     the seeds it never reached from the start, each equal to a run of that seed alone."""

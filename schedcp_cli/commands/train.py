@@ -98,20 +98,26 @@ def train_command(
 
 
 def _seed_runs(base, seed: int, seeds: int, resume: bool, root: Path) -> tuple[list, list[bool]]:
-    """The run of each seed (``base`` with seed, seed + 1, ...) and whether it resumes: with ``--seeds K --resume``
-    each seed resumes where it stopped; a seed the interrupted run never reached starts afresh."""
-    from ..rl.agents import agent_status
+    """The run of each seed (``base`` with seed, seed + 1, ...) and whether it resumes. One rule for one seed and
+    for many: ``--resume`` continues every seed that has a checkpoint (refused by the training itself where that
+    checkpoint is of another config, so nothing is overwritten) and starts a seed with nothing under its folder from
+    the start, saying so; where no seed has anything to resume, the first resumes and its one-line error says why."""
+    from ..rl.agents import AGENT_CHECKPOINT, agent_dir
 
-    cfgs, resumes = [], []
+    cfgs = []
     for k in range(seeds):
         cfg = copy.deepcopy(base)
         cfg.env.seed = seed + k
-        resume_seed = resume and (k == 0 or agent_status(cfg, root) != "missing")
-        if resume and not resume_seed:
-            console.print(f"seed {seed + k}: nothing to resume, trained from the start", highlight=False)
         cfgs.append(cfg)
-        resumes.append(resume_seed)
-    return cfgs, resumes
+    if not resume:
+        return cfgs, [False] * seeds
+    there = [(agent_dir(root, c.dataset, c.agent_name, c.seed) / AGENT_CHECKPOINT).is_file() for c in cfgs]
+    if not any(there):
+        return cfgs, [True] + [False] * (seeds - 1)  # the first run's refusal names what is missing
+    for k, found in enumerate(there):
+        if not found:
+            console.print(f"seed {seed + k}: nothing to resume, trained from the start", highlight=False)
+    return cfgs, there
 
 
 def _train_seeds(cfgs: list, resumes: list[bool], root: Path, n_workers: int, wait: bool) -> list:
