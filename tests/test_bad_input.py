@@ -119,3 +119,15 @@ def test_debug_shows_traceback(tmp_path):
 def test_bad_preset(tmp_path):
     r = run(["--preset", "huge"], tmp_path / "c")
     assert_one_line_error(r, "unknown preset 'huge'")
+
+
+@pytest.mark.parametrize("table", ["sample", "scene", "ego_pose"])
+def test_duplicate_tokens_are_refused_naming_the_table_and_records(dataroot, tmp_path, table):
+    """A second record with a token already used replaced the first silently (a sample: a frame dropped)."""
+    path = dataroot / "v2.0-mini" / f"{table}.json"
+    rows = json.loads(path.read_text())
+    rows[1]["token"] = rows[0]["token"]
+    path.write_text(json.dumps(rows))
+    r = run(["--dataroot", str(dataroot)], tmp_path / "c")
+    assert_one_line_error(r, f"{table}.json", "records 0 and 1 share the token")
+    assert not (tmp_path / "c" / "v2xsim" / "frames.h5").exists()

@@ -164,6 +164,9 @@ class V2XSimDataset:
             if not isinstance(rec["token"], str):
                 raise DataError(f"{path}: record {i} has a 'token' of type {type(rec['token']).__name__}, "
                                 "expected a string")
+            if rec["token"] in out:  # a second record of one token would silently replace the first (a frame lost)
+                raise DataError(f"{path}: records {list(out).index(rec['token'])} and {i} share the token "
+                                f"{rec['token'][:40]!r}", hint="every record of a table needs its own token")
             out[rec["token"]] = rec
         return out
 
