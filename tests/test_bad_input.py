@@ -131,3 +131,15 @@ def test_duplicate_tokens_are_refused_naming_the_table_and_records(dataroot, tmp
     r = run(["--dataroot", str(dataroot)], tmp_path / "c")
     assert_one_line_error(r, f"{table}.json", "records 0 and 1 share the token")
     assert not (tmp_path / "c" / "v2xsim" / "frames.h5").exists()
+
+
+@pytest.mark.parametrize("size", [[0.0, 1.8, 1.5], [4.5, -1.8, 1.5]])
+def test_a_box_without_extent_is_refused(dataroot, tmp_path, size):
+    """Zero or negative box sizes were stored, and pretraining then trained with no positive anchors."""
+    path = dataroot / "v2.0-mini" / "sample_annotation.json"
+    rows = json.loads(path.read_text())
+    rows[0]["size"] = size
+    path.write_text(json.dumps(rows))
+    r = run(["--dataroot", str(dataroot)], tmp_path / "c")
+    assert_one_line_error(r, "sample_annotation.json", rows[0]["token"], "every side must be > 0 m")
+    assert not (tmp_path / "c" / "v2xsim" / "frames.h5").exists()

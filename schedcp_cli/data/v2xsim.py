@@ -332,6 +332,9 @@ class V2XSimDataset:
                 continue
             t = self._field("sample_annotation", ann, "translation", "vec3")
             s = self._field("sample_annotation", ann, "size", "vec3")
+            if min(s) <= 0:  # a box of no extent matches no anchor: pretraining would see no positive
+                raise DataError(f"{self.table_path('sample_annotation')}: record {ann.get('token', '?')} has size "
+                                f"{[float(x) for x in s]}: every side must be > 0 m")
             rot = self._field("sample_annotation", ann, "rotation", "vec4")
             if not np.linalg.norm(np.asarray(rot, np.float64)) > 0:
                 raise DataError(f"{self.table_path('sample_annotation')}: record {ann.get('token', '?')} "
