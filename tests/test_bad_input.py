@@ -143,3 +143,15 @@ def test_a_box_without_extent_is_refused(dataroot, tmp_path, size):
     r = run(["--dataroot", str(dataroot)], tmp_path / "c")
     assert_one_line_error(r, "sample_annotation.json", rows[0]["token"], "every side must be > 0 m")
     assert not (tmp_path / "c" / "v2xsim" / "frames.h5").exists()
+
+
+def test_an_intensity_beyond_what_frames_h5_holds_is_refused(dataroot, tmp_path):
+    """frames.h5 holds points as float16: an intensity of 1e6 became inf (and pretraining then advised a lower
+    learning rate)."""
+    f = dataroot / "sweeps/LIDAR_TOP_id_1/scene_1_000000.pcd.bin"
+    pts = np.fromfile(f, np.float32).reshape(-1, 5)
+    pts[2, 3] = 1e6
+    pts.tofile(f)
+    r = run(["--dataroot", str(dataroot)], tmp_path / "c")
+    assert_one_line_error(r, "scene_1_000000.pcd.bin", "point 2 has intensity 1e+06", "float16")
+    assert not (tmp_path / "c" / "v2xsim" / "frames.h5").exists()

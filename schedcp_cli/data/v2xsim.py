@@ -34,6 +34,8 @@ from .transforms import (
     wrap_angle,
 )
 
+FLOAT16_MAX = float(np.finfo(np.float16).max)  # 65504: the largest value frames.h5's points hold
+
 REQUIRED_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor",
                    "sample_annotation", "instance", "category")
 OPTIONAL_TABLES = ("attribute", "log", "map", "visibility")
@@ -315,6 +317,11 @@ class V2XSimDataset:
             if not finite.all():
                 warnings.nonfinite_points += int((~finite).sum())
                 pts = pts[finite]
+            loud = np.flatnonzero(np.abs(pts[:, 3]) > FLOAT16_MAX)
+            if len(loud):  # frames.h5 stores points as float16: such an intensity would become inf
+                raise DataError(f"{path}: point {int(loud[0])} has intensity {float(pts[loud[0], 3]):g}, beyond "
+                                f"{FLOAT16_MAX:g}, the largest frames.h5 stores (float16)",
+                                hint="rescale the intensities (V2X-Sim's lie in 0-255)")
             if len(pts) == 0:
                 warnings.empty_point_clouds += 1
             ep = self.ego_pose_by_token.get(sd["ego_pose_token"])
