@@ -155,3 +155,24 @@ def test_an_intensity_beyond_what_frames_h5_holds_is_refused(dataroot, tmp_path)
     r = run(["--dataroot", str(dataroot)], tmp_path / "c")
     assert_one_line_error(r, "scene_1_000000.pcd.bin", "point 2 has intensity 1e+06", "float16")
     assert not (tmp_path / "c" / "v2xsim" / "frames.h5").exists()
+
+
+@pytest.mark.parametrize("second", ["scene_1 ", "scene_01"])
+def test_two_scenes_of_one_number_are_refused(dataroot, tmp_path, second):
+    """'scene_1' and 'scene_1 ' (or 'scene_01') shared a number: their frames became one scene, the unit the
+    evaluation's intervals resample."""
+    path = dataroot / "v2.0-mini" / "scene.json"
+    rows = json.loads(path.read_text())
+    rows[0]["name"], rows[1]["name"] = "scene_1", second
+    path.write_text(json.dumps(rows))
+    r = run(["--dataroot", str(dataroot)], tmp_path / "c")
+    assert_one_line_error(r, "scene.json", "share the scene number 1")
+
+
+def test_a_scene_number_too_long_to_store_is_refused(dataroot, tmp_path):
+    path = dataroot / "v2.0-mini" / "scene.json"
+    rows = json.loads(path.read_text())
+    rows[0]["name"] = "scene_" + "9" * 30
+    path.write_text(json.dumps(rows))
+    r = run(["--dataroot", str(dataroot)], tmp_path / "c")
+    assert_one_line_error(r, "more than 9 digits")

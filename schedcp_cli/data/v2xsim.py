@@ -60,6 +60,8 @@ def scene_number(name: str) -> int:
     m = re.search(r"(\d+)\s*$", name)
     if not m:
         raise DataError(f"scene name '{name}' carries no scene number")
+    if len(m.group(1).lstrip("0")) > 9:  # frames.h5 stores scene numbers as int32
+        raise DataError(f"scene name '{name[:60]}': the scene number has more than 9 digits")
     return int(m.group(1))
 
 
@@ -266,7 +268,17 @@ class V2XSimDataset:
         return [ego] + (vehicles + rsu)[:max_collaborators]
 
     def scenes_in_order(self) -> list[dict[str, Any]]:
-        return sorted(self.tables["scene"], key=lambda s: scene_number(self._field("scene", s, "name")))
+        """The scenes by number; two scenes of one number ("scene_1" and "scene_1 ", "scene_01") are refused: their
+        frames would form one scene, the unit the evaluation's intervals resample."""
+        by_number: dict[int, str] = {}
+        for rec in self.tables["scene"]:
+            name = self._field("scene", rec, "name", "str")
+            n = scene_number(name)
+            if n in by_number:
+                raise DataError(f"{self.table_path('scene')}: scenes {by_number[n]!r} and {name!r} share the "
+                                f"scene number {n}", hint="every scene needs its own number")
+            by_number[n] = name
+        return sorted(self.tables["scene"], key=lambda s: scene_number(s["name"]))
 
     def num_keyframes(self) -> int:
         return sum(len(self._scene_samples(s)) for s in self.tables["scene"])
