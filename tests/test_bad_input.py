@@ -176,3 +176,20 @@ def test_a_scene_number_too_long_to_store_is_refused(dataroot, tmp_path):
     path.write_text(json.dumps(rows))
     r = run(["--dataroot", str(dataroot)], tmp_path / "c")
     assert_one_line_error(r, "more than 9 digits")
+
+
+def test_a_next_link_into_another_scene_is_refused(dataroot, tmp_path):
+    """Scene 1's last sample linking on into scene 2's chain read scene 2's frames twice (once as scene 1's)."""
+    meta = dataroot / "v2.0-mini"
+    scenes = json.loads((meta / "scene.json").read_text())
+    samples = json.loads((meta / "sample.json").read_text())
+    last_of_1 = next(s for s in samples if s["token"] == scenes[0]["last_sample_token"])
+    last_of_1["next"] = scenes[1]["first_sample_token"]
+    (meta / "sample.json").write_text(json.dumps(samples))
+    r = run(["--dataroot", str(dataroot)], tmp_path / "c")
+    assert_one_line_error(r, "sample.json", scenes[1]["first_sample_token"], "reached from scene scene_1")
+    for s in samples:  # without scene tokens to tell: the second chain to reach a sample is refused
+        s.pop("scene_token")
+    (meta / "sample.json").write_text(json.dumps(samples))
+    r = run(["--dataroot", str(dataroot)], tmp_path / "c2")
+    assert_one_line_error(r, "sample.json", "is in the chains of scenes scene_1 and scene_2")

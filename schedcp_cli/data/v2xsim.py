@@ -292,6 +292,10 @@ class V2XSimDataset:
             rec = self.sample_by_token.get(tok)
             if rec is None:
                 raise DataError(f"{self.table_path('scene')}: scene {scene.get('name')} links to unknown sample {tok}")
+            owner = rec.get("scene_token")
+            if owner is not None and owner != scene.get("token"):  # a 'next' link into another scene's chain
+                raise DataError(f"{self.table_path('sample')}: sample {tok} is reached from scene "
+                                f"{scene.get('name')}'s chain but belongs to scene token {str(owner)[:40]}")
             samples.append(rec)
             tok = rec.get("next", "")
         return samples
@@ -306,9 +310,14 @@ class V2XSimDataset:
     def keyframes(self, warnings: ReadWarnings | None = None) -> Iterator[Keyframe]:
         """Every keyframe of every scene, scenes by number, keyframes in time order."""
         warnings = warnings if warnings is not None else ReadWarnings()
+        claimed: dict[str, str] = {}  # sample token -> the scene whose chain reached it: no frame read twice
         for scene in self.scenes_in_order():
             name = scene["name"]
             for i, sample in enumerate(self._scene_samples(scene)):
+                if sample["token"] in claimed:
+                    raise DataError(f"{self.table_path('sample')}: sample {sample['token']} is in the chains of "
+                                    f"scenes {claimed[sample['token']]} and {name}")
+                claimed[sample["token"]] = name
                 try:
                     kf = self._keyframe(name, i, sample, warnings)
                 except DataError:
