@@ -152,3 +152,31 @@ def test_seeds_in_worker_processes_write_the_same_agents(tiny_pipeline):
     shutil.rmtree(base, ignore_errors=True)
     assert runs[0] == runs[1]
     assert runs[0][(0, "checkpoint.pt")] != runs[0][(1, "checkpoint.pt")]  # two seeds, two agents
+
+
+def test_an_agent_that_stopped_early_is_evaluated_and_said_so(tiny_pipeline):
+    """A training killed at episode 300 of 3,000 left a checkpoint that eval used as if finished, silently. Its
+    checkpoint says how far it got (here: the stored plan raised to 3,000, as a killed run's would read): eval
+    warns, eval.json lists it, and the report says so."""
+    import torch
+
+    root = tiny_pipeline
+    r = runner.invoke(app, ["train", "--reward", "label", "--episodes", "300", "--cache", str(root),
+                            "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    ckpt = root / "synthetic-tiny" / "agents" / "schedcp_wl" / "seed_0" / "checkpoint.pt"
+    payload = torch.load(ckpt, weights_only=True)
+    payload["config"]["train"]["episodes"] = 3000
+    torch.save(payload, ckpt)
+    r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--methods", "schedcp_wl,max_rate",
+                            "--cache", str(root), "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    text = " ".join(r.output.split())
+    assert "agent schedcp_wl seed 0 stopped at episode 300 of 3,000" in text
+    s = json.loads((root / "synthetic-tiny" / "results" / "eval.json").read_text())
+    assert s["unfinished_agents"] == [{"method": "schedcp_wl", "seed": 0, "episodes": 300,
+                                       "planned_episodes": 3000}]
+    r = runner.invoke(app, ["report", "--cache", str(root), "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    assert "**Unfinished training:** SchedCP-wl seed 0 stopped at episode 300 of 3,000" in \
+        (root / "synthetic-tiny" / "report.md").read_text()

@@ -18,6 +18,11 @@ def render_eval(summary: dict) -> None:
     from ..study.evaluate_names import REFERENCES
     bws = summary["bandwidths_khz"]
     k = summary["seeds"]
+    for u in summary.get("unfinished_agents", []):
+        console_err.print(f"warning: agent {u['method']} seed {u['seed']} stopped at episode {u['episodes']:,} of "
+                          f"{u['planned_episodes']:,} (a run killed or interrupted, not resumed): evaluated as it is; "
+                          f"`schedcp train --name {u['method']} --resume` finishes it", style="yellow",
+                          highlight=False, markup=False)
     for metric, title, fmt in (("ap50", "AP@0.5", "{:.3f}"), ("ap70", "AP@0.7", "{:.3f}"),
                                ("rate_mbps", "average rate (Mbps)", "{:.2f}")):
         t = Table(title=f"{title}: {summary['frames']} {summary.get('split', 'test')} frames, {k} seed(s)"

@@ -390,6 +390,7 @@ class DDQNPolicy:
         self.name = name
         self.subchannels = int(subchannels)  # the K it was trained at: its actions are that K's assignments
         self.state_options = state_options_of(state_options)  # the state it was trained on (env.STATE_OPTIONS)
+        self.training_episodes = (0, 0)  # (trained, planned): set from its checkpoint by load_agent_policy
 
     def reset(self, env: Any) -> None:
         if getattr(env, "subchannels", 1) != self.subchannels:
@@ -463,7 +464,18 @@ def load_agent_policy(name_dir: Path, seed: int = 0, num_collaborators: int | No
         raise CacheError(f"{d / 'checkpoint.pt'}: its network reads {payload['obs_dim']} observations, but its config "
                          f"({on}) gives {want}",
                          hint="the checkpoint does not match its config: delete it and rerun `schedcp train`")
-    return DDQNPolicy(agent, name_dir.name, subchannels=k, **options)
+    policy = DDQNPolicy(agent, name_dir.name, subchannels=k, **options)
+    policy.training_episodes = training_episodes(payload)
+    return policy
+
+
+def training_episodes(payload: dict[str, Any]) -> tuple[int, int]:
+    """(episodes trained, episodes the run was configured for) of an agent checkpoint: fewer trained means a run
+    that stopped early (killed, interrupted) and was not resumed."""
+    try:
+        return int(payload["state"]["episode"]), int(payload["config"]["train"]["episodes"])
+    except (KeyError, TypeError, ValueError):
+        return 0, 0
 
 
 def collaborators_of(num_actions: int, subchannels: int) -> int | None:

@@ -405,11 +405,16 @@ def _evaluate_resolved(cfg: EvalConfig, d: DatasetDir, methods: list[str], progr
     agents_dir = d.agents
     check_method_options(methods, cfg.method_options)  # distinct names, options only for methods that take them
     names = {m: m if m in REFERENCES else method_label(m) for m in methods}  # results go by each method's name
+    unfinished = []  # agent seeds whose training stopped before its planned episodes (evaluated, and said so)
     for m in methods:  # a missing agent seed, or one trained at another K, is reported before any work starts
         if names_agent(m, agents_dir):
             for si in range(cfg.seeds):
                 pol = _make_policy(m, agents_dir, cfg.first_seed + si, features.num_collaborators, cfg.agent_weights,
                                    fpath.name)
+                done, planned = getattr(pol, "training_episodes", (0, 0))
+                if done < planned:
+                    unfinished.append({"method": names[m], "seed": cfg.first_seed + si, "episodes": done,
+                                       "planned_episodes": planned})
                 if pol.subchannels != cfg.subchannels:
                     raise SchedcpError(f"--methods {m}: trained with {pol.subchannels} subchannel(s) per slot, "
                                        f"evaluated with {cfg.subchannels}",
@@ -448,6 +453,8 @@ def _evaluate_resolved(cfg: EvalConfig, d: DatasetDir, methods: list[str], progr
     summary = eval_summary(cfg, methods, per_seed, paired, scene_intervals, n_frames,
                            int(len(np.unique(scene_of_frame))), fpath.name)
     summary["cells_per_collaborator"] = int(features.h5["features/tau0"].shape[-1] ** 2)
+    if unfinished:
+        summary["unfinished_agents"] = unfinished
     if ORACLE in methods:
         summary["oracle"] = {**to_plain(cfg.oracle), "exact": oracle_exact,
                              "description": "the label-aware reference: a schedule search on a label-aware proxy of AP, "

@@ -342,6 +342,12 @@ def _eval_section(r: Report, ev: dict, fig: Path, claims: dict | None = None) ->
     ms = ev["methods"]
     r.p(f"{ev['frames']} test frames, {ev['seeds']} seed(s) (each seed: its own channel draw and, for learned "
         f"agents, its own training seed); mean ± 95% Student-t interval; interval {ev['interval_ms']:g} ms.")
+    unfinished = ev.get("unfinished_agents") or []
+    if unfinished:
+        r.p("**Unfinished training:** " + "; ".join(
+            f"{NAMES.get(u['method'], u['method'])} seed {u['seed']} stopped at episode {u['episodes']:,} of "
+            f"{u['planned_episodes']:,}" for u in unfinished) + ". These agents are evaluated as they are; "
+            "`schedcp train --resume` finishes them.")
     for metric, label in (("ap50", "AP@0.5"), ("ap70", "AP@0.7")):
         r.table([label] + [f"{b:g} kHz" for b in bws],
                 [[NAMES.get(m, m)] + [_mci(e, metric, b) for b in range(len(bws))] for m, e in ms.items()])
