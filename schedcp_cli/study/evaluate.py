@@ -392,6 +392,28 @@ def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress
                               progress or NullProgress())
 
 
+def check_agent_seeds(cfg: EvalConfig, methods: list[str], names: dict[str, str], agents_dir: Path,
+                      num_collaborators: int, features_file: str) -> list[dict[str, Any]]:
+    """Every evaluated agent seed loaded before any work starts: a missing seed, or one trained at another K, is a
+    one-line error; returns the seeds whose training stopped before its planned episodes (evaluated as they are,
+    and said so in ``eval.json``'s ``unfinished_agents``)."""
+    unfinished = []
+    for m in methods:
+        if not names_agent(m, agents_dir):
+            continue
+        for si in range(cfg.seeds):
+            pol = _make_policy(m, agents_dir, cfg.first_seed + si, num_collaborators, cfg.agent_weights, features_file)
+            if pol.subchannels != cfg.subchannels:
+                raise SchedcpError(f"--methods {m}: trained with {pol.subchannels} subchannel(s) per slot, "
+                                   f"evaluated with {cfg.subchannels}",
+                                   hint=f"evaluate it with --subchannels {pol.subchannels}")
+            done, planned = getattr(pol, "training_episodes", (0, 0))
+            if done < planned:
+                unfinished.append({"method": names[m], "seed": cfg.first_seed + si, "episodes": done,
+                                   "planned_episodes": planned})
+    return unfinished
+
+
 def _evaluate_resolved(cfg: EvalConfig, d: DatasetDir, methods: list[str], progress) -> EvalResult:
     """:func:`evaluate_methods` of a validated config and its resolved methods."""
     from ..perception.features import FeaturesCache
@@ -405,20 +427,7 @@ def _evaluate_resolved(cfg: EvalConfig, d: DatasetDir, methods: list[str], progr
     agents_dir = d.agents
     check_method_options(methods, cfg.method_options)  # distinct names, options only for methods that take them
     names = {m: m if m in REFERENCES else method_label(m) for m in methods}  # results go by each method's name
-    unfinished = []  # agent seeds whose training stopped before its planned episodes (evaluated, and said so)
-    for m in methods:  # a missing agent seed, or one trained at another K, is reported before any work starts
-        if names_agent(m, agents_dir):
-            for si in range(cfg.seeds):
-                pol = _make_policy(m, agents_dir, cfg.first_seed + si, features.num_collaborators, cfg.agent_weights,
-                                   fpath.name)
-                done, planned = getattr(pol, "training_episodes", (0, 0))
-                if done < planned:
-                    unfinished.append({"method": names[m], "seed": cfg.first_seed + si, "episodes": done,
-                                       "planned_episodes": planned})
-                if pol.subchannels != cfg.subchannels:
-                    raise SchedcpError(f"--methods {m}: trained with {pol.subchannels} subchannel(s) per slot, "
-                                       f"evaluated with {cfg.subchannels}",
-                                       hint=f"evaluate it with --subchannels {pol.subchannels}")
+    unfinished = check_agent_seeds(cfg, methods, names, agents_dir, features.num_collaborators, fpath.name)
     t0 = time.perf_counter()
     n_bw = len(cfg.bandwidths_khz)
     workers = eval_workers(cfg)
