@@ -28,7 +28,10 @@ from .significance import (
     draw_resamples,
     one_blas_thread,
     paired_difference,
+    satterthwaite_df,
+    scene_and_seed_variance,
     scene_weighted_average_precision,
+    seed_weighted_df,
     t_interval,
     verdict,
 )
@@ -116,11 +119,8 @@ def previous_interval(rep: np.ndarray, point: np.ndarray, *, trained: bool, scen
     if not trained or k < 2:
         lo, hi, _ = t_interval(float(point.mean()), float(rep.mean(1).var(ddof=1)), df_scene, level)
         return lo, hi
-    cov = np.cov(rep, rowvar=False)
-    v_scene = max(float((cov.sum() - np.trace(cov)) / (k * (k - 1))), 0.0)
-    v_seed = float(point.var(ddof=1)) / k
-    denom = v_scene ** 2 / df_scene + v_seed ** 2 / (k - 1)
-    df = (v_scene + v_seed) ** 2 / denom if denom > 0 else df_scene
+    v_scene, v_seed = scene_and_seed_variance(rep, point)
+    df = float(satterthwaite_df(v_scene, v_seed, df_scene, k - 1))
     lo, hi, _ = t_interval(float(point.mean()), v_scene + v_seed, df, level)
     return lo, hi
 
@@ -217,29 +217,20 @@ def df_rule_rates(seeds: int, scenes: int, seed_shares: tuple[float, ...] = (0.0
     seed part in the variance of the mean given (``seed_shares``). Per share: the rate of the plain
     Welch-Satterthwaite df (``plain``) and of :func:`~schedcp_cli.study.significance.seed_weighted_df`
     (``seed_weighted``). No AP in it: what the df rule does on its own, for every mix of the two parts."""
-    from scipy.stats import chi2, t
-
-    from .significance import SEED_DF_CONFIDENCE
+    from scipy.stats import t
 
     rng = np.random.default_rng([int(seed), int(seeds), int(scenes)])
     df_a, df_b = max(scenes - 1, 1), seeds - 1
-    inflate = df_b / float(chi2.ppf(1.0 - SEED_DF_CONFIDENCE, df_b))
     out: dict[str, list[float]] = {"seed_share": list(seed_shares), "plain": [], "seed_weighted": []}
-
-    def satterthwaite(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        return (a + b) ** 2 / (a ** 2 / df_a + b ** 2 / df_b)
-
+    q = 0.5 + level / 2
     for share in seed_shares:
         z = rng.standard_normal(draws)
         a = (1.0 - share) * rng.chisquare(df_a, draws) / df_a
         b = share * rng.chisquare(df_b, draws) / df_b
         stat = np.abs(z) / np.sqrt(a + b)
-        q = 0.5 + level / 2
-        with np.errstate(invalid="ignore", divide="ignore"):
-            plain = satterthwaite(a, b)
-            weighted = np.minimum(satterthwaite(a, b * inflate), plain)
-        out["plain"].append(float(np.mean(stat > t.ppf(q, np.nan_to_num(plain, nan=df_a)))))
-        out["seed_weighted"].append(float(np.mean(stat > t.ppf(q, np.nan_to_num(weighted, nan=df_a)))))
+        # the project's own functions, on every draw at once
+        out["plain"].append(float(np.mean(stat > t.ppf(q, satterthwaite_df(a, b, df_a, df_b)))))
+        out["seed_weighted"].append(float(np.mean(stat > t.ppf(q, seed_weighted_df(a, b, df_a, seeds)))))
     return out
 
 

@@ -319,23 +319,51 @@ def scene_variance_correction(scenes: int) -> float:
     return scenes / (scenes - 1) if scenes > 1 else 1.0
 
 
-def seed_weighted_df(v_scene: float, v_seed: float, df_scene: float, seeds: int,
-                     confidence: float = SEED_DF_CONFIDENCE) -> float:
+def satterthwaite_df(v_scene: Any, v_seed: Any, df_scene: float, df_seed: float) -> Any:
+    """Welch-Satterthwaite degrees of freedom of v_scene + v_seed, their parts estimated with ``df_scene`` and
+    ``df_seed`` degrees of freedom; ``df_scene`` where both parts are 0. Numbers or arrays alike."""
+    if np.ndim(v_scene) == 0 and np.ndim(v_seed) == 0:  # numbers in Python floats (numpy squares arrays as x * x,
+        vs, vu = float(v_scene), float(v_seed)            # which may differ from x ** 2 in the last bit)
+        denom = vs ** 2 / df_scene + vu ** 2 / df_seed
+        return (vs + vu) ** 2 / denom if denom > 0 else float(df_scene)
+    a, b = np.asarray(v_scene, np.float64), np.asarray(v_seed, np.float64)
+    denom_a = a ** 2 / df_scene + b ** 2 / df_seed
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(denom_a > 0, (a + b) ** 2 / denom_a, float(df_scene))
+
+
+def seed_variance_upper(v_seed: Any, seeds: int, confidence: float = SEED_DF_CONFIDENCE) -> Any:
+    """The upper ``confidence`` bound of a variance estimated with K - 1 degrees of freedom: v (K - 1) /
+    chi2_{1 - confidence}(K - 1)."""
+    from scipy.stats import chi2
+
+    return np.asarray(v_seed, np.float64) * (seeds - 1) / float(chi2.ppf(1.0 - confidence, seeds - 1))
+
+
+def seed_weighted_df(v_scene: Any, v_seed: Any, df_scene: float, seeds: int,
+                     confidence: float = SEED_DF_CONFIDENCE) -> Any:
     """Degrees of freedom of v_scene + v_seed: Welch-Satterthwaite's, with the seed part's weight taken at the upper
     ``confidence`` bound of its variance, v_seed (K - 1) / chi2_{1 - confidence}(K - 1), and never more than the plain
     rule's. With K - 1 = 1 or 2 degrees of freedom the seed variance's estimate is usually below its true value, and
     the plain rule then gives both a small variance and many degrees of freedom: liberal (8-12 % false verdicts at
-    K = 2 where the seed part dominates). The bound keeps the df near K - 1 until the scene part clearly dominates."""
-    from scipy.stats import chi2
+    K = 2 where the seed part dominates). The bound keeps the df near K - 1 until the scene part clearly dominates.
+    Numbers give a float, arrays an array (:func:`~schedcp_cli.study.calibration.df_rule_rates`)."""
+    upper = seed_variance_upper(v_seed, seeds, confidence)
+    if np.ndim(upper) == 0:
+        upper = float(upper)
+    df = np.minimum(satterthwaite_df(v_scene, upper, df_scene, seeds - 1),
+                    satterthwaite_df(v_scene, v_seed, df_scene, seeds - 1))
+    return float(df) if np.ndim(df) == 0 else df
 
-    df_seed = seeds - 1
 
-    def satterthwaite(vs: float, vu: float) -> float:
-        denom = vs ** 2 / df_scene + vu ** 2 / df_seed
-        return float((vs + vu) ** 2 / denom) if denom > 0 else float(df_scene)
-
-    upper = v_seed * df_seed / float(chi2.ppf(1.0 - confidence, df_seed))
-    return min(satterthwaite(v_scene, upper), satterthwaite(v_scene, v_seed))
+def scene_and_seed_variance(replicates: np.ndarray, point: np.ndarray) -> tuple[float, float]:
+    """(Var(S), Var(U) / K) of a trained pair's K >= 2 seeds, before the S / (S - 1) correction: the mean covariance
+    between two different seeds' (B, K) replicates (floored at 0), and the sample variance of the K per-seed
+    differences over K (module docstring)."""
+    k = int(point.shape[0])
+    cov = np.cov(replicates, rowvar=False)  # (K, K) over replicates
+    off = (cov.sum() - np.trace(cov)) / (k * (k - 1))
+    return max(float(off), 0.0), float(point.var(ddof=1)) / k
 
 
 def interval_from_replicates(replicates: np.ndarray, point: np.ndarray, *, trained: bool, scenes: int,
@@ -356,10 +384,8 @@ def interval_from_replicates(replicates: np.ndarray, point: np.ndarray, *, train
         lo, hi, p = t_interval(delta, var, df_scene, level)
         return Interval(delta, lo, hi, p, float(np.sqrt(var)), float(df_scene), "trained" if trained else "fixed",
                         k, not trained)
-    cov = np.cov(rep, rowvar=False)  # (K, K) over replicates
-    off = (cov.sum() - np.trace(cov)) / (k * (k - 1))
-    v_scene = max(float(off), 0.0) * correction
-    v_seed = float(point.var(ddof=1)) / k
+    v_scene, v_seed = scene_and_seed_variance(rep, point)
+    v_scene *= correction
     var = v_scene + v_seed
     df = seed_weighted_df(v_scene, v_seed, df_scene, k)
     lo, hi, p = t_interval(delta, var, df, level)
