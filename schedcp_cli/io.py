@@ -22,11 +22,11 @@ import socket
 import tempfile
 import time
 from collections.abc import Iterator
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 from . import __version__
-from .errors import CacheError
+from .errors import CacheError, DataError
 
 STALE_FOREIGN_S = 24 * 3600  # a temporary of another host (a shared cache) is stale only after a day
 
@@ -293,10 +293,6 @@ def confined_path(root: str | os.PathLike, relative: object, what: str) -> Path:
     point cloud's ``filename``): refused in one line naming ``what`` when it is not a relative path that stays
     below ``root`` (absolute, empty, or climbing out with ``..``). Lexical: links inside a dataset copy are its
     owner's layout and are followed as they are."""
-    from pathlib import PurePosixPath
-
-    from .errors import DataError
-
     text = relative if isinstance(relative, str) else ""
     rel = PurePosixPath(text)
     if not text or rel.is_absolute() or ".." in rel.parts or "\x00" in text:
