@@ -88,6 +88,8 @@ class WorldConfig:
     train_scenes: int = 24
     val_scenes: int = 8  # 80 validation frames: what training keeps its best checkpoint on (docs/training.md)
     test_scenes: int = 40  # 400 test frames from 40 scenes: enough scenes for intervals that resample scenes
+    # the selection split (after the test scenes, so no other scene changes): decides between finished candidates
+    select_scenes: int = 0
     frames_per_scene: int = 10  # keyframes at 5 Hz (quick: many short scenes, 720 frames, for layout diversity)
     max_train_frames: int | None = None  # cap (the paper preset uses 2,574 training frames)
     max_test_frames: int | None = None
@@ -140,10 +142,10 @@ def _check_range(pair: Any, option: str, *, minimum: float, maximum: float, inte
 def validate_world_config(w: WorldConfig, where: str = "[preprocess.world]") -> None:
     """Every setting of the synthetic world in range before anything is generated (one-line errors naming it)."""
     check_number(w.seed, f"{where}.seed", minimum=0, maximum=MAX_SEED, integer=True)
-    for name in ("train_scenes", "val_scenes", "test_scenes"):  # a split may be empty (a test-only world)
+    for name in ("train_scenes", "val_scenes", "test_scenes", "select_scenes"):  # a split may be empty
         check_number(getattr(w, name), f"{where}.{name}", minimum=0, maximum=MAX_SCENES, integer=True)
-    if w.train_scenes + w.val_scenes + w.test_scenes == 0:
-        raise SchedcpError(f"{where}: no scenes (train_scenes, val_scenes and test_scenes are all 0)")
+    if w.train_scenes + w.val_scenes + w.test_scenes + w.select_scenes == 0:
+        raise SchedcpError(f"{where}: no scenes (train_scenes, val_scenes, test_scenes and select_scenes are all 0)")
     check_number(w.frames_per_scene, f"{where}.frames_per_scene", minimum=1, maximum=10_000, integer=True)
     for name in ("max_train_frames", "max_test_frames"):
         if getattr(w, name) is not None:
@@ -206,7 +208,7 @@ def world_preset(name: str) -> WorldConfig:
             max_train_frames=2574, max_test_frames=500,
         )
     if name == "tiny":  # for tests: seconds, not minutes
-        return WorldConfig(train_scenes=2, val_scenes=1, test_scenes=1, frames_per_scene=3,
+        return WorldConfig(train_scenes=2, val_scenes=1, test_scenes=1, select_scenes=1, frames_per_scene=3,
                            moving_vehicles=(4, 6), parked_vehicles=(2, 4),
                            lidar=LidarConfig(beams=16, azimuth_step_deg=1.0))
     raise SchedcpError(f"unknown preset '{name}'", hint="choose one of: quick, paper, tiny")

@@ -9,7 +9,9 @@ import pytest
 from typer.testing import CliRunner
 
 from schedcp_cli.cli import app
+from schedcp_cli.config import world_preset
 from schedcp_cli.data.frames import FramesCache
+from schedcp_cli.world import count_frames
 
 runner = CliRunner()
 
@@ -25,7 +27,8 @@ def tiny_cache(tmp_path_factory):
 def test_preprocess_writes_frames_and_summary(tiny_cache):
     ddir = tiny_cache / "synthetic-tiny"
     summary = json.loads((ddir / "results" / "preprocess.json").read_text())
-    assert set(summary["frames"]) == {"train", "val", "test"}
+    assert set(summary["frames"]) == {"train", "val", "test", "select"}
+    assert summary["frames"]["select"] == 3  # the tiny preset's one selection scene, after the test scene
     assert summary["frames"]["train"] > 0 and summary["frames"]["test"] > 0
     for key in ("ego_occluded_fraction", "collaborator_recovered_fraction"):
         assert 0.0 <= summary[key] <= 1.0
@@ -161,7 +164,8 @@ def test_killed_run_leaves_old_cache_or_none(tmp_path, tiny_cache, moment, earli
         assert not earlier or _sha(frames) != old["frames"]
     if frames.exists():
         with FramesCache(frames) as fc:  # it opens: complete
-            assert len(fc) == 12 and fc.point_offsets[-1] == fc._file()["points/data"].shape[0]
+            assert len(fc) == count_frames(world_preset("tiny")) == 15
+            assert fc.point_offsets[-1] == fc._file()["points/data"].shape[0]
     # the summary is written last: always the earlier one (or none)
     if earlier:
         assert _sha(summary) == old["summary"]
@@ -178,7 +182,7 @@ def test_killed_run_leaves_old_cache_or_none(tmp_path, tiny_cache, moment, earli
     assert r.exit_code == 0, r.output
     assert "reused" not in r.output  # the new frames.h5 beside the earlier summary is not taken as up to date
     assert not [p for p in ddir.rglob(".*") if p.name.endswith((".tmp", ".old"))]
-    assert json.loads(summary.read_text())["frames"] == {"train": 6, "val": 3, "test": 3}
+    assert json.loads(summary.read_text())["frames"] == {"train": 6, "val": 3, "test": 3, "select": 3}
     assert not earlier or (_sha(frames) != old["frames"] and _sha(summary) != old["summary"])
     r = runner.invoke(app, ["preprocess", "--preset", "tiny", "--seed", "7", "--cache", str(root)])
     assert r.exit_code == 0 and "reused" in r.output, r.output  # and the completed pair is reused

@@ -69,7 +69,7 @@ def test_points_land_inside_their_box_in_the_ego_frame(dataroot, tmp_path):
         assert np.linalg.norm(fr.velocity[2]) == pytest.approx(0.0, abs=1e-6)
     assert list(fc.split_indices("test")) == [2, 3]
     s = res.summary
-    assert s["frames"] == {"train": 2, "val": 0, "test": 2}
+    assert s["frames"] == {"train": 2, "val": 0, "test": 2, "select": 0}
     # the target is seen by the ego (40 pts); the CAV's box holds no ego points: hidden, and nobody else sees it
     assert s["ego_occluded_fraction"] == pytest.approx(0.5)
     assert s["collaborator_recovered_fraction"] == pytest.approx(0.0)

@@ -1130,7 +1130,7 @@ def test_a_config_changes_only_what_it_names_on_the_chosen_preset(tmp_path):
     root = tmp_path / "cache"
     ok(cli(root, "preprocess", "--preset", "tiny", "--config", str(cfg)))
     frames = json.loads((root / DS / "results" / "preprocess.json").read_text())["frames"]
-    assert frames == {"train": 6, "val": 3, "test": 3}  # the tiny world (2 + 1 + 1 scenes of 3), not the quick one
+    assert frames == {"train": 6, "val": 3, "test": 3, "select": 3}  # the tiny world (2 + 1 + 1 + 1 scenes of 3)
 
 
 @pytest.mark.parametrize("text", ["[train]\nx = " + "[" * 3000 + "]" * 3000,

@@ -135,7 +135,18 @@ def test_tune_writes_a_config_train_accepts(tiny_pipeline, tmp_path):
     for t in s["trials"]:
         if not t["stopped_early"]:
             assert (ddir / "agents" / t["agent"] / "seed_0" / "checkpoint.pt").is_file()
+    # the decision: the finished trials on the selection split (the tiny world's one select scene), AP@0.7 at
+    # 25-100 kHz; the winner is the one of highest mean AP there
+    dec = s["decision"]
+    finished = [t for t in s["trials"] if not t["stopped_early"]]
+    if len(finished) >= 2:
+        assert dec["split"] == "select" and dec["frames"] == 3 and dec["bandwidths_khz"] == [25.0, 50.0, 100.0]
+        assert set(dec["candidates"]) == {t["agent"] for t in finished}
+        assert dec["ap70"][s["best"]["agent"]] == max(dec["ap70"].values())
+    else:
+        assert dec["by"] == "validation return"
     toml = ddir / "results" / "tune_t.toml"
+    assert f"# decided by {dec['by']} on the {dec['split']} split" in toml.read_text()
     assert f"lr = {s['best']['params']['ddqn.lr']!r}" in toml.read_text()
     r = CliRunner().invoke(app, ["train", "--config", str(toml), "--episodes", "200", "--name", "tuned",
                                  "--dataset", "synthetic-tiny", "--cache", str(tiny_pipeline)])

@@ -18,6 +18,7 @@ from schedcp_cli.world import (
     generate_scene,
     generate_world,
     occlusion_stats,
+    scene_plan,
 )
 from schedcp_cli.world.geometry import (
     agent_points_global,
@@ -79,15 +80,31 @@ def test_scenes_are_independent_of_each_other(tiny_scenes):
 def test_split_counts(tiny_scenes):
     cfg = world_preset("tiny")
     splits = [s.split for s in tiny_scenes]
-    assert splits == ["train"] * cfg.train_scenes + ["val"] * cfg.val_scenes + ["test"] * cfg.test_scenes
+    assert splits == (["train"] * cfg.train_scenes + ["val"] * cfg.val_scenes + ["test"] * cfg.test_scenes
+                      + ["select"] * cfg.select_scenes)
+    assert cfg.select_scenes == 1
     assert [s.index for s in tiny_scenes] == list(range(1, len(tiny_scenes) + 1))
     assert [s.name for s in tiny_scenes] == [f"scene_{i}" for i in range(1, len(tiny_scenes) + 1)]
     assert count_scenes(cfg) == len(tiny_scenes)
     assert all(len(s.keyframes) == cfg.frames_per_scene for s in tiny_scenes)
 
 
+def test_selection_scenes_come_last_and_change_no_other_scene():
+    """Adding a selection split leaves the train / val / test scenes as they were (their indices seed them)."""
+    small = dataclasses.replace(world_preset("tiny"), train_scenes=1, val_scenes=1, test_scenes=1, select_scenes=0,
+                                frames_per_scene=1, lidar=LidarConfig(beams=4, azimuth_step_deg=6.0))
+    big = dataclasses.replace(small, select_scenes=2)
+    assert [(p.index, p.split) for p in scene_plan(big)] == [(1, "train"), (2, "val"), (3, "test"), (4, "select"),
+                                                             (5, "select")]
+    before, after = list(generate_world(small)), list(generate_world(big))
+    for a, b in zip(before, after, strict=False):
+        assert a.split == b.split and _same_scene(a, b)
+    assert len(after) == 5 and after[3].world_map.buildings != after[2].world_map.buildings
+
+
 def test_max_frames_truncate_the_last_scenes_of_a_split():
-    cfg = dataclasses.replace(world_preset("tiny"), train_scenes=3, val_scenes=1, test_scenes=2, frames_per_scene=3,
+    cfg = dataclasses.replace(world_preset("tiny"), train_scenes=3, val_scenes=1, test_scenes=2, select_scenes=0,
+                              frames_per_scene=3,
                               max_train_frames=4, max_test_frames=5, lidar=LidarConfig(beams=4, azimuth_step_deg=6.0))
     scenes = list(generate_world(cfg))
     got = [(s.index, s.split, len(s.keyframes)) for s in scenes]

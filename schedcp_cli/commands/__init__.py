@@ -3,5 +3,5 @@ render) and ``register(app)``. The order here is the order in ``schedcp --help``
 
 from __future__ import annotations
 
-COMMAND_MODULES = ["preprocess", "pretrain", "train", "eval", "case_study", "observations", "report", "demo", "sweep",
+COMMAND_MODULES = ["preprocess", "pretrain", "train", "eval", "case_study", "observations", "selection_size", "report", "demo", "sweep",
                    "bench", "info"]

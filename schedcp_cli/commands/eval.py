@@ -8,6 +8,7 @@ import typer
 from rich.table import Table
 
 from ..config import DEFAULT_BANDWIDTHS, parse_bandwidths_khz, parse_duration_ms, resolve_cache_root
+from ..data.frames import SPLITS
 from ..errors import SchedcpError
 from ..progress import RichProgress
 from ._common import CacheOption, WaitOption, console, console_err, handle_errors, shown
@@ -152,7 +153,7 @@ def eval_command(
     oracle_beam: int = typer.Option(16, "--oracle-beam", help="Beam width of the label-aware reference's (oracle's) schedule search."),
     oracle_proxy: str = typer.Option("scored", "--oracle-proxy", help="The label-aware reference's proxy of AP: scored, localised or detected."),
     oracle_fp_weight: float = typer.Option(0.1, "--oracle-fp-weight", help="The label-aware reference's charge per background detection."),
-    split: str = typer.Option("test", "--split", help="Frames to evaluate: test (the study), val or train (for choices that must not see the test split)."),
+    split: str = typer.Option("test", "--split", help="Frames to evaluate: test (the study), select (choosing between finished candidates), val or train."),
     agent_weights: str = typer.Option("best", "--agent-weights", help="Trained agents: best (highest validation return) or final weights."),
     workers: int = typer.Option(0, "--workers", help="Processes for the seeds (0: one per core, at most one per seed), each dealt an even share of the (seed, bandwidth) cells; results do not depend on it."),
     subchannels: str = typer.Option("1", "--subchannels", help="K subchannels of W/K per slot (default 1, the paper's one link per slot); a list such as 1,2,4 evaluates each K at equal total bandwidth and the gains over the smallest."),
@@ -177,8 +178,8 @@ def eval_command(
     cfg.oracle.beam_width = oracle_beam
     cfg.oracle.proxy = oracle_proxy
     cfg.oracle.fp_weight = oracle_fp_weight
-    if split not in ("train", "val", "test"):
-        raise SchedcpError(f"--split '{split}': expected train, val or test")
+    if split not in SPLITS:
+        raise SchedcpError(f"--split '{split}': expected one of {', '.join(SPLITS)}")
     cfg.split = split
     cfg.agent_weights = agent_weights
     cfg.workers = workers

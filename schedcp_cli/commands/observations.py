@@ -42,7 +42,7 @@ def render_observations(s: dict) -> None:
 def observations_command(
     dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset whose detector is used."),
     frames_from: str | None = typer.Option(None, "--frames-from", help="Score the frames of this dataset (e.g. a 5-collaborator world) with --dataset's detector."),
-    split: str = typer.Option("test", "--split", help="train, val or test."),
+    split: str = typer.Option("test", "--split", help="train, val, test or select."),
     frames: int | None = typer.Option(None, "--frames", help="At most this many frames."),
     xi: str = typer.Option("0.001,0.005,0.01,0.05", "--xi", help="Comma-separated Observation 3 thresholds."),
     wait: bool = WaitOption,

@@ -16,7 +16,8 @@ from ..errors import CacheError, cache_read_errors, short_error
 from ..io import HEADROOM_BYTES, check_free_space
 
 FRAMES_SCHEMA_VERSION = 1
-SPLITS = ("train", "val", "test")
+SPLITS = ("train", "val", "test", "select")  # codes 0-3; "select" (after the others, so older caches read the same)
+# decides between finished candidates (docs/training.md, "Which split decides")
 SPLIT_CODES = {name: i for i, name in enumerate(SPLITS)}
 
 
@@ -162,7 +163,7 @@ class FramesCache:
 
     # ---------------------------------------------------------------------------------------------------------------
     def split_indices(self, split: str) -> np.ndarray:
-        """Frame indices of ``split`` ("train", "val" or "test"), in file order."""
+        """Frame indices of ``split`` (one of :data:`SPLITS`), in file order."""
         if split not in SPLIT_CODES:
             raise CacheError(f"unknown split '{split}'", hint=f"choose one of {', '.join(SPLITS)}")
         return np.flatnonzero(self.split_code == SPLIT_CODES[split])

@@ -25,6 +25,7 @@ import numpy as np
 
 from ..errors import DataError
 from ..io import confined_path
+from .frames import SPLITS
 from .transforms import (
     apply_transform,
     invert_transform,
@@ -44,6 +45,7 @@ OFFICIAL_SPLIT = {
     "test": {5, 8, 19, 27, 28, 29, 91, 92, 96, 97},
 }
 POINT_DIM = 5
+SPLIT_KEYS = "|".join(f"'{s}'" for s in SPLITS)  # split.json's keys, for its errors
 RSU_AGENT = "id_0"
 _CHANNEL_RE = re.compile(r"^LIDAR_TOP_(id_\d+)$")
 
@@ -249,11 +251,11 @@ class V2XSimDataset:
         except UnicodeDecodeError:
             raise DataError(f"{path}: not UTF-8 text") from None
         if not isinstance(data, dict):
-            raise DataError(f"{path}: expected {{'train'|'val'|'test': [scene names]}}")
+            raise DataError(f"{path}: expected {{{SPLIT_KEYS}: [scene names]}}")
         out: dict[str, str] = {}
         for split, scenes in data.items():
-            if split not in ("train", "val", "test") or not isinstance(scenes, list):
-                raise DataError(f"{path}: expected {{'train'|'val'|'test': [scene names]}}, got key '{split}'")
+            if split not in SPLITS or not isinstance(scenes, list):
+                raise DataError(f"{path}: expected {{{SPLIT_KEYS}: [scene names]}}, got key '{split}'")
             for s in scenes:
                 out[str(s)] = split
         return {n: out.get(n, official_split(scene_number(n))) for n in names}

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from ..data.frames import SPLIT_CODES
 from ..scheduling.env import EnvConfig, SchedulingEnv, reads_teacher_tables
 from ..scheduling.policies import masked_argmax
 from ..scheduling.rewards import RewardConfig
@@ -33,11 +34,21 @@ def validation_data(features, frames, env_cfg: EnvConfig, max_frames: int = DEFA
     from ..scheduling.data import load_scheduling_data
 
     val_seed = VALIDATION_SEED_OFFSET + env_cfg.seed
-    split = "val" if len(features.rows(1)) else "train"
+    split = "val" if len(features.rows(SPLIT_CODES["val"])) else "train"
     data = load_scheduling_data(features, frames, split, env_cfg.channel, seed=val_seed, max_frames=max_frames,
                                 teacher=reads_teacher_tables(env_cfg))
     env = SchedulingEnv(data, dataclasses.replace(env_cfg, seed=val_seed))
     return env, np.arange(data.num_frames), split
+
+
+def selection_split(features) -> str:
+    """The split that decides between finished candidates (agents, settings, checkpoints): ``select`` where the
+    world has one (sized to resolve small differences: ``schedcp selection-size``), else ``val``, else ``train``;
+    never ``test`` (docs/training.md, "Which split decides")."""
+    for split in ("select", "val"):
+        if len(features.rows(SPLIT_CODES[split])):
+            return split
+    return "train"
 
 
 def at_bandwidths(env: SchedulingEnv, bandwidths_khz: tuple[float, ...] | list[float],

@@ -2,14 +2,17 @@
 
 Each trial trains with :func:`run_train` (the same as ``schedcp train``) and reports the greedy policy's return on
 the 15 validation frames every 100 episodes (the curve of Fig. 6), so ASHA can stop poor trials early; ``random``
-runs every sampled trial to the end. The best trial's configuration is written as TOML that
-``schedcp train --config`` takes (``[train]`` and ``[ddqn]`` tables), with the search itself in
-``results/tune_<name>.json``.
+runs every sampled trial to the end. Which split decides: the validation return only ranks and stops trials; the
+``select_top`` finished trials of highest validation return are then evaluated on the selection split (the world's
+``select`` scenes, else ``val``; never ``test``) and the highest mean AP@0.7 over ``select_bandwidths_khz`` (25, 50
+and 100 kHz: where bandwidth binds) wins (:func:`decide_on_selection_split`; ``decision`` in the JSON). The winner's
+configuration is written as TOML that ``schedcp train --config`` takes (``[train]`` and ``[ddqn]`` tables), with the
+search itself in ``results/tune_<name>.json``.
 
 Search space (``[tune.space]`` in the TOML, keys ``ddqn.<field>``, ``train.<TrainConfig field or run key>`` (state
 options, the bandwidth mixture; not the seed or the reward kind) or ``reward.<RewardConfig field>``), each value one
 of ``{loguniform = [lo, hi]}``, ``{uniform = [lo, hi]}``, ``{randint = [lo, hi]}``, ``{choice = [...]}`` (a choice of
-one value fixes a setting for every trial). Every trial validates on the validation split only.
+one value fixes a setting for every trial). No trial and no decision sees the test split.
 """
 
 from __future__ import annotations
@@ -22,6 +25,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from ..config import check_number, load_toml, set_field, validate_name
 from ..errors import SchedcpError
@@ -68,6 +73,11 @@ class TuneConfig:
     gpus_per_trial: float = 0.0
     address: str | None = None
     max_concurrent: int | None = None
+    # the decision: the select_top trials of highest validation return that ran to the end are evaluated on the
+    # selection split (rl.validation.selection_split) and the best mean AP@0.7 over these bandwidths wins; 1: the
+    # validation return alone decides
+    select_top: int = 3
+    select_bandwidths_khz: tuple[float, ...] = (25.0, 50.0, 100.0)
 
 
 def load_tune_toml(path: Path) -> TuneConfig:
@@ -101,6 +111,11 @@ def validate(cfg: TuneConfig, where: str = "tune") -> None:
     check_number(cfg.reduction_factor, f"{where}: reduction_factor", minimum=2, integer=True)
     check_number(cfg.cpus_per_trial, f"{where}: cpus_per_trial", minimum=0.0, exclusive=True)
     check_number(cfg.gpus_per_trial, f"{where}: gpus_per_trial", minimum=0.0)
+    check_number(cfg.select_top, f"{where}: select_top", minimum=1, maximum=64, integer=True)
+    if not cfg.select_bandwidths_khz:
+        raise SchedcpError(f"{where}: select_bandwidths_khz is empty", hint="e.g. [25, 50, 100]")
+    for bw in cfg.select_bandwidths_khz:
+        check_number(bw, f"{where}: select_bandwidths_khz", minimum=0.0, exclusive=True, maximum=1e6)
     searchable = searchable_keys()
     for key, spec in cfg.space.items():
         section, _, name = key.partition(".")
@@ -235,17 +250,46 @@ def _run_tune(cfg: TuneConfig, root: Path, ddir: Path) -> dict[str, Any]:
     if not ok:
         raise SchedcpError(f"every tune trial failed ({len(trials)}); first: {trials[0].get('error') if trials else '-'}")
     full = [t for t in ok if not t["stopped_early"]] or ok
-    best = max(full, key=lambda t: t["val_return"])
+    best, decision = decide_on_selection_split(cfg, root, full)
     summary = {"name": cfg.name, "dataset": cfg.dataset, "reward": cfg.reward, "scheduler": cfg.scheduler,
                "episodes": cfg.episodes, "num_samples": cfg.num_samples, "space": cfg.space, "trials": trials,
-               "best": best, "elapsed_s": round(time.perf_counter() - t0, 2)}
+               "best": best, "decision": decision, "elapsed_s": round(time.perf_counter() - t0, 2)}
     d = DatasetDir(root, cfg.dataset)
     write_json(d.result(f"tune_{cfg.name}"), summary)
     toml_path = d.result(f"tune_{cfg.name}", ".toml")
     with atomic_path(toml_path) as tmp:
-        tmp.write_text(best_config_toml(cfg, best["params"], best["val_return"]))
+        tmp.write_text(best_config_toml(cfg, best["params"], best["val_return"], decision))
     summary["toml"] = str(toml_path)  # (returned to the caller only, not stored in the cache)
     return summary
+
+
+def decide_on_selection_split(cfg: TuneConfig, root: Path, candidates: list[dict[str, Any]]
+                              ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The winner among finished trials and how it was decided: the ``select_top`` of highest validation return
+    (the small in-training split ASHA needs) evaluated with ``schedcp eval``'s code on the selection split, the
+    highest mean AP@0.7 over ``select_bandwidths_khz`` winning (ties: the higher validation return)."""
+    from ..perception.features import FeaturesCache
+    from ..rl.validation import selection_split
+    from ..study.evaluate import EvalConfig, evaluate_methods
+
+    d = DatasetDir(root, cfg.dataset)
+    ranked = sorted(candidates, key=lambda t: -t["val_return"])
+    top = [t for t in ranked if t.get("agent") and (d.agent(t["agent"], cfg.seed) / "checkpoint.pt").is_file()]
+    top = top[:cfg.select_top]
+    if len(top) < 2:
+        return ranked[0], {"by": "validation return", "split": "val", "reason": "select_top = 1" if
+                           cfg.select_top == 1 else "fewer than two finished trials with an agent"}
+    with FeaturesCache(d.features()) as features:
+        split = selection_split(features)
+    ecfg = EvalConfig(dataset=cfg.dataset, bandwidths_khz=list(cfg.select_bandwidths_khz),
+                      methods=[t["agent"] for t in top], seeds=1, first_seed=cfg.seed, split=split, workers=1,
+                      channel=train_config_for(cfg, top[0]["params"], top[0]["agent"]).env.channel)
+    res = evaluate_methods(ecfg, root)
+    scores = {t["agent"]: float(np.nanmean(res.per_seed[t["agent"]]["ap70"][0])) for t in top}
+    best = max(top, key=lambda t: (scores[t["agent"]], t["val_return"]))
+    return best, {"by": "mean AP@0.7 over the bandwidths", "split": split, "frames": res.summary["frames"],
+                  "bandwidths_khz": list(cfg.select_bandwidths_khz), "ap70": scores,
+                  "candidates": [t["agent"] for t in top]}
 
 
 def _toml_value(v: Any) -> str:
@@ -280,11 +324,14 @@ def _typed(params: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def best_config_toml(cfg: TuneConfig, params: dict[str, Any], val_return: float) -> str:
+def best_config_toml(cfg: TuneConfig, params: dict[str, Any], val_return: float,
+                     decision: dict[str, Any] | None = None) -> str:
     """``[train]`` / ``[ddqn]`` / ``[reward]`` tables for ``schedcp train --config``."""
     params = _typed(params)
-    lines = [f"# schedcp tune '{cfg.name}' on {cfg.dataset}: best validation return {val_return:.4f}",
+    decision = decision or {"by": "validation return", "split": "val"}
+    lines = [f"# schedcp tune '{cfg.name}' on {cfg.dataset}: validation return {val_return:.4f}",
              f"# ({cfg.scheduler}, {cfg.num_samples} samples, {cfg.episodes} episodes per trial, reward {cfg.reward})",
+             f"# decided by {decision['by']} on the {decision['split']} split",
              f"# Use: schedcp train --reward {cfg.reward} --config <this file>", "", "[train]"]
     if cfg.bandwidth_khz != 300.0:
         lines.append(f"bandwidth_khz = {_toml_value(cfg.bandwidth_khz)}")

@@ -44,14 +44,16 @@ class ScenePlan:
 
 
 def scene_plan(cfg: WorldConfig) -> list[ScenePlan]:
-    """Scenes 1..S in split order train, val, test, with ``max_train_frames`` / ``max_test_frames`` applied.
+    """Scenes 1..S in split order train, val, test, select, with ``max_train_frames`` / ``max_test_frames`` applied
+    (the selection scenes come last, so adding them changes no other scene).
 
     A cap truncates the last scenes of its split (the paper preset: 26 x 100 train frames capped at 2,574 gives a last
     scene of 74 frames); scenes left with no frames are omitted, the indices of the others are unchanged.
     """
-    caps = {"train": cfg.max_train_frames, "val": None, "test": cfg.max_test_frames}
+    caps = {"train": cfg.max_train_frames, "val": None, "test": cfg.max_test_frames, "select": None}
     plans, index = [], 0
-    for split, count in (("train", cfg.train_scenes), ("val", cfg.val_scenes), ("test", cfg.test_scenes)):
+    for split, count in (("train", cfg.train_scenes), ("val", cfg.val_scenes), ("test", cfg.test_scenes),
+                         ("select", cfg.select_scenes)):
         left = caps[split]
         for _ in range(count):
             index += 1

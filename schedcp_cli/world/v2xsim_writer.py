@@ -5,7 +5,7 @@ The layout, so that :mod:`schedcp_cli.data.v2xsim` reads the synthetic world thr
 ```
 <dataroot>/<version>/{attribute,calibrated_sensor,category,ego_pose,instance,log,map,sample,sample_annotation,
                       sample_data,scene,sensor,visibility}.json
-<dataroot>/<version>/split.json         {"train": [scene names], "val": [...], "test": [...]}  (our extension)
+<dataroot>/<version>/split.json         {"train": [scene names], "val": [...], "test": [...], "select": [...]}  (our extension)
 <dataroot>/<version>/world_map.json     buildings and lanes per scene, for plots                  (our extension)
 <dataroot>/sweeps/LIDAR_TOP_id_<k>/scene_<S>_<FFFFFF>.pcd.bin   float32 x 5 per point, sensor frame
 ```
@@ -50,7 +50,7 @@ class V2XSimWriter:
         self.meta = confined_path(self.root, version, "[preprocess.world] version")
         self.meta.mkdir(parents=True, exist_ok=True)
         self.tables: dict[str, list[dict]] = {name: [] for name in TABLES}
-        self.split: dict[str, list[str]] = {"train": [], "val": [], "test": []}
+        self.split: dict[str, list[str]] = {"train": [], "val": [], "test": []}  # "select" joins when it has scenes
         self.world_maps: dict[str, dict] = {}
         self._sensor_tokens: dict[str, str] = {}
         self._category_tokens: dict[str, str] = {}
@@ -137,7 +137,7 @@ class V2XSimWriter:
             "last_sample_token": sample_tokens[-1] if sample_tokens else "",
             "name": sname, "description": scene.description,
         })
-        self.split[scene.split].append(sname)
+        self.split.setdefault(scene.split, []).append(sname)
         wm = asdict(scene.world_map)
         self.world_maps[sname] = wm
 
