@@ -362,3 +362,44 @@ def test_the_claims_family_is_the_declared_list_whatever_was_run():
     assert held["outcome"] == "holds" and held["p_adjusted"] == pytest.approx(1e-6 * n, rel=1e-3)
     assert untested["measured"] and not untested["tested"] and untested["outcome"] == "untested (1 seed)"
     assert untested["p_adjusted"] == 1.0 and tiny["tally"]["untested (1 seed)"] == 1
+
+
+def test_the_schedcp_plus_family_is_adjusted_on_its_own_and_no_worse_fails_only_when_worse():
+    """The SchedCP+ family (8 claims: better than the best heuristic at 25 / 50 / 100 kHz, no worse at 200-600 kHz)
+    is Holm-adjusted apart from the paper's 80; a tie holds a "no worse" claim, a significant loss reverses it."""
+    from schedcp_cli.study.claims import claims_table, declared_claims, declared_plus_claims
+
+    plus = declared_plus_claims()
+    assert len(plus) == 8 and not {c.id for c in plus} & {c.id for c in declared_claims()}
+    rows = {25.0: _claim_row(0.001), 50.0: _claim_row(0.2), 200.0: _claim_row(0.4, delta=-0.003, verdict="tie"),
+            300.0: _claim_row(1e-5, delta=-0.03, verdict="worse")}
+    ev = {"paired": {"methods": {"schedcp_plus": {"ap70": {"best_heuristic": [
+        {**r, "bandwidth_khz": bw} for bw, r in rows.items()]}}}}}
+    t = claims_table({200.0: ev})
+    fam = t["schedcp_plus"]
+    assert t["declared"] == len(declared_claims()) and t["measured"] == 0  # the paper's family is untouched
+    by_id = {c["id"]: c for c in fam["claims"]}
+    assert fam["declared"] == 8 and fam["measured"] == 4
+    better25 = by_id["plus/schedcp_plus>best_heuristic/25kHz/ap70"]
+    # Holm: the second smallest of 8 p-values (1e-5 is first) times 7
+    assert better25["p_adjusted"] == pytest.approx(0.007, rel=1e-3) and better25["outcome"] == "holds"
+    assert by_id["plus/schedcp_plus>best_heuristic/50kHz/ap70"]["outcome"] == "tie"
+    assert by_id["plus/schedcp_plus>=best_heuristic/200kHz/ap70"]["outcome"] == "holds"  # a tie is no worse
+    assert by_id["plus/schedcp_plus>=best_heuristic/300kHz/ap70"]["outcome"] == "reversed"
+    assert by_id["plus/schedcp_plus>=best_heuristic/600kHz/ap70"]["outcome"] == "not measured"
+
+
+def test_the_report_shows_the_schedcp_plus_family_with_its_own_adjustment():
+    from schedcp_cli.study.claims import claims_table
+    from schedcp_cli.study.report import Report, _plus_family_section
+
+    ev = {"paired": {"methods": {"schedcp_plus": {"ap70": {"best_heuristic": [
+        {**_claim_row(0.001), "bandwidth_khz": 25.0}]}}}}}
+    r = Report([])
+    _plus_family_section(r, claims_table({200.0: ev})["schedcp_plus"])
+    text = " ".join(str(b) for b in r.blocks)
+    assert "8 claims, 1 measured" in text and "holds 1" in text
+    assert "SchedCP+ beats the best heuristic at 25 kHz (AP@0.7)" in text and "0.008" in text  # 0.001 x 8
+    empty = Report([])
+    _plus_family_section(empty, claims_table({})["schedcp_plus"])
+    assert empty.blocks == []  # nothing measured: no section

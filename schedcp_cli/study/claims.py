@@ -16,7 +16,13 @@ The declared family:
 - Fig. 10, "SchedCP-wl still demonstrates performance improvement over the baseline methods" at 20, 50 and 100 ms:
   SchedCP-wl against each paper baseline at 300 kHz (the paper's training bandwidth), both metrics.
 
-The family is fixed: it is this declared list, whatever has been evaluated. A claim that no evaluation on disk
+A second family, declared before the test evaluation of the SchedCP+ it is about and adjusted on its own
+(``schedcp_plus`` in ``claims.json``): the shipped label-free SchedCP+ (method ``schedcp_plus``, one agent for the
+grid) against the best heuristic on AP@0.7, **better** at 25, 50 and 100 kHz (where bandwidth binds) and **no
+worse** at 200-600 kHz. A "no worse" claim fails only where the adjusted verdict is "worse" (it is reported with
+its interval's lower end, so a tie of low power can be seen for what it is).
+
+Each family is fixed: it is its declared list, whatever has been evaluated. A claim that no evaluation on disk
 measures enters the Holm adjustment with p = 1 and is shown as "not measured"; so is a claim measured on a trained
 method with one seed, whose interval cannot cover training variation ("untested (1 seed)"). A claim **holds** where
 its adjusted p-value is below 1 - level and the difference is positive, is **reversed** where it is below and
@@ -43,6 +49,10 @@ METRIC_LABELS = {"ap50": "AP@0.5", "ap70": "AP@0.7"}
 NAMES = {"schedcp": "SchedCP", "schedcp_wl": "SchedCP-wl", "nearest": "Nearest", "round_robin": "RR",
          "max_rate": "Max Rate"}
 OUTCOME = {"better": "holds", "tie": "tie", "worse": "reversed"}
+NO_WORSE_OUTCOME = {"better": "holds", "tie": "holds", "worse": "reversed"}  # a "no worse" claim fails only if worse
+PLUS_METHOD = "schedcp_plus"
+PLUS_BETTER_KHZ = (25.0, 50.0, 100.0)
+BEST_HEURISTIC = "best_heuristic"
 UNTESTED_OUTCOME = "untested (1 seed)"  # a trained method evaluated with one seed: no claim holds or fails on it
 
 
@@ -55,7 +65,7 @@ class Claim:
     metric: str
     bandwidth_khz: float
     interval_ms: float = MAIN_INTERVAL_MS
-    kind: str = "pairwise"  # or "gap_growth" (the lead at 600 kHz minus the lead at 200 kHz)
+    kind: str = "pairwise"  # "gap_growth" (the lead at 600 kHz minus the lead at 200 kHz), "no_worse"
 
 
 def declared_claims() -> list[Claim]:
@@ -80,11 +90,24 @@ def declared_claims() -> list[Claim]:
     return out
 
 
+def declared_plus_claims() -> list[Claim]:
+    """The SchedCP+ family, in a fixed order (module docstring)."""
+    out = [Claim(f"plus/{PLUS_METHOD}>{BEST_HEURISTIC}/{bw:g}kHz/ap70",
+                 f"SchedCP+ beats the best heuristic at {bw:g} kHz (AP@0.7)", PLUS_METHOD, BEST_HEURISTIC, "ap70", bw)
+           for bw in PLUS_BETTER_KHZ]
+    out += [Claim(f"plus/{PLUS_METHOD}>={BEST_HEURISTIC}/{bw:g}kHz/ap70",
+                  f"SchedCP+ is no worse than the best heuristic at {bw:g} kHz (AP@0.7)", PLUS_METHOD, BEST_HEURISTIC,
+                  "ap70", bw, kind="no_worse") for bw in PAPER_BANDWIDTHS_KHZ]
+    return out
+
+
 def claim_id(method: str, vs: str, metric: str, bandwidth_khz: float, interval_ms: float,
              kind: str = "pairwise") -> str | None:
-    """The id of the declared claim this comparison is, or None (exploratory)."""
-    for c in _CLAIMS:
-        if (c.method, c.vs, c.metric, c.kind) == (method, vs, metric, kind) and \
+    """The id of the declared claim this comparison is, or None (exploratory); a "no worse" claim is a pairwise
+    comparison's row."""
+    for c in (*_CLAIMS, *_PLUS_CLAIMS):
+        if (c.method, c.vs, c.metric, "pairwise" if c.kind == "no_worse" else c.kind) == (method, vs, metric, kind) \
+                and \
                 abs(c.bandwidth_khz - bandwidth_khz) < 1e-9 and abs(c.interval_ms - interval_ms) < 1e-9:
             return c.id
     return None
@@ -103,14 +126,19 @@ def _row_of(ev: dict, c: Claim) -> dict | None:
 
 
 def claims_table(evaluations: dict[float, dict], level: float = LEVEL) -> dict[str, Any]:
-    """Every declared claim with its measurement (from the evaluation at its interval, keyed by interval in ms) and
-    its Holm-adjusted verdict over the whole declared family.
+    """The paper's family (:func:`family_table`), with the SchedCP+ family under ``schedcp_plus``."""
+    return {**family_table(_CLAIMS, evaluations, level), "schedcp_plus": family_table(_PLUS_CLAIMS, evaluations, level)}
+
+
+def family_table(claims: list[Claim], evaluations: dict[float, dict], level: float = LEVEL) -> dict[str, Any]:
+    """Every claim of a declared family with its measurement (from the evaluation at its interval, keyed by
+    interval in ms) and its Holm-adjusted verdict over the whole family.
 
     The family is the declared list, always, never the claims that happen to be measured: a claim without a row
     (its evaluation not run, a method not evaluated) or whose row has no verdict (a trained method with one seed,
     ``untested``) enters with p = 1, so what was run cannot change another claim's adjusted p-value."""
     rows: list[dict[str, Any]] = []
-    for c in _CLAIMS:
+    for c in claims:
         ev = evaluations.get(c.interval_ms)
         row = _row_of(ev, c) if ev else None
         entry: dict[str, Any] = {**asdict(c), "measured": bool(row and row.get("delta") is not None)}
@@ -128,14 +156,15 @@ def claims_table(evaluations: dict[float, dict], level: float = LEVEL) -> dict[s
         r["p_adjusted"] = float(f"{float(pa):.4g}")
         if r["tested"]:
             r["verdict"] = ("better" if r["delta"] > 0 else "worse") if rej else "tie"
-            r["outcome"] = OUTCOME[r["verdict"]]
+            r["outcome"] = (NO_WORSE_OUTCOME if r["kind"] == "no_worse" else OUTCOME)[r["verdict"]]
         else:
             r["verdict"] = None
             r["outcome"] = UNTESTED_OUTCOME if r["measured"] else "not measured"
     tally = {k: sum(1 for r in rows if r["outcome"] == k) for k in (*OUTCOME.values(), UNTESTED_OUTCOME,
                                                                       "not measured")}
     return {"level": level, "adjustment": "holm (statsmodels.stats.multitest.multipletests)",
-            "family": "declared: every claim of study/claims.py, an unmeasured or untested one with p = 1",
+            "family": "declared: every claim of the family in study/claims.py, an unmeasured or untested one "
+                      "with p = 1",
             "family_ids": [r["id"] for r in rows],
             "declared": len(rows), "measured": sum(1 for r in rows if r["measured"]),
             "tested": sum(1 for r in rows if r["tested"]), "tally": tally,
@@ -158,3 +187,4 @@ def write_claims_table(d: DatasetDir) -> list[Path]:
 
 
 _CLAIMS = declared_claims()
+_PLUS_CLAIMS = declared_plus_claims()

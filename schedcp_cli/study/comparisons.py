@@ -90,7 +90,9 @@ def paired_comparisons(per_seed: dict[str, dict[str, np.ndarray]], reps: dict[tu
                                      "verdict": None, "role": "exploratory"})
                         continue
                     row = compare_to_group({c: compare(m, c, k, b) for c in members})
-                    rows.append({"bandwidth_khz": bw, **row, "role": "exploratory"})
+                    cid = claim_id(m, name, k, bw, interval_ms)
+                    rows.append({"bandwidth_khz": bw, **row, "role": "claim" if cid else "exploratory",
+                                 **({"claim": cid} if cid else {})})
                 entry[k][name] = rows
         out["methods"][m] = entry
     out["gap_growth"] = gap_growth(per_seed, reps, methods, bandwidths, trained, n_scenes, interval_ms)

@@ -446,6 +446,7 @@ def _verdict_section(r: Report, ddir: Path, ev: dict | None) -> None:
     if missing:
         r.p(f"Not measured ({len(missing)}, each in the family with p = 1): "
             + "; ".join(sorted({_missing_reason(c) for c in missing})) + ".")
+    _plus_family_section(r, table.get("schedcp_plus"))
     head = (ev or {}).get("headroom")
     if head:
         cells = []
@@ -456,6 +457,23 @@ def _verdict_section(r: Report, ddir: Path, ev: dict | None) -> None:
         r.p("Headroom (the label-aware reference minus the best heuristic, in AP points; what a scheduler with labels "
             "could still gain on this data): " + "; ".join(cells) + ".")
     _exceeded_section(r, ev)
+
+
+def _plus_family_section(r: Report, fam: dict | None) -> None:
+    """The SchedCP+ family of ``claims.json`` (declared before its test evaluation, adjusted on its own)."""
+    if not fam or not fam.get("measured"):
+        return
+    t = fam["tally"]
+    r.p(f"SchedCP+'s own claims, declared before its test evaluation (`study/claims.py`) and Holm-adjusted as a "
+        f"family of their own ({fam['declared']} claims, {fam['measured']} measured): better than the best heuristic "
+        "at 25, 50 and 100 kHz, no worse from 200 kHz (a no-worse claim fails only where the adjusted verdict is "
+        f"worse; its interval's lower end shows how much worse it could be). Tally: holds {t['holds']}, tie "
+        f"{t['tie']}, reversed {t['reversed']}.")
+    rows = [[c["text"], f"{c['delta']:+.3f} [{c['lo']:+.3f}, {c['hi']:+.3f}]",
+             "-" if c.get("p") is None else f"{c['p']:.2g}", f"{c['p_adjusted']:.2g}",
+             f"**{c['outcome']}**" if c["outcome"] == "holds" else c["outcome"]]
+            for c in fam["claims"] if c["measured"]]
+    r.table(["claim", "difference [95% interval]", "p", "p (Holm, this family)", "verdict"], rows)
 
 
 def _label_free_section(r: Report, ev: dict | None) -> None:
