@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import hashlib
+import io
 import json
 import math
 import os
@@ -21,6 +22,7 @@ import shutil
 import socket
 import tempfile
 import time
+import zipfile
 from collections.abc import Iterator
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -395,3 +397,23 @@ def record_describes_detector(summary: Any, detector_path: str | os.PathLike) ->
         return summary["detector"]["sha256"] == sha256_file(detector_path)
     except (KeyError, TypeError, OSError):
         return False
+
+
+def read_checked_zip(path: str | os.PathLike, what: str, fix: str) -> bytes:
+    """The bytes of a zip archive (every ``.pt`` torch writes is one) once every member's CRC-32 matched: torch's
+    reader checks none, so one flipped bit in a checkpoint's tensors would load as other weights, silently. Any
+    failure is a one-line :class:`CacheError` naming the file and the member."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise CacheError(f"{path}: cannot read the {what} ({exc.strerror or type(exc).__name__})", hint=fix) from None
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            bad = zf.testzip()
+    except Exception as exc:  # not a zip, a truncated one, a damaged header or directory
+        raise CacheError(f"{path}: corrupt {what} (not a whole zip archive: {type(exc).__name__})", hint=fix) from None
+    if bad is not None:
+        raise CacheError(f"{path}: corrupt {what}: its member '{bad}' fails its CRC-32 check (changed on disk)",
+                         hint=fix)
+    return data

@@ -467,6 +467,43 @@ def test_corruption_inside_frames_h5_is_detected(cache, dataset, commands):
     assert artifacts(cache) == before
 
 
+def flip_one_bit_in_a_tensor(path: Path) -> str:
+    """Flip one bit in the middle of the largest member of a torch archive (a tensor's bytes); returns its name."""
+    import struct
+    import zipfile
+
+    with zipfile.ZipFile(path) as zf:
+        info = max(zf.infolist(), key=lambda i: i.file_size)
+    data = bytearray(path.read_bytes())
+    off = info.header_offset
+    name_len, extra_len = struct.unpack("<HH", data[off + 26:off + 30])
+    data[off + 30 + name_len + extra_len + info.file_size // 2] ^= 0x10
+    path.write_bytes(bytes(data))
+    return info.filename
+
+
+@pytest.mark.parametrize("artifact, commands", [
+    ("agents/a/seed_0/checkpoint.pt", (["eval", "--bandwidth", "300kHz", "--methods", "a", "--dataset", DS],
+                                       ["case-study", "--methods", "a", "--dataset", DS])),
+    ("agents/a/seed_0/resume.pt", (["train", "--episodes", "200", "--name", "a", "--resume", "--dataset", DS],)),
+    ("detector/detector.pt", (["eval", "--bandwidth", "300kHz", "--methods", "round_robin", "--dataset", DS],
+                              ["case-study", "--methods", "round_robin", "--dataset", DS])),
+])
+def test_one_flipped_bit_in_a_checkpoint_is_refused(cache, artifact, commands):
+    """torch checks no CRC: a changed bit in a .pt loaded as other weights, silently. Every reader checks the
+    archive's CRC-32s first: a one-line error naming the file, and nothing written."""
+    path = cache / DS / artifact
+    member = flip_one_bit_in_a_tensor(path)
+    before = artifacts(cache)
+    for args in commands:
+        r = cli(cache, *args)
+        if artifact.startswith("detector") and args[0] == "eval":  # eval already checks the features' detector hash
+            one_line_error(r, path.name, "rebuild the features")
+        else:
+            one_line_error(r, path.name, "CRC-32", member.rsplit("/", 1)[-1])
+    assert artifacts(cache) == before
+
+
 @pytest.mark.parametrize("dataset", ["tables/tau_e", "features/tau0", "selection/order", "gt/boxes"])
 def test_random_bytes_inside_features_h5(cache, dataset):
     f = features_file(cache)
@@ -1397,3 +1434,20 @@ def test_the_report_shows_no_case_study_figure_of_another_run(cache):
     md = (cache / DS / "report.md").read_text()
     assert "figure not shown: case_study_detections.png was drawn by another run" in md
     assert "figures/case_study_scene.png" in md
+
+
+def test_one_flipped_bit_in_a_q_network_file_is_refused(tmp_path):
+    import torch
+
+    from schedcp_cli.errors import SchedcpError
+    from schedcp_cli.rl.plugins import load_q_network, save_q_network
+    from schedcp_cli.scheduling.env import state_dim
+
+    g = torch.Generator().manual_seed(0)
+    layers = [(torch.randn(8, state_dim(3, False, False), generator=g), torch.zeros(8)),
+              (torch.randn(3, 8, generator=g), torch.zeros(3))]
+    path = save_q_network(tmp_path / "m.qnet.pt", layers, collaborators=3)
+    load_q_network(path)  # whole: loads
+    flip_one_bit_in_a_tensor(path)
+    with pytest.raises(SchedcpError, match="CRC-32"):
+        load_q_network(path)

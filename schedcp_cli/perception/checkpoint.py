@@ -15,7 +15,7 @@ import torch
 
 from .. import __version__
 from ..errors import CacheError
-from ..io import atomic_path, sha256_file
+from ..io import atomic_path, read_checked_zip, sha256_file
 from .anchors import BevGrid, make_anchors
 from .config import DetectorConfig, detector_config_dict, detector_config_from_dict
 from .model import CollaborativeDetector, resolve_precision
@@ -85,9 +85,10 @@ def load_payload(path: Path, *, fix: str) -> dict[str, Any]:
     """Load a checkpoint dict; any failure is a one-line CacheError whose hint is ``fix``."""
     if not path.is_file():
         raise CacheError(f"{path}: detector checkpoint not found", hint=fix)
+    data = read_checked_zip(path, "detector checkpoint", fix)  # a changed bit is refused, not loaded
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # truncated zip, pickle garbage, wrong file type...
+        payload = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as exc:  # pickle garbage, wrong file type...
         raise CacheError(f"{path}: corrupt detector checkpoint ({type(exc).__name__})", hint=fix) from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise CacheError(f"{path}: not a schedcp detector checkpoint", hint=fix)

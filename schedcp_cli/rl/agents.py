@@ -32,7 +32,7 @@ import torch
 from .. import __version__
 from ..data.frames import FramesCache
 from ..errors import CacheError, SchedcpError
-from ..io import atomic_path, sha256_json, write_json
+from ..io import atomic_path, read_checked_zip, sha256_json, write_json
 from ..paths import AGENT_CHECKPOINT, AGENT_CONFIG, AGENT_CURVE, AGENT_RESUME, DatasetDir
 from ..progress import NullProgress
 from ..scale.workers import exit_with_parent, worker_result
@@ -258,8 +258,9 @@ def _pcg64_from_tensor(t: torch.Tensor) -> dict | None:
 def safe_load(path: Path, what: str, fix: str) -> dict[str, Any]:
     """``torch.load(weights_only=True)``: tensors and plain data only. A file holding anything else (a pickled object
     that would run code) is refused without running it; a corrupt one is a one-line error too."""
+    data = read_checked_zip(path, what, fix)  # torch checks no CRC: a changed bit is refused here, not loaded
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        payload = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         if "Weights only load failed" in str(exc) or "weights_only" in str(exc):
             raise CacheError(f"{path}: refused to load the {what}: it holds pickled objects other than tensors and "

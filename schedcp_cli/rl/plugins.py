@@ -16,6 +16,7 @@ weights that are not finite. ``trained_per_seed = True``: its comparisons add th
 
 from __future__ import annotations
 
+import io
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -23,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import SchedcpError
-from ..io import atomic_path
+from ..io import atomic_path, read_checked_zip
 from ..paths import DatasetDir
 from ..scheduling.env import state_dim
 from ..scheduling.policies import masked_argmax
@@ -59,8 +60,6 @@ def save_q_network(path: str | Path, layers: Sequence[tuple[Any, Any]], *, colla
                    source: str = "") -> Path:
     """Write a Q-network for :class:`QNetworkScheduler` (atomically): ``layers`` as (weight (out, in), bias (out,))
     with ReLU between, trained on observations of ``collaborators`` links and the given features."""
-    import io
-
     import torch
 
     tensors = {}
@@ -91,8 +90,9 @@ def load_q_network(path: str | Path) -> dict[str, Any]:
     if not path.is_file():
         raise SchedcpError(f"{path}: no such Q-network file", hint="save one with schedcp_cli.rl.plugins."
                                                                      "save_q_network")
+    data = read_checked_zip(path, "Q-network file", "save it again with schedcp_cli.rl.plugins.save_q_network")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        payload = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as exc:  # a corrupt or foreign file: one line
         raise SchedcpError(f"{path}: not a readable Q-network file ({type(exc).__name__}: {exc})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
