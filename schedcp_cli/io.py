@@ -417,3 +417,32 @@ def read_checked_zip(path: str | os.PathLike, what: str, fix: str) -> bytes:
         raise CacheError(f"{path}: corrupt {what}: its member '{bad}' fails its CRC-32 check (changed on disk)",
                          hint=fix)
     return data
+
+
+ATTRS_DIGEST = "attrs_sha256"  # the HDF5 attribute holding the SHA-256 of a cache file's other attributes
+
+
+def _plain_attr(v: Any) -> Any:
+    if isinstance(v, bytes):
+        return v.decode("utf-8", "replace")
+    if hasattr(v, "tolist"):  # numpy scalars and arrays, as h5py returns them
+        return v.tolist()
+    return v
+
+
+def attrs_digest(attrs: Any) -> str:
+    """SHA-256 of an HDF5 file's attributes but :data:`ATTRS_DIGEST` (canonical JSON, keys sorted): HDF5 checksums
+    datasets, never attributes, so a changed ``bev_range_m`` or token would read as current."""
+    plain = {str(k): _plain_attr(v) for k, v in attrs.items() if k != ATTRS_DIGEST}
+    return sha256_bytes(json.dumps(plain, sort_keys=True, allow_nan=True).encode())
+
+
+def check_attrs_digest(attrs: Any, path: str | os.PathLike, fix: str) -> None:
+    """A one-line :class:`CacheError` when the file's attributes no longer match the digest written with them (a
+    file written before digests has none and passes)."""
+    stored = attrs.get(ATTRS_DIGEST)
+    if stored is None:
+        return
+    if _plain_attr(stored) != attrs_digest(attrs):
+        raise CacheError(f"{path}: its attributes were changed after it was written (their SHA-256 no longer "
+                         "matches)", hint=fix)

@@ -434,7 +434,8 @@ def _set_attr(path: Path, name: str, value) -> None:
 
 
 @pytest.mark.parametrize("attr, value", [("agent_names", None), ("agent_names", "["), ("bev_range_m", "wide"),
-                                         ("schema_version", "one"), ("config", None), ("z_range_m", "[1]")])
+                                         ("schema_version", "one"), ("config", None), ("z_range_m", "[1]"),
+                                         ("bev_range_m", 64.0), ("agent_names", '["id_1", "id_0", "id_2"]')])
 def test_frames_h5_with_a_missing_or_malformed_attribute(cache, attr, value):
     frames = cache / DS / "frames.h5"
     _set_attr(frames, attr, value)
@@ -501,6 +502,17 @@ def test_one_flipped_bit_in_a_checkpoint_is_refused(cache, artifact, commands):
             one_line_error(r, path.name, "rebuild the features")
         else:
             one_line_error(r, path.name, "CRC-32", member.rsplit("/", 1)[-1])
+    assert artifacts(cache) == before
+
+
+@pytest.mark.parametrize("attr, value", [("num_collaborators", 1), ("detector_config", '{"fusion": "max"}')])
+def test_a_changed_attribute_of_the_features_cache_is_refused(cache, attr, value):
+    """A valid-looking value (the frames' bev_range_m 32 -> 64 read as current before): the attributes' SHA-256,
+    written with them, no longer matches; every reader refuses in one line, nothing written."""
+    _set_attr(features_file(cache), attr, value)
+    before = artifacts(cache)
+    for args in (["train", "--episodes", "10", "--dataset", DS], ["eval", "--bandwidth", "300kHz", "--dataset", DS]):
+        one_line_error(cli(cache, *args), features_file(cache).name, "attributes were changed")
     assert artifacts(cache) == before
 
 

@@ -13,7 +13,7 @@ import h5py
 import numpy as np
 
 from ..errors import CacheError, cache_read_errors, short_error
-from ..io import HEADROOM_BYTES, check_free_space
+from ..io import ATTRS_DIGEST, HEADROOM_BYTES, attrs_digest, check_attrs_digest, check_free_space
 
 FRAMES_SCHEMA_VERSION = 1
 SPLITS = ("train", "val", "test", "select")  # codes 0-3; "select" (after the others, so older caches read the same)
@@ -52,6 +52,7 @@ class FramesCache:
         try:
             with h5py.File(self.path, "r") as f:
                 self.attrs: dict[str, Any] = {k: _attr(v) for k, v in f.attrs.items()}
+                check_attrs_digest(f.attrs, self.path, fix)
                 try:
                     version = int(self.attrs.get("schema_version", -1))
                 except (TypeError, ValueError):
@@ -223,6 +224,7 @@ class FramesWriter:
             self.f.attrs[k] = v
         self.f.attrs["agent_names"] = json.dumps(agent_names)
         self.f.attrs["agent_kinds"] = json.dumps(agent_kinds)
+        self.f.attrs[ATTRS_DIGEST] = attrs_digest(self.f.attrs)  # written last: every attribute is set above
         comp = dict(compression="lzf")
 
         def ds(name: str, shape: tuple, dtype: Any, chunk_rows: int, **kw: Any) -> h5py.Dataset:

@@ -27,7 +27,15 @@ import torch
 from .. import __version__
 from ..data.frames import FRAMES_SCHEMA_VERSION, FramesCache
 from ..errors import CacheError, cache_read_errors
-from ..io import HEADROOM_BYTES, atomic_path, check_free_space, sha256_json
+from ..io import (
+    ATTRS_DIGEST,
+    HEADROOM_BYTES,
+    atomic_path,
+    attrs_digest,
+    check_attrs_digest,
+    check_free_space,
+    sha256_json,
+)
 from .anchors import AnchorTargets, assign_targets
 from .checkpoint import DetectorBundle
 from .config import PretrainConfig, training_signature
@@ -248,6 +256,7 @@ class FeaturesWriter:
         self.gt_ignore: list[np.ndarray] = []
         for key, v in attrs.items():
             h5.attrs[key] = v
+        h5.attrs[ATTRS_DIGEST] = attrs_digest(h5.attrs)
 
         def ds(name: str, shape: tuple[int, ...], dtype: str, chunks: tuple[int, ...] | None = None,
                compression: str | None = None, shuffle: bool = False) -> None:
@@ -332,6 +341,7 @@ class FeaturesCache:
         try:
             self.attrs = {k: (v.decode("utf-8", "replace") if isinstance(v, bytes) else v)
                           for k, v in self.h5.attrs.items()}
+            check_attrs_digest(self.h5.attrs, self.path, "delete it and run `schedcp pretrain`")
             try:
                 version = int(self.attrs.get("schema_version", -1))
             except (TypeError, ValueError):
