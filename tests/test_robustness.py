@@ -1439,6 +1439,27 @@ def test_the_report_never_shows_an_evaluation_of_features_that_are_gone(cache):
     assert "Fig. 7: AP@0.5 and AP@0.7 vs bandwidth" not in md
 
 
+def test_the_report_marks_an_evaluation_stale_when_an_input_changed_since(cache):
+    """eval.json records what it was computed from (frames, detector, each agent's weights per seed); the report
+    compares with the cache as it is: an agent trained again, or a world preprocessed again, makes it stale (the
+    features cache's name alone caught neither)."""
+    ok(cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "a,round_robin", "--dataset", DS))
+    inputs = json.loads((cache / DS / "results" / "eval.json").read_text())["inputs"]
+    assert set(inputs["agents"]) == {"a"} and set(inputs["agents"]["a"]) == {"0"}
+    ok(cli(cache, "report", "--dataset", DS))
+    assert "**Stale:**" not in (cache / DS / "report.md").read_text()
+    ok(cli(cache, "train", "--episodes", "120", "--name", "a", "--dataset", DS))  # another config: trained anew
+    ok(cli(cache, "report", "--dataset", DS))
+    md = (cache / DS / "report.md").read_text()
+    assert "**Stale:** `results/eval.json` evaluated agent `a` seed 0, which has been trained again since" in md
+    assert "Fig. 7: AP@0.5 and AP@0.7 vs bandwidth" not in md
+    ok(cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "a,round_robin", "--dataset", DS))
+    ok(cli(cache, "preprocess", "--preset", "tiny", "--seed", "9"))
+    ok(cli(cache, "report", "--dataset", DS))
+    md = (cache / DS / "report.md").read_text()
+    assert "**Stale:** `results/eval.json` was computed on another frames cache" in md
+
+
 def test_the_report_shows_no_case_study_figure_of_another_run(cache):
     fig = cache / DS / "figures"
     shutil.copy(fig / "case_study_scene.png", fig / "case_study_detections.png")

@@ -50,6 +50,7 @@ from .evaluate_names import (
     TEACHER,
     eval_suffix,
 )
+from .provenance import evaluation_inputs
 from .significance import BOOTSTRAP_SEED, PooledMatches, Workspace, draw_resamples, replicate_aps
 
 
@@ -428,6 +429,9 @@ def _evaluate_resolved(cfg: EvalConfig, d: DatasetDir, methods: list[str], progr
     check_method_options(methods, cfg.method_options)  # distinct names, options only for methods that take them
     names = {m: m if m in REFERENCES else method_label(m) for m in methods}  # results go by each method's name
     unfinished = check_agent_seeds(cfg, methods, names, agents_dir, features.num_collaborators, fpath.name)
+    seeds = list(range(cfg.first_seed, cfg.first_seed + cfg.seeds))
+    inputs = evaluation_inputs(d, frames, fpath.name, {m: seeds for m in methods if m not in REFERENCES
+                                                       and ":" not in m and (agents_dir / m).is_dir()})
     t0 = time.perf_counter()
     n_bw = len(cfg.bandwidths_khz)
     workers = eval_workers(cfg)
@@ -462,6 +466,7 @@ def _evaluate_resolved(cfg: EvalConfig, d: DatasetDir, methods: list[str], progr
     summary = eval_summary(cfg, methods, per_seed, paired, scene_intervals, n_frames,
                            int(len(np.unique(scene_of_frame))), fpath.name)
     summary["cells_per_collaborator"] = int(features.h5["features/tau0"].shape[-1] ** 2)
+    summary["inputs"] = inputs  # what it was computed from, checked by the report (study/provenance.py)
     if unfinished:
         summary["unfinished_agents"] = unfinished
     if ORACLE in methods:

@@ -21,6 +21,7 @@ from ..errors import CacheError
 from ..io import atomic_path, check_no_links, record_describes_detector, sha256_file
 from ..paths import DatasetDir
 from .evaluate_names import REFERENCES
+from .provenance import stale_reason
 
 # The paper's stated numbers (V2X-Sim, DiscoNet backbone), for side-by-side reading only.
 PAPER_RATES_MBPS = {  # Table IV
@@ -323,18 +324,10 @@ def _convergence_section(r: Report, ddir: Path) -> None:
 
 
 def _stale_features(ddir: Path, record: dict | None) -> str | None:
-    """Why ``record`` (an evaluation) is stale, or None: it names the features cache it was computed on, and the
-    dataset's features are now another (`schedcp pretrain` has run since)."""
-    if not record or not isinstance(record.get("features_path"), str):
-        return None
-    try:
-        now = DatasetDir(ddir.parent, ddir.name).features().name
-    except CacheError:
-        return None
-    if record["features_path"] == now:
-        return None
-    return (f"`results/eval.json` was computed on `{record['features_path']}`, and the features are now `{now}` "
-            "(`schedcp pretrain` has run since); its tables and verdicts are not shown. Rerun `schedcp eval`.")
+    """Why ``record`` (``results/eval.json``) is stale, or None: any input it was computed from (frames, detector,
+    features, an agent's weights) changed since (:func:`~schedcp_cli.study.provenance.stale_reason`)."""
+    why = stale_reason(DatasetDir(ddir.parent, ddir.name), record, "results/eval.json")
+    return f"{why}; its tables and verdicts are not shown. Rerun `schedcp eval`." if why else None
 
 
 def _eval_section(r: Report, ev: dict, fig: Path, claims: dict | None = None) -> None:

@@ -1,0 +1,69 @@
+"""What an evaluation was computed from, recorded in its JSON and checked by every later reader (the report).
+
+``schedcp eval`` refuses to mix inputs that do not belong together; a result written earlier can still go stale
+after it was written: ``preprocess`` rewrites the frames, ``pretrain`` the detector and the features, ``train`` an
+agent's weights. :func:`evaluation_inputs` records the identity of each input an evaluation read (the frames cache's
+input hash, the features cache's name, the detector's SHA-256, the SHA-256 of every trained agent's checkpoint per
+seed); :func:`stale_reason` compares that record with the cache as it is now and says what changed, or None.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from ..data.frames import FramesCache
+from ..errors import CacheError
+from ..io import sha256_file
+from ..paths import AGENT_CHECKPOINT, DatasetDir
+
+
+def _sha(path: Path) -> str | None:
+    try:
+        return sha256_file(path)
+    except OSError:
+        return None
+
+
+def evaluation_inputs(d: DatasetDir, frames: FramesCache, features_name: str,
+                      agents: dict[str, list[int]]) -> dict[str, Any]:
+    """The identity of everything an evaluation reads: ``agents`` maps each trained method to the seeds evaluated."""
+    return {"frames_input_hash": frames.attrs.get("input_hash"), "features": features_name,
+            "detector_sha256": _sha(d.detector),
+            "agents": {m: {str(k): _sha(d.agent(m, k) / AGENT_CHECKPOINT) for k in seeds}
+                       for m, seeds in sorted(agents.items())}}
+
+
+def stale_reason(d: DatasetDir, record: dict[str, Any] | None, what: str) -> str | None:
+    """Why ``record`` (an evaluation's JSON, named ``what`` in the message) no longer describes the cache, or None.
+    A record written before inputs were recorded is checked by its features cache's name only."""
+    if not record:
+        return None
+    try:
+        now = d.features().name
+    except CacheError:
+        now = None
+    was = record.get("features_path")
+    if isinstance(was, str) and now is not None and was != now:
+        return (f"`{what}` was computed on `{was}`, and the features are now `{now}` (`schedcp pretrain` has run "
+                "since)")
+    inputs = record.get("inputs")
+    if not isinstance(inputs, dict):
+        return None
+    try:
+        with FramesCache(d.frames) as frames:
+            frames_hash = frames.attrs.get("input_hash")
+    except CacheError:
+        frames_hash = None
+    if inputs.get("frames_input_hash") != frames_hash:
+        return f"`{what}` was computed on another frames cache (`schedcp preprocess` has run since)"
+    if inputs.get("detector_sha256") != _sha(d.detector):
+        return f"`{what}` was computed with another detector (`schedcp pretrain` has run since)"
+    for m, seeds in (inputs.get("agents") or {}).items():
+        for k, sha in seeds.items():
+            current = _sha(d.agent(m, int(k)) / AGENT_CHECKPOINT)
+            if current is None:
+                return f"`{what}` evaluated agent `{m}` seed {k}, which is no longer in the cache"
+            if current != sha:
+                return f"`{what}` evaluated agent `{m}` seed {k}, which has been trained again since"
+    return None
