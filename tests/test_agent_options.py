@@ -284,3 +284,45 @@ def test_dueling_agent_checkpoint_loads_for_evaluation(tmp_path):
     obs = np.random.default_rng(0).normal(size=(5, env.obs_dim)).astype(np.float32)
     assert np.allclose(policy.agent.q_values(obs), agent.q_values(obs))
     assert dataclasses.asdict(policy.agent.cfg)["dueling"] is True
+
+
+def test_a_weight_averaged_run_stopped_between_snapshots_resumes_to_the_same_average(tiny_pipeline, tmp_path):
+    """[train] average_last = 3, average_every = 20 over 120 episodes: SIGTERM after episode 80 (two snapshots
+    still to come after it, one already taken at 80); the resumed run keeps the same averaged weights and validation
+    return as an uninterrupted run, bit for bit; resuming with another episode budget is refused in one line."""
+    import os
+    import signal
+
+    from _helpers import one_line_error
+
+    from schedcp_cli.errors import SchedcpError
+    from schedcp_cli.rl.agents import run_train
+    from schedcp_cli.rl.train_config import build_train_config
+
+    sections = {"train": {"reward": "label-free", "episodes": 120, "parallel_episodes": 10, "val_every": 20,
+                          "checkpoint_every": 40, "average_last": 3, "average_every": 20},
+                "ddqn": {"hidden": [16, 16, 8], "warmup_transitions": 100, "batch_size": 16,
+                         "eps_decay_episodes": 60}}
+    whole = run_train(build_train_config("synthetic-tiny", sections, name="whole"), tiny_pipeline)
+    cut_cfg = build_train_config("synthetic-tiny", sections, name="cut")
+
+    def stop_after_80(state, metrics):
+        if state.episode == 80:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    with pytest.raises(SchedcpError, match="stopped by SIGTERM at episode 90"):
+        run_train(cut_cfg, tiny_pipeline, on_progress=stop_after_80)
+    cut = run_train(cut_cfg, tiny_pipeline, resume=True)
+    a, b = (torch.load(r.agent_dir / "checkpoint.pt", weights_only=True) for r in (whole, cut))
+    assert a["state"]["best_episode"] == b["state"]["best_episode"] == 120
+    assert a["state"]["best_return"] == b["state"]["best_return"]
+    for k in a["best_online"]:
+        assert torch.equal(a["best_online"][k], b["best_online"][k])
+    # another episode budget: the snapshots belong to 120 episodes
+    toml = tmp_path / "t.toml"
+    toml.write_text("[train]\nparallel_episodes = 10\nval_every = 20\ncheckpoint_every = 40\naverage_last = 3\n"
+                    "average_every = 20\n[ddqn]\nhidden = [16, 16, 8]\nwarmup_transitions = 100\nbatch_size = 16\n"
+                    "eps_decay_episodes = 60\n")
+    r = runner.invoke(app, ["train", "--config", str(toml), "--episodes", "160", "--name", "cut", "--resume",
+                            "--dataset", "synthetic-tiny", "--cache", str(tiny_pipeline)])
+    one_line_error(r, "weight average", "--episodes 120")

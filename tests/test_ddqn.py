@@ -310,3 +310,45 @@ def test_fields_signed_since_a_later_version_leave_older_signatures_alone():
     assert drop_unsigned_defaults({"old": 1, "new": [], "newer": "x"}, Section) == {"old": 1, "newer": "x"}
     assert signature_version(Section) == 5 and signature_version(DDQNConfig) == 3
     assert signature_version(*(cls for _, cls in SIGNED_SECTIONS)) == 5  # RewardConfig.free_term, lambda_teacher
+
+
+def test_averaged_weights_are_the_mean_of_the_online_weights_at_the_last_snapshots():
+    """average_last = 3 snapshots every 100 episodes of a 300-episode run: the kept weights are the mean of the
+    online weights after 100, 200 and 300 episodes (each the final weights of a run stopped there: a run's first
+    episodes do not depend on its length), with their own validation return; the online weights stay the final."""
+    import dataclasses
+
+    from schedcp_cli.rl.ddqn import greedy_return
+
+    finals = []
+    for episodes in (100, 200, 300):
+        _, env, venv = small_setup()
+        agent, _ = train_ddqn(env, venv, np.arange(4), tiny_train_cfg(episodes), seed=2)
+        finals.append(agent.online.state_dict())
+    _, env, venv = small_setup()
+    cfg = dataclasses.replace(tiny_train_cfg(300), average_last=3, average_every=100)
+    agent, st = train_ddqn(env, venv, np.arange(4), cfg, seed=2)
+    assert st.average_count == 3 and st.best_episode == 300
+    for k, v in st.best_online.items():
+        mean = (finals[0][k].double() + finals[1][k].double() + finals[2][k].double()) / 3
+        assert torch.equal(v, mean.to(v.dtype))
+        assert torch.equal(agent.online.state_dict()[k], finals[2][k])  # the online weights: the final ones
+    kept = DDQNAgent(env.obs_dim, env.n, agent.cfg)
+    kept.online.load_state_dict(st.best_online)
+    assert greedy_return(kept, venv, np.arange(4)) == pytest.approx(st.best_return, abs=1e-6)
+
+
+@pytest.mark.parametrize("fields, message", [
+    ({"average_last": 1}, "at least 2 snapshots"),
+    ({"average_last": 4, "average_every": 100, "episodes": 300}, "reach back before the run's first episode"),
+    ({"average_last": 2, "average_every": 10}, "at least parallel_episodes"),
+    ({"average_every": 0}, "average_every"),
+])
+def test_weight_average_settings_out_of_range_are_one_line_errors(fields, message):
+    import dataclasses
+
+    from schedcp_cli.errors import SchedcpError
+    from schedcp_cli.rl.ddqn import validate_train_config
+
+    with pytest.raises(SchedcpError, match=message):
+        validate_train_config(dataclasses.replace(tiny_train_cfg(), **fields))

@@ -219,7 +219,9 @@ def save_agent(out: Path, cfg: TrainStageConfig, sig_hash: str, features_file: s
     agent_sd = agent.state_dict()
     meta["best_online"] = st.best_online  # the online weights of the best validation return (tensors)
     resume_payload = {"format": RESUME_FORMAT, **meta, "agent": agent_sd,
-                      "state": {**curve_state, "losses": torch.tensor(st.losses, dtype=torch.float64)},
+                      "state": {**curve_state, "losses": torch.tensor(st.losses, dtype=torch.float64),
+                                **({"average_sum": st.average_sum, "average_count": int(st.average_count),
+                                    "average_for": int(st.average_for)} if st.average_count else {})},
                       "rng": {"numpy": _pcg64_to_tensor(st.rng_state), "torch": torch.get_rng_state()},
                       "memory": st.memory.state_dict() if st.memory is not None else None}
     _save_torch(out / AGENT_RESUME, resume_payload)
@@ -352,7 +354,9 @@ def _restore(payload: dict[str, Any], agent: DDQNAgent, obs_dim: int, dq: DDQNCo
                            rng_state=_pcg64_from_tensor(payload["rng"]["numpy"]), memory=memory,
                            best_episode=int(st.get("best_episode", -1)),
                            best_return=float(st.get("best_return", float("-inf"))),
-                           best_online=payload.get("best_online"))
+                           best_online=payload.get("best_online"), average_sum=st.get("average_sum"),
+                           average_count=int(st.get("average_count", 0)),
+                           average_for=int(st.get("average_for", 0)))
         torch.set_rng_state(payload["rng"]["torch"])
     except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
         raise CacheError(f"{path}: malformed resume state ({type(exc).__name__}: {str(exc)[:120]})",

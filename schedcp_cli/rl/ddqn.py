@@ -79,7 +79,25 @@ class TrainConfig:
     # the reward weights validation scores with: "run" (the run's own) or "paper" (the paper's weights of the run's
     # reward kind), which makes validation returns comparable between runs of other weights (a search over them)
     val_reward_weights: str = signed_since(3, "run")
+    # the weights kept (not in the paper): 0, the online weights of the best validation return (the paper's way);
+    # N >= 2, the mean of the online weights at the run's last N multiples of average_every episodes (the last one the
+    # final weights), a stochastic weight average that damps the checkpoint-to-checkpoint churn (docs/training.md)
+    average_last: int = signed_since(6, 0)
+    average_every: int = signed_since(6, 1000)
     ddqn: DDQNConfig = field(default_factory=DDQNConfig)
+
+    @property
+    def average_from(self) -> int:
+        """The first episode whose online weights enter the average (``average_last`` > 0)."""
+        return self.episodes - (self.average_last - 1) * self.average_every
+
+    def snapshot_due(self, episode: int, block: int) -> bool:
+        """Whether the block of episodes (episode - block, episode] ends at or passes one of the averaged snapshots'
+        episodes E - j average_every, j < average_last (E the run's episodes; the snapshot is taken at the block's
+        end)."""
+        j = -((self.episodes - episode) // -self.average_every)  # the smallest j with E - j every <= episode
+        return self.average_last > 0 and j < self.average_last and \
+            self.episodes - j * self.average_every > episode - block
 
 
 MAX_LAYER_WIDTH = 65_536  # a wider Q-network layer is a typo (1e8 would ask for tens of GiB)
@@ -150,6 +168,18 @@ def validate_train_config(cfg: TrainConfig, where: str = "train") -> None:
         validate_bandwidth(ChannelConfig(), bw)
     if cfg.val_reward_weights not in ("run", "paper"):
         raise SchedcpError(f"{where}.val_reward_weights = {cfg.val_reward_weights!r}: expected 'run' or 'paper'")
+    check_number(cfg.average_last, f"{where}.average_last", minimum=0, maximum=10_000, integer=True)
+    check_number(cfg.average_every, f"{where}.average_every", minimum=1, maximum=10 ** 9, integer=True)
+    if cfg.average_last == 1:
+        raise SchedcpError(f"{where}.average_last = 1: an average needs at least 2 snapshots (0: keep the best "
+                           "validation return's weights)")
+    if cfg.average_last and cfg.average_every < cfg.parallel_episodes:
+        raise SchedcpError(f"{where}.average_every = {cfg.average_every}: at least parallel_episodes "
+                           f"({cfg.parallel_episodes}), one snapshot per block of episodes")
+    if cfg.average_last and cfg.average_from < 1:
+        raise SchedcpError(f"{where}.average_last = {cfg.average_last} snapshots every {cfg.average_every} episodes "
+                           f"reach back before the run's first episode ({cfg.episodes} episodes)",
+                           hint="fewer snapshots, a shorter average_every or more episodes")
     validate_ddqn_config(cfg.ddqn, "ddqn")
 
 
@@ -405,6 +435,10 @@ class TrainState:
     best_episode: int = -1  # the validation point with the highest return so far (-1: none yet)
     best_return: float = float("-inf")
     best_online: dict | None = None  # the online network's weights at that point
+    # TrainConfig.average_last: the running sum of the online weights at the snapshots so far, and their count
+    average_sum: dict | None = None
+    average_count: int = 0
+    average_for: int = 0  # the run length (episodes) the snapshots were chosen for
 
 
 def record_validation(state: TrainState, agent: DDQNAgent, value: float) -> None:
@@ -415,6 +449,33 @@ def record_validation(state: TrainState, agent: DDQNAgent, value: float) -> None
         state.best_return = float(value)
         state.best_episode = int(state.episode)
         state.best_online = {k: v.detach().clone() for k, v in agent.online.state_dict().items()}
+
+
+def add_to_average(state: TrainState, agent: DDQNAgent, episodes: int) -> None:
+    """Add the online weights to the running sum of the weight average (TrainConfig.average_last) of a run of
+    ``episodes`` episodes."""
+    state.average_for = int(episodes)
+    sd = agent.online.state_dict()
+    if state.average_sum is None:
+        state.average_sum = {k: v.detach().to(torch.float64).clone() for k, v in sd.items()}
+    else:
+        for k, v in sd.items():
+            state.average_sum[k] += v.detach().to(torch.float64)
+    state.average_count += 1
+
+
+def keep_average(state: TrainState, agent: DDQNAgent, val_env: Any, val_frames: np.ndarray) -> None:
+    """The kept weights become the average of the snapshots (the mean in float64, stored as the network's dtype),
+    with their own validation return; the online weights are left as they are (they resume the run)."""
+    assert state.average_sum is not None and state.average_count > 0
+    online = {k: v.detach().clone() for k, v in agent.online.state_dict().items()}
+    mean = {k: (v / state.average_count).to(online[k].dtype) for k, v in state.average_sum.items()}
+    agent.online.load_state_dict(mean)
+    try:
+        value = validation_return(agent, val_env, val_frames)
+    finally:
+        agent.online.load_state_dict(online)
+    state.best_online, state.best_return, state.best_episode = mean, float(value), int(state.episode)
 
 
 def n_step_transitions(states: np.ndarray, actions: np.ndarray, rewards: np.ndarray, gamma: float, n: int
@@ -586,6 +647,10 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
     ep0 = state.episode
     next_val = (state.episode // cfg.val_every + 1) * cfg.val_every
     next_ckpt = (state.episode // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+    if state.average_count and state.average_for != cfg.episodes:
+        raise SchedcpError(f"the weight average of this run was taken for {state.average_for} episodes, not "
+                           f"{cfg.episodes}: its snapshots belong to that length",
+                           hint=f"resume with --episodes {state.average_for}, or train afresh without --resume")
     if state.episode == 0:
         record_validation(state, agent, validation_return(agent, val_env, val_frames))
     # the episodes: schedcp train's stream of the one episode source (frames from the run's generator, which also
@@ -599,6 +664,10 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
         if state.episode >= next_val or state.episode >= cfg.episodes:
             record_validation(state, agent, validation_return(agent, val_env, val_frames))
             next_val = (state.episode // cfg.val_every + 1) * cfg.val_every
+        if cfg.snapshot_due(state.episode, e):
+            add_to_average(state, agent, cfg.episodes)
+        if cfg.average_last and state.episode >= cfg.episodes:
+            keep_average(state, agent, val_env, val_frames)
         state.rng_state = rng.bit_generator.state
         saved = False
         if on_checkpoint is not None and (state.episode >= next_ckpt or state.episode >= cfg.episodes):
