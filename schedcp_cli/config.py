@@ -88,8 +88,9 @@ class WorldConfig:
     train_scenes: int = 24
     val_scenes: int = 8  # 80 validation frames: what training keeps its best checkpoint on (docs/training.md)
     test_scenes: int = 40  # 400 test frames from 40 scenes: enough scenes for intervals that resample scenes
-    # the selection split (after the test scenes, so no other scene changes): decides between finished candidates
-    select_scenes: int = 0
+    # the selection split (after the test scenes, so no other scene changes): 600 frames from 60 scenes shaped like
+    # the test's, on which finished candidates are chosen (docs/training.md, "Which split decides"); 0: none
+    select_scenes: int = 60
     frames_per_scene: int = 10  # keyframes at 5 Hz (quick: many short scenes, 720 frames, for layout diversity)
     max_train_frames: int | None = None  # cap (the paper preset uses 2,574 training frames)
     max_test_frames: int | None = None
@@ -204,7 +205,7 @@ def world_preset(name: str) -> WorldConfig:
         return WorldConfig()
     if name == "paper":
         return WorldConfig(
-            train_scenes=26, val_scenes=1, test_scenes=5, frames_per_scene=100,
+            train_scenes=26, val_scenes=1, test_scenes=5, select_scenes=5, frames_per_scene=100,
             max_train_frames=2574, max_test_frames=500,
         )
     if name == "tiny":  # for tests: seconds, not minutes

@@ -83,6 +83,7 @@ def five_collaborator_config(preset: str):
     cfg.world.seed = cfg.world.seed + 1000
     cfg.world.train_scenes = 0
     cfg.world.val_scenes = 0
+    cfg.world.select_scenes = 0  # a test-only world
     cfg.world.test_scenes = min(cfg.world.test_scenes, 4)
     return cfg
 
