@@ -147,6 +147,19 @@ def test_precision_is_resolved_when_the_detector_is_built():
     assert detector_config_from_dict({"pfn_channels": 8}).precision == "float32"
 
 
+def test_the_default_precision_is_float32_even_where_the_cpu_has_bfloat16(monkeypatch):
+    """One detector on every CPU by default: the preset's precision stays float32 on a machine with native
+    bfloat16 (here pretended), which only ``auto`` or ``bfloat16`` would use."""
+    import schedcp_cli.perception.model as model
+
+    monkeypatch.setattr(model, "native_bfloat16", lambda device="cpu": True)
+    assert pretrain_preset("quick").detector.precision == "float32"
+    cfg = pretrain_preset("tiny").detector
+    cfg.anchor_size, cfg.anchor_z = (1.9, 4.5, 1.6), 0.8
+    assert build_detector(cfg, 32.0, (-1.0, 4.0)).cfg.precision == "float32"
+    assert _bundle("auto").cfg.precision == "bfloat16"  # the opt-in follows the CPU
+
+
 def test_bfloat16_backbone_is_close_to_float32_on_the_same_weights(tmp_path):
     root = _cache(tmp_path)
     from schedcp_cli.data.frames import FramesCache

@@ -65,9 +65,10 @@ def pretrain_command(
                                           help="Torch CPU threads, fixed (reproducible; default 2), or auto: the "
                                                "faster of 1 and all cores, re-measured as it runs (not "
                                                "reproducible)."),
-    precision: str = typer.Option("auto", "--precision",
-                                  help="Backbone convolutions: auto (bfloat16 where the CPU/GPU has it natively), "
-                                       "float32 or bfloat16."),
+    precision: str = typer.Option("float32", "--precision",
+                                  help="Backbone convolutions: float32 (the same detector on every CPU), bfloat16, "
+                                       "or auto (bfloat16 where the CPU/GPU has it natively: about 2x faster there, "
+                                       "and a detector that depends on the CPU)."),
     prefetch: bool = typer.Option(True, "--prefetch/--no-prefetch",
                                   help="Prepare the next batch in a worker thread (same result either way)."),
     max_steps: int | None = typer.Option(None, "--max-steps", min=1,

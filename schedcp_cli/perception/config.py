@@ -28,10 +28,11 @@ class DetectorConfig:
     feature_channels: int = 64  # D: the transmitted BEV feature per cell (float16 on the air and in the cache)
     out_kernel: int = 3  # kernel of the last backbone conv (concatenated blocks -> F)
     stride: int = 4  # fusion grid = pseudo-image / 4 -> 40 x 40 cells of 1.6 m
-    # arithmetic of the backbone convolutions: "float32", "bfloat16" (autocast; weights, PFN, fusion, heads and
-    # losses stay float32) or "auto" (bfloat16 where the device computes it natively, else float32; resolved when
-    # the detector is built, so a checkpoint always holds the concrete value). A checkpoint without it is float32.
-    precision: str = "auto"
+    # arithmetic of the backbone convolutions: "float32" (the default: one detector on every CPU), "bfloat16"
+    # (autocast; weights, PFN, fusion, heads and losses stay float32) or "auto" (bfloat16 where the device computes
+    # it natively, else float32); opt-ins, resolved when the detector is built, so a checkpoint always holds the
+    # concrete value. A checkpoint without it is float32.
+    precision: str = "float32"
     # Phi_fus: a fusion of fusion.FUSIONS; "disconet": DiscoNet PixelWeightedFusionSoftmax, 1x1 convs 2D -> 128 ->
     # 32 -> 8 -> 1 of fusion_hidden
     fusion: str = signed_since(2, "disconet")
