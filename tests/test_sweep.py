@@ -11,6 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from schedcp_cli.cli import app
+from schedcp_cli.paths import DatasetDir
 from schedcp_cli.scale.sweep import SweepConfig, load_sweep_toml, plan_trials, run_sweep
 
 SWEEP = """
@@ -89,6 +90,13 @@ def test_sequential_sweep_merges_seeds_and_skips_finished_trials(tiny_pipeline, 
     (ddir / "sweeps" / "seq" / "trials" / f"{victim.name}.json").unlink()
     s = run_sweep(cfg, tiny_pipeline, backend="sequential")
     assert s["ran"] == [victim.name] and len(s["skipped"]) == 1
+    # after the detector and its features are rebuilt, every trial's result is stale: both run again
+    r = CliRunner().invoke(app, ["pretrain", "--preset", "tiny", "--seed", "1", "--cache", str(tiny_pipeline)])
+    assert r.exit_code == 0, r.output
+    s = run_sweep(cfg, tiny_pipeline, backend="sequential")
+    assert len(s["ran"]) == 2 and s["skipped"] == []
+    res = json.loads((ddir / "sweeps" / "seq" / "trials" / f"{victim.name}.json").read_text())
+    assert res["inputs"]["features"] == DatasetDir(tiny_pipeline, "synthetic-tiny").features().name
 
 
 def test_ray_sweep_matches_sequential_and_resumes(tiny_pipeline, tmp_path):

@@ -35,6 +35,7 @@ from ..errors import SchedcpError
 from ..io import atomic_path, sha256_json, write_json
 from ..paths import AGENT_CHECKPOINT, DatasetDir
 from ..scheduling.rewards import RewardConfig
+from ..study.provenance import cache_inputs
 
 SECTIONS = ("train", "ddqn", "reward", "channel", "eval")
 RAY_HINT = 'pip install -e ".[ray]"  (Ray Tune is an optional extra)'
@@ -215,7 +216,10 @@ def trial_result_path(root: Path, cfg: SweepConfig, trial: Trial) -> Path:
     return DatasetDir(root, cfg.dataset).sweep_trial(cfg.name, trial.name)
 
 
-def _finished(path: Path, trial: Trial) -> bool:
+def _finished(path: Path, trial: Trial, inputs: dict[str, Any]) -> bool:
+    """Whether the trial's result is on disk for this configuration and for the dataset's frames, features and
+    detector as they are now (``inputs``: :func:`~schedcp_cli.study.provenance.cache_inputs`); a result computed
+    before ``preprocess`` or ``pretrain`` ran again is not finished, and the trial runs again."""
     if not path.is_file():
         return False
     try:
@@ -223,7 +227,7 @@ def _finished(path: Path, trial: Trial) -> bool:
     except (OSError, json.JSONDecodeError):
         return False
     return d.get("schema_version") == RESULT_SCHEMA and d.get("signature") == trial.signature and \
-        [e["point"] for e in d.get("evals", [])] == [e["point"] for e in trial.evals]
+        [e["point"] for e in d.get("evals", [])] == [e["point"] for e in trial.evals] and d.get("inputs") == inputs
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -239,6 +243,7 @@ def run_trial(trial: dict[str, Any], dataset: str, root: str, report: Callable[[
     t0 = time.perf_counter()
     tr = Trial(**trial)
     root_p = Path(root)
+    inputs = cache_inputs(DatasetDir(root_p, dataset))  # what the result is computed from, taken before any work
     tcfg = build_train_config(dataset, tr.sections, name=tr.agent, where="{section}")
     status = agent_status(tcfg, root_p)
     if status != "current":
@@ -261,7 +266,7 @@ def run_trial(trial: dict[str, Any], dataset: str, root: str, report: Callable[[
     result = {"schema_version": RESULT_SCHEMA, "trial": tr.name, "agent": tr.agent, "signature": tr.signature,
               "train_point": tr.train_point, "evals": evals, "train_s": round(train_s, 2),
               "elapsed_s": round(time.perf_counter() - t0, 2), "trained": status != "current",
-              "weights_sha256": weights_sha256(ckpt), "pid": os.getpid()}
+              "weights_sha256": weights_sha256(ckpt), "inputs": inputs, "pid": os.getpid()}
     write_json(DatasetDir(root_p, dataset).sweep_trial(tr.sweep, tr.name), result)
     if report is not None:
         first = evals[0]["metrics"] if evals else {}
@@ -312,7 +317,8 @@ def _run_sweep(cfg: SweepConfig, root: Path, ddir: Path, backend: str) -> dict[s
     trials = plan_trials(cfg)
     for t in trials:  # validate every config before anything runs
         _validate_trial(cfg, t)
-    pending = [t for t in trials if not _finished(trial_result_path(root, cfg, t), t)]
+    inputs = cache_inputs(DatasetDir(root, cfg.dataset))
+    pending = [t for t in trials if not _finished(trial_result_path(root, cfg, t), t, inputs)]
     t0 = time.perf_counter()
     if pending and backend == "ray":
         _run_with_ray(cfg, root, pending)
@@ -322,7 +328,7 @@ def _run_sweep(cfg: SweepConfig, root: Path, ddir: Path, backend: str) -> dict[s
     elif pending:
         raise SchedcpError(f"unknown backend '{backend}'", hint="ray or sequential")
     elapsed = time.perf_counter() - t0
-    summary = merge_results(cfg, root, trials)
+    summary = merge_results(cfg, root, trials, inputs)
     summary.update(ran=[t.name for t in pending], skipped=[t.name for t in trials if t not in pending],
                    elapsed_s=round(elapsed, 2), backend=backend)
     write_sweep_outputs(summary, DatasetDir(root, cfg.dataset))
@@ -408,7 +414,7 @@ def _run_with_ray(cfg: SweepConfig, root: Path, pending: list[Trial]) -> None:
 METRICS = ("ap50", "ap70", "rate_mbps", "loss_det", "utility")
 
 
-def merge_results(cfg: SweepConfig, root: Path, trials: list[Trial]) -> dict[str, Any]:
+def merge_results(cfg: SweepConfig, root: Path, trials: list[Trial], inputs: dict[str, Any]) -> dict[str, Any]:
     """Rows per (trial, eval variant, bandwidth) and groups (every grid key but ``train.seed``) with mean and 95 %
     interval over the seeds."""
     from ..study.eval_outputs import mean_ci95
@@ -416,7 +422,7 @@ def merge_results(cfg: SweepConfig, root: Path, trials: list[Trial]) -> dict[str
     rows = []
     for t in trials:
         p = trial_result_path(root, cfg, t)
-        if not _finished(p, t):
+        if not _finished(p, t, inputs):
             continue
         res = json.loads(p.read_text())
         for ev in res["evals"]:

@@ -34,6 +34,21 @@ def evaluation_inputs(d: DatasetDir, frames: FramesCache, features_name: str,
                        for m, seeds in sorted(agents.items())}}
 
 
+def cache_inputs(d: DatasetDir) -> dict[str, Any]:
+    """The identity of the dataset's frames, features and detector as they are now (None where absent): what a
+    stored result of a training and evaluation on them (a sweep's trial) must match to be current."""
+    try:
+        with FramesCache(d.frames) as frames:
+            frames_hash = frames.attrs.get("input_hash")
+    except CacheError:
+        frames_hash = None
+    try:
+        features: str | None = d.features().name
+    except CacheError:
+        features = None
+    return {"frames_input_hash": frames_hash, "features": features, "detector_sha256": _sha(d.detector)}
+
+
 def stale_reason(d: DatasetDir, record: dict[str, Any] | None, what: str) -> str | None:
     """Why ``record`` (an evaluation's JSON, named ``what`` in the message) no longer describes the cache, or None.
     A record written before inputs were recorded is checked by its features cache's name only."""
