@@ -1265,6 +1265,35 @@ def test_an_evaluation_never_writes_results_of_caches_replaced_while_it_ran(cach
     assert out.read_bytes() == before
 
 
+@pytest.mark.parametrize("stage, module, target, args", [
+    ("the case study", "schedcp_cli.study.case_study", "replay_case_study",
+     ["case-study", "--methods", "round_robin"]),
+    ("the observations", "schedcp_cli.study.observations", "observation_statistics", ["observations"]),
+])
+def test_case_study_and_observations_never_write_results_of_caches_replaced_while_they_ran(cache, monkeypatch, stage,
+                                                                                          module, target, args):
+    """As eval: a `pretrain` landing while the stage computes (here: its detector and features replaced) is a
+    one-line error, and the earlier result stays."""
+    import importlib
+
+    mod = importlib.import_module(module)
+    real = getattr(mod, target)
+    res = cache / DS / "results"
+    before = {p.name: p.read_bytes() for p in res.glob("*.json")}
+
+    def compute_then_replace(*a, **kw):
+        out = real(*a, **kw)
+        ok(cli(cache, "pretrain", "--preset", "tiny", "--seed", "5"))
+        return out
+
+    monkeypatch.setattr(mod, target, compute_then_replace)
+    r = cli(cache, *args, "--dataset", DS)
+    one_line_error(r, f"changed while {stage} ran", "nothing was written")
+    after = {p.name: p.read_bytes() for p in res.glob("*.json")}
+    assert {k: v for k, v in after.items() if k != "pretrain.json"} == \
+        {k: v for k, v in before.items() if k != "pretrain.json"}
+
+
 def test_a_frames_cache_beside_an_older_summary_is_never_up_to_date(tmp_path):
     """preprocess killed between its two writes: the new frames.h5 is in place, preprocess.json is the earlier
     run's. The next run must rebuild (or at least not report the old summary as this cache's)."""

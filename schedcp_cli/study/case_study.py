@@ -292,8 +292,12 @@ def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progr
     (:func:`write_case_outputs`), with the result file locked while it runs."""
     d = DatasetDir(cache_root, cfg.dataset)
     out = d.result(f"case_study{cfg.suffix}")
+    from ..scheduling.data import check_inputs_unchanged, inputs_fingerprint
+
     with d.lock(out.stem, out, wait=wait, on_wait=on_wait):
+        inputs = inputs_fingerprint(d)
         result = replay_case_study(cfg, cache_root, progress)
+        check_inputs_unchanged(d, inputs, "the case study")  # as eval: never a result of two caches
         result.paths = write_case_outputs(result, d, cfg.suffix)
     return result
 

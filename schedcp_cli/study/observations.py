@@ -196,8 +196,12 @@ def run_observations(cfg: ObservationConfig, cache_root: str | Path = "cache", p
     d = DatasetDir(cache_root, cfg.dataset)
     name = observations_name(cfg)
     out = d.result(name)
+    from ..scheduling.data import check_inputs_unchanged, inputs_fingerprint
+
     with d.lock(name, out, wait=wait, on_wait=on_wait):
+        inputs = inputs_fingerprint(d)
         summary = observation_statistics(cfg, cache_root, progress)
+        check_inputs_unchanged(d, inputs, "the observations")  # as eval: never a result of two caches
         paths = [write_json(out, summary), plot_observations(summary, d.figure(name))]
     return ObservationsResult(summary, paths)
 
