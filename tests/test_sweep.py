@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -272,3 +273,29 @@ def test_without_an_address_ray_starts_its_own_local_instance(monkeypatch):
     with ray_session(None):
         pass
     assert seen["address"] == "local"
+
+
+def test_a_local_ray_leaves_nothing_in_the_temporary_or_home_folder(tmp_path, monkeypatch):
+    """Ray's session folder and its authentication token live in a folder of the run's own, removed afterwards
+    (Ray 2.61 wrote ~/.ray/auth_token and left its session folder in the system's temporary folder)."""
+    pytest.importorskip("ray")
+    import shutil
+    import tempfile
+
+    from schedcp_cli.scale.sweep import ray_session
+
+    home = tmp_path / "home"
+    home.mkdir()
+    tmp = Path(tempfile.mkdtemp(prefix="t", dir="/tmp"))  # short, as Ray's socket paths need
+    try:
+        monkeypatch.setenv("HOME", str(home))
+        monkeypatch.setenv("TMPDIR", str(tmp))
+        monkeypatch.delenv("RAY_AUTH_TOKEN_PATH", raising=False)
+        monkeypatch.setattr(tempfile, "tempdir", None)  # the module caches the folder it found first
+        with ray_session(None) as ray:
+            assert ray.cluster_resources().get("CPU", 0) >= 1
+            assert [p.name.startswith("schedcp-ray-") for p in tmp.iterdir()] == [True]
+        assert list(tmp.iterdir()) == [] and list(home.iterdir()) == []
+        assert "RAY_AUTH_TOKEN_PATH" not in os.environ
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -40,6 +40,7 @@ from ..study.provenance import cache_inputs
 SECTIONS = ("train", "ddqn", "reward", "channel", "eval")
 RAY_HINT = 'pip install -e ".[ray]"  (Ray Tune is an optional extra)'
 RESULT_SCHEMA = 1
+RAY_TEMP_BASE_MAX = 40  # a longer temporary folder (macOS's /var/folders/...) leaves Ray's socket paths too long
 
 
 def require_ray():
@@ -368,20 +369,53 @@ def ray_session(address: str | None):
         yield ray
         return
     kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
-    if address:
-        check_ray_address_reachable(address)
-        kw["address"] = address
-    else:
-        kw["address"] = "local"  # a new Ray on this machine, never a cluster a bare ray.init() would join
+    with contextlib.ExitStack() as stack:
+        if address:
+            check_ray_address_reachable(address)
+            kw["address"] = address
+        else:
+            kw["address"] = "local"  # a new Ray on this machine, never a cluster a bare ray.init() would join
+            kw["_temp_dir"] = str(stack.enter_context(local_ray_files()))
+        try:
+            ray.init(**kw)
+        except Exception as exc:  # Ray raises many types for an unreachable cluster
+            raise SchedcpError(f"--address {address or '(local)'}: Ray could not start or connect "
+                               f"({type(exc).__name__}: {str(exc).splitlines()[0][:160] if str(exc) else ''})"
+                               ) from None
+        try:
+            yield ray
+        finally:
+            ray.shutdown()
+
+
+@contextlib.contextmanager
+def local_ray_files():
+    """A folder of this run's own for a local Ray's session files and its authentication token (Ray keeps token
+    authentication on; its token goes to ``RAY_AUTH_TOKEN_PATH`` here instead of ``~/.ray/auth_token``), removed
+    afterwards, with the environment restored: nothing of the run is left in the system's temporary folder or the
+    home folder."""
+    import secrets
+    import shutil
+    import tempfile
+
+    # Ray's socket paths (<folder>/session_<date>_<pid>/sockets/plasma_store) must fit 107 characters
+    base = tempfile.gettempdir()
+    if len(base) > RAY_TEMP_BASE_MAX and os.access("/tmp", os.W_OK):
+        base = "/tmp"
+    folder = Path(tempfile.mkdtemp(prefix="schedcp-ray-", dir=base))
+    token = folder / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    token.chmod(0o600)
+    before = os.environ.get("RAY_AUTH_TOKEN_PATH")
+    os.environ["RAY_AUTH_TOKEN_PATH"] = str(token)
     try:
-        ray.init(**kw)
-    except Exception as exc:  # Ray raises many types for an unreachable cluster
-        raise SchedcpError(f"--address {address or '(local)'}: Ray could not start or connect "
-                           f"({type(exc).__name__}: {str(exc).splitlines()[0][:160] if str(exc) else ''})") from None
-    try:
-        yield ray
+        yield folder
     finally:
-        ray.shutdown()
+        if before is None:
+            os.environ.pop("RAY_AUTH_TOKEN_PATH", None)
+        else:
+            os.environ["RAY_AUTH_TOKEN_PATH"] = before
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def _run_with_ray(cfg: SweepConfig, root: Path, pending: list[Trial]) -> None:
