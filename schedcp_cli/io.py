@@ -28,7 +28,7 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from . import __version__
-from .errors import CacheError, DataError
+from .errors import CacheError, DataError, SchedcpError
 
 STALE_FOREIGN_S = 24 * 3600  # a temporary of another host (a shared cache) is stale only after a day
 
@@ -446,3 +446,28 @@ def check_attrs_digest(attrs: Any, path: str | os.PathLike, fix: str) -> None:
     if _plain_attr(stored) != attrs_digest(attrs):
         raise CacheError(f"{path}: its attributes were changed after it was written (their SHA-256 no longer "
                          "matches)", hint=fix)
+
+
+def available_memory_bytes() -> int | None:
+    """The memory the kernel says is available now (``MemAvailable`` of /proc/meminfo), else the physical memory;
+    None where neither can be read."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(need_bytes: float, what: str, hint: str) -> None:
+    """A one-line error before allocating ``need_bytes`` for ``what`` when the machine does not have them available
+    (a documented bound such as ``memory_size`` can still be more than this machine holds)."""
+    avail = available_memory_bytes()
+    if avail is not None and need_bytes > avail:
+        raise SchedcpError(f"{what} needs {need_bytes / 2 ** 30:.1f} GiB, and this machine has "
+                           f"{avail / 2 ** 30:.1f} GiB available", hint=hint)

@@ -1513,3 +1513,32 @@ def test_one_flipped_bit_in_a_q_network_file_is_refused(tmp_path):
     flip_one_bit_in_a_tensor(path)
     with pytest.raises(SchedcpError, match="CRC-32"):
         load_q_network(path)
+
+
+@pytest.mark.parametrize("toml, needles", [
+    ("[ddqn]\nhidden = [65536, 65536, 65536]\n", ["Q-network", "GiB", "narrower [ddqn] hidden"]),
+    ("[ddqn]\nmemory_size = 50000000\nhidden = [8, 8, 8]\n", ["replay memory", "GiB", "memory_size"]),
+])
+def test_documented_bounds_that_do_not_fit_this_machine_fail_before_allocating(cache, monkeypatch, toml, needles):
+    """Within the documented bounds but beyond this machine's memory (a 17 GB network, a 7 GB replay memory with
+    2 GiB available, as on a small laptop): a one-line error before any allocation, nothing written."""
+    import schedcp_cli.io as sio
+
+    monkeypatch.setattr(sio, "available_memory_bytes", lambda: 2 * 2 ** 30)
+    cfgf = cache / "big.toml"
+    cfgf.write_text(toml)
+    before = artifacts(cache)
+    one_line_error(cli(cache, "train", "--episodes", "10", "--name", "big", "--config", str(cfgf), "--dataset", DS),
+                   *needles)
+    assert artifacts(cache) == before
+
+
+def test_worker_counts_never_exceed_the_cores(monkeypatch):
+    import os
+
+    from schedcp_cli.rl.agents import train_workers
+    from schedcp_cli.study.evaluate import EvalConfig, eval_workers
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    assert train_workers(40, 256) == 2 and train_workers(40, 0) == 2 and train_workers(1, 256) == 1
+    assert eval_workers(EvalConfig(seeds=5, workers=64)) == 2 and eval_workers(EvalConfig(seeds=1, workers=0)) == 1

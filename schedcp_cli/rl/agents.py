@@ -80,10 +80,13 @@ def run_train(cfg: TrainStageConfig, cache_root: str | Path = "cache", *, resume
 
 
 def train_workers(seeds: int, workers: int) -> int:
-    """Processes for ``seeds`` trainings: ``workers``, or one per CPU core (at most one per seed) when 0."""
+    """Processes for ``seeds`` trainings: ``workers``, or one per CPU core when 0; never more than the cores (a
+    training is CPU-bound: more processes than cores only share them, each holding its own memory) or the seeds.
+    The agents are the same whatever the count."""
+    cores = os.cpu_count() or 1
     if workers <= 0:
-        workers = os.cpu_count() or 1
-    return max(1, min(int(workers), int(seeds)))
+        workers = cores
+    return max(1, min(int(workers), int(seeds), cores))
 
 
 def _train_in_worker(cfg: TrainStageConfig, cache_root: str, resume: bool, wait: bool) -> TrainResult:

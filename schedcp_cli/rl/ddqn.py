@@ -24,6 +24,7 @@ from torch import nn
 
 from ..config import check_number, signed_since
 from ..errors import SchedcpError
+from ..io import check_memory
 from ..scheduling.episodes import TRAIN_STREAM, EpisodeSource
 from ..scheduling.policies import masked_argmax
 from .fused import FusedUpdate
@@ -219,6 +220,8 @@ class ReplayMemory:
 
     def __init__(self, capacity: int, state_dim: int):
         self.capacity = int(capacity)
+        check_memory(self.capacity * (8.0 * state_dim + 16), f"the replay memory of {self.capacity:,} transitions",
+                     "lower [ddqn] memory_size")
         self.s = np.zeros((self.capacity, state_dim), np.float32)
         self.s2 = np.zeros((self.capacity, state_dim), np.float32)
         self.a = np.zeros(self.capacity, np.int64)
@@ -309,6 +312,11 @@ class DDQNAgent:
         self.state_dim = state_dim
         self.num_actions = num_actions
         torch.manual_seed(seed)
+        widths = [state_dim, *cfg.hidden, num_actions + (1 if cfg.dueling else 0)]
+        params = sum((a + 1) * b for a, b in zip(widths[:-1], widths[1:], strict=True))
+        # online, target, gradient, Adam's two moments and the kept best weights, float32
+        check_memory(6 * 4.0 * params, f"a Q-network of {params:,} parameters (hidden {list(cfg.hidden)})",
+                     "narrower [ddqn] hidden layers")
         self.online = QNetwork(state_dim, num_actions, cfg.hidden, cfg.dueling)
         self.target = QNetwork(state_dim, num_actions, cfg.hidden, cfg.dueling)
         self.target.load_state_dict(self.online.state_dict())

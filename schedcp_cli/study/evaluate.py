@@ -326,11 +326,13 @@ def seed_replicates(frame_matches: dict[tuple[str, int, int], list], methods: li
 
 
 def eval_workers(cfg: EvalConfig) -> int:
-    """Processes for the seeds: ``cfg.workers``, or one per CPU core (at most 4, at most one per seed) when 0."""
+    """Processes for the seeds: ``cfg.workers``, or one per CPU core (at most 4) when 0; never more than the cores
+    or the seeds (the result does not depend on it)."""
     import os
 
-    n = cfg.workers if cfg.workers > 0 else min(4, os.cpu_count() or 1)
-    return max(1, min(n, cfg.seeds))
+    cores = os.cpu_count() or 1
+    n = cfg.workers if cfg.workers > 0 else min(4, cores)
+    return max(1, min(n, cfg.seeds, cores))
 
 
 def validate_eval_config(cfg: EvalConfig) -> None:
