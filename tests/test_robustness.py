@@ -1542,3 +1542,36 @@ def test_worker_counts_never_exceed_the_cores(monkeypatch):
     monkeypatch.setattr(os, "cpu_count", lambda: 2)
     assert train_workers(40, 256) == 2 and train_workers(40, 0) == 2 and train_workers(1, 256) == 1
     assert eval_workers(EvalConfig(seeds=5, workers=64)) == 2 and eval_workers(EvalConfig(seeds=1, workers=0)) == 1
+
+
+@pytest.mark.parametrize("stage, fails, kept", [
+    ("eval", ".json", ["eval.json", "eval.csv"]),
+    ("observations", ".png", ["observations.json"]),
+])
+def test_a_stage_whose_record_cannot_be_written_leaves_its_other_results_as_they_were(cache, monkeypatch, stage,
+                                                                                     fails, kept):
+    """The record is the commit: eval writes eval.json before the table derived from it, observations its figure
+    before its JSON, so a write that fails there (a full disk) leaves every earlier result file as it was."""
+    import schedcp_cli.io as io_mod
+
+    args = {"eval": ["eval", "--bandwidth", "300kHz", "--methods", "round_robin", "--dataset", DS],
+            "observations": ["observations", "--dataset", DS]}[stage]
+    ok(cli(cache, *args))
+    res = cache / DS / "results"
+    before = {name: (res / name).read_bytes() for name in kept}
+    real = io_mod.atomic_path
+
+    @contextlib.contextmanager
+    def full(path):
+        with real(path) as tmp:
+            yield tmp
+            if str(path).endswith(fails):
+                raise OSError(errno.ENOSPC, "No space left on device")
+
+    import schedcp_cli.figures as figures_mod
+
+    monkeypatch.setattr(io_mod, "atomic_path", full)
+    monkeypatch.setattr(figures_mod, "atomic_path", full)  # (bound at its import)
+    other = {"eval": ["--bandwidth", "200kHz"], "observations": ["--xi", "0.002"]}[stage]  # results that differ
+    one_line_error(cli(cache, *args, *other), "no space left on device")
+    assert {name: (res / name).read_bytes() for name in kept} == before

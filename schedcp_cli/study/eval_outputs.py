@@ -72,12 +72,13 @@ def write_eval_outputs(summary: dict, d: DatasetDir) -> list[Path]:
             for bw, v, c in zip(summary["bandwidths_khz"], m[metric], m[f"{metric}_ci95"], strict=True):
                 w.writerow([name, bw, metric, "" if v is None else v, "" if c is None else c, summary["seeds"],
                             summary["frames"], summary["interval_ms"]])
-    with atomic_path(d.result(stem, ".csv")) as tmp:
-        tmp.write_text(buf.getvalue())
     # the figures this evaluation drew, by content: a reader shows a figure beside this record only if it is one of
     # them (an evaluation stopped between its figures and this file leaves figures of another record)
     summary["figures"] = {p.name: sha256_file(p) for p in figures}
-    paths = [write_json(d.result(stem), summary), d.result(stem, ".csv"), *figures]
+    record = write_json(d.result(stem), summary)  # the record before the table derived from it: a record that could
+    with atomic_path(d.result(stem, ".csv")) as tmp:  # not be replaced (full disk, immutable) leaves both as they were
+        tmp.write_text(buf.getvalue())
+    paths = [record, d.result(stem, ".csv"), *figures]
     from .claims import write_claims_table
 
     return paths + write_interval_table(d) + (write_claims_table(d) if summary.get("split", "test") == "test" else [])
