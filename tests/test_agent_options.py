@@ -316,6 +316,9 @@ def test_a_weight_averaged_run_stopped_between_snapshots_resumes_to_the_same_ave
     a, b = (torch.load(r.agent_dir / "checkpoint.pt", weights_only=True) for r in (whole, cut))
     assert a["state"]["best_episode"] == b["state"]["best_episode"] == 120
     assert a["state"]["best_return"] == b["state"]["best_return"]
+    kept = json.loads((whole.agent_dir / "curve.json").read_text())["kept"]  # what eval schedules with, said
+    assert kept == {"weights": "the mean of the last 3 snapshots, every 20 episodes", "episode": 120,
+                    "val_return": a["state"]["best_return"]}
     for k in a["best_online"]:
         assert torch.equal(a["best_online"][k], b["best_online"][k])
     # another episode budget: the snapshots belong to 120 episodes

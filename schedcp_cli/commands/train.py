@@ -184,13 +184,19 @@ def _print_trained(rows: list, cfg, reward: str) -> None:
     trained_at = (f"{env0.bandwidth_mix_khz[0]:g}-{env0.bandwidth_mix_khz[1]:g} kHz mixture"
                   if env0.bandwidth_mix_khz else f"{env0.bandwidth_khz:g} kHz")
     t = Table(title=f"trained {rows[0].name} ({reward} reward, {trained_at})")
-    for col in ("seed", "episodes", "final val return", "best val return", "episodes/s", "updates/s", "time"):
+    for col in ("seed", "episodes", "final val return", "best val return", "kept val return", "episodes/s",
+                "updates/s", "time"):
         t.add_column(col, justify="right")
     for r in rows:
         v = r.curve["val_return"]
+        kept = (r.curve.get("kept") or {}).get("val_return")
         t.add_row(str(r.seed), str(r.curve["episodes"][-1]), f"{v[-1]:.3f}", f"{max(v):.3f}",
-                  f"{r.episodes_per_s:.0f}", f"{r.updates_per_s:.0f}", f"{r.elapsed_s:.1f} s")
+                  "-" if kept is None else f"{kept:.3f}", f"{r.episodes_per_s:.0f}", f"{r.updates_per_s:.0f}",
+                  f"{r.elapsed_s:.1f} s")
     console.print(t)
+    weights = (rows[0].curve.get("kept") or {}).get("weights")
+    if weights:
+        console.print(f"kept weights (what eval schedules with): {weights}")
     console.print(f"agents: [bold]{shown(rows[0].agent_dir.parent)}[/] (curve: figures/return_curve.png)")
 
 

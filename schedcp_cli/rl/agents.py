@@ -195,9 +195,12 @@ def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, pr
 
 
 def _curve(cfg: TrainStageConfig, st: TrainState, val_split: str, val_frames: int) -> dict[str, Any]:
+    kept = (f"the mean of the last {cfg.train.average_last} snapshots, every {cfg.train.average_every} episodes"
+            if cfg.train.average_last else "the best validation return")
     return {"episodes": list(st.curve_episodes), "val_return": list(st.curve_returns), "reward": cfg.reward,
             "name": cfg.agent_name, "seed": cfg.seed, "val_frames": int(val_frames), "val_split": val_split,
-            "bandwidth_khz": cfg.env.bandwidth_khz}
+            "bandwidth_khz": cfg.env.bandwidth_khz,
+            "kept": {"weights": kept, "episode": int(st.best_episode), "val_return": float(st.best_return)}}
 
 
 def _save_torch(path: Path, payload: dict[str, Any]) -> None:
