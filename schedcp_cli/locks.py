@@ -133,3 +133,24 @@ def artifact_lock(dataset_dir: str | os.PathLike, artifact: str, what: str, *, w
                 os.ftruncate(fd, 0)
     finally:
         os.close(fd)  # releases the flock
+
+
+def busy_holder(dataset_dir: str | os.PathLike, artifact: str) -> str | None:
+    """Who is writing ``artifact`` right now (its lock held by another process), or None: for a reader that must not
+    read a half-rewritten artifact (``schedcp eval`` of an agent being trained). Takes nothing and writes nothing."""
+    path = lock_path(Path(dataset_dir), artifact)
+    if str(path.resolve()) in _held or not path.is_file():
+        return None
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+    except OSError:
+        return None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return _holder(fd)
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)

@@ -1575,3 +1575,13 @@ def test_a_stage_whose_record_cannot_be_written_leaves_its_other_results_as_they
     other = {"eval": ["--bandwidth", "200kHz"], "observations": ["--xi", "0.002"]}[stage]  # results that differ
     one_line_error(cli(cache, *args, *other), "no space left on device")
     assert {name: (res / name).read_bytes() for name in kept} == before
+
+
+def test_an_agent_being_trained_is_not_evaluated(cache):
+    """Another run holds the lock of agent a's seed 0 (a training rewriting its checkpoints): eval refuses it in
+    one line naming the seed, and evaluates it once the training is done; the check takes no lock itself."""
+    with lock_held_elsewhere(cache / DS, "agent-a-seed_0"):
+        one_line_error(cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "a,round_robin", "--dataset", DS),
+                       "--methods a", "seed 0 is being trained right now")
+        ok(cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "round_robin", "--dataset", DS))
+    ok(cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "a,round_robin", "--dataset", DS))

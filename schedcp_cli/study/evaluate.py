@@ -18,6 +18,7 @@ import numpy as np
 from ..config import DEFAULT_BANDWIDTHS, MAX_BANDWIDTHS, MAX_SEED, check_number, parse_bandwidths_khz, validate_name
 from ..data.frames import SPLITS, FramesCache
 from ..errors import SchedcpError
+from ..locks import LockedError, busy_holder
 from ..paths import DatasetDir
 from ..perception.ap import ap_from_frame_matches
 from ..progress import NullProgress
@@ -405,6 +406,10 @@ def check_agent_seeds(cfg: EvalConfig, methods: list[str], names: dict[str, str]
         if not names_agent(m, agents_dir):
             continue
         for si in range(cfg.seeds):
+            holder = busy_holder(agents_dir.parent, f"agent-{m}-seed_{cfg.first_seed + si}")
+            if holder:  # its checkpoints are being rewritten: an evaluation would read some weights of a moving run
+                raise LockedError(f"--methods {m}: seed {cfg.first_seed + si} is being trained right now by another "
+                                  f"schedcp run ({holder})", hint="evaluate it when that training has finished")
             pol = _make_policy(m, agents_dir, cfg.first_seed + si, num_collaborators, cfg.agent_weights, features_file)
             if pol.subchannels != cfg.subchannels:
                 raise SchedcpError(f"--methods {m}: trained with {pol.subchannels} subchannel(s) per slot, "
