@@ -96,3 +96,34 @@ class Exiter:
         import os
 
         os._exit(3)
+
+
+class Threader:
+    """Starts a thread that never ends (not a daemon) when it is reset: the process it runs in cannot exit alone."""
+
+    name = "threader"
+
+    def reset(self, env):
+        import threading
+        import time
+
+        threading.Thread(target=lambda: time.sleep(3600), daemon=False).start()
+
+    def act(self, obs, info):
+        import numpy as np
+
+        return np.zeros(obs.shape[0], dtype=np.int64)
+
+
+class Forker(Threader):
+    """Forks a child that outlives the evaluation by a minute (holding whatever descriptors its process had)."""
+
+    name = "forker"
+
+    def reset(self, env):
+        import os
+        import time
+
+        if os.fork() == 0:
+            time.sleep(60)
+            os._exit(0)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -211,6 +213,34 @@ def test_a_worker_that_dies_is_one_line_naming_it(tiny_pipeline):
     before = sorted(p.name for p in results.iterdir()) if results.is_dir() else []
     r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--seeds", "2", "--workers", "2", "--cache",
                             str(tiny_pipeline), "--dataset", "synthetic-tiny", "--methods", "plugin_recorder:Exiter"])
-    one_line_error(r, "eval worker", "ended abruptly", "--workers 1")
+    one_line_error(r, "eval worker", "ended abruptly", "plugin_recorder:Exiter", "evaluate it alone")
     after = sorted(p.name for p in results.iterdir()) if results.is_dir() else []
     assert after == before
+
+
+def test_a_plugin_that_ends_its_process_with_one_worker_is_one_line_too(tiny_pipeline):
+    """With one worker the plug-in ran in this process: os._exit ended the command (exit 3, nothing said)."""
+    r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--workers", "1", "--cache", str(tiny_pipeline),
+                            "--dataset", "synthetic-tiny", "--methods", "plugin_recorder:Exiter"])
+    one_line_error(r, "eval worker 1 of 1", "ended abruptly", "plugin_recorder:Exiter")
+
+
+@pytest.mark.parametrize("plugin", ["Threader", "Forker"])
+def test_a_plugin_left_running_never_hangs_the_evaluation_or_holds_its_lock(tiny_pipeline, plugin):
+    """A plug-in's never-ending non-daemon thread kept the command from exiting after its results were written; a
+    forked child inherited the evaluation's lock ("another run is writing it" afterwards). Both run in a spawned
+    worker now: the command ends, and the next evaluation of the same results starts at once."""
+    import subprocess
+    import sys
+    import time
+
+    args = [sys.executable, "-m", "schedcp_cli.cli", "eval", "--bandwidth", "300kHz", "--workers", "1", "--cache",
+            str(tiny_pipeline), "--dataset", "synthetic-tiny", "--methods", f"round_robin,plugin_recorder:{plugin}"]
+    tests = str(Path(__file__).resolve().parent)
+    env = {**os.environ, "PYTHONPATH": tests + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    t0 = time.monotonic()
+    done = subprocess.run(args, env=env, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert time.monotonic() - t0 < 200
+    again = subprocess.run(args[:-1] + ["round_robin"], env=env, capture_output=True, text=True, timeout=240)
+    assert again.returncode == 0, again.stderr[-2000:]

@@ -22,7 +22,7 @@ from ..locks import LockedError, busy_holder
 from ..paths import DatasetDir
 from ..perception.ap import ap_from_frame_matches
 from ..progress import NullProgress
-from ..scale.workers import exit_with_parent, worker_result
+from ..scale.workers import end_pool, exit_with_parent, worker_result
 from ..scheduling.channel import ChannelConfig, validate_bandwidth
 from ..scheduling.env import EnvConfig, SchedulingEnv, validate_interval
 from ..scheduling.oracle import OracleConfig, oracle_rollout, validate_oracle
@@ -507,19 +507,27 @@ def evaluate_seed_groups(cfg: EvalConfig, root: Path, methods: list[str], worker
     n_bw = len(cfg.bandwidths_khz)
     task = progress.add("evaluating", cfg.seeds * n_bw * len(methods))
     groups = evaluation_cells(cfg.seeds, n_bw, workers)
-    if len(groups) == 1:
+    plugins = [m for m in methods if ":" in split_alias(m)[1]]
+    if len(groups) == 1 and not plugins:
         return [evaluate_seeds(cfg, root, methods, groups[0], progress, task)]
     import concurrent.futures as cf
     import multiprocessing as mp
 
+    # a plug-in always runs in a spawned worker, even with one worker: its threads, forks or os._exit cannot hang
+    # this process, hold its locks (a spawned worker inherits none of its descriptors) or end it unseen
+    hint = (f"a plug-in ({', '.join(plugins)}) may have ended its process: evaluate it alone to see" if plugins
+            else None)
     parts = []
-    with cf.ProcessPoolExecutor(max_workers=len(groups), mp_context=mp.get_context("spawn"),
-                                initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
+    pool = cf.ProcessPoolExecutor(max_workers=len(groups), mp_context=mp.get_context("spawn"),
+                                  initializer=exit_with_parent, initargs=(os.getpid(),))
+    try:
         futures = [pool.submit(evaluate_seeds, cfg, str(root), methods, g) for g in groups]
         for i, fut in enumerate(futures):  # in order
-            part = worker_result(fut, f"eval worker {i + 1} of {len(groups)}")
+            part = worker_result(fut, f"eval worker {i + 1} of {len(groups)}", hint=hint)
             progress.advance(task, len(part.cells) * len(methods))
             parts.append(part)
+    finally:
+        end_pool(pool)
     return parts
 
 
