@@ -186,6 +186,11 @@ def test_shipped_examples_parse():
     assert load_tune_toml(root / "tune_ddqn.toml").num_samples == 16
     plus = load_tune_toml(root / "tune_schedcp_plus.toml")
     assert plus.space["train.val_reward_weights"] == {"choice": ["paper"]} and plus.reward == "label-free"
+    from schedcp_cli.config import load_toml
+
+    avg = load_toml(root / "schedcp_avg.toml", sections=("train",))["train"]
+    avg_cfg = build_train_config("synthetic-quick", {"train": {"reward": "label-free", **avg}}, name="x").train
+    assert (avg_cfg.average_last, avg_cfg.average_every, avg_cfg.average_from) == (10, 1000, 21_000)
 
 
 def test_tune_config_checks_and_best_config_roundtrip(tmp_path):
