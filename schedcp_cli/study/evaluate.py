@@ -507,7 +507,8 @@ def evaluate_seed_groups(cfg: EvalConfig, root: Path, methods: list[str], worker
     n_bw = len(cfg.bandwidths_khz)
     task = progress.add("evaluating", cfg.seeds * n_bw * len(methods))
     groups = evaluation_cells(cfg.seeds, n_bw, workers)
-    plugins = [m for m in methods if ":" in split_alias(m)[1]]
+    plugins = [m for m in methods if ":" in split_alias(m)[1]
+               and not split_alias(m)[1].startswith(f"{__package__.split('.')[0]}.")]  # not this package's own
     if len(groups) == 1 and not plugins:
         return [evaluate_seeds(cfg, root, methods, groups[0], progress, task)]
     import concurrent.futures as cf
@@ -515,8 +516,9 @@ def evaluate_seed_groups(cfg: EvalConfig, root: Path, methods: list[str], worker
 
     # a plug-in always runs in a spawned worker, even with one worker: its threads, forks or os._exit cannot hang
     # this process, hold its locks (a spawned worker inherits none of its descriptors) or end it unseen
-    hint = (f"a plug-in ({', '.join(plugins)}) may have ended its process: evaluate it alone to see" if plugins
-            else None)
+    shown = ", ".join(plugins[:3]) + (f" and {len(plugins) - 3} more" if len(plugins) > 3 else "")
+    hint = (f"a plug-in ({shown}) may have ended its process: evaluate it alone to see (a script that evaluates "
+            "plug-ins needs `if __name__ == \"__main__\":`, as every spawned process does)" if plugins else None)
     parts = []
     pool = cf.ProcessPoolExecutor(max_workers=len(groups), mp_context=mp.get_context("spawn"),
                                   initializer=exit_with_parent, initargs=(os.getpid(),))
