@@ -742,9 +742,13 @@ def test_disk_full_is_one_line_and_loses_nothing(cache, monkeypatch, stage):
             args, keep = ["case-study", "--methods", "round_robin", "--dataset", DS], \
                 ddir / "results" / "case_study.json"
     before = keep.read_bytes()
+    detector = (ddir / "detector" / "detector.pt").read_bytes()
     r = cli(cache, *args)
     one_line_error(r, "no space left on device")
     assert keep.read_bytes() == before  # the previous artifact is intact
+    # and the working detector with it (pretrain replaced detector.pt before its features failed)
+    assert (ddir / "detector" / "detector.pt").read_bytes() == detector
+    assert not (ddir / "detector" / ".detector.next.pt").exists()
     assert not list(ddir.rglob(".*.tmp"))  # and no temporary is left
     if stage in ("eval", "features"):  # space again: the same command completes
         monkeypatch.undo()

@@ -14,6 +14,7 @@ import contextlib
 import dataclasses
 import json
 import math
+import os
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -42,6 +43,7 @@ from .training import StepBatch, anchor_from_gt, iterate_steps, make_scheduler, 
 
 RESULTS_SCHEMA_VERSION = 1
 FRAMES_REL_PATH = "frames.h5"  # the frames cache, relative to the dataset folder (what payloads record)
+STAGED_DETECTOR = ".detector.next.pt"  # the new detector until its features and AP are in place (then renamed)
 
 
 @dataclass
@@ -216,23 +218,34 @@ def _run_pretrain(cfg: PretrainConfig, console: Console | None, progress: bool) 
         timings["train_s"] = time.perf_counter() - t_train
         train_fps = run.frames_trained / timings["train_s"] if run.frames_trained else None
 
-        # the trained detector (kept as is when a --resume had nothing left to train and it matches)
+        # the trained detector (kept as is when a --resume had nothing left to train and it matches), staged beside
+        # the working one: it replaces it only once its features and AP are computed (a full disk or a failure on the
+        # way leaves the working detector and its features as they were)
+        staged = detector_path.with_name(STAGED_DETECTOR)
         if run.frames_trained or not _detector_matches(detector_path, sig_hash, frames_hash, cfg.epochs):
-            save_payload(detector_path, detector_payload(bundle, epochs=cfg.epochs, history=run.history,
-                                                         signature=signature, signature_hash=sig_hash,
-                                                         frames_input_hash=frames_hash, frames_path=FRAMES_REL_PATH))
-        bundle.path = detector_path
-        bundle.sha256 = sha256_file(detector_path)
-        model.eval()
+            save_payload(staged, detector_payload(bundle, epochs=cfg.epochs, history=run.history,
+                                                  signature=signature, signature_hash=sig_hash,
+                                                  frames_input_hash=frames_hash, frames_path=FRAMES_REL_PATH))
+        try:
+            bundle.path = detector_path
+            bundle.sha256 = sha256_file(staged if staged.is_file() else detector_path)
+            model.eval()
 
-        # features cache (reused when it is there for this very detector and frames cache)
-        t0 = time.perf_counter()
-        features_path, features_fps, with_tables = _features_cache(cfg, bundle, frames, dataset_dir, frames_hash, prog,
-                                                                   device, tuner)
-        timings["features_s"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        ev = _test_ap(features_path, test_idx, bundle, cfg, model, prog)
-        timings["eval_s"] = time.perf_counter() - t0
+            # features cache (reused when it is there for this very detector and frames cache)
+            t0 = time.perf_counter()
+            features_path, features_fps, with_tables = _features_cache(cfg, bundle, frames, dataset_dir, frames_hash,
+                                                                       prog, device, tuner)
+            timings["features_s"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            ev = _test_ap(features_path, test_idx, bundle, cfg, model, prog)
+            timings["eval_s"] = time.perf_counter() - t0
+        except BaseException:
+            staged.unlink(missing_ok=True)
+            raise
+        if staged.is_file():
+            os.replace(staged, detector_path)  # the commit: the new detector, its features already in place
+        if features_path is not None:
+            remove_stale_features(dataset_dir, keep=features_path)
     timings["total_s"] = time.perf_counter() - t_start
 
     summary = _pretrain_summary(cfg, ev, bundle, run, n_train, train_fps, features_path, features_fps, with_tables,
@@ -407,8 +420,7 @@ def _features_cache(cfg: PretrainConfig, bundle, frames, dataset_dir: Path, fram
     features_fps = None
     if not features_match_detector(features_path, bundle.sha256):
         features_fps = build_features_cache(bundle, frames, features_path, cfg, with_tables, prog, device, tuner=tuner)
-    remove_stale_features(dataset_dir, keep=features_path)
-    return features_path, features_fps, with_tables
+    return features_path, features_fps, with_tables  # (the stale ones are removed once the detector is replaced)
 
 
 def _test_ap(features_path: Path | None, test_idx, bundle, cfg: PretrainConfig, model, prog) -> dict:
