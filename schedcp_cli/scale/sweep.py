@@ -12,6 +12,10 @@ Grid keys are ``section.field``: ``train.<run or TrainConfig field>`` (``train.s
 ``channel.<ChannelConfig field>``, ``eval.<EvalConfig field>`` (``eval.interval_ms``, ``eval.bandwidths_khz``).
 Results are merged into ``results/sweep_<sweep>.json`` + ``.csv`` with the mean and 95 % interval over
 ``train.seed`` per group (every other grid key), and ``figures/sweep_<sweep>.png``.
+
+Which split: the test split by default, for the study's sensitivity figures (Fig. 10, the training bandwidth). A
+sweep that *chooses* between settings sets ``[eval] split = "select"`` (the selection split; docs/training.md, "Which
+split decides"); each trial's result records the split it was evaluated on.
 """
 
 from __future__ import annotations
@@ -261,7 +265,8 @@ def run_trial(trial: dict[str, Any], dataset: str, root: str, report: Callable[[
         ecfg.first_seed = tcfg.seed  # the trial's agent (training seed k) meets channel seed k
         s = evaluate_methods(ecfg, root_p).summary
         evals.append({"point": ev["point"], "bandwidths_khz": s["bandwidths_khz"], "interval_ms": s["interval_ms"],
-                      "seeds": s["seeds"], "frames": s["frames"], "metrics": s["methods"][tr.agent]})
+                      "seeds": s["seeds"], "frames": s["frames"], "split": s.get("split", "test"),
+                      "metrics": s["methods"][tr.agent]})
     ckpt = DatasetDir(root_p, dataset).agent(tr.agent, tcfg.seed) / AGENT_CHECKPOINT
 
     result = {"schema_version": RESULT_SCHEMA, "trial": tr.name, "agent": tr.agent, "signature": tr.signature,
