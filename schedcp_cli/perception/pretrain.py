@@ -218,34 +218,12 @@ def _run_pretrain(cfg: PretrainConfig, console: Console | None, progress: bool) 
         timings["train_s"] = time.perf_counter() - t_train
         train_fps = run.frames_trained / timings["train_s"] if run.frames_trained else None
 
-        # the trained detector (kept as is when a --resume had nothing left to train and it matches), staged beside
-        # the working one: it replaces it only once its features and AP are computed (a full disk or a failure on the
-        # way leaves the working detector and its features as they were)
-        staged = detector_path.with_name(STAGED_DETECTOR)
-        if run.frames_trained or not _detector_matches(detector_path, sig_hash, frames_hash, cfg.epochs):
-            save_payload(staged, detector_payload(bundle, epochs=cfg.epochs, history=run.history,
-                                                  signature=signature, signature_hash=sig_hash,
-                                                  frames_input_hash=frames_hash, frames_path=FRAMES_REL_PATH))
-        try:
-            bundle.path = detector_path
-            bundle.sha256 = sha256_file(staged if staged.is_file() else detector_path)
-            model.eval()
-
-            # features cache (reused when it is there for this very detector and frames cache)
-            t0 = time.perf_counter()
-            features_path, features_fps, with_tables = _features_cache(cfg, bundle, frames, dataset_dir, frames_hash,
-                                                                       prog, device, tuner)
-            timings["features_s"] = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            ev = _test_ap(features_path, test_idx, bundle, cfg, model, prog)
-            timings["eval_s"] = time.perf_counter() - t0
-        except BaseException:
-            staged.unlink(missing_ok=True)
-            raise
-        if staged.is_file():
-            os.replace(staged, detector_path)  # the commit: the new detector, its features already in place
-        if features_path is not None:
-            remove_stale_features(dataset_dir, keep=features_path)
+        payload = detector_payload(bundle, epochs=cfg.epochs, history=run.history, signature=signature,
+                                   signature_hash=sig_hash, frames_input_hash=frames_hash, frames_path=FRAMES_REL_PATH)
+        new_detector = run.frames_trained or not _detector_matches(detector_path, sig_hash, frames_hash, cfg.epochs)
+        features_path, features_fps, with_tables, ev = _commit_detector(
+            cfg, bundle, payload if new_detector else None, detector_path, frames, frames_hash, test_idx, prog, device,
+            tuner, timings)
     timings["total_s"] = time.perf_counter() - t_start
 
     summary = _pretrain_summary(cfg, ev, bundle, run, n_train, train_fps, features_path, features_fps, with_tables,
@@ -258,6 +236,38 @@ def _run_pretrain(cfg: PretrainConfig, console: Console | None, progress: bool) 
         epochs_run=cfg.epochs - start_epoch, train_frames=n_train, test_frames=int(len(test_idx)),
         train_fps=train_fps, features_fps=features_fps, timings=timings, history=run.history,
         resumed_from_epoch=start_epoch if cfg.resume else None, summary=summary)
+
+
+def _commit_detector(cfg: PretrainConfig, bundle, payload: dict | None, detector_path: Path, frames, frames_hash: str,
+                     test_idx, prog, device, tuner: ThreadTuner, timings: dict[str, float]):
+    """The trained detector (``payload``; None: the one in place is kept, a --resume with nothing left to train), its
+    features cache and test AP. The new detector is staged beside the working one and replaces it only once its
+    features and AP are computed: a full disk or a failure on the way leaves the working detector and its features
+    as they were. Returns (features path, features frames/s, with tables, test AP)."""
+    dataset_dir = detector_path.parent.parent
+    staged = detector_path.with_name(STAGED_DETECTOR)
+    if payload is not None:
+        save_payload(staged, payload)
+    try:
+        bundle.path = detector_path
+        bundle.sha256 = sha256_file(staged if payload is not None else detector_path)
+        bundle.model.eval()
+        # features cache (reused when it is there for this very detector and frames cache)
+        t0 = time.perf_counter()
+        features_path, features_fps, with_tables = _features_cache(cfg, bundle, frames, dataset_dir, frames_hash,
+                                                                   prog, device, tuner)
+        timings["features_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        ev = _test_ap(features_path, test_idx, bundle, cfg, bundle.model, prog)
+        timings["eval_s"] = time.perf_counter() - t0
+    except BaseException:
+        staged.unlink(missing_ok=True)
+        raise
+    if payload is not None:
+        os.replace(staged, detector_path)  # the commit: the new detector, its features already in place
+    if features_path is not None:
+        remove_stale_features(dataset_dir, keep=features_path)
+    return features_path, features_fps, with_tables, ev
 
 
 @dataclass
