@@ -400,14 +400,17 @@ def record_describes_detector(summary: Any, detector_path: str | os.PathLike) ->
 
 
 def read_checked_zip(path: str | os.PathLike, what: str, fix: str) -> bytes:
-    """The bytes of a zip archive (every ``.pt`` torch writes is one) once every member's CRC-32 matched: torch's
-    reader checks none, so one flipped bit in a checkpoint's tensors would load as other weights, silently. Any
-    failure is a one-line :class:`CacheError` naming the file and the member."""
+    """The bytes of a file torch will load, once every member's CRC-32 matched where it is a zip archive (every ``.pt``
+    torch writes is one): torch's reader checks none, so one flipped bit in a checkpoint's tensors would load as
+    other weights, silently. A failure is a one-line :class:`CacheError` naming the file and the member; a file that
+    is no zip archive is returned as it is, for the loader's own checks (``weights_only`` refuses pickled code)."""
     path = Path(path)
     try:
         data = path.read_bytes()
     except OSError as exc:
         raise CacheError(f"{path}: cannot read the {what} ({exc.strerror or type(exc).__name__})", hint=fix) from None
+    if not zipfile.is_zipfile(io.BytesIO(data)):
+        return data  # not a zip archive (torch's legacy format, or no torch file at all): the loader's own checks
     try:
         with zipfile.ZipFile(io.BytesIO(data)) as zf:
             bad = zf.testzip()

@@ -72,7 +72,7 @@ def test_plugin_options_seed_and_name_in_eval(tiny_pipeline, tmp_path):
                             "--methods", "plugin_recorder:Recorder,shifted=plugin_recorder:Recorder,r9=random",
                             "--method-option", f"recorder.out={tmp_path}/obs_{{seed}}.npy",
                             "--method-option", "shifted.out=elsewhere", "--method-option", "shifted.offset=1",
-                            "--method-option", "r9.seed=9", "--workers", "1"])  # plug-ins built in this process
+                            "--method-option", "r9.seed=9", "--workers", "1", "--plugins-in-process"])  # read here
     assert r.exit_code == 0, r.output
     s = json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "eval.json").read_text())
     assert set(s["methods"]) == {"recorder", "shifted", "r9"}  # named by name / by the alias
@@ -102,7 +102,8 @@ def test_the_reference_bounds_every_evaluated_method_on_its_proxy(tiny_pipeline,
     monkeypatch.setattr(evaluate, "oracle_rollout", spy)
     r = runner.invoke(app, ["eval", "--bandwidth", "100,300kHz", "--cache", str(tiny_pipeline), "--dataset",
                             "synthetic-tiny", "--methods", "round_robin,plugin_recorder:Recorder,oracle",
-                            "--method-option", f"recorder.out={tmp_path}/x", "--workers", "1"])
+                            "--method-option", f"recorder.out={tmp_path}/x", "--workers", "1",
+                            "--plugins-in-process"])  # the spy is in this process
     assert r.exit_code == 0, r.output
     assert len(seen) == 2 and all(len(c) == 3 and all(c) for c in seen)  # round robin, the plug-in, and Greedy
     s = json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "eval.json").read_text())
@@ -145,7 +146,7 @@ def test_one_observation_for_batched_gym_and_eval(tiny_pipeline):
     plugin_recorder.CALLS.clear()
     r = runner.invoke(app, ["eval", "--bandwidth", "400kHz", "--cache", str(tiny_pipeline), "--dataset",
                             "synthetic-tiny", "--methods", "plugin_recorder:Recorder",
-                            "--method-option", "recorder.out=-"])
+                            "--method-option", "recorder.out=-", "--plugins-in-process"])  # its record read here
     assert r.exit_code == 0, r.output
     (rec,) = plugin_recorder.CALLS
     seen = np.stack(rec["obs"], 1)  # (E, T, D): what the plug-in got in eval

@@ -1122,7 +1122,7 @@ def test_a_failing_plugin_is_one_line_naming_it(cache, tmp_path, monkeypatch, ho
     ("lidar = { azimuth_step_deg = 0.0 }", "lidar.azimuth_step_deg = 0: must be >= 0.01"),
     ("lidar = { fov_up_deg = -30.0 }", "the low end must be below the high end"),
     ("train_scenes = -3", "train_scenes = -3: must be >= 0"),
-    ("train_scenes = 0\nval_scenes = 0\ntest_scenes = 0", "no scenes"),
+    ("train_scenes = 0\nval_scenes = 0\ntest_scenes = 0\nselect_scenes = 0", "no scenes"),
     ("keyframe_hz = 0.0", "keyframe_hz = 0: must be > 0"),
     ("speed_kmh = [30.0, 10.0]", "speed_kmh = [30, 10]: the low end must be at most the high end"),
     ("speed_kmh = [0.0, inf]", "speed_kmh[1] = inf: must be a finite number"),

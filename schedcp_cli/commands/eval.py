@@ -157,6 +157,7 @@ def eval_command(
     agent_weights: str = typer.Option("best", "--agent-weights", help="Trained agents: best (highest validation return) or final weights."),
     workers: int = typer.Option(0, "--workers", help="Processes for the seeds (0: one per core, at most one per seed), each dealt an even share of the (seed, bandwidth) cells; results do not depend on it."),
     subchannels: str = typer.Option("1", "--subchannels", help="K subchannels of W/K per slot (default 1, the paper's one link per slot); a list such as 1,2,4 evaluates each K at equal total bandwidth and the gains over the smallest."),
+    plugins_in_process: bool = typer.Option(False, "--plugins-in-process", help="Run plug-ins in this process (a debugger, an in-memory record); by default one from outside schedcp runs in a worker process, so that its threads, forks or exit cannot hang or end the command. Results are the same."),
     wait: bool = WaitOption,
     cache: Path | None = CacheOption,
 ) -> None:
@@ -183,6 +184,7 @@ def eval_command(
     cfg.split = split
     cfg.agent_weights = agent_weights
     cfg.workers = workers
+    cfg.plugins_in_process = plugins_in_process
     root = resolve_cache_root(cache)
     if len(ks) > 1:
         with RichProgress(console) as progress:

@@ -393,6 +393,9 @@ def ray_session(address: str | None):
             ray.shutdown()
 
 
+_LOCAL_RAY_TOKEN: list[str] = []
+
+
 @contextlib.contextmanager
 def local_ray_files():
     """A folder of this run's own for a local Ray's session files and its authentication token (Ray keeps token
@@ -409,7 +412,9 @@ def local_ray_files():
         base = "/tmp"
     folder = Path(tempfile.mkdtemp(prefix="schedcp-ray-", dir=base))
     token = folder / "auth_token"
-    token.write_text(secrets.token_hex(32))
+    if not _LOCAL_RAY_TOKEN:  # one token per process: Ray keeps the first one it read for the process's lifetime
+        _LOCAL_RAY_TOKEN.append(secrets.token_hex(32))
+    token.write_text(_LOCAL_RAY_TOKEN[0])
     token.chmod(0o600)
     before = os.environ.get("RAY_AUTH_TOKEN_PATH")
     os.environ["RAY_AUTH_TOKEN_PATH"] = str(token)

@@ -73,6 +73,10 @@ class EvalConfig:
     subchannels: int = 1  # K subchannels of W / K per slot (scheduling/subchannels.py); 1: the paper's one link
     # keyword options per method, keyed by its name (policies.method_label); "{seed}" in a string is the eval seed
     method_options: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # plug-ins from outside the package run in a spawned worker even with one worker (their threads, forks or
+    # os._exit cannot hang, lock or end the command); True: in this process, for a debugger or a plug-in whose
+    # in-memory record is read afterwards (the results are the same)
+    plugins_in_process: bool = False
 
 
 def to_plain(cfg: Any) -> dict[str, Any]:
@@ -507,8 +511,9 @@ def evaluate_seed_groups(cfg: EvalConfig, root: Path, methods: list[str], worker
     n_bw = len(cfg.bandwidths_khz)
     task = progress.add("evaluating", cfg.seeds * n_bw * len(methods))
     groups = evaluation_cells(cfg.seeds, n_bw, workers)
-    plugins = [m for m in methods if ":" in split_alias(m)[1]
-               and not split_alias(m)[1].startswith(f"{__package__.split('.')[0]}.")]  # not this package's own
+    plugins = [] if cfg.plugins_in_process else [
+        m for m in methods if ":" in split_alias(m)[1]
+        and not split_alias(m)[1].startswith(f"{__package__.split('.')[0]}.")]  # not this package's own
     if len(groups) == 1 and not plugins:
         return [evaluate_seeds(cfg, root, methods, groups[0], progress, task)]
     import concurrent.futures as cf
