@@ -53,6 +53,10 @@ def test_every_stage_runs_and_the_report_has_everything(demo_root):
     assert five["true_to_false"]["collaborators"] == [2, 3, 4, 5]
     demo = json.loads((ddir / "results" / "demo.json").read_text())
     assert [s["stage"] for s in demo["stages"]] == stages
+    # each stage's time against the 10-minute budget, in the JSON and in the report
+    assert demo["budget_s"] == 600.0 and demo["within_budget"] == (demo["computed_total_s"] <= 600.0)
+    assert "Against the 10-minute budget of the quick study" in md
+    assert f"select {json.loads((ddir / 'results' / 'preprocess.json').read_text())['frames']['select']}" in md
     intervals = json.loads((ddir / "results" / "intervals.json").read_text())
     assert intervals["intervals_ms"] == [50.0, 200.0]
     # the paper's claims at 200 and 300 kHz measured, adjusted together, and read first by the report

@@ -321,9 +321,14 @@ def _eval_stage(cfg: DemoConfig, root: Path, d: DatasetDir, log: _StageLog, prog
         log.emit(name, seconds, "ran")
 
 
+DEMO_BUDGET_S = 600.0  # the quick preset's study on a 2-core laptop: the goal the demo's times are held against
+
+
 def _demo_summary(cfg: DemoConfig, records: list[StageRecord], wall_s: float, workers: int) -> dict[str, Any]:
+    computed = round(sum(r.computed_s or 0.0 for r in records), 2)
     return {"preset": cfg.preset, "dataset": cfg.dataset, "seeds": cfg.seeds, "jobs": workers,
             "total_s": round(wall_s, 2),  # wall clock: trainings and evaluations overlap when jobs > 1
-            "computed_total_s": round(sum(r.computed_s or 0.0 for r in records), 2),
+            "computed_total_s": computed, "budget_s": DEMO_BUDGET_S,
+            "within_budget": bool(computed <= DEMO_BUDGET_S),
             "stages": [{"stage": r.stage, "seconds": round(r.seconds, 2), "status": r.status, "detail": r.detail,
                         "computed_s": None if r.computed_s is None else round(r.computed_s, 2)} for r in records]}

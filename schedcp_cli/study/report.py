@@ -278,6 +278,11 @@ def _demo_section(r: Report, res: Path, demo: dict | None) -> None:
                      for s in demo.get("stages", [])]
                     + [["total (wall clock of the last run; sum over stages)", "", _f(demo.get("total_s"), 1),
                         _f(demo.get("computed_total_s"), 1)]])
+            budget, computed = demo.get("budget_s"), demo.get("computed_total_s")
+            if budget and computed is not None:
+                r.p(f"Against the {budget / 60:g}-minute budget of the quick study: computing every stage took "
+                    f"{computed / 60:.1f} minutes, " + ("within it." if computed <= budget else
+                                                        f"{(computed - budget) / 60:.1f} minutes over it."))
 
 
 def _setup_section(r: Report, res: Path, pre: dict | None, pt: dict | None, stale_pretrain: bool) -> None:
@@ -286,7 +291,8 @@ def _setup_section(r: Report, res: Path, pre: dict | None, pt: dict | None, stal
         r.h(2, "Data and detector")
         if pre:
             fr = pre.get("frames", {})
-            r.p(f"Frames: train {fr.get('train', '-')}, val {fr.get('val', '-')}, test {fr.get('test', '-')}; "
+            r.p(f"Frames: train {fr.get('train', '-')}, val {fr.get('val', '-')}, test {fr.get('test', '-')}, "
+                f"select {fr.get('select', '-')}; "
                 f"collaborators {max(len(pre.get('agents') or []) - 1, 0) or '-'}; "
                 f"GT vehicles hidden from the ego: {_f(pre.get('ego_occluded_fraction'))} of those visible to someone, "
                 f"of which a collaborator sees {_f(pre.get('collaborator_recovered_fraction'))}.")
