@@ -1589,3 +1589,16 @@ def test_an_agent_being_trained_is_not_evaluated(cache):
                        "--methods a", "seed 0 is being trained right now")
         ok(cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "round_robin", "--dataset", DS))
     ok(cli(cache, "eval", "--bandwidth", "300kHz", "--methods", "a,round_robin", "--dataset", DS))
+
+
+def test_a_lidar_read_from_the_world_manifest_is_held_to_the_config_bounds(cache):
+    """world_manifest.json with a million beams made the case study allocate terabytes; a value read from a cache
+    is checked as a config value is: a one-line error naming the file and the field, nothing written."""
+    manifest = cache / DS / "raw" / "world_manifest.json"
+    doc = json.loads(manifest.read_text())
+    doc["world"]["lidar"]["beams"] = 1_000_000
+    manifest.write_text(json.dumps(doc))
+    before = artifacts(cache)
+    one_line_error(cli(cache, "case-study", "--methods", "round_robin", "--dataset", DS), "world_manifest.json",
+                   "lidar.beams")
+    assert artifacts(cache) == before

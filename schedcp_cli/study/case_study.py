@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from ..config import LidarConfig, PreprocessConfig, from_dict, validate_name
+from ..config import LidarConfig, PreprocessConfig, WorldConfig, from_dict, validate_name, validate_world_config
 from ..data.frames import FramesCache
 from ..data.preprocess import run_preprocess
 from ..errors import CacheError, SchedcpError
@@ -101,14 +101,19 @@ def _require(path: Path, what: str, fix: str) -> None:
 def _world_lidar(ddir: Path):
     """The LiDAR of the dataset's synthetic world (so the scene is scanned like the training data)."""
     manifest = ddir / "raw" / "world_manifest.json"
+    lidar = None
     if manifest.is_file():
         try:
             world = json.loads(manifest.read_text()).get("world", {})
             if "lidar" in world:
-                return from_dict(LidarConfig, world["lidar"])
-        except (json.JSONDecodeError, SchedcpError, TypeError):
+                lidar = from_dict(LidarConfig, world["lidar"])
+        except (json.JSONDecodeError, SchedcpError, TypeError, AttributeError):
             pass
-    return LidarConfig()
+    if lidar is None:
+        return LidarConfig()
+    # values read from a cache are held to the bounds a config is (a million beams would allocate terabytes)
+    validate_world_config(WorldConfig(lidar=lidar), f"{manifest} [world]")
+    return lidar
 
 
 def _load_world_map(frames, frame: int) -> dict | None:
