@@ -1602,3 +1602,16 @@ def test_a_lidar_read_from_the_world_manifest_is_held_to_the_config_bounds(cache
     one_line_error(cli(cache, "case-study", "--methods", "round_robin", "--dataset", DS), "world_manifest.json",
                    "lidar.beams")
     assert artifacts(cache) == before
+
+
+def test_a_detector_checkpoint_whose_pseudo_image_cannot_fit_is_refused_before_allocating(cache):
+    """A detector.pt (tensors and plain data, so it loads) with 0.0005 m pillars: a 128,000-cell pseudo-image a side
+    ran out of memory; the values read from it are checked first, in one line."""
+    import torch
+
+    path = cache / DS / "detector" / "detector.pt"
+    payload = torch.load(path, weights_only=True)
+    payload["detector_config"]["pillar_size_m"] = 0.0005
+    torch.save(payload, path)
+    one_line_error(cli(cache, "case-study", "--methods", "round_robin", "--dataset", DS), "detector.pt",
+                   "pseudo-image", "pillar_size_m 0.0005")

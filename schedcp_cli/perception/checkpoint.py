@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -98,15 +99,36 @@ def load_payload(path: Path, *, fix: str) -> dict[str, Any]:
     return payload
 
 
+MAX_PSEUDO_IMAGE_CELLS = 4096  # per side: the quick detector's is 160; 0.0005 m pillars over 64 m would be 128,000
+
+
+def check_pseudo_image(cfg, range_m: float, path: Path | None, fix: str) -> None:
+    """A detector read from a file is held to a pseudo-image that fits (its pillar size and BEV range are values from
+    a cache, not a config: 0.0005 m pillars would allocate more memory than any machine has)."""
+    size = getattr(cfg, "pillar_size_m", None)
+    if not (isinstance(size, (int, float)) and math.isfinite(size) and size > 0 and math.isfinite(range_m)
+            and range_m > 0):
+        raise CacheError(f"{path}: detector checkpoint with pillar_size_m {size!r} and range {range_m!r}", hint=fix)
+    cells = 2 * range_m / size
+    if cells > MAX_PSEUDO_IMAGE_CELLS:
+        raise CacheError(f"{path}: detector checkpoint with a {cells:,.0f} x {cells:,.0f} pseudo-image (pillar_size_m "
+                         f"{size:g} over +-{range_m:g} m; at most {MAX_PSEUDO_IMAGE_CELLS} cells a side)", hint=fix)
+
+
 def bundle_from_payload(payload: dict[str, Any], path: Path | None = None, *, fix: str,
                         device: torch.device | str = "cpu") -> DetectorBundle:
+    mismatch = f"{path}: detector checkpoint does not match this schedcp's detector"
     try:
         cfg = detector_config_from_dict(payload["detector_config"])
-        bundle = build_detector(cfg, float(payload["range_m"]), tuple(payload["z_range"]))
+        range_m = float(payload["range_m"])
+    except Exception as exc:
+        raise CacheError(f"{mismatch} ({type(exc).__name__})", hint=fix) from None
+    check_pseudo_image(cfg, range_m, path, fix)  # before anything is allocated
+    try:
+        bundle = build_detector(cfg, range_m, tuple(payload["z_range"]))
         bundle.model.load_state_dict(payload["state_dict"])
     except Exception as exc:
-        raise CacheError(f"{path}: detector checkpoint does not match this schedcp's detector "
-                         f"({type(exc).__name__})", hint=fix) from None
+        raise CacheError(f"{mismatch} ({type(exc).__name__})", hint=fix) from None
     bundle.model.to(device).eval()
     bundle.meta = {k: v for k, v in payload.items() if k not in ("state_dict", "optimizer", "scheduler")}
     bundle.path = path
