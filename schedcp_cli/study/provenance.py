@@ -54,25 +54,17 @@ def stale_reason(d: DatasetDir, record: dict[str, Any] | None, what: str) -> str
     A record written before inputs were recorded is checked by its features cache's name only."""
     if not record:
         return None
-    try:
-        now = d.features().name
-    except CacheError:
-        now = None
+    now = cache_inputs(d)
     was = record.get("features_path")
-    if isinstance(was, str) and now is not None and was != now:
-        return (f"`{what}` was computed on `{was}`, and the features are now `{now}` (`schedcp pretrain` has run "
-                "since)")
+    if isinstance(was, str) and now["features"] is not None and was != now["features"]:
+        return (f"`{what}` was computed on `{was}`, and the features are now `{now['features']}` (`schedcp "
+                "pretrain` has run since)")
     inputs = record.get("inputs")
     if not isinstance(inputs, dict):
         return None
-    try:
-        with FramesCache(d.frames) as frames:
-            frames_hash = frames.attrs.get("input_hash")
-    except CacheError:
-        frames_hash = None
-    if inputs.get("frames_input_hash") != frames_hash:
+    if inputs.get("frames_input_hash") != now["frames_input_hash"]:
         return f"`{what}` was computed on another frames cache (`schedcp preprocess` has run since)"
-    if inputs.get("detector_sha256") != _sha(d.detector):
+    if inputs.get("detector_sha256") != now["detector_sha256"]:
         return f"`{what}` was computed with another detector (`schedcp pretrain` has run since)"
     for m, seeds in (inputs.get("agents") or {}).items():
         for k, sha in seeds.items():
