@@ -31,7 +31,7 @@ import numpy as np
 from ..config import check_number, load_toml, set_field, validate_name
 from ..errors import SchedcpError
 from ..io import atomic_path, write_json
-from ..paths import DatasetDir
+from ..paths import AGENT_CHECKPOINT, DatasetDir
 from ..scheduling.rewards import RewardConfig, check_reward_kind
 from .sweep import ray_session, require_ray
 
@@ -274,7 +274,7 @@ def decide_on_selection_split(cfg: TuneConfig, root: Path, candidates: list[dict
 
     d = DatasetDir(root, cfg.dataset)
     ranked = sorted(candidates, key=lambda t: -t["val_return"])
-    top = [t for t in ranked if t.get("agent") and (d.agent(t["agent"], cfg.seed) / "checkpoint.pt").is_file()]
+    top = [t for t in ranked if t.get("agent") and (d.agent(t["agent"], cfg.seed) / AGENT_CHECKPOINT).is_file()]
     top = top[:cfg.select_top]
     if len(top) < 2:
         return ranked[0], {"by": "validation return", "split": "val", "reason": "select_top = 1" if

@@ -441,8 +441,7 @@ def _evaluate_resolved(cfg: EvalConfig, d: DatasetDir, methods: list[str], progr
     names = {m: m if m in REFERENCES else method_label(m) for m in methods}  # results go by each method's name
     unfinished = check_agent_seeds(cfg, methods, names, agents_dir, features.num_collaborators, fpath.name)
     seeds = list(range(cfg.first_seed, cfg.first_seed + cfg.seeds))
-    inputs = evaluation_inputs(d, frames, fpath.name, {m: seeds for m in methods if m not in REFERENCES
-                                                       and ":" not in m and (agents_dir / m).is_dir()})
+    inputs = evaluation_inputs(d, frames, fpath.name, {m: seeds for m in methods if names_agent(m, agents_dir)})
     t0 = time.perf_counter()
     n_bw = len(cfg.bandwidths_khz)
     workers = eval_workers(cfg)
