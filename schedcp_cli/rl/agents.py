@@ -35,10 +35,10 @@ from ..errors import CacheError, SchedcpError
 from ..io import atomic_path, read_checked_zip, sha256_json, write_json
 from ..paths import AGENT_CHECKPOINT, AGENT_CONFIG, AGENT_CURVE, AGENT_RESUME, DatasetDir
 from ..progress import NullProgress
-from ..scale.workers import exit_with_parent, worker_result
 from ..scheduling.env import SchedulingEnv, reads_teacher_tables, state_options_of
 from ..scheduling.policies import masked_argmax
 from ..scheduling.subchannels import num_assignments, stored_subchannels
+from ..workers import exit_with_parent, worker_result
 from .ddqn import DDQNAgent, DDQNConfig, ReplayMemory, TrainingInterrupted, TrainState, train_ddqn
 from .train_config import TrainStageConfig, config_signature, stored_config, validate_train_stage
 from .validation import at_bandwidths, validation_data

@@ -11,14 +11,17 @@ side; docs/training.md has the figures).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
-if TYPE_CHECKING:  # annotations only: rl/ddqn.py imports this module where it trains, not the other way round
-    from .ddqn import DDQNAgent, QNetwork
+# What this kernel is handed, by duck type (rl/ddqn.py imports this module, so it names neither class): a QNetwork
+# (``.net``, a Sequential; ``.dueling``; with dueling, the ``.value`` and ``.advantage`` heads) and a DDQNAgent
+# (``.online``, ``.target``, ``.cfg``, ``.grad_views`` and the flat parameter tensor its optimiser steps).
+QNetwork = Any
+DDQNAgent = Any
 
 
 def linear_layers(net: QNetwork) -> list[nn.Linear]:

@@ -32,6 +32,7 @@ from .channel import (
     lookahead_cells,
     simulate_interval,
 )
+from .proxy import OracleConfig, ProxyTables, proxy_tables
 from .rewards import (
     REWARD_KINDS,
     RewardConfig,
@@ -111,13 +112,11 @@ class SchedulingData:
     # bandwidth in evaluation): see :meth:`rank` and :meth:`initial_statistics`
     _derived: dict[str, Any] = field(default_factory=dict, init=False, repr=False, compare=False)
 
-    def teacher_tables(self, zeta: float) -> Any:
-        """The label-free reference's proxy tables of every frame (:func:`~schedcp_cli.scheduling.oracle.proxy_tables`
+    def teacher_tables(self, zeta: float) -> ProxyTables:
+        """The label-free reference's proxy tables of every frame (:func:`~schedcp_cli.scheduling.proxy.proxy_tables`
         on the teacher tables, the reference's default proxy), built once."""
         key = f"teacher@{float(zeta)!r}"
         if key not in self._derived:
-            from .oracle import OracleConfig, proxy_tables
-
             if self.teacher_vehicle_of_cell is None:
                 raise SchedcpError("no label-free reference tables in this data",
                                    hint="load the data with load_scheduling_data(..., teacher=True)")

@@ -25,8 +25,8 @@ from ..io import write_json
 from ..paths import AGENT_CHECKPOINT, DatasetDir
 from ..perception.config import pretrain_preset
 from ..progress import NullProgress
-from ..scale.workers import exit_with_parent, worker_result
 from ..scheduling.rewards import REWARD_KINDS
+from ..workers import exit_with_parent, worker_result
 from .observations import ObservationConfig, run_observations
 from .report import write_report
 

@@ -13,7 +13,7 @@ from ..paths import DatasetDir
 from .evaluate_names import AP_METRICS, METRICS, eval_suffix, finite_or_none, load_test_evaluations
 
 if TYPE_CHECKING:
-    from .evaluate import EvalConfig
+    from .eval_config import EvalConfig
 
 
 def mean_ci95(values: np.ndarray) -> tuple[float, float]:

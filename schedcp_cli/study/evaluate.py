@@ -15,17 +15,15 @@ from typing import Any
 
 import numpy as np
 
-from ..config import DEFAULT_BANDWIDTHS, MAX_BANDWIDTHS, MAX_SEED, check_number, parse_bandwidths_khz, validate_name
-from ..data.frames import SPLITS, FramesCache
+from ..config import validate_name
+from ..data.frames import FramesCache
 from ..errors import SchedcpError
 from ..locks import LockedError, busy_holder
 from ..paths import DatasetDir
 from ..perception.ap import ap_from_frame_matches
 from ..progress import NullProgress
-from ..scale.workers import end_pool, exit_with_parent, worker_result
-from ..scheduling.channel import ChannelConfig, validate_bandwidth
-from ..scheduling.env import EnvConfig, SchedulingEnv, validate_interval
-from ..scheduling.oracle import OracleConfig, oracle_rollout, validate_oracle
+from ..scheduling.env import EnvConfig, SchedulingEnv
+from ..scheduling.oracle import oracle_rollout
 from ..scheduling.policies import (
     BOUNDS,
     BUILTIN,
@@ -37,9 +35,11 @@ from ..scheduling.policies import (
 )
 from ..scheduling.rewards import default_agents, reward_kind_of_agent
 from ..scheduling.rollout import RolloutResult, bound_result, cells_delivered, rollout
-from ..scheduling.subchannels import subchannel_agent_name, validate_subchannels
+from ..scheduling.subchannels import subchannel_agent_name
+from ..workers import end_pool, exit_with_parent, worker_result
 from .comparisons import label_free_share, paired_comparisons, reference_exceeded
 from .detections import BatchFrameMatcher
+from .eval_config import EvalConfig, validate_eval_config  # noqa: F401  (where callers have found them)
 from .eval_outputs import eval_summary, write_eval_outputs
 from .evaluate_names import (
     AP_METRICS,
@@ -53,30 +53,6 @@ from .evaluate_names import (
 )
 from .provenance import evaluation_inputs
 from .significance import BOOTSTRAP_SEED, PooledMatches, Workspace, draw_resamples, replicate_aps
-
-
-@dataclass
-class EvalConfig:
-    dataset: str = "synthetic-quick"
-    bandwidths_khz: list[float] = field(default_factory=lambda: parse_bandwidths_khz(DEFAULT_BANDWIDTHS))
-    methods: list[str] | None = None  # None: the baselines, the bounds, and every trained agent found
-    interval_ms: float = 200.0
-    frames: int | None = None  # cap on test frames
-    seeds: int = 1
-    first_seed: int = 0  # seeds first_seed .. first_seed + seeds - 1: channel seed k is paired with agent seed k
-    split: str = "test"
-    channel: ChannelConfig = field(default_factory=ChannelConfig)
-    oracle: OracleConfig = field(default_factory=OracleConfig)
-    agent_weights: str = "best"  # trained agents: the weights of their best validation return, or "final"
-    replicates: int = 2000  # bootstrap resamples of the test scenes for the paired intervals (study/significance.py)
-    workers: int = 0  # processes for the seeds (0: one per CPU core, at most 4); the result does not depend on it
-    subchannels: int = 1  # K subchannels of W / K per slot (scheduling/subchannels.py); 1: the paper's one link
-    # keyword options per method, keyed by its name (policies.method_label); "{seed}" in a string is the eval seed
-    method_options: dict[str, dict[str, Any]] = field(default_factory=dict)
-    # plug-ins from outside the package run in a spawned worker even with one worker (their threads, forks or
-    # os._exit cannot hang, lock or end the command); True: in this process, for a debugger or a plug-in whose
-    # in-memory record is read afterwards (the results are the same)
-    plugins_in_process: bool = False
 
 
 def to_plain(cfg: Any) -> dict[str, Any]:
@@ -338,38 +314,6 @@ def eval_workers(cfg: EvalConfig) -> int:
     cores = os.cpu_count() or 1
     n = cfg.workers if cfg.workers > 0 else min(4, cores)
     return max(1, min(n, cfg.seeds, cores))
-
-
-def validate_eval_config(cfg: EvalConfig) -> None:
-    """Every option of an evaluation in range before anything is read or allocated (one-line errors)."""
-    from ..scheduling.channel import validate_channel_config
-
-    validate_name(cfg.dataset, "--dataset")
-    validate_channel_config(cfg.channel)
-    validate_interval(cfg.channel, cfg.interval_ms)
-    if not isinstance(cfg.bandwidths_khz, (list, tuple)) or not cfg.bandwidths_khz:
-        raise SchedcpError("--bandwidth: no bandwidth given")
-    if len(cfg.bandwidths_khz) > MAX_BANDWIDTHS:
-        raise SchedcpError(f"--bandwidth: {len(cfg.bandwidths_khz)} bandwidths, at most {MAX_BANDWIDTHS}")
-    for bw in cfg.bandwidths_khz:
-        check_number(bw, "--bandwidth")
-        validate_bandwidth(cfg.channel, bw)
-    check_number(cfg.seeds, "--seeds", minimum=1, maximum=1000, integer=True)
-    if cfg.frames is not None:
-        check_number(cfg.frames, "--frames", minimum=1, integer=True)
-    if cfg.split not in SPLITS:
-        raise SchedcpError(f"split '{cfg.split}': expected one of {', '.join(SPLITS)}")
-    if cfg.methods is not None and (not isinstance(cfg.methods, list) or not cfg.methods):
-        raise SchedcpError("--methods: no method given")
-    check_number(cfg.first_seed, "--first-seed", minimum=0, maximum=MAX_SEED - cfg.seeds + 1, integer=True)
-    check_number(cfg.workers, "--workers", minimum=0, maximum=64, integer=True)
-    check_number(cfg.replicates, "replicates", minimum=100, maximum=100_000, integer=True)
-    validate_subchannels(cfg.subchannels, "--subchannels")
-    from ..rl.agents import AGENT_WEIGHTS
-
-    if cfg.agent_weights not in AGENT_WEIGHTS:
-        raise SchedcpError(f"--agent-weights '{cfg.agent_weights}': expected {' or '.join(AGENT_WEIGHTS)}")
-    validate_oracle(cfg.oracle)
 
 
 def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None, *, wait: bool = False,

@@ -28,6 +28,18 @@ def finite_or_none(x: float) -> float | None:
     return None if not np.isfinite(x) else round(float(x), 6)
 
 
+def finite_array(values: list[float | None]) -> np.ndarray:
+    """JSON numbers (None for a missing value) as a float array with NaN for None (for the figure)."""
+    return np.array([np.nan if v is None else v for v in values], np.float64)
+
+
+def role_of(method: str, k: int) -> str:
+    """The name a method is paired by across K: a default agent's K = 1 name (``schedcp_k2`` at K = 2 ->
+    ``schedcp``), every other method its own."""
+    suffix = f"_k{k}"
+    return method[: -len(suffix)] if k > 1 and method.endswith(suffix) else method
+
+
 def eval_suffix(interval_ms: float, split: str = "test", subchannels: int = 1) -> str:
     """``results/eval<suffix>.json``: none at the paper's 200 ms on the test split with one link per slot, ``_50ms``
     at 50 ms, ``_val`` / ``_train`` for the other splits (so a choice made on validation frames never replaces the

@@ -11,7 +11,7 @@ import matplotlib.ticker
 import numpy as np
 
 from ..figures import LABELS, method_styles, plt, save_figure
-from .evaluate_names import eval_suffix
+from .evaluate_names import eval_suffix, finite_array, role_of
 
 YLABELS = {"ap50": "AP@0.50", "ap70": "AP@0.70", "rate_mbps": "Average rate (Mbps)", "loss_det": "Detection loss",
            "loss_cls": "Classification loss", "utility": "Label-free utility",
@@ -242,7 +242,6 @@ def plot_subchannels(summary: dict[str, Any], path: Path) -> Path:
     """AP@0.7 vs bandwidth at each number K of subchannels per slot (top row, one panel per K, equal total bandwidth),
     and each scheduler's AP@0.7 gain over the smallest K (bottom row; a hollow circle where the Holm-adjusted verdict
     is a tie): from ``results/subchannels*.json``."""
-    from .subchannel_study import finite_array, role_of
 
     ks = summary["subchannels"]
     bws = summary["bandwidths_khz"]

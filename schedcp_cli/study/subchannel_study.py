@@ -22,8 +22,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from ..errors import SchedcpError
 from ..io import sha256_file, write_json
 from ..paths import AGENT_CONFIG, DatasetDir
@@ -31,7 +29,7 @@ from ..progress import NullProgress
 from ..scheduling.policies import BOUNDS, split_alias
 from ..scheduling.subchannels import stored_subchannels
 from .evaluate import EvalConfig, EvalResult, run_eval
-from .evaluate_names import AP_METRICS, HEURISTICS, finite_or_none
+from .evaluate_names import AP_METRICS, HEURISTICS, finite_or_none, role_of
 from .significance import LEVEL, UNTESTED, holm_adjust, paired_difference
 
 
@@ -62,13 +60,6 @@ def methods_at(requested: list[str] | None, agents_dir: Path, k: int) -> list[st
     return out
 
 
-def role_of(method: str, k: int) -> str:
-    """The name a method is paired by across K: a default agent's K = 1 name (``schedcp_k2`` at K = 2 ->
-    ``schedcp``), every other method its own."""
-    suffix = f"_k{k}"
-    return method[: -len(suffix)] if k > 1 and method.endswith(suffix) else method
-
-
 def run_subchannel_eval(cfg: EvalConfig, subchannels: list[int], cache_root: str | Path = "cache", progress=None, *,
                         wait: bool = False, on_wait=None) -> tuple[dict[int, EvalResult], dict[str, Any], list[Path]]:
     """One evaluation per K (:func:`~schedcp_cli.study.evaluate.run_eval`, each writing its own eval file), then the
@@ -86,10 +77,11 @@ def run_subchannel_eval(cfg: EvalConfig, subchannels: list[int], cache_root: str
         results[k] = run_eval(dataclasses.replace(cfg, subchannels=k, methods=methods), cache_root, progress,
                               wait=wait, on_wait=on_wait)
     summary = subchannel_summary(results, cfg)
-    from .plots import plot_subchannels
 
     suffix = "" if cfg.interval_ms == 200 else f"_{cfg.interval_ms:g}ms"
     split = "" if cfg.split == "test" else f"_{cfg.split}"
+    from .plots import plot_subchannels  # matplotlib only where a figure is drawn
+
     fig = plot_subchannels(summary, d.figures / f"subchannels{split}{suffix}.png")
     summary["figures"] = {fig.name: sha256_file(fig)}  # by content, as every record lists the figures its run drew
     out = write_json(d.result(f"subchannels{split}{suffix}"), summary)
@@ -164,8 +156,3 @@ def _holm(rows: list[dict[str, Any]]) -> None:
             r["verdict"] = UNTESTED  # a trained method with one seed: in the family with p = 1, never a verdict
             continue
         r["verdict"] = ("better" if delta > 0 else "worse") if rej and delta != 0 else "tie"
-
-
-def finite_array(values: list[float | None]) -> np.ndarray:
-    """JSON numbers (None for a missing value) as a float array with NaN for None (for the figure)."""
-    return np.array([np.nan if v is None else v for v in values], np.float64)

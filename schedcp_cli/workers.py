@@ -32,7 +32,7 @@ def worker_result(future, what: str, hint: str | None = None):
     of that part."""
     from concurrent.futures.process import BrokenProcessPool
 
-    from ..errors import SchedcpError
+    from .errors import SchedcpError
 
     try:
         return future.result()
