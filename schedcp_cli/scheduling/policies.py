@@ -271,10 +271,12 @@ BUILTIN: dict[str, type] = {
 }
 BOUNDS = ("no_collab", "full_collab")
 PAPER_BASELINES = ("nearest", "round_robin", "max_rate")
-REFERENCE = "oracle"  # the label-aware reference (scheduling/oracle.py)
-LABEL_FREE_REFERENCE = "teacher"  # the same search on full collaboration's detections (scheduling/oracle.py)
+ORACLE = "oracle"  # the label-aware reference (scheduling/oracle.py): its one name, as a method and in results
+# the label-free reference: the same search with full collaboration's detections in place of the labels (knows the
+# channel in advance, so not deployable either)
+TEACHER = "teacher"
 # method names no trained agent or plug-in alias may take
-RESERVED_NAMES = (*BUILTIN, *BOUNDS, LABEL_FREE_REFERENCE, REFERENCE)
+RESERVED_NAMES = (*BUILTIN, *BOUNDS, TEACHER, ORACLE)
 
 
 def validate_method_name(name: Any, option: str) -> str:

@@ -38,10 +38,9 @@ from ..world.case_study import CASE_AGENT_NAMES
 from ..world.traffic import instance_token
 from ..world.v2xsim_writer import write_v2xsim
 from .detections import decode_final
-from .evaluate_names import ORACLE, SEARCHES
+from .evaluate_names import BOUNDS, ORACLE, SEARCHES
 
 CASE_METHODS = ("schedcp", "schedcp_wl", "nearest", "round_robin", "max_rate", "proportional_fair", "greedy")
-REFERENCE = ("no_collab", "full_collab")
 CASE_SCHEMA = 1
 FOUND_THRESHOLDS = (0.2, 0.3, 0.5)  # the counts of hidden vehicles found are also given at these scores
 
@@ -348,7 +347,7 @@ def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", pr
         if ref in requested:
             raise SchedcpError(f"--methods {ref}: the {'label-aware' if ref == ORACLE else 'label-free'} reference "
                                "is a reference of `schedcp eval` only")
-    methods = resolve_methods([m for m in requested if m not in REFERENCE], agents_dir, cfg.subchannels)
+    methods = resolve_methods([m for m in requested if m not in BOUNDS], agents_dir, cfg.subchannels)
     # the agents must have been trained on the dataset's current features (the occlusion scene has its own cache,
     # encoded by the same detector)
     trained_on = DatasetDir(root, cfg.dataset).features().name if any((agents_dir / m).is_dir() for m in methods
@@ -362,11 +361,11 @@ def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", pr
     present = data.present[0]
 
     rows_by_frame = {int(data.frame_ids[0]): src.row}
-    task = progress.add("replaying", len(methods) + len(REFERENCE))
+    task = progress.add("replaying", len(methods) + len(BOUNDS))
     out_methods: dict[str, Any] = {}
     rates_all = csi_all = None
-    for m in [*methods, *REFERENCE]:
-        if m in REFERENCE:
+    for m in [*methods, *BOUNDS]:
+        if m in BOUNDS:
             res = bound_result(env, np.array([0]), m)
         else:
             policy = _make_policy(m, agents_dir, cfg.agent_seed, n, features_file=trained_on)
@@ -444,7 +443,7 @@ def _method_entry(m: str, res, det, gt: np.ndarray, ignore: np.ndarray, hidden: 
         "detections": [[round(float(v), 3) for v in b] + [round(float(s), 4)]
                        for b, s in zip(det.boxes, det.scores, strict=True) if s >= cfg.score_threshold],
     }
-    if m not in REFERENCE and cfg.subchannels > 1:
+    if m not in BOUNDS and cfg.subchannels > 1:
         assert assignments is not None and res.remaining is not None
         counts = assignments[res.actions[0].astype(int)]  # (T, N) subchannels per collaborator per slot
         scheduled = ["+".join(f"{src.labels[j + 1]}x{c}" if c > 1 else src.labels[j + 1]
@@ -457,7 +456,7 @@ def _method_entry(m: str, res, det, gt: np.ndarray, ignore: np.ndarray, hidden: 
             subchannel_slots_per_collaborator={src.labels[j + 1]: int(counts[:, j].sum()) for j in range(n)},
             first_scheduled=scheduled[0],
         )
-    elif m not in REFERENCE:
+    elif m not in BOUNDS:
         acts = res.actions[0].astype(int)
         rem = res.remaining[0]
         entry.update(

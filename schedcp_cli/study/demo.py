@@ -48,10 +48,6 @@ class DemoConfig:
     def dataset(self) -> str:
         return f"synthetic-{self.preset}"
 
-    @property
-    def five_dataset(self) -> str:
-        return f"synthetic-{self.preset}-n5"
-
 
 @dataclass
 class StageRecord:

@@ -7,14 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..scheduling.policies import BOUNDS, BUILTIN, LABEL_FREE_REFERENCE, PAPER_BASELINES, REFERENCE
+from ..scheduling.policies import BOUNDS, BUILTIN, ORACLE, PAPER_BASELINES, TEACHER
 
 DEFAULT_METHODS = ("nearest", "round_robin", "max_rate", "random", "proportional_fair", "greedy",
-                   "no_collab", "full_collab", "oracle")
-ORACLE = REFERENCE  # "oracle", the label-aware reference schedule (scheduling/oracle.py): not a deployable scheduler
-# the label-free reference: the same search with full collaboration's detections in place of the labels (knows the
-# channel in advance, so not deployable either)
-TEACHER = LABEL_FREE_REFERENCE  # "teacher"
+                   *BOUNDS, ORACLE)
 REFERENCES = (*BOUNDS, TEACHER, ORACLE)  # evaluated beside the schedulers, never one of them
 SEARCHES = (TEACHER, ORACLE)  # the references that search schedules, in the order they run (last of all methods)
 METRICS = ("ap50", "ap70", "rate_mbps", "loss_det", "loss_cls", "utility", "objects_detected", "cells_delivered")

@@ -11,12 +11,11 @@ import matplotlib.ticker
 import numpy as np
 
 from ..figures import LABELS, method_styles, plt, save_figure
-from .evaluate_names import eval_suffix, finite_array, role_of
+from .evaluate_names import HEURISTICS, ORACLE, TEACHER, eval_suffix, finite_array, role_of
 
 YLABELS = {"ap50": "AP@0.50", "ap70": "AP@0.70", "rate_mbps": "Average rate (Mbps)", "loss_det": "Detection loss",
            "loss_cls": "Classification loss", "utility": "Label-free utility",
            "objects_detected": "Object cells detected", "cells_delivered": "Cells delivered per interval"}
-HEURISTICS = ("nearest", "nearest_any", "round_robin", "max_rate", "random", "proportional_fair", "greedy")
 PAPER_RANGE_KHZ = (200.0, 600.0)
 
 
@@ -52,14 +51,14 @@ def _headroom_band(ax: plt.Axes, summary: dict[str, Any], metric: str, keep: lis
     """Shade the label-aware reference's headroom: from the best heuristic's mean up to the reference's mean at each
     bandwidth."""
     ms = summary["methods"]
-    if "oracle" not in ms:
+    if ORACLE not in ms:
         return
     bws = [summary["bandwidths_khz"][i] for i in keep]
     best = []
     for i in keep:
         vals = [ms[m][metric][i] for m in HEURISTICS if m in ms and ms[m][metric][i] is not None]
         best.append(max(vals) if vals else float("nan"))
-    top = [float("nan") if ms["oracle"][metric][i] is None else ms["oracle"][metric][i] for i in keep]
+    top = [float("nan") if ms[ORACLE][metric][i] is None else ms[ORACLE][metric][i] for i in keep]
     ax.fill_between(bws, best, top, color="0.5", alpha=0.18, lw=0, label="headroom (label-aware reference - best heuristic)")
 
 
@@ -100,7 +99,7 @@ def plot_gain_over_best_heuristic(summary: dict[str, Any], path: Path) -> Path |
     how much of it the label-free reference and the agents take. None when the evaluation has neither."""
     paired = summary.get("paired", {}).get("methods", {})
     kinds = summary.get("paired", {}).get("kinds", {})
-    shown = [m for m in ("oracle", "teacher") if m in paired] + [m for m in paired if kinds.get(m) == "trained"]
+    shown = [m for m in (ORACLE, TEACHER) if m in paired] + [m for m in paired if kinds.get(m) == "trained"]
     if not shown:
         return None
     styles = method_styles(list(summary["methods"]))

@@ -16,12 +16,6 @@ from .records import AgentFrame, AgentSpec, ObjectBox
 BOX_COLUMNS = ("cx", "cy", "cz", "w", "l", "h", "yaw")  # layout of the (M, 7) oriented-box arrays used everywhere
 
 
-def rot2(yaw: float) -> np.ndarray:
-    """The 2x2 rotation matrix R(yaw) that maps body-frame xy to global-frame xy."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s], [s, c]])
-
-
 def wrap_angle(a):
     """Angle(s) wrapped to [-pi, pi)."""
     return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
