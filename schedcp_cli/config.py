@@ -7,22 +7,17 @@ import math
 import os
 import re
 import tomllib
-import types
-import typing
-from dataclasses import dataclass, field
+from dataclasses import field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TypeVar, cast
+from typing import Annotated, Any
+
+from pydantic import Field, model_validator
 
 from .errors import SchedcpError
-
-if TYPE_CHECKING:
-    from _typeshed import DataclassInstance
+from .settings import NAME_RE, Bool, Fraction, Int, Name, Real, Str, settings
 
 DEFAULT_CACHE = Path("cache")
 CACHE_ENV = "SCHEDCP_CACHE"
-
-
-NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.,=+-]{0,199}")
 
 
 def validate_name(value: Any, option: str) -> str:
@@ -66,134 +61,105 @@ def resolve_cache_root(cache: str | os.PathLike | None = None) -> Path:
 # --------------------------------------------------------------------------------------------------------------------
 # The synthetic V2X world
 # --------------------------------------------------------------------------------------------------------------------
-@dataclass
+MAX_SEED = 2 ** 32 - 1  # every seed (world, channel, training, evaluation): what numpy and torch take everywhere
+MAX_SCENES = 10_000  # per split: a world larger than this is a typo, refused before anything is generated
+MAX_COLLABORATORS = 16
+
+Seed = Annotated[Int, Field(ge=0, le=MAX_SEED)]
+Scenes = Annotated[Int, Field(ge=0, le=MAX_SCENES)]  # a split may be empty
+Count = Annotated[Int, Field(ge=0, le=500)]
+Degrees = Annotated[Real, Field(ge=-90, le=90)]
+Speed = Annotated[Real, Field(ge=0, le=250)]
+Lanes = Annotated[Int, Field(ge=1, le=4)]
+Height = Annotated[Real, Field(ge=-100, le=100)]
+
+
+def ordered_pair(pair: tuple, name: str, *, strict: bool = False) -> None:
+    """A (low, high) pair with low <= high (low < high when ``strict``): a rule across two values."""
+    if pair[0] > pair[1] or (strict and pair[0] == pair[1]):
+        raise ValueError(f"{name} = [{pair[0]:g}, {pair[1]:g}]: the low end must be "
+                         f"{'below' if strict else 'at most'} the high end")
+
+
+@settings
 class LidarConfig:
     """A 32-beam spinning LiDAR (V2X-Sim uses 32 channels, 70 m range)."""
 
-    beams: int = 32
-    fov_up_deg: float = 10.0
-    fov_down_deg: float = -25.0
-    azimuth_step_deg: float = 0.4
-    max_range_m: float = 70.0
-    range_noise_m: float = 0.02  # std of Gaussian range noise
-    dropout: float = 0.02  # probability a return is lost
+    beams: Annotated[Int, Field(ge=1, le=256)] = 32
+    fov_up_deg: Degrees = 10.0
+    fov_down_deg: Degrees = -25.0
+    azimuth_step_deg: Annotated[Real, Field(ge=0.01, le=45)] = 0.4
+    max_range_m: Annotated[Real, Field(gt=0, le=1000)] = 70.0
+    range_noise_m: Annotated[Real, Field(ge=0, le=10)] = 0.02  # std of Gaussian range noise
+    dropout: Annotated[Real, Field(ge=0, le=0.99)] = 0.02  # probability a return is lost
+
+    @model_validator(mode="after")
+    def _field_of_view(self) -> LidarConfig:
+        ordered_pair((self.fov_down_deg, self.fov_up_deg), "[fov_down_deg, fov_up_deg]", strict=True)
+        return self
 
 
-@dataclass
+@settings
 class WorldConfig:
     """The built-in synthetic V2X world (docs/world.md); everything is deterministic from ``seed``."""
 
-    seed: int = 0
-    version: str = "v2.0-mini"  # metadata folder name, as in V2X-Sim 2.0
-    train_scenes: int = 24
-    val_scenes: int = 8  # 80 validation frames: what training keeps its best checkpoint on (docs/training.md)
-    test_scenes: int = 40  # 400 test frames from 40 scenes: enough scenes for intervals that resample scenes
+    seed: Seed = 0
+    version: Str = "v2.0-mini"  # metadata folder name, as in V2X-Sim 2.0
+    train_scenes: Scenes = 24
+    val_scenes: Scenes = 8  # 80 validation frames: what training keeps its best checkpoint on (docs/training.md)
+    test_scenes: Scenes = 40  # 400 test frames from 40 scenes: enough scenes for intervals that resample scenes
     # the selection split (after the test scenes, so no other scene changes): 600 frames from 60 scenes shaped like
     # the test's, on which finished candidates are chosen (docs/training.md, "Which split decides"); 0: none
-    select_scenes: int = 60
-    frames_per_scene: int = 10  # keyframes at 5 Hz (quick: many short scenes, 720 frames, for layout diversity)
-    max_train_frames: int | None = None  # cap (the paper preset uses 2,574 training frames)
-    max_test_frames: int | None = None
-    num_cavs: int = 3  # collaborating vehicles besides the ego (V2X-Sim has up to 5 vehicles)
-    rsu: bool = True  # one roadside unit, agent id_0
-    moving_vehicles: tuple[int, int] = (20, 30)  # min, max other moving vehicles per scene (a busy town centre)
-    parked_vehicles: tuple[int, int] = (14, 24)  # min, max parked vehicles (only on roads with parking strips)
-    speed_kmh: tuple[float, float] = (0.0, 25.0)  # the paper's Table II
-    lanes_per_direction: tuple[int, int] = (1, 2)  # min, max lanes each way, drawn per road and scene
-    parking_lane_prob: float = 0.5  # chance that a road has parking strips along its curbs
-    keyframe_hz: float = 5.0
+    select_scenes: Scenes = 60
+    # keyframes at 5 Hz (quick: many short scenes, 720 frames, for layout diversity)
+    frames_per_scene: Annotated[Int, Field(ge=1, le=10_000)] = 10
+    max_train_frames: Annotated[Int, Field(ge=1)] | None = None  # cap (the paper preset uses 2,574 training frames)
+    max_test_frames: Annotated[Int, Field(ge=1)] | None = None
+    # collaborating vehicles besides the ego (V2X-Sim has up to 5 vehicles)
+    num_cavs: Annotated[Int, Field(ge=0, le=MAX_COLLABORATORS)] = 3
+    rsu: Bool = True  # one roadside unit, agent id_0
+    moving_vehicles: tuple[Count, Count] = (20, 30)  # min, max other moving vehicles per scene (a busy town centre)
+    parked_vehicles: tuple[Count, Count] = (14, 24)  # min, max parked vehicles (only on roads with parking strips)
+    speed_kmh: tuple[Speed, Speed] = (0.0, 25.0)  # the paper's Table II
+    lanes_per_direction: tuple[Lanes, Lanes] = (1, 2)  # min, max lanes each way, drawn per road and scene
+    parking_lane_prob: Fraction = 0.5  # chance that a road has parking strips along its curbs
+    keyframe_hz: Annotated[Real, Field(gt=0, le=100)] = 5.0
     lidar: LidarConfig = field(default_factory=LidarConfig)
+
+    @model_validator(mode="after")
+    def _a_world(self) -> WorldConfig:
+        if self.train_scenes + self.val_scenes + self.test_scenes + self.select_scenes == 0:
+            raise ValueError("no scenes (train_scenes, val_scenes, test_scenes and select_scenes are all 0)")
+        if self.num_cavs == 0 and not self.rsu:
+            raise ValueError("no collaborator (num_cavs = 0 and rsu = false); nothing to schedule")
+        for name in ("moving_vehicles", "parked_vehicles", "speed_kmh", "lanes_per_direction"):
+            ordered_pair(getattr(self, name), name)
+        return self
 
 
 # --------------------------------------------------------------------------------------------------------------------
 # Preprocessing into frames.h5
 # --------------------------------------------------------------------------------------------------------------------
-@dataclass
+@settings
 class PreprocessConfig:
     """Read a V2X-Sim 2.0 layout (real or synthetic) into ``cache/<dataset>/frames.h5``."""
 
-    dataset: str = "synthetic-quick"
-    dataroot: str | None = None  # None: generate the synthetic world under cache/<dataset>/raw
-    version: str = "v2.0-mini"
-    ego_agent: str = "id_1"  # documented choice: the first vehicle is the ego
-    max_collaborators: int = 4  # N; collaborators are the other vehicles then the RSU, in id order
-    bev_range_m: float = 32.0  # x, y in [-32, 32] m around the ego (V2X-Sim convention)
-    z_range_m: tuple[float, float] = (-1.0, 4.0)  # ego body frame, ground at z = 0
-    min_points_visible: int = 5  # a GT box holding fewer of an agent's points is hidden from that agent
+    dataset: Name = "synthetic-quick"
+    dataroot: Str | None = None  # None: generate the synthetic world under cache/<dataset>/raw
+    version: Str = "v2.0-mini"
+    ego_agent: Str = "id_1"  # documented choice: the first vehicle is the ego
+    # N; collaborators are the other vehicles then the RSU, in id order
+    max_collaborators: Annotated[Int, Field(ge=1, le=MAX_COLLABORATORS)] = 4
+    bev_range_m: Annotated[Real, Field(gt=0, le=500)] = 32.0  # x, y in [-32, 32] m around the ego (V2X-Sim convention)
+    z_range_m: tuple[Height, Height] = (-1.0, 4.0)  # ego body frame, ground at z = 0
+    # a GT box holding fewer of an agent's points is hidden from that agent
+    min_points_visible: Annotated[Int, Field(ge=0, le=100_000)] = 5
     world: WorldConfig = field(default_factory=WorldConfig)
 
-
-MAX_SEED = 2 ** 32 - 1  # every seed (world, channel, training, evaluation): what numpy and torch take everywhere
-MAX_SCENES = 10_000  # per split: a world larger than this is a typo, refused before anything is generated
-MAX_COLLABORATORS = 16
-
-
-def _check_range(pair: Any, option: str, *, minimum: float, maximum: float, integer: bool = False,
-                 strict: bool = False) -> None:
-    """A (low, high) pair of finite numbers in [minimum, maximum] with low <= high (low < high when ``strict``)."""
-    if not isinstance(pair, (tuple, list)) or len(pair) != 2:
-        raise SchedcpError(f"{option} = {pair!r}: expected [low, high]")
-    for i, v in enumerate(pair):
-        check_number(v, f"{option}[{i}]", minimum=minimum, maximum=maximum, integer=integer)
-    if pair[0] > pair[1] or (strict and pair[0] == pair[1]):
-        raise SchedcpError(f"{option} = [{pair[0]:g}, {pair[1]:g}]: the low end must be "
-                           f"{'below' if strict else 'at most'} the high end")
-
-
-def validate_world_config(w: WorldConfig, where: str = "[preprocess.world]") -> None:
-    """Every setting of the synthetic world in range before anything is generated (one-line errors naming it)."""
-    check_number(w.seed, f"{where}.seed", minimum=0, maximum=MAX_SEED, integer=True)
-    for name in ("train_scenes", "val_scenes", "test_scenes", "select_scenes"):  # a split may be empty
-        check_number(getattr(w, name), f"{where}.{name}", minimum=0, maximum=MAX_SCENES, integer=True)
-    if w.train_scenes + w.val_scenes + w.test_scenes + w.select_scenes == 0:
-        raise SchedcpError(f"{where}: no scenes (train_scenes, val_scenes, test_scenes and select_scenes are all 0)")
-    check_number(w.frames_per_scene, f"{where}.frames_per_scene", minimum=1, maximum=10_000, integer=True)
-    for name in ("max_train_frames", "max_test_frames"):
-        if getattr(w, name) is not None:
-            check_number(getattr(w, name), f"{where}.{name}", minimum=1, integer=True)
-    check_number(w.num_cavs, f"{where}.num_cavs", minimum=0, maximum=MAX_COLLABORATORS, integer=True)
-    if w.num_cavs == 0 and not w.rsu:
-        raise SchedcpError(f"{where}: no collaborator (num_cavs = 0 and rsu = false); nothing to schedule")
-    _check_range(w.moving_vehicles, f"{where}.moving_vehicles", minimum=0, maximum=500, integer=True)
-    _check_range(w.parked_vehicles, f"{where}.parked_vehicles", minimum=0, maximum=500, integer=True)
-    _check_range(w.speed_kmh, f"{where}.speed_kmh", minimum=0.0, maximum=250.0)
-    _check_range(w.lanes_per_direction, f"{where}.lanes_per_direction", minimum=1, maximum=4, integer=True)
-    check_number(w.parking_lane_prob, f"{where}.parking_lane_prob", minimum=0.0, maximum=1.0)
-    check_number(w.keyframe_hz, f"{where}.keyframe_hz", minimum=0.0, exclusive=True, maximum=100.0)
-    lid, lw = w.lidar, f"{where}.lidar"
-    check_number(lid.beams, f"{lw}.beams", minimum=1, maximum=256, integer=True)
-    _check_range((lid.fov_down_deg, lid.fov_up_deg), f"{lw}.[fov_down_deg, fov_up_deg]", minimum=-90.0,
-                 maximum=90.0, strict=True)
-    check_number(lid.azimuth_step_deg, f"{lw}.azimuth_step_deg", minimum=0.01, maximum=45.0)
-    check_number(lid.max_range_m, f"{lw}.max_range_m", minimum=0.0, exclusive=True, maximum=1000.0)
-    check_number(lid.range_noise_m, f"{lw}.range_noise_m", minimum=0.0, maximum=10.0)
-    check_number(lid.dropout, f"{lw}.dropout", minimum=0.0, maximum=0.99)
-
-
-def validate_preprocess_config(cfg: PreprocessConfig, where: str = "[preprocess]") -> None:
-    """Every preprocessing setting (and, for the synthetic world, every world setting) in range before any work."""
-    validate_name(cfg.dataset, "--dataset")
-    check_number(cfg.max_collaborators, f"{where}.max_collaborators", minimum=1, maximum=MAX_COLLABORATORS,
-                 integer=True)
-    check_number(cfg.bev_range_m, f"{where}.bev_range_m", minimum=0.0, exclusive=True, maximum=500.0)
-    _check_range(cfg.z_range_m, f"{where}.z_range_m", minimum=-100.0, maximum=100.0, strict=True)
-    check_number(cfg.min_points_visible, f"{where}.min_points_visible", minimum=0, maximum=100_000, integer=True)
-    if cfg.dataroot is None:
-        validate_world_config(cfg.world, f"{where}.world")
-
-
-def overlay(obj: Any, table: dict[str, Any], where: str) -> Any:
-    """``obj`` (a dataclass, e.g. a preset's config) with the keys of ``table`` set on it, nested tables onto nested
-    dataclasses (so that a TOML table changes only what it names, whatever preset it is applied to)."""
-    if not isinstance(table, dict):
-        raise SchedcpError(f"{where}: expected a table, got {type(table).__name__}")
-    for key, value in table.items():
-        current = getattr(obj, key, None) if key in {f.name for f in dataclasses.fields(obj)} else None
-        if dataclasses.is_dataclass(current) and isinstance(value, dict):
-            overlay(current, value, f"{where}.{key}")
-        else:
-            set_field(obj, key, value, where)
-    return obj
+    @model_validator(mode="after")
+    def _z_range(self) -> PreprocessConfig:
+        ordered_pair(self.z_range_m, "z_range_m", strict=True)
+        return self
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -226,9 +192,6 @@ def preprocess_preset(name: str) -> PreprocessConfig:
 # --------------------------------------------------------------------------------------------------------------------
 # TOML and dict round trips
 # --------------------------------------------------------------------------------------------------------------------
-T = TypeVar("T", bound="DataclassInstance")
-
-
 def to_dict(cfg: Any) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 
@@ -270,108 +233,6 @@ def drop_unsigned_defaults(section: dict[str, Any], cls: type) -> dict[str, Any]
         if _plain_value(section[f.name]) == _plain_value(default):
             del section[f.name]
     return section
-
-
-def from_dict(cls: type[T], data: dict[str, Any], *, where: str = "config") -> T:
-    """Build dataclass ``cls`` from a (nested) dict, rejecting unknown keys and values of the wrong type with a
-    message naming them."""
-    if not isinstance(data, dict):
-        raise SchedcpError(f"{where}: expected a table, got {type(data).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        raise SchedcpError(f"{where}: unknown key(s) {', '.join(unknown)}", hint=f"known: {', '.join(fields)}")
-    hints = _type_hints(cls)
-    kwargs: dict[str, Any] = {}
-    for name, value in data.items():
-        f = fields[name]
-        default = getattr(cls(), name) if _has_default(f) else None
-        if dataclasses.is_dataclass(default):  # a nested config (is_dataclass's narrowing also admits a class)
-            kwargs[name] = from_dict(cast("type[DataclassInstance]", type(default)), value, where=f"{where}.{name}")
-        else:
-            kwargs[name] = typed_value(value, hints.get(name, Any), f"{where}.{name}")
-    return cls(**kwargs)
-
-
-def set_field(obj: Any, name: str, value: Any, where: str) -> None:
-    """``setattr(obj, name, value)`` for a dataclass field, checking that the field exists and the value's type."""
-    fields = {f.name for f in dataclasses.fields(obj)}
-    if name not in fields:
-        raise SchedcpError(f"{where}: unknown key '{name}'", hint=f"known: {', '.join(sorted(fields))}")
-    current = getattr(obj, name)
-    if dataclasses.is_dataclass(current):  # a nested config, as in from_dict
-        setattr(obj, name, from_dict(cast("type[DataclassInstance]", type(current)), value, where=f"{where}.{name}"))
-    else:
-        setattr(obj, name, typed_value(value, _type_hints(type(obj)).get(name, Any), f"{where}.{name}"))
-
-
-def _type_hints(cls: type) -> dict[str, Any]:
-    try:
-        return typing.get_type_hints(cls)
-    except Exception:  # an annotation that cannot be evaluated: no type check for that class
-        return {}
-
-
-def _type_name(tp: Any) -> str:
-    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
-
-
-def typed_value(value: Any, tp: Any, where: str) -> Any:
-    """``value`` checked against the annotation ``tp`` (int, float, bool, str, X | None, tuple[...], list[X],
-    dict[K, V]); TOML arrays become tuples where a tuple is expected, ints are accepted as floats. A mismatch is a
-    one-line error naming ``where``."""
-    if tp is Any or tp is None:
-        return value
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return typed_value(value, a, where)
-            except SchedcpError:
-                pass
-        raise SchedcpError(f"{where} = {value!r}: expected {' or '.join(_type_name(a) for a in args)}")
-    if tp is bool:
-        if isinstance(value, bool):
-            return value
-    elif tp is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-    elif tp is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return value  # an int stays an int: the config (and its hash) is what was written
-    elif tp is str:
-        if isinstance(value, str):
-            return value
-    elif origin in (tuple, list):
-        if isinstance(value, (list, tuple)):
-            if origin is tuple and args and args[-1] is not Ellipsis:
-                if len(value) != len(args):
-                    raise SchedcpError(f"{where} = {value!r}: expected {len(args)} values")
-                items = [typed_value(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True))]
-            else:
-                elem = args[0] if args else Any
-                items = [typed_value(v, elem, f"{where}[{i}]") for i, v in enumerate(value)]
-            return tuple(items) if origin is tuple else list(items)
-    elif origin is dict:
-        if isinstance(value, dict):
-            kt, vt = args if len(args) == 2 else (Any, Any)
-            return {typed_value(k, kt, where): typed_value(v, vt, f"{where}.{k}") for k, v in value.items()}
-    elif isinstance(tp, type):
-        if isinstance(value, tp):
-            return value
-    else:
-        return value
-    raise SchedcpError(f"{where} = {value!r}: expected {_type_name(tp if origin is None else origin)}, "
-                       f"got {type(value).__name__}")
-
-
-def _has_default(f: dataclasses.Field) -> bool:
-    return f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
 
 
 MAX_TOML_DEPTH = 16  # tables and arrays within each other: every config of this package needs 4 at most

@@ -35,6 +35,7 @@ WaitOption = typer.Option(False, "--wait", help="If another run is writing the s
                           "instead of failing at once.")
 
 F = TypeVar("F", bound=Callable[..., Any])
+T = TypeVar("T")
 
 
 def shown(value: object) -> str:
@@ -84,3 +85,35 @@ def handle_errors(fn: F) -> F:
 
 def is_tty() -> bool:
     return sys.stderr.isatty()
+
+
+ConfigOption = typer.Option(None, "--config", help="TOML file with this command's table (its config's fields, nested "
+                            "tables for nested configs); options given override its keys.")
+
+
+def stage_config(default: T, config: Any, table: str) -> T:
+    """``default`` (a stage's config, e.g. a preset's) with ``--config``'s ``[table]`` set on it: every key and value
+    checked, an error naming the file, the table and the key."""
+    from ..config import load_toml
+    from ..settings import overlay
+
+    if config is None:
+        return default
+    doc = load_toml(config, sections=(table,))
+    return overlay(default, doc.get(table, {}), f"{config} [{table}]")
+
+
+def set_options(cfg: T, options: dict[str, tuple[str, Any]]) -> T:
+    """The options given (value not None) set on ``cfg``: ``{"oracle.beam_width": ("--oracle-beam", 16)}``, each
+    value checked as it is set and a bad one a one-line error naming its option. Returns ``cfg``."""
+    from ..settings import assign
+
+    for path, (option, value) in options.items():
+        if value is None:
+            continue
+        *parents, key = path.split(".")
+        target: Any = cfg
+        for part in parents:
+            target = getattr(target, part)
+        assign(target, key, value, option)
+    return cfg

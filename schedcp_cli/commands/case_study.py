@@ -7,10 +7,20 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from ..config import parse_bandwidths_khz, parse_duration_ms, resolve_cache_root, validate_name
+from ..config import parse_bandwidths_khz, parse_duration_ms, resolve_cache_root
 from ..progress import RichProgress
 from ..scheduling.subchannels import subchannel_agent_name
-from ._common import CacheOption, WaitOption, console, console_err, handle_errors, shown
+from ._common import (
+    CacheOption,
+    ConfigOption,
+    WaitOption,
+    console,
+    console_err,
+    handle_errors,
+    set_options,
+    shown,
+    stage_config,
+)
 
 RICH_COLOURS = ["white", "red", "blue", "green", "magenta", "yellow", "cyan"]
 SHADES = " ▁▂▃▄▅▆▇"
@@ -68,27 +78,32 @@ def methods_table(summary: dict) -> Table:
 @handle_errors
 def case_study_command(
     frame: int | None = typer.Option(None, "--frame", help="Replay this frame of the dataset's frames.h5 instead of the occlusion scene."),
-    keyframe: int = typer.Option(0, "--keyframe", help="Keyframe of the occlusion scene (0, 1, 2)."),
-    bandwidth: str = typer.Option("200kHz", "--bandwidth", help="Channel bandwidth (Table V: 200 kHz)."),
-    interval: str = typer.Option("200ms", "--interval", help="Sensor interval (40 slots of 5 ms)."),
-    subchannels: int = typer.Option(1, "--subchannels", help="K subchannels of W/K per slot (default 1, the paper's one link per slot); K > 1 writes case_study_k<K>.json."),
+    keyframe: int | None = typer.Option(None, "--keyframe", help="Keyframe of the occlusion scene (0, the default, 1, 2)."),
+    bandwidth: str | None = typer.Option(None, "--bandwidth", help="Channel bandwidth (Table V: 200 kHz, the default)."),
+    interval: str | None = typer.Option(None, "--interval", help="Sensor interval (default 200ms: 40 slots of 5 ms)."),
+    subchannels: int | None = typer.Option(None, "--subchannels", help="K subchannels of W/K per slot (default 1, the paper's one link per slot); K > 1 writes case_study_k<K>.json."),
     methods: str | None = typer.Option(None, "--methods", help="Comma-separated methods (default: trained agents and the baselines)."),
-    seed: int = typer.Option(0, "--seed", help="Channel seed."),
-    agent_seed: int = typer.Option(0, "--agent-seed", help="Which trained seed of each learned agent."),
-    score_threshold: float = typer.Option(0.5, "--score-threshold", help="Detections drawn and counted at or above this score."),
-    dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset whose detector and agents are replayed."),
+    seed: int | None = typer.Option(None, "--seed", help="Channel seed (default 0)."),
+    agent_seed: int | None = typer.Option(None, "--agent-seed", help="Which trained seed of each learned agent (default 0)."),
+    score_threshold: float | None = typer.Option(None, "--score-threshold", help="Detections drawn and counted at or above this score (default 0.5)."),
+    dataset: str | None = typer.Option(None, "--dataset", help="Dataset whose detector and agents are replayed (default synthetic-quick)."),
+    config: Path | None = ConfigOption,
     wait: bool = WaitOption,
     cache: Path | None = CacheOption,
 ) -> None:
     """Replay the occlusion case study slot by slot for every method (Figs. 11-13)."""
     from ..study.case_study import CaseStudyConfig, run_case_study
 
-    validate_name(dataset, "--dataset")
-    bws = parse_bandwidths_khz(bandwidth, count=1, expected="the case study takes one bandwidth")
-    cfg = CaseStudyConfig(dataset=dataset, frame=frame, keyframe=keyframe, bandwidth_khz=bws[0],
-                          interval_ms=parse_duration_ms(interval, "--interval"), seed=seed, agent_seed=agent_seed,
-                          methods=[m.strip() for m in methods.split(",") if m.strip()] if methods else None,
-                          score_threshold=score_threshold, subchannels=subchannels)
+    bw = None if bandwidth is None else \
+        parse_bandwidths_khz(bandwidth, count=1, expected="the case study takes one bandwidth")[0]
+    cfg = set_options(stage_config(CaseStudyConfig(), config, "case-study"), {
+        "dataset": ("--dataset", dataset), "frame": ("--frame", frame), "keyframe": ("--keyframe", keyframe),
+        "bandwidth_khz": ("--bandwidth", bw),
+        "interval_ms": ("--interval", None if interval is None else parse_duration_ms(interval, "--interval")),
+        "seed": ("--seed", seed), "agent_seed": ("--agent-seed", agent_seed),
+        "methods": ("--methods", [m.strip() for m in methods.split(",") if m.strip()] if methods else None),
+        "score_threshold": ("--score-threshold", score_threshold), "subchannels": ("--subchannels", subchannels)})
+    subchannels = cfg.subchannels
     root = resolve_cache_root(cache)
     with RichProgress(console) as progress:
         result = run_case_study(cfg, root, progress, wait=wait,

@@ -10,7 +10,7 @@ from rich.table import Table
 from ..config import resolve_cache_root
 from ..progress import RichProgress
 from ..study.demo import DemoConfig, run_demo
-from ._common import CacheOption, WaitOption, console, handle_errors, shown
+from ._common import CacheOption, WaitOption, console, handle_errors, set_options, shown
 
 
 @handle_errors
@@ -24,7 +24,9 @@ def demo_command(
     cache: Path | None = CacheOption,
 ) -> None:
     """Run the whole study (preprocess, pretrain, train, eval, case study, Table I, report)."""
-    cfg = DemoConfig(preset=preset, seeds=seeds, five_collaborators=five, threads=threads, jobs=jobs)
+    cfg = set_options(DemoConfig(), {"preset": ("--preset", preset), "seeds": ("--seeds", seeds),
+                                     "five_collaborators": ("--five-collaborators", five),
+                                     "threads": ("--threads", threads), "jobs": ("--jobs", jobs)})
     root = resolve_cache_root(cache)
 
     def said(rec) -> None:

@@ -8,10 +8,19 @@ import typer
 from rich.table import Table
 
 from ..config import DEFAULT_BANDWIDTHS, parse_bandwidths_khz, parse_duration_ms, resolve_cache_root
-from ..data.frames import SPLITS
 from ..errors import SchedcpError
 from ..progress import RichProgress
-from ._common import CacheOption, WaitOption, console, console_err, handle_errors, shown
+from ._common import (
+    CacheOption,
+    ConfigOption,
+    WaitOption,
+    console,
+    console_err,
+    handle_errors,
+    set_options,
+    shown,
+    stage_config,
+)
 
 
 def render_eval(summary: dict) -> None:
@@ -140,24 +149,25 @@ def render_subchannel_gains(summary: dict) -> None:
 
 @handle_errors
 def eval_command(
-    bandwidth: str = typer.Option(DEFAULT_BANDWIDTHS, "--bandwidth", help="e.g. 200-600kHz, 300kHz, 0.2-0.6MHz, 25,50,100,200-600kHz (the default: the regime map)."),
+    bandwidth: str | None = typer.Option(None, "--bandwidth", help=f"e.g. 200-600kHz, 300kHz, 0.2-0.6MHz, 25,50,100,200-600kHz (default {DEFAULT_BANDWIDTHS}: the regime map)."),
     step: float = typer.Option(100.0, "--step", help="Step of a bandwidth range, kHz."),
     methods: str | None = typer.Option(None, "--methods", metavar="<method,...>", help="Comma-separated: built-in names, trained agent names, or a plug-in module:Class (NAME=module:Class names it)."),
     method_option: list[str] | None = typer.Option(None, "--method-option", metavar="<name.key=value>", help="A keyword argument for method NAME (repeatable); VALUE is a TOML value or plain text, {seed} becomes the evaluation seed."),
-    interval: str = typer.Option("200ms", "--interval", help="Sensor interval (a multiple of the 5 ms slot)."),
+    interval: str | None = typer.Option(None, "--interval", help="Sensor interval (a multiple of the 5 ms slot; default 200ms)."),
     frames: int | None = typer.Option(None, "--frames", help="Evaluate on at most this many test frames."),
-    seeds: int = typer.Option(1, "--seeds", help="Channel (and agent) seeds 0..K-1; with K = 1 a trained method's verdicts are 'untested' (one training run says nothing of training variation), K >= 2 adds the between-seed variance."),
-    first_seed: int = typer.Option(0, "--first-seed", help="Seeds first..first+K-1: channel seed k meets agent seed k."),
-    dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
+    seeds: int | None = typer.Option(None, "--seeds", help="Channel (and agent) seeds 0..K-1 (default 1); with K = 1 a trained method's verdicts are 'untested' (one training run says nothing of training variation), K >= 2 adds the between-seed variance."),
+    first_seed: int | None = typer.Option(None, "--first-seed", help="Seeds first..first+K-1 (default 0): channel seed k meets agent seed k."),
+    dataset: str | None = typer.Option(None, "--dataset", help="Dataset folder under the cache (default synthetic-quick)."),
     bits_per_cell: float | None = typer.Option(None, "--bits-per-cell", help="D: feature bits per BEV cell."),
-    oracle_beam: int = typer.Option(16, "--oracle-beam", help="Beam width of the label-aware reference's (oracle's) schedule search."),
-    oracle_proxy: str = typer.Option("scored", "--oracle-proxy", help="The label-aware reference's proxy of AP: scored, localised or detected."),
-    oracle_fp_weight: float = typer.Option(0.1, "--oracle-fp-weight", help="The label-aware reference's charge per background detection."),
-    split: str = typer.Option("test", "--split", help="Frames to evaluate: test (the study), select (choosing between finished candidates), val or train."),
-    agent_weights: str = typer.Option("best", "--agent-weights", help="Trained agents: best (highest validation return) or final weights."),
-    workers: int = typer.Option(0, "--workers", help="Processes for the seeds (0: one per core, at most one per seed), each dealt an even share of the (seed, bandwidth) cells; results do not depend on it."),
+    oracle_beam: int | None = typer.Option(None, "--oracle-beam", help="Beam width of the label-aware reference's (oracle's) schedule search (default 16)."),
+    oracle_proxy: str | None = typer.Option(None, "--oracle-proxy", help="The label-aware reference's proxy of AP: scored (the default), localised or detected."),
+    oracle_fp_weight: float | None = typer.Option(None, "--oracle-fp-weight", help="The label-aware reference's charge per background detection (default 0.1)."),
+    split: str | None = typer.Option(None, "--split", help="Frames to evaluate: test (the study, the default), select (choosing between finished candidates), val or train."),
+    agent_weights: str | None = typer.Option(None, "--agent-weights", help="Trained agents: best (highest validation return, the default) or final weights."),
+    workers: int | None = typer.Option(None, "--workers", help="Processes for the seeds (0, the default: one per core, at most one per seed), each dealt an even share of the (seed, bandwidth) cells; results do not depend on it."),
     subchannels: str = typer.Option("1", "--subchannels", help="K subchannels of W/K per slot (default 1, the paper's one link per slot); a list such as 1,2,4 evaluates each K at equal total bandwidth and the gains over the smallest."),
-    plugins_in_process: bool = typer.Option(False, "--plugins-in-process", help="Run plug-ins in this process (a debugger, an in-memory record); by default one from outside schedcp runs in a worker process, so that its threads, forks or exit cannot hang or end the command. Results are the same."),
+    plugins_in_process: bool | None = typer.Option(None, "--plugins-in-process/--plugins-in-worker", help="Run plug-ins in this process (a debugger, an in-memory record); by default one from outside schedcp runs in a worker process, so that its threads, forks or exit cannot hang or end the command. Results are the same."),
+    config: Path | None = ConfigOption,
     wait: bool = WaitOption,
     cache: Path | None = CacheOption,
 ) -> None:
@@ -170,21 +180,18 @@ def eval_command(
     ks = parse_subchannels(subchannels)
     if methods is not None and not [m for m in methods.split(",") if m.strip()]:
         raise SchedcpError(f"--methods '{methods}': no method given")
-    cfg = EvalConfig(dataset=dataset, bandwidths_khz=parse_bandwidths_khz(bandwidth, step),
-                     methods=[m.strip() for m in methods.split(",") if m.strip()] if methods else None,
-                     interval_ms=parse_duration_ms(interval, "--interval"), frames=frames, seeds=seeds,
-                     first_seed=first_seed, method_options=parse_method_options(method_option))
-    if bits_per_cell is not None:
-        cfg.channel.bits_per_cell = bits_per_cell
-    cfg.oracle.beam_width = oracle_beam
-    cfg.oracle.proxy = oracle_proxy
-    cfg.oracle.fp_weight = oracle_fp_weight
-    if split not in SPLITS:
-        raise SchedcpError(f"--split '{split}': expected one of {', '.join(SPLITS)}")
-    cfg.split = split
-    cfg.agent_weights = agent_weights
-    cfg.workers = workers
-    cfg.plugins_in_process = plugins_in_process
+    cfg = set_options(stage_config(EvalConfig(), config, "eval"), {
+        "dataset": ("--dataset", dataset),
+        "bandwidths_khz": ("--bandwidth", None if bandwidth is None else parse_bandwidths_khz(bandwidth, step)),
+        "methods": ("--methods", [m.strip() for m in methods.split(",") if m.strip()] if methods else None),
+        "method_options": ("--method-option", parse_method_options(method_option) if method_option else None),
+        "interval_ms": ("--interval", None if interval is None else parse_duration_ms(interval, "--interval")),
+        "frames": ("--frames", frames), "seeds": ("--seeds", seeds), "first_seed": ("--first-seed", first_seed),
+        "channel.bits_per_cell": ("--bits-per-cell", bits_per_cell),
+        "oracle.beam_width": ("--oracle-beam", oracle_beam), "oracle.proxy": ("--oracle-proxy", oracle_proxy),
+        "oracle.fp_weight": ("--oracle-fp-weight", oracle_fp_weight), "split": ("--split", split),
+        "agent_weights": ("--agent-weights", agent_weights), "workers": ("--workers", workers),
+        "plugins_in_process": ("--plugins-in-process", plugins_in_process)})
     root = resolve_cache_root(cache)
     if len(ks) > 1:
         with RichProgress(console) as progress:
@@ -196,7 +203,7 @@ def eval_command(
         render_subchannel_gains(summary)
         console.print(f"results: [bold]{shown(paths[0])}[/], figure {shown(paths[1])}")
         return
-    cfg.subchannels = ks[0]
+    set_options(cfg, {"subchannels": ("--subchannels", ks[0])})
     with RichProgress(console) as progress:
         result = run_eval(cfg, root, progress, wait=wait, on_wait=lambda m: console_err.print(m, highlight=False, markup=False))
     render_eval(result.summary)
@@ -205,7 +212,7 @@ def eval_command(
         import json
 
         render_claims(json.loads(claims.read_text()))
-    console.print(f"results: [bold]{shown(result.paths[0])}[/], figures under {shown(root / dataset / 'figures')}  "
+    console.print(f"results: [bold]{shown(result.paths[0])}[/], figures under {shown(root / cfg.dataset / 'figures')}  "
                   f"({result.summary['elapsed_s']:.1f} s)")
 
 

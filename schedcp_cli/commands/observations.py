@@ -11,7 +11,17 @@ from ..config import resolve_cache_root
 from ..errors import SchedcpError
 from ..progress import RichProgress
 from ..study.observations import ObservationConfig, run_observations
-from ._common import CacheOption, WaitOption, console, console_err, handle_errors, shown
+from ._common import (
+    CacheOption,
+    ConfigOption,
+    WaitOption,
+    console,
+    console_err,
+    handle_errors,
+    set_options,
+    shown,
+    stage_config,
+)
 
 
 def render_observations(s: dict) -> None:
@@ -40,20 +50,23 @@ def render_observations(s: dict) -> None:
 
 @handle_errors
 def observations_command(
-    dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset whose detector is used."),
+    dataset: str | None = typer.Option(None, "--dataset", help="Dataset whose detector is used (default synthetic-quick)."),
     frames_from: str | None = typer.Option(None, "--frames-from", help="Score the frames of this dataset (e.g. a 5-collaborator world) with --dataset's detector."),
-    split: str = typer.Option("test", "--split", help="train, val, test or select."),
+    split: str | None = typer.Option(None, "--split", help="train, val, test (the default) or select."),
     frames: int | None = typer.Option(None, "--frames", help="At most this many frames."),
-    xi: str = typer.Option("0.001,0.005,0.01,0.05", "--xi", help="Comma-separated Observation 3 thresholds."),
+    xi: str | None = typer.Option(None, "--xi", help="Comma-separated Observation 3 thresholds (default 0.001,0.005,0.01,0.05)."),
+    config: Path | None = ConfigOption,
     wait: bool = WaitOption,
     cache: Path | None = CacheOption,
 ) -> None:
     """Table I: True-to-False probability by collaborator count and the Observation 3 violation probability."""
     try:
-        xis = [float(x) for x in xi.split(",") if x.strip()]
+        xis = None if xi is None else [float(x) for x in xi.split(",") if x.strip()]
     except ValueError:
         raise SchedcpError(f"--xi {xi}: expected comma-separated numbers, e.g. 0.001,0.01") from None
-    cfg = ObservationConfig(dataset=dataset, frames_from=frames_from, split=split, max_frames=frames, xis=xis)
+    cfg = set_options(stage_config(ObservationConfig(), config, "observations"), {
+        "dataset": ("--dataset", dataset), "frames_from": ("--frames-from", frames_from), "split": ("--split", split),
+        "max_frames": ("--frames", frames), "xis": ("--xi", xis)})
     with RichProgress(console) as progress:
         result = run_observations(cfg, resolve_cache_root(cache), progress, wait=wait,
                                   on_wait=lambda m: console_err.print(m, highlight=False, markup=False))

@@ -7,9 +7,10 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from ..config import PRESETS, load_toml, overlay, preprocess_preset, resolve_cache_root
+from ..config import PRESETS, load_toml, preprocess_preset, resolve_cache_root
 from ..data.preprocess import run_preprocess
 from ..progress import RichProgress
+from ..settings import assign, overlay
 from ._common import CacheOption, WaitOption, console, console_err, handle_errors, shown
 
 
@@ -32,12 +33,12 @@ def preprocess_command(
         cfg = overlay(cfg, table, f"{config} [preprocess]")  # onto the preset: a table changes what it names only
     if dataroot is not None:
         cfg.dataroot = str(dataroot)
-        cfg.version = version
-        cfg.dataset = dataset if dataset is not None else "v2xsim"
+        assign(cfg, "version", version, "--version")
+        assign(cfg, "dataset", dataset if dataset is not None else "v2xsim", "--dataset")
     elif dataset is not None:
-        cfg.dataset = dataset
+        assign(cfg, "dataset", dataset, "--dataset")
     if seed is not None:
-        cfg.world.seed = seed
+        assign(cfg.world, "seed", seed, "--seed")
     root = resolve_cache_root(cache)
     with RichProgress(console) as progress:
         result = run_preprocess(cfg, root, force=force, progress=progress, wait=wait,

@@ -2,14 +2,27 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
 from rich.table import Table
 
 from ..config import resolve_cache_root
 from ..errors import SchedcpError
-from ..perception.config import PRECISIONS, PRETRAIN_PRESETS, pretrain_preset
+from ..perception.config import PRETRAIN_PRESETS, pretrain_preset
 from ..perception.pretrain import PretrainResult, run_pretrain
-from ._common import CacheOption, WaitOption, console, console_err, handle_errors, is_tty, shown
+from ._common import (
+    CacheOption,
+    ConfigOption,
+    WaitOption,
+    console,
+    console_err,
+    handle_errors,
+    is_tty,
+    set_options,
+    shown,
+    stage_config,
+)
 
 MODE_LABELS = {"no_collab": "no collaboration", "full_collab": "full collaboration",
                "partial_30": "partial (top 30% cells)"}
@@ -59,31 +72,31 @@ def pretrain_command(
     batch_size: int | None = typer.Option(None, "--batch-size", min=1, help="Frames per step."),
     lr: float | None = typer.Option(None, "--lr", help="Peak Adam learning rate."),
     seed: int | None = typer.Option(None, "--seed", help="Random seed."),
-    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda (CUDA used when present)."),
-    resume: bool = typer.Option(False, "--resume/--no-resume", help="Continue from detector/checkpoint.pt."),
+    device: str | None = typer.Option(None, "--device", help="auto (the default: CUDA when present) | cpu | cuda."),
+    resume: bool | None = typer.Option(None, "--resume/--no-resume", help="Continue from detector/checkpoint.pt."),
     threads: str | None = typer.Option(None, "--threads",
                                           help="Torch CPU threads, fixed (reproducible; default 2), or auto: the "
                                                "faster of 1 and all cores, re-measured as it runs (not "
                                                "reproducible)."),
-    precision: str = typer.Option("float32", "--precision",
-                                  help="Backbone convolutions: float32 (the same detector on every CPU), bfloat16, "
+    precision: str | None = typer.Option(None, "--precision",
+                                  help="Backbone convolutions: float32 (the default: the same detector on every CPU), bfloat16, "
                                        "or auto (bfloat16 where the CPU/GPU has it natively: about 2x faster there, "
                                        "and a detector that depends on the CPU)."),
-    prefetch: bool = typer.Option(True, "--prefetch/--no-prefetch",
+    prefetch: bool | None = typer.Option(None, "--prefetch/--no-prefetch",
                                   help="Prepare the next batch in a worker thread (same result either way)."),
     max_steps: int | None = typer.Option(None, "--max-steps", min=1,
                                             help="Cap on steps per epoch (smoke tests)."),
+    config: Path | None = ConfigOption,
     wait: bool = WaitOption,
 ) -> None:
     """Train PointPillars + per-cell fusion with random partial reception; write the features cache and AP."""
     n_threads = None if threads is None else parse_threads(threads)
-    cfg = pretrain_preset(preset, dataset=dataset, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
-                          device=device, resume=resume, num_threads=n_threads, max_steps_per_epoch=max_steps,
-                          prefetch=prefetch)
-    if precision not in PRECISIONS:
-        raise SchedcpError(f"--precision {precision}: expected one of {', '.join(PRECISIONS)}")
-    cfg.detector.precision = precision
-    cfg.cache_root = str(resolve_cache_root(cache))
+    cfg = set_options(stage_config(pretrain_preset(preset), config, "pretrain"), {
+        "dataset": ("--dataset", dataset), "epochs": ("--epochs", epochs), "batch_size": ("--batch-size", batch_size),
+        "lr": ("--lr", lr), "seed": ("--seed", seed), "device": ("--device", device), "resume": ("--resume", resume),
+        "num_threads": ("--threads", n_threads), "max_steps_per_epoch": ("--max-steps", max_steps),
+        "prefetch": ("--prefetch", prefetch), "detector.precision": ("--precision", precision),
+        "cache_root": ("--cache", str(resolve_cache_root(cache)))})
     result = run_pretrain(cfg, console=console_err, progress=is_tty(), wait=wait)
     render(result)
 

@@ -7,12 +7,11 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from ..config import check_number, parse_bandwidths_khz, resolve_cache_root
-from ..data.frames import SPLITS
+from ..config import parse_bandwidths_khz, resolve_cache_root
 from ..errors import SchedcpError
 from ..progress import RichProgress
 from ..study.selection import SelectionSizeConfig, run_selection_size
-from ._common import CacheOption, console, handle_errors, shown
+from ._common import CacheOption, console, handle_errors, set_options, shown
 
 
 def parse_pairs(values: list[str]) -> list[tuple[str, str]]:
@@ -33,8 +32,6 @@ def parse_sizes(text: str) -> list[int]:
         raise SchedcpError(f"--scenes '{text}': expected comma-separated whole numbers, e.g. 20,40,60") from None
     if not sizes:
         raise SchedcpError(f"--scenes '{text}': give at least one split size")
-    for s in sizes:
-        check_number(s, "--scenes", minimum=2, maximum=10_000, integer=True)
     return sizes
 
 
@@ -67,14 +64,14 @@ def selection_size_command(
     cache: Path | None = CacheOption,
 ) -> None:
     """Power of the paired verdicts to resolve --delta at each split size, measured on the split's own detections."""
-    if split not in SPLITS:
-        raise SchedcpError(f"--split '{split}': expected one of {', '.join(SPLITS)}")
-    check_number(delta, "--delta", minimum=0.0, exclusive=True, maximum=1.0)
-    check_number(draws, "--draws", minimum=10, maximum=100_000, integer=True)
-    check_number(replicates, "--replicates", minimum=50, maximum=100_000, integer=True)
-    cfg = SelectionSizeConfig(dataset=dataset, pairs=parse_pairs(pair), bandwidths_khz=parse_bandwidths_khz(bandwidth),
-                              split=split, metric=metric, delta=delta, sizes=parse_sizes(scenes), draws=draws,
-                              replicates=replicates, seed=seed)
+    pairs = parse_pairs(pair)
+    if not pairs:
+        raise SchedcpError("--pair: give at least one pair A:B of methods to compare")
+    cfg = set_options(SelectionSizeConfig(), {
+        "dataset": ("--dataset", dataset), "pairs": ("--pair", pairs),
+        "bandwidths_khz": ("--bandwidth", parse_bandwidths_khz(bandwidth)), "split": ("--split", split),
+        "metric": ("--metric", metric), "delta": ("--delta", delta), "sizes": ("--scenes", parse_sizes(scenes)),
+        "draws": ("--draws", draws), "replicates": ("--replicates", replicates), "seed": ("--seed", seed)})
     root = resolve_cache_root(cache)
     with RichProgress(console) as progress:
         out = run_selection_size(cfg, root, progress)

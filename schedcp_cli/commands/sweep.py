@@ -11,8 +11,8 @@ from rich.table import Table
 from ..config import resolve_cache_root
 from ..errors import SchedcpError
 from ..scale.sweep import load_sweep_toml, require_ray, run_sweep
-from ..scale.tune import TuneConfig, load_tune_toml, run_tune, validate
-from ._common import CacheOption, WaitOption, console, console_err, handle_errors, shown
+from ..scale.tune import TuneConfig, load_tune_toml, run_tune
+from ._common import CacheOption, WaitOption, console, console_err, handle_errors, set_options, shown
 
 
 def render_sweep(s: dict) -> None:
@@ -44,15 +44,9 @@ def sweep_command(
     """Run a grid of train/eval configurations as Ray Tune trials; finished trials are skipped on rerun."""
     if not config.is_file():
         raise SchedcpError(f"--config {config}: no such file")
-    cfg = load_sweep_toml(config)
-    if cpus_per_trial is not None:
-        cfg.cpus_per_trial = cpus_per_trial
-    if gpus_per_trial is not None:
-        cfg.gpus_per_trial = gpus_per_trial
-    if address is not None:
-        cfg.address = address
-    if dataset is not None:
-        cfg.dataset = dataset
+    cfg = set_options(load_sweep_toml(config), {
+        "cpus_per_trial": ("--cpus-per-trial", cpus_per_trial), "gpus_per_trial": ("--gpus-per-trial", gpus_per_trial),
+        "address": ("--address", address), "dataset": ("--dataset", dataset)})
     if not sequential:
         require_ray()
     root = resolve_cache_root(cache)
@@ -78,12 +72,9 @@ def tune_command(
     """Search the DDQN hyperparameters (Ray Tune, ASHA) on the validation return; write the best as TOML."""
     if config is not None and not config.is_file():
         raise SchedcpError(f"--config {config}: no such file")
-    cfg = load_tune_toml(config) if config is not None else TuneConfig()
-    for k, v in (("reward", reward), ("num_samples", samples), ("episodes", episodes),
-                 ("scheduler", scheduler), ("address", address), ("dataset", dataset)):
-        if v is not None:
-            setattr(cfg, k, v)
-    validate(cfg, "schedcp tune")
+    cfg = set_options(load_tune_toml(config) if config is not None else TuneConfig(), {
+        "reward": ("--reward", reward), "num_samples": ("--samples", samples), "episodes": ("--episodes", episodes),
+        "scheduler": ("--scheduler", scheduler), "address": ("--address", address), "dataset": ("--dataset", dataset)})
     require_ray()
     s = run_tune(cfg, resolve_cache_root(cache), wait=wait, on_wait=lambda m: console_err.print(m, highlight=False, markup=False))
     t = Table(title=f"schedcp tune {cfg.name}: {len(s['trials'])} trial(s), {cfg.scheduler}", title_justify="left")

@@ -8,18 +8,12 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from ..config import (
-    MAX_SEED,
-    check_number,
-    load_toml,
-    parse_bandwidths_khz,
-    resolve_cache_root,
-    validate_name,
-)
+from ..config import MAX_SEED, check_number, load_toml, parse_bandwidths_khz, resolve_cache_root
 from ..errors import SchedcpError
 from ..progress import RichProgress
-from ..scheduling.rewards import LABEL_TERMS, REWARD_KINDS, check_reward_kind
-from ._common import CacheOption, WaitOption, console, console_err, handle_errors, shown
+from ..scheduling.rewards import REWARD_KINDS
+from ..settings import assign
+from ._common import CacheOption, WaitOption, console, console_err, handle_errors, set_options, shown
 
 
 @handle_errors
@@ -43,54 +37,43 @@ def train_command(
     lambda_obj: float | None = typer.Option(None, "--lambda-obj", help="Weight of the objects label term (default 4)."),
     lambda_rate: float | None = typer.Option(None, "--lambda-rate", help="Weight of the rate term (paper: 0.04 label-free, 0.02 label)."),
     workers: int = typer.Option(0, "--workers", help="With --seeds: trainings run at once in worker processes (0: one per CPU core, at most one per seed); the agents are the same either way."),
-    threads: int = typer.Option(1, "--threads", help="Torch CPU threads (1 is fastest for this small network; 0: torch's default)."),
+    threads: int | None = typer.Option(None, "--threads", help="Torch CPU threads (default 1, the fastest for this small network; 0: torch's default)."),
     config: Path | None = typer.Option(None, "--config", help="TOML with \\[train] (the run and the schedule), \\[ddqn] and \\[reward] tables; options given override it."),
-    dataset: str = typer.Option("synthetic-quick", "--dataset", help="Dataset folder under the cache."),
+    dataset: str | None = typer.Option(None, "--dataset", help="Dataset folder under the cache (default synthetic-quick)."),
     wait: bool = WaitOption,
     cache: Path | None = CacheOption,
 ) -> None:
     """Train the DDQN scheduler on the table-driven environment; validation return every 100 episodes."""
     from ..rl.agents import train_workers
     from ..rl.train_config import build_train_config
-    from ..scheduling.policies import validate_method_name
+    from ..scheduling.env import EnvConfig
 
-    validate_name(dataset, "--dataset")
-    if name is not None:
-        validate_method_name(name, "--name")
     check_number(seeds, "--seeds", minimum=1, maximum=1000, integer=True)
     check_number(seed, "--seed", minimum=0, maximum=MAX_SEED - seeds + 1, integer=True)
-    check_number(threads, "--threads", minimum=0, integer=True)
     check_number(workers, "--workers", minimum=0, maximum=256, integer=True)
-    if episodes is not None:
-        check_number(episodes, "--episodes", minimum=1, integer=True)
-    for opt, v in (("--lambda-u", lambda_u), ("--lambda-det", lambda_det), ("--lambda-obj", lambda_obj),
-                   ("--lambda-rate", lambda_rate)):
-        if v is not None:
-            check_number(v, opt, minimum=0.0)
     sections = _read_config_file(config)
-    reward = reward if reward is not None else sections["train"].get("reward", "label-free")
-    check_reward_kind(reward, "--reward")
-    sections["train"]["reward"] = reward
+    if reward is not None:
+        assign(EnvConfig(), "reward", reward, "--reward")  # the option's own error, before the file's defaults
+        sections["train"]["reward"] = reward
     where = str(config or "schedcp train").replace("{", "{{").replace("}", "}}") + " [{section}]"
-    # the file's run, every key and value checked once (an option given below may replace a value, never hide a bad
-    # one); then the options, typed by their declarations and range-checked where the stage starts
-    base = build_train_config(dataset, sections, name=name, where=where)
-    env, train = base.env, base.train
-    if bandwidth is not None:
-        env.bandwidth_khz = parse_bandwidths_khz(bandwidth, count=1, expected="training takes one bandwidth")[0]
-    if bandwidth_mix is not None:
-        env.bandwidth_mix_khz = tuple(parse_bandwidths_khz(bandwidth_mix, option="--bandwidth-mix", count=2,
-                                                           expected="expected LOW,HIGH, e.g. 25,600kHz"))
-    for key, setting in (("time_feature", time_feature), ("lookahead_feature", lookahead_feature),
-                         ("progress_feature", progress_feature), ("bandwidth_feature", bandwidth_feature),
-                         ("subchannels", subchannels)):
-        if setting is not None:
-            setattr(env, key, setting)
-    for key, value in _reward_options(reward, lambda_u, lambda_det, label_term, lambda_obj, lambda_rate).items():
-        setattr(env.rewards, key, value)
-    train.torch_threads = threads
-    if episodes is not None:
-        train.episodes = episodes
+    # the file's run, every key and value checked as it is built; then each option given, checked as it is set
+    base = build_train_config("synthetic-quick", sections, where=where)  # --dataset, if given, below
+    reward = base.env.reward
+    mix = None if bandwidth_mix is None else tuple(parse_bandwidths_khz(
+        bandwidth_mix, option="--bandwidth-mix", count=2, expected="expected LOW,HIGH, e.g. 25,600kHz"))
+    set_options(base, {
+        "dataset": ("--dataset", dataset), "name": ("--name", name),
+        "env.bandwidth_khz": ("--bandwidth", None if bandwidth is None else parse_bandwidths_khz(
+            bandwidth, count=1, expected="training takes one bandwidth")[0]),
+        "env.bandwidth_mix_khz": ("--bandwidth-mix", mix),
+        "env.time_feature": ("--time-feature", time_feature),
+        "env.lookahead_feature": ("--lookahead-feature", lookahead_feature),
+        "env.progress_feature": ("--progress-feature", progress_feature),
+        "env.bandwidth_feature": ("--bandwidth-feature", bandwidth_feature),
+        "env.subchannels": ("--subchannels", subchannels),
+        **{f"env.rewards.{key}": value for key, value in
+           _reward_options(reward, lambda_u, lambda_det, label_term, lambda_obj, lambda_rate).items()},
+        "train.torch_threads": ("--threads", threads), "train.episodes": ("--episodes", episodes)})
     root = resolve_cache_root(cache)
     cfgs, resumes = _seed_runs(base, seed, seeds, resume, root)
     rows = _train_seeds(cfgs, resumes, root, train_workers(seeds, workers), wait)
@@ -148,33 +131,33 @@ def _read_config_file(config: Path | None) -> dict[str, dict]:
     return {"train": dict(doc.get("train", {})), "ddqn": dict(doc.get("ddqn", {})), "reward": dict(doc.get("reward", {}))}
 
 
-def _reward_options(reward: str, lambda_u, lambda_det, label_term, lambda_obj, lambda_rate) -> dict[str, float | str]:
-    """The reward weights the options set (one that shapes only other kinds' rewards is refused); which kind reads
-    which weight is the kind's own (:data:`~schedcp_cli.scheduling.rewards.REWARD_KINDS`)."""
+def _reward_options(reward: str, lambda_u, lambda_det, label_term, lambda_obj, lambda_rate
+                    ) -> dict[str, tuple[str, float | str]]:
+    """The reward weights the options set, as ``{field: (option, value)}`` (one that shapes only other kinds' rewards
+    is refused); which kind reads which weight is the kind's own (:data:`~schedcp_cli.scheduling.rewards.
+    REWARD_KINDS`)."""
     def readers(field: str) -> str:
         return " / ".join(k.name for k in REWARD_KINDS.values() if field in k.weights)
 
     kind = REWARD_KINDS[reward]
-    weights: dict[str, float | str] = {}
+    weights: dict[str, tuple[str, float | str]] = {}
     if lambda_u is not None:
-        weights["lambda_u"] = lambda_u
+        weights["lambda_u"] = ("--lambda-u", lambda_u)
     if lambda_det is not None:
         if "lambda_det" not in kind.weights:
             raise SchedcpError(f"--lambda-det weighs the {readers('lambda_det')} reward",
                                hint=f"use it with --reward {readers('lambda_det')}")
-        weights["lambda_det"] = lambda_det
+        weights["lambda_det"] = ("--lambda-det", lambda_det)
     if label_term is not None or lambda_obj is not None:
         if "label_term" not in kind.weights:
             raise SchedcpError(f"--label-term / --lambda-obj shape the {readers('label_term')} reward",
                                hint=f"use them with --reward {readers('label_term')}")
-        if label_term is not None and label_term not in LABEL_TERMS:
-            raise SchedcpError(f"--label-term '{label_term}': expected {' or '.join(LABEL_TERMS)}")
         if label_term is not None:
-            weights["label_term"] = label_term
+            weights["label_term"] = ("--label-term", label_term)
         if lambda_obj is not None:
-            weights["lambda_obj"] = lambda_obj
+            weights["lambda_obj"] = ("--lambda-obj", lambda_obj)
     if lambda_rate is not None:
-        weights[kind.rate_weight] = lambda_rate
+        weights[kind.rate_weight] = ("--lambda-rate", lambda_rate)
     return weights
 
 

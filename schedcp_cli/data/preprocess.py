@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
-from ..config import PreprocessConfig, to_dict, validate_preprocess_config
+from ..config import PreprocessConfig, to_dict
 from ..errors import CacheError, DataError
 from ..io import (
     atomic_dir,
@@ -191,7 +191,6 @@ def run_preprocess(cfg: PreprocessConfig, cache_root: str | Path = "cache", *, f
                    progress=None, wait: bool = False, on_wait=None) -> PreprocessResult:
     """Build (or reuse) ``<cache_root>/<dataset>/frames.h5`` and ``results/preprocess.json`` (the dataset's frames
     cache is locked meanwhile: a second run fails at once, or waits with ``wait``)."""
-    validate_preprocess_config(cfg)  # every setting in range before anything is generated or read
     d = DatasetDir(cache_root, cfg.dataset)
     with d.lock("preprocess", d.frames, wait=wait, on_wait=on_wait, create=True):
         return _run_preprocess(cfg, d, force=force, progress=progress)

@@ -27,14 +27,13 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from .. import __version__
-from ..config import validate_name
 from ..data.frames import SPLIT_CODES, FramesCache
 from ..errors import CacheError, SchedcpError
 from ..io import record_describes_detector, sha256_file, sha256_json, write_json
 from ..locks import artifact_lock
 from ..paths import DatasetDir
 from .checkpoint import build_detector, bundle_from_payload, detector_payload, load_payload, save_payload
-from .config import PretrainConfig, training_signature, validate_pretrain_config
+from .config import PretrainConfig, training_signature
 from .dataset import load_samples, to_train_frame
 from .evaluation import evaluate_features
 from .features import FeaturesCache, build_features_cache, features_hash, features_match_detector, remove_stale_features
@@ -151,11 +150,9 @@ def run_pretrain(cfg: PretrainConfig, console: Console | None = None, progress: 
                  wait: bool = False) -> PretrainResult:
     """Train the detector on the cached training frames, write detector + features cache + results/pretrain.json.
 
-    The options are checked first; the dataset's detector, features and results are locked while it runs (a second
-    run fails at once, or waits with ``wait``). The torch thread count is ``cfg.num_threads`` (fixed, the default)
-    or chosen by timing (0, "auto"); the process's own setting is restored afterwards."""
-    validate_pretrain_config(cfg)
-    validate_name(cfg.dataset, "--dataset")
+    The options were checked where ``cfg`` was built; the dataset's detector, features and results are locked
+    while it runs (a second run fails at once, or waits with ``wait``). The torch thread count is
+    ``cfg.num_threads`` (fixed, the default) or chosen by timing (0, "auto"); the process's own setting is restored afterwards."""
     ddir = Path(cfg.cache_root) / cfg.dataset
     on_wait = (lambda m: console.print(m, highlight=False)) if console is not None else None
     threads_before = torch.get_num_threads()

@@ -40,7 +40,7 @@ from ..scheduling.policies import masked_argmax
 from ..scheduling.subchannels import num_assignments, stored_subchannels
 from ..workers import exit_with_parent, worker_result
 from .ddqn import DDQNAgent, DDQNConfig, ReplayMemory, TrainingInterrupted, TrainState, train_ddqn
-from .train_config import TrainStageConfig, config_signature, stored_config, validate_train_stage
+from .train_config import TrainStageConfig, config_signature, stored_config
 from .validation import at_bandwidths, validation_data
 
 AGENT_FORMAT = "schedcp-agent"
@@ -72,7 +72,6 @@ def run_train(cfg: TrainStageConfig, cache_root: str | Path = "cache", *, resume
 
     The seed folder is locked while the run writes it: a second run of the same agent and seed fails at once
     (``wait``: waits for the first). ``resume`` continues from ``resume.pt`` exactly where the run stopped."""
-    validate_train_stage(cfg)
     d = DatasetDir(cache_root, cfg.dataset)
     out = d.agent(cfg.agent_name, cfg.seed)
     with d.lock(f"agent-{cfg.agent_name}-seed_{cfg.seed}", out, wait=wait, on_wait=on_wait):
@@ -102,8 +101,6 @@ def run_train_seeds(cfgs: list[TrainStageConfig], cache_root: str | Path, resume
     import concurrent.futures as cf
     import multiprocessing as mp
 
-    for cfg in cfgs:  # every seed's options in range before a process starts
-        validate_train_stage(cfg)
     results: list[TrainResult] = []
     with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                 initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
@@ -415,6 +412,9 @@ class DDQNPolicy:
             # the environment serves several methods: build this agent's own state from it
             obs = self.env.observation(**self.state_options)
         return masked_argmax(self.agent.q_values(obs), info["action_mask"])
+
+
+
 
 
 AGENT_WEIGHTS = ("best", "final")  # which weights of a trained agent schedule: best validation return, or the last

@@ -16,47 +16,57 @@ import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
+from pydantic import Field, model_validator
 from torch import nn
 
-from ..config import check_number, signed_since
+from ..config import signed_since
 from ..errors import SchedcpError
 from ..io import check_memory
 from ..scheduling.episodes import TRAIN_STREAM, EpisodeSource
 from ..scheduling.policies import masked_argmax
+from ..settings import Bool, Fraction, Int, NonNegative, Positive, Str, one_of, settings
 from .fused import FusedUpdate
 
+MAX_LAYER_WIDTH = 65_536  # a wider Q-network layer is a typo (1e8 would ask for tens of GiB)
+LR_SCHEDULES = ("constant", "linear", "cosine")
+Episodes = Annotated[Int, Field(ge=1, le=10 ** 9)]
+Width = Annotated[Int, Field(ge=1, le=MAX_LAYER_WIDTH)]
 
-@dataclass
+
+@settings
 class DDQNConfig:
     """Hyperparameters. The paper gives the network, the schedule and the episode counts; the rest is ours."""
 
-    hidden: tuple[int, int, int] = (500, 250, 125)
-    lr: float = 5e-4  # Adam (not in the paper)
-    batch_size: int = 64  # (not in the paper)
-    gamma: float = 0.95  # discount over the 40 slots of an interval (not in the paper)
-    memory_size: int = 200_000  # transitions (not in the paper)
-    loss: str = "huber"  # "huber" | "mse": Huber keeps a rare large Delta L_det from dominating the update
-    grad_clip: float = 10.0
-    target_every: int = 10  # episodes
-    eps_start: float = 1.0
-    eps_end: float = 0.02
-    eps_decay_episodes: int = 16_000
-    updates_per_episode: int = 1
-    warmup_transitions: int = 1_000  # no update before the memory holds this many transitions
+    hidden: Annotated[tuple[Width, ...], Field(min_length=1, max_length=32)] = (500, 250, 125)
+    lr: Positive = 5e-4  # Adam (not in the paper)
+    batch_size: Annotated[Int, Field(ge=1, le=1_000_000)] = 64  # (not in the paper)
+    gamma: Fraction = 0.95  # discount over the 40 slots of an interval (not in the paper)
+    memory_size: Annotated[Int, Field(ge=1, le=50_000_000)] = 200_000  # transitions (not in the paper)
+    # "huber" | "mse": Huber keeps a rare large Delta L_det from dominating the update
+    loss: Annotated[Str, one_of(("huber", "mse"))] = "huber"
+    grad_clip: Positive = 10.0
+    target_every: Episodes = 10  # episodes
+    eps_start: Fraction = 1.0
+    eps_end: Fraction = 0.02
+    eps_decay_episodes: Annotated[Int, Field(ge=0, le=10 ** 9)] = 16_000
+    updates_per_episode: Annotated[Int, Field(ge=0, le=1000)] = 1
+    # no update before the memory holds this many transitions
+    warmup_transitions: Annotated[Int, Field(ge=0, le=10 ** 9)] = 1_000
     # options beyond the paper, each off by default (docs/deviations.md)
     # n-step returns: r_t + ... + gamma^(n-1) r_(t+n-1) + gamma^n Q(s_(t+n)) (cut at the interval's end)
-    n_step: int = signed_since(3, 1)
-    dueling: bool = signed_since(3, False)  # a dueling head: Q = V + A - mean(A)
-    lr_schedule: str = signed_since(3, "constant")  # "constant" | "linear" | "cosine": lr to lr_end over the run's episodes
-    lr_end: float = signed_since(3, 5e-5)  # the learning rate at the last episode of a "linear" or "cosine" schedule
+    n_step: Annotated[Int, Field(ge=1, le=1000)] = signed_since(3, 1)
+    dueling: Bool = signed_since(3, False)  # a dueling head: Q = V + A - mean(A)
+    # "constant" | "linear" | "cosine": lr to lr_end over the run's episodes
+    lr_schedule: Annotated[Str, one_of(LR_SCHEDULES)] = signed_since(3, "constant")
+    lr_end: NonNegative = signed_since(3, 5e-5)  # the learning rate at the last episode of a "linear" or "cosine" schedule
     # how the update is computed, not what it computes (left out of signatures): False, DDQNAgent.update (autograd);
     # True, the hand-fused kernel of rl/fused.py, the same step up to float rounding and faster on CPU (`schedcp
     # bench train --update fused,autograd` measures both), the plain and the dueling network alike
-    fused: bool = False
+    fused: Bool = False
 
     @property
     def bootstrap_discount(self) -> float:
@@ -64,27 +74,30 @@ class DDQNConfig:
         return self.gamma if self.n_step == 1 else self.gamma ** self.n_step
 
 
-@dataclass
+@settings
 class TrainConfig:
-    episodes: int = 30_000
-    parallel_episodes: int = 100  # E episodes rolled out at once
-    val_every: int = 100  # episodes
-    val_frames: int = 80  # fixed validation frames (Fig. 6; the paper: 15) on which the best checkpoint is kept
-    checkpoint_every: int = 500  # episodes; every checkpoint holds the replay memory and RNG states (exact resume)
+    """The training schedule. Rules across fields: the weight average's snapshots (``_the_average``)."""
+
+    episodes: Episodes = 30_000
+    parallel_episodes: Annotated[Int, Field(ge=1, le=100_000)] = 100  # E episodes rolled out at once
+    val_every: Episodes = 100  # episodes
+    # fixed validation frames (Fig. 6; the paper: 15) on which the best checkpoint is kept
+    val_frames: Annotated[Int, Field(ge=1, le=1_000_000)] = 80
+    checkpoint_every: Episodes = 500  # episodes; every checkpoint holds the replay memory and RNG states (exact resume)
     # one torch thread per training, so that trainings run side by side (demo, sweep); 0: torch's default (all cores;
     # `schedcp bench train --threads 1,0` measures both)
-    torch_threads: int = 1
+    torch_threads: Annotated[Int, Field(ge=0, le=1024)] = 1
     # the bandwidths validation runs at, its return the mean over them (empty: the training bandwidth); for an agent
     # trained over a mixture of bandwidths (not in the paper)
-    val_bandwidths_khz: tuple[float, ...] = signed_since(3, ())
+    val_bandwidths_khz: Annotated[tuple[Positive, ...], Field(max_length=64)] = signed_since(3, ())
     # the reward weights validation scores with: "run" (the run's own) or "paper" (the paper's weights of the run's
     # reward kind), which makes validation returns comparable between runs of other weights (a search over them)
-    val_reward_weights: str = signed_since(3, "run")
+    val_reward_weights: Annotated[Str, one_of(("run", "paper"))] = signed_since(3, "run")
     # the weights kept (not in the paper): 0, the online weights of the best validation return (the paper's way);
     # N >= 2, the mean of the online weights at the run's last N multiples of average_every episodes (the last one the
     # final weights), a stochastic weight average that damps the checkpoint-to-checkpoint churn (docs/training.md)
-    average_last: int = signed_since(6, 0)
-    average_every: int = signed_since(6, 1000)
+    average_last: Annotated[Int, Field(ge=0, le=10_000)] = signed_since(6, 0)
+    average_every: Episodes = signed_since(6, 1000)
     ddqn: DDQNConfig = field(default_factory=DDQNConfig)
 
     @property
@@ -100,39 +113,23 @@ class TrainConfig:
         return self.average_last > 0 and j < self.average_last and \
             self.episodes - j * self.average_every > episode - block
 
+    @model_validator(mode="after")
+    def _the_average(self) -> TrainConfig:
+        from ..scheduling.channel import ChannelConfig, validate_bandwidth
 
-MAX_LAYER_WIDTH = 65_536  # a wider Q-network layer is a typo (1e8 would ask for tens of GiB)
-
-
-def validate_ddqn_config(cfg: DDQNConfig, where: str = "ddqn") -> None:
-    """Every hyperparameter in its range (a NaN, a negative learning rate or an empty batch is a one-line error)."""
-    if not isinstance(cfg.hidden, (tuple, list)) or not cfg.hidden:
-        raise SchedcpError(f"{where}.hidden = {cfg.hidden!r}: expected a list of layer widths")
-    for i, h in enumerate(cfg.hidden):
-        check_number(h, f"{where}.hidden[{i}]", minimum=1, maximum=MAX_LAYER_WIDTH, integer=True)
-    if len(cfg.hidden) > 32:
-        raise SchedcpError(f"{where}.hidden: {len(cfg.hidden)} layers; at most 32")
-    check_number(cfg.lr, f"{where}.lr", minimum=0.0, exclusive=True)
-    if not isinstance(cfg.fused, bool):
-        raise SchedcpError(f"{where}.fused = {cfg.fused!r}: expected true or false")
-    check_number(cfg.batch_size, f"{where}.batch_size", minimum=1, maximum=1_000_000, integer=True)
-    check_number(cfg.gamma, f"{where}.gamma", minimum=0.0, maximum=1.0)
-    check_number(cfg.memory_size, f"{where}.memory_size", minimum=1, maximum=50_000_000, integer=True)
-    if cfg.loss not in ("huber", "mse"):
-        raise SchedcpError(f"{where}.loss = {cfg.loss!r}: expected 'huber' or 'mse'")
-    check_number(cfg.grad_clip, f"{where}.grad_clip", minimum=0.0, exclusive=True)
-    check_number(cfg.target_every, f"{where}.target_every", minimum=1, maximum=10 ** 9, integer=True)
-    check_number(cfg.eps_start, f"{where}.eps_start", minimum=0.0, maximum=1.0)
-    check_number(cfg.eps_end, f"{where}.eps_end", minimum=0.0, maximum=1.0)
-    check_number(cfg.eps_decay_episodes, f"{where}.eps_decay_episodes", minimum=0, maximum=10 ** 9, integer=True)
-    check_number(cfg.updates_per_episode, f"{where}.updates_per_episode", minimum=0, maximum=1000, integer=True)
-    check_number(cfg.warmup_transitions, f"{where}.warmup_transitions", minimum=0, maximum=10 ** 9, integer=True)
-    check_number(cfg.n_step, f"{where}.n_step", minimum=1, maximum=1000, integer=True)
-    if not isinstance(cfg.dueling, bool):
-        raise SchedcpError(f"{where}.dueling = {cfg.dueling!r}: expected true or false")
-    if cfg.lr_schedule not in LR_SCHEDULES:
-        raise SchedcpError(f"{where}.lr_schedule = {cfg.lr_schedule!r}: expected {', '.join(LR_SCHEDULES)}")
-    check_number(cfg.lr_end, f"{where}.lr_end", minimum=0.0)
+        for bw in self.val_bandwidths_khz:
+            validate_bandwidth(ChannelConfig(), bw)
+        if self.average_last == 1:
+            raise ValueError("average_last = 1: an average needs at least 2 snapshots (0: keep the best validation "
+                             "return's weights)")
+        if self.average_last and self.average_every < self.parallel_episodes:
+            raise ValueError(f"average_every = {self.average_every}: at least parallel_episodes "
+                             f"({self.parallel_episodes}), one snapshot per block of episodes")
+        if self.average_last and self.average_from < 1:
+            raise ValueError(f"average_last = {self.average_last} snapshots every {self.average_every} episodes "
+                             f"reach back before the run's first episode ({self.episodes} episodes): fewer "
+                             "snapshots, a shorter average_every or more episodes")
+        return self
 
 
 LR_SCHEDULES = ("constant", "linear", "cosine")
@@ -149,39 +146,6 @@ def learning_rate_at(episode: int, episodes: int, cfg: DDQNConfig) -> float:
     else:
         w = 0.5 * (1.0 + math.cos(math.pi * frac))
     return cfg.lr_end + (cfg.lr - cfg.lr_end) * w
-
-
-def validate_train_config(cfg: TrainConfig, where: str = "train") -> None:
-    """The training schedule in range, and its DDQN hyperparameters (:func:`validate_ddqn_config`)."""
-    check_number(cfg.episodes, f"{where}.episodes", minimum=1, maximum=10 ** 9, integer=True)
-    check_number(cfg.parallel_episodes, f"{where}.parallel_episodes", minimum=1, maximum=100_000, integer=True)
-    check_number(cfg.val_every, f"{where}.val_every", minimum=1, maximum=10 ** 9, integer=True)
-    check_number(cfg.val_frames, f"{where}.val_frames", minimum=1, maximum=1_000_000, integer=True)
-    check_number(cfg.checkpoint_every, f"{where}.checkpoint_every", minimum=1, maximum=10 ** 9, integer=True)
-    check_number(cfg.torch_threads, f"{where}.torch_threads", minimum=0, maximum=1024, integer=True)
-    from ..scheduling.channel import ChannelConfig, validate_bandwidth
-
-    if not isinstance(cfg.val_bandwidths_khz, (tuple, list)) or len(cfg.val_bandwidths_khz) > 64:
-        raise SchedcpError(f"{where}.val_bandwidths_khz = {cfg.val_bandwidths_khz!r}: expected a list of at most 64 "
-                           "bandwidths in kHz")
-    for i, bw in enumerate(cfg.val_bandwidths_khz):
-        check_number(bw, f"{where}.val_bandwidths_khz[{i}]")
-        validate_bandwidth(ChannelConfig(), bw)
-    if cfg.val_reward_weights not in ("run", "paper"):
-        raise SchedcpError(f"{where}.val_reward_weights = {cfg.val_reward_weights!r}: expected 'run' or 'paper'")
-    check_number(cfg.average_last, f"{where}.average_last", minimum=0, maximum=10_000, integer=True)
-    check_number(cfg.average_every, f"{where}.average_every", minimum=1, maximum=10 ** 9, integer=True)
-    if cfg.average_last == 1:
-        raise SchedcpError(f"{where}.average_last = 1: an average needs at least 2 snapshots (0: keep the best "
-                           "validation return's weights)")
-    if cfg.average_last and cfg.average_every < cfg.parallel_episodes:
-        raise SchedcpError(f"{where}.average_every = {cfg.average_every}: at least parallel_episodes "
-                           f"({cfg.parallel_episodes}), one snapshot per block of episodes")
-    if cfg.average_last and cfg.average_from < 1:
-        raise SchedcpError(f"{where}.average_last = {cfg.average_last} snapshots every {cfg.average_every} episodes "
-                           f"reach back before the run's first episode ({cfg.episodes} episodes)",
-                           hint="fewer snapshots, a shorter average_every or more episodes")
-    validate_ddqn_config(cfg.ddqn, "ddqn")
 
 
 class QNetwork(nn.Module):

@@ -9,17 +9,20 @@ interval, state options, channel, reward weights, and the run's seed) and the DD
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import field
+from typing import Annotated, Any
 
-from ..config import MAX_SEED, check_number, drop_unsigned_defaults, from_dict, to_dict, validate_name
+from pydantic import AfterValidator
+
+from ..config import drop_unsigned_defaults, to_dict
 from ..errors import SchedcpError
 from ..scheduling.channel import ChannelConfig
-from ..scheduling.env import EnvConfig, validate_env_config
+from ..scheduling.env import EnvConfig
 from ..scheduling.policies import validate_method_name
-from ..scheduling.rewards import REWARD_KINDS, RewardConfig, check_reward_kind
+from ..scheduling.rewards import REWARD_KINDS, RewardConfig
 from ..scheduling.subchannels import subchannel_agent_name
-from .ddqn import DDQNConfig, TrainConfig, validate_train_config
+from ..settings import Name, Str, build, settings
+from .ddqn import DDQNConfig, TrainConfig
 
 # the run's fields a "train" section sets on the environment (every other key of it is a TrainConfig field)
 RUN_KEYS = ("reward", "bandwidth_khz", "interval_ms", "seed", "time_feature", "lookahead_feature", "progress_feature",
@@ -31,15 +34,20 @@ SECTIONS = ("train", "ddqn", "reward", "channel")
 VALIDATION_SEED_OFFSET = 10_000  # validation draws its channels with seed + 10,000 (never a training draw)
 
 
-@dataclass
+def _agent_name(name: str) -> str:
+    return validate_method_name(name, "--name")
+
+
+@settings
 class TrainStageConfig:
     """One training run: its dataset and agent name, the problem it trains on and the DDQN schedule.
 
     ``env.seed`` is the run's one seed: the training channels (keyed by (seed, episode)), the agent's initial
     weights and the generator of frames, exploration and mini-batches; validation uses seed + 10,000."""
 
-    dataset: str = "synthetic-quick"
-    name: str | None = None  # default: schedcp / schedcp_wl, by reward
+    dataset: Name = "synthetic-quick"
+    # default: schedcp / schedcp_wl, by reward; never a built-in method's name (it would shadow that method)
+    name: Annotated[Str, AfterValidator(_agent_name)] | None = None
     env: EnvConfig = field(default_factory=EnvConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 
@@ -77,37 +85,18 @@ def build_train_config(dataset: str, sections: dict[str, dict[str, Any]] | None 
     if "ddqn" in tr:
         raise SchedcpError(f"{where.format(section='train')}: unknown key 'ddqn'", hint="use a [ddqn] table")
     run = {k: tr.pop(k) for k in RUN_KEYS if k in tr}
-    check_reward_kind(run.get("reward", EnvConfig.reward), "--reward")
-    env = from_dict(EnvConfig, run, where=where.format(section="train"))
-    env.channel = from_dict(ChannelConfig, dict(sections.get("channel") or {}), where=where.format(section="channel"))
-    env.rewards = from_dict(RewardConfig, dict(sections.get("reward") or {}), where=where.format(section="reward"))
-    train = from_dict(TrainConfig, tr, where=where.format(section="train"))
-    dq = dict(sections.get("ddqn") or {})
-    if isinstance(dq.get("hidden"), list):
-        dq["hidden"] = tuple(dq["hidden"])
-    if isinstance(env.bandwidth_mix_khz, list):
-        env.bandwidth_mix_khz = tuple(env.bandwidth_mix_khz)
-    train.ddqn = from_dict(DDQNConfig, dq, where=where.format(section="ddqn"))
-    if "episodes" not in tr:
-        train.episodes = REWARD_KINDS[env.reward].default_episodes  # Table III
+    channel = build(ChannelConfig, dict(sections.get("channel") or {}), where.format(section="channel"))
+    rewards = build(RewardConfig, dict(sections.get("reward") or {}), where.format(section="reward"))
+    env = build(EnvConfig, {**run, "channel": channel, "rewards": rewards}, where.format(section="train"))
+    ddqn = build(DDQNConfig, dict(sections.get("ddqn") or {}), where.format(section="ddqn"))
+    tr.setdefault("episodes", REWARD_KINDS[env.reward].default_episodes)  # Table III
+    train = build(TrainConfig, {**tr, "ddqn": ddqn}, where.format(section="train"))
     return TrainStageConfig(dataset=dataset, name=name, env=env, train=train)
 
 
 def train_section_keys() -> set[str]:
     """The keys a ``train`` section takes: the run's, and the :class:`TrainConfig` fields."""
     return set(RUN_KEYS) | ({f.name for f in dataclasses.fields(TrainConfig)} - {"ddqn"})
-
-
-def validate_train_stage(cfg: TrainStageConfig) -> None:
-    """Every option of a training in range before anything is read or allocated (one-line errors)."""
-    check_reward_kind(cfg.env.reward, "--reward")
-    validate_name(cfg.dataset, "--dataset")
-    validate_method_name(cfg.agent_name, "--name")
-    check_number(cfg.env.seed, "--seed", minimum=0, maximum=MAX_SEED, integer=True)
-    validate_env_config(cfg.env)
-    if cfg.train.episodes < 1:
-        raise SchedcpError("--episodes must be at least 1")
-    validate_train_config(cfg.train)
 
 
 # The signature's sections and the config classes their fields come from: a field declared with

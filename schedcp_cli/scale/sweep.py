@@ -30,15 +30,17 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import AfterValidator, Field
 
-from ..config import check_number, from_dict, load_toml, validate_name
+from ..config import load_toml
 from ..errors import SchedcpError
 from ..io import atomic_path, sha256_json, write_json
 from ..paths import AGENT_CHECKPOINT, DatasetDir
 from ..scheduling.rewards import RewardConfig
+from ..settings import Int, Name, NonNegative, Positive, Str, assign, build, settings
 from ..study.provenance import cache_inputs
 
 SECTIONS = ("train", "ddqn", "reward", "channel", "eval")
@@ -57,16 +59,26 @@ def require_ray():
     return ray
 
 
-@dataclass
+SWEEP_NAME = re.compile(r"[A-Za-z0-9_.-]+")
+
+
+def run_name(name: str) -> str:
+    """A sweep's or a search's name: letters, digits, `_`, `-` and `.` (it names folders and Ray trials)."""
+    if not SWEEP_NAME.fullmatch(name):
+        raise ValueError("may hold letters, digits, '_', '-', '.' only")
+    return name
+
+
+@settings
 class SweepConfig:
-    name: str = "sweep"
-    dataset: str = "synthetic-quick"
-    base: dict[str, dict[str, Any]] = field(default_factory=dict)  # section -> {field: value}
-    grid: dict[str, list[Any]] = field(default_factory=dict)  # "section.field" -> values
-    cpus_per_trial: float = 1.0
-    gpus_per_trial: float = 0.0
-    address: str | None = None  # None: a local Ray on this machine; "auto" or "ray://host:10001": a cluster
-    max_concurrent: int | None = None
+    name: Annotated[Name, AfterValidator(run_name)] = "sweep"
+    dataset: Name = "synthetic-quick"
+    base: dict[Str, dict[Str, Any]] = field(default_factory=dict)  # section -> {field: value}
+    grid: dict[Str, Annotated[list[Any], Field(min_length=1)]] = field(default_factory=dict)  # "section.field" -> values
+    cpus_per_trial: Positive = 1.0
+    gpus_per_trial: NonNegative = 0.0
+    address: Str | None = None  # None: a local Ray on this machine; "auto" or "ray://host:10001": a cluster
+    max_concurrent: Annotated[Int, Field(ge=1)] | None = None
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -105,18 +117,17 @@ def load_sweep_toml(path: Path) -> SweepConfig:
         raise SchedcpError(f"{path}: no [sweep] table")
     sw = dict(doc["sweep"])
     grid = sw.pop("grid", {})
-    cfg = SweepConfig()
-    for k, v in sw.items():
-        if k not in ("name", "dataset", "cpus_per_trial", "gpus_per_trial", "max_concurrent", "address"):
+    for k in ("base", "grid"):
+        if k in sw:
             raise SchedcpError(f"{path} [sweep]: unknown key '{k}'")
-        setattr(cfg, k, v)
+    cfg = build(SweepConfig, sw, f"{path} [sweep]")
     if not isinstance(grid, dict) or not grid:
         raise SchedcpError(f"{path}: [sweep.grid] is empty", hint='e.g. "train.seed" = [0, 1, 2]')
     for k, v in grid.items():
         _check_key(k, f"{path} [sweep.grid]")
         if not isinstance(v, list) or not v:
             raise SchedcpError(f"{path} [sweep.grid]: '{k}' must be a non-empty list")
-    cfg.grid = grid
+    assign(cfg, "grid", grid, f"{path} [sweep.grid]")
     for section in SECTIONS:
         table = doc.get(section, {})
         for k in table:
@@ -129,22 +140,7 @@ def load_sweep_toml(path: Path) -> SweepConfig:
     if any(v != 1 for v in seeds):
         raise SchedcpError(f"{path}: eval.seeds must be 1 in a sweep (a trial holds one training seed k and is "
                            "evaluated on channel seed k)", hint='vary "train.seed" for more seeds')
-    if not re.fullmatch(r"[A-Za-z0-9_.-]+", str(cfg.name)):
-        raise SchedcpError(f"{path} [sweep]: name '{cfg.name}' may hold letters, digits, '_', '-', '.' only")
-    validate_sweep_config(cfg, f"{path} [sweep]")
     return cfg
-
-
-def validate_sweep_config(cfg: SweepConfig, where: str = "sweep") -> None:
-    """Names that become folders, and the resources, checked (one-line errors)."""
-    validate_name(cfg.name, f"{where} name")
-    validate_name(cfg.dataset, f"{where} dataset")
-    check_number(cfg.cpus_per_trial, f"{where} cpus_per_trial", minimum=0.0, exclusive=True)
-    check_number(cfg.gpus_per_trial, f"{where} gpus_per_trial", minimum=0.0)
-    if cfg.max_concurrent is not None:
-        check_number(cfg.max_concurrent, f"{where} max_concurrent", minimum=1, integer=True)
-    if cfg.address is not None and not isinstance(cfg.address, str):
-        raise SchedcpError(f"{where} address = {cfg.address!r}: expected a string")
 
 
 def grid_points(cfg: SweepConfig) -> list[dict[str, Any]]:
@@ -163,16 +159,12 @@ def _sections(cfg: SweepConfig, point: dict[str, Any]) -> dict[str, dict[str, An
 
 def _validate_trial(cfg: SweepConfig, trial: Trial) -> None:
     """The trial's training and every eval variant, checked as ``schedcp train`` / ``eval`` check their options."""
-    from ..rl.train_config import build_train_config, validate_train_stage
-    from ..study.evaluate import EvalConfig, validate_eval_config
+    from ..rl.train_config import build_train_config
+    from ..study.evaluate import EvalConfig
 
     tcfg = build_train_config(cfg.dataset, trial.sections, name=trial.agent, where="{section}")
-    validate_train_stage(tcfg)
     for ev in trial.evals:
-        ecfg = from_dict(EvalConfig, {"seeds": 1, **ev["eval"]}, where="eval")
-        ecfg.dataset = cfg.dataset
-        ecfg.channel = tcfg.env.channel
-        validate_eval_config(ecfg)
+        build(EvalConfig, {"seeds": 1, **ev["eval"], "dataset": cfg.dataset, "channel": tcfg.env.channel}, "eval")
 
 
 def _slug(point: dict[str, Any]) -> str:
@@ -256,13 +248,9 @@ def run_trial(trial: dict[str, Any], dataset: str, root: str, report: Callable[[
     train_s = time.perf_counter() - t0
     evals = []
     for ev in tr.evals:
-        e = dict(ev["eval"])
-        e.setdefault("seeds", 1)
-        ecfg = from_dict(EvalConfig, e, where="eval")
-        ecfg.dataset = dataset
-        ecfg.methods = [tr.agent]
-        ecfg.channel = tcfg.env.channel
-        ecfg.first_seed = tcfg.seed  # the trial's agent (training seed k) meets channel seed k
+        # the trial's agent (training seed k) meets channel seed k
+        ecfg = build(EvalConfig, {"seeds": 1, **ev["eval"], "dataset": dataset, "methods": [tr.agent],
+                                  "channel": tcfg.env.channel, "first_seed": tcfg.seed}, "eval")
         s = evaluate_methods(ecfg, root_p).summary
         evals.append({"point": ev["point"], "bandwidths_khz": s["bandwidths_khz"], "interval_ms": s["interval_ms"],
                       "seeds": s["seeds"], "frames": s["frames"], "split": s.get("split", "test"),
@@ -310,7 +298,6 @@ def run_sweep(cfg: SweepConfig, cache_root: str | Path = "cache", *, backend: st
     """Run the missing trials (Ray Tune, or ``backend="sequential"`` in this process), then merge every trial's
     result into ``results/sweep_<name>.json`` / ``.csv`` and the figure. Returns the merged summary. The sweep is
     locked while it runs (a second run of it fails at once, or waits with ``wait``)."""
-    validate_sweep_config(cfg)
     root = Path(cache_root).resolve()
     d = DatasetDir(root, cfg.dataset)
     d.require_frames()

@@ -20,20 +20,21 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import re
 import time
-from dataclasses import dataclass, field
+from dataclasses import field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import AfterValidator, Field, model_validator
 
-from ..config import check_number, load_toml, set_field, validate_name
+from ..config import MAX_SEED, load_toml
 from ..errors import SchedcpError
 from ..io import atomic_path, write_json
 from ..paths import AGENT_CHECKPOINT, DatasetDir
-from ..scheduling.rewards import RewardConfig, check_reward_kind
-from .sweep import ray_session, require_ray
+from ..scheduling.rewards import REWARDS, RewardConfig
+from ..settings import Int, Name, NonNegative, Positive, Real, Str, build, one_of, settings
+from .sweep import ray_session, require_ray, run_name
 
 DEFAULT_SPACE: dict[str, dict[str, list]] = {
     "ddqn.lr": {"loguniform": [1e-4, 2e-3]},
@@ -56,85 +57,66 @@ def searchable_keys() -> dict[str, set[str]]:
             "reward": {f.name for f in dataclasses.fields(RewardConfig)}}
 
 
-@dataclass
+@settings
 class TuneConfig:
-    name: str = "ddqn"
-    dataset: str = "synthetic-quick"
-    reward: str = "label-free"
-    bandwidth_khz: float = 300.0
-    episodes: int = 10_000  # per trial (the budget ASHA allocates)
-    num_samples: int = 8
-    scheduler: str = "asha"  # "asha" | "random"
-    grace_episodes: int = 2_000  # ASHA: no stop before this many episodes
-    reduction_factor: int = 2
-    seed: int = 0
-    space: dict[str, dict[str, list]] = field(default_factory=lambda: dict(DEFAULT_SPACE))
-    cpus_per_trial: float = 1.0
-    gpus_per_trial: float = 0.0
-    address: str | None = None
-    max_concurrent: int | None = None
+    """``schedcp tune``. Rule across fields: a search space of known keys and well-formed ranges, and validation on
+    the paper's weights wherever the reward's weights vary (``_the_space``)."""
+
+    name: Annotated[Name, AfterValidator(run_name)] = "ddqn"
+    dataset: Name = "synthetic-quick"
+    reward: Annotated[Str, one_of(lambda: REWARDS)] = "label-free"
+    bandwidth_khz: Positive = 300.0
+    episodes: Annotated[Int, Field(ge=100, le=10 ** 9)] = 10_000  # per trial (the budget ASHA allocates)
+    num_samples: Annotated[Int, Field(ge=1, le=100_000)] = 8
+    scheduler: Annotated[Str, one_of(("asha", "random"))] = "asha"
+    grace_episodes: Annotated[Int, Field(ge=1)] = 2_000  # ASHA: no stop before this many episodes
+    reduction_factor: Annotated[Int, Field(ge=2)] = 2
+    seed: Annotated[Int, Field(ge=0, le=MAX_SEED)] = 0
+    space: dict[Str, dict[Str, list]] = field(default_factory=lambda: dict(DEFAULT_SPACE))
+    cpus_per_trial: Positive = 1.0
+    gpus_per_trial: NonNegative = 0.0
+    address: Str | None = None
+    max_concurrent: Annotated[Int, Field(ge=1)] | None = None
     # the decision: the select_top trials of highest validation return that ran to the end are evaluated on the
     # selection split (rl.validation.selection_split) and the best mean AP@0.7 over these bandwidths wins; 1: the
     # validation return alone decides
-    select_top: int = 3
-    select_bandwidths_khz: tuple[float, ...] = (25.0, 50.0, 100.0)
+    select_top: Annotated[Int, Field(ge=1, le=64)] = 3
+    select_bandwidths_khz: Annotated[tuple[Annotated[Real, Field(gt=0, le=1e6)], ...], Field(min_length=1)] = (
+        25.0, 50.0, 100.0)
+
+    @model_validator(mode="after")
+    def _the_space(self) -> TuneConfig:
+        check_space(self.space)
+        return self
 
 
 def load_tune_toml(path: Path) -> TuneConfig:
     doc = load_toml(path, sections=("tune",))
-    t = dict(doc.get("tune", {}))
-    space = t.pop("space", None)
-    cfg = TuneConfig()
-    known = {f.name for f in dataclasses.fields(TuneConfig)} - {"space"}
-    for k, v in t.items():
-        if k not in known:
-            raise SchedcpError(f"{path} [tune]: unknown key '{k}'", hint=f"known: {', '.join(sorted(known))}")
-        set_field(cfg, k, v, f"{path} [tune]")
-    if space is not None:
-        cfg.space = space
-    validate(cfg, str(path))
-    return cfg
+    return build(TuneConfig, dict(doc.get("tune", {})), f"{path} [tune]")
 
 
-def validate(cfg: TuneConfig, where: str = "tune") -> None:
-    if cfg.scheduler not in ("asha", "random"):
-        raise SchedcpError(f"{where}: scheduler '{cfg.scheduler}'", hint="asha or random")
-    check_reward_kind(cfg.reward, f"{where}: reward")
-    if cfg.num_samples < 1 or cfg.episodes < 100:
-        raise SchedcpError(f"{where}: num_samples must be >= 1 and episodes >= 100")
-    if not re.fullmatch(r"[A-Za-z0-9_.-]+", str(cfg.name)):
-        raise SchedcpError(f"{where}: name '{cfg.name}' may hold letters, digits, '_', '-', '.' only")
-    validate_name(cfg.name, f"{where}: name")
-    validate_name(cfg.dataset, f"{where}: dataset")
-    check_number(cfg.bandwidth_khz, f"{where}: bandwidth_khz", minimum=0.0, exclusive=True)
-    check_number(cfg.grace_episodes, f"{where}: grace_episodes", minimum=1, integer=True)
-    check_number(cfg.reduction_factor, f"{where}: reduction_factor", minimum=2, integer=True)
-    check_number(cfg.cpus_per_trial, f"{where}: cpus_per_trial", minimum=0.0, exclusive=True)
-    check_number(cfg.gpus_per_trial, f"{where}: gpus_per_trial", minimum=0.0)
-    check_number(cfg.select_top, f"{where}: select_top", minimum=1, maximum=64, integer=True)
-    if not cfg.select_bandwidths_khz:
-        raise SchedcpError(f"{where}: select_bandwidths_khz is empty", hint="e.g. [25, 50, 100]")
-    for bw in cfg.select_bandwidths_khz:
-        check_number(bw, f"{where}: select_bandwidths_khz", minimum=0.0, exclusive=True, maximum=1e6)
+def check_space(space: dict[str, dict[str, list]]) -> None:
+    """The search space: known keys, one kind of distribution each, ``[low, high]`` ranges with low < high, and
+    validation on the paper's weights wherever the reward's weights vary (a rule the types cannot say)."""
     searchable = searchable_keys()
-    for key, spec in cfg.space.items():
+    for key, spec in space.items():
         section, _, name = key.partition(".")
         if name not in searchable.get(section, ()):
-            raise SchedcpError(f"{where} [tune.space]: unknown key '{key}'",
+            raise SchedcpError(f"[tune.space]: unknown key '{key}'",
                                hint="ddqn.<DDQNConfig field>, train.<TrainConfig field or run key> or "
                                     "reward.<RewardConfig field>")
         if not isinstance(spec, dict) or len(spec) != 1 or next(iter(spec)) not in KINDS:
-            raise SchedcpError(f"{where} [tune.space]: '{key}' must be one of {{{' | '.join(KINDS)} = [...]}}")
+            raise SchedcpError(f"[tune.space]: '{key}' must be one of {{{' | '.join(KINDS)} = [...]}}")
         kind, vals = next(iter(spec.items()))
         if kind != "choice" and (not isinstance(vals, list) or len(vals) != 2 or not vals[0] < vals[1]):
-            raise SchedcpError(f"{where} [tune.space]: '{key}' {kind} needs [low, high] with low < high")
+            raise SchedcpError(f"[tune.space]: '{key}' {kind} needs [low, high] with low < high")
         if kind == "choice" and (not isinstance(vals, list) or not vals):
-            raise SchedcpError(f"{where} [tune.space]: '{key}' choice needs a non-empty list")
+            raise SchedcpError(f"[tune.space]: '{key}' choice needs a non-empty list")
     # validation returns of runs trained with other reward weights are on other scales: comparable only when every
     # trial validates with the paper's weights
-    weights = [k for k, spec in cfg.space.items() if k.startswith("reward.") and _varies(spec)]
-    if weights and cfg.space.get("train.val_reward_weights") != {"choice": ["paper"]}:
-        raise SchedcpError(f"{where} [tune.space]: '{weights[0]}' varies the reward's weights, so the trials' validation "
+    weights = [k for k, spec in space.items() if k.startswith("reward.") and _varies(spec)]
+    if weights and space.get("train.val_reward_weights") != {"choice": ["paper"]}:
+        raise SchedcpError(f"[tune.space]: '{weights[0]}' varies the reward's weights, so the trials' validation "
                            "returns are on different scales",
                            hint='add "train.val_reward_weights" = {choice = ["paper"]} (validation scored with the '
                                 "paper's weights in every trial)")
@@ -197,7 +179,6 @@ def run_tune(cfg: TuneConfig, cache_root: str | Path = "cache", *, wait: bool = 
              ) -> dict[str, Any]:
     """Run the search; write the best config as TOML and the search as JSON. Returns the summary. The search is
     locked while it runs (a second run of it fails at once, or waits with ``wait``)."""
-    validate(cfg)
     root = Path(cache_root).resolve()
     d = DatasetDir(root, cfg.dataset)
     ddir = d.path

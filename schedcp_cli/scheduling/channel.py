@@ -17,55 +17,45 @@ realisation. Training draws a fresh realisation per episode, keyed by (seed, epi
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
+from pydantic import Field
 from scipy.special import j0
 
-from ..config import check_number
 from ..errors import SchedcpError
+from ..settings import Int, NonNegative, Positive, Real, settings
 
 SPEED_OF_LIGHT = 299_792_458.0
+AboveOneMetre = Annotated[Real, Field(gt=1)]  # an antenna height: the path loss reads h - 1 m
 
 
-@dataclass
+@settings
 class ChannelConfig:
     """Table II of the paper, with units in the names. The bandwidth is the problem's, not the channel's: it is set
     where it varies (``EnvConfig.bandwidth_khz`` for training, ``EvalConfig.bandwidths_khz`` for evaluation)."""
 
-    carrier_ghz: float = 5.9
-    tx_power_dbm: float = 23.0
-    antenna_gain_dbi: float = 3.0  # at each end
-    noise_figure_db: float = 9.0
-    noise_psd_dbm_hz: float = -174.0
-    shadowing_std_db: float = 3.0
-    shadowing_decorrelation_m: float = 10.0
-    vehicle_antenna_m: float = 1.5  # TR 36.885 vehicle antenna height
-    rsu_antenna_m: float = 5.0  # roadside unit antenna height
-    slot_ms: float = 5.0
-    subslots_per_slot: int = 5  # 1 ms sub-slots
-    bits_per_cell: float = 8192.0  # D: bits per BEV cell, the paper's DiscoNet feature (256 ch x float32); docs/scheduling.md
-    min_distance_m: float = 3.0  # the path-loss model's lower limit
-    min_bandwidth_khz: float = 10.0  # outside this range the model is not meant to be used
-    max_bandwidth_khz: float = 20_000.0
+    carrier_ghz: Positive = 5.9
+    tx_power_dbm: Real = 23.0
+    antenna_gain_dbi: Real = 3.0  # at each end
+    noise_figure_db: Real = 9.0
+    noise_psd_dbm_hz: Real = -174.0
+    shadowing_std_db: NonNegative = 3.0
+    shadowing_decorrelation_m: Positive = 10.0
+    vehicle_antenna_m: AboveOneMetre = 1.5  # TR 36.885 vehicle antenna height
+    rsu_antenna_m: AboveOneMetre = 5.0  # roadside unit antenna height
+    slot_ms: Positive = 5.0
+    subslots_per_slot: Annotated[Int, Field(ge=1, le=1000)] = 5  # 1 ms sub-slots
+    # D: bits per BEV cell, the paper's DiscoNet feature (256 ch x float32); docs/scheduling.md. At least one bit
+    # (fewer would deliver more cells per slot than a frame holds, in astronomical counts)
+    bits_per_cell: Annotated[Real, Field(ge=1, le=1e9)] = 8192.0
+    min_distance_m: Positive = 3.0  # the path-loss model's lower limit
+    min_bandwidth_khz: Positive = 10.0  # outside this range the model is not meant to be used
+    max_bandwidth_khz: Positive = 20_000.0
 
     @property
     def subslot_s(self) -> float:
         return self.slot_ms * 1e-3 / self.subslots_per_slot
-
-
-def validate_channel_config(cfg: ChannelConfig, where: str = "channel") -> None:
-    """Every Table II quantity a finite number, the positive ones positive."""
-    for name in ("carrier_ghz", "shadowing_decorrelation_m", "slot_ms",
-                 "min_distance_m", "min_bandwidth_khz", "max_bandwidth_khz"):
-        check_number(getattr(cfg, name), f"{where}.{name}", minimum=0.0, exclusive=True)
-    # a cell is at least one bit (fewer would deliver more cells per slot than a frame holds, in astronomical counts)
-    check_number(cfg.bits_per_cell, f"{where}.bits_per_cell", minimum=1.0, maximum=1e9)
-    for name in ("tx_power_dbm", "antenna_gain_dbi", "noise_figure_db", "noise_psd_dbm_hz"):
-        check_number(getattr(cfg, name), f"{where}.{name}")
-    check_number(cfg.shadowing_std_db, f"{where}.shadowing_std_db", minimum=0.0)
-    check_number(cfg.vehicle_antenna_m, f"{where}.vehicle_antenna_m", minimum=1.0, exclusive=True)
-    check_number(cfg.rsu_antenna_m, f"{where}.rsu_antenna_m", minimum=1.0, exclusive=True)
-    check_number(cfg.subslots_per_slot, f"{where}.subslots_per_slot", minimum=1, maximum=1000, integer=True)
 
 
 def validate_bandwidth(cfg: ChannelConfig, bandwidth_khz: float) -> None:

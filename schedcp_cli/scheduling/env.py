@@ -15,12 +15,14 @@ eq. (reward) label-dependent.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import Field, model_validator
 
-from ..config import MAX_INTERVAL_MS, MAX_SEED, check_number, signed_since
+from ..config import MAX_INTERVAL_MS, MAX_SEED, signed_since
 from ..errors import SchedcpError
+from ..settings import Bool, Int, Positive, Str, one_of, settings
 from .channel import (
     ChannelConfig,
     ChannelRealisation,
@@ -31,19 +33,20 @@ from .channel import (
     episode_channel_rng,
     lookahead_cells,
     simulate_interval,
+    validate_bandwidth,
 )
 from .proxy import OracleConfig, ProxyTables, proxy_tables
 from .rewards import (
     REWARD_KINDS,
+    REWARDS,
     RewardConfig,
     SlotOutcome,
     bind_reward,
-    check_reward_kind,
     label_free_utility,
     object_flips,
-    validate_reward_config,
 )
 from .subchannels import (
+    MAX_SUBCHANNELS,
     assignment_index,
     assignment_mask,
     assignment_table,
@@ -53,31 +56,48 @@ from .subchannels import (
 )
 
 
-@dataclass
+@settings
 class EnvConfig:
-    """The scheduling problem: interval, slots, bandwidth, channel and rewards."""
+    """The scheduling problem: interval, slots, bandwidth, channel and rewards. Rules across fields: the interval a
+    whole number of the channel's slots, the bandwidths within the channel model's range (``_the_problem``)."""
 
-    interval_ms: float = 200.0
-    bandwidth_khz: float = 300.0
-    reward: str = "label-free"  # a kind of rewards.REWARDS: "label-free" (eq. (reward2)) | "label" (eq. (reward))
-    seed: int = 0  # channel seed; channel draws are keyed by (seed, frame)
-    time_feature: bool = False  # append t / T to the state (not in the paper's eq. (state))
-    lookahead_feature: bool = signed_since(2, False)  # append log1p of each link's next-slot gain (Greedy's; not in the paper)
-    progress_feature: bool = signed_since(3, False)  # append the share of its cells each collaborator has sent (not in the paper)
-    bandwidth_feature: bool = signed_since(3, False)  # append log2(W / 300 kHz), the episode's bandwidth (not in the paper)
+    interval_ms: Positive = 200.0
+    bandwidth_khz: Positive = 300.0
+    # a kind of rewards.REWARDS: "label-free" (eq. (reward2)) | "label" (eq. (reward))
+    reward: Annotated[Str, one_of(lambda: REWARDS)] = "label-free"
+    seed: Annotated[Int, Field(ge=0, le=MAX_SEED)] = 0  # channel seed; channel draws are keyed by (seed, frame)
+    time_feature: Bool = False  # append t / T to the state (not in the paper's eq. (state))
+    # append log1p of each link's next-slot gain (Greedy's; not in the paper)
+    lookahead_feature: Bool = signed_since(2, False)
+    # append the share of its cells each collaborator has sent (not in the paper)
+    progress_feature: Bool = signed_since(3, False)
+    bandwidth_feature: Bool = signed_since(3, False)  # append log2(W / 300 kHz), the episode's bandwidth (not in the paper)
     # training over a mixture of bandwidths (not in the paper): () trains at bandwidth_khz; (lo, hi) draws each
     # training episode's bandwidth log-uniformly over [lo, hi] kHz (channel.episode_bandwidths_khz); evaluation and
     # validation always run at bandwidth_khz
-    bandwidth_mix_khz: tuple[float, ...] = signed_since(3, ())
+    bandwidth_mix_khz: Annotated[tuple[Positive, ...], Field(max_length=2)] = signed_since(3, ())
     # K subchannels of W / K per slot, each to one collaborator (scheduling/subchannels.py; not in the paper): 1 is
     # the paper's rule, one link over the whole band per slot
-    subchannels: int = signed_since(4, 1)
+    subchannels: Annotated[Int, Field(ge=1, le=MAX_SUBCHANNELS)] = signed_since(4, 1)
     channel: ChannelConfig = field(default_factory=ChannelConfig)
     rewards: RewardConfig = field(default_factory=RewardConfig)
 
     @property
     def slots(self) -> int:
         return max(1, int(round(self.interval_ms / self.channel.slot_ms)))
+
+    @model_validator(mode="after")
+    def _the_problem(self) -> EnvConfig:
+        validate_interval(self.channel, self.interval_ms)
+        validate_bandwidth(self.channel, self.bandwidth_khz)
+        mix = self.bandwidth_mix_khz
+        if mix:
+            if len(mix) != 2 or not mix[0] < mix[1]:
+                raise SchedcpError(f"bandwidth_mix_khz = {list(mix)}: expected [low, high] in kHz with low < high, or "
+                                   "[] for none")
+            for x in mix:
+                validate_bandwidth(self.channel, x)
+        return self
 
 
 @dataclass
@@ -750,32 +770,6 @@ def reads_teacher_tables(cfg: EnvConfig) -> bool:
     """Whether an environment of ``cfg`` rewards with the label-free reference's proxy (the label-free reward's
     "teacher" term): its data must hold the teacher tables (``load_scheduling_data(..., teacher=True)``)."""
     return "free_term" in REWARD_KINDS[cfg.reward].weights and "teacher" in str(cfg.rewards.free_term).split("+")
-
-
-def validate_env_config(cfg: EnvConfig) -> None:
-    """The scheduling problem in range before anything is allocated for it: a known reward kind, the channel
-    (Table II), the bandwidth within the channel model's range, the interval a whole number of slots, the reward
-    weights (one-line errors)."""
-    from .channel import validate_bandwidth, validate_channel_config
-
-    check_reward_kind(cfg.reward, "--reward")
-    check_number(cfg.seed, "--seed", minimum=0, maximum=MAX_SEED, integer=True)
-    validate_channel_config(cfg.channel)
-    check_number(cfg.bandwidth_khz, "--bandwidth")
-    validate_bandwidth(cfg.channel, cfg.bandwidth_khz)
-    mix = cfg.bandwidth_mix_khz
-    if mix:
-        if not isinstance(mix, (tuple, list)) or len(mix) != 2:
-            raise SchedcpError(f"bandwidth_mix_khz = {mix!r}: expected [low, high] in kHz, or [] for none")
-        for i, x in enumerate(mix):
-            check_number(x, f"bandwidth_mix_khz[{i}]")
-            validate_bandwidth(cfg.channel, x)
-        if not mix[0] < mix[1]:
-            raise SchedcpError(f"bandwidth_mix_khz = {list(mix)}: expected low < high")
-    check_number(cfg.interval_ms, "interval_ms", minimum=0.0, exclusive=True)
-    validate_interval(cfg.channel, cfg.interval_ms)
-    validate_subchannels(cfg.subchannels, "--subchannels")
-    validate_reward_config(cfg.rewards)
 
 
 def validate_interval(channel: ChannelConfig, interval_ms: float) -> None:

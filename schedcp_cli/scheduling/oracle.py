@@ -45,7 +45,6 @@ from .proxy import (  # noqa: F401  (the proxy's names, where the reference's re
     ProxyTables,
     RunningProxy,
     proxy_tables,
-    validate_oracle,
 )
 from .subchannels import assignment_mask
 
@@ -367,7 +366,6 @@ def oracle_rollout(env: Any, frames: np.ndarray, cfg: OracleConfig, candidates: 
     (:func:`oracle_tables`; the label-free reference passes full collaboration's detections)."""
     from .rollout import rollout
 
-    validate_oracle(cfg)
     frames = np.asarray(frames, np.int64)
     tables = oracle_tables(env, frames, cfg, vehicles)
     env.reset(frames)

@@ -7,38 +7,30 @@ Below both its users: the reference search (``oracle.py``) maximises the proxy, 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
+from pydantic import Field
 
-from ..config import check_number
 from ..errors import SchedcpError
+from ..settings import Int, NonNegative, Str, one_of, settings
 
 PROXIES = ("localised", "scored", "detected")
 
 
-@dataclass
+MAX_BEAM_WIDTH = 4096  # the beam's tables grow as beam x N per frame: 256 times the default, far past where it helps
+
+
+@settings
 class OracleConfig:
-    beam_width: int = 16  # candidates kept per frame after each slot
-    exact_limit: int = 4096  # enumerate every schedule when N^T is at most this
-    proxy: str = "scored"  # "scored": a vehicle counts its detection score x (1/2 at IoU >= 0.5, 1/2 more at >= 0.7);
-    #                        "localised": the same without the score; "detected": 1 once its best cell fires
-    fp_weight: float = 0.1  # weight of a detection (its score for "scored") on a background cell
-    tie_weight: float = 1e-3  # weight of the continuous confidence term (breaks ties between equal counts)
-
-
-MAX_BEAM_WIDTH = 4096
-
-
-def validate_oracle(cfg: OracleConfig) -> None:
-    if cfg.proxy not in PROXIES:
-        raise SchedcpError(f"oracle proxy '{cfg.proxy}': expected one of {', '.join(PROXIES)}")
-    # the beam's tables grow as beam x N per frame: 4,096 is 256 times the default, far past where it stops helping
-    check_number(cfg.beam_width, "--oracle-beam", minimum=1, maximum=MAX_BEAM_WIDTH, integer=True)
-    check_number(cfg.exact_limit, "oracle exact_limit", minimum=0, maximum=MAX_BEAM_WIDTH, integer=True)
-    for name in ("fp_weight", "tie_weight"):
-        v = float(getattr(cfg, name))
-        if not np.isfinite(v) or v < 0:
-            raise SchedcpError(f"oracle {name} {v}: must be a finite number >= 0")
+    beam_width: Annotated[Int, Field(ge=1, le=MAX_BEAM_WIDTH)] = 16  # candidates kept per frame after each slot
+    # enumerate every schedule when N^T is at most this
+    exact_limit: Annotated[Int, Field(ge=0, le=MAX_BEAM_WIDTH)] = 4096
+    # "scored": a vehicle counts its detection score x (1/2 at IoU >= 0.5, 1/2 more at >= 0.7); "localised": the same
+    # without the score; "detected": 1 once its best cell fires
+    proxy: Annotated[Str, one_of(PROXIES)] = "scored"
+    fp_weight: NonNegative = 0.1  # weight of a detection (its score for "scored") on a background cell
+    tie_weight: NonNegative = 1e-3  # weight of the continuous confidence term (breaks ties between equal counts)
 
 
 @dataclass

@@ -18,31 +18,35 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
 
-from ..config import check_number, signed_since
+from ..config import signed_since
 from ..errors import SchedcpError
+from ..settings import Fraction, NonNegative, Str, one_of, settings
 from .subchannels import subchannel_agent_name
 
 
-@dataclass
+@settings
 class RewardConfig:
-    """Weights of eqs. (reward) and (reward2); the paper's values (Section IV-A). Rates enter in Mbps."""
+    """Weights of eqs. (reward) and (reward2); the paper's values (Section IV-A). Rates enter in Mbps. Every weight
+    is a finite number >= 0 (a NaN weight would train a NaN agent)."""
 
-    lambda_rate_label: float = 0.02  # lambda_{r,l}
-    lambda_det: float = 8.0  # lambda_det, on Delta L_det^t
+    lambda_rate_label: NonNegative = 0.02  # lambda_{r,l}
+    lambda_det: NonNegative = 8.0  # lambda_det, on Delta L_det^t
     # "det": eq. (reward), lambda_det Delta L_det^t; "objects": lambda_obj x object-cell flips (not the paper's)
-    label_term: str = signed_since(2, "det")
-    lambda_obj: float = signed_since(2, 4.0)  # weight of the signed detection flips of object cells (label_term "objects")
-    lambda_rate_free: float = 0.04  # lambda_{r,nl}
-    lambda_u: float = 0.3  # lambda_u, on the label-free utility
-    xi: float = 0.05  # G^t = ReLU(|tau_e^t - tau_e^{t-1}|^2 - xi)
-    zeta: float | None = None  # T^t threshold; None: the detector's score threshold
+    label_term: Annotated[Str, one_of(lambda: LABEL_TERMS)] = signed_since(2, "det")
+    # weight of the signed detection flips of object cells (label_term "objects")
+    lambda_obj: NonNegative = signed_since(2, 4.0)
+    lambda_rate_free: NonNegative = 0.04  # lambda_{r,nl}
+    lambda_u: NonNegative = 0.3  # lambda_u, on the label-free utility
+    xi: NonNegative = 0.05  # G^t = ReLU(|tau_e^t - tau_e^{t-1}|^2 - xi)
+    zeta: Fraction | None = None  # T^t threshold; None: the detector's score threshold
     # "utility": eq. (reward2)'s lambda_u term; "teacher": lambda_teacher x the change of the label-free reference's
     # proxy (full collaboration's detections as labels; not the paper's); "utility+teacher": both
-    free_term: str = signed_since(5, "utility")
-    lambda_teacher: float = signed_since(5, 4.0)
+    free_term: Annotated[Str, one_of(lambda: FREE_TERMS)] = signed_since(5, "utility")
+    lambda_teacher: NonNegative = signed_since(5, 4.0)
 
 
 @dataclass
@@ -191,25 +195,7 @@ def check_reward_kind(kind: object, option: str = "--reward") -> str:
     return kind
 
 
-def validate_reward_config(cfg: RewardConfig, where: str = "reward") -> None:
-    """Every reward weight a finite number >= 0 (a NaN weight would train a NaN agent), zeta None or in [0, 1]."""
-    for name in ("lambda_rate_label", "lambda_det", "lambda_obj", "lambda_rate_free", "lambda_u", "xi",
-                 "lambda_teacher"):
-        check_number(getattr(cfg, name), f"{where}.{name}", minimum=0.0)
-    if cfg.label_term not in LABEL_TERMS:
-        raise SchedcpError(f"{where}.label_term = {cfg.label_term!r}: expected {' or '.join(LABEL_TERMS)}")
-    if cfg.free_term not in FREE_TERMS:
-        raise SchedcpError(f"{where}.free_term = {cfg.free_term!r}: expected one of {', '.join(FREE_TERMS)}")
-    if cfg.zeta is not None:
-        check_number(cfg.zeta, f"{where}.zeta", minimum=0.0, maximum=1.0)
-
-
 def bind_reward(kind: str, rw: RewardConfig) -> Callable[[SlotOutcome], np.ndarray]:
-    """The reward ``kind`` of :data:`REWARDS` with its weights ``rw`` bound: what the environment calls every slot.
-    An unknown kind or label term is a one-line error."""
-    check_reward_kind(kind, "reward")
-    if rw.label_term not in LABEL_TERMS:
-        raise SchedcpError(f"label term '{rw.label_term}': expected {' or '.join(LABEL_TERMS)}")
-    if rw.free_term not in FREE_TERMS:
-        raise SchedcpError(f"label-free term '{rw.free_term}': expected one of {', '.join(FREE_TERMS)}")
+    """The reward ``kind`` of :data:`REWARDS` with its weights ``rw`` bound: what the environment calls every slot
+    (the kind and the terms were checked where the config was built: ``EnvConfig.reward``, ``RewardConfig``)."""
     return functools.partial(REWARDS[kind], rw)

@@ -17,11 +17,12 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import Field, model_validator
 
-from ..config import LidarConfig, PreprocessConfig, WorldConfig, from_dict, validate_name, validate_world_config
+from ..config import MAX_SEED, LidarConfig, PreprocessConfig
 from ..data.frames import FramesCache
 from ..data.preprocess import run_preprocess
 from ..errors import CacheError, SchedcpError
@@ -32,7 +33,8 @@ from ..perception.config import PretrainConfig
 from ..progress import NullProgress
 from ..scheduling.channel import ChannelConfig, validate_bandwidth
 from ..scheduling.data import check_features_match
-from ..scheduling.subchannels import subchannel_agent_name, validate_subchannels
+from ..scheduling.subchannels import MAX_SUBCHANNELS, subchannel_agent_name
+from ..settings import Fraction, Int, Name, Positive, Real, Str, build, settings
 from ..world import CASE_STUDY_TARGETS, build_case_study_scene
 from ..world.case_study import CASE_AGENT_NAMES
 from ..world.traffic import instance_token
@@ -45,22 +47,34 @@ CASE_SCHEMA = 1
 FOUND_THRESHOLDS = (0.2, 0.3, 0.5)  # the counts of hidden vehicles found are also given at these scores
 
 
-@dataclass
+@settings
 class CaseStudyConfig:
-    """Table V by default: SchedCP and the baselines, 4 collaborators, 200 kHz, 5 ms slots, 40 slots (200 ms)."""
+    """Table V by default: SchedCP and the baselines, 4 collaborators, 200 kHz, 5 ms slots, 40 slots (200 ms). Rules
+    across fields: the bandwidth within the channel model's range, the interval a whole number of its slots."""
 
-    dataset: str = "synthetic-quick"  # whose detector and agents are replayed
-    frame: int | None = None  # None: the synthetic occlusion scene; else a frame index of the dataset's frames.h5
-    keyframe: int = 0  # which keyframe of the occlusion scene (it has three, 5 Hz)
-    bandwidth_khz: float = 200.0
-    interval_ms: float = 200.0
-    seed: int = 0  # channel seed (draws keyed by (seed, frame), as in eval)
-    agent_seed: int = 0  # which trained seed of each learned agent
-    methods: list[str] | None = None  # None: SchedCP / SchedCP-wl when trained, and the baselines
-    score_threshold: float = 0.5  # detections drawn and counted as "found" at or above this score
-    iou_threshold: float = 0.5  # a hidden vehicle is recovered by a detection with BEV IoU >= this
+    dataset: Name = "synthetic-quick"  # whose detector and agents are replayed
+    # None: the synthetic occlusion scene; else a frame index of the dataset's frames.h5
+    frame: Annotated[Int, Field(ge=0)] | None = None
+    keyframe: Annotated[Int, Field(ge=0, le=2)] = 0  # which keyframe of the occlusion scene (it has three, 5 Hz)
+    bandwidth_khz: Positive = 200.0
+    interval_ms: Positive = 200.0
+    seed: Annotated[Int, Field(ge=0, le=MAX_SEED)] = 0  # channel seed (draws keyed by (seed, frame), as in eval)
+    agent_seed: Annotated[Int, Field(ge=0, le=MAX_SEED)] = 0  # which trained seed of each learned agent
+    methods: list[Str] | None = None  # None: SchedCP / SchedCP-wl when trained, and the baselines
+    # detections drawn and counted as "found" at or above this score
+    score_threshold: Annotated[Real, Field(gt=0, lt=1)] = 0.5
+    iou_threshold: Fraction = 0.5  # a hidden vehicle is recovered by a detection with BEV IoU >= this
     channel: ChannelConfig = field(default_factory=ChannelConfig)
-    subchannels: int = 1  # K subchannels of W / K per slot (scheduling/subchannels.py); 1: the paper's one link
+    # K subchannels of W / K per slot (scheduling/subchannels.py); 1: the paper's one link
+    subchannels: Annotated[Int, Field(ge=1, le=MAX_SUBCHANNELS)] = 1
+
+    @model_validator(mode="after")
+    def _the_replay(self) -> CaseStudyConfig:
+        from ..scheduling.env import validate_interval
+
+        validate_bandwidth(self.channel, self.bandwidth_khz)
+        validate_interval(self.channel, self.interval_ms)
+        return self
 
     @property
     def suffix(self) -> str:
@@ -100,19 +114,16 @@ def _require(path: Path, what: str, fix: str) -> None:
 def _world_lidar(ddir: Path):
     """The LiDAR of the dataset's synthetic world (so the scene is scanned like the training data)."""
     manifest = ddir / "raw" / "world_manifest.json"
-    lidar = None
+    world = None
     if manifest.is_file():
         try:
             world = json.loads(manifest.read_text()).get("world", {})
-            if "lidar" in world:
-                lidar = from_dict(LidarConfig, world["lidar"])
-        except (json.JSONDecodeError, SchedcpError, TypeError, AttributeError):
+        except (json.JSONDecodeError, AttributeError):
             pass
-    if lidar is None:
+    if not isinstance(world, dict) or "lidar" not in world:
         return LidarConfig()
     # values read from a cache are held to the bounds a config is (a million beams would allocate terabytes)
-    validate_world_config(WorldConfig(lidar=lidar), f"{manifest} [world]")
-    return lidar
+    return build(LidarConfig, world["lidar"], f"{manifest} [world].lidar")
 
 
 def _load_world_map(frames, frame: int) -> dict | None:
@@ -160,8 +171,6 @@ def occlusion_scene_source(cfg: CaseStudyConfig, root: Path, progress=None) -> C
     if n_src != 4:
         raise SchedcpError(f"--dataset {cfg.dataset} has {n_src} collaborators; the occlusion scene has 4 "
                            "(3 CAVs and the RSU)", hint="replay one of its own frames with --frame ID")
-    if not 0 <= cfg.keyframe < 3:
-        raise SchedcpError(f"--keyframe {cfg.keyframe}: the occlusion scene has keyframes 0, 1, 2")
 
     cdir = ddir / "case_study"
     raw = cdir / "raw"
@@ -177,7 +186,8 @@ def occlusion_scene_source(cfg: CaseStudyConfig, root: Path, progress=None) -> C
             write_json(tmp / "case_manifest.json", want)
         progress.advance(task, 1)
 
-    pcfg = from_dict(PreprocessConfig, {k: v for k, v in src_cfg.items() if k in PreprocessConfig.__dataclass_fields__})
+    pcfg = build(PreprocessConfig, {k: v for k, v in src_cfg.items() if k in PreprocessConfig.__dataclass_fields__},
+                 "preprocess.json [config]")
     pcfg.dataset = "case_study"
     pcfg.dataroot = str(raw)
     pcfg.version = version
@@ -324,18 +334,12 @@ def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", pr
     """Replay one frame for every method on one channel draw (nothing is written); returns the per-slot series and
     the detections."""
     from ..scheduling.data import load_scheduling_data
-    from ..scheduling.env import EnvConfig, SchedulingEnv, validate_interval
+    from ..scheduling.env import EnvConfig, SchedulingEnv
     from ..scheduling.rollout import bound_result, rollout
     from .evaluate import _make_policy, resolve_methods
 
     progress = progress or NullProgress()
     root = Path(cache_root)
-    validate_name(cfg.dataset, "--dataset")
-    validate_bandwidth(cfg.channel, cfg.bandwidth_khz)
-    validate_interval(cfg.channel, cfg.interval_ms)
-    validate_subchannels(cfg.subchannels, "--subchannels")
-    if not (0.0 < cfg.score_threshold < 1.0):
-        raise SchedcpError(f"--score-threshold {cfg.score_threshold:g}: must be in (0, 1)")
     src = occlusion_scene_source(cfg, root, progress) if cfg.frame is None else dataset_frame_source(cfg, root)
     frames, features = src.frames, src.features
     agents_dir = DatasetDir(root, cfg.dataset).agents

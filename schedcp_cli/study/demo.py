@@ -16,33 +16,40 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
-from ..config import DEFAULT_BANDWIDTHS, PRESETS, parse_bandwidths_khz, preprocess_preset
+from pydantic import Field
+
+from ..config import DEFAULT_BANDWIDTHS, MAX_BANDWIDTHS, PRESETS, parse_bandwidths_khz, preprocess_preset
 from ..data.preprocess import run_preprocess
-from ..errors import SchedcpError
 from ..io import write_json
 from ..paths import AGENT_CHECKPOINT, DatasetDir
 from ..perception.config import pretrain_preset
 from ..progress import NullProgress
 from ..scheduling.rewards import REWARD_KINDS
+from ..settings import Bool, Int, Positive, Str, one_of, settings
 from ..workers import exit_with_parent, worker_result
 from .observations import ObservationConfig, run_observations
 from .report import write_report
 
 
-@dataclass
+@settings
 class DemoConfig:
-    preset: str = "quick"
-    seeds: int = 3  # training seeds per agent; eval pairs seed k's channel with seed k's agents
-    bandwidths_khz: list[float] = field(default_factory=lambda: parse_bandwidths_khz(DEFAULT_BANDWIDTHS))  # eval's
-    train_bandwidth_khz: float = 300.0
-    intervals_ms: list[float] = field(default_factory=lambda: [20.0, 50.0, 100.0])
-    interval_bandwidths_khz: list[float] = field(default_factory=lambda: [50.0, 300.0])  # Fig. 10: binding, paper
-    five_collaborators: bool = True  # the extra world for Table I's 5-collaborator column
-    episodes: dict[str, int] | None = None  # per reward; None: the paper's 30,000 / 20,000
-    threads: int = 1  # torch threads for training (0: torch's default)
-    jobs: int = 0  # trainings / evaluations run at once in worker processes; 0: one per CPU core (at most 4)
+    preset: Annotated[Str, one_of(PRESETS)] = "quick"
+    # training seeds per agent; eval pairs seed k's channel with seed k's agents
+    seeds: Annotated[Int, Field(ge=1, le=1000)] = 3
+    bandwidths_khz: Annotated[list[Positive], Field(min_length=1, max_length=MAX_BANDWIDTHS)] = field(
+        default_factory=lambda: parse_bandwidths_khz(DEFAULT_BANDWIDTHS))  # eval's
+    train_bandwidth_khz: Positive = 300.0
+    intervals_ms: list[Positive] = field(default_factory=lambda: [20.0, 50.0, 100.0])
+    # Fig. 10: binding, paper
+    interval_bandwidths_khz: list[Positive] = field(default_factory=lambda: [50.0, 300.0])
+    five_collaborators: Bool = True  # the extra world for Table I's 5-collaborator column
+    # per reward; None: the paper's 30,000 / 20,000
+    episodes: dict[Str, Annotated[Int, Field(ge=1)]] | None = None
+    threads: Annotated[Int, Field(ge=0, le=1024)] = 1  # torch threads for training (0: torch's default)
+    # trainings / evaluations run at once in worker processes; 0: one per CPU core (at most 4)
+    jobs: Annotated[Int, Field(ge=0, le=64)] = 0
 
     @property
     def dataset(self) -> str:
@@ -160,10 +167,6 @@ def run_demo(cfg: DemoConfig, cache_root: str | Path = "cache", progress=None,
     """Run (or skip) every stage; returns the per-stage records (also written to ``results/demo.json``). The demo
     holds its dataset's lock throughout (a second demo on it fails at once, or waits with ``wait``), and each stage
     takes the lock of what it writes."""
-    if cfg.preset not in PRESETS:
-        raise SchedcpError(f"--preset '{cfg.preset}': expected one of {', '.join(PRESETS)}")
-    if cfg.seeds < 1:
-        raise SchedcpError("--seeds must be at least 1")
     d = DatasetDir(cache_root, cfg.dataset)
     on_wait = (lambda m: console.print(m, highlight=False)) if console is not None else None
     with d.lock("demo", f"the demo of {d.path}", wait=wait, on_wait=on_wait, create=True):

@@ -1,71 +1,61 @@
-"""The evaluation's config and its checks, below the evaluation and its outputs (both read it)."""
+"""The evaluation's config, below the evaluation and its outputs (both read it)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import field
+from typing import Annotated, Any
 
-from ..config import DEFAULT_BANDWIDTHS, MAX_BANDWIDTHS, MAX_SEED, check_number, parse_bandwidths_khz, validate_name
+from pydantic import Field, model_validator
+
+from ..config import DEFAULT_BANDWIDTHS, MAX_BANDWIDTHS, MAX_SEED, parse_bandwidths_khz
 from ..data.frames import SPLITS
-from ..errors import SchedcpError
+from ..rl.agents import AGENT_WEIGHTS
 from ..scheduling.channel import ChannelConfig, validate_bandwidth
 from ..scheduling.env import validate_interval
-from ..scheduling.proxy import OracleConfig, validate_oracle
-from ..scheduling.subchannels import validate_subchannels
+from ..scheduling.proxy import OracleConfig
+from ..scheduling.subchannels import MAX_SUBCHANNELS
+from ..settings import Bool, Int, Name, Positive, Str, one_of, settings
 
 
-@dataclass
+@settings
 class EvalConfig:
-    dataset: str = "synthetic-quick"
-    bandwidths_khz: list[float] = field(default_factory=lambda: parse_bandwidths_khz(DEFAULT_BANDWIDTHS))
-    methods: list[str] | None = None  # None: the baselines, the bounds, and every trained agent found
-    interval_ms: float = 200.0
-    frames: int | None = None  # cap on test frames
-    seeds: int = 1
-    first_seed: int = 0  # seeds first_seed .. first_seed + seeds - 1: channel seed k is paired with agent seed k
-    split: str = "test"
+    """``schedcp eval``. Rules across fields: the interval a whole number of the channel's slots, every bandwidth
+    within the channel model's range, the last seed within range (``_the_evaluation``)."""
+
+    dataset: Name = "synthetic-quick"
+    bandwidths_khz: Annotated[list[Positive], Field(min_length=1, max_length=MAX_BANDWIDTHS)] = field(
+        default_factory=lambda: parse_bandwidths_khz(DEFAULT_BANDWIDTHS))
+    # None: the baselines, the bounds, and every trained agent found
+    methods: Annotated[list[Str], Field(min_length=1)] | None = None
+    interval_ms: Positive = 200.0
+    frames: Annotated[Int, Field(ge=1)] | None = None  # cap on test frames
+    seeds: Annotated[Int, Field(ge=1, le=1000)] = 1
+    # seeds first_seed .. first_seed + seeds - 1: channel seed k is paired with agent seed k
+    first_seed: Annotated[Int, Field(ge=0, le=MAX_SEED)] = 0
+    split: Annotated[Str, one_of(SPLITS)] = "test"
     channel: ChannelConfig = field(default_factory=ChannelConfig)
     oracle: OracleConfig = field(default_factory=OracleConfig)
-    agent_weights: str = "best"  # trained agents: the weights of their best validation return, or "final"
-    replicates: int = 2000  # bootstrap resamples of the test scenes for the paired intervals (study/significance.py)
-    workers: int = 0  # processes for the seeds (0: one per CPU core, at most 4); the result does not depend on it
-    subchannels: int = 1  # K subchannels of W / K per slot (scheduling/subchannels.py); 1: the paper's one link
+    # trained agents: the weights of their best validation return, or "final"
+    agent_weights: Annotated[Str, one_of(AGENT_WEIGHTS)] = "best"
+    # bootstrap resamples of the test scenes for the paired intervals (study/significance.py)
+    replicates: Annotated[Int, Field(ge=100, le=100_000)] = 2000
+    # processes for the seeds (0: one per CPU core, at most 4); the result does not depend on it
+    workers: Annotated[Int, Field(ge=0, le=64)] = 0
+    # K subchannels of W / K per slot (scheduling/subchannels.py); 1: the paper's one link
+    subchannels: Annotated[Int, Field(ge=1, le=MAX_SUBCHANNELS)] = 1
     # keyword options per method, keyed by its name (policies.method_label); "{seed}" in a string is the eval seed
-    method_options: dict[str, dict[str, Any]] = field(default_factory=dict)
+    method_options: dict[Str, dict[Str, Any]] = field(default_factory=dict)
     # plug-ins from outside the package run in a spawned worker even with one worker (their threads, forks or
     # os._exit cannot hang, lock or end the command); True: in this process, for a debugger or a plug-in whose
     # in-memory record is read afterwards (the results are the same)
-    plugins_in_process: bool = False
+    plugins_in_process: Bool = False
 
-
-
-def validate_eval_config(cfg: EvalConfig) -> None:
-    """Every option of an evaluation in range before anything is read or allocated (one-line errors)."""
-    from ..scheduling.channel import validate_channel_config
-
-    validate_name(cfg.dataset, "--dataset")
-    validate_channel_config(cfg.channel)
-    validate_interval(cfg.channel, cfg.interval_ms)
-    if not isinstance(cfg.bandwidths_khz, (list, tuple)) or not cfg.bandwidths_khz:
-        raise SchedcpError("--bandwidth: no bandwidth given")
-    if len(cfg.bandwidths_khz) > MAX_BANDWIDTHS:
-        raise SchedcpError(f"--bandwidth: {len(cfg.bandwidths_khz)} bandwidths, at most {MAX_BANDWIDTHS}")
-    for bw in cfg.bandwidths_khz:
-        check_number(bw, "--bandwidth")
-        validate_bandwidth(cfg.channel, bw)
-    check_number(cfg.seeds, "--seeds", minimum=1, maximum=1000, integer=True)
-    if cfg.frames is not None:
-        check_number(cfg.frames, "--frames", minimum=1, integer=True)
-    if cfg.split not in SPLITS:
-        raise SchedcpError(f"split '{cfg.split}': expected one of {', '.join(SPLITS)}")
-    if cfg.methods is not None and (not isinstance(cfg.methods, list) or not cfg.methods):
-        raise SchedcpError("--methods: no method given")
-    check_number(cfg.first_seed, "--first-seed", minimum=0, maximum=MAX_SEED - cfg.seeds + 1, integer=True)
-    check_number(cfg.workers, "--workers", minimum=0, maximum=64, integer=True)
-    check_number(cfg.replicates, "replicates", minimum=100, maximum=100_000, integer=True)
-    validate_subchannels(cfg.subchannels, "--subchannels")
-    from ..rl.agents import AGENT_WEIGHTS
-
-    if cfg.agent_weights not in AGENT_WEIGHTS:
-        raise SchedcpError(f"--agent-weights '{cfg.agent_weights}': expected {' or '.join(AGENT_WEIGHTS)}")
-    validate_oracle(cfg.oracle)
+    @model_validator(mode="after")
+    def _the_evaluation(self) -> EvalConfig:
+        validate_interval(self.channel, self.interval_ms)
+        for bw in self.bandwidths_khz:
+            validate_bandwidth(self.channel, bw)
+        if self.first_seed + self.seeds - 1 > MAX_SEED:
+            raise ValueError(f"first_seed = {self.first_seed}: the last seed, first_seed + seeds - 1, must be <= "
+                             f"{MAX_SEED}")
+        return self

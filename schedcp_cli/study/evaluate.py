@@ -39,7 +39,7 @@ from ..scheduling.subchannels import subchannel_agent_name
 from ..workers import end_pool, exit_with_parent, worker_result
 from .comparisons import label_free_share, paired_comparisons, reference_exceeded
 from .detections import BatchFrameMatcher
-from .eval_config import EvalConfig, validate_eval_config  # noqa: F401  (where callers have found them)
+from .eval_config import EvalConfig
 from .eval_outputs import eval_summary, write_eval_outputs
 from .evaluate_names import (
     AP_METRICS,
@@ -321,7 +321,6 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None, *
     """The eval stage: :func:`evaluate_methods`, then ``results/eval[_<interval>].json`` + ``.csv``, the figures and
     the interval table (:func:`write_eval_outputs`). The result file is locked while the stage runs (a second run
     fails at once, or waits with ``wait``); an unknown method fails before anything is locked or computed."""
-    validate_eval_config(cfg)
     d = DatasetDir(cache_root, cfg.dataset)
     methods = resolve_methods(cfg.methods, d.agents, cfg.subchannels)
     out = d.result(f"eval{eval_suffix(cfg.interval_ms, cfg.split, cfg.subchannels)}")
@@ -338,7 +337,6 @@ def run_eval(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None, *
 def evaluate_methods(cfg: EvalConfig, cache_root: str | Path = "cache", progress=None) -> EvalResult:
     """Evaluate every method at every bandwidth over ``cfg.seeds`` channel seeds on the test frames (nothing is
     written); the seeds run in worker processes (``cfg.workers``), the result is the same as one after another."""
-    validate_eval_config(cfg)
     d = DatasetDir(cache_root, cfg.dataset)
     return _evaluate_resolved(cfg, d, resolve_methods(cfg.methods, d.agents, cfg.subchannels),
                               progress or NullProgress())

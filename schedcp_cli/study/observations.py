@@ -26,17 +26,18 @@ import itertools
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import Field
 
-from ..config import check_number, validate_name
-from ..data.frames import SPLIT_CODES, FramesCache
+from ..data.frames import SPLIT_CODES, SPLITS, FramesCache
 from ..errors import CacheError, SchedcpError
 from ..io import sha256_file, write_json
 from ..paths import DatasetDir
 from ..perception.anchors import assign_targets, object_cells
 from ..progress import NullProgress
+from ..settings import Bool, Fraction, Int, Name, NonNegative, Str, one_of, settings
 
 PAPER_TABLE_I: dict[str, dict[float, float]] = {
     "true_to_false_pct": {2: 0.80, 3: 0.78, 4: 0.78, 5: 0.71},
@@ -44,15 +45,16 @@ PAPER_TABLE_I: dict[str, dict[float, float]] = {
 }
 
 
-@dataclass
+@settings
 class ObservationConfig:
-    dataset: str = "synthetic-quick"  # whose detector is used
-    frames_from: str | None = None  # dataset whose frames are scored (default: ``dataset``), e.g. a 5-collaborator world
-    split: str = "test"
-    max_frames: int | None = None
-    zeta: float | None = None  # prediction threshold; None: the detector's score threshold
-    xis: list[float] = field(default_factory=lambda: [0.001, 0.005, 0.01, 0.05])
-    direct: bool = False  # recompute the subset tables with the detector even when the features cache has them
+    dataset: Name = "synthetic-quick"  # whose detector is used
+    frames_from: Name | None = None  # dataset whose frames are scored (default: ``dataset``), e.g. a 5-collaborator world
+    split: Annotated[Str, one_of(SPLITS)] = "test"
+    max_frames: Annotated[Int, Field(ge=1)] | None = None
+    zeta: Fraction | None = None  # prediction threshold; None: the detector's score threshold
+    xis: Annotated[list[NonNegative], Field(min_length=1, max_length=64)] = field(
+        default_factory=lambda: [0.001, 0.005, 0.01, 0.05])
+    direct: Bool = False  # recompute the subset tables with the detector even when the features cache has them
 
 
 @dataclass
@@ -175,24 +177,12 @@ def observations_name(cfg: ObservationConfig) -> str:
     return "observations" if not cfg.frames_from or cfg.frames_from == cfg.dataset else f"observations_{cfg.frames_from}"
 
 
-def validate_observation_config(cfg: ObservationConfig) -> None:
-    """Names, frame cap and thresholds in range before anything is read (one-line errors)."""
-    for x in cfg.xis:
-        check_number(x, "--xi", minimum=0.0)
-    validate_name(cfg.dataset, "--dataset")
-    if cfg.frames_from is not None:
-        validate_name(cfg.frames_from, "--frames-from")
-    if cfg.max_frames is not None:
-        check_number(cfg.max_frames, "--frames", minimum=1, integer=True)
-
-
 def run_observations(cfg: ObservationConfig, cache_root: str | Path = "cache", progress=None, *, wait: bool = False,
                      on_wait=None) -> ObservationsResult:
     """The Table I stage: :func:`observation_statistics`, then ``results/<name>.json`` and ``figures/<name>.png``
     (:func:`observations_name`), with the result file locked while it runs."""
     from .plots import plot_observations
 
-    validate_observation_config(cfg)
     d = DatasetDir(cache_root, cfg.dataset)
     name = observations_name(cfg)
     out = d.result(name)

@@ -22,16 +22,19 @@ for differences small against the interval's width. :func:`normal_power` gives t
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import Field
 
-from ..errors import SchedcpError
+from ..config import MAX_BANDWIDTHS, MAX_SEED
+from ..data.frames import SPLITS
 from ..io import write_json
 from ..paths import DatasetDir
 from ..scheduling.policies import method_label
+from ..settings import Int, Name, Positive, Real, Str, one_of, settings
 from .evaluate import EvalConfig, evaluate_methods
 from .evaluate_names import AP_METRICS, REFERENCES
 from .significance import LEVEL, compare_methods
@@ -103,29 +106,28 @@ def scenes_for_power(half_width: float, scenes: int, delta: float, power: float 
     return most
 
 
-@dataclass
+@settings
 class SelectionSizeConfig:
     """``schedcp selection-size``: which pairs, bandwidths and split sizes; the evaluation's own settings."""
 
-    dataset: str = "synthetic-quick"
-    pairs: list[tuple[str, str]] = field(default_factory=list)  # (A, B) method names as ``schedcp eval`` takes them
-    bandwidths_khz: list[float] = field(default_factory=lambda: [25.0, 50.0, 100.0])
-    split: str = "select"
-    metric: str = "ap70"
-    delta: float = 0.005
-    sizes: list[int] = field(default_factory=lambda: [20, 40, 60])
-    draws: int = 200
-    replicates: int = 400
-    seed: int = 0
-    power: float = 0.8
+    dataset: Name = "synthetic-quick"
+    # (A, B) method names as ``schedcp eval`` takes them
+    pairs: Annotated[list[tuple[Str, Str]], Field(min_length=1)] = field(default_factory=list)
+    bandwidths_khz: Annotated[list[Positive], Field(min_length=1, max_length=MAX_BANDWIDTHS)] = field(
+        default_factory=lambda: [25.0, 50.0, 100.0])
+    split: Annotated[Str, one_of(SPLITS)] = "select"
+    metric: Annotated[Str, one_of(AP_METRICS)] = "ap70"
+    delta: Annotated[Real, Field(gt=0, le=1)] = 0.005
+    sizes: Annotated[list[Annotated[Int, Field(ge=2, le=100_000)]], Field(min_length=1)] = field(
+        default_factory=lambda: [20, 40, 60])
+    draws: Annotated[Int, Field(ge=10, le=100_000)] = 200
+    replicates: Annotated[Int, Field(ge=50, le=100_000)] = 400
+    seed: Annotated[Int, Field(ge=0, le=MAX_SEED)] = 0
+    power: Annotated[Real, Field(gt=0, lt=1)] = 0.8
 
 
 def run_selection_size(cfg: SelectionSizeConfig, cache_root: str | Path = "cache", progress=None) -> dict[str, Any]:
     """Evaluate every pair on the split, measure the power at each size, write ``results/selection_size.json``."""
-    if not cfg.pairs:
-        raise SchedcpError("--pair: give at least one pair A:B of methods to compare")
-    if cfg.metric not in AP_METRICS:
-        raise SchedcpError(f"--metric '{cfg.metric}': expected one of {', '.join(AP_METRICS)}")
     methods = list(dict.fromkeys(m for pair in cfg.pairs for m in pair))
     ecfg = EvalConfig(dataset=cfg.dataset, bandwidths_khz=list(cfg.bandwidths_khz), methods=methods, seeds=1,
                       split=cfg.split, workers=1)
