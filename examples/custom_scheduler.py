@@ -1,7 +1,7 @@
 """A user-defined scheduler, plugged into `schedcp eval` by import path, with an option:
 
-    PYTHONPATH=examples schedcp eval --bandwidth 200-600kHz --methods max_rate,custom_scheduler:BestSnrOfUnseen
-    PYTHONPATH=examples schedcp eval --methods 'custom_scheduler:BestSnrOfUnseen,soft=custom_scheduler:BestSnrOfUnseen' \
+    schedcp eval --bandwidth 200-600kHz --methods max_rate,examples.custom_scheduler:BestSnrOfUnseen
+    schedcp eval --methods "examples.custom_scheduler:BestSnrOfUnseen,soft=examples.custom_scheduler:BestSnrOfUnseen" \
         --method-option soft.weight=0.5
 
 A policy is any class with a ``name``, ``reset(env)`` and ``act(obs, info) -> actions``, batched over E episodes;

@@ -169,24 +169,25 @@ def build(cls: type[T], data: Any, where: str = "") -> T:
 
 
 def overlay(obj: T, table: Any, where: str) -> T:
-    """``obj`` (a config, e.g. a preset's) with the keys of ``table`` set on it, nested tables onto nested configs, so
-    that a TOML table changes only what it names; each value checked as it is set. Returns ``obj``."""
+    """``obj`` (a config, e.g. a preset's) with the keys of ``table`` in place of its values, nested tables onto
+    nested configs, built and checked as one new config: a TOML table changes only what it names, and a rule across
+    fields sees the table's keys together, whatever their order (``fov_down_deg`` and ``fov_up_deg`` set at once)."""
     if not isinstance(table, dict):
         raise SchedcpError(f"{where}: expected a table, got {type(table).__name__}")
-    names = [f.name for f in dataclasses.fields(typing.cast(Any, obj))]
+    return build(type(obj), _merged(obj, table), where)
+
+
+def _merged(obj: Any, table: dict[str, Any]) -> dict[str, Any]:
+    """The fields of ``obj`` (nested configs as they are, already checked) with ``table``'s keys in their place; a
+    nested table merged into its nested config the same way. An unknown key is passed on for :func:`build` to name."""
+    out: dict[str, Any] = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
     for key, value in table.items():
-        if key not in names:
-            raise SchedcpError(f"{where}: unknown key '{key}'", hint=f"known: {', '.join(sorted(names))}")
-        current = getattr(obj, key)
+        current = out.get(key)
         if dataclasses.is_dataclass(current) and isinstance(value, dict):
-            overlay(current, value, _join(where, key))
+            out[key] = _merged(current, value)
         else:
-            assign(obj, key, value, _join(where, key))
-    return obj
-
-
-def _join(where: str, key: str) -> str:
-    return _compose(where, key)
+            out[key] = value
+    return out
 
 
 def assign(obj: Any, key: str, value: Any, option: str) -> None:

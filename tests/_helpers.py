@@ -27,14 +27,18 @@ def copy_pipeline(src: Path, dst: Path) -> Path:
     return dst
 
 
-def one_line_error(r, *needles: str) -> None:
-    """A failed CliRunner result: no traceback, exactly one `error:`, every needle in its (unwrapped) output."""
-    assert r.exit_code != 0, r.output
-    assert "Traceback" not in r.output
+def one_line_error(r, *needles: str, code: int = 2) -> str:
+    """A failed CliRunner result as a user must see it: exit code ``code`` (2, bad input), no traceback, no escaped
+    exception, exactly one `error:` line, every needle in the (unwrapped) output; returns the error line."""
+    assert r.exit_code == code, (r.exit_code, r.output)
+    assert "Traceback" not in r.output, r.output
+    assert r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)
+    lines = [ln for ln in r.output.splitlines() if "error:" in ln]
+    assert len(lines) == 1, r.output
     text = " ".join(r.output.split())
-    assert text.count("error:") == 1, r.output
     for n in needles:
         assert n in text, (n, r.output)
+    return lines[0]
 
 
 # The child: wraps ``module:Owner.attr`` so that its ``nth`` call (counted from 1) stops the process until a line

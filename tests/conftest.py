@@ -10,6 +10,16 @@ import pytest
 from _helpers import copy_pipeline
 from typer.testing import CliRunner
 
+# Fixtures that build real caches (preprocess + pretrain, a demo, a trained detector): every test that uses one is
+# `slow`, wherever it sits; a test that is slow on its own (a real training, a calibration) says so itself.
+SLOW_FIXTURES = frozenset({"tiny_pipeline_pristine", "demo_root", "trained", "tiny_cache"})
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+
 
 def _snapshot(root: Path) -> dict[str, tuple[int, int]]:
     return {str(p.relative_to(root)): (p.stat().st_size, p.stat().st_mtime_ns) for p in sorted(root.rglob("*"))

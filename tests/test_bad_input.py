@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from _helpers import one_line_error
 from handmade import handmade_scene
 from typer.testing import CliRunner
 
@@ -26,45 +27,34 @@ def run(args, cache):
     return runner.invoke(app, ["preprocess", *args, "--cache", str(cache)])
 
 
-def assert_one_line_error(result, *needles):
-    assert result.exit_code != 0, result.output
-    assert "Traceback" not in result.output
-    lines = [ln for ln in result.output.strip().splitlines() if ln.strip()]
-    err = [ln for ln in lines if "error:" in ln]
-    assert len(err) == 1, result.output
-    text = " ".join(result.output.split())
-    for n in needles:
-        assert n in text, (n, result.output)
-
-
 def test_missing_dataroot(tmp_path):
     r = run(["--dataroot", str(tmp_path / "nope")], tmp_path / "c")
-    assert_one_line_error(r, "nope", "not found")
+    one_line_error(r, "nope", "not found")
 
 
 def test_unknown_version(dataroot, tmp_path):
     r = run(["--dataroot", str(dataroot), "--version", "v2.0-full"], tmp_path / "c")
-    assert_one_line_error(r, "v2.0-full", "versions found: v2.0-mini")
+    one_line_error(r, "v2.0-full", "versions found: v2.0-mini")
 
 
 def test_missing_table(dataroot, tmp_path):
     (dataroot / "v2.0-mini" / "sample_data.json").unlink()
     r = run(["--dataroot", str(dataroot)], tmp_path / "c")
-    assert_one_line_error(r, "sample_data.json", "missing")
+    one_line_error(r, "sample_data.json", "missing")
 
 
 def test_malformed_json(dataroot, tmp_path):
     p = dataroot / "v2.0-mini" / "ego_pose.json"
     p.write_text(p.read_text()[:-20])
     r = run(["--dataroot", str(dataroot)], tmp_path / "c")
-    assert_one_line_error(r, "ego_pose.json", "malformed JSON")
+    one_line_error(r, "ego_pose.json", "malformed JSON")
 
 
 def test_truncated_point_cloud(dataroot, tmp_path):
     f = dataroot / "sweeps/LIDAR_TOP_id_2/scene_2_000001.pcd.bin"
     f.write_bytes(f.read_bytes()[:-6])
     r = run(["--dataroot", str(dataroot)], tmp_path / "c")
-    assert_one_line_error(r, "scene_2_000001.pcd.bin", "not a multiple of 20")
+    one_line_error(r, "scene_2_000001.pcd.bin", "not a multiple of 20")
 
 
 def test_gaps_are_counted_and_skipped(dataroot, tmp_path):
@@ -118,7 +108,7 @@ def test_debug_shows_traceback(tmp_path):
 
 def test_bad_preset(tmp_path):
     r = run(["--preset", "huge"], tmp_path / "c")
-    assert_one_line_error(r, "unknown preset 'huge'")
+    one_line_error(r, "unknown preset 'huge'")
 
 
 @pytest.mark.parametrize("table", ["sample", "scene", "ego_pose"])
@@ -129,7 +119,7 @@ def test_duplicate_tokens_are_refused_naming_the_table_and_records(dataroot, tmp
     rows[1]["token"] = rows[0]["token"]
     path.write_text(json.dumps(rows))
     r = run(["--dataroot", str(dataroot)], tmp_path / "c")
-    assert_one_line_error(r, f"{table}.json", "records 0 and 1 share the token")
+    one_line_error(r, f"{table}.json", "records 0 and 1 share the token")
     assert not (tmp_path / "c" / "v2xsim" / "frames.h5").exists()
 
 
@@ -141,7 +131,7 @@ def test_a_box_without_extent_is_refused(dataroot, tmp_path, size):
     rows[0]["size"] = size
     path.write_text(json.dumps(rows))
     r = run(["--dataroot", str(dataroot)], tmp_path / "c")
-    assert_one_line_error(r, "sample_annotation.json", rows[0]["token"], "every side must be > 0 m")
+    one_line_error(r, "sample_annotation.json", rows[0]["token"], "every side must be > 0 m")
     assert not (tmp_path / "c" / "v2xsim" / "frames.h5").exists()
 
 
@@ -153,7 +143,7 @@ def test_an_intensity_beyond_what_frames_h5_holds_is_refused(dataroot, tmp_path)
     pts[2, 3] = 1e6
     pts.tofile(f)
     r = run(["--dataroot", str(dataroot)], tmp_path / "c")
-    assert_one_line_error(r, "scene_1_000000.pcd.bin", "point 2 has intensity 1e+06", "float16")
+    one_line_error(r, "scene_1_000000.pcd.bin", "point 2 has intensity 1e+06", "float16")
     assert not (tmp_path / "c" / "v2xsim" / "frames.h5").exists()
 
 
@@ -166,7 +156,7 @@ def test_two_scenes_of_one_number_are_refused(dataroot, tmp_path, second):
     rows[0]["name"], rows[1]["name"] = "scene_1", second
     path.write_text(json.dumps(rows))
     r = run(["--dataroot", str(dataroot)], tmp_path / "c")
-    assert_one_line_error(r, "scene.json", "share the scene number 1")
+    one_line_error(r, "scene.json", "share the scene number 1")
 
 
 def test_a_scene_number_too_long_to_store_is_refused(dataroot, tmp_path):
@@ -175,7 +165,7 @@ def test_a_scene_number_too_long_to_store_is_refused(dataroot, tmp_path):
     rows[0]["name"] = "scene_" + "9" * 30
     path.write_text(json.dumps(rows))
     r = run(["--dataroot", str(dataroot)], tmp_path / "c")
-    assert_one_line_error(r, "more than 9 digits")
+    one_line_error(r, "more than 9 digits")
 
 
 def test_a_next_link_into_another_scene_is_refused(dataroot, tmp_path):
@@ -187,9 +177,9 @@ def test_a_next_link_into_another_scene_is_refused(dataroot, tmp_path):
     last_of_1["next"] = scenes[1]["first_sample_token"]
     (meta / "sample.json").write_text(json.dumps(samples))
     r = run(["--dataroot", str(dataroot)], tmp_path / "c")
-    assert_one_line_error(r, "sample.json", scenes[1]["first_sample_token"], "reached from scene scene_1")
+    one_line_error(r, "sample.json", scenes[1]["first_sample_token"], "reached from scene scene_1")
     for s in samples:  # without scene tokens to tell: the second chain to reach a sample is refused
         s.pop("scene_token")
     (meta / "sample.json").write_text(json.dumps(samples))
     r = run(["--dataroot", str(dataroot)], tmp_path / "c2")
-    assert_one_line_error(r, "sample.json", "is in the chains of scenes scene_1 and scene_2")
+    one_line_error(r, "sample.json", "is in the chains of scenes scene_1 and scene_2")

@@ -98,7 +98,7 @@ def test_hidden_vehicles_and_reading():
 @pytest.mark.parametrize("args,needle", [
     (["--frame", "9999"], "--frame 9999"),
     (["--bandwidth", "5kHz"], "bandwidth"),
-    (["--keyframe", "7"], "--keyframe 7"),
+    (["--keyframe", "7"], "--keyframe = 7: must be <= 2"),
     (["--bandwidth", "200,300kHz"], "one bandwidth"),
     (["--methods", "schedcp_wl"], "schedcp_wl"),
     (["--methods", "oracle"], "--methods oracle: the label-aware reference"),

@@ -38,3 +38,20 @@ def test_durations():
     assert parse_duration_ms("20") == 20
     with pytest.raises(SchedcpError):
         parse_duration_ms("fast")
+
+
+def test_a_table_is_checked_as_a_whole_whatever_the_order_of_its_keys():
+    """A rule across fields sees the table's keys together: moving the LiDAR's field of view up (fov_down_deg
+    above the preset's fov_up_deg) is valid when both are set at once, in either order; the preset is untouched."""
+    from schedcp_cli.config import preprocess_preset
+    from schedcp_cli.settings import overlay
+
+    preset = preprocess_preset("tiny")
+    assert preset.world.lidar.fov_up_deg < 15.0
+    for lidar in ({"fov_down_deg": 15.0, "fov_up_deg": 30.0}, {"fov_up_deg": 30.0, "fov_down_deg": 15.0}):
+        cfg = overlay(preprocess_preset("tiny"), {"world": {"lidar": lidar}}, "x.toml [preprocess]")
+        assert (cfg.world.lidar.fov_down_deg, cfg.world.lidar.fov_up_deg) == (15.0, 30.0)
+        assert cfg.world.lidar.beams == preset.world.lidar.beams and cfg.world.test_scenes == preset.world.test_scenes
+    assert overlay(preprocess_preset("tiny"), {}, "x.toml [preprocess]") == preset
+    with pytest.raises(SchedcpError, match=r"x.toml \[preprocess\].world.lidar: .*low end must be below the high"):
+        overlay(preprocess_preset("tiny"), {"world": {"lidar": {"fov_down_deg": 15.0}}}, "x.toml [preprocess]")

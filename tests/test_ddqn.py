@@ -348,7 +348,10 @@ def test_weight_average_settings_out_of_range_are_one_line_errors(fields, messag
     import dataclasses
 
     from schedcp_cli.errors import SchedcpError
-    from schedcp_cli.rl.ddqn import validate_train_config
 
-    with pytest.raises(SchedcpError, match=message):
-        validate_train_config(dataclasses.replace(tiny_train_cfg(), **fields))
+    with pytest.raises(SchedcpError, match=message):  # checked where the config is built, by its own rule
+        dataclasses.replace(tiny_train_cfg(), **fields)
+    if len(fields) == 1:
+        cfg = tiny_train_cfg()
+        with pytest.raises(SchedcpError, match=message):  # and where a field is set
+            setattr(cfg, *next(iter(fields.items())))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import pytest
+from _helpers import one_line_error
 from typer.testing import CliRunner
 
 from schedcp_cli.cli import app
@@ -126,6 +127,6 @@ def test_report_cli(demo_copy, tmp_path):
     md = (root / "synthetic-tiny" / "report.md").read_text()
     assert "sweep `rep`" in md and "2 of 2 trial(s) finished" in md
     r = CliRunner().invoke(app, ["report", "--dataset", "nope", "--cache", str(tmp_path)])
-    assert r.exit_code == 2 and "no such dataset" in r.output and "Traceback" not in r.output
+    one_line_error(r, "no such dataset")
     r = CliRunner().invoke(app, ["demo", "--seeds", "0", "--cache", str(tmp_path)])
     assert r.exit_code == 2 and "--seeds" in r.output

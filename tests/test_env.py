@@ -409,7 +409,7 @@ def test_objects_label_term_needs_object_cells_and_a_known_term():
     data, _ = make_env(frames=2)
     with pytest.raises(SchedcpError, match="object cells"):
         SchedulingEnv(data, EnvConfig(reward="label", rewards=RewardConfig(label_term="objects")))
-    with pytest.raises(SchedcpError, match="label term 'boxes'"):
+    with pytest.raises(SchedcpError, match="RewardConfig.label_term = 'boxes': expected det or objects"):
         SchedulingEnv(data, EnvConfig(reward="label", rewards=RewardConfig(label_term="boxes")))
 
 
@@ -418,7 +418,7 @@ def test_an_unknown_reward_kind_is_an_error_not_label_free():
     from schedcp_cli.scheduling.rewards import REWARDS
 
     data, _ = make_env(frames=2)
-    with pytest.raises(SchedcpError, match="reward 'lable'"):
+    with pytest.raises(SchedcpError, match="EnvConfig.reward = 'lable': expected label-free or label"):
         SchedulingEnv(data, EnvConfig(reward="lable"))
     assert set(REWARDS) == {"label-free", "label"}
 

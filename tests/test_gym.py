@@ -14,6 +14,7 @@ from schedcp_cli.scheduling.env import EnvConfig, SchedulingEnv  # noqa: E402
 from schedcp_cli.scheduling.gym_env import ENV_ID, SchedulingGymEnv, SchedulingVectorEnv  # noqa: E402
 
 
+@pytest.mark.filterwarnings("error")  # a checker that only warns has not passed
 def test_check_env_passes():
     env = SchedulingGymEnv(random_scheduling_data(frames=4, n=3), EnvConfig(interval_ms=25.0))
     check_env(env, skip_render_check=True)
@@ -59,6 +60,7 @@ def test_vector_env_autoresets():
     assert venv.core.t == 0  # already reset for the next episodes
 
 
+@pytest.mark.filterwarnings("error")  # a checker that only warns has not passed
 def test_gym_adapters_act_over_assignments_with_subchannels():
     """With K = 2 subchannels the Gymnasium env and its vector view act over the C(N + 1, 2) assignments, pass
     Gymnasium's checker, mask the assignments that use an absent collaborator, and step as the batched env does."""

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from _helpers import one_line_error
 from typer.testing import CliRunner
 
 from schedcp_cli.cli import app
@@ -80,7 +81,7 @@ def test_tables_and_direct_agree_and_cli_writes_json(tiny_pipeline):
 def test_bad_input_is_one_line(tiny_pipeline, tmp_path):
     runner = CliRunner()
     r = runner.invoke(app, ["observations", "--dataset", "nope", "--cache", str(tmp_path)])
-    assert r.exit_code == 2 and "detector.pt" in r.output and "Traceback" not in r.output
+    one_line_error(r, "detector.pt")
     r = runner.invoke(app, ["observations", "--dataset", "synthetic-tiny", "--xi", "0.1,abc",
                             "--cache", str(tiny_pipeline)])
     assert r.exit_code == 2 and "--xi" in r.output

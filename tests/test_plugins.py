@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _helpers import one_line_error
 from envdata import random_scheduling_data
 from typer.testing import CliRunner
 
@@ -17,15 +18,6 @@ from schedcp_cli.scheduling.env import OBS_BOUND, EnvConfig, SchedulingEnv
 from schedcp_cli.scheduling.policies import BUILTIN, load_policy, parse_method_options
 
 runner = CliRunner()
-
-
-def one_line_error(r, *needles):
-    assert r.exit_code == 2, r.output
-    assert "Traceback" not in r.output
-    text = " ".join(r.output.split())
-    assert text.count("error:") == 1, r.output
-    for n in needles:
-        assert n in text, (n, r.output)
 
 
 def test_load_policy_passes_keyword_arguments_to_every_builtin():
@@ -49,6 +41,24 @@ def test_option_values_and_seed_substitution():
             parse_method_options([bad])
     with pytest.raises(SchedcpError, match="given twice"):
         parse_method_options(["a.k=1", "a.k=2"])
+
+
+def test_a_scheduler_in_the_current_folder_is_found_without_pythonpath(tmp_path, monkeypatch):
+    import sys
+    (tmp_path / "my_here_scheduler.py").write_text(
+        "class Nearest:\n    name = 'mine'\n    def reset(self, env):\n        pass\n"
+        "    def act(self, obs, info):\n        return info['distance_m'].argmin(axis=1)\n")
+    (tmp_path / "my_here_pkg").mkdir()  # a plain folder: a namespace package, as `examples/` is
+    (tmp_path / "my_here_pkg" / "inner.py").write_text((tmp_path / "my_here_scheduler.py").read_text())
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", ".", str(tmp_path))])
+    for mod in ("my_here_scheduler", "my_here_pkg", "my_here_pkg.inner"):
+        monkeypatch.delitem(sys.modules, mod, raising=False)
+    assert load_policy("my_here_scheduler:Nearest").name == "mine"
+    assert load_policy("my_here_pkg.inner:Nearest").name == "mine"
+    assert sys.path[-1] == str(tmp_path)  # appended: an installed package of the same name keeps precedence
+    with pytest.raises(SchedcpError, match="cannot import module 'not_here_at_all'"):
+        load_policy("not_here_at_all:Nearest")
 
 
 @pytest.mark.parametrize("cls,needle", [

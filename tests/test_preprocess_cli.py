@@ -192,10 +192,11 @@ def test_killed_run_leaves_old_cache_or_none(tmp_path, tiny_cache, moment, earli
 def test_example_toml_equals_the_preset(name):
     from pathlib import Path
 
-    from schedcp_cli.config import PreprocessConfig, from_dict, load_toml, preprocess_preset
+    from schedcp_cli.config import PreprocessConfig, load_toml, preprocess_preset
+    from schedcp_cli.settings import build
 
     path = Path(__file__).resolve().parents[1] / "examples" / f"{name}.toml"
-    cfg = from_dict(PreprocessConfig, load_toml(path)["preprocess"])
+    cfg = build(PreprocessConfig, load_toml(path)["preprocess"], f"{path} [preprocess].")
     assert cfg == preprocess_preset(name)
 
 

@@ -9,6 +9,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from _helpers import one_line_error
 from conftest_perception import write_frames_fixture
 from typer.testing import CliRunner
 
@@ -121,12 +122,12 @@ def test_threads_are_fixed_unless_auto_is_asked_for(tmp_path):
     assert summary["threads_requested"] == "auto"
     for bad in ("0", "-1", "two"):
         res = _run(root, "--threads", bad)
-        assert res.exit_code == 2 and "--threads" in res.output and "Traceback" not in res.output
+        one_line_error(res, "--threads")
 
 
 def test_bad_precision_is_one_line(tmp_path):
     res = _run(_cache(tmp_path), "--precision", "float8")
-    assert res.exit_code == 2 and "--precision float8" in res.output and "Traceback" not in res.output
+    one_line_error(res, "--precision = 'float8'", "expected one of auto, float32, bfloat16")
 
 
 # ---------------------------------------------------------------------------------------------- precision
@@ -271,4 +272,4 @@ def test_bench_pretrain_prints_ratios_and_writes_json(tmp_path):
     assert "schedcp bench pretrain: training step" in text and "where a training step's time goes" in text
     assert all(r["best"] >= r["frames_per_s"] for r in out["train"]) and out["train"][0]["best_ratio"] == 1.0
     bad = runner.invoke(app, ["bench", "pretrain", "--dataset", DATASET, "--cache", str(root), "--data", "disk"])
-    assert bad.exit_code == 2 and "--data disk" in bad.output and "Traceback" not in bad.output
+    one_line_error(bad, "--data disk")

@@ -33,6 +33,7 @@ def small_settings(steps_per_episode: int, envs: int, episodes: int) -> dict:
     return kw
 
 
+@pytest.mark.filterwarnings("error")  # a checker that only warns has not passed
 def test_sb3_checks_the_single_env():
     check_env(SchedulingGymEnv(random_scheduling_data(frames=4, n=3), EnvConfig(interval_ms=25.0)))
 

@@ -103,7 +103,7 @@ def test_selection_size_cli_on_the_tiny_pipeline(tiny_pipeline):
     (["--pair", "greedy:greedy"], "--pair 'greedy:greedy'"),
     ([], "--pair: give at least one pair"),
     (["--pair", "greedy:random", "--scenes", "1"], "--scenes"),
-    (["--pair", "greedy:random", "--split", "holdout"], "--split 'holdout'"),
+    (["--pair", "greedy:random", "--split", "holdout"], "--split = 'holdout'"),
     (["--pair", "greedy:random", "--delta", "0"], "--delta"),
 ])
 def test_selection_size_bad_options_are_one_line_errors(tiny_pipeline, args, message):

@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 import pytest
+from _helpers import one_line_error
 from envdata import random_scheduling_data
 from typer.testing import CliRunner
 
@@ -412,13 +413,13 @@ def test_train_eval_case_study_and_bench_at_k(tiny_pipeline):
 def test_config_files_set_subchannels_and_bad_values_are_one_line_errors():
     """[train] subchannels = K in a config file (train, sweep, tune) sets K and the default agent name; a K out of
     range is refused before anything runs."""
-    from schedcp_cli.rl.train_config import build_train_config, config_signature, validate_train_stage
+    from schedcp_cli.rl.train_config import build_train_config, config_signature
 
     cfg = build_train_config("synthetic-quick", {"train": {"subchannels": 4}})
     assert cfg.env.subchannels == 4 and cfg.agent_name == "schedcp_k4"
     assert config_signature(cfg)["subchannels"] == 4
     assert "subchannels" not in config_signature(build_train_config("synthetic-quick", {}))  # K = 1 agents unchanged
-    with pytest.raises(SchedcpError, match="subchannels"):
-        validate_train_stage(build_train_config("synthetic-quick", {"train": {"subchannels": 0}}))
+    with pytest.raises(SchedcpError, match=r"\[train\]\.subchannels = 0: must be >= 1"):  # refused as it is built
+        build_train_config("synthetic-quick", {"train": {"subchannels": 0}}, where="run.toml [{section}]")
     r = _cli("train", "--subchannels", "17", "--episodes", "10", "--cache", "/nonexistent-cache-root")
-    assert r.exit_code == 2 and "--subchannels" in r.output and "Traceback" not in r.output
+    one_line_error(r, "--subchannels")

@@ -53,7 +53,7 @@ def test_plan_groups_eval_variants_under_one_training(tmp_path):
     ('[sweep]\nname = "x"\n[sweep.grid]\n"foo.seed" = [1]\n', "unknown section 'foo'"),
     ('[sweep]\nname = "x"\n[sweep.grid]\n"train.seed" = 3\n', "non-empty list"),
     ('[sweep]\nname = "x"\n', "[sweep.grid] is empty"),
-    ('[sweep]\nname = "a b"\n[sweep.grid]\n"train.seed" = [1]\n', "may hold letters"),
+    ('[sweep]\nname = "a b"\n[sweep.grid]\n"train.seed" = [1]\n', "[sweep].name = 'a b': not a valid name"),
 ])
 def test_bad_sweep_configs_are_one_line(tmp_path, text, needle):
     p = tmp_path / "bad.toml"
@@ -197,15 +197,15 @@ def test_tune_config_checks_and_best_config_roundtrip(tmp_path):
     import tomllib
 
     from schedcp_cli.errors import SchedcpError
-    from schedcp_cli.scale.tune import TuneConfig, best_config_toml, train_config_for, validate
+    from schedcp_cli.scale.tune import TuneConfig, best_config_toml, train_config_for
 
-    cfg = TuneConfig(space={"ddqn.nope": {"uniform": [0, 1]}})
+    # every rule checked where the config is built
     with pytest.raises(SchedcpError, match="unknown key 'ddqn.nope'"):
-        validate(cfg)
+        TuneConfig(space={"ddqn.nope": {"uniform": [0, 1]}})
     with pytest.raises(SchedcpError, match="low < high"):
-        validate(TuneConfig(space={"ddqn.lr": {"uniform": [1e-3, 1e-4]}}))
+        TuneConfig(space={"ddqn.lr": {"uniform": [1e-3, 1e-4]}})
     with pytest.raises(SchedcpError, match="scheduler"):
-        validate(TuneConfig(scheduler="bohb"))
+        TuneConfig(scheduler="bohb")
     params = {"ddqn.lr": 3.2e-4, "ddqn.batch_size": 128.0, "train.val_every": 200}
     doc = tomllib.loads(best_config_toml(TuneConfig(), params, 21.5))
     assert doc == {"train": {"val_every": 200}, "ddqn": {"lr": 3.2e-4, "batch_size": 128}, "reward": {}}
@@ -216,13 +216,12 @@ def test_tune_config_checks_and_best_config_roundtrip(tmp_path):
     # the run's keys (state options, the bandwidth mixture) and reward weights are searchable too; not the seed
     plus = {"train.bandwidth_mix_khz": [25.0, 600.0], "train.bandwidth_feature": True, "reward.lambda_u": 1,
             "ddqn.n_step": 3.0}
-    validate(TuneConfig(space={k: {"choice": [v]} for k, v in plus.items()}))
+    TuneConfig(space={k: {"choice": [v]} for k, v in plus.items()})
     with pytest.raises(SchedcpError, match="different scales"):
-        validate(TuneConfig(space={"reward.lambda_u": {"choice": [0.3, 1.0]}}))
-    validate(TuneConfig(space={"reward.lambda_u": {"choice": [0.3, 1.0]},
-                               "train.val_reward_weights": {"choice": ["paper"]}}))
+        TuneConfig(space={"reward.lambda_u": {"choice": [0.3, 1.0]}})
+    TuneConfig(space={"reward.lambda_u": {"choice": [0.3, 1.0]}, "train.val_reward_weights": {"choice": ["paper"]}})
     with pytest.raises(SchedcpError, match="unknown key 'train.seed'"):
-        validate(TuneConfig(space={"train.seed": {"choice": [0, 1]}}))
+        TuneConfig(space={"train.seed": {"choice": [0, 1]}})
     tcfg = train_config_for(TuneConfig(episodes=500), plus, "x")
     assert tcfg.env.bandwidth_mix_khz == (25.0, 600.0) and tcfg.env.bandwidth_feature
     assert tcfg.env.rewards.lambda_u == 1.0 and tcfg.train.ddqn.n_step == 3

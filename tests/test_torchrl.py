@@ -23,6 +23,7 @@ from schedcp_cli.scheduling.gym_env import SchedulingVectorEnv  # noqa: E402
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
+@pytest.mark.filterwarnings("error")  # a checker that only warns has not passed
 def test_gym_wrapper_takes_the_batched_env_as_it_is():
     from torchrl.envs import GymWrapper
     from torchrl.envs.utils import check_env_specs

@@ -62,7 +62,7 @@ def test_train_then_eval(tiny_pipeline):
 
 
 @pytest.mark.parametrize("args,needles", [
-    (["--reward", "oracle"], ["--reward 'oracle'"]),
+    (["--reward", "oracle"], ["--reward = 'oracle': expected label-free or label"]),
     (["--bandwidth", "0.001kHz"], ["outside the channel model"]),
 ])
 def test_train_bad_input(tiny_pipeline, args, needles):
@@ -110,29 +110,42 @@ def test_train_with_extra_state_features_then_eval(tiny_pipeline):
 def test_train_objects_label_term_lands_in_the_config(tiny_pipeline):
     cfg = train_and_read_config(tiny_pipeline, "wl_obj", "--label-term", "objects", "--lambda-obj", "3")
     assert cfg["rewards"]["label_term"] == "objects" and cfg["rewards"]["lambda_obj"] == 3.0
-    for args, needle in ((["--reward", "label", "--label-term", "boxes"], "--label-term 'boxes'"),
+    for args, needle in ((["--reward", "label", "--label-term", "boxes"], "--label-term = 'boxes': expected det or objects"),
                          (["--label-term", "objects"], "--label-term")):
         r = runner.invoke(app, ["train", *args, "--episodes", "10", "--dataset", "synthetic-tiny",
                                 "--cache", str(tiny_pipeline)])
         one_line_error(r, needle)
 
 
-def test_the_same_training_writes_the_same_agent_bytes(tiny_pipeline):
+def test_the_same_training_writes_the_same_agent_bytes_with_or_without_tensorboard(tiny_pipeline, tmp_path):
     """An agent's files are a function of its config and seed: a rerun writes checkpoint.pt, resume.pt and
-    config.json byte for byte (no temporary file name or timing inside)."""
+    config.json byte for byte (no temporary file name or timing inside), also when it writes TensorBoard events
+    beside them; the events hold the validation curve of curve.json, the loss, epsilon and episodes/s."""
     import shutil
+
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     adir = tiny_pipeline / "synthetic-tiny" / "agents" / "twin" / "seed_0"
     files = ("checkpoint.pt", "resume.pt", "config.json", "curve.json")
     runs = []
-    for _ in range(2):
+    for extra in ([], ["--tensorboard", str(tmp_path / "tb")]):
         shutil.rmtree(adir.parent, ignore_errors=True)
         r = runner.invoke(app, ["train", "--episodes", "100", "--name", "twin", "--dataset", "synthetic-tiny",
-                                "--cache", str(tiny_pipeline)])
+                                "--cache", str(tiny_pipeline), *extra])
         assert r.exit_code == 0, r.output
         runs.append({f: (adir / f).read_bytes() for f in files})
     for f in files:
         assert runs[0][f] == runs[1][f], f
+    events = EventAccumulator(str(tmp_path / "tb" / "twin" / "seed_0"))
+    events.Reload()
+    assert {"val/return", "train/loss", "train/epsilon", "time/episodes_per_s"} <= set(events.Tags()["scalars"])
+    curve = json.loads(runs[1]["curve.json"])
+    val = events.Scalars("val/return")
+    assert [e.step for e in val] == curve["episodes"]
+    assert [e.value for e in val] == pytest.approx(curve["val_return"], rel=1e-6)  # float32 in the events
+    eps = [e.value for e in events.Scalars("train/epsilon")]
+    assert eps == sorted(eps, reverse=True) and eps[0] < 1.0  # decaying, logged after each block
 
 
 def test_seeds_in_worker_processes_write_the_same_agents(tiny_pipeline):

@@ -40,6 +40,7 @@ def train_command(
     threads: int | None = typer.Option(None, "--threads", help="Torch CPU threads (default 1, the fastest for this small network; 0: torch's default)."),
     config: Path | None = typer.Option(None, "--config", help="TOML with \\[train] (the run and the schedule), \\[ddqn] and \\[reward] tables; options given override it."),
     dataset: str | None = typer.Option(None, "--dataset", help="Dataset folder under the cache (default synthetic-quick)."),
+    tensorboard: Path | None = typer.Option(None, "--tensorboard", help="Also write the validation return, losses, epsilon and episodes/s as TensorBoard events under DIR/<name>/seed_<k> (pip install -e \".[tensorboard]\"); the agent is the same either way."),
     wait: bool = WaitOption,
     cache: Path | None = CacheOption,
 ) -> None:
@@ -51,6 +52,10 @@ def train_command(
     check_number(seeds, "--seeds", minimum=1, maximum=1000, integer=True)
     check_number(seed, "--seed", minimum=0, maximum=MAX_SEED - seeds + 1, integer=True)
     check_number(workers, "--workers", minimum=0, maximum=256, integer=True)
+    if tensorboard is not None:
+        from ..rl.tensorboard import require_tensorboard
+
+        require_tensorboard()
     sections = _read_config_file(config)
     if reward is not None:
         assign(EnvConfig(), "reward", reward, "--reward")  # the option's own error, before the file's defaults
@@ -76,7 +81,7 @@ def train_command(
         "train.torch_threads": ("--threads", threads), "train.episodes": ("--episodes", episodes)})
     root = resolve_cache_root(cache)
     cfgs, resumes = _seed_runs(base, seed, seeds, resume, root)
-    rows = _train_seeds(cfgs, resumes, root, train_workers(seeds, workers), wait)
+    rows = _train_seeds(cfgs, resumes, root, train_workers(seeds, workers), wait, tensorboard)
     _print_trained(rows, cfgs[0], reward)
 
 
@@ -103,7 +108,8 @@ def _seed_runs(base, seed: int, seeds: int, resume: bool, root: Path) -> tuple[l
     return cfgs, there
 
 
-def _train_seeds(cfgs: list, resumes: list[bool], root: Path, n_workers: int, wait: bool) -> list:
+def _train_seeds(cfgs: list, resumes: list[bool], root: Path, n_workers: int, wait: bool,
+                 tensorboard: Path | None = None) -> list:
     """The seeds one after another (a progress bar each) or ``n_workers`` at a time in worker processes."""
     from ..rl.agents import run_train, run_train_seeds
 
@@ -112,12 +118,13 @@ def _train_seeds(cfgs: list, resumes: list[bool], root: Path, n_workers: int, wa
         for cfg, resume_seed in zip(cfgs, resumes, strict=True):
             with RichProgress(console) as progress:
                 rows.append(run_train(cfg, root, resume=resume_seed, progress=progress, wait=wait,
-                                      on_wait=lambda m: console_err.print(m, highlight=False, markup=False)))
+                                      on_wait=lambda m: console_err.print(m, highlight=False, markup=False),
+                                      tensorboard=tensorboard))
     else:
         with RichProgress(console) as progress:
             task = progress.add(f"training {len(cfgs)} seeds of {cfgs[0].agent_name}, {n_workers} at a time", len(cfgs))
             rows = run_train_seeds(cfgs, root, resumes, n_workers, wait=wait,
-                                   on_done=lambda r: progress.advance(task, 1, seed=r.seed))
+                                   on_done=lambda r: progress.advance(task, 1, seed=r.seed), tensorboard=tensorboard)
     return rows
 
 

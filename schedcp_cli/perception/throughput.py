@@ -304,28 +304,32 @@ def _bench(frames: FramesCache, cfg: PretrainConfig, train_variants: list[TrainV
 
     # profile: the first training variant (before) and the one ``schedcp pretrain`` runs by default (else the last)
     default = TrainVariant(cfg.num_threads or _cores(), _default_precision(cfg), "prefetch" if cfg.prefetch else "inline")
-    prof = []
-    for v in dict.fromkeys([train_variants[0], default if default in train_variants else train_variants[-1]]):
-        torch.set_num_threads(v.threads)
-        b = bundles[v.precision]
-        b.model.load_state_dict(init_state[v.precision])
-        b.model.train()
-        opt = torch.optim.Adam(b.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        prepare = _batches(tfs, cfg, b, profile_steps + 1)
-        stages = []
-        for k in range(profile_steps + 1):
-            t = time.perf_counter()
-            batch = prepare(k)
-            prep_s = time.perf_counter() - t
-            st, _ = profile_train_step(b, batch, opt, cfg.grad_clip)
-            if k:  # the first one warms up
-                stages.append({"data: prepare batch (pillars, targets, masks)": prep_s, **st})
-        med = _median_dicts(stages)
-        total = sum(med.values())
-        prof.append({"variant": v.label, "stages_s": med, "total_s": total,
-                     "share": {k: x / total for k, x in med.items()}})
-    res["profile"] = prof
+    res["profile"] = [_profile_training(v, bundles[v.precision], init_state[v.precision], tfs, cfg, profile_steps)
+                      for v in dict.fromkeys([train_variants[0],
+                                              default if default in train_variants else train_variants[-1]])]
     return res
+
+
+def _profile_training(v: TrainVariant, b: Any, init_state: dict[str, torch.Tensor], tfs: list, cfg: PretrainConfig,
+                      profile_steps: int) -> dict[str, Any]:
+    """The median seconds of each stage of a training step (batch preparation, forward, loss, backward, step) of
+    variant ``v``, over ``profile_steps`` steps after one warm-up, from the weights ``init_state``."""
+    torch.set_num_threads(v.threads)
+    b.model.load_state_dict(init_state)
+    b.model.train()
+    opt = torch.optim.Adam(b.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    prepare = _batches(tfs, cfg, b, profile_steps + 1)
+    stages = []
+    for k in range(profile_steps + 1):
+        t = time.perf_counter()
+        batch = prepare(k)
+        prep_s = time.perf_counter() - t
+        st, _ = profile_train_step(b, batch, opt, cfg.grad_clip)
+        if k:  # the first one warms up
+            stages.append({"data: prepare batch (pillars, targets, masks)": prep_s, **st})
+    med = _median_dicts(stages)
+    total = sum(med.values())
+    return {"variant": v.label, "stages_s": med, "total_s": total, "share": {k: x / total for k, x in med.items()}}
 
 
 def _default_precision(cfg: PretrainConfig) -> str:

@@ -66,16 +66,19 @@ def agent_dir(cache_root: Path, dataset: str, name: str, seed: int) -> Path:
 
 
 def run_train(cfg: TrainStageConfig, cache_root: str | Path = "cache", *, resume: bool = False, progress=None,
-              on_progress=None, wait: bool = False, on_wait=None) -> TrainResult:
+              on_progress=None, wait: bool = False, on_wait=None, tensorboard: str | Path | None = None) -> TrainResult:
     """Train one DDQN agent; returns where it landed and its curve. ``on_progress(state, metrics)`` is called after
-    every block of parallel episodes (metrics: episodes/s, epsilon, loss, the latest validation return).
+    every block of parallel episodes (metrics: episodes/s, epsilon, loss, the latest validation return);
+    ``tensorboard``: a folder that also gets them as TensorBoard events (``<DIR>/<name>/seed_<k>``; the agent is the
+    same bytes either way).
 
     The seed folder is locked while the run writes it: a second run of the same agent and seed fails at once
     (``wait``: waits for the first). ``resume`` continues from ``resume.pt`` exactly where the run stopped."""
     d = DatasetDir(cache_root, cfg.dataset)
     out = d.agent(cfg.agent_name, cfg.seed)
     with d.lock(f"agent-{cfg.agent_name}-seed_{cfg.seed}", out, wait=wait, on_wait=on_wait):
-        return _run_train(cfg, d.root, out, resume=resume, progress=progress, on_progress=on_progress)
+        return _run_train(cfg, d.root, out, resume=resume, progress=progress, on_progress=on_progress,
+                          tensorboard=tensorboard)
 
 
 def train_workers(seeds: int, workers: int) -> int:
@@ -88,12 +91,14 @@ def train_workers(seeds: int, workers: int) -> int:
     return max(1, min(int(workers), int(seeds), cores))
 
 
-def _train_in_worker(cfg: TrainStageConfig, cache_root: str, resume: bool, wait: bool) -> TrainResult:
-    return run_train(cfg, cache_root, resume=resume, wait=wait)
+def _train_in_worker(cfg: TrainStageConfig, cache_root: str, resume: bool, wait: bool,
+                     tensorboard: str | None) -> TrainResult:
+    return run_train(cfg, cache_root, resume=resume, wait=wait, tensorboard=tensorboard)
 
 
 def run_train_seeds(cfgs: list[TrainStageConfig], cache_root: str | Path, resume: list[bool], workers: int,
-                    *, wait: bool = False, on_done: Callable[[TrainResult], None] | None = None) -> list[TrainResult]:
+                    *, wait: bool = False, on_done: Callable[[TrainResult], None] | None = None,
+                    tensorboard: str | Path | None = None) -> list[TrainResult]:
     """:func:`run_train` of each config (the seeds of one agent), ``workers`` at a time in spawned processes. Each
     training is the same computation as on its own (one torch thread, its own generators): the agents are the same
     bytes as one after another (tested). Results in the order of ``cfgs``; the first failure in that order is raised
@@ -104,7 +109,9 @@ def run_train_seeds(cfgs: list[TrainStageConfig], cache_root: str | Path, resume
     results: list[TrainResult] = []
     with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                 initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
-        futures = [pool.submit(_train_in_worker, c, str(cache_root), r, wait) for c, r in zip(cfgs, resume, strict=True)]
+        tb = None if tensorboard is None else str(tensorboard)
+        futures = [pool.submit(_train_in_worker, c, str(cache_root), r, wait, tb)
+                   for c, r in zip(cfgs, resume, strict=True)]
         for fut in futures:
             res = worker_result(fut, "train")
             results.append(res)
@@ -127,7 +134,8 @@ def run_data(features, frames, cfg: TrainStageConfig) -> tuple[Any, Any, np.ndar
             val_frames, val_split)
 
 
-def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, progress, on_progress) -> TrainResult:
+def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, progress, on_progress,
+               tensorboard: str | Path | None = None) -> TrainResult:
     from ..perception.features import FeaturesCache
     from ..scheduling.data import check_features_match
 
@@ -162,11 +170,19 @@ def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, pr
     if state is not None:
         progress.advance(task, state.episode)
     last = [state.episode if state else 0]
+    events = None
+    if tensorboard is not None:
+        from .tensorboard import TrainingEvents, run_log_dir
+
+        events = TrainingEvents(run_log_dir(tensorboard, cfg.agent_name, cfg.seed),
+                                resumed_at=state.episode if state else None)
 
     def on_block(st: TrainState, m: dict[str, float]) -> None:
         progress.advance(task, st.episode - last[0], eps_s=m["eps_per_s"], eps=m["epsilon"], loss=m["loss"],
                          val=m["val_return"])
         last[0] = st.episode
+        if events is not None:
+            events(st, m)
         if on_progress is not None:
             on_progress(st, m)
 
@@ -180,6 +196,9 @@ def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, pr
         except TrainingInterrupted as exc:
             exc.hint = (f"checkpoint in {out}; continue it exactly with the same command and --resume")
             raise
+        finally:
+            if events is not None:
+                events.close()
     elapsed = time.perf_counter() - t0
     done_eps = state.episode - start_episode
     curve = _curve(cfg, state, val_split, len(val_frames))

@@ -26,7 +26,9 @@ from __future__ import annotations
 import importlib
 import inspect
 import re
+import sys
 import tomllib
+from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -313,6 +315,25 @@ def split_alias(spec: str) -> tuple[str | None, str]:
 _DOTTED = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
 
 
+def _import_from_current_folder(mod_name: str, missing: ModuleNotFoundError) -> Any:
+    """The module ``mod_name`` from the current folder, as ``python -m`` would find it, when it is not importable
+    otherwise (an installed ``schedcp`` script does not put the current folder on the path): ``my_scheduler.py`` or
+    a folder ``examples/`` (a package, or a plain folder as a namespace package); None if the folder holds neither.
+    The folder is appended to ``sys.path``, so installed packages keep their precedence."""
+    top = mod_name.partition(".")[0]
+    here = Path.cwd()
+    if missing.name != top or not ((here / f"{top}.py").is_file() or (here / top).is_dir()):
+        return None
+    if str(here) not in sys.path:
+        sys.path.append(str(here))
+    importlib.invalidate_caches()
+    try:
+        return importlib.import_module(mod_name)
+    except Exception as exc:  # the module's own code failed while importing
+        raise SchedcpError(f"--methods: importing '{mod_name}' from {here} raised {type(exc).__name__}: "
+                           f"{str(exc)[:160]}") from None
+
+
 def _import_class(spec: str) -> type:
     """The class of an import path ``package.module:ClassName``. Importing runs the module's code, by design, like any
     ``import`` (only name code you trust); nothing read from a cache is ever imported or unpickled."""
@@ -322,6 +343,11 @@ def _import_class(spec: str) -> type:
                            hint="a dotted module name (e.g. mypkg.schedulers, no leading dot) and a class name")
     try:
         mod = importlib.import_module(mod_name)
+    except ModuleNotFoundError as exc:
+        mod = _import_from_current_folder(mod_name, exc)
+        if mod is None:
+            raise SchedcpError(f"--methods {spec}: cannot import module '{mod_name}' ({exc})",
+                               hint="is its folder the current one, or on PYTHONPATH?") from None
     except ImportError as exc:
         raise SchedcpError(f"--methods {spec}: cannot import module '{mod_name}' ({exc})",
                            hint="is its folder on PYTHONPATH?") from None

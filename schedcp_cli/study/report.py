@@ -238,7 +238,14 @@ def build_report(ddir: Path) -> Report:
             r.h(2, "More than one link per slot: K subchannels (not in the paper)")
             _subchannel_section(r, sub, fig / "subchannels.png")
 
-    # ---- Table I
+    _observations_part(r, res, fig)  # Table I
+    _sweeps_part(r, res, fig)
+    _case_study_part(r, res, fig)
+    return r
+
+
+def _observations_part(r: Report, res: Path, fig: Path) -> None:
+    """Table I (Observations 2 and 3), one block per ``results/observations*.json``."""
     with _reading(*res.glob("observations*.json")):
         r.h(2, "Observations 2 and 3 (Table I)")
         obs = sorted(res.glob("observations*.json"))
@@ -248,7 +255,9 @@ def build_report(ddir: Path) -> Report:
         else:
             r.p("Not run yet: `schedcp observations`.")
 
-    # ---- sweeps (schedcp sweep), when any ran
+
+def _sweeps_part(r: Report, res: Path, fig: Path) -> None:
+    """Every ``schedcp sweep`` that ran, when any did."""
     with _reading(*res.glob("sweep_*.json")):
         sweeps = sorted(res.glob("sweep_*.json"))
         if sweeps:
@@ -256,7 +265,9 @@ def build_report(ddir: Path) -> Report:
             for path in sweeps:
                 _sweep_section(r, _load_listed(path), fig / f"{path.stem}.png")
 
-    # ---- case study
+
+def _case_study_part(r: Report, res: Path, fig: Path) -> None:
+    """The case study (Figs. 11-13, Table V)."""
     with _reading(res / "case_study.json"):
         r.h(2, "Case study (Figs. 11-13, Table V)")
         cs = _load(res / "case_study.json")
@@ -264,7 +275,6 @@ def build_report(ddir: Path) -> Report:
             _case_section(r, cs, fig)
         else:
             r.p("Not run yet: `schedcp case-study`.")
-    return r
 
 
 def _demo_section(r: Report, res: Path, demo: dict | None) -> None:

@@ -159,6 +159,21 @@ def return_intensity(hit: np.ndarray, r_true: np.ndarray, ce: np.ndarray, az_k: 
     return np.clip(surf * (0.2 + 0.8 * cos_inc) * np.exp(-ATTENUATION_PER_M * r_true), 0.0, 1.0)
 
 
+def measured_ranges(t_hit: np.ndarray, rmax: float, cfg: LidarConfig, rng: np.random.Generator
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The sensor's side of a scan: of the rays' true distances ``t_hit`` (inf: no hit), those within range, with
+    Gaussian range noise and random dropout drawn from ``rng`` (noise first, then dropout, one draw per ray in
+    range), kept where the measured range is in (0, rmax]. Returns (ray indices, measured ranges, true ranges)."""
+    ok = np.isfinite(t_hit) & (t_hit <= rmax)
+    idx = np.nonzero(ok)[0]
+    rng_noise = rng.normal(0.0, cfg.range_noise_m, size=idx.size) if cfg.range_noise_m > 0 else np.zeros(idx.size)
+    keep_mask = rng.random(idx.size) >= cfg.dropout if cfg.dropout > 0 else np.ones(idx.size, dtype=bool)
+    r_true = t_hit[idx]
+    r = r_true + rng_noise
+    keep_mask &= (r > 0.0) & (r <= rmax)
+    return idx[keep_mask], r[keep_mask], r_true[keep_mask]
+
+
 def cast_lidar(sensor_origin, sensor_yaw: float, boxes, buildings, cfg: LidarConfig, rng: np.random.Generator,
                exclude=(), *, road_half_width=None, box_reflectivity=None,
                return_hits: bool = False):
@@ -217,14 +232,7 @@ def cast_lidar(sensor_origin, sensor_yaw: float, boxes, buildings, cfg: LidarCon
     t_hit, hit = t_hit.T.ravel(), hit.T.ravel()
     ring = np.repeat(np.arange(n_beam), n_az)
     az_flat = np.tile(az_s, n_beam)
-    ok = np.isfinite(t_hit) & (t_hit <= rmax)
-    idx = np.nonzero(ok)[0]
-    rng_noise = rng.normal(0.0, cfg.range_noise_m, size=idx.size) if cfg.range_noise_m > 0 else np.zeros(idx.size)
-    keep_mask = rng.random(idx.size) >= cfg.dropout if cfg.dropout > 0 else np.ones(idx.size, dtype=bool)
-    r_true = t_hit[idx]
-    r = r_true + rng_noise
-    keep_mask &= (r > 0.0) & (r <= rmax)
-    idx, r, r_true = idx[keep_mask], r[keep_mask], r_true[keep_mask]
+    idx, r, r_true = measured_ranges(t_hit, rmax, cfg, rng)
     hit, ring_k, az_k = hit[idx], ring[idx], az_flat[idx]
     e_k = elev[ring_k]
 
