@@ -28,6 +28,7 @@ def _null(trained: bool, seeds: int, scenes: int, **kw) -> dict:
     return calibration_rates(cfg, SETS, trained=trained, replicates=200, seed=100 * seeds + scenes)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seeds,scenes", [(2, 40), (3, 10), (5, 5), (5, 40)])
 def test_fixed_pairs_false_verdicts_are_nominal(seeds, scenes):
     r = _null(False, seeds, scenes)
@@ -35,6 +36,7 @@ def test_fixed_pairs_false_verdicts_are_nominal(seeds, scenes):
     assert abs(r["rates"]["better"] - r["rates"]["worse"]) < 0.03, r  # neither direction favoured
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seeds,scenes", [(2, 5), (2, 40), (3, 10), (5, 10), (5, 40)])
 def test_trained_pairs_false_verdicts_are_nominal(seeds, scenes):
     """Two seeds with few scenes are conservative (the seed variance's one degree of freedom; docs/scheduling.md
@@ -60,6 +62,7 @@ def test_one_seed_of_a_trained_method_is_never_a_verdict():
     assert r["rates"]["untested"] == 1.0 and r["false_or_power"] == 0.0, r
 
 
+@pytest.mark.slow
 def test_where_scenes_dominate_the_per_seed_t_test_fails_and_the_project_rule_does_not():
     """Each method's own strength varies by scene (spread 0.1, 5 frames a scene), the same in every seed: the K
     per-seed differences share it, so their spread misses it."""
@@ -69,6 +72,7 @@ def test_where_scenes_dominate_the_per_seed_t_test_fails_and_the_project_rule_do
     assert r["by_rule"]["naive_seed_t"]["false_or_power"] > 0.15, r
 
 
+@pytest.mark.slow
 def test_two_seeds_of_a_spread_agent_fail_the_plain_df_and_the_joint_bootstrap_not_the_project_rule():
     """Two seeds of agents whose training spreads AP by about 0.05, scenes that matter too: the plain
     Welch-Satterthwaite df (the rule before) and the bootstrap over seeds and scenes together (the first rule)
@@ -93,6 +97,7 @@ def test_a_known_difference_is_found_in_its_direction(trained, shift):
     assert r["rates"]["better"] > 0.5 and r["rates"]["worse"] == 0.0, r
 
 
+@pytest.mark.slow
 def test_against_the_best_of_identical_methods_one_seed():
     """Four identical methods, one seed: "better" or "worse" than the best of the other three is false; choosing the
     best by its test mean must not inflate it (the member-wise rule with its Bonferroni upper bound)."""

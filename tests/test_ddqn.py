@@ -167,6 +167,7 @@ def test_curve_every_val_every_episodes_and_target_sync_count(monkeypatch):
     assert not torch.equal(_flat(agent.target), _flat(agent.online))
 
 
+@pytest.mark.slow
 def test_checkpoints_every_500_episodes_by_default():
     """A training with every setting at its default but the episode budget hands out a checkpoint every 500
     episodes (docs/cache.md) and one at its end: 1,100 episodes checkpoint at 500, 1,000 and 1,100."""
@@ -312,6 +313,7 @@ def test_fields_signed_since_a_later_version_leave_older_signatures_alone():
     assert signature_version(*(cls for _, cls in SIGNED_SECTIONS)) == 6  # TrainConfig.average_last, average_every
 
 
+@pytest.mark.slow
 def test_averaged_weights_are_the_mean_of_the_online_weights_at_the_last_snapshots():
     """average_last = 3 snapshots every 100 episodes of a 300-episode run: the kept weights are the mean of the
     online weights after 100, 200 and 300 episodes (each the final weights of a run stopped there: a run's first

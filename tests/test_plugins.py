@@ -255,3 +255,29 @@ def test_a_plugin_left_running_never_hangs_the_evaluation_or_holds_its_lock(tiny
     assert time.monotonic() - t0 < 200
     again = subprocess.run(args[:-1] + ["round_robin"], env=env, capture_output=True, text=True, timeout=240)
     assert again.returncode == 0, again.stderr[-2000:]
+
+
+def test_the_readme_scheduler_runs_as_printed(tiny_pipeline, tmp_path, monkeypatch):
+    """The README's "Your own scheduler": its file saved as printed in the folder `schedcp` runs from, and its
+    command run as printed (on the tiny world's cache instead of the quick one), with no PYTHONPATH."""
+    import re
+    import shlex
+    import sys
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme.split("## Your own scheduler", 1)[1].split("\n## ", 1)[0]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    command = re.search(r"```bash\n(schedcp eval .*?)\n```", section, re.S).group(1)
+    assert len(code.strip().splitlines()) <= 14, "the README's example is meant to be short"
+    folder = tmp_path / "work"
+    folder.mkdir()
+    (folder / "my_scheduler.py").write_text(code)
+    monkeypatch.chdir(folder)
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", ".", str(folder))])
+    monkeypatch.delitem(sys.modules, "my_scheduler", raising=False)
+    args = shlex.split(command)[1:]
+    r = runner.invoke(app, [*args, "--dataset", "synthetic-tiny", "--cache", str(tiny_pipeline)])
+    assert r.exit_code == 0, r.output
+    s = json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "eval.json").read_text())
+    assert {"max_rate", "greedy", "strongest_unseen"} <= set(s["methods"])
+    assert all(0.0 <= v <= 1.0 for v in s["methods"]["strongest_unseen"]["ap70"])

@@ -65,6 +65,7 @@ def _assert_same_artifacts(a: Path, b: Path) -> None:
     assert attrs_a == attrs_b
 
 
+@pytest.mark.slow
 def test_two_runs_with_one_seed_are_bit_identical(tmp_path):
     a, b = _cache(tmp_path / "a"), _cache(tmp_path / "b")
     for root in (a, b):
@@ -79,6 +80,7 @@ def test_two_runs_with_one_seed_are_bit_identical(tmp_path):
     assert any(not torch.equal(x, y) for x, y in zip(_weights(a).values(), _weights(c).values(), strict=True))
 
 
+@pytest.mark.slow
 def test_prefetching_the_batches_changes_no_bit(tmp_path):
     a, b = _cache(tmp_path / "a"), _cache(tmp_path / "b")
     assert _run(a, "--epochs", "2").exit_code == 0
@@ -86,6 +88,7 @@ def test_prefetching_the_batches_changes_no_bit(tmp_path):
     _assert_same_artifacts(a, b)
 
 
+@pytest.mark.slow
 def test_a_run_killed_after_an_epoch_and_resumed_equals_an_uninterrupted_one(tmp_path, monkeypatch):
     import schedcp_cli.perception.pretrain as pt
 

@@ -45,6 +45,7 @@ def test_drawn_split_counts_a_scene_drawn_twice_as_two_clusters():
         assert (labels == lab).sum() == (scene_of_frame == scene_of_frame[idx[labels == lab]][0]).sum()
 
 
+@pytest.mark.slow
 def test_measured_power_matches_the_power_of_fresh_splits():
     """The truth: fresh splits of 20 scenes from a world where A is better (its AP difference known from those
     splits); the share whose fixed-pair interval lies above zero is the power. The measurement: one pool of 40

@@ -338,6 +338,7 @@ def _evaluation(rows: dict[tuple[str, str], dict]) -> dict:
     return {"paired": {"methods": methods}}
 
 
+@pytest.mark.slow
 def test_the_claims_family_is_the_declared_list_whatever_was_run():
     """One claim measured with p = 0.001: Holm over the declared family (80) gives 0.08, a tie, however few claims
     were measured; a further evaluation adds measurements but never changes the family's size; a claim on one seed

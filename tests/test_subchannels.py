@@ -306,6 +306,7 @@ def test_greedy_at_k_spends_subchannels_where_its_lookahead_gains_most():
 # ---------------------------------------------------------------------------------------------------------------------
 # the verdict rule of the gains: false verdicts and power, by simulation
 # ---------------------------------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_holm_verdicts_of_a_gain_family_hold_their_error_rates(monkeypatch):
     """The family rule (study/subchannel_study._holm on t-test p-values): with no true gain anywhere, the chance of
     any false verdict in a family of 24 stays at or under 5 %; with a gain of 4 standard errors in every row, most

@@ -70,6 +70,7 @@ def test_without_ray_the_commands_say_how_to_install(tmp_path, monkeypatch):
         assert r.exit_code == 2 and 'pip install -e ".[ray]"' in r.output, r.output
 
 
+@pytest.mark.slow
 def test_the_rest_of_the_cli_does_not_import_ray():
     code = ("import sys; from typer.testing import CliRunner; from schedcp_cli.cli import app; "
             "CliRunner().invoke(app, ['info', '--cache', '/nonexistent']); print('ray' in sys.modules)")
@@ -279,6 +280,7 @@ def test_without_an_address_ray_starts_its_own_local_instance(monkeypatch):
     assert seen["address"] == "local"
 
 
+@pytest.mark.slow
 def test_a_local_ray_leaves_nothing_in_the_temporary_or_home_folder(tmp_path, monkeypatch):
     """Ray's session folder and its authentication token live in a folder of the run's own, removed afterwards
     (Ray 2.61 wrote ~/.ray/auth_token and left its session folder in the system's temporary folder)."""

@@ -22,6 +22,10 @@ def test_train_then_eval(tiny_pipeline):
     adir = root / "synthetic-tiny" / "agents" / "schedcp_wl"
     curve = json.loads((adir / "seed_0" / "curve.json").read_text())
     assert curve["episodes"] == [0, 100, 200, 300] and len(curve["val_return"]) == 4
+    # it learned: a later checkpoint beats the untrained network (episode 0) on the validation frames, and that is
+    # the one kept for eval (a training whose updates do nothing, or point the wrong way, keeps episode 0)
+    assert curve["kept"]["episode"] > 0 and curve["kept"]["val_return"] > curve["val_return"][0]
+    assert curve["kept"]["val_return"] == max(curve["val_return"])
     assert (adir / "seed_0" / "checkpoint.pt").is_file() and (adir / "figures" / "return_curve.png").is_file()
     r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--methods", "schedcp_wl,max_rate",
                             "--cache", str(root), "--dataset", "synthetic-tiny"])

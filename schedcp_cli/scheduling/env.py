@@ -50,9 +50,9 @@ from .subchannels import (
     assignment_index,
     assignment_mask,
     assignment_table,
+    check_assignment_count,
     num_assignments,
     share_rates_bps,
-    validate_subchannels,
 )
 
 
@@ -227,7 +227,8 @@ class SchedulingEnv:
         zeta = self.cfg.rewards.zeta
         self.zeta = data.score_threshold if zeta is None else zeta
         self.obs_dim = state_dim(self.n, **state_options_of(self.cfg))
-        self.subchannels = validate_subchannels(self.cfg.subchannels, "subchannels", self.n)
+        self.subchannels = self.cfg.subchannels  # in [1, MAX_SUBCHANNELS] by EnvConfig's own bounds
+        check_assignment_count(self.n, self.subchannels)
         self.assignments = assignment_table(self.n, self.subchannels)  # (A, N) subchannel counts per action
         self.num_actions = num_assignments(self.n, self.subchannels)  # A (= N at K = 1)
         self._channel_tables: dict[tuple, dict[str, np.ndarray]] = {}

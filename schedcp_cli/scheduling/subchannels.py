@@ -73,13 +73,21 @@ def num_assignments(n: int, k: int) -> int:
 
 
 def validate_subchannels(k: object, option: str = "--subchannels", collaborators: int | None = None) -> int:
-    """K a whole number in [1, MAX_SUBCHANNELS]; with ``collaborators``, at most MAX_ASSIGNMENTS assignments."""
+    """K (read from the user: an option's text) a whole number in [1, MAX_SUBCHANNELS]; with ``collaborators``, at
+    most MAX_ASSIGNMENTS assignments."""
     check_number(k, option, minimum=1, maximum=MAX_SUBCHANNELS, integer=True)
     count = int(k)  # type: ignore[call-overload]  # a whole number, checked just above
-    if collaborators is not None and num_assignments(collaborators, count) > MAX_ASSIGNMENTS:
-        raise SchedcpError(f"{option} {count}: {num_assignments(collaborators, count)} assignments of {count} "
-                           f"subchannels to {collaborators} collaborators, at most {MAX_ASSIGNMENTS}")
+    if collaborators is not None:
+        check_assignment_count(collaborators, count, option)
     return count
+
+
+def check_assignment_count(collaborators: int, k: int, option: str = "subchannels") -> None:
+    """The rule K alone cannot say (a config's K is already in [1, MAX_SUBCHANNELS]): its C(N + K - 1, K)
+    assignments to the data's N collaborators at most MAX_ASSIGNMENTS."""
+    if num_assignments(collaborators, k) > MAX_ASSIGNMENTS:
+        raise SchedcpError(f"{option} {k}: {num_assignments(collaborators, k)} assignments of {k} "
+                           f"subchannels to {collaborators} collaborators, at most {MAX_ASSIGNMENTS}")
 
 
 @functools.lru_cache(maxsize=64)
