@@ -29,7 +29,7 @@ from pathlib import Path
 
 
 def train_one(root: Path, dataset: str, algo: str, seed: int, episodes: int, envs: int, reward: str,
-              val_every: int = 100) -> Path:
+              val_every: int = 100, tensorboard: str | None = None) -> Path:
     """Train one model and save it, validating every ``val_every`` episodes as `schedcp train` does (the best
     network in ``<algo>_seed_<k>.best.qnet.pt``); returns the .zip path (the final weights)."""
     from schedcp_cli.rl.plugins import q_network_layers, save_q_network
@@ -43,7 +43,7 @@ def train_one(root: Path, dataset: str, algo: str, seed: int, episodes: int, env
     out = root / dataset / "sb3" / f"{algo}_seed_{seed}.zip"
     validator = Validator.from_cache(root, dataset, cfg)  # schedcp train's validation frames and draws
     model, info = train_sb3_dqn(data, cfg, episodes=episodes, seed=seed, envs=envs, algo=algo, validator=validator,
-                                val_every=val_every, best_path=out.with_suffix(".best.qnet.pt"))
+                                val_every=val_every, best_path=out.with_suffix(".best.qnet.pt"), tensorboard=tensorboard)
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
     # the same network in the one format every library's models share (schedcp_cli.rl.plugins:QNetworkScheduler)
@@ -82,10 +82,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="methods evaluated beside the model (trained agents only if present)")
     p.add_argument("--bandwidth", default="200-600kHz")
     p.add_argument("--no-eval", dest="run_eval", action="store_false", help="train and save only")
+    p.add_argument("--tensorboard", default=None, metavar="DIR",
+                   help="also write TensorBoard events, as schedcp train --tensorboard does")
     args = p.parse_args(argv)
     root = Path(args.cache)
     for k in range(args.seed, args.seed + args.seeds):
-        train_one(root, args.dataset, args.algo, k, args.episodes, args.envs, args.reward, args.val_every)
+        train_one(root, args.dataset, args.algo, k, args.episodes, args.envs, args.reward, args.val_every,
+                  args.tensorboard)
     if args.run_eval:
         if args.seed != 0:
             print("note: schedcp eval uses seeds 0..K-1; models of other seeds are not picked up")

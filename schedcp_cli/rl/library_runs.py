@@ -27,8 +27,9 @@ def best_network_path(root: str | Path, dataset: str, library: str, seed: int | 
 
 
 def train_seed(library: str, trainer: Trainer, root: str | Path, dataset: str, seed: int, episodes: int, envs: int,
-               reward: str, val_every: int = 100) -> Path:
-    """Train one seed with ``trainer``; returns the path of its best network."""
+               reward: str, val_every: int = 100, tensorboard: str | Path | None = None) -> Path:
+    """Train one seed with ``trainer``; returns the path of its best network. ``tensorboard``: a folder for the
+    run's TensorBoard events (``<DIR>/<library>_dqn/seed_<k>``)."""
     from ..scheduling.data import open_split
     from ..scheduling.env import EnvConfig
     from .validation import Validator
@@ -38,7 +39,7 @@ def train_seed(library: str, trainer: Trainer, root: str | Path, dataset: str, s
     out = best_network_path(root, dataset, library, seed)
     validator = Validator.from_cache(root, dataset, cfg)  # schedcp train's validation frames and draws
     info = trainer(data, cfg, episodes=episodes, seed=seed, envs=envs, validator=validator, val_every=val_every,
-                   best_path=out)
+                   best_path=out, tensorboard=tensorboard)
     out.with_suffix(".json").write_text(json.dumps(info, indent=1))
     print(f"{library} dqn seed {seed}: {info['episodes']} episodes in {info['elapsed_s']:.1f} s "
           f"({info['episodes_per_s']:,.0f} episodes/s), best validation return "
@@ -68,10 +69,13 @@ def library_example_main(library: str, trainer: Trainer, description: str, argv:
     p.add_argument("--compare", default="round_robin,max_rate,greedy,schedcp")
     p.add_argument("--bandwidth", default="50,300kHz")
     p.add_argument("--no-eval", dest="run_eval", action="store_false")
+    p.add_argument("--tensorboard", default=None, metavar="DIR",
+                   help="also write TensorBoard events, as schedcp train --tensorboard does")
     args = p.parse_args(argv)
     root = Path(args.cache)
     for k in range(args.seeds):
-        train_seed(library, trainer, root, args.dataset, k, args.episodes, args.envs, args.reward, args.val_every)
+        train_seed(library, trainer, root, args.dataset, k, args.episodes, args.envs, args.reward, args.val_every,
+                   args.tensorboard)
     if args.run_eval:
         cmd = eval_command(root, args.dataset, library, args.seeds, args.compare, args.bandwidth)
         print(" ".join(cmd[2:]))

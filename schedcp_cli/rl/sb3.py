@@ -225,12 +225,14 @@ def target_every_updates(algo_cls: Any, updates: int) -> Any:
 
 def train_sb3_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, seed: int = 0, envs: int = 100,
                   single: bool = False, algo: str = "dqn", validator: Any = None, val_every: int = 100,
-                  best_path: str | Path | None = None, schedule_episodes: int | None = None
-                  ) -> tuple[Any, dict[str, Any]]:
+                  best_path: str | Path | None = None, schedule_episodes: int | None = None,
+                  tensorboard: str | Path | None = None) -> tuple[Any, dict[str, Any]]:
     """SB3 DQN (or sb3-contrib's QR-DQN) at :func:`dqn_settings` for ``episodes`` episodes on the batched
     :class:`SchedulingVecEnv` of ``envs`` episodes, or (``single=True``) on the single Gymnasium env, one episode at a
     time, as SB3 runs any ``gymnasium.Env``; with a :class:`~schedcp_cli.rl.validation.Validator`, validation every
-    ``val_every`` episodes and the best network saved to ``best_path``. Returns (model, throughput and curve)."""
+    ``val_every`` episodes and the best network saved to ``best_path``; ``tensorboard``: a folder that also gets the
+    validation return, loss, epsilon and episodes/s as TensorBoard events (``<DIR>/sb3_<algo>/seed_<k>``, the tags
+    of ``schedcp train --tensorboard``). Returns (model, throughput and curve)."""
     require_sb3()
     import time
 
@@ -256,10 +258,13 @@ def train_sb3_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, seed: 
     kwargs = dqn_settings(episodes, cfg.slots, n_envs, schedule_episodes=schedule_episodes, algo=algo)
     quantiles = kwargs["policy_kwargs"].get("n_quantiles", 1)
     env = SchedulingGymEnv(data, cfg) if single else VecMonitor(SchedulingVecEnv(data, envs, cfg, seed=seed))
+    from .tensorboard import loop_events
+
+    events = loop_events(tensorboard, f"sb3_{algo}", seed)
     callback = None
-    if validator is not None:
+    if validator is not None or events is not None:
         callback = sb3_best_validation(validator, val_every, cfg.slots, n_envs, best_path, data.num_collaborators,
-                                       quantiles)
+                                       quantiles, events=events)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as `schedcp train` (fastest for this small network)
     flushing = torch.set_flush_denormal(True)  # as `schedcp train`: Adam's subnormal moments are slow on x86
@@ -274,12 +279,14 @@ def train_sb3_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, seed: 
         torch.set_num_threads(threads)
         if flushing:
             torch.set_flush_denormal(False)
+        if events is not None:
+            events.close()
     done = model.num_timesteps // cfg.slots
     info = {"library": "sb3", "algo": algo, "path": "single" if single else "batched", "seed": seed,
             "num_envs": n_envs, "episodes": int(done), "elapsed_s": elapsed, "episodes_per_s": done / elapsed,
             "env_steps_per_s": model.num_timesteps / elapsed, "gradient_steps": int(model._n_updates),
             "gradient_steps_per_episode": model._n_updates / max(done, 1), "reward": cfg.reward,
-            "validation": callback.keeps.summary() if callback is not None else None,
+            "validation": callback.keeps.summary() if validator is not None and callback is not None else None,
             "settings": {k: v for k, v in kwargs.items() if k != "policy_kwargs"} | {
                 k: v for k, v in kwargs["policy_kwargs"].items() if k in ("net_arch", "n_quantiles")}}
     return model, info

@@ -131,14 +131,16 @@ def clipped_dqn(policy: Any, dq: Any = None) -> Any:
 
 def train_tianshou_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, seed: int = 0, envs: int = 100,
                        single: bool = False, validator: Any = None, val_every: int = 100,
-                       best_path: Any = None) -> dict[str, Any]:
+                       best_path: Any = None, tensorboard: Any = None) -> dict[str, Any]:
     """Tianshou's ``DQN`` (double-Q, Huber loss, target copied every 10 updates, gradient norm clipped at 10:
     :func:`clipped_dqn`) over a ``Net`` of ``schedcp
     train``'s 500/250/125 layers at its settings (Adam 5e-4, gamma 0.95, batch 64, 200,000 transitions, one update per
     finished episode, epsilon 1 -> 0.02 over the first 16,000 episodes) for ``episodes`` episodes, on the batched env
     or (``single=True``) Tianshou's own path over one single env; with a
     :class:`~schedcp_cli.rl.validation.Validator`, validation every ``val_every`` episodes and the best network saved
-    to ``best_path``. Exploration does not mask absent collaborators (choosing one delivers nothing); the Q-network
+    to ``best_path``; ``tensorboard``: a folder that also gets the validation return, loss, epsilon and episodes/s as
+    TensorBoard events (``<DIR>/tianshou_dqn/seed_<k>``, the tags of ``schedcp train --tensorboard``). Exploration
+    does not mask absent collaborators (choosing one delivers nothing); the Q-network
     plug-in masks them when it schedules. Returns throughput, gradient steps and the validation curve."""
     require_tianshou()
     import time
@@ -167,6 +169,10 @@ def train_tianshou_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, s
     buffer = VectorReplayBuffer(dq.memory_size, per_batch)
     collector: Collector[CollectStats] = Collector(algo, env, buffer, exploration_noise=True)
     keeper = BestNetwork(validator, val_every, best_path, n, "tianshou dqn")
+    from .tensorboard import loop_events
+
+    keeper.events = events = loop_events(tensorboard, "tianshou_dqn", seed)
+    last_loss: float | None = None
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as `schedcp train` (fastest for this small network)
     done_episodes, updates = 0, 0
@@ -176,7 +182,8 @@ def train_tianshou_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, s
         keeper.after(0, net)
         first_actions = None
         while done_episodes < episodes:
-            policy.set_eps_training(float(epsilon_at(done_episodes, dq)))
+            eps_now = float(epsilon_at(done_episodes, dq))
+            policy.set_eps_training(eps_now)
             # collection inside the training step too: Tianshou explores with eps_training only there (outside,
             # with eps_inference, which is 0: a collector outside it never explores)
             with policy_within_training_step(policy):
@@ -189,13 +196,19 @@ def train_tianshou_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, s
             if len(buffer) >= max(dq.warmup_transitions, dq.batch_size):
                 with policy_within_training_step(policy):
                     for _ in range(finished * dq.updates_per_episode):
-                        algo.update(buffer=buffer, sample_size=dq.batch_size)
+                        step = algo.update(buffer=buffer, sample_size=dq.batch_size)
                         updates += 1
+                        last_loss = getattr(step, "loss", None) if events is not None else None
             keeper.after(done_episodes, net)
+            if events is not None:
+                events.block(done_episodes, loss=last_loss, epsilon=eps_now,
+                             episodes_per_s=done_episodes / max(time.perf_counter() - t0, 1e-9))
         keeper.after(done_episodes, net, final=True)
     finally:
         torch.set_num_threads(threads)
         env.close()
+        if events is not None:
+            events.close()
     elapsed = time.perf_counter() - t0
     return {"library": "tianshou", "path": "single" if single else "batched", "seed": seed, "num_envs": per_batch,
             "episodes": done_episodes, "elapsed_s": elapsed, "episodes_per_s": done_episodes / elapsed,

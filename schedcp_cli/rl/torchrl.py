@@ -66,9 +66,11 @@ def hard_update_every(loss: Any, updates: int) -> Any:
 
 def train_torchrl_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, seed: int = 0, envs: int = 100,
                       single: bool = False, validator: Validator | None = None, val_every: int = 100,
-                      best_path: str | Path | None = None) -> dict[str, Any]:
+                      best_path: str | Path | None = None, tensorboard: str | Path | None = None) -> dict[str, Any]:
     """Train TorchRL's double DQN for ``episodes`` episodes (see the module); returns its throughput, gradient steps
-    and validation curve, the best network saved to ``best_path`` when a ``validator`` is given."""
+    and validation curve, the best network saved to ``best_path`` when a ``validator`` is given; ``tensorboard``: a
+    folder that also gets them as TensorBoard events (``<DIR>/torchrl_dqn/seed_<k>``, the tags of ``schedcp train
+    --tensorboard``)."""
     require_torchrl()
     import torch
     from tensordict.nn import TensorDictSequential
@@ -105,6 +107,10 @@ def train_torchrl_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, se
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(dq.memory_size), batch_size=dq.batch_size)
     collector = Collector(env, policy, frames_per_batch=per_batch * slots, total_frames=episodes * slots)
     keeper = BestNetwork(validator, val_every, best_path, n, "torchrl dqn")
+    from .tensorboard import loop_events
+
+    keeper.events = events = loop_events(tensorboard, "torchrl_dqn", seed)
+    last_loss: float | None = None
     done_episodes, updates = 0, 0
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as `schedcp train` (fastest for this small network)
@@ -123,14 +129,20 @@ def train_torchrl_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, se
                     optim.step()
                     target.step()  # counts updates: a copy every target_every of them
                     updates += 1
+                    last_loss = float(value.detach()) if events is not None else None
             explore.step(batch.numel())
             collector.update_policy_weights_()
             done_episodes += finished
             keeper.after(done_episodes, net)
+            if events is not None:
+                events.block(done_episodes, loss=last_loss, epsilon=float(explore.eps),
+                             episodes_per_s=done_episodes / max(time.perf_counter() - t0, 1e-9))
         collector.shutdown()
         keeper.after(done_episodes, net, final=True)
     finally:
         torch.set_num_threads(threads)
+        if events is not None:
+            events.close()
     elapsed = time.perf_counter() - t0
     return {"library": "torchrl", "path": "single" if single else "batched", "seed": seed,
             "num_envs": per_batch, "episodes": done_episodes, "elapsed_s": elapsed,

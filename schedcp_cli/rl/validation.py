@@ -101,14 +101,20 @@ class Validator:
         return greedy_return_of(q_values, self.env, self.frames)
 
 
-def sb3_best_validation(validator: Validator, every_episodes: int, slots: int, num_envs: int, out: str | Path | None,
-                        collaborators: int, quantiles: int = 1):
+def sb3_best_validation(validator: Validator | None, every_episodes: int, slots: int, num_envs: int,
+                        out: str | Path | None, collaborators: int, quantiles: int = 1, events: Any = None):
     """A Stable-Baselines3 callback: every ``every_episodes`` finished episodes, the model's greedy validation return;
     the network of the best return so far saved to ``out`` (:class:`BestNetwork`), the curve in ``callback.curve``
-    [(episodes, return)]."""
+    [(episodes, return)]; with ``events`` (a :class:`~schedcp_cli.rl.tensorboard.LoopEvents`), the returns and,
+    after every rollout, SB3's last TD loss, its exploration rate and episodes/s as TensorBoard scalars."""
+    import time
+
     from stable_baselines3.common.callbacks import BaseCallback
 
     keeper = BestNetwork(validator, every_episodes, out, collaborators, "stable-baselines3", quantiles)
+    keeper.events = events
+    started = [0.0]
+    last_loss: list[float | None] = [None]  # SB3's latest "train/loss", caught as its logger records it
 
     class SB3BestValidation(BaseCallback):
         keeps = keeper
@@ -125,11 +131,28 @@ def sb3_best_validation(validator: Validator, every_episodes: int, slots: int, n
             return self.model.policy.quantile_net if quantiles > 1 else self.model.policy.q_net
 
         def _on_training_start(self) -> None:
+            started[0] = time.perf_counter()
+            if events is not None:
+                record = self.model.logger.record
+
+                def catch_loss(key: str, value: Any, *args: Any, **kwargs: Any) -> None:
+                    if key == "train/loss":
+                        last_loss[0] = float(value)
+                    record(key, value, *args, **kwargs)
+
+                self.model.logger.record = catch_loss  # type: ignore[method-assign]
             keeper.after(self.num_timesteps // slots, self._net())
 
         def _on_step(self) -> bool:
             keeper.after(self.num_timesteps // slots, self._net())
             return True
+
+        def _on_rollout_end(self) -> None:
+            if events is not None:
+                done = self.num_timesteps // slots
+                events.block(done, loss=last_loss[0],
+                             epsilon=float(getattr(self.model, "exploration_rate", "nan")),
+                             episodes_per_s=done / max(time.perf_counter() - started[0], 1e-9))
 
     return SB3BestValidation()
 
@@ -148,6 +171,7 @@ class BestNetwork:
         self.curve: list[tuple[int, float]] = []
         self.best = -np.inf
         self._next_at = 0
+        self.events: Any = None  # a tensorboard.LoopEvents: each validation return also as a TensorBoard scalar
 
     def after(self, episodes: int, net: Any, final: bool = False) -> None:
         """Call after each collection with the episodes finished so far: validates at 0 and each multiple of
@@ -167,6 +191,8 @@ class BestNetwork:
 
         value = self.validator.score(q_of)
         self.curve.append((int(episodes), value))
+        if self.events is not None:
+            self.events.validation(int(episodes), value)
         if value > self.best:
             self.best = value
             if self.out is not None:
