@@ -129,6 +129,24 @@ def clipped_dqn(policy: Any, dq: Any = None) -> Any:
                       target_update_freq=dq.target_every, is_double=True, huber_loss_delta=1.0)
 
 
+def dqn_collector(env: Any, obs_dim: int, n: int, dq: Any) -> tuple[Any, Any, Any, Any, Any]:
+    """Tianshou's DQN at ``dq``'s settings over ``env``, built in a fixed order (the weights drawn from the torch
+    generator as seeded by the caller): (the ``Net`` of ``dq.hidden`` layers, its epsilon-greedy policy, the
+    algorithm of :func:`clipped_dqn`, a replay buffer of ``memory_size`` transitions per env, the exploring
+    collector)."""
+    from gymnasium import spaces
+    from tianshou.algorithm.modelfree.dqn import DiscreteQLearningPolicy
+    from tianshou.data import Collector, CollectStats, VectorReplayBuffer
+    from tianshou.utils.net.common import Net
+
+    net = Net(state_shape=(obs_dim,), action_shape=n, hidden_sizes=list(dq.hidden))
+    policy = DiscreteQLearningPolicy(model=net, action_space=spaces.Discrete(n), eps_training=dq.eps_start)
+    algo = clipped_dqn(policy, dq)
+    buffer = VectorReplayBuffer(dq.memory_size, len(env))
+    collector: Collector[CollectStats] = Collector(algo, env, buffer, exploration_noise=True)
+    return net, policy, algo, buffer, collector
+
+
 def train_tianshou_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, seed: int = 0, envs: int = 100,
                        single: bool = False, validator: Any = None, val_every: int = 100,
                        best_path: Any = None, tensorboard: Any = None) -> dict[str, Any]:
@@ -147,9 +165,6 @@ def train_tianshou_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, s
 
     import torch
     from tianshou.algorithm.algorithm_base import policy_within_training_step
-    from tianshou.algorithm.modelfree.dqn import DiscreteQLearningPolicy
-    from tianshou.data import Collector, CollectStats, VectorReplayBuffer
-    from tianshou.utils.net.common import Net
 
     from .ddqn import DDQNConfig, epsilon_at
     from .validation import BestNetwork
@@ -160,14 +175,7 @@ def train_tianshou_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, s
     slots, n = cfg.slots, data.num_collaborators
     env = tianshou_env(data, cfg, envs, seed, single)
     per_batch = len(env)
-    obs_shape = (SchedulingEnv(data, cfg).obs_dim,)
-    net = Net(state_shape=obs_shape, action_shape=n, hidden_sizes=list(dq.hidden))
-    from gymnasium import spaces
-
-    policy = DiscreteQLearningPolicy(model=net, action_space=spaces.Discrete(n), eps_training=dq.eps_start)
-    algo = clipped_dqn(policy, dq)
-    buffer = VectorReplayBuffer(dq.memory_size, per_batch)
-    collector: Collector[CollectStats] = Collector(algo, env, buffer, exploration_noise=True)
+    net, policy, algo, buffer, collector = dqn_collector(env, SchedulingEnv(data, cfg).obs_dim, n, dq)
     keeper = BestNetwork(validator, val_every, best_path, n, "tianshou dqn")
     from .tensorboard import loop_events
 

@@ -64,34 +64,25 @@ def hard_update_every(loss: Any, updates: int) -> Any:
     return HardUpdate(loss, value_network_update_interval=updates - 1)
 
 
-def train_torchrl_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, seed: int = 0, envs: int = 100,
-                      single: bool = False, validator: Validator | None = None, val_every: int = 100,
-                      best_path: str | Path | None = None, tensorboard: str | Path | None = None) -> dict[str, Any]:
-    """Train TorchRL's double DQN for ``episodes`` episodes (see the module); returns its throughput, gradient steps
-    and validation curve, the best network saved to ``best_path`` when a ``validator`` is given; ``tensorboard``: a
-    folder that also gets them as TensorBoard events (``<DIR>/torchrl_dqn/seed_<k>``, the tags of ``schedcp train
-    --tensorboard``)."""
-    require_torchrl()
+def dqn_modules(env: Any, slots: int, n: int, dq: Any) -> Any:
+    """TorchRL's double DQN at ``dq``'s settings on ``env``, built in a fixed order (the weights are drawn from the
+    torch generator as seeded by the caller): the MLP ``net``; ``with_mask`` (the env's int8 ``action_mask`` as the
+    boolean mask TorchRL's modules read, for s and s'); the acting ``policy`` (masked Q-actor, then ``explore``, an
+    epsilon-greedy 1 -> 0.02 over the first ``eps_decay_episodes`` episodes); the unmasked learner's ``loss`` (Huber,
+    double DQN, gamma), its hard ``target`` update every ``target_every`` updates and Adam ``optim``."""
+    from types import SimpleNamespace
+
     import torch
     from tensordict.nn import TensorDictSequential
-    from torchrl.collectors import Collector
-    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
     from torchrl.modules import MLP, EGreedyModule, QValueActor
     from torchrl.objectives import DQNLoss
 
-    from .ddqn import DDQNConfig
-
-    torch.manual_seed(seed)
-    dq = DDQNConfig()
-    slots, n = cfg.slots, data.num_collaborators
-    per_batch = 1 if single else envs
-    env = torchrl_env(data, cfg, envs, seed, single)
     net = MLP(in_features=env.observation_spec["observation"].shape[-1], out_features=n,
               num_cells=list(dq.hidden), activation_class=torch.nn.ReLU)
     actor = QValueActor(net, in_keys=["observation"], spec=env.action_spec, action_mask_key="mask")
     learner = QValueActor(net, in_keys=["observation"], spec=env.action_spec)
 
-    def with_mask(td):  # the env's int8 action_mask as the boolean mask TorchRL's modules read (s and s')
+    def with_mask(td):
         td.set("mask", td.get("action_mask").bool())
         if ("next", "action_mask") in td.keys(include_nested=True):
             td.set(("next", "mask"), td.get(("next", "action_mask")).bool())
@@ -104,6 +95,32 @@ def train_torchrl_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, se
     loss.make_value_estimator(gamma=dq.gamma)
     target = hard_update_every(loss, dq.target_every)
     optim = torch.optim.Adam(loss.parameters(), lr=dq.lr)
+    return SimpleNamespace(net=net, with_mask=with_mask, policy=policy, explore=explore, loss=loss, target=target,
+                           optim=optim)
+
+
+def train_torchrl_dqn(data: SchedulingData, cfg: EnvConfig, *, episodes: int, seed: int = 0, envs: int = 100,
+                      single: bool = False, validator: Validator | None = None, val_every: int = 100,
+                      best_path: str | Path | None = None, tensorboard: str | Path | None = None) -> dict[str, Any]:
+    """Train TorchRL's double DQN for ``episodes`` episodes (see the module); returns its throughput, gradient steps
+    and validation curve, the best network saved to ``best_path`` when a ``validator`` is given; ``tensorboard``: a
+    folder that also gets them as TensorBoard events (``<DIR>/torchrl_dqn/seed_<k>``, the tags of ``schedcp train
+    --tensorboard``)."""
+    require_torchrl()
+    import torch
+    from torchrl.collectors import Collector
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    from .ddqn import DDQNConfig
+
+    torch.manual_seed(seed)
+    dq = DDQNConfig()
+    slots, n = cfg.slots, data.num_collaborators
+    per_batch = 1 if single else envs
+    env = torchrl_env(data, cfg, envs, seed, single)
+    m = dqn_modules(env, slots, n, dq)
+    net, with_mask, policy, explore, loss, target, optim = (m.net, m.with_mask, m.policy, m.explore, m.loss, m.target,
+                                                            m.optim)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(dq.memory_size), batch_size=dq.batch_size)
     collector = Collector(env, policy, frames_per_batch=per_batch * slots, total_frames=episodes * slots)
     keeper = BestNetwork(validator, val_every, best_path, n, "torchrl dqn")
