@@ -55,3 +55,22 @@ def test_a_table_is_checked_as_a_whole_whatever_the_order_of_its_keys():
     assert overlay(preprocess_preset("tiny"), {}, "x.toml [preprocess]") == preset
     with pytest.raises(SchedcpError, match=r"x.toml \[preprocess\].world.lidar: .*low end must be below the high"):
         overlay(preprocess_preset("tiny"), {"world": {"lidar": {"fov_down_deg": 15.0}}}, "x.toml [preprocess]")
+
+
+def test_options_on_one_config_are_checked_together_whatever_their_order():
+    """Options set on one config at once: ASHA's grace period must lie within a trial, and a random search has
+    none, so --episodes 500 --scheduler random is valid in either order; alone, --episodes 500 names itself."""
+    from schedcp_cli.commands._common import set_options
+    from schedcp_cli.scale.tune import TuneConfig
+
+    for opts in ({"episodes": ("--episodes", 500), "scheduler": ("--scheduler", "random")},
+                 {"scheduler": ("--scheduler", "random"), "episodes": ("--episodes", 500)}):
+        cfg = TuneConfig()
+        assert set_options(cfg, opts) is cfg and (cfg.episodes, cfg.scheduler) == (500, "random")
+    with pytest.raises(SchedcpError, match=r"^--episodes: grace_episodes = 2000: ASHA's grace period"):
+        set_options(TuneConfig(), {"episodes": ("--episodes", 500)})
+    with pytest.raises(SchedcpError, match=r"^--episodes = 5: must be >= 100$"):
+        set_options(TuneConfig(), {"episodes": ("--episodes", 5), "scheduler": ("--scheduler", "random")})
+    cfg = TuneConfig()
+    set_options(cfg, {"episodes": ("--episodes", None)})  # an option not given changes nothing
+    assert cfg == TuneConfig()

@@ -54,12 +54,31 @@ def test_plan_groups_eval_variants_under_one_training(tmp_path):
     ('[sweep]\nname = "x"\n[sweep.grid]\n"train.seed" = 3\n', "non-empty list"),
     ('[sweep]\nname = "x"\n', "[sweep.grid] is empty"),
     ('[sweep]\nname = "a b"\n[sweep.grid]\n"train.seed" = [1]\n', "[sweep].name = 'a b': not a valid name"),
+    ("sweep = 3\n", "[sweep]: expected a table, got int"),  # a traceback before
+    ('train = 5\n[sweep]\n[sweep.grid]\n"train.seed" = [0]\n', "[train]: expected a table, got int"),
+    ('[sweep]\ngrid = 3\n', "[sweep.grid]: expected a table, got int"),
 ])
 def test_bad_sweep_configs_are_one_line(tmp_path, text, needle):
     p = tmp_path / "bad.toml"
     p.write_text(text)
     r = CliRunner().invoke(app, ["sweep", "--config", str(p), "--sequential", "--cache", str(tmp_path)])
     assert r.exit_code == 2 and needle in r.output and "Traceback" not in r.output, r.output
+
+
+@pytest.mark.parametrize("text, needle", [
+    ('[tune]\nepisodes = 1000\ngrace_episodes = 5000\n', "grace_episodes = 5000: ASHA's grace period must be within"),
+    ('[tune]\n[tune.space]\n"ddqn.lr" = {uniform = ["a", "b"]}\n', "'ddqn.lr' uniform needs [low, high] of numbers"),
+    ('[tune]\n[tune.space]\n"ddqn.lr" = {loguniform = [0, 1]}\n', "'ddqn.lr' loguniform needs 0 < low"),
+    ('[tune]\n[tune.space]\n"ddqn.lr" = {uniform = [0, inf]}\n', "of finite numbers"),
+    ('[tune]\n[tune.space]\n"ddqn.batch_size" = {randint = [16.5, 64]}\n', "randint needs [low, high] of integers"),
+    ('[tune]\nspace = 5\n', "[tune].space = 5: expected a table"),
+])
+def test_bad_tune_configs_are_one_line_before_any_work(tmp_path, text, needle):
+    """Checked as the config is built: before the cache is even looked at (no frames here), and with no Ray."""
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    r = CliRunner().invoke(app, ["tune", "--config", str(p), "--cache", str(tmp_path)])
+    assert r.exit_code == 2 and needle in " ".join(r.output.split()) and "Traceback" not in r.output, r.output
 
 
 def test_without_ray_the_commands_say_how_to_install(tmp_path, monkeypatch):
@@ -211,7 +230,7 @@ def test_tune_config_checks_and_best_config_roundtrip(tmp_path):
     doc = tomllib.loads(best_config_toml(TuneConfig(), params, 21.5))
     assert doc == {"train": {"val_every": 200}, "ddqn": {"lr": 3.2e-4, "batch_size": 128}, "reward": {}}
     assert isinstance(doc["ddqn"]["batch_size"], int)
-    tcfg = train_config_for(TuneConfig(episodes=500), params, "x")
+    tcfg = train_config_for(TuneConfig(episodes=500, grace_episodes=100), params, "x")
     assert tcfg.train.ddqn.batch_size == 128 and isinstance(tcfg.train.ddqn.batch_size, int)
     assert tcfg.train.val_every == 200 and tcfg.train.episodes == 500
     # the run's keys (state options, the bandwidth mixture) and reward weights are searchable too; not the seed
@@ -223,7 +242,7 @@ def test_tune_config_checks_and_best_config_roundtrip(tmp_path):
     TuneConfig(space={"reward.lambda_u": {"choice": [0.3, 1.0]}, "train.val_reward_weights": {"choice": ["paper"]}})
     with pytest.raises(SchedcpError, match="unknown key 'train.seed'"):
         TuneConfig(space={"train.seed": {"choice": [0, 1]}})
-    tcfg = train_config_for(TuneConfig(episodes=500), plus, "x")
+    tcfg = train_config_for(TuneConfig(episodes=500, grace_episodes=100), plus, "x")
     assert tcfg.env.bandwidth_mix_khz == (25.0, 600.0) and tcfg.env.bandwidth_feature
     assert tcfg.env.rewards.lambda_u == 1.0 and tcfg.train.ddqn.n_step == 3
     doc = tomllib.loads(best_config_toml(TuneConfig(), plus, 21.5))

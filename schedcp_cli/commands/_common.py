@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import sys
+import typing
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
@@ -104,16 +105,29 @@ def stage_config(default: T, config: Any, table: str) -> T:
 
 
 def set_options(cfg: T, options: dict[str, tuple[str, Any]]) -> T:
-    """The options given (value not None) set on ``cfg``: ``{"oracle.beam_width": ("--oracle-beam", 16)}``, each
-    value checked as it is set and a bad one a one-line error naming its option. Returns ``cfg``."""
-    from ..settings import assign
+    """The options given (value not None) set on ``cfg``, in place: ``{"oracle.beam_width": ("--oracle-beam", 16)}``.
+    The options on one (nested) config are set on it at once and checked as one config (a rule across fields sees
+    them together, in any order); a bad value is a one-line error naming its option. Returns ``cfg``."""
+    import dataclasses
 
+    from ..settings import with_values
+
+    groups: dict[tuple[str, ...], dict[str, tuple[str, Any]]] = {}
     for path, (option, value) in options.items():
-        if value is None:
-            continue
-        *parents, key = path.split(".")
-        target: Any = cfg
+        if value is not None:
+            *owner_path, key = path.split(".")
+            groups.setdefault(tuple(owner_path), {})[key] = (option, value)
+    for parents in sorted(groups, key=len, reverse=True):  # the deepest first: a parent's rules see its new parts
+        owner: Any = cfg
         for part in parents:
-            target = getattr(target, part)
-        assign(target, key, value, option)
+            owner = getattr(owner, part)
+        new = with_values(owner, groups[parents])
+        if parents:
+            parent: Any = cfg
+            for part in parents[:-1]:
+                parent = getattr(parent, part)
+            setattr(parent, parents[-1], new)
+        else:
+            for f in dataclasses.fields(typing.cast(Any, cfg)):  # checked as a whole just above
+                object.__setattr__(cfg, f.name, getattr(new, f.name))
     return cfg

@@ -115,8 +115,13 @@ def load_sweep_toml(path: Path) -> SweepConfig:
     doc = load_toml(path)
     if "sweep" not in doc:
         raise SchedcpError(f"{path}: no [sweep] table")
+    for section in ("sweep", *SECTIONS):
+        if section in doc and not isinstance(doc[section], dict):
+            raise SchedcpError(f"{path} [{section}]: expected a table, got {type(doc[section]).__name__}")
     sw = dict(doc["sweep"])
     grid = sw.pop("grid", {})
+    if not isinstance(grid, dict):
+        raise SchedcpError(f"{path} [sweep.grid]: expected a table, got {type(grid).__name__}")
     for k in ("base", "grid"):
         if k in sw:
             raise SchedcpError(f"{path} [sweep]: unknown key '{k}'")

@@ -86,6 +86,9 @@ class TuneConfig:
 
     @model_validator(mode="after")
     def _the_space(self) -> TuneConfig:
+        if self.scheduler == "asha" and self.grace_episodes > self.episodes:
+            raise ValueError(f"grace_episodes = {self.grace_episodes}: ASHA's grace period must be within a trial's "
+                             f"episodes = {self.episodes} (lower [tune] grace_episodes, or scheduler = \"random\")")
         check_space(self.space)
         return self
 
@@ -93,6 +96,24 @@ class TuneConfig:
 def load_tune_toml(path: Path) -> TuneConfig:
     doc = load_toml(path, sections=("tune",))
     return build(TuneConfig, dict(doc.get("tune", {})), f"{path} [tune]")
+
+
+def _check_range(key: str, kind: str, vals: Any) -> None:
+    """A distribution's ``[low, high]``: two finite numbers (integers for ``randint``) with low < high, and low > 0
+    for ``loguniform``."""
+    numbers = isinstance(vals, list) and len(vals) == 2 and all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals)
+    if not numbers:
+        what = "integers" if kind == "randint" else "numbers"
+        raise SchedcpError(f"[tune.space]: '{key}' {kind} needs [low, high] of {what}, got {vals!r}")
+    if not all(math.isfinite(v) for v in vals):
+        raise SchedcpError(f"[tune.space]: '{key}' {kind} needs [low, high] of finite numbers, got {vals!r}")
+    if kind == "randint" and not all(isinstance(v, int) for v in vals):
+        raise SchedcpError(f"[tune.space]: '{key}' randint needs [low, high] of integers, got {vals!r}")
+    if not vals[0] < vals[1]:
+        raise SchedcpError(f"[tune.space]: '{key}' {kind} needs [low, high] with low < high, got {vals!r}")
+    if kind == "loguniform" and vals[0] <= 0:
+        raise SchedcpError(f"[tune.space]: '{key}' loguniform needs 0 < low < high, got {vals!r}")
 
 
 def check_space(space: dict[str, dict[str, list]]) -> None:
@@ -108,8 +129,8 @@ def check_space(space: dict[str, dict[str, list]]) -> None:
         if not isinstance(spec, dict) or len(spec) != 1 or next(iter(spec)) not in KINDS:
             raise SchedcpError(f"[tune.space]: '{key}' must be one of {{{' | '.join(KINDS)} = [...]}}")
         kind, vals = next(iter(spec.items()))
-        if kind != "choice" and (not isinstance(vals, list) or len(vals) != 2 or not vals[0] < vals[1]):
-            raise SchedcpError(f"[tune.space]: '{key}' {kind} needs [low, high] with low < high")
+        if kind != "choice":
+            _check_range(key, kind, vals)
         if kind == "choice" and (not isinstance(vals, list) or not vals):
             raise SchedcpError(f"[tune.space]: '{key}' choice needs a non-empty list")
     # validation returns of runs trained with other reward weights are on other scales: comparable only when every
