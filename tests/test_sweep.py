@@ -190,6 +190,22 @@ def test_sweep_config_object_roundtrip():
     assert plan_trials(cfg)[0].sections["train"] == {"episodes": 100, "seed": 0}
 
 
+def test_a_grid_over_list_values_names_its_agents_as_agents_may_be_named(tmp_path):
+    """A grid over a list-valued key (the network's layers, a bandwidth mixture) once named its trials with commas,
+    which no agent name may hold: every such sweep stopped at its first trial. Each trial's agent name is now a
+    valid method name, distinct per point."""
+    from schedcp_cli.scheduling.policies import validate_method_name
+
+    p = tmp_path / "lists.toml"
+    p.write_text('[sweep]\nname = "lists"\n[sweep.grid]\n"ddqn.hidden" = [[64, 32, 16], [128, 64, 32]]\n'
+                 '"train.bandwidth_mix_khz" = [[25.0, 600.0]]\n')
+    trials = plan_trials(load_sweep_toml(p))
+    assert len({t.agent for t in trials}) == 2
+    for t in trials:
+        assert validate_method_name(t.agent, "--name") == t.agent
+        assert "hidden-64+32+16" in t.agent or "hidden-128+64+32" in t.agent
+
+
 def test_shipped_examples_parse():
     root = Path(__file__).resolve().parents[1] / "examples"
     sizes = {p.name: len(plan_trials(load_sweep_toml(p))) for p in sorted(root.glob("sweep_*.toml"))}
@@ -324,3 +340,22 @@ def test_a_local_ray_leaves_nothing_in_the_temporary_or_home_folder(tmp_path, mo
         assert "RAY_AUTH_TOKEN_PATH" not in os.environ
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+@pytest.mark.slow
+def test_a_failing_ray_trial_is_one_line_without_rays_traceback(tiny_pipeline, tmp_path):
+    """A trial that fails inside Ray (a Q-network too large for the machine, refused as it is built) printed Ray's
+    50-line traceback before the one-line message; now only the line, naming the trial's own error."""
+    from _helpers import SCHEDCP, env
+
+    p = tmp_path / "fails.toml"
+    p.write_text('[sweep]\nname = "fails"\ndataset = "synthetic-tiny"\n[sweep.grid]\n'
+                 '"ddqn.hidden" = [[65536, 65536, 65536]]\n[train]\nepisodes = 100\n[eval]\nbandwidths_khz = [300]\n')
+    r = subprocess.run([*SCHEDCP, "sweep", "--config", str(p), "--cache", str(tiny_pipeline)], capture_output=True,
+                       text=True, env=env(), timeout=300)
+    out = r.stdout + r.stderr
+    assert r.returncode == 2, out
+    assert "Traceback" not in out and "Trial task failed" not in out, out
+    lines = [ln for ln in out.splitlines() if ln.strip()]
+    assert lines[0].startswith("error: 1 of 1 sweep trial(s) failed; first: a Q-network of"), out
+    assert "schedcp_cli.errors" not in out and len(lines) <= 3, out  # the line and its hint

@@ -12,7 +12,7 @@ from ..config import resolve_cache_root
 from ..errors import SchedcpError
 from ..scale.sweep import load_sweep_toml, require_ray, run_sweep
 from ..scale.tune import TuneConfig, load_tune_toml, run_tune
-from ._common import CacheOption, WaitOption, console, console_err, handle_errors, set_options, shown
+from ._common import STATE, CacheOption, WaitOption, console, console_err, handle_errors, set_options, shown
 
 
 def render_sweep(s: dict) -> None:
@@ -50,7 +50,7 @@ def sweep_command(
     if not sequential:
         require_ray()
     root = resolve_cache_root(cache)
-    s = run_sweep(cfg, root, backend="sequential" if sequential else "ray", wait=wait,
+    s = run_sweep(cfg, root, backend="sequential" if sequential else "ray", wait=wait, ray_log=STATE.debug,
                   on_wait=lambda m: console_err.print(m, highlight=False, markup=False))
     render_sweep(s)
     console.print(f"results: [bold]{shown(root / cfg.dataset / 'results' / ('sweep_' + cfg.name + '.json'))}[/] "
@@ -76,7 +76,8 @@ def tune_command(
         "reward": ("--reward", reward), "num_samples": ("--samples", samples), "episodes": ("--episodes", episodes),
         "scheduler": ("--scheduler", scheduler), "address": ("--address", address), "dataset": ("--dataset", dataset)})
     require_ray()
-    s = run_tune(cfg, resolve_cache_root(cache), wait=wait, on_wait=lambda m: console_err.print(m, highlight=False, markup=False))
+    s = run_tune(cfg, resolve_cache_root(cache), wait=wait, ray_log=STATE.debug,
+                 on_wait=lambda m: console_err.print(m, highlight=False, markup=False))
     t = Table(title=f"schedcp tune {cfg.name}: {len(s['trials'])} trial(s), {cfg.scheduler}", title_justify="left")
     keys = list(cfg.space)
     for k in keys + ["episodes", "val return"]:

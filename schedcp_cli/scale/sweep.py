@@ -173,12 +173,14 @@ def _validate_trial(cfg: SweepConfig, trial: Trial) -> None:
 
 
 def _slug(point: dict[str, Any]) -> str:
+    """The readable part of a trial's name: ``field-value`` per grid key, a list's items joined by ``+``; only the
+    characters an agent's name may hold (no ``,`` or ``=``: they separate ``--methods`` entries and aliases)."""
     parts = []
     for k, v in point.items():
-        v = ",".join(f"{x:g}" if isinstance(x, float) else str(x) for x in v) if isinstance(v, list) else v
+        v = "+".join(f"{x:g}" if isinstance(x, float) else str(x) for x in v) if isinstance(v, list) else v
         v = f"{v:g}" if isinstance(v, float) else str(v)
         parts.append(f"{k.split('.', 1)[1]}-{v}")
-    return re.sub(r"[^A-Za-z0-9_.,=-]+", "_", "_".join(parts))[:80]
+    return re.sub(r"[^A-Za-z0-9_.+-]+", "_", "_".join(parts))[:80]
 
 
 @dataclass
@@ -299,18 +301,19 @@ def _ray_trainable(config: dict[str, Any]) -> None:
 
 # --------------------------------------------------------------------------------------------------------------------
 def run_sweep(cfg: SweepConfig, cache_root: str | Path = "cache", *, backend: str = "ray", wait: bool = False,
-              on_wait=None) -> dict[str, Any]:
+              on_wait=None, ray_log: bool = False) -> dict[str, Any]:
     """Run the missing trials (Ray Tune, or ``backend="sequential"`` in this process), then merge every trial's
     result into ``results/sweep_<name>.json`` / ``.csv`` and the figure. Returns the merged summary. The sweep is
-    locked while it runs (a second run of it fails at once, or waits with ``wait``)."""
+    locked while it runs (a second run of it fails at once, or waits with ``wait``). ``ray_log``: show Ray Tune's
+    own log (a failed trial's traceback); otherwise a failure is one line."""
     root = Path(cache_root).resolve()
     d = DatasetDir(root, cfg.dataset)
     d.require_frames()
     with d.lock(f"sweep-{cfg.name}", d.sweep(cfg.name), wait=wait, on_wait=on_wait):
-        return _run_sweep(cfg, root, d.path, backend)
+        return _run_sweep(cfg, root, d.path, backend, ray_log)
 
 
-def _run_sweep(cfg: SweepConfig, root: Path, ddir: Path, backend: str) -> dict[str, Any]:
+def _run_sweep(cfg: SweepConfig, root: Path, ddir: Path, backend: str, ray_log: bool = False) -> dict[str, Any]:
     DatasetDir(root, cfg.dataset).features()  # one-line error when pretrain has not run
     trials = plan_trials(cfg)
     for t in trials:  # validate every config before anything runs
@@ -319,7 +322,7 @@ def _run_sweep(cfg: SweepConfig, root: Path, ddir: Path, backend: str) -> dict[s
     pending = [t for t in trials if not _finished(trial_result_path(root, cfg, t), t, inputs)]
     t0 = time.perf_counter()
     if pending and backend == "ray":
-        _run_with_ray(cfg, root, pending)
+        _run_with_ray(cfg, root, pending, ray_log)
     elif pending and backend == "sequential":
         for t in pending:
             run_trial(t.to_dict(), cfg.dataset, str(root))
@@ -357,32 +360,60 @@ def check_ray_address_reachable(address: str, timeout_s: float = RAY_CONNECT_TIM
 
 
 @contextlib.contextmanager
-def ray_session(address: str | None):
+def ray_session(address: str | None, ray_log: bool = False):
     """A local Ray on this machine (``address`` None) or a connection to a cluster, shut down afterwards unless it
-    was already running; an unreachable cluster is a one-line error."""
+    was already running; an unreachable cluster is a one-line error. Ray Tune's own log (a failed trial's traceback,
+    50 lines) is muted unless ``ray_log`` (``--debug``): the caller says what failed in one line."""
     os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # Tune's classic reporter honours verbose=0: our table speaks
     ray = require_ray()
-    if ray.is_initialized():
-        yield ray
-        return
-    kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
     with contextlib.ExitStack() as stack:
-        if address:
-            check_ray_address_reachable(address)
-            kw["address"] = address
-        else:
-            kw["address"] = "local"  # a new Ray on this machine, never a cluster a bare ray.init() would join
-            kw["_temp_dir"] = str(stack.enter_context(local_ray_files()))
-        try:
-            ray.init(**kw)
-        except Exception as exc:  # Ray raises many types for an unreachable cluster
-            raise SchedcpError(f"--address {address or '(local)'}: Ray could not start or connect "
-                               f"({type(exc).__name__}: {str(exc).splitlines()[0][:160] if str(exc) else ''})"
-                               ) from None
-        try:
+        if not ray_log:
+            stack.enter_context(_muted_loggers(RAY_LOGGERS))
+        if ray.is_initialized():
             yield ray
-        finally:
-            ray.shutdown()
+            return
+        yield from _started_ray(ray, address, stack)
+
+
+RAY_LOGGERS = ("ray.tune", "ray.air", "ray.train")  # where Ray Tune logs a failed trial and its traceback
+
+
+@contextlib.contextmanager
+def _muted_loggers(names: tuple[str, ...]):
+    """The loggers ``names`` (and their children) silent below CRITICAL for the block, restored afterwards."""
+    import logging
+
+    loggers = [logging.getLogger(n) for n in names]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        for lg, level in zip(loggers, levels, strict=True):
+            lg.setLevel(level)
+
+
+def _started_ray(ray: Any, address: str | None, stack: contextlib.ExitStack):
+    """Start a local Ray (its files in a folder of this run's own, on ``stack``) or connect to ``address``; yield
+    it and shut it down."""
+    kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
+    if address:
+        check_ray_address_reachable(address)
+        kw["address"] = address
+    else:
+        kw["address"] = "local"  # a new Ray on this machine, never a cluster a bare ray.init() would join
+        kw["_temp_dir"] = str(stack.enter_context(local_ray_files()))
+    try:
+        ray.init(**kw)
+    except Exception as exc:  # Ray raises many types for an unreachable cluster
+        raise SchedcpError(f"--address {address or '(local)'}: Ray could not start or connect "
+                           f"({type(exc).__name__}: {str(exc).splitlines()[0][:160] if str(exc) else ''})"
+                           ) from None
+    try:
+        yield ray
+    finally:
+        ray.shutdown()
 
 
 _LOCAL_RAY_TOKEN: list[str] = []
@@ -420,10 +451,21 @@ def local_ray_files():
         shutil.rmtree(folder, ignore_errors=True)
 
 
-def _run_with_ray(cfg: SweepConfig, root: Path, pending: list[Trial]) -> None:
+def trial_error_line(error: BaseException) -> str:
+    """A failed Ray trial's error as one line: the last line of its text (Ray wraps the trial's own exception in
+    its traceback), without quotes and the exception's module path (``schedcp_cli.errors.SchedcpError: ...``
+    becomes ``...``; another type keeps its name), at most 300 characters."""
+    lines = [ln.strip() for ln in str(error).strip().splitlines() if ln.strip()]
+    last = (lines[-1] if lines else repr(error)).strip("'\"")
+    last = re.sub(r"^schedcp_cli\.errors\.\w+: ", "", last)
+    last = re.sub(r"^(?:[A-Za-z_][\w]*\.)+([A-Za-z_]\w*: )", r"\1", last)
+    return last[:300]
+
+
+def _run_with_ray(cfg: SweepConfig, root: Path, pending: list[Trial], ray_log: bool = False) -> None:
     from ray import tune
 
-    with ray_session(cfg.address):
+    with ray_session(cfg.address, ray_log):
         resources = {"cpu": cfg.cpus_per_trial, "gpu": cfg.gpus_per_trial}
         trainable = tune.with_resources(_ray_trainable, resources)
         storage = DatasetDir(root, cfg.dataset).sweep(cfg.name) / "ray"
@@ -438,9 +480,8 @@ def _run_with_ray(cfg: SweepConfig, root: Path, pending: list[Trial]) -> None:
         # a ResultGrid iterates by __getitem__, which mypy does not follow
         errors = [r.error for r in results if r.error is not None]  # type: ignore[attr-defined]
         if errors:
-            first = str(errors[0]).strip().splitlines()
             raise SchedcpError(f"{len(errors)} of {len(pending)} sweep trial(s) failed; first: "
-                               f"{first[-1][:200] if first else errors[0]!r}",
+                               f"{trial_error_line(errors[0])}",
                                hint="rerun to retry only the failed trials; --debug shows Ray's log")
 
 

@@ -34,7 +34,7 @@ from ..io import atomic_path, write_json
 from ..paths import AGENT_CHECKPOINT, DatasetDir
 from ..scheduling.rewards import REWARDS, RewardConfig
 from ..settings import Int, Name, NonNegative, Positive, Real, Str, build, one_of, settings
-from .sweep import ray_session, require_ray, run_name
+from .sweep import ray_session, require_ray, run_name, trial_error_line
 
 DEFAULT_SPACE: dict[str, dict[str, list]] = {
     "ddqn.lr": {"loguniform": [1e-4, 2e-3]},
@@ -196,19 +196,20 @@ def _tune_trainable(config: dict[str, Any]) -> None:
     run_train(tcfg, Path(config["root"]), on_progress=on_progress)
 
 
-def run_tune(cfg: TuneConfig, cache_root: str | Path = "cache", *, wait: bool = False, on_wait=None
-             ) -> dict[str, Any]:
+def run_tune(cfg: TuneConfig, cache_root: str | Path = "cache", *, wait: bool = False, on_wait=None,
+             ray_log: bool = False) -> dict[str, Any]:
     """Run the search; write the best config as TOML and the search as JSON. Returns the summary. The search is
-    locked while it runs (a second run of it fails at once, or waits with ``wait``)."""
+    locked while it runs (a second run of it fails at once, or waits with ``wait``). ``ray_log``: show Ray Tune's
+    own log (a failed trial's traceback)."""
     root = Path(cache_root).resolve()
     d = DatasetDir(root, cfg.dataset)
     ddir = d.path
     DatasetDir(root, cfg.dataset).require_frames()
     with d.lock(f"tune-{cfg.name}", d.tune(cfg.name), wait=wait, on_wait=on_wait):
-        return _run_tune(cfg, root, ddir)
+        return _run_tune(cfg, root, ddir, ray_log)
 
 
-def _run_tune(cfg: TuneConfig, root: Path, ddir: Path) -> dict[str, Any]:
+def _run_tune(cfg: TuneConfig, root: Path, ddir: Path, ray_log: bool = False) -> dict[str, Any]:
     DatasetDir(root, cfg.dataset).features()  # one-line error when pretrain has not run
     require_ray()
     from ray import tune
@@ -216,7 +217,7 @@ def _run_tune(cfg: TuneConfig, root: Path, ddir: Path) -> dict[str, Any]:
     from ray.tune.search.basic_variant import BasicVariantGenerator
 
     t0 = time.perf_counter()
-    with ray_session(cfg.address):
+    with ray_session(cfg.address, ray_log):
         sched: ASHAScheduler | FIFOScheduler
         if cfg.scheduler == "asha":
             sched = ASHAScheduler(time_attr="episode", max_t=cfg.episodes, grace_period=cfg.grace_episodes,
@@ -238,7 +239,7 @@ def _run_tune(cfg: TuneConfig, root: Path, ddir: Path) -> dict[str, Any]:
     trials: list[dict[str, Any]] = []  # params and metrics as Ray reports them
     for r in grid:  # type: ignore[attr-defined]  # ResultGrid iterates by __getitem__, which mypy does not follow
         if r.error is not None:
-            trials.append({"params": {k: r.config.get(k) for k in cfg.space}, "error": str(r.error)[:200]})
+            trials.append({"params": {k: r.config.get(k) for k in cfg.space}, "error": trial_error_line(r.error)})
             continue
         hist = r.metrics_dataframe
         trial_id = (r.metrics or {}).get("trial_id")
