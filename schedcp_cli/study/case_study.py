@@ -312,8 +312,25 @@ def run_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progr
         inputs = inputs_fingerprint(d)
         result = replay_case_study(cfg, cache_root, progress)
         check_inputs_unchanged(d, inputs, "the case study")  # as eval: never a result of two caches
+        result.summary["inputs"] = case_study_inputs(d, result.summary["methods"], cfg.agent_seed,
+                                                     of_dataset=result.summary["frames_path"] == d.frames.name)
         result.paths = write_case_outputs(result, d, cfg.suffix)
     return result
+
+
+def case_study_inputs(d: DatasetDir, methods: Any, agent_seed: int, of_dataset: bool) -> dict[str, Any]:
+    """What the case study was computed from, as eval records it (:mod:`~schedcp_cli.study.provenance`): the
+    detector, the checkpoint of every trained agent it replayed (seed ``agent_seed``) and, for a frame of the
+    dataset (``of_dataset``; the occlusion scene has caches of its own, built with the detector), the frames and
+    features as they are now; the report marks it stale when any of them changed since."""
+    from ..paths import AGENT_CHECKPOINT
+    from .provenance import cache_inputs, file_sha256
+
+    now = cache_inputs(d)
+    agents = {m: {str(agent_seed): file_sha256(d.agent(m, agent_seed) / AGENT_CHECKPOINT)} for m in sorted(methods)
+              if (d.agents / m).is_dir() and (d.agent(m, agent_seed) / AGENT_CHECKPOINT).is_file()}
+    own = {"frames_input_hash": now["frames_input_hash"], "features": now["features"]} if of_dataset else {}
+    return {**own, "detector_sha256": now["detector_sha256"], "agents": agents}
 
 
 def write_case_outputs(result: CaseStudyResult, d: DatasetDir, suffix: str = "") -> list[Path]:

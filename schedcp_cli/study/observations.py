@@ -192,6 +192,9 @@ def run_observations(cfg: ObservationConfig, cache_root: str | Path = "cache", p
         inputs = inputs_fingerprint(d)
         summary = observation_statistics(cfg, cache_root, progress)
         check_inputs_unchanged(d, inputs, "the observations")  # as eval: never a result of two caches
+        from .provenance import cache_inputs
+
+        summary["inputs"] = cache_inputs(d)  # what the report checks it against (marked stale when one changed)
         figure = plot_observations(summary, d.figure(name))  # the figure first: the JSON, written last, is
         paths = [write_json(out, summary), figure]  # what marks the stage done (a full disk leaves the earlier one)
     return ObservationsResult(summary, paths)

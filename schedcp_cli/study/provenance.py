@@ -18,19 +18,21 @@ from ..io import sha256_file
 from ..paths import AGENT_CHECKPOINT, DatasetDir
 
 
-def _sha(path: Path) -> str | None:
+def file_sha256(path: Path) -> str | None:
+    """The SHA-256 of a file, or None where it cannot be read."""
     try:
         return sha256_file(path)
     except OSError:
         return None
 
 
+
 def evaluation_inputs(d: DatasetDir, frames: FramesCache, features_name: str,
                       agents: dict[str, list[int]]) -> dict[str, Any]:
     """The identity of everything an evaluation reads: ``agents`` maps each trained method to the seeds evaluated."""
     return {"frames_input_hash": frames.attrs.get("input_hash"), "features": features_name,
-            "detector_sha256": _sha(d.detector),
-            "agents": {m: {str(k): _sha(d.agent(m, k) / AGENT_CHECKPOINT) for k in seeds}
+            "detector_sha256": file_sha256(d.detector),
+            "agents": {m: {str(k): file_sha256(d.agent(m, k) / AGENT_CHECKPOINT) for k in seeds}
                        for m, seeds in sorted(agents.items())}}
 
 
@@ -46,31 +48,37 @@ def cache_inputs(d: DatasetDir) -> dict[str, Any]:
         features: str | None = d.features().name
     except CacheError:
         features = None
-    return {"frames_input_hash": frames_hash, "features": features, "detector_sha256": _sha(d.detector)}
+    return {"frames_input_hash": frames_hash, "features": features, "detector_sha256": file_sha256(d.detector)}
 
 
 def stale_reason(d: DatasetDir, record: dict[str, Any] | None, what: str) -> str | None:
-    """Why ``record`` (an evaluation's JSON, named ``what`` in the message) no longer describes the cache, or None.
-    A record written before inputs were recorded is checked by its features cache's name only."""
+    """Why ``record`` (a result's JSON, named ``what`` in the message) no longer describes the cache, or None. Each
+    input its ``inputs`` holds is compared with the cache as it is now (a record of the case study's own occlusion
+    scene holds no frames or features of the dataset: only the detector and the agents); a record written before
+    inputs were recorded is checked by its features cache's name only."""
     if not record:
         return None
     now = cache_inputs(d)
-    was = record.get("features_path")
-    if isinstance(was, str) and now["features"] is not None and was != now["features"]:
-        return (f"`{what}` was computed on `{was}`, and the features are now `{now['features']}` (`schedcp "
-                "pretrain` has run since)")
     inputs = record.get("inputs")
+    if not isinstance(inputs, dict) or "features" in inputs:  # a result of the dataset's features
+        for was in (record.get("features_path"), (inputs or {}).get("features")):
+            if isinstance(was, str) and now["features"] is not None and was != now["features"]:
+                return _features_changed(what, was, now["features"])
     if not isinstance(inputs, dict):
         return None
-    if inputs.get("frames_input_hash") != now["frames_input_hash"]:
+    if "frames_input_hash" in inputs and inputs["frames_input_hash"] != now["frames_input_hash"]:
         return f"`{what}` was computed on another frames cache (`schedcp preprocess` has run since)"
-    if inputs.get("detector_sha256") != now["detector_sha256"]:
+    if "detector_sha256" in inputs and inputs["detector_sha256"] != now["detector_sha256"]:
         return f"`{what}` was computed with another detector (`schedcp pretrain` has run since)"
     for m, seeds in (inputs.get("agents") or {}).items():
         for k, sha in seeds.items():
-            current = _sha(d.agent(m, int(k)) / AGENT_CHECKPOINT)
+            current = file_sha256(d.agent(m, int(k)) / AGENT_CHECKPOINT)
             if current is None:
                 return f"`{what}` evaluated agent `{m}` seed {k}, which is no longer in the cache"
             if current != sha:
                 return f"`{what}` evaluated agent `{m}` seed {k}, which has been trained again since"
     return None
+
+
+def _features_changed(what: str, was: Any, now: str) -> str:
+    return f"`{what}` was computed on `{was}`, and the features are now `{now}` (`schedcp pretrain` has run since)"

@@ -245,13 +245,18 @@ def build_report(ddir: Path) -> Report:
 
 
 def _observations_part(r: Report, res: Path, fig: Path) -> None:
-    """Table I (Observations 2 and 3), one block per ``results/observations*.json``."""
+    """Table I (Observations 2 and 3), one block per ``results/observations*.json`` (a stale one named, not shown)."""
     with _reading(*res.glob("observations*.json")):
         r.h(2, "Observations 2 and 3 (Table I)")
         obs = sorted(res.glob("observations*.json"))
         if obs:
             for path in obs:
-                _observation_section(r, _load_listed(path), fig / f"{path.stem}.png")
+                record = _load_listed(path)
+                why = _stale(res.parent, record, f"results/{path.name}", "schedcp observations")
+                if why:
+                    r.p(f"**Stale:** {why}")
+                else:
+                    _observation_section(r, record, fig / f"{path.stem}.png")
         else:
             r.p("Not run yet: `schedcp observations`.")
 
@@ -271,7 +276,10 @@ def _case_study_part(r: Report, res: Path, fig: Path) -> None:
     with _reading(res / "case_study.json"):
         r.h(2, "Case study (Figs. 11-13, Table V)")
         cs = _load(res / "case_study.json")
-        if cs:
+        why = _stale(res.parent, cs, "results/case_study.json", "schedcp case-study")
+        if why:
+            r.p(f"**Stale:** {why}")
+        elif cs:
             _case_section(r, cs, fig)
         else:
             r.p("Not run yet: `schedcp case-study`.")
@@ -337,6 +345,13 @@ def _convergence_section(r: Report, ddir: Path) -> None:
             r.table(["agent", "reward", "seeds", "episodes", "final validation return (mean)"], rows)
         else:
             r.p("Not run yet: `schedcp train --reward label-free` and `--reward label`.")
+
+
+def _stale(ddir: Path, record: dict | None, what: str, command: str) -> str | None:
+    """Why ``record`` (``what``, written by ``command``) no longer describes the cache, or None
+    (:func:`~schedcp_cli.study.provenance.stale_reason`: the frames, features, detector or an agent it read changed)."""
+    why = stale_reason(DatasetDir(ddir.parent, ddir.name), record, what)
+    return f"{why}; not shown. Rerun `{command}`." if why else None
 
 
 def _stale_features(ddir: Path, record: dict | None) -> str | None:

@@ -201,3 +201,29 @@ def test_the_report_shows_no_case_study_figure_of_another_run(cache):
     md = (cache / DS / "report.md").read_text()
     assert "figure not shown: case_study_detections.png was drawn by another run" in md
     assert "figures/case_study_scene.png" in md
+
+
+def test_the_report_marks_table_i_and_the_case_study_stale_when_an_input_changed_since(cache):
+    """Table I and the case study record what they were computed from, as eval does, and the report compares: an
+    agent the case study replayed trained again makes the case study stale (Table I reads no agent: still shown);
+    another detector makes Table I stale. Both showed as current before."""
+    ok(cli(cache, "observations", "--dataset", DS))
+    res = cache / DS / "results"
+    case = json.loads((res / "case_study.json").read_text())
+    assert set(case["inputs"]) == {"detector_sha256", "agents"}  # the occlusion scene: caches of its own
+    assert set(case["inputs"]["agents"]) == {"a"}
+    obs = json.loads((res / "observations.json").read_text())
+    assert set(obs["inputs"]) == {"frames_input_hash", "features", "detector_sha256"}
+    ok(cli(cache, "report", "--dataset", DS))
+    assert "**Stale:**" not in (cache / DS / "report.md").read_text()
+    ok(cli(cache, "train", "--episodes", "120", "--name", "a", "--dataset", DS))  # another config: trained anew
+    ok(cli(cache, "report", "--dataset", DS))
+    md = (cache / DS / "report.md").read_text()
+    assert ("**Stale:** `results/case_study.json` evaluated agent `a` seed 0, which has been trained again since; "
+            "not shown. Rerun `schedcp case-study`.") in md
+    assert "**Stale:** `results/observations.json`" not in md
+    obs["inputs"]["detector_sha256"] = "0" * 64  # as if written with another detector
+    (res / "observations.json").write_text(json.dumps(obs))
+    ok(cli(cache, "report", "--dataset", DS))
+    md = (cache / DS / "report.md").read_text()
+    assert "**Stale:** `results/observations.json` was computed with another detector" in md
