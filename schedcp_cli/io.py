@@ -11,6 +11,7 @@ is a one-line :class:`~schedcp_cli.errors.CacheError` naming the artifact.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import errno
 import hashlib
 import io
@@ -163,9 +164,50 @@ def check_no_links(path: str | os.PathLike, base: str | os.PathLike | None = Non
     return Path(path)
 
 
+# the files of one multi-file commit (:func:`committed_together`): (temporary, final path) in the order written
+_PENDING: contextvars.ContextVar[list[tuple[Path, Path]] | None] = contextvars.ContextVar("schedcp_pending",
+                                                                                         default=None)
+
+
+@contextlib.contextmanager
+def committed_together() -> Iterator[None]:
+    """A multi-file stage's artifacts replaced together or not at all: every :func:`atomic_path` that completes in
+    the block keeps its temporary until the whole block has succeeded, then all are renamed into place in the order
+    they were written (the record that marks the stage done last, if it was written last); if the block fails, every
+    temporary is removed and the previous artifacts stay as they were. Nested blocks commit with the outermost. While
+    the block runs, :func:`written` gives the path a file's new content can be read from."""
+    if _PENDING.get() is not None:
+        yield
+        return
+    pending: list[tuple[Path, Path]] = []
+    token = _PENDING.set(pending)
+    try:
+        yield
+    except BaseException:
+        for tmp, _ in pending:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+        raise
+    finally:
+        _PENDING.reset(token)
+    for tmp, final in pending:
+        os.replace(tmp, final)
+
+
+def written(path: str | os.PathLike) -> Path:
+    """Where the content just written for ``path`` is: its temporary while a :func:`committed_together` block is
+    still open, else ``path``."""
+    path = Path(path)
+    for tmp, final in reversed(_PENDING.get() or []):
+        if final == path:
+            return tmp
+    return path
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; on success rename it onto ``path``, on failure delete it."""
+    """Yield a temporary path beside ``path``; on success rename it onto ``path`` (inside
+    :func:`committed_together`: when the whole block has succeeded), on failure delete it."""
     path = Path(path)
     check_no_links(path)
     try:
@@ -181,7 +223,11 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         yield tmp_path
         if tmp_path.exists():
             os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes 0600; artifacts get the usual permissions
-        os.replace(tmp_path, path)
+        pending = _PENDING.get()
+        if pending is None:
+            os.replace(tmp_path, path)
+        else:
+            pending.append((tmp_path, path))
     except BaseException as exc:
         full = is_disk_full(exc, path.parent)  # before the temporary is removed (which frees its space)
         too_big = hit_file_size_limit(exc, tmp_path)

@@ -26,7 +26,7 @@ from ..config import MAX_SEED, LidarConfig, PreprocessConfig
 from ..data.frames import FramesCache
 from ..data.preprocess import run_preprocess
 from ..errors import CacheError, SchedcpError
-from ..io import atomic_dir, cache_relative, sha256_file, write_json
+from ..io import atomic_dir, cache_relative, committed_together, sha256_file, write_json, written
 from ..paths import DatasetDir
 from ..perception.ap import evaluate_ap, rotated_iou_bev
 from ..perception.config import PretrainConfig
@@ -339,12 +339,14 @@ def write_case_outputs(result: CaseStudyResult, d: DatasetDir, suffix: str = "")
     the paths written, the record first. The slot-by-slot figure (one link per slot) is drawn at K = 1 only."""
     from .plots_case import plot_case_detections, plot_case_scene, plot_case_slots
 
-    figures = [plot_case_scene(result.scene, d.figure(f"case_study_scene{suffix}"))]
-    if any("actions" in e for e in result.summary["methods"].values()):
-        figures.append(plot_case_slots(result.summary, d.figure(f"case_study_slots{suffix}")))
-    figures.append(plot_case_detections(result.summary, result.scene, d.figure(f"case_study_detections{suffix}")))
-    result.summary["figures"] = {p.name: sha256_file(p) for p in figures}
-    return [write_json(d.result(f"case_study{suffix}"), result.summary), *figures]
+    with committed_together():  # the figures and the record replace the old ones together, or none does
+        figures = [plot_case_scene(result.scene, d.figure(f"case_study_scene{suffix}"))]
+        if any("actions" in e for e in result.summary["methods"].values()):
+            figures.append(plot_case_slots(result.summary, d.figure(f"case_study_slots{suffix}")))
+        figures.append(plot_case_detections(result.summary, result.scene, d.figure(f"case_study_detections{suffix}")))
+        result.summary["figures"] = {p.name: sha256_file(written(p)) for p in figures}
+        record = write_json(d.result(f"case_study{suffix}"), result.summary)
+    return [record, *figures]
 
 
 def replay_case_study(cfg: CaseStudyConfig, cache_root: str | Path = "cache", progress=None) -> CaseStudyResult:

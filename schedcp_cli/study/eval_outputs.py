@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..io import atomic_path, sha256_file, write_json
+from ..io import atomic_path, committed_together, sha256_file, write_json, written
 from ..paths import DatasetDir
 from .evaluate_names import AP_METRICS, METRICS, eval_suffix, finite_or_none, load_test_evaluations
 
@@ -63,21 +63,22 @@ def write_eval_outputs(summary: dict, d: DatasetDir) -> list[Path]:
     from .plots import plot_eval
 
     stem = f"eval{eval_suffix(summary['interval_ms'], summary.get('split', 'test'), summary.get('subchannels', 1))}"
-    figures = plot_eval(summary, d.figures)  # the JSON, which marks the evaluation done, is written last
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(["method", "bandwidth_khz", "metric", "mean", "ci95", "seeds", "frames", "interval_ms"])
-    for name, m in summary["methods"].items():
-        for metric in METRICS:
-            for bw, v, c in zip(summary["bandwidths_khz"], m[metric], m[f"{metric}_ci95"], strict=True):
-                w.writerow([name, bw, metric, "" if v is None else v, "" if c is None else c, summary["seeds"],
-                            summary["frames"], summary["interval_ms"]])
-    # the figures this evaluation drew, by content: a reader shows a figure beside this record only if it is one of
-    # them (an evaluation stopped between its figures and this file leaves figures of another record)
-    summary["figures"] = {p.name: sha256_file(p) for p in figures}
-    record = write_json(d.result(stem), summary)  # the record before the table derived from it: a record that could
-    with atomic_path(d.result(stem, ".csv")) as tmp:  # not be replaced (full disk, immutable) leaves both as they were
-        tmp.write_text(buf.getvalue())
+    with committed_together():  # the figures, the record and its table replace the old ones together, or none does
+        figures = plot_eval(summary, d.figures)  # the JSON, which marks the evaluation done, is written after them
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(["method", "bandwidth_khz", "metric", "mean", "ci95", "seeds", "frames", "interval_ms"])
+        for name, m in summary["methods"].items():
+            for metric in METRICS:
+                for bw, v, c in zip(summary["bandwidths_khz"], m[metric], m[f"{metric}_ci95"], strict=True):
+                    w.writerow([name, bw, metric, "" if v is None else v, "" if c is None else c, summary["seeds"],
+                                summary["frames"], summary["interval_ms"]])
+        # the figures this evaluation drew, by content: a reader shows a figure beside this record only if it is one
+        # of them (a record of another run beside them shows none)
+        summary["figures"] = {p.name: sha256_file(written(p)) for p in figures}
+        record = write_json(d.result(stem), summary)
+        with atomic_path(d.result(stem, ".csv")) as tmp:
+            tmp.write_text(buf.getvalue())
     paths = [record, d.result(stem, ".csv"), *figures]
     from .claims import write_claims_table
 

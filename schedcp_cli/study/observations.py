@@ -33,7 +33,7 @@ from pydantic import Field
 
 from ..data.frames import SPLIT_CODES, SPLITS, FramesCache
 from ..errors import CacheError, SchedcpError
-from ..io import sha256_file, write_json
+from ..io import committed_together, sha256_file, write_json
 from ..paths import DatasetDir
 from ..perception.anchors import assign_targets, object_cells
 from ..progress import NullProgress
@@ -195,8 +195,9 @@ def run_observations(cfg: ObservationConfig, cache_root: str | Path = "cache", p
         from .provenance import cache_inputs
 
         summary["inputs"] = cache_inputs(d)  # what the report checks it against (marked stale when one changed)
-        figure = plot_observations(summary, d.figure(name))  # the figure first: the JSON, written last, is
-        paths = [write_json(out, summary), figure]  # what marks the stage done (a full disk leaves the earlier one)
+        with committed_together():  # the figure and the JSON replace the old pair together, or neither does
+            figure = plot_observations(summary, d.figure(name))
+            paths = [write_json(out, summary), figure]
     return ObservationsResult(summary, paths)
 
 

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import SchedcpError
-from ..io import sha256_file, write_json
+from ..io import committed_together, sha256_file, write_json, written
 from ..paths import AGENT_CONFIG, DatasetDir
 from ..progress import NullProgress
 from ..scheduling.policies import BOUNDS, split_alias
@@ -82,9 +82,10 @@ def run_subchannel_eval(cfg: EvalConfig, subchannels: list[int], cache_root: str
     split = "" if cfg.split == "test" else f"_{cfg.split}"
     from .plots import plot_subchannels  # matplotlib only where a figure is drawn
 
-    fig = plot_subchannels(summary, d.figures / f"subchannels{split}{suffix}.png")
-    summary["figures"] = {fig.name: sha256_file(fig)}  # by content, as every record lists the figures its run drew
-    out = write_json(d.result(f"subchannels{split}{suffix}"), summary)
+    with committed_together():  # the figure and the record replace the old pair together, or neither does
+        fig = plot_subchannels(summary, d.figures / f"subchannels{split}{suffix}.png")
+        summary["figures"] = {fig.name: sha256_file(written(fig))}  # by content, as every record lists its figures
+        out = write_json(d.result(f"subchannels{split}{suffix}"), summary)
     return results, summary, [out, fig]
 
 

@@ -120,21 +120,28 @@ def test_a_file_size_limit_is_one_line_and_keeps_the_old_artifacts(cache, tmp_pa
     assert sorted(p.name for p in (root / DS).glob("*.h5")) == before
 
 
-@pytest.mark.parametrize("stage, fails, kept", [
-    ("eval", ".json", ["eval.json", "eval.csv"]),
-    ("observations", ".png", ["observations.json"]),
+@pytest.mark.parametrize("stage, fails", [
+    ("eval", ".json"), ("eval", ".csv"), ("observations", ".png"), ("observations", ".json"),
+    ("case-study", ".json"),
 ])
 def test_a_stage_whose_record_cannot_be_written_leaves_its_other_results_as_they_were(cache, monkeypatch, stage,
-                                                                                     fails, kept):
-    """The record is the commit: eval writes eval.json before the table derived from it, observations its figure
-    before its JSON, so a write that fails there (a full disk) leaves every earlier result file as it was."""
+                                                                                     fails):
+    """A multi-file stage is one commit (io.committed_together): its figures, its record and the table derived from
+    it replace the old ones together, so a write that fails anywhere (a full disk) leaves every earlier result file
+    and figure as it was, and no temporary behind. Before, the figures (and eval.json, failing at the table) were
+    replaced first."""
     import schedcp_cli.io as io_mod
 
     args = {"eval": ["eval", "--bandwidth", "300kHz", "--methods", "round_robin", "--dataset", DS],
-            "observations": ["observations", "--dataset", DS]}[stage]
+            "observations": ["observations", "--dataset", DS],
+            "case-study": ["case-study", "--methods", "round_robin", "--dataset", DS]}[stage]
     ok(cli(cache, *args))
-    res = cache / DS / "results"
-    before = {name: (res / name).read_bytes() for name in kept}
+
+    def files() -> dict[str, bytes]:
+        return {str(p.relative_to(cache)): p.read_bytes() for sub in ("results", "figures")
+                for p in sorted((cache / DS / sub).iterdir()) if p.is_file()}
+
+    before = files()
     real = io_mod.atomic_path
 
     @contextlib.contextmanager
@@ -145,9 +152,35 @@ def test_a_stage_whose_record_cannot_be_written_leaves_its_other_results_as_they
                 raise OSError(errno.ENOSPC, "No space left on device")
 
     import schedcp_cli.figures as figures_mod
+    import schedcp_cli.study.eval_outputs as eval_outputs_mod
 
-    monkeypatch.setattr(io_mod, "atomic_path", full)
-    monkeypatch.setattr(figures_mod, "atomic_path", full)  # (bound at its import)
-    other = {"eval": ["--bandwidth", "200kHz"], "observations": ["--xi", "0.002"]}[stage]  # results that differ
+    for mod in (io_mod, figures_mod, eval_outputs_mod):  # (each binds it at its import)
+        monkeypatch.setattr(mod, "atomic_path", full)
+    other = {"eval": ["--bandwidth", "200kHz"], "observations": ["--xi", "0.002"],
+             "case-study": ["--bandwidth", "50kHz"]}[stage]  # results that differ
     one_line_error(cli(cache, *args, *other), "no space left on device")
-    assert {name: (res / name).read_bytes() for name in kept} == before
+    assert files() == before
+    assert not list((cache / DS).rglob("*.tmp"))
+
+
+def test_files_committed_together_replace_the_old_ones_together_or_not_at_all(tmp_path):
+    from schedcp_cli.io import atomic_path, committed_together, written
+
+    a, b = tmp_path / "a.txt", tmp_path / "b.txt"
+    a.write_text("old a")
+    b.write_text("old b")
+    with pytest.raises(RuntimeError), committed_together():
+        with atomic_path(a) as tmp:
+            tmp.write_text("new a")
+        assert a.read_text() == "old a" and written(a).read_text() == "new a"  # pending until the block succeeds
+        raise RuntimeError("the stage failed after its first file")
+    assert (a.read_text(), b.read_text()) == ("old a", "old b") and sorted(tmp_path.iterdir()) == [a, b]
+    with committed_together():
+        with atomic_path(a) as tmp:
+            tmp.write_text("new a")
+        with committed_together():  # nested: commits with the outermost
+            with atomic_path(b) as tmp:
+                tmp.write_text("new b")
+        assert (a.read_text(), b.read_text()) == ("old a", "old b")
+    assert (a.read_text(), b.read_text()) == ("new a", "new b") and sorted(tmp_path.iterdir()) == [a, b]
+    assert written(a) == a  # no block open: the path itself
