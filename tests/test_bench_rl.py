@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import pytest
+from _helpers import one_line_error
 
 pytest.importorskip("stable_baselines3")
 pytest.importorskip("torchrl")
@@ -42,7 +43,6 @@ def test_bench_rl_times_each_library_on_both_paths(tiny_pipeline):
 def test_bench_rl_refuses_unknown_libraries_and_algorithms(tiny_pipeline):
     base = ["bench", "rl", "--dataset", "synthetic-tiny", "--cache", str(tiny_pipeline)]
     r = CliRunner().invoke(app, [*base, "--libraries", "sb3,rllib"])
-    assert r.exit_code == 2 and "--libraries sb3,rllib: expected a comma-separated list of sb3, torchrl, tianshou" in \
-        " ".join(r.output.split())
+    one_line_error(r, "--libraries sb3,rllib: expected a comma-separated list of sb3, torchrl, tianshou")
     r = CliRunner().invoke(app, [*base, "--algo", "ppo", "--libraries", "sb3"])
-    assert r.exit_code == 2 and "--algo ppo: expected dqn or qrdqn" in r.output
+    one_line_error(r, "--algo ppo: expected dqn or qrdqn")

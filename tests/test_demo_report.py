@@ -129,4 +129,4 @@ def test_report_cli(demo_copy, tmp_path):
     r = CliRunner().invoke(app, ["report", "--dataset", "nope", "--cache", str(tmp_path)])
     one_line_error(r, "no such dataset")
     r = CliRunner().invoke(app, ["demo", "--seeds", "0", "--cache", str(tmp_path)])
-    assert r.exit_code == 2 and "--seeds" in r.output
+    one_line_error(r, "--seeds")

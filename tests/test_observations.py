@@ -84,4 +84,4 @@ def test_bad_input_is_one_line(tiny_pipeline, tmp_path):
     one_line_error(r, "detector.pt")
     r = runner.invoke(app, ["observations", "--dataset", "synthetic-tiny", "--xi", "0.1,abc",
                             "--cache", str(tiny_pipeline)])
-    assert r.exit_code == 2 and "--xi" in r.output
+    one_line_error(r, "--xi")

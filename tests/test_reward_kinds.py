@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+from _helpers import one_line_error
 from typer.testing import CliRunner
 
 from schedcp_cli.cli import app
@@ -45,7 +46,7 @@ def test_a_registered_reward_kind_trains_evaluates_and_keeps_its_own_weights(rat
     # the utility's weight is not this kind's: refused, naming the kinds that read it
     r = runner.invoke(app, ["train", "--reward", "rate-only", "--lambda-det", "1", "--dataset", "synthetic-tiny",
                             "--cache", str(tiny_pipeline)])
-    assert r.exit_code == 2 and "--lambda-det weighs the label reward" in r.output
+    one_line_error(r, "--lambda-det weighs the label reward")
     # evaluation knows the kind's default agent as a learned method and evaluates it beside the baselines
     r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--methods", "schedcp_rate,max_rate", "--dataset",
                             "synthetic-tiny", "--cache", str(tiny_pipeline)])

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _helpers import one_line_error
 
 pytest.importorskip("stable_baselines3")
 
@@ -143,7 +144,7 @@ def test_example_trains_saves_and_schedcp_eval_compares(tiny_pipeline, monkeypat
     assert "sb3_dqn" in s["methods"] and s["seeds"] == 2
     assert s["methods"]["sb3_dqn"]["ap50"][0] is not None and s["methods"]["sb3_dqn"]["rate_mbps"][0] > 0
     r = CliRunner().invoke(app, [*cmd[3:-1], "sb3_dqn.model=/nowhere/m_{seed}.pt"])
-    assert r.exit_code == 2 and "/nowhere/m_0.pt: no such Q-network file" in " ".join(r.output.split())
+    one_line_error(r, "/nowhere/m_0.pt: no such Q-network file")
 
 
 def test_one_q_network_plugin_for_any_library(tmp_path):

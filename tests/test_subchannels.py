@@ -393,7 +393,7 @@ def test_train_eval_case_study_and_bench_at_k(tiny_pipeline):
     report = (tiny_pipeline / "synthetic-tiny" / "report.md").read_text()
     assert "K subchannels" in report and "gain over K = 1" in report and "subchannels.png" in report
     r = _cli("eval", "--bandwidth", "300kHz", "--methods", "schedcp_k2", *ds)
-    assert r.exit_code == 2 and "trained with 2 subchannel(s) per slot, evaluated with 1" in r.output
+    one_line_error(r, "trained with 2 subchannel(s) per slot, evaluated with 1")
     r = _cli("eval", "--bandwidth", "50kHz", "--subchannels", "2", "--methods", "greedy,oracle", *ds)
     assert r.exit_code == 0, r.output  # the label-aware reference searches assignments at K > 1
     k2 = json.loads((res / "eval_k2.json").read_text())

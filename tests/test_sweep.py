@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from _helpers import one_line_error
 from typer.testing import CliRunner
 
 from schedcp_cli.cli import app
@@ -61,8 +62,8 @@ def test_plan_groups_eval_variants_under_one_training(tmp_path):
 def test_bad_sweep_configs_are_one_line(tmp_path, text, needle):
     p = tmp_path / "bad.toml"
     p.write_text(text)
-    r = CliRunner().invoke(app, ["sweep", "--config", str(p), "--sequential", "--cache", str(tmp_path)])
-    assert r.exit_code == 2 and needle in r.output and "Traceback" not in r.output, r.output
+    one_line_error(CliRunner().invoke(app, ["sweep", "--config", str(p), "--sequential", "--cache", str(tmp_path)]),
+                   needle)
 
 
 @pytest.mark.parametrize("text, needle", [
@@ -77,8 +78,7 @@ def test_bad_tune_configs_are_one_line_before_any_work(tmp_path, text, needle):
     """Checked as the config is built: before the cache is even looked at (no frames here), and with no Ray."""
     p = tmp_path / "bad.toml"
     p.write_text(text)
-    r = CliRunner().invoke(app, ["tune", "--config", str(p), "--cache", str(tmp_path)])
-    assert r.exit_code == 2 and needle in " ".join(r.output.split()) and "Traceback" not in r.output, r.output
+    one_line_error(CliRunner().invoke(app, ["tune", "--config", str(p), "--cache", str(tmp_path)]), needle)
 
 
 def test_without_ray_the_commands_say_how_to_install(tmp_path, monkeypatch):
@@ -86,7 +86,7 @@ def test_without_ray_the_commands_say_how_to_install(tmp_path, monkeypatch):
     p = _toml(tmp_path, "noray")
     for args in (["sweep", "--config", str(p)], ["tune"]):
         r = CliRunner().invoke(app, [*args, "--cache", str(tmp_path)])
-        assert r.exit_code == 2 and 'pip install -e ".[ray]"' in r.output, r.output
+        one_line_error(r, 'pip install -e ".[ray]"')
 
 
 @pytest.mark.slow
@@ -297,7 +297,7 @@ def test_a_dead_ray_address_is_one_line_within_seconds(tiny_pipeline, tmp_path):
     t0 = time.perf_counter()
     r = CliRunner().invoke(app, ["sweep", "--config", str(_toml(tmp_path, "dead")), "--address", f"127.0.0.1:{port}",
                                  "--cache", str(tiny_pipeline)])
-    assert r.exit_code == 2 and f"--address 127.0.0.1:{port}: no Ray head answers there" in " ".join(r.output.split())
+    one_line_error(r, f"--address 127.0.0.1:{port}: no Ray head answers there")
     assert time.perf_counter() - t0 < 60  # Ray alone would retry the dead head for many minutes
 
 
