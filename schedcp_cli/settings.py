@@ -194,16 +194,13 @@ def with_values(obj: T, values: dict[str, tuple[str, Any]]) -> T:
     """A new ``obj`` with several fields set at once, ``{field: (option, value)}``, built and checked as one config, so
     that a rule across fields sees them together whatever their order; a bad value is a one-line error naming its
     option (``--episodes = 0: must be >= 100``), a broken rule across fields names the options given."""
-    merged = {f.name: getattr(obj, f.name) for f in dataclasses.fields(typing.cast(Any, obj))}
-    merged.update({key: value for key, (_, value) in values.items()})
     try:
-        return build(type(obj), merged, "")
+        return build(type(obj), _merged(obj, {key: value for key, (_, value) in values.items()}), "")
     except ConfigValueError as exc:
         head = re.split(r"[.\[]", exc.key, maxsplit=1)[0]
         if head in values:
             raise exc.named(values[head][0], exc.key[len(head):].lstrip(".")) from None
-        raise exc.named(", ".join(option for option, _ in values.values()) + ": " if exc.key else
-                        ", ".join(option for option, _ in values.values())) from None
+        raise exc.named(", ".join(option for option, _ in values.values())) from None
 
 
 def assign(obj: Any, key: str, value: Any, option: str) -> None:
