@@ -14,7 +14,7 @@ from typing import Annotated, Any
 from pydantic import Field, model_validator
 
 from .errors import SchedcpError
-from .settings import NAME_RE, Bool, Fraction, Int, Name, Real, Str, settings
+from .settings import NAME_RE, Bool, Fraction, Int, Name, Real, Str, one_of, settings
 
 DEFAULT_CACHE = Path("cache")
 CACHE_ENV = "SCHEDCP_CACHE"
@@ -58,12 +58,23 @@ def resolve_cache_root(cache: str | os.PathLike | None = None) -> Path:
     return Path(env) if env else DEFAULT_CACHE
 
 
+SIGNED_SINCE = "signed_since"  # the dataclass field metadata key of :func:`signed_since`
+
+
+def signed_since(version: int, default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING) -> Any:
+    """A config field that joined the signatures at signature ``version`` (1: the first release's fields, which carry
+    no mark). While at its default it is left out of every signature (:func:`drop_unsigned_defaults`), so artifacts
+    written before it existed stay current; a new field that changes results is declared with the next version."""
+    return field(default=default, default_factory=default_factory, metadata={SIGNED_SINCE: int(version)})
+
+
 # --------------------------------------------------------------------------------------------------------------------
 # The synthetic V2X world
 # --------------------------------------------------------------------------------------------------------------------
 MAX_SEED = 2 ** 32 - 1  # every seed (world, channel, training, evaluation): what numpy and torch take everywhere
 MAX_SCENES = 10_000  # per split: a world larger than this is a typo, refused before anything is generated
 MAX_COLLABORATORS = 16
+FORMATS = ("auto", "v2xsim", "opencood")  # the dataset layouts preprocess reads
 
 Seed = Annotated[Int, Field(ge=0, le=MAX_SEED)]
 Scenes = Annotated[Int, Field(ge=0, le=MAX_SCENES)]  # a split may be empty
@@ -118,6 +129,9 @@ class WorldConfig:
     # collaborating vehicles besides the ego (V2X-Sim has up to 5 vehicles)
     num_cavs: Annotated[Int, Field(ge=0, le=MAX_COLLABORATORS)] = 3
     rsu: Bool = True  # one roadside unit, agent id_0
+    # the chance that a CAV is in communication range for only part of a scene: it enters or leaves (as agents do in
+    # OPV2V, V2XSet and V2X-Real); 0 (V2X-Sim's case): every agent in every keyframe
+    part_time: Fraction = signed_since(2, 0.0)
     moving_vehicles: tuple[Count, Count] = (20, 30)  # min, max other moving vehicles per scene (a busy town centre)
     parked_vehicles: tuple[Count, Count] = (14, 24)  # min, max parked vehicles (only on roads with parking strips)
     speed_kmh: tuple[Speed, Speed] = (0.0, 25.0)  # the paper's Table II
@@ -146,8 +160,13 @@ class PreprocessConfig:
 
     dataset: Name = "synthetic-quick"
     dataroot: Str | None = None  # None: generate the synthetic world under cache/<dataset>/raw
-    version: Str = "v2.0-mini"
-    ego_agent: Str = "id_1"  # documented choice: the first vehicle is the ego
+    # the layout of dataroot (docs/datasets.md): v2xsim (nuScenes tables), opencood (OPV2V, V2XSet, V2X-Real), or auto
+    # (detected from the folders; the synthetic world is written in v2xsim's unless this says opencood)
+    format: Annotated[Str, one_of(FORMATS)] = signed_since(2, "auto")
+    version: Str = "v2.0-mini"  # v2xsim: the metadata folder
+    # auto: id_1, the first vehicle (v2xsim); the lowest non-negative agent id of each scenario (opencood);
+    # otherwise an agent name (v2xsim: id_<k>) or id (opencood: an integer)
+    ego_agent: Str = "auto"
     # N; collaborators are the other vehicles then the RSU, in id order
     max_collaborators: Annotated[Int, Field(ge=1, le=MAX_COLLABORATORS)] = 4
     bev_range_m: Annotated[Real, Field(gt=0, le=500)] = 32.0  # x, y in [-32, 32] m around the ego (V2X-Sim convention)
@@ -178,14 +197,25 @@ def world_preset(name: str) -> WorldConfig:
         return WorldConfig(train_scenes=2, val_scenes=1, test_scenes=1, select_scenes=1, frames_per_scene=3,
                            moving_vehicles=(4, 6), parked_vehicles=(2, 4),
                            lidar=LidarConfig(beams=16, azimuth_step_deg=1.0))
-    raise SchedcpError(f"unknown preset '{name}'", hint="choose one of: quick, paper, tiny")
+    if name == "opv2v":  # the quick world shaped like OPV2V / V2XSet: 6 CAVs and an RSU, CAVs entering and leaving
+        return WorldConfig(num_cavs=6, part_time=0.3)
+    raise SchedcpError(f"unknown preset '{name}'", hint=f"choose one of: {', '.join(PRESETS)}")
 
 
-PRESETS = ("quick", "paper", "tiny")
+PRESETS = ("quick", "paper", "tiny", "opv2v")
+# OpenCOOD's PointPillars range is x in [-140.8, 140.8] m, y in [-40, 40] m; the detector's grid is square, so the
+# opv2v preset reads the widest square inside it (docs/datasets.md)
+OPENCOOD_BEV_RANGE_M = 40.0
+OPENCOOD_MAX_COLLABORATORS = 7  # OPV2V: up to 7 CAVs in a frame; V2XSet: CAVs and an RSU
 
 
 def preprocess_preset(name: str) -> PreprocessConfig:
+    """The world of :func:`world_preset` and how it is read; ``opv2v`` reads the OpenCOOD layout, a real copy's
+    (``--dataroot``) or the synthetic world's, written in it."""
     world = world_preset(name)
+    if name == "opv2v":
+        return PreprocessConfig(dataset=f"synthetic-{name}", format="opencood", world=world,
+                                max_collaborators=OPENCOOD_MAX_COLLABORATORS, bev_range_m=OPENCOOD_BEV_RANGE_M)
     return PreprocessConfig(dataset=f"synthetic-{name}", version=world.version, world=world)
 
 
@@ -199,16 +229,6 @@ def to_dict(cfg: Any) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------------------------------
 # Signatures: which config fields an artifact must match to be current
 # --------------------------------------------------------------------------------------------------------------------
-SIGNED_SINCE = "signed_since"  # the dataclass field metadata key of :func:`signed_since`
-
-
-def signed_since(version: int, default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING) -> Any:
-    """A config field that joined the signatures at signature ``version`` (1: the first release's fields, which carry
-    no mark). While at its default it is left out of every signature (:func:`drop_unsigned_defaults`), so artifacts
-    written before it existed stay current; a new field that changes results is declared with the next version."""
-    return field(default=default, default_factory=default_factory, metadata={SIGNED_SINCE: int(version)})
-
-
 def signature_version(*classes: type) -> int:
     """The highest :func:`signed_since` version among the fields of ``classes`` (1 when none is marked)."""
     return max([1, *(f.metadata.get(SIGNED_SINCE, 1) for cls in classes for f in dataclasses.fields(cls))])

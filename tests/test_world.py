@@ -200,13 +200,33 @@ def test_no_vehicle_overlaps_another_or_a_building(tiny_scenes):
                     assert not _footprints_overlap(corners[i], bq)
 
 
-def test_num_cavs_up_to_five():
-    cfg = dataclasses.replace(world_preset("tiny"), num_cavs=5, frames_per_scene=1,
+@pytest.mark.parametrize("cavs", [5, 7])
+def test_num_cavs_beyond_v2xsims_five(cavs):
+    """V2X-Sim has up to 5 vehicles; the OpenCOOD datasets up to 7 collaborators: every agent gets its own scan."""
+    cfg = dataclasses.replace(world_preset("tiny"), num_cavs=cavs, frames_per_scene=1,
                               lidar=LidarConfig(beams=4, azimuth_step_deg=6.0))
     scene = generate_scene(cfg, 1)
-    assert sorted(scene.keyframes[0].agents) == [f"id_{k}" for k in range(7)]
-    with pytest.raises(ValueError):
-        generate_scene(dataclasses.replace(cfg, num_cavs=6), 1)
+    assert sorted(scene.keyframes[0].agents, key=lambda a: int(a[3:])) == [f"id_{k}" for k in range(cavs + 2)]
+    own = [s.instance_token for s in scene.agents if s.instance_token]
+    assert len(set(own)) == cavs + 1  # one vehicle per agent
+
+
+def test_part_time_agents_enter_and_leave_and_change_nothing_else():
+    base = dataclasses.replace(world_preset("tiny"), num_cavs=4, frames_per_scene=6,
+                               lidar=LidarConfig(beams=4, azimuth_step_deg=6.0))
+    full = generate_scene(base, 2)
+    part = generate_scene(dataclasses.replace(base, part_time=1.0), 2)
+    counts = {}
+    for kf_full, kf_part in zip(full.keyframes, part.keyframes, strict=True):
+        assert {"id_0", "id_1"} <= set(kf_part.agents)  # the ego and the RSU stay
+        assert set(kf_part.agents) <= set(kf_full.agents)
+        for name, af in kf_part.agents.items():  # a present agent's scan is the one it has in the full world
+            assert np.array_equal(af.points, kf_full.agents[name].points)
+            counts[name] = counts.get(name, 0) + 1
+        assert [b.instance_token for b in kf_part.boxes] == [b.instance_token for b in kf_full.boxes]
+    cavs = [f"id_{k}" for k in range(2, 6)]
+    assert all(1 <= counts.get(c, 0) < 6 for c in cavs), counts  # every CAV present in some frames, absent in others
+    assert generate_scene(dataclasses.replace(base, part_time=0.0), 2).description == full.description
 
 
 # ---------------------------------------------------------------------------------------------------------------------

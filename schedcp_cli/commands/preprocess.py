@@ -8,7 +8,7 @@ import typer
 from rich.table import Table
 
 from ..config import PRESETS, load_toml, preprocess_preset, resolve_cache_root
-from ..data.preprocess import run_preprocess
+from ..data.preprocess import detect_format, run_preprocess
 from ..progress import RichProgress
 from ..settings import assign, overlay
 from ._common import CacheOption, WaitOption, console, console_err, handle_errors, shown
@@ -16,7 +16,12 @@ from ._common import CacheOption, WaitOption, console, console_err, handle_error
 
 @handle_errors
 def preprocess_command(
-    dataroot: Path | None = typer.Option(None, "--dataroot", help="A V2X-Sim 2.0 copy; omit for the synthetic world."),
+    dataroot: Path | None = typer.Option(None, "--dataroot", help="A V2X-Sim 2.0 or OpenCOOD-layout copy (OPV2V, "
+                                         "V2XSet, V2X-Real); omit for the synthetic world."),
+    fmt: str | None = typer.Option(None, "--format", help="The layout: v2xsim, opencood or auto (detected; the "
+                                   "synthetic world is written in the layout this names)."),
+    ego: str | None = typer.Option(None, "--ego", help="The ego agent: id_<k> (v2xsim), an integer id (opencood), or "
+                                   "auto (id_1; the lowest non-negative id)."),
     version: str = typer.Option("v2.0-mini", "--version", help="Metadata folder name of the V2X-Sim copy."),
     preset: str = typer.Option("quick", "--preset", help=f"Synthetic world preset: {', '.join(PRESETS)}."),
     dataset: str | None = typer.Option(None, "--dataset", help="Cache folder name (default synthetic-<preset> or v2xsim)."),
@@ -31,10 +36,15 @@ def preprocess_command(
     if config is not None:
         table = load_toml(config, sections=("preprocess",)).get("preprocess", {})
         cfg = overlay(cfg, table, f"{config} [preprocess]")  # onto the preset: a table changes what it names only
+    if fmt is not None:
+        assign(cfg, "format", fmt, "--format")
+    if ego is not None:
+        assign(cfg, "ego_agent", ego, "--ego")
     if dataroot is not None:
         cfg.dataroot = str(dataroot)
         assign(cfg, "version", version, "--version")
-        assign(cfg, "dataset", dataset if dataset is not None else "v2xsim", "--dataset")
+        named = dataset if dataset is not None else detect_format(dataroot, cfg.format, cfg.version)
+        assign(cfg, "dataset", named, "--dataset")
     elif dataset is not None:
         assign(cfg, "dataset", dataset, "--dataset")
     if seed is not None:

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
-from ..config import PreprocessConfig, to_dict
+from ..config import PreprocessConfig, WorldConfig, drop_unsigned_defaults, to_dict
 from ..errors import CacheError, DataError
 from ..io import (
     atomic_dir,
@@ -19,7 +19,6 @@ from ..io import (
     cache_relative,
     provenance,
     remove_stale_temporaries,
-    sha256_bytes,
     sha256_json,
     write_json,
 )
@@ -28,8 +27,10 @@ from ..progress import NullProgress
 from ..world import count_scenes, generate_world
 from ..world.v2xsim_writer import V2XSimWriter
 from .frames import FRAMES_SCHEMA_VERSION, SPLITS, FramesCache, FramesWriter
+from .opencood import OpenCOODDataset, OpenCOODWarnings, is_opencood_layout
+from .opencood_writer import OpenCOODWriter
 from .transforms import invert_transform, points_in_boxes
-from .v2xsim import RSU_AGENT, Keyframe, ReadWarnings, V2XSimDataset, boxes_to_frame, sweep_points_in_frame
+from .v2xsim import Keyframe, ReadWarnings, V2XSimDataset, boxes_to_frame, sweep_points_in_frame
 
 OWN_BOX_RADIUS_M = 2.0  # a box centred this close to an agent's body origin is that agent's own vehicle
 BOX_XY_MARGIN_M = 0.1  # points-in-box test: boxes inflated by this much in x, y
@@ -49,54 +50,101 @@ class PreprocessResult:
 # --------------------------------------------------------------------------------------------------------------------
 # The synthetic world on disk
 # --------------------------------------------------------------------------------------------------------------------
+def world_layout(cfg: PreprocessConfig) -> str:
+    """The layout the synthetic world is written in: ``opencood`` when the format says so, else V2X-Sim's."""
+    return "opencood" if cfg.format == "opencood" else "v2xsim"
+
+
+def world_hash(cfg: PreprocessConfig) -> str:
+    """What identifies a generated world on disk: its config (new options at their defaults left out, so a world
+    written before they existed stays current), the layout it is written in, and the package version."""
+    world = drop_unsigned_defaults(to_dict(cfg.world), WorldConfig)
+    key: dict[str, Any] = {"world": world, "package": __version__}
+    if world_layout(cfg) != "v2xsim":
+        key["layout"] = world_layout(cfg)
+    return sha256_json(key)
+
+
 def ensure_synthetic_world(cfg: PreprocessConfig, raw_dir: Path, progress=None, force: bool = False) -> bool:
     """Generate the synthetic world into ``raw_dir`` unless an identical one (same world config) is there.
 
     Returns True when it (re)generated. The folder is swapped in atomically: a killed run leaves the old world or none.
     """
     progress = progress or NullProgress()
-    world_cfg = to_dict(cfg.world)
-    world_hash = sha256_json({"world": world_cfg, "package": __version__})
+    digest = world_hash(cfg)
     manifest = raw_dir / "world_manifest.json"
     if not force and manifest.is_file():
         try:
-            if json.loads(manifest.read_text()).get("world_hash") == world_hash:
+            if json.loads(manifest.read_text()).get("world_hash") == digest:
                 return False
         except json.JSONDecodeError:
             pass
     with atomic_dir(raw_dir) as tmp:
-        writer = V2XSimWriter(tmp, cfg.world.version)
+        layout = world_layout(cfg)
+        writer = OpenCOODWriter(tmp) if layout == "opencood" else V2XSimWriter(tmp, cfg.world.version)
         task = progress.add("generating synthetic world", count_scenes(cfg.world))
         for scene in generate_world(cfg.world):
             writer.add_scene(scene)
             progress.advance(task, 1, scene=scene.name)
         writer.close()
         (tmp / "world_manifest.json").write_text(json.dumps(
-            {"world_hash": world_hash, "world": world_cfg, "package_version": __version__}, indent=2))
+            {"world_hash": digest, "world": to_dict(cfg.world), "layout": layout, "package_version": __version__},
+            indent=2))
     return True
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# The dataset's layout
+# --------------------------------------------------------------------------------------------------------------------
+def detect_format(dataroot: Path, requested: str, version: str) -> str:
+    """``requested`` when it is a layout; for ``auto``, the layout ``dataroot`` holds (a one-line error otherwise)."""
+    if requested != "auto":
+        return requested
+    if not dataroot.is_dir():
+        raise DataError(f"--dataroot {dataroot}: directory not found")
+    if (dataroot / version / "scene.json").is_file() or any(
+            p.is_dir() and (p / "scene.json").is_file() for p in dataroot.iterdir()):
+        return "v2xsim"
+    if is_opencood_layout(dataroot):
+        return "opencood"
+    found = sorted(p.name + ("/" if p.is_dir() else "") for p in dataroot.iterdir())[:8]
+    raise DataError(f"--dataroot {dataroot}: neither layout found: expected <version>/scene.json (v2xsim) or "
+                    f"train|validate|test/<scenario>/<agent id>/ (opencood); found "
+                    f"{', '.join(found) if found else 'an empty folder'}",
+                    hint="or say which with --format v2xsim|opencood")
+
+
+def open_dataset(cfg: PreprocessConfig, dataroot: Path, version: str) -> tuple[Any, str, list[str], list[str]]:
+    """The dataset reader of ``dataroot``'s layout, the layout's name, the agent slots and their kinds."""
+    fmt = detect_format(dataroot, cfg.format, version)
+    if fmt == "opencood":
+        ods = OpenCOODDataset(dataroot, cfg.ego_agent, cfg.max_collaborators)
+        slots = ods.collaborator_order(cfg.ego_agent, cfg.max_collaborators)
+        return ods, fmt, slots, ods.slot_kinds(slots)
+    vds = V2XSimDataset(dataroot, version)
+    slots = vds.collaborator_order(v2xsim_ego(cfg), cfg.max_collaborators)
+    return vds, fmt, slots, vds.slot_kinds(slots)
+
+
+def v2xsim_ego(cfg: PreprocessConfig) -> str:
+    """The V2X-Sim ego agent: ``id_1`` (the first vehicle) unless ``ego_agent`` names another."""
+    return "id_1" if cfg.ego_agent == "auto" else cfg.ego_agent
 
 
 # --------------------------------------------------------------------------------------------------------------------
 # Provenance
 # --------------------------------------------------------------------------------------------------------------------
-def dataset_input_hash(ds: V2XSimDataset) -> str:
-    """SHA-256 of every table's bytes plus the name and size of every LiDAR file the tables reference."""
-    parts = []
-    for p in sorted(ds.meta.glob("*.json")):
-        parts.append(p.name + ":" + sha256_bytes(p.read_bytes()))
-    for sds in sorted(ds.lidar_by_sample.items()):
-        for sd in sds[1]:
-            path = ds.root / sd["filename"]
-            size = path.stat().st_size if path.is_file() else -1
-            parts.append(f"{sd['filename']}:{size}")
-    return sha256_bytes("\n".join(parts).encode())
-
-
-def reader_config(cfg: PreprocessConfig) -> dict[str, Any]:
-    """The part of the config that shapes frames.h5 (the world is covered by the input hash)."""
+def reader_config(cfg: PreprocessConfig, fmt: str = "v2xsim") -> dict[str, Any]:
+    """The part of the config that shapes frames.h5 (the world is covered by the input hash), with the layout and the
+    ego resolved; a V2X-Sim read is recorded as it was before the OpenCOOD layout existed."""
     d = to_dict(cfg)
     d.pop("world", None)
     d.pop("dataroot", None)
+    if fmt == "v2xsim":
+        d["ego_agent"] = v2xsim_ego(cfg)
+        d.pop("format")
+    else:
+        d["format"] = fmt
     return d
 
 
@@ -110,8 +158,8 @@ def _crop(points: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:
     return points[keep]
 
 
-def keyframe_to_ego(kf: Keyframe, slots: list[str], cfg: PreprocessConfig, warnings: ReadWarnings
-                    ) -> dict[str, Any] | None:
+def keyframe_to_ego(kf: Keyframe, slots: list[str], kinds: list[str], cfg: PreprocessConfig,
+                    warnings: ReadWarnings) -> dict[str, Any] | None:
     """Everything of one keyframe in the ego's body frame; None (counted) when the ego has no sweep."""
     ego = slots[0]
     if ego not in kf.sweeps:
@@ -142,7 +190,7 @@ def keyframe_to_ego(kf: Keyframe, slots: list[str], cfg: PreprocessConfig, warni
     # the agent whose own vehicle each box is (by proximity of the box centre to the agent's body origin)
     box_agent = np.full(len(boxes), -1, np.int64)
     for i in range(a):
-        if not present[i] or slots[i] == RSU_AGENT or len(boxes) == 0:
+        if not present[i] or kinds[i] == "rsu" or len(boxes) == 0:
             continue
         d = np.hypot(boxes[:, 0] - pose[i, 0], boxes[:, 1] - pose[i, 1])
         j = int(np.argmin(d))
@@ -213,10 +261,9 @@ def _run_preprocess(cfg: PreprocessConfig, d: DatasetDir, *, force: bool, progre
     timings["world_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    ds = V2XSimDataset(dataroot, version)
-    slots = ds.collaborator_order(cfg.ego_agent, cfg.max_collaborators)
-    input_hash = dataset_input_hash(ds)
-    rcfg = reader_config(cfg)
+    ds, fmt, slots, kinds = open_dataset(cfg, dataroot, version)
+    input_hash = ds.input_hash()
+    rcfg = reader_config(cfg, fmt)
     frames_path, summary_path = d.frames, d.result("preprocess")
     if not force and frames_path.is_file() and summary_path.is_file():
         try:
@@ -234,12 +281,14 @@ def _run_preprocess(cfg: PreprocessConfig, d: DatasetDir, *, force: bool, progre
             return PreprocessResult(cfg.dataset, frames_path, summary, reused=True, generated_world=generated,
                                     timings_s=timings)
 
-    kinds = ["rsu" if s == RSU_AGENT else "vehicle" for s in slots]
+    if fmt == "opencood":
+        version = "opencood"
     attrs = provenance(FRAMES_SCHEMA_VERSION, rcfg, input_hash, dataset=cfg.dataset,
                        dataroot=cache_relative(dataroot, ddir), version=version, bev_range_m=float(cfg.bev_range_m),
                        z_range_m=json.dumps(list(cfg.z_range_m)), created_unix=time.time())
-    warnings = ReadWarnings()
+    warnings = OpenCOODWarnings() if fmt == "opencood" else ReadWarnings()
     stats = _Stats(len(slots), cfg.min_points_visible)
+    scenes = progress.add("scenarios" if fmt == "opencood" else "scenes", ds.num_scenes())
     task = progress.add("preprocessing keyframes", ds.num_keyframes())
     with atomic_path(frames_path) as tmp:
         writer = FramesWriter(tmp, slots, kinds, attrs)
@@ -250,12 +299,14 @@ def _run_preprocess(cfg: PreprocessConfig, d: DatasetDir, *, force: bool, progre
                 if current is not None and kf.scene_name != current:
                     _flush_scene(writer, scene_buf, stats)
                     scene_buf = []
+                    progress.advance(scenes, 1)
                 current = kf.scene_name
-                rec = keyframe_to_ego(kf, slots, cfg, warnings)
+                rec = keyframe_to_ego(kf, slots, kinds, cfg, warnings)
                 if rec is not None:
                     scene_buf.append((kf, rec))
                 progress.advance(task, 1)
             _flush_scene(writer, scene_buf, stats)
+            progress.advance(scenes, 1)
             if writer.frames == 0:
                 raise DataError(f"{ds.meta}: no keyframe with an ego ({slots[0]}) sweep was found")
             writer.close()
@@ -264,6 +315,8 @@ def _run_preprocess(cfg: PreprocessConfig, d: DatasetDir, *, force: bool, progre
             raise
     timings["preprocess_s"] = time.perf_counter() - t0
     summary = stats.summary(slots, kinds)
+    if fmt == "opencood":
+        summary.update(format=fmt, scenarios=ds.scenario_table(), skipped=ds.skipped.as_dict())
     summary.update(dataset=cfg.dataset, dataroot=cache_relative(dataroot, ddir), version=version,
                    warnings=warnings.as_dict(), frames_path=cache_relative(frames_path, ddir), input_hash=input_hash,
                    frames_created_unix=float(attrs["created_unix"]), timings_s=timings)

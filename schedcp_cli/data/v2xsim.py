@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import DataError
-from ..io import confined_path
+from ..io import confined_path, sha256_bytes
 from .frames import SPLITS
 from .transforms import (
     apply_transform,
@@ -269,6 +269,25 @@ class V2XSimDataset:
         rsu = [RSU_AGENT] if RSU_AGENT in self.agents and ego != RSU_AGENT else []
         return [ego] + (vehicles + rsu)[:max_collaborators]
 
+    def slot_kinds(self, slots: list[str]) -> list[str]:
+        """``rsu`` for the roadside unit ``id_0``, ``vehicle`` for the others."""
+        return ["rsu" if s == RSU_AGENT else "vehicle" for s in slots]
+
+    def input_hash(self) -> str:
+        """SHA-256 of every table's bytes plus the name and size of every LiDAR file the tables reference."""
+        parts = []
+        for p in sorted(self.meta.glob("*.json")):
+            parts.append(p.name + ":" + sha256_bytes(p.read_bytes()))
+        for sds in sorted(self.lidar_by_sample.items()):
+            for sd in sds[1]:
+                path = self.root / sd["filename"]
+                size = path.stat().st_size if path.is_file() else -1
+                parts.append(f"{sd['filename']}:{size}")
+        return sha256_bytes("\n".join(parts).encode())
+
+    def num_scenes(self) -> int:
+        return len(self.tables["scene"])
+
     def scenes_in_order(self) -> list[dict[str, Any]]:
         """The scenes by number; two scenes of one number ("scene_1" and "scene_1 ", "scene_01") are refused: their
         frames would form one scene, the unit the evaluation's intervals resample."""
@@ -335,18 +354,7 @@ class V2XSimDataset:
             agent = self.calib_agent[sd["calibrated_sensor_token"]]
             path = confined_path(self.root, self._field("sample_data", sd, "filename", "str"),
                                  f"{self.table_path('sample_data')}: {sd.get('token', '?')} filename")
-            pts = read_pcd_bin(path)
-            finite = np.isfinite(pts).all(axis=1)
-            if not finite.all():
-                warnings.nonfinite_points += int((~finite).sum())
-                pts = pts[finite]
-            loud = np.flatnonzero(np.abs(pts[:, 3]) > FLOAT16_MAX)
-            if len(loud):  # frames.h5 stores points as float16: such an intensity would become inf
-                raise DataError(f"{path}: point {int(loud[0])} has intensity {float(pts[loud[0], 3]):g}, beyond "
-                                f"{FLOAT16_MAX:g}, the largest frames.h5 stores (float16)",
-                                hint="rescale the intensities (V2X-Sim's lie in 0-255)")
-            if len(pts) == 0:
-                warnings.empty_point_clouds += 1
+            pts = clean_points(read_pcd_bin(path), path, warnings)
             ep = self.ego_pose_by_token.get(sd["ego_pose_token"])
             if ep is None:
                 raise DataError(f"{self.table_path('sample_data')}: {sd['token']} names an unknown ego_pose")
@@ -379,6 +387,22 @@ class V2XSimDataset:
         )
 
 
+def clean_points(pts: np.ndarray, path: Path, warnings: ReadWarnings) -> np.ndarray:
+    """A sweep without its non-finite points (counted); an intensity frames.h5 cannot hold is refused naming ``path``."""
+    finite = np.isfinite(pts).all(axis=1)
+    if not finite.all():
+        warnings.nonfinite_points += int((~finite).sum())
+        pts = pts[finite]
+    loud = np.flatnonzero(np.abs(pts[:, 3]) > FLOAT16_MAX)
+    if len(loud):  # frames.h5 stores points as float16: such an intensity would become inf
+        raise DataError(f"{path}: point {int(loud[0])} has intensity {float(pts[loud[0], 3]):g}, beyond "
+                        f"{FLOAT16_MAX:g}, the largest frames.h5 stores (float16)",
+                        hint="rescale the intensities (V2X-Sim's lie in 0-255)")
+    if len(pts) == 0:
+        warnings.empty_point_clouds += 1
+    return pts
+
+
 def _is_vector(v: Any, n: int) -> bool:
     return (isinstance(v, list) and len(v) == n
             and all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v))
@@ -402,5 +426,5 @@ def sweep_points_in_frame(sweep: AgentSweep, global_to_frame: np.ndarray) -> np.
     return np.concatenate([xyz, sweep.points_sensor[:, 3:4].astype(np.float64)], axis=1)
 
 
-__all__ = ["V2XSimDataset", "Keyframe", "AgentSweep", "ReadWarnings", "official_split", "read_pcd_bin",
+__all__ = ["V2XSimDataset", "Keyframe", "AgentSweep", "ReadWarnings", "official_split", "read_pcd_bin", "clean_points",
            "boxes_to_frame", "sweep_points_in_frame", "invert_transform"]

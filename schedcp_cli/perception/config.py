@@ -122,8 +122,8 @@ class PretrainConfig:
     resume: Bool = False
     partial_fraction: Fraction = 0.3  # partial_30: each collaborator's top 30% cells by its own selection priority
     build_features: Bool = True
-    # 2^N subset tables up to this N; above it only the direct mode
-    max_table_collaborators: Annotated[Int, Field(ge=0, le=16)] = 6
+    # 2^N subset tables up to this N (7: the OpenCOOD datasets' most); above it only the direct mode, and no training
+    max_table_collaborators: Annotated[Int, Field(ge=0, le=16)] = 7
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     reception: ReceptionConfig = field(default_factory=ReceptionConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)

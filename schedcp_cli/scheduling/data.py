@@ -86,7 +86,8 @@ def load_scheduling_data(features, frames: FramesCache, split: str, channel: Cha
                          hint="preprocess a dataset with other agents' LiDAR sweeps (max_collaborators >= 1)")
     if not features.has_tables:
         raise CacheError(f"{features.path}: features cache has no subset tables",
-                         hint="rerun `schedcp pretrain` with N <= 6 collaborators")
+                         hint="the scheduler needs them: rerun `schedcp pretrain` with "
+                         "[pretrain] max_table_collaborators at least the dataset's collaborators")
     rows = features.rows(SPLIT_CODES[split]) if rows is None else np.asarray(rows, dtype=np.int64)
     if max_frames is not None:
         rows = rows[:max_frames]

@@ -247,10 +247,30 @@ def scan_agents(traffic: Traffic, agents: list[AgentSpec], rsu_xy: np.ndarray | 
     return out
 
 
+def part_time_windows(cfg: WorldConfig, index: int, agents: list[AgentSpec], frames: int) -> dict[str, tuple[int, int]]:
+    """Which collaborating vehicles are in range for only part of a scene: agent -> keyframes [enter, leave).
+
+    Each CAV (never the ego or the RSU) is part-time with probability ``cfg.part_time``; it then enters after the first
+    keyframe, leaves before the last, or both, and is present for at least one keyframe. Drawn from a generator of its
+    own, so a world with ``part_time = 0`` is the same as one written before the option existed."""
+    if cfg.part_time <= 0 or frames < 2:
+        return {}
+    rng = np.random.default_rng(np.random.SeedSequence([int(cfg.seed), int(index), 3]))
+    out = {}
+    for spec in agents:
+        if spec.kind != "vehicle" or spec.name == "id_1":
+            continue
+        if rng.random() >= cfg.part_time:
+            continue
+        kind = int(rng.integers(3))  # 0: enters, 1: leaves, 2: both
+        enter = int(rng.integers(1, frames)) if kind != 1 else 0
+        leave = int(rng.integers(enter + 1, frames)) if kind != 0 and enter + 1 < frames else frames
+        out[spec.name] = (enter, leave)
+    return out
+
+
 def generate_scene(cfg: WorldConfig, index: int, split: str = "train", frames: int | None = None) -> SceneRecord:
     """Generate scene ``index`` (1-based) with ``frames`` keyframes (default ``cfg.frames_per_scene``)."""
-    if cfg.num_cavs < 0 or cfg.num_cavs > 5:
-        raise ValueError(f"num_cavs must be in 0..5 (V2X-Sim has up to 5 vehicles besides the RSU), got {cfg.num_cavs}")
     frames = cfg.frames_per_scene if frames is None else int(frames)
     layout_rng, init_rng, evo_rng = _scene_rngs(cfg.seed, index)
     lo, hi = cfg.lanes_per_direction
@@ -279,13 +299,17 @@ def generate_scene(cfg: WorldConfig, index: int, split: str = "train", frames: i
         where += f", RSU at the {'north' if rsu_xy[1] > 0 else 'south'}{'east' if rsu_xy[0] > 0 else 'west'} corner"
 
     bld = np.asarray(buildings, dtype=np.float64).reshape(-1, 5)
+    windows = part_time_windows(cfg, index, agents, frames)
+    if windows:
+        where += "; " + ", ".join(f"{n} present in keyframes {a}-{b - 1}" for n, (a, b) in sorted(windows.items()))
     dt = 1.0 / cfg.keyframe_hz
     keyframes = []
     for k in range(frames):
         t = k * dt
         traffic.plan_speeds(t, dt)  # velocities over [t, t + dt] are the ones annotated at t
         boxes, _, _ = traffic.boxes()
-        scans = scan_agents(traffic, agents, rsu_xy, rsu_yaw, bld, cfg.lidar, road, cfg.seed, index, k)
+        present = [s for s in agents if s.name not in windows or windows[s.name][0] <= k < windows[s.name][1]]
+        scans = scan_agents(traffic, present, rsu_xy, rsu_yaw, bld, cfg.lidar, road, cfg.seed, index, k)
         ts = TIMESTAMP_ORIGIN_US + index * 3_600_000_000 + int(round(k * 1e6 / cfg.keyframe_hz))
         keyframes.append(KeyframeRecord(timestamp_us=ts, agents=scans, boxes=boxes))
         traffic.advance(dt, evo_rng)
