@@ -1,4 +1,4 @@
-"""``schedcp bench env|train|sweep|rl|decode|pretrain``: throughput measured side by side in one run (medians and ratios)."""
+"""``schedcp bench env|train|sweep|rl|decode|pretrain|preprocess``: throughput measured side by side in one run (medians and ratios)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from ..perception.config import PRETRAIN_PRESETS
 from ._common import CacheOption, console, console_err, handle_errors
 
 bench_app = typer.Typer(help="Benchmarks measured side by side in one run (medians and ratios): env, train, sweep, "
-                             "rl, decode, pretrain; each writes results/bench_<name>.json.",
+                             "rl, decode, pretrain, preprocess; each writes results/bench_<name>.json.",
                         no_args_is_help=True, rich_markup_mode="rich")
 
 
@@ -274,6 +274,41 @@ def bench_pretrain_command(
     res, t = _bench_pretrain(root, dataset, preset, threads, precision, data, tables, train_frames,
                              steps, feature_frames, repeats)
     _finish(root, dataset, "pretrain", res, t, as_json)
+
+
+@bench_app.command("preprocess")
+@handle_errors
+def bench_preprocess_command(
+    preset: str = typer.Option("quick", "--preset", help="The world whose scenes are written in each layout."),
+    scenes: int = typer.Option(4, "--scenes", help="Scenes written and read (10 keyframes each in the quick world)."),
+    layouts: str = typer.Option("v2xsim,opencood-binary,opencood-ascii", "--layouts",
+                                help="Layouts timed side by side; ratios are to the first."),
+    repeats: int = typer.Option(3, "--repeats", help="Timed repeats, interleaved; the median is reported."),
+    dataset: str = typer.Option("bench-preprocess", "--dataset", help="Cache folder for the layouts and results."),
+    as_json: bool = JsonOption,
+    cache: Path | None = CacheOption,
+) -> None:
+    """Reading the same scenes from the V2X-Sim and the OpenCOOD layouts into frames.h5: seconds per million points."""
+    from ..config import PRESETS
+    from ..scale.bench import PREPROCESS_LAYOUTS, bench_preprocess
+
+    root = _start(dataset, cache)
+    if preset not in PRESETS:
+        raise SchedcpError(f"--preset {preset}: expected one of {', '.join(PRESETS)}")
+    if not 1 <= scenes <= 200 or repeats < 1:
+        raise SchedcpError("--scenes must be in 1..200 and --repeats at least 1")
+    res = bench_preprocess(root, dataset, preset, scenes, _choices("--layouts", layouts, PREPROCESS_LAYOUTS), repeats)
+    t = Table(title=f"schedcp bench preprocess: {res['frames']} keyframes of the {preset} world per layout; median of "
+                    f"{repeats}, layouts interleaved")
+    for col in ("layout", "points", "read s", "read s / Mpt", "read ratio", "preprocess s", "preprocess s / Mpt",
+                "preprocess ratio", "same points"):
+        t.add_column(col, justify="left" if col == "layout" else "right")
+    for r in res["layouts"]:
+        t.add_row(r["layout"], f"{r['points']:,}", f"{r['read_median_s']:.2f}", f"{r['read_s_per_million_points']:.2f}",
+                  f"[bold]{r['read_ratio_to_first']:.2f}x[/]", f"{r['preprocess_median_s']:.2f}",
+                  f"{r['preprocess_s_per_million_points']:.2f}", f"[bold]{r['preprocess_ratio_to_first']:.2f}x[/]",
+                  "yes" if r["same_points_as_first"] else "[red]NO[/]")
+    _finish(root, dataset, "preprocess", res, t, as_json)
 
 
 def _choices(option: str, value: str, allowed: tuple[str, ...]) -> list[str]:

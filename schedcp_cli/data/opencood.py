@@ -91,6 +91,12 @@ class Skipped:
         return dict(self.__dict__)
 
 
+def natural_key(path: Path) -> list[Any]:
+    """Names with their digit runs compared as numbers: ``scene_2`` before ``scene_10``; OPV2V's timestamped names
+    (``2021_08_16_22_26_54``) keep their order."""
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.name)]
+
+
 def parse_ego(ego: str) -> int | None:
     """``auto`` (None: the lowest non-negative id) or an integer agent id."""
     if ego == "auto":
@@ -126,6 +132,143 @@ def read_yaml(path: Path) -> dict[str, Any]:
     return doc
 
 
+# --------------------------------------------------------------------------------------------------------------------
+# A frame's YAML, fast: the plain form is :func:`read_yaml`; this reads the same values where the text is simple
+# --------------------------------------------------------------------------------------------------------------------
+FRAME_KEYS = ("lidar_pose", "true_ego_pos", "vehicles")  # what the reader uses of a frame's YAML
+_TOP_KEY = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*):(?: +(.*))?$")
+_KEY = re.compile(r"^(-?[0-9]+|[A-Za-z_][A-Za-z0-9_]*):(?: +(.*))?$")
+_LINE = re.compile(r"(?m)^( *)(\S[^\n]*?) *$")
+_INT = re.compile(r"^[-+]?(?:0|[1-9][0-9]*)$")
+_FLOAT = re.compile(r"^[-+]?(?:(?:[0-9]+\.[0-9]*|\.[0-9]+)(?:[eE][-+]?[0-9]+)?|[0-9]+[eE][-+]?[0-9]+)$")
+
+
+class _NotSimple(Exception):
+    """The text holds a construct the fast path leaves to PyYAML."""
+
+
+def _scalar(text: str, memo: dict[str, int | float]) -> int | float:
+    value = memo.get(text)
+    if value is None:
+        if _INT.match(text):
+            value = int(text)
+        elif _FLOAT.match(text):
+            value = float(text)
+        else:
+            raise _NotSimple
+        memo[text] = value
+    return value
+
+
+def _node(lines: list[tuple[int, str]], i: int, indent: int, memo: dict[str, int | float]) -> tuple[Any, int]:
+    """The block node starting at ``lines[i]`` (at ``indent``): a sequence of numbers or a mapping."""
+    n = len(lines)
+    if lines[i][1][:2] == "- ":
+        items = []
+        while i < n:
+            ind, text = lines[i]
+            if ind != indent or text[:2] != "- ":
+                break
+            items.append(_scalar(text[2:].strip(), memo))
+            i += 1
+        return items, i
+    out: dict[Any, Any] = {}
+    while i < n and lines[i][0] == indent:
+        m = _KEY.match(lines[i][1])
+        if not m:
+            raise _NotSimple
+        name, inline = m.groups()
+        key: Any = int(name) if name[-1].isdigit() else name
+        if key in out:
+            raise _NotSimple  # PyYAML keeps the last of repeated keys; the plain path decides
+        i += 1
+        if inline is not None:
+            out[key] = _scalar(inline.strip(), memo)
+            continue
+        if i >= n or lines[i][0] < indent or (lines[i][0] == indent and lines[i][1][:2] != "- "):
+            raise _NotSimple  # an empty value (null)
+        out[key], i = _node(lines, i, lines[i][0], memo)
+    if i < n and lines[i][0] > indent:
+        raise _NotSimple
+    return out, i
+
+
+# a number PyYAML (with _Loader's resolver) reads as the same value float() gives (no octal 0-prefixed integers)
+_NUM = r"([-+]?(?:(?:0|[1-9][0-9]*)(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][-+]?[0-9]+)?)"
+_VEC3 = "".join(f"    - {_NUM}\n" for _ in range(3))
+# one ``vehicles`` entry exactly as PyYAML's dump writes it (sorted keys, indent 2), the form the datasets hold
+_VEHICLE = re.compile(r"  (-?[0-9]+):\n" + "".join(f"    {k}:\n{_VEC3}" for k in ("angle", "center", "extent", "location"))
+                      + rf"    speed: {_NUM}\n")
+
+
+def _vehicles_fast(body: str) -> dict[int, dict[str, Any]] | None:
+    """The ``vehicles`` block when every entry has PyYAML's own layout (one regular-expression match each);
+    None otherwise."""
+    out: dict[int, dict[str, Any]] = {}
+    pos = 0
+    for m in _VEHICLE.finditer(body):
+        if m.start() != pos:
+            return None
+        pos = m.end()
+        g = list(map(float, m.groups()[1:]))  # equal to PyYAML's int where it reads one (1 == 1.0)
+        vid = int(m.group(1))
+        if vid in out:
+            return None
+        out[vid] = {"angle": g[0:3], "center": g[3:6], "extent": g[6:9], "location": g[9:12], "speed": g[12]}
+    return out if pos == len(body) else None
+
+
+def frame_yaml_fast(text: str) -> dict[str, Any] | None:
+    """The :data:`FRAME_KEYS` of a frame's YAML, as :func:`read_yaml` gives them, where the text is block-style
+    numbers (what PyYAML's ``dump`` writes and the OpenCOOD datasets hold); None where it holds anything else
+    (flow style, quotes, anchors, tags, tabs, comments, nulls, strings), which the plain path then reads. The other
+    top-level keys (cameras, trajectories) are passed over unparsed."""
+    out: dict[str, Any] = {}
+    memo: dict[str, int | float] = {}
+    blocks = re.split(r"(?m)^(?=[^\s\-])", text)
+    if blocks and blocks[0].strip():
+        return None  # text before the first key
+    for block in blocks[1:]:
+        head, _, body = block.partition("\n")
+        m = _TOP_KEY.match(head.rstrip())
+        if not m:
+            return None
+        if m.group(1) not in FRAME_KEYS:
+            continue
+        if m.group(1) in out or any(c in block for c in "&*!{}[]\"'#\t|>%"):
+            return None
+        try:
+            if m.group(2) is not None:
+                out[m.group(1)] = _scalar(m.group(2).strip(), memo)
+                continue
+            if m.group(1) == "vehicles":
+                fast = _vehicles_fast(body if body.endswith("\n") else body + "\n")
+                if fast is not None:
+                    out["vehicles"] = fast
+                    continue
+            lines = [(len(a), b) for a, b in _LINE.findall(body)]
+            if not lines:
+                return None
+            out[m.group(1)], end = _node(lines, 0, lines[0][0], memo)
+            if end != len(lines):
+                return None
+        except _NotSimple:
+            return None
+    return out
+
+
+def read_frame_yaml(path: Path) -> tuple[dict[str, Any], bool]:
+    """A frame's YAML, and whether :func:`frame_yaml_fast` read it (every value then a number), else PyYAML did."""
+    try:
+        if path.stat().st_size <= MAX_YAML_BYTES:
+            doc = frame_yaml_fast(path.read_bytes().decode("utf-8"))
+            if doc is not None and "lidar_pose" in doc:
+                return doc, True
+    except (OSError, UnicodeDecodeError):
+        pass  # the plain path says what is wrong
+    return read_yaml(path), False
+
+
 def _vector(path: Path, doc: dict[str, Any], key: str, n: int, where: str = "") -> list[float]:
     v = doc.get(key)
     ok = (isinstance(v, list) and len(v) == n
@@ -158,6 +301,29 @@ def vehicle_boxes(path: Path, doc: dict[str, Any], scenario: str) -> tuple[list[
     return boxes, names
 
 
+def vehicle_boxes_fast(doc: dict[str, Any], scenario: str) -> tuple[np.ndarray, list[str]] | None:
+    """:func:`vehicle_boxes` at once for a document whose values are all numbers (:func:`frame_yaml_fast`'s); None
+    where a vehicle is malformed, for the plain form to name it."""
+    vehicles = doc.get("vehicles") or {}
+    if not isinstance(vehicles, dict):
+        return None
+    if not vehicles:
+        return np.zeros((0, 7)), []
+    zero = (0.0, 0.0, 0.0)
+    try:
+        arr = np.array([(v["location"], v.get("center", zero), v["angle"], v["extent"]) for v in vehicles.values()],
+                       dtype=np.float64)
+    except (KeyError, TypeError, ValueError, AttributeError):
+        return None
+    if arr.shape != (len(vehicles), 4, 3) or not np.isfinite(arr).all() or not (arr[:, 3] > 0).all():
+        return None
+    centre = arr[:, 0] + arr[:, 1]
+    ext = arr[:, 3]
+    boxes = np.stack([centre[:, 0], -centre[:, 1], centre[:, 2], 2 * ext[:, 1], 2 * ext[:, 0], 2 * ext[:, 2],
+                      wrap_angle(-np.radians(arr[:, 2, 1]))], axis=1)
+    return boxes, [f"{scenario}/{vid}" for vid in vehicles]
+
+
 class OpenCOODDataset:
     """The scenarios of one OpenCOOD-layout copy, indexed; iterate keyframes with :meth:`keyframes`."""
 
@@ -186,7 +352,7 @@ class OpenCOODDataset:
         out = []
         for folder, split in SPLIT_FOLDERS.items():
             base = self.root / folder
-            for sc in sorted(p for p in base.iterdir() if p.is_dir()) if base.is_dir() else []:
+            for sc in sorted((p for p in base.iterdir() if p.is_dir()), key=natural_key) if base.is_dir() else []:
                 ids = []
                 for a in sorted(os.listdir(sc)):
                     if (sc / a).is_dir():
@@ -284,7 +450,7 @@ class OpenCOODDataset:
                 raise DataError(f"{stem}.pcd: point cloud file not found (its .yaml is there)")
             if ypath is None:
                 raise DataError(f"{stem}.yaml: YAML file not found (its .pcd is there)")
-            doc = read_yaml(ypath)
+            doc, numeric = read_frame_yaml(ypath)
             lidar = carla_pose_to_transform(_vector(ypath, doc, "lidar_pose", 6))
             if "true_ego_pos" in doc:
                 body = carla_pose_to_transform(_vector(ypath, doc, "true_ego_pos", 6))
@@ -294,11 +460,12 @@ class OpenCOODDataset:
                     warnings.poses_without_true_ego_pos += 1
             pts = clean_points(carla_points_to_right_handed(read_pcd(ppath)), ppath, warnings)
             sweeps[slot] = AgentSweep(slot, pts, invert_transform(body) @ lidar, body, str(ppath.relative_to(self.root)))
-            b, names = vehicle_boxes(ypath, doc, sc.name)
+            fast = vehicle_boxes_fast(doc, sc.name) if numeric else None
+            b, names = fast if fast is not None else vehicle_boxes(ypath, doc, sc.name)
             for box, name in zip(b, names, strict=True):
                 if name not in seen:  # the union over agents; the first agent's annotation of a vehicle kept
                     seen.add(name)
-                    boxes.append(box)
+                    boxes.append(list(box))
                     instances.append(name)
         return Keyframe(token=f"{sc.name}/{frame:06d}", scene_name=sc.name, scene_number=sc.number, index=i,
                         timestamp_us=frame * FRAME_TICK_US, split=sc.split, sweeps=sweeps,

@@ -84,6 +84,8 @@ def read_pcd(path: str | Path) -> np.ndarray:
         if len(body) != n * dtype.itemsize:
             raise DataError(f"{path}: the PCD header says {n} points of {dtype.itemsize} bytes, the binary data "
                             f"holds {len(body)} bytes")
+        if names[:4] == ["x", "y", "z", "intensity"] and dtype == np.dtype([(k, "<f4") for k in names]):
+            return np.frombuffer(body, dtype="<f4", count=n * len(names)).reshape(n, len(names))[:, :4].copy()
         rec = np.frombuffer(body, dtype=dtype, count=n)
         cols = [rec[k].astype(np.float32) for k in ("x", "y", "z")]
         cols.append(rec["intensity"].astype(np.float32) if "intensity" in names else np.zeros(n, np.float32))

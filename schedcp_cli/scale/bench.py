@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import time
 from collections.abc import Sequence
@@ -383,3 +384,68 @@ def bench_decode(cache_root: Path, dataset: str = "synthetic-quick", frames: int
             "per_frame_ms_per_decode": 1000 * med["per_frame"] / max(plain.decodes // repeats, 1),
             "batched_ms_per_decode": 1000 * med["batched"] / max(plain.decodes // repeats, 1),
             "ratio": med["per_frame"] / max(med["batched"], 1e-12), "identical": bool(equal)}
+
+
+PREPROCESS_LAYOUTS = ("v2xsim", "opencood-binary", "opencood-ascii")
+
+
+def bench_preprocess(cache_root: Path, dataset: str = "bench-preprocess", preset: str = "quick", scenes: int = 4,
+                     layouts: Sequence[str] = PREPROCESS_LAYOUTS, repeats: int = 3) -> dict[str, Any]:
+    """Reading a dataset into frames.h5 per layout, side by side in one run: the same synthetic scenes (``scenes``
+    of the preset's world) written once in the V2X-Sim layout and in the OpenCOOD one (binary and ASCII PCD), then
+    ``schedcp preprocess`` timed on each (``--force``, repeats interleaved, medians); seconds per million points and
+    each layout's ratio to the first. The frames caches are checked to hold the same points."""
+    import shutil
+
+    from ..config import preprocess_preset
+    from ..data.opencood_writer import OpenCOODWriter
+    from ..data.preprocess import open_dataset, run_preprocess
+    from ..world import generate_world
+    from ..world.v2xsim_writer import V2XSimWriter
+
+    base = preprocess_preset(preset)
+    world = dataclasses.replace(base.world, train_scenes=scenes, val_scenes=0, test_scenes=0, select_scenes=0)
+    work = DatasetDir(cache_root, dataset).path / "layouts"
+    shutil.rmtree(work, ignore_errors=True)
+    writers = {"v2xsim": V2XSimWriter(work / "v2xsim", world.version),
+               "opencood-binary": OpenCOODWriter(work / "opencood-binary", "binary"),
+               "opencood-ascii": OpenCOODWriter(work / "opencood-ascii", "ascii")}
+    writers = {k: w for k, w in writers.items() if k in layouts}
+    for scene in generate_world(world):
+        for w in writers.values():
+            w.add_scene(scene)
+    for w in writers.values():
+        w.close()
+    times: dict[str, list[float]] = {k: [] for k in writers}
+    reads: dict[str, list[float]] = {k: [] for k in writers}
+    points: dict[str, int] = {}
+    digests: dict[str, str] = {}
+    for _ in range(repeats):
+        for name in writers:
+            cfg = dataclasses.replace(base, dataset=f"{dataset}-{name}", dataroot=str(work / name), world=world,
+                                      format="v2xsim" if name == "v2xsim" else "opencood")
+            t0 = time.perf_counter()  # the reader alone: the layout's index, then every keyframe's files
+            ds = open_dataset(cfg, work / name, world.version)[0]
+            for _kf in ds.keyframes():
+                pass
+            reads[name].append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            res = run_preprocess(cfg, cache_root, force=True)
+            times[name].append(time.perf_counter() - t0)
+            with FramesCache(res.frames_path) as fc:
+                pts = [fc.frame(i).points for i in range(len(fc))]
+            points[name] = int(sum(len(p) for fr in pts for p in fr))
+            digests[name] = hashlib.sha256(b"".join((p + np.float32(0)).tobytes()  # -0.0 as 0.0
+                                                    for fr in pts for p in fr)).hexdigest()
+    first = next(iter(writers))
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    rmed = {k: float(np.median(v)) for k, v in reads.items()}
+    rows = [{"layout": k, "points": points[k], "same_points_as_first": digests[k] == digests[first],
+             "read_median_s": rmed[k], "read_runs_s": [round(x, 3) for x in reads[k]],
+             "read_s_per_million_points": rmed[k] / max(points[k], 1) * 1e6, "read_ratio_to_first": rmed[k] / rmed[first],
+             "preprocess_median_s": med[k], "preprocess_runs_s": [round(x, 3) for x in times[k]],
+             "preprocess_s_per_million_points": med[k] / max(points[k], 1) * 1e6,
+             "preprocess_ratio_to_first": med[k] / med[first]} for k in writers]
+    shutil.rmtree(work, ignore_errors=True)
+    return {"preset": preset, "scenes": scenes, "frames": scenes * world.frames_per_scene, "repeats": repeats,
+            "layouts": rows}
