@@ -300,3 +300,66 @@ def test_a_malformed_vehicle_is_named_by_the_plain_path(small_world, tmp_path):
     doc["vehicles"][vid]["extent"] = [1.0, 0.0, 1.0]
     path.write_text(yaml.safe_dump(doc))
     one_line_error(_preprocess(root, tmp_path / "c"), "000000.yaml", f"vehicle {vid}", "half size must be > 0")
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# The whole study on an OpenCOOD-layout world: 7 collaborators, CAVs entering and leaving, one RSU
+# ---------------------------------------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_the_whole_pipeline_runs_on_an_opencood_world_of_seven_collaborators(tmp_path):
+    config = tmp_path / "oc.toml"
+    config.write_text('[preprocess]\nformat = "opencood"\nmax_collaborators = 7\n'
+                      '[preprocess.world]\nnum_cavs = 6\npart_time = 0.5\n')
+    cache, ds = tmp_path / "cache", ["--dataset", "oc7", "--cache", str(tmp_path / "cache")]
+    for args in (["preprocess", "--preset", "tiny", "--config", str(config)], ["pretrain", "--preset", "tiny"],
+                 ["train", "--reward", "label-free", "--episodes", "100"],
+                 ["eval", "--bandwidth", "300kHz", "--methods", "schedcp,round_robin,max_rate"]):
+        r = runner.invoke(app, [*args, *ds])
+        assert r.exit_code == 0, (args, r.output)
+    fc = FramesCache(cache / "oc7" / "frames.h5")
+    assert fc.num_collaborators == 7 and fc.agent_kinds[-1] == "rsu" and not fc.present.all()
+    assert (raw := cache / "oc7" / "raw" / "train").is_dir() and (raw / "scene_1" / "-1").is_dir()
+    ev = json.loads((cache / "oc7" / "results" / "eval.json").read_text())
+    assert {"schedcp", "round_robin", "max_rate"} <= set(ev["methods"])
+    assert all(ev["methods"][m]["ap50"][0] is not None for m in ("schedcp", "round_robin", "max_rate"))
+    test = [int(i) for i in np.flatnonzero((fc.split_code == 2) & ~fc.present[:, 1:].all(axis=1))]
+    frame = test[0] if test else int(np.flatnonzero(fc.split_code == 2)[0])
+    r = runner.invoke(app, ["case-study", "--frame", str(frame), *ds])
+    assert r.exit_code == 0, r.output
+    case = json.loads((cache / "oc7" / "results" / "case_study.json").read_text())
+    assert case["agents"] == ["ego", *(f"CAV{k}" for k in range(1, 7)), "RSU"]
+    absent = {a for a, p in zip(case["agents"][1:], case["present"], strict=True) if not p}
+    for name, m in case["methods"].items():  # no slot is given to a collaborator absent from the frame
+        assert not absent & set(m.get("scheduled", [])), name
+    assert set(case["methods"]["round_robin"]["scheduled"]) == set(case["agents"][1:]) - absent
+    for args in (["observations"], ["report"]):
+        r = runner.invoke(app, [*args, *ds])
+        assert r.exit_code == 0, (args, r.output)
+    assert "oc7" in (cache / "oc7" / "report.md").read_text()
+
+
+@pytest.mark.slow
+def test_a_detector_trained_through_either_layout_is_the_same(tmp_path):
+    """The same world read through the V2X-Sim and the OpenCOOD layouts trains the same detector: the same losses,
+    the same features and subset tables, the same AP."""
+    import h5py
+
+    cfg = _tiny()
+    run_preprocess(dataclasses.replace(cfg, dataset="v"), tmp_path)
+    run_preprocess(dataclasses.replace(cfg, dataset="o", format="opencood"), tmp_path)
+    res, arrays = {}, {}
+    for name in ("v", "o"):
+        r = runner.invoke(app, ["pretrain", "--preset", "tiny", "--max-steps", "4", "--dataset", name,
+                                "--cache", str(tmp_path)])
+        assert r.exit_code == 0, r.output
+        res[name] = json.loads((tmp_path / name / "results" / "pretrain.json").read_text())
+        with h5py.File(tmp_path / name / res[name]["features_path"], "r") as f:
+            arrays[name] = {k: f[k][...] for k in ("features/F", "features/tau0", "tables/cls", "gt/boxes")}
+    assert res["v"]["train"]["final"] == res["o"]["train"]["final"]
+    assert (res["v"]["ap50"], res["v"]["ap70"]) == (res["o"]["ap50"], res["o"]["ap70"])
+    for k, v in arrays["v"].items():
+        if k == "gt/boxes":  # the same boxes, in the order each layout lists them
+            v, w = (a[np.lexsort(a.T[::-1])] for a in (v, arrays["o"][k]))
+            np.testing.assert_allclose(w, v, atol=1e-5)
+        else:
+            np.testing.assert_array_equal(arrays["o"][k], v, err_msg=k)
