@@ -273,7 +273,7 @@ def _vector(path: Path, doc: dict[str, Any], key: str, n: int, where: str = "") 
     v = doc.get(key)
     ok = (isinstance(v, list) and len(v) == n
           and all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v))
-    if not ok:
+    if not ok or not isinstance(v, list):
         raise DataError(f"{path}: {where}'{key}' = {str(v)[:50]}: expected a list of {n} finite numbers"
                         if key in doc else f"{path}: {where}no '{key}'")
     return [float(x) for x in v]

@@ -407,7 +407,8 @@ def bench_preprocess(cache_root: Path, dataset: str = "bench-preprocess", preset
     world = dataclasses.replace(base.world, train_scenes=scenes, val_scenes=0, test_scenes=0, select_scenes=0)
     work = DatasetDir(cache_root, dataset).path / "layouts"
     shutil.rmtree(work, ignore_errors=True)
-    writers = {"v2xsim": V2XSimWriter(work / "v2xsim", world.version),
+    writers: dict[str, V2XSimWriter | OpenCOODWriter] = {
+               "v2xsim": V2XSimWriter(work / "v2xsim", world.version),
                "opencood-binary": OpenCOODWriter(work / "opencood-binary", "binary"),
                "opencood-ascii": OpenCOODWriter(work / "opencood-ascii", "ascii")}
     writers = {k: w for k, w in writers.items() if k in layouts}
