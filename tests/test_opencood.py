@@ -363,3 +363,16 @@ def test_a_detector_trained_through_either_layout_is_the_same(tmp_path):
             np.testing.assert_allclose(w, v, atol=1e-5)
         else:
             np.testing.assert_array_equal(arrays["o"][k], v, err_msg=k)
+
+
+def test_bench_preprocess_times_each_layout_on_the_same_points(tmp_path):
+    r = runner.invoke(app, ["bench", "preprocess", "--preset", "tiny", "--scenes", "1", "--repeats", "1", "--json",
+                            "--cache", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.output.strip().splitlines()[-1])
+    assert [x["layout"] for x in res["layouts"]] == ["v2xsim", "opencood-binary", "opencood-ascii"]
+    assert all(x["same_points_as_first"] and x["points"] > 0 for x in res["layouts"])
+    assert res["layouts"][0]["read_ratio_to_first"] == 1.0
+    assert json.loads((tmp_path / "bench-preprocess/results/bench_preprocess.json").read_text()) == res
+    one_line_error(runner.invoke(app, ["bench", "preprocess", "--layouts", "kitti", "--cache", str(tmp_path)]),
+                   "--layouts kitti")

@@ -20,6 +20,7 @@ MAX_HEADER_BYTES = 4096  # a PCD header is a dozen short lines
 _NUMPY_TYPE = {("F", 4): "<f4", ("F", 8): "<f8", ("I", 1): "<i1", ("I", 2): "<i2", ("I", 4): "<i4", ("I", 8): "<i8",
                ("U", 1): "<u1", ("U", 2): "<u2", ("U", 4): "<u4", ("U", 8): "<u8"}
 MAX_POINTS = 50_000_000  # a sweep of more points is a corrupt header, refused before anything is allocated
+MAX_PCD_BYTES = 2 ** 31  # checked before the file is read
 
 
 def _header(path: Path, raw: bytes) -> tuple[dict[str, list[str]], int]:
@@ -75,6 +76,9 @@ def read_pcd(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: point cloud file not found")
+    size = path.stat().st_size
+    if size > MAX_PCD_BYTES:
+        raise DataError(f"{path}: {size:,} bytes, more than the {MAX_PCD_BYTES:,} a LiDAR sweep's PCD may hold")
     raw = path.read_bytes()
     h, start = _header(path, raw)
     names, dtype, n = _layout(path, h)
