@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import time
 from collections.abc import Sequence
@@ -389,6 +388,17 @@ def bench_decode(cache_root: Path, dataset: str = "synthetic-quick", frames: int
 PREPROCESS_LAYOUTS = ("v2xsim", "opencood-binary", "opencood-ascii")
 
 
+def same_points(a: np.ndarray, b: np.ndarray) -> tuple[bool, float]:
+    """Whether two frames caches' points agree to their float16 storage (at most one float16 step apart, as the same
+    point transformed through a quaternion or through Euler angles may round), and the largest difference."""
+    if a.shape != b.shape:
+        return False, float("inf")
+    x, y = a.astype(np.float64), b.astype(np.float64)
+    diff = np.abs(x - y)
+    step = np.spacing(np.maximum(np.abs(x), np.abs(y)).astype(np.float16)).astype(np.float64)
+    return bool((diff <= step).all()), float(diff.max()) if diff.size else 0.0
+
+
 def bench_preprocess(cache_root: Path, dataset: str = "bench-preprocess", preset: str = "quick", scenes: int = 4,
                      layouts: Sequence[str] = PREPROCESS_LAYOUTS, repeats: int = 3) -> dict[str, Any]:
     """Reading a dataset into frames.h5 per layout, side by side in one run: the same synthetic scenes (``scenes``
@@ -420,7 +430,7 @@ def bench_preprocess(cache_root: Path, dataset: str = "bench-preprocess", preset
     times: dict[str, list[float]] = {k: [] for k in writers}
     reads: dict[str, list[float]] = {k: [] for k in writers}
     points: dict[str, int] = {}
-    digests: dict[str, str] = {}
+    pts: dict[str, np.ndarray] = {}
     for _ in range(repeats):
         for name in writers:
             cfg = dataclasses.replace(base, dataset=f"{dataset}-{name}", dataroot=str(work / name), world=world,
@@ -434,14 +444,14 @@ def bench_preprocess(cache_root: Path, dataset: str = "bench-preprocess", preset
             res = run_preprocess(cfg, cache_root, force=True)
             times[name].append(time.perf_counter() - t0)
             with FramesCache(res.frames_path) as fc:
-                pts = [fc.frame(i).points for i in range(len(fc))]
-            points[name] = int(sum(len(p) for fr in pts for p in fr))
-            digests[name] = hashlib.sha256(b"".join((p + np.float32(0)).tobytes()  # -0.0 as 0.0
-                                                    for fr in pts for p in fr)).hexdigest()
+                pts[name] = np.concatenate([p for i in range(len(fc)) for p in fc.frame(i).points])
+            points[name] = len(pts[name])
     first = next(iter(writers))
+    same = {k: same_points(pts[first], v) for k, v in pts.items()}
     med = {k: float(np.median(v)) for k, v in times.items()}
     rmed = {k: float(np.median(v)) for k, v in reads.items()}
-    rows = [{"layout": k, "points": points[k], "same_points_as_first": digests[k] == digests[first],
+    rows = [{"layout": k, "points": points[k], "same_points_as_first": same[k][0],
+             "max_abs_difference_to_first": same[k][1],
              "read_median_s": rmed[k], "read_runs_s": [round(x, 3) for x in reads[k]],
              "read_s_per_million_points": rmed[k] / max(points[k], 1) * 1e6, "read_ratio_to_first": rmed[k] / rmed[first],
              "preprocess_median_s": med[k], "preprocess_runs_s": [round(x, 3) for x in times[k]],
