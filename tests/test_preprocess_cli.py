@@ -208,3 +208,18 @@ def test_config_errors_are_one_line(tmp_path):
     bad.write_text("[preprocess\n")
     r = runner.invoke(app, ["preprocess", "--config", str(bad), "--cache", str(tmp_path)])
     assert r.exit_code != 0 and "invalid TOML" in r.output and "Traceback" not in r.output
+
+
+@pytest.mark.parametrize("fmt", ["v2xsim", "opencood"])
+def test_the_same_inputs_give_the_same_frames_cache_byte_for_byte(tmp_path, fmt):
+    import hashlib
+
+    def build(cache, *extra):
+        r = runner.invoke(app, ["preprocess", "--preset", "tiny", "--format", fmt, "--cache", str(cache), *extra])
+        assert r.exit_code == 0, r.output
+        return hashlib.sha256((cache / "synthetic-tiny" / "frames.h5").read_bytes()).hexdigest()
+
+    first = build(tmp_path / "a")
+    assert build(tmp_path / "b") == first  # another cache, another time
+    assert build(tmp_path / "a", "--force") == first  # rebuilt in place
+    assert build(tmp_path / "c", "--seed", "1") != first  # and another world is another file

@@ -274,7 +274,8 @@ def _run_preprocess(cfg: PreprocessConfig, d: DatasetDir, *, force: bool, progre
             same = False
         try:  # the summary must be this frames cache's (written with it), not one of an earlier run
             summary = json.loads(summary_path.read_text())
-            same = same and summary.get("frames_created_unix") == float(existing.attrs["created_unix"])
+            build = existing.attrs.get("build_id")
+            same = same and build is not None and summary.get("frames_build_id") == build
         except (OSError, ValueError, KeyError, TypeError, AttributeError):
             same = False
         if same:
@@ -283,9 +284,12 @@ def _run_preprocess(cfg: PreprocessConfig, d: DatasetDir, *, force: bool, progre
 
     if fmt == "opencood":
         version = "opencood"
+    # what this frames cache is built from, not when: the same inputs give the same file, byte for byte
+    build_id = sha256_json({"schema": FRAMES_SCHEMA_VERSION, "config": rcfg, "input_hash": input_hash,
+                            "slots": slots, "kinds": kinds, "package": __version__})
     attrs = provenance(FRAMES_SCHEMA_VERSION, rcfg, input_hash, dataset=cfg.dataset,
                        dataroot=cache_relative(dataroot, ddir), version=version, bev_range_m=float(cfg.bev_range_m),
-                       z_range_m=json.dumps(list(cfg.z_range_m)), created_unix=time.time())
+                       z_range_m=json.dumps(list(cfg.z_range_m)), build_id=build_id)
     warnings = OpenCOODWarnings() if fmt == "opencood" else ReadWarnings()
     stats = _Stats(len(slots), cfg.min_points_visible)
     scenes = progress.add("scenarios" if fmt == "opencood" else "scenes", ds.num_scenes())
@@ -319,7 +323,7 @@ def _run_preprocess(cfg: PreprocessConfig, d: DatasetDir, *, force: bool, progre
         summary.update(format=fmt, scenarios=ds.scenario_table(), skipped=ds.skipped.as_dict())
     summary.update(dataset=cfg.dataset, dataroot=cache_relative(dataroot, ddir), version=version,
                    warnings=warnings.as_dict(), frames_path=cache_relative(frames_path, ddir), input_hash=input_hash,
-                   frames_created_unix=float(attrs["created_unix"]), timings_s=timings)
+                   frames_build_id=build_id, timings_s=timings)
     write_json(summary_path, summary)
     return PreprocessResult(cfg.dataset, frames_path, summary, generated_world=generated, timings_s=timings)
 
