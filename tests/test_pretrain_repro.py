@@ -276,3 +276,42 @@ def test_bench_pretrain_prints_ratios_and_writes_json(tmp_path):
     assert all(r["best"] >= r["frames_per_s"] for r in out["train"]) and out["train"][0]["best_ratio"] == 1.0
     bad = runner.invoke(app, ["bench", "pretrain", "--dataset", DATASET, "--cache", str(root), "--data", "disk"])
     one_line_error(bad, "--data disk")
+    one_line_error(runner.invoke(app, ["bench", "pretrain", "--dataset", DATASET, "--cache", str(root), "--load",
+                                       "99"]), "--load 99")
+    # idle and beside one niced CPU-bound process, side by side in one run
+    res = runner.invoke(app, ["bench", "pretrain", "--preset", "tiny", "--dataset", DATASET, "--cache", str(root),
+                              "--threads", "1", "--precision", "float32", "--data", "inline", "--tables", "fast",
+                              "--repeats", "1", "--steps", "1", "--train-frames", "2", "--feature-frames", "1",
+                              "--load", "1"])
+    assert res.exit_code == 0, res.output
+    out = json.loads((root / DATASET / "results" / "bench_pretrain.json").read_text())
+    assert [r["variant"] for r in out["train"]] == ["float32, inline, 1 thr", "float32, inline, 1 thr, load 1"]
+    (train,), (feat,) = out["load_ratios"]["train"], out["load_ratios"]["features"]
+    assert train["ratio"] == pytest.approx(out["train"][1]["frames_per_s"] / out["train"][0]["frames_per_s"])
+    assert feat["load"] == 1 and feat["ratio"] > 0 and "against idle" in res.output
+
+
+def test_niced_load_runs_its_processes_at_the_lowest_priority_and_stops_them():
+    import os
+
+    from schedcp_cli.perception.throughput import niced_load
+
+    def children() -> set[int]:
+        return {int(p) for p in os.listdir("/proc") if p.isdigit() and _parent(int(p)) == os.getpid()}
+
+    before = children()
+    with niced_load(2):
+        started = children() - before
+        assert len(started) == 2 and all(os.getpriority(os.PRIO_PROCESS, c) == 19 for c in started)
+    assert not started & children()  # stopped and reaped
+    with pytest.raises(ValueError):
+        with niced_load(100):
+            pass
+
+
+def _parent(pid: int) -> int:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return int(f.read().rsplit(")", 1)[1].split()[1])
+    except (OSError, ValueError, IndexError):
+        return -1

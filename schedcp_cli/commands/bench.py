@@ -260,6 +260,8 @@ def bench_pretrain_command(
     precision: str = typer.Option("float32,bfloat16", "--precision", help="Backbone precisions timed side by side."),
     data: str = typer.Option("inline,prefetch", "--data", help="Data paths (batch prepared inline, or one step ahead in a worker thread)."),
     tables: str = typer.Option("plain,fast", "--tables", help="Forms of the subset tables (plain masked sum, fast contraction)."),
+    load: int = typer.Option(0, "--load", help="Also time every variant beside this many CPU-bound `nice -n 19` "
+                             "processes, interleaved with the idle runs (0: idle only)."),
     train_frames: int = typer.Option(32, "--train-frames", help="Training frames cycled through."),
     steps: int = typer.Option(3, "--steps", help="Optimiser steps per timed run."),
     feature_frames: int = typer.Option(6, "--feature-frames", help="Frames of feature extraction per repeat."),
@@ -272,7 +274,7 @@ def bench_pretrain_command(
     training step."""
     root = _start(dataset, cache)
     res, t = _bench_pretrain(root, dataset, preset, threads, precision, data, tables, train_frames,
-                             steps, feature_frames, repeats)
+                             steps, feature_frames, repeats, load)
     _finish(root, dataset, "pretrain", res, t, as_json)
 
 
@@ -319,8 +321,12 @@ def _choices(option: str, value: str, allowed: tuple[str, ...]) -> list[str]:
 
 
 def _bench_pretrain(root: Path, dataset: str, preset: str, threads: str, precision: str, data: str, tables: str,
-                    train_frames: int, steps: int, feature_frames: int, repeats: int):
+                    train_frames: int, steps: int, feature_frames: int, repeats: int, load: int = 0):
+    from ..perception.throughput import MAX_LOAD
     from ..scale.bench import bench_pretrain
+
+    if not 0 <= load <= MAX_LOAD:
+        raise SchedcpError(f"--load {load}: expected 0 to {MAX_LOAD} processes")
 
     try:
         counts = list(dict.fromkeys(int(x) for x in threads.split(",") if x.strip()))
@@ -338,7 +344,8 @@ def _bench_pretrain(root: Path, dataset: str, preset: str, threads: str, precisi
                          precisions=_choices("--precision", precision, ("float32", "bfloat16")),
                          data=_choices("--data", data, ("inline", "prefetch")),
                          tables=_choices("--tables", tables, ("plain", "fast")),
-                         train_frames=train_frames, steps=steps, feature_frames=feature_frames, repeats=repeats)
+                         train_frames=train_frames, steps=steps, feature_frames=feature_frames, repeats=repeats,
+                         loads=(0, load) if load else (0,))
     st = res["settings"]
     out = []
     for key, title in (("train", f"training step ({st['steps']} steps of {st['batch_size']} frames per repeat)"),
@@ -362,7 +369,17 @@ def _bench_pretrain(root: Path, dataset: str, preset: str, threads: str, precisi
         for k, v in p["stages_s"].items():
             t.add_row(k, f"{v * 1000:.1f}", f"{p['share'][k]:.0%}")
         out.append(t)
-    fr = res["features"][-1]
+    for key, rows in res["load_ratios"].items():
+        if rows:
+            t = Table(title=f"{key}: beside {rows[0]['load']} CPU-bound nice -n 19 process(es), against idle "
+                            "(the same run)")
+            for col in ("variant", "idle frames/s", "loaded frames/s", "loaded / idle"):
+                t.add_column(col, justify="left" if col == "variant" else "right")
+            for r in rows:
+                t.add_row(r["variant"], f"{r['idle_frames_per_s']:.2f}", f"{r['loaded_frames_per_s']:.2f}",
+                          f"[bold]{r['ratio']:.2f}x[/]")
+            out.append(t)
+    fr = [r for r in res["features"] if r["load"] == 0][-1]  # the last idle variant
     t = Table(title=f"where a frame of feature extraction goes: {fr['variant']}")
     t.add_column("stage")
     t.add_column("ms per frame", justify="right")

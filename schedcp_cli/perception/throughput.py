@@ -9,10 +9,13 @@ precision x tables form). A profile splits a training step and a frame of featur
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import statistics
+import subprocess
+import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any, cast
 
@@ -57,10 +60,11 @@ class TrainVariant:
     threads: int
     precision: str  # float32 | bfloat16
     data: str  # inline | prefetch
+    load: int = 0  # CPU-bound `nice -n 19` processes running beside it (niced_load)
 
     @property
     def label(self) -> str:
-        return f"{self.precision}, {self.data}, {self.threads} thr"
+        return f"{self.precision}, {self.data}, {self.threads} thr" + (f", load {self.load}" if self.load else "")
 
 
 @dataclass(frozen=True)
@@ -68,10 +72,35 @@ class FeatureVariant:
     threads: int
     precision: str
     tables: str  # plain | fast
+    load: int = 0
 
     @property
     def label(self) -> str:
-        return f"{self.precision}, {self.tables} tables, {self.threads} thr"
+        return f"{self.precision}, {self.tables} tables, {self.threads} thr" + (f", load {self.load}" if self.load
+                                                                                 else "")
+
+
+MAX_LOAD = 8  # niced busy processes one benchmark starts
+
+
+@contextlib.contextmanager
+def niced_load(n: int) -> Iterator[None]:
+    """``n`` CPU-bound processes at the lowest priority (``nice -n 19``, a busy loop each) while the block runs: what
+    a browser, an editor or a test run is to a laptop. They are stopped when the block ends, however it ends."""
+    if not 0 <= n <= MAX_LOAD:
+        raise ValueError(f"load {n}: at most {MAX_LOAD} processes")
+    procs = [subprocess.Popen([sys.executable, "-c", "import os\nos.nice(19)\nwhile True: pass"],
+                              stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+             for _ in range(n)]
+    try:
+        if procs:
+            time.sleep(0.5)  # running, and niced, before the timing starts
+        yield
+    finally:
+        for p in procs:
+            p.kill()
+        for p in procs:
+            p.wait()
 
 
 def _z_range(frames: FramesCache) -> tuple[float, float]:
@@ -272,12 +301,14 @@ def _bench(frames: FramesCache, cfg: PretrainConfig, train_variants: list[TrainV
         for v in train_variants:
             b = bundles[v.precision]
             b.model.load_state_dict(init_state[v.precision])  # every variant from the same weights
-            train_runs[v].append(time_training(b, tfs, cfg, v, steps))
+            with niced_load(v.load):
+                train_runs[v].append(time_training(b, tfs, cfg, v, steps))
         for fv in feature_variants:
             b = bundles[fv.precision]
             b.model.load_state_dict(init_state[fv.precision])
             clock: dict[str, float] = {}
-            feat_runs[fv].append(time_features(b, feat_samples, fv, clock))
+            with niced_load(fv.load):
+                feat_runs[fv].append(time_features(b, feat_samples, fv, clock))
             feat_clock[fv].append({k: s / len(feat_samples) for k, s in clock.items()})
 
     def table(runs: dict, key: str) -> list[dict[str, Any]]:
