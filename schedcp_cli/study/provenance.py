@@ -80,5 +80,26 @@ def stale_reason(d: DatasetDir, record: dict[str, Any] | None, what: str) -> str
     return None
 
 
+def agent_stale_reason(d: DatasetDir, agent_dir: Path) -> str | None:
+    """Why an agent's training record (its seeds' curves, Fig. 6) no longer belongs to the cache, or None: each seed's
+    ``config.json`` names the features cache it was trained on; a seed trained on another one than the current (a
+    ``pretrain`` since) makes the agent stale."""
+    import json
+
+    try:
+        now: str | None = d.features().name
+    except CacheError:
+        return None
+    for cfg in sorted(agent_dir.glob("seed_*/config.json")):
+        try:
+            was = json.loads(cfg.read_text()).get("features_file")
+        except (OSError, ValueError, AttributeError):
+            continue
+        if isinstance(was, str) and was != now:
+            return (f"agent `{agent_dir.name}` {cfg.parent.name.replace('_', ' ')} was trained on `{was}`, and the "
+                    f"features are now `{now}` (`schedcp pretrain` has run since; retrain it with `schedcp train`)")
+    return None
+
+
 def _features_changed(what: str, was: Any, now: str) -> str:
     return f"`{what}` was computed on `{was}`, and the features are now `{now}` (`schedcp pretrain` has run since)"

@@ -21,7 +21,7 @@ from ..errors import CacheError
 from ..io import atomic_path, check_no_links, record_describes_detector, sha256_file
 from ..paths import DatasetDir
 from .evaluate_names import REFERENCES
-from .provenance import stale_reason
+from .provenance import agent_stale_reason, stale_reason
 
 # The paper's stated numbers (V2X-Sim, DiscoNet backbone), for side-by-side reading only.
 PAPER_RATES_MBPS = {  # Table IV
@@ -333,10 +333,15 @@ def _convergence_section(r: Report, ddir: Path) -> None:
         agents = sorted(p for p in (ddir / "agents").glob("*") if p.is_dir()) if (ddir / "agents").is_dir() else []
         if agents:
             rows = []
+            d = DatasetDir(ddir.parent, ddir.name)
             for a in agents:
                 loaded = [_load(c) for c in sorted(a.glob("seed_*/curve.json"))]
                 curves = [c for c in loaded if c and c.get("val_return")]
                 if not curves:
+                    continue
+                why = agent_stale_reason(d, a)
+                if why:  # trained on features the dataset no longer has: named, not shown as current
+                    r.p(f"**Stale:** {why}")
                     continue
                 finals = [c["val_return"][-1] for c in curves]
                 rows.append([a.name, curves[0].get("reward", "-"), str(len(curves)), str(curves[0]["episodes"][-1]),

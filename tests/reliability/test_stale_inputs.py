@@ -227,3 +227,17 @@ def test_the_report_marks_table_i_and_the_case_study_stale_when_an_input_changed
     ok(cli(cache, "report", "--dataset", DS))
     md = (cache / DS / "report.md").read_text()
     assert "**Stale:** `results/observations.json` was computed with another detector" in md
+
+
+def test_the_report_shows_no_training_curve_of_an_agent_trained_on_features_that_are_gone(cache):
+    ok(cli(cache, "report", "--dataset", DS))
+    md = (cache / DS / "report.md").read_text()
+    assert "Fig. 6: validation return of a" in md and "**Stale:** agent `a`" not in md
+    cfg = cache / DS / "agents" / "a" / "seed_0" / "config.json"
+    rec = json.loads(cfg.read_text())
+    rec["features_file"] = "features-000000000000.h5"  # as if `schedcp pretrain` had run since it was trained
+    cfg.write_text(json.dumps(rec))
+    ok(cli(cache, "report", "--dataset", DS))
+    md = (cache / DS / "report.md").read_text()
+    assert "**Stale:** agent `a` seed 0 was trained on `features-000000000000.h5`" in md
+    assert "Fig. 6: validation return of a" not in md
