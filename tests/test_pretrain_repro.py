@@ -278,6 +278,8 @@ def test_bench_pretrain_prints_ratios_and_writes_json(tmp_path):
     one_line_error(bad, "--data disk")
     one_line_error(runner.invoke(app, ["bench", "pretrain", "--dataset", DATASET, "--cache", str(root), "--load",
                                        "99"]), "--load 99")
+    one_line_error(runner.invoke(app, ["bench", "pretrain", "--dataset", DATASET, "--cache", str(root), "--compile",
+                                       "eager,jit"]), "--compile eager,jit")
     # idle and beside one niced CPU-bound process, side by side in one run
     res = runner.invoke(app, ["bench", "pretrain", "--preset", "tiny", "--dataset", DATASET, "--cache", str(root),
                               "--threads", "1", "--precision", "float32", "--data", "inline", "--tables", "fast",

@@ -262,6 +262,8 @@ def bench_pretrain_command(
     tables: str = typer.Option("plain,fast", "--tables", help="Forms of the subset tables (plain masked sum, fast contraction)."),
     load: int = typer.Option(0, "--load", help="Also time every variant beside this many CPU-bound `nice -n 19` "
                              "processes, interleaved with the idle runs (0: idle only)."),
+    compiled: str = typer.Option("eager", "--compile", help="Training step forms timed side by side: eager, and "
+                                 "backbone (torch.compile of the backbone; its warm-up holds the compile)."),
     train_frames: int = typer.Option(32, "--train-frames", help="Training frames cycled through."),
     steps: int = typer.Option(3, "--steps", help="Optimiser steps per timed run."),
     feature_frames: int = typer.Option(6, "--feature-frames", help="Frames of feature extraction per repeat."),
@@ -274,7 +276,7 @@ def bench_pretrain_command(
     training step."""
     root = _start(dataset, cache)
     res, t = _bench_pretrain(root, dataset, preset, threads, precision, data, tables, train_frames,
-                             steps, feature_frames, repeats, load)
+                             steps, feature_frames, repeats, load, compiled)
     _finish(root, dataset, "pretrain", res, t, as_json)
 
 
@@ -321,8 +323,9 @@ def _choices(option: str, value: str, allowed: tuple[str, ...]) -> list[str]:
 
 
 def _bench_pretrain(root: Path, dataset: str, preset: str, threads: str, precision: str, data: str, tables: str,
-                    train_frames: int, steps: int, feature_frames: int, repeats: int, load: int = 0):
-    from ..perception.throughput import MAX_LOAD
+                    train_frames: int, steps: int, feature_frames: int, repeats: int, load: int = 0,
+                    compiled: str = "eager"):
+    from ..perception.throughput import COMPILE_FORMS, MAX_LOAD
     from ..scale.bench import bench_pretrain
 
     if not 0 <= load <= MAX_LOAD:
@@ -345,7 +348,7 @@ def _bench_pretrain(root: Path, dataset: str, preset: str, threads: str, precisi
                          data=_choices("--data", data, ("inline", "prefetch")),
                          tables=_choices("--tables", tables, ("plain", "fast")),
                          train_frames=train_frames, steps=steps, feature_frames=feature_frames, repeats=repeats,
-                         loads=(0, load) if load else (0,))
+                         loads=(0, load) if load else (0,), compiles=_choices("--compile", compiled, COMPILE_FORMS))
     st = res["settings"]
     out = []
     for key, title in (("train", f"training step ({st['steps']} steps of {st['batch_size']} frames per repeat)"),
@@ -379,6 +382,21 @@ def _bench_pretrain(root: Path, dataset: str, preset: str, threads: str, precisi
                 t.add_row(r["variant"], f"{r['idle_frames_per_s']:.2f}", f"{r['loaded_frames_per_s']:.2f}",
                           f"[bold]{r['ratio']:.2f}x[/]")
             out.append(t)
+    compiled_rows = [r for r in res["train"] if r["compile"] != "eager"]
+    if compiled_rows:
+        t = Table(title="training step under torch.compile, against the same variant eager (the same run, the same "
+                        "weights and batches)")
+        for col in ("variant", "frames/s", "eager frames/s", "compiled / eager", "first warm-up s (compile)",
+                    "|last loss - first variant's|"):
+            t.add_column(col, justify="left" if col == "variant" else "right")
+        for r in compiled_rows:
+            twin = next(e for e in res["train"] if e["compile"] == "eager" and all(
+                e[k] == r[k] for k in ("threads", "precision", "data", "load")))
+            diff = r["loss_difference_to_first"]
+            t.add_row(r["variant"], f"{r['frames_per_s']:.2f}", f"{twin['frames_per_s']:.2f}",
+                      f"[bold]{r['frames_per_s'] / twin['frames_per_s']:.2f}x[/]", f"{r['warmup_s'][0]:.1f}",
+                      "-" if diff is None else f"{diff:.2e}")
+        out.append(t)
     fr = [r for r in res["features"] if r["load"] == 0][-1]  # the last idle variant
     t = Table(title=f"where a frame of feature extraction goes: {fr['variant']}")
     t.add_column("stage")

@@ -61,10 +61,15 @@ class TrainVariant:
     precision: str  # float32 | bfloat16
     data: str  # inline | prefetch
     load: int = 0  # CPU-bound `nice -n 19` processes running beside it (niced_load)
+    compile: str = "eager"  # eager | backbone (torch.compile of the backbone, inductor; COMPILE_FORMS)
 
     @property
     def label(self) -> str:
-        return f"{self.precision}, {self.data}, {self.threads} thr" + (f", load {self.load}" if self.load else "")
+        return (f"{self.precision}, {self.data}, {self.threads} thr" + (f", load {self.load}" if self.load else "")
+                + (f", compiled {self.compile}" if self.compile != "eager" else ""))
+
+
+COMPILE_FORMS = ("eager", "backbone")
 
 
 @dataclass(frozen=True)
@@ -136,22 +141,35 @@ def _batches(train_frames: list[TrainFrame], cfg: PretrainConfig, bundle: Detect
 
 
 def time_training(bundle: DetectorBundle, train_frames: list[TrainFrame], cfg: PretrainConfig, variant: TrainVariant,
-                  steps: int, warmup: int = 1) -> float:
-    """Frames/s of ``steps`` optimiser steps (after ``warmup``) of ``run_pretrain``'s loop under ``variant``."""
-    torch.set_num_threads(variant.threads)
+                  steps: int, warmup: int = 1, clock: dict[str, float] | None = None) -> float:
+    """Frames/s of ``steps`` optimiser steps (after ``warmup``) of ``run_pretrain``'s loop under ``variant``;
+    ``clock`` receives the warm-up's seconds (where a compiled variant compiles) and the last step's loss."""
     model = bundle.model
+    if variant.compile == "backbone":
+        eager = model.backbone
+        model.backbone = torch.compile(eager, dynamic=True)  # type: ignore[assignment]
+        try:
+            return time_training(bundle, train_frames, cfg, dataclasses.replace(variant, compile="eager"), steps,
+                                 warmup, clock)
+        finally:
+            model.backbone = eager
+    torch.set_num_threads(variant.threads)
     model.train()
+    clock = {} if clock is None else clock
+    t_warm = time.perf_counter()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     prepare = _batches(train_frames, cfg, bundle, steps + warmup)
     t0 = None
     for k, batch in enumerate(iterate_steps(prepare, steps + warmup, variant.data == "prefetch")):
         if k == warmup:
             t0 = time.perf_counter()
+            clock["warmup_s"] = t0 - t_warm
         loss, _ = train_step(bundle, batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         opt.step()
+        clock["last_loss"] = float(loss.detach())
     if t0 is None:  # no step after the warmup: what float - None raised before the check
         raise TypeError(f"time_training: steps={steps}, no step after the warmup was timed")
     return steps * cfg.batch_size / (time.perf_counter() - t0)
@@ -295,14 +313,17 @@ def _bench(frames: FramesCache, cfg: PretrainConfig, train_variants: list[TrainV
     init_state = {p: {k: v.clone() for k, v in b.model.state_dict().items()} for p, b in bundles.items()}
 
     train_runs: dict[TrainVariant, list[float]] = {v: [] for v in train_variants}
+    train_clock: dict[TrainVariant, list[dict[str, float]]] = {v: [] for v in train_variants}
     feat_runs: dict[FeatureVariant, list[float]] = {v: [] for v in feature_variants}
     feat_clock: dict[FeatureVariant, list[dict[str, float]]] = {v: [] for v in feature_variants}
     for _ in range(repeats):
         for v in train_variants:
             b = bundles[v.precision]
             b.model.load_state_dict(init_state[v.precision])  # every variant from the same weights
+            tclock: dict[str, float] = {}
             with niced_load(v.load):
-                train_runs[v].append(time_training(b, tfs, cfg, v, steps))
+                train_runs[v].append(time_training(b, tfs, cfg, v, steps, clock=tclock))
+            train_clock[v].append(tclock)
         for fv in feature_variants:
             b = bundles[fv.precision]
             b.model.load_state_dict(init_state[fv.precision])
@@ -322,8 +343,15 @@ def _bench(frames: FramesCache, cfg: PretrainConfig, train_variants: list[TrainV
                         "ratio": med / statistics.median(first), "best": max(r), "best_ratio": max(r) / max(first)})
         return out
 
+    train_rows = table(train_runs, "frames_per_s")
+    first_loss = train_clock[train_variants[0]][0].get("last_loss")
+    for row, v in zip(train_rows, train_variants, strict=True):  # the warm-up (a compile's time) and the loss
+        row["warmup_s"] = [c.get("warmup_s") for c in train_clock[v]]
+        row["last_loss"] = [c.get("last_loss") for c in train_clock[v]]
+        row["loss_difference_to_first"] = (abs(row["last_loss"][0] - first_loss) if first_loss is not None
+                                           and row["last_loss"][0] is not None else None)
     res: dict[str, Any] = {
-        "train": table(train_runs, "frames_per_s"),
+        "train": train_rows,
         "features": table(feat_runs, "frames_per_s"),
         "settings": {"train_frames": len(samples), "steps": steps, "batch_size": cfg.batch_size,
                      "feature_frames": len(feat_samples), "repeats": repeats, "profile_steps": profile_steps,

@@ -316,11 +316,13 @@ def bench_pretrain(cache_root: Path, dataset: str = "synthetic-quick", preset: s
                    threads: Sequence[int] = (2, 1), precisions: Sequence[str] = ("float32", "bfloat16"),
                    data: Sequence[str] = ("inline", "prefetch"), tables: Sequence[str] = ("plain", "fast"),
                    train_frames: int = 32, steps: int = 3, feature_frames: int = 6, repeats: int = 5,
-                   loads: Sequence[int] = (0,)) -> dict[str, Any]:
+                   loads: Sequence[int] = (0,), compiles: Sequence[str] = ("eager",)) -> dict[str, Any]:
     """``schedcp pretrain``'s training step and feature extraction, frames/s per variant side by side in one run
     (medians of ``repeats``, variants interleaved), ratios to the first variant (float32, inline data, plain tables,
     ``threads[0]`` threads: the code path before the optimisations), and a profile of a training step's stages.
-    ``loads``: each variant also beside that many CPU-bound ``nice -n 19`` processes (0: idle), in the same run."""
+    ``loads``: each variant also beside that many CPU-bound ``nice -n 19`` processes (0: idle), in the same run;
+    ``compiles``: the training step eager and with its backbone under ``torch.compile`` (its warm-up holds the
+    compile), from the same weights on the same batches, so the last losses compare."""
     from ..perception.throughput import FeatureVariant, TrainVariant
     from ..perception.throughput import bench_pretrain as run
 
@@ -328,7 +330,8 @@ def bench_pretrain(cache_root: Path, dataset: str = "synthetic-quick", preset: s
     if not path.is_file():
         raise SchedcpError(f"{path}: frames cache not found", hint=f"run `schedcp preprocess --preset {preset}` first")
     cfg = pretrain_preset(preset, dataset=dataset)
-    tv = [TrainVariant(t, p, d, n) for n in loads for p in precisions for d in data for t in threads]
+    tv = [TrainVariant(t, p, d, n, c) for n in loads for c in compiles for p in precisions for d in data
+          for t in threads]
     fv = [FeatureVariant(t, p, tb, n) for n in loads for p in precisions for tb in tables for t in threads]
     with FramesCache(path) as frames:
         res = run(frames, cfg, tv, fv, train_frames=train_frames, steps=steps, feature_frames=feature_frames,
@@ -340,11 +343,11 @@ def bench_pretrain(cache_root: Path, dataset: str = "synthetic-quick", preset: s
 
 def load_ratios(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Each loaded variant's median frames/s over the same variant's idle one (measured in the same run)."""
-    idle = {tuple((k, r[k]) for k in sorted(r) if k in ("threads", "precision", "data", "tables")): r
-            for r in rows if r["load"] == 0}
+    keys = ("threads", "precision", "data", "tables", "compile")
+    idle = {tuple((k, r[k]) for k in sorted(r) if k in keys): r for r in rows if r["load"] == 0}
     out = []
     for r in rows:
-        twin = idle.get(tuple((k, r[k]) for k in sorted(r) if k in ("threads", "precision", "data", "tables")))
+        twin = idle.get(tuple((k, r[k]) for k in sorted(r) if k in keys))
         if r["load"] and twin is not None:
             out.append({"variant": r["variant"], "load": r["load"], "idle_frames_per_s": twin["frames_per_s"],
                         "loaded_frames_per_s": r["frames_per_s"], "ratio": r["frames_per_s"] / twin["frames_per_s"]})
