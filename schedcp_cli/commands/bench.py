@@ -349,6 +349,12 @@ def _bench_pretrain(root: Path, dataset: str, preset: str, threads: str, precisi
                          tables=_choices("--tables", tables, ("plain", "fast")),
                          train_frames=train_frames, steps=steps, feature_frames=feature_frames, repeats=repeats,
                          loads=(0, load) if load else (0,), compiles=_choices("--compile", compiled, COMPILE_FORMS))
+    return res, pretrain_tables(res)
+
+
+def pretrain_tables(res: dict) -> list[Table]:
+    """The tables of ``schedcp bench pretrain``: frames/s per variant, the profiles, loaded / idle and compiled /
+    eager where they were timed, and where a frame of feature extraction goes."""
     st = res["settings"]
     out = []
     for key, title in (("train", f"training step ({st['steps']} steps of {st['batch_size']} frames per repeat)"),
@@ -407,7 +413,7 @@ def _bench_pretrain(root: Path, dataset: str, preset: str, threads: str, precisi
     for k, v in one.items():
         t.add_row(f"(once per training frame) {k}", f"{v * 1000:.1f}")
     out.append(t)
-    return res, out
+    return out
 
 
 def register(app: typer.Typer) -> None:

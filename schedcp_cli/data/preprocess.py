@@ -265,22 +265,10 @@ def _run_preprocess(cfg: PreprocessConfig, d: DatasetDir, *, force: bool, progre
     input_hash = ds.input_hash()
     rcfg = reader_config(cfg, fmt)
     frames_path, summary_path = d.frames, d.result("preprocess")
-    if not force and frames_path.is_file() and summary_path.is_file():
-        try:
-            existing = FramesCache(frames_path)
-            same = (existing.attrs.get("input_hash") == input_hash
-                    and json.loads(existing.attrs["config"]) == json.loads(json.dumps(rcfg)))
-        except CacheError:
-            same = False
-        try:  # the summary must be this frames cache's (written with it), not one of an earlier run
-            summary = json.loads(summary_path.read_text())
-            build = existing.attrs.get("build_id")
-            same = same and build is not None and summary.get("frames_build_id") == build
-        except (OSError, ValueError, KeyError, TypeError, AttributeError):
-            same = False
-        if same:
-            return PreprocessResult(cfg.dataset, frames_path, summary, reused=True, generated_world=generated,
-                                    timings_s=timings)
+    summary = None if force else current_summary(frames_path, summary_path, input_hash, rcfg)
+    if summary is not None:
+        return PreprocessResult(cfg.dataset, frames_path, summary, reused=True, generated_world=generated,
+                                timings_s=timings)
 
     if fmt == "opencood":
         version = "opencood"
@@ -326,6 +314,24 @@ def _run_preprocess(cfg: PreprocessConfig, d: DatasetDir, *, force: bool, progre
                    frames_build_id=build_id, timings_s=timings)
     write_json(summary_path, summary)
     return PreprocessResult(cfg.dataset, frames_path, summary, generated_world=generated, timings_s=timings)
+
+
+def current_summary(frames_path: Path, summary_path: Path, input_hash: str, rcfg: dict[str, Any]
+                    ) -> dict[str, Any] | None:
+    """``results/preprocess.json`` when it and the frames cache beside it are up to date (the same input and reader
+    config, and the summary written with this very frames cache: its ``build_id``), else None."""
+    if not (frames_path.is_file() and summary_path.is_file()):
+        return None
+    try:
+        existing = FramesCache(frames_path)
+        if existing.attrs.get("input_hash") != input_hash or \
+                json.loads(existing.attrs["config"]) != json.loads(json.dumps(rcfg)):
+            return None
+        summary = json.loads(summary_path.read_text())
+        build = existing.attrs.get("build_id")
+        return summary if build is not None and summary.get("frames_build_id") == build else None
+    except (CacheError, OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
 
 
 def _flush_scene(writer: FramesWriter, buf: list[tuple[Keyframe, dict[str, Any]]], stats: _Stats) -> None:
