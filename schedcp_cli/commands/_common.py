@@ -12,6 +12,7 @@ from typing import Any, TypeVar
 import typer
 from rich.console import Console
 from rich.markup import escape
+from rich.table import Table
 
 from ..config import CACHE_ENV
 from ..errors import SchedcpError
@@ -37,6 +38,14 @@ WaitOption = typer.Option(False, "--wait", help="If another run is writing the s
 
 F = TypeVar("F", bound=Callable[..., Any])
 T = TypeVar("T")
+
+
+def figures_table(title: str, columns: typing.Sequence[str], **options: Any) -> Table:
+    """A table of figures: the first column (what a row is) left-aligned, the figures right-aligned."""
+    t = Table(title=title, **options)
+    for i, col in enumerate(columns):
+        t.add_column(col, justify="left" if i == 0 else "right")
+    return t
 
 
 def shown(value: object) -> str:

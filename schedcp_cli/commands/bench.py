@@ -14,7 +14,7 @@ from ..errors import SchedcpError
 from ..io import write_json
 from ..paths import DatasetDir
 from ..perception.config import PRETRAIN_PRESETS
-from ._common import CacheOption, console, console_err, handle_errors
+from ._common import CacheOption, console, console_err, figures_table, handle_errors
 
 bench_app = typer.Typer(help="Benchmarks measured side by side in one run (medians and ratios): env, train, sweep, "
                              "rl, decode, pretrain, preprocess; each writes results/bench_<name>.json.",
@@ -302,11 +302,10 @@ def bench_preprocess_command(
     if not 1 <= scenes <= 200 or repeats < 1:
         raise SchedcpError("--scenes must be in 1..200 and --repeats at least 1")
     res = bench_preprocess(root, dataset, preset, scenes, _choices("--layouts", layouts, PREPROCESS_LAYOUTS), repeats)
-    t = Table(title=f"schedcp bench preprocess: {res['frames']} keyframes of the {preset} world per layout; median of "
-                    f"{repeats}, layouts interleaved")
-    for col in ("layout", "points", "read s", "read s / Mpt", "read ratio", "preprocess s", "preprocess s / Mpt",
-                "preprocess ratio", "same points"):
-        t.add_column(col, justify="left" if col == "layout" else "right")
+    t = figures_table(f"schedcp bench preprocess: {res['frames']} keyframes of the {preset} world per layout; median "
+                      f"of {repeats}, layouts interleaved",
+                      ("layout", "points", "read s", "read s / Mpt", "read ratio", "preprocess s", "preprocess s / Mpt",
+                       "preprocess ratio", "same points"))
     for r in res["layouts"]:
         t.add_row(r["layout"], f"{r['points']:,}", f"{r['read_median_s']:.2f}", f"{r['read_s_per_million_points']:.2f}",
                   f"[bold]{r['read_ratio_to_first']:.2f}x[/]", f"{r['preprocess_median_s']:.2f}",
@@ -380,21 +379,17 @@ def pretrain_tables(res: dict) -> list[Table]:
         out.append(t)
     for key, rows in res["load_ratios"].items():
         if rows:
-            t = Table(title=f"{key}: beside {rows[0]['load']} CPU-bound nice -n 19 process(es), against idle "
-                            "(the same run)")
-            for col in ("variant", "idle frames/s", "loaded frames/s", "loaded / idle"):
-                t.add_column(col, justify="left" if col == "variant" else "right")
+            t = figures_table(f"{key}: beside {rows[0]['load']} CPU-bound nice -n 19 process(es), against idle "
+                              "(the same run)", ("variant", "idle frames/s", "loaded frames/s", "loaded / idle"))
             for r in rows:
                 t.add_row(r["variant"], f"{r['idle_frames_per_s']:.2f}", f"{r['loaded_frames_per_s']:.2f}",
                           f"[bold]{r['ratio']:.2f}x[/]")
             out.append(t)
     compiled_rows = [r for r in res["train"] if r["compile"] != "eager"]
     if compiled_rows:
-        t = Table(title="training step under torch.compile, against the same variant eager (the same run, the same "
-                        "weights and batches)")
-        for col in ("variant", "frames/s", "eager frames/s", "compiled / eager", "first warm-up s (compile)",
-                    "|last loss - first variant's|"):
-            t.add_column(col, justify="left" if col == "variant" else "right")
+        t = figures_table("training step under torch.compile, against the same variant eager (the same run, the "
+                          "same weights and batches)", ("variant", "frames/s", "eager frames/s", "compiled / eager",
+                                                        "first warm-up s (compile)", "|last loss - first variant's|"))
         for r in compiled_rows:
             twin = next(e for e in res["train"] if e["compile"] == "eager" and all(
                 e[k] == r[k] for k in ("threads", "precision", "data", "load")))

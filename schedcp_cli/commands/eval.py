@@ -16,6 +16,7 @@ from ._common import (
     WaitOption,
     console,
     console_err,
+    figures_table,
     handle_errors,
     set_options,
     shown,
@@ -111,12 +112,11 @@ def render_claims(table: dict) -> None:
         return
     tally = table["tally"]
     untested = tally.get("untested (1 seed)", 0)
-    t = Table(title=f"The paper's claims: {table['measured']} of {table['declared']} measured, Holm-adjusted at "
-                    f"{table['level']:.0%} over all {table['declared']} (holds {tally['holds']}, tie {tally['tie']}, "
-                    f"reversed {tally['reversed']}" + (f", untested with one seed {untested}" if untested else "")
-                    + ")", title_justify="left")
-    for col in ("claim", "difference [95% interval]", "p adjusted", "verdict"):
-        t.add_column(col, justify="left" if col == "claim" else "right")
+    t = figures_table(f"The paper's claims: {table['measured']} of {table['declared']} measured, Holm-adjusted at "
+                      f"{table['level']:.0%} over all {table['declared']} (holds {tally['holds']}, tie "
+                      f"{tally['tie']}, reversed {tally['reversed']}"
+                      + (f", untested with one seed {untested}" if untested else "") + ")",
+                      ("claim", "difference [95% interval]", "p adjusted", "verdict"), title_justify="left")
     for c in rows:
         t.add_row(c["text"], f"{c['delta']:+.3f} [{c['lo']:+.3f}, {c['hi']:+.3f}]", f"{c['p_adjusted']:.3g}",
                   f"[{OUTCOME_STYLE[c['outcome']]}]{c['outcome']}[/]")
