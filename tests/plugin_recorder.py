@@ -116,7 +116,7 @@ class Threader:
 
 
 class Forker(Threader):
-    """Forks a child that outlives the evaluation by a minute (holding whatever descriptors its process had)."""
+    """Forks a child that outlives the evaluation by two minutes (holding whatever descriptors its process had)."""
 
     name = "forker"
 
@@ -125,5 +125,5 @@ class Forker(Threader):
         import time
 
         if os.fork() == 0:
-            time.sleep(60)
+            time.sleep(120)
             os._exit(0)

@@ -237,10 +237,11 @@ def test_a_plugin_that_ends_its_process_with_one_worker_is_one_line_too(tiny_pip
 
 
 @pytest.mark.parametrize("plugin", ["Threader", "Forker"])
-def test_a_plugin_left_running_never_hangs_the_evaluation_or_holds_its_lock(tiny_pipeline, plugin):
+def test_a_plugin_left_running_never_hangs_the_evaluation_or_holds_its_lock(tiny_pipeline, plugin, tmp_path):
     """A plug-in's never-ending non-daemon thread kept the command from exiting after its results were written; a
     forked child inherited the evaluation's lock ("another run is writing it" afterwards). Both run in a spawned
-    worker now: the command ends, and the next evaluation of the same results starts at once."""
+    worker now: the command ends, and the next evaluation of the same results starts at once, while the forked
+    child (asleep for 120 s) still lives. Output goes to files: a pipe would stay open as long as that child does."""
     import subprocess
     import sys
     import time
@@ -249,12 +250,16 @@ def test_a_plugin_left_running_never_hangs_the_evaluation_or_holds_its_lock(tiny
             str(tiny_pipeline), "--dataset", "synthetic-tiny", "--methods", f"round_robin,plugin_recorder:{plugin}"]
     tests = str(Path(__file__).resolve().parent)
     env = {**os.environ, "PYTHONPATH": tests + os.pathsep + os.environ.get("PYTHONPATH", "")}
+
+    def run(cmd: list[str], name: str) -> None:
+        with open(tmp_path / f"{name}.out", "w") as out, open(tmp_path / f"{name}.err", "w") as err:
+            code = subprocess.run(cmd, env=env, stdout=out, stderr=err, timeout=240).returncode
+        assert code == 0, (tmp_path / f"{name}.err").read_text()[-2000:]
+
     t0 = time.monotonic()
-    done = subprocess.run(args, env=env, capture_output=True, text=True, timeout=240)
-    assert done.returncode == 0, done.stderr[-2000:]
-    assert time.monotonic() - t0 < 200
-    again = subprocess.run(args[:-1] + ["round_robin"], env=env, capture_output=True, text=True, timeout=240)
-    assert again.returncode == 0, again.stderr[-2000:]
+    run(args, "first")
+    run(args[:-1] + ["round_robin"], "again")
+    assert time.monotonic() - t0 < 100  # both done before the forked child's 120 s: nothing waited for it
 
 
 def test_the_readme_scheduler_runs_as_printed(tiny_pipeline, tmp_path, monkeypatch):
