@@ -50,13 +50,19 @@ _FRAME_RE = re.compile(r"^(\d{1,9})\.(yaml|pcd)$")
 _AGENT_RE = re.compile(r"^-?\d{1,9}$")
 
 
-class _Loader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):  # type: ignore[misc]
-    """YAML's safe loader, reading ``1e-3`` (no dot) as a number as the datasets' writers mean it."""
+_EXPONENT_ONLY = re.compile(r"^[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)[eE][-+]?[0-9]+$")  # 1e-3: YAML 1.1 says string
 
 
-_Loader.add_implicit_resolver("tag:yaml.org,2002:float",
-                              re.compile(r"^[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)[eE][-+]?[0-9]+$"),
-                              list("-+0123456789."))
+def _numbers_as_written(value: Any) -> Any:
+    """``value`` with the scalars YAML 1.1 reads as strings but the datasets' writers mean as numbers (``1e-3``,
+    without a dot) turned into floats, in every list and mapping value (keys are left as they are)."""
+    if isinstance(value, dict):
+        return {k: _numbers_as_written(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_numbers_as_written(v) for v in value]
+    if isinstance(value, str) and _EXPONENT_ONLY.match(value):
+        return float(value)
+    return value
 
 
 @dataclass
@@ -120,7 +126,7 @@ def read_yaml(path: Path) -> dict[str, Any]:
     if size > MAX_YAML_BYTES:
         raise DataError(f"{path}: {size:,} bytes, more than the {MAX_YAML_BYTES:,} a frame's YAML may hold")
     try:
-        doc = yaml.load(path.read_bytes(), Loader=_Loader)  # noqa: S506 (a safe loader: no object is constructed)
+        doc = _numbers_as_written(yaml.safe_load(path.read_bytes()))  # plain data only: no tag builds an object
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""
@@ -193,7 +199,7 @@ def _node(lines: list[tuple[int, str]], i: int, indent: int, memo: dict[str, int
     return out, i
 
 
-# a number PyYAML (with _Loader's resolver) reads as the same value float() gives (no octal 0-prefixed integers)
+# a number read_yaml reads as the same value float() gives (no octal 0-prefixed integers)
 _NUM = r"([-+]?(?:(?:0|[1-9][0-9]*)(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][-+]?[0-9]+)?)"
 _VEC3 = "".join(f"    - {_NUM}\n" for _ in range(3))
 # one ``vehicles`` entry exactly as PyYAML's dump writes it (sorted keys, indent 2), the form the datasets hold
