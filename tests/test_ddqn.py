@@ -309,8 +309,8 @@ def test_fields_signed_since_a_later_version_leave_older_signatures_alone():
     assert drop_unsigned_defaults(dataclasses.asdict(Section()), Section) == {"old": 1}
     assert drop_unsigned_defaults(dataclasses.asdict(Section(new=(2.0,))), Section) == {"old": 1, "new": (2.0,)}
     assert drop_unsigned_defaults({"old": 1, "new": [], "newer": "x"}, Section) == {"old": 1, "newer": "x"}
-    assert signature_version(Section) == 5 and signature_version(DDQNConfig) == 3
-    assert signature_version(*(cls for _, cls in SIGNED_SECTIONS)) == 6  # TrainConfig.average_last, average_every
+    assert signature_version(Section) == 5 and signature_version(DDQNConfig) == 7  # demo_fraction, _margin, _weight
+    assert signature_version(*(cls for _, cls in SIGNED_SECTIONS)) == 7  # TrainConfig.demo_episodes
 
 
 @pytest.mark.slow

@@ -122,13 +122,13 @@ def run_train_seeds(cfgs: list[TrainStageConfig], cache_root: str | Path, resume
 
 def run_data(features, frames, cfg: TrainStageConfig) -> tuple[Any, Any, np.ndarray, str]:
     """What a run of ``cfg`` trains and validates on, as ``schedcp train`` builds it (and ``schedcp bench train
-    --config``): the training split's data (with the teacher tables where its reward reads them), the validation
-    environment (at its validation bandwidths, scored with its validation weights), the validation frames and the
-    split they come from."""
+    --config``): the training split's data (with the teacher tables where its reward or its demonstrations read
+    them), the validation environment (at its validation bandwidths, scored with its validation weights), the
+    validation frames and the split they come from."""
     from ..scheduling.data import load_scheduling_data
 
     train_data = load_scheduling_data(features, frames, "train", cfg.env.channel, seed=cfg.seed,
-                                      teacher=reads_teacher_tables(cfg.env))
+                                      teacher=reads_teacher_tables(cfg.env) or cfg.train.demo_episodes > 0)
     val_env, val_frames, val_split = validation_data(features, frames, cfg.env, cfg.train.val_frames)
     return (train_data, at_bandwidths(val_env, cfg.train.val_bandwidths_khz, cfg.train.val_reward_weights),
             val_frames, val_split)

@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -29,7 +30,9 @@ from ..io import check_memory
 from ..scheduling.episodes import TRAIN_STREAM, EpisodeSource
 from ..scheduling.policies import masked_argmax
 from ..settings import Bool, Fraction, Int, NonNegative, Positive, Str, one_of, settings
+from .demonstrations import demonstrations
 from .fused import FusedUpdate
+from .replay import ReplayMemory, mixed_batch, n_step_transitions  # noqa: F401  (ReplayMemory: the memory's readers)
 
 MAX_LAYER_WIDTH = 65_536  # a wider Q-network layer is a typo (1e8 would ask for tens of GiB)
 LR_SCHEDULES = ("constant", "linear", "cosine")
@@ -63,10 +66,21 @@ class DDQNConfig:
     # "constant" | "linear" | "cosine": lr to lr_end over the run's episodes
     lr_schedule: Annotated[Str, one_of(LR_SCHEDULES)] = signed_since(3, "constant")
     lr_end: NonNegative = signed_since(3, 5e-5)  # the learning rate at the last episode of a "linear" or "cosine" schedule
+    # demonstrations (TrainConfig.demo_episodes; rl/demonstrations.py; not in the paper): the share of every
+    # mini-batch drawn from them, and DQfD's large-margin loss on those rows, max_a [Q(s, a) + margin 1(a != a_E)]
+    # - Q(s, a_E), added to the TD loss with this weight (0: the demonstrations enter the TD loss only)
+    demo_fraction: Fraction = signed_since(7, 0.25)
+    demo_margin: Positive = signed_since(7, 0.8)
+    demo_weight: NonNegative = signed_since(7, 1.0)
     # how the update is computed, not what it computes (left out of signatures): False, DDQNAgent.update (autograd);
     # True, the hand-fused kernel of rl/fused.py, the same step up to float rounding and faster on CPU (`schedcp
     # bench train --update fused,autograd` measures both), the plain and the dueling network alike
     fused: Bool = False
+
+    @property
+    def demo_rows(self) -> int:
+        """The rows of a mini-batch drawn from the demonstrations (where a run has them)."""
+        return int(round(self.batch_size * self.demo_fraction))
 
     @property
     def bootstrap_discount(self) -> float:
@@ -98,6 +112,12 @@ class TrainConfig:
     # final weights), a stochastic weight average that damps the checkpoint-to-checkpoint churn (docs/training.md)
     average_last: Annotated[Int, Field(ge=0, le=10_000)] = signed_since(6, 0)
     average_every: Episodes = signed_since(6, 1000)
+    # demonstrations (rl/demonstrations.py; not in the paper): this many episodes of the label-free reference's
+    # schedules, searched once before training on fresh channel draws of their own, kept in a memory of their own
+    # ([ddqn] demo_fraction of every mini-batch, with the large-margin loss); and this many updates on them alone
+    # before the first episode (DQfD's pre-training)
+    demo_episodes: Annotated[Int, Field(ge=0, le=10 ** 7)] = signed_since(7, 0)
+    demo_pretrain_updates: Annotated[Int, Field(ge=0, le=10 ** 7)] = signed_since(7, 0)
     ddqn: DDQNConfig = field(default_factory=DDQNConfig)
 
     @property
@@ -125,6 +145,15 @@ class TrainConfig:
         if self.average_last and self.average_every < self.parallel_episodes:
             raise ValueError(f"average_every = {self.average_every}: at least parallel_episodes "
                              f"({self.parallel_episodes}), one snapshot per block of episodes")
+        if self.demo_pretrain_updates and not self.demo_episodes:
+            raise ValueError(f"demo_pretrain_updates = {self.demo_pretrain_updates}: pre-training needs "
+                             "demonstrations (demo_episodes > 0)")
+        if self.demo_episodes and not 1 <= self.ddqn.demo_rows < self.ddqn.batch_size:
+            raise ValueError(f"demo_episodes = {self.demo_episodes}: [ddqn] demo_fraction = {self.ddqn.demo_fraction:g}"
+                             f" of a batch of {self.ddqn.batch_size} must give at least one row of each memory")
+        if self.demo_episodes and self.ddqn.fused:
+            raise ValueError(f"demo_episodes = {self.demo_episodes}: the large-margin loss runs on the autograd "
+                             "update only ([ddqn] fused = false)")
         if self.average_last and self.average_from < 1:
             raise ValueError(f"average_last = {self.average_last} snapshots every {self.average_every} episodes "
                              f"reach back before the run's first episode ({self.episodes} episodes): fewer "
@@ -179,49 +208,12 @@ class QNetwork(nn.Module):
         return self.value(z) + a - a.mean(dim=1, keepdim=True)
 
 
-class ReplayMemory:
-    """Preallocated ring buffer of (s, a, r, s', done) with compact float32 state vectors."""
-
-    def __init__(self, capacity: int, state_dim: int):
-        self.capacity = int(capacity)
-        check_memory(self.capacity * (8.0 * state_dim + 16), f"the replay memory of {self.capacity:,} transitions",
-                     "lower [ddqn] memory_size")
-        self.s = np.zeros((self.capacity, state_dim), np.float32)
-        self.s2 = np.zeros((self.capacity, state_dim), np.float32)
-        self.a = np.zeros(self.capacity, np.int64)
-        self.r = np.zeros(self.capacity, np.float32)
-        self.d = np.zeros(self.capacity, np.float32)
-        self.pos = 0
-        self.size = 0
-
-    def add(self, s: np.ndarray, a: np.ndarray, r: np.ndarray, s2: np.ndarray, d: np.ndarray) -> None:
-        n = len(a)
-        idx = (self.pos + np.arange(n)) % self.capacity
-        self.s[idx], self.a[idx], self.r[idx], self.s2[idx], self.d[idx] = s, a, r, s2, d
-        self.pos = int((self.pos + n) % self.capacity)
-        self.size = int(min(self.size + n, self.capacity))
-
-    def sample(self, rng: np.random.Generator, batch: int) -> tuple[np.ndarray, ...]:
-        idx = rng.integers(0, self.size, size=batch)
-        return self.s[idx], self.a[idx], self.r[idx], self.s2[idx], self.d[idx]
-
-    def state_dict(self) -> dict[str, Any]:
-        """The filled rows as tensors (copies: a saved view would carry the whole buffer) and the ring position."""
-        n = self.size
-        return {"capacity": self.capacity, "pos": self.pos, "size": n,
-                **{k: torch.from_numpy(getattr(self, k)[:n].copy()) for k in ("s", "s2", "a", "r", "d")}}
-
-    def load_state_dict(self, sd: dict[str, Any]) -> None:
-        n = int(sd["size"])
-        if int(sd["capacity"]) != self.capacity or not 0 <= n <= self.capacity or not 0 <= int(sd["pos"]) < max(
-                self.capacity, 1):
-            raise ValueError("replay memory of another capacity")
-        for k in ("s", "s2", "a", "r", "d"):
-            v = sd[k].numpy()
-            if v.shape[0] != n or v.shape[1:] != getattr(self, k).shape[1:]:
-                raise ValueError(f"replay memory field {k} of shape {tuple(v.shape)}")
-            getattr(self, k)[:n] = v
-        self.pos, self.size = int(sd["pos"]), n
+def large_margin_loss(q: torch.Tensor, a_demo: torch.Tensor, margin: float) -> torch.Tensor:
+    """DQfD's supervised loss, mean over the demonstrations: J_E = max_a [Q(s, a) + m 1(a != a_E)] - Q(s, a_E)."""
+    q_demo = q.gather(1, a_demo.unsqueeze(1)).squeeze(1)
+    penalty = torch.full_like(q, float(margin))
+    penalty.scatter_(1, a_demo.unsqueeze(1), 0.0)
+    return ((q + penalty).max(dim=1).values - q_demo).mean()
 
 
 def epsilon_at(episode: int, cfg: DDQNConfig) -> float:
@@ -325,18 +317,24 @@ class DDQNAgent:
             return nn.functional.smooth_l1_loss(q, y)
         return nn.functional.mse_loss(q, y)
 
-    def update(self, batch: tuple[np.ndarray, ...]) -> float:
+    def update(self, batch: tuple[np.ndarray, ...], demo_rows: int = 0) -> float:
         """One mini-batch step of eq. (update): the TD loss between Q(s, a) and the double-Q target, its gradient
-        by autograd, the gradient norm clipped to ``grad_clip``, one Adam step. Returns the loss before the step."""
+        by autograd, the gradient norm clipped to ``grad_clip``, one Adam step. Returns the loss before the step.
+        ``demo_rows``: the batch's last rows are demonstrations, on which ``demo_weight`` x the large-margin loss
+        (:func:`large_margin_loss`) joins the TD loss (not in the paper)."""
         s, a, r, s2, d = (torch.from_numpy(x) for x in batch)
         params = list(self.online.parameters())  # views of self.flat, differentiated for this step only
         for p in params:
             p.requires_grad_(True)
             p.grad = None
         try:
-            q = self.online(s).gather(1, a.unsqueeze(1)).squeeze(1)
+            q_all = self.online(s)
+            q = q_all.gather(1, a.unsqueeze(1)).squeeze(1)
             y = self.double_q_target(r, s2, d)
             loss = self.td_loss(q, y)
+            if demo_rows and self.cfg.demo_weight > 0:
+                loss = loss + self.cfg.demo_weight * large_margin_loss(q_all[-demo_rows:], a[-demo_rows:],
+                                                                       self.cfg.demo_margin)
             loss.backward()
             nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
             flat_grad = self.flat.grad
@@ -450,23 +448,6 @@ def keep_average(state: TrainState, agent: DDQNAgent, val_env: Any, val_frames: 
     state.best_online, state.best_return, state.best_episode = mean, float(value), int(state.episode)
 
 
-def n_step_transitions(states: np.ndarray, actions: np.ndarray, rewards: np.ndarray, gamma: float, n: int
-                       ) -> tuple[np.ndarray, ...]:
-    """n-step transitions of E episodes of T slots, slot-major like the one-step ones: (s_t, a_t, R_t, s_(t+n),
-    done) with R_t = sum_(k < n, t + k < T) gamma^k r_(t+k), and done where t + n >= T (no bootstrap past the
-    interval's end). ``states``: (T + 1, E, D), the last the state after the final slot; ``actions``, ``rewards``:
-    (T, E). n = 1 gives the one-step transitions of eq. (update)."""
-    t_len, e = rewards.shape
-    returns = np.zeros((t_len, e), np.float64)
-    for t in range(t_len):
-        for k in range(min(n, t_len - t)):
-            returns[t] += gamma ** k * rewards[t + k].astype(np.float64)
-    nxt = np.minimum(np.arange(t_len) + n, t_len)
-    done = (np.arange(t_len) + n >= t_len).astype(np.float32)
-    return (states[:t_len].reshape(t_len * e, -1), actions.reshape(-1), returns.astype(np.float32).reshape(-1),
-            states[nxt].reshape(t_len * e, -1), np.repeat(done, e))
-
-
 @dataclass(frozen=True)
 class AtBandwidths:
     """Validation at several bandwidths in one batch: every validation frame once per bandwidth, each on its paired
@@ -573,11 +554,16 @@ def roll_out_block(env: Any, agent: DDQNAgent, batch: Any, eps: np.ndarray, rng:
 
 
 def learn_from_block(agent: DDQNAgent, update: Callable, memory: ReplayMemory, state: TrainState, e: int,
-                     cfg: TrainConfig, rng: np.random.Generator) -> None:
+                     cfg: TrainConfig, rng: np.random.Generator, demos: ReplayMemory | None = None) -> None:
     """Per-episode semantics over a block of ``e`` finished episodes: each gets its mini-batch update(s) once the
     memory holds the warm-up, and the target network is copied whenever the episode count passes a multiple of
-    ``target_every``."""
+    ``target_every``. With ``demos``, each mini-batch ends with ``demo_rows`` of them (:func:`mixed_batch`)."""
     dq = cfg.ddqn
+
+    def sample() -> tuple[np.ndarray, ...]:
+        if demos is None:
+            return memory.sample(rng, dq.batch_size)
+        return mixed_batch(memory, demos, rng, dq.batch_size, dq.demo_rows)
     for _ in range(e):
         state.episode += 1
         if memory.size >= max(dq.warmup_transitions, dq.batch_size):
@@ -585,7 +571,7 @@ def learn_from_block(agent: DDQNAgent, update: Callable, memory: ReplayMemory, s
                 for group in agent.opt.param_groups:
                     group["lr"] = learning_rate_at(state.episode, cfg.episodes, dq)
             for _ in range(dq.updates_per_episode):
-                loss = update(memory.sample(rng, dq.batch_size))
+                loss = update(sample())
                 if not math.isfinite(loss):
                     raise NaNLossError(
                         f"the TD loss became {loss} at episode {state.episode}",
@@ -593,6 +579,24 @@ def learn_from_block(agent: DDQNAgent, update: Callable, memory: ReplayMemory, s
                 state.losses.append(loss)
         if state.episode % dq.target_every == 0:
             agent.sync_target()
+
+
+def pretrain_on_demonstrations(agent: DDQNAgent, demos: ReplayMemory, cfg: TrainConfig,
+                                rng: np.random.Generator) -> list[float]:
+    """DQfD's pre-training: ``demo_pretrain_updates`` mini-batches of demonstrations alone (TD and large-margin
+    loss), the target copied every ``target_every`` updates (training's ratio: one update an episode). Returns the
+    losses."""
+    dq = cfg.ddqn
+    losses = []
+    for i in range(cfg.demo_pretrain_updates):
+        loss = agent.update(demos.sample(rng, dq.batch_size), dq.batch_size)
+        if not math.isfinite(loss):
+            raise NaNLossError(f"the loss became {loss} at pre-training update {i + 1}",
+                               hint="lower --lr or [ddqn] demo_weight")
+        losses.append(loss)
+        if (i + 1) % dq.target_every == 0:
+            agent.sync_target()
+    return losses
 
 
 def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig, seed: int,
@@ -615,6 +619,13 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
     memory = state.memory
     if memory is None:
         memory = state.memory = ReplayMemory(dq.memory_size, env.obs_dim)
+    demos = None
+    if cfg.demo_episodes:  # a function of the seed, data and config: built again when a run resumes, never saved
+        demos = ReplayMemory(cfg.demo_episodes * env.slots, env.obs_dim)
+        demonstrations(env, cfg.demo_episodes, cfg.parallel_episodes, seed, dq.gamma, dq.n_step, demos)
+        update = functools.partial(agent.update, demo_rows=dq.demo_rows)
+        if state.episode == 0 and cfg.demo_pretrain_updates:
+            state.losses.extend(pretrain_on_demonstrations(agent, demos, cfg, rng))
     t_start = time.perf_counter()
     ep0 = state.episode
     next_val = (state.episode // cfg.val_every + 1) * cfg.val_every
@@ -632,7 +643,7 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
         e = min(cfg.parallel_episodes, cfg.episodes - state.episode)
         eps = np.array([epsilon_at(state.episode + i, dq) for i in range(e)])
         roll_out_block(env, agent, source.draw(e), eps, rng, memory)
-        learn_from_block(agent, update, memory, state, e, cfg, rng)
+        learn_from_block(agent, update, memory, state, e, cfg, rng, demos)
         if state.episode >= next_val or state.episode >= cfg.episodes:
             record_validation(state, agent, validation_return(agent, val_env, val_frames))
             next_val = (state.episode // cfg.val_every + 1) * cfg.val_every
