@@ -169,3 +169,29 @@ def test_demonstrations_refuse_subchannels():
     _, env = _problem(subchannels=2)
     with pytest.raises(SchedcpError, match="one link per slot"):
         demonstrations(env, 4, 4, 0, 0.95, 1, ReplayMemory(4 * env.slots, env.obs_dim))
+
+
+def test_demonstrations_over_a_bandwidth_range_of_their_own():
+    """demo_bandwidth_mix_khz draws each demonstration's bandwidth over its range (the run's mixture elsewhere): the
+    episodes' channels are those of fresh draws at those bandwidths, and a range outside the model is refused."""
+    from schedcp_cli.rl.demonstrations import DEMO_STREAM
+    from schedcp_cli.scheduling.channel import episode_bandwidths_khz
+
+    _, env = _problem(bandwidth_mix_khz=(25.0, 600.0))
+    seen = []
+    original = env.reset
+
+    def spy(*args, **kwargs):
+        out = original(*args, **kwargs)
+        seen.append(env.bandwidths_khz.copy())
+        return out
+
+    env.reset = spy
+    demonstrations(env, 30, 30, 0, 0.95, 1, ReplayMemory(30 * env.slots, env.obs_dim), bandwidth_mix_khz=(25.0, 100.0))
+    assert np.array_equal(seen[0], episode_bandwidths_khz((25.0, 100.0), env.cfg.seed, np.arange(30), DEMO_STREAM))
+    assert 25.0 <= seen[0].min() and seen[0].max() <= 100.0
+    demonstrations(env, 30, 30, 0, 0.95, 1, ReplayMemory(30 * env.slots, env.obs_dim))
+    assert seen[1].max() > 100.0  # the run's own mixture
+    for bad, message in (((100.0, 25.0),  "low < high"), ((25.0, 1e9), "bandwidth")):
+        with pytest.raises(SchedcpError, match=message):
+            _cfg(demo_bandwidth_mix_khz=bad)

@@ -118,6 +118,9 @@ class TrainConfig:
     # before the first episode (DQfD's pre-training)
     demo_episodes: Annotated[Int, Field(ge=0, le=10 ** 7)] = signed_since(7, 0)
     demo_pretrain_updates: Annotated[Int, Field(ge=0, le=10 ** 7)] = signed_since(7, 0)
+    # the demonstrations' bandwidths: () the run's (its bandwidth or its mixture's draws); (lo, hi) each drawn
+    # log-uniformly over [lo, hi] kHz (where the reference is worth imitating, for instance where bandwidth binds)
+    demo_bandwidth_mix_khz: Annotated[tuple[Positive, ...], Field(max_length=2)] = signed_since(7, ())
     ddqn: DDQNConfig = field(default_factory=DDQNConfig)
 
     @property
@@ -145,6 +148,13 @@ class TrainConfig:
         if self.average_last and self.average_every < self.parallel_episodes:
             raise ValueError(f"average_every = {self.average_every}: at least parallel_episodes "
                              f"({self.parallel_episodes}), one snapshot per block of episodes")
+        mix = self.demo_bandwidth_mix_khz
+        if mix:
+            if len(mix) != 2 or not mix[0] < mix[1]:
+                raise ValueError(f"demo_bandwidth_mix_khz = {list(mix)}: expected [low, high] in kHz with low < high, "
+                                 "or [] for the run's bandwidths")
+            for bw in mix:
+                validate_bandwidth(ChannelConfig(), bw)
         if self.demo_pretrain_updates and not self.demo_episodes:
             raise ValueError(f"demo_pretrain_updates = {self.demo_pretrain_updates}: pre-training needs "
                              "demonstrations (demo_episodes > 0)")
@@ -622,7 +632,8 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
     demos = None
     if cfg.demo_episodes:  # a function of the seed, data and config: built again when a run resumes, never saved
         demos = ReplayMemory(cfg.demo_episodes * env.slots, env.obs_dim)
-        demonstrations(env, cfg.demo_episodes, cfg.parallel_episodes, seed, dq.gamma, dq.n_step, demos)
+        demonstrations(env, cfg.demo_episodes, cfg.parallel_episodes, seed, dq.gamma, dq.n_step, demos,
+                       bandwidth_mix_khz=cfg.demo_bandwidth_mix_khz)
         update = functools.partial(agent.update, demo_rows=dq.demo_rows)
         if state.episode == 0 and cfg.demo_pretrain_updates:
             state.losses.extend(pretrain_on_demonstrations(agent, demos, cfg, rng))

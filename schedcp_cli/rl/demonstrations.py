@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import SchedcpError
+from ..scheduling.channel import episode_bandwidths_khz
 from ..scheduling.episodes import MAX_STREAM, EpisodeSource
 from ..scheduling.oracle import schedule_search
 from ..scheduling.proxy import OracleConfig
@@ -47,11 +48,12 @@ def reference_schedules(env: Any, cfg: OracleConfig | None = None) -> tuple[np.n
 
 
 def demonstrations(env: Any, episodes: int, block: int, seed: int, gamma: float, n_step: int, memory: ReplayMemory,
-                   on_block: Any = None) -> np.ndarray:
+                   on_block: Any = None, bandwidth_mix_khz: tuple[float, ...] = ()) -> np.ndarray:
     """Fill ``memory`` with ``episodes`` demonstration episodes,
     ``block`` at a time: training frames drawn by ``[seed, DEMO_SEED_KEY]``, channels of :data:`DEMO_STREAM`, the
-    reference's schedule of each (:func:`reference_schedules`) replayed through ``env`` with the run's reward. Returns
-    the schedules' proxy values (E,); ``on_block(done)`` after each block."""
+    reference's schedule of each (:func:`reference_schedules`) replayed through ``env`` with the run's reward, at the
+    run's bandwidths or, with ``bandwidth_mix_khz`` (lo, hi), at draws over that range (keyed as the run's mixture
+    is, by episode and stream). Returns the schedules' proxy values (E,); ``on_block(done)`` after each block."""
     if getattr(env, "subchannels", 1) > 1:
         raise SchedcpError("[train] demo_episodes: demonstrations are searched one link per slot; this run assigns "
                            f"{env.subchannels} subchannels", hint="set demo_episodes = 0 for a run with subchannels")
@@ -60,7 +62,9 @@ def demonstrations(env: Any, episodes: int, block: int, seed: int, gamma: float,
     done_eps = 0
     while done_eps < episodes:
         batch = source.draw(min(block, episodes - done_eps))
-        obs, _ = env.reset(batch.frames, episodes=batch.episodes, stream=batch.stream)
+        bws = None if not bandwidth_mix_khz else episode_bandwidths_khz(bandwidth_mix_khz, env.cfg.seed,
+                                                                         batch.episodes, batch.stream)
+        obs, _ = env.reset(batch.frames, episodes=batch.episodes, stream=batch.stream, bandwidths_khz=bws)
         acts, value = reference_schedules(env)  # reads the episodes' channel, which stepping does not change
         states, rewards = [obs], []
         for t in range(acts.shape[1]):

@@ -343,7 +343,9 @@ class SchedulingEnv:
         ``episodes`` (training, from an :class:`~schedcp_cli.scheduling.episodes.EpisodeSource`): each episode's
         index in ``stream``; its channel is then a fresh draw keyed by (seed, episode, stream). Without it
         (evaluation, validation) each frame gets its paired draw keyed by (seed, frame), at ``bandwidth_khz`` or at
-        each episode's entry of ``bandwidths_khz`` (E,) (validation at several bandwidths in one batch)."""
+        each episode's entry of ``bandwidths_khz`` (E,) (validation at several bandwidths in one batch); with
+        ``episodes``, ``bandwidths_khz`` replaces the episodes' own bandwidths (demonstrations over a range of their
+        own)."""
         self.frames = np.asarray(frames, dtype=np.int64)
         self._action_mask: np.ndarray | None = None
         self.observed = bool(observe)
@@ -363,7 +365,10 @@ class SchedulingEnv:
             episodes = np.asarray(episodes, dtype=np.int64)
             if episodes.shape != self.frames.shape:
                 raise SchedcpError(f"reset: {len(episodes)} episode indices for {e} frames")
-            bws = self.episode_bandwidths(episodes, stream)
+            bws = self.episode_bandwidths(episodes, stream) if bandwidths_khz is None else np.asarray(
+                bandwidths_khz, np.float64)
+            if np.ndim(bws) and np.shape(bws) != self.frames.shape:
+                raise SchedcpError(f"reset: {np.size(bws)} bandwidths for {e} frames")
             self.channel = self.fresh_channel(self.frames, episodes, stream, bws)
             self.bandwidths_khz = np.broadcast_to(np.asarray(bws, np.float64), (e,)).copy()
         self.sent = np.zeros((e, self.n), np.int64)
