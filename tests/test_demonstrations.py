@@ -195,3 +195,34 @@ def test_demonstrations_over_a_bandwidth_range_of_their_own():
     for bad, message in (((100.0, 25.0),  "low < high"), ((25.0, 1e9), "bandwidth")):
         with pytest.raises(SchedcpError, match=message):
             _cfg(demo_bandwidth_mix_khz=bad)
+
+
+def test_schedcp_train_with_demonstrations_from_a_config_file(tiny_pipeline, tmp_path):
+    """The CLI path: the run reads the teacher tables, builds its demonstrations, stores their settings with the
+    agent (a run without them keeps its old signature), and the agent is evaluated like any other."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from schedcp_cli.cli import app
+
+    runner = CliRunner()
+    cfg = tmp_path / "demo.toml"
+    cfg.write_text("[train]\nepisodes = 60\nval_every = 20\nval_frames = 4\ndemo_episodes = 20\n"
+                   "demo_pretrain_updates = 10\n[ddqn]\nwarmup_transitions = 50\nbatch_size = 16\n")
+    r = runner.invoke(app, ["train", "--config", str(cfg), "--name", "demo", "--cache", str(tiny_pipeline),
+                            "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    stored = json.loads((tiny_pipeline / "synthetic-tiny" / "agents" / "demo" / "seed_0" / "config.json").read_text())
+    assert stored["config"]["train"]["demo_episodes"] == 20
+    assert stored["config"]["train"]["demo_pretrain_updates"] == 10
+    r = runner.invoke(app, ["eval", "--bandwidth", "300kHz", "--methods", "greedy,demo", "--cache",
+                            str(tiny_pipeline), "--dataset", "synthetic-tiny"])
+    assert r.exit_code == 0, r.output
+    assert "demo" in json.loads((tiny_pipeline / "synthetic-tiny" / "results" / "eval.json").read_text())["methods"]
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[train]\ndemo_episodes = 20\n[ddqn]\nfused = true\n")
+    from _helpers import one_line_error
+
+    one_line_error(runner.invoke(app, ["train", "--config", str(bad), "--cache", str(tiny_pipeline), "--dataset",
+                                       "synthetic-tiny"]), "demo_episodes", "fused = false")

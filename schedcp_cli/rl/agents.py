@@ -166,6 +166,7 @@ def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, pr
     def save(agent: DDQNAgent, st: TrainState) -> None:
         save_agent(out, cfg, sig_hash, fpath.name, env.obs_dim, env.num_actions, agent, st, val_split, len(val_frames))
 
+    on_demonstrations = _demonstrations_bar(progress, cfg)
     task = progress.add(f"training {cfg.agent_name} (seed {cfg.seed})", cfg.train.episodes)
     if state is not None:
         progress.advance(task, state.episode)
@@ -192,7 +193,8 @@ def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, pr
     with _stop_on_signals() as stop:
         try:
             agent, state = train_ddqn(env, val_env, val_frames, cfg.train, seed=cfg.seed, agent=agent, state=state,
-                                      on_progress=on_block, on_checkpoint=save, should_stop=stop)
+                                      on_progress=on_block, on_checkpoint=save, should_stop=stop,
+                                      on_demonstrations=on_demonstrations)
         except TrainingInterrupted as exc:
             exc.hint = (f"checkpoint in {out}; continue it exactly with the same command and --resume")
             raise
@@ -208,6 +210,21 @@ def _run_train(cfg: TrainStageConfig, root: Path, out: Path, *, resume: bool, pr
     return TrainResult(cfg.agent_name, cfg.seed, out, curve,
                        episodes_per_s=done_eps / max(elapsed, 1e-9),
                        updates_per_s=(agent.updates - updates0) / max(elapsed, 1e-9), elapsed_s=elapsed)
+
+
+def _demonstrations_bar(progress, cfg: TrainStageConfig) -> Callable[[int], None] | None:
+    """A progress bar over the run's demonstration episodes (``[train] demo_episodes``), and its callback; None
+    without demonstrations."""
+    if not cfg.train.demo_episodes:
+        return None
+    task = progress.add(f"demonstrations of the label-free reference (seed {cfg.seed})", cfg.train.demo_episodes)
+    done_before = [0]
+
+    def advance(done: int) -> None:
+        progress.advance(task, done - done_before[0])
+        done_before[0] = done
+
+    return advance
 
 
 def _curve(cfg: TrainStageConfig, st: TrainState, val_split: str, val_frames: int) -> dict[str, Any]:

@@ -517,14 +517,16 @@ def train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig,
                agent: DDQNAgent | None = None, state: TrainState | None = None,
                on_progress: Callable[[TrainState, dict[str, float]], None] | None = None,
                on_checkpoint: Callable[[DDQNAgent, TrainState], None] | None = None,
-               should_stop: Callable[[], str | None] | None = None) -> tuple[DDQNAgent, TrainState]:
+               should_stop: Callable[[], str | None] | None = None,
+               on_demonstrations: Callable[[int], None] | None = None) -> tuple[DDQNAgent, TrainState]:
     """Algorithm 1: roll out episodes E at a time on random training frames, store transitions, one update per
     finished episode, target copied every ``target_every`` episodes, validation every ``val_every`` episodes.
 
     ``on_checkpoint`` is called every ``checkpoint_every`` episodes and at the end, between blocks of episodes, where
     ``(agent, state)`` (state holding the replay memory and the generator's state) resumes the run exactly. When
     ``should_stop()`` returns a reason (a signal's name), the run checkpoints and raises :class:`TrainingInterrupted`.
-    ``seed``: the agent's initial weights and the generator of frames, exploration and mini-batches."""
+    ``seed``: the agent's initial weights and the generator of frames, exploration and mini-batches.
+    ``on_demonstrations(done)``: after each block of demonstration episodes built (``demo_episodes``)."""
     threads_before = torch.get_num_threads()
     if cfg.torch_threads > 0:
         torch.set_num_threads(cfg.torch_threads)
@@ -533,7 +535,7 @@ def train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig,
     flushing = torch.set_flush_denormal(True)
     try:
         return _train_ddqn(env, val_env, val_frames, cfg, seed, agent, state, on_progress, on_checkpoint,
-                           should_stop)
+                           should_stop, on_demonstrations)
     finally:
         torch.set_num_threads(threads_before)
         if flushing:
@@ -611,7 +613,7 @@ def pretrain_on_demonstrations(agent: DDQNAgent, demos: ReplayMemory, cfg: Train
 
 def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig, seed: int,
                 agent: DDQNAgent | None, state: TrainState | None, on_progress, on_checkpoint,
-                should_stop=None) -> tuple[DDQNAgent, TrainState]:
+                should_stop=None, on_demonstrations=None) -> tuple[DDQNAgent, TrainState]:
     dq = cfg.ddqn
     n_frames = env.data.num_frames
     if n_frames == 0:
@@ -633,7 +635,7 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
     if cfg.demo_episodes:  # a function of the seed, data and config: built again when a run resumes, never saved
         demos = ReplayMemory(cfg.demo_episodes * env.slots, env.obs_dim)
         demonstrations(env, cfg.demo_episodes, cfg.parallel_episodes, seed, dq.gamma, dq.n_step, demos,
-                       bandwidth_mix_khz=cfg.demo_bandwidth_mix_khz)
+                       on_block=on_demonstrations, bandwidth_mix_khz=cfg.demo_bandwidth_mix_khz)
         update = functools.partial(agent.update, demo_rows=dq.demo_rows)
         if state.episode == 0 and cfg.demo_pretrain_updates:
             state.losses.extend(pretrain_on_demonstrations(agent, demos, cfg, rng))
