@@ -57,12 +57,14 @@ def eval_command(root: str | Path, dataset: str, library: str, seeds: int, compa
 
 
 def library_example_main(library: str, trainer: Trainer, description: str, argv: list[str] | None = None) -> int:
-    """The command line of an example: train ``--seeds`` seeds, then (unless ``--no-eval``) run ``schedcp eval``."""
+    """The command line of an example: train ``--seeds`` seeds from ``--seed``, then (unless ``--no-eval``) run
+    ``schedcp eval``."""
     p = argparse.ArgumentParser(description=description)
     p.add_argument("--cache", default="cache")
     p.add_argument("--dataset", default="synthetic-quick")
     p.add_argument("--episodes", type=int, default=30_000)
-    p.add_argument("--seeds", type=int, default=1, help="train seeds 0 .. seeds-1")
+    p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument("--seeds", type=int, default=1, help="train seeds seed .. seed+seeds-1")
     p.add_argument("--envs", type=int, default=100, help="episodes stepped at once")
     p.add_argument("--reward", choices=tuple(REWARD_KINDS), default="label-free")
     p.add_argument("--val-every", type=int, default=100)
@@ -73,10 +75,12 @@ def library_example_main(library: str, trainer: Trainer, description: str, argv:
                    help="also write TensorBoard events, as schedcp train --tensorboard does")
     args = p.parse_args(argv)
     root = Path(args.cache)
-    for k in range(args.seeds):
+    for k in range(args.seed, args.seed + args.seeds):
         train_seed(library, trainer, root, args.dataset, k, args.episodes, args.envs, args.reward, args.val_every,
                    args.tensorboard)
     if args.run_eval:
+        if args.seed != 0:
+            print("note: schedcp eval uses seeds 0..K-1; models of other seeds are not picked up")
         cmd = eval_command(root, args.dataset, library, args.seeds, args.compare, args.bandwidth)
         print(" ".join(cmd[2:]))
         return subprocess.call(cmd)
