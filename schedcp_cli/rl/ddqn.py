@@ -138,7 +138,7 @@ class TrainConfig:
 
     @model_validator(mode="after")
     def _the_average(self) -> TrainConfig:
-        from ..scheduling.channel import ChannelConfig, validate_bandwidth
+        from ..scheduling.channel import ChannelConfig, validate_bandwidth, validate_bandwidth_range
 
         for bw in self.val_bandwidths_khz:
             validate_bandwidth(ChannelConfig(), bw)
@@ -148,13 +148,7 @@ class TrainConfig:
         if self.average_last and self.average_every < self.parallel_episodes:
             raise ValueError(f"average_every = {self.average_every}: at least parallel_episodes "
                              f"({self.parallel_episodes}), one snapshot per block of episodes")
-        mix = self.demo_bandwidth_mix_khz
-        if mix:
-            if len(mix) != 2 or not mix[0] < mix[1]:
-                raise ValueError(f"demo_bandwidth_mix_khz = {list(mix)}: expected [low, high] in kHz with low < high, "
-                                 "or [] for the run's bandwidths")
-            for bw in mix:
-                validate_bandwidth(ChannelConfig(), bw)
+        validate_bandwidth_range(ChannelConfig(), self.demo_bandwidth_mix_khz, "demo_bandwidth_mix_khz")
         if self.demo_pretrain_updates and not self.demo_episodes:
             raise ValueError(f"demo_pretrain_updates = {self.demo_pretrain_updates}: pre-training needs "
                              "demonstrations (demo_episodes > 0)")

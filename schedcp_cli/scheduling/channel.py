@@ -65,6 +65,18 @@ def validate_bandwidth(cfg: ChannelConfig, bandwidth_khz: float) -> None:
             f"{cfg.min_bandwidth_khz:g}-{cfg.max_bandwidth_khz:g} kHz")
 
 
+def validate_bandwidth_range(cfg: ChannelConfig, bandwidths_khz: tuple[float, ...], key: str) -> None:
+    """A mixture's range of bandwidths: empty (none), or [low, high] kHz with low < high, both within the channel
+    model's range."""
+    if not bandwidths_khz:
+        return
+    if len(bandwidths_khz) != 2 or not bandwidths_khz[0] < bandwidths_khz[1]:
+        raise SchedcpError(f"{key} = {list(bandwidths_khz)}: expected [low, high] in kHz with low < high, or [] for "
+                           "none")
+    for x in bandwidths_khz:
+        validate_bandwidth(cfg, x)
+
+
 def breakpoint_distance_m(h_bs_m: np.ndarray | float, h_ut_m: np.ndarray | float, carrier_ghz: float) -> np.ndarray:
     """d'_BP = 4 h'_BS h'_UT fc / c with effective heights h' = h - 1 m and fc in Hz."""
     return 4.0 * (np.asarray(h_bs_m) - 1.0) * (np.asarray(h_ut_m) - 1.0) * carrier_ghz * 1e9 / SPEED_OF_LIGHT

@@ -34,6 +34,7 @@ from .channel import (
     lookahead_cells,
     simulate_interval,
     validate_bandwidth,
+    validate_bandwidth_range,
 )
 from .proxy import OracleConfig, ProxyTables, proxy_tables
 from .rewards import (
@@ -90,13 +91,7 @@ class EnvConfig:
     def _the_problem(self) -> EnvConfig:
         validate_interval(self.channel, self.interval_ms)
         validate_bandwidth(self.channel, self.bandwidth_khz)
-        mix = self.bandwidth_mix_khz
-        if mix:
-            if len(mix) != 2 or not mix[0] < mix[1]:
-                raise SchedcpError(f"bandwidth_mix_khz = {list(mix)}: expected [low, high] in kHz with low < high, or "
-                                   "[] for none")
-            for x in mix:
-                validate_bandwidth(self.channel, x)
+        validate_bandwidth_range(self.channel, self.bandwidth_mix_khz, "bandwidth_mix_khz")
         return self
 
 
