@@ -39,7 +39,8 @@ DEMO_SEED_KEY = 0xDE40  # the demonstrations' frame generator: [seed, DEMO_SEED_
 def reference_schedules(env: Any, cfg: OracleConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The label-free reference's schedules (E, T) and proxy values (E,) for the episodes ``env`` was just reset to,
     at their own channel: :func:`~schedcp_cli.scheduling.oracle.schedule_search` on the teacher tables of the
-    episodes' frames (full collaboration's detections as the vehicles)."""
+    episodes' frames (full collaboration's detections as the vehicles). The search alone: in evaluation the
+    reference also takes the other schedulers' schedules as candidates, which a training episode has not run."""
     cfg = cfg or OracleConfig()
     tables = env.data.teacher_tables(env.zeta).take(env.frames)
     acts, value, _ = schedule_search(tables, env.order, env.rank, env.channel.grids_per_slot,
@@ -49,11 +50,11 @@ def reference_schedules(env: Any, cfg: OracleConfig | None = None) -> tuple[np.n
 
 def demonstrations(env: Any, episodes: int, block: int, seed: int, gamma: float, n_step: int, memory: ReplayMemory,
                    on_block: Any = None, bandwidth_mix_khz: tuple[float, ...] = ()) -> np.ndarray:
-    """Fill ``memory`` with ``episodes`` demonstration episodes,
-    ``block`` at a time: training frames drawn by ``[seed, DEMO_SEED_KEY]``, channels of :data:`DEMO_STREAM`, the
-    reference's schedule of each (:func:`reference_schedules`) replayed through ``env`` with the run's reward, at the
-    run's bandwidths or, with ``bandwidth_mix_khz`` (lo, hi), at draws over that range (keyed as the run's mixture
-    is, by episode and stream). Returns the schedules' proxy values (E,); ``on_block(done)`` after each block."""
+    """Fill ``memory`` with ``episodes`` demonstration episodes, ``block`` at a time: training frames drawn by
+    ``[seed, DEMO_SEED_KEY]``, channels of :data:`DEMO_STREAM`, the reference's schedule of each
+    (:func:`reference_schedules`) replayed through ``env`` with the run's reward, at the run's bandwidths or, with
+    ``bandwidth_mix_khz`` (lo, hi), at draws over that range (keyed as the run's mixture is, by episode and stream).
+    Returns the schedules' proxy values (E,); ``on_block(done)`` after each block."""
     if getattr(env, "subchannels", 1) > 1:
         raise SchedcpError("[train] demo_episodes: demonstrations are searched one link per slot; this run assigns "
                            f"{env.subchannels} subchannels", hint="set demo_episodes = 0 for a run with subchannels")
