@@ -616,6 +616,8 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
     update: Callable[[tuple[np.ndarray, ...]], float]
     if dq.fused:
         update = FusedUpdate(agent)
+    elif cfg.demo_episodes:  # each mini-batch ends with demo_rows demonstrations (the large-margin loss's rows)
+        update = functools.partial(agent.update, demo_rows=dq.demo_rows)
     else:
         update = agent.update
     state = state or TrainState()
@@ -630,7 +632,6 @@ def _train_ddqn(env: Any, val_env: Any, val_frames: np.ndarray, cfg: TrainConfig
         demos = ReplayMemory(cfg.demo_episodes * env.slots, env.obs_dim)
         demonstrations(env, cfg.demo_episodes, cfg.parallel_episodes, seed, dq.gamma, dq.n_step, demos,
                        on_block=on_demonstrations, bandwidth_mix_khz=cfg.demo_bandwidth_mix_khz)
-        update = functools.partial(agent.update, demo_rows=dq.demo_rows)
         if state.episode == 0 and cfg.demo_pretrain_updates:
             state.losses.extend(pretrain_on_demonstrations(agent, demos, cfg, rng))
     t_start = time.perf_counter()
